@@ -1,0 +1,173 @@
+"""The grasp-margin problem: one pytree that holds every array the margin LP needs.
+
+The margin of DESIGN.md, for bounds ``lo <= v <= hi`` with half-width ``r = (hi - lo) / 2``::
+
+    maximize    s                                   over (w, s), w in R^{6k}
+    subject to  G w + w_ext = 0
+                tau_lo + s r_tau <= J^T w + tau_offset <= tau_hi - s r_tau
+                w_lo   + s r_w   <= w                  <= w_hi   - s r_w
+                s <= 1
+
+The last row only matters when every half-width is zero (then nothing else bounds ``s``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GraspProblem:
+    """A batch of grasp-margin LPs (robot grasps only).
+
+    Every field broadcasts against the others over the leading batch axes, so one grasp
+    matrix can serve many torque-limit sets and vice versa. ``k`` is the number of grips and
+    ``n`` the number of joint torques (all arms together).
+
+    Attributes:
+      grasp_matrix: Shape ``(..., 6, 6k)``. Maps the grip-frame wrenches that the grippers
+        apply on the object to the total wrench on the object about its reference point.
+      jacobian_t: Shape ``(..., n, 6k)``. Maps grip-frame wrenches to joint torques, that is
+        ``J^T blockdiag(R, R)`` with ``J`` the world-aligned geometric Jacobian at each grip.
+      torque_lo: Shape ``(..., n)``. Lower joint-torque limits (N·m or N).
+      torque_hi: Shape ``(..., n)``. Upper joint-torque limits.
+      wrench_lo: Shape ``(..., 6k)``. Lower bounds of the grip wrench boxes, grip frame.
+      wrench_hi: Shape ``(..., 6k)``. Upper bounds of the grip wrench boxes, grip frame.
+      external_wrench: Shape ``(..., 6)``. Wrench ``[force, torque]`` applied to the object
+        about the reference point by everything except the grippers (operation and weight).
+      torque_offset: Shape ``(..., n)`` or ``None``. Torque added to ``J^T w`` before the limits
+        are applied: the arms' own gravity torques. ``None`` means zero.
+    """
+
+    grasp_matrix: Array
+    jacobian_t: Array
+    torque_lo: Array
+    torque_hi: Array
+    wrench_lo: Array
+    wrench_hi: Array
+    external_wrench: Array
+    torque_offset: Optional[Array] = None
+
+    @property
+    def n_wrench(self) -> int:
+        """``6k``, the number of grip-wrench variables."""
+        return int(jnp.shape(self.grasp_matrix)[-1])
+
+    @property
+    def n_torque(self) -> int:
+        """``n``, the number of joint-torque rows."""
+        return int(jnp.shape(self.jacobian_t)[-2])
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """The broadcast leading shape of all fields."""
+        return _batch_shape(self)
+
+
+# (field, number of trailing axes, trailing shape as a function of (m, n))
+_FIELDS = (
+    ("grasp_matrix", 2, lambda m, n: (6, m)),
+    ("jacobian_t", 2, lambda m, n: (n, m)),
+    ("torque_lo", 1, lambda m, n: (n,)),
+    ("torque_hi", 1, lambda m, n: (n,)),
+    ("wrench_lo", 1, lambda m, n: (m,)),
+    ("wrench_hi", 1, lambda m, n: (m,)),
+    ("external_wrench", 1, lambda m, n: (6,)),
+    ("torque_offset", 1, lambda m, n: (n,)),
+)
+
+
+def _batch_shape(problem: GraspProblem) -> tuple[int, ...]:
+    shapes = []
+    for name, nt, _ in _FIELDS:
+        v = getattr(problem, name)
+        if v is None:
+            continue
+        shapes.append(tuple(jnp.shape(v))[: len(jnp.shape(v)) - nt])
+    return tuple(np.broadcast_shapes(*shapes))
+
+
+def check_shapes(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
+    """Checks every field's trailing shape and the batch broadcast; returns ``(batch, 6k, n)``.
+
+    Raises:
+      ValueError: naming the field, the expected shape and the one received.
+    """
+    g = jnp.shape(problem.grasp_matrix)
+    jt = jnp.shape(problem.jacobian_t)
+    if len(g) < 2 or g[-2] != 6 or g[-1] % 6 != 0 or g[-1] == 0:
+        raise ValueError(
+            f"grasp_matrix: expected shape (..., 6, 6k) with k >= 1, got {tuple(g)}")
+    m = g[-1]
+    if len(jt) < 2 or jt[-1] != m:
+        raise ValueError(f"jacobian_t: expected shape (..., n, {m}), got {tuple(jt)}")
+    n = jt[-2]
+    for name, nt, trailing in _FIELDS:
+        v = getattr(problem, name)
+        if v is None:
+            continue
+        s = tuple(jnp.shape(v))
+        want = trailing(m, n)
+        if len(s) < nt or s[len(s) - nt:] != want:
+            raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, want))}), got {s}")
+    try:
+        batch = _batch_shape(problem)
+    except ValueError:
+        got = {name: tuple(jnp.shape(getattr(problem, name))) for name, _, _ in _FIELDS
+               if getattr(problem, name) is not None}
+        raise ValueError(f"GraspProblem: the leading batch shapes do not broadcast: {got}") from None
+    return batch, m, n
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_values(problem: GraspProblem) -> None:
+    """Host-side checks of the values: finite, ``lo <= hi``, floating dtype.
+
+    Skipped for fields that are traced (inside ``jit``), where the solver reports a status
+    code instead.
+
+    Raises:
+      ValueError: naming the field and what is wrong with it.
+    """
+    for name, _, _ in _FIELDS:
+        v = getattr(problem, name)
+        if v is None or not _is_concrete(v):
+            continue
+        a = np.asarray(v)
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"{name}: expected a real floating-point array, got dtype {a.dtype}")
+        if a.size and not np.all(np.isfinite(a)):
+            bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+            raise ValueError(
+                f"{name}: {bad} entries are NaN or infinite; every limit must be finite "
+                "(use a large finite value for a limit that does not matter)")
+    for lo_name, hi_name in (("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")):
+        lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
+        if _is_concrete(lo) and _is_concrete(hi):
+            lo_a, hi_a = np.asarray(lo), np.asarray(hi)
+            if lo_a.size and hi_a.size and np.any(lo_a > hi_a):
+                diff = np.broadcast_arrays(lo_a, hi_a)
+                idx = np.argwhere(diff[0] > diff[1])[0]
+                raise ValueError(
+                    f"{lo_name} > {hi_name} at index {tuple(int(i) for i in idx)}: "
+                    f"{diff[0][tuple(idx)]} > {diff[1][tuple(idx)]}")
+
+
+def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
+    """Shape checks always, value checks where the data is concrete."""
+    if not isinstance(problem, GraspProblem):
+        raise ValueError(f"problem: expected a GraspProblem, got {type(problem).__name__}")
+    out = check_shapes(problem)
+    check_values(problem)
+    return out
