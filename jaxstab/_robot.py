@@ -1,0 +1,847 @@
+"""Batched kinematics of a serial chain read from a MuJoCo model: ``jaxstab.Robot``.
+
+A :class:`Robot` is the path of joints from the model's root to one *tool* (a body, a link
+that a fixed joint attaches, or a site). For a configuration ``q`` of those joints it gives
+
+* the tool pose ``(p, R)`` in the world frame,
+* the geometric Jacobian ``J`` at the tool point, world-aligned, rows ``[linear(3); angular(3)]``
+  (the layout of MuJoCo's ``mj_jac`` stacked as ``[jacp; jacr]``),
+* the generalized gravity force ``g(q)``, equal to MuJoCo's ``qfrc_bias`` at zero velocity.
+
+Joints off the path (fingers, a second arm) are held at the model's reference configuration
+``qpos0``; bodies downstream of a path joint count in its gravity torque whether or not they
+are on the path.
+
+Two backends share this API:
+
+* ``backend="jax"`` (default): the chain is unrolled at trace time from the model's arrays
+  (``body_pos``, ``body_quat``, ``jnt_axis``, ``jnt_pos``, masses and centres of mass). Every
+  constant is folded in Python, so a joint about a coordinate axis costs a handful of scalar
+  multiplies, and the whole of ``kinematics`` is one elementwise XLA fusion over the batch.
+  Gravity uses the subtree centre-of-mass form: for a hinge ``j`` with world axis ``a_j``
+  through the anchor ``p_j``, carrying the subtree mass ``M_j`` with centre of mass ``c_j``,
+
+      g_j = -(a_j x (c_j - p_j)) . (M_j g)         (hinge)
+      g_j = -a_j . (M_j g)                          (slide)
+
+  with ``g`` the gravity acceleration (``opt.gravity``), which is MuJoCo's ``qfrc_bias`` sign
+  (the torque the motors must supply to hold the arm still).
+* ``backend="mjx"``: MJX's ``kinematics``, ``com_pos``, ``jac`` and ``rne`` on the full model,
+  vmapped over the batch. Slow on a CPU; it is the reference for the fast path.
+
+A ``Robot`` is immutable and is registered as a pytree *with no array leaves*: every number is a
+compile-time constant folded into the traced code. It can be closed over or passed through
+``jit`` (each distinct ``Robot`` object compiles once); it cannot be vmapped over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import math
+import os
+import xml.etree.ElementTree as ET
+from typing import Any, Optional, Sequence, Tuple, Union
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+Array = jax.Array
+Pose = Tuple[Any, Any]
+
+_BACKENDS = ("jax", "mjx")
+# Constants from the model within this of 0 or +-1 are snapped (rpy angles of pi/2 give
+# cos = 6e-17): the change is far below float64 round-off of the results, and the snapped
+# entries vanish from the traced code.
+_SNAP = 1e-15
+
+
+# --------------------------------------------------------------------------------------------
+# Tiny symbolic 3-vector / 3x3 algebra: entries are Python floats (constants, folded) or
+# arrays (the batch). Folding removes every multiply by 0 or +-1 at trace time.
+# --------------------------------------------------------------------------------------------
+
+
+def _c(x) -> bool:
+  return isinstance(x, float)
+
+
+def _snap(x: float) -> float:
+  x = float(x)
+  if abs(x) < _SNAP:
+    return 0.0
+  if abs(x - 1.0) < _SNAP:
+    return 1.0
+  if abs(x + 1.0) < _SNAP:
+    return -1.0
+  return x
+
+
+def _mul(a, b):
+  if _c(a) and _c(b):
+    return a * b
+  if _c(b):
+    a, b = b, a
+  if _c(a):
+    if a == 0.0:
+      return 0.0
+    if a == 1.0:
+      return b
+    if a == -1.0:
+      return -b
+  return a * b
+
+
+def _add(a, b):
+  if _c(a) and a == 0.0:
+    return b
+  if _c(b) and b == 0.0:
+    return a
+  return a + b
+
+
+def _neg(a):
+  return -a
+
+
+def _sub(a, b):
+  return _add(a, _neg(b))
+
+
+def _sum(terms):
+  out = 0.0
+  for t in terms:
+    out = _add(out, t)
+  return out
+
+
+def _mv(m, v):
+  return [_sum(_mul(m[i][k], v[k]) for k in range(3)) for i in range(3)]
+
+
+def _mm(a, b):
+  return [[_sum(_mul(a[i][k], b[k][j]) for k in range(3)) for j in range(3)] for i in range(3)]
+
+
+def _vadd(a, b):
+  return [_add(a[i], b[i]) for i in range(3)]
+
+
+def _vsub(a, b):
+  return [_sub(a[i], b[i]) for i in range(3)]
+
+
+def _vscale(s, v):
+  return [_mul(s, v[i]) for i in range(3)]
+
+
+def _cross(a, b):
+  return [
+      _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
+      _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+      _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
+  ]
+
+
+def _dot(a, b):
+  return _sum(_mul(a[i], b[i]) for i in range(3))
+
+
+def _const_vec(v) -> list:
+  return [_snap(x) for x in np.asarray(v, dtype=np.float64).reshape(3)]
+
+
+def _const_mat(m) -> list:
+  m = np.asarray(m, dtype=np.float64).reshape(3, 3)
+  return [[_snap(m[i, j]) for j in range(3)] for i in range(3)]
+
+
+def _quat2mat(quat) -> np.ndarray:
+  out = np.zeros(9)
+  mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=np.float64))
+  return out.reshape(3, 3)
+
+
+def _hinge_rot(axis: np.ndarray, c, s):
+  """Rotation about a constant unit ``axis`` by the angle with cosine ``c`` and sine ``s``.
+
+  ``R = a a^T + c (I - a a^T) + s [a]_x`` (Rodrigues), with each constant coefficient folded.
+  """
+  a = np.asarray(axis, dtype=np.float64)
+  a = a / np.linalg.norm(a)
+  outer = np.outer(a, a)
+  skew = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+  rest = np.eye(3) - outer
+  return [
+      [
+          _sum([_snap(outer[i, j]), _mul(_snap(rest[i, j]), c), _mul(_snap(skew[i, j]), s)])
+          for j in range(3)
+      ]
+      for i in range(3)
+  ]
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+
+def _one_line(msg: str) -> str:
+  return " ".join(str(msg).split())
+
+
+def _prepare_urdf(text: str, path: str) -> Tuple[str, dict]:
+  """Strips meshes and visuals from a URDF and asks MuJoCo to keep fixed-joint links.
+
+  Returns the new XML and ``{joint name: effort}`` read from the ``<limit>`` tags.
+  """
+  try:
+    root = ET.fromstring(text)
+  except ET.ParseError as e:
+    raise ValueError(f"path: cannot parse URDF file {path!r}: {_one_line(e)}") from None
+  if root.tag != "robot":
+    raise ValueError(f"path: {path!r} is not a URDF file (root tag <{root.tag}>, expected <robot>)")
+  efforts = {}
+  for joint in root.iter("joint"):
+    lim = joint.find("limit")
+    if lim is not None and lim.get("effort") is not None and joint.get("name"):
+      efforts[joint.get("name")] = float(lim.get("effort"))
+  for link in root.iter("link"):
+    for vis in link.findall("visual"):
+      link.remove(vis)
+    for col in link.findall("collision"):
+      geom = col.find("geometry")
+      if geom is None or geom.find("mesh") is not None:
+        link.remove(col)
+  # Kinematics needs no meshes: drop mesh assets; keep fixed-joint links as bodies.
+  mj = root.find("mujoco")
+  if mj is None:
+    mj = ET.SubElement(root, "mujoco")
+  comp = mj.find("compiler")
+  if comp is None:
+    comp = ET.SubElement(mj, "compiler")
+  comp.set("fusestatic", "false")
+  comp.set("discardvisual", "true")
+  comp.set("strippath", "false")
+  return ET.tostring(root, encoding="unicode"), efforts
+
+
+def _load_model(path: Union[str, os.PathLike]) -> Tuple[mujoco.MjModel, dict]:
+  path = os.fspath(path)
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"path: robot file {path!r} does not exist")
+  with open(path, "rb") as f:
+    raw = f.read()
+  try:
+    text = raw.decode("utf-8")
+  except UnicodeDecodeError:
+    raise ValueError(f"path: {path!r} is not a text (URDF or MJCF) file") from None
+  stripped = text.lstrip()
+  try:
+    first = ET.fromstring(text) if stripped else None
+  except ET.ParseError as e:
+    raise ValueError(f"path: cannot parse robot file {path!r}: {_one_line(e)}") from None
+  if first is None:
+    raise ValueError(f"path: robot file {path!r} is empty")
+  efforts: dict = {}
+  try:
+    if first.tag == "robot":
+      xml, efforts = _prepare_urdf(text, path)
+      model = mujoco.MjModel.from_xml_string(xml)
+    elif first.tag == "mujoco":
+      model = mujoco.MjModel.from_xml_path(path)
+    else:
+      raise ValueError(
+          f"path: {path!r} is neither URDF nor MJCF (root tag <{first.tag}>, expected <robot>"
+          " or <mujoco>)"
+      )
+  except ValueError as e:
+    msg = _one_line(e)
+    if msg.startswith("path:"):
+      raise ValueError(msg) from None
+    raise ValueError(f"path: MuJoCo cannot load {path!r}: {msg}") from None
+  return model, efforts
+
+
+def _names(model: mujoco.MjModel, objtype, count: int) -> list:
+  out = []
+  for i in range(count):
+    n = mujoco.mj_id2name(model, objtype, i)
+    if n:
+      out.append(n)
+  return out
+
+
+def _as_pose(pose, what: str) -> Tuple[np.ndarray, np.ndarray]:
+  if pose is None:
+    return np.zeros(3), np.eye(3)
+  try:
+    pos, rot = pose
+  except (TypeError, ValueError):
+    raise ValueError(f"{what}: expected a pose (pos (3,), rot (3, 3))") from None
+  pos = np.asarray(pos, dtype=np.float64)
+  rot = np.asarray(rot, dtype=np.float64)
+  if pos.shape != (3,):
+    raise ValueError(f"{what}: expected pos of shape (3,), got {pos.shape}")
+  if rot.shape != (3, 3):
+    raise ValueError(f"{what}: expected rot of shape (3, 3), got {rot.shape}")
+  if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
+    raise ValueError(f"{what}: rot is not a rotation matrix")
+  return pos, rot
+
+
+@dataclasses.dataclass(frozen=True)
+class _Joint:
+  kind: str  # "hinge" or "slide"
+  axis: np.ndarray  # (3,) in the body frame
+  pos: np.ndarray  # (3,) anchor in the body frame
+  qpos0: float
+
+
+@dataclasses.dataclass(frozen=True)
+class _Body:
+  pos: np.ndarray  # (3,) in the parent frame
+  rot: np.ndarray  # (3, 3) in the parent frame
+  joints: Tuple[_Joint, ...]
+  mass: float  # this body plus every body rigidly hanging from it (frozen off-path joints)
+  com: np.ndarray  # (3,) centre of that mass, body frame
+
+
+# --------------------------------------------------------------------------------------------
+# Robot
+# --------------------------------------------------------------------------------------------
+
+
+class Robot:
+  """The joints on the path from a MuJoCo model's root to a tool, with batched kinematics.
+
+  Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
+  robot. Registered as a pytree with no leaves (all data static), so it may be passed to or
+  closed over by ``jit``; one compilation per robot object.
+
+  Attributes:
+    dof: Number of joints on the path root -> tool (hinge or slide).
+    joint_names: Their names, root first.
+    joint_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)``; ``-inf``/``inf`` for
+      unlimited joints.
+    torque_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)`` (N·m or N). Raises
+      ``ValueError`` when the model has none for some joint and none were given.
+    q_ref: Shape ``(dof,)``. The model's reference configuration ``qpos0`` of the path joints.
+    tool: The tool's name; ``tool_kind`` is ``"body"`` or ``"site"``.
+    backend: ``"jax"`` or ``"mjx"``.
+    model: The ``mujoco.MjModel`` the robot was built from (do not mutate it).
+  """
+
+  def __init__(self, *args, **kwargs):
+    raise TypeError("use Robot.from_file(...) or Robot.from_mujoco(...)")
+
+  # ----------------------------------------------------------------------- construction
+
+  @classmethod
+  def from_file(
+      cls,
+      path: Union[str, os.PathLike],
+      tool: str,
+      tool_offset: Optional[Pose] = None,
+      torque_limits: Optional[Tuple[Any, Any]] = None,
+      backend: str = "jax",
+  ) -> "Robot":
+    """Loads a URDF or MJCF file through MuJoCo.
+
+    URDF meshes (``package://`` or unresolvable paths) and visuals are dropped before loading,
+    inertials are kept, and links attached by fixed joints are kept as bodies so that they can
+    be used as tools. Torque limits default to the URDF ``effort`` or the MJCF actuator force
+    ranges.
+
+    Args:
+      path: A ``.urdf`` or MJCF ``.xml`` file.
+      tool: Name of a body (link) or site.
+      tool_offset: Optional pose ``(pos (3,), rot (3, 3))`` in the tool frame that moves the
+        tool point and frame.
+      torque_limits: Optional ``(lo, hi)``, each broadcastable to ``(dof,)``; overrides the
+        file's limits.
+      backend: ``"jax"`` (fast, default) or ``"mjx"`` (reference).
+
+    Raises:
+      FileNotFoundError: ``path`` does not exist.
+      ValueError: the file does not parse, or ``tool`` names nothing in it.
+    """
+    model, efforts = _load_model(path)
+    return cls._build(model, tool, tool_offset, torque_limits, backend, efforts)
+
+  @classmethod
+  def from_mujoco(
+      cls,
+      model: mujoco.MjModel,
+      tool: str,
+      tool_offset: Optional[Pose] = None,
+      torque_limits: Optional[Tuple[Any, Any]] = None,
+      backend: str = "jax",
+  ) -> "Robot":
+    """Builds a robot from a compiled ``mujoco.MjModel``; arguments as :meth:`from_file`."""
+    if not isinstance(model, mujoco.MjModel):
+      raise ValueError(f"model: expected a mujoco.MjModel, got {type(model).__name__}")
+    return cls._build(model, tool, tool_offset, torque_limits, backend, {})
+
+  @classmethod
+  def _build(cls, model, tool, tool_offset, torque_limits, backend, efforts) -> "Robot":
+    if backend not in _BACKENDS:
+      raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+    if not isinstance(tool, str):
+      raise ValueError(f"tool: expected a body or site name (str), got {type(tool).__name__}")
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool)
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tool)
+    if bid >= 0:
+      kind, tool_body, site_pos, site_rot = "body", bid, np.zeros(3), np.eye(3)
+    elif sid >= 0:
+      kind, tool_body = "site", int(model.site_bodyid[sid])
+      site_pos = np.array(model.site_pos[sid], dtype=np.float64)
+      site_rot = _quat2mat(model.site_quat[sid])
+    else:
+      bodies = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
+      sites = _names(model, mujoco.mjtObj.mjOBJ_SITE, model.nsite)
+      raise ValueError(
+          f"tool: no body or site named {tool!r}; bodies: {', '.join(bodies) or '-'}; "
+          f"sites: {', '.join(sites) or '-'}"
+      )
+    off_pos, off_rot = _as_pose(tool_offset, "tool_offset")
+
+    # Path root -> tool.
+    path = []
+    b = tool_body
+    while b != 0:
+      path.append(b)
+      b = int(model.body_parentid[b])
+    path = path[::-1]
+    on_path = set(path)
+
+    # Reference configuration: everything at qpos0.
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    mujoco.mj_kinematics(model, data)
+
+    # Lump every body onto its nearest ancestor-or-self on the path (rigid at qpos0).
+    lump_m = {p: 0.0 for p in path}
+    lump_mc = {p: np.zeros(3) for p in path}
+    for body in range(1, model.nbody):
+      a = body
+      while a != 0 and a not in on_path:
+        a = int(model.body_parentid[a])
+      if a == 0:
+        continue
+      m = float(model.body_mass[body])
+      rel = data.xmat[a].reshape(3, 3).T @ (data.xipos[body] - data.xpos[a])
+      lump_m[a] += m
+      lump_mc[a] += m * rel
+
+    bodies = []
+    names, qadr, dofadr, lo, hi, qref = [], [], [], [], [], []
+    for body in path:
+      joints = []
+      for j in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
+        jt = int(model.jnt_type[j])
+        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+        if jt == mujoco.mjtJoint.mjJNT_HINGE:
+          k = "hinge"
+        elif jt == mujoco.mjtJoint.mjJNT_SLIDE:
+          k = "slide"
+        else:
+          raise ValueError(
+              f"tool: the path to {tool!r} crosses joint {jname!r} of type "
+              f"{mujoco.mjtJoint(jt).name}; only hinge and slide joints are supported on the path"
+          )
+        q0 = float(model.qpos0[model.jnt_qposadr[j]])
+        joints.append(
+            _Joint(k, np.array(model.jnt_axis[j], np.float64), np.array(model.jnt_pos[j], np.float64), q0)
+        )
+        names.append(jname)
+        qadr.append(int(model.jnt_qposadr[j]))
+        dofadr.append(int(model.jnt_dofadr[j]))
+        qref.append(q0)
+        if model.jnt_limited[j]:
+          lo.append(float(model.jnt_range[j, 0]))
+          hi.append(float(model.jnt_range[j, 1]))
+        else:
+          lo.append(-np.inf)
+          hi.append(np.inf)
+      m = lump_m[body]
+      com = lump_mc[body] / m if m > 0 else np.zeros(3)
+      bodies.append(
+          _Body(
+              np.array(model.body_pos[body], np.float64),
+              _quat2mat(model.body_quat[body]),
+              tuple(joints),
+              m,
+              com,
+          )
+      )
+    if not names:
+      raise ValueError(f"tool: {tool!r} is fixed to the world; no joints lie on its path")
+
+    self = object.__new__(cls)
+    object.__setattr__(self, "_model", model)
+    object.__setattr__(self, "_tool", tool)
+    object.__setattr__(self, "_tool_kind", kind)
+    object.__setattr__(self, "_tool_body", tool_body)
+    object.__setattr__(self, "_tool_site", sid if kind == "site" else -1)
+    # Tool frame in the tool body's frame: site pose composed with the offset.
+    object.__setattr__(self, "_tool_pos", site_pos + site_rot @ off_pos)
+    object.__setattr__(self, "_tool_rot", site_rot @ off_rot)
+    object.__setattr__(self, "_bodies", tuple(bodies))
+    object.__setattr__(self, "_names", tuple(names))
+    object.__setattr__(self, "_qadr", np.array(qadr, dtype=np.int64))
+    object.__setattr__(self, "_dofadr", np.array(dofadr, dtype=np.int64))
+    object.__setattr__(self, "_qref", np.array(qref, dtype=np.float64))
+    object.__setattr__(self, "_jlim", (np.array(lo), np.array(hi)))
+    object.__setattr__(self, "_gravity", np.array(model.opt.gravity, dtype=np.float64))
+    object.__setattr__(self, "_base_pos", np.zeros(3))
+    object.__setattr__(self, "_base_rot", np.eye(3))
+    object.__setattr__(self, "_backend", backend)
+    object.__setattr__(self, "_mjx_cache", {})
+    object.__setattr__(self, "_tlim", self._torque_limits_from(model, efforts, torque_limits))
+    return self
+
+  def _torque_limits_from(self, model, efforts, given):
+    n = len(self._names)
+    if given is not None:
+      try:
+        glo, ghi = given
+      except (TypeError, ValueError):
+        raise ValueError("torque_limits: expected (lo, hi), each of shape (dof,)") from None
+      try:
+        glo = np.broadcast_to(np.asarray(glo, np.float64), (n,)).copy()
+        ghi = np.broadcast_to(np.asarray(ghi, np.float64), (n,)).copy()
+      except ValueError:
+        raise ValueError(
+            f"torque_limits: expected lo and hi broadcastable to ({n},), got shapes "
+            f"{np.shape(given[0])} and {np.shape(given[1])}"
+        ) from None
+      if np.any(glo > ghi):
+        raise ValueError("torque_limits: lo > hi for some joint")
+      return glo, ghi
+    lo = np.full(n, -np.inf)
+    hi = np.full(n, np.inf)
+    for i, name in enumerate(self._names):
+      j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+      if name in efforts and efforts[name] > 0:
+        lo[i], hi[i] = -efforts[name], efforts[name]
+      if j >= 0 and model.jnt_actfrclimited[j]:
+        lo[i] = max(lo[i], model.jnt_actfrcrange[j, 0])
+        hi[i] = min(hi[i], model.jnt_actfrcrange[j, 1])
+      # Actuators acting on this joint: force = gear * actuator force.
+      alo = ahi = 0.0
+      found = False
+      for a in range(model.nu):
+        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a, 0] != j:
+          continue
+        gear = float(model.actuator_gear[a, 0])
+        rng = None
+        if model.actuator_forcelimited[a]:
+          rng = model.actuator_forcerange[a]
+        elif (
+            model.actuator_ctrllimited[a]
+            and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+            and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+        ):
+          rng = model.actuator_ctrlrange[a] * model.actuator_gainprm[a, 0]
+        if rng is None:
+          continue
+        t = sorted((gear * float(rng[0]), gear * float(rng[1])))
+        alo += t[0]
+        ahi += t[1]
+        found = True
+      if found:
+        lo[i] = max(lo[i], alo)
+        hi[i] = min(hi[i], ahi)
+    return lo, hi
+
+  def __setattr__(self, name, value):
+    raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
+
+  def _replace(self, **kw) -> "Robot":
+    new = object.__new__(type(self))
+    for k, v in self.__dict__.items():
+      object.__setattr__(new, k, v)
+    object.__setattr__(new, "_mjx_cache", {})
+    for k, v in kw.items():
+      object.__setattr__(new, k, v)
+    return new
+
+  def __repr__(self) -> str:
+    return (
+        f"Robot(dof={self.dof}, tool={self._tool!r} ({self._tool_kind}), "
+        f"backend={self._backend!r}, joints={list(self._names)})"
+    )
+
+  # ----------------------------------------------------------------------- properties
+
+  @property
+  def dof(self) -> int:
+    """Number of joints on the path root -> tool."""
+    return len(self._names)
+
+  @property
+  def joint_names(self) -> Tuple[str, ...]:
+    """Names of the path joints, root first."""
+    return self._names
+
+  @property
+  def joint_limits(self) -> Tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, each ``(dof,)``; ``-inf`` / ``inf`` for unlimited joints."""
+    return self._jlim[0].copy(), self._jlim[1].copy()
+
+  @property
+  def torque_limits(self) -> Tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, each ``(dof,)``: the joint torque (force) limits.
+
+    Raises:
+      ValueError: some path joint has no limit in the file and none were given.
+    """
+    lo, hi = self._tlim
+    missing = [n for n, l, h in zip(self._names, lo, hi) if not (np.isfinite(l) and np.isfinite(h))]
+    if missing:
+      raise ValueError(
+          f"torque_limits: the model gives no torque limits for joints {missing}; pass "
+          "torque_limits=(lo, hi) to Robot.from_file / Robot.from_mujoco"
+      )
+    return lo.copy(), hi.copy()
+
+  @property
+  def q_ref(self) -> np.ndarray:
+    """Shape ``(dof,)``: the model's reference configuration of the path joints."""
+    return self._qref.copy()
+
+  @property
+  def tool(self) -> str:
+    return self._tool
+
+  @property
+  def tool_kind(self) -> str:
+    return self._tool_kind
+
+  @property
+  def backend(self) -> str:
+    return self._backend
+
+  @property
+  def model(self) -> mujoco.MjModel:
+    return self._model
+
+  @property
+  def base(self) -> Tuple[np.ndarray, np.ndarray]:
+    """``(pos, rot)`` of the model's world frame in this robot's world frame."""
+    return self._base_pos.copy(), self._base_rot.copy()
+
+  @property
+  def qpos_indices(self) -> np.ndarray:
+    """Indices of the path joints in the model's ``qpos``."""
+    return self._qadr.copy()
+
+  @property
+  def dof_indices(self) -> np.ndarray:
+    """Indices of the path joints in the model's ``qvel`` / ``qfrc``."""
+    return self._dofadr.copy()
+
+  def with_backend(self, backend: str) -> "Robot":
+    """The same robot computed by another backend (``"jax"`` or ``"mjx"``)."""
+    if backend not in _BACKENDS:
+      raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+    return self._replace(_backend=backend)
+
+  def with_base(self, pos, rot) -> "Robot":
+    """A robot whose world frame is moved: the model's world sits at ``(pos, rot)``.
+
+    ``fk`` and ``jacobian`` of the result are expressed in the new world frame. Gravity keeps
+    the vector of the model's ``opt.gravity`` *in the new world frame* (so an arm mounted
+    upside down feels gravity along its own +z). Composes with an earlier ``with_base``.
+
+    Args:
+      pos: Shape ``(3,)``.
+      rot: Shape ``(3, 3)``, a rotation matrix.
+    """
+    p, r = _as_pose((pos, rot), "with_base")
+    return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
+
+  # ----------------------------------------------------------------------- evaluation
+
+  def _check_q(self, q):
+    q = jnp.asarray(q)
+    if q.ndim == 0 or q.shape[-1] != self.dof:
+      raise ValueError(
+          f"q: expected shape (..., {self.dof}) for the {self.dof} joints {list(self._names)}, "
+          f"got shape {tuple(q.shape)}"
+      )
+    if not jnp.issubdtype(q.dtype, jnp.floating):
+      q = q.astype(jnp.result_type(float))
+    return q
+
+  def kinematics(self, q) -> Tuple[Array, Array, Array, Array]:
+    """Tool pose, Jacobian and gravity torque in one traversal of the chain.
+
+    Args:
+      q: Shape ``(..., dof)``.
+
+    Returns:
+      ``(pos, rot, jac, gravity_torque)`` of shapes ``(..., 3)``, ``(..., 3, 3)``,
+      ``(..., 6, dof)`` and ``(..., dof)``, in the dtype of ``q``.
+    """
+    q = self._check_q(q)
+    if self._backend == "mjx":
+      from jaxstab import _mjx_backend
+
+      return _mjx_backend.kinematics(self, q, want_gravity=True)
+    return self._jax_chain(q, want_jac=True, want_gravity=True)
+
+  def fk(self, q) -> Tuple[Array, Array]:
+    """Tool frame in the world frame: ``(pos (..., 3), rot (..., 3, 3))``."""
+    q = self._check_q(q)
+    if self._backend == "mjx":
+      from jaxstab import _mjx_backend
+
+      return _mjx_backend.kinematics(self, q, want_gravity=False)[:2]
+    return self._jax_chain(q, want_jac=False, want_gravity=False)[:2]
+
+  def jacobian(self, q) -> Array:
+    """Geometric Jacobian at the tool point, world-aligned: shape ``(..., 6, dof)``.
+
+    Rows ``0:3`` map joint velocities to the tool point's linear velocity, rows ``3:6`` to the
+    angular velocity (MuJoCo's ``mj_jac`` ``[jacp; jacr]``).
+    """
+    q = self._check_q(q)
+    if self._backend == "mjx":
+      from jaxstab import _mjx_backend
+
+      return _mjx_backend.kinematics(self, q, want_gravity=False)[2]
+    return self._jax_chain(q, want_jac=True, want_gravity=False)[2]
+
+  def gravity_torque(self, q) -> Array:
+    """Generalized gravity force on the path joints, shape ``(..., dof)``.
+
+    Equal to MuJoCo's ``qfrc_bias`` at zero velocity: ``g(q) = -sum_b J_b(q)^T m_b g`` over
+    every body ``b`` downstream of a path joint (off-path bodies included), i.e. the torque the
+    joints must apply to hold the configuration still.
+    """
+    q = self._check_q(q)
+    if self._backend == "mjx":
+      from jaxstab import _mjx_backend
+
+      return _mjx_backend.kinematics(self, q, want_gravity=True)[3]
+    return self._jax_chain(q, want_jac=False, want_gravity=True)[3]
+
+  def _jax_chain(self, q, want_jac: bool, want_gravity: bool):
+    dtype = q.dtype
+    batch = q.shape[:-1]
+    cols = [q[..., i] for i in range(self.dof)]
+
+    # World pose of the model's world frame (constants).
+    P = _const_vec(self._base_pos)
+    R = _const_mat(self._base_rot)
+    joints = []  # (kind, world axis, world anchor, body index)
+    frames = []  # (P, R) of each path body after its joints
+    i = 0
+    for bi, body in enumerate(self._bodies):
+      P = _vadd(P, _mv(R, _const_vec(body.pos)))
+      R = _mm(R, _const_mat(body.rot))
+      for jnt in body.joints:
+        qi = cols[i]
+        if jnt.qpos0 != 0.0:
+          qi = qi - jnt.qpos0
+        axis_w = _mv(R, _const_vec(jnt.axis))
+        jp = _const_vec(jnt.pos)
+        anchor = _vadd(P, _mv(R, jp))
+        if jnt.kind == "hinge":
+          R = _mm(R, _hinge_rot(jnt.axis, jnp.cos(qi), jnp.sin(qi)))
+          P = _vsub(anchor, _mv(R, jp))
+        else:
+          P = _vadd(P, _vscale(qi, axis_w))
+        joints.append((jnt.kind, axis_w, anchor, bi))
+        i += 1
+      frames.append((P, R))
+
+    tp = _vadd(P, _mv(R, _const_vec(self._tool_pos)))
+    tr = _mm(R, _const_mat(self._tool_rot))
+
+    def mat(x):
+      if _c(x):
+        return jnp.full(batch, x, dtype=dtype)
+      return x.astype(dtype)
+
+    pos = jnp.stack([mat(x) for x in tp], axis=-1)
+    rot = jnp.stack([jnp.stack([mat(x) for x in row], axis=-1) for row in tr], axis=-2)
+
+    jac = None
+    if want_jac:
+      columns = []
+      for kind, axis_w, anchor, _ in joints:
+        if kind == "hinge":
+          lin = _cross(axis_w, _vsub(tp, anchor))
+          ang = axis_w
+        else:
+          lin, ang = axis_w, [0.0, 0.0, 0.0]
+        columns.append(jnp.stack([mat(x) for x in lin + ang], axis=-1))
+      jac = jnp.stack(columns, axis=-1)
+
+    grav = None
+    if want_gravity:
+      g = _const_vec(self._gravity)
+      # Suffix sums over the path: subtree mass and first moment (mass * com).
+      sub_m = [0.0] * len(self._bodies)
+      sub_mc = [None] * len(self._bodies)
+      acc_m, acc_mc = 0.0, [0.0, 0.0, 0.0]
+      for bi in range(len(self._bodies) - 1, -1, -1):
+        body = self._bodies[bi]
+        if body.mass > 0:
+          Pb, Rb = frames[bi]
+          c = _vadd(Pb, _mv(Rb, _const_vec(body.com)))
+          acc_mc = _vadd(acc_mc, _vscale(_snap(body.mass), c))
+          acc_m += body.mass
+        sub_m[bi], sub_mc[bi] = acc_m, acc_mc
+      taus = []
+      for kind, axis_w, anchor, bi in joints:
+        gxa = _cross(g, axis_w)
+        if kind == "hinge":
+          # -(a x (c - p)) . (M g) = -(M c - M p) . (g x a)
+          r = _vsub(sub_mc[bi], _vscale(_snap(sub_m[bi]), anchor))
+          tau = _neg(_dot(r, gxa))
+        else:
+          tau = _mul(-sub_m[bi], _dot(axis_w, g))
+        taus.append(mat(tau))
+      grav = jnp.stack(taus, axis=-1)
+    return pos, rot, jac, grav
+
+
+def _flatten(robot):
+  return (), robot
+
+
+def _unflatten(robot, children):
+  return robot
+
+
+jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
+
+
+# --------------------------------------------------------------------------------------------
+# The shipped dual arm
+# --------------------------------------------------------------------------------------------
+
+
+def default_dual_arm_path() -> str:
+  """Path of the shipped dual-Panda MJCF (``jaxstab/assets/dual_panda.xml``)."""
+  ref = importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")
+  return os.fspath(ref)
+
+
+def load_dual_arm(backend: str = "jax") -> Tuple[Robot, Robot]:
+  """The shipped two-Panda model: ``(left, right)`` robots with tools ``left_tool``, ``right_tool``.
+
+  Both share one MuJoCo model and one world frame; the arms' bases sit at ``y = -0.6`` (left)
+  and ``y = +0.6`` (right), facing each other. Each tool is the Panda hand's TCP (z out of the
+  gripper, 0.1034 m beyond the hand flange).
+  """
+  model, _ = _load_model(default_dual_arm_path())
+  left = Robot.from_mujoco(model, tool="left_tool", backend=backend)
+  right = Robot.from_mujoco(model, tool="right_tool", backend=backend)
+  return left, right
