@@ -5,9 +5,13 @@ The public surface is re-exported here; the implementation lives in private modu
 """
 
 from jaxstab._problem import GraspProblem
+from jaxstab._robot import Robot, load_dual_arm
+from jaxstab import testing
 
 __version__ = "0.1.0"
 
 __all__ = [
     "GraspProblem",
+    "Robot",
+    "load_dual_arm",
 ]
