@@ -6,12 +6,17 @@ The public surface is re-exported here; the implementation lives in private modu
 
 from jaxstab._problem import GraspProblem
 from jaxstab._robot import Robot, load_dual_arm
+from jaxstab._solver import MarginSolution, SolverOptions, Status, solve_margin
 from jaxstab import testing
 
 __version__ = "0.1.0"
 
 __all__ = [
     "GraspProblem",
+    "MarginSolution",
+    "SolverOptions",
+    "Status",
+    "solve_margin",
     "Robot",
     "load_dual_arm",
 ]
