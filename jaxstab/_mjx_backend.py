@@ -47,8 +47,9 @@ def kinematics(robot, q, want_gravity: bool = True):
   dofadr = jnp.asarray(robot._dofadr)
   body = int(robot._tool_body)
   site = int(robot._tool_site)
-  tpos = jnp.asarray(robot._tool_pos, dtype=work)
-  trot = jnp.asarray(robot._tool_rot, dtype=work)
+  # Relative to site_xpos / site_xmat for a site tool, to xpos / xmat for a body tool.
+  tpos = jnp.asarray(robot._offset_pos, dtype=work)
+  trot = jnp.asarray(robot._offset_rot, dtype=work)
   bpos = jnp.asarray(robot._base_pos, dtype=work)
   brot = jnp.asarray(robot._base_rot, dtype=work)
 

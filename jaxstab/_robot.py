@@ -489,6 +489,9 @@ class Robot:
     # Tool frame in the tool body's frame: site pose composed with the offset.
     object.__setattr__(self, "_tool_pos", site_pos + site_rot @ off_pos)
     object.__setattr__(self, "_tool_rot", site_rot @ off_rot)
+    # The tool_offset alone (relative to the site frame, or the body frame for a body tool).
+    object.__setattr__(self, "_offset_pos", off_pos)
+    object.__setattr__(self, "_offset_rot", off_rot)
     object.__setattr__(self, "_bodies", tuple(bodies))
     object.__setattr__(self, "_names", tuple(names))
     object.__setattr__(self, "_qadr", np.array(qadr, dtype=np.int64))
