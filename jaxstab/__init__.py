@@ -8,6 +8,10 @@ from jaxstab._problem import GraspProblem
 from jaxstab._robot import Robot, load_dual_arm
 from jaxstab._solver import MarginSolution, SolverOptions, Status, solve_margin
 from jaxstab import testing
+from jaxstab._operations import ConicOperation, ForcefulOperation
+from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene
+from jaxstab._screen import ScreenResult, screen
+from jaxstab import scenes
 
 __version__ = "0.1.0"
 
@@ -19,4 +23,14 @@ __all__ = [
     "solve_margin",
     "Robot",
     "load_dual_arm",
+    "ForcefulOperation",
+    "ConicOperation",
+    "Scene",
+    "Candidates",
+    "Face",
+    "Grip",
+    "HeldObject",
+    "screen",
+    "ScreenResult",
+    "scenes",
 ]

@@ -1,0 +1,151 @@
+"""Batched damped-least-squares inverse kinematics in JAX, for placing grips.
+
+For a target tool pose ``(p*, R*)`` and the current pose ``(p, R)`` the error is
+
+    e = [p* - p ;  (1/2) sum_i  r_i x r*_i]          (r_i, r*_i: columns of R, R*)
+
+whose angular part is ``sin(theta) k`` for a rotation error of angle ``theta`` about ``k``
+(world frame). Each iteration takes the damped least-squares step
+
+    dq = J^T (J J^T + lambda^2 I)^{-1} e,     lambda^2 = (1/2) |e|^2 + lambda_min^2
+
+(Sugihara's error-dependent damping: large steps are tamed far from the target, the step
+becomes Gauss-Newton near it), scaled down to at most ``max_step`` rad, and the joints are
+clipped to their limits. A fixed number of iterations runs under ``jit``; instances that did
+not reach the tolerance are restarted from random configurations inside the limits, only
+those (in batches), so restarts cost in proportion to the failures.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+def pose_error(pos, rot, target_pos, target_rot):
+    """Position and orientation errors of tool poses against targets.
+
+    Args:
+      pos: Shape ``(..., 3)``. rot: Shape ``(..., 3, 3)``.
+      target_pos: Shape ``(..., 3)``. target_rot: Shape ``(..., 3, 3)``.
+
+    Returns:
+      ``(e (..., 6), pos_err (...), rot_err (...))``: the 6-vector error, the position error
+      norm (m) and the orientation error (rad; ``sin(theta)`` below 90 degrees, which equals
+      ``theta`` to 1e-10 at the tolerances used here, and ``2 - sin(theta)`` beyond 90
+      degrees so that a flipped tool is never accepted).
+    """
+    ep = target_pos - pos
+    er = 0.5 * jnp.sum(jnp.cross(rot, target_rot, axisa=-2, axisb=-2, axisc=-1), axis=-2)
+    cos_sum = jnp.sum(rot * target_rot, axis=(-2, -1))   # trace(R^T R*) = 1 + 2 cos(theta)
+    s = jnp.linalg.norm(er, axis=-1)
+    rot_err = jnp.where(cos_sum >= 1.0, s, 2.0 - s)
+    return jnp.concatenate([ep, er], axis=-1), jnp.linalg.norm(ep, axis=-1), rot_err
+
+
+@functools.partial(jax.jit, static_argnames=("robot", "iterations"))
+def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations: int, damping_min, max_step):
+    def body(_, q):
+        pos, rot, jac, _g = robot.kinematics(q)
+        e, _, _ = pose_error(pos, rot, target_pos, target_rot)
+        lam2 = 0.5 * jnp.sum(e * e, axis=-1) + damping_min ** 2
+        jjt = jac @ jnp.swapaxes(jac, -1, -2) + lam2[..., None, None] * jnp.eye(6, dtype=q.dtype)
+        y = jnp.linalg.solve(jjt, e[..., None])[..., 0]
+        dq = jnp.einsum("...ij,...i->...j", jac, y)
+        norm = jnp.max(jnp.abs(dq), axis=-1, keepdims=True)
+        dq = dq * jnp.minimum(1.0, max_step / jnp.maximum(norm, 1e-30))
+        return jnp.clip(q + dq, lo, hi)
+
+    q = jax.lax.fori_loop(0, iterations, body, q0)
+    pos, rot = robot.fk(q)
+    _, pe, re = pose_error(pos, rot, target_pos, target_rot)
+    return q, pe, re
+
+
+def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int = 80,
+             restarts: int = 4, tol: float = 1e-5, damping_min: float = 1e-4,
+             max_step: float = 0.4, chunk_size: int = 4096):
+    """Batched damped-least-squares IK with random restarts.
+
+    Args:
+      robot: a :class:`~jaxstab.Robot`.
+      target_pos: Shape ``(n, 3)``, world frame.
+      target_rot: Shape ``(n, 3, 3)``, world frame.
+      key: a ``jax.random`` key for the restarts.
+      q_init: Shape ``(dof,)`` or ``(n, dof)``: the first attempt's start (default: the middle
+        of the joint limits, or ``robot.q_ref`` for unlimited joints).
+      iterations: DLS iterations per attempt (static).
+      restarts: Random restarts for instances that missed the tolerance after the first try.
+      tol: Convergence tolerance on both the position error (m) and orientation error (rad).
+      damping_min: The damping floor ``lambda_min``.
+      max_step: Largest joint step per iteration (rad or m).
+      chunk_size: Instances per jitted call.
+
+    Returns:
+      ``(q (n, dof), pos_err (n,), rot_err (n,), converged (n,) bool)`` as numpy arrays;
+      ``q`` is the best attempt for every instance, within the joint limits.
+    """
+    target_pos = jnp.asarray(target_pos)
+    target_rot = jnp.asarray(target_rot, dtype=target_pos.dtype)
+    n = target_pos.shape[0]
+    dtype = target_pos.dtype
+    lo_np, hi_np = robot.joint_limits
+    finite = np.isfinite(lo_np) & np.isfinite(hi_np)
+    mid = np.where(finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)),
+                   robot.q_ref)
+    lo = jnp.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
+    hi = jnp.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
+    # Random restarts sample the middle 90% of each limited range, +-pi around q_ref otherwise.
+    span_lo = np.where(finite, lo_np + 0.05 * (hi_np - lo_np), robot.q_ref - np.pi)
+    span_hi = np.where(finite, hi_np - 0.05 * (hi_np - lo_np), robot.q_ref + np.pi)
+    if q_init is None:
+        q_init = mid
+    q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))
+
+    def run(q0, idx):
+        out_q, out_pe, out_re = [], [], []
+        for s in range(0, len(idx), chunk_size):
+            sl = idx[s:s + chunk_size]
+            m = len(sl)
+            pad = chunk_size if len(idx) > chunk_size else _bucket(m)
+            take = np.concatenate([sl, np.full(pad - m, sl[-1])])
+            qs = jnp.asarray(np.concatenate([q0[s:s + m], np.repeat(q0[s + m - 1:s + m],
+                                                                  pad - m, 0)]), dtype)
+            q, pe, re = _dls(robot, qs, target_pos[take], target_rot[take], lo, hi,
+                             iterations, jnp.asarray(damping_min, dtype),
+                             jnp.asarray(max_step, dtype))
+            out_q.append(np.asarray(q)[:m]); out_pe.append(np.asarray(pe)[:m])
+            out_re.append(np.asarray(re)[:m])
+        return np.concatenate(out_q), np.concatenate(out_pe), np.concatenate(out_re)
+
+    all_idx = np.arange(n)
+    q, pe, re = run(q_init, all_idx)
+    err = np.maximum(pe, re)
+    for r in range(restarts):
+        todo = np.flatnonzero(~(err < tol))
+        if todo.size == 0:
+            break
+        key, sub = jax.random.split(key)
+        u = np.asarray(jax.random.uniform(sub, (todo.size, robot.dof), dtype=jnp.float32),
+                       dtype=np.float64)
+        q0 = span_lo + u * (span_hi - span_lo)
+        q2, pe2, re2 = run(q0, todo)
+        err2 = np.maximum(pe2, re2)
+        better = ~(err2 >= err[todo])
+        sel = todo[better]
+        q[sel], pe[sel], re[sel], err[sel] = q2[better], pe2[better], re2[better], err2[better]
+    converged = (pe < tol) & (re < tol)
+    return q, pe, re, converged
+
+
+def _bucket(m: int) -> int:
+    """The smallest power of two >= m (at least 64): a few compiled sizes only."""
+    b = 64
+    while b < m:
+        b *= 2
+    return b

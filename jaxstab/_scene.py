@@ -1,0 +1,641 @@
+"""Scenes (arms, held object, grips, gravity), candidate grasps, and the LPs they pose.
+
+Frames: the world frame is the robots' common world (after ``Robot.with_base``). The object
+has a world pose ``(pos, rot)``; its centre of mass, reference point, graspable faces and the
+operation's point and force are given in the object frame. A grip frame has its origin at the
+grip point and the tool's axes: its z axis points *into* the face (the approach direction,
+``-normal``), its x axis makes the angle ``roll`` with the face's first in-plane axis.
+
+For candidate ``c`` with grips ``i = 1..k`` at world poses ``(p_i, R_i)``, joint angles
+``q_i`` of arm ``i``, and a force ``f`` (object frame) at the operation point ``x``, the LP
+data are (``r`` the world reference point, ``[a]_x`` the cross-product matrix)::
+
+    G        = [ G_1 ... G_k ],   G_i = [[R_i, 0], [[p_i - r]_x R_i, R_i]]         (6, 6k)
+    J^T      = blockdiag_i  J_i(q_i)^T blockdiag(R_i, R_i)                          (n, 6k)
+    w_ext    = [R_o f ; (x_w - r) x R_o f] + [m g ; (c_w - r) x m g]                (6,)
+    tau_off  = concat_i g_i(q_i)                                                    (n,)
+
+with ``x_w``, ``c_w`` the world positions of the operation point and the centre of mass,
+``g_i`` the arms' gravity torques, and the wrench box and torque limits from the grips and
+robots. With gravity off, the weight and ``tau_off`` are zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab._ik import solve_ik
+from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
+from jaxstab._problem import GraspProblem
+
+Array = jax.Array
+
+
+# ------------------------------------------------------------------------------ validation
+
+def _arr(name: str, value, shape: tuple) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a real array of shape {shape}, got {value!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
+    return a
+
+
+def _rotation(name: str, value) -> np.ndarray:
+    r = _arr(name, value, (3, 3))
+    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
+        raise ValueError(f"{name}: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}")
+    return r
+
+
+def _skew(v):
+    """``[v]_x`` with ``[v]_x u = v x u``; shape ``(..., 3) -> (..., 3, 3)``."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    o = jnp.zeros_like(x)
+    return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1),
+                      jnp.stack([-y, x, o], -1)], -2)
+
+
+# ------------------------------------------------------------------------------ scene parts
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Face:
+    """A graspable rectangle on the object, object frame.
+
+    Attributes:
+      centre: Shape ``(3,)``. Centre of the rectangle (m).
+      normal: Shape ``(3,)``. Outward unit normal; the grip approaches along ``-normal``.
+      u: Shape ``(3,)``. First in-plane unit axis (orthogonal to ``normal``).
+      half_size: Shape ``(2,)``. Half extents along ``u`` and ``v = normal x u`` (m), ``>= 0``:
+        grip points are drawn in ``centre + a u + b v``, ``|a| <= half_size[0]``,
+        ``|b| <= half_size[1]``.
+      roll_range: ``(lo, hi)`` of the grip's rotation about the normal (rad), measured from
+        ``u`` to the grip's x axis about ``-normal``.
+      name: Optional label.
+    """
+
+    centre: np.ndarray
+    normal: np.ndarray
+    u: np.ndarray
+    half_size: np.ndarray
+    roll_range: tuple = (-math.pi, math.pi)
+    name: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "centre", _arr("centre", self.centre, (3,)))
+        n = _arr("normal", self.normal, (3,))
+        if np.linalg.norm(n) < 1e-12:
+            raise ValueError(f"normal: expected a nonzero vector, got {n.tolist()}")
+        n = n / np.linalg.norm(n)
+        u = _arr("u", self.u, (3,))
+        u = u - (u @ n) * n
+        if np.linalg.norm(u) < 1e-9:
+            raise ValueError("u: expected an in-plane axis not parallel to normal")
+        object.__setattr__(self, "normal", n)
+        object.__setattr__(self, "u", u / np.linalg.norm(u))
+        hs = _arr("half_size", self.half_size, (2,))
+        if np.any(hs < 0):
+            raise ValueError(f"half_size: expected values >= 0, got {hs.tolist()}")
+        object.__setattr__(self, "half_size", hs)
+        rr = _arr("roll_range", self.roll_range, (2,))
+        if rr[0] > rr[1]:
+            raise ValueError(f"roll_range: expected lo <= hi, got {rr.tolist()}")
+        object.__setattr__(self, "roll_range", (float(rr[0]), float(rr[1])))
+
+    @property
+    def v(self) -> np.ndarray:
+        """Second in-plane axis ``normal x u``, shape ``(3,)``."""
+        return np.cross(self.normal, self.u)
+
+    def grip_frames(self, a, b, roll):
+        """Grip poses on the face, object frame.
+
+        Args:
+          a, b: Shape ``(...)``, in-plane coordinates along ``u`` and ``v`` (m).
+          roll: Shape ``(...)``, rotation about the normal (rad).
+
+        Returns:
+          ``(pos (..., 3), rot (..., 3, 3))``; ``rot``'s columns are the grip's x, y, z axes,
+          with z = ``-normal``.
+        """
+        a, b, roll = (jnp.asarray(x) for x in (a, b, roll))
+        dt = a.dtype
+        c, n, u, v = (jnp.asarray(x, dt) for x in (self.centre, self.normal, self.u, self.v))
+        pos = c + a[..., None] * u + b[..., None] * v
+        z = jnp.broadcast_to(-n, pos.shape)
+        # x turns from u towards -v, so that (x, y, z) stays right-handed with z = -n.
+        x = jnp.cos(roll)[..., None] * u - jnp.sin(roll)[..., None] * v
+        y = jnp.cross(z, x)
+        return pos, jnp.stack([x, y, z], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Grip:
+    """A parallel-plate grip's wrench box in its own frame (both signs of every component).
+
+    Attributes:
+      force_max: Shape ``(3,)``. Largest force along the grip's x, y, z axes (N), ``>= 0``.
+      torque_max: Shape ``(3,)``. Largest torque about the grip's x, y, z axes (N·m), ``>= 0``.
+    """
+
+    force_max: np.ndarray
+    torque_max: np.ndarray
+
+    def __post_init__(self):
+        for name in ("force_max", "torque_max"):
+            a = _arr(name, getattr(self, name), (3,))
+            if np.any(a < 0):
+                raise ValueError(f"{name}: expected values >= 0, got {a.tolist()}")
+            object.__setattr__(self, name, a)
+
+    @property
+    def wrench_hi(self) -> np.ndarray:
+        """Shape ``(6,)``: ``[force_max, torque_max]``."""
+        return np.concatenate([self.force_max, self.torque_max])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HeldObject:
+    """The held object: pose, inertia and graspable faces.
+
+    Attributes:
+      pos: Shape ``(3,)``. World position of the object frame (m).
+      rot: Shape ``(3, 3)``. World rotation of the object frame.
+      mass: Mass (kg), ``>= 0``.
+      com: Shape ``(3,)``. Centre of mass, object frame.
+      ref_point: Shape ``(3,)``. Reference point of the grasp matrix, object frame.
+      faces: Graspable faces (:class:`Face`), object frame.
+    """
+
+    pos: np.ndarray
+    rot: np.ndarray
+    mass: float
+    com: np.ndarray
+    ref_point: np.ndarray
+    faces: tuple
+
+    def __post_init__(self):
+        object.__setattr__(self, "pos", _arr("pos", self.pos, (3,)))
+        object.__setattr__(self, "rot", _rotation("rot", self.rot))
+        m = float(self.mass)
+        if not (math.isfinite(m) and m >= 0):
+            raise ValueError(f"mass: expected a finite value >= 0, got {self.mass!r}")
+        object.__setattr__(self, "mass", m)
+        object.__setattr__(self, "com", _arr("com", self.com, (3,)))
+        object.__setattr__(self, "ref_point", _arr("ref_point", self.ref_point, (3,)))
+        faces = tuple(self.faces)
+        for i, f in enumerate(faces):
+            if not isinstance(f, Face):
+                raise ValueError(f"faces[{i}]: expected a Face, got {type(f).__name__}")
+        object.__setattr__(self, "faces", faces)
+
+    def to_world(self, p) -> np.ndarray:
+        """Object-frame points ``(..., 3)`` to world."""
+        return self.pos + np.asarray(p) @ self.rot.T
+
+
+# ------------------------------------------------------------------------------ candidates
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["q", "grip_pos", "grip_rot"],
+    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"])
+@dataclasses.dataclass(frozen=True)
+class Candidates:
+    """Candidate configurations: grip poses and the joint angles that reach them.
+
+    Attributes:
+      q: A tuple with one array per arm, shape ``(n, dof_i)``.
+      grip_pos: Shape ``(n, k, 3)``. Grip points, world frame (``k`` = number of arms).
+      grip_rot: Shape ``(n, k, 3, 3)``. Grip frames, world frame (columns: grip x, y, z).
+      n_requested: How many candidates were drawn before dropping (static; ``-1`` if unknown).
+      n_dropped_ik: How many were dropped because IK missed the tolerance (static).
+      n_dropped_limits: How many were dropped for joint-limit violations (static).
+    """
+
+    q: tuple
+    grip_pos: Array
+    grip_rot: Array
+    n_requested: int = -1
+    n_dropped_ik: int = 0
+    n_dropped_limits: int = 0
+
+    @property
+    def n(self) -> int:
+        """Number of candidates."""
+        return int(self.grip_pos.shape[0])
+
+    @property
+    def n_dropped(self) -> int:
+        """Candidates drawn but dropped (IK or joint limits)."""
+        return self.n_dropped_ik + self.n_dropped_limits
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, idx) -> "Candidates":
+        """A subset (index array, slice or boolean mask along the candidate axis)."""
+        if isinstance(idx, (int, np.integer)):
+            idx = slice(int(idx), int(idx) + 1)
+        return Candidates(q=tuple(jnp.asarray(qi)[idx] for qi in self.q),
+                          grip_pos=jnp.asarray(self.grip_pos)[idx],
+                          grip_rot=jnp.asarray(self.grip_rot)[idx],
+                          n_requested=-1)
+
+    @staticmethod
+    def concatenate(parts: Sequence["Candidates"]) -> "Candidates":
+        """Joins candidate sets (with the same arms) along the candidate axis."""
+        parts = list(parts)
+        if not parts:
+            raise ValueError("parts: expected at least one Candidates")
+        return Candidates(
+            q=tuple(jnp.concatenate([p.q[i] for p in parts]) for i in range(len(parts[0].q))),
+            grip_pos=jnp.concatenate([p.grip_pos for p in parts]),
+            grip_rot=jnp.concatenate([p.grip_rot for p in parts]),
+            n_requested=sum(p.n_requested for p in parts) if all(
+                p.n_requested >= 0 for p in parts) else -1,
+            n_dropped_ik=sum(p.n_dropped_ik for p in parts),
+            n_dropped_limits=sum(p.n_dropped_limits for p in parts))
+
+
+# ------------------------------------------------------------------------------ scene
+
+class Scene:
+    """Arms, a held object, one grip per arm, and gravity.
+
+    Args:
+      arms: The robots (:class:`~jaxstab.Robot`), arm ``i`` holding grip ``i``.
+      obj: The :class:`HeldObject`.
+      grips: One :class:`Grip` per arm (or a single one, shared).
+      arm_faces: For each arm, the index in ``obj.faces`` of the face it grips.
+      base_poses: Optional ``(pos, rot)`` per arm (or ``None`` entries): applied with
+        ``Robot.with_base``.
+      gravity: Whether gravity acts (arms' gravity torques and the object's weight).
+      gravity_vector: Shape ``(3,)``, world frame (m/s^2). Should match the robots' models.
+      ik_options: Keyword arguments for :func:`jaxstab._ik.solve_ik` (``iterations``,
+        ``restarts``, ``tol``, ...).
+      operation: Optional default operation, returned by :meth:`default_operation`.
+
+    Raises:
+      ValueError: naming the argument that is inconsistent.
+    """
+
+    def __init__(self, arms, obj: HeldObject, grips, arm_faces, *, base_poses=None,
+                 gravity: bool = True, gravity_vector=(0.0, 0.0, -9.81),
+                 ik_options: Optional[dict] = None, operation=None):
+        arms = tuple(arms)
+        if not arms:
+            raise ValueError("arms: expected at least one Robot")
+        for i, a in enumerate(arms):
+            if not all(hasattr(a, name) for name in ("kinematics", "fk", "dof", "joint_limits")):
+                raise ValueError(f"arms[{i}]: expected a jaxstab.Robot, got {type(a).__name__}")
+        if base_poses is not None:
+            base_poses = tuple(base_poses)
+            if len(base_poses) != len(arms):
+                raise ValueError(
+                    f"base_poses: expected {len(arms)} entries (one per arm), got {len(base_poses)}")
+            arms = tuple(a if bp is None else a.with_base(*bp) for a, bp in zip(arms, base_poses))
+        if not isinstance(obj, HeldObject):
+            raise ValueError(f"obj: expected a HeldObject, got {type(obj).__name__}")
+        if isinstance(grips, Grip):
+            grips = (grips,) * len(arms)
+        grips = tuple(grips)
+        if len(grips) != len(arms) or not all(isinstance(g, Grip) for g in grips):
+            raise ValueError(f"grips: expected {len(arms)} Grip objects (one per arm), got {grips!r}")
+        arm_faces = tuple(int(f) for f in arm_faces)
+        if len(arm_faces) != len(arms):
+            raise ValueError(f"arm_faces: expected {len(arms)} face indices, got {len(arm_faces)}")
+        for i, f in enumerate(arm_faces):
+            if not 0 <= f < len(obj.faces):
+                raise ValueError(
+                    f"arm_faces[{i}]: expected a face index in [0, {len(obj.faces)}), got {f}")
+        self.arms = arms
+        self.obj = obj
+        self.grips = grips
+        self.arm_faces = arm_faces
+        self.gravity = bool(gravity)
+        self.gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
+        self.ik_options = dict(ik_options or {})
+        if operation is not None:
+            check_operation(operation)
+        self._operation = operation
+        for a in arms:   # fail early on robots without torque limits
+            a.torque_limits
+        self._kin_jit = jax.jit(self._kinematics_impl)
+        self._asm_jit = jax.jit(self._assemble_impl)
+
+    # ------------------------------------------------------------------ basic data
+
+    @property
+    def k(self) -> int:
+        """Number of grips (one per arm)."""
+        return len(self.arms)
+
+    @property
+    def n_torque(self) -> int:
+        """Joint torques of all arms together."""
+        return sum(a.dof for a in self.arms)
+
+    def replace(self, **changes) -> "Scene":
+        """A copy with some constructor arguments changed (``gravity=False``, ``grips=...``)."""
+        kw = dict(arms=self.arms, obj=self.obj, grips=self.grips, arm_faces=self.arm_faces,
+                  gravity=self.gravity, gravity_vector=self.gravity_vector,
+                  ik_options=self.ik_options, operation=self._operation)
+        kw.update(changes)
+        return Scene(**kw)
+
+    def torque_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm."""
+        lims = [a.torque_limits for a in self.arms]
+        return np.concatenate([l[0] for l in lims]), np.concatenate([l[1] for l in lims])
+
+    def wrench_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames."""
+        hi = np.concatenate([g.wrench_hi for g in self.grips])
+        return -hi, hi
+
+    def _dtype(self):
+        return jnp.result_type(float)
+
+    def weight_wrench(self) -> np.ndarray:
+        """Shape ``(6,)``: the object's weight about the reference point, world (zero if off)."""
+        if not self.gravity:
+            return np.zeros(6)
+        o = self.obj
+        wgt = o.mass * self.gravity_vector
+        arm = o.rot @ (o.com - o.ref_point)
+        return np.concatenate([wgt, np.cross(arm, wgt)])
+
+    def operation_wrenches(self, operation) -> np.ndarray:
+        """Shape ``(P, 6)``: the operation's forces (``operation.forces()``) as wrenches about
+        the reference point, world frame, without the weight."""
+        check_operation(operation)
+        o = self.obj
+        f = operation.forces() @ o.rot.T
+        arm = o.rot @ (operation.point - o.ref_point)
+        return np.concatenate([f, np.cross(arm, f)], axis=-1)
+
+    def external_wrenches(self, operation) -> np.ndarray:
+        """Shape ``(P, 6)``: operation wrenches plus the weight (when gravity is on)."""
+        return self.operation_wrenches(operation) + self.weight_wrench()
+
+    def force_to_wrench_matrix(self, operation) -> np.ndarray:
+        """Shape ``(6, 3)``: ``d w_ext / d f`` for a force ``f`` (object frame) at the
+        operation's point: ``[R_o ; [(x_w - r)]_x R_o]``."""
+        o = self.obj
+        arm = o.rot @ (operation.point - o.ref_point)
+        sk = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
+        return np.concatenate([o.rot, sk @ o.rot], axis=0)
+
+    # ------------------------------------------------------------------ kinematics and LPs
+
+    def check_candidates(self, candidates: Candidates) -> int:
+        """Validates shapes; returns ``n``.
+
+        Raises:
+          ValueError: naming the field, the expected shape and the one received.
+        """
+        if not isinstance(candidates, Candidates):
+            raise ValueError(f"candidates: expected Candidates, got {type(candidates).__name__}")
+        gp = tuple(jnp.shape(candidates.grip_pos))
+        if len(gp) != 3 or gp[1:] != (self.k, 3):
+            raise ValueError(f"candidates.grip_pos: expected shape (n, {self.k}, 3), got {gp}")
+        n = gp[0]
+        gr = tuple(jnp.shape(candidates.grip_rot))
+        if gr != (n, self.k, 3, 3):
+            raise ValueError(f"candidates.grip_rot: expected shape ({n}, {self.k}, 3, 3), got {gr}")
+        if len(candidates.q) != self.k:
+            raise ValueError(f"candidates.q: expected {self.k} arrays (one per arm), got "
+                             f"{len(candidates.q)}")
+        for i, (qi, a) in enumerate(zip(candidates.q, self.arms)):
+            s = tuple(jnp.shape(qi))
+            if s != (n, a.dof):
+                raise ValueError(f"candidates.q[{i}]: expected shape ({n}, {a.dof}), got {s}")
+        return n
+
+    def _kinematics_impl(self, q):
+        """Per arm: ``(J_i (n, 6, dof_i), g_i (n, dof_i))`` (zero ``g_i`` with gravity off)."""
+        out = []
+        for i, arm in enumerate(self.arms):
+            _, _, jac, grav = arm.kinematics(q[i])
+            out.append((jac, grav if self.gravity else jnp.zeros_like(grav)))
+        return tuple(out)
+
+    def _assemble_impl(self, kin, grip_pos, grip_rot):
+        """``G (n, 6, 6k)``, ``J^T (n, N, 6k)``, ``tau_off (n, N)`` from kinematics and grips."""
+        dt = grip_pos.dtype
+        r = jnp.asarray(self.obj.to_world(self.obj.ref_point), dt)
+        n = grip_pos.shape[0]
+        k = self.k
+        blocks_g, rows_jt, offs = [], [], []
+        for i, arm in enumerate(self.arms):
+            jac, grav = kin[i]
+            R = grip_rot[:, i]
+            p = grip_pos[:, i]
+            z = jnp.zeros((n, 3, 3), dt)
+            blocks_g.append(jnp.concatenate([
+                jnp.concatenate([R, z], axis=-1),
+                jnp.concatenate([_skew(p - r) @ R, R], axis=-1)], axis=-2))
+            jt = jnp.concatenate([jnp.swapaxes(jac[:, :3], -1, -2) @ R,
+                                  jnp.swapaxes(jac[:, 3:], -1, -2) @ R], axis=-1)
+            row = [jnp.zeros((n, arm.dof, 6), dt)] * k
+            row[i] = jt
+            rows_jt.append(jnp.concatenate(row, axis=-1))
+            offs.append(grav)
+        return (jnp.concatenate(blocks_g, axis=-1), jnp.concatenate(rows_jt, axis=-2),
+                jnp.concatenate(offs, axis=-1))
+
+    def kinematics(self, candidates: Candidates):
+        """Jitted kinematics of every arm: a tuple of ``(J_i (n, 6, dof_i), g_i (n, dof_i))``."""
+        self.check_candidates(candidates)
+        dt = self._dtype()
+        return self._kin_jit(tuple(jnp.asarray(qi, dt) for qi in candidates.q))
+
+    def assemble(self, kin, candidates: Candidates):
+        """Jitted LP data from :meth:`kinematics` output: ``(G, J^T, tau_offset)``."""
+        dt = self._dtype()
+        return self._asm_jit(kin, jnp.asarray(candidates.grip_pos, dt),
+                             jnp.asarray(candidates.grip_rot, dt))
+
+    def candidate_arrays(self, candidates: Candidates):
+        """Kinematics and the candidate-dependent LP data (jitted).
+
+        Returns:
+          ``(G (n, 6, 6k), J^T (n, N, 6k), tau_offset (n, N))``.
+        """
+        return self.assemble(self.kinematics(candidates), candidates)
+
+    def problems_from_arrays(self, arrays, external_wrench, *,
+                             per_candidate: bool = False) -> GraspProblem:
+        """A :class:`GraspProblem` from :meth:`candidate_arrays` output and external wrenches.
+
+        Args:
+          arrays: ``(G (n, 6, 6k), J^T (n, N, 6k), tau_off (n, N))``.
+          external_wrench: Shape ``(6,)`` (batch ``(n,)``) or ``(P, 6)`` (batch ``(n, P)``),
+            or with ``per_candidate=True`` shape ``(n, 6)`` (batch ``(n,)``): one per candidate.
+        """
+        G, JT, off = arrays
+        dt = G.dtype
+        wext = jnp.asarray(external_wrench, dt)
+        tlo, thi = self.torque_limits()
+        wlo, whi = self.wrench_box()
+        n = G.shape[0]
+        if wext.ndim == 1 or per_candidate:
+            batch, ex = (n,), (lambda a: a)
+        else:
+            batch, ex = (n, wext.shape[0]), (lambda a: a[:, None])
+        bc = lambda a, t: jnp.broadcast_to(a, batch + t)
+        m, N = G.shape[-1], JT.shape[-2]
+        return GraspProblem(
+            grasp_matrix=bc(ex(G), (6, m)), jacobian_t=bc(ex(JT), (N, m)),
+            torque_lo=bc(jnp.asarray(tlo, dt), (N,)), torque_hi=bc(jnp.asarray(thi, dt), (N,)),
+            wrench_lo=bc(jnp.asarray(wlo, dt), (m,)), wrench_hi=bc(jnp.asarray(whi, dt), (m,)),
+            external_wrench=bc(wext, (6,)), torque_offset=bc(ex(off), (N,)))
+
+    def grasp_problems(self, candidates: Candidates, operation) -> GraspProblem:
+        """The margin LPs of every candidate under every force of the operation.
+
+        Args:
+          candidates: :class:`Candidates` with ``n`` entries.
+          operation: a :class:`~jaxstab.ForcefulOperation` (``P = 1``) or
+            :class:`~jaxstab.ConicOperation` (``P = n_primitives``).
+
+        Returns:
+          A :class:`GraspProblem` with batch shape ``(n, P)`` (fields materialized at full
+          batch shape).
+        """
+        check_operation(operation)
+        return self.problems_from_arrays(self.candidate_arrays(candidates),
+                                         self.external_wrenches(operation))
+
+    def apex_problems(self, candidates: Candidates) -> GraspProblem:
+        """The LPs at the conic model's apex (zero operation force: weight only), batch ``(n,)``."""
+        return self.problems_from_arrays(self.candidate_arrays(candidates), self.weight_wrench())
+
+    # ------------------------------------------------------------------ sampling
+
+    def grip_poses(self, params) -> tuple[np.ndarray, np.ndarray]:
+        """World grip poses from face parameters.
+
+        Args:
+          params: Shape ``(n, k, 3)``: ``(a, b, roll)`` per arm on its face (see
+            :meth:`Face.grip_frames`).
+
+        Returns:
+          ``(grip_pos (n, k, 3), grip_rot (n, k, 3, 3))``, world frame.
+        """
+        params = jnp.asarray(params)
+        if params.ndim != 3 or params.shape[1:] != (self.k, 3):
+            raise ValueError(f"params: expected shape (n, {self.k}, 3), got {tuple(params.shape)}")
+        dt = params.dtype
+        po, Ro = jnp.asarray(self.obj.pos, dt), jnp.asarray(self.obj.rot, dt)
+        ps, rs = [], []
+        for i, fi in enumerate(self.arm_faces):
+            p, r = self.obj.faces[fi].grip_frames(params[:, i, 0], params[:, i, 1], params[:, i, 2])
+            ps.append(po + p @ Ro.T)
+            rs.append(Ro @ r)
+        return jnp.stack(ps, axis=1), jnp.stack(rs, axis=1)
+
+    def sample_grip_params(self, n: int, key) -> Array:
+        """Uniform grip parameters ``(n, k, 3)`` on each arm's face: position and roll."""
+        cols = []
+        keys = jax.random.split(key, self.k)
+        dt = self._dtype()
+        for i, fi in enumerate(self.arm_faces):
+            f = self.obj.faces[fi]
+            u = jax.random.uniform(keys[i], (n, 3), dtype=dt)
+            lo = jnp.asarray([-f.half_size[0], -f.half_size[1], f.roll_range[0]], dt)
+            hi = jnp.asarray([f.half_size[0], f.half_size[1], f.roll_range[1]], dt)
+            cols.append(lo + u * (hi - lo))
+        return jnp.stack(cols, axis=1)
+
+    def sample_candidates(self, n: int, key, *, fill: bool = False, max_rounds: int = 20,
+                          ik_tol: Optional[float] = None) -> Candidates:
+        """Random grasps on the graspable faces, with joint angles from batched DLS IK.
+
+        Each arm's grip point is uniform on its face (``arm_faces``), its roll uniform in the
+        face's ``roll_range``. IK (:func:`jaxstab._ik.solve_ik`) runs for all arms; candidates
+        whose IK missed ``ik_tol`` in position (m) or orientation (rad), or whose joints leave
+        their limits, are dropped and counted in the result's ``n_dropped_ik`` and
+        ``n_dropped_limits`` (``n_requested`` is the number drawn).
+
+        Args:
+          n: Number of candidates to draw (``fill=False``) or to return (``fill=True``: draws
+            more rounds until ``n`` are kept, at most ``max_rounds`` rounds).
+          key: a ``jax.random`` key.
+          ik_tol: Tolerance (default ``ik_options['tol']`` or 1e-5).
+
+        Returns:
+          :class:`Candidates`; every kept candidate's tool poses equal its grip poses to
+          ``ik_tol``.
+        """
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n: expected an integer >= 1, got {n!r}")
+        n = int(n)
+        opts = dict(self.ik_options)
+        tol = float(ik_tol if ik_tol is not None else opts.pop("tol", 1e-5))
+        opts.pop("tol", None)
+        parts, kept = [], 0
+        for rnd in range(max_rounds if fill else 1):
+            key, k_params, k_ik = jax.random.split(key, 3)
+            want = n - kept
+            draw = want if not fill or rnd == 0 else int(min(4 * want, max(
+                want * parts[0].n_requested / max(parts[0].n, 1) * 1.2 + 8, want)))
+            part = self._sample_once(draw, k_params, k_ik, tol, opts)
+            if fill and part.n > want:
+                part = dataclasses.replace(part[:want], n_requested=part.n_requested,
+                                           n_dropped_ik=part.n_dropped_ik,
+                                           n_dropped_limits=part.n_dropped_limits)
+            parts.append(part)
+            kept += part.n
+            if kept >= n:
+                break
+        return Candidates.concatenate(parts) if len(parts) > 1 else parts[0]
+
+    def _sample_once(self, n, k_params, k_ik, tol, opts) -> Candidates:
+        params = self.sample_grip_params(n, k_params)
+        gp, gr = self.grip_poses(params)
+        qs, ok_ik, ok_lim = [], np.ones(n, bool), np.ones(n, bool)
+        keys = jax.random.split(k_ik, self.k)
+        for i, arm in enumerate(self.arms):
+            q, pe, re, conv = solve_ik(arm, gp[:, i], gr[:, i], keys[i], tol=tol, **opts)
+            lo, hi = arm.joint_limits
+            ok_lim &= np.all((q >= lo - 1e-6) & (q <= hi + 1e-6), axis=-1)
+            ok_ik &= conv
+            qs.append(q)
+        keep = ok_ik & ok_lim
+        dt = self._dtype()
+        idx = np.flatnonzero(keep)
+        return Candidates(
+            q=tuple(jnp.asarray(q[idx], dt) for q in qs),
+            grip_pos=jnp.asarray(np.asarray(gp)[idx], dt),
+            grip_rot=jnp.asarray(np.asarray(gr)[idx], dt),
+            n_requested=n, n_dropped_ik=int(np.sum(~ok_ik)),
+            n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)))
+
+    # ------------------------------------------------------------------ defaults
+
+    def default_operation(self, n_primitives: Optional[int] = None):
+        """The scene's default operation (for :func:`jaxstab.scenes.dual_arm_board`: drilling
+        into the board's top face), optionally with another number of primitives.
+
+        Raises:
+          ValueError: the scene was built without ``operation``.
+        """
+        if self._operation is None:
+            raise ValueError("operation: this scene was built without a default operation")
+        op = self._operation
+        if n_primitives is not None and isinstance(op, ConicOperation):
+            op = op.with_primitives(n_primitives)
+        return op

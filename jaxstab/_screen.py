@@ -1,0 +1,359 @@
+"""Batch screening of candidate grasps under a forceful operation: :func:`screen`.
+
+For each candidate the screen evaluates the margin LP (DESIGN.md) for every force the
+operation's model asks to check, and for the conic model also at its apex (zero operation
+force, the weight alone), because the admissible set is ``conv(0, primitives)`` and the margin
+is concave in the force: its minimum over the set is at one of these vertices. The candidate's
+margin is the minimum of these values and it is stable when that minimum is ``>= 0``.
+
+Work is done in chunks of candidates (kinematics, LP building, solving each timed), so memory
+stays bounded and progress can be shown. With ``early_stop=True`` a candidate is not solved for
+further forces once one has failed: the forces are visited in order of how often they failed
+in the chunks so far, so the likeliest failure is tried first.
+
+``robust="exact"`` goes beyond the primitives: it searches the spherical cap of the admissible
+set for the worst force (see :func:`screen`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
+from jaxstab._problem import GraspProblem
+from jaxstab._scene import Candidates, Scene
+
+_ROBUST = ("polyhedral", "exact")
+_OK_STATUS = (0, 6)   # solver's CONVERGED and CERTIFIED
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScreenResult:
+    """What :func:`screen` returns (numpy arrays; ``n`` candidates, ``P`` forces checked).
+
+    Attributes:
+      margin: Shape ``(n,)``. The candidate's margin: the minimum over the checked forces
+        (and the apex for a conic operation). With ``robust="exact"``, the minimum found over
+        the whole admissible set. With ``early_stop=True``, for a failing candidate it is the
+        margin of the first failing force found (negative, but not necessarily the minimum).
+      stable: Shape ``(n,)``, bool. ``margin >= 0`` and every solve had a usable status.
+      per_primitive: Shape ``(n, P)``. Margin under each force of ``operation.forces()``;
+        NaN where skipped by ``early_stop``.
+      worst_primitive: Shape ``(n,)``, int. Index of the smallest entry of ``per_primitive``;
+        ``-1`` where the apex is the worst.
+      apex_margin: Shape ``(n,)``. Margin at zero operation force (NaN for an idealized
+        operation, or where skipped).
+      status: Shape ``(n,)``, int. ``0`` when every solve of the candidate converged or was
+        certified, else the first other solver status code seen.
+      worst_force: Shape ``(n, 3)`` or ``None``. With ``robust="exact"``: the worst admissible
+        force found (object frame).
+      polyhedral_margin: Shape ``(n,)`` or ``None``. With ``robust="exact"``: the polyhedral
+        margin, for comparison.
+      timings: Seconds spent in ``kinematics``, ``build``, ``solve``, ``robust`` and ``total``.
+      n_lps: Number of LPs solved.
+      early_stop: Whether early stopping was on.
+      robust: ``"polyhedral"`` or ``"exact"``.
+    """
+
+    margin: np.ndarray
+    stable: np.ndarray
+    per_primitive: np.ndarray
+    worst_primitive: np.ndarray
+    apex_margin: np.ndarray
+    status: np.ndarray
+    timings: dict
+    n_lps: int
+    early_stop: bool
+    robust: str
+    worst_force: Optional[np.ndarray] = None
+    polyhedral_margin: Optional[np.ndarray] = None
+
+    @property
+    def n(self) -> int:
+        return int(self.margin.shape[0])
+
+    @property
+    def stable_fraction(self) -> float:
+        return float(np.mean(self.stable)) if self.n else float("nan")
+
+
+def _solve(problem: GraspProblem, certify: bool, options):
+    """``(margin, status, wrenches)`` as numpy arrays: jaxstab's solver (HiGHS fallback)."""
+    try:
+        from jaxstab._solver import solve_margin
+    except ImportError:   # pragma: no cover - only before the solver exists
+        from jaxstab._highs import highs_margin
+        r = highs_margin(problem, duals=False)
+        st = np.where(r.status == 0, 0, 3)
+        return np.asarray(r.margin), st, np.asarray(r.wrenches)
+    sol = solve_margin(problem, certify=certify, options=options)
+    return np.asarray(sol.margin), np.asarray(sol.status), np.asarray(sol.wrenches)
+
+
+def _bucket(m: int, cap: int) -> int:
+    """Padded size for ``m`` rows: a power of two times 64, at most ``cap`` (few compilations)."""
+    b = 64
+    while b < m:
+        b *= 2
+    return max(m, min(b, cap))
+
+
+def _take(arrays, idx):
+    return tuple(a[idx] for a in arrays)
+
+
+def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: bool = False,
+           robust: str = "polyhedral", progress: bool = True, chunk_size: Optional[int] = None,
+           early_stop: bool = False, check_apex: Optional[bool] = None, options=None,
+           exact_samples: int = 48, exact_steps: int = 8) -> ScreenResult:
+    r"""Screens candidate grasps: the margin of each under the operation, chunk by chunk.
+
+    Args:
+      scene: the :class:`~jaxstab.Scene`.
+      candidates: :class:`~jaxstab.Candidates` with ``n`` entries.
+      operation: a :class:`~jaxstab.ForcefulOperation` or :class:`~jaxstab.ConicOperation`;
+        ``None`` takes ``scene.default_operation()``.
+      certify: have the solver re-solve borderline margins exactly (HiGHS), so that every
+        verdict equals the exact LP's (see :func:`jaxstab.solve_margin`).
+      robust: ``"polyhedral"``: check ``operation.forces()`` (the primitives), a certificate
+        for every admissible force, conservative by the primitives' overshoot.
+        ``"exact"``: the worst case over every admissible force of the conic model. The
+        margin is concave in the force, so its minimum over the admissible sector lies at an
+        extreme point: the apex (zero force) or a point of the spherical cap
+        ``{|f| = m, angle(f, a) <= alpha}``. The cap is sampled (``exact_samples`` forces:
+        a Fibonacci spiral and the rim, plus the primitives' directions), and from the worst
+        sample of each candidate a projected descent on the cap follows the margin's gradient
+        with respect to the force direction (envelope theorem, through the solver) for
+        ``exact_steps`` steps, accepting only decreasing steps. The result is the margin of an
+        actual admissible force, so it is an upper bound of the true worst case, and the
+        polyhedral margin a lower bound; ``polyhedral_margin`` holds the latter for
+        comparison. For an idealized operation both modes are the same.
+      progress: print one line per chunk to stderr.
+      chunk_size: candidates per chunk (default 2048: the LP data of a chunk stays within a few
+        MB, and the solver's own chunks are full).
+      early_stop: skip a candidate's remaining forces once one failed (verdicts unchanged,
+        failing margins become "first failure found"). Measured in
+        ``benchmarks/screening.py``.
+      check_apex: also check the zero operation force (default: ``True`` for a conic
+        operation, which the certificate needs, ``False`` for an idealized one).
+      options: :class:`jaxstab.SolverOptions` for the solver.
+      exact_samples: cap samples per candidate for ``robust="exact"``.
+      exact_steps: descent steps for ``robust="exact"``.
+
+    Returns:
+      A :class:`ScreenResult`.
+
+    Raises:
+      ValueError: naming the argument (wrong candidate shapes, unknown ``robust``, bad
+        ``chunk_size``, not an operation).
+    """
+    t_start = time.perf_counter()
+    if operation is None:
+        operation = scene.default_operation()
+    check_operation(operation)
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
+    n = scene.check_candidates(candidates)
+    if robust not in _ROBUST:
+        raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
+    if chunk_size is None:
+        chunk_size = 2048
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
+            or chunk_size < 1:
+        raise ValueError(f"chunk_size: expected an integer >= 1, got {chunk_size!r}")
+    conic = isinstance(operation, ConicOperation)
+    if check_apex is None:
+        check_apex = conic
+    wext = scene.external_wrenches(operation)                     # (P, 6)
+    if conic and operation.half_angle == 0.0:
+        wext = wext[:1]                                            # identical primitives
+    P = operation.n_forces
+    n_check = wext.shape[0]
+    all_w = np.concatenate([wext, scene.weight_wrench()[None]]) if check_apex else wext
+    Q = all_w.shape[0]                                             # forces incl. the apex
+    per = np.full((n, Q), np.nan)
+    status = np.zeros(n, np.int32)
+    t = dict(kinematics=0.0, build=0.0, solve=0.0, robust=0.0)
+    fail_count = np.zeros(Q)
+    n_lps = 0
+    chunks_data = []
+    keep_arrays = robust == "exact" and conic and operation.half_angle > 0
+
+    pad_to = chunk_size if n >= chunk_size else _bucket(n, chunk_size)
+    for c0 in range(0, n, chunk_size):
+        c1 = min(n, c0 + chunk_size)
+        m = c1 - c0
+        # Pad every chunk to one size (repeating its last candidate): one compilation.
+        take = np.concatenate([np.arange(c0, c1), np.full(pad_to - m, c1 - 1)])
+        sub = candidates[take] if pad_to != n else candidates
+        t0 = time.perf_counter()
+        kin = jax.block_until_ready(scene.kinematics(sub))
+        t1 = time.perf_counter()
+        arrays = jax.block_until_ready(scene.assemble(kin, sub))
+        t2 = time.perf_counter()
+        t["kinematics"] += t1 - t0
+        t["build"] += t2 - t1
+        if keep_arrays:
+            chunks_data.append((arrays, m))
+        if not early_stop:
+            prob = scene.problems_from_arrays(arrays, all_w)       # batch (pad_to, Q)
+            mar, st, _ = _solve(prob, certify, options)
+            mar, st = mar[:m], st[:m]
+            per[c0:c1] = mar
+            n_lps += m * Q
+            bad = ~np.isin(st, _OK_STATUS)
+            first_bad = np.where(bad.any(1), st[np.arange(m), np.argmax(bad, 1)], 0)
+            status[c0:c1] = first_bad
+        else:
+            alive = np.ones(m, bool)
+            order = np.argsort(-fail_count, kind="stable")
+            for j in order:
+                idx = np.flatnonzero(alive)
+                if idx.size == 0:
+                    break
+                b = _bucket(idx.size, pad_to)
+                pidx = np.concatenate([idx, np.full(b - idx.size, idx[-1])])
+                arr = arrays if b == pad_to and idx.size == pad_to else _take(
+                    arrays, jnp.asarray(pidx))
+                prob = scene.problems_from_arrays(arr, all_w[j])
+                mar, st, _ = _solve(prob, certify, options)
+                mar, st = mar[:idx.size], st[:idx.size]
+                n_lps += idx.size
+                per[c0 + idx, j] = mar
+                bad = ~np.isin(st, _OK_STATUS)
+                upd = (status[c0 + idx] == 0) & bad
+                status[c0 + idx[upd]] = st[upd]
+                failed = ~(mar >= 0) | bad
+                fail_count[j] += failed.sum()
+                alive[idx[failed]] = False
+        t["solve"] += time.perf_counter() - t2
+        if progress:
+            done = c1
+            frac = np.mean(np.nanmin(per[:c1], axis=1) >= 0)
+            print(f"screen: {done}/{n} candidates ({100 * done / n:.0f}%), "
+                  f"{time.perf_counter() - t_start:.1f} s, stable so far {100 * frac:.1f}%",
+                  file=sys.stderr, flush=True)
+
+    with np.errstate(invalid="ignore"):
+        per_f = per[:, :n_check]
+        if n_check < P:   # half_angle == 0: every primitive is the same force
+            per_f = np.repeat(per_f, P, axis=1)
+        apex = per[:, -1] if check_apex else np.full(n, np.nan)
+        margin = np.nanmin(per, axis=1) if n else np.zeros(0)
+        filled = np.where(np.isnan(per_f), np.inf, per_f)
+        worst = np.argmin(filled, axis=1) if n else np.zeros(0, int)
+        if check_apex:
+            worst = np.where(apex < np.min(filled, axis=1), -1, worst)
+    stable = (margin >= 0) & (status == 0)
+    res = ScreenResult(margin=margin, stable=stable, per_primitive=per_f,
+                       worst_primitive=worst.astype(np.int64), apex_margin=apex,
+                       status=status, timings=t, n_lps=n_lps, early_stop=early_stop,
+                       robust=robust)
+    if keep_arrays:
+        t0 = time.perf_counter()
+        res = _exact(scene, operation, res, chunks_data, chunk_size, certify, options,
+                     exact_samples, exact_steps, progress)
+        t["robust"] = time.perf_counter() - t0
+    t["total"] = time.perf_counter() - t_start
+    return res
+
+
+# ---------------------------------------------------------------------------------- exact
+
+
+def _project_to_cap(d, axis, alpha):
+    """Unit directions ``(..., 3)`` onto the cone ``angle(d, axis) <= alpha``."""
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    c = d @ axis
+    perp = d - c[..., None] * axis
+    pn = np.linalg.norm(perp, axis=-1, keepdims=True)
+    rim = math.cos(alpha) * axis + math.sin(alpha) * perp / np.maximum(pn, 1e-30)
+    out = np.where((c < math.cos(alpha))[..., None] & (pn > 1e-12), rim, d)
+    return out
+
+
+def _margin_and_grad(scene, arrays, wext, certify, options):
+    """Margins ``(m,)`` and ``dV/dw_ext`` ``(m, 6)`` for per-candidate external wrenches."""
+    from jaxstab._solver import solve_margin
+
+    G, JT, off = arrays
+    dt = G.dtype
+
+    tlo, thi = scene.torque_limits()
+    wlo, whi = scene.wrench_box()
+
+    def total(w):
+        prob = GraspProblem(
+            grasp_matrix=G, jacobian_t=JT,
+            torque_lo=jnp.broadcast_to(jnp.asarray(tlo, dt), off.shape),
+            torque_hi=jnp.broadcast_to(jnp.asarray(thi, dt), off.shape),
+            wrench_lo=jnp.broadcast_to(jnp.asarray(wlo, dt), G.shape[:1] + G.shape[-1:]),
+            wrench_hi=jnp.broadcast_to(jnp.asarray(whi, dt), G.shape[:1] + G.shape[-1:]),
+            external_wrench=w, torque_offset=off)
+        sol = solve_margin(prob, options=options)
+        return jnp.sum(sol.margin), sol.margin
+
+    (_, mar), g = jax.value_and_grad(total, has_aux=True)(jnp.asarray(wext, dt))
+    return np.asarray(mar, np.float64), np.asarray(g, np.float64)
+
+
+def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size, certify,
+           options, n_samples, n_steps, progress) -> ScreenResult:
+    """Worst case over the spherical cap: sampling, then projected descent (see screen)."""
+    a, alpha, mag = op.axis, op.half_angle, op.magnitude
+    caps = op.cap_forces(n_samples)                                   # (S, 3)
+    prim_dirs = op.primitive_forces()
+    caps = np.concatenate([caps, mag * _project_to_cap(prim_dirs, a, alpha)])
+    S = caps.shape[0]
+    wcap = scene.external_wrenches(ForcefulOperation(op.point, [0, 0, 0]))[0]
+    M = scene.force_to_wrench_matrix(op)                              # (6, 3)
+    n = res.n
+    best_m = np.full(n, np.inf)
+    best_d = np.zeros((n, 3))
+    c0 = 0
+    for arrays, m_real in chunks_data:
+        m = arrays[0].shape[0]
+        sl = slice(c0, c0 + m_real)
+        prob = scene.problems_from_arrays(arrays, wcap[None] + caps @ M.T)   # (m, S)
+        mar, st, _ = _solve(prob, certify, options)
+        mar = np.where(np.isin(st, _OK_STATUS), mar, -np.inf)
+        j = np.argmin(mar, axis=1)
+        d = caps[j] / mag if mag > 0 else np.tile(a, (m, 1))
+        cur = mar[np.arange(m), j]
+        step = np.full(m, max(alpha / 4, 1e-3))
+        for _ in range(n_steps):
+            if mag == 0:
+                break
+            _, g = _margin_and_grad(scene, arrays, wcap[None] + mag * d @ M.T, False, options)
+            gd = mag * g @ M                                             # dV/dd, (m, 3)
+            gt = gd - np.sum(gd * d, axis=1, keepdims=True) * d
+            gn = np.linalg.norm(gt, axis=1, keepdims=True)
+            move = gn[:, 0] > 1e-12
+            d_new = _project_to_cap(d - step[:, None] * gt / np.maximum(gn, 1e-30), a, alpha)
+            prob = scene.problems_from_arrays(arrays, wcap[None] + mag * d_new @ M.T,
+                                              per_candidate=True)
+            m_new, st_new, _ = _solve(prob, certify, options)
+            ok = move & np.isin(st_new, _OK_STATUS) & (m_new < cur)
+            d = np.where(ok[:, None], d_new, d)
+            cur = np.where(ok, m_new, cur)
+            step = np.where(ok, step * 1.5, step * 0.5)
+        best_m[sl] = cur[:m_real]
+        best_d[sl] = d[:m_real]
+        c0 += m_real
+        if progress:
+            print(f"screen (exact): {c0}/{n} candidates", file=sys.stderr, flush=True)
+    with np.errstate(invalid="ignore"):
+        apex = res.apex_margin
+        exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
+        worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
+    stable = (exact >= 0) & (res.status == 0)
+    return dataclasses.replace(res, margin=exact, stable=stable, worst_force=worst_force,
+                               polyhedral_margin=res.margin, robust="exact")

@@ -1,0 +1,79 @@
+"""Shipped scenes.
+
+:func:`dual_arm_board` is the default scene of the examples and benchmarks: the shipped dual
+Panda (:func:`jaxstab.load_dual_arm`) holding a board by its two end faces while a drill
+presses into the board's top face.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from jaxstab._operations import ConicOperation
+from jaxstab._scene import Face, Grip, HeldObject, Scene
+
+__all__ = ["dual_arm_board", "BOARD_SIZE"]
+
+#: Board extents (m): width (world x), length (world y, between the arms), thickness (z).
+BOARD_SIZE = (0.3, 0.6, 0.03)
+
+
+def dual_arm_board(*, gravity: bool = True, height: float = 0.25, offset_x: float = 0.40, mass: float = 2.5,
+                   drill_force: float = 50.0, drill_half_angle_deg: float = 12.0,
+                   n_primitives: int = 8, grip_force=(35.0, 70.0, 35.0),
+                   grip_torque=(1.5, 1.0, 1.5)) -> Scene:
+    """The default scene: two Pandas hold a 0.6 x 0.3 x 0.03 m board between them.
+
+    World frame as in the shipped MJCF: table top at ``z = 0``, left base at ``y = -0.6``,
+    right base at ``y = +0.6``. The board's frame sits at its centre, ``(offset_x, 0, height)``,
+    axes world-aligned: ``x`` across the width, ``y`` along the length (towards the right
+    arm), ``z`` up. Its uniform mass puts the centre of mass at the centre, which is also the
+    reference point.
+
+    Graspable faces: the two end faces (``y = -0.3`` for the left arm, ``y = +0.3`` for the
+    right arm); grip points anywhere within 0.12 m of the face's middle across the width, on
+    the mid-plane of the thickness, with the Panda hand's fingers (tool y) across the
+    thickness up to +-45 degrees of roll.
+
+    Grip wrench box (tool frame: z into the end face, y the fingers' closing direction, x across
+    the width): forces (35, 70, 35) N (friction-limited along x and z, normal along y),
+    torques (1.5, 1.0, 1.5) N·m (``grip_force``, ``grip_torque``). Tuned so that about 60% of
+    random candidates hold under the default drilling operation, with many near misses.
+
+    Default operation: drilling at the centre of the top face, up to ``drill_force`` N along
+    the board's ``-z`` within ``drill_half_angle_deg`` degrees, ``n_primitives`` primitives.
+
+    Args:
+      gravity: Gravity on (default) or off.
+      height: Height of the board's centre above the table (m).
+      mass: Board mass (kg).
+      drill_force: Largest drilling force (N).
+      drill_half_angle_deg: Half angle of the drilling force cone (degrees).
+      n_primitives: Primitives of the default operation.
+
+    Returns:
+      The :class:`~jaxstab.Scene`.
+    """
+    from jaxstab._robot import load_dual_arm
+
+    left, right = load_dual_arm()
+    w, l, t = BOARD_SIZE
+    u = np.array([1.0, 0.0, 0.0])
+    faces = (
+        Face(centre=[0.0, -l / 2, 0.0], normal=[0.0, -1.0, 0.0], u=u, half_size=[0.12, 0.0],
+             roll_range=(-math.pi / 4, math.pi / 4), name="left_end"),
+        Face(centre=[0.0, l / 2, 0.0], normal=[0.0, 1.0, 0.0], u=u, half_size=[0.12, 0.0],
+             roll_range=(-math.pi / 4, math.pi / 4), name="right_end"),
+        Face(centre=[0.0, 0.0, t / 2], normal=[0.0, 0.0, 1.0], u=u, half_size=[w / 2, l / 2],
+             name="top"),
+    )
+    board = HeldObject(pos=[offset_x, 0.0, height], rot=np.eye(3), mass=mass, com=[0.0, 0.0, 0.0],
+                       ref_point=[0.0, 0.0, 0.0], faces=faces)
+    grip = Grip(force_max=grip_force, torque_max=grip_torque)
+    drill = ConicOperation(point=[0.0, 0.0, t / 2], axis=[0.0, 0.0, -1.0],
+                           magnitude=drill_force, half_angle=math.radians(drill_half_angle_deg),
+                           n_primitives=n_primitives)
+    return Scene(arms=(left, right), obj=board, grips=(grip, grip), arm_faces=(0, 1),
+                 gravity=gravity, operation=drill)
