@@ -52,6 +52,10 @@ Array = jax.Array
 Pose = Tuple[Any, Any]
 
 _BACKENDS = ("jax", "mjx")
+# Batches larger than this are evaluated chunk by chunk (lax.map over padded chunks): the
+# chain's few hundred intermediates of a 1024-row chunk stay in cache. Measured on the 2-core
+# CPU: ~2.3x faster than one pass over 131k rows; 512-1024 are best, 256 and 4096+ slower.
+_CHUNK = 1024
 # Constants from the model within this of 0 or +-1 are snapped (rpy angles of pi/2 give
 # cos = 6e-17): the change is far below float64 round-off of the results, and the snapped
 # entries vanish from the traced code.
@@ -695,7 +699,7 @@ class Robot:
       from jaxstab import _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=True)
-    return self._jax_chain(q, want_jac=True, want_gravity=True)
+    return self._jax_eval(q, want_jac=True, want_gravity=True)
 
   def fk(self, q) -> Tuple[Array, Array]:
     """Tool frame in the world frame: ``(pos (..., 3), rot (..., 3, 3))``."""
@@ -704,7 +708,7 @@ class Robot:
       from jaxstab import _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=False)[:2]
-    return self._jax_chain(q, want_jac=False, want_gravity=False)[:2]
+    return self._jax_eval(q, want_jac=False, want_gravity=False)[:2]
 
   def jacobian(self, q) -> Array:
     """Geometric Jacobian at the tool point, world-aligned: shape ``(..., 6, dof)``.
@@ -717,7 +721,7 @@ class Robot:
       from jaxstab import _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=False)[2]
-    return self._jax_chain(q, want_jac=True, want_gravity=False)[2]
+    return self._jax_eval(q, want_jac=True, want_gravity=False)[2]
 
   def gravity_torque(self, q) -> Array:
     """Generalized gravity force on the path joints, shape ``(..., dof)``.
@@ -731,7 +735,29 @@ class Robot:
       from jaxstab import _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=True)[3]
-    return self._jax_chain(q, want_jac=False, want_gravity=True)[3]
+    return self._jax_eval(q, want_jac=False, want_gravity=True)[3]
+
+  def _jax_eval(self, q, want_jac: bool, want_gravity: bool):
+    batch = q.shape[:-1]
+    n = math.prod(batch)
+    if n <= _CHUNK:
+      return self._jax_chain(q, want_jac, want_gravity)
+    flat = q.reshape((n, self.dof))
+    chunks = -(-n // _CHUNK)
+    pad = chunks * _CHUNK - n
+    if pad:
+      flat = jnp.concatenate([flat, jnp.zeros((pad, self.dof), q.dtype)], axis=0)
+    outs = jax.lax.map(
+        lambda x: self._jax_chain(x, want_jac, want_gravity), flat.reshape((chunks, _CHUNK, self.dof))
+    )
+
+    def unchunk(a):
+      if a is None:
+        return None
+      a = a.reshape((chunks * _CHUNK,) + a.shape[2:])
+      return a[:n].reshape(batch + a.shape[1:])
+
+    return tuple(unchunk(a) for a in outs)
 
   def _jax_chain(self, q, want_jac: bool, want_gravity: bool):
     dtype = q.dtype

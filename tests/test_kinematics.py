@@ -308,6 +308,13 @@ def test_batch_shapes_jit_vmap():
   # A Robot passes through jit as a (leafless) pytree argument.
   f = jax.jit(lambda robot, x: robot.fk(x)[0])
   np.testing.assert_allclose(f(right, q), right.fk(q)[0], atol=1e-6)
+  # Large batches go through the chunked path (lax.map over padded chunks): same numbers.
+  big = jnp.asarray(random_q(left, 2 * 1100, seed=11).reshape(2, 1100, 7), dtype=jnp.float32)
+  chunked = jax.jit(left.kinematics)(big)
+  direct = left._jax_chain(big, True, True)
+  for a, b in zip(chunked, direct):
+    assert a.shape == b.shape
+    assert_close(a, b, F32_RTOL, "chunked vs direct")
   p1, _ = left.fk(np.zeros(7))
   assert p1.shape == (3,) and p1.dtype == jnp.float32
 
