@@ -1,0 +1,249 @@
+"""Scenes: IK accuracy, LP data checked against MuJoCo C and hand-written statics, gravity,
+a closed-form case, bad inputs."""
+
+import math
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+import jaxstab
+from jaxstab import ConicOperation, ForcefulOperation
+from jaxstab._highs import highs_margin
+from jaxstab._ik import pose_error
+from jaxstab._scene import Face, Grip, HeldObject, Scene
+from jaxstab.scenes import dual_arm_board
+
+# IK tolerance of the issue: tool pose equals grip pose to 1e-5 (m and rad).
+IK_TOL = 1e-5
+# float32 LP data against float64 MuJoCo: Jacobians of a ~1 m arm to ~1e-6, torques of tens of
+# N·m to ~1e-4 relative.
+KIN_TOL = 2e-5
+
+
+@pytest.fixture(scope="module")
+def board():
+    scene = dual_arm_board()
+    cands = scene.sample_candidates(64, jax.random.PRNGKey(3))
+    return scene, cands
+
+
+def test_ik_reaches_grip_poses(board):
+    scene, c = board
+    assert c.n_requested == 64 and c.n + c.n_dropped == 64
+    assert c.n >= 48   # the default scene is reachable almost everywhere
+    for i, arm in enumerate(scene.arms):
+        q = np.asarray(c.q[i])
+        lo, hi = arm.joint_limits
+        assert np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
+        pos, rot = arm.fk(c.q[i])
+        _, pe, re = pose_error(pos, rot, c.grip_pos[:, i], c.grip_rot[:, i])
+        assert float(np.max(pe)) < IK_TOL and float(np.max(re)) < IK_TOL
+        # Independent check in float64 through MuJoCo C.
+        d = mujoco.MjData(arm.model)
+        sid = mujoco.mj_name2id(arm.model, mujoco.mjtObj.mjOBJ_SITE, arm.tool)
+        for j in range(0, c.n, 16):
+            d.qpos[arm.qpos_indices] = q[j]
+            mujoco.mj_kinematics(arm.model, d)
+            np.testing.assert_allclose(d.site_xpos[sid], np.asarray(c.grip_pos[j, i]),
+                                       atol=2 * IK_TOL)
+            np.testing.assert_allclose(d.site_xmat[sid].reshape(3, 3),
+                                       np.asarray(c.grip_rot[j, i]), atol=2 * IK_TOL)
+
+
+def test_grip_frames_on_faces(board):
+    scene, c = board
+    obj = scene.obj
+    for i, fi in enumerate(scene.arm_faces):
+        face = obj.faces[fi]
+        local = (np.asarray(c.grip_pos[:, i]) - obj.pos) @ obj.rot
+        off = local - face.centre
+        assert np.allclose(off @ face.normal, 0, atol=1e-6)
+        assert np.all(np.abs(off @ face.u) <= face.half_size[0] + 1e-6)
+        z = np.asarray(c.grip_rot[:, i, :, 2])
+        np.testing.assert_allclose(z, np.broadcast_to(-obj.rot @ face.normal, z.shape), atol=1e-6)
+
+
+def _mujoco_statics(arm, q):
+    """J (6, dof) at the tool site and qfrc_bias (dof,) at zero velocity, float64, MuJoCo C."""
+    m = arm.model
+    d = mujoco.MjData(m)
+    d.qpos[arm.qpos_indices] = q
+    mujoco.mj_forward(m, d)
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, arm.tool)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, sid)
+    dofs = arm.dof_indices
+    return np.concatenate([jp, jr])[:, dofs], d.qfrc_bias[dofs].copy()
+
+
+def check_physics(scene, cands, operation_forces, op_point, wrenches, torques, idx,
+                  tol_force=1e-3, tol_torque=1e-3):
+    """Static equilibrium and joint torques, written out independently of the builder.
+
+    Args:
+      operation_forces: (P, 3) object-frame forces (zero rows for the apex).
+      wrenches: (n, P, 6k) grip-frame wrenches from a solver; torques (n, P, N) or None.
+      idx: candidate indices to check.
+    """
+    obj = scene.obj
+    g = scene.gravity_vector if scene.gravity else np.zeros(3)
+    x_op = obj.pos + obj.rot @ op_point
+    com = obj.pos + obj.rot @ obj.com
+    for j in idx:
+        statics = [_mujoco_statics(a, np.asarray(cands.q[i][j], np.float64))
+                   for i, a in enumerate(scene.arms)]
+        for p, f_obj in enumerate(operation_forces):
+            w = np.asarray(wrenches[j, p], np.float64)
+            f_op = obj.rot @ f_obj
+            force = f_op + obj.mass * g
+            # Moments about the world origin (not the reference point): independent of G.
+            moment = np.cross(x_op, f_op) + np.cross(com, obj.mass * g)
+            tau = []
+            for i in range(scene.k):
+                R = np.asarray(cands.grip_rot[j, i], np.float64)
+                pi = np.asarray(cands.grip_pos[j, i], np.float64)
+                F, T = R @ w[6 * i:6 * i + 3], R @ w[6 * i + 3:6 * i + 6]
+                force = force + F
+                moment = moment + np.cross(pi, F) + T
+                J, bias = statics[i]
+                tau.append(J.T @ np.concatenate([F, T]) + (bias if scene.gravity else 0.0))
+            scale = 1 + np.abs(f_op).sum() + obj.mass * 9.81
+            assert np.all(np.abs(force) < tol_force * scale), (j, p, force)
+            assert np.all(np.abs(moment) < tol_torque * scale), (j, p, moment)
+            if torques is not None:
+                tau = np.concatenate(tau)
+                np.testing.assert_allclose(np.asarray(torques[j, p]), tau, atol=2e-3 * scale)
+
+
+@pytest.mark.parametrize("gravity", [True, False])
+def test_problems_are_physically_right(board, gravity):
+    scene, c = board
+    scene = scene.replace(gravity=gravity)
+    op = scene.default_operation()
+    prob = scene.grasp_problems(c, op)
+    assert prob.batch_shape == (c.n, op.n_primitives)
+    res = highs_margin(prob)
+    assert np.all(res.status == 0)
+    torques = (np.einsum("npij,npj->npi", np.asarray(prob.jacobian_t, np.float64), res.wrenches)
+               + np.asarray(prob.torque_offset, np.float64))
+    check_physics(scene, c, op.forces(), op.point, res.wrenches, torques, range(0, c.n, 7))
+    # The builder's J^T and gravity torque against MuJoCo C directly.
+    for j in range(0, c.n, 13):
+        col = row = 0
+        for i, arm in enumerate(scene.arms):
+            J, bias = _mujoco_statics(arm, np.asarray(c.q[i][j], np.float64))
+            R = np.asarray(c.grip_rot[j, i], np.float64)
+            want = np.concatenate([J[:3].T @ R, J[3:].T @ R], axis=1)
+            got = np.asarray(prob.jacobian_t[j, 0, row:row + arm.dof, 6 * i:6 * i + 6])
+            np.testing.assert_allclose(got, want, atol=KIN_TOL)
+            off = np.asarray(prob.torque_offset[j, 0, row:row + arm.dof])
+            np.testing.assert_allclose(off, bias if gravity else 0.0, atol=1e-3, rtol=1e-4)
+            row += arm.dof
+    ext = np.asarray(prob.external_wrench[0, 0])
+    if not gravity:
+        f0 = op.forces()[0]
+        np.testing.assert_allclose(ext[:3], scene.obj.rot @ f0, atol=1e-5)
+    else:
+        np.testing.assert_allclose(ext[:3], scene.obj.rot @ op.forces()[0]
+                                   + scene.obj.mass * scene.gravity_vector, atol=1e-4)
+
+
+def test_idealized_operation_gives_one_problem(board):
+    scene, c = board
+    op = ForcefulOperation(point=[0.1, 0.05, 0.015], force=[0, 0, -30.0])
+    prob = scene.grasp_problems(c[:5], op)
+    assert prob.batch_shape == (5, 1)
+
+
+# ----------------------------------------------------------------------------- closed form
+
+CARTESIAN = """
+<mujoco>
+  <option gravity="0 0 -9.81"/>
+  <worldbody>
+    <body name="bx">
+      <joint name="x" type="slide" axis="1 0 0" range="-1 1"/>
+      <inertial pos="0 0 0" mass="1.0" diaginertia="0.01 0.01 0.01"/>
+      <body name="by">
+        <joint name="y" type="slide" axis="0 1 0" range="-1 1"/>
+        <inertial pos="0 0 0" mass="1.0" diaginertia="0.01 0.01 0.01"/>
+        <body name="bz">
+          <joint name="z" type="slide" axis="0 0 1" range="-1 1"/>
+          <inertial pos="0 0 0" mass="{mz}" diaginertia="0.01 0.01 0.01"/>
+          <site name="tool" pos="0 0 0" quat="0 1 0 0"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" forcerange="-100 100"/>
+    <motor joint="y" forcerange="-100 100"/>
+    <motor joint="z" forcerange="-{tz} {tz}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _cartesian_scene(gravity, mz=2.0, tz=80.0, fz=60.0, mass=1.5):
+    model = mujoco.MjModel.from_xml_string(CARTESIAN.format(mz=mz, tz=tz))
+    arm = jaxstab.Robot.from_mujoco(model, tool="tool")
+    top = Face(centre=[0, 0, 0.05], normal=[0, 0, 1], u=[1, 0, 0], half_size=[0.0, 0.0],
+               roll_range=(0.0, 0.0))
+    obj = HeldObject(pos=[0.3, 0.2, 0.4], rot=np.eye(3), mass=mass, com=[0, 0, 0],
+                     ref_point=[0, 0, 0.05], faces=(top,))
+    grip = Grip(force_max=[50.0, 50.0, fz], torque_max=[5.0, 5.0, 5.0])
+    return Scene(arms=(arm,), obj=obj, grips=grip, arm_faces=(0,), gravity=gravity)
+
+
+@pytest.mark.parametrize("gravity", [True, False])
+def test_closed_form_single_cartesian_grip(gravity):
+    # One grip holds the object: the balance fixes w, so the margin is the tightest slack.
+    # The tool sits at the reference point pointing down, the force F presses down there:
+    # grip force along the grip z is F_tot = F + m g, the z slide carries F_tot + M_z g, so
+    #   margin = min(1 - F_tot / fz_max, 1 - (F_tot + M_z g) / tz_max).
+    scene = _cartesian_scene(gravity)
+    c = scene.sample_candidates(4, jax.random.PRNGKey(0))
+    assert c.n == 4
+    F = 20.0
+    op = ConicOperation(point=[0, 0, 0.05], axis=[0, 0, -1], magnitude=F, half_angle=0.0,
+                        n_primitives=3)
+    g = 9.81 if gravity else 0.0
+    f_tot = F + 1.5 * g
+    # Slide masses downstream of z only: M_z = 2 kg (x and y carry it but are horizontal).
+    want = min(1 - f_tot / 60.0, 1 - (f_tot + 2.0 * g) / 80.0)
+    res = jaxstab.screen(scene, c, op, progress=False, certify=True)
+    np.testing.assert_allclose(res.margin, want, atol=1e-4)
+    h = highs_margin(scene.grasp_problems(c, op)).margin
+    np.testing.assert_allclose(h, want, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- bad inputs
+
+def test_bad_inputs_raise(board):
+    scene, c = board
+    with pytest.raises(ValueError, match="normal"):
+        Face(centre=[0, 0, 0], normal=[0, 0, 0], u=[1, 0, 0], half_size=[1, 1])
+    with pytest.raises(ValueError, match="half_size"):
+        Face(centre=[0, 0, 0], normal=[0, 0, 1], u=[1, 0, 0], half_size=[1, -1])
+    with pytest.raises(ValueError, match="force_max"):
+        Grip(force_max=[1, 2], torque_max=[1, 1, 1])
+    with pytest.raises(ValueError, match="rot"):
+        HeldObject(pos=[0, 0, 0], rot=2 * np.eye(3), mass=1.0, com=[0, 0, 0],
+                   ref_point=[0, 0, 0], faces=())
+    with pytest.raises(ValueError, match="mass"):
+        HeldObject(pos=[0, 0, 0], rot=np.eye(3), mass=-1.0, com=[0, 0, 0],
+                   ref_point=[0, 0, 0], faces=())
+    with pytest.raises(ValueError, match="arm_faces"):
+        scene.replace(arm_faces=(0, 7))
+    with pytest.raises(ValueError, match="grip_pos"):
+        scene.grasp_problems(jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos[:, :1],
+                                                grip_rot=c.grip_rot), scene.default_operation())
+    with pytest.raises(ValueError, match=r"q\[1\]"):
+        scene.grasp_problems(jaxstab.Candidates(q=(c.q[0], c.q[1][:, :3]), grip_pos=c.grip_pos,
+                                                grip_rot=c.grip_rot), scene.default_operation())
+    with pytest.raises(ValueError, match="operation"):
+        scene.grasp_problems(c, "drill")
+    with pytest.raises(ValueError, match="n"):
+        scene.sample_candidates(0, jax.random.PRNGKey(0))
