@@ -1,0 +1,143 @@
+"""The screen against HiGHS on the same problems, early stop, chunking, physics of every LP it
+solves, the exact robust mode, and bad inputs."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import jaxstab
+from jaxstab import ConicOperation, ForcefulOperation
+from jaxstab._highs import highs_margin
+from jaxstab.scenes import dual_arm_board
+
+from test_scene import check_physics
+
+# The float32 interior-point solver against HiGHS in float64 on the same (float32-built) LPs:
+# measured max |difference| 1.6e-3 on candidate margins and 4.4e-3 on single primitives over
+# 1000 default-scene candidates (margins of order 1); certify=True makes verdicts exact.
+MARGIN_TOL = 1e-2
+
+
+@pytest.fixture(scope="module")
+def board():
+    scene = dual_arm_board()
+    cands = scene.sample_candidates(64, jax.random.PRNGKey(11))
+    return scene, cands
+
+
+@pytest.fixture(scope="module")
+def highs_ref(board):
+    scene, c = board
+    op = scene.default_operation()
+    per = highs_margin(scene.grasp_problems(c, op)).margin
+    apex = highs_margin(scene.apex_problems(c)).margin
+    return per, apex
+
+
+def test_screen_matches_highs(board, highs_ref):
+    scene, c = board
+    per, apex = highs_ref
+    res = jaxstab.screen(scene, c, progress=False)
+    assert res.per_primitive.shape == (c.n, 8)
+    np.testing.assert_allclose(res.per_primitive, per, atol=MARGIN_TOL)
+    np.testing.assert_allclose(res.apex_margin, apex, atol=MARGIN_TOL)
+    want = np.minimum(per.min(1), apex)
+    np.testing.assert_allclose(res.margin, want, atol=MARGIN_TOL)
+    assert 0.1 < res.stable_fraction < 0.9
+    assert set(res.timings) >= {"kinematics", "build", "solve", "total"}
+    assert res.n_lps == c.n * 9
+    # certify=True: verdicts identical to HiGHS's.
+    cert = jaxstab.screen(scene, c, progress=False, certify=True)
+    np.testing.assert_array_equal(cert.stable, want >= 0)
+    np.testing.assert_array_equal(cert.status, 0)
+    worst = np.where(apex < per.min(1), -1, per.argmin(1))
+    close = np.abs(np.sort(np.concatenate([per, apex[:, None]], 1), 1)[:, :2] @ [1, -1]) > 0.02
+    np.testing.assert_array_equal(cert.worst_primitive[close], worst[close])
+
+
+def test_early_stop_and_chunks_keep_verdicts(board, highs_ref):
+    scene, c = board
+    per, apex = highs_ref
+    want = np.minimum(per.min(1), apex) >= 0
+    es = jaxstab.screen(scene, c, progress=False, early_stop=True, certify=True)
+    np.testing.assert_array_equal(es.stable, want)
+    assert es.n_lps < c.n * 9
+    # Stable candidates were solved for every force: their margins are complete.
+    assert not np.isnan(es.per_primitive[es.stable]).any()
+    ch = jaxstab.screen(scene, c, progress=False, chunk_size=24, certify=True)
+    np.testing.assert_array_equal(ch.stable, want)
+
+
+def test_every_lp_of_the_screen_is_physically_right(board):
+    # The screen solves scene.grasp_problems(c, op) plus the apex problems; take the solver's
+    # optimal load distributions of exactly those and check statics independently.
+    scene, c = board
+    op = scene.default_operation()
+    sol = jaxstab.solve_margin(scene.grasp_problems(c, op))
+    apex = jaxstab.solve_margin(scene.apex_problems(c))
+    forces = np.concatenate([op.forces(), np.zeros((1, 3))])
+    w = np.concatenate([np.asarray(sol.wrenches), np.asarray(apex.wrenches)[:, None]], axis=1)
+    tq = np.concatenate([np.asarray(sol.torques), np.asarray(apex.torques)[:, None]], axis=1)
+    check_physics(scene, c, forces, op.point, w, tq, range(c.n), tol_force=2e-4,
+                  tol_torque=2e-4)
+    # ... and the solutions respect their limits, shrunk by the margin they claim.
+    tlo, thi = scene.torque_limits()
+    s = np.minimum(np.asarray(sol.margin), 1.0)[..., None]
+    r = (thi - tlo) / 2
+    t = np.asarray(sol.torques)
+    assert np.all(t <= thi - s * r + 1e-2) and np.all(t >= tlo + s * r - 1e-2)
+
+
+@pytest.mark.parametrize("gravity", [True, False])
+def test_gravity_on_off(board, gravity):
+    scene, c = board
+    scene = scene.replace(gravity=gravity)
+    res = jaxstab.screen(scene, c[:16], progress=False, certify=True)
+    h = highs_margin(scene.grasp_problems(c[:16], scene.default_operation())).margin
+    ap = highs_margin(scene.apex_problems(c[:16])).margin
+    np.testing.assert_array_equal(res.stable, np.minimum(h.min(1), ap) >= 0)
+    if not gravity:
+        # Without gravity and operation force, w = 0 leaves every limit half unused: margin 1.
+        np.testing.assert_allclose(res.apex_margin, 1.0, atol=1e-4)
+
+
+def test_idealized_operation(board):
+    scene, c = board
+    op = ForcefulOperation(point=[0.0, 0.1, 0.015], force=[0.0, 0.0, -50.0])
+    res = jaxstab.screen(scene, c[:16], op, progress=False, certify=True)
+    assert res.per_primitive.shape == (16, 1) and np.isnan(res.apex_margin).all()
+    h = highs_margin(scene.grasp_problems(c[:16], op)).margin[:, 0]
+    np.testing.assert_array_equal(res.stable, h >= 0)
+
+
+def test_exact_mode_brackets_the_truth(board):
+    scene, c = board
+    sub = c[:16]
+    op = scene.default_operation()
+    ex = jaxstab.screen(scene, sub, op, robust="exact", progress=False, exact_samples=24,
+                        exact_steps=3)
+    # Polyhedral <= exact worst case (the primitives' hull contains the admissible set).
+    assert np.all(ex.margin >= ex.polyhedral_margin - 2e-3)
+    assert np.all(op.admissible(ex.worst_force, tol=1e-6))
+    # The exact worst case is at most the margin of any admissible force: check a few.
+    caps = op.cap_forces(16, seed=5)
+    wrench = scene.external_wrenches(ForcefulOperation(op.point, [0, 0, 0]))[0] + \
+        caps @ scene.force_to_wrench_matrix(op).T
+    arrays = scene.candidate_arrays(sub)
+    h = highs_margin(scene.problems_from_arrays(arrays, wrench)).margin
+    assert np.all(ex.margin <= h.min(1) + MARGIN_TOL)
+
+
+def test_bad_inputs_raise(board):
+    scene, c = board
+    with pytest.raises(ValueError, match="robust"):
+        jaxstab.screen(scene, c, robust="box", progress=False)
+    with pytest.raises(ValueError, match="chunk_size"):
+        jaxstab.screen(scene, c, chunk_size=0, progress=False)
+    with pytest.raises(ValueError, match="operation"):
+        jaxstab.screen(scene, c, operation=3.0, progress=False)
+    with pytest.raises(ValueError, match="grip_rot"):
+        jaxstab.screen(scene, jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos,
+                                                 grip_rot=c.grip_rot[:, :, :2]), progress=False)
