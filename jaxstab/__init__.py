@@ -6,7 +6,7 @@ The public surface is re-exported here; the implementation lives in private modu
 
 from jaxstab._problem import GraspProblem
 from jaxstab._robot import Robot, load_dual_arm
-from jaxstab._solver import MarginSolution, SolverOptions, Status, solve_margin
+from jaxstab._solver import MarginSolution, SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab import testing
 from jaxstab._operations import ConicOperation, ForcefulOperation
 from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene
@@ -20,6 +20,7 @@ __all__ = [
     "MarginSolution",
     "SolverOptions",
     "Status",
+    "smooth_margin",
     "solve_margin",
     "Robot",
     "load_dual_arm",

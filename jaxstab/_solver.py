@@ -103,7 +103,7 @@ class SolverOptions:
     tolerance: Optional[float] = None
     chunk_size: int = 1024
     certify_tolerance: float = 1e-3
-    newton_iterations: int = 30
+    newton_iterations: int = 50
 
     def __post_init__(self):
         if int(self.max_iterations) < 1:
@@ -165,57 +165,123 @@ def _row_scales(lo, hi, n):
 
 
 def _setup(G, JT, lo, hi, wext, toff):
-    """Normalized LP data in batch-last layout.
+    """Normalized LP data in batch-last layout, written as unrolled loops over the small axes.
 
     Args (batch-last): ``G (6, m, B)``, ``JT (n, m, B)``, ``lo, hi (p, B)`` with ``p = n + m``,
       ``wext (6, B)``, ``toff (n, B)``.
 
     Returns:
       A dict with the null-space basis ``N (m, d, B)``, the particular solution ``wp (m, B)``,
-      ``Q1 (m, 6, B)``, ``R (6, 6, B)``, the rank tolerance, the normalized rows
-      ``Brow (p, d, B)`` and right-hand sides ``hu, hl (p, B)`` (the normalized slacks of the
-      upper and lower limits at ``z = 0``), ``sigma (p, B)``, and flags ``rank_deficient``,
-      ``inconsistent`` of shape ``(B,)``.
+      ``q1 (m, 6, B)`` and ``R (6, 6, B)`` (``G^T = q1 R``), the rank tolerance, the normalized
+      rows as a list of ``d`` columns ``bcol[a] (p, B)``, the right-hand sides ``hu, hl (p, B)``
+      (normalized slacks of the upper and lower limits at ``z = 0``), ``sigma (p, B)``, and
+      flags ``rank_deficient``, ``inconsistent`` of shape ``(B,)``.
     """
     n = JT.shape[0]
     m = G.shape[1]
+    d = m - 6
     dtype = G.dtype
     eps = jnp.finfo(dtype).eps
-    q, R = _linalg.householder_qr(jnp.transpose(G, (1, 0, 2)))
-    rdiag = jnp.abs(jnp.diagonal(R, axis1=0, axis2=1)).T  # (6, B)
-    gscale = jnp.max(rdiag, axis=0)
-    rank_tol = 64 * eps * m * gscale + jnp.finfo(dtype).tiny
-    rank_deficient = jnp.any(rdiag <= rank_tol[None, :], axis=0)
-    q1 = q[:, :6]
-    N = q[:, 6:]
-    u = _linalg.solve_upper_t(R, -wext, rank_tol)
-    wp = jnp.sum(q1 * u[None], axis=1)  # (m, B)
-    resid = jnp.sum(G * wp[None], axis=1) + wext  # (6, B)
+    tiny = jnp.finfo(dtype).tiny
+    rows = jnp.arange(m)[:, None]
+    # Householder QR of G^T, column by column (column j of G^T is row j of G).
+    cols = [G[j] for j in range(6)]  # each (m, B)
+    vs, scales, rdiag = [], [], []
+    R = [[None] * 6 for _ in range(6)]
+    for j in range(6):
+        x = jnp.where(rows >= j, cols[j], 0.0)
+        alpha = jnp.sqrt(jnp.sum(x * x, axis=0))
+        sign = jnp.where(x[j] >= 0, 1.0, -1.0).astype(dtype)
+        v = x.at[j].add(sign * alpha)
+        vn2 = jnp.sum(v * v, axis=0)
+        scale = jnp.where(vn2 > tiny, 2.0 / jnp.maximum(vn2, tiny), 0.0)
+        R[j][j] = -sign * alpha
+        for k in range(j + 1, 6):
+            cols[k] = cols[k] - scale * v * jnp.sum(v * cols[k], axis=0)
+            R[j][k] = cols[k][j]
+        for k in range(j):
+            R[j][k] = jnp.zeros_like(alpha)
+        vs.append(v)
+        scales.append(scale)
+        rdiag.append(jnp.abs(R[j][j]))
+    gscale = jnp.maximum(functools.reduce(jnp.maximum, rdiag), tiny)
+    rank_tol = 64 * eps * m * gscale
+    rank_deficient = functools.reduce(jnp.logical_or, [r <= rank_tol for r in rdiag])
+    eye = jnp.eye(m, dtype=dtype)
+
+    def q_column(c):  # Q e_c = H_0 ... H_5 e_c
+        x = jnp.broadcast_to(eye[:, c:c + 1], (m, G.shape[2]))
+        for i in reversed(range(6)):
+            x = x - scales[i] * vs[i] * jnp.sum(vs[i] * x, axis=0)
+        return x
+    q1 = [q_column(c) for c in range(6)]
+    ncols = [q_column(c) for c in range(6, m)]
+    Rm = jnp.stack([jnp.stack(r) for r in R])  # (6, 6, B)
+    u = _linalg.solve_upper_t(Rm, -wext, rank_tol)
+    wp = functools.reduce(jnp.add, [q1[j] * u[j] for j in range(6)])  # (m, B)
+    resid = wext + functools.reduce(jnp.add, [G[:, k] * wp[k] for k in range(m)])
     wscale = jnp.sqrt(jnp.sum(wext * wext, axis=0)) + gscale * jnp.sqrt(jnp.sum(wp * wp, axis=0))
-    inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (wscale + jnp.finfo(dtype).tiny)
+    inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (wscale + tiny)
     sigma = _row_scales(lo, hi, n)
-    jtn = jnp.sum(JT[:, :, None, :] * N[None, :, :, :], axis=1)  # (n, d, B)
-    brow = jnp.concatenate([jtn, N], axis=0) / sigma[:, None, :]
-    v0 = jnp.concatenate([jnp.sum(JT * wp[None], axis=1) + toff, wp], axis=0)  # (p, B)
+
+    def jt_times(x):  # J^T x for x (m, B) -> (n, B)
+        return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(m)])
+    bcol = [jnp.concatenate([jt_times(nc), nc], axis=0) / sigma for nc in ncols]
+    v0 = jnp.concatenate([jt_times(wp) + toff, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
     hl = (v0 - lo) / sigma
-    return dict(N=N, wp=wp, q1=q1, R=R, rank_tol=rank_tol, brow=brow, hu=hu, hl=hl,
-                sigma=sigma, rank_deficient=rank_deficient, inconsistent=inconsistent)
+    N = jnp.stack(ncols, axis=1) if d else jnp.zeros((m, 0, G.shape[2]), dtype)
+    return dict(N=N, wp=wp, q1=jnp.stack(q1, axis=1), R=Rm, rank_tol=rank_tol, bcol=bcol,
+                hu=hu, hl=hl, sigma=sigma, rank_deficient=rank_deficient,
+                inconsistent=inconsistent)
 
 
-def _matvec(brow, z):
-    """``B z`` for ``brow (p, d, B)``, ``z (d, B)`` -> ``(p, B)``."""
-    return jnp.sum(brow * z[None], axis=1)
+def _bz(bcol, z):
+    """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
+    if not bcol:
+        return None
+    return functools.reduce(jnp.add, [c * zi for c, zi in zip(bcol, z)])
 
 
-def _rmatvec(brow, y):
-    """``B^T y`` for ``brow (p, d, B)``, ``y (p, B)`` -> ``(d, B)``."""
-    return jnp.sum(brow * y[:, None, :], axis=0)
+def _bty(bcol, y):
+    """``B^T y`` as a list of ``(B,)`` arrays, for ``y (p, B)``."""
+    return [jnp.sum(c * y, axis=0) for c in bcol]
 
 
-def _gram(brow, weight):
-    """``B^T diag(weight) B`` -> ``(d, d, B)``."""
-    return jnp.sum(brow[:, :, None, :] * brow[:, None, :, :] * weight[:, None, None, :], axis=0)
+def _chol(mat, floor):
+    """Unrolled Cholesky of a symmetric matrix given as nested lists of ``(B,)`` arrays."""
+    d = len(mat)
+    L = [[None] * d for _ in range(d)]
+    for j in range(d):
+        acc = mat[j][j]
+        for k in range(j):
+            acc = acc - L[j][k] * L[j][k]
+        ljj = jnp.sqrt(jnp.maximum(acc, floor))
+        L[j][j] = ljj
+        inv = 1.0 / ljj
+        for i in range(j + 1, d):
+            acc = mat[i][j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]
+            L[i][j] = acc * inv
+    return L
+
+
+def _chol_solve(L, b):
+    d = len(L)
+    y = [None] * d
+    for j in range(d):
+        acc = b[j]
+        for k in range(j):
+            acc = acc - L[j][k] * y[k]
+        y[j] = acc / L[j][j]
+    x = [None] * d
+    for j in reversed(range(d)):
+        acc = y[j]
+        for k in range(j + 1, d):
+            acc = acc - L[k][j] * x[k]
+        x[j] = acc / L[j][j]
+    return x
 
 
 # ---------------------------------------------------------------------------------------------
@@ -223,83 +289,64 @@ def _gram(brow, weight):
 
 
 def _ipm(setup, opts: SolverOptions, tol):
-    brow, hu, hl = setup["brow"], setup["hu"], setup["hl"]
-    p, d, nb = brow.shape
+    """Mehrotra predictor-corrector on ``max s  s.t.  B z + s <= hu, -B z + s <= hl, s <= 1``.
+
+    The start is primal feasible (``z = 0``, ``s`` one below the smallest slack) and dual
+    feasible (all multipliers ``1 / (2p + 1)``), and every step keeps both, so the loop tracks
+    only the complementarity; the duality gap bounds the error of ``s``.
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    p, nb = hu.shape
     dtype = hu.dtype
     n_rows = 2 * p + 1
-    one = jnp.ones((nb,), dtype)
+    barrier = jax.lax.optimization_barrier
+    floor_rel = 1e-13 if dtype == jnp.float64 else 1e-7
 
     s0 = jnp.minimum(jnp.minimum(jnp.min(hu, axis=0), jnp.min(hl, axis=0)), 1.0) - 1.0
-    z0 = jnp.zeros((d, nb), dtype)
     lam0 = jnp.full((nb,), 1.0 / n_rows, dtype)
     state0 = dict(
-        z=z0, s=s0,
+        z=[jnp.zeros((nb,), dtype) for _ in range(d)], s=s0,
         su=hu - s0, sl=hl - s0, sc=1.0 - s0,
         lu=jnp.broadcast_to(lam0, (p, nb)), ll=jnp.broadcast_to(lam0, (p, nb)), lc=lam0,
         done=jnp.zeros((nb,), bool), bad=jnp.zeros((nb,), bool),
         iters=jnp.zeros((nb,), jnp.int32), it=jnp.array(0, jnp.int32),
     )
 
-    def residuals(st):
-        bz = _matvec(brow, st["z"])
-        rpu = hu - bz - st["s"] - st["su"]
-        rpl = hl + bz - st["s"] - st["sl"]
-        rpc = 1.0 - st["s"] - st["sc"]
-        rdz = -_rmatvec(brow, st["lu"] - st["ll"])
-        rds = 1.0 - jnp.sum(st["lu"] + st["ll"], axis=0) - st["lc"]
-        return rpu, rpl, rpc, rdz, rds
-
     def gap(st):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
     def converged(st):
-        rpu, rpl, rpc, rdz, rds = residuals(st)
-        scale = 1.0 + jnp.abs(st["s"])
-        pres = jnp.maximum(jnp.max(jnp.abs(rpu), axis=0), jnp.max(jnp.abs(rpl), axis=0))
-        pres = jnp.maximum(pres, jnp.abs(rpc))
-        dres = jnp.abs(rds)
-        if d:
-            dres = jnp.maximum(dres, jnp.max(jnp.abs(rdz), axis=0))
-        return (gap(st) <= tol * scale) & (pres <= 10 * tol * scale) & (dres <= 10 * tol)
+        return gap(st) <= tol * (1.0 + jnp.abs(st["s"]))
 
     def max_step(x, dx):
         ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
     def step(st):
-        rpu, rpl, rpc, rdz, rds = residuals(st)
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
         du, dl, dc = lu / su, ll / sl, lc / sc
-        mss = jnp.sum(du + dl, axis=0) + dc
-        if d:
-            mzz = _gram(brow, du + dl)
-            mzs = _rmatvec(brow, du - dl)
-            top = jnp.concatenate([mzz, mzs[:, None, :]], axis=1)
-            bottom = jnp.concatenate([mzs, mss[None]], axis=0)[None]
-            mat = jnp.concatenate([top, bottom], axis=0)
-        else:
-            mat = mss[None, None]
-        chol = _linalg.cholesky(mat, 1e-12 if dtype == jnp.float64 else 1e-7)
+        dsum, ddif = du + dl, du - dl
+        mat = [[None] * (d + 1) for _ in range(d + 1)]
+        for a in range(d):
+            wa = bcol[a] * dsum
+            for b in range(a, d):
+                mat[a][b] = mat[b][a] = jnp.sum(wa * bcol[b], axis=0)
+            mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * ddif, axis=0)
+        mat[d][d] = jnp.sum(dsum, axis=0) + dc
+        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
+        L = barrier(_chol(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
 
         def direction(rcu, rcl, rcc):
-            qu = (rcu - lu * rpu) / su
-            ql = (rcl - ll * rpl) / sl
-            qc = (rcc - lc * rpc) / sc
-            rhs_s = rds - (jnp.sum(qu + ql, axis=0) + qc)
-            if d:
-                rhs = jnp.concatenate([rdz - _rmatvec(brow, qu - ql), rhs_s[None]], axis=0)
-            else:
-                rhs = rhs_s[None]
-            dx = _linalg.cholesky_solve(chol, rhs)
+            qu, ql, qc = rcu / su, rcl / sl, rcc / sc
+            rhs = [-g for g in _bty(bcol, qu - ql)] + [-(jnp.sum(qu + ql, axis=0) + qc)]
+            dx = barrier(_chol_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
-            bdz = _matvec(brow, dz) if d else jnp.zeros_like(su)
-            dsu = rpu - (bdz + ds)
-            dsl = rpl - (-bdz + ds)
-            dsc = rpc - ds
-            dlu = (rcu - lu * dsu) / su
-            dll = (rcl - ll * dsl) / sl
-            dlc = (rcc - lc * dsc) / sc
-            return dz, ds, dsu, dsl, dsc, dlu, dll, dlc
+            bdz = _bz(bcol, dz)
+            dsu = -ds - bdz if d else -ds + jnp.zeros_like(su)
+            dsl = bdz - ds if d else -ds + jnp.zeros_like(sl)
+            dsc = -ds
+            return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
 
         def steps(dsu, dsl, dsc, dlu, dll, dlc):
             ap = jnp.minimum(jnp.minimum(max_step(su, dsu), max_step(sl, dsl)),
@@ -309,31 +356,28 @@ def _ipm(setup, opts: SolverOptions, tol):
             return ap, ad
 
         # Predictor (affine scaling).
-        aff = direction(-su * lu, -sl * ll, -sc * lc)
-        _, _, dsu, dsl, dsc, dlu, dll, dlc = aff
+        _, _, dsu, dsl, dsc, dlu, dll, dlc = direction(-su * lu, -sl * ll, -sc * lc)
         ap, ad = steps(dsu, dsl, dsc, dlu, dll, dlc)
         mu = gap(st) / n_rows
         gap_aff = (jnp.sum((su + ap * dsu) * (lu + ad * dlu) + (sl + ap * dsl) * (ll + ad * dll), axis=0)
                    + (sc + ap * dsc) * (lc + ad * dlc))
-        sigma_c = jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3
-        target = sigma_c * mu
+        target = barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu)
         # Corrector.
         dz, ds, dsu2, dsl2, dsc2, dlu2, dll2, dlc2 = direction(
             target - su * lu - dsu * dlu, target - sl * ll - dsl * dll, target - sc * lc - dsc * dlc)
         ap, ad = steps(dsu2, dsl2, dsc2, dlu2, dll2, dlc2)
-        ap, ad = 0.99 * ap, 0.99 * ad
+        ap, ad = barrier((0.99 * ap, 0.99 * ad))
         new = dict(
-            z=st["z"] + ap * dz, s=st["s"] + ap * ds,
+            z=[zi + ap * dzi for zi, dzi in zip(st["z"], dz)], s=st["s"] + ap * ds,
             su=su + ap * dsu2, sl=sl + ap * dsl2, sc=sc + ap * dsc2,
             lu=lu + ad * dlu2, ll=ll + ad * dll2, lc=lc + ad * dlc2,
         )
         finite = jnp.isfinite(new["s"]) & jnp.isfinite(gap(new))
-        if d:
-            finite &= jnp.all(jnp.isfinite(new["z"]), axis=0)
+        for zi in new["z"]:
+            finite &= jnp.isfinite(zi)
         keep = st["done"] | ~finite
-        out = {}
-        for key, val in new.items():
-            out[key] = jnp.where(keep, st[key], val)
+        out = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
+                                     {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~st["done"] & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
         out["it"] = st["it"] + 1
@@ -345,7 +389,14 @@ def _ipm(setup, opts: SolverOptions, tol):
 
     state0["done"] = converged(state0)
     st = jax.lax.while_loop(cond, step, state0)
-    return st, converged(st)
+    # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
+    # a value the LP attains exactly, so never above the optimum (up to round-off).
+    bz = _bz(bcol, st["z"])
+    if bz is None:
+        bz = jnp.zeros_like(hu)
+    s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
+    st["s"] = s_primal
+    return st, converged(st) | (gap(st) <= tol * (1.0 + jnp.abs(s_primal)))
 
 
 def _multipliers(setup, G, JT, pu, pl):
@@ -449,7 +500,9 @@ def _chunk_solve(opts, tol, arrays):
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
-    w = setup["wp"] + jnp.sum(setup["N"] * st["z"][None], axis=1)
+    w = setup["wp"]
+    for a, za in enumerate(st["z"]):
+        w = w + setup["N"][:, a] * za
     y = _multipliers(setup, G, JT, st["lu"], st["ll"])
     floor = jnp.finfo(w.dtype).min
     infeasible = setup["inconsistent"] & ~invalid
@@ -466,6 +519,96 @@ def _chunk_solve(opts, tol, arrays):
     pl = jnp.where(unusable, zero_p, st["ll"])
     y = jnp.where(unusable, 0.0, y)
     return margin, w, torques, status, st["iters"], pu, pl, y
+
+
+def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
+    """Maximizes the soft minimum ``-T log sum_j exp(-g_j / T)`` of the normalized slacks.
+
+    The entries ``g_j`` are the upper and lower normalized slacks of every limit and the
+    constant ``1`` (the cap ``s <= 1``). Newton's method with a small backtracking search over
+    ``z``, started at the LP solution; returns the value and the softmax weights of the
+    upper and lower rows, which play the part of the LP's multipliers in the gradient.
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    T = jnp.asarray(temperature, hu.dtype)
+    barrier = jax.lax.optimization_barrier
+
+    def value(z):
+        bz = _bz(bcol, z)
+        gu, gl = (hu - bz, hl + bz) if d else (hu, hl)
+        gmin = jnp.minimum(jnp.minimum(jnp.min(gu, axis=0), jnp.min(gl, axis=0)), 1.0)
+        eu, el = jnp.exp(-(gu - gmin) / T), jnp.exp(-(gl - gmin) / T)
+        ec = jnp.exp(-(1.0 - gmin) / T)
+        zsum = jnp.sum(eu, axis=0) + jnp.sum(el, axis=0) + ec
+        return gmin - T * jnp.log(zsum), eu / zsum, el / zsum
+
+    if d == 0:
+        return (z0,) + value(z0)
+
+    def body(carry):
+        z, f, pu, pl, lm, it, done = carry
+        grad = _bty(bcol, pl - pu)
+        wsum = pu + pl
+        mat = [[None] * d for _ in range(d)]
+        for a in range(d):
+            wa = bcol[a] * wsum
+            for b in range(a, d):
+                mat[a][b] = mat[b][a] = (jnp.sum(wa * bcol[b], axis=0) - grad[a] * grad[b]) / T
+        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d)])
+        floor = 1e-12 * diag_max + jnp.finfo(hu.dtype).tiny
+        for a in range(d):  # Levenberg-Marquardt damping, adapted below
+            mat[a][a] = mat[a][a] + lm * diag_max + floor
+        dz = barrier(_chol_solve(_chol(mat, floor), grad))
+        decrement = functools.reduce(jnp.add, [g * x for g, x in zip(grad, dz)])
+        best = (z, f, pu, pl)
+        for alpha in (1.0, 0.5, 0.25, 0.125):
+            zt = [zi + alpha * di for zi, di in zip(z, dz)]
+            ft, put, plt = value(zt)
+            better = jnp.isfinite(ft) & (ft > best[1])
+            best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
+                                          (zt, ft, put, plt), best)
+        improved = best[1] > f
+        zn, fn, pun, pln = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(done, old, new), best, (z, f, pu, pl))
+        lm = jnp.where(improved, jnp.maximum(lm * 0.25, 1e-12), lm * 16.0)
+        done = done | (decrement <= tol * (1.0 + jnp.abs(fn))) | (lm > 1e8)
+        return zn, fn, pun, pln, lm, it + 1, done
+
+    def cond(carry):
+        return (carry[5] < opts.newton_iterations) & ~jnp.all(carry[6])
+
+    f0, pu0, pl0 = value(z0)
+    nb = hu.shape[1]
+    lm0 = jnp.full((nb,), 1e-6, hu.dtype)
+    carry = (z0, f0, pu0, pl0, lm0, jnp.array(0, jnp.int32), jnp.zeros((nb,), bool))
+    z, f, pu, pl, _, _, _ = jax.lax.while_loop(cond, body, carry)
+    return z, f, pu, pl
+
+
+def _chunk_smooth(opts, tol, temperature, arrays):
+    """The smooth margin on one chunk (batch-last); same outputs as :func:`_chunk_solve`."""
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _sanitize(*arrays)
+    lo = jnp.concatenate([tlo, wlo], axis=0)
+    hi = jnp.concatenate([thi, whi], axis=0)
+    setup = _setup(G, JT, lo, hi, wext, toff)
+    st, conv = _ipm(setup, opts, tol)
+    z, value, pu, pl = _smooth_newton(setup, st["z"], temperature, opts, tol)
+    w = setup["wp"]
+    for a, za in enumerate(z):
+        w = w + setup["N"][:, a] * za
+    y = _multipliers(setup, G, JT, pu, pl)
+    infeasible = setup["inconsistent"] & ~invalid
+    unusable = invalid | infeasible
+    status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, Status.CONVERGED)
+    status = jnp.where(infeasible, Status.INFEASIBLE, status)
+    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    value = jnp.where(unusable, jnp.finfo(w.dtype).min, value)
+    torques = jnp.sum(JT * w[None], axis=1) + toff
+    pu = jnp.where(unusable, 0.0, pu)
+    pl = jnp.where(unusable, 0.0, pl)
+    y = jnp.where(unusable, 0.0, y)
+    return value, w, torques, status, st["iters"], pu, pl, y
 
 
 def _run_chunked(fn, arrays, chunk_size):
@@ -499,13 +642,19 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
     return dv
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _solve_flat(opts: SolverOptions, G, JT, tlo, thi, wlo, whi, wext, toff):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wext, toff):
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(G.dtype)
-    fn = functools.partial(_chunk_solve, opts, tol)
+    if temperature is None:
+        fn = functools.partial(_chunk_solve, opts, tol)
+    else:
+        fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
     margin, w, torques, status, iters, pu, pl, y = _run_chunked(
         fn, (G, JT, tlo, thi, wlo, whi, wext, toff), opts.chunk_size)
     return margin, w, torques, status, iters, pu, pl, y
+
+
+_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1))
 
 
 def _zero_tangent(x):
@@ -515,8 +664,8 @@ def _zero_tangent(x):
 
 
 @_solve_flat.defjvp
-def _solve_flat_jvp(opts, primals, tangents):
-    outs = _solve_flat(opts, *primals)
+def _solve_flat_jvp(opts, temperature, primals, tangents):
+    outs = _solve_flat(opts, temperature, *primals)
     margin, w, torques, status, iters, pu, pl, y = outs
     dmargin = _envelope_tangent(primals, tangents, w, pu, pl, y)
     tangent_out = (dmargin,) + tuple(_zero_tangent(o) for o in outs[1:])
@@ -568,7 +717,7 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
         zi = jnp.zeros(batch, jnp.int32)
         return MarginSolution(z, z.astype(bool), jnp.zeros(batch + (m,), dtype),
                               jnp.zeros(batch + (n,), dtype), zi, zi)
-    margin, w, torques, status, iters, _, _, _ = _solve_flat(opts, *flat)
+    margin, w, torques, status, iters, _, _, _ = _solve_flat_jit(opts, None, *flat)
     margin, w, torques, status, iters = (
         margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
         status.reshape(batch), iters.reshape(batch))
@@ -610,3 +759,39 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
     dtype = margin.dtype
     return (jnp.asarray(new_m, dtype), jnp.asarray(new_w, dtype), jnp.asarray(new_t, dtype),
             jnp.asarray(new_s, jnp.int32))
+
+
+def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
+                  options: Optional[SolverOptions] = None) -> Array:
+    r"""A smooth lower bound of the grasp margin, for gradient ascent.
+
+    With ``g_j(w)`` the normalized slacks of every limit (both sides; see
+    :func:`solve_margin`) and the constant ``1``, the exact margin is
+    ``max_w min_j g_j(w)`` over the balanced wrenches ``G w + w_ext = 0``. The smooth margin
+    replaces the inner minimum by a soft minimum at temperature ``T``::
+
+        smooth = max_w  -T log sum_j exp(-g_j(w) / T)      s.t.  G w + w_ext = 0
+
+    so ``margin - T log(2 p + 1) <= smooth <= margin`` (``p`` limit rows): it tends to the
+    exact margin as ``T -> 0``. Its gradient (envelope theorem, with the soft-min weights in
+    place of the LP's multipliers) blends every limit within a few ``T`` of the tightest one,
+    so it is informative where the exact margin has a kink.
+
+    Args:
+      problem: a :class:`GraspProblem` of any batch shape ``(...)``.
+      temperature: ``T > 0``, in margin units (fractions of a half-range).
+      options: :class:`SolverOptions`.
+
+    Returns:
+      Shape ``(...)``: the smooth margin, differentiable with respect to every field.
+    """
+    if not (isinstance(temperature, (int, float)) and temperature > 0):
+        raise ValueError(f"temperature: expected a positive Python float, got {temperature!r}")
+    opts = options if options is not None else SolverOptions()
+    batch, m, n, dtype, arrays = _prepare(problem)
+    total = int(np.prod(batch)) if batch else 1
+    if total == 0:
+        return jnp.zeros(batch, dtype)
+    flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
+    value = _solve_flat_jit(opts, float(temperature), *flat)[0]
+    return value.reshape(batch)
