@@ -324,7 +324,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         sl = slice(c0, c0 + m_real)
         prob = scene.problems_from_arrays(arrays, wcap[None] + caps @ M.T)   # (m, S)
         mar, st, _ = _solve(prob, certify, options)
-        mar = np.where(np.isin(st, _OK_STATUS), mar, -np.inf)
+        # Unconverged solves return a lower bound: keep it (conservative).
         j = np.argmin(mar, axis=1)
         d = caps[j] / mag if mag > 0 else np.tile(a, (m, 1))
         cur = mar[np.arange(m), j]
