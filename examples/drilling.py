@@ -114,18 +114,17 @@ def main():
                  f"{args.half_angle:.0f} deg")
 
     ax = axes[1]
-    run0 = runs_from(stable, 0)
     longest = np.array([runs_from(stable, t).max() for t in range(len(ops))])
-    ax.step(np.arange(1, len(ops) + 1), longest, where="mid", label="longest run from hole")
-    ax.hist(run0, bins=np.arange(len(ops) + 2) - 0.5, alpha=0.4, color="gray",
-            weights=np.full(cands.n, len(ops) / cands.n), label="run from hole 1 (scaled)")
+    ax.bar(np.arange(1, len(ops) + 1), longest, color="lightgray",
+           label="longest stable run starting at hole")
     for c, a, b in segments:
         if c >= 0:
-            ax.plot([a + 1, b + 1], [0.3, 0.3], lw=8, solid_capstyle="butt")
-            ax.text((a + b) / 2 + 1, 0.55, f"#{c}", ha="center", fontsize=8)
+            ax.barh(-0.4, b - a + 0.8, left=a + 0.6, height=0.5)
+            ax.text((a + b) / 2 + 1, -0.4, f"#{c}", ha="center", va="center", fontsize=8)
     ax.set_xlabel("hole")
     ax.set_ylabel("consecutive stable holes")
-    ax.set_title(f"plan: {n_grasps} grasp(s), {max(n_grasps - 1, 0)} regrasp(s)")
+    ax.set_title(f"plan (bars below 0): {n_grasps} grasp(s), {max(n_grasps - 1, 0)} regrasp(s)")
+    ax.set_ylim(-1, max(1, longest.max()) + 0.5)
     ax.legend(fontsize=8)
 
     ax = axes[2]
