@@ -97,6 +97,9 @@ class SolverOptions:
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
+      compact_after: after this many iterations on a whole chunk, the problems that have not
+        converged yet are gathered into sub-batches of an eighth of the chunk and finished
+        there, so that a few slow problems do not keep the whole chunk iterating.
     """
 
     max_iterations: int = 40
@@ -104,6 +107,7 @@ class SolverOptions:
     chunk_size: int = 1024
     certify_tolerance: float = 1e-3
     newton_iterations: int = 50
+    compact_after: int = 8
 
     def __post_init__(self):
         if int(self.max_iterations) < 1:
@@ -310,20 +314,44 @@ def _ipm(setup, opts: SolverOptions, tol):
         su=hu - s0, sl=hl - s0, sc=1.0 - s0,
         lu=jnp.broadcast_to(lam0, (p, nb)), ll=jnp.broadcast_to(lam0, (p, nb)), lc=lam0,
         done=jnp.zeros((nb,), bool), bad=jnp.zeros((nb,), bool),
-        iters=jnp.zeros((nb,), jnp.int32), it=jnp.array(0, jnp.int32),
+        iters=jnp.zeros((nb,), jnp.int32),
     )
+    max_it = opts.max_iterations
 
     def gap(st):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
-    def converged(st):
-        return gap(st) <= tol * (1.0 + jnp.abs(st["s"]))
+    def residuals(bcol, hu, hl, st):
+        """Dual residuals and their scale; zero in exact arithmetic, kept in check in float32.
+
+        The primal residual is not tracked: the slacks are updated consistently with ``z`` and
+        ``s``, and the margin returned is recomputed from ``z`` at the end, so a drift of the
+        slacks cannot make it wrong. The dual residual is fed back into every Newton step, so
+        that the duality gap stays a valid bound on the error.
+        """
+        dl = st["lu"] - st["ll"]
+        rdz = [-g for g in _bty(bcol, dl)]
+        rds = 1.0 - jnp.sum(st["lu"] + st["ll"], axis=0) - st["lc"]
+        # For any primal point x, c'x <= h'lambda + r_d'x: the gap plus |r_d|'|x| bounds the
+        # distance of the current s to the optimum (x at the optimum is close to the current).
+        slop = functools.reduce(jnp.add, [jnp.abs(r) * jnp.abs(zi) for r, zi in zip(rdz, st["z"])],
+                                jnp.abs(rds) * (1.0 + jnp.abs(st["s"])))
+        return rdz, rds, slop
+
+    def converged_with(st, res):
+        return gap(st) + res[2] <= tol * (1.0 + jnp.abs(st["s"]))
+
+    def stalled(st):
+        # Complementarity far below the tolerance while the dual residual (round-off in the
+        # normal equations) keeps the bound above it: more iterations only underflow.
+        return gap(st) <= 1e-3 * tol * (1.0 + jnp.abs(st["s"]))
 
     def max_step(x, dx):
         ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
-    def step(st):
+    def step(bcol, hu, hl, st):
+        rdz, rds, _ = st["res"]
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
         du, dl, dc = lu / su, ll / sl, lc / sc
         dsum, ddif = du + dl, du - dl
@@ -339,12 +367,13 @@ def _ipm(setup, opts: SolverOptions, tol):
 
         def direction(rcu, rcl, rcc):
             qu, ql, qc = rcu / su, rcl / sl, rcc / sc
-            rhs = [-g for g in _bty(bcol, qu - ql)] + [-(jnp.sum(qu + ql, axis=0) + qc)]
+            rhs = [r - g for r, g in zip(rdz, _bty(bcol, qu - ql))]
+            rhs.append(rds - (jnp.sum(qu + ql, axis=0) + qc))
             dx = barrier(_chol_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
-            bdz = _bz(bcol, dz)
-            dsu = -ds - bdz if d else -ds + jnp.zeros_like(su)
-            dsl = bdz - ds if d else -ds + jnp.zeros_like(sl)
+            bdz = _bz(bcol, dz) if d else jnp.zeros_like(su)
+            dsu = -bdz - ds
+            dsl = bdz - ds
             dsc = -ds
             return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
 
@@ -375,28 +404,130 @@ def _ipm(setup, opts: SolverOptions, tol):
         finite = jnp.isfinite(new["s"]) & jnp.isfinite(gap(new))
         for zi in new["z"]:
             finite &= jnp.isfinite(zi)
-        keep = st["done"] | ~finite
+        stopped = st["done"] | (st["iters"] >= max_it)
+        keep = stopped | ~finite
         out = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
                                      {k: st[k] for k in new}, new)
-        out["bad"] = st["bad"] | (~st["done"] & ~finite)
+        out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-        out["it"] = st["it"] + 1
-        out["done"] = st["done"] | ~finite | converged(out)
+        res = residuals(bcol, hu, hl, out)
+        out["res"] = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw), st["res"], res)
+        out["conv"] = converged_with(out, out["res"])
+        out["done"] = st["done"] | ~finite | out["conv"] | stalled(out)
         return out
 
-    def cond(st):
-        return (st["it"] < opts.max_iterations) & ~jnp.all(st["done"])
+    def running(st):
+        return ~st["done"] & (st["iters"] < max_it)
 
-    state0["done"] = converged(state0)
-    st = jax.lax.while_loop(cond, step, state0)
+    def run(bcol, hu, hl, st, n_iter):
+        def body(carry):
+            st, k = carry
+            return step(bcol, hu, hl, st), k + 1
+
+        def cond(carry):
+            st, k = carry
+            return (k < n_iter) & jnp.any(running(st))
+        return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
+
+    state0["res"] = residuals(bcol, hu, hl, state0)
+    state0["conv"] = converged_with(state0, state0["res"])
+    state0["done"] = state0["conv"]
+    # Phase 1: the whole chunk, until most problems have converged.
+    st = run(bcol, hu, hl, state0, min(opts.compact_after, max_it))
+    # Phase 2: the few slow problems only, gathered into a sub-batch of a fixed size, a few
+    # iterations at a time, so that the fast majority stops costing work.
+    sub = max(1, nb // 8)
+    if opts.compact_after < max_it and sub < nb:
+        def outer_body(st):
+            idx = jnp.argsort(~running(st))[:sub]  # running problems first
+            take = lambda x: jnp.take(x, idx, axis=-1)
+            small = jax.tree_util.tree_map(take, st)
+            small = run([take(c) for c in bcol], take(hu), take(hl), small, 4)
+            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
+        st = jax.lax.while_loop(lambda st: jnp.any(running(st)), outer_body, st)
     # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
-    # a value the LP attains exactly, so never above the optimum (up to round-off).
-    bz = _bz(bcol, st["z"])
-    if bz is None:
-        bz = jnp.zeros_like(hu)
+    # a value the LP attains exactly, so never above the optimum (up to round-off). The
+    # certificate is checked again with the slacks recomputed from z (the carried slacks can
+    # drift in float32 on ill-conditioned problems).
+    bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
     s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
+    s_ipm = st["s"]
+    true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm) * st["lu"] + jnp.abs(hl + bz - s_ipm) * st["ll"], axis=0)
+                + jnp.abs(1.0 - s_ipm) * st["lc"])
+    scale = 1.0 + jnp.abs(s_primal)
+    honest = (true_gap + st["res"][2] <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
     st["s"] = s_primal
-    return st, converged(st) | (gap(st) <= tol * (1.0 + jnp.abs(s_primal)))
+    return st, st["conv"] & honest & ~st["bad"]
+
+
+def _gauss_solve(a, b):
+    """Solves ``a x = b`` for one small square system by Gaussian elimination with partial
+    pivoting, unrolled (used under ``vmap``: no LAPACK call per problem). ``a (D, D)``,
+    ``b (D,)``; a zero pivot gives a non-finite ``x``, which the caller rejects."""
+    dim = a.shape[0]
+    mat = jnp.concatenate([a, b[:, None]], axis=1)
+    for j in range(dim):
+        piv = j + jnp.argmax(jnp.abs(mat[j:, j]))
+        row_j, row_p = mat[j], mat[piv]
+        mat = mat.at[j].set(row_p).at[piv].set(row_j)
+        factors = mat[j + 1:, j] / mat[j, j]
+        mat = mat.at[j + 1:].add(-factors[:, None] * mat[j][None, :])
+    x = [None] * dim
+    for j in reversed(range(dim)):
+        acc = mat[j, dim]
+        for k in range(j + 1, dim):
+            acc = acc - mat[j, k] * x[k]
+        x[j] = acc / mat[j, j]
+    return jnp.stack(x)
+
+
+def _polish(setup, st, tol):
+    """Crossover to the vertex that the interior point identifies, with a KKT check.
+
+    The ``d + 1`` rows with the largest multipliers are taken as the active set; the vertex
+    where they hold with equality is solved exactly (a ``(d+1)``-square system), and its
+    multipliers from the transposed system. The vertex is accepted when it is primal feasible
+    (its ``s`` equals its smallest normalized slack, to round-off) and its multipliers are
+    non-negative: then it satisfies the KKT conditions and is optimal, whatever the accuracy
+    the interior point reached. Returns the better of the two points (both are exact primal
+    points, so the margin stays a lower bound) and the optimality flag of shape ``(B,)``.
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    p, nb = hu.shape
+    dtype = hu.dtype
+    ones = jnp.ones((1, nb), dtype)
+    if d:
+        bmat = jnp.stack(bcol, axis=1)  # (p, d, B)
+        rows = jnp.concatenate([jnp.concatenate([bmat, ones[None].repeat(p, 0)], axis=1),
+                                jnp.concatenate([-bmat, ones[None].repeat(p, 0)], axis=1),
+                                jnp.concatenate([jnp.zeros((1, d, nb), dtype), ones[None]], axis=1)],
+                               axis=0)  # (2p+1, d+1, B)
+    else:
+        rows = jnp.ones((2 * p + 1, 1, nb), dtype)
+    rhs = jnp.concatenate([hu, hl, ones], axis=0)  # (2p+1, B)
+    lam = jnp.concatenate([st["lu"], st["ll"], st["lc"][None]], axis=0)
+    _, idx = jax.lax.top_k(lam.T, d + 1)  # (B, d+1)
+    rows_bf = jnp.moveaxis(rows, -1, 0)  # (B, 2p+1, d+1)
+    act = jnp.take_along_axis(rows_bf, idx[:, :, None], axis=1)  # (B, d+1, d+1)
+    h_act = jnp.take_along_axis(rhs.T, idx, axis=1)  # (B, d+1)
+    c = jnp.zeros((d + 1,), dtype).at[d].set(1.0)
+    x = jax.vmap(_gauss_solve)(act, h_act)  # (B, d+1)
+    lam_act = jax.vmap(lambda a: _gauss_solve(a.T, c))(act)  # (B, d+1)
+    zv = [x[:, a] for a in range(d)]
+    bz = _bz(bcol, zv) if d else jnp.zeros_like(hu)
+    s_v = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
+    bz_ipm = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
+    s_ipm = jnp.minimum(jnp.minimum(jnp.min(hu - bz_ipm, axis=0), jnp.min(hl + bz_ipm, axis=0)), 1.0)
+    scale = 1.0 + jnp.abs(s_v)
+    resid_p = jnp.max(jnp.abs(jnp.einsum("bij,bj->bi", act, x) - h_act), axis=1)
+    resid_d = jnp.max(jnp.abs(jnp.einsum("bji,bj->bi", act, lam_act) - c), axis=1)
+    finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(lam_act), axis=1) & jnp.isfinite(s_v)
+    better = finite & (s_v >= s_ipm)
+    ok = finite & (jnp.abs(s_v - x[:, d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
+    ok &= jnp.all(lam_act >= -10 * tol, axis=1) & (resid_p <= 10 * tol * scale) & (resid_d <= 10 * tol)
+    z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
+    return z, ok
 
 
 def _multipliers(setup, G, JT, pu, pl):
@@ -500,14 +631,20 @@ def _chunk_solve(opts, tol, arrays):
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
+    z, vertex = _polish(setup, st, tol)
+    conv = conv | vertex
+    bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
+    margin_z = jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
+                                       jnp.min(setup["hl"] + bz, axis=0)), 1.0)
+    st["s"] = margin_z
     w = setup["wp"]
-    for a, za in enumerate(st["z"]):
+    for a, za in enumerate(z):
         w = w + setup["N"][:, a] * za
     y = _multipliers(setup, G, JT, st["lu"], st["ll"])
     floor = jnp.finfo(w.dtype).min
     infeasible = setup["inconsistent"] & ~invalid
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
-    status = jnp.where(st["bad"], Status.NUMERICAL_ERROR, status)
+    status = jnp.where(st["bad"] & ~vertex, Status.NUMERICAL_ERROR, status)
     status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, status)
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
