@@ -30,6 +30,7 @@ import numpy as np
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._problem import GraspProblem
 from jaxstab._scene import Candidates, Scene
+from jaxstab._solver import Status
 
 _ROBUST = ("polyhedral", "exact")
 _OK_STATUS = (0, 6)   # solver's CONVERGED and CERTIFIED
@@ -252,7 +253,9 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         worst = np.argmin(filled, axis=1) if n else np.zeros(0, int)
         if check_apex:
             worst = np.where(apex < np.min(filled, axis=1), -1, worst)
-    stable = (margin >= 0) & (status == 0)
+    # A margin >= 0 is a feasible point of the LP whatever the status (the solver returns exact
+    # primal values), so it certifies stability; only unusable statuses are excluded.
+    stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
     res = ScreenResult(margin=margin, stable=stable, per_primitive=per_f,
                        worst_primitive=worst.astype(np.int64), apex_margin=apex,
                        status=status, timings=t, n_lps=n_lps, early_stop=early_stop,

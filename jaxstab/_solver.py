@@ -100,6 +100,10 @@ class SolverOptions:
       compact_after: after this many iterations on a whole chunk, the problems that have not
         converged yet are gathered into sub-batches of an eighth of the chunk and finished
         there, so that a few slow problems do not keep the whole chunk iterating.
+      shard: spread the batch over every local device (``jax.local_devices()``): several
+        GPUs, or several CPU devices made with
+        ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
+        which lets a multi-core CPU solve chunks in parallel. Answers do not depend on it.
     """
 
     max_iterations: int = 40
@@ -108,6 +112,7 @@ class SolverOptions:
     certify_tolerance: float = 1e-3
     newton_iterations: int = 50
     compact_after: int = 8
+    shard: bool = True
 
     def __post_init__(self):
         if int(self.max_iterations) < 1:
@@ -762,6 +767,30 @@ def _run_chunked(fn, arrays, chunk_size):
     return tuple(_from_chunks(o, total) for o in outs)
 
 
+def _run_sharded(fn, arrays, chunk_size):
+    """:func:`_run_chunked` spread over every local device along the batch axis.
+
+    Each device solves a contiguous slice of the flat batch in its own chunks; problems are
+    independent and each one's arithmetic does not depend on its neighbours, so the answers
+    are those of one device. With one device this is :func:`_run_chunked`.
+    """
+    devices = jax.local_devices()
+    nd = len(devices)
+    total = arrays[0].shape[0]
+    if nd == 1 or total < 2 * nd:
+        return _run_chunked(fn, arrays, chunk_size)
+    per = -(-total // nd)
+    pad = per * nd - total
+    if pad:
+        arrays = tuple(jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+                       for a in arrays)
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    spec = jax.sharding.PartitionSpec("batch")
+    sharded = jax.shard_map(lambda *a: _run_chunked(fn, a, chunk_size), mesh=mesh,
+                            in_specs=spec, out_specs=spec, check_vma=False)
+    return tuple(o[:total] for o in sharded(*arrays))
+
+
 def _to_batch_last(arrays):
     return tuple(jnp.moveaxis(a, 0, -1) for a in arrays)
 
@@ -786,7 +815,8 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
         fn = functools.partial(_chunk_solve, opts, tol)
     else:
         fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
-    margin, w, torques, status, iters, pu, pl, y = _run_chunked(
+    run = _run_sharded if opts.shard else _run_chunked
+    margin, w, torques, status, iters, pu, pl, y = run(
         fn, (G, JT, tlo, thi, wlo, whi, wext, toff), opts.chunk_size)
     return margin, w, torques, status, iters, pu, pl, y
 
@@ -874,7 +904,11 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
             raise ValueError("certify=True needs concrete input: call solve_margin outside jit")
     m_np = np.asarray(margin)
     s_np = np.asarray(status)
-    mask = (np.abs(m_np) < opts.certify_tolerance) | (s_np != Status.CONVERGED)
+    # A margin >= certify_tolerance is a feasible point whatever the status (the solver returns
+    # exact primal values), so its stable verdict needs no re-solve; every other problem that
+    # is borderline or not certified optimal goes to HiGHS.
+    converged = s_np == Status.CONVERGED
+    mask = (np.abs(m_np) < opts.certify_tolerance) | (~converged & (m_np < opts.certify_tolerance))
     if not mask.any():
         return margin, w, torques, status
     full = GraspProblem(*[np.asarray(a, np.float64) for a in arrays])
