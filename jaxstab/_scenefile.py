@@ -1,0 +1,468 @@
+"""Scene files: a :class:`~jaxstab.Scene` and its named operations from TOML, :func:`load_scene`.
+
+The format is documented key by key in ``docs/scene_files.md``; the shipped default scene is
+``jaxstab/assets/dual_arm_board.toml`` (the same scene as :func:`jaxstab.scenes.dual_arm_board`).
+
+Conventions of the file:
+
+* Lengths in m, forces in N, torques in N·m, masses in kg, angles in **degrees** (keys ending
+  in ``_deg``).
+* A pose is ``pos = [x, y, z]`` and ``rpy_deg = [roll, pitch, yaw]``: fixed-axis X-Y-Z angles,
+  ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (the URDF ``rpy`` convention, in degrees).
+* Paths (robot files) are relative to the scene file's folder.
+
+Every problem in a file is reported as one :class:`SceneFileError` that names the file, the
+key (``robot[1].tool``, ``object.mass``, ``operation.drill.half_angle_deg``) and what is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, Optional
+
+import numpy as np
+
+__all__ = ["SceneFileError", "load_scene", "default_scene_path", "rpy_deg_to_matrix"]
+
+_SIDES = {"+x": 0, "-x": 0, "+y": 1, "-y": 1, "+z": 2, "-z": 2}
+
+
+class SceneFileError(ValueError):
+    """A scene file that cannot be loaded: ``str(e)`` is ``"FILE: key 'KEY': PROBLEM"``.
+
+    Attributes:
+      path: The scene file, as given.
+      key: The dotted key (``"object.mass"``, ``"robot[0].file"``), or ``""`` for the whole file.
+      problem: What is wrong, one line.
+    """
+
+    def __init__(self, path: str, key: str, problem: str):
+        self.path, self.key, self.problem = str(path), key, " ".join(str(problem).split())
+        where = f"key '{key}': " if key else ""
+        super().__init__(f"{self.path}: {where}{self.problem}")
+
+
+def default_scene_path() -> str:
+    """Path of the shipped ``dual_arm_board.toml``."""
+    import importlib.resources
+    return os.fspath(importlib.resources.files("jaxstab").joinpath("assets", "dual_arm_board.toml"))
+
+
+def rpy_deg_to_matrix(rpy_deg) -> np.ndarray:
+    """``Rz(yaw) Ry(pitch) Rx(roll)`` from ``[roll, pitch, yaw]`` in degrees, shape ``(3, 3)``."""
+    r, p, y = (math.radians(float(a)) for a in rpy_deg)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+# ----------------------------------------------------------------------------- reading keys
+
+class _Reader:
+    """Typed access to one TOML table, with errors naming the file and the dotted key."""
+
+    def __init__(self, path: str, table: dict, prefix: str):
+        self.path, self.table, self.prefix = path, table, prefix
+        self.used: set = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}.{name}" if self.prefix else name
+
+    def fail(self, name: str, problem: str):
+        raise SceneFileError(self.path, self.key(name) if name else self.prefix, problem)
+
+    def has(self, name: str) -> bool:
+        return name in self.table
+
+    def raw(self, name: str, default: Any = ..., required: bool = False):
+        self.used.add(name)
+        if name not in self.table:
+            if required or default is ...:
+                self.fail(name, "missing (required)")
+            return default
+        return self.table[name]
+
+    def number(self, name: str, default: Any = ..., *, positive=False, nonneg=False,
+               integer=False, lo=None, hi=None):
+        v = self.raw(name, default)
+        if v is None or (v is default and name not in self.table):
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.fail(name, f"expected {'an integer' if integer else 'a number'}, "
+                            f"got {_type(v)} {_show(v)}")
+        if integer and not isinstance(v, int):
+            self.fail(name, f"expected an integer, got {_show(v)}")
+        if not math.isfinite(v):
+            self.fail(name, f"must be finite (got {_show(v)})")
+        if positive and not v > 0:
+            self.fail(name, f"must be positive (got {_show(v)})")
+        if nonneg and not v >= 0:
+            self.fail(name, f"must be non-negative (got {_show(v)})")
+        if lo is not None and v < lo:
+            self.fail(name, f"must be >= {lo} (got {_show(v)})")
+        if hi is not None and v > hi:
+            self.fail(name, f"must be <= {hi} (got {_show(v)})")
+        return v
+
+    def vector(self, name: str, n: int, default: Any = ..., *, nonneg=False, nonzero=False):
+        v = self.raw(name, default)
+        if name not in self.table:
+            return None if v is None else np.asarray(v, np.float64)
+        if not isinstance(v, list) or len(v) != n or any(
+                isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+            self.fail(name, f"expected a list of {n} numbers, got {_show(v)}")
+        a = np.asarray(v, np.float64)
+        if not np.all(np.isfinite(a)):
+            self.fail(name, f"must be finite (got {_show(v)})")
+        if nonneg and np.any(a < 0):
+            self.fail(name, f"every entry must be non-negative (got {_show(v)})")
+        if nonzero and np.linalg.norm(a) < 1e-12:
+            self.fail(name, f"must be a nonzero vector (got {_show(v)})")
+        return a
+
+    def string(self, name: str, default: Any = ..., choices=None):
+        v = self.raw(name, default)
+        if name not in self.table:
+            return v
+        if not isinstance(v, str):
+            self.fail(name, f"expected a string, got {_type(v)} {_show(v)}")
+        if choices is not None and v not in choices:
+            self.fail(name, f"must be one of {', '.join(repr(c) for c in choices)} (got {v!r})")
+        return v
+
+    def sub(self, name: str, required: bool = False) -> Optional["_Reader"]:
+        v = self.raw(name, None if not required else ...)
+        if v is None:
+            return None
+        if not isinstance(v, dict):
+            self.fail(name, f"expected a table, got {_type(v)} {_show(v)}")
+        return _Reader(self.path, v, self.key(name))
+
+    def tables(self, name: str, required: bool = False) -> list:
+        """An array of tables ``[[name]]``: a list of readers keyed ``name[i]``."""
+        v = self.raw(name, None if not required else ...)
+        if v is None:
+            return []
+        if isinstance(v, dict):
+            v = [v]
+        if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
+            self.fail(name, f"expected an array of tables ([[{self.key(name)}]]), got {_show(v)}")
+        if required and not v:
+            self.fail(name, "expected at least one entry")
+        return [_Reader(self.path, t, f"{self.key(name)}[{i}]") for i, t in enumerate(v)]
+
+    def pose(self):
+        """``(pos, rot)`` from ``pos`` and ``rpy_deg`` of this table (both default to zero)."""
+        pos = self.vector("pos", 3, [0.0, 0.0, 0.0])
+        for bad in ("rpy", "quat", "quaternion", "rot", "euler"):
+            if bad in self.table:
+                self.fail(bad, "orientations are given as rpy_deg = [roll, pitch, yaw] "
+                               "(degrees, R = Rz Ry Rx)")
+        rpy = self.vector("rpy_deg", 3, [0.0, 0.0, 0.0])
+        return pos, rpy_deg_to_matrix(rpy)
+
+    def finish(self, extra_ok=()):
+        """Unknown keys are errors (they are usually typos)."""
+        for k in self.table:
+            if k not in self.used and k not in extra_ok:
+                known = sorted(self.used | set(extra_ok))
+                self.fail(k, f"unknown key (known here: {', '.join(known) or '-'})")
+
+
+def _type(v) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "a list", dict: "a table"}.get(type(v), type(v).__name__)
+
+
+def _show(v) -> str:
+    s = repr(v) if isinstance(v, str) else str(v).replace("'", "")
+    if isinstance(v, float) and v.is_integer():
+        s = str(int(v))
+    return s if len(s) <= 80 else s[:77] + "..."
+
+
+# ----------------------------------------------------------------------------- the loader
+
+def load_scene(path):
+    """Loads a scene file.
+
+    Args:
+      path: A TOML scene file (see ``docs/scene_files.md``).
+
+    Returns:
+      ``(scene, operations)``: the :class:`~jaxstab.Scene` (its default operation set to the
+      file's ``default_operation``, else the first operation) and a dict from operation name to
+      :class:`~jaxstab.ConicOperation` / :class:`~jaxstab.ForcefulOperation`, in file order.
+
+    Raises:
+      SceneFileError: naming the file, the key and the problem (a ``ValueError``).
+    """
+    import tomllib
+
+    from jaxstab._operations import ConicOperation, ForcefulOperation
+    from jaxstab._scene import Face, Grip, HeldObject, Scene
+
+    spath = os.fspath(path)
+    if not os.path.isfile(spath):
+        raise SceneFileError(spath, "", "scene file not found")
+    try:
+        with open(spath, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneFileError(spath, "", f"not valid TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneFileError(spath, "", f"cannot read: {e}") from None
+    top = _Reader(spath, data, "")
+    folder = os.path.dirname(os.path.abspath(spath))
+
+    # --- gravity (needed before the robots: it is set in their models)
+    g = top.raw("gravity", True)
+    if isinstance(g, bool):
+        gravity_on, gvec = g, None
+    elif isinstance(g, list):
+        gvec = top.vector("gravity", 3)
+        gravity_on = bool(np.linalg.norm(gvec) > 0)
+    else:
+        top.fail("gravity", f"expected true, false or a list of 3 numbers (m/s^2), got {_show(g)}")
+
+    # --- object (its faces are needed to resolve the robots' face names)
+    ob = top.sub("object", required=True)
+    obj_pos, obj_rot = ob.pose()
+    mass = ob.number("mass", nonneg=True)
+    size = ob.vector("size", 3, None, nonneg=True)
+    com = ob.vector("com", 3, [0.0, 0.0, 0.0])
+    ref = ob.vector("ref_point", 3, [0.0, 0.0, 0.0])
+    faces, face_names = [], []
+    for fr in ob.tables("face", required=True):
+        faces.append(_face(fr, size, ob, Face))
+        face_names.append(faces[-1].name)
+    for i, nm in enumerate(face_names):
+        if nm in face_names[:i]:
+            raise SceneFileError(spath, f"object.face[{i}].name", f"duplicate face name {nm!r}")
+    ob.finish()
+    try:
+        obj = HeldObject(pos=obj_pos, rot=obj_rot, mass=mass, com=com, ref_point=ref,
+                         faces=tuple(faces))
+    except ValueError as e:
+        _rewrap(spath, "object", e)
+
+    # --- grip limits (shared; a robot may override)
+    grip_default = None
+    gr = top.sub("grip")
+    if gr is not None:
+        grip_default = _grip(gr, Grip)
+
+    # --- robots
+    models: dict = {}
+    arms, grips, arm_faces, bases = [], [], [], []
+    robot_gravity = None
+    for rr in top.tables("robot", required=True):
+        file = rr.string("file")
+        full = file if os.path.isabs(file) else os.path.join(folder, file)
+        tool = rr.string("tool")
+        base = rr.sub("base")
+        bases.append(base.pose() if base is not None else None)
+        if base is not None:
+            base.finish()
+        off = rr.sub("tool_offset")
+        tool_offset = off.pose() if off is not None else None
+        if off is not None:
+            off.finish()
+        tmax = rr.raw("torque_max", None)
+        torque_limits = None
+        if tmax is not None:
+            if isinstance(tmax, list):
+                t = rr.vector("torque_max", len(tmax), nonneg=True)
+            else:
+                t = np.asarray(rr.number("torque_max", nonneg=True))
+            torque_limits = (-t, t)
+        fname = rr.string("face")
+        if fname not in face_names:
+            rr.fail("face", f"no face named {fname!r} in object.face (names: "
+                            f"{', '.join(repr(n) for n in face_names)})")
+        arm_faces.append(face_names.index(fname))
+        g_over = rr.sub("grip")
+        grips.append(_grip(g_over, Grip) if g_over is not None else grip_default)
+        if grips[-1] is None:
+            rr.fail("grip", "no grip limits: give a top-level [grip] table or one for this robot")
+        rr.finish()
+        model, efforts = _model(models, full, gvec, rr)
+        if robot_gravity is None:
+            robot_gravity = np.array(model.opt.gravity, np.float64)
+        arms.append(_robot(model, efforts, tool, tool_offset, torque_limits, rr, file))
+
+    # --- operations
+    ops: dict = {}
+    opt = top.sub("operation", required=True)
+    for name in list(opt.table):
+        o = opt.sub(name)
+        kind = o.string("type", choices=("conic", "idealized"))
+        point = o.vector("point", 3)
+        try:
+            if kind == "conic":
+                op = ConicOperation(
+                    point=point, axis=o.vector("axis", 3, nonzero=True),
+                    magnitude=o.number("magnitude", nonneg=True),
+                    half_angle=math.radians(o.number("half_angle_deg", lo=0.0)),
+                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3))
+                if not op.half_angle < math.pi / 2:
+                    o.fail("half_angle_deg", f"must be < 90 (got {_show(o.table['half_angle_deg'])})")
+            else:
+                op = ForcefulOperation(point=point, force=o.vector("force", 3))
+        except ValueError as e:
+            if isinstance(e, SceneFileError):
+                raise
+            _rewrap(spath, o.prefix, e)
+        o.finish()
+        ops[name] = op
+    if not ops:
+        top.fail("operation", "expected at least one [operation.NAME] table")
+    default = top.string("default_operation", next(iter(ops)))
+    if default not in ops:
+        top.fail("default_operation", f"no operation named {default!r} (names: "
+                                      f"{', '.join(repr(n) for n in ops)})")
+
+    # --- IK options
+    ik = top.sub("ik")
+    ik_options = {}
+    if ik is not None:
+        for k, kw in (("iterations", dict(integer=True, lo=1)), ("restarts", dict(integer=True, lo=0)),
+                      ("tol", dict(positive=True))):
+            v = ik.number(k, None, **kw)
+            if v is not None:
+                ik_options[k] = v
+        ik.finish()
+    top.finish()
+
+    if gvec is None:
+        gvec = robot_gravity if robot_gravity is not None else np.array([0.0, 0.0, -9.81])
+    try:
+        scene = Scene(arms=arms, obj=obj, grips=grips, arm_faces=arm_faces,
+                      base_poses=bases if any(b is not None for b in bases) else None,
+                      gravity=gravity_on, gravity_vector=gvec, ik_options=ik_options,
+                      operation=ops[default])
+    except ValueError as e:
+        _rewrap(spath, "", e)
+    ordered = {default: ops[default], **{k: v for k, v in ops.items() if k != default}}
+    return scene, ordered
+
+
+def _rewrap(path, key, e):
+    msg = " ".join(str(e).split())
+    sub, sep, rest = msg.partition(": ")
+    if sep and sub.replace("_", "").replace("[", "").replace("]", "").isalnum():
+        key = f"{key}.{sub}" if key else sub
+        msg = rest
+    raise SceneFileError(path, key, msg) from None
+
+
+def _grip(r: _Reader, Grip):
+    g = Grip(force_max=r.vector("force_max", 3, nonneg=True),
+             torque_max=r.vector("torque_max", 3, nonneg=True))
+    r.finish()
+    return g
+
+
+def _face(r: _Reader, size, ob: _Reader, Face):
+    name = r.string("name")
+    roll = r.vector("roll_deg", 2, [-180.0, 180.0])
+    if roll[0] > roll[1]:
+        r.fail("roll_deg", f"expected [lo, hi] with lo <= hi (got {_show(roll.tolist())})")
+    roll = (math.radians(roll[0]), math.radians(roll[1]))
+    if r.has("side"):
+        side = r.string("side", choices=tuple(_SIDES))
+        for bad in ("centre", "normal", "u"):
+            if r.has(bad):
+                r.fail(bad, "give either side (a face of the box) or centre/normal/u "
+                            "(an explicit rectangle), not both")
+        if size is None:
+            ob.fail("size", "missing (required when a face is given by side)")
+        ax = _SIDES[side]
+        sign = 1.0 if side[0] == "+" else -1.0
+        n = np.zeros(3)
+        n[ax] = sign
+        uax = 1 if ax == 0 else 0
+        u = np.eye(3)[uax]
+        v = np.cross(n, u)
+        vax = int(np.argmax(np.abs(v)))
+        full = np.array([size[uax] / 2, size[vax] / 2])
+        hs = r.vector("half_size", 2, full, nonneg=True)
+        offset = r.vector("offset", 2, [0.0, 0.0])
+        reach = np.abs(offset) + hs
+        if np.any(reach > full + 1e-9):
+            r.fail("half_size", f"the grip region (offset +- half_size = +-{_show(reach.tolist())}) "
+                                f"leaves the {side} face (half extents {_show(full.tolist())})")
+        centre = n * size[ax] / 2 + offset[0] * u + offset[1] * v
+    else:
+        for need in ("centre", "normal", "u", "half_size"):
+            if not r.has(need):
+                r.fail(need, "missing (a face needs either side, or centre, normal, u and "
+                             "half_size)")
+        centre = r.vector("centre", 3)
+        n = r.vector("normal", 3, nonzero=True)
+        u = r.vector("u", 3, nonzero=True)
+        if abs(np.dot(n, u)) > 0.999 * np.linalg.norm(n) * np.linalg.norm(u):
+            r.fail("u", "must not be parallel to normal")
+        hs = r.vector("half_size", 2, nonneg=True)
+    r.finish()
+    try:
+        return Face(centre=centre, normal=n, u=u, half_size=hs, roll_range=roll, name=name)
+    except ValueError as e:
+        _rewrap(r.path, r.prefix, e)
+
+
+def _model(cache: dict, full: str, gvec, rr: _Reader):
+    """The MuJoCo model of a robot file (one per file: arms in one file share it)."""
+    from jaxstab._robot import _load_model
+
+    key = os.path.realpath(full)
+    if key in cache:
+        return cache[key]
+    if not os.path.isfile(full):
+        rr.fail("file", f"robot file not found: {full}")
+    try:
+        model, efforts = _load_model(full)
+    except (ValueError, OSError) as e:
+        msg = " ".join(str(e).split())
+        rr.fail("file", msg[len("path: "):] if msg.startswith("path: ") else msg)
+    if gvec is not None:
+        model.opt.gravity[:] = gvec
+    cache[key] = (model, efforts)
+    return cache[key]
+
+
+def _robot(model, efforts, tool, tool_offset, torque_limits, rr: _Reader, file: str):
+    from jaxstab._robot import Robot
+
+    try:
+        robot = Robot._build(model, tool, tool_offset, torque_limits, "jax", efforts)
+    except ValueError as e:
+        msg = " ".join(str(e).split())
+        if msg.startswith("tool:"):
+            rr.fail("tool", f"no body or site named {tool!r} in {file}"
+                            + _names_hint(msg))
+        if msg.startswith("torque_limits"):
+            rr.fail("torque_max", msg.partition(": ")[2])
+        rr.fail("file", msg)
+    try:
+        robot.torque_limits
+    except ValueError as e:
+        rr.fail("torque_max", f"the robot file gives no torque limits for some joints ({e}); "
+                              f"set torque_max")
+    lo, hi = robot.torque_limits
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        rr.fail("torque_max", "the robot file gives no torque limits for some joints "
+                              f"({', '.join(n for n, a, b in zip(robot.joint_names, lo, hi) if not (np.isfinite(a) and np.isfinite(b)))}); set torque_max")
+    return robot
+
+
+def _names_hint(msg: str) -> str:
+    # "tool: no body or site named 'x'; bodies: a, b; sites: c" -> " (bodies: ...; sites: ...)"
+    parts = msg.split("; ", 1)
+    if len(parts) == 2:
+        hint = parts[1]
+        return f" ({hint if len(hint) < 400 else hint[:397] + '...'})"
+    return ""
