@@ -303,13 +303,14 @@ def load_scene(path):
         point = o.vector("point", 3)
         try:
             if kind == "conic":
-                op = ConicOperation(
-                    point=point, axis=o.vector("axis", 3, nonzero=True),
-                    magnitude=o.number("magnitude", nonneg=True),
-                    half_angle=math.radians(o.number("half_angle_deg", lo=0.0)),
-                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3))
-                if not op.half_angle < math.pi / 2:
-                    o.fail("half_angle_deg", f"must be < 90 (got {_show(o.table['half_angle_deg'])})")
+                axis = o.vector("axis", 3, nonzero=True)
+                mag = o.number("magnitude", nonneg=True)
+                half = o.number("half_angle_deg", lo=0.0)
+                if not half < 90.0:
+                    o.fail("half_angle_deg", f"must be < 90 (got {_show(half)})")
+                op = ConicOperation(point=point, axis=axis, magnitude=mag,
+                                    half_angle=math.radians(half),
+                                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3))
             else:
                 op = ForcefulOperation(point=point, force=o.vector("force", 3))
         except ValueError as e:
