@@ -12,6 +12,7 @@ from jaxstab._operations import ConicOperation, ForcefulOperation
 from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene
 from jaxstab._screen import ScreenResult, screen
 from jaxstab import scenes
+from jaxstab._refine import RefineResult, refine
 
 __version__ = "0.1.0"
 
@@ -34,4 +35,6 @@ __all__ = [
     "screen",
     "ScreenResult",
     "scenes",
+    "refine",
+    "RefineResult",
 ]
