@@ -158,6 +158,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     jaxstab.refine(scene, cand[:chunk], op, steps=3, progress=False, target=args.target,
                    chunk_size=chunk)
+    jaxstab.screen(scene, cand, op, progress=False)   # refine screens all n: compile that too
     compile_g = time.perf_counter() - t0
     t0 = time.perf_counter()
     rg = jaxstab.refine(scene, cand, op, steps=args.steps, progress=False, target=args.target,
