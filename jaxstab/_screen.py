@@ -357,6 +357,6 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         apex = res.apex_margin
         exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
         worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
-    stable = (exact >= 0) & (res.status == 0)
+    stable = (exact >= 0) & (res.status != Status.INVALID_INPUT) & (res.status != Status.INFEASIBLE)
     return dataclasses.replace(res, margin=exact, stable=stable, worst_force=worst_force,
                                polyhedral_margin=res.margin, robust="exact")

@@ -91,7 +91,9 @@ class SolverOptions:
     Attributes:
       max_iterations: interior-point iterations at most per chunk.
       tolerance: duality-gap tolerance in margin units, relative to ``1 + |margin|``;
-        ``None`` picks ``2e-6`` in float32 and ``1e-10`` in float64.
+        ``None`` picks ``1e-5`` in float32 and ``1e-10`` in float64. A problem is
+        ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
+        accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       chunk_size: problems solved together; each chunk stops as soon as all of its problems
         have converged. The default suits a CPU's cache; on a GPU use a large value.
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
@@ -245,6 +247,19 @@ def _setup(G, JT, lo, hi, wext, toff):
                 inconsistent=inconsistent)
 
 
+def _z_norm_bound(hu, hl, sigma, n_box, s_low):
+    """An upper bound of ``|z|_2`` at any point of the LP whose ``s >= s_low``.
+
+    ``N`` is orthonormal, so ``|z| = |N z| = |w - w_p|``, and every grip-wrench row keeps
+    ``(N z)_i / sigma_i`` within ``[-(hl_i - s), hu_i - s]``. This bounds the optimum's
+    ``|z|`` once a feasible ``s_low`` is known, which turns an inexact dual (``A^T lam = c``
+    up to a residual ``r``) into a rigorous bound: ``optimum <= h^T lam + |r_z| |z*| + ...``.
+    """
+    hu, hl, sigma = hu[-n_box:], hl[-n_box:], sigma[-n_box:]
+    reach = sigma * jnp.maximum(jnp.maximum(hu, hl) - s_low[None], 0.0)
+    return jnp.sqrt(jnp.sum(reach * reach, axis=0))
+
+
 def _bz(bcol, z):
     """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
     if not bcol:
@@ -326,7 +341,10 @@ def _ipm(setup, opts: SolverOptions, tol):
     def gap(st):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
-    def residuals(bcol, hu, hl, st):
+    n_box = setup["N"].shape[0]
+    sigma_all = setup["sigma"]
+
+    def residuals(bcol, hu, hl, sig, st):
         """Dual residuals and their scale; zero in exact arithmetic, kept in check in float32.
 
         The primal residual is not tracked: the slacks are updated consistently with ``z`` and
@@ -337,10 +355,10 @@ def _ipm(setup, opts: SolverOptions, tol):
         dl = st["lu"] - st["ll"]
         rdz = [-g for g in _bty(bcol, dl)]
         rds = 1.0 - jnp.sum(st["lu"] + st["ll"], axis=0) - st["lc"]
-        # For any primal point x, c'x <= h'lambda + r_d'x: the gap plus |r_d|'|x| bounds the
-        # distance of the current s to the optimum (x at the optimum is close to the current).
-        slop = functools.reduce(jnp.add, [jnp.abs(r) * jnp.abs(zi) for r, zi in zip(rdz, st["z"])],
-                                jnp.abs(rds) * (1.0 + jnp.abs(st["s"])))
+        # For any primal point x, c'x <= h'lambda + r_d'x: the gap plus |r_d| |x*| bounds the
+        # distance of the current s to the optimum, with |z*| bounded by _z_norm_bound.
+        rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
+        slop = rz * _z_norm_bound(hu, hl, sig, n_box, st["s"]) + jnp.abs(rds) * (1.0 + jnp.abs(st["s"]))
         return rdz, rds, slop
 
     def converged_with(st, res):
@@ -355,7 +373,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
-    def step(bcol, hu, hl, st):
+    def step(bcol, hu, hl, sig, st):
         rdz, rds, _ = st["res"]
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
         du, dl, dc = lu / su, ll / sl, lc / sc
@@ -415,7 +433,7 @@ def _ipm(setup, opts: SolverOptions, tol):
                                      {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-        res = residuals(bcol, hu, hl, out)
+        res = residuals(bcol, hu, hl, sig, out)
         out["res"] = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw), st["res"], res)
         out["conv"] = converged_with(out, out["res"])
         out["done"] = st["done"] | ~finite | out["conv"] | stalled(out)
@@ -424,21 +442,21 @@ def _ipm(setup, opts: SolverOptions, tol):
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
 
-    def run(bcol, hu, hl, st, n_iter):
+    def run(bcol, hu, hl, sig, st, n_iter):
         def body(carry):
             st, k = carry
-            return step(bcol, hu, hl, st), k + 1
+            return step(bcol, hu, hl, sig, st), k + 1
 
         def cond(carry):
             st, k = carry
             return (k < n_iter) & jnp.any(running(st))
         return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
 
-    state0["res"] = residuals(bcol, hu, hl, state0)
+    state0["res"] = residuals(bcol, hu, hl, sigma_all, state0)
     state0["conv"] = converged_with(state0, state0["res"])
     state0["done"] = state0["conv"]
     # Phase 1: the whole chunk, until most problems have converged.
-    st = run(bcol, hu, hl, state0, min(opts.compact_after, max_it))
+    st = run(bcol, hu, hl, sigma_all, state0, min(opts.compact_after, max_it))
     # Phase 2: the few slow problems only, gathered into a sub-batch of a fixed size, a few
     # iterations at a time, so that the fast majority stops costing work.
     sub = max(1, nb // 8)
@@ -447,7 +465,7 @@ def _ipm(setup, opts: SolverOptions, tol):
             idx = jnp.argsort(~running(st))[:sub]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
             small = jax.tree_util.tree_map(take, st)
-            small = run([take(c) for c in bcol], take(hu), take(hl), small, 4)
+            small = run([take(c) for c in bcol], take(hu), take(hl), take(sigma_all), small, 4)
             return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
         st = jax.lax.while_loop(lambda st: jnp.any(running(st)), outer_body, st)
     # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
@@ -494,8 +512,11 @@ def _polish(setup, st, tol):
     multipliers from the transposed system. The vertex is accepted when it is primal feasible
     (its ``s`` equals its smallest normalized slack, to round-off) and its multipliers are
     non-negative: then it satisfies the KKT conditions and is optimal, whatever the accuracy
-    the interior point reached. Returns the better of the two points (both are exact primal
-    points, so the margin stays a lower bound) and the optimality flag of shape ``(B,)``.
+    the interior point reached. Independently, the multipliers are corrected on the active
+    rows and weak duality gives an upper bound of the optimum (see the code). Returns the
+    better of the two points (both exact primal points, so the margin stays a lower bound),
+    the certificate flag of shape ``(B,)``, and the (corrected where certified) multipliers
+    ``(lu, ll, lc)``.
     """
     bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
     d = len(bcol)
@@ -532,7 +553,45 @@ def _polish(setup, st, tol):
     ok = finite & (jnp.abs(s_v - x[:, d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
     ok &= jnp.all(lam_act >= -10 * tol, axis=1) & (resid_p <= 10 * tol * scale) & (resid_d <= 10 * tol)
     z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
-    return z, ok
+    s_best = jnp.maximum(jnp.where(finite, s_v, -jnp.inf), s_ipm)
+
+    # A dual certificate that float32 can give: the interior point's multipliers satisfy
+    # A^T lam = c only to ~1e-5 (its normal equations are ill-conditioned near the optimum).
+    # Correct them by the weighted least-norm step lam_j <- lam_j (1 + a_j . u) with
+    # (A^T diag(lam) A) u = c - A^T lam: the weights keep the inactive rows' multipliers
+    # small, and the matrix is well conditioned (lam, not lam / slack). Any lam >= 0 with
+    # A^T lam = c bounds the optimum by h^T lam (weak duality); the residual left after the
+    # correction enters the bound through |x|.
+    lu, ll, lc = st["lu"], st["ll"], st["lc"]
+
+    def dual_residual(lu, ll, lc):
+        rz = [-g for g in _bty(bcol, lu - ll)]
+        return rz + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
+
+    for _ in range(2):
+        wsum, wdif = lu + ll, lu - ll
+        mat = [[None] * (d + 1) for _ in range(d + 1)]
+        for a in range(d):
+            wa = bcol[a] * wsum
+            for b in range(a, d):
+                mat[a][b] = mat[b][a] = jnp.sum(wa * bcol[b], axis=0)
+            mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * wdif, axis=0)
+        mat[d][d] = jnp.sum(wsum, axis=0) + lc
+        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
+        u = _chol_solve(_chol(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), dual_residual(lu, ll, lc))
+        bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
+        lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
+        ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
+        lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
+    rd2 = dual_residual(lu, ll, lc)
+    rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
+    slop = (rz * _z_norm_bound(hu, hl, setup["sigma"], setup["N"].shape[0], s_best)
+            + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
+    dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
+    cert = jnp.isfinite(dual_bound) & (dual_bound - s_best <= 10 * tol * (1.0 + jnp.abs(s_best)))
+    keep = lambda new, old: jnp.where(cert, new, old)
+    multipliers = (keep(lu, st["lu"]), keep(ll, st["ll"]), keep(lc, st["lc"]))
+    return z, ok | cert, multipliers
 
 
 def _multipliers(setup, G, JT, pu, pl):
@@ -564,7 +623,7 @@ def _lagrangian(data, w, pu, pl, y):
 
 
 def _default_tol(dtype):
-    return 1e-10 if dtype == jnp.float64 else 2e-6
+    return 1e-10 if dtype == jnp.float64 else 1e-5
 
 
 def _prepare(problem: GraspProblem):
@@ -636,8 +695,9 @@ def _chunk_solve(opts, tol, arrays):
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
-    z, vertex = _polish(setup, st, tol)
+    z, vertex, (lu, ll, lc) = _polish(setup, st, tol)
     conv = conv | vertex
+    st["lu"], st["ll"], st["lc"] = lu, ll, lc
     bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
     margin_z = jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
                                        jnp.min(setup["hl"] + bz, axis=0)), 1.0)
