@@ -460,7 +460,9 @@ def _ipm(setup, opts: SolverOptions, tol):
     # Phase 2: the few slow problems only, gathered into a sub-batch of a fixed size, a few
     # iterations at a time, so that the fast majority stops costing work.
     sub = max(1, nb // 8)
-    if opts.compact_after < max_it and sub < nb:
+    if opts.compact_after < max_it and sub == nb:  # too small a chunk to compact
+        st = run(bcol, hu, hl, sigma_all, st, max_it)
+    elif opts.compact_after < max_it:
         def outer_body(st):
             idx = jnp.argsort(~running(st))[:sub]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
@@ -858,6 +860,10 @@ def _to_batch_last(arrays):
 def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
     """``dV`` for tangents of the flat (batch-first) data, at fixed primal-dual solution."""
     def lag(G, JT, tlo, thi, wlo, whi, wext, toff):
+        # Invalid problems have zero multipliers; clean their data so that 0 * NaN cannot
+        # leak into the tangent.
+        G, JT, tlo, thi, wlo, whi, wext, toff = (
+            jnp.where(jnp.isfinite(x), x, 0.0) for x in (G, JT, tlo, thi, wlo, whi, wext, toff))
         lo = jnp.concatenate([tlo, wlo], axis=-1)
         hi = jnp.concatenate([thi, whi], axis=-1)
         data = _to_batch_last((G, JT, lo, hi, wext, toff))
