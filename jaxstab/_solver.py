@@ -31,8 +31,9 @@ Conventions on edge cases (documented in :func:`solve_margin`):
 
 * A limit of zero width (``lo == hi``) has no range to spare: it is normalized by a tiny
   ``delta_i`` (``1e-6`` of its magnitude or of its group's largest half-width), so the margin
-  is at most ``0`` when such a limit is present, and still ``>= 0`` exactly when the LP is
-  feasible.
+  is at most ``0`` when such a limit is present, and ``0`` exactly when the LP is feasible,
+  up to round-off amplified by ``1 / delta_i`` (about ``1e-10`` in float64): use
+  ``certify=True`` for exact verdicts on such problems.
 * ``s <= 1`` is a row of the LP, so the margin is at most ``1`` even when every limit has zero
   width.
 """
@@ -64,7 +65,7 @@ class Status(enum.IntEnum):
         feasible iterate, a lower bound of the exact margin.
       RANK_DEFICIENT: the grasp matrix has rank < 6 but the balance is consistent; the solver
         optimized over the null space of the rank-6 part it found, so ``margin`` is a lower
-        bound. ``certify=True`` re-solves these exactly.
+        bound. ``certify=True`` re-solves those whose margin is below its tolerance.
       INFEASIBLE: no wrench distribution balances the external wrench (rank-deficient and
         inconsistent ``G``). ``margin`` is the most negative finite number of the dtype.
       INVALID_INPUT: the problem held NaN or infinite values, or ``lo > hi`` (only reachable
@@ -920,9 +921,11 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
     Args:
       problem: a :class:`GraspProblem` of any batch shape ``(...)``.
       certify: re-solve with HiGHS (exact simplex, float64) every problem whose ``|margin|``
-        is below ``options.certify_tolerance`` or whose status is not ``CONVERGED``, and use
-        HiGHS's answer for those (status ``CERTIFIED``), so that every verdict equals the
-        exact LP's. Needs concrete (not traced) input; its replaced margins carry no gradient.
+        is below ``options.certify_tolerance``, and every problem not ``CONVERGED`` whose
+        margin is below it, and use HiGHS's answer for those (status ``CERTIFIED``), so that
+        every verdict equals the exact LP's. (A margin at or above the tolerance is the value
+        of a feasible point whatever the status, so its stable verdict is already exact.)
+        Needs concrete (not traced) input; its replaced margins carry no gradient.
       options: :class:`SolverOptions`; ``None`` for the defaults.
 
     Returns:
