@@ -1,0 +1,907 @@
+"""Batched primal-dual interior point for the contact-margin SOCP / LP (batch-last, unrolled).
+
+The problem (see :func:`jaxstab.solve_contact_margin` for its meaning) is written in
+*normalized cone coordinates*. With ``W`` the load scale and ``L`` the length scale of
+:func:`normalize`, contact ``i``'s force is ``f_i = W (x_n n_i + mu_i (u_1 t_1 + u_2 t_2))``
+and a grip's wrench is ``w = W w_hat``; then::
+
+    minimize    -s                                   over x = (x_n, u, w_hat, s)
+    subject to  sum_i A_i (x_n, u)_i + A_w w_hat = b          (6 rows: the balance)
+                (x_n - s, u_1, u_2)_i  in  Q^3                 (exact cone), or
+                cos(pi/p)(x_n - s) - (cos phi_j, sin phi_j) . u >= 0   (pyramid, j < p)
+                fmax_i / W - x_n,i - s >= 0                    (optional)
+                (w_hi - w) / sigma - s >= 0,  (w - w_lo) / sigma - s >= 0
+                (tau_hi - tau) / sigma_tau - s >= 0, (tau - tau_lo) / sigma_tau - s >= 0
+                1 - s >= 0
+
+which is ``min c'x  s.t.  A x = b,  G x + z = h,  z in K`` with ``K`` a product of
+non-negative orthants and 3-dimensional second-order cones. The cone ``(x_n - s, u) in Q^3``
+has an interior for every friction coefficient, including ``mu = 0`` (then ``u`` does not
+enter the balance), so no contact needs special treatment.
+
+**Algorithm.** Mehrotra predictor-corrector with Nesterov-Todd scaling (the SOC formulas of
+ECOS / CVXOPT), started from a strictly primal-feasible point (the least-norm balanced force
+with ``s`` one below every slack) and a dual point that satisfies the ``s`` row of
+stationarity. The Newton system is solved by *block elimination*: the scaled Hessian
+``H = G' W^-2 G`` is block diagonal in the contacts (3x3 per contact) and in the grips
+(``6k x 6k``), plus the column of ``s``, so each iteration whitens every block with its
+Cholesky factor and forms the 6x6 Schur complement on the balance multipliers plus a scalar
+for ``s``. Every per-contact quantity is a ``(c, B)`` array (contacts on the leading axis,
+batch last) and every 3x3 or 6x6 operation is unrolled, so XLA fuses each iteration into a
+few elementwise loops and no LAPACK call is made per problem.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+
+_sum0 = functools.partial(jnp.sum, axis=0)
+_DEBUG = False
+_DEBUG_IDX = 0
+
+
+def _add(xs):
+    return functools.reduce(jnp.add, xs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry shared by the solver, the Lagrangian (gradients) and the references.
+
+
+def tangent_basis(nx, ny, nz):
+    """Two unit tangents ``t1, t2`` with ``(t1, t2, n)`` right-handed, for unit ``n``.
+
+    ``t1 = normalize(a x n)`` with ``a = e_z`` unless ``|n_z| > 0.9`` (then ``a = e_x``);
+    ``t2 = n x t1``. Smooth except where the choice of ``a`` switches. Works on arrays of
+    any shape (componentwise).
+    """
+    use_x = jnp.abs(nz) > 0.9
+    # a x n for a = e_z: (-ny, nx, 0); for a = e_x: (0, -nz, ny)
+    t1x = jnp.where(use_x, 0.0, -ny)
+    t1y = jnp.where(use_x, -nz, nx)
+    t1z = jnp.where(use_x, ny, 0.0)
+    nrm2 = t1x * t1x + t1y * t1y + t1z * t1z
+    inv = jax.lax.rsqrt(jnp.maximum(nrm2, 1e-12))
+    t1x, t1y, t1z = t1x * inv, t1y * inv, t1z * inv
+    t2x = ny * t1z - nz * t1y
+    t2y = nz * t1x - nx * t1z
+    t2z = nx * t1y - ny * t1x
+    return (t1x, t1y, t1z), (t2x, t2y, t2z)
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _safe_norm(*xs):
+    sq = _add([x * x for x in xs])
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def normalize(raw):
+    """Normalized problem data from raw batch-last data.
+
+    Args:
+      raw: dict with ``P`` (3 arrays ``(c, B)``: contact points), ``N`` (3 arrays ``(c, B)``,
+        unit normals), ``mu (c, B)``, ``wext (6, B)``, ``ref (3, B)``, optional ``fmax (c, B)``,
+        optional grips ``Gg (6, m, B)``, ``wlo, whi (m, B)``, optional ``JT (n, m, B)``,
+        ``tlo, thi, toff (n, B)``.
+
+    Returns:
+      dict with ``W`` (load scale ``sqrt(|f|^2 + |tau_c|^2 / L^2)``, ``tau_c`` the external
+      torque about the contacts' centroid), ``L`` (RMS distance of the contacts from their
+      centroid), ``Ac`` (``Ac[r][j] (c, B)``: row ``r`` of the balance, column ``j`` of
+      contact coordinates ``(x_n, u_1, u_2)``), ``b (6, B)``, tangents ``T1, T2``, and where
+      present ``fmax_hat``, ``Aw (6, m, B)``, the grip rows ``sig_w``, ``hbu``, ``hbl``,
+      ``K (n, m, B)``, ``htu``, ``htl``.
+    """
+    P, N, mu, wext, ref = raw["P"], raw["N"], raw["mu"], raw["wext"], raw["ref"]
+    dtype = mu.dtype
+    tiny = jnp.finfo(dtype).tiny
+    c = mu.shape[0]
+    cen = [jnp.mean(P[k], axis=0) for k in range(3)]  # (B,)
+    q = [P[k] - cen[k] for k in range(3)]
+    L2 = _sum0(q[0] ** 2 + q[1] ** 2 + q[2] ** 2) / c
+    okL = L2 > 1e3 * tiny
+    L = jnp.where(okL, jnp.sqrt(jnp.where(okL, L2, 1.0)), 1.0)
+    f = [wext[k] for k in range(3)]
+    arm = [ref[k] - cen[k] for k in range(3)]  # torque about centroid: tau + (ref - cen) x f
+    ac = _cross(arm, f)
+    tau_c = [wext[3 + k] + ac[k] for k in range(3)]
+    W = _safe_norm(*f, *[t / L for t in tau_c])
+    W = jnp.where(W > 1e3 * tiny, W, 1.0)
+    b = jnp.stack([-fk / W for fk in f] + [-t / (W * L) for t in tau_c])
+    T1, T2 = tangent_basis(*N)
+    cols = [N, [mu * t for t in T1], [mu * t for t in T2]]  # force directions per coordinate
+    qh = [qk / L for qk in q]
+    Ac = [[None] * 3 for _ in range(6)]
+    for j in range(3):
+        tq = _cross(qh, cols[j])
+        for r in range(3):
+            Ac[r][j] = cols[j][r]
+            Ac[3 + r][j] = tq[r]
+    out = dict(W=W, L=L, b=b, Ac=Ac, T1=T1, T2=T2, cen=cen)
+    if raw.get("fmax") is not None:
+        out["fmax_hat"] = raw["fmax"] / W
+    if raw.get("Gg") is not None:
+        Gg = raw["Gg"]
+        Gf = [Gg[k] for k in range(3)]  # (m, B)
+        armb = [a[None] for a in arm]
+        tq = _cross(armb, Gf)
+        Aw = jnp.stack(Gf + [(Gg[3 + k] + tq[k]) / L for k in range(3)])
+        out["Aw"] = Aw
+        wlo, whi = raw["wlo"], raw["whi"]
+        sig = _half_width(wlo, whi)
+        out["sig_w"] = sig / W  # per-row scale of w_hat
+        out["hbu"] = whi / sig
+        out["hbl"] = -wlo / sig
+        if raw.get("JT") is not None and raw["JT"].shape[0]:
+            JT, tlo, thi, toff = raw["JT"], raw["tlo"], raw["thi"], raw["toff"]
+            sgt = _half_width(tlo, thi)
+            out["K"] = JT * (W / sgt)[:, None, :]
+            out["htu"] = (thi - toff) / sgt
+            out["htl"] = (toff - tlo) / sgt
+    return out
+
+
+def _half_width(lo, hi):
+    """``max(r, delta)``, ``r = (hi - lo) / 2``; ``delta`` guards zero-width limits (as the
+    grasp margin: ``1e-6`` of the row's magnitude or of the group's largest half-width)."""
+    r = 0.5 * (hi - lo)
+    mag = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
+    gmax = jnp.max(r, axis=0, keepdims=True)
+    return jnp.maximum(r, 1e-6 * jnp.maximum(mag, gmax) + 1e3 * jnp.finfo(r.dtype).tiny)
+
+
+# ---------------------------------------------------------------------------------------------
+# The linear maps A, G and their transposes, on x = dict(n, u1, u2 (c, B), w (m, B), s (B,)).
+
+
+class _Maps:
+    """``A``, ``G``, ``h`` and transposes on ``x = dict(n, u1, u2 (c, B), w (m, B), s (B,))``.
+
+    ``x["n"]`` is ``xi = x_n - s``, the first coordinate of each contact's cone, so that ``s``
+    does not enter the cones (their Newton blocks stay free of the cancellation a shared
+    ``s`` direction would cause) but enters the balance through the column
+    ``a_s = sum_i A_i e_0`` (pulling every contact off by ``s`` must be balanced).
+    """
+
+    def __init__(self, nd, cone, sides):
+        self.nd = nd
+        self.cone = cone
+        self.Ac = nd["Ac"]
+        self.b = nd["b"]
+        self.grips = "Aw" in nd
+        self.torques = "K" in nd
+        self.fmax = "fmax_hat" in nd
+        self.a_s = jnp.stack([_sum0(self.Ac[r][0]) for r in range(6)])  # (6, B)
+        dtype = self.b.dtype
+        if cone == "pyramid":
+            ang = [(2 * j + 1) * math.pi / sides for j in range(sides)]
+            self.cj = jnp.asarray([math.cos(a) for a in ang], dtype)[:, None, None]
+            self.sj = jnp.asarray([math.sin(a) for a in ang], dtype)[:, None, None]
+            self.cp = math.cos(math.pi / sides)
+
+    # -- balance
+    def A(self, x):
+        Ac = self.Ac
+        rows = []
+        for r in range(6):
+            acc = _sum0(Ac[r][0] * x["n"] + Ac[r][1] * x["u1"] + Ac[r][2] * x["u2"])
+            acc = acc + self.a_s[r] * x["s"]
+            if self.grips:
+                acc = acc + _sum0(self.nd["Aw"][r] * x["w"])
+            rows.append(acc)
+        return jnp.stack(rows)
+
+    def AT(self, y):
+        Ac = self.Ac
+        out = dict(n=_add([Ac[r][0] * y[r] for r in range(6)]),
+                   u1=_add([Ac[r][1] * y[r] for r in range(6)]),
+                   u2=_add([Ac[r][2] * y[r] for r in range(6)]),
+                   s=_sum0(self.a_s * y))
+        if self.grips:
+            out["w"] = _sum0(self.nd["Aw"] * y[:, None, :])
+        return out
+
+    # -- cone rows: G x, h, G' lam  (z = h - G x)
+    def G(self, x):
+        nd, s = self.nd, x["s"]
+        out = {}
+        if self.cone == "exact":
+            out["soc"] = [-x["n"], -x["u1"], -x["u2"]]
+        else:
+            out["pyr"] = (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
+        if self.fmax:
+            out["fmax"] = x["n"] + 2.0 * s
+        out["cap"] = s
+        if self.grips:
+            ws = x["w"] / nd["sig_w"]
+            out["bu"] = ws + s
+            out["bl"] = -ws + s
+            if self.torques:
+                kw = _sum0(jnp.moveaxis(nd["K"], 1, 0) * x["w"][:, None, :])  # (n, B)
+                out["tu"] = kw + s
+                out["tl"] = -kw + s
+        return out
+
+    def h(self):
+        nd = self.nd
+        B = self.b.shape[1]
+        dtype = self.b.dtype
+        c = self.Ac[0][0].shape[0]
+        zc = jnp.zeros((c, B), dtype)
+        out = {}
+        if self.cone == "exact":
+            out["soc"] = [zc, zc, zc]
+        else:
+            out["pyr"] = jnp.zeros((self.cj.shape[0], c, B), dtype)
+        if self.fmax:
+            out["fmax"] = nd["fmax_hat"]
+        out["cap"] = jnp.ones((B,), dtype)
+        if self.grips:
+            out["bu"], out["bl"] = nd["hbu"], nd["hbl"]
+            if self.torques:
+                out["tu"], out["tl"] = nd["htu"], nd["htl"]
+        return out
+
+    def GT(self, lam):
+        nd = self.nd
+        if self.cone == "exact":
+            l0, l1, l2 = lam["soc"]
+            xn, u1, u2 = -l0, -l1, -l2
+        else:
+            lp = lam["pyr"]
+            xn = -self.cp * _sum0(lp)
+            u1 = _sum0(self.cj * lp)
+            u2 = _sum0(self.sj * lp)
+        s = lam["cap"]
+        if self.fmax:
+            xn = xn + lam["fmax"]
+            s = s + 2.0 * _sum0(lam["fmax"])
+        out = dict(n=xn, u1=u1, u2=u2)
+        if self.grips:
+            w = (lam["bu"] - lam["bl"]) / nd["sig_w"]
+            s = s + _sum0(lam["bu"] + lam["bl"])
+            if self.torques:
+                w = w + _sum0(nd["K"] * (lam["tu"] - lam["tl"])[:, None, :])
+                s = s + _sum0(lam["tu"] + lam["tl"])
+            out["w"] = w
+        out["s"] = s
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Cone algebra. LP groups are arrays; the SOC group is a list of 3 arrays (c, B).
+
+
+def _soc_det(x0, x1, x2):
+    r = _safe_norm(x1, x2)
+    return (x0 - r) * (x0 + r)
+
+
+def _nt(z, lam, tiny):
+    """Nesterov-Todd scaling of one batch of 3-D second-order cones."""
+    zn = jnp.sqrt(jnp.maximum(_soc_det(*z), tiny))
+    ln = jnp.sqrt(jnp.maximum(_soc_det(*lam), tiny))
+    zb = [a / zn for a in z]
+    lb = [a / ln for a in lam]
+    gam = jnp.sqrt(jnp.maximum(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), tiny))
+    a = (zb[0] + lb[0]) / (2 * gam)
+    b1 = (zb[1] - lb[1]) / (2 * gam)
+    b2 = (zb[2] - lb[2]) / (2 * gam)
+    a = jnp.maximum(a, 1.0)
+    eta = jnp.sqrt(zn / ln)
+    return dict(a=a, b1=b1, b2=b2, eta=eta)
+
+
+def _soc_W(sc, x, inverse=False):
+    a, b1, b2, eta = sc["a"], sc["b1"], sc["b2"], sc["eta"]
+    sgn = -1.0 if inverse else 1.0
+    bx = b1 * x[1] + b2 * x[2]
+    y0 = a * x[0] + sgn * bx
+    k = sgn * x[0] + bx / (1.0 + a)
+    y1 = x[1] + b1 * k
+    y2 = x[2] + b2 * k
+    f = 1.0 / eta if inverse else eta
+    return [f * y0, f * y1, f * y2]
+
+
+def _soc_Winv2(sc):
+    """Entries of ``W^-2 = (2 (J w)(J w)' - J) / eta^2`` as a dict ``m[i][j]``."""
+    a, b1, b2, eta = sc["a"], sc["b1"], sc["b2"], sc["eta"]
+    e2 = 1.0 / (eta * eta)
+    jw = [a, -b1, -b2]
+    m = [[None] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(i, 3):
+            v = 2.0 * jw[i] * jw[j] + (-1.0 if (i == j == 0) else (1.0 if i == j else 0.0))
+            m[i][j] = m[j][i] = v * e2
+    return m
+
+
+def _jordan(x, y):
+    return [x[0] * y[0] + x[1] * y[1] + x[2] * y[2], x[0] * y[1] + y[0] * x[1], x[0] * y[2] + y[0] * x[2]]
+
+
+def _jordan_div(v, r, tiny):
+    """``u`` with ``v o u = r``."""
+    det = jnp.maximum(_soc_det(*v), tiny)
+    u0 = (v[0] * r[0] - v[1] * r[1] - v[2] * r[2]) / det
+    v0 = jnp.maximum(v[0], tiny)
+    return [u0, (r[1] - u0 * v[1]) / v0, (r[2] - u0 * v[2]) / v0]
+
+
+def _soc_max_step(x, d, tiny):
+    """Largest ``alpha`` with ``x + alpha d`` in the cone (``inf`` if unbounded), ``x`` interior."""
+    c0 = jnp.maximum(_soc_det(*x), 0.0)
+    a = d[0] * d[0] - d[1] * d[1] - d[2] * d[2]
+    b = 2.0 * (x[0] * d[0] - x[1] * d[1] - x[2] * d[2])
+    disc = b * b - 4.0 * a * c0
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    t = -0.5 * (b + jnp.where(b >= 0, sq, -sq))  # stable: roots t / a and c0 / t
+    safe = lambda v: jnp.where(jnp.abs(v) > tiny, v, tiny)
+    r1 = t / safe(a)
+    r2 = c0 / safe(t)
+    big = jnp.inf
+    pos = lambda r: jnp.where(r > 0, r, big)
+    quad_neg = jnp.maximum(r1, r2)                        # a < 0: one positive root
+    quad_pos = jnp.where(b < 0, jnp.minimum(pos(r1), pos(r2)), big)  # a > 0
+    lin = jnp.where(b < 0, c0 / safe(-b), big)
+    alpha = jnp.where(a < -tiny, quad_neg, jnp.where(a > tiny, jnp.where(disc >= 0, quad_pos, big), lin))
+    # the apex: x0 + alpha d0 must stay >= 0
+    alpha = jnp.minimum(alpha, jnp.where(d[0] < 0, x[0] / safe(-d[0]), big))
+    return jnp.maximum(alpha, 0.0)
+
+
+def _soc_scaled_step(v, d, tiny):
+    """Largest ``alpha`` with ``v + alpha d`` in the cone: the Lorentz boost that maps ``v`` to
+    a multiple of ``e`` turns the question into ``e + alpha d~``, ``alpha = 1 / (|d~_1| - d~_0)``."""
+    nv = jnp.sqrt(jnp.maximum(_soc_det(*v), tiny))
+    w0, w1, w2 = v[0] / nv, v[1] / nv, v[2] / nv
+    w0 = jnp.maximum(w0, 1.0)
+    wd = w1 * d[1] + w2 * d[2]
+    t0 = (w0 * d[0] - wd) / nv
+    k = (-d[0] + wd / (1.0 + w0)) / nv
+    t1 = d[1] / nv + w1 * k
+    t2 = d[2] / nv + w2 * k
+    worst = _safe_norm(t1, t2) - t0
+    return jnp.where(worst > 0, 1.0 / jnp.where(worst > 0, worst, 1.0), jnp.inf)
+
+
+def _lp_max_step(x, d):
+    ratio = jnp.where(d < 0, -x / jnp.where(d < 0, d, -1.0), jnp.inf)
+    while ratio.ndim > 1:
+        ratio = jnp.min(ratio, axis=0)
+    return ratio
+
+
+def _min_all(x):
+    while x.ndim > 1:
+        x = jnp.min(x, axis=0)
+    return x
+
+
+def _sum_all(x):
+    while x.ndim > 1:
+        x = jnp.sum(x, axis=0)
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# Small unrolled factorizations.
+
+
+def _chol3(d, floor):
+    """Cholesky of the symmetric 3x3 blocks ``d[i][j]`` (arrays); returns ``L[i][j]``, i >= j."""
+    l00 = jnp.sqrt(jnp.maximum(d[0][0], floor))
+    l10 = d[1][0] / l00
+    l20 = d[2][0] / l00
+    l11 = jnp.sqrt(jnp.maximum(d[1][1] - l10 * l10, floor))
+    l21 = (d[2][1] - l20 * l10) / l11
+    l22 = jnp.sqrt(jnp.maximum(d[2][2] - l20 * l20 - l21 * l21, floor))
+    return (l00, l10, l11, l20, l21, l22)
+
+
+def _fwd3(L, r):
+    l00, l10, l11, l20, l21, l22 = L
+    y0 = r[0] / l00
+    y1 = (r[1] - l10 * y0) / l11
+    y2 = (r[2] - l20 * y0 - l21 * y1) / l22
+    return [y0, y1, y2]
+
+
+def _bwd3(L, y):
+    l00, l10, l11, l20, l21, l22 = L
+    x2 = y[2] / l22
+    x1 = (y[1] - l21 * x2) / l11
+    x0 = (y[0] - l10 * x1 - l20 * x2) / l00
+    return [x0, x1, x2]
+
+
+def _chol(mat, floor):
+    d = len(mat)
+    L = [[None] * d for _ in range(d)]
+    for j in range(d):
+        acc = mat[j][j]
+        for k in range(j):
+            acc = acc - L[j][k] * L[j][k]
+        L[j][j] = jnp.sqrt(jnp.maximum(acc, floor))
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, d):
+            acc = mat[i][j]
+            for k in range(j):
+                acc = acc - L[i][k] * L[j][k]
+            L[i][j] = acc * inv
+    return L
+
+
+def _fwd(L, b):
+    y = []
+    for j in range(len(L)):
+        acc = b[j]
+        for k in range(j):
+            acc = acc - L[j][k] * y[k]
+        y.append(acc / L[j][j])
+    return y
+
+
+def _bwd(L, y):
+    d = len(L)
+    x = [None] * d
+    for j in reversed(range(d)):
+        acc = y[j]
+        for k in range(j + 1, d):
+            acc = acc - L[k][j] * x[k]
+        x[j] = acc / L[j][j]
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# The interior-point method on one chunk.
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
+
+
+def ipm(nd, cone, sides, max_iterations, tol, refine=1):
+    """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters)``."""
+    mp = _Maps(nd, cone, sides)
+    b = nd["b"]
+    dtype = b.dtype
+    B = b.shape[1]
+    c = nd["Ac"][0][0].shape[0]
+    tiny = jnp.finfo(dtype).tiny * 1e6
+    floor_rel = 1e-13 if dtype == jnp.float64 else 1e-7
+    h = mp.h()
+    lp_keys = [k for k in h if k != "soc"]
+    has_soc = "soc" in h
+    grips = mp.grips
+    barrier = jax.lax.optimization_barrier
+
+    # degree of the cone and the start
+    nu = (c if has_soc else 0) + sum(int(h[k].size // B) for k in lp_keys)
+    m_w = nd["Aw"].shape[1] if grips else 0
+
+    # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
+    zc = jnp.zeros((c, B), dtype)
+    S0 = _schur_plain(mp, grips)
+    L0 = _chol(S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny)
+    yy = jnp.stack(_bwd(L0, _fwd(L0, [b[r] for r in range(6)])))
+    x0 = mp.AT(yy)
+    x0["s"] = jnp.zeros((B,), dtype)
+    resid = mp.A(x0) - b
+    res_norm = jnp.max(jnp.abs(resid), axis=0)
+    inconsistent = res_norm > (1e-3 if dtype == jnp.float32 else 1e-8) * (1.0 + jnp.max(jnp.abs(b), axis=0))
+    # s0 one below the margin these forces allow; then xi = x_n - s0 keeps the forces.
+    s0 = primal_margin(mp, h, x0, has_soc, lp_keys) - 1.0
+    x0["n"] = x0["n"] - s0
+    x0["s"] = s0
+    gx = mp.G(x0)
+    z0 = {k: h[k] - gx[k] for k in lp_keys}
+    lam_scale = 1.0
+    lam0 = {k: jnp.full_like(z0[k], lam_scale) for k in lp_keys}
+    if has_soc:
+        z0["soc"] = [-v for v in gx["soc"]]
+        lam0["soc"] = [jnp.full((c, B), lam_scale, dtype), zc, zc]
+    y0 = jnp.zeros((6, B), dtype)
+
+    cvec_s = -1.0
+
+    def residuals(x, y, z, lam):
+        rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
+        rx["s"] = rx["s"] + cvec_s
+        ry = mp.A(x) - b
+        gx = mp.G(x)
+        rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
+        return rx, ry, rz
+
+    def gap_of(z, lam):
+        g = jnp.zeros((B,), dtype)
+        for k in lp_keys:
+            g = g + _sum_all(z[k] * lam[k])
+        if has_soc:
+            g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
+        return g
+
+    def maxabs(tree):
+        leaves = jax.tree_util.tree_leaves(tree)
+        return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
+
+    def converged(x, rx, ry, rz, z, lam):
+        g = gap_of(z, lam)
+        scale = 1.0 + jnp.abs(x["s"])
+        return (g <= tol * scale) & (maxabs(rx) <= tol * 10) & (maxabs((ry, rz)) <= tol * 10)
+
+    def merit_of(x, rx, ry, rz, z, lam):
+        return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
+
+    def step(st):
+        x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
+        rx, ry, rz = residuals(x, y, z, lam)
+        # scalings
+        Dlp = {k: lam[k] / z[k] for k in lp_keys}
+        Wlp = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
+        vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
+        if has_soc:
+            sc = _nt(z["soc"], lam["soc"], tiny)
+            M = _soc_Winv2(sc)
+            vsoc = _soc_W(sc, lam["soc"])
+        else:
+            sc = M = vsoc = None
+        fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
+
+        def wmul(vals):  # W x per group
+            out = {k: Wlp[k] * vals[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, vals["soc"])
+            return out
+
+        def winvmul(vals):
+            out = {k: vals[k] / Wlp[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, vals["soc"], inverse=True)
+            return out
+
+        def minv2(vals):  # W^-2 x
+            out = {k: Dlp[k] * vals[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, _soc_W(sc, vals["soc"], inverse=True), inverse=True)
+            return out
+
+        def vdiv(rc):
+            out = {k: rc[k] / vlp[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _jordan_div(vsoc, rc["soc"], tiny)
+            return out
+
+        def newton(rc):
+            wvr = wmul(vdiv(rc))
+            q = jax.tree_util.tree_map(jnp.add, rz, wvr)
+            gtq = mp.GT(minv2(q))
+            rhs = jax.tree_util.tree_map(lambda a, g: -a - g, rx, gtq)
+            dx, dy = _solve(mp, fac, rhs, -ry, grips)
+            for _ in range(refine):  # iterative refinement on the reduced KKT system
+                hdx = jax.tree_util.tree_map(jnp.add, mp.GT(minv2(mp.G(dx))), mp.AT(dy))
+                r1 = jax.tree_util.tree_map(jnp.subtract, rhs, hdx)
+                r2 = -ry - mp.A(dx)
+                ddx, ddy = _solve(mp, fac, r1, r2, grips)
+                dx = jax.tree_util.tree_map(jnp.add, dx, ddx)
+                dy = dy + ddy
+            gdx = mp.G(dx)
+            dl = minv2(jax.tree_util.tree_map(jnp.add, gdx, q))
+            dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
+            return dx, dy, dz, dl
+
+        def max_step(v, dv, primal):
+            a = jnp.full((B,), jnp.inf, dtype)
+            for k in lp_keys:
+                a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
+            if has_soc:  # in the scaled space, where the point is v (well centered)
+                d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
+                a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
+            return a
+
+        def vv(a, bb):
+            out = {k: a[k] * bb[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _jordan(a["soc"], bb["soc"])
+            return out
+
+        g = gap_of(z, lam)
+        mu = g / nu
+        vlist = dict(vlp)
+        if has_soc:
+            vlist["soc"] = vsoc
+        vsq = vv(vlist, vlist)
+        rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
+        dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
+        aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
+        z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
+        l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
+        sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
+        cross = vv(winvmul(dz_a), wmul(dl_a))
+        smu = sigma * mu
+        rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
+        if has_soc:
+            rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
+                         -vsq["soc"][2] - cross["soc"][2]]
+        dx, dy, dz, dl = newton(rc)
+        alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
+        alpha = barrier(alpha)
+        new = dict(
+            x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
+            y=y + alpha * dy,
+            z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
+            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
+        finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
+        finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
+        stopped = st["done"]
+        keep = stopped | ~finite
+        out = _tree_where(keep, {k: st[k] for k in new}, new)
+        out["bad"] = st["bad"] | (~stopped & ~finite)
+        out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+        rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
+        conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+        # keep the best point seen: in float32 the Newton directions degrade once the cone
+        # scalings become ill-conditioned, and later iterates can be worse than earlier ones
+        merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+        better = (merit < st["best_merit"]) & finite
+        out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
+                                  st["best"])
+        out["best_merit"] = jnp.where(better, merit, st["best_merit"])
+        conv = out["best"]["conv"]
+        diverging = merit > 1e3 * out["best_merit"]
+        out["conv"] = conv
+        stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
+        out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
+        if _DEBUG:
+            jax.debug.print("it {i} s {s} gap {g} rx {rx} rz {rz} a_aff {aa} alpha {al} sigma {sg} fin {f}",
+                            i=st["iters"][_DEBUG_IDX], s=out["x"]["s"][_DEBUG_IDX], g=gap_of(out["z"], out["lam"])[_DEBUG_IDX],
+                            rx=maxabs(rx2)[_DEBUG_IDX], rz=maxabs((ry2, rz2))[_DEBUG_IDX], aa=aa[_DEBUG_IDX],
+                            al=alpha[_DEBUG_IDX], sg=sigma[_DEBUG_IDX], f=finite[_DEBUG_IDX])
+        return out
+
+    rx0, ry0, rz0 = residuals(x0, y0, z0, lam0)
+    st0 = dict(x=x0, y=y0, z=z0, lam=lam0, done=inconsistent, bad=jnp.zeros((B,), bool),
+               iters=jnp.zeros((B,), jnp.int32),
+               conv=converged(x0, rx0, ry0, rz0, z0, lam0))
+    st0["best"] = dict(x=x0, y=y0, lam=lam0, conv=st0["conv"])
+    st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
+
+    def cond(carry):
+        st, k = carry
+        return (k < max_iterations) & ~jnp.all(st["done"])
+
+    def body(carry):
+        st, k = carry
+        return step(st), k + 1
+
+    st, _ = jax.lax.while_loop(cond, body, (st0, jnp.array(0, jnp.int32)))
+    best = st["best"]
+    x = best["x"]
+    s_primal = primal_margin(mp, h, x, has_soc, lp_keys)
+    return (x, best["y"], best["lam"], s_primal, best["conv"] & ~inconsistent, st["bad"] & ~best["conv"],
+            st["iters"], inconsistent)
+
+
+def _max_all(x):
+    while x.ndim > 1:
+        x = jnp.max(x, axis=0)
+    return x
+
+
+def primal_margin(mp, h, x, has_soc, lp_keys):
+    """The largest ``s`` that the forces of ``x`` allow (an attained value of the problem).
+
+    With the forces fixed (``x_n = xi + s`` and ``w``), every row bounds ``s``: the cone
+    ``x_n - |u| >= s``, the pyramid faces, ``fmax - x_n >= s``, the grip rows and ``s <= 1``.
+    """
+    xn = x["n"] + x["s"]
+    s = jnp.ones_like(x["s"])
+    if has_soc:
+        s = jnp.minimum(s, jnp.min(xn - _safe_norm(x["u1"], x["u2"]), axis=0))
+    else:
+        face = mp.cp * xn[None] - mp.cj * x["u1"][None] - mp.sj * x["u2"][None]
+        s = jnp.minimum(s, _min_all(face) / mp.cp)
+    if mp.fmax:
+        s = jnp.minimum(s, jnp.min(mp.nd["fmax_hat"] - xn, axis=0))
+    if mp.grips:
+        x0 = dict(x)
+        x0["s"] = jnp.zeros_like(x["s"])
+        gx = mp.G(x0)
+        for k in ("bu", "bl", "tu", "tl"):
+            if k in gx:
+                s = jnp.minimum(s, _min_all(h[k] - gx[k]))
+    return s
+
+
+def _schur_plain(mp, grips):
+    """``A_b A_b'`` (6x6 list): the balance rows without the ``s`` column, identity weights."""
+    Ac = mp.Ac
+    S = [[None] * 6 for _ in range(6)]
+    for r in range(6):
+        for q in range(r, 6):
+            acc = _sum0(Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2])
+            if grips:
+                acc = acc + _sum0(mp.nd["Aw"][r] * mp.nd["Aw"][q])
+            S[r][q] = S[q][r] = acc
+    return S
+
+
+def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
+    """Whitened blocks and the Schur complements of the Newton system.
+
+    The system is ``[H A'; A 0]`` with ``H = G' W^-2 G`` over ``x = (x_b, s)``. Each block of
+    ``x_b`` is *whitened* by a factor ``F`` with ``F' F = D^-1``: for an exact cone
+    ``F = W`` (no Cholesky of ``W^-2``, which would square its condition number), with a
+    ``max_normal_force`` row ``F = (I - beta g g') W``, ``g = W e_0`` (Sherman-Morrison); for a
+    pyramid and for the grips ``F = L^-1`` from a Cholesky factor. Then
+    ``S = A_b D^-1 A_b' = sum Y_r . Y_q`` (6x6), and ``s`` is eliminated last.
+    """
+    nd = mp.nd
+    Ac = mp.Ac
+    fac = {}
+    has_f = "fmax" in Dlp
+    df = Dlp["fmax"] if has_f else None
+    if sc is not None:
+        if has_f:
+            g = _soc_W(sc, [jnp.ones_like(sc["a"]), jnp.zeros_like(sc["a"]), jnp.zeros_like(sc["a"])])
+            gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+            beta = (1.0 - jax.lax.rsqrt(1.0 + df * gg)) / jnp.maximum(gg, tiny)
+
+            def F(r):
+                wr = _soc_W(sc, r)
+                k = beta * (g[0] * wr[0] + g[1] * wr[1] + g[2] * wr[2])
+                return [wr[j] - k * g[j] for j in range(3)]
+
+            def FT(r):
+                k = beta * (g[0] * r[0] + g[1] * r[1] + g[2] * r[2])
+                return _soc_W(sc, [r[j] - k * g[j] for j in range(3)])
+            eh = [2.0 * df * gj * (1.0 - beta * gg) for gj in g]
+            a_c = _sum0(4.0 * df / (1.0 + df * gg))
+        else:
+            F = lambda r: _soc_W(sc, r)
+            FT = F
+            eh = None
+            a_c = 0.0
+    else:
+        dp = Dlp["pyr"]
+        cp, cj, sj = mp.cp, mp.cj, mp.sj
+        sd = _sum0(dp)
+        sdc = _sum0(dp * cj)
+        sds = _sum0(dp * sj)
+        D = [[cp * cp * sd, -cp * sdc, -cp * sds],
+             [None, _sum0(dp * cj * cj), _sum0(dp * cj * sj)],
+             [None, None, _sum0(dp * sj * sj)]]
+        D[1][0], D[2][0], D[2][1] = D[0][1], D[0][2], D[1][2]
+        if has_f:
+            D[0][0] = D[0][0] + df
+        dmax = jnp.maximum(jnp.maximum(D[0][0], D[1][1]), D[2][2])
+        Lc = _chol3(D, floor_rel * dmax + tiny)
+        F = lambda r: _fwd3(Lc, r)
+        FT = lambda r: _bwd3(Lc, r)
+        if has_f:
+            eh = F([2.0 * df, jnp.zeros_like(df), jnp.zeros_like(df)])
+            a_c = _sum0(4.0 * df - (eh[0] * eh[0] + eh[1] * eh[1] + eh[2] * eh[2]))
+        else:
+            eh = None
+            a_c = 0.0
+    Y = [F(Ac[r]) for r in range(6)]
+    S = [[None] * 6 for _ in range(6)]
+    for r in range(6):
+        for q in range(r, 6):
+            S[r][q] = S[q][r] = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
+    if eh is not None:
+        v = [_sum0(Y[r][0] * eh[0] + Y[r][1] * eh[1] + Y[r][2] * eh[2]) for r in range(6)]
+    else:
+        v = [jnp.zeros_like(mp.a_s[0]) for _ in range(6)]
+    a = Dlp["cap"] + a_c
+    fac.update(F=F, FT=FT, Y=Y, eh=eh)
+    if grips:
+        sig = nd["sig_w"]
+        dbu, dbl = Dlp["bu"], Dlp["bl"]
+        dbox = (dbu + dbl) / (sig * sig)  # (m, B)
+        ew = (dbu - dbl) / sig
+        Aw = nd["Aw"]
+        m = Aw.shape[1]
+        if "K" in nd:
+            K = nd["K"]
+            dt = Dlp["tu"] + Dlp["tl"]
+            ew = ew + _sum0(K * (Dlp["tu"] - Dlp["tl"])[:, None, :])
+            Kd = K * dt[:, None, :]
+            Dw = [[None] * m for _ in range(m)]
+            for i in range(m):
+                for j in range(i, m):
+                    val = _sum0(Kd[:, i] * K[:, j])
+                    if i == j:
+                        val = val + dbox[i]
+                    Dw[i][j] = Dw[j][i] = val
+            dwmax = functools.reduce(jnp.maximum, [Dw[i][i] for i in range(m)])
+            Lw = _chol(Dw, floor_rel * dwmax + tiny)
+            Yw = [jnp.stack(_fwd(Lw, [Aw[r, i] for i in range(m)])) for r in range(6)]
+            ehw = jnp.stack(_fwd(Lw, [ew[i] for i in range(m)]))
+            a = a + _sum0(dbu + dbl) + _sum0(dt) - _sum0(ehw * ehw)
+            fac["Lw"] = Lw
+        else:
+            sq = jnp.sqrt(jnp.maximum(dbox, tiny))
+            Yw = [Aw[r] / sq for r in range(6)]
+            ehw = ew / sq
+            a = a + _sum0(4.0 * dbu * dbl / jnp.maximum(dbu + dbl, tiny))  # no cancellation
+            fac["sqw"] = sq
+        for r in range(6):
+            for q in range(r, 6):
+                S[r][q] = S[r][q] + _sum0(Yw[r] * Yw[q])
+                S[q][r] = S[r][q]
+            v[r] = v[r] + _sum0(Yw[r] * ehw)
+        fac.update(Yw=Yw, ehw=ehw)
+    gvec = [mp.a_s[r] - v[r] for r in range(6)]
+    smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
+    LS = _chol(S, floor_rel * smax + tiny)
+    Sg = _bwd(LS, _fwd(LS, gvec))
+    denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
+    denom = jnp.maximum(denom, tiny)
+    fac.update(LS=LS, g=gvec, Sg=Sg, denom=denom)
+    return fac
+
+
+def _solve(mp, fac, rhs, ry, grips):
+    """Solves ``[H A'; A 0] (dx, dy) = (rhs, ry)`` with the factors of :func:`_factor`.
+
+    With ``dx_b = D^-1 (r_b - e ds - A_b' dy)``, ``g = a_s - A_b D^-1 e`` and
+    ``a = h_ss - e' D^-1 e``: ``a ds + g' dy = rho_s``, ``g ds - S dy = rho_y``.
+    """
+    F, FT, Y, eh = fac["F"], fac["FT"], fac["Y"], fac["eh"]
+    t = F([rhs["n"], rhs["u1"], rhs["u2"]])
+    rho_y = [ry[r] - _sum0(Y[r][0] * t[0] + Y[r][1] * t[1] + Y[r][2] * t[2]) for r in range(6)]
+    rho_s = rhs["s"]
+    if eh is not None:
+        rho_s = rho_s - _sum0(eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2])
+    if grips:
+        Yw, ehw = fac["Yw"], fac["ehw"]
+        if "Lw" in fac:
+            tw = jnp.stack(_fwd(fac["Lw"], [rhs["w"][i] for i in range(rhs["w"].shape[0])]))
+        else:
+            tw = rhs["w"] / fac["sqw"]
+        rho_y = [rho_y[r] - _sum0(Yw[r] * tw) for r in range(6)]
+        rho_s = rho_s - _sum0(ehw * tw)
+    LS, g, Sg, denom = fac["LS"], fac["g"], fac["Sg"], fac["denom"]
+    Sr = _bwd(LS, _fwd(LS, rho_y))
+    ds = (rho_s + _add([gi * si for gi, si in zip(g, Sr)])) / denom
+    dy = [sgi * ds - sr for sr, sgi in zip(Sr, Sg)]
+    wt = [t[j] - _add([Y[r][j] * dy[r] for r in range(6)]) for j in range(3)]
+    if eh is not None:
+        wt = [wt[j] - eh[j] * ds for j in range(3)]
+    dxc = FT(wt)
+    dx = dict(n=dxc[0], u1=dxc[1], u2=dxc[2], s=ds)
+    if grips:
+        wtw = tw - ehw * ds - _add([Yw[r] * dy[r] for r in range(6)])
+        if "Lw" in fac:
+            dx["w"] = jnp.stack(_bwd(fac["Lw"], [wtw[i] for i in range(wtw.shape[0])]))
+        else:
+            dx["w"] = wtw / fac["sqw"]
+    return dx, jnp.stack(dy)
+
+
+def lagrangian(nd, cone, sides, x, y, lam):
+    """``y'(A x - b) + lam'(G x - h)``: the data-dependent part of the Lagrangian (batch-last).
+
+    The margin's derivative with respect to the data is minus this function's (envelope
+    theorem for ``min -s``), evaluated at the fixed optimal primal-dual point.
+    """
+    mp = _Maps(nd, cone, sides)
+    val = _sum0(y * (mp.A(x) - mp.b))
+    gx = mp.G(x)
+    h = mp.h()
+    for k in gx:
+        if k == "soc":
+            val = val + _sum0(_add([l * (g - hh) for l, g, hh in zip(lam[k], gx[k], h[k])]))
+        else:
+            val = val + _sum_all(lam[k] * (gx[k] - h[k]))
+    return val
