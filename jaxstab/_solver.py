@@ -316,7 +316,7 @@ def _chol_solve(L, b):
 def _ipm(setup, opts: SolverOptions, tol):
     """Mehrotra predictor-corrector on ``max s  s.t.  B z + s <= hu, -B z + s <= hl, s <= 1``.
 
-    The start is primal feasible (``z = 0``, ``s`` one below the smallest slack) and dual
+    The start is primal feasible (``z = 0``, ``s`` 0.3 below the smallest slack) and dual
     feasible (all multipliers ``1 / (2p + 1)``), and every step keeps both, so the loop tracks
     only the complementarity; the duality gap bounds the error of ``s``.
     """
@@ -328,7 +328,7 @@ def _ipm(setup, opts: SolverOptions, tol):
     barrier = jax.lax.optimization_barrier
     floor_rel = 1e-13 if dtype == jnp.float64 else 1e-7
 
-    s0 = jnp.minimum(jnp.minimum(jnp.min(hu, axis=0), jnp.min(hl, axis=0)), 1.0) - 1.0
+    s0 = jnp.minimum(jnp.minimum(jnp.min(hu, axis=0), jnp.min(hl, axis=0)), 1.0) - 0.3
     lam0 = jnp.full((nb,), 1.0 / n_rows, dtype)
     state0 = dict(
         z=[jnp.zeros((nb,), dtype) for _ in range(d)], s=s0,
