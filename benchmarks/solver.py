@@ -12,7 +12,7 @@ Usage::
     python benchmarks/solver.py                         # 10,000 instances, every peer
     python benchmarks/solver.py --n 2000 --subset 500 --peers highs,qpax,mpax
 
-Peers: jaxstab32, jaxstab64, highs, scipy, mpax, qpax, jaxopt, clarabel.
+Peers: jaxstab32, jaxstab32c (float32 with certify=True), jaxstab64, highs, scipy, mpax, qpax, jaxopt, clarabel.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import jax  # noqa: E402
 from jaxstab._highs import OPTIMAL, highs_margin, scipy_margin  # noqa: E402
 from jaxstab.testing import random_grasp_problems  # noqa: E402
 
-ALL_PEERS = ("jaxstab32", "jaxstab64", "highs", "scipy", "mpax", "qpax", "jaxopt", "clarabel")
+ALL_PEERS = ("jaxstab32", "jaxstab32c", "jaxstab64", "highs", "scipy", "mpax", "qpax", "jaxopt", "clarabel")
 CHUNK = 1000   # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (PEERS.md)
 
 
@@ -121,7 +121,7 @@ def run_scipy(p, N):
                 converged=status == OPTIMAL)
 
 
-def run_jaxstab(p, N, dtype):
+def run_jaxstab(p, N, dtype, certify=False):
     import jaxstab
     if not hasattr(jaxstab, "solve_margin"):
         raise ImportError("jaxstab.solve_margin does not exist yet")
@@ -131,16 +131,19 @@ def run_jaxstab(p, N, dtype):
     q = dataclasses.replace(q, **{f.name: jnp.asarray(getattr(q, f.name), dtype)
                                   for f in dataclasses.fields(q) if getattr(q, f.name) is not None})
     t0 = time.perf_counter()
-    jax.block_until_ready(jaxstab.solve_margin(q).margin)
+    jax.block_until_ready(jaxstab.solve_margin(q, certify=certify).margin)
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sol = jaxstab.solve_margin(q)
-    jax.block_until_ready(sol.margin)
-    steady = time.perf_counter() - t0
+    times = []
+    for _ in range(3):  # best of three steady-state runs
+        t0 = time.perf_counter()
+        sol = jaxstab.solve_margin(q, certify=certify)
+        jax.block_until_ready(sol.margin)
+        times.append(time.perf_counter() - t0)
+    steady = min(times)
     it = np.asarray(sol.iterations)
     return dict(margin=np.asarray(sol.margin, np.float64), compile_s=max(first - steady, 0.0),
                 seconds=steady, iterations=it if it.ndim else np.full(N, int(it)),
-                status=np.asarray(sol.status))
+                status=np.asarray(sol.status), converged=np.isin(np.asarray(sol.status), (0, 6)))
 
 
 def run_mpax(p, N, tol=1e-4):
@@ -284,7 +287,7 @@ def main(argv=None):
         ap.error(f"--peers: unknown {bad}; choose from {', '.join(ALL_PEERS)}")
     N = args.n
     # Per-peer instance counts that keep each run under about a minute on 2 cores.
-    subsets = dict(jaxstab32=N, jaxstab64=N, highs=N, scipy=1000, mpax=1000, qpax=N,
+    subsets = dict(jaxstab32=N, jaxstab32c=N, jaxstab64=N, highs=N, scipy=1000, mpax=1000, qpax=N,
                    jaxopt=1000, clarabel=2000)
     if args.subset is not None:
         for k in ("scipy", "mpax", "jaxopt", "clarabel"):
@@ -298,7 +301,7 @@ def main(argv=None):
           f"{np.quantile(ref, [0.05, 0.5, 0.95]).round(3).tolist()}")
 
     # float32 runs first, then x64 on for the float64 ones.
-    order = [s for s in ("jaxstab32", "mpax", "highs", "scipy", "clarabel", "jaxstab64", "qpax",
+    order = [s for s in ("jaxstab32", "jaxstab32c", "mpax", "highs", "scipy", "clarabel", "jaxstab64", "qpax",
                          "jaxopt") if s in peers]
     rows = []
     for name in order:
@@ -309,6 +312,8 @@ def main(argv=None):
         try:
             if name == "jaxstab32":
                 r = run_jaxstab(p, n_i, np.float32)
+            elif name == "jaxstab32c":
+                r = run_jaxstab(p, n_i, np.float32, certify=True)
             elif name == "jaxstab64":
                 r = run_jaxstab(p, n_i, np.float64)
             else:
@@ -357,7 +362,7 @@ def main(argv=None):
         versions={k: _version(k) for k in ("jax", "jaxlib", "highspy", "mpax", "qpax", "jaxopt",
                                            "scipy", "clarabel", "numpy")},
         python=platform.python_version(), cpu=_cpu_model(), cores=os.cpu_count(),
-        device=str(jax.devices()[0]),
+        device=str(jax.devices()[0]), n_devices=len(jax.devices()),
         note="shared 2-core machine: timings are noisy; rerun on a quiet machine to compare")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
