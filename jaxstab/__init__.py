@@ -38,3 +38,7 @@ __all__ = [
     "refine",
     "RefineResult",
 ]
+from jaxstab._contact import (ContactProblem, ContactSolution, contact_patch, contacts_from_mujoco,
+                              solve_contact_margin)
+__all__ += ["ContactProblem", "ContactSolution", "solve_contact_margin", "contact_patch",
+            "contacts_from_mujoco"]

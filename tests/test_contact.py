@@ -1,0 +1,331 @@
+"""Contact margin: references (Clarabel, HiGHS), conservatism of the pyramid, gradients,
+invariances, bad inputs, contact patches and contacts from MuJoCo."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxstab
+from jaxstab import ContactProblem, solve_contact_margin
+from jaxstab._contact_ref import reference_margin
+
+#: float32 exact cone vs Clarabel: the IPM stops at a relative gap of 1e-4 and its margin is
+#: an attained (primal-feasible) value, so it can only be below the optimum, by about the gap
+EXACT_TOL_F32 = 2e-3
+#: float32 pyramid (LP) vs HiGHS
+PYRAMID_TOL_F32 = 1e-4
+#: float32 round-off of an attained margin (balance residual of the returned forces)
+ROUNDOFF_F32 = 1e-4
+#: float64 (gap tolerance 1e-8)
+TOL_F64 = 1e-6
+#: gradients vs central differences in float64 (step 1e-6 on a margin of order 0.1)
+GRAD_RTOL = 1e-4
+
+
+def random_problems(rng, B, c=6, grips=0, fmax=False, torque_rows=0):
+    """Boxes on a table, some contacts on a side wall, random normals/frictions/pushes."""
+    pts = rng.uniform(-0.2, 0.2, (B, c, 3))
+    pts[..., 2] = 0.0
+    nrm = np.tile([0, 0, 1.0], (B, c, 1))
+    side = rng.random((B, c)) < 0.3
+    pts[side, 0] = -0.2
+    pts[side, 2] = rng.uniform(0.0, 0.2, side.sum())
+    nrm[side] = [1.0, 0, 0]
+    nrm = nrm + 0.1 * rng.normal(size=nrm.shape)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    mu = rng.uniform(0.05, 1.0, (B, c))
+    f = rng.normal(size=(B, 3)) * rng.uniform(0, 20, (B, 1))
+    f[:, 2] -= 10.0
+    p = rng.uniform(-0.2, 0.2, (B, 3))
+    p[:, 2] = rng.uniform(0, 0.2, B)
+    ref = rng.uniform(-0.1, 0.1, (B, 3))
+    w = np.concatenate([f, np.cross(p - ref, f)], -1)
+    kw = dict(points=pts, normals=nrm, friction=mu, external_wrench=w, reference_point=ref)
+    if fmax:
+        kw["max_normal_force"] = rng.uniform(2, 30, (B, c))
+    if grips:
+        m = 6 * grips
+        G = np.zeros((B, 6, m))
+        for k in range(grips):
+            gp = rng.uniform(-0.2, 0.2, (B, 3))
+            gp[:, 2] = 0.2
+            th = rng.uniform(0, 2 * np.pi, B)
+            R = np.zeros((B, 3, 3))
+            R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), np.cos(th)
+            R[:, 2, 2] = 1
+            d = gp - ref
+            S = np.zeros((B, 3, 3))
+            S[:, 0, 1], S[:, 0, 2], S[:, 1, 0] = -d[:, 2], d[:, 1], d[:, 2]
+            S[:, 1, 2], S[:, 2, 0], S[:, 2, 1] = -d[:, 0], -d[:, 1], d[:, 0]
+            G[:, :3, 6 * k:6 * k + 3] = R
+            G[:, 3:, 6 * k + 3:6 * k + 6] = R
+            G[:, 3:, 6 * k:6 * k + 3] = S @ R
+        lim = np.tile([5, 5, 10, 0.5, 0.5, 0.5], grips) * rng.uniform(0.2, 1.5, (B, 1))
+        kw.update(grasp_matrix=G, wrench_lo=-lim, wrench_hi=lim)
+        if torque_rows:
+            kw["jacobian_t"] = rng.normal(size=(B, torque_rows, m)) * 0.3
+            kw["torque_lo"] = -rng.uniform(1, 10, (B, torque_rows))
+            kw["torque_hi"] = rng.uniform(1, 10, (B, torque_rows))
+    return kw
+
+
+def _prob(kw, dtype=np.float32):
+    return ContactProblem(**{k: np.asarray(v, dtype) for k, v in kw.items()})
+
+
+CONFIGS = [dict(), dict(fmax=True), dict(grips=2), dict(grips=1, torque_rows=4)]
+
+
+@pytest.mark.parametrize("cfg", CONFIGS, ids=["env", "fmax", "grips", "torques"])
+@pytest.mark.parametrize("cone", ["exact", "pyramid"])
+def test_against_reference_float32(cfg, cone):
+    rng = np.random.default_rng(hash((cone, str(cfg))) % 2**32)
+    kw = random_problems(rng, 125, **cfg)
+    sol = solve_contact_margin(_prob(kw), cone=cone)
+    ref = reference_margin(ContactProblem(**kw), cone=cone)
+    assert np.all(ref.status == 0)
+    m = np.asarray(sol.margin)
+    tol = EXACT_TOL_F32 if cone == "exact" else PYRAMID_TOL_F32
+    err = np.abs(m - ref.margin)
+    assert np.max(err) <= tol, np.max(err)
+    # every margin is an attained value: never above the optimum beyond round-off
+    assert np.all(m <= ref.margin + ROUNDOFF_F32)
+    # verdicts agree away from the boundary, and stable always implies stable
+    away = np.abs(ref.margin) > tol
+    assert np.all((m >= 0)[away] == (ref.margin >= 0)[away])
+    assert np.all(np.isfinite(m)) and np.all(m <= 1) and np.all(m >= -1)
+
+
+@pytest.mark.parametrize("cone", ["exact", "pyramid"])
+def test_against_reference_float64(cone):
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(7)
+        kw = random_problems(rng, 100, grips=1, fmax=True)
+        sol = solve_contact_margin(_prob(kw, np.float64), cone=cone)
+        ref = reference_margin(ContactProblem(**kw), cone=cone)
+        assert np.max(np.abs(np.asarray(sol.margin) - ref.margin)) <= TOL_F64
+
+
+def test_forces_balance_and_lie_in_cones():
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(2)
+        kw = random_problems(rng, 50)
+        prob = _prob(kw, np.float64)
+        sol = solve_contact_margin(prob)
+        f = np.asarray(sol.forces)
+        p, n, mu = kw["points"], kw["normals"], kw["friction"]
+        ref = kw["reference_point"]
+        tot = f.sum(1) + kw["external_wrench"][:, :3]
+        tq = np.cross(p - ref[:, None], f).sum(1) + kw["external_wrench"][:, 3:]
+        assert np.max(np.abs(tot)) < 1e-6 and np.max(np.abs(tq)) < 1e-6
+        fn = np.sum(f * n, -1)
+        ft = np.linalg.norm(f - fn[..., None] * n, axis=-1)
+        stable = np.asarray(sol.stable)
+        assert np.all((ft <= mu * fn + 1e-7)[stable])
+
+
+def test_pyramid_is_conservative():
+    rng = np.random.default_rng(11)
+    kw = random_problems(rng, 300, grips=1)
+    prob = _prob(kw)
+    ex = solve_contact_margin(prob, cone="exact")
+    for sides in (4, 8):
+        py = solve_contact_margin(prob, cone="pyramid", pyramid_sides=sides)
+        assert np.all(np.asarray(py.margin) <= np.asarray(ex.margin) + 2e-4)
+        assert not np.any(np.asarray(py.stable) & ~np.asarray(ex.stable) & (np.asarray(ex.margin) < -2e-4))
+
+
+def test_unit_and_reference_invariance():
+    rng = np.random.default_rng(5)
+    kw = random_problems(rng, 40, grips=1, fmax=True)
+    base = np.asarray(solve_contact_margin(_prob(kw)).margin)
+    kn = dict(kw)
+    for k in ("external_wrench", "max_normal_force", "wrench_lo", "wrench_hi"):
+        kn[k] = kw[k] / 1000.0  # N -> kN
+    assert np.max(np.abs(np.asarray(solve_contact_margin(_prob(kn)).margin) - base)) < 1e-3
+    # another reference point: move the wrench and the grasp matrix's torque rows
+    moved = dict(kw)
+    r2 = kw["reference_point"] + 0.3
+    w = kw["external_wrench"]
+    moved["reference_point"] = r2
+    moved["external_wrench"] = np.concatenate([w[:, :3], w[:, 3:] + np.cross(kw["reference_point"] - r2, w[:, :3])], -1)
+    G = kw["grasp_matrix"].copy()
+    d = kw["reference_point"] - r2
+    G[:, 3:] += np.cross(d[:, None, :], np.swapaxes(G[:, :3], 1, 2)).swapaxes(1, 2)
+    moved["grasp_matrix"] = G
+    assert np.max(np.abs(np.asarray(solve_contact_margin(_prob(moved)).margin) - base)) < 1e-3
+
+
+def test_box_on_table_by_hand():
+    # a 1 kg box on 4 corners: under its weight alone every corner carries g/4, so s* W =
+    # m g / 4 with W = m g: margin 1/4, whatever the friction
+    pts = np.array([[x, y, 0.0] for x in (-0.1, 0.1) for y in (-0.1, 0.1)])
+    n = np.tile([0, 0, 1.0], (4, 1))
+    w = np.array([0, 0, -9.81, 0, 0, 0])
+    for mu in (0.0, 0.3, 1.0):
+        sol = solve_contact_margin(ContactProblem(pts, n, np.full(4, mu), w, np.zeros(3)))
+        assert abs(float(sol.margin) - 0.25) < 1e-4
+    # a horizontal push beyond friction fails, below it holds
+    for push, ok in ((2.0, True), (4.0, False)):
+        w = np.array([push, 0, -9.81, 0, 0, 0])
+        sol = solve_contact_margin(ContactProblem(pts, n, np.full(4, 0.3), w, np.zeros(3)))
+        assert bool(sol.stable) == ok
+
+
+def test_infeasible_is_minus_one_and_finite():
+    # two contacts cannot resist a torque about the line through them
+    pts = np.array([[-0.1, 0, 0], [0.1, 0, 0.0]])
+    n = np.tile([0, 0, 1.0], (2, 1))
+    w = np.array([0, 0, -10, 0.0, 1.0, 0.0])  # torque about y: fine; about x: impossible
+    w2 = np.array([0, 0, -10, 1.0, 0.0, 0.0])
+    sol = solve_contact_margin(ContactProblem(np.stack([pts] * 2), np.stack([n] * 2), np.full((2, 2), 0.5),
+                                              np.stack([w, w2]), np.zeros(3)))
+    assert int(sol.status[1]) == jaxstab.Status.INFEASIBLE and float(sol.margin[1]) == -1.0
+    assert np.all(np.isfinite(np.asarray(sol.margin)))
+
+
+def _grad_fd(f, x, eps=1e-6):
+    g = np.zeros_like(x)
+    for i in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[i] = eps
+        g[i] = (f(x + e) - f(x - e)) / (2 * eps)
+    return g
+
+
+@pytest.mark.parametrize("cone", ["exact", "pyramid"])
+def test_gradients_match_finite_differences(cone):
+    """Reverse mode (one grad over every field), forward mode and central differences."""
+    fields = ("points", "normals", "friction", "external_wrench", "max_normal_force", "wrench_hi")
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(21)
+        kw = random_problems(rng, 1, c=5, grips=1, fmax=True)
+        kw = {k: v[0] for k, v in kw.items()}
+        opts = jaxstab.SolverOptions(tolerance=1e-11)
+
+        def f(d):
+            full = {k: jnp.asarray(v) for k, v in kw.items()}
+            full.update(d)
+            return solve_contact_margin(ContactProblem(**full), cone=cone, options=opts).margin
+        x = {k: jnp.asarray(kw[k], jnp.float64) for k in fields}
+        g_rev = jax.grad(f)(x)
+        t = {k: jnp.asarray(rng.normal(size=np.shape(kw[k]))) for k in fields}
+        _, g_fwd = jax.jvp(f, (x,), (t,))
+        dot = sum(float(jnp.sum(g_rev[k] * t[k])) for k in fields)
+        assert abs(float(g_fwd) - dot) <= 1e-6 * max(1.0, abs(dot))
+        eps = 1e-6
+        for k in fields:
+            gk = np.asarray(g_rev[k])
+            fd = np.zeros_like(gk)
+            for i in np.ndindex(gk.shape):
+                xp = dict(x)
+                xm = dict(x)
+                xp[k] = x[k].at[i].add(eps)
+                xm[k] = x[k].at[i].add(-eps)
+                fd[i] = (float(f(xp)) - float(f(xm))) / (2 * eps)
+            scale = max(1.0, np.max(np.abs(fd)))
+            assert np.max(np.abs(gk - fd)) <= GRAD_RTOL * scale * 10, (k, gk, fd)
+
+
+def test_jit_vmap_and_batch_shapes():
+    rng = np.random.default_rng(4)
+    kw = random_problems(rng, 12)
+    prob = _prob({k: v.reshape((3, 4) + v.shape[1:]) for k, v in kw.items()})
+    sol = solve_contact_margin(prob)
+    assert sol.margin.shape == (3, 4) and sol.forces.shape == (3, 4, 6, 3)
+    jitted = jax.jit(lambda p: solve_contact_margin(p).margin)(prob)
+    np.testing.assert_allclose(np.asarray(jitted), np.asarray(sol.margin), atol=1e-6)
+    g = jax.grad(lambda w: jnp.sum(solve_contact_margin(
+        ContactProblem(prob.points, prob.normals, prob.friction, w, prob.reference_point)).margin))(
+        jnp.asarray(prob.external_wrench))
+    assert np.all(np.isfinite(np.asarray(g)))
+    # chunks smaller than the batch give the same answers
+    small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
+    np.testing.assert_allclose(np.asarray(small.margin), np.asarray(sol.margin), atol=EXACT_TOL_F32)
+
+
+def test_bad_inputs():
+    pts = np.zeros((4, 3))
+    pts[:, 0] = [0, 1, 0, 1]
+    pts[:, 1] = [0, 0, 1, 1]
+    n = np.tile([0, 0, 1.0], (4, 1))
+    w = np.array([0, 0, -1.0, 0, 0, 0])
+    mu = np.full(4, 0.5)
+    with pytest.raises(ValueError, match="points"):
+        ContactProblem(pts[:, :2], n, mu, w) and solve_contact_margin(ContactProblem(pts[:, :2], n, mu, w))
+    with pytest.raises(ValueError, match="normals"):
+        solve_contact_margin(ContactProblem(pts, 2 * n, mu, w))
+    with pytest.raises(ValueError, match="friction"):
+        solve_contact_margin(ContactProblem(pts, n, -mu, w))
+    with pytest.raises(ValueError, match="external_wrench"):
+        solve_contact_margin(ContactProblem(pts, n, mu, w[:5]))
+    with pytest.raises(ValueError, match="external_wrench"):
+        solve_contact_margin(ContactProblem(pts, n, mu, w * np.nan))
+    with pytest.raises(ValueError, match="cone"):
+        solve_contact_margin(ContactProblem(pts, n, mu, w), cone="ellipse")
+    with pytest.raises(ValueError, match="pyramid_sides"):
+        solve_contact_margin(ContactProblem(pts, n, mu, w), cone="pyramid", pyramid_sides=2)
+    with pytest.raises(ValueError, match="wrench_lo"):
+        solve_contact_margin(ContactProblem(pts, n, mu, w, grasp_matrix=np.eye(6)))
+    # inside jit: a status code, finite outputs
+    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w)))(jnp.asarray(-mu, jnp.float32))
+    assert int(bad.status) == jaxstab.Status.INVALID_INPUT and float(bad.margin) == -1.0
+    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x)))(jnp.full(6, jnp.nan))
+    assert int(nan.status) == jaxstab.Status.INVALID_INPUT and np.isfinite(float(nan.margin))
+
+
+def test_certify():
+    rng = np.random.default_rng(9)
+    kw = random_problems(rng, 60)
+    for cone in ("exact", "pyramid"):
+        sol = solve_contact_margin(_prob(kw), cone=cone, certify=True,
+                                   options=jaxstab.SolverOptions(certify_tolerance=0.05))
+        ref = reference_margin(ContactProblem(**kw), cone=cone)
+        st = np.asarray(sol.status)
+        assert np.any(st == jaxstab.Status.CERTIFIED)
+        assert np.all(np.asarray(sol.stable) == (ref.margin >= 0))
+
+
+def test_contact_patch():
+    c = np.array([0.0, 0, 0])
+    axes = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    v = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1])))
+    assert v.shape == (4, 3) and np.allclose(np.abs(v[:, :2]), [0.2, 0.1])
+    g = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=3))
+    assert g.shape == (9, 3)
+    # an L-shaped (non-convex) polygon: grid points inside only
+    L = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0.0]])
+    pts = np.asarray(jaxstab.contact_patch(L, mode="grid", n=5))
+    assert not np.any((pts[:, 0] > 1.01) & (pts[:, 1] > 1.01))
+    assert len(pts) > len(L)
+    # vertices of a convex patch give the same margin as a fine grid (hull argument)
+    n4 = np.tile([0, 0, 1.0], (4, 1))
+    w = np.array([1.0, 0.5, -9.81, 0.1, -0.2, 0.05])
+    mv = solve_contact_margin(ContactProblem(v, n4, np.full(4, 0.4), w)).stable
+    gg = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=6))
+    mg = solve_contact_margin(ContactProblem(gg, np.tile([0, 0, 1.0], (36, 1)), np.full(36, 0.4), w)).stable
+    assert bool(mv) == bool(mg)
+    with pytest.raises(ValueError, match="mode"):
+        jaxstab.contact_patch(L, mode="dots")
+
+
+def test_contacts_from_mujoco_box_on_plane():
+    mujoco = pytest.importorskip("mujoco")
+    xml = """<mujoco><worldbody><geom type="plane" size="2 2 0.1" friction="0.7 0.005 0.0001"/>
+      <body name="box" pos="0 0 0.0999"><freejoint/><geom type="box" size="0.2 0.15 0.1" mass="2"
+      friction="0.7 0.005 0.0001"/></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    con = jaxstab.contacts_from_mujoco(model, data, "box")
+    assert con.points.shape == (4, 3)
+    np.testing.assert_allclose(con.normals, np.tile([0, 0, 1.0], (4, 1)), atol=1e-9)
+    np.testing.assert_allclose(np.sort(np.abs(con.points[:, 0])), [0.2] * 4, atol=1e-6)
+    np.testing.assert_allclose(con.friction, 0.7)
+    prob = con.problem(np.array([0, 0, -2 * 9.81, 0, 0, 0]), reference_point=data.xipos[1])
+    assert bool(solve_contact_margin(prob).stable)
+    with pytest.raises(ValueError, match="body"):
+        jaxstab.contacts_from_mujoco(model, data, "nope")
