@@ -232,7 +232,10 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
                 bad = ~np.isin(st, _OK_STATUS)
                 upd = (status[c0 + idx] == 0) & bad
                 status[c0 + idx[upd]] = st[upd]
-                failed = ~(mar >= 0) | bad
+                # A margin >= 0 is a feasible point whatever the status: only a negative
+                # margin or an unusable status fails the candidate.
+                unusable = np.isin(st, (int(Status.INVALID_INPUT), int(Status.INFEASIBLE)))
+                failed = ~(mar >= 0) | unusable
                 fail_count[j] += failed.sum()
                 alive[idx[failed]] = False
         t["solve"] += time.perf_counter() - t2

@@ -51,7 +51,10 @@ def test_screen_matches_highs(board, highs_ref):
     # certify=True: verdicts identical to HiGHS's.
     cert = jaxstab.screen(scene, c, progress=False, certify=True)
     np.testing.assert_array_equal(cert.stable, want >= 0)
-    np.testing.assert_array_equal(cert.status, 0)
+    # Every solve is certified optimal, or re-solved by HiGHS, or (MAX_ITERATIONS) has a margin
+    # above the certify tolerance, which is a feasible point, so its verdict is exact anyway.
+    assert set(np.unique(cert.status).tolist()) <= {0, 1}
+    assert cert.stable[cert.status == 1].all()
     worst = np.where(apex < per.min(1), -1, per.argmin(1))
     close = np.abs(np.sort(np.concatenate([per, apex[:, None]], 1), 1)[:, :2] @ [1, -1]) > 0.02
     np.testing.assert_array_equal(cert.worst_primitive[close], worst[close])
