@@ -40,8 +40,6 @@ import jax
 import jax.numpy as jnp
 
 _sum0 = functools.partial(jnp.sum, axis=0)
-_DEBUG = False
-_DEBUG_IDX = 0
 
 
 def _add(xs):
@@ -537,7 +535,11 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
     def converged(x, rx, ry, rz, z, lam):
         g = gap_of(z, lam)
         scale = 1.0 + jnp.abs(x["s"])
-        return (g <= tol * scale) & (maxabs(rx) <= tol * 10) & (maxabs((ry, rz)) <= tol * 10)
+        # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
+        # forces of a braced object make a small r_x matter)
+        xr = _add([_sum_all(x[k] * rx[k]) for k in x])
+        return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
+                & (maxabs((ry, rz)) <= tol * 10))
 
     def merit_of(x, rx, ry, rz, z, lam):
         return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
@@ -661,11 +663,6 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
         out["conv"] = conv
         stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
         out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
-        if _DEBUG:
-            jax.debug.print("it {i} s {s} gap {g} rx {rx} rz {rz} a_aff {aa} alpha {al} sigma {sg} fin {f}",
-                            i=st["iters"][_DEBUG_IDX], s=out["x"]["s"][_DEBUG_IDX], g=gap_of(out["z"], out["lam"])[_DEBUG_IDX],
-                            rx=maxabs(rx2)[_DEBUG_IDX], rz=maxabs((ry2, rz2))[_DEBUG_IDX], aa=aa[_DEBUG_IDX],
-                            al=alpha[_DEBUG_IDX], sg=sigma[_DEBUG_IDX], f=finite[_DEBUG_IDX])
         return out
 
     rx0, ry0, rz0 = residuals(x0, y0, z0, lam0)
@@ -687,7 +684,11 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
     best = st["best"]
     x = best["x"]
     s_primal = primal_margin(mp, h, x, has_soc, lp_keys)
-    return (x, best["y"], best["lam"], s_primal, best["conv"] & ~inconsistent, st["bad"] & ~best["conv"],
+    # honest certificate: the margin that the returned forces attain must match the iterate's
+    # s (large internal forces, e.g. a fully braced object, can drift in float32)
+    honest = jnp.abs(x["s"] - s_primal) <= 10 * tol * (1.0 + jnp.abs(s_primal))
+    conv = best["conv"] & honest
+    return (x, best["y"], best["lam"], s_primal, conv & ~inconsistent, st["bad"] & ~conv,
             st["iters"], inconsistent)
 
 
