@@ -135,7 +135,9 @@ def check_values(problem: GraspProblem) -> None:
     """Host-side checks of the values: finite, ``lo <= hi``, floating dtype.
 
     Skipped for fields that are traced (inside ``jit``), where the solver reports a status
-    code instead.
+    code instead. For JAX arrays the reductions run where the data lives (a GPU included)
+    and only their boolean result is fetched; the offending index is looked up only when a
+    check fails.
 
     Raises:
       ValueError: naming the field and what is wrong with it.
@@ -144,24 +146,27 @@ def check_values(problem: GraspProblem) -> None:
         v = getattr(problem, name)
         if v is None or not _is_concrete(v):
             continue
-        a = np.asarray(v)
-        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-            raise ValueError(f"{name}: expected a real floating-point array, got dtype {a.dtype}")
-        if a.size and not np.all(np.isfinite(a)):
+        dt = np.dtype(getattr(v, "dtype", np.asarray(v).dtype))
+        if not (np.issubdtype(dt, np.floating) or np.issubdtype(dt, np.integer)):
+            raise ValueError(f"{name}: expected a real floating-point array, got dtype {dt}")
+        xp = jnp if isinstance(v, jax.Array) else np
+        if np.size(v) and not bool(xp.all(xp.isfinite(v))):
+            a = np.asarray(v)
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
             raise ValueError(
                 f"{name}: {bad} entries are NaN or infinite; every limit must be finite "
                 "(use a large finite value for a limit that does not matter)")
     for lo_name, hi_name in (("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")):
         lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
-        if _is_concrete(lo) and _is_concrete(hi):
-            lo_a, hi_a = np.asarray(lo), np.asarray(hi)
-            if lo_a.size and hi_a.size and np.any(lo_a > hi_a):
-                diff = np.broadcast_arrays(lo_a, hi_a)
-                idx = np.argwhere(diff[0] > diff[1])[0]
-                raise ValueError(
-                    f"{lo_name} > {hi_name} at index {tuple(int(i) for i in idx)}: "
-                    f"{diff[0][tuple(idx)]} > {diff[1][tuple(idx)]}")
+        if not (_is_concrete(lo) and _is_concrete(hi)) or not (np.size(lo) and np.size(hi)):
+            continue
+        xp = jnp if isinstance(lo, jax.Array) or isinstance(hi, jax.Array) else np
+        if bool(xp.any(xp.asarray(lo) > xp.asarray(hi))):
+            lo_a, hi_a = np.broadcast_arrays(np.asarray(lo), np.asarray(hi))
+            idx = np.argwhere(lo_a > hi_a)[0]
+            raise ValueError(
+                f"{lo_name} > {hi_name} at index {tuple(int(i) for i in idx)}: "
+                f"{lo_a[tuple(idx)]} > {hi_a[tuple(idx)]}")
 
 
 def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:

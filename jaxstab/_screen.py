@@ -96,7 +96,7 @@ def _solve(problem: GraspProblem, certify: bool, options):
         st = np.where(r.status == 0, 0, 3)
         return np.asarray(r.margin), st, np.asarray(r.wrenches)
     sol = solve_margin(problem, certify=certify, options=options)
-    return np.asarray(sol.margin), np.asarray(sol.status), np.asarray(sol.wrenches)
+    return np.asarray(sol.margin), np.asarray(sol.status), sol.wrenches  # wrenches stay on device
 
 
 def _bucket(m: int, cap: int) -> int:

@@ -980,25 +980,31 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
     mask = (np.abs(m_np) < opts.certify_tolerance) | (~converged & (m_np < opts.certify_tolerance))
     if not mask.any():
         return margin, w, torques, status
-    full = GraspProblem(*[np.asarray(a, np.float64) for a in arrays])
-    res = highs_margin(full, mask=mask)
+    # Only the problems to re-solve leave the device.
+    idx = np.flatnonzero(mask.reshape(-1))
+    flat_idx = jnp.asarray(idx)
+    batch = m_np.shape
+    sub = [np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch):]), flat_idx, axis=0), np.float64)
+           for a in arrays]
+    res = highs_margin(GraspProblem(*sub))
     hm = np.asarray(res.margin, np.float64)
     hw = np.asarray(res.wrenches, np.float64)
-    ok = mask & np.isfinite(hm)
-    floor = np.finfo(np.asarray(m_np).dtype).min
-    infeasible = mask & (np.asarray(res.status) == 1)  # HiGHS: primal infeasible
-    new_m = np.where(ok, hm, m_np)
-    new_m = np.where(infeasible, floor, new_m)
-    new_w = np.where(ok[..., None], hw, np.asarray(w))
-    jt = np.asarray(arrays[1], np.float64)
-    toff = np.asarray(arrays[7], np.float64)
-    hq = np.einsum("...ij,...j->...i", jt, np.where(ok[..., None], hw, 0.0)) + toff
-    new_t = np.where(ok[..., None], hq, np.asarray(torques))
-    new_s = np.where(ok, Status.CERTIFIED, s_np)
-    new_s = np.where(infeasible, Status.INFEASIBLE, new_s)
+    ok = np.isfinite(hm)
+    infeasible = np.asarray(res.status) == 1  # HiGHS: primal infeasible
+    floor = np.finfo(m_np.dtype).min
     dtype = margin.dtype
-    return (jnp.asarray(new_m, dtype), jnp.asarray(new_w, dtype), jnp.asarray(new_t, dtype),
-            jnp.asarray(new_s, jnp.int32))
+    i_ok, i_inf = jnp.asarray(idx[ok]), jnp.asarray(idx[infeasible])
+    hq = np.einsum("bij,bj->bi", sub[1][ok], hw[ok]) + sub[7][ok]
+
+    def put(x, rows, values):  # scatter on the device, where the answers already are
+        flat = x.reshape((-1,) + x.shape[len(batch):])
+        return flat.at[rows].set(jnp.asarray(values, x.dtype)).reshape(x.shape)
+    new_m = put(put(margin, i_ok, hm[ok]), i_inf, np.full(i_inf.shape, floor))
+    new_s = put(put(status, i_ok, np.full(i_ok.shape, int(Status.CERTIFIED))), i_inf,
+                np.full(i_inf.shape, int(Status.INFEASIBLE)))
+    new_w = put(w, i_ok, hw[ok])
+    new_t = put(torques, i_ok, hq)
+    return new_m.astype(dtype), new_w, new_t, new_s.astype(jnp.int32)
 
 
 def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
