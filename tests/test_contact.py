@@ -81,7 +81,15 @@ def _prob(kw, dtype=np.float32):
 CONFIGS = [dict(), dict(fmax=True), dict(grips=2), dict(grips=1, torque_rows=4)]
 
 
-@pytest.mark.parametrize("cfg", CONFIGS, ids=["env", "fmax", "grips", "torques"])
+# Each configuration compiles the solver anew (~15 s on 2 cores): two run by default, all
+# four in the slow run (pytest -m slow).
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("cfg", [pytest.param(CONFIGS[0], id="env"),
+                                 pytest.param(CONFIGS[1], id="fmax", marks=_SLOW),
+                                 pytest.param(CONFIGS[2], id="grips"),
+                                 pytest.param(CONFIGS[3], id="torques", marks=_SLOW)])
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_against_reference_float32(cfg, cone):
     rng = np.random.default_rng(zlib.crc32(f"{cone}{sorted(cfg.items())}".encode()))
