@@ -39,6 +39,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxstab import _linalg
+
 _sum0 = functools.partial(jnp.sum, axis=0)
 
 
@@ -422,23 +424,6 @@ def _bwd3(L, y):
     return [x0, x1, x2]
 
 
-def _chol(mat, floor):
-    d = len(mat)
-    L = [[None] * d for _ in range(d)]
-    for j in range(d):
-        acc = mat[j][j]
-        for k in range(j):
-            acc = acc - L[j][k] * L[j][k]
-        L[j][j] = jnp.sqrt(jnp.maximum(acc, floor))
-        inv = 1.0 / L[j][j]
-        for i in range(j + 1, d):
-            acc = mat[i][j]
-            for k in range(j):
-                acc = acc - L[i][k] * L[j][k]
-            L[i][j] = acc * inv
-    return L
-
-
 def _fwd(L, b):
     y = []
     for j in range(len(L)):
@@ -490,7 +475,7 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
     # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
     zc = jnp.zeros((c, B), dtype)
     S0 = _schur_plain(mp, grips)
-    L0 = _chol(S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny)
+    L0 = _linalg.cholesky(S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny)
     yy = jnp.stack(_bwd(L0, _fwd(L0, [b[r] for r in range(6)])))
     x0 = mp.AT(yy)
     x0["s"] = jnp.zeros((B,), dtype)
@@ -825,7 +810,7 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
                         val = val + dbox[i]
                     Dw[i][j] = Dw[j][i] = val
             dwmax = functools.reduce(jnp.maximum, [Dw[i][i] for i in range(m)])
-            Lw = _chol(Dw, floor_rel * dwmax + tiny)
+            Lw = _linalg.cholesky(Dw, floor_rel * dwmax + tiny)
             Yw = [jnp.stack(_fwd(Lw, [Aw[r, i] for i in range(m)])) for r in range(6)]
             ehw = jnp.stack(_fwd(Lw, [ew[i] for i in range(m)]))
             a = a + _sum0(dbu + dbl) + _sum0(dt) - _sum0(ehw * ehw)
@@ -844,7 +829,7 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
         fac.update(Yw=Yw, ehw=ehw)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
     smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
-    LS = _chol(S, floor_rel * smax + tiny)
+    LS = _linalg.cholesky(S, floor_rel * smax + tiny)
     Sg = _bwd(LS, _fwd(LS, gvec))
     denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
     denom = jnp.maximum(denom, tiny)

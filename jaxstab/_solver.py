@@ -273,42 +273,6 @@ def _bty(bcol, y):
     return [jnp.sum(c * y, axis=0) for c in bcol]
 
 
-def _chol(mat, floor):
-    """Unrolled Cholesky of a symmetric matrix given as nested lists of ``(B,)`` arrays."""
-    d = len(mat)
-    L = [[None] * d for _ in range(d)]
-    for j in range(d):
-        acc = mat[j][j]
-        for k in range(j):
-            acc = acc - L[j][k] * L[j][k]
-        ljj = jnp.sqrt(jnp.maximum(acc, floor))
-        L[j][j] = ljj
-        inv = 1.0 / ljj
-        for i in range(j + 1, d):
-            acc = mat[i][j]
-            for k in range(j):
-                acc = acc - L[i][k] * L[j][k]
-            L[i][j] = acc * inv
-    return L
-
-
-def _chol_solve(L, b):
-    d = len(L)
-    y = [None] * d
-    for j in range(d):
-        acc = b[j]
-        for k in range(j):
-            acc = acc - L[j][k] * y[k]
-        y[j] = acc / L[j][j]
-    x = [None] * d
-    for j in reversed(range(d)):
-        acc = y[j]
-        for k in range(j + 1, d):
-            acc = acc - L[k][j] * x[k]
-        x[j] = acc / L[j][j]
-    return x
-
-
 # ---------------------------------------------------------------------------------------------
 # The interior-point method on one chunk.
 
@@ -387,13 +351,13 @@ def _ipm(setup, opts: SolverOptions, tol):
             mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * ddif, axis=0)
         mat[d][d] = jnp.sum(dsum, axis=0) + dc
         diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
-        L = barrier(_chol(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
+        L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
 
         def direction(rcu, rcl, rcc):
             qu, ql, qc = rcu / su, rcl / sl, rcc / sc
             rhs = [r - g for r, g in zip(rdz, _bty(bcol, qu - ql))]
             rhs.append(rds - (jnp.sum(qu + ql, axis=0) + qc))
-            dx = barrier(_chol_solve(L, rhs))
+            dx = barrier(_linalg.cholesky_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
             bdz = _bz(bcol, dz) if d else jnp.zeros_like(su)
             dsu = -bdz - ds
@@ -581,7 +545,7 @@ def _polish(setup, st, tol):
             mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * wdif, axis=0)
         mat[d][d] = jnp.sum(wsum, axis=0) + lc
         diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
-        u = _chol_solve(_chol(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), dual_residual(lu, ll, lc))
+        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), dual_residual(lu, ll, lc))
         bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
         lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
         ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
@@ -764,7 +728,7 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
         floor = 1e-12 * diag_max + jnp.finfo(hu.dtype).tiny
         for a in range(d):  # Levenberg-Marquardt damping, adapted below
             mat[a][a] = mat[a][a] + lm * diag_max + floor
-        dz = barrier(_chol_solve(_chol(mat, floor), grad))
+        dz = barrier(_linalg.cholesky_solve(_linalg.cholesky(mat, floor), grad))
         decrement = functools.reduce(jnp.add, [g * x for g, x in zip(grad, dz)])
         best = (z, f, pu, pl)
         for alpha in (1.0, 0.5, 0.25, 0.125):
