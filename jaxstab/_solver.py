@@ -261,6 +261,21 @@ def _z_norm_bound(hu, hl, sigma, n_box, s_low):
     return jnp.sqrt(jnp.sum(reach * reach, axis=0))
 
 
+def _normal_matrix(bcol, w_up, w_lo, w_cap):
+    """``A^T diag(w) A`` for the LP rows ``[B_i, 1]`` (upper), ``[-B_i, 1]`` (lower) and
+    ``[0, 1]`` (the cap), as nested lists of ``(B,)`` arrays, with its largest diagonal entry."""
+    d = len(bcol)
+    wsum, wdif = w_up + w_lo, w_up - w_lo
+    mat = [[None] * (d + 1) for _ in range(d + 1)]
+    for a in range(d):
+        wa = bcol[a] * wsum
+        for b in range(a, d):
+            mat[a][b] = mat[b][a] = jnp.sum(wa * bcol[b], axis=0)
+        mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * wdif, axis=0)
+    mat[d][d] = jnp.sum(wsum, axis=0) + w_cap
+    return mat, functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
+
+
 def _bz(bcol, z):
     """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
     if not bcol:
@@ -341,16 +356,7 @@ def _ipm(setup, opts: SolverOptions, tol):
     def step(bcol, hu, hl, sig, st):
         rdz, rds, _ = st["res"]
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
-        du, dl, dc = lu / su, ll / sl, lc / sc
-        dsum, ddif = du + dl, du - dl
-        mat = [[None] * (d + 1) for _ in range(d + 1)]
-        for a in range(d):
-            wa = bcol[a] * dsum
-            for b in range(a, d):
-                mat[a][b] = mat[b][a] = jnp.sum(wa * bcol[b], axis=0)
-            mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * ddif, axis=0)
-        mat[d][d] = jnp.sum(dsum, axis=0) + dc
-        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
+        mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
 
         def direction(rcu, rcl, rcc):
@@ -536,15 +542,7 @@ def _polish(setup, st, tol):
         return rz + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
 
     for _ in range(2):
-        wsum, wdif = lu + ll, lu - ll
-        mat = [[None] * (d + 1) for _ in range(d + 1)]
-        for a in range(d):
-            wa = bcol[a] * wsum
-            for b in range(a, d):
-                mat[a][b] = mat[b][a] = jnp.sum(wa * bcol[b], axis=0)
-            mat[a][d] = mat[d][a] = jnp.sum(bcol[a] * wdif, axis=0)
-        mat[d][d] = jnp.sum(wsum, axis=0) + lc
-        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
+        mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
         u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), dual_residual(lu, ll, lc))
         bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
         lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
