@@ -59,7 +59,10 @@ def bench_solver(sizes, chunk, margins_path, log):
         prob = jax.tree_util.tree_map(
             lambda a: jnp.tile(a, (reps,) + (1,) * (a.ndim - 1))[:n], base)
         jax.block_until_ready(prob)
-        opts = jaxstab.SolverOptions(chunk_size=min(n, chunk))
+        # chunk 0: the solver's default for this backend (SolverOptions(chunk_size=None)).
+        opts = jaxstab.SolverOptions(chunk_size=min(n, chunk) if chunk else None)
+        resolve = getattr(jaxstab._solver, "chunk_size_of", None)   # absent before v0.1.1
+        used_chunk = resolve(opts) if resolve else (opts.chunk_size or 1024)
         fn = jax.jit(lambda p: jaxstab.solve_margin(p, options=opts))
         t0 = _now()
         sol = fn(prob)
@@ -73,12 +76,12 @@ def bench_solver(sizes, chunk, margins_path, log):
             times.append(_now() - t0)
         steady = min(times)
         status = np.bincount(np.asarray(sol.status), minlength=7).tolist()
-        row = dict(n=n, chunk=min(n, chunk), first_call_s=first, steady_s=steady,
+        row = dict(n=n, chunk=min(n, used_chunk), first_call_s=first, steady_s=steady,
                    lps_per_s=n / steady, us_per_lp=steady / n * 1e6, status_counts=status,
                    iterations_max=int(sol.iterations.max()),
                    iterations_mean=float(jnp.mean(sol.iterations.astype(jnp.float32))))
         rows.append(row)
-        log(f"solver n={n:>10,}  compile+first {first:7.2f} s  steady {steady:8.4f} s  "
+        log(f"solver n={n:>10,} chunk {min(n, used_chunk):>8}  compile+first {first:7.2f} s  steady {steady:8.4f} s  "
             f"{n / steady / 1e6:8.2f} M LP/s  status {status}")
         if n == sizes[0] and margins_path:
             np.savez(margins_path, margin=np.asarray(sol.margin[:10_000]),
@@ -155,6 +158,7 @@ def bench_screen(n, chunk, log):
     t_sample = _now() - t0
     log(f"screen: sampled {cands.n:,} candidates (IK) in {t_sample:.1f} s")
     t0 = _now()
+    chunk = chunk or None    # 0: screen's default for this backend
     res = jaxstab.screen(scene, cands, op, progress=False, chunk_size=chunk)
     first = _now() - t0
     t0 = _now()
@@ -176,11 +180,13 @@ def main(argv=None):
     ap.add_argument("--out", default="gpu.json")
     ap.add_argument("--margins", default=None, help="npz for the first 10,000 margins")
     ap.add_argument("--sizes", default="1e4,1e5,1e6")
-    ap.add_argument("--chunk", type=float, default=2 ** 20)
+    ap.add_argument("--chunk", type=float, default=0,
+                    help="solver chunk_size; 0 (default): the solver's default for the backend")
     ap.add_argument("--kin", type=float, default=1e6)
     ap.add_argument("--kin-mjx", type=float, default=1e5)
     ap.add_argument("--screen", type=float, default=1e5)
-    ap.add_argument("--screen-chunk", type=float, default=2 ** 18)
+    ap.add_argument("--screen-chunk", type=float, default=0,
+                    help="screen chunk_size; 0 (default): screen's default for the backend")
     ap.add_argument("--skip", default="", help="comma list of: solver,kinematics,screen")
     args = ap.parse_args(argv)
     import jax

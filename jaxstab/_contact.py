@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import _contact_solver as cs
-from jaxstab._solver import SolverOptions, Status
+from jaxstab._solver import SolverOptions, Status, _run_sharded, chunk_size_of
 
 Array = jax.Array
 
@@ -393,16 +393,18 @@ def _run_chunked(fn, arrays, chunk_size):
     return jax.tree_util.tree_map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:total], outs)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4))
-def _solve_flat(cone, sides, max_it, tol, chunk, arrays):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5))
+def _solve_flat(cone, sides, max_it, tol, chunk, shard, arrays):
     fn = functools.partial(_chunk, cone, sides, max_it, tol)
+    if shard:   # spread over the local devices, as solve_margin does
+        return _run_sharded(fn, arrays, chunk, _run_chunked)
     return _run_chunked(fn, arrays, chunk)
 
 
 @_solve_flat.defjvp
-def _solve_flat_jvp(cone, sides, max_it, tol, chunk, primals, tangents):
+def _solve_flat_jvp(cone, sides, max_it, tol, chunk, shard, primals, tangents):
     (arrays,), (darrays,) = primals, tangents
-    outs = _solve_flat(cone, sides, max_it, tol, chunk, arrays)
+    outs = _solve_flat(cone, sides, max_it, tol, chunk, shard, arrays)
     s, f, wr, status, iters, x, y, lam = outs
     consts = jax.tree_util.tree_map(jax.lax.stop_gradient, (x, y, lam))
     T = lambda t: jnp.moveaxis(t, 0, -1)
@@ -431,7 +433,7 @@ def _solve_flat_jvp(cone, sides, max_it, tol, chunk, primals, tangents):
     return outs, tangent_out
 
 
-_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1, 2, 3, 4))
+_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1, 2, 3, 4, 5))
 
 
 def _phi(s):
@@ -474,7 +476,7 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
     opts = options if options is not None else SolverOptions()
     batch, total, c, m, n, dtype, arrays = _prepare(problem)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
-    chunk = int(getattr(opts, "chunk_size", 512))
+    chunk = chunk_size_of(opts, accelerator=65536)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
         z = jnp.zeros(batch, dtype)
@@ -482,7 +484,8 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
     s, f, wr, status, iters, _, _, _ = _solve_flat_jit(cone, sides, int(opts.max_iterations),
-                                                       float(tol), chunk, arrays)
+                                                       float(tol), chunk, bool(opts.shard),
+                                                       arrays)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from typing import Optional
 
-__all__ = ["available_memory", "default_chunk_size"]
+__all__ = ["accelerator_memory", "available_memory", "default_chunk_size"]
 
 _FALLBACK_BYTES = 1 << 30   # 1 GiB, when nothing can be read
 
@@ -76,6 +76,23 @@ def available_memory() -> int:
     if room is not None:
         avail = min(avail, room)
     return int(avail)
+
+
+def accelerator_memory() -> Optional[int]:
+    """Free bytes on the default JAX device when it is an accelerator (GPU, TPU), else ``None``.
+
+    Read from ``device.memory_stats()`` (``bytes_limit - bytes_in_use``); ``None`` as well when
+    the runtime does not report it.
+    """
+    import jax
+
+    if jax.default_backend() == "cpu":
+        return None
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+        return max(int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), 0)
+    except (KeyError, TypeError, ValueError, RuntimeError):
+        return None
 
 
 def default_chunk_size(bytes_per_item: float, budget_fraction: float = 0.25, *,

@@ -30,7 +30,7 @@ import numpy as np
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._problem import GraspProblem
 from jaxstab._scene import Candidates, Scene
-from jaxstab._memory import default_chunk_size
+from jaxstab._memory import accelerator_memory, default_chunk_size
 from jaxstab._solver import Status
 
 _ROBUST = ("polyhedral", "exact")
@@ -140,9 +140,10 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         polyhedral margin a lower bound; ``polyhedral_margin`` holds the latter for
         comparison. For an idealized operation both modes are the same.
       progress: print one line per chunk to stderr.
-      chunk_size: candidates per chunk (default 2048, or fewer when free memory is short,
-        see :func:`jaxstab._memory.default_chunk_size`: the LP data of a chunk stays within a
-        few MB, and the solver's own chunks are full).
+      chunk_size: candidates per chunk (default on a CPU 2048, or fewer when free memory is
+        short, see :func:`jaxstab._memory.default_chunk_size`: the LP data of a chunk stays
+        within a few MB, and the solver's own chunks are full; on a GPU up to 65536 within a
+        quarter of the device's free memory).
       early_stop: skip a candidate's remaining forces once one failed (verdicts unchanged,
         failing margins become "first failure found"). Measured in
         ``benchmarks/screening.py``.
@@ -170,8 +171,15 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
     if chunk_size is None:
         # 2048 candidates keep a chunk's LP data and solver work in cache on a CPU; fewer when
-        # free memory is short (~100 kB per candidate: 9 LPs, their data and temporaries).
-        chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=2048)
+        # free memory is short (~100 kB per candidate: 9 LPs, their data and temporaries). On
+        # a GPU, chunks of up to 65536 candidates within a quarter of its free memory: the
+        # per-chunk host work (transfers, bookkeeping) then stays small beside the solve.
+        dev_free = accelerator_memory()
+        if dev_free is None:
+            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=2048)
+        else:
+            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=65536,
+                                            available=dev_free)
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
             or chunk_size < 1:
         raise ValueError(f"chunk_size: expected an integer >= 1, got {chunk_size!r}")

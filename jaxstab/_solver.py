@@ -15,8 +15,11 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    box is never materialized as a matrix.
 3. **Solve.** Mehrotra's predictor-corrector interior-point method, started from a point that
    is strictly primal feasible (``z = 0`` and ``s`` below every slack) and exactly dual
-   feasible (equal multipliers), so both residuals stay at round-off and the duality gap,
-   which is in margin units, bounds the error of the returned margin. Each iteration forms
+   feasible (equal multipliers), so both residuals stay at round-off (the primal one is fed
+   back into the steps, the dual one enters the certificate) and the duality gap, which is in
+   margin units, bounds the error of the returned margin. Each variable ``z_a`` is scaled by
+   a power of two so that its column has unit norm: the iterations do not depend on the
+   units of the data. Each iteration forms
    the ``(6k-5)``-square normal matrix and factors it with an unrolled Cholesky, vectorized
    over the batch (batch-last layout, see :mod:`jaxstab._linalg`), so no LAPACK call is made
    per problem. The batch is processed in chunks; each chunk iterates until all of its
@@ -96,7 +99,9 @@ class SolverOptions:
         ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
         accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       chunk_size: problems solved together; each chunk stops as soon as all of its problems
-        have converged. The default suits a CPU's cache; on a GPU use a large value.
+        have converged. ``None`` (default) picks by the default backend: 1024 on a CPU (a
+        chunk's working set stays in cache), 131072 on a GPU or TPU (enough problems to fill
+        the device; measured in ``benchmarks/RESULTS.md``).
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
@@ -111,7 +116,7 @@ class SolverOptions:
 
     max_iterations: int = 40
     tolerance: Optional[float] = None
-    chunk_size: int = 1024
+    chunk_size: Optional[int] = None
     certify_tolerance: float = 1e-3
     newton_iterations: int = 50
     compact_after: int = 8
@@ -120,12 +125,24 @@ class SolverOptions:
     def __post_init__(self):
         if int(self.max_iterations) < 1:
             raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
-        if int(self.chunk_size) < 1:
+        if self.chunk_size is not None and int(self.chunk_size) < 1:
             raise ValueError(f"chunk_size: expected >= 1, got {self.chunk_size}")
         if self.tolerance is not None and not (0 < self.tolerance < 1):
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not self.certify_tolerance >= 0:
             raise ValueError(f"certify_tolerance: expected >= 0, got {self.certify_tolerance}")
+
+
+CPU_CHUNK = 1024
+ACCELERATOR_CHUNK = 131072
+
+
+def chunk_size_of(opts: SolverOptions, cpu: int = CPU_CHUNK,
+                  accelerator: int = ACCELERATOR_CHUNK) -> int:
+    """``opts.chunk_size``, or when it is ``None`` the default of the default backend."""
+    if opts.chunk_size is not None:
+        return int(opts.chunk_size)
+    return cpu if jax.default_backend() == "cpu" else accelerator
 
 
 @jax.tree_util.register_dataclass
@@ -179,15 +196,25 @@ def _row_scales(lo, hi, n):
 def _setup(G, JT, lo, hi, wext, toff):
     """Normalized LP data in batch-last layout, written as unrolled loops over the small axes.
 
+    The wrench variables are first expressed in units of their box half-widths,
+    ``w = sigma_w * u``, and each row of the balance ``G w + w_ext = 0`` is divided by its norm
+    in those units. Changing the units of the data (forces in kN, lengths in mm) rescales
+    ``w`` and the rows of ``G`` but leaves ``u`` and the normalized balance unchanged, so the
+    QR, the null-space basis and every iteration after it see the same numbers.
+
     Args (batch-last): ``G (6, m, B)``, ``JT (n, m, B)``, ``lo, hi (p, B)`` with ``p = n + m``,
       ``wext (6, B)``, ``toff (n, B)``.
 
     Returns:
-      A dict with the null-space basis ``N (m, d, B)``, the particular solution ``wp (m, B)``,
-      ``q1 (m, 6, B)`` and ``R (6, 6, B)`` (``G^T = q1 R``), the rank tolerance, the normalized
-      rows as a list of ``d`` columns ``bcol[a] (p, B)``, the right-hand sides ``hu, hl (p, B)``
-      (normalized slacks of the upper and lower limits at ``z = 0``), ``sigma (p, B)``, and
-      flags ``rank_deficient``, ``inconsistent`` of shape ``(B,)``.
+      A dict with ``N (m, d, B)`` and ``wp (m, B)`` such that ``w = wp + N z`` spans the
+      balanced wrenches (``N = sigma_w * U / zscale`` with ``U`` an orthonormal basis of the
+      null space in ``u`` units, each column divided by the power of two ``zscale_a`` that
+      brings its normalized LP column's norm into ``[1, 2)``; ``zmax (B,)`` is the largest
+      divisor), ``q1 (m, 6, B)``, ``R (6, 6, B)``, ``row_scale (6, B)``, ``sigma (p, B)`` (the
+      normalized balance's ``G_n^T = q1 R``, ``G_n = G sigma_w / row_scale``), the rank
+      tolerance, the normalized LP rows as a list of ``d`` columns ``bcol[a] (p, B)``, the
+      right-hand sides ``hu, hl (p, B)`` (normalized slacks of the upper and lower limits at
+      ``z = 0``), and flags ``rank_deficient``, ``inconsistent`` of shape ``(B,)``.
     """
     n = JT.shape[0]
     m = G.shape[1]
@@ -196,8 +223,15 @@ def _setup(G, JT, lo, hi, wext, toff):
     eps = jnp.finfo(dtype).eps
     tiny = jnp.finfo(dtype).tiny
     rows = jnp.arange(m)[:, None]
-    # Householder QR of G^T, column by column (column j of G^T is row j of G).
-    cols = [G[j] for j in range(6)]  # each (m, B)
+    sigma = _row_scales(lo, hi, n)
+    sw = sigma[n:]  # (m, B): w = sw * u
+    # Rows of the balance in u units, each scaled to unit norm (a zero row stays zero).
+    gu = [G[j] * sw for j in range(6)]
+    rnorm = [jnp.sqrt(jnp.sum(g * g, axis=0)) for g in gu]
+    row_scale = jnp.stack([jnp.where(r > tiny, r, 1.0) for r in rnorm])  # (6, B)
+    cols = [g / row_scale[j] for j, g in enumerate(gu)]  # columns of G_n^T, each (m, B)
+    en = wext / row_scale
+    # Householder QR of G_n^T, column by column.
     vs, scales, rdiag = [], [], []
     R = [[None] * 6 for _ in range(6)]
     for j in range(6):
@@ -227,38 +261,53 @@ def _setup(G, JT, lo, hi, wext, toff):
             x = x - scales[i] * vs[i] * jnp.sum(vs[i] * x, axis=0)
         return x
     q1 = [q_column(c) for c in range(6)]
-    ncols = [q_column(c) for c in range(6, m)]
+    ucols = [q_column(c) for c in range(6, m)]  # orthonormal null-space basis, u units
     Rm = jnp.stack([jnp.stack(r) for r in R])  # (6, 6, B)
-    u = _linalg.solve_upper_t(Rm, -wext, rank_tol)
-    wp = functools.reduce(jnp.add, [q1[j] * u[j] for j in range(6)])  # (m, B)
-    resid = wext + functools.reduce(jnp.add, [G[:, k] * wp[k] for k in range(m)])
-    wscale = jnp.sqrt(jnp.sum(wext * wext, axis=0)) + gscale * jnp.sqrt(jnp.sum(wp * wp, axis=0))
-    inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (wscale + tiny)
-    sigma = _row_scales(lo, hi, n)
+    coef = _linalg.solve_upper_t(Rm, -en, rank_tol)
+    up = functools.reduce(jnp.add, [q1[j] * coef[j] for j in range(6)])  # (m, B)
+    wp = sw * up
+    # Consistency of the normalized balance (every row has unit norm or is zero).
+    resid = en + jnp.stack([jnp.sum(g * up, axis=0) for g in
+                            (gu[j] / row_scale[j] for j in range(6))])
+    escale = jnp.sqrt(jnp.sum(en * en, axis=0)) + jnp.sqrt(jnp.sum(up * up, axis=0))
+    inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
 
     def jt_times(x):  # J^T x for x (m, B) -> (n, B)
         return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(m)])
-    bcol = [jnp.concatenate([jt_times(nc), nc], axis=0) / sigma for nc in ncols]
+    # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
+    bcol = [jnp.concatenate([jt_times(sw * uc) / sigma[:n], uc], axis=0) for uc in ucols]
+    # Scale each variable so that its column has a 2-norm in [1, 2): the normal matrix then has
+    # entries of one magnitude (powers of two keep the scaling exact).
+    ncols, zscale = [], []
+    for a, c in enumerate(bcol):
+        cn = jnp.sqrt(jnp.sum(c * c, axis=0))
+        e = jnp.where(cn > tiny, jnp.floor(jnp.log2(jnp.where(cn > tiny, cn, 1.0))), 0.0)
+        sc = jnp.exp2(e).astype(dtype)
+        bcol[a] = c / sc
+        ncols.append(sw * ucols[a] / sc)
+        zscale.append(sc)
+    zmax = functools.reduce(jnp.maximum, zscale) if zscale else jnp.ones_like(gscale)
     v0 = jnp.concatenate([jt_times(wp) + toff, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
     hl = (v0 - lo) / sigma
     N = jnp.stack(ncols, axis=1) if d else jnp.zeros((m, 0, G.shape[2]), dtype)
-    return dict(N=N, wp=wp, q1=jnp.stack(q1, axis=1), R=Rm, rank_tol=rank_tol, bcol=bcol,
-                hu=hu, hl=hl, sigma=sigma, rank_deficient=rank_deficient,
-                inconsistent=inconsistent)
+    return dict(N=N, wp=wp, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
+                rank_tol=rank_tol, bcol=bcol, hu=hu, hl=hl, sigma=sigma, zmax=zmax,
+                rank_deficient=rank_deficient, inconsistent=inconsistent)
 
 
-def _z_norm_bound(hu, hl, sigma, n_box, s_low):
+def _z_norm_bound(hu, hl, zmax, n_box, s_low):
     """An upper bound of ``|z|_2`` at any point of the LP whose ``s >= s_low``.
 
-    ``N`` is orthonormal, so ``|z| = |N z| = |w - w_p|``, and every grip-wrench row keeps
-    ``(N z)_i / sigma_i`` within ``[-(hl_i - s), hu_i - s]``. This bounds the optimum's
-    ``|z|`` once a feasible ``s_low`` is known, which turns an inexact dual (``A^T lam = c``
-    up to a residual ``r``) into a rigorous bound: ``optimum <= h^T lam + |r_z| |z*| + ...``.
+    The box rows of the LP are the rows of ``U D^{-1}`` with ``U`` orthonormal and ``D`` the
+    column divisors (at most ``zmax``), so ``|D^{-1} z| = |U D^{-1} z|``, and every box row
+    keeps ``(B z)_i`` within ``[-(hl_i - s), hu_i - s]``. This bounds the optimum's ``|z|``
+    once a feasible ``s_low`` is known, which turns an inexact dual (``A^T lam = c`` up to a
+    residual ``r``) into a rigorous bound: ``optimum <= h^T lam + |r_z| |z*| + ...``.
     """
-    hu, hl, sigma = hu[-n_box:], hl[-n_box:], sigma[-n_box:]
-    reach = sigma * jnp.maximum(jnp.maximum(hu, hl) - s_low[None], 0.0)
-    return jnp.sqrt(jnp.sum(reach * reach, axis=0))
+    hu, hl = hu[-n_box:], hl[-n_box:]
+    reach = jnp.maximum(jnp.maximum(hu, hl) - s_low[None], 0.0)
+    return zmax * jnp.sqrt(jnp.sum(reach * reach, axis=0))
 
 
 def _normal_matrix(bcol, w_up, w_lo, w_cap):
@@ -296,8 +345,10 @@ def _ipm(setup, opts: SolverOptions, tol):
     """Mehrotra predictor-corrector on ``max s  s.t.  B z + s <= hu, -B z + s <= hl, s <= 1``.
 
     The start is primal feasible (``z = 0``, ``s`` 0.3 below the smallest slack) and dual
-    feasible (all multipliers ``1 / (2p + 1)``), and every step keeps both, so the loop tracks
-    only the complementarity; the duality gap bounds the error of ``s``.
+    feasible (all multipliers ``1 / (2p + 1)``), and every step keeps both in exact
+    arithmetic, so the loop runs until the complementarity (the duality gap) is within the
+    tolerance. Round-off is handled on both sides: the primal residual of the carried slacks
+    is fed back into each step, the dual residual is accounted for in the final certificate.
     """
     bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
     d = len(bcol)
@@ -322,53 +373,67 @@ def _ipm(setup, opts: SolverOptions, tol):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
     n_box = setup["N"].shape[0]
-    sigma_all = setup["sigma"]
+    zmax = setup["zmax"]
 
-    def residuals(bcol, hu, hl, sig, st):
-        """Dual residuals and their scale; zero in exact arithmetic, kept in check in float32.
+    # The start is exactly dual feasible and the Newton steps keep it so in exact arithmetic;
+    # round-off in late, ill-conditioned steps leaves a dual residual r_d. In float64 it is
+    # fed back into each step (the normal equations are accurate enough for that to cancel
+    # it). In float32 it is not: there the feedback chases round-off and can throw a nearly
+    # optimal iterate far off; the residual only enters the certificate (dual_slop), and
+    # _polish corrects the multipliers where that certificate fails.
+    dual_feedback = dtype == jnp.float64
 
-        The primal residual is not tracked: the slacks are updated consistently with ``z`` and
-        ``s``, and the margin returned is recomputed from ``z`` at the end, so a drift of the
-        slacks cannot make it wrong. The dual residual is fed back into every Newton step, so
-        that the duality gap stays a valid bound on the error.
-        """
-        dl = st["lu"] - st["ll"]
-        rdz = [-g for g in _bty(bcol, dl)]
+    def dual_residual(bcol, st):
+        rdz = [-g for g in _bty(bcol, st["lu"] - st["ll"])]
         rds = 1.0 - jnp.sum(st["lu"] + st["ll"], axis=0) - st["lc"]
-        # For any primal point x, c'x <= h'lambda + r_d'x: the gap plus |r_d| |x*| bounds the
-        # distance of the current s to the optimum, with |z*| bounded by _z_norm_bound.
+        return rdz, rds
+
+    def dual_slop(st):
+        """How much the dual residual can add to the gap's bound on the error of ``s``.
+
+        For any primal point ``x``, ``c'x <= h'lambda + r_d'x``, so the gap plus
+        ``|r_d| |x*|`` (``|z*|`` bounded by :func:`_z_norm_bound`) bounds the distance of ``s``
+        to the optimum.
+        """
+        rdz, rds = dual_residual(bcol, st)
         rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
-        slop = rz * _z_norm_bound(hu, hl, sig, n_box, st["s"]) + jnp.abs(rds) * (1.0 + jnp.abs(st["s"]))
-        return rdz, rds, slop
+        return (rz * _z_norm_bound(hu, hl, zmax, n_box, st["s"])
+                + jnp.abs(rds) * (1.0 + jnp.abs(st["s"])))
 
-    def converged_with(st, res):
-        return gap(st) + res[2] <= tol * (1.0 + jnp.abs(st["s"]))
-
-    def stalled(st):
-        # Complementarity far below the tolerance while the dual residual (round-off in the
-        # normal equations) keeps the bound above it: more iterations only underflow.
-        return gap(st) <= 1e-3 * tol * (1.0 + jnp.abs(st["s"]))
+    def small_gap(st):
+        return gap(st) <= tol * (1.0 + jnp.abs(st["s"]))
 
     def max_step(x, dx):
         ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
-    def step(bcol, hu, hl, sig, st):
-        rdz, rds, _ = st["res"]
+    def step(bcol, hu, hl, st):
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
+        # Primal residuals of the carried slacks: zero in exact arithmetic, but in float32 a
+        # long step along a badly conditioned direction leaves the slacks out of step with
+        # z. Feeding them back makes each step remove a fraction ``ap`` of the drift instead
+        # of letting it accumulate (without it, z could end far from the slacks' point).
+        bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(su)
+        rpu = hu - bz - st["s"] - su
+        rpl = hl + bz - st["s"] - sl
+        rpc = 1.0 - st["s"] - sc
         mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
+        if dual_feedback:
+            rdz, rds = dual_residual(bcol, st)
+        else:
+            rdz, rds = [0.0] * d, 0.0
 
         def direction(rcu, rcl, rcc):
-            qu, ql, qc = rcu / su, rcl / sl, rcc / sc
+            qu, ql, qc = (rcu - lu * rpu) / su, (rcl - ll * rpl) / sl, (rcc - lc * rpc) / sc
             rhs = [r - g for r, g in zip(rdz, _bty(bcol, qu - ql))]
             rhs.append(rds - (jnp.sum(qu + ql, axis=0) + qc))
             dx = barrier(_linalg.cholesky_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
             bdz = _bz(bcol, dz) if d else jnp.zeros_like(su)
-            dsu = -bdz - ds
-            dsl = bdz - ds
-            dsc = -ds
+            dsu = rpu - bdz - ds
+            dsl = rpl + bdz - ds
+            dsc = rpc - ds
             return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
 
         def steps(dsu, dsl, dsc, dlu, dll, dlc):
@@ -404,41 +469,39 @@ def _ipm(setup, opts: SolverOptions, tol):
                                      {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-        res = residuals(bcol, hu, hl, sig, out)
-        out["res"] = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw), st["res"], res)
-        out["conv"] = converged_with(out, out["res"])
-        out["done"] = st["done"] | ~finite | out["conv"] | stalled(out)
+        # Stop once the complementarity is within the tolerance: whether the dual residual
+        # lets that bound the error is decided at the end (dual_slop), and if not, the
+        # polish certifies the vertex the iterate identifies.
+        out["done"] = st["done"] | ~finite | small_gap(out)
         return out
 
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
 
-    def run(bcol, hu, hl, sig, st, n_iter):
+    def run(bcol, hu, hl, st, n_iter):
         def body(carry):
             st, k = carry
-            return step(bcol, hu, hl, sig, st), k + 1
+            return step(bcol, hu, hl, st), k + 1
 
         def cond(carry):
             st, k = carry
             return (k < n_iter) & jnp.any(running(st))
         return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
 
-    state0["res"] = residuals(bcol, hu, hl, sigma_all, state0)
-    state0["conv"] = converged_with(state0, state0["res"])
-    state0["done"] = state0["conv"]
+    state0["done"] = small_gap(state0)
     # Phase 1: the whole chunk, until most problems have converged.
-    st = run(bcol, hu, hl, sigma_all, state0, min(opts.compact_after, max_it))
+    st = run(bcol, hu, hl, state0, min(opts.compact_after, max_it))
     # Phase 2: the few slow problems only, gathered into a sub-batch of a fixed size, a few
     # iterations at a time, so that the fast majority stops costing work.
     sub = max(1, nb // 8)
     if opts.compact_after < max_it and sub == nb:  # too small a chunk to compact
-        st = run(bcol, hu, hl, sigma_all, st, max_it)
+        st = run(bcol, hu, hl, st, max_it)
     elif opts.compact_after < max_it:
         def outer_body(st):
             idx = jnp.argsort(~running(st))[:sub]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
             small = jax.tree_util.tree_map(take, st)
-            small = run([take(c) for c in bcol], take(hu), take(hl), take(sigma_all), small, 4)
+            small = run([take(c) for c in bcol], take(hu), take(hl), small, 4)
             return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
         st = jax.lax.while_loop(lambda st: jnp.any(running(st)), outer_body, st)
     # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
@@ -451,9 +514,11 @@ def _ipm(setup, opts: SolverOptions, tol):
     true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm) * st["lu"] + jnp.abs(hl + bz - s_ipm) * st["ll"], axis=0)
                 + jnp.abs(1.0 - s_ipm) * st["lc"])
     scale = 1.0 + jnp.abs(s_primal)
-    honest = (true_gap + st["res"][2] <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
+    slop = dual_slop(st)
+    conv = small_gap(st) & (gap(st) + slop <= tol * (1.0 + jnp.abs(s_ipm)))
+    honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
     st["s"] = s_primal
-    return st, st["conv"] & honest & ~st["bad"]
+    return st, conv & honest & ~st["bad"]
 
 
 def _gauss_solve(a, b):
@@ -550,7 +615,7 @@ def _polish(setup, st, tol):
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
     rd2 = dual_residual(lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = (rz * _z_norm_bound(hu, hl, setup["sigma"], setup["N"].shape[0], s_best)
+    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["N"].shape[0], s_best)
             + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
     cert = jnp.isfinite(dual_bound) & (dual_bound - s_best <= 10 * tol * (1.0 + jnp.abs(s_best)))
@@ -560,13 +625,17 @@ def _polish(setup, st, tol):
 
 
 def _multipliers(setup, G, JT, pu, pl):
-    """Equality multipliers ``y`` from stationarity in ``w``: ``G^T y = -d/dw sum pi g``."""
+    """Equality multipliers ``y`` from stationarity in ``w``: ``G^T y = -d/dw sum pi g``.
+
+    Solved through the normalized balance: ``G^T = sigma_w^{-1} G_n^T row_scale`` with
+    ``G_n^T = q1 R``, so ``y = -row_scale^{-1} R^{-1} q1^T (sigma_w * d/dw ...)``.
+    """
     sigma = setup["sigma"]
     n = JT.shape[0]
     c = (pl - pu) / sigma  # d g / d v for each row, summed over both sides, (p, B)
-    gw = jnp.sum(JT * c[:n, None, :], axis=0) + c[n:]  # (m, B)
+    gw = (jnp.sum(JT * c[:n, None, :], axis=0) + c[n:]) * sigma[n:]  # (m, B), u units
     qtg = jnp.sum(setup["q1"] * gw[:, None, :], axis=0)  # (6, B)
-    return -_linalg.solve_upper(setup["R"], qtg, setup["rank_tol"])
+    return -_linalg.solve_upper(setup["R"], qtg, setup["rank_tol"]) / setup["row_scale"]
 
 
 def _lagrangian(data, w, pu, pl, y):
@@ -792,28 +861,31 @@ def _run_chunked(fn, arrays, chunk_size):
     return tuple(_from_chunks(o, total) for o in outs)
 
 
-def _run_sharded(fn, arrays, chunk_size):
-    """:func:`_run_chunked` spread over every local device along the batch axis.
+def _run_sharded(fn, arrays, chunk_size, run_chunked=None):
+    """``run_chunked`` (default :func:`_run_chunked`) spread over every local device.
 
-    Each device solves a contiguous slice of the flat batch in its own chunks; problems are
-    independent and each one's arithmetic does not depend on its neighbours, so the answers
-    are those of one device. With one device this is :func:`_run_chunked`.
+    ``arrays`` is any pytree of arrays sharing the leading (flat batch) axis. Each device
+    solves a contiguous slice of the batch in its own chunks; problems are independent and
+    each one's arithmetic does not depend on its neighbours, so the answers are those of one
+    device. With one device this is ``run_chunked`` itself.
     """
+    run_chunked = _run_chunked if run_chunked is None else run_chunked
     devices = jax.local_devices()
     nd = len(devices)
-    total = arrays[0].shape[0]
+    total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
     if nd == 1 or total < 2 * nd:
-        return _run_chunked(fn, arrays, chunk_size)
+        return run_chunked(fn, arrays, chunk_size)
     per = -(-total // nd)
     pad = per * nd - total
     if pad:
-        arrays = tuple(jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
-                       for a in arrays)
+        arrays = jax.tree_util.tree_map(
+            lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0),
+            arrays)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec("batch")
-    sharded = jax.shard_map(lambda *a: _run_chunked(fn, a, chunk_size), mesh=mesh,
-                            in_specs=spec, out_specs=spec, check_vma=False)
-    return tuple(o[:total] for o in sharded(*arrays))
+    sharded = jax.shard_map(lambda a: run_chunked(fn, a, chunk_size), mesh=mesh,
+                            in_specs=(spec,), out_specs=spec, check_vma=False)
+    return jax.tree_util.tree_map(lambda o: o[:total], sharded(arrays))
 
 
 def _to_batch_last(arrays):
@@ -846,7 +918,7 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
         fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
     run = _run_sharded if opts.shard else _run_chunked
     margin, w, torques, status, iters, pu, pl, y = run(
-        fn, (G, JT, tlo, thi, wlo, whi, wext, toff), opts.chunk_size)
+        fn, (G, JT, tlo, thi, wlo, whi, wext, toff), chunk_size_of(opts))
     return margin, w, torques, status, iters, pu, pl, y
 
 

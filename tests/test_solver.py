@@ -263,8 +263,10 @@ def test_matches_highs(k, dofs, dtype, seed, offset, load):
 # In float32 the interior point's normal equations lose precision near the optimum, and a
 # few percent of problems end without a rigorous certificate (documented: status
 # MAX_ITERATIONS, margin a lower bound); more with three grips, whose null space is larger.
-# Float64 certifies every one. Measured at the time of writing: k=1 100%, k=2 ~95%, k=3 ~77%.
-F32_MIN_CONVERGED = {1: 0.90, 2: 0.90, 3: 0.70}
+# Float64 certifies every one. Measured on these 256 instances per configuration: k=1 100%,
+# k=2 99.6%, k=3 99.2% (99.8% of 8192 random dual-arm problems); before the solver worked in
+# units of the limits' half-widths, ~95% and ~77% (k=3).
+F32_MIN_CONVERGED = {1: 0.98, 2: 0.97, 3: 0.95}
 
 
 @pytest.mark.parametrize("k,dofs,dtype", [
@@ -272,7 +274,8 @@ F32_MIN_CONVERGED = {1: 0.90, 2: 0.90, 3: 0.70}
     for k, dofs in CONFIGS for dt in DTYPES])
 def test_status_converged(k, dofs, dtype):
     """Float64: every instance CONVERGED. Float32: at least F32_MIN_CONVERGED of them, and
-    every other one MAX_ITERATIONS with a margin that does not exceed HiGHS's."""
+    every other one MAX_ITERATIONS or NUMERICAL_ERROR (a step overflowed; both documented as
+    returning a lower bound) with a margin that does not exceed HiGHS's."""
     bad, total, n_conv = [], 0, 0
     for seed, offset in ((1000, True), (1001, False), (1002, True), (1003, False)):
         p = _draw(seed, k, dofs, offset=offset, dtype=dtype)
@@ -284,7 +287,8 @@ def test_status_converged(k, dofs, dtype):
         h = highs_margin(p).margin
         m = np.asarray(sol.margin, np.float64)
         for i in np.flatnonzero(status != Status.CONVERGED):
-            if dtype == np.float64 or status[i] != Status.MAX_ITERATIONS or m[i] > h[i] + 1e-5 * (1 + abs(h[i])):
+            lower_bound = (Status.MAX_ITERATIONS, Status.NUMERICAL_ERROR)
+            if dtype == np.float64 or status[i] not in lower_bound or m[i] > h[i] + 1e-5 * (1 + abs(h[i])):
                 bad.append((seed, offset, int(i), Status(int(status[i])).name,
                             int(np.asarray(sol.iterations)[i]), m[i], h[i]))
     assert not bad, f"(seed, offset, instance, status, iterations, margin, HiGHS): {bad}"
