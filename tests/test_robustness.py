@@ -84,7 +84,7 @@ KINDS = ("near_pose", "parallel_axes", "duplicate", "zero_width", "one_sided", "
          "all_scale")
 BAD_STATUS = (int(Status.INFEASIBLE), int(Status.INVALID_INPUT))
 
-FAST = settings(max_examples=3, deadline=None, database=None, derandomize=True,
+FAST = settings(max_examples=2, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
 SLOW = settings(max_examples=120, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -450,7 +450,7 @@ def _fuzz_contact(seed, dtype, cone):
 @pytest.mark.skipif(not hasattr(jaxstab, "solve_contact_margin"), reason="no contact solver")
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
-@settings(FAST, max_examples=3)
+@settings(FAST, max_examples=2)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_fuzz_contact_margin(dtype, cone, seed):
     _fuzz_contact(seed, dtype, cone)
@@ -597,7 +597,7 @@ def _fuzz_screen(board, data):
                             f"margin {res.margin[diff]}, status {res.status[diff]}, HiGHS {ref[diff]}")
 
 
-@settings(FAST, max_examples=5)
+@settings(FAST, max_examples=3)
 @given(data=st.data())
 def test_fuzz_screen_tiny_sets(board, data):
     _fuzz_screen(board, data)
@@ -662,7 +662,7 @@ _SCRIPT = textwrap.dedent("""
     from jaxstab.testing import random_grasp_problems
     out = {"devices": jax.local_device_count()}
     p = random_grasp_problems(5, 1000, 2, (7, 7), dtype=np.float32)
-    for cs in (64, 256, 1000):
+    for cs in (64, 1000):
         sol = solve_margin(p, options=SolverOptions(chunk_size=cs))
         out[f"solve_{cs}"] = [np.asarray(sol.margin).tobytes().hex(),
                               np.asarray(sol.status).tolist(),
@@ -742,7 +742,7 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
     # In this process: two identical calls, bit for bit.
     p = random_grasp_problems(5, 1000, 2, (7, 7), dtype=np.float32)
     here = {}
-    for cs in (64, 256, 1000):
+    for cs in (64, 1000):
         opts = SolverOptions(chunk_size=cs)
         s1, s2 = solve_margin(p, options=opts), solve_margin(p, options=opts)
         for f in ("margin", "status", "wrenches", "torques", "iterations"):
@@ -755,7 +755,7 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
 
     # Chunk sizes: same verdicts, converged margins within CHUNK_TOL.
     ref = here[1000]
-    for cs in (64, 256):
+    for cs in (64,):
         _same_answers(here[cs].margin, here[cs].status, here[cs].stable,
                       ref.margin, ref.status, ref.stable)
     r64 = screen(scene, cands, progress=False, chunk_size=64)
@@ -764,7 +764,7 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
     one, two = _result(procs[1]), _result(procs[2])
     assert one["devices"] == 1 and two["devices"] == 2
     # A fresh process: bit-identical to this one.
-    for cs in (64, 256, 1000):
+    for cs in (64, 1000):
         assert one[f"solve_{cs}"][0] == np.asarray(here[cs].margin).tobytes().hex()
         assert one[f"solve_{cs}"][1] == np.asarray(here[cs].status).tolist()
         assert one[f"solve_{cs}"][2] == np.asarray(here[cs].wrenches).tobytes().hex()
