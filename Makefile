@@ -23,8 +23,12 @@ $(VENV)/.bench: $(VENV)/.test
 demo: $(VENV)/.core
 	$(PY) -m jaxstab demo
 
+# The robustness suite runs in a process of its own: it compiles many shapes, and the rest of
+# the suite then starts from a fresh XLA state (one run of everything in one process ended in
+# a segmentation fault inside XLA's compiler).
 test: $(VENV)/.test
-	$(PY) -m pytest -q -p no:cacheprovider
+	$(PY) -m pytest -q -p no:cacheprovider --ignore=tests/test_robustness.py
+	$(PY) -m pytest -q -p no:cacheprovider tests/test_robustness.py
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench
