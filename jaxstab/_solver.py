@@ -8,7 +8,9 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    ``g_i(w) >= s`` with ``g_i`` the normalized slack: ``(hi_i - v_i) / sigma_i`` and
    ``(v_i - lo_i) / sigma_i``. The margin is then ``max_w min(1, min_i g_i(w))`` subject to the
    balance ``G w + w_ext = 0``, and every number the solver sees is of order one.
-2. **Eliminate the balance.** A Householder QR of ``G^T`` (unrolled, once per problem) gives
+2. **Eliminate the balance.** With the wrench variables in units of their box half-widths and
+   each balance row scaled to unit norm (so that nothing below depends on the units of the
+   data), a Householder QR of the normalized ``G^T`` (unrolled, once per problem) gives
    an orthonormal basis ``N`` of the null space of ``G`` and the least-norm particular
    solution ``w_p``; with ``w = w_p + N z`` the LP has ``6k - 5`` free variables ``(z, s)``
    and only inequalities. The identity rows of the wrench box become the rows of ``N``: the
@@ -18,8 +20,7 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    feasible (equal multipliers), so both residuals stay at round-off (the primal one is fed
    back into the steps, the dual one enters the certificate) and the duality gap, which is in
    margin units, bounds the error of the returned margin. Each variable ``z_a`` is scaled by
-   a power of two so that its column has unit norm: the iterations do not depend on the
-   units of the data. Each iteration forms
+   a power of two so that its column has unit norm. Each iteration forms
    the ``(6k-5)``-square normal matrix and factors it with an unrolled Cholesky, vectorized
    over the batch (batch-last layout, see :mod:`jaxstab._linalg`), so no LAPACK call is made
    per problem. The batch is processed in chunks; each chunk iterates until all of its
@@ -229,7 +230,8 @@ def _setup(G, JT, lo, hi, wext, toff):
     gu = [G[j] * sw for j in range(6)]
     rnorm = [jnp.sqrt(jnp.sum(g * g, axis=0)) for g in gu]
     row_scale = jnp.stack([jnp.where(r > tiny, r, 1.0) for r in rnorm])  # (6, B)
-    cols = [g / row_scale[j] for j, g in enumerate(gu)]  # columns of G_n^T, each (m, B)
+    gn = [g / row_scale[j] for j, g in enumerate(gu)]  # rows of G_n = columns of G_n^T
+    cols = list(gn)  # overwritten by the QR
     en = wext / row_scale
     # Householder QR of G_n^T, column by column.
     vs, scales, rdiag = [], [], []
@@ -267,8 +269,7 @@ def _setup(G, JT, lo, hi, wext, toff):
     up = functools.reduce(jnp.add, [q1[j] * coef[j] for j in range(6)])  # (m, B)
     wp = sw * up
     # Consistency of the normalized balance (every row has unit norm or is zero).
-    resid = en + jnp.stack([jnp.sum(g * up, axis=0) for g in
-                            (gu[j] / row_scale[j] for j in range(6))])
+    resid = en + jnp.stack([jnp.sum(g * up, axis=0) for g in gn])
     escale = jnp.sqrt(jnp.sum(en * en, axis=0)) + jnp.sqrt(jnp.sum(up * up, axis=0))
     inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
 
@@ -337,6 +338,11 @@ def _bty(bcol, y):
     return [jnp.sum(c * y, axis=0) for c in bcol]
 
 
+def _dual_residual(bcol, lu, ll, lc):
+    """``c - A^T lam`` of the LP, as ``d`` components for ``z`` then the one for ``s``."""
+    return [-g for g in _bty(bcol, lu - ll)] + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
+
+
 # ---------------------------------------------------------------------------------------------
 # The interior-point method on one chunk.
 
@@ -383,11 +389,6 @@ def _ipm(setup, opts: SolverOptions, tol):
     # _polish corrects the multipliers where that certificate fails.
     dual_feedback = dtype == jnp.float64
 
-    def dual_residual(bcol, st):
-        rdz = [-g for g in _bty(bcol, st["lu"] - st["ll"])]
-        rds = 1.0 - jnp.sum(st["lu"] + st["ll"], axis=0) - st["lc"]
-        return rdz, rds
-
     def dual_slop(st):
         """How much the dual residual can add to the gap's bound on the error of ``s``.
 
@@ -395,7 +396,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         ``|r_d| |x*|`` (``|z*|`` bounded by :func:`_z_norm_bound`) bounds the distance of ``s``
         to the optimum.
         """
-        rdz, rds = dual_residual(bcol, st)
+        *rdz, rds = _dual_residual(bcol, st["lu"], st["ll"], st["lc"])
         rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
         return (rz * _z_norm_bound(hu, hl, zmax, n_box, st["s"])
                 + jnp.abs(rds) * (1.0 + jnp.abs(st["s"])))
@@ -420,7 +421,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
         if dual_feedback:
-            rdz, rds = dual_residual(bcol, st)
+            *rdz, rds = _dual_residual(bcol, lu, ll, lc)
         else:
             rdz, rds = [0.0] * d, 0.0
 
@@ -602,18 +603,14 @@ def _polish(setup, st, tol):
     # correction enters the bound through |x|.
     lu, ll, lc = st["lu"], st["ll"], st["lc"]
 
-    def dual_residual(lu, ll, lc):
-        rz = [-g for g in _bty(bcol, lu - ll)]
-        return rz + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
-
     for _ in range(2):
         mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
-        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), dual_residual(lu, ll, lc))
+        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), _dual_residual(bcol, lu, ll, lc))
         bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
         lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
         ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
-    rd2 = dual_residual(lu, ll, lc)
+    rd2 = _dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
     slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["N"].shape[0], s_best)
             + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
