@@ -6,9 +6,11 @@ hundreds of microseconds per problem; the per-problem time of a loop does not de
 batch). Reports compile time and steady-state time separately, microseconds per problem, the
 speed-up over the faster exact loop, and verdict/margin agreement on the subset.
 
-    python benchmarks/contacts.py [--n 10000] [--ref 500]
+    python benchmarks/contacts.py [--n 10000] [--ref 500] [--baseline] [--out PATH]
 
-Writes ``benchmarks/results/contacts.json``.
+``--baseline`` also times both cones with the compaction of slow problems turned off
+(``compact_after = max_iterations``: every chunk iterates until its slowest problem is done),
+in the same run. Writes ``benchmarks/results/contacts.json`` unless ``--out`` is given.
 """
 
 from __future__ import annotations
@@ -36,6 +38,9 @@ def main():
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--ref", type=int, default=500, help="problems solved by each reference loop")
     ap.add_argument("--chunk", type=int, default=512)
+    ap.add_argument("--baseline", action="store_true",
+                    help="also time both cones without compaction (compact_after = max_iterations)")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "contacts.json"))
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     kw = random_problems(rng, args.n, c=8, grips=2)
@@ -54,7 +59,12 @@ def main():
     except Exception:  # pragma: no cover
         pass
     res = {}
-    for cone in ("exact", "pyramid"):
+    variants = [(cone, cone, opts) for cone in ("exact", "pyramid")]
+    out["compact_after"] = opts.compact_after
+    if args.baseline:
+        off = jaxstab.SolverOptions(chunk_size=args.chunk, compact_after=opts.max_iterations)
+        variants += [(cone + "_no_compaction", cone, off) for cone in ("exact", "pyramid")]
+    for name, cone, opts in variants:
         t0 = time.perf_counter()
         sol = jaxstab.solve_contact_margin(prob, cone=cone, options=opts)
         sol.margin.block_until_ready()
@@ -67,12 +77,13 @@ def main():
             times.append(time.perf_counter() - t0)
         steady = min(times)
         st = np.bincount(np.asarray(sol.status), minlength=7).tolist()
-        res[cone] = dict(first_call_s=first, steady_s=steady, us_per_problem=1e6 * steady / args.n,
+        res[name] = dict(first_call_s=first, steady_s=steady, us_per_problem=1e6 * steady / args.n,
                          status_counts=st, mean_iterations=float(np.mean(np.asarray(sol.iterations))),
                          stable_fraction=float(np.mean(np.asarray(sol.stable))),
                          margin=np.asarray(sol.margin))
-        print(f"jaxstab {cone}: first call {first:.1f} s, steady {steady:.2f} s = "
-              f"{res[cone]['us_per_problem']:.1f} us/problem, status {st}")
+        print(f"jaxstab {name}: first call {first:.1f} s, steady {steady:.2f} s = "
+              f"{res[name]['us_per_problem']:.1f} us/problem, status {st}, "
+              f"mean iterations {res[name]['mean_iterations']:.1f}")
     # reference loops on a subset
     sub = range(min(args.ref, args.n))
     refs = {}
@@ -112,7 +123,7 @@ def main():
     print(f"speed-up exact vs Clarabel loop: {out['speedup_exact_vs_clarabel_loop']:.1f}x "
           f"(solve only: {out['speedup_exact_vs_clarabel_solve_only']:.1f}x); pyramid vs HiGHS loop: "
           f"{out['speedup_pyramid_vs_highs_loop']:.1f}x")
-    path = os.path.join(os.path.dirname(__file__), "results", "contacts.json")
+    path = args.out
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as fh:
         json.dump(out, fh, indent=2)

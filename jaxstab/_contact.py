@@ -344,12 +344,12 @@ def _default_tol(dtype):
 _INF_MARGIN = -1e30
 
 
-def _chunk(cone, sides, max_it, tol, a):
+def _chunk(cone, sides, max_it, compact, tol, a):
     """One chunk (flat batch-first arrays in, batch-first outputs)."""
     invalid, a = _sanitize(a)
     raw = _raw_batch_last(a)
     nd = cs.normalize(raw)
-    x, y, lam, s, conv, bad, iters, inconsistent = cs.ipm(nd, cone, sides, max_it, tol)
+    x, y, lam, s, conv, bad, iters, inconsistent = cs.ipm(nd, cone, sides, max_it, tol, compact_after=compact)
     infeasible = inconsistent & ~invalid
     unusable = invalid | infeasible
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
@@ -393,18 +393,18 @@ def _run_chunked(fn, arrays, chunk_size):
     return jax.tree_util.tree_map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:total], outs)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5))
-def _solve_flat(cone, sides, max_it, tol, chunk, shard, arrays):
-    fn = functools.partial(_chunk, cone, sides, max_it, tol)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5, 6))
+def _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays):
+    fn = functools.partial(_chunk, cone, sides, max_it, compact, tol)
     if shard:   # spread over the local devices, as solve_margin does
         return _run_sharded(fn, arrays, chunk, _run_chunked)
     return _run_chunked(fn, arrays, chunk)
 
 
 @_solve_flat.defjvp
-def _solve_flat_jvp(cone, sides, max_it, tol, chunk, shard, primals, tangents):
+def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, primals, tangents):
     (arrays,), (darrays,) = primals, tangents
-    outs = _solve_flat(cone, sides, max_it, tol, chunk, shard, arrays)
+    outs = _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays)
     s, f, wr, status, iters, x, y, lam = outs
     consts = jax.tree_util.tree_map(jax.lax.stop_gradient, (x, y, lam))
     T = lambda t: jnp.moveaxis(t, 0, -1)
@@ -433,7 +433,7 @@ def _solve_flat_jvp(cone, sides, max_it, tol, chunk, shard, primals, tangents):
     return outs, tangent_out
 
 
-_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1, 2, 3, 4, 5))
+_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1, 2, 3, 4, 5, 6))
 
 
 def _phi(s):
@@ -458,7 +458,8 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         (exact) or HiGHS (pyramid), and use that answer (status ``CERTIFIED``). Needs
         concrete input; replaced margins carry no gradient.
       options: :class:`~jaxstab.SolverOptions` (``max_iterations``, ``tolerance`` (default
-        ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``certify_tolerance``).
+        ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``compact_after``,
+        ``certify_tolerance``, ``shard``).
 
     Returns:
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
@@ -483,9 +484,9 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         zi = jnp.zeros(batch, jnp.int32)
         return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
-    s, f, wr, status, iters, _, _, _ = _solve_flat_jit(cone, sides, int(opts.max_iterations),
-                                                       float(tol), chunk, bool(opts.shard),
-                                                       arrays)
+    s, f, wr, status, iters, _, _, _ = _solve_flat_jit(
+        cone, sides, int(opts.max_iterations), int(opts.compact_after), float(tol), chunk,
+        bool(opts.shard), arrays)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),

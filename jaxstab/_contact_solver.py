@@ -158,6 +158,11 @@ def _half_width(lo, hi):
     return jnp.maximum(r, 1e-6 * jnp.maximum(mag, gmax) + 1e3 * jnp.finfo(r.dtype).tiny)
 
 
+def balance_of_s(nd):
+    """The balance column ``a_s = sum_i A_i e_0`` of ``s``, ``(6, B)`` (see :class:`_Maps`)."""
+    return jnp.stack([_sum0(nd["Ac"][r][0]) for r in range(6)])
+
+
 # ---------------------------------------------------------------------------------------------
 # The linear maps A, G and their transposes, on x = dict(n, u1, u2 (c, B), w (m, B), s (B,)).
 
@@ -179,7 +184,7 @@ class _Maps:
         self.grips = "Aw" in nd
         self.torques = "K" in nd
         self.fmax = "fmax_hat" in nd
-        self.a_s = jnp.stack([_sum0(self.Ac[r][0]) for r in range(6)])  # (6, B)
+        self.a_s = nd["a_s"] if "a_s" in nd else balance_of_s(nd)  # (6, B)
         dtype = self.b.dtype
         if cone == "pyramid":
             ang = [(2 * j + 1) * math.pi / sides for j in range(sides)]
@@ -453,8 +458,16 @@ def _tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
 
 
-def ipm(nd, cone, sides, max_iterations, tol, refine=1):
-    """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters)``."""
+def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
+    """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
+
+    The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
+    compaction); then the problems still running are gathered, an eighth of the chunk at a
+    time, and iterated there a few steps at a time, so that a slow tail (the SOCP needs 6 to
+    30 iterations) does not keep the whole chunk iterating. Each problem's arithmetic is the
+    same either way.
+    """
+    nd = dict(nd, a_s=balance_of_s(nd))
     mp = _Maps(nd, cone, sides)
     b = nd["b"]
     dtype = b.dtype
@@ -467,6 +480,7 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
     has_soc = "soc" in h
     grips = mp.grips
     barrier = jax.lax.optimization_barrier
+    compact_after = max_iterations if compact_after is None else min(compact_after, max_iterations)
 
     # degree of the cone and the start
     nu = (c if has_soc else 0) + sum(int(h[k].size // B) for k in lp_keys)
@@ -497,159 +511,168 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
 
     cvec_s = -1.0
 
-    def residuals(x, y, z, lam):
-        rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
-        rx["s"] = rx["s"] + cvec_s
-        ry = mp.A(x) - b
-        gx = mp.G(x)
-        rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
-        return rx, ry, rz
+    def kernels(nd):
+        """The iteration's functions on the batch ``nd`` (the chunk or a gathered part)."""
+        mp = _Maps(nd, cone, sides)
+        b = nd["b"]
+        B = b.shape[1]
+        h = mp.h()
 
-    def gap_of(z, lam):
-        g = jnp.zeros((B,), dtype)
-        for k in lp_keys:
-            g = g + _sum_all(z[k] * lam[k])
-        if has_soc:
-            g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
-        return g
+        def residuals(x, y, z, lam):
+            rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
+            rx["s"] = rx["s"] + cvec_s
+            ry = mp.A(x) - b
+            gx = mp.G(x)
+            rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
+            return rx, ry, rz
 
-    def maxabs(tree):
-        leaves = jax.tree_util.tree_leaves(tree)
-        return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
-
-    def converged(x, rx, ry, rz, z, lam):
-        g = gap_of(z, lam)
-        scale = 1.0 + jnp.abs(x["s"])
-        # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
-        # forces of a braced object make a small r_x matter)
-        xr = _add([_sum_all(x[k] * rx[k]) for k in x])
-        return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
-                & (maxabs((ry, rz)) <= tol * 10))
-
-    def merit_of(x, rx, ry, rz, z, lam):
-        return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
-
-    def step(st):
-        x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
-        rx, ry, rz = residuals(x, y, z, lam)
-        # scalings
-        Dlp = {k: lam[k] / z[k] for k in lp_keys}
-        Wlp = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
-        vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
-        if has_soc:
-            sc = _nt(z["soc"], lam["soc"], tiny)
-            M = _soc_Winv2(sc)
-            vsoc = _soc_W(sc, lam["soc"])
-        else:
-            sc = M = vsoc = None
-        fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
-
-        def wmul(vals):  # W x per group
-            out = {k: Wlp[k] * vals[k] for k in lp_keys}
-            if has_soc:
-                out["soc"] = _soc_W(sc, vals["soc"])
-            return out
-
-        def winvmul(vals):
-            out = {k: vals[k] / Wlp[k] for k in lp_keys}
-            if has_soc:
-                out["soc"] = _soc_W(sc, vals["soc"], inverse=True)
-            return out
-
-        def minv2(vals):  # W^-2 x
-            out = {k: Dlp[k] * vals[k] for k in lp_keys}
-            if has_soc:
-                out["soc"] = _soc_W(sc, _soc_W(sc, vals["soc"], inverse=True), inverse=True)
-            return out
-
-        def vdiv(rc):
-            out = {k: rc[k] / vlp[k] for k in lp_keys}
-            if has_soc:
-                out["soc"] = _jordan_div(vsoc, rc["soc"], tiny)
-            return out
-
-        def newton(rc):
-            wvr = wmul(vdiv(rc))
-            q = jax.tree_util.tree_map(jnp.add, rz, wvr)
-            gtq = mp.GT(minv2(q))
-            rhs = jax.tree_util.tree_map(lambda a, g: -a - g, rx, gtq)
-            dx, dy = _solve(mp, fac, rhs, -ry, grips)
-            for _ in range(refine):  # iterative refinement on the reduced KKT system
-                hdx = jax.tree_util.tree_map(jnp.add, mp.GT(minv2(mp.G(dx))), mp.AT(dy))
-                r1 = jax.tree_util.tree_map(jnp.subtract, rhs, hdx)
-                r2 = -ry - mp.A(dx)
-                ddx, ddy = _solve(mp, fac, r1, r2, grips)
-                dx = jax.tree_util.tree_map(jnp.add, dx, ddx)
-                dy = dy + ddy
-            gdx = mp.G(dx)
-            dl = minv2(jax.tree_util.tree_map(jnp.add, gdx, q))
-            dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
-            return dx, dy, dz, dl
-
-        def max_step(v, dv, primal):
-            a = jnp.full((B,), jnp.inf, dtype)
+        def gap_of(z, lam):
+            g = jnp.zeros((B,), dtype)
             for k in lp_keys:
-                a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
-            if has_soc:  # in the scaled space, where the point is v (well centered)
-                d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
-                a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
-            return a
-
-        def vv(a, bb):
-            out = {k: a[k] * bb[k] for k in lp_keys}
+                g = g + _sum_all(z[k] * lam[k])
             if has_soc:
-                out["soc"] = _jordan(a["soc"], bb["soc"])
+                g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
+            return g
+
+        def maxabs(tree):
+            leaves = jax.tree_util.tree_leaves(tree)
+            return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
+
+        def converged(x, rx, ry, rz, z, lam):
+            g = gap_of(z, lam)
+            scale = 1.0 + jnp.abs(x["s"])
+            # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
+            # forces of a braced object make a small r_x matter)
+            xr = _add([_sum_all(x[k] * rx[k]) for k in x])
+            return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
+                    & (maxabs((ry, rz)) <= tol * 10))
+
+        def merit_of(x, rx, ry, rz, z, lam):
+            return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
+
+        def step(st):
+            x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
+            rx, ry, rz = residuals(x, y, z, lam)
+            # scalings
+            Dlp = {k: lam[k] / z[k] for k in lp_keys}
+            Wlp = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
+            vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
+            if has_soc:
+                sc = _nt(z["soc"], lam["soc"], tiny)
+                M = _soc_Winv2(sc)
+                vsoc = _soc_W(sc, lam["soc"])
+            else:
+                sc = M = vsoc = None
+            fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
+
+            def wmul(vals):  # W x per group
+                out = {k: Wlp[k] * vals[k] for k in lp_keys}
+                if has_soc:
+                    out["soc"] = _soc_W(sc, vals["soc"])
+                return out
+
+            def winvmul(vals):
+                out = {k: vals[k] / Wlp[k] for k in lp_keys}
+                if has_soc:
+                    out["soc"] = _soc_W(sc, vals["soc"], inverse=True)
+                return out
+
+            def minv2(vals):  # W^-2 x
+                out = {k: Dlp[k] * vals[k] for k in lp_keys}
+                if has_soc:
+                    out["soc"] = _soc_W(sc, _soc_W(sc, vals["soc"], inverse=True), inverse=True)
+                return out
+
+            def vdiv(rc):
+                out = {k: rc[k] / vlp[k] for k in lp_keys}
+                if has_soc:
+                    out["soc"] = _jordan_div(vsoc, rc["soc"], tiny)
+                return out
+
+            def newton(rc):
+                wvr = wmul(vdiv(rc))
+                q = jax.tree_util.tree_map(jnp.add, rz, wvr)
+                gtq = mp.GT(minv2(q))
+                rhs = jax.tree_util.tree_map(lambda a, g: -a - g, rx, gtq)
+                dx, dy = _solve(mp, fac, rhs, -ry, grips)
+                for _ in range(refine):  # iterative refinement on the reduced KKT system
+                    hdx = jax.tree_util.tree_map(jnp.add, mp.GT(minv2(mp.G(dx))), mp.AT(dy))
+                    r1 = jax.tree_util.tree_map(jnp.subtract, rhs, hdx)
+                    r2 = -ry - mp.A(dx)
+                    ddx, ddy = _solve(mp, fac, r1, r2, grips)
+                    dx = jax.tree_util.tree_map(jnp.add, dx, ddx)
+                    dy = dy + ddy
+                gdx = mp.G(dx)
+                dl = minv2(jax.tree_util.tree_map(jnp.add, gdx, q))
+                dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
+                return dx, dy, dz, dl
+
+            def max_step(v, dv, primal):
+                a = jnp.full((B,), jnp.inf, dtype)
+                for k in lp_keys:
+                    a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
+                if has_soc:  # in the scaled space, where the point is v (well centered)
+                    d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
+                    a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
+                return a
+
+            def vv(a, bb):
+                out = {k: a[k] * bb[k] for k in lp_keys}
+                if has_soc:
+                    out["soc"] = _jordan(a["soc"], bb["soc"])
+                return out
+
+            g = gap_of(z, lam)
+            mu = g / nu
+            vlist = dict(vlp)
+            if has_soc:
+                vlist["soc"] = vsoc
+            vsq = vv(vlist, vlist)
+            rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
+            dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
+            aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
+            z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
+            l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
+            sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
+            cross = vv(winvmul(dz_a), wmul(dl_a))
+            smu = sigma * mu
+            rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
+            if has_soc:
+                rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
+                             -vsq["soc"][2] - cross["soc"][2]]
+            dx, dy, dz, dl = newton(rc)
+            alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
+            alpha = barrier(alpha)
+            new = dict(
+                x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
+                y=y + alpha * dy,
+                z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
+                lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
+            finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
+            finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
+            stopped = st["done"]
+            keep = stopped | ~finite
+            out = _tree_where(keep, {k: st[k] for k in new}, new)
+            out["bad"] = st["bad"] | (~stopped & ~finite)
+            out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+            rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
+            conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+            # keep the best point seen: in float32 the Newton directions degrade once the cone
+            # scalings become ill-conditioned, and later iterates can be worse than earlier ones
+            merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+            better = (merit < st["best_merit"]) & finite
+            out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
+                                      st["best"])
+            out["best_merit"] = jnp.where(better, merit, st["best_merit"])
+            conv = out["best"]["conv"]
+            diverging = merit > 1e3 * out["best_merit"]
+            out["conv"] = conv
+            stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
+            out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
             return out
+        return residuals, converged, merit_of, step
 
-        g = gap_of(z, lam)
-        mu = g / nu
-        vlist = dict(vlp)
-        if has_soc:
-            vlist["soc"] = vsoc
-        vsq = vv(vlist, vlist)
-        rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
-        dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
-        aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
-        z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
-        l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
-        sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
-        cross = vv(winvmul(dz_a), wmul(dl_a))
-        smu = sigma * mu
-        rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
-        if has_soc:
-            rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
-                         -vsq["soc"][2] - cross["soc"][2]]
-        dx, dy, dz, dl = newton(rc)
-        alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
-        alpha = barrier(alpha)
-        new = dict(
-            x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
-            y=y + alpha * dy,
-            z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
-            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
-        finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
-        finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
-        stopped = st["done"]
-        keep = stopped | ~finite
-        out = _tree_where(keep, {k: st[k] for k in new}, new)
-        out["bad"] = st["bad"] | (~stopped & ~finite)
-        out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-        rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
-        conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-        # keep the best point seen: in float32 the Newton directions degrade once the cone
-        # scalings become ill-conditioned, and later iterates can be worse than earlier ones
-        merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-        better = (merit < st["best_merit"]) & finite
-        out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
-                                  st["best"])
-        out["best_merit"] = jnp.where(better, merit, st["best_merit"])
-        conv = out["best"]["conv"]
-        diverging = merit > 1e3 * out["best_merit"]
-        out["conv"] = conv
-        stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
-        out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
-        return out
-
+    residuals, converged, merit_of, _ = kernels(nd)
     rx0, ry0, rz0 = residuals(x0, y0, z0, lam0)
     st0 = dict(x=x0, y=y0, z=z0, lam=lam0, done=inconsistent, bad=jnp.zeros((B,), bool),
                iters=jnp.zeros((B,), jnp.int32),
@@ -657,15 +680,31 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1):
     st0["best"] = dict(x=x0, y=y0, lam=lam0, conv=st0["conv"])
     st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
 
-    def cond(carry):
-        st, k = carry
-        return (k < max_iterations) & ~jnp.all(st["done"])
+    def run(nd, st, n_iter):
+        step = kernels(nd)[3]
 
-    def body(carry):
-        st, k = carry
-        return step(st), k + 1
+        def cond(carry):
+            st, k = carry
+            return (k < n_iter) & ~jnp.all(st["done"])
 
-    st, _ = jax.lax.while_loop(cond, body, (st0, jnp.array(0, jnp.int32)))
+        def body(carry):
+            st, k = carry
+            return step(st), k + 1
+        return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
+
+    # Phase 1: the whole chunk. Every problem stops by itself at max_iterations (``done``).
+    st = run(nd, st0, compact_after)
+    # Phase 2: the problems still running, gathered into sub-batches of a fixed size.
+    sub = max(1, B // 8)
+    if compact_after < max_iterations and sub < B:
+        def outer_body(st):
+            idx = jnp.argsort(st["done"])[:sub]  # running problems first (False < True)
+            take = lambda x: jnp.take(x, idx, axis=-1)
+            small = run(jax.tree_util.tree_map(take, nd), jax.tree_util.tree_map(take, st), 4)
+            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
+        st = jax.lax.while_loop(lambda st: ~jnp.all(st["done"]), outer_body, st)
+    elif compact_after < max_iterations:
+        st = run(nd, st, max_iterations)
     best = st["best"]
     x = best["x"]
     s_primal = primal_margin(mp, h, x, has_soc, lp_keys)

@@ -108,7 +108,9 @@ class SolverOptions:
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
       compact_after: after this many iterations on a whole chunk, the problems that have not
         converged yet are gathered into sub-batches of an eighth of the chunk and finished
-        there, so that a few slow problems do not keep the whole chunk iterating.
+        there, so that a few slow problems do not keep the whole chunk iterating (both the
+        grasp-margin LP and the contact solver; ``compact_after >= max_iterations`` turns it
+        off).
       shard: spread the batch over every local device (``jax.local_devices()``): several
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),

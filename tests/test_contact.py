@@ -113,6 +113,25 @@ def test_against_reference_float32(cfg, cone):
     assert np.all(np.isfinite(m)) and np.all(m <= 1) and np.all(m >= -1)
 
 
+def test_compaction_keeps_the_answers():
+    """Finishing the slow problems in gathered sub-batches (``compact_after``) changes only
+    the round-off: the same problems converge to the same margins as without compaction."""
+    kw = random_problems(np.random.default_rng(11), 200, grips=2)
+    sols = [solve_contact_margin(_prob(kw), options=jaxstab.SolverOptions(
+        chunk_size=64, compact_after=k)) for k in (4, 40)]  # sub-batches of 8; off
+    ref = reference_margin(ContactProblem(**kw), cone="exact")
+    conv = [np.asarray(s.status) == jaxstab.Status.CONVERGED for s in sols]
+    both = conv[0] & conv[1]
+    assert abs(np.mean(conv[0]) - np.mean(conv[1])) <= 0.05, [np.mean(c) for c in conv]
+    m0, m1 = (np.asarray(s.margin) for s in sols)
+    assert np.max(np.abs(m0 - m1)[both]) <= EXACT_TOL_F32
+    assert np.max(np.abs(m0 - ref.margin)[conv[0]]) <= EXACT_TOL_F32
+    away = np.abs(ref.margin) > EXACT_TOL_F32
+    assert np.all(((m0 >= 0) == (ref.margin >= 0))[away])
+    # compaction did happen: some problem needed more than compact_after iterations
+    assert np.max(np.asarray(sols[0].iterations)) > 4
+
+
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_against_reference_float64(cone):
     with jax.enable_x64(True):
