@@ -9,7 +9,29 @@ LAPACK per problem: the right shape of work for the 6-20 variable problems of th
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+
+
+def computed_once(when, tree, otherwise):
+    """``tree``, computed into memory once instead of inside each of its consumers (on a CPU).
+
+    XLA's CPU fusion copies cheap elementwise producers into every consumer: a per-problem
+    value of shape ``(B,)`` that feeds ``(p, B)`` expressions is then recomputed for each of
+    the ``p`` rows of every consumer, and a ``(p, B)`` intermediate with several consumers
+    is recomputed in each (``jax.lax.optimization_barrier`` does not prevent it there). A
+    conditional is a boundary that fusion does not cross, so ``tree`` is returned through
+    ``lax.cond(when, tree, otherwise)``. The caller passes a ``when`` that is true whenever the
+    result is used but that the compiler cannot prove true (for instance "some problem is
+    still running" inside a loop that only runs while one is), and an ``otherwise`` of the
+    same structure that is harmless if it were ever taken. Measured on the grasp-margin
+    interior point: 2.6 times fewer elementwise operations per iteration, about 15% less
+    time (``benchmarks/RESULTS.md``). On other backends, where a conditional costs a round
+    trip to the host and fusion heuristics differ, ``tree`` is returned unchanged.
+    """
+    if jax.default_backend() != "cpu":
+        return tree
+    return jax.lax.cond(when, lambda: tree, lambda: otherwise)
 
 
 def solve_upper_t(r, b, tol):

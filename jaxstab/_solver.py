@@ -412,6 +412,10 @@ def _ipm(setup, opts: SolverOptions, tol):
 
     def step(bcol, hu, hl, st):
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
+        # The loop runs only while some problem is running, so `live` is true here; it lets
+        # the per-problem step quantities be computed once (see _linalg.computed_once).
+        live = jnp.any(running(st))
+        once = _linalg.computed_once
         # Primal residuals of the carried slacks: zero in exact arithmetic, but in float32 a
         # long step along a badly conditioned direction leaves the slacks out of step with
         # z. Feeding them back makes each step remove a fraction ``ap`` of the drift instead
@@ -433,7 +437,7 @@ def _ipm(setup, opts: SolverOptions, tol):
             rhs.append(rds - (jnp.sum(qu + ql, axis=0) + qc))
             dx = barrier(_linalg.cholesky_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
-            bdz = _bz(bcol, dz) if d else jnp.zeros_like(su)
+            bdz = once(live, _bz(bcol, dz), jnp.zeros_like(su)) if d else jnp.zeros_like(su)
             dsu = rpu - bdz - ds
             dsl = rpl + bdz - ds
             dsc = rpc - ds
@@ -452,12 +456,13 @@ def _ipm(setup, opts: SolverOptions, tol):
         mu = gap(st) / n_rows
         gap_aff = (jnp.sum((su + ap * dsu) * (lu + ad * dlu) + (sl + ap * dsl) * (ll + ad * dll), axis=0)
                    + (sc + ap * dsc) * (lc + ad * dlc))
-        target = barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu)
+        target = once(live, barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu),
+                      jnp.zeros_like(mu))
         # Corrector.
         dz, ds, dsu2, dsl2, dsc2, dlu2, dll2, dlc2 = direction(
             target - su * lu - dsu * dlu, target - sl * ll - dsl * dll, target - sc * lc - dsc * dlc)
         ap, ad = steps(dsu2, dsl2, dsc2, dlu2, dll2, dlc2)
-        ap, ad = barrier((0.99 * ap, 0.99 * ad))
+        ap, ad = once(live, barrier((0.99 * ap, 0.99 * ad)), (jnp.zeros_like(ap), jnp.zeros_like(ad)))
         new = dict(
             z=[zi + ap * dzi for zi, dzi in zip(st["z"], dz)], s=st["s"] + ap * ds,
             su=su + ap * dsu2, sl=sl + ap * dsl2, sc=sc + ap * dsc2,
@@ -467,7 +472,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         for zi in new["z"]:
             finite &= jnp.isfinite(zi)
         stopped = st["done"] | (st["iters"] >= max_it)
-        keep = stopped | ~finite
+        keep = once(live, stopped | ~finite, jnp.ones_like(stopped))
         out = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
                                      {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~stopped & ~finite)

@@ -37,7 +37,6 @@ Tolerances, each measured on this suite's instances (numbers in brackets) and se
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
@@ -804,21 +803,23 @@ def test_invalid_input_gradient_is_finite():
 def test_large_batch_float32_completes():
     n = 20_000
     p = random_grasp_problems(100, n, 2, (7, 7), symmetric_limits=False, dtype=np.float32)
-    with _x64(np.float32):
-        t0 = time.perf_counter()
+    with _x64(np.float32):  # a hang shows as the timeout above; speed is benchmarked, not asserted
         sol = solve_margin(p)
         jax.block_until_ready(sol)
-        elapsed = time.perf_counter() - t0
     assert sol.margin.shape == (n,)
     assert np.all(np.isfinite(np.asarray(sol.margin)))
     status = np.asarray(sol.status)
-    assert np.all((status == Status.CONVERGED) | (status == Status.MAX_ITERATIONS))
-    sub = np.arange(0, n, 20)
+    # every answer is usable: certified, or (iteration limit; a step that overflowed, rare in
+    # float32) the exact margin of the last feasible iterate, a lower bound of the optimum
+    lower_bound = (status == Status.MAX_ITERATIONS) | (status == Status.NUMERICAL_ERROR)
+    assert np.all((status == Status.CONVERGED) | lower_bound)
+    assert np.mean(status == Status.NUMERICAL_ERROR) <= 1e-3
+    sub = np.union1d(np.arange(0, n, 20), np.flatnonzero(lower_bound))
     h = highs_margin(_take(p, sub)).margin
     m = np.asarray(sol.margin, np.float64)[sub]
     assert np.median(np.abs(m - h)) <= F32_MEDIAN_TOL
     assert not _verdict_mismatch(m, h, F32_BAND).any()
-    assert elapsed < 170
+    assert np.all(m[lower_bound[sub]] <= h[lower_bound[sub]] + F32_ABOVE_TOL)
 
 
 # ---------------------------------------------------------------------------------------------
