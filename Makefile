@@ -23,12 +23,16 @@ $(VENV)/.bench: $(VENV)/.test
 demo: $(VENV)/.core
 	$(PY) -m jaxstab demo
 
-# The robustness suite runs in a process of its own: it compiles many shapes, and the rest of
-# the suite then starts from a fresh XLA state (one run of everything in one process ended in
-# a segmentation fault inside XLA's compiler).
+# Each test module runs in a pytest process of its own, so that every module starts from a fresh
+# XLA state: after many compilations in one process, XLA's CPU compiler has twice ended in a
+# segmentation fault (once after the robustness suite, once in tests/test_solver.py after the
+# modules before it); each module alone passes. The loop stops at the first failing module.
+TEST_MODULES := $(sort $(wildcard tests/test_*.py))
 test: $(VENV)/.test
-	$(PY) -m pytest -q -p no:cacheprovider --ignore=tests/test_robustness.py
-	$(PY) -m pytest -q -p no:cacheprovider tests/test_robustness.py
+	@for f in $(TEST_MODULES); do \
+		echo "== $$f"; \
+		$(PY) -m pytest -q -p no:cacheprovider $$f || exit 1; \
+	done
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench
