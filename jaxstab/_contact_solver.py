@@ -464,8 +464,9 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
     compaction); then the problems still running are gathered, an eighth of the chunk at a
     time, and iterated there a few steps at a time, so that a slow tail (the SOCP needs 6 to
-    30 iterations) does not keep the whole chunk iterating. Each problem's arithmetic is the
-    same either way.
+    30 iterations) does not keep the whole chunk iterating. Each problem runs the same
+    iteration either way; only float32 round-off can differ with the layout (see
+    ``tests/test_contact.py::test_compaction_keeps_the_answers``).
     """
     nd = dict(nd, a_s=balance_of_s(nd))
     mp = _Maps(nd, cone, sides)
