@@ -26,13 +26,12 @@ demo: $(VENV)/.core
 # Each test module runs in a pytest process of its own, so that every module starts from a fresh
 # XLA state: after many compilations in one process, XLA's CPU compiler has twice ended in a
 # segmentation fault (once after the robustness suite, once in tests/test_solver.py after the
-# modules before it); each module alone passes. The loop stops at the first failing module.
+# modules before it); each module alone passes. The modules run TEST_JOBS at a time (default:
+# one per CPU core; most of their time is single-threaded compilation), slowest first.
 TEST_MODULES := $(sort $(wildcard tests/test_*.py))
+TEST_JOBS ?= 0
 test: $(VENV)/.test
-	@for f in $(TEST_MODULES); do \
-		echo "== $$f"; \
-		$(PY) -m pytest -q -p no:cacheprovider $$f || exit 1; \
-	done
+	$(PY) tools/run_test_modules.py --jobs $(TEST_JOBS) $(TEST_MODULES)
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench

@@ -39,7 +39,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxstab import _linalg
+from jaxstab import _batching, _linalg
 
 _sum0 = functools.partial(jnp.sum, axis=0)
 
@@ -462,9 +462,10 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
 
     The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
-    compaction); then the problems still running are gathered, an eighth of the chunk at a
-    time, and iterated there a few steps at a time, so that a slow tail (the SOCP needs 6 to
-    30 iterations) does not keep the whole chunk iterating. Each problem runs the same
+    compaction); then, whenever the problems still running fit in half of the batch, they are
+    gathered into a batch of half the size (:func:`jaxstab._batching.iterate_shrinking`), so
+    that a slow tail (the SOCP needs 6 to 30 iterations) does not keep the whole chunk
+    iterating. Each problem runs the same
     iteration either way; only float32 round-off can differ with the layout (see
     ``tests/test_contact.py::test_compaction_keeps_the_answers``).
     """
@@ -681,31 +682,11 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     st0["best"] = dict(x=x0, y=y0, lam=lam0, conv=st0["conv"])
     st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
 
-    def run(nd, st, n_iter):
-        step = kernels(nd)[3]
-
-        def cond(carry):
-            st, k = carry
-            return (k < n_iter) & ~jnp.all(st["done"])
-
-        def body(carry):
-            st, k = carry
-            return step(st), k + 1
-        return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
-
-    # Phase 1: the whole chunk. Every problem stops by itself at max_iterations (``done``).
-    st = run(nd, st0, compact_after)
-    # Phase 2: the problems still running, gathered into sub-batches of a fixed size.
-    sub = max(1, B // 8)
-    if compact_after < max_iterations and sub < B:
-        def outer_body(st):
-            idx = jnp.argsort(st["done"])[:sub]  # running problems first (False < True)
-            take = lambda x: jnp.take(x, idx, axis=-1)
-            small = run(jax.tree_util.tree_map(take, nd), jax.tree_util.tree_map(take, st), 4)
-            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
-        st = jax.lax.while_loop(lambda st: ~jnp.all(st["done"]), outer_body, st)
-    elif compact_after < max_iterations:
-        st = run(nd, st, max_iterations)
+    # The whole chunk iterates `compact_after` times; then the problems still running are
+    # gathered into ever smaller batches as the others stop (_batching). Every problem stops
+    # by itself at max_iterations (``done``).
+    st = _batching.iterate_shrinking(lambda nd: kernels(nd)[3], lambda st: ~st["done"], nd, st0,
+                                     first=compact_after)
     best = st["best"]
     x = best["x"]
     s_primal = primal_margin(mp, h, x, has_soc, lp_keys)

@@ -121,3 +121,41 @@ def cholesky_solve(L, b):
             acc = acc - L[k][j] * x[k]
         x[j] = acc / L[j][j]
     return x
+
+
+def gauss_solve(a, b):
+    """Solves the square system ``a x = b`` by Gaussian elimination with partial pivoting.
+
+    ``a[i][j]`` and ``b[i]`` are ``(B,)`` arrays (nested lists, row ``i``, column ``j``); the
+    row exchanges are selects over the batch, so each problem pivots on its own largest
+    entry. A zero pivot gives a non-finite ``x`` (the caller rejects it). Returns ``x`` as a
+    list of ``(B,)`` arrays.
+    """
+    dim = len(b)
+    m = [list(row) + [bi] for row, bi in zip(a, b)]  # augmented rows
+    for j in range(dim):
+        # the pivot row: the first of the largest |m[i][j]|, i >= j (as argmax picks it)
+        best, piv = jnp.abs(m[j][j]), jnp.zeros_like(m[j][j], dtype=jnp.int32) + j
+        for i in range(j + 1, dim):
+            mag = jnp.abs(m[i][j])
+            bigger = mag > best
+            best = jnp.where(bigger, mag, best)
+            piv = jnp.where(bigger, i, piv)
+        row_j = m[j][j:]
+        new_j = row_j
+        for i in range(j + 1, dim):
+            here = piv == i
+            new_j = [jnp.where(here, x, y) for x, y in zip(m[i][j:], new_j)]
+            m[i][j:] = [jnp.where(here, x, y) for x, y in zip(row_j, m[i][j:])]
+        m[j][j:] = new_j
+        inv = 1.0 / m[j][j]
+        for i in range(j + 1, dim):
+            f = m[i][j] * inv
+            m[i][j + 1:] = [x - f * y for x, y in zip(m[i][j + 1:], m[j][j + 1:])]
+    x = [None] * dim
+    for j in reversed(range(dim)):
+        acc = m[j][dim]
+        for k in range(j + 1, dim):
+            acc = acc - m[j][k] * x[k]
+        x[j] = acc / m[j][j]
+    return x

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab import _linalg
+from jaxstab import _batching, _linalg
 from jaxstab._problem import GraspProblem, validate
 
 Array = jax.Array
@@ -106,11 +106,12 @@ class SolverOptions:
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
-      compact_after: after this many iterations on a whole chunk, the problems that have not
-        converged yet are gathered into sub-batches of an eighth of the chunk and finished
-        there, so that a few slow problems do not keep the whole chunk iterating (both the
-        grasp-margin LP and the contact solver; ``compact_after >= max_iterations`` turns it
-        off).
+      compact_after: the whole chunk iterates at least this many times; after that, whenever
+        the problems still running would fit in half of the batch, they are gathered into a
+        batch of half the size (down to 8 problems) and iterate there, so that a few slow
+        problems do not keep the whole chunk iterating (both the grasp-margin LP and the
+        contact solver; ``compact_after >= max_iterations`` turns it off). Each problem runs
+        the same iterations either way; only float32 round-off differs with the layout.
       shard: spread the batch over every local device (``jax.local_devices()``): several
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
@@ -122,7 +123,7 @@ class SolverOptions:
     chunk_size: Optional[int] = None
     certify_tolerance: float = 1e-3
     newton_iterations: int = 50
-    compact_after: int = 8
+    compact_after: int = 0
     shard: bool = True
 
     def __post_init__(self):
@@ -486,32 +487,12 @@ def _ipm(setup, opts: SolverOptions, tol):
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
 
-    def run(bcol, hu, hl, st, n_iter):
-        def body(carry):
-            st, k = carry
-            return step(bcol, hu, hl, st), k + 1
-
-        def cond(carry):
-            st, k = carry
-            return (k < n_iter) & jnp.any(running(st))
-        return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
-
     state0["done"] = small_gap(state0)
-    # Phase 1: the whole chunk, until most problems have converged.
-    st = run(bcol, hu, hl, state0, min(opts.compact_after, max_it))
-    # Phase 2: the few slow problems only, gathered into a sub-batch of a fixed size, a few
-    # iterations at a time, so that the fast majority stops costing work.
-    sub = max(1, nb // 8)
-    if opts.compact_after < max_it and sub == nb:  # too small a chunk to compact
-        st = run(bcol, hu, hl, st, max_it)
-    elif opts.compact_after < max_it:
-        def outer_body(st):
-            idx = jnp.argsort(~running(st))[:sub]  # running problems first
-            take = lambda x: jnp.take(x, idx, axis=-1)
-            small = jax.tree_util.tree_map(take, st)
-            small = run([take(c) for c in bcol], take(hu), take(hl), small, 4)
-            return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
-        st = jax.lax.while_loop(lambda st: jnp.any(running(st)), outer_body, st)
+    # The chunk iterates as a whole for `compact_after` iterations; then the problems still
+    # running are gathered into ever smaller batches as the others stop (_batching).
+    st = _batching.iterate_shrinking(
+        lambda data: functools.partial(step, *data), running, (bcol, hu, hl), state0,
+        first=opts.compact_after)
     # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
     # a value the LP attains exactly, so never above the optimum (up to round-off). The
     # certificate is checked again with the slacks recomputed from z (the carried slacks can
@@ -527,27 +508,6 @@ def _ipm(setup, opts: SolverOptions, tol):
     honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
     st["s"] = s_primal
     return st, conv & honest & ~st["bad"]
-
-
-def _gauss_solve(a, b):
-    """Solves ``a x = b`` for one small square system by Gaussian elimination with partial
-    pivoting, unrolled (used under ``vmap``: no LAPACK call per problem). ``a (D, D)``,
-    ``b (D,)``; a zero pivot gives a non-finite ``x``, which the caller rejects."""
-    dim = a.shape[0]
-    mat = jnp.concatenate([a, b[:, None]], axis=1)
-    for j in range(dim):
-        piv = j + jnp.argmax(jnp.abs(mat[j:, j]))
-        row_j, row_p = mat[j], mat[piv]
-        mat = mat.at[j].set(row_p).at[piv].set(row_j)
-        factors = mat[j + 1:, j] / mat[j, j]
-        mat = mat.at[j + 1:].add(-factors[:, None] * mat[j][None, :])
-    x = [None] * dim
-    for j in reversed(range(dim)):
-        acc = mat[j, dim]
-        for k in range(j + 1, dim):
-            acc = acc - mat[j, k] * x[k]
-        x[j] = acc / mat[j, j]
-    return jnp.stack(x)
 
 
 def _polish(setup, st, tol):
@@ -568,36 +528,44 @@ def _polish(setup, st, tol):
     d = len(bcol)
     p, nb = hu.shape
     dtype = hu.dtype
+    # The LP's rows [B_i, 1] (upper limits), [-B_i, 1] (lower limits), [0, 1] (the cap), as a
+    # list of d + 1 columns of shape (2p + 1, B), and their right-hand sides.
     ones = jnp.ones((1, nb), dtype)
-    if d:
-        bmat = jnp.stack(bcol, axis=1)  # (p, d, B)
-        rows = jnp.concatenate([jnp.concatenate([bmat, ones[None].repeat(p, 0)], axis=1),
-                                jnp.concatenate([-bmat, ones[None].repeat(p, 0)], axis=1),
-                                jnp.concatenate([jnp.zeros((1, d, nb), dtype), ones[None]], axis=1)],
-                               axis=0)  # (2p+1, d+1, B)
-    else:
-        rows = jnp.ones((2 * p + 1, 1, nb), dtype)
+    cols = [jnp.concatenate([c, -c, jnp.zeros((1, nb), dtype)], axis=0) for c in bcol]
+    cols.append(jnp.ones((2 * p + 1, nb), dtype))
     rhs = jnp.concatenate([hu, hl, ones], axis=0)  # (2p+1, B)
     lam = jnp.concatenate([st["lu"], st["ll"], st["lc"][None]], axis=0)
-    _, idx = jax.lax.top_k(lam.T, d + 1)  # (B, d+1)
-    rows_bf = jnp.moveaxis(rows, -1, 0)  # (B, 2p+1, d+1)
-    act = jnp.take_along_axis(rows_bf, idx[:, :, None], axis=1)  # (B, d+1, d+1)
-    h_act = jnp.take_along_axis(rhs.T, idx, axis=1)  # (B, d+1)
-    c = jnp.zeros((d + 1,), dtype).at[d].set(1.0)
-    x = jax.vmap(_gauss_solve)(act, h_act)  # (B, d+1)
-    lam_act = jax.vmap(lambda a: _gauss_solve(a.T, c))(act)  # (B, d+1)
-    zv = [x[:, a] for a in range(d)]
+    _, idx = jax.lax.top_k(lam.T, d + 1)  # (B, d+1): the rows of the largest multipliers
+    idx = idx.T  # (d+1, B)
+    pick = lambda x: jnp.take_along_axis(x, idx, axis=0)  # (2p+1, B) -> (d+1, B)
+    act_cols = [pick(c) for c in cols]  # act[i][j] = act_cols[j][i]
+    act = [[act_cols[j][i] for j in range(d + 1)] for i in range(d + 1)]
+    act_t = [[act_cols[i][j] for j in range(d + 1)] for i in range(d + 1)]
+    h_act = pick(rhs)
+    h_rows = [h_act[i] for i in range(d + 1)]
+    c = [jnp.zeros((nb,), dtype)] * d + [jnp.ones((nb,), dtype)]
+    x = _linalg.gauss_solve(act, h_rows)
+    lam_act = _linalg.gauss_solve(act_t, c)
+    zv = x[:d]
     bz = _bz(bcol, zv) if d else jnp.zeros_like(hu)
     s_v = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
     bz_ipm = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
     s_ipm = jnp.minimum(jnp.minimum(jnp.min(hu - bz_ipm, axis=0), jnp.min(hl + bz_ipm, axis=0)), 1.0)
     scale = 1.0 + jnp.abs(s_v)
-    resid_p = jnp.max(jnp.abs(jnp.einsum("bij,bj->bi", act, x) - h_act), axis=1)
-    resid_d = jnp.max(jnp.abs(jnp.einsum("bji,bj->bi", act, lam_act) - c), axis=1)
-    finite = jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(lam_act), axis=1) & jnp.isfinite(s_v)
+
+    def max_abs(vals):
+        return functools.reduce(jnp.maximum, [jnp.abs(v) for v in vals])
+
+    def dot(row, vec):
+        return functools.reduce(jnp.add, [a * v for a, v in zip(row, vec)])
+    resid_p = max_abs([dot(act[i], x) - h_rows[i] for i in range(d + 1)])
+    resid_d = max_abs([dot(act_t[i], lam_act) - c[i] for i in range(d + 1)])
+    all_finite = lambda vals: functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in vals])
+    finite = all_finite(x) & all_finite(lam_act) & jnp.isfinite(s_v)
     better = finite & (s_v >= s_ipm)
-    ok = finite & (jnp.abs(s_v - x[:, d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
-    ok &= jnp.all(lam_act >= -10 * tol, axis=1) & (resid_p <= 10 * tol * scale) & (resid_d <= 10 * tol)
+    ok = finite & (jnp.abs(s_v - x[d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
+    ok &= (functools.reduce(jnp.minimum, lam_act) >= -10 * tol) & (resid_p <= 10 * tol * scale)
+    ok &= resid_d <= 10 * tol
     z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
     s_best = jnp.maximum(jnp.where(finite, s_v, -jnp.inf), s_ipm)
 

@@ -1,0 +1,68 @@
+"""Runs each test module in a pytest process of its own, several at a time (``make test``).
+
+A fresh process per module: after many compilations in one process, XLA's CPU compiler has
+twice ended in a segmentation fault (each module alone passes). Several at a time: most of a
+module's time is single-threaded XLA compilation, so on a machine of N cores N modules run
+side by side in about the time of one. The slowest modules start first. Each module's output
+is printed whole when it finishes; the exit status is non-zero if any module failed.
+
+    python tools/run_test_modules.py [--jobs N] [pytest args --] tests/test_a.py tests/test_b.py ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+# Modules that take minutes, slowest first (measured in benchmarks/RESULTS.md, "Test suite").
+SLOW_FIRST = ("test_robustness.py", "test_contact.py", "test_solver.py", "test_screen.py")
+
+
+def _order(modules):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    return sorted(modules, key=lambda m: (rank.get(os.path.basename(m), len(rank)), m))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=0, help="processes at a time (0: the CPU count)")
+    ap.add_argument("modules", nargs="+")
+    args, pytest_args = ap.parse_known_args(argv)
+    jobs = args.jobs or os.cpu_count() or 1
+    pending = _order(args.modules)
+    running, failed = [], []
+    start = time.perf_counter()
+    print(f"running {len(pending)} test modules, {jobs} at a time", flush=True)
+    while pending or running:
+        while pending and len(running) < jobs:
+            mod = pending.pop(0)
+            log = tempfile.TemporaryFile(mode="w+")
+            cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *pytest_args, mod]
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            running.append((mod, proc, log, time.perf_counter()))
+        time.sleep(0.5)
+        for item in list(running):
+            mod, proc, log, t0 = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            log.seek(0)
+            status = "ok" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
+            print(f"== {mod}: {status} in {time.perf_counter() - t0:.0f} s", flush=True)
+            print(log.read().rstrip(), flush=True)
+            log.close()
+            if proc.returncode != 0:
+                failed.append(mod)
+    print(f"== {len(args.modules) - len(failed)} of {len(args.modules)} modules passed "
+          f"in {time.perf_counter() - start:.0f} s", flush=True)
+    if failed:
+        print("failed: " + " ".join(failed), flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
