@@ -4,10 +4,12 @@ The interior points of this library stop each problem as soon as it has converge
 batch of them costs as much per iteration as long as one of its problems is still running:
 their iteration counts spread (the grasp-margin LP needs 5 to about 15, the contact SOCP 6 to
 30), and a chunk would run until its slowest problem stops. :func:`iterate_shrinking`
-therefore gathers the problems still running into a batch of half the size whenever they
-fit in it, down to a small floor, and scatters the results back: the work follows the number
-of problems still running. Each problem runs the same iterations whichever batch it sits in;
-only float32 round-off can differ with the layout (XLA vectorizes a batch of another size
+therefore gathers the problems still running into a batch a quarter the size as soon as they
+fit in it, finishes them there and scatters the results back. Every batch size is a copy of
+the iteration in the compiled program, so one smaller size is the default: on the grasp-margin
+LP a ladder of halvings down to 8 problems was no faster (within noise) and compiled 2.4 times
+longer (23.5 s against 9.9 s for a chunk of 1024). Each problem runs the same iterations
+whichever batch it sits in; only float32 round-off can differ with the layout (XLA vectorizes a batch of another size
 differently).
 """
 
@@ -17,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 
-def iterate_shrinking(make_step, running, data, state, *, first=0, min_size=8):
+def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, levels=1, min_size=8):
     """Iterates ``state`` until no problem is ``running``, shrinking the batch as they stop.
 
     Args:
@@ -28,8 +30,11 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, min_size=8):
       data, state: pytrees of arrays whose last axis is the batch axis ``B``.
       first: the whole batch runs at least this many iterations before it is first shrunk.
         ``first`` at or beyond the problems' iteration limit turns the shrinking off.
-      min_size: the smallest batch gathered (the last one runs until all of its problems
-        have stopped); the floor keeps the per-iteration overhead of tiny batches bounded.
+      factor: each smaller batch holds ``1 / factor`` of the one before; the problems move
+        there once no more than that many are running.
+      levels: how many times the batch may shrink (each level is one more copy of the
+        iteration for the compiler); the last batch runs until all of its problems stop.
+      min_size: no batch smaller than this is made.
 
     Returns the final ``state``, with every problem's entries where its iterations left them.
     """
@@ -50,9 +55,9 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, min_size=8):
             return step(st), k + 1
         return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
 
-    def level(data, st, size, n_first):
-        half = size // 2
-        if half < min_size:
+    def level(data, st, size, n_first, left):
+        half = size // factor
+        if half < min_size or left == 0:
             return loop(data, st, lambda st: True)
         # Iterate this batch while its running problems would not fit in half of it.
         st = loop(data, st, lambda st: count(st) > half, n_first)
@@ -61,8 +66,8 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, min_size=8):
             idx = jnp.argsort(~running(st), stable=True)[:half]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
             small = level(jax.tree_util.tree_map(take, data), jax.tree_util.tree_map(take, st),
-                          half, 0)
+                          half, 0, left - 1)
             return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
         return jax.lax.cond(jnp.any(running(st)), shrink, lambda st: st, st)
 
-    return level(data, state, batch, first)
+    return level(data, state, batch, first, levels)

@@ -433,7 +433,11 @@ def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, primals, ta
     return outs, tangent_out
 
 
-_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1, 2, 3, 4, 5, 6))
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6))
+def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, arrays):
+    """:func:`_solve_flat` without the primal-dual iterate, which only its JVP rule uses: when
+    no derivative is taken, XLA then never moves it back to batch-first."""
+    return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays)[:5]
 
 
 def _phi(s):
@@ -484,7 +488,7 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         zi = jnp.zeros(batch, jnp.int32)
         return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
-    s, f, wr, status, iters, _, _, _ = _solve_flat_jit(
+    s, f, wr, status, iters = _solve_flat_jit(
         cone, sides, int(opts.max_iterations), int(opts.compact_after), float(tol), chunk,
         bool(opts.shard), arrays)
     margin = _phi(s)

@@ -894,7 +894,11 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
     return margin, w, torques, status, iters, pu, pl, y
 
 
-_solve_flat_jit = jax.jit(_solve_flat, static_argnums=(0, 1))
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
+    """:func:`_solve_flat` without the multipliers, which only its JVP rule uses: when no
+    derivative is taken, XLA then never computes them (nor moves them back to batch-first)."""
+    return _solve_flat(opts, temperature, *flat)[:5]
 
 
 def _zero_tangent(x):
@@ -959,7 +963,7 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
         zi = jnp.zeros(batch, jnp.int32)
         return MarginSolution(z, z.astype(bool), jnp.zeros(batch + (m,), dtype),
                               jnp.zeros(batch + (n,), dtype), zi, zi)
-    margin, w, torques, status, iters, _, _, _ = _solve_flat_jit(opts, None, *flat)
+    margin, w, torques, status, iters = _solve_flat_jit(opts, None, *flat)
     margin, w, torques, status, iters = (
         margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
         status.reshape(batch), iters.reshape(batch))

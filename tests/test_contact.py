@@ -118,7 +118,7 @@ def test_compaction_keeps_the_answers():
     the round-off: the same problems converge to the same margins as without compaction."""
     kw = random_problems(np.random.default_rng(11), 200, grips=2)
     sols = [solve_contact_margin(_prob(kw), options=jaxstab.SolverOptions(
-        chunk_size=64, compact_after=k)) for k in (4, 40)]  # sub-batches of 8; off
+        chunk_size=64, compact_after=k)) for k in (4, 40)]  # shrinking from 4; off
     ref = reference_margin(ContactProblem(**kw), cone="exact")
     conv = [np.asarray(s.status) == jaxstab.Status.CONVERGED for s in sols]
     both = conv[0] & conv[1]

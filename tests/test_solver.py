@@ -822,6 +822,27 @@ def test_large_batch_float32_completes():
     assert np.all(m[lower_bound[sub]] <= h[lower_bound[sub]] + F32_ABOVE_TOL)
 
 
+def test_compaction_keeps_the_answers():
+    """Gathering the slow problems into smaller batches (``compact_after``) changes only the
+    round-off: against HiGHS, both layouts converge as often and as accurately."""
+    n = 2000
+    p = random_grasp_problems(7, n, 2, (7, 7), symmetric_limits=False, dtype=np.float32)
+    with _x64(np.float32):
+        sols = [solve_margin(p, options=SolverOptions(chunk_size=512, compact_after=k))
+                for k in (0, 40)]  # shrinking from the first iteration; off
+    h = highs_margin(p).margin
+    conv = [np.asarray(s.status) == Status.CONVERGED for s in sols]
+    assert abs(np.mean(conv[0]) - np.mean(conv[1])) <= 0.01, [np.mean(c) for c in conv]
+    for s, c in zip(sols, conv):
+        m = np.asarray(s.margin, np.float64)
+        assert np.max(np.abs(m - h)[c] / (1 + np.abs(h[c]))) <= F32_CONVERGED_TOL
+        assert not _verdict_mismatch(m, h, F32_BAND).any()
+    # the iterations each problem ran do not depend on the layout (except through round-off)
+    its = [np.asarray(s.iterations) for s in sols]
+    assert np.mean(its[0] == its[1]) >= 0.98
+    assert np.max(its[0]) > np.median(its[0])  # there was a tail to compact
+
+
 # ---------------------------------------------------------------------------------------------
 # smooth_margin (added by the solver's author; skipped until it exists).
 

@@ -1,0 +1,103 @@
+"""Tests of the batch-last building blocks: ``_linalg`` against numpy's LAPACK solvers, and
+``_batching.iterate_shrinking`` against running every problem in the full batch.
+
+Tolerances: LINALG_TOL, relative error of a solve of a well-conditioned float64 system
+(condition number below 1e3 by construction) against ``numpy.linalg.solve``: 1e-10 [seen 1e-14].
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxstab import _batching, _linalg
+
+jax.config.update("jax_enable_x64", True)
+
+LINALG_TOL = 1e-10
+
+
+def _nested(a):
+    """(B, d, d) -> nested lists of (B,) arrays."""
+    return [[jnp.asarray(a[:, i, j]) for j in range(a.shape[2])] for i in range(a.shape[1])]
+
+
+def _well_conditioned(rng, batch, dim):
+    # random orthogonal times singular values in [1, 1e3] times orthogonal
+    q1, _ = np.linalg.qr(rng.normal(size=(batch, dim, dim)))
+    q2, _ = np.linalg.qr(rng.normal(size=(batch, dim, dim)))
+    sv = 10.0 ** rng.uniform(0, 3, size=(batch, dim))
+    return np.einsum("bij,bj,bjk->bik", q1, sv, q2)
+
+
+@pytest.mark.parametrize("dim", [1, 3, 7])
+def test_gauss_solve_matches_numpy(dim):
+    rng = np.random.default_rng(dim)
+    a = _well_conditioned(rng, 64, dim)
+    # rows permuted so that the unpivoted elimination would meet small or zero pivots
+    a[:16, 0, :] = 0.0
+    a[:16, 0, -1] = 1.0
+    b = rng.normal(size=(64, dim))
+    x = np.stack(_linalg.gauss_solve(_nested(a), [jnp.asarray(b[:, i]) for i in range(dim)]), 1)
+    ref = np.linalg.solve(a, b[..., None])[..., 0]
+    err = np.max(np.abs(x - ref), axis=1) / np.max(np.abs(ref), axis=1)
+    assert np.max(err) <= LINALG_TOL
+
+
+def test_gauss_solve_singular_is_not_finite():
+    a = np.ones((2, 3, 3))
+    a[1] = np.eye(3)
+    x = np.stack(_linalg.gauss_solve(_nested(a), [jnp.ones(2)] * 3), 1)
+    assert not np.all(np.isfinite(x[0]))
+    np.testing.assert_allclose(x[1], 1.0)
+
+
+def test_cholesky_solve_matches_numpy():
+    rng = np.random.default_rng(0)
+    m = _well_conditioned(rng, 32, 5)
+    spd = np.einsum("bij,bkj->bik", m, m)
+    b = rng.normal(size=(32, 5))
+    L = _linalg.cholesky(_nested(spd), 0.0)
+    x = np.stack(_linalg.cholesky_solve(L, [jnp.asarray(b[:, i]) for i in range(5)]), 1)
+    ref = np.linalg.solve(spd, b[..., None])[..., 0]
+    err = np.max(np.abs(x - ref), axis=1) / np.max(np.abs(ref), axis=1)
+    assert np.max(err) <= 1e3 * LINALG_TOL  # cond(spd) = cond(m)^2, up to 1e6
+
+
+def _countdown(work):
+    """A toy batch: each problem needs work[i] iterations; the state records how many it ran,
+    and accumulates a value that depends on the batch data (so that a mix-up of problems
+    between batches shows)."""
+    data = {"w": jnp.asarray(work, jnp.int32), "x": jnp.arange(len(work), dtype=jnp.float64)}
+    state = {"left": jnp.asarray(work, jnp.int32), "ran": jnp.zeros(len(work), jnp.int32),
+             "acc": jnp.zeros(len(work), jnp.float64)}
+
+    def make_step(data):
+        def step(st):
+            go = st["left"] > 0
+            return {"left": st["left"] - go, "ran": st["ran"] + go,
+                    "acc": st["acc"] + jnp.where(go, data["x"], 0.0)}
+        return step
+    return make_step, (lambda st: st["left"] > 0), data, state
+
+
+@pytest.mark.parametrize("first", [0, 3, 100])
+@pytest.mark.parametrize("batch", [1, 7, 64, 1000])
+def test_iterate_shrinking_runs_each_problem_its_own_iterations(batch, first):
+    rng = np.random.default_rng(batch)
+    # a long tail: most need 4-6 iterations, a few up to 40
+    work = np.where(rng.random(batch) < 0.05, rng.integers(10, 41, batch), rng.integers(4, 7, batch))
+    make_step, running, data, state = _countdown(work)
+    out = jax.jit(lambda d, s: _batching.iterate_shrinking(make_step, running, d, s, first=first))(
+        data, state)
+    np.testing.assert_array_equal(out["ran"], work)
+    np.testing.assert_array_equal(out["left"], 0)
+    np.testing.assert_array_equal(out["acc"], work * np.arange(batch, dtype=float))
+
+
+def test_iterate_shrinking_with_nothing_to_do():
+    make_step, running, data, state = _countdown(np.zeros(16, int))
+    out = _batching.iterate_shrinking(make_step, running, data, state)
+    np.testing.assert_array_equal(out["ran"], 0)
