@@ -462,8 +462,8 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
 
     The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
-    compaction); then, whenever the problems still running fit in half of the batch, they are
-    gathered into a batch of half the size (:func:`jaxstab._batching.iterate_shrinking`), so
+    compaction); then, once the problems still running fit in a quarter of the chunk, they are
+    gathered into a batch of that size (:func:`jaxstab._batching.iterate_shrinking`), so
     that a slow tail (the SOCP needs 6 to 30 iterations) does not keep the whole chunk
     iterating. Each problem runs the same
     iteration either way; only float32 round-off can differ with the layout (see
@@ -683,7 +683,7 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
 
     # The whole chunk iterates `compact_after` times; then the problems still running are
-    # gathered into ever smaller batches as the others stop (_batching). Every problem stops
+    # gathered into a smaller batch once they fit in it (_batching). Every problem stops
     # by itself at max_iterations (``done``).
     st = _batching.iterate_shrinking(lambda nd: kernels(nd)[3], lambda st: ~st["done"], nd, st0,
                                      first=compact_after)

@@ -106,12 +106,12 @@ class SolverOptions:
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
-      compact_after: the whole chunk iterates at least this many times; after that, whenever
-        the problems still running would fit in half of the batch, they are gathered into a
-        batch of half the size (down to 8 problems) and iterate there, so that a few slow
-        problems do not keep the whole chunk iterating (both the grasp-margin LP and the
-        contact solver; ``compact_after >= max_iterations`` turns it off). Each problem runs
-        the same iterations either way; only float32 round-off differs with the layout.
+      compact_after: the whole chunk iterates at least this many times; after that, once the
+        problems still running fit in a quarter of the chunk, they are gathered into a batch
+        of that size and finish there, so that a few slow problems do not keep the whole
+        chunk iterating (both the grasp-margin LP and the contact solver;
+        ``compact_after >= max_iterations`` turns it off). Each problem runs the same
+        iterations either way; only float32 round-off differs with the layout.
       shard: spread the batch over every local device (``jax.local_devices()``): several
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
@@ -489,7 +489,7 @@ def _ipm(setup, opts: SolverOptions, tol):
 
     state0["done"] = small_gap(state0)
     # The chunk iterates as a whole for `compact_after` iterations; then the problems still
-    # running are gathered into ever smaller batches as the others stop (_batching).
+    # running are gathered into a smaller batch once they fit in it (_batching).
     st = _batching.iterate_shrinking(
         lambda data: functools.partial(step, *data), running, (bcol, hu, hl), state0,
         first=opts.compact_after)
