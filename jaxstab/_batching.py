@@ -56,17 +56,17 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, lev
         return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
 
     def level(data, st, size, n_first, left):
-        half = size // factor
-        if half < min_size or left == 0:
+        smaller = size // factor
+        if smaller < min_size or left == 0:
             return loop(data, st, lambda st: True)
-        # Iterate this batch while its running problems would not fit in half of it.
-        st = loop(data, st, lambda st: count(st) > half, n_first)
+        # Iterate this batch while its running problems would not fit in the smaller one.
+        st = loop(data, st, lambda st: count(st) > smaller, n_first)
 
         def shrink(st):
-            idx = jnp.argsort(~running(st), stable=True)[:half]  # running problems first
+            idx = jnp.argsort(~running(st), stable=True)[:smaller]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
             small = level(jax.tree_util.tree_map(take, data), jax.tree_util.tree_map(take, st),
-                          half, 0, left - 1)
+                          smaller, 0, left - 1)
             return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
         return jax.lax.cond(jnp.any(running(st)), shrink, lambda st: st, st)
 

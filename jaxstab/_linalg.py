@@ -25,7 +25,7 @@ def computed_once(when, tree, otherwise):
     result is used but that the compiler cannot prove true (for instance "some problem is
     still running" inside a loop that only runs while one is), and an ``otherwise`` of the
     same structure that is harmless if it were ever taken. Measured on the grasp-margin
-    interior point: 2.6 times fewer elementwise operations per iteration, about 15% less
+    interior point: 2.6 times fewer elementwise operations per iteration, 12-15% less
     time (``benchmarks/RESULTS.md``). On other backends, where a conditional costs a round
     trip to the host and fusion heuristics differ, ``tree`` is returned unchanged.
     """

@@ -256,7 +256,8 @@ def _check_attained(p: GraspProblem, sol, dtype, mask):
     lo = np.concatenate([P.torque_lo, P.wrench_lo], -1)
     hi = np.concatenate([P.torque_hi, P.wrench_hi], -1)
     r = (hi - lo) / 2
-    slack = np.minimum(1.0, np.min(np.minimum(hi - v, v - lo) / r, -1))
+    with np.errstate(divide="ignore", invalid="ignore"):  # zero-width limits: r = 0
+        slack = np.minimum(1.0, np.min(np.minimum(hi - v, v - lo) / r, -1))
     m = np.asarray(sol.margin, np.float64)
     err = np.abs(slack - m) / (1 + np.abs(m))
     assert np.all(err[use] <= SLACK_TOL[dtype]), (np.flatnonzero(use)[np.argmax(err[use])],
