@@ -570,12 +570,21 @@ def _polish(setup, st, tol):
     resid_d = max_abs([dot(act_t[i], lam_act) - c[i] for i in range(d + 1)])
     all_finite = lambda vals: functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in vals])
     finite = all_finite(x) & all_finite(lam_act) & jnp.isfinite(s_v)
-    better = finite & (s_v >= s_ipm)
+    # The vertex's own margin is computed in the working precision from B z: where the vertex
+    # is far out (a nearly singular active set gives a huge z), cancellation leaves it only
+    # accurate to round_v, and it must beat the interior point's by more than that to be
+    # taken (otherwise round-off alone decides, and the answer would jump by ulps of |B z|).
+    eps = jnp.finfo(dtype).eps
+    bz_mag = functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za) for c, za in zip(bcol, zv)]) \
+        if d else jnp.zeros_like(hu)
+    round_v = 4 * (d + 1) * eps * (jnp.max(jnp.maximum(jnp.abs(hu), jnp.abs(hl)), axis=0)
+                                   + jnp.max(bz_mag, axis=0))
+    better = finite & (s_v - round_v >= s_ipm)
     ok = finite & (jnp.abs(s_v - x[d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
     ok &= (functools.reduce(jnp.minimum, lam_act) >= -10 * tol) & (resid_p <= 10 * tol * scale)
     ok &= resid_d <= 10 * tol
     z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
-    s_best = jnp.maximum(jnp.where(finite, s_v, -jnp.inf), s_ipm)
+    s_best = jnp.where(better, s_v, s_ipm)
 
     # A dual certificate that float32 can give: the interior point's multipliers satisfy
     # A^T lam = c only to ~1e-5 (its normal equations are ill-conditioned near the optimum).

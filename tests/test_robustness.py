@@ -46,6 +46,7 @@ Properties and tolerances (measured on this file's instances, numbers in bracket
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import subprocess
@@ -266,6 +267,8 @@ def _check_attained(p: GraspProblem, sol, dtype, mask):
 
 
 _jit_solve = jax.jit(solve_margin)
+_jit_solve_uncompacted = jax.jit(functools.partial(
+    solve_margin, options=SolverOptions(compact_after=SolverOptions().max_iterations)))
 _STATS = {}   # measured maxima, printed by test_zz_print_stats (pytest -s)
 
 
@@ -346,13 +349,25 @@ def _fuzz_jit_poison(seed, dtype):
                 lo, hi = [("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")][rng.integers(2)]
                 j = rng.integers(arrs[lo].shape[1])
                 arrs[lo][b, j] = arrs[hi][b, j] + 1.0
-        sol = _jit_solve(GraspProblem(**arrs))
+        poisoned = GraspProblem(**arrs)
+        sol = _jit_solve(poisoned)
         _check_finite(sol, dtype, (FUZZ_BATCH,))
         stt = np.asarray(sol.status)
         assert np.all(stt[bad] == Status.INVALID_INPUT), stt[bad]
-        # Every instance is solved on its own: the poisoned neighbours change nothing.
-        np.testing.assert_array_equal(np.asarray(sol.margin)[~bad], np.asarray(clean.margin)[~bad])
-        np.testing.assert_array_equal(stt[~bad], np.asarray(clean.status)[~bad])
+        # Every instance is solved on its own: without the compaction, the poisoned
+        # neighbours change nothing, bit for bit.
+        off_clean, off_sol = _jit_solve_uncompacted(p), _jit_solve_uncompacted(poisoned)
+        np.testing.assert_array_equal(np.asarray(off_sol.margin)[~bad],
+                                      np.asarray(off_clean.margin)[~bad])
+        np.testing.assert_array_equal(np.asarray(off_sol.status)[~bad],
+                                      np.asarray(off_clean.status)[~bad])
+        # With it (the default), the neighbours decide which problems are still running when
+        # the slow ones are gathered, so a slow problem can sit in another lane of the smaller
+        # batch, with other float32 round-off (see _same_answers); on these fuzzed scales
+        # (data up to 1e6) that moves a margin by ulps of its normalized slacks.
+        m_on, m_ref = np.asarray(sol.margin, np.float64)[~bad], np.asarray(clean.margin, np.float64)[~bad]
+        conv = (stt[~bad] == Status.CONVERGED) & (np.asarray(clean.status)[~bad] == Status.CONVERGED)
+        np.testing.assert_array_less(np.abs(m_on - m_ref)[conv], CHUNK_TOL * (1 + np.abs(m_ref[conv])))
 
 
 KIND_SETS = st.sets(st.sampled_from(KINDS), min_size=1)
