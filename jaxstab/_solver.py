@@ -579,10 +579,19 @@ def _polish(setup, st, tol):
         if d else jnp.zeros_like(hu)
     round_v = 4 * (d + 1) * eps * (jnp.max(jnp.maximum(jnp.abs(hu), jnp.abs(hl)), axis=0)
                                    + jnp.max(bz_mag, axis=0))
-    better = finite & (s_v - round_v >= s_ipm)
+    # KKT at the vertex, with the multipliers' round-off accounted for: for any feasible point,
+    # s - s_v = -sum_j lam_j slack_j, so a negative multiplier can lose at most |lam_j| times
+    # the largest slack its row can have at a point with s >= s_v (upper and lower slacks of
+    # one limit add up to hu + hl - 2 s; the cap's slack is 1 - s).
+    reach = jnp.maximum(hu + hl - 2.0 * s_v, 0.0)
+    reach_act = pick(jnp.concatenate([reach, reach, jnp.maximum(1.0 - s_v, 0.0)[None]], axis=0))
+    loss = functools.reduce(jnp.add, [jnp.maximum(-lam_act[i], 0.0) * reach_act[i]
+                                      for i in range(d + 1)])
     ok = finite & (jnp.abs(s_v - x[d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
-    ok &= (functools.reduce(jnp.minimum, lam_act) >= -10 * tol) & (resid_p <= 10 * tol * scale)
+    ok &= (loss <= 10 * tol * scale) & (resid_p <= 10 * tol * scale)
     ok &= resid_d <= 10 * tol
+    # A vertex that passed the KKT check is the answer (the certificate is about it).
+    better = finite & (ok | (s_v - round_v >= s_ipm))
     z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
     s_best = jnp.where(better, s_v, s_ipm)
 
