@@ -407,10 +407,9 @@ def _ipm(setup, opts: SolverOptions, tol):
     def small_gap(st):
         return gap(st) <= tol * (1.0 + jnp.abs(st["s"]))
 
-    def max_step(inv_x, dx):
-        """The largest step in [0, 1] that keeps ``x + step dx >= 0``, from ``1 / x``."""
-        ratio = jnp.max(jnp.where(dx < 0, -dx * inv_x, 0.0), axis=0)  # 1 / (largest step)
-        return jnp.minimum(1.0, 1.0 / ratio)
+    def max_step(x, dx):
+        ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
     def step(bcol, hu, hl, st):
         su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
@@ -426,13 +425,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         rpu = hu - bz - st["s"] - su
         rpl = hl + bz - st["s"] - sl
         rpc = 1.0 - st["s"] - sc
-        # Reciprocals of the slacks and multipliers, computed once per iteration: the
-        # directions and step lengths below then multiply instead of dividing (a division
-        # costs several multiplications, and there were about 800 per problem per iteration).
-        isu, isl, isc, ilu, ill, ilc = once(
-            live, tuple(1.0 / x for x in (su, sl, sc, lu, ll, lc)),
-            tuple(jnp.ones_like(x) for x in (su, sl, sc, lu, ll, lc)))
-        mat, diag_max = _normal_matrix(bcol, lu * isu, ll * isl, lc * isc)
+        mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
         if dual_feedback:
             *rdz, rds = _dual_residual(bcol, lu, ll, lc)
@@ -440,7 +433,7 @@ def _ipm(setup, opts: SolverOptions, tol):
             rdz, rds = [0.0] * d, 0.0
 
         def direction(rcu, rcl, rcc):
-            qu, ql, qc = (rcu - lu * rpu) * isu, (rcl - ll * rpl) * isl, (rcc - lc * rpc) * isc
+            qu, ql, qc = (rcu - lu * rpu) / su, (rcl - ll * rpl) / sl, (rcc - lc * rpc) / sc
             rhs = [r - g for r, g in zip(rdz, _bty(bcol, qu - ql))]
             rhs.append(rds - (jnp.sum(qu + ql, axis=0) + qc))
             dx = barrier(_linalg.cholesky_solve(L, rhs))
@@ -449,14 +442,13 @@ def _ipm(setup, opts: SolverOptions, tol):
             dsu = rpu - bdz - ds
             dsl = rpl + bdz - ds
             dsc = rpc - ds
-            return (dz, ds, dsu, dsl, dsc,
-                    (rcu - lu * dsu) * isu, (rcl - ll * dsl) * isl, (rcc - lc * dsc) * isc)
+            return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
 
         def steps(dsu, dsl, dsc, dlu, dll, dlc):
-            ap = jnp.minimum(jnp.minimum(max_step(isu, dsu), max_step(isl, dsl)),
-                             max_step(isc[None], dsc[None]))
-            ad = jnp.minimum(jnp.minimum(max_step(ilu, dlu), max_step(ill, dll)),
-                             max_step(ilc[None], dlc[None]))
+            ap = jnp.minimum(jnp.minimum(max_step(su, dsu), max_step(sl, dsl)),
+                             max_step(sc[None], dsc[None]))
+            ad = jnp.minimum(jnp.minimum(max_step(lu, dlu), max_step(ll, dll)),
+                             max_step(lc[None], dlc[None]))
             return ap, ad
 
         # Predictor (affine scaling).
