@@ -538,14 +538,25 @@ def test_units_leave_margins_unchanged(dtype, force, length):
 @pytest.mark.parametrize("force,length", [(1e-3, 1.0), (1.0, 1e3), (1e3, 1e-2)],
                          ids=["kN", "mm", "mN_cm"])
 def test_units_every_margin_unchanged_float32(force, length):
-    """Every float32 margin, converged or not, is unchanged by a change of units: the solver
-    works in units of the limits' half-widths (module docstring of ``_solver``), so the
-    iterations see the same numbers up to the rounding of the rescaled data."""
+    """Float32 margins are unchanged by a change of units: the solver works in units of the
+    limits' half-widths (module docstring of ``_solver``), so the iterations see the same
+    numbers up to the rounding of the rescaled data. That rounding can still decide whether a
+    badly conditioned problem certifies: seen once in 768 (N vs kN, problem 206: CONVERGED at
+    -0.968815 = HiGHS, and in kN a MAX_ITERATIONS lower bound -0.969308, the float32 drift of
+    z from the carried slacks). So: every margin within UNIT_TOL, except at most 1% where one
+    of the two runs has no certificate and its margin is a lower bound of the other's."""
     p64 = _np(random_grasp_problems(3, 256, 2, (7, 7), symmetric_limits=False))
-    m0 = np.asarray(solve_margin(_np(p64, np.float32)).margin, np.float64)
+    s0 = solve_margin(_np(p64, np.float32))
+    m0 = np.asarray(s0.margin, np.float64)
     s1 = solve_margin(_np(_rescale(p64, force, length), np.float32))
     m1 = np.asarray(s1.margin, np.float64)
-    np.testing.assert_array_less(np.abs(m1 - m0), UNIT_TOL[np.float32] * (1 + np.abs(m0)))
+    far = np.abs(m1 - m0) >= UNIT_TOL[np.float32] * (1 + np.abs(m0))
+    c0, c1 = (np.asarray(s.status) == Status.CONVERGED for s in (s0, s1))
+    assert far.mean() <= 0.01, far.mean()
+    assert not np.any(far & c0 & c1), np.flatnonzero(far & c0 & c1)
+    slack = UNIT_TOL[np.float32] * (1 + np.abs(m0))
+    assert np.all(np.where(c0 & ~c1, m1 <= m0 + slack, True)[far])
+    assert np.all(np.where(c1 & ~c0, m0 <= m1 + slack, True)[far])
 
 
 def test_units_power_of_two_scaling_is_bit_identical():
