@@ -549,8 +549,7 @@ def _polish(setup, st, tol):
     zv = x[:d]
     bz = _bz(bcol, zv) if d else jnp.zeros_like(hu)
     s_v = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
-    bz_ipm = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
-    s_ipm = jnp.minimum(jnp.minimum(jnp.min(hu - bz_ipm, axis=0), jnp.min(hl + bz_ipm, axis=0)), 1.0)
+    s_ipm = st["s"]  # _ipm returns the margin of its own z (recomputed from z, not carried)
     scale = 1.0 + jnp.abs(s_v)
 
     def max_abs(vals):
