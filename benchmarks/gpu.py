@@ -146,7 +146,7 @@ def bench_kinematics(n, n_mjx, log):
     return out
 
 
-def bench_screen(n, chunk, log):
+def bench_screen(n, chunk, log, margins_path=None):
     import jax
     import numpy as np
     import jaxstab
@@ -169,6 +169,8 @@ def bench_screen(n, chunk, log):
                steady_s=steady, candidates_per_s=cands.n / steady, lps=n_lps,
                lps_per_s=n_lps / steady, stable_fraction=float(np.mean(np.asarray(res.stable))),
                timings={k: float(v) for k, v in dict(res.timings).items()})
+    if margins_path:
+        np.savez(margins_path, margin=np.asarray(res.margin), status=np.asarray(res.status))
     log(f"screen: {cands.n:,} candidates x (8 primitives + apex) in {steady:.2f} s steady "
         f"({cands.n / steady:,.0f} candidates/s), first call {first:.1f} s, "
         f"stable {out['stable_fraction']:.3f}")
@@ -185,6 +187,8 @@ def main(argv=None):
     ap.add_argument("--kin", type=float, default=1e6)
     ap.add_argument("--kin-mjx", type=float, default=1e5)
     ap.add_argument("--screen", type=float, default=1e5)
+    ap.add_argument("--screen-margins", default=None,
+                    help="npz for the screen's margins and statuses (to compare two runs)")
     ap.add_argument("--screen-chunk", type=float, default=0,
                     help="screen chunk_size; 0 (default): screen's default for the backend")
     ap.add_argument("--skip", default="", help="comma list of: solver,kinematics,screen")
@@ -203,7 +207,8 @@ def main(argv=None):
     sizes = [int(float(s)) for s in args.sizes.split(",") if s]
     for name, fn in (("solver", lambda: bench_solver(sizes, int(args.chunk), args.margins, log)),
                      ("kinematics", lambda: bench_kinematics(int(args.kin), int(args.kin_mjx), log)),
-                     ("screen", lambda: bench_screen(int(args.screen), int(args.screen_chunk), log))):
+                     ("screen", lambda: bench_screen(int(args.screen), int(args.screen_chunk), log,
+                                                  args.screen_margins))):
         if name in skip:
             continue
         try:

@@ -29,10 +29,12 @@ def main(argv=None):
             continue
         chunks = sorted({r["chunk"] for r in rows})
         label = f"{data.get('device_kind') or data.get('device')} ({os.path.basename(path)})"
-        if all(r["chunk"] == min(r["n"], 2 ** 20) for r in rows):
-            label += ", chunk = min(n, 2^20)"
-        else:
+        if len(chunks) == 1:
             label += f", chunk {chunks[0]:,}"
+        elif all(r["chunk"] == min(r["n"], chunks[-1]) for r in rows):
+            label += f", chunk = min(n, {chunks[-1]:,})"
+        else:
+            label += ", chunks " + "/".join(f"{c:,}" for c in chunks)
         ax.plot([r["n"] for r in rows], [r["lps_per_s"] / 1e6 for r in rows], "o-", label=label)
     ax.axhline(10, color="grey", ls="--", lw=1, label="goal: 10 M LPs/s")
     ax.set_xscale("log")

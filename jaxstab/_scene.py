@@ -485,23 +485,12 @@ class Scene:
           external_wrench: Shape ``(6,)`` (batch ``(n,)``) or ``(P, 6)`` (batch ``(n, P)``),
             or with ``per_candidate=True`` shape ``(n, 6)`` (batch ``(n,)``): one per candidate.
         """
-        G, JT, off = arrays
-        dt = G.dtype
-        wext = jnp.asarray(external_wrench, dt)
-        tlo, thi = self.torque_limits()
-        wlo, whi = self.wrench_box()
-        n = G.shape[0]
-        if wext.ndim == 1 or per_candidate:
-            batch, ex = (n,), (lambda a: a)
-        else:
-            batch, ex = (n, wext.shape[0]), (lambda a: a[:, None])
-        bc = lambda a, t: jnp.broadcast_to(a, batch + t)
-        m, N = G.shape[-1], JT.shape[-2]
-        return GraspProblem(
-            grasp_matrix=bc(ex(G), (6, m)), jacobian_t=bc(ex(JT), (N, m)),
-            torque_lo=bc(jnp.asarray(tlo, dt), (N,)), torque_hi=bc(jnp.asarray(thi, dt), (N,)),
-            wrench_lo=bc(jnp.asarray(wlo, dt), (m,)), wrench_hi=bc(jnp.asarray(whi, dt), (m,)),
-            external_wrench=bc(wext, (6,)), torque_offset=bc(ex(off), (N,)))
+        return problems_from_arrays(arrays, external_wrench, self.limits(),
+                                    per_candidate=per_candidate)
+
+    def limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(tau_lo, tau_hi, w_lo, w_hi)``: :meth:`torque_limits` and :meth:`wrench_box`."""
+        return self.torque_limits() + self.wrench_box()
 
     def grasp_problems(self, candidates: Candidates, operation) -> GraspProblem:
         """The margin LPs of every candidate under every force of the operation.
@@ -639,3 +628,25 @@ class Scene:
         if n_primitives is not None and isinstance(op, ConicOperation):
             op = op.with_primitives(n_primitives)
         return op
+
+
+def problems_from_arrays(arrays, external_wrench, limits, *,
+                         per_candidate: bool = False) -> GraspProblem:
+    """:meth:`Scene.problems_from_arrays` with the limits given (``Scene.limits()``): traceable,
+    so that building and solving a chunk's LPs can be one compiled function."""
+    G, JT, off = arrays
+    dt = G.dtype
+    wext = jnp.asarray(external_wrench, dt)
+    tlo, thi, wlo, whi = (jnp.asarray(x, dt) for x in limits)
+    n = G.shape[0]
+    if wext.ndim == 1 or per_candidate:
+        batch, ex = (n,), (lambda a: a)
+    else:
+        batch, ex = (n, wext.shape[0]), (lambda a: a[:, None])
+    bc = lambda a, t: jnp.broadcast_to(a, batch + t)
+    m, N = G.shape[-1], JT.shape[-2]
+    return GraspProblem(
+        grasp_matrix=bc(ex(G), (6, m)), jacobian_t=bc(ex(JT), (N, m)),
+        torque_lo=bc(tlo, (N,)), torque_hi=bc(thi, (N,)),
+        wrench_lo=bc(wlo, (m,)), wrench_hi=bc(whi, (m,)),
+        external_wrench=bc(wext, (6,)), torque_offset=bc(ex(off), (N,)))

@@ -18,6 +18,7 @@ set for the worst force (see :func:`screen`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -28,10 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
-from jaxstab._problem import GraspProblem
-from jaxstab._scene import Candidates, Scene
+from jaxstab._scene import Candidates, Scene, problems_from_arrays
 from jaxstab._memory import accelerator_memory, default_chunk_size
-from jaxstab._solver import Status
+from jaxstab._solver import SolverOptions, Status, certify_indices, highs_answers, solve_margin
 
 _ROBUST = ("polyhedral", "exact")
 _BYTES_PER_CANDIDATE = 100_000
@@ -88,17 +88,56 @@ class ScreenResult:
         return float(np.mean(self.stable)) if self.n else float("nan")
 
 
-def _solve(problem: GraspProblem, certify: bool, options):
-    """``(margin, status, wrenches)`` as numpy arrays: jaxstab's solver (HiGHS fallback)."""
-    try:
-        from jaxstab._solver import solve_margin
-    except ImportError:   # pragma: no cover - only before the solver exists
-        from jaxstab._highs import highs_margin
-        r = highs_margin(problem, duals=False)
-        st = np.where(r.status == 0, 0, 3)
-        return np.asarray(r.margin), st, np.asarray(r.wrenches)
-    sol = solve_margin(problem, certify=certify, options=options)
-    return np.asarray(sol.margin), np.asarray(sol.status), sol.wrenches  # wrenches stay on device
+@functools.partial(jax.jit, static_argnames=("options", "per_candidate"))
+def _margins_jit(arrays, external_wrench, limits, options, per_candidate):
+    sol = solve_margin(problems_from_arrays(arrays, external_wrench, limits,
+                                            per_candidate=per_candidate), options=options)
+    return sol.margin, sol.status
+
+
+def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
+           per_candidate: bool = False):
+    """``(margin, status)`` (numpy) of a chunk's LPs (:meth:`Scene.problems_from_arrays`).
+
+    Building and solving the LPs is one compiled call: eagerly, the building and the solver's
+    own broadcasting dispatch many operations per chunk, which on a GPU cost more than the
+    solve itself. With ``certify`` the answers :func:`solve_margin` would re-solve with HiGHS
+    (``certify_indices``) are then built on the host and re-solved, as it does.
+    """
+    mar, st = _margins_jit(arrays, external_wrench, scene.limits(), options, per_candidate)
+    mar, st = np.array(mar), np.array(st)
+    if not certify:
+        return mar, st
+    tol = (options if options is not None else SolverOptions()).certify_tolerance
+    idx = certify_indices(mar, st, tol)
+    if idx.size:
+        ok, infeasible, hm, _, _ = highs_answers(
+            _host_problems(scene, arrays, external_wrench, idx, mar.shape, per_candidate))
+        flat_m, flat_s = mar.reshape(-1), st.reshape(-1)
+        flat_m[idx[ok]] = hm[ok]
+        flat_s[idx[ok]] = int(Status.CERTIFIED)
+        flat_m[idx[infeasible]] = np.finfo(mar.dtype).min
+        flat_s[idx[infeasible]] = int(Status.INFEASIBLE)
+    return mar, st
+
+
+def _host_problems(scene: Scene, arrays, external_wrench, idx, batch, per_candidate):
+    """The LPs at flat indices ``idx`` of a chunk's batch ``(m,)`` or ``(m, Q)``, as the 8
+    float64 numpy arrays :func:`jaxstab._solver.highs_answers` takes."""
+    q = 1 if len(batch) == 1 else batch[1]
+    cand, j = idx // q, idx % q
+    G, JT, off = (np.asarray(jnp.take(a, jnp.asarray(cand), axis=0), np.float64) for a in arrays)
+    wext = np.asarray(external_wrench, np.float64)
+    if per_candidate:
+        wext = wext[cand]
+    elif wext.ndim == 1:
+        wext = np.broadcast_to(wext, (idx.size, 6))
+    else:
+        wext = wext[j]
+    b = idx.size
+    tlo, thi, wlo, whi = (np.broadcast_to(np.asarray(x, np.float64), (b,) + np.shape(x))
+                          for x in scene.limits())
+    return [G, JT, tlo, thi, wlo, whi, wext, off]
 
 
 def _bucket(m: int, cap: int) -> int:
@@ -218,8 +257,7 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         if keep_arrays:
             chunks_data.append((arrays, m))
         if not early_stop:
-            prob = scene.problems_from_arrays(arrays, all_w)       # batch (pad_to, Q)
-            mar, st, _ = _solve(prob, certify, options)
+            mar, st = _solve(scene, arrays, all_w, certify, options)   # batch (pad_to, Q)
             mar, st = mar[:m], st[:m]
             per[c0:c1] = mar
             n_lps += m * Q
@@ -237,8 +275,7 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
                 pidx = np.concatenate([idx, np.full(b - idx.size, idx[-1])])
                 arr = arrays if b == pad_to and idx.size == pad_to else _take(
                     arrays, jnp.asarray(pidx))
-                prob = scene.problems_from_arrays(arr, all_w[j])
-                mar, st, _ = _solve(prob, certify, options)
+                mar, st = _solve(scene, arr, all_w[j], certify, options)
                 mar, st = mar[:idx.size], st[:idx.size]
                 n_lps += idx.size
                 per[c0 + idx, j] = mar
@@ -299,28 +336,20 @@ def _project_to_cap(d, axis, alpha):
     return out
 
 
-def _margin_and_grad(scene, arrays, wext, certify, options):
-    """Margins ``(m,)`` and ``dV/dw_ext`` ``(m, 6)`` for per-candidate external wrenches."""
-    from jaxstab._solver import solve_margin
-
-    G, JT, off = arrays
-    dt = G.dtype
-
-    tlo, thi = scene.torque_limits()
-    wlo, whi = scene.wrench_box()
-
+@functools.partial(jax.jit, static_argnames=("options",))
+def _margin_and_grad_jit(arrays, wext, limits, options):
     def total(w):
-        prob = GraspProblem(
-            grasp_matrix=G, jacobian_t=JT,
-            torque_lo=jnp.broadcast_to(jnp.asarray(tlo, dt), off.shape),
-            torque_hi=jnp.broadcast_to(jnp.asarray(thi, dt), off.shape),
-            wrench_lo=jnp.broadcast_to(jnp.asarray(wlo, dt), G.shape[:1] + G.shape[-1:]),
-            wrench_hi=jnp.broadcast_to(jnp.asarray(whi, dt), G.shape[:1] + G.shape[-1:]),
-            external_wrench=w, torque_offset=off)
-        sol = solve_margin(prob, options=options)
+        sol = solve_margin(problems_from_arrays(arrays, w, limits, per_candidate=True),
+                           options=options)
         return jnp.sum(sol.margin), sol.margin
+    (_, mar), g = jax.value_and_grad(total, has_aux=True)(wext)
+    return mar, g
 
-    (_, mar), g = jax.value_and_grad(total, has_aux=True)(jnp.asarray(wext, dt))
+
+def _margin_and_grad(scene, arrays, wext, options):
+    """Margins ``(m,)`` and ``dV/dw_ext`` ``(m, 6)`` for per-candidate external wrenches."""
+    mar, g = _margin_and_grad_jit(arrays, jnp.asarray(wext, arrays[0].dtype), scene.limits(),
+                                  options)
     return np.asarray(mar, np.float64), np.asarray(g, np.float64)
 
 
@@ -341,8 +370,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
     for arrays, m_real in chunks_data:
         m = arrays[0].shape[0]
         sl = slice(c0, c0 + m_real)
-        prob = scene.problems_from_arrays(arrays, wcap[None] + caps @ M.T)   # (m, S)
-        mar, st, _ = _solve(prob, certify, options)
+        mar, st = _solve(scene, arrays, wcap[None] + caps @ M.T, certify, options)   # (m, S)
         # Unconverged solves return a lower bound: keep it (conservative).
         j = np.argmin(mar, axis=1)
         d = caps[j] / mag if mag > 0 else np.tile(a, (m, 1))
@@ -351,15 +379,14 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         for _ in range(n_steps):
             if mag == 0:
                 break
-            _, g = _margin_and_grad(scene, arrays, wcap[None] + mag * d @ M.T, False, options)
+            _, g = _margin_and_grad(scene, arrays, wcap[None] + mag * d @ M.T, options)
             gd = mag * g @ M                                             # dV/dd, (m, 3)
             gt = gd - np.sum(gd * d, axis=1, keepdims=True) * d
             gn = np.linalg.norm(gt, axis=1, keepdims=True)
             move = gn[:, 0] > 1e-12
             d_new = _project_to_cap(d - step[:, None] * gt / np.maximum(gn, 1e-30), a, alpha)
-            prob = scene.problems_from_arrays(arrays, wcap[None] + mag * d_new @ M.T,
-                                              per_candidate=True)
-            m_new, st_new, _ = _solve(prob, certify, options)
+            m_new, st_new = _solve(scene, arrays, wcap[None] + mag * d_new @ M.T, certify,
+                                   options, per_candidate=True)
             ok = move & np.isin(st_new, _OK_STATUS) & (m_new < cur)
             d = np.where(ok[:, None], d_new, d)
             cur = np.where(ok, m_new, cur)

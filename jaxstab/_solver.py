@@ -991,37 +991,53 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
                           status=status, iterations=iters)
 
 
-def _certify(problem, arrays, margin, w, torques, status, opts):
-    """Replaces borderline or unconverged answers with HiGHS's exact ones (host side)."""
+def certify_indices(margin, status, tolerance) -> np.ndarray:
+    """Flat indices of the answers that ``certify=True`` re-solves with HiGHS (host side).
+
+    A margin ``>= tolerance`` is a feasible point whatever the status (the solver returns exact
+    primal values), so its stable verdict needs no re-solve; every other problem that is
+    borderline (``|margin| < tolerance``) or not certified optimal goes to HiGHS.
+    """
+    m_np = np.asarray(margin).reshape(-1)
+    converged = np.asarray(status).reshape(-1) == Status.CONVERGED
+    return np.flatnonzero((np.abs(m_np) < tolerance) | (~converged & (m_np < tolerance)))
+
+
+def highs_answers(sub):
+    """HiGHS on flat float64 problems (the 8 arrays of :func:`_prepare`, batch ``(b,)``).
+
+    Returns ``(ok, infeasible, margin, wrenches, torques)``: ``ok`` where HiGHS found the
+    optimum (its margin, wrenches and torques then replace the solver's), ``infeasible`` where
+    it proved the LP infeasible (margin ``-inf`` in spirit: the dtype's lowest value).
+    """
     from jaxstab._highs import highs_margin  # local import: the solver needs HiGHS only here
 
-    for x in (margin, status):
-        if isinstance(x, jax.core.Tracer):
-            raise ValueError("certify=True needs concrete input: call solve_margin outside jit")
-    m_np = np.asarray(margin)
-    s_np = np.asarray(status)
-    # A margin >= certify_tolerance is a feasible point whatever the status (the solver returns
-    # exact primal values), so its stable verdict needs no re-solve; every other problem that
-    # is borderline or not certified optimal goes to HiGHS.
-    converged = s_np == Status.CONVERGED
-    mask = (np.abs(m_np) < opts.certify_tolerance) | (~converged & (m_np < opts.certify_tolerance))
-    if not mask.any():
-        return margin, w, torques, status
-    # Only the problems to re-solve leave the device.
-    idx = np.flatnonzero(mask.reshape(-1))
-    flat_idx = jnp.asarray(idx)
-    batch = m_np.shape
-    sub = [np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch):]), flat_idx, axis=0), np.float64)
-           for a in arrays]
     res = highs_margin(GraspProblem(*sub))
     hm = np.asarray(res.margin, np.float64)
     hw = np.asarray(res.wrenches, np.float64)
     ok = np.isfinite(hm)
     infeasible = np.asarray(res.status) == 1  # HiGHS: primal infeasible
-    floor = np.finfo(m_np.dtype).min
+    hq = np.einsum("bij,bj->bi", sub[1], np.where(ok[:, None], hw, 0.0)) + sub[7]
+    return ok, infeasible, hm, hw, hq
+
+
+def _certify(problem, arrays, margin, w, torques, status, opts):
+    """Replaces borderline or unconverged answers with HiGHS's exact ones (host side)."""
+    for x in (margin, status):
+        if isinstance(x, jax.core.Tracer):
+            raise ValueError("certify=True needs concrete input: call solve_margin outside jit")
+    idx = certify_indices(margin, status, opts.certify_tolerance)
+    if idx.size == 0:
+        return margin, w, torques, status
+    # Only the problems to re-solve leave the device.
+    flat_idx = jnp.asarray(idx)
+    batch = margin.shape
+    sub = [np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch):]), flat_idx, axis=0), np.float64)
+           for a in arrays]
+    ok, infeasible, hm, hw, hq = highs_answers(sub)
+    floor = np.finfo(margin.dtype).min
     dtype = margin.dtype
     i_ok, i_inf = jnp.asarray(idx[ok]), jnp.asarray(idx[infeasible])
-    hq = np.einsum("bij,bj->bi", sub[1][ok], hw[ok]) + sub[7][ok]
 
     def put(x, rows, values):  # scatter on the device, where the answers already are
         flat = x.reshape((-1,) + x.shape[len(batch):])
@@ -1030,7 +1046,7 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
     new_s = put(put(status, i_ok, np.full(i_ok.shape, int(Status.CERTIFIED))), i_inf,
                 np.full(i_inf.shape, int(Status.INFEASIBLE)))
     new_w = put(w, i_ok, hw[ok])
-    new_t = put(torques, i_ok, hq)
+    new_t = put(torques, i_ok, hq[ok])
     return new_m.astype(dtype), new_w, new_t, new_s.astype(jnp.int32)
 
 

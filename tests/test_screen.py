@@ -60,6 +60,22 @@ def test_screen_matches_highs(board, highs_ref):
     np.testing.assert_array_equal(cert.worst_primitive[close], worst[close])
 
 
+def test_certify_resolves_with_highs_at_the_right_lps(board, highs_ref):
+    # With a certify tolerance above every |margin|, every LP of the screen goes to HiGHS: the
+    # screen's margins must then be HiGHS's, LP by LP (float32 rounding), for the batch of
+    # (candidate, force) pairs and for early stopping (batches of one force).
+    scene, c = board
+    per, apex = highs_ref
+    opts = jaxstab.SolverOptions(certify_tolerance=1e3)
+    res = jaxstab.screen(scene, c, progress=False, certify=True, options=opts)
+    np.testing.assert_allclose(res.per_primitive, per, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(res.apex_margin, apex, rtol=1e-6, atol=1e-6)
+    assert (res.status == 0).all()
+    es = jaxstab.screen(scene, c, progress=False, certify=True, early_stop=True, options=opts)
+    done = ~np.isnan(es.per_primitive)
+    np.testing.assert_allclose(es.per_primitive[done], per[done], rtol=1e-6, atol=1e-6)
+
+
 def test_early_stop_and_chunks_keep_verdicts(board, highs_ref):
     scene, c = board
     per, apex = highs_ref
