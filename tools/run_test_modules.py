@@ -6,6 +6,11 @@ module's time is single-threaded XLA compilation, so on a machine of N cores N m
 side by side in about the time of one. The slowest modules start first. Each module's output
 is printed whole when it finishes; the exit status is non-zero if any module failed.
 
+The modules share one JAX persistent compilation cache (a temporary folder, removed at the
+end, unless ``JAX_COMPILATION_CACHE_DIR`` is set): most of the suite's time is XLA compiling
+the solvers, and modules compile many of the same functions at the same shapes. (Measured:
+``tests/test_screen.py`` 229 s with an empty cache, 34 s with the cache it had filled.)
+
     python tools/run_test_modules.py [--jobs N] [pytest args --] tests/test_a.py tests/test_b.py ...
 """
 
@@ -36,13 +41,21 @@ def main(argv=None):
     pending = _order(args.modules)
     running, failed = [], []
     start = time.perf_counter()
-    print(f"running {len(pending)} test modules, {jobs} at a time", flush=True)
+    env = dict(os.environ)
+    cache = None
+    if not env.get("JAX_COMPILATION_CACHE_DIR"):
+        cache = tempfile.TemporaryDirectory(prefix="jaxstab-xla-cache-")
+        env["JAX_COMPILATION_CACHE_DIR"] = cache.name
+    # Cache every compilation worth a fifth of a second (JAX's default is one second).
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    print(f"running {len(pending)} test modules, {jobs} at a time "
+          f"(XLA compilation cache {env['JAX_COMPILATION_CACHE_DIR']})", flush=True)
     while pending or running:
         while pending and len(running) < jobs:
             mod = pending.pop(0)
             log = tempfile.TemporaryFile(mode="w+")
             cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *pytest_args, mod]
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running.append((mod, proc, log, time.perf_counter()))
         time.sleep(0.5)
         for item in list(running):
@@ -61,6 +74,8 @@ def main(argv=None):
           f"in {time.perf_counter() - start:.0f} s", flush=True)
     if failed:
         print("failed: " + " ".join(failed), flush=True)
+    if cache is not None:
+        cache.cleanup()
     return 1 if failed else 0
 
 
