@@ -111,7 +111,7 @@ def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
     tol = (options if options is not None else SolverOptions()).certify_tolerance
     idx = certify_indices(mar, st, tol)
     if idx.size:
-        ok, infeasible, hm, _, _ = highs_answers(
+        ok, infeasible, hm, _ = highs_answers(
             _host_problems(scene, arrays, external_wrench, idx, mar.shape, per_candidate))
         flat_m, flat_s = mar.reshape(-1), st.reshape(-1)
         flat_m[idx[ok]] = hm[ok]

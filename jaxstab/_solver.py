@@ -1006,9 +1006,9 @@ def certify_indices(margin, status, tolerance) -> np.ndarray:
 def highs_answers(sub):
     """HiGHS on flat float64 problems (the 8 arrays of :func:`_prepare`, batch ``(b,)``).
 
-    Returns ``(ok, infeasible, margin, wrenches, torques)``: ``ok`` where HiGHS found the
-    optimum (its margin, wrenches and torques then replace the solver's), ``infeasible`` where
-    it proved the LP infeasible (margin ``-inf`` in spirit: the dtype's lowest value).
+    Returns ``(ok, infeasible, margin, wrenches)``: ``ok`` where HiGHS found the optimum (its
+    margin and wrenches then replace the solver's), ``infeasible`` where it proved the LP
+    infeasible (margin ``-inf`` in spirit: the dtype's lowest value).
     """
     from jaxstab._highs import highs_margin  # local import: the solver needs HiGHS only here
 
@@ -1017,8 +1017,7 @@ def highs_answers(sub):
     hw = np.asarray(res.wrenches, np.float64)
     ok = np.isfinite(hm)
     infeasible = np.asarray(res.status) == 1  # HiGHS: primal infeasible
-    hq = np.einsum("bij,bj->bi", sub[1], np.where(ok[:, None], hw, 0.0)) + sub[7]
-    return ok, infeasible, hm, hw, hq
+    return ok, infeasible, hm, hw
 
 
 def _certify(problem, arrays, margin, w, torques, status, opts):
@@ -1034,10 +1033,11 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
     batch = margin.shape
     sub = [np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch):]), flat_idx, axis=0), np.float64)
            for a in arrays]
-    ok, infeasible, hm, hw, hq = highs_answers(sub)
+    ok, infeasible, hm, hw = highs_answers(sub)
     floor = np.finfo(margin.dtype).min
     dtype = margin.dtype
     i_ok, i_inf = jnp.asarray(idx[ok]), jnp.asarray(idx[infeasible])
+    hq = np.einsum("bij,bj->bi", sub[1][ok], hw[ok]) + sub[7][ok]
 
     def put(x, rows, values):  # scatter on the device, where the answers already are
         flat = x.reshape((-1,) + x.shape[len(batch):])
@@ -1046,7 +1046,7 @@ def _certify(problem, arrays, margin, w, torques, status, opts):
     new_s = put(put(status, i_ok, np.full(i_ok.shape, int(Status.CERTIFIED))), i_inf,
                 np.full(i_inf.shape, int(Status.INFEASIBLE)))
     new_w = put(w, i_ok, hw[ok])
-    new_t = put(torques, i_ok, hq[ok])
+    new_t = put(torques, i_ok, hq)
     return new_m.astype(dtype), new_w, new_t, new_s.astype(jnp.int32)
 
 
