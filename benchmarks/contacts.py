@@ -8,9 +8,11 @@ speed-up over the faster exact loop, and verdict/margin agreement on the subset.
 
     python benchmarks/contacts.py [--n 10000] [--ref 500] [--baseline] [--out PATH]
 
-``--baseline`` also times both cones with the compaction of slow problems turned off
-(``compact_after = max_iterations``: every chunk iterates until its slowest problem is done),
-in the same run. Writes ``benchmarks/results/contacts.json`` unless ``--out`` is given.
+``--baseline`` also times, in the same run, both cones with the compaction of slow problems
+turned off (``compact_after = max_iterations``: every chunk iterates until its slowest problem
+is done), on one core (``threads=1``), and in the configuration of the fifth session (chunks
+of 512, one core). ``--chunk`` overrides the library's default chunk size (48 on a CPU).
+Writes ``benchmarks/results/contacts.json`` unless ``--out`` is given.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--ref", type=int, default=500, help="problems solved by each reference loop")
-    ap.add_argument("--chunk", type=int, default=512)
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="chunk size (default: the library's, 48 on a CPU)")
     ap.add_argument("--baseline", action="store_true",
                     help="also time both cones without compaction (compact_after = max_iterations)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "contacts.json"))
@@ -46,7 +49,10 @@ def main():
     kw = random_problems(rng, args.n, c=8, grips=2)
     prob = jaxstab.ContactProblem(**{k: np.asarray(v, np.float32) for k, v in kw.items()})
     opts = jaxstab.SolverOptions(chunk_size=args.chunk)
-    out = dict(n=args.n, contacts=8, grips=2, chunk_size=args.chunk, ref_subset=args.ref,
+    from jaxstab import _batching, _contact
+    out = dict(n=args.n, contacts=8, grips=2, ref_subset=args.ref,
+               chunk_size=args.chunk if args.chunk is not None else _contact.CPU_CHUNK,
+               threads=_batching.host_threads(None),
                versions=dict(jax=jax.__version__, jaxstab=jaxstab.__version__,
                              python=platform.python_version()),
                device=str(jax.devices()[0]), cpu_count=os.cpu_count())
@@ -63,7 +69,11 @@ def main():
     out["compact_after"] = opts.compact_after
     if args.baseline:
         off = jaxstab.SolverOptions(chunk_size=args.chunk, compact_after=opts.max_iterations)
-        variants += [(cone + "_no_compaction", cone, off) for cone in ("exact", "pyramid")]
+        one = jaxstab.SolverOptions(chunk_size=args.chunk, threads=1)
+        before = jaxstab.SolverOptions(chunk_size=512, threads=1)
+        for cone in ("exact", "pyramid"):
+            variants += [(cone + "_no_compaction", cone, off), (cone + "_one_thread", cone, one),
+                         (cone + "_chunk512_one_thread", cone, before)]
     for name, cone, opts in variants:
         t0 = time.perf_counter()
         sol = jaxstab.solve_contact_margin(prob, cone=cone, options=opts)

@@ -158,20 +158,27 @@ def main():
           f"in {out['sampling']['seconds']:.1f} s", flush=True)
 
     # ---- jaxstab: compile run, then steady state, with and without early stopping.
-    runs = {}
-    for es in (False, True):
+    # Default options (on a multi-core CPU, parts of each chunk in one host thread per core),
+    # and the same on one core (SolverOptions(threads=1)) as the in-run baseline.
+    runs, one_core = {}, {}
+    for es, threads in ((False, None), (True, None), (False, 1), (True, 1)):
+        opts = jaxstab.SolverOptions(threads=threads)
         t0 = time.perf_counter()
-        jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False)
+        jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False, options=opts)
         first = time.perf_counter() - t0
-        res = jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False)
-        runs[es] = res
-        out[f"jaxstab_early_stop_{es}".lower()] = dict(
+        res = jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False,
+                             options=opts)
+        (runs if threads is None else one_core)[es] = res
+        key = f"jaxstab_early_stop_{es}".lower() + ("" if threads is None else "_one_thread")
+        out[key] = dict(
             first_call_seconds=first, steady_seconds=res.timings["total"],
             timings=res.timings, n_lps=res.n_lps, stable_fraction=res.stable_fraction,
             us_per_candidate=1e6 * res.timings["total"] / cands.n)
-        print(f"jaxstab early_stop={es}: {res.timings['total']:.2f} s steady "
-              f"(first call {first:.1f} s), {res.n_lps} LPs, "
+        print(f"jaxstab early_stop={es}{'' if threads is None else ', one thread'}: "
+              f"{res.timings['total']:.2f} s steady (first call {first:.1f} s), {res.n_lps} LPs, "
               f"stable {100 * res.stable_fraction:.1f}%", flush=True)
+    for es in (False, True):
+        assert np.array_equal(one_core[es].stable, runs[es].stable)
     best_es = min(runs, key=lambda e: runs[e].timings["total"])
     jx = runs[False]
 
@@ -210,7 +217,8 @@ def main():
     out["speedup"] = dict(
         early_stop_false=seq_full / runs[False].timings["total"],
         early_stop_true=seq_full / runs[True].timings["total"],
-        best=seq_full / runs[best_es].timings["total"], best_is_early_stop=best_es)
+        best=seq_full / runs[best_es].timings["total"], best_is_early_stop=best_es,
+        best_one_thread=seq_full / min(r.timings["total"] for r in one_core.values()))
     print(f"verdicts: vs sequential {agree_seq}/{ns}, vs HiGHS (all) "
           f"{out['verdicts']['jaxstab_vs_highs_all']}; speed-up {out['speedup']['best']:.0f}x",
           flush=True)

@@ -12,7 +12,9 @@ Usage::
     python benchmarks/solver.py                         # 10,000 instances, every peer
     python benchmarks/solver.py --n 2000 --subset 500 --peers highs,qpax,mpax
 
-Peers: jaxstab32, jaxstab32c (float32 with certify=True), jaxstab64, highs, scipy, mpax, qpax, jaxopt, clarabel.
+Peers: jaxstab32, jaxstab32c (float32 with certify=True), jaxstab32_1t (float32 on one core:
+``SolverOptions(threads=1)``; by default jaxstab solves parts of the batch in one host thread
+per core), jaxstab64, highs, scipy, mpax, qpax, jaxopt, clarabel.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import jax  # noqa: E402
 from jaxstab._highs import OPTIMAL, highs_margin, scipy_margin  # noqa: E402
 from jaxstab.testing import random_grasp_problems  # noqa: E402
 
-ALL_PEERS = ("jaxstab32", "jaxstab32c", "jaxstab64", "highs", "scipy", "mpax", "qpax", "jaxopt", "clarabel")
+ALL_PEERS = ("jaxstab32", "jaxstab32c", "jaxstab32_1t", "jaxstab64", "highs", "scipy", "mpax", "qpax", "jaxopt", "clarabel")
 CHUNK = 1000   # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (PEERS.md)
 
 
@@ -121,7 +123,7 @@ def run_scipy(p, N):
                 converged=status == OPTIMAL)
 
 
-def run_jaxstab(p, N, dtype, certify=False):
+def run_jaxstab(p, N, dtype, certify=False, threads=None):
     import jaxstab
     if not hasattr(jaxstab, "solve_margin"):
         raise ImportError("jaxstab.solve_margin does not exist yet")
@@ -130,13 +132,14 @@ def run_jaxstab(p, N, dtype, certify=False):
     import dataclasses
     q = dataclasses.replace(q, **{f.name: jnp.asarray(getattr(q, f.name), dtype)
                                   for f in dataclasses.fields(q) if getattr(q, f.name) is not None})
+    opts = jaxstab.SolverOptions(threads=threads)
     t0 = time.perf_counter()
-    jax.block_until_ready(jaxstab.solve_margin(q, certify=certify).margin)
+    jax.block_until_ready(jaxstab.solve_margin(q, certify=certify, options=opts).margin)
     first = time.perf_counter() - t0
     times = []
     for _ in range(3):  # best of three steady-state runs
         t0 = time.perf_counter()
-        sol = jaxstab.solve_margin(q, certify=certify)
+        sol = jaxstab.solve_margin(q, certify=certify, options=opts)
         jax.block_until_ready(sol.margin)
         times.append(time.perf_counter() - t0)
     steady = min(times)
@@ -270,6 +273,11 @@ def _cpu_model():
     return platform.processor() or platform.machine()
 
 
+def _host_threads():
+    from jaxstab import _batching
+    return _batching.host_threads(None)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10_000, help="instances (default 10000)")
@@ -287,7 +295,7 @@ def main(argv=None):
         ap.error(f"--peers: unknown {bad}; choose from {', '.join(ALL_PEERS)}")
     N = args.n
     # Per-peer instance counts that keep each run under about a minute on 2 cores.
-    subsets = dict(jaxstab32=N, jaxstab32c=N, jaxstab64=N, highs=N, scipy=1000, mpax=1000, qpax=N,
+    subsets = dict(jaxstab32=N, jaxstab32c=N, jaxstab32_1t=N, jaxstab64=N, highs=N, scipy=1000, mpax=1000, qpax=N,
                    jaxopt=1000, clarabel=2000)
     if args.subset is not None:
         for k in ("scipy", "mpax", "jaxopt", "clarabel"):
@@ -301,7 +309,7 @@ def main(argv=None):
           f"{np.quantile(ref, [0.05, 0.5, 0.95]).round(3).tolist()}")
 
     # float32 runs first, then x64 on for the float64 ones.
-    order = [s for s in ("jaxstab32", "jaxstab32c", "mpax", "highs", "scipy", "clarabel", "jaxstab64", "qpax",
+    order = [s for s in ("jaxstab32", "jaxstab32c", "jaxstab32_1t", "mpax", "highs", "scipy", "clarabel", "jaxstab64", "qpax",
                          "jaxopt") if s in peers]
     rows = []
     for name in order:
@@ -314,6 +322,8 @@ def main(argv=None):
                 r = run_jaxstab(p, n_i, np.float32)
             elif name == "jaxstab32c":
                 r = run_jaxstab(p, n_i, np.float32, certify=True)
+            elif name == "jaxstab32_1t":
+                r = run_jaxstab(p, n_i, np.float32, threads=1)
             elif name == "jaxstab64":
                 r = run_jaxstab(p, n_i, np.float64)
             else:
@@ -340,18 +350,18 @@ def main(argv=None):
 
     highs_us = next((r["us_per_lp"] for r in rows if r["solver"] == "highs"), None)
     print()
-    hdr = (f"{'solver':<10} {'n':>6} {'compile s':>9} {'us/LP':>9} {'vs HiGHS':>8} "
+    hdr = (f"{'solver':<12} {'n':>6} {'compile s':>9} {'us/LP':>9} {'vs HiGHS':>8} "
            f"{'med |err|':>9} {'p99 |err|':>9} {'sign %':>7} {'iters med/max':>13} {'conv %':>6}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         if "skipped" in r:
-            print(f"{r['solver']:<10} skipped: {r['skipped']}")
+            print(f"{r['solver']:<12} skipped: {r['skipped']}")
             continue
         speed = f"{highs_us / r['us_per_lp']:.2f}x" if highs_us else "-"
         its = ("-" if r["iterations_median"] is None
                else f"{r['iterations_median']:.0f}/{r['iterations_max']}")
-        print(f"{r['solver']:<10} {r['n']:>6} {r['compile_s']:>9.2f} {r['us_per_lp']:>9.1f} "
+        print(f"{r['solver']:<12} {r['n']:>6} {r['compile_s']:>9.2f} {r['us_per_lp']:>9.1f} "
               f"{speed:>8} {r['median_abs_err']:>9.1e} {r['p99_abs_err']:>9.1e} "
               f"{r['sign_disagree_pct']:>7.2f} {its:>13} {r.get('converged_pct', '-'):>6}")
 
@@ -362,6 +372,7 @@ def main(argv=None):
         versions={k: _version(k) for k in ("jax", "jaxlib", "highspy", "mpax", "qpax", "jaxopt",
                                            "scipy", "clarabel", "numpy")},
         python=platform.python_version(), cpu=_cpu_model(), cores=os.cpu_count(),
+        jaxstab_threads=_host_threads(),
         device=str(jax.devices()[0]), n_devices=len(jax.devices()),
         note="shared 2-core machine: timings are noisy; rerun on a quiet machine to compare")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

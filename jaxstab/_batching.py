@@ -15,6 +15,11 @@ differently).
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
+import os
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 
@@ -71,3 +76,108 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, lev
         return jax.lax.cond(jnp.any(running(st)), shrink, lambda st: st, st)
 
     return level(data, state, batch, first, levels)
+
+
+# ---------------------------------------------------------------------------------------------
+# Host threads: several parts of a batch solved at once on a multi-core CPU.
+#
+# XLA's CPU backend runs one compiled call on one core, whatever the number of cores (the
+# chunks of a batch follow each other in a ``lax.map``), and calls dispatched one after the
+# other to the one CPU device run one after the other. Calls made from different Python
+# threads do run side by side (JAX releases the GIL while XLA runs). Measured on this
+# project's 2-core machine, 10,240 grasp-margin LPs: 17.2 us/LP in one call, 16.7 in two
+# calls dispatched back to back, 9.2 in two calls from two threads (benchmarks/RESULTS.md).
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def host_threads(threads: Optional[int]) -> int:
+    """How many threads solve parts of a batch: ``threads`` if given, else the usable cores
+    when JAX's default backend is a CPU with a single local device (several devices are
+    already used in parallel by sharding, and an accelerator runs a whole chunk at once);
+    else 1."""
+    if threads is not None:
+        return int(threads)
+    if jax.default_backend() != "cpu" or jax.local_device_count() != 1:
+        return 1
+    return usable_cores()
+
+
+def is_concrete(tree) -> bool:
+    """True when no leaf of ``tree`` is a tracer (the call is not inside ``jit``, ``vmap``,
+    ``grad``...): only then can the batch be split across host threads."""
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def thread_parts(total: int, unit: int, threads: int) -> int:
+    """The number of parts a batch of ``total`` problems is split into for ``threads``
+    threads, each part a whole number of ``unit``-sized chunks: 1 (no split) when the batch
+    fills fewer than two chunks."""
+    units = -(-total // max(1, unit))
+    per = -(-units // max(1, min(int(threads), units)))   # chunks per part
+    return -(-units // per)                               # no part left empty
+
+
+def _thread_settings():
+    """A context manager that gives a worker thread the calling thread's JAX settings.
+
+    JAX's context managers (``jax.enable_x64``, ``jax.numpy_dtype_promotion``, ...) set
+    thread-local values, and a new thread starts from the global ones: without this, a call
+    made under ``with jax.enable_x64(True)`` would trace its parts in float32.
+    """
+    enable_x64 = getattr(jax, "enable_x64", None)
+    if enable_x64 is None:  # older JAX
+        from jax.experimental import enable_x64
+    values = [(enable_x64, bool(jax.config.jax_enable_x64)),
+              (jax.numpy_dtype_promotion, jax.config.jax_numpy_dtype_promotion),
+              (jax.numpy_rank_promotion, jax.config.jax_numpy_rank_promotion),
+              (jax.default_matmul_precision, jax.config.jax_default_matmul_precision)]
+
+    @contextlib.contextmanager
+    def settings():
+        with contextlib.ExitStack() as stack:
+            for manager, value in values:
+                stack.enter_context(manager(value))
+            yield
+    return settings
+
+
+def run_in_threads(call, arrays, parts: int, unit: int):
+    """``call(part)`` on ``parts`` contiguous parts of the batch ``arrays``, one thread each.
+
+    Args:
+      call: maps a pytree of arrays with leading batch axis to a pytree of outputs with the
+        same leading axis (a jitted function: every part has the same shape, so it compiles
+        once).
+      arrays: pytree of concrete arrays sharing the leading (batch) axis of length ``total``.
+      parts: number of parts (see :func:`thread_parts`).
+      unit: every part holds a whole number of these (the solver's chunk size), so that the
+        chunks the solver forms are the ones it forms on the whole batch: the batch is padded
+        at its end with copies of its first problem, as the chunking itself pads it.
+
+    Returns the outputs of the parts concatenated along the batch axis, trimmed to ``total``.
+    """
+    total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
+    units = -(-total // unit)
+    per = -(-units // parts) * unit
+    pad = per * parts - total
+    if pad:
+        arrays = jax.tree_util.tree_map(
+            lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0),
+            arrays)
+    pieces = [jax.tree_util.tree_map(lambda a: a[i * per:(i + 1) * per], arrays)
+              for i in range(parts)]
+    settings = _thread_settings()
+
+    def work(piece):
+        with settings():
+            return jax.block_until_ready(call(piece))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=parts) as pool:
+        outs = list(pool.map(work, pieces))
+    return jax.tree_util.tree_map(lambda *o: jnp.concatenate(o, axis=0)[:total], *outs)

@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab import _contact_solver as cs
+from jaxstab import _batching, _contact_solver as cs
 from jaxstab._solver import SolverOptions, Status, _run_sharded, chunk_size_of
 
 Array = jax.Array
@@ -440,6 +440,13 @@ def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, arrays):
     return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays)[:5]
 
 
+# On a CPU the contact solver is fastest in small chunks (its per-problem normal matrix is
+# large, and a chunk's working set must stay in the core's L2): 10,000 problems of
+# benchmarks/contacts.py, both cores, best of 6 alternating calls, exact / pyramid cone:
+# 32: 25.9 / 27.2, 40: 24.8 / 22.6, 48: 21.3 / 20.9, 512: 32.1 / 33.4 us per problem.
+CPU_CHUNK = 48
+
+
 def _phi(s):
     neg = jnp.minimum(s, 0.0)
     return jnp.where(s >= 0, s, neg / (1.0 - neg))
@@ -463,7 +470,7 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         concrete input; replaced margins carry no gradient.
       options: :class:`~jaxstab.SolverOptions` (``max_iterations``, ``tolerance`` (default
         ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``compact_after``,
-        ``certify_tolerance``, ``shard``).
+        ``certify_tolerance``, ``shard``, ``threads``).
 
     Returns:
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
@@ -481,16 +488,22 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
     opts = options if options is not None else SolverOptions()
     batch, total, c, m, n, dtype, arrays = _prepare(problem)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
-    chunk = chunk_size_of(opts, accelerator=65536)
+    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=65536)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
         z = jnp.zeros(batch, dtype)
         zi = jnp.zeros(batch, jnp.int32)
         return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
-    s, f, wr, status, iters = _solve_flat_jit(
-        cone, sides, int(opts.max_iterations), int(opts.compact_after), float(tol), chunk,
-        bool(opts.shard), arrays)
+    call = functools.partial(_solve_flat_jit, cone, sides, int(opts.max_iterations),
+                             int(opts.compact_after), float(tol), chunk, bool(opts.shard))
+    parts = 1
+    if _batching.is_concrete(arrays):
+        parts = _batching.thread_parts(total, chunk, _batching.host_threads(opts.threads))
+    if parts > 1:   # several CPU cores, one device: parts of whole chunks in host threads
+        s, f, wr, status, iters = _batching.run_in_threads(call, arrays, parts, chunk)
+    else:
+        s, f, wr, status, iters = call(arrays)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),

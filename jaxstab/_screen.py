@@ -28,10 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab import _batching
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._scene import Candidates, Scene, problems_from_arrays
 from jaxstab._memory import accelerator_memory, default_chunk_size
-from jaxstab._solver import SolverOptions, Status, certify_indices, highs_answers, solve_margin
+from jaxstab._solver import (SolverOptions, Status, certify_indices, chunk_size_of, highs_answers,
+                             solve_margin)
 
 _ROBUST = ("polyhedral", "exact")
 _BYTES_PER_CANDIDATE = 100_000
@@ -95,6 +97,27 @@ def _margins_jit(arrays, external_wrench, limits, options, per_candidate):
     return sol.margin, sol.status
 
 
+def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
+    """:func:`_margins_jit`, with the candidates split across host threads on a multi-core CPU
+    (``SolverOptions.threads``, :func:`jaxstab._batching.run_in_threads`). Each part holds a
+    whole number of the solver's chunks, so every LP is solved in the chunk it would be
+    without threads and the answers are the same."""
+    opts = options if options is not None else SolverOptions()
+    wext = np.asarray(external_wrench)
+    q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]   # LPs per candidate
+    chunk = chunk_size_of(opts)
+    unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks
+    n = arrays[0].shape[0]
+    parts = _batching.thread_parts(n, unit, _batching.host_threads(opts.threads))
+    if parts == 1 or (n * q) % chunk:      # split only where the chunks stay the same
+        return _margins_jit(arrays, external_wrench, limits, options, per_candidate)
+    if per_candidate:
+        call = lambda a: _margins_jit(a[0], a[1], limits, options, True)
+        return _batching.run_in_threads(call, (arrays, wext), parts, unit)
+    call = lambda a: _margins_jit(a, wext, limits, options, False)
+    return _batching.run_in_threads(call, arrays, parts, unit)
+
+
 def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
            per_candidate: bool = False):
     """``(margin, status)`` (numpy) of a chunk's LPs (:meth:`Scene.problems_from_arrays`).
@@ -104,7 +127,7 @@ def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
     solve itself. With ``certify`` the answers :func:`solve_margin` would re-solve with HiGHS
     (``certify_indices``) are then built on the host and re-solved, as it does.
     """
-    mar, st = _margins_jit(arrays, external_wrench, scene.limits(), options, per_candidate)
+    mar, st = _margins_threaded(arrays, external_wrench, scene.limits(), options, per_candidate)
     mar, st = np.array(mar), np.array(st)
     if not certify:
         return mar, st

@@ -100,9 +100,10 @@ class SolverOptions:
         ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
         accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       chunk_size: problems solved together; each chunk stops as soon as all of its problems
-        have converged. ``None`` (default) picks by the default backend: 1024 on a CPU (a
-        chunk's working set stays in cache), 131072 on a GPU or TPU (enough problems to fill
-        the device; measured in ``benchmarks/RESULTS.md``).
+        have converged. ``None`` (default) picks by the default backend: on a CPU 1024 for
+        the grasp-margin LP and 48 for the contact solver (a chunk's working set stays in
+        the core's cache), on a GPU or TPU 131072 and 65536 (enough problems to fill the
+        device; measured in ``benchmarks/RESULTS.md``).
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
       newton_iterations: Newton iterations at most for :func:`smooth_margin`.
@@ -116,6 +117,12 @@ class SolverOptions:
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
         which lets a multi-core CPU solve chunks in parallel. Answers do not depend on it.
+      threads: host threads that solve parts of a batch at once, each part a whole number of
+        chunks (called outside ``jit``, ``vmap`` and ``grad`` only: a traced call is one
+        compiled program). ``None`` (default): one per usable CPU core when JAX runs on a CPU
+        with a single device, else 1 (one XLA CPU call uses one core; calls from several
+        threads run side by side). Answers do not depend on it: every problem sits in the
+        chunk it would sit in without threads.
     """
 
     max_iterations: int = 40
@@ -125,6 +132,7 @@ class SolverOptions:
     newton_iterations: int = 50
     compact_after: int = 0
     shard: bool = True
+    threads: Optional[int] = None
 
     def __post_init__(self):
         if int(self.max_iterations) < 1:
@@ -135,6 +143,10 @@ class SolverOptions:
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not self.certify_tolerance >= 0:
             raise ValueError(f"certify_tolerance: expected >= 0, got {self.certify_tolerance}")
+        if self.threads is not None and (isinstance(self.threads, bool)
+                                         or not isinstance(self.threads, (int, np.integer))
+                                         or self.threads < 1):
+            raise ValueError(f"threads: expected None or an integer >= 1, got {self.threads!r}")
 
 
 CPU_CHUNK = 1024
@@ -918,6 +930,19 @@ def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
     return _solve_flat(opts, temperature, *flat)[:5]
 
 
+def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
+    """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
+    (:func:`jaxstab._batching.run_in_threads`; concrete input on a CPU only)."""
+    call = lambda fl: _solve_flat_jit(opts, temperature, *fl)
+    if not _batching.is_concrete(flat):
+        return call(flat)
+    chunk = chunk_size_of(opts)
+    parts = _batching.thread_parts(flat[0].shape[0], chunk, _batching.host_threads(opts.threads))
+    if parts == 1:
+        return call(flat)
+    return _batching.run_in_threads(call, flat, parts, chunk)
+
+
 def _zero_tangent(x):
     if jnp.issubdtype(x.dtype, jnp.integer):
         return np.zeros(x.shape, dtype=jax.dtypes.float0)
@@ -980,7 +1005,7 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
         zi = jnp.zeros(batch, jnp.int32)
         return MarginSolution(z, z.astype(bool), jnp.zeros(batch + (m,), dtype),
                               jnp.zeros(batch + (n,), dtype), zi, zi)
-    margin, w, torques, status, iters = _solve_flat_jit(opts, None, *flat)
+    margin, w, torques, status, iters = _solve_flat_threaded(opts, None, flat)
     margin, w, torques, status, iters = (
         margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
         status.reshape(batch), iters.reshape(batch))
@@ -1082,5 +1107,5 @@ def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
     if total == 0:
         return jnp.zeros(batch, dtype)
     flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
-    value = _solve_flat_jit(opts, float(temperature), *flat)[0]
+    value = _solve_flat_threaded(opts, float(temperature), flat)[0]
     return value.reshape(batch)

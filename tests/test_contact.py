@@ -278,6 +278,12 @@ def test_jit_vmap_and_batch_shapes():
     # chunks smaller than the batch give the same answers
     small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
     np.testing.assert_allclose(np.asarray(small.margin), np.asarray(sol.margin), atol=EXACT_TOL_F32)
+    # parts of whole chunks in host threads: bit-identical to one thread (the same chunks)
+    one = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=1))
+    two = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=2))
+    for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
+        np.testing.assert_array_equal(np.asarray(getattr(two, f)), np.asarray(getattr(one, f)),
+                                      err_msg=f)
 
 
 def test_bad_inputs():

@@ -89,6 +89,20 @@ def test_early_stop_and_chunks_keep_verdicts(board, highs_ref):
     np.testing.assert_array_equal(ch.stable, want)
 
 
+def test_threads_keep_the_screen_bit_for_bit(board):
+    # Host threads split the candidates into parts of whole solver chunks (16 LPs here, so
+    # parts of 16 candidates x 9 LPs), hence every LP is solved in the chunk it has without
+    # threads: the same margins and statuses, bit for bit, with and without early stopping.
+    scene, c = board
+    for early in (False, True):
+        one, two = (jaxstab.screen(scene, c, progress=False, early_stop=early,
+                                   options=jaxstab.SolverOptions(chunk_size=16, threads=t))
+                    for t in (1, 2))
+        np.testing.assert_array_equal(two.per_primitive, one.per_primitive)
+        np.testing.assert_array_equal(two.apex_margin, one.apex_margin)
+        np.testing.assert_array_equal(two.status, one.status)
+
+
 def test_every_lp_of_the_screen_is_physically_right(board):
     # The screen solves scene.grasp_problems(c, op) plus the apex problems; take the solver's
     # optimal load distributions of exactly those and check statics independently.

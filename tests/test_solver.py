@@ -843,6 +843,33 @@ def test_compaction_keeps_the_answers():
     assert np.max(its[0]) > np.median(its[0])  # there was a tail to compact
 
 
+@pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
+def test_threads_keep_every_answer_bit_for_bit(dtype):
+    """Parts of the batch solved in host threads (``SolverOptions.threads``): every problem
+    stays in the chunk it has in one call, so all outputs are identical, bit for bit, for any
+    number of threads (1000 problems in chunks of 256: four chunks, the last one padded). In
+    float64 this also checks that the worker threads inherit ``jax.enable_x64``, which is
+    thread-local."""
+    p = random_grasp_problems(11, 1000, 2, (7, 7), dtype=dtype)
+    with _x64(dtype):
+        one = solve_margin(p, options=SolverOptions(chunk_size=256, threads=1))
+        for threads in (2, 3):   # parts of 2 chunks each: 2 + 2, and 2 + 2 (never an empty part)
+            many = solve_margin(p, options=SolverOptions(chunk_size=256, threads=threads))
+            for f in ("margin", "status", "wrenches", "torques", "iterations"):
+                np.testing.assert_array_equal(np.asarray(getattr(many, f)),
+                                              np.asarray(getattr(one, f)), err_msg=f)
+            assert many.margin.dtype == dtype
+    h = highs_margin(p).margin   # and the answers are right
+    tol = F32_MEDIAN_TOL if dtype == np.float32 else F64_TOL
+    assert np.median(np.abs(np.asarray(one.margin, np.float64) - h)) <= tol
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
+def test_bad_threads_raise(threads):
+    with pytest.raises(ValueError, match="threads"):
+        SolverOptions(threads=threads)
+
+
 # ---------------------------------------------------------------------------------------------
 # smooth_margin (added by the solver's author; skipped until it exists).
 
