@@ -54,7 +54,9 @@ def main(argv=None):
         while pending and len(running) < jobs:
             mod = pending.pop(0)
             log = tempfile.TemporaryFile(mode="w+")
-            cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *pytest_args, mod]
+            # --durations: each module's slowest tests are printed, for the CI log.
+            cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                   "--durations=5", *pytest_args, mod]
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running.append((mod, proc, log, time.perf_counter()))
         time.sleep(0.5)
