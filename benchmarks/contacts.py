@@ -42,7 +42,8 @@ def main():
     ap.add_argument("--chunk", type=int, default=None,
                     help="chunk size (default: the library's, 48 on a CPU)")
     ap.add_argument("--baseline", action="store_true",
-                    help="also time both cones without compaction (compact_after = max_iterations)")
+                    help="also time both cones without compaction (compact_after = "
+                         "max_iterations), on one thread, and in chunks of 512 on one thread")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "contacts.json"))
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -50,8 +51,11 @@ def main():
     prob = jaxstab.ContactProblem(**{k: np.asarray(v, np.float32) for k, v in kw.items()})
     opts = jaxstab.SolverOptions(chunk_size=args.chunk)
     from jaxstab import _batching, _contact
+    from jaxstab._solver import chunk_size_of
     out = dict(n=args.n, contacts=8, grips=2, ref_subset=args.ref,
-               chunk_size=args.chunk if args.chunk is not None else _contact.CPU_CHUNK,
+               chunk_size=(args.chunk if args.chunk is not None else
+                           chunk_size_of(jaxstab.SolverOptions(), cpu=_contact.CPU_CHUNK,
+                                         accelerator=_contact.ACCELERATOR_CHUNK)),
                threads=_batching.host_threads(None),
                versions=dict(jax=jax.__version__, jaxstab=jaxstab.__version__,
                              python=platform.python_version()),

@@ -40,7 +40,7 @@ import mujoco
 import numpy as np
 
 import jaxstab
-from jaxstab import _highs
+from jaxstab import _batching, _highs
 from jaxstab._highs import _Pattern, highs_margin
 from jaxstab.scenes import dual_arm_board
 
@@ -144,7 +144,8 @@ def main():
                              jaxstab=jaxstab.__version__, python=platform.python_version()),
                device=f"{jax.devices()[0].device_kind} x{jax.device_count()} "
                       f"({platform.machine()}, {os.cpu_count()} cores)",
-               dtype=str(jax.numpy.result_type(float)), n=args.n,
+               dtype=str(jax.numpy.result_type(float)), n=args.n, cpu_count=os.cpu_count(),
+               threads=_batching.host_threads(None),
                operation=dict(kind="conic", magnitude=op.magnitude,
                               half_angle_deg=float(np.degrees(op.half_angle)),
                               n_primitives=op.n_primitives))
@@ -177,7 +178,8 @@ def main():
         print(f"jaxstab early_stop={es}{'' if threads is None else ', one thread'}: "
               f"{res.timings['total']:.2f} s steady (first call {first:.1f} s), {res.n_lps} LPs, "
               f"stable {100 * res.stable_fraction:.1f}%", flush=True)
-    for es in (False, True):
+    for es in (False, True):   # the threads change nothing, bit for bit
+        assert np.array_equal(one_core[es].per_primitive, runs[es].per_primitive, equal_nan=True)
         assert np.array_equal(one_core[es].stable, runs[es].stable)
     best_es = min(runs, key=lambda e: runs[e].timings["total"])
     jx = runs[False]

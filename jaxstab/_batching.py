@@ -98,46 +98,65 @@ def usable_cores() -> int:
 
 
 def host_threads(threads: Optional[int]) -> int:
-    """How many threads solve parts of a batch: ``threads`` if given, else the usable cores
-    when JAX's default backend is a CPU with a single local device (several devices are
-    already used in parallel by sharding, and an accelerator runs a whole chunk at once);
-    else 1."""
+    """How many threads solve parts of a batch. With several local devices: 1 (the batch is
+    sharded over them instead, and threads would change which problems share a chunk).
+    Otherwise ``threads`` if given, else the usable cores when JAX's default backend is a
+    CPU (an accelerator runs a whole chunk at once), else 1."""
+    if jax.local_device_count() != 1:
+        return 1
     if threads is not None:
         return int(threads)
-    if jax.default_backend() != "cpu" or jax.local_device_count() != 1:
-        return 1
-    return usable_cores()
+    return usable_cores() if jax.default_backend() == "cpu" else 1
+
+
+def under_trace() -> bool:
+    """True while a JAX transformation stages operations out here (inside ``jit``): then even
+    operations on concrete arrays give tracers, which must not cross into other threads (nor
+    be turned into Python booleans)."""
+    return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
 def is_concrete(tree) -> bool:
-    """True when no leaf of ``tree`` is a tracer (the call is not inside ``jit``, ``vmap``,
-    ``grad``...): only then can the batch be split across host threads."""
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+    """True when no leaf of ``tree`` is a tracer and nothing is being traced here: only then
+    can the batch be split across host threads."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not under_trace()
 
 
 def thread_parts(total: int, unit: int, threads: int) -> int:
     """The number of parts a batch of ``total`` problems is split into for ``threads``
-    threads, each part a whole number of ``unit``-sized chunks: 1 (no split) when the batch
-    fills fewer than two chunks."""
+    threads, each part at least two whole ``unit``-sized chunks (the last one padded): 1 (no
+    split) when the batch fills fewer than three. (A part of one chunk would be compiled
+    without the solvers' ``lax.map`` over chunks, and XLA rounds that program differently in
+    float32: measured, margins 8e-7 apart on the grasp LP, 3e-3 on unconverged contact SOCPs.)"""
     units = -(-total // max(1, unit))
-    per = -(-units // max(1, min(int(threads), units)))   # chunks per part
-    return -(-units // per)                               # no part left empty
+    per = max(2, -(-units // max(1, int(threads))))   # chunks per part
+    return -(-units // per) if units > per else 1
+
+
+# JAX settings that context managers may set for one thread only, and that change what a
+# traced call computes or where it runs: (context manager, config attribute) by name.
+_THREAD_LOCAL = (("enable_x64", "jax_enable_x64"),
+                 ("numpy_dtype_promotion", "jax_numpy_dtype_promotion"),
+                 ("numpy_rank_promotion", "jax_numpy_rank_promotion"),
+                 ("default_matmul_precision", "jax_default_matmul_precision"),
+                 ("default_device", "jax_default_device"),
+                 ("disable_jit", "jax_disable_jit"),
+                 ("debug_nans", "jax_debug_nans"),
+                 ("debug_infs", "jax_debug_infs"))
 
 
 def _thread_settings():
     """A context manager that gives a worker thread the calling thread's JAX settings.
 
-    JAX's context managers (``jax.enable_x64``, ``jax.numpy_dtype_promotion``, ...) set
-    thread-local values, and a new thread starts from the global ones: without this, a call
-    made under ``with jax.enable_x64(True)`` would trace its parts in float32.
+    JAX's context managers (``jax.enable_x64``, ``jax.default_device``, ...) set thread-local
+    values, and a new thread starts from the global ones: without this, a call made under
+    ``with jax.enable_x64(True)`` would trace its parts in float32.
     """
-    enable_x64 = getattr(jax, "enable_x64", None)
-    if enable_x64 is None:  # older JAX
-        from jax.experimental import enable_x64
-    values = [(enable_x64, bool(jax.config.jax_enable_x64)),
-              (jax.numpy_dtype_promotion, jax.config.jax_numpy_dtype_promotion),
-              (jax.numpy_rank_promotion, jax.config.jax_numpy_rank_promotion),
-              (jax.default_matmul_precision, jax.config.jax_default_matmul_precision)]
+    values = []
+    for manager, attr in _THREAD_LOCAL:
+        if hasattr(jax, manager) and hasattr(jax.config, attr):
+            values.append((getattr(jax, manager), getattr(jax.config, attr)))
 
     @contextlib.contextmanager
     def settings():
@@ -148,29 +167,36 @@ def _thread_settings():
     return settings
 
 
-def run_in_threads(call, arrays, parts: int, unit: int):
-    """``call(part)`` on ``parts`` contiguous parts of the batch ``arrays``, one thread each.
+def pad_batch(arrays, size: int):
+    """Pads every array of the pytree along its leading axis to ``size`` with copies of its
+    first entry (as the solvers' chunking pads)."""
+    def pad(a):
+        extra = size - a.shape[0]
+        if not extra:
+            return a
+        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (extra,) + a.shape[1:])], axis=0)
+    return jax.tree_util.tree_map(pad, arrays)
 
-    Args:
-      call: maps a pytree of arrays with leading batch axis to a pytree of outputs with the
-        same leading axis (a jitted function: every part has the same shape, so it compiles
-        once).
-      arrays: pytree of concrete arrays sharing the leading (batch) axis of length ``total``.
-      parts: number of parts (see :func:`thread_parts`).
-      unit: every part holds a whole number of these (the solver's chunk size), so that the
-        chunks the solver forms are the ones it forms on the whole batch: the batch is padded
-        at its end with copies of its first problem, as the chunking itself pads it.
 
-    Returns the outputs of the parts concatenated along the batch axis, trimmed to ``total``.
+def threaded(call, arrays, unit: int, threads: Optional[int]):
+    """``call(arrays)``, or the same on parts of the batch in host threads where that helps.
+
+    The batch (the leading axis of every array of the pytree ``arrays``) is split when it is
+    concrete (:func:`is_concrete`) and fills at least two chunks per thread
+    (:func:`thread_parts`, :func:`host_threads`): into contiguous parts of whole ``unit``-sized
+    chunks (the solver's chunk size), after padding the batch at its end with copies of its
+    first problem, as the chunking itself pads it. So every problem sits in the chunk it has in
+    one call, with the same neighbours, and the answers are the same bit for bit. ``call``
+    maps a pytree of batch arrays to a pytree of batch outputs; it should be jitted (every
+    part has the same shape: one compilation). Returns the outputs, concatenated and trimmed.
     """
     total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
+    parts = thread_parts(total, unit, host_threads(threads)) if is_concrete(arrays) else 1
+    if parts == 1:
+        return call(arrays)
     units = -(-total // unit)
     per = -(-units // parts) * unit
-    pad = per * parts - total
-    if pad:
-        arrays = jax.tree_util.tree_map(
-            lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0),
-            arrays)
+    arrays = pad_batch(arrays, per * parts)
     pieces = [jax.tree_util.tree_map(lambda a: a[i * per:(i + 1) * per], arrays)
               for i in range(parts)]
     settings = _thread_settings()

@@ -445,6 +445,7 @@ def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, arrays):
 # benchmarks/contacts.py, both cores, best of 6 alternating calls, exact / pyramid cone:
 # 32: 25.9 / 27.2, 40: 24.8 / 22.6, 48: 21.3 / 20.9, 512: 32.1 / 33.4 us per problem.
 CPU_CHUNK = 48
+ACCELERATOR_CHUNK = 65536
 
 
 def _phi(s):
@@ -488,7 +489,7 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
     opts = options if options is not None else SolverOptions()
     batch, total, c, m, n, dtype, arrays = _prepare(problem)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
-    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=65536)
+    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
         z = jnp.zeros(batch, dtype)
@@ -497,13 +498,8 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
     call = functools.partial(_solve_flat_jit, cone, sides, int(opts.max_iterations),
                              int(opts.compact_after), float(tol), chunk, bool(opts.shard))
-    parts = 1
-    if _batching.is_concrete(arrays):
-        parts = _batching.thread_parts(total, chunk, _batching.host_threads(opts.threads))
-    if parts > 1:   # several CPU cores, one device: parts of whole chunks in host threads
-        s, f, wr, status, iters = _batching.run_in_threads(call, arrays, parts, chunk)
-    else:
-        s, f, wr, status, iters = call(arrays)
+    # several CPU cores, one device: parts of whole chunks in host threads (same answers)
+    s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),

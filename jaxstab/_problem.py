@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab._batching import under_trace
+
 Array = jax.Array
 
 
@@ -142,6 +144,8 @@ def check_values(problem: GraspProblem) -> None:
     Raises:
       ValueError: naming the field and what is wrong with it.
     """
+    # Inside jit, even concrete arrays (closed over) give traced reductions: use numpy there.
+    on_device = not under_trace()
     for name, _, _ in _FIELDS:
         v = getattr(problem, name)
         if v is None or not _is_concrete(v):
@@ -149,7 +153,7 @@ def check_values(problem: GraspProblem) -> None:
         dt = np.dtype(getattr(v, "dtype", np.asarray(v).dtype))
         if not (np.issubdtype(dt, np.floating) or np.issubdtype(dt, np.integer)):
             raise ValueError(f"{name}: expected a real floating-point array, got dtype {dt}")
-        xp = jnp if isinstance(v, jax.Array) else np
+        xp = jnp if isinstance(v, jax.Array) and on_device else np
         if np.size(v) and not bool(xp.all(xp.isfinite(v))):
             a = np.asarray(v)
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
@@ -160,7 +164,7 @@ def check_values(problem: GraspProblem) -> None:
         lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
         if not (_is_concrete(lo) and _is_concrete(hi)) or not (np.size(lo) and np.size(hi)):
             continue
-        xp = jnp if isinstance(lo, jax.Array) or isinstance(hi, jax.Array) else np
+        xp = jnp if (isinstance(lo, jax.Array) or isinstance(hi, jax.Array)) and on_device else np
         if bool(xp.any(xp.asarray(lo) > xp.asarray(hi))):
             lo_a, hi_a = np.broadcast_arrays(np.asarray(lo), np.asarray(hi))
             idx = np.argwhere(lo_a > hi_a)[0]

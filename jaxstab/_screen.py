@@ -99,23 +99,23 @@ def _margins_jit(arrays, external_wrench, limits, options, per_candidate):
 
 def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     """:func:`_margins_jit`, with the candidates split across host threads on a multi-core CPU
-    (``SolverOptions.threads``, :func:`jaxstab._batching.run_in_threads`). Each part holds a
-    whole number of the solver's chunks, so every LP is solved in the chunk it would be
-    without threads and the answers are the same."""
+    (``SolverOptions.threads``, :func:`jaxstab._batching.threaded`). The LPs are flattened
+    candidate-major (``q`` per candidate), so a part of ``unit`` candidates is a whole number
+    of the solver's chunks; the split is made only when the chunk count is a whole number of
+    units (no padding in the unthreaded call), so every LP is solved in the chunk it would be
+    without threads and the answers are the same, bit for bit."""
     opts = options if options is not None else SolverOptions()
     wext = np.asarray(external_wrench)
     q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]   # LPs per candidate
     chunk = chunk_size_of(opts)
     unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks
-    n = arrays[0].shape[0]
-    parts = _batching.thread_parts(n, unit, _batching.host_threads(opts.threads))
-    if parts == 1 or (n * q) % chunk:      # split only where the chunks stay the same
+    if arrays[0].shape[0] % unit:
         return _margins_jit(arrays, external_wrench, limits, options, per_candidate)
     if per_candidate:
         call = lambda a: _margins_jit(a[0], a[1], limits, options, True)
-        return _batching.run_in_threads(call, (arrays, wext), parts, unit)
+        return _batching.threaded(call, (arrays, wext), unit, opts.threads)
     call = lambda a: _margins_jit(a, wext, limits, options, False)
-    return _batching.run_in_threads(call, arrays, parts, unit)
+    return _batching.threaded(call, arrays, unit, opts.threads)
 
 
 def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,

@@ -117,12 +117,15 @@ class SolverOptions:
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
         which lets a multi-core CPU solve chunks in parallel. Answers do not depend on it.
-      threads: host threads that solve parts of a batch at once, each part a whole number of
-        chunks (called outside ``jit``, ``vmap`` and ``grad`` only: a traced call is one
-        compiled program). ``None`` (default): one per usable CPU core when JAX runs on a CPU
-        with a single device, else 1 (one XLA CPU call uses one core; calls from several
-        threads run side by side). Answers do not depend on it: every problem sits in the
-        chunk it would sit in without threads.
+      threads: host threads that solve parts of a batch at once, each part at least two
+        whole chunks (on concrete input only: a call traced by ``jit``, ``vmap`` or ``grad``
+        is one compiled program). ``None`` (default): one per usable CPU core when JAX runs
+        on a CPU, else 1 (one XLA CPU call uses one core; calls from several threads run side
+        by side). Ignored (1) when there are several local devices: the batch is sharded
+        instead. Answers do not depend on it, bit for bit: every problem sits in the chunk it
+        would sit in without threads. Used by :func:`solve_margin`, :func:`smooth_margin`,
+        :func:`~jaxstab.solve_contact_margin` and :func:`~jaxstab.screen` (not by the
+        gradient solves of ``robust="exact"``, which are traced).
     """
 
     max_iterations: int = 40
@@ -132,7 +135,8 @@ class SolverOptions:
     newton_iterations: int = 50
     compact_after: int = 0
     shard: bool = True
-    threads: Optional[int] = None
+    # Not part of the options' identity: the compiled solver is the same for any thread count.
+    threads: Optional[int] = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self):
         if int(self.max_iterations) < 1:
@@ -877,11 +881,7 @@ def _run_sharded(fn, arrays, chunk_size, run_chunked=None):
     if nd == 1 or total < 2 * nd:
         return run_chunked(fn, arrays, chunk_size)
     per = -(-total // nd)
-    pad = per * nd - total
-    if pad:
-        arrays = jax.tree_util.tree_map(
-            lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0),
-            arrays)
+    arrays = _batching.pad_batch(arrays, per * nd)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec("batch")
     sharded = jax.shard_map(lambda a: run_chunked(fn, a, chunk_size), mesh=mesh,
@@ -932,15 +932,9 @@ def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
 
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
     """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
-    (:func:`jaxstab._batching.run_in_threads`; concrete input on a CPU only)."""
-    call = lambda fl: _solve_flat_jit(opts, temperature, *fl)
-    if not _batching.is_concrete(flat):
-        return call(flat)
-    chunk = chunk_size_of(opts)
-    parts = _batching.thread_parts(flat[0].shape[0], chunk, _batching.host_threads(opts.threads))
-    if parts == 1:
-        return call(flat)
-    return _batching.run_in_threads(call, flat, parts, chunk)
+    (:func:`jaxstab._batching.threaded`: concrete input, one CPU device, several cores)."""
+    return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
+                              chunk_size_of(opts), opts.threads)
 
 
 def _zero_tangent(x):

@@ -278,12 +278,19 @@ def test_jit_vmap_and_batch_shapes():
     # chunks smaller than the batch give the same answers
     small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
     np.testing.assert_allclose(np.asarray(small.margin), np.asarray(sol.margin), atol=EXACT_TOL_F32)
-    # parts of whole chunks in host threads: bit-identical to one thread (the same chunks)
+    # parts of whole chunks in host threads: bit-identical to one thread (the same chunks;
+    # 12 problems in chunks of 5: three chunks, split 2 + 1 padded to 2)
     one = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=1))
     two = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=2))
     for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
         np.testing.assert_array_equal(np.asarray(getattr(two, f)), np.asarray(getattr(one, f)),
                                       err_msg=f)
+    # inside jit, on concrete JAX arrays closed over: traced, not split, and it works
+    pj = ContactProblem(**{k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
+    traced = jax.jit(lambda: solve_contact_margin(
+        pj, options=jaxstab.SolverOptions(chunk_size=5)).margin)()
+    np.testing.assert_allclose(np.asarray(traced).ravel(), np.asarray(one.margin).ravel(),
+                               atol=EXACT_TOL_F32)
 
 
 def test_bad_inputs():

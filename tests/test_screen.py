@@ -101,6 +101,16 @@ def test_threads_keep_the_screen_bit_for_bit(board):
         np.testing.assert_array_equal(two.per_primitive, one.per_primitive)
         np.testing.assert_array_equal(two.apex_margin, one.apex_margin)
         np.testing.assert_array_equal(two.status, one.status)
+    # One external wrench per candidate (the exact mode's refinement steps): same, bit for bit.
+    from jaxstab._screen import _margins_threaded
+    arrays = scene.candidate_arrays(c)
+    wext = scene.external_wrenches(scene.default_operation())
+    per_cand = wext[np.arange(c.n) % wext.shape[0]]
+    one, two = (_margins_threaded(arrays, per_cand, scene.limits(),
+                                  jaxstab.SolverOptions(chunk_size=16, threads=t), True)
+                for t in (1, 2))
+    np.testing.assert_array_equal(np.asarray(two[0]), np.asarray(one[0]))
+    np.testing.assert_array_equal(np.asarray(two[1]), np.asarray(one[1]))
 
 
 def test_every_lp_of_the_screen_is_physically_right(board):

@@ -864,6 +864,25 @@ def test_threads_keep_every_answer_bit_for_bit(dtype):
     assert np.median(np.abs(np.asarray(one.margin, np.float64) - h)) <= tol
 
 
+def test_threads_odd_chunk_counts_and_traced_calls():
+    """Three chunks on three threads: parts of two chunks (the second padded), never one
+    chunk alone (compiled without the ``lax.map`` over chunks, which XLA rounds differently);
+    bit-identical to one thread. Inside ``jit``, on a problem closed over as concrete JAX
+    arrays, nothing is split (the operations there are traced) and the call works."""
+    p = random_grasp_problems(3, 2 * 256 + 1, 2, (7, 7), dtype=np.float32)
+    one = solve_margin(p, options=SolverOptions(chunk_size=256, threads=1))
+    three = solve_margin(p, options=SolverOptions(chunk_size=256, threads=3))
+    for f in ("margin", "status", "wrenches", "torques", "iterations"):
+        np.testing.assert_array_equal(np.asarray(getattr(three, f)), np.asarray(getattr(one, f)),
+                                      err_msg=f)
+    pj = GraspProblem(**{f.name: jnp.asarray(getattr(p, f.name))
+                         for f in dataclasses.fields(p) if getattr(p, f.name) is not None})
+    traced = jax.jit(lambda: solve_margin(pj, options=SolverOptions(chunk_size=256)).margin)()
+    conv = np.asarray(one.status) == Status.CONVERGED
+    np.testing.assert_allclose(np.asarray(traced)[conv], np.asarray(one.margin)[conv],
+                               atol=F32_CONVERGED_TOL)
+
+
 @pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
 def test_bad_threads_raise(threads):
     with pytest.raises(ValueError, match="threads"):
