@@ -123,14 +123,15 @@ def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not under_trace()
 
 
-def thread_parts(total: int, unit: int, threads: int) -> int:
+def thread_parts(total: int, unit: int, threads: int, min_units: int = 2) -> int:
     """The number of parts a batch of ``total`` problems is split into for ``threads``
-    threads, each part at least two whole ``unit``-sized chunks (the last one padded): 1 (no
-    split) when the batch fills fewer than three. (A part of one chunk would be compiled
-    without the solvers' ``lax.map`` over chunks, and XLA rounds that program differently in
-    float32: measured, margins 8e-7 apart on the grasp LP, 3e-3 on unconverged contact SOCPs.)"""
+    threads, each part at least ``min_units`` whole ``unit``-sized blocks (the last part
+    padded): 1 (no split) when the batch fills no more than one part. A part must hold at
+    least two of the solver's chunks: a part of one chunk would be compiled without the
+    solvers' ``lax.map`` over chunks, and XLA rounds that program differently in float32
+    (measured: margins 8e-7 apart on the grasp LP, 3e-3 on unconverged contact SOCPs)."""
     units = -(-total // max(1, unit))
-    per = max(2, -(-units // max(1, int(threads))))   # chunks per part
+    per = max(int(min_units), -(-units // max(1, int(threads))))   # units per part
     return -(-units // per) if units > per else 1
 
 
@@ -178,20 +179,23 @@ def pad_batch(arrays, size: int):
     return jax.tree_util.tree_map(pad, arrays)
 
 
-def threaded(call, arrays, unit: int, threads: Optional[int]):
+def threaded(call, arrays, unit: int, threads: Optional[int], chunks_per_unit: int = 1):
     """``call(arrays)``, or the same on parts of the batch in host threads where that helps.
 
     The batch (the leading axis of every array of the pytree ``arrays``) is split when it is
-    concrete (:func:`is_concrete`) and fills at least two chunks per thread
+    concrete (:func:`is_concrete`) and fills at least two solver chunks per thread
     (:func:`thread_parts`, :func:`host_threads`): into contiguous parts of whole ``unit``-sized
-    chunks (the solver's chunk size), after padding the batch at its end with copies of its
+    blocks (the solver's chunk size, or ``chunks_per_unit`` whole chunks of it, as for the
+    screen's candidates of several LPs each), after padding the batch at its end with copies of its
     first problem, as the chunking itself pads it. So every problem sits in the chunk it has in
     one call, with the same neighbours, and the answers are the same bit for bit. ``call``
     maps a pytree of batch arrays to a pytree of batch outputs; it should be jitted (every
     part has the same shape: one compilation). Returns the outputs, concatenated and trimmed.
     """
     total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
-    parts = thread_parts(total, unit, host_threads(threads)) if is_concrete(arrays) else 1
+    min_units = -(-2 // max(1, int(chunks_per_unit)))   # at least two solver chunks a part
+    parts = (thread_parts(total, unit, host_threads(threads), min_units)
+             if is_concrete(arrays) else 1)
     if parts == 1:
         return call(arrays)
     units = -(-total // unit)

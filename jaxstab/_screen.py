@@ -111,11 +111,12 @@ def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks
     if arrays[0].shape[0] % unit:
         return _margins_jit(arrays, external_wrench, limits, options, per_candidate)
+    chunks = unit * q // chunk             # solver chunks per unit
     if per_candidate:
         call = lambda a: _margins_jit(a[0], a[1], limits, options, True)
-        return _batching.threaded(call, (arrays, wext), unit, opts.threads)
+        return _batching.threaded(call, (arrays, wext), unit, opts.threads, chunks)
     call = lambda a: _margins_jit(a, wext, limits, options, False)
-    return _batching.threaded(call, arrays, unit, opts.threads)
+    return _batching.threaded(call, arrays, unit, opts.threads, chunks)
 
 
 def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
