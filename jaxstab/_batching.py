@@ -123,16 +123,17 @@ def is_concrete(tree) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not under_trace()
 
 
-def thread_parts(total: int, unit: int, threads: int, min_units: int = 2) -> int:
-    """The number of parts a batch of ``total`` problems is split into for ``threads``
-    threads, each part at least ``min_units`` whole ``unit``-sized blocks (the last part
-    padded): 1 (no split) when the batch fills no more than one part. A part must hold at
+def thread_parts(total: int, unit: int, threads: int, min_units: int = 2) -> tuple[int, int]:
+    """``(parts, per)``: a batch of ``total`` problems is split for ``threads`` threads into
+    ``parts`` parts of ``per`` problems, each part at least ``min_units`` whole
+    ``unit``-sized blocks (the last part padded); ``parts == 1`` (no split) when the batch
+    fills no more than one part. A part must hold at
     least two of the solver's chunks: a part of one chunk would be compiled without the
     solvers' ``lax.map`` over chunks, and XLA rounds that program differently in float32
     (measured: margins 8e-7 apart on the grasp LP, 3e-3 on unconverged contact SOCPs)."""
     units = -(-total // max(1, unit))
     per = max(int(min_units), -(-units // max(1, int(threads))))   # units per part
-    return -(-units // per) if units > per else 1
+    return (-(-units // per), per * unit) if units > per else (1, total)
 
 
 # JAX settings that context managers may set for one thread only, and that change what a
@@ -194,12 +195,10 @@ def threaded(call, arrays, unit: int, threads: Optional[int], chunks_per_unit: i
     """
     total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
     min_units = -(-2 // max(1, int(chunks_per_unit)))   # at least two solver chunks a part
-    parts = (thread_parts(total, unit, host_threads(threads), min_units)
-             if is_concrete(arrays) else 1)
+    parts, per = (thread_parts(total, unit, host_threads(threads), min_units)
+                  if is_concrete(arrays) else (1, total))
     if parts == 1:
         return call(arrays)
-    units = -(-total // unit)
-    per = -(-units // parts) * unit
     arrays = pad_batch(arrays, per * parts)
     pieces = [jax.tree_util.tree_map(lambda a: a[i * per:(i + 1) * per], arrays)
               for i in range(parts)]
