@@ -10,8 +10,10 @@ speed-up over the faster exact loop, and verdict/margin agreement on the subset.
 
 ``--baseline`` also times, in the same run, both cones with the compaction of slow problems
 turned off (``compact_after = max_iterations``: every chunk iterates until its slowest problem
-is done), on one core (``threads=1``), and in the configuration of the fifth session (chunks
-of 512, one core). ``--chunk`` overrides the library's default chunk size (48 on a CPU).
+is done), on one core (``threads=1``), in the configuration of the fifth session (chunks
+of 512, one core), and with the sixth session's compaction inside each chunk instead of the
+packing of all chunks' running problems into full chunks (``_per_chunk_compaction``, on two
+cores and on one). ``--chunk`` overrides the library's default chunk size (48 on a CPU).
 Writes ``benchmarks/results/contacts.json`` unless ``--out`` is given.
 """
 
@@ -77,8 +79,14 @@ def main():
         before = jaxstab.SolverOptions(chunk_size=512, threads=1)
         for cone in ("exact", "pyramid"):
             variants += [(cone + "_no_compaction", cone, off), (cone + "_one_thread", cone, one),
-                         (cone + "_chunk512_one_thread", cone, before)]
+                         (cone + "_chunk512_one_thread", cone, before),
+                         (cone + "_per_chunk_compaction", cone, opts),
+                         (cone + "_per_chunk_compaction_one_thread", cone, one)]
+    gather_max = _contact.GATHER_MAX_CHUNK
     for name, cone, opts in variants:
+        # the *_per_chunk_compaction rows: each chunk gathers only its own slow problems (the
+        # sixth session's solver), instead of packing those of all chunks into full chunks
+        _contact.GATHER_MAX_CHUNK = 0 if "per_chunk_compaction" in name else gather_max
         t0 = time.perf_counter()
         sol = jaxstab.solve_contact_margin(prob, cone=cone, options=opts)
         sol.margin.block_until_ready()

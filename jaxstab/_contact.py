@@ -344,12 +344,41 @@ def _default_tol(dtype):
 _INF_MARGIN = -1e30
 
 
-def _chunk(cone, sides, max_it, compact, tol, a):
-    """One chunk (flat batch-first arrays in, batch-first outputs)."""
+def _chunk_data(a):
+    """``(invalid, raw, nd)`` of one chunk's flat batch-first arrays."""
     invalid, a = _sanitize(a)
     raw = _raw_batch_last(a)
-    nd = cs.normalize(raw)
-    x, y, lam, s, conv, bad, iters, inconsistent = cs.ipm(nd, cone, sides, max_it, tol, compact_after=compact)
+    return invalid, raw, cs.normalize(raw)
+
+
+def _chunk(cone, sides, max_it, compact, tol, a):
+    """One chunk (flat batch-first arrays in, batch-first outputs)."""
+    invalid, raw, nd = _chunk_data(a)
+    result = cs.ipm(nd, cone, sides, max_it, tol, compact_after=compact)
+    return _chunk_outputs(invalid, raw, nd, result)
+
+
+def _chunk_start(cone, sides, max_it, compact, tol, leave, a):
+    """The first iterations of one chunk: its state once at most ``leave`` problems run."""
+    _, _, nd = _chunk_data(a)
+    st = cs.ipm_start(nd, cone, sides, max_it, tol)
+    return cs.ipm_run(nd, cone, sides, max_it, tol, st, first=min(compact, max_it), leave=leave)
+
+
+def _chunk_continue(cone, sides, max_it, tol, a, st):
+    """Iterates a chunk's state until every problem has stopped."""
+    _, _, nd = _chunk_data(a)
+    return cs.ipm_run(nd, cone, sides, max_it, tol, st)
+
+
+def _chunk_finish(cone, sides, tol, a, st):
+    """The outputs of a chunk from its final state."""
+    invalid, raw, nd = _chunk_data(a)
+    return _chunk_outputs(invalid, raw, nd, cs.ipm_result(nd, cone, sides, tol, st))
+
+
+def _chunk_outputs(invalid, raw, nd, result):
+    x, y, lam, s, conv, bad, iters, inconsistent = result
     infeasible = inconsistent & ~invalid
     unusable = invalid | infeasible
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
@@ -393,18 +422,97 @@ def _run_chunked(fn, arrays, chunk_size):
     return jax.tree_util.tree_map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:total], outs)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5, 6))
-def _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays):
-    fn = functools.partial(_chunk, cone, sides, max_it, compact, tol)
+
+# A small chunk's iteration has a fixed cost that hardly shrinks with the number of problems
+# still running in it, so gathering a chunk's slow problems into a smaller batch
+# (cs.ipm_run) gains little there. With several small chunks the batch is solved in rounds
+# instead (`_run_gathered`): the running problems of the whole batch are packed into full
+# chunks, and each chunk iterates until at most half of its problems still run. Large chunks
+# (accelerators) keep the gathering inside each chunk.
+GATHER_MAX_CHUNK = 1024
+GATHER_LEAVE = 0.5
+
+
+def _running_first(running):
+    """The stable permutation that puts the running problems first (``order[k]`` is the
+    problem moved to slot ``k``); a prefix sum and a scatter, cheaper than a sort."""
+    r = jnp.cumsum(running.astype(jnp.int32))
+    dest = jnp.where(running, r - 1, r[-1] + jnp.cumsum((~running).astype(jnp.int32)) - 1)
+    return jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype),
+                                             unique_indices=True)
+
+
+def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=True):
+    """Solves the flat batch ``arrays`` in chunks, packing the problems that still run into
+    full chunks between rounds (see ``GATHER_MAX_CHUNK``). Each problem runs the same
+    iterations as in :func:`_chunk`; its neighbours in a chunk never enter its arithmetic."""
+    total = arrays["points"].shape[0]
+    chunk = max(1, min(int(chunk_size), total))
+    n_chunks = -(-total // chunk)
+    if n_chunks < 2 or not gather:
+        return _run_chunked(functools.partial(_chunk, cone, sides, max_it, compact, tol), arrays,
+                            chunk_size)
+    n = n_chunks * chunk
+    leave = int(GATHER_LEAVE * chunk)
+    first_round = min(compact, max_it)
+    data = _batching.pad_batch({k: v for k, v in arrays.items() if v is not None}, n)
+    full = lambda d: {k: d.get(k) for k in arrays}
+    by_chunk = lambda x: x.reshape((n_chunks, chunk) + x.shape[1:])
+
+    def start(d):
+        _, _, nd = _chunk_data(full(d))
+        return cs.ipm_start(nd, cone, sides, max_it, tol)
+    st = jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data))
+    # state leaves (n_chunks, ..., chunk) -> flat batch-last (..., n)
+    st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -2).reshape(x.shape[1:-1] + (n,)), st)
+    st["done"] = st["done"] | (jnp.arange(n) >= total)  # the padding needs no iterations
+
+    def one_round(carry):
+        st, origin, r = carry
+        order = _running_first(~st["done"])
+        st = jax.tree_util.tree_map(lambda x: jnp.take(x, order, axis=-1), st)
+        origin = jnp.take(origin, order)
+        running = jnp.sum((~st["done"]).astype(jnp.int32))
+        # the last round (all running problems in one chunk) runs them to the end
+        keep = jnp.where(running <= chunk, 0, leave)
+        first = jnp.where(r == 0, first_round, 1)
+
+        def chunk_body(j, st):
+            at = j * chunk
+            ids = jax.lax.dynamic_slice_in_dim(origin, at, chunk)
+            d = jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), data)
+            s = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, at, chunk, x.ndim - 1), st)
+            _, _, nd = _chunk_data(full(d))
+            s = cs.ipm_run(nd, cone, sides, max_it, tol, s, first=first, leave=keep)
+            return jax.tree_util.tree_map(
+                lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, at, x.ndim - 1), st, s)
+        st = jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st)
+        return st, origin, r + 1
+
+    st, origin, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0]["done"]), one_round,
+                                       (st, jnp.arange(n), jnp.array(0, jnp.int32)))
+    slots = jnp.arange(n, dtype=origin.dtype)
+    back = jnp.zeros_like(origin).at[origin].set(slots, unique_indices=True)  # the inverse
+    st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(jnp.take(x, back, axis=-1).reshape(
+        x.shape[:-1] + (n_chunks, chunk)), -2, 0), st)
+    outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), ds[1]),
+                       (jax.tree_util.tree_map(by_chunk, data), st))
+    return jax.tree_util.tree_map(lambda o: o.reshape((n,) + o.shape[2:])[:total], outs)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
+def _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
+    run = lambda fn, arrays, chunk: _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk,
+                                                  gather)
     if shard:   # spread over the local devices, as solve_margin does
-        return _run_sharded(fn, arrays, chunk, _run_chunked)
-    return _run_chunked(fn, arrays, chunk)
+        return _run_sharded(None, arrays, chunk, run)
+    return run(None, arrays, chunk)
 
 
 @_solve_flat.defjvp
-def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, primals, tangents):
+def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, gather, primals, tangents):
     (arrays,), (darrays,) = primals, tangents
-    outs = _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays)
+    outs = _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)
     s, f, wr, status, iters, x, y, lam = outs
     consts = jax.tree_util.tree_map(jax.lax.stop_gradient, (x, y, lam))
     T = lambda t: jnp.moveaxis(t, 0, -1)
@@ -433,11 +541,11 @@ def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, primals, ta
     return outs, tangent_out
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6))
-def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, arrays):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
+def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
     """:func:`_solve_flat` without the primal-dual iterate, which only its JVP rule uses: when
     no derivative is taken, XLA then never moves it back to batch-first."""
-    return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, arrays)[:5]
+    return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)[:5]
 
 
 # On a CPU the contact solver is fastest in small chunks (its per-problem normal matrix is
@@ -497,7 +605,8 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
         return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
                                jnp.zeros(batch + (m,), dtype), zi, zi, z)
     call = functools.partial(_solve_flat_jit, cone, sides, int(opts.max_iterations),
-                             int(opts.compact_after), float(tol), chunk, bool(opts.shard))
+                             int(opts.compact_after), float(tol), chunk, bool(opts.shard),
+                             chunk <= GATHER_MAX_CHUNK)
     # several CPU cores, one device: parts of whole chunks in host threads (same answers)
     s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)

@@ -458,6 +458,19 @@ def _tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
 
 
+def _config(mp, h):
+    """Static settings of the iteration for the maps ``mp`` and their ``h``."""
+    dtype = mp.b.dtype
+    B = mp.b.shape[1]
+    c = mp.Ac[0][0].shape[0]
+    tiny = jnp.finfo(dtype).tiny * 1e6
+    floor_rel = 1e-13 if dtype == jnp.float64 else 1e-7
+    lp_keys = [k for k in h if k != "soc"]
+    has_soc = "soc" in h
+    nu = (c if has_soc else 0) + sum(int(h[k].size // B) for k in lp_keys)  # degree of the cone
+    return dtype, tiny, floor_rel, lp_keys, has_soc, nu
+
+
 def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
 
@@ -468,25 +481,33 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     iterating. Each problem runs the same
     iteration either way; only float32 round-off can differ with the layout (see
     ``tests/test_contact.py::test_compaction_keeps_the_answers``).
+
+    This is :func:`ipm_start`, :func:`ipm_run` and :func:`ipm_result` in a row; a caller
+    with many chunks can run the first iterations chunk by chunk and gather the slow problems
+    of all chunks before it finishes them (``jaxstab._contact``).
     """
     nd = dict(nd, a_s=balance_of_s(nd))
+    st = ipm_start(nd, cone, sides, max_iterations, tol, refine)
+    compact_after = max_iterations if compact_after is None else min(compact_after, max_iterations)
+    st = ipm_run(nd, cone, sides, max_iterations, tol, st, first=compact_after, refine=refine)
+    return ipm_result(nd, cone, sides, tol, st)
+
+
+def ipm_start(nd, cone, sides, max_iterations, tol, refine=1):
+    """The starting state of the iteration on the batch ``nd`` (a dict of ``(..., B)`` arrays).
+
+    The start is strictly primal feasible: the least-norm balanced force, with ``s`` one below
+    the margin those forces allow; every multiplier is one. ``state["done"]`` is set for
+    problems whose balance cannot be met (``state["inconsistent"]``).
+    """
+    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
     mp = _Maps(nd, cone, sides)
     b = nd["b"]
-    dtype = b.dtype
     B = b.shape[1]
     c = nd["Ac"][0][0].shape[0]
-    tiny = jnp.finfo(dtype).tiny * 1e6
-    floor_rel = 1e-13 if dtype == jnp.float64 else 1e-7
     h = mp.h()
-    lp_keys = [k for k in h if k != "soc"]
-    has_soc = "soc" in h
+    dtype, tiny, floor_rel, lp_keys, has_soc, nu = _config(mp, h)
     grips = mp.grips
-    barrier = jax.lax.optimization_barrier
-    compact_after = max_iterations if compact_after is None else min(compact_after, max_iterations)
-
-    # degree of the cone and the start
-    nu = (c if has_soc else 0) + sum(int(h[k].size // B) for k in lp_keys)
-    m_w = nd["Aw"].shape[1] if grips else 0
 
     # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
     zc = jnp.zeros((c, B), dtype)
@@ -511,182 +532,48 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
         lam0["soc"] = [jnp.full((c, B), lam_scale, dtype), zc, zc]
     y0 = jnp.zeros((6, B), dtype)
 
-    cvec_s = -1.0
-
-    def kernels(nd):
-        """The iteration's functions on the batch ``nd`` (the chunk or a gathered part)."""
-        mp = _Maps(nd, cone, sides)
-        b = nd["b"]
-        B = b.shape[1]
-        h = mp.h()
-
-        def residuals(x, y, z, lam):
-            rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
-            rx["s"] = rx["s"] + cvec_s
-            ry = mp.A(x) - b
-            gx = mp.G(x)
-            rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
-            return rx, ry, rz
-
-        def gap_of(z, lam):
-            g = jnp.zeros((B,), dtype)
-            for k in lp_keys:
-                g = g + _sum_all(z[k] * lam[k])
-            if has_soc:
-                g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
-            return g
-
-        def maxabs(tree):
-            leaves = jax.tree_util.tree_leaves(tree)
-            return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
-
-        def converged(x, rx, ry, rz, z, lam):
-            g = gap_of(z, lam)
-            scale = 1.0 + jnp.abs(x["s"])
-            # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
-            # forces of a braced object make a small r_x matter)
-            xr = _add([_sum_all(x[k] * rx[k]) for k in x])
-            return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
-                    & (maxabs((ry, rz)) <= tol * 10))
-
-        def merit_of(x, rx, ry, rz, z, lam):
-            return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
-
-        def step(st):
-            x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
-            rx, ry, rz = residuals(x, y, z, lam)
-            # scalings
-            Dlp = {k: lam[k] / z[k] for k in lp_keys}
-            Wlp = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
-            vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
-            if has_soc:
-                sc = _nt(z["soc"], lam["soc"], tiny)
-                M = _soc_Winv2(sc)
-                vsoc = _soc_W(sc, lam["soc"])
-            else:
-                sc = M = vsoc = None
-            fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
-
-            def wmul(vals):  # W x per group
-                out = {k: Wlp[k] * vals[k] for k in lp_keys}
-                if has_soc:
-                    out["soc"] = _soc_W(sc, vals["soc"])
-                return out
-
-            def winvmul(vals):
-                out = {k: vals[k] / Wlp[k] for k in lp_keys}
-                if has_soc:
-                    out["soc"] = _soc_W(sc, vals["soc"], inverse=True)
-                return out
-
-            def minv2(vals):  # W^-2 x
-                out = {k: Dlp[k] * vals[k] for k in lp_keys}
-                if has_soc:
-                    out["soc"] = _soc_W(sc, _soc_W(sc, vals["soc"], inverse=True), inverse=True)
-                return out
-
-            def vdiv(rc):
-                out = {k: rc[k] / vlp[k] for k in lp_keys}
-                if has_soc:
-                    out["soc"] = _jordan_div(vsoc, rc["soc"], tiny)
-                return out
-
-            def newton(rc):
-                wvr = wmul(vdiv(rc))
-                q = jax.tree_util.tree_map(jnp.add, rz, wvr)
-                gtq = mp.GT(minv2(q))
-                rhs = jax.tree_util.tree_map(lambda a, g: -a - g, rx, gtq)
-                dx, dy = _solve(mp, fac, rhs, -ry, grips)
-                for _ in range(refine):  # iterative refinement on the reduced KKT system
-                    hdx = jax.tree_util.tree_map(jnp.add, mp.GT(minv2(mp.G(dx))), mp.AT(dy))
-                    r1 = jax.tree_util.tree_map(jnp.subtract, rhs, hdx)
-                    r2 = -ry - mp.A(dx)
-                    ddx, ddy = _solve(mp, fac, r1, r2, grips)
-                    dx = jax.tree_util.tree_map(jnp.add, dx, ddx)
-                    dy = dy + ddy
-                gdx = mp.G(dx)
-                dl = minv2(jax.tree_util.tree_map(jnp.add, gdx, q))
-                dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
-                return dx, dy, dz, dl
-
-            def max_step(v, dv, primal):
-                a = jnp.full((B,), jnp.inf, dtype)
-                for k in lp_keys:
-                    a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
-                if has_soc:  # in the scaled space, where the point is v (well centered)
-                    d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
-                    a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
-                return a
-
-            def vv(a, bb):
-                out = {k: a[k] * bb[k] for k in lp_keys}
-                if has_soc:
-                    out["soc"] = _jordan(a["soc"], bb["soc"])
-                return out
-
-            g = gap_of(z, lam)
-            mu = g / nu
-            vlist = dict(vlp)
-            if has_soc:
-                vlist["soc"] = vsoc
-            vsq = vv(vlist, vlist)
-            rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
-            dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
-            aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
-            z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
-            l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
-            sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
-            cross = vv(winvmul(dz_a), wmul(dl_a))
-            smu = sigma * mu
-            rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
-            if has_soc:
-                rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
-                             -vsq["soc"][2] - cross["soc"][2]]
-            dx, dy, dz, dl = newton(rc)
-            alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
-            alpha = barrier(alpha)
-            new = dict(
-                x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
-                y=y + alpha * dy,
-                z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
-                lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
-            finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
-            finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
-            stopped = st["done"]
-            keep = stopped | ~finite
-            out = _tree_where(keep, {k: st[k] for k in new}, new)
-            out["bad"] = st["bad"] | (~stopped & ~finite)
-            out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-            rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
-            conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-            # keep the best point seen: in float32 the Newton directions degrade once the cone
-            # scalings become ill-conditioned, and later iterates can be worse than earlier ones
-            merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-            better = (merit < st["best_merit"]) & finite
-            out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
-                                      st["best"])
-            out["best_merit"] = jnp.where(better, merit, st["best_merit"])
-            conv = out["best"]["conv"]
-            diverging = merit > 1e3 * out["best_merit"]
-            out["conv"] = conv
-            stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
-            out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
-            return out
-        return residuals, converged, merit_of, step
-
-    residuals, converged, merit_of, _ = kernels(nd)
+    residuals, converged, merit_of, _ = _kernels(nd, cone, sides, max_iterations, tol, refine)
     rx0, ry0, rz0 = residuals(x0, y0, z0, lam0)
     st0 = dict(x=x0, y=y0, z=z0, lam=lam0, done=inconsistent, bad=jnp.zeros((B,), bool),
                iters=jnp.zeros((B,), jnp.int32),
-               conv=converged(x0, rx0, ry0, rz0, z0, lam0))
+               conv=converged(x0, rx0, ry0, rz0, z0, lam0), inconsistent=inconsistent)
     st0["best"] = dict(x=x0, y=y0, lam=lam0, conv=st0["conv"])
     st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
+    return st0
 
-    # The whole chunk iterates `compact_after` times; then the problems still running are
-    # gathered into a smaller batch once they fit in it (_batching). Every problem stops
-    # by itself at max_iterations (``done``).
-    st = _batching.iterate_shrinking(lambda nd: kernels(nd)[3], lambda st: ~st["done"], nd, st0,
-                                     first=compact_after)
+
+def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, refine=1):
+    """Iterates the state ``st`` of the batch ``nd``.
+
+    With ``leave=None`` every problem is iterated until it stops (converged, stalled, or at
+    ``max_iterations``): the whole batch ``first`` times, then, once the problems still running
+    fit in a quarter of it, in a gathered batch of that size
+    (:func:`jaxstab._batching.iterate_shrinking`). With ``leave=k`` the whole batch iterates
+    (at least ``first`` times) only until at most ``k`` of its problems are still running.
+    """
+    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
+    running = lambda st: ~st["done"]
+    if leave is None:
+        return _batching.iterate_shrinking(
+            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[3], running, nd, st,
+            first=first)
+    step = _kernels(nd, cone, sides, max_iterations, tol, refine)[3]
+
+    def cond(carry):
+        st, k = carry
+        left = jnp.sum(running(st).astype(jnp.int32))
+        return (left > 0) & ((k < first) | (left > leave))
+    return jax.lax.while_loop(cond, lambda carry: (step(carry[0]), carry[1] + 1),
+                              (st, jnp.array(0, jnp.int32)))[0]
+
+
+def ipm_result(nd, cone, sides, tol, st):
+    """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
+    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
+    mp = _Maps(nd, cone, sides)
+    h = mp.h()
+    _, _, _, lp_keys, has_soc, _ = _config(mp, h)
+    inconsistent = st["inconsistent"]
     best = st["best"]
     x = best["x"]
     s_primal = primal_margin(mp, h, x, has_soc, lp_keys)
@@ -696,6 +583,174 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     conv = best["conv"] & honest
     return (x, best["y"], best["lam"], s_primal, conv & ~inconsistent, st["bad"] & ~conv,
             st["iters"], inconsistent)
+
+
+def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
+    """The iteration's functions on the batch ``nd`` (a chunk or a gathered part of one):
+    ``(residuals, converged, merit_of, step)``."""
+    mp = _Maps(nd, cone, sides)
+    b = nd["b"]
+    B = b.shape[1]
+    h = mp.h()
+    dtype, tiny, floor_rel, lp_keys, has_soc, nu = _config(mp, h)
+    grips = mp.grips
+    barrier = jax.lax.optimization_barrier
+    cvec_s = -1.0
+
+    def residuals(x, y, z, lam):
+        rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
+        rx["s"] = rx["s"] + cvec_s
+        ry = mp.A(x) - b
+        gx = mp.G(x)
+        rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
+        return rx, ry, rz
+
+    def gap_of(z, lam):
+        g = jnp.zeros((B,), dtype)
+        for k in lp_keys:
+            g = g + _sum_all(z[k] * lam[k])
+        if has_soc:
+            g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
+        return g
+
+    def maxabs(tree):
+        leaves = jax.tree_util.tree_leaves(tree)
+        return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
+
+    def converged(x, rx, ry, rz, z, lam):
+        g = gap_of(z, lam)
+        scale = 1.0 + jnp.abs(x["s"])
+        # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
+        # forces of a braced object make a small r_x matter)
+        xr = _add([_sum_all(x[k] * rx[k]) for k in x])
+        return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
+                & (maxabs((ry, rz)) <= tol * 10))
+
+    def merit_of(x, rx, ry, rz, z, lam):
+        return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
+
+    def step(st):
+        x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
+        rx, ry, rz = residuals(x, y, z, lam)
+        # scalings
+        Dlp = {k: lam[k] / z[k] for k in lp_keys}
+        Wlp = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
+        vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
+        if has_soc:
+            sc = _nt(z["soc"], lam["soc"], tiny)
+            M = _soc_Winv2(sc)
+            vsoc = _soc_W(sc, lam["soc"])
+        else:
+            sc = M = vsoc = None
+        fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
+
+        def wmul(vals):  # W x per group
+            out = {k: Wlp[k] * vals[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, vals["soc"])
+            return out
+
+        def winvmul(vals):
+            out = {k: vals[k] / Wlp[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, vals["soc"], inverse=True)
+            return out
+
+        def minv2(vals):  # W^-2 x
+            out = {k: Dlp[k] * vals[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _soc_W(sc, _soc_W(sc, vals["soc"], inverse=True), inverse=True)
+            return out
+
+        def vdiv(rc):
+            out = {k: rc[k] / vlp[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _jordan_div(vsoc, rc["soc"], tiny)
+            return out
+
+        def newton(rc):
+            wvr = wmul(vdiv(rc))
+            q = jax.tree_util.tree_map(jnp.add, rz, wvr)
+            gtq = mp.GT(minv2(q))
+            rhs = jax.tree_util.tree_map(lambda a, g: -a - g, rx, gtq)
+            dx, dy = _solve(mp, fac, rhs, -ry, grips)
+            for _ in range(refine):  # iterative refinement on the reduced KKT system
+                hdx = jax.tree_util.tree_map(jnp.add, mp.GT(minv2(mp.G(dx))), mp.AT(dy))
+                r1 = jax.tree_util.tree_map(jnp.subtract, rhs, hdx)
+                r2 = -ry - mp.A(dx)
+                ddx, ddy = _solve(mp, fac, r1, r2, grips)
+                dx = jax.tree_util.tree_map(jnp.add, dx, ddx)
+                dy = dy + ddy
+            gdx = mp.G(dx)
+            dl = minv2(jax.tree_util.tree_map(jnp.add, gdx, q))
+            dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
+            return dx, dy, dz, dl
+
+        def max_step(v, dv, primal):
+            a = jnp.full((B,), jnp.inf, dtype)
+            for k in lp_keys:
+                a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
+            if has_soc:  # in the scaled space, where the point is v (well centered)
+                d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
+                a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
+            return a
+
+        def vv(a, bb):
+            out = {k: a[k] * bb[k] for k in lp_keys}
+            if has_soc:
+                out["soc"] = _jordan(a["soc"], bb["soc"])
+            return out
+
+        g = gap_of(z, lam)
+        mu = g / nu
+        vlist = dict(vlp)
+        if has_soc:
+            vlist["soc"] = vsoc
+        vsq = vv(vlist, vlist)
+        rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
+        dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
+        aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
+        z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
+        l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
+        sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
+        cross = vv(winvmul(dz_a), wmul(dl_a))
+        smu = sigma * mu
+        rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
+        if has_soc:
+            rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
+                         -vsq["soc"][2] - cross["soc"][2]]
+        dx, dy, dz, dl = newton(rc)
+        alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
+        alpha = barrier(alpha)
+        new = dict(
+            x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
+            y=y + alpha * dy,
+            z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
+            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
+        finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
+        finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
+        stopped = st["done"]
+        keep = stopped | ~finite
+        out = _tree_where(keep, {k: st[k] for k in new}, new)
+        out["bad"] = st["bad"] | (~stopped & ~finite)
+        out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+        rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
+        conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+        # keep the best point seen: in float32 the Newton directions degrade once the cone
+        # scalings become ill-conditioned, and later iterates can be worse than earlier ones
+        merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
+        better = (merit < st["best_merit"]) & finite
+        out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
+                                  st["best"])
+        out["best_merit"] = jnp.where(better, merit, st["best_merit"])
+        conv = out["best"]["conv"]
+        diverging = merit > 1e3 * out["best_merit"]
+        out["conv"] = conv
+        stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
+        out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
+        out["inconsistent"] = st["inconsistent"]
+        return out
+    return residuals, converged, merit_of, step
 
 
 def _max_all(x):

@@ -114,20 +114,24 @@ def test_against_reference_float32(cfg, cone):
 
 
 def test_compaction_keeps_the_answers():
-    """Finishing the slow problems in gathered sub-batches (``compact_after``) changes only
-    the round-off: the same problems converge to the same margins as without compaction."""
+    """Finishing the slow problems in gathered batches (``compact_after``) changes only the
+    round-off: the same problems converge to the same margins as without compaction, both
+    when the running problems of several chunks are packed into full chunks (4 chunks of
+    64) and when one chunk shrinks to a quarter of itself (one chunk of 256)."""
     kw = random_problems(np.random.default_rng(11), 200, grips=2)
+    settings = [(64, 4), (256, 4), (64, 40)]  # packed across chunks; shrunk in one; off
     sols = [solve_contact_margin(_prob(kw), options=jaxstab.SolverOptions(
-        chunk_size=64, compact_after=k)) for k in (4, 40)]  # shrinking from 4; off
+        chunk_size=ch, compact_after=k)) for ch, k in settings]
     ref = reference_margin(ContactProblem(**kw), cone="exact")
     conv = [np.asarray(s.status) == jaxstab.Status.CONVERGED for s in sols]
-    both = conv[0] & conv[1]
-    assert abs(np.mean(conv[0]) - np.mean(conv[1])) <= 0.05, [np.mean(c) for c in conv]
-    m0, m1 = (np.asarray(s.margin) for s in sols)
-    assert np.max(np.abs(m0 - m1)[both]) <= EXACT_TOL_F32
-    assert np.max(np.abs(m0 - ref.margin)[conv[0]]) <= EXACT_TOL_F32
+    margins = [np.asarray(s.margin) for s in sols]
     away = np.abs(ref.margin) > EXACT_TOL_F32
-    assert np.all(((m0 >= 0) == (ref.margin >= 0))[away])
+    for c, m in zip(conv, margins):
+        assert abs(np.mean(c) - np.mean(conv[-1])) <= 0.05, [np.mean(c) for c in conv]
+        both = c & conv[-1]
+        assert np.max(np.abs(m - margins[-1])[both]) <= EXACT_TOL_F32
+        assert np.max(np.abs(m - ref.margin)[c]) <= EXACT_TOL_F32
+        assert np.all(((m >= 0) == (ref.margin >= 0))[away])
     # compaction did happen: some problem needed more than compact_after iterations
     assert np.max(np.asarray(sols[0].iterations)) > 4
 
