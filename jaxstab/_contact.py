@@ -459,19 +459,26 @@ def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=
     full = lambda d: {k: d.get(k) for k in arrays}
     by_chunk = lambda x: x.reshape((n_chunks, chunk) + x.shape[1:])
 
+    # The state is kept batch-first, one row per problem, so that moving problems between
+    # slots moves whole rows; each chunk turns its rows batch-last for the iterations.
+    rows = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)
+    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
+
     def start(d):
         _, _, nd = _chunk_data(full(d))
-        return cs.ipm_start(nd, cone, sides, max_it, tol)
+        return rows(cs.ipm_start(nd, cone, sides, max_it, tol))
     st = jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data))
-    # state leaves (n_chunks, ..., chunk) -> flat batch-last (..., n)
-    st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -2).reshape(x.shape[1:-1] + (n,)), st)
+    st = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), st)
     st["done"] = st["done"] | (jnp.arange(n) >= total)  # the padding needs no iterations
 
     def one_round(carry):
         st, origin, r = carry
-        order = _running_first(~st["done"])
-        st = jax.tree_util.tree_map(lambda x: jnp.take(x, order, axis=-1), st)
-        origin = jnp.take(origin, order)
+        # running problems first (the first round starts in the original order)
+        order = jnp.where(r == 0, jnp.arange(n), _running_first(~st["done"]))
+        st, origin = jax.lax.cond(
+            r == 0, lambda: (st, origin),
+            lambda: (jax.tree_util.tree_map(lambda x: jnp.take(x, order, axis=0), st),
+                     jnp.take(origin, order)))
         running = jnp.sum((~st["done"]).astype(jnp.int32))
         # the last round (all running problems in one chunk) runs them to the end
         keep = jnp.where(running <= chunk, 0, leave)
@@ -481,11 +488,11 @@ def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=
             at = j * chunk
             ids = jax.lax.dynamic_slice_in_dim(origin, at, chunk)
             d = jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), data)
-            s = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, at, chunk, x.ndim - 1), st)
+            s = cols(jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, at, chunk), st))
             _, _, nd = _chunk_data(full(d))
-            s = cs.ipm_run(nd, cone, sides, max_it, tol, s, first=first, leave=keep)
-            return jax.tree_util.tree_map(
-                lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, at, x.ndim - 1), st, s)
+            s = rows(cs.ipm_run(nd, cone, sides, max_it, tol, s, first=first, leave=keep))
+            return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, at, 0),
+                                          st, s)
         st = jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st)
         return st, origin, r + 1
 
@@ -493,9 +500,8 @@ def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=
                                        (st, jnp.arange(n), jnp.array(0, jnp.int32)))
     slots = jnp.arange(n, dtype=origin.dtype)
     back = jnp.zeros_like(origin).at[origin].set(slots, unique_indices=True)  # the inverse
-    st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(jnp.take(x, back, axis=-1).reshape(
-        x.shape[:-1] + (n_chunks, chunk)), -2, 0), st)
-    outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), ds[1]),
+    st = jax.tree_util.tree_map(lambda x: by_chunk(jnp.take(x, back, axis=0)), st)
+    outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), cols(ds[1])),
                        (jax.tree_util.tree_map(by_chunk, data), st))
     return jax.tree_util.tree_map(lambda o: o.reshape((n,) + o.shape[2:])[:total], outs)
 

@@ -379,3 +379,15 @@ def test_contacts_from_mujoco_box_on_plane():
     assert bool(solve_contact_margin(prob).stable)
     with pytest.raises(ValueError, match="body"):
         jaxstab.contacts_from_mujoco(model, data, "nope")
+
+
+def test_running_first_is_the_stable_partition():
+    """The permutation that packs the running problems between rounds is numpy's stable
+    argsort of ``~running`` (all running, none running, and random masks)."""
+    from jaxstab._contact import _running_first
+
+    rng = np.random.default_rng(3)
+    for running in (np.ones(7, bool), np.zeros(7, bool), rng.random(1000) < 0.3,
+                    rng.random(97) < 0.9):
+        order = np.asarray(_running_first(jnp.asarray(running)))
+        np.testing.assert_array_equal(order, np.argsort(~running, kind="stable"))
