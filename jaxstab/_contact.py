@@ -459,48 +459,39 @@ def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=
     full = lambda d: {k: d.get(k) for k in arrays}
     by_chunk = lambda x: x.reshape((n_chunks, chunk) + x.shape[1:])
 
-    # The state is kept batch-first, one row per problem, so that moving problems between
-    # slots moves whole rows; each chunk turns its rows batch-last for the iterations.
+    # The iterations' data and state are kept batch-first, one row per problem, so that a
+    # chunk of any problems is gathered (and its state put back) row by row; each chunk turns
+    # its rows batch-last for the iterations.
     rows = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)
     cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
+    flat = lambda t: jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), t)
 
     def start(d):
         _, _, nd = _chunk_data(full(d))
-        return rows(cs.ipm_start(nd, cone, sides, max_it, tol))
-    st = jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data))
-    st = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), st)
+        nd = {k: v for k, v in cs.with_balance_of_s(nd).items() if k in cs.ITERATION_DATA}
+        return rows(nd), rows(cs.ipm_start(nd, cone, sides, max_it, tol))
+    nd, st = flat(jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data)))
     st["done"] = st["done"] | (jnp.arange(n) >= total)  # the padding needs no iterations
 
     def one_round(carry):
-        st, origin, r = carry
-        # running problems first (the first round starts in the original order)
-        order = jnp.where(r == 0, jnp.arange(n), _running_first(~st["done"]))
-        st, origin = jax.lax.cond(
-            r == 0, lambda: (st, origin),
-            lambda: (jax.tree_util.tree_map(lambda x: jnp.take(x, order, axis=0), st),
-                     jnp.take(origin, order)))
+        st, r = carry
+        order = _running_first(~st["done"])  # the running problems first
         running = jnp.sum((~st["done"]).astype(jnp.int32))
         # the last round (all running problems in one chunk) runs them to the end
         keep = jnp.where(running <= chunk, 0, leave)
         first = jnp.where(r == 0, first_round, 1)
 
         def chunk_body(j, st):
-            at = j * chunk
-            ids = jax.lax.dynamic_slice_in_dim(origin, at, chunk)
-            d = jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), data)
-            s = cols(jax.tree_util.tree_map(lambda x: jax.lax.dynamic_slice_in_dim(x, at, chunk), st))
-            _, _, nd = _chunk_data(full(d))
-            s = rows(cs.ipm_run(nd, cone, sides, max_it, tol, s, first=first, leave=keep))
-            return jax.tree_util.tree_map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, at, 0),
-                                          st, s)
-        st = jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st)
-        return st, origin, r + 1
+            ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
+            take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+            s = cs.ipm_run(take(nd), cone, sides, max_it, tol, take(st), first=first, leave=keep)
+            return jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y, unique_indices=True),
+                                          st, rows(s))
+        return jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st), r + 1
 
-    st, origin, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0]["done"]), one_round,
-                                       (st, jnp.arange(n), jnp.array(0, jnp.int32)))
-    slots = jnp.arange(n, dtype=origin.dtype)
-    back = jnp.zeros_like(origin).at[origin].set(slots, unique_indices=True)  # the inverse
-    st = jax.tree_util.tree_map(lambda x: by_chunk(jnp.take(x, back, axis=0)), st)
+    st, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0]["done"]), one_round,
+                               (st, jnp.array(0, jnp.int32)))
+    st = jax.tree_util.tree_map(by_chunk, st)
     outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), cols(ds[1])),
                        (jax.tree_util.tree_map(by_chunk, data), st))
     return jax.tree_util.tree_map(lambda o: o.reshape((n,) + o.shape[2:])[:total], outs)

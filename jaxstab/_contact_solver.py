@@ -158,6 +158,15 @@ def _half_width(lo, hi):
     return jnp.maximum(r, 1e-6 * jnp.maximum(mag, gmax) + 1e3 * jnp.finfo(r.dtype).tiny)
 
 
+# The entries of the normalized data that the iterations read (`ipm_start`, `ipm_run`).
+ITERATION_DATA = ("Ac", "b", "a_s", "fmax_hat", "Aw", "sig_w", "hbu", "hbl", "K", "htu", "htl")
+
+
+def with_balance_of_s(nd):
+    """``nd`` with the balance column of ``s`` (``nd["a_s"]``, :func:`balance_of_s`)."""
+    return nd if "a_s" in nd else dict(nd, a_s=balance_of_s(nd))
+
+
 def balance_of_s(nd):
     """The balance column ``a_s = sum_i A_i e_0`` of ``s``, ``(6, B)`` (see :class:`_Maps`)."""
     return jnp.stack([_sum0(nd["Ac"][r][0]) for r in range(6)])
@@ -500,7 +509,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=1):
     the margin those forces allow; every multiplier is one. ``state["done"]`` is set for
     problems whose balance cannot be met (``state["inconsistent"]``).
     """
-    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
+    nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
     b = nd["b"]
     B = b.shape[1]
@@ -551,7 +560,7 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     (:func:`jaxstab._batching.iterate_shrinking`). With ``leave=k`` the whole batch iterates
     (at least ``first`` times) only until at most ``k`` of its problems are still running.
     """
-    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
+    nd = with_balance_of_s(nd)
     running = lambda st: ~st["done"]
     if leave is None:
         return _batching.iterate_shrinking(
@@ -569,7 +578,7 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
 
 def ipm_result(nd, cone, sides, tol, st):
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
-    nd = dict(nd, a_s=balance_of_s(nd)) if "a_s" not in nd else nd
+    nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
     h = mp.h()
     _, _, _, lp_keys, has_soc, _ = _config(mp, h)
