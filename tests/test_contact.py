@@ -391,3 +391,17 @@ def test_running_first_is_the_stable_partition():
                     rng.random(97) < 0.9):
         order = np.asarray(_running_first(jnp.asarray(running)))
         np.testing.assert_array_equal(order, np.argsort(~running, kind="stable"))
+
+
+def test_threads_keep_every_answer_bit_for_bit_across_rounds():
+    """Host threads split the batch into parts, and each part packs its running problems
+    into full chunks round by round, so a problem's chunk-mates differ with the thread count;
+    its own arithmetic does not (19 chunks of 16, several rounds)."""
+    prob = _prob(random_problems(np.random.default_rng(5), 300, grips=2))
+    sols = [solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=16, threads=t))
+            for t in (1, 2)]
+    it = np.asarray(sols[0].iterations)
+    assert np.max(it) >= 1.5 * np.median(it)  # a slow tail: the rounds had problems to pack
+    for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
+        np.testing.assert_array_equal(np.asarray(getattr(sols[1], f)),
+                                      np.asarray(getattr(sols[0], f)), err_msg=f)
