@@ -358,19 +358,6 @@ def _chunk(cone, sides, max_it, compact, tol, a):
     return _chunk_outputs(invalid, raw, nd, result)
 
 
-def _chunk_start(cone, sides, max_it, compact, tol, leave, a):
-    """The first iterations of one chunk: its state once at most ``leave`` problems run."""
-    _, _, nd = _chunk_data(a)
-    st = cs.ipm_start(nd, cone, sides, max_it, tol)
-    return cs.ipm_run(nd, cone, sides, max_it, tol, st, first=min(compact, max_it), leave=leave)
-
-
-def _chunk_continue(cone, sides, max_it, tol, a, st):
-    """Iterates a chunk's state until every problem has stopped."""
-    _, _, nd = _chunk_data(a)
-    return cs.ipm_run(nd, cone, sides, max_it, tol, st)
-
-
 def _chunk_finish(cone, sides, tol, a, st):
     """The outputs of a chunk from its final state."""
     invalid, raw, nd = _chunk_data(a)
