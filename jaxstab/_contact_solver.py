@@ -326,19 +326,6 @@ def _soc_W(sc, x, inverse=False):
     return [f * y0, f * y1, f * y2]
 
 
-def _soc_Winv2(sc):
-    """Entries of ``W^-2 = (2 (J w)(J w)' - J) / eta^2`` as a dict ``m[i][j]``."""
-    a, b1, b2, eta = sc["a"], sc["b1"], sc["b2"], sc["eta"]
-    e2 = 1.0 / (eta * eta)
-    jw = [a, -b1, -b2]
-    m = [[None] * 3 for _ in range(3)]
-    for i in range(3):
-        for j in range(i, 3):
-            v = 2.0 * jw[i] * jw[j] + (-1.0 if (i == j == 0) else (1.0 if i == j else 0.0))
-            m[i][j] = m[j][i] = v * e2
-    return m
-
-
 def _jordan(x, y):
     return [x[0] * y[0] + x[1] * y[1] + x[2] * y[2], x[0] * y[1] + y[0] * x[1], x[0] * y[2] + y[0] * x[2]]
 
@@ -647,10 +634,9 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
         vlp = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
         if has_soc:
             sc = _nt(z["soc"], lam["soc"], tiny)
-            M = _soc_Winv2(sc)
             vsoc = _soc_W(sc, lam["soc"])
         else:
-            sc = M = vsoc = None
+            sc = vsoc = None
         fac = _factor(mp, Dlp, sc, grips, floor_rel, tiny)
 
         def wmul(vals):  # W x per group
