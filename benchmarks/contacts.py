@@ -45,7 +45,8 @@ def main():
                     help="chunk size (default: the library's, 48 on a CPU)")
     ap.add_argument("--baseline", action="store_true",
                     help="also time both cones without compaction (compact_after = "
-                         "max_iterations), on one thread, and in chunks of 512 on one thread")
+                         "max_iterations), on one thread, in chunks of 512 on one thread, and "
+                         "with the sixth session's per-chunk compaction (two threads and one)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "contacts.json"))
     args = ap.parse_args()
     rng = np.random.default_rng(0)
@@ -98,6 +99,7 @@ def main():
             sol.margin.block_until_ready()
             times.append(time.perf_counter() - t0)
         steady = min(times)
+        _contact.GATHER_MAX_CHUNK = gather_max
         st = np.bincount(np.asarray(sol.status), minlength=7).tolist()
         res[name] = dict(first_call_s=first, steady_s=steady, us_per_problem=1e6 * steady / args.n,
                          status_counts=st, mean_iterations=float(np.mean(np.asarray(sol.iterations))),

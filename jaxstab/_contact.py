@@ -415,7 +415,10 @@ def _run_chunked(fn, arrays, chunk_size):
 # (cs.ipm_run) gains little there. With several small chunks the batch is solved in rounds
 # instead (`_run_gathered`): the running problems of the whole batch are packed into full
 # chunks, and each chunk iterates until at most half of its problems still run. Large chunks
-# (accelerators) keep the gathering inside each chunk.
+# (accelerators) keep the gathering inside each chunk, as does a batch of a single chunk.
+# This departs from "all iterations on a chunk before moving on": the whole batch's data and
+# state stay in memory between rounds, for 20-37% less time on one core and 5-17% on two
+# (benchmarks/RESULTS.md, Contacts, seventh session).
 GATHER_MAX_CHUNK = 1024
 GATHER_LEAVE = 0.5
 
@@ -431,8 +434,12 @@ def _running_first(running):
 
 def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=True):
     """Solves the flat batch ``arrays`` in chunks, packing the problems that still run into
-    full chunks between rounds (see ``GATHER_MAX_CHUNK``). Each problem runs the same
-    iterations as in :func:`_chunk`; its neighbours in a chunk never enter its arithmetic."""
+    full chunks between rounds (see ``GATHER_MAX_CHUNK``). Each problem runs the iteration of
+    :func:`_chunk` (up to float32 round-off: there the slow tail finishes in a smaller batch,
+    compiled apart); its chunk-mates and its slot never enter its arithmetic, so the answers
+    do not depend on which problems share the batch. Unlike :func:`_chunk`, the normalized
+    data and the state of every problem of the batch (of a thread's part, or of a device's
+    slice) are held at once, about 2 KB per problem in float32 with two grips."""
     total = arrays["points"].shape[0]
     chunk = max(1, min(int(chunk_size), total))
     n_chunks = -(-total // chunk)
@@ -466,6 +473,7 @@ def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=
         running = jnp.sum((~st["done"]).astype(jnp.int32))
         # the last round (all running problems in one chunk) runs them to the end
         keep = jnp.where(running <= chunk, 0, leave)
+        # every chunk of a round iterates at least once (a part-filled last chunk too)
         first = jnp.where(r == 0, first_round, 1)
 
         def chunk_body(j, st):

@@ -542,10 +542,11 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     """Iterates the state ``st`` of the batch ``nd``.
 
     With ``leave=None`` every problem is iterated until it stops (converged, stalled, or at
-    ``max_iterations``): the whole batch ``first`` times, then, once the problems still running
-    fit in a quarter of it, in a gathered batch of that size
-    (:func:`jaxstab._batching.iterate_shrinking`). With ``leave=k`` the whole batch iterates
-    (at least ``first`` times) only until at most ``k`` of its problems are still running.
+    ``max_iterations``): the whole batch at least ``first`` times, then, once the problems
+    still running fit in a quarter of it, in a gathered batch of that size
+    (:func:`jaxstab._batching.iterate_shrinking`; not below 8 problems: a batch under 32
+    never shrinks). With ``leave=k`` the whole batch iterates (at least ``first`` times,
+    while any problem runs) only until at most ``k`` of its problems are still running.
     """
     nd = with_balance_of_s(nd)
     running = lambda st: ~st["done"]

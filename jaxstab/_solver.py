@@ -111,9 +111,11 @@ class SolverOptions:
         problems still running fit in a quarter of the chunk, they are gathered into a batch
         of that size and finish there, so that a few slow problems do not keep the whole
         chunk iterating (both the grasp-margin LP and the contact solver; the contact solver
-        in small chunks, as on a CPU, instead packs the running problems of all its chunks
-        into full chunks, after ``compact_after`` iterations and then each time a chunk is
-        down to half its problems). ``compact_after >= max_iterations`` turns it off. Each
+        in small chunks, as on a CPU, instead packs the running problems of all the chunks
+        of a call (of a thread's part, of a device's slice; one chunk alone shrinks as
+        above) into full chunks, after ``compact_after`` iterations and then each time a
+        chunk is down to half its problems). ``compact_after >= max_iterations`` turns it
+        off (every problem then finishes in its first round). Each
         problem runs the same iterations either way; only float32 round-off differs with
         the layout.
       shard: spread the batch over every local device (``jax.local_devices()``): several

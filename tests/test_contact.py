@@ -282,7 +282,8 @@ def test_jit_vmap_and_batch_shapes():
     # chunks smaller than the batch give the same answers
     small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
     np.testing.assert_allclose(np.asarray(small.margin), np.asarray(sol.margin), atol=EXACT_TOL_F32)
-    # parts of whole chunks in host threads: bit-identical to one thread (the same chunks;
+    # parts of whole chunks in host threads: bit-identical to one thread (no problem's
+    # arithmetic involves its chunk-mates;
     # 12 problems in chunks of 5: three chunks, split 2 + 1 padded to 2)
     one = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=1))
     two = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=2))
