@@ -406,3 +406,32 @@ def test_threads_keep_every_answer_bit_for_bit_across_rounds():
     for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
         np.testing.assert_array_equal(np.asarray(getattr(sols[1], f)),
                                       np.asarray(getattr(sols[0], f)), err_msg=f)
+
+
+def test_vmap_and_grad_through_the_packed_rounds():
+    """``jax.vmap`` and ``jax.grad`` reach the packed rounds (12 problems per call in chunks
+    of 5: three chunks): vmap over two such batches is bit-identical to one call on all 24,
+    and the gradient agrees with that of a single chunk (no packing) up to float32 round-off
+    of the different layout (``EXACT_TOL_F32``)."""
+    prob = _prob(random_problems(np.random.default_rng(4), 24, grips=1))
+    fields = ("points", "normals", "friction", "external_wrench", "reference_point",
+              "grasp_matrix", "wrench_lo", "wrench_hi")
+    opts5 = jaxstab.SolverOptions(chunk_size=5)
+
+    def margins(*arrays):
+        sol = solve_contact_margin(ContactProblem(**dict(zip(fields, arrays))), options=opts5)
+        return sol.margin, sol.status, sol.iterations
+    stacked = [jnp.asarray(getattr(prob, k)).reshape((2, 12) + getattr(prob, k).shape[1:])
+               for k in fields]
+    vm = [np.asarray(v).reshape(-1) for v in jax.vmap(margins)(*stacked)]
+    plain = solve_contact_margin(prob, options=opts5)
+    for v, p in zip(vm, (plain.margin, plain.status, plain.iterations)):
+        np.testing.assert_array_equal(v, np.asarray(p))
+
+    def total(w, chunk):
+        p = ContactProblem(**{k: (w if k == "external_wrench" else getattr(prob, k)) for k in fields})
+        return jnp.sum(solve_contact_margin(p, options=jaxstab.SolverOptions(chunk_size=chunk)).margin)
+    w = jnp.asarray(prob.external_wrench)
+    g_packed, g_one = jax.grad(total)(w, 5), jax.grad(total)(w, 24)
+    assert np.all(np.isfinite(np.asarray(g_packed))) and np.max(np.abs(np.asarray(g_one))) > 0
+    np.testing.assert_allclose(np.asarray(g_packed), np.asarray(g_one), atol=EXACT_TOL_F32)
