@@ -482,7 +482,7 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     with many chunks can run the first iterations chunk by chunk and gather the slow problems
     of all chunks before it finishes them (``jaxstab._contact``).
     """
-    nd = dict(nd, a_s=balance_of_s(nd))
+    nd = with_balance_of_s(nd)
     st = ipm_start(nd, cone, sides, max_iterations, tol, refine)
     compact_after = max_iterations if compact_after is None else min(compact_after, max_iterations)
     st = ipm_run(nd, cone, sides, max_iterations, tol, st, first=compact_after, refine=refine)
@@ -502,7 +502,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=1):
     B = b.shape[1]
     c = nd["Ac"][0][0].shape[0]
     h = mp.h()
-    dtype, tiny, floor_rel, lp_keys, has_soc, nu = _config(mp, h)
+    dtype, tiny, floor_rel, lp_keys, has_soc, _ = _config(mp, h)
     grips = mp.grips
 
     # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
