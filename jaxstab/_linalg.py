@@ -34,6 +34,23 @@ def computed_once(when, tree, otherwise):
     return jax.lax.cond(when, lambda: tree, lambda: otherwise)
 
 
+def materialized(tree):
+    """``tree``, computed into memory once, before any of its consumers runs (on a CPU).
+
+    :func:`computed_once` for values outside a loop, where no runtime condition is at hand:
+    the conditional's predicate is a constant hidden from the compiler behind an
+    optimization barrier, so it is always true but cannot be folded away. Used where a
+    fused consumer would otherwise recompute an expensive producer per element (measured:
+    the LP's columns ``J^T N / sigma`` recomputed inside their concatenation took 26 ns per
+    element, XLA's CPU loop emitter does not vectorize a concatenation of computed rows).
+    """
+    if jax.default_backend() != "cpu":
+        return tree
+    always = jax.lax.optimization_barrier(jnp.array(True))
+    return jax.lax.cond(always, lambda: tree,
+                        lambda: jax.tree_util.tree_map(jnp.zeros_like, tree))
+
+
 def solve_upper_t(r, b, tol):
     """Solves ``r^T u = b`` with ``r`` upper triangular, treating tiny pivots as zero.
 

@@ -231,11 +231,12 @@ def _setup(G, JT, lo, hi, wext, toff):
       ``wext (6, B)``, ``toff (n, B)``.
 
     Returns:
-      A dict with ``N (m, d, B)`` and ``wp (m, B)`` such that ``w = wp + N z`` spans the
-      balanced wrenches (``N = sigma_w * U / zscale`` with ``U`` an orthonormal basis of the
-      null space in ``u`` units, each column divided by the power of two ``zscale_a`` that
-      brings its normalized LP column's norm into ``[1, 2)``; ``zmax (B,)`` is the largest
-      divisor), ``q1 (m, 6, B)``, ``R (6, 6, B)``, ``row_scale (6, B)``, ``sigma (p, B)`` (the
+      A dict with ``v0 (p, B)``, the torques and wrenches of the least-norm balanced ``wp``,
+      such that ``v = v0 + sigma * (B z)`` are those of ``w = wp + N z`` (the balanced
+      wrenches; ``N = sigma_w * U / zscale`` with ``U`` an orthonormal basis of the null
+      space in ``u`` units, each column divided by the power of two ``zscale_a`` that brings
+      its normalized LP column's norm into ``[1, 2)``; ``zmax (B,)`` is the largest divisor;
+      ``N`` itself is never formed, ``n_box = m`` is its row count), ``q1 (m, 6, B)``, ``R (6, 6, B)``, ``row_scale (6, B)``, ``sigma (p, B)`` (the
       normalized balance's ``G_n^T = q1 R``, ``G_n = G sigma_w / row_scale``), the rank
       tolerance, the normalized LP rows as a list of ``d`` columns ``bcol[a] (p, B)``, the
       right-hand sides ``hu, hl (p, B)`` (normalized slacks of the upper and lower limits at
@@ -298,27 +299,38 @@ def _setup(G, JT, lo, hi, wext, toff):
     inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
 
     def jt_times(x):  # J^T x for x (m, B) -> (n, B)
-        return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(m)])
+        return _jt_times(JT, x)
     # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
-    bcol = [jnp.concatenate([jt_times(sw * uc) / sigma[:n], uc], axis=0) for uc in ucols]
+    # (the torque rows are computed into memory first, see _linalg.materialized)
+    *trows, t0 = _linalg.materialized([jt_times(sw * uc) / sigma[:n] for uc in ucols]
+                                      + [jt_times(wp) + toff])
+    bcol = [jnp.concatenate([t, uc], axis=0) for t, uc in zip(trows, ucols)]
     # Scale each variable so that its column has a 2-norm in [1, 2): the normal matrix then has
     # entries of one magnitude (powers of two keep the scaling exact).
-    ncols, zscale = [], []
+    zscale = []
     for a, c in enumerate(bcol):
         cn = jnp.sqrt(jnp.sum(c * c, axis=0))
         e = jnp.where(cn > tiny, jnp.floor(jnp.log2(jnp.where(cn > tiny, cn, 1.0))), 0.0)
         sc = jnp.exp2(e).astype(dtype)
         bcol[a] = c / sc
-        ncols.append(sw * ucols[a] / sc)
         zscale.append(sc)
     zmax = functools.reduce(jnp.maximum, zscale) if zscale else jnp.ones_like(gscale)
-    v0 = jnp.concatenate([jt_times(wp) + toff, wp], axis=0)  # (p, B)
+    v0 = jnp.concatenate([t0, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
     hl = (v0 - lo) / sigma
-    N = jnp.stack(ncols, axis=1) if d else jnp.zeros((m, 0, G.shape[2]), dtype)
-    return dict(N=N, wp=wp, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
+    return dict(v0=v0, n_box=m, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
                 rank_tol=rank_tol, bcol=bcol, hu=hu, hl=hl, sigma=sigma, zmax=zmax,
                 rank_deficient=rank_deficient, inconsistent=inconsistent)
+
+
+def _limit_values(setup, bz):
+    """The torques and wrenches ``v = v0 + sigma * (B z)`` of the point ``w = wp + N z``
+    (``bz = B z``; the rows of ``B`` are the limits' rows in normalized units), as
+    ``(torques (n, B), wrenches (m, B))``. Read off the LP's own rows, so that no ``J^T w``
+    product is formed again."""
+    v = setup["v0"] if bz is None else setup["v0"] + setup["sigma"] * bz
+    n = v.shape[0] - setup["n_box"]
+    return v[:n], v[n:]
 
 
 def _z_norm_bound(hu, hl, zmax, n_box, s_low):
@@ -402,7 +414,7 @@ def _ipm(setup, opts: SolverOptions, tol):
     def gap(st):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
-    n_box = setup["N"].shape[0]
+    n_box = setup["n_box"]
     zmax = setup["zmax"]
 
     # The start is exactly dual feasible and the Newton steps keep it so in exact arithmetic;
@@ -589,8 +601,11 @@ def _polish(setup, st, tol):
     eps = jnp.finfo(dtype).eps
     bz_mag = functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za) for c, za in zip(bcol, zv)]) \
         if d else jnp.zeros_like(hu)
-    round_v = 4 * (d + 1) * eps * (jnp.max(jnp.maximum(jnp.abs(hu), jnp.abs(hl)), axis=0)
-                                   + jnp.max(bz_mag, axis=0))
+    # (maxima over the rows written out: a max-reduction over the leading axis is a slow
+    # kernel on XLA's CPU backend)
+    row_max = lambda x: functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
+    round_v = 4 * (d + 1) * eps * (row_max(jnp.maximum(jnp.abs(hu), jnp.abs(hl)))
+                                   + row_max(bz_mag))
     # KKT at the vertex, with the multipliers' round-off accounted for: for any feasible point,
     # s - s_v = -sum_j lam_j slack_j, so a negative multiplier can lose at most |lam_j| times
     # the largest slack its row can have at a point with s >= s_v (upper and lower slacks of
@@ -625,7 +640,7 @@ def _polish(setup, st, tol):
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
     rd2 = _dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["N"].shape[0], s_best)
+    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["n_box"], s_best)
             + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
     cert = jnp.isfinite(dual_bound) & (dual_bound - s_best <= 10 * tol * (1.0 + jnp.abs(s_best)))
@@ -712,19 +727,25 @@ def _from_chunks(x, total):
 
 
 def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
-    """Flags invalid problems (NaN/inf, lo > hi) and replaces their data by a harmless one."""
-    def finite_all(x, axes):
-        return jnp.all(jnp.isfinite(x), axis=axes)
-    invalid = ~(finite_all(G, (0, 1)) & finite_all(JT, (0, 1)) & finite_all(tlo, 0) & finite_all(thi, 0)
-                & finite_all(wlo, 0) & finite_all(whi, 0) & finite_all(wext, 0) & finite_all(toff, 0))
-    if tlo.shape[0]:
-        invalid |= jnp.any(tlo > thi, axis=0)
-    invalid |= jnp.any(wlo > whi, axis=0)
-    m = G.shape[1]
-    eye = jnp.tile(jnp.eye(6, dtype=G.dtype), (1, m // 6))[:, :, None]
+    """Flags invalid problems (NaN/inf, lo > hi) and replaces their data by a harmless one.
+
+    Batch-first (flat batch ``(N, ...)``), applied once to the whole batch before it is cut
+    into chunks: inside a chunk, XLA's CPU fusion would repeat the cleaning (a chain of
+    selects per element) in every consumer of each array.
+    """
+    def bad_any(x):
+        return jnp.any(~jnp.isfinite(x).reshape(x.shape[0], -1), axis=1)
+    invalid = functools.reduce(jnp.logical_or, [bad_any(x) for x in
+                                                (G, JT, tlo, thi, wlo, whi, wext, toff)])
+    if tlo.shape[-1]:
+        invalid |= jnp.any(tlo > thi, axis=-1)
+    invalid |= jnp.any(wlo > whi, axis=-1)
+    m = G.shape[-1]
+    eye = jnp.tile(jnp.eye(6, dtype=G.dtype), (1, m // 6))
 
     def fix(x, safe):
-        return jnp.where(invalid, safe, jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0))
+        flag = invalid.reshape(invalid.shape + (1,) * (x.ndim - 1))
+        return jnp.where(flag, safe, jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0))
     G = fix(G, eye)
     JT = fix(JT, 0.0)
     tlo, thi = fix(tlo, -1.0), fix(thi, 1.0)
@@ -732,9 +753,18 @@ def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     return invalid, G, JT, tlo, thi, wlo, whi, fix(wext, 0.0), fix(toff, 0.0)
 
 
+def _jt_times(JT, x):
+    """``J^T x`` for ``JT (n, m, B)`` and ``x (m, B)``, as ``m`` elementwise terms (a reduction
+    over the middle axis is a slow kernel on XLA's CPU backend)."""
+    return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(JT.shape[1])])
+
+
 def _chunk_solve(opts, tol, arrays):
-    """The LP on one chunk (batch-last). Returns the primal-dual solution and status."""
-    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _sanitize(*arrays)
+    """The LP on one chunk (batch-last, data cleaned by :func:`_sanitize`). Returns the
+    primal-dual solution and status."""
+    # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
+    # read it through the loop's dynamic slice are not vectorized by XLA's CPU backend.
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _linalg.materialized(arrays)
     lo = jnp.concatenate([tlo, wlo], axis=0)
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
@@ -746,9 +776,7 @@ def _chunk_solve(opts, tol, arrays):
     margin_z = jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
                                        jnp.min(setup["hl"] + bz, axis=0)), 1.0)
     st["s"] = margin_z
-    w = setup["wp"]
-    for a, za in enumerate(z):
-        w = w + setup["N"][:, a] * za
+    torques, w = _limit_values(setup, bz if z else None)
     y = _multipliers(setup, G, JT, st["lu"], st["ll"])
     floor = jnp.finfo(w.dtype).min
     infeasible = setup["inconsistent"] & ~invalid
@@ -759,7 +787,6 @@ def _chunk_solve(opts, tol, arrays):
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
     unusable = invalid | infeasible
     margin = jnp.where(unusable, floor, st["s"])
-    torques = jnp.sum(JT * w[None], axis=1) + toff
     zero_p = jnp.zeros_like(st["lu"])
     pu = jnp.where(unusable, zero_p, st["lu"])
     pl = jnp.where(unusable, zero_p, st["ll"])
@@ -833,16 +860,15 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
 
 
 def _chunk_smooth(opts, tol, temperature, arrays):
-    """The smooth margin on one chunk (batch-last); same outputs as :func:`_chunk_solve`."""
-    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _sanitize(*arrays)
+    """The smooth margin on one chunk (batch-last); same inputs and outputs as
+    :func:`_chunk_solve`."""
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _linalg.materialized(arrays)
     lo = jnp.concatenate([tlo, wlo], axis=0)
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
     z, value, pu, pl = _smooth_newton(setup, st["z"], temperature, opts, tol)
-    w = setup["wp"]
-    for a, za in enumerate(z):
-        w = w + setup["N"][:, a] * za
+    torques, w = _limit_values(setup, _bz(setup["bcol"], z))
     y = _multipliers(setup, G, JT, pu, pl)
     infeasible = setup["inconsistent"] & ~invalid
     unusable = invalid | infeasible
@@ -850,7 +876,6 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
     value = jnp.where(unusable, jnp.finfo(w.dtype).min, value)
-    torques = jnp.sum(JT * w[None], axis=1) + toff
     pu = jnp.where(unusable, 0.0, pu)
     pl = jnp.where(unusable, 0.0, pl)
     y = jnp.where(unusable, 0.0, y)
@@ -924,7 +949,7 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
         fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
     run = _run_sharded if opts.shard else _run_chunked
     margin, w, torques, status, iters, pu, pl, y = run(
-        fn, (G, JT, tlo, thi, wlo, whi, wext, toff), chunk_size_of(opts))
+        fn, _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff), chunk_size_of(opts))
     return margin, w, torques, status, iters, pu, pl, y
 
 
