@@ -362,6 +362,17 @@ def _normal_matrix(bcol, w_up, w_lo, w_cap):
     return mat, functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
 
 
+def _row_sum(x):
+    """``jnp.sum(x, axis=0)`` for a few rows, written out as elementwise additions.
+
+    Used for the interior point's predicted gap, a sum of a product of eight ``(p, B)``
+    operands: as a reduction, XLA's CPU backend ran it as a library kernel that took a
+    fifth of the iteration's kernel time in a profile; written out it is one loop (the whole
+    solve 2-3% faster). The sums of two or three operands (the normal matrix, ``B^T y``)
+    are faster as reductions (measured: 20-45% slower written out)."""
+    return functools.reduce(jnp.add, [x[i] for i in range(x.shape[0])])
+
+
 def _bz(bcol, z):
     """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
     if not bcol:
@@ -488,7 +499,7 @@ def _ipm(setup, opts: SolverOptions, tol):
         _, _, dsu, dsl, dsc, dlu, dll, dlc = direction(-su * lu, -sl * ll, -sc * lc)
         ap, ad = steps(dsu, dsl, dsc, dlu, dll, dlc)
         mu = gap(st) / n_rows
-        gap_aff = (jnp.sum((su + ap * dsu) * (lu + ad * dlu) + (sl + ap * dsl) * (ll + ad * dll), axis=0)
+        gap_aff = (_row_sum((su + ap * dsu) * (lu + ad * dlu) + (sl + ap * dsl) * (ll + ad * dll))
                    + (sc + ap * dsc) * (lc + ad * dlc))
         target = once(live, barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu),
                       jnp.zeros_like(mu))
