@@ -100,7 +100,7 @@ class SolverOptions:
         ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
         accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       chunk_size: problems solved together; each chunk stops as soon as all of its problems
-        have converged. ``None`` (default) picks by the default backend: on a CPU 1024 for
+        have converged. ``None`` (default) picks by the default backend: on a CPU 512 for
         the grasp-margin LP and 48 for the contact solver (a chunk's working set stays in
         the core's cache), on a GPU or TPU 131072 and 65536 (enough problems to fill the
         device; measured in ``benchmarks/RESULTS.md``).
@@ -158,7 +158,9 @@ class SolverOptions:
             raise ValueError(f"threads: expected None or an integer >= 1, got {self.threads!r}")
 
 
-CPU_CHUNK = 1024
+# 512: with both cores busy (one host thread each), 7.3 us/LP against 7.9 at 1024 and 10.9 at
+# 2048; on one thread 512 and 1024 are equal, 256 is 8% slower (benchmarks/RESULTS.md).
+CPU_CHUNK = 512
 ACCELERATOR_CHUNK = 131072
 
 
