@@ -24,6 +24,31 @@ import jax
 import jax.numpy as jnp
 
 
+def iterate(step, running, state, *, at_least=0, while_more_than=None):
+    """Applies ``step`` to ``state`` while some problem is ``running`` and, once ``at_least``
+    iterations are done, more than ``while_more_than`` problems run (``None``: to the end)."""
+    def cond(carry):
+        st, k = carry
+        go = jnp.any(running(st))
+        if while_more_than is not None:
+            go &= (k < at_least) | (jnp.sum(running(st).astype(jnp.int32)) > while_more_than)
+        return go
+
+    def body(carry):
+        st, k = carry
+        return step(st), k + 1
+    return jax.lax.while_loop(cond, body, (state, jnp.array(0, jnp.int32)))[0]
+
+
+def running_first(running):
+    """The stable permutation that puts the running problems first (``order[k]`` is the
+    problem moved to slot ``k``); a prefix sum and a scatter, cheaper than a sort."""
+    r = jnp.cumsum(running.astype(jnp.int32))
+    dest = jnp.where(running, r - 1, r[-1] + jnp.cumsum((~running).astype(jnp.int32)) - 1)
+    return jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype),
+                                             unique_indices=True)
+
+
 def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, levels=1, min_size=8):
     """Iterates ``state`` until no problem is ``running``, shrinking the batch as they stop.
 

@@ -423,13 +423,7 @@ GATHER_MAX_CHUNK = 1024
 GATHER_LEAVE = 0.5
 
 
-def _running_first(running):
-    """The stable permutation that puts the running problems first (``order[k]`` is the
-    problem moved to slot ``k``); a prefix sum and a scatter, cheaper than a sort."""
-    r = jnp.cumsum(running.astype(jnp.int32))
-    dest = jnp.where(running, r - 1, r[-1] + jnp.cumsum((~running).astype(jnp.int32)) - 1)
-    return jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype),
-                                             unique_indices=True)
+_running_first = _batching.running_first   # (tested under this name)
 
 
 def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=True):

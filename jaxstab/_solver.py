@@ -110,14 +110,14 @@ class SolverOptions:
       compact_after: the whole chunk iterates at least this many times; after that, once the
         problems still running fit in a quarter of the chunk, they are gathered into a batch
         of that size and finish there, so that a few slow problems do not keep the whole
-        chunk iterating (both the grasp-margin LP and the contact solver; the contact solver
-        in small chunks, as on a CPU, instead packs the running problems of all the chunks
-        of a call (of a thread's part, of a device's slice; one chunk alone shrinks as
-        above) into full chunks, after ``compact_after`` iterations and then each time a
-        chunk is down to half its problems). ``compact_after >= max_iterations`` turns it
-        off (every problem then finishes in its first round). Each
-        problem runs the same iterations either way; only float32 round-off differs with
-        the layout.
+        chunk iterating. In small chunks, as on a CPU, both solvers instead pack the running
+        problems of all the chunks of a call (of a thread's part, of a device's slice; one
+        chunk alone shrinks as above) into full chunks: the grasp-margin LP once, when each
+        chunk is down to a quarter of its problems, the contact solver after
+        ``compact_after`` iterations and then each time a chunk is down to half its
+        problems. ``compact_after >= max_iterations`` turns it off (every problem then
+        finishes in its first round). Each problem runs the same iterations either way;
+        only float32 round-off differs with the layout.
       shard: spread the batch over every local device (``jax.local_devices()``): several
         GPUs, or several CPU devices made with
         ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax),
@@ -404,6 +404,29 @@ def _ipm(setup, opts: SolverOptions, tol):
     arithmetic, so the loop runs until the complementarity (the duality gap) is within the
     tolerance. Round-off is handled on both sides: the primal residual of the carried slacks
     is fed back into each step, the dual residual is accounted for in the final certificate.
+    Returns the final state and the certificate flag ``(B,)``. :func:`_ipm_parts` gives its
+    pieces (used by :func:`_run_packed`).
+    """
+    state0, make_step, running, finish = _ipm_parts(setup, opts, tol)
+    # The chunk iterates as a whole for `compact_after` iterations; then the problems still
+    # running are gathered into a smaller batch once they fit in it (_batching).
+    st = _batching.iterate_shrinking(make_step, running, _iteration_data(setup), state0,
+                                     first=opts.compact_after)
+    return finish(st)
+
+
+def _iteration_data(setup):
+    """What one interior-point iteration reads: the LP columns and right-hand sides."""
+    return (setup["bcol"], setup["hu"], setup["hl"])
+
+
+def _ipm_parts(setup, opts: SolverOptions, tol):
+    """The interior point of :func:`_ipm` in pieces: ``(state0, make_step, running, finish)``.
+
+    ``state0`` is the start for the chunk ``setup``; ``make_step(data)`` the iteration
+    ``state -> state`` for any batch ``data`` of :func:`_iteration_data` (the chunk's, or
+    rows gathered from several chunks); ``running(state)`` the problems still iterating;
+    ``finish(state)`` the final point's margin and certificate for the chunk ``setup``.
     """
     bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
     d = len(bcol)
@@ -534,26 +557,26 @@ def _ipm(setup, opts: SolverOptions, tol):
         return ~st["done"] & (st["iters"] < max_it)
 
     state0["done"] = small_gap(state0)
-    # The chunk iterates as a whole for `compact_after` iterations; then the problems still
-    # running are gathered into a smaller batch once they fit in it (_batching).
-    st = _batching.iterate_shrinking(
-        lambda data: functools.partial(step, *data), running, (bcol, hu, hl), state0,
-        first=opts.compact_after)
-    # The margin of the final point itself: min(1, smallest normalized slack of w = wp + N z),
-    # a value the LP attains exactly, so never above the optimum (up to round-off). The
-    # certificate is checked again with the slacks recomputed from z (the carried slacks can
-    # drift in float32 on ill-conditioned problems).
-    bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
-    s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
-    s_ipm = st["s"]
-    true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm) * st["lu"] + jnp.abs(hl + bz - s_ipm) * st["ll"], axis=0)
-                + jnp.abs(1.0 - s_ipm) * st["lc"])
-    scale = 1.0 + jnp.abs(s_primal)
-    slop = dual_slop(st)
-    conv = small_gap(st) & (gap(st) + slop <= tol * (1.0 + jnp.abs(s_ipm)))
-    honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
-    st["s"] = s_primal
-    return st, conv & honest & ~st["bad"]
+
+    def finish(st):
+        # The margin of the final point itself: min(1, smallest normalized slack of
+        # w = wp + N z), a value the LP attains exactly, so never above the optimum (up to
+        # round-off). The certificate is checked again with the slacks recomputed from z (the
+        # carried slacks can drift in float32 on ill-conditioned problems).
+        st = dict(st)
+        bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
+        s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
+        s_ipm = st["s"]
+        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm) * st["lu"] + jnp.abs(hl + bz - s_ipm) * st["ll"], axis=0)
+                    + jnp.abs(1.0 - s_ipm) * st["lc"])
+        scale = 1.0 + jnp.abs(s_primal)
+        slop = dual_slop(st)
+        conv = small_gap(st) & (gap(st) + slop <= tol * (1.0 + jnp.abs(s_ipm)))
+        honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
+        st["s"] = s_primal
+        return st, conv & honest & ~st["bad"]
+
+    return state0, lambda data: functools.partial(step, *data), running, finish
 
 
 def _polish(setup, st, tol):
@@ -772,16 +795,30 @@ def _jt_times(JT, x):
     return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(JT.shape[1])])
 
 
+def _chunk_setup(arrays):
+    """``(inputs, setup)`` of one chunk (batch-last, data cleaned by :func:`_sanitize`)."""
+    # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
+    # read it through the loop's dynamic slice are not vectorized by XLA's CPU backend.
+    inputs = _linalg.materialized(arrays)
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
+    lo = jnp.concatenate([tlo, wlo], axis=0)
+    hi = jnp.concatenate([thi, whi], axis=0)
+    return inputs, _setup(G, JT, lo, hi, wext, toff)
+
+
 def _chunk_solve(opts, tol, arrays):
     """The LP on one chunk (batch-last, data cleaned by :func:`_sanitize`). Returns the
     primal-dual solution and status."""
-    # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
-    # read it through the loop's dynamic slice are not vectorized by XLA's CPU backend.
-    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _linalg.materialized(arrays)
-    lo = jnp.concatenate([tlo, wlo], axis=0)
-    hi = jnp.concatenate([thi, whi], axis=0)
-    setup = _setup(G, JT, lo, hi, wext, toff)
+    inputs, setup = _chunk_setup(arrays)
     st, conv = _ipm(setup, opts, tol)
+    return _chunk_answer(tol, inputs, setup, st, conv)
+
+
+def _chunk_answer(tol, inputs, setup, st, conv):
+    """The answers of one chunk from the interior point's final state ``st`` and
+    certificate ``conv``: the polish, then margins, wrenches, torques, statuses and the
+    multipliers of the JVP rule."""
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
     z, vertex, (lu, ll, lc) = _polish(setup, st, tol)
     conv = conv | vertex
     st["lu"], st["ll"], st["lc"] = lu, ll, lc
@@ -909,6 +946,80 @@ def _run_chunked(fn, arrays, chunk_size):
     return tuple(_from_chunks(o, total) for o in outs)
 
 
+# The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
+# chunks together (_run_packed); larger chunks (accelerators') shrink inside each chunk.
+PACK_MAX_CHUNK = 2048
+
+
+def _run_packed(opts, tol, arrays, chunk_size):
+    """:func:`_chunk_solve` over the flat batch, the slow tail of every chunk finished together.
+
+    Each chunk is set up and iterates whole (at least ``opts.compact_after`` times) until no
+    more than a quarter of its problems still run; the problems still running in all the
+    chunks are then packed into full chunks (in their order, by a prefix sum) that iterate
+    until every one has stopped, and each chunk's answers are finished from the final
+    states. With chunks of 512 on a CPU, about 6% of the problems need more iterations than
+    most, and a chunk of them in a quarter-size batch cost as much as one more iteration of
+    the whole chunk; here they fill one or two chunks of the whole batch. Each problem runs
+    the same iterations as in :func:`_chunk_solve` and none involves its chunk-mates (up to
+    float32 round-off, which can differ with the layout). The setup and state of the whole
+    batch (of a thread's part, of a device's slice) are held at once, about 3 KB per problem
+    in float32 with two grips, against one chunk's in :func:`_chunk_solve`.
+    """
+    total = arrays[0].shape[0]
+    chunk = max(1, min(int(chunk_size), total))
+    n_chunks = -(-total // chunk)
+    n = n_chunks * chunk
+    chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
+    max_it = opts.max_iterations
+
+    def running(st):
+        return ~st["done"] & (st["iters"] < max_it)
+
+    def first(ch):
+        _, setup = _chunk_setup(ch)
+        state0, make_step, run, _ = _ipm_parts(setup, opts, tol)
+        st = _batching.iterate(make_step(_iteration_data(setup)), run, state0,
+                               at_least=opts.compact_after, while_more_than=chunk // 4)
+        setup = {k: v for k, v in setup.items() if k != "n_box"}   # (a static int)
+        return setup, st
+    setups, sts = jax.lax.map(first, chunked)          # leaves (n_chunks, ..., chunk)
+    n_box = arrays[1].shape[-1]   # m: G is (N, 6, m)
+
+    # The slow problems' data and states as rows (batch-first), gathered chunk by chunk.
+    rows = lambda t: jax.tree_util.tree_map(
+        lambda x: jnp.moveaxis(x, -1, 1).reshape((n,) + x.shape[1:-1]), t)
+    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
+    data = rows((_iteration_data(setups), setups["zmax"]))
+    st = rows(sts)
+    st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
+    slow = running(st)
+    order = _batching.running_first(slow)
+
+    def finish_chunk(j, st):
+        ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
+        take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+        (bcol, hu, hl), zmax = take(data)
+        _, make_step, run, _ = _ipm_parts(dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box),
+                                          opts, tol)
+        done = _batching.iterate(make_step((bcol, hu, hl)), run, take(st))
+        return jax.tree_util.tree_map(
+            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, done)
+    n_slow = jnp.sum(slow.astype(jnp.int32))
+    st = jax.lax.fori_loop(0, (n_slow + chunk - 1) // chunk, finish_chunk, st)
+    sts = jax.tree_util.tree_map(
+        lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
+
+    def last(args):
+        ch, setup, st = args
+        setup = dict(setup, n_box=n_box)
+        _, _, _, finish = _ipm_parts(setup, opts, tol)
+        st, conv = finish(st)
+        return _chunk_answer(tol, _linalg.materialized(ch), setup, st, conv)
+    outs = jax.lax.map(last, (chunked, setups, sts))
+    return tuple(_from_chunks(o, total) for o in outs)
+
+
 def _run_sharded(fn, arrays, chunk_size, run_chunked=None):
     """``run_chunked`` (default :func:`_run_chunked`) spread over every local device.
 
@@ -960,9 +1071,19 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
         fn = functools.partial(_chunk_solve, opts, tol)
     else:
         fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
-    run = _run_sharded if opts.shard else _run_chunked
-    margin, w, torques, status, iters, pu, pl, y = run(
-        fn, _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff), chunk_size_of(opts))
+    chunk = chunk_size_of(opts)
+    run_chunked = _run_chunked
+    if (temperature is None and chunk <= PACK_MAX_CHUNK and G.shape[0] >= 2 * chunk
+            and opts.compact_after < opts.max_iterations):
+        run_chunked = lambda fn, arrays, chunk: (
+            _run_packed(opts, tol, arrays, chunk) if arrays[0].shape[0] >= 2 * chunk
+            else _run_chunked(fn, arrays, chunk))
+    arrays = _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff)
+    if opts.shard:
+        outs = _run_sharded(fn, arrays, chunk, run_chunked)
+    else:
+        outs = run_chunked(fn, arrays, chunk)
+    margin, w, torques, status, iters, pu, pl, y = outs
     return margin, w, torques, status, iters, pu, pl, y
 
 

@@ -823,8 +823,8 @@ def test_large_batch_float32_completes():
 
 
 def test_compaction_keeps_the_answers():
-    """Gathering the slow problems into smaller batches (``compact_after``) changes only the
-    round-off: against HiGHS, both layouts converge as often and as accurately."""
+    """Packing the slow problems of the four chunks together (``compact_after``) changes only
+    the round-off: against HiGHS, both layouts converge as often and as accurately."""
     n = 2000
     p = random_grasp_problems(7, n, 2, (7, 7), symmetric_limits=False, dtype=np.float32)
     with _x64(np.float32):
