@@ -112,10 +112,9 @@ class SolverOptions:
         of that size and finish there, so that a few slow problems do not keep the whole
         chunk iterating. In small chunks, as on a CPU, both solvers instead pack the running
         problems of all the chunks of a call (of a thread's part, of a device's slice; one
-        chunk alone shrinks as above) into full chunks: the grasp-margin LP once, when each
-        chunk is down to a quarter of its problems, the contact solver after
-        ``compact_after`` iterations and then each time a chunk is down to half its
-        problems. ``compact_after >= max_iterations`` turns it off (every problem then
+        chunk alone shrinks as above) into full chunks, after ``compact_after`` iterations
+        once a chunk is down to half its problems, and again each time a chunk of them is.
+        ``compact_after >= max_iterations`` turns it off (every problem then
         finishes in its first round). Each problem runs the same iterations either way;
         only float32 round-off differs with the layout.
       shard: spread the batch over every local device (``jax.local_devices()``): several
@@ -284,16 +283,19 @@ def _setup(G, JT, lo, hi, wext, toff):
     rank_deficient = functools.reduce(jnp.logical_or, [r <= rank_tol for r in rdiag])
     eye = jnp.eye(m, dtype=dtype)
 
-    def q_column(c):  # Q e_c = H_0 ... H_5 e_c
-        x = jnp.broadcast_to(eye[:, c:c + 1], (m, G.shape[2]))
+    def q_times(x):  # Q x = H_0 ... H_5 x
         for i in reversed(range(6)):
             x = x - scales[i] * vs[i] * jnp.sum(vs[i] * x, axis=0)
         return x
-    q1 = [q_column(c) for c in range(6)]
+
+    def q_column(c):  # Q e_c
+        return q_times(jnp.broadcast_to(eye[:, c:c + 1], (m, G.shape[2])))
+    q1 = [q_column(c) for c in range(6)]   # (only the JVP rule's multipliers read these)
     ucols = [q_column(c) for c in range(6, m)]  # orthonormal null-space basis, u units
     Rm = jnp.stack([jnp.stack(r) for r in R])  # (6, 6, B)
     coef = _linalg.solve_upper_t(Rm, -en, rank_tol)
-    up = functools.reduce(jnp.add, [q1[j] * coef[j] for j in range(6)])  # (m, B)
+    # the least-norm particular solution Q [coef; 0], without forming the first columns of Q
+    up = q_times(jnp.concatenate([coef, jnp.zeros((m - 6,) + coef.shape[1:], dtype)], axis=0))
     wp = sw * up
     # Consistency of the normalized balance (every row has unit norm or is zero).
     resid = en + jnp.stack([jnp.sum(g * up, axis=0) for g in gn])
@@ -955,12 +957,13 @@ def _run_packed(opts, tol, arrays, chunk_size):
     """:func:`_chunk_solve` over the flat batch, the slow tail of every chunk finished together.
 
     Each chunk is set up and iterates whole (at least ``opts.compact_after`` times) until no
-    more than a quarter of its problems still run; the problems still running in all the
-    chunks are then packed into full chunks (in their order, by a prefix sum) that iterate
-    until every one has stopped, and each chunk's answers are finished from the final
-    states. With chunks of 512 on a CPU, about 6% of the problems need more iterations than
-    most, and a chunk of them in a quarter-size batch cost as much as one more iteration of
-    the whole chunk; here they fill one or two chunks of the whole batch. Each problem runs
+    more than half of its problems still run; then, round by round, the problems still
+    running in all the chunks are packed into full chunks (in their order, by a prefix sum),
+    each of which iterates until half of it still runs (the last round, when they fit in one
+    chunk, until every one has stopped), and each chunk's answers are finished from the
+    final states. On a CPU a chunk's iteration costs about the same per problem from 512 to
+    2,048 problems and more per problem below, so the few problems that need more iterations
+    than most (6% need more than 7, the slowest 13) are best finished in full chunks. Each problem runs
     the same iterations as in :func:`_chunk_solve` and none involves its chunk-mates (up to
     float32 round-off, which can differ with the layout). The setup and state of the whole
     batch (of a thread's part, of a device's slice) are held at once, about 3 KB per problem
@@ -972,6 +975,7 @@ def _run_packed(opts, tol, arrays, chunk_size):
     n = n_chunks * chunk
     chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
     max_it = opts.max_iterations
+    leave = chunk // 2
 
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
@@ -980,7 +984,7 @@ def _run_packed(opts, tol, arrays, chunk_size):
         _, setup = _chunk_setup(ch)
         state0, make_step, run, _ = _ipm_parts(setup, opts, tol)
         st = _batching.iterate(make_step(_iteration_data(setup)), run, state0,
-                               at_least=opts.compact_after, while_more_than=chunk // 4)
+                               at_least=opts.compact_after, while_more_than=leave)
         setup = {k: v for k, v in setup.items() if k != "n_box"}   # (a static int)
         return setup, st
     setups, sts = jax.lax.map(first, chunked)          # leaves (n_chunks, ..., chunk)
@@ -993,20 +997,27 @@ def _run_packed(opts, tol, arrays, chunk_size):
     data = rows((_iteration_data(setups), setups["zmax"]))
     st = rows(sts)
     st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
-    slow = running(st)
-    order = _batching.running_first(slow)
 
-    def finish_chunk(j, st):
-        ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
-        take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
-        (bcol, hu, hl), zmax = take(data)
-        _, make_step, run, _ = _ipm_parts(dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box),
-                                          opts, tol)
-        done = _batching.iterate(make_step((bcol, hu, hl)), run, take(st))
-        return jax.tree_util.tree_map(
-            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, done)
-    n_slow = jnp.sum(slow.astype(jnp.int32))
-    st = jax.lax.fori_loop(0, (n_slow + chunk - 1) // chunk, finish_chunk, st)
+    def one_round(st):
+        slow = running(st)
+        order = _batching.running_first(slow)
+        n_slow = jnp.sum(slow.astype(jnp.int32))
+        # each chunk of the round iterates until at most half of it runs; the last round (all
+        # running problems in one chunk) to the end. The round's first chunk is full, so every
+        # round makes progress.
+        keep = jnp.where(n_slow <= chunk, 0, leave)
+
+        def round_chunk(j, st):
+            ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
+            take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+            (bcol, hu, hl), zmax = take(data)
+            _, make_step, run, _ = _ipm_parts(
+                dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box), opts, tol)
+            out = _batching.iterate(make_step((bcol, hu, hl)), run, take(st), while_more_than=keep)
+            return jax.tree_util.tree_map(
+                lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, out)
+        return jax.lax.fori_loop(0, (n_slow + chunk - 1) // chunk, round_chunk, st)
+    st = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, st)
     sts = jax.tree_util.tree_map(
         lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
 
