@@ -214,7 +214,7 @@ def threaded(call, arrays, unit: int, threads: Optional[int], chunks_per_unit: i
     blocks (the solver's chunk size, or ``chunks_per_unit`` whole chunks of it, as for the
     screen's candidates of several LPs each), after padding the batch at its end with copies of its
     first problem, as the chunking itself pads it. So every problem sits in the chunk it has in
-    one call, with the same neighbours (the contact solver on small chunks then regroups its
+    one call, with the same neighbours (both solvers on small chunks then regroup their
     running problems within each part; there no problem's arithmetic involves its
     chunk-mates or its slot), and the answers are the same bit for bit. ``call``
     maps a pytree of batch arrays to a pytree of batch outputs; it should be jitted (every

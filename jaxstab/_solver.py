@@ -23,8 +23,9 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    a power of two so that its column has unit norm. Each iteration forms
    the ``(6k-5)``-square normal matrix and factors it with an unrolled Cholesky, vectorized
    over the batch (batch-last layout, see :mod:`jaxstab._linalg`), so no LAPACK call is made
-   per problem. The batch is processed in chunks; each chunk iterates until all of its
-   problems have converged (converged problems are frozen), then the next chunk starts.
+   per problem. The batch is processed in chunks; converged problems are frozen, and a few
+   slow problems do not keep a chunk iterating: they finish in a smaller batch, or, on small
+   (CPU) chunks, packed with the slow problems of the other chunks (:func:`_run_packed`).
 
 Gradients come from the envelope theorem (DESIGN.md): the optimal value's derivative with
 respect to any problem data is the derivative of the Lagrangian at the optimal primal and dual
@@ -94,13 +95,13 @@ class SolverOptions:
     """Options of :func:`solve_margin` and :func:`smooth_margin` (static: hashable).
 
     Attributes:
-      max_iterations: interior-point iterations at most per chunk.
+      max_iterations: interior-point iterations at most per problem.
       tolerance: duality-gap tolerance in margin units, relative to ``1 + |margin|``;
         ``None`` picks ``1e-5`` in float32 and ``1e-10`` in float64. A problem is
         ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
         accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
-      chunk_size: problems solved together; each chunk stops as soon as all of its problems
-        have converged. ``None`` (default) picks by the default backend: on a CPU 512 for
+      chunk_size: problems solved together (see ``compact_after`` for how a chunk's slow
+        problems finish). ``None`` (default) picks by the default backend: on a CPU 512 for
         the grasp-margin LP and 48 for the contact solver (a chunk's working set stays in
         the core's cache), on a GPU or TPU 131072 and 65536 (enough problems to fill the
         device; measured in ``benchmarks/RESULTS.md``).
@@ -111,9 +112,13 @@ class SolverOptions:
         problems still running fit in a quarter of the chunk, they are gathered into a batch
         of that size and finish there, so that a few slow problems do not keep the whole
         chunk iterating. In small chunks, as on a CPU, both solvers instead pack the running
-        problems of all the chunks of a call (of a thread's part, of a device's slice; one
-        chunk alone shrinks as above) into full chunks, after ``compact_after`` iterations
-        once a chunk is down to half its problems, and again each time a chunk of them is.
+        problems of all the chunks of a call (of a thread's part, of a device's slice) into
+        full chunks, after ``compact_after`` iterations once a chunk is down to half its
+        problems, and again each time a chunk of them is (the grasp-margin LP from two full
+        chunks on and up to chunks of 2048, on any backend, and not for
+        :func:`smooth_margin`; the contact solver up to chunks of 1024; otherwise chunks
+        shrink as above). Packing holds the whole call's data and state at once, about 3 KB
+        per problem for the grasp-margin LP in float32 with two grips.
         ``compact_after >= max_iterations`` turns it off (every problem then
         finishes in its first round). Each problem runs the same iterations either way;
         only float32 round-off differs with the layout.
@@ -961,11 +966,13 @@ def _run_packed(opts, tol, arrays, chunk_size):
     running in all the chunks are packed into full chunks (in their order, by a prefix sum),
     each of which iterates until half of it still runs (the last round, when they fit in one
     chunk, until every one has stopped), and each chunk's answers are finished from the
-    final states. On a CPU a chunk's iteration costs about the same per problem from 512 to
-    2,048 problems and more per problem below, so the few problems that need more iterations
-    than most (6% need more than 7, the slowest 13) are best finished in full chunks. Each problem runs
-    the same iterations as in :func:`_chunk_solve` and none involves its chunk-mates (up to
-    float32 round-off, which can differ with the layout). The setup and state of the whole
+    final states. On a CPU an iteration costs more per problem in a small batch than in a
+    chunk of 512, so the few problems that need more iterations than most (6% more than 7,
+    the slowest 13) are best finished in full chunks. Each problem runs
+    the same iterations as in :func:`_chunk_solve`, and no problem's arithmetic involves its
+    chunk-mates or its slot, so the answers do not depend on how a batch is split across
+    threads (tested bit for bit); against :func:`_chunk_solve`, whose tail runs in a batch of
+    another size compiled apart, float32 round-off can differ. The setup and state of the whole
     batch (of a thread's part, of a device's slice) are held at once, about 3 KB per problem
     in float32 with two grips, against one chunk's in :func:`_chunk_solve`.
     """

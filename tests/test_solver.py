@@ -846,8 +846,10 @@ def test_compaction_keeps_the_answers():
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
 def test_threads_keep_every_answer_bit_for_bit(dtype):
     """Parts of the batch solved in host threads (``SolverOptions.threads``): every problem
-    stays in the chunk it has in one call, so all outputs are identical, bit for bit, for any
-    number of threads (1000 problems in chunks of 256: four chunks, the last one padded). In
+    starts in the chunk it has in one call, and the slow ones, packed with those of their
+    part instead of the whole batch, compute exactly as there, so all outputs are identical,
+    bit for bit, for any number of threads (1000 problems in chunks of 256: four chunks, the
+    last one padded). In
     float64 this also checks that the worker threads inherit ``jax.enable_x64``, which is
     thread-local."""
     p = random_grasp_problems(11, 1000, 2, (7, 7), dtype=dtype)
