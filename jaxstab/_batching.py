@@ -70,27 +70,15 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, lev
     """
     batch = jax.tree_util.tree_leaves(state)[0].shape[-1]
 
-    def count(st):
-        return jnp.sum(running(st).astype(jnp.int32))
-
-    def loop(data, st, keep_going, n_first=0):
-        step = make_step(data)
-
-        def cond(carry):
-            st, k = carry
-            return jnp.any(running(st)) & ((k < n_first) | keep_going(st))
-
-        def body(carry):
-            st, k = carry
-            return step(st), k + 1
-        return jax.lax.while_loop(cond, body, (st, jnp.array(0, jnp.int32)))[0]
+    def loop(data, st, more_than=None, n_first=0):
+        return iterate(make_step(data), running, st, at_least=n_first, while_more_than=more_than)
 
     def level(data, st, size, n_first, left):
         smaller = size // factor
         if smaller < min_size or left == 0:
-            return loop(data, st, lambda st: True)
+            return loop(data, st)
         # Iterate this batch while its running problems would not fit in the smaller one.
-        st = loop(data, st, lambda st: count(st) > smaller, n_first)
+        st = loop(data, st, smaller, n_first)
 
         def shrink(st):
             idx = jnp.argsort(~running(st), stable=True)[:smaller]  # running problems first

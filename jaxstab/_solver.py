@@ -308,7 +308,7 @@ def _setup(G, JT, lo, hi, wext, toff):
     inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
 
     def jt_times(x):  # J^T x for x (m, B) -> (n, B)
-        return _jt_times(JT, x)
+        return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(m)])
     # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
     # (the torque rows are computed into memory first, see _linalg.materialized)
     *trows, t0 = _linalg.materialized([jt_times(sw * uc) / sigma[:n] for uc in ucols]
@@ -796,12 +796,6 @@ def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     return invalid, G, JT, tlo, thi, wlo, whi, fix(wext, 0.0), fix(toff, 0.0)
 
 
-def _jt_times(JT, x):
-    """``J^T x`` for ``JT (n, m, B)`` and ``x (m, B)``, as ``m`` elementwise terms (a reduction
-    over the middle axis is a slow kernel on XLA's CPU backend)."""
-    return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(JT.shape[1])])
-
-
 def _chunk_setup(arrays):
     """``(inputs, setup)`` of one chunk (batch-last, data cleaned by :func:`_sanitize`)."""
     # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
@@ -1091,8 +1085,7 @@ def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wex
         fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
     chunk = chunk_size_of(opts)
     run_chunked = _run_chunked
-    if (temperature is None and chunk <= PACK_MAX_CHUNK and G.shape[0] >= 2 * chunk
-            and opts.compact_after < opts.max_iterations):
+    if temperature is None and chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations:
         run_chunked = lambda fn, arrays, chunk: (
             _run_packed(opts, tol, arrays, chunk) if arrays[0].shape[0] >= 2 * chunk
             else _run_chunked(fn, arrays, chunk))
