@@ -176,6 +176,93 @@ def _take(arrays, idx):
     return tuple(a[idx] for a in arrays)
 
 
+# Early stopping solves the candidates of a block of up to this many screen chunks (at most
+# _EARLY_STOP_BLOCK_MAX candidates) together, in batches of this many solver chunks of LPs.
+_EARLY_STOP_BLOCK_CHUNKS = 16
+_EARLY_STOP_BLOCK_MAX = 262144
+_EARLY_STOP_BATCH_CHUNKS = 32
+# ... each candidate with up to this many forces in a batch (to fill it).
+_EARLY_STOP_PER_CANDIDATE = 2
+
+
+def _batch_size(k: int, size: int, chunk: int) -> int:
+    """LPs in a batch holding ``k``: ``size``, or for fewer the solver chunk ``chunk`` times a
+    power of two (few compilations), at most ``size``."""
+    if k >= size:
+        return size
+    b = chunk
+    while b < k:
+        b *= 2
+    return min(b, size)
+
+
+def _early_stop_block(scene, pending, all_w, certify, options, per, status, tried, failed,
+                      size):
+    """Early stopping over a block of candidates (consecutive chunks ``pending``).
+
+    The block's LPs are solved in batches of ``size`` (candidate, force) pairs, each with its
+    own external wrench, so every batch is full however many candidates are still alive:
+    round by round (the candidates with the fewest forces solved first), each candidate
+    takes the forces it has left that failed most often so far (``failed / tried``, carried
+    over from earlier blocks; as many per candidate as fill the batch: large batches are
+    solved faster per LP), and a candidate that fails one is not solved for the rest.
+    The first batch of a screen, before any rate is known, solves every force of a sixteenth
+    of the block's candidates (at most a batch). Writes ``per`` and ``status`` (rows of the whole screen) and the rates'
+    counts in place; returns the number of LPs solved.
+    """
+    opts = options if options is not None else SolverOptions()
+    chunk = chunk_size_of(opts)
+    first = pending[0][0]
+    arrays = tuple(jnp.concatenate([a[k][:m] for _, m, a in pending]) for k in range(3))
+    nb = arrays[0].shape[0]
+    Q = all_w.shape[0]
+    done = np.zeros((nb, Q), bool)
+    alive = np.ones(nb, bool)
+    n_lps = 0
+    while True:
+        todo = np.flatnonzero(alive & ~done.all(1))
+        if not todo.size:
+            break
+        if not tried.any():   # the screen's first batch: every force of a few candidates
+            few = max(1, min(size // Q, nb // 16))
+            cand = todo[:max(1, _batch_size(few * Q, size, chunk) // Q)]
+            idx, force = np.repeat(cand, Q), np.tile(np.arange(Q), cand.size)
+        else:
+            # the candidates with the fewest forces solved first, each with its next `per_cand`
+            # forces by failure rate, so that the batch is full
+            todo = todo[np.argsort(done[todo].sum(1), kind="stable")]
+            per_cand = min(Q, _EARLY_STOP_PER_CANDIDATE, -(-size // todo.size))
+            rate = failed / np.maximum(tried, 1)
+            ranked = np.argsort(np.where(done[todo], np.inf, -rate[None, :]), axis=1,
+                                kind="stable")[:, :per_cand]
+            take = ~done[todo[:, None], ranked]
+            idx = np.broadcast_to(todo[:, None], ranked.shape)[take][:size]
+            force = ranked[take][:size]
+        k = idx.size
+        b = _batch_size(k, size, chunk)
+        pidx = np.concatenate([idx, np.full(b - k, idx[-1])])
+        pforce = np.concatenate([force, np.full(b - k, force[-1])])
+        mar, st = _solve(scene, _take(arrays, jnp.asarray(pidx)), all_w[pforce], certify,
+                         options, per_candidate=True)
+        mar, st = mar[:k], st[:k]
+        n_lps += k
+        rows = first + idx
+        per[rows, force] = mar
+        done[idx, force] = True
+        bad = ~np.isin(st, _OK_STATUS)
+        for r, code in zip(rows[bad], st[bad]):   # the first unusable status of a candidate
+            if status[r] == 0:
+                status[r] = code
+        # A margin >= 0 is a feasible point whatever the status: only a negative margin or
+        # an unusable status fails the candidate.
+        unusable = np.isin(st, (int(Status.INVALID_INPUT), int(Status.INFEASIBLE)))
+        fail = ~(mar >= 0) | unusable
+        np.add.at(tried, force, 1)
+        np.add.at(failed, force, fail)
+        alive[idx[fail]] = False
+    return n_lps
+
+
 def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: bool = False,
            robust: str = "polyhedral", progress: bool = True, chunk_size: Optional[int] = None,
            early_stop: bool = False, check_apex: Optional[bool] = None, options=None,
@@ -259,8 +346,13 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
     per = np.full((n, Q), np.nan)
     status = np.zeros(n, np.int32)
     t = dict(kinematics=0.0, build=0.0, solve=0.0, robust=0.0)
-    fail_count = np.zeros(Q)
     n_lps = 0
+    # early stopping: candidates are solved in blocks of several chunks, force by force
+    pending, n_pending = [], 0
+    block = max(chunk_size, min(_EARLY_STOP_BLOCK_CHUNKS * chunk_size, _EARLY_STOP_BLOCK_MAX))
+    tried, failed_count = np.zeros(Q), np.zeros(Q)
+    lps_per_batch = _EARLY_STOP_BATCH_CHUNKS * chunk_size_of(
+        options if options is not None else SolverOptions())
     chunks_data = []
     keep_arrays = robust == "exact" and conic and operation.half_angle > 0
 
@@ -280,7 +372,17 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         t["build"] += t2 - t1
         if keep_arrays:
             chunks_data.append((arrays, m))
-        if not early_stop:
+        if early_stop:
+            pending.append((c0, m, arrays))
+            n_pending += m
+            if n_pending >= block or c1 == n:
+                t3 = time.perf_counter()
+                n_lps += _early_stop_block(scene, pending, all_w, certify, options, per,
+                                           status, tried, failed_count, lps_per_batch)
+                pending, n_pending = [], 0
+                t["solve"] += time.perf_counter() - t3
+        else:
+            t3 = time.perf_counter()
             mar, st = _solve(scene, arrays, all_w, certify, options)   # batch (pad_to, Q)
             mar, st = mar[:m], st[:m]
             per[c0:c1] = mar
@@ -288,32 +390,8 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             bad = ~np.isin(st, _OK_STATUS)
             first_bad = np.where(bad.any(1), st[np.arange(m), np.argmax(bad, 1)], 0)
             status[c0:c1] = first_bad
-        else:
-            alive = np.ones(m, bool)
-            order = np.argsort(-fail_count, kind="stable")
-            for j in order:
-                idx = np.flatnonzero(alive)
-                if idx.size == 0:
-                    break
-                b = _bucket(idx.size, pad_to)
-                pidx = np.concatenate([idx, np.full(b - idx.size, idx[-1])])
-                arr = arrays if b == pad_to and idx.size == pad_to else _take(
-                    arrays, jnp.asarray(pidx))
-                mar, st = _solve(scene, arr, all_w[j], certify, options)
-                mar, st = mar[:idx.size], st[:idx.size]
-                n_lps += idx.size
-                per[c0 + idx, j] = mar
-                bad = ~np.isin(st, _OK_STATUS)
-                upd = (status[c0 + idx] == 0) & bad
-                status[c0 + idx[upd]] = st[upd]
-                # A margin >= 0 is a feasible point whatever the status: only a negative
-                # margin or an unusable status fails the candidate.
-                unusable = np.isin(st, (int(Status.INVALID_INPUT), int(Status.INFEASIBLE)))
-                failed = ~(mar >= 0) | unusable
-                fail_count[j] += failed.sum()
-                alive[idx[failed]] = False
-        t["solve"] += time.perf_counter() - t2
-        if progress:
+            t["solve"] += time.perf_counter() - t3
+        if progress and not pending:
             done = c1
             frac = np.mean(np.nanmin(per[:c1], axis=1) >= 0)
             print(f"screen: {done}/{n} candidates ({100 * done / n:.0f}%), "

@@ -26,6 +26,10 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    per problem. The batch is processed in chunks; converged problems are frozen, and a few
    slow problems do not keep a chunk iterating: they finish in a smaller batch, or, on small
    (CPU) chunks, packed with the slow problems of the other chunks (:func:`_run_packed`).
+4. **Polish.** The final point is projected onto the face of the rows it identifies as
+   active (its margin then exact to round-off), the multipliers are corrected so that weak
+   duality bounds the optimum, and the few problems neither certificate covers are tried at
+   the vertex of their largest multipliers (:func:`_polish`).
 
 Gradients come from the envelope theorem (DESIGN.md): the optimal value's derivative with
 respect to any problem data is the derivative of the Lagrangian at the optimal primal and dual
@@ -556,7 +560,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
         # Stop once the complementarity is within the tolerance: whether the dual residual
         # lets that bound the error is decided at the end (dual_slop), and if not, the
-        # polish certifies the vertex the iterate identifies.
+        # polish certifies the point with corrected multipliers (or at a vertex).
         out["done"] = st["done"] | ~finite | small_gap(out)
         return out
 
@@ -586,19 +590,167 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     return state0, lambda data: functools.partial(step, *data), running, finish
 
 
-def _polish(setup, st, tol):
+def _polish(setup, st, tol, conv):
+    """The final point's accuracy and certificate, after the interior point.
+
+    1. :func:`_project_to_face`: the interior point is moved onto the face of the rows it
+       identifies as active, where its margin is exact (to round-off) rather than within the
+       gap.
+    2. :func:`_dual_certificate`: the multipliers are corrected and weak duality bounds the
+       optimum from above; the problem is certified when that bound is within the tolerance
+       of the point's margin.
+    3. :func:`_rescue`: the few problems that neither this nor the interior point's own
+       certificate ``conv`` covers (a few per thousand) are gathered into a small batch and
+       tried at the vertex the largest multipliers identify (:func:`_vertex`, a crossover
+       with a KKT check).
+
+    Returns the point ``z`` (every candidate is an exact primal point, so the margin stays a
+    lower bound), the certificate flag ``(B,)`` (``conv`` included) and the (corrected where
+    certified) multipliers ``(lu, ll, lc)``.
+    """
+    z, s_best = _project_to_face(setup, st)
+    cert, dual_bound, multipliers = _dual_certificate(setup, st, s_best, tol)
+    z, certified = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
+    return z, certified, multipliers
+
+
+def _slack_margin(setup, z):
+    """``min(1, smallest normalized slack)`` of the point ``w = wp + N z``: the LP's ``s`` at
+    ``z``, a value it attains exactly."""
+    bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
+    return jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
+                                   jnp.min(setup["hl"] + bz, axis=0)), 1.0)
+
+
+def _project_to_face(setup, st):
+    """The interior point moved onto the face of its active rows, where it is better.
+
+    Near the optimum a row is active when its multiplier exceeds its slack (strict
+    complementarity: an active row's multiplier is of order one and its slack of order
+    ``mu``, an inactive row's the other way round). The least-norm step that makes every
+    active row hold with equality solves the normal equations of those rows, regularized
+    so that a face of dimension one or more (a dual-degenerate LP, as half of the screen's
+    are) is still a well-posed system, and it is small, so the inactive rows keep their
+    slack. The projected point is taken where its margin (recomputed from its ``z``, so
+    exact) is larger. One ``(d+1)``-square system per problem: no sort, no gather, which a
+    vertex crossover needs.
+
+    Returns ``(z, s)``: the better point and its margin.
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    dtype = hu.dtype
+    z0, s0 = st["z"], st["s"]   # _ipm's finish returns the margin of its own z
+    if not d:
+        return z0, s0
+    bz0 = _bz(bcol, z0)
+    gu, gl, gc = hu - bz0 - s0, hl + bz0 - s0, 1.0 - s0    # the rows' slacks at the point
+    one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
+    mu = jnp.where(st["lu"] > gu, one, zero)
+    ml = jnp.where(st["ll"] > gl, one, zero)
+    mc = jnp.where(st["lc"] > gc, one, zero)
+    mat, diag_max = _normal_matrix(bcol, mu, ml, mc)
+    reg = 1e-6 * diag_max + jnp.finfo(dtype).tiny
+    for a in range(d + 1):
+        mat[a][a] = mat[a][a] + reg
+    ru, rl = mu * gu, ml * gl
+    rhs = _bty(bcol, ru - rl) + [jnp.sum(ru + rl, axis=0) + mc * gc]
+    dx = _linalg.cholesky_solve(_linalg.cholesky(mat, reg), rhs)
+    zf = [a + b for a, b in zip(z0, dx[:d])]
+    sf = _slack_margin(setup, zf)
+    better = jnp.isfinite(sf) & (sf > s0)
+    for x in zf:
+        better &= jnp.isfinite(x)
+    return [jnp.where(better, a, b) for a, b in zip(zf, z0)], jnp.where(better, sf, s0)
+
+
+def _dual_certificate(setup, st, s_best, tol):
+    """An upper bound of the optimum from the interior point's multipliers, corrected.
+
+    The interior point's multipliers satisfy ``A^T lam = c`` only to ~1e-5 in float32 (its
+    normal equations are ill-conditioned near the optimum). They are corrected by the
+    weighted least-norm step ``lam_j <- lam_j (1 + a_j . u)`` with
+    ``(A^T diag(lam) A) u = c - A^T lam`` (twice): the weights keep the inactive rows'
+    multipliers small, and the matrix is well conditioned (``lam``, not ``lam / slack``). Any
+    ``lam >= 0`` with ``A^T lam = c`` bounds the optimum by ``h^T lam`` (weak duality); the
+    residual left after the correction enters the bound through ``|x|``.
+
+    Returns ``(cert, dual_bound, (lu, ll, lc))``: whether the bound is within
+    ``10 * tol * (1 + |s_best|)`` of ``s_best``, the bound, and the multipliers (corrected
+    where certified).
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    dtype = hu.dtype
+    lu, ll, lc = st["lu"], st["ll"], st["lc"]
+    for _ in range(2):
+        mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
+        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
+                                   _dual_residual(bcol, lu, ll, lc))
+        bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
+        lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
+        ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
+        lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
+    rd2 = _dual_residual(bcol, lu, ll, lc)
+    rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
+    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["n_box"], s_best)
+            + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
+    dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
+    cert = _within(dual_bound, s_best, tol)
+    keep = lambda new, old: jnp.where(cert, new, old)
+    return cert, dual_bound, (keep(lu, st["lu"]), keep(ll, st["ll"]), keep(lc, st["lc"]))
+
+
+def _within(dual_bound, s, tol):
+    """Whether the upper bound ``dual_bound`` certifies ``s`` to ``10 * tol * (1 + |s|)``."""
+    return jnp.isfinite(dual_bound) & (dual_bound - s <= 10 * tol * (1.0 + jnp.abs(s)))
+
+
+# A chunk's uncertified problems are tried at a vertex in a batch of this fraction of the
+# chunk (at least one problem): measured, a few per thousand need it.
+RESCUE_FRACTION = 32
+
+
+def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
+    """The uncertified problems of a chunk, tried at the vertex of their largest multipliers.
+
+    Up to ``B // RESCUE_FRACTION`` of them (in their order) are gathered into a small batch
+    and :func:`_vertex` is solved there; a vertex that passes its KKT check, or whose margin
+    is better than ``s_best`` by more than its round-off, replaces the point, and the dual
+    bound is checked again against its margin. Each problem's arithmetic is its own (the
+    batch's slots do not interact), so only which problems get a slot depends on the
+    chunk. Returns ``(z, certified)``.
+    """
+    bcol = setup["bcol"]
+    d = len(bcol)
+    nb = setup["hu"].shape[-1]
+    size = max(1, nb // RESCUE_FRACTION)
+    need = ~certified
+    slots = _batching.running_first(need)[:size]
+    take = lambda x: jnp.take(x, slots, axis=-1)
+    sub = dict(bcol=[take(c) for c in bcol], hu=take(setup["hu"]), hl=take(setup["hl"]))
+    sub_st = dict(z=[take(x) for x in z], s=take(s_best), lu=take(st["lu"]),
+                  ll=take(st["ll"]), lc=take(st["lc"]))
+    zv, sv, ok, better = _vertex(sub, sub_st, tol)
+    use = take(need) & (ok | better)
+    put = lambda x, new, old: x.at[slots].set(jnp.where(use, new, old), unique_indices=True)
+    z = [put(x, a, take(x)) for x, a in zip(z, zv)]
+    fixed = take(need) & (ok | (better & _within(take(dual_bound), sv, tol)))
+    certified = certified.at[slots].set(take(certified) | fixed, unique_indices=True)
+    return z, certified
+
+
+def _vertex(setup, st, tol):
     """Crossover to the vertex that the interior point identifies, with a KKT check.
 
     The ``d + 1`` rows with the largest multipliers are taken as the active set; the vertex
     where they hold with equality is solved exactly (a ``(d+1)``-square system), and its
-    multipliers from the transposed system. The vertex is accepted when it is primal feasible
-    (its ``s`` equals its smallest normalized slack, to round-off) and its multipliers are
-    non-negative: then it satisfies the KKT conditions and is optimal, whatever the accuracy
-    the interior point reached. Independently, the multipliers are corrected on the active
-    rows and weak duality gives an upper bound of the optimum (see the code). Returns the
-    better of the two points (both exact primal points, so the margin stays a lower bound),
-    the certificate flag of shape ``(B,)``, and the (corrected where certified) multipliers
-    ``(lu, ll, lc)``.
+    multipliers from the transposed system. The vertex passes (``ok``) when it is primal
+    feasible (its ``s`` equals its smallest normalized slack, to round-off) and its
+    multipliers are non-negative: then it satisfies the KKT conditions and is optimal,
+    whatever the accuracy the interior point reached. Returns ``(z_v, s_v, ok, better)``:
+    the vertex, its margin, the check, and whether its margin beats ``st["s"]`` by more than
+    its own round-off (both are exact primal points).
     """
     bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
     d = len(bcol)
@@ -623,9 +775,8 @@ def _polish(setup, st, tol):
     x = _linalg.gauss_solve(act, h_rows)
     lam_act = _linalg.gauss_solve(act_t, c)
     zv = x[:d]
-    bz = _bz(bcol, zv) if d else jnp.zeros_like(hu)
-    s_v = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
-    s_ipm = st["s"]  # _ipm returns the margin of its own z (recomputed from z, not carried)
+    s_v = _slack_margin(setup, zv)
+    s_ipm = st["s"]
     scale = 1.0 + jnp.abs(s_v)
 
     def max_abs(vals):
@@ -660,36 +811,8 @@ def _polish(setup, st, tol):
     ok = finite & (jnp.abs(s_v - x[d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
     ok &= (loss <= 10 * tol * scale) & (resid_p <= 10 * tol * scale)
     ok &= resid_d <= 10 * tol
-    # A vertex that passed the KKT check is the answer (the certificate is about it).
-    better = finite & (ok | (s_v - round_v >= s_ipm))
-    z = [jnp.where(better, a, b) for a, b in zip(zv, st["z"])]
-    s_best = jnp.where(better, s_v, s_ipm)
-
-    # A dual certificate that float32 can give: the interior point's multipliers satisfy
-    # A^T lam = c only to ~1e-5 (its normal equations are ill-conditioned near the optimum).
-    # Correct them by the weighted least-norm step lam_j <- lam_j (1 + a_j . u) with
-    # (A^T diag(lam) A) u = c - A^T lam: the weights keep the inactive rows' multipliers
-    # small, and the matrix is well conditioned (lam, not lam / slack). Any lam >= 0 with
-    # A^T lam = c bounds the optimum by h^T lam (weak duality); the residual left after the
-    # correction enters the bound through |x|.
-    lu, ll, lc = st["lu"], st["ll"], st["lc"]
-
-    for _ in range(2):
-        mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
-        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny), _dual_residual(bcol, lu, ll, lc))
-        bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
-        lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
-        ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
-        lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
-    rd2 = _dual_residual(bcol, lu, ll, lc)
-    rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["n_box"], s_best)
-            + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
-    dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
-    cert = jnp.isfinite(dual_bound) & (dual_bound - s_best <= 10 * tol * (1.0 + jnp.abs(s_best)))
-    keep = lambda new, old: jnp.where(cert, new, old)
-    multipliers = (keep(lu, st["lu"]), keep(ll, st["ll"]), keep(lc, st["lc"]))
-    return z, ok | cert, multipliers
+    better = finite & (s_v - round_v >= s_ipm)
+    return zv, s_v, ok, better
 
 
 def _multipliers(setup, G, JT, pu, pl):
@@ -820,8 +943,7 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     certificate ``conv``: the polish, then margins, wrenches, torques, statuses and the
     multipliers of the JVP rule."""
     invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
-    z, vertex, (lu, ll, lc) = _polish(setup, st, tol)
-    conv = conv | vertex
+    z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
     st["lu"], st["ll"], st["lc"] = lu, ll, lc
     bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
     margin_z = jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
@@ -832,7 +954,7 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     floor = jnp.finfo(w.dtype).min
     infeasible = setup["inconsistent"] & ~invalid
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
-    status = jnp.where(st["bad"] & ~vertex, Status.NUMERICAL_ERROR, status)
+    status = jnp.where(st["bad"] & ~conv, Status.NUMERICAL_ERROR, status)
     status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, status)
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
@@ -950,6 +1072,8 @@ def _run_chunked(fn, arrays, chunk_size):
 # The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
 # chunks together (_run_packed); larger chunks (accelerators') shrink inside each chunk.
 PACK_MAX_CHUNK = 2048
+# ... and the last of them finish in a batch of this fraction of a chunk.
+PACK_LAST_FRACTION = 16
 
 
 def _run_packed(opts, tol, arrays, chunk_size):
@@ -977,6 +1101,7 @@ def _run_packed(opts, tol, arrays, chunk_size):
     chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
     max_it = opts.max_iterations
     leave = chunk // 2
+    small = max(1, chunk // PACK_LAST_FRACTION)
 
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
@@ -999,26 +1124,35 @@ def _run_packed(opts, tol, arrays, chunk_size):
     st = rows(sts)
     st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
 
+    def iterate_rows(ids, st, keep):
+        # the problems `ids` (a batch of their rows) iterate until at most `keep` of them run
+        take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+        (bcol, hu, hl), zmax = take(data)
+        _, make_step, run, _ = _ipm_parts(
+            dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box), opts, tol)
+        out = _batching.iterate(make_step((bcol, hu, hl)), run, take(st), while_more_than=keep)
+        return jax.tree_util.tree_map(
+            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, out)
+
     def one_round(st):
         slow = running(st)
         order = _batching.running_first(slow)
         n_slow = jnp.sum(slow.astype(jnp.int32))
         # each chunk of the round iterates until at most half of it runs; the last round (all
-        # running problems in one chunk) to the end. The round's first chunk is full, so every
-        # round makes progress.
-        keep = jnp.where(n_slow <= chunk, 0, leave)
-
-        def round_chunk(j, st):
-            ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
-            take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
-            (bcol, hu, hl), zmax = take(data)
-            _, make_step, run, _ = _ipm_parts(
-                dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box), opts, tol)
-            out = _batching.iterate(make_step((bcol, hu, hl)), run, take(st), while_more_than=keep)
-            return jax.tree_util.tree_map(
-                lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, out)
-        return jax.lax.fori_loop(0, (n_slow + chunk - 1) // chunk, round_chunk, st)
-    st = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, st)
+        # running problems in one chunk) until they fit in the small batch. The round's first
+        # chunk is full, so every round makes progress.
+        keep = jnp.where(n_slow <= chunk, small, leave)
+        return jax.lax.fori_loop(
+            0, (n_slow + chunk - 1) // chunk,
+            lambda j, st: iterate_rows(jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk),
+                                       st, keep), st)
+    n_running = lambda st: jnp.sum(running(st).astype(jnp.int32))
+    st = jax.lax.while_loop(lambda st: n_running(st) > small, one_round, st)
+    # The last few (the slowest, often to the iteration limit) finish in a small batch: an
+    # iteration of a full chunk for a handful of problems costs as much as for all of them.
+    st = jax.lax.cond(n_running(st) > 0,
+                      lambda st: iterate_rows(_batching.running_first(running(st))[:small], st, None),
+                      lambda st: st, st)
     sts = jax.tree_util.tree_map(
         lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
 
