@@ -7,9 +7,10 @@ is concave in the force: its minimum over the set is at one of these vertices. T
 margin is the minimum of these values and it is stable when that minimum is ``>= 0``.
 
 Work is done in chunks of candidates (kinematics, LP building, solving each timed), so memory
-stays bounded and progress can be shown. With ``early_stop=True`` a candidate is not solved for
-further forces once one has failed: the forces are visited in order of how often they failed
-in the chunks so far, so the likeliest failure is tried first.
+stays bounded and progress can be shown. With ``early_stop=True`` a candidate is not solved
+for further forces once one has failed: blocks of several chunks are solved in full batches
+of (candidate, force) pairs, each candidate taking next the forces that failed most often so
+far, so the likeliest failure is tried first (:func:`_early_stop_block`).
 
 ``robust="exact"`` goes beyond the primitives: it searches the spherical cap of the admissible
 set for the worst force (see :func:`screen`).
@@ -48,7 +49,8 @@ class ScreenResult:
       margin: Shape ``(n,)``. The candidate's margin: the minimum over the checked forces
         (and the apex for a conic operation). With ``robust="exact"``, the minimum found over
         the whole admissible set. With ``early_stop=True``, for a failing candidate it is the
-        margin of the first failing force found (negative, but not necessarily the minimum).
+        smallest margin of the forces solved before it was stopped (negative, but not
+        necessarily the minimum).
       stable: Shape ``(n,)``, bool. ``margin >= 0`` and every solve had a usable status.
       per_primitive: Shape ``(n, P)``. Margin under each force of ``operation.forces()``;
         NaN where skipped by ``early_stop``.
@@ -180,7 +182,7 @@ def _take(arrays, idx):
 # _EARLY_STOP_BLOCK_MAX candidates) together, in batches of this many solver chunks of LPs.
 _EARLY_STOP_BLOCK_CHUNKS = 16
 _EARLY_STOP_BLOCK_MAX = 262144
-_EARLY_STOP_BATCH_CHUNKS = 32
+_EARLY_STOP_BATCH_CHUNKS = 16
 # ... each candidate with up to this many forces in a batch (to fill it).
 _EARLY_STOP_PER_CANDIDATE = 2
 
