@@ -1072,8 +1072,6 @@ def _run_chunked(fn, arrays, chunk_size):
 # The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
 # chunks together (_run_packed); larger chunks (accelerators') shrink inside each chunk.
 PACK_MAX_CHUNK = 2048
-# ... and the last of them finish in a batch of this fraction of a chunk.
-PACK_LAST_FRACTION = 16
 
 
 def _run_packed(opts, tol, arrays, chunk_size):
@@ -1101,7 +1099,6 @@ def _run_packed(opts, tol, arrays, chunk_size):
     chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
     max_it = opts.max_iterations
     leave = chunk // 2
-    small = max(1, chunk // PACK_LAST_FRACTION)
 
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
@@ -1125,7 +1122,10 @@ def _run_packed(opts, tol, arrays, chunk_size):
     st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
 
     def iterate_rows(ids, st, keep):
-        # the problems `ids` (a batch of their rows) iterate until at most `keep` of them run
+        # the problems `ids` (a chunk of their rows) iterate until at most `keep` of them run.
+        # (Every iteration runs in a batch of one chunk's size: a batch of another size is
+        # compiled apart and rounds differently, and which problems reach such a batch would
+        # depend on how a call is split across threads.)
         take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
         (bcol, hu, hl), zmax = take(data)
         _, make_step, run, _ = _ipm_parts(
@@ -1139,20 +1139,14 @@ def _run_packed(opts, tol, arrays, chunk_size):
         order = _batching.running_first(slow)
         n_slow = jnp.sum(slow.astype(jnp.int32))
         # each chunk of the round iterates until at most half of it runs; the last round (all
-        # running problems in one chunk) until they fit in the small batch. The round's first
-        # chunk is full, so every round makes progress.
-        keep = jnp.where(n_slow <= chunk, small, leave)
+        # running problems in one chunk) to the end. The round's first chunk is full, so every
+        # round makes progress.
+        keep = jnp.where(n_slow <= chunk, 0, leave)
         return jax.lax.fori_loop(
             0, (n_slow + chunk - 1) // chunk,
             lambda j, st: iterate_rows(jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk),
                                        st, keep), st)
-    n_running = lambda st: jnp.sum(running(st).astype(jnp.int32))
-    st = jax.lax.while_loop(lambda st: n_running(st) > small, one_round, st)
-    # The last few (the slowest, often to the iteration limit) finish in a small batch: an
-    # iteration of a full chunk for a handful of problems costs as much as for all of them.
-    st = jax.lax.cond(n_running(st) > 0,
-                      lambda st: iterate_rows(_batching.running_first(running(st))[:small], st, None),
-                      lambda st: st, st)
+    st = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, st)
     sts = jax.tree_util.tree_map(
         lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
 
