@@ -21,7 +21,7 @@ against ``robust="exact"`` on the first ``--exact-n`` candidates.
 
 Usage::
 
-    python benchmarks/screening.py [--n 10000] [--seq-n 1000] [--exact-n 10000]
+    python benchmarks/screening.py [--n 10000] [--seq-n 1000] [--exact-n 10000] [--repeats 3]
 
 Writes ``benchmarks/results/screening.json`` and prints a table.
 """
@@ -134,6 +134,8 @@ def main():
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--seq-n", type=int, default=1000)
     ap.add_argument("--exact-n", type=int, default=10000)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="steady-state calls per configuration; the fastest is reported")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "screening.json"))
     args = ap.parse_args()
@@ -167,12 +169,15 @@ def main():
         t0 = time.perf_counter()
         jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False, options=opts)
         first = time.perf_counter() - t0
-        res = jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False,
-                             options=opts)
+        # steady state: the fastest of --repeats calls (this machine's speed drifts)
+        reps = [jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False,
+                               options=opts) for _ in range(args.repeats)]
+        res = min(reps, key=lambda r: r.timings["total"])
         (runs if threads is None else one_core)[es] = res
         key = f"jaxstab_early_stop_{es}".lower() + ("" if threads is None else "_one_thread")
         out[key] = dict(
             first_call_seconds=first, steady_seconds=res.timings["total"],
+            steady_seconds_all=[r.timings["total"] for r in reps],
             timings=res.timings, n_lps=res.n_lps, stable_fraction=res.stable_fraction,
             us_per_candidate=1e6 * res.timings["total"] / cands.n)
         print(f"jaxstab early_stop={es}{'' if threads is None else ', one thread'}: "
