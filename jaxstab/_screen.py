@@ -199,7 +199,7 @@ def _batch_size(k: int, size: int, chunk: int) -> int:
 
 
 def _early_stop_block(scene, pending, all_w, certify, options, per, status, tried, failed,
-                      size):
+                      size, progress=None):
     """Early stopping over a block of candidates (consecutive chunks ``pending``).
 
     The block's LPs are solved in batches of ``size`` (candidate, force) pairs, each with its
@@ -208,9 +208,11 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
     takes the forces it has left that failed most often so far (``failed / tried``, carried
     over from earlier blocks; as many per candidate as fill the batch: large batches are
     solved faster per LP), and a candidate that fails one is not solved for the rest.
-    The first batch of a screen, before any rate is known, solves every force of a sixteenth
-    of the block's candidates (at most a batch). Writes ``per`` and ``status`` (rows of the whole screen) and the rates'
-    counts in place; returns the number of LPs solved.
+    The first batch of a screen, before any rate is known, solves every force of about a
+    sixteenth of the block's candidates (as many as fill its padded batch, at most a batch).
+    Writes ``per`` and ``status`` (rows of the whole screen) and the rates' counts in place;
+    ``progress(lps_done, alive, left)`` is called after each batch when given. Returns the
+    number of LPs solved.
     """
     opts = options if options is not None else SolverOptions()
     chunk = chunk_size_of(opts)
@@ -228,7 +230,7 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
         if not tried.any():   # the screen's first batch: every force of a few candidates
             few = max(1, min(size // Q, nb // 16))
             cand = todo[:max(1, _batch_size(few * Q, size, chunk) // Q)]
-            idx, force = np.repeat(cand, Q), np.tile(np.arange(Q), cand.size)
+            idx, force = np.repeat(cand, Q)[:size], np.tile(np.arange(Q), cand.size)[:size]
         else:
             # the candidates with the fewest forces solved first, each with its next `per_cand`
             # forces by failure rate, so that the batch is full
@@ -262,6 +264,8 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
         np.add.at(tried, force, 1)
         np.add.at(failed, force, fail)
         alive[idx[fail]] = False
+        if progress is not None:
+            progress(n_lps, int(alive.sum()), int((alive & ~done.all(1)).sum()))
     return n_lps
 
 
@@ -291,14 +295,16 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         actual admissible force, so it is an upper bound of the true worst case, and the
         polyhedral margin a lower bound; ``polyhedral_margin`` holds the latter for
         comparison. For an idealized operation both modes are the same.
-      progress: print one line per chunk to stderr.
+      progress: print one line per chunk to stderr (with ``early_stop``, one per block of
+        chunks and one per batch of LPs).
       chunk_size: candidates per chunk (default on a CPU 2048, or fewer when free memory is
         short, see :func:`jaxstab._memory.default_chunk_size`: the LP data of a chunk stays
         within a few MB, and the solver's own chunks are full; on a GPU up to 65536 within a
         quarter of the device's free memory).
-      early_stop: skip a candidate's remaining forces once one failed (verdicts unchanged,
-        failing margins become "first failure found"). Measured in
-        ``benchmarks/screening.py``.
+      early_stop: skip a candidate's remaining forces once one failed (verdicts unchanged;
+        a failing candidate's margin is the smallest among the forces solved before the
+        stop). Measured in ``benchmarks/screening.py``: faster on a CPU (fewer LPs, in full
+        batches), but more compilations on the first call.
       check_apex: also check the zero operation force (default: ``True`` for a conic
         operation, which the certificate needs, ``False`` for an idealized one).
       options: :class:`jaxstab.SolverOptions` for the solver.
@@ -349,12 +355,19 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
     status = np.zeros(n, np.int32)
     t = dict(kinematics=0.0, build=0.0, solve=0.0, robust=0.0)
     n_lps = 0
-    # early stopping: candidates are solved in blocks of several chunks, force by force
+    # early stopping: blocks of several chunks, in batches of (candidate, force) pairs
     pending, n_pending = [], 0
     block = max(chunk_size, min(_EARLY_STOP_BLOCK_CHUNKS * chunk_size, _EARLY_STOP_BLOCK_MAX))
     tried, failed_count = np.zeros(Q), np.zeros(Q)
-    lps_per_batch = _EARLY_STOP_BATCH_CHUNKS * chunk_size_of(
-        options if options is not None else SolverOptions())
+    # (at most the LPs of a screen chunk, which is sized to the free memory; whole solver chunks)
+    solver_chunk = chunk_size_of(options if options is not None else SolverOptions())
+    lps_per_batch = min(_EARLY_STOP_BATCH_CHUNKS * solver_chunk,
+                        max(solver_chunk, chunk_size * Q // solver_chunk * solver_chunk))
+
+    def batch_line(lps, alive, left):
+        print(f"screen (early stop): {lps} LPs solved in this block, {alive} candidates not "
+              f"failed, {left} with forces left, {time.perf_counter() - t_start:.1f} s",
+              file=sys.stderr, flush=True)
     chunks_data = []
     keep_arrays = robust == "exact" and conic and operation.half_angle > 0
 
@@ -380,7 +393,8 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             if n_pending >= block or c1 == n:
                 t3 = time.perf_counter()
                 n_lps += _early_stop_block(scene, pending, all_w, certify, options, per,
-                                           status, tried, failed_count, lps_per_batch)
+                                           status, tried, failed_count, lps_per_batch,
+                                           batch_line if progress else None)
                 pending, n_pending = [], 0
                 t["solve"] += time.perf_counter() - t3
         else:

@@ -1,6 +1,6 @@
 """The batched grasp-margin solver: a primal-dual interior-point method written for tiny LPs.
 
-The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
+The margin LP of :class:`~jaxstab.GraspProblem` is solved in four steps.
 
 1. **Normalize.** Every limit row ``lo_i <= v_i <= hi_i`` (``v = J^T w + tau_offset`` for a
    torque, ``v = w`` for a grip-wrench component) is divided by its half-width
@@ -27,7 +27,8 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in three steps.
    slow problems do not keep a chunk iterating: they finish in a smaller batch, or, on small
    (CPU) chunks, packed with the slow problems of the other chunks (:func:`_run_packed`).
 4. **Polish.** The final point is projected onto the face of the rows it identifies as
-   active (its margin then exact to round-off), the multipliers are corrected so that weak
+   active (where that set is right, its margin is then exact to round-off; otherwise the
+   interior point's own point is kept, within the gap), the multipliers are corrected so that weak
    duality bounds the optimum, and the few problems neither certificate covers are tried at
    the vertex of their largest multipliers (:func:`_polish`).
 
@@ -595,7 +596,7 @@ def _polish(setup, st, tol, conv):
 
     1. :func:`_project_to_face`: the interior point is moved onto the face of the rows it
        identifies as active, where its margin is exact (to round-off) rather than within the
-       gap.
+       gap, when that set is right (else the point stays).
     2. :func:`_dual_certificate`: the multipliers are corrected and weak duality bounds the
        optimum from above; the problem is certified when that bound is within the tolerance
        of the point's margin.
@@ -609,8 +610,10 @@ def _polish(setup, st, tol, conv):
     certified) multipliers ``(lu, ll, lc)``.
     """
     z, s_best = _project_to_face(setup, st)
-    cert, dual_bound, multipliers = _dual_certificate(setup, st, s_best, tol)
-    z, certified = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
+    cert, dual_bound, corrected = _dual_certificate(setup, st, s_best, tol)
+    z, certified, by_bound = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
+    keep = cert | by_bound   # the corrected multipliers gave these problems' certificate
+    multipliers = tuple(jnp.where(keep, new, st[k]) for new, k in zip(corrected, ("lu", "ll", "lc")))
     return z, certified, multipliers
 
 
@@ -676,8 +679,7 @@ def _dual_certificate(setup, st, s_best, tol):
     residual left after the correction enters the bound through ``|x|``.
 
     Returns ``(cert, dual_bound, (lu, ll, lc))``: whether the bound is within
-    ``10 * tol * (1 + |s_best|)`` of ``s_best``, the bound, and the multipliers (corrected
-    where certified).
+    ``10 * tol * (1 + |s_best|)`` of ``s_best``, the bound, and the corrected multipliers.
     """
     bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
     d = len(bcol)
@@ -696,9 +698,7 @@ def _dual_certificate(setup, st, s_best, tol):
     slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["n_box"], s_best)
             + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
-    cert = _within(dual_bound, s_best, tol)
-    keep = lambda new, old: jnp.where(cert, new, old)
-    return cert, dual_bound, (keep(lu, st["lu"]), keep(ll, st["ll"]), keep(lc, st["lc"]))
+    return _within(dual_bound, s_best, tol), dual_bound, (lu, ll, lc)
 
 
 def _within(dual_bound, s, tol):
@@ -714,30 +714,40 @@ RESCUE_FRACTION = 32
 def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
     """The uncertified problems of a chunk, tried at the vertex of their largest multipliers.
 
-    Up to ``B // RESCUE_FRACTION`` of them (in their order) are gathered into a small batch
-    and :func:`_vertex` is solved there; a vertex that passes its KKT check, or whose margin
-    is better than ``s_best`` by more than its round-off, replaces the point, and the dual
-    bound is checked again against its margin. Each problem's arithmetic is its own (the
-    batch's slots do not interact), so only which problems get a slot depends on the
-    chunk. Returns ``(z, certified)``.
+    They are gathered, ``B // RESCUE_FRACTION`` at a time (in their order; one round almost
+    always suffices), into a small batch where :func:`_vertex` is solved; a vertex that
+    passes its KKT check, or whose margin is better than ``s_best`` by more than its
+    round-off, replaces the point, and the dual bound is checked again against its margin.
+    Every such problem gets its round, and each one's arithmetic is its own (the batch's
+    slots do not interact), so its answer does not depend on its chunk-mates. Problems whose
+    balance is inconsistent (``INFEASIBLE``) are left out. Returns ``(z, certified,
+    by_bound)``, the last flagging the problems certified here by the dual bound.
     """
     bcol = setup["bcol"]
-    d = len(bcol)
     nb = setup["hu"].shape[-1]
     size = max(1, nb // RESCUE_FRACTION)
-    need = ~certified
-    slots = _batching.running_first(need)[:size]
-    take = lambda x: jnp.take(x, slots, axis=-1)
-    sub = dict(bcol=[take(c) for c in bcol], hu=take(setup["hu"]), hl=take(setup["hl"]))
-    sub_st = dict(z=[take(x) for x in z], s=take(s_best), lu=take(st["lu"]),
-                  ll=take(st["ll"]), lc=take(st["lc"]))
-    zv, sv, ok, better = _vertex(sub, sub_st, tol)
-    use = take(need) & (ok | better)
-    put = lambda x, new, old: x.at[slots].set(jnp.where(use, new, old), unique_indices=True)
-    z = [put(x, a, take(x)) for x, a in zip(z, zv)]
-    fixed = take(need) & (ok | (better & _within(take(dual_bound), sv, tol)))
-    certified = certified.at[slots].set(take(certified) | fixed, unique_indices=True)
-    return z, certified
+    need = ~certified & ~setup["inconsistent"]
+
+    def one_round(carry):
+        z, certified, by_bound, tried = carry
+        todo = need & ~tried
+        slots = _batching.running_first(todo)[:size]
+        take = lambda x: jnp.take(x, slots, axis=-1)
+        put = lambda x, new: x.at[slots].set(new, unique_indices=True)
+        sub = dict(bcol=[take(c) for c in bcol], hu=take(setup["hu"]), hl=take(setup["hl"]))
+        sub_st = dict(z=[take(x) for x in z], s=take(s_best), lu=take(st["lu"]),
+                      ll=take(st["ll"]), lc=take(st["lc"]))
+        zv, sv, ok, better = _vertex(sub, sub_st, tol)
+        mine = take(todo)
+        use = mine & (ok | better)
+        z = [put(x, jnp.where(use, a, take(x))) for x, a in zip(z, zv)]
+        bound = mine & ~ok & better & _within(take(dual_bound), sv, tol)
+        return (z, put(certified, take(certified) | (mine & ok) | bound),
+                put(by_bound, take(by_bound) | bound), put(tried, take(tried) | mine))
+    none = jnp.zeros_like(certified)
+    z, certified, by_bound, _ = jax.lax.while_loop(
+        lambda carry: jnp.any(need & ~carry[3]), one_round, (z, certified, none, none))
+    return z, certified, by_bound
 
 
 def _vertex(setup, st, tol):

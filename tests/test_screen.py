@@ -63,7 +63,7 @@ def test_screen_matches_highs(board, highs_ref):
 def test_certify_resolves_with_highs_at_the_right_lps(board, highs_ref):
     # With a certify tolerance above every |margin|, every LP of the screen goes to HiGHS: the
     # screen's margins must then be HiGHS's, LP by LP (float32 rounding), for the batch of
-    # (candidate, force) pairs and for early stopping (batches of one force).
+    # (candidate, force) pairs and for early stopping (batches of one or two forces a candidate).
     scene, c = board
     per, apex = highs_ref
     opts = jaxstab.SolverOptions(certify_tolerance=1e3)
