@@ -166,9 +166,10 @@ def _host_problems(scene: Scene, arrays, external_wrench, idx, batch, per_candid
     return [G, JT, tlo, thi, wlo, whi, wext, off]
 
 
-def _bucket(m: int, cap: int) -> int:
-    """Padded size for ``m`` rows: a power of two times 64, at most ``cap`` (few compilations)."""
-    b = 64
+def _bucket(m: int, cap: int, base: int = 64) -> int:
+    """Padded size for ``m`` rows: ``base`` times a power of two, at most ``cap`` (few
+    compilations)."""
+    b = base
     while b < m:
         b *= 2
     return max(m, min(b, cap))
@@ -185,17 +186,6 @@ _EARLY_STOP_BLOCK_MAX = 262144
 _EARLY_STOP_BATCH_CHUNKS = 16
 # ... each candidate with up to this many forces in a batch (to fill it).
 _EARLY_STOP_PER_CANDIDATE = 2
-
-
-def _batch_size(k: int, size: int, chunk: int) -> int:
-    """LPs in a batch holding ``k``: ``size``, or for fewer the solver chunk ``chunk`` times a
-    power of two (few compilations), at most ``size``."""
-    if k >= size:
-        return size
-    b = chunk
-    while b < k:
-        b *= 2
-    return min(b, size)
 
 
 def _early_stop_block(scene, pending, all_w, certify, options, per, status, tried, failed,
@@ -229,7 +219,7 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
             break
         if not tried.any():   # the screen's first batch: every force of a few candidates
             few = max(1, min(size // Q, nb // 16))
-            cand = todo[:max(1, _batch_size(few * Q, size, chunk) // Q)]
+            cand = todo[:max(1, min(_bucket(few * Q, size, chunk), size) // Q)]
             idx, force = np.repeat(cand, Q)[:size], np.tile(np.arange(Q), cand.size)[:size]
         else:
             # the candidates with the fewest forces solved first, each with its next `per_cand`
@@ -243,7 +233,7 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
             idx = np.broadcast_to(todo[:, None], ranked.shape)[take][:size]
             force = ranked[take][:size]
         k = idx.size
-        b = _batch_size(k, size, chunk)
+        b = _bucket(k, size, chunk)
         pidx = np.concatenate([idx, np.full(b - k, idx[-1])])
         pforce = np.concatenate([force, np.full(b - k, force[-1])])
         mar, st = _solve(scene, _take(arrays, jnp.asarray(pidx)), all_w[pforce], certify,

@@ -955,11 +955,8 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
     z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
     st["lu"], st["ll"], st["lc"] = lu, ll, lc
-    bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
-    margin_z = jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
-                                       jnp.min(setup["hl"] + bz, axis=0)), 1.0)
-    st["s"] = margin_z
-    torques, w = _limit_values(setup, bz if z else None)
+    st["s"] = _slack_margin(setup, z)
+    torques, w = _limit_values(setup, _bz(setup["bcol"], z) if z else None)
     y = _multipliers(setup, G, JT, st["lu"], st["ll"])
     floor = jnp.finfo(w.dtype).min
     infeasible = setup["inconsistent"] & ~invalid
