@@ -25,12 +25,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import warnings
 from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab._batching import under_trace
 from jaxstab._ik import solve_ik
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._problem import GraspProblem
@@ -59,6 +61,25 @@ def _rotation(name: str, value) -> np.ndarray:
     return r
 
 
+def _check_finite_rows(name: str, x) -> None:
+    """ValueError naming the rows (candidates) of ``x (n, ...)`` that hold NaN or inf; a
+    no-op for traced values. The reduction runs where the data lives; rows are looked up
+    only when it fails."""
+    if isinstance(x, jax.core.Tracer) or not np.size(x):
+        return
+    if isinstance(x, jax.Array) and not under_trace():
+        ok = bool(jnp.all(jnp.isfinite(x)))
+    else:
+        ok = bool(np.all(np.isfinite(np.asarray(x))))
+    if ok:
+        return
+    a = np.asarray(x).reshape(np.shape(x)[0], -1)
+    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+    shown = ", ".join(str(int(j)) for j in bad[:10]) + (", ..." if bad.size > 10 else "")
+    raise ValueError(f"{name}: expected finite values, got NaN or infinite entries in "
+                     f"{bad.size} of {a.shape[0]} candidates (indices {shown})")
+
+
 def _skew(v):
     """``[v]_x`` with ``[v]_x u = v x u``; shape ``(..., 3) -> (..., 3, 3)``."""
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
@@ -68,6 +89,10 @@ def _skew(v):
 
 
 # ------------------------------------------------------------------------------ scene parts
+
+# A roll range's ends lie within a full turn either side of zero: (-45, 45) means degrees.
+_ROLL_BOUND = 2 * math.pi + 1e-9
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Face:
@@ -81,7 +106,8 @@ class Face:
         grip points are drawn in ``centre + a u + b v``, ``|a| <= half_size[0]``,
         ``|b| <= half_size[1]``.
       roll_range: ``(lo, hi)`` of the grip's rotation about the normal (rad), measured from
-        ``u`` to the grip's x axis about ``-normal``.
+        ``u`` to the grip's x axis about ``-normal``; each end within ``[-2 pi, 2 pi]`` and
+        ``hi - lo <= 2 pi`` (a range like ``(-45, 45)``, degrees, is refused).
       name: Optional label.
     """
 
@@ -111,6 +137,15 @@ class Face:
         rr = _arr("roll_range", self.roll_range, (2,))
         if rr[0] > rr[1]:
             raise ValueError(f"roll_range: expected lo <= hi, got {rr.tolist()}")
+        if np.any(np.abs(rr) > _ROLL_BOUND) or rr[1] - rr[0] > 2 * math.pi + 1e-9:
+            hint = ""
+            if np.all(np.abs(rr) <= 360.0) and rr[1] - rr[0] <= 360.0:
+                rad = tuple(round(math.radians(x), 4) for x in rr)
+                hint = f" (in radians, {tuple(rr.tolist())} degrees is {rad})"
+            raise ValueError(
+                f"roll_range: expected (lo, hi) in radians, each within [-2 pi, 2 pi] and at "
+                f"most 2 pi apart, got {tuple(rr.tolist())}; degrees? convert them with "
+                f"numpy.radians{hint}")
         object.__setattr__(self, "roll_range", (float(rr[0]), float(rr[1])))
 
     @property
@@ -271,6 +306,30 @@ class Candidates:
 
 # ------------------------------------------------------------------------------ scene
 
+def _check_torque_limits(i: int, arm) -> None:
+    """Arm ``i``'s torque limits: finite (NaN named as such), and a warning when a joint's
+    range excludes zero torque."""
+    raw = getattr(arm, "_tlim", None)
+    if raw is not None:
+        lo, hi = (np.asarray(x, np.float64) for x in raw)
+        nan = np.isnan(lo) | np.isnan(hi)
+        if nan.any():
+            names = [n for n, b in zip(arm.joint_names, nan) if b]
+            raise ValueError(
+                f"arms[{i}].torque_limits: expected finite numbers (lo, hi) for every joint, "
+                f"got NaN for joints {names} (lo={lo.tolist()}, hi={hi.tolist()})")
+    lo, hi = arm.torque_limits       # raises when the model gives none for some joint
+    off = (lo > 0) | (hi < 0)
+    if off.any():
+        bad = ", ".join(f"{n} [{a:g}, {b:g}]" for n, a, b, o in
+                        zip(arm.joint_names, lo, hi, off) if o)
+        warnings.warn(
+            f"arms[{i}].torque_limits: the range of joints {bad} excludes zero torque, so "
+            f"those joints must always push one way and a candidate is stable only if "
+            f"gravity and the operation load them so; limits are usually (-t, t) with t > 0",
+            UserWarning, stacklevel=3)
+
+
 class Scene:
     """Arms, a held object, one grip per arm, and gravity.
 
@@ -330,8 +389,8 @@ class Scene:
         if operation is not None:
             check_operation(operation)
         self._operation = operation
-        for a in arms:   # fail early on robots without torque limits
-            a.torque_limits
+        for i, a in enumerate(arms):   # fail early on robots without torque limits
+            _check_torque_limits(i, a)
         self._kin_jit = jax.jit(self._kinematics_impl)
         self._asm_jit = jax.jit(self._assemble_impl)
 
@@ -401,10 +460,17 @@ class Scene:
     # ------------------------------------------------------------------ kinematics and LPs
 
     def check_candidates(self, candidates: Candidates) -> int:
-        """Validates shapes; returns ``n``.
+        """Validates shapes, and values where they are concrete; returns ``n``.
+
+        Joint angles and grip poses must be finite. The check runs on concrete arrays (an
+        eager call, as :func:`jaxstab.screen` and :func:`jaxstab.refine` make); traced ones
+        (inside ``jit``) are not checked: there a non-finite candidate's LPs get the solver's
+        status ``INVALID_INPUT`` with the dtype's lowest finite margin (``Status``), never a
+        NaN and never a value that passes for a margin.
 
         Raises:
-          ValueError: naming the field, the expected shape and the one received.
+          ValueError: naming the field, the expected shape and the one received, or the
+            candidates (indices) whose values are NaN or infinite.
         """
         if not isinstance(candidates, Candidates):
             raise ValueError(f"candidates: expected Candidates, got {type(candidates).__name__}")
@@ -422,6 +488,10 @@ class Scene:
             s = tuple(jnp.shape(qi))
             if s != (n, a.dof):
                 raise ValueError(f"candidates.q[{i}]: expected shape ({n}, {a.dof}), got {s}")
+        fields = [(f"q[{i}]", qi) for i, qi in enumerate(candidates.q)]
+        for name, x in fields + [("grip_pos", candidates.grip_pos),
+                                 ("grip_rot", candidates.grip_rot)]:
+            _check_finite_rows(f"candidates.{name}", x)
         return n
 
     def _kinematics_impl(self, q):

@@ -305,8 +305,9 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
       A :class:`ScreenResult`.
 
     Raises:
-      ValueError: naming the argument (wrong candidate shapes, unknown ``robust``, bad
-        ``chunk_size``, not an operation).
+      ValueError: naming the argument (wrong candidate shapes, NaN or infinite joint angles
+        or grip poses, naming the candidates: :meth:`Scene.check_candidates`; unknown
+        ``robust``, bad ``chunk_size``, not an operation).
     """
     t_start = time.perf_counter()
     if operation is None:
