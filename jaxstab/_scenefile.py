@@ -17,6 +17,7 @@ key (``robot[1].tool``, ``object.mass``, ``operation.drill.half_angle_deg``) and
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 from typing import Any, Optional
@@ -26,6 +27,18 @@ import numpy as np
 __all__ = ["SceneFileError", "load_scene", "default_scene_path", "rpy_deg_to_matrix"]
 
 _SIDES = {"+x": 0, "-x": 0, "+y": 1, "-y": 1, "+z": 2, "-z": 2}
+# Keys of the file's top level (not tables): TOML puts a key written after a [table] header
+# into that table, so finding one in a table means it was written too late.
+_TOP_KEYS = ("gravity", "default_operation")
+# Every key of the format (docs/scene_files.md), whatever its table: a missing required key is
+# blamed on a close unknown spelling only when that spelling is valid nowhere.
+_ALL_KEYS = frozenset(
+    _TOP_KEYS + ("robot", "object", "grip", "operation", "ik",
+                 "file", "tool", "face", "base", "tool_offset", "torque_max",
+                 "pos", "rpy_deg", "mass", "size", "com", "ref_point",
+                 "name", "side", "half_size", "offset", "centre", "normal", "u", "roll_deg",
+                 "force_max", "type", "point", "force", "axis", "magnitude", "half_angle_deg",
+                 "n_primitives", "iterations", "restarts", "tol"))
 
 
 class SceneFileError(ValueError):
@@ -81,9 +94,18 @@ class _Reader:
         self.used.add(name)
         if name not in self.table:
             if required or default is ...:
+                # A misspelt key (half_angle for half_angle_deg) is the usual cause: name it.
+                close = difflib.get_close_matches(name, self._unread(), n=1, cutoff=0.6)
+                if close:
+                    self.fail(close[0], f"unknown key; did you mean '{name}'? ('{name}' is "
+                                        f"required here)")
                 self.fail(name, "missing (required)")
             return default
         return self.table[name]
+
+    def _unread(self) -> list:
+        """Keys of this table not read so far and valid nowhere in the format."""
+        return [k for k in self.table if k not in self.used and k not in _ALL_KEYS]
 
     def number(self, name: str, default: Any = ..., *, positive=False, nonneg=False,
                integer=False, lo=None, hi=None):
@@ -165,11 +187,20 @@ class _Reader:
         return pos, rpy_deg_to_matrix(rpy)
 
     def finish(self, extra_ok=()):
-        """Unknown keys are errors (they are usually typos)."""
+        """Unknown keys are errors (they are usually typos): the message suggests the closest
+        known key, and says so when a top-level key was written after a table."""
         for k in self.table:
             if k not in self.used and k not in extra_ok:
                 known = sorted(self.used | set(extra_ok))
-                self.fail(k, f"unknown key (known here: {', '.join(known) or '-'})")
+                if self.prefix and k in _TOP_KEYS:
+                    base = self.prefix.split("[")[0]
+                    header = f"[[{base}]]" if "[" in self.prefix else f"[{base}]"
+                    self.fail(k, f"'{k}' is a top-level key, but it comes after the {header} "
+                                 f"table header, so TOML puts it in that table: top-level "
+                                 f"keys must come before the first table of the file")
+                close = difflib.get_close_matches(k, known, n=1, cutoff=0.6)
+                hint = f"did you mean '{close[0]}'? " if close else ""
+                self.fail(k, f"unknown key ({hint}known here: {', '.join(known) or '-'})")
 
 
 def _type(v) -> str:
@@ -372,6 +403,9 @@ def _face(r: _Reader, size, ob: _Reader, Face):
     roll = r.vector("roll_deg", 2, [-180.0, 180.0])
     if roll[0] > roll[1]:
         r.fail("roll_deg", f"expected [lo, hi] with lo <= hi (got {_show(roll.tolist())})")
+    if np.any(np.abs(roll) > 360.0) or roll[1] - roll[0] > 360.0:
+        r.fail("roll_deg", f"expected [lo, hi] in degrees, each within [-360, 360] and at most "
+                           f"360 apart (got {_show(roll.tolist())})")
     roll = (math.radians(roll[0]), math.radians(roll[1]))
     if r.has("side"):
         side = r.string("side", choices=tuple(_SIDES))
@@ -438,25 +472,32 @@ def _model(cache: dict, full: str, gvec, rr: _Reader):
 def _robot(model, efforts, tool, tool_offset, torque_limits, rr: _Reader, file: str):
     from jaxstab._robot import Robot
 
-    try:
-        robot = Robot._build(model, tool, tool_offset, torque_limits, "jax", efforts)
-    except ValueError as e:
-        msg = " ".join(str(e).split())
-        if msg.startswith("tool:"):
-            rr.fail("tool", f"no body or site named {tool!r} in {file}"
-                            + _names_hint(msg))
-        if msg.startswith("torque_limits"):
-            rr.fail("torque_max", msg.partition(": ")[2])
-        rr.fail("file", msg)
-    try:
-        robot.torque_limits
-    except ValueError as e:
-        rr.fail("torque_max", f"the robot file gives no torque limits for some joints ({e}); "
-                              f"set torque_max")
-    lo, hi = robot.torque_limits
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        rr.fail("torque_max", "the robot file gives no torque limits for some joints "
-                              f"({', '.join(n for n, a, b in zip(robot.joint_names, lo, hi) if not (np.isfinite(a) and np.isfinite(b)))}); set torque_max")
+    def build(limits):
+        try:
+            return Robot._build(model, tool, tool_offset, limits, "jax", efforts)
+        except ValueError as e:
+            msg = " ".join(str(e).split())
+            if msg.startswith("tool:"):
+                rr.fail("tool", f"no body or site named {tool!r} in {file}" + _names_hint(msg))
+            if msg.startswith("torque_limits"):
+                rr.fail("torque_max", msg.partition(": ")[2])
+            rr.fail("file", msg)
+
+    robot = build(None)     # the arm's joints (path base -> tool), before its torque limits
+    if torque_limits is not None:
+        n = int(np.size(torque_limits[1]))
+        if np.ndim(torque_limits[1]) and n != robot.dof:
+            rr.fail("torque_max", f"torque_max needs {robot.dof} numbers for this arm, one per "
+                                  f"joint from the base to '{tool}' "
+                                  f"({', '.join(robot.joint_names)}), or one number for all; "
+                                  f"got {n}")
+        robot = build(torque_limits)
+    lo, hi = robot._tlim
+    missing = [n for n, a, b in zip(robot.joint_names, lo, hi)
+               if not (np.isfinite(a) and np.isfinite(b))]
+    if missing:
+        rr.fail("torque_max", f"the robot file gives no torque limits for joints "
+                              f"{', '.join(missing)}; set torque_max")
     return robot
 
 
