@@ -1,7 +1,9 @@
 """The ``jaxstab`` command line: ``demo``, ``screen``, ``refine``, ``bench``.
 
-Run ``jaxstab --help`` (or ``python -m jaxstab --help``). Exit codes: 0 success, 2 bad usage or
-a bad scene file (one ``error: ...`` line on stderr, no traceback), 1 a benchmark failed.
+Run ``jaxstab --help`` (or ``python -m jaxstab --help``). Exit codes: 0 success; 2 bad usage
+(bad arguments, an output path that cannot be written, a missing or bad scene file, a
+``--from`` file that does not fit the scene) or a failed benchmark, with one ``error: ...`` line
+on stderr and no traceback. Arguments and output paths are checked before any work starts.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Optional
@@ -127,6 +130,88 @@ class _Stage:
             self.p.note(f"{self.label}: done in {el:.1f} s")
 
 
+# --------------------------------------------------------------------------------- checks
+
+def _count(option: str, value: int, lo: int = 1) -> int:
+    """``value`` when ``>= lo``, else a UsageError naming ``option``."""
+    if value < lo:
+        want = "a positive integer" if lo == 1 else f"an integer >= {lo}"
+        raise UsageError(f"{option}: expected {want}, got {value}")
+    return value
+
+
+def _writable_file(path: str, option: str) -> str:
+    """``path`` when a file can be written there (its folder is created), else a UsageError.
+
+    Tried for real (a temporary file next to it, or opening an existing file for appending),
+    so that permissions, read-only file systems and file-for-folder mistakes are all caught
+    before any work is done.
+    """
+    if os.path.isdir(path):
+        raise UsageError(f"{option}: {path} is a folder; expected a file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    _no_file_above(folder, path, option)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        if os.path.exists(path):
+            with open(path, "ab"):
+                pass
+        else:
+            with tempfile.NamedTemporaryFile(dir=folder, prefix=".jaxstab-write-test-"):
+                pass
+    except OSError as e:
+        raise UsageError(f"{option}: cannot write {path}: {e.strerror or e}") from None
+    return path
+
+
+def _no_file_above(folder: str, path: str, option: str) -> None:
+    """UsageError when the nearest existing ancestor of ``folder`` is a file, not a folder."""
+    f = folder
+    while f and not os.path.exists(f) and os.path.dirname(f) != f:
+        f = os.path.dirname(f)
+    if os.path.exists(f) and not os.path.isdir(f):
+        raise UsageError(f"{option}: cannot write {path}: {f} is a file, not a folder")
+
+
+def _writable_folder(folder: str, option: str) -> str:
+    """``folder`` when files can be written in it (it is created), else a UsageError."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise UsageError(f"{option}: {folder} is a file; expected a folder")
+    _no_file_above(os.path.abspath(folder), folder, option)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".jaxstab-write-test-"):
+            pass
+    except OSError as e:
+        raise UsageError(f"{option}: cannot write in {folder}: {e.strerror or e}") from None
+    return folder
+
+
+def _output_paths(out: str, option: str = "--out") -> tuple[str, str]:
+    """``(npz, json)`` written for ``--out``: ``out`` (``.npz`` added if missing) and the
+    summary with the same stem; both checked writable."""
+    if os.path.isdir(out):
+        raise UsageError(f"{option}: {out} is a folder; expected a file name such as "
+                         f"{os.path.join(out, 'results.npz')}")
+    npz = out if out.endswith(".npz") else out + ".npz"
+    js = os.path.splitext(npz)[0] + ".json"
+    return _writable_file(npz, option), _writable_file(js, f"{option} (its .json summary)")
+
+
+def _status_name(code) -> str:
+    """``jaxstab.Status`` name of a status code (``"CONVERGED"``, ``"CERTIFIED"``, ...)."""
+    from jaxstab import Status
+    try:
+        return Status(int(code)).name
+    except ValueError:
+        return str(int(code))
+
+
+def _status_counts(status) -> dict:
+    vals, cnt = np.unique(np.asarray(status), return_counts=True)
+    return {_status_name(v): int(c) for v, c in zip(vals, cnt)}
+
+
 # --------------------------------------------------------------------------------- pipeline
 
 def _device_line() -> str:
@@ -156,18 +241,87 @@ def _load(path: str, operation: Optional[str]):
 def sample(scene, n: int, seed: int, prog: Progress):
     import jax
     t0 = time.perf_counter()
-    with prog.stage(f"sampling + IK", None):
+    with prog.stage("sampling + IK", None):
         cands = scene.sample_candidates(n, jax.random.PRNGKey(seed))
     return cands, time.perf_counter() - t0
+
+
+# Statuses whose margin is only a bound of the exact one (a feasible point, or the last finite
+# iterate): a certified screen settles these candidates with HiGHS (settle_certified).
+_BOUND_STATUSES = ("MAX_ITERATIONS", "RANK_DEFICIENT", "NUMERICAL_ERROR")
+
+
+def settle_certified(scene, cands, op, res):
+    """Exact answers for the candidates of a certified screen whose status is still a bound.
+
+    ``certify=True`` re-solves with HiGHS every LP whose verdict is in doubt, but a candidate
+    keeps the status of an LP that was not in doubt (a margin ``>= tolerance`` that stopped at
+    ``MAX_ITERATIONS`` is feasible, so stable, but only a lower bound). Those candidates (any
+    status in ``_BOUND_STATUSES``) get all their LPs (every force, and the apex for a conic
+    operation) solved by HiGHS: their margins become exact and their status ``CERTIFIED``
+    (``INFEASIBLE`` where HiGHS proves an LP infeasible). Where HiGHS fails, the candidate is
+    left as it was.
+
+    Returns:
+      ``(result, settled)``: the updated :class:`~jaxstab.ScreenResult` and how many
+      candidates were settled.
+    """
+    import dataclasses
+
+    import jax
+
+    from jaxstab import Status
+    from jaxstab._highs import INFEASIBLE as H_INFEASIBLE
+    from jaxstab._highs import OPTIMAL as H_OPTIMAL
+    from jaxstab._highs import highs_margin
+    from jaxstab._operations import ConicOperation
+    from jaxstab._scene import problems_from_arrays
+
+    codes = [int(Status[s]) for s in _BOUND_STATUSES]
+    idx = np.flatnonzero(np.isin(res.status, codes))
+    if idx.size == 0:
+        return res, 0
+    conic = isinstance(op, ConicOperation)
+    wall = scene.external_wrenches(op)                              # (P, 6)
+    if conic:
+        wall = np.concatenate([wall, scene.weight_wrench()[None]])  # + the apex
+    m = idx.size
+    pad = 64 * -(-m // 64)             # a few padded sizes: few compilations
+    take = np.concatenate([idx, np.full(pad - m, idx[-1])])
+    prob = problems_from_arrays(scene.candidate_arrays(cands[take]), wall, scene.limits())
+    prob = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64)[:m], prob)
+    h = highs_margin(prob, duals=False)                             # batch (m, Q)
+    solved = np.all((h.status == H_OPTIMAL) | (h.status == H_INFEASIBLE), axis=1)
+    rows, hs = idx[solved], h.status[solved]
+    lowest = np.finfo(np.asarray(res.margin).dtype).min
+    hm = np.where(hs == H_INFEASIBLE, lowest, np.maximum(h.margin[solved], lowest))
+    margin, status, stable = res.margin.copy(), res.status.copy(), res.stable.copy()
+    per, apex, wp = res.per_primitive.copy(), res.apex_margin.copy(), res.worst_primitive.copy()
+    infeasible = np.any(hs == H_INFEASIBLE, axis=1)
+    margin[rows] = hm.min(axis=1)
+    status[rows] = np.where(infeasible, int(Status.INFEASIBLE), int(Status.CERTIFIED))
+    stable[rows] = (hm.min(axis=1) >= 0) & ~infeasible
+    P = per.shape[1]
+    per[rows] = hm[:, :P]
+    wp[rows] = np.argmin(hm[:, :P], axis=1)
+    if conic:
+        apex[rows] = hm[:, P]
+        wp[rows] = np.where(hm[:, P] < hm[:, :P].min(axis=1), -1, wp[rows])
+    out = dataclasses.replace(res, margin=margin, stable=stable, status=status,
+                              per_primitive=per, apex_margin=apex, worst_primitive=wp)
+    return out, int(rows.size)
 
 
 def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: int = SCREEN_CHUNK):
     """:func:`jaxstab.screen` chunk by chunk (progress, one compilation), with timings.
 
     Every chunk has the same size (the last is padded by repeating its last candidate), so the
-    solver compiles once, in the first chunk. Returns ``(result, timing)`` with timing keys
-    ``first`` (first chunk: compile + run), ``steady_per_candidate`` (the other chunks, or a
-    rerun of the only one), ``compile`` (first minus its steady-state share) and ``total``.
+    solver compiles once, in the first chunk. With ``certify``, the candidates whose status is
+    still a bound are then settled by HiGHS (:func:`settle_certified`). Returns
+    ``(result, timing)`` with timing keys ``first`` (first chunk: compile + run),
+    ``steady_per_candidate`` (the other chunks, or a rerun of the only one), ``compile``
+    (first minus its steady-state share), ``settled`` (candidates settled by HiGHS) and
+    ``total``.
     """
     from jaxstab._screen import ScreenResult, screen
 
@@ -202,9 +356,12 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
                        apex_margin=cat("apex_margin"), status=cat("status"), timings=tim,
                        n_lps=int(sum(r.n_lps * m / size for r, m in parts)),
                        early_stop=False, robust="polyhedral")
+    settled = 0
+    if certify:
+        res, settled = settle_certified(scene, cands, op, res)
     timing = dict(first=times[0], compile=max(0.0, times[0] - steady_chunk),
                   steady_per_candidate=per_cand, chunk=size, chunks=len(times),
-                  total=time.perf_counter() - t_all)
+                  settled=settled, total=time.perf_counter() - t_all)
     return res, timing
 
 
@@ -215,6 +372,10 @@ def _quantiles(m) -> dict:
         return {}
     qs = dict(min=0.0, p10=0.1, p50=0.5, p90=0.9, max=1.0)
     return {k: float(np.quantile(m, q)) for k, q in qs.items()}
+
+
+def _quantile_line(q: dict) -> str:
+    return " / ".join(f"{q[k]:+.3f}" for k in ("min", "p10", "p50", "p90", "max"))
 
 
 def _op_desc(name, op) -> str:
@@ -234,6 +395,14 @@ def _op_json(name, op) -> dict:
     return dict(name=name, type="idealized", point=op.point.tolist(), force=op.force.tolist())
 
 
+def _versions() -> dict:
+    import jax
+
+    import jaxstab
+    return dict(jaxstab=jaxstab.__version__, jax=jax.__version__,
+                python=platform.python_version())
+
+
 def _table(rows) -> str:
     w = max(len(k) for k, v in rows if k and v is not None) + 2
     out = []
@@ -245,11 +414,6 @@ def _table(rows) -> str:
         else:
             out.append(f"  {k:<{w}}{v}")
     return "\n".join(out)
-
-
-def _refine_available() -> bool:
-    import jaxstab
-    return hasattr(jaxstab, "refine")
 
 
 def _run_refine(scene, cands, op, idx, prog, steps: int = REFINE_STEPS):
@@ -271,6 +435,8 @@ def cmd_demo(args, prog: Progress) -> int:
     from jaxstab import _plots
     from jaxstab._scenefile import default_scene_path
 
+    _count("--n", args.n)
+    _writable_folder(args.out, "--out")
     t_start = time.perf_counter()
     path = default_scene_path()
     with prog.stage("loading scene", None):
@@ -281,12 +447,9 @@ def cmd_demo(args, prog: Progress) -> int:
 
     near = np.flatnonzero((res.margin < 0) & (res.margin >= -NEAR_MISS))
     near = near[np.argsort(-res.margin[near])][:MAX_REFINE]
-    hist, refine_line, refine_out = None, None, None
+    hist = None
     if len(near) == 0:
         refine_line = "skipped (no near misses)"
-    elif not _refine_available():
-        refine_line = "skipped: jaxstab.refine is not available in this version"
-        prog.note(f"note: {len(near)} near misses not refined ({refine_line})")
     else:
         refine_out, t_ref = _run_refine(scene, cands, op, near, prog)
         hist = np.asarray(refine_out.history)
@@ -296,7 +459,6 @@ def cmd_demo(args, prog: Progress) -> int:
                        f"{np.median(refine_out.initial_margin):+.3f} -> "
                        f"{np.median(refine_out.margin):+.3f}")
 
-    os.makedirs(args.out, exist_ok=True)
     with prog.stage("plots", None):
         pngs = [
             _plots.margin_histogram(res.margin, res.stable, os.path.join(args.out, "margins.png")),
@@ -326,14 +488,13 @@ def cmd_demo(args, prog: Progress) -> int:
         ("candidates kept", f"{cands.n}  ({cands.n_dropped_ik} IK misses, "
                             f"{cands.n_dropped_limits} joint-limit violations dropped)"),
         ("stable (certified)", f"{n_st}  ({100 * n_st / max(cands.n, 1):.1f}%)"),
-        ("margin min/10%/50%/90%/max",
-         " / ".join(f"{q[k]:+.3f}" for k in ("min", "p10", "p50", "p90", "max"))),
+        ("margin min/10%/50%/90%/max", _quantile_line(q)),
         ("near misses (-0.25 <= m < 0)", f"{int(np.sum((res.margin < 0) & (res.margin >= -NEAR_MISS)))}"),
         ("most frequent worst force", worst or "-"),
         ("LPs solved", f"{res.n_lps}"),
         (None, None),
         ("timings", None),
-        ("sampling + IK", f"{t_ik:.2f} s  ({cands.n_requested} grasps, 2 arms)"),
+        ("sampling + IK", f"{t_ik:.2f} s  ({cands.n_requested} grasps, {scene.k} arms)"),
         ("screening, first chunk", f"{tim['first']:.2f} s  (compile ~{tim['compile']:.2f} s + run; "
                                    f"chunks of {tim['chunk']})"),
         ("screening, steady state", f"{tim['steady_per_candidate'] * 1e6:.0f} us/candidate  "
@@ -347,31 +508,54 @@ def cmd_demo(args, prog: Progress) -> int:
     return 0
 
 
-def cmd_screen(args, prog: Progress) -> int:
-    import jax
-    import jaxstab
+def _candidate_columns(cands, params) -> tuple[list, list]:
+    """CSV header and per-candidate cells of the grips: per arm ``a, b, roll`` on its face,
+    the grip point and the joint angles."""
+    k = params.shape[1]
+    head = []
+    for i in range(k):
+        head += [f"arm{i}_{c}" for c in ("a", "b", "roll")]
+        head += [f"arm{i}_grip_{c}" for c in "xyz"]
+        head += [f"arm{i}_q{j}" for j in range(np.shape(cands.q[i])[1])]
+    gp = np.asarray(cands.grip_pos)
+    qs = [np.asarray(q) for q in cands.q]
+    cells = []
+    for c in range(cands.n):
+        row = []
+        for i in range(k):
+            row += [f"{x:.6g}" for x in params[c, i]]
+            row += [f"{x:.6g}" for x in gp[c, i]]
+            row += [f"{x:.6g}" for x in qs[i][c]]
+        cells.append(row)
+    return head, cells
 
+
+def _candidate_arrays(cands, params) -> dict:
+    arrays = {f"q_{i}": np.asarray(qi) for i, qi in enumerate(cands.q)}
+    arrays.update(grip_pos=np.asarray(cands.grip_pos), grip_rot=np.asarray(cands.grip_rot),
+                  grip_params=np.asarray(params))
+    return arrays
+
+
+def cmd_screen(args, prog: Progress) -> int:
+    from jaxstab._plots import grip_face_coordinates
+
+    _count("--n", args.n)
+    npz, js = _output_paths(args.out)
+    if args.csv:
+        _writable_file(args.csv, "--csv")
     scene, name, op, _ = _load(args.scene, args.operation)
-    if args.n < 1:
-        raise UsageError(f"--n: expected a positive number of candidates, got {args.n}")
     t_start = time.perf_counter()
     cands, t_ik = sample(scene, args.n, args.seed, prog)
     res, tim = screen_chunked(scene, cands, op, certify=args.certify, prog=prog)
-    from jaxstab._plots import grip_face_coordinates
     params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
 
-    out = args.out
-    stem = os.path.splitext(out)[0]
-    if os.path.dirname(out):
-        os.makedirs(os.path.dirname(out), exist_ok=True)
-    arrays = {f"q_{i}": np.asarray(qi) for i, qi in enumerate(cands.q)}
-    arrays.update(grip_pos=np.asarray(cands.grip_pos), grip_rot=np.asarray(cands.grip_rot),
-                  grip_params=params, margin=res.margin, stable=res.stable,
+    arrays = _candidate_arrays(cands, params)
+    arrays.update(margin=res.margin, stable=res.stable,
                   per_primitive=res.per_primitive, worst_primitive=res.worst_primitive,
                   apex_margin=res.apex_margin, status=res.status,
                   forces=np.asarray(op.forces()))
-    np.savez(out if out.endswith(".npz") else out + ".npz", **arrays)
-    npz = out if out.endswith(".npz") else out + ".npz"
+    np.savez(npz, **arrays)
     summary = dict(
         scene=os.path.abspath(args.scene), operation=_op_json(name, op), seed=args.seed,
         certify=bool(args.certify),
@@ -380,7 +564,8 @@ def cmd_screen(args, prog: Progress) -> int:
         stable=int(np.sum(res.stable)),
         stable_fraction=float(np.mean(res.stable)),
         margin_quantiles=_quantiles(res.margin),
-        status_counts={str(int(k)): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
+        status_counts=_status_counts(res.status),
+        settled_by_highs=tim["settled"],
         n_lps=res.n_lps,
         timings=dict(sampling_ik=t_ik, screen_first_chunk=tim["first"],
                      screen_compile=tim["compile"],
@@ -388,78 +573,207 @@ def cmd_screen(args, prog: Progress) -> int:
                      screen_total=tim["total"], total=time.perf_counter() - t_start),
         arrays={k: list(np.shape(v)) for k, v in arrays.items()},
         device=_device_line(),
-        versions=dict(jaxstab=jaxstab.__version__, jax=jax.__version__,
-                      python=platform.python_version()),
+        versions=_versions(),
     )
-    with open(stem + ".json", "w") as f:
+    with open(js, "w") as f:
         json.dump(summary, f, indent=2)
-    written = [npz, stem + ".json"]
+    written = [npz, js]
     if args.csv:
         _write_csv(args.csv, cands, res, params)
         written.append(args.csv)
-    if True:   # the result summary is printed even with --quiet (that silences progress)
-        q = summary["margin_quantiles"]
-        print(f"{cands.n}/{cands.n_requested} candidates kept; {summary['stable']} stable "
-              f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
-              f"{'' if args.certify else ' (not certified)'}")
-        if q:
-            print("margin min/10%/50%/90%/max: " +
-                  " / ".join(f"{q[k]:+.3f}" for k in ("min", "p10", "p50", "p90", "max")))
-        print("wrote " + ", ".join(written))
+    # the result summary is printed even with --quiet (that silences progress)
+    q = summary["margin_quantiles"]
+    print(f"{cands.n}/{cands.n_requested} candidates kept; {summary['stable']} stable "
+          f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
+          f"{'' if args.certify else ' (not certified)'}")
+    if q:
+        print("margin min/10%/50%/90%/max: " + _quantile_line(q))
+    print("wrote " + ", ".join(written))
     return 0
 
 
 def _write_csv(path, cands, res, params):
-    if os.path.dirname(path):
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-    k = params.shape[1]
     P = res.per_primitive.shape[1]
     head = ["index", "stable", "margin", "status", "worst_primitive", "apex_margin"]
     head += [f"prim_{j}" for j in range(P)]
-    for i in range(k):
-        head += [f"arm{i}_{c}" for c in ("a", "b", "roll")]
-        head += [f"arm{i}_grip_{c}" for c in "xyz"]
-        head += [f"arm{i}_q{j}" for j in range(np.shape(cands.q[i])[1])]
-    gp = np.asarray(cands.grip_pos)
-    qs = [np.asarray(q) for q in cands.q]
+    grip_head, grip_cells = _candidate_columns(cands, params)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(head)
+        w.writerow(head + grip_head)
         for c in range(cands.n):
-            row = [c, int(res.stable[c]), f"{res.margin[c]:.6g}", int(res.status[c]),
+            row = [c, int(res.stable[c]), f"{res.margin[c]:.6g}", _status_name(res.status[c]),
                    int(res.worst_primitive[c]), f"{res.apex_margin[c]:.6g}"]
             row += [f"{x:.6g}" for x in res.per_primitive[c]]
-            for i in range(k):
-                row += [f"{x:.6g}" for x in params[c, i]]
-                row += [f"{x:.6g}" for x in gp[c, i]]
-                row += [f"{x:.6g}" for x in qs[i][c]]
-            w.writerow(row)
+            w.writerow(row + grip_cells[c])
+
+
+def _read_screen(path: str, scene, operation: Optional[str], ops: dict):
+    """``(candidates, margin, op_name, certified)`` from a ``jaxstab screen`` ``.npz`` (and its
+    ``.json`` summary when present); UsageError naming ``--from`` on every problem."""
+    from jaxstab import Candidates
+
+    if not os.path.isfile(path):
+        raise UsageError(f"--from: {path}: file not found (expected the .npz written by "
+                         f"jaxstab screen)")
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:   # zipfile, pickle and value errors alike: not a screen's file
+        raise UsageError(f"--from: {path}: cannot read it as .npz ({type(e).__name__}: "
+                         f"{' '.join(str(e).split())})") from None
+    need = [f"q_{i}" for i in range(scene.k)] + ["grip_pos", "grip_rot", "margin"]
+    missing = [k for k in need if k not in data]
+    if missing:
+        raise UsageError(f"--from: {path}: no array {', '.join(missing)} (expected the .npz "
+                         f"written by jaxstab screen for a scene of {scene.k} arms)")
+    dt = np.float64 if _x64() else np.float32
+    cands = Candidates(q=tuple(np.asarray(data[f"q_{i}"], dt) for i in range(scene.k)),
+                       grip_pos=np.asarray(data["grip_pos"], dt),
+                       grip_rot=np.asarray(data["grip_rot"], dt))
+    try:
+        n = scene.check_candidates(cands)
+    except ValueError as e:
+        raise UsageError(f"--from: {path} does not fit the scene: {e}") from None
+    from jaxstab._refine import face_coordinates
+    _, off = face_coordinates(scene, cands.grip_pos, cands.grip_rot)
+    if n and np.max(off) > 1e-4:
+        j, i = np.unravel_index(np.argmax(off), off.shape)
+        raise UsageError(f"--from: {path} does not fit the scene: grip {i} of candidate {j} "
+                         f"is {np.max(off):.3g} off its face (screened with another scene "
+                         f"file?)")
+    margin = np.asarray(data["margin"], np.float64)
+    if margin.shape != (n,):
+        raise UsageError(f"--from: {path}: margin has shape {margin.shape}, expected ({n},) "
+                         f"(one per candidate)")
+    # The operation the margins were screened under, from the summary next to the file.
+    screened, certified = None, False
+    js = os.path.splitext(path)[0] + ".json"
+    if os.path.isfile(js):
+        try:
+            with open(js) as f:
+                summary = json.load(f)
+            screened = summary["operation"]["name"]
+            certified = bool(summary.get("certify", False))
+        except (OSError, ValueError, KeyError, TypeError):
+            screened = None
+    if screened is not None and screened in ops:
+        if operation is not None and operation != screened:
+            raise UsageError(f"--operation: {path} was screened under '{screened}', not "
+                             f"'{operation}' (its margins pick the near misses): drop "
+                             f"--operation, or screen again under '{operation}'")
+        operation = screened
+    name = operation if operation is not None else next(iter(ops))
+    if name not in ops:
+        raise UsageError(f"--operation: no operation named {name!r} (names: "
+                         f"{', '.join(repr(k) for k in ops)})")
+    return cands, margin, name, certified
+
+
+def _x64() -> bool:
+    import jax
+    return bool(jax.config.read("jax_enable_x64"))
 
 
 def cmd_refine(args, prog: Progress) -> int:
-    if not _refine_available():
-        print("error: 'jaxstab refine' is not available in this version (jaxstab.refine is "
-              "not part of this installation yet)", file=sys.stderr)
-        return 2
-    scene, name, op, _ = _load(args.scene, args.operation)
-    cands, t_ik = sample(scene, args.n, args.seed, prog)
-    res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
-    near = np.flatnonzero((res.margin < 0) & (res.margin >= -args.window))
-    near = near[np.argsort(-res.margin[near])][:args.max]
-    if len(near) == 0:
-        print("no near misses to refine")
+    from jaxstab._plots import grip_face_coordinates
+    from jaxstab._screen import screen
+
+    if args.from_ is None:
+        _count("--n", args.n)
+    _count("--steps", args.steps)
+    _count("--max", args.max)
+    if not (math.isfinite(args.window) and args.window > 0):
+        raise UsageError(f"--window: expected a positive number, got {args.window}")
+    npz, js = _output_paths(args.out)
+    if args.csv:
+        _writable_file(args.csv, "--csv")
+    t_start = time.perf_counter()
+    if args.from_ is not None:
+        scene, _, _, ops = _load(args.scene, None)
+        cands, margin, name, from_certified = _read_screen(args.from_, scene, args.operation,
+                                                           ops)
+        op = ops[name]
+        t_ik = t_screen = 0.0
+        source = dict(kind="from", path=os.path.abspath(args.from_), certified=from_certified)
+    else:
+        scene, name, op, _ = _load(args.scene, args.operation)
+        cands, t_ik = sample(scene, args.n, args.seed, prog)
+        res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
+        margin, t_screen = res.margin, tim["total"]
+        source = dict(kind="sampled", seed=args.seed, requested=cands.n_requested,
+                      certified=True)
+    window = (margin < 0) & (margin >= -args.window)
+    found = np.flatnonzero(window)
+    found = found[np.argsort(-margin[found], kind="stable")]   # closest to stable first
+    near, skipped = found[:args.max], max(0, found.size - args.max)
+    if near.size == 0:
+        below = margin[margin < -args.window]
+        hint = (f"; the closest unstable one has margin {below.max():+.3f}: --window "
+                f"{math.ceil(-below.max() * 100) / 100:g} would include it"
+                if below.size and np.isfinite(below.max()) and below.max() > -1e30 else "")
+        print(f"no near misses to refine: none of the {cands.n} candidates has "
+              f"-{args.window:g} <= margin < 0{hint}; widen the window with --window "
+              f"(nothing written)")
         return 0
-    out, dt = _run_refine(scene, cands, op, near, prog, steps=args.steps)
+    if skipped:
+        prog.note(f"refining the {near.size} near misses closest to stable; {skipped} more in "
+                  f"the window skipped (--max {args.max})")
+    out, t_ref = _run_refine(scene, cands, op, near, prog, steps=args.steps)
     rc = out.candidates
-    arrays = {f"q_{i}": np.asarray(qi) for i, qi in enumerate(rc.q)}
-    arrays.update(index=near, grip_pos=np.asarray(rc.grip_pos), grip_rot=np.asarray(rc.grip_rot),
-                  margin=np.asarray(out.margin), initial_margin=np.asarray(out.initial_margin),
-                  history=np.asarray(out.history), improved=np.asarray(out.improved),
-                  steps_taken=np.asarray(out.steps_taken))
-    np.savez(args.out, **arrays)
-    print(f"refined {len(near)} near misses in {dt:.1f} s: {int(np.sum(out.margin >= 0))} now "
-          f"stable; median margin {np.median(out.initial_margin):+.3f} -> "
-          f"{np.median(out.margin):+.3f}; wrote {args.out}")
+    # The verdict of the refined candidates, certified like the screen's (HiGHS settles the
+    # margins in doubt, and the candidates whose status is only a bound).
+    t0 = time.perf_counter()
+    with prog.stage("certifying", None):
+        fin = screen(scene, rc, op, certify=True, progress=False)
+        fin, settled = settle_certified(scene, rc, op, fin)
+    t_cert = time.perf_counter() - t0
+    params = grip_face_coordinates(scene, rc.grip_pos, rc.grip_rot)
+
+    arrays = _candidate_arrays(rc, params)
+    arrays.update(index=near, initial_margin=np.asarray(out.initial_margin),
+                  refined_margin=np.asarray(out.margin), margin=fin.margin, stable=fin.stable,
+                  status=fin.status, history=np.asarray(out.history),
+                  improved=np.asarray(out.improved), steps_taken=np.asarray(out.steps_taken))
+    np.savez(npz, **arrays)
+    n_now = int(np.sum(fin.stable))
+    summary = dict(
+        scene=os.path.abspath(args.scene), operation=_op_json(name, op), source=source,
+        window=args.window, max=args.max, steps=args.steps,
+        candidates=cands.n,
+        near_misses=dict(in_window=int(found.size), refined=int(near.size),
+                         skipped=int(skipped)),
+        stable=n_now, stable_fraction=n_now / near.size,
+        improved=int(np.sum(out.improved)),
+        initial_margin_quantiles=_quantiles(out.initial_margin),
+        margin_quantiles=_quantiles(fin.margin),
+        status_counts=_status_counts(fin.status),
+        settled_by_highs=settled,
+        timings=dict(sampling_ik=t_ik, screen=t_screen, refine=t_ref, certify=t_cert,
+                     total=time.perf_counter() - t_start),
+        arrays={k: list(np.shape(v)) for k, v in arrays.items()},
+        device=_device_line(),
+        versions=_versions(),
+    )
+    with open(js, "w") as f:
+        json.dump(summary, f, indent=2)
+    written = [npz, js]
+    if args.csv:
+        head = ["index", "stable", "margin", "status", "initial_margin", "improved",
+                "steps_taken"]
+        grip_head, grip_cells = _candidate_columns(rc, params)
+        with open(args.csv, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(head + grip_head)
+            for j in range(near.size):
+                w.writerow([int(near[j]), int(fin.stable[j]), f"{fin.margin[j]:.6g}",
+                            _status_name(fin.status[j]), f"{out.initial_margin[j]:.6g}",
+                            int(out.improved[j]), int(out.steps_taken[j])] + grip_cells[j])
+        written.append(args.csv)
+    skip_note = (f" ({skipped} more near misses skipped: --max {args.max})" if skipped else "")
+    print(f"refined {near.size} of {found.size} near misses{skip_note} in {t_ref:.1f} s: "
+          f"{n_now} now stable (certified); median margin "
+          f"{np.median(out.initial_margin):+.3f} -> {np.median(fin.margin):+.3f}")
+    print("wrote " + ", ".join(written))
     return 0
 
 
@@ -480,20 +794,23 @@ def find_benchmarks() -> Optional[str]:
     return None
 
 
+def _last_line(text: str) -> str:
+    lines = [l.strip() for l in text.strip().splitlines() if l.strip()]
+    return lines[-1] if lines else ""
+
+
 def cmd_bench(args, prog: Progress) -> int:
-    folder = find_benchmarks()
-    if folder is None:
-        print("error: the benchmarks folder was not found: 'jaxstab bench' runs the scripts of a "
-              "repository checkout (benchmarks/*.py next to the jaxstab package), and this is an "
-              "installed package. Clone the repository and install it with pip install -e .",
-              file=sys.stderr)
-        return 2
     only = BENCHES if not args.only else tuple(s.strip() for s in args.only.split(",") if s.strip())
     bad = [b for b in only if b not in BENCHES]
-    if bad:
-        raise UsageError(f"--only: unknown benchmark {', '.join(bad)} (choose from "
-                         f"{', '.join(BENCHES)})")
-    import tempfile
+    if bad or not only:
+        raise UsageError(f"--only: unknown benchmark {', '.join(bad) or repr(args.only)} "
+                         f"(choose from {', '.join(BENCHES)})")
+    folder = find_benchmarks()
+    if folder is None:
+        raise UsageError("the benchmarks folder was not found: 'jaxstab bench' runs the "
+                         "scripts of a repository checkout (benchmarks/*.py next to the jaxstab "
+                         "package), and this is an installed package; clone the repository "
+                         "and install it with pip install -e .")
     tmp = tempfile.mkdtemp(prefix="jaxstab-bench-") if args.quick else None
     failed = []
     for b in only:
@@ -507,59 +824,97 @@ def cmd_bench(args, prog: Progress) -> int:
             p = subprocess.run(cmd, cwd=os.path.dirname(folder), capture_output=True, text=True)
         sys.stdout.write(p.stdout)
         if p.returncode != 0:
-            failed.append(b)
-            sys.stdout.write(p.stderr[-4000:])
+            # Its error output goes to a log file; the command ends with one error line.
+            log = os.path.join(tempfile.mkdtemp(prefix="jaxstab-bench-log-"), f"{b}.log")
+            with open(log, "w") as f:
+                f.write(p.stderr)
+            failed.append((b, p.returncode, _last_line(p.stderr), log))
             print(f"<== {b}: FAILED (exit {p.returncode})")
         else:
             print(f"<== {b}: {time.perf_counter() - t0:.1f} s")
         sys.stdout.flush()
     if args.quick:
         print(f"(--quick: small sizes; results written under {tmp}, benchmarks/results untouched)")
-    return 1 if failed else 0
+    if failed:
+        what = "; ".join(f"{b} (exit {rc}: {last or 'no error output'}; log {log})"
+                         for b, rc, last, log in failed)
+        raise UsageError(f"benchmark failed: {what}")
+    return 0
 
 
 # --------------------------------------------------------------------------------- parser
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one ``error: ...`` line (a UsageError), no usage block."""
+
+    def error(self, message):
+        raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except for flags and options without one."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False \
+                or action.default is argparse.SUPPRESS or "%(default)" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="jaxstab",
-        description="Screen candidate dual-arm grasps for stability under a forceful operation.")
+        description="Screen candidate grasps of one or more robot arms for stability under a "
+                    "forceful operation, and refine the near misses.")
     ap.add_argument("--version", action="store_true", help="print the version and exit")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    def add(name, help):
+        return sub.add_parser(name, help=help, description=help, formatter_class=_Formatter)
 
     def common(p, scene: bool):
         if scene:
             p.add_argument("scene", metavar="SCENE.toml", help="scene file (docs/scene_files.md)")
             p.add_argument("--operation", default=None, metavar="NAME",
                            help="operation of the scene file (default: its default_operation)")
-            p.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
         p.add_argument("--quiet", action="store_true", help="no progress output")
 
-    d = sub.add_parser("demo", help="screen the shipped default scene, print a summary, write plots")
-    d.add_argument("--n", type=int, default=2000, help="candidates to draw (default 2000)")
-    d.add_argument("--out", default="out", help="folder for the PNG plots (default ./out)")
-    d.add_argument("--seed", type=int, default=0)
+    d = add("demo", "screen the shipped default scene, print a summary, write plots")
+    d.add_argument("--n", type=int, default=2000, help="candidates to draw")
+    d.add_argument("--out", default="out", help="folder for the PNG plots")
+    d.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
     common(d, False)
 
-    s = sub.add_parser("screen", help="screen random candidates of a scene file")
+    s = add("screen", "screen random candidates of a scene file")
     common(s, True)
-    s.add_argument("--n", type=int, default=1000, help="candidates to draw (default 1000)")
+    s.add_argument("--n", type=int, default=1000, help="candidates to draw")
+    s.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
     s.add_argument("--certify", action="store_true",
                    help="exact verdicts: borderline margins re-solved by HiGHS")
     s.add_argument("--out", default="results.npz", help="arrays (.npz); the JSON summary goes "
-                   "next to it with the same stem (default results.npz)")
+                   "next to it with the same stem")
     s.add_argument("--csv", default=None, help="also write one CSV row per candidate here")
 
-    r = sub.add_parser("refine", help="screen, then refine the near misses by gradient ascent")
+    r = add("refine", "refine the near misses of a screen by gradient ascent (the screen's "
+                      "result with --from, else a new certified screen of --n candidates)")
     common(r, True)
-    r.add_argument("--n", type=int, default=1000)
+    r.add_argument("--from", dest="from_", default=None, metavar="RESULTS.npz",
+                   help="take the candidates and margins of this 'jaxstab screen' output "
+                        "instead of sampling and screening again")
+    r.add_argument("--n", type=int, default=1000, help="candidates to draw (without --from)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the candidate draw (without "
+                   "--from)")
     r.add_argument("--window", type=float, default=NEAR_MISS,
-                   help=f"near misses: -WINDOW <= margin < 0 (default {NEAR_MISS})")
-    r.add_argument("--max", type=int, default=MAX_REFINE, help="at most this many refined")
-    r.add_argument("--steps", type=int, default=100, help="optimizer steps (default 100)")
-    r.add_argument("--out", default="refined.npz")
+                   help="near misses: -WINDOW <= margin < 0")
+    r.add_argument("--max", type=int, default=MAX_REFINE,
+                   help="refine at most this many near misses, the closest to stable first "
+                        "(how many are skipped is reported)")
+    r.add_argument("--steps", type=int, default=100, help="optimizer steps")
+    r.add_argument("--out", default="refined.npz", help="arrays (.npz); the JSON summary goes "
+                   "next to it with the same stem")
+    r.add_argument("--csv", default=None, help="also write one CSV row per refined candidate")
 
-    b = sub.add_parser("bench", help="run benchmarks/{kinematics,solver,screening}.py")
+    b = add("bench", "run benchmarks/{kinematics,solver,screening}.py")
     b.add_argument("--quick", action="store_true",
                    help="small sizes, a few minutes; results go to a temporary folder")
     b.add_argument("--only", default=None, metavar="NAMES",
@@ -573,8 +928,11 @@ def main(argv=None) -> int:
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
-    except SystemExit as e:   # argparse: --help (0) or bad usage (2)
+    except SystemExit as e:   # argparse: --help (0)
         return int(e.code or 0)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.version:
         import jaxstab
         print(f"jaxstab {jaxstab.__version__}")
