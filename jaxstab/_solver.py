@@ -59,7 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab import _batching, _linalg
+from jaxstab import _batching, _linalg, _native
 from jaxstab._problem import GraspProblem, validate
 
 Array = jax.Array
@@ -100,7 +100,16 @@ class SolverOptions:
     """Options of :func:`solve_margin` and :func:`smooth_margin` (static: hashable).
 
     Attributes:
-      max_iterations: interior-point iterations at most per problem.
+      max_iterations: interior-point iterations at most per problem (``backend="jax"``).
+      backend: ``"native"``: the compiled C++ kernel (``csrc/``, through XLA's FFI): an
+        active-set method in float64 whatever the input dtype, the batch split over the
+        host's cores (``threads``); CPU only. ``"jax"``: the interior-point method written in
+        JAX, for GPUs and TPUs. ``None`` (default): ``"native"`` when JAX's default backend
+        is the CPU and the kernel is built, else ``"jax"``. :func:`smooth_margin` and the
+        contact solver always use the JAX kernels.
+      max_steps: active-set steps at most per problem (``backend="native"``); a problem
+        that reaches it ends ``MAX_ITERATIONS`` with a feasible point's margin. Random
+        dual-arm problems take 5-30.
       tolerance: duality-gap tolerance in margin units, relative to ``1 + |margin|``;
         ``None`` picks ``1e-5`` in float32 and ``1e-10`` in float64. A problem is
         ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
@@ -144,6 +153,8 @@ class SolverOptions:
 
     max_iterations: int = 40
     tolerance: Optional[float] = None
+    backend: Optional[str] = None
+    max_steps: int = 1000
     chunk_size: Optional[int] = None
     certify_tolerance: float = 1e-3
     newton_iterations: int = 50
@@ -153,6 +164,10 @@ class SolverOptions:
     threads: Optional[int] = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self):
+        if self.backend not in (None, "native", "jax"):
+            raise ValueError(f"backend: expected None, 'native' or 'jax', got {self.backend!r}")
+        if int(self.max_steps) < 1:
+            raise ValueError(f"max_steps: expected >= 1, got {self.max_steps}")
         if int(self.max_iterations) < 1:
             raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
         if self.chunk_size is not None and int(self.chunk_size) < 1:
@@ -179,6 +194,26 @@ def chunk_size_of(opts: SolverOptions, cpu: int = CPU_CHUNK,
     if opts.chunk_size is not None:
         return int(opts.chunk_size)
     return cpu if jax.default_backend() == "cpu" else accelerator
+
+
+def backend_of(opts: SolverOptions) -> str:
+    """The backend a call with ``opts`` uses: ``"native"`` or ``"jax"`` (see
+    :class:`SolverOptions`).
+
+    Raises:
+      ValueError: ``backend="native"`` where JAX's default backend is not the CPU, or where
+        the native library is not built.
+    """
+    on_cpu = jax.default_backend() == "cpu"
+    if opts.backend == "jax" or (opts.backend is None and not on_cpu):
+        return "jax"
+    if opts.backend == "native" and not on_cpu:
+        raise ValueError(f"backend='native' runs on the CPU only; JAX's default backend is "
+                         f"{jax.default_backend()!r}: use backend='jax' or None")
+    if opts.backend is None:
+        return "native" if _native.available() else "jax"
+    _native._library()   # raises NativeUnavailable with instructions when not built
+    return "native"
 
 
 @jax.tree_util.register_dataclass
@@ -1214,6 +1249,13 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wext, toff):
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(G.dtype)
+    if temperature is None and backend_of(opts) == "native":
+        native = lambda fn, arrays, chunk: _native.margin_lp(
+            *arrays, max_steps=opts.max_steps, tol=tol, threads=opts.threads)
+        arrays = (G, JT, tlo, thi, wlo, whi, wext, toff)
+        if opts.shard:
+            return _run_sharded(None, arrays, 1, native)
+        return native(None, arrays, 1)
     if temperature is None:
         fn = functools.partial(_chunk_solve, opts, tol)
     else:
@@ -1301,6 +1343,8 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
     ``INFEASIBLE``; a limit of zero width caps the margin at ``0`` (see module docstring).
     """
     opts = options if options is not None else SolverOptions()
+    if backend_of(opts) == "native" and _batching.is_concrete(problem):
+        return _solve_native_eager(problem, opts, certify)
     batch, m, n, dtype, arrays = _prepare(problem)
     total = int(np.prod(batch)) if batch else 1
     flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
@@ -1318,6 +1362,82 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
     stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
     return MarginSolution(margin=margin, stable=stable, wrenches=w, torques=torques,
                           status=status, iterations=iters)
+
+
+# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET,
+# the padding costs no solve) and cuts batches above NATIVE_MAX_CALL into calls of that size,
+# so a long-lived process compiles one small program per bucket, at most a dozen.
+NATIVE_MIN_BUCKET = 64
+NATIVE_MAX_CALL = 65536
+
+
+def native_bucket(total: int) -> int:
+    """The padded batch size of an eager native call of ``total`` problems."""
+    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _native_jit(opts: SolverOptions, threads, count, *flat):
+    """The native solve of one padded batch, without the multipliers (only the JVP rule,
+    which runs the traced path, reads them). ``threads`` is a static argument of its own:
+    ``SolverOptions`` leaves it out of its identity."""
+    opts = dataclasses.replace(opts, threads=threads)
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
+    return _native.margin_lp(*flat, max_steps=opts.max_steps, tol=tol, threads=threads,
+                             count=count)[:5]
+
+
+def _prepare_host(problem: GraspProblem):
+    """:func:`_prepare` in numpy, for concrete input: no per-shape XLA program is compiled."""
+    batch, m, n = validate(problem)
+    fields = [np.asarray(getattr(problem, f)) for f in
+              ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi", "wrench_lo",
+               "wrench_hi", "external_wrench")]
+    dtype = np.result_type(*fields)
+    if not np.issubdtype(dtype, np.floating):
+        dtype = np.dtype(jnp.result_type(float))
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
+    toff = problem.torque_offset
+    fields.append(np.zeros((n,), dtype) if toff is None else np.asarray(toff))
+    trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
+    total = int(np.prod(batch)) if batch else 1
+    flat = tuple(np.broadcast_to(f.astype(dtype, copy=False), batch + t).reshape((total,) + t)
+                 for f, t in zip(fields, trailing))
+    return batch, m, n, dtype, flat
+
+
+def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: bool):
+    """:func:`solve_margin` on concrete input with the native kernel: host-side preparation,
+    one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    batch, m, n, dtype, flat = _prepare_host(problem)
+    total = flat[0].shape[0]
+    threads = _native.default_threads() if opts.threads is None else int(opts.threads)
+    parts = []
+    for start in range(0, total, NATIVE_MAX_CALL):
+        piece = [a[start:start + NATIVE_MAX_CALL] for a in flat]
+        k = piece[0].shape[0]
+        size = native_bucket(k)
+        if size > k:
+            piece = [np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)]) for a in piece]
+        outs = _native_jit(opts, threads, np.int32(k), *piece)
+        parts.append([np.asarray(o)[:k] for o in outs])
+    if parts:
+        margin, w, torques, status, iters = (np.concatenate(p) for p in zip(*parts))
+    else:
+        margin, w, torques = (np.zeros((0,) + t, dtype) for t in ((), (m,), (n,)))
+        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    margin, w, torques, status, iters = (
+        margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
+        status.reshape(batch), iters.reshape(batch))
+    if certify:
+        arrays = tuple(a.reshape(batch + a.shape[1:]) for a in flat)
+        margin, w, torques, status = (np.asarray(x) for x in _certify(
+            problem, arrays, jnp.asarray(margin), jnp.asarray(w), jnp.asarray(torques),
+            jnp.asarray(status), opts))
+    stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
+    return MarginSolution(margin=jnp.asarray(margin), stable=jnp.asarray(stable),
+                          wrenches=jnp.asarray(w), torques=jnp.asarray(torques),
+                          status=jnp.asarray(status), iterations=jnp.asarray(iters))
 
 
 def certify_indices(margin, status, tolerance) -> np.ndarray:

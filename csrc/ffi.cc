@@ -1,0 +1,178 @@
+// XLA FFI handlers of the native kernels (typed API, headers from jax.ffi.include_dir()).
+//
+// jaxstab_margin_lp_f32 / _f64: the grasp-margin LP of a whole batch. Inputs, batch-first,
+// every leading axis a batch axis (vmap's "broadcast_all" adds them):
+//   G (..., 6, m), JT (..., n, m), torque_lo, torque_hi (..., n), wrench_lo, wrench_hi (..., m),
+//   external_wrench (..., 6), torque_offset (..., n), count (): int32, the leading problems to
+//   solve (the others are padding; their outputs are zero)
+// Outputs: margin (...), wrenches (..., m), torques (..., n), status (...) int32,
+//   steps (...) int32, pu, pl (..., n + m), y (..., 6).
+// Attributes: max_steps (int64), tol (float64), threads (int64: 0 picks the core count).
+//
+// The batch is split into contiguous parts, one per thread; each problem is solved on its
+// own in double precision, so answers do not depend on the thread count, bit for bit.
+
+#include <algorithm>
+#include <cstdint>
+#include <limits>
+#include <string>
+#include <thread>
+#include <type_traits>
+#include <vector>
+
+#include "margin_lp.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// Problems per thread below which another thread is not worth its start-up (~20-50 us).
+constexpr int64_t kMinPerThread = 64;
+
+template <typename T>
+void SolveRange(int64_t begin, int64_t end, int m, int n, const jaxstab::LpConfig& cfg,
+                const T* G, const T* JT, const T* tlo, const T* thi, const T* wlo,
+                const T* whi, const T* wext, const T* toff, T* margin, T* w, T* torques,
+                int32_t* status, int32_t* steps, T* pu, T* pl, T* y) {
+  jaxstab::Workspace ws(m, n);
+  const int p = n + m;
+  const T floor = std::numeric_limits<T>::lowest();
+  for (int64_t b = begin; b < end; ++b) {
+    std::copy(G + b * 6 * m, G + (b + 1) * 6 * m, ws.G.begin());
+    std::copy(JT + b * n * m, JT + (b + 1) * n * m, ws.JT.begin());
+    std::copy(tlo + b * n, tlo + (b + 1) * n, ws.lo.begin());
+    std::copy(wlo + b * m, wlo + (b + 1) * m, ws.lo.begin() + n);
+    std::copy(thi + b * n, thi + (b + 1) * n, ws.hi.begin());
+    std::copy(whi + b * m, whi + (b + 1) * m, ws.hi.begin() + n);
+    std::copy(wext + b * 6, wext + (b + 1) * 6, ws.wext.begin());
+    std::copy(toff + b * n, toff + (b + 1) * n, ws.toff.begin());
+    ws.Solve(cfg);
+    // A margin rounded to T never exceeds the double value by more than half an ulp; the
+    // floor (the dtype's lowest value) marks INFEASIBLE and INVALID_INPUT.
+    margin[b] = std::isfinite(ws.margin) ? static_cast<T>(ws.margin) : floor;
+    status[b] = ws.status;
+    steps[b] = ws.steps;
+    std::copy(ws.w.begin(), ws.w.end(), w + b * m);
+    std::copy(ws.torques.begin(), ws.torques.end(), torques + b * n);
+    std::copy(ws.pu.begin(), ws.pu.end(), pu + b * p);
+    std::copy(ws.pl.begin(), ws.pl.end(), pl + b * p);
+    std::copy(ws.y.begin(), ws.y.end(), y + b * 6);
+  }
+}
+
+template <ffi::DataType DT>
+ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> tlo,
+                        ffi::Buffer<DT> thi, ffi::Buffer<DT> wlo, ffi::Buffer<DT> whi,
+                        ffi::Buffer<DT> wext, ffi::Buffer<DT> toff, ffi::Buffer<ffi::S32> count,
+                        ffi::ResultBuffer<DT> margin, ffi::ResultBuffer<DT> w,
+                        ffi::ResultBuffer<DT> torques, ffi::ResultBuffer<ffi::S32> status,
+                        ffi::ResultBuffer<ffi::S32> steps, ffi::ResultBuffer<DT> pu,
+                        ffi::ResultBuffer<DT> pl, ffi::ResultBuffer<DT> y, int64_t max_steps,
+                        double tol, int64_t threads) {
+  using T = ffi::NativeType<DT>;
+  const auto gd = G.dimensions();
+  const auto jd = JT.dimensions();
+  if (gd.size() < 2 || gd[gd.size() - 2] != 6 || gd[gd.size() - 1] < 6 ||
+      gd[gd.size() - 1] % 6 != 0)
+    return ffi::Error::InvalidArgument("grasp_matrix: expected shape (..., 6, 6k)");
+  const int64_t m = gd[gd.size() - 1];
+  if (jd.size() < 2 || jd[jd.size() - 1] != m)
+    return ffi::Error::InvalidArgument("jacobian_t: expected shape (..., n, 6k)");
+  const int64_t n = jd[jd.size() - 2];
+  const int64_t batch = static_cast<int64_t>(G.element_count()) / (6 * m);
+  const int64_t p = n + m;
+  auto expect = [batch](size_t count, int64_t per, const char* name) -> std::string {
+    if (static_cast<int64_t>(count) != batch * per)
+      return std::string(name) + ": element count does not match the batch";
+    return std::string();
+  };
+  for (const std::string& e :
+       {expect(JT.element_count(), n * m, "jacobian_t"), expect(tlo.element_count(), n, "torque_lo"),
+        expect(thi.element_count(), n, "torque_hi"), expect(wlo.element_count(), m, "wrench_lo"),
+        expect(whi.element_count(), m, "wrench_hi"), expect(wext.element_count(), 6, "external_wrench"),
+        expect(toff.element_count(), n, "torque_offset"), expect(margin->element_count(), 1, "margin"),
+        expect(w->element_count(), m, "wrenches"), expect(torques->element_count(), n, "torques"),
+        expect(status->element_count(), 1, "status"), expect(steps->element_count(), 1, "steps"),
+        expect(pu->element_count(), p, "pu"), expect(pl->element_count(), p, "pl"),
+        expect(y->element_count(), 6, "y")})
+    if (!e.empty()) return ffi::Error::InvalidArgument(e);
+  if (max_steps < 1) return ffi::Error::InvalidArgument("max_steps: expected >= 1");
+  // `count`: a scalar naming how many leading problems to solve (the rest are padding that
+  // keeps the number of compiled shapes small; their outputs are zero). Any other shape (vmap
+  // broadcasts it) means the whole batch.
+  int64_t solve = batch;
+  if (count.element_count() == 1) solve = std::max<int64_t>(0, std::min<int64_t>(batch, count.typed_data()[0]));
+  if (solve < batch) {
+    auto zero = [&](auto* out, int64_t per) {
+      std::fill(out + solve * per, out + batch * per, 0);
+    };
+    zero(margin->typed_data(), 1);
+    zero(w->typed_data(), m);
+    zero(torques->typed_data(), n);
+    zero(status->typed_data(), 1);
+    zero(steps->typed_data(), 1);
+    zero(pu->typed_data(), p);
+    zero(pl->typed_data(), p);
+    zero(y->typed_data(), 6);
+  }
+  if (solve == 0) return ffi::Error::Success();
+
+  jaxstab::LpConfig cfg;
+  cfg.max_steps = max_steps;
+  cfg.tol = tol;
+  cfg.eps_in = std::numeric_limits<T>::epsilon();
+  cfg.tiny_in = std::numeric_limits<T>::min();
+
+  int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
+  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
+  auto run = [&](int64_t begin, int64_t end) {
+    SolveRange<T>(begin, end, static_cast<int>(m), static_cast<int>(n), cfg, G.typed_data(),
+                  JT.typed_data(), tlo.typed_data(), thi.typed_data(), wlo.typed_data(),
+                  whi.typed_data(), wext.typed_data(), toff.typed_data(), margin->typed_data(),
+                  w->typed_data(), torques->typed_data(), status->typed_data(),
+                  steps->typed_data(), pu->typed_data(), pl->typed_data(), y->typed_data());
+  };
+  std::vector<std::thread> pool;
+  pool.reserve(static_cast<size_t>(nt - 1));
+  const int64_t per = (solve + nt - 1) / nt;
+  for (int64_t t = 1; t < nt; ++t) {
+    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
+    if (begin < end) pool.emplace_back(run, begin, end);
+  }
+  run(0, std::min(solve, per));
+  for (auto& th : pool) th.join();
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+// The binding of one dtype's handler (a macro: the builder's member templates take no
+// dependent type arguments without `template` noise).
+#define JAXSTAB_MARGIN_LP_BINDING(DT)          \
+  ffi::Ffi::Bind()                             \
+      .Arg<ffi::Buffer<DT>>() /* G */          \
+      .Arg<ffi::Buffer<DT>>() /* JT */         \
+      .Arg<ffi::Buffer<DT>>() /* torque_lo */  \
+      .Arg<ffi::Buffer<DT>>() /* torque_hi */  \
+      .Arg<ffi::Buffer<DT>>() /* wrench_lo */  \
+      .Arg<ffi::Buffer<DT>>() /* wrench_hi */  \
+      .Arg<ffi::Buffer<DT>>() /* wext */       \
+      .Arg<ffi::Buffer<DT>>() /* toff */       \
+      .Arg<ffi::Buffer<ffi::S32>>() /* count */ \
+      .Ret<ffi::Buffer<DT>>() /* margin */     \
+      .Ret<ffi::Buffer<DT>>() /* wrenches */   \
+      .Ret<ffi::Buffer<DT>>() /* torques */    \
+      .Ret<ffi::Buffer<ffi::S32>>()            \
+      .Ret<ffi::Buffer<ffi::S32>>()            \
+      .Ret<ffi::Buffer<DT>>() /* pu */         \
+      .Ret<ffi::Buffer<DT>>() /* pl */         \
+      .Ret<ffi::Buffer<DT>>() /* y */          \
+      .Attr<int64_t>("max_steps")              \
+      .Attr<double>("tol")                     \
+      .Attr<int64_t>("threads")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabMarginLpF32, MarginLpImpl<ffi::F32>,
+                              JAXSTAB_MARGIN_LP_BINDING(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabMarginLpF64, MarginLpImpl<ffi::F64>,
+                              JAXSTAB_MARGIN_LP_BINDING(ffi::F64));

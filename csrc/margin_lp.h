@@ -1,0 +1,128 @@
+// The grasp-margin LP of one problem, in double precision: setup and an active-set solver.
+//
+// The LP (DESIGN.md, "The grasp margin"), for bounds lo <= v <= hi with half-width r:
+//
+//     maximize s  over (w, s)
+//     subject to  G w + w_ext = 0
+//                 tau_lo + s r_tau <= J^T w + tau_offset <= tau_hi - s r_tau
+//                 w_lo   + s r_w   <= w                  <= w_hi   - s r_w
+//                 s <= 1
+//
+// is brought into the same normalized form as the JAX kernel (jaxstab/_solver.py):
+// every limit row is divided by its half-width sigma_i = max(r_i, delta_i), the wrench
+// variables are expressed in units of their box half-widths, the balance rows are scaled
+// to unit norm, and a Householder QR of the normalized G^T gives an orthonormal null-space
+// basis U and the least-norm particular solution, so that w = w_p + sigma_w U z and the LP
+// has only inequalities in x = (z, s):
+//
+//     maximize s   subject to   B_i z + s <= hu_i,   -B_i z + s <= hl_i,   s <= 1.
+//
+// It is solved by a primal active-set method (a simplex method that starts from an
+// interior point): from z = 0 and s at the tightest right-hand side, it moves along the
+// projection of the objective onto the null space of the working set's rows until a
+// constraint blocks, adds that constraint, and at a point where the objective lies in
+// the span of the working set drops the constraint of most negative multiplier (Bland's
+// rule after a run of degenerate steps, so it cannot cycle). At the optimum the
+// multipliers are exact (dual feasible to round-off) and the returned margin is the exact
+// slack margin of the final z, the value of a feasible point.
+//
+// Nothing here knows of XLA; ffi.cc binds it. Every buffer belongs to one Workspace, sized
+// once for the problem dimensions (m grip-wrench variables, n joint torques), so one solve
+// allocates nothing.
+
+#ifndef JAXSTAB_MARGIN_LP_H_
+#define JAXSTAB_MARGIN_LP_H_
+
+#include <cstdint>
+#include <vector>
+
+namespace jaxstab {
+
+// Status codes, the same numbers as jaxstab.Status.
+enum Status : int32_t {
+  kConverged = 0,
+  kMaxIterations = 1,
+  kRankDeficient = 2,
+  kInfeasible = 3,
+  kInvalidInput = 4,
+  kNumericalError = 5,
+};
+
+struct LpConfig {
+  int64_t max_steps = 500;  // active-set steps at most
+  double tol = 1e-10;       // certificate tolerance, margin units, relative to 1 + |margin|
+  double eps_in = 2.220446049250313e-16;    // machine epsilon of the input dtype
+  double tiny_in = 2.2250738585072014e-308; // smallest normal number of the input dtype
+};
+
+// One problem's data (input, converted to double), working arrays and answers.
+struct Workspace {
+  Workspace(int m, int n);
+
+  int m, n, p, d, nv, nc;
+  // input, batch-first layout of one problem
+  std::vector<double> G;     // (6, m) row-major
+  std::vector<double> JT;    // (n, m) row-major
+  std::vector<double> lo, hi;  // (p): torque rows first, then wrench rows
+  std::vector<double> wext;  // (6)
+  std::vector<double> toff;  // (n)
+  bool invalid = false;
+
+  // setup
+  std::vector<double> sigma;  // (p)
+  std::vector<double> rs;     // (6) balance row scales
+  std::vector<double> cols;   // (6, m): columns of G_n^T, overwritten by the QR
+  std::vector<double> hv;     // (6, m): Householder vectors
+  std::vector<double> hscale; // (6)
+  std::vector<double> R;      // (6, 6) row-major, upper triangular
+  std::vector<double> en;     // (6)
+  std::vector<double> U;      // (d, m): null-space basis, column a at U[a * m]
+  std::vector<double> Q1;     // (6, m): first six columns of Q
+  std::vector<double> up;     // (m): particular solution, u units
+  std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]
+  std::vector<double> hu, hl; // (p)
+  std::vector<double> rnorm;  // (p): norms of (B_i, 1)
+  double rank_tol = 0.0;
+  bool rank_deficient = false, inconsistent = false;
+
+  // active set
+  std::vector<double> x;      // (nv) = (z, s)
+  std::vector<double> slack;  // (nc)
+  std::vector<double> rate;   // (nc)
+  std::vector<int> work;      // working set, at most nv constraint indices
+  int nw = 0;                 // its size
+  std::vector<char> in_work;  // (nc)
+  std::vector<double> Qw;     // (nv, nv): orthonormal basis of the working rows, row k = vector k
+  std::vector<double> Rw;     // (nv, nv): row-major upper triangular
+  std::vector<double> lam;    // (nv): multipliers of the working set
+  std::vector<double> row;    // (nv) scratch
+  std::vector<double> dir;    // (nv) scratch
+
+  // answers (double)
+  double margin = 0.0;
+  int32_t status = kConverged;
+  int32_t steps = 0;
+  std::vector<double> w;        // (m)
+  std::vector<double> torques;  // (n)
+  std::vector<double> pu, pl;   // (p): multipliers of the upper and lower rows
+  std::vector<double> y;        // (6): multipliers of the balance
+
+  // Validates the loaded input (finite, lo <= hi), sets up and solves; fills the answers.
+  void Solve(const LpConfig& cfg);
+
+ private:
+  void CheckInput();
+  void Setup(const LpConfig& cfg);
+  void ActiveSet(const LpConfig& cfg);
+  void Answers(const LpConfig& cfg, bool have_multipliers);
+  void ConstraintRow(int j, double* out) const;
+  double Rhs(int j) const;
+  bool AddToBasis(int j);
+  void RebuildBasis();
+  void SolveMultipliers();
+  double SlackMargin() const;
+};
+
+}  // namespace jaxstab
+
+#endif  // JAXSTAB_MARGIN_LP_H_

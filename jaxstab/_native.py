@@ -1,0 +1,98 @@
+"""The native CPU kernels (``csrc/``), called through XLA's foreign function interface.
+
+The compiled library ``jaxstab/_native_lib`` (built by the package's own build, ``setup.py``)
+exports typed XLA FFI handlers; they are registered with :func:`jax.ffi.register_ffi_target`
+on first use and called with :func:`jax.ffi.ffi_call`, so ``jit``, ``vmap`` (one call over the
+whole batch), ``grad`` and ``jvp`` (through the solver's custom JVP rule, which stays in JAX)
+and ``shard_map`` over host devices all work.
+
+:func:`margin_lp` solves the grasp-margin LP of a flat batch in double precision with an
+active-set method (``csrc/margin_lp.h`` explains it), the batch split over the host's cores.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.util
+import os
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_TARGETS = {np.dtype(np.float32): ("jaxstab_margin_lp_f32", "JaxstabMarginLpF32"),
+            np.dtype(np.float64): ("jaxstab_margin_lp_f64", "JaxstabMarginLpF64")}
+
+
+class NativeUnavailable(RuntimeError):
+    """The native library was not built (or cannot be loaded) in this installation."""
+
+
+@functools.lru_cache(maxsize=None)
+def _library() -> ctypes.CDLL:
+    spec = importlib.util.find_spec("jaxstab._native_lib")
+    if spec is None or spec.origin is None or not os.path.exists(spec.origin):
+        raise NativeUnavailable(
+            "jaxstab's native kernels are not built in this installation: reinstall with "
+            "`pip install -e .` (needs a C++17 compiler), or pass "
+            "SolverOptions(backend='jax')")
+    lib = ctypes.cdll.LoadLibrary(spec.origin)
+    for name, symbol in _TARGETS.values():
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)),
+                                    platform="cpu")
+    return lib
+
+
+def available() -> bool:
+    """Whether the native kernels can be loaded."""
+    try:
+        _library()
+    except (NativeUnavailable, OSError):
+        return False
+    return True
+
+
+def default_threads() -> int:
+    """Threads a native call uses by default: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: float,
+              threads: Optional[int] = None, count=None):
+    """The grasp-margin LP of a flat batch (every array batch-first, one dtype).
+
+    Args:
+      G: ``(N, 6, m)``; JT: ``(N, n, m)``; tlo, thi, toff: ``(N, n)``; wlo, whi: ``(N, m)``;
+        wext: ``(N, 6)``. float32 or float64 (solved in float64 either way).
+      max_steps: active-set steps at most per problem.
+      tol: certificate tolerance of ``CONVERGED`` (margin units, relative to ``1 + |margin|``).
+      threads: threads of the call (``None``: :func:`default_threads`).
+      count: int32 scalar (may be traced): solve only the first ``count`` problems, the rest
+        being padding whose outputs are zero; ``None``: all ``N``.
+
+    Returns:
+      ``(margin, wrenches, torques, status, steps, pu, pl, y)``: shapes ``(N,)``, ``(N, m)``,
+      ``(N, n)``, ``(N,)`` int32, ``(N,)`` int32, ``(N, n + m)`` twice and ``(N, 6)``: the
+      multipliers of the upper and lower limit rows and of the balance (the JVP rule's input).
+    """
+    _library()
+    dtype = np.dtype(G.dtype)
+    if dtype not in _TARGETS:
+        raise ValueError(f"native kernel: expected float32 or float64 data, got {dtype}")
+    n_batch, _, m = G.shape
+    n = JT.shape[-2]
+    p = n + m
+    f = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)
+    i = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)
+    out_types = (f(n_batch), f(n_batch, m), f(n_batch, n), i(n_batch), i(n_batch),
+                 f(n_batch, p), f(n_batch, p), f(n_batch, 6))
+    call = jax.ffi.ffi_call(_TARGETS[dtype][0], out_types, vmap_method="broadcast_all")
+    nthreads = default_threads() if threads is None else int(threads)
+    count = jnp.asarray(n_batch if count is None else count, jnp.int32)
+    return call(G, JT, tlo, thi, wlo, whi, wext, toff, count, max_steps=np.int64(max_steps),
+                tol=np.float64(tol), threads=np.int64(nthreads))

@@ -1,0 +1,37 @@
+"""Builds the native CPU kernels (csrc/) into ``jaxstab/_native_lib``; pyproject.toml holds the rest.
+
+The kernels are C++17 with no dependency beyond the compiler: the XLA FFI headers come from
+the ``jaxlib`` wheel (a build requirement in pyproject.toml). The library is loaded with
+``ctypes`` and its handlers registered with ``jax.ffi`` (``jaxstab/_native.py``); it is not a
+Python extension module, only built and placed like one.
+"""
+
+import os
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+class BuildNative(build_ext):
+    def build_extensions(self):
+        import jaxlib  # the XLA FFI headers (jax.ffi.include_dir() points at the same folder)
+
+        include = os.path.join(os.path.dirname(jaxlib.__file__), "include")
+        for ext in self.extensions:
+            ext.extra_compile_args = ["-isystem", include] + ext.extra_compile_args
+        super().build_extensions()
+
+    def get_export_symbols(self, ext):  # no PyInit_: the library is loaded with ctypes
+        return []
+
+
+native = Extension(
+    "jaxstab._native_lib",
+    sources=["csrc/margin_lp.cc", "csrc/ffi.cc"],
+    depends=["csrc/margin_lp.h"],
+    language="c++",
+    extra_compile_args=["-std=c++17", "-O3", "-Wall", "-Wextra", "-fno-math-errno"],
+    extra_link_args=["-pthread"],
+)
+
+setup(ext_modules=[native], cmdclass={"build_ext": BuildNative})
