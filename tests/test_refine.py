@@ -152,3 +152,9 @@ def test_bad_inputs(scene, near_misses):
                              grip_rot=near_misses.grip_rot)
     with pytest.raises(ValueError, match="candidates"):
         jaxstab.refine(scene, off, progress=False)
+    q1 = np.array(near_misses.q[1])
+    q1[2, 4] = np.nan
+    nan = jaxstab.Candidates(q=(near_misses.q[0], q1), grip_pos=near_misses.grip_pos,
+                             grip_rot=near_misses.grip_rot)
+    with pytest.raises(ValueError, match=r"candidates\.q\[1\]: .*NaN.*\(indices 2\)"):
+        jaxstab.refine(scene, nan, progress=False)

@@ -2,8 +2,10 @@
 a closed-form case, bad inputs."""
 
 import math
+import warnings
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -247,3 +249,86 @@ def test_bad_inputs_raise(board):
         scene.grasp_problems(c, "drill")
     with pytest.raises(ValueError, match="n"):
         scene.sample_candidates(0, jax.random.PRNGKey(0))
+
+
+# ------------------------------------------------------------------------------ input checks
+
+def test_roll_range_in_degrees_is_refused():
+    face = dict(centre=[0, 0, 0], normal=[0, 0, 1], u=[1, 0, 0], half_size=[0.1, 0.1])
+    with pytest.raises(ValueError, match=r"roll_range: .*radians.*got \(-45\.0, 45\.0\)") as e:
+        Face(**face, roll_range=(-45, 45))
+    assert "-0.7854" in str(e.value)   # the radians the user probably meant
+    with pytest.raises(ValueError, match="roll_range"):
+        Face(**face, roll_range=(0.0, 7.0))           # more than a full turn
+    # A full turn either way, and ranges off zero within a turn, are radians and accepted.
+    assert Face(**face, roll_range=(-math.pi, math.pi)).roll_range == (-math.pi, math.pi)
+    assert Face(**face, roll_range=(3.0, 6.0)).roll_range == (3.0, 6.0)
+
+
+def test_nan_candidates_are_named_by_screen(board):
+    scene, c = board
+    q0 = np.array(c.q[0])
+    q0[3, 2] = np.nan
+    q0[5, 0] = np.inf
+    bad = jaxstab.Candidates(q=(q0, c.q[1]), grip_pos=c.grip_pos, grip_rot=c.grip_rot)
+    with pytest.raises(ValueError, match=r"candidates\.q\[0\]: .*2 of 64 candidates "
+                                         r"\(indices 3, 5\)"):
+        jaxstab.screen(scene, bad, progress=False)
+    gp = np.array(c.grip_pos)
+    gp[7, 1, 0] = np.nan
+    bad = jaxstab.Candidates(q=c.q, grip_pos=gp, grip_rot=c.grip_rot)
+    with pytest.raises(ValueError, match=r"candidates\.grip_pos: .*\(indices 7\)"):
+        jaxstab.screen(scene, bad, progress=False)
+
+
+def test_nan_candidates_inside_jit_give_a_status_not_nan(board):
+    """Traced candidates are not checked: the solver's INVALID_INPUT status marks them, with
+    the dtype's lowest finite margin (never NaN, never a plausible margin), and the good
+    candidates of the same batch are unaffected."""
+    scene, c = board
+    sub = c[np.arange(4)]
+    q0 = np.array(sub.q[0])
+    q0[1, 2] = np.nan
+    op = ForcefulOperation([0, 0, 0.015], [0, 0, -20.0])
+
+    @jax.jit
+    def margins(q0, q1):
+        cand = jaxstab.Candidates(q=(q0, q1), grip_pos=sub.grip_pos, grip_rot=sub.grip_rot)
+        sol = jaxstab.solve_margin(scene.grasp_problems(cand, op))
+        return sol.margin, sol.status
+
+    m, st = (np.asarray(x) for x in margins(jnp.asarray(q0), sub.q[1]))
+    m, st = m.reshape(4), st.reshape(4)
+    assert st[1] == jaxstab.Status.INVALID_INPUT
+    assert m[1] == np.finfo(m.dtype).min
+    assert np.all(np.isfinite(m))
+    good = jaxstab.solve_margin(scene.grasp_problems(sub[np.array([0, 2, 3])], op))
+    np.testing.assert_allclose(m[[0, 2, 3]], np.asarray(good.margin).reshape(3), atol=1e-5)
+
+
+def test_torque_limit_checks(board):
+    scene, _ = board
+    arm = scene.arms[0]
+    lo, hi = arm.torque_limits
+    nan_hi = hi.copy()
+    nan_hi[2] = np.nan
+    r = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(lo, nan_hi))
+    with pytest.raises(ValueError) as e:
+        scene.replace(arms=(r, scene.arms[1]))
+    msg = str(e.value)
+    assert msg.startswith("arms[0].torque_limits:") and "NaN" in msg
+    assert arm.joint_names[2] in msg and "gives no torque limits" not in msg
+    # A range that excludes zero torque (lo < hi < 0, or 0 < lo < hi) is legal but suspicious.
+    for a, b in ((-5.0, -1.0), (1.0, 5.0)):
+        lo2, hi2 = lo.copy(), hi.copy()
+        lo2[1], hi2[1] = a, b
+        r = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(lo2, hi2))
+        with pytest.warns(UserWarning, match=rf"arms\[0\].*{arm.joint_names[1]}.*excludes zero"):
+            scene.replace(arms=(r, scene.arms[1]))
+    # Limits that include zero (even one-sided, lo = 0) give no warning.
+    lo3 = lo.copy()
+    lo3[1] = 0.0
+    r = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(lo3, hi))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scene.replace(arms=(r, scene.arms[1]))
