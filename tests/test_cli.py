@@ -1,7 +1,9 @@
 """The command line end to end on small sizes, scene files (the shipped one against
 ``dual_arm_board()``, and every kind of bad file), the plots, and the progress output."""
 
+import contextlib
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -9,6 +11,7 @@ import re
 import shutil
 import subprocess
 import sys
+import textwrap
 
 import jax
 import numpy as np
@@ -27,6 +30,33 @@ def run_cli(capsys, *argv):
     code = _cli.main(list(argv))
     out, err = capsys.readouterr()
     return code, out, err
+
+
+def run_quiet(*argv):
+    """``_cli.main`` with stdout and stderr captured (for module-scoped fixtures)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = _cli.main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def one_error_line(code, out, err):
+    """The command failed as a usage error: exit 2, one ``error:`` line, no traceback."""
+    assert code == 2, (code, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in out + err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def screened(tmp_path_factory):
+    """One certified ``jaxstab screen`` of N candidates: ``(folder, code, stdout, stderr)``."""
+    folder = tmp_path_factory.mktemp("screen")
+    code, out, err = run_quiet("screen", default_scene_path(), "--n", N, "--out",
+                               folder / "res" / "r.npz", "--csv", folder / "r.csv", "--seed", 2,
+                               "--certify", "--operation", "drill")
+    return folder, code, out, err
 
 
 @pytest.fixture
@@ -98,6 +128,23 @@ def test_toml_default_scene_equals_dual_arm_board():
     ("gravity = true ", 'gravity = "yes"', "gravity", "expected true, false or a list"),
     ("mass = 2.5", "mass = 2.5\ncolour = \"red\"", "object.colour", "unknown key"),
     ("[object]", "[objet]", "object.mass", "missing"),
+    # a misspelt required key is named as unknown, with the key it stands for
+    ("half_angle_deg = 12.0", "half_angle = 12.0", "operation.drill.half_angle",
+     "unknown key; did you mean 'half_angle_deg'?"),
+    ("mass = 2.5", "mas = 2.5", "object.mas", "unknown key; did you mean 'mass'?"),
+    # a misspelt optional key: the close known key is suggested
+    ("n_primitives = 8", "n_primitive = 8", "operation.drill.n_primitive",
+     "unknown key (did you mean 'n_primitives'?"),
+    # torque_max of the wrong length: the arm's joint count
+    ('tool = "left_tool"  ', 'tool = "left_tool"\ntorque_max = [87.0, 87.0, 87.0]\n#',
+     "robot[0].torque_max", "torque_max needs 7 numbers for this arm"),
+    # top-level keys after a table header land in that table: say so
+    ("mass = 2.5", "mass = 2.5\ngravity = false", "object.gravity",
+     "top-level keys must come before the first table"),
+    ('tool = "right_tool"', 'tool = "right_tool"\ndefault_operation = "drill"',
+     "robot[1].default_operation", "comes after the [[robot]] table header"),
+    ("roll_deg = [-45.0, 45.0]", "roll_deg = [-45.0, 400.0]", "object.face[0].roll_deg",
+     "each within [-360, 360]"),
 ])
 def test_bad_scene_file_message(capsys, scene_dir, old, new, key, problem):
     path = edited(scene_dir, old, new)
@@ -110,6 +157,167 @@ def test_bad_scene_file_message(capsys, scene_dir, old, new, key, problem):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {path}: key '{key}': "), err
     assert problem in lines[0] and "Traceback" not in err + out
+
+
+REFUSED_ORIENTATIONS = ("rpy", "quat", "quaternion", "rot", "euler")
+
+
+@pytest.mark.parametrize("spelling", REFUSED_ORIENTATIONS)
+@pytest.mark.parametrize("table, old, new", [
+    ("object", "rpy_deg = [0.0, 0.0, 0.0]", "{} = [0.0, 0.0, 0.0]"),
+    ("robot[0].base", 'face = "left_end"  ', 'face = "left_end"\nbase = {{ pos = [0.0, 0.0, 0.0], '
+     '{} = [0.0, 0.0, 0.0] }}\n#'),
+    ("robot[1].tool_offset", 'face = "right_end"', 'face = "right_end"\ntool_offset = {{ pos = '
+     '[0.0, 0.0, 0.01], {} = [0.0, 0.0, 0.0] }}'),
+])
+def test_refused_orientation_spellings(capsys, scene_dir, spelling, table, old, new):
+    """Every pose table refuses the other orientation spellings, pointing to rpy_deg."""
+    path = edited(scene_dir, old, new.format(spelling))
+    with pytest.raises(SceneFileError) as e:
+        load_scene(path)
+    assert e.value.key == f"{table}.{spelling}", str(e.value)
+    assert "rpy_deg = [roll, pitch, yaw]" in e.value.problem and "degrees" in e.value.problem
+    line = one_error_line(*run_cli(capsys, "screen", path, "--n", "4", "--quiet"))
+    assert line.startswith(f"error: {path}: key '{table}.{spelling}': ")
+
+
+EVERY_KEY = textwrap.dedent("""\
+    gravity = false
+    default_operation = "press"
+
+    [[robot]]
+    file = "dual_panda.xml"
+    tool = "left_tool"
+    face = "left_end"
+    tool_offset = { pos = [0.0, 0.0, 0.02], rpy_deg = [0.0, 0.0, 90.0] }
+    torque_max = 40.0
+
+    [[robot]]
+    file = "dual_panda.xml"
+    tool = "right_tool"
+    face = "right_end"
+    base = { pos = [0.0, 0.0, 0.05], rpy_deg = [0.0, 0.0, 180.0] }
+    torque_max = [80.0, 81.0, 82.0, 83.0, 10.0, 11.0, 12.0]
+    grip = { force_max = [30.0, 60.0, 30.0], torque_max = [1.0, 0.5, 1.0] }
+
+    [object]
+    pos = [0.4, 0.0, 0.25]
+    rpy_deg = [90.0, 0.0, 0.0]
+    mass = 1.5
+    size = [0.3, 0.6, 0.03]
+    com = [0.01, 0.0, 0.0]
+    ref_point = [0.0, 0.02, 0.0]
+
+    [[object.face]]
+    name = "left_end"
+    side = "-y"
+    half_size = [0.1, 0.0]
+    offset = [0.02, 0.0]
+    roll_deg = [-30.0, 60.0]
+
+    [[object.face]]
+    name = "right_end"
+    centre = [0.0, 0.3, 0.0]
+    normal = [0.0, 2.0, 0.0]
+    u = [1.0, 0.0, 0.0]
+    half_size = [0.05, 0.01]
+
+    [grip]
+    force_max = [35.0, 70.0, 35.0]
+    torque_max = [1.5, 1.0, 1.5]
+
+    [operation.drill]
+    type = "conic"
+    point = [0.0, 0.0, 0.015]
+    axis = [0.0, 0.0, -2.0]
+    magnitude = 40.0
+    half_angle_deg = 10.0
+    n_primitives = 6
+
+    [operation.press]
+    type = "idealized"
+    point = [0.05, 0.0, 0.015]
+    force = [0.0, 0.0, -30.0]
+
+    [ik]
+    iterations = 33
+    restarts = 2
+    tol = 2e-5
+    """)
+
+
+def _documented_keys() -> set:
+    """Every key of the tables in docs/scene_files.md (first column, in backticks)."""
+    doc = os.path.join(os.path.dirname(__file__), os.pardir, "docs", "scene_files.md")
+    keys = set()
+    for line in open(doc):
+        if line.startswith("| `"):
+            keys |= set(re.findall(r"`([a-z_]+)`", line.split("|")[1]))
+    return keys
+
+
+def test_every_documented_scene_key_is_loaded(scene_dir):
+    """One file with every documented key, each checked in the loaded scene."""
+    from jaxstab import _scenefile
+    from jaxstab._scenefile import rpy_deg_to_matrix
+
+    written = set(re.findall(r"^(\w+) = |[{,] (\w+) = ", EVERY_KEY, re.M))
+    written = {a or b for a, b in written}
+    documented = _documented_keys()
+    assert len(documented) > 30 and documented <= written, documented - written
+    assert documented <= _scenefile._ALL_KEYS   # the loader knows every documented key
+    (scene_dir / "every.toml").write_text(EVERY_KEY)
+    scene, ops = load_scene(scene_dir / "every.toml")
+    ref, _ = load_scene(default_scene_path())
+
+    assert scene.gravity is False and list(ops) == ["press", "drill"]
+    assert scene.default_operation() is ops["press"]
+    # tool_offset: the tool point moves 2 cm along the tool's z, the frame turns 90 deg about it
+    q = jax.numpy.asarray(ref.arms[0].q_ref[None], jax.numpy.float32)
+    p0, r0 = (np.asarray(x[0], np.float64) for x in ref.arms[0].fk(q))
+    p1, r1 = (np.asarray(x[0], np.float64) for x in scene.arms[0].fk(q))
+    np.testing.assert_allclose(p1, p0 + 0.02 * r0[:, 2], atol=1e-6)
+    np.testing.assert_allclose(r1, r0 @ [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)
+    # torque_max: one number for every joint, or one per joint
+    np.testing.assert_array_equal(scene.arms[0].torque_limits[1], np.full(7, 40.0))
+    np.testing.assert_array_equal(scene.arms[0].torque_limits[0], np.full(7, -40.0))
+    np.testing.assert_array_equal(scene.arms[1].torque_limits[1],
+                                  [80, 81, 82, 83, 10, 11, 12])
+    # base: the right arm's tool moves with its base (turned half a turn, raised 5 cm)
+    p2 = np.asarray(scene.arms[1].fk(q)[0][0], np.float64)
+    p2_ref = np.asarray(ref.arms[1].fk(q)[0][0], np.float64)
+    np.testing.assert_allclose(p2, [-p2_ref[0], -p2_ref[1], p2_ref[2] + 0.05], atol=1e-6)
+    # grips: the shared [grip] and the right arm's own
+    np.testing.assert_array_equal(scene.grips[0].force_max, [35, 70, 35])
+    np.testing.assert_array_equal(scene.grips[1].force_max, [30, 60, 30])
+    np.testing.assert_array_equal(scene.grips[1].torque_max, [1.0, 0.5, 1.0])
+    # object
+    o = scene.obj
+    np.testing.assert_allclose(o.pos, [0.4, 0, 0.25])
+    np.testing.assert_allclose(o.rot, [[1, 0, 0], [0, 0, -1], [0, 1, 0]], atol=1e-12)
+    np.testing.assert_allclose(rpy_deg_to_matrix([90, 0, 0]), o.rot, atol=1e-12)
+    assert o.mass == 1.5
+    np.testing.assert_allclose(o.com, [0.01, 0, 0])
+    np.testing.assert_allclose(o.ref_point, [0, 0.02, 0])
+    # faces: by side (offset along u = x) and explicit (normal normalized)
+    left, right = o.faces
+    np.testing.assert_allclose(left.centre, [0.02, -0.3, 0.0], atol=1e-12)
+    np.testing.assert_allclose(left.normal, [0, -1, 0])
+    np.testing.assert_allclose(left.half_size, [0.1, 0.0])
+    np.testing.assert_allclose(left.roll_range, np.radians([-30, 60]))
+    np.testing.assert_allclose(right.normal, [0, 1, 0])
+    np.testing.assert_allclose(right.centre, [0, 0.3, 0])
+    np.testing.assert_allclose(right.half_size, [0.05, 0.01])
+    np.testing.assert_allclose(right.roll_range, [-np.pi, np.pi])
+    # operations
+    d = ops["drill"]
+    assert isinstance(d, jaxstab.ConicOperation) and d.n_primitives == 6
+    np.testing.assert_allclose(d.axis, [0, 0, -1])
+    assert d.magnitude == 40.0 and abs(d.half_angle - np.radians(10.0)) < 1e-12
+    np.testing.assert_allclose(ops["press"].point, [0.05, 0, 0.015])
+    np.testing.assert_allclose(ops["press"].force, [0, 0, -30])
+    # IK options
+    assert scene.ik_options == dict(iterations=33, restarts=2, tol=2e-5)
 
 
 def test_bad_toml_syntax_and_missing_file(capsys, scene_dir):
@@ -149,12 +357,9 @@ def test_base_pose_gravity_vector_and_explicit_face(scene_dir):
 
 # ------------------------------------------------------------------------------ commands
 
-def test_screen_outputs(capsys, tmp_path):
-    out = tmp_path / "res" / "r.npz"
-    csv_path = tmp_path / "r.csv"
-    code, stdout, err = run_cli(capsys, "screen", default_scene_path(), "--n", str(N),
-                                "--out", str(out), "--csv", str(csv_path), "--seed", "2",
-                                "--certify", "--operation", "drill")
+def test_screen_outputs(screened):
+    tmp_path, code, stdout, err = screened
+    out, csv_path = tmp_path / "res" / "r.npz", tmp_path / "r.csv"
     assert code == 0, err
     assert "stable" in stdout and "Traceback" not in err
     assert "screening" in err   # progress lines (not a terminal: plain lines)
@@ -174,16 +379,63 @@ def test_screen_outputs(capsys, tmp_path):
     assert summary["operation"]["name"] == "drill"
     assert set(summary["margin_quantiles"]) == {"min", "p10", "p50", "p90", "max"}
     assert summary["arrays"]["grip_rot"] == [n, 2, 3, 3]
+    # Status names, not codes, in the JSON and the CSV; the npz keeps the codes.
+    names = {s.name for s in jaxstab.Status}
+    counts = summary["status_counts"]
+    assert set(counts) <= names and sum(counts.values()) == n, counts
+    assert counts == {jaxstab.Status(c).name: int(k) for c, k in
+                      zip(*np.unique(z["status"], return_counts=True))}
     with open(csv_path) as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == n
     assert {"index", "stable", "margin", "arm0_a", "arm1_roll", "arm0_q6", "prim_7"} <= set(rows[0])
+    assert [r["status"] for r in rows] == [jaxstab.Status(c).name for c in z["status"]]
     np.testing.assert_allclose([float(r["margin"]) for r in rows], z["margin"], rtol=1e-5,
                                atol=1e-6)
+    # A certified screen leaves no candidate with a status that is only a bound.
+    assert not set(counts) & {"MAX_ITERATIONS", "RANK_DEFICIENT", "NUMERICAL_ERROR"}
     # The grip parameters invert the scene's grip poses.
     gp, gr = dual_arm_board().grip_poses(z["grip_params"])
     np.testing.assert_allclose(gp, z["grip_pos"], atol=1e-5)
     np.testing.assert_allclose(gr, z["grip_rot"], atol=1e-5)
+
+
+def test_settle_certified_gives_exact_margins_and_certified_status():
+    """A certified screen's candidates whose status is only a bound (here forced: status
+    MAX_ITERATIONS / RANK_DEFICIENT with the margin lowered, as a lower bound would be) are
+    re-solved by HiGHS: margins against scipy's linprog built independently, status
+    CERTIFIED, the other candidates untouched."""
+    from jaxstab._highs import scipy_margin
+
+    scene, ops = load_scene(default_scene_path())
+    op = ops["drill"]
+    cands = scene.sample_candidates(16, jax.random.PRNGKey(5))
+    res = jaxstab.screen(scene, cands, op, certify=True, progress=False)
+    rows = np.array([1, 4, 6])
+    status = res.status.copy()
+    status[rows] = [jaxstab.Status.MAX_ITERATIONS, jaxstab.Status.RANK_DEFICIENT,
+                    jaxstab.Status.MAX_ITERATIONS]
+    margin = res.margin.copy()
+    margin[rows] -= 0.3
+    fake = dataclasses.replace(res, status=status, margin=margin)
+    out, settled = _cli.settle_certified(scene, cands, op, fake)
+    assert settled == 3
+    np.testing.assert_array_equal(out.status[rows], jaxstab.Status.CERTIFIED)
+    others = np.setdiff1d(np.arange(cands.n), rows)
+    np.testing.assert_array_equal(out.margin[others], fake.margin[others])
+    np.testing.assert_array_equal(out.status[others], fake.status[others])
+    sub = cands[rows]
+    ref = [scipy_margin(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), p))[0]
+           for p in (scene.grasp_problems(sub, op), scene.apex_problems(sub))]
+    exact = np.minimum(ref[0].min(axis=1), ref[1])
+    # Two exact LP solvers on float32 LP data computed at two batch sizes (64 padded, 3),
+    # which may differ in the last bit: 1e-5 (the margins are O(0.1)).
+    np.testing.assert_allclose(out.margin[rows], exact, atol=1e-5)
+    np.testing.assert_allclose(out.apex_margin[rows], ref[1], atol=1e-5)
+    np.testing.assert_array_equal(out.stable[rows], exact >= 0)
+    # Nothing to settle: the result comes back as it was.
+    same, zero = _cli.settle_certified(scene, cands, op, res)
+    assert zero == 0 and same is res
 
 
 def test_demo_small(capsys, tmp_path, monkeypatch):
@@ -198,25 +450,192 @@ def test_demo_small(capsys, tmp_path, monkeypatch):
     for name in ("margins.png", "faces.png", "force_cone.png"):
         p = tmp_path / "o" / name
         assert p.is_file() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    if not hasattr(jaxstab, "refine"):
-        assert "not available" in stdout
-    elif "refining" in err:
+    refine_row = next(l for l in stdout.splitlines() if l.strip().startswith("refine"))
+    if "no near misses" in refine_row:
+        assert not (tmp_path / "o" / "refinement.png").exists()
+    else:
+        assert "now stable" in refine_row and "refining" in err
         assert (tmp_path / "o" / "refinement.png").is_file()
 
 
-def test_refine_command(capsys, tmp_path):
-    code, out, err = run_cli(capsys, "refine", default_scene_path(), "--n", "16",
-                             "--out", str(tmp_path / "r.npz"), "--steps", "3", "--max", "4",
-                             "--quiet")
-    if not hasattr(jaxstab, "refine"):
-        assert code == 2 and "not available in this version" in err
-    else:
-        assert code == 0, err
-        if "no near misses" not in out:
-            z = np.load(tmp_path / "r.npz")
-            m = z["index"].shape[0]
-            assert 0 < m <= 4 and z["history"].shape == (4, m)
-            assert np.all(z["margin"] >= z["initial_margin"])
+def test_refine_from_a_screen(capsys, screened, tmp_path):
+    """``refine --from`` takes the screen's candidates and margins (no new draw), refines the
+    near misses closest to stable first, says how many --max skipped, and writes npz, JSON
+    and CSV with the grip parameters and certified status names."""
+    folder, code, _, err = screened
+    assert code == 0, err
+    z = np.load(folder / "res" / "r.npz")
+    m = z["margin"]
+    window = 2.0            # wide: the 64 candidates surely have more than 2 in it
+    in_window = np.flatnonzero((m < 0) & (m >= -window))
+    assert in_window.size > 2
+    out = tmp_path / "ref" / "refined.npz"
+    code, stdout, err = run_cli(capsys, "refine", default_scene_path(), "--from",
+                                str(folder / "res" / "r.npz"), "--window", str(window),
+                                "--max", "2", "--steps", "2", "--out", str(out),
+                                "--csv", str(tmp_path / "ref.csv"), "--quiet")
+    assert code == 0, err
+    skipped = in_window.size - 2
+    assert f"{skipped} more near misses skipped" in stdout, stdout
+    r = np.load(out)
+    # the two least negative margins of the screen, in that order
+    by_margin = in_window[np.argsort(-m[in_window])]
+    np.testing.assert_array_equal(r["index"], by_margin[:2])
+    # the screen's candidates were refined, not new ones: same starting margins (certified
+    # screen vs refine's own screen: the solver's tolerance)
+    np.testing.assert_allclose(r["initial_margin"], m[r["index"]], atol=1e-3)
+    assert r["history"].shape == (3, 2) and r["grip_params"].shape == (2, 2, 3)
+    gp, gr = dual_arm_board().grip_poses(r["grip_params"])
+    np.testing.assert_allclose(gp, r["grip_pos"], atol=1e-5)
+    np.testing.assert_allclose(gr, r["grip_rot"], atol=1e-5)
+    kept = ~r["improved"]
+    np.testing.assert_array_equal(r["grip_pos"][kept], z["grip_pos"][r["index"][kept]])
+    # the reported margins are a certified screen of the refined candidates
+    scene, ops = load_scene(default_scene_path())
+    refined = jaxstab.Candidates(q=(r["q_0"], r["q_1"]), grip_pos=r["grip_pos"],
+                                 grip_rot=r["grip_rot"])
+    again = jaxstab.screen(scene, refined, ops["drill"], certify=True, progress=False)
+    np.testing.assert_allclose(r["margin"], again.margin, atol=1e-5)
+    np.testing.assert_array_equal(r["stable"], r["margin"] >= 0)
+    summary = json.loads((tmp_path / "ref" / "refined.json").read_text())
+    assert summary["source"]["kind"] == "from" and summary["operation"]["name"] == "drill"
+    assert summary["near_misses"] == dict(in_window=int(in_window.size), refined=2,
+                                          skipped=int(skipped))
+    assert summary["stable"] == int(r["stable"].sum())
+    names = {s.name for s in jaxstab.Status}
+    assert set(summary["status_counts"]) <= names
+    assert not set(summary["status_counts"]) & {"MAX_ITERATIONS", "RANK_DEFICIENT",
+                                                "NUMERICAL_ERROR"}
+    with open(tmp_path / "ref.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(x["index"]) for x in rows] == r["index"].tolist()
+    assert [x["status"] for x in rows] == [jaxstab.Status(c).name for c in r["status"]]
+    assert {"arm0_a", "arm0_b", "arm1_roll", "arm1_grip_z", "arm1_q6", "initial_margin",
+            "improved"} <= set(rows[0])
+    np.testing.assert_allclose([float(x["arm1_roll"]) for x in rows], r["grip_params"][:, 1, 2],
+                               rtol=1e-5, atol=1e-6)
+
+
+def _fake_screen(folder, screened, margin):
+    """The screen's npz with its margins replaced (no JSON next to it)."""
+    z = dict(np.load(screened[0] / "res" / "r.npz"))
+    z["margin"] = np.asarray(margin, np.float64)
+    path = folder / "fake.npz"
+    np.savez(path, **z)
+    return path, z
+
+
+def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monkeypatch):
+    n = np.load(screened[0] / "res" / "r.npz")["margin"].shape[0]
+    margin = np.full(n, 0.5)
+    margin[3] = -0.613
+    path, _ = _fake_screen(tmp_path, screened, margin)
+    monkeypatch.setattr(_cli, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    code, out, err = run_cli(capsys, "refine", default_scene_path(), "--from", str(path),
+                             "--out", str(tmp_path / "r.npz"), "--quiet")
+    assert code == 0, err
+    assert "no near misses to refine" in out and "--window" in out
+    assert "-0.613" in out and "--window 0.62 would include it" in out, out
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "r.json").exists()
+
+
+def test_refine_from_bad_files(capsys, screened, tmp_path, monkeypatch):
+    monkeypatch.setattr(_cli, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    scene = default_scene_path()
+    z = dict(np.load(screened[0] / "res" / "r.npz"))
+    cases = {}
+    no_margin = {k: v for k, v in z.items() if k != "margin"}
+    np.savez(tmp_path / "no_margin.npz", **no_margin)
+    cases["no_margin.npz"] = "no array margin"
+    np.savez(tmp_path / "short_q.npz", **{**z, "q_1": z["q_1"][:, :5]})
+    cases["short_q.npz"] = "does not fit the scene: candidates.q[1]: expected shape"
+    np.savez(tmp_path / "off_face.npz", **{**z, "grip_pos": z["grip_pos"] + 0.05})
+    cases["off_face.npz"] = "off its face"
+    (tmp_path / "text.npz").write_text("not an npz")
+    cases["text.npz"] = "cannot read it as .npz"
+    cases["missing.npz"] = "file not found"
+    for name, problem in cases.items():
+        line = one_error_line(*run_cli(capsys, "refine", scene, "--from", str(tmp_path / name),
+                                       "--out", str(tmp_path / "r.npz"), "--quiet"))
+        assert line.startswith("error: --from: ") and problem in line, line
+    # The screen's JSON names its operation: another --operation is refused.
+    line = one_error_line(*run_cli(capsys, "refine", scene, "--from",
+                                   str(screened[0] / "res" / "r.npz"), "--operation",
+                                   "drill_ideal", "--out", str(tmp_path / "r.npz")))
+    assert "screened under 'drill', not 'drill_ideal'" in line
+
+
+@pytest.fixture
+def a_file(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    return f
+
+
+BAD_ARGS = [
+    (["refine", "SCENE", "--n", "0"], "--n: expected a positive integer, got 0"),
+    (["refine", "SCENE", "--n", "-4"], "--n: expected a positive integer, got -4"),
+    (["demo", "--n", "0"], "--n: expected a positive integer, got 0"),
+    (["screen", "SCENE", "--n", "0"], "--n: expected a positive integer, got 0"),
+    (["refine", "SCENE", "--steps", "-1"], "--steps: expected a positive integer, got -1"),
+    (["refine", "SCENE", "--steps", "0"], "--steps: expected a positive integer, got 0"),
+    (["refine", "SCENE", "--max", "0"], "--max: expected a positive integer, got 0"),
+    (["refine", "SCENE", "--window", "0"], "--window: expected a positive number"),
+    (["refine", "SCENE", "--window", "-0.1"], "--window: expected a positive number"),
+    (["screen", "SCENE", "--n", "many"], "argument --n: invalid int value: 'many'"),
+    (["screen", "SCENE", "--frobnicate"], "unrecognized arguments: --frobnicate"),
+    (["screen", "SCENE", "--out", "FILE/r.npz"], "--out: cannot write"),
+    (["screen", "SCENE", "--out", "DIR"], "--out: "),
+    (["screen", "SCENE", "--csv", "FILE/sub/r.csv"], "--csv: cannot write"),
+    (["refine", "SCENE", "--out", "FILE/r.npz"], "--out: cannot write"),
+    (["refine", "SCENE", "--csv", "FILE/r.csv"], "--csv: cannot write"),
+    (["demo", "--out", "FILE"], "--out: "),
+    (["demo", "--out", "FILE/plots"], "--out: cannot write"),
+    (["screen", "MISSING"], "scene file not found"),
+    (["refine", "MISSING"], "scene file not found"),
+    (["bench", "--only", "nope"], "unknown benchmark nope"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+]
+
+
+@pytest.mark.parametrize("argv, problem", BAD_ARGS, ids=[" ".join(a) for a, _ in BAD_ARGS])
+def test_bad_arguments_one_line_exit_2_before_any_work(capsys, monkeypatch, tmp_path, a_file,
+                                                       argv, problem):
+    # Any work (sampling, screening) before the checks fails the test.
+    monkeypatch.setattr(_cli, "sample", lambda *a, **k: pytest.fail("work started"))
+    monkeypatch.setattr(_cli, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
+    subst = {"SCENE": default_scene_path(), "MISSING": str(tmp_path / "none.toml"),
+             "DIR": str(tmp_path)}
+    argv = [subst.get(a, a).replace("FILE", str(a_file)) for a in argv]
+    line = one_error_line(*run_cli(capsys, *argv))
+    assert problem in line, line
+
+
+def test_help_shows_defaults_and_any_number_of_arms(capsys):
+    code, out, _ = run_cli(capsys, "refine", "--help")
+    assert code == 0
+    flat = " ".join(out.split())
+    for opt, default in (("--max", "64"), ("--window", "0.25"), ("--steps", "100"),
+                         ("--n", "1000"), ("--out", "refined.npz")):
+        assert re.search(rf"{re.escape(opt)} \S+ .*?\(default: {re.escape(default)}\)", flat), opt
+    assert "--from" in out and "skipped" in flat
+    code, out, _ = run_cli(capsys, "--help")
+    assert code == 0 and "arm" in out
+    assert "dual-arm" not in out and "dual arm" not in out and "two arms" not in out
+
+
+def test_failing_benchmark_one_line_exit_2(capsys, monkeypatch, tmp_path):
+    for b in _cli.BENCHES:
+        body = ("raise ValueError('boom: the solver diverged')" if b == "solver"
+                else "print('fine')")
+        (tmp_path / f"{b}.py").write_text(body + "\n")
+    monkeypatch.setattr(_cli, "find_benchmarks", lambda: str(tmp_path))
+    code, out, err = run_cli(capsys, "bench", "--only", "kinematics,solver", "--quiet")
+    line = one_error_line(code, out, err)
+    assert "benchmark failed: solver (exit 1: ValueError: boom: the solver diverged" in line
+    assert "fine" in out and "<== solver: FAILED (exit 1)" in out and "<== kinematics" in out
+    log = line.rsplit("log ", 1)[1].rstrip(")")
+    assert "Traceback" in open(log).read()   # the whole error output is kept, off the terminal
 
 
 def test_bench_quick_kinematics(capsys, monkeypatch):
@@ -233,8 +652,8 @@ def test_bench_quick_kinematics(capsys, monkeypatch):
 
 def test_bench_without_checkout(capsys, monkeypatch):
     monkeypatch.setattr(_cli, "find_benchmarks", lambda: None)
-    code, _, err = run_cli(capsys, "bench")
-    assert code == 2 and "benchmarks folder was not found" in err
+    line = one_error_line(*run_cli(capsys, "bench"))
+    assert "benchmarks folder was not found" in line
 
 
 def test_usage_errors(capsys):
