@@ -411,16 +411,21 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     op = ops["drill"]
     cands = scene.sample_candidates(16, jax.random.PRNGKey(5))
     res = jaxstab.screen(scene, cands, op, certify=True, progress=False)
-    rows = np.array([1, 4, 6])
+    S = jaxstab.Status
+    # candidates a certified screen itself left with a bound status (it happens: an LP that
+    # stopped at MAX_ITERATIONS with a margin above the certify tolerance), settled as well
+    natural = np.flatnonzero(np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT,
+                                                  S.NUMERICAL_ERROR]))
+    forced = np.flatnonzero(res.status == S.CONVERGED)[[1, 4, 6]]
     status = res.status.copy()
-    status[rows] = [jaxstab.Status.MAX_ITERATIONS, jaxstab.Status.RANK_DEFICIENT,
-                    jaxstab.Status.MAX_ITERATIONS]
+    status[forced] = [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.MAX_ITERATIONS]
     margin = res.margin.copy()
-    margin[rows] -= 0.3
+    margin[forced] -= 0.3
     fake = dataclasses.replace(res, status=status, margin=margin)
     out, settled = _cli.settle_certified(scene, cands, op, fake)
-    assert settled == 3
-    np.testing.assert_array_equal(out.status[rows], jaxstab.Status.CERTIFIED)
+    rows = np.sort(np.concatenate([forced, natural]))
+    assert settled == rows.size
+    np.testing.assert_array_equal(out.status[rows], S.CERTIFIED)
     others = np.setdiff1d(np.arange(cands.n), rows)
     np.testing.assert_array_equal(out.margin[others], fake.margin[others])
     np.testing.assert_array_equal(out.status[others], fake.status[others])
@@ -434,8 +439,11 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     np.testing.assert_allclose(out.apex_margin[rows], ref[1], atol=1e-5)
     np.testing.assert_array_equal(out.stable[rows], exact >= 0)
     # Nothing to settle: the result comes back as it was.
-    same, zero = _cli.settle_certified(scene, cands, op, res)
-    assert zero == 0 and same is res
+    clean = dataclasses.replace(res, status=np.where(
+        np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.NUMERICAL_ERROR]),
+        S.CONVERGED, res.status))
+    same, zero = _cli.settle_certified(scene, cands, op, clean)
+    assert zero == 0 and same is clean
 
 
 def test_demo_small(capsys, tmp_path, monkeypatch):
