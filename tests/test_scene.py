@@ -295,13 +295,13 @@ def test_nan_candidates_inside_jit_give_a_status_not_nan(board):
     def margins(q0, q1):
         cand = jaxstab.Candidates(q=(q0, q1), grip_pos=sub.grip_pos, grip_rot=sub.grip_rot)
         sol = jaxstab.solve_margin(scene.grasp_problems(cand, op))
-        return sol.margin, sol.status
+        return sol.margin, sol.status, sol.stable, sol.wrenches, sol.torques
 
-    m, st = (np.asarray(x) for x in margins(jnp.asarray(q0), sub.q[1]))
-    m, st = m.reshape(4), st.reshape(4)
+    m, st, stable, w, tau = (np.asarray(x) for x in margins(jnp.asarray(q0), sub.q[1]))
+    m, st, stable = m.reshape(4), st.reshape(4), stable.reshape(4)
     assert st[1] == jaxstab.Status.INVALID_INPUT
-    assert m[1] == np.finfo(m.dtype).min
-    assert np.all(np.isfinite(m))
+    assert m[1] == np.finfo(m.dtype).min and not stable[1]
+    assert np.all(np.isfinite(m)) and np.all(np.isfinite(w)) and np.all(np.isfinite(tau))
     good = jaxstab.solve_margin(scene.grasp_problems(sub[np.array([0, 2, 3])], op))
     np.testing.assert_allclose(m[[0, 2, 3]], np.asarray(good.margin).reshape(3), atol=1e-5)
 
