@@ -524,6 +524,36 @@ def test_refine_from_a_screen(capsys, screened, tmp_path):
                                rtol=1e-5, atol=1e-6)
 
 
+def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
+    """Without --from: --n candidates are drawn and screened (certified), and the near misses
+    are handed to the refinement (replaced here by one that moves nothing: the pipeline
+    around it is under test, the refinement itself in test_refine.py)."""
+    import types
+
+    seen = {}
+
+    def fake_refine(scene, cands, op, idx, prog, steps):
+        seen.update(n=cands.n, idx=np.asarray(idx), steps=steps)
+        sub = cands[np.asarray(idx)]
+        m = np.full(len(idx), -0.1)
+        return types.SimpleNamespace(candidates=sub, initial_margin=m, margin=m,
+                                     history=np.zeros((steps + 1, len(idx))),
+                                     improved=np.zeros(len(idx), bool),
+                                     steps_taken=np.zeros(len(idx), int)), 0.0
+    monkeypatch.setattr(_cli, "_run_refine", fake_refine)
+    code, out, err = run_cli(capsys, "refine", default_scene_path(), "--n", "16", "--seed",
+                             "1", "--window", "5", "--max", "1", "--steps", "3", "--out",
+                             str(tmp_path / "r"), "--quiet")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "r.json").read_text())
+    assert summary["source"] == dict(kind="sampled", seed=1, requested=16, certified=True)
+    assert summary["candidates"] == seen["n"] and seen["steps"] == 3
+    assert summary["near_misses"]["refined"] == 1 == seen["idx"].size
+    z = np.load(tmp_path / "r.npz")
+    np.testing.assert_array_equal(z["index"], seen["idx"])
+    assert z["history"].shape == (4, 1) and z["margin"] < 0
+
+
 def _fake_screen(folder, screened, margin):
     """The screen's npz with its margins replaced (no JSON next to it)."""
     z = dict(np.load(screened[0] / "res" / "r.npz"))
