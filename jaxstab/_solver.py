@@ -1435,9 +1435,8 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
             problem, arrays, jnp.asarray(margin), jnp.asarray(w), jnp.asarray(torques),
             jnp.asarray(status), opts))
     stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
-    return MarginSolution(margin=jnp.asarray(margin), stable=jnp.asarray(stable),
-                          wrenches=jnp.asarray(w), torques=jnp.asarray(torques),
-                          status=jnp.asarray(status), iterations=jnp.asarray(iters))
+    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
+    return MarginSolution(*jax.device_put((margin, stable, w, torques, status, iters)))
 
 
 def certify_indices(margin, status, tolerance) -> np.ndarray:

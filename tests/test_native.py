@@ -1,0 +1,291 @@
+"""The native CPU kernel (``backend="native"``) against the JAX kernel and two references.
+
+References: scipy's HiGHS (``linprog``) on the margin LP as DESIGN.md writes it, built here
+from the problem's arrays with nothing of jaxstab's normalization, with tight tolerances; and
+jaxstab's JAX interior point (``backend="jax"``), whose verdicts must agree outside a band.
+
+Tolerances (named once):
+
+* ``EXACT_TOL`` 1e-8: the native kernel solves in float64 to a vertex, so its margin is the
+  LP's to round-off; scipy's HiGHS with feasibility tolerances of 1e-10 on rows of order 100
+  (N, N·m) is good to about 1e-9 in margin units, hence 1e-8 on every instance and 1e-9 for
+  the median.
+* ``F32_OUT_TOL`` 1e-6: the same margin returned in float32 (rounding, relative).
+* ``JAX_F32_BAND`` 1e-3 / ``JAX_F32_TOL`` 1e-4: the JAX kernel in float32 promises a
+  converged margin within ``10 * 1e-5 * (1 + |m|)``; verdicts are compared outside the band.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from jaxstab import GraspProblem, SolverOptions, Status, solve_margin
+from jaxstab import _native
+from jaxstab._solver import native_bucket
+from jaxstab.testing import random_grasp_problems
+
+EXACT_TOL = 1e-8
+EXACT_MEDIAN_TOL = 1e-9
+F32_OUT_TOL = 1e-6
+JAX_F32_BAND = 1e-3
+JAX_F32_TOL = 1e-4
+FD_STEP = 1e-6
+FD_TOL = 1e-5
+
+NATIVE = SolverOptions(backend="native")
+JAX = SolverOptions(backend="jax")
+
+# Held-out families: grips, arms (joints per arm), symmetric or not, torque offset or not.
+FAMILIES = [
+    (1, (6,), True, True),
+    (2, (7, 7), False, True),
+    (2, (6, 7), True, False),
+    (3, (6, 7, 6), False, True),
+]
+
+
+def _family_id(f):
+    k, dofs, sym, off = f
+    return f"k{k}-{'x'.join(map(str, dofs))}-{'sym' if sym else 'asym'}-{'off' if off else 'nooff'}"
+
+
+def _draw(seed, family, batch, dtype=np.float64):
+    k, dofs, sym, off = family
+    return random_grasp_problems(seed, batch, k, dofs, symmetric_limits=sym, torque_offset=off,
+                                 dtype=dtype)
+
+
+def _scipy_margin(p: GraspProblem, i: int) -> float:
+    """The margin LP of problem ``i`` (DESIGN.md), built from the raw arrays for linprog."""
+    G = np.asarray(p.grasp_matrix, np.float64)[i]
+    JT = np.asarray(p.jacobian_t, np.float64)[i]
+    tlo, thi = (np.asarray(x, np.float64)[i] for x in (p.torque_lo, p.torque_hi))
+    wlo, whi = (np.asarray(x, np.float64)[i] for x in (p.wrench_lo, p.wrench_hi))
+    wext = np.asarray(p.external_wrench, np.float64)[i]
+    toff = (np.zeros(JT.shape[0]) if p.torque_offset is None
+            else np.asarray(p.torque_offset, np.float64)[i])
+    n, m = JT.shape
+    rt, rw = (thi - tlo) / 2, (whi - wlo) / 2
+    rows, rhs = [], []
+    for sign in (1.0, -1.0):   # J^T w + toff + s r <= hi ; -(J^T w + toff) + s r <= -lo
+        rows.append(np.hstack([sign * JT, rt[:, None]]))
+        rhs.append(thi - toff if sign > 0 else -(tlo - toff))
+        rows.append(np.hstack([sign * np.eye(m), rw[:, None]]))
+        rhs.append(whi if sign > 0 else -wlo)
+    rows.append(np.hstack([np.zeros((1, m)), np.ones((1, 1))]))
+    rhs.append(np.ones(1))
+    c = np.zeros(m + 1)
+    c[-1] = -1.0
+    res = linprog(c, A_ub=np.vstack(rows), b_ub=np.concatenate(rhs),
+                  A_eq=np.hstack([G, np.zeros((6, 1))]), b_eq=-wext,
+                  bounds=[(None, None)] * (m + 1), method="highs",
+                  options=dict(primal_feasibility_tolerance=1e-10,
+                               dual_feasibility_tolerance=1e-10, presolve=False))
+    assert res.status == 0, res.message
+    return float(-res.fun)
+
+
+def _scipy_margins(p, idx):
+    return np.array([_scipy_margin(p, i) for i in idx])
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=[_family_id(f) for f in FAMILIES])
+def test_native_float64_is_exact(family):
+    p = _draw(1000 + len(family[1]), family, 300)
+    with jax.enable_x64(True):
+        sol = solve_margin(p, options=NATIVE)
+    status = np.asarray(sol.status)
+    assert np.all(status == Status.CONVERGED), np.bincount(status)
+    ref = _scipy_margins(p, range(300))
+    err = np.abs(np.asarray(sol.margin) - ref)
+    assert np.median(err) <= EXACT_MEDIAN_TOL, np.median(err)
+    assert np.max(err) <= EXACT_TOL, np.max(err)
+    assert np.all((np.asarray(sol.margin) >= 0) == (ref >= 0))
+    # the answers are a feasible, balanced point: G w + w_ext = 0, torques = J^T w + toff
+    w = np.asarray(sol.wrenches)
+    bal = np.einsum("bij,bj->bi", np.asarray(p.grasp_matrix), w) + np.asarray(p.external_wrench)
+    assert np.max(np.abs(bal)) <= 1e-9 * (1 + np.max(np.abs(p.external_wrench)))
+    toff = 0 if p.torque_offset is None else np.asarray(p.torque_offset)
+    tq = np.einsum("bij,bj->bi", np.asarray(p.jacobian_t), w) + toff
+    np.testing.assert_allclose(np.asarray(sol.torques), tq, atol=1e-9)
+
+
+def _as_float32(p):
+    return dataclasses.replace(p, **{f.name: None if getattr(p, f.name) is None else
+                                     np.asarray(getattr(p, f.name), np.float32)
+                                     for f in dataclasses.fields(p)})
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=[_family_id(f) for f in FAMILIES])
+def test_native_float32_is_the_float64_margin_rounded(family):
+    """float32 input is solved in float64 inside: its margin is the float64 one, rounded."""
+    p32 = _as_float32(_draw(2000 + len(family[1]), family, 400))
+    with jax.enable_x64(True):
+        ref = np.asarray(solve_margin(p32, options=NATIVE).margin, np.float64)  # same data
+    nat = solve_margin(p32, options=NATIVE)
+    assert nat.margin.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(nat.margin, np.float64), ref, rtol=F32_OUT_TOL,
+                               atol=F32_OUT_TOL)
+
+
+# The JAX kernel compiles for tens of seconds per shape on a CPU: one- and two-grip families.
+@pytest.mark.parametrize("family", FAMILIES[:3], ids=[_family_id(f) for f in FAMILIES[:3]])
+def test_jax_backend_agrees_with_native(family):
+    """The JAX kernel in float32 agrees on every verdict outside its band and within its
+    tolerance where it converged, and never reports a margin above the exact one."""
+    p32 = _as_float32(_draw(2000 + len(family[1]), family, 400))
+    with jax.enable_x64(True):
+        ref = np.asarray(solve_margin(p32, options=NATIVE).margin, np.float64)
+    jx = solve_margin(p32, options=JAX)
+    m_jax = np.asarray(jx.margin, np.float64)
+    conv = np.asarray(jx.status) == Status.CONVERGED
+    assert np.mean(conv) >= 0.95
+    assert np.max(np.abs(m_jax - ref)[conv] / (1 + np.abs(ref[conv]))) <= JAX_F32_TOL
+    decided = np.abs(ref) > JAX_F32_BAND
+    assert np.all(((m_jax >= 0) == (ref >= 0))[decided])
+    # every JAX margin is a feasible point's, so never above the exact one beyond round-off
+    assert np.all(m_jax <= ref + 10 * F32_OUT_TOL)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64], ids=["f32", "f64"])
+def test_threads_are_bit_identical(dtype):
+    p = _draw(31, FAMILIES[1], 1000, dtype)
+    with jax.enable_x64(dtype == np.float64):
+        one = solve_margin(p, options=SolverOptions(backend="native", threads=1))
+        for threads in (2, 3, 7):
+            many = solve_margin(p, options=SolverOptions(backend="native", threads=threads))
+            for f in ("margin", "status", "wrenches", "torques", "iterations"):
+                np.testing.assert_array_equal(np.asarray(getattr(many, f)),
+                                              np.asarray(getattr(one, f)), err_msg=f)
+
+
+def test_traced_and_eager_agree_and_compose():
+    """jit, vmap (one call over the whole batch), and the padded eager path give the same
+    answers; jvp and grad run through the envelope-theorem rule."""
+    p = _draw(41, FAMILIES[1], 24, np.float32)
+    eager = solve_margin(p, options=NATIVE)
+    pj = jax.tree_util.tree_map(jnp.asarray, p)
+    jitted = jax.jit(lambda q: solve_margin(q, options=NATIVE).margin)(pj)
+    np.testing.assert_array_equal(np.asarray(jitted), np.asarray(eager.margin))
+    p3 = jax.tree_util.tree_map(lambda x: x.reshape((4, 6) + x.shape[1:]), pj)
+    vm = jax.vmap(lambda q: solve_margin(q, options=NATIVE).margin)(p3)
+    np.testing.assert_array_equal(np.asarray(vm).reshape(-1), np.asarray(eager.margin))
+    g = jax.grad(lambda q: solve_margin(q, options=NATIVE).margin.sum())(pj)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+    t = jax.tree_util.tree_map(jnp.ones_like, pj)
+    _, dm = jax.jvp(lambda q: solve_margin(q, options=NATIVE).margin, (pj,), (t,))
+    gdot = sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g),
+                                              jax.tree_util.tree_leaves(t)))
+    np.testing.assert_allclose(float(jnp.sum(dm)), float(gdot), rtol=1e-4)
+
+
+@pytest.mark.parametrize("field", ["grasp_matrix", "jacobian_t", "torque_hi", "torque_lo",
+                                   "wrench_hi", "external_wrench", "torque_offset"])
+def test_gradient_matches_central_differences(field):
+    """float64, problems whose optimum is unique (margins away from kinks): reverse mode
+    against central differences of the native margin, entry by entry of one random
+    direction per problem."""
+    p = _draw(51, FAMILIES[1], 40)
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        pj = jax.tree_util.tree_map(jnp.asarray, p)
+        f = lambda q: solve_margin(q, options=NATIVE).margin
+        g = np.asarray(getattr(jax.grad(lambda q: f(q).sum())(pj), field))
+        base = np.asarray(getattr(p, field))
+        d = rng.standard_normal(base.shape) * (np.abs(base) + 1e-2)
+        plus = dataclasses.replace(p, **{field: base + FD_STEP * d})
+        minus = dataclasses.replace(p, **{field: base - FD_STEP * d})
+        fd = (np.asarray(f(plus)) - np.asarray(f(minus))) / (2 * FD_STEP)
+    an = np.sum((g * d).reshape(g.shape[0], -1), axis=1)
+    # a problem at a kink (a degenerate optimum) has one-sided derivatives that differ, and
+    # its envelope gradient is one subgradient: at least 90% of random problems are smooth
+    ok = np.abs(fd - an) <= FD_TOL * (1 + np.abs(fd))
+    assert np.mean(ok) >= 0.9, (np.mean(ok), np.max(np.abs(fd - an)))
+
+
+def test_gradient_matches_jax_backend():
+    """Where the optimum is unique, both backends' envelope gradients are the same."""
+    p = _draw(61, FAMILIES[1], 60)
+    with jax.enable_x64(True):
+        pj = jax.tree_util.tree_map(jnp.asarray, p)
+        gn = jax.grad(lambda q: solve_margin(q, options=NATIVE).margin.sum())(pj)
+        gj = jax.grad(lambda q: solve_margin(q, options=JAX).margin.sum())(pj)
+    a = np.asarray(gn.external_wrench)
+    b = np.asarray(gj.external_wrench)
+    close = np.all(np.abs(a - b) <= 1e-5 * (1 + np.abs(b)), axis=1)
+    assert np.mean(close) >= 0.9, np.mean(close)
+
+
+def test_status_codes_under_jit():
+    """MAX_ITERATIONS (max_steps=1: a feasible point's margin, below the optimum),
+    INVALID_INPUT (NaN inside jit), RANK_DEFICIENT (a grasp matrix of rank 3 whose external
+    wrench is in its range) and INFEASIBLE (the same with an external torque it cannot
+    balance), with their margin semantics."""
+    p = _draw(71, FAMILIES[1], 8)
+    with jax.enable_x64(True):
+        pj = jax.tree_util.tree_map(jnp.asarray, p)
+        full = jax.jit(lambda q: solve_margin(q, options=NATIVE))(pj)
+        short = jax.jit(lambda q: solve_margin(
+            q, options=SolverOptions(backend="native", max_steps=1)))(pj)
+        assert np.all(np.asarray(short.status) == Status.MAX_ITERATIONS)
+        assert np.all(np.asarray(short.margin) <= np.asarray(full.margin) + 1e-12)
+        bad = dataclasses.replace(pj, torque_hi=pj.torque_hi.at[3, 0].set(jnp.nan))
+        out = jax.jit(lambda q: solve_margin(q, options=NATIVE))(bad)
+        st = np.asarray(out.status)
+        assert st[3] == Status.INVALID_INPUT and np.all(st[np.arange(8) != 3] == Status.CONVERGED)
+        for x in (out.margin, out.wrenches, out.torques):
+            assert np.all(np.isfinite(np.asarray(x)))
+        # rank 3: every column of G moves only forces (torque rows zero)
+        G = np.array(p.grasp_matrix)
+        G[:, 3:, :] = 0.0
+        consistent = np.array(p.external_wrench)
+        consistent[:, 3:] = 0.0
+        rd = dataclasses.replace(p, grasp_matrix=G, external_wrench=consistent)
+        unbalanced = consistent + np.array([0.0, 0.0, 0.0, 1.0, -2.0, 0.5])
+        inc = dataclasses.replace(p, grasp_matrix=G, external_wrench=unbalanced)
+        s_rd = np.asarray(jax.jit(lambda q: solve_margin(q, options=NATIVE).status)(
+            jax.tree_util.tree_map(jnp.asarray, rd)))
+        s_in = jax.jit(lambda q: solve_margin(q, options=NATIVE))(
+            jax.tree_util.tree_map(jnp.asarray, inc))
+    assert np.all(s_rd == Status.RANK_DEFICIENT)
+    assert np.all(np.asarray(s_in.status) == Status.INFEASIBLE)
+    assert np.all(np.asarray(s_in.margin) == np.finfo(np.float64).min)
+
+
+def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
+    """300 eager calls with batch sizes from 1 to 50,000 compile one program per bucket."""
+    rng = np.random.default_rng(0)
+    sizes = np.unique(np.exp(rng.uniform(0, np.log(50_000), 300)).astype(int))
+    pool = _draw(81, FAMILIES[1], int(sizes.max()), np.float32)
+    compiles = []
+
+    def listener(name, *args, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for k in sizes:
+            sub = jax.tree_util.tree_map(lambda a: a[:k], pool)
+            sol = solve_margin(sub, options=NATIVE)
+            assert sol.margin.shape == (k,)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    buckets = {native_bucket(int(k)) for k in sizes}
+    assert len(buckets) <= 11
+    assert len(compiles) <= len(buckets), (len(compiles), len(buckets))
+
+
+def test_unavailable_backend_names_the_fix(monkeypatch):
+    def missing():
+        raise _native.NativeUnavailable("not built")
+    monkeypatch.setattr(_native, "_library", missing)
+    with pytest.raises(_native.NativeUnavailable):
+        solve_margin(_draw(1, FAMILIES[1], 2), options=NATIVE)
+    with pytest.raises(ValueError, match="backend"):
+        SolverOptions(backend="c++")
