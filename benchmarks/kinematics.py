@@ -1,219 +1,226 @@
 """Benchmark: FK + Jacobian + gravity torque of the default dual Panda, both arms, float32, CPU.
 
-Compares, in one run:
+Compared in the same interleaved rounds (``benchmarks/_timing.py``: every entry's first call
+alone, compile for JAX programs; then ``--rounds`` rounds; median, min, max and IQR per entry;
+ratios of medians per configuration with the spread of the per-round ratios):
 
-* jaxstab (``Robot.kinematics``, the unrolled pure-JAX chain) on ``--n`` configurations;
-* MJX: ``jit(vmap(...))`` of ``mjx.kinematics``, ``mjx.com_pos``, ``mjx.jac`` (both tools) and
+* ``jaxstab``: ``Robot.kinematics``, the unrolled pure-JAX chain, on ``--n`` configurations;
+* ``mjx``: ``jit(vmap(...))`` of ``mjx.kinematics``, ``mjx.com_pos``, ``mjx.jac`` (both tools) and
   ``mjx.com_vel`` + ``mjx.rne`` (gravity = ``qfrc_bias`` at zero velocity) on ``--n-mjx``
-  configurations (it is slow on a CPU; per-configuration cost does not depend on the count);
-* pytorch-kinematics, batched, FK + Jacobian of each arm's chain from example-robot-data's
-  ``panda.urdf`` on ``--n`` configurations (it has no gravity term);
-* MuJoCo's C functions in a Python loop on ``--n-c`` configurations.
+  configurations (it is slow on a CPU), as XLA runs it;
+* ``pytorch_kinematics``: batched FK + Jacobian of each arm's chain from example-robot-data's
+  ``panda.urdf`` on ``--n`` configurations (no gravity term), torch's own threads;
+* ``mujoco_c_loop``: MuJoCo's C functions (``mj_kinematics``, ``mj_comPos``, ``mj_comVel``,
+  ``mj_jacSite``, ``mj_rne``) in a single-threaded Python loop on ``--n-c`` configurations,
+  the outputs copied into arrays: over a pool of ``os.cpu_count()`` processes (each with its
+  own ``MjData``, a contiguous part of the configurations) and on one core
+  (``mujoco_c_loop_1core``). Its ``build`` phase is only the float64 copy of the joints.
 
-A "configuration" is one joint vector per arm (14 joints): all numbers are for both arms.
-Compile time is the first call (trace + compile + one run); steady state is the best of
-``--repeat`` timed calls after it. Writes a JSON file and prints a table.
+A "configuration" is one joint vector per arm (14 joints): all numbers are for both arms. The
+cost per configuration of MJX and the C loop does not depend on the count. MJX and the C loop
+are checked against jaxstab (max relative difference).
 
-    python benchmarks/kinematics.py --n 100000 --out benchmarks/results/kinematics.json
+    python benchmarks/kinematics.py --n 100000 [--rounds 5] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
 import os
-import platform
 import sys
-import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-def _cpu_model() -> str:
-  try:
-    with open("/proc/cpuinfo") as f:
-      for line in f:
-        if line.startswith("model name"):
-          return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or platform.machine()
+import _timing  # noqa: E402
 
 
-def _version(dist: str) -> str:
-  try:
-    return importlib.metadata.version(dist)
-  except importlib.metadata.PackageNotFoundError:
-    return "not installed"
+class MujocoLoop:
+    """MuJoCo C in a Python loop over a part of the configurations (``ql``, ``qr``)."""
+
+    def __init__(self, part):
+        import mujoco
+
+        import jaxstab
+        self.mj = mujoco
+        left, right = jaxstab.load_dual_arm()
+        self.model = left.model
+        self.d = mujoco.MjData(self.model)
+        self.ia, self.ib = left.qpos_indices, right.qpos_indices
+        self.va, self.vb = left.dof_indices, right.dof_indices
+        self.sites = (self.model.site("left_tool").id, self.model.site("right_tool").id)
+        self.part = part
+
+    def build(self):
+        self.qld = np.asarray(self.part["ql"], np.float64)
+        self.qrd = np.asarray(self.part["qr"], np.float64)
+
+    def solve(self):
+        mj, model, d = self.mj, self.model, self.d
+        n = len(self.qld)
+        nv = model.nv
+        pos = np.zeros((2, n, 3))
+        rot = np.zeros((2, n, 3, 3))
+        jac = np.zeros((2, n, 6, 7))
+        grav = np.zeros((2, n, 7))
+        jp = np.zeros((3, nv))
+        jr = np.zeros((3, nv))
+        bias = np.zeros(nv)
+        for k in range(n):
+            d.qpos[self.ia] = self.qld[k]
+            d.qpos[self.ib] = self.qrd[k]
+            mj.mj_kinematics(model, d)
+            mj.mj_comPos(model, d)
+            mj.mj_comVel(model, d)
+            for a, (s, v) in enumerate(zip(self.sites, (self.va, self.vb))):
+                mj.mj_jacSite(model, d, jp, jr, s)
+                jac[a, k, :3] = jp[:, v]
+                jac[a, k, 3:] = jr[:, v]
+                pos[a, k] = d.site_xpos[s]
+                rot[a, k] = d.site_xmat[s].reshape(3, 3)
+            mj.mj_rne(model, d, 0, bias)
+            grav[0, k] = bias[self.va]
+            grav[1, k] = bias[self.vb]
+        return dict(pos=pos, rot=rot, jac=jac, grav=grav)
 
 
-def _timeit(fn, repeat):
-  t0 = time.perf_counter()
-  fn()
-  first = time.perf_counter() - t0
-  best = float("inf")
-  for _ in range(repeat):
-    t0 = time.perf_counter()
-    fn()
-    best = min(best, time.perf_counter() - t0)
-  return first, best
+def _concat_arms(outs):
+    return {k: np.concatenate([o[k] for o in outs], axis=1) for k in outs[0]}
+
+
+def _rel_err(ours, theirs, n):
+    """Max over arms and outputs of max |a - b| / max(1, max |b|)."""
+    err = 0.0
+    for a in range(2):
+        for mine, ref in zip(ours[a], theirs[a]):
+            mine = np.asarray(mine, np.float64)[:n]
+            ref = np.asarray(ref, np.float64)[:n].reshape(mine.shape)
+            err = max(err, float(np.max(np.abs(mine - ref))) / max(1.0, float(np.max(np.abs(ref)))))
+    return err
 
 
 def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--n", type=int, default=100_000, help="configurations for jaxstab and pk")
-  ap.add_argument("--n-mjx", type=int, default=2_000, help="configurations for MJX")
-  ap.add_argument("--n-c", type=int, default=5_000, help="configurations for the MuJoCo C loop")
-  ap.add_argument("--repeat", type=int, default=5)
-  ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "kinematics.json"))
-  ap.add_argument("--skip", default="", help="comma list of peers to skip: mjx,pk,c")
-  args = ap.parse_args(argv)
-  skip = set(filter(None, args.skip.split(",")))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=100_000, help="configurations for jaxstab and pk")
+    ap.add_argument("--n-mjx", type=int, default=2_000, help="configurations for MJX")
+    ap.add_argument("--n-c", type=int, default=5_000, help="configurations for the MuJoCo C loop")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="processes of the C loop's pool (default os.cpu_count())")
+    ap.add_argument("--repeat", type=int, default=None, help="old name of --rounds")
+    ap.add_argument("--skip", default="", help="comma list of peers to skip: mjx,pk,c")
+    _timing.add_common_args(ap, _timing.results_path("kinematics_fk_jacobian_gravity.json"))
+    args = ap.parse_args(argv)
+    if args.repeat is not None:
+        args.rounds = args.repeat
+    skip = set(filter(None, args.skip.split(",")))
+    bad = skip - {"mjx", "pk", "c"}
+    if bad:
+        ap.error(f"--skip: unknown {sorted(bad)}; choose from mjx, pk, c")
 
-  import jax
-  import jax.numpy as jnp
-  import mujoco
+    import jax
+    import jax.numpy as jnp
 
-  import jaxstab
+    import jaxstab
 
-  left, right = jaxstab.load_dual_arm()
-  model = left.model
-  lo, hi = left.joint_limits
-  rng = np.random.default_rng(0)
-  ql = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
-  qr = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
-  rows = []
+    left, right = jaxstab.load_dual_arm()
+    model = left.model
+    lo, hi = left.joint_limits
+    rng = np.random.default_rng(0)
+    ql = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
+    qr = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
 
-  # ---------------------------------------------------------------- jaxstab
-  f = jax.jit(lambda a, b: (left.kinematics(a), right.kinematics(b)))
-  jl, jr = jnp.asarray(ql), jnp.asarray(qr)
-  first, best = _timeit(lambda: jax.block_until_ready(f(jl, jr)), args.repeat)
-  rows.append(dict(name="jaxstab", n=args.n, compile_s=first - best, us_per_config=best / args.n * 1e6,
-                   gravity=True))
-  ours = f(jl, jr)
+    bench = _timing.Bench("kinematics: FK + Jacobian + gravity, dual Panda (both arms), float32",
+                          unit="configuration", rounds=args.rounds,
+                          extra_dists=("mujoco-mjx", "torch", "pytorch-kinematics"))
 
-  # ---------------------------------------------------------------- MJX
-  if "mjx" not in skip:
-    from mujoco import mjx
-
-    m = mjx.put_model(model, impl="jax")
-    d0 = mjx.make_data(m)
-    d0 = d0.replace(qpos=jnp.asarray(model.qpos0, dtype=d0.qpos.dtype))
-    qa_l, qa_r = jnp.asarray(left.qpos_indices), jnp.asarray(right.qpos_indices)
-    da_l, da_r = jnp.asarray(left.dof_indices), jnp.asarray(right.dof_indices)
-    sites = [model.site("left_tool").id, model.site("right_tool").id]
-    bodies = [int(model.site_bodyid[s]) for s in sites]
-
-    def one(a, b):
-      d = d0.replace(qpos=d0.qpos.at[qa_l].set(a).at[qa_r].set(b))
-      d = mjx.kinematics(m, d)
-      d = mjx.com_pos(m, d)
-      out = []
-      for s, bd, da in zip(sites, bodies, (da_l, da_r)):
-        p = d.site_xpos[s]
-        jp, jrr = mjx.jac(m, d, p, bd)
-        out.append((p, d.site_xmat[s], jnp.concatenate([jp[da].T, jrr[da].T])))
-      d = mjx.com_vel(m, d)
-      d = mjx.rne(m, d)
-      return out[0] + (d.qfrc_bias[da_l],), out[1] + (d.qfrc_bias[da_r],)
-
-    g = jax.jit(jax.vmap(one))
+    f = jax.jit(lambda a, b: (left.kinematics(a), right.kinematics(b)))
+    jl, jr = jnp.asarray(ql), jnp.asarray(qr)
+    bench.add("jaxstab", lambda: f(jl, jr), n=args.n, kind="jaxstab", cores="XLA CPU (as is)",
+              x64=False, gravity=True)
     nm = min(args.n_mjx, args.n)
-    ml, mr = jl[:nm], jr[:nm]
-    first, best = _timeit(lambda: jax.block_until_ready(g(ml, mr)), max(1, args.repeat // 2))
-    res = g(ml, mr)
-    err = max(
-        float(jnp.max(jnp.abs(a - b))) / max(1.0, float(jnp.max(jnp.abs(b))))
-        for arm_o, arm_m in zip(ours, res)
-        for a, b in zip((arm_o[0][:nm], arm_o[1][:nm], arm_o[2][:nm], arm_o[3][:nm]), arm_m)
-    )
-    rows.append(dict(name="mjx", n=nm, compile_s=first - best, us_per_config=best / nm * 1e6,
-                     gravity=True, max_rel_err_vs_jaxstab=err))
-
-  # ---------------------------------------------------------------- pytorch-kinematics
-  if "pk" not in skip:
-    import torch
-    import pytorch_kinematics as pk
-
-    dist = importlib.metadata.distribution("example-robot-data")
-    urdf = next(str(dist.locate_file(p)) for p in dist.files if str(p).endswith("panda_description/urdf/panda.urdf"))
-    with open(urdf, "rb") as fh:
-      chain = pk.build_serial_chain_from_urdf(fh.read(), "panda_hand_tcp").to(dtype=torch.float32)
-    tl, tr = torch.from_numpy(ql), torch.from_numpy(qr)
-
-    def run_pk():
-      with torch.no_grad():
-        for t in (tl, tr):
-          chain.forward_kinematics(t).get_matrix()
-          chain.jacobian(t)
-
-    first, best = _timeit(run_pk, max(1, args.repeat // 2))
-    rows.append(dict(name="pytorch_kinematics", n=args.n, compile_s=first - best,
-                     us_per_config=best / args.n * 1e6, gravity=False,
-                     torch_threads=torch.get_num_threads()))
-
-  # ---------------------------------------------------------------- MuJoCo C loop
-  if "c" not in skip:
-    d = mujoco.MjData(model)
     nc = min(args.n_c, args.n)
-    ia, ib = left.qpos_indices, right.qpos_indices
-    va, vb = left.dof_indices, right.dof_indices
-    sl, sr = model.site("left_tool").id, model.site("right_tool").id
-    jp = np.zeros((3, model.nv))
-    jrr = np.zeros((3, model.nv))
-    bias = np.zeros(model.nv)
-    qld, qrd = ql.astype(np.float64), qr.astype(np.float64)
 
-    def run_c():
-      for k in range(nc):
-        d.qpos[ia] = qld[k]
-        d.qpos[ib] = qrd[k]
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)
-        mujoco.mj_comVel(model, d)
-        for s, v in ((sl, va), (sr, vb)):
-          mujoco.mj_jacSite(model, d, jp, jrr, s)
-          _ = np.vstack([jp, jrr])[:, v]
-          _ = d.site_xpos[s].copy(), d.site_xmat[s].copy()
-        mujoco.mj_rne(model, d, 0, bias)
-        _ = bias[va], bias[vb]
+    if "mjx" not in skip:
+        from mujoco import mjx
 
-    t0 = time.perf_counter()
-    run_c()
-    best = time.perf_counter() - t0
-    rows.append(dict(name="mujoco_c_loop", n=nc, compile_s=0.0, us_per_config=best / nc * 1e6, gravity=True))
+        m = mjx.put_model(model, impl="jax")
+        d0 = mjx.make_data(m)
+        d0 = d0.replace(qpos=jnp.asarray(model.qpos0, dtype=d0.qpos.dtype))
+        qa_l, qa_r = jnp.asarray(left.qpos_indices), jnp.asarray(right.qpos_indices)
+        da_l, da_r = jnp.asarray(left.dof_indices), jnp.asarray(right.dof_indices)
+        sites = [model.site("left_tool").id, model.site("right_tool").id]
+        bodies = [int(model.site_bodyid[s]) for s in sites]
 
-  ours_us = rows[0]["us_per_config"]
-  for r in rows:
-    r["speedup_of_jaxstab"] = r["us_per_config"] / ours_us
+        def one(a, b):
+            d = d0.replace(qpos=d0.qpos.at[qa_l].set(a).at[qa_r].set(b))
+            d = mjx.kinematics(m, d)
+            d = mjx.com_pos(m, d)
+            out = []
+            for s, bd, da in zip(sites, bodies, (da_l, da_r)):
+                p = d.site_xpos[s]
+                jp, jrr = mjx.jac(m, d, p, bd)
+                out.append((p, d.site_xmat[s], jnp.concatenate([jp[da].T, jrr[da].T])))
+            d = mjx.com_vel(m, d)
+            d = mjx.rne(m, d)
+            return out[0] + (d.qfrc_bias[da_l],), out[1] + (d.qfrc_bias[da_r],)
 
-  info = dict(
-      benchmark="kinematics: FK + Jacobian + gravity torque, default dual Panda (both arms), float32",
-      config="one configuration = 7 joints per arm, both arms",
-      versions=dict(python=sys.version.split()[0], jax=jax.__version__, mujoco=mujoco.__version__,
-                    mujoco_mjx=_version("mujoco-mjx"), torch=_version("torch"),
-                    pytorch_kinematics=_version("pytorch-kinematics"), numpy=np.__version__),
-      device=str(jax.devices()[0]), cpu=_cpu_model(), cpu_count=os.cpu_count(),
-      note=("MJX and the C loop are timed on fewer configurations (n in each row); their cost per "
-            "configuration does not depend on the count. pytorch-kinematics computes no gravity. "
-            "Shared machine: numbers are noisy."),
-      results=rows,
-  )
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  with open(args.out, "w") as fh:
-    json.dump(info, fh, indent=2)
+        g = jax.jit(jax.vmap(one))
+        ml, mr = jl[:nm], jr[:nm]
+        bench.add("mjx", lambda: g(ml, mr), n=nm, kind="peer", cores="XLA CPU (as is)",
+                  x64=False, gravity=True)
 
-  print(f"{info['benchmark']}  [{info['cpu']}, jax {jax.__version__}, mujoco {mujoco.__version__}]")
-  print(f"{'backend':<20} {'n':>8} {'compile s':>10} {'us/config':>10} {'jaxstab x':>10}  gravity")
-  for r in rows:
-    print(f"{r['name']:<20} {r['n']:>8d} {r['compile_s']:>10.2f} {r['us_per_config']:>10.3f} "
-          f"{r['speedup_of_jaxstab']:>10.1f}  {'yes' if r['gravity'] else 'no'}")
-  for r in rows:
-    if "max_rel_err_vs_jaxstab" in r:
-      print(f"max relative difference jaxstab vs {r['name']}: {r['max_rel_err_vs_jaxstab']:.2e}")
-  print(f"wrote {args.out}")
+    if "pk" not in skip:
+        import pytorch_kinematics as pk
+        import torch
+
+        dist = importlib.metadata.distribution("example-robot-data")
+        urdf = next(str(dist.locate_file(p)) for p in dist.files
+                    if str(p).endswith("panda_description/urdf/panda.urdf"))
+        with open(urdf, "rb") as fh:
+            chain = pk.build_serial_chain_from_urdf(fh.read(), "panda_hand_tcp").to(dtype=torch.float32)
+        tl, tr = torch.from_numpy(ql), torch.from_numpy(qr)
+
+        def run_pk():
+            with torch.no_grad():
+                return [(chain.forward_kinematics(t).get_matrix(), chain.jacobian(t))
+                        for t in (tl, tr)]
+
+        nt = torch.get_num_threads()
+        bench.add("pytorch_kinematics", run_pk, n=args.n, kind="peer",
+                  cores=f"torch {nt} thread{'s' if nt > 1 else ''}", gravity=False,
+                  torch_threads=nt)
+
+    if "c" not in skip:
+        bench.add_loop_peer("mujoco_c_loop", MujocoLoop, dict(ql=ql[:nc], qr=qr[:nc]), n=nc,
+                            processes=args.processes, combine=_concat_arms, gravity=True)
+    try:
+        bench.run()
+    finally:
+        bench.close()
+
+    ours = bench.output("jaxstab")
+    if "mjx" not in skip:
+        bench.entry("mjx").info["max_rel_err_vs_jaxstab"] = _rel_err(ours, bench.output("mjx"), nm)
+    if "c" not in skip:
+        for name in ("mujoco_c_loop", "mujoco_c_loop_1core"):
+            o = bench.output(name)
+            theirs = [tuple(o[k][a] for k in ("pos", "rot", "jac", "grav")) for a in range(2)]
+            bench.entry(name).info["max_rel_err_vs_jaxstab"] = _rel_err(ours, theirs, nc)
+    bench.report(reference="jaxstab")
+    for e in bench.entries:
+        if "max_rel_err_vs_jaxstab" in e.info:
+            print(f"max relative difference jaxstab vs {e.name}: "
+                  f"{e.info['max_rel_err_vs_jaxstab']:.2e}")
+    bench.write(args.json, extra=dict(
+        benchmark="kinematics: FK + Jacobian + gravity torque, default dual Panda (both arms), "
+                  "float32",
+        config="one configuration = 7 joints per arm, both arms",
+        note=("MJX and the C loop are timed on fewer configurations (n in each entry); their "
+              "cost per configuration does not depend on the count. pytorch-kinematics "
+              "computes no gravity.")))
 
 
 if __name__ == "__main__":
-  main()
+    main()

@@ -12,23 +12,26 @@ known to hold:
   roll), Gaussian perturbations clipped to the face, step size adapted by the 1/5th success
   rule, IK re-solved from the current best joints (warm start, 20 DLS iterations, accepted
   at 1e-5), exact margin over every primitive and the apex, the best kept; stops a
-  candidate once its margin is >= 0.
+  candidate once its margin is >= 0. Its random stream is reseeded for every call, so every
+  round does the same work.
 
-Both results are certified with HiGHS (``screen(..., certify=True)``). The first (compiling)
-call of each method runs on a small subset and is timed separately; the reported wall time is
-the steady-state run on the ``--n`` candidates.
+Timing follows ``benchmarks/_timing.py``: the first (compiling) call of each method on all
+``--n`` candidates is timed alone; then ``--rounds`` interleaved rounds each run both methods
+(and ``gradient_full`` with ``--full``) once; median, min, max and IQR of wall seconds, ratio of
+medians (random search / gradient) with the spread of the per-round ratios. Both methods run
+their margin evaluations as jitted XLA CPU programs as the library does (``refine``'s screens
+use jaxstab's host threads); neither is a single-threaded Python loop. Results of the last
+round are certified with HiGHS (``screen(..., certify=True)``, untimed).
 
 Usage::
 
-    python benchmarks/refine.py [--n 1000] [--steps 100] [--target 0.02] [--full]
+    python benchmarks/refine.py [--n 1000] [--steps 100] [--target 0.02] [--full] [--rounds 5]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
@@ -36,10 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxstab
-from jaxstab._ik import _dls
-from jaxstab._refine import _limits
-from jaxstab.scenes import dual_arm_board
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import _timing  # noqa: E402
+import jaxstab  # noqa: E402
+from jaxstab._ik import _dls  # noqa: E402
+from jaxstab._refine import _limits  # noqa: E402
+from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 
 def near_misses(scene, op, n, seed, lo=-0.3, hi=0.0):
@@ -72,7 +78,7 @@ class RandomSearch:
             hi.append([f.half_size[0], f.half_size[1], f.roll_range[1]])
         self.lo, self.hi = np.array(lo), np.array(hi)
         self.span = np.minimum(self.hi - self.lo, 2 * np.pi)
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
 
         def evaluate(params, qs):
             gp, gr = scene.grip_poses(params)
@@ -92,6 +98,7 @@ class RandomSearch:
 
     def run(self, cand, budget, init_margin):
         from jaxstab._refine import face_coordinates
+        self.rng = np.random.default_rng(self.seed)     # the same work on every call
         sc, C, dt = self.scene, self.chunk, jnp.result_type(float)
         n = cand.n
         x, _ = face_coordinates(sc, cand.grip_pos, cand.grip_rot)
@@ -142,8 +149,7 @@ def main(argv=None):
     ap.add_argument("--target", type=float, default=0.02)
     ap.add_argument("--full", action="store_true", help="also refine without a target")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                  "refine.json"))
+    _timing.add_common_args(ap, _timing.results_path("refine_vs_random_search.json"))
     args = ap.parse_args(argv)
 
     scene = dual_arm_board()
@@ -151,40 +157,43 @@ def main(argv=None):
     cand, samp = near_misses(scene, op, args.n, args.seed)
     print(f"{cand.n} near misses (margin in [-0.3, 0)) from {samp['drawn']} sampled, "
           f"{samp['seconds']:.1f} s", file=sys.stderr)
-    res = {}
+    init_margin = jaxstab.screen(scene, cand, op, progress=False).margin
 
-    # Gradient refinement: compile on a subset, then the timed run.
     chunk = max(1, 1024 // 9)   # 9 LPs per candidate: one solver chunk of 1024 LPs
-    t0 = time.perf_counter()
-    jaxstab.refine(scene, cand[:chunk], op, steps=3, progress=False, target=args.target,
-                   chunk_size=chunk)
-    jaxstab.screen(scene, cand, op, progress=False)   # refine screens all n: compile that too
-    compile_g = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rg = jaxstab.refine(scene, cand, op, steps=args.steps, progress=False, target=args.target,
-                        chunk_size=chunk)
-    wall_g = time.perf_counter() - t0
+    rs = RandomSearch(scene, op, chunk, seed=args.seed)
+    bench = _timing.Bench("refinement of near misses: gradient vs random search",
+                          unit="candidate", rounds=args.rounds, extra_dists=("optax",))
+    bench.add("gradient", lambda: jaxstab.refine(scene, cand, op, steps=args.steps,
+                                                 progress=False, target=args.target,
+                                                 chunk_size=chunk),
+              n=cand.n, kind="jaxstab", cores="jit + threads", x64=False,
+              target=args.target)
+    bench.add("random_search", lambda: rs.run(cand, args.steps + 1, init_margin), n=cand.n,
+              kind="peer", cores="XLA jit", x64=False, sigma0_fraction_of_range=0.1)
+    if args.full:
+        bench.add("gradient_full", lambda: jaxstab.refine(scene, cand, op, steps=args.steps,
+                                                          progress=False, chunk_size=chunk),
+                  n=cand.n, kind="jaxstab", cores="jit + threads", x64=False,
+                  target=None)
+    try:
+        bench.run()
+    finally:
+        bench.close()
+
+    res = {}
+    rg = bench.output("gradient")
     cert_g = jaxstab.screen(scene, rg.candidates, op, certify=True, progress=False)
     res["gradient"] = dict(
-        target=args.target, first_call_seconds=compile_g, seconds=wall_g,
-        timings=rg.timings, stable_fraction_certified=float(cert_g.stable.mean()),
+        target=args.target, timings_last_call=rg.timings,
+        stable_fraction_certified=float(cert_g.stable.mean()),
         median_margin_gain=float(np.median(rg.margin - rg.initial_margin)),
         median_final_margin=float(np.median(rg.margin)),
         evaluations_mean=float(np.mean(rg.steps_taken + 1)),
         evaluations_max=int(np.max(rg.steps_taken + 1)),
         never_below_initial=bool(np.all(rg.margin >= rg.initial_margin)))
-
-    # Random local search, same evaluation budget per candidate.
-    rs = RandomSearch(scene, op, chunk, seed=args.seed)
-    t0 = time.perf_counter()
-    rs.run(cand[:chunk], 3, rg.initial_margin[:chunk])
-    compile_r = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rc, rm, r_evals, r_hist = rs.run(cand, args.steps + 1, rg.initial_margin)
-    wall_r = time.perf_counter() - t0
+    rc, rm, r_evals, r_hist = bench.output("random_search")
     cert_r = jaxstab.screen(scene, rc, op, certify=True, progress=False)
     res["random_search"] = dict(
-        first_call_seconds=compile_r, seconds=wall_r,
         stable_fraction_certified=float(cert_r.stable.mean()),
         median_margin_gain=float(np.median(cert_r.margin - rg.initial_margin)),
         median_final_margin=float(np.median(cert_r.margin)),
@@ -198,44 +207,37 @@ def main(argv=None):
         gradient=[float(np.mean(np.max(rg.history[:b], 0) >= 0)) for b in budgets],
         random_search=[float(np.mean(r_hist[b - 1] >= 0)) for b in budgets])
     print("stable vs evaluations:", res["stable_vs_evaluations"], file=sys.stderr)
-
     if args.full:
-        t0 = time.perf_counter()
-        rf = jaxstab.refine(scene, cand, op, steps=args.steps, progress=False, chunk_size=chunk)
-        wall_f = time.perf_counter() - t0
+        rf = bench.output("gradient_full")
         cert_f = jaxstab.screen(scene, rf.candidates, op, certify=True, progress=False)
         res["gradient_full"] = dict(
-            target=None, seconds=wall_f, timings=rf.timings,
+            target=None, timings_last_call=rf.timings,
             stable_fraction_certified=float(cert_f.stable.mean()),
             median_margin_gain=float(np.median(rf.margin - rf.initial_margin)),
             median_final_margin=float(np.median(rf.margin)),
             never_below_initial=bool(np.all(rf.margin >= rf.initial_margin)))
 
+    bench.report(reference="gradient")
     g, r = res["gradient"], res["random_search"]
-    print(f"\n{'method':<26}{'stable (HiGHS)':>16}{'median gain':>14}{'wall s':>10}{'compile s':>11}")
-    rows = [("gradient (target %.2g)" % args.target, g, compile_g), ("random search", r, compile_r)]
+    wall = lambda name: bench.entry_summary(bench.entry(name))["seconds"]
+    print(f"\n{'method':<26}{'stable (HiGHS)':>16}{'median gain':>14}{'median wall s':>15}"
+          f"{'first call s':>14}")
+    rows = [("gradient (target %.2g)" % args.target, g, "gradient"),
+            ("random search", r, "random_search")]
     if args.full:
-        rows.append(("gradient (all steps)", res["gradient_full"], float("nan")))
-    for name, d, c in rows:
-        print(f"{name:<26}{d['stable_fraction_certified']:>16.3f}{d['median_margin_gain']:>14.3f}"
-              f"{d['seconds']:>10.2f}{c:>11.1f}")
+        rows.append(("gradient (all steps)", res["gradient_full"], "gradient_full"))
+    for label, d, name in rows:
+        print(f"{label:<26}{d['stable_fraction_certified']:>16.3f}{d['median_margin_gain']:>14.3f}"
+              f"{wall(name)['median']:>15.2f}{bench.entry(name).first_call_s:>14.1f}")
     ratio = g["stable_fraction_certified"] / max(r["stable_fraction_certified"], 1e-9)
     goals = dict(half_stable=g["stable_fraction_certified"] >= 0.5,
-                 twice_random=ratio >= 2.0, under_10_s=g["seconds"] < 10.0,
+                 twice_random=ratio >= 2.0, under_10_s_median=wall("gradient")["median"] < 10.0,
                  ratio_vs_random=ratio)
     print(f"goals: {goals}")
-    import optax
-    out = dict(
-        versions=dict(jax=jax.__version__, optax=optax.__version__, jaxstab=jaxstab.__version__,
-                      numpy=np.__version__, python=platform.python_version()),
-        device=f"{jax.devices()[0].platform} x{len(jax.devices())} ({platform.machine()}, "
-               f"{os.cpu_count()} cores)",
+    bench.write(args.json, extra=dict(
+        benchmark="refinement of near misses (margin in [-0.3, 0)), default scene",
         dtype=str(jnp.result_type(float)), n=cand.n, steps=args.steps,
-        evaluations_per_candidate=args.steps + 1, sampling=samp, goals=goals, **res)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(out, fh, indent=1)
-    print(f"wrote {args.out}", file=sys.stderr)
+        evaluations_per_candidate=args.steps + 1, sampling=samp, goals=goals, **res))
 
 
 if __name__ == "__main__":

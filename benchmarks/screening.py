@@ -1,37 +1,43 @@
 """Screening benchmark: 10,000 candidates of the default scene under the default drilling
 operation (conic, 8 primitives), end to end (kinematics, problem building, solving).
 
-Compared pipelines, on the same candidates, in the same run:
+Compared on the same candidates, in the same interleaved rounds (``benchmarks/_timing.py``:
+the first call of every entry timed alone, then ``--rounds`` rounds each timing every entry
+once; median, min, max and IQR per entry; ratios of medians per candidate with the spread of
+the per-round ratios):
 
-* ``jaxstab.screen`` (certify=True), with and without early stopping; compile (first call)
-  timed separately from the steady state (second call).
-* The seed's sequential pipeline: candidates one at a time -- MuJoCo C kinematics
-  (``mj_kinematics``, ``mj_comPos``, ``mj_jacSite``, ``mj_rne`` at zero velocity), the LP data
-  built with numpy in float64, then HiGHS (``jaxstab._highs``' fastest settings: one reused
-  ``Highs`` object, presolve off, primal simplex, array ``passModel``; the sparsity pattern
-  built once) solving the primitives and the apex one by one, stopping at the first failure.
-  It runs on a subset (``--seq-n``) and is extrapolated linearly to all candidates (its cost
-  per candidate does not depend on the batch).
+* ``jaxstab`` / ``jaxstab_early_stop``: ``jaxstab.screen`` (certify=True) without and with
+  early stopping, default options (host threads over every core), on all ``--n`` candidates;
+  ``jaxstab_1t`` / ``jaxstab_early_stop_1t``: the same with ``SolverOptions(threads=1)``.
+* ``sequential_highs``: the seed's sequential pipeline, a single-threaded Python loop, over a
+  pool of ``os.cpu_count()`` processes (each holds a contiguous part of the first ``--seq-n``
+  candidates and builds its MuJoCo data and ``Highs`` object once), and ``sequential_highs_1core``
+  on one core. Per candidate: MuJoCo C kinematics (``mj_kinematics``, ``mj_comPos``,
+  ``mj_jacSite``, ``mj_rne`` at zero velocity) and the LP data of every primitive and the apex
+  with numpy in float64 (phase ``build``), then HiGHS (``jaxstab._highs``' fastest settings:
+  one reused ``Highs`` object, presolve off, primal simplex, array ``passModel``; the sparsity
+  pattern built once) solving the primitives and the apex one by one, stopping at the first
+  failure (phase ``solve``). Its cost per candidate does not depend on the batch, so its time
+  per candidate on ``--seq-n`` candidates is compared with jaxstab's on ``--n``.
 
 Verdicts: jaxstab's certified verdicts against the sequential pipeline's on its subset, and
-against batched exact HiGHS on every candidate.
+against batched exact HiGHS on every candidate; the one-thread runs must be bit-identical.
 
-Conservatism table: stable fraction with 4, 6, 8, 12, 16 primitives (polyhedral, certified)
-against ``robust="exact"`` on the first ``--exact-n`` candidates.
+Conservatism table (timed once, not a comparison): stable fraction with 4, 6, 8, 12, 16
+primitives (polyhedral, certified) against ``robust="exact"`` on the first ``--exact-n``
+candidates.
 
 Usage::
 
-    python benchmarks/screening.py [--n 10000] [--seq-n 1000] [--exact-n 10000] [--repeats 3]
+    python benchmarks/screening.py [--n 10000] [--seq-n 1000] [--exact-n 10000] [--rounds 5]
 
-Writes ``benchmarks/results/screening.json`` and prints a table.
+Writes ``benchmarks/results/screening_end_to_end.json`` (``--json``) and prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
@@ -39,10 +45,13 @@ import jax
 import mujoco
 import numpy as np
 
-import jaxstab
-from jaxstab import _batching, _highs
-from jaxstab._highs import _Pattern, highs_margin
-from jaxstab.scenes import dual_arm_board
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import _timing  # noqa: E402
+import jaxstab  # noqa: E402
+from jaxstab import _batching, _highs  # noqa: E402
+from jaxstab._highs import _Pattern, highs_margin  # noqa: E402
+from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 
 def _skew(v):
@@ -78,10 +87,9 @@ class SequentialHighs:
         self.args = (self.pat.num_col, self.pat.num_row, self.pat.nnz,
                      highspy.MatrixFormat.kColwise.value, highspy.ObjSense.kMaximize.value, 0.0,
                      self.pat.col_cost, self.pat.col_lower, self.pat.col_upper)
-        self.n_lps = 0
 
-    def candidate(self, qs, grip_pos, grip_rot):
-        """Verdict and the margins computed (NaN after the first failure) for one candidate."""
+    def model(self, qs, grip_pos, grip_rot):
+        """Kinematics and the LP values and row bounds of every force of one candidate."""
         k, n = self.scene.k, self.scene.n_torque
         G = np.zeros((6, 6 * k))
         JT = np.zeros((n, 6 * k))
@@ -112,41 +120,70 @@ class SequentialHighs:
                  wlo=np.broadcast_to(self.wlo, (Q, 6 * k)),
                  whi=np.broadcast_to(self.whi, (Q, 6 * k)),
                  wext=self.wext, off=np.broadcast_to(off, (Q, n)))
-        val, lo, hi = self.pat.values(f, np.arange(Q))
-        margins = np.full(Q, np.nan)
+        return self.pat.values(f, np.arange(Q))
+
+    def solve(self, model):
+        """Verdict and LPs solved for one candidate: the forces in turn, up to a failure."""
+        val, lo, hi = model
         h = self.h
-        for j in range(Q):
+        for j in range(self.Q):
             h.passModel(*self.args, lo[j], hi[j], self.pat.start, self.pat.index, val[j],
                         self.pat.integrality)
             h.run()
-            self.n_lps += 1
-            if h.getModelStatus() != self.k_opt:
-                margins[j] = -np.inf
-                return False, margins
-            margins[j] = h.getSolution().col_value[-1]
-            if margins[j] < 0:
-                return False, margins
-        return True, margins
+            if h.getModelStatus() != self.k_opt or h.getSolution().col_value[-1] < 0:
+                return False, j + 1
+        return True, self.Q
+
+
+def candidate_arrays(cands, n):
+    """The first ``n`` candidates as float64 numpy arrays (what a pool worker gets)."""
+    d = {f"q{i}": np.asarray(q, np.float64)[:n] for i, q in enumerate(cands.q)}
+    d["grip_pos"] = np.asarray(cands.grip_pos, np.float64)[:n]
+    d["grip_rot"] = np.asarray(cands.grip_rot, np.float64)[:n]
+    return d
+
+
+class SequentialLoop:
+    """The sequential pipeline on a part of the candidates (one per pool worker): the scene,
+    MuJoCo data and ``Highs`` object built once; ``build`` = kinematics + LP data of every
+    candidate, ``solve`` = the HiGHS loop with early exit."""
+
+    def __init__(self, part):
+        scene = dual_arm_board()
+        self.seq = SequentialHighs(scene, scene.default_operation())
+        self.part = part
+        self.k = scene.k
+
+    def build(self):
+        p = self.part
+        self.models = [self.seq.model([p[f"q{i}"][j] for i in range(self.k)], p["grip_pos"][j],
+                                      p["grip_rot"][j]) for j in range(len(p["grip_pos"]))]
+
+    def solve(self):
+        out = [self.seq.solve(m) for m in self.models]
+        return dict(stable=np.array([o[0] for o in out], bool),
+                    n_lps=np.array([o[1] for o in out], np.int64))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10000)
-    ap.add_argument("--seq-n", type=int, default=1000)
+    ap.add_argument("--seq-n", type=int, default=1000,
+                    help="candidates of the sequential HiGHS pipeline (default 1000)")
     ap.add_argument("--exact-n", type=int, default=10000)
-    ap.add_argument("--repeats", type=int, default=3,
-                    help="steady-state calls per configuration; the fastest is reported")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                  "screening.json"))
+    ap.add_argument("--processes", type=int, default=None,
+                    help="processes of the sequential pipeline's pool (default os.cpu_count())")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="old name of --rounds (steady calls per configuration)")
+    _timing.add_common_args(ap, _timing.results_path("screening_end_to_end.json"))
     args = ap.parse_args()
+    if args.repeats is not None:
+        args.rounds = args.repeats
 
     scene = dual_arm_board()
     op = scene.default_operation()
-    out = dict(versions=dict(jax=jax.__version__, mujoco=mujoco.__version__,
-                             jaxstab=jaxstab.__version__, python=platform.python_version()),
-               device=f"{jax.devices()[0].device_kind} x{jax.device_count()} "
-                      f"({platform.machine()}, {os.cpu_count()} cores)",
-               dtype=str(jax.numpy.result_type(float)), n=args.n, cpu_count=os.cpu_count(),
+    out = dict(benchmark="screening end to end, default scene and drilling operation",
+               dtype=str(jax.numpy.result_type(float)), n=args.n,
                threads=_batching.host_threads(None),
                operation=dict(kind="conic", magnitude=op.magnitude,
                               half_angle_deg=float(np.degrees(op.half_angle)),
@@ -160,77 +197,65 @@ def main():
     print(f"sampled {cands.n} candidates ({cands.n_dropped} of {cands.n_requested} dropped) "
           f"in {out['sampling']['seconds']:.1f} s", flush=True)
 
-    # ---- jaxstab: compile run, then steady state, with and without early stopping.
-    # Default options (on a multi-core CPU, parts of each chunk in one host thread per core),
-    # and the same on one core (SolverOptions(threads=1)) as the in-run baseline.
-    runs, one_core = {}, {}
-    for es, threads in ((False, None), (True, None), (False, 1), (True, 1)):
-        opts = jaxstab.SolverOptions(threads=threads)
-        t0 = time.perf_counter()
-        jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False, options=opts)
-        first = time.perf_counter() - t0
-        # steady state: the fastest of --repeats calls (this machine's speed drifts)
-        reps = [jaxstab.screen(scene, cands, op, certify=True, early_stop=es, progress=False,
-                               options=opts) for _ in range(args.repeats)]
-        res = min(reps, key=lambda r: r.timings["total"])
-        (runs if threads is None else one_core)[es] = res
-        key = f"jaxstab_early_stop_{es}".lower() + ("" if threads is None else "_one_thread")
-        out[key] = dict(
-            first_call_seconds=first, steady_seconds=res.timings["total"],
-            steady_seconds_all=[r.timings["total"] for r in reps],
-            timings=res.timings, n_lps=res.n_lps, stable_fraction=res.stable_fraction,
-            us_per_candidate=1e6 * res.timings["total"] / cands.n)
-        print(f"jaxstab early_stop={es}{'' if threads is None else ', one thread'}: "
-              f"{res.timings['total']:.2f} s steady (first call {first:.1f} s), {res.n_lps} LPs, "
-              f"stable {100 * res.stable_fraction:.1f}%", flush=True)
-    for es in (False, True):   # the threads change nothing, bit for bit
-        assert np.array_equal(one_core[es].per_primitive, runs[es].per_primitive, equal_nan=True)
-        assert np.array_equal(one_core[es].stable, runs[es].stable)
-    best_es = min(runs, key=lambda e: runs[e].timings["total"])
-    jx = runs[False]
-
-    # ---- the seed's sequential pipeline on a subset.
-    seq = SequentialHighs(scene, op)
+    bench = _timing.Bench("screening end to end (default scene, conic drilling, 8 primitives)",
+                          unit="candidate", rounds=args.rounds)
+    configs = {"jaxstab": (False, None), "jaxstab_early_stop": (True, None),
+               "jaxstab_1t": (False, 1), "jaxstab_early_stop_1t": (True, 1)}
     ns = min(args.seq_n, cands.n)
-    qs = [np.asarray(q, np.float64) for q in cands.q]
-    gp = np.asarray(cands.grip_pos, np.float64)
-    gr = np.asarray(cands.grip_rot, np.float64)
-    verdicts = np.zeros(ns, bool)
-    t0 = time.perf_counter()
-    for j in range(ns):
-        verdicts[j], _ = seq.candidate([q[j] for q in qs], gp[j], gr[j])
-    seq_s = time.perf_counter() - t0
-    seq_full = seq_s * cands.n / ns
-    out["sequential_highs"] = dict(candidates_timed=ns, seconds=seq_s,
-                                   extrapolated_seconds=seq_full, n_lps=seq.n_lps,
-                                   us_per_candidate=1e6 * seq_s / ns,
-                                   us_per_lp=1e6 * seq_s / seq.n_lps,
-                                   extrapolated=ns < cands.n)
-    print(f"sequential HiGHS: {seq_s:.2f} s for {ns} candidates ({seq.n_lps} LPs), "
-          f"extrapolated {seq_full:.1f} s for {cands.n}", flush=True)
-    agree_seq = int(np.sum(verdicts == jx.stable[:ns]))
-    # ---- batched exact HiGHS on every candidate (verdict reference).
+    try:
+        for name, (es, threads) in configs.items():
+            opts = jaxstab.SolverOptions(threads=threads)
+            th = _batching.host_threads(threads)
+            bench.add(name, (lambda es=es, opts=opts: jaxstab.screen(
+                scene, cands, op, certify=True, early_stop=es, progress=False, options=opts)),
+                n=cands.n, kind="jaxstab", cores=f"{th} thread{'s' if th > 1 else ''}",
+                early_stop=es, options=repr(opts))
+        bench.add_loop_peer("sequential_highs", SequentialLoop, candidate_arrays(cands, ns),
+                            n=ns, processes=args.processes,
+                            note="MuJoCo C + numpy (build) + HiGHS with early exit (solve)")
+        bench.run()
+    finally:
+        bench.close()
+
+    runs = {name: bench.output(name) for name in configs}
+    for name, res in runs.items():
+        e = bench.entry(name)
+        e.info.update(n_lps=res.n_lps, stable_fraction=res.stable_fraction,
+                      last_call_timings=res.timings)
+    identical = {es: bool(np.array_equal(runs[f"jaxstab{es}_1t"].per_primitive,
+                                         runs[f"jaxstab{es}"].per_primitive, equal_nan=True)
+                          and np.array_equal(runs[f"jaxstab{es}_1t"].stable,
+                                             runs[f"jaxstab{es}"].stable))
+                 for es in ("", "_early_stop")}
+    out["one_thread_bit_identical"] = identical
+    if not all(identical.values()):
+        print(f"WARNING: one-thread answers differ from the threaded ones: {identical}",
+              file=sys.stderr)
+    jx = runs["jaxstab"]
+    seq = bench.output("sequential_highs")
+    agree_seq = int(np.sum(seq["stable"] == jx.stable[:ns]))
+    bench.entry("sequential_highs").info.update(n_lps=int(seq["n_lps"].sum()))
+    bench.entry("sequential_highs_1core").info.update(
+        n_lps=int(bench.output("sequential_highs_1core")["n_lps"].sum()))
+
+    # ---- batched exact HiGHS on every candidate (verdict reference; untimed comparison).
     t0 = time.perf_counter()
     hp = highs_margin(scene.grasp_problems(cands, op), duals=False).margin
     ha = highs_margin(scene.apex_problems(cands), duals=False).margin
     exact_verdict = np.minimum(hp.min(1), ha) >= 0
     out["verdicts"] = dict(
         jaxstab_vs_sequential=f"{agree_seq}/{ns}",
+        sequential_vs_highs=f"{int(np.sum(seq['stable'] == exact_verdict[:ns]))}/{ns}",
         jaxstab_vs_highs_all=f"{int(np.sum(exact_verdict == jx.stable))}/{cands.n}",
-        jaxstab_early_stop_vs_highs_all=f"{int(np.sum(exact_verdict == runs[True].stable))}/{cands.n}",
+        jaxstab_early_stop_vs_highs_all=(
+            f"{int(np.sum(exact_verdict == runs['jaxstab_early_stop'].stable))}/{cands.n}"),
         highs_batch_seconds=time.perf_counter() - t0,
         max_abs_margin_error_vs_highs=float(np.max(np.abs(
             jx.margin - np.minimum(hp.min(1), ha)))))
-    out["speedup"] = dict(
-        early_stop_false=seq_full / runs[False].timings["total"],
-        early_stop_true=seq_full / runs[True].timings["total"],
-        best=seq_full / runs[best_es].timings["total"], best_is_early_stop=best_es,
-        best_one_thread=seq_full / min(r.timings["total"] for r in one_core.values()))
     print(f"verdicts: vs sequential {agree_seq}/{ns}, vs HiGHS (all) "
-          f"{out['verdicts']['jaxstab_vs_highs_all']}; speed-up {out['speedup']['best']:.0f}x",
-          flush=True)
+          f"{out['verdicts']['jaxstab_vs_highs_all']}", flush=True)
 
-    # ---- conservatism table.
+    # ---- conservatism table (each screen timed once; not a speed comparison).
     ne = min(args.exact_n, cands.n)
     sub = cands[:ne]
     t0 = time.perf_counter()
@@ -245,7 +270,7 @@ def main():
                           polyhedral_stable_but_exact_not=int(np.sum(r.stable & ~ex.stable)),
                           mean_margin_gap=float(np.mean(np.clip(ex.margin, -1e3, None)
                                                         - np.clip(r.margin, -1e3, None)))))
-    out["conservatism"] = dict(candidates=ne, exact_seconds=exact_s, table=table)
+    out["conservatism"] = dict(candidates=ne, exact_seconds_first_call=exact_s, table=table)
 
     print(f"\n{'n_prim':>6} {'stable (poly)':>14} {'stable (exact)':>15} {'false rejects':>14}"
           f" {'mean gap':>9}")
@@ -253,14 +278,17 @@ def main():
         print(f"{row['n_primitives']:>6} {100 * row['stable_fraction']:>13.2f}% "
               f"{100 * row['exact_stable_fraction']:>14.2f}% {row['false_rejections']:>14d} "
               f"{row['mean_margin_gap']:>9.4f}")
-    print(f"\nend to end, {cands.n} candidates: jaxstab {runs[best_es].timings['total']:.2f} s "
-          f"(early_stop={best_es}) vs sequential HiGHS {seq_full:.1f} s"
-          f"{' (extrapolated from ' + str(ns) + ')' if ns < cands.n else ''}: "
-          f"{out['speedup']['best']:.0f}x")
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(out, fh, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o))
-    print(f"wrote {args.out}")
+
+    bench.report(reference="jaxstab", one_core_reference="jaxstab_1t")
+    speed = {}
+    for peer in ("sequential_highs", "sequential_highs_1core"):
+        for ref in configs:
+            r = bench.ratio(bench.entry(peer), bench.entry(ref))
+            if r is not None:
+                speed[f"{peer}_vs_{ref}"] = dict(ratio_of_medians=r["ratio_of_medians"],
+                                                 per_round=r["per_round"])
+    out["speedup"] = speed
+    bench.write(args.json, extra=out)
 
 
 if __name__ == "__main__":
