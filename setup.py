@@ -30,7 +30,10 @@ native = Extension(
     sources=["csrc/margin_lp.cc", "csrc/ffi.cc"],
     depends=["csrc/margin_lp.h"],
     language="c++",
-    extra_compile_args=["-std=c++17", "-O3", "-Wall", "-Wextra", "-fno-math-errno"],
+    extra_compile_args=["-std=c++17", "-O3", "-Wall", "-Wextra", "-fno-math-errno",
+                        # reassociation lets the compiler vectorize the dot products; no
+                        # -ffinite-math-only: the kernel tests its data with isfinite
+                        "-fno-trapping-math", "-fassociative-math", "-fno-signed-zeros"],
     extra_link_args=["-pthread"],
 )
 

@@ -17,29 +17,28 @@ inline double Dot(const double* a, const double* b, int k) {
 }
 
 inline bool AllFinite(const std::vector<double>& v) {
-  for (double x : v)
-    if (!std::isfinite(x)) return false;
-  return true;
+  bool ok = true;
+  for (double x : v) ok &= std::isfinite(x);
+  return ok;
 }
 
-// Tolerances of the active-set method, for rows of order one (the normalized LP's).
-constexpr double kDirTol = 1e-11;    // |projected objective| below this: no ascent direction
-constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster than this
+// Tolerances of the simplex method, for rows of order one (the normalized LP's).
+constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster (per unit move)
 constexpr double kLamTol = 1e-11;    // a multiplier below -kLamTol is negative
 constexpr double kStepTol = 1e-14;   // a step shorter than this is degenerate
+constexpr double kPivotTol = 1e-13;  // smallest pivot of the refactorization
 
 }  // namespace
 
 Workspace::Workspace(int m_, int n_)
-    : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 6 + 1), nc(2 * (n_ + m_) + 1),
-      G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(n_ + m_), hi(n_ + m_), wext(6), toff(n_),
-      sigma(n_ + m_), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
-      U(static_cast<size_t>(m_ - 6) * m_), Q1(6 * m_), up(m_),
-      B(static_cast<size_t>(m_ - 6) * (n_ + m_)), hu(n_ + m_), hl(n_ + m_), rnorm(n_ + m_),
-      x(m_ - 5), slack(2 * (n_ + m_) + 1), rate(2 * (n_ + m_) + 1), work(m_ - 5),
-      in_work(2 * (n_ + m_) + 1), Qw(static_cast<size_t>(m_ - 5) * (m_ - 5)),
-      Rw(static_cast<size_t>(m_ - 5) * (m_ - 5)), lam(m_ - 5), row(m_ - 5), dir(m_ - 5), w(m_),
-      torques(n_), pu(n_ + m_), pl(n_ + m_), y(6) {}
+    : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 5), nc(2 * (n_ + m_) + 1),
+      G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(p), hi(p), wext(6), toff(n_),
+      sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
+      U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
+      hu(p), hl(p), rnorm(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
+      Binv(static_cast<size_t>(nv) * nv), A(static_cast<size_t>(nv) * nv), u(nv), dir(nv),
+      row(nv), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
+      w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
 void Workspace::CheckInput() {
   invalid = !(AllFinite(G) && AllFinite(JT) && AllFinite(lo) && AllFinite(hi) &&
@@ -63,34 +62,25 @@ void Workspace::Setup(const LpConfig& cfg) {
     sigma[i] = std::max(r, delta);
   }
   const double* sw = sigma.data() + n;
-  // Balance rows in u units (w = sw * u), each scaled to unit norm.
+  // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
   for (int j = 0; j < 6; ++j) {
-    double nrm = 0.0;
-    for (int k = 0; k < m; ++k) {
-      const double g = G[j * m + k] * sw[k];
-      cols[j * m + k] = g;
-      nrm += g * g;
-    }
-    nrm = std::sqrt(nrm);
+    double* c = &cols[j * m];
+    for (int k = 0; k < m; ++k) c[k] = G[j * m + k] * sw[k];
+    const double nrm = std::sqrt(Dot(c, c, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
-    for (int k = 0; k < m; ++k) cols[j * m + k] /= rs[j];
+    const double inv = 1.0 / rs[j];
+    for (int k = 0; k < m; ++k) c[k] *= inv;
     en[j] = wext[j] / rs[j];
   }
-  // G_n, kept for the consistency check (cols is overwritten by the QR).
-  std::vector<double>& gn = Q1;  // borrowed: Q1 is filled after the check
-  std::copy(cols.begin(), cols.end(), gn.begin());
+  std::copy(cols.begin(), cols.end(), Q1.begin());  // G_n kept for the consistency check
   // Householder QR of G_n^T (m x 6), column by column.
-  double rdiag_max = 0.0;
   double rdiag[6];
+  double rdiag_max = 0.0;
   for (int j = 0; j < 6; ++j) {
     double* v = &hv[j * m];
     const double* c = &cols[j * m];
-    double alpha = 0.0;
-    for (int k = 0; k < m; ++k) {
-      v[k] = k >= j ? c[k] : 0.0;
-      alpha += v[k] * v[k];
-    }
-    alpha = std::sqrt(alpha);
+    for (int k = 0; k < m; ++k) v[k] = k >= j ? c[k] : 0.0;
+    const double alpha = std::sqrt(Dot(v, v, m));
     const double sign = v[j] >= 0 ? 1.0 : -1.0;
     v[j] += sign * alpha;
     const double vn2 = Dot(v, v, m);
@@ -108,16 +98,25 @@ void Workspace::Setup(const LpConfig& cfg) {
   }
   rank_tol = 64.0 * eps * m * std::max(rdiag_max, tiny);
   rank_deficient = false;
-  for (int j = 0; j < 6; ++j)
-    if (rdiag[j] <= rank_tol) rank_deficient = true;
-  // Q x = H_0 ... H_5 x.
-  auto q_times = [&](double* vec) {
-    for (int i = 5; i >= 0; --i) {
-      const double* v = &hv[i * m];
-      const double f = hscale[i] * Dot(v, vec, m);
-      for (int t = 0; t < m; ++t) vec[t] -= f * v[t];
+  for (int j = 0; j < 6; ++j) rank_deficient |= rdiag[j] <= rank_tol;
+  // Q = H_0 ... H_5, accumulated from the right: Q <- H_i Q for i = 5 .. 0 (rows t >= i).
+  std::fill(Q.begin(), Q.end(), 0.0);
+  for (int k = 0; k < m; ++k) Q[k * m + k] = 1.0;
+  for (int i = 5; i >= 0; --i) {
+    const double* v = &hv[i * m];
+    double* r = bz.data();  // (m <= p) scratch: r = v^T Q
+    std::fill(r, r + m, 0.0);
+    for (int t = i; t < m; ++t) {
+      const double vt = v[t];
+      const double* qt = &Q[t * m];
+      for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
     }
-  };
+    for (int t = i; t < m; ++t) {
+      const double f = hscale[i] * v[t];
+      double* qt = &Q[t * m];
+      for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
+    }
+  }
   // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
   double coef[6];
   for (int j = 0; j < 6; ++j) {
@@ -126,30 +125,26 @@ void Workspace::Setup(const LpConfig& cfg) {
     const double piv = R[j * 6 + j];
     coef[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
-  std::fill(up.begin(), up.end(), 0.0);
-  for (int j = 0; j < 6; ++j) up[j] = coef[j];
-  q_times(up.data());
-  // Consistency of the normalized balance.
+  for (int k = 0; k < m; ++k) up[k] = Dot(&Q[k * m], coef, 6);
+  // Consistency of the normalized balance (Q1 still holds G_n).
   double res2 = 0.0, en2 = 0.0;
   for (int j = 0; j < 6; ++j) {
-    const double r = en[j] + Dot(&gn[j * m], up.data(), m);
+    const double r = en[j] + Dot(&Q1[j * m], up.data(), m);
     res2 += r * r;
     en2 += en[j] * en[j];
   }
   const double escale = std::sqrt(en2) + std::sqrt(Dot(up.data(), up.data(), m));
   inconsistent = std::sqrt(res2) > 1e3 * eps * (escale + tiny);
-  // Q1 (for the balance multipliers) and the null-space basis U.
-  for (int c = 0; c < m; ++c) {
-    double* out = c < 6 ? &Q1[c * m] : &U[(c - 6) * m];
-    std::fill(out, out + m, 0.0);
-    out[c] = 1.0;
-    q_times(out);
+  // Q1 (first six columns, for the balance multipliers) and the null-space basis U.
+  for (int k = 0; k < m; ++k) {
+    const double* qk = &Q[k * m];
+    for (int c = 0; c < 6; ++c) Q1[c * m + k] = qk[c];
+    for (int a = 0; a < d; ++a) U[a * m + k] = qk[6 + a];
   }
-  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a; right-hand sides.
-  for (int k = 0; k < m; ++k) w[k] = sw[k] * up[k];  // w_p
+  // Right-hand sides at z = 0 (w = w_p = sw up).
+  for (int k = 0; k < m; ++k) w[k] = sw[k] * up[k];
   for (int i = 0; i < n; ++i) {
-    const double* jrow = &JT[i * m];
-    const double t0 = Dot(jrow, w.data(), m) + toff[i];
+    const double t0 = Dot(&JT[i * m], w.data(), m) + toff[i];
     hu[i] = (hi[i] - t0) / sigma[i];
     hl[i] = (t0 - lo[i]) / sigma[i];
   }
@@ -157,208 +152,285 @@ void Workspace::Setup(const LpConfig& cfg) {
     hu[n + k] = (hi[n + k] - w[k]) / sigma[n + k];
     hl[n + k] = (w[k] - lo[n + k]) / sigma[n + k];
   }
+  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a.
+  for (int k = 0; k < m; ++k)
+    for (int i = 0; i < n; ++i) JTs[k * n + i] = JT[i * m + k] * sw[k] / sigma[i];
   for (int a = 0; a < d; ++a) {
     const double* ua = &U[a * m];
     double* ba = &B[a * p];
-    for (int i = 0; i < n; ++i) {
-      const double* jrow = &JT[i * m];
-      double acc = 0.0;
-      for (int k = 0; k < m; ++k) acc += jrow[k] * sw[k] * ua[k];
-      ba[i] = acc / sigma[i];
+    std::fill(ba, ba + n, 0.0);
+    for (int k = 0; k < m; ++k) {
+      const double uk = ua[k];
+      const double* jk = &JTs[k * n];
+      for (int i = 0; i < n; ++i) ba[i] += uk * jk[i];
     }
-    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
+    std::copy(ua, ua + m, ba + n);
   }
-  for (int i = 0; i < p; ++i) {
-    double acc = 1.0;
-    for (int a = 0; a < d; ++a) acc += B[a * p + i] * B[a * p + i];
-    rnorm[i] = std::sqrt(acc);
+  std::fill(rnorm.begin(), rnorm.end(), 1.0);
+  for (int a = 0; a < d; ++a) {
+    const double* ba = &B[a * p];
+    for (int i = 0; i < p; ++i) rnorm[i] += ba[i] * ba[i];
   }
+  for (int i = 0; i < p; ++i) rnorm[i] = std::sqrt(rnorm[i]);
 }
 
-// Constraint j of a_j x <= b_j: j < p the upper row i = j, (B_i, 1); p <= j < 2p the lower
-// row i = j - p, (-B_i, 1); j = 2p the cap, (0, 1).
+// Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
+// normalized by a tiny half-width, a zero-width limit, weighs like any other): j < p the
+// upper row i = j, (B_i, 1) / |(B_i, 1)|; p <= j < 2p the lower row i = j - p,
+// (-B_i, 1) / |.|; j = 2p the cap, (0, 1); j >= nc the artificial row z_{j - nc} = 0.
 void Workspace::ConstraintRow(int j, double* out) const {
+  if (j >= nc) {
+    std::fill(out, out + nv, 0.0);
+    out[j - nc] = 1.0;
+    return;
+  }
   if (j == 2 * p) {
     std::fill(out, out + d, 0.0);
-  } else {
-    const int i = j < p ? j : j - p;
-    const double sgn = j < p ? 1.0 : -1.0;
-    for (int a = 0; a < d; ++a) out[a] = sgn * B[a * p + i];
+    out[d] = 1.0;
+    return;
   }
-  out[d] = 1.0;
+  const int i = j < p ? j : j - p;
+  const double f = (j < p ? 1.0 : -1.0) / rnorm[i];
+  for (int a = 0; a < d; ++a) out[a] = f * B[a * p + i];
+  out[d] = 1.0 / rnorm[i];
 }
 
+// The norm of row j before its scaling (1 for the cap and the artificial rows).
+double Workspace::RowNorm(int j) const {
+  if (j >= 2 * p) return 1.0;
+  return rnorm[j < p ? j : j - p];
+}
+
+// The right-hand side of the unscaled row j (the normalized slack at z = 0).
 double Workspace::Rhs(int j) const {
+  if (j >= nc) return 0.0;
   if (j == 2 * p) return 1.0;
   return j < p ? hu[j] : hl[j - p];
 }
 
-// Appends constraint j's row to the orthonormal basis of the working rows (classical
-// Gram-Schmidt, twice); false if the row is (numerically) in their span.
-bool Workspace::AddToBasis(int j) {
-  const int k = nw;
-  double* q = &Qw[static_cast<size_t>(k) * nv];
-  ConstraintRow(j, q);
-  const double norm0 = std::sqrt(Dot(q, q, nv));
-  for (int i = 0; i <= k; ++i) Rw[i * nv + k] = 0.0;
-  for (int pass = 0; pass < 2; ++pass) {
-    for (int i = 0; i < k; ++i) {
-      const double* qi = &Qw[static_cast<size_t>(i) * nv];
-      const double h = Dot(qi, q, nv);
-      for (int t = 0; t < nv; ++t) q[t] -= h * qi[t];
-      Rw[i * nv + k] += h;
-    }
+double Workspace::SlackMargin() {
+  std::fill(bz.begin(), bz.end(), 0.0);
+  for (int a = 0; a < d; ++a) {
+    const double xa = x[a];
+    const double* ba = &B[a * p];
+    for (int i = 0; i < p; ++i) bz[i] += ba[i] * xa;
   }
-  const double nrm = std::sqrt(Dot(q, q, nv));
-  if (!(nrm > 1e-12 * norm0)) return false;
-  for (int t = 0; t < nv; ++t) q[t] /= nrm;
-  Rw[k * nv + k] = nrm;
-  work[k] = j;
-  in_work[j] = 1;
-  nw = k + 1;
-  return true;
-}
-
-// Recomputes the basis of the working rows from scratch (after a row left the set).
-void Workspace::RebuildBasis() {
-  // work[0:nw] holds the survivors in order; AddToBasis(work[i]) writes slot nw <= i.
-  const int count = nw;
-  for (int i = 0; i < count; ++i) in_work[work[i]] = 0;
-  nw = 0;
-  for (int i = 0; i < count; ++i) AddToBasis(work[i]);
-}
-
-// Multipliers of the working set from c = A_W^T lam with c = e_s: R_w lam = Q_w^T c.
-void Workspace::SolveMultipliers() {
-  for (int i = nw - 1; i >= 0; --i) {
-    double acc = Qw[static_cast<size_t>(i) * nv + d];
-    for (int k = i + 1; k < nw; ++k) acc -= Rw[i * nv + k] * lam[k];
-    lam[i] = acc / Rw[i * nv + i];
-  }
-}
-
-double Workspace::SlackMargin() const {
   double s = 1.0;
-  for (int i = 0; i < p; ++i) {
-    double bz = 0.0;
-    for (int a = 0; a < d; ++a) bz += B[a * p + i] * x[a];
-    s = std::min(s, std::min(hu[i] - bz, hl[i] + bz));
-  }
+  for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz[i], hl[i] + bz[i]));
   return s;
 }
 
-// Returns through `status`/`steps`; leaves x at the last (feasible) point and lam/work at the
-// last working set. Sets `status` to kConverged only where every multiplier is >= -kLamTol.
-void Workspace::ActiveSet(const LpConfig& cfg) {
+// Binv = inverse of the basis rows' matrix, by Gauss-Jordan elimination with partial
+// pivoting; then x = Binv b (the vertex, recomputed from its rows). False if singular.
+bool Workspace::Refactor() {
+  for (int r = 0; r < nv; ++r) ConstraintRow(basis[r], &A[r * nv]);
+  std::fill(Binv.begin(), Binv.end(), 0.0);
+  for (int r = 0; r < nv; ++r) Binv[r * nv + r] = 1.0;
+  // Solve A X = I: X = A^{-1}.
+  for (int c = 0; c < nv; ++c) {
+    int piv = c;
+    for (int r = c + 1; r < nv; ++r)
+      if (std::fabs(A[r * nv + c]) > std::fabs(A[piv * nv + c])) piv = r;
+    if (!(std::fabs(A[piv * nv + c]) > kPivotTol)) return false;
+    if (piv != c) {
+      std::swap_ranges(&A[piv * nv], &A[piv * nv] + nv, &A[c * nv]);
+      std::swap_ranges(&Binv[piv * nv], &Binv[piv * nv] + nv, &Binv[c * nv]);
+    }
+    const double inv = 1.0 / A[c * nv + c];
+    for (int t = 0; t < nv; ++t) { A[c * nv + t] *= inv; Binv[c * nv + t] *= inv; }
+    for (int r = 0; r < nv; ++r) {
+      if (r == c) continue;
+      const double f = A[r * nv + c];
+      if (f == 0.0) continue;
+      for (int t = 0; t < nv; ++t) { A[r * nv + t] -= f * A[c * nv + t]; Binv[r * nv + t] -= f * Binv[c * nv + t]; }
+    }
+  }
+  for (int r = 0; r < nv; ++r) {
+    double acc = 0.0;
+    for (int c = 0; c < nv; ++c) acc += Binv[r * nv + c] * Rhs(basis[c]) / RowNorm(basis[c]);
+    x[r] = acc;
+  }
+  return true;
+}
+
+// The starting vertex: z = 0, s at the tightest right-hand side; the basis is that row and
+// the d artificial rows z_a = 0.
+void Workspace::Start() {
   std::fill(x.begin(), x.end(), 0.0);
-  std::fill(in_work.begin(), in_work.end(), 0);
-  nw = 0;
-  // Start: z = 0, s at the tightest right-hand side (that row enters the working set).
+  std::fill(in_basis.begin(), in_basis.end(), 0);
   int j0 = 0;
   double s0 = Rhs(0);
   for (int j = 1; j < nc; ++j)
     if (Rhs(j) < s0) { s0 = Rhs(j); j0 = j; }
   x[d] = s0;
-  for (int j = 0; j < nc; ++j) slack[j] = Rhs(j) - s0;
+  for (int j = 0; j < nc; ++j) slack[j] = (Rhs(j) - s0) / RowNorm(j);
   slack[j0] = 0.0;
-  AddToBasis(j0);
-  int degenerate_run = 0;
-  bool bland = false;
-  status = kMaxIterations;
-  for (steps = 0; steps < cfg.max_steps;) {
-    ++steps;
-    // Ascent direction: the objective e_s projected onto the null space of the working rows.
-    for (int t = 0; t < nv; ++t) dir[t] = t == d ? 1.0 : 0.0;
-    for (int i = 0; i < nw; ++i) {
-      const double* qi = &Qw[static_cast<size_t>(i) * nv];
-      const double h = qi[d];
-      for (int t = 0; t < nv; ++t) dir[t] -= h * qi[t];
-    }
-    const double dn = std::sqrt(Dot(dir.data(), dir.data(), nv));
-    if (nw < nv && dn > kDirTol) {
-      for (int t = 0; t < nv; ++t) dir[t] /= dn;
-      // Rates a_j . dir of every row (the upper and lower rows share B_i . dir_z).
-      const double ds = dir[d];
-      for (int i = 0; i < p; ++i) rate[i] = 0.0;
-      for (int a = 0; a < d; ++a) {
-        const double da = dir[a];
-        const double* ba = &B[a * p];
-        for (int i = 0; i < p; ++i) rate[i] += ba[i] * da;
-      }
-      for (int i = 0; i < p; ++i) {
-        const double bd = rate[i];
-        rate[i] = bd + ds;
-        rate[p + i] = ds - bd;
-      }
-      rate[2 * p] = ds;
-      // Ratio test: the first row to block (ties: the smallest index).
-      int jb = -1;
-      double tb = std::numeric_limits<double>::infinity();
-      for (int j = 0; j < nc; ++j) {
-        if (in_work[j]) continue;
-        const double rn = j < 2 * p ? rnorm[j < p ? j : j - p] : 1.0;
-        if (!(rate[j] > kRateTol * rn)) continue;
-        const double t = std::max(slack[j], 0.0) / rate[j];
-        if (t < tb) { tb = t; jb = j; }
-      }
-      if (jb < 0 || !std::isfinite(tb)) { status = kNumericalError; return; }
-      for (int t = 0; t < nv; ++t) x[t] += tb * dir[t];
-      for (int j = 0; j < nc; ++j) slack[j] -= tb * rate[j];
-      slack[jb] = 0.0;
-      if (!AddToBasis(jb)) { status = kNumericalError; return; }
-      degenerate_run = tb <= kStepTol ? degenerate_run + 1 : 0;
-      if (degenerate_run > 2 * nv) bland = true;
-      continue;
-    }
-    // The objective lies in the span of the working rows: check the multipliers.
-    SolveMultipliers();
-    int q = -1;
-    double worst = -kLamTol;
-    for (int i = 0; i < nw; ++i) {
-      if (!std::isfinite(lam[i])) { status = kNumericalError; return; }
-      if (bland) {
-        if (lam[i] < -kLamTol && (q < 0 || work[i] < work[q])) q = i;
-      } else if (lam[i] < worst) {
-        worst = lam[i];
-        q = i;
-      }
-    }
-    if (q < 0) { status = kConverged; return; }
-    in_work[work[q]] = 0;
-    for (int i = q; i + 1 < nw; ++i) work[i] = work[i + 1];
-    --nw;
-    RebuildBasis();
+  for (int a = 0; a < d; ++a) basis[a] = nc + a;
+  basis[d] = j0;
+  in_basis[j0] = 1;
+  ConstraintRow(j0, row.data());   // (b', c): the inverse is [[I, 0], [-b' / c, 1 / c]]
+  std::fill(Binv.begin(), Binv.end(), 0.0);
+  for (int a = 0; a < d; ++a) {
+    Binv[a * nv + a] = 1.0;
+    Binv[d * nv + a] = -row[a] / row[d];
+  }
+  Binv[d * nv + d] = 1.0 / row[d];
+}
+
+// slack_j = b_j - a_j . x for every real row (zero for the rows of the basis).
+void Workspace::RecomputeSlacks() {
+  for (int j = 0; j < nc; ++j) {
+    ConstraintRow(j, row.data());
+    slack[j] = in_basis[j] ? 0.0 : Rhs(j) / RowNorm(j) - Dot(row.data(), x.data(), nv);
   }
 }
 
-void Workspace::Answers(const LpConfig& cfg, bool have_multipliers) {
+// Leaves x at the last vertex (feasible), `basis`/Binv at its basis, and sets `status`
+// (kConverged where every multiplier Binv[d][i] of a real basis row is >= -kLamTol).
+void Workspace::Simplex(const LpConfig& cfg, bool restart) {
+  int artificial = d;
+  int degenerate_run = 0;
+  bool bland = false;
+  status = kMaxIterations;
+  const double* lam = &Binv[static_cast<size_t>(d) * nv];  // multipliers: c^T Binv, c = e_s
+  if (restart) {
+    steps = 0;
+    Start();
+  } else {  // go on from the current basis, its slacks recomputed from x
+    artificial = 0;
+    for (int i = 0; i < nv; ++i) artificial += basis[i] >= nc;
+    RecomputeSlacks();
+    bland = true;
+  }
+  for (; steps < cfg.max_steps;) {
+    // The row to leave and the direction: for an artificial row either way along its column
+    // of Binv, uphill; for a real row with a negative multiplier, off it (-Binv[:, q]).
+    int q = -1;
+    double sigma_dir = -1.0;
+    if (artificial > 0) {
+      double best = -1.0;
+      for (int i = 0; i < nv; ++i)
+        if (basis[i] >= nc && std::fabs(lam[i]) > best) { best = std::fabs(lam[i]); q = i; }
+      sigma_dir = lam[q] >= 0 ? 1.0 : -1.0;
+    } else {
+      double worst = -kLamTol;
+      for (int i = 0; i < nv; ++i) {
+        if (!std::isfinite(lam[i])) { status = kNumericalError; return; }
+        const double li = lam[i];
+        if (bland) {
+          if (li < -kLamTol && (q < 0 || basis[i] < basis[q])) q = i;
+        } else if (li < worst) {
+          worst = li;
+          q = i;
+        }
+      }
+      if (q < 0) { status = kConverged; return; }
+    }
+    ++steps;
+    for (int r = 0; r < nv; ++r) dir[r] = sigma_dir * Binv[r * nv + q];
+    const double dnorm = std::sqrt(Dot(dir.data(), dir.data(), nv));
+    // Rates a_j . dir of every real row (the upper and lower rows share B_i . dir_z).
+    double* bd = bz.data();
+    std::fill(bd, bd + p, 0.0);
+    for (int a = 0; a < d; ++a) {
+      const double da = dir[a];
+      const double* ba = &B[a * p];
+      for (int i = 0; i < p; ++i) bd[i] += ba[i] * da;
+    }
+    const double ds = dir[d];
+    for (int i = 0; i < p; ++i) {
+      const double inv_norm = 1.0 / rnorm[i];
+      rate[i] = (bd[i] + ds) * inv_norm;
+      rate[p + i] = (ds - bd[i]) * inv_norm;
+    }
+    rate[2 * p] = ds;
+    // Ratio test: the first row to block (ties: the smallest index).
+    int e = -1;
+    double te = std::numeric_limits<double>::infinity();
+    const double rtol = kRateTol * dnorm;
+    for (int j = 0; j < nc; ++j) {
+      if (in_basis[j] || !(rate[j] > rtol)) continue;
+      const double t = std::max(slack[j], 0.0) / rate[j];
+      if (t < te) { te = t; e = j; }
+    }
+    if (e < 0 && artificial > 0 && basis[q] >= nc) {
+      // an artificial row with a zero multiplier may leave the other way
+      for (int j = 0; j < nc; ++j) rate[j] = -rate[j];
+      for (int r = 0; r < nv; ++r) dir[r] = -dir[r];
+      for (int j = 0; j < nc; ++j) {
+        if (in_basis[j] || !(rate[j] > rtol)) continue;
+        const double t = std::max(slack[j], 0.0) / rate[j];
+        if (t < te) { te = t; e = j; }
+      }
+    }
+    if (e < 0 || !std::isfinite(te)) { status = kNumericalError; return; }
+    for (int r = 0; r < nv; ++r) x[r] += te * dir[r];
+    for (int j = 0; j < nc; ++j) slack[j] -= te * rate[j];
+    slack[e] = 0.0;
+    // Pivot: row q of the basis matrix becomes a_e (Sherman-Morrison on Binv).
+    ConstraintRow(e, row.data());
+    std::fill(u.begin(), u.end(), 0.0);
+    for (int r = 0; r < nv; ++r) {
+      const double ar = row[r];
+      const double* br = &Binv[r * nv];
+      for (int c = 0; c < nv; ++c) u[c] += ar * br[c];
+    }
+    const double pivot = u[q];  // a_e . Binv[:, q]
+    if (!(std::fabs(pivot) > kPivotTol)) { status = kNumericalError; return; }
+    u[q] -= 1.0;
+    const double inv = 1.0 / pivot;
+    for (int r = 0; r < nv; ++r) {
+      double* br = &Binv[r * nv];
+      const double f = br[q] * inv;
+      for (int c = 0; c < nv; ++c) br[c] -= f * u[c];
+    }
+    if (basis[q] >= nc) --artificial; else in_basis[basis[q]] = 0;
+    basis[q] = e;
+    in_basis[e] = 1;
+    degenerate_run = te <= kStepTol ? degenerate_run + 1 : 0;
+    if (degenerate_run > 2 * nv) bland = true;
+    if (steps % 64 == 0) {  // bound the drift of the updated inverse
+      if (!Refactor()) { status = kNumericalError; return; }
+      RecomputeSlacks();
+    }
+  }
+}
+
+void Workspace::Answers(bool have_multipliers) {
   const double* sw = sigma.data() + n;
   std::fill(pu.begin(), pu.end(), 0.0);
   std::fill(pl.begin(), pl.end(), 0.0);
   if (have_multipliers) {
-    for (int i = 0; i < nw; ++i) {
-      const int j = work[i];
-      const double l = std::max(lam[i], 0.0);
+    const double* lam = &Binv[static_cast<size_t>(d) * nv];
+    for (int i = 0; i < nv; ++i) {
+      const int j = basis[i];
+      const double l = std::max(lam[i], 0.0) / RowNorm(j);  // of the unscaled row
       if (j < p) pu[j] = l; else if (j < 2 * p) pl[j - p] = l;
     }
   }
   // w = sw * (up + U z), torques = J^T w + tau_offset.
-  for (int k = 0; k < m; ++k) {
-    double u = up[k];
-    for (int a = 0; a < d; ++a) u += U[a * m + k] * x[a];
-    w[k] = sw[k] * u;
+  std::copy(up.begin(), up.end(), w.begin());
+  for (int a = 0; a < d; ++a) {
+    const double xa = x[a];
+    const double* ua = &U[a * m];
+    for (int k = 0; k < m; ++k) w[k] += ua[k] * xa;
   }
+  for (int k = 0; k < m; ++k) w[k] *= sw[k];
   for (int i = 0; i < n; ++i) torques[i] = Dot(&JT[i * m], w.data(), m) + toff[i];
   // Balance multipliers from stationarity in w: G^T y = -gw, with gw the derivative of
   // sum pu (hi - v) / sigma + pl (v - lo) / sigma. Through the normalized balance
   // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R: R (rs y) = -Q1^T (sw gw).
-  double qtg[6] = {0, 0, 0, 0, 0, 0};
-  for (int k = 0; k < m; ++k) {
-    double g = (pl[n + k] - pu[n + k]) / sigma[n + k];
-    for (int i = 0; i < n; ++i) g += JT[i * m + k] * (pl[i] - pu[i]) / sigma[i];
-    g *= sw[k];
-    for (int j = 0; j < 6; ++j) qtg[j] += Q1[j * m + k] * g;
+  double* g = bz.data();  // (m <= p)
+  for (int k = 0; k < m; ++k) g[k] = (pl[n + k] - pu[n + k]) / sigma[n + k];
+  for (int i = 0; i < n; ++i) {
+    const double ci = (pl[i] - pu[i]) / sigma[i];
+    if (ci == 0.0) continue;
+    const double* jr = &JT[i * m];
+    for (int k = 0; k < m; ++k) g[k] += jr[k] * ci;
   }
+  for (int k = 0; k < m; ++k) g[k] *= sw[k];
+  double qtg[6];
+  for (int j = 0; j < 6; ++j) qtg[j] = Dot(&Q1[j * m], g, m);
   for (int j = 5; j >= 0; --j) {
     double acc = -qtg[j];
     for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];
@@ -366,7 +438,32 @@ void Workspace::Answers(const LpConfig& cfg, bool have_multipliers) {
     y[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
   for (int j = 0; j < 6; ++j) y[j] /= rs[j];
-  (void)cfg;
+}
+
+// Weak duality with the current multipliers lam = Binv[d] >= 0 and the residual
+// res = c - A_B^T lam of their stationarity: every feasible point better than ours has
+// s <= lam . b + |res_z| zbound + |res_s| smax, where |z| <= zbound because the box rows
+// U z (orthonormal U) lie within their slacks. True if that bound is within the tolerance
+// of the exact slack margin of the current z.
+bool Workspace::Certified(const LpConfig& cfg) {
+  const double* lam = &Binv[static_cast<size_t>(d) * nv];
+  const double s = SlackMargin();
+  std::fill(dir.begin(), dir.end(), 0.0);
+  dir[d] = 1.0;
+  double bound = 0.0;
+  for (int i = 0; i < nv; ++i) {
+    if (lam[i] < -kLamTol) return false;
+    const double l = std::max(lam[i], 0.0);
+    ConstraintRow(basis[i], row.data());
+    for (int t = 0; t < nv; ++t) dir[t] -= l * row[t];
+    bound += l * Rhs(basis[i]) / RowNorm(basis[i]);
+  }
+  double zb = 0.0;
+  for (int k = 0; k < m; ++k) zb = std::max(zb, std::max(hu[n + k], hl[n + k]) - s);
+  zb *= std::sqrt(static_cast<double>(m));
+  const double rz = d ? std::sqrt(Dot(dir.data(), dir.data(), d)) : 0.0;
+  bound += rz * zb + std::fabs(dir[d]) * std::max(1.0, std::fabs(s));
+  return std::isfinite(bound) && bound - s <= 10.0 * cfg.tol * (1.0 + std::fabs(s));
 }
 
 void Workspace::Solve(const LpConfig& cfg) {
@@ -385,45 +482,28 @@ void Workspace::Solve(const LpConfig& cfg) {
   Setup(cfg);
   if (inconsistent) {
     std::fill(x.begin(), x.end(), 0.0);
-    nw = 0;
-    Answers(cfg, false);
+    Answers(false);
     std::fill(y.begin(), y.end(), 0.0);
     margin = -std::numeric_limits<double>::infinity();
     status = kInfeasible;
     return;
   }
-  ActiveSet(cfg);
+  Simplex(cfg);
+  if (status == kConverged && !Certified(cfg)) {
+    // The updated inverse drifted: recompute it (and the vertex) and go on from there.
+    status = Refactor() ? kMaxIterations : kNumericalError;
+    if (status == kMaxIterations) Simplex(cfg, /*restart=*/false);
+    if (status == kConverged && !Certified(cfg)) status = kMaxIterations;
+  }
   bool finite = true;
-  for (double v : x) finite = finite && std::isfinite(v);
-  if (!finite) {  // fall back to the starting point, which is feasible
+  for (double v : x) finite &= std::isfinite(v);
+  if (!finite) {  // fall back to the starting point z = 0, which is feasible
     std::fill(x.begin(), x.end(), 0.0);
-    nw = 0;
     status = kNumericalError;
   }
   margin = SlackMargin();
   const bool solved = status == kConverged;
-  if (solved) {
-    // Certificate (weak duality): with lam >= 0 and residual res = c - A_W^T lam, every
-    // feasible point better than ours satisfies s <= lam . b + |res_z| zbound + |res_s| smax.
-    std::fill(dir.begin(), dir.end(), 0.0);
-    dir[d] = 1.0;
-    double bound = 0.0;
-    for (int i = 0; i < nw; ++i) {
-      const double l = std::max(lam[i], 0.0);
-      ConstraintRow(work[i], row.data());
-      for (int t = 0; t < nv; ++t) dir[t] -= l * row[t];
-      bound += l * Rhs(work[i]);
-    }
-    double zb = 0.0;
-    for (int k = 0; k < m; ++k) zb = std::max(zb, std::max(hu[n + k], hl[n + k]) - margin);
-    zb *= std::sqrt(static_cast<double>(m));
-    const double rz = d ? std::sqrt(Dot(dir.data(), dir.data(), d)) : 0.0;
-    bound += rz * zb + std::fabs(dir[d]) * std::max(1.0, std::fabs(margin));
-    const bool certified = std::isfinite(bound) &&
-                           bound - margin <= 10.0 * cfg.tol * (1.0 + std::fabs(margin));
-    if (!certified) status = kMaxIterations;
-  }
-  Answers(cfg, solved);
+  Answers(solved);
   if (rank_deficient) status = kRankDeficient;
 }
 

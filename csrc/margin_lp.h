@@ -17,14 +17,17 @@
 //
 //     maximize s   subject to   B_i z + s <= hu_i,   -B_i z + s <= hl_i,   s <= 1.
 //
-// It is solved by a primal active-set method (a simplex method that starts from an
-// interior point): from z = 0 and s at the tightest right-hand side, it moves along the
-// projection of the objective onto the null space of the working set's rows until a
-// constraint blocks, adds that constraint, and at a point where the objective lies in
-// the span of the working set drops the constraint of most negative multiplier (Bland's
-// rule after a run of degenerate steps, so it cannot cycle). At the optimum the
-// multipliers are exact (dual feasible to round-off) and the returned margin is the exact
-// slack margin of the final z, the value of a feasible point.
+// It is solved by the primal simplex method on the inverse of the vertex basis. The start
+// z = 0, s at the tightest right-hand side is a vertex of that row and d artificial rows
+// z_a = 0; each step pivots one row out of the basis (first the artificial ones, then the
+// real row of most negative multiplier; Bland's rule after a run of degenerate steps, so
+// it cannot cycle) and the first row to block the move in. The basis inverse is updated by
+// a rank-one (Sherman-Morrison) formula, O(nv^2) per step, and recomputed by Gauss-Jordan
+// elimination at the end, where the multipliers are checked again and the vertex is
+// recomputed from its rows. At the optimum the multipliers are exact (dual feasible to
+// round-off) and the returned margin is the exact slack margin of the final z, the value
+// of a feasible point. Weak duality with the multipliers, the residual of their
+// stationarity accounted for, certifies it (status CONVERGED).
 //
 // Nothing here knows of XLA; ffi.cc binds it. Every buffer belongs to one Workspace, sized
 // once for the problem dimensions (m grip-wrench variables, n joint torques), so one solve
@@ -85,18 +88,20 @@ struct Workspace {
   double rank_tol = 0.0;
   bool rank_deficient = false, inconsistent = false;
 
-  // active set
+  // simplex
   std::vector<double> x;      // (nv) = (z, s)
   std::vector<double> slack;  // (nc)
   std::vector<double> rate;   // (nc)
-  std::vector<int> work;      // working set, at most nv constraint indices
-  int nw = 0;                 // its size
-  std::vector<char> in_work;  // (nc)
-  std::vector<double> Qw;     // (nv, nv): orthonormal basis of the working rows, row k = vector k
-  std::vector<double> Rw;     // (nv, nv): row-major upper triangular
-  std::vector<double> lam;    // (nv): multipliers of the working set
-  std::vector<double> row;    // (nv) scratch
+  std::vector<int> basis;     // (nv): the basis rows; j >= nc is the artificial row z_{j-nc} = 0
+  std::vector<char> in_basis; // (nc)
+  std::vector<double> Binv;   // (nv, nv) row-major: the inverse of the basis rows' matrix
+  std::vector<double> A;      // (nv, nv) scratch of the refactorization
+  std::vector<double> u;      // (nv) scratch
   std::vector<double> dir;    // (nv) scratch
+  std::vector<double> row;    // (nv) scratch
+  std::vector<double> Q;      // (m, m) row-major scratch of the setup
+  std::vector<double> JTs;    // (m, n): J^T sw / sigma_t, column k at JTs[k * n]
+  std::vector<double> bz;     // (p) scratch
 
   // answers (double)
   double margin = 0.0;
@@ -113,14 +118,16 @@ struct Workspace {
  private:
   void CheckInput();
   void Setup(const LpConfig& cfg);
-  void ActiveSet(const LpConfig& cfg);
-  void Answers(const LpConfig& cfg, bool have_multipliers);
+  void Start();
+  void RecomputeSlacks();
+  void Simplex(const LpConfig& cfg, bool restart = true);
+  bool Certified(const LpConfig& cfg);
+  bool Refactor();
+  void Answers(bool have_multipliers);
   void ConstraintRow(int j, double* out) const;
   double Rhs(int j) const;
-  bool AddToBasis(int j);
-  void RebuildBasis();
-  void SolveMultipliers();
-  double SlackMargin() const;
+  double RowNorm(int j) const;
+  double SlackMargin();
 };
 
 }  // namespace jaxstab

@@ -923,6 +923,28 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def enable_compilation_cache() -> Optional[str]:
+    """Turns on JAX's persistent compilation cache for the commands; returns its folder.
+
+    The folder is ``$XDG_CACHE_HOME/jaxstab/jax`` (``~/.cache/jaxstab/jax`` by default);
+    ``JAXSTAB_NO_CACHE=1`` turns the cache off (returns ``None``), and a folder already chosen
+    through JAX's own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. Programs that compile
+    in more than half a second (kinematics, inverse kinematics, the refinement) are then
+    compiled once per machine instead of once per command.
+    """
+    if os.environ.get("JAXSTAB_NO_CACHE", "").strip() not in ("", "0"):
+        return None
+    import jax
+
+    path = jax.config.jax_compilation_cache_dir
+    if not path:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        path = os.path.join(base, "jaxstab", "jax")
+        jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def main(argv=None) -> int:
     """Entry point of the ``jaxstab`` console script and ``python -m jaxstab``."""
     ap = build_parser()
@@ -941,6 +963,7 @@ def main(argv=None) -> int:
         ap.print_help()
         return 2
     prog = Progress(enabled=not args.quiet)
+    enable_compilation_cache()
     handler = dict(demo=cmd_demo, screen=cmd_screen, refine=cmd_refine, bench=cmd_bench)
     try:
         return handler[args.command](args, prog)

@@ -129,6 +129,9 @@ def check_shapes(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
     return batch, m, n
 
 
+_LIMIT_FIELDS = ("torque_lo", "torque_hi", "wrench_lo", "wrench_hi")
+
+
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
@@ -145,7 +148,8 @@ def check_values(problem: GraspProblem) -> None:
       ValueError: naming the field and what is wrong with it.
     """
     # Inside jit, even concrete arrays (closed over) give traced reductions: use numpy there.
-    on_device = not under_trace()
+    # On a CPU numpy reads the arrays in place, and compiles no program per batch shape.
+    on_device = not under_trace() and jax.default_backend() != "cpu"
     for name, _, _ in _FIELDS:
         v = getattr(problem, name)
         if v is None or not _is_concrete(v):
@@ -157,9 +161,15 @@ def check_values(problem: GraspProblem) -> None:
         if np.size(v) and not bool(xp.all(xp.isfinite(v))):
             a = np.asarray(v)
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
-            raise ValueError(
-                f"{name}: {bad} entries are NaN or infinite; every limit must be finite "
-                "(use a large finite value for a limit that does not matter)")
+            if name in _LIMIT_FIELDS:
+                hint = ("every limit must be finite (use a large finite value for a limit "
+                        "that does not matter)")
+            elif name == "external_wrench":
+                hint = "expected a finite wrench [force (N), torque (N·m)]"
+            else:
+                hint = ("expected finite values (NaN here usually comes from NaN joint angles "
+                        "or grip poses)")
+            raise ValueError(f"{name}: {bad} entries are NaN or infinite; {hint}")
     for lo_name, hi_name in (("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")):
         lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
         if not (_is_concrete(lo) and _is_concrete(hi)) or not (np.size(lo) and np.size(hi)):

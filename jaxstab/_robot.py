@@ -525,6 +525,11 @@ class Robot:
             f"torque_limits: expected lo and hi broadcastable to ({n},), got shapes "
             f"{np.shape(given[0])} and {np.shape(given[1])}"
         ) from None
+      nan = np.isnan(glo) | np.isnan(ghi)
+      if nan.any():
+        raise ValueError(
+            "torque_limits: expected numbers (lo, hi) for every joint, got NaN for joints "
+            f"{[self._names[i] for i in np.flatnonzero(nan)]}")
       if np.any(glo > ghi):
         raise ValueError("torque_limits: lo > hi for some joint")
       return glo, ghi

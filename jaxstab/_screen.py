@@ -33,8 +33,8 @@ from jaxstab import _batching
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._scene import Candidates, Scene, problems_from_arrays
 from jaxstab._memory import accelerator_memory, default_chunk_size
-from jaxstab._solver import (SolverOptions, Status, certify_indices, chunk_size_of, highs_answers,
-                             solve_margin)
+from jaxstab._solver import (SolverOptions, Status, backend_of, certify_indices, chunk_size_of,
+                             highs_answers, solve_margin)
 
 _ROBUST = ("polyhedral", "exact")
 _BYTES_PER_CANDIDATE = 100_000
@@ -108,6 +108,8 @@ def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     without threads and the answers are the same, bit for bit."""
     opts = options if options is not None else SolverOptions()
     wext = np.asarray(external_wrench)
+    if backend_of(opts) == "native":   # the kernel splits the batch over the cores itself
+        return _margins_jit(arrays, wext, limits, options, per_candidate)
     q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]   # LPs per candidate
     chunk = chunk_size_of(opts)
     unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks

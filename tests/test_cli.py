@@ -751,3 +751,26 @@ def test_plots(tmp_path):
     ]
     for p in paths:
         assert os.path.getsize(p) > 5000
+
+
+def test_compilation_cache_folder_and_switch(monkeypatch, tmp_path):
+    """The commands cache compiled programs under the user's cache folder unless
+    JAXSTAB_NO_CACHE is set; a folder chosen through JAX's own setting is kept."""
+    import jax
+
+    from jaxstab._cli import enable_compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("JAXSTAB_NO_CACHE", "1")
+        assert enable_compilation_cache() is None
+        monkeypatch.setenv("JAXSTAB_NO_CACHE", "0")
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+        jax.config.update("jax_compilation_cache_dir", None)
+        path = enable_compilation_cache()
+        assert path == str(tmp_path / "jaxstab" / "jax")
+        assert jax.config.jax_compilation_cache_dir == path
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
+        assert enable_compilation_cache() == str(tmp_path / "mine")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

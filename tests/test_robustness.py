@@ -463,7 +463,6 @@ def _fuzz_contact(seed, dtype, cone):
             f"{np.asarray(cert.status)[diff]}, reference {rm[diff]}")
 
 
-@pytest.mark.skipif(not hasattr(jaxstab, "solve_contact_margin"), reason="no contact solver")
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
 @settings(FAST, max_examples=2)
@@ -473,7 +472,6 @@ def test_fuzz_contact_margin(dtype, cone, seed):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not hasattr(jaxstab, "solve_contact_margin"), reason="no contact solver")
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
 @settings(SLOW, max_examples=40)

@@ -727,6 +727,19 @@ def test_nonfinite_raises_naming_field(name, value):
         solve_margin(p)
 
 
+@pytest.mark.parametrize("name", FIELDS)
+def test_nonfinite_message_says_what_the_field_is(name):
+    """Only the limit fields are called limits; a NaN wrench is called a wrench."""
+    p = _set(_small(), name, (1, 0) if name not in ("grasp_matrix", "jacobian_t") else (1, 0, 0),
+             np.nan)
+    with pytest.raises(ValueError) as err:
+        solve_margin(p)
+    is_limit = name in ("torque_lo", "torque_hi", "wrench_lo", "wrench_hi")
+    assert ("every limit must be finite" in str(err.value)) == is_limit, str(err.value)
+    if name == "external_wrench":
+        assert "finite wrench" in str(err.value)
+
+
 @pytest.mark.parametrize("lo,hi", [("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")])
 def test_lo_above_hi_raises(lo, hi):
     p = _small()
@@ -828,7 +841,8 @@ def test_compaction_keeps_the_answers():
     n = 2000
     p = random_grasp_problems(7, n, 2, (7, 7), symmetric_limits=False, dtype=np.float32)
     with _x64(np.float32):
-        sols = [solve_margin(p, options=SolverOptions(chunk_size=512, compact_after=k))
+        sols = [solve_margin(p, options=SolverOptions(backend="jax", chunk_size=512,
+                                                      compact_after=k))
                 for k in (0, 40)]  # shrinking from the first iteration; off
     h = highs_margin(p).margin
     conv = [np.asarray(s.status) == Status.CONVERGED for s in sols]
@@ -854,9 +868,10 @@ def test_threads_keep_every_answer_bit_for_bit(dtype):
     thread-local."""
     p = random_grasp_problems(11, 1000, 2, (7, 7), dtype=dtype)
     with _x64(dtype):
-        one = solve_margin(p, options=SolverOptions(chunk_size=256, threads=1))
+        one = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=1))
         for threads in (2, 3):   # parts of 2 chunks each: 2 + 2, and 2 + 2 (never an empty part)
-            many = solve_margin(p, options=SolverOptions(chunk_size=256, threads=threads))
+            many = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256,
+                                                           threads=threads))
             for f in ("margin", "status", "wrenches", "torques", "iterations"):
                 np.testing.assert_array_equal(np.asarray(getattr(many, f)),
                                               np.asarray(getattr(one, f)), err_msg=f)
@@ -872,14 +887,15 @@ def test_threads_odd_chunk_counts_and_traced_calls():
     bit-identical to one thread. Inside ``jit``, on a problem closed over as concrete JAX
     arrays, nothing is split (the operations there are traced) and the call works."""
     p = random_grasp_problems(3, 2 * 256 + 1, 2, (7, 7), dtype=np.float32)
-    one = solve_margin(p, options=SolverOptions(chunk_size=256, threads=1))
-    three = solve_margin(p, options=SolverOptions(chunk_size=256, threads=3))
+    one = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=1))
+    three = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=3))
     for f in ("margin", "status", "wrenches", "torques", "iterations"):
         np.testing.assert_array_equal(np.asarray(getattr(three, f)), np.asarray(getattr(one, f)),
                                       err_msg=f)
     pj = GraspProblem(**{f.name: jnp.asarray(getattr(p, f.name))
                          for f in dataclasses.fields(p) if getattr(p, f.name) is not None})
-    traced = jax.jit(lambda: solve_margin(pj, options=SolverOptions(chunk_size=256)).margin)()
+    traced = jax.jit(lambda: solve_margin(
+        pj, options=SolverOptions(backend="jax", chunk_size=256)).margin)()
     conv = np.asarray(one.status) == Status.CONVERGED
     np.testing.assert_allclose(np.asarray(traced)[conv], np.asarray(one.margin)[conv],
                                atol=F32_CONVERGED_TOL)
@@ -892,11 +908,8 @@ def test_bad_threads_raise(threads):
 
 
 # ---------------------------------------------------------------------------------------------
-# smooth_margin (added by the solver's author; skipped until it exists).
+# smooth_margin.
 
-_HAS_SMOOTH = hasattr(jaxstab, "smooth_margin")
-needs_smooth = pytest.mark.skipif(not _HAS_SMOOTH, reason="jaxstab.smooth_margin does not exist "
-                                  "yet (announced in issue 3)")
 SMOOTH_T = 1e-2
 
 
@@ -905,7 +918,6 @@ def _smooth(p, temperature):
     return out.margin if hasattr(out, "margin") else out
 
 
-@needs_smooth
 def test_smooth_margin_bounds_and_limit():
     """margin - T log(2p + 1) <= smooth <= margin (p limit rows), so smooth -> margin as T -> 0."""
     p = _draw(110, 2, (7, 7), offset=True)
@@ -922,7 +934,6 @@ def test_smooth_margin_bounds_and_limit():
     assert gaps[1e-3].max() < gaps[SMOOTH_T].max()
 
 
-@needs_smooth
 def test_smooth_margin_gradient():
     """Reverse mode (under jit) vs central differences; finite; informative at kinks."""
     p = _draw(110, 2, (7, 7), offset=True)
