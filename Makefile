@@ -4,9 +4,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-sanitize bench clean
 
-$(VENV)/.core: pyproject.toml
+$(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[plot]'
@@ -32,6 +32,24 @@ TEST_MODULES := $(sort $(wildcard tests/test_*.py))
 TEST_JOBS ?= 0
 test: $(VENV)/.test
 	$(PY) tools/run_test_modules.py --jobs $(TEST_JOBS) $(TEST_MODULES)
+
+# The native kernel under AddressSanitizer and UndefinedBehaviorSanitizer: a fuzz driver of the
+# kernel alone (csrc/fuzz_main.cc), then the robustness and native test modules against a
+# sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB, the sanitizer runtimes
+# preloaded into Python). Any report aborts the run.
+CXX ?= g++
+SAN_DIR := build/sanitize
+SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
+	-fno-sanitize-recover=undefined
+test-sanitize: $(VENV)/.test
+	mkdir -p $(SAN_DIR)
+	$(CXX) $(SAN_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
+	$(SAN_DIR)/fuzz 100000 1
+	$(CXX) $(SAN_FLAGS) -fPIC -shared -isystem "$$($(PY) -c 'import jax; print(jax.ffi.include_dir())')" \
+		csrc/margin_lp.cc csrc/ffi.cc -o $(SAN_DIR)/libjaxstab_native.so
+	LD_PRELOAD="$$($(CXX) -print-file-name=libasan.so) $$($(CXX) -print-file-name=libubsan.so)" \
+		ASAN_OPTIONS=detect_leaks=0 JAXSTAB_NATIVE_LIB=$(CURDIR)/$(SAN_DIR)/libjaxstab_native.so \
+		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench

@@ -7,7 +7,9 @@
 //   solve (the others are padding; their outputs are zero)
 // Outputs: margin (...), wrenches (..., m), torques (..., n), status (...) int32,
 //   steps (...) int32, pu, pl (..., n + m), y (..., 6).
-// Attributes: max_steps (int64), tol (float64), threads (int64: 0 picks the core count).
+// Attributes: max_steps (int64), tol (float64), threads (int64: 0 picks the core count),
+//   temperature (float64: 0 for the LP's margin, T > 0 for the smooth margin at T, whose
+//   soft-min weights then take the multipliers' places), newton_iterations (int64).
 //
 // The batch is split into contiguous parts, one per thread; each problem is solved on its
 // own in double precision, so answers do not depend on the thread count, bit for bit.
@@ -32,6 +34,7 @@ constexpr int64_t kMinPerThread = 64;
 
 template <typename T>
 void SolveRange(int64_t begin, int64_t end, int m, int n, const jaxstab::LpConfig& cfg,
+                double temperature, int64_t newton_iterations,
                 const T* G, const T* JT, const T* tlo, const T* thi, const T* wlo,
                 const T* whi, const T* wext, const T* toff, T* margin, T* w, T* torques,
                 int32_t* status, int32_t* steps, T* pu, T* pl, T* y) {
@@ -48,6 +51,7 @@ void SolveRange(int64_t begin, int64_t end, int m, int n, const jaxstab::LpConfi
     std::copy(wext + b * 6, wext + (b + 1) * 6, ws.wext.begin());
     std::copy(toff + b * n, toff + (b + 1) * n, ws.toff.begin());
     ws.Solve(cfg);
+    if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
     // A margin rounded to T never exceeds the double value by more than half an ulp; the
     // floor (the dtype's lowest value) marks INFEASIBLE and INVALID_INPUT.
     margin[b] = std::isfinite(ws.margin) ? static_cast<T>(ws.margin) : floor;
@@ -69,7 +73,8 @@ ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> t
                         ffi::ResultBuffer<DT> torques, ffi::ResultBuffer<ffi::S32> status,
                         ffi::ResultBuffer<ffi::S32> steps, ffi::ResultBuffer<DT> pu,
                         ffi::ResultBuffer<DT> pl, ffi::ResultBuffer<DT> y, int64_t max_steps,
-                        double tol, int64_t threads) {
+                        double tol, int64_t threads, double temperature,
+                        int64_t newton_iterations) {
   using T = ffi::NativeType<DT>;
   const auto gd = G.dimensions();
   const auto jd = JT.dimensions();
@@ -127,7 +132,8 @@ ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> t
   int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
   nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
   auto run = [&](int64_t begin, int64_t end) {
-    SolveRange<T>(begin, end, static_cast<int>(m), static_cast<int>(n), cfg, G.typed_data(),
+    SolveRange<T>(begin, end, static_cast<int>(m), static_cast<int>(n), cfg, temperature,
+                  newton_iterations, G.typed_data(),
                   JT.typed_data(), tlo.typed_data(), thi.typed_data(), wlo.typed_data(),
                   whi.typed_data(), wext.typed_data(), toff.typed_data(), margin->typed_data(),
                   w->typed_data(), torques->typed_data(), status->typed_data(),
@@ -170,7 +176,9 @@ ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> t
       .Ret<ffi::Buffer<DT>>() /* y */          \
       .Attr<int64_t>("max_steps")              \
       .Attr<double>("tol")                     \
-      .Attr<int64_t>("threads")
+      .Attr<int64_t>("threads")                \
+      .Attr<double>("temperature")             \
+      .Attr<int64_t>("newton_iterations")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabMarginLpF32, MarginLpImpl<ffi::F32>,
                               JAXSTAB_MARGIN_LP_BINDING(ffi::F32));

@@ -38,6 +38,7 @@ Workspace::Workspace(int m_, int n_)
       hu(p), hl(p), rnorm(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
       Binv(static_cast<size_t>(nv) * nv), A(static_cast<size_t>(nv) * nv), u(nv), dir(nv),
       row(nv), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
+      H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
 void Workspace::CheckInput() {
@@ -64,7 +65,7 @@ void Workspace::Setup(const LpConfig& cfg) {
   const double* sw = sigma.data() + n;
   // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
   for (int j = 0; j < 6; ++j) {
-    double* c = &cols[j * m];
+    double* c = cols.data() + (j * m);
     for (int k = 0; k < m; ++k) c[k] = G[j * m + k] * sw[k];
     const double nrm = std::sqrt(Dot(c, c, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
@@ -77,8 +78,8 @@ void Workspace::Setup(const LpConfig& cfg) {
   double rdiag[6];
   double rdiag_max = 0.0;
   for (int j = 0; j < 6; ++j) {
-    double* v = &hv[j * m];
-    const double* c = &cols[j * m];
+    double* v = hv.data() + (j * m);
+    const double* c = cols.data() + (j * m);
     for (int k = 0; k < m; ++k) v[k] = k >= j ? c[k] : 0.0;
     const double alpha = std::sqrt(Dot(v, v, m));
     const double sign = v[j] >= 0 ? 1.0 : -1.0;
@@ -87,7 +88,7 @@ void Workspace::Setup(const LpConfig& cfg) {
     hscale[j] = vn2 > tiny ? 2.0 / vn2 : 0.0;
     R[j * 6 + j] = -sign * alpha;
     for (int k = j + 1; k < 6; ++k) {
-      double* ck = &cols[k * m];
+      double* ck = cols.data() + (k * m);
       const double f = hscale[j] * Dot(v, ck, m);
       for (int t = 0; t < m; ++t) ck[t] -= f * v[t];
       R[j * 6 + k] = ck[j];
@@ -103,17 +104,17 @@ void Workspace::Setup(const LpConfig& cfg) {
   std::fill(Q.begin(), Q.end(), 0.0);
   for (int k = 0; k < m; ++k) Q[k * m + k] = 1.0;
   for (int i = 5; i >= 0; --i) {
-    const double* v = &hv[i * m];
+    const double* v = hv.data() + (i * m);
     double* r = bz.data();  // (m <= p) scratch: r = v^T Q
     std::fill(r, r + m, 0.0);
     for (int t = i; t < m; ++t) {
       const double vt = v[t];
-      const double* qt = &Q[t * m];
+      const double* qt = Q.data() + (t * m);
       for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
     }
     for (int t = i; t < m; ++t) {
       const double f = hscale[i] * v[t];
-      double* qt = &Q[t * m];
+      double* qt = Q.data() + (t * m);
       for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
     }
   }
@@ -125,11 +126,11 @@ void Workspace::Setup(const LpConfig& cfg) {
     const double piv = R[j * 6 + j];
     coef[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
-  for (int k = 0; k < m; ++k) up[k] = Dot(&Q[k * m], coef, 6);
+  for (int k = 0; k < m; ++k) up[k] = Dot(Q.data() + (k * m), coef, 6);
   // Consistency of the normalized balance (Q1 still holds G_n).
   double res2 = 0.0, en2 = 0.0;
   for (int j = 0; j < 6; ++j) {
-    const double r = en[j] + Dot(&Q1[j * m], up.data(), m);
+    const double r = en[j] + Dot(Q1.data() + (j * m), up.data(), m);
     res2 += r * r;
     en2 += en[j] * en[j];
   }
@@ -137,14 +138,14 @@ void Workspace::Setup(const LpConfig& cfg) {
   inconsistent = std::sqrt(res2) > 1e3 * eps * (escale + tiny);
   // Q1 (first six columns, for the balance multipliers) and the null-space basis U.
   for (int k = 0; k < m; ++k) {
-    const double* qk = &Q[k * m];
+    const double* qk = Q.data() + (k * m);
     for (int c = 0; c < 6; ++c) Q1[c * m + k] = qk[c];
     for (int a = 0; a < d; ++a) U[a * m + k] = qk[6 + a];
   }
   // Right-hand sides at z = 0 (w = w_p = sw up).
   for (int k = 0; k < m; ++k) w[k] = sw[k] * up[k];
   for (int i = 0; i < n; ++i) {
-    const double t0 = Dot(&JT[i * m], w.data(), m) + toff[i];
+    const double t0 = Dot(JT.data() + (i * m), w.data(), m) + toff[i];
     hu[i] = (hi[i] - t0) / sigma[i];
     hl[i] = (t0 - lo[i]) / sigma[i];
   }
@@ -156,19 +157,19 @@ void Workspace::Setup(const LpConfig& cfg) {
   for (int k = 0; k < m; ++k)
     for (int i = 0; i < n; ++i) JTs[k * n + i] = JT[i * m + k] * sw[k] / sigma[i];
   for (int a = 0; a < d; ++a) {
-    const double* ua = &U[a * m];
-    double* ba = &B[a * p];
+    const double* ua = U.data() + (a * m);
+    double* ba = B.data() + (a * p);
     std::fill(ba, ba + n, 0.0);
     for (int k = 0; k < m; ++k) {
       const double uk = ua[k];
-      const double* jk = &JTs[k * n];
+      const double* jk = JTs.data() + (k * n);
       for (int i = 0; i < n; ++i) ba[i] += uk * jk[i];
     }
     std::copy(ua, ua + m, ba + n);
   }
   std::fill(rnorm.begin(), rnorm.end(), 1.0);
   for (int a = 0; a < d; ++a) {
-    const double* ba = &B[a * p];
+    const double* ba = B.data() + (a * p);
     for (int i = 0; i < p; ++i) rnorm[i] += ba[i] * ba[i];
   }
   for (int i = 0; i < p; ++i) rnorm[i] = std::sqrt(rnorm[i]);
@@ -212,7 +213,7 @@ double Workspace::SlackMargin() {
   std::fill(bz.begin(), bz.end(), 0.0);
   for (int a = 0; a < d; ++a) {
     const double xa = x[a];
-    const double* ba = &B[a * p];
+    const double* ba = B.data() + (a * p);
     for (int i = 0; i < p; ++i) bz[i] += ba[i] * xa;
   }
   double s = 1.0;
@@ -223,7 +224,7 @@ double Workspace::SlackMargin() {
 // Binv = inverse of the basis rows' matrix, by Gauss-Jordan elimination with partial
 // pivoting; then x = Binv b (the vertex, recomputed from its rows). False if singular.
 bool Workspace::Refactor() {
-  for (int r = 0; r < nv; ++r) ConstraintRow(basis[r], &A[r * nv]);
+  for (int r = 0; r < nv; ++r) ConstraintRow(basis[r], A.data() + (r * nv));
   std::fill(Binv.begin(), Binv.end(), 0.0);
   for (int r = 0; r < nv; ++r) Binv[r * nv + r] = 1.0;
   // Solve A X = I: X = A^{-1}.
@@ -233,8 +234,8 @@ bool Workspace::Refactor() {
       if (std::fabs(A[r * nv + c]) > std::fabs(A[piv * nv + c])) piv = r;
     if (!(std::fabs(A[piv * nv + c]) > kPivotTol)) return false;
     if (piv != c) {
-      std::swap_ranges(&A[piv * nv], &A[piv * nv] + nv, &A[c * nv]);
-      std::swap_ranges(&Binv[piv * nv], &Binv[piv * nv] + nv, &Binv[c * nv]);
+      std::swap_ranges(A.data() + (piv * nv), A.data() + (piv * nv) + nv, A.data() + (c * nv));
+      std::swap_ranges(Binv.data() + (piv * nv), Binv.data() + (piv * nv) + nv, Binv.data() + (c * nv));
     }
     const double inv = 1.0 / A[c * nv + c];
     for (int t = 0; t < nv; ++t) { A[c * nv + t] *= inv; Binv[c * nv + t] *= inv; }
@@ -292,7 +293,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
   int degenerate_run = 0;
   bool bland = false;
   status = kMaxIterations;
-  const double* lam = &Binv[static_cast<size_t>(d) * nv];  // multipliers: c^T Binv, c = e_s
+  const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);  // multipliers: c^T Binv, c = e_s
   if (restart) {
     steps = 0;
     Start();
@@ -334,7 +335,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     std::fill(bd, bd + p, 0.0);
     for (int a = 0; a < d; ++a) {
       const double da = dir[a];
-      const double* ba = &B[a * p];
+      const double* ba = B.data() + (a * p);
       for (int i = 0; i < p; ++i) bd[i] += ba[i] * da;
     }
     const double ds = dir[d];
@@ -372,7 +373,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     std::fill(u.begin(), u.end(), 0.0);
     for (int r = 0; r < nv; ++r) {
       const double ar = row[r];
-      const double* br = &Binv[r * nv];
+      const double* br = Binv.data() + (r * nv);
       for (int c = 0; c < nv; ++c) u[c] += ar * br[c];
     }
     const double pivot = u[q];  // a_e . Binv[:, q]
@@ -380,7 +381,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     u[q] -= 1.0;
     const double inv = 1.0 / pivot;
     for (int r = 0; r < nv; ++r) {
-      double* br = &Binv[r * nv];
+      double* br = Binv.data() + (r * nv);
       const double f = br[q] * inv;
       for (int c = 0; c < nv; ++c) br[c] -= f * u[c];
     }
@@ -401,7 +402,7 @@ void Workspace::Answers(bool have_multipliers) {
   std::fill(pu.begin(), pu.end(), 0.0);
   std::fill(pl.begin(), pl.end(), 0.0);
   if (have_multipliers) {
-    const double* lam = &Binv[static_cast<size_t>(d) * nv];
+    const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);
     for (int i = 0; i < nv; ++i) {
       const int j = basis[i];
       const double l = std::max(lam[i], 0.0) / RowNorm(j);  // of the unscaled row
@@ -412,11 +413,17 @@ void Workspace::Answers(bool have_multipliers) {
   std::copy(up.begin(), up.end(), w.begin());
   for (int a = 0; a < d; ++a) {
     const double xa = x[a];
-    const double* ua = &U[a * m];
+    const double* ua = U.data() + (a * m);
     for (int k = 0; k < m; ++k) w[k] += ua[k] * xa;
   }
   for (int k = 0; k < m; ++k) w[k] *= sw[k];
-  for (int i = 0; i < n; ++i) torques[i] = Dot(&JT[i * m], w.data(), m) + toff[i];
+  for (int i = 0; i < n; ++i) torques[i] = Dot(JT.data() + (i * m), w.data(), m) + toff[i];
+  BalanceMultipliers();
+}
+
+// The balance multipliers y from pu, pl (stationarity in w).
+void Workspace::BalanceMultipliers() {
+  const double* sw = sigma.data() + n;
   // Balance multipliers from stationarity in w: G^T y = -gw, with gw the derivative of
   // sum pu (hi - v) / sigma + pl (v - lo) / sigma. Through the normalized balance
   // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R: R (rs y) = -Q1^T (sw gw).
@@ -425,12 +432,12 @@ void Workspace::Answers(bool have_multipliers) {
   for (int i = 0; i < n; ++i) {
     const double ci = (pl[i] - pu[i]) / sigma[i];
     if (ci == 0.0) continue;
-    const double* jr = &JT[i * m];
+    const double* jr = JT.data() + (i * m);
     for (int k = 0; k < m; ++k) g[k] += jr[k] * ci;
   }
   for (int k = 0; k < m; ++k) g[k] *= sw[k];
   double qtg[6];
-  for (int j = 0; j < 6; ++j) qtg[j] = Dot(&Q1[j * m], g, m);
+  for (int j = 0; j < 6; ++j) qtg[j] = Dot(Q1.data() + (j * m), g, m);
   for (int j = 5; j >= 0; --j) {
     double acc = -qtg[j];
     for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];
@@ -446,7 +453,7 @@ void Workspace::Answers(bool have_multipliers) {
 // U z (orthonormal U) lie within their slacks. True if that bound is within the tolerance
 // of the exact slack margin of the current z.
 bool Workspace::Certified(const LpConfig& cfg) {
-  const double* lam = &Binv[static_cast<size_t>(d) * nv];
+  const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);
   const double s = SlackMargin();
   std::fill(dir.begin(), dir.end(), 0.0);
   dir[d] = 1.0;
@@ -505,6 +512,109 @@ void Workspace::Solve(const LpConfig& cfg) {
   const bool solved = status == kConverged;
   Answers(solved);
   if (rank_deficient) status = kRankDeficient;
+}
+
+// The soft minimum f(z) = gmin - T log sum_j exp(-(g_j - gmin) / T) of the normalized slacks
+// g (upper, lower rows and the cap 1) at z; its weights e_j / sum into wu, wl.
+double Workspace::SoftMin(const double* z, double temperature, double* wu_out, double* wl_out) {
+  std::fill(bz.begin(), bz.end(), 0.0);
+  for (int a = 0; a < d; ++a) {
+    const double za = z[a];
+    const double* ba = B.data() + (a * p);
+    for (int i = 0; i < p; ++i) bz[i] += ba[i] * za;
+  }
+  double gmin = 1.0;
+  for (int i = 0; i < p; ++i) gmin = std::min(gmin, std::min(hu[i] - bz[i], hl[i] + bz[i]));
+  double sum = std::exp(-(1.0 - gmin) / temperature);
+  for (int i = 0; i < p; ++i) {
+    wu_out[i] = std::exp(-(hu[i] - bz[i] - gmin) / temperature);
+    wl_out[i] = std::exp(-(hl[i] + bz[i] - gmin) / temperature);
+    sum += wu_out[i] + wl_out[i];
+  }
+  const double inv = 1.0 / sum;
+  for (int i = 0; i < p; ++i) { wu_out[i] *= inv; wl_out[i] *= inv; }
+  return gmin - temperature * std::log(sum);
+}
+
+void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+  if (status == kInvalidInput || status == kInfeasible) return;
+  const int32_t lp_status = status;
+  const double T = temperature;
+  double* z = x.data();  // the LP's solution (or its last feasible point)
+  double f = SoftMin(z, T, wu.data(), wl.data());
+  double lm = 1e-6;
+  for (int64_t it = 0; it < newton_iterations && d > 0; ++it) {
+    // gradient: sum (pl - pu) B_i; Hessian of -f: (sum (pu + pl) B_i B_i^T - g g^T) / T
+    for (int a = 0; a < d; ++a) {
+      const double* ba = B.data() + (a * p);
+      double acc = 0.0;
+      for (int i = 0; i < p; ++i) acc += (wl[i] - wu[i]) * ba[i];
+      g[a] = acc;
+    }
+    double diag_max = 0.0;
+    for (int a = 0; a < d; ++a) {
+      const double* ba = B.data() + (a * p);
+      for (int b = a; b < d; ++b) {
+        const double* bb = B.data() + (b * p);
+        double acc = 0.0;
+        for (int i = 0; i < p; ++i) acc += (wu[i] + wl[i]) * ba[i] * bb[i];
+        H[a * d + b] = H[b * d + a] = (acc - g[a] * g[b]) / T;
+      }
+      diag_max = std::max(diag_max, H[a * d + a]);
+    }
+    const double floor = 1e-12 * diag_max + 1e3 * std::numeric_limits<double>::min();
+    for (int a = 0; a < d; ++a) H[a * d + a] += lm * diag_max + floor;
+    // Cholesky in place (lower), pivots floored, then H dz = g into zt.
+    for (int a = 0; a < d; ++a) {
+      for (int b = 0; b <= a; ++b) {
+        double acc = H[a * d + b];
+        for (int k = 0; k < b; ++k) acc -= H[a * d + k] * H[b * d + k];
+        if (a == b) H[a * d + a] = std::sqrt(std::max(acc, floor));
+        else H[a * d + b] = acc / H[b * d + b];
+      }
+    }
+    for (int a = 0; a < d; ++a) {
+      double acc = g[a];
+      for (int k = 0; k < a; ++k) acc -= H[a * d + k] * zt[k];
+      zt[a] = acc / H[a * d + a];
+    }
+    for (int a = d - 1; a >= 0; --a) {
+      double acc = zt[a];
+      for (int k = a + 1; k < d; ++k) acc -= H[k * d + a] * zt[k];
+      zt[a] = acc / H[a * d + a];
+    }
+    double decrement = 0.0;
+    for (int a = 0; a < d; ++a) decrement += g[a] * zt[a];
+    // backtracking: the best of four step lengths that improves f
+    double fbest = f;
+    bool improved = false;
+    for (double alpha : {1.0, 0.5, 0.25, 0.125}) {
+      for (int a = 0; a < d; ++a) zbest[a] = z[a] + alpha * zt[a];
+      const double ft = SoftMin(zbest.data(), T, wub.data(), wlb.data());
+      if (std::isfinite(ft) && ft > fbest) {
+        fbest = ft;
+        improved = true;
+        std::copy(zbest.begin(), zbest.end(), row.begin());  // keep the step (nv > d)
+        std::swap(wub, wu);
+        std::swap(wlb, wl);
+      }
+    }
+    if (improved) {
+      std::copy(row.begin(), row.begin() + d, z);
+      f = fbest;
+    }
+    lm = improved ? std::max(lm * 0.25, 1e-12) : lm * 16.0;
+    if (decrement <= cfg.tol * (1.0 + std::fabs(f)) || lm > 1e8) break;
+  }
+  if (d == 0) f = SoftMin(z, T, wu.data(), wl.data());
+  margin = f;
+  std::copy(wu.begin(), wu.end(), pu.begin());
+  std::copy(wl.begin(), wl.end(), pl.begin());
+  Answers(false);            // w, torques of the maximizer (multipliers kept: pu, pl above)
+  std::copy(wu.begin(), wu.end(), pu.begin());
+  std::copy(wl.begin(), wl.end(), pl.begin());
+  BalanceMultipliers();
+  status = lp_status == kRankDeficient ? kRankDeficient : kConverged;
 }
 
 }  // namespace jaxstab

@@ -102,6 +102,8 @@ struct Workspace {
   std::vector<double> Q;      // (m, m) row-major scratch of the setup
   std::vector<double> JTs;    // (m, n): J^T sw / sigma_t, column k at JTs[k * n]
   std::vector<double> bz;     // (p) scratch
+  std::vector<double> H;      // (d, d) scratch of the smooth margin's Newton steps
+  std::vector<double> zt, zbest, g, wu, wl, wub, wlb;  // scratch of the smooth margin
 
   // answers (double)
   double margin = 0.0;
@@ -115,6 +117,15 @@ struct Workspace {
   // Validates the loaded input (finite, lo <= hi), sets up and solves; fills the answers.
   void Solve(const LpConfig& cfg);
 
+  // The smooth margin at temperature T (jaxstab.smooth_margin): after Solve, Newton's method
+  // with Levenberg-Marquardt damping and a backtracking search maximizes the soft minimum
+  // -T log sum_j exp(-g_j(z) / T) of the normalized slacks (both sides of every limit and the
+  // cap 1), started at the LP's solution. Replaces `margin` by the smooth value, pu/pl by the
+  // soft-min weights (the multipliers of its envelope gradient), and w, torques, y by those
+  // of the maximizer; status as Solve's, except that an LP stopped early still gives a smooth
+  // value (CONVERGED unless the balance is rank deficient, infeasible or invalid).
+  void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
+
  private:
   void CheckInput();
   void Setup(const LpConfig& cfg);
@@ -124,10 +135,12 @@ struct Workspace {
   bool Certified(const LpConfig& cfg);
   bool Refactor();
   void Answers(bool have_multipliers);
+  void BalanceMultipliers();
   void ConstraintRow(int j, double* out) const;
   double Rhs(int j) const;
   double RowNorm(int j) const;
   double SlackMargin();
+  double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
 
 }  // namespace jaxstab

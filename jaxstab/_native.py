@@ -1,7 +1,8 @@
 """The native CPU kernels (``csrc/``), called through XLA's foreign function interface.
 
-The compiled library ``jaxstab/_native_lib`` (built by the package's own build, ``setup.py``)
-exports typed XLA FFI handlers; they are registered with :func:`jax.ffi.register_ffi_target`
+The compiled library ``jaxstab/_native_lib`` (built by the package's own build, ``setup.py``;
+``JAXSTAB_NATIVE_LIB=path`` loads another build, as ``make test-sanitize`` does) exports typed
+XLA FFI handlers; they are registered with :func:`jax.ffi.register_ffi_target`
 on first use and called with :func:`jax.ffi.ffi_call`, so ``jit``, ``vmap`` (one call over the
 whole batch), ``grad`` and ``jvp`` (through the solver's custom JVP rule, which stays in JAX)
 and ``shard_map`` over host devices all work.
@@ -32,13 +33,16 @@ class NativeUnavailable(RuntimeError):
 
 @functools.lru_cache(maxsize=None)
 def _library() -> ctypes.CDLL:
-    spec = importlib.util.find_spec("jaxstab._native_lib")
-    if spec is None or spec.origin is None or not os.path.exists(spec.origin):
+    path = os.environ.get("JAXSTAB_NATIVE_LIB")   # another build (the sanitizer build)
+    if not path:
+        spec = importlib.util.find_spec("jaxstab._native_lib")
+        path = None if spec is None else spec.origin
+    if path is None or not os.path.exists(path):
         raise NativeUnavailable(
             "jaxstab's native kernels are not built in this installation: reinstall with "
             "`pip install -e .` (needs a C++17 compiler), or pass "
             "SolverOptions(backend='jax')")
-    lib = ctypes.cdll.LoadLibrary(spec.origin)
+    lib = ctypes.cdll.LoadLibrary(path)
     for name, symbol in _TARGETS.values():
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)),
                                     platform="cpu")
@@ -63,7 +67,8 @@ def default_threads() -> int:
 
 
 def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: float,
-              threads: Optional[int] = None, count=None):
+              threads: Optional[int] = None, count=None, temperature: Optional[float] = None,
+              newton_iterations: int = 50):
     """The grasp-margin LP of a flat batch (every array batch-first, one dtype).
 
     Args:
@@ -74,6 +79,9 @@ def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: flo
       threads: threads of the call (``None``: :func:`default_threads`).
       count: int32 scalar (may be traced): solve only the first ``count`` problems, the rest
         being padding whose outputs are zero; ``None``: all ``N``.
+      temperature: ``None`` for the LP's margin; ``T > 0`` for the smooth margin of
+        :func:`jaxstab.smooth_margin` (Newton's method from the LP's solution, at most
+        ``newton_iterations``), whose soft-min weights are returned in place of ``pu, pl``.
 
     Returns:
       ``(margin, wrenches, torques, status, steps, pu, pl, y)``: shapes ``(N,)``, ``(N, m)``,
@@ -95,4 +103,6 @@ def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: flo
     nthreads = default_threads() if threads is None else int(threads)
     count = jnp.asarray(n_batch if count is None else count, jnp.int32)
     return call(G, JT, tlo, thi, wlo, whi, wext, toff, count, max_steps=np.int64(max_steps),
-                tol=np.float64(tol), threads=np.int64(nthreads))
+                tol=np.float64(tol), threads=np.int64(nthreads),
+                temperature=np.float64(0.0 if temperature is None else temperature),
+                newton_iterations=np.int64(newton_iterations))

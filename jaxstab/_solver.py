@@ -105,8 +105,9 @@ class SolverOptions:
         active-set method in float64 whatever the input dtype, the batch split over the
         host's cores (``threads``); CPU only. ``"jax"``: the interior-point method written in
         JAX, for GPUs and TPUs. ``None`` (default): ``"native"`` when JAX's default backend
-        is the CPU and the kernel is built, else ``"jax"``. :func:`smooth_margin` and the
-        contact solver always use the JAX kernels.
+        is the CPU and the kernel is built, else ``"jax"``. :func:`smooth_margin` follows the
+        same choice (the native kernel runs the same Newton method in float64); the contact
+        solver always uses the JAX kernel.
       max_steps: active-set steps at most per problem (``backend="native"``); a problem
         that reaches it ends ``MAX_ITERATIONS`` with a feasible point's margin. Random
         dual-arm problems take 5-30.
@@ -1249,9 +1250,10 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wext, toff):
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(G.dtype)
-    if temperature is None and backend_of(opts) == "native":
+    if backend_of(opts) == "native":
         native = lambda fn, arrays, chunk: _native.margin_lp(
-            *arrays, max_steps=opts.max_steps, tol=tol, threads=opts.threads)
+            *arrays, max_steps=opts.max_steps, tol=tol, threads=opts.threads,
+            temperature=temperature, newton_iterations=opts.newton_iterations)
         arrays = (G, JT, tlo, thi, wlo, whi, wext, toff)
         if opts.shard:
             return _run_sharded(None, arrays, 1, native)
@@ -1284,7 +1286,10 @@ def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
 
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
     """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
-    (:func:`jaxstab._batching.threaded`: concrete input, one CPU device, several cores)."""
+    (:func:`jaxstab._batching.threaded`: concrete input, one CPU device, several cores). The
+    native kernel splits the batch over the cores itself."""
+    if backend_of(opts) == "native":
+        return _solve_flat_jit(opts, temperature, *flat)
     return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
                               chunk_size_of(opts), opts.threads)
 

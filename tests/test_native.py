@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxstab import SolverOptions, Status, solve_margin
+from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab import _native
 from jaxstab._solver import native_bucket
 from jaxstab.testing import random_grasp_problems
@@ -256,3 +256,22 @@ def test_unavailable_backend_names_the_fix(monkeypatch):
         solve_margin(_draw(1, FAMILIES[1], 2), options=NATIVE)
     with pytest.raises(ValueError, match="backend"):
         SolverOptions(backend="c++")
+
+
+def test_smooth_margin_matches_jax_backend():
+    """The smooth margin runs the same Newton method in both kernels: values and envelope
+    gradients agree to float64 round-off amplified by the Newton stopping rule (1e-8)."""
+    p = _draw(91, FAMILIES[1], 40)
+    with jax.enable_x64(True):
+        pj = jax.tree_util.tree_map(jnp.asarray, p)
+        f = lambda opts: (lambda q: smooth_margin(q, 0.01, options=opts).sum())
+        vn, gn = jax.value_and_grad(f(NATIVE))(pj)
+        vj, gj = jax.value_and_grad(f(JAX))(pj)
+        lp = np.asarray(solve_margin(p, options=NATIVE).margin)
+        sm = np.asarray(smooth_margin(p, 0.01, options=NATIVE))
+    np.testing.assert_allclose(float(vn), float(vj), rtol=1e-8)
+    for a, b in zip(jax.tree_util.tree_leaves(gn), jax.tree_util.tree_leaves(gj)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
+    # margin - T log(2p + 1) <= smooth <= margin (p = 26 limit rows here)
+    assert np.all(sm <= lp + 1e-12)
+    assert np.all(sm >= lp - 0.01 * np.log(2 * 26 + 1) - 1e-12)
