@@ -297,6 +297,50 @@ def test_jacfwd_matches_jacobian():
       np.testing.assert_allclose(grad, fd, atol=1e-6)
 
 
+# dJ/dq: the derivative of the Jacobian with respect to the joints (the LP's J^T and the IK
+# projection's pseudo-inverse depend on q, so every gradient through q uses it), forward mode
+# against central differences, of jaxstab's Jacobian and of MuJoCo's mj_jac (independent).
+# DJ_STEP 1e-6 in float64: truncation h^2 |d^3 J| / 6 ~ 1e-13, round-off 1e-16 / 1e-6 = 1e-10
+# on entries of order 1 m, so DJ_F64_TOL 1e-8 (relative to max(1, max |dJ|)).
+# float32: forward mode in float32 against the float64 derivative, F32_RTOL as for the
+# Jacobian itself (the same operations, differentiated).
+DJ_STEP = 1e-6
+DJ_F64_TOL = 1e-8
+
+
+def _inline_robot():
+  model = mujoco.MjModel.from_xml_string(INLINE)
+  return Robot.from_mujoco(model, tool="tip", tool_offset=(np.array([0.01, -0.02, 0.05]),
+                                                           np.eye(3)))
+
+
+@pytest.mark.parametrize("name", ["panda", "inline"])
+def test_jacobian_derivative_matches_central_differences(name):
+  """The arm of the shipped scenes, and hinge and slide joints with a site tool and an
+  offset (the inline model). (Any other URDF arm runs the same code path.)"""
+  robot = _inline_robot() if name == "inline" else robot_named(name)
+  qs = (np.random.default_rng(12).uniform(-2, 2, size=(6, robot.dof)) if name == "inline"
+        else random_q(robot, 6, seed=12))
+  dof = robot.dof
+  steps = DJ_STEP * np.eye(dof)                                   # (dof, dof)
+  plus = (qs[:, None] + steps).reshape(-1, dof)                   # (b * dof, dof)
+  minus = (qs[:, None] - steps).reshape(-1, dof)
+  # (eager: jit of the unrolled chain's forward mode compiles for 20 s, eager runs in 4 s)
+  with jax.enable_x64(True):
+    djac = np.asarray(jax.vmap(jax.jacfwd(robot.jacobian))(jnp.asarray(qs)))
+    assert djac.shape == (6, 6, dof, dof)                          # (b, 6, dof, dof)
+    jac = robot.jacobian
+    fd = lambda a, b: np.moveaxis(((a - b) / (2 * DJ_STEP)).reshape(6, dof, 6, dof), 1, -1)
+    own = fd(np.asarray(jac(jnp.asarray(plus))), np.asarray(jac(jnp.asarray(minus))))
+    theirs = fd(mujoco_reference(robot, plus)["jac"], mujoco_reference(robot, minus)["jac"])
+    assert_close(djac, own, DJ_F64_TOL, f"{name} dJ/dq vs central differences")
+    assert_close(djac, theirs, DJ_F64_TOL, f"{name} dJ/dq vs MuJoCo's mj_jac differences")
+    assert np.abs(djac).max() > 0.1   # not vacuous: the Jacobian does move with q
+  d32 = jax.vmap(jax.jacfwd(robot.jacobian))(jnp.asarray(qs, jnp.float32))
+  assert d32.dtype == jnp.float32
+  assert_close(d32, djac, F32_RTOL, f"{name} dJ/dq float32")
+
+
 def test_batch_shapes_jit_vmap():
   left, right = load_dual_arm()
   q = jnp.asarray(random_q(left, 12, seed=8).reshape(3, 4, 7), dtype=jnp.float32)
