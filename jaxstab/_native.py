@@ -31,12 +31,37 @@ class NativeUnavailable(RuntimeError):
     """The native library was not built (or cannot be loaded) in this installation."""
 
 
+def _has_avx2_fma() -> bool:
+    """Whether this CPU runs the AVX2 + FMA build (x86-64 Linux: read /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return {"avx2", "fma"} <= flags
+    except OSError:
+        pass
+    return False
+
+
+def library_path() -> Optional[str]:
+    """The file of the native library in use (``None`` where none is built)."""
+    try:
+        return _library()._name
+    except NativeUnavailable:
+        return None
+
+
 @functools.lru_cache(maxsize=None)
 def _library() -> ctypes.CDLL:
     path = os.environ.get("JAXSTAB_NATIVE_LIB")   # another build (the sanitizer build)
     if not path:
-        spec = importlib.util.find_spec("jaxstab._native_lib")
-        path = None if spec is None else spec.origin
+        names = (["jaxstab._native_lib_avx2"] if _has_avx2_fma() else []) + ["jaxstab._native_lib"]
+        for name in names:
+            spec = importlib.util.find_spec(name)
+            if spec is not None and spec.origin and os.path.exists(spec.origin):
+                path = spec.origin
+                break
     if path is None or not os.path.exists(path):
         raise NativeUnavailable(
             "jaxstab's native kernels are not built in this installation: reinstall with "

@@ -18,6 +18,7 @@ Tolerances (named once):
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -275,3 +276,35 @@ def test_smooth_margin_matches_jax_backend():
     # margin - T log(2p + 1) <= smooth <= margin (p = 26 limit rows here)
     assert np.all(sm <= lp + 1e-12)
     assert np.all(sm >= lp - 0.01 * np.log(2 * 26 + 1) - 1e-12)
+
+
+def test_portable_and_avx2_builds_agree(tmp_path):
+    """Both builds of the library (the portable one and, on x86-64, the AVX2 + FMA one loaded
+    where the CPU has them) give the same answers to round-off; each process loads one, so
+    the portable build runs in a child process."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    spec = importlib.util.find_spec("jaxstab._native_lib")
+    assert spec is not None and spec.origin, "the portable build is missing"
+    p = _draw(95, FAMILIES[1], 200)
+    np.savez(tmp_path / "p.npz", **{f.name: getattr(p, f.name) for f in dataclasses.fields(p)})
+    script = (
+        "import sys, numpy as np, jax\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "from jaxstab import GraspProblem, SolverOptions, solve_margin, _native\n"
+        "d = np.load(sys.argv[1])\n"
+        "sol = solve_margin(GraspProblem(**{k: d[k] for k in d.files}), "
+        "options=SolverOptions(backend='native'))\n"
+        "np.save(sys.argv[2], np.asarray(sol.margin))\n"
+        "print(_native.library_path())\n")
+    env = dict(os.environ, JAXSTAB_NATIVE_LIB=spec.origin)
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "p.npz"),
+                          str(tmp_path / "m.npy")], env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == spec.origin
+    with jax.enable_x64(True):
+        here = np.asarray(solve_margin(p, options=NATIVE).margin)
+    np.testing.assert_allclose(np.load(tmp_path / "m.npy"), here, rtol=0, atol=1e-11)
