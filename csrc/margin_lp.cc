@@ -35,7 +35,7 @@ Workspace::Workspace(int m_, int n_)
       G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(p), hi(p), wext(6), toff(n_),
       sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
       U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
-      hu(p), hl(p), rnorm(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
+      hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
       Binv(static_cast<size_t>(nv) * nv), A(static_cast<size_t>(nv) * nv), u(nv), dir(nv),
       row(nv), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
@@ -61,6 +61,7 @@ void Workspace::Setup(const LpConfig& cfg) {
     const double mag = std::max(std::fabs(lo[i]), std::fabs(hi[i]));
     const double delta = 1e-6 * std::max(mag, i < n ? gmax_t : gmax_w) + 1e3 * tiny;
     sigma[i] = std::max(r, delta);
+    sinv[i] = 1.0 / sigma[i];
   }
   const double* sw = sigma.data() + n;
   // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
@@ -146,16 +147,16 @@ void Workspace::Setup(const LpConfig& cfg) {
   for (int k = 0; k < m; ++k) w[k] = sw[k] * up[k];
   for (int i = 0; i < n; ++i) {
     const double t0 = Dot(JT.data() + (i * m), w.data(), m) + toff[i];
-    hu[i] = (hi[i] - t0) / sigma[i];
-    hl[i] = (t0 - lo[i]) / sigma[i];
+    hu[i] = (hi[i] - t0) * sinv[i];
+    hl[i] = (t0 - lo[i]) * sinv[i];
   }
   for (int k = 0; k < m; ++k) {
-    hu[n + k] = (hi[n + k] - w[k]) / sigma[n + k];
-    hl[n + k] = (w[k] - lo[n + k]) / sigma[n + k];
+    hu[n + k] = (hi[n + k] - w[k]) * sinv[n + k];
+    hl[n + k] = (w[k] - lo[n + k]) * sinv[n + k];
   }
   // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a.
   for (int k = 0; k < m; ++k)
-    for (int i = 0; i < n; ++i) JTs[k * n + i] = JT[i * m + k] * sw[k] / sigma[i];
+    for (int i = 0; i < n; ++i) JTs[k * n + i] = JT[i * m + k] * (sw[k] * sinv[i]);
   for (int a = 0; a < d; ++a) {
     const double* ua = U.data() + (a * m);
     double* ba = B.data() + (a * p);
@@ -172,7 +173,10 @@ void Workspace::Setup(const LpConfig& cfg) {
     const double* ba = B.data() + (a * p);
     for (int i = 0; i < p; ++i) rnorm[i] += ba[i] * ba[i];
   }
-  for (int i = 0; i < p; ++i) rnorm[i] = std::sqrt(rnorm[i]);
+  for (int i = 0; i < p; ++i) {
+    rnorm[i] = std::sqrt(rnorm[i]);
+    rinv[i] = 1.0 / rnorm[i];
+  }
 }
 
 // Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
@@ -191,9 +195,9 @@ void Workspace::ConstraintRow(int j, double* out) const {
     return;
   }
   const int i = j < p ? j : j - p;
-  const double f = (j < p ? 1.0 : -1.0) / rnorm[i];
+  const double f = j < p ? rinv[i] : -rinv[i];
   for (int a = 0; a < d; ++a) out[a] = f * B[a * p + i];
-  out[d] = 1.0 / rnorm[i];
+  out[d] = rinv[i];
 }
 
 // The norm of row j before its scaling (1 for the cap and the artificial rows).
@@ -278,6 +282,21 @@ void Workspace::Start() {
   Binv[d * nv + d] = 1.0 / row[d];
 }
 
+// The first real row outside the basis to block a move along `dir` (rates in `rate`, only
+// rows tightening faster than `rtol`): the smallest slack / rate, ties to the smallest index;
+// compared by cross-multiplication (rates are positive), so no division per row. -1: none.
+int Workspace::RatioTest(double rtol) const {
+  int e = -1;
+  double num = 1.0, den = 0.0;  // the best ratio so far, num / den (+inf at first)
+  for (int j = 0; j < nc; ++j) {
+    const double r = rate[j];
+    if (in_basis[j] || !(r > rtol)) continue;
+    const double s = std::max(slack[j], 0.0);
+    if (s * den < num * r) { num = s; den = r; e = j; }
+  }
+  return e;
+}
+
 // slack_j = b_j - a_j . x for every real row (zero for the rows of the basis).
 void Workspace::RecomputeSlacks() {
   for (int j = 0; j < nc; ++j) {
@@ -340,30 +359,20 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     }
     const double ds = dir[d];
     for (int i = 0; i < p; ++i) {
-      const double inv_norm = 1.0 / rnorm[i];
-      rate[i] = (bd[i] + ds) * inv_norm;
-      rate[p + i] = (ds - bd[i]) * inv_norm;
+      rate[i] = (bd[i] + ds) * rinv[i];
+      rate[p + i] = (ds - bd[i]) * rinv[i];
     }
     rate[2 * p] = ds;
     // Ratio test: the first row to block (ties: the smallest index).
-    int e = -1;
-    double te = std::numeric_limits<double>::infinity();
     const double rtol = kRateTol * dnorm;
-    for (int j = 0; j < nc; ++j) {
-      if (in_basis[j] || !(rate[j] > rtol)) continue;
-      const double t = std::max(slack[j], 0.0) / rate[j];
-      if (t < te) { te = t; e = j; }
-    }
+    int e = RatioTest(rtol);
     if (e < 0 && artificial > 0 && basis[q] >= nc) {
       // an artificial row with a zero multiplier may leave the other way
       for (int j = 0; j < nc; ++j) rate[j] = -rate[j];
       for (int r = 0; r < nv; ++r) dir[r] = -dir[r];
-      for (int j = 0; j < nc; ++j) {
-        if (in_basis[j] || !(rate[j] > rtol)) continue;
-        const double t = std::max(slack[j], 0.0) / rate[j];
-        if (t < te) { te = t; e = j; }
-      }
+      e = RatioTest(rtol);
     }
+    const double te = e < 0 ? 0.0 : std::max(slack[e], 0.0) / rate[e];
     if (e < 0 || !std::isfinite(te)) { status = kNumericalError; return; }
     for (int r = 0; r < nv; ++r) x[r] += te * dir[r];
     for (int j = 0; j < nc; ++j) slack[j] -= te * rate[j];

@@ -85,6 +85,8 @@ struct Workspace {
   std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]
   std::vector<double> hu, hl; // (p)
   std::vector<double> rnorm;  // (p): norms of (B_i, 1)
+  std::vector<double> rinv;   // (p): their inverses
+  std::vector<double> sinv;   // (p): 1 / sigma
   double rank_tol = 0.0;
   bool rank_deficient = false, inconsistent = false;
 
@@ -131,6 +133,7 @@ struct Workspace {
   void Setup(const LpConfig& cfg);
   void Start();
   void RecomputeSlacks();
+  int RatioTest(double rtol) const;
   void Simplex(const LpConfig& cfg, bool restart = true);
   bool Certified(const LpConfig& cfg);
   bool Refactor();
