@@ -45,3 +45,164 @@ def _scipy_margin(p: GraspProblem, i: int) -> float:
 
 def _scipy_margins(p: GraspProblem, idx) -> np.ndarray:
     return np.array([_scipy_margin(p, i) for i in idx])
+
+
+# ---------------------------------------------------------------------------------------------
+# The contact margin (jaxstab/_contact.py's module docstring), from scratch.
+#
+# Written in its own variables: each contact force is split as f_i = s W n_i + g_i with g_i in
+# the (unshrunk) friction cone, so "the cone shrunk by s" is the cone moved along n_i by s W
+# (n.f - |f_t| / mu >= s W  <=>  f - s W n lies in FC(n, mu)). The exact cone is a
+# second-order cone on g_i in a tangent basis of its own (any orthonormal pair, taken from an
+# SVD); the pyramid is written by its edges (a V-representation: g_i = sum_j l_ij (n_i + mu_i
+# e_ij), l_ij >= 0), where jaxstab's solver and its in-package reference both use the faces.
+# The pyramid's orientation about n is documented by jaxstab._contact_solver.tangent_basis
+# (t1 = normalize(a x n), a = e_z unless |n_z| > 0.9, then e_x; t2 = n x t1) and the edges
+# sit at the angles 2 pi j / p from t1 (faces centred on (2 j + 1) pi / p): rewritten here
+# from that description. No scale, basis, half-width or check is imported from jaxstab.
+
+
+def _contact_arrays(problem):
+    """The fields of a ContactProblem as a list of per-problem dicts of float64 arrays
+    (broadcast over the batch with numpy), and the batch shape."""
+    names = ("points", "normals", "friction", "external_wrench", "reference_point",
+             "max_normal_force", "grasp_matrix", "wrench_lo", "wrench_hi", "jacobian_t",
+             "torque_lo", "torque_hi", "torque_offset")
+    raw = {k: np.asarray(getattr(problem, k), np.float64) for k in names
+           if getattr(problem, k) is not None}
+    trailing = dict(points=2, normals=2, friction=1, external_wrench=1, reference_point=1,
+                    max_normal_force=1, grasp_matrix=2, wrench_lo=1, wrench_hi=1,
+                    jacobian_t=2, torque_lo=1, torque_hi=1, torque_offset=1)
+    batch = np.broadcast_shapes(*[v.shape[:v.ndim - trailing[k]] for k, v in raw.items()])
+    size = int(np.prod(batch)) if batch else 1
+    flat = {k: np.broadcast_to(v, batch + v.shape[v.ndim - trailing[k]:]).reshape(
+        (size,) + v.shape[v.ndim - trailing[k]:]) for k, v in raw.items()}
+    return [{k: v[b] for k, v in flat.items()} for b in range(size)], batch
+
+
+def _skew3(d):
+    return np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+
+
+def _documented_tangents(n):
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[2]) > 0.9 else np.array([0.0, 0.0, 1.0])
+    t1 = np.cross(a, n)
+    t1 = t1 / np.linalg.norm(t1)
+    return t1, np.cross(n, t1)
+
+
+def _contact_one(d, cone, sides):
+    """Raw margin ``s*`` of one problem (``-inf`` when infeasible, NaN when unsolved)."""
+    import clarabel
+    from scipy import sparse
+
+    P, N, mu, wext = d["points"], d["normals"], d["friction"], d["external_wrench"]
+    ref = d.get("reference_point", np.zeros(3))
+    c = P.shape[0]
+    G = d.get("grasp_matrix")
+    m = 0 if G is None else G.shape[1]
+    # Load scale W: force and torque about the contacts' centroid over their RMS distance.
+    c0 = P.mean(axis=0)
+    L = np.sqrt(np.mean(np.sum((P - c0) ** 2, axis=1)))
+    tau_c0 = wext[3:] + np.cross(ref - c0, wext[:3])
+    W = np.sqrt(wext[:3] @ wext[:3] + (tau_c0 @ tau_c0) / L ** 2) if L > 0 else 0.0
+    if not W > 0:
+        W = 1.0
+    per = 3 if cone == "exact" else sides          # cone variables per contact
+    ng = c * per
+    nv = ng + m + 1                                # [g or lambda | w | s]
+    js = nv - 1
+    # f_i = F_i x + s W n_i, with F_i the map from contact i's variables to its force.
+    F = np.zeros((c, 3, nv))
+    for i in range(c):
+        F[i, :, js] = W * N[i]
+        if cone == "exact":
+            F[i, :, per * i:per * i + 3] = np.eye(3)
+        else:
+            t1, t2 = _documented_tangents(N[i])
+            for j in range(sides):
+                e = np.cos(2 * np.pi * j / sides) * t1 + np.sin(2 * np.pi * j / sides) * t2
+                F[i, :, per * i + j] = N[i] + mu[i] * e
+    # Balance about the reference point: sum_i [f_i; (p_i - r) x f_i] + G w + w_ext = 0.
+    A_eq = np.zeros((6, nv))
+    for i in range(c):
+        A_eq[:3] += F[i]
+        A_eq[3:] += _skew3(P[i] - ref) @ F[i]
+    if m:
+        A_eq[:, ng:ng + m] = G
+    b_eq = -wext
+    ineq, rhs = [], []                             # rows a x <= b
+
+    def le(a, b):
+        ineq.append(a)
+        rhs.append(b)
+    for i in range(c):
+        if d.get("max_normal_force") is not None:  # n.f + s W <= fmax
+            le(N[i] @ F[i] + W * np.eye(nv)[js], d["max_normal_force"][i])
+        if cone == "pyramid":                       # lambda >= 0
+            for j in range(sides):
+                le(-np.eye(nv)[per * i + j], 0.0)
+        else:                                       # n.g >= 0 (the cone's axis; mu = 0 too)
+            row = np.zeros(nv)
+            row[per * i:per * i + 3] = -N[i]
+            le(row, 0.0)
+    if m:
+        wlo, whi = d["wrench_lo"], d["wrench_hi"]
+        r = (whi - wlo) / 2
+        for j in range(m):                          # w_lo + s r <= w <= w_hi - s r
+            row = np.zeros(nv)
+            row[ng + j], row[js] = 1.0, r[j]
+            le(row, whi[j])
+            row = np.zeros(nv)
+            row[ng + j], row[js] = -1.0, r[j]
+            le(row, -wlo[j])
+        if d.get("jacobian_t") is not None:
+            JT, tlo, thi = d["jacobian_t"], d["torque_lo"], d["torque_hi"]
+            toff = d.get("torque_offset", np.zeros(JT.shape[0]))
+            rt = (thi - tlo) / 2
+            for k in range(JT.shape[0]):            # tau_lo + s r <= J^T w + toff <= tau_hi - s r
+                row = np.zeros(nv)
+                row[ng:ng + m], row[js] = JT[k], rt[k]
+                le(row, thi[k] - toff[k])
+                row = np.zeros(nv)
+                row[ng:ng + m], row[js] = -JT[k], rt[k]
+                le(row, toff[k] - tlo[k])
+    le(np.eye(nv)[js], 1.0)                        # s <= 1
+    blocks, b, cones = [A_eq, np.array(ineq)], [b_eq, np.array(rhs)], [
+        clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(len(rhs))]
+    if cone == "exact":                             # (mu n.g, u1.g, u2.g) in Q^3
+        for i in range(c):
+            basis = np.linalg.svd(N[i][None, :])[2][1:]   # two unit vectors orthogonal to n
+            A = np.zeros((3, nv))
+            A[0, per * i:per * i + 3] = -mu[i] * N[i]
+            A[1:, per * i:per * i + 3] = -basis
+            blocks.append(A)
+            b.append(np.zeros(3))
+            cones.append(clarabel.SecondOrderConeT(3))
+    q = np.zeros(nv)
+    q[js] = -1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
+    settings.tol_feas = 1e-10
+    sol = clarabel.DefaultSolver(sparse.csc_matrix((nv, nv)), q,
+                                 sparse.csc_matrix(np.vstack(blocks)), np.concatenate(b),
+                                 cones, settings).solve()
+    status = str(sol.status)
+    if status in ("Solved", "AlmostSolved"):
+        return float(np.asarray(sol.x)[js])
+    if "Infeasible" in status:
+        return -np.inf
+    return np.nan
+
+
+def clarabel_contact_margin(problem, cone: str = "exact", sides: int = 8):
+    """``(margin, raw)`` of every problem of a ContactProblem batch, numpy float64 over its
+    batch shape: ``raw`` is ``s*`` (``-inf`` infeasible, NaN unsolved) and ``margin`` its map
+    into ``(-1, 1]``: ``s*`` if ``s* >= 0``, else ``s* / (1 - s*)`` (``-1`` infeasible)."""
+    problems, batch = _contact_arrays(problem)
+    raw = np.array([_contact_one(d, cone, sides) for d in problems]).reshape(batch)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        margin = np.where(raw >= 0, raw, raw / (1.0 - raw))
+    margin = np.where(raw == -np.inf, -1.0, margin)
+    return margin, raw

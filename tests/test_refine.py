@@ -1,12 +1,15 @@
-"""Tests of jaxstab.refine: consistency, faces, limits, monotone margin, a known optimum,
-any optax optimizer, bad inputs.
+"""Tests of jaxstab.refine: consistency, faces, limits, the kept/returned candidate, a known
+optimum, any optax optimizer, bad inputs, and the gradient it ascends (face parametrization,
+IK projection, objective) against central differences.
 
-Kept small (a few candidates, one chunk size so the refinement compiles once per scene).
+Kept small (a few candidates, one chunk size so the refinement compiles once per scene; the
+float32 objective check reuses the refinement's compiled evaluation).
 
 Tolerances:
   POSE_TOL = 1e-5: the acceptance tolerance of the refinement's IK (m and rad); float32 DLS
     reaches it on the Panda (reach < 1 m, eps 1.2e-7).
   FACE_TOL = 1e-5: distance of a grip from its face's plane/rectangle (float32 poses).
+  Gradient tolerances: see the block above the gradient tests.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ import pytest
 
 import jaxstab
 from jaxstab._ik import pose_error
-from jaxstab._refine import face_coordinates
+from jaxstab._refine import (_Config, _evaluate, _face_specs, _face_to_params, _limits,
+                             _params_to_face, _project, face_coordinates)
 from jaxstab.scenes import dual_arm_board
 
 POSE_TOL = 1e-5
@@ -83,11 +87,25 @@ def test_consistent_on_faces_within_limits(scene, refined):
         assert np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
 
 
-def test_margin_never_below_initial_and_matches_screen(scene, refined):
-    assert np.all(refined.margin >= refined.initial_margin)
+def test_margins_are_the_screens_and_the_near_misses_improve(scene, near_misses, refined):
+    """Both margins are recomputed by the screen (refine's ``margin >= initial_margin`` holds
+    by construction, so it is not what is tested): the input's, and the returned
+    candidates'. A candidate not improved comes back bit for bit; the near misses must
+    actually improve (a refinement that never moves would fail here)."""
     again = jaxstab.screen(scene, refined.candidates, progress=False).margin
     np.testing.assert_allclose(refined.margin, again, atol=1e-5)
-    # the near misses become stable, the good ones stay good
+    before = jaxstab.screen(scene, near_misses, progress=False).margin
+    np.testing.assert_allclose(refined.initial_margin, before, atol=1e-5)
+    kept = ~refined.improved
+    for a, b in zip(refined.candidates.q, near_misses.q):
+        np.testing.assert_array_equal(np.asarray(a)[kept], np.asarray(b)[kept])
+    np.testing.assert_array_equal(np.asarray(refined.candidates.grip_pos)[kept],
+                                  np.asarray(near_misses.grip_pos)[kept])
+    # the near misses (all but the last two, which already held) gain margin and mostly hold
+    near = before < 0
+    assert near.sum() >= 4
+    gained = refined.margin[near] - before[near]
+    assert np.mean(gained > 1e-3) >= 0.75, gained
     assert refined.stable_fraction >= 0.75
     # F is a lower bound of the margin (both soft minima lie below the minima)
     assert np.all(refined.objective <= refined.margin + 1e-4)
@@ -102,12 +120,18 @@ def test_history_starts_at_input(scene, near_misses, refined):
 def test_any_optax_optimizer_and_target(scene, near_misses):
     r = jaxstab.refine(scene, near_misses, steps=6, optimizer=optax.sgd(0.05),
                        progress=False, chunk_size=CHUNK, target=0.0)
-    assert np.all(r.margin >= r.initial_margin)
     assert np.max(_pose_errors(scene, r.candidates)) < POSE_TOL
     assert r.history.shape == (7, near_misses.n)
     # stopped candidates took fewer steps and hold their value
     assert np.all(r.steps_taken <= 6)
-    assert np.any(r.steps_taken < 6)
+    stopped = r.steps_taken < 6
+    assert np.any(stopped)
+    # a candidate stops when its best F reached the target 0; F bounds the exact margin from
+    # below, so every stopped candidate is stable by the screen's own margin
+    assert np.all(np.max(r.history[:, stopped], axis=0) >= 0.0), r.history[:, stopped]
+    again = jaxstab.screen(scene, r.candidates, progress=False).margin
+    assert np.all(again[stopped] >= 0.0), again[stopped]
+    np.testing.assert_allclose(r.margin, again, atol=1e-5)
     # steps=0: nothing moves
     r0 = jaxstab.refine(scene, near_misses, steps=0, progress=False, chunk_size=CHUNK)
     np.testing.assert_array_equal(np.asarray(r0.candidates.grip_pos),
@@ -158,3 +182,247 @@ def test_bad_inputs(scene, near_misses):
                              grip_rot=near_misses.grip_rot)
     with pytest.raises(ValueError, match=r"candidates\.q\[1\]: .*NaN.*\(indices 2\)"):
         jaxstab.refine(scene, nan, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# The gradient refine ascends, piece by piece and whole, against central differences.
+#
+# Chain: u -> (a, b, roll) (tanh map into the face) -> grip poses (Scene.grip_poses) ->
+# joints Pi(q0; grip) (warm-started DLS IK, implicit-function JVP) -> smooth margins ->
+# F (soft minimum over the forces). Tolerances:
+#
+#   FACE_F64_TOL 1e-9 / FACE_F32_TOL 1e-5: the face map and the grip poses are a few
+#     trigonometric functions of order-one values; central differences (step 1e-5) in float64
+#     are good to ~1e-10; float32 forward mode against the float64 closed form to its
+#     round-off (~1e-7 on lengths of 0.5 m, 1e-5 leaves room).
+#   IK: the projection's JVP uses J^+ = J^T (J J^T + mu^2 I)^-1 (jaxstab._ik.project's
+#     docstring: mu^2 = 1e-10 in float64, 1e-6 in float32), which biases it against the exact
+#     derivative of the converged IK by at most mu^2 / sigma_min(J)^2 relative, per singular
+#     direction: the bound IK_BIAS (computed per configuration) is allowed on top of
+#     IK_F64_TOL 1e-7 (central differences, step 1e-5: seen 5e-10) / IK_F32_TOL 2e-3
+#     (float32 differences, step 3e-3: seen 3.5e-4; float32 JVP against the float64 exact
+#     derivative seen 1.5e-4 beyond the bias).
+#   Objective F: OBJ_F64_TOL 1e-5 (1 + |dF|) with step 1e-5 (seen 5.6e-7 along u and 3.4e-6
+#     along q with mu^2 = 1e-6 in the JVP; the smooth margin's Newton solve is converged to
+#     round-off, so the differences are good to ~1e-9); float32: differences at step 3e-3
+#     within OBJ_F32_TOL 3e-3 (1 + |dF|) (seen 2.5e-4), and the float32 gradient within
+#     OBJ_F32_VS_F64 1e-2 of the float64 one, relative to its largest entry (seen 1.3e-3).
+
+FACE_F64_TOL, FACE_F32_TOL = 1e-9, 1e-5
+IK_MU2 = {np.float64: 1e-10, np.float32: 1e-6}
+IK_F64_TOL, IK_F32_TOL = 1e-7, 2e-3
+OBJ_F64_TOL, OBJ_F32_TOL, OBJ_F32_VS_F64 = 1e-5, 3e-3, 1e-2
+STEP = {np.float64: 1e-5, np.float32: 3e-3}
+
+
+def _x64(dtype):
+    return jax.enable_x64(dtype == np.float64)
+
+
+def _skew(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _rotate(w, rots):
+    """``exp([w_b]_x) R_b`` (Rodrigues), float64."""
+    out = []
+    for wb, r in zip(w, rots):
+        th = np.linalg.norm(wb)
+        K = _skew(wb / th) if th > 0 else np.zeros((3, 3))
+        out.append((np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K) @ r)
+    return np.array(out)
+
+
+def _face_pose_closed_form(scene, params):
+    """Grip poses and their derivatives by (a, b, roll), written from Face's docstring:
+    pos = p_o + R_o (c + a u + b v), rot = R_o [x, z x x, z], x = cos(roll) u - sin(roll) v,
+    z = -n. Returns pos (n, k, 3), rot (n, k, 3, 3), dpos (n, k, 3, 3), drot (n, k, 3, 3, 3)
+    (last axis: a, b, roll)."""
+    o = scene.obj
+    n, k = params.shape[:2]
+    pos, rot = np.zeros((n, k, 3)), np.zeros((n, k, 3, 3))
+    dpos, drot = np.zeros((n, k, 3, 3)), np.zeros((n, k, 3, 3, 3))
+    for i, fi in enumerate(scene.arm_faces):
+        f = o.faces[fi]
+        u, v, z = f.u, np.cross(f.normal, f.u), -f.normal
+        for b in range(n):
+            a_, b_, r_ = params[b, i]
+            x = np.cos(r_) * u - np.sin(r_) * v
+            dx = -np.sin(r_) * u - np.cos(r_) * v
+            pos[b, i] = o.pos + o.rot @ (f.centre + a_ * u + b_ * v)
+            rot[b, i] = o.rot @ np.stack([x, np.cross(z, x), z], -1)
+            dpos[b, i, :, 0], dpos[b, i, :, 1] = o.rot @ u, o.rot @ v
+            drot[b, i, :, :, 2] = o.rot @ np.stack([dx, np.cross(z, dx), np.zeros(3)], -1)
+    return pos, rot, dpos, drot
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=["f64", "f32"])
+def test_face_parametrization_gradient(scene, dtype):
+    """Grip pose as a function of the position on a face and the roll (Scene.grip_poses),
+    and of refine's unconstrained parameters u (the tanh map): forward mode against the
+    closed form (float64 and float32) and against central differences (float64)."""
+    rng = np.random.default_rng(1)
+    specs = _face_specs(scene)
+    lim = np.array([[ha, hb, rh] for ha, hb, rc, rh, free in specs])
+    params = rng.uniform(-0.9, 0.9, (6, scene.k, 3)) * lim
+    params[..., 2] += np.array([rc for ha, hb, rc, rh, free in specs])
+    pos, rot, dpos, drot = _face_pose_closed_form(scene, params)
+    with _x64(dtype):
+        p = jnp.asarray(params, dtype)
+        gp, gr = scene.grip_poses(p)
+        jp, jr = jax.jacfwd(scene.grip_poses)(p)        # (n, k, 3, n, k, 3), ...
+        eye = np.eye(params.shape[0])[:, None, None, :, None, None] * \
+            np.eye(scene.k)[None, :, None, None, :, None]
+        tol = FACE_F64_TOL if dtype == np.float64 else FACE_F32_TOL
+        np.testing.assert_allclose(np.asarray(gp), pos, atol=tol)
+        np.testing.assert_allclose(np.asarray(gr), rot, atol=tol)
+        # no pose depends on another grip's or another candidate's parameters
+        np.testing.assert_array_equal(np.asarray(jp) * (1 - eye), 0.0)
+        jp_d = np.einsum("nkinkj->nkij", np.asarray(jp, np.float64))
+        jr_d = np.einsum("nkimnkj->nkimj", np.asarray(jr, np.float64))
+        np.testing.assert_allclose(jp_d, dpos, atol=tol)
+        np.testing.assert_allclose(jr_d, drot, atol=tol)
+        # refine's u: a = h_a tanh(u_a), ..., through the inverse map and back
+        u = _face_to_params(specs, params)
+        np.testing.assert_allclose(np.asarray(_params_to_face(specs, jnp.asarray(u, dtype))),
+                                   params, atol=tol)
+        du = jax.jacfwd(lambda x: _params_to_face(specs, x))(jnp.asarray(u, dtype))
+        du = np.einsum("nkinkj->nkij", np.asarray(du, np.float64))
+        want = np.zeros_like(du)
+        for i, (ha, hb, rc, rh, free) in enumerate(specs):
+            sech2 = 1.0 - np.tanh(u[:, i]) ** 2
+            want[:, i, 0, 0], want[:, i, 1, 1] = ha * sech2[:, 0], hb * sech2[:, 1]
+            want[:, i, 2, 2] = 1.0 if free else rh * sech2[:, 2]
+        np.testing.assert_allclose(du, want, atol=tol)
+        if dtype == np.float64:   # the composite u -> pose against central differences
+            h = STEP[dtype]
+            d = rng.normal(size=u.shape)
+            comp = lambda x: scene.grip_poses(_params_to_face(specs, jnp.asarray(x)))
+            _, (tp, tr) = jax.jvp(comp, (jnp.asarray(u),), (jnp.asarray(d),))
+            (pp, rp), (pm, rm) = comp(u + h * d), comp(u - h * d)
+            np.testing.assert_allclose(np.asarray(tp), (np.asarray(pp) - np.asarray(pm)) / (2 * h),
+                                       atol=tol * 10)
+            np.testing.assert_allclose(np.asarray(tr), (np.asarray(rp) - np.asarray(rm)) / (2 * h),
+                                       atol=tol * 10)
+
+
+def _on_grips(scene, cands, dtype, rounds=5):
+    """The candidates' joints projected onto their grips in ``dtype`` (DLS to round-off; in
+    rounds of refine's 6 iterations, so that no other iteration count is compiled)."""
+    gp = jnp.asarray(cands.grip_pos, dtype)
+    gr = jnp.asarray(cands.grip_rot, dtype)
+    qs = []
+    for i, arm in enumerate(scene.arms):
+        q = jnp.asarray(cands.q[i], dtype)
+        for _ in range(rounds):
+            q, pe, re = _project(arm, 6, q, gp[:, i], gr[:, i])
+        assert float(jnp.max(jnp.maximum(pe, re))) < (1e-12 if dtype == np.float64 else 1e-6)
+        lo, hi = _limits(arm, dtype)
+        gap = np.minimum(np.asarray(q - lo), np.asarray(hi - q))
+        assert gap.min() > 1e-3, "a joint at its limit: the projection is clipped there"
+        qs.append(q)
+    return tuple(qs), gp, gr
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=["f64", "f32"])
+def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
+    """d Pi = N dq0 + J^+ [dp*; omega] at converged IK: the JVP of refine's projection against
+    central differences of the projection itself (float64) and the exact-pseudo-inverse
+    derivative, written here with numpy's pinv (the differences agree with it to 1e-9)."""
+    rng = np.random.default_rng(2)
+    with _x64(dtype):
+        qs, gp, gr = _on_grips(scene, near_misses, dtype)
+        for i, arm in enumerate(scene.arms):
+            q, tp, tr = qs[i], gp[:, i], gr[:, i]
+            n = q.shape[0]
+            dq0 = rng.normal(size=q.shape)
+            dtp = 0.1 * rng.normal(size=(n, 3))
+            om = rng.normal(size=(n, 3))
+            tr64 = np.asarray(tr, np.float64)
+            dtr = np.einsum("bij,bjk->bik", np.stack([_skew(w) for w in om]), tr64)
+            proj = lambda a, b, c: _project(arm, 6, a, b, c)[0]
+            _, jv = jax.jvp(proj, (q, tp, tr), tuple(jnp.asarray(x, dtype) for x in (dq0, dtp, dtr)))
+            jv = np.asarray(jv, np.float64)
+            J = np.asarray(arm.jacobian(q), np.float64)
+            exact, bias = np.zeros_like(jv), np.zeros(n)
+            for b in range(n):
+                Jp = np.linalg.pinv(J[b])
+                x = np.concatenate([dtp[b], om[b]])
+                exact[b] = (np.eye(arm.dof) - Jp @ J[b]) @ dq0[b] + Jp @ x
+                smin = np.linalg.svd(J[b], compute_uv=False).min()
+                rel = IK_MU2[dtype] / smin ** 2
+                bias[b] = rel * (np.linalg.norm(dq0[b]) + np.linalg.norm(x) / smin)
+            size = np.linalg.norm(exact, axis=1)
+            tol = IK_F64_TOL if dtype == np.float64 else IK_F32_TOL
+            err = np.linalg.norm(jv - exact, axis=1)
+            assert np.all(err <= bias + tol * size), (arm.tool, err, bias, size)
+            h = STEP[dtype]
+            q64, tp64 = np.asarray(q, np.float64), np.asarray(tp, np.float64)
+            args = lambda sgn: (jnp.asarray(q64 + sgn * h * dq0, dtype),
+                                jnp.asarray(tp64 + sgn * h * dtp, dtype),
+                                jnp.asarray(_rotate(sgn * h * om, tr64), dtype))
+            fd = (np.asarray(proj(*args(1)), np.float64)
+                  - np.asarray(proj(*args(-1)), np.float64)) / (2 * h)
+            err_fd = np.linalg.norm(fd - exact, axis=1)
+            assert np.all(err_fd <= tol * size), (arm.tool, err_fd / size)
+
+
+def _objective_inputs(scene, cands, dtype):
+    """refine's _evaluate arguments for ``cands`` (exactly CHUNK of them, as refine(...,
+    chunk_size=CHUNK) builds them, so the float32 program is the refinement's own)."""
+    from jaxstab import ConicOperation, SolverOptions
+
+    op = scene.default_operation()
+    wall = scene.external_wrenches(op)
+    if isinstance(op, ConicOperation):
+        wall = np.concatenate([wall, scene.weight_wrench()[None]])
+    specs = _face_specs(scene)
+    cfg = _Config(specs=specs, temperature=0.01, ik_iterations=6,
+                  options=SolverOptions(chunk_size=CHUNK * wall.shape[0]))
+    face, _ = face_coordinates(scene, cands.grip_pos, cands.grip_rot)
+    u = _face_to_params(specs, face)
+    qs, _, _ = _on_grips(scene, cands, dtype)
+    return cfg, jnp.asarray(wall, dtype), u, qs
+
+
+def test_refine_objective_gradient_matches_central_differences(scene, near_misses, refined):
+    """dF/du and dF/dq of the objective refine ascends (jaxstab._refine._evaluate: F and
+    its gradient as refine computes them), along a random direction per candidate, against
+    central differences of F: float64, then float32 at its tolerance and against the float64
+    gradient. (``refined`` first: the float32 evaluation is then already compiled.)"""
+    cands = near_misses[np.arange(CHUNK) % near_misses.n]
+    rng = np.random.default_rng(3)
+    grads = {}
+    for dtype in (np.float64, np.float32):
+        with _x64(dtype):
+            cfg, wall, u, qs = _objective_inputs(scene, cands, dtype)
+            f, *_, g = _evaluate(scene, cfg, wall, jnp.asarray(u, dtype), qs)
+            assert np.all(np.isfinite(np.asarray(f)))
+            gu = -np.asarray(g[0], np.float64)           # _evaluate hands optax -dF
+            gq = [-np.asarray(x, np.float64) for x in g[1]]
+            grads[dtype] = (gu, gq)
+            du = rng.normal(size=u.shape)
+            dq = [rng.normal(size=x.shape) for x in qs]
+            an_u = np.sum((gu * du).reshape(CHUNK, -1), axis=1)
+            an_q = sum(np.sum((a * d).reshape(CHUNK, -1), axis=1) for a, d in zip(gq, dq))
+            h = STEP[dtype]
+            F = lambda uu, qq: np.asarray(_evaluate(scene, cfg, wall, jnp.asarray(uu, dtype),
+                                                    tuple(jnp.asarray(x, dtype) for x in qq))[0],
+                                          np.float64)
+            q64 = [np.asarray(x, np.float64) for x in qs]
+            fd_u = (F(u + h * du, q64) - F(u - h * du, q64)) / (2 * h)
+            fd_q = (F(u, [x + h * d for x, d in zip(q64, dq)])
+                    - F(u, [x - h * d for x, d in zip(q64, dq)])) / (2 * h)
+            tol = OBJ_F64_TOL if dtype == np.float64 else OBJ_F32_TOL
+            assert np.all(np.abs(fd_u - an_u) <= tol * (1 + np.abs(fd_u))), (fd_u, an_u)
+            assert np.all(np.abs(fd_q - an_q) <= tol * (1 + np.abs(fd_q))), (fd_q, an_q)
+            # the q-gradient is the null-space part only (self-motion, which keeps the
+            # tool on the grip): J g_q = 0, up to the projection's damping
+            assert np.max(np.abs(an_q)) > 1e-4   # not vacuous: self-motion does change F
+            for arm, q, gqi in zip(scene.arms, qs, gq):
+                Jg = np.einsum("bij,bj->bi", np.asarray(arm.jacobian(q), np.float64), gqi)
+                assert np.max(np.abs(Jg)) <= tol * np.max(np.abs(gqi)), np.max(np.abs(Jg))
+    (gu64, gq64), (gu32, gq32) = grads[np.float64], grads[np.float32]
+    assert np.max(np.abs(gu32 - gu64)) <= OBJ_F32_VS_F64 * np.max(np.abs(gu64))
+    for a, b in zip(gq32, gq64):
+        assert np.max(np.abs(a - b)) <= OBJ_F32_VS_F64 * np.max(np.abs(b))

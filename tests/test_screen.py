@@ -12,12 +12,19 @@ from jaxstab import ConicOperation, ForcefulOperation
 from jaxstab._highs import highs_margin
 from jaxstab.scenes import dual_arm_board
 
+from _refs import _scipy_margin
 from test_scene import check_physics
 
-# The float32 interior-point solver against HiGHS in float64 on the same (float32-built) LPs:
-# measured max |difference| 1.6e-3 on candidate margins and 4.4e-3 on single primitives over
-# 1000 default-scene candidates (margins of order 1); certify=True makes verdicts exact.
-MARGIN_TOL = 1e-2
+# The solver against HiGHS in float64 on the same (float32-built) LPs, for answers with status
+# CONVERGED: what that status promises in float32, 10 * tol * (1 + |m|) with tol = 1e-5
+# (jaxstab.Status, SolverOptions.tolerance). Measured with the default (native, float64
+# inside) backend on the 64 candidates here: 6e-8 (the float32 rounding of the output).
+# certify=True makes verdicts exact.
+MARGIN_TOL = 1e-4
+# robust="exact" searches the cap (samples, then a few descent steps) and returns the margin of
+# the admissible force it found: an upper bound of the true worst case, which may sit a little
+# above the margin of another sample of the cap (measured 1.8e-4 with 24 samples, 3 steps).
+EXACT_SEARCH_SLACK = 2e-3
 
 
 @pytest.fixture(scope="module")
@@ -36,15 +43,36 @@ def highs_ref(board):
     return per, apex
 
 
+@pytest.fixture(scope="module")
+def scipy_ref(board):
+    """The same LPs through scipy's HiGHS with its own model building (tests/_refs.py): a
+    second reference, independent of the highs_margin that certify=True itself calls."""
+    scene, c = board
+    op = scene.default_operation()
+
+    def margins(p):
+        flat = jaxstab.GraspProblem(**{f: None if getattr(p, f) is None else
+                                       np.asarray(getattr(p, f)).reshape(
+                                           (-1,) + np.shape(getattr(p, f))[len(p.batch_shape):])
+                                       for f in ("grasp_matrix", "jacobian_t", "torque_lo",
+                                                 "torque_hi", "wrench_lo", "wrench_hi",
+                                                 "external_wrench", "torque_offset")})
+        n = int(np.prod(p.batch_shape))
+        return np.array([_scipy_margin(flat, i) for i in range(n)]).reshape(p.batch_shape)
+    return margins(scene.grasp_problems(c, op)), margins(scene.apex_problems(c))
+
+
 def test_screen_matches_highs(board, highs_ref):
     scene, c = board
     per, apex = highs_ref
     res = jaxstab.screen(scene, c, progress=False)
     assert res.per_primitive.shape == (c.n, 8)
-    np.testing.assert_allclose(res.per_primitive, per, atol=MARGIN_TOL)
-    np.testing.assert_allclose(res.apex_margin, apex, atol=MARGIN_TOL)
+    # the bound holds for CONVERGED answers: here every one is (a status change fails here)
+    assert np.all(res.status == jaxstab.Status.CONVERGED), np.unique(res.status)
+    np.testing.assert_allclose(res.per_primitive, per, rtol=MARGIN_TOL, atol=MARGIN_TOL)
+    np.testing.assert_allclose(res.apex_margin, apex, rtol=MARGIN_TOL, atol=MARGIN_TOL)
     want = np.minimum(per.min(1), apex)
-    np.testing.assert_allclose(res.margin, want, atol=MARGIN_TOL)
+    np.testing.assert_allclose(res.margin, want, rtol=MARGIN_TOL, atol=MARGIN_TOL)
     assert 0.1 < res.stable_fraction < 0.9
     assert set(res.timings) >= {"kinematics", "build", "solve", "total"}
     assert res.n_lps == c.n * 9
@@ -60,12 +88,13 @@ def test_screen_matches_highs(board, highs_ref):
     np.testing.assert_array_equal(cert.worst_primitive[close], worst[close])
 
 
-def test_certify_resolves_with_highs_at_the_right_lps(board, highs_ref):
+def test_certify_resolves_with_highs_at_the_right_lps(board, scipy_ref):
     # With a certify tolerance above every |margin|, every LP of the screen goes to HiGHS: the
-    # screen's margins must then be HiGHS's, LP by LP (float32 rounding), for the batch of
-    # (candidate, force) pairs and for early stopping (batches of one or two forces a candidate).
+    # screen's margins must then be the exact ones, LP by LP (float32 rounding), for the batch
+    # of (candidate, force) pairs and for early stopping (batches of one or two forces a
+    # candidate). The reference is scipy's HiGHS on its own model, not the certifier's.
     scene, c = board
-    per, apex = highs_ref
+    per, apex = scipy_ref
     opts = jaxstab.SolverOptions(certify_tolerance=1e3)
     res = jaxstab.screen(scene, c, progress=False, certify=True, options=opts)
     np.testing.assert_allclose(res.per_primitive, per, rtol=1e-6, atol=1e-6)
@@ -170,7 +199,7 @@ def test_exact_mode_brackets_the_truth(board):
         caps @ scene.force_to_wrench_matrix(op).T
     arrays = scene.candidate_arrays(sub)
     h = highs_margin(scene.problems_from_arrays(arrays, wrench)).margin
-    assert np.all(ex.margin <= h.min(1) + MARGIN_TOL)
+    assert np.all(ex.margin <= h.min(1) + EXACT_SEARCH_SLACK)
 
 
 def test_bad_inputs_raise(board):

@@ -50,7 +50,10 @@ from jaxstab import GraspProblem, SolverOptions, Status, solve_margin
 from jaxstab._highs import INFEASIBLE as H_INFEASIBLE
 from jaxstab._highs import OPTIMAL as H_OPTIMAL
 from jaxstab._highs import highs_margin
+from jaxstab._solver import certify_indices
 from jaxstab.testing import random_grasp_problems
+
+from _refs import _scipy_margin, _scipy_margins
 
 F64_TOL = 1e-7
 F32_MEDIAN_TOL = 1e-4
@@ -249,14 +252,22 @@ def test_matches_highs(k, dofs, dtype, seed, offset, load):
         bad = _verdict_mismatch(margin, h, F32_BAND)
         assert not bad.any(), (f"verdicts differ outside the band at {np.flatnonzero(bad)}: got "
                                f"{margin[bad]}, HiGHS {h[bad]}")
+        # every CONVERGED answer, one by one, within what the status promises
+        conv = status == Status.CONVERGED
+        rel = np.where(conv, err / (1 + np.abs(h)), 0.0)
+        i = int(np.argmax(rel))
+        assert rel[i] <= F32_CONVERGED_TOL, f"instance {i}: got {margin[i]!r}, HiGHS {h[i]!r}"
     _check_solution(p, sol, dtype)
     # certify=True: identical verdicts on every instance.
     assert np.array_equal(np.asarray(cert.stable), h >= 0)
     st_c = np.asarray(cert.status)
     assert np.all(np.isin(st_c, [Status.CONVERGED, Status.MAX_ITERATIONS, Status.CERTIFIED]))
-    certified = st_c == Status.CERTIFIED
-    np.testing.assert_allclose(np.asarray(cert.margin, np.float64)[certified], h[certified],
-                               rtol=0, atol=1e-6 if dtype == np.float32 else 1e-12)
+    # the re-solved answers against a second reference: scipy's HiGHS on its own model
+    # (the certifier calls highs_margin, the reference h above; CERT_TOL in the block of
+    # test_certify_re_solves_exactly_what_certify_indices_names)
+    certified = np.flatnonzero(st_c == Status.CERTIFIED)
+    np.testing.assert_allclose(np.asarray(cert.margin, np.float64)[certified],
+                               _scipy_margins(p, certified), rtol=0, atol=CERT_TOL[dtype])
 
 
 # In float32 the interior point's normal equations lose precision near the optimum, and a
@@ -320,6 +331,101 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
         f"certified verdicts differ at {np.flatnonzero(wrong)}: HiGHS {h[wrong]}, got margin "
         f"{np.asarray(sol.margin)[wrong]}, status {np.asarray(sol.status)[wrong]}")
     assert np.all(np.asarray(sol.status)[near] == Status.CERTIFIED)
+
+
+# Which problems certify=True re-solves (jaxstab._solver.certify_indices: |margin| below the
+# certify tolerance, or not CONVERGED with a margin below it; a margin at or above the
+# tolerance is a feasible point's, so its verdict is already exact), and what they come back
+# with, held against scipy's HiGHS on its own model (tests/_refs.py), not the highs_margin
+# that the certifier itself calls.
+#   CERT_TOL: float64 |certified - scipy| <= 1e-8: two simplex codes at feasibility
+#     tolerances 1e-7 (highs_margin) and 1e-10 (scipy) on rows of order 10-100 [seen 1e-12];
+#     float32: the float64 answer rounded to float32 (margins below 1: 6e-8), 1e-6.
+CERT_TOL = {np.float64: 1e-8, np.float32: 1e-6}
+
+
+def test_certify_indices_semantics():
+    """The rule itself, on hand-made answers (tolerance 1e-3), including its edges: the
+    tolerance is a strict bound, and an unconverged margin at or above it stays."""
+    C, M, R, I, N = (Status.CONVERGED, Status.MAX_ITERATIONS, Status.RANK_DEFICIENT,
+                     Status.INFEASIBLE, Status.NUMERICAL_ERROR)
+    floor = np.finfo(np.float32).min
+    cases = [  # (margin, status, re-solved)
+        (0.5, C, False), (5e-4, C, True), (-5e-4, C, True), (-0.5, C, False),
+        (1e-3, C, False), (-1e-3, C, False), (0.0, C, True),
+        (0.5, M, False), (1e-3, M, False), (5e-4, M, True), (-5e-4, M, True), (-0.5, M, True),
+        (0.2, R, False), (0.0, R, True), (-0.3, R, True),
+        (-2e-3, N, True), (2e-3, N, False), (floor, I, True),
+    ]
+    margin = np.array([c[0] for c in cases], np.float32)
+    status = np.array([int(c[1]) for c in cases], np.int32)
+    want = np.flatnonzero([c[2] for c in cases])
+    np.testing.assert_array_equal(certify_indices(margin, status, 1e-3), want)
+    # flat indices of any batch shape; a zero tolerance re-solves only what is not CONVERGED
+    # and below zero
+    got = certify_indices(margin[:12].reshape(3, 4), status[:12].reshape(3, 4), 1e-3)
+    np.testing.assert_array_equal(got, want[want < 12])
+    np.testing.assert_array_equal(certify_indices(margin, status, 0.0),
+                                  np.flatnonzero((status != C) & (margin < 0)))
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
+@pytest.mark.parametrize("max_steps", [1000, 1], ids=["converged", "max_steps1"])
+def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, monkeypatch):
+    """certify=True sends to HiGHS exactly the problems certify_indices names on the plain
+    answers, marks exactly those CERTIFIED, leaves every other answer bit for bit, and the
+    certified margins and wrenches are exact: scipy's margin, attained by wrenches that
+    balance the object. ``max_steps=1`` stops every problem with a feasible point's margin
+    (MAX_ITERATIONS), so unconverged problems above and below the tolerance are both there."""
+    import jaxstab._solver as solver
+
+    tol = 0.1   # wide, so that a good part of a random batch is borderline
+    p = _draw(7100 + max_steps, 2, (7, 7), offset=True, dtype=dtype)
+    opts = SolverOptions(certify_tolerance=tol, max_steps=max_steps)
+    sent = []
+    real = solver.highs_answers
+
+    def spy(sub):
+        sent.append([np.array(a) for a in sub])
+        return real(sub)
+    monkeypatch.setattr(solver, "highs_answers", spy)
+    with _x64(dtype):
+        plain = solve_margin(p, options=opts)
+        assert not sent
+        cert = solve_margin(p, certify=True, options=opts)
+    m0, s0 = np.asarray(plain.margin), np.asarray(plain.status)
+    idx = certify_indices(m0, s0, tol)
+    if max_steps == 1:
+        assert np.all(s0 == Status.MAX_ITERATIONS)
+        assert 0 < np.sum(m0 >= tol) and 0 < np.sum(m0 < -tol)  # kept and re-solved ones
+    else:
+        assert np.all(s0 == Status.CONVERGED)
+    assert 0 < idx.size < BATCH
+    # exactly those problems, in that order, went to HiGHS (as float64 data)
+    assert len(sent) == 1
+    names = ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi", "wrench_lo", "wrench_hi",
+             "external_wrench", "torque_offset")
+    for a, name in zip(sent[0], names):
+        assert a.dtype == np.float64
+        np.testing.assert_array_equal(a, np.asarray(getattr(p, name), np.float64)[idx],
+                                      err_msg=name)
+    st = np.asarray(cert.status)
+    np.testing.assert_array_equal(np.flatnonzero(st == Status.CERTIFIED), idx)
+    rest = np.setdiff1d(np.arange(BATCH), idx)
+    for f in ("margin", "status", "wrenches", "torques"):
+        np.testing.assert_array_equal(np.asarray(getattr(cert, f))[rest],
+                                      np.asarray(getattr(plain, f))[rest], err_msg=f)
+    # the certified answers: scipy's margin; wrenches that balance and attain it
+    m = np.asarray(cert.margin, np.float64)[idx]
+    np.testing.assert_allclose(m, _scipy_margins(p, idx), rtol=0, atol=CERT_TOL[dtype])
+    sub = _take(p, idx)
+    w = np.asarray(cert.wrenches, np.float64)[idx]
+    assert _balance_residual(sub, w).max() <= EQ_TOL[dtype]
+    np.testing.assert_allclose(_slack_margin(sub, w), m, rtol=0, atol=SLACK_TOL[dtype])
+    _, _, _, tau = _rows(sub, w)
+    np.testing.assert_allclose(np.asarray(cert.torques, np.float64)[idx], tau,
+                               rtol=0, atol=10 * SLACK_TOL[dtype] * (1 + np.abs(tau).max()))
+    np.testing.assert_array_equal(np.asarray(cert.stable), np.asarray(cert.margin) >= 0)
 
 
 def _certify_regression_instance():
@@ -591,11 +697,13 @@ def test_rank_deficient_grasp_matrix():
     assert _balance_residual(sub, np.asarray(sol.wrenches)[consistent]).max() <= 1e-10
     np.testing.assert_allclose(_slack_margin(sub, np.asarray(sol.wrenches)[consistent]),
                                margin[consistent], rtol=0, atol=SLACK_TOL[np.float64])
-    # certify: exact verdicts; whatever it re-solved carries HiGHS's margin.
+    # certify: exact verdicts; whatever it re-solved carries the exact margin (scipy's HiGHS
+    # on its own model: a second reference beside the certifier's highs_margin).
     assert np.array_equal(np.asarray(cert.stable), ref.margin >= 0)
-    redone = np.asarray(cert.status) == Status.CERTIFIED
-    np.testing.assert_allclose(np.asarray(cert.margin)[redone], ref.margin[redone], rtol=0,
-                               atol=1e-12)
+    redone = np.flatnonzero(np.asarray(cert.status) == Status.CERTIFIED)
+    assert redone.size > 0
+    np.testing.assert_allclose(np.asarray(cert.margin)[redone], _scipy_margins(p, redone),
+                               rtol=0, atol=CERT_TOL[np.float64])
     assert np.all(np.asarray(cert.status)[~consistent] == Status.INFEASIBLE)
     for n in FIELDS:
         assert np.all(np.isfinite(np.asarray(getattr(grad, n)))), n
