@@ -213,7 +213,8 @@ def _highs():
     return _HIGHS
 
 
-def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True) -> HighsResult:
+def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True,
+                 feasibility_tolerance: Optional[float] = None) -> HighsResult:
     """Solves the margin LP of every instance exactly with HiGHS (float64 simplex).
 
     Args:
@@ -221,6 +222,9 @@ def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True) -> Hig
       mask: optional bool array broadcastable to the batch shape; only instances where it is
         True are solved, the rest get status ``SKIPPED`` and NaN outputs.
       duals: also read the row duals (a few microseconds per LP).
+      feasibility_tolerance: HiGHS's primal and dual feasibility tolerances for this call
+        (``None``: HiGHS's defaults, 1e-7, which leave errors of about 1e-8 in margin units
+        on these LPs; 1e-10 gives a reference good to about 1e-10).
 
     Returns:
       A :class:`HighsResult` over the problem's batch shape.
@@ -229,6 +233,19 @@ def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True) -> Hig
       ValueError: from :func:`jaxstab._problem.validate` for bad shapes or values, or naming
         ``mask``.
     """
+    if feasibility_tolerance is None:
+        return _highs_margin(problem, mask, duals)
+    h = _highs()
+    for name in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
+        h.setOptionValue(name, float(feasibility_tolerance))
+    try:
+        return _highs_margin(problem, mask, duals)
+    finally:
+        for name in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
+            h.setOptionValue(name, 1e-7)   # HiGHS's defaults
+
+
+def _highs_margin(problem, mask, duals) -> HighsResult:
     import highspy
 
     pat, val, lo, hi, idx, batch = to_standard_form(problem, mask)
