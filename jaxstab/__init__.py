@@ -13,6 +13,7 @@ from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene
 from jaxstab._screen import ScreenResult, screen
 from jaxstab import scenes
 from jaxstab._refine import RefineResult, refine
+from jaxstab._grasp_margin import GraspMarginInfo, GraspParams, grasp_margin
 
 __version__ = "0.1.0"
 
@@ -37,6 +38,9 @@ __all__ = [
     "scenes",
     "refine",
     "RefineResult",
+    "grasp_margin",
+    "GraspParams",
+    "GraspMarginInfo",
 ]
 from jaxstab._contact import (ContactProblem, ContactSolution, contact_patch, contacts_from_mujoco,
                               solve_contact_margin)

@@ -143,6 +143,76 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
     return q, pe, re, converged
 
 
+def default_start(robot) -> np.ndarray:
+    """Shape ``(dof,)``: the first IK attempt's start, the middle of each joint's limits
+    (``robot.q_ref`` for an unlimited joint)."""
+    lo, hi = robot.joint_limits
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    return np.where(finite, 0.5 * (np.where(finite, lo, 0) + np.where(finite, hi, 0)),
+                    robot.q_ref)
+
+
+def joint_limit_arrays(robot, dtype):
+    """``(lo, hi)`` of the robot's joints as JAX arrays of ``dtype``; unlimited joints get
+    ``-+1e9`` (what the DLS iteration clips to)."""
+    lo, hi = robot.joint_limits
+    return (jnp.asarray(np.where(np.isfinite(lo), lo, -1e9), dtype),
+            jnp.asarray(np.where(np.isfinite(hi), hi, 1e9), dtype))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def project(robot, iterations: int, q0, target_pos, target_rot):
+    r"""Warm-started DLS IK from ``q0`` to the targets, differentiable: ``Pi(q0, p*, R*)``.
+
+    ``iterations`` damped-least-squares steps (the module docstring's, clipped to the joint
+    limits) from ``q0`` towards the tool pose ``(p*, R*)``. Its JVP is that of the projection
+    onto the manifold ``fk(q) = (p*, R*)`` by the implicit function theorem, at the returned
+    ``q``::
+
+        d Pi = N dq0 + J^+ [d p* ; omega(dR*)],     J^+ = J^T (J J^T + mu^2 I)^{-1},
+        N = I - J^+ J,     [omega]_x = dR* R*^T  (omega = 1/2 sum_i r*_i x dr*_i)
+
+    with ``J`` the tool Jacobian at ``q`` and ``mu^2`` a regularization that keeps the solve
+    finite at singular configurations: ``1e-6`` in float32, ``1e-10`` in float64 (it biases
+    the derivative by about ``mu^2 / sigma_min(J)^2`` relative). The joints follow the target's
+    twist through ``J^+``, and a change of the warm start moves them only along the null
+    space (the self-motion of a redundant arm, which keeps the tool in place). It is the
+    derivative of the converged map: exact where the IK converged (``pos_err``, ``rot_err``
+    at round-off) with the joints strictly inside their limits and ``J`` of full row rank.
+
+    Args:
+      robot: a :class:`~jaxstab.Robot` (static).
+      iterations: DLS steps (static).
+      q0: Shape ``(c, dof)``. Warm starts.
+      target_pos: Shape ``(c, 3)``. target_rot: Shape ``(c, 3, 3)``. Robot's world frame.
+
+    Returns:
+      ``(q (c, dof), pos_err (c,), rot_err (c,))``; the errors carry no derivative.
+    """
+    lo, hi = joint_limit_arrays(robot, q0.dtype)
+    return _dls(robot, q0, target_pos, target_rot, lo, hi, iterations,
+                jnp.asarray(1e-4, q0.dtype), jnp.asarray(0.4, q0.dtype))
+
+
+@project.defjvp
+def _project_jvp(robot, iterations, primals, tangents):
+    q0, tp, tr = primals
+    dq0, dtp, dtr = tangents
+    q, pe, re = project(robot, iterations, q0, tp, tr)
+    jac = robot.jacobian(q)                                            # (c, 6, dof)
+    mu2 = jnp.asarray(1e-10 if q.dtype == jnp.float64 else 1e-6, q.dtype)
+    jjt = jac @ jnp.swapaxes(jac, -1, -2) + mu2 * jnp.eye(6, dtype=q.dtype)
+
+    def pinv(x):                                                       # J^+ x, x (c, 6)
+        y = jnp.linalg.solve(jjt, x[..., None])[..., 0]
+        return jnp.einsum("cij,ci->cj", jac, y)
+
+    # Angular velocity of the target frame: dR* = [omega]_x R*  =>  omega = 1/2 sum r_i x dr_i.
+    omega = 0.5 * jnp.sum(jnp.cross(tr, dtr, axisa=-2, axisb=-2, axisc=-1), axis=-2)
+    dq = dq0 - pinv(jnp.einsum("cij,cj->ci", jac, dq0)) + pinv(jnp.concatenate([dtp, omega], -1))
+    return (q, pe, re), (dq, jnp.zeros_like(pe), jnp.zeros_like(re))
+
+
 def _bucket(m: int) -> int:
     """The smallest power of two >= m (at least 64): a few compiled sizes only."""
     b = 64

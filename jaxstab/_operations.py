@@ -10,10 +10,20 @@ Two models, both given in the object frame:
 
 Both expose :meth:`forces` ``-> (P, 3)``: the forces whose checks the screen solves.
 
-Both are small frozen dataclasses of host (NumPy, float64) data: an operation is
-configuration, not something one differentiates through. The force enters the LP only through
-the external wrench, so gradients with respect to the force are taken on the
-:class:`~jaxstab.GraspProblem` that the scene builds.
+Both are small frozen dataclasses, registered as pytrees: their point, force, axis, magnitude
+and half angle are leaves, ``n_primitives`` is static. Built from concrete values they hold host
+data (NumPy, float64) and check it eagerly (a ``ValueError`` naming the field). Built from
+traced values (inside ``jit``, ``vmap`` or ``grad``) or unflattened by a JAX transformation,
+they hold JAX arrays; then only shapes are checked (they are static), and the value checks are
+replaced by traceable code: the forces of an operation whose values are invalid (non-finite, a
+zero axis, ``magnitude < 0``, ``half_angle`` outside ``[0, pi/2)``) are NaN, which the solvers
+report as ``Status.INVALID_INPUT`` with a margin that cannot pass for one (the dtype's lowest
+finite value), never as a NaN margin. So::
+
+    jax.grad(lambda f: jaxstab.grasp_margin(scene, params, ForcefulOperation(p, f)))(f0)
+    jax.grad(jaxstab.grasp_margin, argnums=2)(scene, params, ConicOperation(...))
+
+differentiate the margin with respect to the force, or every leaf of a conic operation.
 """
 
 from __future__ import annotations
@@ -21,7 +31,30 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+
+def _is_traced(*values) -> bool:
+    """Whether any value is a JAX tracer (inside ``jit``, ``vmap``, ``grad``)."""
+    return any(isinstance(v, jax.core.Tracer) for v in values)
+
+
+def _is_host(*values) -> bool:
+    """Whether every value is host data (NumPy arrays or Python numbers), as the eager
+    constructors store it; JAX arrays (traced, or set by a transformation) are not."""
+    return all(isinstance(v, (np.ndarray, float, int, np.floating)) for v in values)
+
+
+def _traced_array(name: str, value, shape: tuple):
+    """A traced value as a floating JAX array of a static ``shape`` (``ValueError`` else)."""
+    a = jnp.asarray(value)
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        a = a.astype(jnp.result_type(float))
+    return a
 
 
 def _vec3(name: str, value) -> np.ndarray:
@@ -64,9 +97,44 @@ def perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
+def _perpendicular_basis_jnp(a):
+    """:func:`perpendicular_basis` in JAX (traceable; the helper axis is piecewise constant
+    in ``a``, so the derivative is that of the frame of the current helper)."""
+    helper = jnp.eye(3, dtype=a.dtype)[jnp.argmin(jnp.abs(a))]
+    u = jnp.cross(helper, a)
+    u = u / jnp.linalg.norm(u)
+    return u, jnp.cross(a, u)
+
+
+def _register(cls, data: tuple, meta: tuple):
+    """Registers an operation class as a pytree with ``data`` leaves and static ``meta``.
+
+    Unflattening bypasses ``__init__`` (and so the eager checks): JAX rebuilds pytrees with
+    tracers, and sometimes with placeholders that are not arrays at all.
+    """
+    def flatten_with_keys(op):
+        return (tuple((jax.tree_util.GetAttrKey(f), getattr(op, f)) for f in data),
+                tuple(getattr(op, f) for f in meta))
+
+    def flatten(op):
+        return tuple(getattr(op, f) for f in data), tuple(getattr(op, f) for f in meta)
+
+    def unflatten(aux, children):
+        op = object.__new__(cls)
+        for f, v in zip(data + meta, tuple(children) + tuple(aux)):
+            object.__setattr__(op, f, v)
+        return op
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+    return cls
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ForcefulOperation:
     """The idealized forceful operation: one known force at one point of the object.
+
+    A pytree with leaves ``point`` and ``force`` (see the module docstring): either may be
+    traced, e.g. ``jax.grad`` of :func:`jaxstab.grasp_margin` with respect to the force.
 
     Attributes:
       point: Shape ``(3,)``. Where the force acts, object frame (m).
@@ -77,6 +145,10 @@ class ForcefulOperation:
     force: np.ndarray
 
     def __post_init__(self):
+        if _is_traced(self.point, self.force):
+            object.__setattr__(self, "point", _traced_array("point", self.point, (3,)))
+            object.__setattr__(self, "force", _traced_array("force", self.force, (3,)))
+            return
         object.__setattr__(self, "point", _vec3("point", self.point))
         object.__setattr__(self, "force", _vec3("force", self.force))
 
@@ -85,9 +157,19 @@ class ForcefulOperation:
         """``P = 1``: the number of forces :meth:`forces` returns."""
         return 1
 
-    def forces(self) -> np.ndarray:
-        """The forces to check. Shape ``(1, 3)``, object frame."""
-        return self.force[None, :].copy()
+    @property
+    def traced(self) -> bool:
+        """Whether the operation holds JAX arrays (traced) rather than host data."""
+        return not _is_host(self.point, self.force)
+
+    def forces(self):
+        """The forces to check. Shape ``(1, 3)``, object frame: a NumPy array for host data,
+        a JAX array otherwise (NaN where the force or the point is not finite)."""
+        if not self.traced:
+            return self.force[None, :].copy()
+        f = jnp.asarray(self.force)
+        ok = jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(jnp.asarray(self.point)))
+        return jnp.where(ok, f, jnp.nan)[None, :]
 
     def admissible(self, forces) -> np.ndarray:
         """Whether each force equals the operation's force (to 1e-9 relative).
@@ -98,6 +180,10 @@ class ForcefulOperation:
         Returns:
           Boolean array of shape ``(...)``.
         """
+        if self.traced or _is_traced(forces):
+            f = jnp.asarray(forces)
+            scale = 1e-9 * jnp.maximum(1.0, jnp.linalg.norm(self.force))
+            return jnp.linalg.norm(f - self.force, axis=-1) <= scale
         f = np.asarray(forces, dtype=np.float64)
         scale = 1e-9 * max(1.0, float(np.linalg.norm(self.force)))
         return np.linalg.norm(f - self.force, axis=-1) <= scale
@@ -119,11 +205,16 @@ class ConicOperation:
     polytope, ``conv(0, p_1, ..., p_n)``; the check of the zero force (the apex) matters only
     when the arms' and object's gravity alone could fail, and the screen makes it as well.
 
+    A pytree with leaves ``point``, ``axis``, ``magnitude`` and ``half_angle`` (see the module
+    docstring); ``n_primitives`` is static. With JAX arrays, the forces are computed in JAX from
+    ``axis / |axis|`` (so the derivative with respect to ``axis`` is tangent to the unit sphere,
+    ``(I - a a^T) / |axis|`` applied to the gradient with respect to the direction).
+
     Attributes:
       point: Shape ``(3,)``. Where the force acts, object frame (m).
       axis: Shape ``(3,)``. Nominal direction, object frame; stored normalized.
-      magnitude: Largest force magnitude ``m >= 0`` (N).
-      half_angle: Cone half angle ``alpha`` in ``[0, pi/2)`` (rad).
+      magnitude: Largest force magnitude ``m >= 0`` (N). Shape ``()``.
+      half_angle: Cone half angle ``alpha`` in ``[0, pi/2)`` (rad). Shape ``()``.
       n_primitives: Number of primitive forces ``n >= 3`` (a static Python int).
     """
 
@@ -134,6 +225,20 @@ class ConicOperation:
     n_primitives: int = 8
 
     def __post_init__(self):
+        n = self.n_primitives
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
+            raise ValueError(f"n_primitives: expected an integer >= 3, got {n!r}")
+        object.__setattr__(self, "n_primitives", int(n))
+        if _is_traced(self.point, self.axis, self.magnitude, self.half_angle):
+            object.__setattr__(self, "point", _traced_array("point", self.point, (3,)))
+            axis = _traced_array("axis", self.axis, (3,))
+            norm = jnp.linalg.norm(axis)
+            object.__setattr__(self, "axis", axis / jnp.where(norm > 0, norm, 1.0))
+            object.__setattr__(self, "magnitude",
+                               _traced_array("magnitude", self.magnitude, ()))
+            object.__setattr__(self, "half_angle",
+                               _traced_array("half_angle", self.half_angle, ()))
+            return
         object.__setattr__(self, "point", _vec3("point", self.point))
         axis = _vec3("axis", self.axis)
         norm = float(np.linalg.norm(axis))
@@ -148,10 +253,6 @@ class ConicOperation:
         if not 0.0 <= alpha < math.pi / 2:
             raise ValueError(f"half_angle: expected a value in [0, pi/2) rad, got {alpha}")
         object.__setattr__(self, "half_angle", alpha)
-        n = self.n_primitives
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 3:
-            raise ValueError(f"n_primitives: expected an integer >= 3, got {n!r}")
-        object.__setattr__(self, "n_primitives", int(n))
 
     @property
     def n_forces(self) -> int:
@@ -159,8 +260,27 @@ class ConicOperation:
         return self.n_primitives
 
     @property
-    def nominal_force(self) -> np.ndarray:
+    def traced(self) -> bool:
+        """Whether the operation holds JAX arrays (traced) rather than host data."""
+        return not _is_host(self.point, self.axis, self.magnitude, self.half_angle)
+
+    def _jax_parts(self):
+        """``(unit axis, magnitude, half_angle, valid)`` as JAX values (traced path)."""
+        a = jnp.asarray(self.axis)
+        norm = jnp.linalg.norm(a)
+        m = jnp.asarray(self.magnitude, a.dtype)
+        alpha = jnp.asarray(self.half_angle, a.dtype)
+        valid = (jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(jnp.asarray(self.point)))
+                 & jnp.isfinite(m) & jnp.isfinite(alpha) & (norm > 0) & (m >= 0)
+                 & (alpha >= 0) & (alpha < math.pi / 2))
+        return a / jnp.where(norm > 0, norm, 1.0), m, alpha, valid
+
+    @property
+    def nominal_force(self):
         """``m a``, shape ``(3,)``: the idealized force this operation reduces to at ``alpha=0``."""
+        if self.traced:
+            a, m, _, _ = self._jax_parts()
+            return m * a
         return self.magnitude * self.axis
 
     def with_primitives(self, n_primitives: int) -> "ConicOperation":
@@ -198,13 +318,21 @@ class ConicOperation:
         ``t m a``, ``0 <= t <= 1``, whose checks reduce to those at ``0`` and ``m a``).
 
         Returns:
-          Shape ``(n_primitives, 3)``, object frame (N).
+          Shape ``(n_primitives, 3)``, object frame (N): NumPy for host data, JAX otherwise
+          (NaN everywhere when the traced values are invalid; see the module docstring).
         """
         n = self.n_primitives
+        theta = 2.0 * math.pi * np.arange(n) / n
+        if self.traced:
+            a, m, alpha, valid = self._jax_parts()
+            u, v = _perpendicular_basis_jnp(a)
+            rho = m * jnp.tan(alpha) / math.cos(math.pi / n)
+            c, s = (jnp.asarray(x, a.dtype) for x in (np.cos(theta), np.sin(theta)))
+            prims = m * a[None, :] + rho * (c[:, None] * u + s[:, None] * v)
+            return jnp.where(valid, prims, jnp.nan)
         m = self.magnitude
         u, v = perpendicular_basis(self.axis)
         rho = m * math.tan(self.half_angle) / math.cos(math.pi / n)
-        theta = 2.0 * math.pi * np.arange(n) / n
         radial = np.cos(theta)[:, None] * u + np.sin(theta)[:, None] * v
         return m * self.axis[None, :] + rho * radial
 
@@ -224,7 +352,14 @@ class ConicOperation:
 
         Returns:
           Shape ``(S, 3)``, object frame (N).
+
+        Raises:
+          ValueError: a bad ``n_samples``, or an operation holding traced values (the cap
+            samples are host data for the ``robust="exact"`` screen).
         """
+        if self.traced:
+            raise ValueError("cap_forces: expected an operation of host (concrete) values, got "
+                             "one holding JAX arrays (traced)")
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) \
                 or n_samples < 1:
             raise ValueError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
@@ -257,12 +392,22 @@ class ConicOperation:
         Returns:
           Boolean array of shape ``(...)``.
         """
+        if self.traced or _is_traced(forces):
+            a, m, alpha, _ = self._jax_parts()
+            f = jnp.asarray(forces)
+            norm = jnp.linalg.norm(f, axis=-1)
+            return ((norm <= m * (1 + tol) + tol)
+                    & (f @ a >= norm * jnp.cos(alpha) - tol * (1 + norm)))
         f = np.asarray(forces, dtype=np.float64)
         norm = np.linalg.norm(f, axis=-1)
         along = f @ self.axis
         in_ball = norm <= self.magnitude * (1 + tol) + tol
         in_cone = along >= norm * math.cos(self.half_angle) - tol * (1 + norm)
         return in_ball & in_cone
+
+
+_register(ForcefulOperation, ("point", "force"), ())
+_register(ConicOperation, ("point", "axis", "magnitude", "half_angle"), ("n_primitives",))
 
 
 Operation = ForcefulOperation | ConicOperation

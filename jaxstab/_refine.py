@@ -10,7 +10,8 @@ that holds. What moves, per candidate:
 
   with ``h_a, h_b`` the face's half sizes and ``[c - h_r, c + h_r]`` its roll range (a full
   turn, ``hi - lo >= 2 pi``, leaves ``roll = u_r`` free);
-* the arms' joint angles ``q``, kept consistent with the grips by a projection ``Pi``: a few
+* the arms' joint angles ``q``, kept consistent with the grips by a projection ``Pi``
+  (:func:`jaxstab._ik.project`, shared with :func:`jaxstab.grasp_margin`): a few
   warm-started damped-least-squares IK iterations from the current ``q`` to the grip pose,
   clipped to the joint limits. Its derivative is that of the projection onto the manifold
   ``fk(q) = grip``, by the implicit function theorem::
@@ -56,10 +57,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxstab._ik import _dls, pose_error
+from jaxstab._grasp_margin import evaluate
+from jaxstab._ik import joint_limit_arrays, project
 from jaxstab._operations import ConicOperation, check_operation
 from jaxstab._scene import Candidates, Scene
-from jaxstab._solver import SolverOptions, smooth_margin
+from jaxstab._solver import SolverOptions
 
 Array = jax.Array
 
@@ -205,37 +207,10 @@ def _face_to_params(specs, params):
 
 # ------------------------------------------------------------------------------ projection
 
-def _limits(robot, dtype):
-    lo, hi = robot.joint_limits
-    return (jnp.asarray(np.where(np.isfinite(lo), lo, -1e9), dtype),
-            jnp.asarray(np.where(np.isfinite(hi), hi, 1e9), dtype))
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _project(robot, iterations, q0, target_pos, target_rot):
-    """Warm-started DLS IK from ``q0 (c, dof)`` to the targets: ``(q, pos_err, rot_err)``."""
-    lo, hi = _limits(robot, q0.dtype)
-    return _dls(robot, q0, target_pos, target_rot, lo, hi, iterations,
-                jnp.asarray(1e-4, q0.dtype), jnp.asarray(0.4, q0.dtype))
-
-
-@_project.defjvp
-def _project_jvp(robot, iterations, primals, tangents):
-    q0, tp, tr = primals
-    dq0, dtp, dtr = tangents
-    q, pe, re = _project(robot, iterations, q0, tp, tr)
-    jac = robot.jacobian(q)                                            # (c, 6, dof)
-    mu2 = jnp.asarray(1e-6, q.dtype)
-    jjt = jac @ jnp.swapaxes(jac, -1, -2) + mu2 * jnp.eye(6, dtype=q.dtype)
-
-    def pinv(x):                                                       # J^+ x, x (c, 6)
-        y = jnp.linalg.solve(jjt, x[..., None])[..., 0]
-        return jnp.einsum("cij,ci->cj", jac, y)
-
-    # Angular velocity of the target frame: dR* = [omega]_x R*  =>  omega = 1/2 sum r_i x dr_i.
-    omega = 0.5 * jnp.sum(jnp.cross(tr, dtr, axisa=-2, axisb=-2, axisc=-1), axis=-2)
-    dq = dq0 - pinv(jnp.einsum("cij,cj->ci", jac, dq0)) + pinv(jnp.concatenate([dtp, omega], -1))
-    return (q, pe, re), (dq, jnp.zeros_like(pe), jnp.zeros_like(re))
+# The projection Pi and its implicit-function JVP live in jaxstab._ik (shared with
+# jaxstab.grasp_margin); the old private names stay for callers of this module.
+_limits = joint_limit_arrays
+_project = project
 
 
 # ------------------------------------------------------------------------------ one step
@@ -249,26 +224,17 @@ class _Config:
 
 
 def _objective(scene: Scene, cfg: _Config, wall, u, qs):
-    """Per-candidate objective ``F (c,)`` and the projected iterate."""
+    """Per-candidate objective ``F (c,)`` and the projected iterate (the grips, IK and smooth
+    margins of :func:`jaxstab._grasp_margin.evaluate`, soft minimum over the forces here)."""
     face = _params_to_face(cfg.specs, u)
-    gp, gr = scene.grip_poses(face)
-    qp, err = [], jnp.zeros(u.shape[:1], u.dtype)
-    for i, arm in enumerate(scene.arms):
-        q, pe, re = _project(arm, cfg.ik_iterations, qs[i], gp[:, i], gr[:, i])
-        qp.append(q)
-        err = jnp.maximum(err, jnp.maximum(pe, re))
-    qp = tuple(qp)
-    cand = Candidates(q=qp, grip_pos=gp, grip_rot=gr)
-    arrays = scene.assemble(scene.kinematics(cand), cand)
-    prob = scene.problems_from_arrays(arrays, wall)                   # batch (c, Q)
-    sm = jnp.maximum(smooth_margin(prob, cfg.temperature, options=cfg.options), _FLOOR)
+    ev = evaluate(scene, face, qs, wall, ik_iterations=cfg.ik_iterations,
+                  temperature=cfg.temperature, options=cfg.options)
+    sm = jnp.maximum(ev.values, _FLOOR)                               # batch (c, Q)
     T = cfg.temperature
     f = -T * jax.nn.logsumexp(-sm / T, axis=-1)
-    ok = jnp.isfinite(f)
-    for i, arm in enumerate(scene.arms):
-        lo, hi = _limits(arm, u.dtype)
-        ok &= jnp.all((qp[i] >= lo) & (qp[i] <= hi), axis=-1)
-    return f, (qp, gp, gr, jnp.where(ok, err, jnp.inf))
+    ok = jnp.isfinite(f) & jnp.all(ev.within_limits, axis=-1)
+    err = jnp.max(ev.ik_error, axis=-1)
+    return f, (ev.q, ev.grip_pos, ev.grip_rot, jnp.where(ok, err, jnp.inf))
 
 
 @functools.partial(jax.jit, static_argnames=("scene", "cfg"))

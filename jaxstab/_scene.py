@@ -427,35 +427,98 @@ class Scene:
     def _dtype(self):
         return jnp.result_type(float)
 
-    def weight_wrench(self) -> np.ndarray:
-        """Shape ``(6,)``: the object's weight about the reference point, world (zero if off)."""
-        if not self.gravity:
-            return np.zeros(6)
-        o = self.obj
-        wgt = o.mass * self.gravity_vector
-        arm = o.rot @ (o.com - o.ref_point)
-        return np.concatenate([wgt, np.cross(arm, wgt)])
+    def _pose_arrays(self, pose, dtype):
+        """The object's world pose as JAX arrays: ``pose = (pos (..., 3), rot (..., 3, 3))``
+        or ``None`` for the scene's."""
+        if pose is None:
+            return jnp.asarray(self.obj.pos, dtype), jnp.asarray(self.obj.rot, dtype)
+        pos, rot = pose
+        return jnp.asarray(pos, dtype), jnp.asarray(rot, dtype)
 
-    def operation_wrenches(self, operation) -> np.ndarray:
-        """Shape ``(P, 6)``: the operation's forces (``operation.forces()``) as wrenches about
-        the reference point, world frame, without the weight."""
+    def weight_wrench(self, pose=None):
+        """Shape ``(6,)``: the object's weight about the reference point, world (zero if off).
+
+        Args:
+          pose: Optional object pose ``(pos (..., 3), rot (..., 3, 3))`` in place of the
+            scene's, possibly traced; then the result is a JAX array of shape ``(..., 6)``.
+        """
+        if pose is None:
+            if not self.gravity:
+                return np.zeros(6)
+            o = self.obj
+            wgt = o.mass * self.gravity_vector
+            arm = o.rot @ (o.com - o.ref_point)
+            return np.concatenate([wgt, np.cross(arm, wgt)])
+        dt = jnp.result_type(pose[1])
+        _, rot = self._pose_arrays(pose, dt)
+        o = self.obj
+        if not self.gravity:
+            return jnp.zeros(rot.shape[:-2] + (6,), dt)
+        wgt = jnp.asarray(o.mass * self.gravity_vector, dt)
+        arm = jnp.einsum("...ij,j->...i", rot, jnp.asarray(o.com - o.ref_point, dt))
+        wgt = jnp.broadcast_to(wgt, arm.shape)
+        return jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
+
+    def operation_wrenches(self, operation, pose=None):
+        r"""Shape ``(P, 6)``: the operation's forces (``operation.forces()``) as wrenches about
+        the reference point, world frame, without the weight.
+
+        For a force ``f`` (object frame) at the operation point ``x``, with the object at
+        ``(p_o, R_o)`` and reference point ``r`` (object frame), the wrench is
+        ``[R_o f ; R_o (x - r) x R_o f]``.
+
+        Args:
+          operation: a :class:`~jaxstab.ForcefulOperation` or :class:`~jaxstab.ConicOperation`
+            (its values may be traced).
+          pose: Optional object pose ``(pos (..., 3), rot (..., 3, 3))`` in place of the
+            scene's, possibly traced.
+
+        Returns:
+          NumPy ``(P, 6)`` for a host operation and ``pose=None`` (float64); otherwise a JAX
+          array of shape ``(..., P, 6)`` (the pose's batch).
+        """
         check_operation(operation)
         o = self.obj
-        f = operation.forces() @ o.rot.T
-        arm = o.rot @ (operation.point - o.ref_point)
-        return np.concatenate([f, np.cross(arm, f)], axis=-1)
+        if pose is None and not operation.traced:
+            f = operation.forces() @ o.rot.T
+            arm = o.rot @ (operation.point - o.ref_point)
+            return np.concatenate([f, np.cross(arm, f)], axis=-1)
+        forces = operation.forces()
+        dt = jnp.result_type(forces) if pose is None else jnp.result_type(pose[1])
+        _, rot = self._pose_arrays(pose, dt)
+        forces = jnp.asarray(forces, dt)
+        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
+        f = jnp.einsum("...ij,pj->...pi", rot, forces)
+        arm = jnp.einsum("...ij,j->...i", rot, lever)[..., None, :]
+        return jnp.concatenate([f, jnp.cross(jnp.broadcast_to(arm, f.shape), f)], axis=-1)
 
-    def external_wrenches(self, operation) -> np.ndarray:
-        """Shape ``(P, 6)``: operation wrenches plus the weight (when gravity is on)."""
-        return self.operation_wrenches(operation) + self.weight_wrench()
+    def external_wrenches(self, operation, pose=None):
+        """Shape ``(P, 6)``: operation wrenches plus the weight (when gravity is on).
 
-    def force_to_wrench_matrix(self, operation) -> np.ndarray:
+        With ``pose`` or a traced operation: a JAX array ``(..., P, 6)`` (see
+        :meth:`operation_wrenches`)."""
+        if pose is None and not operation.traced:
+            return self.operation_wrenches(operation) + self.weight_wrench()
+        w = self.operation_wrenches(operation, pose)
+        if pose is None:
+            return w + jnp.asarray(self.weight_wrench(), w.dtype)
+        return w + self.weight_wrench(pose)[..., None, :]
+
+    def force_to_wrench_matrix(self, operation, pose=None):
         """Shape ``(6, 3)``: ``d w_ext / d f`` for a force ``f`` (object frame) at the
-        operation's point: ``[R_o ; [(x_w - r)]_x R_o]``."""
+        operation's point: ``[R_o ; [(x_w - r)]_x R_o]``.
+
+        With ``pose`` or a traced operation: a JAX array ``(..., 6, 3)``."""
         o = self.obj
-        arm = o.rot @ (operation.point - o.ref_point)
-        sk = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
-        return np.concatenate([o.rot, sk @ o.rot], axis=0)
+        if pose is None and not operation.traced:
+            arm = o.rot @ (operation.point - o.ref_point)
+            sk = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
+            return np.concatenate([o.rot, sk @ o.rot], axis=0)
+        dt = jnp.result_type(operation.point) if pose is None else jnp.result_type(pose[1])
+        _, rot = self._pose_arrays(pose, dt)
+        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
+        arm = jnp.einsum("...ij,j->...i", rot, lever)
+        return jnp.concatenate([rot, _skew(arm) @ rot], axis=-2)
 
     # ------------------------------------------------------------------ kinematics and LPs
 
@@ -502,10 +565,11 @@ class Scene:
             out.append((jac, grav if self.gravity else jnp.zeros_like(grav)))
         return tuple(out)
 
-    def _assemble_impl(self, kin, grip_pos, grip_rot):
-        """``G (n, 6, 6k)``, ``J^T (n, N, 6k)``, ``tau_off (n, N)`` from kinematics and grips."""
+    def _assemble_impl(self, kin, grip_pos, grip_rot, ref=None):
+        """``G (n, 6, 6k)``, ``J^T (n, N, 6k)``, ``tau_off (n, N)`` from kinematics and grips;
+        ``ref`` (``(3,)`` or ``(n, 3)``, world) is the reference point, default the scene's."""
         dt = grip_pos.dtype
-        r = jnp.asarray(self.obj.to_world(self.obj.ref_point), dt)
+        r = jnp.asarray(self.obj.to_world(self.obj.ref_point) if ref is None else ref, dt)
         n = grip_pos.shape[0]
         k = self.k
         blocks_g, rows_jt, offs = [], [], []
@@ -553,7 +617,8 @@ class Scene:
         Args:
           arrays: ``(G (n, 6, 6k), J^T (n, N, 6k), tau_off (n, N))``.
           external_wrench: Shape ``(6,)`` (batch ``(n,)``) or ``(P, 6)`` (batch ``(n, P)``),
-            or with ``per_candidate=True`` shape ``(n, 6)`` (batch ``(n,)``): one per candidate.
+            or with ``per_candidate=True`` shape ``(n, 6)`` (batch ``(n,)``): one per candidate,
+            or ``(n, P, 6)`` (batch ``(n, P)``): ``P`` per candidate.
         """
         return problems_from_arrays(arrays, external_wrench, self.limits(),
                                     per_candidate=per_candidate)
@@ -584,12 +649,17 @@ class Scene:
 
     # ------------------------------------------------------------------ sampling
 
-    def grip_poses(self, params) -> tuple[np.ndarray, np.ndarray]:
+    def grip_poses(self, params, pose=None) -> tuple[Array, Array]:
         """World grip poses from face parameters.
+
+        A grip at ``(p, R)`` in the object frame (:meth:`Face.grip_frames`) is at
+        ``(p_o + R_o p, R_o R)`` in the world, ``(p_o, R_o)`` the object's pose.
 
         Args:
           params: Shape ``(n, k, 3)``: ``(a, b, roll)`` per arm on its face (see
             :meth:`Face.grip_frames`).
+          pose: Optional object pose ``(pos (n, 3) or (3,), rot (n, 3, 3) or (3, 3))`` in
+            place of the scene's, possibly traced.
 
         Returns:
           ``(grip_pos (n, k, 3), grip_rot (n, k, 3, 3))``, world frame.
@@ -598,11 +668,14 @@ class Scene:
         if params.ndim != 3 or params.shape[1:] != (self.k, 3):
             raise ValueError(f"params: expected shape (n, {self.k}, 3), got {tuple(params.shape)}")
         dt = params.dtype
-        po, Ro = jnp.asarray(self.obj.pos, dt), jnp.asarray(self.obj.rot, dt)
+        po, Ro = self._pose_arrays(pose, dt)
         ps, rs = [], []
         for i, fi in enumerate(self.arm_faces):
             p, r = self.obj.faces[fi].grip_frames(params[:, i, 0], params[:, i, 1], params[:, i, 2])
-            ps.append(po + p @ Ro.T)
+            if pose is None:
+                ps.append(po + p @ Ro.T)
+            else:
+                ps.append(po + jnp.einsum("...ij,...j->...i", Ro, p))
             rs.append(Ro @ r)
         return jnp.stack(ps, axis=1), jnp.stack(rs, axis=1)
 
@@ -712,7 +785,7 @@ def problems_from_arrays(arrays, external_wrench, limits, *,
     if wext.ndim == 1 or per_candidate:
         batch, ex = (n,), (lambda a: a)
     else:
-        batch, ex = (n, wext.shape[0]), (lambda a: a[:, None])
+        batch, ex = (n, wext.shape[-2]), (lambda a: a[:, None])
     bc = lambda a, t: jnp.broadcast_to(a, batch + t)
     m, N = G.shape[-1], JT.shape[-2]
     return GraspProblem(
