@@ -91,7 +91,7 @@ def _documented_tangents(n):
     return t1, np.cross(n, t1)
 
 
-def _contact_one(d, cone, sides):
+def _contact_one(d, cone, sides, phase=0.0):
     """Raw margin ``s*`` of one problem (``-inf`` when infeasible, NaN when unsolved)."""
     import clarabel
     from scipy import sparse
@@ -121,7 +121,8 @@ def _contact_one(d, cone, sides):
         else:
             t1, t2 = _documented_tangents(N[i])
             for j in range(sides):
-                e = np.cos(2 * np.pi * j / sides) * t1 + np.sin(2 * np.pi * j / sides) * t2
+                ang = 2 * np.pi * j / sides + phase
+                e = np.cos(ang) * t1 + np.sin(ang) * t2
                 F[i, :, per * i + j] = N[i] + mu[i] * e
     # Balance about the reference point: sum_i [f_i; (p_i - r) x f_i] + G w + w_ext = 0.
     A_eq = np.zeros((6, nv))
@@ -196,12 +197,13 @@ def _contact_one(d, cone, sides):
     return np.nan
 
 
-def clarabel_contact_margin(problem, cone: str = "exact", sides: int = 8):
+def clarabel_contact_margin(problem, cone: str = "exact", sides: int = 8, phase: float = 0.0):
     """``(margin, raw)`` of every problem of a ContactProblem batch, numpy float64 over its
     batch shape: ``raw`` is ``s*`` (``-inf`` infeasible, NaN unsolved) and ``margin`` its map
-    into ``(-1, 1]``: ``s*`` if ``s* >= 0``, else ``s* / (1 - s*)`` (``-1`` infeasible)."""
+    into ``(-1, 1]``: ``s*`` if ``s* >= 0``, else ``s* / (1 - s*)`` (``-1`` infeasible).
+    ``phase`` turns the pyramids about their normals (0: the documented orientation)."""
     problems, batch = _contact_arrays(problem)
-    raw = np.array([_contact_one(d, cone, sides) for d in problems]).reshape(batch)
+    raw = np.array([_contact_one(d, cone, sides, phase) for d in problems]).reshape(batch)
     with np.errstate(invalid="ignore", divide="ignore"):
         margin = np.where(raw >= 0, raw, raw / (1.0 - raw))
     margin = np.where(raw == -np.inf, -1.0, margin)

@@ -14,6 +14,8 @@ import jaxstab
 from jaxstab import ContactProblem, solve_contact_margin
 from jaxstab._contact_ref import reference_margin
 
+from _refs import clarabel_contact_margin
+
 #: float32 exact cone vs Clarabel: the IPM stops at a relative gap of 1e-4 and its margin is
 #: an attained (primal-feasible) value, so it can only be below the optimum, by about the gap
 EXACT_TOL_F32 = 2e-3
@@ -435,3 +437,96 @@ def test_vmap_and_grad_through_the_packed_rounds():
     g_packed, g_one = jax.grad(total)(w, 5), jax.grad(total)(w, 24)
     assert np.all(np.isfinite(np.asarray(g_packed))) and np.max(np.abs(np.asarray(g_one))) > 0
     np.testing.assert_allclose(np.asarray(g_packed), np.asarray(g_one), atol=EXACT_TOL_F32)
+
+
+# ---------------------------------------------------------------------------------------------
+# An independent reference (tests/_refs.py: Clarabel on the unnormalized program, built from the
+# problem's raw arrays with its own load scale, its own tangent basis for the exact cone and the
+# pyramid written by its edges in the documented orientation; nothing shared with the solver or
+# jaxstab._contact_ref), on problems with joint-torque rows and a torque offset, some
+# frictionless contacts and some bounded normal forces, and the pyramid at 4, 6, 8 and 16 sides.
+#
+#: float64 solver (gap tolerance 1e-8) against the independent reference [seen 6e-9]
+INDEP_TOL_F64 = 1e-6
+#: the returned grip wrenches keep every torque row within its limits shrunk by s* (float64
+#: round-off of rows of order 10 N m)
+TORQUE_ROW_TOL = 1e-7
+
+
+def _torque_problems(seed, B=16):
+    """Contacts with one grip and three joint-torque rows; each problem twice, the second
+    copy with another torque offset (the offset alone must move the margin)."""
+    rng = np.random.default_rng(seed)
+    kw = random_problems(rng, B, c=4, grips=1, torque_rows=3)
+    kw["friction"][rng.random((B, 4)) < 0.15] = 0.0         # frictionless: f_t = 0
+    kw["max_normal_force"] = np.where(rng.random((B, 4)) < 0.3, rng.uniform(5, 30, (B, 4)),
+                                      1e4)
+    toff = rng.uniform(-3, 3, (B, 3))
+    shift = 0.6 * (kw["torque_hi"] - kw["torque_lo"]) * rng.choice([-1, 1], (B, 3))
+    both = {k: np.concatenate([v, v]) for k, v in kw.items()}
+    both["torque_offset"] = np.concatenate([toff, toff + shift])
+    return both
+
+
+@pytest.fixture(scope="module")
+def torque_problems():
+    return _torque_problems(23)
+
+
+def _solve64(kw, cone, sides=8):
+    with jax.enable_x64(True):
+        sol = solve_contact_margin(_prob(kw, np.float64), cone=cone, pyramid_sides=sides)
+        return jax.tree_util.tree_map(np.asarray, sol)
+
+
+def _check_against(sol, ref):
+    """CONVERGED margins within INDEP_TOL_F64 of the reference; any other (MAX_ITERATIONS:
+    the last primal-feasible iterate) a lower bound of it; the verdicts of both equal away
+    from the boundary."""
+    conv = sol.status == jaxstab.Status.CONVERGED
+    assert np.mean(conv) >= 0.9, sol.status                   # float64: seen 31 of 32 (exact)
+    assert np.all(np.isin(sol.status[~conv], [jaxstab.Status.MAX_ITERATIONS])), sol.status
+    err = np.abs(sol.margin - ref)
+    assert np.all(err[conv] <= INDEP_TOL_F64), (np.flatnonzero(conv)[np.argmax(err[conv])],
+                                                err[conv].max())
+    assert np.all(sol.margin <= ref + INDEP_TOL_F64)
+    np.testing.assert_array_equal(sol.stable[conv], ref[conv] >= 0)
+
+
+@pytest.mark.parametrize("cone", ["exact", "pyramid"])
+def test_torque_rows_and_offset_against_independent_reference(torque_problems, cone):
+    kw = torque_problems
+    B = len(kw["friction"]) // 2
+    sol = _solve64(kw, cone)
+    ref, raw = clarabel_contact_margin(ContactProblem(**kw), cone=cone, sides=8)
+    assert not np.isnan(ref).any()
+    _check_against(sol, ref)
+    assert 0 < np.sum(ref >= 0) < 2 * B                       # both verdicts present
+    # the torque offset matters (same contacts, grips and limits; only the offset differs)
+    assert np.mean(np.abs(ref[B:] - ref[:B]) > 1e-3) >= 0.3
+    # the returned wrenches keep J^T w + tau_offset inside the limits shrunk by s*
+    s = np.minimum(sol.raw_margin, 1.0)[:, None]
+    tau = np.einsum("bnm,bm->bn", kw["jacobian_t"], sol.wrenches) + kw["torque_offset"]
+    r = (kw["torque_hi"] - kw["torque_lo"]) / 2
+    scale = 1 + np.abs(kw["torque_hi"]).max()
+    assert np.all(tau <= kw["torque_hi"] - s * r + TORQUE_ROW_TOL * scale)
+    assert np.all(tau >= kw["torque_lo"] + s * r - TORQUE_ROW_TOL * scale)
+
+
+@pytest.mark.parametrize("sides", [4, 6, 8, 16])
+def test_pyramid_sides_against_independent_reference(torque_problems, sides):
+    """The inscribed pyramid with ``sides`` faces: the solver against the independent
+    (edge-written) reference in the documented orientation; that reference is bracketed by
+    the exact cones of friction mu cos(pi / p) (inscribed in the pyramid) and mu (around it),
+    and turning the pyramids by half a face changes it (so the orientation is tested)."""
+    kw = torque_problems
+    p = ContactProblem(**kw)
+    sol = _solve64(kw, "pyramid", sides)
+    ref, _ = clarabel_contact_margin(p, cone="pyramid", sides=sides)
+    _check_against(sol, ref)
+    outer, _ = clarabel_contact_margin(p, cone="exact")
+    inner, _ = clarabel_contact_margin(
+        ContactProblem(**dict(kw, friction=kw["friction"] * np.cos(np.pi / sides))), cone="exact")
+    assert np.all(inner <= ref + INDEP_TOL_F64) and np.all(ref <= outer + INDEP_TOL_F64)
+    turned, _ = clarabel_contact_margin(p, cone="pyramid", sides=sides, phase=np.pi / sides)
+    assert np.max(np.abs(turned - ref)) > 100 * INDEP_TOL_F64
