@@ -123,6 +123,24 @@ class GraspParams:
         dt = jnp.result_type(candidates.grip_pos)
         return cls(grip=jnp.asarray(params, dt), q=tuple(jnp.asarray(q, dt) for q in candidates.q))
 
+    def clip_to_faces(self, scene: Scene) -> "GraspParams":
+        """The same parameters with each grip clipped into its face's rectangle
+        (``|a| <= half_size[0]``, ``|b| <= half_size[1]``) and roll range (traceable): the
+        projection a gradient step on ``grip`` needs to stay on the faces."""
+        if self.grip is None:
+            return self
+        lo, hi = [], []
+        for fi in scene.arm_faces:
+            f = scene.obj.faces[fi]
+            r0, r1 = f.roll_range
+            if r1 - r0 >= 2 * math.pi - 1e-9:
+                r0, r1 = -np.inf, np.inf
+            lo.append([-f.half_size[0], -f.half_size[1], r0])
+            hi.append([f.half_size[0], f.half_size[1], r1])
+        grip = jnp.asarray(self.grip)
+        grip = jnp.clip(grip, jnp.asarray(lo, grip.dtype), jnp.asarray(hi, grip.dtype))
+        return dataclasses.replace(self, grip=grip)
+
 
 @functools.partial(jax.tree_util.register_dataclass,
                    data_fields=["margins", "status", "q", "grip_pos", "grip_rot", "ik_error",

@@ -263,3 +263,13 @@ def test_bad_inputs(scene, cands):
         grasp_margin(scene, p, ik_iterations=0)
     with pytest.raises(ValueError, match="operation: expected a ForcefulOperation"):
         grasp_margin(scene, p, "drill")
+
+
+def test_clip_to_faces(scene):
+    """Grips clipped into the faces' rectangles (half sizes 0.12 x 0) and roll ranges (+-45
+    degrees); a field left None stays None."""
+    grip = jnp.array([[0.5, 0.1, 2.0], [-0.05, 0.0, -0.2]])
+    c = GraspParams(grip=grip).clip_to_faces(scene)
+    np.testing.assert_allclose(np.asarray(c.grip), [[0.12, 0.0, np.pi / 4], [-0.05, 0.0, -0.2]],
+                               rtol=1e-6)
+    assert c.q is None and GraspParams().clip_to_faces(scene).grip is None
