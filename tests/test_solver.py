@@ -37,6 +37,7 @@ Tolerances, each measured on this suite's instances (numbers in brackets) and se
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -916,6 +917,81 @@ def test_invalid_input_gradient_is_finite():
     assert all(not v for v in bad.values()), f"non-finite gradient rows per field: {bad}"
 
 
+def _status_batch():
+    """Eight float32 two-grip problems, one kind of answer each (native test_native's mirror
+    for the JAX kernel): 0, 1, 7 ordinary; 2, 3 a grasp matrix of rank 3 (every column moves
+    forces only) with an external wrench in its range (RANK_DEFICIENT); 4, 5 the same with an
+    external torque it cannot balance (INFEASIBLE); 6 an external wrench of 1e20 N (finite in
+    float32, limits of order 10-100): the interior point's products of slacks and multipliers
+    overflow float32 (|.| > 3.4e38) in its first step (NUMERICAL_ERROR). That is the honest way
+    to reach the status: the solver works in units of the limits, so no ordinary data
+    overflows; only data whose normalized slacks exceed ~1e19 do."""
+    p = random_grasp_problems(71, 8, 2, (7, 7), symmetric_limits=False, torque_offset=True,
+                              dtype=np.float32)
+    G, w = np.array(p.grasp_matrix), np.array(p.external_wrench)
+    for i in (2, 3, 4, 5):
+        G[i, 3:, :] = 0.0
+        w[i, 3:] = 0.0
+    w[4:6, 3:] = [1.0, -2.0, 0.5]
+    w[6] *= np.float32(1e20) / np.abs(w[6]).max()
+    return dataclasses.replace(p, grasp_matrix=G, external_wrench=w.astype(np.float32))
+
+
+_JAX = SolverOptions(backend="jax")
+_JIT_JAX = jax.jit(functools.partial(solve_margin, options=_JAX))
+_JIT_JAX_1 = jax.jit(functools.partial(solve_margin, options=SolverOptions(
+    backend="jax", max_iterations=1)))
+
+
+def test_jax_backend_status_codes_under_jit():
+    """CONVERGED, RANK_DEFICIENT, INFEASIBLE and NUMERICAL_ERROR from the JAX interior point
+    inside jit, then MAX_ITERATIONS (max_iterations=1) on the same batch, with their margin
+    semantics: CONVERGED within its promise of the exact margin (scipy's HiGHS, own model);
+    RANK_DEFICIENT, NUMERICAL_ERROR and MAX_ITERATIONS lower bounds of it, attained by finite
+    wrenches; INFEASIBLE the dtype's lowest value, never stable. (INVALID_INPUT under jit is
+    test_invalid_input_under_jit's.)"""
+    p = _status_batch()
+    C, M, R, I, N = (Status.CONVERGED, Status.MAX_ITERATIONS, Status.RANK_DEFICIENT,
+                     Status.INFEASIBLE, Status.NUMERICAL_ERROR)
+    ordinary, rank3, infeasible, overflow = [0, 1, 7], [2, 3], [4, 5], 6
+    exact = {i: _scipy_margin(p, i) for i in ordinary + rank3}
+    h = highs_margin(p)
+    assert np.all(h.status[infeasible] == H_INFEASIBLE)
+    # the 1e20 N instance: the native kernel (float64 inside, in units of the limits) as the
+    # exact reference; scipy's absolute tolerances cannot solve it (its margin is ~ -1e18)
+    with jax.enable_x64(True):
+        exact[overflow] = float(solve_margin(_np(_take(p, [overflow])),
+                                             options=SolverOptions(backend="native")).margin[0])
+    assert exact[overflow] < -1e17
+    floor = np.finfo(np.float32).min
+    with _x64(np.float32):
+        pj = jax.tree_util.tree_map(jnp.asarray, p)
+        full, short = _JIT_JAX(pj), _JIT_JAX_1(pj)
+    for sol, first in ((full, C), (short, M)):
+        st = np.asarray(sol.status)
+        m = np.asarray(sol.margin, np.float64)
+        np.testing.assert_array_equal(st, [first, first, R, R, I, I, N, first])
+        for a in (sol.margin, sol.wrenches, sol.torques):
+            assert np.all(np.isfinite(np.asarray(a)))
+        assert np.all(m[infeasible] == floor) and not np.asarray(sol.stable)[infeasible].any()
+        np.testing.assert_array_equal(np.asarray(sol.stable), (m >= 0) & (st != I))
+        bounded = ordinary + rank3 if first == M else rank3
+        for i in bounded:            # lower bounds, up to float32 round-off
+            assert m[i] <= exact[i] + F32_ABOVE_TOL * (1 + abs(exact[i])), (i, m[i], exact[i])
+        assert m[overflow] <= exact[overflow] * (1 - 1e-6)      # (both negative)
+        # the bounds are attained: the returned wrenches balance and reach the margin
+        sub = _take(p, bounded)
+        w = np.asarray(sol.wrenches, np.float64)[bounded]
+        assert _balance_residual(sub, w).max() <= EQ_TOL[np.float32]
+        np.testing.assert_allclose(_slack_margin(sub, w), m[bounded], rtol=0,
+                                   atol=SLACK_TOL[np.float32])
+    m_full = np.asarray(full.margin, np.float64)
+    for i in ordinary:
+        assert abs(m_full[i] - exact[i]) <= F32_CONVERGED_TOL * (1 + abs(exact[i]))
+    # an iteration limit of one stops below the converged answer (not vacuous)
+    assert np.all(np.asarray(short.margin)[ordinary] < m_full[ordinary] - 1e-3)
+
+
 # ---------------------------------------------------------------------------------------------
 # 6. A large batch runs to completion (PEERS.md: vmapped solvers hung for batches >= 1500).
 
@@ -1061,3 +1137,68 @@ def test_smooth_margin_gradient():
     g_limits = np.concatenate([np.asarray(grad.torque_hi), np.asarray(grad.torque_lo),
                                np.asarray(grad.wrench_hi), np.asarray(grad.wrench_lo)], -1)
     assert np.median((np.abs(g_limits) > 1e-6).sum(-1)) >= 2
+
+
+@pytest.mark.parametrize("backend", ["jax", "native"])
+def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
+    """smooth_margin over several threads gives the same values, bit for bit, and they are the
+    smooth margin's (between the exact margin and that minus T log(2p + 1)).
+
+    ``backend="jax"``: the batch is split in host threads into parts of whole chunks, each
+    problem in the chunk it has in one call (4 chunks of 16, the last one padded: one call of
+    four chunks, or two parts of two); the split is recorded to show it happened.
+    ``backend="native"``: the C++ kernel splits the batch over its own threads; the thread
+    count reaches it only when the call is traced anew (see
+    test_native_smooth_margin_uses_the_requested_threads), so the traced program is dropped
+    before each count here."""
+    import jaxstab._batching as batching
+    import jaxstab._solver as solver
+
+    p = random_grasp_problems(11, 4 * 16 - 5, 2, (7, 7), dtype=np.float32)
+    splits = []
+    real = batching.thread_parts
+
+    def spy(*args, **kwargs):
+        splits.append(real(*args, **kwargs))
+        return splits[-1]
+    monkeypatch.setattr(batching, "thread_parts", spy)
+    counts = (1, 2, 3) if backend == "jax" else (1, 2, 3, 7)
+    out = {}
+    with _x64(np.float32):
+        for t in counts:
+            if backend == "native":
+                solver._solve_flat_jit.clear_cache()
+            out[t] = np.asarray(jaxstab.smooth_margin(
+                p, SMOOTH_T, options=SolverOptions(backend=backend, chunk_size=16, threads=t)))
+    if backend == "jax":
+        assert splits == [(1, 59), (2, 32), (2, 32)], splits
+    else:
+        assert splits == []
+    for t in counts[1:]:
+        np.testing.assert_array_equal(out[t], out[1], err_msg=f"threads={t}")
+    exact = np.asarray(solve_margin(p).margin, np.float64)
+    rows = 2 * (14 + 12) + 1
+    v = out[1].astype(np.float64)
+    assert np.all(v <= exact + F32_CONVERGED_TOL)
+    assert np.all(v >= exact - SMOOTH_T * np.log(rows) - F32_CONVERGED_TOL)
+
+
+@pytest.mark.xfail(strict=True, reason="bug: SolverOptions.threads is left out of the options' "
+                   "identity, and the native smooth margin reads it inside the jitted "
+                   "_solve_flat_jit, so the first call's thread count is reused by every later "
+                   "call (solve_margin passes it as a static argument of its own)")
+def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
+    import jaxstab._native as native
+
+    p = random_grasp_problems(11, 59, 2, (7, 7), dtype=np.float32)
+    seen = []
+    real = native.margin_lp
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("threads"))
+        return real(*args, **kwargs)
+    monkeypatch.setattr(native, "margin_lp", spy)
+    # a temperature no other test uses: the first call is traced here whatever ran before
+    for t in (1, 2):
+        jaxstab.smooth_margin(p, 0.0123, options=SolverOptions(backend="native", threads=t))
+    assert seen == [1, 2], seen       # the bug: [1] (the second call reuses the first program)
