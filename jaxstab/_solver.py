@@ -1284,12 +1284,21 @@ def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
     return _solve_flat(opts, temperature, *flat)[:5]
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, *flat):
+    """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
+    call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
+    identity, so ``opts`` alone would let a later call reuse another count's program)."""
+    return _solve_flat(dataclasses.replace(opts, threads=threads), temperature, *flat)[:5]
+
+
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
     """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
     (:func:`jaxstab._batching.threaded`: concrete input, one CPU device, several cores). The
     native kernel splits the batch over the cores itself."""
     if backend_of(opts) == "native":
-        return _solve_flat_jit(opts, temperature, *flat)
+        threads = _native.default_threads() if opts.threads is None else int(opts.threads)
+        return _solve_flat_native_jit(opts, temperature, threads, *flat)
     return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
                               chunk_size_of(opts), opts.threads)
 

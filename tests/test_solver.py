@@ -1183,10 +1183,6 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
     assert np.all(v >= exact - SMOOTH_T * np.log(rows) - F32_CONVERGED_TOL)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: SolverOptions.threads is left out of the options' "
-                   "identity, and the native smooth margin reads it inside the jitted "
-                   "_solve_flat_jit, so the first call's thread count is reused by every later "
-                   "call (solve_margin passes it as a static argument of its own)")
 def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
     import jaxstab._native as native
 
@@ -1201,4 +1197,4 @@ def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
     # a temperature no other test uses: the first call is traced here whatever ran before
     for t in (1, 2):
         jaxstab.smooth_margin(p, 0.0123, options=SolverOptions(backend="native", threads=t))
-    assert seen == [1, 2], seen       # the bug: [1] (the second call reuses the first program)
+    assert seen == [1, 2], seen       # each call gets its own thread count
