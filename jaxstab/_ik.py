@@ -107,12 +107,21 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
         q_init = mid
     q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))
 
+    first_size = []   # the first pass's padded size, reused by the restarts
+
     def run(q0, idx):
         out_q, out_pe, out_re = [], [], []
         for s in range(0, len(idx), chunk_size):
             sl = idx[s:s + chunk_size]
             m = len(sl)
             pad = chunk_size if len(idx) > chunk_size else _bucket(m)
+            # Restarts (a varying number of failures) run at the first pass's size or at
+            # RESTART_BATCH: at most two compiled programs per arm, whatever fails.
+            if first_size and pad != first_size[0]:
+                pad = first_size[0] if m > min(RESTART_BATCH, first_size[0]) else min(
+                    RESTART_BATCH, first_size[0])
+            if not first_size:
+                first_size.append(pad)
             take = np.concatenate([sl, np.full(pad - m, sl[-1])])
             qs = jnp.asarray(np.concatenate([q0[s:s + m], np.repeat(q0[s + m - 1:s + m],
                                                                   pad - m, 0)]), dtype)
@@ -211,6 +220,10 @@ def _project_jvp(robot, iterations, primals, tangents):
     omega = 0.5 * jnp.sum(jnp.cross(tr, dtr, axisa=-2, axisb=-2, axisc=-1), axis=-2)
     dq = dq0 - pinv(jnp.einsum("cij,cj->ci", jac, dq0)) + pinv(jnp.concatenate([dtp, omega], -1))
     return (q, pe, re), (dq, jnp.zeros_like(pe), jnp.zeros_like(re))
+
+
+# Restarts of at most this many instances run in a batch of this size (one compilation).
+RESTART_BATCH = 256
 
 
 def _bucket(m: int) -> int:
