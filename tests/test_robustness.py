@@ -24,8 +24,10 @@ Properties and tolerances (measured on this file's instances, numbers in bracket
   ABOVE_TOL: the solver returns exact primal values, so its margin is a lower bound of the exact
     LP's up to round-off: ``margin <= HiGHS + ABOVE_TOL[dtype] * (1 + |HiGHS|)``, with HiGHS
     solving the very data the solver saw, cast to float64. 1e-7 in float64 (HiGHS's own
-    optimality tolerance) [max seen 1e-10], 1e-4 in float32 [max seen 3e-6]; the float32 value is
-    wide because a zero-width row's slack is divided by ``delta = 1e-6`` of its magnitude.
+    optimality tolerance) [max seen 1.3e-8 over the 120 examples of the long fuzz, default
+    backend; it was 1e-5 here, looser than this line, until issue 23], 1e-4 in float32 [max
+    seen 3e-6]; the float32 value is wide because a zero-width row's slack is divided by
+    ``delta = 1e-6`` of its magnitude.
   Verdicts: with ``certify=True`` the solver's ``stable`` equals ``HiGHS margin >= 0`` on every
     instance (no band).
   UNIT_TOL: margins after a change of units (N -> kN, m -> mm, both) agree with the original
@@ -68,7 +70,7 @@ from jaxstab._highs import OPTIMAL as H_OPTIMAL
 from jaxstab._highs import highs_margin
 from jaxstab.testing import random_grasp_problems
 
-ABOVE_TOL = {np.float64: 1e-5, np.float32: 1e-4}
+ABOVE_TOL = {np.float64: 1e-7, np.float32: 1e-4}
 EQ_TOL = {np.float64: 1e-12, np.float32: 2e-5}
 SLACK_TOL = {np.float64: 1e-9, np.float32: 1e-4}
 UNIT_TOL = {np.float64: 1e-8, np.float32: 2e-4}
@@ -680,9 +682,14 @@ def test_rigid_motion_leaves_screen_unchanged(board, motion):
 # ----------------------------------------------------------------------------- determinism
 
 _SCRIPT = textwrap.dedent("""
-    import json, sys
+    import json, os, sys
     import numpy as np
     import jax
+    events, compiles = [], []
+    jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: compiles.append(name)
+        if name == "/jax/core/compile/backend_compile_duration" else None)
     from jaxstab import Candidates, SolverOptions, scenes, screen, solve_margin
     from jaxstab.testing import random_grasp_problems
     out = {"devices": jax.local_device_count()}
@@ -714,13 +721,24 @@ _SCRIPT = textwrap.dedent("""
     for cs in (16, 64):
         r = screen(scene, c, progress=False, chunk_size=cs)
         out[f"screen_{cs}"] = [r.margin.tobytes().hex(), r.stable.tolist(), r.status.tolist()]
+    out["cache"] = dict(dir=jax.config.jax_compilation_cache_dir,
+                        enabled=bool(jax.config.jax_enable_compilation_cache),
+                        hits=events.count("/jax/compilation_cache/cache_hits"),
+                        used=events.count("/jax/compilation_cache/tasks_using_cache"),
+                        compiles=len(compiles), no_cache=os.environ.get("JAXSTAB_NO_CACHE"))
     print("RESULT" + json.dumps(out))
 """)
 
 
 def _run_script(npz, devices):
+    """The script in a fresh process that compiles everything itself: jaxstab's cache switch
+    off, JAX's persistent compilation cache unset and disabled (a cache inherited from the
+    environment would hand it the executables compiled by an earlier run)."""
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    env["JAXSTAB_NO_CACHE"] = "1"
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env["JAX_PLATFORMS"] = "cpu"
@@ -788,6 +806,13 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
 
     one, two = _result(procs[1]), _result(procs[2])
     assert one["devices"] == 1 and two["devices"] == 2
+    # both processes compiled every program themselves: no persistent cache was set, enabled,
+    # used or hit, and the backend compiled
+    for res in (one, two):
+        cache = res.pop("cache")
+        assert not cache["dir"] and not cache["enabled"], cache
+        assert cache["used"] == 0 and cache["hits"] == 0, cache
+        assert cache["no_cache"] == "1" and cache["compiles"] >= 5, cache
     # A fresh process: bit-identical to this one.
     for cs in (64, 1000):
         assert one[f"solve_{cs}"][0] == np.asarray(here[cs].margin).tobytes().hex()
