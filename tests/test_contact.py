@@ -330,16 +330,49 @@ def test_bad_inputs():
     assert int(nan.status) == jaxstab.Status.INVALID_INPUT and np.isfinite(float(nan.margin))
 
 
-def test_certify():
+#: certified contact margins (the certifier's float64 answer, returned in float32) against the
+#: independent float64 formulation of the same float32 data (two interior points at 1e-10)
+CERT_TOL_F32 = 1e-6
+
+
+def test_certify(monkeypatch):
+    """certify=True re-solves exactly the problems whose |margin| is below the tolerance or
+    whose status is not CONVERGED (the mask handed to the certifier), marks those CERTIFIED,
+    leaves every other answer bit for bit; the certified margins and every verdict are held
+    against the independent formulation (tests/_refs.py), not jaxstab._contact_ref, which
+    the certifier itself calls."""
+    import jaxstab._contact_ref as contact_ref
+
     rng = np.random.default_rng(9)
     kw = random_problems(rng, 60)
+    tol = 0.05
+    opts = jaxstab.SolverOptions(certify_tolerance=tol)
+    masks = []
+    real = contact_ref.reference_margin
+
+    def spy(problem, **kwargs):
+        masks.append(np.asarray(kwargs["mask"]))
+        return real(problem, **kwargs)
+    monkeypatch.setattr(contact_ref, "reference_margin", spy)
+    prob = _prob(kw)
     for cone in ("exact", "pyramid"):
-        sol = solve_contact_margin(_prob(kw), cone=cone, certify=True,
-                                   options=jaxstab.SolverOptions(certify_tolerance=0.05))
-        ref = reference_margin(ContactProblem(**kw), cone=cone)
+        masks.clear()
+        plain = solve_contact_margin(prob, cone=cone, options=opts)
+        sol = solve_contact_margin(prob, cone=cone, certify=True, options=opts)
+        m0, s0 = np.asarray(plain.margin), np.asarray(plain.status)
+        want = (np.abs(m0) < tol) | (s0 != jaxstab.Status.CONVERGED)
+        assert 0 < want.sum() < want.size
+        assert len(masks) == 1
+        np.testing.assert_array_equal(masks[0], want)
         st = np.asarray(sol.status)
-        assert np.any(st == jaxstab.Status.CERTIFIED)
-        assert np.all(np.asarray(sol.stable) == (ref.margin >= 0))
+        np.testing.assert_array_equal(st == jaxstab.Status.CERTIFIED, want)
+        for f in ("margin", "status", "forces", "raw_margin"):
+            np.testing.assert_array_equal(np.asarray(getattr(sol, f))[~want],
+                                          np.asarray(getattr(plain, f))[~want], err_msg=f)
+        ref, _ = clarabel_contact_margin(prob, cone=cone, sides=8)   # the float32 data
+        np.testing.assert_allclose(np.asarray(sol.margin, np.float64)[want], ref[want], rtol=0,
+                                   atol=CERT_TOL_F32)
+        np.testing.assert_array_equal(np.asarray(sol.stable), ref >= 0)
 
 
 def test_contact_patch():
