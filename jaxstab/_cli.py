@@ -1,4 +1,4 @@
-"""The ``jaxstab`` command line: ``demo``, ``screen``, ``refine``, ``bench``.
+"""The ``jaxstab`` command line: ``demo``, ``screen``, ``refine``, ``check``, ``show``, ``bench``.
 
 Run ``jaxstab --help`` (or ``python -m jaxstab --help``). Exit codes: 0 success; 2 bad usage
 (bad arguments, an output path that cannot be written, a missing or bad scene file, a
@@ -842,6 +842,86 @@ def cmd_bench(args, prog: Progress) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------- check, show
+
+_PICTURE_TYPES = (".png", ".pdf", ".svg")
+
+
+def _scene_file_extras(path: str, n_arms: int):
+    """``(torque_sources, box_size)`` read from a scene file that ``load_scene`` accepted: the
+    label ``"scene file (robot[i].torque_max)"`` for each robot table that sets
+    ``torque_max`` (``None`` for the others: their limits come from the model file), and
+    ``object.size`` (``None`` when absent)."""
+    import tomllib
+
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    robots = data.get("robot", [])
+    sources = tuple(f"scene file (robot[{i}].torque_max)"
+                    if isinstance(r, dict) and "torque_max" in r else None
+                    for i, r in enumerate(robots))
+    sources = (sources + (None,) * n_arms)[:n_arms]
+    size = data.get("object", {}).get("size")
+    return sources, (None if size is None else [float(x) for x in size])
+
+
+def _checked_scene(args, prog: Progress):
+    """``(scene, op_name, op, report, box_size)``: the scene file loaded and checked on
+    ``--n`` grips drawn with ``--seed``."""
+    import jax
+
+    scene, name, op, _ = _load(args.scene, args.operation)
+    sources, size = _scene_file_extras(args.scene, scene.k)
+    with prog.stage(f"checking {args.n} sampled grips (IK, screening)", None):
+        report = scene.check(args.n, jax.random.PRNGKey(args.seed), operation=op,
+                             torque_sources=sources)
+    return scene, name, op, report, size
+
+
+def cmd_check(args, prog: Progress) -> int:
+    """``jaxstab check SCENE.toml``: what ``Scene.check`` finds, printed; exit 0 even with
+    warnings (they are printed), 2 for a bad scene file or argument."""
+    _count("--n", args.n)
+    scene, name, op, report, _ = _checked_scene(args, prog)
+    print(f"{args.scene}: {scene.k} arm{'s' if scene.k > 1 else ''}, operation "
+          f"{_op_desc(name, op)}")
+    print(report)
+    return 0
+
+
+def cmd_show(args, prog: Progress) -> int:
+    """``jaxstab show SCENE.toml --out scene.png``: a picture of the scene at its best sampled
+    candidate (``jaxstab._plots.scene_picture``), and the check's warnings."""
+    from jaxstab._plots import scene_picture
+
+    _count("--n", args.n)
+    ext = os.path.splitext(args.out)[1].lower()
+    if ext not in _PICTURE_TYPES:
+        raise UsageError(f"--out: expected an image file name ending in "
+                         f"{', '.join(_PICTURE_TYPES)}, got {args.out!r}")
+    _writable_file(args.out, "--out")
+    scene, name, op, report, size = _checked_scene(args, prog)
+    best = report.best_candidate()
+    margin = float(np.max(report.margins)) if report.margins.size else None
+    stable = int(np.sum(report.margins >= 0))
+    note = (f"operation {_op_desc(name, op)}; {report.candidates.n} of {args.n} sampled grips "
+            f"reachable, {stable} stable; the best drawn")
+    if report.warnings:
+        note += f"; {len(report.warnings)} warning{'s' if len(report.warnings) > 1 else ''} " \
+                f"(jaxstab check)"
+    with prog.stage("drawing", None):
+        scene_picture(scene, args.out, best, operation=op, box_size=size,
+                      title=os.path.basename(args.scene), margin=margin, note=note,
+                      warnings=report.warnings)
+    what = ("the arms at their reference posture (no sampled grip was reachable)" if best is None
+            else f"the best of {report.candidates.n} reachable sampled candidates, margin "
+                 f"{margin:+.3f}")
+    print(f"wrote {args.out}: {what}")
+    for w in report.warnings:
+        print(f"warning: {w}")
+    return 0
+
+
 # --------------------------------------------------------------------------------- parser
 
 class _Parser(argparse.ArgumentParser):
@@ -914,6 +994,21 @@ def build_parser() -> argparse.ArgumentParser:
                    "next to it with the same stem")
     r.add_argument("--csv", default=None, help="also write one CSV row per refined candidate")
 
+    c = add("check", "check a scene file on a few sampled grips: reachability of each face, "
+                     "the tool frames against the face normals, torque-limit sources, "
+                     "gravity, stability (warnings printed, exit 0)")
+    common(c, True)
+    c.add_argument("--n", type=int, default=16, help="grips to sample")
+    c.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
+
+    w = add("show", "draw a scene file (arms at the best of a few sampled candidates, the "
+                    "object and its faces, grip regions, tool frames, the force cone)")
+    common(w, True)
+    w.add_argument("--out", default="scene.png",
+                   help=f"image file ({', '.join(_PICTURE_TYPES)})")
+    w.add_argument("--n", type=int, default=16, help="grips to sample")
+    w.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
+
     b = add("bench", "run benchmarks/{kinematics,solver,screening}.py")
     b.add_argument("--quick", action="store_true",
                    help="small sizes, a few minutes; results go to a temporary folder")
@@ -964,7 +1059,8 @@ def main(argv=None) -> int:
         return 2
     prog = Progress(enabled=not args.quiet)
     enable_compilation_cache()
-    handler = dict(demo=cmd_demo, screen=cmd_screen, refine=cmd_refine, bench=cmd_bench)
+    handler = dict(demo=cmd_demo, screen=cmd_screen, refine=cmd_refine, check=cmd_check,
+                   show=cmd_show, bench=cmd_bench)
     try:
         return handler[args.command](args, prog)
     except UsageError as e:

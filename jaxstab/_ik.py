@@ -101,8 +101,9 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
     lo = jnp.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
     hi = jnp.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
     # Random restarts sample the middle 90% of each limited range, +-pi around q_ref otherwise.
-    span_lo = np.where(finite, lo_np + 0.05 * (hi_np - lo_np), robot.q_ref - np.pi)
-    span_hi = np.where(finite, hi_np - 0.05 * (hi_np - lo_np), robot.q_ref + np.pi)
+    lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)   # no inf - inf
+    span_lo = np.where(finite, lo_f + 0.05 * (hi_f - lo_f), robot.q_ref - np.pi)
+    span_hi = np.where(finite, hi_f - 0.05 * (hi_f - lo_f), robot.q_ref + np.pi)
     if q_init is None:
         q_init = mid
     q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))

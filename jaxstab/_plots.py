@@ -9,6 +9,9 @@ Each function writes one PNG and returns its path:
 * :func:`force_cone` -- the operation's force cone, its primitive forces and the polyhedral
   cone they span, in the object frame (3D).
 * :func:`refinement_curves` -- margin against refinement step, one curve per refined candidate.
+* :func:`scene_picture` -- the scene in 3D: the arms as link chains at a candidate, the
+  object's box and graspable faces, the grip regions and points, the tool frames and the
+  operation's force cone (``jaxstab show``).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import os
 import numpy as np
 
 __all__ = ["margin_histogram", "face_heatmap", "force_cone", "refinement_curves",
-           "grip_face_coordinates"]
+           "grip_face_coordinates", "scene_picture"]
 
 
 def _plt():
@@ -261,4 +264,206 @@ def refinement_curves(history, path, *, title: str = "Refinement of the near mis
     ax.set_ylabel(ylabel)
     ax.set_title(f"{title}: {n_ok}/{h.shape[1]} end >= 0")
     ax.legend(loc="lower right")
+    return _save(fig, path)
+
+
+# Colours of the arms in scene_picture (cycled).
+_ARM_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:cyan", "tab:olive")
+
+
+def _box_corners(half):
+    """The 8 corners ``(8, 3)`` of the box ``|x_i| <= half_i`` and its 12 edges (index pairs)."""
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
+             if np.sum(signs[i] != signs[j]) == 1]
+    return signs * np.asarray(half, float), edges
+
+
+def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
+                  title: str = "", margin: float = None, note: str = "",
+                  warnings=()) -> str:
+    """A 3D picture of a scene at one configuration (matplotlib's 3D axes, two views).
+
+    Drawn in the world frame: each arm as the chain of its joints (from the root of its path
+    through every joint's anchor to the tool point; MuJoCo's kinematics at the candidate's
+    joints), its tool frame (x red, y green, z blue), the object's box (translucent), its
+    graspable faces (the grip regions: filled for a face an arm grips, in that arm's colour,
+    grey otherwise; a region of zero width is a thick line), the candidate's grip points, the
+    object frame, and the operation: its point, and the forces that may act there as arrows
+    ending at the point (a conic operation: its nominal force and the rim of its cone of
+    directions; an idealized one: its force), scaled so that the largest is 0.2 m long.
+
+    Args:
+      scene: the :class:`~jaxstab.Scene`.
+      path: the image file to write (``.png``).
+      candidate: :class:`~jaxstab.Candidates` with one entry (``None``: the arms at their
+        model's reference posture, no grip points).
+      operation: the operation to draw (default the scene's, if any).
+      box_size: Shape ``(3,)``: the object's box extents (object frame, centred on its
+        origin), as a scene file's ``object.size``; ``None``: the smallest box about the
+        origin that holds every face.
+      title: First title line (e.g. the scene file's name).
+      margin: The candidate's margin, shown in the title.
+      note: A line added under the title.
+      warnings: Lines printed in red under the legend (e.g. :meth:`Scene.check`'s; at most
+        three shown).
+
+    Returns:
+      ``path``.
+    """
+    import textwrap
+
+    plt = _plt()
+    from matplotlib.patches import Patch
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from jaxstab._operations import ConicOperation, perpendicular_basis
+    from jaxstab._scene import tool_chain
+
+    o = scene.obj
+    if operation is None:
+        operation = scene._operation
+    to_w = lambda x: o.pos + np.asarray(x, float) @ o.rot.T
+    if box_size is None:
+        pts = []
+        for f in o.faces:
+            for sa in (-1, 1):
+                for sb in (-1, 1):
+                    pts.append(f.centre + sa * f.half_size[0] * f.u + sb * f.half_size[1] * f.v)
+        half = np.max(np.abs(np.asarray(pts)), axis=0)
+    else:
+        half = 0.5 * np.asarray(box_size, float)
+    half = np.maximum(half, 1e-3)
+
+    # --- the arms at the candidate (or their reference posture)
+    chains, tools = [], []
+    for i, arm in enumerate(scene.arms):
+        q = arm.q_ref if candidate is None else np.asarray(candidate.q[i], float).reshape(-1)
+        pts, pt, Rt = tool_chain(arm, q)
+        chains.append(pts)
+        tools.append((pt, Rt))
+    reach = max(float(np.max(np.linalg.norm(c - o.pos, axis=1))) for c in chains)
+    frame_len = 0.12 * max(reach, 0.3)
+
+    # --- the operation's forces, drawn as arrows ending at its point
+    forces = None
+    if operation is not None:
+        xp = to_w(operation.point)
+        if isinstance(operation, ConicOperation):
+            a, m, alpha = operation.axis, operation.magnitude, operation.half_angle
+            u, v = perpendicular_basis(a)
+            th = np.linspace(0, 2 * np.pi, 33)
+            rim = m * (np.cos(alpha) * a + np.sin(alpha) * (np.cos(th)[:, None] * u
+                                                            + np.sin(th)[:, None] * v))
+            forces = dict(nominal=m * a, rim=rim,
+                          label=f"drill cone: up to {m:g} N within "
+                                f"{math.degrees(alpha):g} deg")
+        else:
+            f = np.asarray(operation.force, float)
+            forces = dict(nominal=f, rim=None, label=f"force {np.round(f, 1).tolist()} N")
+        scale = 0.2 / max(float(np.linalg.norm(forces["nominal"])), 1e-9)
+
+    fig = plt.figure(figsize=(13.5, 6.6))
+    views = ((24, -58, "perspective"), (90, -90, "from above (x right, y up)"))
+    for col, (elev, azim, vname) in enumerate(views):
+        ax = fig.add_subplot(1, 2, col + 1, projection="3d")
+        allpts = [np.concatenate(chains)]
+        # object box
+        corners, edges = _box_corners(half)
+        cw = to_w(corners)
+        for i, j in edges:
+            ax.plot(*cw[[i, j]].T, color="0.35", lw=0.8)
+        allpts.append(cw)
+        # faces / grip regions
+        gripped = {fi: i for i, fi in enumerate(scene.arm_faces)}
+        for fi, f in enumerate(o.faces):
+            colour = _ARM_COLOURS[gripped[fi] % len(_ARM_COLOURS)] if fi in gripped else "0.6"
+            ha, hb = f.half_size
+            quad = [f.centre + sa * ha * f.u + sb * hb * f.v
+                    for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+            qw = to_w(quad)
+            if hb <= 1e-9 or ha <= 1e-9:
+                ends = to_w([f.centre - ha * f.u - hb * f.v, f.centre + ha * f.u + hb * f.v])
+                ax.plot(*ends.T, color=colour, lw=4.0, solid_capstyle="butt")
+            else:
+                poly = Poly3DCollection([qw], facecolor=colour, alpha=0.35 if fi in gripped
+                                        else 0.15, edgecolor=colour, lw=1.0)
+                ax.add_collection3d(poly)
+            if col == 0 and f.name:
+                c = to_w(f.centre + 0.02 * f.normal)
+                ax.text(*c, f.name, fontsize=7, color="0.2")
+        # arms
+        for i, (pts, (pt, Rt)) in enumerate(zip(chains, tools)):
+            colour = _ARM_COLOURS[i % len(_ARM_COLOURS)]
+            ax.plot(*pts.T, color=colour, lw=2.6, marker="o", ms=3.5)
+            ax.scatter(*pts[0], color=colour, marker="s", s=40)
+            for axis_i, axis_colour in enumerate(("red", "green", "blue")):
+                tip = pt + frame_len * Rt[:, axis_i]
+                ax.plot(*np.stack([pt, tip]).T, color=axis_colour, lw=1.8)
+            if candidate is not None:
+                gp = np.asarray(candidate.grip_pos, float).reshape(-1, scene.k, 3)[0, i]
+                ax.scatter(*gp, color="k", s=18, depthshade=False)
+        # object frame
+        for axis_i, axis_colour in enumerate(("red", "green", "blue")):
+            ax.plot(*np.stack([o.pos, o.pos + 0.5 * frame_len * o.rot[:, axis_i]]).T,
+                    color=axis_colour, lw=1.0, ls=":")
+        # operation
+        if forces is not None:
+            nom = o.rot @ forces["nominal"] * scale
+            ax.quiver(*(xp - nom), *nom, color="crimson", lw=2.0, arrow_length_ratio=0.2)
+            if forces["rim"] is not None:
+                rim = forces["rim"] @ o.rot.T * scale
+                ring = xp - rim
+                ax.plot(*ring.T, color="crimson", lw=1.0)
+                for j in range(0, len(ring) - 1, 4):
+                    ax.plot(*np.stack([ring[j], xp]).T, color="crimson", lw=0.6, alpha=0.7)
+                allpts.append(ring)
+            ax.scatter(*xp, color="crimson", s=20, depthshade=False)
+            allpts.append((xp - nom)[None])
+        allpts = np.concatenate(allpts)
+        lo, hi = allpts.min(0), allpts.max(0)
+        c, r = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.05
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+        ax.set_box_aspect((1, 1, 1), zoom=1.1)
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_xlabel("x (m)", fontsize=8)
+        ax.set_ylabel("y (m)", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.set_title(vname, fontsize=9, y=0.98)
+        if col == 1:
+            ax.set_proj_type("ortho")
+            ax.set_zticks([])
+        else:
+            ax.set_zlabel("z (m)", fontsize=8)
+    handles = [Patch(color=_ARM_COLOURS[i % len(_ARM_COLOURS)],
+                     label=f"arm {i}: tool {arm.tool!r}, face "
+                           f"{o.faces[scene.arm_faces[i]].name or scene.arm_faces[i]!r}")
+               for i, arm in enumerate(scene.arms)]
+    handles += [Patch(color="red", label="tool x"), Patch(color="green", label="tool y"),
+                Patch(color="blue", label="tool z (into the face)")]
+    if forces is not None:
+        handles.append(Patch(color="crimson", label=forces["label"]))
+    if len(set(scene.arm_faces)) < len(o.faces):
+        handles.append(Patch(color="0.6", label="faces no arm grips"))
+    warnings = list(warnings)
+    text = []
+    for w in warnings[:3]:
+        text += textwrap.wrap("warning: " + w, 170)
+    if len(warnings) > 3:
+        text.append(f"... and {len(warnings) - 3} more (jaxstab check)")
+    bottom = 0.12 + 0.022 * len(text)
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 0.022 * len(text)))
+    if text:
+        fig.text(0.01, 0.005, "\n".join(text), color="firebrick", fontsize=8, va="bottom")
+    head = title or "scene"
+    if candidate is None:
+        head += ": arms at their reference posture"
+    elif margin is not None:
+        head += f": a sampled candidate, margin {margin:+.3f}"
+        head += " (stable)" if margin >= 0 else " (not stable)"
+    fig.suptitle(head + (f"\n{note}" if note else ""), fontsize=11)
+    fig.subplots_adjust(left=0.0, right=1.0, top=0.9, bottom=bottom, wspace=0.0)
     return _save(fig, path)
