@@ -9,7 +9,7 @@ from jaxstab._robot import Robot, load_dual_arm
 from jaxstab._solver import MarginSolution, SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab import testing
 from jaxstab._operations import ConicOperation, ForcefulOperation
-from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene
+from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene, SceneReport
 from jaxstab._screen import ScreenResult, screen
 from jaxstab import scenes
 from jaxstab._refine import RefineResult, refine
@@ -33,6 +33,7 @@ __all__ = [
     "Face",
     "Grip",
     "HeldObject",
+    "SceneReport",
     "screen",
     "ScreenResult",
     "scenes",

@@ -774,3 +774,66 @@ def test_compilation_cache_folder_and_switch(monkeypatch, tmp_path):
         assert enable_compilation_cache() == str(tmp_path / "mine")
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+# ------------------------------------------------------------------------------ check, show
+
+def test_check_command_default_scene(capsys):
+    code, out, err = run_cli(capsys, "check", default_scene_path(), "--n", "8", "--quiet")
+    assert code == 0, err
+    assert "scene check:" in out and "no warnings" in out and "Traceback" not in out + err
+    assert "gravity: on" in out and "torque limits from model file" in out
+    assert re.search(r"arms\[0\]: reaches 8/8 sampled grips on 'left_end'", out)
+    assert "along the tool's +z" in out and "stability under the conic operation" in out
+
+
+def test_check_and_show_a_turned_tool_frame(capsys, scene_dir, tmp_path):
+    """A tool frame turned so that z no longer points along the approach (the Kinova
+    j2s6s200_end_effector case): check warns and still exits 0; the scene file's torque_max
+    is named as the limits' source; show draws the picture and prints the warning."""
+    path = edited(scene_dir, 'tool = "right_tool"\nface = "right_end"',
+                  'tool = "right_tool"\nface = "right_end"\n'
+                  'tool_offset = { rpy_deg = [0.0, 90.0, 0.0] }\ntorque_max = 80.0')
+    code, out, err = run_cli(capsys, "check", path, "--n", "8", "--quiet")
+    assert code == 0, err
+    flat = " ".join(out.split())
+    assert "warnings (1):" in out
+    assert "arms[1]: the tool frame 'right_tool' approaches along its -x axis, not z" in flat
+    assert "tool_offset = { rpy_deg = [0, 0, 0] }" in flat
+    assert "torque limits from scene file (robot[1].torque_max)" in flat
+    png = tmp_path / "pics" / "scene.png"
+    code, out, err = run_cli(capsys, "show", path, "--n", "8", "--out", str(png), "--quiet")
+    assert code == 0, err
+    assert out.startswith(f"wrote {png}: the best of ") and "warning: arms[1]" in out
+    import matplotlib.image
+    img = matplotlib.image.imread(png)
+    assert img.shape[0] > 600 and img.shape[1] > 1200 and os.path.getsize(png) > 50_000
+    # not a blank canvas: many distinct colours (arms, faces, frames, cone, warning text)
+    assert len(np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 200
+
+
+def test_show_picture_of_the_python_scene(tmp_path):
+    """_plots.scene_picture without a candidate (the arms at their reference posture)."""
+    scene = dual_arm_board()
+    p = _plots.scene_picture(scene, tmp_path / "s.png", None, title="dual_arm_board")
+    assert os.path.getsize(p) > 30_000
+
+
+@pytest.mark.parametrize("argv, problem", [
+    (["check", "MISSING"], "scene file not found"),
+    (["show", "MISSING", "--out", "DIR/x.png"], "scene file not found"),
+    (["check", "SCENE", "--n", "0"], "--n: expected a positive integer, got 0"),
+    (["show", "SCENE", "--out", "DIR/x.txt"], "--out: expected an image file name ending in"),
+    (["show", "SCENE", "--out", "DIR"], "--out: expected an image file name"),
+    (["show", "SCENE", "--out", "FILE/x.png"], "is a file, not a folder"),
+    (["check", "SCENE", "--operation", "saw"], "no operation named 'saw'"),
+])
+def test_check_show_bad_input_one_line_exit_2(capsys, monkeypatch, tmp_path, argv, problem):
+    monkeypatch.setattr(jaxstab.Scene, "check", lambda *a, **k: pytest.fail("work started"))
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    subst = {"SCENE": default_scene_path(), "MISSING": str(tmp_path / "none.toml")}
+    argv = [subst.get(a, a).replace("DIR", str(tmp_path)).replace("FILE", str(a_file))
+            for a in argv]
+    line = one_error_line(*run_cli(capsys, *argv, "--quiet"))
+    assert problem in line, line

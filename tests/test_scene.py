@@ -332,3 +332,69 @@ def test_torque_limit_checks(board):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         scene.replace(arms=(r, scene.arms[1]))
+
+
+# ------------------------------------------------------------------------------ scene check
+
+def _ry(deg):
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def test_check_default_scene_is_clean(board):
+    scene, _ = board
+    rep = scene.check(n=8)
+    assert isinstance(rep, jaxstab.SceneReport) and rep.ok and rep.warnings == ()
+    text = str(rep)
+    assert "no warnings" in text and "gravity: on" in text
+    assert "torque limits from model file" in text
+    for i in range(2):
+        a = rep.arms[i]
+        assert a["reached"] == 8 and a["approach"][1] == "+z"
+        assert a["approach_angle_deg"] < 1.0 and a["torque_source"] == "model file"
+    assert rep.candidates.n == 8 and rep.margins.shape == (8,)
+    best = rep.best_candidate()
+    assert best.n == 1 and float(np.max(rep.margins)) >= 0   # the default scene has stable grips
+
+
+def test_check_finds_a_rotated_tool_frame(board):
+    """The right hand's tool frame turned 90 degrees about its y axis (z now across the
+    approach, as the Kinova j2s6s200_end_effector frame): a warning for that arm only, with
+    the tool offset that turns it back (here: none)."""
+    scene, _ = board
+    right = jaxstab.Robot.from_mujoco(scene.arms[1].model, "right_tool",
+                                      tool_offset=(np.zeros(3), _ry(90.0)))
+    rep = scene.replace(arms=(scene.arms[0], right)).check(n=8)
+    assert len(rep.warnings) == 1, rep.warnings
+    w = rep.warnings[0]
+    assert w.startswith("arms[1]: the tool frame 'right_tool' approaches along its -x axis")
+    assert "rpy_deg = [0, 0, 0]" in w   # composed with the offset: the frame without it
+    assert rep.arms[1]["approach"][1] == "-x" and rep.arms[1]["approach_angle_deg"] > 80
+    assert rep.arms[0]["approach"][1] == "+z"
+    # a frame turned the other way gets the matching fix
+    left = jaxstab.Robot.from_mujoco(scene.arms[0].model, "left_tool",
+                                     tool_offset=(np.zeros(3), _ry(-90.0)))
+    w = scene.replace(arms=(left, scene.arms[1])).check(n=8).warnings
+    assert len(w) == 1 and "its +x axis" in w[0] and "arms[0]" in w[0]
+
+
+def test_check_reach_gravity_and_torque_sources(board):
+    scene, _ = board
+    arm = scene.arms[0]
+    lo, hi = arm.torque_limits
+    given = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(0.5 * lo, 0.5 * hi))
+    far = scene.replace(arms=(given.with_base(np.array([0.0, -3.0, 0.0]), np.eye(3)),
+                              scene.arms[1]), gravity_vector=(0.0, 0.0, -9.0))
+    rep = far.check(n=4, torque_sources=(None, "scene file (robot[1].torque_max)"))
+    text = " ".join(rep.warnings)
+    assert "arms[0] reaches none of the 4 sampled grips on face 'left_end'" in text
+    assert "its model's gravity [0, 0, -9.81] m/s^2 differs from the scene's [0, 0, -9]" in text
+    assert rep.arms[0]["torque_source"] == "given (torque_limits)"
+    assert rep.arms[1]["torque_source"] == "scene file (robot[1].torque_max)"
+    assert rep.candidates.n == 0 and rep.best_candidate() is None
+    off = scene.replace(gravity=False).check(n=4)
+    assert "gravity: off" in str(off)
+    with pytest.raises(ValueError, match="n: expected an integer >= 1"):
+        scene.check(n=0)
+    with pytest.raises(ValueError, match="torque_sources: expected 2 labels"):
+        scene.check(n=4, torque_sources=("a",))
