@@ -943,53 +943,71 @@ _JIT_JAX_1 = jax.jit(functools.partial(solve_margin, options=SolverOptions(
     backend="jax", max_iterations=1)))
 
 
+def _status_references(p):
+    """Exact margins of the status batch where they exist: scipy's HiGHS on its own model for
+    the ordinary and rank-3 problems; for the 1e20 N one the native kernel (float64 inside, in
+    units of the limits), since scipy's absolute tolerances cannot solve it (margin ~ -1e18).
+    HiGHS proves 4 and 5 infeasible."""
+    exact = {i: _scipy_margin(p, i) for i in (0, 1, 2, 3, 7)}
+    assert np.all(highs_margin(p).status[[4, 5]] == H_INFEASIBLE)
+    with jax.enable_x64(True):
+        exact[6] = float(solve_margin(_np(_take(p, [6])),
+                                      options=SolverOptions(backend="native")).margin[0])
+    assert exact[6] < -1e17
+    return exact
+
+
+def _check_status_batch(p, sol, first, exact):
+    """Statuses ``[first, first, R, R, I, I, N, first]``; finite outputs; INFEASIBLE margins
+    the dtype's lowest value and never stable; every bound below the exact margin and
+    attained by the returned (balanced) wrenches."""
+    R, I, N = Status.RANK_DEFICIENT, Status.INFEASIBLE, Status.NUMERICAL_ERROR
+    st = np.asarray(sol.status)
+    m = np.asarray(sol.margin, np.float64)
+    np.testing.assert_array_equal(st, [first, first, R, R, I, I, N, first])
+    for a in (sol.margin, sol.wrenches, sol.torques):
+        assert np.all(np.isfinite(np.asarray(a)))
+    assert np.all(m[[4, 5]] == np.finfo(np.float32).min)
+    np.testing.assert_array_equal(np.asarray(sol.stable), (m >= 0) & (st != I))
+    bounded = [0, 1, 7, 2, 3] if first == Status.MAX_ITERATIONS else [2, 3]
+    for i in bounded:                # lower bounds, up to float32 round-off
+        assert m[i] <= exact[i] + F32_ABOVE_TOL * (1 + abs(exact[i])), (i, m[i], exact[i])
+    assert m[6] <= exact[6] * (1 - 1e-6)                         # (both negative)
+    sub = _take(p, bounded)
+    w = np.asarray(sol.wrenches, np.float64)[bounded]
+    assert _balance_residual(sub, w).max() <= EQ_TOL[np.float32]
+    np.testing.assert_allclose(_slack_margin(sub, w), m[bounded], rtol=0,
+                               atol=SLACK_TOL[np.float32])
+    return m
+
+
 def test_jax_backend_status_codes_under_jit():
     """CONVERGED, RANK_DEFICIENT, INFEASIBLE and NUMERICAL_ERROR from the JAX interior point
-    inside jit, then MAX_ITERATIONS (max_iterations=1) on the same batch, with their margin
-    semantics: CONVERGED within its promise of the exact margin (scipy's HiGHS, own model);
-    RANK_DEFICIENT, NUMERICAL_ERROR and MAX_ITERATIONS lower bounds of it, attained by finite
-    wrenches; INFEASIBLE the dtype's lowest value, never stable. (INVALID_INPUT under jit is
-    test_invalid_input_under_jit's.)"""
+    inside jit, with their margin semantics: CONVERGED within its promise of the exact margin
+    (scipy's HiGHS, own model); RANK_DEFICIENT and NUMERICAL_ERROR lower bounds of it,
+    attained by finite wrenches; INFEASIBLE the dtype's lowest value, never stable.
+    (INVALID_INPUT under jit: test_invalid_input_under_jit.)"""
     p = _status_batch()
-    C, M, R, I, N = (Status.CONVERGED, Status.MAX_ITERATIONS, Status.RANK_DEFICIENT,
-                     Status.INFEASIBLE, Status.NUMERICAL_ERROR)
-    ordinary, rank3, infeasible, overflow = [0, 1, 7], [2, 3], [4, 5], 6
-    exact = {i: _scipy_margin(p, i) for i in ordinary + rank3}
-    h = highs_margin(p)
-    assert np.all(h.status[infeasible] == H_INFEASIBLE)
-    # the 1e20 N instance: the native kernel (float64 inside, in units of the limits) as the
-    # exact reference; scipy's absolute tolerances cannot solve it (its margin is ~ -1e18)
-    with jax.enable_x64(True):
-        exact[overflow] = float(solve_margin(_np(_take(p, [overflow])),
-                                             options=SolverOptions(backend="native")).margin[0])
-    assert exact[overflow] < -1e17
-    floor = np.finfo(np.float32).min
+    exact = _status_references(p)
     with _x64(np.float32):
-        pj = jax.tree_util.tree_map(jnp.asarray, p)
-        full, short = _JIT_JAX(pj), _JIT_JAX_1(pj)
-    for sol, first in ((full, C), (short, M)):
-        st = np.asarray(sol.status)
-        m = np.asarray(sol.margin, np.float64)
-        np.testing.assert_array_equal(st, [first, first, R, R, I, I, N, first])
-        for a in (sol.margin, sol.wrenches, sol.torques):
-            assert np.all(np.isfinite(np.asarray(a)))
-        assert np.all(m[infeasible] == floor) and not np.asarray(sol.stable)[infeasible].any()
-        np.testing.assert_array_equal(np.asarray(sol.stable), (m >= 0) & (st != I))
-        bounded = ordinary + rank3 if first == M else rank3
-        for i in bounded:            # lower bounds, up to float32 round-off
-            assert m[i] <= exact[i] + F32_ABOVE_TOL * (1 + abs(exact[i])), (i, m[i], exact[i])
-        assert m[overflow] <= exact[overflow] * (1 - 1e-6)      # (both negative)
-        # the bounds are attained: the returned wrenches balance and reach the margin
-        sub = _take(p, bounded)
-        w = np.asarray(sol.wrenches, np.float64)[bounded]
-        assert _balance_residual(sub, w).max() <= EQ_TOL[np.float32]
-        np.testing.assert_allclose(_slack_margin(sub, w), m[bounded], rtol=0,
-                                   atol=SLACK_TOL[np.float32])
-    m_full = np.asarray(full.margin, np.float64)
-    for i in ordinary:
-        assert abs(m_full[i] - exact[i]) <= F32_CONVERGED_TOL * (1 + abs(exact[i]))
-    # an iteration limit of one stops below the converged answer (not vacuous)
-    assert np.all(np.asarray(short.margin)[ordinary] < m_full[ordinary] - 1e-3)
+        sol = _JIT_JAX(jax.tree_util.tree_map(jnp.asarray, p))
+    m = _check_status_batch(p, sol, Status.CONVERGED, exact)
+    for i in (0, 1, 7):
+        assert abs(m[i] - exact[i]) <= F32_CONVERGED_TOL * (1 + abs(exact[i])), (i, m[i], exact[i])
+
+
+def test_jax_backend_max_iterations_under_jit():
+    """max_iterations=1 inside jit: the ordinary problems stop with MAX_ITERATIONS and a
+    feasible point's margin (a lower bound, attained, below the converged answer: the limit
+    did bite), the others keep their status (RANK_DEFICIENT, INFEASIBLE, NUMERICAL_ERROR
+    take precedence)."""
+    p = _status_batch()
+    exact = _status_references(p)
+    with _x64(np.float32):
+        sol = _JIT_JAX_1(jax.tree_util.tree_map(jnp.asarray, p))
+    m = _check_status_batch(p, sol, Status.MAX_ITERATIONS, exact)
+    for i in (0, 1, 7):
+        assert m[i] < exact[i] - 1e-3, (i, m[i], exact[i])
 
 
 # ---------------------------------------------------------------------------------------------
