@@ -513,9 +513,9 @@ def _solve64(kw, cone, sides=8):
 
 
 def _check_against(sol, ref):
-    """CONVERGED margins within INDEP_TOL_F64 of the reference; any other (MAX_ITERATIONS:
-    the last primal-feasible iterate) a lower bound of it; the verdicts of both equal away
-    from the boundary."""
+    """CONVERGED margins within INDEP_TOL_F64 of the reference, with the same verdicts (no
+    instance here is within that of the boundary); any other (MAX_ITERATIONS: the last
+    primal-feasible iterate) a lower bound of it."""
     conv = sol.status == jaxstab.Status.CONVERGED
     assert np.mean(conv) >= 0.9, sol.status                   # float64: seen 31 of 32 (exact)
     assert np.all(np.isin(sol.status[~conv], [jaxstab.Status.MAX_ITERATIONS])), sol.status
