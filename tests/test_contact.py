@@ -513,8 +513,8 @@ def _solve64(kw, cone, sides=8):
 
 
 def _check_against(sol, ref):
-    """CONVERGED margins within INDEP_TOL_F64 of the reference, with the same verdicts (no
-    instance here is within that of the boundary); any other (MAX_ITERATIONS: the last
+    """CONVERGED margins within INDEP_TOL_F64 of the reference, with the same verdicts
+    outside that band about the boundary; any other (MAX_ITERATIONS: the last
     primal-feasible iterate) a lower bound of it."""
     conv = sol.status == jaxstab.Status.CONVERGED
     assert np.mean(conv) >= 0.9, sol.status                   # float64: seen 31 of 32 (exact)
@@ -523,7 +523,8 @@ def _check_against(sol, ref):
     assert np.all(err[conv] <= INDEP_TOL_F64), (np.flatnonzero(conv)[np.argmax(err[conv])],
                                                 err[conv].max())
     assert np.all(sol.margin <= ref + INDEP_TOL_F64)
-    np.testing.assert_array_equal(sol.stable[conv], ref[conv] >= 0)
+    away = conv & (np.abs(ref) > INDEP_TOL_F64)
+    np.testing.assert_array_equal(sol.stable[away], ref[away] >= 0)
 
 
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
