@@ -364,7 +364,7 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
         scale = 0.2 / max(float(np.linalg.norm(forces["nominal"])), 1e-9)
 
     fig = plt.figure(figsize=(13.5, 6.6))
-    views = ((24, -58, "perspective"), (90, -90, "from above (x right, y up)"))
+    views = ((22, -28, "perspective"), (90, -90, "from above (x right, y up)"))
     for col, (elev, azim, vname) in enumerate(views):
         ax = fig.add_subplot(1, 2, col + 1, projection="3d")
         allpts = [np.concatenate(chains)]
@@ -423,6 +423,16 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
         allpts = np.concatenate(allpts)
         lo, hi = allpts.min(0), allpts.max(0)
         c, r = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.05
+        if col == 0:   # a faint floor under the arms' roots: a depth cue
+            z0 = min(float(ch[0, 2]) for ch in chains)
+            fx, fy = (c[0] - r, c[0] + r), (c[1] - r, c[1] + r)
+            floor = [[(fx[0], fy[0], z0), (fx[1], fy[0], z0), (fx[1], fy[1], z0),
+                      (fx[0], fy[1], z0)]]
+            ax.add_collection3d(Poly3DCollection(floor, facecolor="0.85", alpha=0.25,
+                                                 edgecolor="none"))
+            for ch, colour in zip(chains, _ARM_COLOURS * 8):   # drop lines of the tools
+                ax.plot([ch[-1, 0]] * 2, [ch[-1, 1]] * 2, [ch[-1, 2], z0], color=colour,
+                        lw=0.6, ls=":")
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[1] - r, c[1] + r)
         ax.set_zlim(c[2] - r, c[2] + r)

@@ -796,7 +796,7 @@ class Scene:
 
         Args:
           n: Grips to draw (``>= 1``).
-          key: a ``jax.random`` key (default ``PRNGKey(0)``).
+          key: a ``jax.random`` key or an integer seed (default ``PRNGKey(0)``).
           operation: the operation of the stability part (default the scene's, if any).
           torque_sources: Optional label per arm for limits that are not the model file's
             (the command line passes ``"scene file (robot[i].torque_max)"``).
@@ -1007,6 +1007,8 @@ def _check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepo
         check_operation(operation)
     if key is None:
         key = jax.random.PRNGKey(0)
+    elif isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        key = jax.random.PRNGKey(int(key))
     facts, warns, arms_info = [], [], []
     o = scene.obj
 
