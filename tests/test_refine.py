@@ -198,21 +198,24 @@ def test_bad_inputs(scene, near_misses):
 #   IK: the projection's JVP uses J^+ = J^T (J J^T + mu^2 I)^-1 (jaxstab._ik.project's
 #     docstring: mu^2 = 1e-10 in float64, 1e-6 in float32), which biases it against the exact
 #     derivative of the converged IK by at most mu^2 / sigma_min(J)^2 relative, per singular
-#     direction: the bound IK_BIAS (computed per configuration) is allowed on top of
-#     IK_F64_TOL 1e-7 (central differences, step 1e-5: seen 5e-10) / IK_F32_TOL 2e-3
-#     (float32 differences, step 3e-3: seen 3.5e-4; float32 JVP against the float64 exact
-#     derivative seen 1.5e-4 beyond the bias).
-#   Objective F: OBJ_F64_TOL 1e-5 (1 + |dF|) with step 1e-5 (seen 5.6e-7 along u and 3.4e-6
-#     along q with mu^2 = 1e-6 in the JVP; the smooth margin's Newton solve is converged to
-#     round-off, so the differences are good to ~1e-9); float32: differences at step 3e-3
-#     within OBJ_F32_TOL 3e-3 (1 + |dF|) (seen 2.5e-4), and the float32 gradient within
-#     OBJ_F32_VS_F64 1e-2 of the float64 one, relative to its largest entry (seen 1.3e-3).
+#     direction: that bound (computed per configuration from the Jacobian's singular values)
+#     is allowed on top of IK_F64_TOL 1e-7 / IK_F32_TOL 2e-3, relative to |dq|. Seen: float64
+#     JVP vs the exact derivative 3.4e-8 (the bias), central differences (step 1e-5) vs it
+#     2e-9; float32 JVP 9.5e-5, float32 differences (step 3e-3) 2e-4.
+#   Objective F: the smooth margins are solved to their tolerance (1e-10 in float64), so a
+#     central difference carries ~1e-10 / h of noise: step OBJ_STEP 1e-4 in float64 (seen
+#     7.6e-7 along u, 3.4e-10 along q; 3e-6 at step 1e-3, 8e-6 at 1e-5), OBJ_F64_TOL 1e-5
+#     (1 + |dF|). float32: step 3e-3, OBJ_F32_TOL 3e-3 (1 + |dF|) (seen 4.8e-4 along u,
+#     8e-5 along q), and the float32 gradient within OBJ_F32_VS_F64 1e-2 of the float64
+#     one, relative to its largest entry (seen 3.2e-4 for u, 2.7e-3 for q). J g_q = 0 (the
+#     q-gradient is pure self-motion) within the same tolerances (seen 4e-8 and 1e-4).
 
 FACE_F64_TOL, FACE_F32_TOL = 1e-9, 1e-5
 IK_MU2 = {np.float64: 1e-10, np.float32: 1e-6}
 IK_F64_TOL, IK_F32_TOL = 1e-7, 2e-3
 OBJ_F64_TOL, OBJ_F32_TOL, OBJ_F32_VS_F64 = 1e-5, 3e-3, 1e-2
 STEP = {np.float64: 1e-5, np.float32: 3e-3}
+OBJ_STEP = {np.float64: 1e-4, np.float32: 3e-3}
 
 
 def _x64(dtype):
@@ -405,7 +408,7 @@ def test_refine_objective_gradient_matches_central_differences(scene, near_misse
             dq = [rng.normal(size=x.shape) for x in qs]
             an_u = np.sum((gu * du).reshape(CHUNK, -1), axis=1)
             an_q = sum(np.sum((a * d).reshape(CHUNK, -1), axis=1) for a, d in zip(gq, dq))
-            h = STEP[dtype]
+            h = OBJ_STEP[dtype]
             F = lambda uu, qq: np.asarray(_evaluate(scene, cfg, wall, jnp.asarray(uu, dtype),
                                                     tuple(jnp.asarray(x, dtype) for x in qq))[0],
                                           np.float64)
