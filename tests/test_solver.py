@@ -1165,12 +1165,9 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
     ``backend="jax"``: the batch is split in host threads into parts of whole chunks, each
     problem in the chunk it has in one call (4 chunks of 16, the last one padded: one call of
     four chunks, or two parts of two); the split is recorded to show it happened.
-    ``backend="native"``: the C++ kernel splits the batch over its own threads; the thread
-    count reaches it only when the call is traced anew (see
-    test_native_smooth_margin_uses_the_requested_threads), so the traced program is dropped
-    before each count here."""
+    ``backend="native"``: the C++ kernel splits the batch over its own threads (that the
+    count reaches it: test_native_smooth_margin_uses_the_requested_threads)."""
     import jaxstab._batching as batching
-    import jaxstab._solver as solver
 
     p = random_grasp_problems(11, 4 * 16 - 5, 2, (7, 7), dtype=np.float32)
     splits = []
@@ -1184,8 +1181,6 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
     out = {}
     with _x64(np.float32):
         for t in counts:
-            if backend == "native":
-                solver._solve_flat_jit.clear_cache()
             out[t] = np.asarray(jaxstab.smooth_margin(
                 p, SMOOTH_T, options=SolverOptions(backend=backend, chunk_size=16, threads=t)))
     if backend == "jax":
@@ -1202,6 +1197,9 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
 
 
 def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
+    """SolverOptions.threads is left out of the options' identity; the native kernel's thread
+    count is compiled into its call, so every count must reach a call of its own (it once
+    reused the first call's program for every later count)."""
     import jaxstab._native as native
 
     p = random_grasp_problems(11, 59, 2, (7, 7), dtype=np.float32)
