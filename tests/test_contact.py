@@ -547,7 +547,11 @@ def test_torque_rows_and_offset_against_independent_reference(torque_problems, c
     assert np.all(tau >= kw["torque_lo"] + s * r - TORQUE_ROW_TOL * scale)
 
 
-@pytest.mark.parametrize("sides", [4, 6, 8, 16])
+# 8 sides (the default, compiled for the other tests) runs in the default suite; 4, 6 and 16
+# sides each compile a program of their own (about a minute each on two cores): `-m slow`.
+@pytest.mark.parametrize("sides", [pytest.param(4, marks=pytest.mark.slow),
+                                   pytest.param(6, marks=pytest.mark.slow), 8,
+                                   pytest.param(16, marks=pytest.mark.slow)])
 def test_pyramid_sides_against_independent_reference(torque_problems, sides):
     """The inscribed pyramid with ``sides`` faces: the solver against the independent
     (edge-written) reference in the documented orientation; that reference is bracketed by
