@@ -80,7 +80,8 @@ class GraspParams:
       grip: Shape ``(..., k, 3)``. Per arm, ``(a, b, roll)`` on its face (m, m, rad):
         the grip point ``centre + a u + b v`` and the roll about the normal
         (:meth:`~jaxstab.Face.grip_frames`). Not clipped to the face's rectangle or roll range
-        (``info.on_face`` says whether it lies in them). ``None``: ``(0, 0, mid-roll)``.
+        (``info.on_face`` says whether it lies in them; :meth:`clip_to_faces` clips).
+        ``None``: ``(0, 0, mid-roll)``.
       q: ``k`` arrays of shape ``(..., dof_i)``: the arms' postures, the warm starts of the
         IK (rad or m). The gradient with respect to ``q`` is the null-space (self-motion)
         part. ``None``: the middle of the joint limits, with more IK iterations.
@@ -321,7 +322,6 @@ def _face_checks(scene: Scene, grip):
 @functools.partial(jax.jit, static_argnames=("scene", "cfg"))
 def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operation):
     dt = grip.dtype
-    n = grip.shape[0]
     pose = None
     if object_twist is not None:
         po = jnp.asarray(scene.obj.pos, dt) + object_twist[:, :3]
