@@ -312,11 +312,11 @@ def test_torque_limit_checks(board):
     lo, hi = arm.torque_limits
     nan_hi = hi.copy()
     nan_hi[2] = np.nan
-    r = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(lo, nan_hi))
+    # NaN limits given to a robot are refused where they are given, naming the joints
     with pytest.raises(ValueError) as e:
-        scene.replace(arms=(r, scene.arms[1]))
+        jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(lo, nan_hi))
     msg = str(e.value)
-    assert msg.startswith("arms[0].torque_limits:") and "NaN" in msg
+    assert msg.startswith("torque_limits:") and "NaN" in msg
     assert arm.joint_names[2] in msg and "gives no torque limits" not in msg
     # A range that excludes zero torque (lo < hi < 0, or 0 < lo < hi) is legal but suspicious.
     for a, b in ((-5.0, -1.0), (1.0, 5.0)):
