@@ -33,6 +33,7 @@ from jaxstab import _batching
 from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab._scene import Candidates, Scene, problems_from_arrays
 from jaxstab._memory import accelerator_memory, default_chunk_size
+from jaxstab import _native
 from jaxstab._solver import (SolverOptions, Status, backend_of, certify_indices, chunk_size_of,
                              highs_answers, solve_margin)
 
@@ -92,8 +93,13 @@ class ScreenResult:
         return float(np.mean(self.stable)) if self.n else float("nan")
 
 
-@functools.partial(jax.jit, static_argnames=("options", "per_candidate"))
-def _margins_jit(arrays, external_wrench, limits, options, per_candidate):
+@functools.partial(jax.jit, static_argnames=("options", "per_candidate", "threads"))
+def _margins_jit(arrays, external_wrench, limits, options, per_candidate, threads=None):
+    # `threads` is a static argument of its own: SolverOptions leaves it out of its identity,
+    # and the native kernel compiles it into the call
+    if threads is not None:
+        options = dataclasses.replace(options if options is not None else SolverOptions(),
+                                      threads=threads)
     sol = solve_margin(problems_from_arrays(arrays, external_wrench, limits,
                                             per_candidate=per_candidate), options=options)
     return sol.margin, sol.status
@@ -109,7 +115,8 @@ def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     opts = options if options is not None else SolverOptions()
     wext = np.asarray(external_wrench)
     if backend_of(opts) == "native":   # the kernel splits the batch over the cores itself
-        return _margins_jit(arrays, wext, limits, options, per_candidate)
+        threads = _native.default_threads() if opts.threads is None else int(opts.threads)
+        return _margins_jit(arrays, wext, limits, options, per_candidate, threads=threads)
     q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]   # LPs per candidate
     chunk = chunk_size_of(opts)
     unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks
