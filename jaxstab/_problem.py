@@ -152,8 +152,16 @@ def check_values(problem: GraspProblem) -> None:
     on_device = not under_trace() and jax.default_backend() != "cpu"
     for name, _, _ in _FIELDS:
         v = getattr(problem, name)
-        if v is None or not _is_concrete(v):
+        if v is None:
             continue
+        if not _is_concrete(v):
+            # Differentiated eagerly (jax.grad without jit), the values behind the tracer are
+            # known: check them too, so that NaN input raises instead of giving silent zero
+            # gradients. Inside jit they are not: the solver's status code reports them.
+            try:
+                v = jax.core.concrete_or_error(np.asarray, v, name)
+            except jax.errors.ConcretizationTypeError:
+                continue
         dt = np.dtype(getattr(v, "dtype", np.asarray(v).dtype))
         if not (np.issubdtype(dt, np.floating) or np.issubdtype(dt, np.integer)):
             raise ValueError(f"{name}: expected a real floating-point array, got dtype {dt}")

@@ -849,6 +849,19 @@ def test_nonfinite_message_says_what_the_field_is(name):
         assert "finite wrench" in str(err.value)
 
 
+def test_nonfinite_input_raises_under_eager_grad():
+    """Differentiated without jit, NaN input raises like an eager call (no silent zero
+    gradient); inside jit it gives INVALID_INPUT and a finite, zero gradient."""
+    p = _small()
+    w = np.array(p.external_wrench)
+    w[1, 0] = np.nan
+    f = lambda x: solve_margin(dataclasses.replace(p, external_wrench=x)).margin.sum()
+    with pytest.raises(ValueError, match="external_wrench"):
+        jax.grad(f)(jnp.asarray(w))
+    g = jax.jit(jax.grad(f))(jnp.asarray(w))
+    assert np.all(np.isfinite(np.asarray(g))) and np.all(np.asarray(g)[1] == 0)
+
+
 @pytest.mark.parametrize("lo,hi", [("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")])
 def test_lo_above_hi_raises(lo, hi):
     p = _small()
