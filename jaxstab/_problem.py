@@ -17,6 +17,7 @@ import dataclasses
 from typing import Optional
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 
@@ -159,7 +160,7 @@ def check_values(problem: GraspProblem) -> None:
             # known: check them too, so that NaN input raises instead of giving silent zero
             # gradients. Inside jit they are not: the solver's status code reports them.
             try:
-                v = jax.core.concrete_or_error(np.asarray, v, name)
+                v = jax.extend.core.concrete_or_error(np.asarray, v, name)
             except jax.errors.ConcretizationTypeError:
                 continue
         dt = np.dtype(getattr(v, "dtype", np.asarray(v).dtype))
