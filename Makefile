@@ -34,9 +34,10 @@ test: $(VENV)/.test
 	$(PY) tools/run_test_modules.py --jobs $(TEST_JOBS) $(TEST_MODULES)
 
 # The native kernel under AddressSanitizer and UndefinedBehaviorSanitizer: a fuzz driver of the
-# kernel alone (csrc/fuzz_main.cc), then the robustness and native test modules against a
-# sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB, the sanitizer runtimes
-# preloaded into Python). Any report aborts the run.
+# kernel alone (csrc/fuzz_main.cc), then the native test module and the grasp-LP and screen
+# fuzz tests of the robustness suite (the tests that reach the kernel; the contact solver is
+# JAX only) against a sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB, the
+# sanitizer runtimes preloaded into Python). Any report aborts the run.
 CXX ?= g++
 SAN_DIR := build/sanitize
 SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
@@ -49,7 +50,8 @@ test-sanitize: $(VENV)/.test
 		csrc/margin_lp.cc csrc/ffi.cc -o $(SAN_DIR)/libjaxstab_native.so
 	LD_PRELOAD="$$($(CXX) -print-file-name=libasan.so) $$($(CXX) -print-file-name=libubsan.so)" \
 		ASAN_OPTIONS=detect_leaks=0 JAXSTAB_NATIVE_LIB=$(CURDIR)/$(SAN_DIR)/libjaxstab_native.so \
-		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py
+		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py \
+		-k "not contact and not determinism and not rigid_motion"
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench
