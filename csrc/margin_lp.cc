@@ -213,17 +213,20 @@ double Workspace::Rhs(int j) const {
   return j < p ? hu[j] : hl[j - p];
 }
 
-double Workspace::SlackMargin() {
+// bz = B z, and the smallest normalized slack min(1, hu - B z, hl + B z) at z.
+double Workspace::MinSlack(const double* z) {
   std::fill(bz.begin(), bz.end(), 0.0);
   for (int a = 0; a < d; ++a) {
-    const double xa = x[a];
+    const double za = z[a];
     const double* ba = B.data() + (a * p);
-    for (int i = 0; i < p; ++i) bz[i] += ba[i] * xa;
+    for (int i = 0; i < p; ++i) bz[i] += ba[i] * za;
   }
   double s = 1.0;
   for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz[i], hl[i] + bz[i]));
   return s;
 }
+
+double Workspace::SlackMargin() { return MinSlack(x.data()); }
 
 // Binv = inverse of the basis rows' matrix, by Gauss-Jordan elimination with partial
 // pivoting; then x = Binv b (the vertex, recomputed from its rows). False if singular.
@@ -526,14 +529,7 @@ void Workspace::Solve(const LpConfig& cfg) {
 // The soft minimum f(z) = gmin - T log sum_j exp(-(g_j - gmin) / T) of the normalized slacks
 // g (upper, lower rows and the cap 1) at z; its weights e_j / sum into wu, wl.
 double Workspace::SoftMin(const double* z, double temperature, double* wu_out, double* wl_out) {
-  std::fill(bz.begin(), bz.end(), 0.0);
-  for (int a = 0; a < d; ++a) {
-    const double za = z[a];
-    const double* ba = B.data() + (a * p);
-    for (int i = 0; i < p; ++i) bz[i] += ba[i] * za;
-  }
-  double gmin = 1.0;
-  for (int i = 0; i < p; ++i) gmin = std::min(gmin, std::min(hu[i] - bz[i], hl[i] + bz[i]));
+  const double gmin = MinSlack(z);   // (leaves B z in bz)
   double sum = std::exp(-(1.0 - gmin) / temperature);
   for (int i = 0; i < p; ++i) {
     wu_out[i] = std::exp(-(hu[i] - bz[i] - gmin) / temperature);

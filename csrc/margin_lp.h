@@ -143,6 +143,7 @@ struct Workspace {
   double Rhs(int j) const;
   double RowNorm(int j) const;
   double SlackMargin();
+  double MinSlack(const double* z);
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
 
