@@ -31,7 +31,9 @@ Two backends share this API:
 
 A ``Robot`` is immutable and is registered as a pytree *with no array leaves*: every number is a
 compile-time constant folded into the traced code. It can be closed over or passed through
-``jit`` (each distinct ``Robot`` object compiles once); it cannot be vmapped over.
+``jit``; it cannot be vmapped over. Robots compare and hash by their contents (the MuJoCo model,
+the tool, the base, the limits, the backend: :func:`jaxstab._fingerprint.fingerprint`), so two
+robots loaded from the same file share compiled programs, and a moved one never reuses another's.
 """
 
 from __future__ import annotations
@@ -41,12 +43,14 @@ import importlib.resources
 import math
 import os
 import xml.etree.ElementTree as ET
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import Any, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from jaxstab._fingerprint import fingerprint
 
 Array = jax.Array
 Pose = Tuple[Any, Any]
@@ -323,7 +327,8 @@ class Robot:
 
   Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
   robot. Registered as a pytree with no leaves (all data static), so it may be passed to or
-  closed over by ``jit``; one compilation per robot object.
+  closed over by ``jit``. Equality and hash follow the contents (two loads of one file are
+  equal), so ``jit`` compiles once per distinct robot, not per object.
 
   Attributes:
     dof: Number of joints on the path root -> tool (hinge or slide).
@@ -575,11 +580,35 @@ class Robot:
   def _replace(self, **kw) -> "Robot":
     new = object.__new__(type(self))
     for k, v in self.__dict__.items():
-      object.__setattr__(new, k, v)
+      if k != "_digest":
+        object.__setattr__(new, k, v)
     object.__setattr__(new, "_mjx_cache", {})
     for k, v in kw.items():
       object.__setattr__(new, k, v)
     return new
+
+  def _fingerprint(self) -> bytes:
+    """SHA-256 digest of the robot's contents: the MuJoCo model (its binary form) and every
+    derived field (path, tool frame, base, limits, backend); computed once."""
+    d = self.__dict__.get("_digest")
+    if d is None:
+      m = self._model
+      buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+      mujoco.mj_saveModel(m, None, buf)
+      rest = {k: v for k, v in self.__dict__.items() if k not in ("_model", "_mjx_cache")}
+      d = fingerprint(buf.tobytes(), rest)
+      object.__setattr__(self, "_digest", d)
+    return d
+
+  def __eq__(self, other) -> bool:
+    if self is other:
+      return True
+    if type(other) is not type(self):
+      return NotImplemented
+    return self._fingerprint() == other._fingerprint()
+
+  def __hash__(self) -> int:
+    return hash(self._fingerprint())
 
   def __repr__(self) -> str:
     return (

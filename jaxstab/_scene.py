@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import types
 import warnings
 from typing import Optional, Sequence
 
@@ -33,8 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab._batching import under_trace
+from jaxstab._fingerprint import ValueEquality, fingerprint
 from jaxstab._ik import solve_ik
-from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
+from jaxstab._operations import ConicOperation, check_operation
 from jaxstab._problem import GraspProblem
 
 Array = jax.Array
@@ -43,14 +45,22 @@ Array = jax.Array
 # ------------------------------------------------------------------------------ validation
 
 def _arr(name: str, value, shape: tuple) -> np.ndarray:
+    """A read-only float64 copy of ``value``, checked for its shape and finite values."""
     try:
-        a = np.asarray(value, dtype=np.float64)
+        a = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{name}: expected a real array of shape {shape}, got {value!r}") from None
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
+    return _read_only(a)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a`` marked read-only: the scene's parts are values (hashed by their contents), so
+    their arrays may not change in place."""
+    a.setflags(write=False)
     return a
 
 
@@ -95,8 +105,10 @@ _ROLL_BOUND = 2 * math.pi + 1e-9
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Face:
+class Face(ValueEquality):
     """A graspable rectangle on the object, object frame.
+
+    Immutable (read-only arrays); equal faces (same contents) compare and hash equal.
 
     Attributes:
       centre: Shape ``(3,)``. Centre of the rectangle (m).
@@ -128,8 +140,8 @@ class Face:
         u = u - (u @ n) * n
         if np.linalg.norm(u) < 1e-9:
             raise ValueError("u: expected an in-plane axis not parallel to normal")
-        object.__setattr__(self, "normal", n)
-        object.__setattr__(self, "u", u / np.linalg.norm(u))
+        object.__setattr__(self, "normal", _read_only(n))
+        object.__setattr__(self, "u", _read_only(u / np.linalg.norm(u)))
         hs = _arr("half_size", self.half_size, (2,))
         if np.any(hs < 0):
             raise ValueError(f"half_size: expected values >= 0, got {hs.tolist()}")
@@ -176,8 +188,10 @@ class Face:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class Grip:
+class Grip(ValueEquality):
     """A parallel-plate grip's wrench box in its own frame (both signs of every component).
+
+    Immutable (read-only arrays); equal grips compare and hash equal.
 
     Attributes:
       force_max: Shape ``(3,)``. Largest force along the grip's x, y, z axes (N), ``>= 0``.
@@ -201,8 +215,10 @@ class Grip:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HeldObject:
+class HeldObject(ValueEquality):
     """The held object: pose, inertia and graspable faces.
+
+    Immutable (read-only arrays); equal objects compare and hash equal.
 
     Attributes:
       pos: Shape ``(3,)``. World position of the object frame (m).
@@ -333,6 +349,16 @@ def _check_torque_limits(i: int, arm) -> None:
 class Scene:
     """Arms, a held object, one grip per arm, and gravity.
 
+    A scene is a value: immutable (assigning an attribute raises
+    ``dataclasses.FrozenInstanceError``; :meth:`replace` returns a changed, validated copy),
+    and equal to any scene with the same contents, with the hash of those contents (the
+    robots' models, tools and bases, the object and its faces, the grips, gravity, the IK
+    options and the default operation; a fingerprint computed once, at construction). The
+    compiled programs that take a scene as a static argument (:func:`jaxstab.grasp_margin`,
+    :func:`jaxstab.refine`, the kinematics and LP assembly of :meth:`candidate_arrays`) are
+    therefore keyed by its contents: equal scenes share a program, and a changed scene never
+    reuses the program of another.
+
     Args:
       arms: The robots (:class:`~jaxstab.Robot`), arm ``i`` holding grip ``i``.
       obj: The :class:`HeldObject`.
@@ -342,8 +368,8 @@ class Scene:
         ``Robot.with_base``.
       gravity: Whether gravity acts (arms' gravity torques and the object's weight).
       gravity_vector: Shape ``(3,)``, world frame (m/s^2). Should match the robots' models.
-      ik_options: Keyword arguments for :func:`jaxstab._ik.solve_ik` (``iterations``,
-        ``restarts``, ``tol``, ...).
+      ik_options: Keyword arguments of the batched IK (``iterations``, ``restarts``, ``tol``,
+        ...); kept as a read-only mapping.
       operation: Optional default operation, returned by :meth:`default_operation`.
 
     Raises:
@@ -379,20 +405,54 @@ class Scene:
             if not 0 <= f < len(obj.faces):
                 raise ValueError(
                     f"arm_faces[{i}]: expected a face index in [0, {len(obj.faces)}), got {f}")
-        self.arms = arms
-        self.obj = obj
-        self.grips = grips
-        self.arm_faces = arm_faces
-        self.gravity = bool(gravity)
-        self.gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
-        self.ik_options = dict(ik_options or {})
+        if ik_options is not None and not hasattr(ik_options, "items"):
+            raise ValueError(f"ik_options: expected a mapping of keyword arguments, got "
+                             f"{type(ik_options).__name__}")
+        ik_options = types.MappingProxyType(dict(ik_options or {}))
         if operation is not None:
             check_operation(operation)
-        self._operation = operation
         for i, a in enumerate(arms):   # fail early on robots without torque limits
             _check_torque_limits(i, a)
-        self._kin_jit = jax.jit(self._kinematics_impl)
-        self._asm_jit = jax.jit(self._assemble_impl)
+        gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
+        try:
+            digest = fingerprint("Scene", arms, obj, grips, arm_faces, bool(gravity),
+                                 gravity_vector, dict(ik_options), operation)
+        except TypeError as e:
+            raise ValueError(f"Scene: expected concrete (host) values in every argument: {e}") \
+                from None
+        for name, value in (("arms", arms), ("obj", obj), ("grips", grips),
+                            ("arm_faces", arm_faces), ("gravity", bool(gravity)),
+                            ("gravity_vector", gravity_vector), ("ik_options", ik_options),
+                            ("_operation", operation), ("_digest", digest)):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name, value):
+        raise dataclasses.FrozenInstanceError(
+            f"Scene is immutable: cannot assign {name!r}; use scene.replace({name}=...) for a "
+            f"changed copy")
+
+    def __delattr__(self, name):
+        raise dataclasses.FrozenInstanceError(f"Scene is immutable: cannot delete {name!r}")
+
+    def __reduce__(self):
+        # pickling: the read-only view of the IK options travels as a dict
+        state = dict(self.__dict__, ik_options=dict(self.ik_options))
+        return _scene_from_state, (state,)
+
+    def __eq__(self, other) -> bool:
+        if self is other:
+            return True
+        if not isinstance(other, Scene):
+            return NotImplemented
+        return self._digest == other._digest
+
+    def __hash__(self) -> int:
+        return hash(self._digest)
+
+    def __repr__(self) -> str:
+        return (f"Scene(k={self.k}, dof={[a.dof for a in self.arms]}, "
+                f"tools={[a.tool for a in self.arms]}, arm_faces={list(self.arm_faces)}, "
+                f"gravity={self.gravity}, digest={self._digest.hex()[:12]})")
 
     # ------------------------------------------------------------------ basic data
 
@@ -407,10 +467,22 @@ class Scene:
         return sum(a.dof for a in self.arms)
 
     def replace(self, **changes) -> "Scene":
-        """A copy with some constructor arguments changed (``gravity=False``, ``grips=...``)."""
+        """A new scene with some constructor arguments changed (``gravity=False``,
+        ``grips=...``, ``operation=...``), validated as the constructor validates.
+
+        ``base_poses`` moves the scene's arms further (``Robot.with_base`` composes).
+
+        Raises:
+          ValueError: a name that is no constructor argument, or a changed value the
+            constructor refuses.
+        """
         kw = dict(arms=self.arms, obj=self.obj, grips=self.grips, arm_faces=self.arm_faces,
                   gravity=self.gravity, gravity_vector=self.gravity_vector,
-                  ik_options=self.ik_options, operation=self._operation)
+                  ik_options=dict(self.ik_options), operation=self._operation)
+        unknown = sorted(set(changes) - set(kw) - {"base_poses"})
+        if unknown:
+            raise ValueError(f"replace: unknown scene arguments {unknown}; expected some of "
+                             f"{sorted(kw) + ['base_poses']}")
         kw.update(changes)
         return Scene(**kw)
 
@@ -589,6 +661,15 @@ class Scene:
             offs.append(grav)
         return (jnp.concatenate(blocks_g, axis=-1), jnp.concatenate(rows_jt, axis=-2),
                 jnp.concatenate(offs, axis=-1))
+
+    def _kin_jit(self, q):
+        """:meth:`_kinematics_impl`, compiled once per distinct scene (by contents)."""
+        return _kinematics_jit(self, q)
+
+    def _asm_jit(self, kin, grip_pos, grip_rot):
+        """:meth:`_assemble_impl` with the scene's reference point, compiled once per distinct
+        scene (by contents)."""
+        return _assemble_jit(self, kin, grip_pos, grip_rot)
 
     def kinematics(self, candidates: Candidates):
         """Jitted kinematics of every arm: a tuple of ``(J_i (n, 6, dof_i), g_i (n, dof_i))``."""
@@ -824,6 +905,25 @@ class Scene:
         if n_primitives is not None and isinstance(op, ConicOperation):
             op = op.with_primitives(n_primitives)
         return op
+
+
+def _scene_from_state(state: dict) -> Scene:
+    scene = object.__new__(Scene)
+    for name, value in state.items():
+        if name == "ik_options":
+            value = types.MappingProxyType(dict(value))
+        object.__setattr__(scene, name, value)
+    return scene
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _kinematics_jit(scene: Scene, q):
+    return scene._kinematics_impl(q)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _assemble_jit(scene: Scene, kin, grip_pos, grip_rot):
+    return scene._assemble_impl(kin, grip_pos, grip_rot)
 
 
 # ------------------------------------------------------------------------------ scene check

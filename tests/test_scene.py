@@ -1,7 +1,9 @@
 """Scenes: IK accuracy, LP data checked against MuJoCo C and hand-written statics, gravity,
-a closed-form case, bad inputs."""
+a closed-form case, bad inputs, scenes as immutable values keyed by their contents."""
 
+import dataclasses
 import math
+import pickle
 import warnings
 
 import jax
@@ -398,3 +400,89 @@ def test_check_reach_gravity_and_torque_sources(board):
         scene.check(n=0)
     with pytest.raises(ValueError, match="torque_sources: expected 2 labels"):
         scene.check(n=4, torque_sources=("a",))
+
+
+# ------------------------------------------------------------------------------ scene as a value
+
+def _highs_min_margin(scene, cands, op):
+    """Reference: HiGHS margins (float64) of every primitive and the apex, smallest per
+    candidate: what ``grasp_margin`` and ``screen`` answer, from an independent solver."""
+    prim = highs_margin(scene.grasp_problems(cands, op)).margin          # (n, P)
+    apex = highs_margin(scene.apex_problems(cands)).margin               # (n,)
+    return np.minimum(np.min(prim, axis=1), apex)
+
+
+def test_scene_is_immutable(board):
+    scene, _ = board
+    with pytest.raises(dataclasses.FrozenInstanceError, match=r"immutable.*replace\(gravity"):
+        scene.gravity = False
+    with pytest.raises(AttributeError, match="immutable"):
+        scene.grips = scene.grips[::-1]
+    with pytest.raises(AttributeError, match="immutable"):
+        del scene.obj
+    with pytest.raises(AttributeError):
+        scene.obj.mass = 3.0                      # the parts are frozen too
+    with pytest.raises(ValueError, match="read-only"):
+        scene.obj.pos[0] = 1.0                    # and so are their arrays
+    with pytest.raises(ValueError, match="read-only"):
+        scene.gravity_vector[2] = 0.0
+    with pytest.raises(TypeError):
+        scene.ik_options["tol"] = 1e-3
+    # replace validates as the constructor does, and names an unknown argument
+    with pytest.raises(ValueError, match="gravity_vector"):
+        scene.replace(gravity_vector=[0.0, 0.0])
+    with pytest.raises(ValueError, match="unknown scene arguments.*'gravty'"):
+        scene.replace(gravty=False)
+    assert scene.gravity and scene.replace(gravity=False).gravity is False
+
+
+def test_changed_scene_never_reuses_a_compiled_program(board):
+    # The stale-program bug: a scene passed to jit as a static argument by identity, changed
+    # after a first call, silently kept the program compiled for its old contents (here the
+    # gravity-on margins). Now scenes are keyed by contents: every call below is checked
+    # against HiGHS on a scene built afresh.
+    scene, c = board
+    sub = c[:6]
+    op = scene.default_operation()
+    params = jaxstab.GraspParams.from_candidates(scene, sub)
+    on = np.asarray(jaxstab.grasp_margin(scene, params, op), np.float64)   # compiled: gravity on
+    on_screen = jaxstab.screen(scene, sub, op, progress=False).margin
+    off_scene = scene.replace(gravity=False)
+    off = np.asarray(jaxstab.grasp_margin(off_scene, params, op), np.float64)
+    off_screen = jaxstab.screen(off_scene, sub, op, progress=False).margin
+    want_on = _highs_min_margin(scene, sub, op)
+    want_off = _highs_min_margin(dual_arm_board(gravity=False), sub, op)
+    # float32 LP data and solver against float64 HiGHS; grasp_margin re-projects the grips by
+    # 10 warm-started IK steps from postures already on them (a change far below this)
+    tol = 2e-4
+    np.testing.assert_allclose(on, want_on, atol=tol)
+    np.testing.assert_allclose(on_screen, want_on, atol=tol)
+    np.testing.assert_allclose(off, want_off, atol=tol)
+    np.testing.assert_allclose(off_screen, want_off, atol=tol)
+    assert np.min(np.abs(want_off - want_on)) > 10 * tol   # gravity matters for every one
+
+
+def test_equal_scenes_are_equal_values(board):
+    scene, c = board
+    a, b = dual_arm_board(), dual_arm_board()      # robots loaded twice, parts built twice
+    assert a is not b and a.arms[0] is not b.arms[0]
+    assert a == b and hash(a) == hash(b)
+    assert a == scene and a.replace() == a and pickle.loads(pickle.dumps(a)) == a
+    assert a.obj == b.obj and a.grips[0] == b.grips[0] and a.arms[0] == b.arms[0]
+    assert a.arms[0] != a.arms[1]                  # same model, other tool
+    changed = [a.replace(gravity=False), a.replace(gravity_vector=[0.0, 0.0, -9.8]),
+               a.replace(arm_faces=(1, 0)), a.replace(ik_options={"iterations": 7}),
+               a.replace(grips=Grip(force_max=[35.0, 70.0, 35.0], torque_max=[1.5, 1.0, 1.4])),
+               a.replace(base_poses=(([0.0, 0.0, 1e-3], np.eye(3)), None)),
+               a.replace(operation=a.default_operation(4)),
+               dual_arm_board(mass=2.5 + 1e-9)]
+    for s in changed:
+        assert s != a and hash(s) != hash(a)
+    # equal scenes share their compiled programs: the second scene compiles nothing
+    from jaxstab import _scene
+    sub = c[:4]
+    a.kinematics(sub)
+    before = _scene._kinematics_jit._cache_size()
+    kb = b.kinematics(sub)
+    assert _scene._kinematics_jit._cache_size() == before
+    np.testing.assert_array_equal(np.asarray(kb[0][0]), np.asarray(scene.kinematics(sub)[0][0]))
