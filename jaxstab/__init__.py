@@ -14,6 +14,7 @@ from jaxstab._screen import ScreenResult, screen
 from jaxstab import scenes
 from jaxstab._refine import RefineResult, refine
 from jaxstab._grasp_margin import GraspMarginInfo, GraspParams, grasp_margin
+from jaxstab._scenefile import SceneFileError, load_scene
 
 __version__ = "0.1.0"
 
@@ -34,9 +35,12 @@ __all__ = [
     "Grip",
     "HeldObject",
     "SceneReport",
+    "load_scene",
+    "SceneFileError",
     "screen",
     "ScreenResult",
     "scenes",
+    "testing",
     "refine",
     "RefineResult",
     "grasp_margin",

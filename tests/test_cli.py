@@ -19,7 +19,8 @@ import pytest
 
 import jaxstab
 from jaxstab import _cli, _plots
-from jaxstab._scenefile import SceneFileError, default_scene_path, load_scene
+from jaxstab import SceneFileError, load_scene
+from jaxstab._scenefile import default_scene_path
 from jaxstab.scenes import dual_arm_board
 
 ASSETS = os.path.dirname(default_scene_path())
@@ -266,6 +267,9 @@ def test_every_documented_scene_key_is_loaded(scene_dir):
     documented = _documented_keys()
     assert len(documented) > 30 and documented <= written, documented - written
     assert documented <= _scenefile._ALL_KEYS   # the loader knows every documented key
+    # the public names are the loader's own (the private import keeps working)
+    assert _scenefile.load_scene is jaxstab.load_scene
+    assert _scenefile.SceneFileError is jaxstab.SceneFileError
     (scene_dir / "every.toml").write_text(EVERY_KEY)
     scene, ops = load_scene(scene_dir / "every.toml")
     ref, _ = load_scene(default_scene_path())
