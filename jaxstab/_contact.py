@@ -571,6 +571,18 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
       envelope-theorem derivative at the optimal primal-dual solution.
 
+    What a status guarantees, in either dtype: ``margin`` is always the margin that the
+    returned ``forces`` and ``wrenches`` attain (they balance the load up to round-off), so it
+    is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
+    upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
+    the dual equations exactly (up to round-off): the margin is then within that tolerance
+    below the exact one. Any other status gives the lower bound only. On the 10,000 problems
+    of ``benchmarks/contacts.py`` (8 contacts, 2 grips) float32 ends 98.7% ``CONVERGED``
+    (the rest ``MAX_ITERATIONS``, a few ``NUMERICAL_ERROR``) and float64 99.7%; the solver's
+    Newton directions lose accuracy below a duality gap of about the square root of the
+    dtype's epsilon, so a ``tolerance`` much below ``1e-4`` in float32 (``1e-8`` in float64)
+    leaves more problems uncertified (``certify=True`` re-solves them).
+
     Raises:
       ValueError: called eagerly on wrong shapes, non-finite values, non-unit normals,
         negative friction or ``max_normal_force``, ``lo > hi``, an unknown ``cone`` (the

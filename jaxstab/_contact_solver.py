@@ -29,6 +29,13 @@ Cholesky factor and forms the 6x6 Schur complement on the balance multipliers pl
 for ``s``. Every per-contact quantity is a ``(c, B)`` array (contacts on the leading axis,
 batch last) and every 3x3 or 6x6 operation is unrolled, so XLA fuses each iteration into a
 few elementwise loops and no LAPACK call is made per problem.
+
+**Certificate.** A problem is converged when two bounds meet, neither of which trusts the
+iterate's residuals: below, the margin ``lo`` that balanced forces attain (each iterate's
+forces, corrected to balance the load exactly, :func:`balanced_point`); above, the weak-duality
+bound ``hi`` of a dual point completed from balance multipliers alone (:func:`dual_bound`).
+The best of each over the iterations is kept, so an iterate spoiled by round-off late in the
+iterations cannot spoil the answer; the returned margin is ``lo``.
 """
 
 from __future__ import annotations
@@ -156,6 +163,25 @@ def _half_width(lo, hi):
     mag = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
     gmax = jnp.max(r, axis=0, keepdims=True)
     return jnp.maximum(r, 1e-6 * jnp.maximum(mag, gmax) + 1e3 * jnp.finfo(r.dtype).tiny)
+
+
+# Iterations without progress of the certificate after which a problem stops.
+STALE_ITERATIONS = 5
+
+
+def _precision_settings(dtype):
+    """``(step_fraction, near_gap, refinements)`` of the iteration in ``dtype``.
+
+    Near the end the Newton directions lose accuracy as the cone scalings grow
+    ill-conditioned, from a relative duality gap of about the square root of the dtype's
+    epsilon on (2e-4 in float32, 1e-8 in float64). Once the gap is below ``near_gap`` (100
+    times that), each step goes ``step_fraction`` = 0.8 of the way to the cones' boundaries
+    (0.99 before), which keeps the iterates centred enough for the last digits; float32 also
+    refines each Newton solve twice. Measured on the 10,000 problems of
+    ``benchmarks/contacts.py`` (benchmarks/RESULTS.md, Contacts).
+    """
+    near_gap = 100.0 * math.sqrt(float(jnp.finfo(dtype).eps))
+    return 0.8, near_gap, (1 if dtype == jnp.float64 else 2)
 
 
 # The entries of the normalized data that the iterations read (`ipm_start`, `ipm_run`).
@@ -467,7 +493,7 @@ def _config(mp, h):
     return dtype, tiny, floor_rel, lp_keys, has_soc, nu
 
 
-def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
+def ipm(nd, cone, sides, max_iterations, tol, refine=None, compact_after=None):
     """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
 
     The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
@@ -489,7 +515,7 @@ def ipm(nd, cone, sides, max_iterations, tol, refine=1, compact_after=None):
     return ipm_result(nd, cone, sides, tol, st)
 
 
-def ipm_start(nd, cone, sides, max_iterations, tol, refine=1):
+def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     """The starting state of the iteration on the batch ``nd`` (a dict of ``(..., B)`` arrays).
 
     The start is strictly primal feasible: the least-norm balanced force, with ``s`` one below
@@ -528,17 +554,20 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=1):
         lam0["soc"] = [jnp.full((c, B), lam_scale, dtype), zc, zc]
     y0 = jnp.zeros((6, B), dtype)
 
-    residuals, converged, merit_of, _ = _kernels(nd, cone, sides, max_iterations, tol, refine)
-    rx0, ry0, rz0 = residuals(x0, y0, z0, lam0)
     st0 = dict(x=x0, y=y0, z=z0, lam=lam0, done=inconsistent, bad=jnp.zeros((B,), bool),
-               iters=jnp.zeros((B,), jnp.int32),
-               conv=converged(x0, rx0, ry0, rz0, z0, lam0), inconsistent=inconsistent)
-    st0["best"] = dict(x=x0, y=y0, lam=lam0, conv=st0["conv"])
-    st0["best_merit"] = merit_of(x0, rx0, ry0, rz0, z0, lam0)
+               iters=jnp.zeros((B,), jnp.int32), inconsistent=inconsistent, L0=L0,
+               stale=jnp.zeros((B,), jnp.int32))
+    # the certificate: the best balanced forces and their margin `lo` (attained), and the
+    # smallest upper bound `hi` that a dual point has proved, with that dual point
+    xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
+    st0["lo"], st0["hi"] = lo, dual_bound(mp, y0, lam0)
+    st0["best"] = dict(x=xb, y=y0, lam=lam0)
+    st0["conv"] = certified(st0["lo"], st0["hi"], tol) & ~inconsistent
+    st0["done"] = st0["done"] | st0["conv"]
     return st0
 
 
-def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, refine=1):
+def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, refine=None):
     """Iterates the state ``st`` of the batch ``nd``.
 
     With ``leave=None`` every problem is iterated until it stops (converged, stalled, or at
@@ -552,9 +581,9 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     running = lambda st: ~st["done"]
     if leave is None:
         return _batching.iterate_shrinking(
-            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[3], running, nd, st,
+            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[1], running, nd, st,
             first=first)
-    step = _kernels(nd, cone, sides, max_iterations, tol, refine)[3]
+    step = _kernels(nd, cone, sides, max_iterations, tol, refine)[1]
 
     def cond(carry):
         st, k = carry
@@ -572,19 +601,109 @@ def ipm_result(nd, cone, sides, tol, st):
     _, _, _, lp_keys, has_soc, _ = _config(mp, h)
     inconsistent = st["inconsistent"]
     best = st["best"]
-    x = best["x"]
-    s_primal = primal_margin(mp, h, x, has_soc, lp_keys)
-    # honest certificate: the margin that the returned forces attain must match the iterate's
-    # s (large internal forces, e.g. a fully braced object, can drift in float32)
-    honest = jnp.abs(x["s"] - s_primal) <= 10 * tol * (1.0 + jnp.abs(s_primal))
-    conv = best["conv"] & honest
-    return (x, best["y"], best["lam"], s_primal, conv & ~inconsistent, st["bad"] & ~conv,
-            st["iters"], inconsistent)
+    conv = st["conv"] & ~inconsistent
+    return (best["x"], best["y"], best["lam"], st["lo"], conv, st["bad"] & ~conv, st["iters"],
+            inconsistent)
 
 
-def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
+def certified(lo, hi, tol):
+    """Whether the bounds ``lo <= margin <= hi`` pin the margin to ``tol * (1 + |lo|)``."""
+    return hi - lo <= tol * (1.0 + jnp.abs(lo))
+
+
+def balanced_point(mp, h, L0, x, has_soc, lp_keys):
+    """``(x', lo)``: the forces of ``x`` corrected to balance the load exactly (up to
+    round-off: the least-norm correction ``A_b' (A_b A_b')^-1 (b - A x)``, ``L0`` the Cholesky
+    factor of ``A_b A_b'``), with ``s`` set to the margin ``lo`` that they attain
+    (:func:`primal_margin`). ``(x', lo)`` is a feasible point, so ``lo`` is a lower bound of
+    the margin whatever the quality of the iterate."""
+    r = mp.b - mp.A(x)
+    d = jnp.stack(_bwd(L0, _fwd(L0, [r[i] for i in range(6)])))
+    dx = mp.AT(d)
+    xn = x["n"] + x["s"] + dx["n"]
+    out = dict(x, n=xn, u1=x["u1"] + dx["u1"], u2=x["u2"] + dx["u2"])
+    if mp.grips:
+        out["w"] = x["w"] + dx["w"]
+    out["s"] = jnp.zeros_like(x["s"])
+    lo = primal_margin(mp, h, out, has_soc, lp_keys)
+    out["n"] = xn - lo
+    out["s"] = lo
+    return out, lo
+
+
+def multipliers_of(mp, L0, lam):
+    """The balance multipliers that fit the cone multipliers ``lam`` best (least squares)."""
+    if mp.cone == "exact":
+        t = [lam["soc"][0], lam["soc"][1], lam["soc"][2]]
+    else:
+        lp = lam["pyr"]
+        t = [mp.cp * _sum0(lp), -_sum0(mp.cj * lp), -_sum0(mp.sj * lp)]
+    if mp.fmax:
+        t[0] = t[0] - lam["fmax"]
+    Ac = mp.Ac
+    rhs = [_sum0(Ac[r][0] * t[0] + Ac[r][1] * t[1] + Ac[r][2] * t[2]) for r in range(6)]
+    if mp.grips:
+        tw = -(lam["bu"] - lam["bl"]) / mp.nd["sig_w"]
+        if mp.torques:
+            tw = tw - _sum0(mp.nd["K"] * (lam["tu"] - lam["tl"])[:, None, :])
+        rhs = [rhs[r] + _sum0(mp.nd["Aw"][r] * tw) for r in range(6)]
+    return jnp.stack(_bwd(L0, _fwd(L0, rhs)))
+
+
+def dual_bound(mp, y, lam):
+    """An upper bound of the margin from the balance multipliers ``y`` alone, ``(B,)``.
+
+    Weak duality: for ``(y, lam)`` with ``A' y + G' lam = e_s`` and ``lam`` in the dual cone,
+    every feasible point has ``s <= b' y + h' lam``. Given ``y``, the other multipliers are
+    *completed* so that the dual equations hold exactly, each as small as they may be: a
+    contact's cone multiplier is ``A_i' y`` (it must lie in the cone, else -- or, with a
+    ``max_normal_force`` row, that row's multiplier makes up the difference), a grip row's
+    is the part of ``-sigma A_w' y`` of its sign (the torque rows keep the iterate's
+    multipliers, clipped at zero), and the ``s <= 1`` row takes the rest of the ``s``
+    equation (if the rest is negative, the whole dual point is scaled down instead). The bound
+    is ``+inf`` where no completion exists (a contact's ``A_i' y`` outside its cone) and never
+    above 1 (``y = 0`` proves ``s <= 1``). It holds for any ``y``: the iterate's residuals
+    never enter, so the certificate does not degrade with the Newton directions.
+    """
+    nd, Ac = mp.nd, mp.Ac
+    a = [_add([Ac[r][j] * y[r] for r in range(6)]) for j in range(3)]  # A_i' y, (c, B) each
+    if mp.cone == "exact":
+        need = _safe_norm(a[1], a[2])
+    else:
+        # the pyramid's dual cone: cos(pi/p) times the gauge of -(a1, a2) in the polygon of
+        # the face normals, i.e. the largest projection of -(a1, a2) on the pyramid's edges
+        p = mp.cj.shape[0]
+        ang = [2 * math.pi * k / p for k in range(p)]
+        need = functools.reduce(jnp.maximum, [-(math.cos(t) * a[1] + math.sin(t) * a[2]) for t in ang])
+    deficit = need - a[0]
+    num = _sum0(nd["b"] * y)       # b' y + h' lam, accumulated
+    used = _sum0(mp.a_s * y)       # the s equation's terms other than the cap's multiplier
+    if mp.fmax:
+        lf = jnp.maximum(deficit, 0.0)
+        num = num + _sum0(nd["fmax_hat"] * lf)
+        used = used + 2.0 * _sum0(lf)
+        feasible = jnp.ones(y.shape[1:], bool)
+    else:
+        feasible = jnp.all(deficit <= 0.0, axis=0)
+    if mp.grips:
+        awy = _sum0(nd["Aw"] * y[:, None, :])  # (m, B)
+        if mp.torques:
+            tu = jnp.maximum(lam["tu"], 0.0)
+            tl = jnp.maximum(lam["tl"], 0.0)
+            awy = awy + _sum0(nd["K"] * (tu - tl)[:, None, :])
+            num = num + _sum0(nd["htu"] * tu + nd["htl"] * tl)
+            used = used + _sum0(tu + tl)
+        v = -nd["sig_w"] * awy
+        bu, bl = jnp.maximum(v, 0.0), jnp.maximum(-v, 0.0)
+        num = num + _sum0(nd["hbu"] * bu + nd["hbl"] * bl)
+        used = used + _sum0(bu + bl)
+    bound = jnp.where(used > 1.0, num / jnp.maximum(used, 1.0), num + (1.0 - used))
+    return jnp.minimum(jnp.where(feasible, bound, jnp.inf), 1.0)
+
+
+def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
     """The iteration's functions on the batch ``nd`` (a chunk or a gathered part of one):
-    ``(residuals, converged, merit_of, step)``."""
+    ``(residuals, step)``."""
     mp = _Maps(nd, cone, sides)
     b = nd["b"]
     B = b.shape[1]
@@ -593,6 +712,8 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
     grips = mp.grips
     barrier = jax.lax.optimization_barrier
     cvec_s = -1.0
+    frac_near, near_gap, default_refine = _precision_settings(dtype)
+    refine = default_refine if refine is None else refine
 
     def residuals(x, y, z, lam):
         rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
@@ -609,22 +730,6 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
         if has_soc:
             g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
         return g
-
-    def maxabs(tree):
-        leaves = jax.tree_util.tree_leaves(tree)
-        return functools.reduce(jnp.maximum, [_max_all(jnp.abs(v)) for v in leaves])
-
-    def converged(x, rx, ry, rz, z, lam):
-        g = gap_of(z, lam)
-        scale = 1.0 + jnp.abs(x["s"])
-        # |x' r_x| bounds what the dual infeasibility can hide in the gap (large internal
-        # forces of a braced object make a small r_x matter)
-        xr = _add([_sum_all(x[k] * rx[k]) for k in x])
-        return ((g + jnp.abs(xr) <= tol * scale) & (maxabs(rx) <= tol * 10)
-                & (maxabs((ry, rz)) <= tol * 10))
-
-    def merit_of(x, rx, ry, rz, z, lam):
-        return gap_of(z, lam) / (1.0 + jnp.abs(x["s"])) + maxabs(rx) + maxabs((ry, rz))
 
     def step(st):
         x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
@@ -716,7 +821,9 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
             rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
                          -vsq["soc"][2] - cross["soc"][2]]
         dx, dy, dz, dl = newton(rc)
-        alpha = jnp.minimum(1.0, 0.99 * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
+        near = g <= near_gap * (1.0 + jnp.abs(x["s"]))
+        frac = jnp.where(near, frac_near, 0.99)
+        alpha = jnp.minimum(1.0, frac * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
         alpha = barrier(alpha)
         new = dict(
             x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
@@ -730,23 +837,38 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=1):
         out = _tree_where(keep, {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
-        rx2, ry2, rz2 = residuals(out["x"], out["y"], out["z"], out["lam"])
-        conv = converged(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-        # keep the best point seen: in float32 the Newton directions degrade once the cone
-        # scalings become ill-conditioned, and later iterates can be worse than earlier ones
-        merit = merit_of(out["x"], rx2, ry2, rz2, out["z"], out["lam"])
-        better = (merit < st["best_merit"]) & finite
-        out["best"] = _tree_where(better, dict(x=out["x"], y=out["y"], lam=out["lam"], conv=conv),
-                                  st["best"])
-        out["best_merit"] = jnp.where(better, merit, st["best_merit"])
-        conv = out["best"]["conv"]
-        diverging = merit > 1e3 * out["best_merit"]
+        # the certificate at the new iterate (problems that stopped keep theirs)
+        xb, lo = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
+        # Dual points tried for the upper bound (each is valid for any y): the new iterate's
+        # multipliers; those that fit its cone multipliers best; and the full Newton steps of
+        # the predictor and of the corrector, which overshoot the cones but aim at the optimum
+        hi = dual_bound(mp, out["y"], out["lam"])
+        hi = jnp.minimum(hi, dual_bound(mp, multipliers_of(mp, st["L0"], out["lam"]), out["lam"]))
+        hi = jnp.minimum(hi, dual_bound(mp, y + dy_a, out["lam"]))
+        hi = jnp.minimum(hi, dual_bound(mp, y + dy, out["lam"]))
+        hi = jnp.where(keep, jnp.inf, hi)
+        live = ~keep
+        up = live & (lo > st["lo"])
+        down = live & (hi < st["hi"])
+        best = st["best"]
+        out["best"] = dict(x=_tree_where(up, xb, best["x"]),
+                           y=jnp.where(down, out["y"], best["y"]),
+                           lam=_tree_where(down, out["lam"], best["lam"]))
+        out["lo"] = jnp.where(up, lo, st["lo"])
+        out["hi"] = jnp.where(down, hi, st["hi"])
+        conv = certified(out["lo"], out["hi"], tol) & ~st["inconsistent"]
         out["conv"] = conv
+        # no progress of the certificate for a while: the iterates have lost their accuracy
+        gain = (st["hi"] - st["lo"]) - (out["hi"] - out["lo"])
+        progress = gain > 0.1 * tol * (1.0 + jnp.abs(out["lo"]))
+        out["stale"] = jnp.where(progress | keep, 0, st["stale"] + 1)
+        stale = out["stale"] >= STALE_ITERATIONS
         stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
-        out["done"] = st["done"] | ~finite | conv | stall | diverging | (out["iters"] >= max_iterations)
+        out["done"] = st["done"] | ~finite | conv | stall | stale | (out["iters"] >= max_iterations)
         out["inconsistent"] = st["inconsistent"]
+        out["L0"] = st["L0"]
         return out
-    return residuals, converged, merit_of, step
+    return residuals, step
 
 
 def _max_all(x):

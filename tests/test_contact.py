@@ -19,6 +19,10 @@ from _refs import clarabel_contact_margin
 #: float32 exact cone vs Clarabel: the IPM stops at a relative gap of 1e-4 and its margin is
 #: an attained (primal-feasible) value, so it can only be below the optimum, by about the gap
 EXACT_TOL_F32 = 2e-3
+#: float32, CONVERGED problems (either cone): the certificate pins the raw margin to
+#: 1e-4 * (1 + |s|) below the optimum (s >= -1 where the mapped margin is not compressed),
+#: plus the rounding of the data to float32 (~1e-6 here)
+CONVERGED_TOL_F32 = 2.5e-4
 #: float32 pyramid (LP) vs HiGHS
 PYRAMID_TOL_F32 = 1e-4
 #: float32 round-off of an attained margin (balance residual of the returned forces)
@@ -105,8 +109,8 @@ def test_against_reference_float32(cfg, cone):
     # a problem not certified optimal (status != CONVERGED: certify=True re-solves those) has
     # an attained, lower-bound margin; they must be rare
     ok = np.asarray(sol.status) == jaxstab.Status.CONVERGED
-    assert np.mean(ok) >= 0.6  # measured 0.74-0.99 (float32 exact with torque rows lowest)
-    assert np.max(err[ok]) <= tol, np.max(err[ok])
+    assert np.mean(ok) >= 0.9  # benchmarks/contacts.py family: 98.7% (exact)
+    assert np.max(err[ok]) <= CONVERGED_TOL_F32, np.max(err[ok])
     # every margin is an attained value: never above the optimum beyond round-off
     assert np.all(m <= ref.margin + ROUNDOFF_F32)
     # verdicts agree away from the boundary, and stable always implies stable
@@ -568,3 +572,40 @@ def test_pyramid_sides_against_independent_reference(torque_problems, sides):
     assert np.all(inner <= ref + INDEP_TOL_F64) and np.all(ref <= outer + INDEP_TOL_F64)
     turned, _ = clarabel_contact_margin(p, cone="pyramid", sides=sides, phase=np.pi / sides)
     assert np.max(np.abs(turned - ref)) > 100 * INDEP_TOL_F64
+
+
+@pytest.mark.parametrize("cone,fmax", [("exact", True), ("pyramid", False)],
+                         ids=["exact-fmax", "pyramid-plain"])
+def test_dual_bound_is_an_upper_bound(cone, fmax):
+    """The certificate's upper bound (a dual point completed from balance multipliers) never
+    lies below the independent reference's optimum, for the solver's multipliers, for
+    perturbed ones and for random ones; and the solver's multipliers make it tight."""
+    from jaxstab import _contact as C, _contact_solver as cs
+
+    with jax.enable_x64(True):
+        kw = random_problems(np.random.default_rng(5), 40, c=6, grips=1, fmax=fmax, torque_rows=3)
+        _, raw = clarabel_contact_margin(ContactProblem(**kw), cone=cone, sides=8)
+        arrays = C._prepare(_prob(kw, np.float64))[-1]
+        _, _, nd = C._chunk_data(arrays)
+        nd = cs.with_balance_of_s(nd)
+        sides = 8 if cone == "pyramid" else 0
+        st = cs.ipm_run(nd, cone, sides, 40, 1e-8, cs.ipm_start(nd, cone, sides, 40, 1e-8))
+        x, y, lam, lo, conv, *_ = cs.ipm_result(nd, cone, sides, 1e-8, st)
+        mp = cs._Maps(nd, cone, sides)
+        bound = lambda yy: np.asarray(cs.dual_bound(mp, jnp.asarray(yy), lam))
+        rng = np.random.default_rng(6)
+        y = np.asarray(y)
+        tries = [y, y + 1e-3 * rng.normal(size=y.shape), rng.normal(size=y.shape),
+                 10 * rng.normal(size=y.shape), np.zeros_like(y)]
+        for yy in tries:
+            assert np.all(bound(yy) >= raw - 1e-9), np.min(bound(yy) - raw)
+        assert np.all(bound(rng.normal(size=y.shape)) <= 1.0)  # y = 0 proves s <= 1
+        # the solver's certificate: its upper bound never below the optimum, and within the
+        # tolerance of it (and of its lower bound, the margin) where it certified
+        hi, lo2 = np.asarray(st["hi"]), np.asarray(st["lo"])
+        conv = np.asarray(conv)
+        assert np.mean(conv) >= 0.9
+        assert np.all(hi >= raw - 1e-9)
+        assert np.all((hi - lo2)[conv] <= 1e-8 * (1 + np.abs(lo2[conv])))
+        # and the lower bound is attained: at most the optimum
+        assert np.all(np.asarray(lo) <= raw + 1e-9)
