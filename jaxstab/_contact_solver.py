@@ -31,11 +31,16 @@ batch last) and every 3x3 or 6x6 operation is unrolled, so XLA fuses each iterat
 few elementwise loops and no LAPACK call is made per problem.
 
 **Certificate.** A problem is converged when two bounds meet, neither of which trusts the
-iterate's residuals: below, the margin ``lo`` that balanced forces attain (each iterate's
-forces, corrected to balance the load exactly, :func:`balanced_point`); above, the weak-duality
-bound ``hi`` of a dual point completed from balance multipliers alone (:func:`dual_bound`).
-The best of each over the iterations is kept, so an iterate spoiled by round-off late in the
-iterations cannot spoil the answer; the returned margin is ``lo``.
+iterate's residuals: below, the margin ``lo`` that balanced forces attain (forces corrected
+to balance the load exactly, :func:`balanced_point`); above, the weak-duality bound ``hi`` of
+a dual point completed from balance multipliers alone (:func:`dual_bound`). Each iteration
+tries several points for each bound: the new iterate, the full (unclipped) Newton steps of
+the predictor and the corrector, which aim at the optimum, and for the dual the multipliers
+that fit the cone multipliers best; a dual point outside the dual cone is pulled back
+towards the one that proved the bound so far (:func:`repaired_dual_bound`). The best of each
+bound over the iterations is kept, so an iterate spoiled by round-off late in the iterations
+cannot spoil the answer; the returned margin is ``lo``. In float32 this certifies problems
+whose iterates alone never reach the tolerance (benchmarks/RESULTS.md, Contacts).
 """
 
 from __future__ import annotations
@@ -560,7 +565,8 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     # the certificate: the best balanced forces and their margin `lo` (attained), and the
     # smallest upper bound `hi` that a dual point has proved, with that dual point
     xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
-    st0["lo"], st0["hi"] = lo, dual_bound(mp, y0, lam0)
+    # y = 0 (with every other multiplier zero but the cap's) proves s <= 1
+    st0["lo"], st0["hi"], st0["y_hi"] = lo, jnp.ones((B,), dtype), y0
     st0["best"] = dict(x=xb, y=y0, lam=lam0)
     st0["conv"] = certified(st0["lo"], st0["hi"], tol) & ~inconsistent
     st0["done"] = st0["done"] | st0["conv"]
@@ -661,11 +667,17 @@ def dual_bound(mp, y, lam):
     is the part of ``-sigma A_w' y`` of its sign (the torque rows keep the iterate's
     multipliers, clipped at zero), and the ``s <= 1`` row takes the rest of the ``s``
     equation (if the rest is negative, the whole dual point is scaled down instead). The bound
-    is ``+inf`` where no completion exists (a contact's ``A_i' y`` outside its cone) and never
-    above 1 (``y = 0`` proves ``s <= 1``). It holds for any ``y``: the iterate's residuals
+    is ``+inf`` where no completion exists (a contact's ``A_i' y`` outside its cone; ``y = 0``
+    with zero torque multipliers proves ``s <= 1``). It holds for any ``y``: the iterate's residuals
     never enter, so the certificate does not degrade with the Newton directions.
     """
-    nd, Ac = mp.nd, mp.Ac
+    return _dual_bound(mp, y, lam, cone_deficits(mp, y))
+
+
+def cone_deficits(mp, y):
+    """How far each contact's ``A_i' y`` lies outside the dual cone, ``(c, B)`` (``<= 0``:
+    inside; positive: no completion without a ``max_normal_force`` row)."""
+    Ac = mp.Ac
     a = [_add([Ac[r][j] * y[r] for r in range(6)]) for j in range(3)]  # A_i' y, (c, B) each
     if mp.cone == "exact":
         need = _safe_norm(a[1], a[2])
@@ -675,7 +687,23 @@ def dual_bound(mp, y, lam):
         p = mp.cj.shape[0]
         ang = [2 * math.pi * k / p for k in range(p)]
         need = functools.reduce(jnp.maximum, [-(math.cos(t) * a[1] + math.sin(t) * a[2]) for t in ang])
-    deficit = need - a[0]
+    return need - a[0]
+
+
+def repaired_dual_bound(mp, y, lam, y_ok):
+    """:func:`dual_bound` at the point nearest ``y`` on the segment from ``y_ok`` (a point
+    whose completion exists, every deficit ``<= 0``) to ``y`` where every contact's deficit is
+    ``<= 0`` (the deficits are convex in ``y``). Returns ``(bound, that point)``."""
+    d, d_ok = cone_deficits(mp, y), cone_deficits(mp, y_ok)
+    tiny = jnp.finfo(d.dtype).tiny
+    t = jnp.where(d > 0, jnp.clip(-d_ok / jnp.maximum(d - d_ok, tiny), 0.0, 1.0), 1.0)
+    t = jnp.min(t, axis=0)
+    yt = y_ok + t * (y - y_ok)
+    return dual_bound(mp, yt, lam), yt
+
+
+def _dual_bound(mp, y, lam, deficit):
+    nd = mp.nd
     num = _sum0(nd["b"] * y)       # b' y + h' lam, accumulated
     used = _sum0(mp.a_s * y)       # the s equation's terms other than the cap's multiplier
     if mp.fmax:
@@ -698,7 +726,7 @@ def dual_bound(mp, y, lam):
         num = num + _sum0(nd["hbu"] * bu + nd["hbl"] * bl)
         used = used + _sum0(bu + bl)
     bound = jnp.where(used > 1.0, num / jnp.maximum(used, 1.0), num + (1.0 - used))
-    return jnp.minimum(jnp.where(feasible, bound, jnp.inf), 1.0)
+    return jnp.where(feasible, bound, jnp.inf)
 
 
 def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
@@ -838,14 +866,28 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
         # the certificate at the new iterate (problems that stopped keep theirs)
+        # primal points tried for the lower bound (any forces attain their margin): the new
+        # iterate and the full Newton steps of the predictor and of the corrector
         xb, lo = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
+        for dxc in (dx_a, dx):
+            xc = jax.tree_util.tree_map(jnp.add, x, dxc)
+            xc_b, lo_c = balanced_point(mp, h, st["L0"], xc, has_soc, lp_keys)
+            better = lo_c > lo
+            xb = _tree_where(better, xc_b, xb)
+            lo = jnp.where(better, lo_c, lo)
         # Dual points tried for the upper bound (each is valid for any y): the new iterate's
         # multipliers; those that fit its cone multipliers best; and the full Newton steps of
         # the predictor and of the corrector, which overshoot the cones but aim at the optimum
-        hi = dual_bound(mp, out["y"], out["lam"])
-        hi = jnp.minimum(hi, dual_bound(mp, multipliers_of(mp, st["L0"], out["lam"]), out["lam"]))
-        hi = jnp.minimum(hi, dual_bound(mp, y + dy_a, out["lam"]))
-        hi = jnp.minimum(hi, dual_bound(mp, y + dy, out["lam"]))
+        cands = [out["y"], multipliers_of(mp, st["L0"], out["lam"]), y + dy_a, y + dy]
+        hi, y_hi = jnp.full((B,), jnp.inf, dtype), st["y_hi"]
+        for yc in cands:
+            # each candidate, and where it has no completion, its nearest point towards the
+            # dual point that proved the bound so far
+            for u, yu in ((dual_bound(mp, yc, out["lam"]), yc),
+                          repaired_dual_bound(mp, yc, out["lam"], st["y_hi"])):
+                better = u < hi
+                hi = jnp.where(better, u, hi)
+                y_hi = jnp.where(better, yu, y_hi)
         hi = jnp.where(keep, jnp.inf, hi)
         live = ~keep
         up = live & (lo > st["lo"])
@@ -856,6 +898,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                            lam=_tree_where(down, out["lam"], best["lam"]))
         out["lo"] = jnp.where(up, lo, st["lo"])
         out["hi"] = jnp.where(down, hi, st["hi"])
+        out["y_hi"] = jnp.where(down, y_hi, st["y_hi"])
         conv = certified(out["lo"], out["hi"], tol) & ~st["inconsistent"]
         out["conv"] = conv
         # no progress of the certificate for a while: the iterates have lost their accuracy

@@ -599,7 +599,8 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
                  10 * rng.normal(size=y.shape), np.zeros_like(y)]
         for yy in tries:
             assert np.all(bound(yy) >= raw - 1e-9), np.min(bound(yy) - raw)
-        assert np.all(bound(rng.normal(size=y.shape)) <= 1.0)  # y = 0 proves s <= 1
+        zero = jax.tree_util.tree_map(jnp.zeros_like, lam)  # y = 0, no torque multipliers:
+        np.testing.assert_array_equal(cs.dual_bound(mp, jnp.zeros_like(y), zero), 1.0)  # s <= 1
         # the solver's certificate: its upper bound never below the optimum, and within the
         # tolerance of it (and of its lower bound, the margin) where it certified
         hi, lo2 = np.asarray(st["hi"]), np.asarray(st["lo"])
