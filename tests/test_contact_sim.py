@@ -29,12 +29,11 @@ agreement (``pytest -m slow tests/test_contact_sim.py -s``).
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
 import jaxstab
-
-mujoco = pytest.importorskip("mujoco")
 
 #: verdict agreement required outside the 3% band
 AGREEMENT = 0.98

@@ -195,7 +195,7 @@ def test_inline_slide_ref_offpath_site_offset():
   with jax.enable_x64(True):
     check_all(robot.kinematics(qs), ref, F64_TOL, "inline f64")
   with pytest.raises(ValueError, match="torque_limits"):
-    robot.torque_limits
+    _ = robot.torque_limits
   given = Robot.from_mujoco(model, tool="tip", torque_limits=(-5.0, [5, 6, 7, 8]))
   np.testing.assert_allclose(given.torque_limits[1], [5, 6, 7, 8])
   # A body tool in the middle of the chain: everything beyond it is lumped into it.
@@ -239,8 +239,10 @@ def test_mjx_backend_dual_arm_with_base():
 
 @pytest.mark.parametrize("name", ["panda", "ur10", "kinova"])
 def test_against_pytorch_kinematics(name):
-  torch = pytest.importorskip("torch")
-  pk = pytest.importorskip("pytorch_kinematics")
+  # test extras ('.[test]'), imported here to keep torch's import time out of the other tests;
+  # missing, the test fails rather than skips
+  import pytorch_kinematics as pk
+  import torch
   suffix, tool = ROBOTS[name]
   with open(erd_path(suffix), "rb") as f:
     chain = pk.build_serial_chain_from_urdf(f.read(), tool).to(dtype=torch.float64)
@@ -413,7 +415,7 @@ def test_dual_arm_matches_panda_urdf():
       bp, br = d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
       pos, rot, jac, grav = arm.kinematics(qs)
       # Into the arm's base frame.
-      pos_b = (pos - bp) @ br
+      pos_b = (pos - bp[None]) @ br
       rot_b = np.einsum("ji,njk->nik", br, rot)
       jac_b = np.concatenate(
           [np.einsum("ji,njk->nik", br, jac[:, :3]), np.einsum("ji,njk->nik", br, jac[:, 3:])], axis=1

@@ -101,8 +101,8 @@ def _take(p: GraspProblem, idx) -> GraspProblem:
 
 
 def _concat(ps) -> GraspProblem:
-    if any(getattr(p, "torque_offset") is None for p in ps) and \
-            not all(getattr(p, "torque_offset") is None for p in ps):
+    if any(p.torque_offset is None for p in ps) and \
+            not all(p.torque_offset is None for p in ps):
         ps = [p if p.torque_offset is not None else
               dataclasses.replace(p, torque_offset=np.zeros_like(p.torque_lo)) for p in ps]
     return GraspProblem(**{n: None if getattr(ps[0], n) is None else
@@ -1129,8 +1129,7 @@ SMOOTH_T = 1e-2
 
 
 def _smooth(p, temperature):
-    out = jaxstab.smooth_margin(p, temperature)
-    return out.margin if hasattr(out, "margin") else out
+    return jaxstab.smooth_margin(p, temperature)
 
 
 def test_smooth_margin_bounds_and_limit():
