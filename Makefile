@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-sanitize bench clean
+.PHONY: demo test test-sanitize lint bench clean
 
 $(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,12 @@ $(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
 
 $(VENV)/.test: $(VENV)/.core
 	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+# The lint extra's packages alone (pip install -e '.[lint]' would rebuild the native kernels).
+LINT_DEPS = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['lint']))"
+$(VENV)/.lint: $(VENV)/.core
+	$(PY) -m pip install --quiet $$($(LINT_DEPS))
 	touch $@
 
 $(VENV)/.bench: $(VENV)/.test
@@ -52,6 +58,12 @@ test-sanitize: $(VENV)/.test
 		ASAN_OPTIONS=detect_leaks=0 JAXSTAB_NATIVE_LIB=$(CURDIR)/$(SAN_DIR)/libjaxstab_native.so \
 		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py \
 		-k "not contact and not determinism and not rigid_motion"
+
+# ruff (lint only: pycodestyle, pyflakes, bugbear; no formatting) over the repository and mypy
+# over the package, both configured in pyproject.toml.
+lint: $(VENV)/.lint
+	$(VENV)/bin/ruff check
+	$(PY) -m mypy
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench

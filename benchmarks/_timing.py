@@ -436,7 +436,8 @@ class Bench:
 
     def entry_summary(self, e: Entry) -> dict:
         d = dict(name=e.name, kind=e.kind, cores=e.cores, n=e.n, unit=self.unit, note=e.note,
-                 x64=e.x64, table_reference=e.reference, first_call_s=e.first_call_s, first_call_phases_s=e.first_phases,
+                 x64=e.x64, table_reference=e.reference, first_call_s=e.first_call_s,
+                 first_call_phases_s=e.first_phases,
                  times_s=list(e.times), phases_s={k: list(v) for k, v in e.phases.items()},
                  refused=e.refused, **e.info)
         if e.refused is None and e.times:

@@ -19,7 +19,6 @@ import resource
 import time
 
 import jax
-import numpy as np
 
 
 def _rss_mb() -> float:

@@ -71,7 +71,7 @@ class RandomSearch:
         self.wall = jnp.asarray(np.concatenate([wall, scene.weight_wrench()[None]]),
                                 jnp.result_type(float))
         self.opts = jaxstab.SolverOptions(chunk_size=chunk * self.wall.shape[0])
-        lo, hi, scale = [], [], []
+        lo, hi = [], []
         for fi in scene.arm_faces:
             f = scene.obj.faces[fi]
             lo.append([-f.half_size[0], -f.half_size[1], f.roll_range[0]])

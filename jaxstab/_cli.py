@@ -342,7 +342,7 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
             times.append(time.perf_counter() - t0)
             parts.append((r, m))
             st.update(c1)
-        rerun = None
+        rerun = 0.0
         if len(parts) == 1:   # steady state of the only chunk: run it again (compiled now)
             t0 = time.perf_counter()
             screen(scene, sub, op, certify=certify, progress=False)
@@ -811,7 +811,7 @@ def cmd_bench(args, prog: Progress) -> int:
                          "scripts of a repository checkout (benchmarks/*.py next to the jaxstab "
                          "package), and this is an installed package; clone the repository "
                          "and install it with pip install -e .")
-    tmp = tempfile.mkdtemp(prefix="jaxstab-bench-") if args.quick else None
+    tmp = tempfile.mkdtemp(prefix="jaxstab-bench-") if args.quick else ""
     failed = []
     for b in only:
         cmd = [sys.executable, os.path.join(folder, f"{b}.py")]
@@ -1031,7 +1031,7 @@ def enable_compilation_cache() -> Optional[str]:
         return None
     import jax
 
-    path = jax.config.jax_compilation_cache_dir
+    path = jax.config.jax_compilation_cache_dir   # type: ignore[attr-defined]  # (a flag)
     if not path:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = os.path.join(base, "jaxstab", "jax")

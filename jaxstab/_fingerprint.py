@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Mapping
+from typing import Any, cast
 
 import jax
 import numpy as np
@@ -91,7 +92,8 @@ class ValueEquality:
     def _fingerprint(self) -> bytes:
         d = self.__dict__.get("_digest")
         if d is None:
-            d = fingerprint(*((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)))
+            fields = dataclasses.fields(cast(Any, self))   # the subclass is a dataclass
+            d = fingerprint(*((f.name, getattr(self, f.name)) for f in fields))
             object.__setattr__(self, "_digest", d)
         return d
 

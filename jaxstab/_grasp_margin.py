@@ -212,7 +212,7 @@ def so3_exp(w):
     a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
     b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
     K = _skew(w)
-    eye = jnp.eye(3, dtype=w.dtype)
+    eye = jnp.eye(3, dtype=w.dtype).reshape((1,) * (K.ndim - 2) + (3, 3))
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
@@ -259,14 +259,14 @@ def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=No
         if base_twist is not None:
             # Targets in the frame the arm model computes in: x_s = p_b + E^T (x - p_b - t).
             t, E = base_twist[:, i, :3], so3_exp(base_twist[:, i, 3:])
-            pb = jnp.asarray(arm.base[0], dt)
+            pb = jnp.asarray(arm.base[0], dt)[None]
             tp = pb + jnp.einsum("nji,nj->ni", E, tp - pb - t)
             tr = jnp.einsum("nji,njk->nik", E, tr)
         q, pe, re = project(arm, ik_iterations, qs[i], tp, tr)
         qp.append(q)
         errs.append(jnp.maximum(pe, re))
         lo, hi = joint_limit_arrays(arm, dt)
-        within.append(jnp.all((q >= lo) & (q <= hi), axis=-1))
+        within.append(jnp.all((q >= lo[None]) & (q <= hi[None]), axis=-1))
         if base_twist is not None:
             _, _, jac, grav = arm.kinematics(q)
             jac = jnp.concatenate([E @ jac[:, :3], E @ jac[:, 3:]], axis=1)
@@ -278,21 +278,21 @@ def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=No
             else:
                 grav = jnp.zeros_like(grav)
             kin.append((jac, grav))
-    qp = tuple(qp)
-    kin = scene._kin_jit(qp) if base_twist is None else tuple(kin)
+    qt = tuple(qp)
+    kt = scene._kin_jit(qt) if base_twist is None else tuple(kin)
     if pose is None:
-        arrays = scene._asm_jit(kin, gp, gr)
+        arrays = scene._asm_jit(kt, gp, gr)
     else:
         o = scene.obj
         ref = pose[0] + jnp.einsum("nij,j->ni", pose[1], jnp.asarray(o.ref_point, dt))
-        arrays = scene._assemble_impl(kin, gp, gr, ref)
+        arrays = scene._assemble_impl(kt, gp, gr, ref)
     prob = scene.problems_from_arrays(arrays, wall)                   # batch (n, Q)
     if temperature is None:
         sol = solve_margin(prob, options=options)
         values, status = sol.margin, sol.status
     else:
         values, status = smooth_margin(prob, temperature, options=options), None
-    return Evaluation(values, status, qp, gp, gr, jnp.stack(errs, -1), jnp.stack(within, -1))
+    return Evaluation(values, status, qt, gp, gr, jnp.stack(errs, -1), jnp.stack(within, -1))
 
 
 # ------------------------------------------------------------------------------ public
@@ -324,7 +324,7 @@ def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operati
     dt = grip.dtype
     pose = None
     if object_twist is not None:
-        po = jnp.asarray(scene.obj.pos, dt) + object_twist[:, :3]
+        po = jnp.asarray(scene.obj.pos, dt)[None] + object_twist[:, :3]
         Ro = so3_exp(object_twist[:, 3:]) @ jnp.asarray(scene.obj.rot, dt)
         pose = (po, Ro)
     wall = scene.external_wrenches(operation, pose)                   # (P, 6) or (n, P, 6)
@@ -338,7 +338,8 @@ def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operati
                   base_twist=base_twist)
     floor = jnp.finfo(dt).min
     if cfg.temperature is None:
-        unusable = (ev.status == Status.INVALID_INPUT) | (ev.status == Status.INFEASIBLE)
+        unusable = ((ev.status == int(Status.INVALID_INPUT))
+                    | (ev.status == int(Status.INFEASIBLE)))
         margin = jnp.min(ev.values, axis=-1)
     else:
         T = cfg.temperature

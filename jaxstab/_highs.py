@@ -100,22 +100,25 @@ class _Pattern:
         self.num_col = m + 1
         self.num_row = 6 + 2 * n + 2 * m
         t_lo, t_hi, b_lo, b_hi = 6, 6 + n, 6 + 2 * n, 6 + 2 * n + m
-        index, start = [], [0]
+        index: list[int] = []
+        start = [0]
         # For every value slot, where it comes from: ("G", i, j), ("JT", i, j) twice,
         # box +1 twice; the last column holds -r_tau, +r_tau, -r_w, +r_w.
         g_slots, jt_lo_slots, jt_hi_slots, box_slots = [], [], [], []
         for j in range(m):
             for i in np.flatnonzero(g_mask[:, j]):
                 g_slots.append((len(index), i, j))
-                index.append(i)
+                index.append(int(i))
             for i in np.flatnonzero(jt_mask[:, j]):
                 jt_lo_slots.append((len(index), i, j))
-                index.append(t_lo + i)
+                index.append(t_lo + int(i))
             for i in np.flatnonzero(jt_mask[:, j]):
                 jt_hi_slots.append((len(index), i, j))
-                index.append(t_hi + i)
-            box_slots.append(len(index)); index.append(b_lo + j)
-            box_slots.append(len(index)); index.append(b_hi + j)
+                index.append(t_hi + int(i))
+            box_slots.append(len(index))
+            index.append(b_lo + j)
+            box_slots.append(len(index))
+            index.append(b_hi + j)
             start.append(len(index))
         s_begin = len(index)
         index.extend(range(t_lo, t_lo + 2 * n + 2 * m))
@@ -128,9 +131,11 @@ class _Pattern:
             if sl else (np.zeros(0, np.int64),) * 3
         self.g_slots, self.jt_lo_slots, self.jt_hi_slots = to(g_slots), to(jt_lo_slots), to(jt_hi_slots)
         self.box_slots = np.asarray(box_slots, dtype=np.int64)
-        self.col_cost = np.zeros(self.num_col); self.col_cost[-1] = 1.0
+        self.col_cost = np.zeros(self.num_col)
+        self.col_cost[-1] = 1.0
         self.col_lower = np.full(self.num_col, -_INF)
-        self.col_upper = np.full(self.num_col, _INF); self.col_upper[-1] = 1.0
+        self.col_upper = np.full(self.num_col, _INF)
+        self.col_upper[-1] = 1.0
         self.integrality = np.zeros(self.num_col, dtype=np.int32)   # length num_col, always
 
     def values(self, f, idx):

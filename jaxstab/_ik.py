@@ -54,12 +54,14 @@ def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations: int, damping_min
         pos, rot, jac, _g = robot.kinematics(q)
         e, _, _ = pose_error(pos, rot, target_pos, target_rot)
         lam2 = 0.5 * jnp.sum(e * e, axis=-1) + damping_min ** 2
-        jjt = jac @ jnp.swapaxes(jac, -1, -2) + lam2[..., None, None] * jnp.eye(6, dtype=q.dtype)
+        eye = jnp.eye(6, dtype=q.dtype).reshape((1,) * (jac.ndim - 2) + (6, 6))
+        jjt = jac @ jnp.swapaxes(jac, -1, -2) + lam2[..., None, None] * eye
         y = jnp.linalg.solve(jjt, e[..., None])[..., 0]
         dq = jnp.einsum("...ij,...i->...j", jac, y)
         norm = jnp.max(jnp.abs(dq), axis=-1, keepdims=True)
         dq = dq * jnp.minimum(1.0, max_step / jnp.maximum(norm, 1e-30))
-        return jnp.clip(q + dq, lo, hi)
+        lim = (1,) * (q.ndim - 1) + (-1,)
+        return jnp.clip(q + dq, lo.reshape(lim), hi.reshape(lim))
 
     q = jax.lax.fori_loop(0, iterations, body, q0)
     pos, rot = robot.fk(q)
@@ -108,7 +110,7 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
         q_init = mid
     q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))
 
-    first_size = []   # the first pass's padded size, reused by the restarts
+    first_size: list = []   # the first pass's padded size, reused by the restarts
 
     def run(q0, idx):
         out_q, out_pe, out_re = [], [], []
@@ -129,14 +131,15 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
             q, pe, re = _dls(robot, qs, target_pos[take], target_rot[take], lo, hi,
                              iterations, jnp.asarray(damping_min, dtype),
                              jnp.asarray(max_step, dtype))
-            out_q.append(np.asarray(q)[:m]); out_pe.append(np.asarray(pe)[:m])
+            out_q.append(np.asarray(q)[:m])
+            out_pe.append(np.asarray(pe)[:m])
             out_re.append(np.asarray(re)[:m])
         return np.concatenate(out_q), np.concatenate(out_pe), np.concatenate(out_re)
 
     all_idx = np.arange(n)
     q, pe, re = run(q_init, all_idx)
     err = np.maximum(pe, re)
-    for r in range(restarts):
+    for _ in range(restarts):
         todo = np.flatnonzero(~(err < tol))
         if todo.size == 0:
             break
@@ -211,7 +214,7 @@ def _project_jvp(robot, iterations, primals, tangents):
     q, pe, re = project(robot, iterations, q0, tp, tr)
     jac = robot.jacobian(q)                                            # (c, 6, dof)
     mu2 = jnp.asarray(1e-10 if q.dtype == jnp.float64 else 1e-6, q.dtype)
-    jjt = jac @ jnp.swapaxes(jac, -1, -2) + mu2 * jnp.eye(6, dtype=q.dtype)
+    jjt = jac @ jnp.swapaxes(jac, -1, -2) + mu2 * jnp.eye(6, dtype=q.dtype)[None]
 
     def pinv(x):                                                       # J^+ x, x (c, 6)
         y = jnp.linalg.solve(jjt, x[..., None])[..., 0]

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 
 def _mjx():
@@ -53,23 +52,29 @@ def kinematics(robot, q, want_gravity: bool = True):
   bpos = jnp.asarray(robot._base_pos, dtype=work)
   brot = jnp.asarray(robot._base_rot, dtype=work)
 
+  def mjx_call(f, *args):
+    # MJX's own code follows JAX's default promotion rules (it broadcasts (3, 3) against
+    # (3,)), whatever the process's strict settings
+    with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
+      return f(*args)
+
   def one(qi):
     d = d0.replace(qpos=d0.qpos.at[qadr].set(qi.astype(work)))
-    d = mjx.kinematics(m, d)
-    d = mjx.com_pos(m, d)
+    d = mjx_call(mjx.kinematics, m, d)
+    d = mjx_call(mjx.com_pos, m, d)
     if site >= 0:
       p, r = d.site_xpos[site], d.site_xmat[site]
     else:
       p, r = d.xpos[body], d.xmat[body]
     p = p + r @ tpos
     r = r @ trot
-    jacp, jacr = mjx.jac(m, d, p, body)  # (nv, 3) each: transposed w.r.t. C's mj_jac
+    jacp, jacr = mjx_call(mjx.jac, m, d, p, body)  # (nv, 3) each: transposed w.r.t. mj_jac
     jac = jnp.concatenate([brot @ jacp[dofadr].T, brot @ jacr[dofadr].T], axis=0)
     out_p = bpos + brot @ p
     out_r = brot @ r
     if want_gravity:
-      d = mjx.com_vel(m, d)
-      d = mjx.rne(m, d)
+      d = mjx_call(mjx.com_vel, m, d)
+      d = mjx_call(mjx.rne, m, d)
       g = d.qfrc_bias[dofadr]
     else:
       g = jnp.zeros((qi.shape[-1],), work)

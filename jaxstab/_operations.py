@@ -181,9 +181,10 @@ class ForcefulOperation:
           Boolean array of shape ``(...)``.
         """
         if self.traced or _is_traced(forces):
-            f = jnp.asarray(forces)
-            scale = 1e-9 * jnp.maximum(1.0, jnp.linalg.norm(self.force))
-            return jnp.linalg.norm(f - self.force, axis=-1) <= scale
+            fj = jnp.asarray(forces)
+            own = jnp.asarray(self.force).reshape((1,) * (fj.ndim - 1) + (3,))
+            tol = 1e-9 * jnp.maximum(1.0, jnp.linalg.norm(self.force))
+            return jnp.linalg.norm(fj - own, axis=-1) <= tol
         f = np.asarray(forces, dtype=np.float64)
         scale = 1e-9 * max(1.0, float(np.linalg.norm(self.force)))
         return np.linalg.norm(f - self.force, axis=-1) <= scale
@@ -287,7 +288,7 @@ class ConicOperation:
         """The same admissible set, checked through another number of primitives."""
         return dataclasses.replace(self, n_primitives=n_primitives)
 
-    def primitive_forces(self) -> np.ndarray:
+    def primitive_forces(self) -> "np.ndarray | jax.Array":
         r"""Primitive forces whose cone and hull with the origin contain the admissible set.
 
         With ``(u, v, a)`` a right-handed orthonormal frame and ``theta_i = 2 pi i / n``,
@@ -328,7 +329,7 @@ class ConicOperation:
             u, v = _perpendicular_basis_jnp(a)
             rho = m * jnp.tan(alpha) / math.cos(math.pi / n)
             c, s = (jnp.asarray(x, a.dtype) for x in (np.cos(theta), np.sin(theta)))
-            prims = m * a[None, :] + rho * (c[:, None] * u + s[:, None] * v)
+            prims = m * a[None, :] + rho * (c[:, None] * u[None, :] + s[:, None] * v[None, :])
             return jnp.where(valid, prims, jnp.nan)
         m = self.magnitude
         u, v = perpendicular_basis(self.axis)
@@ -336,7 +337,7 @@ class ConicOperation:
         radial = np.cos(theta)[:, None] * u + np.sin(theta)[:, None] * v
         return m * self.axis[None, :] + rho * radial
 
-    def forces(self) -> np.ndarray:
+    def forces(self) -> "np.ndarray | jax.Array":
         """The forces to check: :meth:`primitive_forces`. Shape ``(n_primitives, 3)``."""
         return self.primitive_forces()
 
@@ -394,10 +395,10 @@ class ConicOperation:
         """
         if self.traced or _is_traced(forces):
             a, m, alpha, _ = self._jax_parts()
-            f = jnp.asarray(forces)
-            norm = jnp.linalg.norm(f, axis=-1)
-            return ((norm <= m * (1 + tol) + tol)
-                    & (f @ a >= norm * jnp.cos(alpha) - tol * (1 + norm)))
+            fj = jnp.asarray(forces)
+            norm_j = jnp.linalg.norm(fj, axis=-1)
+            return ((norm_j <= m * (1 + tol) + tol)
+                    & (fj @ a >= norm_j * jnp.cos(alpha) - tol * (1 + norm_j)))
         f = np.asarray(forces, dtype=np.float64)
         norm = np.linalg.norm(f, axis=-1)
         along = f @ self.axis

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+from typing import Optional
 
 import numpy as np
 
@@ -280,7 +281,7 @@ def _box_corners(half):
 
 
 def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
-                  title: str = "", margin: float = None, note: str = "",
+                  title: str = "", margin: Optional[float] = None, note: str = "",
                   warnings=()) -> str:
     """A 3D picture of a scene at one configuration (matplotlib's 3D axes, two views).
 
@@ -325,18 +326,19 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
         operation = scene._operation
     to_w = lambda x: o.pos + np.asarray(x, float) @ o.rot.T
     if box_size is None:
-        pts = []
+        corners = []
         for f in o.faces:
             for sa in (-1, 1):
                 for sb in (-1, 1):
-                    pts.append(f.centre + sa * f.half_size[0] * f.u + sb * f.half_size[1] * f.v)
-        half = np.max(np.abs(np.asarray(pts)), axis=0)
+                    corners.append(f.centre + sa * f.half_size[0] * f.u + sb * f.half_size[1] * f.v)
+        half = np.max(np.abs(np.asarray(corners)), axis=0)
     else:
         half = 0.5 * np.asarray(box_size, float)
     half = np.maximum(half, 1e-3)
 
     # --- the arms at the candidate (or their reference posture)
-    chains, tools = [], []
+    chains: list[np.ndarray] = []
+    tools: list[tuple[np.ndarray, np.ndarray]] = []
     for i, arm in enumerate(scene.arms):
         q = arm.q_ref if candidate is None else np.asarray(candidate.q[i], float).reshape(-1)
         pts, pt, Rt = tool_chain(arm, q)
@@ -420,8 +422,8 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
                 allpts.append(ring)
             ax.scatter(*xp, color="crimson", s=20, depthshade=False)
             allpts.append((xp - nom)[None])
-        allpts = np.concatenate(allpts)
-        lo, hi = allpts.min(0), allpts.max(0)
+        every = np.concatenate(allpts)
+        lo, hi = every.min(0), every.max(0)
         c, r = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.05
         if col == 0:   # a faint floor under the arms' roots: a depth cue
             z0 = min(float(ch[0, 2]) for ch in chains)

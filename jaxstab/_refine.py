@@ -254,16 +254,23 @@ def _evaluate(scene, cfg: _Config, wall, u, qs):
 
 @functools.partial(jax.jit, static_argnames=("scene", "optimizer"))
 def _update(scene, optimizer, grads, opt_state, u, qs):
-    """One optimizer step per candidate (``vmap``: its own norm and moments), joints clipped."""
-    upd, opt_state = jax.vmap(optimizer.update)(grads, opt_state, (u, qs))
-    nu, nq = optax.apply_updates((u, qs), upd)
-    nq = tuple(jnp.clip(q, *_limits(arm, q.dtype)) for q, arm in zip(nq, scene.arms))
+    """One optimizer step per candidate (``vmap``: its own norm and moments), joints clipped.
+
+    The optimizer is the caller's (optax) code: it runs under JAX's standard dtype promotion
+    whatever the process's setting (optax's Adam raises ``1 - b1 ** count`` with an int32
+    count, which strict promotion refuses)."""
+    with jax.numpy_dtype_promotion("standard"):
+        upd, opt_state = jax.vmap(optimizer.update)(grads, opt_state, (u, qs))
+        nu, nq = optax.apply_updates((u, qs), upd)
+    nq = tuple(jnp.clip(q, *(x[None] for x in _limits(arm, q.dtype)))
+               for q, arm in zip(nq, scene.arms))
     return nu, nq, opt_state
 
 
 @functools.partial(jax.jit, static_argnames=("optimizer",))
 def _init(optimizer, u, qs):
-    return jax.vmap(optimizer.init)((u, qs))
+    with jax.numpy_dtype_promotion("standard"):   # the caller's optax code, as in _update
+        return jax.vmap(optimizer.init)((u, qs))
 
 
 # ------------------------------------------------------------------------------ public
@@ -369,8 +376,8 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     specs = _face_specs(scene)
     face0, off = face_coordinates(scene, candidates.grip_pos, candidates.grip_rot)
     if n and np.max(off) > 1e-4:
-        j, i = np.unravel_index(np.argmax(off), off.shape)
-        raise ValueError(f"candidates: grip {i} of candidate {j} is {np.max(off):.3g} off its "
+        jc, ig = np.unravel_index(np.argmax(off), off.shape)
+        raise ValueError(f"candidates: grip {ig} of candidate {jc} is {np.max(off):.3g} off its "
                          f"face (expected grips on the scene's faces, e.g. from "
                          f"scene.sample_candidates)")
 

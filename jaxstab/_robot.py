@@ -196,7 +196,7 @@ def _hinge_rot(axis: np.ndarray, c, s):
 # --------------------------------------------------------------------------------------------
 
 
-def _one_line(msg: str) -> str:
+def _one_line(msg: object) -> str:
   return " ".join(str(msg).split())
 
 
@@ -214,8 +214,9 @@ def _prepare_urdf(text: str, path: str) -> Tuple[str, dict]:
   efforts = {}
   for joint in root.iter("joint"):
     lim = joint.find("limit")
-    if lim is not None and lim.get("effort") is not None and joint.get("name"):
-      efforts[joint.get("name")] = float(lim.get("effort"))
+    effort, name = (None if lim is None else lim.get("effort")), joint.get("name")
+    if effort is not None and name:
+      efforts[name] = float(effort)
   for link in root.iter("link"):
     for vis in link.findall("visual"):
       link.remove(vis)
@@ -342,6 +343,29 @@ class Robot:
     backend: ``"jax"`` or ``"mjx"``.
     model: The ``mujoco.MjModel`` the robot was built from (do not mutate it).
   """
+
+  # Set once by _build / _replace (object.__setattr__); declared for readers and type checkers.
+  _model: mujoco.MjModel
+  _tool: str
+  _tool_kind: str
+  _tool_body: int
+  _tool_site: int
+  _tool_pos: np.ndarray          # (3,) tool point in the tool body's frame
+  _tool_rot: np.ndarray          # (3, 3) tool frame in the tool body's frame
+  _offset_pos: np.ndarray        # (3,) the tool_offset alone
+  _offset_rot: np.ndarray        # (3, 3)
+  _bodies: Tuple["_Body", ...]
+  _names: Tuple[str, ...]
+  _qadr: np.ndarray              # (dof,) int64
+  _dofadr: np.ndarray            # (dof,) int64
+  _qref: np.ndarray              # (dof,)
+  _jlim: Tuple[np.ndarray, np.ndarray]
+  _tlim: Tuple[np.ndarray, np.ndarray]
+  _gravity: np.ndarray           # (3,)
+  _base_pos: np.ndarray          # (3,)
+  _base_rot: np.ndarray          # (3, 3)
+  _backend: str
+  _mjx_cache: dict
 
   def __init__(self, *args, **kwargs):
     raise TypeError("use Robot.from_file(...) or Robot.from_mujoco(...)")
@@ -851,7 +875,7 @@ class Robot:
       g = _const_vec(self._gravity)
       # Suffix sums over the path: subtree mass and first moment (mass * com).
       sub_m = [0.0] * len(self._bodies)
-      sub_mc = [None] * len(self._bodies)
+      sub_mc: list = [None] * len(self._bodies)
       acc_m, acc_mc = 0.0, [0.0, 0.0, 0.0]
       for bi in range(len(self._bodies) - 1, -1, -1):
         body = self._bodies[bi]
@@ -894,7 +918,7 @@ jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
 def default_dual_arm_path() -> str:
   """Path of the shipped dual-Panda MJCF (``jaxstab/assets/dual_panda.xml``)."""
   ref = importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")
-  return os.fspath(ref)
+  return str(ref)
 
 
 def load_dual_arm(backend: str = "jax") -> Tuple[Robot, Robot]:

@@ -27,7 +27,8 @@ import functools
 import math
 import types
 import warnings
-from typing import Optional, Sequence
+from collections.abc import Mapping
+from typing import Any, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -178,7 +179,9 @@ class Face(ValueEquality):
         """
         a, b, roll = (jnp.asarray(x) for x in (a, b, roll))
         dt = a.dtype
-        c, n, u, v = (jnp.asarray(x, dt) for x in (self.centre, self.normal, self.u, self.v))
+        lead = (1,) * max(a.ndim, b.ndim, roll.ndim)   # the face's vectors, batch-broadcast
+        c, n, u, v = (jnp.asarray(x, dt).reshape(lead + (3,))
+                      for x in (self.centre, self.normal, self.u, self.v))
         pos = c + a[..., None] * u + b[..., None] * v
         z = jnp.broadcast_to(-n, pos.shape)
         # x turns from u towards -v, so that (x, y, z) stays right-handed with z = -n.
@@ -276,8 +279,8 @@ class Candidates:
     """
 
     q: tuple
-    grip_pos: Array
-    grip_rot: Array
+    grip_pos: Union[Array, np.ndarray]
+    grip_rot: Union[Array, np.ndarray]
     n_requested: int = -1
     n_dropped_ik: int = 0
     n_dropped_limits: int = 0
@@ -376,6 +379,17 @@ class Scene:
       ValueError: naming the argument that is inconsistent.
     """
 
+    # Set once by __init__ (object.__setattr__); declared for readers and type checkers.
+    arms: tuple           # Robot per arm, base poses applied
+    obj: HeldObject
+    grips: tuple          # Grip per arm
+    arm_faces: tuple      # int per arm: its face in obj.faces
+    gravity: bool
+    gravity_vector: np.ndarray       # (3,), read-only
+    ik_options: Mapping[str, Any]    # read-only
+    _operation: Any
+    _digest: bytes
+
     def __init__(self, arms, obj: HeldObject, grips, arm_faces, *, base_poses=None,
                  gravity: bool = True, gravity_vector=(0.0, 0.0, -9.81),
                  ik_options: Optional[dict] = None, operation=None):
@@ -408,7 +422,7 @@ class Scene:
         if ik_options is not None and not hasattr(ik_options, "items"):
             raise ValueError(f"ik_options: expected a mapping of keyword arguments, got "
                              f"{type(ik_options).__name__}")
-        ik_options = types.MappingProxyType(dict(ik_options or {}))
+        ik_view = types.MappingProxyType(dict(ik_options or {}))
         if operation is not None:
             check_operation(operation)
         for i, a in enumerate(arms):   # fail early on robots without torque limits
@@ -416,13 +430,13 @@ class Scene:
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
             digest = fingerprint("Scene", arms, obj, grips, arm_faces, bool(gravity),
-                                 gravity_vector, dict(ik_options), operation)
+                                 gravity_vector, dict(ik_view), operation)
         except TypeError as e:
             raise ValueError(f"Scene: expected concrete (host) values in every argument: {e}") \
                 from None
         for name, value in (("arms", arms), ("obj", obj), ("grips", grips),
                             ("arm_faces", arm_faces), ("gravity", bool(gravity)),
-                            ("gravity_vector", gravity_vector), ("ik_options", ik_options),
+                            ("gravity_vector", gravity_vector), ("ik_options", ik_view),
                             ("_operation", operation), ("_digest", digest)):
             object.__setattr__(self, name, value)
 
@@ -573,7 +587,8 @@ class Scene:
             return self.operation_wrenches(operation) + self.weight_wrench()
         w = self.operation_wrenches(operation, pose)
         if pose is None:
-            return w + jnp.asarray(self.weight_wrench(), w.dtype)
+            return w + jnp.asarray(self.weight_wrench(), w.dtype).reshape(
+                (1,) * (w.ndim - 1) + (6,))
         return w + self.weight_wrench(pose)[..., None, :]
 
     def force_to_wrench_matrix(self, operation, pose=None):
@@ -642,6 +657,7 @@ class Scene:
         ``ref`` (``(3,)`` or ``(n, 3)``, world) is the reference point, default the scene's."""
         dt = grip_pos.dtype
         r = jnp.asarray(self.obj.to_world(self.obj.ref_point) if ref is None else ref, dt)
+        r = r.reshape(-1, 3)                          # (1, 3) or (n, 3): broadcasts over grips
         n = grip_pos.shape[0]
         k = self.k
         blocks_g, rows_jt, offs = [], [], []
@@ -754,7 +770,7 @@ class Scene:
         for i, fi in enumerate(self.arm_faces):
             p, r = self.obj.faces[fi].grip_frames(params[:, i, 0], params[:, i, 1], params[:, i, 2])
             if pose is None:
-                ps.append(po + p @ Ro.T)
+                ps.append(po[None] + p @ Ro.T)
             else:
                 ps.append(po + jnp.einsum("...ij,...j->...i", Ro, p))
             rs.append(Ro @ r)
@@ -770,7 +786,7 @@ class Scene:
             u = jax.random.uniform(keys[i], (n, 3), dtype=dt)
             lo = jnp.asarray([-f.half_size[0], -f.half_size[1], f.roll_range[0]], dt)
             hi = jnp.asarray([f.half_size[0], f.half_size[1], f.roll_range[1]], dt)
-            cols.append(lo + u * (hi - lo))
+            cols.append(lo[None] + u * (hi - lo)[None])
         return jnp.stack(cols, axis=1)
 
     def sample_candidates(self, n: int, key, *, fill: bool = False, max_rounds: int = 20,
@@ -799,7 +815,8 @@ class Scene:
         opts = dict(self.ik_options)
         tol = float(ik_tol if ik_tol is not None else opts.pop("tol", 1e-5))
         opts.pop("tol", None)
-        parts, kept = [], 0
+        parts: list[Candidates] = []
+        kept = 0
         for rnd in range(max_rounds if fill else 1):
             key, k_params, k_ik = jax.random.split(key, 3)
             want = n - kept
@@ -1234,6 +1251,7 @@ def problems_from_arrays(arrays, external_wrench, limits, *,
     wext = jnp.asarray(external_wrench, dt)
     tlo, thi, wlo, whi = (jnp.asarray(x, dt) for x in limits)
     n = G.shape[0]
+    batch: tuple[int, ...]
     if wext.ndim == 1 or per_candidate:
         batch, ex = (n,), (lambda a: a)
     else:

@@ -59,7 +59,7 @@ class SceneFileError(ValueError):
 def default_scene_path() -> str:
     """Path of the shipped ``dual_arm_board.toml``."""
     import importlib.resources
-    return os.fspath(importlib.resources.files("jaxstab").joinpath("assets", "dual_arm_board.toml"))
+    return str(importlib.resources.files("jaxstab").joinpath("assets", "dual_arm_board.toml"))
 
 
 def rpy_deg_to_matrix(rpy_deg) -> np.ndarray:

@@ -426,7 +426,8 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             worst = np.where(apex < np.min(filled, axis=1), -1, worst)
     # A margin >= 0 is a feasible point of the LP whatever the status (the solver returns exact
     # primal values), so it certifies stability; only unusable statuses are excluded.
-    stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
+    stable = ((margin >= 0) & (status != int(Status.INVALID_INPUT))
+              & (status != int(Status.INFEASIBLE)))
     res = ScreenResult(margin=margin, stable=stable, per_primitive=per_f,
                        worst_primitive=worst.astype(np.int64), apex_margin=apex,
                        status=status, timings=t, n_lps=n_lps, early_stop=early_stop,
@@ -478,8 +479,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
     caps = op.cap_forces(n_samples)                                   # (S, 3)
     prim_dirs = op.primitive_forces()
     caps = np.concatenate([caps, mag * _project_to_cap(prim_dirs, a, alpha)])
-    S = caps.shape[0]
-    wcap = scene.external_wrenches(ForcefulOperation(op.point, [0, 0, 0]))[0]
+    wcap = scene.external_wrenches(ForcefulOperation(op.point, np.zeros(3)))[0]
     M = scene.force_to_wrench_matrix(op)                              # (6, 3)
     n = res.n
     best_m = np.full(n, np.inf)
@@ -518,6 +518,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         apex = res.apex_margin
         exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
         worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
-    stable = (exact >= 0) & (res.status != Status.INVALID_INPUT) & (res.status != Status.INFEASIBLE)
+    stable = ((exact >= 0) & (res.status != int(Status.INVALID_INPUT))
+              & (res.status != int(Status.INFEASIBLE)))
     return dataclasses.replace(res, margin=exact, stable=stable, worst_force=worst_force,
                                polyhedral_margin=res.margin, robust="exact")

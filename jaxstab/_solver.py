@@ -283,7 +283,8 @@ def _setup(G, JT, lo, hi, wext, toff):
       wrenches; ``N = sigma_w * U / zscale`` with ``U`` an orthonormal basis of the null
       space in ``u`` units, each column divided by the power of two ``zscale_a`` that brings
       its normalized LP column's norm into ``[1, 2)``; ``zmax (B,)`` is the largest divisor;
-      ``N`` itself is never formed, ``n_box = m`` is its row count), ``q1 (m, 6, B)``, ``R (6, 6, B)``, ``row_scale (6, B)``, ``sigma (p, B)`` (the
+      ``N`` itself is never formed, ``n_box = m`` is its row count), ``q1 (m, 6, B)``,
+      ``R (6, 6, B)``, ``row_scale (6, B)``, ``sigma (p, B)`` (the
       normalized balance's ``G_n^T = q1 R``, ``G_n = G sigma_w / row_scale``), the rank
       tolerance, the normalized LP rows as a list of ``d`` columns ``bcol[a] (p, B)``, the
       right-hand sides ``hu, hl (p, B)`` (normalized slacks of the upper and lower limits at
@@ -291,7 +292,6 @@ def _setup(G, JT, lo, hi, wext, toff):
     """
     n = JT.shape[0]
     m = G.shape[1]
-    d = m - 6
     dtype = G.dtype
     eps = jnp.finfo(dtype).eps
     tiny = jnp.finfo(dtype).tiny
@@ -302,7 +302,7 @@ def _setup(G, JT, lo, hi, wext, toff):
     gu = [G[j] * sw for j in range(6)]
     rnorm = [jnp.sqrt(jnp.sum(g * g, axis=0)) for g in gu]
     row_scale = jnp.stack([jnp.where(r > tiny, r, 1.0) for r in rnorm])  # (6, B)
-    gn = [g / row_scale[j] for j, g in enumerate(gu)]  # rows of G_n = columns of G_n^T
+    gn = [g / row_scale[j][None] for j, g in enumerate(gu)]  # rows of G_n = columns of G_n^T
     cols = list(gn)  # overwritten by the QR
     en = wext / row_scale
     # Householder QR of G_n^T, column by column.
@@ -317,7 +317,7 @@ def _setup(G, JT, lo, hi, wext, toff):
         scale = jnp.where(vn2 > tiny, 2.0 / jnp.maximum(vn2, tiny), 0.0)
         R[j][j] = -sign * alpha
         for k in range(j + 1, 6):
-            cols[k] = cols[k] - scale * v * jnp.sum(v * cols[k], axis=0)
+            cols[k] = cols[k] - scale[None] * v * jnp.sum(v * cols[k], axis=0, keepdims=True)
             R[j][k] = cols[k][j]
         for k in range(j):
             R[j][k] = jnp.zeros_like(alpha)
@@ -331,7 +331,7 @@ def _setup(G, JT, lo, hi, wext, toff):
 
     def q_times(x):  # Q x = H_0 ... H_5 x
         for i in reversed(range(6)):
-            x = x - scales[i] * vs[i] * jnp.sum(vs[i] * x, axis=0)
+            x = x - scales[i][None] * vs[i] * jnp.sum(vs[i] * x, axis=0, keepdims=True)
         return x
 
     def q_column(c):  # Q e_c
@@ -349,7 +349,7 @@ def _setup(G, JT, lo, hi, wext, toff):
     inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
 
     def jt_times(x):  # J^T x for x (m, B) -> (n, B)
-        return functools.reduce(jnp.add, [JT[:, k] * x[k] for k in range(m)])
+        return functools.reduce(jnp.add, [JT[:, k] * x[k][None] for k in range(m)])
     # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
     # (the torque rows are computed into memory first, see _linalg.materialized)
     *trows, t0 = _linalg.materialized([jt_times(sw * uc) / sigma[:n] for uc in ucols]
@@ -362,7 +362,7 @@ def _setup(G, JT, lo, hi, wext, toff):
         cn = jnp.sqrt(jnp.sum(c * c, axis=0))
         e = jnp.where(cn > tiny, jnp.floor(jnp.log2(jnp.where(cn > tiny, cn, 1.0))), 0.0)
         sc = jnp.exp2(e).astype(dtype)
-        bcol[a] = c / sc
+        bcol[a] = c / sc[None]
         zscale.append(sc)
     zmax = functools.reduce(jnp.maximum, zscale) if zscale else jnp.ones_like(gscale)
     v0 = jnp.concatenate([t0, wp], axis=0)  # (p, B)
@@ -427,7 +427,7 @@ def _bz(bcol, z):
     """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
     if not bcol:
         return None
-    return functools.reduce(jnp.add, [c * zi for c, zi in zip(bcol, z)])
+    return functools.reduce(jnp.add, [c * zi[None] for c, zi in zip(bcol, z)])
 
 
 def _bty(bcol, y):
@@ -488,7 +488,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     lam0 = jnp.full((nb,), 1.0 / n_rows, dtype)
     state0 = dict(
         z=[jnp.zeros((nb,), dtype) for _ in range(d)], s=s0,
-        su=hu - s0, sl=hl - s0, sc=1.0 - s0,
+        su=hu - s0[None], sl=hl - s0[None], sc=1.0 - s0,
         lu=jnp.broadcast_to(lam0, (p, nb)), ll=jnp.broadcast_to(lam0, (p, nb)), lc=lam0,
         done=jnp.zeros((nb,), bool), bad=jnp.zeros((nb,), bool),
         iters=jnp.zeros((nb,), jnp.int32),
@@ -539,8 +539,8 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         # z. Feeding them back makes each step remove a fraction ``ap`` of the drift instead
         # of letting it accumulate (without it, z could end far from the slacks' point).
         bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(su)
-        rpu = hu - bz - st["s"] - su
-        rpl = hl + bz - st["s"] - sl
+        rpu = hu - bz - st["s"][None] - su
+        rpl = hl + bz - st["s"][None] - sl
         rpc = 1.0 - st["s"] - sc
         mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
@@ -556,8 +556,8 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
             dx = barrier(_linalg.cholesky_solve(L, rhs))
             dz, ds = dx[:d], dx[d]
             bdz = once(live, _bz(bcol, dz), jnp.zeros_like(su)) if d else jnp.zeros_like(su)
-            dsu = rpu - bdz - ds
-            dsl = rpl + bdz - ds
+            dsu = rpu - bdz - ds[None]
+            dsl = rpl + bdz - ds[None]
             dsc = rpc - ds
             return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
 
@@ -572,19 +572,21 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         _, _, dsu, dsl, dsc, dlu, dll, dlc = direction(-su * lu, -sl * ll, -sc * lc)
         ap, ad = steps(dsu, dsl, dsc, dlu, dll, dlc)
         mu = gap(st) / n_rows
-        gap_aff = (_row_sum((su + ap * dsu) * (lu + ad * dlu) + (sl + ap * dsl) * (ll + ad * dll))
+        gap_aff = (_row_sum((su + ap[None] * dsu) * (lu + ad[None] * dlu)
+                            + (sl + ap[None] * dsl) * (ll + ad[None] * dll))
                    + (sc + ap * dsc) * (lc + ad * dlc))
         target = once(live, barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu),
                       jnp.zeros_like(mu))
         # Corrector.
         dz, ds, dsu2, dsl2, dsc2, dlu2, dll2, dlc2 = direction(
-            target - su * lu - dsu * dlu, target - sl * ll - dsl * dll, target - sc * lc - dsc * dlc)
+            target[None] - su * lu - dsu * dlu, target[None] - sl * ll - dsl * dll,
+            target - sc * lc - dsc * dlc)
         ap, ad = steps(dsu2, dsl2, dsc2, dlu2, dll2, dlc2)
         ap, ad = once(live, barrier((0.99 * ap, 0.99 * ad)), (jnp.zeros_like(ap), jnp.zeros_like(ad)))
         new = dict(
             z=[zi + ap * dzi for zi, dzi in zip(st["z"], dz)], s=st["s"] + ap * ds,
-            su=su + ap * dsu2, sl=sl + ap * dsl2, sc=sc + ap * dsc2,
-            lu=lu + ad * dlu2, ll=ll + ad * dll2, lc=lc + ad * dlc2,
+            su=su + ap[None] * dsu2, sl=sl + ap[None] * dsl2, sc=sc + ap * dsc2,
+            lu=lu + ad[None] * dlu2, ll=ll + ad[None] * dll2, lc=lc + ad * dlc2,
         )
         finite = jnp.isfinite(new["s"]) & jnp.isfinite(gap(new))
         for zi in new["z"]:
@@ -615,7 +617,8 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
         s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
         s_ipm = st["s"]
-        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm) * st["lu"] + jnp.abs(hl + bz - s_ipm) * st["ll"], axis=0)
+        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm[None]) * st["lu"]
+                            + jnp.abs(hl + bz - s_ipm[None]) * st["ll"], axis=0)
                     + jnp.abs(1.0 - s_ipm) * st["lc"])
         scale = 1.0 + jnp.abs(s_primal)
         slop = dual_slop(st)
@@ -683,7 +686,7 @@ def _project_to_face(setup, st):
     if not d:
         return z0, s0
     bz0 = _bz(bcol, z0)
-    gu, gl, gc = hu - bz0 - s0, hl + bz0 - s0, 1.0 - s0    # the rows' slacks at the point
+    gu, gl, gc = hu - bz0 - s0[None], hl + bz0 - s0[None], 1.0 - s0    # the rows' slacks at the point
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
     mu = jnp.where(st["lu"] > gu, one, zero)
     ml = jnp.where(st["ll"] > gl, one, zero)
@@ -726,8 +729,8 @@ def _dual_certificate(setup, st, s_best, tol):
         u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
                                    _dual_residual(bcol, lu, ll, lc))
         bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
-        lu = jnp.maximum(lu * (1.0 + bu + u[d]), 0.0)
-        ll = jnp.maximum(ll * (1.0 - bu + u[d]), 0.0)
+        lu = jnp.maximum(lu * (1.0 + bu + u[d][None]), 0.0)
+        ll = jnp.maximum(ll * (1.0 - bu + u[d][None]), 0.0)
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
     rd2 = _dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
@@ -839,8 +842,8 @@ def _vertex(setup, st, tol):
     # accurate to round_v, and it must beat the interior point's by more than that to be
     # taken (otherwise round-off alone decides, and the answer would jump by ulps of |B z|).
     eps = jnp.finfo(dtype).eps
-    bz_mag = functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za) for c, za in zip(bcol, zv)]) \
-        if d else jnp.zeros_like(hu)
+    bz_mag = functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za)[None]
+                                        for c, za in zip(bcol, zv)]) if d else jnp.zeros_like(hu)
     # (maxima over the rows written out: a max-reduction over the leading axis is a slow
     # kernel on XLA's CPU backend)
     row_max = lambda x: functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
@@ -850,7 +853,7 @@ def _vertex(setup, st, tol):
     # s - s_v = -sum_j lam_j slack_j, so a negative multiplier can lose at most |lam_j| times
     # the largest slack its row can have at a point with s >= s_v (upper and lower slacks of
     # one limit add up to hu + hl - 2 s; the cap's slack is 1 - s).
-    reach = jnp.maximum(hu + hl - 2.0 * s_v, 0.0)
+    reach = jnp.maximum(hu + hl - 2.0 * s_v[None], 0.0)
     reach_act = pick(jnp.concatenate([reach, reach, jnp.maximum(1.0 - s_v, 0.0)[None]], axis=0))
     loss = functools.reduce(jnp.add, [jnp.maximum(-lam_act[i], 0.0) * reach_act[i]
                                       for i in range(d + 1)])
@@ -1027,10 +1030,10 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
         bz = _bz(bcol, z)
         gu, gl = (hu - bz, hl + bz) if d else (hu, hl)
         gmin = jnp.minimum(jnp.minimum(jnp.min(gu, axis=0), jnp.min(gl, axis=0)), 1.0)
-        eu, el = jnp.exp(-(gu - gmin) / T), jnp.exp(-(gl - gmin) / T)
+        eu, el = jnp.exp(-(gu - gmin[None]) / T), jnp.exp(-(gl - gmin[None]) / T)
         ec = jnp.exp(-(1.0 - gmin) / T)
         zsum = jnp.sum(eu, axis=0) + jnp.sum(el, axis=0) + ec
-        return gmin - T * jnp.log(zsum), eu / zsum, el / zsum
+        return gmin - T * jnp.log(zsum), eu / zsum[None], el / zsum[None]
 
     if d == 0:
         return (z0,) + value(z0)
@@ -1373,7 +1376,8 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
         status.reshape(batch), iters.reshape(batch))
     if certify:
         margin, w, torques, status = _certify(problem, arrays, margin, w, torques, status, opts)
-    stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
+    stable = ((margin >= 0) & (status != int(Status.INVALID_INPUT))
+              & (status != int(Status.INFEASIBLE)))
     return MarginSolution(margin=margin, stable=stable, wrenches=w, torques=torques,
                           status=status, iterations=iters)
 
@@ -1448,7 +1452,8 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
         margin, w, torques, status = (np.asarray(x) for x in _certify(
             problem, arrays, jnp.asarray(margin), jnp.asarray(w), jnp.asarray(torques),
             jnp.asarray(status), opts))
-    stable = (margin >= 0) & (status != Status.INVALID_INPUT) & (status != Status.INFEASIBLE)
+    stable = ((margin >= 0) & (status != int(Status.INVALID_INPUT))
+              & (status != int(Status.INFEASIBLE)))
     # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
     return MarginSolution(*jax.device_put((margin, stable, w, torques, status, iters)))
 

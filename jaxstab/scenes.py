@@ -62,17 +62,19 @@ def dual_arm_board(*, gravity: bool = True, height: float = 0.25, offset_x: floa
     w, l, t = BOARD_SIZE
     u = np.array([1.0, 0.0, 0.0])
     faces = (
-        Face(centre=[0.0, -l / 2, 0.0], normal=[0.0, -1.0, 0.0], u=u, half_size=[0.12, 0.0],
-             roll_range=(-math.pi / 4, math.pi / 4), name="left_end"),
-        Face(centre=[0.0, l / 2, 0.0], normal=[0.0, 1.0, 0.0], u=u, half_size=[0.12, 0.0],
-             roll_range=(-math.pi / 4, math.pi / 4), name="right_end"),
-        Face(centre=[0.0, 0.0, t / 2], normal=[0.0, 0.0, 1.0], u=u, half_size=[w / 2, l / 2],
-             name="top"),
+        Face(centre=np.array([0.0, -l / 2, 0.0]), normal=np.array([0.0, -1.0, 0.0]), u=u,
+             half_size=np.array([0.12, 0.0]), roll_range=(-math.pi / 4, math.pi / 4),
+             name="left_end"),
+        Face(centre=np.array([0.0, l / 2, 0.0]), normal=np.array([0.0, 1.0, 0.0]), u=u,
+             half_size=np.array([0.12, 0.0]), roll_range=(-math.pi / 4, math.pi / 4),
+             name="right_end"),
+        Face(centre=np.array([0.0, 0.0, t / 2]), normal=np.array([0.0, 0.0, 1.0]), u=u,
+             half_size=np.array([w / 2, l / 2]), name="top"),
     )
-    board = HeldObject(pos=[offset_x, 0.0, height], rot=np.eye(3), mass=mass, com=[0.0, 0.0, 0.0],
-                       ref_point=[0.0, 0.0, 0.0], faces=faces)
+    board = HeldObject(pos=np.array([offset_x, 0.0, height]), rot=np.eye(3), mass=mass,
+                       com=np.zeros(3), ref_point=np.zeros(3), faces=faces)
     grip = Grip(force_max=grip_force, torque_max=grip_torque)
-    drill = ConicOperation(point=[0.0, 0.0, t / 2], axis=[0.0, 0.0, -1.0],
+    drill = ConicOperation(point=np.array([0.0, 0.0, t / 2]), axis=np.array([0.0, 0.0, -1.0]),
                            magnitude=drill_force, half_angle=math.radians(drill_half_angle_deg),
                            n_primitives=n_primitives)
     return Scene(arms=(left, right), obj=board, grips=(grip, grip), arm_faces=(0, 1),

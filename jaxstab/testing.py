@@ -11,7 +11,7 @@ Everything is plain numpy, so the instances can be fed to HiGHS, scipy, or any J
 
 from __future__ import annotations
 
-from typing import Sequence, Union
+from typing import Any, Sequence, Union
 
 import numpy as np
 
@@ -281,7 +281,8 @@ def random_grasp_problems(
     scale = _LOAD_SHARING_FACTOR[k] * _scale_for_target(usage(weight) - center, usage(op), target)
     w_ext = weight + scale[:, None] * op
 
-    cast = lambda a: None if a is None else np.ascontiguousarray(a, dtype=dtype)
+    def cast(a) -> Any:
+        return None if a is None else np.ascontiguousarray(a, dtype=dtype)
     return GraspProblem(
         grasp_matrix=cast(G), jacobian_t=cast(JT), torque_lo=cast(tlo), torque_hi=cast(thi),
         wrench_lo=cast(wlo), wrench_hi=cast(whi), external_wrench=cast(w_ext),

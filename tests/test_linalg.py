@@ -77,7 +77,8 @@ def _countdown(work):
     def make_step(data):
         def step(st):
             go = st["left"] > 0
-            return {"left": st["left"] - go, "ran": st["ran"] + go,
+            step = go.astype(jnp.int32)
+            return {"left": st["left"] - step, "ran": st["ran"] + step,
                     "acc": st["acc"] + jnp.where(go, data["x"], 0.0)}
         return step
     return make_step, (lambda st: st["left"] > 0), data, state

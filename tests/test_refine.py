@@ -14,8 +14,6 @@ Tolerances:
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -292,7 +290,7 @@ def test_face_parametrization_gradient(scene, dtype):
         du = jax.jacfwd(lambda x: _params_to_face(specs, x))(jnp.asarray(u, dtype))
         du = np.einsum("nkinkj->nkij", np.asarray(du, np.float64))
         want = np.zeros_like(du)
-        for i, (ha, hb, rc, rh, free) in enumerate(specs):
+        for i, (ha, hb, _rc, rh, free) in enumerate(specs):
             sech2 = 1.0 - np.tanh(u[:, i]) ** 2
             want[:, i, 0, 0], want[:, i, 1, 1] = ha * sech2[:, 0], hb * sech2[:, 1]
             want[:, i, 2, 2] = 1.0 if free else rh * sech2[:, 2]
@@ -321,7 +319,7 @@ def _on_grips(scene, cands, dtype, rounds=5):
             q, pe, re = _project(arm, 6, q, gp[:, i], gr[:, i])
         assert float(jnp.max(jnp.maximum(pe, re))) < (1e-12 if dtype == np.float64 else 1e-6)
         lo, hi = _limits(arm, dtype)
-        gap = np.minimum(np.asarray(q - lo), np.asarray(hi - q))
+        gap = np.minimum(np.asarray(q - lo[None]), np.asarray(hi[None] - q))
         assert gap.min() > 1e-3, "a joint at its limit: the projection is clipped there"
         qs.append(q)
     return tuple(qs), gp, gr

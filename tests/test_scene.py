@@ -135,7 +135,7 @@ def test_problems_are_physically_right(board, gravity):
     check_physics(scene, c, op.forces(), op.point, res.wrenches, torques, range(0, c.n, 7))
     # The builder's J^T and gravity torque against MuJoCo C directly.
     for j in range(0, c.n, 13):
-        col = row = 0
+        row = 0
         for i, arm in enumerate(scene.arms):
             J, bias = _mujoco_statics(arm, np.asarray(c.q[i][j], np.float64))
             R = np.asarray(c.grip_rot[j, i], np.float64)

@@ -1,14 +1,12 @@
 """The screen against HiGHS on the same problems, early stop, chunking, physics of every LP it
 solves, the exact robust mode, and bad inputs."""
 
-import math
-
 import jax
 import numpy as np
 import pytest
 
 import jaxstab
-from jaxstab import ConicOperation, ForcefulOperation
+from jaxstab import ForcefulOperation
 from jaxstab._highs import highs_margin
 from jaxstab.scenes import dual_arm_board
 
