@@ -24,8 +24,10 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # TODO(contact solver): jaxstab/_contact_solver.py (the SOCP kernel) still broadcasts its
 # per-problem (B,) arrays against (p, B) ones implicitly, so the tests that reach it run with
-# rank promotion allowed (dtype promotion stays strict) until those sites are written out; the
-# sites are listed in the change that turned the strict settings on. Remove this exemption then.
+# rank promotion allowed (dtype promotion stays strict) until those sites are written out (they
+# were listed for the contact-solver work when issue 21's strict settings came in: the cone
+# kernel's A^T y sums, its step updates u + alpha du, x["n"] + x["s"], and in _contact.py the
+# force recovery). Remove this exemption then.
 _RANK_PROMOTION_EXEMPT_MODULES = ("test_contact", "test_contact_sim")
 
 
