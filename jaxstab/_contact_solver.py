@@ -567,7 +567,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
     # y = 0 (with every other multiplier zero but the cap's) proves s <= 1
     st0["lo"], st0["hi"], st0["y_hi"] = lo, jnp.ones((B,), dtype), y0
-    st0["best"] = dict(x=xb, y=y0, lam=lam0)
+    st0["best"] = dict(x=xb)
     st0["conv"] = certified(st0["lo"], st0["hi"], tol) & ~inconsistent
     st0["done"] = st0["done"] | st0["conv"]
     return st0
@@ -601,14 +601,14 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
 
 def ipm_result(nd, cone, sides, tol, st):
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
-    nd = with_balance_of_s(nd)
-    mp = _Maps(nd, cone, sides)
-    h = mp.h()
-    _, _, _, lp_keys, has_soc, _ = _config(mp, h)
     inconsistent = st["inconsistent"]
     best = st["best"]
     conv = st["conv"] & ~inconsistent
-    return (best["x"], best["y"], best["lam"], st["lo"], conv, st["bad"] & ~conv, st["iters"],
+    # the multipliers of the derivative: the last iterate's, the interior point's central
+    # estimate (a dual point that proved `hi` can be any point of a non-unique dual optimum,
+    # and the derivative depends on which: tests/test_contact.py, gradients)
+    y, lam = st["y"], st["lam"]
+    return (best["x"], y, lam, st["lo"], conv, st["bad"] & ~conv, st["iters"],
             inconsistent)
 
 
@@ -893,9 +893,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         up = live & (lo > st["lo"])
         down = live & (hi < st["hi"])
         best = st["best"]
-        out["best"] = dict(x=_tree_where(up, xb, best["x"]),
-                           y=jnp.where(down, out["y"], best["y"]),
-                           lam=_tree_where(down, out["lam"], best["lam"]))
+        out["best"] = dict(x=_tree_where(up, xb, best["x"]))
         out["lo"] = jnp.where(up, lo, st["lo"])
         out["hi"] = jnp.where(down, hi, st["hi"])
         out["y_hi"] = jnp.where(down, y_hi, st["y_hi"])
