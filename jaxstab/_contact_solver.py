@@ -181,12 +181,13 @@ def _precision_settings(dtype):
     ill-conditioned, from a relative duality gap of about the square root of the dtype's
     epsilon on (2e-4 in float32, 1e-8 in float64). Once the gap is below ``near_gap`` (100
     times that), each step goes ``step_fraction`` = 0.8 of the way to the cones' boundaries
-    (0.99 before), which keeps the iterates centred enough for the last digits; float32 also
-    refines each Newton solve twice. Measured on the 10,000 problems of
-    ``benchmarks/contacts.py`` (benchmarks/RESULTS.md, Contacts).
+    (0.99 before), which keeps the iterates centred enough for the last digits. One round of
+    iterative refinement per Newton solve (a second one certifies 0.2% more float32 problems
+    for about 10% more time). Measured on the 10,000 problems of ``benchmarks/contacts.py``
+    (benchmarks/RESULTS.md, Contacts).
     """
     near_gap = 100.0 * math.sqrt(float(jnp.finfo(dtype).eps))
-    return 0.8, near_gap, (1 if dtype == jnp.float64 else 2)
+    return 0.8, near_gap, 1
 
 
 # The entries of the normalized data that the iterations read (`ipm_start`, `ipm_run`).
@@ -602,14 +603,22 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
 def ipm_result(nd, cone, sides, tol, st):
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
     inconsistent = st["inconsistent"]
-    best = st["best"]
     conv = st["conv"] & ~inconsistent
+    # the last iterate's balanced forces too (the certificate's points are tried only near
+    # the end: a problem that stopped before has only these)
+    nd = with_balance_of_s(nd)
+    mp = _Maps(nd, cone, sides)
+    h = mp.h()
+    _, _, _, lp_keys, has_soc, _ = _config(mp, h)
+    x_last, lo_last = balanced_point(mp, h, st["L0"], st["x"], has_soc, lp_keys)
+    last = lo_last > st["lo"]
+    best = dict(x=_tree_where(last, x_last, st["best"]["x"]))
+    lo = jnp.where(last, lo_last, st["lo"])
     # the multipliers of the derivative: the last iterate's, the interior point's central
     # estimate (a dual point that proved `hi` can be any point of a non-unique dual optimum,
     # and the derivative depends on which: tests/test_contact.py, gradients)
     y, lam = st["y"], st["lam"]
-    return (best["x"], y, lam, st["lo"], conv, st["bad"] & ~conv, st["iters"],
-            inconsistent)
+    return (best["x"], y, lam, lo, conv, st["bad"] & ~conv, st["iters"], inconsistent)
 
 
 def certified(lo, hi, tol):
@@ -690,11 +699,13 @@ def cone_deficits(mp, y):
     return need - a[0]
 
 
-def repaired_dual_bound(mp, y, lam, y_ok):
+def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
     """:func:`dual_bound` at the point nearest ``y`` on the segment from ``y_ok`` (a point
     whose completion exists, every deficit ``<= 0``) to ``y`` where every contact's deficit is
-    ``<= 0`` (the deficits are convex in ``y``). Returns ``(bound, that point)``."""
-    d, d_ok = cone_deficits(mp, y), cone_deficits(mp, y_ok)
+    ``<= 0`` (the deficits are convex in ``y``; ``y`` itself where it has a completion).
+    ``d_ok``: the deficits of ``y_ok``, if known. Returns ``(bound, that point)``."""
+    d = cone_deficits(mp, y)
+    d_ok = cone_deficits(mp, y_ok) if d_ok is None else d_ok
     tiny = jnp.finfo(d.dtype).tiny
     t = jnp.where(d > 0, jnp.clip(-d_ok / jnp.maximum(d - d_ok, tiny), 0.0, 1.0), 1.0)
     t = jnp.min(t, axis=0)
@@ -866,28 +877,34 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
         # the certificate at the new iterate (problems that stopped keep theirs)
-        # primal points tried for the lower bound (any forces attain their margin): the new
-        # iterate and the full Newton steps of the predictor and of the corrector
-        xb, lo = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
-        for dxc in (dx_a, dx):
-            xc = jax.tree_util.tree_map(jnp.add, x, dxc)
-            xc_b, lo_c = balanced_point(mp, h, st["L0"], xc, has_soc, lp_keys)
-            better = lo_c > lo
-            xb = _tree_where(better, xc_b, xb)
-            lo = jnp.where(better, lo_c, lo)
-        # Dual points tried for the upper bound (each is valid for any y): the new iterate's
-        # multipliers; those that fit its cone multipliers best; and the full Newton steps of
-        # the predictor and of the corrector, which overshoot the cones but aim at the optimum
-        cands = [out["y"], multipliers_of(mp, st["L0"], out["lam"]), y + dy_a, y + dy]
-        hi, y_hi = jnp.full((B,), jnp.inf, dtype), st["y_hi"]
-        for yc in cands:
-            # each candidate, and where it has no completion, its nearest point towards the
-            # dual point that proved the bound so far
-            for u, yu in ((dual_bound(mp, yc, out["lam"]), yc),
-                          repaired_dual_bound(mp, yc, out["lam"], st["y_hi"])):
-                better = u < hi
-                hi = jnp.where(better, u, hi)
-                y_hi = jnp.where(better, yu, y_hi)
+        def candidates(_):
+            # more points, once some problem of the batch is near the end (before, none can
+            # certify): for the lower bound the full Newton steps of the predictor and the
+            # corrector (any forces attain their margin); for the upper bound (any y gives
+            # one) the new multipliers, those that fit its cone multipliers best, and the
+            # full steps, each pulled back where it has no completion towards the dual point
+            # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
+            xb_, lo_ = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
+            for dxc in (dx_a, dx):
+                xc_b, lo_c = balanced_point(mp, h, st["L0"], jax.tree_util.tree_map(jnp.add, x, dxc),
+                                            has_soc, lp_keys)
+                better = lo_c > lo_
+                xb_ = _tree_where(better, xc_b, xb_)
+                lo_ = jnp.where(better, lo_c, lo_)
+            cands = [out["y"], multipliers_of(mp, st["L0"], out["lam"]), y + dy_a, y + dy]
+            hi_, y_hi_ = jnp.full((B,), jnp.inf, dtype), st["y_hi"]
+            d_ok = cone_deficits(mp, st["y_hi"])
+            for yc in cands:
+                u, yu = repaired_dual_bound(mp, yc, out["lam"], st["y_hi"], d_ok)
+                better = u < hi_
+                hi_ = jnp.where(better, u, hi_)
+                y_hi_ = jnp.where(better, yu, y_hi_)
+            return xb_, lo_, hi_, y_hi_
+
+        near_end = jnp.any(~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"]))))
+        xb, lo, hi, y_hi = jax.lax.cond(
+            near_end, candidates,
+            lambda _: (st["best"]["x"], st["lo"], jnp.full((B,), jnp.inf, dtype), st["y_hi"]), None)
         hi = jnp.where(keep, jnp.inf, hi)
         live = ~keep
         up = live & (lo > st["lo"])
