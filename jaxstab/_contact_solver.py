@@ -901,7 +901,8 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                 y_hi_ = jnp.where(better, yu, y_hi_)
             return xb_, lo_, hi_, y_hi_
 
-        near_end = jnp.any(~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"]))))
+        near = ~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"])))
+        near_end = jnp.any(near)
         xb, lo, hi, y_hi = jax.lax.cond(
             near_end, candidates,
             lambda _: (st["best"]["x"], st["lo"], jnp.full((B,), jnp.inf, dtype), st["y_hi"]), None)
@@ -919,7 +920,8 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         # no progress of the certificate for a while: the iterates have lost their accuracy
         gain = (st["hi"] - st["lo"]) - (out["hi"] - out["lo"])
         progress = gain > 0.1 * tol * (1.0 + jnp.abs(out["lo"]))
-        out["stale"] = jnp.where(progress | keep, 0, st["stale"] + 1)
+        # (counted only where the certificate's points are tried: near the end)
+        out["stale"] = jnp.where(progress | keep | ~near, 0, st["stale"] + 1)
         stale = out["stale"] >= STALE_ITERATIONS
         stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
         out["done"] = st["done"] | ~finite | conv | stall | stale | (out["iters"] >= max_iterations)
