@@ -576,12 +576,15 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
     is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
     upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
     the dual equations exactly (up to round-off): the margin is then within that tolerance
-    below the exact one. Any other status gives the lower bound only. On the 10,000 problems
-    of ``benchmarks/contacts.py`` (8 contacts, 2 grips) float32 ends 98.7% ``CONVERGED``
-    (the rest ``MAX_ITERATIONS``, a few ``NUMERICAL_ERROR``) and float64 99.7%; the solver's
-    Newton directions lose accuracy below a duality gap of about the square root of the
-    dtype's epsilon, so a ``tolerance`` much below ``1e-4`` in float32 (``1e-8`` in float64)
-    leaves more problems uncertified (``certify=True`` re-solves them).
+    below the exact one. Any other status gives the lower bound only. Measured (default
+    tolerances, 10,000 problems each, benchmarks/RESULTS.md): with 8 contacts and 2 grips
+    (``benchmarks/contacts.py``) float32 ends 99.6% ``CONVERGED`` and float64 99.9%; with 16
+    contacts 97.1% and 99.9%; with friction up to 1.5, 98.0% and 99.9%; the rest
+    ``MAX_ITERATIONS`` and, in float32, up to 0.3% ``NUMERICAL_ERROR``. Converged verdicts
+    agreed with Clarabel's on every problem compared. The Newton directions lose accuracy
+    below a duality gap of about the square root of the dtype's epsilon, so a ``tolerance``
+    much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems uncertified
+    (``certify=True`` re-solves them).
 
     Raises:
       ValueError: called eagerly on wrong shapes, non-finite values, non-unit normals,

@@ -704,6 +704,8 @@ def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
     whose completion exists, every deficit ``<= 0``) to ``y`` where every contact's deficit is
     ``<= 0`` (the deficits are convex in ``y``; ``y`` itself where it has a completion).
     ``d_ok``: the deficits of ``y_ok``, if known. Returns ``(bound, that point)``."""
+    if mp.fmax:  # every y has a completion (the max_normal_force rows make up deficits)
+        return dual_bound(mp, y, lam), y
     d = cone_deficits(mp, y)
     d_ok = cone_deficits(mp, y_ok) if d_ok is None else d_ok
     tiny = jnp.finfo(d.dtype).tiny
@@ -718,7 +720,9 @@ def _dual_bound(mp, y, lam, deficit):
     num = _sum0(nd["b"] * y)       # b' y + h' lam, accumulated
     used = _sum0(mp.a_s * y)       # the s equation's terms other than the cap's multiplier
     if mp.fmax:
-        lf = jnp.maximum(deficit, 0.0)
+        # at least the deficit; the iterate's multiplier where larger (a loaded contact's
+        # bound s <= fmax / 2 needs it: the smallest completion can be far from optimal)
+        lf = jnp.maximum(deficit, jnp.maximum(lam["fmax"], 0.0))
         num = num + _sum0(nd["fmax_hat"] * lf)
         used = used + 2.0 * _sum0(lf)
         feasible = jnp.ones(y.shape[1:], bool)
