@@ -882,8 +882,8 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
         # the certificate at the new iterate (problems that stopped keep theirs)
         def candidates(_):
-            # more points, once some problem of the batch is near the end (before, none can
-            # certify): for the lower bound the full Newton steps of the predictor and the
+            # points for the problems near the end (before, none can certify): for the lower
+            # bound the new iterate and the full Newton steps of the predictor and the
             # corrector (any forces attain their margin); for the upper bound (any y gives
             # one) the new multipliers, those that fit its cone multipliers best, and the
             # full steps, each pulled back where it has no completion towards the dual point
@@ -906,10 +906,12 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             return xb_, lo_, hi_, y_hi_
 
         near = ~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"])))
-        near_end = jnp.any(near)
-        xb, lo, hi, y_hi = jax.lax.cond(
-            near_end, candidates,
-            lambda _: (st["best"]["x"], st["lo"], jnp.full((B,), jnp.inf, dtype), st["y_hi"]), None)
+        xb, lo, hi, y_hi = candidates(None)
+        # only the problems near the end take them
+        xb = _tree_where(near, xb, st["best"]["x"])
+        lo = jnp.where(near, lo, st["lo"])
+        hi = jnp.where(near, hi, jnp.inf)
+        y_hi = jnp.where(near, y_hi, st["y_hi"])
         hi = jnp.where(keep, jnp.inf, hi)
         live = ~keep
         up = live & (lo > st["lo"])
