@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxstab._fingerprint import fingerprint
+from jaxstab._fingerprint import ValueEquality, fingerprint
 
 Array = jax.Array
 Pose = Tuple[Any, Any]
@@ -323,7 +323,7 @@ class _Body:
 # --------------------------------------------------------------------------------------------
 
 
-class Robot:
+class Robot(ValueEquality):
   """The joints on the path from a MuJoCo model's root to a tool, with batched kinematics.
 
   Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
@@ -624,15 +624,7 @@ class Robot:
       object.__setattr__(self, "_digest", d)
     return d
 
-  def __eq__(self, other) -> bool:
-    if self is other:
-      return True
-    if type(other) is not type(self):
-      return NotImplemented
-    return self._fingerprint() == other._fingerprint()
-
-  def __hash__(self) -> int:
-    return hash(self._fingerprint())
+  # == and hash: ValueEquality's, from the fingerprint above
 
   def __repr__(self) -> str:
     return (
