@@ -1,7 +1,7 @@
 """Contact-margin benchmark: 10,000 problems with 8 environmental contacts and 2 robot grips.
 
 jaxstab ``exact`` (SOCP interior point) and ``pyramid`` (LP, 8 sides) on the whole batch,
-against the float64 references of ``jaxstab._contact_ref`` in single-threaded Python loops on
+against the float64 references of ``jaxstab.solvers.reference.clarabel`` in single-threaded Python loops on
 the first ``--ref`` problems: Clarabel (exact cone) and HiGHS (pyramid LP). Each loop runs over
 a pool of ``os.cpu_count()`` processes (``clarabel``, ``highs``: each process holds a contiguous
 part of the problems; the same cores as jaxstab's host threads) and on one core
@@ -38,7 +38,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
-from jaxstab._contact_ref import build, solve_clarabel, solve_highs, _phi  # noqa: E402
+from jaxstab.solvers.reference.clarabel import build, solve_clarabel, solve_highs, _phi  # noqa: E402
+from jaxstab.solvers.socp import solve as _solve  # noqa: E402
 
 SIDES = 8
 
@@ -91,8 +92,8 @@ def main():
     args = ap.parse_args()
 
     import jaxstab
-    from jaxstab import _batching, _contact
-    from jaxstab._solver import chunk_size_of
+    from jaxstab.solvers import batching as _batching
+    from jaxstab.solvers.options import chunk_size_of
     from test_contact import random_problems
 
     rng = np.random.default_rng(0)
@@ -102,8 +103,8 @@ def main():
     out = dict(benchmark="contact margin, 8 environmental contacts + 2 robot grips",
                n=args.n, contacts=8, grips=2, ref_subset=args.ref, pyramid_sides=SIDES,
                chunk_size=(args.chunk if args.chunk is not None else
-                           chunk_size_of(jaxstab.SolverOptions(), cpu=_contact.CPU_CHUNK,
-                                         accelerator=_contact.ACCELERATOR_CHUNK)),
+                           chunk_size_of(jaxstab.SolverOptions(), cpu=_solve.CPU_CHUNK,
+                                         accelerator=_solve.ACCELERATOR_CHUNK)),
                threads=_batching.host_threads(None), compact_after=opts.compact_after)
 
     variants = [(cone, cone, opts) for cone in ("exact", "pyramid")]
@@ -116,7 +117,7 @@ def main():
                          (cone + "_chunk512_one_thread", cone, before),
                          (cone + "_per_chunk_compaction", cone, opts),
                          (cone + "_per_chunk_compaction_one_thread", cone, one)]
-    gather_max = _contact.GATHER_MAX_CHUNK
+    gather_max = _solve.GATHER_MAX_CHUNK
 
     def jaxstab_fn(name, cone, o):
         # the *_per_chunk_compaction rows: each chunk gathers only its own slow problems,
@@ -124,11 +125,11 @@ def main():
         gather = 0 if "per_chunk_compaction" in name else gather_max
 
         def fn():
-            _contact.GATHER_MAX_CHUNK = gather
+            _solve.GATHER_MAX_CHUNK = gather
             try:
                 return jaxstab.solve_contact_margin(prob, cone=cone, options=o)
             finally:
-                _contact.GATHER_MAX_CHUNK = gather_max
+                _solve.GATHER_MAX_CHUNK = gather_max
         return fn
 
     bench = _timing.Bench("contact margin (8 contacts, 2 grips)", unit="problem",
@@ -145,12 +146,12 @@ def main():
             bench.add_loop_peer(
                 peer, cls, sub, n=nref, processes=args.processes, cone=cone, reference=cone,
                 one_core_reference=cone + "_one_thread" if args.baseline else cone,
-                note=f"jaxstab._contact_ref: build + solve_{peer}")
+                note=f"jaxstab.solvers.reference.clarabel: build + solve_{peer}")
         bench.run()
     finally:
         bench.close()
 
-    for name, cone, o in variants:
+    for name, _, _ in variants:
         sol = bench.output(name)
         e = bench.entry(name)
         e.info.update(status_counts=np.bincount(np.asarray(sol.status), minlength=7).tolist(),

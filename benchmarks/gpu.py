@@ -82,8 +82,11 @@ def bench_solver(sizes, chunk, backend, margins_path, rounds):
     import jax.numpy as jnp
 
     import jaxstab
-    from jaxstab import _solver
     from jaxstab.testing import random_grasp_problems
+    try:
+        from jaxstab.solvers import options as _solver
+    except ImportError:   # a jaxstab before the package's layout by layer
+        from jaxstab import _solver
 
     base_n = min(BASE_N, max(sizes))
     base = random_grasp_problems(0, base_n)

@@ -36,7 +36,7 @@ def main():
 
     import jaxstab
     from jaxstab import Candidates, scenes, screen
-    from jaxstab._memory import available_memory
+    from jaxstab.solvers.memory import available_memory
 
     print(f"jax {jax.__version__}, jaxstab {jaxstab.__version__}, python "
           f"{platform.python_version()}, devices {jax.devices()}, cpus {os.cpu_count()}")

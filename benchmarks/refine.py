@@ -43,8 +43,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
 import jaxstab  # noqa: E402
-from jaxstab._ik import _dls  # noqa: E402
-from jaxstab._refine import _limits  # noqa: E402
+from jaxstab.kinematics.ik import _dls
+from jaxstab.refinement import _limits
 from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 
@@ -97,7 +97,7 @@ class RandomSearch:
         self.evaluate = jax.jit(evaluate)
 
     def run(self, cand, budget, init_margin):
-        from jaxstab._refine import face_coordinates
+        from jaxstab.refinement import face_coordinates
         self.rng = np.random.default_rng(self.seed)     # the same work on every call
         sc, C, dt = self.scene, self.chunk, jnp.result_type(float)
         n = cand.n

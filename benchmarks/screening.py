@@ -14,7 +14,7 @@ the per-round ratios):
   candidates and builds its MuJoCo data and ``Highs`` object once), and ``sequential_highs_1core``
   on one core. Per candidate: MuJoCo C kinematics (``mj_kinematics``, ``mj_comPos``,
   ``mj_jacSite``, ``mj_rne`` at zero velocity) and the LP data of every primitive and the apex
-  with numpy in float64 (phase ``build``), then HiGHS (``jaxstab._highs``' fastest settings:
+  with numpy in float64 (phase ``build``), then HiGHS (``jaxstab.solvers.reference.highs``' fastest settings:
   one reused ``Highs`` object, presolve off, primal simplex, array ``passModel``; the sparsity
   pattern built once) solving the primitives and the apex one by one, stopping at the first
   failure (phase ``solve``). Its cost per candidate does not depend on the batch, so its time
@@ -49,8 +49,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
 import jaxstab  # noqa: E402
-from jaxstab import _batching, _highs  # noqa: E402
-from jaxstab._highs import _Pattern, highs_margin  # noqa: E402
+from jaxstab.solvers import batching as _batching
+from jaxstab.solvers.reference import highs as _highs
+from jaxstab.solvers.reference.highs import _Pattern, highs_margin
 from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 

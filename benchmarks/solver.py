@@ -17,7 +17,7 @@ Entries:
 * Loop peers, single-threaded Python loops, each twice: over a pool of ``os.cpu_count()``
   processes (``NAME``, the same cores as jaxstab) and on one core (``NAME_1core``); every
   process builds its solver object once and holds a contiguous part of the instances:
-  ``highs`` (highspy, jaxstab._highs' settings: presolve off, primal simplex, one reused
+  ``highs`` (highspy, jaxstab.solvers.reference.highs' settings: presolve off, primal simplex, one reused
   ``Highs``, array ``passModel``), ``daqp`` (dual active set, ``daqp.solve`` with ``H = 0``,
   equality rows ``sense = 5``), ``scipy`` (``linprog(method="highs")``), ``clarabel`` (one
   solver per process, ``update`` of the matrix values and right-hand side per LP).
@@ -54,7 +54,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
-from jaxstab._problem import GraspProblem  # noqa: E402
+from jaxstab.problems.grasp import GraspProblem
 
 JAXSTAB = ("jaxstab32", "jaxstab32_jax", "jaxstab32_1t", "jaxstab64", "jaxstab32c")
 LOOP_PEERS = ("highs", "daqp", "scipy", "clarabel")
@@ -83,13 +83,13 @@ def dense_fields(d):
 # Loop peers: cls(part) builds the solver object once; build() the model arrays; solve().
 
 class HighsLoop:
-    """HiGHS with jaxstab._highs' settings: one reused ``Highs`` object, array ``passModel``.
+    """HiGHS with jaxstab.solvers.reference.highs' settings: one reused ``Highs`` object, array ``passModel``.
 
     build: the column-wise sparsity pattern and every LP's values and row bounds
-    (``jaxstab._highs.to_standard_form``); solve: ``passModel`` + ``run`` per LP."""
+    (``jaxstab.solvers.reference.highs.to_standard_form``); solve: ``passModel`` + ``run`` per LP."""
 
     def __init__(self, part):
-        from jaxstab import _highs
+        from jaxstab.solvers.reference import highs as _highs
         import highspy
         self.part = part
         self.h = _highs._highs()             # this process's own Highs object, made once
@@ -99,7 +99,7 @@ class HighsLoop:
         self.consts = (highspy.MatrixFormat.kColwise.value, highspy.ObjSense.kMaximize.value)
 
     def build(self):
-        from jaxstab._highs import to_standard_form
+        from jaxstab.solvers.reference.highs import to_standard_form
         self.model = to_standard_form(GraspProblem(**self.part))
 
     def solve(self):
@@ -472,7 +472,7 @@ def jaxstab_entry(bench, name, p, N):
     import jax.numpy as jnp
 
     import jaxstab
-    from jaxstab import _batching
+    from jaxstab.solvers import batching as _batching
     x64 = name == "jaxstab64"
     kw = {}
     if name == "jaxstab32_1t":
@@ -529,7 +529,7 @@ def main(argv=None):
         subsets = {k: args.subset for k in subsets}
     size = lambda name: min(subsets.get(name, N), N)
 
-    from jaxstab._highs import highs_margin
+    from jaxstab.solvers.reference.highs import highs_margin
     from jaxstab.testing import random_grasp_problems
 
     p = random_grasp_problems(args.seed, N, 2, (7, 7))
@@ -590,7 +590,7 @@ def main(argv=None):
                     None)
     bench.report(reference=ref_name,
                  one_core_reference="jaxstab32_1t" if "jaxstab32_1t" in names else None)
-    from jaxstab import _batching
+    from jaxstab.solvers import batching as _batching
     bench.write(args.json, extra=dict(
         benchmark="grasp-margin LP, dual-arm (2 x 7 joints, 12 wrench variables, 14 torques)",
         n=N, seed=args.seed, reference="HiGHS (highspy), presolve off, primal simplex",

@@ -1,20 +1,26 @@
 """jaxstab: batched, differentiable stability checks for robots holding objects under forceful
 operations (drilling, cutting, pressing), in JAX.
 
-The public surface is re-exported here; the implementation lives in private modules.
+The public surface is what this package exports (``__all__``); the subpackages are laid out by
+layer (README, "Layout"): ``kinematics``, ``problems``, ``solvers``, ``io``, then ``screening``,
+``refinement`` and ``objective`` on top, and the command line in ``cli``.
 """
 
-from jaxstab._problem import GraspProblem
-from jaxstab._robot import Robot, load_dual_arm
-from jaxstab._solver import MarginSolution, SolverOptions, Status, smooth_margin, solve_margin
-from jaxstab import testing
-from jaxstab._operations import ConicOperation, ForcefulOperation
-from jaxstab._scene import Candidates, Face, Grip, HeldObject, Scene, SceneReport
-from jaxstab._screen import ScreenResult, screen
-from jaxstab import scenes
-from jaxstab._refine import RefineResult, refine
-from jaxstab._grasp_margin import GraspMarginInfo, GraspParams, grasp_margin
-from jaxstab._scenefile import SceneFileError, load_scene
+from jaxstab import scenes, testing
+from jaxstab.certification import certify
+from jaxstab.io.scenefile import SceneFileError, load_scene
+from jaxstab.kinematics.robot import Robot, load_dual_arm
+from jaxstab.objective import GraspMarginInfo, GraspParams, grasp_margin
+from jaxstab.problems.grasp import GraspProblem
+from jaxstab.problems.operations import ConicOperation, ForcefulOperation
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Candidates, Face, Grip, HeldObject
+from jaxstab.refinement import RefineResult, refine
+from jaxstab.scene_check import SceneReport
+from jaxstab.screening import ScreenResult, screen
+from jaxstab.solvers.lp.solve import MarginSolution, smooth_margin, solve_margin
+from jaxstab.solvers.options import SolverOptions
+from jaxstab.solvers.status import Status
 
 __version__ = "0.1.0"
 
@@ -46,8 +52,11 @@ __all__ = [
     "grasp_margin",
     "GraspParams",
     "GraspMarginInfo",
+    "certify",
 ]
-from jaxstab._contact import (ContactProblem, ContactSolution, contact_patch, contacts_from_mujoco,
-                              solve_contact_margin)
+from jaxstab.problems.contact import ContactProblem
+from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
+from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
+
 __all__ += ["ContactProblem", "ContactSolution", "solve_contact_margin", "contact_patch",
             "contacts_from_mujoco"]

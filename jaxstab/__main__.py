@@ -1,6 +1,6 @@
 import sys
 
-from jaxstab._cli import main
+from jaxstab.cli.main import main
 
 if __name__ == "__main__":
     sys.exit(main())

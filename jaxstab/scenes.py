@@ -11,8 +11,9 @@ import math
 
 import numpy as np
 
-from jaxstab._operations import ConicOperation
-from jaxstab._scene import Face, Grip, HeldObject, Scene
+from jaxstab.problems.operations import ConicOperation
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Face, Grip, HeldObject
 
 __all__ = ["dual_arm_board", "BOARD_SIZE"]
 
@@ -56,7 +57,7 @@ def dual_arm_board(*, gravity: bool = True, height: float = 0.25, offset_x: floa
     Returns:
       The :class:`~jaxstab.Scene`.
     """
-    from jaxstab._robot import load_dual_arm
+    from jaxstab.kinematics.robot import load_dual_arm
 
     left, right = load_dual_arm()
     w, l, t = BOARD_SIZE

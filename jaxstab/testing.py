@@ -15,7 +15,7 @@ from typing import Any, Sequence, Union
 
 import numpy as np
 
-from jaxstab._problem import GraspProblem
+from jaxstab.problems.grasp import GraspProblem
 
 __all__ = ["random_grasp_problems", "skew", "random_rotations"]
 

@@ -56,7 +56,7 @@ def _scipy_margins(p: GraspProblem, idx) -> np.ndarray:
 # second-order cone on g_i in a tangent basis of its own (any orthonormal pair, taken from an
 # SVD); the pyramid is written by its edges (a V-representation: g_i = sum_j l_ij (n_i + mu_i
 # e_ij), l_ij >= 0), where jaxstab's solver and its in-package reference both use the faces.
-# The pyramid's orientation about n is documented by jaxstab._contact_solver.tangent_basis
+# The pyramid's orientation about n is documented by jaxstab.solvers.socp.normalize.tangent_basis
 # (t1 = normalize(a x n), a = e_z unless |n_z| > 0.9, then e_x; t2 = n x t1) and the edges
 # sit at the angles 2 pi j / p from t1 (faces centred on (2 j + 1) pi / p): rewritten here
 # from that description. No scale, basis, half-width or check is imported from jaxstab.

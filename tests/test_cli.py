@@ -18,26 +18,30 @@ import numpy as np
 import pytest
 
 import jaxstab
-from jaxstab import _cli, _plots
+from jaxstab.cli import plots as _plots
 from jaxstab import SceneFileError, load_scene
-from jaxstab._scenefile import default_scene_path
+from jaxstab.io.scenefile import default_scene_path
 from jaxstab.scenes import dual_arm_board
+from jaxstab.cli import commands as _commands
+from jaxstab.cli import main as _main
+from jaxstab.cli import pipeline as _pipeline
+from jaxstab.cli import progress as _progress
 
 ASSETS = os.path.dirname(default_scene_path())
 N = 64   # candidates per end-to-end run: one small compilation, a few seconds on 2 cores
 
 
 def run_cli(capsys, *argv):
-    code = _cli.main(list(argv))
+    code = _main.main(list(argv))
     out, err = capsys.readouterr()
     return code, out, err
 
 
 def run_quiet(*argv):
-    """``_cli.main`` with stdout and stderr captured (for module-scoped fixtures)."""
+    """``_main.main`` with stdout and stderr captured (for module-scoped fixtures)."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = _cli.main([str(a) for a in argv])
+        code = _main.main([str(a) for a in argv])
     return code, out.getvalue(), err.getvalue()
 
 
@@ -259,8 +263,8 @@ def _documented_keys() -> set:
 
 def test_every_documented_scene_key_is_loaded(scene_dir):
     """One file with every documented key, each checked in the loaded scene."""
-    from jaxstab import _scenefile
-    from jaxstab._scenefile import rpy_deg_to_matrix
+    from jaxstab.io import scenefile as _scenefile
+    from jaxstab.io.scenefile import rpy_deg_to_matrix
 
     written = set(re.findall(r"^(\w+) = |[{,] (\w+) = ", EVERY_KEY, re.M))
     written = {a or b for a, b in written}
@@ -409,7 +413,7 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     MAX_ITERATIONS / RANK_DEFICIENT with the margin lowered, as a lower bound would be) are
     re-solved by HiGHS: margins against scipy's linprog built independently, status
     CERTIFIED, the other candidates untouched."""
-    from jaxstab._highs import scipy_margin
+    from jaxstab.solvers.reference.highs import scipy_margin
 
     scene, ops = load_scene(default_scene_path())
     op = ops["drill"]
@@ -426,7 +430,7 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     margin = res.margin.copy()
     margin[forced] -= 0.3
     fake = dataclasses.replace(res, status=status, margin=margin)
-    out, settled = _cli.settle_certified(scene, cands, op, fake)
+    out, settled = _pipeline.settle_certified(scene, cands, op, fake)
     rows = np.sort(np.concatenate([forced, natural]))
     assert settled == rows.size
     np.testing.assert_array_equal(out.status[rows], S.CERTIFIED)
@@ -446,13 +450,13 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     clean = dataclasses.replace(res, status=np.where(
         np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.NUMERICAL_ERROR]),
         S.CONVERGED, res.status))
-    same, zero = _cli.settle_certified(scene, cands, op, clean)
+    same, zero = _pipeline.settle_certified(scene, cands, op, clean)
     assert zero == 0 and same is clean
 
 
 def test_demo_small(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(_cli, "MAX_REFINE", 4)     # small refinement: a few steps of 4 grasps
-    monkeypatch.setattr(_cli, "REFINE_STEPS", 3)
+    monkeypatch.setattr(_commands, "MAX_REFINE", 4)     # small refinement: a few steps of 4 grasps
+    monkeypatch.setattr(_commands, "REFINE_STEPS", 3)
     code, stdout, err = run_cli(capsys, "demo", "--n", str(N), "--out", str(tmp_path / "o"))
     assert code == 0, err
     for label in ("candidates requested", "candidates kept", "stable", "margin min",
@@ -544,7 +548,7 @@ def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
                                      history=np.zeros((steps + 1, len(idx))),
                                      improved=np.zeros(len(idx), bool),
                                      steps_taken=np.zeros(len(idx), int)), 0.0
-    monkeypatch.setattr(_cli, "_run_refine", fake_refine)
+    monkeypatch.setattr(_commands, "_run_refine", fake_refine)
     code, out, err = run_cli(capsys, "refine", default_scene_path(), "--n", "16", "--seed",
                              "1", "--window", "5", "--max", "1", "--steps", "3", "--out",
                              str(tmp_path / "r"), "--quiet")
@@ -572,7 +576,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
     margin = np.full(n, 0.5)
     margin[3] = -0.613
     path, _ = _fake_screen(tmp_path, screened, margin)
-    monkeypatch.setattr(_cli, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_commands, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
     code, out, err = run_cli(capsys, "refine", default_scene_path(), "--from", str(path),
                              "--out", str(tmp_path / "r.npz"), "--quiet")
     assert code == 0, err
@@ -582,7 +586,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
 
 
 def test_refine_from_bad_files(capsys, screened, tmp_path, monkeypatch):
-    monkeypatch.setattr(_cli, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_commands, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
     scene = default_scene_path()
     z = dict(np.load(screened[0] / "res" / "r.npz"))
     cases = {}
@@ -644,8 +648,8 @@ BAD_ARGS = [
 def test_bad_arguments_one_line_exit_2_before_any_work(capsys, monkeypatch, tmp_path, a_file,
                                                        argv, problem):
     # Any work (sampling, screening) before the checks fails the test.
-    monkeypatch.setattr(_cli, "sample", lambda *a, **k: pytest.fail("work started"))
-    monkeypatch.setattr(_cli, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
+    monkeypatch.setattr(_commands, "sample", lambda *a, **k: pytest.fail("work started"))
+    monkeypatch.setattr(_commands, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
     subst = {"SCENE": default_scene_path(), "MISSING": str(tmp_path / "none.toml"),
              "DIR": str(tmp_path)}
     argv = [subst.get(a, a).replace("FILE", str(a_file)) for a in argv]
@@ -667,11 +671,11 @@ def test_help_shows_defaults_and_any_number_of_arms(capsys):
 
 
 def test_failing_benchmark_one_line_exit_2(capsys, monkeypatch, tmp_path):
-    for b in _cli.BENCHES:
+    for b in _commands.BENCHES:
         body = ("raise ValueError('boom: the solver diverged')" if b == "solver"
                 else "print('fine')")
         (tmp_path / f"{b}.py").write_text(body + "\n")
-    monkeypatch.setattr(_cli, "find_benchmarks", lambda: str(tmp_path))
+    monkeypatch.setattr(_commands, "find_benchmarks", lambda: str(tmp_path))
     code, out, err = run_cli(capsys, "bench", "--only", "kinematics,solver", "--quiet")
     line = one_error_line(code, out, err)
     assert "benchmark failed: solver (exit 1: ValueError: boom: the solver diverged" in line
@@ -681,9 +685,9 @@ def test_failing_benchmark_one_line_exit_2(capsys, monkeypatch, tmp_path):
 
 
 def test_bench_quick_kinematics(capsys, monkeypatch):
-    if _cli.find_benchmarks() is None:
+    if _commands.find_benchmarks() is None:
         pytest.skip("no benchmarks folder (installed package)")
-    monkeypatch.setitem(_cli.QUICK_ARGS, "kinematics",
+    monkeypatch.setitem(_commands.QUICK_ARGS, "kinematics",
                         ["--n", "256", "--repeat", "1", "--skip", "pk,mjx,c"])
     code, out, err = run_cli(capsys, "bench", "--quick", "--only", "kinematics", "--quiet")
     assert code == 0, out + err
@@ -693,7 +697,7 @@ def test_bench_quick_kinematics(capsys, monkeypatch):
 
 
 def test_bench_without_checkout(capsys, monkeypatch):
-    monkeypatch.setattr(_cli, "find_benchmarks", lambda: None)
+    monkeypatch.setattr(_commands, "find_benchmarks", lambda: None)
     line = one_error_line(*run_cli(capsys, "bench"))
     assert "benchmarks folder was not found" in line
 
@@ -715,7 +719,7 @@ def test_python_dash_m_help():
 
 def test_progress_plain_lines_and_bar():
     buf = io.StringIO()
-    prog = _cli.Progress(enabled=True, stream=buf, every=0.0)
+    prog = _progress.Progress(enabled=True, stream=buf, every=0.0)
     with prog.stage("work", total=4) as st:
         st.update(2)
     text = buf.getvalue()
@@ -725,12 +729,12 @@ def test_progress_plain_lines_and_bar():
         def isatty(self):
             return True
     tty = Tty()
-    prog = _cli.Progress(enabled=True, stream=tty)
+    prog = _progress.Progress(enabled=True, stream=tty)
     with prog.stage("bar", total=10) as st:
         st.update(10)
     assert "\rbar" in tty.getvalue() and "[" + "#" * 28 + "]" in tty.getvalue()
     off = io.StringIO()
-    with _cli.Progress(enabled=False, stream=off).stage("x", total=1) as st:
+    with _progress.Progress(enabled=False, stream=off).stage("x", total=1) as st:
         st.update(1)
     assert off.getvalue() == ""
 
@@ -762,7 +766,7 @@ def test_compilation_cache_folder_and_switch(monkeypatch, tmp_path):
     JAXSTAB_NO_CACHE is set; a folder chosen through JAX's own setting is kept."""
     import jax
 
-    from jaxstab._cli import enable_compilation_cache
+    from jaxstab.cli.main import enable_compilation_cache
 
     before = jax.config.jax_compilation_cache_dir
     try:

@@ -12,7 +12,13 @@ import pytest
 
 import jaxstab
 from jaxstab import ContactProblem, solve_contact_margin
-from jaxstab._contact_ref import reference_margin
+from jaxstab.solvers.reference.clarabel import reference_margin
+from jaxstab.problems import contact as _contact
+from jaxstab.solvers.socp import certificate as _certificate
+from jaxstab.solvers.socp import cones as _cones
+from jaxstab.solvers.socp import ipm as _ipm
+from jaxstab.solvers.socp import normalize as _normalize
+from jaxstab.solvers.socp import solve as _solve
 
 from _refs import clarabel_contact_margin
 
@@ -343,9 +349,9 @@ def test_certify(monkeypatch):
     """certify=True re-solves exactly the problems whose |margin| is below the tolerance or
     whose status is not CONVERGED (the mask handed to the certifier), marks those CERTIFIED,
     leaves every other answer bit for bit; the certified margins and every verdict are held
-    against the independent formulation (tests/_refs.py), not jaxstab._contact_ref, which
+    against the independent formulation (tests/_refs.py), not jaxstab.solvers.reference.clarabel, which
     the certifier itself calls."""
-    import jaxstab._contact_ref as contact_ref
+    import jaxstab.solvers.reference.clarabel as contact_ref
 
     rng = np.random.default_rng(9)
     kw = random_problems(rng, 60)
@@ -424,7 +430,7 @@ def test_contacts_from_mujoco_box_on_plane():
 def test_running_first_is_the_stable_partition():
     """The permutation that packs the running problems between rounds is numpy's stable
     argsort of ``~running`` (all running, none running, and random masks)."""
-    from jaxstab._contact import _running_first
+    from jaxstab.solvers.socp.solve import _running_first
 
     rng = np.random.default_rng(3)
     for running in (np.ones(7, bool), np.zeros(7, bool), rng.random(1000) < 0.3,
@@ -484,7 +490,7 @@ def test_vmap_and_grad_through_the_packed_rounds():
 # An independent reference (tests/_refs.py: Clarabel on the unnormalized program, built from the
 # problem's raw arrays with its own load scale, its own tangent basis for the exact cone and the
 # pyramid written by its edges in the documented orientation; nothing shared with the solver or
-# jaxstab._contact_ref), on problems with joint-torque rows and a torque offset, some
+# jaxstab.solvers.reference.clarabel), on problems with joint-torque rows and a torque offset, some
 # frictionless contacts and some bounded normal forces, and the pyramid at 4, 6, 8 and 16 sides.
 #
 #: float64 solver (gap tolerance 1e-8) against the independent reference [seen 6e-9]
@@ -584,19 +590,18 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
     """The certificate's upper bound (a dual point completed from balance multipliers) never
     lies below the independent reference's optimum, for the solver's multipliers, for
     perturbed ones and for random ones; and the solver's multipliers make it tight."""
-    from jaxstab import _contact as C, _contact_solver as cs
 
     with jax.enable_x64(True):
         kw = random_problems(np.random.default_rng(5), 40, c=6, grips=1, fmax=fmax, torque_rows=3)
         _, raw = clarabel_contact_margin(ContactProblem(**kw), cone=cone, sides=8)
-        arrays = C._prepare(_prob(kw, np.float64))[-1]
-        _, _, nd = C._chunk_data(arrays)
-        nd = cs.with_balance_of_s(nd)
+        arrays = _contact.flat_arrays(_prob(kw, np.float64))[-1]
+        _, _, nd = _solve._chunk_data(arrays)
+        nd = _normalize.with_balance_of_s(nd)
         sides = 8 if cone == "pyramid" else 0
-        st = cs.ipm_run(nd, cone, sides, 40, 1e-8, cs.ipm_start(nd, cone, sides, 40, 1e-8))
-        x, y, lam, lo, conv, *_ = cs.ipm_result(nd, cone, sides, 1e-8, st)
-        mp = cs._Maps(nd, cone, sides)
-        bound = lambda yy: np.asarray(cs.dual_bound(mp, jnp.asarray(yy), lam))
+        st = _ipm.ipm_run(nd, cone, sides, 40, 1e-8, _ipm.ipm_start(nd, cone, sides, 40, 1e-8))
+        x, y, lam, lo, conv, *_ = _ipm.ipm_result(nd, cone, sides, 1e-8, st)
+        mp = _cones._Maps(nd, cone, sides)
+        bound = lambda yy: np.asarray(_certificate.dual_bound(mp, jnp.asarray(yy), lam))
         rng = np.random.default_rng(6)
         y = np.asarray(y)
         tries = [y, y + 1e-3 * rng.normal(size=y.shape), rng.normal(size=y.shape),
@@ -604,7 +609,7 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         for yy in tries:
             assert np.all(bound(yy) >= raw - 1e-9), np.min(bound(yy) - raw)
         zero = jax.tree_util.tree_map(jnp.zeros_like, lam)  # y = 0, no torque multipliers:
-        np.testing.assert_array_equal(cs.dual_bound(mp, jnp.zeros_like(y), zero), 1.0)  # s <= 1
+        np.testing.assert_array_equal(_certificate.dual_bound(mp, jnp.zeros_like(y), zero), 1.0)  # s <= 1
         # the solver's certificate: its upper bound never below the optimum, and within the
         # tolerance of it (and of its lower bound, the margin) where it certified
         hi, lo2 = np.asarray(st["hi"]), np.asarray(st["lo"])

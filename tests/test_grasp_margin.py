@@ -28,7 +28,8 @@ import pytest
 
 import jaxstab
 from jaxstab import ConicOperation, ForcefulOperation, GraspParams, Status, grasp_margin
-from jaxstab._robot import Robot, _load_model, default_dual_arm_path
+from jaxstab.kinematics.robot import Robot, default_dual_arm_path
+from jaxstab.kinematics.loading import load_model
 from jaxstab.scenes import dual_arm_board
 
 FD_STEP = 1e-6
@@ -44,7 +45,7 @@ IDEAL = dict(point=[0.02, -0.05, 0.015], force=[5.0, -10.0, -50.0])
 def scene():
     """Two Pandas holding the board, with torque limits at 30% of the model's and roomy grips,
     so that joint torques bind and the postures, bases and gravity all matter."""
-    model, _ = _load_model(default_dual_arm_path())
+    model, _ = load_model(default_dual_arm_path())
     t = 0.3 * np.array([87.0] * 4 + [12.0] * 3)
     arms = [Robot.from_mujoco(model, tool=n, torque_limits=(-t, t))
             for n in ("left_tool", "right_tool")]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxstab import GraspProblem
-from jaxstab._highs import INFEASIBLE, OPTIMAL, SKIPPED, highs_margin, scipy_margin
+from jaxstab.solvers.reference.highs import INFEASIBLE, OPTIMAL, SKIPPED, highs_margin, scipy_margin
 from jaxstab.testing import random_grasp_problems, random_rotations, skew
 
 AGREE_TOL = 1e-7

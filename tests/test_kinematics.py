@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import jaxstab
-from jaxstab._robot import Robot, default_dual_arm_path, load_dual_arm
+from jaxstab.kinematics.robot import Robot, default_dual_arm_path, load_dual_arm
 
 # float64 runs the same arithmetic as MuJoCo in a different order: agreement is at round-off
 # level (observed ~1e-14 on lengths of order 1 m and torques of order 100 N m), so 1e-9,

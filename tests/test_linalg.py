@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxstab import _batching, _linalg
+from jaxstab.solvers import batching as _batching
+from jaxstab.solvers import linalg as _linalg
 
 jax.config.update("jax_enable_x64", True)
 

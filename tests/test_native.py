@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
-from jaxstab import _native
-from jaxstab._solver import native_bucket
+from jaxstab.solvers.lp import native as _native
+from jaxstab.solvers.lp.solve import native_bucket
 from jaxstab.testing import random_grasp_problems
 
 from _refs import _scipy_margin, _scipy_margins  # noqa: F401  (shared reference)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from jaxstab._operations import ConicOperation, ForcefulOperation, perpendicular_basis
+from jaxstab.problems.operations import ConicOperation, ForcefulOperation, perpendicular_basis
 
 # Tolerance of the containment LPs: HiGHS's primal feasibility tolerance is 1e-7 on forces of
 # order 1..100 N, so a residual of 1e-6 relative is "exactly in".

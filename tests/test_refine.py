@@ -21,9 +21,9 @@ import optax
 import pytest
 
 import jaxstab
-from jaxstab._ik import pose_error
-from jaxstab._refine import (_Config, _evaluate, _face_specs, _face_to_params, _limits,
-                             _params_to_face, _project, face_coordinates)
+from jaxstab.kinematics.ik import pose_error
+from jaxstab.refinement import (_Config, _evaluate, _face_specs, _face_to_params, _limits, _params_to_face,
+                                 _project, face_coordinates)
 from jaxstab.scenes import dual_arm_board
 
 POSE_TOL = 1e-5
@@ -144,7 +144,7 @@ def test_symmetric_optimum_centred_grips(scene):
     load each grip with a twist about its approach axis (the drill's lever arm a0), which
     centred grips (a = 0) do not feel. Start both at a0 and refinement must move both
     towards the centre line."""
-    from jaxstab._ik import solve_ik
+    from jaxstab.kinematics.ik import solve_ik
 
     a0 = 0.09
     params = jnp.asarray([[[a0, 0.0, 0.0], [a0, 0.0, 0.0]]])
@@ -193,7 +193,7 @@ def test_bad_inputs(scene, near_misses):
 #     trigonometric functions of order-one values; central differences (step 1e-5) in float64
 #     are good to ~1e-10; float32 forward mode against the float64 closed form to its
 #     round-off (~1e-7 on lengths of 0.5 m, 1e-5 leaves room).
-#   IK: the projection's JVP uses J^+ = J^T (J J^T + mu^2 I)^-1 (jaxstab._ik.project's
+#   IK: the projection's JVP uses J^+ = J^T (J J^T + mu^2 I)^-1 (jaxstab.kinematics.ik.project's
 #     docstring: mu^2 = 1e-10 in float64, 1e-6 in float32), which biases it against the exact
 #     derivative of the converged IK by at most mu^2 / sigma_min(J)^2 relative, per singular
 #     direction: that bound (computed per configuration from the Jacobian's singular values)
@@ -387,7 +387,7 @@ def _objective_inputs(scene, cands, dtype):
 
 
 def test_refine_objective_gradient_matches_central_differences(scene, near_misses, refined):
-    """dF/du and dF/dq of the objective refine ascends (jaxstab._refine._evaluate: F and
+    """dF/du and dF/dq of the objective refine ascends (jaxstab.refinement._evaluate: F and
     its gradient as refine computes them), along a random direction per candidate, against
     central differences of F: float64, then float32 at its tolerance and against the float64
     gradient. (``refined`` first: the float32 evaluation is then already compiled.)"""

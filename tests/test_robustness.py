@@ -65,9 +65,9 @@ from hypothesis import strategies as st
 import jaxstab
 from jaxstab import (Candidates, ConicOperation, ForcefulOperation, GraspProblem, Scene,
                      SolverOptions, Status, scenes, screen, solve_margin)
-from jaxstab._highs import INFEASIBLE as H_INFEASIBLE
-from jaxstab._highs import OPTIMAL as H_OPTIMAL
-from jaxstab._highs import highs_margin
+from jaxstab.solvers.reference.highs import INFEASIBLE as H_INFEASIBLE
+from jaxstab.solvers.reference.highs import OPTIMAL as H_OPTIMAL
+from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.testing import random_grasp_problems
 
 ABOVE_TOL = {np.float64: 1e-7, np.float32: 1e-4}
@@ -221,7 +221,7 @@ def _highs_verdicts(p: GraspProblem):
     Where ``highs_margin`` gives up (status ``OTHER``: seen on a few zero-width, near-degenerate
     instances), scipy's HiGHS interface decides instead.
     """
-    from jaxstab._highs import scipy_margin
+    from jaxstab.solvers.reference.highs import scipy_margin
 
     P = _power_of_two_normalized(_np(p))
     ref = highs_margin(P, duals=False)
@@ -431,7 +431,7 @@ def _contact_problems(seed, dtype, batch=FUZZ_BATCH, c=4):
 
 
 def _fuzz_contact(seed, dtype, cone):
-    from jaxstab._contact_ref import reference_margin
+    from jaxstab.solvers.reference.clarabel import reference_margin
 
     dtype = np.dtype(dtype).type
     with _x64(dtype):

@@ -14,10 +14,12 @@ import pytest
 
 import jaxstab
 from jaxstab import ConicOperation, ForcefulOperation
-from jaxstab._highs import highs_margin
-from jaxstab._ik import pose_error
-from jaxstab._scene import Face, Grip, HeldObject, Scene
+from jaxstab.solvers.reference.highs import highs_margin
+from jaxstab.kinematics.ik import pose_error
+from jaxstab.problems.scene_parts import Face, Grip, HeldObject
+from jaxstab.problems.scene import Scene
 from jaxstab.scenes import dual_arm_board
+from jaxstab.problems import scene as _scene
 
 # IK tolerance of the issue: tool pose equals grip pose to 1e-5 (m and rad).
 IK_TOL = 1e-5
@@ -479,7 +481,6 @@ def test_equal_scenes_are_equal_values(board):
     for s in changed:
         assert s != a and hash(s) != hash(a)
     # equal scenes share their compiled programs: the second scene compiles nothing
-    from jaxstab import _scene
     sub = c[:4]
     a.kinematics(sub)
     before = _scene._kinematics_jit._cache_size()

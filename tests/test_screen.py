@@ -7,7 +7,7 @@ import pytest
 
 import jaxstab
 from jaxstab import ForcefulOperation
-from jaxstab._highs import highs_margin
+from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.scenes import dual_arm_board
 
 from _refs import _scipy_margin
@@ -129,7 +129,7 @@ def test_threads_keep_the_screen_bit_for_bit(board):
         np.testing.assert_array_equal(two.apex_margin, one.apex_margin)
         np.testing.assert_array_equal(two.status, one.status)
     # One external wrench per candidate (the exact mode's refinement steps): same, bit for bit.
-    from jaxstab._screen import _margins_threaded
+    from jaxstab.screening import _margins_threaded
     arrays = scene.candidate_arrays(c)
     wext = scene.external_wrenches(scene.default_operation())
     per_cand = wext[np.arange(c.n) % wext.shape[0]]

@@ -48,10 +48,10 @@ from hypothesis import strategies as st
 
 import jaxstab
 from jaxstab import GraspProblem, SolverOptions, Status, solve_margin
-from jaxstab._highs import INFEASIBLE as H_INFEASIBLE
-from jaxstab._highs import OPTIMAL as H_OPTIMAL
-from jaxstab._highs import highs_margin
-from jaxstab._solver import certify_indices
+from jaxstab.solvers.reference.highs import INFEASIBLE as H_INFEASIBLE
+from jaxstab.solvers.reference.highs import OPTIMAL as H_OPTIMAL
+from jaxstab.solvers.reference.highs import highs_margin
+from jaxstab.solvers.certify import certify_indices
 from jaxstab.testing import random_grasp_problems
 
 from _refs import _scipy_margin, _scipy_margins
@@ -334,7 +334,7 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
     assert np.all(np.asarray(sol.status)[near] == Status.CERTIFIED)
 
 
-# Which problems certify=True re-solves (jaxstab._solver.certify_indices: |margin| below the
+# Which problems certify=True re-solves (jaxstab.solvers.certify.certify_indices: |margin| below the
 # certify tolerance, or not CONVERGED with a margin below it; a margin at or above the
 # tolerance is a feasible point's, so its verdict is already exact), and what they come back
 # with, held against scipy's HiGHS on its own model (tests/_refs.py), not the highs_margin
@@ -378,7 +378,7 @@ def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, 
     certified margins and wrenches are exact: scipy's margin, attained by wrenches that
     balance the object. ``max_steps=1`` stops every problem with a feasible point's margin
     (MAX_ITERATIONS), so unconverged problems above and below the tolerance are both there."""
-    import jaxstab._solver as solver
+    import jaxstab.solvers.certify as solver
 
     tol = 0.1   # wide, so that a good part of a random batch is borderline
     p = _draw(7100 + max_steps, 2, (7, 7), offset=True, dtype=dtype)
@@ -1179,7 +1179,7 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
     four chunks, or two parts of two); the split is recorded to show it happened.
     ``backend="native"``: the C++ kernel splits the batch over its own threads (that the
     count reaches it: test_native_smooth_margin_uses_the_requested_threads)."""
-    import jaxstab._batching as batching
+    import jaxstab.solvers.batching as batching
 
     p = random_grasp_problems(11, 4 * 16 - 5, 2, (7, 7), dtype=np.float32)
     splits = []
@@ -1212,7 +1212,7 @@ def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
     """SolverOptions.threads is left out of the options' identity; the native kernel's thread
     count is compiled into its call, so every count must reach a call of its own (it once
     reused the first call's program for every later count)."""
-    import jaxstab._native as native
+    import jaxstab.solvers.lp.native as native
 
     p = random_grasp_problems(11, 59, 2, (7, 7), dtype=np.float32)
     seen = []

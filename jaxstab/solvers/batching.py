@@ -23,6 +23,8 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
+from jaxstab.values import is_concrete
+
 
 def iterate(step, running, state, *, at_least=0, while_more_than=None):
     """Applies ``step`` to ``state`` while some problem is ``running`` and, once ``at_least``
@@ -120,20 +122,6 @@ def host_threads(threads: Optional[int]) -> int:
     if threads is not None:
         return int(threads)
     return usable_cores() if jax.default_backend() == "cpu" else 1
-
-
-def under_trace() -> bool:
-    """True while a JAX transformation stages operations out here (inside ``jit``): then even
-    operations on concrete arrays give tracers, which must not cross into other threads (nor
-    be turned into Python booleans)."""
-    return isinstance(jnp.zeros(()), jax.core.Tracer)
-
-
-def is_concrete(tree) -> bool:
-    """True when no leaf of ``tree`` is a tracer and nothing is being traced here: only then
-    can the batch be split across host threads."""
-    leaves = jax.tree_util.tree_leaves(tree)
-    return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not under_trace()
 
 
 def thread_parts(total: int, unit: int, threads: int, min_units: int = 2) -> tuple[int, int]:

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab._robot import load_dual_arm
+from jaxstab.kinematics.robot import load_dual_arm
 
 
 def kinematics_demo(n: int = 10_000, seed: int = 0, verbose: bool = True) -> str:

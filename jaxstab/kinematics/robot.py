@@ -32,17 +32,15 @@ Two backends share this API:
 A ``Robot`` is immutable and is registered as a pytree *with no array leaves*: every number is a
 compile-time constant folded into the traced code. It can be closed over or passed through
 ``jit``; it cannot be vmapped over. Robots compare and hash by their contents (the MuJoCo model,
-the tool, the base, the limits, the backend: :func:`jaxstab._fingerprint.fingerprint`), so two
+the tool, the base, the limits, the backend: :func:`jaxstab.values.fingerprint`), so two
 robots loaded from the same file share compiled programs, and a moved one never reuses another's.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.resources
 import math
 import os
-import xml.etree.ElementTree as ET
 from typing import Any, Optional, Tuple, Union
 
 import jax
@@ -50,277 +48,26 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxstab._fingerprint import ValueEquality, fingerprint
+from jaxstab.kinematics.chain import (
+  unrolled_chain,
+  _quat2mat,
+)
+from jaxstab.kinematics.loading import _as_pose, _Body, _Joint, load_model, _names
+from jaxstab.values import ValueEquality, fingerprint
 
 Array = jax.Array
+
+
 Pose = Tuple[Any, Any]
 
+
 _BACKENDS = ("jax", "mjx")
+
+
 # Batches larger than this are evaluated chunk by chunk (lax.map over padded chunks): the
 # chain's few hundred intermediates of a 1024-row chunk stay in cache. Measured on the 2-core
 # CPU: ~2.3x faster than one pass over 131k rows; 512-1024 are best, 256 and 4096+ slower.
 _CHUNK = 1024
-# Constants from the model within this of 0 or +-1 are snapped (rpy angles of pi/2 give
-# cos = 6e-17): the change is far below float64 round-off of the results, and the snapped
-# entries vanish from the traced code.
-_SNAP = 1e-15
-
-
-# --------------------------------------------------------------------------------------------
-# Tiny symbolic 3-vector / 3x3 algebra: entries are Python floats (constants, folded) or
-# arrays (the batch). Folding removes every multiply by 0 or +-1 at trace time.
-# --------------------------------------------------------------------------------------------
-
-
-def _c(x) -> bool:
-  return isinstance(x, float)
-
-
-def _snap(x: float) -> float:
-  x = float(x)
-  if abs(x) < _SNAP:
-    return 0.0
-  if abs(x - 1.0) < _SNAP:
-    return 1.0
-  if abs(x + 1.0) < _SNAP:
-    return -1.0
-  return x
-
-
-def _mul(a, b):
-  if _c(a) and _c(b):
-    return a * b
-  if _c(b):
-    a, b = b, a
-  if _c(a):
-    if a == 0.0:
-      return 0.0
-    if a == 1.0:
-      return b
-    if a == -1.0:
-      return -b
-  return a * b
-
-
-def _add(a, b):
-  if _c(a) and a == 0.0:
-    return b
-  if _c(b) and b == 0.0:
-    return a
-  return a + b
-
-
-def _neg(a):
-  return -a
-
-
-def _sub(a, b):
-  return _add(a, _neg(b))
-
-
-def _sum(terms):
-  out = 0.0
-  for t in terms:
-    out = _add(out, t)
-  return out
-
-
-def _mv(m, v):
-  return [_sum(_mul(m[i][k], v[k]) for k in range(3)) for i in range(3)]
-
-
-def _mm(a, b):
-  return [[_sum(_mul(a[i][k], b[k][j]) for k in range(3)) for j in range(3)] for i in range(3)]
-
-
-def _vadd(a, b):
-  return [_add(a[i], b[i]) for i in range(3)]
-
-
-def _vsub(a, b):
-  return [_sub(a[i], b[i]) for i in range(3)]
-
-
-def _vscale(s, v):
-  return [_mul(s, v[i]) for i in range(3)]
-
-
-def _cross(a, b):
-  return [
-      _sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
-      _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
-      _sub(_mul(a[0], b[1]), _mul(a[1], b[0])),
-  ]
-
-
-def _dot(a, b):
-  return _sum(_mul(a[i], b[i]) for i in range(3))
-
-
-def _const_vec(v) -> list:
-  return [_snap(x) for x in np.asarray(v, dtype=np.float64).reshape(3)]
-
-
-def _const_mat(m) -> list:
-  m = np.asarray(m, dtype=np.float64).reshape(3, 3)
-  return [[_snap(m[i, j]) for j in range(3)] for i in range(3)]
-
-
-def _quat2mat(quat) -> np.ndarray:
-  out = np.zeros(9)
-  mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=np.float64))
-  return out.reshape(3, 3)
-
-
-def _hinge_rot(axis: np.ndarray, c, s):
-  """Rotation about a constant unit ``axis`` by the angle with cosine ``c`` and sine ``s``.
-
-  ``R = a a^T + c (I - a a^T) + s [a]_x`` (Rodrigues), with each constant coefficient folded.
-  """
-  a = np.asarray(axis, dtype=np.float64)
-  a = a / np.linalg.norm(a)
-  outer = np.outer(a, a)
-  skew = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-  rest = np.eye(3) - outer
-  return [
-      [
-          _sum([_snap(outer[i, j]), _mul(_snap(rest[i, j]), c), _mul(_snap(skew[i, j]), s)])
-          for j in range(3)
-      ]
-      for i in range(3)
-  ]
-
-
-# --------------------------------------------------------------------------------------------
-# Loading
-# --------------------------------------------------------------------------------------------
-
-
-def _one_line(msg: object) -> str:
-  return " ".join(str(msg).split())
-
-
-def _prepare_urdf(text: str, path: str) -> Tuple[str, dict]:
-  """Strips meshes and visuals from a URDF and asks MuJoCo to keep fixed-joint links.
-
-  Returns the new XML and ``{joint name: effort}`` read from the ``<limit>`` tags.
-  """
-  try:
-    root = ET.fromstring(text)
-  except ET.ParseError as e:
-    raise ValueError(f"path: cannot parse URDF file {path!r}: {_one_line(e)}") from None
-  if root.tag != "robot":
-    raise ValueError(f"path: {path!r} is not a URDF file (root tag <{root.tag}>, expected <robot>)")
-  efforts = {}
-  for joint in root.iter("joint"):
-    lim = joint.find("limit")
-    effort, name = (None if lim is None else lim.get("effort")), joint.get("name")
-    if effort is not None and name:
-      efforts[name] = float(effort)
-  for link in root.iter("link"):
-    for vis in link.findall("visual"):
-      link.remove(vis)
-    for col in link.findall("collision"):
-      geom = col.find("geometry")
-      if geom is None or geom.find("mesh") is not None:
-        link.remove(col)
-  # Kinematics needs no meshes: drop mesh assets; keep fixed-joint links as bodies.
-  mj = root.find("mujoco")
-  if mj is None:
-    mj = ET.SubElement(root, "mujoco")
-  comp = mj.find("compiler")
-  if comp is None:
-    comp = ET.SubElement(mj, "compiler")
-  comp.set("fusestatic", "false")
-  comp.set("discardvisual", "true")
-  comp.set("strippath", "false")
-  return ET.tostring(root, encoding="unicode"), efforts
-
-
-def _load_model(path: Union[str, os.PathLike]) -> Tuple[mujoco.MjModel, dict]:
-  path = os.fspath(path)
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f"path: robot file {path!r} does not exist")
-  with open(path, "rb") as f:
-    raw = f.read()
-  try:
-    text = raw.decode("utf-8")
-  except UnicodeDecodeError:
-    raise ValueError(f"path: {path!r} is not a text (URDF or MJCF) file") from None
-  stripped = text.lstrip()
-  try:
-    first = ET.fromstring(text) if stripped else None
-  except ET.ParseError as e:
-    raise ValueError(f"path: cannot parse robot file {path!r}: {_one_line(e)}") from None
-  if first is None:
-    raise ValueError(f"path: robot file {path!r} is empty")
-  efforts: dict = {}
-  try:
-    if first.tag == "robot":
-      xml, efforts = _prepare_urdf(text, path)
-      model = mujoco.MjModel.from_xml_string(xml)
-    elif first.tag == "mujoco":
-      model = mujoco.MjModel.from_xml_path(path)
-    else:
-      raise ValueError(
-          f"path: {path!r} is neither URDF nor MJCF (root tag <{first.tag}>, expected <robot>"
-          " or <mujoco>)"
-      )
-  except ValueError as e:
-    msg = _one_line(e)
-    if msg.startswith("path:"):
-      raise ValueError(msg) from None
-    raise ValueError(f"path: MuJoCo cannot load {path!r}: {msg}") from None
-  return model, efforts
-
-
-def _names(model: mujoco.MjModel, objtype, count: int) -> list:
-  out = []
-  for i in range(count):
-    n = mujoco.mj_id2name(model, objtype, i)
-    if n:
-      out.append(n)
-  return out
-
-
-def _as_pose(pose, what: str) -> Tuple[np.ndarray, np.ndarray]:
-  if pose is None:
-    return np.zeros(3), np.eye(3)
-  try:
-    pos, rot = pose
-  except (TypeError, ValueError):
-    raise ValueError(f"{what}: expected a pose (pos (3,), rot (3, 3))") from None
-  pos = np.asarray(pos, dtype=np.float64)
-  rot = np.asarray(rot, dtype=np.float64)
-  if pos.shape != (3,):
-    raise ValueError(f"{what}: expected pos of shape (3,), got {pos.shape}")
-  if rot.shape != (3, 3):
-    raise ValueError(f"{what}: expected rot of shape (3, 3), got {rot.shape}")
-  if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
-    raise ValueError(f"{what}: rot is not a rotation matrix")
-  return pos, rot
-
-
-@dataclasses.dataclass(frozen=True)
-class _Joint:
-  kind: str  # "hinge" or "slide"
-  axis: np.ndarray  # (3,) in the body frame
-  pos: np.ndarray  # (3,) anchor in the body frame
-  qpos0: float
-
-
-@dataclasses.dataclass(frozen=True)
-class _Body:
-  pos: np.ndarray  # (3,) in the parent frame
-  rot: np.ndarray  # (3, 3) in the parent frame
-  joints: Tuple[_Joint, ...]
-  mass: float  # this body plus every body rigidly hanging from it (frozen off-path joints)
-  com: np.ndarray  # (3,) centre of that mass, body frame
-
-
-# --------------------------------------------------------------------------------------------
-# Robot
-# --------------------------------------------------------------------------------------------
 
 
 class Robot(ValueEquality):
@@ -401,7 +148,7 @@ class Robot(ValueEquality):
       FileNotFoundError: ``path`` does not exist.
       ValueError: the file does not parse, or ``tool`` names nothing in it.
     """
-    model, efforts = _load_model(path)
+    model, efforts = load_model(path)
     return cls._build(model, tool, tool_offset, torque_limits, backend, efforts)
 
   @classmethod
@@ -746,7 +493,7 @@ class Robot(ValueEquality):
     """
     q = self._check_q(q)
     if self._backend == "mjx":
-      from jaxstab import _mjx_backend
+      from jaxstab.kinematics import mjx_backend as _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=True)
     return self._jax_eval(q, want_jac=True, want_gravity=True)
@@ -755,7 +502,7 @@ class Robot(ValueEquality):
     """Tool frame in the world frame: ``(pos (..., 3), rot (..., 3, 3))``."""
     q = self._check_q(q)
     if self._backend == "mjx":
-      from jaxstab import _mjx_backend
+      from jaxstab.kinematics import mjx_backend as _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=False)[:2]
     return self._jax_eval(q, want_jac=False, want_gravity=False)[:2]
@@ -768,7 +515,7 @@ class Robot(ValueEquality):
     """
     q = self._check_q(q)
     if self._backend == "mjx":
-      from jaxstab import _mjx_backend
+      from jaxstab.kinematics import mjx_backend as _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=False)[2]
     return self._jax_eval(q, want_jac=True, want_gravity=False)[2]
@@ -782,7 +529,7 @@ class Robot(ValueEquality):
     """
     q = self._check_q(q)
     if self._backend == "mjx":
-      from jaxstab import _mjx_backend
+      from jaxstab.kinematics import mjx_backend as _mjx_backend
 
       return _mjx_backend.kinematics(self, q, want_gravity=True)[3]
     return self._jax_eval(q, want_jac=False, want_gravity=True)[3]
@@ -810,85 +557,7 @@ class Robot(ValueEquality):
     return tuple(unchunk(a) for a in outs)
 
   def _jax_chain(self, q, want_jac: bool, want_gravity: bool):
-    dtype = q.dtype
-    batch = q.shape[:-1]
-    cols = [q[..., i] for i in range(self.dof)]
-
-    # World pose of the model's world frame (constants).
-    P = _const_vec(self._base_pos)
-    R = _const_mat(self._base_rot)
-    joints = []  # (kind, world axis, world anchor, body index)
-    frames = []  # (P, R) of each path body after its joints
-    i = 0
-    for bi, body in enumerate(self._bodies):
-      P = _vadd(P, _mv(R, _const_vec(body.pos)))
-      R = _mm(R, _const_mat(body.rot))
-      for jnt in body.joints:
-        qi = cols[i]
-        if jnt.qpos0 != 0.0:
-          qi = qi - jnt.qpos0
-        axis_w = _mv(R, _const_vec(jnt.axis))
-        jp = _const_vec(jnt.pos)
-        anchor = _vadd(P, _mv(R, jp))
-        if jnt.kind == "hinge":
-          R = _mm(R, _hinge_rot(jnt.axis, jnp.cos(qi), jnp.sin(qi)))
-          P = _vsub(anchor, _mv(R, jp))
-        else:
-          P = _vadd(P, _vscale(qi, axis_w))
-        joints.append((jnt.kind, axis_w, anchor, bi))
-        i += 1
-      frames.append((P, R))
-
-    tp = _vadd(P, _mv(R, _const_vec(self._tool_pos)))
-    tr = _mm(R, _const_mat(self._tool_rot))
-
-    def mat(x):
-      if _c(x):
-        return jnp.full(batch, x, dtype=dtype)
-      return x.astype(dtype)
-
-    pos = jnp.stack([mat(x) for x in tp], axis=-1)
-    rot = jnp.stack([jnp.stack([mat(x) for x in row], axis=-1) for row in tr], axis=-2)
-
-    jac = None
-    if want_jac:
-      columns = []
-      for kind, axis_w, anchor, _ in joints:
-        if kind == "hinge":
-          lin = _cross(axis_w, _vsub(tp, anchor))
-          ang = axis_w
-        else:
-          lin, ang = axis_w, [0.0, 0.0, 0.0]
-        columns.append(jnp.stack([mat(x) for x in lin + ang], axis=-1))
-      jac = jnp.stack(columns, axis=-1)
-
-    grav = None
-    if want_gravity:
-      g = _const_vec(self._gravity)
-      # Suffix sums over the path: subtree mass and first moment (mass * com).
-      sub_m = [0.0] * len(self._bodies)
-      sub_mc: list = [None] * len(self._bodies)
-      acc_m, acc_mc = 0.0, [0.0, 0.0, 0.0]
-      for bi in range(len(self._bodies) - 1, -1, -1):
-        body = self._bodies[bi]
-        if body.mass > 0:
-          Pb, Rb = frames[bi]
-          c = _vadd(Pb, _mv(Rb, _const_vec(body.com)))
-          acc_mc = _vadd(acc_mc, _vscale(_snap(body.mass), c))
-          acc_m += body.mass
-        sub_m[bi], sub_mc[bi] = acc_m, acc_mc
-      taus = []
-      for kind, axis_w, anchor, bi in joints:
-        gxa = _cross(g, axis_w)
-        if kind == "hinge":
-          # -(a x (c - p)) . (M g) = -(M c - M p) . (g x a)
-          r = _vsub(sub_mc[bi], _vscale(_snap(sub_m[bi]), anchor))
-          tau = _neg(_dot(r, gxa))
-        else:
-          tau = _mul(-sub_m[bi], _dot(axis_w, g))
-        taus.append(mat(tau))
-      grav = jnp.stack(taus, axis=-1)
-    return pos, rot, jac, grav
+    return unrolled_chain(self, q, want_jac, want_gravity)
 
 
 def _flatten(robot):
@@ -900,11 +569,6 @@ def _unflatten(robot, children):
 
 
 jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
-
-
-# --------------------------------------------------------------------------------------------
-# The shipped dual arm
-# --------------------------------------------------------------------------------------------
 
 
 def default_dual_arm_path() -> str:
@@ -920,7 +584,8 @@ def load_dual_arm(backend: str = "jax") -> Tuple[Robot, Robot]:
   and ``y = +0.6`` (right), facing each other. Each tool is the Panda hand's TCP (z out of the
   gripper, 0.1034 m beyond the hand flange).
   """
-  model, _ = _load_model(default_dual_arm_path())
+  model, _ = load_model(default_dual_arm_path())
   left = Robot.from_mujoco(model, tool="left_tool", backend=backend)
   right = Robot.from_mujoco(model, tool="right_tool", backend=backend)
   return left, right
+

@@ -26,16 +26,18 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from jaxstab._problem import GraspProblem, validate
+from jaxstab.problems.grasp import GraspProblem, validate
+from jaxstab.solvers.status import Status
 
 __all__ = ["HighsResult", "highs_margin", "scipy_margin", "to_standard_form",
            "OPTIMAL", "INFEASIBLE", "OTHER", "SKIPPED"]
 
-#: Status codes of :class:`HighsResult`.
-OPTIMAL = 0
-INFEASIBLE = 1
-OTHER = 2      # time or iteration limit, numerical trouble: margin is NaN
-SKIPPED = -1   # masked out: margin is NaN
+#: Status codes of :class:`HighsResult`: jaxstab's one vocabulary (:class:`jaxstab.Status`),
+#: under the names a reference's answers go by.
+OPTIMAL = int(Status.CONVERGED)
+INFEASIBLE = int(Status.INFEASIBLE)
+OTHER = int(Status.NUMERICAL_ERROR)   # time or iteration limit, numerical trouble: margin is NaN
+SKIPPED = int(Status.SKIPPED)         # masked out: margin is NaN
 
 _INF = np.inf
 
@@ -46,7 +48,8 @@ class HighsResult(NamedTuple):
     Attributes:
       margin: Shape ``(...)``. Optimal ``s``; ``-inf`` where infeasible, NaN where not solved.
       wrenches: Shape ``(..., 6k)``. An optimal load distribution (NaN where not optimal).
-      status: Shape ``(...)``, int: ``OPTIMAL`` 0, ``INFEASIBLE`` 1, ``OTHER`` 2, ``SKIPPED`` -1.
+      status: Shape ``(...)``, int, :class:`jaxstab.Status` codes: ``CONVERGED`` (``OPTIMAL``),
+        ``INFEASIBLE``, ``NUMERICAL_ERROR`` (``OTHER``: HiGHS gave no answer), ``SKIPPED``.
       equality_dual: Shape ``(..., 6)``. ``dV/d(-w_ext)``: multipliers of ``G w = -w_ext``.
       torque_lo_dual: Shape ``(..., n)``, ``>= 0``: ``-dV/d(tau_lo)`` at fixed ``r``.
       torque_hi_dual: Shape ``(..., n)``, ``>= 0``: ``dV/d(tau_hi)`` at fixed ``r``.
@@ -235,7 +238,7 @@ def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True,
       A :class:`HighsResult` over the problem's batch shape.
 
     Raises:
-      ValueError: from :func:`jaxstab._problem.validate` for bad shapes or values, or naming
+      ValueError: from :func:`jaxstab.problems.grasp.validate` for bad shapes or values, or naming
         ``mask``.
     """
     if feasibility_tolerance is None:

@@ -31,7 +31,7 @@ conic operation, the apex: the weight alone). Gradients:
 * the LP margin's by the envelope theorem (:func:`jaxstab.solve_margin`), or with ``smooth=T``
   the smooth margin's (:func:`jaxstab.smooth_margin`) and a soft minimum over the forces
   ``-T log sum_f exp(-S_f / T)`` (a lower bound of the minimum, like ``refine``'s objective);
-* the IK's by the implicit function theorem (:func:`jaxstab._ik.project`): the joints follow
+* the IK's by the implicit function theorem (:func:`jaxstab.kinematics.ik.project`): the joints follow
   the grip's twist through the Jacobian's pseudo-inverse, and the gradient with respect to
   ``q`` is its null-space part (a redundant arm's self-motion: the only change of posture that
   keeps the tool on the grip). So ``jax.grad`` with respect to ``grip`` is the physical one:
@@ -53,10 +53,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab._ik import default_start, joint_limit_arrays, project
-from jaxstab._operations import ConicOperation, check_operation
-from jaxstab._scene import Candidates, Scene, _skew
-from jaxstab._solver import SolverOptions, Status, smooth_margin, solve_margin
+from jaxstab.kinematics.ik import default_start, joint_limit_arrays, project
+from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Candidates, skew
+from jaxstab.solvers.lp.solve import smooth_margin, solve_margin
+from jaxstab.solvers.options import SolverOptions
+from jaxstab.solvers.status import usable as usable_status
 
 Array = jax.Array
 
@@ -113,7 +116,7 @@ class GraspParams:
         Raises:
           ValueError: a grip is off its face by more than ``1e-4`` (m or rad).
         """
-        from jaxstab._refine import face_coordinates
+        from jaxstab.refinement import face_coordinates
 
         scene.check_candidates(candidates)
         params, off = face_coordinates(scene, candidates.grip_pos, candidates.grip_rot)
@@ -211,7 +214,7 @@ def so3_exp(w):
     t = jnp.sqrt(t2s)
     a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
     b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
-    K = _skew(w)
+    K = skew(w)
     eye = jnp.eye(3, dtype=w.dtype).reshape((1,) * (K.ndim - 2) + (3, 3))
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
@@ -338,8 +341,7 @@ def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operati
                   base_twist=base_twist)
     floor = jnp.finfo(dt).min
     if cfg.temperature is None:
-        unusable = ((ev.status == int(Status.INVALID_INPUT))
-                    | (ev.status == int(Status.INFEASIBLE)))
+        unusable = ~usable_status(ev.status)
         margin = jnp.min(ev.values, axis=-1)
     else:
         T = cfg.temperature

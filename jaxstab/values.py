@@ -1,4 +1,5 @@
-"""Content fingerprints: equality and hashing of immutable values by what they hold.
+"""Values: content fingerprints (equality and hashing of immutable values by what they hold),
+and whether values are concrete or traced.
 
 A :class:`~jaxstab.Scene` (and the :class:`~jaxstab.Robot` objects in it) is a static argument
 of compiled functions. ``jax.jit`` keys its cache of programs on the static arguments' hash and
@@ -17,6 +18,7 @@ from collections.abc import Mapping
 from typing import Any, cast
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -106,3 +108,17 @@ class ValueEquality:
 
     def __hash__(self) -> int:
         return hash(self._fingerprint())
+
+
+def under_trace() -> bool:
+    """True while a JAX transformation stages operations out here (inside ``jit``): then even
+    operations on concrete arrays give tracers, which must not cross into other threads (nor
+    be turned into Python booleans)."""
+    return isinstance(jnp.zeros(()), jax.core.Tracer)
+
+
+def is_concrete(tree) -> bool:
+    """True when no leaf of ``tree`` is a tracer and nothing is being traced here: only then
+    can the batch be split across host threads."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not under_trace()

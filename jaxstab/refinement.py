@@ -11,7 +11,7 @@ that holds. What moves, per candidate:
   with ``h_a, h_b`` the face's half sizes and ``[c - h_r, c + h_r]`` its roll range (a full
   turn, ``hi - lo >= 2 pi``, leaves ``roll = u_r`` free);
 * the arms' joint angles ``q``, kept consistent with the grips by a projection ``Pi``
-  (:func:`jaxstab._ik.project`, shared with :func:`jaxstab.grasp_margin`): a few
+  (:func:`jaxstab.kinematics.ik.project`, shared with :func:`jaxstab.grasp_margin`): a few
   warm-started damped-least-squares IK iterations from the current ``q`` to the grip pose,
   clipped to the joint limits. Its derivative is that of the projection onto the manifold
   ``fk(q) = grip``, by the implicit function theorem::
@@ -57,11 +57,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxstab._grasp_margin import evaluate
-from jaxstab._ik import joint_limit_arrays, project
-from jaxstab._operations import ConicOperation, check_operation
-from jaxstab._scene import Candidates, Scene
-from jaxstab._solver import SolverOptions
+from jaxstab.kinematics.ik import joint_limit_arrays, project
+from jaxstab.objective import evaluate
+from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Candidates
+from jaxstab.solvers.options import SolverOptions
 
 Array = jax.Array
 
@@ -207,7 +208,7 @@ def _face_to_params(specs, params):
 
 # ------------------------------------------------------------------------------ projection
 
-# The projection Pi and its implicit-function JVP live in jaxstab._ik (shared with
+# The projection Pi and its implicit-function JVP live in jaxstab.kinematics.ik (shared with
 # jaxstab.grasp_margin); the old private names stay for callers of this module.
 _limits = joint_limit_arrays
 _project = project
@@ -225,7 +226,7 @@ class _Config:
 
 def _objective(scene: Scene, cfg: _Config, wall, u, qs):
     """Per-candidate objective ``F (c,)`` and the projected iterate (the grips, IK and smooth
-    margins of :func:`jaxstab._grasp_margin.evaluate`, soft minimum over the forces here)."""
+    margins of :func:`jaxstab.objective.evaluate`, soft minimum over the forces here)."""
     face = _params_to_face(cfg.specs, u)
     ev = evaluate(scene, face, qs, wall, ik_iterations=cfg.ik_iterations,
                   temperature=cfg.temperature, options=cfg.options)
@@ -332,7 +333,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
         ``steps``, ``temperature``, ``optimizer``, ``target``, ``chunk_size``).
     """
     t_start = time.perf_counter()
-    from jaxstab._screen import screen   # local import: refine composes screen
+    from jaxstab.screening import screen
 
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")

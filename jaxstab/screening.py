@@ -29,17 +29,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab import _batching
-from jaxstab._operations import ConicOperation, ForcefulOperation, check_operation
-from jaxstab._scene import Candidates, Scene, problems_from_arrays
-from jaxstab._memory import accelerator_memory, default_chunk_size
-from jaxstab import _native
-from jaxstab._solver import (SolverOptions, Status, backend_of, certify_indices, chunk_size_of,
-                             highs_answers, solve_margin)
+from jaxstab.problems.operations import ConicOperation, ForcefulOperation, check_operation
+from jaxstab.problems.grasp import problems_from_arrays
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Candidates
+from jaxstab.solvers import batching as _batching
+from jaxstab.solvers.certify import certify_indices, highs_answers
+from jaxstab.solvers.lp import native as _native
+from jaxstab.solvers.lp.solve import solve_margin
+from jaxstab.solvers.memory import accelerator_memory, default_chunk_size
+from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
+from jaxstab.solvers.status import EXACT, usable, verdict
+from jaxstab.solvers.status import Status
 
 _ROBUST = ("polyhedral", "exact")
 _BYTES_PER_CANDIDATE = 100_000
-_OK_STATUS = (0, 6)   # solver's CONVERGED and CERTIFIED
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,7 +111,7 @@ def _margins_jit(arrays, external_wrench, limits, options, per_candidate, thread
 
 def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     """:func:`_margins_jit`, with the candidates split across host threads on a multi-core CPU
-    (``SolverOptions.threads``, :func:`jaxstab._batching.threaded`). The LPs are flattened
+    (``SolverOptions.threads``, :func:`jaxstab.solvers.batching.threaded`). The LPs are flattened
     candidate-major (``q`` per candidate), so a part of ``unit`` candidates is a whole number
     of the solver's chunks; the split is made only when the chunk count is a whole number of
     units (no padding in the unthreaded call), so every LP is solved in the chunk it would be
@@ -158,7 +162,7 @@ def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
 
 def _host_problems(scene: Scene, arrays, external_wrench, idx, batch, per_candidate):
     """The LPs at flat indices ``idx`` of a chunk's batch ``(m,)`` or ``(m, Q)``, as the 8
-    float64 numpy arrays :func:`jaxstab._solver.highs_answers` takes."""
+    float64 numpy arrays :func:`jaxstab.solvers.certify.highs_answers` takes."""
     q = 1 if len(batch) == 1 else batch[1]
     cand, j = idx // q, idx % q
     G, JT, off = (np.asarray(jnp.take(a, jnp.asarray(cand), axis=0), np.float64) for a in arrays)
@@ -252,13 +256,13 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
         rows = first + idx
         per[rows, force] = mar
         done[idx, force] = True
-        bad = ~np.isin(st, _OK_STATUS)
+        bad = ~np.isin(st, EXACT)
         for r, code in zip(rows[bad], st[bad]):   # the first unusable status of a candidate
             if status[r] == 0:
                 status[r] = code
         # A margin >= 0 is a feasible point whatever the status: only a negative margin or
         # an unusable status fails the candidate.
-        unusable = np.isin(st, (int(Status.INVALID_INPUT), int(Status.INFEASIBLE)))
+        unusable = ~usable(st)
         fail = ~(mar >= 0) | unusable
         np.add.at(tried, force, 1)
         np.add.at(failed, force, fail)
@@ -297,7 +301,7 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
       progress: print one line per chunk to stderr (with ``early_stop``, one per block of
         chunks and one per batch of LPs).
       chunk_size: candidates per chunk (default on a CPU 2048, or fewer when free memory is
-        short, see :func:`jaxstab._memory.default_chunk_size`: the LP data of a chunk stays
+        short, see :func:`jaxstab.solvers.memory.default_chunk_size`: the LP data of a chunk stays
         within a few MB, and the solver's own chunks are full; on a GPU up to 65536 within a
         quarter of the device's free memory).
       early_stop: skip a candidate's remaining forces once one failed (verdicts unchanged;
@@ -403,7 +407,7 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             mar, st = mar[:m], st[:m]
             per[c0:c1] = mar
             n_lps += m * Q
-            bad = ~np.isin(st, _OK_STATUS)
+            bad = ~np.isin(st, EXACT)
             first_bad = np.where(bad.any(1), st[np.arange(m), np.argmax(bad, 1)], 0)
             status[c0:c1] = first_bad
             t["solve"] += time.perf_counter() - t3
@@ -426,8 +430,7 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             worst = np.where(apex < np.min(filled, axis=1), -1, worst)
     # A margin >= 0 is a feasible point of the LP whatever the status (the solver returns exact
     # primal values), so it certifies stability; only unusable statuses are excluded.
-    stable = ((margin >= 0) & (status != int(Status.INVALID_INPUT))
-              & (status != int(Status.INFEASIBLE)))
+    stable = verdict(margin, status)
     res = ScreenResult(margin=margin, stable=stable, per_primitive=per_f,
                        worst_primitive=worst.astype(np.int64), apex_margin=apex,
                        status=status, timings=t, n_lps=n_lps, early_stop=early_stop,
@@ -505,7 +508,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
             d_new = _project_to_cap(d - step[:, None] * gt / np.maximum(gn, 1e-30), a, alpha)
             m_new, st_new = _solve(scene, arrays, wcap[None] + mag * d_new @ M.T, certify,
                                    options, per_candidate=True)
-            ok = move & np.isin(st_new, _OK_STATUS) & (m_new < cur)
+            ok = move & np.isin(st_new, EXACT) & (m_new < cur)
             d = np.where(ok[:, None], d_new, d)
             cur = np.where(ok, m_new, cur)
             step = np.where(ok, step * 1.5, step * 0.5)
@@ -518,7 +521,6 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         apex = res.apex_margin
         exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
         worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
-    stable = ((exact >= 0) & (res.status != int(Status.INVALID_INPUT))
-              & (res.status != int(Status.INFEASIBLE)))
+    stable = verdict(exact, res.status)
     return dataclasses.replace(res, margin=exact, stable=stable, worst_force=worst_force,
                                polyhedral_margin=res.margin, robust="exact")

@@ -183,7 +183,7 @@ def force_cone(operation, path, *, title: str = "Operation force cone and its pr
       ``path``.
     """
     plt = _plt()
-    from jaxstab._operations import ConicOperation, perpendicular_basis
+    from jaxstab.problems.operations import ConicOperation, perpendicular_basis
 
     fig = plt.figure(figsize=(6.4, 6.0))
     ax = fig.add_subplot(projection="3d")
@@ -318,8 +318,8 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
     from matplotlib.patches import Patch
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from jaxstab._operations import ConicOperation, perpendicular_basis
-    from jaxstab._scene import tool_chain
+    from jaxstab.problems.operations import ConicOperation, perpendicular_basis
+    from jaxstab.scene_check import tool_chain
 
     o = scene.obj
     if operation is None:

@@ -21,7 +21,7 @@ import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab._batching import under_trace
+from jaxstab.values import under_trace
 
 Array = jax.Array
 
@@ -199,3 +199,29 @@ def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
     out = check_shapes(problem)
     check_values(problem)
     return out
+
+
+def problems_from_arrays(arrays, external_wrench, limits, *,
+                         per_candidate: bool = False) -> GraspProblem:
+    """The grasp LPs of candidates' arrays (``Scene.candidate_arrays``) with the limits given
+    (``Scene.limits()``), as :meth:`Scene.problems_from_arrays
+    <jaxstab.Scene.problems_from_arrays>` makes them: traceable, so that building and solving a
+    chunk's LPs can be one compiled function."""
+    G, JT, off = arrays
+    dt = G.dtype
+    wext = jnp.asarray(external_wrench, dt)
+    tlo, thi, wlo, whi = (jnp.asarray(x, dt) for x in limits)
+    n = G.shape[0]
+    batch: tuple[int, ...]
+    if wext.ndim == 1 or per_candidate:
+        batch, ex = (n,), (lambda a: a)
+    else:
+        batch, ex = (n, wext.shape[-2]), (lambda a: a[:, None])
+    bc = lambda a, t: jnp.broadcast_to(a, batch + t)
+    m, N = G.shape[-1], JT.shape[-2]
+    return GraspProblem(
+        grasp_matrix=bc(ex(G), (6, m)), jacobian_t=bc(ex(JT), (N, m)),
+        torque_lo=bc(tlo, (N,)), torque_hi=bc(thi, (N,)),
+        wrench_lo=bc(wlo, (m,)), wrench_hi=bc(whi, (m,)),
+        external_wrench=bc(wext, (6,)), torque_offset=bc(ex(off), (N,)))
+

@@ -233,8 +233,9 @@ def load_scene(path):
     """
     import tomllib
 
-    from jaxstab._operations import ConicOperation, ForcefulOperation
-    from jaxstab._scene import Face, Grip, HeldObject, Scene
+    from jaxstab.problems.operations import ConicOperation, ForcefulOperation
+    from jaxstab.problems.scene import Scene
+    from jaxstab.problems.scene_parts import Face, Grip, HeldObject
 
     spath = os.fspath(path)
     if not os.path.isfile(spath):
@@ -451,7 +452,7 @@ def _face(r: _Reader, size, ob: _Reader, Face):
 
 def _model(cache: dict, full: str, gvec, rr: _Reader):
     """The MuJoCo model of a robot file (one per file: arms in one file share it)."""
-    from jaxstab._robot import _load_model
+    from jaxstab.kinematics.loading import load_model
 
     key = os.path.realpath(full)
     if key in cache:
@@ -459,7 +460,7 @@ def _model(cache: dict, full: str, gvec, rr: _Reader):
     if not os.path.isfile(full):
         rr.fail("file", f"robot file not found: {full}")
     try:
-        model, efforts = _load_model(full)
+        model, efforts = load_model(full)
     except (ValueError, OSError) as e:
         msg = " ".join(str(e).split())
         rr.fail("file", msg[len("path: "):] if msg.startswith("path: ") else msg)
@@ -470,7 +471,7 @@ def _model(cache: dict, full: str, gvec, rr: _Reader):
 
 
 def _robot(model, efforts, tool, tool_offset, torque_limits, rr: _Reader, file: str):
-    from jaxstab._robot import Robot
+    from jaxstab.kinematics.robot import Robot
 
     def build(limits):
         try:

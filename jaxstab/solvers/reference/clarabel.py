@@ -1,7 +1,7 @@
 """Exact float64 references for the contact margin: Clarabel (exact cone) and HiGHS (pyramid).
 
 Written in the *raw* variables (world-frame contact forces ``f_i``, grip wrenches ``w``, and
-``s``), independently of the normalized cone coordinates of :mod:`jaxstab._contact_solver`;
+``s``), independently of the normalized cone coordinates of :mod:`jaxstab.solvers.socp`;
 only the definitions of the load scale ``W`` and the length scale ``L`` (and, for the
 pyramid's orientation, the tangent basis) are shared. With ``P_i = I - n_i n_i'``::
 
@@ -23,19 +23,20 @@ from typing import NamedTuple
 
 import numpy as np
 
-OPTIMAL, INFEASIBLE, OTHER, SKIPPED = 0, 1, 2, -1
+from jaxstab.solvers.reference.highs import INFEASIBLE, OPTIMAL, OTHER, SKIPPED  # (jaxstab.Status codes)
 
 
 class ReferenceResult(NamedTuple):
     """Reference answers over the batch shape (numpy float64).
 
     Attributes:
-      margin: ``phi(s*)`` (see :mod:`jaxstab._contact`); ``-1`` where infeasible, NaN where
+      margin: ``phi(s*)`` (see :mod:`jaxstab.problems.contact`); ``-1`` where infeasible, NaN where
         not solved.
       raw_margin: ``s*``; ``-inf`` where infeasible.
       forces: Shape ``(..., c, 3)``.
       wrenches: Shape ``(..., 6k)``.
-      status: ``OPTIMAL`` 0, ``INFEASIBLE`` 1, ``OTHER`` 2, ``SKIPPED`` -1.
+      status: :class:`jaxstab.Status` codes: ``CONVERGED`` (``OPTIMAL``), ``INFEASIBLE``,
+        ``NUMERICAL_ERROR`` (``OTHER``: the solver gave no answer), ``SKIPPED``.
     """
 
     margin: np.ndarray
@@ -227,9 +228,9 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
       pyramid_sides: faces of each pyramid.
       mask: optional bool array over the batch shape; only True entries are solved.
     """
-    from jaxstab._contact import _check_problem
+    from jaxstab.problems.contact import check_problem
 
-    batch, c, m, n = _check_problem(problem)
+    batch, c, m, n = check_problem(problem)
     size = int(np.prod(batch)) if batch else 1
     trail = dict(points=(c, 3), normals=(c, 3), friction=(c,), external_wrench=(6,),
                  reference_point=(3,), max_normal_force=(c,), grasp_matrix=(6, m),

@@ -1,0 +1,1 @@
+"""Files: scene files (TOML) read into scenes."""

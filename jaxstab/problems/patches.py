@@ -1,0 +1,192 @@
+"""Contact regions: planar patches discretized into points, and contacts read from MuJoCo."""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional, Union
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab.problems.contact import Array, ContactProblem
+
+
+def contact_patch(vertices=None, *, center=None, axes=None, half_sizes=None,
+                  mode: str = "vertices", n: int = 3) -> Array:
+    r"""Discretizes a planar contact patch into contact points.
+
+    Give either a polygon's ``vertices`` or a rectangle's ``center``, in-plane ``axes`` and
+    ``half_sizes``.
+
+    For a *convex* planar patch with a linear (Coulomb, point-wise) friction model the
+    vertices suffice: any pressure distribution over the patch produces a wrench in the
+    convex hull of the wrench cones of its points, and every point of a convex polygon is a
+    convex combination of its vertices, so (the contact wrench being linear in the point for
+    a fixed normal) the patch's wrench set is the convex hull of the vertices' wrench cones.
+    ``mode="grid"`` places points on a uniform grid instead: needed for a non-convex patch
+    (whose hull would overstate what it can resist), or when the pressure distribution
+    matters (e.g. per-point ``max_normal_force``).
+
+    Args:
+      vertices: Shape ``(..., v, 3)``: a planar polygon's vertices in order.
+      center: Shape ``(..., 3)``: the rectangle's center.
+      axes: Shape ``(..., 2, 3)``: two orthonormal in-plane axes of the rectangle.
+      half_sizes: Shape ``(..., 2)``: half-lengths along ``axes``.
+      mode: ``"vertices"`` or ``"grid"``.
+      n: grid points per side (``mode="grid"``), ``>= 2``; the grid includes the corners.
+
+    Returns:
+      Shape ``(..., q, 3)`` points: the vertices (``q = v``, or 4 for a rectangle), or an
+      ``n x n`` grid of the rectangle (``q = n^2``), or for a polygon in grid mode the points
+      of an ``n x n`` grid of its bounding rectangle (in the plane of its first three
+      vertices) that lie inside it, plus its vertices (host-side; ``vertices`` of shape
+      ``(v, 3)`` only).
+
+    Raises:
+      ValueError: wrong shapes, an unknown ``mode``, ``n < 2``, both or neither description.
+    """
+    if mode not in ("vertices", "grid"):
+        raise ValueError(f"mode: expected 'vertices' or 'grid', got {mode!r}")
+    if mode == "grid" and not (isinstance(n, (int, np.integer)) and n >= 2):
+        raise ValueError(f"n: expected an int >= 2, got {n!r}")
+    rect = center is not None or axes is not None or half_sizes is not None
+    if (vertices is None) == (not rect):
+        raise ValueError("vertices: give either vertices or center/axes/half_sizes, not both or neither")
+    if rect:
+        if center is None or axes is None or half_sizes is None:
+            raise ValueError("center, axes, half_sizes: all three are needed for a rectangle")
+        center, axes, half_sizes = jnp.asarray(center), jnp.asarray(axes), jnp.asarray(half_sizes)
+        if center.shape[-1:] != (3,):
+            raise ValueError(f"center: expected shape (..., 3), got {center.shape}")
+        if axes.shape[-2:] != (2, 3):
+            raise ValueError(f"axes: expected shape (..., 2, 3), got {axes.shape}")
+        if half_sizes.shape[-1:] != (2,):
+            raise ValueError(f"half_sizes: expected shape (..., 2), got {half_sizes.shape}")
+        if mode == "vertices":
+            g = jnp.asarray([[-1, -1], [1, -1], [1, 1], [-1, 1]],
+                            center.dtype if jnp.issubdtype(center.dtype, jnp.floating) else float)
+        else:
+            t = jnp.linspace(-1.0, 1.0, n)
+            g = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
+        offs = g * half_sizes[..., None, :]  # (..., q, 2)
+        return center[..., None, :] + jnp.einsum("...qa,...ai->...qi", offs, axes)
+    v = jnp.asarray(vertices)
+    if v.ndim < 2 or v.shape[-1] != 3 or v.shape[-2] < 3:
+        raise ValueError(f"vertices: expected shape (..., v, 3) with v >= 3, got {v.shape}")
+    if mode == "vertices":
+        return v
+    if v.ndim != 2:
+        raise ValueError(f"vertices: grid mode of a polygon needs shape (v, 3), got {v.shape}")
+    vn = np.asarray(v, np.float64)
+    o = vn[0]
+    e1 = (vn[1] - o) / np.linalg.norm(vn[1] - o)
+    nrm = np.cross(vn[1] - o, vn[2] - o)
+    nrm /= np.linalg.norm(nrm)
+    e2 = np.cross(nrm, e1)
+    uv = np.stack([(vn - o) @ e1, (vn - o) @ e2], -1)
+    lo, hi = uv.min(0), uv.max(0)
+    ts = np.linspace(0.0, 1.0, n)
+    gu, gv = np.meshgrid(lo[0] + ts * (hi[0] - lo[0]), lo[1] + ts * (hi[1] - lo[1]), indexing="ij")
+    pts = np.stack([gu.ravel(), gv.ravel()], -1)
+    inside = _inside_polygon(pts, uv)
+    pts = np.concatenate([uv, pts[inside]], 0)
+    pts = np.unique(np.round(pts, 12), axis=0)
+    out = o + pts[:, :1] * e1 + pts[:, 1:] * e2
+    return jnp.asarray(out, v.dtype if jnp.issubdtype(v.dtype, jnp.floating) else None)
+
+
+def _inside_polygon(pts, poly):
+    """Even-odd rule (points on the boundary count as inside)."""
+    x, y = pts[:, 0], pts[:, 1]
+    inside = np.zeros(len(pts), bool)
+    on_edge = np.zeros(len(pts), bool)
+    k = len(poly)
+    for i in range(k):
+        (x1, y1), (x2, y2) = poly[i], poly[(i + 1) % k]
+        cond = (y1 > y) != (y2 > y)
+        xi = x1 + (y - y1) * (x2 - x1) / np.where(y2 != y1, y2 - y1, 1.0)
+        inside ^= cond & (x < xi)
+        cross = (x2 - x1) * (y - y1) - (y2 - y1) * (x - x1)
+        seg = np.hypot(x2 - x1, y2 - y1)
+        within = ((x - x1) * (x - x2) <= 1e-12) & ((y - y1) * (y - y2) <= 1e-12)
+        on_edge |= (np.abs(cross) <= 1e-9 * max(seg, 1e-300)) & within
+    return inside | on_edge
+
+
+class MujocoContacts(NamedTuple):
+    """Contacts of one body found by MuJoCo's collision detection (numpy float64).
+
+    Attributes:
+      points: Shape ``(c, 3)``: contact positions (MuJoCo's ``contact.pos``), world frame.
+      normals: Shape ``(c, 3)``: unit normals pointing into the body.
+      friction: Shape ``(c,)``: the sliding friction coefficient (``contact.friction[0]``).
+      geoms: Shape ``(c, 2)``, int: ``(object geom, other geom)`` of each contact.
+      distances: Shape ``(c,)``: ``contact.dist`` (negative: penetration).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    friction: np.ndarray
+    geoms: np.ndarray
+    distances: np.ndarray
+
+    def problem(self, external_wrench, reference_point=None, **kwargs) -> ContactProblem:
+        """A :class:`ContactProblem` with these contacts (extra fields through ``kwargs``)."""
+        return ContactProblem(points=self.points, normals=self.normals, friction=self.friction,
+                              external_wrench=external_wrench, reference_point=reference_point,
+                              **kwargs)
+
+
+def contacts_from_mujoco(model, data, body: Union[int, str], *,
+                         max_distance: Optional[float] = 0.0) -> MujocoContacts:
+    """Collects the contacts MuJoCo detected between ``body`` and anything else.
+
+    Run collision detection first (``mujoco.mj_forward`` or ``mj_collision``). MuJoCo's
+    contact frame has its first row along the normal pointing from ``geom1`` to ``geom2``; the
+    normal returned here points into ``body`` (the direction in which the other geom pushes
+    it): ``frame[0:3]`` when ``body`` owns ``geom2``, its negative when it owns ``geom1``.
+
+    Args:
+      model: ``mujoco.MjModel``.
+      data: ``mujoco.MjData`` after collision detection.
+      body: body id or name (the object).
+      max_distance: keep contacts with ``dist <= max_distance`` (``0``: touching or
+        penetrating; ``None``: every contact MuJoCo reports, including those only within a
+        geom's ``margin``).
+
+    Returns:
+      :class:`MujocoContacts`; ``points`` has shape ``(0, 3)`` when none was found.
+    """
+    import mujoco
+
+    if isinstance(body, str):
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if bid < 0:
+            raise ValueError(f"body: no body named {body!r} in the model")
+    else:
+        bid = int(body)
+        if not 0 <= bid < model.nbody:
+            raise ValueError(f"body: expected an id in [0, {model.nbody}), got {bid}")
+    pts, nrm, fr, geoms, dist = [], [], [], [], []
+    for i in range(data.ncon):
+        con = data.contact[i]
+        b1, b2 = model.geom_bodyid[con.geom1], model.geom_bodyid[con.geom2]
+        if (b1 == bid) == (b2 == bid):
+            continue
+        if max_distance is not None and con.dist > max_distance:
+            continue
+        normal = np.array(con.frame[:3], np.float64)
+        if b1 == bid:
+            normal = -normal
+            geoms.append((con.geom1, con.geom2))
+        else:
+            geoms.append((con.geom2, con.geom1))
+        pts.append(np.array(con.pos, np.float64))
+        nrm.append(normal / np.linalg.norm(normal))
+        fr.append(float(con.friction[0]))
+        dist.append(float(con.dist))
+    if not pts:
+        return MujocoContacts(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0,)),
+                              np.zeros((0, 2), int), np.zeros((0,)))
+    return MujocoContacts(np.stack(pts), np.stack(nrm), np.asarray(fr), np.asarray(geoms, int),
+                          np.asarray(dist))
+

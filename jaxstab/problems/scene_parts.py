@@ -1,0 +1,293 @@
+"""The parts of a scene (graspable faces, grips, the held object) and candidate grasps, with the
+validation of their fields."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Sequence, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab.values import under_trace
+from jaxstab.values import ValueEquality
+
+Array = jax.Array
+
+
+def _arr(name: str, value, shape: tuple) -> np.ndarray:
+    """A read-only float64 copy of ``value``, checked for its shape and finite values."""
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a real array of shape {shape}, got {value!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
+    return _read_only(a)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """``a`` marked read-only: the scene's parts are values (hashed by their contents), so
+    their arrays may not change in place."""
+    a.setflags(write=False)
+    return a
+
+
+def _rotation(name: str, value) -> np.ndarray:
+    r = _arr(name, value, (3, 3))
+    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
+        raise ValueError(f"{name}: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}")
+    return r
+
+
+def _check_finite_rows(name: str, x) -> None:
+    """ValueError naming the rows (candidates) of ``x (n, ...)`` that hold NaN or inf; a
+    no-op for traced values. The reduction runs where the data lives; rows are looked up
+    only when it fails."""
+    if isinstance(x, jax.core.Tracer) or not np.size(x):
+        return
+    if isinstance(x, jax.Array) and not under_trace():
+        ok = bool(jnp.all(jnp.isfinite(x)))
+    else:
+        ok = bool(np.all(np.isfinite(np.asarray(x))))
+    if ok:
+        return
+    a = np.asarray(x).reshape(np.shape(x)[0], -1)
+    bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+    shown = ", ".join(str(int(j)) for j in bad[:10]) + (", ..." if bad.size > 10 else "")
+    raise ValueError(f"{name}: expected finite values, got NaN or infinite entries in "
+                     f"{bad.size} of {a.shape[0]} candidates (indices {shown})")
+
+
+def skew(v):
+    """``[v]_x`` with ``[v]_x u = v x u``; shape ``(..., 3) -> (..., 3, 3)``."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    o = jnp.zeros_like(x)
+    return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1),
+                      jnp.stack([-y, x, o], -1)], -2)
+
+
+# A roll range's ends lie within a full turn either side of zero: (-45, 45) means degrees.
+_ROLL_BOUND = 2 * math.pi + 1e-9
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Face(ValueEquality):
+    """A graspable rectangle on the object, object frame.
+
+    Immutable (read-only arrays); equal faces (same contents) compare and hash equal.
+
+    Attributes:
+      centre: Shape ``(3,)``. Centre of the rectangle (m).
+      normal: Shape ``(3,)``. Outward unit normal; the grip approaches along ``-normal``.
+      u: Shape ``(3,)``. First in-plane unit axis (orthogonal to ``normal``).
+      half_size: Shape ``(2,)``. Half extents along ``u`` and ``v = normal x u`` (m), ``>= 0``:
+        grip points are drawn in ``centre + a u + b v``, ``|a| <= half_size[0]``,
+        ``|b| <= half_size[1]``.
+      roll_range: ``(lo, hi)`` of the grip's rotation about the normal (rad), measured from
+        ``u`` to the grip's x axis about ``-normal``; each end within ``[-2 pi, 2 pi]`` and
+        ``hi - lo <= 2 pi`` (a range like ``(-45, 45)``, degrees, is refused).
+      name: Optional label.
+    """
+
+    centre: np.ndarray
+    normal: np.ndarray
+    u: np.ndarray
+    half_size: np.ndarray
+    roll_range: tuple = (-math.pi, math.pi)
+    name: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "centre", _arr("centre", self.centre, (3,)))
+        n = _arr("normal", self.normal, (3,))
+        if np.linalg.norm(n) < 1e-12:
+            raise ValueError(f"normal: expected a nonzero vector, got {n.tolist()}")
+        n = n / np.linalg.norm(n)
+        u = _arr("u", self.u, (3,))
+        u = u - (u @ n) * n
+        if np.linalg.norm(u) < 1e-9:
+            raise ValueError("u: expected an in-plane axis not parallel to normal")
+        object.__setattr__(self, "normal", _read_only(n))
+        object.__setattr__(self, "u", _read_only(u / np.linalg.norm(u)))
+        hs = _arr("half_size", self.half_size, (2,))
+        if np.any(hs < 0):
+            raise ValueError(f"half_size: expected values >= 0, got {hs.tolist()}")
+        object.__setattr__(self, "half_size", hs)
+        rr = _arr("roll_range", self.roll_range, (2,))
+        if rr[0] > rr[1]:
+            raise ValueError(f"roll_range: expected lo <= hi, got {rr.tolist()}")
+        if np.any(np.abs(rr) > _ROLL_BOUND) or rr[1] - rr[0] > 2 * math.pi + 1e-9:
+            hint = ""
+            if np.all(np.abs(rr) <= 360.0) and rr[1] - rr[0] <= 360.0:
+                rad = tuple(round(math.radians(x), 4) for x in rr)
+                hint = f" (in radians, {tuple(rr.tolist())} degrees is {rad})"
+            raise ValueError(
+                f"roll_range: expected (lo, hi) in radians, each within [-2 pi, 2 pi] and at "
+                f"most 2 pi apart, got {tuple(rr.tolist())}; degrees? convert them with "
+                f"numpy.radians{hint}")
+        object.__setattr__(self, "roll_range", (float(rr[0]), float(rr[1])))
+
+    @property
+    def v(self) -> np.ndarray:
+        """Second in-plane axis ``normal x u``, shape ``(3,)``."""
+        return np.cross(self.normal, self.u)
+
+    def grip_frames(self, a, b, roll):
+        """Grip poses on the face, object frame.
+
+        Args:
+          a, b: Shape ``(...)``, in-plane coordinates along ``u`` and ``v`` (m).
+          roll: Shape ``(...)``, rotation about the normal (rad).
+
+        Returns:
+          ``(pos (..., 3), rot (..., 3, 3))``; ``rot``'s columns are the grip's x, y, z axes,
+          with z = ``-normal``.
+        """
+        a, b, roll = (jnp.asarray(x) for x in (a, b, roll))
+        dt = a.dtype
+        lead = (1,) * max(a.ndim, b.ndim, roll.ndim)   # the face's vectors, batch-broadcast
+        c, n, u, v = (jnp.asarray(x, dt).reshape(lead + (3,))
+                      for x in (self.centre, self.normal, self.u, self.v))
+        pos = c + a[..., None] * u + b[..., None] * v
+        z = jnp.broadcast_to(-n, pos.shape)
+        # x turns from u towards -v, so that (x, y, z) stays right-handed with z = -n.
+        x = jnp.cos(roll)[..., None] * u - jnp.sin(roll)[..., None] * v
+        y = jnp.cross(z, x)
+        return pos, jnp.stack([x, y, z], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Grip(ValueEquality):
+    """A parallel-plate grip's wrench box in its own frame (both signs of every component).
+
+    Immutable (read-only arrays); equal grips compare and hash equal.
+
+    Attributes:
+      force_max: Shape ``(3,)``. Largest force along the grip's x, y, z axes (N), ``>= 0``.
+      torque_max: Shape ``(3,)``. Largest torque about the grip's x, y, z axes (N·m), ``>= 0``.
+    """
+
+    force_max: np.ndarray
+    torque_max: np.ndarray
+
+    def __post_init__(self):
+        for name in ("force_max", "torque_max"):
+            a = _arr(name, getattr(self, name), (3,))
+            if np.any(a < 0):
+                raise ValueError(f"{name}: expected values >= 0, got {a.tolist()}")
+            object.__setattr__(self, name, a)
+
+    @property
+    def wrench_hi(self) -> np.ndarray:
+        """Shape ``(6,)``: ``[force_max, torque_max]``."""
+        return np.concatenate([self.force_max, self.torque_max])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HeldObject(ValueEquality):
+    """The held object: pose, inertia and graspable faces.
+
+    Immutable (read-only arrays); equal objects compare and hash equal.
+
+    Attributes:
+      pos: Shape ``(3,)``. World position of the object frame (m).
+      rot: Shape ``(3, 3)``. World rotation of the object frame.
+      mass: Mass (kg), ``>= 0``.
+      com: Shape ``(3,)``. Centre of mass, object frame.
+      ref_point: Shape ``(3,)``. Reference point of the grasp matrix, object frame.
+      faces: Graspable faces (:class:`Face`), object frame.
+    """
+
+    pos: np.ndarray
+    rot: np.ndarray
+    mass: float
+    com: np.ndarray
+    ref_point: np.ndarray
+    faces: tuple
+
+    def __post_init__(self):
+        object.__setattr__(self, "pos", _arr("pos", self.pos, (3,)))
+        object.__setattr__(self, "rot", _rotation("rot", self.rot))
+        m = float(self.mass)
+        if not (math.isfinite(m) and m >= 0):
+            raise ValueError(f"mass: expected a finite value >= 0, got {self.mass!r}")
+        object.__setattr__(self, "mass", m)
+        object.__setattr__(self, "com", _arr("com", self.com, (3,)))
+        object.__setattr__(self, "ref_point", _arr("ref_point", self.ref_point, (3,)))
+        faces = tuple(self.faces)
+        for i, f in enumerate(faces):
+            if not isinstance(f, Face):
+                raise ValueError(f"faces[{i}]: expected a Face, got {type(f).__name__}")
+        object.__setattr__(self, "faces", faces)
+
+    def to_world(self, p) -> np.ndarray:
+        """Object-frame points ``(..., 3)`` to world."""
+        return self.pos + np.asarray(p) @ self.rot.T
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["q", "grip_pos", "grip_rot"],
+    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"])
+@dataclasses.dataclass(frozen=True)
+class Candidates:
+    """Candidate configurations: grip poses and the joint angles that reach them.
+
+    Attributes:
+      q: A tuple with one array per arm, shape ``(n, dof_i)``.
+      grip_pos: Shape ``(n, k, 3)``. Grip points, world frame (``k`` = number of arms).
+      grip_rot: Shape ``(n, k, 3, 3)``. Grip frames, world frame (columns: grip x, y, z).
+      n_requested: How many candidates were drawn before dropping (static; ``-1`` if unknown).
+      n_dropped_ik: How many were dropped because IK missed the tolerance (static).
+      n_dropped_limits: How many were dropped for joint-limit violations (static).
+    """
+
+    q: tuple
+    grip_pos: Union[Array, np.ndarray]
+    grip_rot: Union[Array, np.ndarray]
+    n_requested: int = -1
+    n_dropped_ik: int = 0
+    n_dropped_limits: int = 0
+
+    @property
+    def n(self) -> int:
+        """Number of candidates."""
+        return int(self.grip_pos.shape[0])
+
+    @property
+    def n_dropped(self) -> int:
+        """Candidates drawn but dropped (IK or joint limits)."""
+        return self.n_dropped_ik + self.n_dropped_limits
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, idx) -> "Candidates":
+        """A subset (index array, slice or boolean mask along the candidate axis)."""
+        if isinstance(idx, (int, np.integer)):
+            idx = slice(int(idx), int(idx) + 1)
+        return Candidates(q=tuple(jnp.asarray(qi)[idx] for qi in self.q),
+                          grip_pos=jnp.asarray(self.grip_pos)[idx],
+                          grip_rot=jnp.asarray(self.grip_rot)[idx],
+                          n_requested=-1)
+
+    @staticmethod
+    def concatenate(parts: Sequence["Candidates"]) -> "Candidates":
+        """Joins candidate sets (with the same arms) along the candidate axis."""
+        parts = list(parts)
+        if not parts:
+            raise ValueError("parts: expected at least one Candidates")
+        return Candidates(
+            q=tuple(jnp.concatenate([p.q[i] for p in parts]) for i in range(len(parts[0].q))),
+            grip_pos=jnp.concatenate([p.grip_pos for p in parts]),
+            grip_rot=jnp.concatenate([p.grip_rot for p in parts]),
+            n_requested=sum(p.n_requested for p in parts) if all(
+                p.n_requested >= 0 for p in parts) else -1,
+            n_dropped_ik=sum(p.n_dropped_ik for p in parts),
+            n_dropped_limits=sum(p.n_dropped_limits for p in parts))
+

@@ -1,0 +1,104 @@
+"""The smooth (soft-min) margin of the grasp LP: damped Newton steps from the LP's solution."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxstab.solvers import linalg as _linalg
+from jaxstab.solvers.lp.ipm import _ipm
+from jaxstab.solvers.lp.polish import _multipliers
+from jaxstab.solvers.lp.setup import _bty, _bz, _limit_values, _setup
+from jaxstab.solvers.options import SolverOptions
+from jaxstab.solvers.status import Status
+
+
+def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
+    """Maximizes the soft minimum ``-T log sum_j exp(-g_j / T)`` of the normalized slacks.
+
+    The entries ``g_j`` are the upper and lower normalized slacks of every limit and the
+    constant ``1`` (the cap ``s <= 1``). Newton's method with a small backtracking search over
+    ``z``, started at the LP solution; returns the value and the softmax weights of the
+    upper and lower rows, which play the part of the LP's multipliers in the gradient.
+    """
+    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    d = len(bcol)
+    T = jnp.asarray(temperature, hu.dtype)
+    barrier = jax.lax.optimization_barrier
+
+    def value(z):
+        bz = _bz(bcol, z)
+        gu, gl = (hu - bz, hl + bz) if d else (hu, hl)
+        gmin = jnp.minimum(jnp.minimum(jnp.min(gu, axis=0), jnp.min(gl, axis=0)), 1.0)
+        eu, el = jnp.exp(-(gu - gmin[None]) / T), jnp.exp(-(gl - gmin[None]) / T)
+        ec = jnp.exp(-(1.0 - gmin) / T)
+        zsum = jnp.sum(eu, axis=0) + jnp.sum(el, axis=0) + ec
+        return gmin - T * jnp.log(zsum), eu / zsum[None], el / zsum[None]
+
+    if d == 0:
+        return (z0,) + value(z0)
+
+    def body(carry):
+        z, f, pu, pl, lm, it, done = carry
+        grad = _bty(bcol, pl - pu)
+        wsum = pu + pl
+        mat = [[None] * d for _ in range(d)]
+        for a in range(d):
+            wa = bcol[a] * wsum
+            for b in range(a, d):
+                mat[a][b] = mat[b][a] = (jnp.sum(wa * bcol[b], axis=0) - grad[a] * grad[b]) / T
+        diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d)])
+        floor = 1e-12 * diag_max + jnp.finfo(hu.dtype).tiny
+        for a in range(d):  # Levenberg-Marquardt damping, adapted below
+            mat[a][a] = mat[a][a] + lm * diag_max + floor
+        dz = barrier(_linalg.cholesky_solve(_linalg.cholesky(mat, floor), grad))
+        decrement = functools.reduce(jnp.add, [g * x for g, x in zip(grad, dz)])
+        best = (z, f, pu, pl)
+        for alpha in (1.0, 0.5, 0.25, 0.125):
+            zt = [zi + alpha * di for zi, di in zip(z, dz)]
+            ft, put, plt = value(zt)
+            better = jnp.isfinite(ft) & (ft > best[1])
+            best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
+                                          (zt, ft, put, plt), best)
+        improved = best[1] > f
+        zn, fn, pun, pln = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(done, old, new), best, (z, f, pu, pl))
+        lm = jnp.where(improved, jnp.maximum(lm * 0.25, 1e-12), lm * 16.0)
+        done = done | (decrement <= tol * (1.0 + jnp.abs(fn))) | (lm > 1e8)
+        return zn, fn, pun, pln, lm, it + 1, done
+
+    def cond(carry):
+        return (carry[5] < opts.newton_iterations) & ~jnp.all(carry[6])
+
+    f0, pu0, pl0 = value(z0)
+    nb = hu.shape[1]
+    lm0 = jnp.full((nb,), 1e-6, hu.dtype)
+    carry = (z0, f0, pu0, pl0, lm0, jnp.array(0, jnp.int32), jnp.zeros((nb,), bool))
+    z, f, pu, pl, _, _, _ = jax.lax.while_loop(cond, body, carry)
+    return z, f, pu, pl
+
+
+def _chunk_smooth(opts, tol, temperature, arrays):
+    """The smooth margin on one chunk (batch-last); same inputs and outputs as
+    :func:`_chunk_solve`."""
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _linalg.materialized(arrays)
+    lo = jnp.concatenate([tlo, wlo], axis=0)
+    hi = jnp.concatenate([thi, whi], axis=0)
+    setup = _setup(G, JT, lo, hi, wext, toff)
+    st, conv = _ipm(setup, opts, tol)
+    z, value, pu, pl = _smooth_newton(setup, st["z"], temperature, opts, tol)
+    torques, w = _limit_values(setup, _bz(setup["bcol"], z))
+    y = _multipliers(setup, G, JT, pu, pl)
+    infeasible = setup["inconsistent"] & ~invalid
+    unusable = invalid | infeasible
+    status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, Status.CONVERGED)
+    status = jnp.where(infeasible, Status.INFEASIBLE, status)
+    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    value = jnp.where(unusable, jnp.finfo(w.dtype).min, value)
+    pu = jnp.where(unusable, 0.0, pu)
+    pl = jnp.where(unusable, 0.0, pl)
+    y = jnp.where(unusable, 0.0, y)
+    return value, w, torques, status, st["iters"], pu, pl, y
+

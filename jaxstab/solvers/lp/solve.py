@@ -1,0 +1,558 @@
+"""The batched grasp-margin solver: a primal-dual interior-point method written for tiny LPs.
+
+The margin LP of :class:`~jaxstab.GraspProblem` is solved in four steps.
+
+1. **Normalize.** Every limit row ``lo_i <= v_i <= hi_i`` (``v = J^T w + tau_offset`` for a
+   torque, ``v = w`` for a grip-wrench component) is divided by its half-width
+   ``sigma_i = max(r_i, delta_i)``, so that both of its constraints read
+   ``g_i(w) >= s`` with ``g_i`` the normalized slack: ``(hi_i - v_i) / sigma_i`` and
+   ``(v_i - lo_i) / sigma_i``. The margin is then ``max_w min(1, min_i g_i(w))`` subject to the
+   balance ``G w + w_ext = 0``, and every number the solver sees is of order one.
+2. **Eliminate the balance.** With the wrench variables in units of their box half-widths and
+   each balance row scaled to unit norm (so that nothing below depends on the units of the
+   data), a Householder QR of the normalized ``G^T`` (unrolled, once per problem) gives
+   an orthonormal basis ``N`` of the null space of ``G`` and the least-norm particular
+   solution ``w_p``; with ``w = w_p + N z`` the LP has ``6k - 5`` free variables ``(z, s)``
+   and only inequalities. The identity rows of the wrench box become the rows of ``N``: the
+   box is never materialized as a matrix.
+3. **Solve.** Mehrotra's predictor-corrector interior-point method, started from a point that
+   is strictly primal feasible (``z = 0`` and ``s`` below every slack) and exactly dual
+   feasible (equal multipliers), so both residuals stay at round-off (the primal one is fed
+   back into the steps, the dual one enters the certificate) and the duality gap, which is in
+   margin units, bounds the error of the returned margin. Each variable ``z_a`` is scaled by
+   a power of two so that its column has unit norm. Each iteration forms
+   the ``(6k-5)``-square normal matrix and factors it with an unrolled Cholesky, vectorized
+   over the batch (batch-last layout, see :mod:`jaxstab.solvers.linalg`), so no LAPACK call is made
+   per problem. The batch is processed in chunks; converged problems are frozen, and a few
+   slow problems do not keep a chunk iterating: they finish in a smaller batch, or, on small
+   (CPU) chunks, packed with the slow problems of the other chunks (:func:`_run_packed`).
+4. **Polish.** The final point is projected onto the face of the rows it identifies as
+   active (where that set is right, its margin is then exact to round-off; otherwise the
+   interior point's own point is kept, within the gap), the multipliers are corrected so that weak
+   duality bounds the optimum, and the few problems neither certificate covers are tried at
+   the vertex of their largest multipliers (:func:`_polish`).
+
+Gradients come from the envelope theorem (DESIGN.md): the optimal value's derivative with
+respect to any problem data is the derivative of the Lagrangian at the optimal primal and dual
+solution, computed by a custom JVP (so forward and reverse mode both work) without
+differentiating the iterations.
+
+Conventions on edge cases (documented in :func:`solve_margin`):
+
+* A limit of zero width (``lo == hi``) has no range to spare: it is normalized by a tiny
+  ``delta_i`` (``1e-6`` of its magnitude or of its group's largest half-width), so the margin
+  is at most ``0`` when such a limit is present, and ``0`` exactly when the LP is feasible,
+  up to round-off amplified by ``1 / delta_i`` (about ``1e-10`` in float64): use
+  ``certify=True`` for exact verdicts on such problems.
+* ``s <= 1`` is a row of the LP, so the margin is at most ``1`` even when every limit has zero
+  width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab.problems.grasp import GraspProblem, validate
+from jaxstab.solvers import batching as _batching
+from jaxstab.values import is_concrete
+from jaxstab.solvers import linalg as _linalg
+from jaxstab.solvers.certify import certify_grasp_answers
+from jaxstab.solvers.driver import _from_chunks, _run_chunked, _run_sharded, _to_chunks
+from jaxstab.solvers.lp import native as _native
+from jaxstab.solvers.lp.ipm import _ipm, _ipm_parts, _iteration_data
+from jaxstab.solvers.lp.polish import _lagrangian, _multipliers, _polish, _slack_margin
+from jaxstab.solvers.lp.setup import _bz, _limit_values, _setup
+from jaxstab.solvers.lp.smooth import _chunk_smooth
+from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
+from jaxstab.solvers.status import Status, verdict
+
+Array = jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class MarginSolution:
+    """What :func:`solve_margin` returns. ``...`` is the problem's batch shape.
+
+    Attributes:
+      margin: Shape ``(...)``. The optimal ``s`` of the margin LP (DESIGN.md): the fraction of
+        every limit's half-range still unused at the tightest limit after the best load
+        sharing; ``<= 1``, and ``>= 0`` exactly when the grasp holds. Differentiable.
+      stable: Shape ``(...)``, bool. ``margin >= 0`` (and a usable status).
+      wrenches: Shape ``(..., 6k)``. An optimal load distribution: the grip-frame wrenches the
+        grippers apply on the object.
+      torques: Shape ``(..., n)``. The joint torques ``J^T w + tau_offset`` of that
+        distribution.
+      status: Shape ``(...)``, int32. A :class:`Status` code.
+      iterations: Shape ``(...)``, int32. Interior-point iterations each problem used.
+    """
+
+    margin: Array
+    stable: Array
+    wrenches: Array
+    torques: Array
+    status: Array
+    iterations: Array
+
+
+def _default_tol(dtype):
+    return 1e-10 if dtype == jnp.float64 else 1e-5
+
+
+def _prepare(problem: GraspProblem):
+    batch, m, n = validate(problem)
+    dtype = jnp.result_type(*[getattr(problem, f) for f in
+                              ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi",
+                               "wrench_lo", "wrench_hi", "external_wrench")])
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    dtype = jax.dtypes.canonicalize_dtype(dtype)
+
+    def bc(x, trailing):
+        return jnp.broadcast_to(jnp.asarray(x, dtype), batch + trailing)
+
+    toff = problem.torque_offset
+    arrays = (
+        bc(problem.grasp_matrix, (6, m)),
+        bc(problem.jacobian_t, (n, m)),
+        bc(problem.torque_lo, (n,)), bc(problem.torque_hi, (n,)),
+        bc(problem.wrench_lo, (m,)), bc(problem.wrench_hi, (m,)),
+        bc(problem.external_wrench, (6,)),
+        bc(jnp.zeros((n,), dtype) if toff is None else toff, (n,)),
+    )
+    return batch, m, n, dtype, arrays
+
+
+def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
+    """Flags invalid problems (NaN/inf, lo > hi) and replaces their data by a harmless one.
+
+    Batch-first (flat batch ``(N, ...)``), applied once to the whole batch before it is cut
+    into chunks: inside a chunk, XLA's CPU fusion would repeat the cleaning (a chain of
+    selects per element) in every consumer of each array.
+    """
+    def bad_any(x):
+        return jnp.any(~jnp.isfinite(x).reshape(x.shape[0], -1), axis=1)
+    invalid = functools.reduce(jnp.logical_or, [bad_any(x) for x in
+                                                (G, JT, tlo, thi, wlo, whi, wext, toff)])
+    if tlo.shape[-1]:
+        invalid |= jnp.any(tlo > thi, axis=-1)
+    invalid |= jnp.any(wlo > whi, axis=-1)
+    m = G.shape[-1]
+    eye = jnp.tile(jnp.eye(6, dtype=G.dtype), (1, m // 6))
+
+    def fix(x, safe):
+        flag = invalid.reshape(invalid.shape + (1,) * (x.ndim - 1))
+        return jnp.where(flag, safe, jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0))
+    G = fix(G, eye)
+    JT = fix(JT, 0.0)
+    tlo, thi = fix(tlo, -1.0), fix(thi, 1.0)
+    wlo, whi = fix(wlo, -1.0), fix(whi, 1.0)
+    return invalid, G, JT, tlo, thi, wlo, whi, fix(wext, 0.0), fix(toff, 0.0)
+
+
+def _chunk_setup(arrays):
+    """``(inputs, setup)`` of one chunk (batch-last, data cleaned by :func:`_sanitize`)."""
+    # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
+    # read it through the loop's dynamic slice are not vectorized by XLA's CPU backend.
+    inputs = _linalg.materialized(arrays)
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
+    lo = jnp.concatenate([tlo, wlo], axis=0)
+    hi = jnp.concatenate([thi, whi], axis=0)
+    return inputs, _setup(G, JT, lo, hi, wext, toff)
+
+
+def _chunk_solve(opts, tol, arrays):
+    """The LP on one chunk (batch-last, data cleaned by :func:`_sanitize`). Returns the
+    primal-dual solution and status."""
+    inputs, setup = _chunk_setup(arrays)
+    st, conv = _ipm(setup, opts, tol)
+    return _chunk_answer(tol, inputs, setup, st, conv)
+
+
+def _chunk_answer(tol, inputs, setup, st, conv):
+    """The answers of one chunk from the interior point's final state ``st`` and
+    certificate ``conv``: the polish, then margins, wrenches, torques, statuses and the
+    multipliers of the JVP rule."""
+    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
+    z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
+    st["lu"], st["ll"], st["lc"] = lu, ll, lc
+    st["s"] = _slack_margin(setup, z)
+    torques, w = _limit_values(setup, _bz(setup["bcol"], z) if z else None)
+    y = _multipliers(setup, G, JT, st["lu"], st["ll"])
+    floor = jnp.finfo(w.dtype).min
+    infeasible = setup["inconsistent"] & ~invalid
+    status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(st["bad"] & ~conv, Status.NUMERICAL_ERROR, status)
+    status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, status)
+    status = jnp.where(infeasible, Status.INFEASIBLE, status)
+    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    unusable = invalid | infeasible
+    margin = jnp.where(unusable, floor, st["s"])
+    zero_p = jnp.zeros_like(st["lu"])
+    pu = jnp.where(unusable, zero_p, st["lu"])
+    pl = jnp.where(unusable, zero_p, st["ll"])
+    y = jnp.where(unusable, 0.0, y)
+    return margin, w, torques, status, st["iters"], pu, pl, y
+
+
+# The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
+# chunks together (_run_packed); larger chunks (accelerators') shrink inside each chunk.
+PACK_MAX_CHUNK = 2048
+
+
+def _run_packed(opts, tol, arrays, chunk_size):
+    """:func:`_chunk_solve` over the flat batch, the slow tail of every chunk finished together.
+
+    Each chunk is set up and iterates whole (at least ``opts.compact_after`` times) until no
+    more than half of its problems still run; then, round by round, the problems still
+    running in all the chunks are packed into full chunks (in their order, by a prefix sum),
+    each of which iterates until half of it still runs (the last round, when they fit in one
+    chunk, until every one has stopped), and each chunk's answers are finished from the
+    final states. On a CPU an iteration costs more per problem in a small batch than in a
+    chunk of 512, so the few problems that need more iterations than most (6% more than 7,
+    the slowest 13) are best finished in full chunks. Each problem runs
+    the same iterations as in :func:`_chunk_solve`, and no problem's arithmetic involves its
+    chunk-mates or its slot, so the answers do not depend on how a batch is split across
+    threads (tested bit for bit); against :func:`_chunk_solve`, whose tail runs in a batch of
+    another size compiled apart, float32 round-off can differ. The setup and state of the whole
+    batch (of a thread's part, of a device's slice) are held at once, about 3 KB per problem
+    in float32 with two grips, against one chunk's in :func:`_chunk_solve`.
+    """
+    total = arrays[0].shape[0]
+    chunk = max(1, min(int(chunk_size), total))
+    n_chunks = -(-total // chunk)
+    n = n_chunks * chunk
+    chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
+    max_it = opts.max_iterations
+    leave = chunk // 2
+
+    def running(st):
+        return ~st["done"] & (st["iters"] < max_it)
+
+    def first(ch):
+        _, setup = _chunk_setup(ch)
+        state0, make_step, run, _ = _ipm_parts(setup, opts, tol)
+        st = _batching.iterate(make_step(_iteration_data(setup)), run, state0,
+                               at_least=opts.compact_after, while_more_than=leave)
+        setup = {k: v for k, v in setup.items() if k != "n_box"}   # (a static int)
+        return setup, st
+    setups, sts = jax.lax.map(first, chunked)          # leaves (n_chunks, ..., chunk)
+    n_box = arrays[1].shape[-1]   # m: G is (N, 6, m)
+
+    # The slow problems' data and states as rows (batch-first), gathered chunk by chunk.
+    rows = lambda t: jax.tree_util.tree_map(
+        lambda x: jnp.moveaxis(x, -1, 1).reshape((n,) + x.shape[1:-1]), t)
+    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
+    data = rows((_iteration_data(setups), setups["zmax"]))
+    st = rows(sts)
+    st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
+
+    def iterate_rows(ids, st, keep):
+        # the problems `ids` (a chunk of their rows) iterate until at most `keep` of them run.
+        # (Every iteration runs in a batch of one chunk's size: a batch of another size is
+        # compiled apart and rounds differently, and which problems reach such a batch would
+        # depend on how a call is split across threads.)
+        take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+        (bcol, hu, hl), zmax = take(data)
+        _, make_step, run, _ = _ipm_parts(
+            dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box), opts, tol)
+        out = _batching.iterate(make_step((bcol, hu, hl)), run, take(st), while_more_than=keep)
+        return jax.tree_util.tree_map(
+            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, out)
+
+    def one_round(st):
+        slow = running(st)
+        order = _batching.running_first(slow)
+        n_slow = jnp.sum(slow.astype(jnp.int32))
+        # each chunk of the round iterates until at most half of it runs; the last round (all
+        # running problems in one chunk) to the end. The round's first chunk is full, so every
+        # round makes progress.
+        keep = jnp.where(n_slow <= chunk, 0, leave)
+        return jax.lax.fori_loop(
+            0, (n_slow + chunk - 1) // chunk,
+            lambda j, st: iterate_rows(jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk),
+                                       st, keep), st)
+    st = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, st)
+    sts = jax.tree_util.tree_map(
+        lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
+
+    def last(args):
+        ch, setup, st = args
+        setup = dict(setup, n_box=n_box)
+        _, _, _, finish = _ipm_parts(setup, opts, tol)
+        st, conv = finish(st)
+        return _chunk_answer(tol, _linalg.materialized(ch), setup, st, conv)
+    outs = jax.lax.map(last, (chunked, setups, sts))
+    return tuple(_from_chunks(o, total) for o in outs)
+
+
+def _to_batch_last(arrays):
+    return tuple(jnp.moveaxis(a, 0, -1) for a in arrays)
+
+
+def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
+    """``dV`` for tangents of the flat (batch-first) data, at fixed primal-dual solution."""
+    def lag(G, JT, tlo, thi, wlo, whi, wext, toff):
+        # Invalid problems have zero multipliers; clean their data so that 0 * NaN cannot
+        # leak into the tangent.
+        G, JT, tlo, thi, wlo, whi, wext, toff = (
+            jnp.where(jnp.isfinite(x), x, 0.0) for x in (G, JT, tlo, thi, wlo, whi, wext, toff))
+        lo = jnp.concatenate([tlo, wlo], axis=-1)
+        hi = jnp.concatenate([thi, whi], axis=-1)
+        data = _to_batch_last((G, JT, lo, hi, wext, toff))
+        return _lagrangian(data, *_to_batch_last((w, pu, pl, y)))
+    consts = [jax.lax.stop_gradient(x) for x in (w, pu, pl, y)]
+    w, pu, pl, y = consts
+    _, dv = jax.jvp(lag, tuple(flat_primals), tuple(flat_tangents))
+    return dv
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wext, toff):
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(G.dtype)
+    if backend_of(opts) == "native":
+        native = lambda fn, arrays, chunk: _native.margin_lp(
+            *arrays, max_steps=opts.max_steps, tol=tol, threads=opts.threads,
+            temperature=temperature, newton_iterations=opts.newton_iterations)
+        arrays = (G, JT, tlo, thi, wlo, whi, wext, toff)
+        if opts.shard:
+            return _run_sharded(None, arrays, 1, native)
+        return native(None, arrays, 1)
+    if temperature is None:
+        fn = functools.partial(_chunk_solve, opts, tol)
+    else:
+        fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
+    chunk = chunk_size_of(opts)
+    run_chunked = _run_chunked
+    if temperature is None and chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations:
+        run_chunked = lambda fn, arrays, chunk: (
+            _run_packed(opts, tol, arrays, chunk) if arrays[0].shape[0] >= 2 * chunk
+            else _run_chunked(fn, arrays, chunk))
+    arrays = _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff)
+    if opts.shard:
+        outs = _run_sharded(fn, arrays, chunk, run_chunked)
+    else:
+        outs = run_chunked(fn, arrays, chunk)
+    margin, w, torques, status, iters, pu, pl, y = outs
+    return margin, w, torques, status, iters, pu, pl, y
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
+    """:func:`_solve_flat` without the multipliers, which only its JVP rule uses: when no
+    derivative is taken, XLA then never computes them (nor moves them back to batch-first)."""
+    return _solve_flat(opts, temperature, *flat)[:5]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, *flat):
+    """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
+    call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
+    identity, so ``opts`` alone would let a later call reuse another count's program)."""
+    return _solve_flat(dataclasses.replace(opts, threads=threads), temperature, *flat)[:5]
+
+
+def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
+    """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
+    (:func:`jaxstab.solvers.batching.threaded`: concrete input, one CPU device, several cores). The
+    native kernel splits the batch over the cores itself."""
+    if backend_of(opts) == "native":
+        threads = _native.default_threads() if opts.threads is None else int(opts.threads)
+        return _solve_flat_native_jit(opts, temperature, threads, *flat)
+    return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
+                              chunk_size_of(opts), opts.threads)
+
+
+def _zero_tangent(x):
+    if jnp.issubdtype(x.dtype, jnp.integer):
+        return np.zeros(x.shape, dtype=jax.dtypes.float0)
+    return jnp.zeros_like(x)
+
+
+@_solve_flat.defjvp
+def _solve_flat_jvp(opts, temperature, primals, tangents):
+    outs = _solve_flat(opts, temperature, *primals)
+    margin, w, torques, status, iters, pu, pl, y = outs
+    dmargin = _envelope_tangent(primals, tangents, w, pu, pl, y)
+    tangent_out = (dmargin,) + tuple(_zero_tangent(o) for o in outs[1:])
+    return outs, tangent_out
+
+
+def solve_margin(problem: GraspProblem, *, certify: bool = False,
+                 options: Optional[SolverOptions] = None) -> MarginSolution:
+    r"""Solves a batch of grasp-margin LPs.
+
+    For every problem of the batch, with ``r = (hi - lo) / 2`` for each limit::
+
+        margin = max s  over (w, s)
+                 s.t.   G w + w_ext = 0
+                        tau_lo + s r_tau <= J^T w + tau_offset <= tau_hi - s r_tau
+                        w_lo   + s r_w   <= w                  <= w_hi   - s r_w
+                        s <= 1
+
+    Args:
+      problem: a :class:`GraspProblem` of any batch shape ``(...)``.
+      certify: re-solve with HiGHS (exact simplex, float64) every problem whose ``|margin|``
+        is below ``options.certify_tolerance``, and every problem not ``CONVERGED`` whose
+        margin is below it, and use HiGHS's answer for those (status ``CERTIFIED``), so that
+        every verdict equals the exact LP's. (A margin at or above the tolerance is the value
+        of a feasible point whatever the status, so its stable verdict is already exact.)
+        Needs concrete (not traced) input; its replaced margins carry no gradient.
+      options: :class:`SolverOptions`; ``None`` for the defaults.
+
+    Returns:
+      A :class:`MarginSolution`. ``jax.grad`` of ``margin`` with respect to the problem's
+      fields gives the envelope-theorem gradient ``dL/d data`` at the optimal primal and dual
+      solution (a subgradient where the optimum is not unique); ``wrenches`` and ``torques``
+      carry no gradient.
+
+    Raises:
+      ValueError: called eagerly on a problem with wrong shapes, NaN or infinite values, or
+        ``lo > hi`` (the message names the field). Inside ``jit`` the same input gives status
+        ``INVALID_INPUT`` and finite outputs.
+
+    Edge cases: a zero external wrench is an ordinary problem; a single grip (``k = 1``)
+    determines ``w`` from the balance, so the margin is the tightest normalized slack of that
+    ``w``; a rank-deficient grasp matrix gives ``RANK_DEFICIENT`` (a lower bound) or
+    ``INFEASIBLE``; a limit of zero width caps the margin at ``0`` (see module docstring).
+    """
+    opts = options if options is not None else SolverOptions()
+    if backend_of(opts) == "native" and is_concrete(problem):
+        return _solve_native_eager(problem, opts, certify)
+    batch, m, n, dtype, arrays = _prepare(problem)
+    total = int(np.prod(batch)) if batch else 1
+    flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
+    if total == 0:
+        z = jnp.zeros(batch, dtype)
+        zi = jnp.zeros(batch, jnp.int32)
+        return MarginSolution(z, z.astype(bool), jnp.zeros(batch + (m,), dtype),
+                              jnp.zeros(batch + (n,), dtype), zi, zi)
+    margin, w, torques, status, iters = _solve_flat_threaded(opts, None, flat)
+    margin, w, torques, status, iters = (
+        margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
+        status.reshape(batch), iters.reshape(batch))
+    if certify:
+        margin, w, torques, status = certify_grasp_answers(problem, arrays, margin, w, torques, status, opts)
+    stable = verdict(margin, status)
+    return MarginSolution(margin=margin, stable=stable, wrenches=w, torques=torques,
+                          status=status, iterations=iters)
+
+
+# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET,
+# the padding costs no solve) and cuts batches above NATIVE_MAX_CALL into calls of that size,
+# so a long-lived process compiles one small program per bucket, at most a dozen.
+NATIVE_MIN_BUCKET = 64
+
+
+NATIVE_MAX_CALL = 65536
+
+
+def native_bucket(total: int) -> int:
+    """The padded batch size of an eager native call of ``total`` problems."""
+    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _native_jit(opts: SolverOptions, threads, count, *flat):
+    """The native solve of one padded batch, without the multipliers (only the JVP rule,
+    which runs the traced path, reads them). ``threads`` is a static argument of its own:
+    ``SolverOptions`` leaves it out of its identity."""
+    opts = dataclasses.replace(opts, threads=threads)
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
+    return _native.margin_lp(*flat, max_steps=opts.max_steps, tol=tol, threads=threads,
+                             count=count)[:5]
+
+
+def prepare_host(problem: GraspProblem):
+    """:func:`_prepare` in numpy, for concrete input: no per-shape XLA program is compiled."""
+    batch, m, n = validate(problem)
+    fields = [np.asarray(getattr(problem, f)) for f in
+              ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi", "wrench_lo",
+               "wrench_hi", "external_wrench")]
+    dtype = np.result_type(*fields)
+    if not np.issubdtype(dtype, np.floating):
+        dtype = np.dtype(jnp.result_type(float))
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
+    toff = problem.torque_offset
+    fields.append(np.zeros((n,), dtype) if toff is None else np.asarray(toff))
+    trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
+    total = int(np.prod(batch)) if batch else 1
+    flat = tuple(np.broadcast_to(f.astype(dtype, copy=False), batch + t).reshape((total,) + t)
+                 for f, t in zip(fields, trailing))
+    return batch, m, n, dtype, flat
+
+
+def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: bool):
+    """:func:`solve_margin` on concrete input with the native kernel: host-side preparation,
+    one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    batch, m, n, dtype, flat = prepare_host(problem)
+    total = flat[0].shape[0]
+    threads = _native.default_threads() if opts.threads is None else int(opts.threads)
+    parts = []
+    for start in range(0, total, NATIVE_MAX_CALL):
+        piece = [a[start:start + NATIVE_MAX_CALL] for a in flat]
+        k = piece[0].shape[0]
+        size = native_bucket(k)
+        if size > k:
+            piece = [np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)]) for a in piece]
+        outs = _native_jit(opts, threads, np.int32(k), *piece)
+        parts.append([np.asarray(o)[:k] for o in outs])
+    if parts:
+        margin, w, torques, status, iters = (np.concatenate(p) for p in zip(*parts))
+    else:
+        margin, w, torques = (np.zeros((0,) + t, dtype) for t in ((), (m,), (n,)))
+        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    margin, w, torques, status, iters = (
+        margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
+        status.reshape(batch), iters.reshape(batch))
+    if certify:
+        arrays = tuple(a.reshape(batch + a.shape[1:]) for a in flat)
+        margin, w, torques, status = (np.asarray(x) for x in certify_grasp_answers(
+            problem, arrays, jnp.asarray(margin), jnp.asarray(w), jnp.asarray(torques),
+            jnp.asarray(status), opts))
+    stable = verdict(margin, status)
+    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
+    return MarginSolution(*jax.device_put((margin, stable, w, torques, status, iters)))
+
+
+def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
+                  options: Optional[SolverOptions] = None) -> Array:
+    r"""A smooth lower bound of the grasp margin, for gradient ascent.
+
+    With ``g_j(w)`` the normalized slacks of every limit (both sides; see
+    :func:`solve_margin`) and the constant ``1``, the exact margin is
+    ``max_w min_j g_j(w)`` over the balanced wrenches ``G w + w_ext = 0``. The smooth margin
+    replaces the inner minimum by a soft minimum at temperature ``T``::
+
+        smooth = max_w  -T log sum_j exp(-g_j(w) / T)      s.t.  G w + w_ext = 0
+
+    so ``margin - T log(2 p + 1) <= smooth <= margin`` (``p`` limit rows): it tends to the
+    exact margin as ``T -> 0``. Its gradient (envelope theorem, with the soft-min weights in
+    place of the LP's multipliers) blends every limit within a few ``T`` of the tightest one,
+    so it is informative where the exact margin has a kink.
+
+    Args:
+      problem: a :class:`GraspProblem` of any batch shape ``(...)``.
+      temperature: ``T > 0``, in margin units (fractions of a half-range).
+      options: :class:`SolverOptions`.
+
+    Returns:
+      Shape ``(...)``: the smooth margin, differentiable with respect to every field.
+    """
+    if not (isinstance(temperature, (int, float)) and temperature > 0):
+        raise ValueError(f"temperature: expected a positive Python float, got {temperature!r}")
+    opts = options if options is not None else SolverOptions()
+    batch, m, n, dtype, arrays = _prepare(problem)
+    total = int(np.prod(batch)) if batch else 1
+    if total == 0:
+        return jnp.zeros(batch, dtype)
+    flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
+    value = _solve_flat_threaded(opts, float(temperature), flat)[0]
+    return value.reshape(batch)
+

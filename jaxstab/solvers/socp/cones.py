@@ -1,0 +1,273 @@
+"""The linear maps of the contact problem and the second-order-cone algebra of the iterations:
+Nesterov-Todd scalings, Jordan products, step lengths, small unrolled Cholesky factors."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+
+from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, balance_of_s
+
+
+class _Maps:
+    """``A``, ``G``, ``h`` and transposes on ``x = dict(n, u1, u2 (c, B), w (m, B), s (B,))``.
+
+    ``x["n"]`` is ``xi = x_n - s``, the first coordinate of each contact's cone, so that ``s``
+    does not enter the cones (their Newton blocks stay free of the cancellation a shared
+    ``s`` direction would cause) but enters the balance through the column
+    ``a_s = sum_i A_i e_0`` (pulling every contact off by ``s`` must be balanced).
+    """
+
+    def __init__(self, nd, cone, sides):
+        self.nd = nd
+        self.cone = cone
+        self.Ac = nd["Ac"]
+        self.b = nd["b"]
+        self.grips = "Aw" in nd
+        self.torques = "K" in nd
+        self.fmax = "fmax_hat" in nd
+        self.a_s = nd["a_s"] if "a_s" in nd else balance_of_s(nd)  # (6, B)
+        dtype = self.b.dtype
+        if cone == "pyramid":
+            ang = [(2 * j + 1) * math.pi / sides for j in range(sides)]
+            self.cj = jnp.asarray([math.cos(a) for a in ang], dtype)[:, None, None]
+            self.sj = jnp.asarray([math.sin(a) for a in ang], dtype)[:, None, None]
+            self.cp = math.cos(math.pi / sides)
+
+    # -- balance
+    def A(self, x):
+        Ac = self.Ac
+        rows = []
+        for r in range(6):
+            acc = _sum0(Ac[r][0] * x["n"] + Ac[r][1] * x["u1"] + Ac[r][2] * x["u2"])
+            acc = acc + self.a_s[r] * x["s"]
+            if self.grips:
+                acc = acc + _sum0(self.nd["Aw"][r] * x["w"])
+            rows.append(acc)
+        return jnp.stack(rows)
+
+    def AT(self, y):
+        Ac = self.Ac
+        out = dict(n=_add([Ac[r][0] * y[r] for r in range(6)]),
+                   u1=_add([Ac[r][1] * y[r] for r in range(6)]),
+                   u2=_add([Ac[r][2] * y[r] for r in range(6)]),
+                   s=_sum0(self.a_s * y))
+        if self.grips:
+            out["w"] = _sum0(self.nd["Aw"] * y[:, None, :])
+        return out
+
+    # -- cone rows: G x, h, G' lam  (z = h - G x)
+    def G(self, x):
+        nd, s = self.nd, x["s"]
+        out = {}
+        if self.cone == "exact":
+            out["soc"] = [-x["n"], -x["u1"], -x["u2"]]
+        else:
+            out["pyr"] = (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
+        if self.fmax:
+            out["fmax"] = x["n"] + 2.0 * s
+        out["cap"] = s
+        if self.grips:
+            ws = x["w"] / nd["sig_w"]
+            out["bu"] = ws + s
+            out["bl"] = -ws + s
+            if self.torques:
+                kw = _sum0(jnp.moveaxis(nd["K"], 1, 0) * x["w"][:, None, :])  # (n, B)
+                out["tu"] = kw + s
+                out["tl"] = -kw + s
+        return out
+
+    def h(self):
+        nd = self.nd
+        B = self.b.shape[1]
+        dtype = self.b.dtype
+        c = self.Ac[0][0].shape[0]
+        zc = jnp.zeros((c, B), dtype)
+        out = {}
+        if self.cone == "exact":
+            out["soc"] = [zc, zc, zc]
+        else:
+            out["pyr"] = jnp.zeros((self.cj.shape[0], c, B), dtype)
+        if self.fmax:
+            out["fmax"] = nd["fmax_hat"]
+        out["cap"] = jnp.ones((B,), dtype)
+        if self.grips:
+            out["bu"], out["bl"] = nd["hbu"], nd["hbl"]
+            if self.torques:
+                out["tu"], out["tl"] = nd["htu"], nd["htl"]
+        return out
+
+    def GT(self, lam):
+        nd = self.nd
+        if self.cone == "exact":
+            l0, l1, l2 = lam["soc"]
+            xn, u1, u2 = -l0, -l1, -l2
+        else:
+            lp = lam["pyr"]
+            xn = -self.cp * _sum0(lp)
+            u1 = _sum0(self.cj * lp)
+            u2 = _sum0(self.sj * lp)
+        s = lam["cap"]
+        if self.fmax:
+            xn = xn + lam["fmax"]
+            s = s + 2.0 * _sum0(lam["fmax"])
+        out = dict(n=xn, u1=u1, u2=u2)
+        if self.grips:
+            w = (lam["bu"] - lam["bl"]) / nd["sig_w"]
+            s = s + _sum0(lam["bu"] + lam["bl"])
+            if self.torques:
+                w = w + _sum0(nd["K"] * (lam["tu"] - lam["tl"])[:, None, :])
+                s = s + _sum0(lam["tu"] + lam["tl"])
+            out["w"] = w
+        out["s"] = s
+        return out
+
+
+def _soc_det(x0, x1, x2):
+    r = _safe_norm(x1, x2)
+    return (x0 - r) * (x0 + r)
+
+
+def _nt(z, lam, tiny):
+    """Nesterov-Todd scaling of one batch of 3-D second-order cones."""
+    zn = jnp.sqrt(jnp.maximum(_soc_det(*z), tiny))
+    ln = jnp.sqrt(jnp.maximum(_soc_det(*lam), tiny))
+    zb = [a / zn for a in z]
+    lb = [a / ln for a in lam]
+    gam = jnp.sqrt(jnp.maximum(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), tiny))
+    a = (zb[0] + lb[0]) / (2 * gam)
+    b1 = (zb[1] - lb[1]) / (2 * gam)
+    b2 = (zb[2] - lb[2]) / (2 * gam)
+    a = jnp.maximum(a, 1.0)
+    eta = jnp.sqrt(zn / ln)
+    return dict(a=a, b1=b1, b2=b2, eta=eta)
+
+
+def _soc_W(sc, x, inverse=False):
+    a, b1, b2, eta = sc["a"], sc["b1"], sc["b2"], sc["eta"]
+    sgn = -1.0 if inverse else 1.0
+    bx = b1 * x[1] + b2 * x[2]
+    y0 = a * x[0] + sgn * bx
+    k = sgn * x[0] + bx / (1.0 + a)
+    y1 = x[1] + b1 * k
+    y2 = x[2] + b2 * k
+    f = 1.0 / eta if inverse else eta
+    return [f * y0, f * y1, f * y2]
+
+
+def _jordan(x, y):
+    return [x[0] * y[0] + x[1] * y[1] + x[2] * y[2], x[0] * y[1] + y[0] * x[1], x[0] * y[2] + y[0] * x[2]]
+
+
+def _jordan_div(v, r, tiny):
+    """``u`` with ``v o u = r``."""
+    det = jnp.maximum(_soc_det(*v), tiny)
+    u0 = (v[0] * r[0] - v[1] * r[1] - v[2] * r[2]) / det
+    v0 = jnp.maximum(v[0], tiny)
+    return [u0, (r[1] - u0 * v[1]) / v0, (r[2] - u0 * v[2]) / v0]
+
+
+def _soc_max_step(x, d, tiny):
+    """Largest ``alpha`` with ``x + alpha d`` in the cone (``inf`` if unbounded), ``x`` interior."""
+    c0 = jnp.maximum(_soc_det(*x), 0.0)
+    a = d[0] * d[0] - d[1] * d[1] - d[2] * d[2]
+    b = 2.0 * (x[0] * d[0] - x[1] * d[1] - x[2] * d[2])
+    disc = b * b - 4.0 * a * c0
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    t = -0.5 * (b + jnp.where(b >= 0, sq, -sq))  # stable: roots t / a and c0 / t
+    safe = lambda v: jnp.where(jnp.abs(v) > tiny, v, tiny)
+    r1 = t / safe(a)
+    r2 = c0 / safe(t)
+    big = jnp.inf
+    pos = lambda r: jnp.where(r > 0, r, big)
+    quad_neg = jnp.maximum(r1, r2)                        # a < 0: one positive root
+    quad_pos = jnp.where(b < 0, jnp.minimum(pos(r1), pos(r2)), big)  # a > 0
+    lin = jnp.where(b < 0, c0 / safe(-b), big)
+    alpha = jnp.where(a < -tiny, quad_neg, jnp.where(a > tiny, jnp.where(disc >= 0, quad_pos, big), lin))
+    # the apex: x0 + alpha d0 must stay >= 0
+    alpha = jnp.minimum(alpha, jnp.where(d[0] < 0, x[0] / safe(-d[0]), big))
+    return jnp.maximum(alpha, 0.0)
+
+
+def _soc_scaled_step(v, d, tiny):
+    """Largest ``alpha`` with ``v + alpha d`` in the cone: the Lorentz boost that maps ``v`` to
+    a multiple of ``e`` turns the question into ``e + alpha d~``, ``alpha = 1 / (|d~_1| - d~_0)``."""
+    nv = jnp.sqrt(jnp.maximum(_soc_det(*v), tiny))
+    w0, w1, w2 = v[0] / nv, v[1] / nv, v[2] / nv
+    w0 = jnp.maximum(w0, 1.0)
+    wd = w1 * d[1] + w2 * d[2]
+    t0 = (w0 * d[0] - wd) / nv
+    k = (-d[0] + wd / (1.0 + w0)) / nv
+    t1 = d[1] / nv + w1 * k
+    t2 = d[2] / nv + w2 * k
+    worst = _safe_norm(t1, t2) - t0
+    return jnp.where(worst > 0, 1.0 / jnp.where(worst > 0, worst, 1.0), jnp.inf)
+
+
+def _lp_max_step(x, d):
+    ratio = jnp.where(d < 0, -x / jnp.where(d < 0, d, -1.0), jnp.inf)
+    while ratio.ndim > 1:
+        ratio = jnp.min(ratio, axis=0)
+    return ratio
+
+
+def _min_all(x):
+    while x.ndim > 1:
+        x = jnp.min(x, axis=0)
+    return x
+
+
+def _sum_all(x):
+    while x.ndim > 1:
+        x = jnp.sum(x, axis=0)
+    return x
+
+
+def _chol3(d, floor):
+    """Cholesky of the symmetric 3x3 blocks ``d[i][j]`` (arrays); returns ``L[i][j]``, i >= j."""
+    l00 = jnp.sqrt(jnp.maximum(d[0][0], floor))
+    l10 = d[1][0] / l00
+    l20 = d[2][0] / l00
+    l11 = jnp.sqrt(jnp.maximum(d[1][1] - l10 * l10, floor))
+    l21 = (d[2][1] - l20 * l10) / l11
+    l22 = jnp.sqrt(jnp.maximum(d[2][2] - l20 * l20 - l21 * l21, floor))
+    return (l00, l10, l11, l20, l21, l22)
+
+
+def _fwd3(L, r):
+    l00, l10, l11, l20, l21, l22 = L
+    y0 = r[0] / l00
+    y1 = (r[1] - l10 * y0) / l11
+    y2 = (r[2] - l20 * y0 - l21 * y1) / l22
+    return [y0, y1, y2]
+
+
+def _bwd3(L, y):
+    l00, l10, l11, l20, l21, l22 = L
+    x2 = y[2] / l22
+    x1 = (y[1] - l21 * x2) / l11
+    x0 = (y[0] - l10 * x1 - l20 * x2) / l00
+    return [x0, x1, x2]
+
+
+def _fwd(L, b):
+    y = []
+    for j in range(len(L)):
+        acc = b[j]
+        for k in range(j):
+            acc = acc - L[j][k] * y[k]
+        y.append(acc / L[j][j])
+    return y
+
+
+def _bwd(L, y):
+    d = len(L)
+    x = [None] * d
+    for j in reversed(range(d)):
+        acc = y[j]
+        for k in range(j + 1, d):
+            acc = acc - L[k][j] * x[k]
+        x[j] = acc / L[j][j]
+    return x
+

@@ -1,0 +1,401 @@
+"""The batched contact solve: sanitizing, chunks and packed rounds, the envelope-theorem JVP,
+:func:`solve_contact_margin`."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab.problems.contact import Array, ContactProblem, flat_arrays
+from jaxstab.solvers import batching as _batching
+from jaxstab.solvers.certify import certify_contact_answers
+from jaxstab.solvers.driver import _run_sharded
+from jaxstab.solvers.options import SolverOptions, chunk_size_of
+from jaxstab.solvers.socp import ipm as _ipm
+from jaxstab.solvers.socp import kernels as _kernels
+from jaxstab.solvers.socp import normalize as _normalize
+from jaxstab.solvers.socp.normalize import _INF_MARGIN
+from jaxstab.solvers.status import Status, verdict
+
+_CONES = ("exact", "pyramid")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ContactSolution:
+    """What :func:`solve_contact_margin` returns; ``...`` is the batch shape.
+
+    Attributes:
+      margin: Shape ``(...)``. The contact margin in ``(-1, 1]`` (module docstring);
+        ``>= 0`` exactly when the object is held. Differentiable.
+      stable: Shape ``(...)``, bool. ``margin >= 0`` with a usable status.
+      forces: Shape ``(..., c, 3)``. Optimal contact forces on the object, world frame (N).
+      wrenches: Shape ``(..., 6k)``. Optimal grip wrenches (grip frames); ``(..., 0)`` without
+        grips.
+      status: Shape ``(...)``, int32: a :class:`~jaxstab.Status` code (``CONVERGED``,
+        ``MAX_ITERATIONS`` (margin is that of the last primal-feasible iterate: a lower bound
+        up to round-off), ``INFEASIBLE`` (no balancing forces exist even with unbounded
+        adhesion: the contacts cannot span the wrench; margin ``-1``), ``INVALID_INPUT``,
+        ``NUMERICAL_ERROR``, ``CERTIFIED``).
+      iterations: Shape ``(...)``, int32. Interior-point iterations used.
+      raw_margin: Shape ``(...)``. ``s*`` itself (``-1e30`` where infeasible).
+    """
+
+    margin: Array
+    stable: Array
+    forces: Array
+    wrenches: Array
+    status: Array
+    iterations: Array
+    raw_margin: Array
+
+
+def _raw_batch_last(a):
+    """Flat batch-first arrays of one chunk -> the raw dict of :func:`_normalize.normalize`."""
+    T = lambda x: jnp.moveaxis(x, 0, -1)
+    pts, nrm = T(a["points"]), T(a["normals"])  # (c, 3, B)
+    N = [nrm[:, k] for k in range(3)]
+    inv = jax.lax.rsqrt(jnp.maximum(N[0] ** 2 + N[1] ** 2 + N[2] ** 2, jnp.finfo(pts.dtype).tiny))
+    raw = dict(P=[pts[:, k] for k in range(3)], N=[v * inv for v in N], mu=T(a["friction"]),
+               wext=T(a["external_wrench"]), ref=T(a["reference_point"]),
+               fmax=None if a["max_normal_force"] is None else T(a["max_normal_force"]))
+    if a["grasp_matrix"] is not None:
+        raw.update(Gg=T(a["grasp_matrix"]), wlo=T(a["wrench_lo"]), whi=T(a["wrench_hi"]))
+        if a["jacobian_t"] is not None:
+            raw.update(JT=T(a["jacobian_t"]), tlo=T(a["torque_lo"]), thi=T(a["torque_hi"]),
+                       toff=T(a["torque_offset"]))
+    return raw
+
+
+def _sanitize(a):
+    """Flags invalid problems (non-finite, negative friction or limits, lo > hi, zero normal)
+    and replaces them by a harmless problem (batch-first flat arrays)."""
+    B = a["points"].shape[0]
+    bad = jnp.zeros((B,), bool)
+    for v in a.values():
+        if v is not None:
+            bad |= ~jnp.all(jnp.isfinite(v.reshape(B, -1)), axis=1)
+    bad |= jnp.any(a["friction"] < 0, axis=1)
+    bad |= jnp.any(jnp.sum(a["normals"] ** 2, axis=-1) < 1e-12, axis=1)
+    if a["max_normal_force"] is not None:
+        bad |= jnp.any(a["max_normal_force"] < 0, axis=1)
+    for lo, hi in (("wrench_lo", "wrench_hi"), ("torque_lo", "torque_hi")):
+        if a[lo] is not None and a[lo].shape[1]:
+            bad |= jnp.any(a[lo] > a[hi], axis=1)
+    c = a["points"].shape[1]
+    dtype = a["points"].dtype
+    ang = 2 * np.pi * np.arange(c) / c
+    safe = dict(points=np.stack([np.cos(ang), np.sin(ang), np.zeros(c)], -1),
+                normals=np.tile([0.0, 0.0, 1.0], (c, 1)), friction=np.full(c, 0.5),
+                external_wrench=np.array([0, 0, -1.0, 0, 0, 0]), reference_point=np.zeros(3),
+                max_normal_force=np.full(c, 10.0))
+    out = {}
+    for k, v in a.items():
+        if v is None:
+            out[k] = None
+            continue
+        if k in safe:
+            sv = jnp.asarray(safe[k], dtype)
+        elif k in ("wrench_lo", "torque_lo"):
+            sv = jnp.full(v.shape[1:], -1.0, dtype)
+        elif k in ("wrench_hi", "torque_hi"):
+            sv = jnp.full(v.shape[1:], 1.0, dtype)
+        elif k == "grasp_matrix":
+            sv = jnp.tile(jnp.eye(6, dtype=dtype), (1, v.shape[-1] // 6))
+        else:
+            sv = jnp.zeros(v.shape[1:], dtype)
+        mask = bad.reshape((B,) + (1,) * (v.ndim - 1))
+        out[k] = jnp.where(mask, sv, jnp.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0))
+    return bad, out
+
+
+def _default_tol(dtype):
+    return 1e-8 if dtype == jnp.float64 else 1e-4
+
+
+def _chunk_data(a):
+    """``(invalid, raw, nd)`` of one chunk's flat batch-first arrays."""
+    invalid, a = _sanitize(a)
+    raw = _raw_batch_last(a)
+    return invalid, raw, _normalize.normalize(raw)
+
+
+def _chunk(cone, sides, max_it, compact, tol, a):
+    """One chunk (flat batch-first arrays in, batch-first outputs)."""
+    invalid, raw, nd = _chunk_data(a)
+    result = _ipm.ipm(nd, cone, sides, max_it, tol, compact_after=compact)
+    return _chunk_outputs(invalid, raw, nd, result)
+
+
+def _chunk_finish(cone, sides, tol, a, st):
+    """The outputs of a chunk from its final state."""
+    invalid, raw, nd = _chunk_data(a)
+    return _chunk_outputs(invalid, raw, nd, _ipm.ipm_result(nd, cone, sides, tol, st))
+
+
+def _chunk_outputs(invalid, raw, nd, result):
+    x, y, lam, s, conv, bad, iters, inconsistent = result
+    infeasible = inconsistent & ~invalid
+    unusable = invalid | infeasible
+    status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(bad & ~conv, Status.NUMERICAL_ERROR, status)
+    status = jnp.where(infeasible, Status.INFEASIBLE, status)
+    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    s = jnp.where(unusable, _INF_MARGIN, s)
+    W = nd["W"]
+    # forces f = W (x_n n + mu (u1 t1 + u2 t2)), world frame, (c, 3, B)
+    N, T1, T2, mu = raw["N"], nd["T1"], nd["T2"], raw["mu"]
+    xn = x["n"] + x["s"]  # the solver's x["n"] is xi = x_n - s
+    f = jnp.stack([W * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)], axis=1)
+    zero = lambda t: jnp.where(unusable, 0.0, t)
+    y = zero(y)
+    lam = jax.tree_util.tree_map(zero, lam)
+    xw = jax.tree_util.tree_map(zero, x)
+    wr = W * x["w"] if "w" in x else jnp.zeros((0, W.shape[0]), W.dtype)
+    T = lambda t: jnp.moveaxis(t, -1, 0)
+    return (T(s), T(f), T(wr), T(status), T(iters), jax.tree_util.tree_map(T, xw), T(y),
+            jax.tree_util.tree_map(T, lam))
+
+
+def _run_chunked(fn, arrays, chunk_size):
+    total = arrays["points"].shape[0]
+    chunk = max(1, min(int(chunk_size), total))
+    n_chunks = -(-total // chunk)
+    pad = n_chunks * chunk - total
+
+    def split(x):
+        if x is None:
+            return None
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])], axis=0)
+        return x.reshape((n_chunks, chunk) + x.shape[1:])
+    chunked = {k: split(v) for k, v in arrays.items()}
+    if n_chunks == 1:
+        outs = fn({k: (None if v is None else v[0]) for k, v in chunked.items()})
+        outs = jax.tree_util.tree_map(lambda o: o[None], outs)
+    else:
+        outs = jax.lax.map(fn, chunked)
+    return jax.tree_util.tree_map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:total], outs)
+
+
+# A small chunk's iteration has a fixed cost that hardly shrinks with the number of problems
+# still running in it, so gathering a chunk's slow problems into a smaller batch
+# (_ipm.ipm_run) gains little there. With several small chunks the batch is solved in rounds
+# instead (`_run_gathered`): the running problems of the whole batch are packed into full
+# chunks, and each chunk iterates until at most half of its problems still run. Large chunks
+# (accelerators) keep the gathering inside each chunk, as does a batch of a single chunk.
+# This departs from "all iterations on a chunk before moving on": the whole batch's data and
+# state stay in memory between rounds, for 20-37% less time on one core and 5-17% on two
+# (benchmarks/RESULTS.md, Contacts, seventh session).
+GATHER_MAX_CHUNK = 1024
+
+
+GATHER_LEAVE = 0.5
+
+
+_running_first = _batching.running_first   # (tested under this name)
+
+
+def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=True):
+    """Solves the flat batch ``arrays`` in chunks, packing the problems that still run into
+    full chunks between rounds (see ``GATHER_MAX_CHUNK``). Each problem runs the iteration of
+    :func:`_chunk` (up to float32 round-off: there the slow tail finishes in a smaller batch,
+    compiled apart); its chunk-mates and its slot never enter its arithmetic, so the answers
+    do not depend on which problems share the batch. Unlike :func:`_chunk`, the normalized
+    data and the state of every problem of the batch (of a thread's part, or of a device's
+    slice) are held at once, about 2 KB per problem in float32 with two grips."""
+    total = arrays["points"].shape[0]
+    chunk = max(1, min(int(chunk_size), total))
+    n_chunks = -(-total // chunk)
+    if n_chunks < 2 or not gather:
+        return _run_chunked(functools.partial(_chunk, cone, sides, max_it, compact, tol), arrays,
+                            chunk_size)
+    n = n_chunks * chunk
+    leave = int(GATHER_LEAVE * chunk)
+    first_round = min(compact, max_it)
+    data = _batching.pad_batch({k: v for k, v in arrays.items() if v is not None}, n)
+    full = lambda d: {k: d.get(k) for k in arrays}
+    by_chunk = lambda x: x.reshape((n_chunks, chunk) + x.shape[1:])
+
+    # The iterations' data and state are kept batch-first, one row per problem, so that a
+    # chunk of any problems is gathered (and its state put back) row by row; each chunk turns
+    # its rows batch-last for the iterations.
+    rows = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)
+    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
+    flat = lambda t: jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), t)
+
+    def start(d):
+        _, _, nd = _chunk_data(full(d))
+        nd = {k: v for k, v in _normalize.with_balance_of_s(nd).items() if k in _normalize.ITERATION_DATA}
+        return rows(nd), rows(_ipm.ipm_start(nd, cone, sides, max_it, tol))
+    nd, st = flat(jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data)))
+    st["done"] = st["done"] | (jnp.arange(n) >= total)  # the padding needs no iterations
+
+    def one_round(carry):
+        st, r = carry
+        order = _running_first(~st["done"])  # the running problems first
+        running = jnp.sum((~st["done"]).astype(jnp.int32))
+        # the last round (all running problems in one chunk) runs them to the end
+        keep = jnp.where(running <= chunk, 0, leave)
+        # every chunk of a round iterates at least once (a part-filled last chunk too)
+        first = jnp.where(r == 0, first_round, 1)
+
+        def chunk_body(j, st):
+            ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
+            take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
+            s = _ipm.ipm_run(take(nd), cone, sides, max_it, tol, take(st), first=first, leave=keep)
+            return jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y, unique_indices=True),
+                                          st, rows(s))
+        return jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st), r + 1
+
+    st, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0]["done"]), one_round,
+                               (st, jnp.array(0, jnp.int32)))
+    st = jax.tree_util.tree_map(by_chunk, st)
+    outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), cols(ds[1])),
+                       (jax.tree_util.tree_map(by_chunk, data), st))
+    return jax.tree_util.tree_map(lambda o: o.reshape((n,) + o.shape[2:])[:total], outs)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
+def _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
+    run = lambda fn, arrays, chunk: _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk,
+                                                  gather)
+    if shard:   # spread over the local devices, as solve_margin does
+        return _run_sharded(None, arrays, chunk, run)
+    return run(None, arrays, chunk)
+
+
+@_solve_flat.defjvp
+def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, gather, primals, tangents):
+    (arrays,), (darrays,) = primals, tangents
+    outs = _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)
+    s, f, wr, status, iters, x, y, lam = outs
+    consts = jax.tree_util.tree_map(jax.lax.stop_gradient, (x, y, lam))
+    T = lambda t: jnp.moveaxis(t, 0, -1)
+    xb, yb, lamb = jax.tree_util.tree_map(T, consts)
+
+    def lag(a):
+        nd = _normalize.normalize(_raw_batch_last(a))
+        return _kernels.lagrangian(nd, cone, sides, xb, yb, lamb)
+    # arrays that are None have no tangent; drop them from the jvp
+    keys = [k for k, v in arrays.items() if v is not None]
+    prim = {k: arrays[k] for k in keys}
+    tan = {k: darrays[k] for k in keys}
+
+    def lag_dict(p):
+        full = dict(arrays)
+        full.update(p)
+        return lag(full)
+    _, dl = jax.jvp(lag_dict, (prim,), (tan,))
+    ds = jnp.where(s <= _INF_MARGIN, 0.0, -dl)
+
+    def zt(o):
+        if jnp.issubdtype(o.dtype, jnp.integer):
+            return np.zeros(o.shape, dtype=jax.dtypes.float0)
+        return jnp.zeros_like(o)
+    tangent_out = (ds,) + tuple(jax.tree_util.tree_map(zt, o) for o in outs[1:])
+    return outs, tangent_out
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
+def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
+    """:func:`_solve_flat` without the primal-dual iterate, which only its JVP rule uses: when
+    no derivative is taken, XLA then never moves it back to batch-first."""
+    return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)[:5]
+
+
+# On a CPU the contact solver is fastest in small chunks (its per-problem normal matrix is
+# large, and a chunk's working set must stay in the core's L2): 10,000 problems of
+# benchmarks/contacts.py, both cores, best of 6 alternating calls, exact / pyramid cone:
+# 32: 25.9 / 27.2, 40: 24.8 / 22.6, 48: 21.3 / 20.9, 512: 32.1 / 33.4 us per problem.
+CPU_CHUNK = 48
+
+
+ACCELERATOR_CHUNK = 65536
+
+
+def _phi(s):
+    neg = jnp.minimum(s, 0.0)
+    return jnp.where(s >= 0, s, neg / (1.0 - neg))
+
+
+def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyramid_sides: int = 8,
+                         certify: bool = False,
+                         options: Optional[SolverOptions] = None) -> ContactSolution:
+    r"""Solves a batch of contact-margin problems (module docstring: the definition).
+
+    Args:
+      problem: a :class:`ContactProblem` of any batch shape ``(...)``.
+      cone: ``"exact"`` (second-order cones, solved natively) or ``"pyramid"`` (inscribed
+        pyramids with ``pyramid_sides`` faces: an LP; conservative, ``margin_pyramid <=
+        margin_exact``).
+      pyramid_sides: faces of each pyramid, ``>= 3``; the pyramid keeps ``cos(pi / p)`` of
+        the cone's friction in its worst direction.
+      certify: re-solve on the host, in float64, every problem whose ``|margin|`` is below
+        ``options.certify_tolerance`` or whose status is not ``CONVERGED``, with Clarabel
+        (exact) or HiGHS (pyramid), and use that answer (status ``CERTIFIED``). Needs
+        concrete input; replaced margins carry no gradient.
+      options: :class:`~jaxstab.SolverOptions` (``max_iterations``, ``tolerance`` (default
+        ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``compact_after``,
+        ``certify_tolerance``, ``shard``, ``threads``).
+
+    Returns:
+      A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
+      envelope-theorem derivative at the optimal primal-dual solution.
+
+    What a status guarantees, in either dtype: ``margin`` is always the margin that the
+    returned ``forces`` and ``wrenches`` attain (they balance the load up to round-off), so it
+    is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
+    upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
+    the dual equations exactly (up to round-off): the margin is then within that tolerance
+    below the exact one. Any other status gives the lower bound only. Measured (default
+    tolerances, 10,000 problems each, benchmarks/RESULTS.md): with 8 contacts and 2 grips
+    (``benchmarks/contacts.py``) float32 ends 99.6% ``CONVERGED`` and float64 99.9%; with 16
+    contacts 97.1% and 99.9%; with friction up to 1.5, 98.0% and 99.9%; the rest
+    ``MAX_ITERATIONS`` and, in float32, up to 0.3% ``NUMERICAL_ERROR``. Converged verdicts
+    agreed with Clarabel's on every problem compared. The Newton directions lose accuracy
+    below a duality gap of about the square root of the dtype's epsilon, so a ``tolerance``
+    much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems uncertified
+    (``certify=True`` re-solves them).
+
+    Raises:
+      ValueError: called eagerly on wrong shapes, non-finite values, non-unit normals,
+        negative friction or ``max_normal_force``, ``lo > hi``, an unknown ``cone`` (the
+        message names the argument). Inside ``jit`` bad values give ``INVALID_INPUT``.
+    """
+    if cone not in _CONES:
+        raise ValueError(f"cone: expected one of {_CONES}, got {cone!r}")
+    if not (isinstance(pyramid_sides, (int, np.integer)) and pyramid_sides >= 3):
+        raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
+    opts = options if options is not None else SolverOptions()
+    batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
+    sides = int(pyramid_sides) if cone == "pyramid" else 0
+    if total == 0:
+        z = jnp.zeros(batch, dtype)
+        zi = jnp.zeros(batch, jnp.int32)
+        return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
+                               jnp.zeros(batch + (m,), dtype), zi, zi, z)
+    call = functools.partial(_solve_flat_jit, cone, sides, int(opts.max_iterations),
+                             int(opts.compact_after), float(tol), chunk, bool(opts.shard),
+                             chunk <= GATHER_MAX_CHUNK)
+    # several CPU cores, one device: parts of whole chunks in host threads (same answers)
+    s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
+    margin = _phi(s)
+    margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
+    margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),
+                                       f.reshape(batch + (c, 3)), wr.reshape(batch + (m,)),
+                                       status.reshape(batch), iters.reshape(batch))
+    if certify:
+        margin, s, f, wr, status = certify_contact_answers(problem, cone, int(pyramid_sides), margin, s, f, wr,
+                                            status, opts)
+    stable = verdict(margin, status)
+    return ContactSolution(margin=margin, stable=stable, forces=f, wrenches=wr, status=status,
+                           iterations=iters, raw_margin=s)
+
