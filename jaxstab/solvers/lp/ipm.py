@@ -41,7 +41,7 @@ def _ipm(setup, opts: SolverOptions, tol):
 
 def _iteration_data(setup):
     """What one interior-point iteration reads: the LP columns and right-hand sides."""
-    return (setup["bcol"], setup["hu"], setup["hl"])
+    return (setup.bcol, setup.hu, setup.hl)
 
 
 def _ipm_parts(setup, opts: SolverOptions, tol):
@@ -52,7 +52,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     rows gathered from several chunks); ``running(state)`` the problems still iterating;
     ``finish(state)`` the final point's margin and certificate for the chunk ``setup``.
     """
-    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     p, nb = hu.shape
     dtype = hu.dtype
@@ -74,8 +74,8 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     def gap(st):
         return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
 
-    n_box = setup["n_box"]
-    zmax = setup["zmax"]
+    n_box = setup.n_box
+    zmax = setup.zmax
 
     # The start is exactly dual feasible and the Newton steps keep it so in exact arithmetic;
     # round-off in late, ill-conditioned steps leaves a dual residual r_d. In float64 it is

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.lp.setup import (
+    IterationData,
     _bty,
     _bz,
     _dual_residual,
@@ -49,9 +50,9 @@ def _polish(setup, st, tol, conv):
 def _slack_margin(setup, z):
     """``min(1, smallest normalized slack)`` of the point ``w = wp + N z``: the LP's ``s`` at
     ``z``, a value it attains exactly."""
-    bz = _bz(setup["bcol"], z) if z else jnp.zeros_like(setup["hu"])
-    return jnp.minimum(jnp.minimum(jnp.min(setup["hu"] - bz, axis=0),
-                                   jnp.min(setup["hl"] + bz, axis=0)), 1.0)
+    bz = _bz(setup.bcol, z) if z else jnp.zeros_like(setup.hu)
+    return jnp.minimum(jnp.minimum(jnp.min(setup.hu - bz, axis=0),
+                                   jnp.min(setup.hl + bz, axis=0)), 1.0)
 
 
 def _project_to_face(setup, st):
@@ -69,7 +70,7 @@ def _project_to_face(setup, st):
 
     Returns ``(z, s)``: the better point and its margin.
     """
-    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     dtype = hu.dtype
     z0, s0 = st["z"], st["s"]   # _ipm's finish returns the margin of its own z
@@ -110,7 +111,7 @@ def _dual_certificate(setup, st, s_best, tol):
     Returns ``(cert, dual_bound, (lu, ll, lc))``: whether the bound is within
     ``10 * tol * (1 + |s_best|)`` of ``s_best``, the bound, and the corrected multipliers.
     """
-    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     dtype = hu.dtype
     lu, ll, lc = st["lu"], st["ll"], st["lc"]
@@ -124,7 +125,7 @@ def _dual_certificate(setup, st, s_best, tol):
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
     rd2 = _dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = (rz * _z_norm_bound(hu, hl, setup["zmax"], setup["n_box"], s_best)
+    slop = (rz * _z_norm_bound(hu, hl, setup.zmax, setup.n_box, s_best)
             + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
     return _within(dual_bound, s_best, tol), dual_bound, (lu, ll, lc)
@@ -152,10 +153,10 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
     balance is inconsistent (``INFEASIBLE``) are left out. Returns ``(z, certified,
     by_bound)``, the last flagging the problems certified here by the dual bound.
     """
-    bcol = setup["bcol"]
-    nb = setup["hu"].shape[-1]
+    bcol = setup.bcol
+    nb = setup.hu.shape[-1]
     size = max(1, nb // RESCUE_FRACTION)
-    need = ~certified & ~setup["inconsistent"]
+    need = ~certified & ~setup.inconsistent
 
     def one_round(carry):
         z, certified, by_bound, tried = carry
@@ -163,7 +164,8 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         slots = _batching.running_first(todo)[:size]
         take = lambda x: jnp.take(x, slots, axis=-1)
         put = lambda x, new: x.at[slots].set(new, unique_indices=True)
-        sub = dict(bcol=[take(c) for c in bcol], hu=take(setup["hu"]), hl=take(setup["hl"]))
+        sub = IterationData(bcol=[take(c) for c in bcol], hu=take(setup.hu), hl=take(setup.hl),
+                            zmax=take(setup.zmax), n_box=setup.n_box)
         sub_st = dict(z=[take(x) for x in z], s=take(s_best), lu=take(st["lu"]),
                       ll=take(st["ll"]), lc=take(st["lc"]))
         zv, sv, ok, better = _vertex(sub, sub_st, tol)
@@ -191,7 +193,7 @@ def _vertex(setup, st, tol):
     the vertex, its margin, the check, and whether its margin beats ``st["s"]`` by more than
     its own round-off (both are exact primal points).
     """
-    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     p, nb = hu.shape
     dtype = hu.dtype
@@ -260,12 +262,12 @@ def _multipliers(setup, G, JT, pu, pl):
     Solved through the normalized balance: ``G^T = sigma_w^{-1} G_n^T row_scale`` with
     ``G_n^T = q1 R``, so ``y = -row_scale^{-1} R^{-1} q1^T (sigma_w * d/dw ...)``.
     """
-    sigma = setup["sigma"]
+    sigma = setup.sigma
     n = JT.shape[0]
     c = (pl - pu) / sigma  # d g / d v for each row, summed over both sides, (p, B)
     gw = (jnp.sum(JT * c[:n, None, :], axis=0) + c[n:]) * sigma[n:]  # (m, B), u units
-    qtg = jnp.sum(setup["q1"] * gw[:, None, :], axis=0)  # (6, B)
-    return -_linalg.solve_upper(setup["R"], qtg, setup["rank_tol"]) / setup["row_scale"]
+    qtg = jnp.sum(setup.q1 * gw[:, None, :], axis=0)  # (6, B)
+    return -_linalg.solve_upper(setup.R, qtg, setup.rank_tol) / setup.row_scale
 
 
 def _lagrangian(data, w, pu, pl, y):

@@ -3,11 +3,76 @@ rows, the null space of the balance, the particular solution (batch-last arrays)
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
+import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
+
+Array = jax.Array
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["bcol", "hu", "hl", "zmax"], meta_fields=["n_box"])
+@dataclasses.dataclass(frozen=True)
+class IterationData:
+    """What an interior-point iteration of the grasp LP reads, for a batch of ``B`` problems
+    (a chunk, or rows gathered from several chunks). ``d`` null-space dimensions, ``p`` limit
+    rows (torques, then wrench components).
+
+    Attributes:
+      bcol: ``d`` arrays ``(p, B)``: the normalized LP rows, column by column.
+      hu, hl: ``(p, B)``: the normalized slacks of the upper and lower limits at ``z = 0``.
+      zmax: ``(B,)``: the largest power-of-two scale of a null-space column (the certificate's
+        bound of ``|z|``).
+      n_box: the number of wrench variables ``m`` (static).
+    """
+
+    bcol: list
+    hu: Array
+    hl: Array
+    zmax: Array
+    n_box: int
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["v0", "q1", "R", "row_scale", "rank_tol", "bcol", "hu", "hl",
+                                "sigma", "zmax", "rank_deficient", "inconsistent"],
+                   meta_fields=["n_box"])
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """The normalized LP of a chunk of ``B`` problems (:func:`_setup` says how it is formed).
+
+    Attributes:
+      v0: ``(p, B)``: torques and wrenches of the least-norm balanced ``wp``.
+      q1: ``(m, 6, B)``, R: ``(6, 6, B)``: the QR of the normalized balance, ``G_n^T = q1 R``.
+      row_scale: ``(6, B)``: the norms the balance rows were divided by.
+      rank_tol: ``(B,)``: the rank tolerance of the QR.
+      bcol, hu, hl, zmax: as in :class:`IterationData`.
+      sigma: ``(p, B)``: the half-widths every limit row was divided by.
+      rank_deficient, inconsistent: ``(B,)`` bool: ``G`` of rank < 6; a balance no wrench meets.
+      n_box: the number of wrench variables ``m`` (static).
+    """
+
+    v0: Array
+    q1: Array
+    R: Array
+    row_scale: Array
+    rank_tol: Array
+    bcol: list
+    hu: Array
+    hl: Array
+    sigma: Array
+    zmax: Array
+    rank_deficient: Array
+    inconsistent: Array
+    n_box: int
+
+    def iteration_data(self) -> IterationData:
+        return IterationData(bcol=self.bcol, hu=self.hu, hl=self.hl, zmax=self.zmax,
+                             n_box=self.n_box)
 
 
 def _row_scales(lo, hi, n):
@@ -41,7 +106,7 @@ def _setup(G, JT, lo, hi, wext, toff):
       ``wext (6, B)``, ``toff (n, B)``.
 
     Returns:
-      A dict with ``v0 (p, B)``, the torques and wrenches of the least-norm balanced ``wp``,
+      A :class:`Setup` with ``v0 (p, B)``, the torques and wrenches of the least-norm balanced ``wp``,
       such that ``v = v0 + sigma * (B z)`` are those of ``w = wp + N z`` (the balanced
       wrenches; ``N = sigma_w * U / zscale`` with ``U`` an orthonormal basis of the null
       space in ``u`` units, each column divided by the power of two ``zscale_a`` that brings
@@ -131,9 +196,9 @@ def _setup(G, JT, lo, hi, wext, toff):
     v0 = jnp.concatenate([t0, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
     hl = (v0 - lo) / sigma
-    return dict(v0=v0, n_box=m, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
-                rank_tol=rank_tol, bcol=bcol, hu=hu, hl=hl, sigma=sigma, zmax=zmax,
-                rank_deficient=rank_deficient, inconsistent=inconsistent)
+    return Setup(v0=v0, n_box=m, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
+                 rank_tol=rank_tol, bcol=bcol, hu=hu, hl=hl, sigma=sigma, zmax=zmax,
+                 rank_deficient=rank_deficient, inconsistent=inconsistent)
 
 
 def _limit_values(setup, bz):
@@ -141,8 +206,8 @@ def _limit_values(setup, bz):
     (``bz = B z``; the rows of ``B`` are the limits' rows in normalized units), as
     ``(torques (n, B), wrenches (m, B))``. Read off the LP's own rows, so that no ``J^T w``
     product is formed again."""
-    v = setup["v0"] if bz is None else setup["v0"] + setup["sigma"] * bz
-    n = v.shape[0] - setup["n_box"]
+    v = setup.v0 if bz is None else setup.v0 + setup.sigma * bz
+    n = v.shape[0] - setup.n_box
     return v[:n], v[n:]
 
 

@@ -23,7 +23,7 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
     ``z``, started at the LP solution; returns the value and the softmax weights of the
     upper and lower rows, which play the part of the LP's multipliers in the gradient.
     """
-    bcol, hu, hl = setup["bcol"], setup["hu"], setup["hl"]
+    bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     T = jnp.asarray(temperature, hu.dtype)
     barrier = jax.lax.optimization_barrier
@@ -89,11 +89,11 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
     z, value, pu, pl = _smooth_newton(setup, st["z"], temperature, opts, tol)
-    torques, w = _limit_values(setup, _bz(setup["bcol"], z))
+    torques, w = _limit_values(setup, _bz(setup.bcol, z))
     y = _multipliers(setup, G, JT, pu, pl)
-    infeasible = setup["inconsistent"] & ~invalid
+    infeasible = setup.inconsistent & ~invalid
     unusable = invalid | infeasible
-    status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, Status.CONVERGED)
+    status = jnp.where(setup.rank_deficient, Status.RANK_DEFICIENT, Status.CONVERGED)
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
     value = jnp.where(unusable, jnp.finfo(w.dtype).min, value)

@@ -63,9 +63,10 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.values import is_concrete
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.certify import certify_grasp_answers
-from jaxstab.solvers.driver import _from_chunks, _run_chunked, _run_sharded, _to_chunks
+from jaxstab.solvers import driver
+from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.lp import native as _native
-from jaxstab.solvers.lp.ipm import _ipm, _ipm_parts, _iteration_data
+from jaxstab.solvers.lp.ipm import _ipm_parts
 from jaxstab.solvers.lp.polish import _lagrangian, _multipliers, _polish, _slack_margin
 from jaxstab.solvers.lp.setup import _bz, _limit_values, _setup
 from jaxstab.solvers.lp.smooth import _chunk_smooth
@@ -167,14 +168,6 @@ def _chunk_setup(arrays):
     return inputs, _setup(G, JT, lo, hi, wext, toff)
 
 
-def _chunk_solve(opts, tol, arrays):
-    """The LP on one chunk (batch-last, data cleaned by :func:`_sanitize`). Returns the
-    primal-dual solution and status."""
-    inputs, setup = _chunk_setup(arrays)
-    st, conv = _ipm(setup, opts, tol)
-    return _chunk_answer(tol, inputs, setup, st, conv)
-
-
 def _chunk_answer(tol, inputs, setup, st, conv):
     """The answers of one chunk from the interior point's final state ``st`` and
     certificate ``conv``: the polish, then margins, wrenches, torques, statuses and the
@@ -183,13 +176,13 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
     st["lu"], st["ll"], st["lc"] = lu, ll, lc
     st["s"] = _slack_margin(setup, z)
-    torques, w = _limit_values(setup, _bz(setup["bcol"], z) if z else None)
+    torques, w = _limit_values(setup, _bz(setup.bcol, z) if z else None)
     y = _multipliers(setup, G, JT, st["lu"], st["ll"])
     floor = jnp.finfo(w.dtype).min
-    infeasible = setup["inconsistent"] & ~invalid
+    infeasible = setup.inconsistent & ~invalid
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(st["bad"] & ~conv, Status.NUMERICAL_ERROR, status)
-    status = jnp.where(setup["rank_deficient"], Status.RANK_DEFICIENT, status)
+    status = jnp.where(setup.rank_deficient, Status.RANK_DEFICIENT, status)
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
     unusable = invalid | infeasible
@@ -201,99 +194,57 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     return margin, w, torques, status, st["iters"], pu, pl, y
 
 
-# The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
-# chunks together (_run_packed); larger chunks (accelerators') shrink inside each chunk.
-PACK_MAX_CHUNK = 2048
+def _to_batch_last(arrays):
+    return tuple(jnp.moveaxis(a, 0, -1) for a in arrays)
 
 
-def _run_packed(opts, tol, arrays, chunk_size):
-    """:func:`_chunk_solve` over the flat batch, the slow tail of every chunk finished together.
-
-    Each chunk is set up and iterates whole (at least ``opts.compact_after`` times) until no
-    more than half of its problems still run; then, round by round, the problems still
-    running in all the chunks are packed into full chunks (in their order, by a prefix sum),
-    each of which iterates until half of it still runs (the last round, when they fit in one
-    chunk, until every one has stopped), and each chunk's answers are finished from the
-    final states. On a CPU an iteration costs more per problem in a small batch than in a
-    chunk of 512, so the few problems that need more iterations than most (6% more than 7,
-    the slowest 13) are best finished in full chunks. Each problem runs
-    the same iterations as in :func:`_chunk_solve`, and no problem's arithmetic involves its
-    chunk-mates or its slot, so the answers do not depend on how a batch is split across
-    threads (tested bit for bit); against :func:`_chunk_solve`, whose tail runs in a batch of
-    another size compiled apart, float32 round-off can differ. The setup and state of the whole
-    batch (of a thread's part, of a device's slice) are held at once, about 3 KB per problem
-    in float32 with two grips, against one chunk's in :func:`_chunk_solve`.
-    """
-    total = arrays[0].shape[0]
-    chunk = max(1, min(int(chunk_size), total))
-    n_chunks = -(-total // chunk)
-    n = n_chunks * chunk
-    chunked = tuple(_to_chunks(a, n_chunks, chunk) for a in arrays)
+def _kernel(opts: SolverOptions, tol) -> Kernel:
+    """The JAX interior point as a :class:`~jaxstab.solvers.driver.Kernel`. Inputs: a chunk of
+    the 9 arrays of :func:`_sanitize` (batch-first); outputs: :func:`_chunk_answer`'s."""
     max_it = opts.max_iterations
-    leave = chunk // 2
+
+    def init(inputs):
+        _, setup = _chunk_setup(_to_batch_last(inputs))
+        state0 = _ipm_parts(setup, opts, tol)[0]
+        return setup, setup.iteration_data(), state0
+
+    def step(data):
+        make_step = _ipm_parts(data, opts, tol)[1]
+        return make_step((data.bcol, data.hu, data.hl))
 
     def running(st):
         return ~st["done"] & (st["iters"] < max_it)
 
-    def first(ch):
-        _, setup = _chunk_setup(ch)
-        state0, make_step, run, _ = _ipm_parts(setup, opts, tol)
-        st = _batching.iterate(make_step(_iteration_data(setup)), run, state0,
-                               at_least=opts.compact_after, while_more_than=leave)
-        setup = {k: v for k, v in setup.items() if k != "n_box"}   # (a static int)
-        return setup, st
-    setups, sts = jax.lax.map(first, chunked)          # leaves (n_chunks, ..., chunk)
-    n_box = arrays[1].shape[-1]   # m: G is (N, 6, m)
+    def finish(inputs, setup, st):
+        return _ipm_parts(setup, opts, tol)[3](st)
 
-    # The slow problems' data and states as rows (batch-first), gathered chunk by chunk.
-    rows = lambda t: jax.tree_util.tree_map(
-        lambda x: jnp.moveaxis(x, -1, 1).reshape((n,) + x.shape[1:-1]), t)
-    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
-    data = rows((_iteration_data(setups), setups["zmax"]))
-    st = rows(sts)
-    st["done"] = st["done"] | (jnp.arange(n) >= total)   # the padding needs no iterations
-
-    def iterate_rows(ids, st, keep):
-        # the problems `ids` (a chunk of their rows) iterate until at most `keep` of them run.
-        # (Every iteration runs in a batch of one chunk's size: a batch of another size is
-        # compiled apart and rounds differently, and which problems reach such a batch would
-        # depend on how a call is split across threads.)
-        take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
-        (bcol, hu, hl), zmax = take(data)
-        _, make_step, run, _ = _ipm_parts(
-            dict(bcol=bcol, hu=hu, hl=hl, zmax=zmax, n_box=n_box), opts, tol)
-        out = _batching.iterate(make_step((bcol, hu, hl)), run, take(st), while_more_than=keep)
-        return jax.tree_util.tree_map(
-            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), st, out)
-
-    def one_round(st):
-        slow = running(st)
-        order = _batching.running_first(slow)
-        n_slow = jnp.sum(slow.astype(jnp.int32))
-        # each chunk of the round iterates until at most half of it runs; the last round (all
-        # running problems in one chunk) to the end. The round's first chunk is full, so every
-        # round makes progress.
-        keep = jnp.where(n_slow <= chunk, 0, leave)
-        return jax.lax.fori_loop(
-            0, (n_slow + chunk - 1) // chunk,
-            lambda j, st: iterate_rows(jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk),
-                                       st, keep), st)
-    st = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, st)
-    sts = jax.tree_util.tree_map(
-        lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), st)
-
-    def last(args):
-        ch, setup, st = args
-        setup = dict(setup, n_box=n_box)
-        _, _, _, finish = _ipm_parts(setup, opts, tol)
-        st, conv = finish(st)
-        return _chunk_answer(tol, _linalg.materialized(ch), setup, st, conv)
-    outs = jax.lax.map(last, (chunked, setups, sts))
-    return tuple(_from_chunks(o, total) for o in outs)
+    def answer(inputs, setup, result):
+        st, conv = result
+        # (the chunk's inputs copied out again rather than kept through the iterations)
+        outs = _chunk_answer(tol, _linalg.materialized(_to_batch_last(inputs)), setup, st, conv)
+        return tuple(jnp.moveaxis(o, -1, 0) for o in outs)
+    return Kernel(init, step, running, finish, answer)
 
 
-def _to_batch_last(arrays):
-    return tuple(jnp.moveaxis(a, 0, -1) for a in arrays)
+def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
+    """The native CPU kernel (:func:`jaxstab.solvers.lp.native.margin_lp`) as a
+    :class:`~jaxstab.solvers.driver.Kernel`: ``init`` solves the chunk in one foreign call, and
+    no problem is left running. Inputs: a chunk of the 8 arrays of :func:`_prepare`."""
+    def init(inputs):
+        outs = _native.margin_lp(*inputs, max_steps=opts.max_steps, tol=tol, threads=opts.threads,
+                                 temperature=temperature, newton_iterations=opts.newton_iterations)
+        return outs, None, jnp.zeros(inputs[0].shape[:1], bool)
+    return Kernel(init=init, step=lambda data: (lambda st: st), running=lambda st: st,
+                  finish=lambda inputs, outs, st: outs, answer=lambda inputs, outs, result: result)
+
+
+def _total(arrays) -> int:
+    return int(arrays[0].shape[0])
+
+
+# The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
+# chunks together (driver.run_packed); larger chunks (accelerators') shrink inside each chunk.
+PACK_MAX_CHUNK = 2048
 
 
 def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
@@ -313,41 +264,47 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
     return dv
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _solve_flat(opts: SolverOptions, temperature, G, JT, tlo, thi, wlo, whi, wext, toff):
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(G.dtype)
+def _solve(static, flat):
+    """The flat batch ``flat`` (the 8 arrays of :func:`_prepare`, batch-first) solved with
+    ``static = (opts, temperature)`` (``temperature=None``: the LP; else the smooth margin).
+    Returns ``(margin, w, torques, status, iterations, pu, pl, y)``, batch-first."""
+    opts, temperature = static
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
     if backend_of(opts) == "native":
-        native = lambda fn, arrays, chunk: _native.margin_lp(
-            *arrays, max_steps=opts.max_steps, tol=tol, threads=opts.threads,
-            temperature=temperature, newton_iterations=opts.newton_iterations)
-        arrays = (G, JT, tlo, thi, wlo, whi, wext, toff)
-        if opts.shard:
-            return _run_sharded(None, arrays, 1, native)
-        return native(None, arrays, 1)
-    if temperature is None:
-        fn = functools.partial(_chunk_solve, opts, tol)
-    else:
-        fn = functools.partial(_chunk_smooth, opts, tol, float(temperature))
+        # One chunk per device: the kernel splits its batch over the host's cores itself.
+        kernel = _native_kernel(opts, tol, temperature)
+        run_batch = lambda arrays: driver.run_chunked(driver.solve_chunk(kernel, first=0),
+                                                      arrays, _total(arrays))
+        return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)
-    run_chunked = _run_chunked
-    if temperature is None and chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations:
-        run_chunked = lambda fn, arrays, chunk: (
-            _run_packed(opts, tol, arrays, chunk) if arrays[0].shape[0] >= 2 * chunk
-            else _run_chunked(fn, arrays, chunk))
-    arrays = _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff)
-    if opts.shard:
-        outs = _run_sharded(fn, arrays, chunk, run_chunked)
+    if temperature is None:
+        kernel = _kernel(opts, tol)
+        packs = chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations
+        pack_from = 2 * chunk if packs else np.inf
+        run_batch = lambda arrays: driver.run(kernel, arrays, chunk, first=opts.compact_after,
+                                              pack_from=pack_from)
     else:
-        outs = run_chunked(fn, arrays, chunk)
+        smooth = functools.partial(_chunk_smooth, opts, tol, float(temperature))
+        run_batch = lambda arrays: driver.run_chunked(
+            lambda ch: tuple(jnp.moveaxis(o, -1, 0) for o in smooth(_to_batch_last(ch))),
+            arrays, chunk)
+    arrays = _sanitize(*flat)
+    return driver.run_sharded(run_batch, arrays) if opts.shard else run_batch(arrays)
+
+
+def _value_tangent(static, flat, d_flat, outs):
     margin, w, torques, status, iters, pu, pl, y = outs
-    return margin, w, torques, status, iters, pu, pl, y
+    return _envelope_tangent(flat, d_flat, w, pu, pl, y)
+
+
+_solve_flat = driver.envelope_jvp(_solve, _value_tangent)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
-    """:func:`_solve_flat` without the multipliers, which only its JVP rule uses: when no
+    """:func:`_solve` without the multipliers, which only its JVP rule uses: when no
     derivative is taken, XLA then never computes them (nor moves them back to batch-first)."""
-    return _solve_flat(opts, temperature, *flat)[:5]
+    return _solve_flat((opts, temperature), flat)[:5]
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
@@ -355,7 +312,7 @@ def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, *flat):
     """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
     call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
     identity, so ``opts`` alone would let a later call reuse another count's program)."""
-    return _solve_flat(dataclasses.replace(opts, threads=threads), temperature, *flat)[:5]
+    return _solve_flat((dataclasses.replace(opts, threads=threads), temperature), flat)[:5]
 
 
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
@@ -367,21 +324,6 @@ def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
         return _solve_flat_native_jit(opts, temperature, threads, *flat)
     return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
                               chunk_size_of(opts), opts.threads)
-
-
-def _zero_tangent(x):
-    if jnp.issubdtype(x.dtype, jnp.integer):
-        return np.zeros(x.shape, dtype=jax.dtypes.float0)
-    return jnp.zeros_like(x)
-
-
-@_solve_flat.defjvp
-def _solve_flat_jvp(opts, temperature, primals, tangents):
-    outs = _solve_flat(opts, temperature, *primals)
-    margin, w, torques, status, iters, pu, pl, y = outs
-    dmargin = _envelope_tangent(primals, tangents, w, pu, pl, y)
-    tangent_out = (dmargin,) + tuple(_zero_tangent(o) for o in outs[1:])
-    return outs, tangent_out
 
 
 def solve_margin(problem: GraspProblem, *, certify: bool = False,

@@ -58,28 +58,6 @@ from jaxstab.solvers.socp.kernels import _config, _kernels, _schur_plain, _tree_
 from jaxstab.solvers.socp.normalize import with_balance_of_s
 
 
-def ipm(nd, cone, sides, max_iterations, tol, refine=None, compact_after=None):
-    """Solves one chunk. Returns ``(x, y, lam, s_primal, converged, bad, iters, inconsistent)``.
-
-    The whole chunk iterates ``compact_after`` times (default ``max_iterations``: no
-    compaction); then, once the problems still running fit in a quarter of the chunk, they are
-    gathered into a batch of that size (:func:`jaxstab.solvers.batching.iterate_shrinking`), so
-    that a slow tail (the SOCP needs 6 to 30 iterations) does not keep the whole chunk
-    iterating. Each problem runs the same
-    iteration either way; only float32 round-off can differ with the layout (see
-    ``tests/test_contact.py::test_compaction_keeps_the_answers``).
-
-    This is :func:`ipm_start`, :func:`ipm_run` and :func:`ipm_result` in a row; a caller
-    with many chunks can run the first iterations chunk by chunk and gather the slow problems
-    of all chunks before it finishes them (``jaxstab.solvers.socp.solve``).
-    """
-    nd = with_balance_of_s(nd)
-    st = ipm_start(nd, cone, sides, max_iterations, tol, refine)
-    compact_after = max_iterations if compact_after is None else min(compact_after, max_iterations)
-    st = ipm_run(nd, cone, sides, max_iterations, tol, st, first=compact_after, refine=refine)
-    return ipm_result(nd, cone, sides, tol, st)
-
-
 def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     """The starting state of the iteration on the batch ``nd`` (a dict of ``(..., B)`` arrays).
 

@@ -14,12 +14,13 @@ import numpy as np
 from jaxstab.problems.contact import Array, ContactProblem, flat_arrays
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
-from jaxstab.solvers.driver import _run_sharded
+from jaxstab.solvers import driver
+from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.options import SolverOptions, chunk_size_of
-from jaxstab.solvers.socp import ipm as _ipm
-from jaxstab.solvers.socp import kernels as _kernels
-from jaxstab.solvers.socp import normalize as _normalize
-from jaxstab.solvers.socp.normalize import _INF_MARGIN
+from jaxstab.solvers.socp.ipm import ipm_result, ipm_start
+from jaxstab.solvers.socp.kernels import _kernels as iteration
+from jaxstab.solvers.socp.kernels import lagrangian
+from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
 from jaxstab.solvers.status import Status, verdict
 
 _CONES = ("exact", "pyramid")
@@ -56,7 +57,7 @@ class ContactSolution:
 
 
 def _raw_batch_last(a):
-    """Flat batch-first arrays of one chunk -> the raw dict of :func:`_normalize.normalize`."""
+    """Flat batch-first arrays of one chunk -> the raw dict of :func:`normalize`."""
     T = lambda x: jnp.moveaxis(x, 0, -1)
     pts, nrm = T(a["points"]), T(a["normals"])  # (c, 3, B)
     N = [nrm[:, k] for k in range(3)]
@@ -122,20 +123,7 @@ def _chunk_data(a):
     """``(invalid, raw, nd)`` of one chunk's flat batch-first arrays."""
     invalid, a = _sanitize(a)
     raw = _raw_batch_last(a)
-    return invalid, raw, _normalize.normalize(raw)
-
-
-def _chunk(cone, sides, max_it, compact, tol, a):
-    """One chunk (flat batch-first arrays in, batch-first outputs)."""
-    invalid, raw, nd = _chunk_data(a)
-    result = _ipm.ipm(nd, cone, sides, max_it, tol, compact_after=compact)
-    return _chunk_outputs(invalid, raw, nd, result)
-
-
-def _chunk_finish(cone, sides, tol, a, st):
-    """The outputs of a chunk from its final state."""
-    invalid, raw, nd = _chunk_data(a)
-    return _chunk_outputs(invalid, raw, nd, _ipm.ipm_result(nd, cone, sides, tol, st))
+    return invalid, raw, normalize(raw)
 
 
 def _chunk_outputs(invalid, raw, nd, result):
@@ -162,126 +150,65 @@ def _chunk_outputs(invalid, raw, nd, result):
             jax.tree_util.tree_map(T, lam))
 
 
-def _run_chunked(fn, arrays, chunk_size):
-    total = arrays["points"].shape[0]
-    chunk = max(1, min(int(chunk_size), total))
-    n_chunks = -(-total // chunk)
-    pad = n_chunks * chunk - total
+def _kernel(cone, sides, max_it, tol) -> Kernel:
+    """The contact interior point as a :class:`~jaxstab.solvers.driver.Kernel`. Inputs: a
+    chunk of the flat batch-first arrays of :func:`~jaxstab.problems.contact.flat_arrays`
+    (``None`` where absent); outputs: :func:`_chunk_outputs`'s."""
+    def init(a):
+        _, _, nd = _chunk_data(a)
+        nd = {k: v for k, v in with_balance_of_s(nd).items() if k in ITERATION_DATA}
+        return None, nd, ipm_start(nd, cone, sides, max_it, tol)
 
-    def split(x):
-        if x is None:
-            return None
-        if pad:
-            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])], axis=0)
-        return x.reshape((n_chunks, chunk) + x.shape[1:])
-    chunked = {k: split(v) for k, v in arrays.items()}
-    if n_chunks == 1:
-        outs = fn({k: (None if v is None else v[0]) for k, v in chunked.items()})
-        outs = jax.tree_util.tree_map(lambda o: o[None], outs)
-    else:
-        outs = jax.lax.map(fn, chunked)
-    return jax.tree_util.tree_map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:total], outs)
+    def step(nd):
+        return iteration(nd, cone, sides, max_it, tol)[1]
+
+    def running(st):
+        return ~st["done"]
+
+    def finish(a, aux, st):
+        invalid, raw, nd = _chunk_data(a)
+        return invalid, raw, nd, ipm_result(nd, cone, sides, tol, st)
+
+    def answer(a, aux, result):
+        return _chunk_outputs(*result)
+    return Kernel(init, step, running, finish, answer)
 
 
 # A small chunk's iteration has a fixed cost that hardly shrinks with the number of problems
-# still running in it, so gathering a chunk's slow problems into a smaller batch
-# (_ipm.ipm_run) gains little there. With several small chunks the batch is solved in rounds
-# instead (`_run_gathered`): the running problems of the whole batch are packed into full
-# chunks, and each chunk iterates until at most half of its problems still run. Large chunks
-# (accelerators) keep the gathering inside each chunk, as does a batch of a single chunk.
-# This departs from "all iterations on a chunk before moving on": the whole batch's data and
-# state stay in memory between rounds, for 20-37% less time on one core and 5-17% on two
-# (benchmarks/RESULTS.md, Contacts, seventh session).
+# still running in it, so gathering a chunk's slow problems into a smaller batch gains little
+# there. With several small chunks the batch is solved in rounds instead
+# (:func:`jaxstab.solvers.driver.run_packed`): the running problems of the whole batch are
+# packed into full chunks, and each chunk iterates until at most half of its problems still
+# run. Large chunks (accelerators) keep the gathering inside each chunk, as does a batch of a
+# single chunk. The whole batch's data and state then stay in memory between rounds, for
+# 20-37% less time on one core and 5-17% on two (measured in the seventh session).
 GATHER_MAX_CHUNK = 1024
-
-
-GATHER_LEAVE = 0.5
 
 
 _running_first = _batching.running_first   # (tested under this name)
 
 
-def _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk_size, gather=True):
-    """Solves the flat batch ``arrays`` in chunks, packing the problems that still run into
-    full chunks between rounds (see ``GATHER_MAX_CHUNK``). Each problem runs the iteration of
-    :func:`_chunk` (up to float32 round-off: there the slow tail finishes in a smaller batch,
-    compiled apart); its chunk-mates and its slot never enter its arithmetic, so the answers
-    do not depend on which problems share the batch. Unlike :func:`_chunk`, the normalized
-    data and the state of every problem of the batch (of a thread's part, or of a device's
-    slice) are held at once, about 2 KB per problem in float32 with two grips."""
-    total = arrays["points"].shape[0]
-    chunk = max(1, min(int(chunk_size), total))
-    n_chunks = -(-total // chunk)
-    if n_chunks < 2 or not gather:
-        return _run_chunked(functools.partial(_chunk, cone, sides, max_it, compact, tol), arrays,
-                            chunk_size)
-    n = n_chunks * chunk
-    leave = int(GATHER_LEAVE * chunk)
-    first_round = min(compact, max_it)
-    data = _batching.pad_batch({k: v for k, v in arrays.items() if v is not None}, n)
-    full = lambda d: {k: d.get(k) for k in arrays}
-    by_chunk = lambda x: x.reshape((n_chunks, chunk) + x.shape[1:])
-
-    # The iterations' data and state are kept batch-first, one row per problem, so that a
-    # chunk of any problems is gathered (and its state put back) row by row; each chunk turns
-    # its rows batch-last for the iterations.
-    rows = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), t)
-    cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
-    flat = lambda t: jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), t)
-
-    def start(d):
-        _, _, nd = _chunk_data(full(d))
-        nd = {k: v for k, v in _normalize.with_balance_of_s(nd).items() if k in _normalize.ITERATION_DATA}
-        return rows(nd), rows(_ipm.ipm_start(nd, cone, sides, max_it, tol))
-    nd, st = flat(jax.lax.map(start, jax.tree_util.tree_map(by_chunk, data)))
-    st["done"] = st["done"] | (jnp.arange(n) >= total)  # the padding needs no iterations
-
-    def one_round(carry):
-        st, r = carry
-        order = _running_first(~st["done"])  # the running problems first
-        running = jnp.sum((~st["done"]).astype(jnp.int32))
-        # the last round (all running problems in one chunk) runs them to the end
-        keep = jnp.where(running <= chunk, 0, leave)
-        # every chunk of a round iterates at least once (a part-filled last chunk too)
-        first = jnp.where(r == 0, first_round, 1)
-
-        def chunk_body(j, st):
-            ids = jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk)
-            take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
-            s = _ipm.ipm_run(take(nd), cone, sides, max_it, tol, take(st), first=first, leave=keep)
-            return jax.tree_util.tree_map(lambda x, y: x.at[ids].set(y, unique_indices=True),
-                                          st, rows(s))
-        return jax.lax.fori_loop(0, (running + chunk - 1) // chunk, chunk_body, st), r + 1
-
-    st, _ = jax.lax.while_loop(lambda c: jnp.any(~c[0]["done"]), one_round,
-                               (st, jnp.array(0, jnp.int32)))
-    st = jax.tree_util.tree_map(by_chunk, st)
-    outs = jax.lax.map(lambda ds: _chunk_finish(cone, sides, tol, full(ds[0]), cols(ds[1])),
-                       (jax.tree_util.tree_map(by_chunk, data), st))
-    return jax.tree_util.tree_map(lambda o: o.reshape((n,) + o.shape[2:])[:total], outs)
+def _solve(static, arrays):
+    """The flat batch ``arrays`` solved; ``static = (cone, sides, max_it, compact, tol, chunk,
+    shard, gather)``. Returns ``(s, f, wr, status, iters, x, y, lam)``, batch-first."""
+    cone, sides, max_it, compact, tol, chunk, shard, gather = static
+    kernel = _kernel(cone, sides, max_it, tol)
+    pack_from = chunk + 1 if gather else np.inf    # (at least two chunks)
+    run_batch = lambda a: driver.run(kernel, a, chunk, first=min(compact, max_it),
+                                     pack_from=pack_from)
+    return driver.run_sharded(run_batch, arrays) if shard else run_batch(arrays)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
-def _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
-    run = lambda fn, arrays, chunk: _run_gathered(cone, sides, max_it, compact, tol, arrays, chunk,
-                                                  gather)
-    if shard:   # spread over the local devices, as solve_margin does
-        return _run_sharded(None, arrays, chunk, run)
-    return run(None, arrays, chunk)
-
-
-@_solve_flat.defjvp
-def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, gather, primals, tangents):
-    (arrays,), (darrays,) = primals, tangents
-    outs = _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)
+def _value_tangent(static, arrays, darrays, outs):
+    cone, sides = static[:2]
     s, f, wr, status, iters, x, y, lam = outs
     consts = jax.tree_util.tree_map(jax.lax.stop_gradient, (x, y, lam))
     T = lambda t: jnp.moveaxis(t, 0, -1)
     xb, yb, lamb = jax.tree_util.tree_map(T, consts)
 
     def lag(a):
-        nd = _normalize.normalize(_raw_batch_last(a))
-        return _kernels.lagrangian(nd, cone, sides, xb, yb, lamb)
+        nd = normalize(_raw_batch_last(a))
+        return lagrangian(nd, cone, sides, xb, yb, lamb)
     # arrays that are None have no tangent; drop them from the jvp
     keys = [k for k, v in arrays.items() if v is not None]
     prim = {k: arrays[k] for k in keys}
@@ -292,21 +219,17 @@ def _solve_flat_jvp(cone, sides, max_it, compact, tol, chunk, shard, gather, pri
         full.update(p)
         return lag(full)
     _, dl = jax.jvp(lag_dict, (prim,), (tan,))
-    ds = jnp.where(s <= _INF_MARGIN, 0.0, -dl)
+    return jnp.where(s <= _INF_MARGIN, 0.0, -dl)
 
-    def zt(o):
-        if jnp.issubdtype(o.dtype, jnp.integer):
-            return np.zeros(o.shape, dtype=jax.dtypes.float0)
-        return jnp.zeros_like(o)
-    tangent_out = (ds,) + tuple(jax.tree_util.tree_map(zt, o) for o in outs[1:])
-    return outs, tangent_out
+
+_solve_flat = driver.envelope_jvp(_solve, _value_tangent)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
 def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
-    """:func:`_solve_flat` without the primal-dual iterate, which only its JVP rule uses: when
+    """:func:`_solve` without the primal-dual iterate, which only its JVP rule uses: when
     no derivative is taken, XLA then never moves it back to batch-first."""
-    return _solve_flat(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays)[:5]
+    return _solve_flat((cone, sides, max_it, compact, tol, chunk, shard, gather), arrays)[:5]
 
 
 # On a CPU the contact solver is fastest in small chunks (its per-problem normal matrix is
