@@ -94,7 +94,7 @@ def main():
     import jaxstab
     from jaxstab.solvers import batching as _batching
     from jaxstab.solvers.options import chunk_size_of
-    from test_contact import random_problems
+    from jaxstab.testing import random_contact_problems as random_problems
 
     rng = np.random.default_rng(0)
     kw = random_problems(rng, args.n, c=8, grips=2)

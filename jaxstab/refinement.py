@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxstab.defaults import REFINE_LPS_PER_CHUNK
 from jaxstab.kinematics.ik import joint_limit_arrays, project
 from jaxstab.objective import evaluate
 from jaxstab.problems.operations import ConicOperation, check_operation
@@ -323,7 +324,8 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
       ik_iterations: DLS iterations of the projection per step.
       ik_tol: IK acceptance tolerance (m and rad).
       options: :class:`~jaxstab.SolverOptions` of the smooth margin (default: the solver's,
-        with ``chunk_size`` set to one chunk of candidates).
+        with ``chunk_size`` set to one chunk of candidates) and of the screens before and
+        after the optimization (default: :func:`~jaxstab.screen`'s).
 
     Returns:
       A :class:`RefineResult`.
@@ -364,12 +366,13 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
         wall = np.concatenate([wall, scene.weight_wrench()[None]])
     Q = wall.shape[0]
     if chunk_size is None:
-        chunk_size = max(1, 1024 // Q)
+        chunk_size = max(1, REFINE_LPS_PER_CHUNK // Q)
         b = 8
         while b < n and b < chunk_size:
             b *= 2
         chunk_size = min(chunk_size, b)
     chunk_size = _check_int("chunk_size", chunk_size, 1)
+    screen_options = options   # the caller's options, for the screens before and after too
     if options is None:
         options = SolverOptions(chunk_size=chunk_size * Q)
 
@@ -383,7 +386,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
                          f"scene.sample_candidates)")
 
     t0 = time.perf_counter()
-    init = screen(scene, candidates, operation, progress=False)
+    init = screen(scene, candidates, operation, progress=False, options=screen_options)
     t_init = time.perf_counter() - t0
     if n == 0:
         z = np.zeros(0)
@@ -472,7 +475,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     best = Candidates(q=tuple(jnp.asarray(q, dt) for q in best_q),
                       grip_pos=jnp.asarray(best_gp, dt), grip_rot=jnp.asarray(best_gr, dt))
     t0 = time.perf_counter()
-    final = screen(scene, best, operation, progress=False)
+    final = screen(scene, best, operation, progress=False, options=screen_options)
     t_final = time.perf_counter() - t0
     keep_new = moved & (final.margin >= init.margin)
     sel = lambda new, old: np.where(keep_new.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)

@@ -287,3 +287,59 @@ def random_grasp_problems(
         grasp_matrix=cast(G), jacobian_t=cast(JT), torque_lo=cast(tlo), torque_hi=cast(thi),
         wrench_lo=cast(wlo), wrench_hi=cast(whi), external_wrench=cast(w_ext),
         torque_offset=cast(off))
+
+
+def random_contact_problems(rng: np.random.Generator, B: int, c: int = 6, grips: int = 0,
+                            fmax: bool = False, torque_rows: int = 0) -> dict:
+    """Random contact problems: boxes on a table, some contacts on a side wall.
+
+    ``B`` problems with ``c`` contacts each (30% of them on a wall at ``x = -0.2``), normals
+    tilted at random, friction in ``[0.05, 1)``, a random push plus a downward load, and
+    optionally ``grips`` robot grips (random wrench boxes), ``torque_rows`` random joint-torque
+    rows and ``max_normal_force`` (``fmax``). Returns the keyword arguments of
+    :class:`jaxstab.ContactProblem` as float64 NumPy arrays (the contact tests' and benchmark's
+    families).
+    """
+    pts = rng.uniform(-0.2, 0.2, (B, c, 3))
+    pts[..., 2] = 0.0
+    nrm = np.tile([0, 0, 1.0], (B, c, 1))
+    side = rng.random((B, c)) < 0.3
+    pts[side, 0] = -0.2
+    pts[side, 2] = rng.uniform(0.0, 0.2, side.sum())
+    nrm[side] = [1.0, 0, 0]
+    nrm = nrm + 0.1 * rng.normal(size=nrm.shape)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    mu = rng.uniform(0.05, 1.0, (B, c))
+    f = rng.normal(size=(B, 3)) * rng.uniform(0, 20, (B, 1))
+    f[:, 2] -= 10.0
+    p = rng.uniform(-0.2, 0.2, (B, 3))
+    p[:, 2] = rng.uniform(0, 0.2, B)
+    ref = rng.uniform(-0.1, 0.1, (B, 3))
+    w = np.concatenate([f, np.cross(p - ref, f)], -1)
+    kw = dict(points=pts, normals=nrm, friction=mu, external_wrench=w, reference_point=ref)
+    if fmax:
+        kw["max_normal_force"] = rng.uniform(2, 30, (B, c))
+    if grips:
+        m = 6 * grips
+        G = np.zeros((B, 6, m))
+        for k in range(grips):
+            gp = rng.uniform(-0.2, 0.2, (B, 3))
+            gp[:, 2] = 0.2
+            th = rng.uniform(0, 2 * np.pi, B)
+            R = np.zeros((B, 3, 3))
+            R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), np.cos(th)
+            R[:, 2, 2] = 1
+            d = gp - ref
+            S = np.zeros((B, 3, 3))
+            S[:, 0, 1], S[:, 0, 2], S[:, 1, 0] = -d[:, 2], d[:, 1], d[:, 2]
+            S[:, 1, 2], S[:, 2, 0], S[:, 2, 1] = -d[:, 0], -d[:, 1], d[:, 0]
+            G[:, :3, 6 * k:6 * k + 3] = R
+            G[:, 3:, 6 * k + 3:6 * k + 6] = R
+            G[:, 3:, 6 * k:6 * k + 3] = S @ R
+        lim = np.tile([5, 5, 10, 0.5, 0.5, 0.5], grips) * rng.uniform(0.2, 1.5, (B, 1))
+        kw.update(grasp_matrix=G, wrench_lo=-lim, wrench_hi=lim)
+        if torque_rows:
+            kw["jacobian_t"] = rng.normal(size=(B, torque_rows, m)) * 0.3
+            kw["torque_lo"] = -rng.uniform(1, 10, (B, torque_rows))
+            kw["torque_hi"] = rng.uniform(1, 10, (B, torque_rows))
+    return kw

@@ -7,6 +7,7 @@ a bug shared by a jaxstab solver and its in-package reference cannot pass throug
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 from scipy.optimize import linprog
 
@@ -208,3 +209,58 @@ def clarabel_contact_margin(problem, cone: str = "exact", sides: int = 8, phase:
         margin = np.where(raw >= 0, raw, raw / (1.0 - raw))
     margin = np.where(raw == -np.inf, -1.0, margin)
     return margin, raw
+
+
+# ---- static equilibrium written out with MuJoCo (test_scene, test_screen)
+
+
+def _mujoco_statics(arm, q):
+    """J (6, dof) at the tool site and qfrc_bias (dof,) at zero velocity, float64, MuJoCo C."""
+    m = arm.model
+    d = mujoco.MjData(m)
+    d.qpos[arm.qpos_indices] = q
+    mujoco.mj_forward(m, d)
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, arm.tool)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, sid)
+    dofs = arm.dof_indices
+    return np.concatenate([jp, jr])[:, dofs], d.qfrc_bias[dofs].copy()
+
+
+def check_physics(scene, cands, operation_forces, op_point, wrenches, torques, idx,
+                  tol_force=1e-3, tol_torque=1e-3):
+    """Static equilibrium and joint torques, written out independently of the builder.
+
+    Args:
+      operation_forces: (P, 3) object-frame forces (zero rows for the apex).
+      wrenches: (n, P, 6k) grip-frame wrenches from a solver; torques (n, P, N) or None.
+      idx: candidate indices to check.
+    """
+    obj = scene.obj
+    g = scene.gravity_vector if scene.gravity else np.zeros(3)
+    x_op = obj.pos + obj.rot @ op_point
+    com = obj.pos + obj.rot @ obj.com
+    for j in idx:
+        statics = [_mujoco_statics(a, np.asarray(cands.q[i][j], np.float64))
+                   for i, a in enumerate(scene.arms)]
+        for p, f_obj in enumerate(operation_forces):
+            w = np.asarray(wrenches[j, p], np.float64)
+            f_op = obj.rot @ f_obj
+            force = f_op + obj.mass * g
+            # Moments about the world origin (not the reference point): independent of G.
+            moment = np.cross(x_op, f_op) + np.cross(com, obj.mass * g)
+            tau = []
+            for i in range(scene.k):
+                R = np.asarray(cands.grip_rot[j, i], np.float64)
+                pi = np.asarray(cands.grip_pos[j, i], np.float64)
+                F, T = R @ w[6 * i:6 * i + 3], R @ w[6 * i + 3:6 * i + 6]
+                force = force + F
+                moment = moment + np.cross(pi, F) + T
+                J, bias = statics[i]
+                tau.append(J.T @ np.concatenate([F, T]) + (bias if scene.gravity else 0.0))
+            scale = 1 + np.abs(f_op).sum() + obj.mass * 9.81
+            assert np.all(np.abs(force) < tol_force * scale), (j, p, force)
+            assert np.all(np.abs(moment) < tol_torque * scale), (j, p, moment)
+            if torques is not None:
+                tau = np.concatenate(tau)
+                np.testing.assert_allclose(np.asarray(torques[j, p]), tau, atol=2e-3 * scale)

@@ -10,8 +10,7 @@ from jaxstab import ForcefulOperation
 from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.scenes import dual_arm_board
 
-from _refs import _scipy_margin
-from test_scene import check_physics
+from _refs import _scipy_margin, check_physics
 
 # The solver against HiGHS in float64 on the same (float32-built) LPs, for answers with status
 # CONVERGED: what that status promises in float32, 10 * tol * (1 + |m|) with tol = 1e-5

@@ -3,7 +3,7 @@
     python tools/ab_answers.py save OUT.npz         # run with the tree to record on PYTHONPATH
     python tools/ab_answers.py compare A.npz B.npz  # exit status 1 unless bit-identical
 
-Only the public API is used (and the problem generator of tests/test_contact.py), so the
+Only the public API is used (and the contact problem generator of ``jaxstab.testing``), so the
 same script runs on the tree before and after a change of the package layout. Paths covered,
 on fixed seeds: the grasp LP with the JAX interior point (one chunk, and many small chunks,
 which packs the slow tail across chunks) and the native kernel, float32 and float64, margins,
@@ -34,8 +34,10 @@ def _record() -> dict:
     if os.environ.get("AB_CACHE"):
         jax.config.update("jax_compilation_cache_dir", os.environ["AB_CACHE"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-    from test_contact import random_problems  # the contact tests' generator
+    random_problems = getattr(jaxstab.testing, "random_contact_problems", None)
+    if random_problems is None:   # a tree from before the generator moved out of the tests
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+        from test_contact import random_problems
 
     out: dict = {}
 

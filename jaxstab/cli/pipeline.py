@@ -12,6 +12,7 @@ from typing import Optional
 
 import numpy as np
 
+from jaxstab.defaults import CLI_SCREEN_CHUNK
 from jaxstab.cli.progress import Progress, UsageError
 
 NEAR_MISS = 0.25          # demo: candidates with -NEAR_MISS <= margin < 0 are near misses
@@ -23,7 +24,7 @@ MAX_REFINE = 64           # demo: at most this many near misses are refined
 REFINE_STEPS = 60         # demo: optimizer steps of the refinement
 
 
-SCREEN_CHUNK = 512        # candidates per screening call: progress per chunk, one compilation
+SCREEN_CHUNK = CLI_SCREEN_CHUNK   # candidates per screening call (jaxstab.defaults)
 
 
 def _count(option: str, value: int, lo: int = 1) -> int:

@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from jaxstab.defaults import KINEMATICS_CHUNK
 from jaxstab.kinematics.chain import (
   unrolled_chain,
   _quat2mat,
@@ -64,10 +65,9 @@ Pose = Tuple[Any, Any]
 _BACKENDS = ("jax", "mjx")
 
 
-# Batches larger than this are evaluated chunk by chunk (lax.map over padded chunks): the
-# chain's few hundred intermediates of a 1024-row chunk stay in cache. Measured on the 2-core
-# CPU: ~2.3x faster than one pass over 131k rows; 512-1024 are best, 256 and 4096+ slower.
-_CHUNK = 1024
+# Batches larger than this are evaluated chunk by chunk (its home and measurement:
+# jaxstab.defaults).
+_CHUNK = KINEMATICS_CHUNK
 
 
 class Robot(ValueEquality):

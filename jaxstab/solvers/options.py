@@ -8,6 +8,8 @@ from typing import Optional
 import jax
 import numpy as np
 
+from jaxstab.defaults import LP_CHUNK
+
 from jaxstab.solvers.lp import native as _native
 
 
@@ -99,12 +101,8 @@ class SolverOptions:
             raise ValueError(f"threads: expected None or an integer >= 1, got {self.threads!r}")
 
 
-# 512: with both cores busy (one host thread each), 7.3 us/LP against 7.9 at 1024 and 10.9 at
-# 2048; on one thread 512 and 1024 are equal, 256 is 8% slower (benchmarks/RESULTS.md).
-CPU_CHUNK = 512
-
-
-ACCELERATOR_CHUNK = 131072
+# The grasp LP's default chunk sizes (their home and measurement: jaxstab.defaults).
+CPU_CHUNK, ACCELERATOR_CHUNK = LP_CHUNK
 
 
 def chunk_size_of(opts: SolverOptions, cpu: int = CPU_CHUNK,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,39 @@ from jaxstab.solvers.lp.setup import (
     _z_norm_bound,
 )
 from jaxstab.solvers.options import SolverOptions
+
+
+Array = jax.Array
+
+
+class State(NamedTuple):
+    """The interior point's state for a batch of ``B`` problems (batch-last): ``d`` null-space
+    coordinates, ``p`` limit rows.
+
+    Attributes:
+      z: ``d`` arrays ``(B,)``: the null-space coordinates of the wrenches.
+      s: ``(B,)``: the margin variable.
+      su, sl: ``(p, B)``: the slacks of the upper and lower limit rows; sc: ``(B,)``: of ``s <= 1``.
+      lu, ll: ``(p, B)``: their multipliers; lc: ``(B,)``: the cap's.
+      done: ``(B,)`` bool: stopped (converged or non-finite); bad: ``(B,)`` bool: a non-finite
+        step was refused; iters: ``(B,)`` int32: iterations taken.
+    """
+
+    z: list
+    s: Array
+    su: Array
+    sl: Array
+    sc: Array
+    lu: Array
+    ll: Array
+    lc: Array
+    done: Array
+    bad: Array
+    iters: Array
+
+
+# The fields of a State that an iteration moves (the rest is its bookkeeping).
+ITERATE = ("z", "s", "su", "sl", "sc", "lu", "ll", "lc")
 
 
 def _ipm(setup, opts: SolverOptions, tol):
@@ -62,7 +96,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
 
     s0 = jnp.minimum(jnp.minimum(jnp.min(hu, axis=0), jnp.min(hl, axis=0)), 1.0) - 0.3
     lam0 = jnp.full((nb,), 1.0 / n_rows, dtype)
-    state0 = dict(
+    state0 = State(
         z=[jnp.zeros((nb,), dtype) for _ in range(d)], s=s0,
         su=hu - s0[None], sl=hl - s0[None], sc=1.0 - s0,
         lu=jnp.broadcast_to(lam0, (p, nb)), ll=jnp.broadcast_to(lam0, (p, nb)), lc=lam0,
@@ -72,7 +106,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     max_it = opts.max_iterations
 
     def gap(st):
-        return jnp.sum(st["su"] * st["lu"] + st["sl"] * st["ll"], axis=0) + st["sc"] * st["lc"]
+        return jnp.sum(st.su * st.lu + st.sl * st.ll, axis=0) + st.sc * st.lc
 
     n_box = setup.n_box
     zmax = setup.zmax
@@ -92,20 +126,20 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         ``|r_d| |x*|`` (``|z*|`` bounded by :func:`_z_norm_bound`) bounds the distance of ``s``
         to the optimum.
         """
-        *rdz, rds = _dual_residual(bcol, st["lu"], st["ll"], st["lc"])
+        *rdz, rds = _dual_residual(bcol, st.lu, st.ll, st.lc)
         rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
-        return (rz * _z_norm_bound(hu, hl, zmax, n_box, st["s"])
-                + jnp.abs(rds) * (1.0 + jnp.abs(st["s"])))
+        return (rz * _z_norm_bound(hu, hl, zmax, n_box, st.s)
+                + jnp.abs(rds) * (1.0 + jnp.abs(st.s)))
 
     def small_gap(st):
-        return gap(st) <= tol * (1.0 + jnp.abs(st["s"]))
+        return gap(st) <= tol * (1.0 + jnp.abs(st.s))
 
     def max_step(x, dx):
         ratio = jnp.where(dx < 0, -x / jnp.where(dx < 0, dx, -1.0), jnp.inf)
         return jnp.minimum(1.0, jnp.min(ratio, axis=0))
 
     def step(bcol, hu, hl, st):
-        su, sl, sc, lu, ll, lc = st["su"], st["sl"], st["sc"], st["lu"], st["ll"], st["lc"]
+        su, sl, sc, lu, ll, lc = st.su, st.sl, st.sc, st.lu, st.ll, st.lc
         # The loop runs only while some problem is running, so `live` is true here; it lets
         # the per-problem step quantities be computed once (see _linalg.computed_once).
         live = jnp.any(running(st))
@@ -114,10 +148,10 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         # long step along a badly conditioned direction leaves the slacks out of step with
         # z. Feeding them back makes each step remove a fraction ``ap`` of the drift instead
         # of letting it accumulate (without it, z could end far from the slacks' point).
-        bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(su)
-        rpu = hu - bz - st["s"][None] - su
-        rpl = hl + bz - st["s"][None] - sl
-        rpc = 1.0 - st["s"] - sc
+        bz = _bz(bcol, st.z) if d else jnp.zeros_like(su)
+        rpu = hu - bz - st.s[None] - su
+        rpl = hl + bz - st.s[None] - sl
+        rpc = 1.0 - st.s - sc
         mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
         L = barrier(_linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(dtype).tiny))
         if dual_feedback:
@@ -159,49 +193,48 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
             target - sc * lc - dsc * dlc)
         ap, ad = steps(dsu2, dsl2, dsc2, dlu2, dll2, dlc2)
         ap, ad = once(live, barrier((0.99 * ap, 0.99 * ad)), (jnp.zeros_like(ap), jnp.zeros_like(ad)))
-        new = dict(
-            z=[zi + ap * dzi for zi, dzi in zip(st["z"], dz)], s=st["s"] + ap * ds,
+        new = st._replace(
+            z=[zi + ap * dzi for zi, dzi in zip(st.z, dz)], s=st.s + ap * ds,
             su=su + ap[None] * dsu2, sl=sl + ap[None] * dsl2, sc=sc + ap * dsc2,
             lu=lu + ad[None] * dlu2, ll=ll + ad[None] * dll2, lc=lc + ad * dlc2,
         )
-        finite = jnp.isfinite(new["s"]) & jnp.isfinite(gap(new))
-        for zi in new["z"]:
+        finite = jnp.isfinite(new.s) & jnp.isfinite(gap(new))
+        for zi in new.z:
             finite &= jnp.isfinite(zi)
-        stopped = st["done"] | (st["iters"] >= max_it)
+        stopped = st.done | (st.iters >= max_it)
         keep = once(live, stopped | ~finite, jnp.ones_like(stopped))
-        out = jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
-                                     {k: st[k] for k in new}, new)
-        out["bad"] = st["bad"] | (~stopped & ~finite)
-        out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+        out = st._replace(**{k: jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
+                                                       getattr(st, k), getattr(new, k))
+                             for k in ITERATE})
+        out = out._replace(bad=st.bad | (~stopped & ~finite),
+                           iters=st.iters + (~keep).astype(jnp.int32))
         # Stop once the complementarity is within the tolerance: whether the dual residual
         # lets that bound the error is decided at the end (dual_slop), and if not, the
         # polish certifies the point with corrected multipliers (or at a vertex).
-        out["done"] = st["done"] | ~finite | small_gap(out)
+        out = out._replace(done=st.done | ~finite | small_gap(out))
         return out
 
     def running(st):
-        return ~st["done"] & (st["iters"] < max_it)
+        return ~st.done & (st.iters < max_it)
 
-    state0["done"] = small_gap(state0)
+    state0 = state0._replace(done=small_gap(state0))
 
     def finish(st):
         # The margin of the final point itself: min(1, smallest normalized slack of
         # w = wp + N z), a value the LP attains exactly, so never above the optimum (up to
         # round-off). The certificate is checked again with the slacks recomputed from z (the
         # carried slacks can drift in float32 on ill-conditioned problems).
-        st = dict(st)
-        bz = _bz(bcol, st["z"]) if d else jnp.zeros_like(hu)
+        bz = _bz(bcol, st.z) if d else jnp.zeros_like(hu)
         s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
-        s_ipm = st["s"]
-        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm[None]) * st["lu"]
-                            + jnp.abs(hl + bz - s_ipm[None]) * st["ll"], axis=0)
-                    + jnp.abs(1.0 - s_ipm) * st["lc"])
+        s_ipm = st.s
+        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm[None]) * st.lu
+                            + jnp.abs(hl + bz - s_ipm[None]) * st.ll, axis=0)
+                    + jnp.abs(1.0 - s_ipm) * st.lc)
         scale = 1.0 + jnp.abs(s_primal)
         slop = dual_slop(st)
         conv = small_gap(st) & (gap(st) + slop <= tol * (1.0 + jnp.abs(s_ipm)))
         honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
-        st["s"] = s_primal
-        return st, conv & honest & ~st["bad"]
+        return st._replace(s=s_primal), conv & honest & ~st.bad
 
     return state0, lambda data: functools.partial(step, *data), running, finish
 

@@ -4,6 +4,7 @@ vertex, and the Lagrangian whose derivative is the margin's."""
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +20,18 @@ from jaxstab.solvers.lp.setup import (
     _row_scales,
     _z_norm_bound,
 )
+
+
+
+class VertexGuess(NamedTuple):
+    """Where :func:`_vertex` starts (batch-last): the point ``z`` (``d`` arrays ``(B,)``), its
+    margin ``s`` and the multipliers ``lu, ll (p, B)``, ``lc (B,)`` that pick the active rows."""
+
+    z: list
+    s: jax.Array
+    lu: jax.Array
+    ll: jax.Array
+    lc: jax.Array
 
 
 def _polish(setup, st, tol, conv):
@@ -43,7 +56,8 @@ def _polish(setup, st, tol, conv):
     cert, dual_bound, corrected = _dual_certificate(setup, st, s_best, tol)
     z, certified, by_bound = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
     keep = cert | by_bound   # the corrected multipliers gave these problems' certificate
-    multipliers = tuple(jnp.where(keep, new, st[k]) for new, k in zip(corrected, ("lu", "ll", "lc")))
+    multipliers = tuple(jnp.where(keep, new, getattr(st, k))
+                        for new, k in zip(corrected, ("lu", "ll", "lc")))
     return z, certified, multipliers
 
 
@@ -73,15 +87,15 @@ def _project_to_face(setup, st):
     bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     dtype = hu.dtype
-    z0, s0 = st["z"], st["s"]   # _ipm's finish returns the margin of its own z
+    z0, s0 = st.z, st.s   # _ipm's finish returns the margin of its own z
     if not d:
         return z0, s0
     bz0 = _bz(bcol, z0)
     gu, gl, gc = hu - bz0 - s0[None], hl + bz0 - s0[None], 1.0 - s0    # the rows' slacks at the point
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
-    mu = jnp.where(st["lu"] > gu, one, zero)
-    ml = jnp.where(st["ll"] > gl, one, zero)
-    mc = jnp.where(st["lc"] > gc, one, zero)
+    mu = jnp.where(st.lu > gu, one, zero)
+    ml = jnp.where(st.ll > gl, one, zero)
+    mc = jnp.where(st.lc > gc, one, zero)
     mat, diag_max = _normal_matrix(bcol, mu, ml, mc)
     reg = 1e-6 * diag_max + jnp.finfo(dtype).tiny
     for a in range(d + 1):
@@ -114,7 +128,7 @@ def _dual_certificate(setup, st, s_best, tol):
     bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     dtype = hu.dtype
-    lu, ll, lc = st["lu"], st["ll"], st["lc"]
+    lu, ll, lc = st.lu, st.ll, st.lc
     for _ in range(2):
         mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
         u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
@@ -166,8 +180,8 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         put = lambda x, new: x.at[slots].set(new, unique_indices=True)
         sub = IterationData(bcol=[take(c) for c in bcol], hu=take(setup.hu), hl=take(setup.hl),
                             zmax=take(setup.zmax), n_box=setup.n_box)
-        sub_st = dict(z=[take(x) for x in z], s=take(s_best), lu=take(st["lu"]),
-                      ll=take(st["ll"]), lc=take(st["lc"]))
+        sub_st = VertexGuess(z=[take(x) for x in z], s=take(s_best), lu=take(st.lu),
+                             ll=take(st.ll), lc=take(st.lc))
         zv, sv, ok, better = _vertex(sub, sub_st, tol)
         mine = take(todo)
         use = mine & (ok | better)
@@ -190,7 +204,7 @@ def _vertex(setup, st, tol):
     feasible (its ``s`` equals its smallest normalized slack, to round-off) and its
     multipliers are non-negative: then it satisfies the KKT conditions and is optimal,
     whatever the accuracy the interior point reached. Returns ``(z_v, s_v, ok, better)``:
-    the vertex, its margin, the check, and whether its margin beats ``st["s"]`` by more than
+    the vertex, its margin, the check, and whether its margin beats ``st.s`` by more than
     its own round-off (both are exact primal points).
     """
     bcol, hu, hl = setup.bcol, setup.hu, setup.hl
@@ -203,7 +217,7 @@ def _vertex(setup, st, tol):
     cols = [jnp.concatenate([c, -c, jnp.zeros((1, nb), dtype)], axis=0) for c in bcol]
     cols.append(jnp.ones((2 * p + 1, nb), dtype))
     rhs = jnp.concatenate([hu, hl, ones], axis=0)  # (2p+1, B)
-    lam = jnp.concatenate([st["lu"], st["ll"], st["lc"][None]], axis=0)
+    lam = jnp.concatenate([st.lu, st.ll, st.lc[None]], axis=0)
     _, idx = jax.lax.top_k(lam.T, d + 1)  # (B, d+1): the rows of the largest multipliers
     idx = idx.T  # (d+1, B)
     pick = lambda x: jnp.take_along_axis(x, idx, axis=0)  # (2p+1, B) -> (d+1, B)
@@ -217,7 +231,7 @@ def _vertex(setup, st, tol):
     lam_act = _linalg.gauss_solve(act_t, c)
     zv = x[:d]
     s_v = _slack_margin(setup, zv)
-    s_ipm = st["s"]
+    s_ipm = st.s
     scale = 1.0 + jnp.abs(s_v)
 
     def max_abs(vals):

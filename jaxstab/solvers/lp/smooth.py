@@ -88,7 +88,7 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     hi = jnp.concatenate([thi, whi], axis=0)
     setup = _setup(G, JT, lo, hi, wext, toff)
     st, conv = _ipm(setup, opts, tol)
-    z, value, pu, pl = _smooth_newton(setup, st["z"], temperature, opts, tol)
+    z, value, pu, pl = _smooth_newton(setup, st.z, temperature, opts, tol)
     torques, w = _limit_values(setup, _bz(setup.bcol, z))
     y = _multipliers(setup, G, JT, pu, pl)
     infeasible = setup.inconsistent & ~invalid
@@ -100,5 +100,5 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     pu = jnp.where(unusable, 0.0, pu)
     pl = jnp.where(unusable, 0.0, pl)
     y = jnp.where(unusable, 0.0, y)
-    return value, w, torques, status, st["iters"], pu, pl, y
+    return value, w, torques, status, st.iters, pu, pl, y
 

@@ -174,24 +174,23 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     multipliers of the JVP rule."""
     invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
     z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
-    st["lu"], st["ll"], st["lc"] = lu, ll, lc
-    st["s"] = _slack_margin(setup, z)
+    st = st._replace(lu=lu, ll=ll, lc=lc, s=_slack_margin(setup, z))
     torques, w = _limit_values(setup, _bz(setup.bcol, z) if z else None)
-    y = _multipliers(setup, G, JT, st["lu"], st["ll"])
+    y = _multipliers(setup, G, JT, st.lu, st.ll)
     floor = jnp.finfo(w.dtype).min
     infeasible = setup.inconsistent & ~invalid
     status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
-    status = jnp.where(st["bad"] & ~conv, Status.NUMERICAL_ERROR, status)
+    status = jnp.where(st.bad & ~conv, Status.NUMERICAL_ERROR, status)
     status = jnp.where(setup.rank_deficient, Status.RANK_DEFICIENT, status)
     status = jnp.where(infeasible, Status.INFEASIBLE, status)
     status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
     unusable = invalid | infeasible
-    margin = jnp.where(unusable, floor, st["s"])
-    zero_p = jnp.zeros_like(st["lu"])
-    pu = jnp.where(unusable, zero_p, st["lu"])
-    pl = jnp.where(unusable, zero_p, st["ll"])
+    margin = jnp.where(unusable, floor, st.s)
+    zero_p = jnp.zeros_like(st.lu)
+    pu = jnp.where(unusable, zero_p, st.lu)
+    pl = jnp.where(unusable, zero_p, st.ll)
     y = jnp.where(unusable, 0.0, y)
-    return margin, w, torques, status, st["iters"], pu, pl, y
+    return margin, w, torques, status, st.iters, pu, pl, y
 
 
 def _to_batch_last(arrays):
@@ -213,7 +212,7 @@ def _kernel(opts: SolverOptions, tol) -> Kernel:
         return make_step((data.bcol, data.hu, data.hl))
 
     def running(st):
-        return ~st["done"] & (st["iters"] < max_it)
+        return ~st.done & (st.iters < max_it)
 
     def finish(inputs, setup, st):
         return _ipm_parts(setup, opts, tol)[3](st)

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab.defaults import CONTACT_CHUNK
 from jaxstab.problems.contact import Array, ContactProblem, flat_arrays
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
@@ -232,14 +233,8 @@ def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arr
     return _solve_flat((cone, sides, max_it, compact, tol, chunk, shard, gather), arrays)[:5]
 
 
-# On a CPU the contact solver is fastest in small chunks (its per-problem normal matrix is
-# large, and a chunk's working set must stay in the core's L2): 10,000 problems of
-# benchmarks/contacts.py, both cores, best of 6 alternating calls, exact / pyramid cone:
-# 32: 25.9 / 27.2, 40: 24.8 / 22.6, 48: 21.3 / 20.9, 512: 32.1 / 33.4 us per problem.
-CPU_CHUNK = 48
-
-
-ACCELERATOR_CHUNK = 65536
+# The contact solver's default chunk sizes (their home and measurement: jaxstab.defaults).
+CPU_CHUNK, ACCELERATOR_CHUNK = CONTACT_CHUNK
 
 
 def _phi(s):
