@@ -59,11 +59,15 @@ test-sanitize: $(VENV)/.test
 		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py \
 		-k "not contact and not determinism and not rigid_motion"
 
-# ruff (lint only: pycodestyle, pyflakes, bugbear; no formatting) over the repository and mypy
-# over the package, both configured in pyproject.toml.
+# ruff (pycodestyle, pyflakes, bugbear; and the formatting: `ruff format` makes it) over the
+# repository and mypy over the package, all configured in pyproject.toml; then the package's
+# layering (tools/check_layout.py: module sizes, layers, import cycles, private names across
+# layers).
 lint: $(VENV)/.lint
 	$(VENV)/bin/ruff check
+	$(VENV)/bin/ruff format --check
 	$(PY) -m mypy
+	$(PY) tools/check_layout.py
 
 bench: $(VENV)/.bench
 	$(PY) -m jaxstab bench

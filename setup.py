@@ -27,19 +27,41 @@ class BuildNative(build_ext):
 
 
 SOURCES = ["csrc/margin_lp.cc", "csrc/ffi.cc"]
-FLAGS = ["-std=c++17", "-O3", "-Wall", "-Wextra", "-fno-math-errno",
-         # reassociation lets the compiler vectorize the dot products; no -ffinite-math-only:
-         # the kernel tests its data with isfinite
-         "-fno-trapping-math", "-fassociative-math", "-fno-signed-zeros"]
+FLAGS = [
+    "-std=c++17",
+    "-O3",
+    "-Wall",
+    "-Wextra",
+    "-fno-math-errno",
+    # reassociation lets the compiler vectorize the dot products; no -ffinite-math-only:
+    # the kernel tests its data with isfinite
+    "-fno-trapping-math",
+    "-fassociative-math",
+    "-fno-signed-zeros",
+]
 
 # Two builds of the same sources: a portable one (any x86-64, or another architecture) and,
 # on x86-64, one for AVX2 + FMA that jaxstab/_native.py loads where the CPU has both.
-native = [Extension("jaxstab._native_lib", sources=SOURCES, depends=["csrc/margin_lp.h"],
-                    language="c++", extra_compile_args=FLAGS, extra_link_args=["-pthread"])]
+native = [
+    Extension(
+        "jaxstab._native_lib",
+        sources=SOURCES,
+        depends=["csrc/margin_lp.h"],
+        language="c++",
+        extra_compile_args=FLAGS,
+        extra_link_args=["-pthread"],
+    )
+]
 if platform.machine().lower() in ("x86_64", "amd64"):
-    native.append(Extension("jaxstab._native_lib_avx2", sources=SOURCES,
-                            depends=["csrc/margin_lp.h"], language="c++",
-                            extra_compile_args=FLAGS + ["-mavx2", "-mfma"],
-                            extra_link_args=["-pthread"]))
+    native.append(
+        Extension(
+            "jaxstab._native_lib_avx2",
+            sources=SOURCES,
+            depends=["csrc/margin_lp.h"],
+            language="c++",
+            extra_compile_args=FLAGS + ["-mavx2", "-mfma"],
+            extra_link_args=["-pthread"],
+        )
+    )
 
 setup(ext_modules=native, cmdclass={"build_ext": BuildNative})

@@ -64,6 +64,7 @@ VERSION_DISTS = ("jax", "jaxlib", "numpy", "mujoco", "highspy", "daqp")
 # ---------------------------------------------------------------------------------------------
 # Machine and versions.
 
+
 def version(dist: str) -> Optional[str]:
     """The installed version of distribution ``dist``, or None when it is not installed."""
     try:
@@ -91,25 +92,32 @@ def load_per_core() -> float:
 def machine_info(extra_dists: Sequence[str] = ()) -> dict:
     """CPU, core count, versions, the JAX devices and compilation-cache setting."""
     info = dict(
-        cpu=cpu_model(), cpu_count=os.cpu_count(),
-        usable_cores=(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                      else os.cpu_count()),
-        platform=platform.platform(), machine=platform.machine(),
-        versions=dict(python=platform.python_version(),
-                      **{d: version(d) for d in tuple(VERSION_DISTS) + tuple(extra_dists)}))
+        cpu=cpu_model(),
+        cpu_count=os.cpu_count(),
+        usable_cores=(
+            len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        ),
+        platform=platform.platform(),
+        machine=platform.machine(),
+        versions=dict(
+            python=platform.python_version(),
+            **{d: version(d) for d in tuple(VERSION_DISTS) + tuple(extra_dists)},
+        ),
+    )
     if "jax" in sys.modules:
         import jax
+
         info["jax_devices"] = [str(d) for d in jax.devices()]
         info["jax_default_backend"] = jax.default_backend()
         # whether JAX's persistent compilation cache is on (then a first call may load a
         # compiled program instead of compiling); the path itself is not recorded
-        info["jax_compilation_cache"] = bool(getattr(jax.config, "jax_compilation_cache_dir",
-                                                     None))
+        info["jax_compilation_cache"] = bool(getattr(jax.config, "jax_compilation_cache_dir", None))
     return info
 
 
 # ---------------------------------------------------------------------------------------------
 # Statistics.
+
 
 def stats(xs) -> dict:
     """Median, min, max, quartiles and IQR of a list of numbers (NaN-free)."""
@@ -117,8 +125,16 @@ def stats(xs) -> dict:
     if a.size == 0:
         return dict(n=0)
     q1, med, q3 = np.percentile(a, [25, 50, 75])
-    return dict(n=int(a.size), median=float(med), min=float(a.min()), max=float(a.max()),
-                q1=float(q1), q3=float(q3), iqr=float(q3 - q1), mean=float(a.mean()))
+    return dict(
+        n=int(a.size),
+        median=float(med),
+        min=float(a.min()),
+        max=float(a.max()),
+        q1=float(q1),
+        q3=float(q3),
+        iqr=float(q3 - q1),
+        mean=float(a.mean()),
+    )
 
 
 def error_stats(values, reference, *, tol: float = 1e-6) -> dict:
@@ -132,16 +148,22 @@ def error_stats(values, reference, *, tol: float = 1e-6) -> dict:
     with np.errstate(invalid="ignore"):
         err = np.abs(v - r)
     err = np.where(np.isfinite(err), err, np.where(v == r, 0.0, np.inf))
-    return dict(n=int(v.size), median_abs_err=float(np.median(err)),
-                p99_abs_err=float(np.quantile(err, 0.99)), max_abs_err=float(np.max(err)),
-                tol=tol, beyond_tol=int(np.sum(err > tol)),
-                beyond_tol_fraction=float(np.mean(err > tol)),
-                sign_disagree=int(np.sum((v >= 0) != (r >= 0))),
-                sign_disagree_fraction=float(np.mean((v >= 0) != (r >= 0))))
+    return dict(
+        n=int(v.size),
+        median_abs_err=float(np.median(err)),
+        p99_abs_err=float(np.quantile(err, 0.99)),
+        max_abs_err=float(np.max(err)),
+        tol=tol,
+        beyond_tol=int(np.sum(err > tol)),
+        beyond_tol_fraction=float(np.mean(err > tol)),
+        sign_disagree=int(np.sum((v >= 0) != (r >= 0))),
+        sign_disagree_fraction=float(np.mean((v >= 0) != (r >= 0))),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Entries.
+
 
 @dataclasses.dataclass
 class Timed:
@@ -156,12 +178,12 @@ class Timed:
 class Entry:
     name: str
     fn: Callable[[], Any]
-    n: int                      # items (LPs, candidates, configurations) one call handles
-    kind: str                   # "jaxstab" or "peer"
-    cores: str                  # how many cores it uses, for the table: "2 threads", "pool 2", ...
+    n: int  # items (LPs, candidates, configurations) one call handles
+    kind: str  # "jaxstab" or "peer"
+    cores: str  # how many cores it uses, for the table: "2 threads", "pool 2", ...
     x64: Optional[bool] = None  # jax_enable_x64 during its calls (None: leave as is)
     note: str = ""
-    one_core: bool = False      # a one-core time (compared with the one-core jaxstab entry)
+    one_core: bool = False  # a one-core time (compared with the one-core jaxstab entry)
     reference: Optional[str] = None  # the jaxstab entry its table row is compared with
     first_call_s: Optional[float] = None
     first_phases: Optional[dict] = None
@@ -176,6 +198,7 @@ def _block(out):
     """Waits for every JAX array in ``out`` (a pytree, or a :class:`Timed`'s output)."""
     if "jax" in sys.modules:
         import jax
+
         target = out.output if isinstance(out, Timed) else out
         for leaf in jax.tree_util.tree_leaves(target):
             if hasattr(leaf, "block_until_ready"):
@@ -189,6 +212,7 @@ def _x64(flag):
         yield
         return
     import jax
+
     old = bool(jax.config.jax_enable_x64)
     jax.config.update("jax_enable_x64", bool(flag))
     try:
@@ -199,6 +223,7 @@ def _x64(flag):
 
 # ---------------------------------------------------------------------------------------------
 # Process pool for single-threaded loop peers.
+
 
 def contiguous_slices(n: int, parts: int) -> list:
     """``parts`` contiguous slices covering ``range(n)``, sizes differing by at most one."""
@@ -226,7 +251,7 @@ def _worker(conn, factory, part):
         t0 = time.perf_counter()
         obj = factory(part)
         conn.send(("ready", time.perf_counter() - t0, None))
-    except BaseException:                     # report, do not hang the parent
+    except BaseException:  # report, do not hang the parent
         conn.send(("error", 0.0, traceback.format_exc()))
         return
     while True:
@@ -296,11 +321,18 @@ class ProcessPool:
 # ---------------------------------------------------------------------------------------------
 # The harness.
 
+
 class Bench:
     """Interleaved-round timing of jaxstab entries and peers; see the module docstring."""
 
-    def __init__(self, title: str, *, unit: str, rounds: int = DEFAULT_ROUNDS,
-                 extra_dists: Sequence[str] = ()):
+    def __init__(
+        self,
+        title: str,
+        *,
+        unit: str,
+        rounds: int = DEFAULT_ROUNDS,
+        extra_dists: Sequence[str] = (),
+    ):
         if rounds < 1:
             raise ValueError(f"rounds: expected >= 1, got {rounds}")
         self.title, self.unit, self.rounds = title, unit, int(rounds)
@@ -312,31 +344,70 @@ class Bench:
         self.started = time.time()
         per_core = self.load_start[0] / (os.cpu_count() or 1)
         if per_core > LOAD_WARN_PER_CORE:
-            print(f"WARNING: machine load {self.load_start[0]:.2f} on {os.cpu_count()} cores "
-                  f"({per_core:.2f} per core > {LOAD_WARN_PER_CORE}) at start: timings will be "
-                  f"noisy; rerun on an idle machine for figures to report", file=sys.stderr,
-                  flush=True)
+            print(
+                f"WARNING: machine load {self.load_start[0]:.2f} on {os.cpu_count()} cores "
+                f"({per_core:.2f} per core > {LOAD_WARN_PER_CORE}) at start: timings will be "
+                f"noisy; rerun on an idle machine for figures to report",
+                file=sys.stderr,
+                flush=True,
+            )
         if rounds < DEFAULT_ROUNDS:
-            print(f"note: {rounds} rounds (< {DEFAULT_ROUNDS}): not enough for figures to report",
-                  file=sys.stderr, flush=True)
+            print(
+                f"note: {rounds} rounds (< {DEFAULT_ROUNDS}): not enough for figures to report",
+                file=sys.stderr,
+                flush=True,
+            )
 
     # -- entries ---------------------------------------------------------------------------
-    def add(self, name: str, fn: Callable[[], Any], *, n: int, kind: str, cores: str,
-            x64: Optional[bool] = None, note: str = "", one_core: bool = False,
-            reference: Optional[str] = None, **info) -> Entry:
+    def add(
+        self,
+        name: str,
+        fn: Callable[[], Any],
+        *,
+        n: int,
+        kind: str,
+        cores: str,
+        x64: Optional[bool] = None,
+        note: str = "",
+        one_core: bool = False,
+        reference: Optional[str] = None,
+        **info,
+    ) -> Entry:
         if kind not in ("jaxstab", "peer"):
             raise ValueError(f"kind: expected 'jaxstab' or 'peer', got {kind!r}")
         if any(e.name == name for e in self.entries):
             raise ValueError(f"name: {name!r} added twice")
-        e = Entry(name=name, fn=fn, n=int(n), kind=kind, cores=cores, x64=x64, note=note,
-                  one_core=one_core, reference=reference, info=dict(info))
+        e = Entry(
+            name=name,
+            fn=fn,
+            n=int(n),
+            kind=kind,
+            cores=cores,
+            x64=x64,
+            note=note,
+            one_core=one_core,
+            reference=reference,
+            info=dict(info),
+        )
         self.entries.append(e)
         return e
 
-    def add_loop_peer(self, name: str, cls, data, *, n: int, take=take_rows,
-                      combine=concat_outputs, processes: Optional[int] = None, note: str = "",
-                      one_core: bool = True, reference: Optional[str] = None,
-                      one_core_reference: Optional[str] = None, **info):
+    def add_loop_peer(
+        self,
+        name: str,
+        cls,
+        data,
+        *,
+        n: int,
+        take=take_rows,
+        combine=concat_outputs,
+        processes: Optional[int] = None,
+        note: str = "",
+        one_core: bool = True,
+        reference: Optional[str] = None,
+        one_core_reference: Optional[str] = None,
+        **info,
+    ):
         """A single-threaded loop peer, twice: ``name`` over a pool of ``processes``
         (default ``os.cpu_count()``) worker processes and ``name_1core`` on one core here.
 
@@ -355,11 +426,23 @@ class Bench:
         def pooled():
             wb, _, _ = pool.call("build")
             ws, per_worker, outs = pool.call("solve")
-            return Timed(combine(outs), dict(build=wb, solve=ws, solve_slowest_worker=max(per_worker)))
+            return Timed(
+                combine(outs), dict(build=wb, solve=ws, solve_slowest_worker=max(per_worker))
+            )
 
-        self.add(name, pooled, n=n, kind="peer", cores=f"pool {len(slices)} procs", note=note,
-                 reference=reference, pool_start_s=pool.start_s, pool_init_s=pool.init_s,
-                 part_sizes=[s.stop - s.start for s in slices], **info)
+        self.add(
+            name,
+            pooled,
+            n=n,
+            kind="peer",
+            cores=f"pool {len(slices)} procs",
+            note=note,
+            reference=reference,
+            pool_start_s=pool.start_s,
+            pool_init_s=pool.init_s,
+            part_sizes=[s.stop - s.start for s in slices],
+            **info,
+        )
         if one_core:
             t0 = time.perf_counter()
             obj = cls(data)
@@ -373,8 +456,18 @@ class Bench:
                 t2 = time.perf_counter()
                 return Timed(out, dict(build=t1 - t0, solve=t2 - t1))
 
-            self.add(name + "_1core", single, n=n, kind="peer", cores="1 core", note=note,
-                     one_core=True, reference=one_core_reference, init_s=init_s, **info)
+            self.add(
+                name + "_1core",
+                single,
+                n=n,
+                kind="peer",
+                cores="1 core",
+                note=note,
+                one_core=True,
+                reference=one_core_reference,
+                init_s=init_s,
+                **info,
+            )
 
     def entry(self, name: str) -> Entry:
         for e in self.entries:
@@ -406,7 +499,7 @@ class Bench:
                 print(f"  first call {e.name}: {dt:.3f} s", file=sys.stderr, flush=True)
         k = len(self.entries)
         for r in range(self.rounds):
-            order = self.entries[r % k:] + self.entries[:r % k] if k else []
+            order = self.entries[r % k :] + self.entries[: r % k] if k else []
             t_round = time.perf_counter()
             for e in order:
                 dt, ph, out = self._call(e)
@@ -416,8 +509,12 @@ class Bench:
                     e.phases.setdefault(key, []).append(v)
             self.load_rounds.append(os.getloadavg())
             if progress:
-                print(f"  round {r + 1}/{self.rounds}: {time.perf_counter() - t_round:.1f} s, "
-                      f"load {self.load_rounds[-1][0]:.2f}", file=sys.stderr, flush=True)
+                print(
+                    f"  round {r + 1}/{self.rounds}: {time.perf_counter() - t_round:.1f} s, "
+                    f"load {self.load_rounds[-1][0]:.2f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
         self.close()
 
     def close(self):
@@ -435,17 +532,29 @@ class Bench:
         return [x / e.n for x in xs]
 
     def entry_summary(self, e: Entry) -> dict:
-        d = dict(name=e.name, kind=e.kind, cores=e.cores, n=e.n, unit=self.unit, note=e.note,
-                 x64=e.x64, table_reference=e.reference, first_call_s=e.first_call_s,
-                 first_call_phases_s=e.first_phases,
-                 times_s=list(e.times), phases_s={k: list(v) for k, v in e.phases.items()},
-                 refused=e.refused, **e.info)
+        d = dict(
+            name=e.name,
+            kind=e.kind,
+            cores=e.cores,
+            n=e.n,
+            unit=self.unit,
+            note=e.note,
+            x64=e.x64,
+            table_reference=e.reference,
+            first_call_s=e.first_call_s,
+            first_call_phases_s=e.first_phases,
+            times_s=list(e.times),
+            phases_s={k: list(v) for k, v in e.phases.items()},
+            refused=e.refused,
+            **e.info,
+        )
         if e.refused is None and e.times:
             s = stats(e.times)
             d["seconds"] = s
             d["us_per_item"] = stats([1e6 * t for t in self._per_item(e, e.times)])
-            d["phases_us_per_item"] = {k: stats([1e6 * t for t in self._per_item(e, v)])
-                                       for k, v in e.phases.items()}
+            d["phases_us_per_item"] = {
+                k: stats([1e6 * t for t in self._per_item(e, v)]) for k, v in e.phases.items()
+            }
             if e.first_call_s is not None:
                 # the first call minus a steady call: trace + compile for a JAX program (zero
                 # when an earlier entry already compiled the same program)
@@ -458,9 +567,14 @@ class Bench:
         if not pt or not ref.times or peer.refused or ref.refused:
             return None
         pr = [(a / peer.n) / (b / ref.n) for a, b in zip(pt, ref.times)]
-        return dict(peer=peer.name, reference=ref.name, phase=phase or "total",
-                    ratio_of_medians=float((np.median(pt) / peer.n) / (np.median(ref.times) / ref.n)),
-                    per_round=pr, per_round_stats=stats(pr))
+        return dict(
+            peer=peer.name,
+            reference=ref.name,
+            phase=phase or "total",
+            ratio_of_medians=float((np.median(pt) / peer.n) / (np.median(ref.times) / ref.n)),
+            per_round=pr,
+            per_round_stats=stats(pr),
+        )
 
     def ratios(self) -> list:
         out = []
@@ -477,38 +591,52 @@ class Bench:
 
     def summary(self) -> dict:
         return dict(
-            title=self.title, unit=self.unit, rounds=self.rounds,
-            method=("first call of every entry timed alone (compile for JAX programs), then "
-                    f"{self.rounds} interleaved rounds (every entry once per round, order rotated "
-                    "by one each round); statistics over the rounds; ratios = peer / jaxstab "
-                    "time per item, ratio of medians and the spread of per-round ratios; loop "
-                    "peers over a pool of os.cpu_count() processes and on one core; first calls run in "
-                    "the order listed, so an entry that shares a compiled program with an earlier "
-                    "one shows no compile time"),
+            title=self.title,
+            unit=self.unit,
+            rounds=self.rounds,
+            method=(
+                "first call of every entry timed alone (compile for JAX programs), then "
+                f"{self.rounds} interleaved rounds (every entry once per round, order rotated "
+                "by one each round); statistics over the rounds; ratios = peer / jaxstab "
+                "time per item, ratio of medians and the spread of per-round ratios; loop "
+                "peers over a pool of os.cpu_count() processes and on one core; first calls run in "
+                "the order listed, so an entry that shares a compiled program with an earlier "
+                "one shows no compile time"
+            ),
             order=[e.name for e in self.entries],
             machine=machine_info(self.extra_dists),
-            load_start=list(self.load_start), load_after_rounds=[list(x) for x in self.load_rounds],
-            load_end=list(os.getloadavg()), cpu_count=os.cpu_count(),
+            load_start=list(self.load_start),
+            load_after_rounds=[list(x) for x in self.load_rounds],
+            load_end=list(os.getloadavg()),
+            cpu_count=os.cpu_count(),
             load_warning=bool(self.load_start[0] / (os.cpu_count() or 1) > LOAD_WARN_PER_CORE),
-            started_unix=self.started, wall_s=time.time() - self.started,
+            started_unix=self.started,
+            wall_s=time.time() - self.started,
             entries=[self.entry_summary(e) for e in self.entries],
-            ratios=self.ratios())
+            ratios=self.ratios(),
+        )
 
     # -- output ----------------------------------------------------------------------------
-    def report(self, reference: Optional[str] = None, one_core_reference: Optional[str] = None,
-               file=None):
+    def report(
+        self, reference: Optional[str] = None, one_core_reference: Optional[str] = None, file=None
+    ):
         """Prints the table: per entry the median time per item with min-max and IQR, the
         phases, and the ratio to the entry's own reference, else ``reference`` (and
         ``one_core_reference`` for one-core entries), with the range of per-round ratios. The
         JSON has the ratios of every peer to every jaxstab entry."""
         file = file or sys.stdout
         u = self.unit
-        print(f"\n{self.title}: {self.rounds} interleaved rounds, us per {u} "
-              f"(median [min-max], IQR); load {self.load_start[0]:.2f} -> {os.getloadavg()[0]:.2f} "
-              f"on {os.cpu_count()} cores", file=file)
+        print(
+            f"\n{self.title}: {self.rounds} interleaved rounds, us per {u} "
+            f"(median [min-max], IQR); load {self.load_start[0]:.2f} -> {os.getloadavg()[0]:.2f} "
+            f"on {os.cpu_count()} cores",
+            file=file,
+        )
         w = max([22] + [len(e.name) for e in self.entries])
-        hdr = (f"{'entry':<{w}} {'cores':<20} {'n':>7} {'first s':>8} {'median':>10} "
-               f"{'[min-max]':>21} {'IQR':>8} {'build':>9} {'solve':>9}  ratio (rounds)")
+        hdr = (
+            f"{'entry':<{w}} {'cores':<20} {'n':>7} {'first s':>8} {'median':>10} "
+            f"{'[min-max]':>21} {'IQR':>8} {'build':>9} {'solve':>9}  ratio (rounds)"
+        )
         print(hdr, file=file)
         print("-" * len(hdr), file=file)
         by = {e.name: e for e in self.entries}
@@ -531,19 +659,27 @@ class Bench:
                 r = self.ratio(e, ref)
                 if r is not None:
                     ps = r["per_round_stats"]
-                    ratio_txt = (f"{r['ratio_of_medians']:.3g}x vs {ref.name} "
-                                 f"({ps['min']:.3g}-{ps['max']:.3g})")
+                    ratio_txt = (
+                        f"{r['ratio_of_medians']:.3g}x vs {ref.name} "
+                        f"({ps['min']:.3g}-{ps['max']:.3g})"
+                    )
                     rs = self.ratio(e, ref, "solve") if "solve" in e.phases else None
                     if rs is not None:
                         ratio_txt += f"; solve only {rs['ratio_of_medians']:.3g}x"
-            print(f"{e.name:<{w}} {e.cores:<20} {e.n:>7} {fmt(e.first_call_s):>8} "
-                  f"{fmt(s['median']):>10} {'[' + fmt(s['min']) + '-' + fmt(s['max']) + ']':>21} "
-                  f"{fmt(s['iqr']):>8} {fmt(ph.get('build')):>9} {fmt(ph.get('solve')):>9}  "
-                  f"{ratio_txt}", file=file)
-        print("cores: 'N threads' = jaxstab's host threads; 'pool N procs' = a single-threaded "
-              "loop over N worker processes (equal cores); '1 core' = the same loop in one "
-              "process. Ratio > 1: the peer is slower per item. 'first s' is the first call "
-              "(compile for JAX programs), never part of the median.", file=file)
+            print(
+                f"{e.name:<{w}} {e.cores:<20} {e.n:>7} {fmt(e.first_call_s):>8} "
+                f"{fmt(s['median']):>10} {'[' + fmt(s['min']) + '-' + fmt(s['max']) + ']':>21} "
+                f"{fmt(s['iqr']):>8} {fmt(ph.get('build')):>9} {fmt(ph.get('solve')):>9}  "
+                f"{ratio_txt}",
+                file=file,
+            )
+        print(
+            "cores: 'N threads' = jaxstab's host threads; 'pool N procs' = a single-threaded "
+            "loop over N worker processes (equal cores); '1 core' = the same loop in one "
+            "process. Ratio > 1: the peer is slower per item. 'first s' is the first call "
+            "(compile for JAX programs), never part of the median.",
+            file=file,
+        )
 
     def write(self, path: str, extra: Optional[dict] = None) -> dict:
         out = self.summary()
@@ -565,13 +701,24 @@ def _json_default(o):
 
 def add_common_args(ap, default_json: str):
     """``--rounds`` and ``--json`` (alias ``--out``) for every benchmark script."""
-    ap.add_argument("--rounds", type=int, default=DEFAULT_ROUNDS,
-                    help=f"interleaved timing rounds (default {DEFAULT_ROUNDS}; at least 5 for "
-                         "figures to report)")
-    ap.add_argument("--json", "--out", dest="json", default=default_json,
-                    help="where to write the JSON (default: %(default)s)")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=DEFAULT_ROUNDS,
+        help=f"interleaved timing rounds (default {DEFAULT_ROUNDS}; at least 5 for "
+        "figures to report)",
+    )
+    ap.add_argument(
+        "--json",
+        "--out",
+        dest="json",
+        default=default_json,
+        help="where to write the JSON (default: %(default)s)",
+    )
 
 
 def results_path(name: str) -> str:
     """``benchmarks/results/NAME`` relative to this file (no absolute path is stored)."""
-    return os.path.join(os.path.relpath(os.path.dirname(os.path.abspath(__file__))), "results", name)
+    return os.path.join(
+        os.path.relpath(os.path.dirname(os.path.abspath(__file__))), "results", name
+    )

@@ -80,14 +80,22 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--ref", type=int, default=500, help="problems solved by each reference loop")
-    ap.add_argument("--chunk", type=int, default=None,
-                    help="chunk size (default: the library's, 48 on a CPU)")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="processes of the reference loops' pools (default os.cpu_count())")
-    ap.add_argument("--baseline", action="store_true",
-                    help="also time both cones without compaction (compact_after = "
-                         "max_iterations), on one thread, in chunks of 512 on one thread, and "
-                         "with per-chunk compaction (threaded and one thread)")
+    ap.add_argument(
+        "--chunk", type=int, default=None, help="chunk size (default: the library's, 48 on a CPU)"
+    )
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="processes of the reference loops' pools (default os.cpu_count())",
+    )
+    ap.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also time both cones without compaction (compact_after = "
+        "max_iterations), on one thread, in chunks of 512 on one thread, and "
+        "with per-chunk compaction (threaded and one thread)",
+    )
     _timing.add_common_args(ap, _timing.results_path("contacts_margin.json"))
     args = ap.parse_args()
 
@@ -100,12 +108,23 @@ def main():
     kw = random_problems(rng, args.n, c=8, grips=2)
     prob = jaxstab.ContactProblem(**{k: np.asarray(v, np.float32) for k, v in kw.items()})
     opts = jaxstab.SolverOptions(chunk_size=args.chunk)
-    out = dict(benchmark="contact margin, 8 environmental contacts + 2 robot grips",
-               n=args.n, contacts=8, grips=2, ref_subset=args.ref, pyramid_sides=SIDES,
-               chunk_size=(args.chunk if args.chunk is not None else
-                           chunk_size_of(jaxstab.SolverOptions(), cpu=_solve.CPU_CHUNK,
-                                         accelerator=_solve.ACCELERATOR_CHUNK)),
-               threads=_batching.host_threads(None), compact_after=opts.compact_after)
+    out = dict(
+        benchmark="contact margin, 8 environmental contacts + 2 robot grips",
+        n=args.n,
+        contacts=8,
+        grips=2,
+        ref_subset=args.ref,
+        pyramid_sides=SIDES,
+        chunk_size=(
+            args.chunk
+            if args.chunk is not None
+            else chunk_size_of(
+                jaxstab.SolverOptions(), cpu=_solve.CPU_CHUNK, accelerator=_solve.ACCELERATOR_CHUNK
+            )
+        ),
+        threads=_batching.host_threads(None),
+        compact_after=opts.compact_after,
+    )
 
     variants = [(cone, cone, opts) for cone in ("exact", "pyramid")]
     if args.baseline:
@@ -113,10 +132,13 @@ def main():
         one = jaxstab.SolverOptions(chunk_size=args.chunk, threads=1)
         before = jaxstab.SolverOptions(chunk_size=512, threads=1)
         for cone in ("exact", "pyramid"):
-            variants += [(cone + "_no_compaction", cone, off), (cone + "_one_thread", cone, one),
-                         (cone + "_chunk512_one_thread", cone, before),
-                         (cone + "_per_chunk_compaction", cone, opts),
-                         (cone + "_per_chunk_compaction_one_thread", cone, one)]
+            variants += [
+                (cone + "_no_compaction", cone, off),
+                (cone + "_one_thread", cone, one),
+                (cone + "_chunk512_one_thread", cone, before),
+                (cone + "_per_chunk_compaction", cone, opts),
+                (cone + "_per_chunk_compaction_one_thread", cone, one),
+            ]
     gather_max = _solve.GATHER_MAX_CHUNK
 
     def jaxstab_fn(name, cone, o):
@@ -130,23 +152,44 @@ def main():
                 return jaxstab.solve_contact_margin(prob, cone=cone, options=o)
             finally:
                 _solve.GATHER_MAX_CHUNK = gather_max
+
         return fn
 
-    bench = _timing.Bench("contact margin (8 contacts, 2 grips)", unit="problem",
-                          rounds=args.rounds, extra_dists=("clarabel", "scipy"))
+    bench = _timing.Bench(
+        "contact margin (8 contacts, 2 grips)",
+        unit="problem",
+        rounds=args.rounds,
+        extra_dists=("clarabel", "scipy"),
+    )
     nref = min(args.ref, args.n)
     sub = {k: np.asarray(v, np.float64)[:nref] for k, v in kw.items()}
     try:
         for name, cone, o in variants:
             th = _batching.host_threads(o.threads)
-            bench.add(name, jaxstab_fn(name, cone, o), n=args.n, kind="jaxstab", cone=cone,
-                      cores=f"{th} thread{'s' if th > 1 else ''}", options=repr(o))
-        for peer, cls, cone in (("clarabel", ClarabelLoop, "exact"),
-                                ("highs", HighsLoop, "pyramid")):
+            bench.add(
+                name,
+                jaxstab_fn(name, cone, o),
+                n=args.n,
+                kind="jaxstab",
+                cone=cone,
+                cores=f"{th} thread{'s' if th > 1 else ''}",
+                options=repr(o),
+            )
+        for peer, cls, cone in (
+            ("clarabel", ClarabelLoop, "exact"),
+            ("highs", HighsLoop, "pyramid"),
+        ):
             bench.add_loop_peer(
-                peer, cls, sub, n=nref, processes=args.processes, cone=cone, reference=cone,
+                peer,
+                cls,
+                sub,
+                n=nref,
+                processes=args.processes,
+                cone=cone,
+                reference=cone,
                 one_core_reference=cone + "_one_thread" if args.baseline else cone,
-                note=f"jaxstab.solvers.reference.clarabel: build + solve_{peer}")
+                note=f"jaxstab.solvers.reference.clarabel: build + solve_{peer}",
+            )
         bench.run()
     finally:
         bench.close()
@@ -154,42 +197,58 @@ def main():
     for name, _, _ in variants:
         sol = bench.output(name)
         e = bench.entry(name)
-        e.info.update(status_counts=np.bincount(np.asarray(sol.status), minlength=7).tolist(),
-                      mean_iterations=float(np.mean(np.asarray(sol.iterations))),
-                      stable_fraction=float(np.mean(np.asarray(sol.stable))))
+        e.info.update(
+            status_counts=np.bincount(np.asarray(sol.status), minlength=7).tolist(),
+            mean_iterations=float(np.mean(np.asarray(sol.iterations))),
+            stable_fraction=float(np.mean(np.asarray(sol.stable))),
+        )
     refs = {}
     for peer, cone in (("clarabel", "exact"), ("highs", "pyramid")):
         margins = bench.output(peer)
         mine = np.asarray(bench.output(cone).margin, np.float64)[:nref]
         err = np.abs(mine - margins)
-        refs[peer] = dict(cone=cone, problems=nref,
-                          verdict_agreement=float(np.mean((mine >= 0) == (margins >= 0))),
-                          verdict_mismatches=int(np.sum((mine >= 0) != (margins >= 0))),
-                          max_abs_margin_error=float(np.max(err)),
-                          p99_abs_margin_error=float(np.percentile(err, 99)),
-                          one_core_answers_equal=bool(np.array_equal(
-                              margins, bench.output(peer + "_1core"), equal_nan=True)))
-        print(f"jaxstab {cone} vs {peer} ({nref} problems): verdicts agree "
-              f"{refs[peer]['verdict_agreement']:.4f}, max |dmargin| "
-              f"{refs[peer]['max_abs_margin_error']:.2e}")
+        refs[peer] = dict(
+            cone=cone,
+            problems=nref,
+            verdict_agreement=float(np.mean((mine >= 0) == (margins >= 0))),
+            verdict_mismatches=int(np.sum((mine >= 0) != (margins >= 0))),
+            max_abs_margin_error=float(np.max(err)),
+            p99_abs_margin_error=float(np.percentile(err, 99)),
+            one_core_answers_equal=bool(
+                np.array_equal(margins, bench.output(peer + "_1core"), equal_nan=True)
+            ),
+        )
+        print(
+            f"jaxstab {cone} vs {peer} ({nref} problems): verdicts agree "
+            f"{refs[peer]['verdict_agreement']:.4f}, max |dmargin| "
+            f"{refs[peer]['max_abs_margin_error']:.2e}"
+        )
     out["agreement_with_references"] = refs
-    bench.report(reference="exact",
-                 one_core_reference="exact_one_thread" if args.baseline else None)
+    bench.report(
+        reference="exact", one_core_reference="exact_one_thread" if args.baseline else None
+    )
     sp = {}
-    pairs = [("clarabel", "exact"), ("highs", "pyramid"), ("clarabel_1core", "exact"),
-             ("highs_1core", "pyramid")]
+    pairs = [
+        ("clarabel", "exact"),
+        ("highs", "pyramid"),
+        ("clarabel_1core", "exact"),
+        ("highs_1core", "pyramid"),
+    ]
     if args.baseline:
         pairs += [("clarabel_1core", "exact_one_thread"), ("highs_1core", "pyramid_one_thread")]
     for peer, ref in pairs:
         r = bench.ratio(bench.entry(peer), bench.entry(ref))
         rs = bench.ratio(bench.entry(peer), bench.entry(ref), "solve")
         sp[f"{peer}_vs_jaxstab_{ref}"] = dict(
-            ratio_of_medians=r["ratio_of_medians"], per_round=r["per_round"],
+            ratio_of_medians=r["ratio_of_medians"],
+            per_round=r["per_round"],
             per_round_stats=r["per_round_stats"],
-            solve_only_ratio_of_medians=rs["ratio_of_medians"])
+            solve_only_ratio_of_medians=rs["ratio_of_medians"],
+        )
     out["speedup"] = sp
     out["goal_50x_met_by_median_vs_pooled_clarabel"] = bool(
-        sp["clarabel_vs_jaxstab_exact"]["ratio_of_medians"] >= 50)
+        sp["clarabel_vs_jaxstab_exact"]["ratio_of_medians"] >= 50
+    )
     bench.write(args.json, extra=out)
 
 

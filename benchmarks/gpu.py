@@ -56,8 +56,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 
 SECTIONS = ("solver", "kinematics", "screen")
-BASE_N = 100_000          # distinct instances; larger sizes repeat them
-MARGINS_N = 10_000        # margins saved by --margins
+BASE_N = 100_000  # distinct instances; larger sizes repeat them
+MARGINS_N = 10_000  # margins saved by --margins
 EXTRA_DISTS = ("mujoco-mjx",)
 
 
@@ -67,6 +67,7 @@ def _log(msg):
 
 def _solver_options(chunk, n, backend):
     import jaxstab
+
     kw = {}
     if chunk:
         kw["chunk_size"] = min(n, int(chunk))
@@ -83,31 +84,44 @@ def bench_solver(sizes, chunk, backend, margins_path, rounds):
 
     import jaxstab
     from jaxstab.testing import random_grasp_problems
+
     try:
         from jaxstab.solvers import options as _solver
-    except ImportError:   # a jaxstab before the package's layout by layer
+    except ImportError:  # a jaxstab before the package's layout by layer
         from jaxstab import _solver
 
     base_n = min(BASE_N, max(sizes))
     base = random_grasp_problems(0, base_n)
     base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), base)
-    bench = _timing.Bench(f"solver: grasp-margin LP, dual arm (2 x 7 joints), float32, "
-                          f"{jax.default_backend()}", unit="LP", rounds=rounds,
-                          extra_dists=EXTRA_DISTS)
+    bench = _timing.Bench(
+        f"solver: grasp-margin LP, dual arm (2 x 7 joints), float32, {jax.default_backend()}",
+        unit="LP",
+        rounds=rounds,
+        extra_dists=EXTRA_DISTS,
+    )
     for n in sizes:
         reps = -(-n // base_n)
         prob = jax.tree_util.tree_map(
-            lambda a: jnp.tile(a, (reps,) + (1,) * (a.ndim - 1))[:n], base)
+            lambda a: jnp.tile(a, (reps,) + (1,) * (a.ndim - 1))[:n], base
+        )
         prob = jax.block_until_ready(prob)
         opts = _solver_options(chunk, n, backend)
-        resolve = getattr(_solver, "chunk_size_of", None)       # absent before v0.1.1
+        resolve = getattr(_solver, "chunk_size_of", None)  # absent before v0.1.1
         used_chunk = resolve(opts) if resolve else (opts.chunk_size or 1024)
         which = getattr(_solver, "backend_of", None)
         used_backend = which(opts) if which else "jax"
-        bench.add(f"solver_{n}", (lambda prob=prob, opts=opts: jaxstab.solve_margin(
-            prob, options=opts)), n=n, kind="jaxstab", cores=jax.default_backend(), x64=False,
-                  options=repr(opts), chunk=min(n, used_chunk), solver_backend=used_backend,
-                  distinct_instances=min(n, base_n))
+        bench.add(
+            f"solver_{n}",
+            (lambda prob=prob, opts=opts: jaxstab.solve_margin(prob, options=opts)),
+            n=n,
+            kind="jaxstab",
+            cores=jax.default_backend(),
+            x64=False,
+            options=repr(opts),
+            chunk=min(n, used_chunk),
+            solver_backend=used_backend,
+            distinct_instances=min(n, base_n),
+        )
     del base
     try:
         bench.run()
@@ -122,14 +136,19 @@ def bench_solver(sizes, chunk, backend, margins_path, rounds):
         e.info["iterations_mean"] = float(it.astype(np.float64).mean())
         e.info["stable_fraction"] = float(np.mean(np.asarray(sol.margin) >= 0))
         med = np.median(e.times)
-        _log(f"solver n={e.n:>10,} chunk {e.info['chunk']:>8} ({e.info['solver_backend']})  "
-             f"first call {e.first_call_s:7.2f} s  median {med:8.4f} s  "
-             f"{e.n / med / 1e6:8.2f} M LP/s  status {e.info['status_counts']}")
+        _log(
+            f"solver n={e.n:>10,} chunk {e.info['chunk']:>8} ({e.info['solver_backend']})  "
+            f"first call {e.first_call_s:7.2f} s  median {med:8.4f} s  "
+            f"{e.n / med / 1e6:8.2f} M LP/s  status {e.info['status_counts']}"
+        )
         if i == 0 and margins_path:
-            np.savez(margins_path, margin=np.asarray(sol.margin[:MARGINS_N]),
-                     status=np.asarray(sol.status[:MARGINS_N]))
+            np.savez(
+                margins_path,
+                margin=np.asarray(sol.margin[:MARGINS_N]),
+                status=np.asarray(sol.status[:MARGINS_N]),
+            )
             _log(f"wrote {margins_path} (first {min(MARGINS_N, e.n):,} margins of n={e.n:,})")
-        e.output = None          # free the device memory of the solutions
+        e.output = None  # free the device memory of the solutions
     bench.report()
     return bench.summary()
 
@@ -137,6 +156,7 @@ def bench_solver(sizes, chunk, backend, margins_path, rounds):
 def _max_rel_err(ours, theirs, n):
     """Max over every output leaf of ``max |a - b| / max(1, max |b|)`` on the first ``n``."""
     import jax
+
     err = 0.0
     for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(theirs)):
         a = np.asarray(a, np.float64)[:n]
@@ -157,21 +177,27 @@ def bench_kinematics(n, n_mjx, rounds):
     for arm in (left, right):
         lo, hi = (np.asarray(x) for x in arm.joint_limits)
         qs.append(jnp.asarray(rng.uniform(lo, hi, size=(n, arm.dof)), jnp.float32))
-    bench = _timing.Bench(f"kinematics: FK + Jacobian + gravity, dual Panda (both arms), float32, "
-                          f"{jax.default_backend()}", unit="configuration", rounds=rounds,
-                          extra_dists=EXTRA_DISTS)
+    bench = _timing.Bench(
+        f"kinematics: FK + Jacobian + gravity, dual Panda (both arms), float32, "
+        f"{jax.default_backend()}",
+        unit="configuration",
+        rounds=rounds,
+        extra_dists=EXTRA_DISTS,
+    )
     both = jax.jit(lambda ql, qr: (left.kinematics(ql), right.kinematics(qr)))
-    bench.add("jaxstab", lambda: both(*qs), n=n, kind="jaxstab", cores=jax.default_backend(),
-              x64=False)
+    bench.add(
+        "jaxstab", lambda: both(*qs), n=n, kind="jaxstab", cores=jax.default_backend(), x64=False
+    )
     nm = min(n_mjx, n)
     mjx_error = None
     try:
         ml, mr = left.with_backend("mjx"), right.with_backend("mjx")
         qm = [q[:nm] for q in qs]
         both_mjx = jax.jit(lambda ql, qr: (ml.kinematics(ql), mr.kinematics(qr)))
-        bench.add("mjx", lambda: both_mjx(*qm), n=nm, kind="peer", cores=jax.default_backend(),
-                  x64=False)
-    except Exception as err:            # keep jaxstab's numbers if MJX is missing here
+        bench.add(
+            "mjx", lambda: both_mjx(*qm), n=nm, kind="peer", cores=jax.default_backend(), x64=False
+        )
+    except Exception as err:  # keep jaxstab's numbers if MJX is missing here
         mjx_error = repr(err)
         _log(f"kinematics mjx unavailable: {err!r}")
     try:
@@ -184,23 +210,36 @@ def bench_kinematics(n, n_mjx, rounds):
         traceback.print_exc()
         _log(f"kinematics mjx failed: {err!r}; timing jaxstab alone")
         bench.close()
-        bench = _timing.Bench(bench.title, unit="configuration", rounds=rounds,
-                              extra_dists=EXTRA_DISTS)
-        bench.add("jaxstab", lambda: both(*qs), n=n, kind="jaxstab",
-                  cores=jax.default_backend(), x64=False)
+        bench = _timing.Bench(
+            bench.title, unit="configuration", rounds=rounds, extra_dists=EXTRA_DISTS
+        )
+        bench.add(
+            "jaxstab",
+            lambda: both(*qs),
+            n=n,
+            kind="jaxstab",
+            cores=jax.default_backend(),
+            x64=False,
+        )
         bench.run()
     finally:
         bench.close()
     names = [e.name for e in bench.entries]
     if "mjx" in names:
         bench.entry("mjx").info["max_rel_err_vs_jaxstab"] = _max_rel_err(
-            bench.output("jaxstab"), bench.output("mjx"), nm)
+            bench.output("jaxstab"), bench.output("mjx"), nm
+        )
     for e in bench.entries:
         med = np.median(e.times)
-        extra = (f", max rel. difference vs jaxstab {e.info['max_rel_err_vs_jaxstab']:.2e}"
-                 if "max_rel_err_vs_jaxstab" in e.info else "")
-        _log(f"kinematics {e.name:<8} n={e.n:,}: {med / e.n * 1e9:.1f} ns/config median "
-             f"(both arms, FK+J+gravity), first call {e.first_call_s:.2f} s{extra}")
+        extra = (
+            f", max rel. difference vs jaxstab {e.info['max_rel_err_vs_jaxstab']:.2e}"
+            if "max_rel_err_vs_jaxstab" in e.info
+            else ""
+        )
+        _log(
+            f"kinematics {e.name:<8} n={e.n:,}: {med / e.n * 1e9:.1f} ns/config median "
+            f"(both arms, FK+J+gravity), first call {e.first_call_s:.2f} s{extra}"
+        )
         e.output = None
     bench.report(reference="jaxstab")
     out = bench.summary()
@@ -221,13 +260,22 @@ def bench_screen(n, chunk, rounds, margins_path=None):
     _timing._block(cands)
     t_sample = time.perf_counter() - t0
     _log(f"screen: sampled {cands.n:,} candidates (IK) in {t_sample:.1f} s")
-    chunk = int(chunk) or None      # 0: screen's default for this backend
-    bench = _timing.Bench(f"screening: default scene, default operation (8 primitives + apex), "
-                          f"{jax.default_backend()}", unit="candidate", rounds=rounds,
-                          extra_dists=EXTRA_DISTS)
-    bench.add("screen", lambda: jaxstab.screen(scene, cands, op, progress=False,
-                                               chunk_size=chunk),
-              n=cands.n, kind="jaxstab", cores=jax.default_backend(), chunk_size=chunk)
+    chunk = int(chunk) or None  # 0: screen's default for this backend
+    bench = _timing.Bench(
+        f"screening: default scene, default operation (8 primitives + apex), "
+        f"{jax.default_backend()}",
+        unit="candidate",
+        rounds=rounds,
+        extra_dists=EXTRA_DISTS,
+    )
+    bench.add(
+        "screen",
+        lambda: jaxstab.screen(scene, cands, op, progress=False, chunk_size=chunk),
+        n=cands.n,
+        kind="jaxstab",
+        cores=jax.default_backend(),
+        chunk_size=chunk,
+    )
     try:
         bench.run()
     finally:
@@ -236,16 +284,23 @@ def bench_screen(n, chunk, rounds, margins_path=None):
     res = e.output
     n_lps = int(getattr(res, "n_lps", cands.n * 9))
     med = float(np.median(e.times))
-    e.info.update(n_primitives=8, sample_s=t_sample, lps=n_lps, lps_per_s_median=n_lps / med,
-                  candidates_per_s_median=cands.n / med,
-                  stable_fraction=float(np.mean(np.asarray(res.stable))),
-                  timings_last_call={k: float(v) for k, v in dict(res.timings).items()})
+    e.info.update(
+        n_primitives=8,
+        sample_s=t_sample,
+        lps=n_lps,
+        lps_per_s_median=n_lps / med,
+        candidates_per_s_median=cands.n / med,
+        stable_fraction=float(np.mean(np.asarray(res.stable))),
+        timings_last_call={k: float(v) for k, v in dict(res.timings).items()},
+    )
     if margins_path:
         np.savez(margins_path, margin=np.asarray(res.margin), status=np.asarray(res.status))
         _log(f"wrote {margins_path}")
-    _log(f"screen: {cands.n:,} candidates x (8 primitives + apex): median {med:.3f} s "
-         f"({cands.n / med:,.0f} candidates/s, {n_lps / med:,.0f} LP/s), first call "
-         f"{e.first_call_s:.1f} s, stable {e.info['stable_fraction']:.3f}")
+    _log(
+        f"screen: {cands.n:,} candidates x (8 primitives + apex): median {med:.3f} s "
+        f"({cands.n / med:,.0f} candidates/s, {n_lps / med:,.0f} LP/s), first call "
+        f"{e.first_call_s:.1f} s, stable {e.info['stable_fraction']:.3f}"
+    )
     e.output = None
     bench.report()
     return bench.summary()
@@ -259,29 +314,51 @@ def _write(path, result):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--margins", default=None,
-                    help=f"npz for the first {MARGINS_N:,} solver margins of the first size")
-    ap.add_argument("--sizes", default="1e4,1e5,1e6",
-                    help="comma list of solver batch sizes (default 1e4,1e5,1e6)")
-    ap.add_argument("--chunk", type=float, default=0,
-                    help="solver chunk_size; 0 (default): the solver's default for the backend")
-    ap.add_argument("--backend", choices=("default", "jax", "native"), default="default",
-                    help="solver backend: default (SolverOptions' own: 'jax' on a GPU, "
-                         "'native' on a CPU), or force one")
+    ap.add_argument(
+        "--margins",
+        default=None,
+        help=f"npz for the first {MARGINS_N:,} solver margins of the first size",
+    )
+    ap.add_argument(
+        "--sizes",
+        default="1e4,1e5,1e6",
+        help="comma list of solver batch sizes (default 1e4,1e5,1e6)",
+    )
+    ap.add_argument(
+        "--chunk",
+        type=float,
+        default=0,
+        help="solver chunk_size; 0 (default): the solver's default for the backend",
+    )
+    ap.add_argument(
+        "--backend",
+        choices=("default", "jax", "native"),
+        default="default",
+        help="solver backend: default (SolverOptions' own: 'jax' on a GPU, "
+        "'native' on a CPU), or force one",
+    )
     ap.add_argument("--kin", type=float, default=1e6, help="configurations for jaxstab kinematics")
     ap.add_argument("--kin-mjx", type=float, default=1e5, help="configurations for MJX")
     ap.add_argument("--screen", type=float, default=1e5, help="candidates to screen")
-    ap.add_argument("--screen-margins", default=None,
-                    help="npz for the screen's margins and statuses (to compare two runs)")
-    ap.add_argument("--screen-chunk", type=float, default=0,
-                    help="screen chunk_size; 0 (default): screen's default for the backend")
+    ap.add_argument(
+        "--screen-margins",
+        default=None,
+        help="npz for the screen's margins and statuses (to compare two runs)",
+    )
+    ap.add_argument(
+        "--screen-chunk",
+        type=float,
+        default=0,
+        help="screen chunk_size; 0 (default): screen's default for the backend",
+    )
     ap.add_argument("--skip", default="", help="comma list of: " + ",".join(SECTIONS))
     _timing.add_common_args(ap, _timing.results_path("gpu.json"))
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
     if skip - set(SECTIONS):
-        ap.error(f"--skip: unknown {sorted(skip - set(SECTIONS))}; choose from "
-                 f"{', '.join(SECTIONS)}")
+        ap.error(
+            f"--skip: unknown {sorted(skip - set(SECTIONS))}; choose from {', '.join(SECTIONS)}"
+        )
     sizes = [int(float(s)) for s in args.sizes.split(",") if s.strip()]
     if "solver" not in skip and (not sizes or min(sizes) < 1):
         ap.error("--sizes: expected a comma list of positive sizes")
@@ -289,19 +366,28 @@ def main(argv=None):
     import jax
 
     dev = jax.devices()[0]
-    result = dict(benchmark="jaxstab throughput on JAX's default backend: solver, kinematics, "
-                            "screening",
-                  device=str(dev), device_kind=getattr(dev, "device_kind", ""),
-                  n_devices=len(jax.devices()), backend=jax.default_backend(),
-                  machine=_timing.machine_info(EXTRA_DISTS), load_start=list(os.getloadavg()),
-                  args=vars(args), rounds=args.rounds)
-    _log(f"device: {result['device_kind']} x{result['n_devices']} ({result['backend']}), "
-         f"{result['machine']['versions']}")
+    result = dict(
+        benchmark="jaxstab throughput on JAX's default backend: solver, kinematics, screening",
+        device=str(dev),
+        device_kind=getattr(dev, "device_kind", ""),
+        n_devices=len(jax.devices()),
+        backend=jax.default_backend(),
+        machine=_timing.machine_info(EXTRA_DISTS),
+        load_start=list(os.getloadavg()),
+        args=vars(args),
+        rounds=args.rounds,
+    )
+    _log(
+        f"device: {result['device_kind']} x{result['n_devices']} ({result['backend']}), "
+        f"{result['machine']['versions']}"
+    )
     runs = dict(
         solver=lambda: bench_solver(sizes, args.chunk, args.backend, args.margins, args.rounds),
         kinematics=lambda: bench_kinematics(int(args.kin), int(args.kin_mjx), args.rounds),
-        screen=lambda: bench_screen(int(args.screen), args.screen_chunk, args.rounds,
-                                    args.screen_margins))
+        screen=lambda: bench_screen(
+            int(args.screen), args.screen_chunk, args.rounds, args.screen_margins
+        ),
+    )
     for name in SECTIONS:
         if name in skip:
             continue

@@ -44,6 +44,7 @@ class MujocoLoop:
         import mujoco
 
         import jaxstab
+
         self.mj = mujoco
         left, right = jaxstab.load_dual_arm()
         self.model = left.model
@@ -106,8 +107,12 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=100_000, help="configurations for jaxstab and pk")
     ap.add_argument("--n-mjx", type=int, default=2_000, help="configurations for MJX")
     ap.add_argument("--n-c", type=int, default=5_000, help="configurations for the MuJoCo C loop")
-    ap.add_argument("--processes", type=int, default=None,
-                    help="processes of the C loop's pool (default os.cpu_count())")
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="processes of the C loop's pool (default os.cpu_count())",
+    )
     ap.add_argument("--repeat", type=int, default=None, help="old name of --rounds")
     ap.add_argument("--skip", default="", help="comma list of peers to skip: mjx,pk,c")
     _timing.add_common_args(ap, _timing.results_path("kinematics_fk_jacobian_gravity.json"))
@@ -131,14 +136,24 @@ def main(argv=None):
     ql = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
     qr = rng.uniform(lo, hi, size=(args.n, 7)).astype(np.float32)
 
-    bench = _timing.Bench("kinematics: FK + Jacobian + gravity, dual Panda (both arms), float32",
-                          unit="configuration", rounds=args.rounds,
-                          extra_dists=("mujoco-mjx", "torch", "pytorch-kinematics"))
+    bench = _timing.Bench(
+        "kinematics: FK + Jacobian + gravity, dual Panda (both arms), float32",
+        unit="configuration",
+        rounds=args.rounds,
+        extra_dists=("mujoco-mjx", "torch", "pytorch-kinematics"),
+    )
 
     f = jax.jit(lambda a, b: (left.kinematics(a), right.kinematics(b)))
     jl, jr = jnp.asarray(ql), jnp.asarray(qr)
-    bench.add("jaxstab", lambda: f(jl, jr), n=args.n, kind="jaxstab", cores="XLA CPU (as is)",
-              x64=False, gravity=True)
+    bench.add(
+        "jaxstab",
+        lambda: f(jl, jr),
+        n=args.n,
+        kind="jaxstab",
+        cores="XLA CPU (as is)",
+        x64=False,
+        gravity=True,
+    )
     nm = min(args.n_mjx, args.n)
     nc = min(args.n_c, args.n)
 
@@ -168,33 +183,59 @@ def main(argv=None):
 
         g = jax.jit(jax.vmap(one))
         ml, mr = jl[:nm], jr[:nm]
-        bench.add("mjx", lambda: g(ml, mr), n=nm, kind="peer", cores="XLA CPU (as is)",
-                  x64=False, gravity=True)
+        bench.add(
+            "mjx",
+            lambda: g(ml, mr),
+            n=nm,
+            kind="peer",
+            cores="XLA CPU (as is)",
+            x64=False,
+            gravity=True,
+        )
 
     if "pk" not in skip:
         import pytorch_kinematics as pk
         import torch
 
         dist = importlib.metadata.distribution("example-robot-data")
-        urdf = next(str(dist.locate_file(p)) for p in dist.files
-                    if str(p).endswith("panda_description/urdf/panda.urdf"))
+        urdf = next(
+            str(dist.locate_file(p))
+            for p in dist.files
+            if str(p).endswith("panda_description/urdf/panda.urdf")
+        )
         with open(urdf, "rb") as fh:
-            chain = pk.build_serial_chain_from_urdf(fh.read(), "panda_hand_tcp").to(dtype=torch.float32)
+            chain = pk.build_serial_chain_from_urdf(fh.read(), "panda_hand_tcp").to(
+                dtype=torch.float32
+            )
         tl, tr = torch.from_numpy(ql), torch.from_numpy(qr)
 
         def run_pk():
             with torch.no_grad():
-                return [(chain.forward_kinematics(t).get_matrix(), chain.jacobian(t))
-                        for t in (tl, tr)]
+                return [
+                    (chain.forward_kinematics(t).get_matrix(), chain.jacobian(t)) for t in (tl, tr)
+                ]
 
         nt = torch.get_num_threads()
-        bench.add("pytorch_kinematics", run_pk, n=args.n, kind="peer",
-                  cores=f"torch {nt} thread{'s' if nt > 1 else ''}", gravity=False,
-                  torch_threads=nt)
+        bench.add(
+            "pytorch_kinematics",
+            run_pk,
+            n=args.n,
+            kind="peer",
+            cores=f"torch {nt} thread{'s' if nt > 1 else ''}",
+            gravity=False,
+            torch_threads=nt,
+        )
 
     if "c" not in skip:
-        bench.add_loop_peer("mujoco_c_loop", MujocoLoop, dict(ql=ql[:nc], qr=qr[:nc]), n=nc,
-                            processes=args.processes, combine=_concat_arms, gravity=True)
+        bench.add_loop_peer(
+            "mujoco_c_loop",
+            MujocoLoop,
+            dict(ql=ql[:nc], qr=qr[:nc]),
+            n=nc,
+            processes=args.processes,
+            combine=_concat_arms,
+            gravity=True,
+        )
     try:
         bench.run()
     finally:
@@ -211,15 +252,23 @@ def main(argv=None):
     bench.report(reference="jaxstab")
     for e in bench.entries:
         if "max_rel_err_vs_jaxstab" in e.info:
-            print(f"max relative difference jaxstab vs {e.name}: "
-                  f"{e.info['max_rel_err_vs_jaxstab']:.2e}")
-    bench.write(args.json, extra=dict(
-        benchmark="kinematics: FK + Jacobian + gravity torque, default dual Panda (both arms), "
-                  "float32",
-        config="one configuration = 7 joints per arm, both arms",
-        note=("MJX and the C loop are timed on fewer configurations (n in each entry); their "
-              "cost per configuration does not depend on the count. pytorch-kinematics "
-              "computes no gravity.")))
+            print(
+                f"max relative difference jaxstab vs {e.name}: "
+                f"{e.info['max_rel_err_vs_jaxstab']:.2e}"
+            )
+    bench.write(
+        args.json,
+        extra=dict(
+            benchmark="kinematics: FK + Jacobian + gravity torque, default dual Panda (both arms), "
+            "float32",
+            config="one configuration = 7 joints per arm, both arms",
+            note=(
+                "MJX and the C loop are timed on fewer configurations (n in each entry); their "
+                "cost per configuration does not depend on the count. pytorch-kinematics "
+                "computes no gravity."
+            ),
+        ),
+    )
 
 
 if __name__ == "__main__":

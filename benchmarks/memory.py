@@ -22,15 +22,19 @@ import jax
 
 
 def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0   # Linux: kB
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--sample", type=int, default=10_000)
-    ap.add_argument("--chunk-size", type=int, default=None,
-                    help="screen's chunk_size (default: screen's own default)")
+    ap.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        help="screen's chunk_size (default: screen's own default)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -38,8 +42,10 @@ def main():
     from jaxstab import Candidates, scenes, screen
     from jaxstab.solvers.memory import available_memory
 
-    print(f"jax {jax.__version__}, jaxstab {jaxstab.__version__}, python "
-          f"{platform.python_version()}, devices {jax.devices()}, cpus {os.cpu_count()}")
+    print(
+        f"jax {jax.__version__}, jaxstab {jaxstab.__version__}, python "
+        f"{platform.python_version()}, devices {jax.devices()}, cpus {os.cpu_count()}"
+    )
     print(f"available memory at start: {available_memory() / 2**30:.2f} GiB")
     scene = scenes.dual_arm_board()
     op = scene.default_operation(8)
@@ -49,18 +55,22 @@ def main():
     reps = -(-args.n // base.n)
     cands = Candidates.concatenate([base] * reps)
     if cands.n != args.n:
-        cands = cands[:args.n]
-    print(f"sampled {base.n} candidates in {t_sample:.1f} s, tiled x{reps} to {cands.n}; "
-          f"peak RSS so far {_rss_mb():.0f} MB")
+        cands = cands[: args.n]
+    print(
+        f"sampled {base.n} candidates in {t_sample:.1f} s, tiled x{reps} to {cands.n}; "
+        f"peak RSS so far {_rss_mb():.0f} MB"
+    )
 
     t0 = time.perf_counter()
     res = screen(scene, cands, op, progress=False, chunk_size=args.chunk_size)
     t_screen = time.perf_counter() - t0
     used = args.chunk_size if args.chunk_size is not None else "default (2048)"
     print(f"screen chunk_size: {used}")
-    print(f"screened {res.n} candidates, {res.n_lps} LPs, in {t_screen:.1f} s "
-          f"(kinematics {res.timings['kinematics']:.1f} s, build {res.timings['build']:.1f} s, "
-          f"solve {res.timings['solve']:.1f} s), {1e6 * t_screen / res.n:.0f} us/candidate")
+    print(
+        f"screened {res.n} candidates, {res.n_lps} LPs, in {t_screen:.1f} s "
+        f"(kinematics {res.timings['kinematics']:.1f} s, build {res.timings['build']:.1f} s, "
+        f"solve {res.timings['solve']:.1f} s), {1e6 * t_screen / res.n:.0f} us/candidate"
+    )
     print(f"stable fraction: {res.stable_fraction:.4f}")
     print(f"peak RSS (getrusage): {_rss_mb():.0f} MB")
 

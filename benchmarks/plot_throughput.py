@@ -17,6 +17,7 @@ def main(argv=None):
     ap.add_argument("--out", default="throughput.png")
     args = ap.parse_args(argv)
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

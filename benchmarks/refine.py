@@ -68,8 +68,9 @@ class RandomSearch:
     def __init__(self, scene, op, chunk, ik_iterations=20, ik_tol=1e-5, seed=0):
         self.scene, self.chunk, self.tol = scene, chunk, ik_tol
         wall = scene.external_wrenches(op)
-        self.wall = jnp.asarray(np.concatenate([wall, scene.weight_wrench()[None]]),
-                                jnp.result_type(float))
+        self.wall = jnp.asarray(
+            np.concatenate([wall, scene.weight_wrench()[None]]), jnp.result_type(float)
+        )
         self.opts = jaxstab.SolverOptions(chunk_size=chunk * self.wall.shape[0])
         lo, hi = [], []
         for fi in scene.arm_faces:
@@ -85,20 +86,32 @@ class RandomSearch:
             qp, err = [], jnp.zeros(params.shape[:1], params.dtype)
             for i, arm in enumerate(scene.arms):
                 l, h = _limits(arm, params.dtype)
-                q, pe, re = _dls(arm, qs[i], gp[:, i], gr[:, i], l, h, ik_iterations,
-                                 jnp.asarray(1e-4, params.dtype), jnp.asarray(0.4, params.dtype))
+                q, pe, re = _dls(
+                    arm,
+                    qs[i],
+                    gp[:, i],
+                    gr[:, i],
+                    l,
+                    h,
+                    ik_iterations,
+                    jnp.asarray(1e-4, params.dtype),
+                    jnp.asarray(0.4, params.dtype),
+                )
                 qp.append(q)
                 err = jnp.maximum(err, jnp.maximum(pe, re))
             cand = jaxstab.Candidates(q=tuple(qp), grip_pos=gp, grip_rot=gr)
-            prob = scene.problems_from_arrays(scene.assemble(scene.kinematics(cand), cand),
-                                              self.wall)
+            prob = scene.problems_from_arrays(
+                scene.assemble(scene.kinematics(cand), cand), self.wall
+            )
             m = jnp.min(jaxstab.solve_margin(prob, options=self.opts).margin, axis=-1)
             return m, tuple(qp), gp, gr, err
+
         self.evaluate = jax.jit(evaluate)
 
     def run(self, cand, budget, init_margin):
         from jaxstab.refinement import face_coordinates
-        self.rng = np.random.default_rng(self.seed)     # the same work on every call
+
+        self.rng = np.random.default_rng(self.seed)  # the same work on every call
         sc, C, dt = self.scene, self.chunk, jnp.result_type(float)
         n = cand.n
         x, _ = face_coordinates(sc, cand.grip_pos, cand.grip_rot)
@@ -115,13 +128,14 @@ class RandomSearch:
             if idx_all.size == 0:
                 break
             for c0 in range(0, idx_all.size, C):
-                idx = idx_all[c0:c0 + C]
+                idx = idx_all[c0 : c0 + C]
                 m = idx.size
                 take = np.concatenate([idx, np.full(C - m, idx[-1])])
                 step = self.rng.standard_normal(x[take].shape) * sigma[take, None, None] * self.span
                 xn = np.clip(x[take] + step, self.lo, self.hi)
-                mar, qp, gp, gr, err = self.evaluate(jnp.asarray(xn, dt),
-                                                     tuple(jnp.asarray(q[take], dt) for q in best_q))
+                mar, qp, gp, gr, err = self.evaluate(
+                    jnp.asarray(xn, dt), tuple(jnp.asarray(q[take], dt) for q in best_q)
+                )
                 mar, err = np.asarray(mar, np.float64)[:m], np.asarray(err)[:m]
                 ok = (err < self.tol) & (mar > best_m[idx])
                 bi = idx[ok]
@@ -131,12 +145,15 @@ class RandomSearch:
                     best_q[i][bi] = np.asarray(qp[i], np.float64)[:m][ok]
                 best_gp[bi] = np.asarray(gp, np.float64)[:m][ok]
                 best_gr[bi] = np.asarray(gr, np.float64)[:m][ok]
-                sigma[idx] = np.where(ok, sigma[idx] * 1.5, sigma[idx] * 1.5 ** -0.25)
+                sigma[idx] = np.where(ok, sigma[idx] * 1.5, sigma[idx] * 1.5**-0.25)
                 hist[t, idx] = best_m[idx]
                 evals[idx] += 1
-        out = jaxstab.Candidates(q=tuple(jnp.asarray(q, dt) for q in best_q),
-                                 grip_pos=jnp.asarray(best_gp, dt), grip_rot=jnp.asarray(best_gr, dt))
-        for t in range(1, budget):   # stopped candidates hold their value
+        out = jaxstab.Candidates(
+            q=tuple(jnp.asarray(q, dt) for q in best_q),
+            grip_pos=jnp.asarray(best_gp, dt),
+            grip_rot=jnp.asarray(best_gr, dt),
+        )
+        for t in range(1, budget):  # stopped candidates hold their value
             miss = np.isnan(hist[t])
             hist[t, miss] = hist[t - 1, miss]
         return out, best_m, evals, hist
@@ -155,26 +172,53 @@ def main(argv=None):
     scene = dual_arm_board()
     op = scene.default_operation()
     cand, samp = near_misses(scene, op, args.n, args.seed)
-    print(f"{cand.n} near misses (margin in [-0.3, 0)) from {samp['drawn']} sampled, "
-          f"{samp['seconds']:.1f} s", file=sys.stderr)
+    print(
+        f"{cand.n} near misses (margin in [-0.3, 0)) from {samp['drawn']} sampled, "
+        f"{samp['seconds']:.1f} s",
+        file=sys.stderr,
+    )
     init_margin = jaxstab.screen(scene, cand, op, progress=False).margin
 
-    chunk = max(1, 1024 // 9)   # 9 LPs per candidate: one solver chunk of 1024 LPs
+    chunk = max(1, 1024 // 9)  # 9 LPs per candidate: one solver chunk of 1024 LPs
     rs = RandomSearch(scene, op, chunk, seed=args.seed)
-    bench = _timing.Bench("refinement of near misses: gradient vs random search",
-                          unit="candidate", rounds=args.rounds, extra_dists=("optax",))
-    bench.add("gradient", lambda: jaxstab.refine(scene, cand, op, steps=args.steps,
-                                                 progress=False, target=args.target,
-                                                 chunk_size=chunk),
-              n=cand.n, kind="jaxstab", cores="jit + threads", x64=False,
-              target=args.target)
-    bench.add("random_search", lambda: rs.run(cand, args.steps + 1, init_margin), n=cand.n,
-              kind="peer", cores="XLA jit", x64=False, sigma0_fraction_of_range=0.1)
+    bench = _timing.Bench(
+        "refinement of near misses: gradient vs random search",
+        unit="candidate",
+        rounds=args.rounds,
+        extra_dists=("optax",),
+    )
+    bench.add(
+        "gradient",
+        lambda: jaxstab.refine(
+            scene, cand, op, steps=args.steps, progress=False, target=args.target, chunk_size=chunk
+        ),
+        n=cand.n,
+        kind="jaxstab",
+        cores="jit + threads",
+        x64=False,
+        target=args.target,
+    )
+    bench.add(
+        "random_search",
+        lambda: rs.run(cand, args.steps + 1, init_margin),
+        n=cand.n,
+        kind="peer",
+        cores="XLA jit",
+        x64=False,
+        sigma0_fraction_of_range=0.1,
+    )
     if args.full:
-        bench.add("gradient_full", lambda: jaxstab.refine(scene, cand, op, steps=args.steps,
-                                                          progress=False, chunk_size=chunk),
-                  n=cand.n, kind="jaxstab", cores="jit + threads", x64=False,
-                  target=None)
+        bench.add(
+            "gradient_full",
+            lambda: jaxstab.refine(
+                scene, cand, op, steps=args.steps, progress=False, chunk_size=chunk
+            ),
+            n=cand.n,
+            kind="jaxstab",
+            cores="jit + threads",
+            x64=False,
+            target=None,
+        )
     try:
         bench.run()
     finally:
@@ -184,60 +228,85 @@ def main(argv=None):
     rg = bench.output("gradient")
     cert_g = jaxstab.screen(scene, rg.candidates, op, certify=True, progress=False)
     res["gradient"] = dict(
-        target=args.target, timings_last_call=rg.timings,
+        target=args.target,
+        timings_last_call=rg.timings,
         stable_fraction_certified=float(cert_g.stable.mean()),
         median_margin_gain=float(np.median(rg.margin - rg.initial_margin)),
         median_final_margin=float(np.median(rg.margin)),
         evaluations_mean=float(np.mean(rg.steps_taken + 1)),
         evaluations_max=int(np.max(rg.steps_taken + 1)),
-        never_below_initial=bool(np.all(rg.margin >= rg.initial_margin)))
+        never_below_initial=bool(np.all(rg.margin >= rg.initial_margin)),
+    )
     rc, rm, r_evals, r_hist = bench.output("random_search")
     cert_r = jaxstab.screen(scene, rc, op, certify=True, progress=False)
     res["random_search"] = dict(
         stable_fraction_certified=float(cert_r.stable.mean()),
         median_margin_gain=float(np.median(cert_r.margin - rg.initial_margin)),
         median_final_margin=float(np.median(cert_r.margin)),
-        evaluations_mean=float(np.mean(r_evals)), evaluations_max=int(np.max(r_evals)),
-        sigma0_fraction_of_range=0.1)
+        evaluations_mean=float(np.mean(r_evals)),
+        evaluations_max=int(np.max(r_evals)),
+        sigma0_fraction_of_range=0.1,
+    )
     # Fraction known stable after b evaluations (gradient: F >= 0, a lower bound of the
     # margin; random search: exact margin >= 0).
     budgets = [b for b in (1, 2, 3, 5, 10, 20, 50, args.steps + 1) if b <= args.steps + 1]
     res["stable_vs_evaluations"] = dict(
         evaluations=budgets,
         gradient=[float(np.mean(np.max(rg.history[:b], 0) >= 0)) for b in budgets],
-        random_search=[float(np.mean(r_hist[b - 1] >= 0)) for b in budgets])
+        random_search=[float(np.mean(r_hist[b - 1] >= 0)) for b in budgets],
+    )
     print("stable vs evaluations:", res["stable_vs_evaluations"], file=sys.stderr)
     if args.full:
         rf = bench.output("gradient_full")
         cert_f = jaxstab.screen(scene, rf.candidates, op, certify=True, progress=False)
         res["gradient_full"] = dict(
-            target=None, timings_last_call=rf.timings,
+            target=None,
+            timings_last_call=rf.timings,
             stable_fraction_certified=float(cert_f.stable.mean()),
             median_margin_gain=float(np.median(rf.margin - rf.initial_margin)),
             median_final_margin=float(np.median(rf.margin)),
-            never_below_initial=bool(np.all(rf.margin >= rf.initial_margin)))
+            never_below_initial=bool(np.all(rf.margin >= rf.initial_margin)),
+        )
 
     bench.report(reference="gradient")
     g, r = res["gradient"], res["random_search"]
     wall = lambda name: bench.entry_summary(bench.entry(name))["seconds"]
-    print(f"\n{'method':<26}{'stable (HiGHS)':>16}{'median gain':>14}{'median wall s':>15}"
-          f"{'first call s':>14}")
-    rows = [("gradient (target %.2g)" % args.target, g, "gradient"),
-            ("random search", r, "random_search")]
+    print(
+        f"\n{'method':<26}{'stable (HiGHS)':>16}{'median gain':>14}{'median wall s':>15}"
+        f"{'first call s':>14}"
+    )
+    rows = [
+        ("gradient (target %.2g)" % args.target, g, "gradient"),
+        ("random search", r, "random_search"),
+    ]
     if args.full:
         rows.append(("gradient (all steps)", res["gradient_full"], "gradient_full"))
     for label, d, name in rows:
-        print(f"{label:<26}{d['stable_fraction_certified']:>16.3f}{d['median_margin_gain']:>14.3f}"
-              f"{wall(name)['median']:>15.2f}{bench.entry(name).first_call_s:>14.1f}")
+        print(
+            f"{label:<26}{d['stable_fraction_certified']:>16.3f}{d['median_margin_gain']:>14.3f}"
+            f"{wall(name)['median']:>15.2f}{bench.entry(name).first_call_s:>14.1f}"
+        )
     ratio = g["stable_fraction_certified"] / max(r["stable_fraction_certified"], 1e-9)
-    goals = dict(half_stable=g["stable_fraction_certified"] >= 0.5,
-                 twice_random=ratio >= 2.0, under_10_s_median=wall("gradient")["median"] < 10.0,
-                 ratio_vs_random=ratio)
+    goals = dict(
+        half_stable=g["stable_fraction_certified"] >= 0.5,
+        twice_random=ratio >= 2.0,
+        under_10_s_median=wall("gradient")["median"] < 10.0,
+        ratio_vs_random=ratio,
+    )
     print(f"goals: {goals}")
-    bench.write(args.json, extra=dict(
-        benchmark="refinement of near misses (margin in [-0.3, 0)), default scene",
-        dtype=str(jnp.result_type(float)), n=cand.n, steps=args.steps,
-        evaluations_per_candidate=args.steps + 1, sampling=samp, goals=goals, **res))
+    bench.write(
+        args.json,
+        extra=dict(
+            benchmark="refinement of near misses (margin in [-0.3, 0)), default scene",
+            dtype=str(jnp.result_type(float)),
+            n=cand.n,
+            steps=args.steps,
+            evaluations_per_candidate=args.steps + 1,
+            sampling=samp,
+            goals=goals,
+            **res,
+        ),
+    )
 
 
 if __name__ == "__main__":

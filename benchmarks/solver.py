@@ -60,14 +60,16 @@ JAXSTAB = ("jaxstab32", "jaxstab32_jax", "jaxstab32_1t", "jaxstab64", "jaxstab32
 LOOP_PEERS = ("highs", "daqp", "scipy", "clarabel")
 JAX_PEERS = ("mpax", "qpax", "jaxopt")
 ALL = JAXSTAB + LOOP_PEERS + JAX_PEERS
-CHUNK = 1000   # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (PEERS.md)
+CHUNK = 1000  # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (PEERS.md)
 FIELDS = [f.name for f in dataclasses.fields(GraspProblem)]
 
 
 def problem_dict(p, sl=slice(None)):
     """The problem's fields as float64 numpy arrays (rows ``sl``); ``None`` stays ``None``."""
-    return {k: (None if getattr(p, k) is None else np.asarray(getattr(p, k), np.float64)[sl])
-            for k in FIELDS}
+    return {
+        k: (None if getattr(p, k) is None else np.asarray(getattr(p, k), np.float64)[sl])
+        for k in FIELDS
+    }
 
 
 def dense_fields(d):
@@ -75,12 +77,21 @@ def dense_fields(d):
     G, JT = d["grasp_matrix"], d["jacobian_t"]
     off = d["torque_offset"]
     off = np.zeros(JT.shape[:2]) if off is None else off
-    return G, JT, d["torque_lo"], d["torque_hi"], d["wrench_lo"], d["wrench_hi"], \
-        d["external_wrench"], off
+    return (
+        G,
+        JT,
+        d["torque_lo"],
+        d["torque_hi"],
+        d["wrench_lo"],
+        d["wrench_hi"],
+        d["external_wrench"],
+        off,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Loop peers: cls(part) builds the solver object once; build() the model arrays; solve().
+
 
 class HighsLoop:
     """HiGHS with jaxstab.solvers.reference.highs' settings: one reused ``Highs`` object, array ``passModel``.
@@ -91,22 +102,35 @@ class HighsLoop:
     def __init__(self, part):
         from jaxstab.solvers.reference import highs as _highs
         import highspy
+
         self.part = part
-        self.h = _highs._highs()             # this process's own Highs object, made once
+        self.h = _highs._highs()  # this process's own Highs object, made once
         self.k_opt = highspy.HighsModelStatus.kOptimal
-        self.k_inf = (highspy.HighsModelStatus.kInfeasible,
-                      highspy.HighsModelStatus.kUnboundedOrInfeasible)
+        self.k_inf = (
+            highspy.HighsModelStatus.kInfeasible,
+            highspy.HighsModelStatus.kUnboundedOrInfeasible,
+        )
         self.consts = (highspy.MatrixFormat.kColwise.value, highspy.ObjSense.kMaximize.value)
 
     def build(self):
         from jaxstab.solvers.reference.highs import to_standard_form
+
         self.model = to_standard_form(GraspProblem(**self.part))
 
     def solve(self):
         pat, val, lo, hi, idx, _ = self.model
         colwise, maximize = self.consts
-        args = (pat.num_col, pat.num_row, pat.nnz, colwise, maximize, 0.0, pat.col_cost,
-                pat.col_lower, pat.col_upper)
+        args = (
+            pat.num_col,
+            pat.num_row,
+            pat.nnz,
+            colwise,
+            maximize,
+            0.0,
+            pat.col_cost,
+            pat.col_lower,
+            pat.col_upper,
+        )
         h = self.h
         margin = np.full(len(idx), np.nan)
         for r in range(len(idx)):
@@ -143,14 +167,14 @@ def daqp_arrays(d):
     A[:, :6, :m] = G
     bu[:, :6] = bl[:, :6] = -wext
     o = 6
-    A[:, o:o + n, :m], A[:, o:o + n, m], bu[:, o:o + n] = JT, rt, thi - off
+    A[:, o : o + n, :m], A[:, o : o + n, m], bu[:, o : o + n] = JT, rt, thi - off
     o += n
-    A[:, o:o + n, :m], A[:, o:o + n, m], bu[:, o:o + n] = -JT, rt, off - tlo
+    A[:, o : o + n, :m], A[:, o : o + n, m], bu[:, o : o + n] = -JT, rt, off - tlo
     o += n
     eye = np.eye(m)
-    A[:, o:o + m, :m], A[:, o:o + m, m], bu[:, o:o + m] = eye, rw, whi
+    A[:, o : o + m, :m], A[:, o : o + m, m], bu[:, o : o + m] = eye, rw, whi
     o += m
-    A[:, o:o + m, :m], A[:, o:o + m, m], bu[:, o:o + m] = -eye, rw, -wlo
+    A[:, o : o + m, :m], A[:, o : o + m, m], bu[:, o : o + m] = -eye, rw, -wlo
     o += m
     A[:, o, m], bu[:, o] = 1.0, 1.0
     sense = np.zeros(R, np.intc)
@@ -165,6 +189,7 @@ class DaqpLoop:
 
     def __init__(self, part):
         import daqp
+
         self.solve_one = daqp.solve
         self.part = part
 
@@ -190,6 +215,7 @@ class ScipyLoop:
 
     def __init__(self, part):
         from scipy.optimize import linprog
+
         self.linprog = linprog
         self.part = part
 
@@ -198,9 +224,15 @@ class ScipyLoop:
         B, _, m = G.shape
         rt, rw = (thi - tlo) / 2, (whi - wlo) / 2
         eye = np.broadcast_to(np.eye(m), (B, m, m))
-        self.A_ub = np.concatenate([
-            np.concatenate([JT, rt[..., None]], -1), np.concatenate([-JT, rt[..., None]], -1),
-            np.concatenate([eye, rw[..., None]], -1), np.concatenate([-eye, rw[..., None]], -1)], 1)
+        self.A_ub = np.concatenate(
+            [
+                np.concatenate([JT, rt[..., None]], -1),
+                np.concatenate([-JT, rt[..., None]], -1),
+                np.concatenate([eye, rw[..., None]], -1),
+                np.concatenate([-eye, rw[..., None]], -1),
+            ],
+            1,
+        )
         self.b_ub = np.concatenate([thi - off, off - tlo, whi, -wlo], -1)
         self.A_eq = np.concatenate([G, np.zeros((B, 6, 1))], -1)
         self.b_eq = -wext
@@ -211,8 +243,15 @@ class ScipyLoop:
     def solve(self):
         margin = np.full(self.A_ub.shape[0], np.nan)
         for b in range(len(margin)):
-            res = self.linprog(self.c, A_ub=self.A_ub[b], b_ub=self.b_ub[b], A_eq=self.A_eq[b],
-                               b_eq=self.b_eq[b], bounds=self.bounds, method="highs")
+            res = self.linprog(
+                self.c,
+                A_ub=self.A_ub[b],
+                b_ub=self.b_ub[b],
+                A_eq=self.A_eq[b],
+                b_eq=self.b_eq[b],
+                bounds=self.bounds,
+                method="highs",
+            )
             if res.status == 0:
                 margin[b] = -res.fun
             elif res.status == 2:
@@ -241,9 +280,15 @@ def scaled_dense_lp(d):
     JTs = JT * rw[:, None, :] / rt[:, :, None]
     eye = np.broadcast_to(np.eye(m), (B, m, m))
     one_n, one_m = np.ones((B, n, 1)), np.ones((B, m, 1))
-    A_in = np.concatenate([
-        np.concatenate([JTs, one_n], -1), np.concatenate([-JTs, one_n], -1),
-        np.concatenate([eye, one_m], -1), np.concatenate([-eye, one_m], -1)], -2)
+    A_in = np.concatenate(
+        [
+            np.concatenate([JTs, one_n], -1),
+            np.concatenate([-JTs, one_n], -1),
+            np.concatenate([eye, one_m], -1),
+            np.concatenate([-eye, one_m], -1),
+        ],
+        -2,
+    )
     b_in = np.concatenate([(thi - off) / rt, (off - tlo) / rt, whi / rw, -wlo / rw], -1)
     return A_eq, b_eq, A_in, b_in
 
@@ -257,6 +302,7 @@ class ClarabelLoop:
     def __init__(self, part):
         import clarabel
         from scipy import sparse
+
         self.part = part
         A_eq, b_eq, A_in, b_in = scaled_dense_lp(take_first(part))
         m1 = A_eq.shape[-1]
@@ -271,10 +317,12 @@ class ClarabelLoop:
         settings.verbose = False
         settings.presolve_enable = False
         cones = [clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(self.rows - 6)]
-        mat = sparse.csc_matrix((A0[0].T.reshape(-1), self.indices, self.indptr),
-                                shape=(self.rows, m1))
-        self.solver = clarabel.DefaultSolver(sparse.csc_matrix((m1, m1)), q, mat, b0[0], cones,
-                                             settings)
+        mat = sparse.csc_matrix(
+            (A0[0].T.reshape(-1), self.indices, self.indptr), shape=(self.rows, m1)
+        )
+        self.solver = clarabel.DefaultSolver(
+            sparse.csc_matrix((m1, m1)), q, mat, b0[0], cones, settings
+        )
 
     @staticmethod
     def _stack(A_eq, b_eq, A_in, b_in):
@@ -314,9 +362,11 @@ LOOP_CLASSES = dict(highs=HighsLoop, daqp=DaqpLoop, scipy=ScipyLoop, clarabel=Cl
 # ---------------------------------------------------------------------------------------------
 # Batched JAX peers (in this process): build() the arrays, solve() over chunks of CHUNK.
 
+
 def _chunked(fn, arrays, N):
     """Runs jitted ``fn`` over chunks of CHUNK (the last one shifted back to the same shape)."""
     import jax
+
     merged = None
     for i in range(0, N, CHUNK):
         sl = slice(i, min(i + CHUNK, N))
@@ -354,6 +404,7 @@ class MpaxPeer(JaxPeer):
         import jax
         import jax.numpy as jnp
         from mpax import create_lp, r2HPDHG
+
         m1 = self.part["grasp_matrix"].shape[-1] + 1
         c = np.zeros(m1, np.float32)
         c[-1] = -1.0
@@ -363,14 +414,24 @@ class MpaxPeer(JaxPeer):
         solver = r2HPDHG(eps_abs=tol, eps_rel=tol, verbose=False)
 
         def one(Ae, be, Ai, bi):
-            lp = create_lp(jnp.asarray(c), Ae, be, -Ai, -bi, jnp.asarray(lo), jnp.asarray(up),
-                           use_sparse_matrix=False)
+            lp = create_lp(
+                jnp.asarray(c),
+                Ae,
+                be,
+                -Ai,
+                -bi,
+                jnp.asarray(lo),
+                jnp.asarray(up),
+                use_sparse_matrix=False,
+            )
             r = solver.optimize(lp)
             return r.primal_solution[-1], r.iteration_count
+
         return jax.jit(jax.vmap(one))
 
     def build(self):
         import jax.numpy as jnp
+
         self.arrays = [jnp.asarray(a, jnp.float32) for a in scaled_dense_lp(self.part)]
 
 
@@ -381,19 +442,23 @@ class QpaxPeer(JaxPeer):
         import jax
         import jax.numpy as jnp
         import qpax
+
         m1 = self.part["grasp_matrix"].shape[-1] + 1
         Q = reg * np.eye(m1)
         q = np.zeros(m1)
         q[-1] = -1.0
 
         def one(Ae, be, Gi, hi):
-            x, s, z, y, converged, iters = qpax.solve_qp(jnp.asarray(Q), jnp.asarray(q), Ae, be,
-                                                          Gi, hi)
+            x, s, z, y, converged, iters = qpax.solve_qp(
+                jnp.asarray(Q), jnp.asarray(q), Ae, be, Gi, hi
+            )
             return x[-1], iters, converged
+
         return jax.jit(jax.vmap(one))
 
     def build(self):
         import jax.numpy as jnp
+
         A_eq, b_eq, A_in, b_in = scaled_dense_lp(self.part)
         N, _, m1 = A_eq.shape
         srow = np.zeros((N, 1, m1))
@@ -415,6 +480,7 @@ class JaxoptPeer(JaxPeer):
     def make(self, reg=1e-8, maxiter=1000, tol=tol):
         import jax
         import jax.numpy as jnp
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             from jaxopt import BoxOSQP
@@ -422,18 +488,27 @@ class JaxoptPeer(JaxPeer):
         Q = reg * np.eye(m1)
         c = np.zeros(m1)
         c[-1] = -1.0
-        solver = BoxOSQP(rho_start=1.0, stepsize_updates_frequency=maxiter + 1, maxiter=maxiter,
-                         tol=tol, check_primal_dual_infeasability=False, eq_qp_solve="lu",
-                         implicit_diff=False)
+        solver = BoxOSQP(
+            rho_start=1.0,
+            stepsize_updates_frequency=maxiter + 1,
+            maxiter=maxiter,
+            tol=tol,
+            check_primal_dual_infeasability=False,
+            eq_qp_solve="lu",
+            implicit_diff=False,
+        )
 
         def one(Ai, l, u):
-            sol = solver.run(params_obj=(jnp.asarray(Q), jnp.asarray(c)), params_eq=Ai,
-                             params_ineq=(l, u))
+            sol = solver.run(
+                params_obj=(jnp.asarray(Q), jnp.asarray(c)), params_eq=Ai, params_ineq=(l, u)
+            )
             return sol.params.primal[0][-1], sol.state.iter_num, sol.state.error
+
         return jax.jit(jax.vmap(one))
 
     def build(self):
         import jax.numpy as jnp
+
         A_eq, b_eq, A_in, b_in = scaled_dense_lp(self.part)
         N, _, m1 = A_eq.shape
         srow = np.zeros((N, 1, m1))
@@ -457,13 +532,16 @@ def in_process(obj):
         t1 = time.perf_counter()
         out = obj.solve()
         return _timing.Timed(out, dict(build=t1 - t0, solve=time.perf_counter() - t1))
+
     return fn
 
 
 # ---------------------------------------------------------------------------------------------
 
+
 def has_backend_option():
     import jaxstab
+
     return "backend" in {f.name for f in dataclasses.fields(jaxstab.SolverOptions)}
 
 
@@ -473,6 +551,7 @@ def jaxstab_entry(bench, name, p, N):
 
     import jaxstab
     from jaxstab.solvers import batching as _batching
+
     x64 = name == "jaxstab64"
     kw = {}
     if name == "jaxstab32_1t":
@@ -483,34 +562,66 @@ def jaxstab_entry(bench, name, p, N):
     certify = name == "jaxstab32c"
     dtype = jnp.float64 if x64 else jnp.float32
     with _timing._x64(x64):
-        q = GraspProblem(**{k: (None if v is None else jnp.asarray(v, dtype))
-                            for k, v in problem_dict(p, slice(0, N)).items()})
+        q = GraspProblem(
+            **{
+                k: (None if v is None else jnp.asarray(v, dtype))
+                for k, v in problem_dict(p, slice(0, N)).items()
+            }
+        )
         q = jax.block_until_ready(q)
     threads = _batching.host_threads(opts.threads)
 
     def fn():
         return jaxstab.solve_margin(q, certify=certify, options=opts)
-    bench.add(name, fn, n=N, kind="jaxstab", x64=x64,
-              cores=f"{threads} thread{'s' if threads > 1 else ''}", options=repr(opts),
-              certify=certify, dtype=str(np.dtype(dtype)))
+
+    bench.add(
+        name,
+        fn,
+        n=N,
+        kind="jaxstab",
+        x64=x64,
+        cores=f"{threads} thread{'s' if threads > 1 else ''}",
+        options=repr(opts),
+        certify=certify,
+        dtype=str(np.dtype(dtype)),
+    )
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=10_000, help="instances (default 10000)")
-    ap.add_argument("--subset", type=int, default=None,
-                    help="instances for the slow peers scipy, clarabel, mpax, jaxopt (default: "
-                         "1000, 2000, 1000, 1000)")
-    ap.add_argument("--peers", default=",".join(ALL),
-                    help="comma-separated entries (default: all): " + ", ".join(ALL))
+    ap.add_argument(
+        "--subset",
+        type=int,
+        default=None,
+        help="instances for the slow peers scipy, clarabel, mpax, jaxopt (default: "
+        "1000, 2000, 1000, 1000)",
+    )
+    ap.add_argument(
+        "--peers",
+        default=",".join(ALL),
+        help="comma-separated entries (default: all): " + ", ".join(ALL),
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--processes", type=int, default=None,
-                    help="processes of the loop peers' pools (default os.cpu_count())")
-    ap.add_argument("--accuracy-tol", type=float, default=1e-6,
-                    help="|margin - HiGHS| a peer may have (default 1e-6)")
-    ap.add_argument("--accuracy-frac", type=float, default=1e-3,
-                    help="fraction of instances a peer may have beyond --accuracy-tol before "
-                         "it is refused (default 0.001)")
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=None,
+        help="processes of the loop peers' pools (default os.cpu_count())",
+    )
+    ap.add_argument(
+        "--accuracy-tol",
+        type=float,
+        default=1e-6,
+        help="|margin - HiGHS| a peer may have (default 1e-6)",
+    )
+    ap.add_argument(
+        "--accuracy-frac",
+        type=float,
+        default=1e-3,
+        help="fraction of instances a peer may have beyond --accuracy-tol before "
+        "it is refused (default 0.001)",
+    )
     _timing.add_common_args(ap, _timing.results_path("solver_margin_lp.json"))
     args = ap.parse_args(argv)
     names = [s.strip() for s in args.peers.split(",") if s.strip()]
@@ -518,8 +629,10 @@ def main(argv=None):
     if bad:
         ap.error(f"--peers: unknown {bad}; choose from {', '.join(ALL)}")
     if "jaxstab32_jax" in names and not has_backend_option():
-        ap.error("--peers: jaxstab32_jax needs SolverOptions(backend=...), which this jaxstab "
-                 "does not have yet; leave jaxstab32_jax out of --peers")
+        ap.error(
+            "--peers: jaxstab32_jax needs SolverOptions(backend=...), which this jaxstab "
+            "does not have yet; leave jaxstab32_jax out of --peers"
+        )
     for n_ in ("daqp", "clarabel", "mpax", "qpax", "jaxopt", "scipy"):
         if n_ in names and _timing.version(n_) is None:
             ap.error(f"--peers: {n_} is not installed (pip install {n_}), or leave it out")
@@ -535,26 +648,44 @@ def main(argv=None):
     p = random_grasp_problems(args.seed, N, 2, (7, 7))
     print(f"{N} dual-arm instances (12 wrench variables, 14 torques); reference: HiGHS")
     ref = highs_margin(p, duals=False).margin
-    print(f"  stable fraction {np.mean(ref >= 0):.3f}, margin quantiles 5/50/95% "
-          f"{np.quantile(ref, [0.05, 0.5, 0.95]).round(3).tolist()}", flush=True)
+    print(
+        f"  stable fraction {np.mean(ref >= 0):.3f}, margin quantiles 5/50/95% "
+        f"{np.quantile(ref, [0.05, 0.5, 0.95]).round(3).tolist()}",
+        flush=True,
+    )
 
-    bench = _timing.Bench("grasp-margin LP, dual-arm (2 x 7 joints)", unit="LP",
-                          rounds=args.rounds,
-                          extra_dists=("scipy", "clarabel", "mpax", "qpax", "jaxopt"))
+    bench = _timing.Bench(
+        "grasp-margin LP, dual-arm (2 x 7 joints)",
+        unit="LP",
+        rounds=args.rounds,
+        extra_dists=("scipy", "clarabel", "mpax", "qpax", "jaxopt"),
+    )
     try:
         for name in names:
             if name in JAXSTAB:
                 jaxstab_entry(bench, name, p, N)
             elif name in LOOP_CLASSES:
                 n_i = size(name)
-                bench.add_loop_peer(name, LOOP_CLASSES[name], problem_dict(p, slice(0, n_i)),
-                                    n=n_i, processes=args.processes)
+                bench.add_loop_peer(
+                    name,
+                    LOOP_CLASSES[name],
+                    problem_dict(p, slice(0, n_i)),
+                    n=n_i,
+                    processes=args.processes,
+                )
             else:
                 cls, x64 = JAX_CLASSES[name]
                 n_i = size(name)
                 obj = cls(problem_dict(p, slice(0, n_i)))
-                bench.add(name, in_process(obj), n=n_i, kind="peer", x64=x64,
-                          cores="XLA CPU (as is)", note="vmapped over chunks of %d" % CHUNK)
+                bench.add(
+                    name,
+                    in_process(obj),
+                    n=n_i,
+                    kind="peer",
+                    x64=x64,
+                    cores="XLA CPU (as is)",
+                    note="vmapped over chunks of %d" % CHUNK,
+                )
         bench.run()
     finally:
         bench.close()
@@ -565,39 +696,62 @@ def main(argv=None):
         if e.kind == "jaxstab":
             margin = np.asarray(out.margin, np.float64)
             status = np.asarray(out.status)
-            e.info["status_counts"] = {int(k): int(v) for k, v in
-                                       zip(*np.unique(status, return_counts=True))}
+            e.info["status_counts"] = {
+                int(k): int(v) for k, v in zip(*np.unique(status, return_counts=True))
+            }
             it = np.asarray(out.iterations)
-            e.info["iterations_median"], e.info["iterations_max"] = float(np.median(it)), int(it.max())
-        elif isinstance(out, dict):          # batched JAX peers
+            e.info["iterations_median"], e.info["iterations_max"] = (
+                float(np.median(it)),
+                int(it.max()),
+            )
+        elif isinstance(out, dict):  # batched JAX peers
             margin = out["margin"]
             it = np.asarray(out["iterations"])
-            e.info["iterations_median"], e.info["iterations_max"] = float(np.median(it)), int(it.max())
+            e.info["iterations_median"], e.info["iterations_max"] = (
+                float(np.median(it)),
+                int(it.max()),
+            )
             if "converged" in out:
                 e.info["converged_fraction"] = float(np.mean(out["converged"]))
         else:
             margin = np.asarray(out, np.float64)
-        acc = _timing.error_stats(margin, ref[:e.n], tol=args.accuracy_tol)
+        acc = _timing.error_stats(margin, ref[: e.n], tol=args.accuracy_tol)
         e.info["accuracy_vs_highs"] = acc
-        print(f"  {e.name}: median |err| {acc['median_abs_err']:.2e}, p99 {acc['p99_abs_err']:.2e},"
-              f" beyond {args.accuracy_tol:g}: {acc['beyond_tol']}/{acc['n']}, sign disagreements "
-              f"{acc['sign_disagree']}")
+        print(
+            f"  {e.name}: median |err| {acc['median_abs_err']:.2e}, p99 {acc['p99_abs_err']:.2e},"
+            f" beyond {args.accuracy_tol:g}: {acc['beyond_tol']}/{acc['n']}, sign disagreements "
+            f"{acc['sign_disagree']}"
+        )
         if e.kind == "peer" and acc["beyond_tol_fraction"] > args.accuracy_frac:
-            bench.refuse(e.name, f"{100 * acc['beyond_tol_fraction']:.2f}% of answers beyond "
-                                 f"{args.accuracy_tol:g} of HiGHS (> {100 * args.accuracy_frac:g}%)")
+            bench.refuse(
+                e.name,
+                f"{100 * acc['beyond_tol_fraction']:.2f}% of answers beyond "
+                f"{args.accuracy_tol:g} of HiGHS (> {100 * args.accuracy_frac:g}%)",
+            )
 
-    ref_name = next((n_ for n_ in ("jaxstab32", "jaxstab32_jax", "jaxstab64") if n_ in names),
-                    None)
-    bench.report(reference=ref_name,
-                 one_core_reference="jaxstab32_1t" if "jaxstab32_1t" in names else None)
+    ref_name = next((n_ for n_ in ("jaxstab32", "jaxstab32_jax", "jaxstab64") if n_ in names), None)
+    bench.report(
+        reference=ref_name, one_core_reference="jaxstab32_1t" if "jaxstab32_1t" in names else None
+    )
     from jaxstab.solvers import batching as _batching
-    bench.write(args.json, extra=dict(
-        benchmark="grasp-margin LP, dual-arm (2 x 7 joints, 12 wrench variables, 14 torques)",
-        n=N, seed=args.seed, reference="HiGHS (highspy), presolve off, primal simplex",
-        accuracy_rule=dict(tol=args.accuracy_tol, max_fraction=args.accuracy_frac,
-                           applies_to="every peer (not jaxstab entries)"),
-        stable_fraction=float(np.mean(ref >= 0)), jaxstab_threads=_batching.host_threads(None),
-        jaxstab_backend_option=has_backend_option()))
+
+    bench.write(
+        args.json,
+        extra=dict(
+            benchmark="grasp-margin LP, dual-arm (2 x 7 joints, 12 wrench variables, 14 torques)",
+            n=N,
+            seed=args.seed,
+            reference="HiGHS (highspy), presolve off, primal simplex",
+            accuracy_rule=dict(
+                tol=args.accuracy_tol,
+                max_fraction=args.accuracy_frac,
+                applies_to="every peer (not jaxstab entries)",
+            ),
+            stable_fraction=float(np.mean(ref >= 0)),
+            jaxstab_threads=_batching.host_threads(None),
+            jaxstab_backend_option=has_backend_option(),
+        ),
+    )
 
 
 if __name__ == "__main__":

@@ -38,7 +38,8 @@ SOLVE = (
     "p = random_grasp_problems(0, 10000, dtype=np.float32)\n"
     "opts = jaxstab.SolverOptions(backend=sys.argv[1] if sys.argv[1] != 'default' else None)\n"
     "sol = jaxstab.solve_margin(p, options=opts)\n"
-    "print(float(np.mean(np.asarray(sol.stable))))\n")
+    "print(float(np.mean(np.asarray(sol.stable))))\n"
+)
 
 
 def _run(cmd, env, cwd):
@@ -58,8 +59,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3, help="runs of each solve/screen kind")
     ap.add_argument("--demo-rounds", type=int, default=1, help="runs of each demo kind")
-    ap.add_argument("--json", default=os.path.join(ROOT, "benchmarks", "results",
-                                                   "time_to_answer.json"))
+    ap.add_argument(
+        "--json", default=os.path.join(ROOT, "benchmarks", "results", "time_to_answer.json")
+    )
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
     if load0[0] > 0.5 * (os.cpu_count() or 1):
@@ -75,32 +77,47 @@ def main(argv=None):
             times[f"solve_first_{kind}"].append(_run([py, "-c", SOLVE, kind], nocache, ROOT))
         print(f"solve round {r + 1}: {[round(v[-1], 2) for v in times.values()]}", flush=True)
     for name, (cmd, rounds) in {
-            "screen": ([py, "-m", "jaxstab", "screen", SCENE, "--n", "10000", "--quiet"], args.rounds),
-            "demo": ([py, "-m", "jaxstab", "demo", "--quiet"], args.demo_rounds)}.items():
+        "screen": ([py, "-m", "jaxstab", "screen", SCENE, "--n", "10000", "--quiet"], args.rounds),
+        "demo": ([py, "-m", "jaxstab", "demo", "--quiet"], args.demo_rounds),
+    }.items():
         times[f"{name}_cold"], times[f"{name}_warm"] = [], []
         for r in range(rounds):
             cache = tempfile.mkdtemp(prefix="jaxstab-cache-")
             out = tempfile.mkdtemp(prefix="jaxstab-out-")
             env = dict(base, XDG_CACHE_HOME=cache, JAXSTAB_NO_CACHE="0")
             try:
-                extra = ["--out", os.path.join(out, "r.npz")] if name == "screen" else ["--out", out]
+                extra = (
+                    ["--out", os.path.join(out, "r.npz")] if name == "screen" else ["--out", out]
+                )
                 times[f"{name}_cold"].append(_run(cmd + extra, env, ROOT))
                 times[f"{name}_warm"].append(_run(cmd + extra, env, ROOT))
             finally:
                 shutil.rmtree(cache, ignore_errors=True)
                 shutil.rmtree(out, ignore_errors=True)
-            print(f"{name} round {r + 1}: cold {times[f'{name}_cold'][-1]:.1f} s, "
-                  f"warm {times[f'{name}_warm'][-1]:.1f} s", flush=True)
+            print(
+                f"{name} round {r + 1}: cold {times[f'{name}_cold'][-1]:.1f} s, "
+                f"warm {times[f'{name}_warm'][-1]:.1f} s",
+                flush=True,
+            )
     res = {k: _stats(v) for k, v in times.items()}
     import jax
     import jaxstab
-    meta = dict(load_start=load0, load_end=os.getloadavg(), cpu_count=os.cpu_count(),
-                python=platform.python_version(), jax=jax.__version__,
-                jaxstab=jaxstab.__version__, machine=platform.machine())
+
+    meta = dict(
+        load_start=load0,
+        load_end=os.getloadavg(),
+        cpu_count=os.cpu_count(),
+        python=platform.python_version(),
+        jax=jax.__version__,
+        jaxstab=jaxstab.__version__,
+        machine=platform.machine(),
+    )
     with open(args.json, "w") as f:
         json.dump(dict(meta=meta, seconds=res), f, indent=1)
-    print(f"\ntime to answer (wall s, median [min-max] of fresh processes); load "
-          f"{load0[0]:.2f} -> {meta['load_end'][0]:.2f} on {os.cpu_count()} cores")
+    print(
+        f"\ntime to answer (wall s, median [min-max] of fresh processes); load "
+        f"{load0[0]:.2f} -> {meta['load_end'][0]:.2f} on {os.cpu_count()} cores"
+    )
     for k, v in res.items():
         print(f"  {k:22s} {v['median']:7.2f}  [{v['min']:.2f}-{v['max']:.2f}]  n={len(v['runs'])}")
     print(f"wrote {args.json}")

@@ -16,16 +16,22 @@ import numpy as np
 
 import jaxstab
 
-L, Wd, T = 0.6, 0.3, 0.02          # board half-sizes are L/2, Wd/2, T/2 (m)
+L, Wd, T = 0.6, 0.3, 0.02  # board half-sizes are L/2, Wd/2, T/2 (m)
 mass, mu_table, mu_fixture = 3.0, 0.4, 0.3
-table = jaxstab.contact_patch(center=np.array([0.0, 0.0, 0.0]),
-                              axes=np.array([[1.0, 0, 0], [0, 1.0, 0]]),
-                              half_sizes=np.array([L / 2, Wd / 2]))
-fixture = jaxstab.contact_patch(center=np.array([-L / 2, 0.0, T / 2]),
-                                axes=np.array([[0, 1.0, 0], [0, 0, 1.0]]),
-                                half_sizes=np.array([Wd / 2, T / 2]))
+table = jaxstab.contact_patch(
+    center=np.array([0.0, 0.0, 0.0]),
+    axes=np.array([[1.0, 0, 0], [0, 1.0, 0]]),
+    half_sizes=np.array([L / 2, Wd / 2]),
+)
+fixture = jaxstab.contact_patch(
+    center=np.array([-L / 2, 0.0, T / 2]),
+    axes=np.array([[0, 1.0, 0], [0, 0, 1.0]]),
+    half_sizes=np.array([Wd / 2, T / 2]),
+)
 points = jnp.concatenate([table, fixture])
-normals = jnp.concatenate([jnp.tile(jnp.array([0.0, 0, 1]), (4, 1)), jnp.tile(jnp.array([1.0, 0, 0]), (4, 1))])
+normals = jnp.concatenate(
+    [jnp.tile(jnp.array([0.0, 0, 1]), (4, 1)), jnp.tile(jnp.array([1.0, 0, 0]), (4, 1))]
+)
 friction = jnp.concatenate([jnp.full(4, mu_table), jnp.full(4, mu_fixture)])
 com = jnp.array([0.0, 0.0, T / 2])
 drill = jnp.array([-60.0, 25.0, -80.0])  # N: pushes towards the fixture, sideways and down
@@ -43,5 +49,7 @@ for x in np.linspace(-0.25, 0.25, 6):
     for y in (-0.1, 0.1):
         pt = jnp.array([x, y])
         g = jax.grad(margin)(pt)
-        print(f"{x:6.2f} {y:7.2f} {float(margin(pt)):8.4f} {float(margin(pt, 'pyramid')):8.4f}   "
-              f"({float(g[0]):+.3f}, {float(g[1]):+.3f})")
+        print(
+            f"{x:6.2f} {y:7.2f} {float(margin(pt)):8.4f} {float(margin(pt, 'pyramid')):8.4f}   "
+            f"({float(g[0]):+.3f}, {float(g[1]):+.3f})"
+        )

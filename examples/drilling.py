@@ -31,9 +31,16 @@ def drill_sequence(n_holes: int, force: float, half_angle_deg: float):
     w, l, t = BOARD_SIZE
     ys = np.linspace(-0.8 * l / 2, 0.8 * l / 2, n_holes)
     xs = 0.6 * (w / 2) * np.where(np.arange(n_holes) % 2 == 0, 1.0, -1.0)
-    return [ConicOperation(point=[x, y, t / 2], axis=[0.0, 0.0, -1.0], magnitude=force,
-                           half_angle=math.radians(half_angle_deg), n_primitives=8)
-            for x, y in zip(xs, ys)]
+    return [
+        ConicOperation(
+            point=[x, y, t / 2],
+            axis=[0.0, 0.0, -1.0],
+            magnitude=force,
+            half_angle=math.radians(half_angle_deg),
+            n_primitives=8,
+        )
+        for x, y in zip(xs, ys)
+    ]
 
 
 def runs_from(stable: np.ndarray, start: int) -> np.ndarray:
@@ -54,7 +61,7 @@ def plan(stable: np.ndarray):
     while t < T:
         length = runs_from(stable, t)
         best = int(np.argmax(length))
-        if length[best] == 0:   # no candidate holds operation t: skip it, report the gap
+        if length[best] == 0:  # no candidate holds operation t: skip it, report the gap
             segments.append((-1, t, t))
             t += 1
             continue
@@ -76,8 +83,10 @@ def main():
     scene = dual_arm_board()
     t0 = time.perf_counter()
     cands = scene.sample_candidates(args.n, jax.random.PRNGKey(args.seed), fill=True)
-    print(f"{cands.n} candidate grasps ({cands.n_dropped} of {cands.n_requested} dropped by IK) "
-          f"in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"{cands.n} candidate grasps ({cands.n_dropped} of {cands.n_requested} dropped by IK) "
+        f"in {time.perf_counter() - t0:.1f} s"
+    )
 
     ops = drill_sequence(args.holes, args.force, args.half_angle)
     stable = np.zeros((cands.n, len(ops)), bool)
@@ -86,8 +95,10 @@ def main():
         t0 = time.perf_counter()
         res = jaxstab.screen(scene, cands, op, certify=True, progress=False)
         stable[:, t], margins[:, t] = res.stable, res.margin
-        print(f"hole {t + 1} at ({op.point[0]:+.3f}, {op.point[1]:+.3f}) m: "
-              f"{100 * res.stable_fraction:5.1f}% stable ({time.perf_counter() - t0:.2f} s)")
+        print(
+            f"hole {t + 1} at ({op.point[0]:+.3f}, {op.point[1]:+.3f}) m: "
+            f"{100 * res.stable_fraction:5.1f}% stable ({time.perf_counter() - t0:.2f} s)"
+        )
 
     segments = plan(stable)
     n_grasps = sum(1 for c, _, _ in segments if c >= 0)
@@ -96,12 +107,15 @@ def main():
         if c < 0:
             print(f"  hole {a + 1}: no candidate holds it")
         else:
-            print(f"  holes {a + 1}-{b + 1}: candidate {c}, min margin "
-                  f"{margins[c, a:b + 1].min():.3f}")
+            print(
+                f"  holes {a + 1}-{b + 1}: candidate {c}, min margin "
+                f"{margins[c, a : b + 1].min():.3f}"
+            )
     always = np.flatnonzero(stable.all(1))
     print(f"{always.size} candidates ({100 * always.size / cands.n:.1f}%) hold every hole")
 
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -110,13 +124,16 @@ def main():
     ax.bar(np.arange(1, len(ops) + 1), 100 * stable.mean(0), color="tab:blue")
     ax.set_xlabel("hole (operation in sequence)")
     ax.set_ylabel("stable candidates (%)")
-    ax.set_title(f"{cands.n} candidates, conic drill {args.force:.0f} N, "
-                 f"{args.half_angle:.0f} deg")
+    ax.set_title(f"{cands.n} candidates, conic drill {args.force:.0f} N, {args.half_angle:.0f} deg")
 
     ax = axes[1]
     longest = np.array([runs_from(stable, t).max() for t in range(len(ops))])
-    ax.bar(np.arange(1, len(ops) + 1), longest, color="lightgray",
-           label="longest stable run starting at hole")
+    ax.bar(
+        np.arange(1, len(ops) + 1),
+        longest,
+        color="lightgray",
+        label="longest stable run starting at hole",
+    )
     for c, a, b in segments:
         if c >= 0:
             ax.barh(-0.4, b - a + 0.8, left=a + 0.6, height=0.5)
@@ -132,8 +149,16 @@ def main():
     ax.add_patch(plt.Rectangle((-l / 2, -w / 2), l, w, fill=False))
     pts = np.array([op.point for op in ops])
     ax.plot(pts[:, 1], pts[:, 0], "k--", lw=0.8)
-    sc = ax.scatter(pts[:, 1], pts[:, 0], c=100 * stable.mean(0), cmap="viridis", s=80,
-                    zorder=3, vmin=0, vmax=100)
+    sc = ax.scatter(
+        pts[:, 1],
+        pts[:, 0],
+        c=100 * stable.mean(0),
+        cmap="viridis",
+        s=80,
+        zorder=3,
+        vmin=0,
+        vmax=100,
+    )
     fig.colorbar(sc, ax=ax, label="stable (%)")
     gp = np.asarray(cands.grip_pos)
     local = (gp - scene.obj.pos) @ scene.obj.rot

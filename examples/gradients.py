@@ -22,8 +22,8 @@ scene = jaxstab.scenes.dual_arm_board()
 drill = scene.default_operation()
 cands = scene.sample_candidates(32, jax.random.PRNGKey(0))
 margins = jaxstab.screen(scene, cands, drill, progress=False).margin
-j = int(np.argmax(np.where(margins < 0, margins, -np.inf)))      # the closest near miss
-params = jaxstab.GraspParams.from_candidates(scene, cands[j:j + 1])
+j = int(np.argmax(np.where(margins < 0, margins, -np.inf)))  # the closest near miss
+params = jaxstab.GraspParams.from_candidates(scene, cands[j : j + 1])
 print(f"candidate {j}: margin {margins[j]:+.4f}")
 
 # --- 2. the gradient with respect to the grips and the drill
@@ -39,15 +39,16 @@ for i, name in enumerate(("left", "right")):
 # --- 3. gradient ascent on the grips (the smooth margin: informative where the exact one
 # has a kink): normalized steps, clipped to the faces, the best iterate kept; the postures
 # follow the grips, each step's IK warm-started from the last one.
-step = jax.jit(jax.value_and_grad(
-    lambda p: jaxstab.grasp_margin(scene, p, drill, smooth=0.01).sum()))
+step = jax.jit(
+    jax.value_and_grad(lambda p: jaxstab.grasp_margin(scene, p, drill, smooth=0.01).sum())
+)
 posture = jax.jit(lambda p: jaxstab.grasp_margin(scene, p, drill, return_info=True)[1].q)
 best, best_value = params, -np.inf
 for it in range(40):
     value, g = step(params)
     if float(value) > best_value:
         best, best_value = params, float(value)
-    lr = 0.01 * 0.95 ** it
+    lr = 0.01 * 0.95**it
     grip = params.grip + lr * g.grip / (jnp.linalg.norm(g.grip) + 1e-12)
     params = jaxstab.GraspParams(grip=grip, q=posture(params)).clip_to_faces(scene)
     if it % 10 == 0:
@@ -55,5 +56,7 @@ for it in range(40):
 
 exact, info = jaxstab.grasp_margin(scene, best, drill, return_info=True)
 check = jaxstab.screen(scene, info.to_candidates(), drill, progress=False).margin
-print(f"best: exact margin {float(exact[0]):+.4f} (screen: {check[0]:+.4f}), physical "
-      f"(IK converged, within limits, on the faces): {bool(info.ok[0])}")
+print(
+    f"best: exact margin {float(exact[0]):+.4f} (screen: {check[0]:+.4f}), physical "
+    f"(IK converged, within limits, on the faces): {bool(info.ok[0])}"
+)

@@ -33,22 +33,30 @@ def main(argv=None):
     op = scene.default_operation()
     cand = scene.sample_candidates(max(16 * args.n, 256), jax.random.PRNGKey(args.seed))
     m = jaxstab.screen(scene, cand, op, progress=False).margin
-    near = cand[np.flatnonzero((m >= -0.3) & (m < 0))[:args.n]]
+    near = cand[np.flatnonzero((m >= -0.3) & (m < 0))[: args.n]]
     print(f"{near.n} near misses out of {cand.n} sampled grasps")
     res = jaxstab.refine(scene, near, op, steps=args.steps)
-    print(f"stable: {np.mean(res.initial_margin >= 0):.0%} -> {res.stable_fraction:.0%}; "
-          f"median margin {np.median(res.initial_margin):.3f} -> {np.median(res.margin):.3f}; "
-          f"{res.timings['total']:.1f} s")
+    print(
+        f"stable: {np.mean(res.initial_margin >= 0):.0%} -> {res.stable_fraction:.0%}; "
+        f"median margin {np.median(res.initial_margin):.3f} -> {np.median(res.margin):.3f}; "
+        f"{res.timings['total']:.1f} s"
+    )
 
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw=dict(width_ratios=[2, 1]))
     steps = np.arange(res.history.shape[0])
     for j in range(res.n):
-        ax.plot(steps, res.history[:, j], lw=0.8, alpha=0.6,
-                color="tab:green" if res.margin[j] >= 0 else "tab:red")
+        ax.plot(
+            steps,
+            res.history[:, j],
+            lw=0.8,
+            alpha=0.6,
+            color="tab:green" if res.margin[j] >= 0 else "tab:red",
+        )
     ax.axhline(0.0, color="k", lw=0.8, ls="--")
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("objective F (smooth lower bound of the margin)")

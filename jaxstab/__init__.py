@@ -58,5 +58,10 @@ from jaxstab.problems.contact import ContactProblem
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
 
-__all__ += ["ContactProblem", "ContactSolution", "solve_contact_margin", "contact_patch",
-            "contacts_from_mujoco"]
+__all__ += [
+    "ContactProblem",
+    "ContactSolution",
+    "solve_contact_margin",
+    "contact_patch",
+    "contacts_from_mujoco",
+]

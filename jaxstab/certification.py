@@ -19,9 +19,14 @@ from jaxstab.solvers.status import verdict
 _CONES = ("exact", "pyramid")
 
 
-def certify(problem: Union[GraspProblem, ContactProblem],
-            solution: Union[MarginSolution, ContactSolution], *, tolerance: float = 1e-3,
-            cone: Optional[str] = None, pyramid_sides: int = 8):
+def certify(
+    problem: Union[GraspProblem, ContactProblem],
+    solution: Union[MarginSolution, ContactSolution],
+    *,
+    tolerance: float = 1e-3,
+    cone: Optional[str] = None,
+    pyramid_sides: int = 8,
+):
     """Re-solves exactly the answers of ``solution`` that a verdict cannot rest on.
 
     The same re-solve as ``certify=True`` of :func:`~jaxstab.solve_margin` and
@@ -50,32 +55,65 @@ def certify(problem: Union[GraspProblem, ContactProblem],
       ValueError: a problem and solution that do not belong together (type or batch shape),
         traced input, a missing or unknown ``cone``, a negative ``tolerance``.
     """
-    opts = SolverOptions(certify_tolerance=tolerance)   # (validates tolerance)
+    opts = SolverOptions(certify_tolerance=tolerance)  # (validates tolerance)
     if isinstance(problem, GraspProblem) and isinstance(solution, MarginSolution):
         batch, m, n, dtype, flat = prepare_host(problem)
         if tuple(np.shape(solution.margin)) != tuple(batch):
-            raise ValueError(f"solution: batch shape {tuple(np.shape(solution.margin))} does not "
-                             f"match the problem's {tuple(batch)}")
+            raise ValueError(
+                f"solution: batch shape {tuple(np.shape(solution.margin))} does not "
+                f"match the problem's {tuple(batch)}"
+            )
         arrays = tuple(a.reshape(batch + a.shape[1:]) for a in flat)
         margin, w, torques, status = certify_grasp_answers(
-            problem, arrays, jnp.asarray(solution.margin), jnp.asarray(solution.wrenches),
-            jnp.asarray(solution.torques), jnp.asarray(solution.status), opts)
-        return MarginSolution(margin=margin, stable=verdict(margin, status), wrenches=w,
-                              torques=torques, status=status, iterations=solution.iterations)
+            problem,
+            arrays,
+            jnp.asarray(solution.margin),
+            jnp.asarray(solution.wrenches),
+            jnp.asarray(solution.torques),
+            jnp.asarray(solution.status),
+            opts,
+        )
+        return MarginSolution(
+            margin=margin,
+            stable=verdict(margin, status),
+            wrenches=w,
+            torques=torques,
+            status=status,
+            iterations=solution.iterations,
+        )
     if isinstance(problem, ContactProblem) and isinstance(solution, ContactSolution):
         if cone not in _CONES:
-            raise ValueError(f"cone: the cone the contact problem was solved with, one of "
-                             f"{_CONES}; got {cone!r}")
+            raise ValueError(
+                f"cone: the cone the contact problem was solved with, one of {_CONES}; got {cone!r}"
+            )
         batch = tuple(check_problem(problem)[0])
         if tuple(np.shape(solution.margin)) != batch:
-            raise ValueError(f"solution: batch shape {tuple(np.shape(solution.margin))} does not "
-                             f"match the problem's {batch}")
+            raise ValueError(
+                f"solution: batch shape {tuple(np.shape(solution.margin))} does not "
+                f"match the problem's {batch}"
+            )
         margin, s, f, wr, status = certify_contact_answers(
-            problem, cone, int(pyramid_sides), solution.margin, solution.raw_margin,
-            solution.forces, solution.wrenches, solution.status, opts)
-        return dataclasses.replace(solution, margin=margin, raw_margin=s, forces=f, wrenches=wr,
-                                   status=status, stable=verdict(margin, status))
-    raise ValueError(f"certify: expected (GraspProblem, MarginSolution) or (ContactProblem, "
-                     f"ContactSolution), got ({type(problem).__name__}, "
-                     f"{type(solution).__name__})")
-
+            problem,
+            cone,
+            int(pyramid_sides),
+            solution.margin,
+            solution.raw_margin,
+            solution.forces,
+            solution.wrenches,
+            solution.status,
+            opts,
+        )
+        return dataclasses.replace(
+            solution,
+            margin=margin,
+            raw_margin=s,
+            forces=f,
+            wrenches=wr,
+            status=status,
+            stable=verdict(margin, status),
+        )
+    raise ValueError(
+        f"certify: expected (GraspProblem, MarginSolution) or (ContactProblem, "
+        f"ContactSolution), got ({type(problem).__name__}, "
+        f"{type(solution).__name__})"
+    )

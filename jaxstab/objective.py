@@ -72,8 +72,11 @@ WARM_ITERATIONS = 10
 COLD_ITERATIONS = 80
 
 
-@functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=["grip", "q", "object_twist", "base_twist"], meta_fields=[])
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["grip", "q", "object_twist", "base_twist"],
+    meta_fields=[],
+)
 @dataclasses.dataclass(frozen=True)
 class GraspParams:
     """The differentiable parameters of :func:`grasp_margin` (a pytree; ``None`` fields take
@@ -122,8 +125,10 @@ class GraspParams:
         params, off = face_coordinates(scene, candidates.grip_pos, candidates.grip_rot)
         if params.size and np.max(off) > 1e-4:
             j, i = np.unravel_index(np.argmax(off), off.shape)
-            raise ValueError(f"candidates: grip {i} of candidate {j} is {np.max(off):.3g} off "
-                             f"its face (expected grips on the scene's faces)")
+            raise ValueError(
+                f"candidates: grip {i} of candidate {j} is {np.max(off):.3g} off "
+                f"its face (expected grips on the scene's faces)"
+            )
         dt = jnp.result_type(candidates.grip_pos)
         return cls(grip=jnp.asarray(params, dt), q=tuple(jnp.asarray(q, dt) for q in candidates.q))
 
@@ -146,9 +151,22 @@ class GraspParams:
         return dataclasses.replace(self, grip=grip)
 
 
-@functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=["margins", "status", "q", "grip_pos", "grip_rot", "ik_error",
-                                "within_limits", "on_face", "usable", "ok"], meta_fields=[])
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "margins",
+        "status",
+        "q",
+        "grip_pos",
+        "grip_rot",
+        "ik_error",
+        "within_limits",
+        "on_face",
+        "usable",
+        "ok",
+    ],
+    meta_fields=[],
+)
 @dataclasses.dataclass(frozen=True)
 class GraspMarginInfo:
     """What :func:`grasp_margin` returns beside the margin with ``return_info=True``.
@@ -188,12 +206,15 @@ class GraspMarginInfo:
         """The configurations as :class:`~jaxstab.Candidates` (batch flattened to ``(n,)``),
         e.g. for an exact, certified :func:`jaxstab.screen` of what an optimizer found."""
         k = self.grip_pos.shape[-2]
-        return Candidates(q=tuple(jnp.reshape(q, (-1, q.shape[-1])) for q in self.q),
-                          grip_pos=jnp.reshape(self.grip_pos, (-1, k, 3)),
-                          grip_rot=jnp.reshape(self.grip_rot, (-1, k, 3, 3)))
+        return Candidates(
+            q=tuple(jnp.reshape(q, (-1, q.shape[-1])) for q in self.q),
+            grip_pos=jnp.reshape(self.grip_pos, (-1, k, 3)),
+            grip_rot=jnp.reshape(self.grip_rot, (-1, k, 3, 3)),
+        )
 
 
 # ------------------------------------------------------------------------------ pieces
+
 
 def so3_exp(w):
     r"""Rotation matrices ``exp([w]_x)`` of rotation vectors (Rodrigues), differentiable at 0.
@@ -229,17 +250,27 @@ def _unit_gravity_arms(arm):
 class Evaluation(NamedTuple):
     """What :func:`evaluate` returns (flat batch ``(n,)``, ``Q`` forces)."""
 
-    values: Array        # (n, Q) margins (exact) or smooth margins
-    status: Optional[Array]   # (n, Q) int32, exact only
-    q: tuple             # k arrays (n, dof_i)
-    grip_pos: Array      # (n, k, 3)
-    grip_rot: Array      # (n, k, 3, 3)
-    ik_error: Array      # (n, k)
+    values: Array  # (n, Q) margins (exact) or smooth margins
+    status: Optional[Array]  # (n, Q) int32, exact only
+    q: tuple  # k arrays (n, dof_i)
+    grip_pos: Array  # (n, k, 3)
+    grip_rot: Array  # (n, k, 3, 3)
+    ik_error: Array  # (n, k)
     within_limits: Array  # (n, k) bool
 
 
-def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=None,
-             options: Optional[SolverOptions] = None, pose=None, base_twist=None) -> Evaluation:
+def evaluate(
+    scene: Scene,
+    face,
+    qs,
+    wall,
+    *,
+    ik_iterations: int,
+    temperature=None,
+    options: Optional[SolverOptions] = None,
+    pose=None,
+    base_twist=None,
+) -> Evaluation:
     """The margin of every configuration of a flat batch under every checked force
     (traceable; shared by :func:`grasp_margin` and :func:`jaxstab.refine`).
 
@@ -276,8 +307,10 @@ def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=No
             if scene.gravity:
                 # The moved arm feels the world's gravity gamma as E^T gamma in its own frame.
                 gam = jnp.einsum("nji,j->ni", E, jnp.asarray(arm._gravity, dt))
-                grav = sum(gam[:, j, None] * a.gravity_torque(q)
-                           for j, a in enumerate(_unit_gravity_arms(arm)))
+                grav = sum(
+                    gam[:, j, None] * a.gravity_torque(q)
+                    for j, a in enumerate(_unit_gravity_arms(arm))
+                )
             else:
                 grav = jnp.zeros_like(grav)
             kin.append((jac, grav))
@@ -289,7 +322,7 @@ def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=No
         o = scene.obj
         ref = pose[0] + jnp.einsum("nij,j->ni", pose[1], jnp.asarray(o.ref_point, dt))
         arrays = scene._assemble_impl(kt, gp, gr, ref)
-    prob = scene.problems_from_arrays(arrays, wall)                   # batch (n, Q)
+    prob = scene.problems_from_arrays(arrays, wall)  # batch (n, Q)
     if temperature is None:
         sol = solve_margin(prob, options=options)
         values, status = sol.margin, sol.status
@@ -299,6 +332,7 @@ def evaluate(scene: Scene, face, qs, wall, *, ik_iterations: int, temperature=No
 
 
 # ------------------------------------------------------------------------------ public
+
 
 @dataclasses.dataclass(frozen=True)
 class _Config:
@@ -330,15 +364,26 @@ def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operati
         po = jnp.asarray(scene.obj.pos, dt)[None] + object_twist[:, :3]
         Ro = so3_exp(object_twist[:, 3:]) @ jnp.asarray(scene.obj.rot, dt)
         pose = (po, Ro)
-    wall = scene.external_wrenches(operation, pose)                   # (P, 6) or (n, P, 6)
-    if isinstance(operation, ConicOperation):                        # the apex: weight only
-        apex = scene.weight_wrench(pose) if pose is not None else jnp.asarray(
-            scene.weight_wrench(), dt)
+    wall = scene.external_wrenches(operation, pose)  # (P, 6) or (n, P, 6)
+    if isinstance(operation, ConicOperation):  # the apex: weight only
+        apex = (
+            scene.weight_wrench(pose)
+            if pose is not None
+            else jnp.asarray(scene.weight_wrench(), dt)
+        )
         wall = jnp.concatenate([wall, apex[..., None, :]], axis=-2)
     wall = jnp.asarray(wall, dt)
-    ev = evaluate(scene, grip, qs, wall, ik_iterations=cfg.ik_iterations,
-                  temperature=cfg.temperature, options=cfg.options, pose=pose,
-                  base_twist=base_twist)
+    ev = evaluate(
+        scene,
+        grip,
+        qs,
+        wall,
+        ik_iterations=cfg.ik_iterations,
+        temperature=cfg.temperature,
+        options=cfg.options,
+        pose=pose,
+        base_twist=base_twist,
+    )
     floor = jnp.finfo(dt).min
     if cfg.temperature is None:
         unusable = ~usable_status(ev.status)
@@ -351,11 +396,24 @@ def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operati
         margin = jnp.where(jnp.any(unusable, -1), floor, margin)
     usable = ~jnp.any(unusable, axis=-1)
     on_face = _face_checks(scene, grip)
-    ok = (usable & jnp.all(ev.ik_error < cfg.ik_tol, -1) & jnp.all(ev.within_limits, -1)
-          & jnp.all(on_face, -1))
-    info = GraspMarginInfo(margins=ev.values, status=ev.status, q=ev.q, grip_pos=ev.grip_pos,
-                           grip_rot=ev.grip_rot, ik_error=ev.ik_error,
-                           within_limits=ev.within_limits, on_face=on_face, usable=usable, ok=ok)
+    ok = (
+        usable
+        & jnp.all(ev.ik_error < cfg.ik_tol, -1)
+        & jnp.all(ev.within_limits, -1)
+        & jnp.all(on_face, -1)
+    )
+    info = GraspMarginInfo(
+        margins=ev.values,
+        status=ev.status,
+        q=ev.q,
+        grip_pos=ev.grip_pos,
+        grip_rot=ev.grip_rot,
+        ik_error=ev.ik_error,
+        within_limits=ev.within_limits,
+        on_face=on_face,
+        usable=usable,
+        ok=ok,
+    )
     return margin, info
 
 
@@ -369,8 +427,9 @@ def _check_finite(name, x):
     a = np.asarray(x)
     if not np.all(np.isfinite(a)):
         bad = int(a.size - np.count_nonzero(np.isfinite(a)))
-        raise ValueError(f"params.{name}: expected finite values, got {bad} NaN or infinite "
-                         f"entries")
+        raise ValueError(
+            f"params.{name}: expected finite values, got {bad} NaN or infinite entries"
+        )
 
 
 def _as_float(name, x):
@@ -383,9 +442,16 @@ def _as_float(name, x):
     return a
 
 
-def grasp_margin(scene: Scene, params: Optional[GraspParams] = None, operation=None,
-                 smooth: Optional[float] = None, *, options: Optional[SolverOptions] = None,
-                 ik_iterations: Optional[int] = None, return_info: bool = False):
+def grasp_margin(
+    scene: Scene,
+    params: Optional[GraspParams] = None,
+    operation=None,
+    smooth: Optional[float] = None,
+    *,
+    options: Optional[SolverOptions] = None,
+    ik_iterations: Optional[int] = None,
+    return_info: bool = False,
+):
     r"""The stability margin of configurations, differentiable in every scene parameter.
 
     For each configuration of ``params`` (see :class:`GraspParams` and the module docstring):
@@ -448,21 +514,28 @@ def grasp_margin(scene: Scene, params: Optional[GraspParams] = None, operation=N
     if operation is None:
         operation = scene.default_operation()
     check_operation(operation)
-    if smooth is not None and (isinstance(smooth, bool) or not isinstance(smooth, (int, float))
-                               or not (math.isfinite(smooth) and smooth > 0)):
-        raise ValueError(f"smooth: expected None or a positive Python float (the temperature), "
-                         f"got {smooth!r}")
+    if smooth is not None and (
+        isinstance(smooth, bool)
+        or not isinstance(smooth, (int, float))
+        or not (math.isfinite(smooth) and smooth > 0)
+    ):
+        raise ValueError(
+            f"smooth: expected None or a positive Python float (the temperature), got {smooth!r}"
+        )
     if options is not None and not isinstance(options, SolverOptions):
-        raise ValueError(f"options: expected a jaxstab.SolverOptions or None, got "
-                         f"{type(options).__name__}")
+        raise ValueError(
+            f"options: expected a jaxstab.SolverOptions or None, got {type(options).__name__}"
+        )
     k = scene.k
     grip = None if params.grip is None else _as_float("grip", params.grip)
     qs = None
     if params.q is not None:
         if not isinstance(params.q, tuple) or len(params.q) != k:
-            raise ValueError(f"params.q: expected a tuple of {k} arrays (one per arm), got "
-                             f"{type(params.q).__name__} of length "
-                             f"{len(params.q) if hasattr(params.q, '__len__') else '?'}")
+            raise ValueError(
+                f"params.q: expected a tuple of {k} arrays (one per arm), got "
+                f"{type(params.q).__name__} of length "
+                f"{len(params.q) if hasattr(params.q, '__len__') else '?'}"
+            )
         qs = tuple(_as_float(f"q[{i}]", q) for i, q in enumerate(params.q))
     ot = None if params.object_twist is None else _as_float("object_twist", params.object_twist)
     bt = None if params.base_twist is None else _as_float("base_twist", params.base_twist)
@@ -496,10 +569,16 @@ def grasp_margin(scene: Scene, params: Optional[GraspParams] = None, operation=N
     floats = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
     dt = jnp.result_type(*floats) if floats else jnp.result_type(float)
     if ik_iterations is None:
-        ik_iterations = (WARM_ITERATIONS if qs is not None
-                         else int(scene.ik_options.get("iterations", COLD_ITERATIONS)))
-    if isinstance(ik_iterations, bool) or not isinstance(ik_iterations, (int, np.integer)) \
-            or ik_iterations < 1:
+        ik_iterations = (
+            WARM_ITERATIONS
+            if qs is not None
+            else int(scene.ik_options.get("iterations", COLD_ITERATIONS))
+        )
+    if (
+        isinstance(ik_iterations, bool)
+        or not isinstance(ik_iterations, (int, np.integer))
+        or ik_iterations < 1
+    ):
         raise ValueError(f"ik_iterations: expected an integer >= 1, got {ik_iterations!r}")
 
     n = int(np.prod(batch)) if batch else 1
@@ -518,12 +597,17 @@ def grasp_margin(scene: Scene, params: Optional[GraspParams] = None, operation=N
     bt = None if bt is None else flat(bt, (k, 6))
     op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), operation)
     tol = float(scene.ik_options.get("tol", 1e-5))
-    cfg = _Config(temperature=None if smooth is None else float(smooth), options=options,
-                  ik_iterations=int(ik_iterations), ik_tol=tol)
+    cfg = _Config(
+        temperature=None if smooth is None else float(smooth),
+        options=options,
+        ik_iterations=int(ik_iterations),
+        ik_tol=tol,
+    )
     margin, info = _run(scene, cfg, grip, qs, ot, bt, op)
 
     def unflat(x):
         return None if x is None else x.reshape(batch + x.shape[1:])
+
     margin = unflat(margin)
     if not return_info:
         return margin

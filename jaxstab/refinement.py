@@ -67,7 +67,7 @@ from jaxstab.solvers.options import SolverOptions
 
 Array = jax.Array
 
-_FLOOR = -10.0   # smooth margins are clamped below here (infeasible problems give -huge)
+_FLOOR = -10.0  # smooth margins are clamped below here (infeasible problems give -huge)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -111,8 +111,11 @@ class RefineResult:
 
 # ------------------------------------------------------------------------------ optimizer
 
+
 @functools.lru_cache(maxsize=16)
-def default_optimizer(steps: int = 100, learning_rate: float = 0.05) -> optax.GradientTransformation:
+def default_optimizer(
+    steps: int = 100, learning_rate: float = 0.05
+) -> optax.GradientTransformation:
     """The default optimizer: gradient clipping, then Adam with a cosine-decayed step.
 
     ``optax.chain(clip_by_global_norm(1), adam(cosine_decay(learning_rate, steps, alpha=0.1)))``;
@@ -128,6 +131,7 @@ def default_optimizer(steps: int = 100, learning_rate: float = 0.05) -> optax.Gr
 
 # ------------------------------------------------------------------------------ face maps
 
+
 def _face_specs(scene: Scene):
     """Per arm: ``(h_a, h_b, roll_centre, roll_half, roll_free)`` as floats."""
     specs = []
@@ -135,8 +139,15 @@ def _face_specs(scene: Scene):
         f = scene.obj.faces[fi]
         lo, hi = f.roll_range
         free = (hi - lo) >= 2 * math.pi - 1e-9
-        specs.append((float(f.half_size[0]), float(f.half_size[1]), 0.5 * (lo + hi),
-                      0.5 * (hi - lo), bool(free)))
+        specs.append(
+            (
+                float(f.half_size[0]),
+                float(f.half_size[1]),
+                0.5 * (lo + hi),
+                0.5 * (hi - lo),
+                bool(free),
+            )
+        )
     return tuple(specs)
 
 
@@ -167,7 +178,7 @@ def face_coordinates(scene: Scene, grip_pos, grip_rot):
     gp = np.asarray(grip_pos, np.float64)
     gr = np.asarray(grip_rot, np.float64)
     o = scene.obj
-    p_obj = (gp - o.pos) @ o.rot               # (n, k, 3) object frame
+    p_obj = (gp - o.pos) @ o.rot  # (n, k, 3) object frame
     r_obj = np.einsum("ji,nkjl->nkil", o.rot, gr)
     params = np.zeros(gp.shape[:2] + (3,))
     off = np.zeros(gp.shape[:2])
@@ -186,10 +197,19 @@ def face_coordinates(scene: Scene, grip_pos, grip_rot):
         else:
             roll_off = np.zeros_like(roll)
         params[:, i] = np.stack([a, b, roll], -1)
-        off[:, i] = np.max(np.stack([
-            np.abs(h), np.maximum(np.abs(a) - f.half_size[0], 0),
-            np.maximum(np.abs(b) - f.half_size[1], 0), roll_off,
-            np.linalg.norm(z + f.normal, axis=-1)], -1), axis=-1)
+        off[:, i] = np.max(
+            np.stack(
+                [
+                    np.abs(h),
+                    np.maximum(np.abs(a) - f.half_size[0], 0),
+                    np.maximum(np.abs(b) - f.half_size[1], 0),
+                    roll_off,
+                    np.linalg.norm(z + f.normal, axis=-1),
+                ],
+                -1,
+            ),
+            axis=-1,
+        )
     return params, off
 
 
@@ -217,6 +237,7 @@ _project = project
 
 # ------------------------------------------------------------------------------ one step
 
+
 @dataclasses.dataclass(frozen=True)
 class _Config:
     specs: tuple
@@ -229,9 +250,16 @@ def _objective(scene: Scene, cfg: _Config, wall, u, qs):
     """Per-candidate objective ``F (c,)`` and the projected iterate (the grips, IK and smooth
     margins of :func:`jaxstab.objective.evaluate`, soft minimum over the forces here)."""
     face = _params_to_face(cfg.specs, u)
-    ev = evaluate(scene, face, qs, wall, ik_iterations=cfg.ik_iterations,
-                  temperature=cfg.temperature, options=cfg.options)
-    sm = jnp.maximum(ev.values, _FLOOR)                               # batch (c, Q)
+    ev = evaluate(
+        scene,
+        face,
+        qs,
+        wall,
+        ik_iterations=cfg.ik_iterations,
+        temperature=cfg.temperature,
+        options=cfg.options,
+    )
+    sm = jnp.maximum(ev.values, _FLOOR)  # batch (c, Q)
     T = cfg.temperature
     f = -T * jax.nn.logsumexp(-sm / T, axis=-1)
     ok = jnp.isfinite(f) & jnp.all(ev.within_limits, axis=-1)
@@ -242,15 +270,17 @@ def _objective(scene: Scene, cfg: _Config, wall, u, qs):
 @functools.partial(jax.jit, static_argnames=("scene", "cfg"))
 def _evaluate(scene, cfg: _Config, wall, u, qs):
     """``F``, the projected iterate, its pose error, and ``-dF/d(u, q)`` (NaN-free)."""
+
     def total(params):
         f, aux = _objective(scene, cfg, wall, *params)
         return jnp.sum(f), (f, aux)
 
     (_, (f, (qp, gp, gr, err))), g = jax.value_and_grad(total, has_aux=True)((u, qs))
 
-    def clean(x):   # optax minimizes: hand it the gradient of -F, zero where not finite
+    def clean(x):  # optax minimizes: hand it the gradient of -F, zero where not finite
         fin = jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), -1)
         return jnp.where(fin.reshape((-1,) + (1,) * (x.ndim - 1)), -x, 0.0)
+
     return f, qp, gp, gr, err, jax.tree_util.tree_map(clean, g)
 
 
@@ -264,18 +294,20 @@ def _update(scene, optimizer, grads, opt_state, u, qs):
     with jax.numpy_dtype_promotion("standard"):
         upd, opt_state = jax.vmap(optimizer.update)(grads, opt_state, (u, qs))
         nu, nq = optax.apply_updates((u, qs), upd)
-    nq = tuple(jnp.clip(q, *(x[None] for x in _limits(arm, q.dtype)))
-               for q, arm in zip(nq, scene.arms))
+    nq = tuple(
+        jnp.clip(q, *(x[None] for x in _limits(arm, q.dtype))) for q, arm in zip(nq, scene.arms)
+    )
     return nu, nq, opt_state
 
 
 @functools.partial(jax.jit, static_argnames=("optimizer",))
 def _init(optimizer, u, qs):
-    with jax.numpy_dtype_promotion("standard"):   # the caller's optax code, as in _update
+    with jax.numpy_dtype_promotion("standard"):  # the caller's optax code, as in _update
         return jax.vmap(optimizer.init)((u, qs))
 
 
 # ------------------------------------------------------------------------------ public
+
 
 def _check_int(name, value, lo):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -283,12 +315,21 @@ def _check_int(name, value, lo):
     return int(value)
 
 
-def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int = 100,
-           optimizer: Optional[optax.GradientTransformation] = None,
-           temperature: Optional[float] = None, progress: bool = True,
-           target: Optional[float] = None, chunk_size: Optional[int] = None,
-           ik_iterations: int = 6, ik_tol: float = 1e-5,
-           options: Optional[SolverOptions] = None) -> RefineResult:
+def refine(
+    scene: Scene,
+    candidates: Candidates,
+    operation=None,
+    *,
+    steps: int = 100,
+    optimizer: Optional[optax.GradientTransformation] = None,
+    temperature: Optional[float] = None,
+    progress: bool = True,
+    target: Optional[float] = None,
+    chunk_size: Optional[int] = None,
+    ik_iterations: int = 6,
+    ik_tol: float = 1e-5,
+    options: Optional[SolverOptions] = None,
+) -> RefineResult:
     r"""Refines candidate grasps by gradient ascent on a smooth lower bound of their margin.
 
     For each candidate, the grip placements on their faces and the arm configurations move
@@ -347,14 +388,18 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     ik_iterations = _check_int("ik_iterations", ik_iterations, 1)
     if temperature is None:
         temperature = 0.01
-    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) \
-            or not (math.isfinite(temperature) and temperature > 0):
+    if (
+        isinstance(temperature, bool)
+        or not isinstance(temperature, (int, float))
+        or not (math.isfinite(temperature) and temperature > 0)
+    ):
         raise ValueError(f"temperature: expected a positive float, got {temperature!r}")
     if optimizer is None:
         optimizer = default_optimizer(max(steps, 1))
     if not (hasattr(optimizer, "init") and hasattr(optimizer, "update")):
-        raise ValueError(f"optimizer: expected an optax.GradientTransformation, got "
-                         f"{type(optimizer).__name__}")
+        raise ValueError(
+            f"optimizer: expected an optax.GradientTransformation, got {type(optimizer).__name__}"
+        )
     if target is not None and not (isinstance(target, (int, float)) and math.isfinite(target)):
         raise ValueError(f"target: expected a finite float or None, got {target!r}")
     if not (isinstance(ik_tol, (int, float)) and ik_tol > 0):
@@ -372,7 +417,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
             b *= 2
         chunk_size = min(chunk_size, b)
     chunk_size = _check_int("chunk_size", chunk_size, 1)
-    screen_options = options   # the caller's options, for the screens before and after too
+    screen_options = options  # the caller's options, for the screens before and after too
     if options is None:
         options = SolverOptions(chunk_size=chunk_size * Q)
 
@@ -381,26 +426,40 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     face0, off = face_coordinates(scene, candidates.grip_pos, candidates.grip_rot)
     if n and np.max(off) > 1e-4:
         jc, ig = np.unravel_index(np.argmax(off), off.shape)
-        raise ValueError(f"candidates: grip {ig} of candidate {jc} is {np.max(off):.3g} off its "
-                         f"face (expected grips on the scene's faces, e.g. from "
-                         f"scene.sample_candidates)")
+        raise ValueError(
+            f"candidates: grip {ig} of candidate {jc} is {np.max(off):.3g} off its "
+            f"face (expected grips on the scene's faces, e.g. from "
+            f"scene.sample_candidates)"
+        )
 
     t0 = time.perf_counter()
     init = screen(scene, candidates, operation, progress=False, options=screen_options)
     t_init = time.perf_counter() - t0
     if n == 0:
         z = np.zeros(0)
-        return RefineResult(candidates, z, z, np.zeros((steps + 1, 0)), z,
-                            np.zeros(0, bool), np.zeros(0, int),
-                            dict(initial_screen=t_init, optimize=0.0, final_screen=0.0,
-                                 total=time.perf_counter() - t_start))
+        return RefineResult(
+            candidates,
+            z,
+            z,
+            np.zeros((steps + 1, 0)),
+            z,
+            np.zeros(0, bool),
+            np.zeros(0, int),
+            dict(
+                initial_screen=t_init,
+                optimize=0.0,
+                final_screen=0.0,
+                total=time.perf_counter() - t_start,
+            ),
+        )
 
     u0 = _face_to_params(specs, face0)
     q_in = tuple(np.asarray(q, np.float64) for q in candidates.q)
     gp_in = np.asarray(candidates.grip_pos, np.float64)
     gr_in = np.asarray(candidates.grip_rot, np.float64)
-    cfg = _Config(specs=specs, temperature=float(temperature), ik_iterations=ik_iterations,
-                  options=options)
+    cfg = _Config(
+        specs=specs, temperature=float(temperature), ik_iterations=ik_iterations, options=options
+    )
     tgt = np.inf if target is None else float(target)
 
     # Host-side state of every candidate (numpy); the active ones are gathered into chunks of
@@ -414,8 +473,9 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     n_steps = np.zeros(n, np.int64)
     active = np.ones(n, bool)
     opt_np = jax.tree_util.tree_map(
-        lambda x: np.array(x), _init(optimizer, jnp.asarray(u0, dt),
-                                     tuple(jnp.asarray(q, dt) for q in q_in)))
+        lambda x: np.array(x),
+        _init(optimizer, jnp.asarray(u0, dt), tuple(jnp.asarray(q, dt) for q in q_in)),
+    )
     history = np.full((steps + 1, n), np.nan)
     wall_j = jnp.asarray(wall, dt)
     t0 = time.perf_counter()
@@ -424,7 +484,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
         if idx_all.size == 0:
             break
         for c0 in range(0, idx_all.size, chunk_size):
-            idx = idx_all[c0:c0 + chunk_size]
+            idx = idx_all[c0 : c0 + chunk_size]
             m = idx.size
             take = np.concatenate([idx, np.full(chunk_size - m, idx[-1])])
             uj = jnp.asarray(u[take], dt)
@@ -435,7 +495,7 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
             qp_np = [np.asarray(q, np.float64)[:m] for q in qp]
             history[t, idx] = f
             if t == 0:
-                best_f[idx] = f        # the input itself is the first best iterate
+                best_f[idx] = f  # the input itself is the first best iterate
             else:
                 better = (err < ik_tol) & (f > best_f[idx])
                 bi = idx[better]
@@ -448,7 +508,8 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
             if t == steps:
                 continue
             st = jax.tree_util.tree_map(
-                lambda x: jnp.asarray(x[take]) if np.ndim(x) else jnp.asarray(x), opt_np)
+                lambda x: jnp.asarray(x[take]) if np.ndim(x) else jnp.asarray(x), opt_np
+            )
             nu, nq, st = _update(scene, optimizer, g, st, uj, qp)
             u[idx] = np.asarray(nu, np.float64)[:m]
             for i in range(scene.k):
@@ -458,13 +519,18 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
                 if np.ndim(full):
                     full[idx] = np.asarray(part)[:m]
                 return full
+
             opt_np = jax.tree_util.tree_map(put, opt_np, st)
             n_steps[idx] += 1
         active &= ~(best_f >= tgt)
         if progress and (t % 10 == 0 or t == steps or not active.any()):
-            print(f"refine: step {t}/{steps}, {idx_all.size} candidates refined, "
-                  f"best F >= 0: {np.mean(best_f >= 0) * 100:.1f}%, "
-                  f"{time.perf_counter() - t_start:.1f} s", file=sys.stderr, flush=True)
+            print(
+                f"refine: step {t}/{steps}, {idx_all.size} candidates refined, "
+                f"best F >= 0: {np.mean(best_f >= 0) * 100:.1f}%, "
+                f"{time.perf_counter() - t_start:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     # Stopped candidates: hold their last value.
     for t in range(1, steps + 1):
         miss = np.isnan(history[t])
@@ -472,25 +538,43 @@ def refine(scene: Scene, candidates: Candidates, operation=None, *, steps: int =
     t_opt = time.perf_counter() - t0
 
     moved = best_step > 0
-    best = Candidates(q=tuple(jnp.asarray(q, dt) for q in best_q),
-                      grip_pos=jnp.asarray(best_gp, dt), grip_rot=jnp.asarray(best_gr, dt))
+    best = Candidates(
+        q=tuple(jnp.asarray(q, dt) for q in best_q),
+        grip_pos=jnp.asarray(best_gp, dt),
+        grip_rot=jnp.asarray(best_gr, dt),
+    )
     t0 = time.perf_counter()
     final = screen(scene, best, operation, progress=False, options=screen_options)
     t_final = time.perf_counter() - t0
     keep_new = moved & (final.margin >= init.margin)
     sel = lambda new, old: np.where(keep_new.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-    out_c = Candidates(q=tuple(jnp.asarray(sel(a, b), dt) for a, b in zip(best_q, q_in)),
-                       grip_pos=jnp.asarray(sel(best_gp, gp_in), dt),
-                       grip_rot=jnp.asarray(sel(best_gr, gr_in), dt))
+    out_c = Candidates(
+        q=tuple(jnp.asarray(sel(a, b), dt) for a, b in zip(best_q, q_in)),
+        grip_pos=jnp.asarray(sel(best_gp, gp_in), dt),
+        grip_rot=jnp.asarray(sel(best_gr, gr_in), dt),
+    )
     margin = np.where(keep_new, final.margin, init.margin)
     objective = np.where(keep_new, best_f, history[0])
-    timings = dict(initial_screen=t_init, optimize=t_opt, final_screen=t_final,
-                   total=time.perf_counter() - t_start)
+    timings = dict(
+        initial_screen=t_init,
+        optimize=t_opt,
+        final_screen=t_final,
+        total=time.perf_counter() - t_start,
+    )
     if progress:
-        print(f"refine: {n} candidates, stable {np.mean(init.margin >= 0) * 100:.1f}% -> "
-              f"{np.mean(margin >= 0) * 100:.1f}%, {timings['total']:.1f} s",
-              file=sys.stderr, flush=True)
-    return RefineResult(candidates=out_c, margin=np.asarray(margin, np.float64),
-                        initial_margin=np.asarray(init.margin, np.float64), history=history,
-                        objective=np.asarray(objective, np.float64), improved=keep_new,
-                        steps_taken=n_steps, timings=timings)
+        print(
+            f"refine: {n} candidates, stable {np.mean(init.margin >= 0) * 100:.1f}% -> "
+            f"{np.mean(margin >= 0) * 100:.1f}%, {timings['total']:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+    return RefineResult(
+        candidates=out_c,
+        margin=np.asarray(margin, np.float64),
+        initial_margin=np.asarray(init.margin, np.float64),
+        history=history,
+        objective=np.asarray(objective, np.float64),
+        improved=keep_new,
+        steps_taken=n_steps,
+        timings=timings,
+    )

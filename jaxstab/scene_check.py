@@ -16,13 +16,25 @@ from jaxstab.problems.scene_parts import Candidates
 APPROACH_TOL_DEG = 30.0
 
 
-_AXES = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0),
-         "+z": (0, 0, 1), "-z": (0, 0, -1)}
+_AXES = {
+    "+x": (1, 0, 0),
+    "-x": (-1, 0, 0),
+    "+y": (0, 1, 0),
+    "-y": (0, -1, 0),
+    "+z": (0, 0, 1),
+    "-z": (0, 0, -1),
+}
 
 
 # tool_offset rpy_deg (R = Rz Ry Rx) whose z axis is the named axis of the old tool frame.
-_TURN_RPY = {"+x": (0, 90, 0), "-x": (0, -90, 0), "+y": (-90, 0, 0), "-y": (90, 0, 0),
-             "-z": (180, 0, 0), "+z": (0, 0, 0)}
+_TURN_RPY = {
+    "+x": (0, 90, 0),
+    "-x": (0, -90, 0),
+    "+y": (-90, 0, 0),
+    "-y": (90, 0, 0),
+    "-z": (180, 0, 0),
+    "+z": (0, 0, 0),
+}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -66,6 +78,7 @@ class SceneReport:
 
         def wrap(text, first, rest):
             return textwrap.wrap(text, 100, initial_indent=first, subsequent_indent=rest)
+
         lines = ["scene check:"]
         for f in self.facts:
             lines += wrap(f, "  ", "      ")
@@ -132,12 +145,15 @@ def approach_axis(arm) -> tuple[np.ndarray, str]:
 def _torque_source(arm, given: Optional[str]) -> tuple[str, list]:
     """``(source, joints without limits)`` of an arm's torque limits."""
     lo, hi = (np.asarray(x, np.float64) for x in arm._tlim)
-    none = [nm for nm, a, b in zip(arm.joint_names, lo, hi)
-            if not (np.isfinite(a) and np.isfinite(b))]
+    none = [
+        nm for nm, a, b in zip(arm.joint_names, lo, hi) if not (np.isfinite(a) and np.isfinite(b))
+    ]
     if given is not None:
         return given, none
     own_lo, own_hi = arm._torque_limits_from(arm.model, {}, None)
-    same = np.isclose(lo, own_lo) & np.isclose(hi, own_hi) & np.isfinite(own_lo) & np.isfinite(own_hi)
+    same = (
+        np.isclose(lo, own_lo) & np.isclose(hi, own_hi) & np.isfinite(own_lo) & np.isfinite(own_hi)
+    )
     if np.all(same):
         return "model file", none
     if not np.any(same):
@@ -162,7 +178,7 @@ def _matrix_rpy_deg(R) -> list:
     pitch = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
     if abs(R[2, 0]) < 1 - 1e-9:
         roll, yaw = np.arctan2(R[2, 1], R[2, 2]), np.arctan2(R[1, 0], R[0, 0])
-    else:                      # gimbal lock: put the whole turn about z into yaw
+    else:  # gimbal lock: put the whole turn about z into yaw
         roll, yaw = 0.0, np.arctan2(-R[0, 1], R[1, 1])
     out = [round(float(np.degrees(x)), 6) + 0.0 for x in (roll, pitch, yaw)]
     return [int(x) if x == int(x) else x for x in out]
@@ -184,9 +200,12 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
     if torque_sources is not None:
         torque_sources = tuple(torque_sources)
         if len(torque_sources) != scene.k or not all(
-                t is None or isinstance(t, str) for t in torque_sources):
-            raise ValueError(f"torque_sources: expected {scene.k} labels (str or None, one per "
-                             f"arm), got {torque_sources!r}")
+            t is None or isinstance(t, str) for t in torque_sources
+        ):
+            raise ValueError(
+                f"torque_sources: expected {scene.k} labels (str or None, one per "
+                f"arm), got {torque_sources!r}"
+            )
     else:
         torque_sources = (None,) * scene.k
     if operation is None:
@@ -203,18 +222,24 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
     # --- gravity
     if scene.gravity:
         g = scene.gravity_vector
-        facts.append(f"gravity: on, {_fmt_vec(g)} m/s^2 (object weight "
-                     f"{o.mass * np.linalg.norm(g):.3g} N, and the arms' gravity torques)")
+        facts.append(
+            f"gravity: on, {_fmt_vec(g)} m/s^2 (object weight "
+            f"{o.mass * np.linalg.norm(g):.3g} N, and the arms' gravity torques)"
+        )
         for i, arm in enumerate(scene.arms):
             ga = np.asarray(arm._gravity, np.float64)
             if not np.allclose(ga, g, atol=1e-6):
-                warns.append(f"arms[{i}]: its model's gravity {_fmt_vec(ga)} m/s^2 differs from "
-                             f"the scene's {_fmt_vec(g)} (the arms' gravity torques and the "
-                             f"object's weight disagree); set the same vector in both")
+                warns.append(
+                    f"arms[{i}]: its model's gravity {_fmt_vec(ga)} m/s^2 differs from "
+                    f"the scene's {_fmt_vec(g)} (the arms' gravity torques and the "
+                    f"object's weight disagree); set the same vector in both"
+                )
     else:
         facts.append("gravity: off (no object weight, no gravity torques)")
-    facts.append(f"object: {o.mass:g} kg at {_fmt_vec(o.pos)}, {len(o.faces)} faces "
-                 f"({', '.join(f.name or str(j) for j, f in enumerate(o.faces))})")
+    facts.append(
+        f"object: {o.mass:g} kg at {_fmt_vec(o.pos)}, {len(o.faces)} faces "
+        f"({', '.join(f.name or str(j) for j, f in enumerate(o.faces))})"
+    )
 
     # --- sampled grips, IK per arm
     opts = dict(scene.ik_options)
@@ -227,72 +252,100 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         src, none = _torque_source(arm, torque_sources[i])
         lo, hi = (np.asarray(x, np.float64) for x in arm._tlim)
         fin = np.isfinite(lo) & np.isfinite(hi)
-        rng_txt = (f"{np.min(hi[fin] - lo[fin]) / 2:.3g}..{np.max(hi[fin] - lo[fin]) / 2:.3g}"
-                   if fin.any() else "-")
-        facts.append(f"arms[{i}]: {arm.dof} joints, tool {arm.tool!r} ({arm.tool_kind}), grips "
-                     f"face {fname!r}; torque limits from {src} (half ranges {rng_txt})")
+        rng_txt = (
+            f"{np.min(hi[fin] - lo[fin]) / 2:.3g}..{np.max(hi[fin] - lo[fin]) / 2:.3g}"
+            if fin.any()
+            else "-"
+        )
+        facts.append(
+            f"arms[{i}]: {arm.dof} joints, tool {arm.tool!r} ({arm.tool_kind}), grips "
+            f"face {fname!r}; torque limits from {src} (half ranges {rng_txt})"
+        )
         if none:
-            warns.append(f"arms[{i}]: no torque limits for joints {', '.join(none)} (none in "
-                         f"the model file and none given)")
+            warns.append(
+                f"arms[{i}]: no torque limits for joints {', '.join(none)} (none in "
+                f"the model file and none given)"
+            )
         reached = info["converged"] & info["within_limits"]
         n_reach = int(np.sum(reached))
         beyond = int(np.sum(info["converged"] & ~info["within_limits"]))
         pe, re = info["pos_err"], info["rot_err"]
-        facts.append(f"arms[{i}]: reaches {n_reach}/{n} sampled grips on {fname!r} (IK error "
-                     f"median {np.median(pe):.2g} m / {np.median(re):.2g} rad, max "
-                     f"{np.max(pe):.2g} m / {np.max(re):.2g} rad; {beyond} beyond the joint "
-                     f"limits)")
+        facts.append(
+            f"arms[{i}]: reaches {n_reach}/{n} sampled grips on {fname!r} (IK error "
+            f"median {np.median(pe):.2g} m / {np.median(re):.2g} rad, max "
+            f"{np.max(pe):.2g} m / {np.max(re):.2g} rad; {beyond} beyond the joint "
+            f"limits)"
+        )
         if n_reach == 0:
-            warns.append(f"arms[{i}] reaches none of the {n} sampled grips on face {fname!r} "
-                         f"(median IK error {np.median(pe):.2g} m, {np.median(re):.2g} rad; "
-                         f"{beyond} only beyond the joint limits): is the face within reach, "
-                         f"the base pose (base) and the object pose right?")
+            warns.append(
+                f"arms[{i}] reaches none of the {n} sampled grips on face {fname!r} "
+                f"(median IK error {np.median(pe):.2g} m, {np.median(re):.2g} rad; "
+                f"{beyond} only beyond the joint limits): is the face within reach, "
+                f"the base pose (base) and the object pose right?"
+            )
         elif n_reach < 0.25 * n:
-            warns.append(f"arms[{i}] reaches only {n_reach} of the {n} sampled grips on face "
-                         f"{fname!r}: most candidates will be dropped")
+            warns.append(
+                f"arms[{i}] reaches only {n_reach} of the {n} sampled grips on face "
+                f"{fname!r}: most candidates will be dropped"
+            )
         v, label = approach_axis(arm)
         ang_z = float(_angle_deg(v, np.array([0.0, 0.0, 1.0])))
-        entry = dict(tool=arm.tool, face=fname, drawn=n, reached=n_reach, beyond_limits=beyond,
-                     pos_err=(float(np.median(pe)), float(np.max(pe))),
-                     rot_err=(float(np.median(re)), float(np.max(re))),
-                     approach=(v, label), approach_angle_deg=float("nan"), torque_source=src)
+        entry = dict(
+            tool=arm.tool,
+            face=fname,
+            drawn=n,
+            reached=n_reach,
+            beyond_limits=beyond,
+            pos_err=(float(np.median(pe)), float(np.max(pe))),
+            rot_err=(float(np.median(re)), float(np.max(re))),
+            approach=(v, label),
+            approach_angle_deg=float("nan"),
+            torque_source=src,
+        )
         idx = np.flatnonzero(reached)
         if idx.size:
             inward = -(o.rot @ face.normal)
             zs, apps = [], []
-            for j in idx[:8]:      # a few reached grips, through MuJoCo's C kinematics
+            for j in idx[:8]:  # a few reached grips, through MuJoCo's C kinematics
                 _, _, Rt = tool_chain(arm, info["q"][j])
                 zs.append(Rt[:, 2])
                 apps.append(Rt @ v)
             z_ang = _angle_deg(np.array(zs), inward)
             a_ang = _angle_deg(np.array(apps), inward)
             entry["approach_angle_deg"] = float(np.min(a_ang))
-            facts.append(f"arms[{i}]: tool frame on {len(zs)} reached grips: z against the "
-                         f"face's inward normal {np.max(z_ang):.2g} deg (max); approach "
-                         f"(last joint -> tool point) along the tool's {label} "
-                         f"({ang_z:.0f} deg from z), {np.min(a_ang):.0f} deg from the inward "
-                         f"normal")
+            facts.append(
+                f"arms[{i}]: tool frame on {len(zs)} reached grips: z against the "
+                f"face's inward normal {np.max(z_ang):.2g} deg (max); approach "
+                f"(last joint -> tool point) along the tool's {label} "
+                f"({ang_z:.0f} deg from z), {np.min(a_ang):.0f} deg from the inward "
+                f"normal"
+            )
             if np.min(a_ang) > APPROACH_TOL_DEG:
                 fix = ""
                 if ang_z > 45:
                     # the whole tool offset that turns z onto the approach axis (composed with
                     # the offset the arm already has)
                     total = arm._offset_rot @ _rpy_deg_matrix(_TURN_RPY[label])
-                    fix = (f"; tool_offset = {{ rpy_deg = {_matrix_rpy_deg(total)} }} in the "
-                           f"scene file (Robot tool_offset=(pos, R) in Python) turns its z "
-                           f"onto the approach")
+                    fix = (
+                        f"; tool_offset = {{ rpy_deg = {_matrix_rpy_deg(total)} }} in the "
+                        f"scene file (Robot tool_offset=(pos, R) in Python) turns its z "
+                        f"onto the approach"
+                    )
                 warns.append(
                     f"arms[{i}]: the tool frame {arm.tool!r} approaches along its {label} axis, "
                     f"not z: the grips put the tool's z axis into the face, so for none of "
                     f"the {idx.size} reachable grips does the gripper point into the face "
-                    f"({np.min(a_ang):.0f} deg off at best){fix}")
+                    f"({np.min(a_ang):.0f} deg off at best){fix}"
+                )
         arms_info.append(entry)
 
     # --- stability of the grips every arm reached
     margins = np.zeros(0)
-    facts.append(f"candidates: {cands.n} of {n} sampled grips reached by every arm "
-                 f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
-                 f"joint limits)")
+    facts.append(
+        f"candidates: {cands.n} of {n} sampled grips reached by every arm "
+        f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
+        f"joint limits)"
+    )
     if operation is None:
         facts.append("stability: no operation (the scene has no default one)")
     elif cands.n:
@@ -302,13 +355,22 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         margins = np.asarray(res.margin, np.float64)
         stable = int(np.sum(res.stable))
         kind = "conic" if isinstance(operation, ConicOperation) else "idealized"
-        facts.append(f"stability under the {kind} operation: {stable}/{cands.n} stable, margin "
-                     f"min {np.min(margins):+.3f}, median {np.median(margins):+.3f}, max "
-                     f"{np.max(margins):+.3f}")
+        facts.append(
+            f"stability under the {kind} operation: {stable}/{cands.n} stable, margin "
+            f"min {np.min(margins):+.3f}, median {np.median(margins):+.3f}, max "
+            f"{np.max(margins):+.3f}"
+        )
         if stable == 0:
-            warns.append(f"none of the {cands.n} reachable candidates holds under the "
-                         f"operation (best margin {np.max(margins):+.3f}): limits too tight, "
-                         f"the force too large, or a frame wrong?")
-    return SceneReport(facts=tuple(facts), warnings=tuple(warns), arms=tuple(arms_info),
-                       candidates=cands, margins=margins, operation=operation)
-
+            warns.append(
+                f"none of the {cands.n} reachable candidates holds under the "
+                f"operation (best margin {np.max(margins):+.3f}): limits too tight, "
+                f"the force too large, or a frame wrong?"
+            )
+    return SceneReport(
+        facts=tuple(facts),
+        warnings=tuple(warns),
+        arms=tuple(arms_info),
+        candidates=cands,
+        margins=margins,
+        operation=operation,
+    )

@@ -21,10 +21,18 @@ __all__ = ["dual_arm_board", "BOARD_SIZE"]
 BOARD_SIZE = (0.3, 0.6, 0.03)
 
 
-def dual_arm_board(*, gravity: bool = True, height: float = 0.25, offset_x: float = 0.40, mass: float = 2.5,
-                   drill_force: float = 50.0, drill_half_angle_deg: float = 12.0,
-                   n_primitives: int = 8, grip_force=(35.0, 70.0, 35.0),
-                   grip_torque=(1.5, 1.0, 1.5)) -> Scene:
+def dual_arm_board(
+    *,
+    gravity: bool = True,
+    height: float = 0.25,
+    offset_x: float = 0.40,
+    mass: float = 2.5,
+    drill_force: float = 50.0,
+    drill_half_angle_deg: float = 12.0,
+    n_primitives: int = 8,
+    grip_force=(35.0, 70.0, 35.0),
+    grip_torque=(1.5, 1.0, 1.5),
+) -> Scene:
     """The default scene: two Pandas hold a 0.6 x 0.3 x 0.03 m board between them.
 
     World frame as in the shipped MJCF: table top at ``z = 0``, left base at ``y = -0.6``,
@@ -63,20 +71,51 @@ def dual_arm_board(*, gravity: bool = True, height: float = 0.25, offset_x: floa
     w, l, t = BOARD_SIZE
     u = np.array([1.0, 0.0, 0.0])
     faces = (
-        Face(centre=np.array([0.0, -l / 2, 0.0]), normal=np.array([0.0, -1.0, 0.0]), u=u,
-             half_size=np.array([0.12, 0.0]), roll_range=(-math.pi / 4, math.pi / 4),
-             name="left_end"),
-        Face(centre=np.array([0.0, l / 2, 0.0]), normal=np.array([0.0, 1.0, 0.0]), u=u,
-             half_size=np.array([0.12, 0.0]), roll_range=(-math.pi / 4, math.pi / 4),
-             name="right_end"),
-        Face(centre=np.array([0.0, 0.0, t / 2]), normal=np.array([0.0, 0.0, 1.0]), u=u,
-             half_size=np.array([w / 2, l / 2]), name="top"),
+        Face(
+            centre=np.array([0.0, -l / 2, 0.0]),
+            normal=np.array([0.0, -1.0, 0.0]),
+            u=u,
+            half_size=np.array([0.12, 0.0]),
+            roll_range=(-math.pi / 4, math.pi / 4),
+            name="left_end",
+        ),
+        Face(
+            centre=np.array([0.0, l / 2, 0.0]),
+            normal=np.array([0.0, 1.0, 0.0]),
+            u=u,
+            half_size=np.array([0.12, 0.0]),
+            roll_range=(-math.pi / 4, math.pi / 4),
+            name="right_end",
+        ),
+        Face(
+            centre=np.array([0.0, 0.0, t / 2]),
+            normal=np.array([0.0, 0.0, 1.0]),
+            u=u,
+            half_size=np.array([w / 2, l / 2]),
+            name="top",
+        ),
     )
-    board = HeldObject(pos=np.array([offset_x, 0.0, height]), rot=np.eye(3), mass=mass,
-                       com=np.zeros(3), ref_point=np.zeros(3), faces=faces)
+    board = HeldObject(
+        pos=np.array([offset_x, 0.0, height]),
+        rot=np.eye(3),
+        mass=mass,
+        com=np.zeros(3),
+        ref_point=np.zeros(3),
+        faces=faces,
+    )
     grip = Grip(force_max=grip_force, torque_max=grip_torque)
-    drill = ConicOperation(point=np.array([0.0, 0.0, t / 2]), axis=np.array([0.0, 0.0, -1.0]),
-                           magnitude=drill_force, half_angle=math.radians(drill_half_angle_deg),
-                           n_primitives=n_primitives)
-    return Scene(arms=(left, right), obj=board, grips=(grip, grip), arm_faces=(0, 1),
-                 gravity=gravity, operation=drill)
+    drill = ConicOperation(
+        point=np.array([0.0, 0.0, t / 2]),
+        axis=np.array([0.0, 0.0, -1.0]),
+        magnitude=drill_force,
+        half_angle=math.radians(drill_half_angle_deg),
+        n_primitives=n_primitives,
+    )
+    return Scene(
+        arms=(left, right),
+        obj=board,
+        grips=(grip, grip),
+        arm_faces=(0, 1),
+        gravity=gravity,
+        operation=drill,
+    )

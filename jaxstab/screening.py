@@ -102,10 +102,13 @@ def _margins_jit(arrays, external_wrench, limits, options, per_candidate, thread
     # `threads` is a static argument of its own: SolverOptions leaves it out of its identity,
     # and the native kernel compiles it into the call
     if threads is not None:
-        options = dataclasses.replace(options if options is not None else SolverOptions(),
-                                      threads=threads)
-    sol = solve_margin(problems_from_arrays(arrays, external_wrench, limits,
-                                            per_candidate=per_candidate), options=options)
+        options = dataclasses.replace(
+            options if options is not None else SolverOptions(), threads=threads
+        )
+    sol = solve_margin(
+        problems_from_arrays(arrays, external_wrench, limits, per_candidate=per_candidate),
+        options=options,
+    )
     return sol.margin, sol.status
 
 
@@ -118,15 +121,15 @@ def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     without threads and the answers are the same, bit for bit."""
     opts = options if options is not None else SolverOptions()
     wext = np.asarray(external_wrench)
-    if backend_of(opts) == "native":   # the kernel splits the batch over the cores itself
+    if backend_of(opts) == "native":  # the kernel splits the batch over the cores itself
         threads = _native.default_threads() if opts.threads is None else int(opts.threads)
         return _margins_jit(arrays, wext, limits, options, per_candidate, threads=threads)
-    q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]   # LPs per candidate
+    q = 1 if (wext.ndim == 1 or per_candidate) else wext.shape[0]  # LPs per candidate
     chunk = chunk_size_of(opts)
-    unit = chunk // math.gcd(chunk, q)     # candidates per whole number of solver chunks
+    unit = chunk // math.gcd(chunk, q)  # candidates per whole number of solver chunks
     if arrays[0].shape[0] % unit:
         return _margins_jit(arrays, external_wrench, limits, options, per_candidate)
-    chunks = unit * q // chunk             # solver chunks per unit
+    chunks = unit * q // chunk  # solver chunks per unit
     if per_candidate:
         call = lambda a: _margins_jit(a[0], a[1], limits, options, True)
         return _batching.threaded(call, (arrays, wext), unit, opts.threads, chunks)
@@ -134,8 +137,9 @@ def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     return _batching.threaded(call, arrays, unit, opts.threads, chunks)
 
 
-def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
-           per_candidate: bool = False):
+def _solve(
+    scene: Scene, arrays, external_wrench, certify: bool, options, *, per_candidate: bool = False
+):
     """``(margin, status)`` (numpy) of a chunk's LPs (:meth:`Scene.problems_from_arrays`).
 
     Building and solving the LPs is one compiled call: eagerly, the building and the solver's
@@ -151,7 +155,8 @@ def _solve(scene: Scene, arrays, external_wrench, certify: bool, options, *,
     idx = certify_indices(mar, st, tol)
     if idx.size:
         ok, infeasible, hm, _ = highs_answers(
-            _host_problems(scene, arrays, external_wrench, idx, mar.shape, per_candidate))
+            _host_problems(scene, arrays, external_wrench, idx, mar.shape, per_candidate)
+        )
         flat_m, flat_s = mar.reshape(-1), st.reshape(-1)
         flat_m[idx[ok]] = hm[ok]
         flat_s[idx[ok]] = int(Status.CERTIFIED)
@@ -174,8 +179,9 @@ def _host_problems(scene: Scene, arrays, external_wrench, idx, batch, per_candid
     else:
         wext = wext[j]
     b = idx.size
-    tlo, thi, wlo, whi = (np.broadcast_to(np.asarray(x, np.float64), (b,) + np.shape(x))
-                          for x in scene.limits())
+    tlo, thi, wlo, whi = (
+        np.broadcast_to(np.asarray(x, np.float64), (b,) + np.shape(x)) for x in scene.limits()
+    )
     return [G, JT, tlo, thi, wlo, whi, wext, off]
 
 
@@ -201,8 +207,9 @@ _EARLY_STOP_BATCH_CHUNKS = 16
 _EARLY_STOP_PER_CANDIDATE = 2
 
 
-def _early_stop_block(scene, pending, all_w, certify, options, per, status, tried, failed,
-                      size, progress=None):
+def _early_stop_block(
+    scene, pending, all_w, certify, options, per, status, tried, failed, size, progress=None
+):
     """Early stopping over a block of candidates (consecutive chunks ``pending``).
 
     The block's LPs are solved in batches of ``size`` (candidate, force) pairs, each with its
@@ -230,9 +237,9 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
         todo = np.flatnonzero(alive & ~done.all(1))
         if not todo.size:
             break
-        if not tried.any():   # the screen's first batch: every force of a few candidates
+        if not tried.any():  # the screen's first batch: every force of a few candidates
             few = max(1, min(size // Q, nb // 16))
-            cand = todo[:max(1, min(_bucket(few * Q, size, chunk), size) // Q)]
+            cand = todo[: max(1, min(_bucket(few * Q, size, chunk), size) // Q)]
             idx, force = np.repeat(cand, Q)[:size], np.tile(np.arange(Q), cand.size)[:size]
         else:
             # the candidates with the fewest forces solved first, each with its next `per_cand`
@@ -240,8 +247,9 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
             todo = todo[np.argsort(done[todo].sum(1), kind="stable")]
             per_cand = min(Q, _EARLY_STOP_PER_CANDIDATE, -(-size // todo.size))
             rate = failed / np.maximum(tried, 1)
-            ranked = np.argsort(np.where(done[todo], np.inf, -rate[None, :]), axis=1,
-                                kind="stable")[:, :per_cand]
+            ranked = np.argsort(
+                np.where(done[todo], np.inf, -rate[None, :]), axis=1, kind="stable"
+            )[:, :per_cand]
             take = ~done[todo[:, None], ranked]
             idx = np.broadcast_to(todo[:, None], ranked.shape)[take][:size]
             force = ranked[take][:size]
@@ -249,15 +257,21 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
         b = _bucket(k, size, chunk)
         pidx = np.concatenate([idx, np.full(b - k, idx[-1])])
         pforce = np.concatenate([force, np.full(b - k, force[-1])])
-        mar, st = _solve(scene, _take(arrays, jnp.asarray(pidx)), all_w[pforce], certify,
-                         options, per_candidate=True)
+        mar, st = _solve(
+            scene,
+            _take(arrays, jnp.asarray(pidx)),
+            all_w[pforce],
+            certify,
+            options,
+            per_candidate=True,
+        )
         mar, st = mar[:k], st[:k]
         n_lps += k
         rows = first + idx
         per[rows, force] = mar
         done[idx, force] = True
         bad = ~np.isin(st, EXACT)
-        for r, code in zip(rows[bad], st[bad]):   # the first unusable status of a candidate
+        for r, code in zip(rows[bad], st[bad]):  # the first unusable status of a candidate
             if status[r] == 0:
                 status[r] = code
         # A margin >= 0 is a feasible point whatever the status: only a negative margin or
@@ -272,10 +286,21 @@ def _early_stop_block(scene, pending, all_w, certify, options, per, status, trie
     return n_lps
 
 
-def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: bool = False,
-           robust: str = "polyhedral", progress: bool = True, chunk_size: Optional[int] = None,
-           early_stop: bool = False, check_apex: Optional[bool] = None, options=None,
-           exact_samples: int = 48, exact_steps: int = 8) -> ScreenResult:
+def screen(
+    scene: Scene,
+    candidates: Candidates,
+    operation=None,
+    *,
+    certify: bool = False,
+    robust: str = "polyhedral",
+    progress: bool = True,
+    chunk_size: Optional[int] = None,
+    early_stop: bool = False,
+    check_apex: Optional[bool] = None,
+    options=None,
+    exact_samples: int = 48,
+    exact_steps: int = 8,
+) -> ScreenResult:
     r"""Screens candidate grasps: the margin of each under the operation, chunk by chunk.
 
     Args:
@@ -340,21 +365,23 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         if dev_free is None:
             chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=2048)
         else:
-            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=65536,
-                                            available=dev_free)
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
-            or chunk_size < 1:
+            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=65536, available=dev_free)
+    if (
+        isinstance(chunk_size, bool)
+        or not isinstance(chunk_size, (int, np.integer))
+        or chunk_size < 1
+    ):
         raise ValueError(f"chunk_size: expected an integer >= 1, got {chunk_size!r}")
     conic = isinstance(operation, ConicOperation)
     if check_apex is None:
         check_apex = conic
-    wext = scene.external_wrenches(operation)                     # (P, 6)
+    wext = scene.external_wrenches(operation)  # (P, 6)
     if conic and operation.half_angle == 0.0:
-        wext = wext[:1]                                            # identical primitives
+        wext = wext[:1]  # identical primitives
     P = operation.n_forces
     n_check = wext.shape[0]
     all_w = np.concatenate([wext, scene.weight_wrench()[None]]) if check_apex else wext
-    Q = all_w.shape[0]                                             # forces incl. the apex
+    Q = all_w.shape[0]  # forces incl. the apex
     per = np.full((n, Q), np.nan)
     status = np.zeros(n, np.int32)
     t = dict(kinematics=0.0, build=0.0, solve=0.0, robust=0.0)
@@ -365,13 +392,19 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
     tried, failed_count = np.zeros(Q), np.zeros(Q)
     # (at most the LPs of a screen chunk, which is sized to the free memory; whole solver chunks)
     solver_chunk = chunk_size_of(options if options is not None else SolverOptions())
-    lps_per_batch = min(_EARLY_STOP_BATCH_CHUNKS * solver_chunk,
-                        max(solver_chunk, chunk_size * Q // solver_chunk * solver_chunk))
+    lps_per_batch = min(
+        _EARLY_STOP_BATCH_CHUNKS * solver_chunk,
+        max(solver_chunk, chunk_size * Q // solver_chunk * solver_chunk),
+    )
 
     def batch_line(lps, alive, left):
-        print(f"screen (early stop): {lps} LPs solved in this block, {alive} candidates not "
-              f"failed, {left} with forces left, {time.perf_counter() - t_start:.1f} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"screen (early stop): {lps} LPs solved in this block, {alive} candidates not "
+            f"failed, {left} with forces left, {time.perf_counter() - t_start:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+
     chunks_data = []
     keep_arrays = robust == "exact" and conic and operation.half_angle > 0
 
@@ -396,14 +429,24 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
             n_pending += m
             if n_pending >= block or c1 == n:
                 t3 = time.perf_counter()
-                n_lps += _early_stop_block(scene, pending, all_w, certify, options, per,
-                                           status, tried, failed_count, lps_per_batch,
-                                           batch_line if progress else None)
+                n_lps += _early_stop_block(
+                    scene,
+                    pending,
+                    all_w,
+                    certify,
+                    options,
+                    per,
+                    status,
+                    tried,
+                    failed_count,
+                    lps_per_batch,
+                    batch_line if progress else None,
+                )
                 pending, n_pending = [], 0
                 t["solve"] += time.perf_counter() - t3
         else:
             t3 = time.perf_counter()
-            mar, st = _solve(scene, arrays, all_w, certify, options)   # batch (pad_to, Q)
+            mar, st = _solve(scene, arrays, all_w, certify, options)  # batch (pad_to, Q)
             mar, st = mar[:m], st[:m]
             per[c0:c1] = mar
             n_lps += m * Q
@@ -414,13 +457,16 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
         if progress and not pending:
             done = c1
             frac = np.mean(np.nanmin(per[:c1], axis=1) >= 0)
-            print(f"screen: {done}/{n} candidates ({100 * done / n:.0f}%), "
-                  f"{time.perf_counter() - t_start:.1f} s, stable so far {100 * frac:.1f}%",
-                  file=sys.stderr, flush=True)
+            print(
+                f"screen: {done}/{n} candidates ({100 * done / n:.0f}%), "
+                f"{time.perf_counter() - t_start:.1f} s, stable so far {100 * frac:.1f}%",
+                file=sys.stderr,
+                flush=True,
+            )
 
     with np.errstate(invalid="ignore"):
         per_f = per[:, :n_check]
-        if n_check < P:   # half_angle == 0: every primitive is the same force
+        if n_check < P:  # half_angle == 0: every primitive is the same force
             per_f = np.repeat(per_f, P, axis=1)
         apex = per[:, -1] if check_apex else np.full(n, np.nan)
         margin = np.nanmin(per, axis=1) if n else np.zeros(0)
@@ -431,14 +477,32 @@ def screen(scene: Scene, candidates: Candidates, operation=None, *, certify: boo
     # A margin >= 0 is a feasible point of the LP whatever the status (the solver returns exact
     # primal values), so it certifies stability; only unusable statuses are excluded.
     stable = verdict(margin, status)
-    res = ScreenResult(margin=margin, stable=stable, per_primitive=per_f,
-                       worst_primitive=worst.astype(np.int64), apex_margin=apex,
-                       status=status, timings=t, n_lps=n_lps, early_stop=early_stop,
-                       robust=robust)
+    res = ScreenResult(
+        margin=margin,
+        stable=stable,
+        per_primitive=per_f,
+        worst_primitive=worst.astype(np.int64),
+        apex_margin=apex,
+        status=status,
+        timings=t,
+        n_lps=n_lps,
+        early_stop=early_stop,
+        robust=robust,
+    )
     if keep_arrays:
         t0 = time.perf_counter()
-        res = _exact(scene, operation, res, chunks_data, chunk_size, certify, options,
-                     exact_samples, exact_steps, progress)
+        res = _exact(
+            scene,
+            operation,
+            res,
+            chunks_data,
+            chunk_size,
+            certify,
+            options,
+            exact_samples,
+            exact_steps,
+            progress,
+        )
         t["robust"] = time.perf_counter() - t0
     t["total"] = time.perf_counter() - t_start
     return res
@@ -461,29 +525,42 @@ def _project_to_cap(d, axis, alpha):
 @functools.partial(jax.jit, static_argnames=("options",))
 def _margin_and_grad_jit(arrays, wext, limits, options):
     def total(w):
-        sol = solve_margin(problems_from_arrays(arrays, w, limits, per_candidate=True),
-                           options=options)
+        sol = solve_margin(
+            problems_from_arrays(arrays, w, limits, per_candidate=True), options=options
+        )
         return jnp.sum(sol.margin), sol.margin
+
     (_, mar), g = jax.value_and_grad(total, has_aux=True)(wext)
     return mar, g
 
 
 def _margin_and_grad(scene, arrays, wext, options):
     """Margins ``(m,)`` and ``dV/dw_ext`` ``(m, 6)`` for per-candidate external wrenches."""
-    mar, g = _margin_and_grad_jit(arrays, jnp.asarray(wext, arrays[0].dtype), scene.limits(),
-                                  options)
+    mar, g = _margin_and_grad_jit(
+        arrays, jnp.asarray(wext, arrays[0].dtype), scene.limits(), options
+    )
     return np.asarray(mar, np.float64), np.asarray(g, np.float64)
 
 
-def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size, certify,
-           options, n_samples, n_steps, progress) -> ScreenResult:
+def _exact(
+    scene,
+    op: ConicOperation,
+    res: ScreenResult,
+    chunks_data,
+    chunk_size,
+    certify,
+    options,
+    n_samples,
+    n_steps,
+    progress,
+) -> ScreenResult:
     """Worst case over the spherical cap: sampling, then projected descent (see screen)."""
     a, alpha, mag = op.axis, op.half_angle, op.magnitude
-    caps = op.cap_forces(n_samples)                                   # (S, 3)
+    caps = op.cap_forces(n_samples)  # (S, 3)
     prim_dirs = op.primitive_forces()
     caps = np.concatenate([caps, mag * _project_to_cap(prim_dirs, a, alpha)])
     wcap = scene.external_wrenches(ForcefulOperation(op.point, np.zeros(3)))[0]
-    M = scene.force_to_wrench_matrix(op)                              # (6, 3)
+    M = scene.force_to_wrench_matrix(op)  # (6, 3)
     n = res.n
     best_m = np.full(n, np.inf)
     best_d = np.zeros((n, 3))
@@ -491,7 +568,7 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
     for arrays, m_real in chunks_data:
         m = arrays[0].shape[0]
         sl = slice(c0, c0 + m_real)
-        mar, st = _solve(scene, arrays, wcap[None] + caps @ M.T, certify, options)   # (m, S)
+        mar, st = _solve(scene, arrays, wcap[None] + caps @ M.T, certify, options)  # (m, S)
         # Unconverged solves return a lower bound: keep it (conservative).
         j = np.argmin(mar, axis=1)
         d = caps[j] / mag if mag > 0 else np.tile(a, (m, 1))
@@ -501,13 +578,14 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
             if mag == 0:
                 break
             _, g = _margin_and_grad(scene, arrays, wcap[None] + mag * d @ M.T, options)
-            gd = mag * g @ M                                             # dV/dd, (m, 3)
+            gd = mag * g @ M  # dV/dd, (m, 3)
             gt = gd - np.sum(gd * d, axis=1, keepdims=True) * d
             gn = np.linalg.norm(gt, axis=1, keepdims=True)
             move = gn[:, 0] > 1e-12
             d_new = _project_to_cap(d - step[:, None] * gt / np.maximum(gn, 1e-30), a, alpha)
-            m_new, st_new = _solve(scene, arrays, wcap[None] + mag * d_new @ M.T, certify,
-                                   options, per_candidate=True)
+            m_new, st_new = _solve(
+                scene, arrays, wcap[None] + mag * d_new @ M.T, certify, options, per_candidate=True
+            )
             ok = move & np.isin(st_new, EXACT) & (m_new < cur)
             d = np.where(ok[:, None], d_new, d)
             cur = np.where(ok, m_new, cur)
@@ -522,5 +600,11 @@ def _exact(scene, op: ConicOperation, res: ScreenResult, chunks_data, chunk_size
         exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
         worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
     stable = verdict(exact, res.status)
-    return dataclasses.replace(res, margin=exact, stable=stable, worst_force=worst_force,
-                               polyhedral_margin=res.margin, robust="exact")
+    return dataclasses.replace(
+        res,
+        margin=exact,
+        stable=stable,
+        worst_force=worst_force,
+        polyhedral_margin=res.margin,
+        robust="exact",
+    )

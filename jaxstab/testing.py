@@ -43,9 +43,9 @@ def skew(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v)
     z = np.zeros(v.shape[:-1], dtype=v.dtype)
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1),
-                     np.stack([w, z, -x], -1),
-                     np.stack([-y, x, z], -1)], -2)
+    return np.stack(
+        [np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2
+    )
 
 
 def random_rotations(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -61,11 +61,14 @@ def random_rotations(rng: np.random.Generator, shape: tuple[int, ...]) -> np.nda
     q = rng.normal(size=tuple(shape) + (4,))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -82,26 +85,27 @@ def _torque_limit_profile(dof: int) -> np.ndarray:
     return np.geomspace(200.0, 15.0, dof)
 
 
-def _arm_jacobian(rng: np.random.Generator, batch: int, dof: int, grip_point: np.ndarray,
-                  base: np.ndarray) -> np.ndarray:
+def _arm_jacobian(
+    rng: np.random.Generator, batch: int, dof: int, grip_point: np.ndarray, base: np.ndarray
+) -> np.ndarray:
     """A geometric Jacobian ``(batch, 6, dof)`` of a random revolute chain reaching ``grip_point``.
 
     Joint origins lie near the straight path from the base to the grip point (plus a bent elbow),
     joint axes alternate between "roughly vertical" and "roughly horizontal" like the Panda's and
     the UR's, and column ``j`` is ``[a_j x (p - o_j); a_j]``.
     """
-    frac = np.linspace(0.0, 0.92, dof)                                   # along the reach
+    frac = np.linspace(0.0, 0.92, dof)  # along the reach
     path = base[:, None, :] + frac[None, :, None] * (grip_point - base)[:, None, :]
     elbow = np.sin(np.pi * frac)[None, :, None] * rng.normal(0.0, 0.12, (batch, 1, 3))
     elbow[..., 2] = np.abs(elbow[..., 2]) + 0.15 * np.sin(np.pi * frac)  # elbow up
     origins = path + elbow + rng.normal(0.0, 0.02, (batch, dof, 3))
     axes = rng.normal(size=(batch, dof, 3))
-    vertical = (np.arange(dof) % 2 == 0)
+    vertical = np.arange(dof) % 2 == 0
     axes[:, vertical, 2] += 3.0 * np.sign(axes[:, vertical, 2] + 1e-12)
     axes[:, ~vertical, 2] *= 0.2
     axes = _unit(axes)
-    lin = np.cross(axes, grip_point[:, None, :] - origins)               # (batch, dof, 3)
-    return np.concatenate([lin, axes], axis=-1).transpose(0, 2, 1)        # (batch, 6, dof)
+    lin = np.cross(axes, grip_point[:, None, :] - origins)  # (batch, dof, 3)
+    return np.concatenate([lin, axes], axis=-1).transpose(0, 2, 1)  # (batch, 6, dof)
 
 
 def _limits(rng, hi_nominal, symmetric, lo_range=(0.3, 1.5)):
@@ -128,7 +132,7 @@ def _scaled_least_squares(G, JT, tlo, thi, wlo, whi, off):
     center = (hi + lo) / 2 / r
     An = A / r[..., None]
     M = np.swapaxes(An, -1, -2) @ An
-    MiGt = np.linalg.solve(M, np.swapaxes(G, -1, -2))                     # (B, m, 6)
+    MiGt = np.linalg.solve(M, np.swapaxes(G, -1, -2))  # (B, m, 6)
     K = np.linalg.solve(G @ MiGt, np.broadcast_to(np.eye(6), G.shape[:-2] + (6, 6)))
 
     def usage(d):
@@ -152,14 +156,14 @@ def _scale_for_target(e, g, target):
 
 
 def random_grasp_problems(
-        seed_or_rng: Union[int, np.random.Generator, None],
-        batch: int,
-        n_grips: int = 2,
-        dofs: Union[int, Sequence[int]] = (7, 7),
-        *,
-        symmetric_limits: bool = True,
-        torque_offset: bool = True,
-        dtype=np.float64,
+    seed_or_rng: Union[int, np.random.Generator, None],
+    batch: int,
+    n_grips: int = 2,
+    dofs: Union[int, Sequence[int]] = (7, 7),
+    *,
+    symmetric_limits: bool = True,
+    torque_offset: bool = True,
+    dtype=np.float64,
 ) -> GraspProblem:
     """Draws a batch of physically plausible grasp-margin problems.
 
@@ -205,31 +209,47 @@ def random_grasp_problems(
     """
     if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
         raise ValueError(f"batch: expected an int >= 1, got {batch!r}")
-    if isinstance(n_grips, bool) or not isinstance(n_grips, (int, np.integer)) or not 1 <= n_grips <= 3:
+    if (
+        isinstance(n_grips, bool)
+        or not isinstance(n_grips, (int, np.integer))
+        or not 1 <= n_grips <= 3
+    ):
         raise ValueError(f"n_grips: expected an int in 1..3, got {n_grips!r}")
     if isinstance(dofs, (int, np.integer)):
         dofs = (int(dofs),) * n_grips
     dofs = tuple(dofs)
     if len(dofs) != n_grips or any(not isinstance(d, (int, np.integer)) or d < 1 for d in dofs):
-        raise ValueError(
-            f"dofs: expected {n_grips} positive ints (one arm per grip), got {dofs!r}")
+        raise ValueError(f"dofs: expected {n_grips} positive ints (one arm per grip), got {dofs!r}")
     if not np.issubdtype(np.dtype(dtype), np.floating):
         raise ValueError(f"dtype: expected a floating dtype, got {dtype!r}")
-    rng = seed_or_rng if isinstance(seed_or_rng, np.random.Generator) \
+    rng = (
+        seed_or_rng
+        if isinstance(seed_or_rng, np.random.Generator)
         else np.random.default_rng(seed_or_rng)
+    )
     B, k = int(batch), int(n_grips)
     m, n = 6 * k, int(sum(dofs))
 
     # Object and grips.
-    center = np.stack([rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B),
-                       rng.uniform(0.2, 0.5, B)], -1)
+    center = np.stack(
+        [rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B), rng.uniform(0.2, 0.5, B)], -1
+    )
     semi = np.stack([rng.uniform(0.12, 0.25, B), rng.uniform(0.10, 0.20, B)], -1)
-    theta = (rng.uniform(0, 2 * np.pi, (B, 1)) + 2 * np.pi * np.arange(k) / k
-             + rng.normal(0, 0.15, (B, k)))
-    offsets = np.stack([semi[:, None, 0] * np.cos(theta), semi[:, None, 1] * np.sin(theta),
-                        rng.normal(0, 0.01, (B, k))], -1)                # (B, k, 3)
+    theta = (
+        rng.uniform(0, 2 * np.pi, (B, 1))
+        + 2 * np.pi * np.arange(k) / k
+        + rng.normal(0, 0.15, (B, k))
+    )
+    offsets = np.stack(
+        [
+            semi[:, None, 0] * np.cos(theta),
+            semi[:, None, 1] * np.sin(theta),
+            rng.normal(0, 0.01, (B, k)),
+        ],
+        -1,
+    )  # (B, k, 3)
     grip_points = center[:, None, :] + offsets
-    R = random_rotations(rng, (B, k))                                    # (B, k, 3, 3)
+    R = random_rotations(rng, (B, k))  # (B, k, 3, 3)
 
     G = np.zeros((B, 6, m))
     JT = np.zeros((B, n, m))
@@ -237,33 +257,38 @@ def random_grasp_problems(
     row = 0
     for i, dof in enumerate(dofs):
         c = slice(6 * i, 6 * i + 6)
-        G[:, :3, 6 * i:6 * i + 3] = R[:, i]
-        G[:, 3:, 6 * i:6 * i + 3] = skew(offsets[:, i]) @ R[:, i]
-        G[:, 3:, 6 * i + 3:6 * i + 6] = R[:, i]
+        G[:, :3, 6 * i : 6 * i + 3] = R[:, i]
+        G[:, 3:, 6 * i : 6 * i + 3] = skew(offsets[:, i]) @ R[:, i]
+        G[:, 3:, 6 * i + 3 : 6 * i + 6] = R[:, i]
         # Arm base: outward from the object, on the table plane (z = 0).
         out = _unit(offsets[:, i, :2] + rng.normal(0, 0.05, (B, 2)))
         dist = rng.uniform(0.5, 0.8, (B, 1))
         base = np.concatenate([grip_points[:, i, :2] + dist * out, np.zeros((B, 1))], -1)
-        J = _arm_jacobian(rng, B, dof, grip_points[:, i], base)          # (B, 6, dof)
+        J = _arm_jacobian(rng, B, dof, grip_points[:, i], base)  # (B, 6, dof)
         RR = np.zeros((B, 6, 6))
         RR[:, :3, :3] = R[:, i]
         RR[:, 3:, 3:] = R[:, i]
-        JT[:, row:row + dof, c] = np.swapaxes(J, -1, -2) @ RR
-        thi[:, row:row + dof] = _torque_limit_profile(dof) * rng.uniform(0.6, 1.0, (B, 1))
+        JT[:, row : row + dof, c] = np.swapaxes(J, -1, -2) @ RR
+        thi[:, row : row + dof] = _torque_limit_profile(dof) * rng.uniform(0.6, 1.0, (B, 1))
         row += dof
     tlo, thi = _limits(rng, thi, symmetric_limits)
 
-    whi = np.concatenate([rng.uniform(20.0, 200.0, (B, k, 3)), rng.uniform(2.0, 20.0, (B, k, 3))],
-                         -1).reshape(B, m)
+    whi = np.concatenate(
+        [rng.uniform(20.0, 200.0, (B, k, 3)), rng.uniform(2.0, 20.0, (B, k, 3))], -1
+    ).reshape(B, m)
     wlo, whi = _limits(rng, whi, symmetric_limits)
 
     if torque_offset:
         off = np.zeros((B, n))
         row = 0
         for dof in dofs:
-            strong = np.arange(dof) < max(dof - 3, 1)                    # shoulder and elbow
-            frac = np.where(strong, rng.uniform(-0.4, 0.4, (B, dof)), rng.uniform(-0.1, 0.1, (B, dof)))
-            off[:, row:row + dof] = frac * np.minimum(thi[:, row:row + dof], -tlo[:, row:row + dof])
+            strong = np.arange(dof) < max(dof - 3, 1)  # shoulder and elbow
+            frac = np.where(
+                strong, rng.uniform(-0.4, 0.4, (B, dof)), rng.uniform(-0.1, 0.1, (B, dof))
+            )
+            off[:, row : row + dof] = frac * np.minimum(
+                thi[:, row : row + dof], -tlo[:, row : row + dof]
+            )
             row += dof
     else:
         off = None
@@ -272,9 +297,10 @@ def random_grasp_problems(
     weight = np.zeros((B, 6))
     weight[:, 2] = -9.81 * rng.uniform(1.0, 5.0, B)
     f_dir = _unit(rng.normal(size=(B, 3)) + np.array([0.0, 0.0, -1.0]))  # mostly pressing down
-    q = center + np.stack([rng.uniform(-1, 1, B) * semi[:, 0], rng.uniform(-1, 1, B) * semi[:, 1],
-                           np.zeros(B)], -1)
-    op = np.concatenate([f_dir, np.cross(q - center, f_dir)], -1)        # per newton
+    q = center + np.stack(
+        [rng.uniform(-1, 1, B) * semi[:, 0], rng.uniform(-1, 1, B) * semi[:, 1], np.zeros(B)], -1
+    )
+    op = np.concatenate([f_dir, np.cross(q - center, f_dir)], -1)  # per newton
     off0 = np.zeros((B, n)) if off is None else off
     usage, center = _scaled_least_squares(G, JT, tlo, thi, wlo, whi, off0)
     target = rng.uniform(-1.0, 1.0, B)
@@ -283,14 +309,27 @@ def random_grasp_problems(
 
     def cast(a) -> Any:
         return None if a is None else np.ascontiguousarray(a, dtype=dtype)
+
     return GraspProblem(
-        grasp_matrix=cast(G), jacobian_t=cast(JT), torque_lo=cast(tlo), torque_hi=cast(thi),
-        wrench_lo=cast(wlo), wrench_hi=cast(whi), external_wrench=cast(w_ext),
-        torque_offset=cast(off))
+        grasp_matrix=cast(G),
+        jacobian_t=cast(JT),
+        torque_lo=cast(tlo),
+        torque_hi=cast(thi),
+        wrench_lo=cast(wlo),
+        wrench_hi=cast(whi),
+        external_wrench=cast(w_ext),
+        torque_offset=cast(off),
+    )
 
 
-def random_contact_problems(rng: np.random.Generator, B: int, c: int = 6, grips: int = 0,
-                            fmax: bool = False, torque_rows: int = 0) -> dict:
+def random_contact_problems(
+    rng: np.random.Generator,
+    B: int,
+    c: int = 6,
+    grips: int = 0,
+    fmax: bool = False,
+    torque_rows: int = 0,
+) -> dict:
     """Random contact problems: boxes on a table, some contacts on a side wall.
 
     ``B`` problems with ``c`` contacts each (30% of them on a wall at ``x = -0.2``), normals
@@ -327,15 +366,20 @@ def random_contact_problems(rng: np.random.Generator, B: int, c: int = 6, grips:
             gp[:, 2] = 0.2
             th = rng.uniform(0, 2 * np.pi, B)
             R = np.zeros((B, 3, 3))
-            R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), np.cos(th)
+            R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = (
+                np.cos(th),
+                -np.sin(th),
+                np.sin(th),
+                np.cos(th),
+            )
             R[:, 2, 2] = 1
             d = gp - ref
             S = np.zeros((B, 3, 3))
             S[:, 0, 1], S[:, 0, 2], S[:, 1, 0] = -d[:, 2], d[:, 1], d[:, 2]
             S[:, 1, 2], S[:, 2, 0], S[:, 2, 1] = -d[:, 0], -d[:, 1], d[:, 0]
-            G[:, :3, 6 * k:6 * k + 3] = R
-            G[:, 3:, 6 * k + 3:6 * k + 6] = R
-            G[:, 3:, 6 * k:6 * k + 3] = S @ R
+            G[:, :3, 6 * k : 6 * k + 3] = R
+            G[:, 3:, 6 * k + 3 : 6 * k + 6] = R
+            G[:, 3:, 6 * k : 6 * k + 3] = S @ R
         lim = np.tile([5, 5, 10, 0.5, 0.5, 0.5], grips) * rng.uniform(0.2, 1.5, (B, 1))
         kw.update(grasp_matrix=G, wrench_lo=-lim, wrench_hi=lim)
         if torque_rows:

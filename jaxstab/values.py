@@ -59,8 +59,10 @@ def _encode(v) -> bytes:
     if isinstance(v, bytes):
         return _tagged(b"y", v)
     if isinstance(v, jax.core.Tracer):
-        raise TypeError("fingerprint: a traced value has no contents to fingerprint; scenes, "
-                        "robots and their parts hold concrete (host) data")
+        raise TypeError(
+            "fingerprint: a traced value has no contents to fingerprint; scenes, "
+            "robots and their parts hold concrete (host) data"
+        )
     if isinstance(v, (np.ndarray, jax.Array)):
         a = np.ascontiguousarray(np.asarray(v))
         if a.dtype == object:
@@ -76,8 +78,9 @@ def _encode(v) -> bytes:
     if callable(own):
         return _tagged(b"o", _type_name(v) + own())
     if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        fields = b"".join(_encode(f.name) + _encode(getattr(v, f.name))
-                          for f in dataclasses.fields(v))
+        fields = b"".join(
+            _encode(f.name) + _encode(getattr(v, f.name)) for f in dataclasses.fields(v)
+        )
         return _tagged(b"c", _type_name(v) + fields)
     raise TypeError(f"fingerprint: cannot fingerprint a value of type {type(v).__name__}")
 
@@ -94,7 +97,7 @@ class ValueEquality:
     def _fingerprint(self) -> bytes:
         d = self.__dict__.get("_digest")
         if d is None:
-            fields = dataclasses.fields(cast(Any, self))   # the subclass is a dataclass
+            fields = dataclasses.fields(cast(Any, self))  # the subclass is a dataclass
             d = fingerprint(*((f.name, getattr(self, f.name)) for f in fields))
             object.__setattr__(self, "_digest", d)
         return d

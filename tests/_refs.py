@@ -21,12 +21,15 @@ def _scipy_margin(p: GraspProblem, i: int) -> float:
     tlo, thi = (np.asarray(x, np.float64)[i] for x in (p.torque_lo, p.torque_hi))
     wlo, whi = (np.asarray(x, np.float64)[i] for x in (p.wrench_lo, p.wrench_hi))
     wext = np.asarray(p.external_wrench, np.float64)[i]
-    toff = (np.zeros(JT.shape[0]) if p.torque_offset is None
-            else np.asarray(p.torque_offset, np.float64)[i])
+    toff = (
+        np.zeros(JT.shape[0])
+        if p.torque_offset is None
+        else np.asarray(p.torque_offset, np.float64)[i]
+    )
     n, m = JT.shape
     rt, rw = (thi - tlo) / 2, (whi - wlo) / 2
     rows, rhs = [], []
-    for sign in (1.0, -1.0):   # J^T w + toff + s r <= hi ; -(J^T w + toff) + s r <= -lo
+    for sign in (1.0, -1.0):  # J^T w + toff + s r <= hi ; -(J^T w + toff) + s r <= -lo
         rows.append(np.hstack([sign * JT, rt[:, None]]))
         rhs.append(thi - toff if sign > 0 else -(tlo - toff))
         rows.append(np.hstack([sign * np.eye(m), rw[:, None]]))
@@ -35,11 +38,18 @@ def _scipy_margin(p: GraspProblem, i: int) -> float:
     rhs.append(np.ones(1))
     c = np.zeros(m + 1)
     c[-1] = -1.0
-    res = linprog(c, A_ub=np.vstack(rows), b_ub=np.concatenate(rhs),
-                  A_eq=np.hstack([G, np.zeros((6, 1))]), b_eq=-wext,
-                  bounds=[(None, None)] * (m + 1), method="highs",
-                  options=dict(primal_feasibility_tolerance=1e-10,
-                               dual_feasibility_tolerance=1e-10, presolve=False))
+    res = linprog(
+        c,
+        A_ub=np.vstack(rows),
+        b_ub=np.concatenate(rhs),
+        A_eq=np.hstack([G, np.zeros((6, 1))]),
+        b_eq=-wext,
+        bounds=[(None, None)] * (m + 1),
+        method="highs",
+        options=dict(
+            primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10, presolve=False
+        ),
+    )
     assert res.status == 0, res.message
     return float(-res.fun)
 
@@ -66,18 +76,49 @@ def _scipy_margins(p: GraspProblem, idx) -> np.ndarray:
 def _contact_arrays(problem):
     """The fields of a ContactProblem as a list of per-problem dicts of float64 arrays
     (broadcast over the batch with numpy), and the batch shape."""
-    names = ("points", "normals", "friction", "external_wrench", "reference_point",
-             "max_normal_force", "grasp_matrix", "wrench_lo", "wrench_hi", "jacobian_t",
-             "torque_lo", "torque_hi", "torque_offset")
-    raw = {k: np.asarray(getattr(problem, k), np.float64) for k in names
-           if getattr(problem, k) is not None}
-    trailing = dict(points=2, normals=2, friction=1, external_wrench=1, reference_point=1,
-                    max_normal_force=1, grasp_matrix=2, wrench_lo=1, wrench_hi=1,
-                    jacobian_t=2, torque_lo=1, torque_hi=1, torque_offset=1)
-    batch = np.broadcast_shapes(*[v.shape[:v.ndim - trailing[k]] for k, v in raw.items()])
+    names = (
+        "points",
+        "normals",
+        "friction",
+        "external_wrench",
+        "reference_point",
+        "max_normal_force",
+        "grasp_matrix",
+        "wrench_lo",
+        "wrench_hi",
+        "jacobian_t",
+        "torque_lo",
+        "torque_hi",
+        "torque_offset",
+    )
+    raw = {
+        k: np.asarray(getattr(problem, k), np.float64)
+        for k in names
+        if getattr(problem, k) is not None
+    }
+    trailing = dict(
+        points=2,
+        normals=2,
+        friction=1,
+        external_wrench=1,
+        reference_point=1,
+        max_normal_force=1,
+        grasp_matrix=2,
+        wrench_lo=1,
+        wrench_hi=1,
+        jacobian_t=2,
+        torque_lo=1,
+        torque_hi=1,
+        torque_offset=1,
+    )
+    batch = np.broadcast_shapes(*[v.shape[: v.ndim - trailing[k]] for k, v in raw.items()])
     size = int(np.prod(batch)) if batch else 1
-    flat = {k: np.broadcast_to(v, batch + v.shape[v.ndim - trailing[k]:]).reshape(
-        (size,) + v.shape[v.ndim - trailing[k]:]) for k, v in raw.items()}
+    flat = {
+        k: np.broadcast_to(v, batch + v.shape[v.ndim - trailing[k] :]).reshape(
+            (size,) + v.shape[v.ndim - trailing[k] :]
+        )
+        for k, v in raw.items()
+    }
     return [{k: v[b] for k, v in flat.items()} for b in range(size)], batch
 
 
@@ -106,19 +147,19 @@ def _contact_one(d, cone, sides, phase=0.0):
     c0 = P.mean(axis=0)
     L = np.sqrt(np.mean(np.sum((P - c0) ** 2, axis=1)))
     tau_c0 = wext[3:] + np.cross(ref - c0, wext[:3])
-    W = np.sqrt(wext[:3] @ wext[:3] + (tau_c0 @ tau_c0) / L ** 2) if L > 0 else 0.0
+    W = np.sqrt(wext[:3] @ wext[:3] + (tau_c0 @ tau_c0) / L**2) if L > 0 else 0.0
     if not W > 0:
         W = 1.0
-    per = 3 if cone == "exact" else sides          # cone variables per contact
+    per = 3 if cone == "exact" else sides  # cone variables per contact
     ng = c * per
-    nv = ng + m + 1                                # [g or lambda | w | s]
+    nv = ng + m + 1  # [g or lambda | w | s]
     js = nv - 1
     # f_i = F_i x + s W n_i, with F_i the map from contact i's variables to its force.
     F = np.zeros((c, 3, nv))
     for i in range(c):
         F[i, :, js] = W * N[i]
         if cone == "exact":
-            F[i, :, per * i:per * i + 3] = np.eye(3)
+            F[i, :, per * i : per * i + 3] = np.eye(3)
         else:
             t1, t2 = _documented_tangents(N[i])
             for j in range(sides):
@@ -131,27 +172,28 @@ def _contact_one(d, cone, sides, phase=0.0):
         A_eq[:3] += F[i]
         A_eq[3:] += _skew3(P[i] - ref) @ F[i]
     if m:
-        A_eq[:, ng:ng + m] = G
+        A_eq[:, ng : ng + m] = G
     b_eq = -wext
-    ineq, rhs = [], []                             # rows a x <= b
+    ineq, rhs = [], []  # rows a x <= b
 
     def le(a, b):
         ineq.append(a)
         rhs.append(b)
+
     for i in range(c):
         if d.get("max_normal_force") is not None:  # n.f + s W <= fmax
             le(N[i] @ F[i] + W * np.eye(nv)[js], d["max_normal_force"][i])
-        if cone == "pyramid":                       # lambda >= 0
+        if cone == "pyramid":  # lambda >= 0
             for j in range(sides):
                 le(-np.eye(nv)[per * i + j], 0.0)
-        else:                                       # n.g >= 0 (the cone's axis; mu = 0 too)
+        else:  # n.g >= 0 (the cone's axis; mu = 0 too)
             row = np.zeros(nv)
-            row[per * i:per * i + 3] = -N[i]
+            row[per * i : per * i + 3] = -N[i]
             le(row, 0.0)
     if m:
         wlo, whi = d["wrench_lo"], d["wrench_hi"]
         r = (whi - wlo) / 2
-        for j in range(m):                          # w_lo + s r <= w <= w_hi - s r
+        for j in range(m):  # w_lo + s r <= w <= w_hi - s r
             row = np.zeros(nv)
             row[ng + j], row[js] = 1.0, r[j]
             le(row, whi[j])
@@ -162,22 +204,25 @@ def _contact_one(d, cone, sides, phase=0.0):
             JT, tlo, thi = d["jacobian_t"], d["torque_lo"], d["torque_hi"]
             toff = d.get("torque_offset", np.zeros(JT.shape[0]))
             rt = (thi - tlo) / 2
-            for k in range(JT.shape[0]):            # tau_lo + s r <= J^T w + toff <= tau_hi - s r
+            for k in range(JT.shape[0]):  # tau_lo + s r <= J^T w + toff <= tau_hi - s r
                 row = np.zeros(nv)
-                row[ng:ng + m], row[js] = JT[k], rt[k]
+                row[ng : ng + m], row[js] = JT[k], rt[k]
                 le(row, thi[k] - toff[k])
                 row = np.zeros(nv)
-                row[ng:ng + m], row[js] = -JT[k], rt[k]
+                row[ng : ng + m], row[js] = -JT[k], rt[k]
                 le(row, toff[k] - tlo[k])
-    le(np.eye(nv)[js], 1.0)                        # s <= 1
-    blocks, b, cones = [A_eq, np.array(ineq)], [b_eq, np.array(rhs)], [
-        clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(len(rhs))]
-    if cone == "exact":                             # (mu n.g, u1.g, u2.g) in Q^3
+    le(np.eye(nv)[js], 1.0)  # s <= 1
+    blocks, b, cones = (
+        [A_eq, np.array(ineq)],
+        [b_eq, np.array(rhs)],
+        [clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(len(rhs))],
+    )
+    if cone == "exact":  # (mu n.g, u1.g, u2.g) in Q^3
         for i in range(c):
-            basis = np.linalg.svd(N[i][None, :])[2][1:]   # two unit vectors orthogonal to n
+            basis = np.linalg.svd(N[i][None, :])[2][1:]  # two unit vectors orthogonal to n
             A = np.zeros((3, nv))
-            A[0, per * i:per * i + 3] = -mu[i] * N[i]
-            A[1:, per * i:per * i + 3] = -basis
+            A[0, per * i : per * i + 3] = -mu[i] * N[i]
+            A[1:, per * i : per * i + 3] = -basis
             blocks.append(A)
             b.append(np.zeros(3))
             cones.append(clarabel.SecondOrderConeT(3))
@@ -187,9 +232,14 @@ def _contact_one(d, cone, sides, phase=0.0):
     settings.verbose = False
     settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
     settings.tol_feas = 1e-10
-    sol = clarabel.DefaultSolver(sparse.csc_matrix((nv, nv)), q,
-                                 sparse.csc_matrix(np.vstack(blocks)), np.concatenate(b),
-                                 cones, settings).solve()
+    sol = clarabel.DefaultSolver(
+        sparse.csc_matrix((nv, nv)),
+        q,
+        sparse.csc_matrix(np.vstack(blocks)),
+        np.concatenate(b),
+        cones,
+        settings,
+    ).solve()
     status = str(sol.status)
     if status in ("Solved", "AlmostSolved"):
         return float(np.asarray(sol.x)[js])
@@ -227,8 +277,17 @@ def _mujoco_statics(arm, q):
     return np.concatenate([jp, jr])[:, dofs], d.qfrc_bias[dofs].copy()
 
 
-def check_physics(scene, cands, operation_forces, op_point, wrenches, torques, idx,
-                  tol_force=1e-3, tol_torque=1e-3):
+def check_physics(
+    scene,
+    cands,
+    operation_forces,
+    op_point,
+    wrenches,
+    torques,
+    idx,
+    tol_force=1e-3,
+    tol_torque=1e-3,
+):
     """Static equilibrium and joint torques, written out independently of the builder.
 
     Args:
@@ -241,8 +300,10 @@ def check_physics(scene, cands, operation_forces, op_point, wrenches, torques, i
     x_op = obj.pos + obj.rot @ op_point
     com = obj.pos + obj.rot @ obj.com
     for j in idx:
-        statics = [_mujoco_statics(a, np.asarray(cands.q[i][j], np.float64))
-                   for i, a in enumerate(scene.arms)]
+        statics = [
+            _mujoco_statics(a, np.asarray(cands.q[i][j], np.float64))
+            for i, a in enumerate(scene.arms)
+        ]
         for p, f_obj in enumerate(operation_forces):
             w = np.asarray(wrenches[j, p], np.float64)
             f_op = obj.rot @ f_obj
@@ -253,7 +314,7 @@ def check_physics(scene, cands, operation_forces, op_point, wrenches, torques, i
             for i in range(scene.k):
                 R = np.asarray(cands.grip_rot[j, i], np.float64)
                 pi = np.asarray(cands.grip_pos[j, i], np.float64)
-                F, T = R @ w[6 * i:6 * i + 3], R @ w[6 * i + 3:6 * i + 6]
+                F, T = R @ w[6 * i : 6 * i + 3], R @ w[6 * i + 3 : 6 * i + 6]
                 force = force + F
                 moment = moment + np.cross(pi, F) + T
                 J, bias = statics[i]

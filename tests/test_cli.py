@@ -28,7 +28,7 @@ from jaxstab.cli import pipeline as _pipeline
 from jaxstab.cli import progress as _progress
 
 ASSETS = os.path.dirname(default_scene_path())
-N = 64   # candidates per end-to-end run: one small compilation, a few seconds on 2 cores
+N = 64  # candidates per end-to-end run: one small compilation, a few seconds on 2 cores
 
 
 def run_cli(capsys, *argv):
@@ -58,9 +58,21 @@ def one_error_line(code, out, err):
 def screened(tmp_path_factory):
     """One certified ``jaxstab screen`` of N candidates: ``(folder, code, stdout, stderr)``."""
     folder = tmp_path_factory.mktemp("screen")
-    code, out, err = run_quiet("screen", default_scene_path(), "--n", N, "--out",
-                               folder / "res" / "r.npz", "--csv", folder / "r.csv", "--seed", 2,
-                               "--certify", "--operation", "drill")
+    code, out, err = run_quiet(
+        "screen",
+        default_scene_path(),
+        "--n",
+        N,
+        "--out",
+        folder / "res" / "r.npz",
+        "--csv",
+        folder / "r.csv",
+        "--seed",
+        2,
+        "--certify",
+        "--operation",
+        "drill",
+    )
     return folder, code, out, err
 
 
@@ -83,6 +95,7 @@ def edited(folder, old, new, count=1):
 
 # ------------------------------------------------------------------------------ scene files
 
+
 def test_toml_default_scene_equals_dual_arm_board():
     scene, ops = load_scene(default_scene_path())
     ref = dual_arm_board()
@@ -93,8 +106,11 @@ def test_toml_default_scene_equals_dual_arm_board():
     # Same robots, object, grips and operation: the same LPs, so the same margins.
     np.testing.assert_allclose(b.margin, a.margin, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(a.stable, b.stable)
-    np.testing.assert_allclose(scene.external_wrenches(ops["drill"]),
-                               ref.external_wrenches(ref.default_operation()), atol=1e-12)
+    np.testing.assert_allclose(
+        scene.external_wrenches(ops["drill"]),
+        ref.external_wrenches(ref.default_operation()),
+        atol=1e-12,
+    )
     for fa, fb in zip(ref.obj.faces, scene.obj.faces):
         for k in ("centre", "normal", "u", "half_size", "roll_range"):
             np.testing.assert_allclose(getattr(fb, k), getattr(fa, k), atol=1e-12)
@@ -104,53 +120,115 @@ def test_toml_default_scene_equals_dual_arm_board():
     np.testing.assert_allclose(ideal.force, [0, 0, -50.0])
 
 
-@pytest.mark.parametrize("old, new, key, problem", [
-    ('file = "dual_panda.xml"        # relative', 'file = "nothere.urdf" # relative', "robot[0].file",
-     "robot file not found"),
-    ('tool = "left_tool"', 'tool = "left_hand_tcp"', "robot[0].tool",
-     "no body or site named 'left_hand_tcp'"),
-    ("mass = 2.5", "mass = -1", "object.mass", "must be non-negative (got -1)"),
-    ("pos = [0.40, 0.0, 0.25]", "pos = [0.40, 0.0]", "object.pos",
-     "expected a list of 3 numbers"),
-    ("rpy_deg = [0.0, 0.0, 0.0]", 'rpy_deg = "up"', "object.rpy_deg",
-     "expected a list of 3 numbers"),
-    ("rpy_deg = [0.0, 0.0, 0.0]", "quat = [1.0, 0.0, 0.0, 0.0]", "object.quat",
-     "rpy_deg"),
-    ('default_operation = "drill"', 'default_operation = "saw"', "default_operation",
-     "no operation named 'saw'"),
-    ('type = "conic"', 'type = "laser"', "operation.drill.type", "must be one of"),
-    ("half_angle_deg = 12.0", "half_angle_deg = 95.0", "operation.drill.half_angle_deg",
-     "must be < 90"),
-    ("magnitude = 50.0", 'magnitude = "fifty"', "operation.drill.magnitude",
-     "expected a number, got a string"),
-    ("n_primitives = 8", "n_primitives = 2.5", "operation.drill.n_primitives", "integer"),
-    ('face = "left_end"', 'face = "bottom"', "robot[0].face", "no face named 'bottom'"),
-    ('side = "-y"', 'side = "-w"', "object.face[0].side", "must be one of"),
-    ("half_size = [0.12, 0.0]", "half_size = [0.2, 0.0]", "object.face[0].half_size",
-     "leaves the -y face"),
-    ("force_max = [35.0, 70.0, 35.0]", "force_max = [35.0, -70.0, 35.0]", "grip.force_max",
-     "non-negative"),
-    ("gravity = true ", 'gravity = "yes"', "gravity", "expected true, false or a list"),
-    ("mass = 2.5", "mass = 2.5\ncolour = \"red\"", "object.colour", "unknown key"),
-    ("[object]", "[objet]", "object.mass", "missing"),
-    # a misspelt required key is named as unknown, with the key it stands for
-    ("half_angle_deg = 12.0", "half_angle = 12.0", "operation.drill.half_angle",
-     "unknown key; did you mean 'half_angle_deg'?"),
-    ("mass = 2.5", "mas = 2.5", "object.mas", "unknown key; did you mean 'mass'?"),
-    # a misspelt optional key: the close known key is suggested
-    ("n_primitives = 8", "n_primitive = 8", "operation.drill.n_primitive",
-     "unknown key (did you mean 'n_primitives'?"),
-    # torque_max of the wrong length: the arm's joint count
-    ('tool = "left_tool"  ', 'tool = "left_tool"\ntorque_max = [87.0, 87.0, 87.0]\n#',
-     "robot[0].torque_max", "torque_max needs 7 numbers for this arm"),
-    # top-level keys after a table header land in that table: say so
-    ("mass = 2.5", "mass = 2.5\ngravity = false", "object.gravity",
-     "top-level keys must come before the first table"),
-    ('tool = "right_tool"', 'tool = "right_tool"\ndefault_operation = "drill"',
-     "robot[1].default_operation", "comes after the [[robot]] table header"),
-    ("roll_deg = [-45.0, 45.0]", "roll_deg = [-45.0, 400.0]", "object.face[0].roll_deg",
-     "each within [-360, 360]"),
-])
+@pytest.mark.parametrize(
+    "old, new, key, problem",
+    [
+        (
+            'file = "dual_panda.xml"        # relative',
+            'file = "nothere.urdf" # relative',
+            "robot[0].file",
+            "robot file not found",
+        ),
+        (
+            'tool = "left_tool"',
+            'tool = "left_hand_tcp"',
+            "robot[0].tool",
+            "no body or site named 'left_hand_tcp'",
+        ),
+        ("mass = 2.5", "mass = -1", "object.mass", "must be non-negative (got -1)"),
+        (
+            "pos = [0.40, 0.0, 0.25]",
+            "pos = [0.40, 0.0]",
+            "object.pos",
+            "expected a list of 3 numbers",
+        ),
+        (
+            "rpy_deg = [0.0, 0.0, 0.0]",
+            'rpy_deg = "up"',
+            "object.rpy_deg",
+            "expected a list of 3 numbers",
+        ),
+        ("rpy_deg = [0.0, 0.0, 0.0]", "quat = [1.0, 0.0, 0.0, 0.0]", "object.quat", "rpy_deg"),
+        (
+            'default_operation = "drill"',
+            'default_operation = "saw"',
+            "default_operation",
+            "no operation named 'saw'",
+        ),
+        ('type = "conic"', 'type = "laser"', "operation.drill.type", "must be one of"),
+        (
+            "half_angle_deg = 12.0",
+            "half_angle_deg = 95.0",
+            "operation.drill.half_angle_deg",
+            "must be < 90",
+        ),
+        (
+            "magnitude = 50.0",
+            'magnitude = "fifty"',
+            "operation.drill.magnitude",
+            "expected a number, got a string",
+        ),
+        ("n_primitives = 8", "n_primitives = 2.5", "operation.drill.n_primitives", "integer"),
+        ('face = "left_end"', 'face = "bottom"', "robot[0].face", "no face named 'bottom'"),
+        ('side = "-y"', 'side = "-w"', "object.face[0].side", "must be one of"),
+        (
+            "half_size = [0.12, 0.0]",
+            "half_size = [0.2, 0.0]",
+            "object.face[0].half_size",
+            "leaves the -y face",
+        ),
+        (
+            "force_max = [35.0, 70.0, 35.0]",
+            "force_max = [35.0, -70.0, 35.0]",
+            "grip.force_max",
+            "non-negative",
+        ),
+        ("gravity = true ", 'gravity = "yes"', "gravity", "expected true, false or a list"),
+        ("mass = 2.5", 'mass = 2.5\ncolour = "red"', "object.colour", "unknown key"),
+        ("[object]", "[objet]", "object.mass", "missing"),
+        # a misspelt required key is named as unknown, with the key it stands for
+        (
+            "half_angle_deg = 12.0",
+            "half_angle = 12.0",
+            "operation.drill.half_angle",
+            "unknown key; did you mean 'half_angle_deg'?",
+        ),
+        ("mass = 2.5", "mas = 2.5", "object.mas", "unknown key; did you mean 'mass'?"),
+        # a misspelt optional key: the close known key is suggested
+        (
+            "n_primitives = 8",
+            "n_primitive = 8",
+            "operation.drill.n_primitive",
+            "unknown key (did you mean 'n_primitives'?",
+        ),
+        # torque_max of the wrong length: the arm's joint count
+        (
+            'tool = "left_tool"  ',
+            'tool = "left_tool"\ntorque_max = [87.0, 87.0, 87.0]\n#',
+            "robot[0].torque_max",
+            "torque_max needs 7 numbers for this arm",
+        ),
+        # top-level keys after a table header land in that table: say so
+        (
+            "mass = 2.5",
+            "mass = 2.5\ngravity = false",
+            "object.gravity",
+            "top-level keys must come before the first table",
+        ),
+        (
+            'tool = "right_tool"',
+            'tool = "right_tool"\ndefault_operation = "drill"',
+            "robot[1].default_operation",
+            "comes after the [[robot]] table header",
+        ),
+        (
+            "roll_deg = [-45.0, 45.0]",
+            "roll_deg = [-45.0, 400.0]",
+            "object.face[0].roll_deg",
+            "each within [-360, 360]",
+        ),
+    ],
+)
 def test_bad_scene_file_message(capsys, scene_dir, old, new, key, problem):
     path = edited(scene_dir, old, new)
     with pytest.raises(SceneFileError) as e:
@@ -168,13 +246,22 @@ REFUSED_ORIENTATIONS = ("rpy", "quat", "quaternion", "rot", "euler")
 
 
 @pytest.mark.parametrize("spelling", REFUSED_ORIENTATIONS)
-@pytest.mark.parametrize("table, old, new", [
-    ("object", "rpy_deg = [0.0, 0.0, 0.0]", "{} = [0.0, 0.0, 0.0]"),
-    ("robot[0].base", 'face = "left_end"  ', 'face = "left_end"\nbase = {{ pos = [0.0, 0.0, 0.0], '
-     '{} = [0.0, 0.0, 0.0] }}\n#'),
-    ("robot[1].tool_offset", 'face = "right_end"', 'face = "right_end"\ntool_offset = {{ pos = '
-     '[0.0, 0.0, 0.01], {} = [0.0, 0.0, 0.0] }}'),
-])
+@pytest.mark.parametrize(
+    "table, old, new",
+    [
+        ("object", "rpy_deg = [0.0, 0.0, 0.0]", "{} = [0.0, 0.0, 0.0]"),
+        (
+            "robot[0].base",
+            'face = "left_end"  ',
+            'face = "left_end"\nbase = {{ pos = [0.0, 0.0, 0.0], {} = [0.0, 0.0, 0.0] }}\n#',
+        ),
+        (
+            "robot[1].tool_offset",
+            'face = "right_end"',
+            'face = "right_end"\ntool_offset = {{ pos = [0.0, 0.0, 0.01], {} = [0.0, 0.0, 0.0] }}',
+        ),
+    ],
+)
 def test_refused_orientation_spellings(capsys, scene_dir, spelling, table, old, new):
     """Every pose table refuses the other orientation spellings, pointing to rpy_deg."""
     path = edited(scene_dir, old, new.format(spelling))
@@ -270,7 +357,7 @@ def test_every_documented_scene_key_is_loaded(scene_dir):
     written = {a or b for a, b in written}
     documented = _documented_keys()
     assert len(documented) > 30 and documented <= written, documented - written
-    assert documented <= _scenefile._ALL_KEYS   # the loader knows every documented key
+    assert documented <= _scenefile._ALL_KEYS  # the loader knows every documented key
     # the public names are the loader's own (the private import keeps working)
     assert _scenefile.load_scene is jaxstab.load_scene
     assert _scenefile.SceneFileError is jaxstab.SceneFileError
@@ -289,8 +376,7 @@ def test_every_documented_scene_key_is_loaded(scene_dir):
     # torque_max: one number for every joint, or one per joint
     np.testing.assert_array_equal(scene.arms[0].torque_limits[1], np.full(7, 40.0))
     np.testing.assert_array_equal(scene.arms[0].torque_limits[0], np.full(7, -40.0))
-    np.testing.assert_array_equal(scene.arms[1].torque_limits[1],
-                                  [80, 81, 82, 83, 10, 11, 12])
+    np.testing.assert_array_equal(scene.arms[1].torque_limits[1], [80, 81, 82, 83, 10, 11, 12])
     # base: the right arm's tool moves with its base (turned half a turn, raised 5 cm)
     p2 = np.asarray(scene.arms[1].fk(q)[0][0], np.float64)
     p2_ref = np.asarray(ref.arms[1].fk(q)[0][0], np.float64)
@@ -337,8 +423,7 @@ def test_bad_toml_syntax_and_missing_file(capsys, scene_dir):
 
 
 def test_unknown_operation_option(capsys):
-    code, _, err = run_cli(capsys, "screen", default_scene_path(), "--operation", "saw",
-                           "--quiet")
+    code, _, err = run_cli(capsys, "screen", default_scene_path(), "--operation", "saw", "--quiet")
     assert code == 2 and "key 'operation': no operation named 'saw'" in err
     assert "'drill'" in err and "Traceback" not in err
 
@@ -346,10 +431,15 @@ def test_unknown_operation_option(capsys):
 def test_base_pose_gravity_vector_and_explicit_face(scene_dir):
     text = (scene_dir / "scene.toml").read_text()
     text = text.replace("gravity = true ", "gravity = [0.0, 0.0, -9.0] ")
-    text = text.replace('face = "left_end"', 'face = "left_end"\nbase = { pos = [0.0, 0.0, 0.1], '
-                        'rpy_deg = [0.0, 0.0, 90.0] }')
-    text = text.replace('name = "top"\nside = "+z"', 'name = "top"\ncentre = [0.0, 0.0, 0.015]\n'
-                        'normal = [0.0, 0.0, 1.0]\nu = [0.0, 1.0, 0.0]\nhalf_size = [0.1, 0.05]')
+    text = text.replace(
+        'face = "left_end"',
+        'face = "left_end"\nbase = { pos = [0.0, 0.0, 0.1], rpy_deg = [0.0, 0.0, 90.0] }',
+    )
+    text = text.replace(
+        'name = "top"\nside = "+z"',
+        'name = "top"\ncentre = [0.0, 0.0, 0.015]\n'
+        "normal = [0.0, 0.0, 1.0]\nu = [0.0, 1.0, 0.0]\nhalf_size = [0.1, 0.05]",
+    )
     (scene_dir / "b.toml").write_text(text)
     scene, _ = load_scene(scene_dir / "b.toml")
     np.testing.assert_allclose(scene.gravity_vector, [0, 0, -9.0])
@@ -365,22 +455,33 @@ def test_base_pose_gravity_vector_and_explicit_face(scene_dir):
 
 # ------------------------------------------------------------------------------ commands
 
+
 def test_screen_outputs(screened):
     tmp_path, code, stdout, err = screened
     out, csv_path = tmp_path / "res" / "r.npz", tmp_path / "r.csv"
     assert code == 0, err
     assert "stable" in stdout and "Traceback" not in err
-    assert "screening" in err   # progress lines (not a terminal: plain lines)
+    assert "screening" in err  # progress lines (not a terminal: plain lines)
     z = np.load(out)
     n = z["margin"].shape[0]
     assert 0 < n <= N
-    shapes = {"q_0": (n, 7), "q_1": (n, 7), "grip_pos": (n, 2, 3), "grip_rot": (n, 2, 3, 3),
-              "margin": (n,), "stable": (n,), "per_primitive": (n, 8), "worst_primitive": (n,),
-              "status": (n,), "apex_margin": (n,), "grip_params": (n, 2, 3)}
+    shapes = {
+        "q_0": (n, 7),
+        "q_1": (n, 7),
+        "grip_pos": (n, 2, 3),
+        "grip_rot": (n, 2, 3, 3),
+        "margin": (n,),
+        "stable": (n,),
+        "per_primitive": (n, 8),
+        "worst_primitive": (n,),
+        "status": (n,),
+        "apex_margin": (n,),
+        "grip_params": (n, 2, 3),
+    }
     for k, s in shapes.items():
         assert z[k].shape == s, k
     assert z["stable"].dtype == bool
-    np.testing.assert_array_equal(z["stable"], z["margin"] >= 0)   # certified verdicts
+    np.testing.assert_array_equal(z["stable"], z["margin"] >= 0)  # certified verdicts
     summary = json.loads((tmp_path / "res" / "r.json").read_text())
     assert summary["candidates"]["requested"] == N and summary["candidates"]["kept"] == n
     assert summary["stable"] == int(z["stable"].sum()) and summary["certify"] is True
@@ -391,15 +492,17 @@ def test_screen_outputs(screened):
     names = {s.name for s in jaxstab.Status}
     counts = summary["status_counts"]
     assert set(counts) <= names and sum(counts.values()) == n, counts
-    assert counts == {jaxstab.Status(c).name: int(k) for c, k in
-                      zip(*np.unique(z["status"], return_counts=True))}
+    assert counts == {
+        jaxstab.Status(c).name: int(k) for c, k in zip(*np.unique(z["status"], return_counts=True))
+    }
     with open(csv_path) as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == n
     assert {"index", "stable", "margin", "arm0_a", "arm1_roll", "arm0_q6", "prim_7"} <= set(rows[0])
     assert [r["status"] for r in rows] == [jaxstab.Status(c).name for c in z["status"]]
-    np.testing.assert_allclose([float(r["margin"]) for r in rows], z["margin"], rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        [float(r["margin"]) for r in rows], z["margin"], rtol=1e-5, atol=1e-6
+    )
     # A certified screen leaves no candidate with a status that is only a bound.
     assert not set(counts) & {"MAX_ITERATIONS", "RANK_DEFICIENT", "NUMERICAL_ERROR"}
     # The grip parameters invert the scene's grip poses.
@@ -422,8 +525,9 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     S = jaxstab.Status
     # candidates a certified screen itself left with a bound status (it happens: an LP that
     # stopped at MAX_ITERATIONS with a margin above the certify tolerance), settled as well
-    natural = np.flatnonzero(np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT,
-                                                  S.NUMERICAL_ERROR]))
+    natural = np.flatnonzero(
+        np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.NUMERICAL_ERROR])
+    )
     forced = np.flatnonzero(res.status == S.CONVERGED)[[1, 4, 6]]
     status = res.status.copy()
     status[forced] = [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.MAX_ITERATIONS]
@@ -438,8 +542,10 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     np.testing.assert_array_equal(out.margin[others], fake.margin[others])
     np.testing.assert_array_equal(out.status[others], fake.status[others])
     sub = cands[rows]
-    ref = [scipy_margin(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), p))[0]
-           for p in (scene.grasp_problems(sub, op), scene.apex_problems(sub))]
+    ref = [
+        scipy_margin(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), p))[0]
+        for p in (scene.grasp_problems(sub, op), scene.apex_problems(sub))
+    ]
     exact = np.minimum(ref[0].min(axis=1), ref[1])
     # Two exact LP solvers on float32 LP data computed at two batch sizes (64 padded, 3),
     # which may differ in the last bit: 1e-5 (the margins are O(0.1)).
@@ -447,21 +553,33 @@ def test_settle_certified_gives_exact_margins_and_certified_status():
     np.testing.assert_allclose(out.apex_margin[rows], ref[1], atol=1e-5)
     np.testing.assert_array_equal(out.stable[rows], exact >= 0)
     # Nothing to settle: the result comes back as it was.
-    clean = dataclasses.replace(res, status=np.where(
-        np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.NUMERICAL_ERROR]),
-        S.CONVERGED, res.status))
+    clean = dataclasses.replace(
+        res,
+        status=np.where(
+            np.isin(res.status, [S.MAX_ITERATIONS, S.RANK_DEFICIENT, S.NUMERICAL_ERROR]),
+            S.CONVERGED,
+            res.status,
+        ),
+    )
     same, zero = _pipeline.settle_certified(scene, cands, op, clean)
     assert zero == 0 and same is clean
 
 
 def test_demo_small(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(_commands, "MAX_REFINE", 4)     # small refinement: a few steps of 4 grasps
+    monkeypatch.setattr(_commands, "MAX_REFINE", 4)  # small refinement: a few steps of 4 grasps
     monkeypatch.setattr(_commands, "REFINE_STEPS", 3)
     code, stdout, err = run_cli(capsys, "demo", "--n", str(N), "--out", str(tmp_path / "o"))
     assert code == 0, err
-    for label in ("candidates requested", "candidates kept", "stable", "margin min",
-                  "sampling + IK", "screening, first chunk", "screening, steady state",
-                  "refine"):
+    for label in (
+        "candidates requested",
+        "candidates kept",
+        "stable",
+        "margin min",
+        "sampling + IK",
+        "screening, first chunk",
+        "screening, steady state",
+        "refine",
+    ):
         assert label in stdout, label
     for name in ("margins.png", "faces.png", "force_cone.png"):
         p = tmp_path / "o" / name
@@ -482,14 +600,28 @@ def test_refine_from_a_screen(capsys, screened, tmp_path):
     assert code == 0, err
     z = np.load(folder / "res" / "r.npz")
     m = z["margin"]
-    window = 2.0            # wide: the 64 candidates surely have more than 2 in it
+    window = 2.0  # wide: the 64 candidates surely have more than 2 in it
     in_window = np.flatnonzero((m < 0) & (m >= -window))
     assert in_window.size > 2
     out = tmp_path / "ref" / "refined.npz"
-    code, stdout, err = run_cli(capsys, "refine", default_scene_path(), "--from",
-                                str(folder / "res" / "r.npz"), "--window", str(window),
-                                "--max", "2", "--steps", "2", "--out", str(out),
-                                "--csv", str(tmp_path / "ref.csv"), "--quiet")
+    code, stdout, err = run_cli(
+        capsys,
+        "refine",
+        default_scene_path(),
+        "--from",
+        str(folder / "res" / "r.npz"),
+        "--window",
+        str(window),
+        "--max",
+        "2",
+        "--steps",
+        "2",
+        "--out",
+        str(out),
+        "--csv",
+        str(tmp_path / "ref.csv"),
+        "--quiet",
+    )
     assert code == 0, err
     skipped = in_window.size - 2
     assert f"{skipped} more near misses skipped" in stdout, stdout
@@ -508,28 +640,41 @@ def test_refine_from_a_screen(capsys, screened, tmp_path):
     np.testing.assert_array_equal(r["grip_pos"][kept], z["grip_pos"][r["index"][kept]])
     # the reported margins are a certified screen of the refined candidates
     scene, ops = load_scene(default_scene_path())
-    refined = jaxstab.Candidates(q=(r["q_0"], r["q_1"]), grip_pos=r["grip_pos"],
-                                 grip_rot=r["grip_rot"])
+    refined = jaxstab.Candidates(
+        q=(r["q_0"], r["q_1"]), grip_pos=r["grip_pos"], grip_rot=r["grip_rot"]
+    )
     again = jaxstab.screen(scene, refined, ops["drill"], certify=True, progress=False)
     np.testing.assert_allclose(r["margin"], again.margin, atol=1e-5)
     np.testing.assert_array_equal(r["stable"], r["margin"] >= 0)
     summary = json.loads((tmp_path / "ref" / "refined.json").read_text())
     assert summary["source"]["kind"] == "from" and summary["operation"]["name"] == "drill"
-    assert summary["near_misses"] == dict(in_window=int(in_window.size), refined=2,
-                                          skipped=int(skipped))
+    assert summary["near_misses"] == dict(
+        in_window=int(in_window.size), refined=2, skipped=int(skipped)
+    )
     assert summary["stable"] == int(r["stable"].sum())
     names = {s.name for s in jaxstab.Status}
     assert set(summary["status_counts"]) <= names
-    assert not set(summary["status_counts"]) & {"MAX_ITERATIONS", "RANK_DEFICIENT",
-                                                "NUMERICAL_ERROR"}
+    assert not set(summary["status_counts"]) & {
+        "MAX_ITERATIONS",
+        "RANK_DEFICIENT",
+        "NUMERICAL_ERROR",
+    }
     with open(tmp_path / "ref.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(x["index"]) for x in rows] == r["index"].tolist()
     assert [x["status"] for x in rows] == [jaxstab.Status(c).name for c in r["status"]]
-    assert {"arm0_a", "arm0_b", "arm1_roll", "arm1_grip_z", "arm1_q6", "initial_margin",
-            "improved"} <= set(rows[0])
-    np.testing.assert_allclose([float(x["arm1_roll"]) for x in rows], r["grip_params"][:, 1, 2],
-                               rtol=1e-5, atol=1e-6)
+    assert {
+        "arm0_a",
+        "arm0_b",
+        "arm1_roll",
+        "arm1_grip_z",
+        "arm1_q6",
+        "initial_margin",
+        "improved",
+    } <= set(rows[0])
+    np.testing.assert_allclose(
+        [float(x["arm1_roll"]) for x in rows], r["grip_params"][:, 1, 2], rtol=1e-5, atol=1e-6
+    )
 
 
 def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
@@ -544,14 +689,34 @@ def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
         seen.update(n=cands.n, idx=np.asarray(idx), steps=steps)
         sub = cands[np.asarray(idx)]
         m = np.full(len(idx), -0.1)
-        return types.SimpleNamespace(candidates=sub, initial_margin=m, margin=m,
-                                     history=np.zeros((steps + 1, len(idx))),
-                                     improved=np.zeros(len(idx), bool),
-                                     steps_taken=np.zeros(len(idx), int)), 0.0
+        return types.SimpleNamespace(
+            candidates=sub,
+            initial_margin=m,
+            margin=m,
+            history=np.zeros((steps + 1, len(idx))),
+            improved=np.zeros(len(idx), bool),
+            steps_taken=np.zeros(len(idx), int),
+        ), 0.0
+
     monkeypatch.setattr(_commands, "_run_refine", fake_refine)
-    code, out, err = run_cli(capsys, "refine", default_scene_path(), "--n", "16", "--seed",
-                             "1", "--window", "5", "--max", "1", "--steps", "3", "--out",
-                             str(tmp_path / "r"), "--quiet")
+    code, out, err = run_cli(
+        capsys,
+        "refine",
+        default_scene_path(),
+        "--n",
+        "16",
+        "--seed",
+        "1",
+        "--window",
+        "5",
+        "--max",
+        "1",
+        "--steps",
+        "3",
+        "--out",
+        str(tmp_path / "r"),
+        "--quiet",
+    )
     assert code == 0, err
     summary = json.loads((tmp_path / "r.json").read_text())
     assert summary["source"] == dict(kind="sampled", seed=1, requested=16, certified=True)
@@ -577,8 +742,16 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
     margin[3] = -0.613
     path, _ = _fake_screen(tmp_path, screened, margin)
     monkeypatch.setattr(_commands, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
-    code, out, err = run_cli(capsys, "refine", default_scene_path(), "--from", str(path),
-                             "--out", str(tmp_path / "r.npz"), "--quiet")
+    code, out, err = run_cli(
+        capsys,
+        "refine",
+        default_scene_path(),
+        "--from",
+        str(path),
+        "--out",
+        str(tmp_path / "r.npz"),
+        "--quiet",
+    )
     assert code == 0, err
     assert "no near misses to refine" in out and "--window" in out
     assert "-0.613" in out and "--window 0.62 would include it" in out, out
@@ -601,13 +774,33 @@ def test_refine_from_bad_files(capsys, screened, tmp_path, monkeypatch):
     cases["text.npz"] = "cannot read it as .npz"
     cases["missing.npz"] = "file not found"
     for name, problem in cases.items():
-        line = one_error_line(*run_cli(capsys, "refine", scene, "--from", str(tmp_path / name),
-                                       "--out", str(tmp_path / "r.npz"), "--quiet"))
+        line = one_error_line(
+            *run_cli(
+                capsys,
+                "refine",
+                scene,
+                "--from",
+                str(tmp_path / name),
+                "--out",
+                str(tmp_path / "r.npz"),
+                "--quiet",
+            )
+        )
         assert line.startswith("error: --from: ") and problem in line, line
     # The screen's JSON names its operation: another --operation is refused.
-    line = one_error_line(*run_cli(capsys, "refine", scene, "--from",
-                                   str(screened[0] / "res" / "r.npz"), "--operation",
-                                   "drill_ideal", "--out", str(tmp_path / "r.npz")))
+    line = one_error_line(
+        *run_cli(
+            capsys,
+            "refine",
+            scene,
+            "--from",
+            str(screened[0] / "res" / "r.npz"),
+            "--operation",
+            "drill_ideal",
+            "--out",
+            str(tmp_path / "r.npz"),
+        )
+    )
     assert "screened under 'drill', not 'drill_ideal'" in line
 
 
@@ -645,13 +838,17 @@ BAD_ARGS = [
 
 
 @pytest.mark.parametrize("argv, problem", BAD_ARGS, ids=[" ".join(a) for a, _ in BAD_ARGS])
-def test_bad_arguments_one_line_exit_2_before_any_work(capsys, monkeypatch, tmp_path, a_file,
-                                                       argv, problem):
+def test_bad_arguments_one_line_exit_2_before_any_work(
+    capsys, monkeypatch, tmp_path, a_file, argv, problem
+):
     # Any work (sampling, screening) before the checks fails the test.
     monkeypatch.setattr(_commands, "sample", lambda *a, **k: pytest.fail("work started"))
     monkeypatch.setattr(_commands, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
-    subst = {"SCENE": default_scene_path(), "MISSING": str(tmp_path / "none.toml"),
-             "DIR": str(tmp_path)}
+    subst = {
+        "SCENE": default_scene_path(),
+        "MISSING": str(tmp_path / "none.toml"),
+        "DIR": str(tmp_path),
+    }
     argv = [subst.get(a, a).replace("FILE", str(a_file)) for a in argv]
     line = one_error_line(*run_cli(capsys, *argv))
     assert problem in line, line
@@ -661,8 +858,13 @@ def test_help_shows_defaults_and_any_number_of_arms(capsys):
     code, out, _ = run_cli(capsys, "refine", "--help")
     assert code == 0
     flat = " ".join(out.split())
-    for opt, default in (("--max", "64"), ("--window", "0.25"), ("--steps", "100"),
-                         ("--n", "1000"), ("--out", "refined.npz")):
+    for opt, default in (
+        ("--max", "64"),
+        ("--window", "0.25"),
+        ("--steps", "100"),
+        ("--n", "1000"),
+        ("--out", "refined.npz"),
+    ):
         assert re.search(rf"{re.escape(opt)} \S+ .*?\(default: {re.escape(default)}\)", flat), opt
     assert "--from" in out and "skipped" in flat
     code, out, _ = run_cli(capsys, "--help")
@@ -672,8 +874,7 @@ def test_help_shows_defaults_and_any_number_of_arms(capsys):
 
 def test_failing_benchmark_one_line_exit_2(capsys, monkeypatch, tmp_path):
     for b in _commands.BENCHES:
-        body = ("raise ValueError('boom: the solver diverged')" if b == "solver"
-                else "print('fine')")
+        body = "raise ValueError('boom: the solver diverged')" if b == "solver" else "print('fine')"
         (tmp_path / f"{b}.py").write_text(body + "\n")
     monkeypatch.setattr(_commands, "find_benchmarks", lambda: str(tmp_path))
     code, out, err = run_cli(capsys, "bench", "--only", "kinematics,solver", "--quiet")
@@ -681,14 +882,15 @@ def test_failing_benchmark_one_line_exit_2(capsys, monkeypatch, tmp_path):
     assert "benchmark failed: solver (exit 1: ValueError: boom: the solver diverged" in line
     assert "fine" in out and "<== solver: FAILED (exit 1)" in out and "<== kinematics" in out
     log = line.rsplit("log ", 1)[1].rstrip(")")
-    assert "Traceback" in open(log).read()   # the whole error output is kept, off the terminal
+    assert "Traceback" in open(log).read()  # the whole error output is kept, off the terminal
 
 
 def test_bench_quick_kinematics(capsys, monkeypatch):
     if _commands.find_benchmarks() is None:
         pytest.skip("no benchmarks folder (installed package)")
-    monkeypatch.setitem(_commands.QUICK_ARGS, "kinematics",
-                        ["--n", "256", "--repeat", "1", "--skip", "pk,mjx,c"])
+    monkeypatch.setitem(
+        _commands.QUICK_ARGS, "kinematics", ["--n", "256", "--repeat", "1", "--skip", "pk,mjx,c"]
+    )
     code, out, err = run_cli(capsys, "bench", "--quick", "--only", "kinematics", "--quiet")
     assert code == 0, out + err
     assert "==> kinematics" in out and "<== kinematics" in out
@@ -710,12 +912,17 @@ def test_usage_errors(capsys):
 
 
 def test_python_dash_m_help():
-    p = subprocess.run([sys.executable, "-m", "jaxstab", "screen", "--help"], capture_output=True,
-                       text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxstab", "screen", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 0 and "SCENE.toml" in p.stdout and "--certify" in p.stdout
 
 
 # ------------------------------------------------------------------------------ progress, plots
+
 
 def test_progress_plain_lines_and_bar():
     buf = io.StringIO()
@@ -728,6 +935,7 @@ def test_progress_plain_lines_and_bar():
     class Tty(io.StringIO):
         def isatty(self):
             return True
+
     tty = Tty()
     prog = _progress.Progress(enabled=True, stream=tty)
     with prog.stage("bar", total=10) as st:
@@ -742,8 +950,9 @@ def test_progress_plain_lines_and_bar():
 def test_plots(tmp_path):
     scene = dual_arm_board()
     rng = np.random.default_rng(0)
-    params = np.stack([rng.uniform(-0.12, 0.12, (50, 2)), np.zeros((50, 2)),
-                       rng.uniform(-0.7, 0.7, (50, 2))], -1)
+    params = np.stack(
+        [rng.uniform(-0.12, 0.12, (50, 2)), np.zeros((50, 2)), rng.uniform(-0.7, 0.7, (50, 2))], -1
+    )
     gp, gr = scene.grip_poses(params)
     back = _plots.grip_face_coordinates(scene, gp, gr)
     np.testing.assert_allclose(back, params, atol=1e-5)
@@ -754,8 +963,9 @@ def test_plots(tmp_path):
         _plots.face_heatmap(scene, gp, gr, stable, tmp_path / "f.png"),
         _plots.force_cone(scene.default_operation(), tmp_path / "c.png"),
         _plots.force_cone(jaxstab.ForcefulOperation([0, 0, 0], [0, 0, -5]), tmp_path / "c2.png"),
-        _plots.refinement_curves(np.cumsum(rng.normal(0.01, 0.01, (20, 5)), 0) - 0.05,
-                                 tmp_path / "r.png"),
+        _plots.refinement_curves(
+            np.cumsum(rng.normal(0.01, 0.01, (20, 5)), 0) - 0.05, tmp_path / "r.png"
+        ),
     ]
     for p in paths:
         assert os.path.getsize(p) > 5000
@@ -786,6 +996,7 @@ def test_compilation_cache_folder_and_switch(monkeypatch, tmp_path):
 
 # ------------------------------------------------------------------------------ check, show
 
+
 def test_check_command_default_scene(capsys):
     code, out, err = run_cli(capsys, "check", default_scene_path(), "--n", "8", "--quiet")
     assert code == 0, err
@@ -799,9 +1010,12 @@ def test_check_and_show_a_turned_tool_frame(capsys, scene_dir, tmp_path):
     """A tool frame turned so that z no longer points along the approach (the Kinova
     j2s6s200_end_effector case): check warns and still exits 0; the scene file's torque_max
     is named as the limits' source; show draws the picture and prints the warning."""
-    path = edited(scene_dir, 'tool = "right_tool"\nface = "right_end"',
-                  'tool = "right_tool"\nface = "right_end"\n'
-                  'tool_offset = { rpy_deg = [0.0, 90.0, 0.0] }\ntorque_max = 80.0')
+    path = edited(
+        scene_dir,
+        'tool = "right_tool"\nface = "right_end"',
+        'tool = "right_tool"\nface = "right_end"\n'
+        "tool_offset = { rpy_deg = [0.0, 90.0, 0.0] }\ntorque_max = 80.0",
+    )
     code, out, err = run_cli(capsys, "check", path, "--n", "8", "--quiet")
     assert code == 0, err
     flat = " ".join(out.split())
@@ -814,6 +1028,7 @@ def test_check_and_show_a_turned_tool_frame(capsys, scene_dir, tmp_path):
     assert code == 0, err
     assert out.startswith(f"wrote {png}: the best of ") and "warning: arms[1]" in out
     import matplotlib.image
+
     img = matplotlib.image.imread(png)
     assert img.shape[0] > 600 and img.shape[1] > 1200 and os.path.getsize(png) > 50_000
     # not a blank canvas: many distinct colours (arms, faces, frames, cone, warning text)
@@ -827,21 +1042,25 @@ def test_show_picture_of_the_python_scene(tmp_path):
     assert os.path.getsize(p) > 30_000
 
 
-@pytest.mark.parametrize("argv, problem", [
-    (["check", "MISSING"], "scene file not found"),
-    (["show", "MISSING", "--out", "DIR/x.png"], "scene file not found"),
-    (["check", "SCENE", "--n", "0"], "--n: expected a positive integer, got 0"),
-    (["show", "SCENE", "--out", "DIR/x.txt"], "--out: expected an image file name ending in"),
-    (["show", "SCENE", "--out", "DIR"], "--out: expected an image file name"),
-    (["show", "SCENE", "--out", "FILE/x.png"], "is a file, not a folder"),
-    (["check", "SCENE", "--operation", "saw"], "no operation named 'saw'"),
-])
+@pytest.mark.parametrize(
+    "argv, problem",
+    [
+        (["check", "MISSING"], "scene file not found"),
+        (["show", "MISSING", "--out", "DIR/x.png"], "scene file not found"),
+        (["check", "SCENE", "--n", "0"], "--n: expected a positive integer, got 0"),
+        (["show", "SCENE", "--out", "DIR/x.txt"], "--out: expected an image file name ending in"),
+        (["show", "SCENE", "--out", "DIR"], "--out: expected an image file name"),
+        (["show", "SCENE", "--out", "FILE/x.png"], "is a file, not a folder"),
+        (["check", "SCENE", "--operation", "saw"], "no operation named 'saw'"),
+    ],
+)
 def test_check_show_bad_input_one_line_exit_2(capsys, monkeypatch, tmp_path, argv, problem):
     monkeypatch.setattr(jaxstab.Scene, "check", lambda *a, **k: pytest.fail("work started"))
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     subst = {"SCENE": default_scene_path(), "MISSING": str(tmp_path / "none.toml")}
-    argv = [subst.get(a, a).replace("DIR", str(tmp_path)).replace("FILE", str(a_file))
-            for a in argv]
+    argv = [
+        subst.get(a, a).replace("DIR", str(tmp_path)).replace("FILE", str(a_file)) for a in argv
+    ]
     line = one_error_line(*run_cli(capsys, *argv, "--quiet"))
     assert problem in line, line

@@ -52,10 +52,15 @@ CONFIGS = [dict(), dict(fmax=True), dict(grips=2), dict(grips=1, torque_rows=4)]
 _SLOW = pytest.mark.slow
 
 
-@pytest.mark.parametrize("cfg", [pytest.param(CONFIGS[0], id="env"),
-                                 pytest.param(CONFIGS[1], id="fmax", marks=_SLOW),
-                                 pytest.param(CONFIGS[2], id="grips"),
-                                 pytest.param(CONFIGS[3], id="torques", marks=_SLOW)])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        pytest.param(CONFIGS[0], id="env"),
+        pytest.param(CONFIGS[1], id="fmax", marks=_SLOW),
+        pytest.param(CONFIGS[2], id="grips"),
+        pytest.param(CONFIGS[3], id="torques", marks=_SLOW),
+    ],
+)
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_against_reference_float32(cfg, cone):
     rng = np.random.default_rng(zlib.crc32(f"{cone}{sorted(cfg.items())}".encode()))
@@ -86,8 +91,12 @@ def test_compaction_keeps_the_answers():
     64) and when one chunk shrinks to a quarter of itself (one chunk of 256)."""
     kw = random_problems(np.random.default_rng(11), 200, grips=2)
     settings = [(64, 4), (256, 4), (64, 40)]  # packed across chunks; shrunk in one; off
-    sols = [solve_contact_margin(_prob(kw), options=jaxstab.SolverOptions(
-        chunk_size=ch, compact_after=k)) for ch, k in settings]
+    sols = [
+        solve_contact_margin(
+            _prob(kw), options=jaxstab.SolverOptions(chunk_size=ch, compact_after=k)
+        )
+        for ch, k in settings
+    ]
     ref = reference_margin(ContactProblem(**kw), cone="exact")
     conv = [np.asarray(s.status) == jaxstab.Status.CONVERGED for s in sols]
     margins = [np.asarray(s.margin) for s in sols]
@@ -138,7 +147,9 @@ def test_pyramid_is_conservative():
     for sides in (4, 8):
         py = solve_contact_margin(prob, cone="pyramid", pyramid_sides=sides)
         assert np.all(np.asarray(py.margin) <= np.asarray(ex.margin) + 2e-4)
-        assert not np.any(np.asarray(py.stable) & ~np.asarray(ex.stable) & (np.asarray(ex.margin) < -2e-4))
+        assert not np.any(
+            np.asarray(py.stable) & ~np.asarray(ex.stable) & (np.asarray(ex.margin) < -2e-4)
+        )
 
 
 def test_unit_and_reference_invariance():
@@ -154,7 +165,9 @@ def test_unit_and_reference_invariance():
     r2 = kw["reference_point"] + 0.3
     w = kw["external_wrench"]
     moved["reference_point"] = r2
-    moved["external_wrench"] = np.concatenate([w[:, :3], w[:, 3:] + np.cross(kw["reference_point"] - r2, w[:, :3])], -1)
+    moved["external_wrench"] = np.concatenate(
+        [w[:, :3], w[:, 3:] + np.cross(kw["reference_point"] - r2, w[:, :3])], -1
+    )
     G = kw["grasp_matrix"].copy()
     d = kw["reference_point"] - r2
     G[:, 3:] += np.cross(d[:, None, :], np.swapaxes(G[:, :3], 1, 2)).swapaxes(1, 2)
@@ -184,8 +197,15 @@ def test_infeasible_is_minus_one_and_finite():
     n = np.tile([0, 0, 1.0], (2, 1))
     w = np.array([0, 0, -10, 0.0, 1.0, 0.0])  # torque about y: fine; about x: impossible
     w2 = np.array([0, 0, -10, 1.0, 0.0, 0.0])
-    sol = solve_contact_margin(ContactProblem(np.stack([pts] * 2), np.stack([n] * 2), np.full((2, 2), 0.5),
-                                              np.stack([w, w2]), np.zeros(3)))
+    sol = solve_contact_margin(
+        ContactProblem(
+            np.stack([pts] * 2),
+            np.stack([n] * 2),
+            np.full((2, 2), 0.5),
+            np.stack([w, w2]),
+            np.zeros(3),
+        )
+    )
     assert int(sol.status[1]) == jaxstab.Status.INFEASIBLE and float(sol.margin[1]) == -1.0
     assert np.all(np.isfinite(np.asarray(sol.margin)))
 
@@ -213,6 +233,7 @@ def test_gradients_match_finite_differences(cone):
             full = {k: jnp.asarray(v) for k, v in kw.items()}
             full.update(d)
             return solve_contact_margin(ContactProblem(**full), cone=cone, options=opts).margin
+
         x = {k: jnp.asarray(kw[k], jnp.float64) for k in fields}
         g_rev = jax.grad(f)(x)
         t = {k: jnp.asarray(rng.normal(size=np.shape(kw[k]))) for k in fields}
@@ -241,9 +262,13 @@ def test_jit_vmap_and_batch_shapes():
     assert sol.margin.shape == (3, 4) and sol.forces.shape == (3, 4, 6, 3)
     jitted = jax.jit(lambda p: solve_contact_margin(p).margin)(prob)
     np.testing.assert_allclose(np.asarray(jitted), np.asarray(sol.margin), atol=1e-6)
-    g = jax.grad(lambda w: jnp.sum(solve_contact_margin(
-        ContactProblem(prob.points, prob.normals, prob.friction, w, prob.reference_point)).margin))(
-        jnp.asarray(prob.external_wrench))
+    g = jax.grad(
+        lambda w: jnp.sum(
+            solve_contact_margin(
+                ContactProblem(prob.points, prob.normals, prob.friction, w, prob.reference_point)
+            ).margin
+        )
+    )(jnp.asarray(prob.external_wrench))
     assert np.all(np.isfinite(np.asarray(g)))
     # chunks smaller than the batch give the same answers
     small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
@@ -254,14 +279,17 @@ def test_jit_vmap_and_batch_shapes():
     one = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=1))
     two = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=2))
     for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
-        np.testing.assert_array_equal(np.asarray(getattr(two, f)), np.asarray(getattr(one, f)),
-                                      err_msg=f)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(two, f)), np.asarray(getattr(one, f)), err_msg=f
+        )
     # inside jit, on concrete JAX arrays closed over: traced, not split, and it works
     pj = ContactProblem(**{k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
-    traced = jax.jit(lambda: solve_contact_margin(
-        pj, options=jaxstab.SolverOptions(chunk_size=5)).margin)()
-    np.testing.assert_allclose(np.asarray(traced).ravel(), np.asarray(one.margin).ravel(),
-                               atol=EXACT_TOL_F32)
+    traced = jax.jit(
+        lambda: solve_contact_margin(pj, options=jaxstab.SolverOptions(chunk_size=5)).margin
+    )()
+    np.testing.assert_allclose(
+        np.asarray(traced).ravel(), np.asarray(one.margin).ravel(), atol=EXACT_TOL_F32
+    )
 
 
 def test_bad_inputs():
@@ -272,7 +300,9 @@ def test_bad_inputs():
     w = np.array([0, 0, -1.0, 0, 0, 0])
     mu = np.full(4, 0.5)
     with pytest.raises(ValueError, match="points"):
-        ContactProblem(pts[:, :2], n, mu, w) and solve_contact_margin(ContactProblem(pts[:, :2], n, mu, w))
+        ContactProblem(pts[:, :2], n, mu, w) and solve_contact_margin(
+            ContactProblem(pts[:, :2], n, mu, w)
+        )
     with pytest.raises(ValueError, match="normals"):
         solve_contact_margin(ContactProblem(pts, 2 * n, mu, w))
     with pytest.raises(ValueError, match="friction"):
@@ -288,9 +318,13 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="wrench_lo"):
         solve_contact_margin(ContactProblem(pts, n, mu, w, grasp_matrix=np.eye(6)))
     # inside jit: a status code, finite outputs
-    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w)))(jnp.asarray(-mu, jnp.float32))
+    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w)))(
+        jnp.asarray(-mu, jnp.float32)
+    )
     assert int(bad.status) == jaxstab.Status.INVALID_INPUT and float(bad.margin) == -1.0
-    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x)))(jnp.full(6, jnp.nan))
+    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x)))(
+        jnp.full(6, jnp.nan)
+    )
     assert int(nan.status) == jaxstab.Status.INVALID_INPUT and np.isfinite(float(nan.margin))
 
 
@@ -317,6 +351,7 @@ def test_certify(monkeypatch):
     def spy(problem, **kwargs):
         masks.append(np.asarray(kwargs["mask"]))
         return real(problem, **kwargs)
+
     monkeypatch.setattr(contact_ref, "reference_margin", spy)
     prob = _prob(kw)
     for cone in ("exact", "pyramid"):
@@ -331,11 +366,13 @@ def test_certify(monkeypatch):
         st = np.asarray(sol.status)
         np.testing.assert_array_equal(st == jaxstab.Status.CERTIFIED, want)
         for f in ("margin", "status", "forces", "raw_margin"):
-            np.testing.assert_array_equal(np.asarray(getattr(sol, f))[~want],
-                                          np.asarray(getattr(plain, f))[~want], err_msg=f)
-        ref, _ = clarabel_contact_margin(prob, cone=cone, sides=8)   # the float32 data
-        np.testing.assert_allclose(np.asarray(sol.margin, np.float64)[want], ref[want], rtol=0,
-                                   atol=CERT_TOL_F32)
+            np.testing.assert_array_equal(
+                np.asarray(getattr(sol, f))[~want], np.asarray(getattr(plain, f))[~want], err_msg=f
+            )
+        ref, _ = clarabel_contact_margin(prob, cone=cone, sides=8)  # the float32 data
+        np.testing.assert_allclose(
+            np.asarray(sol.margin, np.float64)[want], ref[want], rtol=0, atol=CERT_TOL_F32
+        )
         np.testing.assert_array_equal(np.asarray(sol.stable), ref >= 0)
 
 
@@ -344,7 +381,11 @@ def test_contact_patch():
     axes = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     v = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1])))
     assert v.shape == (4, 3) and np.allclose(np.abs(v[:, :2]), [0.2, 0.1])
-    g = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=3))
+    g = np.asarray(
+        jaxstab.contact_patch(
+            center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=3
+        )
+    )
     assert g.shape == (9, 3)
     # an L-shaped (non-convex) polygon: grid points inside only
     L = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0.0]])
@@ -355,8 +396,14 @@ def test_contact_patch():
     n4 = np.tile([0, 0, 1.0], (4, 1))
     w = np.array([1.0, 0.5, -9.81, 0.1, -0.2, 0.05])
     mv = solve_contact_margin(ContactProblem(v, n4, np.full(4, 0.4), w)).stable
-    gg = np.asarray(jaxstab.contact_patch(center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=6))
-    mg = solve_contact_margin(ContactProblem(gg, np.tile([0, 0, 1.0], (36, 1)), np.full(36, 0.4), w)).stable
+    gg = np.asarray(
+        jaxstab.contact_patch(
+            center=c, axes=axes, half_sizes=np.array([0.2, 0.1]), mode="grid", n=6
+        )
+    )
+    mg = solve_contact_margin(
+        ContactProblem(gg, np.tile([0, 0, 1.0], (36, 1)), np.full(36, 0.4), w)
+    ).stable
     assert bool(mv) == bool(mg)
     with pytest.raises(ValueError, match="mode"):
         jaxstab.contact_patch(L, mode="dots")
@@ -387,8 +434,12 @@ def test_running_first_is_the_stable_partition():
     from jaxstab.solvers.socp.solve import _running_first
 
     rng = np.random.default_rng(3)
-    for running in (np.ones(7, bool), np.zeros(7, bool), rng.random(1000) < 0.3,
-                    rng.random(97) < 0.9):
+    for running in (
+        np.ones(7, bool),
+        np.zeros(7, bool),
+        rng.random(1000) < 0.3,
+        rng.random(97) < 0.9,
+    ):
         order = np.asarray(_running_first(jnp.asarray(running)))
         np.testing.assert_array_equal(order, np.argsort(~running, kind="stable"))
 
@@ -398,13 +449,16 @@ def test_threads_keep_every_answer_bit_for_bit_across_rounds():
     into full chunks round by round, so a problem's chunk-mates differ with the thread count;
     its own arithmetic does not (19 chunks of 16, several rounds)."""
     prob = _prob(random_problems(np.random.default_rng(5), 300, grips=2))
-    sols = [solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=16, threads=t))
-            for t in (1, 2)]
+    sols = [
+        solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=16, threads=t))
+        for t in (1, 2)
+    ]
     it = np.asarray(sols[0].iterations)
     assert np.max(it) > np.median(it)  # a slow tail: the rounds had problems to pack
     for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
-        np.testing.assert_array_equal(np.asarray(getattr(sols[1], f)),
-                                      np.asarray(getattr(sols[0], f)), err_msg=f)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(sols[1], f)), np.asarray(getattr(sols[0], f)), err_msg=f
+        )
 
 
 def test_vmap_and_grad_through_the_packed_rounds():
@@ -413,15 +467,25 @@ def test_vmap_and_grad_through_the_packed_rounds():
     and the gradient agrees with that of a single chunk (no packing) up to float32 round-off
     of the different layout (``EXACT_TOL_F32``)."""
     prob = _prob(random_problems(np.random.default_rng(4), 24, grips=1))
-    fields = ("points", "normals", "friction", "external_wrench", "reference_point",
-              "grasp_matrix", "wrench_lo", "wrench_hi")
+    fields = (
+        "points",
+        "normals",
+        "friction",
+        "external_wrench",
+        "reference_point",
+        "grasp_matrix",
+        "wrench_lo",
+        "wrench_hi",
+    )
     opts5 = jaxstab.SolverOptions(chunk_size=5)
 
     def margins(*arrays):
         sol = solve_contact_margin(ContactProblem(**dict(zip(fields, arrays))), options=opts5)
         return sol.margin, sol.status, sol.iterations
-    stacked = [jnp.asarray(getattr(prob, k)).reshape((2, 12) + getattr(prob, k).shape[1:])
-               for k in fields]
+
+    stacked = [
+        jnp.asarray(getattr(prob, k)).reshape((2, 12) + getattr(prob, k).shape[1:]) for k in fields
+    ]
     vm = [np.asarray(v).reshape(-1) for v in jax.vmap(margins)(*stacked)]
     plain = solve_contact_margin(prob, options=opts5)
     # statuses and iterations equal; margins equal to float32 round-off: since the certificate
@@ -432,8 +496,13 @@ def test_vmap_and_grad_through_the_packed_rounds():
         np.testing.assert_array_equal(v, np.asarray(p))
 
     def total(w, chunk):
-        p = ContactProblem(**{k: (w if k == "external_wrench" else getattr(prob, k)) for k in fields})
-        return jnp.sum(solve_contact_margin(p, options=jaxstab.SolverOptions(chunk_size=chunk)).margin)
+        p = ContactProblem(
+            **{k: (w if k == "external_wrench" else getattr(prob, k)) for k in fields}
+        )
+        return jnp.sum(
+            solve_contact_margin(p, options=jaxstab.SolverOptions(chunk_size=chunk)).margin
+        )
+
     w = jnp.asarray(prob.external_wrench)
     g_packed, g_one = jax.grad(total)(w, 5), jax.grad(total)(w, 24)
     assert np.all(np.isfinite(np.asarray(g_packed))) and np.max(np.abs(np.asarray(g_one))) > 0
@@ -459,9 +528,8 @@ def _torque_problems(seed, B=16):
     copy with another torque offset (the offset alone must move the margin)."""
     rng = np.random.default_rng(seed)
     kw = random_problems(rng, B, c=4, grips=1, torque_rows=3)
-    kw["friction"][rng.random((B, 4)) < 0.15] = 0.0         # frictionless: f_t = 0
-    kw["max_normal_force"] = np.where(rng.random((B, 4)) < 0.3, rng.uniform(5, 30, (B, 4)),
-                                      1e4)
+    kw["friction"][rng.random((B, 4)) < 0.15] = 0.0  # frictionless: f_t = 0
+    kw["max_normal_force"] = np.where(rng.random((B, 4)) < 0.3, rng.uniform(5, 30, (B, 4)), 1e4)
     toff = rng.uniform(-3, 3, (B, 3))
     shift = 0.6 * (kw["torque_hi"] - kw["torque_lo"]) * rng.choice([-1, 1], (B, 3))
     both = {k: np.concatenate([v, v]) for k, v in kw.items()}
@@ -485,11 +553,13 @@ def _check_against(sol, ref):
     outside that band about the boundary; any other (MAX_ITERATIONS: the last
     primal-feasible iterate) a lower bound of it."""
     conv = sol.status == jaxstab.Status.CONVERGED
-    assert np.mean(conv) >= 0.9, sol.status                   # float64: seen 31 of 32 (exact)
+    assert np.mean(conv) >= 0.9, sol.status  # float64: seen 31 of 32 (exact)
     assert np.all(np.isin(sol.status[~conv], [jaxstab.Status.MAX_ITERATIONS])), sol.status
     err = np.abs(sol.margin - ref)
-    assert np.all(err[conv] <= INDEP_TOL_F64), (np.flatnonzero(conv)[np.argmax(err[conv])],
-                                                err[conv].max())
+    assert np.all(err[conv] <= INDEP_TOL_F64), (
+        np.flatnonzero(conv)[np.argmax(err[conv])],
+        err[conv].max(),
+    )
     assert np.all(sol.margin <= ref + INDEP_TOL_F64)
     away = conv & (np.abs(ref) > INDEP_TOL_F64)
     np.testing.assert_array_equal(sol.stable[away], ref[away] >= 0)
@@ -503,7 +573,7 @@ def test_torque_rows_and_offset_against_independent_reference(torque_problems, c
     ref, raw = clarabel_contact_margin(ContactProblem(**kw), cone=cone, sides=8)
     assert not np.isnan(ref).any()
     _check_against(sol, ref)
-    assert 0 < np.sum(ref >= 0) < 2 * B                       # both verdicts present
+    assert 0 < np.sum(ref >= 0) < 2 * B  # both verdicts present
     # the torque offset matters (same contacts, grips and limits; only the offset differs)
     assert np.mean(np.abs(ref[B:] - ref[:B]) > 1e-3) >= 0.3
     # the returned wrenches keep J^T w + tau_offset inside the limits shrunk by s*
@@ -517,9 +587,15 @@ def test_torque_rows_and_offset_against_independent_reference(torque_problems, c
 
 # 8 sides (the default, compiled for the other tests) runs in the default suite; 4, 6 and 16
 # sides each compile a program of their own (about a minute each on two cores): `-m slow`.
-@pytest.mark.parametrize("sides", [pytest.param(4, marks=pytest.mark.slow),
-                                   pytest.param(6, marks=pytest.mark.slow), 8,
-                                   pytest.param(16, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "sides",
+    [
+        pytest.param(4, marks=pytest.mark.slow),
+        pytest.param(6, marks=pytest.mark.slow),
+        8,
+        pytest.param(16, marks=pytest.mark.slow),
+    ],
+)
 def test_pyramid_sides_against_independent_reference(torque_problems, sides):
     """The inscribed pyramid with ``sides`` faces: the solver against the independent
     (edge-written) reference in the documented orientation; that reference is bracketed by
@@ -532,14 +608,16 @@ def test_pyramid_sides_against_independent_reference(torque_problems, sides):
     _check_against(sol, ref)
     outer, _ = clarabel_contact_margin(p, cone="exact")
     inner, _ = clarabel_contact_margin(
-        ContactProblem(**dict(kw, friction=kw["friction"] * np.cos(np.pi / sides))), cone="exact")
+        ContactProblem(**dict(kw, friction=kw["friction"] * np.cos(np.pi / sides))), cone="exact"
+    )
     assert np.all(inner <= ref + INDEP_TOL_F64) and np.all(ref <= outer + INDEP_TOL_F64)
     turned, _ = clarabel_contact_margin(p, cone="pyramid", sides=sides, phase=np.pi / sides)
     assert np.max(np.abs(turned - ref)) > 100 * INDEP_TOL_F64
 
 
-@pytest.mark.parametrize("cone,fmax", [("exact", True), ("pyramid", False)],
-                         ids=["exact-fmax", "pyramid-plain"])
+@pytest.mark.parametrize(
+    "cone,fmax", [("exact", True), ("pyramid", False)], ids=["exact-fmax", "pyramid-plain"]
+)
 def test_dual_bound_is_an_upper_bound(cone, fmax):
     """The certificate's upper bound (a dual point completed from balance multipliers) never
     lies below the independent reference's optimum, for the solver's multipliers, for
@@ -558,12 +636,19 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         bound = lambda yy: np.asarray(_certificate.dual_bound(mp, jnp.asarray(yy), lam))
         rng = np.random.default_rng(6)
         y = np.asarray(y)
-        tries = [y, y + 1e-3 * rng.normal(size=y.shape), rng.normal(size=y.shape),
-                 10 * rng.normal(size=y.shape), np.zeros_like(y)]
+        tries = [
+            y,
+            y + 1e-3 * rng.normal(size=y.shape),
+            rng.normal(size=y.shape),
+            10 * rng.normal(size=y.shape),
+            np.zeros_like(y),
+        ]
         for yy in tries:
             assert np.all(bound(yy) >= raw - 1e-9), np.min(bound(yy) - raw)
         zero = jax.tree_util.tree_map(jnp.zeros_like, lam)  # y = 0, no torque multipliers:
-        np.testing.assert_array_equal(_certificate.dual_bound(mp, jnp.zeros_like(y), zero), 1.0)  # s <= 1
+        np.testing.assert_array_equal(
+            _certificate.dual_bound(mp, jnp.zeros_like(y), zero), 1.0
+        )  # s <= 1
         # the solver's certificate: its upper bound never below the optimum, and within the
         # tolerance of it (and of its lower bound, the margin) where it certified
         hi, lo2 = np.asarray(st["hi"]), np.asarray(st["lo"])

@@ -59,10 +59,14 @@ _XML = """
 </mujoco>
 """
 # the fixture is frictionless (a polished stop): an explicit pair sets its friction to zero
-_WALL = ('<geom name="wall" type="plane" size="5 5 0.1" pos="{x} 0 0" zaxis="1 0 0" '
-         'contype="0" conaffinity="0"/>')
-_PAIR = ('<contact><pair geom1="wall" geom2="box" condim="3" friction="0 0 0.005 0.0001 0.0001" '
-         'solref="0.002 1" solimp="0.99 0.999 0.0001"/></contact>')
+_WALL = (
+    '<geom name="wall" type="plane" size="5 5 0.1" pos="{x} 0 0" zaxis="1 0 0" '
+    'contype="0" conaffinity="0"/>'
+)
+_PAIR = (
+    '<contact><pair geom1="wall" geom2="box" condim="3" friction="0 0 0.005 0.0001 0.0001" '
+    'solref="0.002 1" solimp="0.99 0.999 0.0001"/></contact>'
+)
 
 
 def make_case(rng, braced):
@@ -71,8 +75,16 @@ def make_case(rng, braced):
     mu = rng.uniform(0.2, 1.0)
     pen = 1e-4
     wall = _WALL.format(x=-h[0] + pen, mu=mu) if braced else ""
-    xml = _XML.format(mu=mu, wall=wall, pair=_PAIR if braced else "", z0=h[2] - pen, hx=h[0],
-                      hy=h[1], hz=h[2], mass=mass)
+    xml = _XML.format(
+        mu=mu,
+        wall=wall,
+        pair=_PAIR if braced else "",
+        z0=h[2] - pen,
+        hx=h[0],
+        hy=h[1],
+        hz=h[2],
+        mass=mass,
+    )
     # a point on the top face or on a side face (+x, +-y), a force pointing inwards-ish
     face = rng.integers(0, 4)
     p = rng.uniform(-1, 1, 3) * h
@@ -116,8 +128,13 @@ def problem_for(case, scales):
     for k in scales:
         f = k * case["force"]
         ws.append(np.concatenate([f + g, np.cross(p - com, f)]))
-    return jaxstab.ContactProblem(points=con.points, normals=con.normals, friction=con.friction,
-                                  external_wrench=np.array(ws), reference_point=com), con
+    return jaxstab.ContactProblem(
+        points=con.points,
+        normals=con.normals,
+        friction=con.friction,
+        external_wrench=np.array(ws),
+        reference_point=com,
+    ), con
 
 
 def simulate(case, seconds=1.0):
@@ -151,19 +168,33 @@ def run_cases(n, seed):
         st = np.asarray(sol.stable)
         borderline = bool(st[1] != st[2])
         held, moved, turned = simulate(case)
-        rows.append(dict(predicted=bool(st[0]), held=held, borderline=borderline,
-                         margin=float(sol.margin[0]), braced=bool(i % 2), contacts=len(con.friction),
-                         moved=moved, turned=turned))
+        rows.append(
+            dict(
+                predicted=bool(st[0]),
+                held=held,
+                borderline=borderline,
+                margin=float(sol.margin[0]),
+                braced=bool(i % 2),
+                contacts=len(con.friction),
+                moved=moved,
+                turned=turned,
+            )
+        )
     return rows
 
 
 def summarize(rows):
     kept = [r for r in rows if not r["borderline"]]
     agree = sum(r["predicted"] == r["held"] for r in kept)
-    return dict(cases=len(rows), kept=len(kept), agree=agree,
-                agreement=agree / max(len(kept), 1),
-                held=sum(r["held"] for r in kept), braced=sum(r["braced"] for r in kept),
-                disagreements=[r for r in kept if r["predicted"] != r["held"]])
+    return dict(
+        cases=len(rows),
+        kept=len(kept),
+        agree=agree,
+        agreement=agree / max(len(kept), 1),
+        held=sum(r["held"] for r in kept),
+        braced=sum(r["braced"] for r in kept),
+        disagreements=[r for r in kept if r["predicted"] != r["held"]],
+    )
 
 
 def test_contacts_found_by_mujoco():
@@ -188,9 +219,11 @@ def test_simulation_agrees_quick():
 def test_simulation_agrees_full():
     rows = run_cases(300, seed=1)
     s = summarize(rows)
-    print(f"\nsimulation agreement: {s['agree']}/{s['kept']} = {s['agreement']:.4f} "
-          f"(cases {s['cases']}, excluded within 3%: {s['cases'] - s['kept']}, held {s['held']}, "
-          f"braced {s['braced']})")
+    print(
+        f"\nsimulation agreement: {s['agree']}/{s['kept']} = {s['agreement']:.4f} "
+        f"(cases {s['cases']}, excluded within 3%: {s['cases'] - s['kept']}, held {s['held']}, "
+        f"braced {s['braced']})"
+    )
     for r in s["disagreements"]:
         print("  disagreement:", r)
     assert s["kept"] >= 200

@@ -47,12 +47,14 @@ def scene():
     so that joint torques bind and the postures, bases and gravity all matter."""
     model, _ = load_model(default_dual_arm_path())
     t = 0.3 * np.array([87.0] * 4 + [12.0] * 3)
-    arms = [Robot.from_mujoco(model, tool=n, torque_limits=(-t, t))
-            for n in ("left_tool", "right_tool")]
+    arms = [
+        Robot.from_mujoco(model, tool=n, torque_limits=(-t, t)) for n in ("left_tool", "right_tool")
+    ]
     base = dual_arm_board()
     grip = jaxstab.Grip(force_max=[400.0, 400.0, 400.0], torque_max=[40.0, 40.0, 40.0])
-    return jaxstab.Scene(arms, base.obj, (grip, grip), base.arm_faces,
-                         operation=base.default_operation())
+    return jaxstab.Scene(
+        arms, base.obj, (grip, grip), base.arm_faces, operation=base.default_operation()
+    )
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +66,13 @@ def cands(scene):
 
 def _one(scene, cands, j=1, dtype=jnp.float64):
     """Configuration ``j`` with every leaf present (zero twists), in ``dtype``."""
-    p = GraspParams.from_candidates(scene, cands[j:j + 1])
-    return GraspParams(grip=jnp.asarray(p.grip[0], dtype),
-                       q=tuple(jnp.asarray(q[0], dtype) for q in p.q),
-                       object_twist=jnp.zeros(6, dtype), base_twist=jnp.zeros((2, 6), dtype))
+    p = GraspParams.from_candidates(scene, cands[j : j + 1])
+    return GraspParams(
+        grip=jnp.asarray(p.grip[0], dtype),
+        q=tuple(jnp.asarray(q[0], dtype) for q in p.q),
+        object_twist=jnp.zeros(6, dtype),
+        base_twist=jnp.zeros((2, 6), dtype),
+    )
 
 
 def _fd_check(value_and_grad, args, seed):
@@ -89,6 +94,7 @@ def _fd_check(value_and_grad, args, seed):
             moved = list(leaves)
             moved[i] = jnp.asarray(np.asarray(x) + step * v, jnp.float64)
             return float(value_and_grad(*jax.tree_util.tree_unflatten(tree, moved))[0][0])
+
         fd = (at(FD_STEP) - at(-FD_STEP)) / (2 * FD_STEP)
         ad = float(np.sum(np.asarray(g) * v))
         assert abs(ad - fd) <= FD_RTOL * (1 + abs(fd)), (name, ad, fd)
@@ -107,8 +113,9 @@ def exact64(scene, cands):
     """float64 exact margin and its gradient with respect to every leaf (conic operation)."""
     with jax.enable_x64(True):
         # every leaf a float64 array (as _fd_check moves them): one compiled signature
-        p, op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
-                                       (_one(scene, cands), ConicOperation(**CONIC)))
+        p, op = jax.tree_util.tree_map(
+            lambda x: jnp.asarray(x, jnp.float64), (_one(scene, cands), ConicOperation(**CONIC))
+        )
         vg = _value_and_grad(scene)
         (m, info), grads = vg(p, op)
         return p, op, vg, m, info, grads
@@ -125,8 +132,17 @@ def test_exact_gradient_of_every_leaf_float64(exact64):
         # torques bind: the postures and the bases change the margin
         assert float(np.max(np.abs(gp.q[0]))) > 1e-4 and float(np.max(np.abs(gp.base_twist))) > 1e-3
         names = _fd_check(vg, (p, op), seed=0)
-    assert {"[0].grip", "[0].q[0]", "[0].q[1]", "[0].object_twist", "[0].base_twist",
-            "[1].point", "[1].axis", "[1].magnitude", "[1].half_angle"} <= set(names)
+    assert {
+        "[0].grip",
+        "[0].q[0]",
+        "[0].q[1]",
+        "[0].object_twist",
+        "[0].base_twist",
+        "[1].point",
+        "[1].axis",
+        "[1].magnitude",
+        "[1].half_angle",
+    } <= set(names)
 
 
 def test_smooth_gradient_float64(scene, cands, exact64):
@@ -134,9 +150,10 @@ def test_smooth_gradient_float64(scene, cands, exact64):
     and an idealized operation's leaves; the twists share the exact test's kinematics."""
     with jax.enable_x64(True):
         full = _one(scene, cands)
-        p, op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
-                                       (GraspParams(grip=full.grip, q=full.q),
-                                        ForcefulOperation(**IDEAL)))
+        p, op = jax.tree_util.tree_map(
+            lambda x: jnp.asarray(x, jnp.float64),
+            (GraspParams(grip=full.grip, q=full.q), ForcefulOperation(**IDEAL)),
+        )
         vg = _value_and_grad(scene, smooth=0.01)
         (m, info), _ = vg(p, op)
         assert info.status is None and bool(info.usable) and bool(info.ok)
@@ -146,7 +163,9 @@ def test_smooth_gradient_float64(scene, cands, exact64):
         conic = ConicOperation(**CONIC)
         sm = grasp_margin(scene, p, conic, smooth=0.01)
         _, _, _, exact, _, _ = exact64
-        assert float(exact) - 0.01 * np.log(53) - 0.01 * np.log(9) <= float(sm) <= float(exact) + 1e-9
+        assert (
+            float(exact) - 0.01 * np.log(53) - 0.01 * np.log(9) <= float(sm) <= float(exact) + 1e-9
+        )
     assert {"[0].grip", "[0].q[0]", "[0].q[1]", "[1].point", "[1].force"} <= set(names)
 
 
@@ -172,6 +191,7 @@ def test_batch_matches_screen_jit_vmap_and_invalid_operation(scene, cands):
     def one(params, m):
         op = ConicOperation(base.point, base.axis, m, base.half_angle)
         return grasp_margin(scene, params, op, return_info=True)
+
     run = jax.jit(jax.vmap(one, in_axes=(0, None)))
     m, info = run(params, base.magnitude)
     ref = jaxstab.screen(scene, cands, progress=False).margin
@@ -179,8 +199,9 @@ def test_batch_matches_screen_jit_vmap_and_invalid_operation(scene, cands):
     np.testing.assert_allclose(np.asarray(m), ref, atol=SCREEN_TOL)
     assert np.all(np.asarray(info.ok)) and np.all(np.asarray(info.on_face))
     back = info.to_candidates()
-    np.testing.assert_allclose(jaxstab.screen(scene, back, progress=False).margin, ref,
-                               atol=SCREEN_TOL)
+    np.testing.assert_allclose(
+        jaxstab.screen(scene, back, progress=False).margin, ref, atol=SCREEN_TOL
+    )
     bad, bad_info = run(params, -5.0)
     assert np.all(np.asarray(bad) == np.finfo(np.float32).min)
     assert not np.any(np.asarray(bad_info.usable)) and not np.any(np.asarray(bad_info.ok))
@@ -193,16 +214,19 @@ def test_defaults_face_centre_and_cold_ik(scene):
     """No params at all: grips at the faces' centres, IK from the middle of the limits."""
     m, info = grasp_margin(scene, None, return_info=True)
     assert m.shape == () and np.isfinite(float(m))
-    np.testing.assert_allclose(np.asarray(info.grip_pos), [[0.4, -0.3, 0.25], [0.4, 0.3, 0.25]],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(info.grip_pos), [[0.4, -0.3, 0.25], [0.4, 0.3, 0.25]], atol=1e-6
+    )
     assert float(np.max(info.ik_error)) < 1e-4
 
 
 def test_traced_operations_in_grasp_problems(scene, cands):
     """The issue's failure: scene.grasp_problems with a traced force (grad, jit, vmap)."""
+
     def margin_sum(force):
         op = ForcefulOperation(IDEAL["point"], force)
         return jnp.sum(jaxstab.solve_margin(scene.grasp_problems(cands, op)).margin)
+
     f0 = jnp.asarray(IDEAL["force"])
     g = jax.grad(margin_sum)(f0)
     assert g.shape == (3,) and np.all(np.isfinite(np.asarray(g)))
@@ -215,11 +239,12 @@ def test_traced_operations_in_grasp_problems(scene, cands):
     # jit(vmap) over conic magnitudes; the host path gives the same numbers
     base = scene.default_operation()
     total = lambda op: jnp.sum(jaxstab.solve_margin(scene.grasp_problems(cands, op)).margin)
-    mv = jax.jit(jax.vmap(lambda m: total(ConicOperation(base.point, base.axis, m,
-                                                         base.half_angle))))
+    mv = jax.jit(
+        jax.vmap(lambda m: total(ConicOperation(base.point, base.axis, m, base.half_angle)))
+    )
     mv = mv(jnp.array([10.0, base.magnitude]))
     assert float(mv[1]) == pytest.approx(float(total(base)), abs=1e-5)
-    assert float(mv[0]) > float(mv[1])          # a weaker drill leaves more margin
+    assert float(mv[0]) > float(mv[1])  # a weaker drill leaves more margin
 
 
 def test_operation_checks_eager_and_traced():
@@ -248,11 +273,15 @@ def test_bad_inputs(scene, cands):
     p = GraspParams.from_candidates(scene, cands)
     with pytest.raises(ValueError, match="scene: expected a jaxstab.Scene"):
         grasp_margin(object(), p)
-    with pytest.raises(ValueError, match=r"params.grip: expected shape \(\.\.\., 2, 3\), got \(4, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"params.grip: expected shape \(\.\.\., 2, 3\), got \(4, 3\)"
+    ):
         grasp_margin(scene, GraspParams(grip=jnp.zeros((4, 3))))
     with pytest.raises(ValueError, match="params.q: expected a tuple of 2 arrays"):
         grasp_margin(scene, GraspParams(grip=p.grip, q=(p.q[0],)))
-    with pytest.raises(ValueError, match=r"params.q\[1\]: expected shape \(\.\.\., 7\), got \(4, 6\)"):
+    with pytest.raises(
+        ValueError, match=r"params.q\[1\]: expected shape \(\.\.\., 7\), got \(4, 6\)"
+    ):
         grasp_margin(scene, GraspParams(grip=p.grip, q=(p.q[0], p.q[1][:, :6])))
     with pytest.raises(ValueError, match="params.grip: expected finite values"):
         grasp_margin(scene, GraspParams(grip=p.grip.at[0, 0, 0].set(jnp.nan)))
@@ -271,6 +300,7 @@ def test_clip_to_faces(scene):
     degrees); a field left None stays None."""
     grip = jnp.array([[0.5, 0.1, 2.0], [-0.05, 0.0, -0.2]])
     c = GraspParams(grip=grip).clip_to_faces(scene)
-    np.testing.assert_allclose(np.asarray(c.grip), [[0.12, 0.0, np.pi / 4], [-0.05, 0.0, -0.2]],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(c.grip), [[0.12, 0.0, np.pi / 4], [-0.05, 0.0, -0.2]], rtol=1e-6
+    )
     assert c.q is None and GraspParams().clip_to_faces(scene).grip is None

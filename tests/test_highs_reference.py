@@ -24,9 +24,13 @@ CONFIGS = [(1, (6,)), (1, (7,)), (2, (7, 7)), (2, (6, 7)), (3, (6, 6, 6)), (3, (
 
 
 def _take(p: GraspProblem, sl) -> GraspProblem:
-    return dataclasses.replace(p, **{f.name: (None if getattr(p, f.name) is None
-                                              else getattr(p, f.name)[sl])
-                                     for f in dataclasses.fields(p)})
+    return dataclasses.replace(
+        p,
+        **{
+            f.name: (None if getattr(p, f.name) is None else getattr(p, f.name)[sl])
+            for f in dataclasses.fields(p)
+        },
+    )
 
 
 @pytest.mark.parametrize("symmetric", [True, False])
@@ -50,9 +54,11 @@ def _residuals(p: GraspProblem, w: np.ndarray, s: np.ndarray):
     s = s[..., None]
     eq = np.einsum("...im,...m->...i", p.grasp_matrix, w) + p.external_wrench
     scale = 1.0 + np.abs(p.external_wrench).max()
-    return (np.abs(eq).max() / scale,
-            np.max(np.maximum(p.torque_lo + s * rt - tau, tau - p.torque_hi + s * rt) / rt),
-            np.max(np.maximum(p.wrench_lo + s * rw - w, w - p.wrench_hi + s * rw) / rw))
+    return (
+        np.abs(eq).max() / scale,
+        np.max(np.maximum(p.torque_lo + s * rt - tau, tau - p.torque_hi + s * rt) / rt),
+        np.max(np.maximum(p.wrench_lo + s * rw - w, w - p.wrench_hi + s * rw) / rw),
+    )
 
 
 @pytest.mark.parametrize("k,dofs", CONFIGS)
@@ -77,7 +83,7 @@ def test_duals_match_finite_differences():
         base = highs_margin(pb)
         # Skip degenerate vertices, where a one-sided derivative differs from the dual.
         i = int(np.argmax(base.torque_hi_dual[0] + base.torque_lo_dual[0]))
-        e = np.zeros_like(p.external_wrench[b:b + 1])
+        e = np.zeros_like(p.external_wrench[b : b + 1])
         e[0, 2] = h
         up = highs_margin(dataclasses.replace(pb, external_wrench=pb.external_wrench + e)).margin
         dn = highs_margin(dataclasses.replace(pb, external_wrench=pb.external_wrench - e)).margin
@@ -85,17 +91,18 @@ def test_duals_match_finite_differences():
         fwd = (up - base.margin)[0] / h
         bwd = (base.margin - dn)[0] / h
         if abs(fwd - bwd) > 1e-6 * (1 + abs(fwd)):
-            continue                                   # a kink: no unique derivative
+            continue  # a kink: no unique derivative
         # V depends on -w_ext through the equality rows: dV/dw_ext = -y.
         np.testing.assert_allclose(fd_ext, -base.equality_dual[0, 2], rtol=1e-5, atol=1e-9)
         # tau_hi also moves r_tau and the center: dV/dtau_hi = l_hi - (l_lo + l_hi) s / 2.
-        t = np.zeros_like(p.torque_hi[b:b + 1])
+        t = np.zeros_like(p.torque_hi[b : b + 1])
         t[0, i] = h
         up = highs_margin(dataclasses.replace(pb, torque_hi=pb.torque_hi + t)).margin[0]
         dn = highs_margin(dataclasses.replace(pb, torque_hi=pb.torque_hi - t)).margin[0]
         lo_d, hi_d, s = base.torque_lo_dual[0, i], base.torque_hi_dual[0, i], base.margin[0]
-        np.testing.assert_allclose((up - dn) / (2 * h), hi_d - (lo_d + hi_d) * s / 2,
-                                   rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(
+            (up - dn) / (2 * h), hi_d - (lo_d + hi_d) * s / 2, rtol=1e-5, atol=1e-9
+        )
         checked += 1
     assert checked >= 10
 
@@ -147,7 +154,7 @@ def test_zero_width_limit_violated_is_infeasible():
     p = _single_grip(rng)
     w = -np.linalg.solve(p.grasp_matrix, p.external_wrench)
     wlo, whi = p.wrench_lo.copy(), p.wrench_hi.copy()
-    wlo[0] = whi[0] = w[0] + 1.0          # the one balancing w has w[0] elsewhere
+    wlo[0] = whi[0] = w[0] + 1.0  # the one balancing w has w[0] elsewhere
     bad = dataclasses.replace(p, wrench_lo=wlo, wrench_hi=whi)
     r = highs_margin(bad)
     assert r.status == INFEASIBLE and r.margin == -np.inf
@@ -162,8 +169,13 @@ def test_zero_width_limit_violated_is_infeasible():
 def test_mask_and_batch_shapes():
     p = random_grasp_problems(9, 12, 2, (7, 7))
     full = highs_margin(p)
-    p2 = dataclasses.replace(p, **{f.name: getattr(p, f.name).reshape(
-        (3, 4) + getattr(p, f.name).shape[1:]) for f in dataclasses.fields(p)})
+    p2 = dataclasses.replace(
+        p,
+        **{
+            f.name: getattr(p, f.name).reshape((3, 4) + getattr(p, f.name).shape[1:])
+            for f in dataclasses.fields(p)
+        },
+    )
     mask = np.zeros((3, 4), bool)
     mask[1, 2] = mask[0, 0] = True
     r = highs_margin(p2, mask)

@@ -72,16 +72,24 @@ def _countdown(work):
     and accumulates a value that depends on the batch data (so that a mix-up of problems
     between batches shows)."""
     data = {"w": jnp.asarray(work, jnp.int32), "x": jnp.arange(len(work), dtype=jnp.float64)}
-    state = {"left": jnp.asarray(work, jnp.int32), "ran": jnp.zeros(len(work), jnp.int32),
-             "acc": jnp.zeros(len(work), jnp.float64)}
+    state = {
+        "left": jnp.asarray(work, jnp.int32),
+        "ran": jnp.zeros(len(work), jnp.int32),
+        "acc": jnp.zeros(len(work), jnp.float64),
+    }
 
     def make_step(data):
         def step(st):
             go = st["left"] > 0
             step = go.astype(jnp.int32)
-            return {"left": st["left"] - step, "ran": st["ran"] + step,
-                    "acc": st["acc"] + jnp.where(go, data["x"], 0.0)}
+            return {
+                "left": st["left"] - step,
+                "ran": st["ran"] + step,
+                "acc": st["acc"] + jnp.where(go, data["x"], 0.0),
+            }
+
         return step
+
     return make_step, (lambda st: st["left"] > 0), data, state
 
 
@@ -90,10 +98,13 @@ def _countdown(work):
 def test_iterate_shrinking_runs_each_problem_its_own_iterations(batch, first):
     rng = np.random.default_rng(batch)
     # a long tail: most need 4-6 iterations, a few up to 40
-    work = np.where(rng.random(batch) < 0.05, rng.integers(10, 41, batch), rng.integers(4, 7, batch))
+    work = np.where(
+        rng.random(batch) < 0.05, rng.integers(10, 41, batch), rng.integers(4, 7, batch)
+    )
     make_step, running, data, state = _countdown(work)
     out = jax.jit(lambda d, s: _batching.iterate_shrinking(make_step, running, d, s, first=first))(
-        data, state)
+        data, state
+    )
     np.testing.assert_array_equal(out["ran"], work)
     np.testing.assert_array_equal(out["left"], 0)
     np.testing.assert_array_equal(out["acc"], work * np.arange(batch, dtype=float))

@@ -59,8 +59,9 @@ def _family_id(f):
 
 def _draw(seed, family, batch, dtype=np.float64):
     k, dofs, sym, off = family
-    return random_grasp_problems(seed, batch, k, dofs, symmetric_limits=sym, torque_offset=off,
-                                 dtype=dtype)
+    return random_grasp_problems(
+        seed, batch, k, dofs, symmetric_limits=sym, torque_offset=off, dtype=dtype
+    )
 
 
 @pytest.mark.parametrize("family", FAMILIES, ids=[_family_id(f) for f in FAMILIES])
@@ -85,9 +86,15 @@ def test_native_float64_is_exact(family):
 
 
 def _as_float32(p):
-    return dataclasses.replace(p, **{f.name: None if getattr(p, f.name) is None else
-                                     np.asarray(getattr(p, f.name), np.float32)
-                                     for f in dataclasses.fields(p)})
+    return dataclasses.replace(
+        p,
+        **{
+            f.name: None
+            if getattr(p, f.name) is None
+            else np.asarray(getattr(p, f.name), np.float32)
+            for f in dataclasses.fields(p)
+        },
+    )
 
 
 @pytest.mark.parametrize("family", FAMILIES, ids=[_family_id(f) for f in FAMILIES])
@@ -98,8 +105,9 @@ def test_native_float32_is_the_float64_margin_rounded(family):
         ref = np.asarray(solve_margin(p32, options=NATIVE).margin, np.float64)  # same data
     nat = solve_margin(p32, options=NATIVE)
     assert nat.margin.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(nat.margin, np.float64), ref, rtol=F32_OUT_TOL,
-                               atol=F32_OUT_TOL)
+    np.testing.assert_allclose(
+        np.asarray(nat.margin, np.float64), ref, rtol=F32_OUT_TOL, atol=F32_OUT_TOL
+    )
 
 
 # The JAX kernel compiles for tens of seconds per shape on a CPU: one- and two-grip families.
@@ -129,8 +137,9 @@ def test_threads_are_bit_identical(dtype):
         for threads in (2, 3, 7):
             many = solve_margin(p, options=SolverOptions(backend="native", threads=threads))
             for f in ("margin", "status", "wrenches", "torques", "iterations"):
-                np.testing.assert_array_equal(np.asarray(getattr(many, f)),
-                                              np.asarray(getattr(one, f)), err_msg=f)
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(many, f)), np.asarray(getattr(one, f)), err_msg=f
+                )
 
 
 def test_traced_and_eager_agree_and_compose():
@@ -148,13 +157,24 @@ def test_traced_and_eager_agree_and_compose():
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
     t = jax.tree_util.tree_map(jnp.ones_like, pj)
     _, dm = jax.jvp(lambda q: solve_margin(q, options=NATIVE).margin, (pj,), (t,))
-    gdot = sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g),
-                                              jax.tree_util.tree_leaves(t)))
+    gdot = sum(
+        jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(t))
+    )
     np.testing.assert_allclose(float(jnp.sum(dm)), float(gdot), rtol=1e-4)
 
 
-@pytest.mark.parametrize("field", ["grasp_matrix", "jacobian_t", "torque_hi", "torque_lo",
-                                   "wrench_hi", "external_wrench", "torque_offset"])
+@pytest.mark.parametrize(
+    "field",
+    [
+        "grasp_matrix",
+        "jacobian_t",
+        "torque_hi",
+        "torque_lo",
+        "wrench_hi",
+        "external_wrench",
+        "torque_offset",
+    ],
+)
 def test_gradient_matches_central_differences(field):
     """float64, problems whose optimum is unique (margins away from kinks): reverse mode
     against central differences of the native margin, entry by entry of one random
@@ -199,8 +219,9 @@ def test_status_codes_under_jit():
     with jax.enable_x64(True):
         pj = jax.tree_util.tree_map(jnp.asarray, p)
         full = jax.jit(lambda q: solve_margin(q, options=NATIVE))(pj)
-        short = jax.jit(lambda q: solve_margin(
-            q, options=SolverOptions(backend="native", max_steps=1)))(pj)
+        short = jax.jit(
+            lambda q: solve_margin(q, options=SolverOptions(backend="native", max_steps=1))
+        )(pj)
         assert np.all(np.asarray(short.status) == Status.MAX_ITERATIONS)
         assert np.all(np.asarray(short.margin) <= np.asarray(full.margin) + 1e-12)
         bad = dataclasses.replace(pj, torque_hi=pj.torque_hi.at[3, 0].set(jnp.nan))
@@ -217,10 +238,14 @@ def test_status_codes_under_jit():
         rd = dataclasses.replace(p, grasp_matrix=G, external_wrench=consistent)
         unbalanced = consistent + np.array([0.0, 0.0, 0.0, 1.0, -2.0, 0.5])
         inc = dataclasses.replace(p, grasp_matrix=G, external_wrench=unbalanced)
-        s_rd = np.asarray(jax.jit(lambda q: solve_margin(q, options=NATIVE).status)(
-            jax.tree_util.tree_map(jnp.asarray, rd)))
+        s_rd = np.asarray(
+            jax.jit(lambda q: solve_margin(q, options=NATIVE).status)(
+                jax.tree_util.tree_map(jnp.asarray, rd)
+            )
+        )
         s_in = jax.jit(lambda q: solve_margin(q, options=NATIVE))(
-            jax.tree_util.tree_map(jnp.asarray, inc))
+            jax.tree_util.tree_map(jnp.asarray, inc)
+        )
     assert np.all(s_rd == Status.RANK_DEFICIENT)
     assert np.all(np.asarray(s_in.status) == Status.INFEASIBLE)
     assert np.all(np.asarray(s_in.margin) == np.finfo(np.float64).min)
@@ -236,6 +261,7 @@ def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
     def listener(name, *args, **kwargs):
         if name == "/jax/core/compile/backend_compile_duration":
             compiles.append(name)
+
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         for k in sizes:
@@ -252,6 +278,7 @@ def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
 def test_unavailable_backend_names_the_fix(monkeypatch):
     def missing():
         raise _native.NativeUnavailable("not built")
+
     monkeypatch.setattr(_native, "_library", missing)
     with pytest.raises(_native.NativeUnavailable):
         solve_margin(_draw(1, FAMILIES[1], 2), options=NATIVE)
@@ -265,7 +292,7 @@ def test_smooth_margin_matches_jax_backend():
     p = _draw(91, FAMILIES[1], 40)
     with jax.enable_x64(True):
         pj = jax.tree_util.tree_map(jnp.asarray, p)
-        f = lambda opts: (lambda q: smooth_margin(q, 0.01, options=opts).sum())
+        f = lambda opts: lambda q: smooth_margin(q, 0.01, options=opts).sum()
         vn, gn = jax.value_and_grad(f(NATIVE))(pj)
         vj, gj = jax.value_and_grad(f(JAX))(pj)
         lp = np.asarray(solve_margin(p, options=NATIVE).margin)
@@ -298,11 +325,16 @@ def test_portable_and_avx2_builds_agree(tmp_path):
         "sol = solve_margin(GraspProblem(**{k: d[k] for k in d.files}), "
         "options=SolverOptions(backend='native'))\n"
         "np.save(sys.argv[2], np.asarray(sol.margin))\n"
-        "print(_native.library_path())\n")
+        "print(_native.library_path())\n"
+    )
     env = dict(os.environ, JAXSTAB_NATIVE_LIB=spec.origin)
-    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "p.npz"),
-                          str(tmp_path / "m.npy")], env=env, capture_output=True, text=True,
-                         timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "p.npz"), str(tmp_path / "m.npy")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == spec.origin
     with jax.enable_x64(True):

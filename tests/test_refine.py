@@ -22,8 +22,16 @@ import pytest
 
 import jaxstab
 from jaxstab.kinematics.ik import pose_error
-from jaxstab.refinement import (_Config, _evaluate, _face_specs, _face_to_params, _limits, _params_to_face,
-                                 _project, face_coordinates)
+from jaxstab.refinement import (
+    _Config,
+    _evaluate,
+    _face_specs,
+    _face_to_params,
+    _limits,
+    _params_to_face,
+    _project,
+    face_coordinates,
+)
 from jaxstab.scenes import dual_arm_board
 
 POSE_TOL = 1e-5
@@ -97,8 +105,9 @@ def test_margins_are_the_screens_and_the_near_misses_improve(scene, near_misses,
     kept = ~refined.improved
     for a, b in zip(refined.candidates.q, near_misses.q):
         np.testing.assert_array_equal(np.asarray(a)[kept], np.asarray(b)[kept])
-    np.testing.assert_array_equal(np.asarray(refined.candidates.grip_pos)[kept],
-                                  np.asarray(near_misses.grip_pos)[kept])
+    np.testing.assert_array_equal(
+        np.asarray(refined.candidates.grip_pos)[kept], np.asarray(near_misses.grip_pos)[kept]
+    )
     # the near misses (all but the last two, which already held) gain margin and mostly hold
     near = before < 0
     assert near.sum() >= 4
@@ -116,8 +125,15 @@ def test_history_starts_at_input(scene, near_misses, refined):
 
 
 def test_any_optax_optimizer_and_target(scene, near_misses):
-    r = jaxstab.refine(scene, near_misses, steps=6, optimizer=optax.sgd(0.05),
-                       progress=False, chunk_size=CHUNK, target=0.0)
+    r = jaxstab.refine(
+        scene,
+        near_misses,
+        steps=6,
+        optimizer=optax.sgd(0.05),
+        progress=False,
+        chunk_size=CHUNK,
+        target=0.0,
+    )
     assert np.max(_pose_errors(scene, r.candidates)) < POSE_TOL
     assert r.history.shape == (7, near_misses.n)
     # stopped candidates took fewer steps and hold their value
@@ -132,8 +148,9 @@ def test_any_optax_optimizer_and_target(scene, near_misses):
     np.testing.assert_allclose(r.margin, again, atol=1e-5)
     # steps=0: nothing moves
     r0 = jaxstab.refine(scene, near_misses, steps=0, progress=False, chunk_size=CHUNK)
-    np.testing.assert_array_equal(np.asarray(r0.candidates.grip_pos),
-                                  np.asarray(near_misses.grip_pos))
+    np.testing.assert_array_equal(
+        np.asarray(r0.candidates.grip_pos), np.asarray(near_misses.grip_pos)
+    )
     np.testing.assert_array_equal(r0.margin, r0.initial_margin)
 
 
@@ -170,14 +187,16 @@ def test_bad_inputs(scene, near_misses):
         jaxstab.refine(scene, near_misses, optimizer="adam", progress=False)
     with pytest.raises(ValueError, match="scene"):
         jaxstab.refine(None, near_misses, progress=False)
-    off = jaxstab.Candidates(q=near_misses.q, grip_pos=near_misses.grip_pos + 0.05,
-                             grip_rot=near_misses.grip_rot)
+    off = jaxstab.Candidates(
+        q=near_misses.q, grip_pos=near_misses.grip_pos + 0.05, grip_rot=near_misses.grip_rot
+    )
     with pytest.raises(ValueError, match="candidates"):
         jaxstab.refine(scene, off, progress=False)
     q1 = np.array(near_misses.q[1])
     q1[2, 4] = np.nan
-    nan = jaxstab.Candidates(q=(near_misses.q[0], q1), grip_pos=near_misses.grip_pos,
-                             grip_rot=near_misses.grip_rot)
+    nan = jaxstab.Candidates(
+        q=(near_misses.q[0], q1), grip_pos=near_misses.grip_pos, grip_rot=near_misses.grip_rot
+    )
     with pytest.raises(ValueError, match=r"candidates\.q\[1\]: .*NaN.*\(indices 2\)"):
         jaxstab.refine(scene, nan, progress=False)
 
@@ -271,9 +290,11 @@ def test_face_parametrization_gradient(scene, dtype):
     with _x64(dtype):
         p = jnp.asarray(params, dtype)
         gp, gr = scene.grip_poses(p)
-        jp, jr = jax.jacfwd(scene.grip_poses)(p)        # (n, k, 3, n, k, 3), ...
-        eye = np.eye(params.shape[0])[:, None, None, :, None, None] * \
-            np.eye(scene.k)[None, :, None, None, :, None]
+        jp, jr = jax.jacfwd(scene.grip_poses)(p)  # (n, k, 3, n, k, 3), ...
+        eye = (
+            np.eye(params.shape[0])[:, None, None, :, None, None]
+            * np.eye(scene.k)[None, :, None, None, :, None]
+        )
         tol = FACE_F64_TOL if dtype == np.float64 else FACE_F32_TOL
         np.testing.assert_allclose(np.asarray(gp), pos, atol=tol)
         np.testing.assert_allclose(np.asarray(gr), rot, atol=tol)
@@ -285,8 +306,9 @@ def test_face_parametrization_gradient(scene, dtype):
         np.testing.assert_allclose(jr_d, drot, atol=tol)
         # refine's u: a = h_a tanh(u_a), ..., through the inverse map and back
         u = _face_to_params(specs, params)
-        np.testing.assert_allclose(np.asarray(_params_to_face(specs, jnp.asarray(u, dtype))),
-                                   params, atol=tol)
+        np.testing.assert_allclose(
+            np.asarray(_params_to_face(specs, jnp.asarray(u, dtype))), params, atol=tol
+        )
         du = jax.jacfwd(lambda x: _params_to_face(specs, x))(jnp.asarray(u, dtype))
         du = np.einsum("nkinkj->nkij", np.asarray(du, np.float64))
         want = np.zeros_like(du)
@@ -295,16 +317,18 @@ def test_face_parametrization_gradient(scene, dtype):
             want[:, i, 0, 0], want[:, i, 1, 1] = ha * sech2[:, 0], hb * sech2[:, 1]
             want[:, i, 2, 2] = 1.0 if free else rh * sech2[:, 2]
         np.testing.assert_allclose(du, want, atol=tol)
-        if dtype == np.float64:   # the composite u -> pose against central differences
+        if dtype == np.float64:  # the composite u -> pose against central differences
             h = STEP[dtype]
             d = rng.normal(size=u.shape)
             comp = lambda x: scene.grip_poses(_params_to_face(specs, jnp.asarray(x)))
             _, (tp, tr) = jax.jvp(comp, (jnp.asarray(u),), (jnp.asarray(d),))
             (pp, rp), (pm, rm) = comp(u + h * d), comp(u - h * d)
-            np.testing.assert_allclose(np.asarray(tp), (np.asarray(pp) - np.asarray(pm)) / (2 * h),
-                                       atol=tol * 10)
-            np.testing.assert_allclose(np.asarray(tr), (np.asarray(rp) - np.asarray(rm)) / (2 * h),
-                                       atol=tol * 10)
+            np.testing.assert_allclose(
+                np.asarray(tp), (np.asarray(pp) - np.asarray(pm)) / (2 * h), atol=tol * 10
+            )
+            np.testing.assert_allclose(
+                np.asarray(tr), (np.asarray(rp) - np.asarray(rm)) / (2 * h), atol=tol * 10
+            )
 
 
 def _on_grips(scene, cands, dtype, rounds=5):
@@ -342,7 +366,9 @@ def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
             tr64 = np.asarray(tr, np.float64)
             dtr = np.einsum("bij,bjk->bik", np.stack([_skew(w) for w in om]), tr64)
             proj = lambda a, b, c: _project(arm, 6, a, b, c)[0]
-            _, jv = jax.jvp(proj, (q, tp, tr), tuple(jnp.asarray(x, dtype) for x in (dq0, dtp, dtr)))
+            _, jv = jax.jvp(
+                proj, (q, tp, tr), tuple(jnp.asarray(x, dtype) for x in (dq0, dtp, dtr))
+            )
             jv = np.asarray(jv, np.float64)
             J = np.asarray(arm.jacobian(q), np.float64)
             exact, bias = np.zeros_like(jv), np.zeros(n)
@@ -351,7 +377,7 @@ def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
                 x = np.concatenate([dtp[b], om[b]])
                 exact[b] = (np.eye(arm.dof) - Jp @ J[b]) @ dq0[b] + Jp @ x
                 smin = np.linalg.svd(J[b], compute_uv=False).min()
-                rel = IK_MU2[dtype] / smin ** 2
+                rel = IK_MU2[dtype] / smin**2
                 bias[b] = rel * (np.linalg.norm(dq0[b]) + np.linalg.norm(x) / smin)
             size = np.linalg.norm(exact, axis=1)
             tol = IK_F64_TOL if dtype == np.float64 else IK_F32_TOL
@@ -359,11 +385,14 @@ def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
             assert np.all(err <= bias + tol * size), (arm.tool, err, bias, size)
             h = STEP[dtype]
             q64, tp64 = np.asarray(q, np.float64), np.asarray(tp, np.float64)
-            args = lambda sgn: (jnp.asarray(q64 + sgn * h * dq0, dtype),
-                                jnp.asarray(tp64 + sgn * h * dtp, dtype),
-                                jnp.asarray(_rotate(sgn * h * om, tr64), dtype))
-            fd = (np.asarray(proj(*args(1)), np.float64)
-                  - np.asarray(proj(*args(-1)), np.float64)) / (2 * h)
+            args = lambda sgn: (
+                jnp.asarray(q64 + sgn * h * dq0, dtype),
+                jnp.asarray(tp64 + sgn * h * dtp, dtype),
+                jnp.asarray(_rotate(sgn * h * om, tr64), dtype),
+            )
+            fd = (
+                np.asarray(proj(*args(1)), np.float64) - np.asarray(proj(*args(-1)), np.float64)
+            ) / (2 * h)
             err_fd = np.linalg.norm(fd - exact, axis=1)
             assert np.all(err_fd <= tol * size), (arm.tool, err_fd / size)
 
@@ -378,8 +407,12 @@ def _objective_inputs(scene, cands, dtype):
     if isinstance(op, ConicOperation):
         wall = np.concatenate([wall, scene.weight_wrench()[None]])
     specs = _face_specs(scene)
-    cfg = _Config(specs=specs, temperature=0.01, ik_iterations=6,
-                  options=SolverOptions(chunk_size=CHUNK * wall.shape[0]))
+    cfg = _Config(
+        specs=specs,
+        temperature=0.01,
+        ik_iterations=6,
+        options=SolverOptions(chunk_size=CHUNK * wall.shape[0]),
+    )
     face, _ = face_coordinates(scene, cands.grip_pos, cands.grip_rot)
     u = _face_to_params(specs, face)
     qs, _, _ = _on_grips(scene, cands, dtype)
@@ -399,7 +432,7 @@ def test_refine_objective_gradient_matches_central_differences(scene, near_misse
             cfg, wall, u, qs = _objective_inputs(scene, cands, dtype)
             f, *_, g = _evaluate(scene, cfg, wall, jnp.asarray(u, dtype), qs)
             assert np.all(np.isfinite(np.asarray(f)))
-            gu = -np.asarray(g[0], np.float64)           # _evaluate hands optax -dF
+            gu = -np.asarray(g[0], np.float64)  # _evaluate hands optax -dF
             gq = [-np.asarray(x, np.float64) for x in g[1]]
             grads[dtype] = (gu, gq)
             du = rng.normal(size=u.shape)
@@ -407,19 +440,28 @@ def test_refine_objective_gradient_matches_central_differences(scene, near_misse
             an_u = np.sum((gu * du).reshape(CHUNK, -1), axis=1)
             an_q = sum(np.sum((a * d).reshape(CHUNK, -1), axis=1) for a, d in zip(gq, dq))
             h = OBJ_STEP[dtype]
-            F = lambda uu, qq: np.asarray(_evaluate(scene, cfg, wall, jnp.asarray(uu, dtype),
-                                                    tuple(jnp.asarray(x, dtype) for x in qq))[0],
-                                          np.float64)
+            F = lambda uu, qq: np.asarray(
+                _evaluate(
+                    scene,
+                    cfg,
+                    wall,
+                    jnp.asarray(uu, dtype),
+                    tuple(jnp.asarray(x, dtype) for x in qq),
+                )[0],
+                np.float64,
+            )
             q64 = [np.asarray(x, np.float64) for x in qs]
             fd_u = (F(u + h * du, q64) - F(u - h * du, q64)) / (2 * h)
-            fd_q = (F(u, [x + h * d for x, d in zip(q64, dq)])
-                    - F(u, [x - h * d for x, d in zip(q64, dq)])) / (2 * h)
+            fd_q = (
+                F(u, [x + h * d for x, d in zip(q64, dq)])
+                - F(u, [x - h * d for x, d in zip(q64, dq)])
+            ) / (2 * h)
             tol = OBJ_F64_TOL if dtype == np.float64 else OBJ_F32_TOL
             assert np.all(np.abs(fd_u - an_u) <= tol * (1 + np.abs(fd_u))), (fd_u, an_u)
             assert np.all(np.abs(fd_q - an_q) <= tol * (1 + np.abs(fd_q))), (fd_q, an_q)
             # the q-gradient is the null-space part only (self-motion, which keeps the
             # tool on the grip): J g_q = 0, up to the projection's damping
-            assert np.max(np.abs(an_q)) > 1e-4   # not vacuous: self-motion does change F
+            assert np.max(np.abs(an_q)) > 1e-4  # not vacuous: self-motion does change F
             for arm, q, gqi in zip(scene.arms, qs, gq):
                 Jg = np.einsum("bij,bj->bi", np.asarray(arm.jacobian(q), np.float64), gqi)
                 assert np.max(np.abs(Jg)) <= tol * np.max(np.abs(gqi)), np.max(np.abs(Jg))

@@ -63,8 +63,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxstab
-from jaxstab import (Candidates, ConicOperation, ForcefulOperation, GraspProblem, Scene,
-                     SolverOptions, Status, scenes, screen, solve_margin)
+from jaxstab import (
+    Candidates,
+    ConicOperation,
+    ForcefulOperation,
+    GraspProblem,
+    Scene,
+    SolverOptions,
+    Status,
+    scenes,
+    screen,
+    solve_margin,
+)
 from jaxstab.solvers.reference.highs import INFEASIBLE as H_INFEASIBLE
 from jaxstab.solvers.reference.highs import OPTIMAL as H_OPTIMAL
 from jaxstab.solvers.reference.highs import highs_margin
@@ -83,14 +93,31 @@ CONTACT_ROUNDOFF = {np.float64: 1e-6, np.float32: 2e-3}
 FUZZ_BATCH = 32
 DTYPES = [np.float32, np.float64]
 FIELDS = [f.name for f in dataclasses.fields(GraspProblem)]
-KINDS = ("near_pose", "parallel_axes", "duplicate", "zero_width", "one_sided", "wrench_scale",
-         "all_scale")
+KINDS = (
+    "near_pose",
+    "parallel_axes",
+    "duplicate",
+    "zero_width",
+    "one_sided",
+    "wrench_scale",
+    "all_scale",
+)
 BAD_STATUS = (int(Status.INFEASIBLE), int(Status.INVALID_INPUT))
 
-FAST = settings(max_examples=2, deadline=None, database=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow])
-SLOW = settings(max_examples=120, deadline=None, database=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(
+    max_examples=2,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+SLOW = settings(
+    max_examples=120,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 
 
 def _x64(dtype):
@@ -98,8 +125,7 @@ def _x64(dtype):
 
 
 def _map(p: GraspProblem, fn) -> GraspProblem:
-    return GraspProblem(**{n: None if getattr(p, n) is None else fn(getattr(p, n))
-                           for n in FIELDS})
+    return GraspProblem(**{n: None if getattr(p, n) is None else fn(getattr(p, n)) for n in FIELDS})
 
 
 def _np(p, dtype=np.float64):
@@ -137,15 +163,15 @@ def fuzz_problems(seed: int, kinds, dtype, batch: int = FUZZ_BATCH) -> GraspProb
     for b in range(batch):
         on = [k for k in kinds if rng.random() < 0.5] or list(kinds[:1])
         R1, R2 = G[b, :3, 0:3], G[b, :3, 6:9]
-        S1 = G[b, 3:, 0:3] @ R1.T                       # skew(p1 - ref)
+        S1 = G[b, 3:, 0:3] @ R1.T  # skew(p1 - ref)
         S2 = G[b, 3:, 6:9] @ R2.T
-        if "duplicate" in on:                           # grip 2 exactly at grip 1's pose
+        if "duplicate" in on:  # grip 2 exactly at grip 1's pose
             R2n, S2n = R1.copy(), S1.copy()
         else:
             R2n, S2n = R2, S2
-            if "parallel_axes" in on:                   # grip 2's axes almost grip 1's
+            if "parallel_axes" in on:  # grip 2's axes almost grip 1's
                 R2n = R1 @ _small_rotation(rng, _tiny(rng))
-            if "near_pose" in on:                       # and its point almost grip 1's
+            if "near_pose" in on:  # and its point almost grip 1's
                 p1 = np.array([S1[2, 1], S1[0, 2], S1[1, 0]])
                 S2n = _skew(p1 + _tiny(rng) * rng.normal(size=3))
         if R2n is not R2 or S2n is not S2:
@@ -161,21 +187,20 @@ def fuzz_problems(seed: int, kinds, dtype, batch: int = FUZZ_BATCH) -> GraspProb
             G[b, 3:, 9:12] = R2n
         for lo, hi in ((tlo, thi), (wlo, whi)):
             nr = lo.shape[1]
-            if "zero_width" in on:                      # lo == hi: at 0, or inside the range
+            if "zero_width" in on:  # lo == hi: at 0, or inside the range
                 rows = rng.random(nr) < 0.2
-                at = np.where(rng.random(nr) < 0.5, 0.0,
-                              lo[b] + rng.random(nr) * (hi[b] - lo[b]))
+                at = np.where(rng.random(nr) < 0.5, 0.0, lo[b] + rng.random(nr) * (hi[b] - lo[b]))
                 lo[b, rows] = hi[b, rows] = at[rows]
-            if "one_sided" in on:                       # lo = 0 or hi = 0 (lo <= hi kept)
+            if "one_sided" in on:  # lo = 0 or hi = 0 (lo <= hi kept)
                 rows = rng.random(nr) < 0.3
                 up = rng.random(nr) < 0.5
                 set_lo = rows & up & (hi[b] >= 0)
                 set_hi = rows & ~up & (lo[b] <= 0)
                 lo[b, set_lo] = 0.0
                 hi[b, set_hi] = 0.0
-        if "wrench_scale" in on:                        # |f_ext| from 1e-6 N to 1e6 N
+        if "wrench_scale" in on:  # |f_ext| from 1e-6 N to 1e6 N
             wext[b] *= 10.0 ** rng.uniform(-6, 6) / max(np.linalg.norm(wext[b, :3]), 1e-300)
-        if "all_scale" in on:                           # every force quantity together
+        if "all_scale" in on:  # every force quantity together
             s = 10.0 ** rng.uniform(-6, 6)
             for a in (tlo, thi, wlo, whi, wext, off):
                 a[b] *= s
@@ -206,12 +231,21 @@ def _power_of_two_normalized(P: GraspProblem) -> GraspProblem:
     by 0.1 in margin (seen), on 1e-6 N it calls noise feasible. The margin does not change
     when every force quantity is scaled together (the units tests), and a power of two
     scales the float64 data exactly."""
-    lim = np.maximum(np.abs(np.concatenate([P.torque_lo, P.torque_hi, P.wrench_lo,
-                                            P.wrench_hi], -1)).max(-1), 1e-300)
+    lim = np.maximum(
+        np.abs(np.concatenate([P.torque_lo, P.torque_hi, P.wrench_lo, P.wrench_hi], -1)).max(-1),
+        1e-300,
+    )
     c = np.exp2(-np.round(np.log2(lim)))[..., None]
-    return GraspProblem(P.grasp_matrix, P.jacobian_t, c * P.torque_lo, c * P.torque_hi,
-                        c * P.wrench_lo, c * P.wrench_hi, c * P.external_wrench,
-                        c * P.torque_offset)
+    return GraspProblem(
+        P.grasp_matrix,
+        P.jacobian_t,
+        c * P.torque_lo,
+        c * P.torque_hi,
+        c * P.wrench_lo,
+        c * P.wrench_hi,
+        c * P.external_wrench,
+        c * P.torque_offset,
+    )
 
 
 def _highs_verdicts(p: GraspProblem):
@@ -228,7 +262,7 @@ def _highs_verdicts(p: GraspProblem):
     hs = np.asarray(ref.status)
     hm = np.where(hs == H_OPTIMAL, ref.margin, -np.inf)
     for b in np.flatnonzero(~np.isin(hs, [H_OPTIMAL, H_INFEASIBLE])):
-        sm, sst = scipy_margin(_map(P, lambda a: a[b:b + 1]))
+        sm, sst = scipy_margin(_map(P, lambda a: a[b : b + 1]))
         # Neither interface decides (seen once with every force scaled to 1e-6): no reference.
         hm[b] = sm[0] if int(sst[0]) == 0 else (-np.inf if int(sst[0]) == 1 else np.nan)
         _STATS.setdefault("no_reference", []).append(int(sst[0]) not in (0, 1))
@@ -237,8 +271,9 @@ def _highs_verdicts(p: GraspProblem):
 
 def _zero_width(p: GraspProblem):
     """Instances with a limit of zero width (``lo == hi``)."""
-    return (np.any(np.asarray(p.torque_lo) == np.asarray(p.torque_hi), -1)
-            | np.any(np.asarray(p.wrench_lo) == np.asarray(p.wrench_hi), -1))
+    return np.any(np.asarray(p.torque_lo) == np.asarray(p.torque_hi), -1) | np.any(
+        np.asarray(p.wrench_lo) == np.asarray(p.wrench_hi), -1
+    )
 
 
 def _check_attained(p: GraspProblem, sol, dtype, mask):
@@ -251,7 +286,8 @@ def _check_attained(p: GraspProblem, sol, dtype, mask):
     use = mask & ~np.isin(st_, BAD_STATUS)
     res = np.einsum("bij,bj->bi", P.grasp_matrix, w) + P.external_wrench
     scale = np.abs(P.external_wrench).max(-1) + np.einsum(
-        "bij,bj->bi", np.abs(P.grasp_matrix), np.abs(w)).max(-1)
+        "bij,bj->bi", np.abs(P.grasp_matrix), np.abs(w)
+    ).max(-1)
     rel = np.abs(res).max(-1) / scale
     assert np.all(rel[use] <= EQ_TOL[dtype]), rel[use].max()
     tau = np.einsum("bnm,bm->bn", P.jacobian_t, w) + P.torque_offset
@@ -263,15 +299,20 @@ def _check_attained(p: GraspProblem, sol, dtype, mask):
         slack = np.minimum(1.0, np.min(np.minimum(hi - v, v - lo) / r, -1))
     m = np.asarray(sol.margin, np.float64)
     err = np.abs(slack - m) / (1 + np.abs(m))
-    assert np.all(err[use] <= SLACK_TOL[dtype]), (np.flatnonzero(use)[np.argmax(err[use])],
-                                                 err[use].max())
+    assert np.all(err[use] <= SLACK_TOL[dtype]), (
+        np.flatnonzero(use)[np.argmax(err[use])],
+        err[use].max(),
+    )
     _STATS.setdefault(("slack_err", dtype), []).append(float(err[use].max()) if use.any() else 0)
 
 
 _jit_solve = jax.jit(solve_margin)
-_jit_solve_uncompacted = jax.jit(functools.partial(
-    solve_margin, options=SolverOptions(compact_after=SolverOptions().max_iterations)))
-_STATS = {}   # measured maxima, printed by test_zz_print_stats (pytest -s)
+_jit_solve_uncompacted = jax.jit(
+    functools.partial(
+        solve_margin, options=SolverOptions(compact_after=SolverOptions().max_iterations)
+    )
+)
+_STATS = {}  # measured maxima, printed by test_zz_print_stats (pytest -s)
 
 
 def _fuzz_solver(seed, kinds, dtype):
@@ -293,14 +334,16 @@ def _fuzz_solver(seed, kinds, dtype):
         assert np.all(above <= 0), (
             f"margin above HiGHS: seed {seed}, kinds {kinds}, instance "
             f"{np.flatnonzero(chk)[np.argmax(above)]}: got {m[chk][np.argmax(above)]}, HiGHS "
-            f"{hm[chk][np.argmax(above)]}")
+            f"{hm[chk][np.argmax(above)]}"
+        )
         # With one, the solver's documented convention (module docstring of _solver): the row
         # is normalized by delta, so the margin is at most 0 (up to amplified round-off) and
         # stable only where HiGHS finds the LP feasible (next check).
         assert np.all(m[zw] <= ZW_ROUNDOFF[dtype]), m[zw].max()
         _STATS.setdefault(("zw_max", dtype), []).append(float(m[zw].max()) if zw.any() else -1.0)
         _STATS.setdefault(("above_max", dtype), []).append(
-            float((m[chk] - hm[chk]).max()) if chk.any() else -1.0)
+            float((m[chk] - hm[chk]).max()) if chk.any() else -1.0
+        )
         # A problem HiGHS finds infeasible is never called stable, certified or not.
         assert not np.any(np.asarray(plain.stable)[known & ~ok])
 
@@ -310,7 +353,8 @@ def _fuzz_solver(seed, kinds, dtype):
         assert diff.size == 0, (
             f"certified verdicts differ from HiGHS: seed {seed}, kinds {kinds}, instances "
             f"{diff.tolist()}: margin {np.asarray(cert.margin)[diff]}, status "
-            f"{np.asarray(cert.status)[diff]}, HiGHS {hm[diff]}")
+            f"{np.asarray(cert.status)[diff]}, HiGHS {hm[diff]}"
+        )
 
         # Inside jit: same data, nothing raises, same verdicts; a batch of one likewise.
         jitted = _jit_solve(p)
@@ -319,7 +363,7 @@ def _fuzz_solver(seed, kinds, dtype):
         # A batch of one: converged answers agree within the solver's tolerance (unconverged
         # ones are lower bounds whose value depends on round-off, checked against HiGHS above).
         for b in (0, FUZZ_BATCH - 1):
-            one = solve_margin(_map(p, lambda a: a[b:b + 1]))
+            one = solve_margin(_map(p, lambda a: a[b : b + 1]))
             _check_finite(one, dtype, (1,))
             m1 = float(np.asarray(one.margin)[0])
             if ok[b] and not zw[b]:
@@ -347,7 +391,7 @@ def _fuzz_jit_poison(seed, dtype):
                 a[idx] = np.nan
             elif how == 1:
                 a[idx] = np.inf * rng.choice([-1, 1])
-            else:                                       # lo > hi in a random limit pair
+            else:  # lo > hi in a random limit pair
                 lo, hi = [("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")][rng.integers(2)]
                 j = rng.integers(arrs[lo].shape[1])
                 arrs[lo][b, j] = arrs[hi][b, j] + 1.0
@@ -359,17 +403,26 @@ def _fuzz_jit_poison(seed, dtype):
         # Every instance is solved on its own: without the compaction, the poisoned
         # neighbours change nothing, bit for bit.
         off_clean, off_sol = _jit_solve_uncompacted(p), _jit_solve_uncompacted(poisoned)
-        np.testing.assert_array_equal(np.asarray(off_sol.margin)[~bad],
-                                      np.asarray(off_clean.margin)[~bad])
-        np.testing.assert_array_equal(np.asarray(off_sol.status)[~bad],
-                                      np.asarray(off_clean.status)[~bad])
+        np.testing.assert_array_equal(
+            np.asarray(off_sol.margin)[~bad], np.asarray(off_clean.margin)[~bad]
+        )
+        np.testing.assert_array_equal(
+            np.asarray(off_sol.status)[~bad], np.asarray(off_clean.status)[~bad]
+        )
         # With it (the default), the neighbours decide which problems are still running when
         # the slow ones are gathered, so a slow problem can sit in another lane of the smaller
         # batch, with other float32 round-off (see _same_answers); on these fuzzed scales
         # (data up to 1e6) that moves a margin by ulps of its normalized slacks.
-        m_on, m_ref = np.asarray(sol.margin, np.float64)[~bad], np.asarray(clean.margin, np.float64)[~bad]
-        conv = (stt[~bad] == Status.CONVERGED) & (np.asarray(clean.status)[~bad] == Status.CONVERGED)
-        np.testing.assert_array_less(np.abs(m_on - m_ref)[conv], CHUNK_TOL * (1 + np.abs(m_ref[conv])))
+        m_on, m_ref = (
+            np.asarray(sol.margin, np.float64)[~bad],
+            np.asarray(clean.margin, np.float64)[~bad],
+        )
+        conv = (stt[~bad] == Status.CONVERGED) & (
+            np.asarray(clean.status)[~bad] == Status.CONVERGED
+        )
+        np.testing.assert_array_less(
+            np.abs(m_on - m_ref)[conv], CHUNK_TOL * (1 + np.abs(m_ref[conv]))
+        )
 
 
 KIND_SETS = st.sets(st.sampled_from(KINDS), min_size=1)
@@ -414,19 +467,28 @@ def _contact_problems(seed, dtype, batch=FUZZ_BATCH, c=4):
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-0.2, 0.2, (batch, c, 3))
     pts[..., 2] = 0.0
-    tilt = np.where(rng.random((batch, 1, 1)) < 0.5, 0.0, 10.0 ** rng.uniform(-9, -1, (batch, 1, 1)))
+    tilt = np.where(
+        rng.random((batch, 1, 1)) < 0.5, 0.0, 10.0 ** rng.uniform(-9, -1, (batch, 1, 1))
+    )
     nrm = np.array([0, 0, 1.0]) + tilt * rng.normal(size=(batch, c, 3))
     nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
     mu = rng.uniform(0.05, 1.0, (batch, c))
     mu[rng.random((batch, c)) < 0.3] = 0.0
-    mu[rng.random(batch) < 0.2] = 0.0                  # frictionless everywhere
+    mu[rng.random(batch) < 0.2] = 0.0  # frictionless everywhere
     f = rng.normal(size=(batch, 3)) * rng.uniform(0, 1, (batch, 1))
     f[:, 2] -= rng.uniform(0, 2, batch)
     q = rng.uniform(-0.2, 0.2, (batch, 3))
     w = np.concatenate([f, np.cross(q, f)], -1)
-    w *= (10.0 ** rng.uniform(-6, 6, batch) / np.maximum(np.linalg.norm(f, axis=-1), 1e-300))[:, None]
-    kw = dict(points=pts, normals=nrm, friction=mu, external_wrench=w,
-              reference_point=rng.uniform(-0.1, 0.1, (batch, 3)))
+    w *= (10.0 ** rng.uniform(-6, 6, batch) / np.maximum(np.linalg.norm(f, axis=-1), 1e-300))[
+        :, None
+    ]
+    kw = dict(
+        points=pts,
+        normals=nrm,
+        friction=mu,
+        external_wrench=w,
+        reference_point=rng.uniform(-0.1, 0.1, (batch, 3)),
+    )
     return {k: np.asarray(v, dtype) for k, v in kw.items()}
 
 
@@ -457,12 +519,14 @@ def _fuzz_contact(seed, dtype, cone):
         ok = np.isfinite(rm)
         assert np.all(m[ok] <= rm[ok] + CONTACT_ROUNDOFF[dtype]), (
             f"contact margin above reference: seed {seed} {cone}: "
-            f"{np.flatnonzero(ok & (m > rm + CONTACT_ROUNDOFF[dtype]))}")
+            f"{np.flatnonzero(ok & (m > rm + CONTACT_ROUNDOFF[dtype]))}"
+        )
         diff = np.flatnonzero(np.asarray(cert.stable) != (rm >= 0))
         assert diff.size == 0, (
             f"certified contact verdicts differ from the reference: seed {seed}, {cone}, "
             f"instances {diff.tolist()}: margin {np.asarray(cert.margin)[diff]}, status "
-            f"{np.asarray(cert.status)[diff]}, reference {rm[diff]}")
+            f"{np.asarray(cert.status)[diff]}, reference {rm[diff]}"
+        )
 
 
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
@@ -502,15 +566,23 @@ def _rescale(p: GraspProblem, force: float, length: float) -> GraspProblem:
     dm = np.tile(d6, m // 6)
     T = force * length
     return GraspProblem(
-        grasp_matrix=d6[:, None] * p.grasp_matrix / dm, jacobian_t=T * p.jacobian_t / dm,
-        torque_lo=T * p.torque_lo, torque_hi=T * p.torque_hi,
-        wrench_lo=dm * p.wrench_lo, wrench_hi=dm * p.wrench_hi,
-        external_wrench=d6 * p.external_wrench, torque_offset=T * p.torque_offset)
+        grasp_matrix=d6[:, None] * p.grasp_matrix / dm,
+        jacobian_t=T * p.jacobian_t / dm,
+        torque_lo=T * p.torque_lo,
+        torque_hi=T * p.torque_hi,
+        wrench_lo=dm * p.wrench_lo,
+        wrench_hi=dm * p.wrench_hi,
+        external_wrench=d6 * p.external_wrench,
+        torque_offset=T * p.torque_offset,
+    )
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
-@pytest.mark.parametrize("force,length", [(1e-3, 1.0), (1.0, 1e3), (1e-3, 1e3), (1e3, 1e-2)],
-                         ids=["kN", "mm", "kN_mm", "mN_cm"])
+@pytest.mark.parametrize(
+    "force,length",
+    [(1e-3, 1.0), (1.0, 1e3), (1e-3, 1e3), (1e3, 1e-2)],
+    ids=["kN", "mm", "kN_mm", "mN_cm"],
+)
 def test_units_leave_margins_unchanged(dtype, force, length):
     with _x64(dtype):
         p64 = _np(random_grasp_problems(3, 256, 2, (7, 7), symmetric_limits=False))
@@ -518,25 +590,30 @@ def test_units_leave_margins_unchanged(dtype, force, length):
         scaled = solve_margin(_np(_rescale(p64, force, length), dtype))
         m0, m1 = np.asarray(base.margin, np.float64), np.asarray(scaled.margin, np.float64)
         conv = (np.asarray(base.status) == Status.CONVERGED) & (
-            np.asarray(scaled.status) == Status.CONVERGED)
-        np.testing.assert_array_less(np.abs(m1 - m0)[conv],
-                                     UNIT_TOL[dtype] * (1 + np.abs(m0))[conv])
+            np.asarray(scaled.status) == Status.CONVERGED
+        )
+        np.testing.assert_array_less(
+            np.abs(m1 - m0)[conv], UNIT_TOL[dtype] * (1 + np.abs(m0))[conv]
+        )
         # Verdicts agree wherever the margin is not within the tolerance of 0.
         clear = np.abs(m0) > UNIT_TOL[dtype]
-        np.testing.assert_array_equal(np.asarray(scaled.stable)[clear],
-                                      np.asarray(base.stable)[clear])
+        np.testing.assert_array_equal(
+            np.asarray(scaled.stable)[clear], np.asarray(base.stable)[clear]
+        )
         # The returned wrenches balance the rescaled wrench (the optimum may be non-unique,
         # so they need not be the original ones in the new units).
         q64 = _rescale(p64, force, length)
         w1 = np.asarray(scaled.wrenches, np.float64)
         res = np.einsum("bij,bj->bi", q64.grasp_matrix, w1) + q64.external_wrench
         scale = np.abs(q64.external_wrench).max(-1) + np.einsum(
-            "bij,bj->bi", np.abs(q64.grasp_matrix), np.abs(w1)).max(-1)
+            "bij,bj->bi", np.abs(q64.grasp_matrix), np.abs(w1)
+        ).max(-1)
         assert np.all(np.abs(res).max(-1) <= (1e-12 if dtype == np.float64 else 2e-5) * scale)
 
 
-@pytest.mark.parametrize("force,length", [(1e-3, 1.0), (1.0, 1e3), (1e3, 1e-2)],
-                         ids=["kN", "mm", "mN_cm"])
+@pytest.mark.parametrize(
+    "force,length", [(1e-3, 1.0), (1.0, 1e3), (1e3, 1e-2)], ids=["kN", "mm", "mN_cm"]
+)
 def test_units_every_margin_unchanged_float32(force, length):
     """Float32 margins are unchanged by a change of units: the solver works in units of the
     limits' half-widths (module docstring of ``_solver``), so the iterations see the same
@@ -562,9 +639,17 @@ def test_units_every_margin_unchanged_float32(force, length):
 def test_units_power_of_two_scaling_is_bit_identical():
     """Scaling every force by 2^-10 (exact in binary) gives bit-identical margins."""
     p = _np(random_grasp_problems(4, 128, 2, (7, 7)), np.float32)
-    s = np.float32(2.0 ** -10)
-    q = GraspProblem(p.grasp_matrix, p.jacobian_t, s * p.torque_lo, s * p.torque_hi,
-                     s * p.wrench_lo, s * p.wrench_hi, s * p.external_wrench, s * p.torque_offset)
+    s = np.float32(2.0**-10)
+    q = GraspProblem(
+        p.grasp_matrix,
+        p.jacobian_t,
+        s * p.torque_lo,
+        s * p.torque_hi,
+        s * p.wrench_lo,
+        s * p.wrench_hi,
+        s * p.external_wrench,
+        s * p.torque_offset,
+    )
     a, b = solve_margin(p), solve_margin(q)
     np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
     np.testing.assert_array_equal(np.asarray(a.margin), np.asarray(b.margin))
@@ -603,7 +688,7 @@ def _highs_screen_verdicts(scene, cands, op):
 def _fuzz_screen(board, data):
     scene, pool = board
     idx = np.array(data.draw(st.lists(st.integers(0, POOL - 1), min_size=1, max_size=8)))
-    cands = pool[idx]                                   # repeats allowed: duplicated candidates
+    cands = pool[idx]  # repeats allowed: duplicated candidates
     t = scenes.BOARD_SIZE[2] / 2
     point = [data.draw(st.floats(-0.15, 0.15)), data.draw(st.floats(-0.3, 0.3)), t]
     mag = 10.0 ** data.draw(st.floats(-6, 6))
@@ -612,16 +697,19 @@ def _fuzz_screen(board, data):
         op = ForcefulOperation(point=point, force=mag * d / np.linalg.norm(d))
     else:
         half = data.draw(st.sampled_from([0.0, 1e-6, 0.2, 1.0]))
-        op = ConicOperation(point=point, axis=[0, 0, -1], magnitude=mag, half_angle=half,
-                            n_primitives=4)
+        op = ConicOperation(
+            point=point, axis=[0, 0, -1], magnitude=mag, half_angle=half, n_primitives=4
+        )
     res = screen(scene, cands, op, certify=True, progress=False)
     assert np.all(np.isfinite(res.margin)), res.margin
     assert np.all(np.isfinite(res.per_primitive))
     assert np.all(res.margin <= 1)
     ref = _highs_screen_verdicts(scene, cands, op)
     diff = np.flatnonzero(res.stable != (ref >= 0))
-    assert diff.size == 0, (f"screen verdicts differ from HiGHS: {op}, candidates {idx[diff]}: "
-                            f"margin {res.margin[diff]}, status {res.status[diff]}, HiGHS {ref[diff]}")
+    assert diff.size == 0, (
+        f"screen verdicts differ from HiGHS: {op}, candidates {idx[diff]}: "
+        f"margin {res.margin[diff]}, status {res.status[diff]}, HiGHS {ref[diff]}"
+    )
 
 
 @settings(FAST, max_examples=3)
@@ -645,27 +733,35 @@ def _rotz(th):
 def _moved(scene: Scene, cands: Candidates, R, p, *, rotate_gravity=False):
     """The scene and candidates after the rigid motion ``x -> R x + p`` of the whole world."""
     arms = tuple(a.with_base(p, R) for a in scene.arms)
-    if rotate_gravity:   # Robot has no public setter: with_base keeps gravity world-fixed
+    if rotate_gravity:  # Robot has no public setter: with_base keeps gravity world-fixed
         arms = tuple(a._replace(_gravity=R @ a._gravity) for a in arms)
     o = scene.obj
     obj = dataclasses.replace(o, pos=R @ o.pos + p, rot=R @ o.rot)
-    moved = Scene(arms, obj, scene.grips, scene.arm_faces, gravity=scene.gravity,
-                  gravity_vector=R @ scene.gravity_vector, ik_options=scene.ik_options,
-                  operation=scene.default_operation())
+    moved = Scene(
+        arms,
+        obj,
+        scene.grips,
+        scene.arm_faces,
+        gravity=scene.gravity,
+        gravity_vector=R @ scene.gravity_vector,
+        ik_options=scene.ik_options,
+        operation=scene.default_operation(),
+    )
     gp = np.asarray(cands.grip_pos, np.float64) @ R.T + p
     gr = np.einsum("ij,nkjl->nkil", R, np.asarray(cands.grip_rot, np.float64))
     dt = np.asarray(cands.grip_pos).dtype
     return moved, Candidates(q=cands.q, grip_pos=jnp.asarray(gp, dt), grip_rot=jnp.asarray(gr, dt))
 
 
-@pytest.mark.parametrize("motion", ["translate_rotz_gravity", "rotate_no_gravity",
-                                    "rotate_gravity_rotated"])
+@pytest.mark.parametrize(
+    "motion", ["translate_rotz_gravity", "rotate_no_gravity", "rotate_gravity_rotated"]
+)
 def test_rigid_motion_leaves_screen_unchanged(board, motion):
     scene, cands = board
     rng = np.random.default_rng(11)
     p = np.array([1.7, -2.3, 0.6])
     if motion == "translate_rotz_gravity":
-        R = _rotz(0.9)                      # about gravity: the physics is unchanged
+        R = _rotz(0.9)  # about gravity: the physics is unchanged
     else:
         R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
         R *= np.sign(np.linalg.det(R))
@@ -742,21 +838,27 @@ def _run_script(npz, devices):
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env["JAX_PLATFORMS"] = "cpu"
-    return subprocess.Popen([sys.executable, "-c", _SCRIPT, str(npz)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", _SCRIPT, str(npz)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _result(proc):
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
     line = [ln for ln in out.splitlines() if ln.startswith("RESULT")][-1]
-    return json.loads(line[len("RESULT"):])
+    return json.loads(line[len("RESULT") :])
 
 
 def _margins(key, hexs):
     """solve_margin and contact margins are float32 here; screen margins are float64 (numpy)."""
-    return np.frombuffer(bytes.fromhex(hexs),
-                         np.float64 if key.startswith("screen") else np.float32)
+    return np.frombuffer(
+        bytes.fromhex(hexs), np.float64 if key.startswith("screen") else np.float32
+    )
 
 
 def _same_answers(m_a, st_a, stable_a, m_b, st_b, stable_b):
@@ -769,7 +871,7 @@ def _same_answers(m_a, st_a, stable_a, m_b, st_b, stable_b):
     m_a, m_b = np.asarray(m_a, np.float64), np.asarray(m_b, np.float64)
     np.testing.assert_array_equal(np.asarray(stable_a), np.asarray(stable_b))
     both = np.isin(np.asarray(st_a), (0, 6)) & np.isin(np.asarray(st_b), (0, 6))
-    assert both.mean() > 0.5, both.mean()   # not vacuous (float32 contacts: ~80% converge)
+    assert both.mean() > 0.5, both.mean()  # not vacuous (float32 contacts: ~80% converge)
     np.testing.assert_array_less(np.abs(m_a - m_b)[both], CHUNK_TOL * (1 + np.abs(m_b[both])))
 
 
@@ -778,8 +880,13 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
     size or the number of devices (see ``_same_answers``)."""
     scene, cands = board
     npz = tmp_path / "cands.npz"
-    np.savez(npz, k=len(cands.q), gp=np.asarray(cands.grip_pos), gr=np.asarray(cands.grip_rot),
-             **{f"q{i}": np.asarray(q) for i, q in enumerate(cands.q)})
+    np.savez(
+        npz,
+        k=len(cands.q),
+        gp=np.asarray(cands.grip_pos),
+        gr=np.asarray(cands.grip_rot),
+        **{f"q{i}": np.asarray(q) for i, q in enumerate(cands.q)},
+    )
     procs = {1: _run_script(npz, 1), 2: _run_script(npz, 2)}
 
     # In this process: two identical calls, bit for bit.
@@ -799,8 +906,9 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
     # Chunk sizes: same verdicts, converged margins within CHUNK_TOL.
     ref = here[1000]
     for cs in (64,):
-        _same_answers(here[cs].margin, here[cs].status, here[cs].stable,
-                      ref.margin, ref.status, ref.stable)
+        _same_answers(
+            here[cs].margin, here[cs].status, here[cs].stable, ref.margin, ref.status, ref.stable
+        )
     r64 = screen(scene, cands, progress=False, chunk_size=64)
     _same_answers(r64.margin, r64.status, r64.stable, r1.margin, r1.status, r1.stable)
 

@@ -40,7 +40,7 @@ def board():
 def test_ik_reaches_grip_poses(board):
     scene, c = board
     assert c.n_requested == 64 and c.n + c.n_dropped == 64
-    assert c.n >= 48   # the default scene is reachable almost everywhere
+    assert c.n >= 48  # the default scene is reachable almost everywhere
     for i, arm in enumerate(scene.arms):
         q = np.asarray(c.q[i])
         lo, hi = arm.joint_limits
@@ -54,10 +54,12 @@ def test_ik_reaches_grip_poses(board):
         for j in range(0, c.n, 16):
             d.qpos[arm.qpos_indices] = q[j]
             mujoco.mj_kinematics(arm.model, d)
-            np.testing.assert_allclose(d.site_xpos[sid], np.asarray(c.grip_pos[j, i]),
-                                       atol=2 * IK_TOL)
-            np.testing.assert_allclose(d.site_xmat[sid].reshape(3, 3),
-                                       np.asarray(c.grip_rot[j, i]), atol=2 * IK_TOL)
+            np.testing.assert_allclose(
+                d.site_xpos[sid], np.asarray(c.grip_pos[j, i]), atol=2 * IK_TOL
+            )
+            np.testing.assert_allclose(
+                d.site_xmat[sid].reshape(3, 3), np.asarray(c.grip_rot[j, i]), atol=2 * IK_TOL
+            )
 
 
 def test_grip_frames_on_faces(board):
@@ -82,8 +84,9 @@ def test_problems_are_physically_right(board, gravity):
     assert prob.batch_shape == (c.n, op.n_primitives)
     res = highs_margin(prob)
     assert np.all(res.status == 0)
-    torques = (np.einsum("npij,npj->npi", np.asarray(prob.jacobian_t, np.float64), res.wrenches)
-               + np.asarray(prob.torque_offset, np.float64))
+    torques = np.einsum(
+        "npij,npj->npi", np.asarray(prob.jacobian_t, np.float64), res.wrenches
+    ) + np.asarray(prob.torque_offset, np.float64)
     check_physics(scene, c, op.forces(), op.point, res.wrenches, torques, range(0, c.n, 7))
     # The builder's J^T and gravity torque against MuJoCo C directly.
     for j in range(0, c.n, 13):
@@ -92,9 +95,9 @@ def test_problems_are_physically_right(board, gravity):
             J, bias = _mujoco_statics(arm, np.asarray(c.q[i][j], np.float64))
             R = np.asarray(c.grip_rot[j, i], np.float64)
             want = np.concatenate([J[:3].T @ R, J[3:].T @ R], axis=1)
-            got = np.asarray(prob.jacobian_t[j, 0, row:row + arm.dof, 6 * i:6 * i + 6])
+            got = np.asarray(prob.jacobian_t[j, 0, row : row + arm.dof, 6 * i : 6 * i + 6])
             np.testing.assert_allclose(got, want, atol=KIN_TOL)
-            off = np.asarray(prob.torque_offset[j, 0, row:row + arm.dof])
+            off = np.asarray(prob.torque_offset[j, 0, row : row + arm.dof])
             np.testing.assert_allclose(off, bias if gravity else 0.0, atol=1e-3, rtol=1e-4)
             row += arm.dof
     ext = np.asarray(prob.external_wrench[0, 0])
@@ -102,8 +105,11 @@ def test_problems_are_physically_right(board, gravity):
         f0 = op.forces()[0]
         np.testing.assert_allclose(ext[:3], scene.obj.rot @ f0, atol=1e-5)
     else:
-        np.testing.assert_allclose(ext[:3], scene.obj.rot @ op.forces()[0]
-                                   + scene.obj.mass * scene.gravity_vector, atol=1e-4)
+        np.testing.assert_allclose(
+            ext[:3],
+            scene.obj.rot @ op.forces()[0] + scene.obj.mass * scene.gravity_vector,
+            atol=1e-4,
+        )
 
 
 def test_idealized_operation_gives_one_problem(board):
@@ -145,10 +151,21 @@ CARTESIAN = """
 def _cartesian_scene(gravity, mz=2.0, tz=80.0, fz=60.0, mass=1.5):
     model = mujoco.MjModel.from_xml_string(CARTESIAN.format(mz=mz, tz=tz))
     arm = jaxstab.Robot.from_mujoco(model, tool="tool")
-    top = Face(centre=[0, 0, 0.05], normal=[0, 0, 1], u=[1, 0, 0], half_size=[0.0, 0.0],
-               roll_range=(0.0, 0.0))
-    obj = HeldObject(pos=[0.3, 0.2, 0.4], rot=np.eye(3), mass=mass, com=[0, 0, 0],
-                     ref_point=[0, 0, 0.05], faces=(top,))
+    top = Face(
+        centre=[0, 0, 0.05],
+        normal=[0, 0, 1],
+        u=[1, 0, 0],
+        half_size=[0.0, 0.0],
+        roll_range=(0.0, 0.0),
+    )
+    obj = HeldObject(
+        pos=[0.3, 0.2, 0.4],
+        rot=np.eye(3),
+        mass=mass,
+        com=[0, 0, 0],
+        ref_point=[0, 0, 0.05],
+        faces=(top,),
+    )
     grip = Grip(force_max=[50.0, 50.0, fz], torque_max=[5.0, 5.0, 5.0])
     return Scene(arms=(arm,), obj=obj, grips=grip, arm_faces=(0,), gravity=gravity)
 
@@ -163,8 +180,9 @@ def test_closed_form_single_cartesian_grip(gravity):
     c = scene.sample_candidates(4, jax.random.PRNGKey(0))
     assert c.n == 4
     F = 20.0
-    op = ConicOperation(point=[0, 0, 0.05], axis=[0, 0, -1], magnitude=F, half_angle=0.0,
-                        n_primitives=3)
+    op = ConicOperation(
+        point=[0, 0, 0.05], axis=[0, 0, -1], magnitude=F, half_angle=0.0, n_primitives=3
+    )
     g = 9.81 if gravity else 0.0
     f_tot = F + 1.5 * g
     # Slide masses downstream of z only: M_z = 2 kg (x and y carry it but are horizontal).
@@ -177,6 +195,7 @@ def test_closed_form_single_cartesian_grip(gravity):
 
 # ----------------------------------------------------------------------------- bad inputs
 
+
 def test_bad_inputs_raise(board):
     scene, c = board
     with pytest.raises(ValueError, match="normal"):
@@ -186,19 +205,25 @@ def test_bad_inputs_raise(board):
     with pytest.raises(ValueError, match="force_max"):
         Grip(force_max=[1, 2], torque_max=[1, 1, 1])
     with pytest.raises(ValueError, match="rot"):
-        HeldObject(pos=[0, 0, 0], rot=2 * np.eye(3), mass=1.0, com=[0, 0, 0],
-                   ref_point=[0, 0, 0], faces=())
+        HeldObject(
+            pos=[0, 0, 0], rot=2 * np.eye(3), mass=1.0, com=[0, 0, 0], ref_point=[0, 0, 0], faces=()
+        )
     with pytest.raises(ValueError, match="mass"):
-        HeldObject(pos=[0, 0, 0], rot=np.eye(3), mass=-1.0, com=[0, 0, 0],
-                   ref_point=[0, 0, 0], faces=())
+        HeldObject(
+            pos=[0, 0, 0], rot=np.eye(3), mass=-1.0, com=[0, 0, 0], ref_point=[0, 0, 0], faces=()
+        )
     with pytest.raises(ValueError, match="arm_faces"):
         scene.replace(arm_faces=(0, 7))
     with pytest.raises(ValueError, match="grip_pos"):
-        scene.grasp_problems(jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos[:, :1],
-                                                grip_rot=c.grip_rot), scene.default_operation())
+        scene.grasp_problems(
+            jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos[:, :1], grip_rot=c.grip_rot),
+            scene.default_operation(),
+        )
     with pytest.raises(ValueError, match=r"q\[1\]"):
-        scene.grasp_problems(jaxstab.Candidates(q=(c.q[0], c.q[1][:, :3]), grip_pos=c.grip_pos,
-                                                grip_rot=c.grip_rot), scene.default_operation())
+        scene.grasp_problems(
+            jaxstab.Candidates(q=(c.q[0], c.q[1][:, :3]), grip_pos=c.grip_pos, grip_rot=c.grip_rot),
+            scene.default_operation(),
+        )
     with pytest.raises(ValueError, match="operation"):
         scene.grasp_problems(c, "drill")
     with pytest.raises(ValueError, match="n"):
@@ -207,13 +232,14 @@ def test_bad_inputs_raise(board):
 
 # ------------------------------------------------------------------------------ input checks
 
+
 def test_roll_range_in_degrees_is_refused():
     face = dict(centre=[0, 0, 0], normal=[0, 0, 1], u=[1, 0, 0], half_size=[0.1, 0.1])
     with pytest.raises(ValueError, match=r"roll_range: .*radians.*got \(-45\.0, 45\.0\)") as e:
         Face(**face, roll_range=(-45, 45))
-    assert "-0.7854" in str(e.value)   # the radians the user probably meant
+    assert "-0.7854" in str(e.value)  # the radians the user probably meant
     with pytest.raises(ValueError, match="roll_range"):
-        Face(**face, roll_range=(0.0, 7.0))           # more than a full turn
+        Face(**face, roll_range=(0.0, 7.0))  # more than a full turn
     # A full turn either way, and ranges off zero within a turn, are radians and accepted.
     assert Face(**face, roll_range=(-math.pi, math.pi)).roll_range == (-math.pi, math.pi)
     assert Face(**face, roll_range=(3.0, 6.0)).roll_range == (3.0, 6.0)
@@ -225,8 +251,11 @@ def test_nan_candidates_are_named_by_screen(board):
     q0[3, 2] = np.nan
     q0[5, 0] = np.inf
     bad = jaxstab.Candidates(q=(q0, c.q[1]), grip_pos=c.grip_pos, grip_rot=c.grip_rot)
-    with pytest.raises(ValueError, match=r"candidates\.q\[0\]: .*2 of 64 candidates "
-                                         r"\(indices 3, 5\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"candidates\.q\[0\]: .*2 of 64 candidates "
+        r"\(indices 3, 5\)",
+    ):
         jaxstab.screen(scene, bad, progress=False)
     gp = np.array(c.grip_pos)
     gp[7, 1, 0] = np.nan
@@ -290,6 +319,7 @@ def test_torque_limit_checks(board):
 
 # ------------------------------------------------------------------------------ scene check
 
+
 def _ry(deg):
     a = math.radians(deg)
     return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
@@ -308,7 +338,7 @@ def test_check_default_scene_is_clean(board):
         assert a["approach_angle_deg"] < 1.0 and a["torque_source"] == "model file"
     assert rep.candidates.n == 8 and rep.margins.shape == (8,)
     best = rep.best_candidate()
-    assert best.n == 1 and float(np.max(rep.margins)) >= 0   # the default scene has stable grips
+    assert best.n == 1 and float(np.max(rep.margins)) >= 0  # the default scene has stable grips
 
 
 def test_check_finds_a_rotated_tool_frame(board):
@@ -316,18 +346,20 @@ def test_check_finds_a_rotated_tool_frame(board):
     approach, as the Kinova j2s6s200_end_effector frame): a warning for that arm only, with
     the tool offset that turns it back (here: none)."""
     scene, _ = board
-    right = jaxstab.Robot.from_mujoco(scene.arms[1].model, "right_tool",
-                                      tool_offset=(np.zeros(3), _ry(90.0)))
+    right = jaxstab.Robot.from_mujoco(
+        scene.arms[1].model, "right_tool", tool_offset=(np.zeros(3), _ry(90.0))
+    )
     rep = scene.replace(arms=(scene.arms[0], right)).check(n=8)
     assert len(rep.warnings) == 1, rep.warnings
     w = rep.warnings[0]
     assert w.startswith("arms[1]: the tool frame 'right_tool' approaches along its -x axis")
-    assert "rpy_deg = [0, 0, 0]" in w   # composed with the offset: the frame without it
+    assert "rpy_deg = [0, 0, 0]" in w  # composed with the offset: the frame without it
     assert rep.arms[1]["approach"][1] == "-x" and rep.arms[1]["approach_angle_deg"] > 80
     assert rep.arms[0]["approach"][1] == "+z"
     # a frame turned the other way gets the matching fix
-    left = jaxstab.Robot.from_mujoco(scene.arms[0].model, "left_tool",
-                                     tool_offset=(np.zeros(3), _ry(-90.0)))
+    left = jaxstab.Robot.from_mujoco(
+        scene.arms[0].model, "left_tool", tool_offset=(np.zeros(3), _ry(-90.0))
+    )
     w = scene.replace(arms=(left, scene.arms[1])).check(n=8).warnings
     assert len(w) == 1 and "its +x axis" in w[0] and "arms[0]" in w[0]
 
@@ -337,8 +369,10 @@ def test_check_reach_gravity_and_torque_sources(board):
     arm = scene.arms[0]
     lo, hi = arm.torque_limits
     given = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(0.5 * lo, 0.5 * hi))
-    far = scene.replace(arms=(given.with_base(np.array([0.0, -3.0, 0.0]), np.eye(3)),
-                              scene.arms[1]), gravity_vector=(0.0, 0.0, -9.0))
+    far = scene.replace(
+        arms=(given.with_base(np.array([0.0, -3.0, 0.0]), np.eye(3)), scene.arms[1]),
+        gravity_vector=(0.0, 0.0, -9.0),
+    )
     rep = far.check(n=4, torque_sources=(None, "scene file (robot[1].torque_max)"))
     text = " ".join(rep.warnings)
     assert "arms[0] reaches none of the 4 sampled grips on face 'left_end'" in text
@@ -356,11 +390,12 @@ def test_check_reach_gravity_and_torque_sources(board):
 
 # ------------------------------------------------------------------------------ scene as a value
 
+
 def _highs_min_margin(scene, cands, op):
     """Reference: HiGHS margins (float64) of every primitive and the apex, smallest per
     candidate: what ``grasp_margin`` and ``screen`` answer, from an independent solver."""
-    prim = highs_margin(scene.grasp_problems(cands, op)).margin          # (n, P)
-    apex = highs_margin(scene.apex_problems(cands)).margin               # (n,)
+    prim = highs_margin(scene.grasp_problems(cands, op)).margin  # (n, P)
+    apex = highs_margin(scene.apex_problems(cands)).margin  # (n,)
     return np.minimum(np.min(prim, axis=1), apex)
 
 
@@ -373,9 +408,9 @@ def test_scene_is_immutable(board):
     with pytest.raises(AttributeError, match="immutable"):
         del scene.obj
     with pytest.raises(AttributeError):
-        scene.obj.mass = 3.0                      # the parts are frozen too
+        scene.obj.mass = 3.0  # the parts are frozen too
     with pytest.raises(ValueError, match="read-only"):
-        scene.obj.pos[0] = 1.0                    # and so are their arrays
+        scene.obj.pos[0] = 1.0  # and so are their arrays
     with pytest.raises(ValueError, match="read-only"):
         scene.gravity_vector[2] = 0.0
     with pytest.raises(TypeError):
@@ -397,7 +432,7 @@ def test_changed_scene_never_reuses_a_compiled_program(board):
     sub = c[:6]
     op = scene.default_operation()
     params = jaxstab.GraspParams.from_candidates(scene, sub)
-    on = np.asarray(jaxstab.grasp_margin(scene, params, op), np.float64)   # compiled: gravity on
+    on = np.asarray(jaxstab.grasp_margin(scene, params, op), np.float64)  # compiled: gravity on
     on_screen = jaxstab.screen(scene, sub, op, progress=False).margin
     off_scene = scene.replace(gravity=False)
     off = np.asarray(jaxstab.grasp_margin(off_scene, params, op), np.float64)
@@ -411,23 +446,27 @@ def test_changed_scene_never_reuses_a_compiled_program(board):
     np.testing.assert_allclose(on_screen, want_on, atol=tol)
     np.testing.assert_allclose(off, want_off, atol=tol)
     np.testing.assert_allclose(off_screen, want_off, atol=tol)
-    assert np.min(np.abs(want_off - want_on)) > 10 * tol   # gravity matters for every one
+    assert np.min(np.abs(want_off - want_on)) > 10 * tol  # gravity matters for every one
 
 
 def test_equal_scenes_are_equal_values(board):
     scene, c = board
-    a, b = dual_arm_board(), dual_arm_board()      # robots loaded twice, parts built twice
+    a, b = dual_arm_board(), dual_arm_board()  # robots loaded twice, parts built twice
     assert a is not b and a.arms[0] is not b.arms[0]
     assert a == b and hash(a) == hash(b)
     assert a == scene and a.replace() == a and pickle.loads(pickle.dumps(a)) == a
     assert a.obj == b.obj and a.grips[0] == b.grips[0] and a.arms[0] == b.arms[0]
-    assert a.arms[0] != a.arms[1]                  # same model, other tool
-    changed = [a.replace(gravity=False), a.replace(gravity_vector=[0.0, 0.0, -9.8]),
-               a.replace(arm_faces=(1, 0)), a.replace(ik_options={"iterations": 7}),
-               a.replace(grips=Grip(force_max=[35.0, 70.0, 35.0], torque_max=[1.5, 1.0, 1.4])),
-               a.replace(base_poses=(([0.0, 0.0, 1e-3], np.eye(3)), None)),
-               a.replace(operation=a.default_operation(4)),
-               dual_arm_board(mass=2.5 + 1e-9)]
+    assert a.arms[0] != a.arms[1]  # same model, other tool
+    changed = [
+        a.replace(gravity=False),
+        a.replace(gravity_vector=[0.0, 0.0, -9.8]),
+        a.replace(arm_faces=(1, 0)),
+        a.replace(ik_options={"iterations": 7}),
+        a.replace(grips=Grip(force_max=[35.0, 70.0, 35.0], torque_max=[1.5, 1.0, 1.4])),
+        a.replace(base_poses=(([0.0, 0.0, 1e-3], np.eye(3)), None)),
+        a.replace(operation=a.default_operation(4)),
+        dual_arm_board(mass=2.5 + 1e-9),
+    ]
     for s in changed:
         assert s != a and hash(s) != hash(a)
     # equal scenes share their compiled programs: the second scene compiles nothing

@@ -48,14 +48,28 @@ def scipy_ref(board):
     op = scene.default_operation()
 
     def margins(p):
-        flat = jaxstab.GraspProblem(**{f: None if getattr(p, f) is None else
-                                       np.asarray(getattr(p, f)).reshape(
-                                           (-1,) + np.shape(getattr(p, f))[len(p.batch_shape):])
-                                       for f in ("grasp_matrix", "jacobian_t", "torque_lo",
-                                                 "torque_hi", "wrench_lo", "wrench_hi",
-                                                 "external_wrench", "torque_offset")})
+        flat = jaxstab.GraspProblem(
+            **{
+                f: None
+                if getattr(p, f) is None
+                else np.asarray(getattr(p, f)).reshape(
+                    (-1,) + np.shape(getattr(p, f))[len(p.batch_shape) :]
+                )
+                for f in (
+                    "grasp_matrix",
+                    "jacobian_t",
+                    "torque_lo",
+                    "torque_hi",
+                    "wrench_lo",
+                    "wrench_hi",
+                    "external_wrench",
+                    "torque_offset",
+                )
+            }
+        )
         n = int(np.prod(p.batch_shape))
         return np.array([_scipy_margin(flat, i) for i in range(n)]).reshape(p.batch_shape)
+
     return margins(scene.grasp_problems(c, op)), margins(scene.apex_problems(c))
 
 
@@ -121,20 +135,31 @@ def test_threads_keep_the_screen_bit_for_bit(board):
     # threads: the same margins and statuses, bit for bit, with and without early stopping.
     scene, c = board
     for early in (False, True):
-        one, two = (jaxstab.screen(scene, c, progress=False, early_stop=early,
-                                   options=jaxstab.SolverOptions(chunk_size=16, threads=t))
-                    for t in (1, 2))
+        one, two = (
+            jaxstab.screen(
+                scene,
+                c,
+                progress=False,
+                early_stop=early,
+                options=jaxstab.SolverOptions(chunk_size=16, threads=t),
+            )
+            for t in (1, 2)
+        )
         np.testing.assert_array_equal(two.per_primitive, one.per_primitive)
         np.testing.assert_array_equal(two.apex_margin, one.apex_margin)
         np.testing.assert_array_equal(two.status, one.status)
     # One external wrench per candidate (the exact mode's refinement steps): same, bit for bit.
     from jaxstab.screening import _margins_threaded
+
     arrays = scene.candidate_arrays(c)
     wext = scene.external_wrenches(scene.default_operation())
     per_cand = wext[np.arange(c.n) % wext.shape[0]]
-    one, two = (_margins_threaded(arrays, per_cand, scene.limits(),
-                                  jaxstab.SolverOptions(chunk_size=16, threads=t), True)
-                for t in (1, 2))
+    one, two = (
+        _margins_threaded(
+            arrays, per_cand, scene.limits(), jaxstab.SolverOptions(chunk_size=16, threads=t), True
+        )
+        for t in (1, 2)
+    )
     np.testing.assert_array_equal(np.asarray(two[0]), np.asarray(one[0]))
     np.testing.assert_array_equal(np.asarray(two[1]), np.asarray(one[1]))
 
@@ -149,8 +174,7 @@ def test_every_lp_of_the_screen_is_physically_right(board):
     forces = np.concatenate([op.forces(), np.zeros((1, 3))])
     w = np.concatenate([np.asarray(sol.wrenches), np.asarray(apex.wrenches)[:, None]], axis=1)
     tq = np.concatenate([np.asarray(sol.torques), np.asarray(apex.torques)[:, None]], axis=1)
-    check_physics(scene, c, forces, op.point, w, tq, range(c.n), tol_force=2e-4,
-                  tol_torque=2e-4)
+    check_physics(scene, c, forces, op.point, w, tq, range(c.n), tol_force=2e-4, tol_torque=2e-4)
     # ... and the solutions respect their limits, shrunk by the margin they claim.
     tlo, thi = scene.torque_limits()
     s = np.minimum(np.asarray(sol.margin), 1.0)[..., None]
@@ -185,15 +209,18 @@ def test_exact_mode_brackets_the_truth(board):
     scene, c = board
     sub = c[:16]
     op = scene.default_operation()
-    ex = jaxstab.screen(scene, sub, op, robust="exact", progress=False, exact_samples=24,
-                        exact_steps=3)
+    ex = jaxstab.screen(
+        scene, sub, op, robust="exact", progress=False, exact_samples=24, exact_steps=3
+    )
     # Polyhedral <= exact worst case (the primitives' hull contains the admissible set).
     assert np.all(ex.margin >= ex.polyhedral_margin - 2e-3)
     assert np.all(op.admissible(ex.worst_force, tol=1e-6))
     # The exact worst case is at most the margin of any admissible force: check a few.
     caps = op.cap_forces(16, seed=5)
-    wrench = scene.external_wrenches(ForcefulOperation(op.point, [0, 0, 0]))[0] + \
-        caps @ scene.force_to_wrench_matrix(op).T
+    wrench = (
+        scene.external_wrenches(ForcefulOperation(op.point, [0, 0, 0]))[0]
+        + caps @ scene.force_to_wrench_matrix(op).T
+    )
     arrays = scene.candidate_arrays(sub)
     h = highs_margin(scene.problems_from_arrays(arrays, wrench)).margin
     assert np.all(ex.margin <= h.min(1) + EXACT_SEARCH_SLACK)
@@ -208,5 +235,8 @@ def test_bad_inputs_raise(board):
     with pytest.raises(ValueError, match="operation"):
         jaxstab.screen(scene, c, operation=3.0, progress=False)
     with pytest.raises(ValueError, match="grip_rot"):
-        jaxstab.screen(scene, jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos,
-                                                 grip_rot=c.grip_rot[:, :, :2]), progress=False)
+        jaxstab.screen(
+            scene,
+            jaxstab.Candidates(q=c.q, grip_pos=c.grip_pos, grip_rot=c.grip_rot[:, :, :2]),
+            progress=False,
+        )

@@ -66,16 +66,21 @@ SLACK_TOL = {np.float64: 1e-9, np.float32: 1e-4}
 FD_STEP = 1e-6
 GRAD_TOL = 1e-5
 FWD_REV_TOL = 1e-10
-NEAR_BOUNDARY = 1e-4     # |HiGHS margin| of the instances built to sit on the boundary
+NEAR_BOUNDARY = 1e-4  # |HiGHS margin| of the instances built to sit on the boundary
 
-BATCH = 64               # one batch shape for every random test: compiled once per config
-EXAMPLES = 9             # per (config, dtype), plus 2 explicit: 11 x 3 x 64 = 2112 per dtype
-CONFIGS = [(1, (6,)), (2, (7, 7)), (3, (6, 7, 6))]   # 6- and 7-joint arms, 1 to 3 grips
+BATCH = 64  # one batch shape for every random test: compiled once per config
+EXAMPLES = 9  # per (config, dtype), plus 2 explicit: 11 x 3 x 64 = 2112 per dtype
+CONFIGS = [(1, (6,)), (2, (7, 7)), (3, (6, 7, 6))]  # 6- and 7-joint arms, 1 to 3 grips
 DTYPES = [np.float32, np.float64]
 FIELDS = [f.name for f in dataclasses.fields(GraspProblem)]
 
-HYPOTHESIS = settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
-                      suppress_health_check=[HealthCheck.too_slow])
+HYPOTHESIS = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -88,8 +93,7 @@ def _x64(dtype):
 
 
 def _map(p: GraspProblem, fn) -> GraspProblem:
-    return GraspProblem(**{n: None if getattr(p, n) is None else fn(getattr(p, n))
-                           for n in FIELDS})
+    return GraspProblem(**{n: None if getattr(p, n) is None else fn(getattr(p, n)) for n in FIELDS})
 
 
 def _np(p: GraspProblem, dtype=np.float64) -> GraspProblem:
@@ -101,27 +105,38 @@ def _take(p: GraspProblem, idx) -> GraspProblem:
 
 
 def _concat(ps) -> GraspProblem:
-    if any(p.torque_offset is None for p in ps) and \
-            not all(p.torque_offset is None for p in ps):
-        ps = [p if p.torque_offset is not None else
-              dataclasses.replace(p, torque_offset=np.zeros_like(p.torque_lo)) for p in ps]
-    return GraspProblem(**{n: None if getattr(ps[0], n) is None else
-                           np.concatenate([getattr(p, n) for p in ps]) for n in FIELDS})
+    if any(p.torque_offset is None for p in ps) and not all(p.torque_offset is None for p in ps):
+        ps = [
+            p
+            if p.torque_offset is not None
+            else dataclasses.replace(p, torque_offset=np.zeros_like(p.torque_lo))
+            for p in ps
+        ]
+    return GraspProblem(
+        **{
+            n: None if getattr(ps[0], n) is None else np.concatenate([getattr(p, n) for p in ps])
+            for n in FIELDS
+        }
+    )
 
 
-def _draw(seed, k, dofs, *, offset=True, dtype=np.float64, load=1.0, symmetric=None,
-          batch=BATCH):
+def _draw(seed, k, dofs, *, offset=True, dtype=np.float64, load=1.0, symmetric=None, batch=BATCH):
     """``batch`` instances: half with symmetric limits, half asymmetric (or all ``symmetric``)."""
     rng = np.random.default_rng(seed)
     if symmetric is None:
-        parts = [random_grasp_problems(rng, batch // 2, k, dofs, symmetric_limits=True,
-                                       torque_offset=offset),
-                 random_grasp_problems(rng, batch - batch // 2, k, dofs, symmetric_limits=False,
-                                       torque_offset=offset)]
+        parts = [
+            random_grasp_problems(
+                rng, batch // 2, k, dofs, symmetric_limits=True, torque_offset=offset
+            ),
+            random_grasp_problems(
+                rng, batch - batch // 2, k, dofs, symmetric_limits=False, torque_offset=offset
+            ),
+        ]
         p = _concat(parts)
     else:
-        p = random_grasp_problems(rng, batch, k, dofs, symmetric_limits=symmetric,
-                                  torque_offset=offset)
+        p = random_grasp_problems(
+            rng, batch, k, dofs, symmetric_limits=symmetric, torque_offset=offset
+        )
     p = dataclasses.replace(p, external_wrench=p.external_wrench * load)
     return _np(p, dtype)
 
@@ -151,8 +166,9 @@ def _balance_residual(p: GraspProblem, w):
     P = _np(p)
     w = np.asarray(w, np.float64)
     Gw = np.einsum("...im,...m->...i", P.grasp_matrix, w)
-    scale = np.abs(P.external_wrench) + np.einsum("...im,...m->...i", np.abs(P.grasp_matrix),
-                                                  np.abs(w))
+    scale = np.abs(P.external_wrench) + np.einsum(
+        "...im,...m->...i", np.abs(P.grasp_matrix), np.abs(w)
+    )
     return np.max(np.abs(Gw + P.external_wrench), -1) / np.max(scale, -1)
 
 
@@ -167,7 +183,8 @@ def _check_solution(p: GraspProblem, sol, dtype):
     attained = _slack_margin(p, w)
     err = np.abs(attained - margin)
     assert err.max() <= SLACK_TOL[dtype], (
-        f"wrenches attain {attained[np.argmax(err)]} but margin is {margin[np.argmax(err)]}")
+        f"wrenches attain {attained[np.argmax(err)]} but margin is {margin[np.argmax(err)]}"
+    )
     _, _, _, tau = _rows(p, w)
     tq = np.asarray(sol.torques, np.float64)
     scale = 1.0 + np.abs(tau).max(-1, keepdims=True)
@@ -184,8 +201,9 @@ def _scale_to_boundary(p: GraspProblem, targets, steps=30):
     the margin is concave in ``t``, so ``m(t) - target`` has one sign change on ``[0, t_hi]``).
     Returns the scaled problem and a mask of the instances where the bisection bracketed."""
     w0 = np.asarray(p.external_wrench, np.float64)
-    f = lambda t: highs_margin(dataclasses.replace(p, external_wrench=w0 * t[:, None]),
-                               duals=False).margin
+    f = lambda t: (
+        highs_margin(dataclasses.replace(p, external_wrench=w0 * t[:, None]), duals=False).margin
+    )
     n = w0.shape[0]
     lo, hi = np.zeros(n), np.full(n, 4.0)
     ok = (f(lo) > targets) & (f(hi) < targets)
@@ -243,16 +261,20 @@ def test_matches_highs(k, dofs, dtype, seed, offset, load):
     err = np.abs(margin - h)
     if dtype == np.float64:
         assert np.all(err <= F64_TOL * (1 + np.abs(h))), (
-            f"instance {np.argmax(err)}: got {margin[np.argmax(err)]!r}, HiGHS {h[np.argmax(err)]!r}")
+            f"instance {np.argmax(err)}: got {margin[np.argmax(err)]!r}, HiGHS {h[np.argmax(err)]!r}"
+        )
     else:
         assert np.median(err) <= F32_MEDIAN_TOL
         above = margin - h
         assert np.all(above <= F32_ABOVE_TOL * (1 + np.abs(h))), (
             f"instance {np.argmax(above)}: got {margin[np.argmax(above)]!r} above "
-            f"HiGHS {h[np.argmax(above)]!r}")
+            f"HiGHS {h[np.argmax(above)]!r}"
+        )
         bad = _verdict_mismatch(margin, h, F32_BAND)
-        assert not bad.any(), (f"verdicts differ outside the band at {np.flatnonzero(bad)}: got "
-                               f"{margin[bad]}, HiGHS {h[bad]}")
+        assert not bad.any(), (
+            f"verdicts differ outside the band at {np.flatnonzero(bad)}: got "
+            f"{margin[bad]}, HiGHS {h[bad]}"
+        )
         # every CONVERGED answer, one by one, within what the status promises
         conv = status == Status.CONVERGED
         rel = np.where(conv, err / (1 + np.abs(h)), 0.0)
@@ -267,8 +289,12 @@ def test_matches_highs(k, dofs, dtype, seed, offset, load):
     # (the certifier calls highs_margin, the reference h above; CERT_TOL in the block of
     # test_certify_re_solves_exactly_what_certify_indices_names)
     certified = np.flatnonzero(st_c == Status.CERTIFIED)
-    np.testing.assert_allclose(np.asarray(cert.margin, np.float64)[certified],
-                               _scipy_margins(p, certified), rtol=0, atol=CERT_TOL[dtype])
+    np.testing.assert_allclose(
+        np.asarray(cert.margin, np.float64)[certified],
+        _scipy_margins(p, certified),
+        rtol=0,
+        atol=CERT_TOL[dtype],
+    )
 
 
 # In float32 the interior point's normal equations lose precision near the optimum, and a
@@ -280,9 +306,16 @@ def test_matches_highs(k, dofs, dtype, seed, offset, load):
 F32_MIN_CONVERGED = {1: 0.98, 2: 0.97, 3: 0.95}
 
 
-@pytest.mark.parametrize("k,dofs,dtype", [
-    pytest.param(k, dofs, dt, id=f"{_config_id((k, dofs))}-{'f32' if dt == np.float32 else 'f64'}")
-    for k, dofs in CONFIGS for dt in DTYPES])
+@pytest.mark.parametrize(
+    "k,dofs,dtype",
+    [
+        pytest.param(
+            k, dofs, dt, id=f"{_config_id((k, dofs))}-{'f32' if dt == np.float32 else 'f64'}"
+        )
+        for k, dofs in CONFIGS
+        for dt in DTYPES
+    ],
+)
 def test_status_converged(k, dofs, dtype):
     """Float64: every instance CONVERGED. Float32: at least F32_MIN_CONVERGED of them, and
     every other one MAX_ITERATIONS or NUMERICAL_ERROR (a step overflowed; both documented as
@@ -299,9 +332,22 @@ def test_status_converged(k, dofs, dtype):
         m = np.asarray(sol.margin, np.float64)
         for i in np.flatnonzero(status != Status.CONVERGED):
             lower_bound = (Status.MAX_ITERATIONS, Status.NUMERICAL_ERROR)
-            if dtype == np.float64 or status[i] not in lower_bound or m[i] > h[i] + 1e-5 * (1 + abs(h[i])):
-                bad.append((seed, offset, int(i), Status(int(status[i])).name,
-                            int(np.asarray(sol.iterations)[i]), m[i], h[i]))
+            if (
+                dtype == np.float64
+                or status[i] not in lower_bound
+                or m[i] > h[i] + 1e-5 * (1 + abs(h[i]))
+            ):
+                bad.append(
+                    (
+                        seed,
+                        offset,
+                        int(i),
+                        Status(int(status[i])).name,
+                        int(np.asarray(sol.iterations)[i]),
+                        m[i],
+                        h[i],
+                    )
+                )
     assert not bad, f"(seed, offset, instance, status, iterations, margin, HiGHS): {bad}"
     if dtype == np.float32:
         assert n_conv / total >= F32_MIN_CONVERGED[k], f"{n_conv}/{total} converged"
@@ -323,14 +369,15 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
     h = highs_margin(q).margin
     near = ok & (np.abs(h) <= NEAR_BOUNDARY)
     assert near.sum() >= BATCH // 2, near.sum()
-    assert 0 < (h[near] >= 0).sum() < near.sum()            # both sides of the boundary
+    assert 0 < (h[near] >= 0).sum() < near.sum()  # both sides of the boundary
     with _x64(dtype):
         sol = solve_margin(q, certify=True)
     stable = np.asarray(sol.stable)
     wrong = stable != (h >= 0)
     assert not wrong.any(), (
         f"certified verdicts differ at {np.flatnonzero(wrong)}: HiGHS {h[wrong]}, got margin "
-        f"{np.asarray(sol.margin)[wrong]}, status {np.asarray(sol.status)[wrong]}")
+        f"{np.asarray(sol.margin)[wrong]}, status {np.asarray(sol.status)[wrong]}"
+    )
     assert np.all(np.asarray(sol.status)[near] == Status.CERTIFIED)
 
 
@@ -348,15 +395,33 @@ CERT_TOL = {np.float64: 1e-8, np.float32: 1e-6}
 def test_certify_indices_semantics():
     """The rule itself, on hand-made answers (tolerance 1e-3), including its edges: the
     tolerance is a strict bound, and an unconverged margin at or above it stays."""
-    C, M, R, I, N = (Status.CONVERGED, Status.MAX_ITERATIONS, Status.RANK_DEFICIENT,
-                     Status.INFEASIBLE, Status.NUMERICAL_ERROR)
+    C, M, R, I, N = (
+        Status.CONVERGED,
+        Status.MAX_ITERATIONS,
+        Status.RANK_DEFICIENT,
+        Status.INFEASIBLE,
+        Status.NUMERICAL_ERROR,
+    )
     floor = np.finfo(np.float32).min
     cases = [  # (margin, status, re-solved)
-        (0.5, C, False), (5e-4, C, True), (-5e-4, C, True), (-0.5, C, False),
-        (1e-3, C, False), (-1e-3, C, False), (0.0, C, True),
-        (0.5, M, False), (1e-3, M, False), (5e-4, M, True), (-5e-4, M, True), (-0.5, M, True),
-        (0.2, R, False), (0.0, R, True), (-0.3, R, True),
-        (-2e-3, N, True), (2e-3, N, False), (floor, I, True),
+        (0.5, C, False),
+        (5e-4, C, True),
+        (-5e-4, C, True),
+        (-0.5, C, False),
+        (1e-3, C, False),
+        (-1e-3, C, False),
+        (0.0, C, True),
+        (0.5, M, False),
+        (1e-3, M, False),
+        (5e-4, M, True),
+        (-5e-4, M, True),
+        (-0.5, M, True),
+        (0.2, R, False),
+        (0.0, R, True),
+        (-0.3, R, True),
+        (-2e-3, N, True),
+        (2e-3, N, False),
+        (floor, I, True),
     ]
     margin = np.array([c[0] for c in cases], np.float32)
     status = np.array([int(c[1]) for c in cases], np.int32)
@@ -366,8 +431,9 @@ def test_certify_indices_semantics():
     # and below zero
     got = certify_indices(margin[:12].reshape(3, 4), status[:12].reshape(3, 4), 1e-3)
     np.testing.assert_array_equal(got, want[want < 12])
-    np.testing.assert_array_equal(certify_indices(margin, status, 0.0),
-                                  np.flatnonzero((status != C) & (margin < 0)))
+    np.testing.assert_array_equal(
+        certify_indices(margin, status, 0.0), np.flatnonzero((status != C) & (margin < 0))
+    )
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=["f32", "f64"])
@@ -380,7 +446,7 @@ def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, 
     (MAX_ITERATIONS), so unconverged problems above and below the tolerance are both there."""
     import jaxstab.solvers.certify as solver
 
-    tol = 0.1   # wide, so that a good part of a random batch is borderline
+    tol = 0.1  # wide, so that a good part of a random batch is borderline
     p = _draw(7100 + max_steps, 2, (7, 7), offset=True, dtype=dtype)
     opts = SolverOptions(certify_tolerance=tol, max_steps=max_steps)
     sent = []
@@ -389,6 +455,7 @@ def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, 
     def spy(sub):
         sent.append([np.array(a) for a in sub])
         return real(sub)
+
     monkeypatch.setattr(solver, "highs_answers", spy)
     with _x64(dtype):
         plain = solve_margin(p, options=opts)
@@ -404,18 +471,28 @@ def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, 
     assert 0 < idx.size < BATCH
     # exactly those problems, in that order, went to HiGHS (as float64 data)
     assert len(sent) == 1
-    names = ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi", "wrench_lo", "wrench_hi",
-             "external_wrench", "torque_offset")
+    names = (
+        "grasp_matrix",
+        "jacobian_t",
+        "torque_lo",
+        "torque_hi",
+        "wrench_lo",
+        "wrench_hi",
+        "external_wrench",
+        "torque_offset",
+    )
     for a, name in zip(sent[0], names):
         assert a.dtype == np.float64
-        np.testing.assert_array_equal(a, np.asarray(getattr(p, name), np.float64)[idx],
-                                      err_msg=name)
+        np.testing.assert_array_equal(
+            a, np.asarray(getattr(p, name), np.float64)[idx], err_msg=name
+        )
     st = np.asarray(cert.status)
     np.testing.assert_array_equal(np.flatnonzero(st == Status.CERTIFIED), idx)
     rest = np.setdiff1d(np.arange(BATCH), idx)
     for f in ("margin", "status", "wrenches", "torques"):
-        np.testing.assert_array_equal(np.asarray(getattr(cert, f))[rest],
-                                      np.asarray(getattr(plain, f))[rest], err_msg=f)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(cert, f))[rest], np.asarray(getattr(plain, f))[rest], err_msg=f
+        )
     # the certified answers: scipy's margin; wrenches that balance and attain it
     m = np.asarray(cert.margin, np.float64)[idx]
     np.testing.assert_allclose(m, _scipy_margins(p, idx), rtol=0, atol=CERT_TOL[dtype])
@@ -424,8 +501,12 @@ def test_certify_re_solves_exactly_what_certify_indices_names(dtype, max_steps, 
     assert _balance_residual(sub, w).max() <= EQ_TOL[dtype]
     np.testing.assert_allclose(_slack_margin(sub, w), m, rtol=0, atol=SLACK_TOL[dtype])
     _, _, _, tau = _rows(sub, w)
-    np.testing.assert_allclose(np.asarray(cert.torques, np.float64)[idx], tau,
-                               rtol=0, atol=10 * SLACK_TOL[dtype] * (1 + np.abs(tau).max()))
+    np.testing.assert_allclose(
+        np.asarray(cert.torques, np.float64)[idx],
+        tau,
+        rtol=0,
+        atol=10 * SLACK_TOL[dtype] * (1 + np.abs(tau).max()),
+    )
     np.testing.assert_array_equal(np.asarray(cert.stable), np.asarray(cert.margin) >= 0)
 
 
@@ -448,8 +529,9 @@ def test_certify_regression_float32_boundary():
     assert 0 <= h[i] <= NEAR_BOUNDARY
     with _x64(np.float32):
         sol = solve_margin(q, certify=True)
-    assert bool(sol.stable[i]), (f"HiGHS {h[i]}, certified margin {float(sol.margin[i])}, "
-                                 f"status {int(sol.status[i])}")
+    assert bool(sol.stable[i]), (
+        f"HiGHS {h[i]}, certified margin {float(sol.margin[i])}, status {int(sol.status[i])}"
+    )
     assert np.array_equal(np.asarray(sol.stable), h >= 0)
 
 
@@ -457,8 +539,12 @@ def test_float32_converged_is_accurate():
     """Status CONVERGED promises a margin within the tolerance of the exact one. Instance 23 of
     this batch once came out (597aeba) as -1.813586 after 6 iterations, CONVERGED, where HiGHS
     says -1.793770."""
-    p = _take(random_grasp_problems(2, 1024, 2, (7, 7), symmetric_limits=True,
-                                    torque_offset=True, dtype=np.float32), slice(0, BATCH))
+    p = _take(
+        random_grasp_problems(
+            2, 1024, 2, (7, 7), symmetric_limits=True, torque_offset=True, dtype=np.float32
+        ),
+        slice(0, BATCH),
+    )
     h = highs_margin(p).margin
     with _x64(np.float32):
         sol = solve_margin(p)
@@ -480,8 +566,9 @@ def _direction(p: GraspProblem, rng):
 
 
 def _shift(p, d, h):
-    return GraspProblem(**{n: None if getattr(p, n) is None else
-                           getattr(p, n) + h * getattr(d, n) for n in FIELDS})
+    return GraspProblem(
+        **{n: None if getattr(p, n) is None else getattr(p, n) + h * getattr(d, n) for n in FIELDS}
+    )
 
 
 def _inner(g: GraspProblem, d: GraspProblem):
@@ -507,12 +594,17 @@ def _nondegenerate(p: GraspProblem, ref):
     v, lo, hi, _ = _rows(p, ref.wrenches)
     r = (hi - lo) / 2
     g = np.concatenate([(hi - v) / r, (v - lo) / r], -1) - ref.margin[:, None]
-    dual = np.concatenate([ref.torque_hi_dual, ref.wrench_hi_dual,
-                           ref.torque_lo_dual, ref.wrench_lo_dual], -1)
+    dual = np.concatenate(
+        [ref.torque_hi_dual, ref.wrench_hi_dual, ref.torque_lo_dual, ref.wrench_lo_dual], -1
+    )
     active = np.abs(g) <= 1e-9
     m = ref.wrenches.shape[-1]
-    return ((active.sum(-1) == m - 5) & np.all(~active | (dual > 1e-9), -1)
-            & np.all(active | (g > 1e-6), -1) & (ref.margin < 1 - 1e-9))
+    return (
+        (active.sum(-1) == m - 5)
+        & np.all(~active | (dual > 1e-9), -1)
+        & np.all(active | (g > 1e-6), -1)
+        & (ref.margin < 1 - 1e-9)
+    )
 
 
 @pytest.mark.parametrize("seed", [7, 8])
@@ -533,12 +625,14 @@ def test_gradient_matches_finite_differences(seed):
         grad = _GRAD_SUM(p)
         # The solver's own central difference (its margins carry ~1e-10 error, so a larger step).
         h2 = 1e-4
-        fd_own = (np.asarray(_margin(_shift(p, d, h2))) - np.asarray(_margin(_shift(p, d, -h2)))
-                  ) / (2 * h2)
+        fd_own = (
+            np.asarray(_margin(_shift(p, d, h2))) - np.asarray(_margin(_shift(p, d, -h2)))
+        ) / (2 * h2)
     jvp = np.asarray(jvp)
     err = np.abs(jvp - fd1)
     assert np.all(err[smooth] <= GRAD_TOL * (1 + np.abs(fd1[smooth]))), (
-        f"jvp {jvp[smooth][np.argmax(err[smooth])]} vs fd {fd1[smooth][np.argmax(err[smooth])]}")
+        f"jvp {jvp[smooth][np.argmax(err[smooth])]} vs fd {fd1[smooth][np.argmax(err[smooth])]}"
+    )
     # The margin is piecewise linear in t over [-h2, h2] only where no kink is that close.
     fd_h = (hm(h2) - hm(-h2)) / (2 * h2)
     smooth2 = smooth & (np.abs(fd_h - fd1) <= 1e-5 * (1 + np.abs(fd1)))
@@ -552,8 +646,7 @@ def test_gradient_matches_finite_differences(seed):
         assert np.all(np.isfinite(np.asarray(g))), n
     rev = _inner(grad, d)
     np.testing.assert_allclose(rev, jvp, rtol=FWD_REV_TOL, atol=FWD_REV_TOL)
-    np.testing.assert_allclose(np.asarray(margin), highs_margin(p).margin, rtol=0,
-                               atol=F64_TOL * 2)
+    np.testing.assert_allclose(np.asarray(margin), highs_margin(p).margin, rtol=0, atol=F64_TOL * 2)
 
 
 def test_gradient_matches_highs_duals():
@@ -570,8 +663,11 @@ def test_gradient_matches_highs_duals():
     rng = np.random.default_rng(9)
     d = np.zeros_like(p.external_wrench)
     d[:] = rng.normal(size=d.shape) * np.abs(p.external_wrench).max(-1, keepdims=True)
-    hm = lambda t: highs_margin(dataclasses.replace(p, external_wrench=p.external_wrench + t * d),
-                                duals=False).margin
+    hm = lambda t: (
+        highs_margin(
+            dataclasses.replace(p, external_wrench=p.external_wrench + t * d), duals=False
+        ).margin
+    )
     fd1 = (hm(FD_STEP) - hm(-FD_STEP)) / (2 * FD_STEP)
     fd2 = (hm(2 * FD_STEP) - hm(-2 * FD_STEP)) / (4 * FD_STEP)
     unique = np.abs(fd1 - fd2) <= 1e-6 * (1 + np.abs(fd1))
@@ -589,9 +685,10 @@ def test_jit_vmap_grad_compose():
     p = _draw(10, 2, (7, 7), offset=True)
     with jax.enable_x64(True):
         batched = _GRAD_SUM(p)
-        margins, per_instance = _VMAP_GRAD(p)   # vmap over problems, each of batch shape ()
-    np.testing.assert_allclose(np.asarray(margins), highs_margin(p).margin, rtol=0,
-                               atol=2 * F64_TOL)
+        margins, per_instance = _VMAP_GRAD(p)  # vmap over problems, each of batch shape ()
+    np.testing.assert_allclose(
+        np.asarray(margins), highs_margin(p).margin, rtol=0, atol=2 * F64_TOL
+    )
     for n in FIELDS:
         a, b = np.asarray(getattr(batched, n)), np.asarray(getattr(per_instance, n))
         assert a.shape == b.shape, n
@@ -610,7 +707,7 @@ def test_no_recompilation_same_shape():
             compiles.append(name)
 
     with jax.enable_x64(True):
-        jax.block_until_ready((solve_margin(ps[0]), _GRAD_SUM(ps[0])))      # warm up
+        jax.block_until_ready((solve_margin(ps[0]), _GRAD_SUM(ps[0])))  # warm up
         jax.monitoring.register_event_duration_secs_listener(listener)
         try:
             for q in ps[1:]:
@@ -653,8 +750,7 @@ def test_single_grip_closed_form(dofs):
         sol = solve_margin(p)
     m = np.asarray(sol.margin)
     np.testing.assert_allclose(m, expect, rtol=0, atol=F64_TOL * (1 + np.abs(expect)).max())
-    np.testing.assert_allclose(np.asarray(sol.wrenches), w, rtol=1e-9,
-                               atol=1e-9 * np.abs(w).max())
+    np.testing.assert_allclose(np.asarray(sol.wrenches), w, rtol=1e-9, atol=1e-9 * np.abs(w).max())
     assert np.all(np.asarray(sol.status) == Status.CONVERGED)
 
 
@@ -696,15 +792,23 @@ def test_rank_deficient_grasp_matrix():
     assert np.all(margin[consistent] <= ref.margin[consistent] + F64_TOL)
     sub = _take(p, consistent)
     assert _balance_residual(sub, np.asarray(sol.wrenches)[consistent]).max() <= 1e-10
-    np.testing.assert_allclose(_slack_margin(sub, np.asarray(sol.wrenches)[consistent]),
-                               margin[consistent], rtol=0, atol=SLACK_TOL[np.float64])
+    np.testing.assert_allclose(
+        _slack_margin(sub, np.asarray(sol.wrenches)[consistent]),
+        margin[consistent],
+        rtol=0,
+        atol=SLACK_TOL[np.float64],
+    )
     # certify: exact verdicts; whatever it re-solved carries the exact margin (scipy's HiGHS
     # on its own model: a second reference beside the certifier's highs_margin).
     assert np.array_equal(np.asarray(cert.stable), ref.margin >= 0)
     redone = np.flatnonzero(np.asarray(cert.status) == Status.CERTIFIED)
     assert redone.size > 0
-    np.testing.assert_allclose(np.asarray(cert.margin)[redone], _scipy_margins(p, redone),
-                               rtol=0, atol=CERT_TOL[np.float64])
+    np.testing.assert_allclose(
+        np.asarray(cert.margin)[redone],
+        _scipy_margins(p, redone),
+        rtol=0,
+        atol=CERT_TOL[np.float64],
+    )
     assert np.all(np.asarray(cert.status)[~consistent] == Status.INFEASIBLE)
     for n in FIELDS:
         assert np.all(np.isfinite(np.asarray(getattr(grad, n)))), n
@@ -736,7 +840,7 @@ def _zero_width(seed):
 
 def test_zero_width_limits():
     p = _zero_width(50)
-    h = highs_margin(p).margin              # DESIGN.md's literal LP: the pinned row has r = 0
+    h = highs_margin(p).margin  # DESIGN.md's literal LP: the pinned row has r = 0
     feasible = h >= 0
     assert 0 < feasible.sum() < BATCH
     with jax.enable_x64(True):
@@ -772,8 +876,7 @@ def test_zero_width_limits_uncertified():
 @pytest.mark.parametrize("shape", [(), (3,), (2, 5)], ids=["scalar", "3", "2x5"])
 def test_batch_shapes(shape):
     size = int(np.prod(shape))
-    flat = random_grasp_problems(60 + size, size, 1, (6,), symmetric_limits=False,
-                                 dtype=np.float32)
+    flat = random_grasp_problems(60 + size, size, 1, (6,), symmetric_limits=False, dtype=np.float32)
     p = _map(flat, lambda a: a.reshape(shape + a.shape[1:]))
     with _x64(np.float32):
         sol = solve_margin(p)
@@ -790,8 +893,12 @@ def test_broadcasting_one_grasp_many_limits():
     one = _take(base, 0)
     rng = np.random.default_rng(70)
     scale = rng.uniform(0.5, 1.5, (2, 5, 1)).astype(np.float32)
-    p = dataclasses.replace(one, torque_lo=one.torque_lo * scale, torque_hi=one.torque_hi * scale,
-                            wrench_lo=np.broadcast_to(one.wrench_lo, (2, 5, 6)))
+    p = dataclasses.replace(
+        one,
+        torque_lo=one.torque_lo * scale,
+        torque_hi=one.torque_hi * scale,
+        wrench_lo=np.broadcast_to(one.wrench_lo, (2, 5, 6)),
+    )
     assert p.batch_shape == (2, 5)
     with _x64(np.float32):
         sol = solve_margin(p)
@@ -830,8 +937,9 @@ def _set(p, name, index, value):
 @pytest.mark.parametrize("name", FIELDS)
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf], ids=["nan", "inf", "-inf"])
 def test_nonfinite_raises_naming_field(name, value):
-    p = _set(_small(), name, (1, 0) if name not in ("grasp_matrix", "jacobian_t") else (1, 0, 0),
-             value)
+    p = _set(
+        _small(), name, (1, 0) if name not in ("grasp_matrix", "jacobian_t") else (1, 0, 0), value
+    )
     with pytest.raises(ValueError, match=name):
         solve_margin(p)
 
@@ -839,8 +947,9 @@ def test_nonfinite_raises_naming_field(name, value):
 @pytest.mark.parametrize("name", FIELDS)
 def test_nonfinite_message_says_what_the_field_is(name):
     """Only the limit fields are called limits; a NaN wrench is called a wrench."""
-    p = _set(_small(), name, (1, 0) if name not in ("grasp_matrix", "jacobian_t") else (1, 0, 0),
-             np.nan)
+    p = _set(
+        _small(), name, (1, 0) if name not in ("grasp_matrix", "jacobian_t") else (1, 0, 0), np.nan
+    )
     with pytest.raises(ValueError) as err:
         solve_margin(p)
     is_limit = name in ("torque_lo", "torque_hi", "wrench_lo", "wrench_hi")
@@ -870,10 +979,20 @@ def test_lo_above_hi_raises(lo, hi):
         solve_margin(p)
 
 
-@pytest.mark.parametrize("name,shape", [
-    ("grasp_matrix", (8, 5, 6)), ("grasp_matrix", (8, 6, 7)), ("jacobian_t", (8, 6, 12)),
-    ("torque_lo", (8, 7)), ("torque_hi", (8, 5)), ("wrench_lo", (8, 12)), ("wrench_hi", (8, 5)),
-    ("external_wrench", (8, 3)), ("torque_offset", (8, 7))])
+@pytest.mark.parametrize(
+    "name,shape",
+    [
+        ("grasp_matrix", (8, 5, 6)),
+        ("grasp_matrix", (8, 6, 7)),
+        ("jacobian_t", (8, 6, 12)),
+        ("torque_lo", (8, 7)),
+        ("torque_hi", (8, 5)),
+        ("wrench_lo", (8, 12)),
+        ("wrench_hi", (8, 5)),
+        ("external_wrench", (8, 3)),
+        ("torque_offset", (8, 7)),
+    ],
+)
 def test_wrong_shape_raises_naming_field(name, shape):
     p = dataclasses.replace(_small(), **{name: np.zeros(shape, np.float32)})
     with pytest.raises(ValueError, match=name):
@@ -917,16 +1036,21 @@ def test_invalid_input_under_jit():
     for a in (sol.margin, sol.wrenches, sol.torques):
         assert np.all(np.isfinite(np.asarray(a)))
     assert not np.asarray(sol.stable)[:7].any()
-    np.testing.assert_allclose(np.asarray(sol.margin)[7], np.asarray(ref.margin)[0], rtol=0,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(sol.margin)[7], np.asarray(ref.margin)[0], rtol=0, atol=1e-6
+    )
 
 
 def test_invalid_input_gradient_is_finite():
     p = _invalid_batch()
     with _x64(np.float32):
         grad = jax.jit(jax.grad(_margin_sum))(p)
-    bad = {n: np.flatnonzero(~np.isfinite(np.asarray(getattr(grad, n))).reshape(8, -1).all(-1))
-           .tolist() for n in FIELDS}
+    bad = {
+        n: np.flatnonzero(
+            ~np.isfinite(np.asarray(getattr(grad, n))).reshape(8, -1).all(-1)
+        ).tolist()
+        for n in FIELDS
+    }
     assert all(not v for v in bad.values()), f"non-finite gradient rows per field: {bad}"
 
 
@@ -939,8 +1063,9 @@ def _status_batch():
     overflow float32 (|.| > 3.4e38) in its first step (NUMERICAL_ERROR). That is the honest way
     to reach the status: the solver works in units of the limits, so no ordinary data
     overflows; only data whose normalized slacks exceed ~1e19 do."""
-    p = random_grasp_problems(71, 8, 2, (7, 7), symmetric_limits=False, torque_offset=True,
-                              dtype=np.float32)
+    p = random_grasp_problems(
+        71, 8, 2, (7, 7), symmetric_limits=False, torque_offset=True, dtype=np.float32
+    )
     G, w = np.array(p.grasp_matrix), np.array(p.external_wrench)
     for i in (2, 3, 4, 5):
         G[i, 3:, :] = 0.0
@@ -952,8 +1077,9 @@ def _status_batch():
 
 _JAX = SolverOptions(backend="jax")
 _JIT_JAX = jax.jit(functools.partial(solve_margin, options=_JAX))
-_JIT_JAX_1 = jax.jit(functools.partial(solve_margin, options=SolverOptions(
-    backend="jax", max_iterations=1)))
+_JIT_JAX_1 = jax.jit(
+    functools.partial(solve_margin, options=SolverOptions(backend="jax", max_iterations=1))
+)
 
 
 def _status_references(p):
@@ -964,8 +1090,9 @@ def _status_references(p):
     exact = {i: _scipy_margin(p, i) for i in (0, 1, 2, 3, 7)}
     assert np.all(highs_margin(p).status[[4, 5]] == H_INFEASIBLE)
     with jax.enable_x64(True):
-        exact[6] = float(solve_margin(_np(_take(p, [6])),
-                                      options=SolverOptions(backend="native")).margin[0])
+        exact[6] = float(
+            solve_margin(_np(_take(p, [6])), options=SolverOptions(backend="native")).margin[0]
+        )
     assert exact[6] < -1e17
     return exact
 
@@ -983,14 +1110,15 @@ def _check_status_batch(p, sol, first, exact):
     assert np.all(m[[4, 5]] == np.finfo(np.float32).min)
     np.testing.assert_array_equal(np.asarray(sol.stable), (m >= 0) & (st != I))
     bounded = [0, 1, 7, 2, 3] if first == Status.MAX_ITERATIONS else [2, 3]
-    for i in bounded:                # lower bounds, up to float32 round-off
+    for i in bounded:  # lower bounds, up to float32 round-off
         assert m[i] <= exact[i] + F32_ABOVE_TOL * (1 + abs(exact[i])), (i, m[i], exact[i])
-    assert m[6] <= exact[6] * (1 - 1e-6)                         # (both negative)
+    assert m[6] <= exact[6] * (1 - 1e-6)  # (both negative)
     sub = _take(p, bounded)
     w = np.asarray(sol.wrenches, np.float64)[bounded]
     assert _balance_residual(sub, w).max() <= EQ_TOL[np.float32]
-    np.testing.assert_allclose(_slack_margin(sub, w), m[bounded], rtol=0,
-                               atol=SLACK_TOL[np.float32])
+    np.testing.assert_allclose(
+        _slack_margin(sub, w), m[bounded], rtol=0, atol=SLACK_TOL[np.float32]
+    )
     return m
 
 
@@ -1056,9 +1184,10 @@ def test_compaction_keeps_the_answers():
     n = 2000
     p = random_grasp_problems(7, n, 2, (7, 7), symmetric_limits=False, dtype=np.float32)
     with _x64(np.float32):
-        sols = [solve_margin(p, options=SolverOptions(backend="jax", chunk_size=512,
-                                                      compact_after=k))
-                for k in (0, 40)]  # shrinking from the first iteration; off
+        sols = [
+            solve_margin(p, options=SolverOptions(backend="jax", chunk_size=512, compact_after=k))
+            for k in (0, 40)
+        ]  # shrinking from the first iteration; off
     h = highs_margin(p).margin
     conv = [np.asarray(s.status) == Status.CONVERGED for s in sols]
     assert abs(np.mean(conv[0]) - np.mean(conv[1])) <= 0.01, [np.mean(c) for c in conv]
@@ -1084,14 +1213,16 @@ def test_threads_keep_every_answer_bit_for_bit(dtype):
     p = random_grasp_problems(11, 1000, 2, (7, 7), dtype=dtype)
     with _x64(dtype):
         one = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=1))
-        for threads in (2, 3):   # parts of 2 chunks each: 2 + 2, and 2 + 2 (never an empty part)
-            many = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256,
-                                                           threads=threads))
+        for threads in (2, 3):  # parts of 2 chunks each: 2 + 2, and 2 + 2 (never an empty part)
+            many = solve_margin(
+                p, options=SolverOptions(backend="jax", chunk_size=256, threads=threads)
+            )
             for f in ("margin", "status", "wrenches", "torques", "iterations"):
-                np.testing.assert_array_equal(np.asarray(getattr(many, f)),
-                                              np.asarray(getattr(one, f)), err_msg=f)
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(many, f)), np.asarray(getattr(one, f)), err_msg=f
+                )
             assert many.margin.dtype == dtype
-    h = highs_margin(p).margin   # and the answers are right
+    h = highs_margin(p).margin  # and the answers are right
     tol = F32_MEDIAN_TOL if dtype == np.float32 else F64_TOL
     assert np.median(np.abs(np.asarray(one.margin, np.float64) - h)) <= tol
 
@@ -1105,15 +1236,23 @@ def test_threads_odd_chunk_counts_and_traced_calls():
     one = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=1))
     three = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=3))
     for f in ("margin", "status", "wrenches", "torques", "iterations"):
-        np.testing.assert_array_equal(np.asarray(getattr(three, f)), np.asarray(getattr(one, f)),
-                                      err_msg=f)
-    pj = GraspProblem(**{f.name: jnp.asarray(getattr(p, f.name))
-                         for f in dataclasses.fields(p) if getattr(p, f.name) is not None})
-    traced = jax.jit(lambda: solve_margin(
-        pj, options=SolverOptions(backend="jax", chunk_size=256)).margin)()
+        np.testing.assert_array_equal(
+            np.asarray(getattr(three, f)), np.asarray(getattr(one, f)), err_msg=f
+        )
+    pj = GraspProblem(
+        **{
+            f.name: jnp.asarray(getattr(p, f.name))
+            for f in dataclasses.fields(p)
+            if getattr(p, f.name) is not None
+        }
+    )
+    traced = jax.jit(
+        lambda: solve_margin(pj, options=SolverOptions(backend="jax", chunk_size=256)).margin
+    )()
     conv = np.asarray(one.status) == Status.CONVERGED
-    np.testing.assert_allclose(np.asarray(traced)[conv], np.asarray(one.margin)[conv],
-                               atol=F32_CONVERGED_TOL)
+    np.testing.assert_allclose(
+        np.asarray(traced)[conv], np.asarray(one.margin)[conv], atol=F32_CONVERGED_TOL
+    )
 
 
 @pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
@@ -1143,7 +1282,7 @@ def test_smooth_margin_bounds_and_limit():
             v = np.asarray(_smooth(p, t))
             assert v.shape == exact.shape and np.all(np.isfinite(v)), t
             gaps[t] = exact - v
-            assert np.all(gaps[t] >= -F64_TOL), (t, gaps[t].min())          # a lower bound
+            assert np.all(gaps[t] >= -F64_TOL), (t, gaps[t].min())  # a lower bound
             assert np.all(gaps[t] <= t * np.log(rows) + F64_TOL), (t, gaps[t].max())
     assert gaps[1e-3].max() < gaps[SMOOTH_T].max()
 
@@ -1164,8 +1303,15 @@ def test_smooth_margin_gradient():
     np.testing.assert_allclose(_inner(grad, d), fd, rtol=1e-4, atol=1e-4)
     # Informative at kinks: the gradient blends several limits, where the exact margin's
     # gradient sees only the active ones.
-    g_limits = np.concatenate([np.asarray(grad.torque_hi), np.asarray(grad.torque_lo),
-                               np.asarray(grad.wrench_hi), np.asarray(grad.wrench_lo)], -1)
+    g_limits = np.concatenate(
+        [
+            np.asarray(grad.torque_hi),
+            np.asarray(grad.torque_lo),
+            np.asarray(grad.wrench_hi),
+            np.asarray(grad.wrench_lo),
+        ],
+        -1,
+    )
     assert np.median((np.abs(g_limits) > 1e-6).sum(-1)) >= 2
 
 
@@ -1188,13 +1334,17 @@ def test_smooth_margin_threads_are_bit_identical(backend, monkeypatch):
     def spy(*args, **kwargs):
         splits.append(real(*args, **kwargs))
         return splits[-1]
+
     monkeypatch.setattr(batching, "thread_parts", spy)
     counts = (1, 2, 3) if backend == "jax" else (1, 2, 3, 7)
     out = {}
     with _x64(np.float32):
         for t in counts:
-            out[t] = np.asarray(jaxstab.smooth_margin(
-                p, SMOOTH_T, options=SolverOptions(backend=backend, chunk_size=16, threads=t)))
+            out[t] = np.asarray(
+                jaxstab.smooth_margin(
+                    p, SMOOTH_T, options=SolverOptions(backend=backend, chunk_size=16, threads=t)
+                )
+            )
     if backend == "jax":
         assert splits == [(1, 59), (2, 32), (2, 32)], splits
     else:
@@ -1221,8 +1371,9 @@ def test_native_smooth_margin_uses_the_requested_threads(monkeypatch):
     def spy(*args, **kwargs):
         seen.append(kwargs.get("threads"))
         return real(*args, **kwargs)
+
     monkeypatch.setattr(native, "margin_lp", spy)
     # a temperature no other test uses: the first call is traced here whatever ran before
     for t in (1, 2):
         jaxstab.smooth_margin(p, 0.0123, options=SolverOptions(backend="native", threads=t))
-    assert seen == [1, 2], seen       # each call gets its own thread count
+    assert seen == [1, 2], seen  # each call gets its own thread count

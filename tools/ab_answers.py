@@ -35,7 +35,7 @@ def _record() -> dict:
         jax.config.update("jax_compilation_cache_dir", os.environ["AB_CACHE"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     random_problems = getattr(jaxstab.testing, "random_contact_problems", None)
-    if random_problems is None:   # a tree from before the generator moved out of the tests
+    if random_problems is None:  # a tree from before the generator moved out of the tests
         sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
         from test_contact import random_problems
 
@@ -49,29 +49,43 @@ def _record() -> dict:
         jax.config.update("jax_enable_x64", dt == "float64")
         for k in (1, 2):
             p = jaxstab.testing.random_grasp_problems(k, 96, n_grips=k, dofs=(7,) * k, dtype=dt)
-            runs = (("jax", jaxstab.SolverOptions(backend="jax")),
-                    ("jaxpacked", jaxstab.SolverOptions(backend="jax", chunk_size=16,
-                                                        compact_after=4)),
-                    ("native", jaxstab.SolverOptions(backend="native")))
+            runs = (
+                ("jax", jaxstab.SolverOptions(backend="jax")),
+                ("jaxpacked", jaxstab.SolverOptions(backend="jax", chunk_size=16, compact_after=4)),
+                ("native", jaxstab.SolverOptions(backend="native")),
+            )
             for name, o in runs:
                 s = jaxstab.solve_margin(p, options=o)
                 for f in ("margin", "status", "wrenches", "torques", "iterations"):
                     put(f"lp_{dt}_{k}_{name}_{f}", getattr(s, f))
-                g = jax.grad(lambda w, o=o: jaxstab.solve_margin(
-                    dataclasses.replace(p, external_wrench=w), options=o).margin.sum())(
-                    jnp.asarray(p.external_wrench))
+                g = jax.grad(
+                    lambda w, o=o: jaxstab.solve_margin(
+                        dataclasses.replace(p, external_wrench=w), options=o
+                    ).margin.sum()
+                )(jnp.asarray(p.external_wrench))
                 put(f"lp_{dt}_{k}_{name}_grad", g)
             put(f"smooth_{dt}_{k}", jaxstab.smooth_margin(p, 0.02))
-            gs = jax.grad(lambda w: jaxstab.smooth_margin(
-                dataclasses.replace(p, external_wrench=w), 0.02).sum())(jnp.asarray(p.external_wrench))
+            gs = jax.grad(
+                lambda w: jaxstab.smooth_margin(
+                    dataclasses.replace(p, external_wrench=w), 0.02
+                ).sum()
+            )(jnp.asarray(p.external_wrench))
             put(f"smooth_{dt}_{k}_grad", gs)
 
         rng = np.random.default_rng(7)
         one, packed = jaxstab.SolverOptions(chunk_size=512), jaxstab.SolverOptions(chunk_size=16)
-        families = (("grips", dict(c=8, grips=2), (("exact", "one", one), ("exact", "packed", packed),
-                                                  ("pyramid", "packed", packed))),
-                    ("torque_fmax", dict(c=6, grips=1, fmax=True, torque_rows=7),
-                     (("exact", "packed", packed),)))
+        families = (
+            (
+                "grips",
+                dict(c=8, grips=2),
+                (("exact", "one", one), ("exact", "packed", packed), ("pyramid", "packed", packed)),
+            ),
+            (
+                "torque_fmax",
+                dict(c=6, grips=1, fmax=True, torque_rows=7),
+                (("exact", "packed", packed),),
+            ),
+        )
         for fam, kw, runs in families:
             raw = random_problems(rng, 120, **kw)
             prob = jaxstab.ContactProblem(**{a: jnp.asarray(v, dt) for a, v in raw.items()})
@@ -79,9 +93,11 @@ def _record() -> dict:
                 s = jaxstab.solve_contact_margin(prob, cone=cone, options=o)
                 for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
                     put(f"contact_{dt}_{fam}_{cone}_{name}_{f}", getattr(s, f))
-                g = jax.grad(lambda w, o=o, cone=cone: jaxstab.solve_contact_margin(
-                    dataclasses.replace(prob, external_wrench=w), cone=cone,
-                    options=o).margin.sum())(prob.external_wrench)
+                g = jax.grad(
+                    lambda w, o=o, cone=cone: jaxstab.solve_contact_margin(
+                        dataclasses.replace(prob, external_wrench=w), cone=cone, options=o
+                    ).margin.sum()
+                )(prob.external_wrench)
                 put(f"contact_{dt}_{fam}_{cone}_{name}_grad", g)
 
     jax.config.update("jax_enable_x64", False)
@@ -89,7 +105,9 @@ def _record() -> dict:
     cands = scene.sample_candidates(32, jax.random.PRNGKey(0))
     op = scene.default_operation()
     for be in ("jax", "native"):
-        r = jaxstab.screen(scene, cands, op, progress=False, options=jaxstab.SolverOptions(backend=be))
+        r = jaxstab.screen(
+            scene, cands, op, progress=False, options=jaxstab.SolverOptions(backend=be)
+        )
         put(f"screen_{be}_margin", r.margin)
         put(f"screen_{be}_status", r.status)
     params = jaxstab.GraspParams.from_candidates(scene, cands[:8])
@@ -112,10 +130,17 @@ def _compare(a_path: str, b_path: str) -> int:
             bad += 1
             continue
         x, y = a[k], b[k]
-        same = x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+        same = (
+            x.shape == y.shape
+            and x.dtype == y.dtype
+            and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+        )
         if not same:
-            diff = (np.nanmax(np.abs(x.astype(float) - y.astype(float)))
-                    if x.shape == y.shape else "shape")
+            diff = (
+                np.nanmax(np.abs(x.astype(float) - y.astype(float)))
+                if x.shape == y.shape
+                else "shape"
+            )
             print(f"DIFFER  {k}: max |a - b| = {diff}")
             bad += 1
     print(f"{len(keys) - bad} of {len(keys)} arrays bit-identical")

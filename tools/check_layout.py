@@ -18,7 +18,7 @@ import ast
 import pathlib
 import sys
 
-MAX_LINES = 650   # "about 600": the largest modules are one class each (Scene, Robot)
+MAX_LINES = 650  # "about 600": the largest modules are one class each (Scene, Robot)
 RANK = {"values": 0, "defaults": 0, "kinematics": 1, "problems": 2, "solvers": 3, "io": 4, "cli": 6}
 TOP = 5
 
@@ -57,7 +57,7 @@ def imports(tree: ast.Module, own: str, modules: set[str]):
         if _type_checking(node):
             skip.update(id(n) for n in ast.walk(node))
 
-    def resolve(node):   # (the package's imports are all absolute)
+    def resolve(node):  # (the package's imports are all absolute)
         out = []
         if isinstance(node, ast.ImportFrom) and node.module and not node.level:
             base = node.module
@@ -72,6 +72,7 @@ def imports(tree: ast.Module, own: str, modules: set[str]):
                 if a.name in modules:
                     out.append((a.name, None, node.lineno))
         return out
+
     top_nodes = {id(n) for n in tree.body}
     for node in ast.walk(tree):
         if id(node) in skip or not isinstance(node, (ast.Import, ast.ImportFrom)):
@@ -101,15 +102,21 @@ def main(argv) -> int:
         graph[mod] = {t for t, _, _ in top if t != mod}
         for target, name, line in top:
             if mod not in ("jaxstab", "jaxstab.__main__") and rank(target) > rank(mod):
-                findings.append(f"{mod}:{line}: imports {target} of a higher layer "
-                                f"({layer(target)} above {layer(mod)})")
+                findings.append(
+                    f"{mod}:{line}: imports {target} of a higher layer "
+                    f"({layer(target)} above {layer(mod)})"
+                )
             if name and name.startswith("_") and layer(target) != layer(mod):
-                findings.append(f"{mod}:{line}: uses the private name {name} of {target} "
-                                f"(layer {layer(target)})")
+                findings.append(
+                    f"{mod}:{line}: uses the private name {name} of {target} "
+                    f"(layer {layer(target)})"
+                )
         for target, name, line in lazy:
             if name and name.startswith("_") and layer(target) != layer(mod):
-                findings.append(f"{mod}:{line}: uses the private name {name} of {target} "
-                                f"(layer {layer(target)})")
+                findings.append(
+                    f"{mod}:{line}: uses the private name {name} of {target} "
+                    f"(layer {layer(target)})"
+                )
             if rank(target) > rank(mod):
                 notes.append(f"{mod}:{line}: imports {target} inside a function (upward)")
         # private attributes of another layer's module bound by `from pkg import mod as alias`
@@ -121,12 +128,18 @@ def main(argv) -> int:
                     if sub in modules:
                         aliases[a.asname or a.name] = sub
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                    and node.value.id in aliases and node.attr.startswith("_")
-                    and not node.attr.startswith("__")
-                    and layer(aliases[node.value.id]) != layer(mod)):
-                findings.append(f"{mod}:{node.lineno}: uses the private name {node.attr} of "
-                                f"{aliases[node.value.id]} (layer {layer(aliases[node.value.id])})")
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in aliases
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and layer(aliases[node.value.id]) != layer(mod)
+            ):
+                findings.append(
+                    f"{mod}:{node.lineno}: uses the private name {node.attr} of "
+                    f"{aliases[node.value.id]} (layer {layer(aliases[node.value.id])})"
+                )
     # cycles of module-level imports (a package's __init__ importing its modules is not one)
     state: dict[str, int] = {}
     stack: list[str] = []
@@ -138,11 +151,12 @@ def main(argv) -> int:
             if t in packages and m.startswith(t + "."):
                 continue
             if state.get(t) == 1:
-                findings.append("import cycle: " + " -> ".join(stack[stack.index(t):] + [t]))
+                findings.append("import cycle: " + " -> ".join(stack[stack.index(t) :] + [t]))
             elif t not in state:
                 visit(t)
         stack.pop()
         state[m] = 2
+
     for m in sorted(graph):
         if m not in state:
             visit(m)

@@ -48,15 +48,27 @@ def main(argv=None):
         env["JAX_COMPILATION_CACHE_DIR"] = cache.name
     # Cache every compilation worth a fifth of a second (JAX's default is one second).
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
-    print(f"running {len(pending)} test modules, {jobs} at a time "
-          f"(XLA compilation cache {env['JAX_COMPILATION_CACHE_DIR']})", flush=True)
+    print(
+        f"running {len(pending)} test modules, {jobs} at a time "
+        f"(XLA compilation cache {env['JAX_COMPILATION_CACHE_DIR']})",
+        flush=True,
+    )
     while pending or running:
         while pending and len(running) < jobs:
             mod = pending.pop(0)
             log = tempfile.TemporaryFile(mode="w+")
             # --durations: each module's slowest tests are printed, for the CI log.
-            cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                   "--durations=5", *pytest_args, mod]
+            cmd = [
+                sys.executable,
+                "-m",
+                "pytest",
+                "-q",
+                "-p",
+                "no:cacheprovider",
+                "--durations=5",
+                *pytest_args,
+                mod,
+            ]
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
             running.append((mod, proc, log, time.perf_counter()))
         time.sleep(0.5)
@@ -72,8 +84,11 @@ def main(argv=None):
             log.close()
             if proc.returncode != 0:
                 failed.append(mod)
-    print(f"== {len(args.modules) - len(failed)} of {len(args.modules)} modules passed "
-          f"in {time.perf_counter() - start:.0f} s", flush=True)
+    print(
+        f"== {len(args.modules) - len(failed)} of {len(args.modules)} modules passed "
+        f"in {time.perf_counter() - start:.0f} s",
+        flush=True,
+    )
     if failed:
         print("failed: " + " ".join(failed), flush=True)
     if cache is not None:

@@ -11,9 +11,7 @@ import sys
 import tempfile
 import time
 from typing import Optional
-
 import numpy as np
-
 from jaxstab.cli.pipeline import (
     MAX_REFINE,
     NEAR_MISS,
@@ -38,6 +36,7 @@ from jaxstab.cli.pipeline import (
     settle_certified,
 )
 from jaxstab.cli.progress import Progress, UsageError
+from jaxstab.cli.files import _candidate_arrays, _candidate_columns, _read_screen, _write_csv
 
 
 def cmd_demo(args, prog: Progress) -> int:
@@ -50,6 +49,7 @@ def cmd_demo(args, prog: Progress) -> int:
     path = default_scene_path()
     with prog.stage("loading scene", None):
         import jax  # noqa: F401  (counted in the load time)
+
         scene, name, op, _ = _load(path, None)
     cands, t_ik = sample(scene, args.n, args.seed, prog)
     res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
@@ -63,16 +63,23 @@ def cmd_demo(args, prog: Progress) -> int:
         refine_out, t_ref = _run_refine(scene, cands, op, near, prog)
         hist = np.asarray(refine_out.history)
         now = int(np.sum(refine_out.margin >= 0))
-        refine_line = (f"{t_ref:.1f} s for {len(near)} near misses ({REFINE_STEPS} steps): "
-                       f"{now}/{len(near)} now stable, median margin "
-                       f"{np.median(refine_out.initial_margin):+.3f} -> "
-                       f"{np.median(refine_out.margin):+.3f}")
+        refine_line = (
+            f"{t_ref:.1f} s for {len(near)} near misses ({REFINE_STEPS} steps): "
+            f"{now}/{len(near)} now stable, median margin "
+            f"{np.median(refine_out.initial_margin):+.3f} -> "
+            f"{np.median(refine_out.margin):+.3f}"
+        )
 
     with prog.stage("plots", None):
         pngs = [
             _plots.margin_histogram(res.margin, res.stable, os.path.join(args.out, "margins.png")),
-            _plots.face_heatmap(scene, cands.grip_pos, cands.grip_rot, res.stable,
-                                os.path.join(args.out, "faces.png")),
+            _plots.face_heatmap(
+                scene,
+                cands.grip_pos,
+                cands.grip_rot,
+                res.stable,
+                os.path.join(args.out, "faces.png"),
+            ),
             _plots.force_cone(op, os.path.join(args.out, "force_cone.png")),
         ]
         if hist is not None:
@@ -86,28 +93,44 @@ def cmd_demo(args, prog: Progress) -> int:
     if wp.size:
         vals, cnt = np.unique(wp, return_counts=True)
         j = int(np.argmax(cnt))
-        worst = ("apex (weight alone)" if vals[j] < 0 else f"primitive {vals[j]}") + \
-            f" for {cnt[j]}/{wp.size} failing"
+        worst = (
+            "apex (weight alone)" if vals[j] < 0 else f"primitive {vals[j]}"
+        ) + f" for {cnt[j]}/{wp.size} failing"
     rows = [
-        (f"jaxstab demo: the default scene, 2 x Panda holding a board, operation "
-         f"{_op_desc(name, op)}", None),
+        (
+            f"jaxstab demo: the default scene, 2 x Panda holding a board, operation "
+            f"{_op_desc(name, op)}",
+            None,
+        ),
         (f"device: {_device_line()}", None),
         (None, None),
         ("candidates requested", f"{cands.n_requested}"),
-        ("candidates kept", f"{cands.n}  ({cands.n_dropped_ik} IK misses, "
-                            f"{cands.n_dropped_limits} joint-limit violations dropped)"),
+        (
+            "candidates kept",
+            f"{cands.n}  ({cands.n_dropped_ik} IK misses, "
+            f"{cands.n_dropped_limits} joint-limit violations dropped)",
+        ),
         ("stable (certified)", f"{n_st}  ({100 * n_st / max(cands.n, 1):.1f}%)"),
         ("margin min/10%/50%/90%/max", _quantile_line(q)),
-        ("near misses (-0.25 <= m < 0)", f"{int(np.sum((res.margin < 0) & (res.margin >= -NEAR_MISS)))}"),
+        (
+            "near misses (-0.25 <= m < 0)",
+            f"{int(np.sum((res.margin < 0) & (res.margin >= -NEAR_MISS)))}",
+        ),
         ("most frequent worst force", worst or "-"),
         ("LPs solved", f"{res.n_lps}"),
         (None, None),
         ("timings", None),
         ("sampling + IK", f"{t_ik:.2f} s  ({cands.n_requested} grasps, {scene.k} arms)"),
-        ("screening, first chunk", f"{tim['first']:.2f} s  (compile ~{tim['compile']:.2f} s + run; "
-                                   f"chunks of {tim['chunk']})"),
-        ("screening, steady state", f"{tim['steady_per_candidate'] * 1e6:.0f} us/candidate  "
-                                    f"({1 / max(tim['steady_per_candidate'], 1e-12):.0f} candidates/s)"),
+        (
+            "screening, first chunk",
+            f"{tim['first']:.2f} s  (compile ~{tim['compile']:.2f} s + run; "
+            f"chunks of {tim['chunk']})",
+        ),
+        (
+            "screening, steady state",
+            f"{tim['steady_per_candidate'] * 1e6:.0f} us/candidate  "
+            f"({1 / max(tim['steady_per_candidate'], 1e-12):.0f} candidates/s)",
+        ),
         ("refine", refine_line),
         ("total", f"{time.perf_counter() - t_start:.1f} s"),
         (None, None),
@@ -115,35 +138,6 @@ def cmd_demo(args, prog: Progress) -> int:
     ] + [("", p) for p in pngs]
     print(_table(rows))
     return 0
-
-
-def _candidate_columns(cands, params) -> tuple[list, list]:
-    """CSV header and per-candidate cells of the grips: per arm ``a, b, roll`` on its face,
-    the grip point and the joint angles."""
-    k = params.shape[1]
-    head = []
-    for i in range(k):
-        head += [f"arm{i}_{c}" for c in ("a", "b", "roll")]
-        head += [f"arm{i}_grip_{c}" for c in "xyz"]
-        head += [f"arm{i}_q{j}" for j in range(np.shape(cands.q[i])[1])]
-    gp = np.asarray(cands.grip_pos)
-    qs = [np.asarray(q) for q in cands.q]
-    cells = []
-    for c in range(cands.n):
-        row = []
-        for i in range(k):
-            row += [f"{x:.6g}" for x in params[c, i]]
-            row += [f"{x:.6g}" for x in gp[c, i]]
-            row += [f"{x:.6g}" for x in qs[i][c]]
-        cells.append(row)
-    return head, cells
-
-
-def _candidate_arrays(cands, params) -> dict:
-    arrays = {f"q_{i}": np.asarray(qi) for i, qi in enumerate(cands.q)}
-    arrays.update(grip_pos=np.asarray(cands.grip_pos), grip_rot=np.asarray(cands.grip_rot),
-                  grip_params=np.asarray(params))
-    return arrays
 
 
 def cmd_screen(args, prog: Progress) -> int:
@@ -160,26 +154,41 @@ def cmd_screen(args, prog: Progress) -> int:
     params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
 
     arrays = _candidate_arrays(cands, params)
-    arrays.update(margin=res.margin, stable=res.stable,
-                  per_primitive=res.per_primitive, worst_primitive=res.worst_primitive,
-                  apex_margin=res.apex_margin, status=res.status,
-                  forces=np.asarray(op.forces()))
+    arrays.update(
+        margin=res.margin,
+        stable=res.stable,
+        per_primitive=res.per_primitive,
+        worst_primitive=res.worst_primitive,
+        apex_margin=res.apex_margin,
+        status=res.status,
+        forces=np.asarray(op.forces()),
+    )
     np.savez(npz, **arrays)
     summary = dict(
-        scene=os.path.abspath(args.scene), operation=_op_json(name, op), seed=args.seed,
+        scene=os.path.abspath(args.scene),
+        operation=_op_json(name, op),
+        seed=args.seed,
         certify=bool(args.certify),
-        candidates=dict(requested=cands.n_requested, kept=cands.n,
-                        dropped_ik=cands.n_dropped_ik, dropped_limits=cands.n_dropped_limits),
+        candidates=dict(
+            requested=cands.n_requested,
+            kept=cands.n,
+            dropped_ik=cands.n_dropped_ik,
+            dropped_limits=cands.n_dropped_limits,
+        ),
         stable=int(np.sum(res.stable)),
         stable_fraction=float(np.mean(res.stable)),
         margin_quantiles=_quantiles(res.margin),
         status_counts=_status_counts(res.status),
         settled_by_highs=tim["settled"],
         n_lps=res.n_lps,
-        timings=dict(sampling_ik=t_ik, screen_first_chunk=tim["first"],
-                     screen_compile=tim["compile"],
-                     screen_steady_per_candidate=tim["steady_per_candidate"],
-                     screen_total=tim["total"], total=time.perf_counter() - t_start),
+        timings=dict(
+            sampling_ik=t_ik,
+            screen_first_chunk=tim["first"],
+            screen_compile=tim["compile"],
+            screen_steady_per_candidate=tim["steady_per_candidate"],
+            screen_total=tim["total"],
+            total=time.perf_counter() - t_start,
+        ),
         arrays={k: list(np.shape(v)) for k, v in arrays.items()},
         device=_device_line(),
         versions=_versions(),
@@ -192,95 +201,15 @@ def cmd_screen(args, prog: Progress) -> int:
         written.append(args.csv)
     # the result summary is printed even with --quiet (that silences progress)
     q = summary["margin_quantiles"]
-    print(f"{cands.n}/{cands.n_requested} candidates kept; {summary['stable']} stable "
-          f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
-          f"{'' if args.certify else ' (not certified)'}")
+    print(
+        f"{cands.n}/{cands.n_requested} candidates kept; {summary['stable']} stable "
+        f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
+        f"{'' if args.certify else ' (not certified)'}"
+    )
     if q:
         print("margin min/10%/50%/90%/max: " + _quantile_line(q))
     print("wrote " + ", ".join(written))
     return 0
-
-
-def _write_csv(path, cands, res, params):
-    P = res.per_primitive.shape[1]
-    head = ["index", "stable", "margin", "status", "worst_primitive", "apex_margin"]
-    head += [f"prim_{j}" for j in range(P)]
-    grip_head, grip_cells = _candidate_columns(cands, params)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(head + grip_head)
-        for c in range(cands.n):
-            row = [c, int(res.stable[c]), f"{res.margin[c]:.6g}", _status_name(res.status[c]),
-                   int(res.worst_primitive[c]), f"{res.apex_margin[c]:.6g}"]
-            row += [f"{x:.6g}" for x in res.per_primitive[c]]
-            w.writerow(row + grip_cells[c])
-
-
-def _read_screen(path: str, scene, operation: Optional[str], ops: dict):
-    """``(candidates, margin, op_name, certified)`` from a ``jaxstab screen`` ``.npz`` (and its
-    ``.json`` summary when present); UsageError naming ``--from`` on every problem."""
-    from jaxstab import Candidates
-
-    if not os.path.isfile(path):
-        raise UsageError(f"--from: {path}: file not found (expected the .npz written by "
-                         f"jaxstab screen)")
-    try:
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:   # zipfile, pickle and value errors alike: not a screen's file
-        raise UsageError(f"--from: {path}: cannot read it as .npz ({type(e).__name__}: "
-                         f"{' '.join(str(e).split())})") from None
-    need = [f"q_{i}" for i in range(scene.k)] + ["grip_pos", "grip_rot", "margin"]
-    missing = [k for k in need if k not in data]
-    if missing:
-        raise UsageError(f"--from: {path}: no array {', '.join(missing)} (expected the .npz "
-                         f"written by jaxstab screen for a scene of {scene.k} arms)")
-    dt = np.float64 if _x64() else np.float32
-    cands = Candidates(q=tuple(np.asarray(data[f"q_{i}"], dt) for i in range(scene.k)),
-                       grip_pos=np.asarray(data["grip_pos"], dt),
-                       grip_rot=np.asarray(data["grip_rot"], dt))
-    try:
-        n = scene.check_candidates(cands)
-    except ValueError as e:
-        raise UsageError(f"--from: {path} does not fit the scene: {e}") from None
-    from jaxstab.refinement import face_coordinates
-    _, off = face_coordinates(scene, cands.grip_pos, cands.grip_rot)
-    if n and np.max(off) > 1e-4:
-        j, i = np.unravel_index(np.argmax(off), off.shape)
-        raise UsageError(f"--from: {path} does not fit the scene: grip {i} of candidate {j} "
-                         f"is {np.max(off):.3g} off its face (screened with another scene "
-                         f"file?)")
-    margin = np.asarray(data["margin"], np.float64)
-    if margin.shape != (n,):
-        raise UsageError(f"--from: {path}: margin has shape {margin.shape}, expected ({n},) "
-                         f"(one per candidate)")
-    # The operation the margins were screened under, from the summary next to the file.
-    screened, certified = None, False
-    js = os.path.splitext(path)[0] + ".json"
-    if os.path.isfile(js):
-        try:
-            with open(js) as f:
-                summary = json.load(f)
-            screened = summary["operation"]["name"]
-            certified = bool(summary.get("certify", False))
-        except (OSError, ValueError, KeyError, TypeError):
-            screened = None
-    if screened is not None and screened in ops:
-        if operation is not None and operation != screened:
-            raise UsageError(f"--operation: {path} was screened under '{screened}', not "
-                             f"'{operation}' (its margins pick the near misses): drop "
-                             f"--operation, or screen again under '{operation}'")
-        operation = screened
-    name = operation if operation is not None else next(iter(ops))
-    if name not in ops:
-        raise UsageError(f"--operation: no operation named {name!r} (names: "
-                         f"{', '.join(repr(k) for k in ops)})")
-    return cands, margin, name, certified
-
-
-def _x64() -> bool:
-    import jax
-    return bool(jax.config.read("jax_enable_x64"))
 
 
 def cmd_refine(args, prog: Progress) -> int:
@@ -299,8 +228,7 @@ def cmd_refine(args, prog: Progress) -> int:
     t_start = time.perf_counter()
     if args.from_ is not None:
         scene, _, _, ops = _load(args.scene, None)
-        cands, margin, name, from_certified = _read_screen(args.from_, scene, args.operation,
-                                                           ops)
+        cands, margin, name, from_certified = _read_screen(args.from_, scene, args.operation, ops)
         op = ops[name]
         t_ik = t_screen = 0.0
         source = dict(kind="from", path=os.path.abspath(args.from_), certified=from_certified)
@@ -309,24 +237,30 @@ def cmd_refine(args, prog: Progress) -> int:
         cands, t_ik = sample(scene, args.n, args.seed, prog)
         res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
         margin, t_screen = res.margin, tim["total"]
-        source = dict(kind="sampled", seed=args.seed, requested=cands.n_requested,
-                      certified=True)
+        source = dict(kind="sampled", seed=args.seed, requested=cands.n_requested, certified=True)
     window = (margin < 0) & (margin >= -args.window)
     found = np.flatnonzero(window)
-    found = found[np.argsort(-margin[found], kind="stable")]   # closest to stable first
-    near, skipped = found[:args.max], max(0, found.size - args.max)
+    found = found[np.argsort(-margin[found], kind="stable")]  # closest to stable first
+    near, skipped = found[: args.max], max(0, found.size - args.max)
     if near.size == 0:
         below = margin[margin < -args.window]
-        hint = (f"; the closest unstable one has margin {below.max():+.3f}: --window "
-                f"{math.ceil(-below.max() * 100) / 100:g} would include it"
-                if below.size and np.isfinite(below.max()) and below.max() > -1e30 else "")
-        print(f"no near misses to refine: none of the {cands.n} candidates has "
-              f"-{args.window:g} <= margin < 0{hint}; widen the window with --window "
-              f"(nothing written)")
+        hint = (
+            f"; the closest unstable one has margin {below.max():+.3f}: --window "
+            f"{math.ceil(-below.max() * 100) / 100:g} would include it"
+            if below.size and np.isfinite(below.max()) and below.max() > -1e30
+            else ""
+        )
+        print(
+            f"no near misses to refine: none of the {cands.n} candidates has "
+            f"-{args.window:g} <= margin < 0{hint}; widen the window with --window "
+            f"(nothing written)"
+        )
         return 0
     if skipped:
-        prog.note(f"refining the {near.size} near misses closest to stable; {skipped} more in "
-                  f"the window skipped (--max {args.max})")
+        prog.note(
+            f"refining the {near.size} near misses closest to stable; {skipped} more in "
+            f"the window skipped (--max {args.max})"
+        )
     out, t_ref = _run_refine(scene, cands, op, near, prog, steps=args.steps)
     rc = out.candidates
     # The verdict of the refined candidates, certified like the screen's (HiGHS settles the
@@ -339,26 +273,42 @@ def cmd_refine(args, prog: Progress) -> int:
     params = grip_face_coordinates(scene, rc.grip_pos, rc.grip_rot)
 
     arrays = _candidate_arrays(rc, params)
-    arrays.update(index=near, initial_margin=np.asarray(out.initial_margin),
-                  refined_margin=np.asarray(out.margin), margin=fin.margin, stable=fin.stable,
-                  status=fin.status, history=np.asarray(out.history),
-                  improved=np.asarray(out.improved), steps_taken=np.asarray(out.steps_taken))
+    arrays.update(
+        index=near,
+        initial_margin=np.asarray(out.initial_margin),
+        refined_margin=np.asarray(out.margin),
+        margin=fin.margin,
+        stable=fin.stable,
+        status=fin.status,
+        history=np.asarray(out.history),
+        improved=np.asarray(out.improved),
+        steps_taken=np.asarray(out.steps_taken),
+    )
     np.savez(npz, **arrays)
     n_now = int(np.sum(fin.stable))
     summary = dict(
-        scene=os.path.abspath(args.scene), operation=_op_json(name, op), source=source,
-        window=args.window, max=args.max, steps=args.steps,
+        scene=os.path.abspath(args.scene),
+        operation=_op_json(name, op),
+        source=source,
+        window=args.window,
+        max=args.max,
+        steps=args.steps,
         candidates=cands.n,
-        near_misses=dict(in_window=int(found.size), refined=int(near.size),
-                         skipped=int(skipped)),
-        stable=n_now, stable_fraction=n_now / near.size,
+        near_misses=dict(in_window=int(found.size), refined=int(near.size), skipped=int(skipped)),
+        stable=n_now,
+        stable_fraction=n_now / near.size,
         improved=int(np.sum(out.improved)),
         initial_margin_quantiles=_quantiles(out.initial_margin),
         margin_quantiles=_quantiles(fin.margin),
         status_counts=_status_counts(fin.status),
         settled_by_highs=settled,
-        timings=dict(sampling_ik=t_ik, screen=t_screen, refine=t_ref, certify=t_cert,
-                     total=time.perf_counter() - t_start),
+        timings=dict(
+            sampling_ik=t_ik,
+            screen=t_screen,
+            refine=t_ref,
+            certify=t_cert,
+            total=time.perf_counter() - t_start,
+        ),
         arrays={k: list(np.shape(v)) for k, v in arrays.items()},
         device=_device_line(),
         versions=_versions(),
@@ -367,21 +317,31 @@ def cmd_refine(args, prog: Progress) -> int:
         json.dump(summary, f, indent=2)
     written = [npz, js]
     if args.csv:
-        head = ["index", "stable", "margin", "status", "initial_margin", "improved",
-                "steps_taken"]
+        head = ["index", "stable", "margin", "status", "initial_margin", "improved", "steps_taken"]
         grip_head, grip_cells = _candidate_columns(rc, params)
         with open(args.csv, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(head + grip_head)
             for j in range(near.size):
-                w.writerow([int(near[j]), int(fin.stable[j]), f"{fin.margin[j]:.6g}",
-                            _status_name(fin.status[j]), f"{out.initial_margin[j]:.6g}",
-                            int(out.improved[j]), int(out.steps_taken[j])] + grip_cells[j])
+                w.writerow(
+                    [
+                        int(near[j]),
+                        int(fin.stable[j]),
+                        f"{fin.margin[j]:.6g}",
+                        _status_name(fin.status[j]),
+                        f"{out.initial_margin[j]:.6g}",
+                        int(out.improved[j]),
+                        int(out.steps_taken[j]),
+                    ]
+                    + grip_cells[j]
+                )
         written.append(args.csv)
-    skip_note = (f" ({skipped} more near misses skipped: --max {args.max})" if skipped else "")
-    print(f"refined {near.size} of {found.size} near misses{skip_note} in {t_ref:.1f} s: "
-          f"{n_now} now stable (certified); median margin "
-          f"{np.median(out.initial_margin):+.3f} -> {np.median(fin.margin):+.3f}")
+    skip_note = f" ({skipped} more near misses skipped: --max {args.max})" if skipped else ""
+    print(
+        f"refined {near.size} of {found.size} near misses{skip_note} in {t_ref:.1f} s: "
+        f"{n_now} now stable (certified); median margin "
+        f"{np.median(out.initial_margin):+.3f} -> {np.median(fin.margin):+.3f}"
+    )
     print("wrote " + ", ".join(written))
     return 0
 
@@ -414,22 +374,28 @@ def cmd_bench(args, prog: Progress) -> int:
     only = BENCHES if not args.only else tuple(s.strip() for s in args.only.split(",") if s.strip())
     bad = [b for b in only if b not in BENCHES]
     if bad or not only:
-        raise UsageError(f"--only: unknown benchmark {', '.join(bad) or repr(args.only)} "
-                         f"(choose from {', '.join(BENCHES)})")
+        raise UsageError(
+            f"--only: unknown benchmark {', '.join(bad) or repr(args.only)} "
+            f"(choose from {', '.join(BENCHES)})"
+        )
     folder = find_benchmarks()
     if folder is None:
-        raise UsageError("the benchmarks folder was not found: 'jaxstab bench' runs the "
-                         "scripts of a repository checkout (benchmarks/*.py next to the jaxstab "
-                         "package), and this is an installed package; clone the repository "
-                         "and install it with pip install -e .")
+        raise UsageError(
+            "the benchmarks folder was not found: 'jaxstab bench' runs the "
+            "scripts of a repository checkout (benchmarks/*.py next to the jaxstab "
+            "package), and this is an installed package; clone the repository "
+            "and install it with pip install -e ."
+        )
     tmp = tempfile.mkdtemp(prefix="jaxstab-bench-") if args.quick else ""
     failed = []
     for b in only:
         cmd = [sys.executable, os.path.join(folder, f"{b}.py")]
         if args.quick:
             cmd += QUICK_ARGS[b] + ["--out", os.path.join(tmp, f"{b}.json")]
-        print(f"==> {b}: {' '.join(os.path.basename(c) if i < 2 else c for i, c in enumerate(cmd))}",
-              flush=True)
+        print(
+            f"==> {b}: {' '.join(os.path.basename(c) if i < 2 else c for i, c in enumerate(cmd))}",
+            flush=True,
+        )
         t0 = time.perf_counter()
         with prog.stage(f"benchmark {b}", None):
             p = subprocess.run(cmd, cwd=os.path.dirname(folder), capture_output=True, text=True)
@@ -447,8 +413,10 @@ def cmd_bench(args, prog: Progress) -> int:
     if args.quick:
         print(f"(--quick: small sizes; results written under {tmp}, benchmarks/results untouched)")
     if failed:
-        what = "; ".join(f"{b} (exit {rc}: {last or 'no error output'}; log {log})"
-                         for b, rc, last, log in failed)
+        what = "; ".join(
+            f"{b} (exit {rc}: {last or 'no error output'}; log {log})"
+            for b, rc, last, log in failed
+        )
         raise UsageError(f"benchmark failed: {what}")
     return 0
 
@@ -466,9 +434,10 @@ def _scene_file_extras(path: str, n_arms: int):
     with open(path, "rb") as f:
         data = tomllib.load(f)
     robots = data.get("robot", [])
-    sources = tuple(f"scene file (robot[{i}].torque_max)"
-                    if isinstance(r, dict) and "torque_max" in r else None
-                    for i, r in enumerate(robots))
+    sources = tuple(
+        f"scene file (robot[{i}].torque_max)" if isinstance(r, dict) and "torque_max" in r else None
+        for i, r in enumerate(robots)
+    )
     sources = (sources + (None,) * n_arms)[:n_arms]
     size = data.get("object", {}).get("size")
     return sources, (None if size is None else [float(x) for x in size])
@@ -482,8 +451,9 @@ def _checked_scene(args, prog: Progress):
     scene, name, op, _ = _load(args.scene, args.operation)
     sources, size = _scene_file_extras(args.scene, scene.k)
     with prog.stage(f"checking {args.n} sampled grips (IK, screening)", None):
-        report = scene.check(args.n, jax.random.PRNGKey(args.seed), operation=op,
-                             torque_sources=sources)
+        report = scene.check(
+            args.n, jax.random.PRNGKey(args.seed), operation=op, torque_sources=sources
+        )
     return scene, name, op, report, size
 
 
@@ -492,8 +462,9 @@ def cmd_check(args, prog: Progress) -> int:
     warnings (they are printed), 2 for a bad scene file or argument."""
     _count("--n", args.n)
     scene, name, op, report, _ = _checked_scene(args, prog)
-    print(f"{args.scene}: {scene.k} arm{'s' if scene.k > 1 else ''}, operation "
-          f"{_op_desc(name, op)}")
+    print(
+        f"{args.scene}: {scene.k} arm{'s' if scene.k > 1 else ''}, operation {_op_desc(name, op)}"
+    )
     print(report)
     return 0
 
@@ -506,27 +477,42 @@ def cmd_show(args, prog: Progress) -> int:
     _count("--n", args.n)
     ext = os.path.splitext(args.out)[1].lower()
     if ext not in _PICTURE_TYPES:
-        raise UsageError(f"--out: expected an image file name ending in "
-                         f"{', '.join(_PICTURE_TYPES)}, got {args.out!r}")
+        raise UsageError(
+            f"--out: expected an image file name ending in "
+            f"{', '.join(_PICTURE_TYPES)}, got {args.out!r}"
+        )
     _writable_file(args.out, "--out")
     scene, name, op, report, size = _checked_scene(args, prog)
     best = report.best_candidate()
     margin = float(np.max(report.margins)) if report.margins.size else None
     stable = int(np.sum(report.margins >= 0))
-    note = (f"operation {_op_desc(name, op)}; {report.candidates.n} of {args.n} sampled grips "
-            f"reachable, {stable} stable; the best drawn")
+    note = (
+        f"operation {_op_desc(name, op)}; {report.candidates.n} of {args.n} sampled grips "
+        f"reachable, {stable} stable; the best drawn"
+    )
     if report.warnings:
-        note += f"; {len(report.warnings)} warning{'s' if len(report.warnings) > 1 else ''} " \
-                f"(jaxstab check)"
+        note += (
+            f"; {len(report.warnings)} warning{'s' if len(report.warnings) > 1 else ''} "
+            f"(jaxstab check)"
+        )
     with prog.stage("drawing", None):
-        scene_picture(scene, args.out, best, operation=op, box_size=size,
-                      title=os.path.basename(args.scene), margin=margin, note=note,
-                      warnings=report.warnings)
-    what = ("the arms at their reference posture (no sampled grip was reachable)" if best is None
-            else f"the best of {report.candidates.n} reachable sampled candidates, margin "
-                 f"{margin:+.3f}")
+        scene_picture(
+            scene,
+            args.out,
+            best,
+            operation=op,
+            box_size=size,
+            title=os.path.basename(args.scene),
+            margin=margin,
+            note=note,
+            warnings=report.warnings,
+        )
+    what = (
+        "the arms at their reference posture (no sampled grip was reachable)"
+        if best is None
+        else f"the best of {report.candidates.n} reachable sampled candidates, margin {margin:+.3f}"
+    )
     print(f"wrote {args.out}: {what}")
     for w in report.warnings:
         print(f"warning: {w}")
     return 0
-

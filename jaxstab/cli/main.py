@@ -38,8 +38,12 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, except for flags and options without one."""
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False \
-                or action.default is argparse.SUPPRESS or "%(default)" in (action.help or ""):
+        if (
+            action.default is None
+            or action.default is False
+            or action.default is argparse.SUPPRESS
+            or "%(default)" in (action.help or "")
+        ):
             return action.help
         return super()._get_help_string(action)
 
@@ -48,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(
         prog="jaxstab",
         description="Screen candidate grasps of one or more robot arms for stability under a "
-                    "forceful operation, and refine the near misses.")
+        "forceful operation, and refine the near misses.",
+    )
     ap.add_argument("--version", action="store_true", help="print the version and exit")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -58,8 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
     def common(p, scene: bool):
         if scene:
             p.add_argument("scene", metavar="SCENE.toml", help="scene file (docs/scene_files.md)")
-            p.add_argument("--operation", default=None, metavar="NAME",
-                           help="operation of the scene file (default: its default_operation)")
+            p.add_argument(
+                "--operation",
+                default=None,
+                metavar="NAME",
+                help="operation of the scene file (default: its default_operation)",
+            )
         p.add_argument("--quiet", action="store_true", help="no progress output")
 
     d = add("demo", "screen the shipped default scene, print a summary, write plots")
@@ -72,51 +81,86 @@ def build_parser() -> argparse.ArgumentParser:
     common(s, True)
     s.add_argument("--n", type=int, default=1000, help="candidates to draw")
     s.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
-    s.add_argument("--certify", action="store_true",
-                   help="exact verdicts: borderline margins re-solved by HiGHS")
-    s.add_argument("--out", default="results.npz", help="arrays (.npz); the JSON summary goes "
-                   "next to it with the same stem")
+    s.add_argument(
+        "--certify",
+        action="store_true",
+        help="exact verdicts: borderline margins re-solved by HiGHS",
+    )
+    s.add_argument(
+        "--out",
+        default="results.npz",
+        help="arrays (.npz); the JSON summary goes next to it with the same stem",
+    )
     s.add_argument("--csv", default=None, help="also write one CSV row per candidate here")
 
-    r = add("refine", "refine the near misses of a screen by gradient ascent (the screen's "
-                      "result with --from, else a new certified screen of --n candidates)")
+    r = add(
+        "refine",
+        "refine the near misses of a screen by gradient ascent (the screen's "
+        "result with --from, else a new certified screen of --n candidates)",
+    )
     common(r, True)
-    r.add_argument("--from", dest="from_", default=None, metavar="RESULTS.npz",
-                   help="take the candidates and margins of this 'jaxstab screen' output "
-                        "instead of sampling and screening again")
+    r.add_argument(
+        "--from",
+        dest="from_",
+        default=None,
+        metavar="RESULTS.npz",
+        help="take the candidates and margins of this 'jaxstab screen' output "
+        "instead of sampling and screening again",
+    )
     r.add_argument("--n", type=int, default=1000, help="candidates to draw (without --from)")
-    r.add_argument("--seed", type=int, default=0, help="seed of the candidate draw (without "
-                   "--from)")
-    r.add_argument("--window", type=float, default=NEAR_MISS,
-                   help="near misses: -WINDOW <= margin < 0")
-    r.add_argument("--max", type=int, default=MAX_REFINE,
-                   help="refine at most this many near misses, the closest to stable first "
-                        "(how many are skipped is reported)")
+    r.add_argument(
+        "--seed", type=int, default=0, help="seed of the candidate draw (without --from)"
+    )
+    r.add_argument(
+        "--window", type=float, default=NEAR_MISS, help="near misses: -WINDOW <= margin < 0"
+    )
+    r.add_argument(
+        "--max",
+        type=int,
+        default=MAX_REFINE,
+        help="refine at most this many near misses, the closest to stable first "
+        "(how many are skipped is reported)",
+    )
     r.add_argument("--steps", type=int, default=100, help="optimizer steps")
-    r.add_argument("--out", default="refined.npz", help="arrays (.npz); the JSON summary goes "
-                   "next to it with the same stem")
+    r.add_argument(
+        "--out",
+        default="refined.npz",
+        help="arrays (.npz); the JSON summary goes next to it with the same stem",
+    )
     r.add_argument("--csv", default=None, help="also write one CSV row per refined candidate")
 
-    c = add("check", "check a scene file on a few sampled grips: reachability of each face, "
-                     "the tool frames against the face normals, torque-limit sources, "
-                     "gravity, stability (warnings printed, exit 0)")
+    c = add(
+        "check",
+        "check a scene file on a few sampled grips: reachability of each face, "
+        "the tool frames against the face normals, torque-limit sources, "
+        "gravity, stability (warnings printed, exit 0)",
+    )
     common(c, True)
     c.add_argument("--n", type=int, default=16, help="grips to sample")
     c.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
 
-    w = add("show", "draw a scene file (arms at the best of a few sampled candidates, the "
-                    "object and its faces, grip regions, tool frames, the force cone)")
+    w = add(
+        "show",
+        "draw a scene file (arms at the best of a few sampled candidates, the "
+        "object and its faces, grip regions, tool frames, the force cone)",
+    )
     common(w, True)
-    w.add_argument("--out", default="scene.png",
-                   help=f"image file ({', '.join(_PICTURE_TYPES)})")
+    w.add_argument("--out", default="scene.png", help=f"image file ({', '.join(_PICTURE_TYPES)})")
     w.add_argument("--n", type=int, default=16, help="grips to sample")
     w.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
 
     b = add("bench", "run benchmarks/{kinematics,solver,screening}.py")
-    b.add_argument("--quick", action="store_true",
-                   help="small sizes, a few minutes; results go to a temporary folder")
-    b.add_argument("--only", default=None, metavar="NAMES",
-                   help=f"comma list of benchmarks to run ({', '.join(BENCHES)})")
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="small sizes, a few minutes; results go to a temporary folder",
+    )
+    b.add_argument(
+        "--only",
+        default=None,
+        metavar="NAMES",
+        help=f"comma list of benchmarks to run ({', '.join(BENCHES)})",
+    )
     common(b, False)
     return ap
 
@@ -134,7 +178,7 @@ def enable_compilation_cache() -> Optional[str]:
         return None
     import jax
 
-    path = jax.config.jax_compilation_cache_dir   # type: ignore[attr-defined]  # (a flag)
+    path = jax.config.jax_compilation_cache_dir  # type: ignore[attr-defined]  # (a flag)
     if not path:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = os.path.join(base, "jaxstab", "jax")
@@ -148,13 +192,14 @@ def main(argv=None) -> int:
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
-    except SystemExit as e:   # argparse: --help (0)
+    except SystemExit as e:  # argparse: --help (0)
         return int(e.code or 0)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.version:
         import jaxstab
+
         print(f"jaxstab {jaxstab.__version__}")
         return 0
     if args.command is None:
@@ -162,8 +207,14 @@ def main(argv=None) -> int:
         return 2
     prog = Progress(enabled=not args.quiet)
     enable_compilation_cache()
-    handler = dict(demo=cmd_demo, screen=cmd_screen, refine=cmd_refine, check=cmd_check,
-                   show=cmd_show, bench=cmd_bench)
+    handler = dict(
+        demo=cmd_demo,
+        screen=cmd_screen,
+        refine=cmd_refine,
+        check=cmd_check,
+        show=cmd_show,
+        bench=cmd_bench,
+    )
     try:
         return handler[args.command](args, prog)
     except UsageError as e:
@@ -172,4 +223,3 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-

@@ -15,16 +15,16 @@ import numpy as np
 from jaxstab.defaults import CLI_SCREEN_CHUNK
 from jaxstab.cli.progress import Progress, UsageError
 
-NEAR_MISS = 0.25          # demo: candidates with -NEAR_MISS <= margin < 0 are near misses
+NEAR_MISS = 0.25  # demo: candidates with -NEAR_MISS <= margin < 0 are near misses
 
 
-MAX_REFINE = 64           # demo: at most this many near misses are refined
+MAX_REFINE = 64  # demo: at most this many near misses are refined
 
 
-REFINE_STEPS = 60         # demo: optimizer steps of the refinement
+REFINE_STEPS = 60  # demo: optimizer steps of the refinement
 
 
-SCREEN_CHUNK = CLI_SCREEN_CHUNK   # candidates per screening call (jaxstab.defaults)
+SCREEN_CHUNK = CLI_SCREEN_CHUNK  # candidates per screening call (jaxstab.defaults)
 
 
 def _count(option: str, value: int, lo: int = 1) -> int:
@@ -86,8 +86,10 @@ def _output_paths(out: str, option: str = "--out") -> tuple[str, str]:
     """``(npz, json)`` written for ``--out``: ``out`` (``.npz`` added if missing) and the
     summary with the same stem; both checked writable."""
     if os.path.isdir(out):
-        raise UsageError(f"{option}: {out} is a folder; expected a file name such as "
-                         f"{os.path.join(out, 'results.npz')}")
+        raise UsageError(
+            f"{option}: {out} is a folder; expected a file name such as "
+            f"{os.path.join(out, 'results.npz')}"
+        )
     npz = out if out.endswith(".npz") else out + ".npz"
     js = os.path.splitext(npz)[0] + ".json"
     return _writable_file(npz, option), _writable_file(js, f"{option} (its .json summary)")
@@ -107,6 +109,7 @@ def _status_counts(status) -> dict:
 
 def _device_line() -> str:
     import jax
+
     d = jax.devices()
     dt = "float64" if jax.config.read("jax_enable_x64") else "float32"
     return f"{d[0].platform} ({d[0].device_kind}) x{len(d)}, {dt}"
@@ -115,6 +118,7 @@ def _device_line() -> str:
 def _load(path: str, operation: Optional[str]):
     """``(scene, op_name, operation, all_ops)`` from a scene file; UsageError on problems."""
     from jaxstab.io.scenefile import SceneFileError, load_scene
+
     try:
         scene, ops = load_scene(path)
     except SceneFileError as e:
@@ -122,8 +126,10 @@ def _load(path: str, operation: Optional[str]):
     if operation is None:
         name = next(iter(ops))
     elif operation not in ops:
-        raise UsageError(f"{path}: key 'operation': no operation named {operation!r} "
-                         f"(names: {', '.join(repr(n) for n in ops)})")
+        raise UsageError(
+            f"{path}: key 'operation': no operation named {operation!r} "
+            f"(names: {', '.join(repr(n) for n in ops)})"
+        )
     else:
         name = operation
     return scene, name, ops[name], ops
@@ -131,6 +137,7 @@ def _load(path: str, operation: Optional[str]):
 
 def sample(scene, n: int, seed: int, prog: Progress):
     import jax
+
     t0 = time.perf_counter()
     with prog.stage("sampling + IK", None):
         cands = scene.sample_candidates(n, jax.random.PRNGKey(seed))
@@ -173,15 +180,15 @@ def settle_certified(scene, cands, op, res):
     if idx.size == 0:
         return res, 0
     conic = isinstance(op, ConicOperation)
-    wall = scene.external_wrenches(op)                              # (P, 6)
+    wall = scene.external_wrenches(op)  # (P, 6)
     if conic:
         wall = np.concatenate([wall, scene.weight_wrench()[None]])  # + the apex
     m = idx.size
-    pad = 64 * -(-m // 64)             # a few padded sizes: few compilations
+    pad = 64 * -(-m // 64)  # a few padded sizes: few compilations
     take = np.concatenate([idx, np.full(pad - m, idx[-1])])
     prob = problems_from_arrays(scene.candidate_arrays(cands[take]), wall, scene.limits())
     prob = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64)[:m], prob)
-    h = highs_margin(prob, duals=False)                             # batch (m, Q)
+    h = highs_margin(prob, duals=False)  # batch (m, Q)
     solved = np.all((h.status == H_OPTIMAL) | (h.status == H_INFEASIBLE), axis=1)
     rows, hs = idx[solved], h.status[solved]
     lowest = np.finfo(np.asarray(res.margin).dtype).min
@@ -198,8 +205,15 @@ def settle_certified(scene, cands, op, res):
     if conic:
         apex[rows] = hm[:, P]
         wp[rows] = np.where(hm[:, P] < hm[:, :P].min(axis=1), -1, wp[rows])
-    out = dataclasses.replace(res, margin=margin, stable=stable, status=status,
-                              per_primitive=per, apex_margin=apex, worst_primitive=wp)
+    out = dataclasses.replace(
+        res,
+        margin=margin,
+        stable=stable,
+        status=status,
+        per_primitive=per,
+        apex_margin=apex,
+        worst_primitive=wp,
+    )
     return out, int(rows.size)
 
 
@@ -234,7 +248,7 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
             parts.append((r, m))
             st.update(c1)
         rerun = 0.0
-        if len(parts) == 1:   # steady state of the only chunk: run it again (compiled now)
+        if len(parts) == 1:  # steady state of the only chunk: run it again (compiled now)
             t0 = time.perf_counter()
             screen(scene, sub, op, certify=certify, progress=False)
             rerun = time.perf_counter() - t0
@@ -242,17 +256,30 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
     per_cand = steady_chunk / size
     cat = lambda f: np.concatenate([getattr(r, f)[:m] for r, m in parts])
     tim = {k: sum(r.timings.get(k, 0.0) for r, _ in parts) for k in parts[0][0].timings}
-    res = ScreenResult(margin=cat("margin"), stable=cat("stable"),
-                       per_primitive=cat("per_primitive"), worst_primitive=cat("worst_primitive"),
-                       apex_margin=cat("apex_margin"), status=cat("status"), timings=tim,
-                       n_lps=int(sum(r.n_lps * m / size for r, m in parts)),
-                       early_stop=False, robust="polyhedral")
+    res = ScreenResult(
+        margin=cat("margin"),
+        stable=cat("stable"),
+        per_primitive=cat("per_primitive"),
+        worst_primitive=cat("worst_primitive"),
+        apex_margin=cat("apex_margin"),
+        status=cat("status"),
+        timings=tim,
+        n_lps=int(sum(r.n_lps * m / size for r, m in parts)),
+        early_stop=False,
+        robust="polyhedral",
+    )
     settled = 0
     if certify:
         res, settled = settle_certified(scene, cands, op, res)
-    timing = dict(first=times[0], compile=max(0.0, times[0] - steady_chunk),
-                  steady_per_candidate=per_cand, chunk=size, chunks=len(times),
-                  settled=settled, total=time.perf_counter() - t_all)
+    timing = dict(
+        first=times[0],
+        compile=max(0.0, times[0] - steady_chunk),
+        steady_per_candidate=per_cand,
+        chunk=size,
+        chunks=len(times),
+        settled=settled,
+        total=time.perf_counter() - t_all,
+    )
     return res, timing
 
 
@@ -271,18 +298,28 @@ def _quantile_line(q: dict) -> str:
 
 def _op_desc(name, op) -> str:
     from jaxstab.problems.operations import ConicOperation
+
     if isinstance(op, ConicOperation):
-        return (f"'{name}' (conic: up to {op.magnitude:g} N within {math.degrees(op.half_angle):g} "
-                f"deg of {np.round(op.axis, 3).tolist()}, {op.n_primitives} primitives)")
+        return (
+            f"'{name}' (conic: up to {op.magnitude:g} N within {math.degrees(op.half_angle):g} "
+            f"deg of {np.round(op.axis, 3).tolist()}, {op.n_primitives} primitives)"
+        )
     return f"'{name}' (idealized: {np.round(op.force, 3).tolist()} N)"
 
 
 def _op_json(name, op) -> dict:
     from jaxstab.problems.operations import ConicOperation
+
     if isinstance(op, ConicOperation):
-        return dict(name=name, type="conic", point=op.point.tolist(), axis=op.axis.tolist(),
-                    magnitude=op.magnitude, half_angle_deg=math.degrees(op.half_angle),
-                    n_primitives=op.n_primitives)
+        return dict(
+            name=name,
+            type="conic",
+            point=op.point.tolist(),
+            axis=op.axis.tolist(),
+            magnitude=op.magnitude,
+            half_angle_deg=math.degrees(op.half_angle),
+            n_primitives=op.n_primitives,
+        )
     return dict(name=name, type="idealized", point=op.point.tolist(), force=op.force.tolist())
 
 
@@ -290,8 +327,8 @@ def _versions() -> dict:
     import jax
 
     import jaxstab
-    return dict(jaxstab=jaxstab.__version__, jax=jax.__version__,
-                python=platform.python_version())
+
+    return dict(jaxstab=jaxstab.__version__, jax=jax.__version__, python=platform.python_version())
 
 
 def _table(rows) -> str:
@@ -314,8 +351,8 @@ def _run_refine(scene, cands, op, idx, prog, steps: int = REFINE_STEPS):
     bound of the margin at every iterate), ``result.margin`` the exact final margins.
     """
     import jaxstab
+
     t0 = time.perf_counter()
     with prog.stage(f"refining {len(idx)} near misses", None):
         out = jaxstab.refine(scene, cands[np.asarray(idx)], op, steps=steps, progress=False)
     return out, time.perf_counter() - t0
-

@@ -22,14 +22,22 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["margin_histogram", "face_heatmap", "force_cone", "refinement_curves",
-           "grip_face_coordinates", "scene_picture"]
+__all__ = [
+    "margin_histogram",
+    "face_heatmap",
+    "force_cone",
+    "refinement_curves",
+    "grip_face_coordinates",
+    "scene_picture",
+]
 
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -43,8 +51,9 @@ def _save(fig, path) -> str:
     return path
 
 
-def margin_histogram(margin, stable, path, *, title: str = "Stability margins of the candidates",
-                     bins: int = 60) -> str:
+def margin_histogram(
+    margin, stable, path, *, title: str = "Stability margins of the candidates", bins: int = 60
+) -> str:
     """Histogram of margins, stable candidates in green, the others in red.
 
     Args:
@@ -63,22 +72,42 @@ def margin_histogram(margin, stable, path, *, title: str = "Stability margins of
     hi = float(np.max(m[ok])) if ok.any() else 1.0
     lo = min(lo, -0.05)
     hi = max(hi, 0.05)
-    width = (hi - lo) / bins                 # bin edges fall on 0: no bin mixes the verdicts
-    edges = np.concatenate([-np.arange(math.ceil(-lo / width), 0, -1) * width,
-                            np.arange(0, math.ceil(hi / width) + 1) * width])
+    width = (hi - lo) / bins  # bin edges fall on 0: no bin mixes the verdicts
+    edges = np.concatenate(
+        [
+            -np.arange(math.ceil(-lo / width), 0, -1) * width,
+            np.arange(0, math.ceil(hi / width) + 1) * width,
+        ]
+    )
     mc = np.clip(m, lo, None)
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    ax.hist(mc[ok & s], bins=edges, color="tab:green", alpha=0.85,
-            label=f"stable ({int(np.sum(s))}, {100 * np.mean(s) if s.size else 0:.1f}%)")
-    ax.hist(mc[ok & ~s], bins=edges, color="tab:red", alpha=0.85,
-            label=f"not stable ({int(np.sum(~s))})")
+    ax.hist(
+        mc[ok & s],
+        bins=edges,
+        color="tab:green",
+        alpha=0.85,
+        label=f"stable ({int(np.sum(s))}, {100 * np.mean(s) if s.size else 0:.1f}%)",
+    )
+    ax.hist(
+        mc[ok & ~s],
+        bins=edges,
+        color="tab:red",
+        alpha=0.85,
+        label=f"not stable ({int(np.sum(~s))})",
+    )
     ax.axvline(0.0, color="k", lw=1, ls="--")
     ax.set_xlabel("margin (fraction of the tightest limit's half-range left; < 0 fails)")
     ax.set_ylabel("candidates")
     ax.set_title(title)
     if np.any(m[ok] < lo):
-        ax.text(0.01, 0.97, f"leftmost bin includes {int(np.sum(m[ok] < lo))} margins < {lo:.2f}",
-                transform=ax.transAxes, va="top", fontsize=8)
+        ax.text(
+            0.01,
+            0.97,
+            f"leftmost bin includes {int(np.sum(m[ok] < lo))} margins < {lo:.2f}",
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+        )
     ax.legend(loc="upper left", bbox_to_anchor=(0.0, 0.92), fontsize=9)
     return _save(fig, path)
 
@@ -95,16 +124,24 @@ def grip_face_coordinates(scene, grip_pos, grip_rot):
     out = np.zeros(gp.shape[:2] + (3,))
     for i, fi in enumerate(scene.arm_faces):
         f = o.faces[fi]
-        p = (gp[:, i] - o.pos) @ o.rot - f.centre          # object frame, from the face centre
-        x = gr[:, i, :, 0] @ o.rot                          # grip x axis, object frame
+        p = (gp[:, i] - o.pos) @ o.rot - f.centre  # object frame, from the face centre
+        x = gr[:, i, :, 0] @ o.rot  # grip x axis, object frame
         out[:, i, 0] = p @ f.u
         out[:, i, 1] = p @ f.v
         out[:, i, 2] = np.arctan2(-(x @ f.v), x @ f.u)
     return out
 
 
-def face_heatmap(scene, grip_pos, grip_rot, stable, path, *, bins: int = 12,
-                 title: str = "Where the stable grips lie") -> str:
+def face_heatmap(
+    scene,
+    grip_pos,
+    grip_rot,
+    stable,
+    path,
+    *,
+    bins: int = 12,
+    title: str = "Where the stable grips lie",
+) -> str:
     """Per gripped face: the fraction of candidates that are stable, per cell of the face.
 
     Cells with no candidate are blank; the number in a cell is its stable fraction. Axes are
@@ -158,11 +195,18 @@ def face_heatmap(scene, grip_pos, grip_rot, stable, path, *, bins: int = 12,
             for ix in range(bins):
                 for iy in range(bins):
                     if tot[ix, iy] > 0:
-                        ax.text(0.5 * (ex[ix] + ex[ix + 1]), 0.5 * (ey[iy] + ey[iy + 1]),
-                                f"{frac[ix, iy]:.1f}", ha="center", va="center", fontsize=6)
+                        ax.text(
+                            0.5 * (ex[ix] + ex[ix + 1]),
+                            0.5 * (ey[iy] + ey[iy + 1]),
+                            f"{frac[ix, iy]:.1f}",
+                            ha="center",
+                            va="center",
+                            fontsize=6,
+                        )
         name = f.name or f"face {scene.arm_faces[i]}"
-        ax.set_title(f"arm {i}: face {name!r} ({int(np.sum(s))}/{s.size} stable overall)",
-                     fontsize=10)
+        ax.set_title(
+            f"arm {i}: face {name!r} ({int(np.sum(s))}/{s.size} stable overall)", fontsize=10
+        )
         ax.set_xlabel("a along u (cm)" + ("" if not line else ", on the face's mid-line"))
         ax.set_ylabel(ylab)
     fig.colorbar(im, ax=axes[0, :].tolist(), label="stable fraction of the grips in the cell")
@@ -194,33 +238,68 @@ def force_cone(operation, path, *, title: str = "Operation force cone and its pr
         th = np.linspace(0, 2 * np.pi, 48)
         ph = np.linspace(0, alpha, 10)
         T, PH = np.meshgrid(th, ph)
-        d = (np.cos(PH)[..., None] * a + np.sin(PH)[..., None]
-             * (np.cos(T)[..., None] * u + np.sin(T)[..., None] * v))
+        d = np.cos(PH)[..., None] * a + np.sin(PH)[..., None] * (
+            np.cos(T)[..., None] * u + np.sin(T)[..., None] * v
+        )
         cap = m * d
-        ax.plot_surface(cap[..., 0], cap[..., 1], cap[..., 2], color="tab:blue", alpha=0.25,
-                        linewidth=0)
+        ax.plot_surface(
+            cap[..., 0], cap[..., 1], cap[..., 2], color="tab:blue", alpha=0.25, linewidth=0
+        )
         rim = cap[-1]
-        for j in range(0, 48, 6):   # the cone's generators
-            ax.plot([0, rim[j, 0]], [0, rim[j, 1]], [0, rim[j, 2]], color="tab:blue", lw=0.6,
-                    alpha=0.6)
-        ax.plot(rim[:, 0], rim[:, 1], rim[:, 2], color="tab:blue", lw=1.2,
-                label=f"admissible: |f| <= {m:g} N within {math.degrees(alpha):g} deg")
+        for j in range(0, 48, 6):  # the cone's generators
+            ax.plot(
+                [0, rim[j, 0]], [0, rim[j, 1]], [0, rim[j, 2]], color="tab:blue", lw=0.6, alpha=0.6
+            )
+        ax.plot(
+            rim[:, 0],
+            rim[:, 1],
+            rim[:, 2],
+            color="tab:blue",
+            lw=1.2,
+            label=f"admissible: |f| <= {m:g} N within {math.degrees(alpha):g} deg",
+        )
         prim = operation.primitive_forces()
         for j, f in enumerate(prim):
-            ax.quiver(0, 0, 0, f[0], f[1], f[2], color="tab:red", arrow_length_ratio=0.08,
-                      lw=1.3, label="primitive forces" if j == 0 else None)
+            ax.quiver(
+                0,
+                0,
+                0,
+                f[0],
+                f[1],
+                f[2],
+                color="tab:red",
+                arrow_length_ratio=0.08,
+                lw=1.3,
+                label="primitive forces" if j == 0 else None,
+            )
             ax.text(*(1.06 * f), str(j), color="tab:red", fontsize=8)
         poly = np.concatenate([prim, prim[:1]])
-        ax.plot(poly[:, 0], poly[:, 1], poly[:, 2], color="tab:red", lw=0.8, ls="--",
-                label=f"tips of the {len(prim)} primitives")
-        ax.quiver(0, 0, 0, *(m * a), color="k", lw=1.0, arrow_length_ratio=0.05,
-                  label="nominal force")
+        ax.plot(
+            poly[:, 0],
+            poly[:, 1],
+            poly[:, 2],
+            color="tab:red",
+            lw=0.8,
+            ls="--",
+            label=f"tips of the {len(prim)} primitives",
+        )
+        ax.quiver(
+            0, 0, 0, *(m * a), color="k", lw=1.0, arrow_length_ratio=0.05, label="nominal force"
+        )
         pts = np.concatenate([prim, cap.reshape(-1, 3), np.zeros((1, 3))])
         sub = f"conic, {len(prim)} primitives, at point {np.round(p, 3).tolist()} (object frame)"
     else:
         f = np.asarray(operation.force, np.float64)
-        ax.quiver(0, 0, 0, *f, color="tab:red", lw=1.5, arrow_length_ratio=0.08,
-                  label=f"force {np.round(f, 2).tolist()} N")
+        ax.quiver(
+            0,
+            0,
+            0,
+            *f,
+            color="tab:red",
+            lw=1.5,
+            arrow_length_ratio=0.08,
+            label=f"force {np.round(f, 2).tolist()} N",
+        )
         pts = np.stack([f, np.zeros(3)])
         sub = f"idealized, at point {np.round(p, 3).tolist()} (object frame)"
     lo, hi = pts.min(0), pts.max(0)
@@ -236,8 +315,13 @@ def force_cone(operation, path, *, title: str = "Operation force cone and its pr
     return _save(fig, path)
 
 
-def refinement_curves(history, path, *, title: str = "Refinement of the near misses",
-                      ylabel: str = "smooth lower bound of the margin") -> str:
+def refinement_curves(
+    history,
+    path,
+    *,
+    title: str = "Refinement of the near misses",
+    ylabel: str = "smooth lower bound of the margin",
+) -> str:
     """Margin against refinement step, one curve per candidate.
 
     Args:
@@ -275,14 +359,22 @@ _ARM_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:cyan",
 def _box_corners(half):
     """The 8 corners ``(8, 3)`` of the box ``|x_i| <= half_i`` and its 12 edges (index pairs)."""
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
-    edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
-             if np.sum(signs[i] != signs[j]) == 1]
+    edges = [(i, j) for i in range(8) for j in range(i + 1, 8) if np.sum(signs[i] != signs[j]) == 1]
     return signs * np.asarray(half, float), edges
 
 
-def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
-                  title: str = "", margin: Optional[float] = None, note: str = "",
-                  warnings=()) -> str:
+def scene_picture(
+    scene,
+    path,
+    candidate=None,
+    *,
+    operation=None,
+    box_size=None,
+    title: str = "",
+    margin: Optional[float] = None,
+    note: str = "",
+    warnings=(),
+) -> str:
     """A 3D picture of a scene at one configuration (matplotlib's 3D axes, two views).
 
     Drawn in the world frame: each arm as the chain of its joints (from the root of its path
@@ -355,11 +447,15 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
             a, m, alpha = operation.axis, operation.magnitude, operation.half_angle
             u, v = perpendicular_basis(a)
             th = np.linspace(0, 2 * np.pi, 33)
-            rim = m * (np.cos(alpha) * a + np.sin(alpha) * (np.cos(th)[:, None] * u
-                                                            + np.sin(th)[:, None] * v))
-            forces = dict(nominal=m * a, rim=rim,
-                          label=f"drill cone: up to {m:g} N within "
-                                f"{math.degrees(alpha):g} deg")
+            rim = m * (
+                np.cos(alpha) * a
+                + np.sin(alpha) * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * v)
+            )
+            forces = dict(
+                nominal=m * a,
+                rim=rim,
+                label=f"drill cone: up to {m:g} N within {math.degrees(alpha):g} deg",
+            )
         else:
             f = np.asarray(operation.force, float)
             forces = dict(nominal=f, rim=None, label=f"force {np.round(f, 1).tolist()} N")
@@ -381,15 +477,22 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
         for fi, f in enumerate(o.faces):
             colour = _ARM_COLOURS[gripped[fi] % len(_ARM_COLOURS)] if fi in gripped else "0.6"
             ha, hb = f.half_size
-            quad = [f.centre + sa * ha * f.u + sb * hb * f.v
-                    for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+            quad = [
+                f.centre + sa * ha * f.u + sb * hb * f.v
+                for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+            ]
             qw = to_w(quad)
             if hb <= 1e-9 or ha <= 1e-9:
                 ends = to_w([f.centre - ha * f.u - hb * f.v, f.centre + ha * f.u + hb * f.v])
                 ax.plot(*ends.T, color=colour, lw=4.0, solid_capstyle="butt")
             else:
-                poly = Poly3DCollection([qw], facecolor=colour, alpha=0.35 if fi in gripped
-                                        else 0.15, edgecolor=colour, lw=1.0)
+                poly = Poly3DCollection(
+                    [qw],
+                    facecolor=colour,
+                    alpha=0.35 if fi in gripped else 0.15,
+                    edgecolor=colour,
+                    lw=1.0,
+                )
                 ax.add_collection3d(poly)
             if col == 0 and f.name:
                 c = to_w(f.centre + 0.02 * f.normal)
@@ -407,8 +510,12 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
                 ax.scatter(*gp, color="k", s=18, depthshade=False)
         # object frame
         for axis_i, axis_colour in enumerate(("red", "green", "blue")):
-            ax.plot(*np.stack([o.pos, o.pos + 0.5 * frame_len * o.rot[:, axis_i]]).T,
-                    color=axis_colour, lw=1.0, ls=":")
+            ax.plot(
+                *np.stack([o.pos, o.pos + 0.5 * frame_len * o.rot[:, axis_i]]).T,
+                color=axis_colour,
+                lw=1.0,
+                ls=":",
+            )
         # operation
         if forces is not None:
             nom = o.rot @ forces["nominal"] * scale
@@ -425,16 +532,19 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
         every = np.concatenate(allpts)
         lo, hi = every.min(0), every.max(0)
         c, r = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.05
-        if col == 0:   # a faint floor under the arms' roots: a depth cue
+        if col == 0:  # a faint floor under the arms' roots: a depth cue
             z0 = min(float(ch[0, 2]) for ch in chains)
             fx, fy = (c[0] - r, c[0] + r), (c[1] - r, c[1] + r)
-            floor = [[(fx[0], fy[0], z0), (fx[1], fy[0], z0), (fx[1], fy[1], z0),
-                      (fx[0], fy[1], z0)]]
-            ax.add_collection3d(Poly3DCollection(floor, facecolor="0.85", alpha=0.25,
-                                                 edgecolor="none"))
-            for ch, colour in zip(chains, _ARM_COLOURS * 8):   # drop lines of the tools
-                ax.plot([ch[-1, 0]] * 2, [ch[-1, 1]] * 2, [ch[-1, 2], z0], color=colour,
-                        lw=0.6, ls=":")
+            floor = [
+                [(fx[0], fy[0], z0), (fx[1], fy[0], z0), (fx[1], fy[1], z0), (fx[0], fy[1], z0)]
+            ]
+            ax.add_collection3d(
+                Poly3DCollection(floor, facecolor="0.85", alpha=0.25, edgecolor="none")
+            )
+            for ch, colour in zip(chains, _ARM_COLOURS * 8):  # drop lines of the tools
+                ax.plot(
+                    [ch[-1, 0]] * 2, [ch[-1, 1]] * 2, [ch[-1, 2], z0], color=colour, lw=0.6, ls=":"
+                )
         ax.set_xlim(c[0] - r, c[0] + r)
         ax.set_ylim(c[1] - r, c[1] + r)
         ax.set_zlim(c[2] - r, c[2] + r)
@@ -449,12 +559,19 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
             ax.set_zticks([])
         else:
             ax.set_zlabel("z (m)", fontsize=8)
-    handles = [Patch(color=_ARM_COLOURS[i % len(_ARM_COLOURS)],
-                     label=f"arm {i}: tool {arm.tool!r}, face "
-                           f"{o.faces[scene.arm_faces[i]].name or scene.arm_faces[i]!r}")
-               for i, arm in enumerate(scene.arms)]
-    handles += [Patch(color="red", label="tool x"), Patch(color="green", label="tool y"),
-                Patch(color="blue", label="tool z (into the face)")]
+    handles = [
+        Patch(
+            color=_ARM_COLOURS[i % len(_ARM_COLOURS)],
+            label=f"arm {i}: tool {arm.tool!r}, face "
+            f"{o.faces[scene.arm_faces[i]].name or scene.arm_faces[i]!r}",
+        )
+        for i, arm in enumerate(scene.arms)
+    ]
+    handles += [
+        Patch(color="red", label="tool x"),
+        Patch(color="green", label="tool y"),
+        Patch(color="blue", label="tool z (into the face)"),
+    ]
     if forces is not None:
         handles.append(Patch(color="crimson", label=forces["label"]))
     if len(set(scene.arm_faces)) < len(o.faces):
@@ -466,8 +583,14 @@ def scene_picture(scene, path, candidate=None, *, operation=None, box_size=None,
     if len(warnings) > 3:
         text.append(f"... and {len(warnings) - 3} more (jaxstab check)")
     bottom = 0.12 + 0.022 * len(text)
-    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False,
-               bbox_to_anchor=(0.5, 0.022 * len(text)))
+    fig.legend(
+        handles=handles,
+        loc="lower center",
+        ncol=4,
+        fontsize=8,
+        frameon=False,
+        bbox_to_anchor=(0.5, 0.022 * len(text)),
+    )
     if text:
         fig.text(0.01, 0.005, "\n".join(text), color="firebrick", fontsize=8, va="bottom")
     head = title or "scene"

@@ -70,8 +70,10 @@ class _Stage:
             now = time.perf_counter()
             if now - self.last_line >= self.p.every and self.total:
                 self.last_line = now
-                self.p.note(f"{self.label}: {done}/{self.total} "
-                            f"({100 * done / self.total:.0f}%), {now - self.t0:.1f} s")
+                self.p.note(
+                    f"{self.label}: {done}/{self.total} "
+                    f"({100 * done / self.total:.0f}%), {now - self.t0:.1f} s"
+                )
 
     def _render(self, final=False) -> str:
         el = time.perf_counter() - self.t0
@@ -105,4 +107,3 @@ class _Stage:
                 self.p.stream.flush()
         else:
             self.p.note(f"{self.label}: done in {el:.1f} s")
-

@@ -33,12 +33,46 @@ _TOP_KEYS = ("gravity", "default_operation")
 # Every key of the format (docs/scene_files.md), whatever its table: a missing required key is
 # blamed on a close unknown spelling only when that spelling is valid nowhere.
 _ALL_KEYS = frozenset(
-    _TOP_KEYS + ("robot", "object", "grip", "operation", "ik",
-                 "file", "tool", "face", "base", "tool_offset", "torque_max",
-                 "pos", "rpy_deg", "mass", "size", "com", "ref_point",
-                 "name", "side", "half_size", "offset", "centre", "normal", "u", "roll_deg",
-                 "force_max", "type", "point", "force", "axis", "magnitude", "half_angle_deg",
-                 "n_primitives", "iterations", "restarts", "tol"))
+    _TOP_KEYS
+    + (
+        "robot",
+        "object",
+        "grip",
+        "operation",
+        "ik",
+        "file",
+        "tool",
+        "face",
+        "base",
+        "tool_offset",
+        "torque_max",
+        "pos",
+        "rpy_deg",
+        "mass",
+        "size",
+        "com",
+        "ref_point",
+        "name",
+        "side",
+        "half_size",
+        "offset",
+        "centre",
+        "normal",
+        "u",
+        "roll_deg",
+        "force_max",
+        "type",
+        "point",
+        "force",
+        "axis",
+        "magnitude",
+        "half_angle_deg",
+        "n_primitives",
+        "iterations",
+        "restarts",
+        "tol",
+    )
+)
 
 
 class SceneFileError(ValueError):
@@ -59,13 +93,21 @@ class SceneFileError(ValueError):
 def default_scene_path() -> str:
     """Path of the shipped ``dual_arm_board.toml``."""
     import importlib.resources
+
     return str(importlib.resources.files("jaxstab").joinpath("assets", "dual_arm_board.toml"))
 
 
 def rpy_deg_to_matrix(rpy_deg) -> np.ndarray:
     """``Rz(yaw) Ry(pitch) Rx(roll)`` from ``[roll, pitch, yaw]`` in degrees, shape ``(3, 3)``."""
     r, p, y = (math.radians(float(a)) for a in rpy_deg)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
@@ -73,6 +115,7 @@ def rpy_deg_to_matrix(rpy_deg) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- reading keys
+
 
 class _Reader:
     """Typed access to one TOML table, with errors naming the file and the dotted key."""
@@ -97,8 +140,9 @@ class _Reader:
                 # A misspelt key (half_angle for half_angle_deg) is the usual cause: name it.
                 close = difflib.get_close_matches(name, self._unread(), n=1, cutoff=0.6)
                 if close:
-                    self.fail(close[0], f"unknown key; did you mean '{name}'? ('{name}' is "
-                                        f"required here)")
+                    self.fail(
+                        close[0], f"unknown key; did you mean '{name}'? ('{name}' is required here)"
+                    )
                 self.fail(name, "missing (required)")
             return default
         return self.table[name]
@@ -107,14 +151,25 @@ class _Reader:
         """Keys of this table not read so far and valid nowhere in the format."""
         return [k for k in self.table if k not in self.used and k not in _ALL_KEYS]
 
-    def number(self, name: str, default: Any = ..., *, positive=False, nonneg=False,
-               integer=False, lo=None, hi=None):
+    def number(
+        self,
+        name: str,
+        default: Any = ...,
+        *,
+        positive=False,
+        nonneg=False,
+        integer=False,
+        lo=None,
+        hi=None,
+    ):
         v = self.raw(name, default)
         if v is None or (v is default and name not in self.table):
             return v
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            self.fail(name, f"expected {'an integer' if integer else 'a number'}, "
-                            f"got {_type(v)} {_show(v)}")
+            self.fail(
+                name,
+                f"expected {'an integer' if integer else 'a number'}, got {_type(v)} {_show(v)}",
+            )
         if integer and not isinstance(v, int):
             self.fail(name, f"expected an integer, got {_show(v)}")
         if not math.isfinite(v):
@@ -133,8 +188,11 @@ class _Reader:
         v = self.raw(name, default)
         if name not in self.table:
             return None if v is None else np.asarray(v, np.float64)
-        if not isinstance(v, list) or len(v) != n or any(
-                isinstance(x, bool) or not isinstance(x, (int, float)) for x in v):
+        if (
+            not isinstance(v, list)
+            or len(v) != n
+            or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)
+        ):
             self.fail(name, f"expected a list of {n} numbers, got {_show(v)}")
         a = np.asarray(v, np.float64)
         if not np.all(np.isfinite(a)):
@@ -181,8 +239,11 @@ class _Reader:
         pos = self.vector("pos", 3, [0.0, 0.0, 0.0])
         for bad in ("rpy", "quat", "quaternion", "rot", "euler"):
             if bad in self.table:
-                self.fail(bad, "orientations are given as rpy_deg = [roll, pitch, yaw] "
-                               "(degrees, R = Rz Ry Rx)")
+                self.fail(
+                    bad,
+                    "orientations are given as rpy_deg = [roll, pitch, yaw] "
+                    "(degrees, R = Rz Ry Rx)",
+                )
         rpy = self.vector("rpy_deg", 3, [0.0, 0.0, 0.0])
         return pos, rpy_deg_to_matrix(rpy)
 
@@ -195,17 +256,26 @@ class _Reader:
                 if self.prefix and k in _TOP_KEYS:
                     base = self.prefix.split("[")[0]
                     header = f"[[{base}]]" if "[" in self.prefix else f"[{base}]"
-                    self.fail(k, f"'{k}' is a top-level key, but it comes after the {header} "
-                                 f"table header, so TOML puts it in that table: top-level "
-                                 f"keys must come before the first table of the file")
+                    self.fail(
+                        k,
+                        f"'{k}' is a top-level key, but it comes after the {header} "
+                        f"table header, so TOML puts it in that table: top-level "
+                        f"keys must come before the first table of the file",
+                    )
                 close = difflib.get_close_matches(k, known, n=1, cutoff=0.6)
                 hint = f"did you mean '{close[0]}'? " if close else ""
                 self.fail(k, f"unknown key ({hint}known here: {', '.join(known) or '-'})")
 
 
 def _type(v) -> str:
-    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-            list: "a list", dict: "a table"}.get(type(v), type(v).__name__)
+    return {
+        bool: "a boolean",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        list: "a list",
+        dict: "a table",
+    }.get(type(v), type(v).__name__)
 
 
 def _show(v) -> str:
@@ -216,6 +286,7 @@ def _show(v) -> str:
 
 
 # ----------------------------------------------------------------------------- the loader
+
 
 def load_scene(path):
     """Loads a scene file.
@@ -276,8 +347,9 @@ def load_scene(path):
             raise SceneFileError(spath, f"object.face[{i}].name", f"duplicate face name {nm!r}")
     ob.finish()
     try:
-        obj = HeldObject(pos=obj_pos, rot=obj_rot, mass=mass, com=com, ref_point=ref,
-                         faces=tuple(faces))
+        obj = HeldObject(
+            pos=obj_pos, rot=obj_rot, mass=mass, com=com, ref_point=ref, faces=tuple(faces)
+        )
     except ValueError as e:
         _rewrap(spath, "object", e)
 
@@ -313,8 +385,11 @@ def load_scene(path):
             torque_limits = (-t, t)
         fname = rr.string("face")
         if fname not in face_names:
-            rr.fail("face", f"no face named {fname!r} in object.face (names: "
-                            f"{', '.join(repr(n) for n in face_names)})")
+            rr.fail(
+                "face",
+                f"no face named {fname!r} in object.face (names: "
+                f"{', '.join(repr(n) for n in face_names)})",
+            )
         arm_faces.append(face_names.index(fname))
         g_over = rr.sub("grip")
         grips.append(_grip(g_over, Grip) if g_over is not None else grip_default)
@@ -340,9 +415,13 @@ def load_scene(path):
                 half = o.number("half_angle_deg", lo=0.0)
                 if not half < 90.0:
                     o.fail("half_angle_deg", f"must be < 90 (got {_show(half)})")
-                op = ConicOperation(point=point, axis=axis, magnitude=mag,
-                                    half_angle=math.radians(half),
-                                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3))
+                op = ConicOperation(
+                    point=point,
+                    axis=axis,
+                    magnitude=mag,
+                    half_angle=math.radians(half),
+                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3),
+                )
             else:
                 op = ForcefulOperation(point=point, force=o.vector("force", 3))
         except ValueError as e:
@@ -355,15 +434,20 @@ def load_scene(path):
         top.fail("operation", "expected at least one [operation.NAME] table")
     default = top.string("default_operation", next(iter(ops)))
     if default not in ops:
-        top.fail("default_operation", f"no operation named {default!r} (names: "
-                                      f"{', '.join(repr(n) for n in ops)})")
+        top.fail(
+            "default_operation",
+            f"no operation named {default!r} (names: {', '.join(repr(n) for n in ops)})",
+        )
 
     # --- IK options
     ik = top.sub("ik")
     ik_options = {}
     if ik is not None:
-        for k, kw in (("iterations", dict(integer=True, lo=1)), ("restarts", dict(integer=True, lo=0)),
-                      ("tol", dict(positive=True))):
+        for k, kw in (
+            ("iterations", dict(integer=True, lo=1)),
+            ("restarts", dict(integer=True, lo=0)),
+            ("tol", dict(positive=True)),
+        ):
             v = ik.number(k, None, **kw)
             if v is not None:
                 ik_options[k] = v
@@ -373,10 +457,17 @@ def load_scene(path):
     if gvec is None:
         gvec = robot_gravity if robot_gravity is not None else np.array([0.0, 0.0, -9.81])
     try:
-        scene = Scene(arms=arms, obj=obj, grips=grips, arm_faces=arm_faces,
-                      base_poses=bases if any(b is not None for b in bases) else None,
-                      gravity=gravity_on, gravity_vector=gvec, ik_options=ik_options,
-                      operation=ops[default])
+        scene = Scene(
+            arms=arms,
+            obj=obj,
+            grips=grips,
+            arm_faces=arm_faces,
+            base_poses=bases if any(b is not None for b in bases) else None,
+            gravity=gravity_on,
+            gravity_vector=gvec,
+            ik_options=ik_options,
+            operation=ops[default],
+        )
     except ValueError as e:
         _rewrap(spath, "", e)
     ordered = {default: ops[default], **{k: v for k, v in ops.items() if k != default}}
@@ -393,8 +484,10 @@ def _rewrap(path, key, e):
 
 
 def _grip(r: _Reader, Grip):
-    g = Grip(force_max=r.vector("force_max", 3, nonneg=True),
-             torque_max=r.vector("torque_max", 3, nonneg=True))
+    g = Grip(
+        force_max=r.vector("force_max", 3, nonneg=True),
+        torque_max=r.vector("torque_max", 3, nonneg=True),
+    )
     r.finish()
     return g
 
@@ -405,15 +498,21 @@ def _face(r: _Reader, size, ob: _Reader, Face):
     if roll[0] > roll[1]:
         r.fail("roll_deg", f"expected [lo, hi] with lo <= hi (got {_show(roll.tolist())})")
     if np.any(np.abs(roll) > 360.0) or roll[1] - roll[0] > 360.0:
-        r.fail("roll_deg", f"expected [lo, hi] in degrees, each within [-360, 360] and at most "
-                           f"360 apart (got {_show(roll.tolist())})")
+        r.fail(
+            "roll_deg",
+            f"expected [lo, hi] in degrees, each within [-360, 360] and at most "
+            f"360 apart (got {_show(roll.tolist())})",
+        )
     roll = (math.radians(roll[0]), math.radians(roll[1]))
     if r.has("side"):
         side = r.string("side", choices=tuple(_SIDES))
         for bad in ("centre", "normal", "u"):
             if r.has(bad):
-                r.fail(bad, "give either side (a face of the box) or centre/normal/u "
-                            "(an explicit rectangle), not both")
+                r.fail(
+                    bad,
+                    "give either side (a face of the box) or centre/normal/u "
+                    "(an explicit rectangle), not both",
+                )
         if size is None:
             ob.fail("size", "missing (required when a face is given by side)")
         ax = _SIDES[side]
@@ -429,14 +528,18 @@ def _face(r: _Reader, size, ob: _Reader, Face):
         offset = r.vector("offset", 2, [0.0, 0.0])
         reach = np.abs(offset) + hs
         if np.any(reach > full + 1e-9):
-            r.fail("half_size", f"the grip region (offset +- half_size = +-{_show(reach.tolist())}) "
-                                f"leaves the {side} face (half extents {_show(full.tolist())})")
+            r.fail(
+                "half_size",
+                f"the grip region (offset +- half_size = +-{_show(reach.tolist())}) "
+                f"leaves the {side} face (half extents {_show(full.tolist())})",
+            )
         centre = n * size[ax] / 2 + offset[0] * u + offset[1] * v
     else:
         for need in ("centre", "normal", "u", "half_size"):
             if not r.has(need):
-                r.fail(need, "missing (a face needs either side, or centre, normal, u and "
-                             "half_size)")
+                r.fail(
+                    need, "missing (a face needs either side, or centre, normal, u and half_size)"
+                )
         centre = r.vector("centre", 3)
         n = r.vector("normal", 3, nonzero=True)
         u = r.vector("u", 3, nonzero=True)
@@ -463,7 +566,7 @@ def _model(cache: dict, full: str, gvec, rr: _Reader):
         model, efforts = load_model(full)
     except (ValueError, OSError) as e:
         msg = " ".join(str(e).split())
-        rr.fail("file", msg[len("path: "):] if msg.startswith("path: ") else msg)
+        rr.fail("file", msg[len("path: ") :] if msg.startswith("path: ") else msg)
     if gvec is not None:
         model.opt.gravity[:] = gvec
     cache[key] = (model, efforts)
@@ -484,21 +587,28 @@ def _robot(model, efforts, tool, tool_offset, torque_limits, rr: _Reader, file: 
                 rr.fail("torque_max", msg.partition(": ")[2])
             rr.fail("file", msg)
 
-    robot = build(None)     # the arm's joints (path base -> tool), before its torque limits
+    robot = build(None)  # the arm's joints (path base -> tool), before its torque limits
     if torque_limits is not None:
         n = int(np.size(torque_limits[1]))
         if np.ndim(torque_limits[1]) and n != robot.dof:
-            rr.fail("torque_max", f"torque_max needs {robot.dof} numbers for this arm, one per "
-                                  f"joint from the base to '{tool}' "
-                                  f"({', '.join(robot.joint_names)}), or one number for all; "
-                                  f"got {n}")
+            rr.fail(
+                "torque_max",
+                f"torque_max needs {robot.dof} numbers for this arm, one per "
+                f"joint from the base to '{tool}' "
+                f"({', '.join(robot.joint_names)}), or one number for all; "
+                f"got {n}",
+            )
         robot = build(torque_limits)
     lo, hi = robot._tlim
-    missing = [n for n, a, b in zip(robot.joint_names, lo, hi)
-               if not (np.isfinite(a) and np.isfinite(b))]
+    missing = [
+        n for n, a, b in zip(robot.joint_names, lo, hi) if not (np.isfinite(a) and np.isfinite(b))
+    ]
     if missing:
-        rr.fail("torque_max", f"the robot file gives no torque limits for joints "
-                              f"{', '.join(missing)}; set torque_max")
+        rr.fail(
+            "torque_max",
+            f"the robot file gives no torque limits for joints "
+            f"{', '.join(missing)}; set torque_max",
+        )
     return robot
 
 

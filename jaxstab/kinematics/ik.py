@@ -42,7 +42,7 @@ def pose_error(pos, rot, target_pos, target_rot):
     """
     ep = target_pos - pos
     er = 0.5 * jnp.sum(jnp.cross(rot, target_rot, axisa=-2, axisb=-2, axisc=-1), axis=-2)
-    cos_sum = jnp.sum(rot * target_rot, axis=(-2, -1))   # trace(R^T R*) = 1 + 2 cos(theta)
+    cos_sum = jnp.sum(rot * target_rot, axis=(-2, -1))  # trace(R^T R*) = 1 + 2 cos(theta)
     s = jnp.linalg.norm(er, axis=-1)
     rot_err = jnp.where(cos_sum >= 1.0, s, 2.0 - s)
     return jnp.concatenate([ep, er], axis=-1), jnp.linalg.norm(ep, axis=-1), rot_err
@@ -53,7 +53,7 @@ def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations: int, damping_min
     def body(_, q):
         pos, rot, jac, _g = robot.kinematics(q)
         e, _, _ = pose_error(pos, rot, target_pos, target_rot)
-        lam2 = 0.5 * jnp.sum(e * e, axis=-1) + damping_min ** 2
+        lam2 = 0.5 * jnp.sum(e * e, axis=-1) + damping_min**2
         eye = jnp.eye(6, dtype=q.dtype).reshape((1,) * (jac.ndim - 2) + (6, 6))
         jjt = jac @ jnp.swapaxes(jac, -1, -2) + lam2[..., None, None] * eye
         y = jnp.linalg.solve(jjt, e[..., None])[..., 0]
@@ -69,9 +69,20 @@ def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations: int, damping_min
     return q, pe, re
 
 
-def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int = 80,
-             restarts: int = 4, tol: float = 1e-5, damping_min: float = 1e-4,
-             max_step: float = 0.4, chunk_size: int = 4096):
+def solve_ik(
+    robot,
+    target_pos,
+    target_rot,
+    key,
+    *,
+    q_init=None,
+    iterations: int = 80,
+    restarts: int = 4,
+    tol: float = 1e-5,
+    damping_min: float = 1e-4,
+    max_step: float = 0.4,
+    chunk_size: int = 4096,
+):
     """Batched damped-least-squares IK with random restarts.
 
     Args:
@@ -98,39 +109,52 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
     dtype = target_pos.dtype
     lo_np, hi_np = robot.joint_limits
     finite = np.isfinite(lo_np) & np.isfinite(hi_np)
-    mid = np.where(finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)),
-                   robot.q_ref)
+    mid = np.where(
+        finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)), robot.q_ref
+    )
     lo = jnp.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
     hi = jnp.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
     # Random restarts sample the middle 90% of each limited range, +-pi around q_ref otherwise.
-    lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)   # no inf - inf
+    lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)  # no inf - inf
     span_lo = np.where(finite, lo_f + 0.05 * (hi_f - lo_f), robot.q_ref - np.pi)
     span_hi = np.where(finite, hi_f - 0.05 * (hi_f - lo_f), robot.q_ref + np.pi)
     if q_init is None:
         q_init = mid
     q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))
 
-    first_size: list = []   # the first pass's padded size, reused by the restarts
+    first_size: list = []  # the first pass's padded size, reused by the restarts
 
     def run(q0, idx):
         out_q, out_pe, out_re = [], [], []
         for s in range(0, len(idx), chunk_size):
-            sl = idx[s:s + chunk_size]
+            sl = idx[s : s + chunk_size]
             m = len(sl)
             pad = chunk_size if len(idx) > chunk_size else _bucket(m)
             # Restarts (a varying number of failures) run at the first pass's size or at
             # RESTART_BATCH: at most two compiled programs per arm, whatever fails.
             if first_size and pad != first_size[0]:
-                pad = first_size[0] if m > min(RESTART_BATCH, first_size[0]) else min(
-                    RESTART_BATCH, first_size[0])
+                pad = (
+                    first_size[0]
+                    if m > min(RESTART_BATCH, first_size[0])
+                    else min(RESTART_BATCH, first_size[0])
+                )
             if not first_size:
                 first_size.append(pad)
             take = np.concatenate([sl, np.full(pad - m, sl[-1])])
-            qs = jnp.asarray(np.concatenate([q0[s:s + m], np.repeat(q0[s + m - 1:s + m],
-                                                                  pad - m, 0)]), dtype)
-            q, pe, re = _dls(robot, qs, target_pos[take], target_rot[take], lo, hi,
-                             iterations, jnp.asarray(damping_min, dtype),
-                             jnp.asarray(max_step, dtype))
+            qs = jnp.asarray(
+                np.concatenate([q0[s : s + m], np.repeat(q0[s + m - 1 : s + m], pad - m, 0)]), dtype
+            )
+            q, pe, re = _dls(
+                robot,
+                qs,
+                target_pos[take],
+                target_rot[take],
+                lo,
+                hi,
+                iterations,
+                jnp.asarray(damping_min, dtype),
+                jnp.asarray(max_step, dtype),
+            )
             out_q.append(np.asarray(q)[:m])
             out_pe.append(np.asarray(pe)[:m])
             out_re.append(np.asarray(re)[:m])
@@ -144,8 +168,9 @@ def solve_ik(robot, target_pos, target_rot, key, *, q_init=None, iterations: int
         if todo.size == 0:
             break
         key, sub = jax.random.split(key)
-        u = np.asarray(jax.random.uniform(sub, (todo.size, robot.dof), dtype=jnp.float32),
-                       dtype=np.float64)
+        u = np.asarray(
+            jax.random.uniform(sub, (todo.size, robot.dof), dtype=jnp.float32), dtype=np.float64
+        )
         q0 = span_lo + u * (span_hi - span_lo)
         q2, pe2, re2 = run(q0, todo)
         err2 = np.maximum(pe2, re2)
@@ -161,16 +186,17 @@ def default_start(robot) -> np.ndarray:
     (``robot.q_ref`` for an unlimited joint)."""
     lo, hi = robot.joint_limits
     finite = np.isfinite(lo) & np.isfinite(hi)
-    return np.where(finite, 0.5 * (np.where(finite, lo, 0) + np.where(finite, hi, 0)),
-                    robot.q_ref)
+    return np.where(finite, 0.5 * (np.where(finite, lo, 0) + np.where(finite, hi, 0)), robot.q_ref)
 
 
 def joint_limit_arrays(robot, dtype):
     """``(lo, hi)`` of the robot's joints as JAX arrays of ``dtype``; unlimited joints get
     ``-+1e9`` (what the DLS iteration clips to)."""
     lo, hi = robot.joint_limits
-    return (jnp.asarray(np.where(np.isfinite(lo), lo, -1e9), dtype),
-            jnp.asarray(np.where(np.isfinite(hi), hi, 1e9), dtype))
+    return (
+        jnp.asarray(np.where(np.isfinite(lo), lo, -1e9), dtype),
+        jnp.asarray(np.where(np.isfinite(hi), hi, 1e9), dtype),
+    )
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -203,8 +229,17 @@ def project(robot, iterations: int, q0, target_pos, target_rot):
       ``(q (c, dof), pos_err (c,), rot_err (c,))``; the errors carry no derivative.
     """
     lo, hi = joint_limit_arrays(robot, q0.dtype)
-    return _dls(robot, q0, target_pos, target_rot, lo, hi, iterations,
-                jnp.asarray(1e-4, q0.dtype), jnp.asarray(0.4, q0.dtype))
+    return _dls(
+        robot,
+        q0,
+        target_pos,
+        target_rot,
+        lo,
+        hi,
+        iterations,
+        jnp.asarray(1e-4, q0.dtype),
+        jnp.asarray(0.4, q0.dtype),
+    )
 
 
 @project.defjvp
@@ -212,11 +247,11 @@ def _project_jvp(robot, iterations, primals, tangents):
     q0, tp, tr = primals
     dq0, dtp, dtr = tangents
     q, pe, re = project(robot, iterations, q0, tp, tr)
-    jac = robot.jacobian(q)                                            # (c, 6, dof)
+    jac = robot.jacobian(q)  # (c, 6, dof)
     mu2 = jnp.asarray(1e-10 if q.dtype == jnp.float64 else 1e-6, q.dtype)
     jjt = jac @ jnp.swapaxes(jac, -1, -2) + mu2 * jnp.eye(6, dtype=q.dtype)[None]
 
-    def pinv(x):                                                       # J^+ x, x (c, 6)
+    def pinv(x):  # J^+ x, x (c, 6)
         y = jnp.linalg.solve(jjt, x[..., None])[..., 0]
         return jnp.einsum("cij,ci->cj", jac, y)
 

@@ -14,77 +14,77 @@ import jax.numpy as jnp
 
 
 def _mjx():
-  from mujoco import mjx  # imported lazily: it is slow to import and only the reference
+    from mujoco import mjx  # imported lazily: it is slow to import and only the reference
 
-  return mjx
+    return mjx
 
 
 def _model_and_data(robot):
-  """The MJX model and zero data, built once per robot and per float width."""
-  x64 = bool(jax.config.jax_enable_x64)
-  cache = robot._mjx_cache
-  if x64 not in cache:
-    mjx = _mjx()
-    mj = robot._model
-    g_model = robot._base_rot.T @ robot._gravity
-    m = mjx.put_model(mj, impl="jax")
-    m = m.replace(opt=m.opt.replace(gravity=jnp.asarray(g_model, dtype=m.opt.gravity.dtype)))
-    d = mjx.make_data(m)
-    d = d.replace(qpos=jnp.asarray(mj.qpos0, dtype=d.qpos.dtype))
-    cache[x64] = (m, d)
-  return cache[x64]
+    """The MJX model and zero data, built once per robot and per float width."""
+    x64 = bool(jax.config.jax_enable_x64)
+    cache = robot._mjx_cache
+    if x64 not in cache:
+        mjx = _mjx()
+        mj = robot._model
+        g_model = robot._base_rot.T @ robot._gravity
+        m = mjx.put_model(mj, impl="jax")
+        m = m.replace(opt=m.opt.replace(gravity=jnp.asarray(g_model, dtype=m.opt.gravity.dtype)))
+        d = mjx.make_data(m)
+        d = d.replace(qpos=jnp.asarray(mj.qpos0, dtype=d.qpos.dtype))
+        cache[x64] = (m, d)
+    return cache[x64]
 
 
 def kinematics(robot, q, want_gravity: bool = True):
-  """``(pos, rot, jac, gravity)`` for ``q`` of shape ``(..., dof)``; gravity ``None`` if not wanted."""
-  mjx = _mjx()
-  m, d0 = _model_and_data(robot)
-  dtype = q.dtype
-  work = d0.qpos.dtype
-  batch = q.shape[:-1]
-  qadr = jnp.asarray(robot._qadr)
-  dofadr = jnp.asarray(robot._dofadr)
-  body = int(robot._tool_body)
-  site = int(robot._tool_site)
-  # Relative to site_xpos / site_xmat for a site tool, to xpos / xmat for a body tool.
-  tpos = jnp.asarray(robot._offset_pos, dtype=work)
-  trot = jnp.asarray(robot._offset_rot, dtype=work)
-  bpos = jnp.asarray(robot._base_pos, dtype=work)
-  brot = jnp.asarray(robot._base_rot, dtype=work)
+    """``(pos, rot, jac, gravity)`` for ``q`` of shape ``(..., dof)``; gravity ``None`` if not wanted."""
+    mjx = _mjx()
+    m, d0 = _model_and_data(robot)
+    dtype = q.dtype
+    work = d0.qpos.dtype
+    batch = q.shape[:-1]
+    qadr = jnp.asarray(robot._qadr)
+    dofadr = jnp.asarray(robot._dofadr)
+    body = int(robot._tool_body)
+    site = int(robot._tool_site)
+    # Relative to site_xpos / site_xmat for a site tool, to xpos / xmat for a body tool.
+    tpos = jnp.asarray(robot._offset_pos, dtype=work)
+    trot = jnp.asarray(robot._offset_rot, dtype=work)
+    bpos = jnp.asarray(robot._base_pos, dtype=work)
+    brot = jnp.asarray(robot._base_rot, dtype=work)
 
-  def mjx_call(f, *args):
-    # MJX's own code follows JAX's default promotion rules (it broadcasts (3, 3) against
-    # (3,)), whatever the process's strict settings
-    with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
-      return f(*args)
+    def mjx_call(f, *args):
+        # MJX's own code follows JAX's default promotion rules (it broadcasts (3, 3) against
+        # (3,)), whatever the process's strict settings
+        with jax.numpy_rank_promotion("allow"), jax.numpy_dtype_promotion("standard"):
+            return f(*args)
 
-  def one(qi):
-    d = d0.replace(qpos=d0.qpos.at[qadr].set(qi.astype(work)))
-    d = mjx_call(mjx.kinematics, m, d)
-    d = mjx_call(mjx.com_pos, m, d)
-    if site >= 0:
-      p, r = d.site_xpos[site], d.site_xmat[site]
-    else:
-      p, r = d.xpos[body], d.xmat[body]
-    p = p + r @ tpos
-    r = r @ trot
-    jacp, jacr = mjx_call(mjx.jac, m, d, p, body)  # (nv, 3) each: transposed w.r.t. mj_jac
-    jac = jnp.concatenate([brot @ jacp[dofadr].T, brot @ jacr[dofadr].T], axis=0)
-    out_p = bpos + brot @ p
-    out_r = brot @ r
-    if want_gravity:
-      d = mjx_call(mjx.com_vel, m, d)
-      d = mjx_call(mjx.rne, m, d)
-      g = d.qfrc_bias[dofadr]
-    else:
-      g = jnp.zeros((qi.shape[-1],), work)
-    return out_p, out_r, jac, g
+    def one(qi):
+        d = d0.replace(qpos=d0.qpos.at[qadr].set(qi.astype(work)))
+        d = mjx_call(mjx.kinematics, m, d)
+        d = mjx_call(mjx.com_pos, m, d)
+        if site >= 0:
+            p, r = d.site_xpos[site], d.site_xmat[site]
+        else:
+            p, r = d.xpos[body], d.xmat[body]
+        p = p + r @ tpos
+        r = r @ trot
+        jacp, jacr = mjx_call(mjx.jac, m, d, p, body)  # (nv, 3) each: transposed w.r.t. mj_jac
+        jac = jnp.concatenate([brot @ jacp[dofadr].T, brot @ jacr[dofadr].T], axis=0)
+        out_p = bpos + brot @ p
+        out_r = brot @ r
+        if want_gravity:
+            d = mjx_call(mjx.com_vel, m, d)
+            d = mjx_call(mjx.rne, m, d)
+            g = d.qfrc_bias[dofadr]
+        else:
+            g = jnp.zeros((qi.shape[-1],), work)
+        return out_p, out_r, jac, g
 
-  flat = q.reshape((-1, q.shape[-1]))
-  p, r, jac, g = jax.vmap(one)(flat)
-  n = robot.dof
-  p = p.reshape(batch + (3,)).astype(dtype)
-  r = r.reshape(batch + (3, 3)).astype(dtype)
-  jac = jac.reshape(batch + (6, n)).astype(dtype)
-  g = g.reshape(batch + (n,)).astype(dtype) if want_gravity else None
-  return p, r, jac, g
+    flat = q.reshape((-1, q.shape[-1]))
+    p, r, jac, g = jax.vmap(one)(flat)
+    n = robot.dof
+    p = p.reshape(batch + (3,)).astype(dtype)
+    r = r.reshape(batch + (3, 3)).astype(dtype)
+    jac = jac.reshape(batch + (6, n)).astype(dtype)
+    g = g.reshape(batch + (n,)).astype(dtype) if want_gravity else None
+    return p, r, jac, g

@@ -50,8 +50,8 @@ import numpy as np
 
 from jaxstab.defaults import KINEMATICS_CHUNK
 from jaxstab.kinematics.chain import (
-  unrolled_chain,
-  _quat2mat,
+    unrolled_chain,
+    _quat2mat,
 )
 from jaxstab.kinematics.loading import _as_pose, _Body, _Joint, load_model, _names
 from jaxstab.values import ValueEquality, fingerprint
@@ -71,521 +71,534 @@ _CHUNK = KINEMATICS_CHUNK
 
 
 class Robot(ValueEquality):
-  """The joints on the path from a MuJoCo model's root to a tool, with batched kinematics.
+    """The joints on the path from a MuJoCo model's root to a tool, with batched kinematics.
 
-  Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
-  robot. Registered as a pytree with no leaves (all data static), so it may be passed to or
-  closed over by ``jit``. Equality and hash follow the contents (two loads of one file are
-  equal), so ``jit`` compiles once per distinct robot, not per object.
+    Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
+    robot. Registered as a pytree with no leaves (all data static), so it may be passed to or
+    closed over by ``jit``. Equality and hash follow the contents (two loads of one file are
+    equal), so ``jit`` compiles once per distinct robot, not per object.
 
-  Attributes:
-    dof: Number of joints on the path root -> tool (hinge or slide).
-    joint_names: Their names, root first.
-    joint_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)``; ``-inf``/``inf`` for
-      unlimited joints.
-    torque_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)`` (N·m or N). Raises
-      ``ValueError`` when the model has none for some joint and none were given.
-    q_ref: Shape ``(dof,)``. The model's reference configuration ``qpos0`` of the path joints.
-    tool: The tool's name; ``tool_kind`` is ``"body"`` or ``"site"``.
-    backend: ``"jax"`` or ``"mjx"``.
-    model: The ``mujoco.MjModel`` the robot was built from (do not mutate it).
-  """
-
-  # Set once by _build / _replace (object.__setattr__); declared for readers and type checkers.
-  _model: mujoco.MjModel
-  _tool: str
-  _tool_kind: str
-  _tool_body: int
-  _tool_site: int
-  _tool_pos: np.ndarray          # (3,) tool point in the tool body's frame
-  _tool_rot: np.ndarray          # (3, 3) tool frame in the tool body's frame
-  _offset_pos: np.ndarray        # (3,) the tool_offset alone
-  _offset_rot: np.ndarray        # (3, 3)
-  _bodies: Tuple["_Body", ...]
-  _names: Tuple[str, ...]
-  _qadr: np.ndarray              # (dof,) int64
-  _dofadr: np.ndarray            # (dof,) int64
-  _qref: np.ndarray              # (dof,)
-  _jlim: Tuple[np.ndarray, np.ndarray]
-  _tlim: Tuple[np.ndarray, np.ndarray]
-  _gravity: np.ndarray           # (3,)
-  _base_pos: np.ndarray          # (3,)
-  _base_rot: np.ndarray          # (3, 3)
-  _backend: str
-  _mjx_cache: dict
-
-  def __init__(self, *args, **kwargs):
-    raise TypeError("use Robot.from_file(...) or Robot.from_mujoco(...)")
-
-  # ----------------------------------------------------------------------- construction
-
-  @classmethod
-  def from_file(
-      cls,
-      path: Union[str, os.PathLike],
-      tool: str,
-      tool_offset: Optional[Pose] = None,
-      torque_limits: Optional[Tuple[Any, Any]] = None,
-      backend: str = "jax",
-  ) -> "Robot":
-    """Loads a URDF or MJCF file through MuJoCo.
-
-    URDF meshes (``package://`` or unresolvable paths) and visuals are dropped before loading,
-    inertials are kept, and links attached by fixed joints are kept as bodies so that they can
-    be used as tools. Torque limits default to the URDF ``effort`` or the MJCF actuator force
-    ranges.
-
-    Args:
-      path: A ``.urdf`` or MJCF ``.xml`` file.
-      tool: Name of a body (link) or site.
-      tool_offset: Optional pose ``(pos (3,), rot (3, 3))`` in the tool frame that moves the
-        tool point and frame.
-      torque_limits: Optional ``(lo, hi)``, each broadcastable to ``(dof,)``; overrides the
-        file's limits.
-      backend: ``"jax"`` (fast, default) or ``"mjx"`` (reference).
-
-    Raises:
-      FileNotFoundError: ``path`` does not exist.
-      ValueError: the file does not parse, or ``tool`` names nothing in it.
+    Attributes:
+      dof: Number of joints on the path root -> tool (hinge or slide).
+      joint_names: Their names, root first.
+      joint_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)``; ``-inf``/``inf`` for
+        unlimited joints.
+      torque_limits: ``(lo, hi)``, numpy arrays of shape ``(dof,)`` (N·m or N). Raises
+        ``ValueError`` when the model has none for some joint and none were given.
+      q_ref: Shape ``(dof,)``. The model's reference configuration ``qpos0`` of the path joints.
+      tool: The tool's name; ``tool_kind`` is ``"body"`` or ``"site"``.
+      backend: ``"jax"`` or ``"mjx"``.
+      model: The ``mujoco.MjModel`` the robot was built from (do not mutate it).
     """
-    model, efforts = load_model(path)
-    return cls._build(model, tool, tool_offset, torque_limits, backend, efforts)
 
-  @classmethod
-  def from_mujoco(
-      cls,
-      model: mujoco.MjModel,
-      tool: str,
-      tool_offset: Optional[Pose] = None,
-      torque_limits: Optional[Tuple[Any, Any]] = None,
-      backend: str = "jax",
-  ) -> "Robot":
-    """Builds a robot from a compiled ``mujoco.MjModel``; arguments as :meth:`from_file`."""
-    if not isinstance(model, mujoco.MjModel):
-      raise ValueError(f"model: expected a mujoco.MjModel, got {type(model).__name__}")
-    return cls._build(model, tool, tool_offset, torque_limits, backend, {})
+    # Set once by _build / _replace (object.__setattr__); declared for readers and type checkers.
+    _model: mujoco.MjModel
+    _tool: str
+    _tool_kind: str
+    _tool_body: int
+    _tool_site: int
+    _tool_pos: np.ndarray  # (3,) tool point in the tool body's frame
+    _tool_rot: np.ndarray  # (3, 3) tool frame in the tool body's frame
+    _offset_pos: np.ndarray  # (3,) the tool_offset alone
+    _offset_rot: np.ndarray  # (3, 3)
+    _bodies: Tuple["_Body", ...]
+    _names: Tuple[str, ...]
+    _qadr: np.ndarray  # (dof,) int64
+    _dofadr: np.ndarray  # (dof,) int64
+    _qref: np.ndarray  # (dof,)
+    _jlim: Tuple[np.ndarray, np.ndarray]
+    _tlim: Tuple[np.ndarray, np.ndarray]
+    _gravity: np.ndarray  # (3,)
+    _base_pos: np.ndarray  # (3,)
+    _base_rot: np.ndarray  # (3, 3)
+    _backend: str
+    _mjx_cache: dict
 
-  @classmethod
-  def _build(cls, model, tool, tool_offset, torque_limits, backend, efforts) -> "Robot":
-    if backend not in _BACKENDS:
-      raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
-    if not isinstance(tool, str):
-      raise ValueError(f"tool: expected a body or site name (str), got {type(tool).__name__}")
-    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool)
-    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tool)
-    if bid >= 0:
-      kind, tool_body, site_pos, site_rot = "body", bid, np.zeros(3), np.eye(3)
-    elif sid >= 0:
-      kind, tool_body = "site", int(model.site_bodyid[sid])
-      site_pos = np.array(model.site_pos[sid], dtype=np.float64)
-      site_rot = _quat2mat(model.site_quat[sid])
-    else:
-      bodies = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
-      sites = _names(model, mujoco.mjtObj.mjOBJ_SITE, model.nsite)
-      raise ValueError(
-          f"tool: no body or site named {tool!r}; bodies: {', '.join(bodies) or '-'}; "
-          f"sites: {', '.join(sites) or '-'}"
-      )
-    off_pos, off_rot = _as_pose(tool_offset, "tool_offset")
+    def __init__(self, *args, **kwargs):
+        raise TypeError("use Robot.from_file(...) or Robot.from_mujoco(...)")
 
-    # Path root -> tool.
-    path = []
-    b = tool_body
-    while b != 0:
-      path.append(b)
-      b = int(model.body_parentid[b])
-    path = path[::-1]
-    on_path = set(path)
+    # ----------------------------------------------------------------------- construction
 
-    # Reference configuration: everything at qpos0.
-    data = mujoco.MjData(model)
-    data.qpos[:] = model.qpos0
-    mujoco.mj_kinematics(model, data)
+    @classmethod
+    def from_file(
+        cls,
+        path: Union[str, os.PathLike],
+        tool: str,
+        tool_offset: Optional[Pose] = None,
+        torque_limits: Optional[Tuple[Any, Any]] = None,
+        backend: str = "jax",
+    ) -> "Robot":
+        """Loads a URDF or MJCF file through MuJoCo.
 
-    # Lump every body onto its nearest ancestor-or-self on the path (rigid at qpos0).
-    lump_m = {p: 0.0 for p in path}
-    lump_mc = {p: np.zeros(3) for p in path}
-    for body in range(1, model.nbody):
-      a = body
-      while a != 0 and a not in on_path:
-        a = int(model.body_parentid[a])
-      if a == 0:
-        continue
-      m = float(model.body_mass[body])
-      rel = data.xmat[a].reshape(3, 3).T @ (data.xipos[body] - data.xpos[a])
-      lump_m[a] += m
-      lump_mc[a] += m * rel
+        URDF meshes (``package://`` or unresolvable paths) and visuals are dropped before loading,
+        inertials are kept, and links attached by fixed joints are kept as bodies so that they can
+        be used as tools. Torque limits default to the URDF ``effort`` or the MJCF actuator force
+        ranges.
 
-    bodies = []
-    names, qadr, dofadr, lo, hi, qref = [], [], [], [], [], []
-    for body in path:
-      joints = []
-      for j in range(model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]):
-        jt = int(model.jnt_type[j])
-        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
-        if jt == mujoco.mjtJoint.mjJNT_HINGE:
-          k = "hinge"
-        elif jt == mujoco.mjtJoint.mjJNT_SLIDE:
-          k = "slide"
+        Args:
+          path: A ``.urdf`` or MJCF ``.xml`` file.
+          tool: Name of a body (link) or site.
+          tool_offset: Optional pose ``(pos (3,), rot (3, 3))`` in the tool frame that moves the
+            tool point and frame.
+          torque_limits: Optional ``(lo, hi)``, each broadcastable to ``(dof,)``; overrides the
+            file's limits.
+          backend: ``"jax"`` (fast, default) or ``"mjx"`` (reference).
+
+        Raises:
+          FileNotFoundError: ``path`` does not exist.
+          ValueError: the file does not parse, or ``tool`` names nothing in it.
+        """
+        model, efforts = load_model(path)
+        return cls._build(model, tool, tool_offset, torque_limits, backend, efforts)
+
+    @classmethod
+    def from_mujoco(
+        cls,
+        model: mujoco.MjModel,
+        tool: str,
+        tool_offset: Optional[Pose] = None,
+        torque_limits: Optional[Tuple[Any, Any]] = None,
+        backend: str = "jax",
+    ) -> "Robot":
+        """Builds a robot from a compiled ``mujoco.MjModel``; arguments as :meth:`from_file`."""
+        if not isinstance(model, mujoco.MjModel):
+            raise ValueError(f"model: expected a mujoco.MjModel, got {type(model).__name__}")
+        return cls._build(model, tool, tool_offset, torque_limits, backend, {})
+
+    @classmethod
+    def _build(cls, model, tool, tool_offset, torque_limits, backend, efforts) -> "Robot":
+        if backend not in _BACKENDS:
+            raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+        if not isinstance(tool, str):
+            raise ValueError(f"tool: expected a body or site name (str), got {type(tool).__name__}")
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool)
+        sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tool)
+        if bid >= 0:
+            kind, tool_body, site_pos, site_rot = "body", bid, np.zeros(3), np.eye(3)
+        elif sid >= 0:
+            kind, tool_body = "site", int(model.site_bodyid[sid])
+            site_pos = np.array(model.site_pos[sid], dtype=np.float64)
+            site_rot = _quat2mat(model.site_quat[sid])
         else:
-          raise ValueError(
-              f"tool: the path to {tool!r} crosses joint {jname!r} of type "
-              f"{mujoco.mjtJoint(jt).name}; only hinge and slide joints are supported on the path"
-          )
-        q0 = float(model.qpos0[model.jnt_qposadr[j]])
-        joints.append(
-            _Joint(k, np.array(model.jnt_axis[j], np.float64), np.array(model.jnt_pos[j], np.float64), q0)
+            bodies = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
+            sites = _names(model, mujoco.mjtObj.mjOBJ_SITE, model.nsite)
+            raise ValueError(
+                f"tool: no body or site named {tool!r}; bodies: {', '.join(bodies) or '-'}; "
+                f"sites: {', '.join(sites) or '-'}"
+            )
+        off_pos, off_rot = _as_pose(tool_offset, "tool_offset")
+
+        # Path root -> tool.
+        path = []
+        b = tool_body
+        while b != 0:
+            path.append(b)
+            b = int(model.body_parentid[b])
+        path = path[::-1]
+        on_path = set(path)
+
+        # Reference configuration: everything at qpos0.
+        data = mujoco.MjData(model)
+        data.qpos[:] = model.qpos0
+        mujoco.mj_kinematics(model, data)
+
+        # Lump every body onto its nearest ancestor-or-self on the path (rigid at qpos0).
+        lump_m = {p: 0.0 for p in path}
+        lump_mc = {p: np.zeros(3) for p in path}
+        for body in range(1, model.nbody):
+            a = body
+            while a != 0 and a not in on_path:
+                a = int(model.body_parentid[a])
+            if a == 0:
+                continue
+            m = float(model.body_mass[body])
+            rel = data.xmat[a].reshape(3, 3).T @ (data.xipos[body] - data.xpos[a])
+            lump_m[a] += m
+            lump_mc[a] += m * rel
+
+        bodies = []
+        names, qadr, dofadr, lo, hi, qref = [], [], [], [], [], []
+        for body in path:
+            joints = []
+            for j in range(
+                model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]
+            ):
+                jt = int(model.jnt_type[j])
+                jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+                if jt == mujoco.mjtJoint.mjJNT_HINGE:
+                    k = "hinge"
+                elif jt == mujoco.mjtJoint.mjJNT_SLIDE:
+                    k = "slide"
+                else:
+                    raise ValueError(
+                        f"tool: the path to {tool!r} crosses joint {jname!r} of type "
+                        f"{mujoco.mjtJoint(jt).name}; only hinge and slide joints are supported on the path"
+                    )
+                q0 = float(model.qpos0[model.jnt_qposadr[j]])
+                joints.append(
+                    _Joint(
+                        k,
+                        np.array(model.jnt_axis[j], np.float64),
+                        np.array(model.jnt_pos[j], np.float64),
+                        q0,
+                    )
+                )
+                names.append(jname)
+                qadr.append(int(model.jnt_qposadr[j]))
+                dofadr.append(int(model.jnt_dofadr[j]))
+                qref.append(q0)
+                if model.jnt_limited[j]:
+                    lo.append(float(model.jnt_range[j, 0]))
+                    hi.append(float(model.jnt_range[j, 1]))
+                else:
+                    lo.append(-np.inf)
+                    hi.append(np.inf)
+            m = lump_m[body]
+            com = lump_mc[body] / m if m > 0 else np.zeros(3)
+            bodies.append(
+                _Body(
+                    np.array(model.body_pos[body], np.float64),
+                    _quat2mat(model.body_quat[body]),
+                    tuple(joints),
+                    m,
+                    com,
+                )
+            )
+        if not names:
+            raise ValueError(f"tool: {tool!r} is fixed to the world; no joints lie on its path")
+
+        self = object.__new__(cls)
+        object.__setattr__(self, "_model", model)
+        object.__setattr__(self, "_tool", tool)
+        object.__setattr__(self, "_tool_kind", kind)
+        object.__setattr__(self, "_tool_body", tool_body)
+        object.__setattr__(self, "_tool_site", sid if kind == "site" else -1)
+        # Tool frame in the tool body's frame: site pose composed with the offset.
+        object.__setattr__(self, "_tool_pos", site_pos + site_rot @ off_pos)
+        object.__setattr__(self, "_tool_rot", site_rot @ off_rot)
+        # The tool_offset alone (relative to the site frame, or the body frame for a body tool).
+        object.__setattr__(self, "_offset_pos", off_pos)
+        object.__setattr__(self, "_offset_rot", off_rot)
+        object.__setattr__(self, "_bodies", tuple(bodies))
+        object.__setattr__(self, "_names", tuple(names))
+        object.__setattr__(self, "_qadr", np.array(qadr, dtype=np.int64))
+        object.__setattr__(self, "_dofadr", np.array(dofadr, dtype=np.int64))
+        object.__setattr__(self, "_qref", np.array(qref, dtype=np.float64))
+        object.__setattr__(self, "_jlim", (np.array(lo), np.array(hi)))
+        object.__setattr__(self, "_gravity", np.array(model.opt.gravity, dtype=np.float64))
+        object.__setattr__(self, "_base_pos", np.zeros(3))
+        object.__setattr__(self, "_base_rot", np.eye(3))
+        object.__setattr__(self, "_backend", backend)
+        object.__setattr__(self, "_mjx_cache", {})
+        object.__setattr__(self, "_tlim", self._torque_limits_from(model, efforts, torque_limits))
+        return self
+
+    def _torque_limits_from(self, model, efforts, given):
+        n = len(self._names)
+        if given is not None:
+            try:
+                glo, ghi = given
+            except (TypeError, ValueError):
+                raise ValueError("torque_limits: expected (lo, hi), each of shape (dof,)") from None
+            try:
+                glo = np.broadcast_to(np.asarray(glo, np.float64), (n,)).copy()
+                ghi = np.broadcast_to(np.asarray(ghi, np.float64), (n,)).copy()
+            except ValueError:
+                raise ValueError(
+                    f"torque_limits: expected lo and hi broadcastable to ({n},), got shapes "
+                    f"{np.shape(given[0])} and {np.shape(given[1])}"
+                ) from None
+            nan = np.isnan(glo) | np.isnan(ghi)
+            if nan.any():
+                raise ValueError(
+                    "torque_limits: expected numbers (lo, hi) for every joint, got NaN for joints "
+                    f"{[self._names[i] for i in np.flatnonzero(nan)]}"
+                )
+            if np.any(glo > ghi):
+                raise ValueError("torque_limits: lo > hi for some joint")
+            return glo, ghi
+        lo = np.full(n, -np.inf)
+        hi = np.full(n, np.inf)
+        for i, name in enumerate(self._names):
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if name in efforts and efforts[name] > 0:
+                lo[i], hi[i] = -efforts[name], efforts[name]
+            if j >= 0 and model.jnt_actfrclimited[j]:
+                lo[i] = max(lo[i], model.jnt_actfrcrange[j, 0])
+                hi[i] = min(hi[i], model.jnt_actfrcrange[j, 1])
+            # Actuators acting on this joint: force = gear * actuator force.
+            alo = ahi = 0.0
+            found = False
+            for a in range(model.nu):
+                if (
+                    model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT
+                    or model.actuator_trnid[a, 0] != j
+                ):
+                    continue
+                gear = float(model.actuator_gear[a, 0])
+                rng = None
+                if model.actuator_forcelimited[a]:
+                    rng = model.actuator_forcerange[a]
+                elif (
+                    model.actuator_ctrllimited[a]
+                    and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+                    and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+                ):
+                    rng = model.actuator_ctrlrange[a] * model.actuator_gainprm[a, 0]
+                if rng is None:
+                    continue
+                t = sorted((gear * float(rng[0]), gear * float(rng[1])))
+                alo += t[0]
+                ahi += t[1]
+                found = True
+            if found:
+                lo[i] = max(lo[i], alo)
+                hi[i] = min(hi[i], ahi)
+        return lo, hi
+
+    def __setattr__(self, name, value):
+        raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
+
+    def _replace(self, **kw) -> "Robot":
+        new = object.__new__(type(self))
+        for k, v in self.__dict__.items():
+            if k != "_digest":
+                object.__setattr__(new, k, v)
+        object.__setattr__(new, "_mjx_cache", {})
+        for k, v in kw.items():
+            object.__setattr__(new, k, v)
+        return new
+
+    def _fingerprint(self) -> bytes:
+        """SHA-256 digest of the robot's contents: the MuJoCo model (its binary form) and every
+        derived field (path, tool frame, base, limits, backend); computed once."""
+        d = self.__dict__.get("_digest")
+        if d is None:
+            m = self._model
+            buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+            mujoco.mj_saveModel(m, None, buf)
+            rest = {k: v for k, v in self.__dict__.items() if k not in ("_model", "_mjx_cache")}
+            d = fingerprint(buf.tobytes(), rest)
+            object.__setattr__(self, "_digest", d)
+        return d
+
+    # == and hash: ValueEquality's, from the fingerprint above
+
+    def __repr__(self) -> str:
+        return (
+            f"Robot(dof={self.dof}, tool={self._tool!r} ({self._tool_kind}), "
+            f"backend={self._backend!r}, joints={list(self._names)})"
         )
-        names.append(jname)
-        qadr.append(int(model.jnt_qposadr[j]))
-        dofadr.append(int(model.jnt_dofadr[j]))
-        qref.append(q0)
-        if model.jnt_limited[j]:
-          lo.append(float(model.jnt_range[j, 0]))
-          hi.append(float(model.jnt_range[j, 1]))
-        else:
-          lo.append(-np.inf)
-          hi.append(np.inf)
-      m = lump_m[body]
-      com = lump_mc[body] / m if m > 0 else np.zeros(3)
-      bodies.append(
-          _Body(
-              np.array(model.body_pos[body], np.float64),
-              _quat2mat(model.body_quat[body]),
-              tuple(joints),
-              m,
-              com,
-          )
-      )
-    if not names:
-      raise ValueError(f"tool: {tool!r} is fixed to the world; no joints lie on its path")
 
-    self = object.__new__(cls)
-    object.__setattr__(self, "_model", model)
-    object.__setattr__(self, "_tool", tool)
-    object.__setattr__(self, "_tool_kind", kind)
-    object.__setattr__(self, "_tool_body", tool_body)
-    object.__setattr__(self, "_tool_site", sid if kind == "site" else -1)
-    # Tool frame in the tool body's frame: site pose composed with the offset.
-    object.__setattr__(self, "_tool_pos", site_pos + site_rot @ off_pos)
-    object.__setattr__(self, "_tool_rot", site_rot @ off_rot)
-    # The tool_offset alone (relative to the site frame, or the body frame for a body tool).
-    object.__setattr__(self, "_offset_pos", off_pos)
-    object.__setattr__(self, "_offset_rot", off_rot)
-    object.__setattr__(self, "_bodies", tuple(bodies))
-    object.__setattr__(self, "_names", tuple(names))
-    object.__setattr__(self, "_qadr", np.array(qadr, dtype=np.int64))
-    object.__setattr__(self, "_dofadr", np.array(dofadr, dtype=np.int64))
-    object.__setattr__(self, "_qref", np.array(qref, dtype=np.float64))
-    object.__setattr__(self, "_jlim", (np.array(lo), np.array(hi)))
-    object.__setattr__(self, "_gravity", np.array(model.opt.gravity, dtype=np.float64))
-    object.__setattr__(self, "_base_pos", np.zeros(3))
-    object.__setattr__(self, "_base_rot", np.eye(3))
-    object.__setattr__(self, "_backend", backend)
-    object.__setattr__(self, "_mjx_cache", {})
-    object.__setattr__(self, "_tlim", self._torque_limits_from(model, efforts, torque_limits))
-    return self
+    # ----------------------------------------------------------------------- properties
 
-  def _torque_limits_from(self, model, efforts, given):
-    n = len(self._names)
-    if given is not None:
-      try:
-        glo, ghi = given
-      except (TypeError, ValueError):
-        raise ValueError("torque_limits: expected (lo, hi), each of shape (dof,)") from None
-      try:
-        glo = np.broadcast_to(np.asarray(glo, np.float64), (n,)).copy()
-        ghi = np.broadcast_to(np.asarray(ghi, np.float64), (n,)).copy()
-      except ValueError:
-        raise ValueError(
-            f"torque_limits: expected lo and hi broadcastable to ({n},), got shapes "
-            f"{np.shape(given[0])} and {np.shape(given[1])}"
-        ) from None
-      nan = np.isnan(glo) | np.isnan(ghi)
-      if nan.any():
-        raise ValueError(
-            "torque_limits: expected numbers (lo, hi) for every joint, got NaN for joints "
-            f"{[self._names[i] for i in np.flatnonzero(nan)]}")
-      if np.any(glo > ghi):
-        raise ValueError("torque_limits: lo > hi for some joint")
-      return glo, ghi
-    lo = np.full(n, -np.inf)
-    hi = np.full(n, np.inf)
-    for i, name in enumerate(self._names):
-      j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-      if name in efforts and efforts[name] > 0:
-        lo[i], hi[i] = -efforts[name], efforts[name]
-      if j >= 0 and model.jnt_actfrclimited[j]:
-        lo[i] = max(lo[i], model.jnt_actfrcrange[j, 0])
-        hi[i] = min(hi[i], model.jnt_actfrcrange[j, 1])
-      # Actuators acting on this joint: force = gear * actuator force.
-      alo = ahi = 0.0
-      found = False
-      for a in range(model.nu):
-        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a, 0] != j:
-          continue
-        gear = float(model.actuator_gear[a, 0])
-        rng = None
-        if model.actuator_forcelimited[a]:
-          rng = model.actuator_forcerange[a]
-        elif (
-            model.actuator_ctrllimited[a]
-            and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
-            and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
-        ):
-          rng = model.actuator_ctrlrange[a] * model.actuator_gainprm[a, 0]
-        if rng is None:
-          continue
-        t = sorted((gear * float(rng[0]), gear * float(rng[1])))
-        alo += t[0]
-        ahi += t[1]
-        found = True
-      if found:
-        lo[i] = max(lo[i], alo)
-        hi[i] = min(hi[i], ahi)
-    return lo, hi
+    @property
+    def dof(self) -> int:
+        """Number of joints on the path root -> tool."""
+        return len(self._names)
 
-  def __setattr__(self, name, value):
-    raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
+    @property
+    def joint_names(self) -> Tuple[str, ...]:
+        """Names of the path joints, root first."""
+        return self._names
 
-  def _replace(self, **kw) -> "Robot":
-    new = object.__new__(type(self))
-    for k, v in self.__dict__.items():
-      if k != "_digest":
-        object.__setattr__(new, k, v)
-    object.__setattr__(new, "_mjx_cache", {})
-    for k, v in kw.items():
-      object.__setattr__(new, k, v)
-    return new
+    @property
+    def joint_limits(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, each ``(dof,)``; ``-inf`` / ``inf`` for unlimited joints."""
+        return self._jlim[0].copy(), self._jlim[1].copy()
 
-  def _fingerprint(self) -> bytes:
-    """SHA-256 digest of the robot's contents: the MuJoCo model (its binary form) and every
-    derived field (path, tool frame, base, limits, backend); computed once."""
-    d = self.__dict__.get("_digest")
-    if d is None:
-      m = self._model
-      buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
-      mujoco.mj_saveModel(m, None, buf)
-      rest = {k: v for k, v in self.__dict__.items() if k not in ("_model", "_mjx_cache")}
-      d = fingerprint(buf.tobytes(), rest)
-      object.__setattr__(self, "_digest", d)
-    return d
+    @property
+    def torque_limits(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)``, each ``(dof,)``: the joint torque (force) limits.
 
-  # == and hash: ValueEquality's, from the fingerprint above
+        Raises:
+          ValueError: some path joint has no limit in the file and none were given.
+        """
+        lo, hi = self._tlim
+        missing = [
+            n for n, l, h in zip(self._names, lo, hi) if not (np.isfinite(l) and np.isfinite(h))
+        ]
+        if missing:
+            raise ValueError(
+                f"torque_limits: the model gives no torque limits for joints {missing}; pass "
+                "torque_limits=(lo, hi) to Robot.from_file / Robot.from_mujoco"
+            )
+        return lo.copy(), hi.copy()
 
-  def __repr__(self) -> str:
-    return (
-        f"Robot(dof={self.dof}, tool={self._tool!r} ({self._tool_kind}), "
-        f"backend={self._backend!r}, joints={list(self._names)})"
-    )
+    @property
+    def q_ref(self) -> np.ndarray:
+        """Shape ``(dof,)``: the model's reference configuration of the path joints."""
+        return self._qref.copy()
 
-  # ----------------------------------------------------------------------- properties
+    @property
+    def tool(self) -> str:
+        return self._tool
 
-  @property
-  def dof(self) -> int:
-    """Number of joints on the path root -> tool."""
-    return len(self._names)
+    @property
+    def tool_kind(self) -> str:
+        return self._tool_kind
 
-  @property
-  def joint_names(self) -> Tuple[str, ...]:
-    """Names of the path joints, root first."""
-    return self._names
+    @property
+    def backend(self) -> str:
+        return self._backend
 
-  @property
-  def joint_limits(self) -> Tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)``, each ``(dof,)``; ``-inf`` / ``inf`` for unlimited joints."""
-    return self._jlim[0].copy(), self._jlim[1].copy()
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._model
 
-  @property
-  def torque_limits(self) -> Tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)``, each ``(dof,)``: the joint torque (force) limits.
+    @property
+    def base(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(pos, rot)`` of the model's world frame in this robot's world frame."""
+        return self._base_pos.copy(), self._base_rot.copy()
 
-    Raises:
-      ValueError: some path joint has no limit in the file and none were given.
-    """
-    lo, hi = self._tlim
-    missing = [n for n, l, h in zip(self._names, lo, hi) if not (np.isfinite(l) and np.isfinite(h))]
-    if missing:
-      raise ValueError(
-          f"torque_limits: the model gives no torque limits for joints {missing}; pass "
-          "torque_limits=(lo, hi) to Robot.from_file / Robot.from_mujoco"
-      )
-    return lo.copy(), hi.copy()
+    @property
+    def qpos_indices(self) -> np.ndarray:
+        """Indices of the path joints in the model's ``qpos``."""
+        return self._qadr.copy()
 
-  @property
-  def q_ref(self) -> np.ndarray:
-    """Shape ``(dof,)``: the model's reference configuration of the path joints."""
-    return self._qref.copy()
+    @property
+    def dof_indices(self) -> np.ndarray:
+        """Indices of the path joints in the model's ``qvel`` / ``qfrc``."""
+        return self._dofadr.copy()
 
-  @property
-  def tool(self) -> str:
-    return self._tool
+    def with_backend(self, backend: str) -> "Robot":
+        """The same robot computed by another backend (``"jax"`` or ``"mjx"``)."""
+        if backend not in _BACKENDS:
+            raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
+        return self._replace(_backend=backend)
 
-  @property
-  def tool_kind(self) -> str:
-    return self._tool_kind
+    def with_base(self, pos, rot) -> "Robot":
+        """A robot whose world frame is moved: the model's world sits at ``(pos, rot)``.
 
-  @property
-  def backend(self) -> str:
-    return self._backend
+        ``fk`` and ``jacobian`` of the result are expressed in the new world frame. Gravity keeps
+        the vector of the model's ``opt.gravity`` *in the new world frame* (so an arm mounted
+        upside down feels gravity along its own +z). Composes with an earlier ``with_base``.
 
-  @property
-  def model(self) -> mujoco.MjModel:
-    return self._model
+        Args:
+          pos: Shape ``(3,)``.
+          rot: Shape ``(3, 3)``, a rotation matrix.
+        """
+        p, r = _as_pose((pos, rot), "with_base")
+        return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
 
-  @property
-  def base(self) -> Tuple[np.ndarray, np.ndarray]:
-    """``(pos, rot)`` of the model's world frame in this robot's world frame."""
-    return self._base_pos.copy(), self._base_rot.copy()
+    # ----------------------------------------------------------------------- evaluation
 
-  @property
-  def qpos_indices(self) -> np.ndarray:
-    """Indices of the path joints in the model's ``qpos``."""
-    return self._qadr.copy()
+    def _check_q(self, q):
+        q = jnp.asarray(q)
+        if q.ndim == 0 or q.shape[-1] != self.dof:
+            raise ValueError(
+                f"q: expected shape (..., {self.dof}) for the {self.dof} joints {list(self._names)}, "
+                f"got shape {tuple(q.shape)}"
+            )
+        if not jnp.issubdtype(q.dtype, jnp.floating):
+            q = q.astype(jnp.result_type(float))
+        return q
 
-  @property
-  def dof_indices(self) -> np.ndarray:
-    """Indices of the path joints in the model's ``qvel`` / ``qfrc``."""
-    return self._dofadr.copy()
+    def kinematics(self, q) -> Tuple[Array, Array, Array, Array]:
+        """Tool pose, Jacobian and gravity torque in one traversal of the chain.
 
-  def with_backend(self, backend: str) -> "Robot":
-    """The same robot computed by another backend (``"jax"`` or ``"mjx"``)."""
-    if backend not in _BACKENDS:
-      raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
-    return self._replace(_backend=backend)
+        Args:
+          q: Shape ``(..., dof)``.
 
-  def with_base(self, pos, rot) -> "Robot":
-    """A robot whose world frame is moved: the model's world sits at ``(pos, rot)``.
+        Returns:
+          ``(pos, rot, jac, gravity_torque)`` of shapes ``(..., 3)``, ``(..., 3, 3)``,
+          ``(..., 6, dof)`` and ``(..., dof)``, in the dtype of ``q``.
+        """
+        q = self._check_q(q)
+        if self._backend == "mjx":
+            from jaxstab.kinematics import mjx_backend as _mjx_backend
 
-    ``fk`` and ``jacobian`` of the result are expressed in the new world frame. Gravity keeps
-    the vector of the model's ``opt.gravity`` *in the new world frame* (so an arm mounted
-    upside down feels gravity along its own +z). Composes with an earlier ``with_base``.
+            return _mjx_backend.kinematics(self, q, want_gravity=True)
+        return self._jax_eval(q, want_jac=True, want_gravity=True)
 
-    Args:
-      pos: Shape ``(3,)``.
-      rot: Shape ``(3, 3)``, a rotation matrix.
-    """
-    p, r = _as_pose((pos, rot), "with_base")
-    return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
+    def fk(self, q) -> Tuple[Array, Array]:
+        """Tool frame in the world frame: ``(pos (..., 3), rot (..., 3, 3))``."""
+        q = self._check_q(q)
+        if self._backend == "mjx":
+            from jaxstab.kinematics import mjx_backend as _mjx_backend
 
-  # ----------------------------------------------------------------------- evaluation
+            return _mjx_backend.kinematics(self, q, want_gravity=False)[:2]
+        return self._jax_eval(q, want_jac=False, want_gravity=False)[:2]
 
-  def _check_q(self, q):
-    q = jnp.asarray(q)
-    if q.ndim == 0 or q.shape[-1] != self.dof:
-      raise ValueError(
-          f"q: expected shape (..., {self.dof}) for the {self.dof} joints {list(self._names)}, "
-          f"got shape {tuple(q.shape)}"
-      )
-    if not jnp.issubdtype(q.dtype, jnp.floating):
-      q = q.astype(jnp.result_type(float))
-    return q
+    def jacobian(self, q) -> Array:
+        """Geometric Jacobian at the tool point, world-aligned: shape ``(..., 6, dof)``.
 
-  def kinematics(self, q) -> Tuple[Array, Array, Array, Array]:
-    """Tool pose, Jacobian and gravity torque in one traversal of the chain.
+        Rows ``0:3`` map joint velocities to the tool point's linear velocity, rows ``3:6`` to the
+        angular velocity (MuJoCo's ``mj_jac`` ``[jacp; jacr]``).
+        """
+        q = self._check_q(q)
+        if self._backend == "mjx":
+            from jaxstab.kinematics import mjx_backend as _mjx_backend
 
-    Args:
-      q: Shape ``(..., dof)``.
+            return _mjx_backend.kinematics(self, q, want_gravity=False)[2]
+        return self._jax_eval(q, want_jac=True, want_gravity=False)[2]
 
-    Returns:
-      ``(pos, rot, jac, gravity_torque)`` of shapes ``(..., 3)``, ``(..., 3, 3)``,
-      ``(..., 6, dof)`` and ``(..., dof)``, in the dtype of ``q``.
-    """
-    q = self._check_q(q)
-    if self._backend == "mjx":
-      from jaxstab.kinematics import mjx_backend as _mjx_backend
+    def gravity_torque(self, q) -> Array:
+        """Generalized gravity force on the path joints, shape ``(..., dof)``.
 
-      return _mjx_backend.kinematics(self, q, want_gravity=True)
-    return self._jax_eval(q, want_jac=True, want_gravity=True)
+        Equal to MuJoCo's ``qfrc_bias`` at zero velocity: ``g(q) = -sum_b J_b(q)^T m_b g`` over
+        every body ``b`` downstream of a path joint (off-path bodies included), i.e. the torque the
+        joints must apply to hold the configuration still.
+        """
+        q = self._check_q(q)
+        if self._backend == "mjx":
+            from jaxstab.kinematics import mjx_backend as _mjx_backend
 
-  def fk(self, q) -> Tuple[Array, Array]:
-    """Tool frame in the world frame: ``(pos (..., 3), rot (..., 3, 3))``."""
-    q = self._check_q(q)
-    if self._backend == "mjx":
-      from jaxstab.kinematics import mjx_backend as _mjx_backend
+            return _mjx_backend.kinematics(self, q, want_gravity=True)[3]
+        return self._jax_eval(q, want_jac=False, want_gravity=True)[3]
 
-      return _mjx_backend.kinematics(self, q, want_gravity=False)[:2]
-    return self._jax_eval(q, want_jac=False, want_gravity=False)[:2]
+    def _jax_eval(self, q, want_jac: bool, want_gravity: bool):
+        batch = q.shape[:-1]
+        n = math.prod(batch)
+        if n <= _CHUNK:
+            return self._jax_chain(q, want_jac, want_gravity)
+        flat = q.reshape((n, self.dof))
+        chunks = -(-n // _CHUNK)
+        pad = chunks * _CHUNK - n
+        if pad:
+            flat = jnp.concatenate([flat, jnp.zeros((pad, self.dof), q.dtype)], axis=0)
+        outs = jax.lax.map(
+            lambda x: self._jax_chain(x, want_jac, want_gravity),
+            flat.reshape((chunks, _CHUNK, self.dof)),
+        )
 
-  def jacobian(self, q) -> Array:
-    """Geometric Jacobian at the tool point, world-aligned: shape ``(..., 6, dof)``.
+        def unchunk(a):
+            if a is None:
+                return None
+            a = a.reshape((chunks * _CHUNK,) + a.shape[2:])
+            return a[:n].reshape(batch + a.shape[1:])
 
-    Rows ``0:3`` map joint velocities to the tool point's linear velocity, rows ``3:6`` to the
-    angular velocity (MuJoCo's ``mj_jac`` ``[jacp; jacr]``).
-    """
-    q = self._check_q(q)
-    if self._backend == "mjx":
-      from jaxstab.kinematics import mjx_backend as _mjx_backend
+        return tuple(unchunk(a) for a in outs)
 
-      return _mjx_backend.kinematics(self, q, want_gravity=False)[2]
-    return self._jax_eval(q, want_jac=True, want_gravity=False)[2]
-
-  def gravity_torque(self, q) -> Array:
-    """Generalized gravity force on the path joints, shape ``(..., dof)``.
-
-    Equal to MuJoCo's ``qfrc_bias`` at zero velocity: ``g(q) = -sum_b J_b(q)^T m_b g`` over
-    every body ``b`` downstream of a path joint (off-path bodies included), i.e. the torque the
-    joints must apply to hold the configuration still.
-    """
-    q = self._check_q(q)
-    if self._backend == "mjx":
-      from jaxstab.kinematics import mjx_backend as _mjx_backend
-
-      return _mjx_backend.kinematics(self, q, want_gravity=True)[3]
-    return self._jax_eval(q, want_jac=False, want_gravity=True)[3]
-
-  def _jax_eval(self, q, want_jac: bool, want_gravity: bool):
-    batch = q.shape[:-1]
-    n = math.prod(batch)
-    if n <= _CHUNK:
-      return self._jax_chain(q, want_jac, want_gravity)
-    flat = q.reshape((n, self.dof))
-    chunks = -(-n // _CHUNK)
-    pad = chunks * _CHUNK - n
-    if pad:
-      flat = jnp.concatenate([flat, jnp.zeros((pad, self.dof), q.dtype)], axis=0)
-    outs = jax.lax.map(
-        lambda x: self._jax_chain(x, want_jac, want_gravity), flat.reshape((chunks, _CHUNK, self.dof))
-    )
-
-    def unchunk(a):
-      if a is None:
-        return None
-      a = a.reshape((chunks * _CHUNK,) + a.shape[2:])
-      return a[:n].reshape(batch + a.shape[1:])
-
-    return tuple(unchunk(a) for a in outs)
-
-  def _jax_chain(self, q, want_jac: bool, want_gravity: bool):
-    return unrolled_chain(self, q, want_jac, want_gravity)
+    def _jax_chain(self, q, want_jac: bool, want_gravity: bool):
+        return unrolled_chain(self, q, want_jac, want_gravity)
 
 
 def _flatten(robot):
-  return (), robot
+    return (), robot
 
 
 def _unflatten(robot, children):
-  return robot
+    return robot
 
 
 jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
 
 
 def default_dual_arm_path() -> str:
-  """Path of the shipped dual-Panda MJCF (``jaxstab/assets/dual_panda.xml``)."""
-  ref = importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")
-  return str(ref)
+    """Path of the shipped dual-Panda MJCF (``jaxstab/assets/dual_panda.xml``)."""
+    ref = importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")
+    return str(ref)
 
 
 def load_dual_arm(backend: str = "jax") -> Tuple[Robot, Robot]:
-  """The shipped two-Panda model: ``(left, right)`` robots with tools ``left_tool``, ``right_tool``.
+    """The shipped two-Panda model: ``(left, right)`` robots with tools ``left_tool``, ``right_tool``.
 
-  Both share one MuJoCo model and one world frame; the arms' bases sit at ``y = -0.6`` (left)
-  and ``y = +0.6`` (right), facing each other. Each tool is the Panda hand's TCP (z out of the
-  gripper, 0.1034 m beyond the hand flange).
-  """
-  model, _ = load_model(default_dual_arm_path())
-  left = Robot.from_mujoco(model, tool="left_tool", backend=backend)
-  right = Robot.from_mujoco(model, tool="right_tool", backend=backend)
-  return left, right
-
+    Both share one MuJoCo model and one world frame; the arms' bases sit at ``y = -0.6`` (left)
+    and ``y = +0.6`` (right), facing each other. Each tool is the Panda hand's TCP (z out of the
+    gripper, 0.1034 m beyond the hand flange).
+    """
+    model, _ = load_model(default_dual_arm_path())
+    left = Robot.from_mujoco(model, tool="left_tool", backend=backend)
+    right = Robot.from_mujoco(model, tool="right_tool", backend=backend)
+    return left, right

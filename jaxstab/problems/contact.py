@@ -138,7 +138,14 @@ def check_problem(problem: ContactProblem):
             raise ValueError("wrench_lo, wrench_hi: required with grasp_matrix")
     else:
         m = 0
-        for name in ("wrench_lo", "wrench_hi", "jacobian_t", "torque_lo", "torque_hi", "torque_offset"):
+        for name in (
+            "wrench_lo",
+            "wrench_hi",
+            "jacobian_t",
+            "torque_lo",
+            "torque_hi",
+            "torque_offset",
+        ):
             if getattr(problem, name) is not None:
                 raise ValueError(f"{name}: given without grasp_matrix (robot grips)")
     n = 0
@@ -153,24 +160,36 @@ def check_problem(problem: ContactProblem):
         for name in ("torque_lo", "torque_hi", "torque_offset"):
             if getattr(problem, name) is not None:
                 raise ValueError(f"{name}: given without jacobian_t")
-    spec = [("points", (c, 3)), ("normals", (c, 3)), ("friction", (c,)),
-            ("external_wrench", (6,)), ("reference_point", (3,)), ("max_normal_force", (c,)),
-            ("grasp_matrix", (6, m)), ("wrench_lo", (m,)), ("wrench_hi", (m,)),
-            ("jacobian_t", (n, m)), ("torque_lo", (n,)), ("torque_hi", (n,)),
-            ("torque_offset", (n,))]
+    spec = [
+        ("points", (c, 3)),
+        ("normals", (c, 3)),
+        ("friction", (c,)),
+        ("external_wrench", (6,)),
+        ("reference_point", (3,)),
+        ("max_normal_force", (c,)),
+        ("grasp_matrix", (6, m)),
+        ("wrench_lo", (m,)),
+        ("wrench_hi", (m,)),
+        ("jacobian_t", (n, m)),
+        ("torque_lo", (n,)),
+        ("torque_hi", (n,)),
+        ("torque_offset", (n,)),
+    ]
     batches = {}
     for name, want in spec:
         v = getattr(problem, name)
         if v is None:
             continue
         s = _shape(v)
-        if len(s) < len(want) or s[len(s) - len(want):] != want:
+        if len(s) < len(want) or s[len(s) - len(want) :] != want:
             raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, want))}), got {s}")
-        batches[name] = s[:len(s) - len(want)]
+        batches[name] = s[: len(s) - len(want)]
     try:
         batch = tuple(np.broadcast_shapes(*batches.values()))
     except ValueError:
-        raise ValueError(f"ContactProblem: the leading batch shapes do not broadcast: {batches}") from None
+        raise ValueError(
+            f"ContactProblem: the leading batch shapes do not broadcast: {batches}"
+        ) from None
     # values, where concrete
     for name, _ in spec:
         v = getattr(problem, name)
@@ -180,14 +199,18 @@ def check_problem(problem: ContactProblem):
         if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
             raise ValueError(f"{name}: expected a real floating-point array, got dtype {a.dtype}")
         if a.size and not np.all(np.isfinite(a)):
-            raise ValueError(f"{name}: {int(a.size - np.count_nonzero(np.isfinite(a)))} entries are NaN or infinite")
+            raise ValueError(
+                f"{name}: {int(a.size - np.count_nonzero(np.isfinite(a)))} entries are NaN or infinite"
+            )
     _concrete = lambda v: v is not None and not isinstance(v, jax.core.Tracer)
     if _concrete(problem.normals):
         nn = np.linalg.norm(np.asarray(problem.normals, np.float64), axis=-1)
         if nn.size and np.max(np.abs(nn - 1.0)) > 1e-3:
             i = np.unravel_index(np.argmax(np.abs(nn - 1.0)), nn.shape)
-            raise ValueError(f"normals: expected unit vectors, got norm {nn[i]:.6g} at index "
-                             f"{tuple(int(k) for k in i)}")
+            raise ValueError(
+                f"normals: expected unit vectors, got norm {nn[i]:.6g} at index "
+                f"{tuple(int(k) for k in i)}"
+            )
     for name in ("friction", "max_normal_force"):
         v = getattr(problem, name)
         if _concrete(v) and np.size(v) and np.min(np.asarray(v)) < 0:
@@ -202,9 +225,21 @@ def check_problem(problem: ContactProblem):
     return batch, c, m, n
 
 
-_KEYS = ("points", "normals", "friction", "external_wrench", "reference_point", "max_normal_force",
-         "grasp_matrix", "wrench_lo", "wrench_hi", "jacobian_t", "torque_lo", "torque_hi",
-         "torque_offset")
+_KEYS = (
+    "points",
+    "normals",
+    "friction",
+    "external_wrench",
+    "reference_point",
+    "max_normal_force",
+    "grasp_matrix",
+    "wrench_lo",
+    "wrench_hi",
+    "jacobian_t",
+    "torque_lo",
+    "torque_hi",
+    "torque_offset",
+)
 
 
 def flat_arrays(problem: ContactProblem):
@@ -216,10 +251,21 @@ def flat_arrays(problem: ContactProblem):
         dtype = jnp.result_type(float)
     dtype = jax.dtypes.canonicalize_dtype(dtype)
     total = int(np.prod(batch)) if batch else 1
-    trail = dict(points=(c, 3), normals=(c, 3), friction=(c,), external_wrench=(6,),
-                 reference_point=(3,), max_normal_force=(c,), grasp_matrix=(6, m),
-                 wrench_lo=(m,), wrench_hi=(m,), jacobian_t=(n, m), torque_lo=(n,),
-                 torque_hi=(n,), torque_offset=(n,))
+    trail = dict(
+        points=(c, 3),
+        normals=(c, 3),
+        friction=(c,),
+        external_wrench=(6,),
+        reference_point=(3,),
+        max_normal_force=(c,),
+        grasp_matrix=(6, m),
+        wrench_lo=(m,),
+        wrench_hi=(m,),
+        jacobian_t=(n, m),
+        torque_lo=(n,),
+        torque_hi=(n,),
+        torque_offset=(n,),
+    )
     arrays: dict[str, Optional[Array]] = {}
     for k in _KEYS:
         v = getattr(problem, k)
@@ -234,4 +280,3 @@ def flat_arrays(problem: ContactProblem):
         a = jnp.broadcast_to(jnp.asarray(v, dtype), batch + trail[k])
         arrays[k] = a.reshape((total,) + trail[k])
     return batch, total, c, m, n, dtype, arrays
-

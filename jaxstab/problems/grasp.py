@@ -107,8 +107,7 @@ def check_shapes(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
     g = jnp.shape(problem.grasp_matrix)
     jt = jnp.shape(problem.jacobian_t)
     if len(g) < 2 or g[-2] != 6 or g[-1] % 6 != 0 or g[-1] == 0:
-        raise ValueError(
-            f"grasp_matrix: expected shape (..., 6, 6k) with k >= 1, got {tuple(g)}")
+        raise ValueError(f"grasp_matrix: expected shape (..., 6, 6k) with k >= 1, got {tuple(g)}")
     m = g[-1]
     if len(jt) < 2 or jt[-1] != m:
         raise ValueError(f"jacobian_t: expected shape (..., n, {m}), got {tuple(jt)}")
@@ -119,14 +118,19 @@ def check_shapes(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
             continue
         s = tuple(jnp.shape(v))
         want = trailing(m, n)
-        if len(s) < nt or s[len(s) - nt:] != want:
+        if len(s) < nt or s[len(s) - nt :] != want:
             raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, want))}), got {s}")
     try:
         batch = _batch_shape(problem)
     except ValueError:
-        got = {name: tuple(jnp.shape(getattr(problem, name))) for name, _, _ in _FIELDS
-               if getattr(problem, name) is not None}
-        raise ValueError(f"GraspProblem: the leading batch shapes do not broadcast: {got}") from None
+        got = {
+            name: tuple(jnp.shape(getattr(problem, name)))
+            for name, _, _ in _FIELDS
+            if getattr(problem, name) is not None
+        }
+        raise ValueError(
+            f"GraspProblem: the leading batch shapes do not broadcast: {got}"
+        ) from None
     return batch, m, n
 
 
@@ -171,13 +175,17 @@ def check_values(problem: GraspProblem) -> None:
             a = np.asarray(v)
             bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
             if name in _LIMIT_FIELDS:
-                hint = ("every limit must be finite (use a large finite value for a limit "
-                        "that does not matter)")
+                hint = (
+                    "every limit must be finite (use a large finite value for a limit "
+                    "that does not matter)"
+                )
             elif name == "external_wrench":
                 hint = "expected a finite wrench [force (N), torque (N·m)]"
             else:
-                hint = ("expected finite values (NaN here usually comes from NaN joint angles "
-                        "or grip poses)")
+                hint = (
+                    "expected finite values (NaN here usually comes from NaN joint angles "
+                    "or grip poses)"
+                )
             raise ValueError(f"{name}: {bad} entries are NaN or infinite; {hint}")
     for lo_name, hi_name in (("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")):
         lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
@@ -189,7 +197,8 @@ def check_values(problem: GraspProblem) -> None:
             idx = np.argwhere(lo_a > hi_a)[0]
             raise ValueError(
                 f"{lo_name} > {hi_name} at index {tuple(int(i) for i in idx)}: "
-                f"{lo_a[tuple(idx)]} > {hi_a[tuple(idx)]}")
+                f"{lo_a[tuple(idx)]} > {hi_a[tuple(idx)]}"
+            )
 
 
 def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
@@ -201,8 +210,9 @@ def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
     return out
 
 
-def problems_from_arrays(arrays, external_wrench, limits, *,
-                         per_candidate: bool = False) -> GraspProblem:
+def problems_from_arrays(
+    arrays, external_wrench, limits, *, per_candidate: bool = False
+) -> GraspProblem:
     """The grasp LPs of candidates' arrays (``Scene.candidate_arrays``) with the limits given
     (``Scene.limits()``), as :meth:`Scene.problems_from_arrays
     <jaxstab.Scene.problems_from_arrays>` makes them: traceable, so that building and solving a
@@ -220,8 +230,12 @@ def problems_from_arrays(arrays, external_wrench, limits, *,
     bc = lambda a, t: jnp.broadcast_to(a, batch + t)
     m, N = G.shape[-1], JT.shape[-2]
     return GraspProblem(
-        grasp_matrix=bc(ex(G), (6, m)), jacobian_t=bc(ex(JT), (N, m)),
-        torque_lo=bc(tlo, (N,)), torque_hi=bc(thi, (N,)),
-        wrench_lo=bc(wlo, (m,)), wrench_hi=bc(whi, (m,)),
-        external_wrench=bc(wext, (6,)), torque_offset=bc(ex(off), (N,)))
-
+        grasp_matrix=bc(ex(G), (6, m)),
+        jacobian_t=bc(ex(JT), (N, m)),
+        torque_lo=bc(tlo, (N,)),
+        torque_hi=bc(thi, (N,)),
+        wrench_lo=bc(wlo, (m,)),
+        wrench_hi=bc(whi, (m,)),
+        external_wrench=bc(wext, (6,)),
+        torque_offset=bc(ex(off), (N,)),
+    )

@@ -112,9 +112,12 @@ def _register(cls, data: tuple, meta: tuple):
     Unflattening bypasses ``__init__`` (and so the eager checks): JAX rebuilds pytrees with
     tracers, and sometimes with placeholders that are not arrays at all.
     """
+
     def flatten_with_keys(op):
-        return (tuple((jax.tree_util.GetAttrKey(f), getattr(op, f)) for f in data),
-                tuple(getattr(op, f) for f in meta))
+        return (
+            tuple((jax.tree_util.GetAttrKey(f), getattr(op, f)) for f in data),
+            tuple(getattr(op, f) for f in meta),
+        )
 
     def flatten(op):
         return tuple(getattr(op, f) for f in data), tuple(getattr(op, f) for f in meta)
@@ -235,10 +238,8 @@ class ConicOperation:
             axis = _traced_array("axis", self.axis, (3,))
             norm = jnp.linalg.norm(axis)
             object.__setattr__(self, "axis", axis / jnp.where(norm > 0, norm, 1.0))
-            object.__setattr__(self, "magnitude",
-                               _traced_array("magnitude", self.magnitude, ()))
-            object.__setattr__(self, "half_angle",
-                               _traced_array("half_angle", self.half_angle, ()))
+            object.__setattr__(self, "magnitude", _traced_array("magnitude", self.magnitude, ()))
+            object.__setattr__(self, "half_angle", _traced_array("half_angle", self.half_angle, ()))
             return
         object.__setattr__(self, "point", _vec3("point", self.point))
         axis = _vec3("axis", self.axis)
@@ -271,9 +272,16 @@ class ConicOperation:
         norm = jnp.linalg.norm(a)
         m = jnp.asarray(self.magnitude, a.dtype)
         alpha = jnp.asarray(self.half_angle, a.dtype)
-        valid = (jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(jnp.asarray(self.point)))
-                 & jnp.isfinite(m) & jnp.isfinite(alpha) & (norm > 0) & (m >= 0)
-                 & (alpha >= 0) & (alpha < math.pi / 2))
+        valid = (
+            jnp.all(jnp.isfinite(a))
+            & jnp.all(jnp.isfinite(jnp.asarray(self.point)))
+            & jnp.isfinite(m)
+            & jnp.isfinite(alpha)
+            & (norm > 0)
+            & (m >= 0)
+            & (alpha >= 0)
+            & (alpha < math.pi / 2)
+        )
         return a / jnp.where(norm > 0, norm, 1.0), m, alpha, valid
 
     @property
@@ -359,10 +367,15 @@ class ConicOperation:
             samples are host data for the ``robust="exact"`` screen).
         """
         if self.traced:
-            raise ValueError("cap_forces: expected an operation of host (concrete) values, got "
-                             "one holding JAX arrays (traced)")
-        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) \
-                or n_samples < 1:
+            raise ValueError(
+                "cap_forces: expected an operation of host (concrete) values, got "
+                "one holding JAX arrays (traced)"
+            )
+        if (
+            isinstance(n_samples, bool)
+            or not isinstance(n_samples, (int, np.integer))
+            or n_samples < 1
+        ):
             raise ValueError(f"n_samples: expected an integer >= 1, got {n_samples!r}")
         n_samples = int(n_samples)
         u, v = perpendicular_basis(self.axis)
@@ -379,8 +392,9 @@ class ConicOperation:
         j = np.arange(n_rim)
         beta = np.concatenate([beta, np.full(n_rim, alpha)])
         phi = np.concatenate([phi, phase + 2.0 * math.pi * j / max(n_rim, 1)])
-        dirs = (np.cos(beta)[:, None] * self.axis
-                + np.sin(beta)[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v))
+        dirs = np.cos(beta)[:, None] * self.axis + np.sin(beta)[:, None] * (
+            np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
+        )
         return self.magnitude * dirs
 
     def admissible(self, forces, *, tol: float = 1e-9) -> np.ndarray:
@@ -397,8 +411,9 @@ class ConicOperation:
             a, m, alpha, _ = self._jax_parts()
             fj = jnp.asarray(forces)
             norm_j = jnp.linalg.norm(fj, axis=-1)
-            return ((norm_j <= m * (1 + tol) + tol)
-                    & (fj @ a >= norm_j * jnp.cos(alpha) - tol * (1 + norm_j)))
+            return (norm_j <= m * (1 + tol) + tol) & (
+                fj @ a >= norm_j * jnp.cos(alpha) - tol * (1 + norm_j)
+            )
         f = np.asarray(forces, dtype=np.float64)
         norm = np.linalg.norm(f, axis=-1)
         along = f @ self.axis
@@ -419,4 +434,5 @@ def check_operation(operation) -> None:
     if not isinstance(operation, (ForcefulOperation, ConicOperation)):
         raise ValueError(
             "operation: expected a ForcefulOperation or ConicOperation, got "
-            f"{type(operation).__name__}")
+            f"{type(operation).__name__}"
+        )

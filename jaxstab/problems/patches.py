@@ -10,8 +10,9 @@ import numpy as np
 from jaxstab.problems.contact import Array, ContactProblem
 
 
-def contact_patch(vertices=None, *, center=None, axes=None, half_sizes=None,
-                  mode: str = "vertices", n: int = 3) -> Array:
+def contact_patch(
+    vertices=None, *, center=None, axes=None, half_sizes=None, mode: str = "vertices", n: int = 3
+) -> Array:
     r"""Discretizes a planar contact patch into contact points.
 
     Give either a polygon's ``vertices`` or a rectangle's ``center``, in-plane ``axes`` and
@@ -50,7 +51,9 @@ def contact_patch(vertices=None, *, center=None, axes=None, half_sizes=None,
         raise ValueError(f"n: expected an int >= 2, got {n!r}")
     rect = center is not None or axes is not None or half_sizes is not None
     if (vertices is None) == (not rect):
-        raise ValueError("vertices: give either vertices or center/axes/half_sizes, not both or neither")
+        raise ValueError(
+            "vertices: give either vertices or center/axes/half_sizes, not both or neither"
+        )
     if rect:
         if center is None or axes is None or half_sizes is None:
             raise ValueError("center, axes, half_sizes: all three are needed for a rectangle")
@@ -62,8 +65,10 @@ def contact_patch(vertices=None, *, center=None, axes=None, half_sizes=None,
         if half_sizes.shape[-1:] != (2,):
             raise ValueError(f"half_sizes: expected shape (..., 2), got {half_sizes.shape}")
         if mode == "vertices":
-            g = jnp.asarray([[-1, -1], [1, -1], [1, 1], [-1, 1]],
-                            center.dtype if jnp.issubdtype(center.dtype, jnp.floating) else float)
+            g = jnp.asarray(
+                [[-1, -1], [1, -1], [1, 1], [-1, 1]],
+                center.dtype if jnp.issubdtype(center.dtype, jnp.floating) else float,
+            )
         else:
             t = jnp.linspace(-1.0, 1.0, n)
             g = jnp.stack(jnp.meshgrid(t, t, indexing="ij"), -1).reshape(-1, 2)
@@ -131,13 +136,19 @@ class MujocoContacts(NamedTuple):
 
     def problem(self, external_wrench, reference_point=None, **kwargs) -> ContactProblem:
         """A :class:`ContactProblem` with these contacts (extra fields through ``kwargs``)."""
-        return ContactProblem(points=self.points, normals=self.normals, friction=self.friction,
-                              external_wrench=external_wrench, reference_point=reference_point,
-                              **kwargs)
+        return ContactProblem(
+            points=self.points,
+            normals=self.normals,
+            friction=self.friction,
+            external_wrench=external_wrench,
+            reference_point=reference_point,
+            **kwargs,
+        )
 
 
-def contacts_from_mujoco(model, data, body: Union[int, str], *,
-                         max_distance: Optional[float] = 0.0) -> MujocoContacts:
+def contacts_from_mujoco(
+    model, data, body: Union[int, str], *, max_distance: Optional[float] = 0.0
+) -> MujocoContacts:
     """Collects the contacts MuJoCo detected between ``body`` and anything else.
 
     Run collision detection first (``mujoco.mj_forward`` or ``mj_collision``). MuJoCo's
@@ -185,8 +196,13 @@ def contacts_from_mujoco(model, data, body: Union[int, str], *,
         fr.append(float(con.friction[0]))
         dist.append(float(con.dist))
     if not pts:
-        return MujocoContacts(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0,)),
-                              np.zeros((0, 2), int), np.zeros((0,)))
-    return MujocoContacts(np.stack(pts), np.stack(nrm), np.asarray(fr), np.asarray(geoms, int),
-                          np.asarray(dist))
-
+        return MujocoContacts(
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros((0,)),
+            np.zeros((0, 2), int),
+            np.zeros((0,)),
+        )
+    return MujocoContacts(
+        np.stack(pts), np.stack(nrm), np.asarray(fr), np.asarray(geoms, int), np.asarray(dist)
+    )

@@ -26,13 +26,21 @@ def sample_candidates(scene, n, key, fill, max_rounds, ik_tol) -> Candidates:
     for rnd in range(max_rounds if fill else 1):
         key, k_params, k_ik = jax.random.split(key, 3)
         want = n - kept
-        draw = want if not fill or rnd == 0 else int(min(4 * want, max(
-            want * parts[0].n_requested / max(parts[0].n, 1) * 1.2 + 8, want)))
+        draw = (
+            want
+            if not fill or rnd == 0
+            else int(
+                min(4 * want, max(want * parts[0].n_requested / max(parts[0].n, 1) * 1.2 + 8, want))
+            )
+        )
         part = sample_once(scene, draw, k_params, k_ik, tol, opts)
         if fill and part.n > want:
-            part = dataclasses.replace(part[:want], n_requested=part.n_requested,
-                                       n_dropped_ik=part.n_dropped_ik,
-                                       n_dropped_limits=part.n_dropped_limits)
+            part = dataclasses.replace(
+                part[:want],
+                n_requested=part.n_requested,
+                n_dropped_ik=part.n_dropped_ik,
+                n_dropped_limits=part.n_dropped_limits,
+            )
         parts.append(part)
         kept += part.n
         if kept >= n:
@@ -64,8 +72,10 @@ def sample_once(scene, n, k_params, k_ik, tol, opts, detail: bool = False):
         q=tuple(jnp.asarray(q[idx], dt) for q in qs),
         grip_pos=jnp.asarray(np.asarray(gp)[idx], dt),
         grip_rot=jnp.asarray(np.asarray(gr)[idx], dt),
-        n_requested=n, n_dropped_ik=int(np.sum(~ok_ik)),
-        n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)))
+        n_requested=n,
+        n_dropped_ik=int(np.sum(~ok_ik)),
+        n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)),
+    )
     if detail:
         return cands, per_arm, (np.asarray(gp), np.asarray(gr))
     return cands

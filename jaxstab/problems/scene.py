@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import types
-import warnings
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Optional, Sequence
 
@@ -36,8 +35,8 @@ import numpy as np
 from jaxstab.problems.grasp import GraspProblem, problems_from_arrays
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene_parts import (
+    checked_scene_parts,
     Candidates,
-    Grip,
     HeldObject,
     _arr,
     _check_finite_rows,
@@ -49,30 +48,6 @@ if TYPE_CHECKING:
     from jaxstab.scene_check import SceneReport
 
 Array = jax.Array
-
-
-def _check_torque_limits(i: int, arm) -> None:
-    """Arm ``i``'s torque limits: finite (NaN named as such), and a warning when a joint's
-    range excludes zero torque."""
-    raw = getattr(arm, "_tlim", None)
-    if raw is not None:
-        lo, hi = (np.asarray(x, np.float64) for x in raw)
-        nan = np.isnan(lo) | np.isnan(hi)
-        if nan.any():
-            names = [n for n, b in zip(arm.joint_names, nan) if b]
-            raise ValueError(
-                f"arms[{i}].torque_limits: expected finite numbers (lo, hi) for every joint, "
-                f"got NaN for joints {names} (lo={lo.tolist()}, hi={hi.tolist()})")
-    lo, hi = arm.torque_limits       # raises when the model gives none for some joint
-    off = (lo > 0) | (hi < 0)
-    if off.any():
-        bad = ", ".join(f"{n} [{a:g}, {b:g}]" for n, a, b, o in
-                        zip(arm.joint_names, lo, hi, off) if o)
-        warnings.warn(
-            f"arms[{i}].torque_limits: the range of joints {bad} excludes zero torque, so "
-            f"those joints must always push one way and a candidate is stable only if "
-            f"gravity and the operation load them so; limits are usually (-t, t) with t > 0",
-            UserWarning, stacklevel=3)
 
 
 class Scene:
@@ -106,70 +81,67 @@ class Scene:
     """
 
     # Set once by __init__ (object.__setattr__); declared for readers and type checkers.
-    arms: tuple           # Robot per arm, base poses applied
+    arms: tuple  # Robot per arm, base poses applied
     obj: HeldObject
-    grips: tuple          # Grip per arm
-    arm_faces: tuple      # int per arm: its face in obj.faces
+    grips: tuple  # Grip per arm
+    arm_faces: tuple  # int per arm: its face in obj.faces
     gravity: bool
-    gravity_vector: np.ndarray       # (3,), read-only
-    ik_options: Mapping[str, Any]    # read-only
+    gravity_vector: np.ndarray  # (3,), read-only
+    ik_options: Mapping[str, Any]  # read-only
     _operation: Any
     _digest: bytes
 
-    def __init__(self, arms, obj: HeldObject, grips, arm_faces, *, base_poses=None,
-                 gravity: bool = True, gravity_vector=(0.0, 0.0, -9.81),
-                 ik_options: Optional[dict] = None, operation=None):
-        arms = tuple(arms)
-        if not arms:
-            raise ValueError("arms: expected at least one Robot")
-        for i, a in enumerate(arms):
-            if not all(hasattr(a, name) for name in ("kinematics", "fk", "dof", "joint_limits")):
-                raise ValueError(f"arms[{i}]: expected a jaxstab.Robot, got {type(a).__name__}")
-        if base_poses is not None:
-            base_poses = tuple(base_poses)
-            if len(base_poses) != len(arms):
-                raise ValueError(
-                    f"base_poses: expected {len(arms)} entries (one per arm), got {len(base_poses)}")
-            arms = tuple(a if bp is None else a.with_base(*bp) for a, bp in zip(arms, base_poses))
-        if not isinstance(obj, HeldObject):
-            raise ValueError(f"obj: expected a HeldObject, got {type(obj).__name__}")
-        if isinstance(grips, Grip):
-            grips = (grips,) * len(arms)
-        grips = tuple(grips)
-        if len(grips) != len(arms) or not all(isinstance(g, Grip) for g in grips):
-            raise ValueError(f"grips: expected {len(arms)} Grip objects (one per arm), got {grips!r}")
-        arm_faces = tuple(int(f) for f in arm_faces)
-        if len(arm_faces) != len(arms):
-            raise ValueError(f"arm_faces: expected {len(arms)} face indices, got {len(arm_faces)}")
-        for i, f in enumerate(arm_faces):
-            if not 0 <= f < len(obj.faces):
-                raise ValueError(
-                    f"arm_faces[{i}]: expected a face index in [0, {len(obj.faces)}), got {f}")
-        if ik_options is not None and not hasattr(ik_options, "items"):
-            raise ValueError(f"ik_options: expected a mapping of keyword arguments, got "
-                             f"{type(ik_options).__name__}")
-        ik_view = types.MappingProxyType(dict(ik_options or {}))
-        if operation is not None:
-            check_operation(operation)
-        for i, a in enumerate(arms):   # fail early on robots without torque limits
-            _check_torque_limits(i, a)
+    def __init__(
+        self,
+        arms,
+        obj: HeldObject,
+        grips,
+        arm_faces,
+        *,
+        base_poses=None,
+        gravity: bool = True,
+        gravity_vector=(0.0, 0.0, -9.81),
+        ik_options: Optional[dict] = None,
+        operation=None,
+    ):
+        arms, grips, arm_faces, ik_view = checked_scene_parts(
+            arms, obj, grips, arm_faces, base_poses, ik_options, operation
+        )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
-            digest = fingerprint("Scene", arms, obj, grips, arm_faces, bool(gravity),
-                                 gravity_vector, dict(ik_view), operation)
+            digest = fingerprint(
+                "Scene",
+                arms,
+                obj,
+                grips,
+                arm_faces,
+                bool(gravity),
+                gravity_vector,
+                dict(ik_view),
+                operation,
+            )
         except TypeError as e:
-            raise ValueError(f"Scene: expected concrete (host) values in every argument: {e}") \
-                from None
-        for name, value in (("arms", arms), ("obj", obj), ("grips", grips),
-                            ("arm_faces", arm_faces), ("gravity", bool(gravity)),
-                            ("gravity_vector", gravity_vector), ("ik_options", ik_view),
-                            ("_operation", operation), ("_digest", digest)):
+            raise ValueError(
+                f"Scene: expected concrete (host) values in every argument: {e}"
+            ) from None
+        for name, value in (
+            ("arms", arms),
+            ("obj", obj),
+            ("grips", grips),
+            ("arm_faces", arm_faces),
+            ("gravity", bool(gravity)),
+            ("gravity_vector", gravity_vector),
+            ("ik_options", ik_view),
+            ("_operation", operation),
+            ("_digest", digest),
+        ):
             object.__setattr__(self, name, value)
 
     def __setattr__(self, name, value):
         raise dataclasses.FrozenInstanceError(
             f"Scene is immutable: cannot assign {name!r}; use scene.replace({name}=...) for a "
-            f"changed copy")
+            f"changed copy"
+        )
 
     def __delattr__(self, name):
         raise dataclasses.FrozenInstanceError(f"Scene is immutable: cannot delete {name!r}")
@@ -190,9 +162,11 @@ class Scene:
         return hash(self._digest)
 
     def __repr__(self) -> str:
-        return (f"Scene(k={self.k}, dof={[a.dof for a in self.arms]}, "
-                f"tools={[a.tool for a in self.arms]}, arm_faces={list(self.arm_faces)}, "
-                f"gravity={self.gravity}, digest={self._digest.hex()[:12]})")
+        return (
+            f"Scene(k={self.k}, dof={[a.dof for a in self.arms]}, "
+            f"tools={[a.tool for a in self.arms]}, arm_faces={list(self.arm_faces)}, "
+            f"gravity={self.gravity}, digest={self._digest.hex()[:12]})"
+        )
 
     # ------------------------------------------------------------------ basic data
 
@@ -216,13 +190,22 @@ class Scene:
           ValueError: a name that is no constructor argument, or a changed value the
             constructor refuses.
         """
-        kw = dict(arms=self.arms, obj=self.obj, grips=self.grips, arm_faces=self.arm_faces,
-                  gravity=self.gravity, gravity_vector=self.gravity_vector,
-                  ik_options=dict(self.ik_options), operation=self._operation)
+        kw = dict(
+            arms=self.arms,
+            obj=self.obj,
+            grips=self.grips,
+            arm_faces=self.arm_faces,
+            gravity=self.gravity,
+            gravity_vector=self.gravity_vector,
+            ik_options=dict(self.ik_options),
+            operation=self._operation,
+        )
         unknown = sorted(set(changes) - set(kw) - {"base_poses"})
         if unknown:
-            raise ValueError(f"replace: unknown scene arguments {unknown}; expected some of "
-                             f"{sorted(kw) + ['base_poses']}")
+            raise ValueError(
+                f"replace: unknown scene arguments {unknown}; expected some of "
+                f"{sorted(kw) + ['base_poses']}"
+            )
         kw.update(changes)
         return Scene(**kw)
 
@@ -314,7 +297,8 @@ class Scene:
         w = self.operation_wrenches(operation, pose)
         if pose is None:
             return w + jnp.asarray(self.weight_wrench(), w.dtype).reshape(
-                (1,) * (w.ndim - 1) + (6,))
+                (1,) * (w.ndim - 1) + (6,)
+            )
         return w + self.weight_wrench(pose)[..., None, :]
 
     def force_to_wrench_matrix(self, operation, pose=None):
@@ -358,15 +342,18 @@ class Scene:
         if gr != (n, self.k, 3, 3):
             raise ValueError(f"candidates.grip_rot: expected shape ({n}, {self.k}, 3, 3), got {gr}")
         if len(candidates.q) != self.k:
-            raise ValueError(f"candidates.q: expected {self.k} arrays (one per arm), got "
-                             f"{len(candidates.q)}")
+            raise ValueError(
+                f"candidates.q: expected {self.k} arrays (one per arm), got {len(candidates.q)}"
+            )
         for i, (qi, a) in enumerate(zip(candidates.q, self.arms)):
             s = tuple(jnp.shape(qi))
             if s != (n, a.dof):
                 raise ValueError(f"candidates.q[{i}]: expected shape ({n}, {a.dof}), got {s}")
         fields = [(f"q[{i}]", qi) for i, qi in enumerate(candidates.q)]
-        for name, x in fields + [("grip_pos", candidates.grip_pos),
-                                 ("grip_rot", candidates.grip_rot)]:
+        for name, x in fields + [
+            ("grip_pos", candidates.grip_pos),
+            ("grip_rot", candidates.grip_rot),
+        ]:
             _check_finite_rows(f"candidates.{name}", x)
         return n
 
@@ -383,7 +370,7 @@ class Scene:
         ``ref`` (``(3,)`` or ``(n, 3)``, world) is the reference point, default the scene's."""
         dt = grip_pos.dtype
         r = jnp.asarray(self.obj.to_world(self.obj.ref_point) if ref is None else ref, dt)
-        r = r.reshape(-1, 3)                          # (1, 3) or (n, 3): broadcasts over grips
+        r = r.reshape(-1, 3)  # (1, 3) or (n, 3): broadcasts over grips
         n = grip_pos.shape[0]
         k = self.k
         blocks_g, rows_jt, offs = [], [], []
@@ -392,17 +379,28 @@ class Scene:
             R = grip_rot[:, i]
             p = grip_pos[:, i]
             z = jnp.zeros((n, 3, 3), dt)
-            blocks_g.append(jnp.concatenate([
-                jnp.concatenate([R, z], axis=-1),
-                jnp.concatenate([skew(p - r) @ R, R], axis=-1)], axis=-2))
-            jt = jnp.concatenate([jnp.swapaxes(jac[:, :3], -1, -2) @ R,
-                                  jnp.swapaxes(jac[:, 3:], -1, -2) @ R], axis=-1)
+            blocks_g.append(
+                jnp.concatenate(
+                    [
+                        jnp.concatenate([R, z], axis=-1),
+                        jnp.concatenate([skew(p - r) @ R, R], axis=-1),
+                    ],
+                    axis=-2,
+                )
+            )
+            jt = jnp.concatenate(
+                [jnp.swapaxes(jac[:, :3], -1, -2) @ R, jnp.swapaxes(jac[:, 3:], -1, -2) @ R],
+                axis=-1,
+            )
             row = [jnp.zeros((n, arm.dof, 6), dt)] * k
             row[i] = jt
             rows_jt.append(jnp.concatenate(row, axis=-1))
             offs.append(grav)
-        return (jnp.concatenate(blocks_g, axis=-1), jnp.concatenate(rows_jt, axis=-2),
-                jnp.concatenate(offs, axis=-1))
+        return (
+            jnp.concatenate(blocks_g, axis=-1),
+            jnp.concatenate(rows_jt, axis=-2),
+            jnp.concatenate(offs, axis=-1),
+        )
 
     def _kin_jit(self, q):
         """:meth:`_kinematics_impl`, compiled once per distinct scene (by contents)."""
@@ -422,8 +420,9 @@ class Scene:
     def assemble(self, kin, candidates: Candidates):
         """Jitted LP data from :meth:`kinematics` output: ``(G, J^T, tau_offset)``."""
         dt = self._dtype()
-        return self._asm_jit(kin, jnp.asarray(candidates.grip_pos, dt),
-                             jnp.asarray(candidates.grip_rot, dt))
+        return self._asm_jit(
+            kin, jnp.asarray(candidates.grip_pos, dt), jnp.asarray(candidates.grip_rot, dt)
+        )
 
     def candidate_arrays(self, candidates: Candidates):
         """Kinematics and the candidate-dependent LP data (jitted).
@@ -433,8 +432,9 @@ class Scene:
         """
         return self.assemble(self.kinematics(candidates), candidates)
 
-    def problems_from_arrays(self, arrays, external_wrench, *,
-                             per_candidate: bool = False) -> GraspProblem:
+    def problems_from_arrays(
+        self, arrays, external_wrench, *, per_candidate: bool = False
+    ) -> GraspProblem:
         """A :class:`GraspProblem` from :meth:`candidate_arrays` output and external wrenches.
 
         Args:
@@ -443,8 +443,9 @@ class Scene:
             or with ``per_candidate=True`` shape ``(n, 6)`` (batch ``(n,)``): one per candidate,
             or ``(n, P, 6)`` (batch ``(n, P)``): ``P`` per candidate.
         """
-        return problems_from_arrays(arrays, external_wrench, self.limits(),
-                                    per_candidate=per_candidate)
+        return problems_from_arrays(
+            arrays, external_wrench, self.limits(), per_candidate=per_candidate
+        )
 
     def limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(tau_lo, tau_hi, w_lo, w_hi)``: :meth:`torque_limits` and :meth:`wrench_box`."""
@@ -463,8 +464,9 @@ class Scene:
           batch shape).
         """
         check_operation(operation)
-        return self.problems_from_arrays(self.candidate_arrays(candidates),
-                                         self.external_wrenches(operation))
+        return self.problems_from_arrays(
+            self.candidate_arrays(candidates), self.external_wrenches(operation)
+        )
 
     def apex_problems(self, candidates: Candidates) -> GraspProblem:
         """The LPs at the conic model's apex (zero operation force: weight only), batch ``(n,)``."""
@@ -515,8 +517,15 @@ class Scene:
             cols.append(lo[None] + u * (hi - lo)[None])
         return jnp.stack(cols, axis=1)
 
-    def sample_candidates(self, n: int, key, *, fill: bool = False, max_rounds: int = 20,
-                          ik_tol: Optional[float] = None) -> Candidates:
+    def sample_candidates(
+        self,
+        n: int,
+        key,
+        *,
+        fill: bool = False,
+        max_rounds: int = 20,
+        ik_tol: Optional[float] = None,
+    ) -> Candidates:
         """Random grasps on the graspable faces, with joint angles from batched DLS IK.
 
         Each arm's grip point is uniform on its face (``arm_faces``), its roll uniform in the
@@ -550,8 +559,14 @@ class Scene:
 
     # ------------------------------------------------------------------ check
 
-    def check(self, n: int = 16, key=None, *, operation=None,
-              torque_sources: Optional[Sequence[str]] = None) -> "SceneReport":
+    def check(
+        self,
+        n: int = 16,
+        key=None,
+        *,
+        operation=None,
+        torque_sources: Optional[Sequence[str]] = None,
+    ) -> "SceneReport":
         """Checks the scene on a few sampled grips and reports what looks wrong.
 
         For ``n`` grips drawn as :meth:`sample_candidates` draws them (IK per arm, with the

@@ -6,12 +6,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import types
+import warnings
 from typing import Sequence, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab.problems.operations import check_operation
 from jaxstab.values import under_trace
 from jaxstab.values import ValueEquality
 
@@ -41,7 +44,9 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 def _rotation(name: str, value) -> np.ndarray:
     r = _arr(name, value, (3, 3))
     if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
-        raise ValueError(f"{name}: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}")
+        raise ValueError(
+            f"{name}: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}"
+        )
     return r
 
 
@@ -60,16 +65,19 @@ def _check_finite_rows(name: str, x) -> None:
     a = np.asarray(x).reshape(np.shape(x)[0], -1)
     bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
     shown = ", ".join(str(int(j)) for j in bad[:10]) + (", ..." if bad.size > 10 else "")
-    raise ValueError(f"{name}: expected finite values, got NaN or infinite entries in "
-                     f"{bad.size} of {a.shape[0]} candidates (indices {shown})")
+    raise ValueError(
+        f"{name}: expected finite values, got NaN or infinite entries in "
+        f"{bad.size} of {a.shape[0]} candidates (indices {shown})"
+    )
 
 
 def skew(v):
     """``[v]_x`` with ``[v]_x u = v x u``; shape ``(..., 3) -> (..., 3, 3)``."""
     x, y, z = v[..., 0], v[..., 1], v[..., 2]
     o = jnp.zeros_like(x)
-    return jnp.stack([jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1),
-                      jnp.stack([-y, x, o], -1)], -2)
+    return jnp.stack(
+        [jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1), jnp.stack([-y, x, o], -1)], -2
+    )
 
 
 # A roll range's ends lie within a full turn either side of zero: (-45, 45) means degrees.
@@ -129,7 +137,8 @@ class Face(ValueEquality):
             raise ValueError(
                 f"roll_range: expected (lo, hi) in radians, each within [-2 pi, 2 pi] and at "
                 f"most 2 pi apart, got {tuple(rr.tolist())}; degrees? convert them with "
-                f"numpy.radians{hint}")
+                f"numpy.radians{hint}"
+            )
         object.__setattr__(self, "roll_range", (float(rr[0]), float(rr[1])))
 
     @property
@@ -150,9 +159,11 @@ class Face(ValueEquality):
         """
         a, b, roll = (jnp.asarray(x) for x in (a, b, roll))
         dt = a.dtype
-        lead = (1,) * max(a.ndim, b.ndim, roll.ndim)   # the face's vectors, batch-broadcast
-        c, n, u, v = (jnp.asarray(x, dt).reshape(lead + (3,))
-                      for x in (self.centre, self.normal, self.u, self.v))
+        lead = (1,) * max(a.ndim, b.ndim, roll.ndim)  # the face's vectors, batch-broadcast
+        c, n, u, v = (
+            jnp.asarray(x, dt).reshape(lead + (3,))
+            for x in (self.centre, self.normal, self.u, self.v)
+        )
         pos = c + a[..., None] * u + b[..., None] * v
         z = jnp.broadcast_to(-n, pos.shape)
         # x turns from u towards -v, so that (x, y, z) stays right-handed with z = -n.
@@ -233,7 +244,8 @@ class HeldObject(ValueEquality):
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["q", "grip_pos", "grip_rot"],
-    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"])
+    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"],
+)
 @dataclasses.dataclass(frozen=True)
 class Candidates:
     """Candidate configurations: grip poses and the joint angles that reach them.
@@ -271,10 +283,12 @@ class Candidates:
         """A subset (index array, slice or boolean mask along the candidate axis)."""
         if isinstance(idx, (int, np.integer)):
             idx = slice(int(idx), int(idx) + 1)
-        return Candidates(q=tuple(jnp.asarray(qi)[idx] for qi in self.q),
-                          grip_pos=jnp.asarray(self.grip_pos)[idx],
-                          grip_rot=jnp.asarray(self.grip_rot)[idx],
-                          n_requested=-1)
+        return Candidates(
+            q=tuple(jnp.asarray(qi)[idx] for qi in self.q),
+            grip_pos=jnp.asarray(self.grip_pos)[idx],
+            grip_rot=jnp.asarray(self.grip_rot)[idx],
+            n_requested=-1,
+        )
 
     @staticmethod
     def concatenate(parts: Sequence["Candidates"]) -> "Candidates":
@@ -286,8 +300,81 @@ class Candidates:
             q=tuple(jnp.concatenate([p.q[i] for p in parts]) for i in range(len(parts[0].q))),
             grip_pos=jnp.concatenate([p.grip_pos for p in parts]),
             grip_rot=jnp.concatenate([p.grip_rot for p in parts]),
-            n_requested=sum(p.n_requested for p in parts) if all(
-                p.n_requested >= 0 for p in parts) else -1,
+            n_requested=sum(p.n_requested for p in parts)
+            if all(p.n_requested >= 0 for p in parts)
+            else -1,
             n_dropped_ik=sum(p.n_dropped_ik for p in parts),
-            n_dropped_limits=sum(p.n_dropped_limits for p in parts))
+            n_dropped_limits=sum(p.n_dropped_limits for p in parts),
+        )
 
+
+def _check_torque_limits(i: int, arm) -> None:
+    """Arm ``i``'s torque limits: finite (NaN named as such), and a warning when a joint's
+    range excludes zero torque."""
+    raw = getattr(arm, "_tlim", None)
+    if raw is not None:
+        lo, hi = (np.asarray(x, np.float64) for x in raw)
+        nan = np.isnan(lo) | np.isnan(hi)
+        if nan.any():
+            names = [n for n, b in zip(arm.joint_names, nan) if b]
+            raise ValueError(
+                f"arms[{i}].torque_limits: expected finite numbers (lo, hi) for every joint, "
+                f"got NaN for joints {names} (lo={lo.tolist()}, hi={hi.tolist()})"
+            )
+    lo, hi = arm.torque_limits  # raises when the model gives none for some joint
+    off = (lo > 0) | (hi < 0)
+    if off.any():
+        bad = ", ".join(
+            f"{n} [{a:g}, {b:g}]" for n, a, b, o in zip(arm.joint_names, lo, hi, off) if o
+        )
+        warnings.warn(
+            f"arms[{i}].torque_limits: the range of joints {bad} excludes zero torque, so "
+            f"those joints must always push one way and a candidate is stable only if "
+            f"gravity and the operation load them so; limits are usually (-t, t) with t > 0",
+            UserWarning,
+            stacklevel=4,
+        )  # (the caller of Scene(...))
+
+
+def checked_scene_parts(arms, obj, grips, arm_faces, base_poses, ik_options, operation):
+    """The validated parts of a :class:`~jaxstab.Scene` (its constructor's checks):
+    ``(arms, grips, arm_faces, ik_view)`` with the base poses applied, one grip per arm and a
+    read-only view of the IK options. Raises ``ValueError`` naming the argument."""
+    arms = tuple(arms)
+    if not arms:
+        raise ValueError("arms: expected at least one Robot")
+    for i, a in enumerate(arms):
+        if not all(hasattr(a, name) for name in ("kinematics", "fk", "dof", "joint_limits")):
+            raise ValueError(f"arms[{i}]: expected a jaxstab.Robot, got {type(a).__name__}")
+    if base_poses is not None:
+        base_poses = tuple(base_poses)
+        if len(base_poses) != len(arms):
+            raise ValueError(
+                f"base_poses: expected {len(arms)} entries (one per arm), got {len(base_poses)}"
+            )
+        arms = tuple(a if bp is None else a.with_base(*bp) for a, bp in zip(arms, base_poses))
+    if not isinstance(obj, HeldObject):
+        raise ValueError(f"obj: expected a HeldObject, got {type(obj).__name__}")
+    if isinstance(grips, Grip):
+        grips = (grips,) * len(arms)
+    grips = tuple(grips)
+    if len(grips) != len(arms) or not all(isinstance(g, Grip) for g in grips):
+        raise ValueError(f"grips: expected {len(arms)} Grip objects (one per arm), got {grips!r}")
+    arm_faces = tuple(int(f) for f in arm_faces)
+    if len(arm_faces) != len(arms):
+        raise ValueError(f"arm_faces: expected {len(arms)} face indices, got {len(arm_faces)}")
+    for i, f in enumerate(arm_faces):
+        if not 0 <= f < len(obj.faces):
+            raise ValueError(
+                f"arm_faces[{i}]: expected a face index in [0, {len(obj.faces)}), got {f}"
+            )
+    if ik_options is not None and not hasattr(ik_options, "items"):
+        raise ValueError(
+            f"ik_options: expected a mapping of keyword arguments, got {type(ik_options).__name__}"
+        )
+    ik_view = types.MappingProxyType(dict(ik_options or {}))
+    if operation is not None:
+        check_operation(operation)
+    for i, a in enumerate(arms):  # fail early on robots without torque limits
+        _check_torque_limits(i, a)
+    return arms, grips, arm_faces, ik_view

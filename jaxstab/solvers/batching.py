@@ -29,6 +29,7 @@ from jaxstab.values import is_concrete
 def iterate(step, running, state, *, at_least=0, while_more_than=None):
     """Applies ``step`` to ``state`` while some problem is ``running`` and, once ``at_least``
     iterations are done, more than ``while_more_than`` problems run (``None``: to the end)."""
+
     def cond(carry):
         st, k = carry
         go = jnp.any(running(st))
@@ -39,6 +40,7 @@ def iterate(step, running, state, *, at_least=0, while_more_than=None):
     def body(carry):
         st, k = carry
         return step(st), k + 1
+
     return jax.lax.while_loop(cond, body, (state, jnp.array(0, jnp.int32)))[0]
 
 
@@ -47,8 +49,11 @@ def running_first(running):
     problem moved to slot ``k``); a prefix sum and a scatter, cheaper than a sort."""
     r = jnp.cumsum(running.astype(jnp.int32))
     dest = jnp.where(running, r - 1, r[-1] + jnp.cumsum((~running).astype(jnp.int32)) - 1)
-    return jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype),
-                                             unique_indices=True)
+    return (
+        jnp.zeros_like(dest)
+        .at[dest]
+        .set(jnp.arange(dest.shape[0], dtype=dest.dtype), unique_indices=True)
+    )
 
 
 def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, levels=1, min_size=8):
@@ -85,9 +90,15 @@ def iterate_shrinking(make_step, running, data, state, *, first=0, factor=4, lev
         def shrink(st):
             idx = jnp.argsort(~running(st), stable=True)[:smaller]  # running problems first
             take = lambda x: jnp.take(x, idx, axis=-1)
-            small = level(jax.tree_util.tree_map(take, data), jax.tree_util.tree_map(take, st),
-                          smaller, 0, left - 1)
+            small = level(
+                jax.tree_util.tree_map(take, data),
+                jax.tree_util.tree_map(take, st),
+                smaller,
+                0,
+                left - 1,
+            )
             return jax.tree_util.tree_map(lambda x, y: x.at[..., idx].set(y), st, small)
+
         return jax.lax.cond(jnp.any(running(st)), shrink, lambda st: st, st)
 
     return level(data, state, batch, first, levels)
@@ -133,20 +144,22 @@ def thread_parts(total: int, unit: int, threads: int, min_units: int = 2) -> tup
     solvers' ``lax.map`` over chunks, and XLA rounds that program differently in float32
     (measured: margins 8e-7 apart on the grasp LP, 3e-3 on unconverged contact SOCPs)."""
     units = -(-total // max(1, unit))
-    per = max(int(min_units), -(-units // max(1, int(threads))))   # units per part
+    per = max(int(min_units), -(-units // max(1, int(threads))))  # units per part
     return (-(-units // per), per * unit) if units > per else (1, total)
 
 
 # JAX settings that context managers may set for one thread only, and that change what a
 # traced call computes or where it runs: (context manager, config attribute) by name.
-_THREAD_LOCAL = (("enable_x64", "jax_enable_x64"),
-                 ("numpy_dtype_promotion", "jax_numpy_dtype_promotion"),
-                 ("numpy_rank_promotion", "jax_numpy_rank_promotion"),
-                 ("default_matmul_precision", "jax_default_matmul_precision"),
-                 ("default_device", "jax_default_device"),
-                 ("disable_jit", "jax_disable_jit"),
-                 ("debug_nans", "jax_debug_nans"),
-                 ("debug_infs", "jax_debug_infs"))
+_THREAD_LOCAL = (
+    ("enable_x64", "jax_enable_x64"),
+    ("numpy_dtype_promotion", "jax_numpy_dtype_promotion"),
+    ("numpy_rank_promotion", "jax_numpy_rank_promotion"),
+    ("default_matmul_precision", "jax_default_matmul_precision"),
+    ("default_device", "jax_default_device"),
+    ("disable_jit", "jax_disable_jit"),
+    ("debug_nans", "jax_debug_nans"),
+    ("debug_infs", "jax_debug_infs"),
+)
 
 
 def _thread_settings():
@@ -167,17 +180,20 @@ def _thread_settings():
             for manager, value in values:
                 stack.enter_context(manager(value))
             yield
+
     return settings
 
 
 def pad_batch(arrays, size: int):
     """Pads every array of the pytree along its leading axis to ``size`` with copies of its
     first entry (as the solvers' chunking pads)."""
+
     def pad(a):
         extra = size - a.shape[0]
         if not extra:
             return a
         return jnp.concatenate([a, jnp.broadcast_to(a[:1], (extra,) + a.shape[1:])], axis=0)
+
     return jax.tree_util.tree_map(pad, arrays)
 
 
@@ -197,19 +213,24 @@ def threaded(call, arrays, unit: int, threads: Optional[int], chunks_per_unit: i
     part has the same shape: one compilation). Returns the outputs, concatenated and trimmed.
     """
     total = jax.tree_util.tree_leaves(arrays)[0].shape[0]
-    min_units = -(-2 // max(1, int(chunks_per_unit)))   # at least two solver chunks a part
-    parts, per = (thread_parts(total, unit, host_threads(threads), min_units)
-                  if is_concrete(arrays) else (1, total))
+    min_units = -(-2 // max(1, int(chunks_per_unit)))  # at least two solver chunks a part
+    parts, per = (
+        thread_parts(total, unit, host_threads(threads), min_units)
+        if is_concrete(arrays)
+        else (1, total)
+    )
     if parts == 1:
         return call(arrays)
     arrays = pad_batch(arrays, per * parts)
-    pieces = [jax.tree_util.tree_map(lambda a: a[i * per:(i + 1) * per], arrays)
-              for i in range(parts)]
+    pieces = [
+        jax.tree_util.tree_map(lambda a: a[i * per : (i + 1) * per], arrays) for i in range(parts)
+    ]
     settings = _thread_settings()
 
     def work(piece):
         with settings():
             return jax.block_until_ready(call(piece))
+
     with concurrent.futures.ThreadPoolExecutor(max_workers=parts) as pool:
         outs = list(pool.map(work, pieces))
     return jax.tree_util.tree_map(lambda *o: jnp.concatenate(o, axis=0)[:total], *outs)

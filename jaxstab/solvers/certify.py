@@ -51,8 +51,10 @@ def certify_grasp_answers(problem, arrays, margin, w, torques, status, opts):
     # Only the problems to re-solve leave the device.
     flat_idx = jnp.asarray(idx)
     batch = margin.shape
-    sub = [np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch):]), flat_idx, axis=0), np.float64)
-           for a in arrays]
+    sub = [
+        np.asarray(jnp.take(a.reshape((-1,) + a.shape[len(batch) :]), flat_idx, axis=0), np.float64)
+        for a in arrays
+    ]
     ok, infeasible, hm, hw = highs_answers(sub)
     floor = np.finfo(margin.dtype).min
     dtype = margin.dtype
@@ -60,11 +62,15 @@ def certify_grasp_answers(problem, arrays, margin, w, torques, status, opts):
     hq = np.einsum("bij,bj->bi", sub[1][ok], hw[ok]) + sub[7][ok]
 
     def put(x, rows, values):  # scatter on the device, where the answers already are
-        flat = x.reshape((-1,) + x.shape[len(batch):])
+        flat = x.reshape((-1,) + x.shape[len(batch) :])
         return flat.at[rows].set(jnp.asarray(values, x.dtype)).reshape(x.shape)
+
     new_m = put(put(margin, i_ok, hm[ok]), i_inf, np.full(i_inf.shape, floor))
-    new_s = put(put(status, i_ok, np.full(i_ok.shape, int(Status.CERTIFIED))), i_inf,
-                np.full(i_inf.shape, int(Status.INFEASIBLE)))
+    new_s = put(
+        put(status, i_ok, np.full(i_ok.shape, int(Status.CERTIFIED))),
+        i_inf,
+        np.full(i_inf.shape, int(Status.INFEASIBLE)),
+    )
     new_w = put(w, i_ok, hw[ok])
     new_t = put(torques, i_ok, hq)
     return new_m.astype(dtype), new_w, new_t, new_s.astype(jnp.int32)
@@ -77,7 +83,9 @@ def certify_contact_answers(problem, cone, sides, margin, s, f, wr, status, opts
 
     for v in (margin, status):
         if isinstance(v, jax.core.Tracer):
-            raise ValueError("certify=True needs concrete input: call solve_contact_margin outside jit")
+            raise ValueError(
+                "certify=True needs concrete input: call solve_contact_margin outside jit"
+            )
     m_np, st_np = np.asarray(margin), np.asarray(status)
     mask = (np.abs(m_np) < opts.certify_tolerance) | (st_np != Status.CONVERGED)
     mask &= st_np != Status.INVALID_INPUT
@@ -95,6 +103,10 @@ def certify_contact_answers(problem, cone, sides, margin, s, f, wr, status, opts
     new_st = np.where(ok, Status.CERTIFIED, st_np)
     new_st = np.where(inf, Status.INFEASIBLE, new_st)
     d = margin.dtype
-    return (jnp.asarray(new_m, d), jnp.asarray(new_s, d), jnp.asarray(new_f, d),
-            jnp.asarray(new_w, d), jnp.asarray(new_st, jnp.int32))
-
+    return (
+        jnp.asarray(new_m, d),
+        jnp.asarray(new_s, d),
+        jnp.asarray(new_f, d),
+        jnp.asarray(new_w, d),
+        jnp.asarray(new_st, jnp.int32),
+    )

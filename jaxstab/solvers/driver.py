@@ -84,7 +84,8 @@ def _by_chunk(tree, n_chunks: int, chunk: int):
 def _flat(tree, total: int):
     """``(n_chunks, chunk, ...)`` leaves -> the first ``total`` rows of ``(n_chunks * chunk, ...)``."""
     return jax.tree_util.tree_map(
-        lambda o: o.reshape((o.shape[0] * o.shape[1],) + o.shape[2:])[:total], tree)
+        lambda o: o.reshape((o.shape[0] * o.shape[1],) + o.shape[2:])[:total], tree
+    )
 
 
 def run_chunked(fn: Callable[[Any], Any], inputs, chunk_size: int):
@@ -105,10 +106,12 @@ def solve_chunk(kernel: Kernel, *, first: int) -> Callable[[Any], Any]:
     """The chunk function of :func:`run_chunked` for ``kernel``: the whole chunk iterates at
     least ``first`` times, then, once its running problems fit in a quarter of it, they finish
     in a batch of that size (:func:`jaxstab.solvers.batching.iterate_shrinking`)."""
+
     def fn(inputs):
         aux, data, state = kernel.init(inputs)
         state = _batching.iterate_shrinking(kernel.step, kernel.running, data, state, first=first)
         return kernel.answer(inputs, aux, kernel.finish(inputs, aux, state))
+
     return fn
 
 
@@ -134,18 +137,21 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
 
     def start(ch):
         aux, data, state = kernel.init(ch)
-        state = _batching.iterate(kernel.step(data), kernel.running, state, at_least=first,
-                                  while_more_than=leave)
+        state = _batching.iterate(
+            kernel.step(data), kernel.running, state, at_least=first, while_more_than=leave
+        )
         return aux, data, state
-    auxs, datas, states = jax.lax.map(start, chunked)   # leaves (n_chunks, ..., chunk)
+
+    auxs, datas, states = jax.lax.map(start, chunked)  # leaves (n_chunks, ..., chunk)
 
     # The data and states as rows (batch-first), so that a chunk of any problems is gathered
     # (and its state put back) row by row; each packed chunk turns its rows batch-last.
     rows = lambda t: jax.tree_util.tree_map(
-        lambda x: jnp.moveaxis(x, -1, 1).reshape((n,) + x.shape[1:-1]), t)
+        lambda x: jnp.moveaxis(x, -1, 1).reshape((n,) + x.shape[1:-1]), t
+    )
     cols = lambda t: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), t)
     data, state = rows(datas), rows(states)
-    padding = jnp.arange(n) >= total    # the padding rows need no iterations
+    padding = jnp.arange(n) >= total  # the padding rows need no iterations
 
     def running(state):
         return kernel.running(state) & ~padding
@@ -160,7 +166,8 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
         run = lambda st: kernel.running(st) & live
         out = _batching.iterate(kernel.step(take(data)), run, take(state), while_more_than=keep)
         return jax.tree_util.tree_map(
-            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), state, out)
+            lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), state, out
+        )
 
     def one_round(state):
         slow = running(state)
@@ -171,16 +178,23 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
         # running problems, so every round makes progress.
         keep = jnp.where(n_slow <= chunk, 0, leave)
         return jax.lax.fori_loop(
-            0, (n_slow + chunk - 1) // chunk,
-            lambda j, st: iterate_rows(jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk),
-                                       st, keep), state)
+            0,
+            (n_slow + chunk - 1) // chunk,
+            lambda j, st: iterate_rows(
+                jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk), st, keep
+            ),
+            state,
+        )
+
     state = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, state)
     states = jax.tree_util.tree_map(
-        lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), state)
+        lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), state
+    )
 
     def last(args):
         ch, aux, st = args
         return kernel.answer(ch, aux, kernel.finish(ch, aux, st))
+
     return _flat(jax.lax.map(last, (chunked, auxs, states)), total)
 
 
@@ -208,8 +222,7 @@ def run_sharded(run_batch: Callable[[Any], Any], inputs):
     inputs = _batching.pad_batch(inputs, per * nd)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     spec = jax.sharding.PartitionSpec("batch")
-    sharded = jax.shard_map(run_batch, mesh=mesh, in_specs=(spec,), out_specs=spec,
-                            check_vma=False)
+    sharded = jax.shard_map(run_batch, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
     return jax.tree_util.tree_map(lambda o: o[:total], sharded(inputs))
 
 
@@ -235,5 +248,6 @@ def envelope_jvp(solve: Callable, value_tangent: Callable) -> Callable:
         outs = f(static, inputs)
         dv = value_tangent(static, inputs, d_inputs, outs)
         return outs, (dv,) + tuple(jax.tree_util.tree_map(zero_tangent, o) for o in outs[1:])
+
     f.defjvp(rule)
     return f

@@ -47,8 +47,7 @@ def materialized(tree):
     if jax.default_backend() != "cpu":
         return tree
     always = jax.lax.optimization_barrier(jnp.array(True))
-    return jax.lax.cond(always, lambda: tree,
-                        lambda: jax.tree_util.tree_map(jnp.zeros_like, tree))
+    return jax.lax.cond(always, lambda: tree, lambda: jax.tree_util.tree_map(jnp.zeros_like, tree))
 
 
 def solve_upper_t(r, b, tol):
@@ -168,7 +167,7 @@ def gauss_solve(a, b):
         inv = 1.0 / m[j][j]
         for i in range(j + 1, dim):
             f = m[i][j] * inv
-            m[i][j + 1:] = [x - f * y for x, y in zip(m[i][j + 1:], m[j][j + 1:])]
+            m[i][j + 1 :] = [x - f * y for x, y in zip(m[i][j + 1 :], m[j][j + 1 :])]
     x = [None] * dim
     for j in reversed(range(dim)):
         acc = m[j][dim]

@@ -18,7 +18,7 @@ from typing import Optional
 
 __all__ = ["accelerator_memory", "available_memory", "default_chunk_size"]
 
-_FALLBACK_BYTES = 1 << 30   # 1 GiB, when nothing can be read
+_FALLBACK_BYTES = 1 << 30  # 1 GiB, when nothing can be read
 
 
 def _meminfo_available() -> Optional[int]:
@@ -26,7 +26,7 @@ def _meminfo_available() -> Optional[int]:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024   # kB
+                    return int(line.split()[1]) * 1024  # kB
     except (OSError, ValueError, IndexError):
         pass
     return None
@@ -46,9 +46,12 @@ def _sysconf_available() -> Optional[int]:
 def _cgroup_room() -> Optional[int]:
     """``limit - usage`` of the process's cgroup (v2, then v1), ``None`` if unlimited."""
     for limit_path, usage_path in (
-            ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-            ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-             "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        (
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+        ),
+    ):
         try:
             with open(limit_path) as f:
                 raw = f.read().strip()
@@ -59,7 +62,7 @@ def _cgroup_room() -> Optional[int]:
                 usage = int(f.read().strip())
         except (OSError, ValueError):
             continue
-        if limit >= 1 << 60:   # cgroup v1 "unlimited"
+        if limit >= 1 << 60:  # cgroup v1 "unlimited"
             return None
         return max(limit - usage, 0)
     return None
@@ -95,9 +98,14 @@ def accelerator_memory() -> Optional[int]:
         return None
 
 
-def default_chunk_size(bytes_per_item: float, budget_fraction: float = 0.25, *,
-                       minimum: int = 64, maximum: int = 1 << 16,
-                       available: Optional[int] = None) -> int:
+def default_chunk_size(
+    bytes_per_item: float,
+    budget_fraction: float = 0.25,
+    *,
+    minimum: int = 64,
+    maximum: int = 1 << 16,
+    available: Optional[int] = None,
+) -> int:
     """Items per chunk so that a chunk's working set uses ``budget_fraction`` of free memory.
 
     ``chunk = 2 ** floor(log2(budget_fraction * available / bytes_per_item))``, clamped to

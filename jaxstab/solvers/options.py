@@ -95,9 +95,11 @@ class SolverOptions:
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not self.certify_tolerance >= 0:
             raise ValueError(f"certify_tolerance: expected >= 0, got {self.certify_tolerance}")
-        if self.threads is not None and (isinstance(self.threads, bool)
-                                         or not isinstance(self.threads, (int, np.integer))
-                                         or self.threads < 1):
+        if self.threads is not None and (
+            isinstance(self.threads, bool)
+            or not isinstance(self.threads, (int, np.integer))
+            or self.threads < 1
+        ):
             raise ValueError(f"threads: expected None or an integer >= 1, got {self.threads!r}")
 
 
@@ -105,8 +107,9 @@ class SolverOptions:
 CPU_CHUNK, ACCELERATOR_CHUNK = LP_CHUNK
 
 
-def chunk_size_of(opts: SolverOptions, cpu: int = CPU_CHUNK,
-                  accelerator: int = ACCELERATOR_CHUNK) -> int:
+def chunk_size_of(
+    opts: SolverOptions, cpu: int = CPU_CHUNK, accelerator: int = ACCELERATOR_CHUNK
+) -> int:
     """``opts.chunk_size``, or when it is ``None`` the default of the default backend."""
     if opts.chunk_size is not None:
         return int(opts.chunk_size)
@@ -125,10 +128,11 @@ def backend_of(opts: SolverOptions) -> str:
     if opts.backend == "jax" or (opts.backend is None and not on_cpu):
         return "jax"
     if opts.backend == "native" and not on_cpu:
-        raise ValueError(f"backend='native' runs on the CPU only; JAX's default backend is "
-                         f"{jax.default_backend()!r}: use backend='jax' or None")
+        raise ValueError(
+            f"backend='native' runs on the CPU only; JAX's default backend is "
+            f"{jax.default_backend()!r}: use backend='jax' or None"
+        )
     if opts.backend is None:
         return "native" if _native.available() else "jax"
-    _native._library()   # raises NativeUnavailable with instructions when not built
+    _native._library()  # raises NativeUnavailable with instructions when not built
     return "native"
-

@@ -68,8 +68,9 @@ def _ipm(setup, opts: SolverOptions, tol):
     state0, make_step, running, finish = _ipm_parts(setup, opts, tol)
     # The chunk iterates as a whole for `compact_after` iterations; then the problems still
     # running are gathered into a smaller batch once they fit in it (_batching).
-    st = _batching.iterate_shrinking(make_step, running, _iteration_data(setup), state0,
-                                     first=opts.compact_after)
+    st = _batching.iterate_shrinking(
+        make_step, running, _iteration_data(setup), state0, first=opts.compact_after
+    )
     return finish(st)
 
 
@@ -97,10 +98,16 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
     s0 = jnp.minimum(jnp.minimum(jnp.min(hu, axis=0), jnp.min(hl, axis=0)), 1.0) - 0.3
     lam0 = jnp.full((nb,), 1.0 / n_rows, dtype)
     state0 = State(
-        z=[jnp.zeros((nb,), dtype) for _ in range(d)], s=s0,
-        su=hu - s0[None], sl=hl - s0[None], sc=1.0 - s0,
-        lu=jnp.broadcast_to(lam0, (p, nb)), ll=jnp.broadcast_to(lam0, (p, nb)), lc=lam0,
-        done=jnp.zeros((nb,), bool), bad=jnp.zeros((nb,), bool),
+        z=[jnp.zeros((nb,), dtype) for _ in range(d)],
+        s=s0,
+        su=hu - s0[None],
+        sl=hl - s0[None],
+        sc=1.0 - s0,
+        lu=jnp.broadcast_to(lam0, (p, nb)),
+        ll=jnp.broadcast_to(lam0, (p, nb)),
+        lc=lam0,
+        done=jnp.zeros((nb,), bool),
+        bad=jnp.zeros((nb,), bool),
         iters=jnp.zeros((nb,), jnp.int32),
     )
     max_it = opts.max_iterations
@@ -128,8 +135,7 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         """
         *rdz, rds = _dual_residual(bcol, st.lu, st.ll, st.lc)
         rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
-        return (rz * _z_norm_bound(hu, hl, zmax, n_box, st.s)
-                + jnp.abs(rds) * (1.0 + jnp.abs(st.s)))
+        return rz * _z_norm_bound(hu, hl, zmax, n_box, st.s) + jnp.abs(rds) * (1.0 + jnp.abs(st.s))
 
     def small_gap(st):
         return gap(st) <= tol * (1.0 + jnp.abs(st.s))
@@ -169,45 +175,73 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
             dsu = rpu - bdz - ds[None]
             dsl = rpl + bdz - ds[None]
             dsc = rpc - ds
-            return dz, ds, dsu, dsl, dsc, (rcu - lu * dsu) / su, (rcl - ll * dsl) / sl, (rcc - lc * dsc) / sc
+            return (
+                dz,
+                ds,
+                dsu,
+                dsl,
+                dsc,
+                (rcu - lu * dsu) / su,
+                (rcl - ll * dsl) / sl,
+                (rcc - lc * dsc) / sc,
+            )
 
         def steps(dsu, dsl, dsc, dlu, dll, dlc):
-            ap = jnp.minimum(jnp.minimum(max_step(su, dsu), max_step(sl, dsl)),
-                             max_step(sc[None], dsc[None]))
-            ad = jnp.minimum(jnp.minimum(max_step(lu, dlu), max_step(ll, dll)),
-                             max_step(lc[None], dlc[None]))
+            ap = jnp.minimum(
+                jnp.minimum(max_step(su, dsu), max_step(sl, dsl)), max_step(sc[None], dsc[None])
+            )
+            ad = jnp.minimum(
+                jnp.minimum(max_step(lu, dlu), max_step(ll, dll)), max_step(lc[None], dlc[None])
+            )
             return ap, ad
 
         # Predictor (affine scaling).
         _, _, dsu, dsl, dsc, dlu, dll, dlc = direction(-su * lu, -sl * ll, -sc * lc)
         ap, ad = steps(dsu, dsl, dsc, dlu, dll, dlc)
         mu = gap(st) / n_rows
-        gap_aff = (_row_sum((su + ap[None] * dsu) * (lu + ad[None] * dlu)
-                            + (sl + ap[None] * dsl) * (ll + ad[None] * dll))
-                   + (sc + ap * dsc) * (lc + ad * dlc))
-        target = once(live, barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu),
-                      jnp.zeros_like(mu))
+        gap_aff = _row_sum(
+            (su + ap[None] * dsu) * (lu + ad[None] * dlu)
+            + (sl + ap[None] * dsl) * (ll + ad[None] * dll)
+        ) + (sc + ap * dsc) * (lc + ad * dlc)
+        target = once(
+            live, barrier(jnp.clip(gap_aff / (n_rows * mu), 0.0, 1.0) ** 3 * mu), jnp.zeros_like(mu)
+        )
         # Corrector.
         dz, ds, dsu2, dsl2, dsc2, dlu2, dll2, dlc2 = direction(
-            target[None] - su * lu - dsu * dlu, target[None] - sl * ll - dsl * dll,
-            target - sc * lc - dsc * dlc)
+            target[None] - su * lu - dsu * dlu,
+            target[None] - sl * ll - dsl * dll,
+            target - sc * lc - dsc * dlc,
+        )
         ap, ad = steps(dsu2, dsl2, dsc2, dlu2, dll2, dlc2)
-        ap, ad = once(live, barrier((0.99 * ap, 0.99 * ad)), (jnp.zeros_like(ap), jnp.zeros_like(ad)))
+        ap, ad = once(
+            live, barrier((0.99 * ap, 0.99 * ad)), (jnp.zeros_like(ap), jnp.zeros_like(ad))
+        )
         new = st._replace(
-            z=[zi + ap * dzi for zi, dzi in zip(st.z, dz)], s=st.s + ap * ds,
-            su=su + ap[None] * dsu2, sl=sl + ap[None] * dsl2, sc=sc + ap * dsc2,
-            lu=lu + ad[None] * dlu2, ll=ll + ad[None] * dll2, lc=lc + ad * dlc2,
+            z=[zi + ap * dzi for zi, dzi in zip(st.z, dz)],
+            s=st.s + ap * ds,
+            su=su + ap[None] * dsu2,
+            sl=sl + ap[None] * dsl2,
+            sc=sc + ap * dsc2,
+            lu=lu + ad[None] * dlu2,
+            ll=ll + ad[None] * dll2,
+            lc=lc + ad * dlc2,
         )
         finite = jnp.isfinite(new.s) & jnp.isfinite(gap(new))
         for zi in new.z:
             finite &= jnp.isfinite(zi)
         stopped = st.done | (st.iters >= max_it)
         keep = once(live, stopped | ~finite, jnp.ones_like(stopped))
-        out = st._replace(**{k: jax.tree_util.tree_map(lambda old, nw: jnp.where(keep, old, nw),
-                                                       getattr(st, k), getattr(new, k))
-                             for k in ITERATE})
-        out = out._replace(bad=st.bad | (~stopped & ~finite),
-                           iters=st.iters + (~keep).astype(jnp.int32))
+        out = st._replace(
+            **{
+                k: jax.tree_util.tree_map(
+                    lambda old, nw: jnp.where(keep, old, nw), getattr(st, k), getattr(new, k)
+                )
+                for k in ITERATE
+            }
+        )
+        out = out._replace(
+            bad=st.bad | (~stopped & ~finite), iters=st.iters + (~keep).astype(jnp.int32)
+        )
         # Stop once the complementarity is within the tolerance: whether the dual residual
         # lets that bound the error is decided at the end (dual_slop), and if not, the
         # polish certifies the point with corrected multipliers (or at a vertex).
@@ -227,14 +261,19 @@ def _ipm_parts(setup, opts: SolverOptions, tol):
         bz = _bz(bcol, st.z) if d else jnp.zeros_like(hu)
         s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
         s_ipm = st.s
-        true_gap = (jnp.sum(jnp.abs(hu - bz - s_ipm[None]) * st.lu
-                            + jnp.abs(hl + bz - s_ipm[None]) * st.ll, axis=0)
-                    + jnp.abs(1.0 - s_ipm) * st.lc)
+        true_gap = (
+            jnp.sum(
+                jnp.abs(hu - bz - s_ipm[None]) * st.lu + jnp.abs(hl + bz - s_ipm[None]) * st.ll,
+                axis=0,
+            )
+            + jnp.abs(1.0 - s_ipm) * st.lc
+        )
         scale = 1.0 + jnp.abs(s_primal)
         slop = dual_slop(st)
         conv = small_gap(st) & (gap(st) + slop <= tol * (1.0 + jnp.abs(s_ipm)))
-        honest = (true_gap + slop <= 10 * tol * scale) & (jnp.abs(s_ipm - s_primal) <= 10 * tol * scale)
+        honest = (true_gap + slop <= 10 * tol * scale) & (
+            jnp.abs(s_ipm - s_primal) <= 10 * tol * scale
+        )
         return st._replace(s=s_primal), conv & honest & ~st.bad
 
     return state0, lambda data: functools.partial(step, *data), running, finish
-

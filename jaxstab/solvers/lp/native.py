@@ -23,8 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-_TARGETS = {np.dtype(np.float32): ("jaxstab_margin_lp_f32", "JaxstabMarginLpF32"),
-            np.dtype(np.float64): ("jaxstab_margin_lp_f64", "JaxstabMarginLpF64")}
+_TARGETS = {
+    np.dtype(np.float32): ("jaxstab_margin_lp_f32", "JaxstabMarginLpF32"),
+    np.dtype(np.float64): ("jaxstab_margin_lp_f64", "JaxstabMarginLpF64"),
+}
 
 
 class NativeUnavailable(RuntimeError):
@@ -54,7 +56,7 @@ def library_path() -> Optional[str]:
 
 @functools.lru_cache(maxsize=None)
 def _library() -> ctypes.CDLL:
-    path = os.environ.get("JAXSTAB_NATIVE_LIB")   # another build (the sanitizer build)
+    path = os.environ.get("JAXSTAB_NATIVE_LIB")  # another build (the sanitizer build)
     if not path:
         names = (["jaxstab._native_lib_avx2"] if _has_avx2_fma() else []) + ["jaxstab._native_lib"]
         for name in names:
@@ -66,11 +68,11 @@ def _library() -> ctypes.CDLL:
         raise NativeUnavailable(
             "jaxstab's native kernels are not built in this installation: reinstall with "
             "`pip install -e .` (needs a C++17 compiler), or pass "
-            "SolverOptions(backend='jax')")
+            "SolverOptions(backend='jax')"
+        )
     lib = ctypes.cdll.LoadLibrary(path)
     for name, symbol in _TARGETS.values():
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)),
-                                    platform="cpu")
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return lib
 
 
@@ -91,9 +93,23 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: float,
-              threads: Optional[int] = None, count=None, temperature: Optional[float] = None,
-              newton_iterations: int = 50):
+def margin_lp(
+    G,
+    JT,
+    tlo,
+    thi,
+    wlo,
+    whi,
+    wext,
+    toff,
+    *,
+    max_steps: int,
+    tol: float,
+    threads: Optional[int] = None,
+    count=None,
+    temperature: Optional[float] = None,
+    newton_iterations: int = 50,
+):
     """The grasp-margin LP of a flat batch (every array batch-first, one dtype).
 
     Args:
@@ -122,12 +138,32 @@ def margin_lp(G, JT, tlo, thi, wlo, whi, wext, toff, *, max_steps: int, tol: flo
     p = n + m
     f = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)
     i = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)
-    out_types = (f(n_batch), f(n_batch, m), f(n_batch, n), i(n_batch), i(n_batch),
-                 f(n_batch, p), f(n_batch, p), f(n_batch, 6))
+    out_types = (
+        f(n_batch),
+        f(n_batch, m),
+        f(n_batch, n),
+        i(n_batch),
+        i(n_batch),
+        f(n_batch, p),
+        f(n_batch, p),
+        f(n_batch, 6),
+    )
     call = jax.ffi.ffi_call(_TARGETS[dtype][0], out_types, vmap_method="broadcast_all")
     nthreads = default_threads() if threads is None else int(threads)
     count = jnp.asarray(n_batch if count is None else count, jnp.int32)
-    return call(G, JT, tlo, thi, wlo, whi, wext, toff, count, max_steps=np.int64(max_steps),
-                tol=np.float64(tol), threads=np.int64(nthreads),
-                temperature=np.float64(0.0 if temperature is None else temperature),
-                newton_iterations=np.int64(newton_iterations))
+    return call(
+        G,
+        JT,
+        tlo,
+        thi,
+        wlo,
+        whi,
+        wext,
+        toff,
+        count,
+        max_steps=np.int64(max_steps),
+        tol=np.float64(tol),
+        threads=np.int64(nthreads),
+        temperature=np.float64(0.0 if temperature is None else temperature),
+        newton_iterations=np.int64(newton_iterations),
+    )

@@ -22,7 +22,6 @@ from jaxstab.solvers.lp.setup import (
 )
 
 
-
 class VertexGuess(NamedTuple):
     """Where :func:`_vertex` starts (batch-last): the point ``z`` (``d`` arrays ``(B,)``), its
     margin ``s`` and the multipliers ``lu, ll (p, B)``, ``lc (B,)`` that pick the active rows."""
@@ -55,9 +54,10 @@ def _polish(setup, st, tol, conv):
     z, s_best = _project_to_face(setup, st)
     cert, dual_bound, corrected = _dual_certificate(setup, st, s_best, tol)
     z, certified, by_bound = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
-    keep = cert | by_bound   # the corrected multipliers gave these problems' certificate
-    multipliers = tuple(jnp.where(keep, new, getattr(st, k))
-                        for new, k in zip(corrected, ("lu", "ll", "lc")))
+    keep = cert | by_bound  # the corrected multipliers gave these problems' certificate
+    multipliers = tuple(
+        jnp.where(keep, new, getattr(st, k)) for new, k in zip(corrected, ("lu", "ll", "lc"))
+    )
     return z, certified, multipliers
 
 
@@ -65,8 +65,9 @@ def _slack_margin(setup, z):
     """``min(1, smallest normalized slack)`` of the point ``w = wp + N z``: the LP's ``s`` at
     ``z``, a value it attains exactly."""
     bz = _bz(setup.bcol, z) if z else jnp.zeros_like(setup.hu)
-    return jnp.minimum(jnp.minimum(jnp.min(setup.hu - bz, axis=0),
-                                   jnp.min(setup.hl + bz, axis=0)), 1.0)
+    return jnp.minimum(
+        jnp.minimum(jnp.min(setup.hu - bz, axis=0), jnp.min(setup.hl + bz, axis=0)), 1.0
+    )
 
 
 def _project_to_face(setup, st):
@@ -87,11 +88,11 @@ def _project_to_face(setup, st):
     bcol, hu, hl = setup.bcol, setup.hu, setup.hl
     d = len(bcol)
     dtype = hu.dtype
-    z0, s0 = st.z, st.s   # _ipm's finish returns the margin of its own z
+    z0, s0 = st.z, st.s  # _ipm's finish returns the margin of its own z
     if not d:
         return z0, s0
     bz0 = _bz(bcol, z0)
-    gu, gl, gc = hu - bz0 - s0[None], hl + bz0 - s0[None], 1.0 - s0    # the rows' slacks at the point
+    gu, gl, gc = hu - bz0 - s0[None], hl + bz0 - s0[None], 1.0 - s0  # the rows' slacks at the point
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
     mu = jnp.where(st.lu > gu, one, zero)
     ml = jnp.where(st.ll > gl, one, zero)
@@ -131,16 +132,19 @@ def _dual_certificate(setup, st, s_best, tol):
     lu, ll, lc = st.lu, st.ll, st.lc
     for _ in range(2):
         mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
-        u = _linalg.cholesky_solve(_linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
-                                   _dual_residual(bcol, lu, ll, lc))
+        u = _linalg.cholesky_solve(
+            _linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
+            _dual_residual(bcol, lu, ll, lc),
+        )
         bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
         lu = jnp.maximum(lu * (1.0 + bu + u[d][None]), 0.0)
         ll = jnp.maximum(ll * (1.0 - bu + u[d][None]), 0.0)
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
     rd2 = _dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = (rz * _z_norm_bound(hu, hl, setup.zmax, setup.n_box, s_best)
-            + jnp.abs(rd2[d]) * (1.0 + jnp.abs(s_best)))
+    slop = rz * _z_norm_bound(hu, hl, setup.zmax, setup.n_box, s_best) + jnp.abs(rd2[d]) * (
+        1.0 + jnp.abs(s_best)
+    )
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
     return _within(dual_bound, s_best, tol), dual_bound, (lu, ll, lc)
 
@@ -178,20 +182,32 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         slots = _batching.running_first(todo)[:size]
         take = lambda x: jnp.take(x, slots, axis=-1)
         put = lambda x, new: x.at[slots].set(new, unique_indices=True)
-        sub = IterationData(bcol=[take(c) for c in bcol], hu=take(setup.hu), hl=take(setup.hl),
-                            zmax=take(setup.zmax), n_box=setup.n_box)
-        sub_st = VertexGuess(z=[take(x) for x in z], s=take(s_best), lu=take(st.lu),
-                             ll=take(st.ll), lc=take(st.lc))
+        sub = IterationData(
+            bcol=[take(c) for c in bcol],
+            hu=take(setup.hu),
+            hl=take(setup.hl),
+            zmax=take(setup.zmax),
+            n_box=setup.n_box,
+        )
+        sub_st = VertexGuess(
+            z=[take(x) for x in z], s=take(s_best), lu=take(st.lu), ll=take(st.ll), lc=take(st.lc)
+        )
         zv, sv, ok, better = _vertex(sub, sub_st, tol)
         mine = take(todo)
         use = mine & (ok | better)
         z = [put(x, jnp.where(use, a, take(x))) for x, a in zip(z, zv)]
         bound = mine & ~ok & better & _within(take(dual_bound), sv, tol)
-        return (z, put(certified, take(certified) | (mine & ok) | bound),
-                put(by_bound, take(by_bound) | bound), put(tried, take(tried) | mine))
+        return (
+            z,
+            put(certified, take(certified) | (mine & ok) | bound),
+            put(by_bound, take(by_bound) | bound),
+            put(tried, take(tried) | mine),
+        )
+
     none = jnp.zeros_like(certified)
     z, certified, by_bound, _ = jax.lax.while_loop(
-        lambda carry: jnp.any(need & ~carry[3]), one_round, (z, certified, none, none))
+        lambda carry: jnp.any(need & ~carry[3]), one_round, (z, certified, none, none)
+    )
     return z, certified, by_bound
 
 
@@ -239,6 +255,7 @@ def _vertex(setup, st, tol):
 
     def dot(row, vec):
         return functools.reduce(jnp.add, [a * v for a, v in zip(row, vec)])
+
     resid_p = max_abs([dot(act[i], x) - h_rows[i] for i in range(d + 1)])
     resid_d = max_abs([dot(act_t[i], lam_act) - c[i] for i in range(d + 1)])
     all_finite = lambda vals: functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in vals])
@@ -248,21 +265,24 @@ def _vertex(setup, st, tol):
     # accurate to round_v, and it must beat the interior point's by more than that to be
     # taken (otherwise round-off alone decides, and the answer would jump by ulps of |B z|).
     eps = jnp.finfo(dtype).eps
-    bz_mag = functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za)[None]
-                                        for c, za in zip(bcol, zv)]) if d else jnp.zeros_like(hu)
+    bz_mag = (
+        functools.reduce(jnp.add, [jnp.abs(c) * jnp.abs(za)[None] for c, za in zip(bcol, zv)])
+        if d
+        else jnp.zeros_like(hu)
+    )
     # (maxima over the rows written out: a max-reduction over the leading axis is a slow
     # kernel on XLA's CPU backend)
     row_max = lambda x: functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
-    round_v = 4 * (d + 1) * eps * (row_max(jnp.maximum(jnp.abs(hu), jnp.abs(hl)))
-                                   + row_max(bz_mag))
+    round_v = 4 * (d + 1) * eps * (row_max(jnp.maximum(jnp.abs(hu), jnp.abs(hl))) + row_max(bz_mag))
     # KKT at the vertex, with the multipliers' round-off accounted for: for any feasible point,
     # s - s_v = -sum_j lam_j slack_j, so a negative multiplier can lose at most |lam_j| times
     # the largest slack its row can have at a point with s >= s_v (upper and lower slacks of
     # one limit add up to hu + hl - 2 s; the cap's slack is 1 - s).
     reach = jnp.maximum(hu + hl - 2.0 * s_v[None], 0.0)
     reach_act = pick(jnp.concatenate([reach, reach, jnp.maximum(1.0 - s_v, 0.0)[None]], axis=0))
-    loss = functools.reduce(jnp.add, [jnp.maximum(-lam_act[i], 0.0) * reach_act[i]
-                                      for i in range(d + 1)])
+    loss = functools.reduce(
+        jnp.add, [jnp.maximum(-lam_act[i], 0.0) * reach_act[i] for i in range(d + 1)]
+    )
     ok = finite & (jnp.abs(s_v - x[d]) <= 10 * tol * scale) & (s_v >= s_ipm - tol * scale)
     ok &= (loss <= 10 * tol * scale) & (resid_p <= 10 * tol * scale)
     ok &= resid_d <= 10 * tol
@@ -296,4 +316,3 @@ def _lagrangian(data, w, pu, pl, y):
     v = jnp.concatenate([jnp.sum(JT * w[None], axis=1) + toff, w], axis=0)
     value = jnp.sum(pu * (hi - v) / sigma + pl * (v - lo) / sigma, axis=0)
     return value + jnp.sum(y * (jnp.sum(G * w[None], axis=1) + wext), axis=0)
-

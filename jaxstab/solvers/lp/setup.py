@@ -14,8 +14,11 @@ from jaxstab.solvers import linalg as _linalg
 Array = jax.Array
 
 
-@functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=["bcol", "hu", "hl", "zmax"], meta_fields=["n_box"])
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["bcol", "hu", "hl", "zmax"],
+    meta_fields=["n_box"],
+)
 @dataclasses.dataclass(frozen=True)
 class IterationData:
     """What an interior-point iteration of the grasp LP reads, for a batch of ``B`` problems
@@ -37,10 +40,24 @@ class IterationData:
     n_box: int
 
 
-@functools.partial(jax.tree_util.register_dataclass,
-                   data_fields=["v0", "q1", "R", "row_scale", "rank_tol", "bcol", "hu", "hl",
-                                "sigma", "zmax", "rank_deficient", "inconsistent"],
-                   meta_fields=["n_box"])
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "v0",
+        "q1",
+        "R",
+        "row_scale",
+        "rank_tol",
+        "bcol",
+        "hu",
+        "hl",
+        "sigma",
+        "zmax",
+        "rank_deficient",
+        "inconsistent",
+    ],
+    meta_fields=["n_box"],
+)
 @dataclasses.dataclass(frozen=True)
 class Setup:
     """The normalized LP of a chunk of ``B`` problems (:func:`_setup` says how it is formed).
@@ -71,8 +88,9 @@ class Setup:
     n_box: int
 
     def iteration_data(self) -> IterationData:
-        return IterationData(bcol=self.bcol, hu=self.hu, hl=self.hl, zmax=self.zmax,
-                             n_box=self.n_box)
+        return IterationData(
+            bcol=self.bcol, hu=self.hu, hl=self.hl, zmax=self.zmax, n_box=self.n_box
+        )
 
 
 def _row_scales(lo, hi, n):
@@ -85,7 +103,11 @@ def _row_scales(lo, hi, n):
     groups = []
     for sl in (slice(0, n), slice(n, None)):
         rg = r[sl]
-        gmax = jnp.max(rg, axis=0, keepdims=True) if rg.shape[0] else jnp.zeros((1, r.shape[1]), r.dtype)
+        gmax = (
+            jnp.max(rg, axis=0, keepdims=True)
+            if rg.shape[0]
+            else jnp.zeros((1, r.shape[1]), r.dtype)
+        )
         groups.append(jnp.broadcast_to(gmax, rg.shape))
     gmax = jnp.concatenate(groups, axis=0)
     tiny = 1e3 * jnp.finfo(r.dtype).tiny
@@ -163,8 +185,9 @@ def _setup(G, JT, lo, hi, wext, toff):
         return x
 
     def q_column(c):  # Q e_c
-        return q_times(jnp.broadcast_to(eye[:, c:c + 1], (m, G.shape[2])))
-    q1 = [q_column(c) for c in range(6)]   # (only the JVP rule's multipliers read these)
+        return q_times(jnp.broadcast_to(eye[:, c : c + 1], (m, G.shape[2])))
+
+    q1 = [q_column(c) for c in range(6)]  # (only the JVP rule's multipliers read these)
     ucols = [q_column(c) for c in range(6, m)]  # orthonormal null-space basis, u units
     Rm = jnp.stack([jnp.stack(r) for r in R])  # (6, 6, B)
     coef = _linalg.solve_upper_t(Rm, -en, rank_tol)
@@ -178,10 +201,12 @@ def _setup(G, JT, lo, hi, wext, toff):
 
     def jt_times(x):  # J^T x for x (m, B) -> (n, B)
         return functools.reduce(jnp.add, [JT[:, k] * x[k][None] for k in range(m)])
+
     # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
     # (the torque rows are computed into memory first, see _linalg.materialized)
-    *trows, t0 = _linalg.materialized([jt_times(sw * uc) / sigma[:n] for uc in ucols]
-                                      + [jt_times(wp) + toff])
+    *trows, t0 = _linalg.materialized(
+        [jt_times(sw * uc) / sigma[:n] for uc in ucols] + [jt_times(wp) + toff]
+    )
     bcol = [jnp.concatenate([t, uc], axis=0) for t, uc in zip(trows, ucols)]
     # Scale each variable so that its column has a 2-norm in [1, 2): the normal matrix then has
     # entries of one magnitude (powers of two keep the scaling exact).
@@ -196,9 +221,21 @@ def _setup(G, JT, lo, hi, wext, toff):
     v0 = jnp.concatenate([t0, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
     hl = (v0 - lo) / sigma
-    return Setup(v0=v0, n_box=m, q1=jnp.stack(q1, axis=1), R=Rm, row_scale=row_scale,
-                 rank_tol=rank_tol, bcol=bcol, hu=hu, hl=hl, sigma=sigma, zmax=zmax,
-                 rank_deficient=rank_deficient, inconsistent=inconsistent)
+    return Setup(
+        v0=v0,
+        n_box=m,
+        q1=jnp.stack(q1, axis=1),
+        R=Rm,
+        row_scale=row_scale,
+        rank_tol=rank_tol,
+        bcol=bcol,
+        hu=hu,
+        hl=hl,
+        sigma=sigma,
+        zmax=zmax,
+        rank_deficient=rank_deficient,
+        inconsistent=inconsistent,
+    )
 
 
 def _limit_values(setup, bz):
@@ -266,4 +303,3 @@ def _bty(bcol, y):
 def _dual_residual(bcol, lu, ll, lc):
     """``c - A^T lam`` of the LP, as ``d`` components for ``z`` then the one for ``s``."""
     return [-g for g in _bty(bcol, lu - ll)] + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
-

@@ -60,11 +60,13 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
             zt = [zi + alpha * di for zi, di in zip(z, dz)]
             ft, put, plt = value(zt)
             better = jnp.isfinite(ft) & (ft > best[1])
-            best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
-                                          (zt, ft, put, plt), best)
+            best = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(better, new, old), (zt, ft, put, plt), best
+            )
         improved = best[1] > f
         zn, fn, pun, pln = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(done, old, new), best, (z, f, pu, pl))
+            lambda new, old: jnp.where(done, old, new), best, (z, f, pu, pl)
+        )
         lm = jnp.where(improved, jnp.maximum(lm * 0.25, 1e-12), lm * 16.0)
         done = done | (decrement <= tol * (1.0 + jnp.abs(fn))) | (lm > 1e8)
         return zn, fn, pun, pln, lm, it + 1, done
@@ -101,4 +103,3 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     pl = jnp.where(unusable, 0.0, pl)
     y = jnp.where(unusable, 0.0, y)
     return value, w, torques, status, st.iters, pu, pl, y
-

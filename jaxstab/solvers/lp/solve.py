@@ -108,9 +108,20 @@ def _default_tol(dtype):
 
 def _prepare(problem: GraspProblem):
     batch, m, n = validate(problem)
-    dtype = jnp.result_type(*[getattr(problem, f) for f in
-                              ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi",
-                               "wrench_lo", "wrench_hi", "external_wrench")])
+    dtype = jnp.result_type(
+        *[
+            getattr(problem, f)
+            for f in (
+                "grasp_matrix",
+                "jacobian_t",
+                "torque_lo",
+                "torque_hi",
+                "wrench_lo",
+                "wrench_hi",
+                "external_wrench",
+            )
+        ]
+    )
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     dtype = jax.dtypes.canonicalize_dtype(dtype)
@@ -122,8 +133,10 @@ def _prepare(problem: GraspProblem):
     arrays = (
         bc(problem.grasp_matrix, (6, m)),
         bc(problem.jacobian_t, (n, m)),
-        bc(problem.torque_lo, (n,)), bc(problem.torque_hi, (n,)),
-        bc(problem.wrench_lo, (m,)), bc(problem.wrench_hi, (m,)),
+        bc(problem.torque_lo, (n,)),
+        bc(problem.torque_hi, (n,)),
+        bc(problem.wrench_lo, (m,)),
+        bc(problem.wrench_hi, (m,)),
         bc(problem.external_wrench, (6,)),
         bc(jnp.zeros((n,), dtype) if toff is None else toff, (n,)),
     )
@@ -137,10 +150,13 @@ def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     into chunks: inside a chunk, XLA's CPU fusion would repeat the cleaning (a chain of
     selects per element) in every consumer of each array.
     """
+
     def bad_any(x):
         return jnp.any(~jnp.isfinite(x).reshape(x.shape[0], -1), axis=1)
-    invalid = functools.reduce(jnp.logical_or, [bad_any(x) for x in
-                                                (G, JT, tlo, thi, wlo, whi, wext, toff)])
+
+    invalid = functools.reduce(
+        jnp.logical_or, [bad_any(x) for x in (G, JT, tlo, thi, wlo, whi, wext, toff)]
+    )
     if tlo.shape[-1]:
         invalid |= jnp.any(tlo > thi, axis=-1)
     invalid |= jnp.any(wlo > whi, axis=-1)
@@ -150,6 +166,7 @@ def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     def fix(x, safe):
         flag = invalid.reshape(invalid.shape + (1,) * (x.ndim - 1))
         return jnp.where(flag, safe, jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0))
+
     G = fix(G, eye)
     JT = fix(JT, 0.0)
     tlo, thi = fix(tlo, -1.0), fix(thi, 1.0)
@@ -222,6 +239,7 @@ def _kernel(opts: SolverOptions, tol) -> Kernel:
         # (the chunk's inputs copied out again rather than kept through the iterations)
         outs = _chunk_answer(tol, _linalg.materialized(_to_batch_last(inputs)), setup, st, conv)
         return tuple(jnp.moveaxis(o, -1, 0) for o in outs)
+
     return Kernel(init, step, running, finish, answer)
 
 
@@ -229,12 +247,25 @@ def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
     """The native CPU kernel (:func:`jaxstab.solvers.lp.native.margin_lp`) as a
     :class:`~jaxstab.solvers.driver.Kernel`: ``init`` solves the chunk in one foreign call, and
     no problem is left running. Inputs: a chunk of the 8 arrays of :func:`_prepare`."""
+
     def init(inputs):
-        outs = _native.margin_lp(*inputs, max_steps=opts.max_steps, tol=tol, threads=opts.threads,
-                                 temperature=temperature, newton_iterations=opts.newton_iterations)
+        outs = _native.margin_lp(
+            *inputs,
+            max_steps=opts.max_steps,
+            tol=tol,
+            threads=opts.threads,
+            temperature=temperature,
+            newton_iterations=opts.newton_iterations,
+        )
         return outs, None, jnp.zeros(inputs[0].shape[:1], bool)
-    return Kernel(init=init, step=lambda data: (lambda st: st), running=lambda st: st,
-                  finish=lambda inputs, outs, st: outs, answer=lambda inputs, outs, result: result)
+
+    return Kernel(
+        init=init,
+        step=lambda data: lambda st: st,
+        running=lambda st: st,
+        finish=lambda inputs, outs, st: outs,
+        answer=lambda inputs, outs, result: result,
+    )
 
 
 def _total(arrays) -> int:
@@ -248,15 +279,18 @@ PACK_MAX_CHUNK = 2048
 
 def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
     """``dV`` for tangents of the flat (batch-first) data, at fixed primal-dual solution."""
+
     def lag(G, JT, tlo, thi, wlo, whi, wext, toff):
         # Invalid problems have zero multipliers; clean their data so that 0 * NaN cannot
         # leak into the tangent.
         G, JT, tlo, thi, wlo, whi, wext, toff = (
-            jnp.where(jnp.isfinite(x), x, 0.0) for x in (G, JT, tlo, thi, wlo, whi, wext, toff))
+            jnp.where(jnp.isfinite(x), x, 0.0) for x in (G, JT, tlo, thi, wlo, whi, wext, toff)
+        )
         lo = jnp.concatenate([tlo, wlo], axis=-1)
         hi = jnp.concatenate([thi, whi], axis=-1)
         data = _to_batch_last((G, JT, lo, hi, wext, toff))
         return _lagrangian(data, *_to_batch_last((w, pu, pl, y)))
+
     consts = [jax.lax.stop_gradient(x) for x in (w, pu, pl, y)]
     w, pu, pl, y = consts
     _, dv = jax.jvp(lag, tuple(flat_primals), tuple(flat_tangents))
@@ -272,21 +306,25 @@ def _solve(static, flat):
     if backend_of(opts) == "native":
         # One chunk per device: the kernel splits its batch over the host's cores itself.
         kernel = _native_kernel(opts, tol, temperature)
-        run_batch = lambda arrays: driver.run_chunked(driver.solve_chunk(kernel, first=0),
-                                                      arrays, _total(arrays))
+        run_batch = lambda arrays: driver.run_chunked(
+            driver.solve_chunk(kernel, first=0), arrays, _total(arrays)
+        )
         return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)
     if temperature is None:
         kernel = _kernel(opts, tol)
         packs = chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations
         pack_from = 2 * chunk if packs else np.inf
-        run_batch = lambda arrays: driver.run(kernel, arrays, chunk, first=opts.compact_after,
-                                              pack_from=pack_from)
+        run_batch = lambda arrays: driver.run(
+            kernel, arrays, chunk, first=opts.compact_after, pack_from=pack_from
+        )
     else:
         smooth = functools.partial(_chunk_smooth, opts, tol, float(temperature))
         run_batch = lambda arrays: driver.run_chunked(
             lambda ch: tuple(jnp.moveaxis(o, -1, 0) for o in smooth(_to_batch_last(ch))),
-            arrays, chunk)
+            arrays,
+            chunk,
+        )
     arrays = _sanitize(*flat)
     return driver.run_sharded(run_batch, arrays) if opts.shard else run_batch(arrays)
 
@@ -321,12 +359,14 @@ def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
     if backend_of(opts) == "native":
         threads = _native.default_threads() if opts.threads is None else int(opts.threads)
         return _solve_flat_native_jit(opts, temperature, threads, *flat)
-    return _batching.threaded(lambda fl: _solve_flat_jit(opts, temperature, *fl), flat,
-                              chunk_size_of(opts), opts.threads)
+    return _batching.threaded(
+        lambda fl: _solve_flat_jit(opts, temperature, *fl), flat, chunk_size_of(opts), opts.threads
+    )
 
 
-def solve_margin(problem: GraspProblem, *, certify: bool = False,
-                 options: Optional[SolverOptions] = None) -> MarginSolution:
+def solve_margin(
+    problem: GraspProblem, *, certify: bool = False, options: Optional[SolverOptions] = None
+) -> MarginSolution:
     r"""Solves a batch of grasp-margin LPs.
 
     For every problem of the batch, with ``r = (hi - lo) / 2`` for each limit::
@@ -368,21 +408,34 @@ def solve_margin(problem: GraspProblem, *, certify: bool = False,
         return _solve_native_eager(problem, opts, certify)
     batch, m, n, dtype, arrays = _prepare(problem)
     total = int(np.prod(batch)) if batch else 1
-    flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
+    flat = tuple(a.reshape((total,) + a.shape[len(batch) :]) for a in arrays)
     if total == 0:
         z = jnp.zeros(batch, dtype)
         zi = jnp.zeros(batch, jnp.int32)
-        return MarginSolution(z, z.astype(bool), jnp.zeros(batch + (m,), dtype),
-                              jnp.zeros(batch + (n,), dtype), zi, zi)
+        return MarginSolution(
+            z,
+            z.astype(bool),
+            jnp.zeros(batch + (m,), dtype),
+            jnp.zeros(batch + (n,), dtype),
+            zi,
+            zi,
+        )
     margin, w, torques, status, iters = _solve_flat_threaded(opts, None, flat)
     margin, w, torques, status, iters = (
-        margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
-        status.reshape(batch), iters.reshape(batch))
+        margin.reshape(batch),
+        w.reshape(batch + (m,)),
+        torques.reshape(batch + (n,)),
+        status.reshape(batch),
+        iters.reshape(batch),
+    )
     if certify:
-        margin, w, torques, status = certify_grasp_answers(problem, arrays, margin, w, torques, status, opts)
+        margin, w, torques, status = certify_grasp_answers(
+            problem, arrays, margin, w, torques, status, opts
+        )
     stable = verdict(margin, status)
-    return MarginSolution(margin=margin, stable=stable, wrenches=w, torques=torques,
-                          status=status, iterations=iters)
+    return MarginSolution(
+        margin=margin, stable=stable, wrenches=w, torques=torques, status=status, iterations=iters
+    )
 
 
 # The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET,
@@ -406,16 +459,26 @@ def _native_jit(opts: SolverOptions, threads, count, *flat):
     ``SolverOptions`` leaves it out of its identity."""
     opts = dataclasses.replace(opts, threads=threads)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
-    return _native.margin_lp(*flat, max_steps=opts.max_steps, tol=tol, threads=threads,
-                             count=count)[:5]
+    return _native.margin_lp(
+        *flat, max_steps=opts.max_steps, tol=tol, threads=threads, count=count
+    )[:5]
 
 
 def prepare_host(problem: GraspProblem):
     """:func:`_prepare` in numpy, for concrete input: no per-shape XLA program is compiled."""
     batch, m, n = validate(problem)
-    fields = [np.asarray(getattr(problem, f)) for f in
-              ("grasp_matrix", "jacobian_t", "torque_lo", "torque_hi", "wrench_lo",
-               "wrench_hi", "external_wrench")]
+    fields = [
+        np.asarray(getattr(problem, f))
+        for f in (
+            "grasp_matrix",
+            "jacobian_t",
+            "torque_lo",
+            "torque_hi",
+            "wrench_lo",
+            "wrench_hi",
+            "external_wrench",
+        )
+    ]
     dtype = np.result_type(*fields)
     if not np.issubdtype(dtype, np.floating):
         dtype = np.dtype(jnp.result_type(float))
@@ -424,8 +487,10 @@ def prepare_host(problem: GraspProblem):
     fields.append(np.zeros((n,), dtype) if toff is None else np.asarray(toff))
     trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
     total = int(np.prod(batch)) if batch else 1
-    flat = tuple(np.broadcast_to(f.astype(dtype, copy=False), batch + t).reshape((total,) + t)
-                 for f, t in zip(fields, trailing))
+    flat = tuple(
+        np.broadcast_to(f.astype(dtype, copy=False), batch + t).reshape((total,) + t)
+        for f, t in zip(fields, trailing)
+    )
     return batch, m, n, dtype, flat
 
 
@@ -437,11 +502,13 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
     threads = _native.default_threads() if opts.threads is None else int(opts.threads)
     parts = []
     for start in range(0, total, NATIVE_MAX_CALL):
-        piece = [a[start:start + NATIVE_MAX_CALL] for a in flat]
+        piece = [a[start : start + NATIVE_MAX_CALL] for a in flat]
         k = piece[0].shape[0]
         size = native_bucket(k)
         if size > k:
-            piece = [np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)]) for a in piece]
+            piece = [
+                np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)]) for a in piece
+            ]
         outs = _native_jit(opts, threads, np.int32(k), *piece)
         parts.append([np.asarray(o)[:k] for o in outs])
     if parts:
@@ -450,20 +517,34 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
         margin, w, torques = (np.zeros((0,) + t, dtype) for t in ((), (m,), (n,)))
         status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
     margin, w, torques, status, iters = (
-        margin.reshape(batch), w.reshape(batch + (m,)), torques.reshape(batch + (n,)),
-        status.reshape(batch), iters.reshape(batch))
+        margin.reshape(batch),
+        w.reshape(batch + (m,)),
+        torques.reshape(batch + (n,)),
+        status.reshape(batch),
+        iters.reshape(batch),
+    )
     if certify:
         arrays = tuple(a.reshape(batch + a.shape[1:]) for a in flat)
-        margin, w, torques, status = (np.asarray(x) for x in certify_grasp_answers(
-            problem, arrays, jnp.asarray(margin), jnp.asarray(w), jnp.asarray(torques),
-            jnp.asarray(status), opts))
+        margin, w, torques, status = (
+            np.asarray(x)
+            for x in certify_grasp_answers(
+                problem,
+                arrays,
+                jnp.asarray(margin),
+                jnp.asarray(w),
+                jnp.asarray(torques),
+                jnp.asarray(status),
+                opts,
+            )
+        )
     stable = verdict(margin, status)
     # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
     return MarginSolution(*jax.device_put((margin, stable, w, torques, status, iters)))
 
 
-def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
-                  options: Optional[SolverOptions] = None) -> Array:
+def smooth_margin(
+    problem: GraspProblem, temperature: float = 0.01, *, options: Optional[SolverOptions] = None
+) -> Array:
     r"""A smooth lower bound of the grasp margin, for gradient ascent.
 
     With ``g_j(w)`` the normalized slacks of every limit (both sides; see
@@ -493,7 +574,6 @@ def smooth_margin(problem: GraspProblem, temperature: float = 0.01, *,
     total = int(np.prod(batch)) if batch else 1
     if total == 0:
         return jnp.zeros(batch, dtype)
-    flat = tuple(a.reshape((total,) + a.shape[len(batch):]) for a in arrays)
+    flat = tuple(a.reshape((total,) + a.shape[len(batch) :]) for a in arrays)
     value = _solve_flat_threaded(opts, float(temperature), flat)[0]
     return value.reshape(batch)
-

@@ -23,7 +23,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxstab.solvers.reference.highs import INFEASIBLE, OPTIMAL, OTHER, SKIPPED  # (jaxstab.Status codes)
+from jaxstab.solvers.reference.highs import (
+    INFEASIBLE,
+    OPTIMAL,
+    OTHER,
+    SKIPPED,
+)  # (jaxstab.Status codes)
 
 
 class ReferenceResult(NamedTuple):
@@ -88,16 +93,18 @@ def build(p, cone="exact", sides=8):
     L2 = np.mean(np.sum((P - cen) ** 2, axis=1))
     L = np.sqrt(L2) if L2 > 1e3 * np.finfo(np.float64).tiny else 1.0
     tau_c = wext[3:] + np.cross(ref - cen, wext[:3])
-    W = np.sqrt(wext[:3] @ wext[:3] + tau_c @ tau_c / L ** 2)
+    W = np.sqrt(wext[:3] @ wext[:3] + tau_c @ tau_c / L**2)
     if not W > 1e3 * np.finfo(np.float64).tiny:
         W = 1.0
     A_eq = np.zeros((6, nv))
     for i in range(c):
-        A_eq[:3, 3 * i:3 * i + 3] = np.eye(3)
+        A_eq[:3, 3 * i : 3 * i + 3] = np.eye(3)
         d = P[i] - ref
-        A_eq[3:, 3 * i:3 * i + 3] = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+        A_eq[3:, 3 * i : 3 * i + 3] = np.array(
+            [[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]]
+        )
     if m:
-        A_eq[:, 3 * c:3 * c + m] = G
+        A_eq[:, 3 * c : 3 * c + m] = G
     b_eq = -wext
     rows, rhs = [], []
 
@@ -113,7 +120,7 @@ def build(p, cone="exact", sides=8):
     for i in range(c):
         sl = slice(3 * i, 3 * i + 3)
         n = N[i]
-        row([(sl, -n), (js, W)], 0.0)                  # n.f - s W >= 0
+        row([(sl, -n), (js, W)], 0.0)  # n.f - s W >= 0
         if p.get("max_normal_force") is not None:
             row([(sl, n), (js, W)], p["max_normal_force"][i])
         if cone == "exact":
@@ -143,8 +150,9 @@ def build(p, cone="exact", sides=8):
                 row([(slice(3 * c, 3 * c + m), JT[r]), (js, sgt[r])], thi[r] - toff[r])
                 row([(slice(3 * c, 3 * c + m), -JT[r]), (js, sgt[r])], toff[r] - tlo[r])
     row([(js, 1.0)], 1.0)
-    return dict(A_eq=A_eq, b_eq=b_eq, A_in=np.array(rows), b_in=np.array(rhs), socs=socs,
-                nv=nv, c=c, m=m)
+    return dict(
+        A_eq=A_eq, b_eq=b_eq, A_in=np.array(rows), b_in=np.array(rhs), socs=socs, nv=nv, c=c, m=m
+    )
 
 
 def solve_clarabel(d):
@@ -196,27 +204,56 @@ def solve_highs(d):
     hi = np.concatenate([d["b_eq"], d["b_in"]])
     nv = d["nv"]
     from scipy import sparse
+
     csc = sparse.csc_matrix(A)
     cost = np.zeros(nv)
     cost[-1] = 1.0
     inf = highspy.kHighsInf
-    h.passModel(nv, A.shape[0], csc.nnz, highspy.MatrixFormat.kColwise.value,
-                highspy.ObjSense.kMaximize.value, 0.0, cost, np.full(nv, -inf), np.full(nv, inf),
-                np.where(np.isfinite(lo), lo, -inf), hi, csc.indptr.astype(np.int32),
-                csc.indices.astype(np.int32), csc.data, np.zeros(nv, np.int32))
+    h.passModel(
+        nv,
+        A.shape[0],
+        csc.nnz,
+        highspy.MatrixFormat.kColwise.value,
+        highspy.ObjSense.kMaximize.value,
+        0.0,
+        cost,
+        np.full(nv, -inf),
+        np.full(nv, inf),
+        np.where(np.isfinite(lo), lo, -inf),
+        hi,
+        csc.indptr.astype(np.int32),
+        csc.indices.astype(np.int32),
+        csc.data,
+        np.zeros(nv, np.int32),
+    )
     h.run()
     ms = h.getModelStatus()
     if ms == highspy.HighsModelStatus.kOptimal:
         x = np.asarray(h.getSolution().col_value)
         return x[-1], x, OPTIMAL
-    if ms in (highspy.HighsModelStatus.kInfeasible, highspy.HighsModelStatus.kUnboundedOrInfeasible):
+    if ms in (
+        highspy.HighsModelStatus.kInfeasible,
+        highspy.HighsModelStatus.kUnboundedOrInfeasible,
+    ):
         return -np.inf, None, INFEASIBLE
     return np.nan, None, OTHER
 
 
-_KEYS = ("points", "normals", "friction", "external_wrench", "reference_point", "max_normal_force",
-         "grasp_matrix", "wrench_lo", "wrench_hi", "jacobian_t", "torque_lo", "torque_hi",
-         "torque_offset")
+_KEYS = (
+    "points",
+    "normals",
+    "friction",
+    "external_wrench",
+    "reference_point",
+    "max_normal_force",
+    "grasp_matrix",
+    "wrench_lo",
+    "wrench_hi",
+    "jacobian_t",
+    "torque_lo",
+    "torque_hi",
+    "torque_offset",
+)
 
 
 def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> ReferenceResult:
@@ -232,10 +269,21 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
 
     batch, c, m, n = check_problem(problem)
     size = int(np.prod(batch)) if batch else 1
-    trail = dict(points=(c, 3), normals=(c, 3), friction=(c,), external_wrench=(6,),
-                 reference_point=(3,), max_normal_force=(c,), grasp_matrix=(6, m),
-                 wrench_lo=(m,), wrench_hi=(m,), jacobian_t=(n, m), torque_lo=(n,),
-                 torque_hi=(n,), torque_offset=(n,))
+    trail = dict(
+        points=(c, 3),
+        normals=(c, 3),
+        friction=(c,),
+        external_wrench=(6,),
+        reference_point=(3,),
+        max_normal_force=(c,),
+        grasp_matrix=(6, m),
+        wrench_lo=(m,),
+        wrench_hi=(m,),
+        jacobian_t=(n, m),
+        torque_lo=(n,),
+        torque_hi=(n,),
+        torque_offset=(n,),
+    )
     arr = {}
     for k in _KEYS:
         v = getattr(problem, k)
@@ -244,8 +292,14 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
                 v = np.zeros(3)
             else:
                 continue
-        arr[k] = np.broadcast_to(np.asarray(v, np.float64), batch + trail[k]).reshape((size,) + trail[k])
-    mk = np.ones(size, bool) if mask is None else np.broadcast_to(np.asarray(mask, bool), batch).reshape(size)
+        arr[k] = np.broadcast_to(np.asarray(v, np.float64), batch + trail[k]).reshape(
+            (size,) + trail[k]
+        )
+    mk = (
+        np.ones(size, bool)
+        if mask is None
+        else np.broadcast_to(np.asarray(mask, bool), batch).reshape(size)
+    )
     margin = np.full(size, np.nan)
     raw = np.full(size, np.nan)
     forces = np.full((size, c, 3), np.nan)
@@ -259,7 +313,7 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
         raw[b] = s
         margin[b] = _phi(s) if st != OTHER else np.nan
         if x is not None:
-            forces[b] = x[:3 * c].reshape(c, 3)
-            wr[b] = x[3 * c:3 * c + m]
+            forces[b] = x[: 3 * c].reshape(c, 3)
+            wr[b] = x[3 * c : 3 * c + m]
     sh = lambda a, *t: a.reshape(batch + t)
     return ReferenceResult(sh(margin), sh(raw), sh(forces, c, 3), sh(wr, m), sh(status))

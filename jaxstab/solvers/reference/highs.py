@@ -29,15 +29,23 @@ import numpy as np
 from jaxstab.problems.grasp import GraspProblem, validate
 from jaxstab.solvers.status import Status
 
-__all__ = ["HighsResult", "highs_margin", "scipy_margin", "to_standard_form",
-           "OPTIMAL", "INFEASIBLE", "OTHER", "SKIPPED"]
+__all__ = [
+    "HighsResult",
+    "highs_margin",
+    "scipy_margin",
+    "to_standard_form",
+    "OPTIMAL",
+    "INFEASIBLE",
+    "OTHER",
+    "SKIPPED",
+]
 
 #: Status codes of :class:`HighsResult`: jaxstab's one vocabulary (:class:`jaxstab.Status`),
 #: under the names a reference's answers go by.
 OPTIMAL = int(Status.CONVERGED)
 INFEASIBLE = int(Status.INFEASIBLE)
-OTHER = int(Status.NUMERICAL_ERROR)   # time or iteration limit, numerical trouble: margin is NaN
-SKIPPED = int(Status.SKIPPED)         # masked out: margin is NaN
+OTHER = int(Status.NUMERICAL_ERROR)  # time or iteration limit, numerical trouble: margin is NaN
+SKIPPED = int(Status.SKIPPED)  # masked out: margin is NaN
 
 _INF = np.inf
 
@@ -88,11 +96,21 @@ def _flat_fields(problem: GraspProblem):
         a = np.asarray(v, dtype=np.float64)
         return np.broadcast_to(a, batch + trailing).reshape((size,) + trailing)
 
-    return batch, m, n, dict(
-        G=get("grasp_matrix", (6, m)), JT=get("jacobian_t", (n, m)),
-        tlo=get("torque_lo", (n,)), thi=get("torque_hi", (n,)),
-        wlo=get("wrench_lo", (m,)), whi=get("wrench_hi", (m,)),
-        wext=get("external_wrench", (6,)), off=get("torque_offset", (n,)))
+    return (
+        batch,
+        m,
+        n,
+        dict(
+            G=get("grasp_matrix", (6, m)),
+            JT=get("jacobian_t", (n, m)),
+            tlo=get("torque_lo", (n,)),
+            thi=get("torque_hi", (n,)),
+            wlo=get("wrench_lo", (m,)),
+            whi=get("wrench_hi", (m,)),
+            wext=get("external_wrench", (6,)),
+            off=get("torque_offset", (n,)),
+        ),
+    )
 
 
 class _Pattern:
@@ -128,18 +146,25 @@ class _Pattern:
         start.append(len(index))
         self.nnz = len(index)
         self.index = np.asarray(index, dtype=np.int32)
-        self.start = np.asarray(start[:-1], dtype=np.int32)   # num_col entries
+        self.start = np.asarray(start[:-1], dtype=np.int32)  # num_col entries
         self.s_begin = s_begin
-        to = lambda sl: tuple(np.asarray([x[k] for x in sl], dtype=np.int64) for k in range(3)) \
-            if sl else (np.zeros(0, np.int64),) * 3
-        self.g_slots, self.jt_lo_slots, self.jt_hi_slots = to(g_slots), to(jt_lo_slots), to(jt_hi_slots)
+        to = lambda sl: (
+            tuple(np.asarray([x[k] for x in sl], dtype=np.int64) for k in range(3))
+            if sl
+            else (np.zeros(0, np.int64),) * 3
+        )
+        self.g_slots, self.jt_lo_slots, self.jt_hi_slots = (
+            to(g_slots),
+            to(jt_lo_slots),
+            to(jt_hi_slots),
+        )
         self.box_slots = np.asarray(box_slots, dtype=np.int64)
         self.col_cost = np.zeros(self.num_col)
         self.col_cost[-1] = 1.0
         self.col_lower = np.full(self.num_col, -_INF)
         self.col_upper = np.full(self.num_col, _INF)
         self.col_upper[-1] = 1.0
-        self.integrality = np.zeros(self.num_col, dtype=np.int32)   # length num_col, always
+        self.integrality = np.zeros(self.num_col, dtype=np.int32)  # length num_col, always
 
     def values(self, f, idx):
         """Matrix values ``(len(idx), nnz)`` and row bounds ``(len(idx), num_row)`` x2."""
@@ -156,20 +181,20 @@ class _Pattern:
         s, i, j = self.jt_hi_slots
         val[:, s] = JT[:, i, j]
         val[:, self.box_slots] = 1.0
-        val[:, self.s_begin:] = np.concatenate([-rt, rt, -rw, rw], -1)
+        val[:, self.s_begin :] = np.concatenate([-rt, rt, -rw, rw], -1)
         n, m = self.n, self.m
         lo = np.empty((B, self.num_row))
         hi = np.empty((B, self.num_row))
         lo[:, :6] = -wext
         hi[:, :6] = -wext
-        lo[:, 6:6 + n] = tlo - off
-        hi[:, 6:6 + n] = _INF
-        lo[:, 6 + n:6 + 2 * n] = -_INF
-        hi[:, 6 + n:6 + 2 * n] = thi - off
-        lo[:, 6 + 2 * n:6 + 2 * n + m] = wlo
-        hi[:, 6 + 2 * n:6 + 2 * n + m] = _INF
-        lo[:, 6 + 2 * n + m:] = -_INF
-        hi[:, 6 + 2 * n + m:] = whi
+        lo[:, 6 : 6 + n] = tlo - off
+        hi[:, 6 : 6 + n] = _INF
+        lo[:, 6 + n : 6 + 2 * n] = -_INF
+        hi[:, 6 + n : 6 + 2 * n] = thi - off
+        lo[:, 6 + 2 * n : 6 + 2 * n + m] = wlo
+        hi[:, 6 + 2 * n : 6 + 2 * n + m] = _INF
+        lo[:, 6 + 2 * n + m :] = -_INF
+        hi[:, 6 + 2 * n + m :] = whi
         return val, lo, hi
 
 
@@ -193,8 +218,10 @@ def to_standard_form(problem: GraspProblem, mask=None):
         try:
             mk = np.broadcast_to(mk, batch)
         except ValueError:
-            raise ValueError(f"mask: expected a bool array broadcastable to the batch shape "
-                             f"{batch}, got shape {mk.shape}") from None
+            raise ValueError(
+                f"mask: expected a bool array broadcastable to the batch shape "
+                f"{batch}, got shape {mk.shape}"
+            ) from None
         idx = np.flatnonzero(mk.reshape(-1))
     g_mask = np.any(f["G"][idx] != 0, axis=0) if len(idx) else np.ones((6, m), bool)
     jt_mask = np.any(f["JT"][idx] != 0, axis=0) if len(idx) else np.ones((n, m), bool)
@@ -211,18 +238,24 @@ def _highs():
     global _HIGHS
     if _HIGHS is None:
         import highspy
+
         h = highspy.Highs()
         h.setOptionValue("output_flag", False)
         h.setOptionValue("presolve", "off")
         h.setOptionValue("solver", "simplex")
-        h.setOptionValue("simplex_strategy", 4)     # primal simplex: fastest here, see module doc
+        h.setOptionValue("simplex_strategy", 4)  # primal simplex: fastest here, see module doc
         h.setOptionValue("threads", 1)
         _HIGHS = h
     return _HIGHS
 
 
-def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True,
-                 feasibility_tolerance: Optional[float] = None) -> HighsResult:
+def highs_margin(
+    problem: GraspProblem,
+    mask=None,
+    *,
+    duals: bool = True,
+    feasibility_tolerance: Optional[float] = None,
+) -> HighsResult:
     """Solves the margin LP of every instance exactly with HiGHS (float64 simplex).
 
     Args:
@@ -250,7 +283,7 @@ def highs_margin(problem: GraspProblem, mask=None, *, duals: bool = True,
         return _highs_margin(problem, mask, duals)
     finally:
         for name in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
-            h.setOptionValue(name, 1e-7)   # HiGHS's defaults
+            h.setOptionValue(name, 1e-7)  # HiGHS's defaults
 
 
 def _highs_margin(problem, mask, duals) -> HighsResult:
@@ -270,11 +303,25 @@ def _highs_margin(problem, mask, duals) -> HighsResult:
     k_opt, k_inf, k_uinf = ms.kOptimal, ms.kInfeasible, ms.kUnboundedOrInfeasible
     maximize = highspy.ObjSense.kMaximize.value
     colwise = highspy.MatrixFormat.kColwise.value
-    args = (pat.num_col, pat.num_row, pat.nnz, colwise, maximize, 0.0,
-            pat.col_cost, pat.col_lower, pat.col_upper)
+    args = (
+        pat.num_col,
+        pat.num_row,
+        pat.nnz,
+        colwise,
+        maximize,
+        0.0,
+        pat.col_cost,
+        pat.col_lower,
+        pat.col_upper,
+    )
     start, index, integ = pat.start, pat.index, pat.integrality
     pass_model, run, get_status, get_solution, get_info = (
-        h.passModel, h.run, h.getModelStatus, h.getSolution, h.getInfo)
+        h.passModel,
+        h.run,
+        h.getModelStatus,
+        h.getSolution,
+        h.getInfo,
+    )
     for r, b in enumerate(idx):
         pass_model(*args, lo[r], hi[r], start, index, val[r], integ)
         run()
@@ -296,13 +343,20 @@ def _highs_margin(problem, mask, duals) -> HighsResult:
     # HiGHS reports row duals as d(objective)/d(row bound) for a maximization: the multiplier of
     # an active ">= lo" row is <= 0, of an active "<= hi" row >= 0.
     eq = rdual[:, :6]
-    tl, th = -rdual[:, 6:6 + n], rdual[:, 6 + n:6 + 2 * n]
-    bl, bh = -rdual[:, 6 + 2 * n:6 + 2 * n + m], rdual[:, 6 + 2 * n + m:]
+    tl, th = -rdual[:, 6 : 6 + n], rdual[:, 6 + n : 6 + 2 * n]
+    bl, bh = -rdual[:, 6 + 2 * n : 6 + 2 * n + m], rdual[:, 6 + 2 * n + m :]
     shp = lambda a, *t: a.reshape(batch + t)
     return HighsResult(
-        margin=shp(margin), wrenches=shp(wrenches, m), status=shp(status),
-        equality_dual=shp(eq, 6), torque_lo_dual=shp(tl, n), torque_hi_dual=shp(th, n),
-        wrench_lo_dual=shp(bl, m), wrench_hi_dual=shp(bh, m), iterations=shp(iters))
+        margin=shp(margin),
+        wrenches=shp(wrenches, m),
+        status=shp(status),
+        equality_dual=shp(eq, 6),
+        torque_lo_dual=shp(tl, n),
+        torque_hi_dual=shp(th, n),
+        wrench_lo_dual=shp(bl, m),
+        wrench_hi_dual=shp(bh, m),
+        iterations=shp(iters),
+    )
 
 
 def scipy_margin(problem: GraspProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -325,7 +379,7 @@ def scipy_margin(problem: GraspProblem) -> tuple[np.ndarray, np.ndarray]:
     margin = np.full(size, np.nan)
     status = np.full(size, OTHER, dtype=np.int32)
     c = np.zeros(m + 1)
-    c[-1] = -1.0                                   # minimize -s
+    c[-1] = -1.0  # minimize -s
     eye = np.eye(m)
     bounds = [(None, None)] * m + [(None, 1.0)]
     for b in range(size):
@@ -333,13 +387,16 @@ def scipy_margin(problem: GraspProblem) -> tuple[np.ndarray, np.ndarray]:
         rt = (f["thi"][b] - f["tlo"][b]) / 2
         rw = (f["whi"][b] - f["wlo"][b]) / 2
         # J^T w + r s <= hi - off;  -J^T w + r s <= off - lo;  same for the box.
-        A_ub = np.block([[JT, rt[:, None]], [-JT, rt[:, None]],
-                         [eye, rw[:, None]], [-eye, rw[:, None]]])
-        b_ub = np.concatenate([f["thi"][b] - f["off"][b], f["off"][b] - f["tlo"][b],
-                               f["whi"][b], -f["wlo"][b]])
+        A_ub = np.block(
+            [[JT, rt[:, None]], [-JT, rt[:, None]], [eye, rw[:, None]], [-eye, rw[:, None]]]
+        )
+        b_ub = np.concatenate(
+            [f["thi"][b] - f["off"][b], f["off"][b] - f["tlo"][b], f["whi"][b], -f["wlo"][b]]
+        )
         A_eq = np.concatenate([f["G"][b], np.zeros((6, 1))], 1)
-        res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=-f["wext"][b], bounds=bounds,
-                      method="highs")
+        res = linprog(
+            c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=-f["wext"][b], bounds=bounds, method="highs"
+        )
         if res.status == 0:
             margin[b] = -res.fun
             status[b] = OPTIMAL

@@ -86,7 +86,9 @@ def cone_deficits(mp, y):
         # the face normals, i.e. the largest projection of -(a1, a2) on the pyramid's edges
         p = mp.cj.shape[0]
         ang = [2 * math.pi * k / p for k in range(p)]
-        need = functools.reduce(jnp.maximum, [-(math.cos(t) * a[1] + math.sin(t) * a[2]) for t in ang])
+        need = functools.reduce(
+            jnp.maximum, [-(math.cos(t) * a[1] + math.sin(t) * a[2]) for t in ang]
+        )
     return need - a[0]
 
 
@@ -108,8 +110,8 @@ def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
 
 def _dual_bound(mp, y, lam, deficit):
     nd = mp.nd
-    num = _sum0(nd["b"] * y)       # b' y + h' lam, accumulated
-    used = _sum0(mp.a_s * y)       # the s equation's terms other than the cap's multiplier
+    num = _sum0(nd["b"] * y)  # b' y + h' lam, accumulated
+    used = _sum0(mp.a_s * y)  # the s equation's terms other than the cap's multiplier
     if mp.fmax:
         # at least the deficit; the iterate's multiplier where larger (a loaded contact's
         # bound s <= fmax / 2 needs it: the smallest completion can be far from optimal)
@@ -164,4 +166,3 @@ def primal_margin(mp, h, x, has_soc, lp_keys):
             if k in gx:
                 s = jnp.minimum(s, _min_all(h[k] - gx[k]))
     return s
-

@@ -49,10 +49,12 @@ class _Maps:
 
     def AT(self, y):
         Ac = self.Ac
-        out = dict(n=_add([Ac[r][0] * y[r] for r in range(6)]),
-                   u1=_add([Ac[r][1] * y[r] for r in range(6)]),
-                   u2=_add([Ac[r][2] * y[r] for r in range(6)]),
-                   s=_sum0(self.a_s * y))
+        out = dict(
+            n=_add([Ac[r][0] * y[r] for r in range(6)]),
+            u1=_add([Ac[r][1] * y[r] for r in range(6)]),
+            u2=_add([Ac[r][2] * y[r] for r in range(6)]),
+            s=_sum0(self.a_s * y),
+        )
         if self.grips:
             out["w"] = _sum0(self.nd["Aw"] * y[:, None, :])
         return out
@@ -64,7 +66,9 @@ class _Maps:
         if self.cone == "exact":
             out["soc"] = [-x["n"], -x["u1"], -x["u2"]]
         else:
-            out["pyr"] = (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
+            out["pyr"] = (
+                (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
+            )
         if self.fmax:
             out["fmax"] = x["n"] + 2.0 * s
         out["cap"] = s
@@ -157,7 +161,11 @@ def _soc_W(sc, x, inverse=False):
 
 
 def _jordan(x, y):
-    return [x[0] * y[0] + x[1] * y[1] + x[2] * y[2], x[0] * y[1] + y[0] * x[1], x[0] * y[2] + y[0] * x[2]]
+    return [
+        x[0] * y[0] + x[1] * y[1] + x[2] * y[2],
+        x[0] * y[1] + y[0] * x[1],
+        x[0] * y[2] + y[0] * x[2],
+    ]
 
 
 def _jordan_div(v, r, tiny):
@@ -181,10 +189,12 @@ def _soc_max_step(x, d, tiny):
     r2 = c0 / safe(t)
     big = jnp.inf
     pos = lambda r: jnp.where(r > 0, r, big)
-    quad_neg = jnp.maximum(r1, r2)                        # a < 0: one positive root
+    quad_neg = jnp.maximum(r1, r2)  # a < 0: one positive root
     quad_pos = jnp.where(b < 0, jnp.minimum(pos(r1), pos(r2)), big)  # a > 0
     lin = jnp.where(b < 0, c0 / safe(-b), big)
-    alpha = jnp.where(a < -tiny, quad_neg, jnp.where(a > tiny, jnp.where(disc >= 0, quad_pos, big), lin))
+    alpha = jnp.where(
+        a < -tiny, quad_neg, jnp.where(a > tiny, jnp.where(disc >= 0, quad_pos, big), lin)
+    )
     # the apex: x0 + alpha d0 must stay >= 0
     alpha = jnp.minimum(alpha, jnp.where(d[0] < 0, x[0] / safe(-d[0]), big))
     return jnp.maximum(alpha, 0.0)
@@ -270,4 +280,3 @@ def _bwd(L, y):
             acc = acc - L[k][j] * x[k]
         x[j] = acc / L[j][j]
     return x
-

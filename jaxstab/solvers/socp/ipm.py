@@ -77,13 +77,17 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
     zc = jnp.zeros((c, B), dtype)
     S0 = _schur_plain(mp, grips)
-    L0 = _linalg.cholesky(S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny)
+    L0 = _linalg.cholesky(
+        S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny
+    )
     yy = jnp.stack(_bwd(L0, _fwd(L0, [b[r] for r in range(6)])))
     x0 = mp.AT(yy)
     x0["s"] = jnp.zeros((B,), dtype)
     resid = mp.A(x0) - b
     res_norm = jnp.max(jnp.abs(resid), axis=0)
-    inconsistent = res_norm > (1e-3 if dtype == jnp.float32 else 1e-8) * (1.0 + jnp.max(jnp.abs(b), axis=0))
+    inconsistent = res_norm > (1e-3 if dtype == jnp.float32 else 1e-8) * (
+        1.0 + jnp.max(jnp.abs(b), axis=0)
+    )
     # s0 one below the margin these forces allow; then xi = x_n - s0 keeps the forces.
     s0 = primal_margin(mp, h, x0, has_soc, lp_keys) - 1.0
     x0["n"] = x0["n"] - s0
@@ -97,9 +101,18 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
         lam0["soc"] = [jnp.full((c, B), lam_scale, dtype), zc, zc]
     y0 = jnp.zeros((6, B), dtype)
 
-    st0 = dict(x=x0, y=y0, z=z0, lam=lam0, done=inconsistent, bad=jnp.zeros((B,), bool),
-               iters=jnp.zeros((B,), jnp.int32), inconsistent=inconsistent, L0=L0,
-               stale=jnp.zeros((B,), jnp.int32))
+    st0 = dict(
+        x=x0,
+        y=y0,
+        z=z0,
+        lam=lam0,
+        done=inconsistent,
+        bad=jnp.zeros((B,), bool),
+        iters=jnp.zeros((B,), jnp.int32),
+        inconsistent=inconsistent,
+        L0=L0,
+        stale=jnp.zeros((B,), jnp.int32),
+    )
     # the certificate: the best balanced forces and their margin `lo` (attained), and the
     # smallest upper bound `hi` that a dual point has proved, with that dual point
     xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
@@ -125,16 +138,22 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     running = lambda st: ~st["done"]
     if leave is None:
         return _batching.iterate_shrinking(
-            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[1], running, nd, st,
-            first=first)
+            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[1],
+            running,
+            nd,
+            st,
+            first=first,
+        )
     step = _kernels(nd, cone, sides, max_iterations, tol, refine)[1]
 
     def cond(carry):
         st, k = carry
         left = jnp.sum(running(st).astype(jnp.int32))
         return (left > 0) & ((k < first) | (left > leave))
-    return jax.lax.while_loop(cond, lambda carry: (step(carry[0]), carry[1] + 1),
-                              (st, jnp.array(0, jnp.int32)))[0]
+
+    return jax.lax.while_loop(
+        cond, lambda carry: (step(carry[0]), carry[1] + 1), (st, jnp.array(0, jnp.int32))
+    )[0]
 
 
 def ipm_result(nd, cone, sides, tol, st):
@@ -156,4 +175,3 @@ def ipm_result(nd, cone, sides, tol, st):
     # and the derivative depends on which: tests/test_contact.py, gradients)
     y, lam = st["y"], st["lam"]
     return (best["x"], y, lam, lo, conv, st["bad"] & ~conv, st["iters"], inconsistent)
-

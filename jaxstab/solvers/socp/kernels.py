@@ -98,7 +98,11 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         for k in lp_keys:
             g = g + _sum_all(z[k] * lam[k])
         if has_soc:
-            g = g + _sum0(z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2])
+            g = g + _sum0(
+                z["soc"][0] * lam["soc"][0]
+                + z["soc"][1] * lam["soc"][1]
+                + z["soc"][2] * lam["soc"][2]
+            )
         return g
 
     def step(st):
@@ -188,18 +192,24 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         smu = sigma * mu
         rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
         if has_soc:
-            rc["soc"] = [-vsq["soc"][0] - cross["soc"][0] + smu, -vsq["soc"][1] - cross["soc"][1],
-                         -vsq["soc"][2] - cross["soc"][2]]
+            rc["soc"] = [
+                -vsq["soc"][0] - cross["soc"][0] + smu,
+                -vsq["soc"][1] - cross["soc"][1],
+                -vsq["soc"][2] - cross["soc"][2],
+            ]
         dx, dy, dz, dl = newton(rc)
         near = g <= near_gap * (1.0 + jnp.abs(x["s"]))
         frac = jnp.where(near, frac_near, 0.99)
-        alpha = jnp.minimum(1.0, frac * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False)))
+        alpha = jnp.minimum(
+            1.0, frac * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False))
+        )
         alpha = barrier(alpha)
         new = dict(
             x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
             y=y + alpha * dy,
             z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
-            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl))
+            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl),
+        )
         finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
         finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
         stopped = st["done"]
@@ -207,6 +217,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         out = _tree_where(keep, {k: st[k] for k in new}, new)
         out["bad"] = st["bad"] | (~stopped & ~finite)
         out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+
         # the certificate at the new iterate (problems that stopped keep theirs)
         def candidates(_):
             # points for the problems near the end (before, none can certify): for the lower
@@ -217,8 +228,9 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
             xb_, lo_ = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
             for dxc in (dx_a, dx):
-                xc_b, lo_c = balanced_point(mp, h, st["L0"], jax.tree_util.tree_map(jnp.add, x, dxc),
-                                            has_soc, lp_keys)
+                xc_b, lo_c = balanced_point(
+                    mp, h, st["L0"], jax.tree_util.tree_map(jnp.add, x, dxc), has_soc, lp_keys
+                )
                 better = lo_c > lo_
                 xb_ = _tree_where(better, xc_b, xb_)
                 lo_ = jnp.where(better, lo_c, lo_)
@@ -256,11 +268,14 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         # (counted only where the certificate's points are tried: near the end)
         out["stale"] = jnp.where(progress | keep | ~near, 0, st["stale"] + 1)
         stale = out["stale"] >= STALE_ITERATIONS
-        stall = (alpha < 1e-3) & (gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"])))
+        stall = (alpha < 1e-3) & (
+            gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"]))
+        )
         out["done"] = st["done"] | ~finite | conv | stall | stale | (out["iters"] >= max_iterations)
         out["inconsistent"] = st["inconsistent"]
         out["L0"] = st["L0"]
         return out
+
     return residuals, step
 
 
@@ -294,7 +309,9 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
     df = Dlp["fmax"] if has_f else None
     if sc is not None:
         if has_f:
-            g = _soc_W(sc, [jnp.ones_like(sc["a"]), jnp.zeros_like(sc["a"]), jnp.zeros_like(sc["a"])])
+            g = _soc_W(
+                sc, [jnp.ones_like(sc["a"]), jnp.zeros_like(sc["a"]), jnp.zeros_like(sc["a"])]
+            )
             gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
             beta = (1.0 - jax.lax.rsqrt(1.0 + df * gg)) / jnp.maximum(gg, tiny)
 
@@ -306,6 +323,7 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
             def FT(r):
                 k = beta * (g[0] * r[0] + g[1] * r[1] + g[2] * r[2])
                 return _soc_W(sc, [r[j] - k * g[j] for j in range(3)])
+
             eh = [2.0 * df * gj * (1.0 - beta * gg) for gj in g]
             a_c = _sum0(4.0 * df / (1.0 + df * gg))
         else:
@@ -319,9 +337,11 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny):
         sd = _sum0(dp)
         sdc = _sum0(dp * cj)
         sds = _sum0(dp * sj)
-        D = [[cp * cp * sd, -cp * sdc, -cp * sds],
-             [None, _sum0(dp * cj * cj), _sum0(dp * cj * sj)],
-             [None, None, _sum0(dp * sj * sj)]]
+        D = [
+            [cp * cp * sd, -cp * sdc, -cp * sds],
+            [None, _sum0(dp * cj * cj), _sum0(dp * cj * sj)],
+            [None, None, _sum0(dp * sj * sj)],
+        ]
         D[1][0], D[2][0], D[2][1] = D[0][1], D[0][2], D[1][2]
         if has_f:
             D[0][0] = D[0][0] + df
@@ -447,4 +467,3 @@ def lagrangian(nd, cone, sides, x, y, lam):
         else:
             val = val + _sum_all(lam[k] * (gx[k] - h[k]))
     return val
-

@@ -63,14 +63,23 @@ def _raw_batch_last(a):
     pts, nrm = T(a["points"]), T(a["normals"])  # (c, 3, B)
     N = [nrm[:, k] for k in range(3)]
     inv = jax.lax.rsqrt(jnp.maximum(N[0] ** 2 + N[1] ** 2 + N[2] ** 2, jnp.finfo(pts.dtype).tiny))
-    raw = dict(P=[pts[:, k] for k in range(3)], N=[v * inv for v in N], mu=T(a["friction"]),
-               wext=T(a["external_wrench"]), ref=T(a["reference_point"]),
-               fmax=None if a["max_normal_force"] is None else T(a["max_normal_force"]))
+    raw = dict(
+        P=[pts[:, k] for k in range(3)],
+        N=[v * inv for v in N],
+        mu=T(a["friction"]),
+        wext=T(a["external_wrench"]),
+        ref=T(a["reference_point"]),
+        fmax=None if a["max_normal_force"] is None else T(a["max_normal_force"]),
+    )
     if a["grasp_matrix"] is not None:
         raw.update(Gg=T(a["grasp_matrix"]), wlo=T(a["wrench_lo"]), whi=T(a["wrench_hi"]))
         if a["jacobian_t"] is not None:
-            raw.update(JT=T(a["jacobian_t"]), tlo=T(a["torque_lo"]), thi=T(a["torque_hi"]),
-                       toff=T(a["torque_offset"]))
+            raw.update(
+                JT=T(a["jacobian_t"]),
+                tlo=T(a["torque_lo"]),
+                thi=T(a["torque_hi"]),
+                toff=T(a["torque_offset"]),
+            )
     return raw
 
 
@@ -92,10 +101,14 @@ def _sanitize(a):
     c = a["points"].shape[1]
     dtype = a["points"].dtype
     ang = 2 * np.pi * np.arange(c) / c
-    safe = dict(points=np.stack([np.cos(ang), np.sin(ang), np.zeros(c)], -1),
-                normals=np.tile([0.0, 0.0, 1.0], (c, 1)), friction=np.full(c, 0.5),
-                external_wrench=np.array([0, 0, -1.0, 0, 0, 0]), reference_point=np.zeros(3),
-                max_normal_force=np.full(c, 10.0))
+    safe = dict(
+        points=np.stack([np.cos(ang), np.sin(ang), np.zeros(c)], -1),
+        normals=np.tile([0.0, 0.0, 1.0], (c, 1)),
+        friction=np.full(c, 0.5),
+        external_wrench=np.array([0, 0, -1.0, 0, 0, 0]),
+        reference_point=np.zeros(3),
+        max_normal_force=np.full(c, 10.0),
+    )
     out = {}
     for k, v in a.items():
         if v is None:
@@ -140,21 +153,32 @@ def _chunk_outputs(invalid, raw, nd, result):
     # forces f = W (x_n n + mu (u1 t1 + u2 t2)), world frame, (c, 3, B)
     N, T1, T2, mu = raw["N"], nd["T1"], nd["T2"], raw["mu"]
     xn = x["n"] + x["s"]  # the solver's x["n"] is xi = x_n - s
-    f = jnp.stack([W * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)], axis=1)
+    f = jnp.stack(
+        [W * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)], axis=1
+    )
     zero = lambda t: jnp.where(unusable, 0.0, t)
     y = zero(y)
     lam = jax.tree_util.tree_map(zero, lam)
     xw = jax.tree_util.tree_map(zero, x)
     wr = W * x["w"] if "w" in x else jnp.zeros((0, W.shape[0]), W.dtype)
     T = lambda t: jnp.moveaxis(t, -1, 0)
-    return (T(s), T(f), T(wr), T(status), T(iters), jax.tree_util.tree_map(T, xw), T(y),
-            jax.tree_util.tree_map(T, lam))
+    return (
+        T(s),
+        T(f),
+        T(wr),
+        T(status),
+        T(iters),
+        jax.tree_util.tree_map(T, xw),
+        T(y),
+        jax.tree_util.tree_map(T, lam),
+    )
 
 
 def _kernel(cone, sides, max_it, tol) -> Kernel:
     """The contact interior point as a :class:`~jaxstab.solvers.driver.Kernel`. Inputs: a
     chunk of the flat batch-first arrays of :func:`~jaxstab.problems.contact.flat_arrays`
     (``None`` where absent); outputs: :func:`_chunk_outputs`'s."""
+
     def init(a):
         _, _, nd = _chunk_data(a)
         nd = {k: v for k, v in with_balance_of_s(nd).items() if k in ITERATION_DATA}
@@ -172,6 +196,7 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
 
     def answer(a, aux, result):
         return _chunk_outputs(*result)
+
     return Kernel(init, step, running, finish, answer)
 
 
@@ -186,7 +211,7 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
 GATHER_MAX_CHUNK = 1024
 
 
-_running_first = _batching.running_first   # (tested under this name)
+_running_first = _batching.running_first  # (tested under this name)
 
 
 def _solve(static, arrays):
@@ -194,9 +219,10 @@ def _solve(static, arrays):
     shard, gather)``. Returns ``(s, f, wr, status, iters, x, y, lam)``, batch-first."""
     cone, sides, max_it, compact, tol, chunk, shard, gather = static
     kernel = _kernel(cone, sides, max_it, tol)
-    pack_from = chunk + 1 if gather else np.inf    # (at least two chunks)
-    run_batch = lambda a: driver.run(kernel, a, chunk, first=min(compact, max_it),
-                                     pack_from=pack_from)
+    pack_from = chunk + 1 if gather else np.inf  # (at least two chunks)
+    run_batch = lambda a: driver.run(
+        kernel, a, chunk, first=min(compact, max_it), pack_from=pack_from
+    )
     return driver.run_sharded(run_batch, arrays) if shard else run_batch(arrays)
 
 
@@ -210,6 +236,7 @@ def _value_tangent(static, arrays, darrays, outs):
     def lag(a):
         nd = normalize(_raw_batch_last(a))
         return lagrangian(nd, cone, sides, xb, yb, lamb)
+
     # arrays that are None have no tangent; drop them from the jvp
     keys = [k for k, v in arrays.items() if v is not None]
     prim = {k: arrays[k] for k in keys}
@@ -219,6 +246,7 @@ def _value_tangent(static, arrays, darrays, outs):
         full = dict(arrays)
         full.update(p)
         return lag(full)
+
     _, dl = jax.jvp(lag_dict, (prim,), (tan,))
     return jnp.where(s <= _INF_MARGIN, 0.0, -dl)
 
@@ -242,9 +270,14 @@ def _phi(s):
     return jnp.where(s >= 0, s, neg / (1.0 - neg))
 
 
-def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyramid_sides: int = 8,
-                         certify: bool = False,
-                         options: Optional[SolverOptions] = None) -> ContactSolution:
+def solve_contact_margin(
+    problem: ContactProblem,
+    *,
+    cone: str = "exact",
+    pyramid_sides: int = 8,
+    certify: bool = False,
+    options: Optional[SolverOptions] = None,
+) -> ContactSolution:
     r"""Solves a batch of contact-margin problems (module docstring: the definition).
 
     Args:
@@ -298,22 +331,49 @@ def solve_contact_margin(problem: ContactProblem, *, cone: str = "exact", pyrami
     if total == 0:
         z = jnp.zeros(batch, dtype)
         zi = jnp.zeros(batch, jnp.int32)
-        return ContactSolution(z, z.astype(bool), jnp.zeros(batch + (c, 3), dtype),
-                               jnp.zeros(batch + (m,), dtype), zi, zi, z)
-    call = functools.partial(_solve_flat_jit, cone, sides, int(opts.max_iterations),
-                             int(opts.compact_after), float(tol), chunk, bool(opts.shard),
-                             chunk <= GATHER_MAX_CHUNK)
+        return ContactSolution(
+            z,
+            z.astype(bool),
+            jnp.zeros(batch + (c, 3), dtype),
+            jnp.zeros(batch + (m,), dtype),
+            zi,
+            zi,
+            z,
+        )
+    call = functools.partial(
+        _solve_flat_jit,
+        cone,
+        sides,
+        int(opts.max_iterations),
+        int(opts.compact_after),
+        float(tol),
+        chunk,
+        bool(opts.shard),
+        chunk <= GATHER_MAX_CHUNK,
+    )
     # several CPU cores, one device: parts of whole chunks in host threads (same answers)
     s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
-    margin, s, f, wr, status, iters = (margin.reshape(batch), s.reshape(batch),
-                                       f.reshape(batch + (c, 3)), wr.reshape(batch + (m,)),
-                                       status.reshape(batch), iters.reshape(batch))
+    margin, s, f, wr, status, iters = (
+        margin.reshape(batch),
+        s.reshape(batch),
+        f.reshape(batch + (c, 3)),
+        wr.reshape(batch + (m,)),
+        status.reshape(batch),
+        iters.reshape(batch),
+    )
     if certify:
-        margin, s, f, wr, status = certify_contact_answers(problem, cone, int(pyramid_sides), margin, s, f, wr,
-                                            status, opts)
+        margin, s, f, wr, status = certify_contact_answers(
+            problem, cone, int(pyramid_sides), margin, s, f, wr, status, opts
+        )
     stable = verdict(margin, status)
-    return ContactSolution(margin=margin, stable=stable, forces=f, wrenches=wr, status=status,
-                           iterations=iters, raw_margin=s)
-
+    return ContactSolution(
+        margin=margin,
+        stable=stable,
+        forces=f,
+        wrenches=wr,
+        status=status,
+        iterations=iters,
+        raw_margin=s,
+    )
