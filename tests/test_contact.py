@@ -651,7 +651,7 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         )  # s <= 1
         # the solver's certificate: its upper bound never below the optimum, and within the
         # tolerance of it (and of its lower bound, the margin) where it certified
-        hi, lo2 = np.asarray(st["hi"]), np.asarray(st["lo"])
+        hi, lo2 = np.asarray(st.hi), np.asarray(st.lo)
         conv = np.asarray(conv)
         assert np.mean(conv) >= 0.9
         assert np.all(hi >= raw - 1e-9)

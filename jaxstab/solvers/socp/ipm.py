@@ -54,7 +54,7 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.certificate import balanced_point, certified, primal_margin
 from jaxstab.solvers.socp.cones import _bwd, _fwd, _Maps
-from jaxstab.solvers.socp.kernels import _config, _kernels, _schur_plain, _tree_where
+from jaxstab.solvers.socp.kernels import State, _config, _kernels, _schur_plain, _tree_where
 from jaxstab.solvers.socp.normalize import with_balance_of_s
 
 
@@ -101,27 +101,29 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
         lam0["soc"] = [jnp.full((c, B), lam_scale, dtype), zc, zc]
     y0 = jnp.zeros((6, B), dtype)
 
-    st0 = dict(
+    # the certificate: the best balanced forces and their margin `lo` (attained), and the
+    # smallest upper bound `hi` that a dual point has proved, with that dual point
+    xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
+    # y = 0 (with every other multiplier zero but the cap's) proves s <= 1
+    hi = jnp.ones((B,), dtype)
+    conv = certified(lo, hi, tol) & ~inconsistent
+    return State(
         x=x0,
         y=y0,
         z=z0,
         lam=lam0,
-        done=inconsistent,
+        done=inconsistent | conv,
         bad=jnp.zeros((B,), bool),
         iters=jnp.zeros((B,), jnp.int32),
         inconsistent=inconsistent,
         L0=L0,
         stale=jnp.zeros((B,), jnp.int32),
+        lo=lo,
+        hi=hi,
+        y_hi=y0,
+        best_x=xb,
+        conv=conv,
     )
-    # the certificate: the best balanced forces and their margin `lo` (attained), and the
-    # smallest upper bound `hi` that a dual point has proved, with that dual point
-    xb, lo = balanced_point(mp, h, L0, x0, has_soc, lp_keys)
-    # y = 0 (with every other multiplier zero but the cap's) proves s <= 1
-    st0["lo"], st0["hi"], st0["y_hi"] = lo, jnp.ones((B,), dtype), y0
-    st0["best"] = dict(x=xb)
-    st0["conv"] = certified(st0["lo"], st0["hi"], tol) & ~inconsistent
-    st0["done"] = st0["done"] | st0["conv"]
-    return st0
 
 
 def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, refine=None):
@@ -135,7 +137,7 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     while any problem runs) only until at most ``k`` of its problems are still running.
     """
     nd = with_balance_of_s(nd)
-    running = lambda st: ~st["done"]
+    running = lambda st: ~st.done
     if leave is None:
         return _batching.iterate_shrinking(
             lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[1],
@@ -158,20 +160,20 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
 
 def ipm_result(nd, cone, sides, tol, st):
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
-    inconsistent = st["inconsistent"]
-    conv = st["conv"] & ~inconsistent
+    inconsistent = st.inconsistent
+    conv = st.conv & ~inconsistent
     # the last iterate's balanced forces too (the certificate's points are tried only near
     # the end: a problem that stopped before has only these)
     nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
     h = mp.h()
     _, _, _, lp_keys, has_soc, _ = _config(mp, h)
-    x_last, lo_last = balanced_point(mp, h, st["L0"], st["x"], has_soc, lp_keys)
-    last = lo_last > st["lo"]
-    best = dict(x=_tree_where(last, x_last, st["best"]["x"]))
-    lo = jnp.where(last, lo_last, st["lo"])
+    x_last, lo_last = balanced_point(mp, h, st.L0, st.x, has_soc, lp_keys)
+    last = lo_last > st.lo
+    best = dict(x=_tree_where(last, x_last, st.best_x))
+    lo = jnp.where(last, lo_last, st.lo)
     # the multipliers of the derivative: the last iterate's, the interior point's central
     # estimate (a dual point that proved `hi` can be any point of a non-unique dual optimum,
     # and the derivative depends on which: tests/test_contact.py, gradients)
-    y, lam = st["y"], st["lam"]
-    return (best["x"], y, lam, lo, conv, st["bad"] & ~conv, st["iters"], inconsistent)
+    y, lam = st.y, st.lam
+    return (best["x"], y, lam, lo, conv, st.bad & ~conv, st.iters, inconsistent)

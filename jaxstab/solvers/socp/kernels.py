@@ -4,6 +4,7 @@ factorization and solve, the step, and the certificate's candidate points."""
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 import math
 
 import jax
@@ -36,6 +37,43 @@ from jaxstab.solvers.socp.normalize import _add, _sum0
 
 # Iterations without progress of the certificate after which a problem stops.
 STALE_ITERATIONS = 5
+
+
+Array = jax.Array
+
+
+class State(NamedTuple):
+    """The contact interior point's state for a batch of ``B`` problems (batch-last). The
+    primal ``x``, slacks ``z`` and multipliers ``lam`` are dicts whose keys are the problem's
+    blocks (contact forces, grip wrenches, torque rows, ``max_normal_force`` rows, cones).
+
+    Attributes:
+      x, z, lam: the iterate (dicts of arrays ``(..., B)``); y: ``(6, B)`` balance multipliers.
+      done, bad: ``(B,)`` bool: stopped; a non-finite step was refused. iters, stale:
+        ``(B,)`` int32: iterations, and iterations in a row without progress of the
+        certificate near the end.
+      inconsistent: ``(B,)`` bool: no forces balance the load. L0: the Cholesky factor (6x6
+        list of ``(B,)``) of ``A_b A_b'`` that balances forces exactly.
+      lo, hi: ``(B,)``: the certificate's best lower bound (attained by ``best_x``) and upper
+        bound (proved by the dual point ``y_hi``, ``(6, B)``); conv: ``(B,)`` bool: they meet
+        within the tolerance.
+    """
+
+    x: dict
+    y: Array
+    z: dict
+    lam: dict
+    done: Array
+    bad: Array
+    iters: Array
+    inconsistent: Array
+    L0: list
+    stale: Array
+    lo: Array
+    hi: Array
+    y_hi: Array
+    best_x: dict
+    conv: Array
 
 
 def _precision_settings(dtype):
@@ -106,7 +144,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         return g
 
     def step(st):
-        x, y, z, lam = st["x"], st["y"], st["z"], st["lam"]
+        x, y, z, lam = st.x, st.y, st.z, st.lam
         rx, ry, rz = residuals(x, y, z, lam)
         # scalings
         Dlp = {k: lam[k] / z[k] for k in lp_keys}
@@ -212,11 +250,11 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         )
         finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
         finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
-        stopped = st["done"]
+        stopped = st.done
         keep = stopped | ~finite
-        out = _tree_where(keep, {k: st[k] for k in new}, new)
-        out["bad"] = st["bad"] | (~stopped & ~finite)
-        out["iters"] = st["iters"] + (~keep).astype(jnp.int32)
+        moved = _tree_where(keep, {k: getattr(st, k) for k in new}, new)
+        bad = st.bad | (~stopped & ~finite)
+        iters = st.iters + (~keep).astype(jnp.int32)
 
         # the certificate at the new iterate (problems that stopped keep theirs)
         def candidates(_):
@@ -226,19 +264,19 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             # one) the new multipliers, those that fit its cone multipliers best, and the
             # full steps, each pulled back where it has no completion towards the dual point
             # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
-            xb_, lo_ = balanced_point(mp, h, st["L0"], out["x"], has_soc, lp_keys)
+            xb_, lo_ = balanced_point(mp, h, st.L0, moved["x"], has_soc, lp_keys)
             for dxc in (dx_a, dx):
                 xc_b, lo_c = balanced_point(
-                    mp, h, st["L0"], jax.tree_util.tree_map(jnp.add, x, dxc), has_soc, lp_keys
+                    mp, h, st.L0, jax.tree_util.tree_map(jnp.add, x, dxc), has_soc, lp_keys
                 )
                 better = lo_c > lo_
                 xb_ = _tree_where(better, xc_b, xb_)
                 lo_ = jnp.where(better, lo_c, lo_)
-            cands = [out["y"], multipliers_of(mp, st["L0"], out["lam"]), y + dy_a, y + dy]
-            hi_, y_hi_ = jnp.full((B,), jnp.inf, dtype), st["y_hi"]
-            d_ok = cone_deficits(mp, st["y_hi"])
+            cands = [moved["y"], multipliers_of(mp, st.L0, moved["lam"]), y + dy_a, y + dy]
+            hi_, y_hi_ = jnp.full((B,), jnp.inf, dtype), st.y_hi
+            d_ok = cone_deficits(mp, st.y_hi)
             for yc in cands:
-                u, yu = repaired_dual_bound(mp, yc, out["lam"], st["y_hi"], d_ok)
+                u, yu = repaired_dual_bound(mp, yc, moved["lam"], st.y_hi, d_ok)
                 better = u < hi_
                 hi_ = jnp.where(better, u, hi_)
                 y_hi_ = jnp.where(better, yu, y_hi_)
@@ -247,34 +285,46 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         near = ~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"])))
         xb, lo, hi, y_hi = candidates(None)
         # only the problems near the end take them
-        xb = _tree_where(near, xb, st["best"]["x"])
-        lo = jnp.where(near, lo, st["lo"])
+        xb = _tree_where(near, xb, st.best_x)
+        lo = jnp.where(near, lo, st.lo)
         hi = jnp.where(near, hi, jnp.inf)
-        y_hi = jnp.where(near, y_hi, st["y_hi"])
+        y_hi = jnp.where(near, y_hi, st.y_hi)
         hi = jnp.where(keep, jnp.inf, hi)
         live = ~keep
-        up = live & (lo > st["lo"])
-        down = live & (hi < st["hi"])
-        best = st["best"]
-        out["best"] = dict(x=_tree_where(up, xb, best["x"]))
-        out["lo"] = jnp.where(up, lo, st["lo"])
-        out["hi"] = jnp.where(down, hi, st["hi"])
-        out["y_hi"] = jnp.where(down, y_hi, st["y_hi"])
-        conv = certified(out["lo"], out["hi"], tol) & ~st["inconsistent"]
-        out["conv"] = conv
+        up = live & (lo > st.lo)
+        down = live & (hi < st.hi)
+        best_x = _tree_where(up, xb, st.best_x)
+        new_lo = jnp.where(up, lo, st.lo)
+        new_hi = jnp.where(down, hi, st.hi)
+        new_y_hi = jnp.where(down, y_hi, st.y_hi)
+        conv = certified(new_lo, new_hi, tol) & ~st.inconsistent
         # no progress of the certificate for a while: the iterates have lost their accuracy
-        gain = (st["hi"] - st["lo"]) - (out["hi"] - out["lo"])
-        progress = gain > 0.1 * tol * (1.0 + jnp.abs(out["lo"]))
+        gain = (st.hi - st.lo) - (new_hi - new_lo)
+        progress = gain > 0.1 * tol * (1.0 + jnp.abs(new_lo))
         # (counted only where the certificate's points are tried: near the end)
-        out["stale"] = jnp.where(progress | keep | ~near, 0, st["stale"] + 1)
-        stale = out["stale"] >= STALE_ITERATIONS
+        stale_count = jnp.where(progress | keep | ~near, 0, st.stale + 1)
+        stale = stale_count >= STALE_ITERATIONS
         stall = (alpha < 1e-3) & (
-            gap_of(out["z"], out["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(out["x"]["s"]))
+            gap_of(moved["z"], moved["lam"]) <= 1e3 * tol * (1.0 + jnp.abs(moved["x"]["s"]))
         )
-        out["done"] = st["done"] | ~finite | conv | stall | stale | (out["iters"] >= max_iterations)
-        out["inconsistent"] = st["inconsistent"]
-        out["L0"] = st["L0"]
-        return out
+        done = st.done | ~finite | conv | stall | stale | (iters >= max_iterations)
+        return State(
+            x=moved["x"],
+            y=moved["y"],
+            z=moved["z"],
+            lam=moved["lam"],
+            done=done,
+            bad=bad,
+            iters=iters,
+            inconsistent=st.inconsistent,
+            L0=st.L0,
+            stale=stale_count,
+            lo=new_lo,
+            hi=new_hi,
+            y_hi=new_y_hi,
+            best_x=best_x,
+            conv=conv,
+        )
 
     return residuals, step
 

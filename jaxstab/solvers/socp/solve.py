@@ -188,7 +188,7 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
         return iteration(nd, cone, sides, max_it, tol)[1]
 
     def running(st):
-        return ~st["done"]
+        return ~st.done
 
     def finish(a, aux, st):
         invalid, raw, nd = _chunk_data(a)
