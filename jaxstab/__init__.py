@@ -19,7 +19,7 @@ from jaxstab.refinement import RefineResult, refine
 from jaxstab.scene_check import SceneReport
 from jaxstab.screening import ScreenResult, screen
 from jaxstab.solvers.lp.solve import MarginSolution, smooth_margin, solve_margin
-from jaxstab.solvers.options import SolverOptions
+from jaxstab.solvers.options import ExecutionOptions, SolverOptions
 from jaxstab.solvers.status import Status
 
 __version__ = "0.1.0"
@@ -28,6 +28,7 @@ __all__ = [
     "GraspProblem",
     "MarginSolution",
     "SolverOptions",
+    "ExecutionOptions",
     "Status",
     "smooth_margin",
     "solve_margin",

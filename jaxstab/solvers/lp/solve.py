@@ -349,7 +349,7 @@ def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, *flat):
     """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
     call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
     identity, so ``opts`` alone would let a later call reuse another count's program)."""
-    return _solve_flat((dataclasses.replace(opts, threads=threads), temperature), flat)[:5]
+    return _solve_flat((opts.with_execution(threads=threads), temperature), flat)[:5]
 
 
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
@@ -457,7 +457,7 @@ def _native_jit(opts: SolverOptions, threads, count, *flat):
     """The native solve of one padded batch, without the multipliers (only the JVP rule,
     which runs the traced path, reads them). ``threads`` is a static argument of its own:
     ``SolverOptions`` leaves it out of its identity."""
-    opts = dataclasses.replace(opts, threads=threads)
+    opts = opts.with_execution(threads=threads)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
     return _native.margin_lp(
         *flat, max_steps=opts.max_steps, tol=tol, threads=threads, count=count
