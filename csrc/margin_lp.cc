@@ -1,10 +1,25 @@
 // The grasp-margin LP of one problem: see margin_lp.h for the method.
+//
+// Every step is a member template on the problem sizes <M, N>: for the common sizes (Solve's
+// list) m and n are compile-time constants, so the short loops over them unroll and
+// vectorize without remainders; <0, 0> takes the sizes of the Workspace (any other size,
+// and the smooth margin). The instances compute the same thing in the same order.
 
 #include "margin_lp.h"
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
+
+// The sizes of a template instance: compile-time constants where M, N > 0 (they shadow the
+// members of the same names, which hold the same values).
+#define JAXSTAB_SIZES                                   \
+  const int m = M > 0 ? M : this->m;                    \
+  const int n = N > 0 ? N : this->n;                    \
+  const int p = n + m, d = m - 6, nv = m - 5;           \
+  const int nc = 2 * p + 1, ld = M > 0 ? ((M - 2) & ~3) : this->ld; \
+  (void)m; (void)n; (void)p; (void)d; (void)nv; (void)nc; (void)ld
 
 namespace jaxstab {
 
@@ -16,10 +31,17 @@ inline double Dot(const double* a, const double* b, int k) {
   return acc;
 }
 
-inline bool AllFinite(const std::vector<double>& v) {
-  bool ok = true;
-  for (double x : v) ok &= std::isfinite(x);
-  return ok;
+// The number of entries that are not finite (all-ones exponent), branch-free so that it
+// vectorizes.
+inline int64_t CountNonFinite(const double* a, int k) {
+  constexpr uint64_t kExp = 0x7ff0000000000000ull;
+  int64_t bad = 0;
+  for (int i = 0; i < k; ++i) {
+    uint64_t b;
+    std::memcpy(&b, a + i, sizeof b);
+    bad += (b & kExp) == kExp;
+  }
+  return bad;
 }
 
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
@@ -31,91 +53,106 @@ constexpr double kPivotTol = 1e-13;  // smallest pivot of the refactorization
 }  // namespace
 
 Workspace::Workspace(int m_, int n_)
-    : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 5), nc(2 * (n_ + m_) + 1),
+    : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 5), nc(2 * (n_ + m_) + 1), ld((m_ - 2) & ~3),
       G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(p), hi(p), wext(6), toff(n_),
       sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
       U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
       hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
-      Binv(static_cast<size_t>(nv) * nv), A(static_cast<size_t>(nv) * nv), u(nv), dir(nv),
-      row(nv), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
+      Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), kept(nv), u(ld),
+      dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
+template <int M, int N>
 void Workspace::CheckInput() {
-  invalid = !(AllFinite(G) && AllFinite(JT) && AllFinite(lo) && AllFinite(hi) &&
-              AllFinite(wext) && AllFinite(toff));
-  for (int i = 0; i < p && !invalid; ++i)
-    if (lo[i] > hi[i]) invalid = true;
+  JAXSTAB_SIZES;
+  int64_t bad = CountNonFinite(G.data(), 6 * m) + CountNonFinite(JT.data(), n * m) +
+                CountNonFinite(lo.data(), p) + CountNonFinite(hi.data(), p) +
+                CountNonFinite(wext.data(), 6) + CountNonFinite(toff.data(), n);
+  const double* l = lo.data();
+  const double* h = hi.data();
+  for (int i = 0; i < p; ++i) bad += l[i] > h[i];
+  invalid = bad != 0;
 }
 
+template <int M, int N>
 void Workspace::Setup(const LpConfig& cfg) {
+  JAXSTAB_SIZES;
   const double eps = cfg.eps_in, tiny = cfg.tiny_in;
+  const double* lo_ = lo.data();
+  const double* hi_ = hi.data();
+  double* sigma_ = sigma.data();
+  double* sinv_ = sinv.data();
   // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
   double gmax_t = 0.0, gmax_w = 0.0;
+  for (int i = 0; i < n; ++i) gmax_t = std::max(gmax_t, 0.5 * (hi_[i] - lo_[i]));
+  for (int i = n; i < p; ++i) gmax_w = std::max(gmax_w, 0.5 * (hi_[i] - lo_[i]));
   for (int i = 0; i < p; ++i) {
-    const double r = 0.5 * (hi[i] - lo[i]);
-    if (i < n) gmax_t = std::max(gmax_t, r); else gmax_w = std::max(gmax_w, r);
-  }
-  for (int i = 0; i < p; ++i) {
-    const double r = 0.5 * (hi[i] - lo[i]);
-    const double mag = std::max(std::fabs(lo[i]), std::fabs(hi[i]));
+    const double r = 0.5 * (hi_[i] - lo_[i]);
+    const double mag = std::max(std::fabs(lo_[i]), std::fabs(hi_[i]));
     const double delta = 1e-6 * std::max(mag, i < n ? gmax_t : gmax_w) + 1e3 * tiny;
-    sigma[i] = std::max(r, delta);
-    sinv[i] = 1.0 / sigma[i];
+    sigma_[i] = std::max(r, delta);
+    sinv_[i] = 1.0 / sigma_[i];
   }
-  const double* sw = sigma.data() + n;
+  const double* sw = sigma_ + n;
   // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
+  double* cols_ = cols.data();
+  double* Q1_ = Q1.data();
+  const double* G_ = G.data();
   for (int j = 0; j < 6; ++j) {
-    double* c = cols.data() + (j * m);
-    for (int k = 0; k < m; ++k) c[k] = G[j * m + k] * sw[k];
+    double* c = cols_ + (j * m);
+    for (int k = 0; k < m; ++k) c[k] = G_[j * m + k] * sw[k];
     const double nrm = std::sqrt(Dot(c, c, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
     const double inv = 1.0 / rs[j];
     for (int k = 0; k < m; ++k) c[k] *= inv;
+    for (int k = 0; k < m; ++k) Q1_[j * m + k] = c[k];  // G_n kept for the consistency check
     en[j] = wext[j] / rs[j];
   }
-  std::copy(cols.begin(), cols.end(), Q1.begin());  // G_n kept for the consistency check
   // Householder QR of G_n^T (m x 6), column by column.
+  double* hv_ = hv.data();
+  double* R_ = R.data();
   double rdiag[6];
   double rdiag_max = 0.0;
   for (int j = 0; j < 6; ++j) {
-    double* v = hv.data() + (j * m);
-    const double* c = cols.data() + (j * m);
+    double* v = hv_ + (j * m);
+    const double* c = cols_ + (j * m);
     for (int k = 0; k < m; ++k) v[k] = k >= j ? c[k] : 0.0;
     const double alpha = std::sqrt(Dot(v, v, m));
     const double sign = v[j] >= 0 ? 1.0 : -1.0;
     v[j] += sign * alpha;
     const double vn2 = Dot(v, v, m);
     hscale[j] = vn2 > tiny ? 2.0 / vn2 : 0.0;
-    R[j * 6 + j] = -sign * alpha;
+    R_[j * 6 + j] = -sign * alpha;
     for (int k = j + 1; k < 6; ++k) {
-      double* ck = cols.data() + (k * m);
+      double* ck = cols_ + (k * m);
       const double f = hscale[j] * Dot(v, ck, m);
       for (int t = 0; t < m; ++t) ck[t] -= f * v[t];
-      R[j * 6 + k] = ck[j];
+      R_[j * 6 + k] = ck[j];
     }
-    for (int k = 0; k < j; ++k) R[j * 6 + k] = 0.0;
-    rdiag[j] = std::fabs(R[j * 6 + j]);
+    for (int k = 0; k < j; ++k) R_[j * 6 + k] = 0.0;
+    rdiag[j] = std::fabs(R_[j * 6 + j]);
     rdiag_max = std::max(rdiag_max, rdiag[j]);
   }
   rank_tol = 64.0 * eps * m * std::max(rdiag_max, tiny);
   rank_deficient = false;
   for (int j = 0; j < 6; ++j) rank_deficient |= rdiag[j] <= rank_tol;
   // Q = H_0 ... H_5, accumulated from the right: Q <- H_i Q for i = 5 .. 0 (rows t >= i).
-  std::fill(Q.begin(), Q.end(), 0.0);
-  for (int k = 0; k < m; ++k) Q[k * m + k] = 1.0;
+  double* Q_ = Q.data();
+  for (int k = 0; k < m * m; ++k) Q_[k] = 0.0;
+  for (int k = 0; k < m; ++k) Q_[k * m + k] = 1.0;
   for (int i = 5; i >= 0; --i) {
-    const double* v = hv.data() + (i * m);
+    const double* v = hv_ + (i * m);
     double* r = bz.data();  // (m <= p) scratch: r = v^T Q
-    std::fill(r, r + m, 0.0);
+    for (int c = 0; c < m; ++c) r[c] = 0.0;
     for (int t = i; t < m; ++t) {
       const double vt = v[t];
-      const double* qt = Q.data() + (t * m);
+      const double* qt = Q_ + (t * m);
       for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
     }
     for (int t = i; t < m; ++t) {
       const double f = hscale[i] * v[t];
-      double* qt = Q.data() + (t * m);
+      double* qt = Q_ + (t * m);
       for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
     }
   }
@@ -123,59 +160,67 @@ void Workspace::Setup(const LpConfig& cfg) {
   double coef[6];
   for (int j = 0; j < 6; ++j) {
     double acc = -en[j];
-    for (int i = 0; i < j; ++i) acc -= R[i * 6 + j] * coef[i];
-    const double piv = R[j * 6 + j];
+    for (int i = 0; i < j; ++i) acc -= R_[i * 6 + j] * coef[i];
+    const double piv = R_[j * 6 + j];
     coef[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
-  for (int k = 0; k < m; ++k) up[k] = Dot(Q.data() + (k * m), coef, 6);
+  double* up_ = up.data();
+  for (int k = 0; k < m; ++k) up_[k] = Dot(Q_ + (k * m), coef, 6);
   // Consistency of the normalized balance (Q1 still holds G_n).
   double res2 = 0.0, en2 = 0.0;
   for (int j = 0; j < 6; ++j) {
-    const double r = en[j] + Dot(Q1.data() + (j * m), up.data(), m);
+    const double r = en[j] + Dot(Q1_ + (j * m), up_, m);
     res2 += r * r;
     en2 += en[j] * en[j];
   }
-  const double escale = std::sqrt(en2) + std::sqrt(Dot(up.data(), up.data(), m));
+  const double escale = std::sqrt(en2) + std::sqrt(Dot(up_, up_, m));
   inconsistent = std::sqrt(res2) > 1e3 * eps * (escale + tiny);
   // Q1 (first six columns, for the balance multipliers) and the null-space basis U.
+  double* U_ = U.data();
   for (int k = 0; k < m; ++k) {
-    const double* qk = Q.data() + (k * m);
-    for (int c = 0; c < 6; ++c) Q1[c * m + k] = qk[c];
-    for (int a = 0; a < d; ++a) U[a * m + k] = qk[6 + a];
+    const double* qk = Q_ + (k * m);
+    for (int c = 0; c < 6; ++c) Q1_[c * m + k] = qk[c];
+    for (int a = 0; a < d; ++a) U_[a * m + k] = qk[6 + a];
   }
   // Right-hand sides at z = 0 (w = w_p = sw up).
-  for (int k = 0; k < m; ++k) w[k] = sw[k] * up[k];
+  double* w_ = w.data();
+  double* hu_ = hu.data();
+  double* hl_ = hl.data();
+  const double* JT_ = JT.data();
+  const double* toff_ = toff.data();
+  for (int k = 0; k < m; ++k) w_[k] = sw[k] * up_[k];
   for (int i = 0; i < n; ++i) {
-    const double t0 = Dot(JT.data() + (i * m), w.data(), m) + toff[i];
-    hu[i] = (hi[i] - t0) * sinv[i];
-    hl[i] = (t0 - lo[i]) * sinv[i];
+    const double t0 = Dot(JT_ + (i * m), w_, m) + toff_[i];
+    hu_[i] = (hi_[i] - t0) * sinv_[i];
+    hl_[i] = (t0 - lo_[i]) * sinv_[i];
   }
   for (int k = 0; k < m; ++k) {
-    hu[n + k] = (hi[n + k] - w[k]) * sinv[n + k];
-    hl[n + k] = (w[k] - lo[n + k]) * sinv[n + k];
+    hu_[n + k] = (hi_[n + k] - w_[k]) * sinv_[n + k];
+    hl_[n + k] = (w_[k] - lo_[n + k]) * sinv_[n + k];
   }
   // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a.
+  double* JTs_ = JTs.data();
   for (int k = 0; k < m; ++k)
-    for (int i = 0; i < n; ++i) JTs[k * n + i] = JT[i * m + k] * (sw[k] * sinv[i]);
+    for (int i = 0; i < n; ++i) JTs_[k * n + i] = JT_[i * m + k] * (sw[k] * sinv_[i]);
+  double* B_ = B.data();
+  double* rnorm_ = rnorm.data();
+  double* rinv_ = rinv.data();
+  for (int i = 0; i < p; ++i) rnorm_[i] = 1.0;
   for (int a = 0; a < d; ++a) {
-    const double* ua = U.data() + (a * m);
-    double* ba = B.data() + (a * p);
-    std::fill(ba, ba + n, 0.0);
+    const double* ua = U_ + (a * m);
+    double* ba = B_ + (a * p);
+    for (int i = 0; i < n; ++i) ba[i] = 0.0;
     for (int k = 0; k < m; ++k) {
       const double uk = ua[k];
-      const double* jk = JTs.data() + (k * n);
+      const double* jk = JTs_ + (k * n);
       for (int i = 0; i < n; ++i) ba[i] += uk * jk[i];
     }
-    std::copy(ua, ua + m, ba + n);
-  }
-  std::fill(rnorm.begin(), rnorm.end(), 1.0);
-  for (int a = 0; a < d; ++a) {
-    const double* ba = B.data() + (a * p);
-    for (int i = 0; i < p; ++i) rnorm[i] += ba[i] * ba[i];
+    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
+    for (int i = 0; i < p; ++i) rnorm_[i] += ba[i] * ba[i];
   }
   for (int i = 0; i < p; ++i) {
-    rnorm[i] = std::sqrt(rnorm[i]);
-    rinv[i] = 1.0 / rnorm[i];
+    rnorm_[i] = std::sqrt(rnorm_[i]);
+    rinv_[i] = 1.0 / rnorm_[i];
   }
 }
 
@@ -183,79 +228,93 @@ void Workspace::Setup(const LpConfig& cfg) {
 // normalized by a tiny half-width, a zero-width limit, weighs like any other): j < p the
 // upper row i = j, (B_i, 1) / |(B_i, 1)|; p <= j < 2p the lower row i = j - p,
 // (-B_i, 1) / |.|; j = 2p the cap, (0, 1); j >= nc the artificial row z_{j - nc} = 0.
+template <int M, int N>
 void Workspace::ConstraintRow(int j, double* out) const {
+  JAXSTAB_SIZES;
   if (j >= nc) {
-    std::fill(out, out + nv, 0.0);
+    for (int a = 0; a < nv; ++a) out[a] = 0.0;
     out[j - nc] = 1.0;
     return;
   }
   if (j == 2 * p) {
-    std::fill(out, out + d, 0.0);
+    for (int a = 0; a < d; ++a) out[a] = 0.0;
     out[d] = 1.0;
     return;
   }
   const int i = j < p ? j : j - p;
   const double f = j < p ? rinv[i] : -rinv[i];
-  for (int a = 0; a < d; ++a) out[a] = f * B[a * p + i];
+  const double* B_ = B.data();
+  for (int a = 0; a < d; ++a) out[a] = f * B_[a * p + i];
   out[d] = rinv[i];
 }
 
 // The norm of row j before its scaling (1 for the cap and the artificial rows).
+template <int M, int N>
 double Workspace::RowNorm(int j) const {
+  JAXSTAB_SIZES;
   if (j >= 2 * p) return 1.0;
   return rnorm[j < p ? j : j - p];
 }
 
 // The right-hand side of the unscaled row j (the normalized slack at z = 0).
+template <int M, int N>
 double Workspace::Rhs(int j) const {
+  JAXSTAB_SIZES;
   if (j >= nc) return 0.0;
   if (j == 2 * p) return 1.0;
   return j < p ? hu[j] : hl[j - p];
 }
 
 // bz = B z, and the smallest normalized slack min(1, hu - B z, hl + B z) at z.
+template <int M, int N>
 double Workspace::MinSlack(const double* z) {
-  std::fill(bz.begin(), bz.end(), 0.0);
+  JAXSTAB_SIZES;
+  double* bz_ = bz.data();
+  const double* B_ = B.data();
+  for (int i = 0; i < p; ++i) bz_[i] = 0.0;
   for (int a = 0; a < d; ++a) {
     const double za = z[a];
-    const double* ba = B.data() + (a * p);
-    for (int i = 0; i < p; ++i) bz[i] += ba[i] * za;
+    const double* ba = B_ + (a * p);
+    for (int i = 0; i < p; ++i) bz_[i] += ba[i] * za;
   }
   double s = 1.0;
-  for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz[i], hl[i] + bz[i]));
+  for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz_[i], hl[i] + bz_[i]));
   return s;
 }
 
-double Workspace::SlackMargin() { return MinSlack(x.data()); }
-
 // Binv = inverse of the basis rows' matrix, by Gauss-Jordan elimination with partial
 // pivoting; then x = Binv b (the vertex, recomputed from its rows). False if singular.
+template <int M, int N>
 bool Workspace::Refactor() {
-  for (int r = 0; r < nv; ++r) ConstraintRow(basis[r], A.data() + (r * nv));
+  JAXSTAB_SIZES;
+  double* A_ = A.data();
+  double* Bi = Binv.data();
+  std::fill(A.begin(), A.end(), 0.0);
   std::fill(Binv.begin(), Binv.end(), 0.0);
-  for (int r = 0; r < nv; ++r) Binv[r * nv + r] = 1.0;
+  for (int r = 0; r < nv; ++r) ConstraintRow<M, N>(basis[r], A_ + (r * ld));
+  for (int r = 0; r < nv; ++r) Bi[r * ld + r] = 1.0;
   // Solve A X = I: X = A^{-1}.
   for (int c = 0; c < nv; ++c) {
     int piv = c;
     for (int r = c + 1; r < nv; ++r)
-      if (std::fabs(A[r * nv + c]) > std::fabs(A[piv * nv + c])) piv = r;
-    if (!(std::fabs(A[piv * nv + c]) > kPivotTol)) return false;
+      if (std::fabs(A_[r * ld + c]) > std::fabs(A_[piv * ld + c])) piv = r;
+    if (!(std::fabs(A_[piv * ld + c]) > kPivotTol)) return false;
     if (piv != c) {
-      std::swap_ranges(A.data() + (piv * nv), A.data() + (piv * nv) + nv, A.data() + (c * nv));
-      std::swap_ranges(Binv.data() + (piv * nv), Binv.data() + (piv * nv) + nv, Binv.data() + (c * nv));
+      std::swap_ranges(A_ + (piv * ld), A_ + (piv * ld) + nv, A_ + (c * ld));
+      std::swap_ranges(Bi + (piv * ld), Bi + (piv * ld) + nv, Bi + (c * ld));
     }
-    const double inv = 1.0 / A[c * nv + c];
-    for (int t = 0; t < nv; ++t) { A[c * nv + t] *= inv; Binv[c * nv + t] *= inv; }
+    const double inv = 1.0 / A_[c * ld + c];
+    for (int t = 0; t < nv; ++t) { A_[c * ld + t] *= inv; Bi[c * ld + t] *= inv; }
     for (int r = 0; r < nv; ++r) {
       if (r == c) continue;
-      const double f = A[r * nv + c];
+      const double f = A_[r * ld + c];
       if (f == 0.0) continue;
-      for (int t = 0; t < nv; ++t) { A[r * nv + t] -= f * A[c * nv + t]; Binv[r * nv + t] -= f * Binv[c * nv + t]; }
+      for (int t = 0; t < nv; ++t) { A_[r * ld + t] -= f * A_[c * ld + t]; Bi[r * ld + t] -= f * Bi[c * ld + t]; }
     }
   }
   for (int r = 0; r < nv; ++r) {
     double acc = 0.0;
-    for (int c = 0; c < nv; ++c) acc += Binv[r * nv + c] * Rhs(basis[c]) / RowNorm(basis[c]);
+    for (int c = 0; c < nv; ++c) acc += Bi[r * ld + c] * Rhs<M, N>(basis[c]) / RowNorm<M, N>(basis[c]);
     x[r] = acc;
   }
   return true;
@@ -263,68 +322,118 @@ bool Workspace::Refactor() {
 
 // The starting vertex: z = 0, s at the tightest right-hand side; the basis is that row and
 // the d artificial rows z_a = 0.
+template <int M, int N>
 void Workspace::Start() {
-  std::fill(x.begin(), x.end(), 0.0);
+  JAXSTAB_SIZES;
+  for (int a = 0; a < nv; ++a) x[a] = 0.0;
   std::fill(in_basis.begin(), in_basis.end(), 0);
+  // the tightest right-hand side, the first of equals (upper rows, lower rows, the cap 1)
+  const double* hu_ = hu.data();
+  const double* hl_ = hl.data();
+  const double* rn = rnorm.data();
   int j0 = 0;
-  double s0 = Rhs(0);
-  for (int j = 1; j < nc; ++j)
-    if (Rhs(j) < s0) { s0 = Rhs(j); j0 = j; }
+  double s0 = hu_[0];
+  for (int i = 1; i < p; ++i)
+    if (hu_[i] < s0) { s0 = hu_[i]; j0 = i; }
+  for (int i = 0; i < p; ++i)
+    if (hl_[i] < s0) { s0 = hl_[i]; j0 = p + i; }
+  if (1.0 < s0) { s0 = 1.0; j0 = 2 * p; }
   x[d] = s0;
-  for (int j = 0; j < nc; ++j) slack[j] = (Rhs(j) - s0) / RowNorm(j);
-  slack[j0] = 0.0;
+  double* sl = slack.data();
+  for (int i = 0; i < p; ++i) {
+    sl[i] = (hu_[i] - s0) / rn[i];
+    sl[p + i] = (hl_[i] - s0) / rn[i];
+  }
+  sl[2 * p] = 1.0 - s0;
+  sl[j0] = 0.0;
   for (int a = 0; a < d; ++a) basis[a] = nc + a;
   basis[d] = j0;
   in_basis[j0] = 1;
-  ConstraintRow(j0, row.data());   // (b', c): the inverse is [[I, 0], [-b' / c, 1 / c]]
-  std::fill(Binv.begin(), Binv.end(), 0.0);
+  double* rw = row.data();
+  ConstraintRow<M, N>(j0, rw);   // (b', c): the inverse is [[I, 0], [-b' / c, 1 / c]]
+  double* Bi = Binv.data();
+  for (int k = 0; k < nv * ld; ++k) Bi[k] = 0.0;
   for (int a = 0; a < d; ++a) {
-    Binv[a * nv + a] = 1.0;
-    Binv[d * nv + a] = -row[a] / row[d];
+    Bi[a * ld + a] = 1.0;
+    Bi[d * ld + a] = -rw[a] / rw[d];
   }
-  Binv[d * nv + d] = 1.0 / row[d];
+  Bi[d * ld + d] = 1.0 / rw[d];
 }
 
-// The first real row outside the basis to block a move along `dir` (rates in `rate`, only
-// rows tightening faster than `rtol`): the smallest slack / rate, ties to the smallest index;
-// compared by cross-multiplication (rates are positive), so no division per row. -1: none.
-int Workspace::RatioTest(double rtol) const {
+// The first real row outside the basis to block a move along `dir` (rates in `rate`, with
+// the rows of the basis at rate 0; only rows tightening faster than `rtol`): the smallest
+// slack / rate, ties to the smallest index. The ratios are formed branch-free (vectorized),
+// then the first row at their minimum taken. -1: none.
+template <int M, int N>
+int Workspace::RatioTest(double rtol) {
+  JAXSTAB_SIZES;
+  const double inf = std::numeric_limits<double>::infinity();
+  const double* rt = rate.data();
+  const double* sl = slack.data();
+  double* t = ratio.data();
+  double tmin = inf;
+  for (int j = 0; j < nc; ++j) {
+    const double r = rt[j];
+    const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
+    t[j] = tj;
+    tmin = std::min(tmin, tj);
+  }
+  if (tmin < inf) {
+    for (int j = 0; j < nc; ++j)
+      if (t[j] <= tmin) return j;
+  }
+  // no finite ratio: the first blocking row (if any) by cross-multiplication
   int e = -1;
   double num = 1.0, den = 0.0;  // the best ratio so far, num / den (+inf at first)
   for (int j = 0; j < nc; ++j) {
-    const double r = rate[j];
-    if (in_basis[j] || !(r > rtol)) continue;
-    const double s = std::max(slack[j], 0.0);
+    const double r = rt[j];
+    if (!(r > rtol)) continue;
+    const double s = std::max(sl[j], 0.0);
     if (s * den < num * r) { num = s; den = r; e = j; }
   }
   return e;
 }
 
 // slack_j = b_j - a_j . x for every real row (zero for the rows of the basis).
+template <int M, int N>
 void Workspace::RecomputeSlacks() {
+  JAXSTAB_SIZES;
   for (int j = 0; j < nc; ++j) {
-    ConstraintRow(j, row.data());
-    slack[j] = in_basis[j] ? 0.0 : Rhs(j) / RowNorm(j) - Dot(row.data(), x.data(), nv);
+    ConstraintRow<M, N>(j, row.data());
+    slack[j] = in_basis[j] ? 0.0 : Rhs<M, N>(j) / RowNorm<M, N>(j) - Dot(row.data(), x.data(), nv);
   }
 }
 
 // Leaves x at the last vertex (feasible), `basis`/Binv at its basis, and sets `status`
 // (kConverged where every multiplier Binv[d][i] of a real basis row is >= -kLamTol).
+template <int M, int N>
 void Workspace::Simplex(const LpConfig& cfg, bool restart) {
+  JAXSTAB_SIZES;
   int artificial = d;
   int degenerate_run = 0;
   bool bland = false;
   status = kMaxIterations;
-  const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);  // multipliers: c^T Binv, c = e_s
+  double* Bi = Binv.data();
+  const double* lam = Bi + (static_cast<size_t>(d) * ld);  // multipliers: c^T Binv, c = e_s
   if (restart) {
     steps = 0;
-    Start();
+    Start<M, N>();
   } else {  // go on from the current basis, its slacks recomputed from x
     artificial = 0;
     for (int i = 0; i < nv; ++i) artificial += basis[i] >= nc;
-    RecomputeSlacks();
+    RecomputeSlacks<M, N>();
     bland = true;
   }
+  const double* B_ = B.data();
+  const double* rinv_ = rinv.data();
+  double* rt = rate.data();
+  double* sl = slack.data();
+  double* dr = dir.data();
+  double* x_ = x.data();
+  double* u_ = u.data();
+  double* rw = row.data();
+  int* bas = basis.data();
+  double* kp = kept.data();
   for (; steps < cfg.max_steps;) {
     // The row to leave and the direction: for an artificial row either way along its column
     // of Binv, uphill; for a real row with a negative multiplier, off it (-Binv[:, q]).
@@ -333,7 +442,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     if (artificial > 0) {
       double best = -1.0;
       for (int i = 0; i < nv; ++i)
-        if (basis[i] >= nc && std::fabs(lam[i]) > best) { best = std::fabs(lam[i]); q = i; }
+        if (bas[i] >= nc && std::fabs(lam[i]) > best) { best = std::fabs(lam[i]); q = i; }
       sigma_dir = lam[q] >= 0 ? 1.0 : -1.0;
     } else {
       double worst = -kLamTol;
@@ -341,7 +450,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
         if (!std::isfinite(lam[i])) { status = kNumericalError; return; }
         const double li = lam[i];
         if (bland) {
-          if (li < -kLamTol && (q < 0 || basis[i] < basis[q])) q = i;
+          if (li < -kLamTol && (q < 0 || bas[i] < bas[q])) q = i;
         } else if (li < worst) {
           worst = li;
           q = i;
@@ -350,106 +459,124 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
       if (q < 0) { status = kConverged; return; }
     }
     ++steps;
-    for (int r = 0; r < nv; ++r) dir[r] = sigma_dir * Binv[r * nv + q];
-    const double dnorm = std::sqrt(Dot(dir.data(), dir.data(), nv));
+    for (int r = 0; r < nv; ++r) dr[r] = sigma_dir * Bi[r * ld + q];
+    const double dnorm = std::sqrt(Dot(dr, dr, nv));
     // Rates a_j . dir of every real row (the upper and lower rows share B_i . dir_z).
     double* bd = bz.data();
-    std::fill(bd, bd + p, 0.0);
+    for (int i = 0; i < p; ++i) bd[i] = 0.0;
     for (int a = 0; a < d; ++a) {
-      const double da = dir[a];
-      const double* ba = B.data() + (a * p);
+      const double da = dr[a];
+      const double* ba = B_ + (a * p);
       for (int i = 0; i < p; ++i) bd[i] += ba[i] * da;
     }
-    const double ds = dir[d];
+    const double ds = dr[d];
     for (int i = 0; i < p; ++i) {
-      rate[i] = (bd[i] + ds) * rinv[i];
-      rate[p + i] = (ds - bd[i]) * rinv[i];
+      rt[i] = (bd[i] + ds) * rinv_[i];
+      rt[p + i] = (ds - bd[i]) * rinv_[i];
     }
-    rate[2 * p] = ds;
+    rt[2 * p] = ds;
+    // The rows of the basis never block: their rates set aside (0) for the ratio test.
+    for (int i = 0; i < nv; ++i)
+      if (bas[i] < nc) { kp[i] = rt[bas[i]]; rt[bas[i]] = 0.0; }
     // Ratio test: the first row to block (ties: the smallest index).
     const double rtol = kRateTol * dnorm;
-    int e = RatioTest(rtol);
-    if (e < 0 && artificial > 0 && basis[q] >= nc) {
+    int e = RatioTest<M, N>(rtol);
+    if (e < 0 && artificial > 0 && bas[q] >= nc) {
       // an artificial row with a zero multiplier may leave the other way
-      for (int j = 0; j < nc; ++j) rate[j] = -rate[j];
-      for (int r = 0; r < nv; ++r) dir[r] = -dir[r];
-      e = RatioTest(rtol);
+      for (int j = 0; j < nc; ++j) rt[j] = -rt[j];
+      for (int i = 0; i < nv; ++i) kp[i] = -kp[i];
+      for (int r = 0; r < nv; ++r) dr[r] = -dr[r];
+      e = RatioTest<M, N>(rtol);
     }
-    const double te = e < 0 ? 0.0 : std::max(slack[e], 0.0) / rate[e];
+    for (int i = 0; i < nv; ++i)
+      if (bas[i] < nc) rt[bas[i]] = kp[i];
+    const double te = e < 0 ? 0.0 : std::max(sl[e], 0.0) / rt[e];
     if (e < 0 || !std::isfinite(te)) { status = kNumericalError; return; }
-    for (int r = 0; r < nv; ++r) x[r] += te * dir[r];
-    for (int j = 0; j < nc; ++j) slack[j] -= te * rate[j];
-    slack[e] = 0.0;
+    for (int r = 0; r < nv; ++r) x_[r] += te * dr[r];
+    for (int j = 0; j < nc; ++j) sl[j] -= te * rt[j];
+    sl[e] = 0.0;
     // Pivot: row q of the basis matrix becomes a_e (Sherman-Morrison on Binv).
-    ConstraintRow(e, row.data());
-    std::fill(u.begin(), u.end(), 0.0);
+    ConstraintRow<M, N>(e, rw);
+    for (int c = 0; c < ld; ++c) u_[c] = 0.0;
     for (int r = 0; r < nv; ++r) {
-      const double ar = row[r];
-      const double* br = Binv.data() + (r * nv);
-      for (int c = 0; c < nv; ++c) u[c] += ar * br[c];
+      const double ar = rw[r];
+      const double* br = Bi + (r * ld);
+      for (int c = 0; c < ld; ++c) u_[c] += ar * br[c];
     }
-    const double pivot = u[q];  // a_e . Binv[:, q]
+    const double pivot = u_[q];  // a_e . Binv[:, q]
     if (!(std::fabs(pivot) > kPivotTol)) { status = kNumericalError; return; }
-    u[q] -= 1.0;
+    u_[q] -= 1.0;
     const double inv = 1.0 / pivot;
     for (int r = 0; r < nv; ++r) {
-      double* br = Binv.data() + (r * nv);
+      double* br = Bi + (r * ld);
       const double f = br[q] * inv;
-      for (int c = 0; c < nv; ++c) br[c] -= f * u[c];
+      for (int c = 0; c < ld; ++c) br[c] -= f * u_[c];
     }
-    if (basis[q] >= nc) --artificial; else in_basis[basis[q]] = 0;
-    basis[q] = e;
+    if (bas[q] >= nc) --artificial; else in_basis[bas[q]] = 0;
+    bas[q] = e;
     in_basis[e] = 1;
     degenerate_run = te <= kStepTol ? degenerate_run + 1 : 0;
     if (degenerate_run > 2 * nv) bland = true;
     if (steps % 64 == 0) {  // bound the drift of the updated inverse
-      if (!Refactor()) { status = kNumericalError; return; }
-      RecomputeSlacks();
+      if (!Refactor<M, N>()) { status = kNumericalError; return; }
+      RecomputeSlacks<M, N>();
     }
   }
 }
 
+template <int M, int N>
 void Workspace::Answers(bool have_multipliers) {
+  JAXSTAB_SIZES;
   const double* sw = sigma.data() + n;
-  std::fill(pu.begin(), pu.end(), 0.0);
-  std::fill(pl.begin(), pl.end(), 0.0);
+  double* pu_ = pu.data();
+  double* pl_ = pl.data();
+  for (int i = 0; i < p; ++i) { pu_[i] = 0.0; pl_[i] = 0.0; }
   if (have_multipliers) {
-    const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);
+    const double* lam = Binv.data() + (static_cast<size_t>(d) * ld);
     for (int i = 0; i < nv; ++i) {
       const int j = basis[i];
-      const double l = std::max(lam[i], 0.0) / RowNorm(j);  // of the unscaled row
-      if (j < p) pu[j] = l; else if (j < 2 * p) pl[j - p] = l;
+      const double l = std::max(lam[i], 0.0) / RowNorm<M, N>(j);  // of the unscaled row
+      if (j < p) pu_[j] = l; else if (j < 2 * p) pl_[j - p] = l;
     }
   }
   // w = sw * (up + U z), torques = J^T w + tau_offset.
-  std::copy(up.begin(), up.end(), w.begin());
+  double* w_ = w.data();
+  const double* U_ = U.data();
+  for (int k = 0; k < m; ++k) w_[k] = up[k];
   for (int a = 0; a < d; ++a) {
     const double xa = x[a];
-    const double* ua = U.data() + (a * m);
-    for (int k = 0; k < m; ++k) w[k] += ua[k] * xa;
+    const double* ua = U_ + (a * m);
+    for (int k = 0; k < m; ++k) w_[k] += ua[k] * xa;
   }
-  for (int k = 0; k < m; ++k) w[k] *= sw[k];
-  for (int i = 0; i < n; ++i) torques[i] = Dot(JT.data() + (i * m), w.data(), m) + toff[i];
-  BalanceMultipliers();
+  for (int k = 0; k < m; ++k) w_[k] *= sw[k];
+  const double* JT_ = JT.data();
+  for (int i = 0; i < n; ++i) torques[i] = Dot(JT_ + (i * m), w_, m) + toff[i];
+  BalanceMultipliers<M, N>();
 }
 
 // The balance multipliers y from pu, pl (stationarity in w).
+template <int M, int N>
 void Workspace::BalanceMultipliers() {
+  JAXSTAB_SIZES;
   const double* sw = sigma.data() + n;
   // Balance multipliers from stationarity in w: G^T y = -gw, with gw the derivative of
   // sum pu (hi - v) / sigma + pl (v - lo) / sigma. Through the normalized balance
   // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R: R (rs y) = -Q1^T (sw gw).
-  double* g = bz.data();  // (m <= p)
-  for (int k = 0; k < m; ++k) g[k] = (pl[n + k] - pu[n + k]) / sigma[n + k];
+  double* g_ = bz.data();  // (m <= p)
+  const double* pu_ = pu.data();
+  const double* pl_ = pl.data();
+  const double* sg = sigma.data();
+  for (int k = 0; k < m; ++k) g_[k] = (pl_[n + k] - pu_[n + k]) / sg[n + k];
+  const double* JT_ = JT.data();
   for (int i = 0; i < n; ++i) {
-    const double ci = (pl[i] - pu[i]) / sigma[i];
+    const double ci = (pl_[i] - pu_[i]) / sg[i];
     if (ci == 0.0) continue;
-    const double* jr = JT.data() + (i * m);
-    for (int k = 0; k < m; ++k) g[k] += jr[k] * ci;
+    const double* jr = JT_ + (i * m);
+    for (int k = 0; k < m; ++k) g_[k] += jr[k] * ci;
   }
-  for (int k = 0; k < m; ++k) g[k] *= sw[k];
+  for (int k = 0; k < m; ++k) g_[k] *= sw[k];
   double qtg[6];
-  for (int j = 0; j < 6; ++j) qtg[j] = Dot(Q1.data() + (j * m), g, m);
+  for (int j = 0; j < 6; ++j) qtg[j] = Dot(Q1.data() + (j * m), g_, m);
   for (int j = 5; j >= 0; --j) {
     double acc = -qtg[j];
     for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];
@@ -464,29 +591,35 @@ void Workspace::BalanceMultipliers() {
 // s <= lam . b + |res_z| zbound + |res_s| smax, where |z| <= zbound because the box rows
 // U z (orthonormal U) lie within their slacks. True if that bound is within the tolerance
 // of the exact slack margin of the current z.
+template <int M, int N>
 bool Workspace::Certified(const LpConfig& cfg) {
-  const double* lam = Binv.data() + (static_cast<size_t>(d) * nv);
-  const double s = SlackMargin();
-  std::fill(dir.begin(), dir.end(), 0.0);
-  dir[d] = 1.0;
+  JAXSTAB_SIZES;
+  const double* lam = Binv.data() + (static_cast<size_t>(d) * ld);
+  const double s = MinSlack<M, N>(x.data());
+  double* dr = dir.data();
+  double* rw = row.data();
+  for (int t = 0; t < nv; ++t) dr[t] = 0.0;
+  dr[d] = 1.0;
   double bound = 0.0;
   for (int i = 0; i < nv; ++i) {
     if (lam[i] < -kLamTol) return false;
     const double l = std::max(lam[i], 0.0);
-    ConstraintRow(basis[i], row.data());
-    for (int t = 0; t < nv; ++t) dir[t] -= l * row[t];
-    bound += l * Rhs(basis[i]) / RowNorm(basis[i]);
+    ConstraintRow<M, N>(basis[i], rw);
+    for (int t = 0; t < nv; ++t) dr[t] -= l * rw[t];
+    bound += l * Rhs<M, N>(basis[i]) / RowNorm<M, N>(basis[i]);
   }
   double zb = 0.0;
   for (int k = 0; k < m; ++k) zb = std::max(zb, std::max(hu[n + k], hl[n + k]) - s);
   zb *= std::sqrt(static_cast<double>(m));
-  const double rz = d ? std::sqrt(Dot(dir.data(), dir.data(), d)) : 0.0;
-  bound += rz * zb + std::fabs(dir[d]) * std::max(1.0, std::fabs(s));
+  const double rz = d ? std::sqrt(Dot(dr, dr, d)) : 0.0;
+  bound += rz * zb + std::fabs(dr[d]) * std::max(1.0, std::fabs(s));
   return std::isfinite(bound) && bound - s <= 10.0 * cfg.tol * (1.0 + std::fabs(s));
 }
 
-void Workspace::Solve(const LpConfig& cfg) {
-  CheckInput();
+template <int M, int N>
+void Workspace::SolveT(const LpConfig& cfg) {
+  JAXSTAB_SIZES;
+  CheckInput<M, N>();
   steps = 0;
   if (invalid) {
     margin = -std::numeric_limits<double>::infinity();  // the caller writes the dtype's floor
@@ -498,38 +631,59 @@ void Workspace::Solve(const LpConfig& cfg) {
     std::fill(y.begin(), y.end(), 0.0);
     return;
   }
-  Setup(cfg);
+  Setup<M, N>(cfg);
   if (inconsistent) {
     std::fill(x.begin(), x.end(), 0.0);
-    Answers(false);
+    Answers<M, N>(false);
     std::fill(y.begin(), y.end(), 0.0);
     margin = -std::numeric_limits<double>::infinity();
     status = kInfeasible;
     return;
   }
-  Simplex(cfg);
-  if (status == kConverged && !Certified(cfg)) {
+  Simplex<M, N>(cfg);
+  if (status == kConverged && !Certified<M, N>(cfg)) {
     // The updated inverse drifted: recompute it (and the vertex) and go on from there.
-    status = Refactor() ? kMaxIterations : kNumericalError;
-    if (status == kMaxIterations) Simplex(cfg, /*restart=*/false);
-    if (status == kConverged && !Certified(cfg)) status = kMaxIterations;
+    status = Refactor<M, N>() ? kMaxIterations : kNumericalError;
+    if (status == kMaxIterations) Simplex<M, N>(cfg, /*restart=*/false);
+    if (status == kConverged && !Certified<M, N>(cfg)) status = kMaxIterations;
   }
   bool finite = true;
-  for (double v : x) finite &= std::isfinite(v);
+  for (int a = 0; a < nv; ++a) finite &= std::isfinite(x[a]);
   if (!finite) {  // fall back to the starting point z = 0, which is feasible
     std::fill(x.begin(), x.end(), 0.0);
     status = kNumericalError;
   }
-  margin = SlackMargin();
+  margin = MinSlack<M, N>(x.data());
   const bool solved = status == kConverged;
-  Answers(solved);
+  Answers<M, N>(solved);
   if (rank_deficient) status = kRankDeficient;
+}
+
+// The sizes with instances of their own: one to three grips (m = 6, 12, 18) with the joint
+// counts of six- and seven-joint arms; any other n of those m takes the instance of m alone.
+void Workspace::Solve(const LpConfig& cfg) {
+#define JAXSTAB_CASE(MM, NN) \
+  if (m == MM && n == NN) return SolveT<MM, NN>(cfg);
+  JAXSTAB_CASE(12, 14)
+  JAXSTAB_CASE(12, 13)
+  JAXSTAB_CASE(12, 12)
+  JAXSTAB_CASE(6, 6)
+  JAXSTAB_CASE(6, 7)
+  JAXSTAB_CASE(18, 18)
+  JAXSTAB_CASE(18, 19)
+  JAXSTAB_CASE(18, 20)
+  JAXSTAB_CASE(18, 21)
+#undef JAXSTAB_CASE
+  if (m == 12) return SolveT<12, 0>(cfg);
+  if (m == 6) return SolveT<6, 0>(cfg);
+  if (m == 18) return SolveT<18, 0>(cfg);
+  SolveT<0, 0>(cfg);
 }
 
 // The soft minimum f(z) = gmin - T log sum_j exp(-(g_j - gmin) / T) of the normalized slacks
 // g (upper, lower rows and the cap 1) at z; its weights e_j / sum into wu, wl.
 double Workspace::SoftMin(const double* z, double temperature, double* wu_out, double* wl_out) {
-  const double gmin = MinSlack(z);   // (leaves B z in bz)
+  const double gmin = MinSlack<0, 0>(z);   // (leaves B z in bz)
   double sum = std::exp(-(1.0 - gmin) / temperature);
   for (int i = 0; i < p; ++i) {
     wu_out[i] = std::exp(-(hu[i] - bz[i] - gmin) / temperature);
@@ -615,10 +769,10 @@ void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_i
   margin = f;
   std::copy(wu.begin(), wu.end(), pu.begin());
   std::copy(wl.begin(), wl.end(), pl.begin());
-  Answers(false);            // w, torques of the maximizer (multipliers kept: pu, pl above)
+  Answers<0, 0>(false);            // w, torques of the maximizer (multipliers kept: pu, pl above)
   std::copy(wu.begin(), wu.end(), pu.begin());
   std::copy(wl.begin(), wl.end(), pl.begin());
-  BalanceMultipliers();
+  BalanceMultipliers<0, 0>();
   status = lp_status == kRankDeficient ? kRankDeficient : kConverged;
 }
 

@@ -63,6 +63,7 @@ struct Workspace {
   Workspace(int m, int n);
 
   int m, n, p, d, nv, nc;
+  int ld;  // row stride of Binv and A: nv rounded up to a multiple of 4 (the padding stays 0)
   // input, batch-first layout of one problem
   std::vector<double> G;     // (6, m) row-major
   std::vector<double> JT;    // (n, m) row-major
@@ -96,8 +97,10 @@ struct Workspace {
   std::vector<double> rate;   // (nc)
   std::vector<int> basis;     // (nv): the basis rows; j >= nc is the artificial row z_{j-nc} = 0
   std::vector<char> in_basis; // (nc)
-  std::vector<double> Binv;   // (nv, nv) row-major: the inverse of the basis rows' matrix
-  std::vector<double> A;      // (nv, nv) scratch of the refactorization
+  std::vector<double> Binv;   // (nv, ld) row-major: the inverse of the basis rows' matrix
+  std::vector<double> A;      // (nv, ld) scratch of the refactorization
+  std::vector<double> ratio;  // (nc) scratch of the ratio test
+  std::vector<double> kept;   // (nv) scratch: the rates of the basis rows, set aside
   std::vector<double> u;      // (nv) scratch
   std::vector<double> dir;    // (nv) scratch
   std::vector<double> row;    // (nv) scratch
@@ -129,21 +132,23 @@ struct Workspace {
   void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
  private:
-  void CheckInput();
-  void Setup(const LpConfig& cfg);
-  void Start();
-  void RecomputeSlacks();
-  int RatioTest(double rtol) const;
-  void Simplex(const LpConfig& cfg, bool restart = true);
-  bool Certified(const LpConfig& cfg);
-  bool Refactor();
-  void Answers(bool have_multipliers);
-  void BalanceMultipliers();
-  void ConstraintRow(int j, double* out) const;
-  double Rhs(int j) const;
-  double RowNorm(int j) const;
-  double SlackMargin();
-  double MinSlack(const double* z);
+  // Every step is a template on the problem sizes: M, N > 0 are m and n known at compile time
+  // (Solve picks an instance for the common sizes), 0 takes the runtime size.
+  template <int M, int N> void SolveT(const LpConfig& cfg);
+  template <int M, int N> void CheckInput();
+  template <int M, int N> void Setup(const LpConfig& cfg);
+  template <int M, int N> void Start();
+  template <int M, int N> void RecomputeSlacks();
+  template <int M, int N> int RatioTest(double rtol);
+  template <int M, int N> void Simplex(const LpConfig& cfg, bool restart = true);
+  template <int M, int N> bool Certified(const LpConfig& cfg);
+  template <int M, int N> bool Refactor();
+  template <int M, int N> void Answers(bool have_multipliers);
+  template <int M, int N> void BalanceMultipliers();
+  template <int M, int N> void ConstraintRow(int j, double* out) const;
+  template <int M, int N> double Rhs(int j) const;
+  template <int M, int N> double RowNorm(int j) const;
+  template <int M, int N> double MinSlack(const double* z);
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
 
