@@ -44,6 +44,49 @@ inline int64_t CountNonFinite(const double* a, int k) {
   return bad;
 }
 
+// out[i] = sum_{k < count} coef[k] * rows[k * stride + i] for i < width (W > 0: width = W, a
+// compile-time constant, so the sums stay in registers).
+template <int W>
+inline void Combine(double* __restrict out, const double* __restrict coef,
+                    const double* __restrict rows, int count, int width, int stride) {
+  if constexpr (W > 0) {
+    double acc[W];
+    for (int i = 0; i < W; ++i) acc[i] = 0.0;
+    for (int k = 0; k < count; ++k) {
+      const double c = coef[k];
+      const double* rk = rows + static_cast<size_t>(k) * stride;
+      for (int i = 0; i < W; ++i) acc[i] += c * rk[i];
+    }
+    for (int i = 0; i < W; ++i) out[i] = acc[i];
+  } else {
+    for (int i = 0; i < width; ++i) out[i] = 0.0;
+    for (int k = 0; k < count; ++k) {
+      const double c = coef[k];
+      const double* rk = rows + static_cast<size_t>(k) * stride;
+      for (int i = 0; i < width; ++i) out[i] += c * rk[i];
+    }
+  }
+}
+
+// Q <- H Q for the reflector H = I - h v v^T whose first `i` entries are zero (rows t >= i of
+// the m x m row-major Q change); r: m scratch.
+template <int M>
+inline void ApplyReflector(double* __restrict Q, double* __restrict r, const double* __restrict v,
+                           double h, int i, int m_) {
+  const int m = M > 0 ? M : m_;
+  for (int c = 0; c < m; ++c) r[c] = 0.0;
+  for (int t = i; t < m; ++t) {
+    const double vt = v[t];
+    const double* qt = Q + (t * m);
+    for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
+  }
+  for (int t = i; t < m; ++t) {
+    const double f = h * v[t];
+    double* qt = Q + (t * m);
+    for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
+  }
+}
+
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
 constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster (per unit move)
 constexpr double kLamTol = 1e-11;    // a multiplier below -kLamTol is negative
@@ -59,7 +102,7 @@ Workspace::Workspace(int m_, int n_)
       U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
       hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
       Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), kept(nv), u(ld),
-      dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * n_), bz(p),
+      dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
@@ -141,21 +184,7 @@ void Workspace::Setup(const LpConfig& cfg) {
   double* Q_ = Q.data();
   for (int k = 0; k < m * m; ++k) Q_[k] = 0.0;
   for (int k = 0; k < m; ++k) Q_[k * m + k] = 1.0;
-  for (int i = 5; i >= 0; --i) {
-    const double* v = hv_ + (i * m);
-    double* r = bz.data();  // (m <= p) scratch: r = v^T Q
-    for (int c = 0; c < m; ++c) r[c] = 0.0;
-    for (int t = i; t < m; ++t) {
-      const double vt = v[t];
-      const double* qt = Q_ + (t * m);
-      for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
-    }
-    for (int t = i; t < m; ++t) {
-      const double f = hscale[i] * v[t];
-      double* qt = Q_ + (t * m);
-      for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
-    }
-  }
+  for (int i = 5; i >= 0; --i) ApplyReflector<M>(Q_, bz.data(), hv_ + (i * m), hscale[i], i, m);
   // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
   double coef[6];
   for (int j = 0; j < 6; ++j) {
@@ -198,24 +227,28 @@ void Workspace::Setup(const LpConfig& cfg) {
     hu_[n + k] = (hi_[n + k] - w_[k]) * sinv_[n + k];
     hl_[n + k] = (w_[k] - lo_[n + k]) * sinv_[n + k];
   }
-  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a.
-  double* JTs_ = JTs.data();
+  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a. With W = sw U (m x d, row k
+  // at W[k * d]), the torque rows are JT_i W / sigma_i, row by row.
+  double* W_ = JTs.data();
   for (int k = 0; k < m; ++k)
-    for (int i = 0; i < n; ++i) JTs_[k * n + i] = JT_[i * m + k] * (sw[k] * sinv_[i]);
+    for (int a = 0; a < d; ++a) W_[k * d + a] = sw[k] * Q_[k * m + 6 + a];
   double* B_ = B.data();
   double* rnorm_ = rnorm.data();
   double* rinv_ = rinv.data();
+  double bt[M > 6 ? M - 6 : 1];
+  double* bti = M > 0 ? bt : ratio.data();  // (d <= nc) scratch
+  for (int i = 0; i < n; ++i) {
+    Combine<M - 6>(bti, JT_ + (i * m), W_, m, d, d);
+    for (int a = 0; a < d; ++a) B_[a * p + i] = bti[a] * sinv_[i];
+  }
+  for (int a = 0; a < d; ++a) {
+    double* ba = B_ + (a * p);
+    const double* ua = U_ + (a * m);
+    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
+  }
   for (int i = 0; i < p; ++i) rnorm_[i] = 1.0;
   for (int a = 0; a < d; ++a) {
-    const double* ua = U_ + (a * m);
-    double* ba = B_ + (a * p);
-    for (int i = 0; i < n; ++i) ba[i] = 0.0;
-    for (int k = 0; k < m; ++k) {
-      const double uk = ua[k];
-      const double* jk = JTs_ + (k * n);
-      for (int i = 0; i < n; ++i) ba[i] += uk * jk[i];
-    }
-    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
+    const double* ba = B_ + (a * p);
     for (int i = 0; i < p; ++i) rnorm_[i] += ba[i] * ba[i];
   }
   for (int i = 0; i < p; ++i) {
@@ -271,12 +304,7 @@ double Workspace::MinSlack(const double* z) {
   JAXSTAB_SIZES;
   double* bz_ = bz.data();
   const double* B_ = B.data();
-  for (int i = 0; i < p; ++i) bz_[i] = 0.0;
-  for (int a = 0; a < d; ++a) {
-    const double za = z[a];
-    const double* ba = B_ + (a * p);
-    for (int i = 0; i < p; ++i) bz_[i] += ba[i] * za;
-  }
+  Combine<(M > 0 && N > 0) ? M + N : 0>(bz_, z, B_, d, p, p);
   double s = 1.0;
   for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz_[i], hl[i] + bz_[i]));
   return s;
@@ -371,13 +399,20 @@ int Workspace::RatioTest(double rtol) {
   const double* rt = rate.data();
   const double* sl = slack.data();
   double* t = ratio.data();
-  double tmin = inf;
+  // The ratios are >= 0 (or -0, NaN): their smallest by their bits as signed integers, an
+  // order that agrees with theirs for signs +, -0 first, and that vectorizes (NaN of either
+  // sign, or no finite ratio, takes the scalar loop below).
+  int64_t best = std::numeric_limits<int64_t>::max();
   for (int j = 0; j < nc; ++j) {
     const double r = rt[j];
     const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
     t[j] = tj;
-    tmin = std::min(tmin, tj);
+    int64_t bits;
+    std::memcpy(&bits, &tj, sizeof bits);
+    best = bits < best ? bits : best;
   }
+  double tmin;
+  std::memcpy(&tmin, &best, sizeof tmin);
   if (tmin < inf) {
     for (int j = 0; j < nc; ++j)
       if (t[j] <= tmin) return j;
@@ -463,12 +498,7 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     const double dnorm = std::sqrt(Dot(dr, dr, nv));
     // Rates a_j . dir of every real row (the upper and lower rows share B_i . dir_z).
     double* bd = bz.data();
-    for (int i = 0; i < p; ++i) bd[i] = 0.0;
-    for (int a = 0; a < d; ++a) {
-      const double da = dr[a];
-      const double* ba = B_ + (a * p);
-      for (int i = 0; i < p; ++i) bd[i] += ba[i] * da;
-    }
+    Combine<(M > 0 && N > 0) ? M + N : 0>(bd, dr, B_, d, p, p);
     const double ds = dr[d];
     for (int i = 0; i < p; ++i) {
       rt[i] = (bd[i] + ds) * rinv_[i];
@@ -592,10 +622,11 @@ void Workspace::BalanceMultipliers() {
 // U z (orthonormal U) lie within their slacks. True if that bound is within the tolerance
 // of the exact slack margin of the current z.
 template <int M, int N>
-bool Workspace::Certified(const LpConfig& cfg) {
+bool Workspace::Certified(const LpConfig& cfg, double* margin_out) {
   JAXSTAB_SIZES;
   const double* lam = Binv.data() + (static_cast<size_t>(d) * ld);
   const double s = MinSlack<M, N>(x.data());
+  *margin_out = s;
   double* dr = dir.data();
   double* rw = row.data();
   for (int t = 0; t < nv; ++t) dr[t] = 0.0;
@@ -641,19 +672,29 @@ void Workspace::SolveT(const LpConfig& cfg) {
     return;
   }
   Simplex<M, N>(cfg);
-  if (status == kConverged && !Certified<M, N>(cfg)) {
-    // The updated inverse drifted: recompute it (and the vertex) and go on from there.
-    status = Refactor<M, N>() ? kMaxIterations : kNumericalError;
-    if (status == kMaxIterations) Simplex<M, N>(cfg, /*restart=*/false);
-    if (status == kConverged && !Certified<M, N>(cfg)) status = kMaxIterations;
+  double s = 0.0;         // the slack margin of x, where known
+  bool s_known = false;
+  if (status == kConverged) {
+    s_known = true;
+    if (!Certified<M, N>(cfg, &s)) {
+      // The updated inverse drifted: recompute it (and the vertex) and go on from there.
+      s_known = false;
+      status = Refactor<M, N>() ? kMaxIterations : kNumericalError;
+      if (status == kMaxIterations) Simplex<M, N>(cfg, /*restart=*/false);
+      if (status == kConverged) {
+        s_known = true;
+        if (!Certified<M, N>(cfg, &s)) status = kMaxIterations;
+      }
+    }
   }
   bool finite = true;
   for (int a = 0; a < nv; ++a) finite &= std::isfinite(x[a]);
   if (!finite) {  // fall back to the starting point z = 0, which is feasible
     std::fill(x.begin(), x.end(), 0.0);
     status = kNumericalError;
+    s_known = false;
   }
-  margin = MinSlack<M, N>(x.data());
+  margin = s_known ? s : MinSlack<M, N>(x.data());
   const bool solved = status == kConverged;
   Answers<M, N>(solved);
   if (rank_deficient) status = kRankDeficient;

@@ -105,7 +105,7 @@ struct Workspace {
   std::vector<double> dir;    // (nv) scratch
   std::vector<double> row;    // (nv) scratch
   std::vector<double> Q;      // (m, m) row-major scratch of the setup
-  std::vector<double> JTs;    // (m, n): J^T sw / sigma_t, column k at JTs[k * n]
+  std::vector<double> JTs;    // (m, d) scratch of the setup: sw U, row k at JTs[k * d]
   std::vector<double> bz;     // (p) scratch
   std::vector<double> H;      // (d, d) scratch of the smooth margin's Newton steps
   std::vector<double> zt, zbest, g, wu, wl, wub, wlb;  // scratch of the smooth margin
@@ -141,7 +141,7 @@ struct Workspace {
   template <int M, int N> void RecomputeSlacks();
   template <int M, int N> int RatioTest(double rtol);
   template <int M, int N> void Simplex(const LpConfig& cfg, bool restart = true);
-  template <int M, int N> bool Certified(const LpConfig& cfg);
+  template <int M, int N> bool Certified(const LpConfig& cfg, double* margin_out);
   template <int M, int N> bool Refactor();
   template <int M, int N> void Answers(bool have_multipliers);
   template <int M, int N> void BalanceMultipliers();
