@@ -83,6 +83,8 @@ inline void ApplyReflector(double* __restrict Q, double* __restrict r, const dou
   for (int t = i; t < m; ++t) {
     const double f = h * v[t];
     double* qt = Q + (t * m);
+    // (not unrolled before the vectorizer sees it: unrolled first, gcc 12 keeps it scalar)
+#pragma GCC unroll 1
     for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
   }
 }
@@ -413,9 +415,13 @@ int Workspace::RatioTest(double rtol) {
   }
   double tmin;
   std::memcpy(&tmin, &best, sizeof tmin);
-  if (tmin < inf) {
-    for (int j = 0; j < nc; ++j)
-      if (t[j] <= tmin) return j;
+  if (tmin < inf) {  // the first row at the minimum (a reduction too, not an early exit)
+    int first = nc;
+    for (int j = 0; j < nc; ++j) {
+      const int k = t[j] <= tmin ? j : nc;
+      first = k < first ? k : first;
+    }
+    return first;
   }
   // no finite ratio: the first blocking row (if any) by cross-multiplication
   int e = -1;
