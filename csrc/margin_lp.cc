@@ -89,6 +89,37 @@ inline void ApplyReflector(double* __restrict Q, double* __restrict r, const dou
   }
 }
 
+// y[t] -= f x[t], t < k (restrict: the compiler need not fear that y overlaps x).
+inline void Axpy(double* __restrict y, const double* __restrict x, double f, int k) {
+  for (int t = 0; t < k; ++t) y[t] -= f * x[t];
+}
+
+// u = a^T Bi over the first `rows` rows of the row-major Bi (row stride LD, a multiple of 4;
+// LD > 0: a compile-time constant).
+template <int LD>
+inline void RowTimes(double* __restrict u, const double* __restrict a, const double* __restrict Bi,
+                     int rows, int ld_) {
+  const int ld = LD > 0 ? LD : ld_;
+  for (int c = 0; c < ld; ++c) u[c] = 0.0;
+  for (int r = 0; r < rows; ++r) {
+    const double ar = a[r];
+    const double* br = Bi + (r * ld);
+    for (int c = 0; c < ld; ++c) u[c] += ar * br[c];
+  }
+}
+
+// Bi <- Bi - (Bi[:, q] / pivot) u^T over the first `rows` rows (stride LD as above).
+template <int LD>
+inline void RankOne(double* __restrict Bi, const double* __restrict u, int q, double inv, int rows,
+                    int ld_) {
+  const int ld = LD > 0 ? LD : ld_;
+  for (int r = 0; r < rows; ++r) {
+    double* br = Bi + (r * ld);
+    const double f = br[q] * inv;
+    for (int c = 0; c < ld; ++c) br[c] -= f * u[c];
+  }
+}
+
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
 constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster (per unit move)
 constexpr double kLamTol = 1e-11;    // a multiplier below -kLamTol is negative
@@ -172,7 +203,7 @@ void Workspace::Setup(const LpConfig& cfg) {
     for (int k = j + 1; k < 6; ++k) {
       double* ck = cols_ + (k * m);
       const double f = hscale[j] * Dot(v, ck, m);
-      for (int t = 0; t < m; ++t) ck[t] -= f * v[t];
+      Axpy(ck, v, f, m);
       R_[j * 6 + k] = ck[j];
     }
     for (int k = 0; k < j; ++k) R_[j * 6 + k] = 0.0;
@@ -533,21 +564,13 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     sl[e] = 0.0;
     // Pivot: row q of the basis matrix becomes a_e (Sherman-Morrison on Binv).
     ConstraintRow<M, N>(e, rw);
-    for (int c = 0; c < ld; ++c) u_[c] = 0.0;
-    for (int r = 0; r < nv; ++r) {
-      const double ar = rw[r];
-      const double* br = Bi + (r * ld);
-      for (int c = 0; c < ld; ++c) u_[c] += ar * br[c];
-    }
+    constexpr int LD = M > 0 ? ((M - 2) & ~3) : 0;
+    RowTimes<LD>(u_, rw, Bi, nv, ld);
     const double pivot = u_[q];  // a_e . Binv[:, q]
     if (!(std::fabs(pivot) > kPivotTol)) { status = kNumericalError; return; }
     u_[q] -= 1.0;
     const double inv = 1.0 / pivot;
-    for (int r = 0; r < nv; ++r) {
-      double* br = Bi + (r * ld);
-      const double f = br[q] * inv;
-      for (int c = 0; c < ld; ++c) br[c] -= f * u_[c];
-    }
+    RankOne<LD>(Bi, u_, q, inv, nv, ld);
     if (bas[q] >= nc) --artificial; else in_basis[bas[q]] = 0;
     bas[q] = e;
     in_basis[e] = 1;
