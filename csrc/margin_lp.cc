@@ -134,7 +134,7 @@ Workspace::Workspace(int m_, int n_)
       sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
       U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
       hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
-      Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), kept(nv), u(ld),
+      Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), open(nc), u(ld),
       dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
@@ -388,6 +388,7 @@ void Workspace::Start() {
   JAXSTAB_SIZES;
   for (int a = 0; a < nv; ++a) x[a] = 0.0;
   std::fill(in_basis.begin(), in_basis.end(), 0);
+  std::fill(open.begin(), open.end(), 1.0);
   // the tightest right-hand side, the first of equals (upper rows, lower rows, the cap 1)
   const double* hu_ = hu.data();
   const double* hl_ = hl.data();
@@ -410,6 +411,7 @@ void Workspace::Start() {
   for (int a = 0; a < d; ++a) basis[a] = nc + a;
   basis[d] = j0;
   in_basis[j0] = 1;
+  open[j0] = 0.0;
   double* rw = row.data();
   ConstraintRow<M, N>(j0, rw);   // (b', c): the inverse is [[I, 0], [-b' / c, 1 / c]]
   double* Bi = Binv.data();
@@ -421,8 +423,8 @@ void Workspace::Start() {
   Bi[d * ld + d] = 1.0 / rw[d];
 }
 
-// The first real row outside the basis to block a move along `dir` (rates in `rate`, with
-// the rows of the basis at rate 0; only rows tightening faster than `rtol`): the smallest
+// The first real row outside the basis to block a move along `dir` (rates in `rate`, those of
+// the basis rows masked off by `open`; only rows tightening faster than `rtol`): the smallest
 // slack / rate, ties to the smallest index. The ratios are formed branch-free (vectorized),
 // then the first row at their minimum taken. -1: none.
 template <int M, int N>
@@ -432,12 +434,13 @@ int Workspace::RatioTest(double rtol) {
   const double* rt = rate.data();
   const double* sl = slack.data();
   double* t = ratio.data();
+  const double* op = open.data();
   // The ratios are >= 0 (or -0, NaN): their smallest by their bits as signed integers, an
   // order that agrees with theirs for signs +, -0 first, and that vectorizes (NaN of either
   // sign, or no finite ratio, takes the scalar loop below).
   int64_t best = std::numeric_limits<int64_t>::max();
   for (int j = 0; j < nc; ++j) {
-    const double r = rt[j];
+    const double r = rt[j] * op[j];  // 0 (or NaN) in the basis: never blocks
     const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
     t[j] = tj;
     int64_t bits;
@@ -458,7 +461,7 @@ int Workspace::RatioTest(double rtol) {
   int e = -1;
   double num = 1.0, den = 0.0;  // the best ratio so far, num / den (+inf at first)
   for (int j = 0; j < nc; ++j) {
-    const double r = rt[j];
+    const double r = rt[j] * op[j];  // 0 (or NaN) in the basis: never blocks
     if (!(r > rtol)) continue;
     const double s = std::max(sl[j], 0.0);
     if (s * den < num * r) { num = s; den = r; e = j; }
@@ -505,7 +508,6 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
   double* u_ = u.data();
   double* rw = row.data();
   int* bas = basis.data();
-  double* kp = kept.data();
   for (; steps < cfg.max_steps;) {
     // The row to leave and the direction: for an artificial row either way along its column
     // of Binv, uphill; for a real row with a negative multiplier, off it (-Binv[:, q]).
@@ -542,21 +544,15 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
       rt[p + i] = (ds - bd[i]) * rinv_[i];
     }
     rt[2 * p] = ds;
-    // The rows of the basis never block: their rates set aside (0) for the ratio test.
-    for (int i = 0; i < nv; ++i)
-      if (bas[i] < nc) { kp[i] = rt[bas[i]]; rt[bas[i]] = 0.0; }
     // Ratio test: the first row to block (ties: the smallest index).
     const double rtol = kRateTol * dnorm;
     int e = RatioTest<M, N>(rtol);
     if (e < 0 && artificial > 0 && bas[q] >= nc) {
       // an artificial row with a zero multiplier may leave the other way
       for (int j = 0; j < nc; ++j) rt[j] = -rt[j];
-      for (int i = 0; i < nv; ++i) kp[i] = -kp[i];
       for (int r = 0; r < nv; ++r) dr[r] = -dr[r];
       e = RatioTest<M, N>(rtol);
     }
-    for (int i = 0; i < nv; ++i)
-      if (bas[i] < nc) rt[bas[i]] = kp[i];
     const double te = e < 0 ? 0.0 : std::max(sl[e], 0.0) / rt[e];
     if (e < 0 || !std::isfinite(te)) { status = kNumericalError; return; }
     for (int r = 0; r < nv; ++r) x_[r] += te * dr[r];
@@ -571,9 +567,10 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     u_[q] -= 1.0;
     const double inv = 1.0 / pivot;
     RankOne<LD>(Bi, u_, q, inv, nv, ld);
-    if (bas[q] >= nc) --artificial; else in_basis[bas[q]] = 0;
+    if (bas[q] >= nc) --artificial; else { in_basis[bas[q]] = 0; open[bas[q]] = 1.0; }
     bas[q] = e;
     in_basis[e] = 1;
+    open[e] = 0.0;
     degenerate_run = te <= kStepTol ? degenerate_run + 1 : 0;
     if (degenerate_run > 2 * nv) bland = true;
     if (steps % 64 == 0) {  // bound the drift of the updated inverse

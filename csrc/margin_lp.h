@@ -100,7 +100,7 @@ struct Workspace {
   std::vector<double> Binv;   // (nv, ld) row-major: the inverse of the basis rows' matrix
   std::vector<double> A;      // (nv, ld) scratch of the refactorization
   std::vector<double> ratio;  // (nc) scratch of the ratio test
-  std::vector<double> kept;   // (nv) scratch: the rates of the basis rows, set aside
+  std::vector<double> open;   // (nc): 1 for the rows outside the basis, 0 for those in it
   std::vector<double> u;      // (nv) scratch
   std::vector<double> dir;    // (nv) scratch
   std::vector<double> row;    // (nv) scratch
