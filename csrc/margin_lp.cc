@@ -120,6 +120,40 @@ inline void RankOne(double* __restrict Bi, const double* __restrict u, int q, do
   }
 }
 
+// c = g * s elementwise (k entries); returns c . c.
+inline double ScaleInto(double* __restrict c, const double* __restrict g,
+                        const double* __restrict s, int k) {
+  double acc = 0.0;
+  for (int t = 0; t < k; ++t) {
+    c[t] = g[t] * s[t];
+    acc += c[t] * c[t];
+  }
+  return acc;
+}
+
+// c *= f and a copy of the result into out (k entries).
+inline void ScaleCopy(double* __restrict c, double* __restrict out, double f, int k) {
+  for (int t = 0; t < k; ++t) {
+    c[t] *= f;
+    out[t] = c[t];
+  }
+}
+
+// v = (0, ..., 0, c[j], ..., c[k-1]); returns v . v.
+inline double TailInto(double* __restrict v, const double* __restrict c, int j, int k) {
+  double acc = 0.0;
+  for (int t = 0; t < k; ++t) {
+    v[t] = t >= j ? c[t] : 0.0;
+    acc += v[t] * v[t];
+  }
+  return acc;
+}
+
+// out[t] = f * x[t] (k entries).
+inline void ScaleTo(double* __restrict out, const double* __restrict x, double f, int k) {
+  for (int t = 0; t < k; ++t) out[t] = f * x[t];
+}
+
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
 constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster (per unit move)
 constexpr double kLamTol = 1e-11;    // a multiplier below -kLamTol is negative
@@ -177,12 +211,9 @@ void Workspace::Setup(const LpConfig& cfg) {
   const double* G_ = G.data();
   for (int j = 0; j < 6; ++j) {
     double* c = cols_ + (j * m);
-    for (int k = 0; k < m; ++k) c[k] = G_[j * m + k] * sw[k];
-    const double nrm = std::sqrt(Dot(c, c, m));
+    const double nrm = std::sqrt(ScaleInto(c, G_ + (j * m), sw, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
-    const double inv = 1.0 / rs[j];
-    for (int k = 0; k < m; ++k) c[k] *= inv;
-    for (int k = 0; k < m; ++k) Q1_[j * m + k] = c[k];  // G_n kept for the consistency check
+    ScaleCopy(c, Q1_ + (j * m), 1.0 / rs[j], m);  // G_n kept in Q1 for the consistency check
     en[j] = wext[j] / rs[j];
   }
   // Householder QR of G_n^T (m x 6), column by column.
@@ -190,11 +221,11 @@ void Workspace::Setup(const LpConfig& cfg) {
   double* R_ = R.data();
   double rdiag[6];
   double rdiag_max = 0.0;
+  for (int k = 0; k < 36; ++k) R_[k] = 0.0;
   for (int j = 0; j < 6; ++j) {
     double* v = hv_ + (j * m);
     const double* c = cols_ + (j * m);
-    for (int k = 0; k < m; ++k) v[k] = k >= j ? c[k] : 0.0;
-    const double alpha = std::sqrt(Dot(v, v, m));
+    const double alpha = std::sqrt(TailInto(v, c, j, m));
     const double sign = v[j] >= 0 ? 1.0 : -1.0;
     v[j] += sign * alpha;
     const double vn2 = Dot(v, v, m);
@@ -206,7 +237,6 @@ void Workspace::Setup(const LpConfig& cfg) {
       Axpy(ck, v, f, m);
       R_[j * 6 + k] = ck[j];
     }
-    for (int k = 0; k < j; ++k) R_[j * 6 + k] = 0.0;
     rdiag[j] = std::fabs(R_[j * 6 + j]);
     rdiag_max = std::max(rdiag_max, rdiag[j]);
   }
@@ -263,8 +293,7 @@ void Workspace::Setup(const LpConfig& cfg) {
   // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a. With W = sw U (m x d, row k
   // at W[k * d]), the torque rows are JT_i W / sigma_i, row by row.
   double* W_ = JTs.data();
-  for (int k = 0; k < m; ++k)
-    for (int a = 0; a < d; ++a) W_[k * d + a] = sw[k] * Q_[k * m + 6 + a];
+  for (int k = 0; k < m; ++k) ScaleTo(W_ + (k * d), Q_ + (k * m + 6), sw[k], d);
   double* B_ = B.data();
   double* rnorm_ = rnorm.data();
   double* rinv_ = rinv.data();
