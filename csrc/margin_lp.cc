@@ -154,6 +154,35 @@ inline void ScaleTo(double* __restrict out, const double* __restrict x, double f
   for (int t = 0; t < k; ++t) out[t] = f * x[t];
 }
 
+// The ratio test's pass over the rows: t[j] = max(slack_j, 0) / r_j for the rows that block
+// (r_j = rate_j * open_j > rtol), +inf elsewhere; returns the smallest t's bits as a signed
+// integer (see RatioTest).
+inline int64_t Ratios(double* __restrict t, const double* __restrict rt,
+                      const double* __restrict op, const double* __restrict sl, double rtol,
+                      int k) {
+  const double inf = std::numeric_limits<double>::infinity();
+  int64_t best = std::numeric_limits<int64_t>::max();
+  for (int j = 0; j < k; ++j) {
+    const double r = rt[j] * op[j];  // 0 (or NaN) in the basis: never blocks
+    const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
+    t[j] = tj;
+    int64_t bits;
+    std::memcpy(&bits, &tj, sizeof bits);
+    best = bits < best ? bits : best;
+  }
+  return best;
+}
+
+// The first j with t[j] <= tmin (k if none), by a reduction rather than an early exit.
+inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
+  int first = k;
+  for (int j = 0; j < k; ++j) {
+    const int i = t[j] <= tmin ? j : k;
+    first = i < first ? i : first;
+  }
+  return first;
+}
+
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
 constexpr double kRateTol = 1e-11;   // a row blocks only if it tightens faster (per unit move)
 constexpr double kLamTol = 1e-11;    // a multiplier below -kLamTol is negative
@@ -467,25 +496,10 @@ int Workspace::RatioTest(double rtol) {
   // The ratios are >= 0 (or -0, NaN): their smallest by their bits as signed integers, an
   // order that agrees with theirs for signs +, -0 first, and that vectorizes (NaN of either
   // sign, or no finite ratio, takes the scalar loop below).
-  int64_t best = std::numeric_limits<int64_t>::max();
-  for (int j = 0; j < nc; ++j) {
-    const double r = rt[j] * op[j];  // 0 (or NaN) in the basis: never blocks
-    const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
-    t[j] = tj;
-    int64_t bits;
-    std::memcpy(&bits, &tj, sizeof bits);
-    best = bits < best ? bits : best;
-  }
+  const int64_t best = Ratios(t, rt, op, sl, rtol, nc);
   double tmin;
   std::memcpy(&tmin, &best, sizeof tmin);
-  if (tmin < inf) {  // the first row at the minimum (a reduction too, not an early exit)
-    int first = nc;
-    for (int j = 0; j < nc; ++j) {
-      const int k = t[j] <= tmin ? j : nc;
-      first = k < first ? k : first;
-    }
-    return first;
-  }
+  if (tmin < inf) return FirstAtMost(t, tmin, nc);  // the first row at the minimum
   // no finite ratio: the first blocking row (if any) by cross-multiplication
   int e = -1;
   double num = 1.0, den = 0.0;  // the best ratio so far, num / den (+inf at first)
@@ -627,13 +641,8 @@ void Workspace::Answers(bool have_multipliers) {
   // w = sw * (up + U z), torques = J^T w + tau_offset.
   double* w_ = w.data();
   const double* U_ = U.data();
-  for (int k = 0; k < m; ++k) w_[k] = up[k];
-  for (int a = 0; a < d; ++a) {
-    const double xa = x[a];
-    const double* ua = U_ + (a * m);
-    for (int k = 0; k < m; ++k) w_[k] += ua[k] * xa;
-  }
-  for (int k = 0; k < m; ++k) w_[k] *= sw[k];
+  Combine<M>(w_, x.data(), U_, d, m, m);
+  for (int k = 0; k < m; ++k) w_[k] = (w_[k] + up[k]) * sw[k];
   const double* JT_ = JT.data();
   for (int i = 0; i < n; ++i) torques[i] = Dot(JT_ + (i * m), w_, m) + toff[i];
   BalanceMultipliers<M, N>();
@@ -656,8 +665,7 @@ void Workspace::BalanceMultipliers() {
   for (int i = 0; i < n; ++i) {
     const double ci = (pl_[i] - pu_[i]) / sg[i];
     if (ci == 0.0) continue;
-    const double* jr = JT_ + (i * m);
-    for (int k = 0; k < m; ++k) g_[k] += jr[k] * ci;
+    Axpy(g_, JT_ + (i * m), -ci, m);
   }
   for (int k = 0; k < m; ++k) g_[k] *= sw[k];
   double qtg[6];
