@@ -101,9 +101,9 @@ struct Workspace {
   std::vector<double> A;      // (nv, ld) scratch of the refactorization
   std::vector<double> ratio;  // (nc) scratch of the ratio test
   std::vector<double> open;   // (nc): 1 for the rows outside the basis, 0 for those in it
-  std::vector<double> u;      // (nv) scratch
+  std::vector<double> u;      // (ld) scratch
   std::vector<double> dir;    // (nv) scratch
-  std::vector<double> row;    // (nv) scratch
+  std::vector<double> row;    // (ld) scratch
   std::vector<double> Q;      // (m, m) row-major scratch of the setup
   std::vector<double> JTs;    // (m, d) scratch of the setup: sw U, row k at JTs[k * d]
   std::vector<double> bz;     // (p) scratch
