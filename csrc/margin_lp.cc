@@ -848,13 +848,16 @@ void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_i
     }
     double decrement = 0.0;
     for (int a = 0; a < d; ++a) decrement += g[a] * zt[a];
-    // backtracking: the best of four step lengths that improves f
+    // backtracking: the best of four step lengths that improves f; a shorter step displaces
+    // a longer improving one only by more than round-off (near the maximum the four values
+    // tie to a few ulps, and the full Newton step is the one to take, not the lucky ulp)
     double fbest = f;
     bool improved = false;
+    const double tie = 16.0 * std::numeric_limits<double>::epsilon() * (1.0 + std::fabs(f));
     for (double alpha : {1.0, 0.5, 0.25, 0.125}) {
       for (int a = 0; a < d; ++a) zbest[a] = z[a] + alpha * zt[a];
       const double ft = SoftMin(zbest.data(), T, wub.data(), wlb.data());
-      if (std::isfinite(ft) && ft > fbest) {
+      if (std::isfinite(ft) && ft > (improved ? fbest + tie : fbest)) {
         fbest = ft;
         improved = true;
         std::copy(zbest.begin(), zbest.end(), row.begin());  // keep the step (nv > d)
