@@ -5,7 +5,7 @@ against the float64 references of ``jaxstab.solvers.reference.clarabel`` in sing
 the first ``--ref`` problems: Clarabel (exact cone) and HiGHS (pyramid LP). Each loop runs over
 a pool of ``os.cpu_count()`` processes (``clarabel``, ``highs``: each process holds a contiguous
 part of the problems; the same cores as jaxstab's host threads) and on one core
-(``clarabel_1core``, ``highs_1core``); their model building (``_contact_ref.build``: the dense
+(``clarabel_1core``, ``highs_1core``); their model building (``jaxstab.solvers.reference.clarabel.build``: the dense
 rows of each problem, pure Python) is timed apart from solving (``solve_clarabel`` /
 ``solve_highs``: the sparse matrix and the solver call). A loop's cost per problem does not
 depend on the batch, so times are compared per problem.

@@ -320,7 +320,8 @@ def test_portable_and_avx2_builds_agree(tmp_path):
     script = (
         "import sys, numpy as np, jax\n"
         "jax.config.update('jax_enable_x64', True)\n"
-        "from jaxstab import GraspProblem, SolverOptions, solve_margin, _native\n"
+        "from jaxstab import GraspProblem, SolverOptions, solve_margin\n"
+        "from jaxstab.solvers.lp import native as _native\n"
         "d = np.load(sys.argv[1])\n"
         "sol = solve_margin(GraspProblem(**{k: d[k] for k in d.files}), "
         "options=SolverOptions(backend='native'))\n"
