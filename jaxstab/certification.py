@@ -13,10 +13,8 @@ from jaxstab.problems.grasp import GraspProblem
 from jaxstab.solvers.certify import certify_contact_answers, certify_grasp_answers
 from jaxstab.solvers.lp.solve import MarginSolution, prepare_host
 from jaxstab.solvers.options import SolverOptions
-from jaxstab.solvers.socp.solve import ContactSolution
+from jaxstab.solvers.socp.solve import CONES, ContactSolution
 from jaxstab.solvers.status import verdict
-
-_CONES = ("exact", "pyramid")
 
 
 def certify(
@@ -82,9 +80,9 @@ def certify(
             iterations=solution.iterations,
         )
     if isinstance(problem, ContactProblem) and isinstance(solution, ContactSolution):
-        if cone not in _CONES:
+        if cone not in CONES:
             raise ValueError(
-                f"cone: the cone the contact problem was solved with, one of {_CONES}; got {cone!r}"
+                f"cone: the cone the contact problem was solved with, one of {CONES}; got {cone!r}"
             )
         batch = tuple(check_problem(problem)[0])
         if tuple(np.shape(solution.margin)) != batch:

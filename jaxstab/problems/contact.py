@@ -225,7 +225,7 @@ def check_problem(problem: ContactProblem):
     return batch, c, m, n
 
 
-_KEYS = (
+FIELDS = (
     "points",
     "normals",
     "friction",
@@ -242,16 +242,10 @@ _KEYS = (
 )
 
 
-def flat_arrays(problem: ContactProblem):
-    """Validated, broadcast, flat (batch-first) arrays in one dtype; optional ones may be None."""
-    batch, c, m, n = check_problem(problem)
-    present = [getattr(problem, k) for k in _KEYS if getattr(problem, k) is not None]
-    dtype = jnp.result_type(*present)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    dtype = jax.dtypes.canonicalize_dtype(dtype)
-    total = int(np.prod(batch)) if batch else 1
-    trail = dict(
+def trailing_shapes(c: int, m: int, n: int) -> dict:
+    """The trailing shape of each of the problem's :data:`FIELDS` (after the batch shape), for
+    ``c`` contacts, ``m`` grip-wrench variables and ``n`` torque rows."""
+    return dict(
         points=(c, 3),
         normals=(c, 3),
         friction=(c,),
@@ -266,8 +260,20 @@ def flat_arrays(problem: ContactProblem):
         torque_hi=(n,),
         torque_offset=(n,),
     )
+
+
+def flat_arrays(problem: ContactProblem):
+    """Validated, broadcast, flat (batch-first) arrays in one dtype; optional ones may be None."""
+    batch, c, m, n = check_problem(problem)
+    present = [getattr(problem, k) for k in FIELDS if getattr(problem, k) is not None]
+    dtype = jnp.result_type(*present)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    dtype = jax.dtypes.canonicalize_dtype(dtype)
+    total = int(np.prod(batch)) if batch else 1
+    trail = trailing_shapes(c, m, n)
     arrays: dict[str, Optional[Array]] = {}
-    for k in _KEYS:
+    for k in FIELDS:
         v = getattr(problem, k)
         if v is None:
             if k == "reference_point":

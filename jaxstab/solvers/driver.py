@@ -65,7 +65,8 @@ class Kernel(NamedTuple):
     answer: Callable[[Any, Any, Any], Any]
 
 
-def _total(tree) -> int:
+def batch_size(tree) -> int:
+    """The flat batch size: the leading axis of the pytree's leaves."""
     return jax.tree_util.tree_leaves(tree)[0].shape[0]
 
 
@@ -91,7 +92,7 @@ def _flat(tree, total: int):
 def run_chunked(fn: Callable[[Any], Any], inputs, chunk_size: int):
     """``fn`` (a chunk's inputs -> its outputs, both batch-first pytrees) over a flat batch, one
     chunk after the other."""
-    total = _total(inputs)
+    total = batch_size(inputs)
     chunk, n_chunks = _layout(total, chunk_size)
     chunked = _by_chunk(inputs, n_chunks, chunk)
     if n_chunks == 1:
@@ -129,7 +130,7 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
     a smaller batch, compiled apart). The data and state of the whole batch (of a thread's
     part, of a device's slice) are held at once, a few KB per problem.
     """
-    total = _total(inputs)
+    total = batch_size(inputs)
     chunk, n_chunks = _layout(total, chunk_size)
     n = n_chunks * chunk
     chunked = _by_chunk(inputs, n_chunks, chunk)
@@ -201,7 +202,7 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
 def run(kernel: Kernel, inputs, chunk_size: int, *, first: int, pack_from: int):
     """``kernel`` over a flat batch: packed rounds (:func:`run_packed`) when the batch has at
     least ``pack_from`` problems, else chunk by chunk (:func:`solve_chunk`)."""
-    if _total(inputs) >= pack_from:
+    if batch_size(inputs) >= pack_from:
         return run_packed(kernel, inputs, chunk_size, first=first)
     return run_chunked(solve_chunk(kernel, first=first), inputs, chunk_size)
 
@@ -215,7 +216,7 @@ def run_sharded(run_batch: Callable[[Any], Any], inputs):
     """
     devices = jax.local_devices()
     nd = len(devices)
-    total = _total(inputs)
+    total = batch_size(inputs)
     if nd == 1 or total < 2 * nd:
         return run_batch(inputs)
     per = -(-total // nd)

@@ -268,10 +268,6 @@ def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
     )
 
 
-def _total(arrays) -> int:
-    return int(arrays[0].shape[0])
-
-
 # The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
 # chunks together (driver.run_packed); larger chunks (accelerators') shrink inside each chunk.
 PACK_MAX_CHUNK = 2048
@@ -307,7 +303,7 @@ def _solve(static, flat):
         # One chunk per device: the kernel splits its batch over the host's cores itself.
         kernel = _native_kernel(opts, tol, temperature)
         run_batch = lambda arrays: driver.run_chunked(
-            driver.solve_chunk(kernel, first=0), arrays, _total(arrays)
+            driver.solve_chunk(kernel, first=0), arrays, driver.batch_size(arrays)
         )
         return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxstab.problems.contact import FIELDS, check_problem, trailing_shapes
 from jaxstab.solvers.reference.highs import (
     INFEASIBLE,
     OPTIMAL,
@@ -239,23 +240,6 @@ def solve_highs(d):
     return np.nan, None, OTHER
 
 
-_KEYS = (
-    "points",
-    "normals",
-    "friction",
-    "external_wrench",
-    "reference_point",
-    "max_normal_force",
-    "grasp_matrix",
-    "wrench_lo",
-    "wrench_hi",
-    "jacobian_t",
-    "torque_lo",
-    "torque_hi",
-    "torque_offset",
-)
-
-
 def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> ReferenceResult:
     """Reference margins of a :class:`~jaxstab.ContactProblem` batch (Python loop).
 
@@ -265,27 +249,11 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
       pyramid_sides: faces of each pyramid.
       mask: optional bool array over the batch shape; only True entries are solved.
     """
-    from jaxstab.problems.contact import check_problem
-
     batch, c, m, n = check_problem(problem)
     size = int(np.prod(batch)) if batch else 1
-    trail = dict(
-        points=(c, 3),
-        normals=(c, 3),
-        friction=(c,),
-        external_wrench=(6,),
-        reference_point=(3,),
-        max_normal_force=(c,),
-        grasp_matrix=(6, m),
-        wrench_lo=(m,),
-        wrench_hi=(m,),
-        jacobian_t=(n, m),
-        torque_lo=(n,),
-        torque_hi=(n,),
-        torque_offset=(n,),
-    )
+    trail = trailing_shapes(c, m, n)
     arr = {}
-    for k in _KEYS:
+    for k in FIELDS:
         v = getattr(problem, k)
         if v is None:
             if k == "reference_point":

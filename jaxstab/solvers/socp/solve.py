@@ -24,7 +24,7 @@ from jaxstab.solvers.socp.kernels import lagrangian
 from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
 from jaxstab.solvers.status import Status, verdict
 
-_CONES = ("exact", "pyramid")
+CONES = ("exact", "pyramid")  # the friction-cone models
 
 
 @jax.tree_util.register_dataclass
@@ -319,8 +319,8 @@ def solve_contact_margin(
         negative friction or ``max_normal_force``, ``lo > hi``, an unknown ``cone`` (the
         message names the argument). Inside ``jit`` bad values give ``INVALID_INPUT``.
     """
-    if cone not in _CONES:
-        raise ValueError(f"cone: expected one of {_CONES}, got {cone!r}")
+    if cone not in CONES:
+        raise ValueError(f"cone: expected one of {CONES}, got {cone!r}")
     if not (isinstance(pyramid_sides, (int, np.integer)) and pyramid_sides >= 3):
         raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
     opts = options if options is not None else SolverOptions()
