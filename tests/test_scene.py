@@ -62,6 +62,30 @@ def test_ik_reaches_grip_poses(board):
             )
 
 
+def test_ik_second_stage_continues(board, monkeypatch):
+    """With a first stage too short for any instance (3 iterations from the middle of the
+    limits), the instances continue from where they stopped: the attempt then reaches the
+    targets as well, without random restarts (``restarts=0``), checked through MuJoCo C."""
+    from jaxstab.kinematics import ik
+
+    scene, c = board
+    arm = scene.arms[1]
+    tp, tr = np.asarray(c.grip_pos[:, 1], np.float64), np.asarray(c.grip_rot[:, 1], np.float64)
+    key = jax.random.PRNGKey(0)
+    monkeypatch.setattr(ik, "FIRST_STAGE", 3)
+    _, pe3, re3, conv3 = ik.solve_ik(arm, tp, tr, key, iterations=3, restarts=0)
+    assert not np.any(conv3)  # 3 iterations alone reach nothing
+    q, pe, re, conv = ik.solve_ik(arm, tp, tr, key, iterations=40, restarts=0)
+    assert np.all(conv)
+    d = mujoco.MjData(arm.model)
+    sid = mujoco.mj_name2id(arm.model, mujoco.mjtObj.mjOBJ_SITE, arm.tool)
+    for j in range(c.n):
+        d.qpos[arm.qpos_indices] = q[j]
+        mujoco.mj_kinematics(arm.model, d)
+        np.testing.assert_allclose(d.site_xpos[sid], tp[j], atol=2 * IK_TOL)
+        np.testing.assert_allclose(d.site_xmat[sid].reshape(3, 3), tr[j], atol=2 * IK_TOL)
+
+
 def test_grip_frames_on_faces(board):
     scene, c = board
     obj = scene.obj

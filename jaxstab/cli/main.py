@@ -170,9 +170,11 @@ def enable_compilation_cache() -> Optional[str]:
 
     The folder is ``$XDG_CACHE_HOME/jaxstab/jax`` (``~/.cache/jaxstab/jax`` by default);
     ``JAXSTAB_NO_CACHE=1`` turns the cache off (returns ``None``), and a folder already chosen
-    through JAX's own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. Programs that compile
-    in more than half a second (kinematics, inverse kinematics, the refinement) are then
-    compiled once per machine instead of once per command.
+    through JAX's own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. Every program is
+    cached, however quickly it compiles: a screen of the default scene runs about 60 small
+    programs (array preparation, gathers) besides the large ones (kinematics, inverse
+    kinematics, the refinement), 3 s of compilation per command together, which JAX's default
+    threshold (programs above 1 s) would leave uncached.
     """
     if os.environ.get("JAXSTAB_NO_CACHE", "").strip() not in ("", "0"):
         return None
@@ -183,7 +185,7 @@ def enable_compilation_cache() -> Optional[str]:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
         path = os.path.join(base, "jaxstab", "jax")
         jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
 

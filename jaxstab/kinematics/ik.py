@@ -11,9 +11,14 @@ whose angular part is ``sin(theta) k`` for a rotation error of angle ``theta`` a
 
 (Sugihara's error-dependent damping: large steps are tamed far from the target, the step
 becomes Gauss-Newton near it), scaled down to at most ``max_step`` rad, and the joints are
-clipped to their limits. A fixed number of iterations runs under ``jit``; instances that did
-not reach the tolerance are restarted from random configurations inside the limits, only
-those (in batches), so restarts cost in proportion to the failures.
+clipped to their limits. An attempt runs in two stages: every instance takes
+``FIRST_STAGE`` iterations (most targets of a reachable workspace converge in 10-20 from the
+middle of the limits), then only the instances still above the tolerance continue from where
+they stopped for the rest of the attempt's iterations, gathered into small batches. Instances
+that did not reach the tolerance are restarted from random configurations inside the limits,
+only those (in batches), so continuations and restarts cost in proportion to the failures.
+The iteration count is an argument of the compiled program, not a constant: the stages and
+the restarts share it.
 """
 
 from __future__ import annotations
@@ -48,8 +53,10 @@ def pose_error(pos, rot, target_pos, target_rot):
     return jnp.concatenate([ep, er], axis=-1), jnp.linalg.norm(ep, axis=-1), rot_err
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "iterations"))
-def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations: int, damping_min, max_step):
+@functools.partial(jax.jit, static_argnames=("robot",))
+def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step):
+    """``iterations`` (an int32 scalar, traced) DLS steps from ``q0``; returns ``(q, pos_err,
+    rot_err)``."""
     def body(_, q):
         pos, rot, jac, _g = robot.kinematics(q)
         e, _, _ = pose_error(pos, rot, target_pos, target_rot)
@@ -92,7 +99,8 @@ def solve_ik(
       key: a ``jax.random`` key for the restarts.
       q_init: Shape ``(dof,)`` or ``(n, dof)``: the first attempt's start (default: the middle
         of the joint limits, or ``robot.q_ref`` for unlimited joints).
-      iterations: DLS iterations per attempt (static).
+      iterations: DLS iterations per attempt: ``FIRST_STAGE`` for every instance, the rest
+        for the instances still above ``tol`` after them.
       restarts: Random restarts for instances that missed the tolerance after the first try.
       tol: Convergence tolerance on both the position error (m) and orientation error (rad).
       damping_min: The damping floor ``lambda_min``.
@@ -124,7 +132,7 @@ def solve_ik(
 
     first_size: list = []  # the first pass's padded size, reused by the restarts
 
-    def run(q0, idx):
+    def run(q0, idx, iters):
         out_q, out_pe, out_re = [], [], []
         for s in range(0, len(idx), chunk_size):
             sl = idx[s : s + chunk_size]
@@ -151,7 +159,7 @@ def solve_ik(
                 target_rot[take],
                 lo,
                 hi,
-                iterations,
+                np.int32(iters),
                 jnp.asarray(damping_min, dtype),
                 jnp.asarray(max_step, dtype),
             )
@@ -160,9 +168,19 @@ def solve_ik(
             out_re.append(np.asarray(re)[:m])
         return np.concatenate(out_q), np.concatenate(out_pe), np.concatenate(out_re)
 
-    all_idx = np.arange(n)
-    q, pe, re = run(q_init, all_idx)
-    err = np.maximum(pe, re)
+    def attempt(q0, idx):
+        """One attempt for the instances ``idx`` from ``q0``: the two stages."""
+        first = min(iterations, FIRST_STAGE)
+        q, pe, re = run(q0, idx, first)
+        err = np.maximum(pe, re)
+        late = np.flatnonzero(~(err < tol))
+        if iterations > first and late.size:
+            q2, pe2, re2 = run(q[late], idx[late], iterations - first)
+            q[late], pe[late], re[late] = q2, pe2, re2
+            err[late] = np.maximum(pe2, re2)
+        return q, pe, re, err
+
+    q, pe, re, err = attempt(q_init, np.arange(n))
     for _ in range(restarts):
         todo = np.flatnonzero(~(err < tol))
         if todo.size == 0:
@@ -172,8 +190,7 @@ def solve_ik(
             jax.random.uniform(sub, (todo.size, robot.dof), dtype=jnp.float32), dtype=np.float64
         )
         q0 = span_lo + u * (span_hi - span_lo)
-        q2, pe2, re2 = run(q0, todo)
-        err2 = np.maximum(pe2, re2)
+        q2, pe2, re2, err2 = attempt(q0, todo)
         better = ~(err2 >= err[todo])
         sel = todo[better]
         q[sel], pe[sel], re[sel], err[sel] = q2[better], pe2[better], re2[better], err2[better]
@@ -236,7 +253,7 @@ def project(robot, iterations: int, q0, target_pos, target_rot):
         target_rot,
         lo,
         hi,
-        iterations,
+        np.int32(iterations),
         jnp.asarray(1e-4, q0.dtype),
         jnp.asarray(0.4, q0.dtype),
     )
@@ -263,6 +280,11 @@ def _project_jvp(robot, iterations, primals, tangents):
 
 # Restarts of at most this many instances run in a batch of this size (one compilation).
 RESTART_BATCH = 256
+
+# Iterations of an attempt's first stage, taken by every instance (module docstring). On the
+# default scene's 10,000 grips from the middle of the Panda's limits: 95% / 27% of the two
+# arms' instances converge to 1e-5 in 10 iterations, 100% / 99.93% in 15, all in 20.
+FIRST_STAGE = 20
 
 
 def _bucket(m: int) -> int:
