@@ -57,6 +57,7 @@ def pose_error(pos, rot, target_pos, target_rot):
 def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step):
     """``iterations`` (an int32 scalar, traced) DLS steps from ``q0``; returns ``(q, pos_err,
     rot_err)``."""
+
     def body(_, q):
         pos, rot, jac, _g = robot.kinematics(q)
         e, _, _ = pose_error(pos, rot, target_pos, target_rot)
