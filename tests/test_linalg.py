@@ -2,7 +2,8 @@
 ``_batching.iterate_shrinking`` against running every problem in the full batch.
 
 Tolerances: LINALG_TOL, relative error of a solve of a well-conditioned float64 system
-(condition number below 1e3 by construction) against ``numpy.linalg.solve``: 1e-10 [seen 1e-14].
+(condition number below 1e3 by construction) against ``numpy.linalg.solve``: 1e-10 [seen 1e-14];
+VERTEX_TOL, below.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from jaxstab.solvers import linalg as _linalg
 jax.config.update("jax_enable_x64", True)
 
 LINALG_TOL = 1e-10
+# The crossover vertex's margin against HiGHS (float64, default tolerances) [seen 1e-14].
+VERTEX_TOL = 1e-9
 
 
 def _nested(a):
@@ -33,26 +36,32 @@ def _well_conditioned(rng, batch, dim):
     return np.einsum("bij,bj,bjk->bik", q1, sv, q2)
 
 
-@pytest.mark.parametrize("dim", [1, 3, 7])
-def test_gauss_solve_matches_numpy(dim):
-    rng = np.random.default_rng(dim)
-    a = _well_conditioned(rng, 64, dim)
-    # rows permuted so that the unpivoted elimination would meet small or zero pivots
-    a[:16, 0, :] = 0.0
-    a[:16, 0, -1] = 1.0
-    b = rng.normal(size=(64, dim))
-    x = np.stack(_linalg.gauss_solve(_nested(a), [jnp.asarray(b[:, i]) for i in range(dim)]), 1)
-    ref = np.linalg.solve(a, b[..., None])[..., 0]
-    err = np.max(np.abs(x - ref), axis=1) / np.max(np.abs(ref), axis=1)
-    assert np.max(err) <= LINALG_TOL
+@pytest.mark.parametrize("iterations", [6, 12])
+def test_vertex_crossover_is_optimal_where_it_passes(iterations):
+    """The polish's crossover (``lp.polish._vertex``): from an interior point stopped early,
+    the vertex of the rows with the largest multipliers, solved by one LU per problem. Where
+    it passes its KKT check it is the optimum: its margin equals HiGHS's to VERTEX_TOL; every
+    finite vertex is a primal point, so its margin never exceeds HiGHS's by more than that."""
+    from jaxstab import SolverOptions
+    from jaxstab.solvers.lp import polish, solve
+    from jaxstab.solvers.reference.highs import highs_margin
+    from jaxstab.testing import random_grasp_problems
 
-
-def test_gauss_solve_singular_is_not_finite():
-    a = np.ones((2, 3, 3))
-    a[1] = np.eye(3)
-    x = np.stack(_linalg.gauss_solve(_nested(a), [jnp.ones(2)] * 3), 1)
-    assert not np.all(np.isfinite(x[0]))
-    np.testing.assert_allclose(x[1], 1.0)
+    p = random_grasp_problems(21, 256, 2, (7, 7), dtype=np.float64)
+    arrays = solve._sanitize(*solve._prepare(p)[4])
+    kernel = solve._kernel(SolverOptions(backend="jax", chunk_size=256), 1e-10)
+    setup, data, st = jax.jit(kernel.init)(arrays)
+    step = jax.jit(lambda d, s: kernel.step(d)(s))
+    for _ in range(iterations):
+        st = step(data, st)
+    guess = polish.VertexGuess(z=[], s=st.s, lu=st.lu, ll=st.ll, lc=st.lc)
+    zv, sv, ok, better = jax.jit(lambda g: polish._vertex(data, g, 1e-10))(guess)
+    sv, ok = np.asarray(sv), np.asarray(ok)
+    h = np.asarray(highs_margin(p).margin)
+    assert ok.mean() >= (0.3 if iterations == 6 else 0.9), ok.mean()  # not vacuous
+    np.testing.assert_allclose(sv[ok], h[ok], atol=VERTEX_TOL, rtol=0)
+    finite = np.isfinite(sv)
+    assert np.all(sv[finite] <= h[finite] + VERTEX_TOL)
 
 
 def test_cholesky_solve_matches_numpy():

@@ -243,8 +243,18 @@ def _vertex(setup, st, tol):
     h_act = pick(rhs)
     h_rows = [h_act[i] for i in range(d + 1)]
     c = [jnp.zeros((nb,), dtype)] * d + [jnp.ones((nb,), dtype)]
-    x = _linalg.gauss_solve(act, h_rows)
-    lam_act = _linalg.gauss_solve(act_t, c)
+    # One LU factorization (partial pivoting) per problem serves both systems. It is the
+    # library's batched LU (LAPACK on a CPU) rather than an elimination written out in
+    # selects: this runs on the few problems of a rescue round, where its speed does not
+    # matter, and the written-out (d+1)-square eliminations were 2/3 of the whole solver's
+    # compiled program (compile time measured in the thirteenth session: 19 s of 46 s).
+    # A zero pivot gives a non-finite x, which the checks below reject.
+    a_mat = jnp.stack([jnp.stack(row, axis=-1) for row in act], axis=-2)  # (B, d+1, d+1)
+    lu, piv = jax.scipy.linalg.lu_factor(a_mat)
+    x_mat = jax.scipy.linalg.lu_solve((lu, piv), h_act.T[..., None])[..., 0]  # (B, d+1)
+    lam_mat = jax.scipy.linalg.lu_solve((lu, piv), jnp.stack(c, axis=-1)[..., None], trans=1)
+    x = [x_mat[:, i] for i in range(d + 1)]
+    lam_act = [lam_mat[:, i, 0] for i in range(d + 1)]
     zv = x[:d]
     s_v = _slack_margin(setup, zv)
     s_ipm = st.s
