@@ -280,9 +280,9 @@ def _vertex(setup, st, tol):
         if d
         else jnp.zeros_like(hu)
     )
-    # (maxima over the rows written out: a max-reduction over the leading axis is a slow
-    # kernel on XLA's CPU backend)
-    row_max = lambda x: functools.reduce(jnp.maximum, [x[i] for i in range(x.shape[0])])
+    # (a max-reduction over the leading axis is a slow kernel on XLA's CPU backend, but this
+    # runs on a rescue round's few problems, and written out over the rows it compiles slowly)
+    row_max = lambda x: jnp.max(x, axis=0)
     round_v = 4 * (d + 1) * eps * (row_max(jnp.maximum(jnp.abs(hu), jnp.abs(hl))) + row_max(bz_mag))
     # KKT at the vertex, with the multipliers' round-off accounted for: for any feasible point,
     # s - s_v = -sum_j lam_j slack_j, so a negative multiplier can lose at most |lam_j| times
