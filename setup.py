@@ -26,7 +26,8 @@ class BuildNative(build_ext):
         return []
 
 
-SOURCES = ["csrc/margin_lp.cc", "csrc/ffi.cc"]
+SOURCES = ["csrc/margin_lp.cc", "csrc/ffi.cc", "csrc/contact_socp.cc", "csrc/contact_ffi.cc"]
+DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h"]
 FLAGS = [
     "-std=c++17",
     "-O3",
@@ -46,7 +47,7 @@ native = [
     Extension(
         "jaxstab._native_lib",
         sources=SOURCES,
-        depends=["csrc/margin_lp.h"],
+        depends=DEPENDS,
         language="c++",
         extra_compile_args=FLAGS,
         extra_link_args=["-pthread"],
@@ -57,7 +58,7 @@ if platform.machine().lower() in ("x86_64", "amd64"):
         Extension(
             "jaxstab._native_lib_avx2",
             sources=SOURCES,
-            depends=["csrc/margin_lp.h"],
+            depends=DEPENDS,
             language="c++",
             extra_compile_args=FLAGS + ["-mavx2", "-mfma"],
             extra_link_args=["-pthread"],
