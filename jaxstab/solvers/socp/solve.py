@@ -17,7 +17,8 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers.driver import Kernel
-from jaxstab.solvers.options import SolverOptions, chunk_size_of
+from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
+from jaxstab.solvers.socp import native as _native
 from jaxstab.solvers.socp.ipm import ipm_result, ipm_start
 from jaxstab.solvers.socp.kernels import _kernels as iteration
 from jaxstab.solvers.socp.kernels import lagrangian
@@ -261,8 +262,35 @@ def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arr
     return _solve_flat((cone, sides, max_it, compact, tol, chunk, shard, gather), arrays)[:5]
 
 
+def _solve_native(static, arrays):
+    """The flat batch ``arrays`` solved by the native kernel (one foreign call; the kernel
+    splits the batch over the host's cores); ``static = (cone, sides, max_it, tol, threads,
+    shard)``. Returns :func:`_solve`'s outputs."""
+    cone, sides, max_it, tol, threads, shard = static
+    call = lambda a: _native.contact_margin(
+        a, sides=sides, max_iterations=max_it, tol=tol, threads=threads
+    )
+    return driver.run_sharded(call, arrays) if shard else call(arrays)
+
+
+_solve_flat_native = driver.envelope_jvp(_solve_native, _value_tangent)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
+def _solve_flat_native_jit(cone, sides, max_it, tol, threads, shard, arrays):
+    """:func:`_solve_native` with the envelope-theorem JVP, without the primal-dual point
+    (only the JVP rule reads it)."""
+    return _solve_flat_native((cone, sides, max_it, tol, threads, shard), arrays)[:5]
+
+
 # The contact solver's default chunk sizes (their home and measurement: jaxstab.defaults).
 CPU_CHUNK, ACCELERATOR_CHUNK = CONTACT_CHUNK
+
+
+def _lp_native_threads(opts: SolverOptions) -> int:
+    """The native call's thread count (a static argument of its own: ``SolverOptions``
+    leaves ``threads`` out of its identity)."""
+    return _native.default_threads() if opts.threads is None else int(opts.threads)
 
 
 def _phi(s):
@@ -325,7 +353,11 @@ def solve_contact_margin(
         raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
     opts = options if options is not None else SolverOptions()
     batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    native = backend_of(opts) == "native"
+    if native:
+        tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
+    else:
+        tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
     chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
@@ -340,19 +372,25 @@ def solve_contact_margin(
             zi,
             z,
         )
-    call = functools.partial(
-        _solve_flat_jit,
-        cone,
-        sides,
-        int(opts.max_iterations),
-        int(opts.compact_after),
-        float(tol),
-        chunk,
-        bool(opts.shard),
-        chunk <= GATHER_MAX_CHUNK,
-    )
-    # several CPU cores, one device: parts of whole chunks in host threads (same answers)
-    s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
+    if native:
+        threads = _lp_native_threads(opts)
+        s, f, wr, status, iters = _solve_flat_native_jit(
+            cone, sides, int(opts.max_iterations), float(tol), threads, bool(opts.shard), arrays
+        )
+    else:
+        call = functools.partial(
+            _solve_flat_jit,
+            cone,
+            sides,
+            int(opts.max_iterations),
+            int(opts.compact_after),
+            float(tol),
+            chunk,
+            bool(opts.shard),
+            chunk <= GATHER_MAX_CHUNK,
+        )
+        # several CPU cores, one device: parts of whole chunks in host threads (same answers)
+        s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (
