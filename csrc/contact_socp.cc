@@ -19,6 +19,12 @@ constexpr double kFloorRel = 1e-13;  // relative pivot floor of the Cholesky fac
 constexpr int kStaleIterations = 5;  // certificate steps in a row without progress -> stop
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kPi = 3.14159265358979323846;
+// Per Lorentz cone and iteration: the NT scaling (a, b1, b2, eta, 1/eta, 1/(1+a)), unused
+// slots, and the boost of v = W lam (w0, w1, w2, 1/sqrt(det v)).
+constexpr int kNt = 16;
+// The relative duality gap below which each Newton solve gets a round of iterative refinement
+// (above it the directions are accurate enough without; measured against Clarabel).
+constexpr double kRefineGap = 1e-3;
 
 // -- small dense Cholesky (row-major, lower factor), pivots floored at `floor`
 void Chol(const double* A, int d, double floor, double* L) {
@@ -75,20 +81,9 @@ inline double SocDet(const double* x) {
   return (x[0] - r) * (x[0] + r);
 }
 
-// Nesterov-Todd scaling of the pair (z, l): sc = (a, b1, b2, eta), W = eta [a b'; b I + bb'/(1+a)],
-// with W^-1 z = W l.
-void NtScaling(const double* z, const double* l, double* sc) {
-  const double zn = std::sqrt(std::max(SocDet(z), kTiny));
-  const double ln = std::sqrt(std::max(SocDet(l), kTiny));
-  const double zb[3] = {z[0] / zn, z[1] / zn, z[2] / zn};
-  const double lb[3] = {l[0] / ln, l[1] / ln, l[2] / ln};
-  const double gam =
-      std::sqrt(std::max(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), kTiny));
-  sc[0] = std::max((zb[0] + lb[0]) / (2 * gam), 1.0);
-  sc[1] = (zb[1] - lb[1]) / (2 * gam);
-  sc[2] = (zb[2] - lb[2]) / (2 * gam);
-  sc[3] = std::sqrt(zn / ln);
-}
+// Nesterov-Todd scaling of the pair (z, l): W = eta [a b'; b I + bb'/(1+a)], W^-1 z = W l;
+// sc gets its first 6 entries (the boost of v is filled by VBoost).
+void NtScaling(const double* z, const double* l, double* sc);
 
 // out = W x (inverse: W^-1 x); out may alias x.
 inline void SocW(const double* sc, const double* x, bool inverse, double* out) {
@@ -96,12 +91,38 @@ inline void SocW(const double* sc, const double* x, bool inverse, double* out) {
   const double sgn = inverse ? -1.0 : 1.0;
   const double bx = b1 * x[1] + b2 * x[2];
   const double y0 = a * x[0] + sgn * bx;
-  const double k = sgn * x[0] + bx / (1.0 + a);
+  const double k = sgn * x[0] + bx * sc[5];
   const double y1 = x[1] + b1 * k, y2 = x[2] + b2 * k;
-  const double f = inverse ? 1.0 / sc[3] : sc[3];
+  const double f = inverse ? sc[4] : sc[3];
   out[0] = f * y0;
   out[1] = f * y1;
   out[2] = f * y2;
+}
+
+void NtScaling(const double* z, const double* l, double* sc) {
+  const double zn = std::sqrt(std::max(SocDet(z), kTiny));
+  const double ln = std::sqrt(std::max(SocDet(l), kTiny));
+  const double izn = 1.0 / zn, iln = 1.0 / ln;
+  const double zb[3] = {z[0] * izn, z[1] * izn, z[2] * izn};
+  const double lb[3] = {l[0] * iln, l[1] * iln, l[2] * iln};
+  const double gam =
+      std::sqrt(std::max(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), kTiny));
+  const double ig = 0.5 / gam;
+  sc[0] = std::max((zb[0] + lb[0]) * ig, 1.0);
+  sc[1] = (zb[1] - lb[1]) * ig;
+  sc[2] = (zb[2] - lb[2]) * ig;
+  sc[3] = std::sqrt(zn * iln);
+  sc[4] = 1.0 / sc[3];
+  sc[5] = 1.0 / (1.0 + sc[0]);
+}
+
+// The boost that maps v (interior) to a multiple of e, for SocScaledStep.
+inline void VBoost(const double* v, double* sc) {
+  const double inv = 1.0 / std::sqrt(std::max(SocDet(v), kTiny));
+  sc[12] = std::max(v[0] * inv, 1.0);
+  sc[13] = v[1] * inv;
+  sc[14] = v[2] * inv;
+  sc[15] = inv;
 }
 
 inline void Jordan(const double* x, const double* y, double* out) {
@@ -124,15 +145,14 @@ inline void JordanDiv(const double* v, const double* r, double* u) {
   u[2] = u2;
 }
 
-// Largest alpha with v + alpha d in the cone (v interior): the boost mapping v to a multiple
-// of e turns it into e + alpha d~, alpha = 1 / (|d~_1| - d~_0).
-inline double SocScaledStep(const double* v, const double* d) {
-  const double nv = std::sqrt(std::max(SocDet(v), kTiny));
-  const double w0 = std::max(v[0] / nv, 1.0), w1 = v[1] / nv, w2 = v[2] / nv;
+// Largest alpha with v + alpha d in the cone (v interior; its boost in sc, VBoost): the boost
+// mapping v to a multiple of e turns it into e + alpha d~, alpha = 1 / (|d~_1| - d~_0).
+inline double SocScaledStep(const double* sc, const double* d) {
+  const double w0 = sc[12], w1 = sc[13], w2 = sc[14], inv = sc[15];
   const double wd = w1 * d[1] + w2 * d[2];
-  const double t0 = (w0 * d[0] - wd) / nv;
-  const double k = (-d[0] + wd / (1.0 + w0)) / nv;
-  const double t1 = d[1] / nv + w1 * k, t2 = d[2] / nv + w2 * k;
+  const double t0 = (w0 * d[0] - wd) * inv;
+  const double k = (-d[0] + wd / (1.0 + w0)) * inv;
+  const double t1 = d[1] * inv + w1 * k, t2 = d[2] * inv + w2 * k;
   const double worst = Norm2(t1, t2) - t0;
   return worst > 0 ? 1.0 / worst : kInf;
 }
@@ -205,7 +225,7 @@ ContactWorkspace::ContactWorkspace(int c_, int m_, int n_, bool fmax_, int sides
   for (auto* v : {&z_l_, &l_l_, &rz_l_, &tmpl_, &tmpl2_, &dza_l_, &dla_l_, &dz_l_, &dl_l_,
                   &v_l_, &d_l_, &w_l_, &rc_l_, &q_l_, &gl_, &gl2_, &zn_l_, &ln_l_, &vsq_l_})
     v->assign(nlp_, 0.0);
-  nt_.assign(4 * c, 0.0);
+  nt_.assign(kNt * c, 0.0);
   blk_.assign(9 * c, 0.0);
   Y_.assign(18 * c, 0.0);
   eh_.assign(3 * c, 0.0);
@@ -645,7 +665,7 @@ void ContactWorkspace::Factor() {
   double a = d_l_[o_cap_];
   for (int i = 0; i < c; ++i) {
     const double df = has_fmax ? d_l_[o_f_ + i] : 0.0;
-    const double* sc = &nt_[4 * i];
+    const double* sc = &nt_[kNt * i];
     double* blk = &blk_[9 * i];
     double* eh = &eh_[3 * i];
     eh[0] = eh[1] = eh[2] = 0.0;
@@ -759,7 +779,7 @@ void ContactWorkspace::SolveKkt(const double* rhs, const double* ry, double* dx,
   std::copy(ry, ry + 6, rho_y);
   for (int i = 0; i < c; ++i) {
     double* t = dx + 3 * i;
-    ApplyF(p, has_fmax, &nt_[4 * i], &blk_[9 * i], rhs + 3 * i, t);
+    ApplyF(p, has_fmax, &nt_[kNt * i], &blk_[9 * i], rhs + 3 * i, t);
     const double* Yi = &Y_[18 * i];
     for (int r = 0; r < 6; ++r)
       rho_y[r] -= Yi[3 * r] * t[0] + Yi[3 * r + 1] * t[1] + Yi[3 * r + 2] * t[2];
@@ -797,7 +817,7 @@ void ContactWorkspace::SolveKkt(const double* rhs, const double* ry, double* dx,
       for (int r = 0; r < 6; ++r) acc -= Yi[3 * r + j] * dy[r];
       wt[j] = acc;
     }
-    ApplyFT(p, has_fmax, &nt_[4 * i], &blk_[9 * i], wt, dx + 3 * i);
+    ApplyFT(p, has_fmax, &nt_[kNt * i], &blk_[9 * i], wt, dx + 3 * i);
   }
   if (m > 0) {
     for (int k = 0; k < m; ++k) {
@@ -818,8 +838,8 @@ void ContactWorkspace::Minv2(const double* qs, const double* ql, double* os, dou
   for (int k = 0; k < nlp_; ++k) ol[k] = d_l_[k] * ql[k];
   if (p == 0)
     for (int i = 0; i < c; ++i) {
-      SocW(&nt_[4 * i], qs + 3 * i, true, os + 3 * i);
-      SocW(&nt_[4 * i], os + 3 * i, true, os + 3 * i);
+      SocW(&nt_[kNt * i], qs + 3 * i, true, os + 3 * i);
+      SocW(&nt_[kNt * i], os + 3 * i, true, os + 3 * i);
     }
 }
 
@@ -833,7 +853,7 @@ void ContactWorkspace::Newton(const double* ry, double* dx, double* dy, double* 
     for (int i = 0; i < c; ++i) {
       double u[3];
       JordanDiv(&v_s_[3 * i], &rc_s_[3 * i], u);
-      SocW(&nt_[4 * i], u, false, u);
+      SocW(&nt_[kNt * i], u, false, u);
       for (int j = 0; j < 3; ++j) q_s_[3 * i + j] = rz_s_[3 * i + j] + u[j];
     }
   Minv2(q_s_.data(), q_l_.data(), tmps_.data(), tmpl_.data());
@@ -842,7 +862,7 @@ void ContactWorkspace::Newton(const double* ry, double* dx, double* dy, double* 
   double nry[6];
   for (int r = 0; r < 6; ++r) nry[r] = -ry[r];
   SolveKkt(rhs_.data(), nry, dx, dy);
-  {  // iterative refinement on the reduced KKT system
+  if (refine_) {  // iterative refinement on the reduced KKT system
     G(dx, gs_.data(), gl_.data());
     Minv2(gs_.data(), gl_.data(), tmps_.data(), tmpl_.data());
     GT(tmps_.data(), tmpl_.data(), hx_.data());
@@ -873,8 +893,8 @@ double ContactWorkspace::MaxStep(const double* vl, const double* dvl, const doub
   if (p == 0)
     for (int i = 0; i < c; ++i) {
       double d[3];
-      SocW(&nt_[4 * i], dvs + 3 * i, primal, d);
-      a = std::min(a, SocScaledStep(&v_s_[3 * i], d));
+      SocW(&nt_[kNt * i], dvs + 3 * i, primal, d);
+      a = std::min(a, SocScaledStep(&nt_[kNt * i], d));
     }
   return a;
 }
@@ -1025,8 +1045,9 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
       v_l_[k] = std::sqrt(z_l_[k] * l_l_[k]);
     }
     for (int i = 0; i < ns / 3; ++i) {
-      NtScaling(&z_s_[3 * i], &l_s_[3 * i], &nt_[4 * i]);
-      SocW(&nt_[4 * i], &l_s_[3 * i], false, &v_s_[3 * i]);
+      NtScaling(&z_s_[3 * i], &l_s_[3 * i], &nt_[kNt * i]);
+      SocW(&nt_[kNt * i], &l_s_[3 * i], false, &v_s_[3 * i]);
+      VBoost(&v_s_[3 * i], &nt_[kNt * i]);
     }
     Factor();
     const double g = Gap(z_s_.data(), l_s_.data(), z_l_.data(), l_l_.data());
@@ -1036,6 +1057,8 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
     // predictor
     for (int k = 0; k < nlp_; ++k) rc_l_[k] = -vsq_l_[k];
     for (int k = 0; k < ns; ++k) rc_s_[k] = -vsq_s_[k];
+    // iterative refinement where the Newton directions need it: near the end
+    refine_ = g <= kRefineGap * (1.0 + std::fabs(x_[nx_ - 1]));
     Newton(ry_, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(), dla_l_.data());
     const double aa = std::min(1.0, std::min(MaxStep(z_l_.data(), dza_l_.data(), dza_s_.data(), true),
                                              MaxStep(l_l_.data(), dla_l_.data(), dla_s_.data(), false)));
@@ -1055,8 +1078,8 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
     for (int k = 0; k < nlp_; ++k) rc_l_[k] = -vsq_l_[k] - dza_l_[k] * dla_l_[k] + smu;
     for (int i = 0; i < ns / 3; ++i) {
       double u[3], w[3], cr[3];
-      SocW(&nt_[4 * i], &dza_s_[3 * i], true, u);
-      SocW(&nt_[4 * i], &dla_s_[3 * i], false, w);
+      SocW(&nt_[kNt * i], &dza_s_[3 * i], true, u);
+      SocW(&nt_[kNt * i], &dla_s_[3 * i], false, w);
       Jordan(u, w, cr);
       rc_s_[3 * i] = -vsq_s_[3 * i] - cr[0] + smu;
       rc_s_[3 * i + 1] = -vsq_s_[3 * i + 1] - cr[1];

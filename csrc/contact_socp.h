@@ -131,6 +131,7 @@ class ContactWorkspace {
   // certificate
   std::vector<double> xb_, xc_, best_x_, yc_tmp_, def_, def_ok_;
   double lo_ = 0, hi_ = 1, y_hi_[6];
+  bool refine_ = true;
 
   bool Normalize(const ContactConfig& cfg);
   bool Invalid() const;
