@@ -39,25 +39,30 @@ TEST_JOBS ?= 0
 test: $(VENV)/.test
 	$(PY) tools/run_test_modules.py --jobs $(TEST_JOBS) $(TEST_MODULES)
 
-# The native kernel under AddressSanitizer and UndefinedBehaviorSanitizer: a fuzz driver of the
-# kernel alone (csrc/fuzz_main.cc), then the native test module and the grasp-LP and screen
-# fuzz tests of the robustness suite (the tests that reach the kernel; the contact solver is
-# JAX only) against a sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB, the
-# sanitizer runtimes preloaded into Python). Any report aborts the run.
+# The native kernels under AddressSanitizer and UndefinedBehaviorSanitizer: a fuzz driver of each
+# kernel alone (csrc/fuzz_main.cc: the grasp LP; csrc/fuzz_contact.cc: the contact SOCP and
+# pyramid LP), then the native test modules and the grasp-LP, screen and contact fuzz tests of
+# the robustness suite (the tests that reach the kernels; the contact solver's default on the
+# CPU is native) against a sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB,
+# the sanitizer runtimes preloaded into Python). Any report aborts the run.
 CXX ?= g++
 SAN_DIR := build/sanitize
 SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
 	-fno-sanitize-recover=undefined
+NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc
 test-sanitize: $(VENV)/.test
 	mkdir -p $(SAN_DIR)
 	$(CXX) $(SAN_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
 	$(SAN_DIR)/fuzz 100000 1
+	$(CXX) $(SAN_FLAGS) -Icsrc csrc/contact_socp.cc csrc/fuzz_contact.cc -o $(SAN_DIR)/fuzz_contact
+	$(SAN_DIR)/fuzz_contact 100000 1
 	$(CXX) $(SAN_FLAGS) -fPIC -shared -isystem "$$($(PY) -c 'import jax; print(jax.ffi.include_dir())')" \
-		csrc/margin_lp.cc csrc/ffi.cc -o $(SAN_DIR)/libjaxstab_native.so
+		$(NATIVE_SOURCES) -o $(SAN_DIR)/libjaxstab_native.so
 	LD_PRELOAD="$$($(CXX) -print-file-name=libasan.so) $$($(CXX) -print-file-name=libubsan.so)" \
 		ASAN_OPTIONS=detect_leaks=0 JAXSTAB_NATIVE_LIB=$(CURDIR)/$(SAN_DIR)/libjaxstab_native.so \
-		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_robustness.py \
-		-k "not contact and not determinism and not rigid_motion"
+		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_contact_native.py \
+		tests/test_robustness.py \
+		-k "not determinism and not rigid_motion and not agrees_with_the_jax_backend"
 
 # ruff (pycodestyle, pyflakes, bugbear; and the formatting: `ruff format` makes it) over the
 # repository and mypy over the package, all configured in pyproject.toml; then the package's

@@ -15,6 +15,7 @@ from jaxstab import ContactProblem, solve_contact_margin
 from jaxstab.testing import random_contact_problems as random_problems
 from jaxstab.solvers.reference.clarabel import reference_margin
 from jaxstab.problems import contact as _contact
+from jaxstab.solvers.lp import native as _lp_native
 from jaxstab.solvers.socp import certificate as _certificate
 from jaxstab.solvers.socp import cones as _cones
 from jaxstab.solvers.socp import ipm as _ipm
@@ -38,6 +39,14 @@ ROUNDOFF_F32 = 1e-4
 TOL_F64 = 1e-6
 #: gradients vs central differences in float64 (step 1e-6 on a margin of order 0.1)
 GRAD_RTOL = 1e-4
+
+
+#: The JAX kernel (``backend="jax"``), which this module tests; the native CPU kernel, the
+#: default on a CPU, has tests/test_contact_native.py. The tests below of properties of the
+#: problem itself (forces, conservatism, invariances, worked examples, patches, MuJoCo
+#: contacts) run the default backend, the native kernel on a CPU, and the force balance
+#: both kernels.
+JAX = jaxstab.SolverOptions(backend="jax")
 
 
 def _prob(kw, dtype=np.float32):
@@ -65,7 +74,7 @@ _SLOW = pytest.mark.slow
 def test_against_reference_float32(cfg, cone):
     rng = np.random.default_rng(zlib.crc32(f"{cone}{sorted(cfg.items())}".encode()))
     kw = random_problems(rng, 125, **cfg)
-    sol = solve_contact_margin(_prob(kw), cone=cone)
+    sol = solve_contact_margin(_prob(kw), cone=cone, options=JAX)
     ref = reference_margin(ContactProblem(**kw), cone=cone)
     assert np.all(ref.status == 0)
     m = np.asarray(sol.margin)
@@ -93,7 +102,7 @@ def test_compaction_keeps_the_answers():
     settings = [(64, 4), (256, 4), (64, 40)]  # packed across chunks; shrunk in one; off
     sols = [
         solve_contact_margin(
-            _prob(kw), options=jaxstab.SolverOptions(chunk_size=ch, compact_after=k)
+            _prob(kw), options=jaxstab.SolverOptions(backend="jax", chunk_size=ch, compact_after=k)
         )
         for ch, k in settings
     ]
@@ -116,17 +125,20 @@ def test_against_reference_float64(cone):
     with jax.enable_x64(True):
         rng = np.random.default_rng(7)
         kw = random_problems(rng, 100, grips=1, fmax=True)
-        sol = solve_contact_margin(_prob(kw, np.float64), cone=cone)
+        sol = solve_contact_margin(_prob(kw, np.float64), cone=cone, options=JAX)
         ref = reference_margin(ContactProblem(**kw), cone=cone)
         assert np.max(np.abs(np.asarray(sol.margin) - ref.margin)) <= TOL_F64
 
 
-def test_forces_balance_and_lie_in_cones():
+@pytest.mark.parametrize("backend", ["native", "jax"])
+def test_forces_balance_and_lie_in_cones(backend):
+    if backend == "native" and not _lp_native.available():
+        pytest.skip("native kernels not built")
     with jax.enable_x64(True):
         rng = np.random.default_rng(2)
         kw = random_problems(rng, 50)
         prob = _prob(kw, np.float64)
-        sol = solve_contact_margin(prob)
+        sol = solve_contact_margin(prob, options=jaxstab.SolverOptions(backend=backend))
         f = np.asarray(sol.forces)
         p, n, mu = kw["points"], kw["normals"], kw["friction"]
         ref = kw["reference_point"]
@@ -204,7 +216,8 @@ def test_infeasible_is_minus_one_and_finite():
             np.full((2, 2), 0.5),
             np.stack([w, w2]),
             np.zeros(3),
-        )
+        ),
+        options=JAX,
     )
     assert int(sol.status[1]) == jaxstab.Status.INFEASIBLE and float(sol.margin[1]) == -1.0
     assert np.all(np.isfinite(np.asarray(sol.margin)))
@@ -227,7 +240,7 @@ def test_gradients_match_finite_differences(cone):
         rng = np.random.default_rng(21)
         kw = random_problems(rng, 1, c=5, grips=1, fmax=True)
         kw = {k: v[0] for k, v in kw.items()}
-        opts = jaxstab.SolverOptions(tolerance=1e-11)
+        opts = jaxstab.SolverOptions(backend="jax", tolerance=1e-11)
 
         def f(d):
             full = {k: jnp.asarray(v) for k, v in kw.items()}
@@ -258,26 +271,31 @@ def test_jit_vmap_and_batch_shapes():
     rng = np.random.default_rng(4)
     kw = random_problems(rng, 12)
     prob = _prob({k: v.reshape((3, 4) + v.shape[1:]) for k, v in kw.items()})
-    sol = solve_contact_margin(prob)
+    sol = solve_contact_margin(prob, options=JAX)
     assert sol.margin.shape == (3, 4) and sol.forces.shape == (3, 4, 6, 3)
-    jitted = jax.jit(lambda p: solve_contact_margin(p).margin)(prob)
+    jitted = jax.jit(lambda p: solve_contact_margin(p, options=JAX).margin)(prob)
     np.testing.assert_allclose(np.asarray(jitted), np.asarray(sol.margin), atol=1e-6)
     g = jax.grad(
         lambda w: jnp.sum(
             solve_contact_margin(
-                ContactProblem(prob.points, prob.normals, prob.friction, w, prob.reference_point)
+                ContactProblem(prob.points, prob.normals, prob.friction, w, prob.reference_point),
+                options=JAX,
             ).margin
         )
     )(jnp.asarray(prob.external_wrench))
     assert np.all(np.isfinite(np.asarray(g)))
     # chunks smaller than the batch give the same answers
-    small = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5))
+    small = solve_contact_margin(prob, options=jaxstab.SolverOptions(backend="jax", chunk_size=5))
     np.testing.assert_allclose(np.asarray(small.margin), np.asarray(sol.margin), atol=EXACT_TOL_F32)
     # parts of whole chunks in host threads: bit-identical to one thread (no problem's
     # arithmetic involves its chunk-mates;
     # 12 problems in chunks of 5: three chunks, split 2 + 1 padded to 2)
-    one = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=1))
-    two = solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=5, threads=2))
+    one = solve_contact_margin(
+        prob, options=jaxstab.SolverOptions(backend="jax", chunk_size=5, threads=1)
+    )
+    two = solve_contact_margin(
+        prob, options=jaxstab.SolverOptions(backend="jax", chunk_size=5, threads=2)
+    )
     for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
         np.testing.assert_array_equal(
             np.asarray(getattr(two, f)), np.asarray(getattr(one, f)), err_msg=f
@@ -285,7 +303,11 @@ def test_jit_vmap_and_batch_shapes():
     # inside jit, on concrete JAX arrays closed over: traced, not split, and it works
     pj = ContactProblem(**{k: jnp.asarray(v, jnp.float32) for k, v in kw.items()})
     traced = jax.jit(
-        lambda: solve_contact_margin(pj, options=jaxstab.SolverOptions(chunk_size=5)).margin
+        lambda: (
+            solve_contact_margin(
+                pj, options=jaxstab.SolverOptions(backend="jax", chunk_size=5)
+            ).margin
+        )
     )()
     np.testing.assert_allclose(
         np.asarray(traced).ravel(), np.asarray(one.margin).ravel(), atol=EXACT_TOL_F32
@@ -318,11 +340,11 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="wrench_lo"):
         solve_contact_margin(ContactProblem(pts, n, mu, w, grasp_matrix=np.eye(6)))
     # inside jit: a status code, finite outputs
-    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w)))(
+    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w), options=JAX))(
         jnp.asarray(-mu, jnp.float32)
     )
     assert int(bad.status) == jaxstab.Status.INVALID_INPUT and float(bad.margin) == -1.0
-    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x)))(
+    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x), options=JAX))(
         jnp.full(6, jnp.nan)
     )
     assert int(nan.status) == jaxstab.Status.INVALID_INPUT and np.isfinite(float(nan.margin))
@@ -344,7 +366,7 @@ def test_certify(monkeypatch):
     rng = np.random.default_rng(9)
     kw = random_problems(rng, 60)
     tol = 0.05
-    opts = jaxstab.SolverOptions(certify_tolerance=tol)
+    opts = jaxstab.SolverOptions(backend="jax", certify_tolerance=tol)
     masks = []
     real = contact_ref.reference_margin
 
@@ -450,7 +472,9 @@ def test_threads_keep_every_answer_bit_for_bit_across_rounds():
     its own arithmetic does not (19 chunks of 16, several rounds)."""
     prob = _prob(random_problems(np.random.default_rng(5), 300, grips=2))
     sols = [
-        solve_contact_margin(prob, options=jaxstab.SolverOptions(chunk_size=16, threads=t))
+        solve_contact_margin(
+            prob, options=jaxstab.SolverOptions(backend="jax", chunk_size=16, threads=t)
+        )
         for t in (1, 2)
     ]
     it = np.asarray(sols[0].iterations)
@@ -477,7 +501,7 @@ def test_vmap_and_grad_through_the_packed_rounds():
         "wrench_lo",
         "wrench_hi",
     )
-    opts5 = jaxstab.SolverOptions(chunk_size=5)
+    opts5 = jaxstab.SolverOptions(backend="jax", chunk_size=5)
 
     def margins(*arrays):
         sol = solve_contact_margin(ContactProblem(**dict(zip(fields, arrays))), options=opts5)
@@ -500,7 +524,9 @@ def test_vmap_and_grad_through_the_packed_rounds():
             **{k: (w if k == "external_wrench" else getattr(prob, k)) for k in fields}
         )
         return jnp.sum(
-            solve_contact_margin(p, options=jaxstab.SolverOptions(chunk_size=chunk)).margin
+            solve_contact_margin(
+                p, options=jaxstab.SolverOptions(backend="jax", chunk_size=chunk)
+            ).margin
         )
 
     w = jnp.asarray(prob.external_wrench)
@@ -544,7 +570,9 @@ def torque_problems():
 
 def _solve64(kw, cone, sides=8):
     with jax.enable_x64(True):
-        sol = solve_contact_margin(_prob(kw, np.float64), cone=cone, pyramid_sides=sides)
+        sol = solve_contact_margin(
+            _prob(kw, np.float64), cone=cone, pyramid_sides=sides, options=JAX
+        )
         return jax.tree_util.tree_map(np.asarray, sol)
 
 
