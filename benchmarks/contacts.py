@@ -1,6 +1,8 @@
 """Contact-margin benchmark: 10,000 problems with 8 environmental contacts and 2 robot grips.
 
-jaxstab ``exact`` (SOCP interior point) and ``pyramid`` (LP, 8 sides) on the whole batch,
+jaxstab ``exact`` (SOCP interior point) and ``pyramid`` (LP, 8 sides) on the whole batch, with
+the default backend (the native C++ kernel on a CPU: ``csrc/contact_socp.h``, float64 inside)
+and with the JAX kernel (``exact_jax``, ``pyramid_jax``),
 against the float64 references of ``jaxstab.solvers.reference.clarabel`` in single-threaded Python loops on
 the first ``--ref`` problems: Clarabel (exact cone) and HiGHS (pyramid LP). Each loop runs over
 a pool of ``os.cpu_count()`` processes (``clarabel``, ``highs``: each process holds a contiguous
@@ -42,6 +44,12 @@ from jaxstab.solvers.reference.clarabel import build, solve_clarabel, solve_high
 from jaxstab.solvers.socp import solve as _solve  # noqa: E402
 
 SIDES = 8
+
+
+def _backend_of(opts):
+    from jaxstab.solvers.options import backend_of
+
+    return backend_of(opts)
 
 
 class ReferenceLoop:
@@ -108,6 +116,7 @@ def main():
     kw = random_problems(rng, args.n, c=8, grips=2)
     prob = jaxstab.ContactProblem(**{k: np.asarray(v, np.float32) for k, v in kw.items()})
     opts = jaxstab.SolverOptions(chunk_size=args.chunk)
+    jax_opts = jaxstab.SolverOptions(backend="jax", chunk_size=args.chunk)
     out = dict(
         benchmark="contact margin, 8 environmental contacts + 2 robot grips",
         n=args.n,
@@ -127,16 +136,20 @@ def main():
     )
 
     variants = [(cone, cone, opts) for cone in ("exact", "pyramid")]
+    variants += [(cone + "_jax", cone, jax_opts) for cone in ("exact", "pyramid")]
     if args.baseline:
-        off = jaxstab.SolverOptions(chunk_size=args.chunk, compact_after=opts.max_iterations)
-        one = jaxstab.SolverOptions(chunk_size=args.chunk, threads=1)
-        before = jaxstab.SolverOptions(chunk_size=512, threads=1)
+        off = jaxstab.SolverOptions(
+            backend="jax", chunk_size=args.chunk, compact_after=opts.max_iterations
+        )
+        one = jaxstab.SolverOptions(backend="jax", chunk_size=args.chunk, threads=1)
+        before = jaxstab.SolverOptions(backend="jax", chunk_size=512, threads=1)
         for cone in ("exact", "pyramid"):
             variants += [
+                (cone + "_native_one_thread", cone, jaxstab.SolverOptions(threads=1)),
                 (cone + "_no_compaction", cone, off),
                 (cone + "_one_thread", cone, one),
                 (cone + "_chunk512_one_thread", cone, before),
-                (cone + "_per_chunk_compaction", cone, opts),
+                (cone + "_per_chunk_compaction", cone, jax_opts),
                 (cone + "_per_chunk_compaction_one_thread", cone, one),
             ]
     gather_max = _solve.GATHER_MAX_CHUNK
@@ -233,6 +246,8 @@ def main():
         ("highs", "pyramid"),
         ("clarabel_1core", "exact"),
         ("highs_1core", "pyramid"),
+        ("clarabel", "exact_jax"),
+        ("highs", "pyramid_jax"),
     ]
     if args.baseline:
         pairs += [("clarabel_1core", "exact_one_thread"), ("highs_1core", "pyramid_one_thread")]
@@ -246,8 +261,9 @@ def main():
             solve_only_ratio_of_medians=rs["ratio_of_medians"],
         )
     out["speedup"] = sp
-    out["goal_50x_met_by_median_vs_pooled_clarabel"] = bool(
-        sp["clarabel_vs_jaxstab_exact"]["ratio_of_medians"] >= 50
+    out["backend_of_exact"] = _backend_of(opts)
+    out["goal_200x_met_by_median_vs_pooled_clarabel"] = bool(
+        sp["clarabel_vs_jaxstab_exact"]["ratio_of_medians"] >= 200
     )
     bench.write(args.json, extra=out)
 

@@ -87,14 +87,16 @@ class SolverOptions:
     keywords set the fields of ``execution`` (and read back as attributes of the options).
 
     Attributes:
-      max_iterations: interior-point iterations at most per problem (``backend="jax"``).
+      max_iterations: interior-point iterations at most per problem (``backend="jax"``; and
+        the contact solver's native kernel).
       backend: ``"native"``: the compiled C++ kernel (``csrc/``, through XLA's FFI): an
         active-set method in float64 whatever the input dtype, the batch split over the
         host's cores (``threads``); CPU only. ``"jax"``: the interior-point method written in
         JAX, for GPUs and TPUs. ``None`` (default): ``"native"`` when JAX's default backend
         is the CPU and the kernel is built, else ``"jax"``. :func:`smooth_margin` follows the
-        same choice (the native kernel runs the same Newton method in float64); the contact
-        solver always uses the JAX kernel.
+        same choice (the native kernel runs the same Newton method in float64), and so does
+        :func:`~jaxstab.solve_contact_margin` (its native kernel: the same interior point as
+        the JAX kernel's, in float64 whatever the input dtype, ``csrc/contact_socp.h``).
       max_steps: active-set steps at most per problem (``backend="native"``); a problem
         that reaches it ends ``MAX_ITERATIONS`` with a feasible point's margin. Random
         dual-arm problems take 5-30.

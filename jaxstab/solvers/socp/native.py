@@ -128,7 +128,7 @@ def contact_margin(
     x = dict(n=xs[:, :c], u1=xs[:, c : 2 * c], u2=xs[:, 2 * c : 3 * c], s=xs[:, -1])
     if grips:
         x["w"] = xs[:, 3 * c : 3 * c + m]
-    lam = {}
+    lam: dict = {}
     if sides:
         lam["pyr"] = lam_cone
     else:

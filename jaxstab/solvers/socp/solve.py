@@ -319,15 +319,19 @@ def solve_contact_margin(
         ``options.certify_tolerance`` or whose status is not ``CONVERGED``, with Clarabel
         (exact) or HiGHS (pyramid), and use that answer (status ``CERTIFIED``). Needs
         concrete input; replaced margins carry no gradient.
-      options: :class:`~jaxstab.SolverOptions` (``max_iterations``, ``tolerance`` (default
-        ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``compact_after``,
-        ``certify_tolerance``, ``shard``, ``threads``).
+      options: :class:`~jaxstab.SolverOptions` (``backend``, ``max_iterations``,
+        ``tolerance``, ``chunk_size``, ``compact_after``, ``certify_tolerance``, ``shard``,
+        ``threads``). ``backend="native"`` (the default on a CPU where the library is built)
+        solves in float64 whatever the input dtype, its ``tolerance`` defaulting to ``1e-8``,
+        the batch split over ``threads`` host threads (``chunk_size`` and ``compact_after``
+        do not apply); ``backend="jax"`` (the default on accelerators) solves in the input
+        dtype, ``tolerance`` defaulting to ``1e-4`` in float32 and ``1e-8`` in float64.
 
     Returns:
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
       envelope-theorem derivative at the optimal primal-dual solution.
 
-    What a status guarantees, in either dtype: ``margin`` is always the margin that the
+    What a status guarantees, in either dtype and on either backend: ``margin`` is always the margin that the
     returned ``forces`` and ``wrenches`` attain (they balance the load up to round-off), so it
     is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
     upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
