@@ -341,7 +341,10 @@ def solve_contact_margin(
     (``benchmarks/contacts.py``) float32 ends 99.6% ``CONVERGED`` and float64 99.9%; with 16
     contacts 97.1% and 99.9%; with friction up to 1.5, 98.0% and 99.9%; the rest
     ``MAX_ITERATIONS`` and, in float32, up to 0.3% ``NUMERICAL_ERROR``. Converged verdicts
-    agreed with Clarabel's on every problem compared. The Newton directions lose accuracy
+    agreed with Clarabel's on every problem compared. The native kernel (float64 inside,
+    ``benchmarks/contacts_agreement.py``, 25,000 problems over six families, float32 and
+    float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest ``MAX_ITERATIONS``), every
+    verdict equal to Clarabel's. The Newton directions lose accuracy
     below a duality gap of about the square root of the dtype's epsilon, so a ``tolerance``
     much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems uncertified
     (``certify=True`` re-solves them).
