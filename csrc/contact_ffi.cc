@@ -6,7 +6,9 @@
 //   points, normals (..., c, 3), friction (..., c), external_wrench (..., 6),
 //   reference_point (..., 3), max_normal_force (..., c) (read only with has_fmax),
 //   grasp_matrix (..., 6, m), wrench_lo, wrench_hi (..., m), jacobian_t (..., n, m),
-//   torque_lo, torque_hi, torque_offset (..., n)
+//   torque_lo, torque_hi, torque_offset (..., n), count (): int32, the leading problems to solve
+//   (the others are padding that keeps the number of compiled shapes small; their outputs are
+//   zero; any other shape of count, as vmap broadcasts it, means the whole batch)
 // Outputs: s (...) the raw margin (-1e30 where infeasible or invalid), forces (..., c, 3),
 //   wrenches (..., m), status (...) int32, iterations (...) int32, and the primal-dual point of
 //   the JVP rule: x (..., 3c + m + 1) = (xi, u1, u2, w_hat, s), y (..., 6),
@@ -92,7 +94,7 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
                        ffi::Buffer<DT> wext, ffi::Buffer<DT> ref, ffi::Buffer<DT> fmax,
                        ffi::Buffer<DT> G, ffi::Buffer<DT> wlo, ffi::Buffer<DT> whi,
                        ffi::Buffer<DT> JT, ffi::Buffer<DT> tlo, ffi::Buffer<DT> thi,
-                       ffi::Buffer<DT> toff, ffi::ResultBuffer<DT> s,
+                       ffi::Buffer<DT> toff, ffi::Buffer<ffi::S32> count, ffi::ResultBuffer<DT> s,
                        ffi::ResultBuffer<DT> forces, ffi::ResultBuffer<DT> wrenches,
                        ffi::ResultBuffer<ffi::S32> status, ffi::ResultBuffer<ffi::S32> iters,
                        ffi::ResultBuffer<DT> x, ffi::ResultBuffer<DT> y,
@@ -116,8 +118,8 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
   if (max_iterations < 1) return ffi::Error::InvalidArgument("max_iterations: expected >= 1");
   const int64_t batch = static_cast<int64_t>(pts.element_count()) / (3 * c);
   const int64_t kc = sides > 0 ? sides : 3;
-  auto expect = [batch](size_t count, int64_t per, const char* name) -> std::string {
-    if (static_cast<int64_t>(count) != batch * per)
+  auto expect = [batch](size_t got, int64_t per, const char* name) -> std::string {
+    if (static_cast<int64_t>(got) != batch * per)
       return std::string(name) + ": element count does not match the batch";
     return std::string();
   };
@@ -139,7 +141,24 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
         expect(lam_cone->element_count(), kc * c, "lam_cone"),
         expect(lam_rows->element_count(), c + 1 + 2 * m + 2 * n, "lam_rows")})
     if (!e.empty()) return ffi::Error::InvalidArgument(e);
-  if (batch == 0) return ffi::Error::Success();
+  int64_t solve = batch;
+  if (count.element_count() == 1)
+    solve = std::max<int64_t>(0, std::min<int64_t>(batch, count.typed_data()[0]));
+  if (solve < batch) {
+    auto zero = [&](auto* out, int64_t per) {
+      std::fill(out + solve * per, out + batch * per, 0);
+    };
+    zero(s->typed_data(), 1);
+    zero(forces->typed_data(), 3 * c);
+    zero(wrenches->typed_data(), m);
+    zero(status->typed_data(), 1);
+    zero(iters->typed_data(), 1);
+    zero(x->typed_data(), 3 * c + m + 1);
+    zero(y->typed_data(), 6);
+    zero(lam_cone->typed_data(), kc * c);
+    zero(lam_rows->typed_data(), c + 1 + 2 * m + 2 * n);
+  }
+  if (solve == 0) return ffi::Error::Success();
 
   jaxstab::ContactConfig cfg;
   cfg.sides = static_cast<int>(sides);
@@ -155,19 +174,19 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
            lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
            iters->typed_data()};
   int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
-  nt = std::max<int64_t>(1, std::min(nt, batch / kMinPerThread));
+  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
   auto run = [&](int64_t begin, int64_t end) {
     SolveRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m), static_cast<int>(n),
                   has_fmax != 0, cfg, io);
   };
   std::vector<std::thread> pool;
   pool.reserve(static_cast<size_t>(nt - 1));
-  const int64_t per = (batch + nt - 1) / nt;
+  const int64_t per = (solve + nt - 1) / nt;
   for (int64_t t = 1; t < nt; ++t) {
-    const int64_t begin = t * per, end = std::min(batch, (t + 1) * per);
+    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
     if (begin < end) pool.emplace_back(run, begin, end);
   }
-  run(0, std::min(batch, per));
+  run(0, std::min(solve, per));
   for (auto& th : pool) th.join();
   return ffi::Error::Success();
 }
@@ -189,6 +208,7 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
       .Arg<ffi::Buffer<DT>>() /* torque_lo */       \
       .Arg<ffi::Buffer<DT>>() /* torque_hi */       \
       .Arg<ffi::Buffer<DT>>() /* torque_offset */   \
+      .Arg<ffi::Buffer<ffi::S32>>() /* count */     \
       .Ret<ffi::Buffer<DT>>() /* s */               \
       .Ret<ffi::Buffer<DT>>() /* forces */          \
       .Ret<ffi::Buffer<DT>>() /* wrenches */        \

@@ -284,3 +284,19 @@ def test_bad_inputs_same_errors_and_statuses():
             assert float(out.margin) == -1.0 and not bool(out.stable), label
             for v in (out.forces, out.wrenches, out.raw_margin):
                 assert np.all(np.isfinite(np.asarray(v))), label
+
+
+def test_eager_buckets_keep_every_answer():
+    """Concrete input is padded to a power-of-two bucket (the padding is not solved): a
+    problem's answer does not depend on the batch it comes in, bit for bit, traced or not."""
+    d = _family("torques_fmax", 3007, 70)
+    prob = lambda k: ContactProblem(**{f: np.asarray(v, np.float32)[:k] for f, v in d.items()})
+    full = solve_contact_margin(prob(70), options=NATIVE)
+    for k in (1, 5, 64, 65):
+        part = solve_contact_margin(prob(k), options=NATIVE)
+        for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(part, f)), np.asarray(getattr(full, f))[:k], err_msg=f
+            )
+    traced = jax.jit(lambda p: solve_contact_margin(p, options=NATIVE).margin)(prob(70))
+    np.testing.assert_array_equal(np.asarray(traced), np.asarray(full.margin))

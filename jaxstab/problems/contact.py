@@ -286,3 +286,29 @@ def flat_arrays(problem: ContactProblem):
         a = jnp.broadcast_to(jnp.asarray(v, dtype), batch + trail[k])
         arrays[k] = a.reshape((total,) + trail[k])
     return batch, total, c, m, n, dtype, arrays
+
+
+def flat_host_arrays(problem: ContactProblem):
+    """:func:`flat_arrays` in NumPy, for concrete input: no XLA program is compiled per shape."""
+    batch, c, m, n = check_problem(problem)
+    present = [np.asarray(getattr(problem, k)) for k in FIELDS if getattr(problem, k) is not None]
+    dtype = jnp.result_type(*present)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
+    total = int(np.prod(batch)) if batch else 1
+    trail = trailing_shapes(c, m, n)
+    arrays: dict[str, Optional[np.ndarray]] = {}
+    for k in FIELDS:
+        v = getattr(problem, k)
+        if v is None:
+            if k == "reference_point":
+                v = np.zeros((3,), dtype)
+            elif k == "torque_offset" and problem.jacobian_t is not None:
+                v = np.zeros((n,), dtype)
+            else:
+                arrays[k] = None
+                continue
+        a = np.broadcast_to(np.asarray(v).astype(dtype, copy=False), batch + trail[k])
+        arrays[k] = a.reshape((total,) + trail[k])
+    return batch, total, c, m, n, dtype, arrays

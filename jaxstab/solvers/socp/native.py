@@ -57,6 +57,7 @@ def contact_margin(
     max_iterations: int,
     tol: float,
     threads: Optional[int] = None,
+    count=None,
 ):
     """The contact problem of a flat batch.
 
@@ -69,6 +70,8 @@ def contact_margin(
       tol: the certificate's tolerance (``CONVERGED``: the bounds meet within
         ``tol * (1 + |s|)``).
       threads: threads of the call (``None``: the cores this process may run on).
+      count: int32 scalar (may be traced): solve only the first ``count`` problems, the rest
+        being padding whose outputs are zero; ``None``: all of them.
 
     Returns:
       ``(s, forces, wrenches, status, iterations, x, y, lam)`` as the JAX kernel's ``_solve``:
@@ -117,8 +120,10 @@ def contact_margin(
     )
     call = jax.ffi.ffi_call(_TARGETS[dtype][0], out_types, vmap_method="broadcast_all")
     nthreads = _lp_native.default_threads() if threads is None else int(threads)
+    count = jnp.asarray(B if count is None else count, jnp.int32)
     s, forces, wrenches, status, iters, xs, y, lam_cone, rows = call(
         *inputs,
+        count,
         sides=np.int64(sides),
         max_iterations=np.int64(max_iterations),
         tol=np.float64(tol),

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.defaults import CONTACT_CHUNK
-from jaxstab.problems.contact import Array, ContactProblem, flat_arrays
+from jaxstab.problems.contact import Array, ContactProblem, flat_arrays, flat_host_arrays
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
@@ -24,6 +24,7 @@ from jaxstab.solvers.socp.kernels import _kernels as iteration
 from jaxstab.solvers.socp.kernels import lagrangian
 from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
 from jaxstab.solvers.status import Status, verdict
+from jaxstab.values import is_concrete
 
 CONES = ("exact", "pyramid")  # the friction-cone models
 
@@ -287,6 +288,76 @@ def _solve_flat_native_jit(cone, sides, max_it, tol, threads, shard, arrays):
 CPU_CHUNK, ACCELERATOR_CHUNK = CONTACT_CHUNK
 
 
+# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET;
+# the padding is not solved) and cuts batches above NATIVE_MAX_CALL into calls of that size, so
+# a long-lived process compiles one small program per bucket (as the grasp LP's native path).
+NATIVE_MIN_BUCKET = 64
+NATIVE_MAX_CALL = 65536
+
+
+def native_bucket(total: int) -> int:
+    """The padded batch size of an eager native call of ``total`` problems."""
+    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _native_eager_jit(sides, max_it, tol, threads, count, arrays):
+    """The native solve of one padded batch, without the primal-dual point."""
+    return _native.contact_margin(
+        arrays, sides=sides, max_iterations=max_it, tol=tol, threads=threads, count=count
+    )[:5]
+
+
+def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
+    """:func:`solve_contact_margin` on concrete input with the native kernel: host-side
+    preparation, one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    batch, total, c, m, n, dtype, arrays = flat_host_arrays(problem)
+    tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
+    sides = pyramid_sides if cone == "pyramid" else 0
+    threads = _lp_native_threads(opts)
+    parts = []
+    for start in range(0, total, NATIVE_MAX_CALL):
+        k = min(NATIVE_MAX_CALL, total - start)
+        size = native_bucket(k)
+        piece = {}
+        for name, a in arrays.items():
+            if a is not None:
+                a = a[start : start + k]
+                if size > k:
+                    a = np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)])
+            piece[name] = a
+        outs = _native_eager_jit(
+            sides, int(opts.max_iterations), float(tol), threads, np.int32(k), piece
+        )
+        parts.append([np.asarray(o)[:k] for o in outs])
+    if parts:
+        s, f, wr, status, iters = (np.concatenate(p) for p in zip(*parts))
+    else:
+        s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
+        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    neg = np.minimum(s, 0.0)
+    margin = np.where(s >= 0, s, neg / (1.0 - neg)).astype(dtype)
+    margin = np.where(s <= _INF_MARGIN, -1.0, margin).astype(dtype)
+    margin, s, f, wr, status, iters = (
+        margin.reshape(batch),
+        s.reshape(batch),
+        f.reshape(batch + (c, 3)),
+        wr.reshape(batch + (m,)),
+        status.reshape(batch),
+        iters.reshape(batch),
+    )
+    if certify:
+        margin, s, f, wr, status = (
+            np.asarray(x)
+            for x in certify_contact_answers(
+                problem, cone, pyramid_sides, margin, s, f, wr, status, opts
+            )
+        )
+    stable = verdict(margin, status)
+    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
+    return ContactSolution(*jax.device_put((margin, stable, f, wr, status, iters, s)))
+
+
 def _lp_native_threads(opts: SolverOptions) -> int:
     """The native call's thread count (a static argument of its own: ``SolverOptions``
     leaves ``threads`` out of its identity)."""
@@ -359,8 +430,10 @@ def solve_contact_margin(
     if not (isinstance(pyramid_sides, (int, np.integer)) and pyramid_sides >= 3):
         raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
     opts = options if options is not None else SolverOptions()
-    batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
     native = backend_of(opts) == "native"
+    if native and is_concrete(problem):
+        return _solve_native_eager(problem, cone, int(pyramid_sides), certify, opts)
+    batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
     if native:
         tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
     else:
