@@ -12,17 +12,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.defaults import CONTACT_CHUNK
-from jaxstab.problems.contact import Array, ContactProblem, flat_arrays
+from jaxstab.problems.contact import Array, ContactProblem, flat_arrays, flat_host_arrays
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers.driver import Kernel
-from jaxstab.solvers.options import SolverOptions, chunk_size_of
+from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
+from jaxstab.solvers.socp import native as _native
 from jaxstab.solvers.socp.ipm import ipm_result, ipm_start
 from jaxstab.solvers.socp.kernels import _kernels as iteration
 from jaxstab.solvers.socp.kernels import lagrangian
 from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
 from jaxstab.solvers.status import Status, verdict
+from jaxstab.values import is_concrete
 
 CONES = ("exact", "pyramid")  # the friction-cone models
 
@@ -261,8 +263,105 @@ def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arr
     return _solve_flat((cone, sides, max_it, compact, tol, chunk, shard, gather), arrays)[:5]
 
 
+def _solve_native(static, arrays):
+    """The flat batch ``arrays`` solved by the native kernel (one foreign call; the kernel
+    splits the batch over the host's cores); ``static = (cone, sides, max_it, tol, threads,
+    shard)``. Returns :func:`_solve`'s outputs."""
+    cone, sides, max_it, tol, threads, shard = static
+    call = lambda a: _native.contact_margin(
+        a, sides=sides, max_iterations=max_it, tol=tol, threads=threads
+    )
+    return driver.run_sharded(call, arrays) if shard else call(arrays)
+
+
+_solve_flat_native = driver.envelope_jvp(_solve_native, _value_tangent)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
+def _solve_flat_native_jit(cone, sides, max_it, tol, threads, shard, arrays):
+    """:func:`_solve_native` with the envelope-theorem JVP, without the primal-dual point
+    (only the JVP rule reads it)."""
+    return _solve_flat_native((cone, sides, max_it, tol, threads, shard), arrays)[:5]
+
+
 # The contact solver's default chunk sizes (their home and measurement: jaxstab.defaults).
 CPU_CHUNK, ACCELERATOR_CHUNK = CONTACT_CHUNK
+
+
+# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET;
+# the padding is not solved) and cuts batches above NATIVE_MAX_CALL into calls of that size, so
+# a long-lived process compiles one small program per bucket (as the grasp LP's native path).
+NATIVE_MIN_BUCKET = 64
+NATIVE_MAX_CALL = 65536
+
+
+def native_bucket(total: int) -> int:
+    """The padded batch size of an eager native call of ``total`` problems."""
+    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _native_eager_jit(sides, max_it, tol, threads, count, arrays):
+    """The native solve of one padded batch, without the primal-dual point."""
+    return _native.contact_margin(
+        arrays, sides=sides, max_iterations=max_it, tol=tol, threads=threads, count=count
+    )[:5]
+
+
+def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
+    """:func:`solve_contact_margin` on concrete input with the native kernel: host-side
+    preparation, one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    batch, total, c, m, n, dtype, arrays = flat_host_arrays(problem)
+    tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
+    sides = pyramid_sides if cone == "pyramid" else 0
+    threads = _lp_native_threads(opts)
+    parts = []
+    for start in range(0, total, NATIVE_MAX_CALL):
+        k = min(NATIVE_MAX_CALL, total - start)
+        size = native_bucket(k)
+        piece = {}
+        for name, a in arrays.items():
+            if a is not None:
+                a = a[start : start + k]
+                if size > k:
+                    a = np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)])
+            piece[name] = a
+        outs = _native_eager_jit(
+            sides, int(opts.max_iterations), float(tol), threads, np.int32(k), piece
+        )
+        parts.append([np.asarray(o)[:k] for o in outs])
+    if parts:
+        s, f, wr, status, iters = (np.concatenate(p) for p in zip(*parts))
+    else:
+        s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
+        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    neg = np.minimum(s, 0.0)
+    margin = np.where(s >= 0, s, neg / (1.0 - neg)).astype(dtype)
+    margin = np.where(s <= _INF_MARGIN, -1.0, margin).astype(dtype)
+    margin, s, f, wr, status, iters = (
+        margin.reshape(batch),
+        s.reshape(batch),
+        f.reshape(batch + (c, 3)),
+        wr.reshape(batch + (m,)),
+        status.reshape(batch),
+        iters.reshape(batch),
+    )
+    if certify:
+        margin, s, f, wr, status = (
+            np.asarray(x)
+            for x in certify_contact_answers(
+                problem, cone, pyramid_sides, margin, s, f, wr, status, opts
+            )
+        )
+    stable = verdict(margin, status)
+    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
+    return ContactSolution(*jax.device_put((margin, stable, f, wr, status, iters, s)))
+
+
+def _lp_native_threads(opts: SolverOptions) -> int:
+    """The native call's thread count (a static argument of its own: ``SolverOptions``
+    leaves ``threads`` out of its identity)."""
+    return _native.default_threads() if opts.threads is None else int(opts.threads)
 
 
 def _phi(s):
@@ -291,15 +390,19 @@ def solve_contact_margin(
         ``options.certify_tolerance`` or whose status is not ``CONVERGED``, with Clarabel
         (exact) or HiGHS (pyramid), and use that answer (status ``CERTIFIED``). Needs
         concrete input; replaced margins carry no gradient.
-      options: :class:`~jaxstab.SolverOptions` (``max_iterations``, ``tolerance`` (default
-        ``1e-4`` in float32, ``1e-8`` in float64), ``chunk_size``, ``compact_after``,
-        ``certify_tolerance``, ``shard``, ``threads``).
+      options: :class:`~jaxstab.SolverOptions` (``backend``, ``max_iterations``,
+        ``tolerance``, ``chunk_size``, ``compact_after``, ``certify_tolerance``, ``shard``,
+        ``threads``). ``backend="native"`` (the default on a CPU where the library is built)
+        solves in float64 whatever the input dtype, its ``tolerance`` defaulting to ``1e-8``,
+        the batch split over ``threads`` host threads (``chunk_size`` and ``compact_after``
+        do not apply); ``backend="jax"`` (the default on accelerators) solves in the input
+        dtype, ``tolerance`` defaulting to ``1e-4`` in float32 and ``1e-8`` in float64.
 
     Returns:
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
       envelope-theorem derivative at the optimal primal-dual solution.
 
-    What a status guarantees, in either dtype: ``margin`` is always the margin that the
+    What a status guarantees, in either dtype and on either backend: ``margin`` is always the margin that the
     returned ``forces`` and ``wrenches`` attain (they balance the load up to round-off), so it
     is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
     upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
@@ -309,7 +412,10 @@ def solve_contact_margin(
     (``benchmarks/contacts.py``) float32 ends 99.6% ``CONVERGED`` and float64 99.9%; with 16
     contacts 97.1% and 99.9%; with friction up to 1.5, 98.0% and 99.9%; the rest
     ``MAX_ITERATIONS`` and, in float32, up to 0.3% ``NUMERICAL_ERROR``. Converged verdicts
-    agreed with Clarabel's on every problem compared. The Newton directions lose accuracy
+    agreed with Clarabel's on every problem compared. The native kernel (float64 inside,
+    ``benchmarks/contacts_agreement.py``, 25,000 problems over six families, float32 and
+    float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest ``MAX_ITERATIONS``), every
+    verdict equal to Clarabel's. The Newton directions lose accuracy
     below a duality gap of about the square root of the dtype's epsilon, so a ``tolerance``
     much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems uncertified
     (``certify=True`` re-solves them).
@@ -324,8 +430,14 @@ def solve_contact_margin(
     if not (isinstance(pyramid_sides, (int, np.integer)) and pyramid_sides >= 3):
         raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
     opts = options if options is not None else SolverOptions()
+    native = backend_of(opts) == "native"
+    if native and is_concrete(problem):
+        return _solve_native_eager(problem, cone, int(pyramid_sides), certify, opts)
     batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    if native:
+        tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
+    else:
+        tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
     chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
@@ -340,19 +452,25 @@ def solve_contact_margin(
             zi,
             z,
         )
-    call = functools.partial(
-        _solve_flat_jit,
-        cone,
-        sides,
-        int(opts.max_iterations),
-        int(opts.compact_after),
-        float(tol),
-        chunk,
-        bool(opts.shard),
-        chunk <= GATHER_MAX_CHUNK,
-    )
-    # several CPU cores, one device: parts of whole chunks in host threads (same answers)
-    s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
+    if native:
+        threads = _lp_native_threads(opts)
+        s, f, wr, status, iters = _solve_flat_native_jit(
+            cone, sides, int(opts.max_iterations), float(tol), threads, bool(opts.shard), arrays
+        )
+    else:
+        call = functools.partial(
+            _solve_flat_jit,
+            cone,
+            sides,
+            int(opts.max_iterations),
+            int(opts.compact_after),
+            float(tol),
+            chunk,
+            bool(opts.shard),
+            chunk <= GATHER_MAX_CHUNK,
+        )
+        # several CPU cores, one device: parts of whole chunks in host threads (same answers)
+        s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
     margin, s, f, wr, status, iters = (
