@@ -32,39 +32,6 @@ namespace {
 // Problems per thread below which another thread is not worth its start-up (~20-50 us).
 constexpr int64_t kMinPerThread = 64;
 
-template <typename T>
-void SolveRange(int64_t begin, int64_t end, int m, int n, const jaxstab::LpConfig& cfg,
-                double temperature, int64_t newton_iterations,
-                const T* G, const T* JT, const T* tlo, const T* thi, const T* wlo,
-                const T* whi, const T* wext, const T* toff, T* margin, T* w, T* torques,
-                int32_t* status, int32_t* steps, T* pu, T* pl, T* y) {
-  jaxstab::Workspace ws(m, n);
-  const int p = n + m;
-  const T floor = std::numeric_limits<T>::lowest();
-  for (int64_t b = begin; b < end; ++b) {
-    std::copy(G + b * 6 * m, G + (b + 1) * 6 * m, ws.G.begin());
-    std::copy(JT + b * n * m, JT + (b + 1) * n * m, ws.JT.begin());
-    std::copy(tlo + b * n, tlo + (b + 1) * n, ws.lo.begin());
-    std::copy(wlo + b * m, wlo + (b + 1) * m, ws.lo.begin() + n);
-    std::copy(thi + b * n, thi + (b + 1) * n, ws.hi.begin());
-    std::copy(whi + b * m, whi + (b + 1) * m, ws.hi.begin() + n);
-    std::copy(wext + b * 6, wext + (b + 1) * 6, ws.wext.begin());
-    std::copy(toff + b * n, toff + (b + 1) * n, ws.toff.begin());
-    ws.Solve(cfg);
-    if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
-    // A margin rounded to T never exceeds the double value by more than half an ulp; the
-    // floor (the dtype's lowest value) marks INFEASIBLE and INVALID_INPUT.
-    margin[b] = std::isfinite(ws.margin) ? static_cast<T>(ws.margin) : floor;
-    status[b] = ws.status;
-    steps[b] = ws.steps;
-    std::copy(ws.w.begin(), ws.w.end(), w + b * m);
-    std::copy(ws.torques.begin(), ws.torques.end(), torques + b * n);
-    std::copy(ws.pu.begin(), ws.pu.end(), pu + b * p);
-    std::copy(ws.pl.begin(), ws.pl.end(), pl + b * p);
-    std::copy(ws.y.begin(), ws.y.end(), y + b * 6);
-  }
-}
-
 template <ffi::DataType DT>
 ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> tlo,
                         ffi::Buffer<DT> thi, ffi::Buffer<DT> wlo, ffi::Buffer<DT> whi,
@@ -131,13 +98,15 @@ ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> t
 
   int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
   nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
+  const jaxstab::BatchIo<T, T> io{G.typed_data(),      JT.typed_data(),     tlo.typed_data(),
+                                  thi.typed_data(),    wlo.typed_data(),    whi.typed_data(),
+                                  wext.typed_data(),   toff.typed_data(),   margin->typed_data(),
+                                  w->typed_data(),     torques->typed_data(), status->typed_data(),
+                                  steps->typed_data(), pu->typed_data(),    pl->typed_data(),
+                                  y->typed_data()};
   auto run = [&](int64_t begin, int64_t end) {
-    SolveRange<T>(begin, end, static_cast<int>(m), static_cast<int>(n), cfg, temperature,
-                  newton_iterations, G.typed_data(),
-                  JT.typed_data(), tlo.typed_data(), thi.typed_data(), wlo.typed_data(),
-                  whi.typed_data(), wext.typed_data(), toff.typed_data(), margin->typed_data(),
-                  w->typed_data(), torques->typed_data(), status->typed_data(),
-                  steps->typed_data(), pu->typed_data(), pl->typed_data(), y->typed_data());
+    jaxstab::SolveBatch<T, T>(io, begin, end, static_cast<int>(m), static_cast<int>(n), cfg,
+                              temperature, newton_iterations);
   };
   std::vector<std::thread> pool;
   pool.reserve(static_cast<size_t>(nt - 1));

@@ -766,6 +766,7 @@ void Workspace::SolveT(const LpConfig& cfg) {
 // The sizes with instances of their own: one to three grips (m = 6, 12, 18) with the joint
 // counts of six- and seven-joint arms; any other n of those m takes the instance of m alone.
 void Workspace::Solve(const LpConfig& cfg) {
+#ifndef JAXSTAB_RUNTIME_SIZES_ONLY  // (defined: every size takes <0, 0>, to test that path)
 #define JAXSTAB_CASE(MM, NN) \
   if (m == MM && n == NN) return SolveT<MM, NN>(cfg);
   JAXSTAB_CASE(12, 14)
@@ -781,6 +782,7 @@ void Workspace::Solve(const LpConfig& cfg) {
   if (m == 12) return SolveT<12, 0>(cfg);
   if (m == 6) return SolveT<6, 0>(cfg);
   if (m == 18) return SolveT<18, 0>(cfg);
+#endif
   SolveT<0, 0>(cfg);
 }
 
@@ -882,5 +884,43 @@ void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_i
   BalanceMultipliers<0, 0>();
   status = lp_status == kRankDeficient ? kRankDeficient : kConverged;
 }
+
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
+                const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+  Workspace ws(m, n);
+  const int p = n + m;
+  const TO floor = std::numeric_limits<TO>::lowest();
+  for (int64_t b = begin; b < end; ++b) {
+    std::copy(io.G + b * 6 * m, io.G + (b + 1) * 6 * m, ws.G.begin());
+    std::copy(io.JT + b * n * m, io.JT + (b + 1) * n * m, ws.JT.begin());
+    std::copy(io.tlo + b * n, io.tlo + (b + 1) * n, ws.lo.begin());
+    std::copy(io.wlo + b * m, io.wlo + (b + 1) * m, ws.lo.begin() + n);
+    std::copy(io.thi + b * n, io.thi + (b + 1) * n, ws.hi.begin());
+    std::copy(io.whi + b * m, io.whi + (b + 1) * m, ws.hi.begin() + n);
+    std::copy(io.wext + b * 6, io.wext + (b + 1) * 6, ws.wext.begin());
+    std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
+    ws.Solve(cfg);
+    if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
+    // A margin rounded to TO never exceeds the double value by more than half an ulp; the
+    // floor (the dtype's lowest value) marks INFEASIBLE and INVALID_INPUT.
+    io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin) : floor;
+    io.status[b] = ws.status;
+    io.steps[b] = ws.steps;
+    std::copy(ws.w.begin(), ws.w.end(), io.w + b * m);
+    std::copy(ws.torques.begin(), ws.torques.end(), io.torques + b * n);
+    std::copy(ws.pu.begin(), ws.pu.end(), io.pu + b * p);
+    std::copy(ws.pl.begin(), ws.pl.end(), io.pl + b * p);
+    std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
+  }
+}
+
+#define JAXSTAB_SOLVE_BATCH(TI, TO)                                                         \
+  template void SolveBatch<TI, TO>(const BatchIo<TI, TO>&, int64_t, int64_t, int, int,      \
+                                   const LpConfig&, double, int64_t);
+JAXSTAB_SOLVE_BATCH(float, float)
+JAXSTAB_SOLVE_BATCH(double, double)
+JAXSTAB_SOLVE_BATCH(float, double)
+#undef JAXSTAB_SOLVE_BATCH
 
 }  // namespace jaxstab

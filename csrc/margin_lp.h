@@ -152,6 +152,24 @@ struct Workspace {
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
 
+// The buffers of a batch of problems, batch-first, every array row-major as in the FFI call
+// (ffi.cc): inputs of type TI, outputs of type TO (the kernel computes in double either way).
+template <typename TI, typename TO>
+struct BatchIo {
+  const TI *G, *JT, *tlo, *thi, *wlo, *whi, *wext, *toff;  // (6, m), (n, m), n, n, m, m, 6, n
+  TO* margin;                                             // INFEASIBLE, INVALID: TO's lowest
+  TO *w, *torques;                                        // (m), (n)
+  int32_t *status, *steps;
+  TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
+};
+
+// Solves problems [begin, end) of the batch (one thread's share), each on its own in double
+// precision (temperature > 0: the smooth margin, see Workspace::Smooth). Instances for
+// <float, float>, <double, double> (the FFI handlers) and <float, double>.
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
+                const LpConfig& cfg, double temperature, int64_t newton_iterations);
+
 }  // namespace jaxstab
 
 #endif  // JAXSTAB_MARGIN_LP_H_
