@@ -68,30 +68,29 @@ inline void Combine(double* __restrict out, const double* __restrict coef,
   }
 }
 
-// Q <- H Q for the reflector H = I - h v v^T whose first `i` entries are zero (rows t >= i of
-// the m x m row-major Q change); r: m scratch.
-template <int M>
-inline void ApplyReflector(double* __restrict Q, double* __restrict r, const double* __restrict v,
-                           double h, int i, int m_) {
-  const int m = M > 0 ? M : m_;
-  for (int c = 0; c < m; ++c) r[c] = 0.0;
-  for (int t = i; t < m; ++t) {
-    const double vt = v[t];
-    const double* qt = Q + (t * m);
-    for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
-  }
-  for (int t = i; t < m; ++t) {
-    const double f = h * v[t];
-    double* qt = Q + (t * m);
-    // (not unrolled before the vectorizer sees it: unrolled first, gcc 12 keeps it scalar)
-#pragma GCC unroll 1
-    for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
-  }
-}
-
 // y[t] -= f x[t], t < k (restrict: the compiler need not fear that y overlaps x).
 inline void Axpy(double* __restrict y, const double* __restrict x, double f, int k) {
   for (int t = 0; t < k; ++t) y[t] -= f * x[t];
+}
+
+// X <- H X for the reflector H = I - h v v^T whose first `i` entries are zero, X an m x width
+// row-major matrix (only its rows t >= i change; W > 0: width = W at compile time); r: width
+// scratch.
+template <int W>
+inline void ApplyReflector(double* __restrict X, double* __restrict r, const double* __restrict v,
+                           double h, int i, int m, int width_) {
+  const int width = W > 0 ? W : width_;
+  Combine<W>(r, v + i, X + (i * width), m - i, width, width);  // r = v^T X
+  for (int t = i; t < m; ++t) {
+    const double f = h * v[t];
+    double* xt = X + (t * width);
+    for (int c = 0; c < width; ++c) xt[c] -= f * r[c];
+  }
+}
+
+// x <- H x for the reflector H = I - h v v^T (m entries).
+inline void ReflectVector(double* __restrict x, const double* __restrict v, double h, int m) {
+  Axpy(x, v, h * Dot(v, x, m), m);
 }
 
 // u = a^T Bi over the first `rows` rows of the row-major Bi (row stride LD, a multiple of 4;
@@ -195,10 +194,10 @@ Workspace::Workspace(int m_, int n_)
     : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 5), nc(2 * (n_ + m_) + 1), ld((m_ - 2) & ~3),
       G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(p), hi(p), wext(6), toff(n_),
       sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
-      U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
+      Gn(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
       hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
       Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), open(nc), u(ld),
-      dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
+      dir(nv), row(ld), Ut(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
@@ -236,13 +235,13 @@ void Workspace::Setup(const LpConfig& cfg) {
   const double* sw = sigma_ + n;
   // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
   double* cols_ = cols.data();
-  double* Q1_ = Q1.data();
+  double* Gn_ = Gn.data();
   const double* G_ = G.data();
   for (int j = 0; j < 6; ++j) {
     double* c = cols_ + (j * m);
     const double nrm = std::sqrt(ScaleInto(c, G_ + (j * m), sw, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
-    ScaleCopy(c, Q1_ + (j * m), 1.0 / rs[j], m);  // G_n kept in Q1 for the consistency check
+    ScaleCopy(c, Gn_ + (j * m), 1.0 / rs[j], m);  // G_n kept for the consistency check
     en[j] = wext[j] / rs[j];
   }
   // Householder QR of G_n^T (m x 6), column by column.
@@ -272,37 +271,36 @@ void Workspace::Setup(const LpConfig& cfg) {
   rank_tol = 64.0 * eps * m * std::max(rdiag_max, tiny);
   rank_deficient = false;
   for (int j = 0; j < 6; ++j) rank_deficient |= rdiag[j] <= rank_tol;
-  // Q = H_0 ... H_5, accumulated from the right: Q <- H_i Q for i = 5 .. 0 (rows t >= i).
-  double* Q_ = Q.data();
-  for (int k = 0; k < m * m; ++k) Q_[k] = 0.0;
-  for (int k = 0; k < m; ++k) Q_[k * m + k] = 1.0;
-  for (int i = 5; i >= 0; --i) ApplyReflector<M>(Q_, bz.data(), hv_ + (i * m), hscale[i], i, m);
+  // Q = H_0 ... H_5 is not formed (the balance multipliers apply the reflectors to a vector
+  // instead, BalanceMultipliers): only its last d columns, the null-space basis
+  // U = H_0 ... H_5 [0; I_d], into Ut (m x d, row-major), the reflectors applied from the
+  // right one (H_5) on. H_i changes rows t >= i only, and only d columns are carried: a
+  // quarter of the work of accumulating the m x m Q.
+  constexpr int D = M > 0 ? M - 6 : 0;
+  double* Ut_ = Ut.data();
+  double* scratch = bz.data();  // (d <= p)
+  for (int k = 0; k < m * d; ++k) Ut_[k] = 0.0;
+  for (int a = 0; a < d; ++a) Ut_[(6 + a) * d + a] = 1.0;
+  for (int i = 5; i >= 0; --i) ApplyReflector<D>(Ut_, scratch, hv_ + (i * m), hscale[i], i, m, d);
   // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
-  double coef[6];
+  double* up_ = up.data();
+  for (int k = 0; k < m; ++k) up_[k] = 0.0;
   for (int j = 0; j < 6; ++j) {
     double acc = -en[j];
-    for (int i = 0; i < j; ++i) acc -= R_[i * 6 + j] * coef[i];
+    for (int i = 0; i < j; ++i) acc -= R_[i * 6 + j] * up_[i];
     const double piv = R_[j * 6 + j];
-    coef[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
+    up_[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
-  double* up_ = up.data();
-  for (int k = 0; k < m; ++k) up_[k] = Dot(Q_ + (k * m), coef, 6);
-  // Consistency of the normalized balance (Q1 still holds G_n).
+  for (int i = 5; i >= 0; --i) ReflectVector(up_, hv_ + (i * m), hscale[i], m);
+  // Consistency of the normalized balance.
   double res2 = 0.0, en2 = 0.0;
   for (int j = 0; j < 6; ++j) {
-    const double r = en[j] + Dot(Q1_ + (j * m), up_, m);
+    const double r = en[j] + Dot(Gn_ + (j * m), up_, m);
     res2 += r * r;
     en2 += en[j] * en[j];
   }
   const double escale = std::sqrt(en2) + std::sqrt(Dot(up_, up_, m));
   inconsistent = std::sqrt(res2) > 1e3 * eps * (escale + tiny);
-  // Q1 (first six columns, for the balance multipliers) and the null-space basis U.
-  double* U_ = U.data();
-  for (int k = 0; k < m; ++k) {
-    const double* qk = Q_ + (k * m);
-    for (int c = 0; c < 6; ++c) Q1_[c * m + k] = qk[c];
-    for (int a = 0; a < d; ++a) U_[a * m + k] = qk[6 + a];
-  }
   // Right-hand sides at z = 0 (w = w_p = sw up).
   double* w_ = w.data();
   double* hu_ = hu.data();
@@ -319,11 +317,19 @@ void Workspace::Setup(const LpConfig& cfg) {
     hu_[n + k] = (hi_[n + k] - w_[k]) * sinv_[n + k];
     hl_[n + k] = (w_[k] - lo_[n + k]) * sinv_[n + k];
   }
-  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a. With W = sw U (m x d, row k
-  // at W[k * d]), the torque rows are JT_i W / sigma_i, row by row.
-  double* W_ = JTs.data();
-  for (int k = 0; k < m; ++k) ScaleTo(W_ + (k * d), Q_ + (k * m + 6), sw[k], d);
+  // LP rows: box rows U_a (B's rows n .. p - 1 hold U, column a at B[a * p + n]), torque rows
+  // J^T (sw U_a) / sigma_t. With W = sw U (m x d, row k at W[k * d], Ut scaled in place), the
+  // torque rows are JT_i W / sigma_i, row by row.
   double* B_ = B.data();
+  for (int k = 0; k < m; ++k) {
+    const double* uk = Ut_ + (k * d);
+    for (int a = 0; a < d; ++a) B_[a * p + n + k] = uk[a];
+  }
+  double* W_ = Ut_;
+  for (int k = 0; k < m; ++k) {
+    double* wk = W_ + (k * d);
+    for (int a = 0; a < d; ++a) wk[a] *= sw[k];
+  }
   double* rnorm_ = rnorm.data();
   double* rinv_ = rinv.data();
   double bt[M > 6 ? M - 6 : 1];
@@ -331,11 +337,6 @@ void Workspace::Setup(const LpConfig& cfg) {
   for (int i = 0; i < n; ++i) {
     Combine<M - 6>(bti, JT_ + (i * m), W_, m, d, d);
     for (int a = 0; a < d; ++a) B_[a * p + i] = bti[a] * sinv_[i];
-  }
-  for (int a = 0; a < d; ++a) {
-    double* ba = B_ + (a * p);
-    const double* ua = U_ + (a * m);
-    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
   }
   for (int i = 0; i < p; ++i) rnorm_[i] = 1.0;
   for (int a = 0; a < d; ++a) {
@@ -638,10 +639,9 @@ void Workspace::Answers(bool have_multipliers) {
       if (j < p) pu_[j] = l; else if (j < 2 * p) pl_[j - p] = l;
     }
   }
-  // w = sw * (up + U z), torques = J^T w + tau_offset.
+  // w = sw * (up + U z), torques = J^T w + tau_offset (U: B's box rows).
   double* w_ = w.data();
-  const double* U_ = U.data();
-  Combine<M>(w_, x.data(), U_, d, m, m);
+  Combine<M>(w_, x.data(), B.data() + n, d, m, p);
   for (int k = 0; k < m; ++k) w_[k] = (w_[k] + up[k]) * sw[k];
   const double* JT_ = JT.data();
   for (int i = 0; i < n; ++i) torques[i] = Dot(JT_ + (i * m), w_, m) + toff[i];
@@ -655,7 +655,8 @@ void Workspace::BalanceMultipliers() {
   const double* sw = sigma.data() + n;
   // Balance multipliers from stationarity in w: G^T y = -gw, with gw the derivative of
   // sum pu (hi - v) / sigma + pl (v - lo) / sigma. Through the normalized balance
-  // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R: R (rs y) = -Q1^T (sw gw).
+  // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R (Q1: the first six columns of Q): R (rs y) =
+  // -Q1^T (sw gw), with Q1^T g the first six entries of Q^T g = H_5 ... H_0 g.
   double* g_ = bz.data();  // (m <= p)
   const double* pu_ = pu.data();
   const double* pl_ = pl.data();
@@ -668,8 +669,8 @@ void Workspace::BalanceMultipliers() {
     Axpy(g_, JT_ + (i * m), -ci, m);
   }
   for (int k = 0; k < m; ++k) g_[k] *= sw[k];
-  double qtg[6];
-  for (int j = 0; j < 6; ++j) qtg[j] = Dot(Q1.data() + (j * m), g_, m);
+  for (int i = 0; i < 6; ++i) ReflectVector(g_, hv.data() + (i * m), hscale[i], m);
+  const double* qtg = g_;
   for (int j = 5; j >= 0; --j) {
     double acc = -qtg[j];
     for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];

@@ -80,10 +80,10 @@ struct Workspace {
   std::vector<double> hscale; // (6)
   std::vector<double> R;      // (6, 6) row-major, upper triangular
   std::vector<double> en;     // (6)
-  std::vector<double> U;      // (d, m): null-space basis, column a at U[a * m]
-  std::vector<double> Q1;     // (6, m): first six columns of Q
+  std::vector<double> Gn;     // (6, m): the normalized balance rows G_n
   std::vector<double> up;     // (m): particular solution, u units
-  std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]
+  std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]; the box rows
+                              // i >= n are the null-space basis U (column a at B[a * p + n])
   std::vector<double> hu, hl; // (p)
   std::vector<double> rnorm;  // (p): norms of (B_i, 1)
   std::vector<double> rinv;   // (p): their inverses
@@ -104,8 +104,7 @@ struct Workspace {
   std::vector<double> u;      // (ld) scratch
   std::vector<double> dir;    // (nv) scratch
   std::vector<double> row;    // (ld) scratch
-  std::vector<double> Q;      // (m, m) row-major scratch of the setup
-  std::vector<double> JTs;    // (m, d) scratch of the setup: sw U, row k at JTs[k * d]
+  std::vector<double> Ut;     // (m, d) scratch of the setup: U row-major, then sw U
   std::vector<double> bz;     // (p) scratch
   std::vector<double> H;      // (d, d) scratch of the smooth margin's Newton steps
   std::vector<double> zt, zbest, g, wu, wl, wub, wlb;  // scratch of the smooth margin

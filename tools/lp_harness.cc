@@ -44,7 +44,8 @@ struct Out {
 #ifdef LP_OLD
 // The FFI handler's loop before SolveBatch (ffi.cc at dc9eeb2), outputs of type TO.
 template <typename T, typename TO>
-void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end, const jaxstab::LpConfig& cfg) {
+__attribute__((noinline)) void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end,
+                                     const jaxstab::LpConfig& cfg) {
   const int m = static_cast<int>(in.m), n = static_cast<int>(in.n), p = n + m;
   jaxstab::Workspace ws(m, n);
   const TO floor = std::numeric_limits<TO>::lowest();
@@ -70,7 +71,8 @@ void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end, const jaxs
 }
 #else
 template <typename T, typename TO>
-void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end, const jaxstab::LpConfig& cfg) {
+__attribute__((noinline)) void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end,
+                                     const jaxstab::LpConfig& cfg) {
   jaxstab::BatchIo<T, TO> io{in.G.data(),    in.JT.data(),   in.tlo.data(),     in.thi.data(),
                              in.wlo.data(),  in.whi.data(),  in.wext.data(),    in.toff.data(),
                              o.margin.data(), o.w.data(),    o.torques.data(),  o.status.data(),
