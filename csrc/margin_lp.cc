@@ -349,6 +349,216 @@ void Workspace::Setup(const LpConfig& cfg) {
   }
 }
 
+// Setup of a block of kLanes problems at once, structure of arrays: every scalar of Setup
+// becomes kLanes lanes (x[i][l]: entry i of problem l) and every loop runs its lanes
+// innermost, so the compiler emits one vector operation (AVX2: four doubles) for kLanes
+// problems where the per-problem Setup has short dot products, horizontal sums and
+// remainders. The arithmetic of each lane is Setup's, in its order but for the sums, which
+// run in index order here (round-off only). The sizes are compile-time constants (M, N > 0):
+// the arrays live on the stack. The answers are scattered into each problem's Workspace,
+// which then goes on exactly as after Setup (Finish). The lanes' input is each Workspace's
+// (loaded and checked, CheckInput, by the caller); an invalid lane computes garbage that
+// Finish ignores, and every operation is branch-free, so a lane never affects another.
+template <int M, int N>
+void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
+  static_assert(M > 6 && N > 0, "SetupBlock: compile-time sizes with a null space");
+  constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
+  const double eps = cfg.eps_in, tiny = cfg.tiny_in;
+#define JAXSTAB_LANES for (int l = 0; l < L; ++l)
+  // Input, gathered.
+  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], JT[n * m][L], wext[6][L], toff[n][L];
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES { lo[i][l] = ws[l]->lo[i]; hi[i][l] = ws[l]->hi[i]; }
+  for (int i = 0; i < 6 * m; ++i) JAXSTAB_LANES G[i][l] = ws[l]->G[i];
+  for (int i = 0; i < n * m; ++i) JAXSTAB_LANES JT[i][l] = ws[l]->JT[i];
+  for (int i = 0; i < 6; ++i) JAXSTAB_LANES wext[i][l] = ws[l]->wext[i];
+  for (int i = 0; i < n; ++i) JAXSTAB_LANES toff[i][l] = ws[l]->toff[i];
+  // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
+  alignas(32) double sigma[p][L], sinv[p][L], gmax_t[L], gmax_w[L];
+  JAXSTAB_LANES { gmax_t[l] = 0.0; gmax_w[l] = 0.0; }
+  for (int i = 0; i < n; ++i)
+    JAXSTAB_LANES gmax_t[l] = std::max(gmax_t[l], 0.5 * (hi[i][l] - lo[i][l]));
+  for (int i = n; i < p; ++i)
+    JAXSTAB_LANES gmax_w[l] = std::max(gmax_w[l], 0.5 * (hi[i][l] - lo[i][l]));
+  for (int i = 0; i < p; ++i) {
+    const double* gmax = i < n ? gmax_t : gmax_w;
+    JAXSTAB_LANES {
+      const double r = 0.5 * (hi[i][l] - lo[i][l]);
+      const double mag = std::max(std::fabs(lo[i][l]), std::fabs(hi[i][l]));
+      const double delta = 1e-6 * std::max(mag, gmax[l]) + 1e3 * tiny;
+      sigma[i][l] = std::max(r, delta);
+      sinv[i][l] = 1.0 / sigma[i][l];
+    }
+  }
+  const double (*sw)[L] = sigma + n;
+  // Balance rows in u units, scaled to unit norm: G_n (its rows, then the QR's columns).
+  alignas(32) double cols[6 * m][L], Gn[6 * m][L], rs[6][L], en[6][L];
+  for (int j = 0; j < 6; ++j) {
+    double (*c)[L] = cols + j * m;
+    alignas(32) double nrm[L] = {};
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+      c[k][l] = G[j * m + k][l] * sw[k][l];
+      nrm[l] += c[k][l] * c[k][l];
+    }
+    JAXSTAB_LANES {
+      nrm[l] = std::sqrt(nrm[l]);
+      rs[j][l] = nrm[l] > tiny ? nrm[l] : 1.0;
+      nrm[l] = 1.0 / rs[j][l];  // (now the scale)
+      en[j][l] = wext[j][l] / rs[j][l];
+    }
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+      c[k][l] *= nrm[l];
+      Gn[j * m + k][l] = c[k][l];
+    }
+  }
+  // Householder QR of G_n^T; v_j has zeros above j (stored, for the scatter; the loops start
+  // at j).
+  alignas(32) double hv[6 * m][L], hscale[6][L], R[36][L], rdiag_max[L] = {};
+  for (int j = 0; j < 6; ++j)
+    for (int t = 0; t < j; ++t) JAXSTAB_LANES hv[j * m + t][l] = 0.0;
+  alignas(32) double rdiag[6][L];
+  for (int j = 0; j < 6; ++j) {
+    double (*v)[L] = hv + j * m;
+    const double (*c)[L] = cols + j * m;
+    alignas(32) double alpha[L] = {}, vn2[L] = {}, sign[L];
+    for (int t = j; t < m; ++t) JAXSTAB_LANES {
+      v[t][l] = c[t][l];
+      alpha[l] += v[t][l] * v[t][l];
+    }
+    JAXSTAB_LANES {
+      alpha[l] = std::sqrt(alpha[l]);
+      sign[l] = v[j][l] >= 0 ? 1.0 : -1.0;
+      v[j][l] += sign[l] * alpha[l];
+    }
+    for (int t = j; t < m; ++t) JAXSTAB_LANES vn2[l] += v[t][l] * v[t][l];
+    JAXSTAB_LANES {
+      hscale[j][l] = vn2[l] > tiny ? 2.0 / vn2[l] : 0.0;
+      R[j * 6 + j][l] = -sign[l] * alpha[l];
+    }
+    for (int k = j + 1; k < 6; ++k) {
+      double (*ck)[L] = cols + k * m;
+      alignas(32) double f[L] = {};
+      for (int t = j; t < m; ++t) JAXSTAB_LANES f[l] += v[t][l] * ck[t][l];
+      JAXSTAB_LANES f[l] *= hscale[j][l];
+      for (int t = j; t < m; ++t) JAXSTAB_LANES ck[t][l] -= f[l] * v[t][l];
+      JAXSTAB_LANES R[j * 6 + k][l] = ck[j][l];
+    }
+    JAXSTAB_LANES {
+      rdiag[j][l] = std::fabs(R[j * 6 + j][l]);
+      rdiag_max[l] = std::max(rdiag_max[l], rdiag[j][l]);
+    }
+  }
+  alignas(32) double rank_tol[L];
+  JAXSTAB_LANES rank_tol[l] = 64.0 * eps * m * std::max(rdiag_max[l], tiny);
+  // The null-space basis U = H_0 ... H_5 [0; I_d] (m x d, row-major), as in Setup.
+  alignas(32) double U[m * d][L];
+  for (int k = 0; k < m * d; ++k) JAXSTAB_LANES U[k][l] = 0.0;
+  for (int a = 0; a < d; ++a) JAXSTAB_LANES U[(6 + a) * d + a][l] = 1.0;
+  for (int i = 5; i >= 0; --i) {
+    const double (*v)[L] = hv + i * m;
+    alignas(32) double r[d][L] = {};
+    for (int t = i; t < m; ++t)
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES r[a][l] += v[t][l] * U[t * d + a][l];
+    for (int t = i; t < m; ++t) {
+      alignas(32) double f[L];
+      JAXSTAB_LANES f[l] = hscale[i][l] * v[t][l];
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES U[t * d + a][l] -= f[l] * r[a][l];
+    }
+  }
+  // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
+  alignas(32) double up[m][L];
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES up[k][l] = 0.0;
+  for (int j = 0; j < 6; ++j) {
+    alignas(32) double acc[L];
+    JAXSTAB_LANES acc[l] = -en[j][l];
+    for (int i = 0; i < j; ++i) JAXSTAB_LANES acc[l] -= R[i * 6 + j][l] * up[i][l];
+    JAXSTAB_LANES {
+      const double piv = R[j * 6 + j][l];
+      up[j][l] = std::fabs(piv) > rank_tol[l] ? acc[l] / piv : 0.0;
+    }
+  }
+  for (int i = 5; i >= 0; --i) {
+    const double (*v)[L] = hv + i * m;
+    alignas(32) double f[L] = {};
+    for (int t = i; t < m; ++t) JAXSTAB_LANES f[l] += v[t][l] * up[t][l];
+    JAXSTAB_LANES f[l] *= hscale[i][l];
+    for (int t = i; t < m; ++t) JAXSTAB_LANES up[t][l] -= f[l] * v[t][l];
+  }
+  // Consistency of the normalized balance.
+  alignas(32) double res2[L] = {}, en2[L] = {}, up2[L] = {};
+  for (int j = 0; j < 6; ++j) {
+    alignas(32) double r[L];
+    JAXSTAB_LANES r[l] = 0.0;
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES r[l] += Gn[j * m + k][l] * up[k][l];
+    JAXSTAB_LANES {
+      r[l] += en[j][l];
+      res2[l] += r[l] * r[l];
+      en2[l] += en[j][l] * en[j][l];
+    }
+  }
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES up2[l] += up[k][l] * up[k][l];
+  // Right-hand sides at z = 0 (w = w_p = sw up).
+  alignas(32) double w[m][L], hu[p][L], hl[p][L];
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES w[k][l] = sw[k][l] * up[k][l];
+  for (int i = 0; i < n; ++i) {
+    alignas(32) double t0[L];
+    JAXSTAB_LANES t0[l] = 0.0;
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES t0[l] += JT[i * m + k][l] * w[k][l];
+    JAXSTAB_LANES {
+      t0[l] += toff[i][l];
+      hu[i][l] = (hi[i][l] - t0[l]) * sinv[i][l];
+      hl[i][l] = (t0[l] - lo[i][l]) * sinv[i][l];
+    }
+  }
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+    hu[n + k][l] = (hi[n + k][l] - w[k][l]) * sinv[n + k][l];
+    hl[n + k][l] = (w[k][l] - lo[n + k][l]) * sinv[n + k][l];
+  }
+  // LP rows, column-major as Workspace::B: box rows U, torque rows JT_i (sw U) / sigma_i.
+  alignas(32) double B[d * p][L], rnorm[p][L];
+  for (int k = 0; k < m; ++k)
+    for (int a = 0; a < d; ++a) JAXSTAB_LANES {
+      B[a * p + n + k][l] = U[k * d + a][l];
+      U[k * d + a][l] *= sw[k][l];  // U becomes W = sw U
+    }
+  for (int i = 0; i < n; ++i) {
+    alignas(32) double acc[d][L] = {};
+    for (int k = 0; k < m; ++k)
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES acc[a][l] += JT[i * m + k][l] * U[k * d + a][l];
+    for (int a = 0; a < d; ++a) JAXSTAB_LANES B[a * p + i][l] = acc[a][l] * sinv[i][l];
+  }
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = 1.0;
+  for (int a = 0; a < d; ++a)
+    for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] += B[a * p + i][l] * B[a * p + i][l];
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = std::sqrt(rnorm[i][l]);
+  // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
+  // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags.
+  for (int l = 0; l < L; ++l) {
+    Workspace& o = *ws[l];
+    for (int i = 0; i < p; ++i) {
+      o.sigma[i] = sigma[i][l];
+      o.hu[i] = hu[i][l];
+      o.hl[i] = hl[i][l];
+      o.rnorm[i] = rnorm[i][l];
+      o.rinv[i] = 1.0 / rnorm[i][l];
+    }
+    for (int i = 0; i < d * p; ++i) o.B[i] = B[i][l];
+    for (int i = 0; i < 6 * m; ++i) o.hv[i] = hv[i][l];
+    for (int j = 0; j < 6; ++j) {
+      o.rs[j] = rs[j][l];
+      o.hscale[j] = hscale[j][l];
+      for (int k = j; k < 6; ++k) o.R[j * 6 + k] = R[j * 6 + k][l];
+    }
+    for (int k = 0; k < m; ++k) o.up[k] = up[k][l];
+    o.rank_tol = rank_tol[l];
+    bool deficient = false;
+    for (int j = 0; j < 6; ++j) deficient |= rdiag[j][l] <= rank_tol[l];
+    o.rank_deficient = deficient;
+    const double escale = std::sqrt(en2[l]) + std::sqrt(up2[l]);
+    o.inconsistent = std::sqrt(res2[l]) > 1e3 * eps * (escale + tiny);
+  }
+#undef JAXSTAB_LANES
+}
+
 // Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
 // normalized by a tiny half-width, a zero-width limit, weighs like any other): j < p the
 // upper row i = j, (B_i, 1) / |(B_i, 1)|; p <= j < 2p the lower row i = j - p,
@@ -713,8 +923,16 @@ bool Workspace::Certified(const LpConfig& cfg, double* margin_out) {
 
 template <int M, int N>
 void Workspace::SolveT(const LpConfig& cfg) {
-  JAXSTAB_SIZES;
   CheckInput<M, N>();
+  if (!invalid) Setup<M, N>(cfg);
+  Finish<M, N>(cfg);
+}
+
+// Everything after the setup (which an invalid problem skips): the simplex, its certificate,
+// the answers.
+template <int M, int N>
+void Workspace::Finish(const LpConfig& cfg) {
+  JAXSTAB_SIZES;
   steps = 0;
   if (invalid) {
     margin = -std::numeric_limits<double>::infinity();  // the caller writes the dtype's floor
@@ -726,7 +944,6 @@ void Workspace::SolveT(const LpConfig& cfg) {
     std::fill(y.begin(), y.end(), 0.0);
     return;
   }
-  Setup<M, N>(cfg);
   if (inconsistent) {
     std::fill(x.begin(), x.end(), 0.0);
     Answers<M, N>(false);
@@ -886,33 +1103,87 @@ void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_i
   status = lp_status == kRankDeficient ? kRankDeficient : kConverged;
 }
 
+namespace {
+
+// One problem's input from the batch into its Workspace (converted to double).
+template <typename TI, typename TO>
+void Load(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  const int m = ws.m, n = ws.n;
+  std::copy(io.G + b * 6 * m, io.G + (b + 1) * 6 * m, ws.G.begin());
+  std::copy(io.JT + b * n * m, io.JT + (b + 1) * n * m, ws.JT.begin());
+  std::copy(io.tlo + b * n, io.tlo + (b + 1) * n, ws.lo.begin());
+  std::copy(io.wlo + b * m, io.wlo + (b + 1) * m, ws.lo.begin() + n);
+  std::copy(io.thi + b * n, io.thi + (b + 1) * n, ws.hi.begin());
+  std::copy(io.whi + b * m, io.whi + (b + 1) * m, ws.hi.begin() + n);
+  std::copy(io.wext + b * 6, io.wext + (b + 1) * 6, ws.wext.begin());
+  std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
+}
+
+// One problem's answers into the batch's outputs. A margin rounded to TO never exceeds the
+// double value by more than half an ulp; the floor (TO's lowest value) marks INFEASIBLE and
+// INVALID_INPUT.
+template <typename TI, typename TO>
+void Store(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  const int m = ws.m, n = ws.n, p = n + m;
+  io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin)
+                                          : std::numeric_limits<TO>::lowest();
+  io.status[b] = ws.status;
+  io.steps[b] = ws.steps;
+  std::copy(ws.w.begin(), ws.w.end(), io.w + b * m);
+  std::copy(ws.torques.begin(), ws.torques.end(), io.torques + b * n);
+  std::copy(ws.pu.begin(), ws.pu.end(), io.pu + b * p);
+  std::copy(ws.pl.begin(), ws.pl.end(), io.pl + b * p);
+  std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
+}
+
+}  // namespace
+
+template <int M, int N, typename TI, typename TO>
+void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
+                            const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+  std::vector<Workspace> ws(kLanes, Workspace(M, N));
+  for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
+    const int count = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
+    // A short last block repeats its first problem in the lanes left over (the same input
+    // gives the same values, scattered twice into that problem's Workspace).
+    Workspace* lanes[kLanes];
+    for (int l = 0; l < kLanes; ++l) lanes[l] = &ws[l < count ? l : 0];
+    for (int l = 0; l < count; ++l) {
+      Load(ws[l], io, b0 + l);
+      ws[l].CheckInput<M, N>();
+    }
+    SetupBlock<M, N>(lanes, cfg);
+    for (int l = 0; l < count; ++l) {
+      ws[l].Finish<M, N>(cfg);
+      if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
+      Store(ws[l], io, b0 + l);
+    }
+  }
+}
+
 template <typename TI, typename TO>
 void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
                 const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+#ifndef JAXSTAB_RUNTIME_SIZES_ONLY
+  // The sizes of Solve's instances that have a null space: their setup blocked (SetupBlock).
+#define JAXSTAB_CASE(MM, NN)                                                              \
+  if (m == MM && n == NN)                                                                 \
+    return Workspace::SolveBlocks<MM, NN>(io, begin, end, cfg, temperature, newton_iterations);
+  JAXSTAB_CASE(12, 14)
+  JAXSTAB_CASE(12, 13)
+  JAXSTAB_CASE(12, 12)
+  JAXSTAB_CASE(18, 18)
+  JAXSTAB_CASE(18, 19)
+  JAXSTAB_CASE(18, 20)
+  JAXSTAB_CASE(18, 21)
+#undef JAXSTAB_CASE
+#endif
   Workspace ws(m, n);
-  const int p = n + m;
-  const TO floor = std::numeric_limits<TO>::lowest();
   for (int64_t b = begin; b < end; ++b) {
-    std::copy(io.G + b * 6 * m, io.G + (b + 1) * 6 * m, ws.G.begin());
-    std::copy(io.JT + b * n * m, io.JT + (b + 1) * n * m, ws.JT.begin());
-    std::copy(io.tlo + b * n, io.tlo + (b + 1) * n, ws.lo.begin());
-    std::copy(io.wlo + b * m, io.wlo + (b + 1) * m, ws.lo.begin() + n);
-    std::copy(io.thi + b * n, io.thi + (b + 1) * n, ws.hi.begin());
-    std::copy(io.whi + b * m, io.whi + (b + 1) * m, ws.hi.begin() + n);
-    std::copy(io.wext + b * 6, io.wext + (b + 1) * 6, ws.wext.begin());
-    std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
+    Load(ws, io, b);
     ws.Solve(cfg);
     if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
-    // A margin rounded to TO never exceeds the double value by more than half an ulp; the
-    // floor (the dtype's lowest value) marks INFEASIBLE and INVALID_INPUT.
-    io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin) : floor;
-    io.status[b] = ws.status;
-    io.steps[b] = ws.steps;
-    std::copy(ws.w.begin(), ws.w.end(), io.w + b * m);
-    std::copy(ws.torques.begin(), ws.torques.end(), io.torques + b * n);
-    std::copy(ws.pu.begin(), ws.pu.end(), io.pu + b * p);
-    std::copy(ws.pl.begin(), ws.pl.end(), io.pl + b * p);
-    std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
+    Store(ws, io, b);
   }
 }
 

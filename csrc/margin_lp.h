@@ -58,6 +58,17 @@ struct LpConfig {
   double tiny_in = 2.2250738585072014e-308; // smallest normal number of the input dtype
 };
 
+// The buffers of a batch of problems, batch-first, every array row-major as in the FFI call
+// (ffi.cc): inputs of type TI, outputs of type TO (the kernel computes in double either way).
+template <typename TI, typename TO>
+struct BatchIo {
+  const TI *G, *JT, *tlo, *thi, *wlo, *whi, *wext, *toff;  // (6, m), (n, m), n, n, m, m, 6, n
+  TO* margin;                                             // INFEASIBLE, INVALID: TO's lowest
+  TO *w, *torques;                                        // (m), (n)
+  int32_t *status, *steps;
+  TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
+};
+
 // One problem's data (input, converted to double), working arrays and answers.
 struct Workspace {
   Workspace(int m, int n);
@@ -130,12 +141,22 @@ struct Workspace {
   // value (CONVERGED unless the balance is rank deficient, infeasible or invalid).
   void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
+  // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: problems [begin, end)
+  // in blocks of kLanes whose setups run together (SetupBlock), each block's problems then
+  // solved one by one (Finish).
+  static constexpr int kLanes = 4;
+  template <int M, int N, typename TI, typename TO>
+  static void SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
+                          const LpConfig& cfg, double temperature, int64_t newton_iterations);
+
  private:
   // Every step is a template on the problem sizes: M, N > 0 are m and n known at compile time
   // (Solve picks an instance for the common sizes), 0 takes the runtime size.
   template <int M, int N> void SolveT(const LpConfig& cfg);
   template <int M, int N> void CheckInput();
   template <int M, int N> void Setup(const LpConfig& cfg);
+  template <int M, int N> static void SetupBlock(Workspace* const* ws, const LpConfig& cfg);
+  template <int M, int N> void Finish(const LpConfig& cfg);
   template <int M, int N> void Start();
   template <int M, int N> void RecomputeSlacks();
   template <int M, int N> int RatioTest(double rtol);
@@ -149,17 +170,6 @@ struct Workspace {
   template <int M, int N> double RowNorm(int j) const;
   template <int M, int N> double MinSlack(const double* z);
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
-};
-
-// The buffers of a batch of problems, batch-first, every array row-major as in the FFI call
-// (ffi.cc): inputs of type TI, outputs of type TO (the kernel computes in double either way).
-template <typename TI, typename TO>
-struct BatchIo {
-  const TI *G, *JT, *tlo, *thi, *wlo, *whi, *wext, *toff;  // (6, m), (n, m), n, n, m, m, 6, n
-  TO* margin;                                             // INFEASIBLE, INVALID: TO's lowest
-  TO *w, *torques;                                        // (m), (n)
-  int32_t *status, *steps;
-  TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
 };
 
 // Solves problems [begin, end) of the batch (one thread's share), each on its own in double
