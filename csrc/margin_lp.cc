@@ -11,6 +11,9 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
 
 // The sizes of a template instance: compile-time constants where M, N > 0 (they shadow the
 // members of the same names, which hold the same values).
@@ -180,6 +183,55 @@ inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
     first = i < first ? i : first;
   }
   return first;
+}
+
+// Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (Gather), and
+// back (Scatter). With AVX a 4 x 4 transpose per four entries (four loads, eight shuffles,
+// four stores) instead of sixteen scalar moves.
+#ifdef __AVX__
+inline void Transpose4(__m256d& r0, __m256d& r1, __m256d& r2, __m256d& r3) {
+  const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);
+  const __m256d t2 = _mm256_unpacklo_pd(r2, r3), t3 = _mm256_unpackhi_pd(r2, r3);
+  r0 = _mm256_permute2f128_pd(t0, t2, 0x20);
+  r1 = _mm256_permute2f128_pd(t1, t3, 0x20);
+  r2 = _mm256_permute2f128_pd(t0, t2, 0x31);
+  r3 = _mm256_permute2f128_pd(t1, t3, 0x31);
+}
+#endif
+
+inline void GatherLanes(double (*__restrict dst)[4], const double* const* src, int count) {
+  int i = 0;
+#ifdef __AVX__
+  for (; i + 4 <= count; i += 4) {
+    __m256d r0 = _mm256_loadu_pd(src[0] + i), r1 = _mm256_loadu_pd(src[1] + i);
+    __m256d r2 = _mm256_loadu_pd(src[2] + i), r3 = _mm256_loadu_pd(src[3] + i);
+    Transpose4(r0, r1, r2, r3);
+    _mm256_storeu_pd(dst[i], r0);
+    _mm256_storeu_pd(dst[i + 1], r1);
+    _mm256_storeu_pd(dst[i + 2], r2);
+    _mm256_storeu_pd(dst[i + 3], r3);
+  }
+#endif
+  for (; i < count; ++i)
+    for (int l = 0; l < 4; ++l) dst[i][l] = src[l][i];
+}
+
+// (dst[l] may repeat: that lane's values are then stored twice, the later ones last.)
+inline void ScatterLanes(double* const* dst, const double (*__restrict src)[4], int count) {
+  int i = 0;
+#ifdef __AVX__
+  for (; i + 4 <= count; i += 4) {
+    __m256d r0 = _mm256_loadu_pd(src[i]), r1 = _mm256_loadu_pd(src[i + 1]);
+    __m256d r2 = _mm256_loadu_pd(src[i + 2]), r3 = _mm256_loadu_pd(src[i + 3]);
+    Transpose4(r0, r1, r2, r3);
+    _mm256_storeu_pd(dst[0] + i, r0);
+    _mm256_storeu_pd(dst[1] + i, r1);
+    _mm256_storeu_pd(dst[2] + i, r2);
+    _mm256_storeu_pd(dst[3] + i, r3);
+  }
+#endif
+  for (; i < count; ++i)
+    for (int l = 0; l < 4; ++l) dst[l][i] = src[i][l];
 }
 
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
@@ -365,13 +417,20 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
   const double eps = cfg.eps_in, tiny = cfg.tiny_in;
 #define JAXSTAB_LANES for (int l = 0; l < L; ++l)
+  static_assert(kLanes == 4, "GatherLanes and ScatterLanes move four lanes");
   // Input, gathered.
   alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], JT[n * m][L], wext[6][L], toff[n][L];
-  for (int i = 0; i < p; ++i) JAXSTAB_LANES { lo[i][l] = ws[l]->lo[i]; hi[i][l] = ws[l]->hi[i]; }
-  for (int i = 0; i < 6 * m; ++i) JAXSTAB_LANES G[i][l] = ws[l]->G[i];
-  for (int i = 0; i < n * m; ++i) JAXSTAB_LANES JT[i][l] = ws[l]->JT[i];
-  for (int i = 0; i < 6; ++i) JAXSTAB_LANES wext[i][l] = ws[l]->wext[i];
-  for (int i = 0; i < n; ++i) JAXSTAB_LANES toff[i][l] = ws[l]->toff[i];
+  const double* src[L];
+  auto gather = [&](double (*dst)[L], std::vector<double> Workspace::*array, int count) {
+    JAXSTAB_LANES src[l] = (ws[l]->*array).data();
+    GatherLanes(dst, src, count);
+  };
+  gather(lo, &Workspace::lo, p);
+  gather(hi, &Workspace::hi, p);
+  gather(G, &Workspace::G, 6 * m);
+  gather(JT, &Workspace::JT, n * m);
+  gather(wext, &Workspace::wext, 6);
+  gather(toff, &Workspace::toff, n);
   // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
   alignas(32) double sigma[p][L], sinv[p][L], gmax_t[L], gmax_w[L];
   JAXSTAB_LANES { gmax_t[l] = 0.0; gmax_w[l] = 0.0; }
@@ -412,7 +471,7 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   }
   // Householder QR of G_n^T; v_j has zeros above j (stored, for the scatter; the loops start
   // at j).
-  alignas(32) double hv[6 * m][L], hscale[6][L], R[36][L], rdiag_max[L] = {};
+  alignas(32) double hv[6 * m][L], hscale[6][L], R[36][L] = {}, rdiag_max[L] = {};
   for (int j = 0; j < 6; ++j)
     for (int t = 0; t < j; ++t) JAXSTAB_LANES hv[j * m + t][l] = 0.0;
   alignas(32) double rdiag[6][L];
@@ -529,26 +588,31 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = 1.0;
   for (int a = 0; a < d; ++a)
     for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] += B[a * p + i][l] * B[a * p + i][l];
-  for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = std::sqrt(rnorm[i][l]);
+  alignas(32) double rinv[p][L];
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES {
+    rnorm[i][l] = std::sqrt(rnorm[i][l]);
+    rinv[i][l] = 1.0 / rnorm[i][l];
+  }
   // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
   // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags.
+  double* dst[L];
+  auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
+    JAXSTAB_LANES dst[l] = (ws[l]->*array).data();
+    ScatterLanes(dst, from, count);
+  };
+  scatter(&Workspace::sigma, sigma, p);
+  scatter(&Workspace::hu, hu, p);
+  scatter(&Workspace::hl, hl, p);
+  scatter(&Workspace::rnorm, rnorm, p);
+  scatter(&Workspace::rinv, rinv, p);
+  scatter(&Workspace::B, B, d * p);
+  scatter(&Workspace::hv, hv, 6 * m);
+  scatter(&Workspace::R, R, 36);
+  scatter(&Workspace::rs, rs, 6);
+  scatter(&Workspace::hscale, hscale, 6);
+  scatter(&Workspace::up, up, m);
   for (int l = 0; l < L; ++l) {
     Workspace& o = *ws[l];
-    for (int i = 0; i < p; ++i) {
-      o.sigma[i] = sigma[i][l];
-      o.hu[i] = hu[i][l];
-      o.hl[i] = hl[i][l];
-      o.rnorm[i] = rnorm[i][l];
-      o.rinv[i] = 1.0 / rnorm[i][l];
-    }
-    for (int i = 0; i < d * p; ++i) o.B[i] = B[i][l];
-    for (int i = 0; i < 6 * m; ++i) o.hv[i] = hv[i][l];
-    for (int j = 0; j < 6; ++j) {
-      o.rs[j] = rs[j][l];
-      o.hscale[j] = hscale[j][l];
-      for (int k = j; k < 6; ++k) o.R[j * 6 + k] = R[j * 6 + k][l];
-    }
-    for (int k = 0; k < m; ++k) o.up[k] = up[k][l];
     o.rank_tol = rank_tol[l];
     bool deficient = false;
     for (int j = 0; j < 6; ++j) deficient |= rdiag[j][l] <= rank_tol[l];
