@@ -175,6 +175,58 @@ inline int64_t Ratios(double* __restrict t, const double* __restrict rt,
   return best;
 }
 
+// The ratio test's common case in one pass: the first j of the smallest ratio
+// t_j = max(slack_j, 0) / r_j over the rows that block (r_j = rate_j * open_j > rtol), in the
+// order of doubles (strict <: the first of equals). Returns k where no ratio is finite and -1
+// where some ratio is a NaN: the two-pass Ratios / FirstAtMost and the caller's scalar loop
+// then decide, exactly as without this pass (for ratios that are no NaN the first j at the
+// smallest bits, Ratios' order, is the first j at the smallest value: they are >= 0 or -0,
+// and FirstAtMost's `<=` takes -0 and +0 alike). With AVX, lane l of four keeps the first
+// smallest of the rows j = l mod 4, the lanes reduced at the end (ties: the smaller index).
+inline int FirstRatioMin(const double* __restrict rt, const double* __restrict op,
+                         const double* __restrict sl, double rtol, int k) {
+  const double inf = std::numeric_limits<double>::infinity();
+  double best = inf;
+  int first = k;
+  bool nan = false;
+  int j = 0;
+#ifdef __AVX__
+  if (k >= 4) {
+    const __m256d vinf = _mm256_set1_pd(inf), vtol = _mm256_set1_pd(rtol);
+    const __m256d zero = _mm256_setzero_pd(), four = _mm256_set1_pd(4.0);
+    __m256d vbest = vinf, vidx = _mm256_set1_pd(static_cast<double>(k));
+    __m256d vj = _mm256_set_pd(3.0, 2.0, 1.0, 0.0), vnan = zero;
+    for (; j + 4 <= k; j += 4) {
+      const __m256d r = _mm256_mul_pd(_mm256_loadu_pd(rt + j), _mm256_loadu_pd(op + j));
+      // max(slack, 0) as std::max(slack, 0.0): the slack unless it is < 0 (NaN stays)
+      const __m256d s = _mm256_max_pd(zero, _mm256_loadu_pd(sl + j));
+      const __m256d t = _mm256_blendv_pd(vinf, _mm256_div_pd(s, r), _mm256_cmp_pd(r, vtol, _CMP_GT_OQ));
+      const __m256d lt = _mm256_cmp_pd(t, vbest, _CMP_LT_OQ);
+      vbest = _mm256_blendv_pd(vbest, t, lt);
+      vidx = _mm256_blendv_pd(vidx, vj, lt);
+      vnan = _mm256_or_pd(vnan, _mm256_cmp_pd(t, t, _CMP_UNORD_Q));
+      vj = _mm256_add_pd(vj, four);
+    }
+    alignas(32) double b4[4], i4[4];
+    _mm256_store_pd(b4, vbest);
+    _mm256_store_pd(i4, vidx);
+    nan = _mm256_movemask_pd(vnan) != 0;
+    for (int l = 0; l < 4; ++l) {
+      const int il = static_cast<int>(i4[l]);
+      if (b4[l] < best || (b4[l] == best && il < first)) { best = b4[l]; first = il; }
+    }
+  }
+#endif
+  for (; j < k; ++j) {
+    const double r = rt[j] * op[j];
+    const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
+    nan |= tj != tj;
+    if (tj < best) { best = tj; first = j; }
+  }
+  if (nan) return -1;
+  return best < inf ? first : k;
+}
+
 // The first j with t[j] <= tmin (k if none), by a reduction rather than an early exit.
 inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
   int first = k;
@@ -768,6 +820,10 @@ int Workspace::RatioTest(double rtol) {
   const double* sl = slack.data();
   double* t = ratio.data();
   const double* op = open.data();
+  // Most tests: one pass (FirstRatioMin); a NaN among the ratios, or none finite, takes the
+  // general way below.
+  const int e1 = FirstRatioMin(rt, op, sl, rtol, nc);
+  if (e1 >= 0 && e1 < nc) return e1;
   // The ratios are >= 0 (or -0, NaN): their smallest by their bits as signed integers, an
   // order that agrees with theirs for signs +, -0 first, and that vectorizes (NaN of either
   // sign, or no finite ratio, takes the scalar loop below).
