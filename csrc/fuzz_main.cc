@@ -7,6 +7,9 @@
 // solves each, and checks the contract: a status code in range, steps within the limit, and
 // finite answers unless the status is INVALID_INPUT or INFEASIBLE (whose margin is -inf here,
 // the caller's floor). Exit 1 on the first violation; sanitizer reports abort the run.
+// Then the batch entry point (SolveBatch, whose compiled sizes set up four problems at once):
+// batches of 1 to 11 problems of those sizes, the same draws, float64 and float32 input, each
+// problem's answers checked the same way.
 //
 //   fuzz_main [problems] [seed]
 
@@ -15,6 +18,7 @@
 #include <cstdlib>
 #include <limits>
 #include <random>
+#include <vector>
 
 #include "margin_lp.h"
 
@@ -34,17 +38,81 @@ double Draw(std::mt19937_64& rng, double scale, bool wild) {
   return scale * (2.0 * u(rng) - 1.0);
 }
 
-bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index) {
+// One problem's input, drawn into ws (its sizes set).
+void DrawProblem(std::mt19937_64& rng, jaxstab::Workspace& ws) {
+  std::uniform_int_distribution<int> coin(0, 9);
+  const int m = ws.m, n = ws.n;
+  const bool wild = coin(rng) < 3;
+  for (double& v : ws.G) v = Draw(rng, 1.0, wild);
+  if (coin(rng) == 0)  // a repeated column pair: rank deficiency
+    for (int j = 0; j < 6; ++j) ws.G[j * m + m - 1] = ws.G[j * m];
+  for (double& v : ws.JT) v = Draw(rng, 1.0, wild);
+  for (int i = 0; i < n + m; ++i) {
+    const double c = Draw(rng, 10.0, wild), r = std::fabs(Draw(rng, 100.0, wild));
+    ws.lo[i] = c - r;
+    ws.hi[i] = wild && coin(rng) == 0 ? c - r : c + r;  // some zero-width limits
+    if (wild && coin(rng) == 0 && i % 7 == 3) std::swap(ws.lo[i], ws.hi[i]);  // lo > hi
+  }
+  for (double& v : ws.wext) v = Draw(rng, 50.0, wild);
+  for (double& v : ws.toff) v = Draw(rng, 5.0, wild);
+}
+
+// The answers of problem b of a batch, into ws (for Check).
+template <typename T>
+struct Batch {
+  int m, n;
+  std::vector<T> G, JT, tlo, thi, wlo, whi, wext, toff, margin, w, torques, pu, pl, y;
+  std::vector<int32_t> status, steps;
+  Batch(int b, int m_, int n_)
+      : m(m_), n(n_), G(b * 6 * m), JT(b * n * m), tlo(b * n), thi(b * n), wlo(b * m), whi(b * m),
+        wext(b * 6), toff(b * n), margin(b), w(b * m), torques(b * n), pu(b * (n + m)),
+        pl(b * (n + m)), y(b * 6), status(b), steps(b) {}
+  void Put(int b, const jaxstab::Workspace& ws) {
+    for (int k = 0; k < 6 * m; ++k) G[b * 6 * m + k] = static_cast<T>(ws.G[k]);
+    for (int k = 0; k < n * m; ++k) JT[b * n * m + k] = static_cast<T>(ws.JT[k]);
+    for (int i = 0; i < n; ++i) {
+      tlo[b * n + i] = static_cast<T>(ws.lo[i]);
+      thi[b * n + i] = static_cast<T>(ws.hi[i]);
+      toff[b * n + i] = static_cast<T>(ws.toff[i]);
+    }
+    for (int k = 0; k < m; ++k) {
+      wlo[b * m + k] = static_cast<T>(ws.lo[n + k]);
+      whi[b * m + k] = static_cast<T>(ws.hi[n + k]);
+    }
+    for (int j = 0; j < 6; ++j) wext[b * 6 + j] = static_cast<T>(ws.wext[j]);
+  }
+  void Get(int b, jaxstab::Workspace& ws) const {
+    const int p = n + m;
+    const bool floor = margin[b] == std::numeric_limits<T>::lowest();
+    ws.margin = floor ? -std::numeric_limits<double>::infinity() : margin[b];
+    ws.status = status[b];
+    ws.steps = steps[b];
+    for (int k = 0; k < m; ++k) ws.w[k] = w[b * m + k];
+    for (int i = 0; i < n; ++i) ws.torques[i] = torques[b * n + i];
+    for (int i = 0; i < p; ++i) { ws.pu[i] = pu[b * p + i]; ws.pl[i] = pl[b * p + i]; }
+    for (int j = 0; j < 6; ++j) ws.y[j] = y[b * 6 + j];
+  }
+  jaxstab::BatchIo<T, T> Io() {
+    return {G.data(), JT.data(), tlo.data(), thi.data(), wlo.data(), whi.data(), wext.data(),
+            toff.data(), margin.data(), w.data(), torques.data(), status.data(), steps.data(),
+            pu.data(), pl.data(), y.data()};
+  }
+};
+
+// narrow: answers rounded to float32, where a huge double answer overflows to +-inf (then
+// only NaN is a violation).
+bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index, bool narrow = false) {
   const bool floor = ws.status == jaxstab::kInvalidInput || ws.status == jaxstab::kInfeasible;
   bool ok = ws.status >= 0 && ws.status <= jaxstab::kNumericalError;
   ok &= ws.steps >= 0 && ws.steps <= max_steps;
   ok &= floor ? !(ws.margin > -std::numeric_limits<double>::infinity())
               : (std::isfinite(ws.margin) && ws.margin <= 1.0 + 1e-9);
-  for (double v : ws.w) ok &= std::isfinite(v);
-  for (double v : ws.torques) ok &= std::isfinite(v);
-  for (double v : ws.pu) ok &= std::isfinite(v) && v >= 0.0;
-  for (double v : ws.pl) ok &= std::isfinite(v) && v >= 0.0;
-  for (double v : ws.y) ok &= std::isfinite(v);
+  auto fine = [narrow](double v) { return narrow ? !std::isnan(v) : std::isfinite(v); };
+  for (double v : ws.w) ok &= fine(v);
+  for (double v : ws.torques) ok &= fine(v);
+  for (double v : ws.pu) ok &= fine(v) && v >= 0.0;
+  for (double v : ws.pl) ok &= fine(v) && v >= 0.0;
+  for (double v : ws.y) ok &= fine(v);
   if (!ok)
     std::fprintf(stderr, "problem %ld: contract violated (status %d, steps %d, margin %g)\n", index,
                  ws.status, ws.steps, ws.margin);
@@ -61,19 +129,7 @@ int main(int argc, char** argv) {
   for (long b = 0; b < count; ++b) {
     const int m = 6 * grips(rng), n = joints(rng);
     jaxstab::Workspace ws(m, n);
-    const bool wild = coin(rng) < 3;
-    for (double& v : ws.G) v = Draw(rng, 1.0, wild);
-    if (coin(rng) == 0)  // a repeated column pair: rank deficiency
-      for (int j = 0; j < 6; ++j) ws.G[j * m + m - 1] = ws.G[j * m];
-    for (double& v : ws.JT) v = Draw(rng, 1.0, wild);
-    for (int i = 0; i < n + m; ++i) {
-      const double c = Draw(rng, 10.0, wild), r = std::fabs(Draw(rng, 100.0, wild));
-      ws.lo[i] = c - r;
-      ws.hi[i] = wild && coin(rng) == 0 ? c - r : c + r;  // some zero-width limits
-      if (wild && coin(rng) == 0 && i % 7 == 3) std::swap(ws.lo[i], ws.hi[i]);  // lo > hi
-    }
-    for (double& v : ws.wext) v = Draw(rng, 50.0, wild);
-    for (double& v : ws.toff) v = Draw(rng, 5.0, wild);
+    DrawProblem(rng, ws);
     jaxstab::LpConfig cfg;
     cfg.max_steps = coin(rng) == 0 ? 1 + coin(rng) : 1000;
     if (coin(rng) < 5) {  // float32 input
@@ -88,5 +144,41 @@ int main(int argc, char** argv) {
   std::printf("fuzz: %ld problems, statuses", count);
   for (long s : statuses) std::printf(" %ld", s);
   std::printf(" (converged, max steps, rank deficient, infeasible, invalid, numerical)\n");
+  // The batch entry point, sizes of its blocked instances.
+  const int sizes[7][2] = {{12, 14}, {12, 13}, {12, 12}, {18, 18}, {18, 19}, {18, 20}, {18, 21}};
+  std::uniform_int_distribution<int> pick(0, 6), batch_size(1, 11);
+  long solved = 0;
+  for (long b = 0; solved < count / 4; ++b) {
+    const int k = pick(rng), mm = sizes[k][0], nn = sizes[k][1];
+    const int size = batch_size(rng);
+    jaxstab::Workspace ws(mm, nn);
+    const bool single = coin(rng) < 5;
+    jaxstab::LpConfig cfg;
+    cfg.max_steps = coin(rng) == 0 ? 1 + coin(rng) : 1000;
+    if (single) {
+      cfg.eps_in = std::numeric_limits<float>::epsilon();
+      cfg.tiny_in = std::numeric_limits<float>::min();
+      cfg.tol = 1e-5;
+    }
+    Batch<double> bd(size, mm, nn);
+    Batch<float> bf(size, mm, nn);
+    for (int i = 0; i < size; ++i) {
+      DrawProblem(rng, ws);
+      if (single) bf.Put(i, ws); else bd.Put(i, ws);
+    }
+    // a split into two calls, as two threads would make it
+    const int cut = size > 1 ? batch_size(rng) % size : size;
+    for (int part = 0; part < 2; ++part) {
+      const int64_t begin = part == 0 ? 0 : cut, end = part == 0 ? cut : size;
+      if (single) jaxstab::SolveBatch<float, float>(bf.Io(), begin, end, mm, nn, cfg, 0.0, 0);
+      else jaxstab::SolveBatch<double, double>(bd.Io(), begin, end, mm, nn, cfg, 0.0, 0);
+    }
+    for (int i = 0; i < size; ++i) {
+      if (single) bf.Get(i, ws); else bd.Get(i, ws);
+      if (!Check(ws, cfg.max_steps, b, /*narrow=*/single)) return 1;
+    }
+    solved += size;
+  }
+  std::printf("fuzz: %ld problems through SolveBatch\n", solved);
   return 0;
 }
