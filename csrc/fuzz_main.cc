@@ -100,7 +100,7 @@ struct Batch {
 };
 
 // narrow: answers rounded to float32, where a huge double answer overflows to +-inf (then
-// only NaN is a violation).
+// only NaN is a violation; a margin that overflowed is checked in double by the caller).
 bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index, bool narrow = false) {
   const bool floor = ws.status == jaxstab::kInvalidInput || ws.status == jaxstab::kInfeasible;
   bool ok = ws.status >= 0 && ws.status <= jaxstab::kNumericalError;
@@ -175,6 +175,20 @@ int main(int argc, char** argv) {
     }
     for (int i = 0; i < size; ++i) {
       if (single) bf.Get(i, ws); else bd.Get(i, ws);
+      if (single && ws.margin == -std::numeric_limits<double>::infinity() &&
+          ws.status != jaxstab::kInvalidInput && ws.status != jaxstab::kInfeasible) {
+        // a margin beyond float32's range rounds to -inf: solve it again with double answers
+        Batch<double> wide(1, mm, nn);
+        jaxstab::BatchIo<float, double> io{
+            bf.G.data() + i * 6 * mm, bf.JT.data() + i * nn * mm, bf.tlo.data() + i * nn,
+            bf.thi.data() + i * nn, bf.wlo.data() + i * mm, bf.whi.data() + i * mm,
+            bf.wext.data() + i * 6, bf.toff.data() + i * nn, wide.margin.data(), wide.w.data(),
+            wide.torques.data(), wide.status.data(), wide.steps.data(), wide.pu.data(),
+            wide.pl.data(), wide.y.data()};
+        jaxstab::SolveBatch<float, double>(io, 0, 1, mm, nn, cfg, 0.0, 0);
+        if (std::isfinite(wide.margin[0]) && wide.margin[0] < std::numeric_limits<float>::lowest())
+          ws.margin = wide.margin[0];
+      }
       if (!Check(ws, cfg.max_steps, b, /*narrow=*/single)) return 1;
     }
     solved += size;
