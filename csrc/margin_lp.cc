@@ -11,6 +11,9 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
 
 // The sizes of a template instance: compile-time constants where M, N > 0 (they shadow the
 // members of the same names, which hold the same values).
@@ -68,30 +71,29 @@ inline void Combine(double* __restrict out, const double* __restrict coef,
   }
 }
 
-// Q <- H Q for the reflector H = I - h v v^T whose first `i` entries are zero (rows t >= i of
-// the m x m row-major Q change); r: m scratch.
-template <int M>
-inline void ApplyReflector(double* __restrict Q, double* __restrict r, const double* __restrict v,
-                           double h, int i, int m_) {
-  const int m = M > 0 ? M : m_;
-  for (int c = 0; c < m; ++c) r[c] = 0.0;
-  for (int t = i; t < m; ++t) {
-    const double vt = v[t];
-    const double* qt = Q + (t * m);
-    for (int c = 0; c < m; ++c) r[c] += vt * qt[c];
-  }
-  for (int t = i; t < m; ++t) {
-    const double f = h * v[t];
-    double* qt = Q + (t * m);
-    // (not unrolled before the vectorizer sees it: unrolled first, gcc 12 keeps it scalar)
-#pragma GCC unroll 1
-    for (int c = 0; c < m; ++c) qt[c] -= f * r[c];
-  }
-}
-
 // y[t] -= f x[t], t < k (restrict: the compiler need not fear that y overlaps x).
 inline void Axpy(double* __restrict y, const double* __restrict x, double f, int k) {
   for (int t = 0; t < k; ++t) y[t] -= f * x[t];
+}
+
+// X <- H X for the reflector H = I - h v v^T whose first `i` entries are zero, X an m x width
+// row-major matrix (only its rows t >= i change; W > 0: width = W at compile time); r: width
+// scratch.
+template <int W>
+inline void ApplyReflector(double* __restrict X, double* __restrict r, const double* __restrict v,
+                           double h, int i, int m, int width_) {
+  const int width = W > 0 ? W : width_;
+  Combine<W>(r, v + i, X + (i * width), m - i, width, width);  // r = v^T X
+  for (int t = i; t < m; ++t) {
+    const double f = h * v[t];
+    double* xt = X + (t * width);
+    for (int c = 0; c < width; ++c) xt[c] -= f * r[c];
+  }
+}
+
+// x <- H x for the reflector H = I - h v v^T (m entries).
+inline void ReflectVector(double* __restrict x, const double* __restrict v, double h, int m) {
+  Axpy(x, v, h * Dot(v, x, m), m);
 }
 
 // u = a^T Bi over the first `rows` rows of the row-major Bi (row stride LD, a multiple of 4;
@@ -173,6 +175,58 @@ inline int64_t Ratios(double* __restrict t, const double* __restrict rt,
   return best;
 }
 
+// The ratio test's common case in one pass: the first j of the smallest ratio
+// t_j = max(slack_j, 0) / r_j over the rows that block (r_j = rate_j * open_j > rtol), in the
+// order of doubles (strict <: the first of equals). Returns k where no ratio is finite and -1
+// where some ratio is a NaN: the two-pass Ratios / FirstAtMost and the caller's scalar loop
+// then decide, exactly as without this pass (for ratios that are no NaN the first j at the
+// smallest bits, Ratios' order, is the first j at the smallest value: they are >= 0 or -0,
+// and FirstAtMost's `<=` takes -0 and +0 alike). With AVX, lane l of four keeps the first
+// smallest of the rows j = l mod 4, the lanes reduced at the end (ties: the smaller index).
+inline int FirstRatioMin(const double* __restrict rt, const double* __restrict op,
+                         const double* __restrict sl, double rtol, int k) {
+  const double inf = std::numeric_limits<double>::infinity();
+  double best = inf;
+  int first = k;
+  bool nan = false;
+  int j = 0;
+#ifdef __AVX__
+  if (k >= 4) {
+    const __m256d vinf = _mm256_set1_pd(inf), vtol = _mm256_set1_pd(rtol);
+    const __m256d zero = _mm256_setzero_pd(), four = _mm256_set1_pd(4.0);
+    __m256d vbest = vinf, vidx = _mm256_set1_pd(static_cast<double>(k));
+    __m256d vj = _mm256_set_pd(3.0, 2.0, 1.0, 0.0), vnan = zero;
+    for (; j + 4 <= k; j += 4) {
+      const __m256d r = _mm256_mul_pd(_mm256_loadu_pd(rt + j), _mm256_loadu_pd(op + j));
+      // max(slack, 0) as std::max(slack, 0.0): the slack unless it is < 0 (NaN stays)
+      const __m256d s = _mm256_max_pd(zero, _mm256_loadu_pd(sl + j));
+      const __m256d t = _mm256_blendv_pd(vinf, _mm256_div_pd(s, r), _mm256_cmp_pd(r, vtol, _CMP_GT_OQ));
+      const __m256d lt = _mm256_cmp_pd(t, vbest, _CMP_LT_OQ);
+      vbest = _mm256_blendv_pd(vbest, t, lt);
+      vidx = _mm256_blendv_pd(vidx, vj, lt);
+      vnan = _mm256_or_pd(vnan, _mm256_cmp_pd(t, t, _CMP_UNORD_Q));
+      vj = _mm256_add_pd(vj, four);
+    }
+    alignas(32) double b4[4], i4[4];
+    _mm256_store_pd(b4, vbest);
+    _mm256_store_pd(i4, vidx);
+    nan = _mm256_movemask_pd(vnan) != 0;
+    for (int l = 0; l < 4; ++l) {
+      const int il = static_cast<int>(i4[l]);
+      if (b4[l] < best || (b4[l] == best && il < first)) { best = b4[l]; first = il; }
+    }
+  }
+#endif
+  for (; j < k; ++j) {
+    const double r = rt[j] * op[j];
+    const double tj = r > rtol ? std::max(sl[j], 0.0) / r : inf;
+    nan |= tj != tj;
+    if (tj < best) { best = tj; first = j; }
+  }
+  if (nan) return -1;
+  return best < inf ? first : k;
+}
+
 // The first j with t[j] <= tmin (k if none), by a reduction rather than an early exit.
 inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
   int first = k;
@@ -181,6 +235,55 @@ inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
     first = i < first ? i : first;
   }
   return first;
+}
+
+// Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (Gather), and
+// back (Scatter). With AVX a 4 x 4 transpose per four entries (four loads, eight shuffles,
+// four stores) instead of sixteen scalar moves.
+#ifdef __AVX__
+inline void Transpose4(__m256d& r0, __m256d& r1, __m256d& r2, __m256d& r3) {
+  const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);
+  const __m256d t2 = _mm256_unpacklo_pd(r2, r3), t3 = _mm256_unpackhi_pd(r2, r3);
+  r0 = _mm256_permute2f128_pd(t0, t2, 0x20);
+  r1 = _mm256_permute2f128_pd(t1, t3, 0x20);
+  r2 = _mm256_permute2f128_pd(t0, t2, 0x31);
+  r3 = _mm256_permute2f128_pd(t1, t3, 0x31);
+}
+#endif
+
+inline void GatherLanes(double (*__restrict dst)[4], const double* const* src, int count) {
+  int i = 0;
+#ifdef __AVX__
+  for (; i + 4 <= count; i += 4) {
+    __m256d r0 = _mm256_loadu_pd(src[0] + i), r1 = _mm256_loadu_pd(src[1] + i);
+    __m256d r2 = _mm256_loadu_pd(src[2] + i), r3 = _mm256_loadu_pd(src[3] + i);
+    Transpose4(r0, r1, r2, r3);
+    _mm256_storeu_pd(dst[i], r0);
+    _mm256_storeu_pd(dst[i + 1], r1);
+    _mm256_storeu_pd(dst[i + 2], r2);
+    _mm256_storeu_pd(dst[i + 3], r3);
+  }
+#endif
+  for (; i < count; ++i)
+    for (int l = 0; l < 4; ++l) dst[i][l] = src[l][i];
+}
+
+// (dst[l] may repeat: that lane's values are then stored twice, the later ones last.)
+inline void ScatterLanes(double* const* dst, const double (*__restrict src)[4], int count) {
+  int i = 0;
+#ifdef __AVX__
+  for (; i + 4 <= count; i += 4) {
+    __m256d r0 = _mm256_loadu_pd(src[i]), r1 = _mm256_loadu_pd(src[i + 1]);
+    __m256d r2 = _mm256_loadu_pd(src[i + 2]), r3 = _mm256_loadu_pd(src[i + 3]);
+    Transpose4(r0, r1, r2, r3);
+    _mm256_storeu_pd(dst[0] + i, r0);
+    _mm256_storeu_pd(dst[1] + i, r1);
+    _mm256_storeu_pd(dst[2] + i, r2);
+    _mm256_storeu_pd(dst[3] + i, r3);
+  }
+#endif
+  for (; i < count; ++i)
+    for (int l = 0; l < 4; ++l) dst[l][i] = src[i][l];
 }
 
 // Tolerances of the simplex method, for rows of order one (the normalized LP's).
@@ -195,10 +298,10 @@ Workspace::Workspace(int m_, int n_)
     : m(m_), n(n_), p(n_ + m_), d(m_ - 6), nv(m_ - 5), nc(2 * (n_ + m_) + 1), ld((m_ - 2) & ~3),
       G(6 * m_), JT(static_cast<size_t>(n_) * m_), lo(p), hi(p), wext(6), toff(n_),
       sigma(p), rs(6), cols(6 * m_), hv(6 * m_), hscale(6), R(36), en(6),
-      U(static_cast<size_t>(d) * m_), Q1(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
+      Gn(6 * m_), up(m_), B(static_cast<size_t>(d) * p),
       hu(p), hl(p), rnorm(p), rinv(p), sinv(p), x(nv), slack(nc), rate(nc), basis(nv), in_basis(nc),
       Binv(static_cast<size_t>(nv) * ld), A(static_cast<size_t>(nv) * ld), ratio(nc), open(nc), u(ld),
-      dir(nv), row(ld), Q(static_cast<size_t>(m_) * m_), JTs(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
+      dir(nv), row(ld), Ut(static_cast<size_t>(m_) * (m_ - 6)), bz(p),
       H(static_cast<size_t>(d) * d), zt(d), zbest(d), g(d), wu(p), wl(p), wub(p), wlb(p),
       w(m_), torques(n_), pu(p), pl(p), y(6) {}
 
@@ -236,13 +339,13 @@ void Workspace::Setup(const LpConfig& cfg) {
   const double* sw = sigma_ + n;
   // Balance rows in u units (w = sw * u), each scaled to unit norm: the rows of G_n.
   double* cols_ = cols.data();
-  double* Q1_ = Q1.data();
+  double* Gn_ = Gn.data();
   const double* G_ = G.data();
   for (int j = 0; j < 6; ++j) {
     double* c = cols_ + (j * m);
     const double nrm = std::sqrt(ScaleInto(c, G_ + (j * m), sw, m));
     rs[j] = nrm > tiny ? nrm : 1.0;
-    ScaleCopy(c, Q1_ + (j * m), 1.0 / rs[j], m);  // G_n kept in Q1 for the consistency check
+    ScaleCopy(c, Gn_ + (j * m), 1.0 / rs[j], m);  // G_n kept for the consistency check
     en[j] = wext[j] / rs[j];
   }
   // Householder QR of G_n^T (m x 6), column by column.
@@ -272,37 +375,36 @@ void Workspace::Setup(const LpConfig& cfg) {
   rank_tol = 64.0 * eps * m * std::max(rdiag_max, tiny);
   rank_deficient = false;
   for (int j = 0; j < 6; ++j) rank_deficient |= rdiag[j] <= rank_tol;
-  // Q = H_0 ... H_5, accumulated from the right: Q <- H_i Q for i = 5 .. 0 (rows t >= i).
-  double* Q_ = Q.data();
-  for (int k = 0; k < m * m; ++k) Q_[k] = 0.0;
-  for (int k = 0; k < m; ++k) Q_[k * m + k] = 1.0;
-  for (int i = 5; i >= 0; --i) ApplyReflector<M>(Q_, bz.data(), hv_ + (i * m), hscale[i], i, m);
+  // Q = H_0 ... H_5 is not formed (the balance multipliers apply the reflectors to a vector
+  // instead, BalanceMultipliers): only its last d columns, the null-space basis
+  // U = H_0 ... H_5 [0; I_d], into Ut (m x d, row-major), the reflectors applied from the
+  // right one (H_5) on. H_i changes rows t >= i only, and only d columns are carried: a
+  // quarter of the work of accumulating the m x m Q.
+  constexpr int D = M > 0 ? M - 6 : 0;
+  double* Ut_ = Ut.data();
+  double* scratch = bz.data();  // (d <= p)
+  for (int k = 0; k < m * d; ++k) Ut_[k] = 0.0;
+  for (int a = 0; a < d; ++a) Ut_[(6 + a) * d + a] = 1.0;
+  for (int i = 5; i >= 0; --i) ApplyReflector<D>(Ut_, scratch, hv_ + (i * m), hscale[i], i, m, d);
   // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
-  double coef[6];
+  double* up_ = up.data();
+  for (int k = 0; k < m; ++k) up_[k] = 0.0;
   for (int j = 0; j < 6; ++j) {
     double acc = -en[j];
-    for (int i = 0; i < j; ++i) acc -= R_[i * 6 + j] * coef[i];
+    for (int i = 0; i < j; ++i) acc -= R_[i * 6 + j] * up_[i];
     const double piv = R_[j * 6 + j];
-    coef[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
+    up_[j] = std::fabs(piv) > rank_tol ? acc / piv : 0.0;
   }
-  double* up_ = up.data();
-  for (int k = 0; k < m; ++k) up_[k] = Dot(Q_ + (k * m), coef, 6);
-  // Consistency of the normalized balance (Q1 still holds G_n).
+  for (int i = 5; i >= 0; --i) ReflectVector(up_, hv_ + (i * m), hscale[i], m);
+  // Consistency of the normalized balance.
   double res2 = 0.0, en2 = 0.0;
   for (int j = 0; j < 6; ++j) {
-    const double r = en[j] + Dot(Q1_ + (j * m), up_, m);
+    const double r = en[j] + Dot(Gn_ + (j * m), up_, m);
     res2 += r * r;
     en2 += en[j] * en[j];
   }
   const double escale = std::sqrt(en2) + std::sqrt(Dot(up_, up_, m));
   inconsistent = std::sqrt(res2) > 1e3 * eps * (escale + tiny);
-  // Q1 (first six columns, for the balance multipliers) and the null-space basis U.
-  double* U_ = U.data();
-  for (int k = 0; k < m; ++k) {
-    const double* qk = Q_ + (k * m);
-    for (int c = 0; c < 6; ++c) Q1_[c * m + k] = qk[c];
-    for (int a = 0; a < d; ++a) U_[a * m + k] = qk[6 + a];
-  }
   // Right-hand sides at z = 0 (w = w_p = sw up).
   double* w_ = w.data();
   double* hu_ = hu.data();
@@ -319,11 +421,19 @@ void Workspace::Setup(const LpConfig& cfg) {
     hu_[n + k] = (hi_[n + k] - w_[k]) * sinv_[n + k];
     hl_[n + k] = (w_[k] - lo_[n + k]) * sinv_[n + k];
   }
-  // LP rows: torque rows J^T (sw U_a) / sigma_t, box rows U_a. With W = sw U (m x d, row k
-  // at W[k * d]), the torque rows are JT_i W / sigma_i, row by row.
-  double* W_ = JTs.data();
-  for (int k = 0; k < m; ++k) ScaleTo(W_ + (k * d), Q_ + (k * m + 6), sw[k], d);
+  // LP rows: box rows U_a (B's rows n .. p - 1 hold U, column a at B[a * p + n]), torque rows
+  // J^T (sw U_a) / sigma_t. With W = sw U (m x d, row k at W[k * d], Ut scaled in place), the
+  // torque rows are JT_i W / sigma_i, row by row.
   double* B_ = B.data();
+  for (int k = 0; k < m; ++k) {
+    const double* uk = Ut_ + (k * d);
+    for (int a = 0; a < d; ++a) B_[a * p + n + k] = uk[a];
+  }
+  double* W_ = Ut_;
+  for (int k = 0; k < m; ++k) {
+    double* wk = W_ + (k * d);
+    for (int a = 0; a < d; ++a) wk[a] *= sw[k];
+  }
   double* rnorm_ = rnorm.data();
   double* rinv_ = rinv.data();
   double bt[M > 6 ? M - 6 : 1];
@@ -331,11 +441,6 @@ void Workspace::Setup(const LpConfig& cfg) {
   for (int i = 0; i < n; ++i) {
     Combine<M - 6>(bti, JT_ + (i * m), W_, m, d, d);
     for (int a = 0; a < d; ++a) B_[a * p + i] = bti[a] * sinv_[i];
-  }
-  for (int a = 0; a < d; ++a) {
-    double* ba = B_ + (a * p);
-    const double* ua = U_ + (a * m);
-    for (int k = 0; k < m; ++k) ba[n + k] = ua[k];
   }
   for (int i = 0; i < p; ++i) rnorm_[i] = 1.0;
   for (int a = 0; a < d; ++a) {
@@ -346,6 +451,228 @@ void Workspace::Setup(const LpConfig& cfg) {
     rnorm_[i] = std::sqrt(rnorm_[i]);
     rinv_[i] = 1.0 / rnorm_[i];
   }
+}
+
+// Setup of a block of kLanes problems at once, structure of arrays: every scalar of Setup
+// becomes kLanes lanes (x[i][l]: entry i of problem l) and every loop runs its lanes
+// innermost, so the compiler emits one vector operation (AVX2: four doubles) for kLanes
+// problems where the per-problem Setup has short dot products, horizontal sums and
+// remainders. The arithmetic of each lane is Setup's, in its order but for the sums, which
+// run in index order here (round-off only). The sizes are compile-time constants (M, N > 0):
+// the arrays live on the stack. The answers are scattered into each problem's Workspace,
+// which then goes on exactly as after Setup (Finish). The lanes' input is each Workspace's
+// (loaded and checked, CheckInput, by the caller); an invalid lane computes garbage that
+// Finish ignores, and every operation is branch-free, so a lane never affects another.
+template <int M, int N>
+void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
+  static_assert(M > 6 && N > 0, "SetupBlock: compile-time sizes with a null space");
+  constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
+  const double eps = cfg.eps_in, tiny = cfg.tiny_in;
+#define JAXSTAB_LANES for (int l = 0; l < L; ++l)
+  static_assert(kLanes == 4, "GatherLanes and ScatterLanes move four lanes");
+  // Input, gathered.
+  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], JT[n * m][L], wext[6][L], toff[n][L];
+  const double* src[L];
+  auto gather = [&](double (*dst)[L], std::vector<double> Workspace::*array, int count) {
+    JAXSTAB_LANES src[l] = (ws[l]->*array).data();
+    GatherLanes(dst, src, count);
+  };
+  gather(lo, &Workspace::lo, p);
+  gather(hi, &Workspace::hi, p);
+  gather(G, &Workspace::G, 6 * m);
+  gather(JT, &Workspace::JT, n * m);
+  gather(wext, &Workspace::wext, 6);
+  gather(toff, &Workspace::toff, n);
+  // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
+  alignas(32) double sigma[p][L], sinv[p][L], gmax_t[L], gmax_w[L];
+  JAXSTAB_LANES { gmax_t[l] = 0.0; gmax_w[l] = 0.0; }
+  for (int i = 0; i < n; ++i)
+    JAXSTAB_LANES gmax_t[l] = std::max(gmax_t[l], 0.5 * (hi[i][l] - lo[i][l]));
+  for (int i = n; i < p; ++i)
+    JAXSTAB_LANES gmax_w[l] = std::max(gmax_w[l], 0.5 * (hi[i][l] - lo[i][l]));
+  for (int i = 0; i < p; ++i) {
+    const double* gmax = i < n ? gmax_t : gmax_w;
+    JAXSTAB_LANES {
+      const double r = 0.5 * (hi[i][l] - lo[i][l]);
+      const double mag = std::max(std::fabs(lo[i][l]), std::fabs(hi[i][l]));
+      const double delta = 1e-6 * std::max(mag, gmax[l]) + 1e3 * tiny;
+      sigma[i][l] = std::max(r, delta);
+      sinv[i][l] = 1.0 / sigma[i][l];
+    }
+  }
+  const double (*sw)[L] = sigma + n;
+  // Balance rows in u units, scaled to unit norm: G_n (its rows, then the QR's columns).
+  alignas(32) double cols[6 * m][L], Gn[6 * m][L], rs[6][L], en[6][L];
+  for (int j = 0; j < 6; ++j) {
+    double (*c)[L] = cols + j * m;
+    alignas(32) double nrm[L] = {};
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+      c[k][l] = G[j * m + k][l] * sw[k][l];
+      nrm[l] += c[k][l] * c[k][l];
+    }
+    JAXSTAB_LANES {
+      nrm[l] = std::sqrt(nrm[l]);
+      rs[j][l] = nrm[l] > tiny ? nrm[l] : 1.0;
+      nrm[l] = 1.0 / rs[j][l];  // (now the scale)
+      en[j][l] = wext[j][l] / rs[j][l];
+    }
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+      c[k][l] *= nrm[l];
+      Gn[j * m + k][l] = c[k][l];
+    }
+  }
+  // Householder QR of G_n^T; v_j has zeros above j (stored, for the scatter; the loops start
+  // at j).
+  alignas(32) double hv[6 * m][L], hscale[6][L], R[36][L] = {}, rdiag_max[L] = {};
+  for (int j = 0; j < 6; ++j)
+    for (int t = 0; t < j; ++t) JAXSTAB_LANES hv[j * m + t][l] = 0.0;
+  alignas(32) double rdiag[6][L];
+  for (int j = 0; j < 6; ++j) {
+    double (*v)[L] = hv + j * m;
+    const double (*c)[L] = cols + j * m;
+    alignas(32) double alpha[L] = {}, vn2[L] = {}, sign[L];
+    for (int t = j; t < m; ++t) JAXSTAB_LANES {
+      v[t][l] = c[t][l];
+      alpha[l] += v[t][l] * v[t][l];
+    }
+    JAXSTAB_LANES {
+      alpha[l] = std::sqrt(alpha[l]);
+      sign[l] = v[j][l] >= 0 ? 1.0 : -1.0;
+      v[j][l] += sign[l] * alpha[l];
+    }
+    for (int t = j; t < m; ++t) JAXSTAB_LANES vn2[l] += v[t][l] * v[t][l];
+    JAXSTAB_LANES {
+      hscale[j][l] = vn2[l] > tiny ? 2.0 / vn2[l] : 0.0;
+      R[j * 6 + j][l] = -sign[l] * alpha[l];
+    }
+    for (int k = j + 1; k < 6; ++k) {
+      double (*ck)[L] = cols + k * m;
+      alignas(32) double f[L] = {};
+      for (int t = j; t < m; ++t) JAXSTAB_LANES f[l] += v[t][l] * ck[t][l];
+      JAXSTAB_LANES f[l] *= hscale[j][l];
+      for (int t = j; t < m; ++t) JAXSTAB_LANES ck[t][l] -= f[l] * v[t][l];
+      JAXSTAB_LANES R[j * 6 + k][l] = ck[j][l];
+    }
+    JAXSTAB_LANES {
+      rdiag[j][l] = std::fabs(R[j * 6 + j][l]);
+      rdiag_max[l] = std::max(rdiag_max[l], rdiag[j][l]);
+    }
+  }
+  alignas(32) double rank_tol[L];
+  JAXSTAB_LANES rank_tol[l] = 64.0 * eps * m * std::max(rdiag_max[l], tiny);
+  // The null-space basis U = H_0 ... H_5 [0; I_d] (m x d, row-major), as in Setup.
+  alignas(32) double U[m * d][L];
+  for (int k = 0; k < m * d; ++k) JAXSTAB_LANES U[k][l] = 0.0;
+  for (int a = 0; a < d; ++a) JAXSTAB_LANES U[(6 + a) * d + a][l] = 1.0;
+  for (int i = 5; i >= 0; --i) {
+    const double (*v)[L] = hv + i * m;
+    alignas(32) double r[d][L] = {};
+    for (int t = i; t < m; ++t)
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES r[a][l] += v[t][l] * U[t * d + a][l];
+    for (int t = i; t < m; ++t) {
+      alignas(32) double f[L];
+      JAXSTAB_LANES f[l] = hscale[i][l] * v[t][l];
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES U[t * d + a][l] -= f[l] * r[a][l];
+    }
+  }
+  // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
+  alignas(32) double up[m][L];
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES up[k][l] = 0.0;
+  for (int j = 0; j < 6; ++j) {
+    alignas(32) double acc[L];
+    JAXSTAB_LANES acc[l] = -en[j][l];
+    for (int i = 0; i < j; ++i) JAXSTAB_LANES acc[l] -= R[i * 6 + j][l] * up[i][l];
+    JAXSTAB_LANES {
+      const double piv = R[j * 6 + j][l];
+      up[j][l] = std::fabs(piv) > rank_tol[l] ? acc[l] / piv : 0.0;
+    }
+  }
+  for (int i = 5; i >= 0; --i) {
+    const double (*v)[L] = hv + i * m;
+    alignas(32) double f[L] = {};
+    for (int t = i; t < m; ++t) JAXSTAB_LANES f[l] += v[t][l] * up[t][l];
+    JAXSTAB_LANES f[l] *= hscale[i][l];
+    for (int t = i; t < m; ++t) JAXSTAB_LANES up[t][l] -= f[l] * v[t][l];
+  }
+  // Consistency of the normalized balance.
+  alignas(32) double res2[L] = {}, en2[L] = {}, up2[L] = {};
+  for (int j = 0; j < 6; ++j) {
+    alignas(32) double r[L];
+    JAXSTAB_LANES r[l] = 0.0;
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES r[l] += Gn[j * m + k][l] * up[k][l];
+    JAXSTAB_LANES {
+      r[l] += en[j][l];
+      res2[l] += r[l] * r[l];
+      en2[l] += en[j][l] * en[j][l];
+    }
+  }
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES up2[l] += up[k][l] * up[k][l];
+  // Right-hand sides at z = 0 (w = w_p = sw up).
+  alignas(32) double w[m][L], hu[p][L], hl[p][L];
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES w[k][l] = sw[k][l] * up[k][l];
+  for (int i = 0; i < n; ++i) {
+    alignas(32) double t0[L];
+    JAXSTAB_LANES t0[l] = 0.0;
+    for (int k = 0; k < m; ++k) JAXSTAB_LANES t0[l] += JT[i * m + k][l] * w[k][l];
+    JAXSTAB_LANES {
+      t0[l] += toff[i][l];
+      hu[i][l] = (hi[i][l] - t0[l]) * sinv[i][l];
+      hl[i][l] = (t0[l] - lo[i][l]) * sinv[i][l];
+    }
+  }
+  for (int k = 0; k < m; ++k) JAXSTAB_LANES {
+    hu[n + k][l] = (hi[n + k][l] - w[k][l]) * sinv[n + k][l];
+    hl[n + k][l] = (w[k][l] - lo[n + k][l]) * sinv[n + k][l];
+  }
+  // LP rows, column-major as Workspace::B: box rows U, torque rows JT_i (sw U) / sigma_i.
+  alignas(32) double B[d * p][L], rnorm[p][L];
+  for (int k = 0; k < m; ++k)
+    for (int a = 0; a < d; ++a) JAXSTAB_LANES {
+      B[a * p + n + k][l] = U[k * d + a][l];
+      U[k * d + a][l] *= sw[k][l];  // U becomes W = sw U
+    }
+  for (int i = 0; i < n; ++i) {
+    alignas(32) double acc[d][L] = {};
+    for (int k = 0; k < m; ++k)
+      for (int a = 0; a < d; ++a) JAXSTAB_LANES acc[a][l] += JT[i * m + k][l] * U[k * d + a][l];
+    for (int a = 0; a < d; ++a) JAXSTAB_LANES B[a * p + i][l] = acc[a][l] * sinv[i][l];
+  }
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = 1.0;
+  for (int a = 0; a < d; ++a)
+    for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] += B[a * p + i][l] * B[a * p + i][l];
+  alignas(32) double rinv[p][L];
+  for (int i = 0; i < p; ++i) JAXSTAB_LANES {
+    rnorm[i][l] = std::sqrt(rnorm[i][l]);
+    rinv[i][l] = 1.0 / rnorm[i][l];
+  }
+  // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
+  // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags.
+  double* dst[L];
+  auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
+    JAXSTAB_LANES dst[l] = (ws[l]->*array).data();
+    ScatterLanes(dst, from, count);
+  };
+  scatter(&Workspace::sigma, sigma, p);
+  scatter(&Workspace::hu, hu, p);
+  scatter(&Workspace::hl, hl, p);
+  scatter(&Workspace::rnorm, rnorm, p);
+  scatter(&Workspace::rinv, rinv, p);
+  scatter(&Workspace::B, B, d * p);
+  scatter(&Workspace::hv, hv, 6 * m);
+  scatter(&Workspace::R, R, 36);
+  scatter(&Workspace::rs, rs, 6);
+  scatter(&Workspace::hscale, hscale, 6);
+  scatter(&Workspace::up, up, m);
+  for (int l = 0; l < L; ++l) {
+    Workspace& o = *ws[l];
+    o.rank_tol = rank_tol[l];
+    bool deficient = false;
+    for (int j = 0; j < 6; ++j) deficient |= rdiag[j][l] <= rank_tol[l];
+    o.rank_deficient = deficient;
+    const double escale = std::sqrt(en2[l]) + std::sqrt(up2[l]);
+    o.inconsistent = std::sqrt(res2[l]) > 1e3 * eps * (escale + tiny);
+  }
+#undef JAXSTAB_LANES
 }
 
 // Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
@@ -493,6 +820,10 @@ int Workspace::RatioTest(double rtol) {
   const double* sl = slack.data();
   double* t = ratio.data();
   const double* op = open.data();
+  // Most tests: one pass (FirstRatioMin); a NaN among the ratios, or none finite, takes the
+  // general way below.
+  const int e1 = FirstRatioMin(rt, op, sl, rtol, nc);
+  if (e1 >= 0 && e1 < nc) return e1;
   // The ratios are >= 0 (or -0, NaN): their smallest by their bits as signed integers, an
   // order that agrees with theirs for signs +, -0 first, and that vectorizes (NaN of either
   // sign, or no finite ratio, takes the scalar loop below).
@@ -638,10 +969,9 @@ void Workspace::Answers(bool have_multipliers) {
       if (j < p) pu_[j] = l; else if (j < 2 * p) pl_[j - p] = l;
     }
   }
-  // w = sw * (up + U z), torques = J^T w + tau_offset.
+  // w = sw * (up + U z), torques = J^T w + tau_offset (U: B's box rows).
   double* w_ = w.data();
-  const double* U_ = U.data();
-  Combine<M>(w_, x.data(), U_, d, m, m);
+  Combine<M>(w_, x.data(), B.data() + n, d, m, p);
   for (int k = 0; k < m; ++k) w_[k] = (w_[k] + up[k]) * sw[k];
   const double* JT_ = JT.data();
   for (int i = 0; i < n; ++i) torques[i] = Dot(JT_ + (i * m), w_, m) + toff[i];
@@ -655,7 +985,8 @@ void Workspace::BalanceMultipliers() {
   const double* sw = sigma.data() + n;
   // Balance multipliers from stationarity in w: G^T y = -gw, with gw the derivative of
   // sum pu (hi - v) / sigma + pl (v - lo) / sigma. Through the normalized balance
-  // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R: R (rs y) = -Q1^T (sw gw).
+  // G^T = sw^-1 G_n^T rs and G_n^T = Q1 R (Q1: the first six columns of Q): R (rs y) =
+  // -Q1^T (sw gw), with Q1^T g the first six entries of Q^T g = H_5 ... H_0 g.
   double* g_ = bz.data();  // (m <= p)
   const double* pu_ = pu.data();
   const double* pl_ = pl.data();
@@ -668,8 +999,8 @@ void Workspace::BalanceMultipliers() {
     Axpy(g_, JT_ + (i * m), -ci, m);
   }
   for (int k = 0; k < m; ++k) g_[k] *= sw[k];
-  double qtg[6];
-  for (int j = 0; j < 6; ++j) qtg[j] = Dot(Q1.data() + (j * m), g_, m);
+  for (int i = 0; i < 6; ++i) ReflectVector(g_, hv.data() + (i * m), hscale[i], m);
+  const double* qtg = g_;
   for (int j = 5; j >= 0; --j) {
     double acc = -qtg[j];
     for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];
@@ -712,8 +1043,16 @@ bool Workspace::Certified(const LpConfig& cfg, double* margin_out) {
 
 template <int M, int N>
 void Workspace::SolveT(const LpConfig& cfg) {
-  JAXSTAB_SIZES;
   CheckInput<M, N>();
+  if (!invalid) Setup<M, N>(cfg);
+  Finish<M, N>(cfg);
+}
+
+// Everything after the setup (which an invalid problem skips): the simplex, its certificate,
+// the answers.
+template <int M, int N>
+void Workspace::Finish(const LpConfig& cfg) {
+  JAXSTAB_SIZES;
   steps = 0;
   if (invalid) {
     margin = -std::numeric_limits<double>::infinity();  // the caller writes the dtype's floor
@@ -725,7 +1064,6 @@ void Workspace::SolveT(const LpConfig& cfg) {
     std::fill(y.begin(), y.end(), 0.0);
     return;
   }
-  Setup<M, N>(cfg);
   if (inconsistent) {
     std::fill(x.begin(), x.end(), 0.0);
     Answers<M, N>(false);
@@ -766,6 +1104,7 @@ void Workspace::SolveT(const LpConfig& cfg) {
 // The sizes with instances of their own: one to three grips (m = 6, 12, 18) with the joint
 // counts of six- and seven-joint arms; any other n of those m takes the instance of m alone.
 void Workspace::Solve(const LpConfig& cfg) {
+#ifndef JAXSTAB_RUNTIME_SIZES_ONLY  // (defined: every size takes <0, 0>, to test that path)
 #define JAXSTAB_CASE(MM, NN) \
   if (m == MM && n == NN) return SolveT<MM, NN>(cfg);
   JAXSTAB_CASE(12, 14)
@@ -781,6 +1120,7 @@ void Workspace::Solve(const LpConfig& cfg) {
   if (m == 12) return SolveT<12, 0>(cfg);
   if (m == 6) return SolveT<6, 0>(cfg);
   if (m == 18) return SolveT<18, 0>(cfg);
+#endif
   SolveT<0, 0>(cfg);
 }
 
@@ -882,5 +1222,97 @@ void Workspace::Smooth(const LpConfig& cfg, double temperature, int64_t newton_i
   BalanceMultipliers<0, 0>();
   status = lp_status == kRankDeficient ? kRankDeficient : kConverged;
 }
+
+namespace {
+
+// One problem's input from the batch into its Workspace (converted to double).
+template <typename TI, typename TO>
+void Load(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  const int m = ws.m, n = ws.n;
+  std::copy(io.G + b * 6 * m, io.G + (b + 1) * 6 * m, ws.G.begin());
+  std::copy(io.JT + b * n * m, io.JT + (b + 1) * n * m, ws.JT.begin());
+  std::copy(io.tlo + b * n, io.tlo + (b + 1) * n, ws.lo.begin());
+  std::copy(io.wlo + b * m, io.wlo + (b + 1) * m, ws.lo.begin() + n);
+  std::copy(io.thi + b * n, io.thi + (b + 1) * n, ws.hi.begin());
+  std::copy(io.whi + b * m, io.whi + (b + 1) * m, ws.hi.begin() + n);
+  std::copy(io.wext + b * 6, io.wext + (b + 1) * 6, ws.wext.begin());
+  std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
+}
+
+// One problem's answers into the batch's outputs. A margin rounded to TO never exceeds the
+// double value by more than half an ulp; the floor (TO's lowest value) marks INFEASIBLE and
+// INVALID_INPUT.
+template <typename TI, typename TO>
+void Store(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  const int m = ws.m, n = ws.n, p = n + m;
+  io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin)
+                                          : std::numeric_limits<TO>::lowest();
+  io.status[b] = ws.status;
+  io.steps[b] = ws.steps;
+  std::copy(ws.w.begin(), ws.w.end(), io.w + b * m);
+  std::copy(ws.torques.begin(), ws.torques.end(), io.torques + b * n);
+  std::copy(ws.pu.begin(), ws.pu.end(), io.pu + b * p);
+  std::copy(ws.pl.begin(), ws.pl.end(), io.pl + b * p);
+  std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
+}
+
+}  // namespace
+
+template <int M, int N, typename TI, typename TO>
+void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
+                            const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+  std::vector<Workspace> ws(kLanes, Workspace(M, N));
+  for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
+    const int count = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
+    // A short last block repeats its first problem in the lanes left over (the same input
+    // gives the same values, scattered twice into that problem's Workspace).
+    Workspace* lanes[kLanes];
+    for (int l = 0; l < kLanes; ++l) lanes[l] = &ws[l < count ? l : 0];
+    for (int l = 0; l < count; ++l) {
+      Load(ws[l], io, b0 + l);
+      ws[l].CheckInput<M, N>();
+    }
+    SetupBlock<M, N>(lanes, cfg);
+    for (int l = 0; l < count; ++l) {
+      ws[l].Finish<M, N>(cfg);
+      if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
+      Store(ws[l], io, b0 + l);
+    }
+  }
+}
+
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
+                const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+#ifndef JAXSTAB_RUNTIME_SIZES_ONLY
+  // The sizes of Solve's instances that have a null space: their setup blocked (SetupBlock).
+#define JAXSTAB_CASE(MM, NN)                                                              \
+  if (m == MM && n == NN)                                                                 \
+    return Workspace::SolveBlocks<MM, NN>(io, begin, end, cfg, temperature, newton_iterations);
+  JAXSTAB_CASE(12, 14)
+  JAXSTAB_CASE(12, 13)
+  JAXSTAB_CASE(12, 12)
+  JAXSTAB_CASE(18, 18)
+  JAXSTAB_CASE(18, 19)
+  JAXSTAB_CASE(18, 20)
+  JAXSTAB_CASE(18, 21)
+#undef JAXSTAB_CASE
+#endif
+  Workspace ws(m, n);
+  for (int64_t b = begin; b < end; ++b) {
+    Load(ws, io, b);
+    ws.Solve(cfg);
+    if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
+    Store(ws, io, b);
+  }
+}
+
+#define JAXSTAB_SOLVE_BATCH(TI, TO)                                                         \
+  template void SolveBatch<TI, TO>(const BatchIo<TI, TO>&, int64_t, int64_t, int, int,      \
+                                   const LpConfig&, double, int64_t);
+JAXSTAB_SOLVE_BATCH(float, float)
+JAXSTAB_SOLVE_BATCH(double, double)
+JAXSTAB_SOLVE_BATCH(float, double)
+#undef JAXSTAB_SOLVE_BATCH
 
 }  // namespace jaxstab

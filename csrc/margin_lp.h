@@ -58,6 +58,17 @@ struct LpConfig {
   double tiny_in = 2.2250738585072014e-308; // smallest normal number of the input dtype
 };
 
+// The buffers of a batch of problems, batch-first, every array row-major as in the FFI call
+// (ffi.cc): inputs of type TI, outputs of type TO (the kernel computes in double either way).
+template <typename TI, typename TO>
+struct BatchIo {
+  const TI *G, *JT, *tlo, *thi, *wlo, *whi, *wext, *toff;  // (6, m), (n, m), n, n, m, m, 6, n
+  TO* margin;                                             // INFEASIBLE, INVALID: TO's lowest
+  TO *w, *torques;                                        // (m), (n)
+  int32_t *status, *steps;
+  TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
+};
+
 // One problem's data (input, converted to double), working arrays and answers.
 struct Workspace {
   Workspace(int m, int n);
@@ -80,10 +91,10 @@ struct Workspace {
   std::vector<double> hscale; // (6)
   std::vector<double> R;      // (6, 6) row-major, upper triangular
   std::vector<double> en;     // (6)
-  std::vector<double> U;      // (d, m): null-space basis, column a at U[a * m]
-  std::vector<double> Q1;     // (6, m): first six columns of Q
+  std::vector<double> Gn;     // (6, m): the normalized balance rows G_n
   std::vector<double> up;     // (m): particular solution, u units
-  std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]
+  std::vector<double> B;      // (d, p): LP rows, column-major: B[a * p + i]; the box rows
+                              // i >= n are the null-space basis U (column a at B[a * p + n])
   std::vector<double> hu, hl; // (p)
   std::vector<double> rnorm;  // (p): norms of (B_i, 1)
   std::vector<double> rinv;   // (p): their inverses
@@ -104,8 +115,7 @@ struct Workspace {
   std::vector<double> u;      // (ld) scratch
   std::vector<double> dir;    // (nv) scratch
   std::vector<double> row;    // (ld) scratch
-  std::vector<double> Q;      // (m, m) row-major scratch of the setup
-  std::vector<double> JTs;    // (m, d) scratch of the setup: sw U, row k at JTs[k * d]
+  std::vector<double> Ut;     // (m, d) scratch of the setup: U row-major, then sw U
   std::vector<double> bz;     // (p) scratch
   std::vector<double> H;      // (d, d) scratch of the smooth margin's Newton steps
   std::vector<double> zt, zbest, g, wu, wl, wub, wlb;  // scratch of the smooth margin
@@ -131,12 +141,22 @@ struct Workspace {
   // value (CONVERGED unless the balance is rank deficient, infeasible or invalid).
   void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
+  // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: problems [begin, end)
+  // in blocks of kLanes whose setups run together (SetupBlock), each block's problems then
+  // solved one by one (Finish).
+  static constexpr int kLanes = 4;
+  template <int M, int N, typename TI, typename TO>
+  static void SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
+                          const LpConfig& cfg, double temperature, int64_t newton_iterations);
+
  private:
   // Every step is a template on the problem sizes: M, N > 0 are m and n known at compile time
   // (Solve picks an instance for the common sizes), 0 takes the runtime size.
   template <int M, int N> void SolveT(const LpConfig& cfg);
   template <int M, int N> void CheckInput();
   template <int M, int N> void Setup(const LpConfig& cfg);
+  template <int M, int N> static void SetupBlock(Workspace* const* ws, const LpConfig& cfg);
+  template <int M, int N> void Finish(const LpConfig& cfg);
   template <int M, int N> void Start();
   template <int M, int N> void RecomputeSlacks();
   template <int M, int N> int RatioTest(double rtol);
@@ -151,6 +171,13 @@ struct Workspace {
   template <int M, int N> double MinSlack(const double* z);
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
+
+// Solves problems [begin, end) of the batch (one thread's share), each on its own in double
+// precision (temperature > 0: the smooth margin, see Workspace::Smooth). Instances for
+// <float, float>, <double, double> (the FFI handlers) and <float, double>.
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
+                const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
 }  // namespace jaxstab
 
