@@ -29,8 +29,9 @@ def load(path, m, n):
 
 
 def main():
-    A, B = load(sys.argv[1], int(sys.argv[3]), int(sys.argv[4])), load(
-        sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+    A, B = (
+        load(sys.argv[1], int(sys.argv[3]), int(sys.argv[4])),
+        load(sys.argv[2], int(sys.argv[3]), int(sys.argv[4])),
     )
     ma, mb = A["margin"], B["margin"]
     fin = np.isfinite(ma) & np.isfinite(mb) & (ma > -1e300) & (mb > -1e300)
@@ -40,8 +41,14 @@ def main():
     wscale = 1 + np.max(np.abs(A["w"]), axis=1)
     wdiff = np.max(np.abs(A["w"] - B["w"]), axis=1) / wscale
     ident = np.all(
-        [np.all((A[k] == B[k]) | (np.isnan(A[k]) & np.isnan(B[k])), axis=-1) if A[k].ndim > 1
-         else (A[k] == B[k]) | (np.isnan(A[k]) & np.isnan(B[k])) for k in A], axis=0)
+        [
+            np.all((A[k] == B[k]) | (np.isnan(A[k]) & np.isnan(B[k])), axis=-1)
+            if A[k].ndim > 1
+            else (A[k] == B[k]) | (np.isnan(A[k]) & np.isnan(B[k]))
+            for k in A
+        ],
+        axis=0,
+    )
     print(
         f"{len(ma)} problems, {ident.sum()} bit-identical: max rel margin diff {rel.max() if rel.size else 0:.2e} "
         f"(median {np.median(rel) if rel.size else 0:.1e}), floors equal {same_floor}/{np.sum(~fin)}, "
