@@ -335,8 +335,7 @@ def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
     else:
         s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
         status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
-    neg = np.minimum(s, 0.0)
-    margin = np.where(s >= 0, s, neg / (1.0 - neg)).astype(dtype)
+    margin = _phi(s, np).astype(dtype)
     margin = np.where(s <= _INF_MARGIN, -1.0, margin).astype(dtype)
     margin, s, f, wr, status, iters = (
         margin.reshape(batch),
@@ -364,9 +363,11 @@ def _lp_native_threads(opts: SolverOptions) -> int:
     return _native.default_threads() if opts.threads is None else int(opts.threads)
 
 
-def _phi(s):
-    neg = jnp.minimum(s, 0.0)
-    return jnp.where(s >= 0, s, neg / (1.0 - neg))
+def _phi(s, xp=jnp):
+    """The raw margin ``s*`` mapped into ``(-1, 1]`` (module docstring of
+    :mod:`jaxstab.problems.contact`); ``xp`` is ``jax.numpy`` or ``numpy``."""
+    neg = xp.minimum(s, 0.0)
+    return xp.where(s >= 0, s, neg / (1.0 - neg))
 
 
 def solve_contact_margin(
