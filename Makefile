@@ -41,7 +41,7 @@ test: $(VENV)/.test
 
 # The native kernels under AddressSanitizer and UndefinedBehaviorSanitizer: a fuzz driver of each
 # kernel alone (csrc/fuzz_main.cc: the grasp LP; csrc/fuzz_contact.cc: the contact SOCP and
-# pyramid LP), then the native test modules and the grasp-LP, screen and contact fuzz tests of
+# pyramid LP), then the native test modules (the IK's among them) and the grasp-LP, screen and contact fuzz tests of
 # the robustness suite (the tests that reach the kernels; the contact solver's default on the
 # CPU is native) against a sanitized build of the library (loaded through JAXSTAB_NATIVE_LIB,
 # the sanitizer runtimes preloaded into Python). Any report aborts the run.
@@ -49,7 +49,7 @@ CXX ?= g++
 SAN_DIR := build/sanitize
 SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
 	-fno-sanitize-recover=undefined
-NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc
+NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc csrc/ik_dls.cc
 test-sanitize: $(VENV)/.test
 	mkdir -p $(SAN_DIR)
 	$(CXX) $(SAN_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
@@ -61,7 +61,7 @@ test-sanitize: $(VENV)/.test
 	LD_PRELOAD="$$($(CXX) -print-file-name=libasan.so) $$($(CXX) -print-file-name=libubsan.so)" \
 		ASAN_OPTIONS=detect_leaks=0 JAXSTAB_NATIVE_LIB=$(CURDIR)/$(SAN_DIR)/libjaxstab_native.so \
 		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_contact_native.py \
-		tests/test_robustness.py \
+		tests/test_ik_native.py tests/test_robustness.py \
 		-k "not determinism and not rigid_motion and not agrees_with_the_jax_backend"
 
 # ruff (pycodestyle, pyflakes, bugbear; and the formatting: `ruff format` makes it) over the

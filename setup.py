@@ -26,8 +26,14 @@ class BuildNative(build_ext):
         return []
 
 
-SOURCES = ["csrc/margin_lp.cc", "csrc/ffi.cc", "csrc/contact_socp.cc", "csrc/contact_ffi.cc"]
-DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h"]
+SOURCES = [
+    "csrc/margin_lp.cc",
+    "csrc/ffi.cc",
+    "csrc/contact_socp.cc",
+    "csrc/contact_ffi.cc",
+    "csrc/ik_dls.cc",
+]
+DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h", "csrc/ik_dls.h"]
 FLAGS = [
     "-std=c++17",
     "-O3",

@@ -120,6 +120,34 @@ def under_trace() -> bool:
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
+def host_array(x):
+    """``x`` as a numpy array (no copy) when its data is on the host: a numpy array, or a
+    concrete JAX array on a CPU device; ``None`` otherwise (a tracer, or an accelerator's
+    array). Host-side indexing and checks of such data run in numpy, with no program to
+    compile (an eager ``jnp`` operation compiles one of its own for every shape)."""
+    if isinstance(x, np.ndarray):
+        return x
+    if isinstance(x, jax.core.Tracer) or not isinstance(x, jax.Array):
+        return None
+    try:
+        if all(d.platform == "cpu" for d in x.devices()):
+            return np.asarray(x)
+    except Exception:  # deleted or not addressable here: leave it to JAX
+        return None
+    return None
+
+
+def to_device(x, dtype=None):
+    """``jnp.asarray(x, dtype)``, but host data (numpy, Python numbers) is transferred with
+    ``jax.device_put``: ``jnp.asarray`` of a numpy array compiles a small copy program for
+    every new shape, a transfer compiles nothing."""
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    a = np.asarray(x)
+    want = jax.dtypes.canonicalize_dtype(dtype if dtype is not None else a.dtype)
+    return jax.device_put(np.asarray(a, want))
+
+
 def is_concrete(tree) -> bool:
     """True when no leaf of ``tree`` is a tracer and nothing is being traced here: only then
     can the batch be split across host threads."""

@@ -23,11 +23,15 @@ the restarts share it.
 
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from jaxstab.values import fingerprint, host_array, to_device
 
 Array = jax.Array
 
@@ -77,6 +81,136 @@ def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max
     return q, pe, re
 
 
+class _RootChain:
+    """The static argument of :func:`_dls` for an arm's chain seen from its root: the frame of
+    its first path body, where the base and that body's placement are taken out
+    (:func:`_in_root_frame`). Equal (and hashed) by the numbers of that chain alone, so two
+    arms of the same make (the two Pandas of a dual-arm cell) share one compiled IK program.
+    Evaluates through a root-relative copy of the robot; the masses, which the IK does not
+    use, are not part of the key (the lumped centres of mass of two arms differ in round-off)."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self._digest = fingerprint(
+            [(b.pos, b.rot, b.joints) for b in robot._bodies],
+            robot._tool_pos,
+            robot._tool_rot,
+            robot.joint_limits,
+        )
+
+    def __eq__(self, other):
+        return isinstance(other, _RootChain) and self._digest == other._digest
+
+    def __hash__(self):
+        return hash(self._digest)
+
+    @functools.cached_property
+    def native_arrays(self):
+        """The chain as ``csrc/ik_dls.h`` takes it: ``(body (nbody, 12), joint_body (dof,)
+        int32, joint (dof, 8), tool (12,))``, float64."""
+        bodies = self.robot._bodies
+        body = np.array([np.concatenate([b.pos, np.reshape(b.rot, 9)]) for b in bodies])
+        joint_body, joint = [], []
+        for i, b in enumerate(bodies):
+            for j in b.joints:
+                joint_body.append(i)
+                joint.append([0.0 if j.kind == "hinge" else 1.0, *j.axis, *j.pos, j.qpos0])
+        tool = np.concatenate([self.robot._tool_pos, np.reshape(self.robot._tool_rot, 9)])
+        return (
+            np.ascontiguousarray(body, np.float64),
+            np.asarray(joint_body, np.int32),
+            np.ascontiguousarray(joint, np.float64),
+            np.ascontiguousarray(tool, np.float64),
+        )
+
+    def kinematics(self, q):
+        """``(pos, rot, jac, None)``: the tool pose and Jacobian (no gravity torques)."""
+        return self.robot._jax_eval(q, want_jac=True, want_gravity=False)
+
+    def fk(self, q):
+        return self.robot._jax_eval(q, want_jac=False, want_gravity=False)[:2]
+
+
+def _in_root_frame(robot):
+    """``(chain, p0, r0)``: the robot's chain relative to its root frame ``(p0, r0)`` (world
+    pose of the first path body before its joints) as a :class:`_RootChain`, for the JAX
+    backend; ``(robot, 0, I)`` for the others. The DLS step is the same in any frame: the
+    Jacobian and the error both turn with the frame, so ``J^T (J J^T + l^2 I)^{-1} e`` and
+    ``|e|`` do not change."""
+    if robot.backend != "jax":
+        return robot, np.zeros(3), np.eye(3)
+    b0 = robot._bodies[0]
+    p0 = robot._base_pos + robot._base_rot @ b0.pos
+    r0 = robot._base_rot @ b0.rot
+    rel = robot._replace(
+        _base_pos=np.zeros(3),
+        _base_rot=np.eye(3),
+        _bodies=(dataclasses.replace(b0, pos=np.zeros(3), rot=np.eye(3)),) + robot._bodies[1:],
+    )
+    return _RootChain(rel), p0, r0
+
+
+def _native_dls(chain, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step):
+    """:func:`_dls` in the native library (``csrc/ik_dls.cc``), float64, on the host's cores;
+    numpy in and out, nothing compiled. ``chain`` is a :class:`_RootChain`, the targets in its
+    root frame."""
+    from jaxstab.solvers.lp.native import default_threads, library
+
+    fn = _ik_function(library())
+    body, joint_body, joint, tool = chain.native_arrays
+    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+    q0, tp, tr, lo, hi = f64(q0), f64(target_pos), f64(target_rot), f64(lo), f64(hi)
+    n, dof = q0.shape
+    q, pe, re = np.empty((n, dof)), np.empty(n), np.empty(n)
+    ptr = lambda a: a.ctypes.data  # noqa: E731
+    code = fn(
+        dof, body.shape[0], ptr(body), ptr(joint_body), ptr(joint), ptr(tool), ptr(lo), ptr(hi),
+        int(iterations), float(damping_min), float(max_step), n, ptr(q0), ptr(tp), ptr(tr),
+        ptr(q), ptr(pe), ptr(re), default_threads(),
+    )  # fmt: skip
+    if code != 0:  # the chain was checked in Python; a code here is a bug
+        raise RuntimeError(f"native IK rejected its input (code {code})")
+    return q, pe, re
+
+
+@functools.lru_cache(maxsize=None)
+def _ik_function(lib):
+    fn = lib.jaxstab_ik_dls
+    p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+    fn.argtypes = [i, i, p, p, p, p, p, p, i, d, d, ctypes.c_int64, p, p, p, p, p, p, i]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def _native_available() -> bool:
+    """Whether the native library is built and holds the IK (a build from before it does
+    not)."""
+    from jaxstab.solvers.lp import native as _native
+
+    return _native.available() and hasattr(_native.library(), "jaxstab_ik_dls")
+
+
+def _ik_backend(backend, robot) -> str:
+    """``"native"`` or ``"jax"`` for :func:`solve_ik` (its ``backend`` argument)."""
+    if backend not in (None, "native", "jax"):
+        raise ValueError(f"backend: expected None, 'native' or 'jax', got {backend!r}")
+    if backend == "jax":
+        return "jax"
+    built = _native_available()
+    usable = built and robot.backend == "jax" and robot.dof <= NATIVE_MAX_DOF
+    if backend == "native":
+        if not usable:
+            why = (
+                "the native library is not built in this installation"
+                if not built
+                else f"the robot's backend is {robot.backend!r} (native IK follows the unrolled "
+                f"JAX chain) or it has more than {NATIVE_MAX_DOF} joints"
+            )
+            raise ValueError(f"backend='native': {why}; use backend='jax' or None")
+        return "native"
+    return "native" if usable and jax.default_backend() == "cpu" else "jax"
+
+
 def solve_ik(
     robot,
     target_pos,
@@ -90,6 +224,7 @@ def solve_ik(
     damping_min: float = 1e-4,
     max_step: float = 0.4,
     chunk_size: int = 4096,
+    backend=None,
 ):
     """Batched damped-least-squares IK with random restarts.
 
@@ -106,23 +241,44 @@ def solve_ik(
       tol: Convergence tolerance on both the position error (m) and orientation error (rad).
       damping_min: The damping floor ``lambda_min``.
       max_step: Largest joint step per iteration (rad or m).
-      chunk_size: Instances per jitted call.
+      chunk_size: Instances per jitted call (the JAX backend).
+      backend: ``"native"`` (the iterations in the compiled library, ``csrc/ik_dls.cc``,
+        float64 whatever the targets' dtype, on all cores, nothing to compile), ``"jax"``
+        (:func:`_dls`, jitted; the GPU's), or ``None``: native on a CPU where the library is
+        built and the robot uses the JAX chain (``backend="jax"`` robots), else JAX. Both run
+        the same iteration; their answers agree to round-off (``tests/test_scene.py``).
 
     Returns:
       ``(q (n, dof), pos_err (n,), rot_err (n,), converged (n,) bool)`` as numpy arrays;
-      ``q`` is the best attempt for every instance, within the joint limits.
+      ``q`` is the best attempt for every instance, within the joint limits; ``q`` and the
+      errors in the targets' dtype.
     """
-    target_pos = jnp.asarray(target_pos)
-    target_rot = jnp.asarray(target_rot, dtype=target_pos.dtype)
+    use_native = _ik_backend(backend, robot) == "native"
+    target_pos = to_device(target_pos)
+    target_rot = to_device(target_rot, target_pos.dtype)
     n = target_pos.shape[0]
     dtype = target_pos.dtype
+    # The chunks are gathered on the host where the targets live there (no compiled gather
+    # per chunk size), on the device otherwise.
+    hosted = [host_array(target_pos), host_array(target_rot)]
+    targets = [t if h is None else h for t, h in zip((target_pos, target_rot), hosted)]
+    # The iterations run in the arm's root frame (one program for arms of the same make).
+    chain, p0, r0 = _in_root_frame(robot)
+    xp = np if hosted[0] is not None and hosted[1] is not None else jnp
+    work = np.float64 if use_native else dtype
+    targets = [xp.asarray(t, work) for t in targets]
+    r0t, p0 = xp.asarray(r0.T, work), xp.asarray(p0, work)
+    targets = [
+        xp.einsum("ij,nj->ni", r0t, targets[0] - p0[None]),
+        xp.einsum("ij,njk->nik", r0t, targets[1]),
+    ]
     lo_np, hi_np = robot.joint_limits
     finite = np.isfinite(lo_np) & np.isfinite(hi_np)
     mid = np.where(
         finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)), robot.q_ref
     )
-    lo = jnp.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
-    hi = jnp.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
+    lo = np.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
+    hi = np.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
     # Random restarts sample the middle 90% of each limited range, +-pi around q_ref otherwise.
     lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)  # no inf - inf
     span_lo = np.where(finite, lo_f + 0.05 * (hi_f - lo_f), robot.q_ref - np.pi)
@@ -134,6 +290,11 @@ def solve_ik(
     first_size: list = []  # the first pass's padded size, reused by the restarts
 
     def run(q0, idx, iters):
+        if use_native:  # the whole batch in one call, no padding
+            out = _native_dls(
+                chain, q0, targets[0][idx], targets[1][idx], lo, hi, iters, damping_min, max_step
+            )
+            return tuple(np.asarray(a, dtype) for a in out)
         out_q, out_pe, out_re = [], [], []
         for s in range(0, len(idx), chunk_size):
             sl = idx[s : s + chunk_size]
@@ -150,19 +311,19 @@ def solve_ik(
             if not first_size:
                 first_size.append(pad)
             take = np.concatenate([sl, np.full(pad - m, sl[-1])])
-            qs = jnp.asarray(
+            qs = np.asarray(
                 np.concatenate([q0[s : s + m], np.repeat(q0[s + m - 1 : s + m], pad - m, 0)]), dtype
             )
             q, pe, re = _dls(
-                robot,
+                chain,
                 qs,
-                target_pos[take],
-                target_rot[take],
+                targets[0][take],
+                targets[1][take],
                 lo,
                 hi,
                 np.int32(iters),
-                jnp.asarray(damping_min, dtype),
-                jnp.asarray(max_step, dtype),
+                np.asarray(damping_min, dtype),
+                np.asarray(max_step, dtype),
             )
             out_q.append(np.asarray(q)[:m])
             out_pe.append(np.asarray(pe)[:m])
@@ -278,6 +439,9 @@ def _project_jvp(robot, iterations, primals, tangents):
     dq = dq0 - pinv(jnp.einsum("cij,cj->ci", jac, dq0)) + pinv(jnp.concatenate([dtp, omega], -1))
     return (q, pe, re), (dq, jnp.zeros_like(pe), jnp.zeros_like(re))
 
+
+# Longest chain the native IK takes (csrc/ik_dls.h, kIkMaxDof).
+NATIVE_MAX_DOF = 32
 
 # Restarts of at most this many instances run in a batch of this size (one compilation).
 RESTART_BATCH = 256

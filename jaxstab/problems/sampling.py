@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.kinematics.ik import solve_ik
 from jaxstab.problems.scene_parts import Candidates
+from jaxstab.values import host_array, to_device
 
 
 def sample_candidates(scene, n, key, fill, max_rounds, ik_tol) -> Candidates:
@@ -48,15 +49,27 @@ def sample_candidates(scene, n, key, fill, max_rounds, ik_tol) -> Candidates:
     return Candidates.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _draw_grips(scene, n, key):
+    """World grip poses of ``n`` uniform draws of the scene's grip parameters: one compiled
+    program (the eager operations would compile one small program each)."""
+    return scene.grip_poses(scene.sample_grip_params(n, key))
+
+
 def sample_once(scene, n, k_params, k_ik, tol, opts, detail: bool = False):
     """One round of :func:`sample_candidates`; with ``detail`` also each arm's IK answers
     for every drawn grip (``q``, ``pos_err``, ``rot_err``, ``converged``,
     ``within_limits``, numpy) and the grip poses ``(gp, gr)``."""
-    params = scene.sample_grip_params(n, k_params)
-    gp, gr = scene.grip_poses(params)
+    gp, gr = _draw_grips(scene, n, k_params)
+    # per-arm slices on the host where the draws live there (no compiled slice per arm)
+    gp_h, gr_h = host_array(gp), host_array(gr)
+    if gp_h is not None and gr_h is not None:
+        gp, gr = gp_h, gr_h
     qs, ok_ik, ok_lim = [], np.ones(n, bool), np.ones(n, bool)
     per_arm = []
     keys = jax.random.split(k_ik, scene.k)
+    if not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):  # raw uint32 keys
+        keys = host_array(keys) if host_array(keys) is not None else keys
     for i, arm in enumerate(scene.arms):
         q, pe, re, conv = solve_ik(arm, gp[:, i], gr[:, i], keys[i], tol=tol, **opts)
         lo, hi = arm.joint_limits
@@ -69,9 +82,9 @@ def sample_once(scene, n, k_params, k_ik, tol, opts, detail: bool = False):
     dt = scene._dtype()
     idx = np.flatnonzero(keep)
     cands = Candidates(
-        q=tuple(jnp.asarray(q[idx], dt) for q in qs),
-        grip_pos=jnp.asarray(np.asarray(gp)[idx], dt),
-        grip_rot=jnp.asarray(np.asarray(gr)[idx], dt),
+        q=tuple(to_device(q[idx], dt) for q in qs),
+        grip_pos=to_device(np.asarray(gp)[idx], dt),
+        grip_rot=to_device(np.asarray(gr)[idx], dt),
         n_requested=n,
         n_dropped_ik=int(np.sum(~ok_ik)),
         n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)),

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.problems.operations import check_operation
-from jaxstab.values import under_trace
+from jaxstab.values import host_array, to_device, under_trace
 from jaxstab.values import ValueEquality
 
 Array = jax.Array
@@ -56,7 +56,10 @@ def _check_finite_rows(name: str, x) -> None:
     only when it fails."""
     if isinstance(x, jax.core.Tracer) or not np.size(x):
         return
-    if isinstance(x, jax.Array) and not under_trace():
+    host = host_array(x)
+    if host is not None:
+        ok = bool(np.all(np.isfinite(host)))
+    elif isinstance(x, jax.Array) and not under_trace():
         ok = bool(jnp.all(jnp.isfinite(x)))
     else:
         ok = bool(np.all(np.isfinite(np.asarray(x))))
@@ -69,6 +72,15 @@ def _check_finite_rows(name: str, x) -> None:
         f"{name}: expected finite values, got NaN or infinite entries in "
         f"{bad.size} of {a.shape[0]} candidates (indices {shown})"
     )
+
+
+def _take(x, idx):
+    """``x[idx]`` along the candidate axis as a JAX array; data on the host is indexed in
+    numpy (no compiled gather for every index shape), an accelerator's where it lives."""
+    host = host_array(x)
+    if host is not None and not isinstance(idx, jax.Array):
+        return to_device(host[idx])
+    return jnp.asarray(x)[idx]
 
 
 def skew(v):
@@ -284,9 +296,9 @@ class Candidates:
         if isinstance(idx, (int, np.integer)):
             idx = slice(int(idx), int(idx) + 1)
         return Candidates(
-            q=tuple(jnp.asarray(qi)[idx] for qi in self.q),
-            grip_pos=jnp.asarray(self.grip_pos)[idx],
-            grip_rot=jnp.asarray(self.grip_rot)[idx],
+            q=tuple(_take(qi, idx) for qi in self.q),
+            grip_pos=_take(self.grip_pos, idx),
+            grip_rot=_take(self.grip_rot, idx),
             n_requested=-1,
         )
 

@@ -76,6 +76,13 @@ def _library() -> ctypes.CDLL:
     return lib
 
 
+def library() -> ctypes.CDLL:
+    """The loaded native library (its FFI targets registered); raises
+    :class:`NativeUnavailable` where none is built. The IK
+    (:mod:`jaxstab.kinematics.ik`) calls its ``jaxstab_ik_dls`` with ``ctypes``."""
+    return _library()
+
+
 def available() -> bool:
     """Whether the native kernels can be loaded."""
     try:

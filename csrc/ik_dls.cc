@@ -1,0 +1,258 @@
+// Damped-least-squares IK of a serial chain (ik_dls.h states the method).
+
+#include "ik_dls.h"
+
+#include <algorithm>
+#include <cmath>
+#include <functional>
+#include <thread>
+#include <vector>
+
+namespace jaxstab {
+namespace {
+
+// 3-vectors and row-major 3x3 matrices.
+inline void MatVec(const double* r, const double* v, double* out) {
+  for (int i = 0; i < 3; ++i) out[i] = r[3 * i] * v[0] + r[3 * i + 1] * v[1] + r[3 * i + 2] * v[2];
+}
+
+inline void MatMul(const double* a, const double* b, double* out) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      out[3 * i + j] = a[3 * i] * b[j] + a[3 * i + 1] * b[3 + j] + a[3 * i + 2] * b[6 + j];
+}
+
+inline void Cross(const double* a, const double* b, double* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+inline double Norm3(const double* v) { return std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }
+
+// Rotation by the angle of cosine c and sine s about the unit axis a (Rodrigues):
+// a a^T + c (I - a a^T) + s [a]_x.
+inline void AxisRotation(const double* a, double c, double s, double* out) {
+  const double skew[9] = {0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0};
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const double outer = a[i] * a[j];
+      out[3 * i + j] = outer + c * ((i == j ? 1.0 : 0.0) - outer) + s * skew[3 * i + j];
+    }
+}
+
+// The tool pose, and each joint's axis and anchor, at one configuration (root frame).
+struct Pose {
+  double p[3];
+  double r[9];
+  double axis[kIkMaxDof][3];
+  double anchor[kIkMaxDof][3];
+};
+
+void Forward(const IkChain& chain, const double* q, Pose* out) {
+  double P[3] = {0.0, 0.0, 0.0};
+  double R[9] = {1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0};
+  double t[3], R2[9];
+  int j = 0;
+  for (int b = 0; b < chain.nbody; ++b) {
+    const double* placement = chain.body + 12 * b;
+    MatVec(R, placement, t);
+    for (int i = 0; i < 3; ++i) P[i] += t[i];
+    MatMul(R, placement + 3, R2);
+    std::copy(R2, R2 + 9, R);
+    for (; j < chain.dof && chain.joint_body[j] == b; ++j) {
+      const double* jd = chain.joint + 8 * j;
+      const double qi = q[j] - jd[7];
+      MatVec(R, jd + 1, out->axis[j]);
+      MatVec(R, jd + 4, t);
+      double* anchor = out->anchor[j];
+      for (int i = 0; i < 3; ++i) anchor[i] = P[i] + t[i];
+      if (jd[0] == 0.0) {  // hinge: turn about the axis through the anchor
+        const double n = Norm3(jd + 1);
+        const double a[3] = {jd[1] / n, jd[2] / n, jd[3] / n};
+        double turn[9];
+        AxisRotation(a, std::cos(qi), std::sin(qi), turn);
+        MatMul(R, turn, R2);
+        std::copy(R2, R2 + 9, R);
+        MatVec(R, jd + 4, t);
+        for (int i = 0; i < 3; ++i) P[i] = anchor[i] - t[i];
+      } else {  // slide along the axis
+        for (int i = 0; i < 3; ++i) P[i] += qi * out->axis[j][i];
+      }
+    }
+  }
+  MatVec(R, chain.tool, t);
+  for (int i = 0; i < 3; ++i) out->p[i] = P[i] + t[i];
+  MatMul(R, chain.tool + 3, out->r);
+}
+
+// e = [p* - p ; 1/2 sum_i r_i x r*_i]; *cos_sum = trace(R^T R*) = 1 + 2 cos(theta).
+void PoseError(const Pose& pose, const double* tp, const double* tr, double* e, double* cos_sum) {
+  double c = 0.0;
+  for (int i = 0; i < 3; ++i) {
+    e[i] = tp[i] - pose.p[i];
+    e[3 + i] = 0.0;
+  }
+  for (int k = 0; k < 3; ++k) {  // columns
+    const double a[3] = {pose.r[k], pose.r[3 + k], pose.r[6 + k]};
+    const double b[3] = {tr[k], tr[3 + k], tr[6 + k]};
+    double x[3];
+    Cross(a, b, x);
+    for (int i = 0; i < 3; ++i) e[3 + i] += 0.5 * x[i];
+  }
+  for (int i = 0; i < 9; ++i) c += pose.r[i] * tr[i];
+  *cos_sum = c;
+}
+
+// One DLS step at q (in place), from the pose and error at q.
+void Step(const IkChain& chain, const IkSettings& s, const Pose& pose, const double* e, double* q) {
+  const int dof = chain.dof;
+  double jac[6][kIkMaxDof];
+  for (int j = 0; j < dof; ++j) {
+    const double* axis = pose.axis[j];
+    if (chain.joint[8 * j] == 0.0) {
+      const double d[3] = {pose.p[0] - pose.anchor[j][0], pose.p[1] - pose.anchor[j][1],
+                           pose.p[2] - pose.anchor[j][2]};
+      double lin[3];
+      Cross(axis, d, lin);
+      for (int i = 0; i < 3; ++i) {
+        jac[i][j] = lin[i];
+        jac[3 + i][j] = axis[i];
+      }
+    } else {
+      for (int i = 0; i < 3; ++i) {
+        jac[i][j] = axis[i];
+        jac[3 + i][j] = 0.0;
+      }
+    }
+  }
+  double lam2 = s.damping_min * s.damping_min;
+  for (int i = 0; i < 6; ++i) lam2 += 0.5 * e[i] * e[i];
+  // A = J J^T + lam2 I, factored A = L L^T (lower triangle of L in a).
+  double a[6][6];
+  for (int r = 0; r < 6; ++r)
+    for (int c = 0; c <= r; ++c) {
+      double v = r == c ? lam2 : 0.0;
+      for (int j = 0; j < dof; ++j) v += jac[r][j] * jac[c][j];
+      a[r][c] = v;
+    }
+  for (int c = 0; c < 6; ++c) {
+    double d = a[c][c];
+    for (int k = 0; k < c; ++k) d -= a[c][k] * a[c][k];
+    d = std::sqrt(d);
+    a[c][c] = d;
+    for (int r = c + 1; r < 6; ++r) {
+      double v = a[r][c];
+      for (int k = 0; k < c; ++k) v -= a[r][k] * a[c][k];
+      a[r][c] = v / d;
+    }
+  }
+  double y[6];
+  for (int r = 0; r < 6; ++r) {  // L z = e
+    double v = e[r];
+    for (int k = 0; k < r; ++k) v -= a[r][k] * y[k];
+    y[r] = v / a[r][r];
+  }
+  for (int r = 5; r >= 0; --r) {  // L^T y = z
+    double v = y[r];
+    for (int k = r + 1; k < 6; ++k) v -= a[k][r] * y[k];
+    y[r] = v / a[r][r];
+  }
+  double dq[kIkMaxDof];
+  double largest = 0.0;
+  for (int j = 0; j < dof; ++j) {
+    double v = 0.0;
+    for (int i = 0; i < 6; ++i) v += jac[i][j] * y[i];
+    dq[j] = v;
+    const double m = std::fabs(v);
+    if (!(m <= largest)) largest = m;  // NaN propagates, as in the JAX twin
+  }
+  const double scale = std::min(1.0, s.max_step / std::max(largest, 1e-30));
+  for (int j = 0; j < dof; ++j) {
+    const double v = q[j] + dq[j] * scale;
+    q[j] = std::min(std::max(v, s.lo[j]), s.hi[j]);
+  }
+}
+
+}  // namespace
+
+int IkCheck(const IkChain& chain, const IkSettings& s) {
+  if (chain.dof < 1 || chain.dof > kIkMaxDof) return 1;
+  if (chain.nbody < 1) return 2;
+  if (!chain.body || !chain.joint_body || !chain.joint || !chain.tool || !s.lo || !s.hi) return 3;
+  for (int j = 0; j < chain.dof; ++j) {
+    const int b = chain.joint_body[j];
+    if (b < 0 || b >= chain.nbody || (j > 0 && b < chain.joint_body[j - 1])) return 4;
+    const double kind = chain.joint[8 * j];
+    if (kind != 0.0 && kind != 1.0) return 5;
+    if (!(Norm3(chain.joint + 8 * j + 1) > 0.0)) return 6;
+  }
+  if (s.iterations < 0) return 7;
+  return 0;
+}
+
+void IkSolveRange(const IkChain& chain, const IkSettings& s, int64_t begin, int64_t end,
+                  const double* q0, const double* target_pos, const double* target_rot, double* q,
+                  double* pos_err, double* rot_err) {
+  const int dof = chain.dof;
+  Pose pose;
+  double e[6], cos_sum;
+  for (int64_t n = begin; n < end; ++n) {
+    double* qn = q + n * dof;
+    std::copy(q0 + n * dof, q0 + (n + 1) * dof, qn);
+    const double* tp = target_pos + 3 * n;
+    const double* tr = target_rot + 9 * n;
+    for (int it = 0; it < s.iterations; ++it) {
+      Forward(chain, qn, &pose);
+      PoseError(pose, tp, tr, e, &cos_sum);
+      Step(chain, s, pose, e, qn);
+    }
+    Forward(chain, qn, &pose);
+    PoseError(pose, tp, tr, e, &cos_sum);
+    pos_err[n] = Norm3(e);
+    const double sn = Norm3(e + 3);
+    rot_err[n] = cos_sum >= 1.0 ? sn : 2.0 - sn;
+  }
+}
+
+}  // namespace jaxstab
+
+extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int32_t* joint_body,
+                              const double* joint, const double* tool, const double* lo,
+                              const double* hi, int iterations, double damping_min,
+                              double max_step, int64_t n, const double* q0,
+                              const double* target_pos, const double* target_rot, double* q,
+                              double* pos_err, double* rot_err, int threads) {
+  using namespace jaxstab;
+  IkChain chain;
+  chain.dof = dof;
+  chain.nbody = nbody;
+  chain.body = body;
+  chain.joint_body = joint_body;
+  chain.joint = joint;
+  chain.tool = tool;
+  IkSettings s;
+  s.lo = lo;
+  s.hi = hi;
+  s.iterations = iterations;
+  s.damping_min = damping_min;
+  s.max_step = max_step;
+  const int code = IkCheck(chain, s);
+  if (code != 0) return code;
+  if (n < 0) return 8;
+  if (n > 0 && (!q0 || !target_pos || !target_rot || !q || !pos_err || !rot_err)) return 3;
+  // Below about 64 instances per thread a thread costs more than it saves.
+  const int64_t want = std::max<int64_t>(1, std::min<int64_t>(threads, n / 64));
+  if (want <= 1) {
+    IkSolveRange(chain, s, 0, n, q0, target_pos, target_rot, q, pos_err, rot_err);
+    return 0;
+  }
+  std::vector<std::thread> pool;
+  for (int64_t t = 0; t < want; ++t) {
+    const int64_t b = n * t / want, e = n * (t + 1) / want;
+    pool.emplace_back(IkSolveRange, std::cref(chain), std::cref(s), b, e, q0, target_pos,
+                      target_rot, q, pos_err, rot_err);
+  }
+  for (auto& th : pool) th.join();
+  return 0;
+}
