@@ -4,7 +4,6 @@
 
 #include <algorithm>
 #include <cmath>
-#include <functional>
 #include <thread>
 #include <vector>
 
@@ -49,7 +48,8 @@ struct Pose {
   double anchor[kIkMaxDof][3];
 };
 
-void Forward(const IkChain& chain, const double* q, Pose* out) {
+// frames (optional, (nbody, 12)): each body's pose after its joints, pos (3) and rot (9).
+void Forward(const IkChain& chain, const double* q, Pose* out, double* frames = nullptr) {
   double P[3] = {0.0, 0.0, 0.0};
   double R[9] = {1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0};
   double t[3], R2[9];
@@ -80,6 +80,10 @@ void Forward(const IkChain& chain, const double* q, Pose* out) {
         for (int i = 0; i < 3; ++i) P[i] += qi * out->axis[j][i];
       }
     }
+    if (frames) {
+      std::copy(P, P + 3, frames + 12 * b);
+      std::copy(R, R + 9, frames + 12 * b + 3);
+    }
   }
   MatVec(R, chain.tool, t);
   for (int i = 0; i < 3; ++i) out->p[i] = P[i] + t[i];
@@ -104,11 +108,9 @@ void PoseError(const Pose& pose, const double* tp, const double* tr, double* e, 
   *cos_sum = c;
 }
 
-// One DLS step at q (in place), from the pose and error at q.
-void Step(const IkChain& chain, const IkSettings& s, const Pose& pose, const double* e, double* q) {
-  const int dof = chain.dof;
-  double jac[6][kIkMaxDof];
-  for (int j = 0; j < dof; ++j) {
+// The tool point's geometric Jacobian: rows 0-2 linear, 3-5 angular velocity.
+void Jacobian(const IkChain& chain, const Pose& pose, double (*jac)[kIkMaxDof]) {
+  for (int j = 0; j < chain.dof; ++j) {
     const double* axis = pose.axis[j];
     if (chain.joint[8 * j] == 0.0) {
       const double d[3] = {pose.p[0] - pose.anchor[j][0], pose.p[1] - pose.anchor[j][1],
@@ -126,6 +128,13 @@ void Step(const IkChain& chain, const IkSettings& s, const Pose& pose, const dou
       }
     }
   }
+}
+
+// One DLS step at q (in place), from the pose and error at q.
+void Step(const IkChain& chain, const IkSettings& s, const Pose& pose, const double* e, double* q) {
+  const int dof = chain.dof;
+  double jac[6][kIkMaxDof];
+  Jacobian(chain, pose, jac);
   double lam2 = s.damping_min * s.damping_min;
   for (int i = 0; i < 6; ++i) lam2 += 0.5 * e[i] * e[i];
   // A = J J^T + lam2 I, factored A = L L^T (lower triangle of L in a).
@@ -176,10 +185,11 @@ void Step(const IkChain& chain, const IkSettings& s, const Pose& pose, const dou
 
 }  // namespace
 
-int IkCheck(const IkChain& chain, const IkSettings& s) {
+int ChainCheck(const IkChain& chain) {
   if (chain.dof < 1 || chain.dof > kIkMaxDof) return 1;
   if (chain.nbody < 1) return 2;
-  if (!chain.body || !chain.joint_body || !chain.joint || !chain.tool || !s.lo || !s.hi) return 3;
+  if (chain.nbody > kIkMaxBody) return 9;
+  if (!chain.body || !chain.joint_body || !chain.joint || !chain.tool) return 3;
   for (int j = 0; j < chain.dof; ++j) {
     const int b = chain.joint_body[j];
     if (b < 0 || b >= chain.nbody || (j > 0 && b < chain.joint_body[j - 1])) return 4;
@@ -187,6 +197,13 @@ int IkCheck(const IkChain& chain, const IkSettings& s) {
     if (kind != 0.0 && kind != 1.0) return 5;
     if (!(Norm3(chain.joint + 8 * j + 1) > 0.0)) return 6;
   }
+  return 0;
+}
+
+int IkCheck(const IkChain& chain, const IkSettings& s) {
+  const int code = ChainCheck(chain);
+  if (code != 0) return code;
+  if (!s.lo || !s.hi) return 3;
   if (s.iterations < 0) return 7;
   return 0;
 }
@@ -215,6 +232,67 @@ void IkSolveRange(const IkChain& chain, const IkSettings& s, int64_t begin, int6
   }
 }
 
+void KinematicsRange(const IkChain& chain, const double* mass, const double* com,
+                     const double* gravity, int64_t begin, int64_t end, const double* q,
+                     double* pos, double* rot, double* jac, double* grav) {
+  const int dof = chain.dof, nb = chain.nbody;
+  Pose pose;
+  double J[6][kIkMaxDof];
+  double frames[12 * kIkMaxBody], sub_m[kIkMaxBody], sub_mc[kIkMaxBody][3];
+  for (int64_t n = begin; n < end; ++n) {
+    Forward(chain, q + n * dof, &pose, grav ? frames : nullptr);
+    std::copy(pose.p, pose.p + 3, pos + 3 * n);
+    std::copy(pose.r, pose.r + 9, rot + 9 * n);
+    Jacobian(chain, pose, J);
+    for (int i = 0; i < 6; ++i) std::copy(J[i], J[i] + dof, jac + (6 * n + i) * dof);
+    if (!grav) continue;
+    // Suffix sums over the path: the mass and first moment (mass * centre) of everything at
+    // or beyond each body.
+    double acc_m = 0.0, acc_mc[3] = {0.0, 0.0, 0.0}, c[3];
+    for (int b = nb - 1; b >= 0; --b) {
+      if (mass[b] > 0.0) {
+        MatVec(frames + 12 * b + 3, com + 3 * b, c);
+        for (int i = 0; i < 3; ++i) acc_mc[i] += mass[b] * (frames[12 * b + i] + c[i]);
+        acc_m += mass[b];
+      }
+      sub_m[b] = acc_m;
+      std::copy(acc_mc, acc_mc + 3, sub_mc[b]);
+    }
+    // The torque that holds the joints still: hinge -(M c - M p) . (g x a), slide -M a . g.
+    for (int j = 0; j < dof; ++j) {
+      const int b = chain.joint_body[j];
+      const double* a = pose.axis[j];
+      if (chain.joint[8 * j] == 0.0) {
+        double gxa[3];
+        Cross(gravity, a, gxa);
+        double t = 0.0;
+        for (int i = 0; i < 3; ++i) t += (sub_mc[b][i] - sub_m[b] * pose.anchor[j][i]) * gxa[i];
+        grav[n * dof + j] = -t;
+      } else {
+        grav[n * dof + j] = -sub_m[b] * (a[0] * gravity[0] + a[1] * gravity[1] + a[2] * gravity[2]);
+      }
+    }
+  }
+}
+
+namespace {
+
+// Runs fn(begin, end) over [0, n) split across up to `threads` threads (at least 64
+// instances per thread: below that a thread costs more than it saves).
+template <typename Fn>
+void Parallel(int64_t n, int threads, Fn fn) {
+  const int64_t want = std::max<int64_t>(1, std::min<int64_t>(threads, n / 64));
+  if (want <= 1) {
+    fn(int64_t{0}, n);
+    return;
+  }
+  std::vector<std::thread> pool;
+  for (int64_t t = 0; t < want; ++t) pool.emplace_back(fn, n * t / want, n * (t + 1) / want);
+  for (auto& th : pool) th.join();
+}
+
+}  // namespace
+
 }  // namespace jaxstab
 
 extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int32_t* joint_body,
@@ -241,18 +319,33 @@ extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int3
   if (code != 0) return code;
   if (n < 0) return 8;
   if (n > 0 && (!q0 || !target_pos || !target_rot || !q || !pos_err || !rot_err)) return 3;
-  // Below about 64 instances per thread a thread costs more than it saves.
-  const int64_t want = std::max<int64_t>(1, std::min<int64_t>(threads, n / 64));
-  if (want <= 1) {
-    IkSolveRange(chain, s, 0, n, q0, target_pos, target_rot, q, pos_err, rot_err);
-    return 0;
-  }
-  std::vector<std::thread> pool;
-  for (int64_t t = 0; t < want; ++t) {
-    const int64_t b = n * t / want, e = n * (t + 1) / want;
-    pool.emplace_back(IkSolveRange, std::cref(chain), std::cref(s), b, e, q0, target_pos,
-                      target_rot, q, pos_err, rot_err);
-  }
-  for (auto& th : pool) th.join();
+  Parallel(n, threads, [&](int64_t b, int64_t e) {
+    IkSolveRange(chain, s, b, e, q0, target_pos, target_rot, q, pos_err, rot_err);
+  });
+  return 0;
+}
+
+extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
+                                        const int32_t* joint_body, const double* joint,
+                                        const double* tool, const double* mass, const double* com,
+                                        const double* gravity, int64_t n, const double* q,
+                                        double* pos, double* rot, double* jac, double* grav,
+                                        int threads) {
+  using namespace jaxstab;
+  IkChain chain;
+  chain.dof = dof;
+  chain.nbody = nbody;
+  chain.body = body;
+  chain.joint_body = joint_body;
+  chain.joint = joint;
+  chain.tool = tool;
+  const int code = ChainCheck(chain);
+  if (code != 0) return code;
+  if (n < 0) return 8;
+  if (grav && (!mass || !com || !gravity)) return 3;
+  if (n > 0 && (!q || !pos || !rot || !jac)) return 3;
+  Parallel(n, threads, [&](int64_t b, int64_t e) {
+    KinematicsRange(chain, mass, com, gravity, b, e, q, pos, rot, jac, grav);
+  });
   return 0;
 }

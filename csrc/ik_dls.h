@@ -24,8 +24,9 @@
 
 namespace jaxstab {
 
-// Largest number of joints on a chain (the native path declines longer chains).
+// Largest number of joints and of bodies on a chain (the native path declines longer ones).
 constexpr int kIkMaxDof = 32;
+constexpr int kIkMaxBody = 64;
 
 struct IkChain {
   int dof = 0;
@@ -44,7 +45,10 @@ struct IkSettings {
   double max_step = 0.4;
 };
 
-// Checks the chain and settings; returns 0 when valid, else a positive code (ik_dls.cc).
+// Check the chain (and the settings); return 0 when valid, else a positive code: 1 dof out
+// of range, 2/9 no bodies/too many, 3 a null pointer, 4 joints out of body order, 5 a joint
+// kind neither hinge nor slide, 6 a zero axis, 7 negative iterations, 8 a negative batch.
+int ChainCheck(const IkChain& chain);
 int IkCheck(const IkChain& chain, const IkSettings& settings);
 
 // Instances [begin, end): q0, q (n, dof); target_pos (n, 3); target_rot (n, 3, 3);
@@ -52,6 +56,16 @@ int IkCheck(const IkChain& chain, const IkSettings& settings);
 void IkSolveRange(const IkChain& chain, const IkSettings& settings, int64_t begin, int64_t end,
                   const double* q0, const double* target_pos, const double* target_rot, double* q,
                   double* pos_err, double* rot_err);
+
+// The chain's kinematics at q (n, dof) for instances [begin, end), root frame: the tool pose
+// pos (n, 3), rot (n, 3, 3), its Jacobian jac (n, 6, dof) (rows: linear, angular velocity) and,
+// where grav is not null, the gravity torques grav (n, dof) that hold the joints still,
+// -sum_b J_b^T m_b g over the bodies at or beyond each joint, from mass (nbody,), com
+// (nbody, 3) (each body's lumped mass and its centre, body frame) and gravity (3,) in the root
+// frame: the native twin of jaxstab/kinematics/chain.py's unrolled_chain.
+void KinematicsRange(const IkChain& chain, const double* mass, const double* com,
+                     const double* gravity, int64_t begin, int64_t end, const double* q,
+                     double* pos, double* rot, double* jac, double* grav);
 
 }  // namespace jaxstab
 
@@ -63,6 +77,15 @@ int jaxstab_ik_dls(int dof, int nbody, const double* body, const int32_t* joint_
                    int iterations, double damping_min, double max_step, int64_t n,
                    const double* q0, const double* target_pos, const double* target_rot, double* q,
                    double* pos_err, double* rot_err, int threads);
+
+// KinematicsRange over the batch on `threads` threads; returns ChainCheck's code (nothing is
+// written when it is not 0). grav may be null (no gravity
+// torques; mass, com, gravity unused).
+int jaxstab_chain_kinematics(int dof, int nbody, const double* body, const int32_t* joint_body,
+                             const double* joint, const double* tool, const double* mass,
+                             const double* com, const double* gravity, int64_t n,
+                             const double* q, double* pos, double* rot, double* jac,
+                             double* grav, int threads);
 }
 
 #endif  // JAXSTAB_IK_DLS_H_

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from jaxstab.kinematics import ik
+from jaxstab.kinematics import native as _native
 from jaxstab.kinematics.robot import Robot, load_dual_arm
 
-pytestmark = pytest.mark.skipif(
-    not ik._native_available(), reason="the native library is not built"
-)
+pytestmark = pytest.mark.skipif(not _native.available(), reason="the native library is not built")
 
 # IK tolerance of the scenes (m and rad).
 IK_TOL = 1e-5
@@ -84,11 +83,11 @@ def _limits(arm):
 
 def _both(arm, start, tp, tr, iterations):
     """The same iterations on both backends, in the arm's root frame, float64."""
-    chain, p0, r0 = ik._in_root_frame(arm)
+    chain, p0, r0 = _native.in_root_frame(arm)
     tp_r = (tp - p0[None]) @ r0
     tr_r = np.einsum("ji,njk->nik", r0, tr)
     lo, hi = _limits(arm)
-    native = ik._native_dls(chain, start, tp_r, tr_r, lo, hi, iterations, 1e-4, 0.4)
+    native = _native.dls(chain, start, tp_r, tr_r, lo, hi, iterations, 1e-4, 0.4)
     with jax.enable_x64(True):
         twin = ik._dls(
             chain,
@@ -154,11 +153,11 @@ def test_the_two_pandas_share_one_root_chain():
     """The two arms of the dual Panda differ only in where they stand: their root chains are
     equal (one compiled IK program for both), their root frames not."""
     left, right = load_dual_arm()
-    cl, pl, rl = ik._in_root_frame(left)
-    cr, pr, rr = ik._in_root_frame(right)
+    cl, pl, rl = _native.in_root_frame(left)
+    cr, pr, rr = _native.in_root_frame(right)
     assert cl == cr and hash(cl) == hash(cr)
     assert not np.allclose(pl, pr)
-    assert ik._in_root_frame(_slide_arm())[0] != cl
+    assert _native.in_root_frame(_slide_arm())[0] != cl
 
 
 def test_backend_argument_and_bad_chains():
@@ -170,14 +169,14 @@ def test_backend_argument_and_bad_chains():
     with pytest.raises(ValueError, match="backend='native': the robot's backend is 'mjx'"):
         ik.solve_ik(left.with_backend("mjx"), tp, tr, key, backend="native")
     # the kernel's own checks: a joint listed before the body of the joint ahead of it
-    chain = ik._in_root_frame(left)[0]
-    body, joint_body, joint, tool = chain.native_arrays
+    chain = _native.RootChain(_native.in_root_frame(left)[0].robot)  # a copy of its own
+    body, joint_body, joint, tool = chain.arrays
     bad = joint_body.copy()
     bad[[0, 1]] = bad[[1, 0]]
-    object.__setattr__(chain, "native_arrays", (body, bad, joint, tool))
+    chain.__dict__["arrays"] = (body, bad, joint, tool)  # the cached property
     lo, hi = _limits(left)
     with pytest.raises(RuntimeError, match="code 4"):
-        ik._native_dls(chain, np.zeros((2, 7)), tp, tr, lo, hi, 3, 1e-4, 0.4)
+        _native.dls(chain, np.zeros((2, 7)), tp, tr, lo, hi, 3, 1e-4, 0.4)
 
 
 def test_non_finite_targets_give_nan_not_a_crash():
@@ -189,3 +188,70 @@ def test_non_finite_targets_give_nan_not_a_crash():
     q, pe, re, conv = ik.solve_ik(left, tp, tr, jax.random.PRNGKey(0), backend="native")
     assert not conv[1] and conv[0] and conv[2]
     assert np.isnan(pe[1])
+
+
+# Native kinematics against the JAX chain in float64: pose, Jacobian, gravity torques of tens
+# of N m [seen 2e-14 on the Pandas]
+KIN_ATOL = 1e-11
+
+
+def _moved(arm):
+    """The arm on a tilted base (gravity then has a component along every root axis)."""
+    c, s = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]) @ np.array(
+        [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    )
+    return arm.with_base([0.3, -0.2, 0.5], rot)
+
+
+@pytest.mark.parametrize("which", ["left", "right", "slide", "tilted"])
+def test_native_kinematics_equals_the_jax_chain(which):
+    if which == "slide":
+        arm = _slide_arm()
+    else:
+        arm = load_dual_arm()[which == "right"]
+        arm = _moved(arm) if which == "tilted" else arm
+    start, _, _ = _targets(arm, 300, seed=11)
+    native = _native.kinematics(arm, start)
+    with jax.enable_x64(True):
+        twin = [np.asarray(a) for a in arm.kinematics(jax.numpy.asarray(start))]
+    for name, a, b in zip(("pos", "rot", "jac", "gravity"), native, twin):
+        np.testing.assert_allclose(a, b, rtol=0, atol=KIN_ATOL, err_msg=name)
+    without = _native.kinematics(arm, start, want_gravity=False)
+    assert without[3] is None
+    np.testing.assert_array_equal(without[2], native[2])
+
+
+def test_native_kinematics_against_mujoco():
+    """Jacobian (``mj_jacSite``) and gravity torques (``qfrc_bias`` at rest) of MuJoCo C."""
+    arm = load_dual_arm()[0]
+    start, _, _ = _targets(arm, 20, seed=2)
+    _, _, jac, grav = _native.kinematics(arm, start)
+    m = arm.model
+    d = mujoco.MjData(m)
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, arm.tool)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for j, q in enumerate(start):
+        d.qpos[:] = m.qpos0
+        d.qpos[arm.qpos_indices] = q
+        d.qvel[:] = 0
+        mujoco.mj_forward(m, d)
+        mujoco.mj_jacSite(m, d, jp, jr, sid)
+        dofs = arm.dof_indices
+        np.testing.assert_allclose(jac[j], np.vstack([jp[:, dofs], jr[:, dofs]]), atol=1e-10)
+        np.testing.assert_allclose(grav[j], d.qfrc_bias[dofs], atol=1e-8)
+
+
+def test_scene_kinematics_native_equals_the_jitted_chain():
+    """A screen's candidate kinematics on the host (native) against the jitted JAX chain of
+    the same scene, in the scene's float32 [seen 3e-6 on torques of tens of N m]."""
+    from jaxstab.scenes import dual_arm_board
+
+    scene = dual_arm_board()
+    cands = scene.sample_candidates(64, jax.random.PRNGKey(4))
+    native = scene.kinematics(cands)
+    jitted = scene._kin_jit(tuple(jax.numpy.asarray(q) for q in cands.q))
+    for (jn, gn), (jj, gj) in zip(native, jitted):
+        assert jn.dtype == jj.dtype and gn.dtype == gj.dtype
+        np.testing.assert_allclose(np.asarray(jn), np.asarray(jj), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(gn), np.asarray(gj), rtol=1e-5, atol=1e-4)

@@ -19,19 +19,23 @@ that did not reach the tolerance are restarted from random configurations inside
 only those (in batches), so continuations and restarts cost in proportion to the failures.
 The iteration count is an argument of the compiled program, not a constant: the stages and
 the restarts share it.
+
+The iterations run in the arm's root frame (:func:`jaxstab.kinematics.native.in_root_frame`:
+the step is the same in any frame), so arms of the same make share one compiled program. On a
+CPU they run by default in the native library instead (``csrc/ik_dls.cc``: the same
+iteration in float64, on all cores, nothing to compile; :func:`solve_ik`'s ``backend``).
 """
 
 from __future__ import annotations
 
-import ctypes
-import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab.values import fingerprint, host_array, to_device
+from jaxstab.kinematics import native as _native
+from jaxstab.values import host_array, to_device
 
 Array = jax.Array
 
@@ -81,134 +85,23 @@ def _dls(robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max
     return q, pe, re
 
 
-class _RootChain:
-    """The static argument of :func:`_dls` for an arm's chain seen from its root: the frame of
-    its first path body, where the base and that body's placement are taken out
-    (:func:`_in_root_frame`). Equal (and hashed) by the numbers of that chain alone, so two
-    arms of the same make (the two Pandas of a dual-arm cell) share one compiled IK program.
-    Evaluates through a root-relative copy of the robot; the masses, which the IK does not
-    use, are not part of the key (the lumped centres of mass of two arms differ in round-off)."""
-
-    def __init__(self, robot):
-        self.robot = robot
-        self._digest = fingerprint(
-            [(b.pos, b.rot, b.joints) for b in robot._bodies],
-            robot._tool_pos,
-            robot._tool_rot,
-            robot.joint_limits,
-        )
-
-    def __eq__(self, other):
-        return isinstance(other, _RootChain) and self._digest == other._digest
-
-    def __hash__(self):
-        return hash(self._digest)
-
-    @functools.cached_property
-    def native_arrays(self):
-        """The chain as ``csrc/ik_dls.h`` takes it: ``(body (nbody, 12), joint_body (dof,)
-        int32, joint (dof, 8), tool (12,))``, float64."""
-        bodies = self.robot._bodies
-        body = np.array([np.concatenate([b.pos, np.reshape(b.rot, 9)]) for b in bodies])
-        joint_body, joint = [], []
-        for i, b in enumerate(bodies):
-            for j in b.joints:
-                joint_body.append(i)
-                joint.append([0.0 if j.kind == "hinge" else 1.0, *j.axis, *j.pos, j.qpos0])
-        tool = np.concatenate([self.robot._tool_pos, np.reshape(self.robot._tool_rot, 9)])
-        return (
-            np.ascontiguousarray(body, np.float64),
-            np.asarray(joint_body, np.int32),
-            np.ascontiguousarray(joint, np.float64),
-            np.ascontiguousarray(tool, np.float64),
-        )
-
-    def kinematics(self, q):
-        """``(pos, rot, jac, None)``: the tool pose and Jacobian (no gravity torques)."""
-        return self.robot._jax_eval(q, want_jac=True, want_gravity=False)
-
-    def fk(self, q):
-        return self.robot._jax_eval(q, want_jac=False, want_gravity=False)[:2]
-
-
-def _in_root_frame(robot):
-    """``(chain, p0, r0)``: the robot's chain relative to its root frame ``(p0, r0)`` (world
-    pose of the first path body before its joints) as a :class:`_RootChain`, for the JAX
-    backend; ``(robot, 0, I)`` for the others. The DLS step is the same in any frame: the
-    Jacobian and the error both turn with the frame, so ``J^T (J J^T + l^2 I)^{-1} e`` and
-    ``|e|`` do not change."""
-    if robot.backend != "jax":
-        return robot, np.zeros(3), np.eye(3)
-    b0 = robot._bodies[0]
-    p0 = robot._base_pos + robot._base_rot @ b0.pos
-    r0 = robot._base_rot @ b0.rot
-    rel = robot._replace(
-        _base_pos=np.zeros(3),
-        _base_rot=np.eye(3),
-        _bodies=(dataclasses.replace(b0, pos=np.zeros(3), rot=np.eye(3)),) + robot._bodies[1:],
-    )
-    return _RootChain(rel), p0, r0
-
-
-def _native_dls(chain, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step):
-    """:func:`_dls` in the native library (``csrc/ik_dls.cc``), float64, on the host's cores;
-    numpy in and out, nothing compiled. ``chain`` is a :class:`_RootChain`, the targets in its
-    root frame."""
-    from jaxstab.solvers.lp.native import default_threads, library
-
-    fn = _ik_function(library())
-    body, joint_body, joint, tool = chain.native_arrays
-    f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
-    q0, tp, tr, lo, hi = f64(q0), f64(target_pos), f64(target_rot), f64(lo), f64(hi)
-    n, dof = q0.shape
-    q, pe, re = np.empty((n, dof)), np.empty(n), np.empty(n)
-    ptr = lambda a: a.ctypes.data  # noqa: E731
-    code = fn(
-        dof, body.shape[0], ptr(body), ptr(joint_body), ptr(joint), ptr(tool), ptr(lo), ptr(hi),
-        int(iterations), float(damping_min), float(max_step), n, ptr(q0), ptr(tp), ptr(tr),
-        ptr(q), ptr(pe), ptr(re), default_threads(),
-    )  # fmt: skip
-    if code != 0:  # the chain was checked in Python; a code here is a bug
-        raise RuntimeError(f"native IK rejected its input (code {code})")
-    return q, pe, re
-
-
-@functools.lru_cache(maxsize=None)
-def _ik_function(lib):
-    fn = lib.jaxstab_ik_dls
-    p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-    fn.argtypes = [i, i, p, p, p, p, p, p, i, d, d, ctypes.c_int64, p, p, p, p, p, p, i]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-def _native_available() -> bool:
-    """Whether the native library is built and holds the IK (a build from before it does
-    not)."""
-    from jaxstab.solvers.lp import native as _native
-
-    return _native.available() and hasattr(_native.library(), "jaxstab_ik_dls")
-
-
 def _ik_backend(backend, robot) -> str:
     """``"native"`` or ``"jax"`` for :func:`solve_ik` (its ``backend`` argument)."""
     if backend not in (None, "native", "jax"):
         raise ValueError(f"backend: expected None, 'native' or 'jax', got {backend!r}")
     if backend == "jax":
         return "jax"
-    built = _native_available()
-    usable = built and robot.backend == "jax" and robot.dof <= NATIVE_MAX_DOF
     if backend == "native":
-        if not usable:
+        if not _native.usable(robot):
             why = (
                 "the native library is not built in this installation"
-                if not built
+                if not _native.available()
                 else f"the robot's backend is {robot.backend!r} (native IK follows the unrolled "
-                f"JAX chain) or it has more than {NATIVE_MAX_DOF} joints"
+                f"JAX chain) or it is longer than {_native.MAX_DOF} joints"
             )
             raise ValueError(f"backend='native': {why}; use backend='jax' or None")
         return "native"
-    return "native" if usable and jax.default_backend() == "cpu" else "jax"
+    return "native" if jax.default_backend() == "cpu" and _native.usable(robot) else "jax"
 
 
 def solve_ik(
@@ -263,7 +156,7 @@ def solve_ik(
     hosted = [host_array(target_pos), host_array(target_rot)]
     targets = [t if h is None else h for t, h in zip((target_pos, target_rot), hosted)]
     # The iterations run in the arm's root frame (one program for arms of the same make).
-    chain, p0, r0 = _in_root_frame(robot)
+    chain, p0, r0 = _native.in_root_frame(robot)
     xp = np if hosted[0] is not None and hosted[1] is not None else jnp
     work = np.float64 if use_native else dtype
     targets = [xp.asarray(t, work) for t in targets]
@@ -291,7 +184,7 @@ def solve_ik(
 
     def run(q0, idx, iters):
         if use_native:  # the whole batch in one call, no padding
-            out = _native_dls(
+            out = _native.dls(
                 chain, q0, targets[0][idx], targets[1][idx], lo, hi, iters, damping_min, max_step
             )
             return tuple(np.asarray(a, dtype) for a in out)
@@ -439,9 +332,6 @@ def _project_jvp(robot, iterations, primals, tangents):
     dq = dq0 - pinv(jnp.einsum("cij,cj->ci", jac, dq0)) + pinv(jnp.concatenate([dtp, omega], -1))
     return (q, pe, re), (dq, jnp.zeros_like(pe), jnp.zeros_like(re))
 
-
-# Longest chain the native IK takes (csrc/ik_dls.h, kIkMaxDof).
-NATIVE_MAX_DOF = 32
 
 # Restarts of at most this many instances run in a batch of this size (one compilation).
 RESTART_BATCH = 256

@@ -42,6 +42,7 @@ from jaxstab.problems.scene_parts import (
     _check_finite_rows,
     skew,
 )
+from jaxstab.kinematics import native as _native_kin
 from jaxstab.values import fingerprint
 
 if TYPE_CHECKING:
@@ -412,10 +413,12 @@ class Scene:
         return _assemble_jit(self, kin, grip_pos, grip_rot)
 
     def kinematics(self, candidates: Candidates):
-        """Jitted kinematics of every arm: a tuple of ``(J_i (n, 6, dof_i), g_i (n, dof_i))``."""
+        """Per arm ``(J_i (n, 6, dof_i), g_i (n, dof_i))``: native where
+        :func:`jaxstab.kinematics.native.arms_kinematics` applies, else jitted JAX."""
         self.check_candidates(candidates)
         dt = self._dtype()
-        return self._kin_jit(tuple(jnp.asarray(qi, dt) for qi in candidates.q))
+        out = _native_kin.arms_kinematics(self.arms, candidates.q, self.gravity, dt)
+        return out or self._kin_jit(tuple(jnp.asarray(qi, dt) for qi in candidates.q))
 
     def assemble(self, kin, candidates: Candidates):
         """Jitted LP data from :meth:`kinematics` output: ``(G, J^T, tau_offset)``."""
