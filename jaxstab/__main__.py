@@ -1,6 +1,4 @@
-import sys
-
-from jaxstab.cli.main import main
+from jaxstab.cli.main import run
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -189,8 +189,21 @@ def enable_compilation_cache() -> Optional[str]:
     return path
 
 
+def run() -> None:
+    """The ``jaxstab`` console script and ``python -m jaxstab``: :func:`main`, then the
+    process ends at once with its exit status. Every output is written and closed by then
+    (JAX's compilation cache writes its entries when it compiles); ending this way skips the
+    interpreter's teardown of JAX's runtime, about 0.4 s of every command on a 2-core
+    machine. An exception still propagates with its traceback."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def main(argv=None) -> int:
-    """Entry point of the ``jaxstab`` console script and ``python -m jaxstab``."""
+    """The command line: parses ``argv`` (default ``sys.argv[1:]``), runs the command and
+    returns its exit status (:func:`run` is the console script's entry point)."""
     ap = build_parser()
     try:
         args = ap.parse_args(argv)
