@@ -451,61 +451,6 @@ void Workspace::Setup(const LpConfig& cfg) {
     rnorm_[i] = std::sqrt(rnorm_[i]);
     rinv_[i] = 1.0 / rnorm_[i];
   }
-  if (d > 0) ShiftToCenter<M, N>();
-}
-
-// The starting point of the simplex (see the comment in margin_lp.h, "starting point"):
-// z0 = argmin_z sum_i (B_i z - c_i)^2, c = (hu - hl) / 2, by the normal equations
-// (I + T^T T) z0 = B^T c (T: the n torque rows of B; its m box rows are the orthonormal U,
-// whose Gram matrix is I) and a Cholesky factorization, which needs no pivoting (the matrix
-// is symmetric with eigenvalues >= 1); then the LP is shifted to z = z0 + z': up += U z0,
-// hu -= B z0, hl += B z0. A z0 that is not finite is not applied. SetupBlock does the same
-// in lanes.
-template <int M, int N>
-void Workspace::ShiftToCenter() {
-  JAXSTAB_SIZES;
-  const double* B_ = B.data();
-  double* hu_ = hu.data();
-  double* hl_ = hl.data();
-  double* Hm = H.data();   // (d, d): the normal matrix, then its Cholesky factor (lower)
-  double* z0 = g.data();   // (d): B^T c, then z0
-  for (int a = 0; a < d; ++a) {
-    const double* ba = B_ + (a * p);
-    for (int b = 0; b <= a; ++b) {
-      const double* bb = B_ + (b * p);
-      double acc = a == b ? 1.0 : 0.0;
-      for (int i = 0; i < n; ++i) acc += ba[i] * bb[i];
-      Hm[a * d + b] = acc;
-    }
-    double acc = 0.0;
-    for (int i = 0; i < p; ++i) acc += ba[i] * (0.5 * (hu_[i] - hl_[i]));
-    z0[a] = acc;
-  }
-  for (int a = 0; a < d; ++a) {
-    for (int b = 0; b <= a; ++b) {
-      double acc = Hm[a * d + b];
-      for (int k = 0; k < b; ++k) acc -= Hm[a * d + k] * Hm[b * d + k];
-      Hm[a * d + b] = a == b ? std::sqrt(acc) : acc / Hm[b * d + b];
-    }
-  }
-  for (int a = 0; a < d; ++a) {  // forward, then back substitution
-    double acc = z0[a];
-    for (int k = 0; k < a; ++k) acc -= Hm[a * d + k] * z0[k];
-    z0[a] = acc / Hm[a * d + a];
-  }
-  for (int a = d - 1; a >= 0; --a) {
-    double acc = z0[a];
-    for (int k = a + 1; k < d; ++k) acc -= Hm[k * d + a] * z0[k];
-    z0[a] = acc / Hm[a * d + a];
-  }
-  if (CountNonFinite(z0, d) != 0) return;
-  double* bz_ = bz.data();
-  Combine<(M > 0 && N > 0) ? M + N : 0>(bz_, z0, B_, d, p, p);
-  for (int i = 0; i < p; ++i) {
-    hu_[i] -= bz_[i];
-    hl_[i] += bz_[i];
-  }
-  for (int k = 0; k < m; ++k) up[k] += bz_[n + k];  // (B's box rows are U)
 }
 
 // Setup of a block of kLanes problems at once, structure of arrays: every scalar of Setup
@@ -699,56 +644,6 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   for (int i = 0; i < p; ++i) JAXSTAB_LANES {
     rnorm[i][l] = std::sqrt(rnorm[i][l]);
     rinv[i][l] = 1.0 / rnorm[i][l];
-  }
-  // The starting point, as in ShiftToCenter: the least-squares center z0 of the slabs from
-  // (I + T^T T) z0 = B^T c (Cholesky), then the shift up += U z0, hu -= B z0, hl += B z0
-  // (lanes whose z0 is not finite: no shift, by a select).
-  {
-    alignas(32) double Hm[d * d][L], z0[d][L];
-    for (int a = 0; a < d; ++a) {
-      for (int b = 0; b <= a; ++b) {
-        alignas(32) double acc[L];
-        JAXSTAB_LANES acc[l] = a == b ? 1.0 : 0.0;
-        for (int i = 0; i < n; ++i) JAXSTAB_LANES acc[l] += B[a * p + i][l] * B[b * p + i][l];
-        JAXSTAB_LANES Hm[a * d + b][l] = acc[l];
-      }
-      JAXSTAB_LANES z0[a][l] = 0.0;
-      for (int i = 0; i < p; ++i)
-        JAXSTAB_LANES z0[a][l] += B[a * p + i][l] * (0.5 * (hu[i][l] - hl[i][l]));
-    }
-    for (int a = 0; a < d; ++a) {
-      for (int b = 0; b <= a; ++b) {
-        alignas(32) double acc[L];
-        JAXSTAB_LANES acc[l] = Hm[a * d + b][l];
-        for (int k = 0; k < b; ++k) JAXSTAB_LANES acc[l] -= Hm[a * d + k][l] * Hm[b * d + k][l];
-        if (a == b) JAXSTAB_LANES Hm[a * d + a][l] = std::sqrt(acc[l]);
-        else JAXSTAB_LANES Hm[a * d + b][l] = acc[l] / Hm[b * d + b][l];
-      }
-    }
-    for (int a = 0; a < d; ++a) {
-      for (int k = 0; k < a; ++k) JAXSTAB_LANES z0[a][l] -= Hm[a * d + k][l] * z0[k][l];
-      JAXSTAB_LANES z0[a][l] /= Hm[a * d + a][l];
-    }
-    for (int a = d - 1; a >= 0; --a) {
-      for (int k = a + 1; k < d; ++k) JAXSTAB_LANES z0[a][l] -= Hm[k * d + a][l] * z0[k][l];
-      JAXSTAB_LANES z0[a][l] /= Hm[a * d + a][l];
-    }
-    int64_t bad[L] = {};  // entries of z0 that are not finite (all-ones exponent)
-    for (int a = 0; a < d; ++a) JAXSTAB_LANES {
-      uint64_t bits;
-      std::memcpy(&bits, &z0[a][l], sizeof bits);
-      bad[l] += (bits & 0x7ff0000000000000ull) == 0x7ff0000000000000ull;
-    }
-    for (int a = 0; a < d; ++a) JAXSTAB_LANES z0[a][l] = bad[l] == 0 ? z0[a][l] : 0.0;
-    for (int i = 0; i < p; ++i) {
-      alignas(32) double bz[L] = {};
-      for (int a = 0; a < d; ++a) JAXSTAB_LANES bz[l] += B[a * p + i][l] * z0[a][l];
-      JAXSTAB_LANES {
-        hu[i][l] -= bz[l];
-        hl[i][l] += bz[l];
-      }
-      if (i >= n) JAXSTAB_LANES up[i - n][l] += bz[l];
-    }
   }
   // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
   // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags.

@@ -157,7 +157,6 @@ struct Workspace {
   template <int M, int N> void Setup(const LpConfig& cfg);
   template <int M, int N> static void SetupBlock(Workspace* const* ws, const LpConfig& cfg);
   template <int M, int N> void Finish(const LpConfig& cfg);
-  template <int M, int N> void ShiftToCenter();
   template <int M, int N> void Start();
   template <int M, int N> void RecomputeSlacks();
   template <int M, int N> int RatioTest(double rtol);
