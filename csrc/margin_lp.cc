@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #ifdef __AVX__
 #include <immintrin.h>
 #endif
@@ -1239,6 +1240,57 @@ void Load(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
 }
 
+// dst = src converted to double (k entries, K > 0: k = K at compile time); returns how many
+// are not finite, tested on the source's own bits (all-ones exponent of TI's format: a float
+// NaN or infinity converts to a double one), with an integer of TI's width, so that the
+// test, the conversion and the store vectorize together (eight floats per AVX test).
+template <int K, typename TI>
+inline int64_t ConvertCount(double* __restrict dst, const TI* __restrict src, int k_) {
+  static_assert(sizeof(TI) == 4 || sizeof(TI) == 8, "float or double input");
+  using Bits = std::conditional_t<sizeof(TI) == 4, uint32_t, uint64_t>;
+  constexpr Bits kExp = sizeof(TI) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
+  const int k = K > 0 ? K : k_;
+  Bits bad = 0;
+  for (int i = 0; i < k; ++i) {
+    Bits bits;
+    std::memcpy(&bits, src + i, sizeof bits);
+    bad += (bits & kExp) == kExp;
+    dst[i] = static_cast<double>(src[i]);
+  }
+  return static_cast<int64_t>(bad);
+}
+
+// Load and CheckInput in fewer passes (the blocked path, sizes M, N at compile time): G and
+// J^T, most of the input, are converted, stored and tested in one pass (ConvertCount); the
+// short arrays are converted, then tested together with lo <= hi in one pass over the
+// limits. The same Workspace contents and the same `invalid` flag as Load and CheckInput.
+template <int M, int N, typename TI, typename TO>
+void LoadChecked(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  constexpr int m = M, n = N, p = N + M;
+  double* lo = ws.lo.data();
+  double* hi = ws.hi.data();
+  int64_t bad = ConvertCount<6 * m>(ws.G.data(), io.G + b * 6 * m, 6 * m) +
+                ConvertCount<n * m>(ws.JT.data(), io.JT + b * n * m, n * m);
+  auto convert = [](double* __restrict dst, const TI* __restrict src, int k) {
+    for (int i = 0; i < k; ++i) dst[i] = static_cast<double>(src[i]);
+  };
+  convert(lo, io.tlo + b * n, n);
+  convert(lo + n, io.wlo + b * m, m);
+  convert(hi, io.thi + b * n, n);
+  convert(hi + n, io.whi + b * m, m);
+  convert(ws.wext.data(), io.wext + b * 6, 6);
+  convert(ws.toff.data(), io.toff + b * n, n);
+  constexpr uint64_t kExp = 0x7ff0000000000000ull;
+  for (int i = 0; i < p; ++i) {
+    uint64_t bl, bh;
+    std::memcpy(&bl, lo + i, sizeof bl);
+    std::memcpy(&bh, hi + i, sizeof bh);
+    bad += ((bl & kExp) == kExp) + ((bh & kExp) == kExp) + (lo[i] > hi[i]);
+  }
+  bad += CountNonFinite(ws.wext.data(), 6) + CountNonFinite(ws.toff.data(), n);
+  ws.invalid = bad != 0;
+}
+
 // One problem's answers into the batch's outputs. A margin rounded to TO never exceeds the
 // double value by more than half an ulp; the floor (TO's lowest value) marks INFEASIBLE and
 // INVALID_INPUT.
@@ -1269,8 +1321,7 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
     Workspace* lanes[kLanes];
     for (int l = 0; l < kLanes; ++l) lanes[l] = &ws[l < count ? l : 0];
     for (int l = 0; l < count; ++l) {
-      Load(ws[l], io, b0 + l);
-      ws[l].CheckInput<M, N>();
+      LoadChecked<M, N>(ws[l], io, b0 + l);  // (Load, then CheckInput)
     }
     SetupBlock<M, N>(lanes, cfg);
     for (int l = 0; l < count; ++l) {
