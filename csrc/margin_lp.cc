@@ -238,6 +238,35 @@ inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
   return first;
 }
 
+// *lo = min(*lo, a[i], b[i]) over i < k (lo starts at 1, the cap); true if any of them is a
+// NaN (the value is then not used). Branch-free; with AVX four at a time.
+inline bool MinAndNan(const double* __restrict a, const double* __restrict b, int k, double* lo) {
+  double best = *lo;
+  bool nan = false;
+  int i = 0;
+#ifdef __AVX__
+  if (k >= 4) {
+    __m256d vbest = _mm256_set1_pd(best), vnan = _mm256_setzero_pd();
+    for (; i + 4 <= k; i += 4) {
+      const __m256d va = _mm256_loadu_pd(a + i), vb = _mm256_loadu_pd(b + i);
+      vnan = _mm256_or_pd(vnan, _mm256_cmp_pd(va, vb, _CMP_UNORD_Q));
+      vbest = _mm256_min_pd(vbest, _mm256_min_pd(va, vb));
+    }
+    alignas(32) double b4[4];
+    _mm256_store_pd(b4, vbest);
+    nan = _mm256_movemask_pd(vnan) != 0;
+    for (int l = 0; l < 4; ++l) best = b4[l] < best ? b4[l] : best;
+  }
+#endif
+  for (; i < k; ++i) {
+    nan |= (a[i] != a[i]) | (b[i] != b[i]);
+    best = a[i] < best ? a[i] : best;
+    best = b[i] < best ? b[i] : best;
+  }
+  *lo = best;
+  return nan;
+}
+
 // Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (Gather), and
 // back (Scatter). With AVX a 4 x 4 transpose per four entries (four loads, eight shuffles,
 // four stores) instead of sixteen scalar moves.
@@ -779,13 +808,28 @@ void Workspace::Start() {
   const double* hu_ = hu.data();
   const double* hl_ = hl.data();
   const double* rn = rnorm.data();
-  int j0 = 0;
-  double s0 = hu_[0];
-  for (int i = 1; i < p; ++i)
-    if (hu_[i] < s0) { s0 = hu_[i]; j0 = i; }
-  for (int i = 0; i < p; ++i)
-    if (hl_[i] < s0) { s0 = hl_[i]; j0 = p + i; }
-  if (1.0 < s0) { s0 = 1.0; j0 = 2 * p; }
+  // The smallest value (MinAndNan), then the first row that holds it (FirstAtMost): the
+  // same row as the scan in order with `<` (of equal values, -0 and +0 among them, the first),
+  // which a NaN among the right-hand sides takes instead.
+  double s0 = 1.0;
+  int j0 = 2 * p;
+  if (MinAndNan(hu_, hl_, p, &s0)) {
+    j0 = 0;
+    s0 = hu_[0];
+    for (int i = 1; i < p; ++i)
+      if (hu_[i] < s0) { s0 = hu_[i]; j0 = i; }
+    for (int i = 0; i < p; ++i)
+      if (hl_[i] < s0) { s0 = hl_[i]; j0 = p + i; }
+    if (1.0 < s0) { s0 = 1.0; j0 = 2 * p; }
+  } else if (s0 < 1.0) {
+    j0 = FirstAtMost(hu_, s0, p);
+    if (j0 == p) j0 = p + FirstAtMost(hl_, s0, p);
+  } else {  // s0 == 1: a row at 1 comes before the cap
+    const int ju = FirstAtMost(hu_, s0, p);
+    const int jl = FirstAtMost(hl_, s0, p);
+    j0 = ju < p ? ju : jl < p ? p + jl : 2 * p;
+  }
+  s0 = j0 < p ? hu_[j0] : j0 < 2 * p ? hl_[j0 - p] : 1.0;  // (its zero's sign, as the scan)
   x[d] = s0;
   double* sl = slack.data();
   for (int i = 0; i < p; ++i) {
