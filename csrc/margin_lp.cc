@@ -1352,6 +1352,29 @@ void Store(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
 }
 
+// dst = src converted to TO (k entries, K > 0: k = K at compile time), a plain loop that
+// vectorizes (static_cast, as std::copy converts).
+template <int K, typename TO>
+inline void ConvertOut(TO* __restrict dst, const double* __restrict src, int k_) {
+  const int k = K > 0 ? K : k_;
+  for (int i = 0; i < k; ++i) dst[i] = static_cast<TO>(src[i]);
+}
+
+// Store with the sizes at compile time (the blocked path): the same outputs.
+template <int M, int N, typename TI, typename TO>
+void StoreT(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  constexpr int m = M, n = N, p = N + M;
+  io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin)
+                                          : std::numeric_limits<TO>::lowest();
+  io.status[b] = ws.status;
+  io.steps[b] = ws.steps;
+  ConvertOut<m>(io.w + b * m, ws.w.data(), m);
+  ConvertOut<n>(io.torques + b * n, ws.torques.data(), n);
+  ConvertOut<p>(io.pu + b * p, ws.pu.data(), p);
+  ConvertOut<p>(io.pl + b * p, ws.pl.data(), p);
+  ConvertOut<6>(io.y + b * 6, ws.y.data(), 6);
+}
+
 }  // namespace
 
 template <int M, int N, typename TI, typename TO>
@@ -1371,7 +1394,7 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
     for (int l = 0; l < count; ++l) {
       ws[l].Finish<M, N>(cfg);
       if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
-      Store(ws[l], io, b0 + l);
+      StoreT<M, N>(ws[l], io, b0 + l);
     }
   }
 }
