@@ -753,8 +753,33 @@ double Workspace::MinSlack(const double* z) {
   double* bz_ = bz.data();
   const double* B_ = B.data();
   Combine<(M > 0 && N > 0) ? M + N : 0>(bz_, z, B_, d, p, p);
+  const double* hu_ = hu.data();
+  const double* hl_ = hl.data();
   double s = 1.0;
-  for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz_[i], hl[i] + bz_[i]));
+  int i = 0;
+#ifdef __AVX__
+  // Four rows at a time: _mm256_min_pd(a, b) is (a < b ? a : b), std::min(b, a), so each lane
+  // skips what the scalar loop skips (a NaN upper slack hides its row; a NaN lower one gives
+  // the upper); the lanes' minima, then the rest. Only the sign of a zero minimum can depend
+  // on that order: a zero takes the scalar loop's own.
+  if (p >= 4) {
+    __m256d vs = _mm256_set1_pd(1.0);
+    for (; i + 4 <= p; i += 4) {
+      const __m256d b4 = _mm256_loadu_pd(bz_ + i);
+      const __m256d u = _mm256_sub_pd(_mm256_loadu_pd(hu_ + i), b4);
+      const __m256d l = _mm256_add_pd(_mm256_loadu_pd(hl_ + i), b4);
+      vs = _mm256_min_pd(_mm256_min_pd(l, u), vs);
+    }
+    alignas(32) double s4[4];
+    _mm256_store_pd(s4, vs);
+    for (int k = 0; k < 4; ++k) s = std::min(s, s4[k]);
+  }
+#endif
+  for (; i < p; ++i) s = std::min(s, std::min(hu_[i] - bz_[i], hl_[i] + bz_[i]));
+  if (s == 0.0 && i > 0) {
+    s = 1.0;
+    for (int k = 0; k < p; ++k) s = std::min(s, std::min(hu_[k] - bz_[k], hl_[k] + bz_[k]));
+  }
   return s;
 }
 
