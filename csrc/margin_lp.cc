@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #ifdef __AVX__
 #include <immintrin.h>
 #endif
@@ -235,6 +236,35 @@ inline int FirstAtMost(const double* __restrict t, double tmin, int k) {
     first = i < first ? i : first;
   }
   return first;
+}
+
+// *lo = min(*lo, a[i], b[i]) over i < k (lo starts at 1, the cap); true if any of them is a
+// NaN (the value is then not used). Branch-free; with AVX four at a time.
+inline bool MinAndNan(const double* __restrict a, const double* __restrict b, int k, double* lo) {
+  double best = *lo;
+  bool nan = false;
+  int i = 0;
+#ifdef __AVX__
+  if (k >= 4) {
+    __m256d vbest = _mm256_set1_pd(best), vnan = _mm256_setzero_pd();
+    for (; i + 4 <= k; i += 4) {
+      const __m256d va = _mm256_loadu_pd(a + i), vb = _mm256_loadu_pd(b + i);
+      vnan = _mm256_or_pd(vnan, _mm256_cmp_pd(va, vb, _CMP_UNORD_Q));
+      vbest = _mm256_min_pd(vbest, _mm256_min_pd(va, vb));
+    }
+    alignas(32) double b4[4];
+    _mm256_store_pd(b4, vbest);
+    nan = _mm256_movemask_pd(vnan) != 0;
+    for (int l = 0; l < 4; ++l) best = b4[l] < best ? b4[l] : best;
+  }
+#endif
+  for (; i < k; ++i) {
+    nan |= (a[i] != a[i]) | (b[i] != b[i]);
+    best = a[i] < best ? a[i] : best;
+    best = b[i] < best ? b[i] : best;
+  }
+  *lo = best;
+  return nan;
 }
 
 // Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (Gather), and
@@ -723,8 +753,33 @@ double Workspace::MinSlack(const double* z) {
   double* bz_ = bz.data();
   const double* B_ = B.data();
   Combine<(M > 0 && N > 0) ? M + N : 0>(bz_, z, B_, d, p, p);
+  const double* hu_ = hu.data();
+  const double* hl_ = hl.data();
   double s = 1.0;
-  for (int i = 0; i < p; ++i) s = std::min(s, std::min(hu[i] - bz_[i], hl[i] + bz_[i]));
+  int i = 0;
+#ifdef __AVX__
+  // Four rows at a time: _mm256_min_pd(a, b) is (a < b ? a : b), std::min(b, a), so each lane
+  // skips what the scalar loop skips (a NaN upper slack hides its row; a NaN lower one gives
+  // the upper); the lanes' minima, then the rest. Only the sign of a zero minimum can depend
+  // on that order: a zero takes the scalar loop's own.
+  if (p >= 4) {
+    __m256d vs = _mm256_set1_pd(1.0);
+    for (; i + 4 <= p; i += 4) {
+      const __m256d b4 = _mm256_loadu_pd(bz_ + i);
+      const __m256d u = _mm256_sub_pd(_mm256_loadu_pd(hu_ + i), b4);
+      const __m256d l = _mm256_add_pd(_mm256_loadu_pd(hl_ + i), b4);
+      vs = _mm256_min_pd(_mm256_min_pd(l, u), vs);
+    }
+    alignas(32) double s4[4];
+    _mm256_store_pd(s4, vs);
+    for (int k = 0; k < 4; ++k) s = std::min(s, s4[k]);
+  }
+#endif
+  for (; i < p; ++i) s = std::min(s, std::min(hu_[i] - bz_[i], hl_[i] + bz_[i]));
+  if (s == 0.0 && i > 0) {
+    s = 1.0;
+    for (int k = 0; k < p; ++k) s = std::min(s, std::min(hu_[k] - bz_[k], hl_[k] + bz_[k]));
+  }
   return s;
 }
 
@@ -778,13 +833,28 @@ void Workspace::Start() {
   const double* hu_ = hu.data();
   const double* hl_ = hl.data();
   const double* rn = rnorm.data();
-  int j0 = 0;
-  double s0 = hu_[0];
-  for (int i = 1; i < p; ++i)
-    if (hu_[i] < s0) { s0 = hu_[i]; j0 = i; }
-  for (int i = 0; i < p; ++i)
-    if (hl_[i] < s0) { s0 = hl_[i]; j0 = p + i; }
-  if (1.0 < s0) { s0 = 1.0; j0 = 2 * p; }
+  // The smallest value (MinAndNan), then the first row that holds it (FirstAtMost): the
+  // same row as the scan in order with `<` (of equal values, -0 and +0 among them, the first),
+  // which a NaN among the right-hand sides takes instead.
+  double s0 = 1.0;
+  int j0 = 2 * p;
+  if (MinAndNan(hu_, hl_, p, &s0)) {
+    j0 = 0;
+    s0 = hu_[0];
+    for (int i = 1; i < p; ++i)
+      if (hu_[i] < s0) { s0 = hu_[i]; j0 = i; }
+    for (int i = 0; i < p; ++i)
+      if (hl_[i] < s0) { s0 = hl_[i]; j0 = p + i; }
+    if (1.0 < s0) { s0 = 1.0; j0 = 2 * p; }
+  } else if (s0 < 1.0) {
+    j0 = FirstAtMost(hu_, s0, p);
+    if (j0 == p) j0 = p + FirstAtMost(hl_, s0, p);
+  } else {  // s0 == 1: a row at 1 comes before the cap
+    const int ju = FirstAtMost(hu_, s0, p);
+    const int jl = FirstAtMost(hl_, s0, p);
+    j0 = ju < p ? ju : jl < p ? p + jl : 2 * p;
+  }
+  s0 = j0 < p ? hu_[j0] : j0 < 2 * p ? hl_[j0 - p] : 1.0;  // (its zero's sign, as the scan)
   x[d] = s0;
   double* sl = slack.data();
   for (int i = 0; i < p; ++i) {
@@ -1239,6 +1309,57 @@ void Load(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
 }
 
+// dst = src converted to double (k entries, K > 0: k = K at compile time); returns how many
+// are not finite, tested on the source's own bits (all-ones exponent of TI's format: a float
+// NaN or infinity converts to a double one), with an integer of TI's width, so that the
+// test, the conversion and the store vectorize together (eight floats per AVX test).
+template <int K, typename TI>
+inline int64_t ConvertCount(double* __restrict dst, const TI* __restrict src, int k_) {
+  static_assert(sizeof(TI) == 4 || sizeof(TI) == 8, "float or double input");
+  using Bits = std::conditional_t<sizeof(TI) == 4, uint32_t, uint64_t>;
+  constexpr Bits kExp = sizeof(TI) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
+  const int k = K > 0 ? K : k_;
+  Bits bad = 0;
+  for (int i = 0; i < k; ++i) {
+    Bits bits;
+    std::memcpy(&bits, src + i, sizeof bits);
+    bad += (bits & kExp) == kExp;
+    dst[i] = static_cast<double>(src[i]);
+  }
+  return static_cast<int64_t>(bad);
+}
+
+// Load and CheckInput in fewer passes (the blocked path, sizes M, N at compile time): G and
+// J^T, most of the input, are converted, stored and tested in one pass (ConvertCount); the
+// short arrays are converted, then tested together with lo <= hi in one pass over the
+// limits. The same Workspace contents and the same `invalid` flag as Load and CheckInput.
+template <int M, int N, typename TI, typename TO>
+void LoadChecked(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  constexpr int m = M, n = N, p = N + M;
+  double* lo = ws.lo.data();
+  double* hi = ws.hi.data();
+  int64_t bad = ConvertCount<6 * m>(ws.G.data(), io.G + b * 6 * m, 6 * m) +
+                ConvertCount<n * m>(ws.JT.data(), io.JT + b * n * m, n * m);
+  auto convert = [](double* __restrict dst, const TI* __restrict src, int k) {
+    for (int i = 0; i < k; ++i) dst[i] = static_cast<double>(src[i]);
+  };
+  convert(lo, io.tlo + b * n, n);
+  convert(lo + n, io.wlo + b * m, m);
+  convert(hi, io.thi + b * n, n);
+  convert(hi + n, io.whi + b * m, m);
+  convert(ws.wext.data(), io.wext + b * 6, 6);
+  convert(ws.toff.data(), io.toff + b * n, n);
+  constexpr uint64_t kExp = 0x7ff0000000000000ull;
+  for (int i = 0; i < p; ++i) {
+    uint64_t bl, bh;
+    std::memcpy(&bl, lo + i, sizeof bl);
+    std::memcpy(&bh, hi + i, sizeof bh);
+    bad += ((bl & kExp) == kExp) + ((bh & kExp) == kExp) + (lo[i] > hi[i]);
+  }
+  bad += CountNonFinite(ws.wext.data(), 6) + CountNonFinite(ws.toff.data(), n);
+  ws.invalid = bad != 0;
+}
+
 // One problem's answers into the batch's outputs. A margin rounded to TO never exceeds the
 // double value by more than half an ulp; the floor (TO's lowest value) marks INFEASIBLE and
 // INVALID_INPUT.
@@ -1256,6 +1377,29 @@ void Store(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
 }
 
+// dst = src converted to TO (k entries, K > 0: k = K at compile time), a plain loop that
+// vectorizes (static_cast, as std::copy converts).
+template <int K, typename TO>
+inline void ConvertOut(TO* __restrict dst, const double* __restrict src, int k_) {
+  const int k = K > 0 ? K : k_;
+  for (int i = 0; i < k; ++i) dst[i] = static_cast<TO>(src[i]);
+}
+
+// Store with the sizes at compile time (the blocked path): the same outputs.
+template <int M, int N, typename TI, typename TO>
+void StoreT(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
+  constexpr int m = M, n = N, p = N + M;
+  io.margin[b] = std::isfinite(ws.margin) ? static_cast<TO>(ws.margin)
+                                          : std::numeric_limits<TO>::lowest();
+  io.status[b] = ws.status;
+  io.steps[b] = ws.steps;
+  ConvertOut<m>(io.w + b * m, ws.w.data(), m);
+  ConvertOut<n>(io.torques + b * n, ws.torques.data(), n);
+  ConvertOut<p>(io.pu + b * p, ws.pu.data(), p);
+  ConvertOut<p>(io.pl + b * p, ws.pl.data(), p);
+  ConvertOut<6>(io.y + b * 6, ws.y.data(), 6);
+}
+
 }  // namespace
 
 template <int M, int N, typename TI, typename TO>
@@ -1269,14 +1413,13 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
     Workspace* lanes[kLanes];
     for (int l = 0; l < kLanes; ++l) lanes[l] = &ws[l < count ? l : 0];
     for (int l = 0; l < count; ++l) {
-      Load(ws[l], io, b0 + l);
-      ws[l].CheckInput<M, N>();
+      LoadChecked<M, N>(ws[l], io, b0 + l);  // (Load, then CheckInput)
     }
     SetupBlock<M, N>(lanes, cfg);
     for (int l = 0; l < count; ++l) {
       ws[l].Finish<M, N>(cfg);
       if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
-      Store(ws[l], io, b0 + l);
+      StoreT<M, N>(ws[l], io, b0 + l);
     }
   }
 }
