@@ -5,6 +5,8 @@ alone, compile for JAX programs; then ``--rounds`` rounds; median, min, max and 
 ratios of medians per configuration with the spread of the per-round ratios):
 
 * ``jaxstab``: ``Robot.kinematics``, the unrolled pure-JAX chain, on ``--n`` configurations;
+* ``jaxstab_native``: the compiled chain (``jaxstab.kinematics.native.kinematics``, float64,
+  the host's cores) that a screen's candidates use on a CPU, on ``--n`` configurations;
 * ``mjx``: ``jit(vmap(...))`` of ``mjx.kinematics``, ``mjx.com_pos``, ``mjx.jac`` (both tools) and
   ``mjx.com_vel`` + ``mjx.rne`` (gravity = ``qfrc_bias`` at zero velocity) on ``--n-mjx``
   configurations (it is slow on a CPU), as XLA runs it;
@@ -154,6 +156,18 @@ def main(argv=None):
         x64=False,
         gravity=True,
     )
+    from jaxstab.kinematics import native as _native
+
+    if _native.available():  # the compiled chain a CPU screen uses (float64, numpy in and out)
+        bench.add(
+            "jaxstab_native",
+            lambda: (_native.kinematics(left, ql), _native.kinematics(right, qr)),
+            n=args.n,
+            kind="jaxstab",
+            cores=f"{_native._threads()} threads",
+            gravity=True,
+            precision="float64 inside",
+        )
     nm = min(args.n_mjx, args.n)
     nc = min(args.n_c, args.n)
 

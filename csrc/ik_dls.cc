@@ -232,19 +232,27 @@ void IkSolveRange(const IkChain& chain, const IkSettings& s, int64_t begin, int6
   }
 }
 
-void KinematicsRange(const IkChain& chain, const double* mass, const double* com,
-                     const double* gravity, int64_t begin, int64_t end, const double* q,
-                     double* pos, double* rot, double* jac, double* grav) {
+void KinematicsRange(const IkChain& chain, const double* root, const double* mass,
+                     const double* com, const double* gravity, int64_t begin, int64_t end,
+                     const double* q, double* pos, double* rot, double* jac, double* grav) {
   const int dof = chain.dof, nb = chain.nbody;
+  const double* r0 = root + 3;
   Pose pose;
   double J[6][kIkMaxDof];
   double frames[12 * kIkMaxBody], sub_m[kIkMaxBody], sub_mc[kIkMaxBody][3];
   for (int64_t n = begin; n < end; ++n) {
     Forward(chain, q + n * dof, &pose, grav ? frames : nullptr);
-    std::copy(pose.p, pose.p + 3, pos + 3 * n);
-    std::copy(pose.r, pose.r + 9, rot + 9 * n);
+    // outputs in the world frame: p0 + R0 p, R0 R, and both halves of J turned by R0
+    MatVec(r0, pose.p, pos + 3 * n);
+    for (int i = 0; i < 3; ++i) pos[3 * n + i] += root[i];
+    MatMul(r0, pose.r, rot + 9 * n);
     Jacobian(chain, pose, J);
-    for (int i = 0; i < 6; ++i) std::copy(J[i], J[i] + dof, jac + (6 * n + i) * dof);
+    double* out = jac + 6 * n * dof;
+    for (int h = 0; h < 6; h += 3)
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < dof; ++j)
+          out[(h + i) * dof + j] =
+              r0[3 * i] * J[h][j] + r0[3 * i + 1] * J[h + 1][j] + r0[3 * i + 2] * J[h + 2][j];
     if (!grav) continue;
     // Suffix sums over the path: the mass and first moment (mass * centre) of everything at
     // or beyond each body.
@@ -327,7 +335,8 @@ extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int3
 
 extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
                                         const int32_t* joint_body, const double* joint,
-                                        const double* tool, const double* mass, const double* com,
+                                        const double* tool, const double* root,
+                                        const double* mass, const double* com,
                                         const double* gravity, int64_t n, const double* q,
                                         double* pos, double* rot, double* jac, double* grav,
                                         int threads) {
@@ -342,10 +351,10 @@ extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
   const int code = ChainCheck(chain);
   if (code != 0) return code;
   if (n < 0) return 8;
-  if (grav && (!mass || !com || !gravity)) return 3;
+  if (!root || (grav && (!mass || !com || !gravity))) return 3;
   if (n > 0 && (!q || !pos || !rot || !jac)) return 3;
   Parallel(n, threads, [&](int64_t b, int64_t e) {
-    KinematicsRange(chain, mass, com, gravity, b, e, q, pos, rot, jac, grav);
+    KinematicsRange(chain, root, mass, com, gravity, b, e, q, pos, rot, jac, grav);
   });
   return 0;
 }

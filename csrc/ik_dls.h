@@ -57,15 +57,16 @@ void IkSolveRange(const IkChain& chain, const IkSettings& settings, int64_t begi
                   const double* q0, const double* target_pos, const double* target_rot, double* q,
                   double* pos_err, double* rot_err);
 
-// The chain's kinematics at q (n, dof) for instances [begin, end), root frame: the tool pose
-// pos (n, 3), rot (n, 3, 3), its Jacobian jac (n, 6, dof) (rows: linear, angular velocity) and,
-// where grav is not null, the gravity torques grav (n, dof) that hold the joints still,
-// -sum_b J_b^T m_b g over the bodies at or beyond each joint, from mass (nbody,), com
-// (nbody, 3) (each body's lumped mass and its centre, body frame) and gravity (3,) in the root
-// frame: the native twin of jaxstab/kinematics/chain.py's unrolled_chain.
-void KinematicsRange(const IkChain& chain, const double* mass, const double* com,
-                     const double* gravity, int64_t begin, int64_t end, const double* q,
-                     double* pos, double* rot, double* jac, double* grav);
+// The chain's kinematics at q (n, dof) for instances [begin, end), in the world frame of the
+// root pose root (12,: pos (3), rot (3x3)): the tool pose pos (n, 3), rot (n, 3, 3), its
+// Jacobian jac (n, 6, dof) (rows: linear, angular velocity) and, where grav is not null, the
+// gravity torques grav (n, dof) that hold the joints still, -sum_b J_b^T m_b g over the bodies
+// at or beyond each joint, from mass (nbody,), com (nbody, 3) (each body's lumped mass and its
+// centre, body frame) and gravity (3,) in the root frame: the native twin of
+// jaxstab/kinematics/chain.py's unrolled_chain.
+void KinematicsRange(const IkChain& chain, const double* root, const double* mass,
+                     const double* com, const double* gravity, int64_t begin, int64_t end,
+                     const double* q, double* pos, double* rot, double* jac, double* grav);
 
 }  // namespace jaxstab
 
@@ -82,8 +83,9 @@ int jaxstab_ik_dls(int dof, int nbody, const double* body, const int32_t* joint_
 // written when it is not 0). grav may be null (no gravity
 // torques; mass, com, gravity unused).
 int jaxstab_chain_kinematics(int dof, int nbody, const double* body, const int32_t* joint_body,
-                             const double* joint, const double* tool, const double* mass,
-                             const double* com, const double* gravity, int64_t n,
+                             const double* joint, const double* tool, const double* root,
+                             const double* mass, const double* com, const double* gravity,
+                             int64_t n,
                              const double* q, double* pos, double* rot, double* jac,
                              double* grav, int threads);
 }

@@ -6,6 +6,8 @@ layer (README, "Layout"): ``kinematics``, ``problems``, ``solvers``, ``io``, the
 ``refinement`` and ``objective`` on top, and the command line in ``cli``.
 """
 
+from typing import TYPE_CHECKING
+
 from jaxstab import scenes, testing
 from jaxstab.certification import certify
 from jaxstab.io.scenefile import SceneFileError, load_scene
@@ -15,14 +17,27 @@ from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import ConicOperation, ForcefulOperation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates, Face, Grip, HeldObject
-from jaxstab.refinement import RefineResult, refine
 from jaxstab.scene_check import SceneReport
 from jaxstab.screening import ScreenResult, screen
 from jaxstab.solvers.lp.solve import MarginSolution, smooth_margin, solve_margin
 from jaxstab.solvers.options import ExecutionOptions, SolverOptions
 from jaxstab.solvers.status import Status
 
+if TYPE_CHECKING:
+    from jaxstab.refinement import RefineResult, refine
+
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # refine and RefineResult load on first use: they bring optax, about 0.1 s of every
+    # `import jaxstab` (a screen does not need them)
+    if name in ("refine", "RefineResult"):
+        from jaxstab import refinement
+
+        return getattr(refinement, name)
+    raise AttributeError(f"module 'jaxstab' has no attribute {name!r}")
+
 
 __all__ = [
     "GraspProblem",

@@ -21,8 +21,9 @@ IK_TOL = 1e-5
 FEW_ITERATIONS_ATOL = 1e-13
 # ... after 25, near-singular instances amplify the round-off: 99% of them within the first
 # bound [seen p99 2.4e-12], all within the second [seen 3.7e-9], the errors within the third
-# [seen 3.4e-12]
-MANY_ITERATIONS_P99, MANY_ITERATIONS_MAX, MANY_ITERATIONS_ERR = 1e-10, 1e-7, 1e-10
+# (which the joints' bound implies) [seen 3.4e-12 in the optimized build, 1.8e-10 in the
+# sanitizer's -O1 build, whose round-off differs]
+MANY_ITERATIONS_P99, MANY_ITERATIONS_MAX, MANY_ITERATIONS_ERR = 1e-10, 1e-7, 1e-7
 
 # A planar arm with a slide joint between two hinges, a tool site off the last body.
 SLIDE_XML = """

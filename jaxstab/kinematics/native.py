@@ -131,7 +131,25 @@ def usable(robot) -> bool:
 _P, _I, _D, _N = ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_int64
 _SIGNATURES = {
     "jaxstab_ik_dls": [_I, _I, _P, _P, _P, _P, _P, _P, _I, _D, _D, _N, _P, _P, _P, _P, _P, _P, _I],
-    "jaxstab_chain_kinematics": [_I, _I, _P, _P, _P, _P, _P, _P, _P, _N, _P, _P, _P, _P, _P, _I],
+    "jaxstab_chain_kinematics": [
+        _I,
+        _I,
+        _P,
+        _P,
+        _P,
+        _P,
+        _P,
+        _P,
+        _P,
+        _P,
+        _N,
+        _P,
+        _P,
+        _P,
+        _P,
+        _P,
+        _I,
+    ],
 }
 
 
@@ -188,23 +206,18 @@ def kinematics(robot, q, want_gravity: bool = True):
     body, joint_body, joint, tool = chain.arrays
     mass, com = chain.masses
     g = _f64(r0.T @ robot._gravity)  # gravity in the root frame
+    root = _f64(np.concatenate([p0, np.reshape(r0, 9)]))  # the outputs' frame
     q = _f64(q)
     n, dof = q.shape
     pos, rot, jac = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 6, dof))
     grav = np.empty((n, dof)) if want_gravity else None
     code = _function("jaxstab_chain_kinematics")(
-        dof, body.shape[0], _ptr(body), _ptr(joint_body), _ptr(joint), _ptr(tool), _ptr(mass),
-        _ptr(com), _ptr(g), n, _ptr(q), _ptr(pos), _ptr(rot), _ptr(jac),
+        dof, body.shape[0], _ptr(body), _ptr(joint_body), _ptr(joint), _ptr(tool), _ptr(root),
+        _ptr(mass), _ptr(com), _ptr(g), n, _ptr(q), _ptr(pos), _ptr(rot), _ptr(jac),
         _ptr(grav) if grav is not None else None, _threads(),
     )  # fmt: skip
     _check(code, "kinematics")
-    # back to the world frame (the gravity torques are the same in any frame)
-    pos = p0[None] + pos @ r0.T
-    rot = np.einsum("ij,njk->nik", r0, rot)
-    jac = np.concatenate(
-        [np.einsum("ij,njk->nik", r0, jac[:, :3]), np.einsum("ij,njk->nik", r0, jac[:, 3:])], 1
-    )
-    return pos, rot, jac, grav
+    return pos, rot, jac, grav  # world frame (the gravity torques are the same in any frame)
 
 
 def arms_kinematics(arms, qs, gravity: bool, dtype):
