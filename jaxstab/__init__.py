@@ -29,16 +29,6 @@ if TYPE_CHECKING:
 __version__ = "0.1.0"
 
 
-def __getattr__(name: str):
-    # refine and RefineResult load on first use: they bring optax, about 0.1 s of every
-    # `import jaxstab` (a screen does not need them)
-    if name in ("refine", "RefineResult"):
-        from jaxstab import refinement
-
-        return getattr(refinement, name)
-    raise AttributeError(f"module 'jaxstab' has no attribute {name!r}")
-
-
 __all__ = [
     "GraspProblem",
     "MarginSolution",
@@ -81,3 +71,13 @@ __all__ += [
     "contact_patch",
     "contacts_from_mujoco",
 ]
+
+
+def __getattr__(name: str):
+    # refine and RefineResult load on first use: they bring optax, about 0.1 s of every
+    # `import jaxstab` (a screen does not need them)
+    if name in ("refine", "RefineResult"):
+        from jaxstab import refinement
+
+        return getattr(refinement, name)
+    raise AttributeError(f"module 'jaxstab' has no attribute {name!r}")
