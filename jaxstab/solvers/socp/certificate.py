@@ -8,6 +8,7 @@ import math
 
 import jax.numpy as jnp
 
+from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.cones import _bwd, _fwd, _min_all
 from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0
 
@@ -17,15 +18,25 @@ def certified(lo, hi, tol):
     return hi - lo <= tol * (1.0 + jnp.abs(lo))
 
 
-def balanced_point(mp, h, L0, x, has_soc, lp_keys):
+def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
     """``(x', lo)``: the forces of ``x`` corrected to balance the load exactly (up to
     round-off: the least-norm correction ``A_b' (A_b A_b')^-1 (b - A x)``, ``L0`` the Cholesky
     factor of ``A_b A_b'``), with ``s`` set to the margin ``lo`` that they attain
     (:func:`primal_margin`). ``(x', lo)`` is a feasible point, so ``lo`` is a lower bound of
-    the margin whatever the quality of the iterate."""
+    the margin whatever the quality of the iterate.
+
+    With ``weights = (wc, ww)`` (:func:`room_weights`) and ``L0`` the factor of
+    ``A_b V A_b'`` (:func:`weighted_factor`), the correction is ``V A_b' (A_b V A_b')^-1 (b - A
+    x)`` instead: the least correction in the metric ``V^-1``, which leaves the rows that set
+    the margin (no room, weight zero) where they are."""
     r = mp.b - mp.A(x)
     d = jnp.stack(_bwd(L0, _fwd(L0, [r[i] for i in range(6)])))
     dx = mp.AT(d)
+    if weights is not None:
+        wc, ww = weights
+        dx = dict(dx, n=wc * dx["n"], u1=wc * dx["u1"], u2=wc * dx["u2"])
+        if mp.grips:
+            dx["w"] = ww * dx["w"]
     xn = x["n"] + x["s"] + dx["n"]
     out = dict(x, n=xn, u1=x["u1"] + dx["u1"], u2=x["u2"] + dx["u2"])
     if mp.grips:
@@ -35,6 +46,50 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys):
     out["n"] = xn - lo
     out["s"] = lo
     return out, lo
+
+
+def room_weights(mp, h, x, has_soc, lp_keys):
+    """``(wc (c, B), ww (m, B) or None)``: how much room each contact and each grip variable
+    of ``x`` has above the margin its forces attain (how far its tightest row is from
+    setting the margin), as weights of the correction of :func:`balanced_point`. A grip
+    variable's weight is its room times its row scale ``sigma`` (a row moves by ``dw /
+    sigma``); with torque rows, every grip variable's room is at most theirs."""
+    xn = x["n"] + x["s"]
+    x0 = dict(x, s=jnp.zeros_like(x["s"]))
+    m = primal_margin(mp, h, x, has_soc, lp_keys)
+    if has_soc:
+        rc = xn - _safe_norm(x["u1"], x["u2"])
+    else:
+        face = mp.cp * xn[None] - mp.cj * x["u1"][None] - mp.sj * x["u2"][None]
+        rc = jnp.min(face, axis=0) / mp.cp
+    if mp.fmax:
+        rc = jnp.minimum(rc, mp.nd["fmax_hat"] - xn)
+    wc = jnp.maximum(rc - m, 0.0)
+    ww = None
+    if mp.grips:
+        gx = mp.G(x0)
+        rw = jnp.minimum(h["bu"] - gx["bu"], h["bl"] - gx["bl"])
+        if mp.torques:
+            rt = _min_all(jnp.minimum(h["tu"] - gx["tu"], h["tl"] - gx["tl"]))
+            rw = jnp.minimum(rw, rt)
+        ww = mp.nd["sig_w"] * jnp.maximum(rw - m, 0.0)
+    return wc, ww
+
+
+def weighted_factor(mp, weights, floor_rel, tiny):
+    """The Cholesky factor (6x6 list) of ``A_b V A_b'``, ``V = diag(weights)`` of
+    :func:`room_weights`."""
+    wc, ww = weights
+    Ac = mp.Ac
+    S = [[None] * 6 for _ in range(6)]
+    for r in range(6):
+        for q in range(r, 6):
+            acc = _sum0(wc * (Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2]))
+            if mp.grips:
+                acc = acc + _sum0(ww * mp.nd["Aw"][r] * mp.nd["Aw"][q])
+            S[r][q] = S[q][r] = acc
+    smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
+    return _linalg.cholesky(S, floor_rel * smax + tiny)
 
 
 def multipliers_of(mp, L0, lam):

@@ -17,6 +17,8 @@ from jaxstab.solvers.socp.certificate import (
     cone_deficits,
     multipliers_of,
     repaired_dual_bound,
+    room_weights,
+    weighted_factor,
 )
 from jaxstab.solvers.socp.cones import (
     _bwd,
@@ -264,11 +266,19 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             # one) the new multipliers, those that fit its cone multipliers best, and the
             # full steps, each pulled back where it has no completion towards the dual point
             # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
+            # each corrected twice: least-norm, and weighted by the room of each contact and
+            # grip variable (:func:`room_weights`), which keeps the rows that set the margin
+            wts = room_weights(mp, h, moved["x"], has_soc, lp_keys)
+            Lw = weighted_factor(mp, wts, floor_rel, tiny)
             xb_, lo_ = balanced_point(mp, h, st.L0, moved["x"], has_soc, lp_keys)
-            for dxc in (dx_a, dx):
-                xc_b, lo_c = balanced_point(
-                    mp, h, st.L0, jax.tree_util.tree_map(jnp.add, x, dxc), has_soc, lp_keys
-                )
+            for xc, L, wv in (
+                (moved["x"], Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx), Lw, wts),
+            ):
+                xc_b, lo_c = balanced_point(mp, h, L, xc, has_soc, lp_keys, wv)
                 better = lo_c > lo_
                 xb_ = _tree_where(better, xc_b, xb_)
                 lo_ = jnp.where(better, lo_c, lo_)
