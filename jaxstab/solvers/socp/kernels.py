@@ -31,6 +31,7 @@ from jaxstab.solvers.socp.cones import (
     _lp_max_step,
     _Maps,
     _nt,
+    _soc_max_step,
     _soc_scaled_step,
     _soc_W,
     _sum_all,
@@ -208,6 +209,9 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             if has_soc:  # in the scaled space, where the point is v (well centered)
                 d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
                 a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
+                # and in the unscaled one: with an ill-conditioned scaling in float32 the
+                # scaled step can overshoot the boundary of the cone itself
+                a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
             return a
 
         def vv(a, bb):
