@@ -686,3 +686,34 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         assert np.all((hi - lo2)[conv] <= 1e-8 * (1 + np.abs(lo2[conv])))
         # and the lower bound is attained: at most the optimum
         assert np.all(np.asarray(lo) <= raw + 1e-9)
+
+
+#: float32, the JAX kernel (issue 25): the least fraction of CONVERGED problems on a small
+#: family with two grips, where a third of the margins sit at the cap ``s = 1``. There every
+#: multiplier but the cap's vanishes, the Newton directions lose the balance (residuals of
+#: 1e-4 to 1e-2 in float32) and the least-norm balancing of the lower bound moved the grip
+#: wrenches that the cap pins to zero; the room-weighted balancing keeps them. Measured: 100%
+#: on this family (97.6% before); 99.6-99.9% on 10,000 problems per family
+#: (tools/contact_statuses.py).
+F32_CONVERGED_MIN = 0.99
+
+
+def test_float32_statuses_and_verdicts():
+    """float32 statuses of the JAX kernel on a small fixed family (the shapes of
+    test_against_reference_float32's ``grips``, so nothing new compiles): nearly all
+    CONVERGED, none NUMERICAL_ERROR, and every CONVERGED margin within the certificate's
+    tolerance below Clarabel's, with the same verdict."""
+    rng = np.random.default_rng(2025)
+    kw = random_problems(rng, 125, grips=2)
+    kw["friction"] = rng.uniform(0.05, 1.5, kw["friction"].shape)
+    sol = solve_contact_margin(_prob(kw), options=JAX)
+    st = np.asarray(sol.status)
+    ref, raw = clarabel_contact_margin(ContactProblem(**kw))
+    assert np.all(np.isfinite(ref))
+    conv = st == jaxstab.Status.CONVERGED
+    assert np.mean(conv) >= F32_CONVERGED_MIN, np.bincount(st)
+    assert not np.any(st == jaxstab.Status.NUMERICAL_ERROR)
+    m = np.asarray(sol.margin, np.float64)
+    assert np.all((m >= 0)[conv] == (ref >= 0)[conv])
+    assert np.max(np.abs(m - ref)[conv]) <= CONVERGED_TOL_F32
+    assert np.all(m <= ref + ROUNDOFF_F32)

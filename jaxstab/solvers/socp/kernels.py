@@ -14,6 +14,7 @@ from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.certificate import (
     balanced_point,
     certified,
+    cone_deficits,
     multipliers_of,
     repaired_dual_bound,
     room_weights,
@@ -94,22 +95,6 @@ def _precision_settings(dtype):
     return 0.8, near_gap, 1
 
 
-def _cat(trees):
-    """Trees of batch-last arrays concatenated along the batch axis."""
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a, axis=-1), *trees)
-
-
-def _pick(tree, idx, k):
-    """Of a tree of ``k`` batches side by side (:func:`_cat`), batch ``idx[b]`` at each ``b``."""
-
-    def one(a):
-        a = a.reshape(a.shape[:-1] + (k, a.shape[-1] // k))
-        i = jnp.broadcast_to(idx, a.shape[:-2] + (1,) + idx.shape)
-        return jnp.take_along_axis(a, i, axis=-2)[..., 0, :]
-
-    return jax.tree_util.tree_map(one, tree)
-
-
 def _tree_where(cond, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
 
@@ -140,12 +125,6 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
     cvec_s = -1.0
     frac_near, near_gap, default_refine = _precision_settings(dtype)
     refine = default_refine if refine is None else refine
-
-    def mp_of(k):  # the maps of k copies of the batch side by side (batch axis)
-        return _Maps(_cat([nd] * k), cone, sides)
-
-    def h_of(k):
-        return _cat([h] * k)
 
     def residuals(x, y, z, lam):
         rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
@@ -223,23 +202,17 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             dz = jax.tree_util.tree_map(lambda r, g: -r - g, rz, gdx)
             return dx, dy, dz, dl
 
-        def max_step(dz_, dl_):
-            """The largest step of both ``z + a dz_`` and ``lam + a dl_`` (side by side)."""
-            cat2 = lambda u, v: jnp.concatenate([u, v], axis=-1)
-            a = jnp.full((2 * B,), jnp.inf, dtype)
+        def max_step(v, dv, primal):
+            a = jnp.full((B,), jnp.inf, dtype)
             for k in lp_keys:
-                a = jnp.minimum(a, _lp_max_step(cat2(z[k], lam[k]), cat2(dz_[k], dl_[k])))
+                a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
             if has_soc:  # in the scaled space, where the point is v (well centered)
-                d = _soc_W(sc, dz_["soc"], inverse=True)
-                d = [cat2(p_, q_) for p_, q_ in zip(d, _soc_W(sc, dl_["soc"]))]
-                v2 = [cat2(p_, p_) for p_ in vsoc]
-                a = jnp.minimum(a, jnp.min(_soc_scaled_step(v2, d, tiny), axis=0))
+                d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
+                a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
                 # and in the unscaled one: with an ill-conditioned scaling in float32 the
                 # scaled step can overshoot the boundary of the cone itself
-                v2 = [cat2(p_, q_) for p_, q_ in zip(z["soc"], lam["soc"])]
-                d = [cat2(p_, q_) for p_, q_ in zip(dz_["soc"], dl_["soc"])]
-                a = jnp.minimum(a, jnp.min(_soc_max_step(v2, d, tiny), axis=0))
-            return jnp.minimum(a[:B], a[B:])
+                a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
+            return a
 
         def vv(a, bb):
             out = {k: a[k] * bb[k] for k in lp_keys}
@@ -255,7 +228,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         vsq = vv(vlist, vlist)
         rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
         dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
-        aa = jnp.minimum(1.0, max_step(dz_a, dl_a))
+        aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
         z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
         l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
         sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
@@ -272,7 +245,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         near = g <= near_gap * (1.0 + jnp.abs(x["s"]))
         frac = jnp.where(near, frac_near, 0.99)
         alpha = jnp.minimum(
-            1.0, frac * max_step(dz, dl)
+            1.0, frac * jnp.minimum(max_step(z, dz, True), max_step(lam, dl, False))
         )
         alpha = barrier(alpha)
         new = dict(
@@ -293,37 +266,35 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         def candidates(_):
             # points for the problems near the end (before, none can certify): for the lower
             # bound the new iterate and the full Newton steps of the predictor and the
-            # corrector (any forces attain their margin), each balanced twice: by the
-            # least-norm correction and by the one weighted by the room of each contact and
-            # grip variable (:func:`room_weights`), which leaves the rows that set the margin
-            # where they are; for the upper bound (any y gives one) the new multipliers,
-            # those that fit its cone multipliers best, and the full steps, each pulled back
-            # where it has no completion towards the dual point that proved the bound so far
-            # (:func:`repaired_dual_bound`; no pull without one). The candidates of each bound
-            # are evaluated side by side, as one batch (one copy of the code), the first best
-            # of each kept.
+            # corrector (any forces attain their margin); for the upper bound (any y gives
+            # one) the new multipliers, those that fit its cone multipliers best, and the
+            # full steps, each pulled back where it has no completion towards the dual point
+            # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
+            # each corrected twice: least-norm, and weighted by the room of each contact and
+            # grip variable (:func:`room_weights`), which keeps the rows that set the margin
             wts = room_weights(mp, h, moved["x"], has_soc, lp_keys)
             Lw = weighted_factor(mp, wts, floor_rel, tiny)
-            ones = jax.tree_util.tree_map(jnp.ones_like, wts)
-            xs = [moved["x"], jax.tree_util.tree_map(jnp.add, x, dx_a)]
-            xs.append(jax.tree_util.tree_map(jnp.add, x, dx))
-            k = 2 * len(xs)
-            xb_, lo_ = balanced_point(
-                mp_of(k), h_of(k), _cat([st.L0] * len(xs) + [Lw] * len(xs)),
-                _cat(xs + xs), has_soc, lp_keys, _cat([ones] * len(xs) + [wts] * len(xs)),
-            )
-            lo_ = jnp.where(jnp.isnan(lo_), -jnp.inf, lo_).reshape(k, B)
-            pick = jnp.argmax(lo_, axis=0)
-            xb_ = _pick(xb_, pick, k)
-            lo_ = jnp.max(lo_, axis=0)
+            xb_, lo_ = balanced_point(mp, h, st.L0, moved["x"], has_soc, lp_keys)
+            for xc, L, wv in (
+                (moved["x"], Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx), Lw, wts),
+            ):
+                xc_b, lo_c = balanced_point(mp, h, L, xc, has_soc, lp_keys, wv)
+                better = lo_c > lo_
+                xb_ = _tree_where(better, xc_b, xb_)
+                lo_ = jnp.where(better, lo_c, lo_)
             cands = [moved["y"], multipliers_of(mp, st.L0, moved["lam"]), y + dy_a, y + dy]
-            k = len(cands)
-            u, yu = repaired_dual_bound(
-                mp_of(k), _cat(cands), _cat([moved["lam"]] * k), _cat([st.y_hi] * k)
-            )
-            u = jnp.where(jnp.isnan(u), jnp.inf, u).reshape(k, B)
-            pick = jnp.argmin(u, axis=0)
-            return xb_, lo_, jnp.min(u, axis=0), _pick(yu, pick, k)
+            hi_, y_hi_ = jnp.full((B,), jnp.inf, dtype), st.y_hi
+            d_ok = cone_deficits(mp, st.y_hi)
+            for yc in cands:
+                u, yu = repaired_dual_bound(mp, yc, moved["lam"], st.y_hi, d_ok)
+                better = u < hi_
+                hi_ = jnp.where(better, u, hi_)
+                y_hi_ = jnp.where(better, yu, y_hi_)
+            return xb_, lo_, hi_, y_hi_
 
         near = ~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"])))
         xb, lo, hi, y_hi = candidates(None)
