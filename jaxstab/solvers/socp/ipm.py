@@ -32,7 +32,9 @@ few elementwise loops and no LAPACK call is made per problem.
 
 **Certificate.** A problem is converged when two bounds meet, neither of which trusts the
 iterate's residuals: below, the margin ``lo`` that balanced forces attain (forces corrected
-to balance the load exactly, :func:`balanced_point`); above, the weak-duality bound ``hi`` of
+to balance the load exactly, :func:`balanced_point`, once by the least-norm correction and once
+by a correction weighted by each contact's and grip variable's room above the margin, which
+leaves the rows that set the margin in place); above, the weak-duality bound ``hi`` of
 a dual point completed from balance multipliers alone (:func:`dual_bound`). Each iteration
 tries several points for each bound: the new iterate, the full (unclipped) Newton steps of
 the predictor and the corrector, which aim at the optimum, and for the dual the multipliers

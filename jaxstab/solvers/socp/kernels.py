@@ -39,7 +39,7 @@ from jaxstab.solvers.socp.cones import (
 from jaxstab.solvers.socp.normalize import _add, _sum0
 
 # Iterations without progress of the certificate after which a problem stops.
-STALE_ITERATIONS = 5
+STALE_ITERATIONS = 8
 
 
 Array = jax.Array
@@ -209,9 +209,13 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             if has_soc:  # in the scaled space, where the point is v (well centered)
                 d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
                 a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
-                # and in the unscaled one: with an ill-conditioned scaling in float32 the
-                # scaled step can overshoot the boundary of the cone itself
-                a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
+                if dtype == jnp.float32:
+                    # and in the unscaled one: with an ill-conditioned scaling in float32 the
+                    # scaled step can overshoot the boundary of the cone itself (in float64
+                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5)
+                    a = jnp.minimum(
+                        a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0)
+                    )
             return a
 
         def vv(a, bb):

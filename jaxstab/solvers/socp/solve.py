@@ -403,23 +403,30 @@ def solve_contact_margin(
       A :class:`ContactSolution`. ``jax.grad`` / ``jax.jvp`` of ``margin`` give the
       envelope-theorem derivative at the optimal primal-dual solution.
 
-    What a status guarantees, in either dtype and on either backend: ``margin`` is always the margin that the
-    returned ``forces`` and ``wrenches`` attain (they balance the load up to round-off), so it
-    is a lower bound of the exact margin up to round-off. ``CONVERGED`` adds a weak-duality
-    upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual point that satisfies
-    the dual equations exactly (up to round-off): the margin is then within that tolerance
-    below the exact one. Any other status gives the lower bound only. Measured (default
-    tolerances, 10,000 problems each, benchmarks/RESULTS.md): with 8 contacts and 2 grips
-    (``benchmarks/contacts.py``) float32 ends 99.6% ``CONVERGED`` and float64 99.9%; with 16
-    contacts 97.1% and 99.9%; with friction up to 1.5, 98.0% and 99.9%; the rest
-    ``MAX_ITERATIONS`` and, in float32, up to 0.3% ``NUMERICAL_ERROR``. Converged verdicts
-    agreed with Clarabel's on every problem compared. The native kernel (float64 inside,
-    ``benchmarks/contacts_agreement.py``, 25,000 problems over six families, float32 and
-    float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest ``MAX_ITERATIONS``), every
-    verdict equal to Clarabel's. The Newton directions lose accuracy
-    below a duality gap of about the square root of the dtype's epsilon, so a ``tolerance``
-    much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems uncertified
-    (``certify=True`` re-solves them).
+    What a status guarantees, in either dtype and on either backend: ``margin`` is always the
+    margin that the returned ``forces`` and ``wrenches`` attain (they are corrected to balance
+    the load exactly, up to round-off), so it is a lower bound of the exact margin up to
+    round-off. ``CONVERGED`` adds a weak-duality upper bound within ``tolerance * (1 +
+    |raw_margin|)`` of it, from a dual point that satisfies the dual equations exactly (up to
+    round-off): the margin is then within that tolerance below the exact one. Any other
+    status gives the lower bound only.
+
+    In float32 (``backend="jax"``, the accelerators' default) this reads: a ``CONVERGED``
+    ``raw_margin`` lies within ``1e-4 * (1 + |raw_margin|)`` below the exact margin of the
+    float32 data and never above it by more than the round-off of the balance (about
+    ``1e-6`` of the load); so ``stable`` is the exact verdict whenever ``raw_margin`` is not in
+    ``[-1e-4 (1 + |raw_margin|), 0)``, and in that band a stable verdict can only be missed,
+    never granted wrongly (up to round-off). Any other status: ``margin`` is still a lower
+    bound (a ``stable`` verdict still holds), but a problem reported unstable may be stable;
+    ``certify=True`` re-solves those in float64. Measured (default tolerances, 10,000
+    problems per family, seed 0, ``tools/contact_statuses.py``): STATUS_TABLE. Converged
+    verdicts agreed with Clarabel's on every problem compared (the first 300 of each
+    family). The native kernel (float64 inside, ``benchmarks/contacts_agreement.py``, 25,000
+    problems over six families, float32 and float64 input, both cones) ended 99.8%
+    ``CONVERGED`` (the rest ``MAX_ITERATIONS``), every verdict equal to Clarabel's. The Newton
+    directions lose accuracy below a duality gap of about the square root of the dtype's
+    epsilon, so a ``tolerance`` much below ``1e-4`` in float32 (``1e-8`` in float64) leaves
+    more problems uncertified (``certify=True`` re-solves them).
 
     Raises:
       ValueError: called eagerly on wrong shapes, non-finite values, non-unit normals,
