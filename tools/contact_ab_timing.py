@@ -57,8 +57,9 @@ def main():
     for name, tree in (("old", args.old), ("new", args.new)):
         env = dict(os.environ, PYTHONPATH=os.path.abspath(tree))
         cmd = [sys.executable, "-c", WORKER, tools, args.family, args.dtype, str(args.n), args.cone]
-        procs[name] = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                       text=True, env=env)
+        procs[name] = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+        )
         first[name] = json.loads(procs[name].stdout.readline())  # one at a time: compiles apart
     times = {"old": [], "new": []}
     for r in range(args.rounds):
@@ -73,13 +74,17 @@ def main():
     med = lambda v: sorted(v)[len(v) // 2]
     ratios = [b / a for a, b in zip(times["old"], times["new"])]
     out = dict(
-        family=args.family, dtype=args.dtype, cone=args.cone, n=args.n,
+        family=args.family,
+        dtype=args.dtype,
+        cone=args.cone,
+        n=args.n,
         first_call_s={k: round(v["first"], 2) for k, v in first.items()},
         rounds=times,
         median_s={k: round(med(v), 4) for k, v in times.items()},
         range_s={k: [round(min(v), 4), round(max(v), 4)] for k, v in times.items()},
-        ratio_new_over_old=dict(median=round(med(ratios), 3), min=round(min(ratios), 3),
-                                max=round(max(ratios), 3)),
+        ratio_new_over_old=dict(
+            median=round(med(ratios), 3), min=round(min(ratios), 3), max=round(max(ratios), 3)
+        ),
         load_1min=[load0, os.getloadavg()[0]],
     )
     print(json.dumps(out))

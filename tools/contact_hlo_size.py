@@ -45,20 +45,37 @@ def main():
     chunk = chunk_size_of(opts, cpu=S.CPU_CHUNK, accelerator=S.ACCELERATOR_CHUNK)
     tol = S._default_tol(np.dtype(args.dtype))
     sides = 8 if args.cone == "pyramid" else 0
-    static = (args.cone, sides, int(opts.max_iterations), int(opts.compact_after), float(tol),
-              chunk, bool(opts.shard), chunk <= S.GATHER_MAX_CHUNK)
+    static = (
+        args.cone,
+        sides,
+        int(opts.max_iterations),
+        int(opts.compact_after),
+        float(tol),
+        chunk,
+        bool(opts.shard),
+        chunk <= S.GATHER_MAX_CHUNK,
+    )
     t0 = time.perf_counter()
     lowered = S._solve_flat_jit.lower(*static, arrays)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    print(json.dumps(dict(
-        family=args.family, dtype=args.dtype, cone=args.cone, n=args.n,
-        file=jaxstab.__file__,
-        optimized_hlo_lines=len(compiled.as_text().splitlines()),
-        stablehlo_lines=len(lowered.as_text().splitlines()),
-        lower_s=round(t1 - t0, 2), compile_s=round(t2 - t1, 2),
-        load_1min=os.getloadavg()[0])))
+    print(
+        json.dumps(
+            dict(
+                family=args.family,
+                dtype=args.dtype,
+                cone=args.cone,
+                n=args.n,
+                file=jaxstab.__file__,
+                optimized_hlo_lines=len(compiled.as_text().splitlines()),
+                stablehlo_lines=len(lowered.as_text().splitlines()),
+                lower_s=round(t1 - t0, 2),
+                compile_s=round(t2 - t1, 2),
+                load_1min=os.getloadavg()[0],
+            )
+        )
+    )
 
 
 if __name__ == "__main__":

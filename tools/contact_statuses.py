@@ -74,9 +74,15 @@ def main():
             wall = time.perf_counter() - t0
             m = np.asarray(sol.margin, np.float64)
             counts = {s.name: int(np.sum(st == s)) for s in jaxstab.Status if np.any(st == s)}
-            row = dict(family=name, dtype=dt, n=args.n, backend=args.backend, counts=counts,
-                       iterations_mean=float(np.mean(np.asarray(sol.iterations))),
-                       wall_s=round(wall, 2))
+            row = dict(
+                family=name,
+                dtype=dt,
+                n=args.n,
+                backend=args.backend,
+                counts=counts,
+                iterations_mean=float(np.mean(np.asarray(sol.iterations))),
+                wall_s=round(wall, 2),
+            )
             k = min(args.ref, args.n)
             if k:
                 if ref_m is None:
@@ -87,9 +93,12 @@ def main():
                 conv = (st[:k] == jaxstab.Status.CONVERGED) & np.isfinite(ref_m)
                 differ = conv & ((m[:k] >= 0) != (ref_m >= 0))
                 dm = np.abs(m[:k] - ref_m)[conv]
-                row.update(ref_compared=int(conv.sum()), verdicts_differ=int(differ.sum()),
-                           max_abs_diff=float(dm.max()) if dm.size else None,
-                           max_above=float(np.max((m[:k] - ref_m)[conv])) if dm.size else None)
+                row.update(
+                    ref_compared=int(conv.sum()),
+                    verdicts_differ=int(differ.sum()),
+                    max_abs_diff=float(dm.max()) if dm.size else None,
+                    max_above=float(np.max((m[:k] - ref_m)[conv])) if dm.size else None,
+                )
             print(json.dumps(row), flush=True)
             rows.append(row)
             saved[f"{name}_{dt}_status"] = st
@@ -102,10 +111,14 @@ def main():
     for r in rows:
         c = r["counts"]
         cell = f"{c.get('CONVERGED', 0):,} / {c.get('MAX_ITERATIONS', 0):,} / {c.get('NUMERICAL_ERROR', 0):,}"
-        other = {k: v for k, v in c.items() if k not in ("CONVERGED", "MAX_ITERATIONS", "NUMERICAL_ERROR")}
+        other = {
+            k: v
+            for k, v in c.items()
+            if k not in ("CONVERGED", "MAX_ITERATIONS", "NUMERICAL_ERROR")
+        }
         if other:
             cell += f" ({other})"
-        ref = (f"{r['verdicts_differ']} of {r['ref_compared']} differ" if "ref_compared" in r else "")
+        ref = f"{r['verdicts_differ']} of {r['ref_compared']} differ" if "ref_compared" in r else ""
         print(f"| {FAMILIES[r['family']]} | {r['dtype']} | {cell} | {ref} |")
 
 

@@ -213,9 +213,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                     # and in the unscaled one: with an ill-conditioned scaling in float32 the
                     # scaled step can overshoot the boundary of the cone itself (in float64
                     # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5)
-                    a = jnp.minimum(
-                        a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0)
-                    )
+                    a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
             return a
 
         def vv(a, bb):

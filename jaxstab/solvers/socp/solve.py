@@ -419,14 +419,17 @@ def solve_contact_margin(
     never granted wrongly (up to round-off). Any other status: ``margin`` is still a lower
     bound (a ``stable`` verdict still holds), but a problem reported unstable may be stable;
     ``certify=True`` re-solves those in float64. Measured (default tolerances, 10,000
-    problems per family, seed 0, ``tools/contact_statuses.py``): STATUS_TABLE. Converged
-    verdicts agreed with Clarabel's on every problem compared (the first 300 of each
-    family). The native kernel (float64 inside, ``benchmarks/contacts_agreement.py``, 25,000
-    problems over six families, float32 and float64 input, both cones) ended 99.8%
-    ``CONVERGED`` (the rest ``MAX_ITERATIONS``), every verdict equal to Clarabel's. The Newton
-    directions lose accuracy below a duality gap of about the square root of the dtype's
-    epsilon, so a ``tolerance`` much below ``1e-4`` in float32 (``1e-8`` in float64) leaves
-    more problems uncertified (``certify=True`` re-solves them).
+    problems per family, seed 0, ``tools/contact_statuses.py``): with 8 contacts and 2 grips
+    (``benchmarks/contacts.py``) float32 ends 99.65% ``CONVERGED`` and float64 99.90%; with
+    16 contacts 99.34% and 99.88%; with friction up to 1.5, 99.20% and 99.77%; the rest
+    ``MAX_ITERATIONS`` and, in float32, 0.07-0.30% ``NUMERICAL_ERROR``. Converged verdicts
+    agreed with Clarabel's on every problem compared (the first 300 of each family). The
+    native kernel (float64 inside, ``benchmarks/contacts_agreement.py``, 25,000 problems over
+    six families, float32 and float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest
+    ``MAX_ITERATIONS``), every verdict equal to Clarabel's. The Newton directions lose
+    accuracy below a duality gap of about the square root of the dtype's epsilon, so a
+    ``tolerance`` much below ``1e-4`` in float32 (``1e-8`` in float64) leaves more problems
+    uncertified (``certify=True`` re-solves them).
 
     Raises:
       ValueError: called eagerly on wrong shapes, non-finite values, non-unit normals,
