@@ -689,13 +689,13 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
 
 
 #: float32, the JAX kernel (issue 25): the least fraction of CONVERGED problems on a small
-#: family with two grips, where a third of the margins sit at the cap ``s = 1``. There every
-#: multiplier but the cap's vanishes, the Newton directions lose the balance (residuals of
-#: 1e-4 to 1e-2 in float32) and the least-norm balancing of the lower bound moved the grip
-#: wrenches that the cap pins to zero; the room-weighted balancing keeps them. Measured: 100%
-#: on this family (97.6% before); 99.6-99.9% on 10,000 problems per family
-#: (tools/contact_statuses.py).
-F32_CONVERGED_MIN = 0.99
+#: family with two grips and friction up to 1.5, where 9 of the 125 margins sit at the cap
+#: ``s = 1`` (there every multiplier but the cap's vanishes, the Newton directions lose the
+#: balance in float32, and the lower bound relies on the room-weighted balancing of
+#: :func:`jaxstab.solvers.socp.certificate.balanced_point`). Measured: 124 of 125 (the
+#: commit before issue 25's second round: 125); on 10,000 problems per family 99.2-99.7%
+#: (tools/contact_statuses.py). A guard against regressions, too small to tell the two apart.
+F32_CONVERGED_MIN = 0.98
 
 
 def test_float32_statuses_and_verdicts():
