@@ -17,6 +17,8 @@ from jaxstab.solvers.socp.certificate import (
     cone_deficits,
     multipliers_of,
     repaired_dual_bound,
+    room_weights,
+    weighted_factor,
 )
 from jaxstab.solvers.socp.cones import (
     _bwd,
@@ -29,6 +31,7 @@ from jaxstab.solvers.socp.cones import (
     _lp_max_step,
     _Maps,
     _nt,
+    _soc_max_step,
     _soc_scaled_step,
     _soc_W,
     _sum_all,
@@ -36,7 +39,7 @@ from jaxstab.solvers.socp.cones import (
 from jaxstab.solvers.socp.normalize import _add, _sum0
 
 # Iterations without progress of the certificate after which a problem stops.
-STALE_ITERATIONS = 5
+STALE_ITERATIONS = 8
 
 
 Array = jax.Array
@@ -206,6 +209,11 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             if has_soc:  # in the scaled space, where the point is v (well centered)
                 d = _soc_W(sc, dv["soc"], inverse=True) if primal else _soc_W(sc, dv["soc"])
                 a = jnp.minimum(a, jnp.min(_soc_scaled_step(vsoc, d, tiny), axis=0))
+                if dtype == jnp.float32:
+                    # and in the unscaled one: with an ill-conditioned scaling in float32 the
+                    # scaled step can overshoot the boundary of the cone itself (in float64
+                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5)
+                    a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
             return a
 
         def vv(a, bb):
@@ -264,11 +272,19 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
             # one) the new multipliers, those that fit its cone multipliers best, and the
             # full steps, each pulled back where it has no completion towards the dual point
             # that proved the bound so far (:func:`repaired_dual_bound`; no pull without one)
+            # each corrected twice: least-norm, and weighted by the room of each contact and
+            # grip variable (:func:`room_weights`), which keeps the rows that set the margin
+            wts = room_weights(mp, h, moved["x"], has_soc, lp_keys)
+            Lw = weighted_factor(mp, wts, floor_rel, tiny)
             xb_, lo_ = balanced_point(mp, h, st.L0, moved["x"], has_soc, lp_keys)
-            for dxc in (dx_a, dx):
-                xc_b, lo_c = balanced_point(
-                    mp, h, st.L0, jax.tree_util.tree_map(jnp.add, x, dxc), has_soc, lp_keys
-                )
+            for xc, L, wv in (
+                (moved["x"], Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx_a), Lw, wts),
+                (jax.tree_util.tree_map(jnp.add, x, dx), st.L0, None),
+                (jax.tree_util.tree_map(jnp.add, x, dx), Lw, wts),
+            ):
+                xc_b, lo_c = balanced_point(mp, h, L, xc, has_soc, lp_keys, wv)
                 better = lo_c > lo_
                 xb_ = _tree_where(better, xc_b, xb_)
                 lo_ = jnp.where(better, lo_c, lo_)
