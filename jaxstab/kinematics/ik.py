@@ -139,7 +139,7 @@ def solve_ik(
         float64 whatever the targets' dtype, on all cores, nothing to compile), ``"jax"``
         (:func:`_dls`, jitted; the GPU's), or ``None``: native on a CPU where the library is
         built and the robot uses the JAX chain (``backend="jax"`` robots), else JAX. Both run
-        the same iteration; their answers agree to round-off (``tests/test_scene.py``).
+        the same iteration; their answers agree to round-off (``tests/test_ik_native.py``).
 
     Returns:
       ``(q (n, dof), pos_err (n,), rot_err (n,), converged (n,) bool)`` as numpy arrays;
