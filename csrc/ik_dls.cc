@@ -299,6 +299,19 @@ void Parallel(int64_t n, int threads, Fn fn) {
   for (auto& th : pool) th.join();
 }
 
+// The chain of the C entry points' arguments.
+IkChain MakeChain(int dof, int nbody, const double* body, const int32_t* joint_body,
+                  const double* joint, const double* tool) {
+  IkChain chain;
+  chain.dof = dof;
+  chain.nbody = nbody;
+  chain.body = body;
+  chain.joint_body = joint_body;
+  chain.joint = joint;
+  chain.tool = tool;
+  return chain;
+}
+
 }  // namespace
 
 }  // namespace jaxstab
@@ -310,13 +323,7 @@ extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int3
                               const double* target_pos, const double* target_rot, double* q,
                               double* pos_err, double* rot_err, int threads) {
   using namespace jaxstab;
-  IkChain chain;
-  chain.dof = dof;
-  chain.nbody = nbody;
-  chain.body = body;
-  chain.joint_body = joint_body;
-  chain.joint = joint;
-  chain.tool = tool;
+  const IkChain chain = MakeChain(dof, nbody, body, joint_body, joint, tool);
   IkSettings s;
   s.lo = lo;
   s.hi = hi;
@@ -341,13 +348,7 @@ extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
                                         double* pos, double* rot, double* jac, double* grav,
                                         int threads) {
   using namespace jaxstab;
-  IkChain chain;
-  chain.dof = dof;
-  chain.nbody = nbody;
-  chain.body = body;
-  chain.joint_body = joint_body;
-  chain.joint = joint;
-  chain.tool = tool;
+  const IkChain chain = MakeChain(dof, nbody, body, joint_body, joint, tool);
   const int code = ChainCheck(chain);
   if (code != 0) return code;
   if (n < 0) return 8;

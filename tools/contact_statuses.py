@@ -22,33 +22,20 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 import jaxstab  # noqa: E402
-from jaxstab.testing import random_contact_problems  # noqa: E402
+from contacts_agreement import family  # noqa: E402  (the same families, one construction)
 
 FAMILIES = {
     "8c2g": "8 contacts, 2 grips",
     "16c1g": "16 contacts, 1 grip",
     "friction_to_1.5": "8 contacts, 2 grips, friction 0.05-1.5",
 }
-
-
-def family(name, seed, B):
-    """The problems of one family (the same construction as benchmarks/contacts_agreement.py)."""
-    rng = np.random.default_rng(seed)
-    if name == "8c2g":
-        return random_contact_problems(rng, B, c=8, grips=2)
-    if name == "16c1g":
-        return random_contact_problems(rng, B, c=16, grips=1)
-    if name == "friction_to_1.5":
-        d = random_contact_problems(rng, B, c=8, grips=2)
-        d["friction"] = rng.uniform(0.05, 1.5, d["friction"].shape)
-        return d
-    raise KeyError(name)
 
 
 def main():
