@@ -12,18 +12,19 @@ $(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
 	$(PY) -m pip install --quiet -e '.[plot]'
 	touch $@
 
+# An extra's packages alone: pip install -e '.[test]' would build the native kernels again.
+EXTRA = $$($(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['$(1)']))")
+
 $(VENV)/.test: $(VENV)/.core
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet $(call EXTRA,test)
 	touch $@
 
-# The lint extra's packages alone (pip install -e '.[lint]' would rebuild the native kernels).
-LINT_DEPS = $(PY) -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['lint']))"
 $(VENV)/.lint: $(VENV)/.core
-	$(PY) -m pip install --quiet $$($(LINT_DEPS))
+	$(PY) -m pip install --quiet $(call EXTRA,lint)
 	touch $@
 
 $(VENV)/.bench: $(VENV)/.test
-	$(PY) -m pip install --quiet -e '.[bench]'
+	$(PY) -m pip install --quiet $(call EXTRA,bench)
 	touch $@
 
 demo: $(VENV)/.core

@@ -8,18 +8,50 @@ Python extension module, only built and placed like one.
 
 import os
 import platform
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 
+def _jobs():
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _compile_in_parallel(compiler, jobs):
+    """Makes ``compiler.compile`` run one compiler process per source, at most ``jobs`` at a
+    time across every thread that calls it (the two builds below run side by side too)."""
+    serial, slots = compiler.compile, threading.Semaphore(jobs)
+
+    def one(source, *args, **kwargs):
+        with slots:
+            return serial([source], *args, **kwargs)
+
+    def compile(sources, *args, **kwargs):
+        with ThreadPoolExecutor(max(1, len(sources))) as pool:
+            parts = [pool.submit(one, s, *args, **kwargs) for s in sources]
+            return [obj for part in parts for obj in part.result()]
+
+    compiler.compile = compile
+
+
 class BuildNative(build_ext):
+    def finalize_options(self):
+        super().finalize_options()
+        if self.parallel in (None, True):  # all cores (build_ext --parallel N overrides)
+            self.parallel = _jobs()
+
     def build_extensions(self):
         import jaxlib  # the XLA FFI headers (jax.ffi.include_dir() points at the same folder)
 
         include = os.path.join(os.path.dirname(jaxlib.__file__), "include")
         for ext in self.extensions:
             ext.extra_compile_args = ["-isystem", include] + ext.extra_compile_args
+        _compile_in_parallel(self.compiler, max(1, int(self.parallel)))
         super().build_extensions()
 
     def get_export_symbols(self, ext):  # no PyInit_: the library is loaded with ctypes
@@ -45,6 +77,7 @@ FLAGS = [
     "-fno-trapping-math",
     "-fassociative-math",
     "-fno-signed-zeros",
+    "-g0",  # no debug information (Python's own flags ask for it): a faster build, a smaller file
 ]
 
 # Two builds of the same sources: a portable one (any x86-64, or another architecture) and,

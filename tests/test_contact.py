@@ -97,9 +97,11 @@ def test_compaction_keeps_the_answers():
     """Finishing the slow problems in gathered batches (``compact_after``) changes only the
     round-off: the same problems converge to the same margins as without compaction, both
     when the running problems of several chunks are packed into full chunks (4 chunks of
-    64) and when one chunk shrinks to a quarter of itself (one chunk of 256)."""
+    64) and when one chunk shrinks to a quarter of itself (chunks above GATHER_MAX_CHUNK, an
+    accelerator's: one chunk of the 200)."""
     kw = random_problems(np.random.default_rng(11), 200, grips=2)
-    settings = [(64, 4), (256, 4), (64, 40)]  # packed across chunks; shrunk in one; off
+    big = 2 * _solve.GATHER_MAX_CHUNK
+    settings = [(64, 4), (big, 4), (64, 40)]  # packed across chunks; shrunk in one; off
     sols = [
         solve_contact_margin(
             _prob(kw), options=jaxstab.SolverOptions(backend="jax", chunk_size=ch, compact_after=k)

@@ -5,7 +5,8 @@
 Lowers the jitted solve of ``jaxstab.solvers.socp.solve`` (what ``solve_contact_margin(...,
 backend="jax")`` calls, one thread's part: the whole batch here) for the family's batch,
 compiles it and prints, as one JSON line, the lines of the optimized HLO text
-(``compile().as_text()``), of the lowered StableHLO text, and the lowering and compile seconds.
+(``compile().as_text()``), of the lowered StableHLO text, the lowering and compile seconds,
+and the compile's CPU seconds (all threads of the process).
 """
 
 from __future__ import annotations
@@ -58,8 +59,10 @@ def main():
     t0 = time.perf_counter()
     lowered = S._solve_flat_jit.lower(*static, arrays)
     t1 = time.perf_counter()
+    cpu1 = time.process_time()
     compiled = lowered.compile()
     t2 = time.perf_counter()
+    cpu2 = time.process_time()
     print(
         json.dumps(
             dict(
@@ -72,6 +75,7 @@ def main():
                 stablehlo_lines=len(lowered.as_text().splitlines()),
                 lower_s=round(t1 - t0, 2),
                 compile_s=round(t2 - t1, 2),
+                compile_cpu_s=round(cpu2 - cpu1, 2),
                 load_1min=os.getloadavg()[0],
             )
         )

@@ -119,16 +119,17 @@ def solve_chunk(kernel: Kernel, *, first: int) -> Callable[[Any], Any]:
 def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
     """``kernel`` over the flat batch, the slow tail of every chunk finished together.
 
-    Each chunk starts and iterates whole (at least ``first`` times) until no more than half
-    of its problems still run; then, round by round, the problems still running in all the
-    chunks are packed into full chunks (in their order, by a prefix sum), each of which
-    iterates until at most half of it runs (the last round, when they fit in one chunk, until
-    every one has stopped); each chunk's answers come from the final states. On a CPU an
-    iteration costs nearly as much for a few problems as for a chunk, so the few problems
-    that need more iterations than most are best finished in full chunks. Each problem runs
-    the iterations of :func:`solve_chunk` (up to float32 round-off: there the slow tail runs in
-    a smaller batch, compiled apart). The data and state of the whole batch (of a thread's
-    part, of a device's slice) are held at once, a few KB per problem.
+    The batch is solved in rounds. In each round the problems still running (in their order,
+    by a prefix sum) are packed into full chunks, each of which iterates until at most half of
+    it runs (in the first round, where every chunk is one of the batch's own, at least
+    ``first`` times; in the last round, when they fit in one chunk, until every one has
+    stopped); each chunk's answers come from the final states. On a CPU an iteration costs
+    nearly as much for a few problems as for a chunk, so the few problems that need more
+    iterations than most are best finished in full chunks. Every iteration of every round is
+    the one loop body, so the compiled program holds the kernel's step once. Each problem
+    runs the iterations of :func:`solve_chunk` (up to float32 round-off: there the slow tail
+    runs in a smaller batch, compiled apart). The data and state of the whole batch (of a
+    thread's part, of a device's slice) are held at once, a few KB per problem.
     """
     total = batch_size(inputs)
     chunk, n_chunks = _layout(total, chunk_size)
@@ -136,14 +137,7 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
     chunked = _by_chunk(inputs, n_chunks, chunk)
     leave = chunk // 2
 
-    def start(ch):
-        aux, data, state = kernel.init(ch)
-        state = _batching.iterate(
-            kernel.step(data), kernel.running, state, at_least=first, while_more_than=leave
-        )
-        return aux, data, state
-
-    auxs, datas, states = jax.lax.map(start, chunked)  # leaves (n_chunks, ..., chunk)
+    auxs, datas, states = jax.lax.map(kernel.init, chunked)  # leaves (n_chunks, ..., chunk)
 
     # The data and states as rows (batch-first), so that a chunk of any problems is gathered
     # (and its state put back) row by row; each packed chunk turns its rows batch-last.
@@ -157,37 +151,44 @@ def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
     def running(state):
         return kernel.running(state) & ~padding
 
-    def iterate_rows(ids, state, keep):
-        # The problems `ids` (a chunk of rows) iterate until at most `keep` of them run. (Every
-        # iteration runs in a batch of one chunk's size: a batch of another size is compiled
-        # apart and rounds differently, and which problems reach it would depend on how a
-        # call is split across threads.)
+    def iterate_rows(ids, state, at_least, keep):
+        # The problems `ids` (a chunk of rows) iterate (at least `at_least` times) until at
+        # most `keep` of them run. (Every iteration runs in a batch of one chunk's size: a
+        # batch of another size is compiled apart and rounds differently, and which problems
+        # reach it would depend on how a call is split across threads.)
         take = lambda t: cols(jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0), t))
         live = ~jnp.take(padding, ids)
         run = lambda st: kernel.running(st) & live
-        out = _batching.iterate(kernel.step(take(data)), run, take(state), while_more_than=keep)
+        out = _batching.iterate(
+            kernel.step(take(data)), run, take(state), at_least=at_least, while_more_than=keep
+        )
         return jax.tree_util.tree_map(
             lambda x, y: x.at[ids].set(jnp.moveaxis(y, -1, 0), unique_indices=True), state, out
         )
 
-    def one_round(state):
+    def one_round(carry):
+        state, at_least = carry
         slow = running(state)
         order = _batching.running_first(slow)
         n_slow = jnp.sum(slow.astype(jnp.int32))
         # Each chunk of the round iterates until at most half of it runs; the last round (all
         # running problems in one chunk) to the end. The round's first chunk is full of
-        # running problems, so every round makes progress.
+        # running problems, so every round makes progress. (In the first round every problem
+        # runs, and the chunks are the batch's own, the padding last.)
         keep = jnp.where(n_slow <= chunk, 0, leave)
-        return jax.lax.fori_loop(
+        state = jax.lax.fori_loop(
             0,
             (n_slow + chunk - 1) // chunk,
             lambda j, st: iterate_rows(
-                jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk), st, keep
+                jax.lax.dynamic_slice_in_dim(order, j * chunk, chunk), st, at_least, keep
             ),
             state,
         )
+        return state, jnp.zeros_like(at_least)
 
-    state = jax.lax.while_loop(lambda st: jnp.any(running(st)), one_round, state)
+    state = jax.lax.while_loop(
+        lambda carry: jnp.any(running(carry[0])), one_round, (state, jnp.int32(first))
+    )[0]
     states = jax.tree_util.tree_map(
         lambda x: jnp.moveaxis(x.reshape((n_chunks, chunk) + x.shape[1:]), 1, -1), state
     )

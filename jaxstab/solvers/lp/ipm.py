@@ -63,7 +63,7 @@ def _ipm(setup, opts: SolverOptions, tol):
     tolerance. Round-off is handled on both sides: the primal residual of the carried slacks
     is fed back into each step, the dual residual is accounted for in the final certificate.
     Returns the final state and the certificate flag ``(B,)``. :func:`_ipm_parts` gives its
-    pieces (used by :func:`_run_packed`).
+    pieces.
     """
     state0, make_step, running, finish = _ipm_parts(setup, opts, tol)
     # The chunk iterates as a whole for `compact_after` iterations; then the problems still

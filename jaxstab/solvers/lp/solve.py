@@ -25,7 +25,8 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in four steps.
    over the batch (batch-last layout, see :mod:`jaxstab.solvers.linalg`), so no LAPACK call is made
    per problem. The batch is processed in chunks; converged problems are frozen, and a few
    slow problems do not keep a chunk iterating: they finish in a smaller batch, or, on small
-   (CPU) chunks, packed with the slow problems of the other chunks (:func:`_run_packed`).
+   (CPU) chunks, packed with the slow problems of the other chunks
+   (:func:`jaxstab.solvers.driver.run_packed`).
 4. **Polish.** The final point is projected onto the face of the rows it identifies as
    active (where that set is right, its margin is then exact to round-off; otherwise the
    interior point's own point is kept, within the gap), the multipliers are corrected so that weak
@@ -269,7 +270,9 @@ def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
 
 
 # The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
-# chunks together (driver.run_packed); larger chunks (accelerators') shrink inside each chunk.
+# chunks together (driver.run_packed), a batch of one chunk too (its program then holds one
+# copy of the iteration instead of two); larger chunks (accelerators') shrink inside each
+# chunk.
 PACK_MAX_CHUNK = 2048
 
 
@@ -310,7 +313,7 @@ def _solve(static, flat):
     if temperature is None:
         kernel = _kernel(opts, tol)
         packs = chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations
-        pack_from = 2 * chunk if packs else np.inf
+        pack_from = 1 if packs else np.inf
         run_batch = lambda arrays: driver.run(
             kernel, arrays, chunk, first=opts.compact_after, pack_from=pack_from
         )

@@ -207,9 +207,12 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
 # there. With several small chunks the batch is solved in rounds instead
 # (:func:`jaxstab.solvers.driver.run_packed`): the running problems of the whole batch are
 # packed into full chunks, and each chunk iterates until at most half of its problems still
-# run. Large chunks (accelerators) keep the gathering inside each chunk, as does a batch of a
-# single chunk. The whole batch's data and state then stay in memory between rounds, for
-# 20-37% less time on one core and 5-17% on two (measured in the seventh session).
+# run. Large chunks (accelerators) keep the gathering inside each chunk. The whole batch's
+# data and state then stay in memory between rounds, for 20-37% less time on one core and
+# 5-17% on two (measured in the seventh session). A batch of a single small chunk is solved
+# in rounds too: then every compiled program holds one copy of the iteration (the gathering
+# holds two, one per batch size). Measured with tools/contact_hlo_size.py (512 problems):
+# optimized HLO 77,718 -> 49,587 lines, compile 26.0 -> 21.7 CPU seconds.
 GATHER_MAX_CHUNK = 1024
 
 
@@ -221,7 +224,7 @@ def _solve(static, arrays):
     shard, gather)``. Returns ``(s, f, wr, status, iters, x, y, lam)``, batch-first."""
     cone, sides, max_it, compact, tol, chunk, shard, gather = static
     kernel = _kernel(cone, sides, max_it, tol)
-    pack_from = chunk + 1 if gather else np.inf  # (at least two chunks)
+    pack_from = 1 if gather else np.inf
     run_batch = lambda a: driver.run(
         kernel, a, chunk, first=min(compact, max_it), pack_from=pack_from
     )
