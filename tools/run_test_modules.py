@@ -23,8 +23,18 @@ import sys
 import tempfile
 import time
 
-# Modules that take minutes, slowest first (measured in benchmarks/RESULTS.md, "Test suite").
-SLOW_FIRST = ("test_robustness.py", "test_contact.py", "test_solver.py", "test_screen.py")
+# The slowest modules, slowest first (measured in benchmarks/RESULTS.md, "Test suite"), so
+# that the longest ones never start last; the others follow by name.
+SLOW_FIRST = (
+    "test_contact.py",
+    "test_contact_layout.py",
+    "test_solver.py",
+    "test_native.py",
+    "test_kinematics.py",
+    "test_grasp_margin.py",
+    "test_contact_native.py",
+    "test_refine.py",
+)
 
 
 def _order(modules):
