@@ -28,7 +28,12 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # were listed for the contact-solver work when issue 21's strict settings came in: the cone
 # kernel's A^T y sums, its step updates u + alpha du, x["n"] + x["s"], and in _contact.py the
 # force recovery). Remove this exemption then.
-_RANK_PROMOTION_EXEMPT_MODULES = ("test_contact", "test_contact_sim", "test_contact_native")
+_RANK_PROMOTION_EXEMPT_MODULES = (
+    "test_contact",
+    "test_contact_layout",
+    "test_contact_sim",
+    "test_contact_native",
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
