@@ -35,7 +35,6 @@ def main():
         jax.config.update("jax_enable_x64", True)
     import jaxstab
     from jaxstab.problems.contact import flat_arrays
-    from jaxstab.solvers.options import chunk_size_of
     from jaxstab.solvers.socp import solve as S
     from contact_statuses import family
 
@@ -43,19 +42,8 @@ def main():
     p = jaxstab.ContactProblem(**{k: np.asarray(v, args.dtype) for k, v in d.items()})
     opts = jaxstab.SolverOptions(backend="jax")
     arrays = flat_arrays(p)[-1]
-    chunk = chunk_size_of(opts, cpu=S.CPU_CHUNK, accelerator=S.ACCELERATOR_CHUNK)
-    tol = S._default_tol(np.dtype(args.dtype))
     sides = 8 if args.cone == "pyramid" else 0
-    static = (
-        args.cone,
-        sides,
-        int(opts.max_iterations),
-        int(opts.compact_after),
-        float(tol),
-        chunk,
-        bool(opts.shard),
-        chunk <= S.GATHER_MAX_CHUNK,
-    )
+    static = S.jax_static(args.cone, sides, opts, np.dtype(args.dtype))
     t0 = time.perf_counter()
     lowered = S._solve_flat_jit.lower(*static, arrays)
     t1 = time.perf_counter()

@@ -69,7 +69,8 @@ def sample_once(scene, n, k_params, k_ik, tol, opts, detail: bool = False):
     per_arm = []
     keys = jax.random.split(k_ik, scene.k)
     if not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):  # raw uint32 keys
-        keys = host_array(keys) if host_array(keys) is not None else keys
+        keys_h = host_array(keys)
+        keys = keys if keys_h is None else keys_h
     for i, arm in enumerate(scene.arms):
         q, pe, re, conv = solve_ik(arm, gp[:, i], gr[:, i], keys[i], tol=tol, **opts)
         lo, hi = arm.joint_limits

@@ -259,6 +259,25 @@ def _value_tangent(static, arrays, darrays, outs):
 _solve_flat = driver.envelope_jvp(_solve, _value_tangent)
 
 
+def jax_static(cone: str, sides: int, opts: SolverOptions, dtype) -> tuple:
+    """The static arguments of the JAX kernel's jitted solve (:func:`_solve_flat_jit`) for a
+    call of :func:`solve_contact_margin` on ``dtype`` data (``sides`` 0 for the exact cone):
+    ``(cone, sides, max_it, compact, tol, chunk, shard, gather)``. (tools/contact_hlo_size.py
+    lowers the kernel with them.)"""
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
+    return (
+        cone,
+        int(sides),
+        int(opts.max_iterations),
+        int(opts.compact_after),
+        float(tol),
+        chunk,
+        bool(opts.shard),
+        chunk <= GATHER_MAX_CHUNK,
+    )
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
 def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
     """:func:`_solve` without the primal-dual iterate, which only its JVP rule uses: when
@@ -448,11 +467,6 @@ def solve_contact_margin(
     if native and is_concrete(problem):
         return _solve_native_eager(problem, cone, int(pyramid_sides), certify, opts)
     batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
-    if native:
-        tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
-    else:
-        tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
-    chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
     sides = int(pyramid_sides) if cone == "pyramid" else 0
     if total == 0:
         z = jnp.zeros(batch, dtype)
@@ -467,23 +481,16 @@ def solve_contact_margin(
             z,
         )
     if native:
+        tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
         threads = _lp_native_threads(opts)
         s, f, wr, status, iters = _solve_flat_native_jit(
             cone, sides, int(opts.max_iterations), float(tol), threads, bool(opts.shard), arrays
         )
     else:
-        call = functools.partial(
-            _solve_flat_jit,
-            cone,
-            sides,
-            int(opts.max_iterations),
-            int(opts.compact_after),
-            float(tol),
-            chunk,
-            bool(opts.shard),
-            chunk <= GATHER_MAX_CHUNK,
-        )
+        static = jax_static(cone, sides, opts, dtype)
+        call = functools.partial(_solve_flat_jit, *static)
         # several CPU cores, one device: parts of whole chunks in host threads (same answers)
+        chunk = static[5]
         s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
     margin = _phi(s)
     margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
