@@ -13,6 +13,9 @@
 //
 // The batch is split into contiguous parts, one per thread; each problem is solved on its
 // own in double precision, so answers do not depend on the thread count, bit for bit.
+//
+// jaxstab_margin_lp_host (extern "C", end of file): the same solve of host buffers, called
+// with ctypes by the eager path (no XLA program, no padding).
 
 #include <algorithm>
 #include <cstdint>
@@ -31,6 +34,32 @@ namespace {
 
 // Problems per thread below which another thread is not worth its start-up (~20-50 us).
 constexpr int64_t kMinPerThread = 64;
+
+// Solves problems [0, solve) of the batch `io`, split into contiguous parts over `threads`
+// threads (0: the core count; fewer where a part would hold under kMinPerThread problems).
+template <typename T>
+void RunBatch(const jaxstab::BatchIo<T, T>& io, int64_t solve, int m, int n, int64_t max_steps,
+              double tol, int64_t threads, double temperature, int64_t newton_iterations) {
+  jaxstab::LpConfig cfg;
+  cfg.max_steps = max_steps;
+  cfg.tol = tol;
+  cfg.eps_in = std::numeric_limits<T>::epsilon();
+  cfg.tiny_in = std::numeric_limits<T>::min();
+  int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
+  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
+  auto run = [&](int64_t begin, int64_t end) {
+    jaxstab::SolveBatch<T, T>(io, begin, end, m, n, cfg, temperature, newton_iterations);
+  };
+  std::vector<std::thread> pool;
+  pool.reserve(static_cast<size_t>(nt - 1));
+  const int64_t per = (solve + nt - 1) / nt;
+  for (int64_t t = 1; t < nt; ++t) {
+    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
+    if (begin < end) pool.emplace_back(run, begin, end);
+  }
+  run(0, std::min(solve, per));
+  for (auto& th : pool) th.join();
+}
 
 template <ffi::DataType DT>
 ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> tlo,
@@ -90,33 +119,14 @@ ffi::Error MarginLpImpl(ffi::Buffer<DT> G, ffi::Buffer<DT> JT, ffi::Buffer<DT> t
   }
   if (solve == 0) return ffi::Error::Success();
 
-  jaxstab::LpConfig cfg;
-  cfg.max_steps = max_steps;
-  cfg.tol = tol;
-  cfg.eps_in = std::numeric_limits<T>::epsilon();
-  cfg.tiny_in = std::numeric_limits<T>::min();
-
-  int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
-  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
   const jaxstab::BatchIo<T, T> io{G.typed_data(),      JT.typed_data(),     tlo.typed_data(),
                                   thi.typed_data(),    wlo.typed_data(),    whi.typed_data(),
                                   wext.typed_data(),   toff.typed_data(),   margin->typed_data(),
                                   w->typed_data(),     torques->typed_data(), status->typed_data(),
                                   steps->typed_data(), pu->typed_data(),    pl->typed_data(),
                                   y->typed_data()};
-  auto run = [&](int64_t begin, int64_t end) {
-    jaxstab::SolveBatch<T, T>(io, begin, end, static_cast<int>(m), static_cast<int>(n), cfg,
-                              temperature, newton_iterations);
-  };
-  std::vector<std::thread> pool;
-  pool.reserve(static_cast<size_t>(nt - 1));
-  const int64_t per = (solve + nt - 1) / nt;
-  for (int64_t t = 1; t < nt; ++t) {
-    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
-    if (begin < end) pool.emplace_back(run, begin, end);
-  }
-  run(0, std::min(solve, per));
-  for (auto& th : pool) th.join();
+  RunBatch<T>(io, solve, static_cast<int>(m), static_cast<int>(n), max_steps, tol, threads,
+              temperature, newton_iterations);
   return ffi::Error::Success();
 }
 
@@ -153,3 +163,44 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabMarginLpF32, MarginLpImpl<ffi::F32>,
                               JAXSTAB_MARGIN_LP_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabMarginLpF64, MarginLpImpl<ffi::F64>,
                               JAXSTAB_MARGIN_LP_BINDING(ffi::F64));
+
+// The same solve for host buffers, without XLA (the eager path of jaxstab.solve_margin calls it
+// with ctypes on numpy arrays: no padding to a compiled shape, no program). dtype: 0 float32,
+// 1 float64 (every buffer of that type but status and steps, int32); shapes and layout as the
+// FFI handler's, for `batch` problems. Returns 0, or 1 (unknown dtype), 2 (bad sizes),
+// 3 (max_steps < 1), 4 (a null buffer); nothing is written unless it returns 0.
+extern "C" int jaxstab_margin_lp_host(int dtype, int64_t batch, int64_t m, int64_t n,
+                                      const void* G, const void* JT, const void* tlo,
+                                      const void* thi, const void* wlo, const void* whi,
+                                      const void* wext, const void* toff, void* margin, void* w,
+                                      void* torques, int32_t* status, int32_t* steps, void* pu,
+                                      void* pl, void* y, int64_t max_steps, double tol,
+                                      int64_t threads, double temperature,
+                                      int64_t newton_iterations) {
+  if (dtype != 0 && dtype != 1) return 1;
+  if (batch < 0 || m < 6 || m % 6 != 0 || n < 0 || m > (1 << 20) || n > (1 << 20)) return 2;
+  if (max_steps < 1) return 3;
+  if (batch == 0) return 0;
+  for (const void* b : {G, JT, tlo, thi, wlo, whi, wext, toff})
+    if (b == nullptr) return 4;
+  for (const void* b : {margin, w, torques, static_cast<void*>(status),
+                        static_cast<void*>(steps), pu, pl, y})
+    if (b == nullptr) return 4;
+  auto solve = [&](auto zero) {
+    using T = decltype(zero);
+    const jaxstab::BatchIo<T, T> io{
+        static_cast<const T*>(G),    static_cast<const T*>(JT),   static_cast<const T*>(tlo),
+        static_cast<const T*>(thi),  static_cast<const T*>(wlo),  static_cast<const T*>(whi),
+        static_cast<const T*>(wext), static_cast<const T*>(toff), static_cast<T*>(margin),
+        static_cast<T*>(w),          static_cast<T*>(torques),    status,
+        steps,                       static_cast<T*>(pu),         static_cast<T*>(pl),
+        static_cast<T*>(y)};
+    RunBatch<T>(io, batch, static_cast<int>(m), static_cast<int>(n), max_steps, tol, threads,
+                temperature, newton_iterations);
+  };
+  if (dtype == 0)
+    solve(0.0f);
+  else
+    solve(0.0);
+  return 0;
+}

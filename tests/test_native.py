@@ -27,7 +27,6 @@ import pytest
 
 from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab.solvers.lp import native as _native
-from jaxstab.solvers.lp.solve import native_bucket
 from jaxstab.testing import random_grasp_problems
 
 from _refs import _scipy_margin, _scipy_margins  # noqa: F401  (shared reference)
@@ -251,8 +250,10 @@ def test_status_codes_under_jit():
     assert np.all(np.asarray(s_in.margin) == np.finfo(np.float64).min)
 
 
-def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
-    """300 eager calls with batch sizes from 1 to 50,000 compile one program per bucket."""
+def test_eager_batch_sizes_compile_no_program():
+    """300 eager calls with batch sizes from 1 to 50,000 compile no XLA program at all (the
+    eager path calls the kernel on the host arrays with ctypes), and each answers exactly as
+    the jitted FFI call of the same kernel on its batch."""
     rng = np.random.default_rng(0)
     sizes = np.unique(np.exp(rng.uniform(0, np.log(50_000), 300)).astype(int))
     pool = _draw(81, FAMILIES[1], int(sizes.max()), np.float32)
@@ -262,6 +263,7 @@ def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
         if name == "/jax/core/compile/backend_compile_duration":
             compiles.append(name)
 
+    solve_margin(jax.tree_util.tree_map(lambda a: a[:1], pool), options=NATIVE)  # (imports)
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         for k in sizes:
@@ -270,9 +272,18 @@ def test_eager_batch_sizes_compile_a_bounded_number_of_programs():
             assert sol.margin.shape == (k,)
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
-    buckets = {native_bucket(int(k)) for k in sizes}
-    assert len(buckets) <= 11
-    assert len(compiles) <= len(buckets), (len(compiles), len(buckets))
+    assert len(compiles) == 0, len(compiles)
+    # the host call and the FFI handler (jit) run the same code: bit-identical answers
+    for k in (1, 63, 1000):
+        sub = jax.tree_util.tree_map(lambda a: a[:k], pool)
+        eager = solve_margin(sub, options=NATIVE)
+        jitted = jax.jit(lambda q: solve_margin(q, options=NATIVE))(
+            jax.tree_util.tree_map(jnp.asarray, sub)
+        )
+        for f in ("margin", "wrenches", "torques", "status", "iterations"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(eager, f)), np.asarray(getattr(jitted, f)), err_msg=f
+            )
 
 
 def test_unavailable_backend_names_the_fix(monkeypatch):

@@ -174,3 +174,66 @@ def margin_lp(
         temperature=np.float64(0.0 if temperature is None else temperature),
         newton_iterations=np.int64(newton_iterations),
     )
+
+
+_HOST_DTYPES = {np.dtype(np.float32): 0, np.dtype(np.float64): 1}
+_HOST_ERRORS = {1: "unknown dtype", 2: "bad sizes", 3: "max_steps < 1", 4: "a null buffer"}
+
+
+def margin_lp_host(
+    G,
+    JT,
+    tlo,
+    thi,
+    wlo,
+    whi,
+    wext,
+    toff,
+    *,
+    max_steps: int,
+    tol: float,
+    threads: Optional[int] = None,
+):
+    """:func:`margin_lp` on numpy arrays, without XLA: one ``ctypes`` call of the kernel on
+    the host buffers (the eager path of :func:`jaxstab.solve_margin`; nothing is padded or
+    compiled). The arrays are those of :func:`margin_lp` (one dtype, float32 or float64;
+    copied only where not C-contiguous). Returns the same eight outputs, as numpy arrays.
+    The FFI handler and this entry point run the same code (``csrc/ffi.cc``)."""
+    lib = _library()
+    arrays = [np.ascontiguousarray(a) for a in (G, JT, tlo, thi, wlo, whi, wext, toff)]
+    dtype = arrays[0].dtype
+    if dtype not in _HOST_DTYPES or any(a.dtype != dtype for a in arrays):
+        raise ValueError(f"native kernel: expected float32 or float64 data, got {dtype}")
+    n_batch, _, m = arrays[0].shape
+    n = arrays[1].shape[-2]
+    p = n + m
+    outs = (
+        np.empty(n_batch, dtype),
+        np.empty((n_batch, m), dtype),
+        np.empty((n_batch, n), dtype),
+        np.empty(n_batch, np.int32),
+        np.empty(n_batch, np.int32),
+        np.empty((n_batch, p), dtype),
+        np.empty((n_batch, p), dtype),
+        np.empty((n_batch, 6), dtype),
+    )
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)
+    fn = lib.jaxstab_margin_lp_host
+    fn.restype = ctypes.c_int
+    i64 = ctypes.c_int64
+    code = fn(
+        ctypes.c_int(_HOST_DTYPES[dtype]),
+        i64(n_batch),
+        i64(m),
+        i64(n),
+        *[ptr(a) for a in arrays],
+        *[ptr(o) for o in outs],
+        i64(max_steps),
+        ctypes.c_double(tol),
+        i64(default_threads() if threads is None else int(threads)),
+        ctypes.c_double(0.0),
+        i64(0),
+    )
+    if code != 0:
+        raise ValueError(f"native kernel: {_HOST_ERRORS.get(code, code)} (code {code})")
+    return outs

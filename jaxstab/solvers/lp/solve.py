@@ -437,32 +437,6 @@ def solve_margin(
     )
 
 
-# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET,
-# the padding costs no solve) and cuts batches above NATIVE_MAX_CALL into calls of that size,
-# so a long-lived process compiles one small program per bucket, at most a dozen.
-NATIVE_MIN_BUCKET = 64
-
-
-NATIVE_MAX_CALL = 65536
-
-
-def native_bucket(total: int) -> int:
-    """The padded batch size of an eager native call of ``total`` problems."""
-    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _native_jit(opts: SolverOptions, threads, count, *flat):
-    """The native solve of one padded batch, without the multipliers (only the JVP rule,
-    which runs the traced path, reads them). ``threads`` is a static argument of its own:
-    ``SolverOptions`` leaves it out of its identity."""
-    opts = opts.with_execution(threads=threads)
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
-    return _native.margin_lp(
-        *flat, max_steps=opts.max_steps, tol=tol, threads=threads, count=count
-    )[:5]
-
-
 def prepare_host(problem: GraspProblem):
     """:func:`_prepare` in numpy, for concrete input: no per-shape XLA program is compiled."""
     batch, m, n = validate(problem)
@@ -494,27 +468,15 @@ def prepare_host(problem: GraspProblem):
 
 
 def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: bool):
-    """:func:`solve_margin` on concrete input with the native kernel: host-side preparation,
-    one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    """:func:`solve_margin` on concrete input with the native kernel: host-side preparation
+    and one ``ctypes`` call of the kernel on the numpy arrays
+    (:func:`jaxstab.solvers.lp.native.margin_lp_host`): no XLA program is compiled or run, so
+    a batch of any size answers at once."""
     batch, m, n, dtype, flat = prepare_host(problem)
-    total = flat[0].shape[0]
-    threads = _native.default_threads() if opts.threads is None else int(opts.threads)
-    parts = []
-    for start in range(0, total, NATIVE_MAX_CALL):
-        piece = [a[start : start + NATIVE_MAX_CALL] for a in flat]
-        k = piece[0].shape[0]
-        size = native_bucket(k)
-        if size > k:
-            piece = [
-                np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)]) for a in piece
-            ]
-        outs = _native_jit(opts, threads, np.int32(k), *piece)
-        parts.append([np.asarray(o)[:k] for o in outs])
-    if parts:
-        margin, w, torques, status, iters = (np.concatenate(p) for p in zip(*parts))
-    else:
-        margin, w, torques = (np.zeros((0,) + t, dtype) for t in ((), (m,), (n,)))
-        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    margin, w, torques, status, iters = _native.margin_lp_host(
+        *flat, max_steps=opts.max_steps, tol=tol, threads=opts.threads
+    )[:5]
     margin, w, torques, status, iters = (
         margin.reshape(batch),
         w.reshape(batch + (m,)),
