@@ -90,7 +90,7 @@ def solve_upper(r, b, tol):
     return jnp.stack(u) if u else jnp.zeros_like(b)
 
 
-def cholesky(mat, floor):
+def cholesky(mat, floor, lift=None):
     """Cholesky factor of a small symmetric matrix given as nested lists of ``(B,)`` arrays.
 
     Unrolled over the matrix and vectorized over the batch. Pivots are floored at ``floor``
@@ -100,6 +100,9 @@ def cholesky(mat, floor):
     Args:
       mat: ``mat[i][j]`` of shape ``(B,)``, symmetric (only the lower triangle is read).
       floor: smallest squared pivot.
+      lift: if given, a squared pivot below ``floor`` is replaced by ``max(lift * mat[j][j],
+        floor)`` instead of ``floor``: a pivot lost to cancellation then stiffens its direction
+        instead of dividing the entries below it by almost nothing.
 
     Returns:
       The lower factor ``L`` as nested lists, ``L[i][j]`` for ``j <= i``.
@@ -110,7 +113,10 @@ def cholesky(mat, floor):
         acc = mat[j][j]
         for k in range(j):
             acc = acc - L[j][k] * L[j][k]
-        ljj = jnp.sqrt(jnp.maximum(acc, floor))
+        if lift is None:
+            ljj = jnp.sqrt(jnp.maximum(acc, floor))
+        else:
+            ljj = jnp.sqrt(jnp.where(acc >= floor, acc, jnp.maximum(lift * mat[j][j], floor)))
         L[j][j] = ljj
         inv = 1.0 / ljj
         for i in range(j + 1, d):

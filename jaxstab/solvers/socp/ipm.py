@@ -125,6 +125,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
         y_hi=y0,
         best_x=xb,
         conv=conv,
+        lift=jnp.zeros((B,), dtype),
     )
 
 
@@ -164,8 +165,8 @@ def ipm_result(nd, cone, sides, tol, st):
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
     inconsistent = st.inconsistent
     conv = st.conv & ~inconsistent
-    # the last iterate's balanced forces too (the certificate's points are tried only near
-    # the end: a problem that stopped before has only these)
+    # the last iterate's balanced forces too (the certificate tries the points of each step,
+    # not the point a problem stopped at)
     nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
     h = mp.h()
