@@ -99,7 +99,7 @@ def main(argv=None):
                 f"warm {times[f'{name}_warm'][-1]:.1f} s",
                 flush=True,
             )
-    res = {k: _stats(v) for k, v in times.items()}
+    res = {k: _stats(v) for k, v in times.items() if v}  # (--demo-rounds 0: no demo rows)
     import jax
     import jaxstab
 
