@@ -65,7 +65,7 @@ SOURCES = [
     "csrc/contact_ffi.cc",
     "csrc/ik_dls.cc",
 ]
-DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h", "csrc/ik_dls.h"]
+DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h", "csrc/ik_dls.h", "csrc/parallel.h"]
 FLAGS = [
     "-std=c++17",
     "-O3",

@@ -23,10 +23,10 @@
 #include <cstdint>
 #include <limits>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "contact_socp.h"
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -173,21 +173,10 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
            wrenches->typed_data(), x->typed_data(),      y->typed_data(),
            lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
            iters->typed_data()};
-  int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
-  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
-  auto run = [&](int64_t begin, int64_t end) {
+  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
     SolveRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m), static_cast<int>(n),
                   has_fmax != 0, cfg, io);
-  };
-  std::vector<std::thread> pool;
-  pool.reserve(static_cast<size_t>(nt - 1));
-  const int64_t per = (solve + nt - 1) / nt;
-  for (int64_t t = 1; t < nt; ++t) {
-    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
-    if (begin < end) pool.emplace_back(run, begin, end);
-  }
-  run(0, std::min(solve, per));
-  for (auto& th : pool) th.join();
+  });
   return ffi::Error::Success();
 }
 

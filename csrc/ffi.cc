@@ -21,11 +21,11 @@
 #include <cstdint>
 #include <limits>
 #include <string>
-#include <thread>
 #include <type_traits>
 #include <vector>
 
 #include "margin_lp.h"
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -45,20 +45,9 @@ void RunBatch(const jaxstab::BatchIo<T, T>& io, int64_t solve, int m, int n, int
   cfg.tol = tol;
   cfg.eps_in = std::numeric_limits<T>::epsilon();
   cfg.tiny_in = std::numeric_limits<T>::min();
-  int64_t nt = threads > 0 ? threads : std::max<int64_t>(1, std::thread::hardware_concurrency());
-  nt = std::max<int64_t>(1, std::min(nt, solve / kMinPerThread));
-  auto run = [&](int64_t begin, int64_t end) {
+  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
     jaxstab::SolveBatch<T, T>(io, begin, end, m, n, cfg, temperature, newton_iterations);
-  };
-  std::vector<std::thread> pool;
-  pool.reserve(static_cast<size_t>(nt - 1));
-  const int64_t per = (solve + nt - 1) / nt;
-  for (int64_t t = 1; t < nt; ++t) {
-    const int64_t begin = t * per, end = std::min(solve, (t + 1) * per);
-    if (begin < end) pool.emplace_back(run, begin, end);
-  }
-  run(0, std::min(solve, per));
-  for (auto& th : pool) th.join();
+  });
 }
 
 template <ffi::DataType DT>

@@ -1,10 +1,10 @@
 // Damped-least-squares IK of a serial chain (ik_dls.h states the method).
 
 #include "ik_dls.h"
+#include "parallel.h"
 
 #include <algorithm>
 #include <cmath>
-#include <thread>
 #include <vector>
 
 namespace jaxstab {
@@ -285,20 +285,6 @@ void KinematicsRange(const IkChain& chain, const double* root, const double* mas
 
 namespace {
 
-// Runs fn(begin, end) over [0, n) split across up to `threads` threads (at least 64
-// instances per thread: below that a thread costs more than it saves).
-template <typename Fn>
-void Parallel(int64_t n, int threads, Fn fn) {
-  const int64_t want = std::max<int64_t>(1, std::min<int64_t>(threads, n / 64));
-  if (want <= 1) {
-    fn(int64_t{0}, n);
-    return;
-  }
-  std::vector<std::thread> pool;
-  for (int64_t t = 0; t < want; ++t) pool.emplace_back(fn, n * t / want, n * (t + 1) / want);
-  for (auto& th : pool) th.join();
-}
-
 // The chain of the C entry points' arguments.
 IkChain MakeChain(int dof, int nbody, const double* body, const int32_t* joint_body,
                   const double* joint, const double* tool) {
@@ -334,7 +320,7 @@ extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int3
   if (code != 0) return code;
   if (n < 0) return 8;
   if (n > 0 && (!q0 || !target_pos || !target_rot || !q || !pos_err || !rot_err)) return 3;
-  Parallel(n, threads, [&](int64_t b, int64_t e) {
+  SplitOverThreads(n, std::max(threads, 1), 64, [&](int64_t b, int64_t e) {
     IkSolveRange(chain, s, b, e, q0, target_pos, target_rot, q, pos_err, rot_err);
   });
   return 0;
@@ -354,7 +340,7 @@ extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
   if (n < 0) return 8;
   if (!root || (grav && (!mass || !com || !gravity))) return 3;
   if (n > 0 && (!q || !pos || !rot || !jac)) return 3;
-  Parallel(n, threads, [&](int64_t b, int64_t e) {
+  SplitOverThreads(n, std::max(threads, 1), 64, [&](int64_t b, int64_t e) {
     KinematicsRange(chain, root, mass, com, gravity, b, e, q, pos, rot, jac, grav);
   });
   return 0;
