@@ -95,9 +95,10 @@ def test_against_reference_float32(cfg, cone):
 
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_against_reference_float64(cone):
+    # the float64 family of this module (``_torque_problems``: a grip, joint-torque rows,
+    # torque offsets, bounded normal forces, frictionless contacts), another draw
     with jax.enable_x64(True):
-        rng = np.random.default_rng(7)
-        kw = random_problems(rng, 100, grips=1, fmax=True)
+        kw = _torque_problems(7)
         sol = solve_contact_margin(_prob(kw, np.float64), cone=cone, options=JAX)
         ref = reference_margin(ContactProblem(**kw), cone=cone)
         assert np.max(np.abs(np.asarray(sol.margin) - ref.margin)) <= TOL_F64
@@ -108,20 +109,23 @@ def test_forces_balance_and_lie_in_cones(backend):
     if backend == "native" and not _lp_native.available():
         pytest.skip("native kernels not built")
     with jax.enable_x64(True):
-        rng = np.random.default_rng(2)
-        kw = random_problems(rng, 50)
+        kw = _torque_problems(2)
         prob = _prob(kw, np.float64)
         sol = solve_contact_margin(prob, options=jaxstab.SolverOptions(backend=backend))
-        f = np.asarray(sol.forces)
+        f, wr = np.asarray(sol.forces), np.asarray(sol.wrenches)
         p, n, mu = kw["points"], kw["normals"], kw["friction"]
         ref = kw["reference_point"]
-        tot = f.sum(1) + kw["external_wrench"][:, :3]
-        tq = np.cross(p - ref[:, None], f).sum(1) + kw["external_wrench"][:, 3:]
+        grip = np.einsum("bkm,bm->bk", kw["grasp_matrix"], wr)  # G w, about the reference
+        tot = f.sum(1) + grip[:, :3] + kw["external_wrench"][:, :3]
+        tq = np.cross(p - ref[:, None], f).sum(1) + grip[:, 3:] + kw["external_wrench"][:, 3:]
         assert np.max(np.abs(tot)) < 1e-6 and np.max(np.abs(tq)) < 1e-6
         fn = np.sum(f * n, -1)
         ft = np.linalg.norm(f - fn[..., None] * n, axis=-1)
         stable = np.asarray(sol.stable)
         assert np.all((ft <= mu * fn + 1e-7)[stable])
+        assert np.all((fn <= kw["max_normal_force"] + 1e-7)[stable])
+        inside = (wr >= kw["wrench_lo"] - 1e-7) & (wr <= kw["wrench_hi"] + 1e-7)
+        assert np.all(inside[stable])  # (the limits shrink by the margin, grow below 0)
 
 
 def test_pyramid_is_conservative():
@@ -177,23 +181,30 @@ def test_box_on_table_by_hand():
 
 
 def test_infeasible_is_minus_one_and_finite():
-    # two contacts cannot resist a torque about the line through them
-    pts = np.array([[-0.1, 0, 0], [0.1, 0, 0.0]])
-    n = np.tile([0, 0, 1.0], (2, 1))
+    # two contacts cannot resist a torque about the line through them (each contact given
+    # three times, and the pair of problems 50 times: the shapes of the other float32 tests
+    # without grips, so that no program of its own is compiled)
+    pts = np.repeat(np.array([[-0.1, 0, 0], [0.1, 0, 0.0]]), 3, axis=0)
+    n = np.tile([0, 0, 1.0], (6, 1))
     w = np.array([0, 0, -10, 0.0, 1.0, 0.0])  # torque about y: fine; about x: impossible
     w2 = np.array([0, 0, -10, 1.0, 0.0, 0.0])
+    k = 50
     sol = solve_contact_margin(
-        ContactProblem(
-            np.stack([pts] * 2),
-            np.stack([n] * 2),
-            np.full((2, 2), 0.5),
-            np.stack([w, w2]),
-            np.zeros(3),
+        _prob(
+            dict(
+                points=np.stack([pts] * 2 * k),
+                normals=np.stack([n] * 2 * k),
+                friction=np.full((2 * k, 6), 0.5),
+                external_wrench=np.stack([w, w2] * k),
+                reference_point=np.zeros((2 * k, 3)),
+            )
         ),
         options=JAX,
     )
-    assert int(sol.status[1]) == jaxstab.Status.INFEASIBLE and float(sol.margin[1]) == -1.0
-    assert np.all(np.isfinite(np.asarray(sol.margin)))
+    status, margin = np.asarray(sol.status), np.asarray(sol.margin)
+    assert np.all(status[1::2] == jaxstab.Status.INFEASIBLE) and np.all(margin[1::2] == -1.0)
+    assert np.all(status[::2] == jaxstab.Status.CONVERGED) and np.all(margin[::2] > 0)
+    assert np.all(np.isfinite(margin))
 
 
 def _grad_fd(f, x, eps=1e-6):
@@ -226,6 +237,8 @@ def test_gradients_match_finite_differences(cone):
         _, g_fwd = jax.jvp(f, (x,), (t,))
         dot = sum(float(jnp.sum(g_rev[k] * t[k])) for k in fields)
         assert abs(float(g_fwd) - dot) <= 1e-6 * max(1.0, abs(dot))
+        # the differences take the values from the forward-mode program compiled above
+        value = lambda d: float(jax.jvp(f, (d,), (t,))[0])
         eps = 1e-6
         for k in fields:
             gk = np.asarray(g_rev[k])
@@ -235,7 +248,7 @@ def test_gradients_match_finite_differences(cone):
                 xm = dict(x)
                 xp[k] = x[k].at[i].add(eps)
                 xm[k] = x[k].at[i].add(-eps)
-                fd[i] = (float(f(xp)) - float(f(xm))) / (2 * eps)
+                fd[i] = (value(xp) - value(xm)) / (2 * eps)
             scale = max(1.0, np.max(np.abs(fd)))
             assert np.max(np.abs(gk - fd)) <= GRAD_RTOL * scale * 10, (k, gk, fd)
 
@@ -265,14 +278,11 @@ def test_bad_inputs():
         solve_contact_margin(ContactProblem(pts, n, mu, w), cone="pyramid", pyramid_sides=2)
     with pytest.raises(ValueError, match="wrench_lo"):
         solve_contact_margin(ContactProblem(pts, n, mu, w, grasp_matrix=np.eye(6)))
-    # inside jit: a status code, finite outputs
-    bad = jax.jit(lambda m: solve_contact_margin(ContactProblem(pts, n, m, w), options=JAX))(
-        jnp.asarray(-mu, jnp.float32)
-    )
+    # inside jit: a status code, finite outputs (one program for both bad inputs)
+    solve = jax.jit(lambda m, x: solve_contact_margin(ContactProblem(pts, n, m, x), options=JAX))
+    bad = solve(jnp.asarray(-mu, jnp.float32), jnp.asarray(w, jnp.float32))
     assert int(bad.status) == jaxstab.Status.INVALID_INPUT and float(bad.margin) == -1.0
-    nan = jax.jit(lambda x: solve_contact_margin(ContactProblem(pts, n, mu, x), options=JAX))(
-        jnp.full(6, jnp.nan)
-    )
+    nan = solve(jnp.asarray(mu, jnp.float32), jnp.full(6, jnp.nan, jnp.float32))
     assert int(nan.status) == jaxstab.Status.INVALID_INPUT and np.isfinite(float(nan.margin))
 
 
@@ -290,7 +300,7 @@ def test_certify(monkeypatch):
     import jaxstab.solvers.reference.clarabel as contact_ref
 
     rng = np.random.default_rng(9)
-    kw = random_problems(rng, 60)
+    kw = random_problems(rng, 100)  # the shapes of test_against_reference_float32's "env"
     tol = 0.05
     opts = jaxstab.SolverOptions(backend="jax", certify_tolerance=tol)
     masks = []
@@ -390,7 +400,7 @@ INDEP_TOL_F64 = 1e-6
 TORQUE_ROW_TOL = 1e-7
 
 
-def _torque_problems(seed, B=16):
+def _torque_problems(seed, B=50):
     """Contacts with one grip and three joint-torque rows; each problem twice, the second
     copy with another torque offset (the offset alone must move the margin)."""
     rng = np.random.default_rng(seed)
@@ -422,7 +432,7 @@ def _check_against(sol, ref):
     outside that band about the boundary; any other (MAX_ITERATIONS: the last
     primal-feasible iterate) a lower bound of it."""
     conv = sol.status == jaxstab.Status.CONVERGED
-    assert np.mean(conv) >= 0.9, sol.status  # float64: seen 31 of 32 (exact)
+    assert np.mean(conv) >= 0.9, sol.status  # float64: seen 31 of 32 (exact, 16 problems)
     assert np.all(np.isin(sol.status[~conv], [jaxstab.Status.MAX_ITERATIONS])), sol.status
     err = np.abs(sol.margin - ref)
     assert np.all(err[conv] <= INDEP_TOL_F64), (
@@ -499,8 +509,13 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         _, _, nd = _solve._chunk_data(arrays)
         nd = _normalize.with_balance_of_s(nd)
         sides = 8 if cone == "pyramid" else 0
-        st = _ipm.ipm_run(nd, cone, sides, 40, 1e-8, _ipm.ipm_start(nd, cone, sides, 40, 1e-8))
-        x, y, lam, lo, conv, *_ = _ipm.ipm_result(nd, cone, sides, 1e-8, st)
+
+        # one program for the start, the iterations and the result (each alone compiles one)
+        def run(nd):
+            st = _ipm.ipm_run(nd, cone, sides, 40, 1e-8, _ipm.ipm_start(nd, cone, sides, 40, 1e-8))
+            return st, _ipm.ipm_result(nd, cone, sides, 1e-8, st)
+
+        st, (x, y, lam, lo, conv, *_) = jax.jit(run)(nd)
         mp = _cones._Maps(nd, cone, sides)
         bound = lambda yy: np.asarray(_certificate.dual_bound(mp, jnp.asarray(yy), lam))
         rng = np.random.default_rng(6)

@@ -29,6 +29,7 @@ from jaxstab.solvers.options import backend_of
 from jaxstab.testing import random_contact_problems
 
 from _refs import clarabel_contact_margin
+from test_contact import _torque_problems
 
 REF_TOL = 3e-8
 F32_TOL = 2e-7
@@ -153,10 +154,12 @@ def test_infeasible_and_adhesion():
 
 
 def test_agrees_with_the_jax_backend():
-    """A small shape (the JAX kernel compiles a program per cone, dtype and shape)."""
+    """The float64 family of tests/test_contact.py (a grip, joint-torque rows and offsets,
+    bounded normal forces, frictionless contacts; another draw): its shapes, so that the JAX
+    kernel's program (one per cone, dtype and shape) comes from the compilation cache that
+    the test modules share when that module has compiled it."""
     with jax.enable_x64(True):
-        d = _family("torques_fmax", 3003, 12)
-        prob = ContactProblem(**d)
+        prob = ContactProblem(**_torque_problems(3003))
         for cone in ("exact",):  # (the pyramid: tests/test_contact.py, both backends)
             a = solve_contact_margin(prob, cone=cone, options=NATIVE)
             b = solve_contact_margin(prob, cone=cone, options=JAX)

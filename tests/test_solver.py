@@ -1206,14 +1206,14 @@ def test_threads_keep_every_answer_bit_for_bit(dtype):
     """Parts of the batch solved in host threads (``SolverOptions.threads``): every problem
     starts in the chunk it has in one call, and the slow ones, packed with those of their
     part instead of the whole batch, compute exactly as there, so all outputs are identical,
-    bit for bit, for any number of threads (1000 problems in chunks of 256: four chunks, the
-    last one padded). In
-    float64 this also checks that the worker threads inherit ``jax.enable_x64``, which is
-    thread-local."""
-    p = random_grasp_problems(11, 1000, 2, (7, 7), dtype=dtype)
+    bit for bit, for any number of threads (513 problems in chunks of 256: three chunks, the
+    last one padded; the shapes of test_threads_odd_chunk_counts_and_traced_calls, so that
+    the two share their programs). In float64 this also checks that the worker threads
+    inherit ``jax.enable_x64``, which is thread-local."""
+    p = random_grasp_problems(11, 2 * 256 + 1, 2, (7, 7), dtype=dtype)
     with _x64(dtype):
         one = solve_margin(p, options=SolverOptions(backend="jax", chunk_size=256, threads=1))
-        for threads in (2, 3):  # parts of 2 chunks each: 2 + 2, and 2 + 2 (never an empty part)
+        for threads in (2, 3):  # parts of 2 chunks each: 2 + 1 padded (never an empty part)
             many = solve_margin(
                 p, options=SolverOptions(backend="jax", chunk_size=256, threads=threads)
             )
