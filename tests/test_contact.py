@@ -218,7 +218,9 @@ def _grad_fd(f, x, eps=1e-6):
 
 @pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_gradients_match_finite_differences(cone):
-    """Reverse mode (one grad over every field), forward mode and central differences."""
+    """Reverse mode (over every field), forward mode and central differences, all from the
+    one linearization (``jax.grad`` is its transpose; the differences take its values), so
+    that each cone compiles the kernel once."""
     fields = ("points", "normals", "friction", "external_wrench", "max_normal_force", "wrench_hi")
     with jax.enable_x64(True):
         rng = np.random.default_rng(21)
@@ -232,13 +234,13 @@ def test_gradients_match_finite_differences(cone):
             return solve_contact_margin(ContactProblem(**full), cone=cone, options=opts).margin
 
         x = {k: jnp.asarray(kw[k], jnp.float64) for k in fields}
-        g_rev = jax.grad(f)(x)
+        y, f_lin = jax.linearize(f, x)
+        (g_rev,) = jax.linear_transpose(f_lin, x)(jnp.ones_like(y))
         t = {k: jnp.asarray(rng.normal(size=np.shape(kw[k]))) for k in fields}
-        _, g_fwd = jax.jvp(f, (x,), (t,))
+        g_fwd = f_lin(t)
         dot = sum(float(jnp.sum(g_rev[k] * t[k])) for k in fields)
         assert abs(float(g_fwd) - dot) <= 1e-6 * max(1.0, abs(dot))
-        # the differences take the values from the forward-mode program compiled above
-        value = lambda d: float(jax.jvp(f, (d,), (t,))[0])
+        value = lambda d: float(jax.linearize(f, d)[0])
         eps = 1e-6
         for k in fields:
             gk = np.asarray(g_rev[k])
