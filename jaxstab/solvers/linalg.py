@@ -127,6 +127,46 @@ def cholesky(mat, floor, lift=None):
     return L
 
 
+def gram_factor(cols, dot, floor, lift=None):
+    """The lower factor ``L`` with ``L L' = C' C`` of the Gram matrix of the columns ``cols``,
+    by modified Gram-Schmidt on the columns themselves (``L' = R`` of ``C = Q R``).
+
+    The Cholesky factor of ``C' C`` formed first (:func:`cholesky`) inherits the round-off of
+    the products, relative to the smallest eigenvalue: ``eps * cond(C)^2``, which in float32
+    reaches one for ``cond(C)`` about 3e3. ``R`` of the columns is the exact factor of a
+    matrix within ``eps`` of ``C`` column by column (Bjorck), so solves with it followed by
+    one round of iterative refinement (the corrected semi-normal equations) are accurate to
+    about ``eps * cond(C)``. Each squared pivot is a squared norm, never negative.
+
+    Args:
+      cols: ``d`` columns, each a pytree of arrays whose last axis is the batch.
+      dot: ``dot(u, v)``, the ``(B,)`` inner products of two columns.
+      floor: smallest squared pivot.
+      lift: as in :func:`cholesky`: a squared pivot below ``floor`` becomes ``max(lift *
+        |c_j|^2, floor)``.
+
+    Returns:
+      ``L`` as nested lists, ``L[i][j]`` for ``j <= i`` (shape ``(B,)`` each).
+    """
+    d = len(cols)
+    L = [[None] * d for _ in range(d)]
+    v = list(cols)
+    for j in range(d):
+        nn = dot(v[j], v[j])
+        if lift is None:
+            rjj = jnp.sqrt(jnp.maximum(nn, floor))
+        else:
+            n0 = dot(cols[j], cols[j])
+            rjj = jnp.sqrt(jnp.where(nn >= floor, nn, jnp.maximum(lift * n0, floor)))
+        L[j][j] = rjj
+        q = jax.tree_util.tree_map(lambda a: a * (1.0 / rjj), v[j])
+        for k in range(j + 1, d):
+            r = dot(q, v[k])
+            L[k][j] = r
+            v[k] = jax.tree_util.tree_map(lambda a, b: a - r * b, v[k], q)
+    return L
+
+
 def cholesky_solve(L, b):
     """Solves ``L L^T x = b`` for the factor of :func:`cholesky`; ``b`` a list of ``(B,)``."""
     d = len(L)

@@ -375,7 +375,13 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
     ``F = W`` (no Cholesky of ``W^-2``, which would square its condition number), with a
     ``max_normal_force`` row ``F = (I - beta g g') W``, ``g = W e_0`` (Sherman-Morrison); for a
     pyramid and for the grips ``F = L^-1`` from a Cholesky factor. Then
-    ``S = A_b D^-1 A_b' = sum Y_r . Y_q`` (6x6), and ``s`` is eliminated last.
+    ``S = A_b D^-1 A_b' = C' C`` (6x6), ``C``'s columns the whitened rows ``Y_r = F A_r'``,
+    and ``s`` is eliminated last. ``S``'s factor is computed from ``C`` by Gram-Schmidt
+    (:func:`jaxstab.solvers.linalg.gram_factor`), not by a Cholesky factorization of ``S``
+    formed first: the cone scalings' spread makes ``cond(S)`` reach 1e7 near the end of
+    float32 iterations, where a Cholesky factor of ``S`` loses every digit of the step and the
+    balance residual grows by orders of magnitude in one step (1e-5 to 2e-2, 16 contacts);
+    the factor of ``C`` loses ``cond(C) = sqrt(cond(S))`` (tools/contact_trace.py).
     """
     nd = mp.nd
     Ac = mp.Ac
@@ -431,10 +437,6 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
             eh = None
             a_c = 0.0
     Y = [F(Ac[r]) for r in range(6)]
-    S = [[None] * 6 for _ in range(6)]
-    for r in range(6):
-        for q in range(r, 6):
-            S[r][q] = S[q][r] = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
     if eh is not None:
         v = [_sum0(Y[r][0] * eh[0] + Y[r][1] * eh[1] + Y[r][2] * eh[2]) for r in range(6)]
     else:
@@ -473,14 +475,15 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
             a = a + _sum0(4.0 * dbu * dbl / jnp.maximum(dbu + dbl, tiny))  # no cancellation
             fac["sqw"] = sq
         for r in range(6):
-            for q in range(r, 6):
-                S[r][q] = S[r][q] + _sum0(Yw[r] * Yw[q])
-                S[q][r] = S[r][q]
             v[r] = v[r] + _sum0(Yw[r] * ehw)
         fac.update(Yw=Yw, ehw=ehw)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
-    smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
-    LS = _linalg.cholesky(S, floor_rel * smax + tiny, lift=lift)
+    # S = C' C, C's columns the whitened balance rows (each a list of (k, B) arrays: the
+    # contacts' three coordinates, the grip variables): factored from C itself
+    cols = [Y[r] + [Yw[r]] if grips else Y[r] for r in range(6)]
+    dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
+    smax = functools.reduce(jnp.maximum, [dot(cl, cl) for cl in cols])
+    LS = _linalg.gram_factor(cols, dot, floor_rel * smax + tiny, lift=lift)
     Sg = _bwd(LS, _fwd(LS, gvec))
     denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
     denom = jnp.maximum(denom, tiny)
