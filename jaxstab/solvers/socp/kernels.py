@@ -41,6 +41,16 @@ from jaxstab.solvers.socp.normalize import _add, _sum0
 # Iterations without progress of the certificate after which a problem stops.
 STALE_ITERATIONS = 8
 
+# In float32 a step keeps every cone's point at least this many units of round-off inside the
+# cone: ``x_0 - |x_bar| >= INTERIOR_ULPS * eps * x_0``. A point closer to the boundary has
+# lost its distance to it to round-off (``x_0 - |x_bar|`` is computed with an error of about
+# ``eps * x_0``), its Nesterov-Todd scaling is meaningless and can overflow (a scaling entry
+# of 2e10, whose fourth power is beyond float32, in the 16-contact problems). Measured on
+# 10,000 problems with 16 contacts and with friction to 1.5 (tools/contact_statuses.py):
+# 10 ulps left 0 and 3 NUMERICAL_ERROR, 30 left 0 and 1, 100 left 1 and 2 with 12 fewer
+# CONVERGED with friction to 1.5, 1000 stopped 5-11% short of the tolerance.
+INTERIOR_ULPS = 30.0
+
 
 Array = jax.Array
 
@@ -213,8 +223,12 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                 if dtype == jnp.float32:
                     # and in the unscaled one: with an ill-conditioned scaling in float32 the
                     # scaled step can overshoot the boundary of the cone itself (in float64
-                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5)
-                    a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
+                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5),
+                    # here the cone narrowed by INTERIOR_ULPS units of round-off
+                    shrink = 1.0 - INTERIOR_ULPS * float(jnp.finfo(dtype).eps)
+                    vs = [shrink * v["soc"][0], v["soc"][1], v["soc"][2]]
+                    ds_ = [shrink * dv["soc"][0], dv["soc"][1], dv["soc"][2]]
+                    a = jnp.minimum(a, jnp.min(_soc_max_step(vs, ds_, tiny), axis=0))
             return a
 
         def vv(a, bb):
