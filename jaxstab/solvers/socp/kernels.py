@@ -390,12 +390,14 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
     ``max_normal_force`` row ``F = (I - beta g g') W``, ``g = W e_0`` (Sherman-Morrison); for a
     pyramid and for the grips ``F = L^-1`` from a Cholesky factor. Then
     ``S = A_b D^-1 A_b' = C' C`` (6x6), ``C``'s columns the whitened rows ``Y_r = F A_r'``,
-    and ``s`` is eliminated last. ``S``'s factor is computed from ``C`` by Gram-Schmidt
-    (:func:`jaxstab.solvers.linalg.gram_factor`), not by a Cholesky factorization of ``S``
-    formed first: the cone scalings' spread makes ``cond(S)`` reach 1e7 near the end of
-    float32 iterations, where a Cholesky factor of ``S`` loses every digit of the step and the
+    and ``s`` is eliminated last. In float32 ``S``'s factor is computed from ``C`` by
+    Gram-Schmidt (:func:`jaxstab.solvers.linalg.gram_factor`), not by a Cholesky factorization
+    of ``S`` formed first: the cone scalings' spread makes ``cond(S)`` reach 1e7 near the end
+    of the iterations, where a Cholesky factor of ``S`` loses every digit of the step and the
     balance residual grows by orders of magnitude in one step (1e-5 to 2e-2, 16 contacts);
-    the factor of ``C`` loses ``cond(C) = sqrt(cond(S))`` (tools/contact_trace.py).
+    the factor of ``C`` loses ``cond(C) = sqrt(cond(S))`` (tools/contact_trace.py). Float64
+    keeps the Cholesky factor of ``S`` (Gram-Schmidt there: 2 fewer CONVERGED of 10,000
+    with friction to 1.5, within noise, for more operations).
     """
     nd = mp.nd
     Ac = mp.Ac
@@ -493,11 +495,23 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
         fac.update(Yw=Yw, ehw=ehw)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
     # S = C' C, C's columns the whitened balance rows (each a list of (k, B) arrays: the
-    # contacts' three coordinates, the grip variables): factored from C itself
-    cols = [Y[r] + [Yw[r]] if grips else Y[r] for r in range(6)]
-    dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
-    smax = functools.reduce(jnp.maximum, [dot(cl, cl) for cl in cols])
-    LS = _linalg.gram_factor(cols, dot, floor_rel * smax + tiny, lift=lift)
+    # contacts' three coordinates, the grip variables). In float32 factored from C itself; in
+    # float64, where a Cholesky factor of S loses about 1e-9, from S (fewer operations)
+    if mp.b.dtype == jnp.float32:
+        cols = [Y[r] + [Yw[r]] if grips else Y[r] for r in range(6)]
+        dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
+        smax = functools.reduce(jnp.maximum, [dot(cl, cl) for cl in cols])
+        LS = _linalg.gram_factor(cols, dot, floor_rel * smax + tiny, lift=lift)
+    else:
+        S = [[None] * 6 for _ in range(6)]
+        for r in range(6):
+            for q in range(r, 6):
+                acc = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
+                if grips:
+                    acc = acc + _sum0(Yw[r] * Yw[q])
+                S[r][q] = S[q][r] = acc
+        smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
+        LS = _linalg.cholesky(S, floor_rel * smax + tiny, lift=lift)
     Sg = _bwd(LS, _fwd(LS, gvec))
     denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
     denom = jnp.maximum(denom, tiny)
