@@ -442,9 +442,9 @@ def solve_contact_margin(
     bound (a ``stable`` verdict still holds), but a problem reported unstable may be stable;
     ``certify=True`` re-solves those in float64. Measured (default tolerances, 10,000
     problems per family, seed 0, ``tools/contact_statuses.py``): with 8 contacts and 2 grips
-    (``benchmarks/contacts.py``) float32 ends 99.71% ``CONVERGED`` and float64 99.96%; with
-    16 contacts 99.44% and 100%; with friction up to 1.5, 99.29% and 99.90%; the rest
-    ``MAX_ITERATIONS`` and, in float32, 0.01-0.21% ``NUMERICAL_ERROR``. Converged verdicts
+    (``benchmarks/contacts.py``) float32 ends 99.93% ``CONVERGED`` and float64 99.94%; with
+    16 contacts 99.79% and 99.97%; with friction up to 1.5, 99.59% and 99.91%; the rest
+    ``MAX_ITERATIONS`` and, in float32, at most 0.01% ``NUMERICAL_ERROR``. Converged verdicts
     agreed with Clarabel's on every problem compared (the first 300 of each family). The
     native kernel (float64 inside, ``benchmarks/contacts_agreement.py``, 25,000 problems over
     six families, float32 and float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest
