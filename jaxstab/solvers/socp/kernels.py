@@ -396,8 +396,9 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
     of the iterations, where a Cholesky factor of ``S`` loses every digit of the step and the
     balance residual grows by orders of magnitude in one step (1e-5 to 2e-2, 16 contacts);
     the factor of ``C`` loses ``cond(C) = sqrt(cond(S))`` (tools/contact_trace.py). Float64
-    keeps the Cholesky factor of ``S`` (Gram-Schmidt there: 2 fewer CONVERGED of 10,000
-    with friction to 1.5, within noise, for more operations).
+    keeps the Cholesky factor of ``S``, which loses about 1e-9 there (Gram-Schmidt in float64:
+    9,997 / 9,998 / 9,988 of 10,000 CONVERGED with 8 contacts, 16 contacts, friction to 1.5,
+    against 9,994 / 9,997 / 9,991: noise, for more operations).
     """
     nd = mp.nd
     Ac = mp.Ac
@@ -495,8 +496,7 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
         fac.update(Yw=Yw, ehw=ehw)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
     # S = C' C, C's columns the whitened balance rows (each a list of (k, B) arrays: the
-    # contacts' three coordinates, the grip variables). In float32 factored from C itself; in
-    # float64, where a Cholesky factor of S loses about 1e-9, from S (fewer operations)
+    # contacts' three coordinates, the grip variables); factored from C itself in float32
     if mp.b.dtype == jnp.float32:
         cols = [Y[r] + [Yw[r]] if grips else Y[r] for r in range(6)]
         dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
