@@ -10,7 +10,16 @@ import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.cones import _bwd, _fwd, _min_all
-from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0
+from jaxstab.solvers.socp.normalize import _INF_MARGIN, _add, _safe_norm, _sum0
+
+#: the largest balance residual of a certificate point's corrected forces, relative to the
+#: load, for the point to prove its margin (a lower bound). Measured in float32 on 10,000
+#: problems with friction to 1.5 without this check: the returned forces' residual had a
+#: median of 2e-7 of the load and a 99th percentile of 1.2e-4 (CONVERGED); two problems
+#: whose forces had grown to 1e9 times the load left 24 and 90 times the load unbalanced,
+#: and their margins were 0.49 and 0.73 above Clarabel's. With the check (1e-3) every margin
+#: of that family that is not CONVERGED lies at most 4e-6 above Clarabel's (1e-2: 6e-4).
+BALANCE_TOL = 1e-3
 
 
 def certified(lo, hi, tol):
@@ -45,7 +54,13 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
     lo = primal_margin(mp, h, out, has_soc, lp_keys)
     out["n"] = xn - lo
     out["s"] = lo
-    return out, lo
+    # The point proves its margin only where its forces do balance the load. Where they have
+    # grown far beyond it (float32, contacts that squeeze each other as the margin nears its
+    # cap), the correction cannot restore the balance in the dtype's precision: such a point
+    # proves no lower bound.
+    res = jnp.max(jnp.abs(mp.b - mp.A(out)), axis=0)
+    balanced = res <= BALANCE_TOL * (1.0 + jnp.max(jnp.abs(mp.b), axis=0))
+    return out, jnp.where(balanced, lo, _INF_MARGIN)
 
 
 def room_weights(mp, h, x, has_soc, lp_keys):
