@@ -41,6 +41,16 @@ from jaxstab.solvers.socp.normalize import _add, _sum0
 # Iterations without progress of the certificate after which a problem stops.
 STALE_ITERATIONS = 8
 
+# In float32 a step keeps every cone's point at least this many units of round-off inside the
+# cone: ``x_0 - |x_bar| >= INTERIOR_ULPS * eps * x_0``. A point closer to the boundary has
+# lost its distance to it to round-off (``x_0 - |x_bar|`` is computed with an error of about
+# ``eps * x_0``), its Nesterov-Todd scaling is meaningless and can overflow (a scaling entry
+# of 2e10, whose fourth power is beyond float32, in the 16-contact problems). Measured on
+# 10,000 problems with 16 contacts and with friction to 1.5 (tools/contact_statuses.py):
+# 10 ulps left 0 and 3 NUMERICAL_ERROR, 30 left 0 and 1, 100 left 1 and 2 with 12 fewer
+# CONVERGED with friction to 1.5, 1000 stopped 5-11% short of the tolerance.
+INTERIOR_ULPS = 30.0
+
 
 Array = jax.Array
 
@@ -213,8 +223,12 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                 if dtype == jnp.float32:
                     # and in the unscaled one: with an ill-conditioned scaling in float32 the
                     # scaled step can overshoot the boundary of the cone itself (in float64
-                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5)
-                    a = jnp.minimum(a, jnp.min(_soc_max_step(v["soc"], dv["soc"], tiny), axis=0))
+                    # this only shortens steps: 0.2% fewer CONVERGED with friction to 1.5),
+                    # here the cone narrowed by INTERIOR_ULPS units of round-off
+                    shrink = 1.0 - INTERIOR_ULPS * float(jnp.finfo(dtype).eps)
+                    vs = [shrink * v["soc"][0], v["soc"][1], v["soc"][2]]
+                    ds_ = [shrink * dv["soc"][0], dv["soc"][1], dv["soc"][2]]
+                    a = jnp.minimum(a, jnp.min(_soc_max_step(vs, ds_, tiny), axis=0))
             return a
 
         def vv(a, bb):
@@ -375,7 +389,16 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
     ``F = W`` (no Cholesky of ``W^-2``, which would square its condition number), with a
     ``max_normal_force`` row ``F = (I - beta g g') W``, ``g = W e_0`` (Sherman-Morrison); for a
     pyramid and for the grips ``F = L^-1`` from a Cholesky factor. Then
-    ``S = A_b D^-1 A_b' = sum Y_r . Y_q`` (6x6), and ``s`` is eliminated last.
+    ``S = A_b D^-1 A_b' = C' C`` (6x6), ``C``'s columns the whitened rows ``Y_r = F A_r'``,
+    and ``s`` is eliminated last. In float32 ``S``'s factor is computed from ``C`` by
+    Gram-Schmidt (:func:`jaxstab.solvers.linalg.gram_factor`), not by a Cholesky factorization
+    of ``S`` formed first: the cone scalings' spread makes ``cond(S)`` reach 1e7 near the end
+    of the iterations, where a Cholesky factor of ``S`` loses every digit of the step and the
+    balance residual grows by orders of magnitude in one step (1e-5 to 2e-2, 16 contacts);
+    the factor of ``C`` loses ``cond(C) = sqrt(cond(S))`` (tools/contact_trace.py). Float64
+    keeps the Cholesky factor of ``S``, which loses about 1e-9 there (Gram-Schmidt in float64:
+    9,997 / 9,998 / 9,988 of 10,000 CONVERGED with 8 contacts, 16 contacts, friction to 1.5,
+    against 9,994 / 9,997 / 9,991: noise, for more operations).
     """
     nd = mp.nd
     Ac = mp.Ac
@@ -431,10 +454,6 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
             eh = None
             a_c = 0.0
     Y = [F(Ac[r]) for r in range(6)]
-    S = [[None] * 6 for _ in range(6)]
-    for r in range(6):
-        for q in range(r, 6):
-            S[r][q] = S[q][r] = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
     if eh is not None:
         v = [_sum0(Y[r][0] * eh[0] + Y[r][1] * eh[1] + Y[r][2] * eh[2]) for r in range(6)]
     else:
@@ -473,14 +492,26 @@ def _factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None):
             a = a + _sum0(4.0 * dbu * dbl / jnp.maximum(dbu + dbl, tiny))  # no cancellation
             fac["sqw"] = sq
         for r in range(6):
-            for q in range(r, 6):
-                S[r][q] = S[r][q] + _sum0(Yw[r] * Yw[q])
-                S[q][r] = S[r][q]
             v[r] = v[r] + _sum0(Yw[r] * ehw)
         fac.update(Yw=Yw, ehw=ehw)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
-    smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
-    LS = _linalg.cholesky(S, floor_rel * smax + tiny, lift=lift)
+    # S = C' C, C's columns the whitened balance rows (each a list of (k, B) arrays: the
+    # contacts' three coordinates, the grip variables); factored from C itself in float32
+    if mp.b.dtype == jnp.float32:
+        cols = [Y[r] + [Yw[r]] if grips else Y[r] for r in range(6)]
+        dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
+        smax = functools.reduce(jnp.maximum, [dot(cl, cl) for cl in cols])
+        LS = _linalg.gram_factor(cols, dot, floor_rel * smax + tiny, lift=lift)
+    else:
+        S = [[None] * 6 for _ in range(6)]
+        for r in range(6):
+            for q in range(r, 6):
+                acc = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
+                if grips:
+                    acc = acc + _sum0(Yw[r] * Yw[q])
+                S[r][q] = S[q][r] = acc
+        smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
+        LS = _linalg.cholesky(S, floor_rel * smax + tiny, lift=lift)
     Sg = _bwd(LS, _fwd(LS, gvec))
     denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
     denom = jnp.maximum(denom, tiny)
