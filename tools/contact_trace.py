@@ -32,7 +32,6 @@ import jaxstab  # noqa: E402
 from contacts_agreement import family  # noqa: E402
 from jaxstab.problems.contact import flat_arrays  # noqa: E402
 from jaxstab.solvers.socp import solve as S  # noqa: E402
-from jaxstab.solvers.socp.cones import _Maps  # noqa: E402
 from jaxstab.solvers.socp.kernels import _kernels  # noqa: E402
 
 
@@ -78,7 +77,6 @@ def main():
     resid = jax.jit(
         lambda st: _kernels(data, cone, sides, max_it, tol)[0](st.x, st.y, st.z, st.lam)
     )
-    mp = _Maps(dict(data), cone, sides)
     show = [int(i) for i in args.show.split(",")] if args.show else ids[:1]
     slots = [rows.index(i) for i in show]
     trace = {i: [] for i in show}

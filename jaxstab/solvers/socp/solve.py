@@ -428,10 +428,12 @@ def solve_contact_margin(
     What a status guarantees, in either dtype and on either backend: ``margin`` is always the
     margin that the returned ``forces`` and ``wrenches`` attain (they are corrected to balance
     the load exactly, up to round-off), so it is a lower bound of the exact margin up to
-    round-off. ``CONVERGED`` adds a weak-duality upper bound within ``tolerance * (1 +
-    |raw_margin|)`` of it, from a dual point that satisfies the dual equations exactly (up to
-    round-off): the margin is then within that tolerance below the exact one. Any other
-    status gives the lower bound only.
+    round-off. (The JAX kernel uses no point whose corrected forces leave more than ``1e-3``
+    of the load unbalanced, as float32 forces that have grown to many times the load can:
+    where a problem has no other point, its ``margin`` is ``-1``.) ``CONVERGED`` adds a
+    weak-duality upper bound within ``tolerance * (1 + |raw_margin|)`` of it, from a dual
+    point that satisfies the dual equations exactly (up to round-off): the margin is then
+    within that tolerance below the exact one. Any other status gives the lower bound only.
 
     In float32 (``backend="jax"``, the accelerators' default) this reads: a ``CONVERGED``
     ``raw_margin`` lies within ``1e-4 * (1 + |raw_margin|)`` below the exact margin of the
@@ -444,7 +446,7 @@ def solve_contact_margin(
     problems per family, seed 0, ``tools/contact_statuses.py``): with 8 contacts and 2 grips
     (``benchmarks/contacts.py``) float32 ends 99.93% ``CONVERGED`` and float64 99.94%; with
     16 contacts 99.79% and 99.97%; with friction up to 1.5, 99.59% and 99.91%; the rest
-    ``MAX_ITERATIONS`` and, in float32, at most 0.01% ``NUMERICAL_ERROR``. Converged verdicts
+    ``MAX_ITERATIONS`` (no ``NUMERICAL_ERROR``). Converged verdicts
     agreed with Clarabel's on every problem compared (the first 300 of each family). The
     native kernel (float64 inside, ``benchmarks/contacts_agreement.py``, 25,000 problems over
     six families, float32 and float64 input, both cones) ended 99.8% ``CONVERGED`` (the rest
