@@ -13,6 +13,17 @@ import jax
 import jax.numpy as jnp
 
 
+def lead(x, like):
+    """``x`` with leading unit axes up to the rank of ``like``: a per-problem value ``(B,)``
+    made ready to meet per-row arrays ``(..., B)``. Broadcasting aligns trailing axes, so
+    this is what implicit rank promotion would do, written out (the tests forbid the
+    implicit form). Scalars and arrays of ``like``'s rank pass unchanged."""
+    extra = jnp.ndim(like) - jnp.ndim(x)
+    if jnp.ndim(x) == 0 or extra <= 0:
+        return x
+    return jnp.reshape(x, (1,) * extra + jnp.shape(x))
+
+
 def computed_once(when, tree, otherwise):
     """``tree``, computed into memory once instead of inside each of its consumers (on a CPU).
 
@@ -159,11 +170,12 @@ def gram_factor(cols, dot, floor, lift=None):
             n0 = dot(cols[j], cols[j])
             rjj = jnp.sqrt(jnp.where(nn >= floor, nn, jnp.maximum(lift * n0, floor)))
         L[j][j] = rjj
-        q = jax.tree_util.tree_map(lambda a: a * (1.0 / rjj), v[j])
+        inv = 1.0 / rjj
+        q = jax.tree_util.tree_map(lambda a: a * lead(inv, a), v[j])
         for k in range(j + 1, d):
             r = dot(q, v[k])
             L[k][j] = r
-            v[k] = jax.tree_util.tree_map(lambda a, b: a - r * b, v[k], q)
+            v[k] = jax.tree_util.tree_map(lambda a, b: a - lead(r, b) * b, v[k], q)
     return L
 
 

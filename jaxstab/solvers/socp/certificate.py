@@ -46,13 +46,13 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
         dx = dict(dx, n=wc * dx["n"], u1=wc * dx["u1"], u2=wc * dx["u2"])
         if mp.grips:
             dx["w"] = ww * dx["w"]
-    xn = x["n"] + x["s"] + dx["n"]
+    xn = x["n"] + x["s"][None] + dx["n"]
     out = dict(x, n=xn, u1=x["u1"] + dx["u1"], u2=x["u2"] + dx["u2"])
     if mp.grips:
         out["w"] = x["w"] + dx["w"]
     out["s"] = jnp.zeros_like(x["s"])
     lo = primal_margin(mp, h, out, has_soc, lp_keys)
-    out["n"] = xn - lo
+    out["n"] = xn - lo[None]
     out["s"] = lo
     # The point proves its margin only where its forces do balance the load. Where they have
     # grown far beyond it (float32, contacts that squeeze each other as the margin nears its
@@ -69,7 +69,7 @@ def room_weights(mp, h, x, has_soc, lp_keys):
     setting the margin), as weights of the correction of :func:`balanced_point`. A grip
     variable's weight is its room times its row scale ``sigma`` (a row moves by ``dw /
     sigma``); with torque rows, every grip variable's room is at most theirs."""
-    xn = x["n"] + x["s"]
+    xn = x["n"] + x["s"][None]
     x0 = dict(x, s=jnp.zeros_like(x["s"]))
     m = primal_margin(mp, h, x, has_soc, lp_keys)
     if has_soc:
@@ -79,15 +79,15 @@ def room_weights(mp, h, x, has_soc, lp_keys):
         rc = jnp.min(face, axis=0) / mp.cp
     if mp.fmax:
         rc = jnp.minimum(rc, mp.nd["fmax_hat"] - xn)
-    wc = jnp.maximum(rc - m, 0.0)
+    wc = jnp.maximum(rc - m[None], 0.0)
     ww = None
     if mp.grips:
         gx = mp.G(x0)
         rw = jnp.minimum(h["bu"] - gx["bu"], h["bl"] - gx["bl"])
         if mp.torques:
             rt = _min_all(jnp.minimum(h["tu"] - gx["tu"], h["tl"] - gx["tl"]))
-            rw = jnp.minimum(rw, rt)
-        ww = mp.nd["sig_w"] * jnp.maximum(rw - m, 0.0)
+            rw = jnp.minimum(rw, rt[None])
+        ww = mp.nd["sig_w"] * jnp.maximum(rw - m[None], 0.0)
     return wc, ww
 
 
@@ -148,7 +148,7 @@ def cone_deficits(mp, y):
     """How far each contact's ``A_i' y`` lies outside the dual cone, ``(c, B)`` (``<= 0``:
     inside; positive: no completion without a ``max_normal_force`` row)."""
     Ac = mp.Ac
-    a = [_add([Ac[r][j] * y[r] for r in range(6)]) for j in range(3)]  # A_i' y, (c, B) each
+    a = [_add([Ac[r][j] * y[r][None] for r in range(6)]) for j in range(3)]  # A_i' y, (c, B) each
     if mp.cone == "exact":
         need = _safe_norm(a[1], a[2])
     else:
@@ -174,7 +174,7 @@ def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
     tiny = jnp.finfo(d.dtype).tiny
     t = jnp.where(d > 0, jnp.clip(-d_ok / jnp.maximum(d - d_ok, tiny), 0.0, 1.0), 1.0)
     t = jnp.min(t, axis=0)
-    yt = y_ok + t * (y - y_ok)
+    yt = y_ok + t[None] * (y - y_ok)
     return dual_bound(mp, yt, lam), yt
 
 
@@ -219,7 +219,7 @@ def primal_margin(mp, h, x, has_soc, lp_keys):
     With the forces fixed (``x_n = xi + s`` and ``w``), every row bounds ``s``: the cone
     ``x_n - |u| >= s``, the pyramid faces, ``fmax - x_n >= s``, the grip rows and ``s <= 1``.
     """
-    xn = x["n"] + x["s"]
+    xn = x["n"] + x["s"][None]
     s = jnp.ones_like(x["s"])
     if has_soc:
         s = jnp.minimum(s, jnp.min(xn - _safe_norm(x["u1"], x["u2"]), axis=0))

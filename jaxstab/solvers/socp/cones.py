@@ -50,9 +50,9 @@ class _Maps:
     def AT(self, y):
         Ac = self.Ac
         out = dict(
-            n=_add([Ac[r][0] * y[r] for r in range(6)]),
-            u1=_add([Ac[r][1] * y[r] for r in range(6)]),
-            u2=_add([Ac[r][2] * y[r] for r in range(6)]),
+            n=_add([Ac[r][0] * y[r][None] for r in range(6)]),
+            u1=_add([Ac[r][1] * y[r][None] for r in range(6)]),
+            u2=_add([Ac[r][2] * y[r][None] for r in range(6)]),
             s=_sum0(self.a_s * y),
         )
         if self.grips:
@@ -70,16 +70,16 @@ class _Maps:
                 (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
             )
         if self.fmax:
-            out["fmax"] = x["n"] + 2.0 * s
+            out["fmax"] = x["n"] + 2.0 * s[None]
         out["cap"] = s
         if self.grips:
             ws = x["w"] / nd["sig_w"]
-            out["bu"] = ws + s
-            out["bl"] = -ws + s
+            out["bu"] = ws + s[None]
+            out["bl"] = -ws + s[None]
             if self.torques:
                 kw = _sum0(jnp.moveaxis(nd["K"], 1, 0) * x["w"][:, None, :])  # (n, B)
-                out["tu"] = kw + s
-                out["tl"] = -kw + s
+                out["tu"] = kw + s[None]
+                out["tl"] = -kw + s[None]
         return out
 
     def h(self):

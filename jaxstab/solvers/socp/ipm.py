@@ -92,7 +92,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     )
     # s0 one below the margin these forces allow; then xi = x_n - s0 keeps the forces.
     s0 = primal_margin(mp, h, x0, has_soc, lp_keys) - 1.0
-    x0["n"] = x0["n"] - s0
+    x0["n"] = x0["n"] - s0[None]
     x0["s"] = s0
     gx = mp.G(x0)
     z0 = {k: h[k] - gx[k] for k in lp_keys}

@@ -107,7 +107,7 @@ def _precision_settings(dtype):
 
 
 def _tree_where(cond, a, b):
-    return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(_linalg.lead(cond, u), u, v), a, b)
 
 
 def _config(mp, h):
@@ -246,15 +246,16 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         rc_aff = jax.tree_util.tree_map(jnp.negative, vsq)
         dx_a, dy_a, dz_a, dl_a = newton(rc_aff)
         aa = jnp.minimum(1.0, jnp.minimum(max_step(z, dz_a, True), max_step(lam, dl_a, False)))
-        z_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, z, dz_a)
-        l_a = jax.tree_util.tree_map(lambda u, du: u + aa * du, lam, dl_a)
+        step_by = lambda t: lambda u, du: u + _linalg.lead(t, u) * du
+        z_a = jax.tree_util.tree_map(step_by(aa), z, dz_a)
+        l_a = jax.tree_util.tree_map(step_by(aa), lam, dl_a)
         sigma = barrier(jnp.clip(gap_of(z_a, l_a) / jnp.maximum(g, tiny), 0.0, 1.0) ** 3)
         cross = vv(winvmul(dz_a), wmul(dl_a))
         smu = sigma * mu
-        rc = {k: -vsq[k] - cross[k] + smu for k in lp_keys}
+        rc = {k: -vsq[k] - cross[k] + _linalg.lead(smu, vsq[k]) for k in lp_keys}
         if has_soc:
             rc["soc"] = [
-                -vsq["soc"][0] - cross["soc"][0] + smu,
+                -vsq["soc"][0] - cross["soc"][0] + smu[None],
                 -vsq["soc"][1] - cross["soc"][1],
                 -vsq["soc"][2] - cross["soc"][2],
             ]
@@ -266,10 +267,10 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
         )
         alpha = barrier(alpha)
         new = dict(
-            x=jax.tree_util.tree_map(lambda u, du: u + alpha * du, x, dx),
-            y=y + alpha * dy,
-            z=jax.tree_util.tree_map(lambda u, du: u + alpha * du, z, dz),
-            lam=jax.tree_util.tree_map(lambda u, du: u + alpha * du, lam, dl),
+            x=jax.tree_util.tree_map(step_by(alpha), x, dx),
+            y=y + alpha[None] * dy,
+            z=jax.tree_util.tree_map(step_by(alpha), z, dz),
+            lam=jax.tree_util.tree_map(step_by(alpha), lam, dl),
         )
         finite = jnp.isfinite(new["x"]["s"]) & jnp.isfinite(gap_of(new["z"], new["lam"]))
         finite &= jnp.all(jnp.isfinite(new["y"]), axis=0)
@@ -314,7 +315,7 @@ def _kernels(nd, cone, sides, max_iterations, tol, refine=None):
                 u, yu = repaired_dual_bound(mp, yc, moved["lam"], st.y_hi, d_ok)
                 better = u < hi_
                 hi_ = jnp.where(better, u, hi_)
-                y_hi_ = jnp.where(better, yu, y_hi_)
+                y_hi_ = jnp.where(better[None], yu, y_hi_)
             return xb_, lo_, hi_, y_hi_
 
         near = ~keep & (g <= near_gap * (1.0 + jnp.abs(x["s"])))
@@ -543,13 +544,13 @@ def _solve(mp, fac, rhs, ry, grips):
     Sr = _bwd(LS, _fwd(LS, rho_y))
     ds = (rho_s + _add([gi * si for gi, si in zip(g, Sr)])) / denom
     dy = [sgi * ds - sr for sr, sgi in zip(Sr, Sg)]
-    wt = [t[j] - _add([Y[r][j] * dy[r] for r in range(6)]) for j in range(3)]
+    wt = [t[j] - _add([Y[r][j] * dy[r][None] for r in range(6)]) for j in range(3)]
     if eh is not None:
-        wt = [wt[j] - eh[j] * ds for j in range(3)]
+        wt = [wt[j] - eh[j] * ds[None] for j in range(3)]
     dxc = FT(wt)
     dx = dict(n=dxc[0], u1=dxc[1], u2=dxc[2], s=ds)
     if grips:
-        wtw = tw - ehw * ds - _add([Yw[r] * dy[r] for r in range(6)])
+        wtw = tw - ehw * ds[None] - _add([Yw[r] * dy[r][None] for r in range(6)])
         if "Lw" in fac:
             dx["w"] = jnp.stack(_bwd(fac["Lw"], [wtw[i] for i in range(wtw.shape[0])]))
         else:

@@ -68,7 +68,7 @@ def normalize(raw):
     tiny = jnp.finfo(dtype).tiny
     c = mu.shape[0]
     cen = [jnp.mean(P[k], axis=0) for k in range(3)]  # (B,)
-    q = [P[k] - cen[k] for k in range(3)]
+    q = [P[k] - cen[k][None] for k in range(3)]
     L2 = _sum0(q[0] ** 2 + q[1] ** 2 + q[2] ** 2) / c
     okL = L2 > 1e3 * tiny
     L = jnp.where(okL, jnp.sqrt(jnp.where(okL, L2, 1.0)), 1.0)
@@ -81,7 +81,7 @@ def normalize(raw):
     b = jnp.stack([-fk / W for fk in f] + [-t / (W * L) for t in tau_c])
     T1, T2 = tangent_basis(*N)
     cols = [N, [mu * t for t in T1], [mu * t for t in T2]]  # force directions per coordinate
-    qh = [qk / L for qk in q]
+    qh = [qk / L[None] for qk in q]
     Ac = [[None] * 3 for _ in range(6)]
     for j in range(3):
         tq = _cross(qh, cols[j])
@@ -90,23 +90,23 @@ def normalize(raw):
             Ac[3 + r][j] = tq[r]
     out = dict(W=W, L=L, b=b, Ac=Ac, T1=T1, T2=T2, cen=cen)
     if raw.get("fmax") is not None:
-        out["fmax_hat"] = raw["fmax"] / W
+        out["fmax_hat"] = raw["fmax"] / W[None]
     if raw.get("Gg") is not None:
         Gg = raw["Gg"]
         Gf = [Gg[k] for k in range(3)]  # (m, B)
         armb = [a[None] for a in arm]
         tq = _cross(armb, Gf)
-        Aw = jnp.stack(Gf + [(Gg[3 + k] + tq[k]) / L for k in range(3)])
+        Aw = jnp.stack(Gf + [(Gg[3 + k] + tq[k]) / L[None] for k in range(3)])
         out["Aw"] = Aw
         wlo, whi = raw["wlo"], raw["whi"]
         sig = _half_width(wlo, whi)
-        out["sig_w"] = sig / W  # per-row scale of w_hat
+        out["sig_w"] = sig / W[None]  # per-row scale of w_hat
         out["hbu"] = whi / sig
         out["hbl"] = -wlo / sig
         if raw.get("JT") is not None and raw["JT"].shape[0]:
             JT, tlo, thi, toff = raw["JT"], raw["tlo"], raw["thi"], raw["toff"]
             sgt = _half_width(tlo, thi)
-            out["K"] = JT * (W / sgt)[:, None, :]
+            out["K"] = JT * (W[None] / sgt)[:, None, :]
             out["htu"] = (thi - toff) / sgt
             out["htl"] = (toff - tlo) / sgt
     return out

@@ -16,6 +16,7 @@ from jaxstab.problems.contact import Array, ContactProblem, flat_arrays, flat_ho
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
+from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
 from jaxstab.solvers.socp import native as _native
@@ -154,15 +155,16 @@ def _chunk_outputs(invalid, raw, nd, result):
     W = nd["W"]
     # forces f = W (x_n n + mu (u1 t1 + u2 t2)), world frame, (c, 3, B)
     N, T1, T2, mu = raw["N"], nd["T1"], nd["T2"], raw["mu"]
-    xn = x["n"] + x["s"]  # the solver's x["n"] is xi = x_n - s
+    xn = x["n"] + x["s"][None]  # the solver's x["n"] is xi = x_n - s
     f = jnp.stack(
-        [W * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)], axis=1
+        [W[None] * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)],
+        axis=1,
     )
-    zero = lambda t: jnp.where(unusable, 0.0, t)
+    zero = lambda t: jnp.where(_linalg.lead(unusable, t), 0.0, t)
     y = zero(y)
     lam = jax.tree_util.tree_map(zero, lam)
     xw = jax.tree_util.tree_map(zero, x)
-    wr = W * x["w"] if "w" in x else jnp.zeros((0, W.shape[0]), W.dtype)
+    wr = W[None] * x["w"] if "w" in x else jnp.zeros((0, W.shape[0]), W.dtype)
     T = lambda t: jnp.moveaxis(t, -1, 0)
     return (
         T(s),
