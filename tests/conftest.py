@@ -11,11 +11,27 @@ rank promotion (``jax_numpy_rank_promotion="raise"``: broadcasting arrays of dif
 ``(n, 3) + (3,)``, must be written out, ``(n, 3) + (1, 3)``). The library is written to pass
 under both: a per-problem value ``(B,)`` meets per-row arrays ``(k, B)`` as ``v[None]`` or
 ``jaxstab.solvers.linalg.lead(v, like)``.
+
+XLA compiles the tests' programs quickly rather than well (``TEST_XLA_FLAGS``): LLVM at
+optimization level 0 and XLA's CPU loop emitters instead of its newer fusion emitters. The
+programs (the HLO) are the same, in the same precision and without fast-math either way, so
+the answers differ from a default build's by round-off alone; they compile in about a third of
+the CPU time and run 2-3 times slower, which the tests' small batches hardly notice (the
+float32 contact kernel on 512 problems: 35 -> 11 CPU s to compile, 0.07 -> 0.16 s to run; the
+same statuses, margins within 9e-5 in float32 and 8e-9 in float64, as its tolerances allow).
+``JAXSTAB_TEST_XLA=default`` keeps XLA's defaults; ``make test`` runs
+``tests/test_contact_native.py`` so (``tools/run_test_modules.py``), which holds the default
+build of the JAX contact kernel to the native one.
 """
 
 import os
 
-import jax
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+if os.environ.get("JAXSTAB_TEST_XLA", "fast") != "default":
+    # before jax is imported: XLA reads its flags when the backend starts
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *TEST_XLA_FLAGS]).strip()
+
+import jax  # noqa: E402
 
 os.environ.setdefault("JAXSTAB_NO_CACHE", "1")
 

@@ -831,12 +831,18 @@ def _run_script(npz, devices):
     off, JAX's persistent compilation cache unset and disabled (a cache inherited from the
     environment would hand it the executables compiled by an earlier run)."""
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
     env["JAXSTAB_NO_CACHE"] = "1"
+    # the XLA flags this process compiles with (tests/conftest.py), its own device count
+    flags = [
+        f
+        for f in os.environ.get("XLA_FLAGS", "").split()
+        if not f.startswith("--xla_force_host_platform_device_count")
+    ]
     if devices > 1:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
     env["JAX_PLATFORMS"] = "cpu"
     return subprocess.Popen(
         [sys.executable, "-c", _SCRIPT, str(npz)],

@@ -11,6 +11,10 @@ end, unless ``JAX_COMPILATION_CACHE_DIR`` is set): most of the suite's time is X
 the solvers, and modules compile many of the same functions at the same shapes. (Measured:
 ``tests/test_screen.py`` 229 s with an empty cache, 34 s with the cache it had filled.)
 
+The tests compile their XLA programs quickly rather than well (``tests/conftest.py``,
+``TEST_XLA_FLAGS``), except the modules of ``DEFAULT_XLA``, which keep XLA's defaults, so that
+the default build of the JAX kernels is tested too.
+
     python tools/run_test_modules.py [--jobs N] [pytest args --] tests/test_a.py tests/test_b.py ...
 """
 
@@ -27,14 +31,19 @@ import time
 # that the longest ones never start last; the others follow by name.
 SLOW_FIRST = (
     "test_contact.py",
-    "test_contact_layout.py",
     "test_solver.py",
-    "test_native.py",
-    "test_kinematics.py",
-    "test_grasp_margin.py",
+    "test_contact_layout.py",
     "test_contact_native.py",
+    "test_native.py",
+    "test_grasp_margin.py",
     "test_refine.py",
+    "test_kinematics.py",
 )
+
+
+# Modules run with XLA's default compiler flags (JAXSTAB_TEST_XLA=default): the JAX contact
+# kernel against the native one.
+DEFAULT_XLA = ("test_contact_native.py",)
 
 
 def _order(modules):
@@ -60,7 +69,8 @@ def main(argv=None):
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
     print(
         f"running {len(pending)} test modules, {jobs} at a time "
-        f"(XLA compilation cache {env['JAX_COMPILATION_CACHE_DIR']})",
+        f"(XLA compilation cache {env['JAX_COMPILATION_CACHE_DIR']}; XLA's default flags "
+        f"for {', '.join(DEFAULT_XLA)}, the tests' quick flags for the others)",
         flush=True,
     )
     while pending or running:
@@ -79,7 +89,10 @@ def main(argv=None):
                 *pytest_args,
                 mod,
             ]
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            menv = dict(env)
+            if os.path.basename(mod) in DEFAULT_XLA:
+                menv["JAXSTAB_TEST_XLA"] = "default"
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=menv)
             running.append((mod, proc, log, time.perf_counter()))
         time.sleep(0.5)
         for item in list(running):
