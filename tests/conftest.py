@@ -13,12 +13,14 @@ under both: a per-problem value ``(B,)`` meets per-row arrays ``(k, B)`` as ``v[
 ``jaxstab.solvers.linalg.lead(v, like)``.
 
 XLA compiles the tests' programs quickly rather than well (``TEST_XLA_FLAGS``): LLVM at
-optimization level 0 and XLA's CPU loop emitters instead of its newer fusion emitters. The
-programs (the HLO) are the same, in the same precision and without fast-math either way, so
-the answers differ from a default build's by round-off alone; they compile in about a third of
+optimization level 0 and XLA's CPU loop emitters instead of its newer fusion emitters. JAX hands
+XLA the same programs (StableHLO), which XLA fuses a little differently and computes in the
+same precision, without fast-math either way, so the answers differ from a default build's by
+round-off alone; they compile in about a third of
 the CPU time and run 2-3 times slower, which the tests' small batches hardly notice (the
 float32 contact kernel on 512 problems: 35 -> 11 CPU s to compile, 0.07 -> 0.16 s to run; the
-same statuses, margins within 9e-5 in float32 and 8e-9 in float64, as its tolerances allow).
+same statuses, margins within 9e-5 in float32 and 9e-9 in float64, inside its tolerances of
+1e-4 and 1e-8).
 ``JAXSTAB_TEST_XLA=default`` keeps XLA's defaults; ``make test`` runs
 ``tests/test_contact_native.py`` so (``tools/run_test_modules.py``), which holds the default
 build of the JAX contact kernel to the native one.
