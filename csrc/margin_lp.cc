@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <type_traits>
 #ifdef __AVX__
 #include <immintrin.h>
@@ -493,8 +494,26 @@ void Workspace::Setup(const LpConfig& cfg) {
 // which then goes on exactly as after Setup (Finish). The lanes' input is each Workspace's
 // (loaded and checked, CheckInput, by the caller); an invalid lane computes garbage that
 // Finish ignores, and every operation is branch-free, so a lane never affects another.
+namespace {
+// Four doubles as one GCC vector (an AVX register; SSE2 pairs in the portable build), and
+// their comparisons' masks, for SimplexBlock; V4u views a double[.][4] array of SetupBlock.
+typedef double V4 __attribute__((vector_size(32)));
+typedef double V4u __attribute__((vector_size(32), may_alias));
+typedef int64_t I4 __attribute__((vector_size(32)));
+}  // namespace
+
+// The LP rows of a block (SetupBlock's lanes) and the working arrays of SimplexBlock's lanes
+// (on the heap with the rows, not the stack: in memory, which the gathers read anyway).
 template <int M, int N>
-void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
+struct LaneLp {
+  static constexpr int L = Workspace::kLanes, p = N + M, d = M - 6, nv = M - 5, nc = 2 * p + 1;
+  alignas(32) double B[d * p][L], hu[p][L], hl[p][L], rnorm[p][L], rinv[p][L];
+  V4 x[nv], sl[nc], rt[nc], op[nc], Bi[nv][nv], dr[nv], u[nv], rw[nv];
+  I4 isart[nv];  // -1: the basis row is an artificial one
+};
+
+template <int M, int N>
+void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, N>* lp) {
   static_assert(M > 6 && N > 0, "SetupBlock: compile-time sizes with a null space");
   constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
   const double eps = cfg.eps_in, tiny = cfg.tiny_in;
@@ -638,7 +657,9 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   }
   for (int k = 0; k < m; ++k) JAXSTAB_LANES up2[l] += up[k][l] * up[k][l];
   // Right-hand sides at z = 0 (w = w_p = sw up).
-  alignas(32) double w[m][L], hu[p][L], hl[p][L];
+  alignas(32) double w[m][L];
+  double (&hu)[p][L] = lp->hu;
+  double (&hl)[p][L] = lp->hl;
   for (int k = 0; k < m; ++k) JAXSTAB_LANES w[k][l] = sw[k][l] * up[k][l];
   for (int i = 0; i < n; ++i) {
     alignas(32) double t0[L];
@@ -655,7 +676,8 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
     hl[n + k][l] = (w[k][l] - lo[n + k][l]) * sinv[n + k][l];
   }
   // LP rows, column-major as Workspace::B: box rows U, torque rows JT_i (sw U) / sigma_i.
-  alignas(32) double B[d * p][L], rnorm[p][L];
+  double (&B)[d * p][L] = lp->B;
+  double (&rnorm)[p][L] = lp->rnorm;
   for (int k = 0; k < m; ++k)
     for (int a = 0; a < d; ++a) JAXSTAB_LANES {
       B[a * p + n + k][l] = U[k * d + a][l];
@@ -670,13 +692,14 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg) {
   for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] = 1.0;
   for (int a = 0; a < d; ++a)
     for (int i = 0; i < p; ++i) JAXSTAB_LANES rnorm[i][l] += B[a * p + i][l] * B[a * p + i][l];
-  alignas(32) double rinv[p][L];
+  double (&rinv)[p][L] = lp->rinv;
   for (int i = 0; i < p; ++i) JAXSTAB_LANES {
     rnorm[i][l] = std::sqrt(rnorm[i][l]);
     rinv[i][l] = 1.0 / rnorm[i][l];
   }
   // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
-  // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags.
+  // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags. The LP rows stay in
+  // lp's lanes too, for SimplexBlock.
   double* dst[L];
   auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
     JAXSTAB_LANES dst[l] = (ws[l]->*array).data();
@@ -931,18 +954,33 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
   int artificial = d;
   int degenerate_run = 0;
   bool bland = false;
-  status = kMaxIterations;
-  double* Bi = Binv.data();
-  const double* lam = Bi + (static_cast<size_t>(d) * ld);  // multipliers: c^T Binv, c = e_s
   if (restart) {
     steps = 0;
     Start<M, N>();
   } else {  // go on from the current basis, its slacks recomputed from x
     artificial = 0;
-    for (int i = 0; i < nv; ++i) artificial += basis[i] >= nc;
+    // (the flags of the basis rows, from `basis`: SimplexBlock leaves only that)
+    std::fill(in_basis.begin(), in_basis.end(), 0);
+    std::fill(open.begin(), open.end(), 1.0);
+    for (int i = 0; i < nv; ++i) {
+      artificial += basis[i] >= nc;
+      if (basis[i] < nc) { in_basis[basis[i]] = 1; open[basis[i]] = 0.0; }
+    }
     RecomputeSlacks<M, N>();
     bland = true;
   }
+  SimplexLoop<M, N>(cfg, artificial, degenerate_run, bland);
+}
+
+// The steps of Simplex from the state it (or SimplexBlock) left: x, slack, basis, in_basis,
+// open, Binv, steps, and the loop's own state (the artificial rows left in the basis, the
+// run of degenerate steps, Bland's rule on or off).
+template <int M, int N>
+void Workspace::SimplexLoop(const LpConfig& cfg, int artificial, int degenerate_run, bool bland) {
+  JAXSTAB_SIZES;
+  status = kMaxIterations;
+  double* Bi = Binv.data();
+  const double* lam = Bi + (static_cast<size_t>(d) * ld);  // multipliers: c^T Binv, c = e_s
   const double* B_ = B.data();
   const double* rinv_ = rinv.data();
   double* rt = rate.data();
@@ -1023,6 +1061,269 @@ void Workspace::Simplex(const LpConfig& cfg, bool restart) {
     }
   }
 }
+
+namespace {
+
+
+// out[l] = rows[idx[l]][l]: lane l's entry of row idx[l] (AVX2: one gather).
+template <typename R>
+inline V4 Pick(const R* rows, I4 idx) {
+#ifdef __AVX2__
+  const I4 lane = {0, 1, 2, 3};
+  return reinterpret_cast<V4>(_mm256_i64gather_pd(reinterpret_cast<const double*>(rows),
+                                                  reinterpret_cast<__m256i>(idx * 4 + lane), 8));
+#else
+  return V4{rows[idx[0]][0], rows[idx[1]][1], rows[idx[2]][2], rows[idx[3]][3]};
+#endif
+}
+
+inline V4 Sqrt4(V4 v) {
+#ifdef __AVX__
+  return reinterpret_cast<V4>(_mm256_sqrt_pd(reinterpret_cast<__m256d>(v)));
+#else
+  return V4{std::sqrt(v[0]), std::sqrt(v[1]), std::sqrt(v[2]), std::sqrt(v[3])};
+#endif
+}
+
+inline bool Any4(I4 m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
+
+}  // namespace
+
+// The simplex of a block of kLanes problems in lockstep: Start and the steps of SimplexLoop,
+// structure of arrays as SetupBlock (x[i][l]: entry i of problem l), on the LP rows SetupBlock
+// left in lp. Every lane takes its own rows (the leaving row q and the entering row e per
+// lane: gathers, Pick), the loops over the rows and the inverse run on V4 (one AVX
+// operation for the four problems), and each lane's arithmetic is Simplex's in its order (but
+// the norm of the direction, a sum that may associate differently: it only scales the rate
+// tolerance; with -ffp-contract=off -fno-associative-math the answers are bit-identical to
+// the scalar path's). Only the common step runs here: a lane about to take any other (an
+// artificial row with no blocking row, a NaN ratio or multiplier, a tiny pivot, Bland's
+// rule, the refactorization every 64 steps, the step limit) leaves the lanes with its state
+// of before that step, which its Workspace takes on (SimplexLoop goes on from there),
+// exactly as if it had run there throughout. A lane that converges leaves x, the multipliers
+// (Binv's row d) and the basis in its Workspace, what AfterSimplex reads. run[l]: lane l
+// takes part (the others, and lanes that have left, compute garbage that nothing reads;
+// their row indices stay in range).
+template <int M, int N>
+void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConfig& cfg,
+                             LaneLp<M, N>* lp) {
+  static_assert(kLanes == 4, "V4 holds four lanes");
+  constexpr int L = kLanes, p = N + M, d = M - 6, nv = M - 5, nc = 2 * p + 1;
+  constexpr int ld = (M - 2) & ~3;
+  const double inf = std::numeric_limits<double>::infinity();
+  const V4 zero = {0.0, 0.0, 0.0, 0.0}, one = zero + 1.0, vinf = zero + inf;
+  const I4 none = {0, 0, 0, 0};
+  const V4u* B = reinterpret_cast<const V4u*>(lp->B);
+  const V4u* hu = reinterpret_cast<const V4u*>(lp->hu);
+  const V4u* hl = reinterpret_cast<const V4u*>(lp->hl);
+  const V4u* rn = reinterpret_cast<const V4u*>(lp->rnorm);
+  const V4u* ri = reinterpret_cast<const V4u*>(lp->rinv);
+  V4* __restrict x = lp->x;
+  V4* __restrict sl = lp->sl;
+  V4* __restrict rt = lp->rt;
+  V4* __restrict op = lp->op;
+  V4 (*__restrict Bi)[nv] = lp->Bi;
+  V4* __restrict dr = lp->dr;
+  V4* __restrict u = lp->u;
+  V4* __restrict rw = lp->rw;
+  I4* __restrict isart = lp->isart;
+  int bas[L][nv];
+  // The loop state of SimplexLoop per lane: artificial rows left, steps, the degenerate run
+  // (as doubles), Bland's rule and whether the lane is still here (masks).
+  V4 art = zero + d, steps = zero, degrun = zero;
+  I4 bland = none, live = none;
+  const double stop = static_cast<double>(std::min<int64_t>(cfg.max_steps, 64));  // (refactor)
+  // Start: the tightest right-hand side s0 (the smallest of hu, hl and the cap 1), the first
+  // row that holds it (the rows in reverse order: the last one assigned is the first); a lane
+  // with a NaN there goes the scalar way (Simplex) at once.
+  V4 s0 = one;
+  I4 j0 = none + 2 * p, nan = none;
+  for (int i = 0; i < p; ++i) {
+    nan |= (hu[i] != hu[i]) | (hl[i] != hl[i]);
+    s0 = hu[i] < s0 ? hu[i] : s0;
+    s0 = hl[i] < s0 ? hl[i] : s0;
+  }
+  for (int i = p - 1; i >= 0; --i) j0 = hl[i] <= s0 ? none + (p + i) : j0;
+  for (int i = p - 1; i >= 0; --i) j0 = hu[i] <= s0 ? none + i : j0;
+  for (int l = 0; l < L; ++l) {
+    const int j = static_cast<int>(j0[l]);
+    s0[l] = j < p ? hu[j][l] : j < 2 * p ? hl[j - p][l] : 1.0;  // (its zero's sign, as Start)
+    live[l] = run[l] && nan[l] == 0 ? -1 : 0;
+    if (run[l] && !live[l]) ws[l]->Simplex<M, N>(cfg);
+  }
+  for (int a = 0; a < nv; ++a) x[a] = zero;
+  x[d] = s0;
+  for (int i = 0; i < p; ++i) {
+    sl[i] = (hu[i] - s0) / rn[i];
+    sl[p + i] = (hl[i] - s0) / rn[i];
+  }
+  sl[2 * p] = one - s0;
+  for (int j = 0; j < nc; ++j) op[j] = one;
+  for (int r = 0; r < nv; ++r)
+    for (int c = 0; c < nv; ++c) Bi[r][c] = zero;
+  for (int a = 0; a < nv; ++a) isart[a] = none - (a < d);
+  for (int l = 0; l < L; ++l) {
+    const int j = static_cast<int>(j0[l]);
+    sl[j][l] = 0.0;
+    op[j][l] = 0.0;
+    for (int a = 0; a < d; ++a) bas[l][a] = nc + a;
+    bas[l][d] = j;
+    // the row (b', c) of j: the inverse is [[I, 0], [-b' / c, 1 / c]]
+    const int i = j < p ? j : j - p;
+    const double c = j < 2 * p ? ri[i][l] : 1.0;
+    for (int a = 0; a < d; ++a) {
+      const double ba = j < p ? ri[i][l] * B[a * p + i][l]
+                              : j < 2 * p ? -ri[i][l] * B[a * p + i][l] : 0.0;
+      Bi[a][a][l] = 1.0;
+      Bi[d][a][l] = -ba / c;
+    }
+    Bi[d][d][l] = 1.0 / c;
+  }
+  // A lane's state into its Workspace: all of it (`all`: SimplexLoop goes on from there), or
+  // what AfterSimplex reads (converged).
+  auto put = [&](int l, bool all) {
+    Workspace& w = *ws[l];
+    w.steps = static_cast<int32_t>(steps[l]);
+    for (int a = 0; a < nv; ++a) w.x[a] = x[a][l];
+    for (int a = 0; a < nv; ++a) w.basis[a] = bas[l][a];
+    double* wb = w.Binv.data();
+    for (int r = all ? 0 : d; r < nv; ++r)
+      for (int c = 0; c < nv; ++c) wb[r * ld + c] = Bi[r][c][l];
+    if (!all) return;
+    for (int j = 0; j < nc; ++j) w.slack[j] = sl[j][l];
+    std::fill(w.in_basis.begin(), w.in_basis.end(), 0);
+    std::fill(w.open.begin(), w.open.end(), 1.0);
+    for (int a = 0; a < nv; ++a)
+      if (bas[l][a] < nc) { w.in_basis[bas[l][a]] = 1; w.open[bas[l][a]] = 0.0; }
+  };
+  auto leave = [&](int l) {
+    put(l, true);
+    ws[l]->SimplexLoop<M, N>(cfg, static_cast<int>(art[l]), static_cast<int>(degrun[l]),
+                             bland[l] != 0);
+    live[l] = 0;
+  };
+  for (;;) {
+    // The row to leave (SimplexLoop's rules, both phases in every lane): the artificial row
+    // of largest |multiplier| (and its sign), or the real row of most negative multiplier.
+    const V4* lam = Bi[d];
+    V4 best = zero - 1.0, sbest = zero, worst = zero - kLamTol;
+    I4 qa = none - 1, qr = none - 1, bad = none;
+#pragma GCC unroll 16
+    for (int i = 0; i < nv; ++i) {
+      const V4 li = lam[i], ai = li < 0.0 ? -li : li;
+      bad |= ~(ai < inf);  // (not finite)
+      const I4 ta = isart[i] & (ai > best);
+      best = ta ? ai : best;
+      sbest = ta ? li : sbest;
+      qa = ta ? none + i : qa;
+      const I4 tr = ~isart[i] & (li < worst);
+      worst = tr ? li : worst;
+      qr = tr ? none + i : qr;
+    }
+    const I4 in_art = art > 0.0;
+    I4 q = in_art ? qa : qr;
+    const I4 go = live & ~((steps + 1.0 >= stop) | bland | bad | (in_art & (qa < 0)));
+    const I4 done = go & ~in_art & (qr < 0);  // no negative multiplier: optimal
+    if (Any4(live & ~(go & ~done))) {
+      for (int l = 0; l < L; ++l) {
+        if (!live[l] || (go[l] && !done[l])) continue;
+        if (go[l]) {
+          put(l, false);
+          ws[l]->status = kConverged;
+          live[l] = 0;
+        } else {
+          leave(l);
+        }
+      }
+      if (!Any4(live)) break;
+    }
+    q = live ? q : none;  // (in range)
+    const V4 sdir = in_art ? (sbest >= 0.0 ? one : -one) : -one;
+    // The direction (sdir times the column q of Binv) and the rates of every real row.
+    for (int r = 0; r < nv; ++r) dr[r] = sdir * Pick(Bi[r], q);
+    V4 rtol = zero;
+    for (int r = 0; r < nv; ++r) rtol += dr[r] * dr[r];
+    rtol = kRateTol * Sqrt4(rtol);
+    V4 dz[d];  // (in registers)
+    for (int a = 0; a < d; ++a) dz[a] = dr[a];
+    const V4 ds = dr[d];
+#pragma GCC unroll 2
+    for (int i = 0; i < p; ++i) {
+      V4 acc = zero;
+      for (int a = 0; a < d; ++a) acc += dz[a] * B[a * p + i];
+      rt[i] = (acc + ds) * ri[i];
+      rt[p + i] = (ds - acc) * ri[i];
+    }
+    rt[2 * p] = ds;
+    // Ratio test (RatioTest's common case, FirstRatioMin): the first row at the smallest
+    // ratio. The ratios are >= 0 or +inf but for NaN, so their sum is NaN only if one is: a
+    // NaN ratio, or none finite, leaves the lanes.
+    V4 tmin = vinf, nansum = zero;
+    I4 e = none + nc, jv = none;
+#pragma GCC unroll 128
+    for (int j = 0; j < nc; ++j) {
+      const V4 r = rt[j] * op[j];  // 0 (or NaN) in the basis: never blocks
+      const V4 s = sl[j] < 0.0 ? zero : sl[j];  // std::max(slack, 0.0)
+      const V4 tj = r > rtol ? s / r : vinf;
+      nansum += tj;
+      const I4 lt = tj < tmin;
+      tmin = lt ? tj : tmin;
+      e = lt ? jv : e;
+      jv += 1;
+    }
+    I4 fail = (nansum != nansum) | (e >= nc);
+    e = live & ~fail ? e : none + 2 * p;  // (in range)
+    // The entering row a_e of each lane (ConstraintRow), u = a_e^T Binv, the pivot and the
+    // step; a lane whose step fails leaves here, before any of its state changes.
+    {
+      const I4 upper = e < p, cap = e >= 2 * p;
+      const I4 i = cap ? none : upper ? e : e - p;
+      const V4 rie = Pick(ri, i);
+      const V4 f = upper ? rie : -rie;
+      for (int a = 0; a < d; ++a) rw[a] = cap ? zero : f * Pick(B + a * p, i);
+      rw[d] = cap ? one : rie;
+    }
+    for (int c = 0; c < nv; ++c) {
+      V4 acc = rw[0] * Bi[0][c];
+      for (int r = 1; r < nv; ++r) acc += rw[r] * Bi[r][c];
+      u[c] = acc;
+    }
+    const V4 pivot = Pick(u, q);
+    const V4 se = Pick(sl, e);
+    V4 te = (se < 0.0 ? zero : se) / Pick(rt, e);
+    fail |= ~((te < 0.0 ? -te : te) < inf) | ~((pivot < 0.0 ? -pivot : pivot) > kPivotTol);
+    if (Any4(live & fail)) {
+      for (int l = 0; l < L; ++l)
+        if (live[l] && fail[l]) leave(l);
+      if (!Any4(live)) break;
+    }
+    const V4 inv = one / pivot;
+    for (int l = 0; l < L; ++l) u[q[l]][l] -= 1.0;
+    // The step, and the pivot: row q of the basis matrix becomes a_e (Sherman-Morrison; the
+    // column q of Binv is sdir dr, exactly).
+    for (int r = 0; r < nv; ++r) x[r] += te * dr[r];
+#pragma GCC unroll 128
+    for (int j = 0; j < nc; ++j) sl[j] -= te * rt[j];
+    for (int r = 0; r < nv; ++r) {
+      const V4 f = (sdir * dr[r]) * inv;
+      for (int c = 0; c < nv; ++c) Bi[r][c] -= f * u[c];
+    }
+    for (int l = 0; l < L; ++l) {
+      if (!live[l]) continue;
+      const int qq = static_cast<int>(q[l]), ee = static_cast<int>(e[l]), old = bas[l][qq];
+      sl[ee][l] = 0.0;
+      if (old >= nc) { art[l] -= 1.0; isart[qq][l] = 0; } else op[old][l] = 1.0;
+      bas[l][qq] = ee;
+      op[ee][l] = 0.0;
+    }
+    steps = live ? steps + 1.0 : steps;
+    degrun = te <= kStepTol ? degrun + 1.0 : zero;
+    bland |= degrun > 2.0 * nv;
+  }
+}
+
+namespace {
+}  // namespace
 
 template <int M, int N>
 void Workspace::Answers(bool have_multipliers) {
@@ -1143,6 +1444,14 @@ void Workspace::Finish(const LpConfig& cfg) {
     return;
   }
   Simplex<M, N>(cfg);
+  AfterSimplex<M, N>(cfg);
+}
+
+// The certificate (and, where it fails, a refactorization and more steps) and the answers,
+// after the simplex.
+template <int M, int N>
+void Workspace::AfterSimplex(const LpConfig& cfg) {
+  JAXSTAB_SIZES;
   double s = 0.0;         // the slack margin of x, where known
   bool s_known = false;
   if (status == kConverged) {
@@ -1406,6 +1715,7 @@ template <int M, int N, typename TI, typename TO>
 void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
                             const LpConfig& cfg, double temperature, int64_t newton_iterations) {
   std::vector<Workspace> ws(kLanes, Workspace(M, N));
+  std::unique_ptr<LaneLp<M, N>> lp(new LaneLp<M, N>);
   for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
     const int count = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
     // A short last block repeats its first problem in the lanes left over (the same input
@@ -1415,9 +1725,13 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
     for (int l = 0; l < count; ++l) {
       LoadChecked<M, N>(ws[l], io, b0 + l);  // (Load, then CheckInput)
     }
-    SetupBlock<M, N>(lanes, cfg);
+    SetupBlock<M, N>(lanes, cfg, lp.get());
+    // The simplex in lanes for the problems that reach it in Finish (valid, consistent).
+    bool run[kLanes];
+    for (int l = 0; l < kLanes; ++l) run[l] = l < count && !ws[l].invalid && !ws[l].inconsistent;
+    SimplexBlock<M, N>(lanes, run, cfg, lp.get());
     for (int l = 0; l < count; ++l) {
-      ws[l].Finish<M, N>(cfg);
+      if (run[l]) ws[l].AfterSimplex<M, N>(cfg); else ws[l].Finish<M, N>(cfg);
       if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
       StoreT<M, N>(ws[l], io, b0 + l);
     }

@@ -69,6 +69,10 @@ struct BatchIo {
   TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
 };
 
+// The LP rows of a block of Workspace::kLanes problems, structure of arrays (margin_lp.cc):
+// SetupBlock writes them, SimplexBlock runs the block's simplex on them.
+template <int M, int N> struct LaneLp;
+
 // One problem's data (input, converted to double), working arrays and answers.
 struct Workspace {
   Workspace(int m, int n);
@@ -142,8 +146,9 @@ struct Workspace {
   void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
   // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: problems [begin, end)
-  // in blocks of kLanes whose setups run together (SetupBlock), each block's problems then
-  // solved one by one (Finish).
+  // in blocks of kLanes whose setups run together (SetupBlock), then their simplex steps in
+  // lockstep (SimplexBlock), each problem's certificate and answers then one by one
+  // (AfterSimplex).
   static constexpr int kLanes = 4;
   template <int M, int N, typename TI, typename TO>
   static void SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
@@ -155,12 +160,19 @@ struct Workspace {
   template <int M, int N> void SolveT(const LpConfig& cfg);
   template <int M, int N> void CheckInput();
   template <int M, int N> void Setup(const LpConfig& cfg);
-  template <int M, int N> static void SetupBlock(Workspace* const* ws, const LpConfig& cfg);
+  template <int M, int N>
+  static void SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, N>* lp);
+  template <int M, int N>
+  static void SimplexBlock(Workspace* const* ws, const bool* run, const LpConfig& cfg,
+                           LaneLp<M, N>* lp);
   template <int M, int N> void Finish(const LpConfig& cfg);
+  template <int M, int N> void AfterSimplex(const LpConfig& cfg);
   template <int M, int N> void Start();
   template <int M, int N> void RecomputeSlacks();
   template <int M, int N> int RatioTest(double rtol);
   template <int M, int N> void Simplex(const LpConfig& cfg, bool restart = true);
+  template <int M, int N>
+  void SimplexLoop(const LpConfig& cfg, int artificial, int degenerate_run, bool bland);
   template <int M, int N> bool Certified(const LpConfig& cfg, double* margin_out);
   template <int M, int N> bool Refactor();
   template <int M, int N> void Answers(bool have_multipliers);
