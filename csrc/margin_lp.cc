@@ -497,6 +497,9 @@ void Workspace::Setup(const LpConfig& cfg) {
 namespace {
 // Four doubles as one GCC vector (an AVX register; SSE2 pairs in the portable build), and
 // their comparisons' masks, for SimplexBlock; V4u views a double[.][4] array of SetupBlock.
+// (The portable build warns that passing V4 by value has another ABI without AVX: these
+// functions are all inline and internal to this file.)
+#pragma GCC diagnostic ignored "-Wpsabi"
 typedef double V4 __attribute__((vector_size(32)));
 typedef double V4u __attribute__((vector_size(32), may_alias));
 typedef int64_t I4 __attribute__((vector_size(32)));
@@ -507,9 +510,17 @@ typedef int64_t I4 __attribute__((vector_size(32)));
 template <int M, int N>
 struct LaneLp {
   static constexpr int L = Workspace::kLanes, p = N + M, d = M - 6, nv = M - 5, nc = 2 * p + 1;
+  static constexpr int m = M, n = N;
   alignas(32) double B[d * p][L], hu[p][L], hl[p][L], rnorm[p][L], rinv[p][L];
+  // what FinishBlock reads besides: the input J^T, tau_offset; the setup's scales, the QR
+  // (reflectors, R), the particular solution, and the rank tolerance
+  alignas(32) double JT[n * m][L], toff[n][L], sigma[p][L], rs[6][L], hv[6 * m][L], hscale[6][L],
+      R[36][L], up[m][L], rank_tol[L];
   V4 x[nv], sl[nc], rt[nc], op[nc], Bi[nv][nv], dr[nv], u[nv], rw[nv];
   I4 isart[nv];  // -1: the basis row is an artificial one
+  int bas[L][nv];
+  bool done[L];  // the lane's simplex converged in SimplexBlock: its vertex and multipliers
+  V4 xd[nv], lamd[nv];  // (then x and Binv's row d go on as garbage: the other lanes' steps)
 };
 
 template <int M, int N>
@@ -520,7 +531,9 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
 #define JAXSTAB_LANES for (int l = 0; l < L; ++l)
   static_assert(kLanes == 4, "GatherLanes and ScatterLanes move four lanes");
   // Input, gathered.
-  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], JT[n * m][L], wext[6][L], toff[n][L];
+  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], wext[6][L];
+  double (&JT)[n * m][L] = lp->JT;
+  double (&toff)[n][L] = lp->toff;
   const double* src[L];
   auto gather = [&](double (*dst)[L], std::vector<double> Workspace::*array, int count) {
     JAXSTAB_LANES src[l] = (ws[l]->*array).data();
@@ -533,7 +546,8 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
   gather(wext, &Workspace::wext, 6);
   gather(toff, &Workspace::toff, n);
   // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
-  alignas(32) double sigma[p][L], sinv[p][L], gmax_t[L], gmax_w[L];
+  alignas(32) double sinv[p][L], gmax_t[L], gmax_w[L];
+  double (&sigma)[p][L] = lp->sigma;
   JAXSTAB_LANES { gmax_t[l] = 0.0; gmax_w[l] = 0.0; }
   for (int i = 0; i < n; ++i)
     JAXSTAB_LANES gmax_t[l] = std::max(gmax_t[l], 0.5 * (hi[i][l] - lo[i][l]));
@@ -551,7 +565,8 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
   }
   const double (*sw)[L] = sigma + n;
   // Balance rows in u units, scaled to unit norm: G_n (its rows, then the QR's columns).
-  alignas(32) double cols[6 * m][L], Gn[6 * m][L], rs[6][L], en[6][L];
+  alignas(32) double cols[6 * m][L], Gn[6 * m][L], en[6][L];
+  double (&rs)[6][L] = lp->rs;
   for (int j = 0; j < 6; ++j) {
     double (*c)[L] = cols + j * m;
     alignas(32) double nrm[L] = {};
@@ -572,7 +587,11 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
   }
   // Householder QR of G_n^T; v_j has zeros above j (stored, for the scatter; the loops start
   // at j).
-  alignas(32) double hv[6 * m][L], hscale[6][L], R[36][L] = {}, rdiag_max[L] = {};
+  alignas(32) double rdiag_max[L] = {};
+  double (&hv)[6 * m][L] = lp->hv;
+  double (&hscale)[6][L] = lp->hscale;
+  double (&R)[36][L] = lp->R;
+  for (int k = 0; k < 36; ++k) JAXSTAB_LANES R[k][l] = 0.0;
   for (int j = 0; j < 6; ++j)
     for (int t = 0; t < j; ++t) JAXSTAB_LANES hv[j * m + t][l] = 0.0;
   alignas(32) double rdiag[6][L];
@@ -607,7 +626,7 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
       rdiag_max[l] = std::max(rdiag_max[l], rdiag[j][l]);
     }
   }
-  alignas(32) double rank_tol[L];
+  double (&rank_tol)[L] = lp->rank_tol;
   JAXSTAB_LANES rank_tol[l] = 64.0 * eps * m * std::max(rdiag_max[l], tiny);
   // The null-space basis U = H_0 ... H_5 [0; I_d] (m x d, row-major), as in Setup.
   alignas(32) double U[m * d][L];
@@ -625,7 +644,7 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
     }
   }
   // Particular solution: R^T coef = -en (tiny pivots give zero), up = Q [coef; 0].
-  alignas(32) double up[m][L];
+  double (&up)[m][L] = lp->up;
   for (int k = 0; k < m; ++k) JAXSTAB_LANES up[k][l] = 0.0;
   for (int j = 0; j < 6; ++j) {
     alignas(32) double acc[L];
@@ -697,25 +716,9 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
     rnorm[i][l] = std::sqrt(rnorm[i][l]);
     rinv[i][l] = 1.0 / rnorm[i][l];
   }
-  // Scatter: what Finish reads (the multipliers: sigma, rs, hv, hscale, R, rank_tol; the
-  // answers: up; the simplex: B, hu, hl, rnorm, rinv), and the flags. The LP rows stay in
-  // lp's lanes too, for SimplexBlock.
-  double* dst[L];
-  auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
-    JAXSTAB_LANES dst[l] = (ws[l]->*array).data();
-    ScatterLanes(dst, from, count);
-  };
-  scatter(&Workspace::sigma, sigma, p);
-  scatter(&Workspace::hu, hu, p);
-  scatter(&Workspace::hl, hl, p);
-  scatter(&Workspace::rnorm, rnorm, p);
-  scatter(&Workspace::rinv, rinv, p);
-  scatter(&Workspace::B, B, d * p);
-  scatter(&Workspace::hv, hv, 6 * m);
-  scatter(&Workspace::R, R, 36);
-  scatter(&Workspace::rs, rs, 6);
-  scatter(&Workspace::hscale, hscale, 6);
-  scatter(&Workspace::up, up, m);
+  // The flags (and the rank tolerance) into each Workspace; the rest stays in lp's lanes,
+  // which SimplexBlock and FinishBlock read, and goes into a Workspace only where a problem
+  // goes on alone (PutSetup).
   for (int l = 0; l < L; ++l) {
     Workspace& o = *ws[l];
     o.rank_tol = rank_tol[l];
@@ -726,6 +729,36 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
     o.inconsistent = std::sqrt(res2[l]) > 1e3 * eps * (escale + tiny);
   }
 #undef JAXSTAB_LANES
+}
+
+// SetupBlock's results into the Workspaces, what Finish, AfterSimplex and Smooth read (the
+// multipliers: sigma, rs, hv, hscale, R; the answers: up; the simplex: B, hu, hl, rnorm,
+// rinv): lane < 0 all four lanes (AVX transposes), else that lane's Workspace alone.
+template <int M, int N>
+void Workspace::PutSetup(Workspace* const* ws, const LaneLp<M, N>* lp, int lane) {
+  constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
+  (void)n;
+  double* dst[L];
+  auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
+    if (lane >= 0) {
+      double* to = (ws[lane]->*array).data();
+      for (int k = 0; k < count; ++k) to[k] = from[k][lane];
+      return;
+    }
+    for (int l = 0; l < L; ++l) dst[l] = (ws[l]->*array).data();
+    ScatterLanes(dst, from, count);
+  };
+  scatter(&Workspace::sigma, lp->sigma, p);
+  scatter(&Workspace::hu, lp->hu, p);
+  scatter(&Workspace::hl, lp->hl, p);
+  scatter(&Workspace::rnorm, lp->rnorm, p);
+  scatter(&Workspace::rinv, lp->rinv, p);
+  scatter(&Workspace::B, lp->B, d * p);
+  scatter(&Workspace::hv, lp->hv, 6 * m);
+  scatter(&Workspace::R, lp->R, 36);
+  scatter(&Workspace::rs, lp->rs, 6);
+  scatter(&Workspace::hscale, lp->hscale, 6);
+  scatter(&Workspace::up, lp->up, m);
 }
 
 // Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
@@ -1127,7 +1160,7 @@ void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConf
   V4* __restrict u = lp->u;
   V4* __restrict rw = lp->rw;
   I4* __restrict isart = lp->isart;
-  int bas[L][nv];
+  int (&bas)[L][nv] = lp->bas;
   // The loop state of SimplexLoop per lane: artificial rows left, steps, the degenerate run
   // (as doubles), Bland's rule and whether the lane is still here (masks).
   V4 art = zero + d, steps = zero, degrun = zero;
@@ -1149,7 +1182,11 @@ void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConf
     const int j = static_cast<int>(j0[l]);
     s0[l] = j < p ? hu[j][l] : j < 2 * p ? hl[j - p][l] : 1.0;  // (its zero's sign, as Start)
     live[l] = run[l] && nan[l] == 0 ? -1 : 0;
-    if (run[l] && !live[l]) ws[l]->Simplex<M, N>(cfg);
+    lp->done[l] = false;
+    if (run[l] && !live[l]) {
+      PutSetup<M, N>(ws, lp, l);
+      ws[l]->Simplex<M, N>(cfg);
+    }
   }
   for (int a = 0; a < nv; ++a) x[a] = zero;
   x[d] = s0;
@@ -1197,12 +1234,13 @@ void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConf
       if (bas[l][a] < nc) { w.in_basis[bas[l][a]] = 1; w.open[bas[l][a]] = 0.0; }
   };
   auto leave = [&](int l) {
+    PutSetup<M, N>(ws, lp, l);
     put(l, true);
     ws[l]->SimplexLoop<M, N>(cfg, static_cast<int>(art[l]), static_cast<int>(degrun[l]),
                              bland[l] != 0);
     live[l] = 0;
   };
-  for (;;) {
+  while (Any4(live)) {
     // The row to leave (SimplexLoop's rules, both phases in every lane): the artificial row
     // of largest |multiplier| (and its sign), or the real row of most negative multiplier.
     const V4* lam = Bi[d];
@@ -1230,6 +1268,11 @@ void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConf
         if (go[l]) {
           put(l, false);
           ws[l]->status = kConverged;
+          lp->done[l] = true;
+          for (int a = 0; a < nv; ++a) {
+            lp->xd[a][l] = x[a][l];
+            lp->lamd[a][l] = lam[a][l];
+          }
           live[l] = 0;
         } else {
           leave(l);
@@ -1324,6 +1367,155 @@ void Workspace::SimplexBlock(Workspace* const* ws, const bool* run, const LpConf
 
 namespace {
 }  // namespace
+
+// The certificate and the answers (Certified, then AfterSimplex's common case, Answers and
+// BalanceMultipliers) of the lanes whose simplex converged in SimplexBlock (lp->done), on
+// V4 as there, in each lane Certified's and Answers' arithmetic in their order (the smallest
+// slack in row order: the same value as MinSlack's, which takes the rows four at a time but
+// recomputes a zero in order); the answers are scattered into each problem's Workspace. A
+// lane that is not certified here, or holds a NaN slack or a non-finite vertex, goes the
+// scalar way instead (AfterSimplex: a refactorization, more steps, its fallbacks).
+template <int M, int N>
+void Workspace::FinishBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, N>* lp) {
+  constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6, nv = M - 5;
+  bool any = false;
+  for (int l = 0; l < L; ++l) any |= lp->done[l];
+  if (!any) return;
+  const V4 zero = {0.0, 0.0, 0.0, 0.0}, one = zero + 1.0;
+  const I4 none = {0, 0, 0, 0};
+  const double inf = std::numeric_limits<double>::infinity();
+  const V4u* B = reinterpret_cast<const V4u*>(lp->B);
+  const V4u* hu = reinterpret_cast<const V4u*>(lp->hu);
+  const V4u* hl = reinterpret_cast<const V4u*>(lp->hl);
+  const V4u* rn = reinterpret_cast<const V4u*>(lp->rnorm);
+  const V4u* ri = reinterpret_cast<const V4u*>(lp->rinv);
+  const V4u* JT = reinterpret_cast<const V4u*>(lp->JT);
+  const V4u* toff = reinterpret_cast<const V4u*>(lp->toff);
+  const V4u* sg = reinterpret_cast<const V4u*>(lp->sigma);
+  const V4u* rs = reinterpret_cast<const V4u*>(lp->rs);
+  const V4u* hv = reinterpret_cast<const V4u*>(lp->hv);
+  const V4u* hs = reinterpret_cast<const V4u*>(lp->hscale);
+  const V4u* R = reinterpret_cast<const V4u*>(lp->R);
+  const V4u* up = reinterpret_cast<const V4u*>(lp->up);
+  const V4 rtol = *reinterpret_cast<const V4u*>(lp->rank_tol);
+  const V4* x = lp->xd;
+  const V4* lam = lp->lamd;
+  // The smallest normalized slack s at z (MinSlack), and a NaN among the slacks.
+  V4 s = one;
+  I4 bad = none;
+  for (int i = 0; i < p; ++i) {
+    V4 bz = zero;
+    for (int a = 0; a < d; ++a) bz += x[a] * B[a * p + i];
+    const V4 su = hu[i] - bz, sl = hl[i] + bz;
+    bad |= (su != su) | (sl != sl);
+    const V4 t = sl < su ? sl : su;  // std::min(su, sl)
+    s = t < s ? t : s;
+  }
+  // Weak duality (Certified): the residual of stationarity dv = e_s - sum lam_i a_i and the
+  // bound sum lam_i b_i; the multipliers of the unscaled rows into pu, pl (Answers).
+  V4 dv[nv], pu[p], pl[p];
+  for (int t = 0; t < nv; ++t) dv[t] = zero;
+  dv[d] = one;
+  for (int i = 0; i < p; ++i) { pu[i] = zero; pl[i] = zero; }
+  V4 bound = zero;
+  for (int i = 0; i < nv; ++i) {
+    const I4 j = {lp->bas[0][i], lp->bas[1][i], lp->bas[2][i], lp->bas[3][i]};
+    const I4 upper = j < p, cap = j >= 2 * p;  // (no artificial row is left in `done` lanes)
+    const I4 k = upper ? j : cap ? none : j - p;  // (in range)
+    bad |= lam[i] < -kLamTol;  // (not certified)
+    const V4 li = lam[i] < 0.0 ? zero : lam[i];  // std::max(lam, 0.0)
+    const V4 rie = Pick(ri, k), f = upper ? rie : -rie;
+    for (int a = 0; a < d; ++a) dv[a] -= li * (cap ? zero : f * Pick(B + a * p, k));
+    dv[d] -= li * (cap ? one : rie);
+    const V4 rhs = upper ? Pick(hu, k) : cap ? one : Pick(hl, k);
+    const V4 rnj = cap ? one : Pick(rn, k);
+    bound += li * rhs / rnj;
+    const V4 mult = li / rnj;
+    for (int l = 0; l < L; ++l) {
+      if (j[l] < p) pu[j[l]][l] = mult[l];
+      else if (j[l] < 2 * p) pl[j[l] - p][l] = mult[l];
+    }
+  }
+  V4 zb = zero;
+  for (int k = 0; k < m; ++k) {
+    const V4 v = (hu[n + k] < hl[n + k] ? hl[n + k] : hu[n + k]) - s;  // std::max, then - s
+    zb = zb < v ? v : zb;
+  }
+  zb *= std::sqrt(static_cast<double>(m));
+  V4 rz2 = zero;
+  for (int a = 0; a < d; ++a) rz2 += dv[a] * dv[a];
+  const V4 as = s < 0.0 ? -s : s, ad = dv[d] < 0.0 ? -dv[d] : dv[d];
+  bound += Sqrt4(rz2) * zb + ad * (1.0 < as ? as : one);
+  const V4 ab = bound < 0.0 ? -bound : bound;
+  const I4 ok = ~bad & (ab < inf) & (bound - s <= 10.0 * cfg.tol * (1.0 + as));
+  // The answers (Answers): w = sw (up + U z), torques = J^T w + tau_offset.
+  V4 w[m], tq[n], g[m], y[6];
+  I4 finite = none - 1;
+  for (int a = 0; a < nv; ++a) finite &= (x[a] < 0.0 ? -x[a] : x[a]) < inf;
+  for (int k = 0; k < m; ++k) {
+    V4 acc = zero;
+    for (int a = 0; a < d; ++a) acc += x[a] * B[a * p + n + k];
+    w[k] = (acc + up[k]) * sg[n + k];
+  }
+  for (int i = 0; i < n; ++i) {
+    V4 acc = zero;
+    for (int k = 0; k < m; ++k) acc += JT[i * m + k] * w[k];
+    tq[i] = acc + toff[i];
+  }
+  // The balance multipliers (BalanceMultipliers): R (rs y) = -Q1^T (sw gw).
+  for (int k = 0; k < m; ++k) g[k] = (pl[n + k] - pu[n + k]) / sg[n + k];
+  for (int i = 0; i < n; ++i) {
+    const V4 ci = (pl[i] - pu[i]) / sg[i];
+    for (int k = 0; k < m; ++k) g[k] -= (-ci) * JT[i * m + k];
+  }
+  for (int k = 0; k < m; ++k) g[k] *= sg[n + k];
+  for (int i = 0; i < 6; ++i) {
+    const V4u* v = hv + i * m;
+    V4 dot = zero;
+    for (int t = 0; t < m; ++t) dot += v[t] * g[t];
+    const V4 f = hs[i] * dot;
+    for (int t = 0; t < m; ++t) g[t] -= f * v[t];
+  }
+  for (int j = 5; j >= 0; --j) {
+    V4 acc = -g[j];
+    for (int i = j + 1; i < 6; ++i) acc -= R[j * 6 + i] * y[i];
+    const V4 piv = R[j * 6 + j];
+    y[j] = (piv < 0.0 ? -piv : piv) > rtol ? acc / piv : zero;
+  }
+  for (int j = 0; j < 6; ++j) y[j] /= rs[j];
+  // Into the Workspaces, or the scalar way.
+  static_assert(L == 4, "ScatterLanes moves four lanes");
+  bool keep[L];
+  double* dst[L];
+  for (int l = 0; l < L; ++l) keep[l] = lp->done[l] && ok[l] && finite[l];
+  for (int l = 0; l < L; ++l)
+    if (lp->done[l] && !keep[l]) {
+      PutSetup<M, N>(ws, lp, l);
+      ws[l]->AfterSimplex<M, N>(cfg);
+    }
+  const bool all = keep[0] && keep[1] && keep[2] && keep[3];
+  auto scatter = [&](std::vector<double> Workspace::*array, const V4* from, int count) {
+    if (all) {
+      for (int l = 0; l < L; ++l) dst[l] = (ws[l]->*array).data();
+      ScatterLanes(dst, reinterpret_cast<const double (*)[4]>(from), count);
+      return;
+    }
+    for (int l = 0; l < L; ++l)
+      if (keep[l])
+        for (int k = 0; k < count; ++k) (ws[l]->*array)[k] = from[k][l];
+  };
+  scatter(&Workspace::w, w, m);
+  scatter(&Workspace::torques, tq, n);
+  scatter(&Workspace::pu, pu, p);
+  scatter(&Workspace::pl, pl, p);
+  scatter(&Workspace::y, y, 6);
+  for (int l = 0; l < L; ++l) {
+    if (!keep[l]) continue;
+    Workspace& o = *ws[l];
+    o.margin = s[l];
+    o.status = o.rank_deficient ? kRankDeficient : kConverged;
+  }
+}
 
 template <int M, int N>
 void Workspace::Answers(bool have_multipliers) {
@@ -1726,12 +1918,18 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
       LoadChecked<M, N>(ws[l], io, b0 + l);  // (Load, then CheckInput)
     }
     SetupBlock<M, N>(lanes, cfg, lp.get());
+    if (temperature > 0) PutSetup<M, N>(lanes, lp.get(), -1);  // (Smooth reads it all)
     // The simplex in lanes for the problems that reach it in Finish (valid, consistent).
     bool run[kLanes];
     for (int l = 0; l < kLanes; ++l) run[l] = l < count && !ws[l].invalid && !ws[l].inconsistent;
     SimplexBlock<M, N>(lanes, run, cfg, lp.get());
+    FinishBlock<M, N>(lanes, cfg, lp.get());  // (the lanes that converged there)
     for (int l = 0; l < count; ++l) {
-      if (run[l]) ws[l].AfterSimplex<M, N>(cfg); else ws[l].Finish<M, N>(cfg);
+      if (!run[l]) {
+        if (!ws[l].invalid) PutSetup<M, N>(lanes, lp.get(), l);
+        ws[l].Finish<M, N>(cfg);
+      }
+      else if (!lp->done[l]) ws[l].AfterSimplex<M, N>(cfg);
       if (temperature > 0) ws[l].Smooth(cfg, temperature, newton_iterations);
       StoreT<M, N>(ws[l], io, b0 + l);
     }

@@ -147,8 +147,8 @@ struct Workspace {
 
   // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: problems [begin, end)
   // in blocks of kLanes whose setups run together (SetupBlock), then their simplex steps in
-  // lockstep (SimplexBlock), each problem's certificate and answers then one by one
-  // (AfterSimplex).
+  // lockstep (SimplexBlock), their certificates and answers (FinishBlock); a problem that
+  // leaves the lanes goes on alone (SimplexLoop, AfterSimplex, Finish).
   static constexpr int kLanes = 4;
   template <int M, int N, typename TI, typename TO>
   static void SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
@@ -165,6 +165,10 @@ struct Workspace {
   template <int M, int N>
   static void SimplexBlock(Workspace* const* ws, const bool* run, const LpConfig& cfg,
                            LaneLp<M, N>* lp);
+  template <int M, int N>
+  static void PutSetup(Workspace* const* ws, const LaneLp<M, N>* lp, int lane);
+  template <int M, int N>
+  static void FinishBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, N>* lp);
   template <int M, int N> void Finish(const LpConfig& cfg);
   template <int M, int N> void AfterSimplex(const LpConfig& cfg);
   template <int M, int N> void Start();
