@@ -268,9 +268,9 @@ inline bool MinAndNan(const double* __restrict a, const double* __restrict b, in
   return nan;
 }
 
-// Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (Gather), and
-// back (Scatter). With AVX a 4 x 4 transpose per four entries (four loads, eight shuffles,
-// four stores) instead of sixteen scalar moves.
+// Between four problems' arrays and lanes: dst[i][l] = src[l][i] for i < count (GatherConvert,
+// from the input), and back (ScatterLanes). With AVX a 4 x 4 transpose per four entries (four
+// loads, eight shuffles, four stores) instead of sixteen scalar moves.
 #ifdef __AVX__
 inline void Transpose4(__m256d& r0, __m256d& r1, __m256d& r2, __m256d& r3) {
   const __m256d t0 = _mm256_unpacklo_pd(r0, r1), t1 = _mm256_unpackhi_pd(r0, r1);
@@ -281,23 +281,6 @@ inline void Transpose4(__m256d& r0, __m256d& r1, __m256d& r2, __m256d& r3) {
   r3 = _mm256_permute2f128_pd(t1, t3, 0x31);
 }
 #endif
-
-inline void GatherLanes(double (*__restrict dst)[4], const double* const* src, int count) {
-  int i = 0;
-#ifdef __AVX__
-  for (; i + 4 <= count; i += 4) {
-    __m256d r0 = _mm256_loadu_pd(src[0] + i), r1 = _mm256_loadu_pd(src[1] + i);
-    __m256d r2 = _mm256_loadu_pd(src[2] + i), r3 = _mm256_loadu_pd(src[3] + i);
-    Transpose4(r0, r1, r2, r3);
-    _mm256_storeu_pd(dst[i], r0);
-    _mm256_storeu_pd(dst[i + 1], r1);
-    _mm256_storeu_pd(dst[i + 2], r2);
-    _mm256_storeu_pd(dst[i + 3], r3);
-  }
-#endif
-  for (; i < count; ++i)
-    for (int l = 0; l < 4; ++l) dst[i][l] = src[l][i];
-}
 
 // (dst[l] may repeat: that lane's values are then stored twice, the later ones last.)
 inline void ScatterLanes(double* const* dst, const double (*__restrict src)[4], int count) {
@@ -484,19 +467,9 @@ void Workspace::Setup(const LpConfig& cfg) {
   }
 }
 
-// Setup of a block of kLanes problems at once, structure of arrays: every scalar of Setup
-// becomes kLanes lanes (x[i][l]: entry i of problem l) and every loop runs its lanes
-// innermost, so the compiler emits one vector operation (AVX2: four doubles) for kLanes
-// problems where the per-problem Setup has short dot products, horizontal sums and
-// remainders. The arithmetic of each lane is Setup's, in its order but for the sums, which
-// run in index order here (round-off only). The sizes are compile-time constants (M, N > 0):
-// the arrays live on the stack. The answers are scattered into each problem's Workspace,
-// which then goes on exactly as after Setup (Finish). The lanes' input is each Workspace's
-// (loaded and checked, CheckInput, by the caller); an invalid lane computes garbage that
-// Finish ignores, and every operation is branch-free, so a lane never affects another.
 namespace {
 // Four doubles as one GCC vector (an AVX register; SSE2 pairs in the portable build), and
-// their comparisons' masks, for SimplexBlock; V4u views a double[.][4] array of SetupBlock.
+// their comparisons' masks, for the lanes' code; V4u views a double[.][4] array of LaneLp.
 // (The portable build warns that passing V4 by value has another ABI without AVX: these
 // functions are all inline and internal to this file.)
 #pragma GCC diagnostic ignored "-Wpsabi"
@@ -511,11 +484,13 @@ template <int M, int N>
 struct LaneLp {
   static constexpr int L = Workspace::kLanes, p = N + M, d = M - 6, nv = M - 5, nc = 2 * p + 1;
   static constexpr int m = M, n = N;
+  // the input (GatherInput): limits (torque rows first), G, J^T, w_ext, tau_offset
+  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], JT[n * m][L], wext[6][L], toff[n][L];
   alignas(32) double B[d * p][L], hu[p][L], hl[p][L], rnorm[p][L], rinv[p][L];
-  // what FinishBlock reads besides: the input J^T, tau_offset; the setup's scales, the QR
-  // (reflectors, R), the particular solution, and the rank tolerance
-  alignas(32) double JT[n * m][L], toff[n][L], sigma[p][L], rs[6][L], hv[6 * m][L], hscale[6][L],
-      R[36][L], up[m][L], rank_tol[L];
+  // what FinishBlock reads besides: the setup's scales, the QR (reflectors, R), the particular
+  // solution, and the rank tolerance
+  alignas(32) double sigma[p][L], rs[6][L], hv[6 * m][L], hscale[6][L], R[36][L], up[m][L],
+      rank_tol[L];
   V4 x[nv], sl[nc], rt[nc], op[nc], Bi[nv][nv], dr[nv], u[nv], rw[nv];
   I4 isart[nv];  // -1: the basis row is an artificial one
   int bas[L][nv];
@@ -523,28 +498,30 @@ struct LaneLp {
   V4 xd[nv], lamd[nv];  // (then x and Binv's row d go on as garbage: the other lanes' steps)
 };
 
+// Setup of a block of kLanes problems at once, structure of arrays: every scalar of Setup
+// becomes kLanes lanes (x[i][l]: entry i of problem l) and every loop runs its lanes
+// innermost, so the compiler emits one vector operation (AVX2: four doubles) for kLanes
+// problems where the per-problem Setup has short dot products, horizontal sums and
+// remainders. The arithmetic of each lane is Setup's, in its order but for the sums, which
+// run in index order here (round-off only). The sizes are compile-time constants (M, N > 0):
+// the scratch arrays live on the stack, the input (GatherInput, which also checks it) and the
+// results in lp, which SimplexBlock and FinishBlock go on from (and PutSetup puts into a
+// Workspace that goes on alone, exactly as after Setup); the flags go into each Workspace.
+// An invalid lane computes garbage that nothing reads, and every operation is branch-free,
+// so a lane never affects another.
 template <int M, int N>
 void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, N>* lp) {
   static_assert(M > 6 && N > 0, "SetupBlock: compile-time sizes with a null space");
   constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
   const double eps = cfg.eps_in, tiny = cfg.tiny_in;
 #define JAXSTAB_LANES for (int l = 0; l < L; ++l)
-  static_assert(kLanes == 4, "GatherLanes and ScatterLanes move four lanes");
-  // Input, gathered.
-  alignas(32) double lo[p][L], hi[p][L], G[6 * m][L], wext[6][L];
-  double (&JT)[n * m][L] = lp->JT;
-  double (&toff)[n][L] = lp->toff;
-  const double* src[L];
-  auto gather = [&](double (*dst)[L], std::vector<double> Workspace::*array, int count) {
-    JAXSTAB_LANES src[l] = (ws[l]->*array).data();
-    GatherLanes(dst, src, count);
-  };
-  gather(lo, &Workspace::lo, p);
-  gather(hi, &Workspace::hi, p);
-  gather(G, &Workspace::G, 6 * m);
-  gather(JT, &Workspace::JT, n * m);
-  gather(wext, &Workspace::wext, 6);
-  gather(toff, &Workspace::toff, n);
+  // Input, in lanes (GatherInput).
+  const double (&lo)[p][L] = lp->lo;
+  const double (&hi)[p][L] = lp->hi;
+  const double (&G)[6 * m][L] = lp->G;
+  const double (&JT)[n * m][L] = lp->JT;
+  const double (&wext)[6][L] = lp->wext;
+  const double (&toff)[n][L] = lp->toff;
   // Row scales sigma = max(r, delta), delta = 1e-6 max(|lo|, |hi|, the group's largest r).
   alignas(32) double sinv[p][L], gmax_t[L], gmax_w[L];
   double (&sigma)[p][L] = lp->sigma;
@@ -732,12 +709,12 @@ void Workspace::SetupBlock(Workspace* const* ws, const LpConfig& cfg, LaneLp<M, 
 }
 
 // SetupBlock's results into the Workspaces, what Finish, AfterSimplex and Smooth read (the
-// multipliers: sigma, rs, hv, hscale, R; the answers: up; the simplex: B, hu, hl, rnorm,
-// rinv): lane < 0 all four lanes (AVX transposes), else that lane's Workspace alone.
+// multipliers: sigma, rs, hv, hscale, R; the answers: up, J^T, tau_offset; the simplex: B,
+// hu, hl, rnorm, rinv): lane < 0 all four lanes (AVX transposes), else that lane's
+// Workspace alone.
 template <int M, int N>
 void Workspace::PutSetup(Workspace* const* ws, const LaneLp<M, N>* lp, int lane) {
   constexpr int L = kLanes, m = M, n = N, p = N + M, d = M - 6;
-  (void)n;
   double* dst[L];
   auto scatter = [&](std::vector<double> Workspace::*array, const double (*from)[L], int count) {
     if (lane >= 0) {
@@ -759,6 +736,8 @@ void Workspace::PutSetup(Workspace* const* ws, const LaneLp<M, N>* lp, int lane)
   scatter(&Workspace::rs, lp->rs, 6);
   scatter(&Workspace::hscale, lp->hscale, 6);
   scatter(&Workspace::up, lp->up, m);
+  scatter(&Workspace::JT, lp->JT, n * m);
+  scatter(&Workspace::toff, lp->toff, n);
 }
 
 // Row j of a_j x <= b_j, scaled to unit norm (the simplex works on unit rows, so that a row
@@ -1810,57 +1789,6 @@ void Load(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   std::copy(io.toff + b * n, io.toff + (b + 1) * n, ws.toff.begin());
 }
 
-// dst = src converted to double (k entries, K > 0: k = K at compile time); returns how many
-// are not finite, tested on the source's own bits (all-ones exponent of TI's format: a float
-// NaN or infinity converts to a double one), with an integer of TI's width, so that the
-// test, the conversion and the store vectorize together (eight floats per AVX test).
-template <int K, typename TI>
-inline int64_t ConvertCount(double* __restrict dst, const TI* __restrict src, int k_) {
-  static_assert(sizeof(TI) == 4 || sizeof(TI) == 8, "float or double input");
-  using Bits = std::conditional_t<sizeof(TI) == 4, uint32_t, uint64_t>;
-  constexpr Bits kExp = sizeof(TI) == 4 ? Bits(0x7f800000u) : Bits(0x7ff0000000000000ull);
-  const int k = K > 0 ? K : k_;
-  Bits bad = 0;
-  for (int i = 0; i < k; ++i) {
-    Bits bits;
-    std::memcpy(&bits, src + i, sizeof bits);
-    bad += (bits & kExp) == kExp;
-    dst[i] = static_cast<double>(src[i]);
-  }
-  return static_cast<int64_t>(bad);
-}
-
-// Load and CheckInput in fewer passes (the blocked path, sizes M, N at compile time): G and
-// J^T, most of the input, are converted, stored and tested in one pass (ConvertCount); the
-// short arrays are converted, then tested together with lo <= hi in one pass over the
-// limits. The same Workspace contents and the same `invalid` flag as Load and CheckInput.
-template <int M, int N, typename TI, typename TO>
-void LoadChecked(Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
-  constexpr int m = M, n = N, p = N + M;
-  double* lo = ws.lo.data();
-  double* hi = ws.hi.data();
-  int64_t bad = ConvertCount<6 * m>(ws.G.data(), io.G + b * 6 * m, 6 * m) +
-                ConvertCount<n * m>(ws.JT.data(), io.JT + b * n * m, n * m);
-  auto convert = [](double* __restrict dst, const TI* __restrict src, int k) {
-    for (int i = 0; i < k; ++i) dst[i] = static_cast<double>(src[i]);
-  };
-  convert(lo, io.tlo + b * n, n);
-  convert(lo + n, io.wlo + b * m, m);
-  convert(hi, io.thi + b * n, n);
-  convert(hi + n, io.whi + b * m, m);
-  convert(ws.wext.data(), io.wext + b * 6, 6);
-  convert(ws.toff.data(), io.toff + b * n, n);
-  constexpr uint64_t kExp = 0x7ff0000000000000ull;
-  for (int i = 0; i < p; ++i) {
-    uint64_t bl, bh;
-    std::memcpy(&bl, lo + i, sizeof bl);
-    std::memcpy(&bh, hi + i, sizeof bh);
-    bad += ((bl & kExp) == kExp) + ((bh & kExp) == kExp) + (lo[i] > hi[i]);
-  }
-  bad += CountNonFinite(ws.wext.data(), 6) + CountNonFinite(ws.toff.data(), n);
-  ws.invalid = bad != 0;
-}
-
 // One problem's answers into the batch's outputs. A margin rounded to TO never exceeds the
 // double value by more than half an ulp; the floor (TO's lowest value) marks INFEASIBLE and
 // INVALID_INPUT.
@@ -1903,6 +1831,84 @@ void StoreT(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
 
 }  // namespace
 
+namespace {
+
+// dst[i][l] = src[l][i] converted to double, i < count (AVX: four floats converted by one
+// instruction, then Transpose4).
+#ifdef __AVX__
+inline __m256d Load4(const double* a) { return _mm256_loadu_pd(a); }
+inline __m256d Load4(const float* a) { return _mm256_cvtps_pd(_mm_loadu_ps(a)); }
+#endif
+
+template <typename TI>
+inline void GatherConvert(double (*__restrict dst)[4], const TI* const* src, int count) {
+  int i = 0;
+#ifdef __AVX__
+  for (; i + 4 <= count; i += 4) {
+    __m256d r0 = Load4(src[0] + i), r1 = Load4(src[1] + i);
+    __m256d r2 = Load4(src[2] + i), r3 = Load4(src[3] + i);
+    Transpose4(r0, r1, r2, r3);
+    _mm256_storeu_pd(dst[i], r0);
+    _mm256_storeu_pd(dst[i + 1], r1);
+    _mm256_storeu_pd(dst[i + 2], r2);
+    _mm256_storeu_pd(dst[i + 3], r3);
+  }
+#endif
+  for (; i < count; ++i)
+    for (int l = 0; l < 4; ++l) dst[i][l] = static_cast<double>(src[l][i]);
+}
+
+// acc += a[i] * 0 over i < count, lane by lane: NaN in a lane where one of its entries is
+// not finite (inf * 0 and NaN * 0 are NaN; NaN is honoured here, no -ffinite-math-only),
+// +-0 elsewhere; one multiply-add per four entries.
+inline void NonFiniteLanes(V4* acc, const double (*a)[4], int count) {
+  const V4 zero = {0.0, 0.0, 0.0, 0.0};
+  const V4u* v = reinterpret_cast<const V4u*>(a);
+  V4 s = *acc;
+  for (int i = 0; i < count; ++i) s += v[i] * zero;
+  *acc = s;
+}
+
+// Load and CheckInput of a block (sizes M, N at compile time) straight into lp's lanes:
+// problems b0 .. b0 + count - 1 of the batch, converted to double by AVX 4 x 4 transposes (a
+// short block repeats its first problem in the lanes left over), and each problem's
+// `invalid` flag (an entry not finite, or lo > hi) into its Workspace: the same values and
+// flags as Load and CheckInput. The Workspace takes no copy of the input: PutSetup gives it
+// J^T and tau_offset, all that a problem going on alone reads of it.
+template <int M, int N, typename TI, typename TO>
+void GatherInput(const BatchIo<TI, TO>& io, int64_t b0, int count, LaneLp<M, N>* lp,
+                 Workspace* const* ws) {
+  constexpr int L = Workspace::kLanes, m = M, n = N, p = N + M;
+  static_assert(L == 4, "GatherConvert moves four lanes");
+  const TI* src[L];
+  auto gather = [&](double (*dst)[L], const TI* base, int per, int offset, int k) {
+    for (int l = 0; l < L; ++l) src[l] = base + (b0 + (l < count ? l : 0)) * per;
+    GatherConvert(dst + offset, src, k);
+  };
+  gather(lp->lo, io.tlo, n, 0, n);
+  gather(lp->lo, io.wlo, m, n, m);
+  gather(lp->hi, io.thi, n, 0, n);
+  gather(lp->hi, io.whi, m, n, m);
+  gather(lp->G, io.G, 6 * m, 0, 6 * m);
+  gather(lp->JT, io.JT, n * m, 0, n * m);
+  gather(lp->wext, io.wext, 6, 0, 6);
+  gather(lp->toff, io.toff, n, 0, n);
+  V4 acc = {0.0, 0.0, 0.0, 0.0};
+  NonFiniteLanes(&acc, lp->lo, p);
+  NonFiniteLanes(&acc, lp->hi, p);
+  NonFiniteLanes(&acc, lp->G, 6 * m);
+  NonFiniteLanes(&acc, lp->JT, n * m);
+  NonFiniteLanes(&acc, lp->wext, 6);
+  NonFiniteLanes(&acc, lp->toff, n);
+  I4 bad = acc != acc;
+  const V4u* lo = reinterpret_cast<const V4u*>(lp->lo);
+  const V4u* hi = reinterpret_cast<const V4u*>(lp->hi);
+  for (int i = 0; i < p; ++i) bad |= lo[i] > hi[i];
+  for (int l = 0; l < count; ++l) ws[l]->invalid = bad[l] != 0;
+}
+
+}  // namespace
+
 template <int M, int N, typename TI, typename TO>
 void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
                             const LpConfig& cfg, double temperature, int64_t newton_iterations) {
@@ -1914,9 +1920,7 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
     // gives the same values, scattered twice into that problem's Workspace).
     Workspace* lanes[kLanes];
     for (int l = 0; l < kLanes; ++l) lanes[l] = &ws[l < count ? l : 0];
-    for (int l = 0; l < count; ++l) {
-      LoadChecked<M, N>(ws[l], io, b0 + l);  // (Load, then CheckInput)
-    }
+    GatherInput<M, N>(io, b0, count, lp.get(), lanes);  // (Load, then CheckInput)
     SetupBlock<M, N>(lanes, cfg, lp.get());
     if (temperature > 0) PutSetup<M, N>(lanes, lp.get(), -1);  // (Smooth reads it all)
     // The simplex in lanes for the problems that reach it in Finish (valid, consistent).
