@@ -470,8 +470,8 @@ void Workspace::Setup(const LpConfig& cfg) {
 namespace {
 // Four doubles as one GCC vector (an AVX register; SSE2 pairs in the portable build), and
 // their comparisons' masks, for the lanes' code; V4u views a double[.][4] array of LaneLp.
-// (The portable build warns that passing V4 by value has another ABI without AVX: these
-// functions are all inline and internal to this file.)
+// (The portable build warns that returning V4 has another ABI without AVX: these functions
+// are all inline and internal to this file.)
 #pragma GCC diagnostic ignored "-Wpsabi"
 typedef double V4 __attribute__((vector_size(32)));
 typedef double V4u __attribute__((vector_size(32), may_alias));
@@ -1079,7 +1079,7 @@ namespace {
 
 // out[l] = rows[idx[l]][l]: lane l's entry of row idx[l] (AVX2: one gather).
 template <typename R>
-inline V4 Pick(const R* rows, I4 idx) {
+inline V4 Pick(const R* rows, const I4& idx) {
 #ifdef __AVX2__
   const I4 lane = {0, 1, 2, 3};
   return reinterpret_cast<V4>(_mm256_i64gather_pd(reinterpret_cast<const double*>(rows),
@@ -1089,7 +1089,7 @@ inline V4 Pick(const R* rows, I4 idx) {
 #endif
 }
 
-inline V4 Sqrt4(V4 v) {
+inline V4 Sqrt4(const V4& v) {
 #ifdef __AVX__
   return reinterpret_cast<V4>(_mm256_sqrt_pd(reinterpret_cast<__m256d>(v)));
 #else
@@ -1097,7 +1097,7 @@ inline V4 Sqrt4(V4 v) {
 #endif
 }
 
-inline bool Any4(I4 m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
+inline bool Any4(const I4& m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
 
 }  // namespace
 
@@ -1859,10 +1859,14 @@ inline void GatherConvert(double (*__restrict dst)[4], const TI* const* src, int
 }
 
 // acc += a[i] * 0 over i < count, lane by lane: NaN in a lane where one of its entries is
-// not finite (inf * 0 and NaN * 0 are NaN; NaN is honoured here, no -ffinite-math-only),
-// +-0 elsewhere; one multiply-add per four entries.
+// not finite (inf * 0 and NaN * 0 are NaN), +-0 elsewhere; one multiply-add per four
+// entries. The zero is read from a volatile, so that the compiler cannot fold the products
+// away (with -fassociative-math -fno-signed-zeros it would).
+volatile double kOpaqueZero = 0.0;
+
 inline void NonFiniteLanes(V4* acc, const double (*a)[4], int count) {
-  const V4 zero = {0.0, 0.0, 0.0, 0.0};
+  const double z = kOpaqueZero;
+  const V4 zero = {z, z, z, z};
   const V4u* v = reinterpret_cast<const V4u*>(a);
   V4 s = *acc;
   for (int i = 0; i < count; ++i) s += v[i] * zero;
