@@ -1869,6 +1869,7 @@ inline void NonFiniteLanes(V4* acc, const double (*a)[4], int count) {
   const V4 zero = {z, z, z, z};
   const V4u* v = reinterpret_cast<const V4u*>(a);
   V4 s = *acc;
+#pragma GCC unroll 8
   for (int i = 0; i < count; ++i) s += v[i] * zero;
   *acc = s;
 }
