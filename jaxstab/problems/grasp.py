@@ -141,13 +141,15 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_values(problem: GraspProblem) -> None:
+def check_values(problem: GraspProblem, scan: bool = True) -> None:
     """Host-side checks of the values: finite, ``lo <= hi``, floating dtype.
 
     Skipped for fields that are traced (inside ``jit``), where the solver reports a status
     code instead. For JAX arrays the reductions run where the data lives (a GPU included)
     and only their boolean result is fetched; the offending index is looked up only when a
-    check fails.
+    check fails. ``scan=False`` checks the dtypes alone: for a caller whose solver checks
+    every value itself and calls this again (``scan=True``) for the message where it found
+    one wrong (the native kernel's eager path: one pass over the data less).
 
     Raises:
       ValueError: naming the field and what is wrong with it.
@@ -170,6 +172,8 @@ def check_values(problem: GraspProblem) -> None:
         dt = np.dtype(getattr(v, "dtype", np.asarray(v).dtype))
         if not (np.issubdtype(dt, np.floating) or np.issubdtype(dt, np.integer)):
             raise ValueError(f"{name}: expected a real floating-point array, got dtype {dt}")
+        if not scan:
+            continue
         xp = jnp if isinstance(v, jax.Array) and on_device else np
         if np.size(v) and not bool(xp.all(xp.isfinite(v))):
             a = np.asarray(v)
@@ -188,6 +192,8 @@ def check_values(problem: GraspProblem) -> None:
                 )
             raise ValueError(f"{name}: {bad} entries are NaN or infinite; {hint}")
     for lo_name, hi_name in (("torque_lo", "torque_hi"), ("wrench_lo", "wrench_hi")):
+        if not scan:
+            break
         lo, hi = getattr(problem, lo_name), getattr(problem, hi_name)
         if not (_is_concrete(lo) and _is_concrete(hi)) or not (np.size(lo) and np.size(hi)):
             continue
@@ -201,12 +207,13 @@ def check_values(problem: GraspProblem) -> None:
             )
 
 
-def validate(problem: GraspProblem) -> tuple[tuple[int, ...], int, int]:
-    """Shape checks always, value checks where the data is concrete."""
+def validate(problem: GraspProblem, scan: bool = True) -> tuple[tuple[int, ...], int, int]:
+    """Shape checks always, value checks where the data is concrete (``scan``: see
+    :func:`check_values`)."""
     if not isinstance(problem, GraspProblem):
         raise ValueError(f"problem: expected a GraspProblem, got {type(problem).__name__}")
     out = check_shapes(problem)
-    check_values(problem)
+    check_values(problem, scan)
     return out
 
 
