@@ -173,8 +173,10 @@ extern "C" int jaxstab_margin_lp_host(int dtype, int64_t batch, int64_t m, int64
   for (const void* b : {G, JT, tlo, thi, wlo, whi, wext, toff})
     if (b == nullptr) return 4;
   for (const void* b : {margin, w, torques, static_cast<void*>(status),
-                        static_cast<void*>(steps), pu, pl, y})
+                        static_cast<void*>(steps)})
     if (b == nullptr) return 4;
+  // the multipliers are optional: all three buffers, or none (not written)
+  if ((pu == nullptr) != (pl == nullptr) || (pu == nullptr) != (y == nullptr)) return 4;
   auto solve = [&](auto zero) {
     using T = decltype(zero);
     const jaxstab::BatchIo<T, T> io{

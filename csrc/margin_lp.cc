@@ -1801,6 +1801,7 @@ void Store(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   io.steps[b] = ws.steps;
   std::copy(ws.w.begin(), ws.w.end(), io.w + b * m);
   std::copy(ws.torques.begin(), ws.torques.end(), io.torques + b * n);
+  if (io.pu == nullptr) return;  // the multipliers not asked for (BatchIo)
   std::copy(ws.pu.begin(), ws.pu.end(), io.pu + b * p);
   std::copy(ws.pl.begin(), ws.pl.end(), io.pl + b * p);
   std::copy(ws.y.begin(), ws.y.end(), io.y + b * 6);
@@ -1824,6 +1825,7 @@ void StoreT(const Workspace& ws, const BatchIo<TI, TO>& io, int64_t b) {
   io.steps[b] = ws.steps;
   ConvertOut<m>(io.w + b * m, ws.w.data(), m);
   ConvertOut<n>(io.torques + b * n, ws.torques.data(), n);
+  if (io.pu == nullptr) return;
   ConvertOut<p>(io.pu + b * p, ws.pu.data(), p);
   ConvertOut<p>(io.pl + b * p, ws.pl.data(), p);
   ConvertOut<6>(io.y + b * 6, ws.y.data(), 6);

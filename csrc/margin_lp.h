@@ -66,7 +66,7 @@ struct BatchIo {
   TO* margin;                                             // INFEASIBLE, INVALID: TO's lowest
   TO *w, *torques;                                        // (m), (n)
   int32_t *status, *steps;
-  TO *pu, *pl, *y;                                        // (n + m), (n + m), (6)
+  TO *pu, *pl, *y;  // (n + m), (n + m), (6); all three null: not written (the eager path)
 };
 
 // The LP rows of a block of Workspace::kLanes problems, structure of arrays (margin_lp.cc):

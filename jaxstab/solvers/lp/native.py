@@ -193,12 +193,14 @@ def margin_lp_host(
     max_steps: int,
     tol: float,
     threads: Optional[int] = None,
+    multipliers: bool = True,
 ):
     """:func:`margin_lp` on numpy arrays, without XLA: one ``ctypes`` call of the kernel on
     the host buffers (the eager path of :func:`jaxstab.solve_margin`; nothing is padded or
     compiled). The arrays are those of :func:`margin_lp` (one dtype, float32 or float64;
-    copied only where not C-contiguous). Returns the same eight outputs, as numpy arrays.
-    The FFI handler and this entry point run the same code (``csrc/ffi.cc``)."""
+    copied only where not C-contiguous). Returns the same eight outputs, as numpy arrays;
+    with ``multipliers=False`` the last three (``pu, pl, y``) are ``None``, neither allocated
+    nor written. The FFI handler and this entry point run the same code (``csrc/ffi.cc``)."""
     lib = _library()
     arrays = [np.ascontiguousarray(a) for a in (G, JT, tlo, thi, wlo, whi, wext, toff)]
     dtype = arrays[0].dtype
@@ -213,11 +215,16 @@ def margin_lp_host(
         np.empty((n_batch, n), dtype),
         np.empty(n_batch, np.int32),
         np.empty(n_batch, np.int32),
-        np.empty((n_batch, p), dtype),
-        np.empty((n_batch, p), dtype),
-        np.empty((n_batch, 6), dtype),
+    ) + (
+        (
+            np.empty((n_batch, p), dtype),
+            np.empty((n_batch, p), dtype),
+            np.empty((n_batch, 6), dtype),
+        )
+        if multipliers
+        else (None, None, None)
     )
-    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)
+    ptr = lambda a: ctypes.c_void_p(None) if a is None else a.ctypes.data_as(ctypes.c_void_p)
     fn = lib.jaxstab_margin_lp_host
     fn.restype = ctypes.c_int
     i64 = ctypes.c_int64

@@ -479,7 +479,7 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
     batch, m, n, dtype, flat = prepare_host(problem, scan=False)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
     margin, w, torques, status, iters = _native.margin_lp_host(
-        *flat, max_steps=opts.max_steps, tol=tol, threads=opts.threads
+        *flat, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
     )[:5]
     if np.any(status == Status.INVALID_INPUT):
         # raises, naming the field; where the input was valid before its cast to the
