@@ -36,59 +36,6 @@ namespace {
 // Problems per thread below which another thread is not worth its start-up.
 constexpr int64_t kMinPerThread = 16;
 
-template <typename T>
-void Load(const T* src, int64_t b, int64_t per, std::vector<double>& dst) {
-  if (per == 0) return;
-  const T* s = src + b * per;
-  for (int64_t k = 0; k < per; ++k) dst[k] = static_cast<double>(s[k]);
-}
-
-template <typename T>
-void Store(const std::vector<double>& src, int64_t b, int64_t per, T* dst) {
-  if (per == 0) return;
-  T* d = dst + b * per;
-  for (int64_t k = 0; k < per; ++k) d[k] = static_cast<T>(src[k]);
-}
-
-template <typename T>
-struct Io {
-  const T *pts, *nrm, *mu, *wext, *ref, *fmax, *G, *wlo, *whi, *JT, *tlo, *thi, *toff;
-  T *s, *forces, *wrenches, *x, *y, *lam_cone, *lam_rows;
-  int32_t *status, *iters;
-};
-
-template <typename T>
-void SolveRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
-                const jaxstab::ContactConfig& cfg, const Io<T>& io) {
-  jaxstab::ContactWorkspace ws(c, m, n, has_fmax, cfg.sides);
-  const int64_t kc = cfg.sides > 0 ? cfg.sides : 3;
-  for (int64_t b = begin; b < end; ++b) {
-    Load(io.pts, b, 3 * c, ws.P);
-    Load(io.nrm, b, 3 * c, ws.N);
-    Load(io.mu, b, c, ws.mu);
-    Load(io.wext, b, 6, ws.wext);
-    Load(io.ref, b, 3, ws.ref);
-    if (has_fmax) Load(io.fmax, b, c, ws.fmax);
-    Load(io.G, b, 6 * m, ws.Gg);
-    Load(io.wlo, b, m, ws.wlo);
-    Load(io.whi, b, m, ws.whi);
-    Load(io.JT, b, n * m, ws.JT);
-    Load(io.tlo, b, n, ws.tlo);
-    Load(io.thi, b, n, ws.thi);
-    Load(io.toff, b, n, ws.toff);
-    ws.Solve(cfg);
-    io.s[b] = static_cast<T>(ws.s);
-    io.status[b] = ws.status;
-    io.iters[b] = ws.iterations;
-    Store(ws.forces, b, 3 * c, io.forces);
-    Store(ws.wrenches, b, m, io.wrenches);
-    Store(ws.x_out, b, 3 * c + m + 1, io.x);
-    Store(ws.y_out, b, 6, io.y);
-    Store(ws.lam_cone, b, kc * c, io.lam_cone);
-    Store(ws.lam_rows, b, c + 1 + 2 * m + 2 * n, io.lam_rows);
-  }
-}
-
 template <ffi::DataType DT>
 ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT> mu,
                        ffi::Buffer<DT> wext, ffi::Buffer<DT> ref, ffi::Buffer<DT> fmax,
@@ -165,7 +112,7 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
   cfg.max_iterations = static_cast<int>(std::min<int64_t>(max_iterations, 1 << 20));
   cfg.tol = tol;
   cfg.tiny_in = std::numeric_limits<T>::min();
-  Io<T> io{pts.typed_data(),      nrm.typed_data(),      mu.typed_data(),
+  jaxstab::ContactIo<T> io{pts.typed_data(),      nrm.typed_data(),      mu.typed_data(),
            wext.typed_data(),     ref.typed_data(),      fmax.typed_data(),
            G.typed_data(),        wlo.typed_data(),      whi.typed_data(),
            JT.typed_data(),       tlo.typed_data(),      thi.typed_data(),
@@ -174,8 +121,8 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
            lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
            iters->typed_data()};
   jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
-    SolveRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m), static_cast<int>(n),
-                  has_fmax != 0, cfg, io);
+    jaxstab::SolveContactRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m),
+                                  static_cast<int>(n), has_fmax != 0, cfg, io);
   });
   return ffi::Error::Success();
 }

@@ -1177,4 +1177,59 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
   Finish(st, true);
 }
 
+// -- the batch loop (contact_ffi.cc's handler calls it on each thread's part)
+
+namespace {
+template <typename T>
+void Load(const T* src, int64_t b, int64_t per, std::vector<double>& dst) {
+  if (per == 0) return;
+  const T* s = src + b * per;
+  for (int64_t k = 0; k < per; ++k) dst[k] = static_cast<double>(s[k]);
+}
+
+template <typename T>
+void Store(const std::vector<double>& src, int64_t b, int64_t per, T* dst) {
+  if (per == 0) return;
+  T* d = dst + b * per;
+  for (int64_t k = 0; k < per; ++k) d[k] = static_cast<T>(src[k]);
+}
+}  // namespace
+
+template <typename T>
+void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
+                       const ContactConfig& cfg, const ContactIo<T>& io) {
+  ContactWorkspace ws(c, m, n, has_fmax, cfg.sides);
+  const int64_t kc = cfg.sides > 0 ? cfg.sides : 3;
+  for (int64_t b = begin; b < end; ++b) {
+    Load(io.pts, b, 3 * c, ws.P);
+    Load(io.nrm, b, 3 * c, ws.N);
+    Load(io.mu, b, c, ws.mu);
+    Load(io.wext, b, 6, ws.wext);
+    Load(io.ref, b, 3, ws.ref);
+    if (has_fmax) Load(io.fmax, b, c, ws.fmax);
+    Load(io.G, b, 6 * m, ws.Gg);
+    Load(io.wlo, b, m, ws.wlo);
+    Load(io.whi, b, m, ws.whi);
+    Load(io.JT, b, n * m, ws.JT);
+    Load(io.tlo, b, n, ws.tlo);
+    Load(io.thi, b, n, ws.thi);
+    Load(io.toff, b, n, ws.toff);
+    ws.Solve(cfg);
+    io.s[b] = static_cast<T>(ws.s);
+    io.status[b] = ws.status;
+    io.iters[b] = ws.iterations;
+    Store(ws.forces, b, 3 * c, io.forces);
+    Store(ws.wrenches, b, m, io.wrenches);
+    Store(ws.x_out, b, 3 * c + m + 1, io.x);
+    Store(ws.y_out, b, 6, io.y);
+    Store(ws.lam_cone, b, kc * c, io.lam_cone);
+    Store(ws.lam_rows, b, c + 1 + 2 * m + 2 * n, io.lam_rows);
+  }
+}
+
+template void SolveContactRange<float>(int64_t, int64_t, int, int, int, bool,
+                                       const ContactConfig&, const ContactIo<float>&);
+template void SolveContactRange<double>(int64_t, int64_t, int, int, int, bool,
+                                        const ContactConfig&, const ContactIo<double>&);
+
 }  // namespace jaxstab

@@ -155,6 +155,20 @@ class ContactWorkspace {
   void Finish(int32_t st, bool usable);
 };
 
+// The batch arrays of the FFI call (contact_ffi.cc lists their shapes), problem-major.
+template <typename T>
+struct ContactIo {
+  const T *pts, *nrm, *mu, *wext, *ref, *fmax, *G, *wlo, *whi, *JT, *tlo, *thi, *toff;
+  T *s, *forces, *wrenches, *x, *y, *lam_cone, *lam_rows;
+  int32_t *status, *iters;
+};
+
+// Solves problems [begin, end) of a batch (one thread's part), each on its own in double
+// precision. Instantiated for float and double.
+template <typename T>
+void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
+                       const ContactConfig& cfg, const ContactIo<T>& io);
+
 }  // namespace jaxstab
 
 #endif  // JAXSTAB_CONTACT_SOCP_H_
