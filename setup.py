@@ -77,6 +77,7 @@ FLAGS = [
     "-fno-trapping-math",
     "-fassociative-math",
     "-fno-signed-zeros",
+    "-Wno-psabi",  # the lanes pass 32-byte vectors between functions of one file only
     "-g0",  # no debug information (Python's own flags ask for it): a faster build, a smaller file
 ]
 

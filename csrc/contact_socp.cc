@@ -1,10 +1,16 @@
-// The contact-margin interior point of one problem (contact_socp.h explains the method).
+// The contact-margin interior point, four problems at a time in SIMD lanes (contact_socp.h
+// explains the method and the lanes).
 
 #include "contact_socp.h"
 
 #include <algorithm>
+#include <cfloat>
 #include <cmath>
 #include <limits>
+
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
 
 namespace jaxstab {
 namespace {
@@ -19,127 +25,164 @@ constexpr double kFloorRel = 1e-13;  // relative pivot floor of the Cholesky fac
 constexpr int kStaleIterations = 5;  // certificate steps in a row without progress -> stop
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kPi = 3.14159265358979323846;
-// Per Lorentz cone and iteration: the NT scaling (a, b1, b2, eta, 1/eta, 1/(1+a)), unused
-// slots, and the boost of v = W lam (w0, w1, w2, 1/sqrt(det v)).
-constexpr int kNt = 16;
 // The relative duality gap below which each Newton solve gets a round of iterative refinement
 // (above it the directions are accurate enough without; measured against Clarabel).
 constexpr double kRefineGap = 1e-3;
 
+// -- lanes: V holds one value of each of the four problems, M a lane mask (all bits set or
+// none), as GCC's vector comparisons give it.
+constexpr int kL = ContactBlock::kLanes;
+typedef double V __attribute__((vector_size(8 * kL)));
+typedef int64_t M __attribute__((vector_size(8 * kL)));
+static_assert(kL == 4, "the lane helpers below spell out four lanes");
+
+inline V Bc(double x) { return V{x, x, x, x}; }
+inline V Sel(M m, V a, V b) { return m ? a : b; }
+inline V Max(V a, V b) { return a < b ? b : a; }  // std::max lane by lane
+inline V Min(V a, V b) { return b < a ? b : a; }  // std::min lane by lane
+inline V Abs(V a) { return a < Bc(0.0) ? -a : a; }
+inline V Sqrt(V a) {
+#ifdef __AVX__
+  return reinterpret_cast<V>(_mm256_sqrt_pd(reinterpret_cast<__m256d>(a)));
+#else
+  return V{std::sqrt(a[0]), std::sqrt(a[1]), std::sqrt(a[2]), std::sqrt(a[3])};
+#endif
+}
+// Finite lanes (NaN fails the comparison, inf exceeds it; the build has no finite-math-only).
+inline M Finite(V a) { return Abs(a) <= Bc(DBL_MAX); }
+inline bool Any(M m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
+inline M Not(M m) { return ~m; }
+constexpr M kAll = {-1, -1, -1, -1};
+
+M AllFinite(const V* v, size_t k) {
+  M ok = kAll;
+  for (size_t i = 0; i < k; ++i) ok &= Finite(v[i]);
+  return ok;
+}
+M AllFinite(const std::vector<V>& v) { return AllFinite(v.data(), v.size()); }
+
+// Lane l of entry k of a lane array.
+inline double& At(V* a, size_t k, int l) { return reinterpret_cast<double*>(a + k)[l]; }
+inline double At(const V* a, size_t k, int l) {
+  return reinterpret_cast<const double*>(a + k)[l];
+}
+
 // -- small dense Cholesky (row-major, lower factor), pivots floored at `floor`
-void Chol(const double* A, int d, double floor, double* L) {
+void Chol(const V* A, int d, V floor, V* L) {
   for (int j = 0; j < d; ++j) {
-    double acc = A[j * d + j];
+    V acc = A[j * d + j];
     for (int k = 0; k < j; ++k) acc -= L[j * d + k] * L[j * d + k];
-    const double ljj = std::sqrt(std::max(acc, floor));
+    const V ljj = Sqrt(Max(acc, floor));
     L[j * d + j] = ljj;
-    const double inv = 1.0 / ljj;
+    const V inv = 1.0 / ljj;
     for (int i = j + 1; i < d; ++i) {
-      double a = A[i * d + j];
+      V a = A[i * d + j];
       for (int k = 0; k < j; ++k) a -= L[i * d + k] * L[j * d + k];
       L[i * d + j] = a * inv;
     }
-    for (int i = 0; i < j; ++i) L[i * d + j] = 0.0;
+    for (int i = 0; i < j; ++i) L[i * d + j] = Bc(0.0);
   }
 }
 
-void Fwd(const double* L, int d, double* b) {  // L y = b, in place
+void Fwd(const V* L, int d, V* b) {  // L y = b, in place
   for (int j = 0; j < d; ++j) {
-    double acc = b[j];
+    V acc = b[j];
     for (int k = 0; k < j; ++k) acc -= L[j * d + k] * b[k];
     b[j] = acc / L[j * d + j];
   }
 }
 
-void Bwd(const double* L, int d, double* y) {  // L' x = y, in place
+void Bwd(const V* L, int d, V* y) {  // L' x = y, in place
   for (int j = d - 1; j >= 0; --j) {
-    double acc = y[j];
+    V acc = y[j];
     for (int k = j + 1; k < d; ++k) acc -= L[k * d + j] * y[k];
     y[j] = acc / L[j * d + j];
   }
 }
 
-void CholSolve(const double* L, int d, double* b) {
+void CholSolve(const V* L, int d, V* b) {
   Fwd(L, d, b);
   Bwd(L, d, b);
 }
 
-double MaxDiag(const double* A, int d) {
-  double v = A[0];
-  for (int i = 1; i < d; ++i) v = std::max(v, A[i * d + i]);
+V MaxDiag(const V* A, int d) {
+  V v = A[0];
+  for (int i = 1; i < d; ++i) v = Max(v, A[i * d + i]);
   return v;
 }
 
 // -- the 3-D Lorentz cone {x : x0 >= |(x1, x2)|}
-inline double Norm2(double a, double b) {
-  const double sq = a * a + b * b;
-  return sq > 0 ? std::sqrt(sq) : 0.0;
+inline V Norm2(V a, V b) {
+  const V sq = a * a + b * b;
+  return Sel(sq > Bc(0.0), Sqrt(sq), Bc(0.0));
 }
 
-inline double SocDet(const double* x) {
-  const double r = Norm2(x[1], x[2]);
+inline V SocDet(const V* x) {
+  const V r = Norm2(x[1], x[2]);
   return (x[0] - r) * (x[0] + r);
 }
 
-// Nesterov-Todd scaling of the pair (z, l): W = eta [a b'; b I + bb'/(1+a)], W^-1 z = W l;
-// sc gets its first 6 entries (the boost of v is filled by VBoost).
-void NtScaling(const double* z, const double* l, double* sc);
+// Per Lorentz cone and iteration: the Nesterov-Todd scaling W = eta [a b'; b I + bb'/(1+a)]
+// of the pair (z, l), W^-1 z = W l, and the boost of v = W l.
+struct Nt {
+  V a, b1, b2, eta, ieta, ia1;  // a, b, eta, 1/eta, 1/(1+a)
+  V w0, w1, w2, winv;           // the boost mapping v to a multiple of e, 1/sqrt(det v)
+};
 
 // out = W x (inverse: W^-1 x); out may alias x.
-inline void SocW(const double* sc, const double* x, bool inverse, double* out) {
-  const double a = sc[0], b1 = sc[1], b2 = sc[2];
-  const double sgn = inverse ? -1.0 : 1.0;
-  const double bx = b1 * x[1] + b2 * x[2];
-  const double y0 = a * x[0] + sgn * bx;
-  const double k = sgn * x[0] + bx * sc[5];
-  const double y1 = x[1] + b1 * k, y2 = x[2] + b2 * k;
-  const double f = inverse ? sc[4] : sc[3];
+inline void SocW(const Nt& sc, const V* x, bool inverse, V* out) {
+  const V sgn = Bc(inverse ? -1.0 : 1.0);
+  const V bx = sc.b1 * x[1] + sc.b2 * x[2];
+  const V y0 = sc.a * x[0] + sgn * bx;
+  const V k = sgn * x[0] + bx * sc.ia1;
+  const V y1 = x[1] + sc.b1 * k, y2 = x[2] + sc.b2 * k;
+  const V f = inverse ? sc.ieta : sc.eta;
   out[0] = f * y0;
   out[1] = f * y1;
   out[2] = f * y2;
 }
 
-void NtScaling(const double* z, const double* l, double* sc) {
-  const double zn = std::sqrt(std::max(SocDet(z), kTiny));
-  const double ln = std::sqrt(std::max(SocDet(l), kTiny));
-  const double izn = 1.0 / zn, iln = 1.0 / ln;
-  const double zb[3] = {z[0] * izn, z[1] * izn, z[2] * izn};
-  const double lb[3] = {l[0] * iln, l[1] * iln, l[2] * iln};
-  const double gam =
-      std::sqrt(std::max(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), kTiny));
-  const double ig = 0.5 / gam;
-  sc[0] = std::max((zb[0] + lb[0]) * ig, 1.0);
-  sc[1] = (zb[1] - lb[1]) * ig;
-  sc[2] = (zb[2] - lb[2]) * ig;
-  sc[3] = std::sqrt(zn * iln);
-  sc[4] = 1.0 / sc[3];
-  sc[5] = 1.0 / (1.0 + sc[0]);
+void NtScaling(const V* z, const V* l, Nt& sc) {
+  const V zn = Sqrt(Max(SocDet(z), Bc(kTiny)));
+  const V ln = Sqrt(Max(SocDet(l), Bc(kTiny)));
+  const V izn = 1.0 / zn, iln = 1.0 / ln;
+  const V zb[3] = {z[0] * izn, z[1] * izn, z[2] * izn};
+  const V lb[3] = {l[0] * iln, l[1] * iln, l[2] * iln};
+  const V gam =
+      Sqrt(Max(0.5 * (1.0 + zb[0] * lb[0] + zb[1] * lb[1] + zb[2] * lb[2]), Bc(kTiny)));
+  const V ig = 0.5 / gam;
+  sc.a = Max((zb[0] + lb[0]) * ig, Bc(1.0));
+  sc.b1 = (zb[1] - lb[1]) * ig;
+  sc.b2 = (zb[2] - lb[2]) * ig;
+  sc.eta = Sqrt(zn * iln);
+  sc.ieta = 1.0 / sc.eta;
+  sc.ia1 = 1.0 / (1.0 + sc.a);
 }
 
 // The boost that maps v (interior) to a multiple of e, for SocScaledStep.
-inline void VBoost(const double* v, double* sc) {
-  const double inv = 1.0 / std::sqrt(std::max(SocDet(v), kTiny));
-  sc[12] = std::max(v[0] * inv, 1.0);
-  sc[13] = v[1] * inv;
-  sc[14] = v[2] * inv;
-  sc[15] = inv;
+inline void VBoost(const V* v, Nt& sc) {
+  const V inv = 1.0 / Sqrt(Max(SocDet(v), Bc(kTiny)));
+  sc.w0 = Max(v[0] * inv, Bc(1.0));
+  sc.w1 = v[1] * inv;
+  sc.w2 = v[2] * inv;
+  sc.winv = inv;
 }
 
-inline void Jordan(const double* x, const double* y, double* out) {
-  const double o0 = x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-  const double o1 = x[0] * y[1] + y[0] * x[1];
-  const double o2 = x[0] * y[2] + y[0] * x[2];
+inline void Jordan(const V* x, const V* y, V* out) {
+  const V o0 = x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+  const V o1 = x[0] * y[1] + y[0] * x[1];
+  const V o2 = x[0] * y[2] + y[0] * x[2];
   out[0] = o0;
   out[1] = o1;
   out[2] = o2;
 }
 
 // u with v o u = r.
-inline void JordanDiv(const double* v, const double* r, double* u) {
-  const double det = std::max(SocDet(v), kTiny);
-  const double u0 = (v[0] * r[0] - v[1] * r[1] - v[2] * r[2]) / det;
-  const double v0 = std::max(v[0], kTiny);
-  const double u1 = (r[1] - u0 * v[1]) / v0, u2 = (r[2] - u0 * v[2]) / v0;
+inline void JordanDiv(const V* v, const V* r, V* u) {
+  const V det = Max(SocDet(v), Bc(kTiny));
+  const V u0 = (v[0] * r[0] - v[1] * r[1] - v[2] * r[2]) / det;
+  const V v0 = Max(v[0], Bc(kTiny));
+  const V u1 = (r[1] - u0 * v[1]) / v0, u2 = (r[2] - u0 * v[2]) / v0;
   u[0] = u0;
   u[1] = u1;
   u[2] = u2;
@@ -147,118 +190,21 @@ inline void JordanDiv(const double* v, const double* r, double* u) {
 
 // Largest alpha with v + alpha d in the cone (v interior; its boost in sc, VBoost): the boost
 // mapping v to a multiple of e turns it into e + alpha d~, alpha = 1 / (|d~_1| - d~_0).
-inline double SocScaledStep(const double* sc, const double* d) {
-  const double w0 = sc[12], w1 = sc[13], w2 = sc[14], inv = sc[15];
-  const double wd = w1 * d[1] + w2 * d[2];
-  const double t0 = (w0 * d[0] - wd) * inv;
-  const double k = (-d[0] + wd / (1.0 + w0)) * inv;
-  const double t1 = d[1] * inv + w1 * k, t2 = d[2] * inv + w2 * k;
-  const double worst = Norm2(t1, t2) - t0;
-  return worst > 0 ? 1.0 / worst : kInf;
+inline V SocScaledStep(const Nt& sc, const V* d) {
+  const V wd = sc.w1 * d[1] + sc.w2 * d[2];
+  const V t0 = (sc.w0 * d[0] - wd) * sc.winv;
+  const V k = (-d[0] + wd / (1.0 + sc.w0)) * sc.winv;
+  const V t1 = d[1] * sc.winv + sc.w1 * k, t2 = d[2] * sc.winv + sc.w2 * k;
+  const V worst = Norm2(t1, t2) - t0;
+  return Sel(worst > Bc(0.0), 1.0 / worst, Bc(kInf));
 }
 
-bool AllFinite(const double* v, size_t k) {
-  for (size_t i = 0; i < k; ++i)
-    if (!std::isfinite(v[i])) return false;
+bool AllFinite1(const std::vector<double>& v) {
+  for (double x : v)
+    if (!std::isfinite(x)) return false;
   return true;
 }
 
-bool AllFinite(const std::vector<double>& v) { return AllFinite(v.data(), v.size()); }
-
-}  // namespace
-
-ContactWorkspace::ContactWorkspace(int c_, int m_, int n_, bool fmax_, int sides)
-    : c(c_), m(m_), n(n_), p(sides), has_fmax(fmax_) {
-  P.assign(3 * c, 0.0);
-  N.assign(3 * c, 0.0);
-  mu.assign(c, 0.0);
-  wext.assign(6, 0.0);
-  ref.assign(3, 0.0);
-  fmax.assign(c, 0.0);
-  Gg.assign(6 * m, 0.0);
-  wlo.assign(m, 0.0);
-  whi.assign(m, 0.0);
-  JT.assign(n * m, 0.0);
-  tlo.assign(n, 0.0);
-  thi.assign(n, 0.0);
-  toff.assign(n, 0.0);
-  forces.assign(3 * c, 0.0);
-  wrenches.assign(m, 0.0);
-  nx_ = 3 * c + m + 1;
-  x_out.assign(nx_, 0.0);
-  y_out.assign(6, 0.0);
-  lam_cone.assign((p > 0 ? p : 3) * c, 0.0);
-  lam_rows.assign(c + 1 + 2 * m + 2 * n, 0.0);
-
-  o_f_ = p * c;
-  o_cap_ = o_f_ + (has_fmax ? c : 0);
-  o_bu_ = o_cap_ + 1;
-  o_bl_ = o_bu_ + m;
-  o_tu_ = o_bl_ + m;
-  o_tl_ = o_tu_ + n;
-  nlp_ = o_tl_ + n;
-  const int ns = p > 0 ? 0 : 3 * c;
-  Nn_.assign(3 * c, 0.0);
-  T1_.assign(3 * c, 0.0);
-  T2_.assign(3 * c, 0.0);
-  Ac_.assign(18 * c, 0.0);
-  Aw_.assign(6 * m, 0.0);
-  sigw_.assign(m, 1.0);
-  K_.assign(n * m, 0.0);
-  hlp_.assign(nlp_, 0.0);
-  if (p > 0) {
-    cp_ = std::cos(kPi / p);
-    for (int j = 0; j < p; ++j) {
-      const double a = (2 * j + 1) * kPi / p, e = 2 * kPi * j / p;
-      cj_.push_back(std::cos(a));
-      sj_.push_back(std::sin(a));
-      ce_.push_back(std::cos(e));
-      se_.push_back(std::sin(e));
-    }
-  }
-  for (auto* v : {&x_, &rx_, &tmpx_, &tmpx2_, &dxa_, &dx_, &rhs_, &r1_, &ddx_, &hx_, &xn_, &xb_,
-                  &xc_, &best_x_, &bp_, &bpd_})
-    v->assign(nx_, 0.0);
-  for (auto* v : {&z_s_, &l_s_, &rz_s_, &tmps_, &tmps2_, &dza_s_, &dla_s_, &dz_s_, &dl_s_,
-                  &v_s_, &rc_s_, &q_s_, &gs_, &gs2_, &zn_s_, &ln_s_, &vsq_s_})
-    v->assign(ns, 0.0);
-  for (auto* v : {&z_l_, &l_l_, &rz_l_, &tmpl_, &tmpl2_, &dza_l_, &dla_l_, &dz_l_, &dl_l_,
-                  &v_l_, &d_l_, &w_l_, &rc_l_, &q_l_, &gl_, &gl2_, &zn_l_, &ln_l_, &vsq_l_})
-    v->assign(nlp_, 0.0);
-  nt_.assign(kNt * c, 0.0);
-  blk_.assign(9 * c, 0.0);
-  Y_.assign(18 * c, 0.0);
-  eh_.assign(3 * c, 0.0);
-  Hw_.assign(m * m, 0.0);
-  Lw_.assign(m * m, 0.0);
-  Yw_.assign(6 * m, 0.0);
-  ehw_.assign(m, 0.0);
-  sqw_.assign(m, 1.0);
-  yc_tmp_.assign(6, 0.0);
-  def_.assign(c, 0.0);
-  def_ok_.assign(c, 0.0);
-}
-
-// -- input checks and normalization (jaxstab.solvers.socp.solve._sanitize, normalize.normalize)
-
-bool ContactWorkspace::Invalid() const {
-  for (const auto* v : {&P, &N, &mu, &wext, &ref, &Gg, &wlo, &whi, &JT, &tlo, &thi, &toff})
-    if (!AllFinite(*v)) return true;
-  if (has_fmax && !AllFinite(fmax)) return true;
-  for (int i = 0; i < c; ++i) {
-    if (mu[i] < 0) return true;
-    if (N[3 * i] * N[3 * i] + N[3 * i + 1] * N[3 * i + 1] + N[3 * i + 2] * N[3 * i + 2] < 1e-12)
-      return true;
-    if (has_fmax && fmax[i] < 0) return true;
-  }
-  for (int k = 0; k < m; ++k)
-    if (wlo[k] > whi[k]) return true;
-  for (int j = 0; j < n; ++j)
-    if (tlo[j] > thi[j]) return true;
-  return false;
-}
-
-namespace {
 // sigma = max(r, delta), r = (hi - lo) / 2, delta = 1e-6 of the row's magnitude or of the
 // group's largest half-width (normalize._half_width).
 void HalfWidth(const std::vector<double>& lo, const std::vector<double>& hi, double tiny_in,
@@ -272,10 +218,151 @@ void HalfWidth(const std::vector<double>& lo, const std::vector<double>& hi, dou
     sig[i] = std::max(r, 1e-6 * std::max(mag, gmax) + 1e3 * tiny_in);
   }
 }
+
+// Raw data that no normalization can take (jaxstab.solvers.socp.solve._sanitize).
+bool Invalid(const ContactInput& in, int c, int m, int n, bool has_fmax) {
+  for (const auto* v :
+       {&in.P, &in.N, &in.mu, &in.wext, &in.ref, &in.Gg, &in.wlo, &in.whi, &in.JT, &in.tlo,
+        &in.thi, &in.toff})
+    if (!AllFinite1(*v)) return true;
+  if (has_fmax && !AllFinite1(in.fmax)) return true;
+  for (int i = 0; i < c; ++i) {
+    if (in.mu[i] < 0) return true;
+    const double* nr = &in.N[3 * i];
+    if (nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2] < 1e-12) return true;
+    if (has_fmax && in.fmax[i] < 0) return true;
+  }
+  for (int k = 0; k < m; ++k)
+    if (in.wlo[k] > in.whi[k]) return true;
+  for (int j = 0; j < n; ++j)
+    if (in.tlo[j] > in.thi[j]) return true;
+  return false;
+}
+
 }  // namespace
 
-bool ContactWorkspace::Normalize(const ContactConfig& cfg) {
+// The solver's state for four problems: every array entry holds the four lanes.
+struct ContactBlock::Lanes {
+  Lanes(int c, int m, int n, bool has_fmax, int p);
+
+  const int c, m, n, p;
+  const bool has_fmax;
+  int nx_, nlp_, ns_, o_f_, o_cap_, o_bu_, o_bl_, o_tu_, o_tl_;
+  double cp_ = 1;                      // cos(pi / p) of the pyramid
+  std::vector<double> cj_, sj_;        // its face normals (cos, sin)
+  std::vector<double> ce_, se_;        // its edges (cos, sin), at 2 pi k / p
+
+  // the normalized problems
+  double W_[kL], L_[kL];
+  V b_[6], a_s_[6];
+  std::vector<V> Nn_, T1_, T2_;        // (c,3)
+  std::vector<V> Ac_;                  // (c, 6, 3): contact i's balance block A_i
+  std::vector<V> Aw_;                  // (6, m)
+  std::vector<V> sigw_, K_;            // (m), (n, m)
+  std::vector<V> hlp_;                 // right-hand sides of the orthant rows
+  V L0_[36];                           // Cholesky factor of A_b A_b'
+
+  // iterate and Newton work
+  std::vector<V> x_, z_s_, l_s_, z_l_, l_l_;
+  V y_[6];
+  std::vector<V> rx_, rz_s_, rz_l_, tmpx_, tmpx2_, tmps_, tmpl_;
+  std::vector<V> dxa_, dza_s_, dza_l_, dla_s_, dla_l_, dx_, dz_s_, dz_l_, dl_s_, dl_l_;
+  V dya_[6], dy_[6], ry_[6];
+  std::vector<Nt> nt_;                 // (c) per Lorentz cone
+  std::vector<V> v_s_, v_l_, d_l_, w_l_;
+  std::vector<V> rc_s_, rc_l_, q_s_, q_l_, rhs_, r1_, ddx_, hx_, gs_, gl_, gs2_, gl2_;
+  std::vector<V> xn_, zn_s_, ln_s_, zn_l_, ln_l_, vsq_s_, vsq_l_;
+  std::vector<V> bpd_;                 // BalancedPoint's scratch
+  // factorization
+  std::vector<V> blk_;                 // per contact: whitening data (9)
+  std::vector<V> Y_, eh_;              // (c, 6, 3), (c, 3)
+  std::vector<V> Hw_, Lw_, Yw_, ehw_, sqw_;  // (m,m) (m,m) (6,m) (m) (m)
+  V LS_[36], g_[6], Sg_[6], denom_;
+  // certificate
+  std::vector<V> xb_, xc_, best_x_, def_, def_ok_;
+  V lo_, hi_, y_hi_[6];
+  M refine_;                           // lanes whose Newton solves get iterative refinement
+
+  bool Normalize(int l, const ContactInput& in, const ContactConfig& cfg);
+  void A(const V* x, V* out) const;
+  void AT(const V* y, V* out) const;
+  void G(const V* x, V* gs, V* gl) const;
+  void GT(const V* ls, const V* ll, V* out) const;
+  V PrimalMargin(const V* xn_forces) const;
+  V BalancedPoint(const V* x, V* out);
+  void Deficits(const V* y, V* d) const;
+  V DualBound(const V* y, const V* ll, const V* d) const;
+  V RepairedDualBound(const V* y, const V* ll, V* yt);
+  void MultipliersOf(const V* ls, const V* ll, V* y) const;
+  void ApplyF(int i, const V* r, V* out) const;
+  void ApplyFT(int i, const V* r, V* out) const;
+  void Factor();
+  void SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) const;
+  void Minv2(const V* qs, const V* ql, V* os, V* ol) const;
+  void Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* dls, V* dll);
+  V MaxStep(const V* vl, const V* dvl, const V* dvs, bool primal) const;
+  V Gap(const V* zs, const V* ls, const V* zl, const V* ll) const;
+  void Finish(int l, int32_t st, bool usable, const ContactInput& in, ContactOutput& out) const;
+  void Solve(const ContactConfig& cfg, const ContactInput* in, ContactOutput* out, int count);
+};
+
+ContactBlock::Lanes::Lanes(int c_, int m_, int n_, bool fmax_, int sides)
+    : c(c_), m(m_), n(n_), p(sides), has_fmax(fmax_) {
+  nx_ = 3 * c + m + 1;
+  o_f_ = p * c;
+  o_cap_ = o_f_ + (has_fmax ? c : 0);
+  o_bu_ = o_cap_ + 1;
+  o_bl_ = o_bu_ + m;
+  o_tu_ = o_bl_ + m;
+  o_tl_ = o_tu_ + n;
+  nlp_ = o_tl_ + n;
+  ns_ = p > 0 ? 0 : 3 * c;
+  const V zero = Bc(0.0);
+  Nn_.assign(3 * c, zero);
+  T1_.assign(3 * c, zero);
+  T2_.assign(3 * c, zero);
+  Ac_.assign(18 * c, zero);
+  Aw_.assign(6 * m, zero);
+  sigw_.assign(m, Bc(1.0));
+  K_.assign(n * m, zero);
+  hlp_.assign(nlp_, zero);
+  if (p > 0) {
+    cp_ = std::cos(kPi / p);
+    for (int j = 0; j < p; ++j) {
+      const double a = (2 * j + 1) * kPi / p, e = 2 * kPi * j / p;
+      cj_.push_back(std::cos(a));
+      sj_.push_back(std::sin(a));
+      ce_.push_back(std::cos(e));
+      se_.push_back(std::sin(e));
+    }
+  }
+  for (auto* v : {&x_, &rx_, &tmpx_, &tmpx2_, &dxa_, &dx_, &rhs_, &r1_, &ddx_, &hx_, &xn_, &xb_,
+                  &xc_, &best_x_, &bpd_})
+    v->assign(nx_, zero);
+  for (auto* v : {&z_s_, &l_s_, &rz_s_, &tmps_, &dza_s_, &dla_s_, &dz_s_, &dl_s_, &v_s_, &rc_s_,
+                  &q_s_, &gs_, &gs2_, &zn_s_, &ln_s_, &vsq_s_})
+    v->assign(ns_, zero);
+  for (auto* v : {&z_l_, &l_l_, &rz_l_, &tmpl_, &dza_l_, &dla_l_, &dz_l_, &dl_l_, &v_l_, &d_l_,
+                  &w_l_, &rc_l_, &q_l_, &gl_, &gl2_, &zn_l_, &ln_l_, &vsq_l_})
+    v->assign(nlp_, zero);
+  nt_.assign(c, Nt{});
+  blk_.assign(9 * c, zero);
+  Y_.assign(18 * c, zero);
+  eh_.assign(3 * c, zero);
+  Hw_.assign(m * m, zero);
+  Lw_.assign(m * m, zero);
+  Yw_.assign(6 * m, zero);
+  ehw_.assign(m, zero);
+  sqw_.assign(m, Bc(1.0));
+  def_.assign(c, zero);
+  def_ok_.assign(c, zero);
+}
+
+// -- normalization of lane l (normalize.normalize), one problem at a time
+
+bool ContactBlock::Lanes::Normalize(int l, const ContactInput& in, const ContactConfig& cfg) {
   const double tiny_in = cfg.tiny_in;
+  const std::vector<double>& P = in.P;
   double cen[3] = {0, 0, 0};
   for (int i = 0; i < c; ++i)
     for (int k = 0; k < 3; ++k) cen[k] += P[3 * i + k];
@@ -284,128 +371,137 @@ bool ContactWorkspace::Normalize(const ContactConfig& cfg) {
   for (int i = 0; i < c; ++i)
     for (int k = 0; k < 3; ++k) L2 += (P[3 * i + k] - cen[k]) * (P[3 * i + k] - cen[k]);
   L2 /= c;
-  L_ = L2 > 1e3 * tiny_in ? std::sqrt(L2) : 1.0;
-  const double f[3] = {wext[0], wext[1], wext[2]};
-  const double arm[3] = {ref[0] - cen[0], ref[1] - cen[1], ref[2] - cen[2]};
-  const double tau[3] = {wext[3] + arm[1] * f[2] - arm[2] * f[1],
-                         wext[4] + arm[2] * f[0] - arm[0] * f[2],
-                         wext[5] + arm[0] * f[1] - arm[1] * f[0]};
+  const double Lv = L2 > 1e3 * tiny_in ? std::sqrt(L2) : 1.0;
+  const double f[3] = {in.wext[0], in.wext[1], in.wext[2]};
+  const double arm[3] = {in.ref[0] - cen[0], in.ref[1] - cen[1], in.ref[2] - cen[2]};
+  const double tau[3] = {in.wext[3] + arm[1] * f[2] - arm[2] * f[1],
+                         in.wext[4] + arm[2] * f[0] - arm[0] * f[2],
+                         in.wext[5] + arm[0] * f[1] - arm[1] * f[0]};
   double wsq = 0;
-  for (int k = 0; k < 3; ++k) wsq += f[k] * f[k] + (tau[k] / L_) * (tau[k] / L_);
-  const double Wv = wsq > 0 ? std::sqrt(wsq) : 0.0;
-  W_ = Wv > 1e3 * tiny_in ? Wv : 1.0;
+  for (int k = 0; k < 3; ++k) wsq += f[k] * f[k] + (tau[k] / Lv) * (tau[k] / Lv);
+  const double Wv0 = wsq > 0 ? std::sqrt(wsq) : 0.0;
+  const double Wv = Wv0 > 1e3 * tiny_in ? Wv0 : 1.0;
+  W_[l] = Wv;
+  L_[l] = Lv;
+  bool ok = std::isfinite(Wv) && std::isfinite(Lv);
+  auto put = [&ok, l](V* a, size_t k, double v) {
+    ok &= std::isfinite(v);
+    At(a, k, l) = v;
+  };
   for (int k = 0; k < 3; ++k) {
-    b_[k] = -f[k] / W_;
-    b_[3 + k] = -tau[k] / (W_ * L_);
+    put(b_, k, -f[k] / Wv);
+    put(b_, 3 + k, -tau[k] / (Wv * Lv));
   }
-  for (int r = 0; r < 6; ++r) a_s_[r] = 0.0;
+  double as[6] = {0, 0, 0, 0, 0, 0};
   for (int i = 0; i < c; ++i) {
-    const double* nr = &N[3 * i];
+    const double* nr = &in.N[3 * i];
     const double inv =
         1.0 / std::sqrt(std::max(nr[0] * nr[0] + nr[1] * nr[1] + nr[2] * nr[2], tiny_in));
-    double* nn = &Nn_[3 * i];
-    for (int k = 0; k < 3; ++k) nn[k] = nr[k] * inv;
+    const double nn[3] = {nr[0] * inv, nr[1] * inv, nr[2] * inv};
     // tangent_basis: t1 = normalize(a x n), a = e_z unless |n_z| > 0.9 (then e_x); t2 = n x t1
     const bool use_x = std::fabs(nn[2]) > 0.9;
     double t1[3] = {use_x ? 0.0 : -nn[1], use_x ? -nn[2] : nn[0], use_x ? nn[1] : 0.0};
-    const double ti = 1.0 / std::sqrt(std::max(t1[0] * t1[0] + t1[1] * t1[1] + t1[2] * t1[2], 1e-12));
+    const double ti =
+        1.0 / std::sqrt(std::max(t1[0] * t1[0] + t1[1] * t1[1] + t1[2] * t1[2], 1e-12));
     for (double& t : t1) t *= ti;
     const double t2[3] = {nn[1] * t1[2] - nn[2] * t1[1], nn[2] * t1[0] - nn[0] * t1[2],
                           nn[0] * t1[1] - nn[1] * t1[0]};
     for (int k = 0; k < 3; ++k) {
-      T1_[3 * i + k] = t1[k];
-      T2_[3 * i + k] = t2[k];
+      At(Nn_.data(), 3 * i + k, l) = nn[k];
+      At(T1_.data(), 3 * i + k, l) = t1[k];
+      At(T2_.data(), 3 * i + k, l) = t2[k];
     }
-    const double q[3] = {(P[3 * i] - cen[0]) / L_, (P[3 * i + 1] - cen[1]) / L_,
-                         (P[3 * i + 2] - cen[2]) / L_};
+    const double q[3] = {(P[3 * i] - cen[0]) / Lv, (P[3 * i + 1] - cen[1]) / Lv,
+                         (P[3 * i + 2] - cen[2]) / Lv};
+    const double mu = in.mu[i];
     const double cols[3][3] = {{nn[0], nn[1], nn[2]},
-                               {mu[i] * t1[0], mu[i] * t1[1], mu[i] * t1[2]},
-                               {mu[i] * t2[0], mu[i] * t2[1], mu[i] * t2[2]}};
-    double* Ai = &Ac_[18 * i];
+                               {mu * t1[0], mu * t1[1], mu * t1[2]},
+                               {mu * t2[0], mu * t2[1], mu * t2[2]}};
     for (int j = 0; j < 3; ++j) {
       const double* v = cols[j];
       const double tq[3] = {q[1] * v[2] - q[2] * v[1], q[2] * v[0] - q[0] * v[2],
                             q[0] * v[1] - q[1] * v[0]};
       for (int r = 0; r < 3; ++r) {
-        Ai[r * 3 + j] = v[r];
-        Ai[(3 + r) * 3 + j] = tq[r];
+        put(Ac_.data(), 18 * i + r * 3 + j, v[r]);
+        put(Ac_.data(), 18 * i + (3 + r) * 3 + j, tq[r]);
       }
     }
-    for (int r = 0; r < 6; ++r) a_s_[r] += Ai[r * 3];
-    if (has_fmax) hlp_[o_f_ + i] = fmax[i] / W_;
+    for (int r = 0; r < 6; ++r) as[r] += At(Ac_.data(), 18 * i + r * 3, l);
+    if (has_fmax) put(hlp_.data(), o_f_ + i, in.fmax[i] / Wv);
   }
-  hlp_[o_cap_] = 1.0;
+  for (int r = 0; r < 6; ++r) At(a_s_, r, l) = as[r];
+  At(hlp_.data(), o_cap_, l) = 1.0;
   if (m > 0) {
-    std::vector<double>& sig = sqw_;  // (scratch; Factor() rewrites it)
-    HalfWidth(wlo, whi, tiny_in, sig.data());
+    std::vector<double> sig(m);
+    HalfWidth(in.wlo, in.whi, tiny_in, sig.data());
+    const std::vector<double>& Gg = in.Gg;
     for (int k = 0; k < m; ++k) {
       const double gf[3] = {Gg[k], Gg[m + k], Gg[2 * m + k]};
       const double tq[3] = {arm[1] * gf[2] - arm[2] * gf[1], arm[2] * gf[0] - arm[0] * gf[2],
                             arm[0] * gf[1] - arm[1] * gf[0]};
       for (int r = 0; r < 3; ++r) {
-        Aw_[r * m + k] = gf[r];
-        Aw_[(3 + r) * m + k] = (Gg[(3 + r) * m + k] + tq[r]) / L_;
+        put(Aw_.data(), r * m + k, gf[r]);
+        put(Aw_.data(), (3 + r) * m + k, (Gg[(3 + r) * m + k] + tq[r]) / Lv);
       }
-      sigw_[k] = sig[k] / W_;
-      hlp_[o_bu_ + k] = whi[k] / sig[k];
-      hlp_[o_bl_ + k] = -wlo[k] / sig[k];
+      put(sigw_.data(), k, sig[k] / Wv);
+      put(hlp_.data(), o_bu_ + k, in.whi[k] / sig[k]);
+      put(hlp_.data(), o_bl_ + k, -in.wlo[k] / sig[k]);
     }
     if (n > 0) {
       std::vector<double> sgt(n);
-      HalfWidth(tlo, thi, tiny_in, sgt.data());
+      HalfWidth(in.tlo, in.thi, tiny_in, sgt.data());
       for (int j = 0; j < n; ++j) {
-        for (int k = 0; k < m; ++k) K_[j * m + k] = JT[j * m + k] * (W_ / sgt[j]);
-        hlp_[o_tu_ + j] = (thi[j] - toff[j]) / sgt[j];
-        hlp_[o_tl_ + j] = (toff[j] - tlo[j]) / sgt[j];
+        for (int k = 0; k < m; ++k) put(K_.data(), j * m + k, in.JT[j * m + k] * (Wv / sgt[j]));
+        put(hlp_.data(), o_tu_ + j, (in.thi[j] - in.toff[j]) / sgt[j]);
+        put(hlp_.data(), o_tl_ + j, (in.toff[j] - in.tlo[j]) / sgt[j]);
       }
     }
   }
-  return std::isfinite(W_) && std::isfinite(L_) && AllFinite(Ac_) && AllFinite(Aw_) &&
-         AllFinite(K_) && AllFinite(hlp_) && AllFinite(sigw_) && AllFinite(b_, 6);
+  return ok;
 }
 
 // -- the linear maps (cones.py, _Maps): x = (xi, u1, u2 per contact | w_hat | s)
 
-void ContactWorkspace::A(const double* x, double* out) const {
-  const double s = x[nx_ - 1];
+void ContactBlock::Lanes::A(const V* x, V* out) const {
+  const V s = x[nx_ - 1];
   for (int r = 0; r < 6; ++r) out[r] = a_s_[r] * s;
   for (int i = 0; i < c; ++i) {
-    const double* Ai = &Ac_[18 * i];
-    const double* xi = x + 3 * i;
+    const V* Ai = &Ac_[18 * i];
+    const V* xi = x + 3 * i;
     for (int r = 0; r < 6; ++r)
       out[r] += Ai[r * 3] * xi[0] + Ai[r * 3 + 1] * xi[1] + Ai[r * 3 + 2] * xi[2];
   }
-  const double* w = x + 3 * c;
+  const V* w = x + 3 * c;
   for (int r = 0; r < 6; ++r) {
-    double acc = 0;
+    V acc = Bc(0.0);
     for (int k = 0; k < m; ++k) acc += Aw_[r * m + k] * w[k];
     out[r] += acc;
   }
 }
 
-void ContactWorkspace::AT(const double* y, double* out) const {
+void ContactBlock::Lanes::AT(const V* y, V* out) const {
   for (int i = 0; i < c; ++i) {
-    const double* Ai = &Ac_[18 * i];
+    const V* Ai = &Ac_[18 * i];
     for (int j = 0; j < 3; ++j) {
-      double acc = 0;
+      V acc = Bc(0.0);
       for (int r = 0; r < 6; ++r) acc += Ai[r * 3 + j] * y[r];
       out[3 * i + j] = acc;
     }
   }
   for (int k = 0; k < m; ++k) {
-    double acc = 0;
+    V acc = Bc(0.0);
     for (int r = 0; r < 6; ++r) acc += Aw_[r * m + k] * y[r];
     out[3 * c + k] = acc;
   }
-  double acc = 0;
+  V acc = Bc(0.0);
   for (int r = 0; r < 6; ++r) acc += a_s_[r] * y[r];
   out[nx_ - 1] = acc;
 }
 
 // G x, the linear part of the cone rows (z = h - G x): Lorentz rows (-xi, -u1, -u2), pyramid
 // faces -cp xi + cj u1 + sj u2, fmax xi + 2 s, cap s, box +-w/sigma + s, torques +-K w + s.
-void ContactWorkspace::G(const double* x, double* gs, double* gl) const {
-  const double s = x[nx_ - 1];
+void ContactBlock::Lanes::G(const V* x, V* gs, V* gl) const {
+  const V s = x[nx_ - 1];
   if (p == 0) {
     for (int k = 0; k < 3 * c; ++k) gs[k] = -x[k];
   } else {
@@ -416,28 +512,28 @@ void ContactWorkspace::G(const double* x, double* gs, double* gl) const {
   if (has_fmax)
     for (int i = 0; i < c; ++i) gl[o_f_ + i] = x[3 * i] + 2.0 * s;
   gl[o_cap_] = s;
-  const double* w = x + 3 * c;
+  const V* w = x + 3 * c;
   for (int k = 0; k < m; ++k) {
-    const double ws = w[k] / sigw_[k];
+    const V ws = w[k] / sigw_[k];
     gl[o_bu_ + k] = ws + s;
     gl[o_bl_ + k] = -ws + s;
   }
   for (int j = 0; j < n; ++j) {
-    double kw = 0;
+    V kw = Bc(0.0);
     for (int k = 0; k < m; ++k) kw += K_[j * m + k] * w[k];
     gl[o_tu_ + j] = kw + s;
     gl[o_tl_ + j] = -kw + s;
   }
 }
 
-void ContactWorkspace::GT(const double* ls, const double* ll, double* out) const {
+void ContactBlock::Lanes::GT(const V* ls, const V* ll, V* out) const {
   if (p == 0) {
     for (int k = 0; k < 3 * c; ++k) out[k] = -ls[k];
   } else {
     for (int i = 0; i < c; ++i) {
-      double a0 = 0, a1 = 0, a2 = 0;
+      V a0 = Bc(0.0), a1 = Bc(0.0), a2 = Bc(0.0);
       for (int j = 0; j < p; ++j) {
-        const double l = ll[i * p + j];
+        const V l = ll[i * p + j];
         a0 += l;
         a1 += cj_[j] * l;
         a2 += sj_[j] * l;
@@ -447,19 +543,19 @@ void ContactWorkspace::GT(const double* ls, const double* ll, double* out) const
       out[3 * i + 2] = a2;
     }
   }
-  double s = ll[o_cap_];
+  V s = ll[o_cap_];
   if (has_fmax)
     for (int i = 0; i < c; ++i) {
       out[3 * i] += ll[o_f_ + i];
       s += 2.0 * ll[o_f_ + i];
     }
   for (int k = 0; k < m; ++k) {
-    const double bu = ll[o_bu_ + k], bl = ll[o_bl_ + k];
+    const V bu = ll[o_bu_ + k], bl = ll[o_bl_ + k];
     out[3 * c + k] = (bu - bl) / sigw_[k];
     s += bu + bl;
   }
   for (int j = 0; j < n; ++j) {
-    const double tu = ll[o_tu_ + j], tl = ll[o_tl_ + j];
+    const V tu = ll[o_tu_ + j], tl = ll[o_tl_ + j];
     for (int k = 0; k < m; ++k) out[3 * c + k] += K_[j * m + k] * (tu - tl);
     s += tu + tl;
   }
@@ -469,68 +565,68 @@ void ContactWorkspace::GT(const double* ls, const double* ll, double* out) const
 // -- the certificate (certificate.py)
 
 // The largest s that fixed forces allow; x holds x_n (not xi) in the contacts' first slots.
-double ContactWorkspace::PrimalMargin(const double* x) const {
-  double s = 1.0;
+V ContactBlock::Lanes::PrimalMargin(const V* x) const {
+  V s = Bc(1.0);
   for (int i = 0; i < c; ++i) {
-    const double xn = x[3 * i], u1 = x[3 * i + 1], u2 = x[3 * i + 2];
+    const V xn = x[3 * i], u1 = x[3 * i + 1], u2 = x[3 * i + 2];
     if (p == 0) {
-      s = std::min(s, xn - Norm2(u1, u2));
+      s = Min(s, xn - Norm2(u1, u2));
     } else {
-      for (int j = 0; j < p; ++j) s = std::min(s, (cp_ * xn - cj_[j] * u1 - sj_[j] * u2) / cp_);
+      for (int j = 0; j < p; ++j) s = Min(s, (cp_ * xn - cj_[j] * u1 - sj_[j] * u2) / cp_);
     }
-    if (has_fmax) s = std::min(s, hlp_[o_f_ + i] - xn);
+    if (has_fmax) s = Min(s, hlp_[o_f_ + i] - xn);
   }
-  const double* w = x + 3 * c;
+  const V* w = x + 3 * c;
   for (int k = 0; k < m; ++k) {
-    const double ws = w[k] / sigw_[k];
-    s = std::min(s, std::min(hlp_[o_bu_ + k] - ws, hlp_[o_bl_ + k] + ws));
+    const V ws = w[k] / sigw_[k];
+    s = Min(s, Min(hlp_[o_bu_ + k] - ws, hlp_[o_bl_ + k] + ws));
   }
   for (int j = 0; j < n; ++j) {
-    double kw = 0;
+    V kw = Bc(0.0);
     for (int k = 0; k < m; ++k) kw += K_[j * m + k] * w[k];
-    s = std::min(s, std::min(hlp_[o_tu_ + j] - kw, hlp_[o_tl_ + j] + kw));
+    s = Min(s, Min(hlp_[o_tu_ + j] - kw, hlp_[o_tl_ + j] + kw));
   }
   return s;
 }
 
 // The forces of x corrected to balance the load exactly (least-norm correction through
 // A_b A_b'), with s the margin they attain; returns that margin (a feasible point's value).
-double ContactWorkspace::BalancedPoint(const double* x, double* out) const {
-  double r[6];
+V ContactBlock::Lanes::BalancedPoint(const V* x, V* out) {
+  V r[6];
   A(x, r);
   for (int k = 0; k < 6; ++k) r[k] = b_[k] - r[k];
   CholSolve(L0_, 6, r);
-  double* dx = bpd_.data();
+  V* dx = bpd_.data();
   AT(r, dx);
-  const double s = x[nx_ - 1];
+  const V s = x[nx_ - 1];
   for (int i = 0; i < c; ++i) {
     out[3 * i] = x[3 * i] + s + dx[3 * i];
     out[3 * i + 1] = x[3 * i + 1] + dx[3 * i + 1];
     out[3 * i + 2] = x[3 * i + 2] + dx[3 * i + 2];
   }
   for (int k = 0; k < m; ++k) out[3 * c + k] = x[3 * c + k] + dx[3 * c + k];
-  const double lo = PrimalMargin(out);
+  const V lo = PrimalMargin(out);
   for (int i = 0; i < c; ++i) out[3 * i] -= lo;
   out[nx_ - 1] = lo;
-  return std::isfinite(lo) ? lo : -kInf;
+  return Sel(Finite(lo), lo, Bc(-kInf));
 }
 
 // How far each contact's A_i' y lies outside the dual cone (<= 0: inside).
-void ContactWorkspace::Deficits(const double* y, double* d) const {
+void ContactBlock::Lanes::Deficits(const V* y, V* d) const {
   for (int i = 0; i < c; ++i) {
-    const double* Ai = &Ac_[18 * i];
-    double a[3];
+    const V* Ai = &Ac_[18 * i];
+    V a[3];
     for (int j = 0; j < 3; ++j) {
-      double acc = 0;
+      V acc = Bc(0.0);
       for (int r = 0; r < 6; ++r) acc += Ai[r * 3 + j] * y[r];
       a[j] = acc;
     }
-    double need;
+    V need;
     if (p == 0) {
       need = Norm2(a[1], a[2]);
     } else {  // the largest projection of -(a1, a2) on the pyramid's edges
-      need = -kInf;
-      for (int k = 0; k < p; ++k) need = std::max(need, -(ce_[k] * a[1] + se_[k] * a[2]));
+      need = Bc(-kInf);
+      for (int k = 0; k < p; ++k) need = Max(need, -(ce_[k] * a[1] + se_[k] * a[2]));
     }
     d[i] = need - a[0];
   }
@@ -538,71 +634,73 @@ void ContactWorkspace::Deficits(const double* y, double* d) const {
 
 // Weak duality: the dual point completed from y (contact_socp.h), b'y + h'lam; +inf where no
 // completion exists.
-double ContactWorkspace::DualBound(const double* y, const double* ll, const double* d) const {
-  double num = 0, used = 0;
+V ContactBlock::Lanes::DualBound(const V* y, const V* ll, const V* d) const {
+  V num = Bc(0.0), used = Bc(0.0);
+  M ok = kAll;
   for (int r = 0; r < 6; ++r) {
     num += b_[r] * y[r];
     used += a_s_[r] * y[r];
   }
   if (has_fmax) {
     for (int i = 0; i < c; ++i) {
-      const double lf = std::max(d[i], std::max(ll[o_f_ + i], 0.0));
+      const V lf = Max(d[i], Max(ll[o_f_ + i], Bc(0.0)));
       num += hlp_[o_f_ + i] * lf;
       used += 2.0 * lf;
     }
   } else {
-    for (int i = 0; i < c; ++i)
-      if (!(d[i] <= 0.0)) return kInf;
+    for (int i = 0; i < c; ++i) ok &= d[i] <= Bc(0.0);
   }
   for (int k = 0; k < m; ++k) {
-    double awy = 0;
+    V awy = Bc(0.0);
     for (int r = 0; r < 6; ++r) awy += Aw_[r * m + k] * y[r];
     for (int j = 0; j < n; ++j)
-      awy += K_[j * m + k] * (std::max(ll[o_tu_ + j], 0.0) - std::max(ll[o_tl_ + j], 0.0));
-    const double v = -sigw_[k] * awy;
-    const double bu = std::max(v, 0.0), bl = std::max(-v, 0.0);
+      awy += K_[j * m + k] * (Max(ll[o_tu_ + j], Bc(0.0)) - Max(ll[o_tl_ + j], Bc(0.0)));
+    const V v = -sigw_[k] * awy;
+    const V bu = Max(v, Bc(0.0)), bl = Max(-v, Bc(0.0));
     num += hlp_[o_bu_ + k] * bu + hlp_[o_bl_ + k] * bl;
     used += bu + bl;
   }
   for (int j = 0; j < n; ++j) {
-    const double tu = std::max(ll[o_tu_ + j], 0.0), tl = std::max(ll[o_tl_ + j], 0.0);
+    const V tu = Max(ll[o_tu_ + j], Bc(0.0)), tl = Max(ll[o_tl_ + j], Bc(0.0));
     num += hlp_[o_tu_ + j] * tu + hlp_[o_tl_ + j] * tl;
     used += tu + tl;
   }
-  const double bound = used > 1.0 ? num / used : num + (1.0 - used);
-  return std::isfinite(bound) ? bound : kInf;
+  const V bound = Sel(used > Bc(1.0), num / used, num + (1.0 - used));
+  return Sel(ok & Finite(bound), bound, Bc(kInf));
 }
 
 // DualBound at the point nearest y on the segment from y_hi_ (whose deficits are def_ok_) to y
 // where every deficit is <= 0; the point goes to yt.
-double ContactWorkspace::RepairedDualBound(const double* y, const double* ll, double* yt) {
+V ContactBlock::Lanes::RepairedDualBound(const V* y, const V* ll, V* yt) {
   Deficits(y, def_.data());
   if (has_fmax) {
     std::copy(y, y + 6, yt);
     return DualBound(y, ll, def_.data());
   }
-  double t = 1.0;
-  for (int i = 0; i < c; ++i)
-    if (def_[i] > 0)
-      t = std::min(t, std::min(1.0, std::max(0.0, -def_ok_[i] / std::max(def_[i] - def_ok_[i], kTiny))));
+  V t = Bc(1.0);
+  for (int i = 0; i < c; ++i) {
+    const V cut = Min(Bc(1.0), Max(Bc(0.0), -def_ok_[i] / Max(def_[i] - def_ok_[i], Bc(kTiny))));
+    t = Sel(def_[i] > Bc(0.0), Min(t, cut), t);
+  }
   for (int r = 0; r < 6; ++r) yt[r] = y_hi_[r] + t * (y[r] - y_hi_[r]);
   Deficits(yt, def_.data());
   return DualBound(yt, ll, def_.data());
 }
 
 // The balance multipliers that fit the cone multipliers best (least squares through L0).
-void ContactWorkspace::MultipliersOf(const double* ls, const double* ll, double* y) const {
-  double rhs[6] = {0, 0, 0, 0, 0, 0};
+void ContactBlock::Lanes::MultipliersOf(const V* ls, const V* ll, V* y) const {
+  V rhs[6];
+  for (V& v : rhs) v = Bc(0.0);
   for (int i = 0; i < c; ++i) {
-    double t[3];
+    V t[3];
     if (p == 0) {
       t[0] = ls[3 * i];
       t[1] = ls[3 * i + 1];
       t[2] = ls[3 * i + 2];
     } else {
-      double a0 = 0, a1 = 0, a2 = 0;
+      V a0 = Bc(0.0), a1 = Bc(0.0), a2 = Bc(0.0);
       for (int j = 0; j < p; ++j) {
-        const double l = ll[i * p + j];
+        const V l = ll[i * p + j];
         a0 += l;
         a1 += cj_[j] * l;
         a2 += sj_[j] * l;
@@ -612,12 +710,12 @@ void ContactWorkspace::MultipliersOf(const double* ls, const double* ll, double*
       t[2] = -a2;
     }
     if (has_fmax) t[0] -= ll[o_f_ + i];
-    const double* Ai = &Ac_[18 * i];
+    const V* Ai = &Ac_[18 * i];
     for (int r = 0; r < 6; ++r)
       rhs[r] += Ai[r * 3] * t[0] + Ai[r * 3 + 1] * t[1] + Ai[r * 3 + 2] * t[2];
   }
   for (int k = 0; k < m; ++k) {
-    double tw = -(ll[o_bu_ + k] - ll[o_bl_ + k]) / sigw_[k];
+    V tw = -(ll[o_bu_ + k] - ll[o_bl_ + k]) / sigw_[k];
     for (int j = 0; j < n; ++j) tw -= K_[j * m + k] * (ll[o_tu_ + j] - ll[o_tl_ + j]);
     for (int r = 0; r < 6; ++r) rhs[r] += Aw_[r * m + k] * tw;
   }
@@ -627,15 +725,14 @@ void ContactWorkspace::MultipliersOf(const double* ls, const double* ll, double*
 
 // -- the Newton system (kernels.py, _factor and _solve)
 
-namespace {
 // Contact i's whitening F (F'F = H_i^-1) and its transpose. blk: exact with fmax: g (3), beta;
 // pyramid: the 3x3 Cholesky factor of H_i.
-inline void ApplyF(int p, bool fmax, const double* sc, const double* blk, const double* r,
-                   double* out) {
+void ContactBlock::Lanes::ApplyF(int i, const V* r, V* out) const {
+  const V* blk = &blk_[9 * i];
   if (p == 0) {
-    SocW(sc, r, false, out);
-    if (fmax) {
-      const double k = blk[3] * (blk[0] * out[0] + blk[1] * out[1] + blk[2] * out[2]);
+    SocW(nt_[i], r, false, out);
+    if (has_fmax) {
+      const V k = blk[3] * (blk[0] * out[0] + blk[1] * out[1] + blk[2] * out[2]);
       for (int j = 0; j < 3; ++j) out[j] -= k * blk[j];
     }
   } else {
@@ -644,43 +741,43 @@ inline void ApplyF(int p, bool fmax, const double* sc, const double* blk, const 
   }
 }
 
-inline void ApplyFT(int p, bool fmax, const double* sc, const double* blk, const double* r,
-                    double* out) {
+void ContactBlock::Lanes::ApplyFT(int i, const V* r, V* out) const {
+  const V* blk = &blk_[9 * i];
   if (p == 0) {
-    double t[3] = {r[0], r[1], r[2]};
-    if (fmax) {
-      const double k = blk[3] * (blk[0] * r[0] + blk[1] * r[1] + blk[2] * r[2]);
+    V t[3] = {r[0], r[1], r[2]};
+    if (has_fmax) {
+      const V k = blk[3] * (blk[0] * r[0] + blk[1] * r[1] + blk[2] * r[2]);
       for (int j = 0; j < 3; ++j) t[j] -= k * blk[j];
     }
-    SocW(sc, t, false, out);
+    SocW(nt_[i], t, false, out);
   } else {
     for (int j = 0; j < 3; ++j) out[j] = r[j];
     Bwd(blk, 3, out);
   }
 }
-}  // namespace
 
-void ContactWorkspace::Factor() {
-  double S[36] = {0}, v[6] = {0};
-  double a = d_l_[o_cap_];
+void ContactBlock::Lanes::Factor() {
+  V S[36], v[6];
+  for (V& e : S) e = Bc(0.0);
+  for (V& e : v) e = Bc(0.0);
+  V a = d_l_[o_cap_];
   for (int i = 0; i < c; ++i) {
-    const double df = has_fmax ? d_l_[o_f_ + i] : 0.0;
-    const double* sc = &nt_[kNt * i];
-    double* blk = &blk_[9 * i];
-    double* eh = &eh_[3 * i];
-    eh[0] = eh[1] = eh[2] = 0.0;
+    const V df = has_fmax ? d_l_[o_f_ + i] : Bc(0.0);
+    V* blk = &blk_[9 * i];
+    V* eh = &eh_[3 * i];
+    eh[0] = eh[1] = eh[2] = Bc(0.0);
     if (p == 0) {
       if (has_fmax) {  // H = W^-2 + df e0 e0': F = (I - beta g g') W, g = W e0
-        const double e0[3] = {1.0, 0.0, 0.0};
-        SocW(sc, e0, false, blk);
-        const double gg = blk[0] * blk[0] + blk[1] * blk[1] + blk[2] * blk[2];
-        blk[3] = (1.0 - 1.0 / std::sqrt(1.0 + df * gg)) / std::max(gg, kTiny);
+        const V e0[3] = {Bc(1.0), Bc(0.0), Bc(0.0)};
+        SocW(nt_[i], e0, false, blk);
+        const V gg = blk[0] * blk[0] + blk[1] * blk[1] + blk[2] * blk[2];
+        blk[3] = (1.0 - 1.0 / Sqrt(1.0 + df * gg)) / Max(gg, Bc(kTiny));
         for (int j = 0; j < 3; ++j) eh[j] = 2.0 * df * blk[j] * (1.0 - blk[3] * gg);
         a += 4.0 * df / (1.0 + df * gg);
       }
     } else {  // H = sum_j d_j g_j g_j' (+ df e0 e0'), g_j = (-cp, cj, sj): Cholesky
-      const double* dp = &d_l_[i * p];
-      double sd = 0, sdc = 0, sds = 0, scc = 0, scs = 0, sss = 0;
+      const V* dp = &d_l_[i * p];
+      V sd = Bc(0.0), sdc = sd, sds = sd, scc = sd, scs = sd, sss = sd;
       for (int j = 0; j < p; ++j) {
         sd += dp[j];
         sdc += dp[j] * cj_[j];
@@ -689,9 +786,9 @@ void ContactWorkspace::Factor() {
         scs += dp[j] * cj_[j] * sj_[j];
         sss += dp[j] * sj_[j] * sj_[j];
       }
-      double D[9] = {cp_ * cp_ * sd + df, -cp_ * sdc, -cp_ * sds, -cp_ * sdc, scc, scs,
-                     -cp_ * sds, scs, sss};
-      const double dmax = std::max(D[0], std::max(D[4], D[8]));
+      const V D[9] = {cp_ * cp_ * sd + df, -cp_ * sdc, -cp_ * sds, -cp_ * sdc, scc, scs,
+                      -cp_ * sds, scs, sss};
+      const V dmax = Max(D[0], Max(D[4], D[8]));
       Chol(D, 3, kFloorRel * dmax + kTiny, blk);
       if (has_fmax) {
         eh[0] = 2.0 * df;
@@ -699,13 +796,13 @@ void ContactWorkspace::Factor() {
         a += 4.0 * df - (eh[0] * eh[0] + eh[1] * eh[1] + eh[2] * eh[2]);
       }
     }
-    const double* Ai = &Ac_[18 * i];
-    double* Yi = &Y_[18 * i];
-    for (int r = 0; r < 6; ++r) ApplyF(p, has_fmax, sc, blk, Ai + 3 * r, Yi + 3 * r);
+    const V* Ai = &Ac_[18 * i];
+    V* Yi = &Y_[18 * i];
+    for (int r = 0; r < 6; ++r) ApplyF(i, Ai + 3 * r, Yi + 3 * r);
     for (int r = 0; r < 6; ++r) {
-      const double* yr = Yi + 3 * r;
+      const V* yr = Yi + 3 * r;
       for (int q = r; q < 6; ++q) {
-        const double* yq = Yi + 3 * q;
+        const V* yq = Yi + 3 * q;
         S[r * 6 + q] += yr[0] * yq[0] + yr[1] * yq[1] + yr[2] * yq[2];
       }
       v[r] += yr[0] * eh[0] + yr[1] * eh[1] + yr[2] * eh[2];
@@ -715,14 +812,14 @@ void ContactWorkspace::Factor() {
     if (n > 0) {  // H_w = diag(d_box) + K' diag(d_t) K: Cholesky
       for (int k = 0; k < m; ++k) {
         for (int l = k; l < m; ++l) {
-          double acc = 0;
+          V acc = Bc(0.0);
           for (int j = 0; j < n; ++j)
             acc += K_[j * m + k] * (d_l_[o_tu_ + j] + d_l_[o_tl_ + j]) * K_[j * m + l];
           Hw_[k * m + l] = Hw_[l * m + k] = acc;
         }
-        const double sg = sigw_[k];
+        const V sg = sigw_[k];
         Hw_[k * m + k] += (d_l_[o_bu_ + k] + d_l_[o_bl_ + k]) / (sg * sg);
-        double e = (d_l_[o_bu_ + k] - d_l_[o_bl_ + k]) / sg;
+        V e = (d_l_[o_bu_ + k] - d_l_[o_bl_ + k]) / sg;
         for (int j = 0; j < n; ++j) e += K_[j * m + k] * (d_l_[o_tu_ + j] - d_l_[o_tl_ + j]);
         ehw_[k] = e;
       }
@@ -732,7 +829,7 @@ void ContactWorkspace::Factor() {
         Fwd(Lw_.data(), m, &Yw_[r * m]);
       }
       Fwd(Lw_.data(), m, ehw_.data());
-      double e2 = 0;
+      V e2 = Bc(0.0);
       for (int k = 0; k < m; ++k) {
         a += d_l_[o_bu_ + k] + d_l_[o_bl_ + k];
         e2 += ehw_[k] * ehw_[k];
@@ -741,21 +838,21 @@ void ContactWorkspace::Factor() {
       a -= e2;
     } else {  // diagonal
       for (int k = 0; k < m; ++k) {
-        const double dbu = d_l_[o_bu_ + k], dbl = d_l_[o_bl_ + k], sg = sigw_[k];
-        const double sq = std::sqrt(std::max((dbu + dbl) / (sg * sg), kTiny));
+        const V dbu = d_l_[o_bu_ + k], dbl = d_l_[o_bl_ + k], sg = sigw_[k];
+        const V sq = Sqrt(Max((dbu + dbl) / (sg * sg), Bc(kTiny)));
         sqw_[k] = sq;
         for (int r = 0; r < 6; ++r) Yw_[r * m + k] = Aw_[r * m + k] / sq;
         ehw_[k] = (dbu - dbl) / sg / sq;
-        a += 4.0 * dbu * dbl / std::max(dbu + dbl, kTiny);  // no cancellation
+        a += 4.0 * dbu * dbl / Max(dbu + dbl, Bc(kTiny));  // no cancellation
       }
     }
     for (int r = 0; r < 6; ++r) {
       for (int q = r; q < 6; ++q) {
-        double acc = 0;
+        V acc = Bc(0.0);
         for (int k = 0; k < m; ++k) acc += Yw_[r * m + k] * Yw_[q * m + k];
         S[r * 6 + q] += acc;
       }
-      double acc = 0;
+      V acc = Bc(0.0);
       for (int k = 0; k < m; ++k) acc += Yw_[r * m + k] * ehw_[k];
       v[r] += acc;
     }
@@ -766,27 +863,26 @@ void ContactWorkspace::Factor() {
   Chol(S, 6, kFloorRel * MaxDiag(S, 6) + kTiny, LS_);
   std::copy(g_, g_ + 6, Sg_);
   CholSolve(LS_, 6, Sg_);
-  double gs = 0;
+  V gs = Bc(0.0);
   for (int r = 0; r < 6; ++r) gs += g_[r] * Sg_[r];
-  denom_ = std::max(a + gs, kTiny);
+  denom_ = Max(a + gs, Bc(kTiny));
 }
 
 // [H A'; A 0] (dx, dy) = (rhs, ry) with the factors of Factor(): with t = F r_b,
 // a ds + g'dy = rho_s and g ds - S dy = rho_y, then dx_b = F'(t - Y dy - eh ds).
-void ContactWorkspace::SolveKkt(const double* rhs, const double* ry, double* dx,
-                                double* dy) const {
-  double rho_y[6], rho_s = rhs[nx_ - 1];
+void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) const {
+  V rho_y[6], rho_s = rhs[nx_ - 1];
   std::copy(ry, ry + 6, rho_y);
   for (int i = 0; i < c; ++i) {
-    double* t = dx + 3 * i;
-    ApplyF(p, has_fmax, &nt_[kNt * i], &blk_[9 * i], rhs + 3 * i, t);
-    const double* Yi = &Y_[18 * i];
+    V* t = dx + 3 * i;
+    ApplyF(i, rhs + 3 * i, t);
+    const V* Yi = &Y_[18 * i];
     for (int r = 0; r < 6; ++r)
       rho_y[r] -= Yi[3 * r] * t[0] + Yi[3 * r + 1] * t[1] + Yi[3 * r + 2] * t[2];
-    const double* eh = &eh_[3 * i];
+    const V* eh = &eh_[3 * i];
     rho_s -= eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2];
   }
-  double* tw = dx + 3 * c;
+  V* tw = dx + 3 * c;
   if (m > 0) {
     if (n > 0) {
       std::copy(rhs + 3 * c, rhs + 3 * c + m, tw);
@@ -795,33 +891,33 @@ void ContactWorkspace::SolveKkt(const double* rhs, const double* ry, double* dx,
       for (int k = 0; k < m; ++k) tw[k] = rhs[3 * c + k] / sqw_[k];
     }
     for (int r = 0; r < 6; ++r) {
-      double acc = 0;
+      V acc = Bc(0.0);
       for (int k = 0; k < m; ++k) acc += Yw_[r * m + k] * tw[k];
       rho_y[r] -= acc;
     }
     for (int k = 0; k < m; ++k) rho_s -= ehw_[k] * tw[k];
   }
-  double Sr[6];
+  V Sr[6];
   std::copy(rho_y, rho_y + 6, Sr);
   CholSolve(LS_, 6, Sr);
-  double gsr = 0;
+  V gsr = Bc(0.0);
   for (int r = 0; r < 6; ++r) gsr += g_[r] * Sr[r];
-  const double ds = (rho_s + gsr) / denom_;
+  const V ds = (rho_s + gsr) / denom_;
   for (int r = 0; r < 6; ++r) dy[r] = Sg_[r] * ds - Sr[r];
   for (int i = 0; i < c; ++i) {
-    const double* Yi = &Y_[18 * i];
-    const double* eh = &eh_[3 * i];
-    double wt[3];
+    const V* Yi = &Y_[18 * i];
+    const V* eh = &eh_[3 * i];
+    V wt[3];
     for (int j = 0; j < 3; ++j) {
-      double acc = dx[3 * i + j] - eh[j] * ds;
+      V acc = dx[3 * i + j] - eh[j] * ds;
       for (int r = 0; r < 6; ++r) acc -= Yi[3 * r + j] * dy[r];
       wt[j] = acc;
     }
-    ApplyFT(p, has_fmax, &nt_[kNt * i], &blk_[9 * i], wt, dx + 3 * i);
+    ApplyFT(i, wt, dx + 3 * i);
   }
   if (m > 0) {
     for (int k = 0; k < m; ++k) {
-      double acc = tw[k] - ehw_[k] * ds;
+      V acc = tw[k] - ehw_[k] * ds;
       for (int r = 0; r < 6; ++r) acc -= Yw_[r * m + k] * dy[r];
       tw[k] = acc;
     }
@@ -834,144 +930,161 @@ void ContactWorkspace::SolveKkt(const double* rhs, const double* ry, double* dx,
   dx[nx_ - 1] = ds;
 }
 
-void ContactWorkspace::Minv2(const double* qs, const double* ql, double* os, double* ol) const {
+void ContactBlock::Lanes::Minv2(const V* qs, const V* ql, V* os, V* ol) const {
   for (int k = 0; k < nlp_; ++k) ol[k] = d_l_[k] * ql[k];
   if (p == 0)
     for (int i = 0; i < c; ++i) {
-      SocW(&nt_[kNt * i], qs + 3 * i, true, os + 3 * i);
-      SocW(&nt_[kNt * i], os + 3 * i, true, os + 3 * i);
+      SocW(nt_[i], qs + 3 * i, true, os + 3 * i);
+      SocW(nt_[i], os + 3 * i, true, os + 3 * i);
     }
 }
 
 // One Newton direction for the complementarity right-hand side rc_s_, rc_l_ (kernels.py's
-// `newton`), with one round of iterative refinement.
-void ContactWorkspace::Newton(const double* ry, double* dx, double* dy, double* dzs,
-                              double* dzl, double* dls, double* dll) {
+// `newton`), with one round of iterative refinement in the lanes of refine_.
+void ContactBlock::Lanes::Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* dls, V* dll) {
   // q = rz + W (v \ rc)
   for (int k = 0; k < nlp_; ++k) q_l_[k] = rz_l_[k] + w_l_[k] * (rc_l_[k] / v_l_[k]);
   if (p == 0)
     for (int i = 0; i < c; ++i) {
-      double u[3];
+      V u[3];
       JordanDiv(&v_s_[3 * i], &rc_s_[3 * i], u);
-      SocW(&nt_[kNt * i], u, false, u);
+      SocW(nt_[i], u, false, u);
       for (int j = 0; j < 3; ++j) q_s_[3 * i + j] = rz_s_[3 * i + j] + u[j];
     }
   Minv2(q_s_.data(), q_l_.data(), tmps_.data(), tmpl_.data());
   GT(tmps_.data(), tmpl_.data(), rhs_.data());
   for (int k = 0; k < nx_; ++k) rhs_[k] = -rx_[k] - rhs_[k];
-  double nry[6];
+  V nry[6];
   for (int r = 0; r < 6; ++r) nry[r] = -ry[r];
   SolveKkt(rhs_.data(), nry, dx, dy);
-  if (refine_) {  // iterative refinement on the reduced KKT system
+  if (Any(refine_)) {  // iterative refinement on the reduced KKT system
     G(dx, gs_.data(), gl_.data());
     Minv2(gs_.data(), gl_.data(), tmps_.data(), tmpl_.data());
     GT(tmps_.data(), tmpl_.data(), hx_.data());
     AT(dy, tmpx2_.data());
     for (int k = 0; k < nx_; ++k) r1_[k] = rhs_[k] - (hx_[k] + tmpx2_[k]);
-    double ax[6], r2[6], ddy[6];
+    V ax[6], r2[6], ddy[6];
     A(dx, ax);
     for (int r = 0; r < 6; ++r) r2[r] = nry[r] - ax[r];
     SolveKkt(r1_.data(), r2, ddx_.data(), ddy);
-    for (int k = 0; k < nx_; ++k) dx[k] += ddx_[k];
-    for (int r = 0; r < 6; ++r) dy[r] += ddy[r];
+    for (int k = 0; k < nx_; ++k) dx[k] = Sel(refine_, dx[k] + ddx_[k], dx[k]);
+    for (int r = 0; r < 6; ++r) dy[r] = Sel(refine_, dy[r] + ddy[r], dy[r]);
   }
   G(dx, gs_.data(), gl_.data());
-  for (size_t k = 0; k < gs_.size(); ++k) gs2_[k] = gs_[k] + q_s_[k];
+  for (int k = 0; k < ns_; ++k) gs2_[k] = gs_[k] + q_s_[k];
   for (int k = 0; k < nlp_; ++k) gl2_[k] = gl_[k] + q_l_[k];
   Minv2(gs2_.data(), gl2_.data(), dls, dll);
-  for (size_t k = 0; k < gs_.size(); ++k) dzs[k] = -rz_s_[k] - gs_[k];
+  for (int k = 0; k < ns_; ++k) dzs[k] = -rz_s_[k] - gs_[k];
   for (int k = 0; k < nlp_; ++k) dzl[k] = -rz_l_[k] - gl_[k];
 }
 
 // The largest step along the primal (z) or dual (lam) direction; Lorentz cones in the
 // scaled space, where both are at v.
-double ContactWorkspace::MaxStep(const double* vl, const double* dvl, const double* dvs,
-                                 bool primal) const {
-  double a = kInf;
-  for (int k = 0; k < nlp_; ++k)
-    if (dvl[k] < 0) a = std::min(a, -vl[k] / dvl[k]);
+V ContactBlock::Lanes::MaxStep(const V* vl, const V* dvl, const V* dvs, bool primal) const {
+  V a = Bc(kInf);
+  for (int k = 0; k < nlp_; ++k) a = Sel(dvl[k] < Bc(0.0), Min(a, -vl[k] / dvl[k]), a);
   if (p == 0)
     for (int i = 0; i < c; ++i) {
-      double d[3];
-      SocW(&nt_[kNt * i], dvs + 3 * i, primal, d);
-      a = std::min(a, SocScaledStep(&nt_[kNt * i], d));
+      V d[3];
+      SocW(nt_[i], dvs + 3 * i, primal, d);
+      a = Min(a, SocScaledStep(nt_[i], d));
     }
   return a;
 }
 
-double ContactWorkspace::Gap(const double* zs, const double* ls, const double* zl,
-                             const double* ll) const {
-  double g = 0;
+V ContactBlock::Lanes::Gap(const V* zs, const V* ls, const V* zl, const V* ll) const {
+  V g = Bc(0.0);
   for (int k = 0; k < nlp_; ++k) g += zl[k] * ll[k];
   if (p == 0)
     for (int k = 0; k < 3 * c; ++k) g += zs[k] * ls[k];
   return g;
 }
 
-void ContactWorkspace::Finish(int32_t st, bool usable) {
-  status = st;
-  std::fill(forces.begin(), forces.end(), 0.0);
-  std::fill(wrenches.begin(), wrenches.end(), 0.0);
-  std::fill(x_out.begin(), x_out.end(), 0.0);
-  std::fill(y_out.begin(), y_out.end(), 0.0);
-  std::fill(lam_cone.begin(), lam_cone.end(), 0.0);
-  std::fill(lam_rows.begin(), lam_rows.end(), 0.0);
+// Lane l's answer (the best balanced point best_x_, y_, the multipliers); none where the
+// lane has none (usable false) or it is not finite.
+void ContactBlock::Lanes::Finish(int l, int32_t st, bool usable, const ContactInput& in,
+                                 ContactOutput& out) const {
+  out.status = st;
+  for (auto* v : {&out.forces, &out.wrenches, &out.x_out, &out.y_out, &out.lam_cone,
+                  &out.lam_rows})
+    std::fill(v->begin(), v->end(), 0.0);
   if (!usable) {
-    s = kNoMargin;
+    out.s = kNoMargin;
     return;
   }
-  s = lo_;
+  const double lo = At(&lo_, 0, l), W = W_[l];
+  const V* bx = best_x_.data();
+  out.s = lo;
   for (int i = 0; i < c; ++i) {
-    x_out[i] = best_x_[3 * i];
-    x_out[c + i] = best_x_[3 * i + 1];
-    x_out[2 * c + i] = best_x_[3 * i + 2];
-    const double xn = best_x_[3 * i] + lo_;
+    const double x0 = At(bx, 3 * i, l), x1 = At(bx, 3 * i + 1, l), x2 = At(bx, 3 * i + 2, l);
+    out.x_out[i] = x0;
+    out.x_out[c + i] = x1;
+    out.x_out[2 * c + i] = x2;
+    const double xn = x0 + lo;
     for (int k = 0; k < 3; ++k)
-      forces[3 * i + k] = W_ * (xn * Nn_[3 * i + k] +
-                                mu[i] * (best_x_[3 * i + 1] * T1_[3 * i + k] +
-                                         best_x_[3 * i + 2] * T2_[3 * i + k]));
+      out.forces[3 * i + k] =
+          W * (xn * At(Nn_.data(), 3 * i + k, l) +
+               in.mu[i] * (x1 * At(T1_.data(), 3 * i + k, l) + x2 * At(T2_.data(), 3 * i + k, l)));
   }
   for (int k = 0; k < m; ++k) {
-    x_out[3 * c + k] = best_x_[3 * c + k];
-    wrenches[k] = W_ * best_x_[3 * c + k];
+    out.x_out[3 * c + k] = At(bx, 3 * c + k, l);
+    out.wrenches[k] = W * At(bx, 3 * c + k, l);
   }
-  x_out[nx_ - 1] = lo_;
-  std::copy(y_, y_ + 6, y_out.begin());
+  out.x_out[nx_ - 1] = lo;
+  for (int r = 0; r < 6; ++r) out.y_out[r] = At(y_, r, l);
   if (p == 0) {
     for (int i = 0; i < c; ++i)
-      for (int j = 0; j < 3; ++j) lam_cone[j * c + i] = l_s_[3 * i + j];
+      for (int j = 0; j < 3; ++j) out.lam_cone[j * c + i] = At(l_s_.data(), 3 * i + j, l);
   } else {
     for (int i = 0; i < c; ++i)
-      for (int j = 0; j < p; ++j) lam_cone[j * c + i] = l_l_[i * p + j];
+      for (int j = 0; j < p; ++j) out.lam_cone[j * c + i] = At(l_l_.data(), i * p + j, l);
   }
+  const V* ll = l_l_.data();
   if (has_fmax)
-    for (int i = 0; i < c; ++i) lam_rows[i] = l_l_[o_f_ + i];
-  lam_rows[c] = l_l_[o_cap_];
+    for (int i = 0; i < c; ++i) out.lam_rows[i] = At(ll, o_f_ + i, l);
+  out.lam_rows[c] = At(ll, o_cap_, l);
   for (int k = 0; k < m; ++k) {
-    lam_rows[c + 1 + k] = l_l_[o_bu_ + k];
-    lam_rows[c + 1 + m + k] = l_l_[o_bl_ + k];
+    out.lam_rows[c + 1 + k] = At(ll, o_bu_ + k, l);
+    out.lam_rows[c + 1 + m + k] = At(ll, o_bl_ + k, l);
   }
   for (int j = 0; j < n; ++j) {
-    lam_rows[c + 1 + 2 * m + j] = l_l_[o_tu_ + j];
-    lam_rows[c + 1 + 2 * m + n + j] = l_l_[o_tl_ + j];
+    out.lam_rows[c + 1 + 2 * m + j] = At(ll, o_tu_ + j, l);
+    out.lam_rows[c + 1 + 2 * m + n + j] = At(ll, o_tl_ + j, l);
   }
-  const bool finite = std::isfinite(s) && AllFinite(forces) && AllFinite(wrenches) &&
-                      AllFinite(x_out) && AllFinite(y_out) && AllFinite(lam_cone) &&
-                      AllFinite(lam_rows);
-  if (!finite) Finish(kStNumericalError, false);
+  bool finite = std::isfinite(out.s);
+  for (const auto* v : {&out.forces, &out.wrenches, &out.x_out, &out.y_out, &out.lam_cone,
+                        &out.lam_rows})
+    finite = finite && AllFinite1(*v);
+  if (!finite) Finish(l, kStNumericalError, false, in, out);
 }
 
-void ContactWorkspace::Solve(const ContactConfig& cfg) {
-  iterations = 0;
-  if (Invalid()) return Finish(kStInvalidInput, false);
-  if (!Normalize(cfg)) return Finish(kStNumericalError, false);
+void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in,
+                                ContactOutput* out, int count) {
+  const ContactInput* lane_in[kL];
+  for (int l = 0; l < kL; ++l) lane_in[l] = &in[l < count ? l : 0];
+  // Per lane: the status decided before the iterations (-1: none), whether it has an answer.
+  int32_t early[kL];
+  M usable = kAll;
+  auto stop = [&](int l, int32_t st) {
+    if (early[l] >= 0) return;
+    early[l] = st;
+    usable[l] = 0;
+  };
+  for (int l = 0; l < kL; ++l) {
+    early[l] = -1;
+    if (Invalid(*lane_in[l], c, m, n, has_fmax)) {
+      stop(l, kStInvalidInput);
+    } else if (!Normalize(l, *lane_in[l], cfg)) {
+      stop(l, kStNumericalError);
+    }
+  }
   const double tol = cfg.tol;
-  const int ns = p == 0 ? 3 * c : 0;
 
   // The least-norm balanced start: x_b = A_b' (A_b A_b')^-1 b, s = 0.
-  double S0[36] = {0};
+  V S0[36];
+  for (V& e : S0) e = Bc(0.0);
   for (int i = 0; i < c; ++i) {
-    const double* Ai = &Ac_[18 * i];
+    const V* Ai = &Ac_[18 * i];
     for (int r = 0; r < 6; ++r)
       for (int q = r; q < 6; ++q)
         S0[r * 6 + q] += Ai[3 * r] * Ai[3 * q] + Ai[3 * r + 1] * Ai[3 * q + 1] +
@@ -979,55 +1092,57 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
   }
   for (int r = 0; r < 6; ++r)
     for (int q = r; q < 6; ++q) {
-      double acc = 0;
+      V acc = Bc(0.0);
       for (int k = 0; k < m; ++k) acc += Aw_[r * m + k] * Aw_[q * m + k];
       S0[r * 6 + q] += acc;
       S0[q * 6 + r] = S0[r * 6 + q];
     }
   Chol(S0, 6, kFloorRel * MaxDiag(S0, 6) + kTiny, L0_);
-  double yy[6];
+  V yy[6];
   std::copy(b_, b_ + 6, yy);
   CholSolve(L0_, 6, yy);
   AT(yy, x_.data());
-  x_[nx_ - 1] = 0.0;
-  double res[6], res_norm = 0, bmax = 0;
+  x_[nx_ - 1] = Bc(0.0);
+  V res[6], res_norm = Bc(0.0), bmax = Bc(0.0);
   A(x_.data(), res);
   for (int r = 0; r < 6; ++r) {
-    res_norm = std::max(res_norm, std::fabs(res[r] - b_[r]));
-    bmax = std::max(bmax, std::fabs(b_[r]));
+    res_norm = Max(res_norm, Abs(res[r] - b_[r]));
+    bmax = Max(bmax, Abs(b_[r]));
   }
-  if (!(res_norm <= 1e-8 * (1.0 + bmax))) {
-    if (!std::isfinite(res_norm)) return Finish(kStNumericalError, false);
-    return Finish(kStInfeasible, false);
-  }
+  const M balanced = res_norm <= 1e-8 * (1.0 + bmax);
+  const M res_finite = Finite(res_norm);
+  for (int l = 0; l < kL; ++l)
+    if (!balanced[l]) stop(l, res_finite[l] ? kStInfeasible : kStNumericalError);
   // s0 one below the margin of these forces; xi = x_n - s0 keeps them.
-  const double s0 = PrimalMargin(x_.data()) - 1.0;
+  const V s0 = PrimalMargin(x_.data()) - 1.0;
   for (int i = 0; i < c; ++i) x_[3 * i] -= s0;
   x_[nx_ - 1] = s0;
   G(x_.data(), gs_.data(), gl_.data());
   for (int k = 0; k < nlp_; ++k) {
     z_l_[k] = hlp_[k] - gl_[k];
-    l_l_[k] = 1.0;
+    l_l_[k] = Bc(1.0);
   }
-  for (int i = 0; i < ns / 3; ++i) {
+  for (int i = 0; i < ns_ / 3; ++i) {
     for (int j = 0; j < 3; ++j) z_s_[3 * i + j] = -gs_[3 * i + j];
-    l_s_[3 * i] = 1.0;
-    l_s_[3 * i + 1] = l_s_[3 * i + 2] = 0.0;
+    l_s_[3 * i] = Bc(1.0);
+    l_s_[3 * i + 1] = l_s_[3 * i + 2] = Bc(0.0);
   }
-  std::fill(y_, y_ + 6, 0.0);
-  std::fill(y_hi_, y_hi_ + 6, 0.0);
+  for (int r = 0; r < 6; ++r) y_[r] = y_hi_[r] = Bc(0.0);
   lo_ = BalancedPoint(x_.data(), best_x_.data());
-  hi_ = 1.0;  // y = 0 (every multiplier zero but the cap's) proves s <= 1
-  if (!std::isfinite(s0) || !AllFinite(x_) || !AllFinite(z_l_) || !AllFinite(z_s_) ||
-      !std::isfinite(lo_))
-    return Finish(kStNumericalError, false);
-  bool conv = hi_ - lo_ <= tol * (1.0 + std::fabs(lo_));
-  bool bad = false;
-  int stale = 0;
+  hi_ = Bc(1.0);  // y = 0 (every multiplier zero but the cap's) proves s <= 1
+  const M start_ok = Finite(s0) & AllFinite(x_) & AllFinite(z_l_) & AllFinite(z_s_) & Finite(lo_);
+  for (int l = 0; l < kL; ++l)
+    if (!start_ok[l]) stop(l, kStNumericalError);
+  M conv = hi_ - lo_ <= tol * (1.0 + Abs(lo_));
+  M active = usable & Not(conv);
+  M bad = M{0, 0, 0, 0};
+  V stale = Bc(0.0);
+  int32_t iters[kL] = {0, 0, 0, 0};
   const double nu = (p == 0 ? c : 0) + nlp_;
   const double near_gap = 100.0 * std::sqrt(kEps);
+  const int ns = ns_;
 
-  while (!conv && iterations < cfg.max_iterations) {
+  for (int it = 0; it < cfg.max_iterations && Any(active); ++it) {
     // residuals: rx = A'y + G'lam + c, ry = A x - b, rz = G x + z - h
     AT(y_, rx_.data());
     GT(l_s_.data(), l_l_.data(), tmpx_.data());
@@ -1041,27 +1156,28 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
     // scalings
     for (int k = 0; k < nlp_; ++k) {
       d_l_[k] = l_l_[k] / z_l_[k];
-      w_l_[k] = std::sqrt(z_l_[k] / l_l_[k]);
-      v_l_[k] = std::sqrt(z_l_[k] * l_l_[k]);
+      w_l_[k] = Sqrt(z_l_[k] / l_l_[k]);
+      v_l_[k] = Sqrt(z_l_[k] * l_l_[k]);
     }
     for (int i = 0; i < ns / 3; ++i) {
-      NtScaling(&z_s_[3 * i], &l_s_[3 * i], &nt_[kNt * i]);
-      SocW(&nt_[kNt * i], &l_s_[3 * i], false, &v_s_[3 * i]);
-      VBoost(&v_s_[3 * i], &nt_[kNt * i]);
+      NtScaling(&z_s_[3 * i], &l_s_[3 * i], nt_[i]);
+      SocW(nt_[i], &l_s_[3 * i], false, &v_s_[3 * i]);
+      VBoost(&v_s_[3 * i], nt_[i]);
     }
     Factor();
-    const double g = Gap(z_s_.data(), l_s_.data(), z_l_.data(), l_l_.data());
-    const double mu_c = g / nu;
+    const V g = Gap(z_s_.data(), l_s_.data(), z_l_.data(), l_l_.data());
+    const V mu_c = g / nu;
     for (int k = 0; k < nlp_; ++k) vsq_l_[k] = v_l_[k] * v_l_[k];
     for (int i = 0; i < ns / 3; ++i) Jordan(&v_s_[3 * i], &v_s_[3 * i], &vsq_s_[3 * i]);
     // predictor
     for (int k = 0; k < nlp_; ++k) rc_l_[k] = -vsq_l_[k];
     for (int k = 0; k < ns; ++k) rc_s_[k] = -vsq_s_[k];
+    const V s_now = x_[nx_ - 1];
     // iterative refinement where the Newton directions need it: near the end
-    refine_ = g <= kRefineGap * (1.0 + std::fabs(x_[nx_ - 1]));
+    refine_ = active & (g <= kRefineGap * (1.0 + Abs(s_now)));
     Newton(ry_, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(), dla_l_.data());
-    const double aa = std::min(1.0, std::min(MaxStep(z_l_.data(), dza_l_.data(), dza_s_.data(), true),
-                                             MaxStep(l_l_.data(), dla_l_.data(), dla_s_.data(), false)));
+    const V aa = Min(Bc(1.0), Min(MaxStep(z_l_.data(), dza_l_.data(), dza_s_.data(), true),
+                                  MaxStep(l_l_.data(), dla_l_.data(), dla_s_.data(), false)));
     for (int k = 0; k < nlp_; ++k) {
       zn_l_[k] = z_l_[k] + aa * dza_l_[k];
       ln_l_[k] = l_l_[k] + aa * dla_l_[k];
@@ -1070,30 +1186,30 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
       zn_s_[k] = z_s_[k] + aa * dza_s_[k];
       ln_s_[k] = l_s_[k] + aa * dla_s_[k];
     }
-    const double ratio = Gap(zn_s_.data(), ln_s_.data(), zn_l_.data(), ln_l_.data()) /
-                         std::max(g, kTiny);
-    const double cl = std::min(1.0, std::max(0.0, ratio));
-    const double smu = cl * cl * cl * mu_c;
+    const V ratio =
+        Gap(zn_s_.data(), ln_s_.data(), zn_l_.data(), ln_l_.data()) / Max(g, Bc(kTiny));
+    const V cl = Min(Bc(1.0), Max(Bc(0.0), ratio));
+    const V smu = cl * cl * cl * mu_c;
     // corrector: rc = -v o v - (W^-1 dz_a) o (W dl_a) + sigma mu e
     for (int k = 0; k < nlp_; ++k) rc_l_[k] = -vsq_l_[k] - dza_l_[k] * dla_l_[k] + smu;
     for (int i = 0; i < ns / 3; ++i) {
-      double u[3], w[3], cr[3];
-      SocW(&nt_[kNt * i], &dza_s_[3 * i], true, u);
-      SocW(&nt_[kNt * i], &dla_s_[3 * i], false, w);
+      V u[3], w[3], cr[3];
+      SocW(nt_[i], &dza_s_[3 * i], true, u);
+      SocW(nt_[i], &dla_s_[3 * i], false, w);
       Jordan(u, w, cr);
       rc_s_[3 * i] = -vsq_s_[3 * i] - cr[0] + smu;
       rc_s_[3 * i + 1] = -vsq_s_[3 * i + 1] - cr[1];
       rc_s_[3 * i + 2] = -vsq_s_[3 * i + 2] - cr[2];
     }
     Newton(ry_, dx_.data(), dy_, dz_s_.data(), dz_l_.data(), dl_s_.data(), dl_l_.data());
-    const bool near = g <= near_gap * (1.0 + std::fabs(x_[nx_ - 1]));
-    const double frac = near ? 0.8 : 0.99;
-    const double alpha = std::min(
-        1.0, frac * std::min(MaxStep(z_l_.data(), dz_l_.data(), dz_s_.data(), true),
-                             MaxStep(l_l_.data(), dl_l_.data(), dl_s_.data(), false)));
+    const M near = g <= near_gap * (1.0 + Abs(s_now));
+    const V frac = Sel(near, Bc(0.8), Bc(0.99));
+    const V alpha =
+        Min(Bc(1.0), frac * Min(MaxStep(z_l_.data(), dz_l_.data(), dz_s_.data(), true),
+                                MaxStep(l_l_.data(), dl_l_.data(), dl_s_.data(), false)));
     // the new iterate (kept only if finite)
     for (int k = 0; k < nx_; ++k) xn_[k] = x_[k] + alpha * dx_[k];
-    double yn[6];
+    V yn[6];
     for (int r = 0; r < 6; ++r) yn[r] = y_[r] + alpha * dy_[r];
     for (int k = 0; k < nlp_; ++k) {
       zn_l_[k] = z_l_[k] + alpha * dz_l_[k];
@@ -1103,78 +1219,123 @@ void ContactWorkspace::Solve(const ContactConfig& cfg) {
       zn_s_[k] = z_s_[k] + alpha * dz_s_[k];
       ln_s_[k] = l_s_[k] + alpha * dl_s_[k];
     }
-    const double gnew = Gap(zn_s_.data(), ln_s_.data(), zn_l_.data(), ln_l_.data());
-    if (!(std::isfinite(alpha) && std::isfinite(gnew) && AllFinite(xn_) && AllFinite(yn, 6) &&
-          AllFinite(zn_l_) && AllFinite(ln_l_) && AllFinite(zn_s_) && AllFinite(ln_s_))) {
-      bad = true;
-      break;
-    }
-    ++iterations;
+    const V gnew = Gap(zn_s_.data(), ln_s_.data(), zn_l_.data(), ln_l_.data());
+    const M fin = Finite(alpha) & Finite(gnew) & AllFinite(xn_) & AllFinite(yn, 6) &
+                  AllFinite(zn_l_) & AllFinite(ln_l_) & AllFinite(zn_s_) & AllFinite(ln_s_);
+    bad |= active & Not(fin);
+    const M commit = active & fin;
+    for (int l = 0; l < kL; ++l) iters[l] += commit[l] ? 1 : 0;
     // the certificate's candidates, near the end (they use the old x, y with the full steps)
-    double new_lo = lo_, new_hi = hi_;
-    if (near) {
-      double cand_lo = BalancedPoint(xn_.data(), xb_.data());
-      for (const std::vector<double>* d : {&dxa_, &dx_}) {
+    const M cert = commit & near;
+    V new_lo = lo_, new_hi = hi_;
+    if (Any(cert)) {
+      V cand_lo = BalancedPoint(xn_.data(), xb_.data());
+      for (const std::vector<V>* d : {&dxa_, &dx_}) {
         for (int k = 0; k < nx_; ++k) tmpx_[k] = x_[k] + (*d)[k];
-        const double l = BalancedPoint(tmpx_.data(), xc_.data());
-        if (l > cand_lo) {
-          cand_lo = l;
-          std::swap(xb_, xc_);
-        }
+        const V lc = BalancedPoint(tmpx_.data(), xc_.data());
+        const M take = lc > cand_lo;
+        cand_lo = Sel(take, lc, cand_lo);
+        for (int k = 0; k < nx_; ++k) xb_[k] = Sel(take, xc_[k], xb_[k]);
       }
-      if (cand_lo > lo_) {
-        new_lo = cand_lo;
-        std::swap(best_x_, xb_);
-      }
+      const M up_lo = cert & (cand_lo > lo_);
+      new_lo = Sel(up_lo, cand_lo, lo_);
+      for (int k = 0; k < nx_; ++k) best_x_[k] = Sel(up_lo, xb_[k], best_x_[k]);
       Deficits(y_hi_, def_ok_.data());
-      double cands[4][6];
+      V cands[4][6];
       std::copy(yn, yn + 6, cands[0]);
       MultipliersOf(ln_s_.data(), ln_l_.data(), cands[1]);
       for (int r = 0; r < 6; ++r) {
         cands[2][r] = y_[r] + dya_[r];
         cands[3][r] = y_[r] + dy_[r];
       }
-      double best_hi = kInf, best_y[6];
+      V best_hi = Bc(kInf), best_y[6];
+      for (V& e : best_y) e = Bc(0.0);
       for (auto& yc : cands) {
-        double yt[6];
-        const double u = RepairedDualBound(yc, ln_l_.data(), yt);
-        if (u < best_hi) {
-          best_hi = u;
-          std::copy(yt, yt + 6, best_y);
-        }
+        V yt[6];
+        const V u = RepairedDualBound(yc, ln_l_.data(), yt);
+        const M take = u < best_hi;
+        best_hi = Sel(take, u, best_hi);
+        for (int r = 0; r < 6; ++r) best_y[r] = Sel(take, yt[r], best_y[r]);
       }
-      if (best_hi < hi_) {
-        new_hi = best_hi;
-        std::copy(best_y, best_y + 6, y_hi_);
-      }
+      const M up_hi = cert & (best_hi < hi_);
+      new_hi = Sel(up_hi, best_hi, hi_);
+      for (int r = 0; r < 6; ++r) y_hi_[r] = Sel(up_hi, best_y[r], y_hi_[r]);
     }
-    const double gain = (hi_ - lo_) - (new_hi - new_lo);
+    const V gain = (hi_ - lo_) - (new_hi - new_lo);
     lo_ = new_lo;
     hi_ = new_hi;
-    // commit the iterate
-    std::swap(x_, xn_);
-    std::copy(yn, yn + 6, y_);
-    std::swap(z_l_, zn_l_);
-    std::swap(l_l_, ln_l_);
-    std::swap(z_s_, zn_s_);
-    std::swap(l_s_, ln_s_);
-    conv = hi_ - lo_ <= tol * (1.0 + std::fabs(lo_));
-    if (conv) break;
-    const bool progress = gain > 0.1 * tol * (1.0 + std::fabs(lo_));
-    stale = (progress || !near) ? 0 : stale + 1;
-    if (stale >= kStaleIterations) break;
-    if (alpha < 1e-3 && gnew <= 1e3 * tol * (1.0 + std::fabs(x_[nx_ - 1]))) break;  // stalled
+    // commit the iterate in the lanes that took the step
+    for (int k = 0; k < nx_; ++k) x_[k] = Sel(commit, xn_[k], x_[k]);
+    for (int r = 0; r < 6; ++r) y_[r] = Sel(commit, yn[r], y_[r]);
+    for (int k = 0; k < nlp_; ++k) {
+      z_l_[k] = Sel(commit, zn_l_[k], z_l_[k]);
+      l_l_[k] = Sel(commit, ln_l_[k], l_l_[k]);
+    }
+    for (int k = 0; k < ns; ++k) {
+      z_s_[k] = Sel(commit, zn_s_[k], z_s_[k]);
+      l_s_[k] = Sel(commit, ln_s_[k], l_s_[k]);
+    }
+    const V scale = 1.0 + Abs(lo_);
+    const M conv_now = hi_ - lo_ <= tol * scale;
+    conv = commit ? conv_now : conv;
+    const M progress = gain > 0.1 * tol * scale;
+    stale = Sel(commit, Sel(progress | Not(near), Bc(0.0), stale + 1.0), stale);
+    const M stalled =
+        (alpha < Bc(1e-3)) & (gnew <= 1e3 * tol * (1.0 + Abs(x_[nx_ - 1])));
+    active = commit & Not(conv_now) & Not(stale >= Bc(kStaleIterations)) & Not(stalled);
   }
   // the last iterate's balanced forces too
-  const double lo_last = BalancedPoint(x_.data(), xb_.data());
-  if (lo_last > lo_) {
-    lo_ = lo_last;
-    std::swap(best_x_, xb_);
-    conv = hi_ - lo_ <= tol * (1.0 + std::fabs(lo_));
+  const V lo_last = BalancedPoint(x_.data(), xb_.data());
+  const M up = usable & (lo_last > lo_);
+  lo_ = Sel(up, lo_last, lo_);
+  for (int k = 0; k < nx_; ++k) best_x_[k] = Sel(up, xb_[k], best_x_[k]);
+  conv = up ? (hi_ - lo_ <= tol * (1.0 + Abs(lo_))) : conv;
+  for (int l = 0; l < count; ++l) {
+    out[l].iterations = iters[l];
+    int32_t st = early[l];
+    if (st < 0) {
+      st = conv[l] ? kStConverged : kStMaxIterations;
+      if (bad[l] && !conv[l]) st = kStNumericalError;
+    }
+    Finish(l, st, early[l] < 0, *lane_in[l], out[l]);
   }
-  int32_t st = conv ? kStConverged : kStMaxIterations;
-  if (bad && !conv) st = kStNumericalError;
-  Finish(st, true);
+}
+
+// -- the block
+
+ContactBlock::ContactBlock(int c_, int m_, int n_, bool fmax_, int sides)
+    : c(c_), m(m_), n(n_), p(sides), has_fmax(fmax_),
+      lanes_(new Lanes(c_, m_, n_, fmax_, sides)) {
+  const int kc = p > 0 ? p : 3;
+  for (ContactInput& e : in) {
+    e.P.assign(3 * c, 0.0);
+    e.N.assign(3 * c, 0.0);
+    e.mu.assign(c, 0.0);
+    e.wext.assign(6, 0.0);
+    e.ref.assign(3, 0.0);
+    e.fmax.assign(c, 0.0);
+    e.Gg.assign(6 * m, 0.0);
+    e.wlo.assign(m, 0.0);
+    e.whi.assign(m, 0.0);
+    e.JT.assign(n * m, 0.0);
+    e.tlo.assign(n, 0.0);
+    e.thi.assign(n, 0.0);
+    e.toff.assign(n, 0.0);
+  }
+  for (ContactOutput& o : out) {
+    o.forces.assign(3 * c, 0.0);
+    o.wrenches.assign(m, 0.0);
+    o.x_out.assign(3 * c + m + 1, 0.0);
+    o.y_out.assign(6, 0.0);
+    o.lam_cone.assign(kc * c, 0.0);
+    o.lam_rows.assign(c + 1 + 2 * m + 2 * n, 0.0);
+  }
+}
+
+ContactBlock::~ContactBlock() = default;
+
+void ContactBlock::Solve(const ContactConfig& cfg, int count) {
+  lanes_->Solve(cfg, in, out, std::max(1, std::min(count, kLanes)));
 }
 
 // -- the batch loop (contact_ffi.cc's handler calls it on each thread's part)
@@ -1198,32 +1359,41 @@ void Store(const std::vector<double>& src, int64_t b, int64_t per, T* dst) {
 template <typename T>
 void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
                        const ContactConfig& cfg, const ContactIo<T>& io) {
-  ContactWorkspace ws(c, m, n, has_fmax, cfg.sides);
+  ContactBlock blk(c, m, n, has_fmax, cfg.sides);
   const int64_t kc = cfg.sides > 0 ? cfg.sides : 3;
-  for (int64_t b = begin; b < end; ++b) {
-    Load(io.pts, b, 3 * c, ws.P);
-    Load(io.nrm, b, 3 * c, ws.N);
-    Load(io.mu, b, c, ws.mu);
-    Load(io.wext, b, 6, ws.wext);
-    Load(io.ref, b, 3, ws.ref);
-    if (has_fmax) Load(io.fmax, b, c, ws.fmax);
-    Load(io.G, b, 6 * m, ws.Gg);
-    Load(io.wlo, b, m, ws.wlo);
-    Load(io.whi, b, m, ws.whi);
-    Load(io.JT, b, n * m, ws.JT);
-    Load(io.tlo, b, n, ws.tlo);
-    Load(io.thi, b, n, ws.thi);
-    Load(io.toff, b, n, ws.toff);
-    ws.Solve(cfg);
-    io.s[b] = static_cast<T>(ws.s);
-    io.status[b] = ws.status;
-    io.iters[b] = ws.iterations;
-    Store(ws.forces, b, 3 * c, io.forces);
-    Store(ws.wrenches, b, m, io.wrenches);
-    Store(ws.x_out, b, 3 * c + m + 1, io.x);
-    Store(ws.y_out, b, 6, io.y);
-    Store(ws.lam_cone, b, kc * c, io.lam_cone);
-    Store(ws.lam_rows, b, c + 1 + 2 * m + 2 * n, io.lam_rows);
+  for (int64_t b0 = begin; b0 < end; b0 += kL) {
+    const int count = static_cast<int>(std::min<int64_t>(kL, end - b0));
+    for (int l = 0; l < count; ++l) {
+      const int64_t b = b0 + l;
+      ContactInput& w = blk.in[l];
+      Load(io.pts, b, 3 * c, w.P);
+      Load(io.nrm, b, 3 * c, w.N);
+      Load(io.mu, b, c, w.mu);
+      Load(io.wext, b, 6, w.wext);
+      Load(io.ref, b, 3, w.ref);
+      if (has_fmax) Load(io.fmax, b, c, w.fmax);
+      Load(io.G, b, 6 * m, w.Gg);
+      Load(io.wlo, b, m, w.wlo);
+      Load(io.whi, b, m, w.whi);
+      Load(io.JT, b, n * m, w.JT);
+      Load(io.tlo, b, n, w.tlo);
+      Load(io.thi, b, n, w.thi);
+      Load(io.toff, b, n, w.toff);
+    }
+    blk.Solve(cfg, count);
+    for (int l = 0; l < count; ++l) {
+      const int64_t b = b0 + l;
+      const ContactOutput& o = blk.out[l];
+      io.s[b] = static_cast<T>(o.s);
+      io.status[b] = o.status;
+      io.iters[b] = o.iterations;
+      Store(o.forces, b, 3 * c, io.forces);
+      Store(o.wrenches, b, m, io.wrenches);
+      Store(o.x_out, b, 3 * c + m + 1, io.x);
+      Store(o.y_out, b, 6, io.y);
+      Store(o.lam_cone, b, kc * c, io.lam_cone);
+      Store(o.lam_rows, b, c + 1 + 2 * m + 2 * n, io.lam_rows);
+    }
   }
 }
 

@@ -47,13 +47,22 @@
 // least-squares fit of y to the cone multipliers; a y without completion is pulled back
 // towards the one that proved the bound so far. CONVERGED when hi - lo <= tol (1 + |lo|).
 //
-// Nothing here knows of XLA (contact_ffi.cc binds it); one ContactWorkspace per thread,
-// sized once for the problem sizes, so a solve allocates nothing.
+// Lanes: ContactBlock solves kLanes = 4 problems at once, structure of arrays: every scalar of
+// one problem's solve becomes a vector of four doubles (GCC vector types: one AVX2 operation
+// per four problems, two SSE2 operations in the portable build), so each line of the method
+// runs for the four problems together. The problems keep their own control: each lane has its
+// own step lengths, refinement and certificate decisions and its own stopping (a lane that
+// has stopped is frozen, its state no longer committed, while the others iterate), so a
+// problem's answer does not depend on the problems beside it, bit for bit.
+//
+// Nothing here knows of XLA (contact_ffi.cc binds it); one ContactBlock per thread, sized
+// once for the problem sizes, so a solve allocates nothing.
 
 #ifndef JAXSTAB_CONTACT_SOCP_H_
 #define JAXSTAB_CONTACT_SOCP_H_
 
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 namespace jaxstab {
@@ -68,22 +77,17 @@ struct ContactConfig {
 // The raw margin reported where there is no answer (invalid or infeasible input).
 constexpr double kNoMargin = -1e30;
 
-class ContactWorkspace {
- public:
-  // c contacts (>= 1), m grip-wrench variables (multiple of 6, or 0), n torque rows, whether
-  // max_normal_force rows are present, the pyramid's sides (0: exact cones).
-  ContactWorkspace(int c, int m, int n, bool has_fmax, int sides);
-
-  // -- inputs (raw problem data, float64), filled by the caller
+// One problem's raw data, float64 (contact_socp.h's top comment names them).
+struct ContactInput {
   std::vector<double> P, N, mu, wext, ref, fmax;  // (c,3) (c,3) (c) (6) (3) (c)
   std::vector<double> Gg, wlo, whi;               // (6,m) (m) (m)
   std::vector<double> JT, tlo, thi, toff;         // (n,m) (n) (n) (n)
+};
 
-  void Solve(const ContactConfig& cfg);
-
-  // -- outputs
-  double s = 0;              // raw margin s* (kNoMargin where infeasible or invalid)
-  int32_t status = 0;        // jaxstab.Status code
+// One problem's answer.
+struct ContactOutput {
+  double s = 0;           // raw margin s* (kNoMargin where infeasible or invalid)
+  int32_t status = 0;     // jaxstab.Status code
   int32_t iterations = 0;
   std::vector<double> forces;     // (c,3) world frame
   std::vector<double> wrenches;   // (m) grip frames
@@ -92,67 +96,32 @@ class ContactWorkspace {
   std::vector<double> y_out;      // (6)
   std::vector<double> lam_cone;   // exact: (3, c) the Lorentz multipliers; pyramid: (p, c)
   std::vector<double> lam_rows;   // fmax (c), cap (1), bu (m), bl (m), tu (n), tl (n)
+};
 
-  int c, m, n, p;  // sizes; p = sides (0: exact)
-  bool has_fmax;
+class ContactBlock {
+ public:
+  static constexpr int kLanes = 4;
+
+  // c contacts (>= 1), m grip-wrench variables (multiple of 6, or 0), n torque rows, whether
+  // max_normal_force rows are present, the pyramid's sides (0: exact cones).
+  ContactBlock(int c, int m, int n, bool has_fmax, int sides);
+  ~ContactBlock();
+  ContactBlock(const ContactBlock&) = delete;
+  ContactBlock& operator=(const ContactBlock&) = delete;
+
+  ContactInput in[kLanes];    // filled by the caller
+  ContactOutput out[kLanes];  // written by Solve
+
+  // Solves lanes [0, count) (1 <= count <= kLanes); the other lanes solve a copy of lane 0
+  // and their outputs are left as they were.
+  void Solve(const ContactConfig& cfg, int count);
+
+  const int c, m, n, p;  // sizes; p = sides (0: exact)
+  const bool has_fmax;
 
  private:
-  // the normalized problem
-  double W_ = 1, L_ = 1;
-  double b_[6], a_s_[6];
-  std::vector<double> Nn_, T1_, T2_;   // (c,3)
-  std::vector<double> Ac_;             // (c, 6, 3): contact i's balance block A_i
-  std::vector<double> Aw_;             // (6, m)
-  std::vector<double> sigw_, K_;       // (m), (n, m)
-  std::vector<double> hlp_;            // right-hand sides of the orthant rows
-  double cp_ = 1;
-  std::vector<double> cj_, sj_;        // face normals (cos, sin) of the pyramid
-  std::vector<double> ce_, se_;        // its edges (cos, sin), at 2 pi k / p
-  int nx_, nlp_, o_f_, o_cap_, o_bu_, o_bl_, o_tu_, o_tl_;
-  double L0_[36];                      // Cholesky factor of A_b A_b'
-
-  // iterate and Newton work
-  std::vector<double> x_, z_s_, l_s_, z_l_, l_l_;
-  double y_[6];
-  std::vector<double> rx_, rz_s_, rz_l_, tmpx_, tmpx2_, tmps_, tmps2_, tmpl_, tmpl2_;
-  std::vector<double> dxa_, dza_s_, dza_l_, dla_s_, dla_l_, dx_, dz_s_, dz_l_, dl_s_, dl_l_;
-  double dya_[6], dy_[6];
-  std::vector<double> nt_;             // (c, 4): a, b1, b2, eta per Lorentz cone
-  std::vector<double> v_s_, v_l_, d_l_, w_l_;
-  std::vector<double> rc_s_, rc_l_, q_s_, q_l_, rhs_, r1_, ddx_, hx_, gs_, gl_, gs2_, gl2_;
-  std::vector<double> xn_, zn_s_, ln_s_, zn_l_, ln_l_, vsq_s_, vsq_l_, bp_;
-  mutable std::vector<double> bpd_;  // BalancedPoint's scratch
-  double ry_[6];
-  // factorization
-  std::vector<double> blk_;            // per contact: whitening data (8)
-  std::vector<double> Y_, eh_;         // (c, 6, 3), (c, 3)
-  std::vector<double> Hw_, Lw_, Yw_, ehw_, sqw_;  // (m,m) (m,m) (6,m) (m) (m)
-  double LS_[36], g_[6], Sg_[6], denom_ = 1;
-  // certificate
-  std::vector<double> xb_, xc_, best_x_, yc_tmp_, def_, def_ok_;
-  double lo_ = 0, hi_ = 1, y_hi_[6];
-  bool refine_ = true;
-
-  bool Normalize(const ContactConfig& cfg);
-  bool Invalid() const;
-  void A(const double* x, double* out) const;
-  void AT(const double* y, double* out) const;
-  void G(const double* x, double* gs, double* gl) const;
-  void GT(const double* ls, const double* ll, double* out) const;
-  double PrimalMargin(const double* xn_forces) const;
-  double BalancedPoint(const double* x, double* out) const;
-  void Deficits(const double* y, double* d) const;
-  double DualBound(const double* y, const double* ll, const double* d) const;
-  double RepairedDualBound(const double* y, const double* ll, double* yt);
-  void MultipliersOf(const double* ls, const double* ll, double* y) const;
-  void Factor();
-  void SolveKkt(const double* rhs, const double* ry, double* dx, double* dy) const;
-  void Minv2(const double* qs, const double* ql, double* os, double* ol) const;
-  void Newton(const double* ry, double* dx, double* dy, double* dzs, double* dzl, double* dls,
-              double* dll);
-  double MaxStep(const double* vl, const double* dvl, const double* dvs, bool primal) const;
-  double Gap(const double* zs, const double* ls, const double* zl, const double* ll) const;
-  void Finish(int32_t st, bool usable);
+  struct Lanes;                   // the solver's state, in lanes (contact_socp.cc)
+  std::unique_ptr<Lanes> lanes_;  // keeps the vector types out of this header
 };
 
 // The batch arrays of the FFI call (contact_ffi.cc lists their shapes), problem-major.
