@@ -52,7 +52,19 @@ class BuildNative(build_ext):
         for ext in self.extensions:
             ext.extra_compile_args = ["-isystem", include] + ext.extra_compile_args
         _compile_in_parallel(self.compiler, max(1, int(self.parallel)))
-        super().build_extensions()
+        # One extension at a time (each one's sources compile in parallel above), each into a
+        # temporary folder of its own: the two builds compile the same sources with different
+        # flags, and setuptools' parallel build of extensions into one folder let either
+        # library link the other's objects (an "AVX2" library of portable code, measured 4-6x
+        # slower, or a portable one that needs AVX2).
+        self.check_extensions_list(self.extensions)
+        base = self.build_temp
+        for ext in self.extensions:
+            self.build_temp = os.path.join(base, ext.name.rsplit(".", 1)[-1])
+            try:
+                self.build_extension(ext)
+            finally:
+                self.build_temp = base
 
     def get_export_symbols(self, ext):  # no PyInit_: the library is loaded with ctypes
         return []
@@ -65,7 +77,13 @@ SOURCES = [
     "csrc/contact_ffi.cc",
     "csrc/ik_dls.cc",
 ]
-DEPENDS = ["csrc/margin_lp.h", "csrc/contact_socp.h", "csrc/ik_dls.h", "csrc/parallel.h"]
+DEPENDS = [
+    "csrc/margin_lp.h",
+    "csrc/contact_socp.h",
+    "csrc/ik_dls.h",
+    "csrc/parallel.h",
+    "csrc/isa_probe.h",
+]
 FLAGS = [
     "-std=c++17",
     "-O3",

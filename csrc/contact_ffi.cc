@@ -26,6 +26,7 @@
 #include <vector>
 
 #include "contact_socp.h"
+#include "isa_probe.h"
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -164,3 +165,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabContactMarginF32, ContactImpl<ffi::F32>,
                               JAXSTAB_CONTACT_BINDING(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxstabContactMarginF64, ContactImpl<ffi::F64>,
                               JAXSTAB_CONTACT_BINDING(ffi::F64));
+
+JAXSTAB_ISA_PROBE(contact_ffi)

@@ -2,6 +2,7 @@
 // explains the method and the lanes).
 
 #include "contact_socp.h"
+#include "isa_probe.h"
 
 #include <algorithm>
 #include <cfloat>
@@ -1403,3 +1404,5 @@ template void SolveContactRange<double>(int64_t, int64_t, int, int, int, bool,
                                         const ContactConfig&, const ContactIo<double>&);
 
 }  // namespace jaxstab
+
+JAXSTAB_ISA_PROBE(contact_socp)

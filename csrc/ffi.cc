@@ -25,6 +25,7 @@
 #include <vector>
 
 #include "margin_lp.h"
+#include "isa_probe.h"
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -195,3 +196,5 @@ extern "C" int jaxstab_margin_lp_host(int dtype, int64_t batch, int64_t m, int64
     solve(0.0);
   return 0;
 }
+
+JAXSTAB_ISA_PROBE(ffi)

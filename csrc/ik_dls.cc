@@ -1,6 +1,7 @@
 // Damped-least-squares IK of a serial chain (ik_dls.h states the method).
 
 #include "ik_dls.h"
+#include "isa_probe.h"
 #include "parallel.h"
 
 #include <algorithm>
@@ -345,3 +346,5 @@ extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
   });
   return 0;
 }
+
+JAXSTAB_ISA_PROBE(ik_dls)

@@ -6,6 +6,7 @@
 // and the smooth margin). The instances compute the same thing in the same order.
 
 #include "margin_lp.h"
+#include "isa_probe.h"
 
 #include <algorithm>
 #include <cmath>
@@ -1982,3 +1983,5 @@ JAXSTAB_SOLVE_BATCH(float, double)
 #undef JAXSTAB_SOLVE_BATCH
 
 }  // namespace jaxstab
+
+JAXSTAB_ISA_PROBE(margin_lp)

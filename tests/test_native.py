@@ -352,3 +352,28 @@ def test_portable_and_avx2_builds_agree(tmp_path):
     with jax.enable_x64(True):
         here = np.asarray(solve_margin(p, options=NATIVE).margin)
     np.testing.assert_allclose(np.load(tmp_path / "m.npy"), here, rtol=0, atol=1e-11)
+
+
+UNITS = ("margin_lp", "ffi", "contact_socp", "contact_ffi", "ik_dls")
+
+
+def test_each_library_holds_only_its_own_build():
+    """Every translation unit of the portable library was compiled portable, and every unit
+    of the AVX2 library for AVX2 + FMA (csrc/isa_probe.h): setup.py compiles the same
+    sources twice, and a build that let one library link the other's objects (as
+    setuptools' parallel build of extensions into one folder once did) gave an "AVX2"
+    library running portable code 4-6x slower, or a portable one that needs AVX2, while
+    every answer stayed right."""
+    import ctypes
+    import importlib.util
+    import platform
+
+    expected = {"jaxstab._native_lib": 0}
+    if platform.machine().lower() in ("x86_64", "amd64"):
+        expected["jaxstab._native_lib_avx2"] = 1
+    for name, level in expected.items():
+        spec = importlib.util.find_spec(name)
+        assert spec is not None and spec.origin, f"{name} is not built"
+        lib = ctypes.CDLL(spec.origin)  # loading runs no AVX2 code: fine on any x86-64
+        got = {u: getattr(lib, f"jaxstab_isa_{u}")() for u in UNITS}
+        assert got == {u: level for u in UNITS}, (name, got)
