@@ -1,6 +1,8 @@
 // The contact-margin interior point, four problems at a time in SIMD lanes (contact_socp.h
 // explains the method and the lanes).
 
+#pragma GCC optimize("unroll-loops")  // the short loops over rows and grips (-11% instructions)
+
 #include "contact_socp.h"
 #include "isa_probe.h"
 
@@ -26,8 +28,8 @@ constexpr double kFloorRel = 1e-13;  // relative pivot floor of the Cholesky fac
 constexpr int kStaleIterations = 5;  // certificate steps in a row without progress -> stop
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kPi = 3.14159265358979323846;
-// The relative duality gap below which each Newton solve gets a round of iterative refinement
-// (above it the directions are accurate enough without; measured against Clarabel).
+// The relative duality gap below which the corrector's Newton solve gets a round of iterative
+// refinement (above it the directions are accurate enough without; measured against Clarabel).
 constexpr double kRefineGap = 1e-3;
 
 // -- lanes: V holds one value of each of the four problems, M a lane mask (all bits set or
@@ -68,14 +70,14 @@ inline double At(const V* a, size_t k, int l) {
   return reinterpret_cast<const double*>(a + k)[l];
 }
 
-// -- small dense Cholesky (row-major, lower factor), pivots floored at `floor`
+// -- small dense Cholesky (row-major, lower factor), pivots floored at `floor`; the diagonal
+// holds the pivots' reciprocals (Fwd and Bwd multiply by them)
 void Chol(const V* A, int d, V floor, V* L) {
   for (int j = 0; j < d; ++j) {
     V acc = A[j * d + j];
     for (int k = 0; k < j; ++k) acc -= L[j * d + k] * L[j * d + k];
-    const V ljj = Sqrt(Max(acc, floor));
-    L[j * d + j] = ljj;
-    const V inv = 1.0 / ljj;
+    const V inv = 1.0 / Sqrt(Max(acc, floor));
+    L[j * d + j] = inv;
     for (int i = j + 1; i < d; ++i) {
       V a = A[i * d + j];
       for (int k = 0; k < j; ++k) a -= L[i * d + k] * L[j * d + k];
@@ -89,7 +91,7 @@ void Fwd(const V* L, int d, V* b) {  // L y = b, in place
   for (int j = 0; j < d; ++j) {
     V acc = b[j];
     for (int k = 0; k < j; ++k) acc -= L[j * d + k] * b[k];
-    b[j] = acc / L[j * d + j];
+    b[j] = acc * L[j * d + j];
   }
 }
 
@@ -97,7 +99,7 @@ void Bwd(const V* L, int d, V* y) {  // L' x = y, in place
   for (int j = d - 1; j >= 0; --j) {
     V acc = y[j];
     for (int k = j + 1; k < d; ++k) acc -= L[k * d + j] * y[k];
-    y[j] = acc / L[j * d + j];
+    y[j] = acc * L[j * d + j];
   }
 }
 
@@ -127,7 +129,8 @@ inline V SocDet(const V* x) {
 // of the pair (z, l), W^-1 z = W l, and the boost of v = W l.
 struct Nt {
   V a, b1, b2, eta, ieta, ia1;  // a, b, eta, 1/eta, 1/(1+a)
-  V w0, w1, w2, winv;           // the boost mapping v to a multiple of e, 1/sqrt(det v)
+  V w0, w1, w2, winv, iw01;     // the boost mapping v to a multiple of e, 1/sqrt(det v),
+                                // 1/(1+w0)
 };
 
 // out = W x (inverse: W^-1 x); out may alias x.
@@ -160,10 +163,11 @@ void NtScaling(const V* z, const V* l, Nt& sc) {
   sc.ia1 = 1.0 / (1.0 + sc.a);
 }
 
-// The boost that maps v (interior) to a multiple of e, for SocScaledStep.
+// The boost that maps v (interior) to a multiple of e, for SocStepInverse.
 inline void VBoost(const V* v, Nt& sc) {
   const V inv = 1.0 / Sqrt(Max(SocDet(v), Bc(kTiny)));
   sc.w0 = Max(v[0] * inv, Bc(1.0));
+  sc.iw01 = 1.0 / (1.0 + sc.w0);
   sc.w1 = v[1] * inv;
   sc.w2 = v[2] * inv;
   sc.winv = inv;
@@ -189,15 +193,15 @@ inline void JordanDiv(const V* v, const V* r, V* u) {
   u[2] = u2;
 }
 
-// Largest alpha with v + alpha d in the cone (v interior; its boost in sc, VBoost): the boost
-// mapping v to a multiple of e turns it into e + alpha d~, alpha = 1 / (|d~_1| - d~_0).
-inline V SocScaledStep(const Nt& sc, const V* d) {
+// The inverse of the largest alpha with v + alpha d in the cone, or a value <= 0 where every
+// alpha is (v interior; its boost in sc, VBoost): the boost mapping v to a multiple of e turns
+// it into e + alpha d~, alpha = 1 / (|d~_1| - d~_0).
+inline V SocStepInverse(const Nt& sc, const V* d) {
   const V wd = sc.w1 * d[1] + sc.w2 * d[2];
   const V t0 = (sc.w0 * d[0] - wd) * sc.winv;
-  const V k = (-d[0] + wd / (1.0 + sc.w0)) * sc.winv;
+  const V k = (-d[0] + wd * sc.iw01) * sc.winv;
   const V t1 = d[1] * sc.winv + sc.w1 * k, t2 = d[2] * sc.winv + sc.w2 * k;
-  const V worst = Norm2(t1, t2) - t0;
-  return Sel(worst > Bc(0.0), 1.0 / worst, Bc(kInf));
+  return Norm2(t1, t2) - t0;
 }
 
 bool AllFinite1(const std::vector<double>& v) {
@@ -259,7 +263,7 @@ struct ContactBlock::Lanes {
   std::vector<V> Nn_, T1_, T2_;        // (c,3)
   std::vector<V> Ac_;                  // (c, 6, 3): contact i's balance block A_i
   std::vector<V> Aw_;                  // (6, m)
-  std::vector<V> sigw_, K_;            // (m), (n, m)
+  std::vector<V> sigw_, isigw_, K_;    // (m), 1 / sigw_, (n, m)
   std::vector<V> hlp_;                 // right-hand sides of the orthant rows
   V L0_[36];                           // Cholesky factor of A_b A_b'
 
@@ -270,19 +274,18 @@ struct ContactBlock::Lanes {
   std::vector<V> dxa_, dza_s_, dza_l_, dla_s_, dla_l_, dx_, dz_s_, dz_l_, dl_s_, dl_l_;
   V dya_[6], dy_[6], ry_[6];
   std::vector<Nt> nt_;                 // (c) per Lorentz cone
-  std::vector<V> v_s_, v_l_, d_l_, w_l_;
+  std::vector<V> v_s_, d_l_, iz_l_, il_l_;  // d = l / z, 1 / z, 1 / l
   std::vector<V> rc_s_, rc_l_, q_s_, q_l_, rhs_, r1_, ddx_, hx_, gs_, gl_, gs2_, gl2_;
   std::vector<V> xn_, zn_s_, ln_s_, zn_l_, ln_l_, vsq_s_, vsq_l_;
   std::vector<V> bpd_;                 // BalancedPoint's scratch
   // factorization
   std::vector<V> blk_;                 // per contact: whitening data (9)
   std::vector<V> Y_, eh_;              // (c, 6, 3), (c, 3)
-  std::vector<V> Hw_, Lw_, Yw_, ehw_, sqw_;  // (m,m) (m,m) (6,m) (m) (m)
+  std::vector<V> Hw_, Lw_, Yw_, ehw_, isqw_;  // (m,m) (m,m) (6,m) (m) (m)
   V LS_[36], g_[6], Sg_[6], denom_;
   // certificate
   std::vector<V> xb_, xc_, best_x_, def_, def_ok_;
   V lo_, hi_, y_hi_[6];
-  M refine_;                           // lanes whose Newton solves get iterative refinement
 
   bool Normalize(int l, const ContactInput& in, const ContactConfig& cfg);
   void A(const V* x, V* out) const;
@@ -300,8 +303,8 @@ struct ContactBlock::Lanes {
   void Factor();
   void SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) const;
   void Minv2(const V* qs, const V* ql, V* os, V* ol) const;
-  void Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* dls, V* dll);
-  V MaxStep(const V* vl, const V* dvl, const V* dvs, bool primal) const;
+  void Newton(const V* ry, M refine, V* dx, V* dy, V* dzs, V* dzl, V* dls, V* dll);
+  V MaxStep(const V* ivl, const V* dvl, const V* dvs, bool primal) const;
   V Gap(const V* zs, const V* ls, const V* zl, const V* ll) const;
   void Finish(int l, int32_t st, bool usable, const ContactInput& in, ContactOutput& out) const;
   void Solve(const ContactConfig& cfg, const ContactInput* in, ContactOutput* out, int count);
@@ -325,6 +328,7 @@ ContactBlock::Lanes::Lanes(int c_, int m_, int n_, bool fmax_, int sides)
   Ac_.assign(18 * c, zero);
   Aw_.assign(6 * m, zero);
   sigw_.assign(m, Bc(1.0));
+  isigw_.assign(m, Bc(1.0));
   K_.assign(n * m, zero);
   hlp_.assign(nlp_, zero);
   if (p > 0) {
@@ -343,8 +347,8 @@ ContactBlock::Lanes::Lanes(int c_, int m_, int n_, bool fmax_, int sides)
   for (auto* v : {&z_s_, &l_s_, &rz_s_, &tmps_, &dza_s_, &dla_s_, &dz_s_, &dl_s_, &v_s_, &rc_s_,
                   &q_s_, &gs_, &gs2_, &zn_s_, &ln_s_, &vsq_s_})
     v->assign(ns_, zero);
-  for (auto* v : {&z_l_, &l_l_, &rz_l_, &tmpl_, &dza_l_, &dla_l_, &dz_l_, &dl_l_, &v_l_, &d_l_,
-                  &w_l_, &rc_l_, &q_l_, &gl_, &gl2_, &zn_l_, &ln_l_, &vsq_l_})
+  for (auto* v : {&z_l_, &l_l_, &rz_l_, &tmpl_, &dza_l_, &dla_l_, &dz_l_, &dl_l_, &d_l_, &iz_l_,
+                  &il_l_, &rc_l_, &q_l_, &gl_, &gl2_, &zn_l_, &ln_l_, &vsq_l_})
     v->assign(nlp_, zero);
   nt_.assign(c, Nt{});
   blk_.assign(9 * c, zero);
@@ -354,7 +358,7 @@ ContactBlock::Lanes::Lanes(int c_, int m_, int n_, bool fmax_, int sides)
   Lw_.assign(m * m, zero);
   Yw_.assign(6 * m, zero);
   ehw_.assign(m, zero);
-  sqw_.assign(m, Bc(1.0));
+  isqw_.assign(m, Bc(1.0));
   def_.assign(c, zero);
   def_ok_.assign(c, zero);
 }
@@ -515,7 +519,7 @@ void ContactBlock::Lanes::G(const V* x, V* gs, V* gl) const {
   gl[o_cap_] = s;
   const V* w = x + 3 * c;
   for (int k = 0; k < m; ++k) {
-    const V ws = w[k] / sigw_[k];
+    const V ws = w[k] * isigw_[k];
     gl[o_bu_ + k] = ws + s;
     gl[o_bl_ + k] = -ws + s;
   }
@@ -552,7 +556,7 @@ void ContactBlock::Lanes::GT(const V* ls, const V* ll, V* out) const {
     }
   for (int k = 0; k < m; ++k) {
     const V bu = ll[o_bu_ + k], bl = ll[o_bl_ + k];
-    out[3 * c + k] = (bu - bl) / sigw_[k];
+    out[3 * c + k] = (bu - bl) * isigw_[k];
     s += bu + bl;
   }
   for (int j = 0; j < n; ++j) {
@@ -579,7 +583,7 @@ V ContactBlock::Lanes::PrimalMargin(const V* x) const {
   }
   const V* w = x + 3 * c;
   for (int k = 0; k < m; ++k) {
-    const V ws = w[k] / sigw_[k];
+    const V ws = w[k] * isigw_[k];
     s = Min(s, Min(hlp_[o_bu_ + k] - ws, hlp_[o_bl_ + k] + ws));
   }
   for (int j = 0; j < n; ++j) {
@@ -716,7 +720,7 @@ void ContactBlock::Lanes::MultipliersOf(const V* ls, const V* ll, V* y) const {
       rhs[r] += Ai[r * 3] * t[0] + Ai[r * 3 + 1] * t[1] + Ai[r * 3 + 2] * t[2];
   }
   for (int k = 0; k < m; ++k) {
-    V tw = -(ll[o_bu_ + k] - ll[o_bl_ + k]) / sigw_[k];
+    V tw = -(ll[o_bu_ + k] - ll[o_bl_ + k]) * isigw_[k];
     for (int j = 0; j < n; ++j) tw -= K_[j * m + k] * (ll[o_tu_ + j] - ll[o_tl_ + j]);
     for (int r = 0; r < 6; ++r) rhs[r] += Aw_[r * m + k] * tw;
   }
@@ -728,7 +732,8 @@ void ContactBlock::Lanes::MultipliersOf(const V* ls, const V* ll, V* y) const {
 
 // Contact i's whitening F (F'F = H_i^-1) and its transpose. blk: exact with fmax: g (3), beta;
 // pyramid: the 3x3 Cholesky factor of H_i.
-void ContactBlock::Lanes::ApplyF(int i, const V* r, V* out) const {
+inline __attribute__((always_inline)) void ContactBlock::Lanes::ApplyF(int i, const V* r,
+                                                                      V* out) const {
   const V* blk = &blk_[9 * i];
   if (p == 0) {
     SocW(nt_[i], r, false, out);
@@ -742,7 +747,8 @@ void ContactBlock::Lanes::ApplyF(int i, const V* r, V* out) const {
   }
 }
 
-void ContactBlock::Lanes::ApplyFT(int i, const V* r, V* out) const {
+inline __attribute__((always_inline)) void ContactBlock::Lanes::ApplyFT(int i, const V* r,
+                                                                       V* out) const {
   const V* blk = &blk_[9 * i];
   if (p == 0) {
     V t[3] = {r[0], r[1], r[2]};
@@ -806,7 +812,7 @@ void ContactBlock::Lanes::Factor() {
         const V* yq = Yi + 3 * q;
         S[r * 6 + q] += yr[0] * yq[0] + yr[1] * yq[1] + yr[2] * yq[2];
       }
-      v[r] += yr[0] * eh[0] + yr[1] * eh[1] + yr[2] * eh[2];
+      if (has_fmax) v[r] += yr[0] * eh[0] + yr[1] * eh[1] + yr[2] * eh[2];  // (else eh = 0)
     }
   }
   if (m > 0) {
@@ -839,11 +845,11 @@ void ContactBlock::Lanes::Factor() {
       a -= e2;
     } else {  // diagonal
       for (int k = 0; k < m; ++k) {
-        const V dbu = d_l_[o_bu_ + k], dbl = d_l_[o_bl_ + k], sg = sigw_[k];
-        const V sq = Sqrt(Max((dbu + dbl) / (sg * sg), Bc(kTiny)));
-        sqw_[k] = sq;
-        for (int r = 0; r < 6; ++r) Yw_[r * m + k] = Aw_[r * m + k] / sq;
-        ehw_[k] = (dbu - dbl) / sg / sq;
+        const V dbu = d_l_[o_bu_ + k], dbl = d_l_[o_bl_ + k], isg = isigw_[k];
+        const V isq = 1.0 / Sqrt(Max((dbu + dbl) * (isg * isg), Bc(kTiny)));
+        isqw_[k] = isq;
+        for (int r = 0; r < 6; ++r) Yw_[r * m + k] = Aw_[r * m + k] * isq;
+        ehw_[k] = (dbu - dbl) * isg * isq;
         a += 4.0 * dbu * dbl / Max(dbu + dbl, Bc(kTiny));  // no cancellation
       }
     }
@@ -881,7 +887,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
     for (int r = 0; r < 6; ++r)
       rho_y[r] -= Yi[3 * r] * t[0] + Yi[3 * r + 1] * t[1] + Yi[3 * r + 2] * t[2];
     const V* eh = &eh_[3 * i];
-    rho_s -= eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2];
+    if (has_fmax) rho_s -= eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2];
   }
   V* tw = dx + 3 * c;
   if (m > 0) {
@@ -889,7 +895,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
       std::copy(rhs + 3 * c, rhs + 3 * c + m, tw);
       Fwd(Lw_.data(), m, tw);
     } else {
-      for (int k = 0; k < m; ++k) tw[k] = rhs[3 * c + k] / sqw_[k];
+      for (int k = 0; k < m; ++k) tw[k] = rhs[3 * c + k] * isqw_[k];
     }
     for (int r = 0; r < 6; ++r) {
       V acc = Bc(0.0);
@@ -910,7 +916,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
     const V* eh = &eh_[3 * i];
     V wt[3];
     for (int j = 0; j < 3; ++j) {
-      V acc = dx[3 * i + j] - eh[j] * ds;
+      V acc = has_fmax ? dx[3 * i + j] - eh[j] * ds : dx[3 * i + j];
       for (int r = 0; r < 6; ++r) acc -= Yi[3 * r + j] * dy[r];
       wt[j] = acc;
     }
@@ -925,7 +931,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
     if (n > 0) {
       Bwd(Lw_.data(), m, tw);
     } else {
-      for (int k = 0; k < m; ++k) tw[k] /= sqw_[k];
+      for (int k = 0; k < m; ++k) tw[k] *= isqw_[k];
     }
   }
   dx[nx_ - 1] = ds;
@@ -934,17 +940,19 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
 void ContactBlock::Lanes::Minv2(const V* qs, const V* ql, V* os, V* ol) const {
   for (int k = 0; k < nlp_; ++k) ol[k] = d_l_[k] * ql[k];
   if (p == 0)
-    for (int i = 0; i < c; ++i) {
+    for (int i = 0; i < c; ++i) {  // (W^-2 formed explicitly loses digits near the end)
       SocW(nt_[i], qs + 3 * i, true, os + 3 * i);
       SocW(nt_[i], os + 3 * i, true, os + 3 * i);
     }
 }
 
 // One Newton direction for the complementarity right-hand side rc_s_, rc_l_ (kernels.py's
-// `newton`), with one round of iterative refinement in the lanes of refine_.
-void ContactBlock::Lanes::Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* dls, V* dll) {
+// `newton`), with one round of iterative refinement in the lanes of `refine`.
+void ContactBlock::Lanes::Newton(const V* ry, M refine, V* dx, V* dy, V* dzs, V* dzl, V* dls,
+                                 V* dll) {
   // q = rz + W (v \ rc)
-  for (int k = 0; k < nlp_; ++k) q_l_[k] = rz_l_[k] + w_l_[k] * (rc_l_[k] / v_l_[k]);
+  // (orthant rows: W = sqrt(z / l), v = sqrt(z l), so W (v \ rc) = rc / l)
+  for (int k = 0; k < nlp_; ++k) q_l_[k] = rz_l_[k] + rc_l_[k] * il_l_[k];
   if (p == 0)
     for (int i = 0; i < c; ++i) {
       V u[3];
@@ -958,7 +966,7 @@ void ContactBlock::Lanes::Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* d
   V nry[6];
   for (int r = 0; r < 6; ++r) nry[r] = -ry[r];
   SolveKkt(rhs_.data(), nry, dx, dy);
-  if (Any(refine_)) {  // iterative refinement on the reduced KKT system
+  if (Any(refine)) {  // iterative refinement on the reduced KKT system
     G(dx, gs_.data(), gl_.data());
     Minv2(gs_.data(), gl_.data(), tmps_.data(), tmpl_.data());
     GT(tmps_.data(), tmpl_.data(), hx_.data());
@@ -968,8 +976,8 @@ void ContactBlock::Lanes::Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* d
     A(dx, ax);
     for (int r = 0; r < 6; ++r) r2[r] = nry[r] - ax[r];
     SolveKkt(r1_.data(), r2, ddx_.data(), ddy);
-    for (int k = 0; k < nx_; ++k) dx[k] = Sel(refine_, dx[k] + ddx_[k], dx[k]);
-    for (int r = 0; r < 6; ++r) dy[r] = Sel(refine_, dy[r] + ddy[r], dy[r]);
+    for (int k = 0; k < nx_; ++k) dx[k] = Sel(refine, dx[k] + ddx_[k], dx[k]);
+    for (int r = 0; r < 6; ++r) dy[r] = Sel(refine, dy[r] + ddy[r], dy[r]);
   }
   G(dx, gs_.data(), gl_.data());
   for (int k = 0; k < ns_; ++k) gs2_[k] = gs_[k] + q_s_[k];
@@ -979,18 +987,19 @@ void ContactBlock::Lanes::Newton(const V* ry, V* dx, V* dy, V* dzs, V* dzl, V* d
   for (int k = 0; k < nlp_; ++k) dzl[k] = -rz_l_[k] - gl_[k];
 }
 
-// The largest step along the primal (z) or dual (lam) direction; Lorentz cones in the
-// scaled space, where both are at v.
-V ContactBlock::Lanes::MaxStep(const V* vl, const V* dvl, const V* dvs, bool primal) const {
-  V a = Bc(kInf);
-  for (int k = 0; k < nlp_; ++k) a = Sel(dvl[k] < Bc(0.0), Min(a, -vl[k] / dvl[k]), a);
+// The largest step along the primal (z) or dual (lam) direction (ivl: the reciprocals of
+// the orthant part, 1/z or 1/lam); Lorentz cones in the scaled space, where both are at v.
+// The inverse of the step is the largest of the rows' -d/v (one division in all).
+V ContactBlock::Lanes::MaxStep(const V* ivl, const V* dvl, const V* dvs, bool primal) const {
+  V t = Bc(0.0);
+  for (int k = 0; k < nlp_; ++k) t = Max(t, -dvl[k] * ivl[k]);
   if (p == 0)
     for (int i = 0; i < c; ++i) {
       V d[3];
       SocW(nt_[i], dvs + 3 * i, primal, d);
-      a = Min(a, SocScaledStep(nt_[i], d));
+      t = Max(t, SocStepInverse(nt_[i], d));
     }
-  return a;
+  return Sel(t > Bc(0.0), 1.0 / t, Bc(kInf));
 }
 
 V ContactBlock::Lanes::Gap(const V* zs, const V* ls, const V* zl, const V* ll) const {
@@ -1079,6 +1088,7 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
       stop(l, kStNumericalError);
     }
   }
+  for (int k = 0; k < m; ++k) isigw_[k] = 1.0 / sigw_[k];
   const double tol = cfg.tol;
 
   // The least-norm balanced start: x_b = A_b' (A_b A_b')^-1 b, s = 0.
@@ -1156,9 +1166,11 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
     for (int k = 0; k < ns; ++k) rz_s_[k] = gs_[k] + z_s_[k];
     // scalings
     for (int k = 0; k < nlp_; ++k) {
-      d_l_[k] = l_l_[k] / z_l_[k];
-      w_l_[k] = Sqrt(z_l_[k] / l_l_[k]);
-      v_l_[k] = Sqrt(z_l_[k] * l_l_[k]);
+      const V iz = 1.0 / z_l_[k];
+      iz_l_[k] = iz;
+      il_l_[k] = 1.0 / l_l_[k];
+      d_l_[k] = l_l_[k] * iz;
+      vsq_l_[k] = z_l_[k] * l_l_[k];
     }
     for (int i = 0; i < ns / 3; ++i) {
       NtScaling(&z_s_[3 * i], &l_s_[3 * i], nt_[i]);
@@ -1168,17 +1180,20 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
     Factor();
     const V g = Gap(z_s_.data(), l_s_.data(), z_l_.data(), l_l_.data());
     const V mu_c = g / nu;
-    for (int k = 0; k < nlp_; ++k) vsq_l_[k] = v_l_[k] * v_l_[k];
     for (int i = 0; i < ns / 3; ++i) Jordan(&v_s_[3 * i], &v_s_[3 * i], &vsq_s_[3 * i]);
     // predictor
     for (int k = 0; k < nlp_; ++k) rc_l_[k] = -vsq_l_[k];
     for (int k = 0; k < ns; ++k) rc_s_[k] = -vsq_s_[k];
     const V s_now = x_[nx_ - 1];
-    // iterative refinement where the Newton directions need it: near the end
-    refine_ = active & (g <= kRefineGap * (1.0 + Abs(s_now)));
-    Newton(ry_, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(), dla_l_.data());
-    const V aa = Min(Bc(1.0), Min(MaxStep(z_l_.data(), dza_l_.data(), dza_s_.data(), true),
-                                  MaxStep(l_l_.data(), dla_l_.data(), dla_s_.data(), false)));
+    // iterative refinement where the Newton directions need it: near the end, and for the
+    // corrector's direction only (the predictor's sets the centering and the corrector's
+    // second-order term; refining it too changed no status in tools/contact_ab.sh's families
+    // and cost 6% of the instructions)
+    const M refine = active & (g <= kRefineGap * (1.0 + Abs(s_now)));
+    Newton(ry_, M{0, 0, 0, 0}, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(),
+           dla_l_.data());
+    const V aa = Min(Bc(1.0), Min(MaxStep(iz_l_.data(), dza_l_.data(), dza_s_.data(), true),
+                                  MaxStep(il_l_.data(), dla_l_.data(), dla_s_.data(), false)));
     for (int k = 0; k < nlp_; ++k) {
       zn_l_[k] = z_l_[k] + aa * dza_l_[k];
       ln_l_[k] = l_l_[k] + aa * dla_l_[k];
@@ -1202,12 +1217,12 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
       rc_s_[3 * i + 1] = -vsq_s_[3 * i + 1] - cr[1];
       rc_s_[3 * i + 2] = -vsq_s_[3 * i + 2] - cr[2];
     }
-    Newton(ry_, dx_.data(), dy_, dz_s_.data(), dz_l_.data(), dl_s_.data(), dl_l_.data());
+    Newton(ry_, refine, dx_.data(), dy_, dz_s_.data(), dz_l_.data(), dl_s_.data(), dl_l_.data());
     const M near = g <= near_gap * (1.0 + Abs(s_now));
     const V frac = Sel(near, Bc(0.8), Bc(0.99));
     const V alpha =
-        Min(Bc(1.0), frac * Min(MaxStep(z_l_.data(), dz_l_.data(), dz_s_.data(), true),
-                                MaxStep(l_l_.data(), dl_l_.data(), dl_s_.data(), false)));
+        Min(Bc(1.0), frac * Min(MaxStep(iz_l_.data(), dz_l_.data(), dz_s_.data(), true),
+                                MaxStep(il_l_.data(), dl_l_.data(), dl_s_.data(), false)));
     // the new iterate (kept only if finite)
     for (int k = 0; k < nx_; ++k) xn_[k] = x_[k] + alpha * dx_[k];
     V yn[6];

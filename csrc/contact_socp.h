@@ -33,7 +33,7 @@
 // factor F with F'F = H_block^-1 (for a Lorentz cone F = W itself, or W corrected by
 // Sherman-Morrison for a max_normal_force row; a Cholesky factor otherwise), which leaves a
 // 6x6 Schur complement on the balance multipliers (Cholesky) and a scalar for s. One round of
-// iterative refinement per solve once the relative duality gap is below 1e-3.
+// iterative refinement of the corrector's solve once the relative duality gap is below 1e-3.
 //
 // Certificate (status CONVERGED): two bounds that trust nothing of the iterate. Below, the
 // margin that exactly balanced forces attain (the iterate's forces corrected by the
