@@ -812,7 +812,7 @@ void ContactBlock::Lanes::Factor() {
         const V* yq = Yi + 3 * q;
         S[r * 6 + q] += yr[0] * yq[0] + yr[1] * yq[1] + yr[2] * yq[2];
       }
-      if (has_fmax) v[r] += yr[0] * eh[0] + yr[1] * eh[1] + yr[2] * eh[2];  // (else eh = 0)
+      v[r] += yr[0] * eh[0] + yr[1] * eh[1] + yr[2] * eh[2];
     }
   }
   if (m > 0) {
@@ -887,7 +887,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
     for (int r = 0; r < 6; ++r)
       rho_y[r] -= Yi[3 * r] * t[0] + Yi[3 * r + 1] * t[1] + Yi[3 * r + 2] * t[2];
     const V* eh = &eh_[3 * i];
-    if (has_fmax) rho_s -= eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2];
+    rho_s -= eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2];
   }
   V* tw = dx + 3 * c;
   if (m > 0) {
@@ -916,7 +916,7 @@ void ContactBlock::Lanes::SolveKkt(const V* rhs, const V* ry, V* dx, V* dy) cons
     const V* eh = &eh_[3 * i];
     V wt[3];
     for (int j = 0; j < 3; ++j) {
-      V acc = has_fmax ? dx[3 * i + j] - eh[j] * ds : dx[3 * i + j];
+      V acc = dx[3 * i + j] - eh[j] * ds;
       for (int r = 0; r < 6; ++r) acc -= Yi[3 * r + j] * dy[r];
       wt[j] = acc;
     }
