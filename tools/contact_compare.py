@@ -25,12 +25,16 @@ def main() -> None:
     print("statuses differ:", int((st_a != st_b).sum()))
     both = (st_a == 0) & (st_b == 0)
     d = np.abs(a[both, 0] - b[both, 0]) / (1 + np.abs(a[both, 0]))
-    print(f"margins (both CONVERGED, {both.sum()}): max rel diff {d.max():.3g}, "
-          f"median {np.median(d):.3g}, bit-identical {(d == 0).mean():.4f}")
+    print(
+        f"margins (both CONVERGED, {both.sum()}): max rel diff {d.max():.3g}, "
+        f"median {np.median(d):.3g}, bit-identical {(d == 0).mean():.4f}"
+    )
     ok = (st_a <= 1) & (st_b <= 1)
     print("verdicts differ:", int(((a[ok, 0] >= 0) != (b[ok, 0] >= 0)).sum()))
-    print("mean iterations A %.3f B %.3f; differ on %d" % (
-        a[:, 2].mean(), b[:, 2].mean(), int((a[:, 2] != b[:, 2]).sum())))
+    print(
+        "mean iterations A %.3f B %.3f; differ on %d"
+        % (a[:, 2].mean(), b[:, 2].mean(), int((a[:, 2] != b[:, 2]).sum()))
+    )
     full = np.abs(a - b).max(axis=1)
     print("largest difference of any output (all problems): %.3g" % full.max())
 
