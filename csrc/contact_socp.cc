@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <cfloat>
 #include <cmath>
+#include <cstring>
 #include <limits>
 
 #ifdef __AVX__
@@ -37,25 +38,35 @@ constexpr double kRefineGap = 1e-3;
 constexpr int kL = ContactBlock::kLanes;
 typedef double V __attribute__((vector_size(8 * kL)));
 typedef int64_t M __attribute__((vector_size(8 * kL)));
-static_assert(kL == 4, "the lane helpers below spell out four lanes");
+static_assert(kL % 4 == 0, "the lanes are whole AVX vectors of four doubles");
 
-inline V Bc(double x) { return V{x, x, x, x}; }
+inline V Bc(double x) { return V{} + x; }
 inline V Sel(M m, V a, V b) { return m ? a : b; }
 inline V Max(V a, V b) { return a < b ? b : a; }  // std::max lane by lane
 inline V Min(V a, V b) { return b < a ? b : a; }  // std::min lane by lane
 inline V Abs(V a) { return a < Bc(0.0) ? -a : a; }
 inline V Sqrt(V a) {
 #ifdef __AVX__
-  return reinterpret_cast<V>(_mm256_sqrt_pd(reinterpret_cast<__m256d>(a)));
+  __m256d h[kL / 4];
+  std::memcpy(h, &a, sizeof(V));
+  for (__m256d& x : h) x = _mm256_sqrt_pd(x);
+  std::memcpy(&a, h, sizeof(V));
+  return a;
 #else
-  return V{std::sqrt(a[0]), std::sqrt(a[1]), std::sqrt(a[2]), std::sqrt(a[3])};
+  for (int l = 0; l < kL; ++l) a[l] = std::sqrt(a[l]);
+  return a;
 #endif
 }
 // Finite lanes (NaN fails the comparison, inf exceeds it; the build has no finite-math-only).
 inline M Finite(V a) { return Abs(a) <= Bc(DBL_MAX); }
-inline bool Any(M m) { return (m[0] | m[1] | m[2] | m[3]) != 0; }
+inline bool Any(M m) {
+  int64_t any = 0;
+  for (int l = 0; l < kL; ++l) any |= m[l];
+  return any != 0;
+}
 inline M Not(M m) { return ~m; }
-constexpr M kAll = {-1, -1, -1, -1};
+constexpr M kAll = M{} - 1;
+constexpr M kNone = M{};
 
 M AllFinite(const V* v, size_t k) {
   M ok = kAll;
@@ -1146,9 +1157,9 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
     if (!start_ok[l]) stop(l, kStNumericalError);
   M conv = hi_ - lo_ <= tol * (1.0 + Abs(lo_));
   M active = usable & Not(conv);
-  M bad = M{0, 0, 0, 0};
+  M bad = kNone;
   V stale = Bc(0.0);
-  int32_t iters[kL] = {0, 0, 0, 0};
+  int32_t iters[kL] = {};
   const double nu = (p == 0 ? c : 0) + nlp_;
   const double near_gap = 100.0 * std::sqrt(kEps);
   const int ns = ns_;
@@ -1190,7 +1201,7 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
     // second-order term; refining it too changed no status in tools/contact_ab.sh's families
     // and cost 6% of the instructions)
     const M refine = active & (g <= kRefineGap * (1.0 + Abs(s_now)));
-    Newton(ry_, M{0, 0, 0, 0}, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(),
+    Newton(ry_, kNone, dxa_.data(), dya_, dza_s_.data(), dza_l_.data(), dla_s_.data(),
            dla_l_.data());
     const V aa = Min(Bc(1.0), Min(MaxStep(iz_l_.data(), dza_l_.data(), dza_s_.data(), true),
                                   MaxStep(il_l_.data(), dla_l_.data(), dla_s_.data(), false)));
