@@ -233,6 +233,40 @@ def test_jit_vmap_batch_shapes_and_threads():
     assert solve_contact_margin(empty, options=NATIVE).margin.shape == (0,)
 
 
+def test_answers_do_not_depend_on_the_neighbouring_problems():
+    """The kernel solves four problems at once, one per SIMD lane (csrc/contact_socp.h): a
+    problem's answer must not depend on which lane it lands in or on the problems beside it
+    (easy, hard, invalid, or a copy padding the last block), bit for bit."""
+    d = _family("torques_fmax", 3011, 13)
+    d["friction"][5, 2] = np.nan  # an invalid problem among them (jit: a status, no error)
+    d["friction"][6] *= 0.01  # a nearly frictionless, slower one
+    prob = ContactProblem(**{k: np.asarray(v, np.float64) for k, v in d.items()})
+    opts = SolverOptions(backend="native", threads=1)
+    solve = jax.jit(lambda p: solve_contact_margin(p, options=opts))
+    with jax.enable_x64(True):
+        base = solve(prob)
+        fields = ("raw_margin", "status", "iterations", "forces", "wrenches")
+        for shift in (1, 2, 3):  # the same problems in other lanes, after other problems
+            lead = {k: v[-shift:] for k, v in d.items()}
+            shifted = ContactProblem(
+                **{k: np.concatenate([lead[k], v]).astype(np.float64) for k, v in d.items()}
+            )
+            sol = solve(shifted)
+            for f in fields:
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(sol, f))[shift:], np.asarray(getattr(base, f)), err_msg=f
+                )
+        for k in (0, 5, 6, 12):  # each alone (its block padded with copies of it)
+            one = solve(
+                ContactProblem(**{n: np.asarray(v[k : k + 1], np.float64) for n, v in d.items()})
+            )
+            for f in fields:
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(one, f))[0], np.asarray(getattr(base, f))[k], err_msg=f
+                )
+    assert int(base.status[5]) == Status.INVALID_INPUT
+
+
 def test_zero_load_and_certify():
     d = _family("env_only_fmax", 3006, 8)
     d["external_wrench"][0] = 0.0
