@@ -113,14 +113,14 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
   cfg.max_iterations = static_cast<int>(std::min<int64_t>(max_iterations, 1 << 20));
   cfg.tol = tol;
   cfg.tiny_in = std::numeric_limits<T>::min();
-  jaxstab::ContactIo<T> io{pts.typed_data(),      nrm.typed_data(),      mu.typed_data(),
-           wext.typed_data(),     ref.typed_data(),      fmax.typed_data(),
-           G.typed_data(),        wlo.typed_data(),      whi.typed_data(),
-           JT.typed_data(),       tlo.typed_data(),      thi.typed_data(),
-           toff.typed_data(),     s->typed_data(),       forces->typed_data(),
-           wrenches->typed_data(), x->typed_data(),      y->typed_data(),
-           lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
-           iters->typed_data()};
+  jaxstab::ContactIo<T> io{pts.typed_data(),      nrm.typed_data(),       mu.typed_data(),
+                           wext.typed_data(),     ref.typed_data(),       fmax.typed_data(),
+                           G.typed_data(),        wlo.typed_data(),       whi.typed_data(),
+                           JT.typed_data(),       tlo.typed_data(),       thi.typed_data(),
+                           toff.typed_data(),     s->typed_data(),        forces->typed_data(),
+                           wrenches->typed_data(), x->typed_data(),       y->typed_data(),
+                           lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
+                           iters->typed_data()};
   jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
     jaxstab::SolveContactRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m),
                                   static_cast<int>(n), has_fmax != 0, cfg, io);

@@ -269,7 +269,7 @@ struct ContactBlock::Lanes {
   std::vector<double> ce_, se_;        // its edges (cos, sin), at 2 pi k / p
 
   // the normalized problems
-  double W_[kL], L_[kL];
+  double W_[kL];                       // each lane's load scale
   V b_[6], a_s_[6];
   std::vector<V> Nn_, T1_, T2_;        // (c,3)
   std::vector<V> Ac_;                  // (c, 6, 3): contact i's balance block A_i
@@ -398,7 +398,6 @@ bool ContactBlock::Lanes::Normalize(int l, const ContactInput& in, const Contact
   const double Wv0 = wsq > 0 ? std::sqrt(wsq) : 0.0;
   const double Wv = Wv0 > 1e3 * tiny_in ? Wv0 : 1.0;
   W_[l] = Wv;
-  L_[l] = Lv;
   bool ok = std::isfinite(Wv) && std::isfinite(Lv);
   auto put = [&ok, l](V* a, size_t k, double v) {
     ok &= std::isfinite(v);
