@@ -16,8 +16,9 @@
 // Attributes: sides (int64: 0 exact cones, p >= 3 pyramids), max_iterations (int64),
 //   tol (float64), threads (int64: 0 picks the core count), has_fmax (int64: 0 or 1).
 //
-// The batch is split into contiguous parts, one per thread; each problem is solved on its own
-// in double precision, so answers do not depend on the thread count, bit for bit.
+// The batch is cut into chunks that the threads take in turn (parallel.h); each problem is
+// solved on its own in double precision, so answers do not depend on the thread count or on
+// which thread took which chunk, bit for bit.
 
 #include <algorithm>
 #include <cstdint>
@@ -121,9 +122,9 @@ ffi::Error ContactImpl(ffi::Buffer<DT> pts, ffi::Buffer<DT> nrm, ffi::Buffer<DT>
                            wrenches->typed_data(), x->typed_data(),       y->typed_data(),
                            lam_cone->typed_data(), lam_rows->typed_data(), status->typed_data(),
                            iters->typed_data()};
-  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
-    jaxstab::SolveContactRange<T>(begin, end, static_cast<int>(c), static_cast<int>(m),
-                                  static_cast<int>(n), has_fmax != 0, cfg, io);
+  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](jaxstab::Chunks& chunks) {
+    jaxstab::SolveContactChunks<T>(chunks, static_cast<int>(c), static_cast<int>(m),
+                                   static_cast<int>(n), has_fmax != 0, cfg, io);
   });
   return ffi::Error::Success();
 }

@@ -1364,7 +1364,7 @@ void ContactBlock::Solve(const ContactConfig& cfg, int count) {
   lanes_->Solve(cfg, in, out, std::max(1, std::min(count, kLanes)));
 }
 
-// -- the batch loop (contact_ffi.cc's handler calls it on each thread's part)
+// -- the batch loop (contact_ffi.cc's handler runs it on each thread)
 
 namespace {
 template <typename T>
@@ -1383,10 +1383,11 @@ void Store(const std::vector<double>& src, int64_t b, int64_t per, T* dst) {
 }  // namespace
 
 template <typename T>
-void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
-                       const ContactConfig& cfg, const ContactIo<T>& io) {
+void SolveContactChunks(Chunks& chunks, int c, int m, int n, bool has_fmax,
+                        const ContactConfig& cfg, const ContactIo<T>& io) {
   ContactBlock blk(c, m, n, has_fmax, cfg.sides);
   const int64_t kc = cfg.sides > 0 ? cfg.sides : 3;
+  for (int64_t begin, end; chunks.Next(&begin, &end);)
   for (int64_t b0 = begin; b0 < end; b0 += kL) {
     const int count = static_cast<int>(std::min<int64_t>(kL, end - b0));
     for (int l = 0; l < count; ++l) {
@@ -1423,6 +1424,17 @@ void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has
   }
 }
 
+template <typename T>
+void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
+                       const ContactConfig& cfg, const ContactIo<T>& io) {
+  Chunks all(begin, end, end - begin);
+  SolveContactChunks(all, c, m, n, has_fmax, cfg, io);
+}
+
+template void SolveContactChunks<float>(Chunks&, int, int, int, bool, const ContactConfig&,
+                                        const ContactIo<float>&);
+template void SolveContactChunks<double>(Chunks&, int, int, int, bool, const ContactConfig&,
+                                         const ContactIo<double>&);
 template void SolveContactRange<float>(int64_t, int64_t, int, int, int, bool,
                                        const ContactConfig&, const ContactIo<float>&);
 template void SolveContactRange<double>(int64_t, int64_t, int, int, int, bool,

@@ -65,6 +65,8 @@
 #include <memory>
 #include <vector>
 
+#include "parallel.h"
+
 namespace jaxstab {
 
 struct ContactConfig {
@@ -132,8 +134,14 @@ struct ContactIo {
   int32_t *status, *iters;
 };
 
-// Solves problems [begin, end) of a batch (one thread's part), each on its own in double
-// precision. Instantiated for float and double.
+// Solves the problems of the chunks that this thread takes from `chunks` (parallel.h) until
+// none is left, each on its own in double precision, with one ContactBlock for all of them.
+// Instantiated for float and double.
+template <typename T>
+void SolveContactChunks(Chunks& chunks, int c, int m, int n, bool has_fmax,
+                        const ContactConfig& cfg, const ContactIo<T>& io);
+
+// The same for problems [begin, end), on the calling thread.
 template <typename T>
 void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
                        const ContactConfig& cfg, const ContactIo<T>& io);

@@ -11,8 +11,9 @@
 //   temperature (float64: 0 for the LP's margin, T > 0 for the smooth margin at T, whose
 //   soft-min weights then take the multipliers' places), newton_iterations (int64).
 //
-// The batch is split into contiguous parts, one per thread; each problem is solved on its
-// own in double precision, so answers do not depend on the thread count, bit for bit.
+// The batch is cut into chunks that the threads take in turn (parallel.h); each problem is
+// solved on its own in double precision, so answers do not depend on the thread count or on
+// which thread took which chunk, bit for bit.
 //
 // jaxstab_margin_lp_host (extern "C", end of file): the same solve of host buffers, called
 // with ctypes by the eager path (no XLA program, no padding).
@@ -36,7 +37,7 @@ namespace {
 // Problems per thread below which another thread is not worth its start-up (~20-50 us).
 constexpr int64_t kMinPerThread = 64;
 
-// Solves problems [0, solve) of the batch `io`, split into contiguous parts over `threads`
+// Solves problems [0, solve) of the batch `io`, split into chunks over `threads`
 // threads (0: the core count; fewer where a part would hold under kMinPerThread problems).
 template <typename T>
 void RunBatch(const jaxstab::BatchIo<T, T>& io, int64_t solve, int m, int n, int64_t max_steps,
@@ -46,8 +47,8 @@ void RunBatch(const jaxstab::BatchIo<T, T>& io, int64_t solve, int m, int n, int
   cfg.tol = tol;
   cfg.eps_in = std::numeric_limits<T>::epsilon();
   cfg.tiny_in = std::numeric_limits<T>::min();
-  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](int64_t begin, int64_t end) {
-    jaxstab::SolveBatch<T, T>(io, begin, end, m, n, cfg, temperature, newton_iterations);
+  jaxstab::SplitOverThreads(solve, threads, kMinPerThread, [&](jaxstab::Chunks& chunks) {
+    jaxstab::SolveBatch<T, T>(io, chunks, m, n, cfg, temperature, newton_iterations);
   });
 }
 

@@ -321,8 +321,9 @@ extern "C" int jaxstab_ik_dls(int dof, int nbody, const double* body, const int3
   if (code != 0) return code;
   if (n < 0) return 8;
   if (n > 0 && (!q0 || !target_pos || !target_rot || !q || !pos_err || !rot_err)) return 3;
-  SplitOverThreads(n, std::max(threads, 1), 64, [&](int64_t b, int64_t e) {
-    IkSolveRange(chain, s, b, e, q0, target_pos, target_rot, q, pos_err, rot_err);
+  SplitOverThreads(n, std::max(threads, 1), 64, [&](Chunks& chunks) {
+    for (int64_t b, e; chunks.Next(&b, &e);)
+      IkSolveRange(chain, s, b, e, q0, target_pos, target_rot, q, pos_err, rot_err);
   });
   return 0;
 }
@@ -341,8 +342,9 @@ extern "C" int jaxstab_chain_kinematics(int dof, int nbody, const double* body,
   if (n < 0) return 8;
   if (!root || (grav && (!mass || !com || !gravity))) return 3;
   if (n > 0 && (!q || !pos || !rot || !jac)) return 3;
-  SplitOverThreads(n, std::max(threads, 1), 64, [&](int64_t b, int64_t e) {
-    KinematicsRange(chain, root, mass, com, gravity, b, e, q, pos, rot, jac, grav);
+  SplitOverThreads(n, std::max(threads, 1), 64, [&](Chunks& chunks) {
+    for (int64_t b, e; chunks.Next(&b, &e);)
+      KinematicsRange(chain, root, mass, com, gravity, b, e, q, pos, rot, jac, grav);
   });
   return 0;
 }

@@ -1918,10 +1918,11 @@ void GatherInput(const BatchIo<TI, TO>& io, int64_t b0, int count, LaneLp<M, N>*
 }  // namespace
 
 template <int M, int N, typename TI, typename TO>
-void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
-                            const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, Chunks& chunks, const LpConfig& cfg,
+                            double temperature, int64_t newton_iterations) {
   std::vector<Workspace> ws(kLanes, Workspace(M, N));
   std::unique_ptr<LaneLp<M, N>> lp(new LaneLp<M, N>);
+  for (int64_t begin, end; chunks.Next(&begin, &end);)
   for (int64_t b0 = begin; b0 < end; b0 += kLanes) {
     const int count = static_cast<int>(std::min<int64_t>(kLanes, end - b0));
     // A short last block repeats its first problem in the lanes left over (the same input
@@ -1949,13 +1950,13 @@ void Workspace::SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t en
 }
 
 template <typename TI, typename TO>
-void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
-                const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+void SolveBatch(const BatchIo<TI, TO>& io, Chunks& chunks, int m, int n, const LpConfig& cfg,
+                double temperature, int64_t newton_iterations) {
 #ifndef JAXSTAB_RUNTIME_SIZES_ONLY
   // The sizes of Solve's instances that have a null space: their setup blocked (SetupBlock).
 #define JAXSTAB_CASE(MM, NN)                                                              \
   if (m == MM && n == NN)                                                                 \
-    return Workspace::SolveBlocks<MM, NN>(io, begin, end, cfg, temperature, newton_iterations);
+    return Workspace::SolveBlocks<MM, NN>(io, chunks, cfg, temperature, newton_iterations);
   JAXSTAB_CASE(12, 14)
   JAXSTAB_CASE(12, 13)
   JAXSTAB_CASE(12, 12)
@@ -1966,15 +1967,25 @@ void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, in
 #undef JAXSTAB_CASE
 #endif
   Workspace ws(m, n);
-  for (int64_t b = begin; b < end; ++b) {
-    Load(ws, io, b);
-    ws.Solve(cfg);
-    if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
-    Store(ws, io, b);
-  }
+  for (int64_t begin, end; chunks.Next(&begin, &end);)
+    for (int64_t b = begin; b < end; ++b) {
+      Load(ws, io, b);
+      ws.Solve(cfg);
+      if (temperature > 0) ws.Smooth(cfg, temperature, newton_iterations);
+      Store(ws, io, b);
+    }
+}
+
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
+                const LpConfig& cfg, double temperature, int64_t newton_iterations) {
+  Chunks all(begin, end, end - begin);
+  SolveBatch(io, all, m, n, cfg, temperature, newton_iterations);
 }
 
 #define JAXSTAB_SOLVE_BATCH(TI, TO)                                                         \
+  template void SolveBatch<TI, TO>(const BatchIo<TI, TO>&, Chunks&, int, int, const LpConfig&, \
+                                   double, int64_t);                                      \
   template void SolveBatch<TI, TO>(const BatchIo<TI, TO>&, int64_t, int64_t, int, int,      \
                                    const LpConfig&, double, int64_t);
 JAXSTAB_SOLVE_BATCH(float, float)

@@ -39,6 +39,8 @@
 #include <cstdint>
 #include <vector>
 
+#include "parallel.h"
+
 namespace jaxstab {
 
 // Status codes, the same numbers as jaxstab.Status.
@@ -145,14 +147,14 @@ struct Workspace {
   // value (CONVERGED unless the balance is rank deficient, infeasible or invalid).
   void Smooth(const LpConfig& cfg, double temperature, int64_t newton_iterations);
 
-  // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: problems [begin, end)
+  // The batch path of SolveBatch for compile-time sizes M > 6, N > 0: the chunks' problems
   // in blocks of kLanes whose setups run together (SetupBlock), then their simplex steps in
   // lockstep (SimplexBlock), their certificates and answers (FinishBlock); a problem that
   // leaves the lanes goes on alone (SimplexLoop, AfterSimplex, Finish).
   static constexpr int kLanes = 4;
   template <int M, int N, typename TI, typename TO>
-  static void SolveBlocks(const BatchIo<TI, TO>& io, int64_t begin, int64_t end,
-                          const LpConfig& cfg, double temperature, int64_t newton_iterations);
+  static void SolveBlocks(const BatchIo<TI, TO>& io, Chunks& chunks, const LpConfig& cfg,
+                          double temperature, int64_t newton_iterations);
 
  private:
   // Every step is a template on the problem sizes: M, N > 0 are m and n known at compile time
@@ -188,9 +190,15 @@ struct Workspace {
   double SoftMin(const double* z, double temperature, double* wu, double* wl);
 };
 
-// Solves problems [begin, end) of the batch (one thread's share), each on its own in double
-// precision (temperature > 0: the smooth margin, see Workspace::Smooth). Instances for
+// Solves the problems of the chunks that this thread takes from `chunks` (parallel.h) until
+// none is left, each on its own in double precision (temperature > 0: the smooth margin, see
+// Workspace::Smooth); the working memory is set up once for all of them. Instances for
 // <float, float>, <double, double> (the FFI handlers) and <float, double>.
+template <typename TI, typename TO>
+void SolveBatch(const BatchIo<TI, TO>& io, Chunks& chunks, int m, int n, const LpConfig& cfg,
+                double temperature, int64_t newton_iterations);
+
+// The same for problems [begin, end), on the calling thread.
 template <typename TI, typename TO>
 void SolveBatch(const BatchIo<TI, TO>& io, int64_t begin, int64_t end, int m, int n,
                 const LpConfig& cfg, double temperature, int64_t newton_iterations);

@@ -87,10 +87,17 @@ void Run(const Batch<TI>& b, Outs<TI, TO>& o, int threads) {
                             b.toff.data(), o.s.data(), o.forces.data(), o.wrenches.data(),
                             o.x.data(), o.y.data(), o.lam_cone.data(), o.lam_rows.data(),
                             o.status.data(), o.iters.data()};
+#ifdef JAXSTAB_PARALLEL_CHUNKS  // the split of contact_ffi.cc (its kMinPerThread)
+  jaxstab::SplitOverThreads(b.N, threads, 16, [&](jaxstab::Chunks& chunks) {
+    jaxstab::SolveContactChunks<TI>(chunks, static_cast<int>(b.c), static_cast<int>(b.m),
+                                    static_cast<int>(b.n), b.fmax != 0, cfg, io);
+  });
+#else  // a tree from before the chunks
   jaxstab::SplitOverThreads(b.N, threads, 16, [&](int64_t begin, int64_t end) {
     jaxstab::SolveContactRange<TI>(begin, end, static_cast<int>(b.c), static_cast<int>(b.m),
                                    static_cast<int>(b.n), b.fmax != 0, cfg, io);
   });
+#endif
 }
 
 template <typename T>

@@ -23,6 +23,9 @@
 #include <vector>
 
 #include "margin_lp.h"
+#if __has_include("parallel.h")
+#include "parallel.h"  // (defines JAXSTAB_PARALLEL_CHUNKS where the split hands out chunks)
+#endif
 
 namespace {
 
@@ -82,6 +85,21 @@ __attribute__((noinline)) void Range(const Data<T>& in, Out<TO>& o, int64_t begi
 }
 #endif
 
+#ifdef JAXSTAB_PARALLEL_CHUNKS
+// One thread's part of the split of ffi.cc: the chunks it takes.
+template <typename T, typename TO>
+__attribute__((noinline)) void RangeOfChunks(const Data<T>& in, Out<TO>& o,
+                                             jaxstab::Chunks& chunks,
+                                             const jaxstab::LpConfig& cfg) {
+  jaxstab::BatchIo<T, TO> io{in.G.data(),    in.JT.data(),   in.tlo.data(),     in.thi.data(),
+                             in.wlo.data(),  in.whi.data(),  in.wext.data(),    in.toff.data(),
+                             o.margin.data(), o.w.data(),    o.torques.data(),  o.status.data(),
+                             o.steps.data(), o.pu.data(),    o.pl.data(),       o.y.data()};
+  jaxstab::SolveBatch<T, TO>(io, chunks, static_cast<int>(in.m), static_cast<int>(in.n), cfg,
+                             0.0, 0);
+}
+#endif
+
 template <typename T, typename TO>
 void Run(const Data<T>& in, Out<TO>& o, int threads) {
   jaxstab::LpConfig cfg;
@@ -89,6 +107,12 @@ void Run(const Data<T>& in, Out<TO>& o, int threads) {
   cfg.tol = std::numeric_limits<T>::epsilon() > 1e-10 ? 1e-5 : 1e-10;  // the Python defaults
   cfg.eps_in = std::numeric_limits<T>::epsilon();
   cfg.tiny_in = std::numeric_limits<T>::min();
+#ifdef JAXSTAB_PARALLEL_CHUNKS
+  // the split of ffi.cc (its kMinPerThread)
+  jaxstab::SplitOverThreads(in.N, threads, 64, [&](jaxstab::Chunks& chunks) {
+    RangeOfChunks<T, TO>(in, o, chunks, cfg);
+  });
+#else  // a tree from before the chunks: contiguous parts, one per thread, as its ffi.cc
   const int64_t per = (in.N + threads - 1) / threads;
   std::vector<std::thread> pool;
   for (int t = 1; t < threads; ++t) {
@@ -97,6 +121,7 @@ void Run(const Data<T>& in, Out<TO>& o, int threads) {
   }
   Range<T, TO>(in, o, 0, std::min(in.N, per), cfg);
   for (auto& th : pool) th.join();
+#endif
 }
 
 template <typename T>
