@@ -27,6 +27,11 @@ The rules it enforces, so that a ratio in README or RESULTS.md means what it say
   ``os.cpu_count()``, the CPU model from ``/proc/cpuinfo``, the versions of jax, jaxlib, numpy,
   mujoco, highspy, daqp and python (and whatever a script adds) go into the JSON; a warning is
   printed when the 1-minute load is above 0.5 per core at start.
+* **The host**: :func:`host_check` before the first calls and after the rounds: a fixed
+  single-threaded workload alone and in ``os.cpu_count()`` processes at once. A slowdown
+  above ``HOST_SLOWDOWN_OK`` means the host runs this machine's cores on fewer cores of its
+  own (the load average does not show it); the table's header says so and the JSON's
+  ``host_ok`` is false: such a run's figures on all cores do not count.
 * ``jax.block_until_ready`` on every output of a timed call (JAX dispatch is asynchronous).
 
 Usage::
@@ -87,6 +92,81 @@ def cpu_model() -> str:
 
 def load_per_core() -> float:
     return os.getloadavg()[0] / (os.cpu_count() or 1)
+
+
+# The host check: a virtual machine's load average does not show a host that runs its cores on
+# fewer physical cores than it has (shared with other machines, or as hyperthreads of one
+# core); then a call on every core runs up to os.cpu_count() times slower than the cores
+# promise. The check times a fixed single-threaded workload (small float64 matrix products,
+# the kind of arithmetic the kernels do) in one process alone, then in os.cpu_count()
+# processes started together.
+HOST_SLOWDOWN_OK = 1.15  # slowest of the processes together / the one alone, at most
+HOST_CHECK_REPEATS = 3
+_HOST_PROBE = """
+import sys, time
+import numpy as np
+start = float(sys.argv[1])
+a = np.random.default_rng(0).random((64, 64))
+while time.time() < start:
+    pass
+t0 = time.perf_counter()
+for _ in range(16000):
+    a = a @ a
+    a /= np.abs(a).max()
+print(time.perf_counter() - t0)
+"""
+
+
+def host_check() -> dict:
+    """The host check (above), ``HOST_CHECK_REPEATS`` times alternated: seconds of the workload
+    alone and of the slowest of ``os.cpu_count()`` processes at once, the ratios, their median
+    ``slowdown`` and ``ok`` (slowdown at most ``HOST_SLOWDOWN_OK``: every core ran about as
+    fast as one alone). About 5 s on two cores."""
+    import subprocess
+
+    k = os.cpu_count() or 1
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+
+    def run(n):
+        start = repr(time.time() + 0.5)  # every process past its imports when they start
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", _HOST_PROBE, start],
+                stdout=subprocess.PIPE,
+                env=env,
+                text=True,
+            )
+            for _ in range(n)
+        ]
+        return [float(p.communicate()[0]) for p in procs]
+
+    alone, together = [], []
+    for _ in range(HOST_CHECK_REPEATS):  # alternated; the median pair counts
+        alone.append(run(1)[0])
+        together.append(max(run(k)))
+    slowdowns = [t / a for a, t in zip(alone, together)]
+    slowdown = float(np.median(slowdowns))
+    return dict(
+        processes=k,
+        alone_s=alone,
+        together_max_s=together,
+        slowdowns=slowdowns,
+        slowdown=slowdown,
+        ok=bool(slowdown <= HOST_SLOWDOWN_OK),
+    )
+
+
+def host_line(check: dict) -> str:
+    """One line on a host check."""
+    verdict = (
+        "every core its own"
+        if check["ok"]
+        else f"> {HOST_SLOWDOWN_OK}: the host shares this machine's cores; timings on all cores are slow"
+    )
+    return (
+        f"host check: {check['processes']} processes at once ran {check['slowdown']:.2f}x the "
+        f"time of one alone ({verdict})"
+    )
 
 
 def machine_info(extra_dists: Sequence[str] = ()) -> dict:
@@ -341,6 +421,8 @@ class Bench:
         self.extra_dists = tuple(extra_dists)
         self.load_start = os.getloadavg()
         self.load_rounds: list = []
+        self.host_start: Optional[dict] = None  # host_check() before and after run()
+        self.host_end: Optional[dict] = None
         self.started = time.time()
         per_core = self.load_start[0] / (os.cpu_count() or 1)
         if per_core > LOAD_WARN_PER_CORE:
@@ -491,7 +573,10 @@ class Bench:
         return dt, phases, out
 
     def run(self, *, progress: bool = True):
-        """First calls, then the interleaved rounds."""
+        """The host check, first calls, the interleaved rounds, the host check again."""
+        self.host_start = host_check()
+        if progress:
+            print(f"  {host_line(self.host_start)}", file=sys.stderr, flush=True)
         for e in self.entries:
             dt, ph, out = self._call(e)
             e.first_call_s, e.first_phases, e.output = dt, ph, out
@@ -516,6 +601,9 @@ class Bench:
                     flush=True,
                 )
         self.close()
+        self.host_end = host_check()
+        if progress:
+            print(f"  {host_line(self.host_end)}", file=sys.stderr, flush=True)
 
     def close(self):
         for p in self.pools:
@@ -610,6 +698,14 @@ class Bench:
             load_end=list(os.getloadavg()),
             cpu_count=os.cpu_count(),
             load_warning=bool(self.load_start[0] / (os.cpu_count() or 1) > LOAD_WARN_PER_CORE),
+            host_check_start=self.host_start,
+            host_check_end=self.host_end,
+            host_ok=bool(
+                self.host_start is not None
+                and self.host_end is not None
+                and self.host_start["ok"]
+                and self.host_end["ok"]
+            ),
             started_unix=self.started,
             wall_s=time.time() - self.started,
             entries=[self.entry_summary(e) for e in self.entries],
@@ -632,6 +728,9 @@ class Bench:
             f"on {os.cpu_count()} cores",
             file=file,
         )
+        for when, check in (("start", self.host_start), ("end", self.host_end)):
+            if check is not None:
+                print(f"{host_line(check)}, at {when}", file=file)
         w = max([22] + [len(e.name) for e in self.entries])
         hdr = (
             f"{'entry':<{w}} {'cores':<20} {'n':>7} {'first s':>8} {'median':>10} "
