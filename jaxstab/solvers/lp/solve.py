@@ -462,10 +462,16 @@ def prepare_host(problem: GraspProblem, scan: bool = True):
     trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
     total = int(np.prod(batch)) if batch else 1
     flat = tuple(
-        np.broadcast_to(f.astype(dtype, copy=False), batch + t).reshape((total,) + t)
+        _flat(f.astype(dtype, copy=False), batch + t, (total,) + t)
         for f, t in zip(fields, trailing)
     )
     return batch, m, n, dtype, flat
+
+
+def _flat(a: np.ndarray, shape: tuple, flat_shape: tuple) -> np.ndarray:
+    """``a`` broadcast to ``shape`` and reshaped to ``flat_shape`` (no copy where ``a`` has
+    the shape already)."""
+    return (a if a.shape == shape else np.broadcast_to(a, shape)).reshape(flat_shape)
 
 
 def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: bool):
