@@ -102,6 +102,7 @@ def load_per_core() -> float:
 # processes started together.
 HOST_SLOWDOWN_OK = 1.15  # slowest of the processes together / the one alone, at most
 HOST_CHECK_REPEATS = 3
+HOST_CHECK_TIMEOUT_S = 60.0
 _HOST_PROBE = """
 import sys, time
 import numpy as np
@@ -109,26 +110,31 @@ start = float(sys.argv[1])
 a = np.random.default_rng(0).random((64, 64))
 while time.time() < start:
     pass
-t0 = time.perf_counter()
+t0, w0 = time.perf_counter(), time.time()
 for _ in range(16000):
     a = a @ a
     a /= np.abs(a).max()
-print(time.perf_counter() - t0)
+print(w0, time.perf_counter() - t0)
 """
 
 
 def host_check() -> dict:
     """The host check (above), ``HOST_CHECK_REPEATS`` times alternated: seconds of the workload
     alone and of the slowest of ``os.cpu_count()`` processes at once, the ratios, their median
-    ``slowdown`` and ``ok`` (slowdown at most ``HOST_SLOWDOWN_OK``: every core ran about as
-    fast as one alone). About 5 s on two cores."""
+    ``slowdown`` and ``ok``: slowdown at most ``HOST_SLOWDOWN_OK`` (every core ran about as
+    fast as one alone), the processes started within 0.1 s of each other, and no process
+    failed. The slowest process against one alone reads a little high by construction, and
+    dedicated hardware whose all-core clock is well below its one-core clock fails it too: it
+    tells of the cores a benchmark on all of them gets, whatever the cause. Never raises: a
+    failure (no numpy for ``sys.executable``, a timeout) gives ``ok`` false and ``error``.
+    About 5 s on two cores."""
     import subprocess
 
     k = os.cpu_count() or 1
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
     def run(n):
-        start = repr(time.time() + 0.5)  # every process past its imports when they start
+        start = repr(time.time() + 1.0)  # every process past its imports when they start
         procs = [
             subprocess.Popen(
                 [sys.executable, "-c", _HOST_PROBE, start],
@@ -138,31 +144,51 @@ def host_check() -> dict:
             )
             for _ in range(n)
         ]
-        return [float(p.communicate()[0]) for p in procs]
+        starts, secs = [], []
+        for p in procs:
+            out = p.communicate(timeout=HOST_CHECK_TIMEOUT_S)[0]
+            if p.returncode != 0:
+                raise RuntimeError(f"host check process exited with {p.returncode}")
+            w0, dt = out.split()[-2:]
+            starts.append(float(w0))
+            secs.append(float(dt))
+        return secs, max(starts) - min(starts)
 
-    alone, together = [], []
-    for _ in range(HOST_CHECK_REPEATS):  # alternated; the median pair counts
-        alone.append(run(1)[0])
-        together.append(max(run(k)))
+    alone, together, spread = [], [], 0.0
+    try:
+        for _ in range(HOST_CHECK_REPEATS):  # alternated; the median pair counts
+            alone.append(run(1)[0][0])
+            secs, sp = run(k)
+            together.append(max(secs))
+            spread = max(spread, sp)
+    except (OSError, ValueError, RuntimeError, subprocess.TimeoutExpired) as err:
+        return dict(processes=k, slowdown=float("nan"), ok=False, error=repr(err))
     slowdowns = [t / a for a, t in zip(alone, together)]
     slowdown = float(np.median(slowdowns))
     return dict(
         processes=k,
         alone_s=alone,
         together_max_s=together,
+        start_spread_s=spread,
         slowdowns=slowdowns,
         slowdown=slowdown,
-        ok=bool(slowdown <= HOST_SLOWDOWN_OK),
+        ok=bool(slowdown <= HOST_SLOWDOWN_OK and spread <= 0.1),
     )
 
 
 def host_line(check: dict) -> str:
     """One line on a host check."""
-    verdict = (
-        "every core its own"
-        if check["ok"]
-        else f"> {HOST_SLOWDOWN_OK}: the host shares this machine's cores; timings on all cores are slow"
-    )
+    if "error" in check:
+        return f"host check failed ({check['error']}): the cores this run got are unknown"
+    if check["ok"]:
+        verdict = "every core its own"
+    elif check["slowdown"] > HOST_SLOWDOWN_OK:
+        verdict = (
+            f"> {HOST_SLOWDOWN_OK}: the host shares this machine's cores; "
+            "timings on all cores are slow"
+        )
+    else:
+        verdict = f"not valid: the processes started {check['start_spread_s']:.2f} s apart"
     return (
         f"host check: {check['processes']} processes at once ran {check['slowdown']:.2f}x the "
         f"time of one alone ({verdict})"

@@ -38,7 +38,7 @@ namespace {
 constexpr int64_t kMinPerThread = 64;
 
 // Solves problems [0, solve) of the batch `io`, split into chunks over `threads`
-// threads (0: the core count; fewer where a part would hold under kMinPerThread problems).
+// threads (0: the core count; fewer where a thread would hold under kMinPerThread problems).
 template <typename T>
 void RunBatch(const jaxstab::BatchIo<T, T>& io, int64_t solve, int m, int n, int64_t max_steps,
               double tol, int64_t threads, double temperature, int64_t newton_iterations) {

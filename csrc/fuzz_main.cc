@@ -8,8 +8,10 @@
 // finite answers unless the status is INVALID_INPUT or INFEASIBLE (whose margin is -inf here,
 // the caller's floor). Exit 1 on the first violation; sanitizer reports abort the run.
 // Then the batch entry point (SolveBatch, whose compiled sizes set up four problems at once):
-// batches of 1 to 11 problems of those sizes, the same draws, float64 and float32 input, each
-// problem's answers checked the same way.
+// batches of 1 to 11 problems of those sizes, the same draws, float64 and float32 input, a
+// first part through the [begin, end) entry point and the rest in chunks of a random size (the
+// FFI handlers' split, parallel.h, as one thread takes it), each problem's answers checked the
+// same way.
 //
 //   fuzz_main [problems] [seed]
 
@@ -166,12 +168,17 @@ int main(int argc, char** argv) {
       DrawProblem(rng, ws);
       if (single) bf.Put(i, ws); else bd.Put(i, ws);
     }
-    // a split into two calls, as two threads would make it
+    // the split of the FFI handlers as one thread sees it: chunks of a random size (one
+    // workspace for all of them), after a first part through the [begin, end) entry point
     const int cut = size > 1 ? batch_size(rng) % size : size;
-    for (int part = 0; part < 2; ++part) {
-      const int64_t begin = part == 0 ? 0 : cut, end = part == 0 ? cut : size;
-      if (single) jaxstab::SolveBatch<float, float>(bf.Io(), begin, end, mm, nn, cfg, 0.0, 0);
-      else jaxstab::SolveBatch<double, double>(bd.Io(), begin, end, mm, nn, cfg, 0.0, 0);
+    const int64_t chunk = 1 + batch_size(rng) % std::max(1, size);
+    jaxstab::Chunks rest(cut, size, chunk);
+    if (single) {
+      jaxstab::SolveBatch<float, float>(bf.Io(), 0, cut, mm, nn, cfg, 0.0, 0);
+      jaxstab::SolveBatch<float, float>(bf.Io(), rest, mm, nn, cfg, 0.0, 0);
+    } else {
+      jaxstab::SolveBatch<double, double>(bd.Io(), 0, cut, mm, nn, cfg, 0.0, 0);
+      jaxstab::SolveBatch<double, double>(bd.Io(), rest, mm, nn, cfg, 0.0, 0);
     }
     for (int i = 0; i < size; ++i) {
       if (single) bf.Get(i, ws); else bd.Get(i, ws);

@@ -43,9 +43,13 @@ class Chunks {
 // Runs body(chunks) on k threads (the caller's among them) over the items [0, n): k =
 // `threads` (0 or less: the core count), fewer where a thread would hold under
 // `min_per_thread` items (a thread costs more than it saves there). Each body takes chunks
-// with chunks.Next until none is left; with k > 1 they hold at least `min_per_thread` items,
-// about kChunksPerThread per thread. Each item is computed on its own, so the answers depend
-// neither on k nor on which thread took which chunk.
+// with chunks.Next until none is left. With k > 1 there are c chunks per thread, c as many of
+// kChunksPerThread as chunks of about `min_per_thread` items allow (at least one), so that
+// equal cores end together: the chunk count is k c (less where rounding the chunks up to
+// whole blocks of kChunkAlign leaves the last ones empty). Every thread calls the same `body`
+// (a lambda that captures by reference, as the kernels' entry points pass). Each item is
+// computed on its own, so the answers depend neither on k nor on which thread took which
+// chunk.
 template <typename Body>
 void SplitOverThreads(int64_t n, int64_t threads, int64_t min_per_thread, Body body) {
   if (n <= 0) return;
@@ -54,7 +58,8 @@ void SplitOverThreads(int64_t n, int64_t threads, int64_t min_per_thread, Body b
   k = std::max<int64_t>(1, std::min(k, n / min_per_thread));
   int64_t chunk = n;
   if (k > 1) {
-    chunk = std::max(min_per_thread, (n + k * kChunksPerThread - 1) / (k * kChunksPerThread));
+    const int64_t c = std::max<int64_t>(1, std::min(kChunksPerThread, n / (k * min_per_thread)));
+    chunk = (n + k * c - 1) / (k * c);
     chunk = (chunk + kChunkAlign - 1) / kChunkAlign * kChunkAlign;
   }
   Chunks chunks(0, n, chunk);

@@ -233,6 +233,22 @@ def test_jit_vmap_batch_shapes_and_threads():
     assert solve_contact_margin(empty, options=NATIVE).margin.shape == (0,)
 
 
+def test_threads_are_bit_identical_over_many_chunks():
+    """The native split (csrc/parallel.h) cuts a batch into chunks that the threads take in
+    turn: 301 problems on 2 or 3 threads make 16 chunks of 20 (the last one short), and every
+    answer equals the one-thread call's, bit for bit."""
+    d = _family("8c2g", 3007, 301)
+    prob = ContactProblem(**{k: np.asarray(v, np.float32) for k, v in d.items()})
+    one = solve_contact_margin(prob, options=SolverOptions(backend="native", threads=1))
+    for threads in (2, 3):
+        many = solve_contact_margin(prob, options=SolverOptions(backend="native", threads=threads))
+        for f in ("margin", "status", "forces", "wrenches", "iterations", "raw_margin"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(many, f)), np.asarray(getattr(one, f)), err_msg=f
+            )
+    assert np.mean(np.asarray(one.status) == 0) >= 0.9
+
+
 def test_answers_do_not_depend_on_the_neighbouring_problems():
     """The kernel solves four problems at once, one per SIMD lane (csrc/contact_socp.h): a
     problem's answer must not depend on which lane it lands in or on the problems beside it

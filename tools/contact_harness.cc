@@ -1,6 +1,6 @@
 // A benchmark and A/B harness of the native contact-margin kernel alone (no Python, no XLA):
-// it runs the FFI handler's per-thread work (jaxstab::SolveContactRange, which contact_ffi.cc
-// calls) over a batch written by tools/contact_dump.py, so callgrind can count its
+// it runs the FFI handler's per-thread work (jaxstab::SolveContactChunks over the split of
+// contact_ffi.cc) over a batch written by tools/contact_dump.py, so callgrind can count its
 // instructions deterministically on a loaded machine, and writes the answers for an A/B
 // comparison (tools/contact_compare.py).
 //

@@ -1,6 +1,7 @@
 #!/bin/bash
 # Instructions per LP of a harness binary (tools/lp_bench.sh) on one lp_dump.py file:
-# callgrind, one thread, counting only inside the batch loop (the harness's Range).
+# callgrind, one thread, counting only inside the batch loop (the harness's Range or
+# RangeOfChunks).
 #   tools/lp_count.sh BINARY DATA.bin [callgrind output file]
 set -e
 out="${3:-/tmp/lp_count.$$.cg}"
