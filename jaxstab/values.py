@@ -113,10 +113,20 @@ class ValueEquality:
         return hash(self._fingerprint())
 
 
+try:  # the fast path of under_trace; another JAX release may move them: then the probe alone
+    from jax._src.core import EvalTrace as _EvalTrace
+    from jax._src.core import trace_ctx as _trace_ctx
+except ImportError:  # pragma: no cover
+    _EvalTrace = _trace_ctx = None
+
+
 def under_trace() -> bool:
     """True while a JAX transformation stages operations out here (inside ``jit``): then even
     operations on concrete arrays give tracers, which must not cross into other threads (nor
-    be turned into Python booleans)."""
+    be turned into Python booleans). At the top level (JAX's eval trace) it answers at once;
+    elsewhere it probes with an operation (about 40 us: a dispatched ``jnp.zeros``)."""
+    if _trace_ctx is not None and type(_trace_ctx.trace) is _EvalTrace:
+        return False
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 

@@ -224,7 +224,7 @@ def margin_lp_host(
         if multipliers
         else (None, None, None)
     )
-    ptr = lambda a: ctypes.c_void_p(None) if a is None else a.ctypes.data_as(ctypes.c_void_p)
+    ptr = lambda a: ctypes.c_void_p(None if a is None else a.ctypes.data)  # (data_as: 4x slower)
     fn = lib.jaxstab_margin_lp_host
     fn.restype = ctypes.c_int
     i64 = ctypes.c_int64
