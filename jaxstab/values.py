@@ -113,11 +113,15 @@ class ValueEquality:
         return hash(self._fingerprint())
 
 
-try:  # the fast path of under_trace; another JAX release may move them: then the probe alone
-    from jax._src.core import EvalTrace as _EvalTrace
-    from jax._src.core import trace_ctx as _trace_ctx
-except ImportError:  # pragma: no cover
-    _EvalTrace = _trace_ctx = None
+# The fast path of under_trace; another JAX release may move these: then the probe alone.
+_EvalTrace: Any = None
+_trace_ctx: Any = None
+try:
+    from jax._src import core as _jax_core
+
+    _EvalTrace, _trace_ctx = _jax_core.EvalTrace, _jax_core.trace_ctx
+except (ImportError, AttributeError):  # pragma: no cover
+    pass
 
 
 def under_trace() -> bool:
