@@ -48,7 +48,7 @@ test: $(VENV)/.test
 # the sanitizer runtimes preloaded into Python). Any report aborts the run.
 CXX ?= g++
 SAN_DIR := build/sanitize
-SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
+SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -Wno-psabi -fsanitize=address,undefined \
 	-fno-sanitize-recover=undefined
 NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc csrc/ik_dls.cc
 test-sanitize: $(VENV)/.test
