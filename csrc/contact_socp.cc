@@ -1424,21 +1424,10 @@ void SolveContactChunks(Chunks& chunks, int c, int m, int n, bool has_fmax,
   }
 }
 
-template <typename T>
-void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
-                       const ContactConfig& cfg, const ContactIo<T>& io) {
-  Chunks all(begin, end, end - begin);
-  SolveContactChunks(all, c, m, n, has_fmax, cfg, io);
-}
-
 template void SolveContactChunks<float>(Chunks&, int, int, int, bool, const ContactConfig&,
                                         const ContactIo<float>&);
 template void SolveContactChunks<double>(Chunks&, int, int, int, bool, const ContactConfig&,
                                          const ContactIo<double>&);
-template void SolveContactRange<float>(int64_t, int64_t, int, int, int, bool,
-                                       const ContactConfig&, const ContactIo<float>&);
-template void SolveContactRange<double>(int64_t, int64_t, int, int, int, bool,
-                                        const ContactConfig&, const ContactIo<double>&);
 
 }  // namespace jaxstab
 

@@ -141,10 +141,6 @@ template <typename T>
 void SolveContactChunks(Chunks& chunks, int c, int m, int n, bool has_fmax,
                         const ContactConfig& cfg, const ContactIo<T>& io);
 
-// The same for problems [begin, end), on the calling thread.
-template <typename T>
-void SolveContactRange(int64_t begin, int64_t end, int c, int m, int n, bool has_fmax,
-                       const ContactConfig& cfg, const ContactIo<T>& io);
 
 }  // namespace jaxstab
 

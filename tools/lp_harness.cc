@@ -73,13 +73,19 @@ __attribute__((noinline)) void Range(const Data<T>& in, Out<TO>& o, int64_t begi
   }
 }
 #else
+// The harness's arrays as the kernel's batch buffers.
+template <typename T, typename TO>
+jaxstab::BatchIo<T, TO> IoOf(const Data<T>& in, Out<TO>& o) {
+  return {in.G.data(),     in.JT.data(),  in.tlo.data(),     in.thi.data(),
+          in.wlo.data(),   in.whi.data(), in.wext.data(),    in.toff.data(),
+          o.margin.data(), o.w.data(),    o.torques.data(),  o.status.data(),
+          o.steps.data(),  o.pu.data(),   o.pl.data(),       o.y.data()};
+}
+
 template <typename T, typename TO>
 __attribute__((noinline)) void Range(const Data<T>& in, Out<TO>& o, int64_t begin, int64_t end,
                                      const jaxstab::LpConfig& cfg) {
-  jaxstab::BatchIo<T, TO> io{in.G.data(),    in.JT.data(),   in.tlo.data(),     in.thi.data(),
-                             in.wlo.data(),  in.whi.data(),  in.wext.data(),    in.toff.data(),
-                             o.margin.data(), o.w.data(),    o.torques.data(),  o.status.data(),
-                             o.steps.data(), o.pu.data(),    o.pl.data(),       o.y.data()};
+  const jaxstab::BatchIo<T, TO> io = IoOf(in, o);
   jaxstab::SolveBatch<T, TO>(io, begin, end, static_cast<int>(in.m), static_cast<int>(in.n), cfg,
                              0.0, 0);
 }
@@ -91,10 +97,7 @@ template <typename T, typename TO>
 __attribute__((noinline)) void RangeOfChunks(const Data<T>& in, Out<TO>& o,
                                              jaxstab::Chunks& chunks,
                                              const jaxstab::LpConfig& cfg) {
-  jaxstab::BatchIo<T, TO> io{in.G.data(),    in.JT.data(),   in.tlo.data(),     in.thi.data(),
-                             in.wlo.data(),  in.whi.data(),  in.wext.data(),    in.toff.data(),
-                             o.margin.data(), o.w.data(),    o.torques.data(),  o.status.data(),
-                             o.steps.data(), o.pu.data(),    o.pl.data(),       o.y.data()};
+  const jaxstab::BatchIo<T, TO> io = IoOf(in, o);
   jaxstab::SolveBatch<T, TO>(io, chunks, static_cast<int>(in.m), static_cast<int>(in.n), cfg,
                              0.0, 0);
 }

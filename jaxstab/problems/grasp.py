@@ -156,7 +156,7 @@ def check_values(problem: GraspProblem, scan: bool = True) -> None:
     """
     # Inside jit, even concrete arrays (closed over) give traced reductions: use numpy there.
     # On a CPU numpy reads the arrays in place, and compiles no program per batch shape.
-    # (only a scan needs it: under_trace dispatches a JAX operation)
+    # (only a scan reads it)
     on_device = scan and not under_trace() and jax.default_backend() != "cpu"
     for name, _, _ in _FIELDS:
         v = getattr(problem, name)

@@ -12,9 +12,10 @@ all work.
 input is widened in the kernel and its outputs rounded back): a primal-dual interior point
 with Nesterov-Todd scaling for the exact cones, the same method on the inscribed pyramid's LP,
 four problems at a time in SIMD lanes (each lane with its own steps and stopping, so an answer
-does not depend on the problems beside it), the batch split over the host's cores. Its outputs are those of the
-JAX kernel (:func:`jaxstab.solvers.socp.solve._solve`), the primal-dual point included, in the
-same layout, so the envelope-theorem JVP rule reads either.
+does not depend on the problems beside it), the batch split over the host's cores. Its
+outputs are those of the JAX kernel (:func:`jaxstab.solvers.socp.solve._solve`), the
+primal-dual point included, in the same layout, so the envelope-theorem JVP rule reads
+either.
 """
 
 from __future__ import annotations
