@@ -26,8 +26,8 @@ Properties and tolerances (measured on this file's instances, numbers in bracket
     solving the very data the solver saw, cast to float64. 1e-7 in float64 (HiGHS's own
     optimality tolerance) [max seen 1.3e-8 over the 120 examples of the long fuzz, default
     backend; it was 1e-5 here, looser than this line, until issue 23], 1e-4 in float32 [max
-    seen 3e-6]; the float32 value is wide because a zero-width row's slack is divided by
-    ``delta = 1e-6`` of its magnitude.
+    seen 3e-6]; zero-width limits (``lo == hi``) are eliminated before the kernels see them
+    and follow the same bound.
   Verdicts: with ``certify=True`` the solver's ``stable`` equals ``HiGHS margin >= 0`` on every
     instance (no band).
   UNIT_TOL: margins after a change of units (N -> kN, m -> mm, both) agree with the original
@@ -86,7 +86,6 @@ SLACK_TOL = {np.float64: 1e-9, np.float32: 1e-4}
 UNIT_TOL = {np.float64: 1e-8, np.float32: 2e-4}
 MOTION_TOL = 2e-3
 CHUNK_TOL = 2e-4
-ZW_ROUNDOFF = {np.float64: 1e-8, np.float32: 1e-2}
 CONVERGED_TOL = {np.float64: 1e-8, np.float32: 1e-4}
 CONTACT_ROUNDOFF = {np.float64: 1e-6, np.float32: 2e-3}
 
@@ -269,13 +268,6 @@ def _highs_verdicts(p: GraspProblem):
     return hm, hm >= 0
 
 
-def _zero_width(p: GraspProblem):
-    """Instances with a limit of zero width (``lo == hi``)."""
-    return np.any(np.asarray(p.torque_lo) == np.asarray(p.torque_hi), -1) | np.any(
-        np.asarray(p.wrench_lo) == np.asarray(p.wrench_hi), -1
-    )
-
-
 def _check_attained(p: GraspProblem, sol, dtype, mask):
     """The margin is attained by the returned wrenches (numpy float64): they balance the
     external wrench to round-off and their smallest normalized slack is the margin, so the
@@ -295,8 +287,15 @@ def _check_attained(p: GraspProblem, sol, dtype, mask):
     lo = np.concatenate([P.torque_lo, P.wrench_lo], -1)
     hi = np.concatenate([P.torque_hi, P.wrench_hi], -1)
     r = (hi - lo) / 2
-    with np.errstate(divide="ignore", invalid="ignore"):  # zero-width limits: r = 0
-        slack = np.minimum(1.0, np.min(np.minimum(hi - v, v - lo) / r, -1))
+    # A zero-width limit (r = 0) pins its value and does not limit the margin: its value is
+    # checked, its slack left out.
+    pin = r == 0
+    vscale = 1 + np.abs(v).max(-1, keepdims=True)
+    pin_err = np.where(pin & use[:, None], np.abs(v - lo) / vscale, 0.0)
+    assert pin_err.max() <= 1e3 * EQ_TOL[dtype], pin_err.max()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(pin, np.inf, np.minimum(hi - v, v - lo) / np.where(pin, 1.0, r))
+    slack = np.minimum(1.0, np.min(ratio, -1))
     m = np.asarray(sol.margin, np.float64)
     err = np.abs(slack - m) / (1 + np.abs(m))
     assert np.all(err[use] <= SLACK_TOL[dtype]), (
@@ -326,21 +325,15 @@ def _fuzz_solver(seed, kinds, dtype):
         m = np.asarray(plain.margin, np.float64)
         ok = np.isfinite(hm)
         known = ~np.isnan(hm)
-        zw = _zero_width(p)
-        _check_attained(p, plain, dtype, ~zw)
-        # Without zero-width limits the solver's LP is DESIGN.md's: never above HiGHS.
-        chk = ok & ~zw
+        _check_attained(p, plain, dtype, np.ones(FUZZ_BATCH, bool))
+        # The solver's LP is DESIGN.md's (zero-width limits too): never above HiGHS.
+        chk = ok
         above = m[chk] - hm[chk] - ABOVE_TOL[dtype] * (1 + np.abs(hm[chk]))
         assert np.all(above <= 0), (
             f"margin above HiGHS: seed {seed}, kinds {kinds}, instance "
             f"{np.flatnonzero(chk)[np.argmax(above)]}: got {m[chk][np.argmax(above)]}, HiGHS "
             f"{hm[chk][np.argmax(above)]}"
         )
-        # With one, the solver's documented convention (module docstring of _solver): the row
-        # is normalized by delta, so the margin is at most 0 (up to amplified round-off) and
-        # stable only where HiGHS finds the LP feasible (next check).
-        assert np.all(m[zw] <= ZW_ROUNDOFF[dtype]), m[zw].max()
-        _STATS.setdefault(("zw_max", dtype), []).append(float(m[zw].max()) if zw.any() else -1.0)
         _STATS.setdefault(("above_max", dtype), []).append(
             float((m[chk] - hm[chk]).max()) if chk.any() else -1.0
         )
@@ -366,7 +359,7 @@ def _fuzz_solver(seed, kinds, dtype):
             one = solve_margin(_map(p, lambda a: a[b : b + 1]))
             _check_finite(one, dtype, (1,))
             m1 = float(np.asarray(one.margin)[0])
-            if ok[b] and not zw[b]:
+            if ok[b]:
                 assert m1 <= hm[b] + ABOVE_TOL[dtype] * (1 + abs(hm[b]))
             if int(one.status[0]) == int(plain.status[b]) == Status.CONVERGED:
                 assert abs(m1 - m[b]) <= CONVERGED_TOL[dtype] * (1 + abs(m[b])), (m1, m[b])

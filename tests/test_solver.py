@@ -814,65 +814,6 @@ def test_rank_deficient_grasp_matrix():
         assert np.all(np.isfinite(np.asarray(getattr(grad, n)))), n
 
 
-def _zero_width(seed):
-    """One limit per instance pinned (lo == hi): a wrench component (even instances) or a joint
-    torque (odd), pinned to its value in HiGHS's optimum (first half of each parity) or to a
-    shifted value (second half)."""
-    p = _draw(seed, 2, (7, 7), offset=True)
-    ref = highs_margin(p)
-    rng = np.random.default_rng(seed)
-    p = _np(p)
-    tau = np.einsum("bnm,bm->bn", p.jacobian_t, ref.wrenches) + p.torque_offset
-    shift = np.arange(BATCH) >= BATCH // 2
-    for b in range(BATCH):
-        if b % 2 == 0:
-            j = rng.integers(12)
-            r = (p.wrench_hi[b, j] - p.wrench_lo[b, j]) / 2
-            v = ref.wrenches[b, j] + (0.7 * r if shift[b] else 0.0)
-            p.wrench_lo[b, j] = p.wrench_hi[b, j] = v
-        else:
-            j = rng.integers(14)
-            r = (p.torque_hi[b, j] - p.torque_lo[b, j]) / 2
-            v = tau[b, j] + (0.7 * r if shift[b] else 0.0)
-            p.torque_lo[b, j] = p.torque_hi[b, j] = v
-    return p
-
-
-def test_zero_width_limits():
-    p = _zero_width(50)
-    h = highs_margin(p).margin  # DESIGN.md's literal LP: the pinned row has r = 0
-    feasible = h >= 0
-    assert 0 < feasible.sum() < BATCH
-    with jax.enable_x64(True):
-        sol = solve_margin(p)
-        cert = solve_margin(p, certify=True)
-    m = np.asarray(sol.margin)
-    assert np.all(np.isfinite(m))
-    assert np.all(m <= 0.0), m.max()
-    # Where the exact LP is feasible the margin is 0 (the pinned limit has nothing to spare) up to
-    # the solver's tolerance; where it is not, the verdicts agree.
-    assert np.all(m[feasible] >= -F64_TOL), m[feasible].min()
-    assert not np.asarray(sol.stable)[~feasible].any()
-    assert np.array_equal(np.asarray(cert.stable), feasible)
-
-
-# A pinned limit is normalized by a half-width of 1e-6 of its magnitude, so float64 round-off
-# in the pinned row (~1e-16 relative) shows up as ~1e-10 in the margin: the exact 0 of a
-# feasible pinned LP comes out within this of 0 (documented; certify=True settles the verdict).
-ZERO_WIDTH_ROUNDOFF = 1e-9
-
-
-def test_zero_width_limits_uncertified():
-    p = _zero_width(50)
-    h = highs_margin(p).margin
-    with jax.enable_x64(True):
-        sol = solve_margin(p)
-    m = np.asarray(sol.margin)
-    feasible = h >= 0
-    assert np.all(np.abs(m[feasible]) <= ZERO_WIDTH_ROUNDOFF), m[feasible]
-    assert not np.asarray(sol.stable)[~feasible].any()
-
-
 @pytest.mark.parametrize("shape", [(), (3,), (2, 5)], ids=["scalar", "3", "2x5"])
 def test_batch_shapes(shape):
     size = int(np.prod(shape))

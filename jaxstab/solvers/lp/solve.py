@@ -40,11 +40,11 @@ differentiating the iterations.
 
 Conventions on edge cases (documented in :func:`solve_margin`):
 
-* A limit of zero width (``lo == hi``) has no range to spare: it is normalized by a tiny
-  ``delta_i`` (``1e-6`` of its magnitude or of its group's largest half-width), so the margin
-  is at most ``0`` when such a limit is present, and ``0`` exactly when the LP is feasible,
-  up to round-off amplified by ``1 / delta_i`` (about ``1e-10`` in float64): use
-  ``certify=True`` for exact verdicts on such problems.
+* A limit of zero width (``lo == hi``) has ``r = 0``: it pins its value and does not limit
+  ``s``. Such rows are eliminated exactly before a kernel sees the problem (a pinned wrench
+  component is substituted, a pinned torque solved for one wrench component;
+  :mod:`jaxstab.solvers.pinned`), and the answers mapped back, so both backends answer the
+  LP above; pinned rows that contradict each other give ``INFEASIBLE``.
 * ``s <= 1`` is a row of the LP, so the margin is at most ``1`` even when every limit has zero
   width.
 """
@@ -65,6 +65,7 @@ from jaxstab.values import is_concrete
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.certify import certify_grasp_answers
 from jaxstab.solvers import driver
+from jaxstab.solvers import pinned as _pinned
 from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.lp import native as _native
 from jaxstab.solvers.lp.ipm import _ipm_parts
@@ -336,11 +337,44 @@ def _value_tangent(static, flat, d_flat, outs):
 _solve_flat = driver.envelope_jvp(_solve, _value_tangent)
 
 
+def _solve_pinned(solve, flat):
+    """``solve(flat)[:5]`` with every limit of zero width eliminated first and the answers
+    mapped back (:mod:`jaxstab.solvers.pinned`); a batch without one runs ``solve`` on its
+    data as it is (``lax.cond``: the elimination costs nothing there)."""
+    flat = tuple(flat)
+    pins = _pinned.has_pinned(flat[2], flat[3], flat[4], flat[5], jnp)
+    reduced, elim = jax.lax.cond(
+        jnp.any(pins),
+        lambda fl: _pinned.reduce_pinned(*fl, jnp),
+        lambda fl: (fl, _pinned.no_elimination(*fl[1].shape, fl[0].dtype, jnp)),
+        flat,
+    )
+    margin, w, torques, status, iters = solve(reduced)[:5]
+
+    def restore(args):
+        margin, w, torques, status = args
+        w2 = _pinned.restore_wrenches(w, elim, jnp)
+        t2 = jnp.einsum("bnm,bm->bn", flat[1], w2) + flat[7]
+        some = elim.any_pin & (status != Status.INVALID_INPUT)  # (keeps its clean outputs)
+        w = jnp.where(some[:, None], w2, w)
+        torques = jnp.where(some[:, None], t2, torques)
+        bad = elim.infeasible & (status != Status.INVALID_INPUT)
+        margin = jnp.where(bad, jnp.finfo(margin.dtype).min, margin)
+        status = jnp.where(bad, jnp.int32(Status.INFEASIBLE), status)
+        return margin, w, torques, status
+
+    margin, w, torques, status = jax.lax.cond(
+        jnp.any(pins), restore, lambda a: a, (margin, w, torques, status)
+    )
+    return margin, w, torques, status, iters
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _solve_flat_jit(opts: SolverOptions, temperature, *flat):
     """:func:`_solve` without the multipliers, which only its JVP rule uses: when no
-    derivative is taken, XLA then never computes them (nor moves them back to batch-first)."""
-    return _solve_flat((opts, temperature), flat)[:5]
+    derivative is taken, XLA then never computes them (nor moves them back to batch-first).
+    Limits of zero width are eliminated around it (:func:`_solve_pinned`)."""
+    return _solve_pinned(lambda fl: _solve_flat((opts, temperature), fl), flat)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
@@ -348,7 +382,8 @@ def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, *flat):
     """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
     call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
     identity, so ``opts`` alone would let a later call reuse another count's program)."""
-    return _solve_flat((opts.with_execution(threads=threads), temperature), flat)[:5]
+    opts = opts.with_execution(threads=threads)
+    return _solve_pinned(lambda fl: _solve_flat((opts, temperature), fl), flat)
 
 
 def _solve_flat_threaded(opts: SolverOptions, temperature, flat):
@@ -400,7 +435,8 @@ def solve_margin(
     Edge cases: a zero external wrench is an ordinary problem; a single grip (``k = 1``)
     determines ``w`` from the balance, so the margin is the tightest normalized slack of that
     ``w``; a rank-deficient grasp matrix gives ``RANK_DEFICIENT`` (a lower bound) or
-    ``INFEASIBLE``; a limit of zero width caps the margin at ``0`` (see module docstring).
+    ``INFEASIBLE``; a limit of zero width pins its value (``r = 0``: it does not limit ``s``;
+    see the module docstring).
     """
     opts = options if options is not None else SolverOptions()
     if backend_of(opts) == "native" and is_concrete(problem):
@@ -484,9 +520,26 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
     1.4 ms of an 11.7 ms call saved)."""
     batch, m, n, dtype, flat = prepare_host(problem, scan=False)
     tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    pins = _pinned.has_pinned(flat[2], flat[3], flat[4], flat[5], np)
+    elim = None
+    solved = flat
+    if np.any(pins):  # limits of zero width, eliminated (jaxstab.solvers.pinned)
+        with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
+            solved, elim = _pinned.reduce_pinned(*flat[:8], xp=np)
+        solved = tuple(np.ascontiguousarray(a, dtype) for a in solved)
     margin, w, torques, status, iters = _native.margin_lp_host(
-        *flat, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
+        *solved, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
     )[:5]
+    if elim is not None:
+        pins &= status != Status.INVALID_INPUT
+        with np.errstate(all="ignore"):  # (invalid problems' values are not used)
+            w2 = _pinned.restore_wrenches(w, elim, np)
+            t2 = np.einsum("bnm,bm->bn", flat[1], w2) + flat[7]
+        w = np.where(pins[:, None], w2, w).astype(dtype)
+        torques = np.where(pins[:, None], t2, torques).astype(dtype)
+        bad = elim.infeasible & (status != Status.INVALID_INPUT)
+        margin = np.where(bad, np.finfo(dtype).min, margin).astype(dtype)
+        status = np.where(bad, np.int32(Status.INFEASIBLE), status).astype(np.int32)
     if np.any(status == Status.INVALID_INPUT):
         # raises, naming the field; where the input was valid before its cast to the
         # solver's dtype (a float64 1e300 in float32), the status stays, as under jit

@@ -17,6 +17,7 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers import linalg as _linalg
+from jaxstab.solvers import pinned as _pinned
 from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
 from jaxstab.solvers.socp import native as _native
@@ -280,11 +281,101 @@ def jax_static(cone: str, sides: int, opts: SolverOptions, dtype) -> tuple:
     )
 
 
+_LIMITS = (
+    "grasp_matrix",
+    "jacobian_t",
+    "torque_lo",
+    "torque_hi",
+    "wrench_lo",
+    "wrench_hi",
+    "external_wrench",
+    "torque_offset",
+)
+
+
+def _limit_arrays(a, xp):
+    """The grip rows of the flat arrays ``a`` as :func:`jaxstab.solvers.pinned.reduce_pinned`
+    takes them (no torque rows: ``n = 0``)."""
+    G = a["grasp_matrix"]
+    B, m = G.shape[0], G.shape[-1]
+    empty = xp.zeros((B, 0), G.dtype)
+    JT = a["jacobian_t"] if a["jacobian_t"] is not None else xp.zeros((B, 0, m), G.dtype)
+    tlo = a["torque_lo"] if a["jacobian_t"] is not None else empty
+    thi = a["torque_hi"] if a["jacobian_t"] is not None else empty
+    toff = a["torque_offset"] if a["jacobian_t"] is not None else empty
+    if toff is None:
+        toff = xp.zeros(tlo.shape, G.dtype)
+    return (G, JT, tlo, thi, a["wrench_lo"], a["wrench_hi"], a["external_wrench"], toff)
+
+
+def _with_limits(a, limits):
+    """``a`` with the grip rows ``limits`` (the 8 arrays of :func:`_limit_arrays`) put back."""
+    out = dict(a)
+    for k, v in zip(_LIMITS, limits):
+        if k in ("jacobian_t", "torque_lo", "torque_hi", "torque_offset"):
+            if a["jacobian_t"] is None:
+                continue
+        out[k] = v
+    return out
+
+
+def _solve_pinned(solve, arrays):
+    """``solve(arrays)`` (the 5 outputs ``s, f, wr, status, iters``) with every grip-box and
+    torque limit of zero width eliminated first (:mod:`jaxstab.solvers.pinned`; the pinned
+    grip wrenches act as known loads on the object and count in the load scale ``W``), the
+    grip wrenches mapped back; no-op without grips."""
+    if arrays["grasp_matrix"] is None:
+        return solve(arrays)[:5]
+    limits = _limit_arrays(arrays, jnp)
+    pins = _pinned.has_pinned(limits[2], limits[3], limits[4], limits[5], jnp)
+    B = limits[0].shape[0]
+    n, m = limits[1].shape[1:]
+    dt = limits[0].dtype
+
+    def none(lim):
+        return lim, _pinned.no_elimination(B, n, m, dt, jnp)
+
+    reduced, elim = jax.lax.cond(
+        jnp.any(pins), lambda lim: _pinned.reduce_pinned(*lim, jnp), none, limits
+    )
+    s, f, wr, status, iters = solve(_with_limits(arrays, reduced))[:5]
+    some = elim.any_pin & (status != Status.INVALID_INPUT)
+    wr = jnp.where(some[:, None], _pinned.restore_wrenches(wr, elim, jnp), wr)
+    bad = elim.infeasible & (status != Status.INVALID_INPUT)
+    s = jnp.where(bad, jnp.asarray(_INF_MARGIN, s.dtype), s)
+    status = jnp.where(bad, jnp.int32(Status.INFEASIBLE), status)
+    return s, f, wr, status, iters
+
+
+def _solve_pinned_host(solve, arrays):
+    """:func:`_solve_pinned` on NumPy arrays (the eager native path)."""
+    if arrays["grasp_matrix"] is None:
+        return solve(arrays)
+    limits = _limit_arrays(arrays, np)
+    pins = _pinned.has_pinned(limits[2], limits[3], limits[4], limits[5], np)
+    if not np.any(pins):
+        return solve(arrays)
+    dtype = limits[0].dtype
+    with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
+        reduced, elim = _pinned.reduce_pinned(*limits, np)
+    reduced = tuple(np.ascontiguousarray(x, dtype) for x in reduced)
+    s, f, wr, status, iters = solve(_with_limits(arrays, reduced))
+    some = pins & (status != Status.INVALID_INPUT)
+    with np.errstate(all="ignore"):
+        wr2 = _pinned.restore_wrenches(wr, elim, np)
+    wr = np.where(some[:, None], wr2, wr).astype(wr.dtype)
+    bad = elim.infeasible & (status != Status.INVALID_INPUT)
+    s = np.where(bad, _INF_MARGIN, s).astype(s.dtype)
+    status = np.where(bad, np.int32(Status.INFEASIBLE), status).astype(np.int32)
+    return s, f, wr, status, iters
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
 def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
     """:func:`_solve` without the primal-dual iterate, which only its JVP rule uses: when
     no derivative is taken, XLA then never moves it back to batch-first."""
-    return _solve_flat((cone, sides, max_it, compact, tol, chunk, shard, gather), arrays)[:5]
+    static = (cone, sides, max_it, compact, tol, chunk, shard, gather)
+    return _solve_pinned(lambda a: _solve_flat(static, a), arrays)
 
 
 def _solve_native(static, arrays):
@@ -305,7 +396,8 @@ _solve_flat_native = driver.envelope_jvp(_solve_native, _value_tangent)
 def _solve_flat_native_jit(cone, sides, max_it, tol, threads, shard, arrays):
     """:func:`_solve_native` with the envelope-theorem JVP, without the primal-dual point
     (only the JVP rule reads it)."""
-    return _solve_flat_native((cone, sides, max_it, tol, threads, shard), arrays)[:5]
+    static = (cone, sides, max_it, tol, threads, shard)
+    return _solve_pinned(lambda a: _solve_flat_native(static, a), arrays)
 
 
 # The contact solver's default chunk sizes (their home and measurement: jaxstab.defaults).
@@ -332,13 +424,8 @@ def _native_eager_jit(sides, max_it, tol, threads, count, arrays):
     )[:5]
 
 
-def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
-    """:func:`solve_contact_margin` on concrete input with the native kernel: host-side
-    preparation, one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
-    batch, total, c, m, n, dtype, arrays = flat_host_arrays(problem)
-    tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
-    sides = pyramid_sides if cone == "pyramid" else 0
-    threads = _lp_native_threads(opts)
+def _native_eager_calls(arrays, total, c, m, dtype, sides, opts, tol, threads):
+    """The eager native solve of the flat host ``arrays``: calls of padded buckets."""
     parts = []
     for start in range(0, total, NATIVE_MAX_CALL):
         k = min(NATIVE_MAX_CALL, total - start)
@@ -359,6 +446,20 @@ def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
     else:
         s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
         status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    return s, f, wr, status, iters
+
+
+def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
+    """:func:`solve_contact_margin` on concrete input with the native kernel: host-side
+    preparation, one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
+    batch, total, c, m, n, dtype, arrays = flat_host_arrays(problem)
+    tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
+    sides = pyramid_sides if cone == "pyramid" else 0
+    threads = _lp_native_threads(opts)
+    outs = _solve_pinned_host(
+        lambda a: _native_eager_calls(a, total, c, m, dtype, sides, opts, tol, threads), arrays
+    )
+    s, f, wr, status, iters = outs
     margin = _phi(s, np).astype(dtype)
     margin = np.where(s <= _INF_MARGIN, -1.0, margin).astype(dtype)
     margin, s, f, wr, status, iters = (
