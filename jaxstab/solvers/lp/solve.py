@@ -525,7 +525,8 @@ def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: boo
     solved = flat
     if np.any(pins):  # limits of zero width, eliminated (jaxstab.solvers.pinned)
         with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
-            solved, elim = _pinned.reduce_pinned(*flat[:8], xp=np)
+            G, JT, tlo, thi, wlo, whi, wext, toff = flat
+            solved, elim = _pinned.reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, np)
         solved = tuple(np.ascontiguousarray(a, dtype) for a in solved)
     margin, w, torques, status, iters = _native.margin_lp_host(
         *solved, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
