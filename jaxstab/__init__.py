@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from jaxstab import scenes, testing
 from jaxstab.certification import certify
+from jaxstab.compilation_cache import enable_compilation_cache
 from jaxstab.io.scenefile import SceneFileError, load_scene
 from jaxstab.kinematics.robot import Robot, load_dual_arm
 from jaxstab.objective import GraspMarginInfo, GraspParams, grasp_margin
@@ -59,6 +60,7 @@ __all__ = [
     "GraspParams",
     "GraspMarginInfo",
     "certify",
+    "enable_compilation_cache",
 ]
 from jaxstab.problems.contact import ContactProblem
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco

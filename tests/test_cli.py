@@ -976,7 +976,7 @@ def test_compilation_cache_folder_and_switch(monkeypatch, tmp_path):
     JAXSTAB_NO_CACHE is set; a folder chosen through JAX's own setting is kept."""
     import jax
 
-    from jaxstab.cli.main import enable_compilation_cache
+    from jaxstab import enable_compilation_cache
 
     before = jax.config.jax_compilation_cache_dir
     try:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import Optional
 
 from jaxstab.cli.commands import (
     _PICTURE_TYPES,
@@ -25,6 +24,7 @@ from jaxstab.cli.commands import (
 )
 from jaxstab.cli.pipeline import MAX_REFINE, NEAR_MISS
 from jaxstab.cli.progress import Progress, UsageError
+from jaxstab.compilation_cache import enable_compilation_cache
 
 
 class _Parser(argparse.ArgumentParser):
@@ -163,30 +163,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(b, False)
     return ap
-
-
-def enable_compilation_cache() -> Optional[str]:
-    """Turns on JAX's persistent compilation cache for the commands; returns its folder.
-
-    The folder is ``$XDG_CACHE_HOME/jaxstab/jax`` (``~/.cache/jaxstab/jax`` by default);
-    ``JAXSTAB_NO_CACHE=1`` turns the cache off (returns ``None``), and a folder already chosen
-    through JAX's own setting (``JAX_COMPILATION_CACHE_DIR``) is kept. Every program is
-    cached, however quickly it compiles: a screen of the default scene runs about 60 small
-    programs (array preparation, gathers) besides the large ones (kinematics, inverse
-    kinematics, the refinement), 3 s of compilation per command together, which JAX's default
-    threshold (programs above 1 s) would leave uncached.
-    """
-    if os.environ.get("JAXSTAB_NO_CACHE", "").strip() not in ("", "0"):
-        return None
-    import jax
-
-    path = jax.config.jax_compilation_cache_dir  # type: ignore[attr-defined]  # (a flag)
-    if not path:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        path = os.path.join(base, "jaxstab", "jax")
-        jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return path
 
 
 def run() -> None:
