@@ -117,6 +117,9 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
       ``(arrays, elim)``: the 8 arrays of the reduced problem (same shapes and dtype) and the
       :class:`Elimination` that :func:`restore_wrenches` needs.
     """
+    original = (G, JT, tlo, thi, wlo, whi, wext, toff)
+    valid = _valid(original, xp)
+    (G, JT, tlo, thi, wlo, whi, wext, toff) = _cleaned(original, valid, xp)
     dtype = G.dtype
     eps = xp.finfo(dtype).eps
     tiny = xp.finfo(dtype).tiny
@@ -126,8 +129,8 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
     size0 = (
         xp.sum(xp.abs(JT) * rw[:, None, :], axis=-1) + xp.abs(mid_t) + xp.abs(toff) + tiny
     )  # (B, n): each torque row's scale, in the units of the torque
-    pin_w = pinned_mask(wlo, whi, xp)
-    pin_t = pinned_mask(tlo, thi, xp) if n else xp.zeros(tlo.shape, bool)
+    pin_w = pinned_mask(wlo, whi, xp) & valid[:, None]
+    pin_t = (pinned_mask(tlo, thi, xp) if n else xp.zeros(tlo.shape, bool)) & valid[:, None]
     any_pin = xp.any(pin_w, axis=-1) | xp.any(pin_t, axis=-1)
     # 1. pinned wrench components: substituted at their midpoint
     c_w = xp.where(pin_w, 0.5 * (wlo + whi), 0.0)
@@ -204,7 +207,32 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
         t_rhs=xp.stack(rhss) if n else xp.zeros((0,) + any_pin.shape, dtype),
         infeasible=infeasible,
     )
-    return (G, JT, tlo, thi, box_lo, box_hi, wext, toff), record
+    reduced = (G, JT, tlo, thi, box_lo, box_hi, wext, toff)
+    # invalid problems go to the kernel as they came (it flags them): nothing of them enters
+    # the elimination, whose backward pass would turn their infinities into NaN
+    reduced = tuple(
+        xp.where(valid.reshape((-1,) + (1,) * (r.ndim - 1)), r, o)
+        for r, o in zip(reduced, original)
+    )
+    return reduced, record
+
+
+def _valid(arrays, xp):
+    """``(B,)`` bool: problems whose values are all finite, with ``lo <= hi``."""
+    G, JT, tlo, thi, wlo, whi, wext, toff = arrays
+    ok = xp.all(xp.isfinite(G), axis=(-2, -1)) & xp.all(xp.isfinite(JT), axis=(-2, -1))
+    for x in (tlo, thi, wlo, whi, wext, toff):
+        ok = ok & xp.all(xp.isfinite(x), axis=-1)
+    return ok & xp.all(tlo <= thi, axis=-1) & xp.all(wlo <= whi, axis=-1)
+
+
+def _cleaned(arrays, valid, xp):
+    """The arrays with every invalid problem replaced by a harmless one (unit boxes)."""
+    out = []
+    for i, x in enumerate(arrays):
+        safe = -1.0 if i in (2, 4) else (1.0 if i in (3, 5) else 0.0)
+        out.append(xp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, safe))
+    return tuple(out)
 
 
 def restore_wrenches(w, elim: Elimination, xp):
