@@ -121,7 +121,6 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
     valid = _valid(original, xp)
     (G, JT, tlo, thi, wlo, whi, wext, toff) = _cleaned(original, valid, xp)
     dtype = G.dtype
-    eps = xp.finfo(dtype).eps
     tiny = xp.finfo(dtype).tiny
     n, m = JT.shape[-2], JT.shape[-1]
     rw = 0.5 * (whi - wlo)
@@ -144,68 +143,38 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
     box_hi = xp.where(pin_w, free_hi, whi)
     # column scales for the pivot choice: the original box half-widths (zero where pinned)
     sw = xp.where(pin_w, 0.0, rw)
-    qt = _free_bound(0.5 * (thi - tlo), xp) if n else None
-    cols = xp.arange(m)
-    elim, pivots, coefs, rhss = [], [], [], []
-    infeasible = xp.zeros(any_pin.shape, bool)
-    for k in range(n):
-        a = JT[:, k, :]  # (B, m): the row as it stands after the earlier eliminations
-        c = 0.5 * (tlo[:, k] + thi[:, k]) - toff[:, k]
-        score = xp.abs(a) * sw
-        j = xp.argmax(score, axis=-1)
-        onehot = cols[None, :] == j[:, None]
-        best = xp.sum(xp.where(onehot, score, 0.0), axis=-1)
-        # the row's own scale, from the original data (the reduced row's entries and value
-        # shrink to round-off where it depends on the rows eliminated before it)
-        size = size0[:, k]
-        dependent = best <= 64 * eps * m * size
-        pinned = pin_t[:, k]
-        do = pinned & ~dependent
-        piv = xp.sum(xp.where(onehot, a, 0.0), axis=-1)
-        piv = xp.where(do, piv, 1.0)
-        coef = xp.where(onehot | ~do[:, None], 0.0, a / piv[:, None])  # (B, m)
-        rhs = xp.where(do, c / piv, 0.0)
-        # w_j = rhs - coef . w, substituted into every torque row and the balance
-        tj = xp.sum(xp.where(onehot[:, None, :], JT, 0.0), axis=-1)  # (B, n): column j of J^T
-        gj = xp.sum(xp.where(onehot[:, None, :], G, 0.0), axis=-1)  # (B, 6)
-        sub_JT = xp.where(onehot[:, None, :], 0.0, JT - tj[:, :, None] * coef[:, None, :])
-        sub_G = xp.where(onehot[:, None, :], 0.0, G - gj[:, :, None] * coef[:, None, :])
-        JT = xp.where(do[:, None, None], sub_JT, JT)
-        G = xp.where(do[:, None, None], sub_G, G)
-        toff = xp.where(do[:, None], toff + tj * rhs[:, None], toff)
-        wext = xp.where(do[:, None], wext + gj * rhs[:, None], wext)
-        # the box row of w_j moves into slot k; w_j's own box is freed
-        lo_j = xp.sum(xp.where(onehot, box_lo, 0.0), axis=-1)
-        hi_j = xp.sum(xp.where(onehot, box_hi, 0.0), axis=-1)
-        slot = (xp.arange(n)[None, :] == k)[:, :, None]  # (1, n, 1)
-        JT = xp.where(do[:, None, None] & slot, -coef[:, None, :], JT)
-        toff = xp.where(do[:, None] & slot[:, :, 0], rhs[:, None], toff)
-        new_lo = xp.where(do, lo_j, xp.where(pinned, -qt[:, 0], tlo[:, k]))
-        new_hi = xp.where(do, hi_j, xp.where(pinned, qt[:, 0], thi[:, k]))
-        tlo = xp.where(slot[:, :, 0], new_lo[:, None], tlo)
-        thi = xp.where(slot[:, :, 0], new_hi[:, None], thi)
-        box_lo = xp.where(do[:, None] & onehot, free_lo, box_lo)
-        box_hi = xp.where(do[:, None] & onehot, free_hi, box_hi)
-        sw = xp.where(do[:, None] & onehot, 0.0, sw)
-        # a dependent pinned row: redundant where its value already holds, else infeasible
-        tol_c = 1e3 * eps * size
-        dep = pinned & dependent
-        infeasible = infeasible | (dep & (xp.abs(c) > tol_c))
-        JT = xp.where(dep[:, None, None] & slot, 0.0, JT)
-        toff = xp.where(dep[:, None] & slot[:, :, 0], 0.0, toff)
-        elim.append(do)
-        pivots.append(onehot & do[:, None])
-        coefs.append(coef)
-        rhss.append(rhs)
+    qt = _free_bound(0.5 * (thi - tlo), xp)
+    B = G.shape[0]
+    state = _Rows(
+        G=G,
+        JT=JT,
+        tlo=tlo,
+        thi=thi,
+        box_lo=box_lo,
+        box_hi=box_hi,
+        wext=wext,
+        toff=toff,
+        sw=sw,
+        infeasible=xp.zeros((B,), bool),
+        t_elim=xp.zeros((n, B), bool),
+        t_pivot=xp.zeros((n, B, m), bool),
+        t_coef=xp.zeros((n, B, m), dtype),
+        t_rhs=xp.zeros((n, B), dtype),
+    )
+    consts = dict(size0=size0, pin_t=pin_t, qt=qt, free_lo=free_lo, free_hi=free_hi)
+    step = lambda k, st: _eliminate_torque(k, st, consts, xp)
+    state = _loop(n, step, state, xp)
+    G, JT, tlo, thi = state.G, state.JT, state.tlo, state.thi
+    box_lo, box_hi, wext, toff = state.box_lo, state.box_hi, state.wext, state.toff
     record = Elimination(
         any_pin=any_pin,
         w_pin=pin_w,
         w_value=c_w,
-        t_elim=xp.stack(elim) if n else xp.zeros((0,) + any_pin.shape, bool),
-        t_pivot=xp.stack(pivots) if n else xp.zeros((0,) + pin_w.shape, bool),
-        t_coef=xp.stack(coefs) if n else xp.zeros((0,) + pin_w.shape, dtype),
-        t_rhs=xp.stack(rhss) if n else xp.zeros((0,) + any_pin.shape, dtype),
-        infeasible=infeasible,
+        t_elim=state.t_elim,
+        t_pivot=state.t_pivot,
+        t_coef=state.t_coef,
+        t_rhs=state.t_rhs,
+        infeasible=state.infeasible,
     )
     reduced = (G, JT, tlo, thi, box_lo, box_hi, wext, toff)
     # invalid problems go to the kernel as they came (it flags them): nothing of them enters
@@ -215,6 +184,100 @@ def reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp):
         for r, o in zip(reduced, original)
     )
     return reduced, record
+
+
+class _Rows(NamedTuple):
+    """The problem and the record while the pinned torque rows are eliminated one by one."""
+
+    G: Any
+    JT: Any
+    tlo: Any
+    thi: Any
+    box_lo: Any
+    box_hi: Any
+    wext: Any
+    toff: Any
+    sw: Any  # (B, m): the pivot choice's column scales (zero once a column is eliminated)
+    infeasible: Any
+    t_elim: Any
+    t_pivot: Any
+    t_coef: Any
+    t_rhs: Any
+
+
+def _loop(n, step, state, xp):
+    """``state = step(k, state)`` for ``k = 0 .. n-1``: a Python loop in NumPy, a
+    ``fori_loop`` in JAX (one copy of the step in the program)."""
+    if xp.__name__ == "numpy":
+        for k in range(n):
+            state = step(k, state)
+        return state
+    import jax
+
+    return jax.lax.fori_loop(0, n, step, state) if n else state
+
+
+def _eliminate_torque(k, st: _Rows, consts, xp) -> _Rows:
+    """One elimination step: torque row ``k``, where pinned, solved for its pivot."""
+    B, n, m = st.JT.shape
+    dtype = st.JT.dtype
+    eps = xp.finfo(dtype).eps
+    a = xp.take(st.JT, k, axis=1)  # (B, m): the row as it stands after the earlier steps
+    c = 0.5 * (xp.take(st.tlo, k, axis=1) + xp.take(st.thi, k, axis=1)) - xp.take(
+        st.toff, k, axis=1
+    )
+    score = xp.abs(a) * st.sw
+    onehot = xp.arange(m)[None, :] == xp.argmax(score, axis=-1)[:, None]
+    best = xp.sum(xp.where(onehot, score, 0.0), axis=-1)
+    # the row's own scale, from the original data (the reduced row's entries and value shrink
+    # to round-off where it depends on the rows eliminated before it)
+    size = xp.take(consts["size0"], k, axis=1)
+    dependent = best <= 64 * eps * m * size
+    pinned = xp.take(consts["pin_t"], k, axis=1)
+    do = pinned & ~dependent
+    piv = xp.where(do, xp.sum(xp.where(onehot, a, 0.0), axis=-1), 1.0)
+    coef = xp.where(onehot | ~do[:, None], 0.0, a / piv[:, None])  # (B, m)
+    rhs = xp.where(do, c / piv, 0.0)
+    # w_j = rhs - coef . w, substituted into every torque row and the balance
+    tj = xp.sum(xp.where(onehot[:, None, :], st.JT, 0.0), axis=-1)  # (B, n): column j of J^T
+    gj = xp.sum(xp.where(onehot[:, None, :], st.G, 0.0), axis=-1)  # (B, 6)
+    sub_JT = xp.where(onehot[:, None, :], 0.0, st.JT - tj[:, :, None] * coef[:, None, :])
+    sub_G = xp.where(onehot[:, None, :], 0.0, st.G - gj[:, :, None] * coef[:, None, :])
+    JT = xp.where(do[:, None, None], sub_JT, st.JT)
+    G = xp.where(do[:, None, None], sub_G, st.G)
+    toff = xp.where(do[:, None], st.toff + tj * rhs[:, None], st.toff)
+    wext = xp.where(do[:, None], st.wext + gj * rhs[:, None], st.wext)
+    # the box row of w_j moves into slot k; w_j's own box is freed; a dependent pinned row is
+    # redundant where its value already holds (freed), else the problem is infeasible
+    row = xp.arange(n)[None, :] == k  # (1, n)
+    dep = pinned & dependent
+    lo_j = xp.sum(xp.where(onehot, st.box_lo, 0.0), axis=-1)
+    hi_j = xp.sum(xp.where(onehot, st.box_hi, 0.0), axis=-1)
+    qt = consts["qt"][:, 0]
+    new_lo = xp.where(do, lo_j, xp.where(pinned, -qt, xp.take(st.tlo, k, axis=1)))
+    new_hi = xp.where(do, hi_j, xp.where(pinned, qt, xp.take(st.thi, k, axis=1)))
+    JT = xp.where(do[:, None, None] & row[:, :, None], -coef[:, None, :], JT)
+    JT = xp.where(dep[:, None, None] & row[:, :, None], 0.0, JT)
+    toff = xp.where(do[:, None] & row, rhs[:, None], toff)
+    toff = xp.where(dep[:, None] & row, 0.0, toff)
+    freed = do[:, None] & onehot
+    at_k = row.T  # (n, 1): the record's entry k
+    return _Rows(
+        G=G,
+        JT=JT,
+        tlo=xp.where(row, new_lo[:, None], st.tlo),
+        thi=xp.where(row, new_hi[:, None], st.thi),
+        box_lo=xp.where(freed, consts["free_lo"], st.box_lo),
+        box_hi=xp.where(freed, consts["free_hi"], st.box_hi),
+        wext=wext,
+        toff=toff,
+        sw=xp.where(freed, 0.0, st.sw),
+        infeasible=st.infeasible | (dep & (xp.abs(c) > 1e3 * eps * size)),
+        t_elim=xp.where(at_k, do[None], st.t_elim),
+        t_pivot=xp.where(at_k[:, :, None], (onehot & do[:, None])[None], st.t_pivot),
+        t_coef=xp.where(at_k[:, :, None], coef[None], st.t_coef),
+        t_rhs=xp.where(at_k, rhs[None], st.t_rhs),
+    )
 
 
 def _valid(arrays, xp):
@@ -239,7 +302,11 @@ def restore_wrenches(w, elim: Elimination, xp):
     """The wrenches of the original problem from those ``w (B, m)`` of the reduced one: the
     pinned components at their values, then each pivot in reverse order of elimination."""
     w = xp.where(elim.w_pin, elim.w_value, w)
-    for k in reversed(range(elim.t_elim.shape[0])):
-        wj = elim.t_rhs[k] - xp.sum(elim.t_coef[k] * w, axis=-1)
-        w = xp.where(elim.t_pivot[k], wj[:, None], w)
-    return w
+    n = elim.t_elim.shape[0]
+
+    def back(i, w):
+        k = n - 1 - i
+        wj = xp.take(elim.t_rhs, k, axis=0) - xp.sum(xp.take(elim.t_coef, k, axis=0) * w, axis=-1)
+        return xp.where(xp.take(elim.t_pivot, k, axis=0), wj[:, None], w)
+
+    return _loop(n, back, w, xp)
