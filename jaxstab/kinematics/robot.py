@@ -166,6 +166,28 @@ class Robot(ValueEquality):
         return cls._build(model, tool, tool_offset, torque_limits, backend, {})
 
     @classmethod
+    def from_pytorch_kinematics(
+        cls, chain, tool=None, tool_offset=None, torque_limits=None, masses=None, backend="jax"
+    ) -> "Robot":
+        """Builds a robot from a ``pytorch_kinematics`` ``Chain`` or ``SerialChain``.
+
+        Joint axes, origins and limits and the effort limits are the chain's, so ``fk`` and
+        ``jacobian`` equal ``chain.forward_kinematics`` and ``chain.jacobian`` (world = the
+        chain's root frame). Chains carry no inertia: give ``masses`` for gravity torques.
+
+        Args:
+          chain: the chain (its tensors are read once, in float64).
+          tool: a frame name; default a ``SerialChain``'s end frame.
+          tool_offset, torque_limits, backend: as :meth:`from_file`.
+          masses: ``{frame name: mass}`` or ``{frame name: (mass, com (3,) in the frame)}``
+            (kg, m); other frames are massless. ``None``: no masses, and
+            :meth:`gravity_torque` (or a ``Scene`` with gravity on) raises ``ValueError``.
+        """
+        from jaxstab.kinematics.torch_chain import robot_from_chain
+
+        return robot_from_chain(cls, chain, tool, tool_offset, torque_limits, masses, backend)
+
+    @classmethod
     def _build(cls, model, tool, tool_offset, torque_limits, backend, efforts) -> "Robot":
         if backend not in _BACKENDS:
             raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
@@ -398,6 +420,11 @@ class Robot(ValueEquality):
         return len(self._names)
 
     @property
+    def has_masses(self) -> bool:
+        """False for a chain built without masses (:meth:`from_pytorch_kinematics`)."""
+        return bool(self.__dict__.get("_has_masses", True))
+
+    @property
     def joint_names(self) -> Tuple[str, ...]:
         """Names of the path joints, root first."""
         return self._names
@@ -540,6 +567,11 @@ class Robot(ValueEquality):
         every body ``b`` downstream of a path joint (off-path bodies included), i.e. the torque the
         joints must apply to hold the configuration still.
         """
+        if not self.has_masses:
+            raise ValueError(
+                "gravity: this robot was built from a pytorch_kinematics chain without masses; "
+                "pass masses= to Robot.from_pytorch_kinematics, or turn gravity off"
+            )
         q = self._check_q(q)
         if self._backend == "mjx":
             from jaxstab.kinematics import mjx_backend as _mjx_backend

@@ -109,6 +109,12 @@ class Scene:
             arms, obj, grips, arm_faces, base_poses, ik_options, operation
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
+        for i, arm in enumerate(arms if gravity else ()):
+            if not arm.has_masses:  # (a robot from a pytorch_kinematics chain without masses)
+                raise ValueError(
+                    f"arms[{i}]: gravity=True needs the arm's masses, and this robot has none; "
+                    "pass masses= to Robot.from_pytorch_kinematics, or gravity=False"
+                )
         try:
             digest = fingerprint(
                 "Scene",
