@@ -1,0 +1,162 @@
+"""Torch <-> JAX conversion for the bridge: the checks of a problem's tensors, DLPack both
+ways, the statics (scenes, options) that ride through the custom ops as content keys."""
+
+from __future__ import annotations
+
+from typing import Any, Optional, Sequence
+
+import jax
+import numpy as np
+import torch
+
+from jaxstab.values import fingerprint
+
+FLOATS = (torch.float32, torch.float64)
+
+_TORCH_OF = {
+    np.dtype(np.float32): torch.float32,
+    np.dtype(np.float64): torch.float64,
+    np.dtype(np.int32): torch.int32,
+    np.dtype(np.int64): torch.int64,
+    np.dtype(np.bool_): torch.bool,
+}
+_JAX_OF = {torch.float32: np.float32, torch.float64: np.float64}
+
+# Static arguments of the custom ops (scenes, operations, options), by the hex digest of
+# their contents: a custom op's arguments are tensors and plain values, and a key keeps
+# torch.compile's graphs valid across calls with equal statics (a new key, a new graph).
+_STATICS: dict[str, Any] = {}
+
+
+def static_key(*values) -> str:
+    """A content key for ``values`` (:func:`jaxstab.values.fingerprint`), kept for
+    :func:`statics`."""
+    key = fingerprint(*values).hex()
+    _STATICS.setdefault(key, values)
+    return key
+
+
+def statics(key: str) -> tuple:
+    return _STATICS[key]
+
+
+def check_fields(named: Sequence[tuple[str, Any]]):
+    """Checks the tensors of one problem (``(field name, tensor or None)`` pairs) and brings
+    them to one floating dtype.
+
+    Returns ``(tensors, dtype, device)``: the tensors (integer ones cast to ``dtype``), the
+    problem's floating dtype and its device.
+
+    Raises:
+      ValueError: naming the field: not a tensor, not dense (sparse, nested, MKL-DNN
+        layouts: nothing DLPack carries), a complex or unsupported dtype, ``requires_grad``
+        on a dtype that the margin is not differentiable in (anything but float32 and
+        float64), float32 and float64 mixed in one problem (no silent promotion), fields on
+        different devices, or float64 while JAX's 64-bit mode is off.
+    """
+    dtype: Optional[torch.dtype] = None
+    device: Optional[torch.device] = None
+    first = ""
+    for name, t in named:
+        if t is None:
+            continue
+        if not isinstance(t, torch.Tensor):
+            raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+        if t.layout != torch.strided:
+            raise ValueError(
+                f"{name}: expected a dense (strided) tensor, got layout {t.layout}: DLPack "
+                "carries dense tensors only (call .to_dense() first)"
+            )
+        if t.requires_grad and t.dtype not in FLOATS:
+            raise ValueError(
+                f"{name}: requires_grad on dtype {t.dtype}; the margin is differentiable in "
+                "float32 and float64 tensors only"
+            )
+        if t.is_complex() or not (t.is_floating_point() or t.dtype in (torch.int32, torch.int64)):
+            raise ValueError(
+                f"{name}: expected a float32 or float64 tensor (or an integer one, cast), got "
+                f"dtype {t.dtype}"
+            )
+        if device is None:
+            device, first = t.device, name
+        elif t.device != device:
+            raise ValueError(
+                f"{name}: every tensor of one problem must be on one device; {first} is on "
+                f"{device}, {name} on {t.device}"
+            )
+        if t.is_floating_point():
+            if t.dtype not in FLOATS:
+                raise ValueError(
+                    f"{name}: expected float32 or float64, got dtype {t.dtype} (cast it first)"
+                )
+            if dtype is None:
+                dtype = t.dtype
+            elif t.dtype != dtype:
+                raise ValueError(
+                    f"{name}: expected dtype {dtype} like the problem's other floating fields, "
+                    f"got {t.dtype} (no silent promotion: cast one of them)"
+                )
+    if dtype is None:
+        dtype = torch.float32
+    if dtype == torch.float64 and not jax.config.jax_enable_x64:
+        raise ValueError(
+            "dtype: float64 tensors need JAX's 64-bit mode: call "
+            "jax.config.update('jax_enable_x64', True) first (or pass float32 tensors)"
+        )
+    out = [
+        None if t is None else (t if t.dtype == dtype else t.to(dtype)) for _, t in named
+    ]
+    return out, dtype, device if device is not None else torch.device("cpu")
+
+
+def _jax_device_for(t: torch.Tensor):
+    """The JAX device that can read ``t`` in place, or ``None`` (then it goes through the
+    host)."""
+    if t.device.type == "cpu":
+        return "cpu"
+    if t.device.type == "cuda":
+        try:
+            gpus = jax.devices("gpu")
+        except RuntimeError:
+            return None
+        return "gpu" if gpus else None
+    return None
+
+
+def to_jax(name: str, t: Optional[torch.Tensor]):
+    """``t`` as a JAX array through DLPack: no copy for a contiguous tensor on a device JAX
+    has (a CPU tensor, a CUDA one where JAX has the GPU); a non-contiguous tensor (a
+    slice with a step, a broadcast view) is copied to a contiguous one first, and a CUDA
+    tensor that JAX cannot see goes through the host (a copy each way)."""
+    if t is None:
+        return None
+    t = t.detach()
+    if t.is_conj():
+        t = t.resolve_conj()
+    if t.is_neg():
+        t = t.resolve_neg()
+    if _jax_device_for(t) is None:
+        t = t.cpu()
+    if not t.is_contiguous():
+        t = t.contiguous()
+    try:
+        return jax.dlpack.from_dlpack(t)
+    except Exception as e:  # what no copy can fix (an exotic storage)
+        raise ValueError(
+            f"{name}: DLPack refused the tensor (shape {tuple(t.shape)}, strides "
+            f"{tuple(t.stride())}, device {t.device}): {' '.join(str(e).split())[:200]}"
+        ) from None
+
+
+def to_torch(a, device: torch.device) -> torch.Tensor:
+    """A JAX array as a torch tensor on ``device`` (DLPack; no copy where it is there)."""
+    t = torch.from_dlpack(a)
+    return t if t.device == device else t.to(device)
+
+
+def torch_dtype(np_dtype) -> torch.dtype:
+    return _TORCH_OF[np.dtype(np_dtype)]
+
+
+def jax_dtype(dtype: torch.dtype):
+    return _JAX_OF[dtype]
