@@ -22,17 +22,35 @@ _TORCH_OF = {
 }
 _JAX_OF = {torch.float32: np.float32, torch.float64: np.float64}
 
-# Static arguments of the custom ops (scenes, operations, options), by the hex digest of
-# their contents: a custom op's arguments are tensors and plain values, and a key keeps
-# torch.compile's graphs valid across calls with equal statics (a new key, a new graph).
+# Static arguments of the custom ops (scenes, operations, options), by a key of their
+# contents: a custom op's arguments are tensors and plain values, and a key that follows the
+# contents keeps torch.compile's graphs valid across calls with equal statics.
 _STATICS: dict[str, Any] = {}
+_KEYS: dict[Any, str] = {}
+
+
+def _token(v):
+    """``v``'s contents as a hashable token: its fingerprint, else ``v`` itself where it
+    hashes by its contents (a Scene), else its identity (the value is kept alive here)."""
+    try:
+        return fingerprint(v)
+    except TypeError:
+        pass
+    try:
+        hash(v)
+        return ("value", v)
+    except TypeError:
+        return ("id", id(v))
 
 
 def static_key(*values) -> str:
-    """A content key for ``values`` (:func:`jaxstab.values.fingerprint`), kept for
-    :func:`statics`."""
-    key = fingerprint(*values).hex()
-    _STATICS.setdefault(key, values)
+    """A key for ``values`` (equal contents, equal key), kept for :func:`statics`."""
+    token = tuple(_token(v) for v in values)
+    key = _KEYS.get(token)
+    if key is None:
+        key = f"statics{len(_KEYS)}"
+        _KEYS[token] = key
+        _STATICS[key] = values
     return key
 
 
@@ -98,15 +116,20 @@ def check_fields(named: Sequence[tuple[str, Any]]):
                 )
     if dtype is None:
         dtype = torch.float32
+    out = [
+        None if t is None else (t if t.dtype == dtype else t.to(dtype)) for _, t in named
+    ]
+    return out, dtype, device if device is not None else torch.device("cpu")
+
+
+def check_x64(dtype: torch.dtype) -> None:
+    """Raises ``ValueError`` for float64 while JAX's 64-bit mode is off (checked when the op
+    runs: a compiled graph does not read JAX's configuration)."""
     if dtype == torch.float64 and not jax.config.jax_enable_x64:
         raise ValueError(
             "dtype: float64 tensors need JAX's 64-bit mode: call "
             "jax.config.update('jax_enable_x64', True) first (or pass float32 tensors)"
         )
-    out = [
-        None if t is None else (t if t.dtype == dtype else t.to(dtype)) for _, t in named
-    ]
-    return out, dtype, device if device is not None else torch.device("cpu")
 
 
 def _jax_device_for(t: torch.Tensor):

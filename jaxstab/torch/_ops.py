@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from jaxstab.torch._convert import static_key, statics, to_jax, to_torch, torch_dtype
+from jaxstab.torch._convert import check_x64, static_key, statics, to_jax, to_torch, torch_dtype
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +50,7 @@ def batch_shape(spec: OpSpec, shapes: Sequence) -> tuple:
 def _forward(spec: OpSpec, tensors, mask: int, key: str):
     st = statics(key)
     device = next(t.device for t in tensors if t is not None)
+    check_x64(next(t.dtype for t in tensors if t is not None and t.is_floating_point()))
     arrays = [to_jax(f, t) for (f, _), t in zip(spec.fields, tensors)]
     idx = [i for i in range(len(spec.fields)) if (mask >> i) & 1 and arrays[i] is not None]
     jac: dict = {}
