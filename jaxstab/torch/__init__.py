@@ -11,7 +11,9 @@ whose fields are torch tensors and returning torch tensors::
     jt.smooth_margin(problem, 0.01).sum().backward()  # envelope-theorem gradients in .grad
 
 How the data travels. Tensors go to JAX through DLPack: a contiguous CPU tensor (a CUDA one
-where JAX has the GPU) is read in place, with no copy. A non-contiguous tensor (a slice with a
+where JAX has the GPU) is read in place, with no copy, where its data is aligned as torch
+allocates it (JAX copies a buffer it finds under-aligned: ``torch.from_numpy`` of a numpy
+array can give one). A non-contiguous tensor (a slice with a
 step, a transposed or broadcast view) is copied to a contiguous one first: pass contiguous
 tensors to avoid the copy, and broadcastable shapes (``(n,)`` limits against a ``(B, ...)``
 batch) rather than expanded views. A CUDA tensor that the installed JAX cannot see (a CPU-only

@@ -135,6 +135,10 @@ def register(spec: OpSpec):
         ctx.shapes = [None if t is None else tuple(t.shape) for t in inputs[:n]]
         ctx.mask = int(inputs[n])
         ctx.save_for_backward(*output[n_out:])
+        # only the margin has a gradient: no zero gradients are made for the other outputs
+        # (at 10^4 problems, filling them cost more than the rest of the backward pass)
+        ctx.mark_non_differentiable(*output[1:])
+        ctx.set_materialize_grads(False)
 
     def backward(ctx, grads):
         g = grads[0]
