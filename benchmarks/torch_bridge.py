@@ -12,11 +12,12 @@ through the bridge and once as JAX arrays through jaxstab itself:
 * ``*_smooth_fwd_bwd``: the same with :func:`smooth_margin` at ``T = 0.01``.
 
 The problems are converted to each side's arrays once, untimed (a torch pipeline has its
-tensors already), the torch ones allocated by torch. Timing follows ``benchmarks/_timing.py``: every entry's first call alone
-(compilation), then ``--rounds`` interleaved rounds; the ratio of each bridge entry to its
-direct twin is the bridge's cost (issue 43's goal: at most 1.10 at 10^4 problems, forward and
-backward). Every bridge answer is checked against the direct one (margins and gradients equal
-to round-off) before any time is reported.
+tensors already), the torch ones allocated by torch. Timing follows
+``benchmarks/_timing.py``: every entry's first call alone (compilation), then ``--rounds``
+interleaved rounds; the ratio of each bridge entry to its direct twin is the bridge's cost
+(issue 43's goal: at most 1.10 at 10^4 problems, forward and backward). Every bridge answer
+is checked against the direct one (margins and gradients equal to round-off) before any time
+is reported.
 
 Usage::
 
@@ -46,7 +47,9 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--temperature", type=float, default=0.01)
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "torch_bridge.json"))
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "results", "torch_bridge.json")
+    )
     args = ap.parse_args(argv)
     if args.x64:
         jax.config.update("jax_enable_x64", True)
@@ -59,7 +62,9 @@ def main(argv=None):
     dtype = np.float64 if args.x64 else np.float32
     p_np = jaxstab.testing.random_grasp_problems(0, args.n, dtype=dtype)
     fields = [f.name for f in dataclasses.fields(p_np)]
-    p_jax = jaxstab.GraspProblem(**{f: jax.device_put(np.asarray(getattr(p_np, f))) for f in fields})
+    p_jax = jaxstab.GraspProblem(
+        **{f: jax.device_put(np.asarray(getattr(p_np, f))) for f in fields}
+    )
     # torch-allocated tensors, as a torch pipeline has them (64-byte aligned: JAX reads them in
     # place; a torch.from_numpy view of a numpy array is often only 16-byte aligned, and JAX
     # copies such a buffer)
@@ -118,10 +123,14 @@ def main(argv=None):
             err = abs(float(jv[0]) - float(tv[0].sum())) / max(1.0, abs(float(jv[0])))
             for f in GRAD_FIELDS:
                 g = np.asarray(jv[1][f])
-                err = max(err, float(np.max(np.abs(g - tv[1][f].numpy())) / max(1.0, np.abs(g).max())))
+                err = max(
+                    err, float(np.max(np.abs(g - tv[1][f].numpy())) / max(1.0, np.abs(g).max()))
+                )
         print(f"  {name}: bridge vs direct, max relative difference {err:.2e}", file=sys.stderr)
         if err > tol:
-            raise SystemExit(f"{name}: the bridge's answers differ from jaxstab's ({err:.2e} > {tol})")
+            raise SystemExit(
+                f"{name}: the bridge's answers differ from jaxstab's ({err:.2e} > {tol})"
+            )
 
     bench = Bench(
         f"PyTorch bridge overhead, {args.n} dual-arm problems ({np.dtype(dtype).name})",
@@ -132,13 +141,17 @@ def main(argv=None):
     cores = "jaxstab default threads"
     n = args.n
     bench.add("jax_fwd", jax_fwd, n=n, kind="jaxstab", cores=cores, x64=args.x64)
-    bench.add("torch_fwd", torch_fwd, n=n, kind="peer", cores=cores, x64=args.x64, reference="jax_fwd")
+    bench.add(
+        "torch_fwd", torch_fwd, n=n, kind="peer", cores=cores, x64=args.x64, reference="jax_fwd"
+    )
     bench.add("jax_fwd_bwd", jax_fwd_bwd, n=n, kind="jaxstab", cores=cores, x64=args.x64)
     bench.add(
         "torch_fwd_bwd", torch_fwd_bwd, n=n, kind="peer", cores=cores, x64=args.x64,
         reference="jax_fwd_bwd",
     )  # fmt: skip
-    bench.add("jax_smooth_fwd_bwd", jax_smooth_fwd_bwd, n=n, kind="jaxstab", cores=cores, x64=args.x64)
+    bench.add(
+        "jax_smooth_fwd_bwd", jax_smooth_fwd_bwd, n=n, kind="jaxstab", cores=cores, x64=args.x64
+    )
     bench.add(
         "torch_smooth_fwd_bwd", lambda: torch_fwd_bwd(smooth=True), n=n, kind="peer", cores=cores,
         x64=args.x64, reference="jax_smooth_fwd_bwd",

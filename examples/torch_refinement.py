@@ -100,7 +100,9 @@ def solve_ik(chain, q, p_t, R_t, lo, hi, iterations=20, damping=1e-3):
             e = pose_error(p_t, R_t, p, R)
             J = chain.jacobian(q)
             A = J @ J.transpose(-1, -2) + damping**2 * torch.eye(6, dtype=DT)
-            q = torch.clamp(q + (J.transpose(-1, -2) @ torch.linalg.solve(A, e[..., None]))[..., 0], lo, hi)
+            q = torch.clamp(
+                q + (J.transpose(-1, -2) @ torch.linalg.solve(A, e[..., None]))[..., 0], lo, hi
+            )
     return q
 
 
@@ -127,7 +129,9 @@ def problems(scene, chains, arms, grip, q_warm, wext, limits):
         J = chain.jacobian(q)  # (n, 6, dof), world frame, at the tool point
         R, p = R_t[:, i], p_t[:, i]
         zero = torch.zeros(n, 3, 3, dtype=DT)
-        blocks_g.append(torch.cat([torch.cat([R, zero], -1), torch.cat([skew(p - ref) @ R, R], -1)], -2))
+        blocks_g.append(
+            torch.cat([torch.cat([R, zero], -1), torch.cat([skew(p - ref) @ R, R], -1)], -2)
+        )
         jt_i = torch.cat([J[:, :3].transpose(-1, -2) @ R, J[:, 3:].transpose(-1, -2) @ R], -1)
         row = [torch.zeros(n, arm.dof, 6, dtype=DT) for _ in arms]
         row[i] = jt_i
@@ -186,8 +190,12 @@ def main(argv=None):
     grip = torch.tensor(np.asarray(params.grip), dtype=DT, requires_grad=True)
     opt = torch.optim.Adam([grip], lr=args.lr)
     faces = [scene.obj.faces[fi] for fi in scene.arm_faces]
-    box_lo = torch.tensor([[-f.half_size[0], -f.half_size[1], f.roll_range[0]] for f in faces], dtype=DT)
-    box_hi = torch.tensor([[f.half_size[0], f.half_size[1], f.roll_range[1]] for f in faces], dtype=DT)
+    box_lo = torch.tensor(
+        [[-f.half_size[0], -f.half_size[1], f.roll_range[0]] for f in faces], dtype=DT
+    )
+    box_hi = torch.tensor(
+        [[f.half_size[0], f.half_size[1], f.roll_range[1]] for f in faces], dtype=DT
+    )
     T = args.temperature
 
     def exact(problem):
@@ -221,7 +229,9 @@ def main(argv=None):
         scene, jaxstab.GraspParams(grip=grip.detach().numpy(), q=[q.numpy() for q in q_warm]), op
     )
     diff = np.abs(np.asarray(ref) - end.numpy())
-    print(f"torch pipeline vs jaxstab.grasp_margin on the final grips: max |difference| {diff.max():.2e}")
+    print(
+        f"torch pipeline vs jaxstab.grasp_margin on the final grips: max |difference| {diff.max():.2e}"
+    )
 
 
 if __name__ == "__main__":

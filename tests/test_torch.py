@@ -153,7 +153,9 @@ def test_float32_and_batch_shapes_round_trip():
     p = jaxstab.testing.random_grasp_problems(1, 6, dtype=np.float32)
     fields = {f: getattr(p, f) for f in GRASP_FIELDS}
     # a (2, 3) batch, the torque limits shared as (n,)
-    kw = {f: torch.tensor(np.asarray(v)).reshape((2, 3) + np.shape(v)[1:]) for f, v in fields.items()}
+    kw = {
+        f: torch.tensor(np.asarray(v)).reshape((2, 3) + np.shape(v)[1:]) for f, v in fields.items()
+    }
     kw["torque_lo"] = kw["torque_lo"][0, 0]
     kw["torque_hi"] = kw["torque_hi"][0, 0]
     kw["grasp_matrix"].requires_grad_()
@@ -202,9 +204,7 @@ def test_contiguous_cpu_tensors_cross_without_copy():
 def test_bad_input_names_the_field():
     tp = torch_problem(grasp_numpy())
     with pytest.raises(ValueError, match="torque_hi: requires_grad on dtype torch.float16"):
-        jt.solve_margin(
-            dataclasses.replace(tp, torque_hi=tp.torque_hi.half().requires_grad_())
-        )
+        jt.solve_margin(dataclasses.replace(tp, torque_hi=tp.torque_hi.half().requires_grad_()))
     with pytest.raises(ValueError, match="jacobian_t: expected dtype torch.float64"):
         jt.solve_margin(dataclasses.replace(tp, jacobian_t=tp.jacobian_t.float()))
     with pytest.raises(ValueError, match="wrench_hi: every tensor of one problem must be on"):
@@ -402,7 +402,11 @@ def urdf_masses(path):
         if inertial is None:
             continue
         origin = inertial.find("origin")
-        com = [0.0, 0.0, 0.0] if origin is None else [float(x) for x in origin.get("xyz", "0 0 0").split()]
+        com = (
+            [0.0, 0.0, 0.0]
+            if origin is None
+            else [float(x) for x in origin.get("xyz", "0 0 0").split()]
+        )
         out[link.get("name")] = (float(inertial.find("mass").get("value")), com)
     return out
 
@@ -413,7 +417,9 @@ def test_gravity_with_masses_matches_mujoco_and_errors_without():
         data = f.read()
     # the whole tree (fingers included: they load the wrist), the tool named
     chain = pk.build_chain_from_urdf(data).to(dtype=torch.float64)
-    robot = jaxstab.Robot.from_pytorch_kinematics(chain, tool="panda_hand", masses=urdf_masses(path))
+    robot = jaxstab.Robot.from_pytorch_kinematics(
+        chain, tool="panda_hand", masses=urdf_masses(path)
+    )
     assert robot.has_masses
     ref = jaxstab.Robot.from_file(path, tool="panda_hand")  # MuJoCo's own model of the URDF
     qs = random_q(robot, 16, seed=13)
@@ -453,7 +459,9 @@ def test_scene_with_gravity_needs_masses():
     cands = scene.sample_candidates(4, jax.random.PRNGKey(1))
     ref = base.replace(gravity=False)
     np.testing.assert_allclose(
-        np.asarray(jaxstab.solve_margin(scene.grasp_problems(cands, scene.default_operation())).margin),
+        np.asarray(
+            jaxstab.solve_margin(scene.grasp_problems(cands, scene.default_operation())).margin
+        ),
         np.asarray(jaxstab.solve_margin(ref.grasp_problems(cands, ref.default_operation())).margin),
         atol=1e-9,
     )

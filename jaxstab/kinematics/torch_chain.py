@@ -66,8 +66,7 @@ def _root_frame(chain):
     root = getattr(chain, "_root", None)
     if root is None:
         raise ValueError(
-            "chain: expected a pytorch_kinematics Chain or SerialChain, got "
-            f"{type(chain).__name__}"
+            f"chain: expected a pytorch_kinematics Chain or SerialChain, got {type(chain).__name__}"
         )
     return root
 
@@ -122,8 +121,9 @@ def chain_model(chain, masses=None):
     given = _parse_masses(masses, names)
     efforts: dict = {}
     top = ET.Element("mujoco", model="pytorch_kinematics_chain")
-    ET.SubElement(top, "compiler", angle="radian", boundmass=repr(_BOUND_MASS))
-    top.find("compiler").set("boundinertia", repr(_BOUND_INERTIA))  # type: ignore[union-attr]
+    compiler = {"angle": "radian", "boundmass": repr(_BOUND_MASS)}
+    compiler["boundinertia"] = repr(_BOUND_INERTIA)
+    ET.SubElement(top, "compiler", compiler)
     world = ET.SubElement(top, "worldbody")
 
     def placement(frame) -> np.ndarray:
@@ -159,7 +159,7 @@ def chain_model(chain, masses=None):
                 e = float(np.max(np.abs(np.concatenate([_numbers(eff[0]), _numbers(eff[1])]))))
                 if math.isfinite(e) and e > 0:
                     efforts[jname] = e
-            ET.SubElement(el, "joint", **attrs)
+            ET.SubElement(el, "joint", attrs)
         elif kind != "fixed":
             raise ValueError(f"chain: frame {name!r} has a joint of unsupported type {kind!r}")
         for child in getattr(frame, "children", ()):

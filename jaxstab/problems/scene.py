@@ -106,15 +106,9 @@ class Scene:
         operation=None,
     ):
         arms, grips, arm_faces, ik_view = checked_scene_parts(
-            arms, obj, grips, arm_faces, base_poses, ik_options, operation
+            arms, obj, grips, arm_faces, base_poses, ik_options, operation, gravity
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
-        for i, arm in enumerate(arms if gravity else ()):
-            if not arm.has_masses:  # (a robot from a pytorch_kinematics chain without masses)
-                raise ValueError(
-                    f"arms[{i}]: gravity=True needs the arm's masses, and this robot has none; "
-                    "pass masses= to Robot.from_pytorch_kinematics, or gravity=False"
-                )
         try:
             digest = fingerprint(
                 "Scene",

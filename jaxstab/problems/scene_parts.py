@@ -348,7 +348,9 @@ def _check_torque_limits(i: int, arm) -> None:
         )  # (the caller of Scene(...))
 
 
-def checked_scene_parts(arms, obj, grips, arm_faces, base_poses, ik_options, operation):
+def checked_scene_parts(
+    arms, obj, grips, arm_faces, base_poses, ik_options, operation, gravity=False
+):
     """The validated parts of a :class:`~jaxstab.Scene` (its constructor's checks):
     ``(arms, grips, arm_faces, ik_view)`` with the base poses applied, one grip per arm and a
     read-only view of the IK options. Raises ``ValueError`` naming the argument."""
@@ -358,6 +360,11 @@ def checked_scene_parts(arms, obj, grips, arm_faces, base_poses, ik_options, ope
     for i, a in enumerate(arms):
         if not all(hasattr(a, name) for name in ("kinematics", "fk", "dof", "joint_limits")):
             raise ValueError(f"arms[{i}]: expected a jaxstab.Robot, got {type(a).__name__}")
+        if gravity and not getattr(a, "has_masses", True):  # (a pytorch_kinematics chain's)
+            raise ValueError(
+                f"arms[{i}]: gravity=True needs the arm's masses, and this robot has none; "
+                "pass masses= to Robot.from_pytorch_kinematics, or gravity=False"
+            )
     if base_poses is not None:
         base_poses = tuple(base_poses)
         if len(base_poses) != len(arms):

@@ -36,9 +36,7 @@ float32 and float64 mixed in one problem, tensors on different devices, float64 
 try:
     import torch  # noqa: F401
 except ImportError as e:  # pragma: no cover - the extra is missing
-    raise ImportError(
-        "jaxstab.torch needs PyTorch: pip install 'jaxstab[torch]'"
-    ) from e
+    raise ImportError("jaxstab.torch needs PyTorch: pip install 'jaxstab[torch]'") from e
 
 from jaxstab.torch._api import grasp_margin, smooth_margin, solve_contact_margin, solve_margin
 from jaxstab.torch._convert import check_fields

@@ -119,7 +119,9 @@ _OPS = {spec.name: register(spec) for spec in (_SOLVE, _SMOOTH, _CONTACT, _GRASP
 
 def _fields_of(problem, cls, fields):
     if not isinstance(problem, cls):
-        raise ValueError(f"problem: expected a jaxstab.{cls.__name__}, got {type(problem).__name__}")
+        raise ValueError(
+            f"problem: expected a jaxstab.{cls.__name__}, got {type(problem).__name__}"
+        )
     tensors, _, _ = check_fields([(f, getattr(problem, f)) for f, _ in fields])
     return tensors
 
@@ -245,9 +247,7 @@ def grasp_margin(
         qs = checked[3:]
         for i, (qi, arm) in enumerate(zip(qs, scene.arms)):
             if qi.ndim == 0 or qi.shape[-1] != arm.dof:
-                raise ValueError(
-                    f"q[{i}]: expected shape (..., {arm.dof}), got {tuple(qi.shape)}"
-                )
+                raise ValueError(f"q[{i}]: expected shape (..., {arm.dof}), got {tuple(qi.shape)}")
         lead = torch.broadcast_shapes(*[qi.shape[:-1] for qi in qs])
         q_cat = torch.cat([qi.expand(tuple(lead) + (qi.shape[-1],)) for qi in qs], dim=-1)
     if operation is None:

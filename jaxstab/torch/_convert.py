@@ -6,21 +6,11 @@ from __future__ import annotations
 from typing import Any, Optional, Sequence
 
 import jax
-import numpy as np
 import torch
 
 from jaxstab.values import fingerprint
 
 FLOATS = (torch.float32, torch.float64)
-
-_TORCH_OF = {
-    np.dtype(np.float32): torch.float32,
-    np.dtype(np.float64): torch.float64,
-    np.dtype(np.int32): torch.int32,
-    np.dtype(np.int64): torch.int64,
-    np.dtype(np.bool_): torch.bool,
-}
-_JAX_OF = {torch.float32: np.float32, torch.float64: np.float64}
 
 # Static arguments of the custom ops (scenes, operations, options), by a key of their
 # contents: a custom op's arguments are tensors and plain values, and a key that follows the
@@ -116,16 +106,17 @@ def check_fields(named: Sequence[tuple[str, Any]]):
                 )
     if dtype is None:
         dtype = torch.float32
-    out = [
-        None if t is None else (t if t.dtype == dtype else t.to(dtype)) for _, t in named
-    ]
+    out = [None if t is None else (t if t.dtype == dtype else t.to(dtype)) for _, t in named]
     return out, dtype, device if device is not None else torch.device("cpu")
 
 
 def check_x64(dtype: torch.dtype) -> None:
     """Raises ``ValueError`` for float64 while JAX's 64-bit mode is off (checked when the op
     runs: a compiled graph does not read JAX's configuration)."""
-    if dtype == torch.float64 and not jax.config.jax_enable_x64:
+    if (
+        dtype == torch.float64
+        and not jax.dtypes.canonicalize_dtype(jax.numpy.float64) == jax.numpy.float64
+    ):
         raise ValueError(
             "dtype: float64 tensors need JAX's 64-bit mode: call "
             "jax.config.update('jax_enable_x64', True) first (or pass float32 tensors)"
@@ -175,11 +166,3 @@ def to_torch(a, device: torch.device) -> torch.Tensor:
     """A JAX array as a torch tensor on ``device`` (DLPack; no copy where it is there)."""
     t = torch.from_dlpack(a)
     return t if t.device == device else t.to(device)
-
-
-def torch_dtype(np_dtype) -> torch.dtype:
-    return _TORCH_OF[np.dtype(np_dtype)]
-
-
-def jax_dtype(dtype: torch.dtype):
-    return _JAX_OF[dtype]

@@ -13,7 +13,6 @@ any cotangent ``g`` (``torch.autograd.gradcheck``). Only first derivatives are a
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Callable, Sequence
 
 import jax
@@ -21,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from jaxstab.torch._convert import check_x64, static_key, statics, to_jax, to_torch, torch_dtype
+from jaxstab.torch._convert import check_x64, static_key, statics, to_jax, to_torch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +80,9 @@ def _forward(spec: OpSpec, tensors, mask: int, key: str):
         t = to_torch(o, device)
         res.append(t if t.dtype == kinds[kind] else t.to(kinds[kind]))
     for i in range(len(spec.fields)):
-        res.append(to_torch(jac[i], device) if i in jac else torch.empty(0, dtype=dtype, device=device))
+        res.append(
+            to_torch(jac[i], device) if i in jac else torch.empty(0, dtype=dtype, device=device)
+        )
     return res
 
 
@@ -186,7 +187,3 @@ def split_last(a, sizes: Sequence[int]):
     """``a (..., sum(sizes))`` split along its last axis (a JAX array)."""
     cuts = np.cumsum([0] + list(sizes))
     return tuple(a[..., int(cuts[i]) : int(cuts[i + 1])] for i in range(len(sizes)))
-
-
-def prod(shape) -> int:
-    return math.prod(shape)
