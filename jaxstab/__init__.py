@@ -80,4 +80,8 @@ def __getattr__(name: str):
         from jaxstab import refinement
 
         return getattr(refinement, name)
+    if name == "torch":  # the PyTorch bridge: needs the extra jaxstab[torch]
+        import importlib
+
+        return importlib.import_module("jaxstab.torch")
     raise AttributeError(f"module 'jaxstab' has no attribute {name!r}")

@@ -465,3 +465,14 @@ def test_scene_with_gravity_needs_masses():
         np.asarray(jaxstab.solve_margin(ref.grasp_problems(cands, ref.default_operation())).margin),
         atol=1e-9,
     )
+
+
+def test_import_jaxstab_leaves_torch_alone():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxstab; assert 'torch' not in sys.modules; "
+        "jaxstab.torch.solve_margin; assert 'torch' in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
