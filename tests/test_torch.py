@@ -279,6 +279,24 @@ def test_torch_compile_fullgraph():
         torch.testing.assert_close(g, a.grad, atol=SAME_TOL, rtol=0)
 
 
+def test_torch_compile_fullgraph_contact():
+    kw = jaxstab.testing.random_contact_problems(np.random.default_rng(4), 3, grips=1)
+    tc = contact_torch(kw)
+
+    def objective(w):
+        return jt.solve_contact_margin(dataclasses.replace(tc, external_wrench=w)).margin.sum()
+
+    w = tc.external_wrench.clone().requires_grad_()
+    value = torch.compile(objective, fullgraph=True)(w)
+    value.backward()
+    grad = w.grad.clone()
+    w.grad = None
+    eager = objective(w)
+    eager.backward()
+    torch.testing.assert_close(value.detach(), eager.detach(), atol=SAME_TOL, rtol=0)
+    torch.testing.assert_close(grad, w.grad, atol=SAME_TOL, rtol=0)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_tensors_round_trip():
     p = grasp_numpy()
