@@ -137,11 +137,15 @@ def _jax_device_for(t: torch.Tensor):
     return None
 
 
-def to_jax(name: str, t: Optional[torch.Tensor]):
+def to_jax(name: str, t: Optional[torch.Tensor], host: bool = False):
     """``t`` as a JAX array through DLPack: no copy for a contiguous tensor on a device JAX
     has (a CPU tensor, a CUDA one where JAX has the GPU); a non-contiguous tensor (a
     slice with a step, a broadcast view) is copied to a contiguous one first, and a CUDA
-    tensor that JAX cannot see goes through the host (a copy each way)."""
+    tensor that JAX cannot see goes through the host (a copy each way).
+
+    ``host=True``: a CPU tensor becomes a numpy view of its memory instead (no copy either),
+    for the calls that read host data in place (jaxstab's eager native kernels): making a
+    JAX array costs about 0.1 ms per field (DLPack or ``device_put``), a view microseconds."""
     if t is None:
         return None
     t = t.detach()
@@ -153,6 +157,8 @@ def to_jax(name: str, t: Optional[torch.Tensor]):
         t = t.cpu()
     if not t.is_contiguous():
         t = t.contiguous()
+    if host and t.device.type == "cpu":
+        return t.numpy()
     try:
         return jax.dlpack.from_dlpack(t)
     except Exception as e:  # what no copy can fix (an exotic storage)

@@ -50,8 +50,9 @@ def _forward(spec: OpSpec, tensors, mask: int, key: str):
     st = statics(key)
     device = next(t.device for t in tensors if t is not None)
     check_x64(next(t.dtype for t in tensors if t is not None and t.is_floating_point()))
-    arrays = [to_jax(f, t) for (f, _), t in zip(spec.fields, tensors)]
-    idx = [i for i in range(len(spec.fields)) if (mask >> i) & 1 and arrays[i] is not None]
+    idx = [i for i, t in enumerate(tensors) if (mask >> i) & 1 and t is not None]
+    # without a gradient, CPU tensors go in as numpy views (jaxstab reads host data in place)
+    arrays = [to_jax(f, t, host=not idx) for (f, _), t in zip(spec.fields, tensors)]
     jac: dict = {}
     if not idx:
         outs = tuple(spec.call(st, arrays))
