@@ -178,7 +178,7 @@ def call(op, spec: OpSpec, tensors, grad: bool, *key_values):
     return [outs[0]] + [o.detach() for o in outs[1:n_out]]
 
 
-@torch._dynamo.assume_constant_result
+@torch.compiler.assume_constant_result
 def _key(*values) -> str:
     # (a compiled graph keeps the key of the statics it was traced with)
     return static_key(*values)
