@@ -181,7 +181,8 @@ class Robot(ValueEquality):
           tool_offset, torque_limits, backend: as :meth:`from_file`.
           masses: ``{frame name: mass}`` or ``{frame name: (mass, com (3,) in the frame)}``
             (kg, m); other frames are massless. ``None``: no masses, and
-            :meth:`gravity_torque` (or a ``Scene`` with gravity on) raises ``ValueError``.
+            :meth:`gravity_torque` (or a ``Scene`` with gravity on) raises ``ValueError``
+            (:meth:`kinematics` still answers, its gravity torques zero).
         """
         from jaxstab.kinematics.torch_chain import robot_from_chain
 
