@@ -106,7 +106,7 @@ class Scene:
         operation=None,
     ):
         arms, grips, arm_faces, ik_view = checked_scene_parts(
-            arms, obj, grips, arm_faces, base_poses, ik_options, operation
+            arms, obj, grips, arm_faces, base_poses, ik_options, operation, gravity
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
