@@ -15,7 +15,7 @@ from jaxstab.problems.operations import ConicOperation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Face, Grip, HeldObject
 
-__all__ = ["dual_arm_board", "BOARD_SIZE"]
+__all__ = ["dual_arm_board", "board_on_table", "BOARD_SIZE"]
 
 #: Board extents (m): width (world x), length (world y, between the arms), thickness (z).
 BOARD_SIZE = (0.3, 0.6, 0.03)
@@ -116,6 +116,87 @@ def dual_arm_board(
         obj=board,
         grips=(grip, grip),
         arm_faces=(0, 1),
+        gravity=gravity,
+        operation=drill,
+    )
+
+
+def board_on_table(
+    *,
+    gravity: bool = True,
+    mass: float = 2.5,
+    drill_force: float = 60.0,
+    drill_half_angle_deg: float = 12.0,
+    n_primitives: int = 8,
+    table_friction: float = 0.4,
+    fixture_friction: float = 0.3,
+    grip_force=(35.0, 70.0, 35.0),
+    grip_torque=(1.5, 1.0, 1.5),
+):
+    """The second scenario: one Panda holds a board that rests on a table and bears on a stop.
+
+    The shipped dual Panda's left arm (base at ``y = -0.6``) grips the board's ``-y`` end face;
+    the board (0.3 x 0.6 x 0.03 m, as :data:`BOARD_SIZE`) lies on a table whose top is at
+    ``z = 0.2`` (a box, friction ``table_friction``), anywhere within 0.08 m of ``x = 0.45``,
+    and is slid along ``+y`` against a stop block (a box on the table, friction
+    ``fixture_friction``) whose face is at ``y = 0.38``. A drill presses into the top face
+    at ``(0.05, 0.1)`` of the board frame, up to ``drill_force`` N around the board's
+    ``(0, 0.3, -1)`` direction (down and towards the stop) within ``drill_half_angle_deg``.
+    Gripper pads (the ``"contacts"`` model): friction 0.8, 70 N, 1 cm half side. The same
+    scene as ``jaxstab/assets/board_on_table.toml``.
+
+    Returns:
+      The :class:`~jaxstab.EnvironmentScene`.
+    """
+    from jaxstab.kinematics.robot import load_dual_arm
+    from jaxstab.problems.environment import Environment, Pads, Placement, Support
+    from jaxstab.problems.environment_scene import EnvironmentScene
+
+    left, _ = load_dual_arm()
+    w, l, t = BOARD_SIZE
+    face = Face(
+        centre=np.array([0.0, -l / 2, 0.0]),
+        normal=np.array([0.0, -1.0, 0.0]),
+        u=np.array([1.0, 0.0, 0.0]),
+        half_size=np.array([0.12, 0.0]),
+        roll_range=(-math.pi / 4, math.pi / 4),
+        name="near_end",
+    )
+    board = HeldObject(
+        pos=np.array([0.45, 0.08, 0.2 + t / 2]),
+        rot=np.eye(3),
+        mass=mass,
+        com=np.zeros(3),
+        ref_point=np.zeros(3),
+        faces=(face,),
+    )
+    env = Environment(
+        supports=(
+            Support("box", [0.45, 0.0, 0.1], half_size=[0.4, 0.5, 0.1], friction=table_friction,
+                    name="table"),
+        ),
+        fixtures=(
+            Support("box", [0.45, 0.40, 0.225], half_size=[0.2, 0.02, 0.025],
+                    friction=fixture_friction, name="stop"),
+        ),
+        object_size=np.array([w, l, t]),
+        placement=Placement("table", x_range=(-0.08, 0.08), y_range=(0.0, 0.0), fixture="stop"),
+        pads=Pads(friction=0.8, max_normal_force=70.0, half_size=0.01),
+    )
+    axis = np.array([0.0, 0.3, -1.0])
+    drill = ConicOperation(
+        point=np.array([0.05, 0.1, t / 2]),
+        axis=axis / np.linalg.norm(axis),
+        magnitude=drill_force,
+        half_angle=math.radians(drill_half_angle_deg),
+        n_primitives=n_primitives,
+    )
+    return EnvironmentScene(
+        (left,),
+        board,
+        (Grip(force_max=grip_force, torque_max=grip_torque),),
+        (0,),
+        environment=env,
         gravity=gravity,
         operation=drill,
     )

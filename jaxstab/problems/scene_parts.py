@@ -255,7 +255,7 @@ class HeldObject(ValueEquality):
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["q", "grip_pos", "grip_rot"],
+    data_fields=["q", "grip_pos", "grip_rot", "obj_pos", "obj_rot"],
     meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -269,6 +269,9 @@ class Candidates:
       n_requested: How many candidates were drawn before dropping (static; ``-1`` if unknown).
       n_dropped_ik: How many were dropped because IK missed the tolerance (static).
       n_dropped_limits: How many were dropped for joint-limit violations (static).
+      obj_pos: Shape ``(n, 3)`` or ``None``: the object's world position per candidate (a
+        scene with an environment places the object; ``None``: the scene's object pose).
+      obj_rot: Shape ``(n, 3, 3)`` or ``None``: the object's world rotation per candidate.
     """
 
     q: tuple
@@ -277,6 +280,8 @@ class Candidates:
     n_requested: int = -1
     n_dropped_ik: int = 0
     n_dropped_limits: int = 0
+    obj_pos: Union[Array, np.ndarray, None] = None
+    obj_rot: Union[Array, np.ndarray, None] = None
 
     @property
     def n(self) -> int:
@@ -300,6 +305,8 @@ class Candidates:
             grip_pos=_take(self.grip_pos, idx),
             grip_rot=_take(self.grip_rot, idx),
             n_requested=-1,
+            obj_pos=None if self.obj_pos is None else _take(self.obj_pos, idx),
+            obj_rot=None if self.obj_rot is None else _take(self.obj_rot, idx),
         )
 
     @staticmethod
@@ -308,7 +315,12 @@ class Candidates:
         parts = list(parts)
         if not parts:
             raise ValueError("parts: expected at least one Candidates")
+        placed = all(p.obj_pos is not None for p in parts)
+        if not placed and any(p.obj_pos is not None for p in parts):
+            raise ValueError("parts: expected all or none of the parts to carry object poses")
         return Candidates(
+            obj_pos=jnp.concatenate([p.obj_pos for p in parts]) if placed else None,
+            obj_rot=jnp.concatenate([p.obj_rot for p in parts]) if placed else None,
             q=tuple(jnp.concatenate([p.q[i] for p in parts]) for i in range(len(parts[0].q))),
             grip_pos=jnp.concatenate([p.grip_pos for p in parts]),
             grip_rot=jnp.concatenate([p.grip_rot for p in parts]),

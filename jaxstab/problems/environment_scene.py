@@ -1,0 +1,298 @@
+"""Scenes with an environment: :class:`EnvironmentScene`, its candidates (object placements plus
+grips) and the problems of its three models (:mod:`jaxstab.problems.environment_models`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxstab.kinematics.ik import solve_ik
+from jaxstab.problems.environment import Environment, contact_regions, pad_points
+from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid_problem
+from jaxstab.problems.grasp import GraspProblem
+from jaxstab.problems.operations import check_operation
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_parts import Candidates, _check_finite_rows
+from jaxstab.values import fingerprint, to_device
+
+
+class EnvironmentScene(Scene):
+    """A :class:`~jaxstab.Scene` whose object rests on supports and bears on fixtures.
+
+    Takes the :class:`~jaxstab.Scene` arguments plus ``environment``. The object's pose of
+    ``obj`` is only a nominal one: every candidate carries its own placement
+    (``Candidates.obj_pos``, ``obj_rot``), drawn by :meth:`sample_candidates` within the
+    environment's :class:`~jaxstab.Placement`, and the object's faces, centre of mass,
+    reference point and the operation stay in the object frame.
+
+    Args:
+      environment: the :class:`~jaxstab.Environment`.
+
+    Raises:
+      ValueError: naming the argument (as :class:`~jaxstab.Scene`), or a bad environment.
+    """
+
+    environment: Environment
+
+    def __init__(self, arms, obj, grips, arm_faces, *, environment: Environment, **kwargs):
+        if not isinstance(environment, Environment):
+            raise ValueError(
+                f"environment: expected an Environment, got {type(environment).__name__}"
+            )
+        super().__init__(arms, obj, grips, arm_faces, **kwargs)
+        object.__setattr__(self, "environment", environment)
+        object.__setattr__(self, "_digest", fingerprint(self._digest, environment))
+
+    def __reduce__(self):
+        state = dict(self.__dict__, ik_options=dict(self.ik_options))
+        return _env_scene_from_state, (state,)
+
+    def __repr__(self) -> str:
+        env = self.environment
+        return (
+            f"EnvironmentScene(k={self.k}, supports={[s.name for s in env.supports]}, "
+            f"fixtures={[f.name for f in env.fixtures]}, digest={self._digest.hex()[:12]})"
+        )
+
+    def replace(self, **changes) -> "EnvironmentScene":
+        """:meth:`Scene.replace`, ``environment=`` included."""
+        env = changes.pop("environment", self.environment)
+        plain = Scene.replace(self, **changes)
+        return EnvironmentScene(
+            plain.arms,
+            plain.obj,
+            plain.grips,
+            plain.arm_faces,
+            environment=env,
+            gravity=plain.gravity,
+            gravity_vector=plain.gravity_vector,
+            ik_options=dict(plain.ik_options),
+            operation=plain._operation,
+        )
+
+    # ------------------------------------------------------------------ candidates
+
+    def check_candidates(self, candidates: Candidates) -> int:
+        """:meth:`Scene.check_candidates`, and the placements: ``obj_pos (n, 3)``,
+        ``obj_rot (n, 3, 3)``, finite."""
+        n = super().check_candidates(candidates)
+        if candidates.obj_pos is None or candidates.obj_rot is None:
+            raise ValueError(
+                "candidates.obj_pos: expected object placements (a scene with an environment; "
+                "draw candidates with scene.sample_candidates), got None"
+            )
+        for name, want in (("obj_pos", (n, 3)), ("obj_rot", (n, 3, 3))):
+            x = getattr(candidates, name)
+            if tuple(jnp.shape(x)) != want:
+                raise ValueError(f"candidates.{name}: expected shape {want}, got {jnp.shape(x)}")
+            _check_finite_rows(f"candidates.{name}", x)
+        return n
+
+    def sample_candidates(
+        self,
+        n: int,
+        key,
+        *,
+        fill: bool = False,
+        max_rounds: int = 20,
+        ik_tol: Optional[float] = None,
+    ) -> Candidates:
+        """Random placements (:class:`~jaxstab.Placement`) and grips on the placed object's
+        faces, with joint angles from batched DLS IK; arguments as
+        :meth:`Scene.sample_candidates`. Candidates whose IK missed or whose joints leave
+        their limits are dropped (counted as there)."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n: expected an integer >= 1, got {n!r}")
+        opts = dict(self.ik_options)
+        tol = float(ik_tol if ik_tol is not None else opts.pop("tol", 1e-5))
+        opts.pop("tol", None)
+        parts, kept = [], 0
+        for _ in range(max_rounds if fill else 1):
+            key, sub = jax.random.split(key)
+            part = self._sample_placed(int(n) - kept if kept else int(n), sub, tol, opts)
+            parts.append(part)
+            kept += part.n
+            if kept >= n:
+                break
+        out = Candidates.concatenate(parts) if len(parts) > 1 else parts[0]
+        if fill and out.n > n:
+            out = dataclasses.replace(
+                out[:n],
+                n_requested=out.n_requested,
+                n_dropped_ik=out.n_dropped_ik,
+                n_dropped_limits=out.n_dropped_limits,
+            )
+        return out
+
+    def _sample_placed(self, n, key, tol, opts) -> Candidates:
+        k_place, k_grip, k_ik = jax.random.split(key, 3)
+        seed = int(np.asarray(jax.random.randint(k_place, (), 0, 2**31 - 1)))
+        env = self.environment
+        pos, rot = env.placement_poses(env.sample_placement_params(n, np.random.default_rng(seed)))
+        params = self.sample_grip_params(n, k_grip)
+        gp, gr = (np.asarray(a) for a in self.grip_poses(params, pose=(pos, rot)))
+        qs, ok_ik, ok_lim = [], np.ones(n, bool), np.ones(n, bool)
+        for i, (arm, ki) in enumerate(zip(self.arms, jax.random.split(k_ik, self.k))):
+            q, _, _, conv = solve_ik(arm, gp[:, i], gr[:, i], ki, tol=tol, **opts)
+            lo, hi = arm.joint_limits
+            ok_lim &= np.all((q >= lo - 1e-6) & (q <= hi + 1e-6), axis=-1)
+            ok_ik &= np.asarray(conv)
+            qs.append(np.asarray(q))
+        idx = np.flatnonzero(ok_ik & ok_lim)
+        dt = self._dtype()
+        return Candidates(
+            q=tuple(to_device(q[idx], dt) for q in qs),
+            grip_pos=to_device(gp[idx], dt),
+            grip_rot=to_device(gr[idx], dt),
+            n_requested=n,
+            n_dropped_ik=int(np.sum(~ok_ik)),
+            n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)),
+            obj_pos=to_device(pos[idx], dt),
+            obj_rot=to_device(rot[idx], dt),
+        )
+
+    # ------------------------------------------------------------------ problems
+
+    def reference_points(self, candidates: Candidates) -> np.ndarray:
+        """``(n, 3)``: the reference point of every placed object (world)."""
+        pos, rot = np.asarray(candidates.obj_pos), np.asarray(candidates.obj_rot)
+        return pos + rot @ self.obj.ref_point
+
+    def placed_arrays(self, candidates: Candidates):
+        """``(G (n, 6, 6k), J^T (n, N, 6k), tau_offset (n, N))`` about each candidate's
+        reference point."""
+        self.check_candidates(candidates)
+        dt = self._dtype()
+        kin = self.kinematics(candidates)
+        return _assemble_placed(
+            self,
+            kin,
+            jnp.asarray(candidates.grip_pos, dt),
+            jnp.asarray(candidates.grip_rot, dt),
+            jnp.asarray(self.reference_points(candidates), dt),
+        )
+
+    def placed_wrenches(self, candidates: Candidates, operation, apex: bool) -> np.ndarray:
+        """``(n, Q, 6)`` external wrenches (the operation's forces, then with ``apex`` the
+        weight alone) about each candidate's reference point (numpy float64)."""
+        check_operation(operation)
+        pose = (np.asarray(candidates.obj_pos), np.asarray(candidates.obj_rot))
+        w = np.asarray(self.external_wrenches(operation, pose=pose), np.float64)
+        if apex:
+            w = np.concatenate([w, np.asarray(self.weight_wrench(pose), np.float64)[:, None]], 1)
+        return w
+
+    def contact_groups(self, candidates: Candidates, pads: bool):
+        """The candidates' contacts from geometry, grouped by their layout.
+
+        Returns:
+          A list of ``(idx, points (m, c, 3), normals (m, c, 3), friction (m, c),
+          max_normal_force (m, c))`` (numpy; ``inf`` where unbounded), one per distinct
+          number of contact points; ``idx`` the candidates' indices. With ``pads`` the
+          grips' pad points follow the environment's.
+        """
+        pos, rot = np.asarray(candidates.obj_pos), np.asarray(candidates.obj_rot)
+        env = self.environment
+        groups: dict = {}
+        for j in range(pos.shape[0]):
+            regs = contact_regions(env, pos[j], rot[j])
+            pts = [r["points"] for r in regs]
+            nrm = [np.broadcast_to(r["normal"], r["points"].shape) for r in regs]
+            mu = [np.full(len(r["points"]), r["friction"]) for r in regs]
+            fm = [
+                np.full(len(r["points"]), np.inf if r["max_normal_force"] is None else
+                        r["max_normal_force"])
+                for r in regs
+            ]
+            if pads:
+                pp, pn = pad_points(env.pads, candidates.grip_pos[j], candidates.grip_rot[j])
+                pts += list(pp)
+                nrm += list(pn)
+                mu += [np.full(4, env.pads.friction)] * self.k
+                fm += [np.full(4, env.pads.max_normal_force / 4)] * self.k
+            if not pts:
+                raise ValueError(
+                    f"candidates: candidate {j}'s object touches no support or fixture "
+                    f"(placement obj_pos {pos[j].tolist()})"
+                )
+            row = tuple(np.concatenate(x) for x in (pts, nrm, mu, fm))
+            groups.setdefault(len(row[0]), []).append((j, row))
+        out = []
+        for _, items in sorted(groups.items()):
+            idx = np.array([j for j, _ in items])
+            out.append((idx,) + tuple(np.stack([r[k] for _, r in items]) for k in range(4)))
+        return out
+
+    def model_problems(self, candidates: Candidates, operation, model: str, apex: bool):
+        """The problems of ``model`` for every candidate and force.
+
+        Returns:
+          A list of ``(idx, problem)``: ``problem`` a :class:`~jaxstab.GraspProblem`
+          (``"grasp"``) or :class:`~jaxstab.ContactProblem` with batch ``(m, Q)`` for the
+          candidates ``idx`` (``Q`` the operation's forces, plus the apex with ``apex``).
+        """
+        if model not in MODELS:
+            raise ValueError(f"model: expected one of {MODELS}, got {model!r}")
+        wext = self.placed_wrenches(candidates, operation, apex)  # (n, Q, 6)
+        ref = self.reference_points(candidates)
+        if model == "contacts":
+            out = []
+            for idx, P, N, mu, fm in self.contact_groups(candidates, pads=True):
+                b = (len(idx), wext.shape[1])
+                out.append((idx, contacts_problem(
+                    *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu, fm)),
+                    wext[idx], np.broadcast_to(ref[idx][:, None], b + (3,)))))
+            return out
+        arrays = tuple(np.asarray(a, np.float64) for a in self.placed_arrays(candidates))
+        if model == "grasp":
+            n = wext.shape[0]
+            return [(np.arange(n), self.placed_grasp_problem(arrays, wext))]
+        out = []
+        for idx, P, N, mu, fm in self.contact_groups(candidates, pads=False):
+            b = (len(idx), wext.shape[1])
+            G, JT, off = (np.broadcast_to(a[idx][:, None], b + a.shape[1:]) for a in arrays)
+            out.append((idx, hybrid_problem(
+                *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu)),
+                np.broadcast_to(fm[:, None], b + fm.shape[1:]),
+                wext[idx], np.broadcast_to(ref[idx][:, None], b + (3,)), G, JT, off,
+                self.limits())))
+        return out
+
+    def placed_grasp_problem(self, arrays, wext) -> GraspProblem:
+        """The grasp model's :class:`~jaxstab.GraspProblem`, batch ``(n, Q)``, from
+        :meth:`placed_arrays` and per-candidate wrenches ``(n, Q, 6)``."""
+        G, JT, off = (np.asarray(a) for a in arrays)
+        b = tuple(np.shape(wext)[:2])
+        bc = lambda a: np.broadcast_to(a[:, None], b + a.shape[1:])
+        tlo, thi, wlo, whi = self.limits()
+        return GraspProblem(
+            grasp_matrix=bc(G),
+            jacobian_t=bc(JT),
+            torque_lo=tlo,
+            torque_hi=thi,
+            wrench_lo=wlo,
+            wrench_hi=whi,
+            external_wrench=np.asarray(wext, G.dtype),
+            torque_offset=bc(off),
+        )
+
+
+def _env_scene_from_state(state: dict):
+    import types
+
+    scene = object.__new__(EnvironmentScene)
+    for name, value in state.items():
+        if name == "ik_options":
+            value = types.MappingProxyType(dict(value))
+        object.__setattr__(scene, name, value)
+    return scene
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _assemble_placed(scene, kin, grip_pos, grip_rot, ref):
+    return scene._assemble_impl(kin, grip_pos, grip_rot, ref)
