@@ -172,12 +172,22 @@ def board_on_table(
     )
     env = Environment(
         supports=(
-            Support("box", [0.45, 0.0, 0.1], half_size=[0.4, 0.5, 0.1], friction=table_friction,
-                    name="table"),
+            Support(
+                "box",
+                [0.45, 0.0, 0.1],
+                half_size=[0.4, 0.5, 0.1],
+                friction=table_friction,
+                name="table",
+            ),
         ),
         fixtures=(
-            Support("box", [0.45, 0.40, 0.225], half_size=[0.2, 0.02, 0.025],
-                    friction=fixture_friction, name="stop"),
+            Support(
+                "box",
+                [0.45, 0.40, 0.225],
+                half_size=[0.2, 0.02, 0.025],
+                friction=fixture_friction,
+                name="stop",
+            ),
         ),
         object_size=np.array([w, l, t]),
         placement=Placement("table", x_range=(-0.08, 0.08), y_range=(0.0, 0.0), fixture="stop"),

@@ -300,6 +300,8 @@ def screen(
     options=None,
     exact_samples: int = 48,
     exact_steps: int = 8,
+    model: Optional[str] = None,
+    cone: str = "exact",
 ) -> ScreenResult:
     r"""Screens candidate grasps: the margin of each under the operation, chunk by chunk.
 
@@ -338,6 +340,12 @@ def screen(
       options: :class:`jaxstab.SolverOptions` for the solver.
       exact_samples: cap samples per candidate for ``robust="exact"``.
       exact_steps: descent steps for ``robust="exact"``.
+      model: ``"grasp"`` (the grasp margin; the default without an environment),
+        ``"contacts"`` or ``"hybrid"`` (the default for an :class:`~jaxstab.EnvironmentScene`):
+        what each margin means is in :mod:`jaxstab.problems.environment_models`. The
+        environment models take ``robust="polyhedral"`` and ``early_stop=False`` only.
+      cone: the friction cones of ``"contacts"`` and ``"hybrid"``: ``"exact"`` or
+        ``"pyramid"`` (inscribed, conservative; see :func:`jaxstab.solve_contact_margin`).
 
     Returns:
       A :class:`ScreenResult`.
@@ -353,6 +361,29 @@ def screen(
     check_operation(operation)
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
+    if getattr(scene, "environment", None) is not None or model not in (None, "grasp"):
+        from jaxstab.environment_screening import screen_environment
+
+        if getattr(scene, "environment", None) is None:
+            raise ValueError(f"model: {model!r} needs a scene with an environment (supports)")
+        if robust != "polyhedral" or early_stop:
+            raise ValueError(
+                "robust, early_stop: a scene with an environment takes robust='polyhedral' "
+                f"and early_stop=False, got robust={robust!r}, early_stop={early_stop!r}"
+            )
+        kw = {} if chunk_size is None else dict(chunk_size=chunk_size)
+        return screen_environment(
+            scene,
+            candidates,
+            operation,
+            model=model or "hybrid",
+            cone=cone,
+            certify=certify,
+            check_apex=check_apex,
+            options=options,
+            progress=progress,
+            **kw,
+        )
     n = scene.check_candidates(candidates)
     if robust not in _ROBUST:
         raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")

@@ -373,6 +373,12 @@ def _area(poly: np.ndarray) -> float:
     return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
 
 
+def _turn(poly: np.ndarray) -> float:
+    """Twice the signed area of the polygon's first three vertices (> 0: counter-clockwise)."""
+    a, b = poly[1] - poly[0], poly[2] - poly[1]
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
 def _dedupe(poly: np.ndarray, tol: float) -> np.ndarray:
     keep = [p for i, p in enumerate(poly) if np.linalg.norm(p - poly[i - 1]) > tol]
     return np.array(keep).reshape(-1, 2)
@@ -397,13 +403,21 @@ def contact_regions(env: Environment, pos, rot) -> list:
                 if on @ n > -1 + 1e-9 or abs((oc - c) @ n) > TOUCH_TOL:
                     continue
                 # the object's face in the surface's (u, v) coordinates, clipped to the surface
-                corners = np.array([oc + a * ohu * ou + b * ohv * ov for a, b in
-                                    ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+                corners = np.array(
+                    [
+                        oc + a * ohu * ou + b * ohv * ov
+                        for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+                    ]
+                )
                 poly = np.stack([(corners - c) @ u, (corners - c) @ v], -1)
-                if _area(poly) > 0 and np.cross(poly[1] - poly[0], poly[2] - poly[1]) < 0:
+                if _area(poly) > 0 and _turn(poly) < 0:
                     poly = poly[::-1]
-                for a, b in ((np.array([1.0, 0]), hu), (np.array([-1.0, 0]), hu),
-                             (np.array([0, 1.0]), hv), (np.array([0, -1.0]), hv)):
+                for a, b in (
+                    (np.array([1.0, 0]), hu),
+                    (np.array([-1.0, 0]), hu),
+                    (np.array([0, 1.0]), hv),
+                    (np.array([0, -1.0]), hv),
+                ):
                     if math.isfinite(b):
                         poly = _clip(poly, a, b)
                 poly = _dedupe(poly, 1e-12)
@@ -411,8 +425,15 @@ def contact_regions(env: Environment, pos, rot) -> list:
                     continue
                 pts = c + poly[:, :1] * u + poly[:, 1:] * v
                 fmax = None if s.max_normal_force is None else s.max_normal_force / len(pts)
-                regions.append(dict(body=s.name, points=_read_only(pts), normal=n.copy(),
-                                    friction=s.friction, max_normal_force=fmax))
+                regions.append(
+                    dict(
+                        body=s.name,
+                        points=_read_only(pts),
+                        normal=n.copy(),
+                        friction=s.friction,
+                        max_normal_force=fmax,
+                    )
+                )
     return regions
 
 

@@ -200,13 +200,20 @@ class EnvironmentScene(Scene):
         env = self.environment
         groups: dict = {}
         for j in range(pos.shape[0]):
+            ok, why = env.check_pose(pos[j], rot[j])
+            if not ok:
+                raise ValueError(
+                    f"candidates: candidate {j} (obj_pos {np.round(pos[j], 6).tolist()}) {why}"
+                )
             regs = contact_regions(env, pos[j], rot[j])
             pts = [r["points"] for r in regs]
             nrm = [np.broadcast_to(r["normal"], r["points"].shape) for r in regs]
             mu = [np.full(len(r["points"]), r["friction"]) for r in regs]
             fm = [
-                np.full(len(r["points"]), np.inf if r["max_normal_force"] is None else
-                        r["max_normal_force"])
+                np.full(
+                    len(r["points"]),
+                    np.inf if r["max_normal_force"] is None else r["max_normal_force"],
+                )
                 for r in regs
             ]
             if pads:
@@ -215,11 +222,6 @@ class EnvironmentScene(Scene):
                 nrm += list(pn)
                 mu += [np.full(4, env.pads.friction)] * self.k
                 fm += [np.full(4, env.pads.max_normal_force / 4)] * self.k
-            if not pts:
-                raise ValueError(
-                    f"candidates: candidate {j}'s object touches no support or fixture "
-                    f"(placement obj_pos {pos[j].tolist()})"
-                )
             row = tuple(np.concatenate(x) for x in (pts, nrm, mu, fm))
             groups.setdefault(len(row[0]), []).append((j, row))
         out = []
@@ -244,9 +246,16 @@ class EnvironmentScene(Scene):
             out = []
             for idx, P, N, mu, fm in self.contact_groups(candidates, pads=True):
                 b = (len(idx), wext.shape[1])
-                out.append((idx, contacts_problem(
-                    *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu, fm)),
-                    wext[idx], np.broadcast_to(ref[idx][:, None], b + (3,)))))
+                out.append(
+                    (
+                        idx,
+                        contacts_problem(
+                            *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu, fm)),
+                            wext[idx],
+                            np.broadcast_to(ref[idx][:, None], b + (3,)),
+                        ),
+                    )
+                )
             return out
         arrays = tuple(np.asarray(a, np.float64) for a in self.placed_arrays(candidates))
         if model == "grasp":
@@ -256,11 +265,21 @@ class EnvironmentScene(Scene):
         for idx, P, N, mu, fm in self.contact_groups(candidates, pads=False):
             b = (len(idx), wext.shape[1])
             G, JT, off = (np.broadcast_to(a[idx][:, None], b + a.shape[1:]) for a in arrays)
-            out.append((idx, hybrid_problem(
-                *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu)),
-                np.broadcast_to(fm[:, None], b + fm.shape[1:]),
-                wext[idx], np.broadcast_to(ref[idx][:, None], b + (3,)), G, JT, off,
-                self.limits())))
+            out.append(
+                (
+                    idx,
+                    hybrid_problem(
+                        *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu)),
+                        np.broadcast_to(fm[:, None], b + fm.shape[1:]),
+                        wext[idx],
+                        np.broadcast_to(ref[idx][:, None], b + (3,)),
+                        G,
+                        JT,
+                        off,
+                        self.limits(),
+                    ),
+                )
+            )
         return out
 
     def placed_grasp_problem(self, arrays, wext) -> GraspProblem:

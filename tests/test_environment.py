@@ -1,0 +1,278 @@
+"""Scenes with an environment: contacts from geometry, the three models, the hybrid margin's
+normalization, against closed-form cases and an independent Clarabel program."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import jaxstab
+from jaxstab.problems.environment import contact_regions
+from jaxstab.problems.environment_models import HYBRID_RESERVE
+
+#: margins of the native contact kernel (float64 inside) on float32 problem data against a
+#: float64 Clarabel solve: the data's rounding (1e-7 relative) moves margins by ~1e-6
+MARGIN_TOL = 5e-5
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return jaxstab.scenes.board_on_table()
+
+
+@pytest.fixture(scope="module")
+def cands(scene):
+    return scene.sample_candidates(64, jax.random.PRNGKey(1))
+
+
+def test_contact_regions_closed_form(scene):
+    # board centred at x = 0.45 + 0.02, against the stop: y = 0.38 - 0.3, on the table top z = 0.2
+    env = scene.environment
+    pos, rot = env.placement_poses(np.array([[0.02, 0.0, 0.0]]))
+    assert np.allclose(pos[0], [0.47, 0.08, 0.215], atol=1e-12)
+    regs = {r["body"]: r for r in contact_regions(env, pos[0], rot[0])}
+    assert set(regs) == {"table", "stop"}
+    bottom = regs["table"]["points"]
+    want = {(x, y) for x in (0.32, 0.62) for y in (-0.22, 0.38)}
+    assert {(round(p[0], 9), round(p[1], 9)) for p in bottom} == want
+    assert np.allclose(bottom[:, 2], 0.2) and np.allclose(regs["table"]["normal"], [0, 0, 1])
+    # the end face (x in [0.32, 0.62], z in [0.2, 0.23]) against the stop's face
+    # (x in [0.25, 0.65], z in [0.2, 0.25]): the end face itself
+    end = regs["stop"]["points"]
+    assert np.allclose(end[:, 1], 0.38)
+    assert {(round(p[0], 9), round(p[2], 9)) for p in end} == {
+        (x, z) for x in (0.32, 0.62) for z in (0.2, 0.23)
+    }
+    assert np.allclose(regs["stop"]["normal"], [0, -1, 0])
+    assert regs["table"]["friction"] == 0.4 and regs["stop"]["friction"] == 0.3
+
+
+def test_overhang_clips_the_region():
+    table = jaxstab.Support("box", [0.0, 0.0, -0.05], half_size=[0.1, 0.5, 0.05], name="t")
+    env = jaxstab.Environment(
+        supports=(table,), object_size=[0.4, 0.2, 0.02], placement=jaxstab.Placement("t")
+    )
+    pos, rot = env.placement_poses(np.array([[0.05, 0.0, 0.0]]))
+    (reg,) = contact_regions(env, pos[0], rot[0])
+    xs = sorted({round(p[0], 9) for p in reg["points"]})
+    assert xs == [-0.1, 0.1]  # object spans [-0.15, 0.25], table [-0.1, 0.1]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(shape="sphere"), "shape"),
+        (dict(friction=-0.1), "friction"),
+        (dict(half_size=[0.1, 0.0, 0.1]), "half_size"),
+        (dict(max_normal_force=0.0), "max_normal_force"),
+    ],
+)
+def test_bad_support(kwargs, match):
+    kw = dict(shape="box", pos=[0, 0, 0], half_size=[0.1, 0.1, 0.1], name="bench")
+    kw.update(kwargs)
+    with pytest.raises(ValueError, match=f"support 'bench'.*{match}"):
+        jaxstab.Support(**kw)
+
+
+def test_turned_object_against_fixture_refused(scene):
+    env = scene.environment
+    turned = jaxstab.Environment(
+        supports=env.supports,
+        fixtures=env.fixtures,
+        object_size=env.object_size,
+        placement=jaxstab.Placement("table", yaw_range=(0.2, 0.2), fixture="stop"),
+    )
+    with pytest.raises(ValueError, match="yaw_range"):
+        turned.placement_poses(np.array([[0.0, 0.0, 0.2]]))
+
+
+def test_intersecting_and_floating_placements(scene, cands):
+    env = scene.environment
+    ok, _ = env.check_pose(np.asarray(cands.obj_pos[0]), np.asarray(cands.obj_rot[0]))
+    assert ok
+    sunk = np.asarray(cands.obj_pos[0]) - [0, 0, 0.01]
+    ok, why = env.check_pose(sunk, np.eye(3))
+    assert not ok and "intersects 'table'" in why
+    ok, why = env.check_pose(sunk + [0, -0.1, 0.2], np.eye(3))
+    assert not ok and "floats" in why
+    bad = jaxstab.Candidates(
+        q=cands.q,
+        grip_pos=cands.grip_pos,
+        grip_rot=cands.grip_rot,
+        obj_pos=np.asarray(cands.obj_pos) - [0, 0, 0.01],
+        obj_rot=cands.obj_rot,
+    )
+    with pytest.raises(ValueError, match="candidate 0 .*intersects 'table'"):
+        jaxstab.screen(scene, bad, progress=False)
+
+
+def _hybrid_clarabel(P, N, mu, wext, ref, G, JT, toff, limits, eps):
+    """The hybrid margin as its definition reads, in Clarabel (float64)."""
+    import clarabel
+    from scipy import sparse
+
+    c, m = len(mu), G.shape[1]
+    nv = 3 * c + m + 1
+    cen = P.mean(0)
+    L = math.sqrt(np.mean(np.sum((P - cen) ** 2, 1)))
+    tau_c = wext[3:] + np.cross(ref - cen, wext[:3])
+    W = math.sqrt(wext[:3] @ wext[:3] + tau_c @ tau_c / L**2)
+    rho = eps * W
+    A_eq = np.zeros((6, nv))
+    for i in range(c):
+        A_eq[:3, 3 * i : 3 * i + 3] = np.eye(3)
+        d = P[i] - ref
+        A_eq[3:, 3 * i : 3 * i + 3] = [[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]]
+    A_eq[:, 3 * c : 3 * c + m] = G
+    tlo, thi, wlo, whi = limits
+    rw, rt = (whi - wlo) / 2, (thi - tlo) / 2
+    rows, rhs = [], []
+    for j in range(m):
+        for sg, b in ((1, whi[j]), (-1, -wlo[j])):
+            r = np.zeros(nv)
+            r[3 * c + j], r[-1] = sg, rw[j]
+            rows.append(r)
+            rhs.append(b)
+    for k in range(JT.shape[0]):
+        for sg, b in ((1, thi[k] - toff[k]), (-1, toff[k] - tlo[k])):
+            r = np.zeros(nv)
+            r[3 * c : 3 * c + m], r[-1] = sg * JT[k], rt[k]
+            rows.append(r)
+            rhs.append(b)
+    cap = np.zeros(nv)
+    cap[-1] = 1.0
+    rows.append(cap)
+    rhs.append(1.0)
+    socs = []
+    for i in range(c):
+        A = np.zeros((4, nv))
+        A[0, 3 * i : 3 * i + 3], A[0, -1] = -mu[i] * N[i], mu[i] * rho
+        A[1:, 3 * i : 3 * i + 3] = -(np.eye(3) - np.outer(N[i], N[i]))
+        socs.append(A)
+    A = sparse.csc_matrix(np.vstack([A_eq, np.array(rows)] + socs))
+    b = np.concatenate([-wext, rhs, np.zeros(4 * c)])
+    cones = [clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(len(rhs))]
+    cones += [clarabel.SecondOrderConeT(4)] * c
+    q = np.zeros(nv)
+    q[-1] = -1.0
+    st = clarabel.DefaultSettings()
+    st.verbose = False
+    sol = clarabel.DefaultSolver(sparse.csc_matrix((nv, nv)), q, A, b, cones, st).solve()
+    assert str(sol.status) == "Solved"
+    s = sol.x[-1]
+    return s if s >= 0 else s / (1 - s)
+
+
+def test_hybrid_matches_its_definition(scene, cands):
+    op = scene.default_operation()
+    ((idx, prob),) = scene.model_problems(cands[:12], op, "hybrid", apex=False)
+    sol = jaxstab.solve_contact_margin(prob)
+    sub = cands[:12]
+    wext = scene.placed_wrenches(sub, op, False)
+    ref = scene.reference_points(sub)
+    G, JT, off = (np.asarray(a, np.float64) for a in scene.placed_arrays(sub))
+    groups = scene.contact_groups(sub, pads=False)
+    ((_, P, N, mu, _),) = groups
+    for a in range(12):
+        for f in (0, 3):
+            want = _hybrid_clarabel(
+                P[a],
+                N[a],
+                mu[a],
+                wext[a, f],
+                ref[a],
+                G[a],
+                JT[a],
+                off[a],
+                scene.limits(),
+                HYBRID_RESERVE,
+            )
+            assert abs(float(sol.margin[a, f]) - want) < MARGIN_TOL, (a, f)
+
+
+def test_contacts_model_matches_clarabel(scene, cands):
+    from jaxstab.solvers.reference.clarabel import reference_margin
+
+    ((idx, prob),) = scene.model_problems(cands[:8], scene.default_operation(), "contacts", True)
+    sol = jaxstab.solve_contact_margin(prob)
+    ref = reference_margin(prob)
+    assert np.max(np.abs(np.asarray(sol.margin) - ref.margin)) < MARGIN_TOL
+    assert prob.n_contacts == 12  # 4 table + 4 stop + 4 pad points
+
+
+def _scaled_torques(scene, factor):
+    arm = scene.arms[0]
+    lo, hi = arm.torque_limits
+    weak = jaxstab.Robot.from_mujoco(arm.model, arm.tool, torque_limits=(factor * lo, factor * hi))
+    return scene.replace(arms=(weak,))
+
+
+def test_weaker_arms_lower_the_hybrid_margin_where_torques_bind(scene, cands):
+    op = scene.default_operation()
+    m1 = jaxstab.screen(scene, cands, op, progress=False).margin
+    strong = jaxstab.screen(_scaled_torques(scene, 100.0), cands, op, progress=False).margin
+    weak = jaxstab.screen(_scaled_torques(scene, 0.5), cands, op, progress=False).margin
+    binds = strong > m1 + 1e-3  # removing the torque limits raises the margin: one binds
+    assert binds.sum() >= 10
+    assert np.all(weak[binds] < m1[binds] - 1e-3)
+    assert np.all(weak <= m1 + MARGIN_TOL)
+    # today's contact margin with torque rows (reserve 1): the same arms hardly matter
+    wext = scene.placed_wrenches(cands, op, False)[:, 2]
+    ref = scene.reference_points(cands)
+    ((idx, P, N, mu, _),) = scene.contact_groups(cands, pads=False)
+
+    def old(sc):
+        G, JT, off = (np.asarray(a, np.float64) for a in sc.placed_arrays(cands))
+        tlo, thi, wlo, whi = sc.limits()
+        p = jaxstab.ContactProblem(P, N, mu, wext, ref, None, G, wlo, whi, JT, tlo, thi, off)
+        return np.asarray(jaxstab.solve_contact_margin(p).margin)
+
+    moved_old = np.median(np.abs(old(_scaled_torques(scene, 0.5)) - old(scene)))
+    moved_new = np.median(np.abs(weak - m1))
+    assert moved_new > 10 * moved_old
+
+
+def test_grasp_stable_implies_hybrid_stable():
+    # a light drill and strong grips, so that many candidates hold by the grasp alone
+    scene = jaxstab.scenes.board_on_table(
+        drill_force=12.0, mass=1.0, grip_force=(80.0, 150.0, 80.0), grip_torque=(8.0, 6.0, 8.0)
+    )
+    cands = scene.sample_candidates(2000, jax.random.PRNGKey(7))
+    assert cands.n >= 1500
+    op = scene.default_operation()
+    g = jaxstab.screen(scene, cands, op, model="grasp", progress=False)
+    h = jaxstab.screen(scene, cands, op, model="hybrid", progress=False)
+    assert 0.1 < g.stable.mean() < 0.9
+    assert np.all(h.stable[g.stable])
+    held = g.stable & (g.margin <= 1)
+    assert np.all(h.margin[held] >= g.margin[held] - 1e-2)  # O(eps) below at worst
+
+
+def test_models_and_errors(scene, cands):
+    op = scene.default_operation()
+    res = {
+        m: jaxstab.screen(scene, cands[:16], op, model=m, progress=False)
+        for m in ("grasp", "contacts", "hybrid")
+    }
+    default = jaxstab.screen(scene, cands[:16], op, progress=False)
+    assert np.array_equal(default.margin, res["hybrid"].margin)
+    pyr = jaxstab.screen(scene, cands[:16], op, cone="pyramid", progress=False)
+    assert np.all(pyr.margin <= res["hybrid"].margin + MARGIN_TOL)  # inscribed: conservative
+    cert = jaxstab.screen(scene, cands[:16], op, certify=True, progress=False)
+    assert np.array_equal(cert.stable, res["hybrid"].stable)
+    ideal = jaxstab.ForcefulOperation(point=op.point, force=40.0 * op.axis)
+    r = jaxstab.screen(scene, cands[:16], ideal, progress=False)
+    assert r.per_primitive.shape == (16, 1) and np.all(np.isnan(r.apex_margin))
+    with pytest.raises(ValueError, match="model"):
+        jaxstab.screen(scene, cands[:4], op, model="magic", progress=False)
+    with pytest.raises(ValueError, match="robust"):
+        jaxstab.screen(scene, cands[:4], op, robust="exact", progress=False)
+    plain = jaxstab.scenes.dual_arm_board()
+    with pytest.raises(ValueError, match="model"):
+        jaxstab.screen(
+            plain, plain.sample_candidates(4, jax.random.PRNGKey(0)), model="hybrid", progress=False
+        )
+    no_place = jaxstab.Candidates(q=cands.q, grip_pos=cands.grip_pos, grip_rot=cands.grip_rot)
+    with pytest.raises(ValueError, match="obj_pos"):
+        jaxstab.screen(scene, no_place, op, progress=False)
