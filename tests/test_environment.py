@@ -276,3 +276,38 @@ def test_models_and_errors(scene, cands):
     no_place = jaxstab.Candidates(q=cands.q, grip_pos=cands.grip_pos, grip_rot=cands.grip_rot)
     with pytest.raises(ValueError, match="obj_pos"):
         jaxstab.screen(scene, no_place, op, progress=False)
+
+
+def test_shipped_file_is_the_python_scene(scene, cands):
+    import importlib.resources
+
+    path = importlib.resources.files("jaxstab").joinpath("assets", "board_on_table.toml")
+    loaded, ops = jaxstab.load_scene(str(path))
+    assert isinstance(loaded, jaxstab.EnvironmentScene)
+    assert loaded.environment == scene.environment
+    for model in ("grasp", "contacts", "hybrid"):
+        a = jaxstab.screen(scene, cands[:16], model=model, progress=False).margin
+        b = jaxstab.screen(loaded, cands[:16], ops["drill"], model=model, progress=False).margin
+        assert np.max(np.abs(a - b)) < MARGIN_TOL, model
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (("friction = 0.4", "friction = -0.4"), "support[0].friction"),
+        (('shape = "box"\npos = [0.45, 0.0', 'shape = "cone"\npos = [0.45, 0.0'), "support[0].shape"),
+        (('fixture = "stop"', 'fixture = "vise"'), "placement.fixture"),
+        (("half_size = [0.4, 0.5, 0.1]", "half_size = [0.4, 0.0, 0.1]"), "support[0].half_size"),
+    ],
+)
+def test_bad_environment_file(tmp_path, edit, key):
+    import importlib.resources
+
+    src = importlib.resources.files("jaxstab").joinpath("assets", "board_on_table.toml")
+    text = src.read_text()
+    assert edit[0] in text
+    p = tmp_path / "bad.toml"
+    p.write_text(text.replace(edit[0], edit[1], 1).replace('"dual_panda.xml"', repr(
+        str(importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")))))
+    with pytest.raises(jaxstab.SceneFileError, match=f"key '{key.replace('[', '.').replace(']', '.')}"):
+        jaxstab.load_scene(str(p))

@@ -24,6 +24,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from jaxstab.io.environment_file import ENVIRONMENT_KEYS, read_environment
+
 __all__ = ["SceneFileError", "load_scene", "default_scene_path", "rpy_deg_to_matrix"]
 
 _SIDES = {"+x": 0, "-x": 0, "+y": 1, "-y": 1, "+z": 2, "-z": 2}
@@ -72,6 +74,7 @@ _ALL_KEYS = frozenset(
         "restarts",
         "tol",
     )
+    + ENVIRONMENT_KEYS
 )
 
 
@@ -305,6 +308,7 @@ def load_scene(path):
     import tomllib
 
     from jaxstab.problems.operations import ConicOperation, ForcefulOperation
+    from jaxstab.problems.environment_scene import EnvironmentScene
     from jaxstab.problems.scene import Scene
     from jaxstab.problems.scene_parts import Face, Grip, HeldObject
 
@@ -452,12 +456,15 @@ def load_scene(path):
             if v is not None:
                 ik_options[k] = v
         ik.finish()
+    env = read_environment(top, size, lambda k, e: _rewrap(spath, k, e))
     top.finish()
 
     if gvec is None:
         gvec = robot_gravity if robot_gravity is not None else np.array([0.0, 0.0, -9.81])
     try:
-        scene = Scene(
+        kind, extra = (Scene, {}) if env is None else (EnvironmentScene, dict(environment=env))
+        scene = kind(
+            **extra,
             arms=arms,
             obj=obj,
             grips=grips,
