@@ -311,3 +311,23 @@ def test_bad_environment_file(tmp_path, edit, key):
         str(importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")))))
     with pytest.raises(jaxstab.SceneFileError, match=f"key '{key.replace('[', '.').replace(']', '.')}"):
         jaxstab.load_scene(str(p))
+
+
+def test_cli_screen_and_bad_file(tmp_path, capsys):
+    import importlib.resources
+
+    from jaxstab.cli.main import main
+
+    assets = importlib.resources.files("jaxstab").joinpath("assets")
+    text = assets.joinpath("board_on_table.toml").read_text()
+    text = text.replace('"dual_panda.xml"', repr(str(assets.joinpath("dual_panda.xml"))))
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("friction = 0.3", "friction = -0.3"))
+    assert main(["screen", str(bad), "--n", "4", "--out", str(tmp_path / "r.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fixture[0].friction" in err[0]
+    good = tmp_path / "good.toml"
+    good.write_text(text)
+    out = str(tmp_path / "r.npz")
+    assert main(["screen", str(good), "--n", "8", "--model", "contacts", "--quiet", "--out", out]) == 0
+    assert np.load(out)["margin"].shape[0] > 0

@@ -150,7 +150,9 @@ def cmd_screen(args, prog: Progress) -> int:
     scene, name, op, _ = _load(args.scene, args.operation)
     t_start = time.perf_counter()
     cands, t_ik = sample(scene, args.n, args.seed, prog)
-    res, tim = screen_chunked(scene, cands, op, certify=args.certify, prog=prog)
+    res, tim = screen_chunked(
+        scene, cands, op, certify=args.certify, prog=prog, model=getattr(args, "model", None)
+    )
     params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
 
     arrays = _candidate_arrays(cands, params)

@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="arrays (.npz); the JSON summary goes next to it with the same stem",
     )
     s.add_argument("--csv", default=None, help="also write one CSV row per candidate here")
+    s.add_argument(
+        "--model",
+        choices=("grasp", "contacts", "hybrid"),
+        default=None,
+        help="stability model (default: grasp; hybrid for a scene with [[support]])",
+    )
 
     r = add(
         "refine",

@@ -217,7 +217,9 @@ def settle_certified(scene, cands, op, res):
     return out, int(rows.size)
 
 
-def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: int = SCREEN_CHUNK):
+def screen_chunked(
+    scene, cands, op, *, certify: bool, prog: Progress, chunk: int = SCREEN_CHUNK, model=None
+):
     """:func:`jaxstab.screen` chunk by chunk (progress, one compilation), with timings.
 
     Every chunk has the same size (the last is padded by repeating its last candidate), so the
@@ -243,14 +245,14 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
             idx = np.concatenate([np.arange(c0, c1), np.full(size - m, c1 - 1)])
             sub = cands if (c0 == 0 and c1 == n) else cands[idx]
             t0 = time.perf_counter()
-            r = screen(scene, sub, op, certify=certify, progress=False)
+            r = screen(scene, sub, op, certify=certify, progress=False, model=model)
             times.append(time.perf_counter() - t0)
             parts.append((r, m))
             st.update(c1)
         rerun = 0.0
         if len(parts) == 1:  # steady state of the only chunk: run it again (compiled now)
             t0 = time.perf_counter()
-            screen(scene, sub, op, certify=certify, progress=False)
+            screen(scene, sub, op, certify=certify, progress=False, model=model)
             rerun = time.perf_counter() - t0
     steady_chunk = float(np.median(times[1:])) if len(times) > 1 else rerun
     per_cand = steady_chunk / size
@@ -269,7 +271,7 @@ def screen_chunked(scene, cands, op, *, certify: bool, prog: Progress, chunk: in
         robust="polyhedral",
     )
     settled = 0
-    if certify:
+    if certify and getattr(scene, "environment", None) is None:  # (grasp LPs only)
         res, settled = settle_certified(scene, cands, op, res)
     timing = dict(
         first=times[0],
