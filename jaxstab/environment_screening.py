@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -73,6 +74,7 @@ def screen_environment(
         t1 = time.perf_counter()
         t["build"] += t1 - t0
         for idx, prob in problems:
+            sol: Any
             if model == "grasp":
                 sol = solve_margin(prob, certify=certify, options=options)
             else:

@@ -174,8 +174,8 @@ def board_on_table(
         supports=(
             Support(
                 "box",
-                [0.45, 0.0, 0.1],
-                half_size=[0.4, 0.5, 0.1],
+                np.array([0.45, 0.0, 0.1]),
+                half_size=np.array([0.4, 0.5, 0.1]),
                 friction=table_friction,
                 name="table",
             ),
@@ -183,8 +183,8 @@ def board_on_table(
         fixtures=(
             Support(
                 "box",
-                [0.45, 0.40, 0.225],
-                half_size=[0.2, 0.02, 0.025],
+                np.array([0.45, 0.40, 0.225]),
+                half_size=np.array([0.2, 0.02, 0.025]),
                 friction=fixture_friction,
                 name="stop",
             ),

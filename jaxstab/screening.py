@@ -373,7 +373,7 @@ def screen(
             )
         kw = {} if chunk_size is None else dict(chunk_size=chunk_size)
         return screen_environment(
-            scene,
+            scene,  # type: ignore[arg-type]
             candidates,
             operation,
             model=model or "hybrid",

@@ -295,7 +295,10 @@ def test_shipped_file_is_the_python_scene(scene, cands):
     "edit, key",
     [
         (("friction = 0.4", "friction = -0.4"), "support[0].friction"),
-        (('shape = "box"\npos = [0.45, 0.0', 'shape = "cone"\npos = [0.45, 0.0'), "support[0].shape"),
+        (
+            ('shape = "box"\npos = [0.45, 0.0', 'shape = "cone"\npos = [0.45, 0.0'),
+            "support[0].shape",
+        ),
         (('fixture = "stop"', 'fixture = "vise"'), "placement.fixture"),
         (("half_size = [0.4, 0.5, 0.1]", "half_size = [0.4, 0.0, 0.1]"), "support[0].half_size"),
     ],
@@ -307,9 +310,15 @@ def test_bad_environment_file(tmp_path, edit, key):
     text = src.read_text()
     assert edit[0] in text
     p = tmp_path / "bad.toml"
-    p.write_text(text.replace(edit[0], edit[1], 1).replace('"dual_panda.xml"', repr(
-        str(importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml")))))
-    with pytest.raises(jaxstab.SceneFileError, match=f"key '{key.replace('[', '.').replace(']', '.')}"):
+    p.write_text(
+        text.replace(edit[0], edit[1], 1).replace(
+            '"dual_panda.xml"',
+            repr(str(importlib.resources.files("jaxstab").joinpath("assets", "dual_panda.xml"))),
+        )
+    )
+    with pytest.raises(
+        jaxstab.SceneFileError, match=f"key '{key.replace('[', '.').replace(']', '.')}"
+    ):
         jaxstab.load_scene(str(p))
 
 
@@ -329,5 +338,7 @@ def test_cli_screen_and_bad_file(tmp_path, capsys):
     good = tmp_path / "good.toml"
     good.write_text(text)
     out = str(tmp_path / "r.npz")
-    assert main(["screen", str(good), "--n", "8", "--model", "contacts", "--quiet", "--out", out]) == 0
+    assert (
+        main(["screen", str(good), "--n", "8", "--model", "contacts", "--quiet", "--out", out]) == 0
+    )
     assert np.load(out)["margin"].shape[0] > 0

@@ -249,7 +249,7 @@ class EnvironmentScene(Scene):
                 out.append(
                     (
                         idx,
-                        contacts_problem(
+                        contacts_problem(  # type: ignore[call-arg]
                             *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu, fm)),
                             wext[idx],
                             np.broadcast_to(ref[idx][:, None], b + (3,)),
@@ -268,8 +268,8 @@ class EnvironmentScene(Scene):
             out.append(
                 (
                     idx,
-                    hybrid_problem(
-                        *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu)),
+                    hybrid_problem(  # type: ignore[call-arg]
+                        *(np.broadcast_to(x[:, None], b + x.shape[1:]) for x in (P, N, mu)),  # type: ignore[arg-type]
                         np.broadcast_to(fm[:, None], b + fm.shape[1:]),
                         wext[idx],
                         np.broadcast_to(ref[idx][:, None], b + (3,)),
@@ -290,14 +290,14 @@ class EnvironmentScene(Scene):
         bc = lambda a: np.broadcast_to(a[:, None], b + a.shape[1:])
         tlo, thi, wlo, whi = self.limits()
         return GraspProblem(
-            grasp_matrix=bc(G),
-            jacobian_t=bc(JT),
-            torque_lo=tlo,
-            torque_hi=thi,
-            wrench_lo=wlo,
-            wrench_hi=whi,
-            external_wrench=np.asarray(wext, G.dtype),
-            torque_offset=bc(off),
+            grasp_matrix=jnp.asarray(bc(G)),
+            jacobian_t=jnp.asarray(bc(JT)),
+            torque_lo=jnp.asarray(tlo),
+            torque_hi=jnp.asarray(thi),
+            wrench_lo=jnp.asarray(wlo),
+            wrench_hi=jnp.asarray(whi),
+            external_wrench=jnp.asarray(np.asarray(wext, G.dtype)),
+            torque_offset=jnp.asarray(bc(off)),
         )
 
 

@@ -319,8 +319,8 @@ class Candidates:
         if not placed and any(p.obj_pos is not None for p in parts):
             raise ValueError("parts: expected all or none of the parts to carry object poses")
         return Candidates(
-            obj_pos=jnp.concatenate([p.obj_pos for p in parts]) if placed else None,
-            obj_rot=jnp.concatenate([p.obj_rot for p in parts]) if placed else None,
+            obj_pos=jnp.concatenate([p.obj_pos for p in parts]) if placed else None,  # type: ignore[misc]
+            obj_rot=jnp.concatenate([p.obj_rot for p in parts]) if placed else None,  # type: ignore[misc]
             q=tuple(jnp.concatenate([p.q[i] for p in parts]) for i in range(len(parts[0].q))),
             grip_pos=jnp.concatenate([p.grip_pos for p in parts]),
             grip_rot=jnp.concatenate([p.grip_rot for p in parts]),
