@@ -342,3 +342,29 @@ def test_cli_screen_and_bad_file(tmp_path, capsys):
         main(["screen", str(good), "--n", "8", "--model", "contacts", "--quiet", "--out", out]) == 0
     )
     assert np.load(out)["margin"].shape[0] > 0
+
+
+def test_batched_contacts_equal_the_single_placement_ones():
+    # a turned object overhanging a small table: clipped polygons of 3 to 8 vertices
+    table = jaxstab.Support("box", [0.0, 0.0, -0.05], half_size=[0.15, 0.12, 0.05], name="t")
+    plane = jaxstab.Support("plane", [0.0, 0.0, -0.5], name="floor")
+    env = jaxstab.Environment(
+        supports=(table, plane),
+        object_size=[0.4, 0.2, 0.02],
+        placement=jaxstab.Placement("t", (-0.1, 0.1), (-0.1, 0.1), (-math.pi, math.pi)),
+    )
+    from jaxstab.problems.environment_batch import penetration_depths, placed_contacts
+
+    pos, rot = env.placement_poses(env.sample_placement_params(200, np.random.default_rng(3)))
+    pieces = placed_contacts(env, pos, rot)
+    counts = set()
+    for j in range(200):
+        (one,) = contact_regions(env, pos[j], rot[j])
+        (mine,) = [p for p in pieces if p[0][j]]
+        counts.add(len(one["points"]))
+        assert mine[1].shape[1] == len(one["points"])
+        assert np.allclose(np.sort(mine[1][j], 0), np.sort(one["points"], 0), atol=1e-12)
+    assert len(counts) >= 3
+    assert np.all(penetration_depths(env, pos, rot) <= 1e-9)
+    sunk = pos - [0, 0, 0.003]
+    assert np.allclose(penetration_depths(env, sunk, rot)[:, 0], 0.003, atol=1e-9)

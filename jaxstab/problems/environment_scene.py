@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.kinematics.ik import solve_ik
-from jaxstab.problems.environment import Environment, contact_regions, pad_points
+from jaxstab.problems.environment import TOUCH_TOL, Environment, pad_points
+from jaxstab.problems.environment_batch import penetration_depths, placed_contacts
 from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid_problem
 from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import check_operation
@@ -192,42 +193,50 @@ class EnvironmentScene(Scene):
 
         Returns:
           A list of ``(idx, points (m, c, 3), normals (m, c, 3), friction (m, c),
-          max_normal_force (m, c))`` (numpy; ``inf`` where unbounded), one per distinct
-          number of contact points; ``idx`` the candidates' indices. With ``pads`` the
-          grips' pad points follow the environment's.
+          max_normal_force (m, c))`` (numpy; ``inf`` where unbounded), one per distinct set
+          of contact regions; ``idx`` the candidates' indices. With ``pads`` the grips' pad
+          points follow the environment's.
+
+        Raises:
+          ValueError: a placement that intersects a support or fixture, or touches none
+            (naming the candidate).
         """
         pos, rot = np.asarray(candidates.obj_pos), np.asarray(candidates.obj_rot)
         env = self.environment
-        groups: dict = {}
-        for j in range(pos.shape[0]):
-            ok, why = env.check_pose(pos[j], rot[j])
-            if not ok:
-                raise ValueError(
-                    f"candidates: candidate {j} (obj_pos {np.round(pos[j], 6).tolist()}) {why}"
-                )
-            regs = contact_regions(env, pos[j], rot[j])
-            pts = [r["points"] for r in regs]
-            nrm = [np.broadcast_to(r["normal"], r["points"].shape) for r in regs]
-            mu = [np.full(len(r["points"]), r["friction"]) for r in regs]
-            fm = [
-                np.full(
-                    len(r["points"]),
-                    np.inf if r["max_normal_force"] is None else r["max_normal_force"],
-                )
-                for r in regs
-            ]
-            if pads:
-                pp, pn = pad_points(env.pads, candidates.grip_pos[j], candidates.grip_rot[j])
-                pts += list(pp)
-                nrm += list(pn)
-                mu += [np.full(4, env.pads.friction)] * self.k
-                fm += [np.full(4, env.pads.max_normal_force / 4)] * self.k
-            row = tuple(np.concatenate(x) for x in (pts, nrm, mu, fm))
-            groups.setdefault(len(row[0]), []).append((j, row))
+        n = pos.shape[0]
+        depth = penetration_depths(env, pos, rot)
+        if np.any(depth > TOUCH_TOL):
+            j, b = np.argwhere(depth > TOUCH_TOL)[0]
+            raise ValueError(
+                f"candidates: candidate {j} (obj_pos {np.round(pos[j], 6).tolist()}) intersects "
+                f"{env.bodies[b].name!r} by {depth[j, b]:.3g} m"
+            )
+        pieces = placed_contacts(env, pos, rot)
+        M = np.stack([p[0] for p in pieces], 1) if pieces else np.zeros((n, 0), bool)
+        if n and not M.any(1).all():
+            j = int(np.flatnonzero(~M.any(1))[0])
+            raise ValueError(
+                f"candidates: candidate {j} (obj_pos {np.round(pos[j], 6).tolist()}) floats: "
+                f"touches no support or fixture"
+            )
+        if pads:
+            pp, pn = pad_points(env.pads, candidates.grip_pos, candidates.grip_rot)  # (n, k, 4, 3)
         out = []
-        for _, items in sorted(groups.items()):
-            idx = np.array([j for j, _ in items])
-            out.append((idx,) + tuple(np.stack([r[k] for _, r in items]) for k in range(4)))
+        rows, inv = np.unique(M, axis=0, return_inverse=True)
+        for r, row in enumerate(rows):
+            idx = np.flatnonzero(inv.reshape(-1) == r)
+            sel = [pieces[i] for i in np.flatnonzero(row)]
+            P = [p[1][idx] for p in sel]
+            N = [np.broadcast_to(p[2], x.shape) for p, x in zip(sel, P)]
+            mu = [np.full(x.shape[:2], p[3]) for p, x in zip(sel, P)]
+            fm = [np.full(x.shape[:2], np.inf if p[4] is None else p[4]) for p, x in zip(sel, P)]
+            if pads:
+                m = len(idx)
+                P.append(pp[idx].reshape(m, -1, 3))
+                N.append(pn[idx].reshape(m, -1, 3))
+                mu.append(np.full((m, 4 * self.k), env.pads.friction))
+                fm.append(np.full((m, 4 * self.k), env.pads.max_normal_force / 4))
+            out.append((idx,) + tuple(np.concatenate(x, 1) for x in (P, N, mu, fm)))
         return out
 
     def model_problems(self, candidates: Candidates, operation, model: str, apex: bool):

@@ -1,0 +1,133 @@
+"""The contacts of many placements at once: :func:`placed_contacts`, the batched twin of
+:func:`jaxstab.problems.environment.contact_regions` and ``Environment.check_pose`` (the same
+regions, in the same order; NumPy over the candidates)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxstab.problems.environment import (
+    MIN_AREA,
+    TOUCH_TOL,
+    Environment,
+    _area,
+    _clip,
+    _dedupe,
+    _turn,
+)
+
+_SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+def _object_faces(pos, rot, half):
+    """Per face of the object's box: ``(centre (n, 3), normal (n, 3), u (n, 3), v (n, 3),
+    half_u, half_v)``, in the order of ``Support.faces``."""
+    out = []
+    for ax in range(3):
+        a1, a2 = (ax + 1) % 3, (ax + 2) % 3
+        for sgn in (1.0, -1.0):
+            n = sgn * rot[:, :, ax]
+            out.append((pos + half[ax] * n, n, rot[:, :, a1], rot[:, :, a2], half[a1], half[a2]))
+    return out
+
+
+def penetration_depths(env: Environment, pos, rot) -> np.ndarray:
+    """``(n, b)``: how deep the object's box at each placement overlaps each support and
+    fixture (``env.bodies`` order; separating-axis test for boxes, the deepest corner for
+    planes; 0 when separated or touching)."""
+    pos, rot = np.asarray(pos, np.float64), np.asarray(rot, np.float64)
+    h = env.object_size / 2
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    corners = pos[:, None] + np.einsum("qj,nij->nqi", signs * h, rot)
+    out = np.zeros((pos.shape[0], len(env.bodies)))
+    for b, s in enumerate(env.bodies):
+        if s.shape == "plane":
+            out[:, b] = np.maximum(0.0, -np.min((corners - s.pos) @ s.normal, axis=1))
+            continue
+        axes = [rot[:, :, i] for i in range(3)] + [
+            np.broadcast_to(s.rot[:, i], pos.shape) for i in range(3)
+        ]
+        for i in range(3):
+            for j in range(3):
+                c = np.cross(rot[:, :, i], s.rot[:, j])
+                nrm = np.linalg.norm(c, axis=1, keepdims=True)
+                axes.append(np.where(nrm > 1e-9, c / np.maximum(nrm, 1e-300), np.nan))
+        A = np.stack(axes, 1)  # (n, 15, 3)
+        d = s.pos - pos
+        ra = np.sum(h * np.abs(np.einsum("nai,nij->naj", A, rot)), -1)
+        rb = np.sum(s.half_size * np.abs(A @ s.rot), -1)
+        gap = ra + rb - np.abs(np.einsum("nai,ni->na", A, d))
+        depth = np.nanmin(np.where(np.isnan(gap), np.inf, gap), axis=1)
+        out[:, b] = np.maximum(depth, 0.0)
+    return out
+
+
+def placed_contacts(env: Environment, pos, rot) -> list:
+    """The contact regions of ``n`` placements ``(pos (n, 3), rot (n, 3, 3))``.
+
+    Returns:
+      A list of pieces ``(mask (n,), points (n, v, 3), normal (3,), friction, fmax)``: a
+      region of one (support face, object face) pair with ``v`` vertices, present for the
+      candidates of ``mask`` (``points`` is zero elsewhere); ``fmax`` per point or ``None``.
+    """
+    pos, rot = np.asarray(pos, np.float64), np.asarray(rot, np.float64)
+    n = pos.shape[0]
+    half = env.object_size / 2
+    obj = _object_faces(pos, rot, half)
+    pieces = []
+    for s in env.bodies:
+        for c, nrm, u, v, hu, hv in s.faces():
+            for oc, on, ou, ov, ohu, ohv in obj:
+                touch = (on @ nrm <= -1 + 1e-9) & (np.abs((oc - c) @ nrm) <= TOUCH_TOL)
+                if not touch.any():
+                    continue
+                corners = (
+                    oc[:, None]
+                    + _SQUARE[None, :, :1] * ohu * ou[:, None]
+                    + _SQUARE[None, :, 1:] * ohv * ov[:, None]
+                )  # (n, 4, 3)
+                poly = np.stack([(corners - c) @ u, (corners - c) @ v], -1)  # (n, 4, 2)
+                cu = np.abs(ou @ u)
+                aligned = touch & ((np.abs(cu - 1) < 1e-9) | (cu < 1e-9))
+                fmax_total = s.max_normal_force
+                if aligned.any():  # rectangles along the surface's axes: intervals
+                    lo, hi = poly.min(1), poly.max(1)
+                    lim = np.array([hu, hv])
+                    lo, hi = np.maximum(lo, -lim), np.minimum(hi, lim)
+                    ok = aligned & np.all(hi - lo > 0, 1) & (np.prod(hi - lo, 1) > MIN_AREA)
+                    if ok.any():
+                        q = np.stack(
+                            [
+                                lo,
+                                np.stack([hi[:, 0], lo[:, 1]], -1),
+                                hi,
+                                np.stack([lo[:, 0], hi[:, 1]], -1),
+                            ],
+                            1,
+                        )
+                        pts = c + q[..., :1] * u + q[..., 1:] * v
+                        pts[~ok] = 0.0
+                        fm = None if fmax_total is None else fmax_total / 4
+                        pieces.append((ok, pts, nrm.copy(), s.friction, fm))
+                by_count: dict = {}
+                for j in np.flatnonzero(touch & ~aligned):  # turned: clip the polygon
+                    p = poly[j] if _turn(poly[j]) >= 0 else poly[j][::-1]
+                    for a, b in (
+                        (np.array([1.0, 0]), hu),
+                        (np.array([-1.0, 0]), hu),
+                        (np.array([0, 1.0]), hv),
+                        (np.array([0, -1.0]), hv),
+                    ):
+                        if np.isfinite(b):
+                            p = _clip(p, a, b)
+                    p = _dedupe(p, 1e-12)
+                    if _area(p) > MIN_AREA:
+                        by_count.setdefault(len(p), []).append((j, c + p[:, :1] * u + p[:, 1:] * v))
+                for cnt, items in sorted(by_count.items()):
+                    mask = np.zeros(n, bool)
+                    pts = np.zeros((n, cnt, 3))
+                    for j, pj in items:
+                        mask[j], pts[j] = True, pj
+                    fm = None if fmax_total is None else fmax_total / cnt
+                    pieces.append((mask, pts, nrm.copy(), s.friction, fm))
+    return pieces
