@@ -368,3 +368,30 @@ def test_batched_contacts_equal_the_single_placement_ones():
     assert np.all(penetration_depths(env, pos, rot) <= 1e-9)
     sunk = pos - [0, 0, 0.003]
     assert np.allclose(penetration_depths(env, sunk, rot)[:, 0], 0.003, atol=1e-9)
+
+
+def test_check_reports_floating_and_intersecting_placements(scene):
+    env = scene.environment
+    loose = jaxstab.Environment(
+        supports=env.supports,
+        fixtures=env.fixtures,
+        object_size=env.object_size,
+        placement=jaxstab.Placement("table", x_range=(-0.9, 0.0)),
+    )
+    import dataclasses
+
+    sunk = dataclasses.replace(scene.obj, pos=scene.obj.pos - [0, 0, 0.01])
+    bad = scene.replace(environment=loose, obj=sunk)
+    rep = bad.check(n=4)
+    text = "\n".join(rep.warnings)
+    assert "x, y, yaw) = (-0.9, 0, 0 deg): the object floats" in text
+    assert "object pose (nominal): the object intersects 'table' by 0.01 m" in text
+    good = scene.check(n=4)
+    assert good.ok and any("touches 'table' (4 points), 'stop' (4 points)" in f for f in good.facts)
+
+
+def test_show_draws_the_environment(tmp_path, scene, cands):
+    from jaxstab.cli.plots import scene_picture
+
+    out = scene_picture(scene, str(tmp_path / "s.png"), cands[:1])
+    assert (tmp_path / "s.png").stat().st_size > 10_000 and out.endswith("s.png")

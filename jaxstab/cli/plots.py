@@ -413,7 +413,12 @@ def scene_picture(
     from jaxstab.problems.operations import ConicOperation, perpendicular_basis
     from jaxstab.scene_check import tool_chain
 
-    o = scene.obj
+    from jaxstab.cli.environment_plots import draw_environment, placed_object
+
+    o = placed_object(scene, candidate)  # (a scene with an environment: the placement's pose)
+    env = getattr(scene, "environment", None)
+    if env is not None and box_size is None:
+        box_size = env.object_size
     if operation is None:
         operation = scene._operation
     to_w = lambda x: o.pos + np.asarray(x, float) @ o.rot.T
@@ -472,6 +477,8 @@ def scene_picture(
         for i, j in edges:
             ax.plot(*cw[[i, j]].T, color="0.35", lw=0.8)
         allpts.append(cw)
+        if env is not None:  # supports, fixtures, contact points
+            allpts.append(draw_environment(ax, env, o, col == 0))
         # faces / grip regions
         gripped = {fi: i for i, fi in enumerate(scene.arm_faces)}
         for fi, f in enumerate(o.faces):

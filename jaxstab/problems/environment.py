@@ -287,6 +287,51 @@ class Environment(ValueEquality):
             pos[i] = _slide_to(fx, pos[i], R[i], half, sup.normal)
         return pos, R
 
+    def placement_report(self, nominal=None) -> tuple[list, list]:
+        """``(facts, warnings)`` (lines) of the placement: the bodies, the contacts at the
+        middle of the placement ranges, and every corner of the ranges (and the ``nominal``
+        pose ``(pos, rot)``, the scene's object pose) that intersects a body or floats."""
+        facts = [
+            f"environment: {len(self.supports)} supports, {len(self.fixtures)} fixtures ("
+            + ", ".join(
+                f"{s.name!r} {s.shape}, friction {s.friction:g}"
+                + ("" if s.max_normal_force is None else f", at most {s.max_normal_force:g} N")
+                for s in self.bodies
+            )
+            + ")"
+        ]
+        warns = []
+        p = self.placement
+        mid = [[sum(p.x_range) / 2, sum(p.y_range) / 2, sum(p.yaw_range) / 2]]
+        corners = [[x, y, a] for x in p.x_range for y in p.y_range for a in p.yaw_range]
+        try:
+            (pos,), (rot,) = self.placement_poses(mid)
+            regs = contact_regions(self, pos, rot)
+            facts.append(
+                f"placement on {p.support!r}"
+                + (f" against {p.fixture!r}" if p.fixture else "")
+                + ": at the middle of its ranges the object touches "
+                + (
+                    ", ".join(f"{r['body']!r} ({len(r['points'])} points)" for r in regs)
+                    or "nothing"
+                )
+            )
+            poses = list(zip(*self.placement_poses(corners)))
+        except ValueError as e:
+            return facts, warns + [f"placement: {e}"]
+        for (x, y, a), (pos, rot) in zip(corners, poses):
+            ok, why = self.check_pose(pos, rot)
+            if not ok:
+                warns.append(
+                    f"placement (x, y, yaw) = ({x:g}, {y:g}, {math.degrees(a):g} deg): the "
+                    f"object {why}"
+                )
+        if nominal is not None:
+            ok, why = self.check_pose(*nominal)
+            if not ok:
+                warns.append(f"object pose (nominal): the object {why}")
+        return facts, warns
+
     def check_pose(self, pos, rot) -> tuple[bool, str]:
         """``(ok, problem)``: whether the object at ``(pos, rot)`` intersects no support or
         fixture (deeper than ``TOUCH_TOL``) and touches at least one (else it floats)."""

@@ -131,3 +131,13 @@ def placed_contacts(env: Environment, pos, rot) -> list:
                     fm = None if fmax_total is None else fmax_total / cnt
                     pieces.append((mask, pts, nrm.copy(), s.friction, fm))
     return pieces
+
+
+def placements_ok(env: Environment, pos, rot) -> np.ndarray:
+    """``(n,)`` bool: the placements that intersect no body and touch at least one."""
+    pos, rot = np.asarray(pos, np.float64), np.asarray(rot, np.float64)
+    ok = np.all(penetration_depths(env, pos, rot) <= TOUCH_TOL, axis=1)
+    touching = np.zeros(pos.shape[0], bool)
+    for mask, *_ in placed_contacts(env, pos, rot):
+        touching |= mask
+    return ok & touching

@@ -13,7 +13,11 @@ import numpy as np
 
 from jaxstab.kinematics.ik import solve_ik
 from jaxstab.problems.environment import TOUCH_TOL, Environment, pad_points
-from jaxstab.problems.environment_batch import penetration_depths, placed_contacts
+from jaxstab.problems.environment_batch import (
+    penetration_depths,
+    placed_contacts,
+    placements_ok,
+)
 from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid_problem
 from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import check_operation
@@ -106,7 +110,8 @@ class EnvironmentScene(Scene):
         """Random placements (:class:`~jaxstab.Placement`) and grips on the placed object's
         faces, with joint angles from batched DLS IK; arguments as
         :meth:`Scene.sample_candidates`. Candidates whose IK missed or whose joints leave
-        their limits are dropped (counted as there)."""
+        their limits are dropped (counted as there), and so are those whose placement
+        intersects a support or fixture or touches none (``n_dropped_placement``)."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n: expected an integer >= 1, got {n!r}")
         opts = dict(self.ik_options)
@@ -127,35 +132,47 @@ class EnvironmentScene(Scene):
                 n_requested=out.n_requested,
                 n_dropped_ik=out.n_dropped_ik,
                 n_dropped_limits=out.n_dropped_limits,
+                n_dropped_placement=out.n_dropped_placement,
             )
         return out
 
-    def _sample_placed(self, n, key, tol, opts) -> Candidates:
-        k_place, k_grip, k_ik = jax.random.split(key, 3)
+    def _sample_once(self, n, k_params, k_ik, tol, opts, detail: bool = False):
+        """One round of :meth:`sample_candidates` (as :meth:`Scene._sample_once`, placements
+        drawn too; ``k_params`` draws the placements and grips)."""
+        k_place, k_grip = jax.random.split(k_params)
+        return self._sample_placed(n, None, tol, opts, detail, keys=(k_place, k_grip, k_ik))
+
+    def _sample_placed(self, n, key, tol, opts, detail=False, keys=None):
+        k_place, k_grip, k_ik = jax.random.split(key, 3) if keys is None else keys
         seed = int(np.asarray(jax.random.randint(k_place, (), 0, 2**31 - 1)))
         env = self.environment
         pos, rot = env.placement_poses(env.sample_placement_params(n, np.random.default_rng(seed)))
         params = self.sample_grip_params(n, k_grip)
         gp, gr = (np.asarray(a) for a in self.grip_poses(params, pose=(pos, rot)))
-        qs, ok_ik, ok_lim = [], np.ones(n, bool), np.ones(n, bool)
+        qs, ok_ik, ok_lim, per_arm = [], np.ones(n, bool), np.ones(n, bool), []
         for i, (arm, ki) in enumerate(zip(self.arms, jax.random.split(k_ik, self.k))):
-            q, _, _, conv = solve_ik(arm, gp[:, i], gr[:, i], ki, tol=tol, **opts)
+            q, pe, re, conv = solve_ik(arm, gp[:, i], gr[:, i], ki, tol=tol, **opts)
             lo, hi = arm.joint_limits
-            ok_lim &= np.all((q >= lo - 1e-6) & (q <= hi + 1e-6), axis=-1)
+            lim = np.all((q >= lo - 1e-6) & (q <= hi + 1e-6), axis=-1)
+            ok_lim &= lim
             ok_ik &= np.asarray(conv)
             qs.append(np.asarray(q))
-        idx = np.flatnonzero(ok_ik & ok_lim)
+            per_arm.append(dict(q=q, pos_err=pe, rot_err=re, converged=conv, within_limits=lim))
+        ok_place = placements_ok(env, pos, rot)
+        idx = np.flatnonzero(ok_ik & ok_lim & ok_place)
         dt = self._dtype()
-        return Candidates(
+        cands = Candidates(
             q=tuple(to_device(q[idx], dt) for q in qs),
             grip_pos=to_device(gp[idx], dt),
             grip_rot=to_device(gr[idx], dt),
             n_requested=n,
             n_dropped_ik=int(np.sum(~ok_ik)),
             n_dropped_limits=int(np.sum(ok_ik & ~ok_lim)),
+            n_dropped_placement=int(np.sum(ok_ik & ok_lim & ~ok_place)),
             obj_pos=to_device(pos[idx], dt),
             obj_rot=to_device(rot[idx], dt),
         )
+        return (cands, per_arm, (gp, gr)) if detail else cands
 
     # ------------------------------------------------------------------ problems
 

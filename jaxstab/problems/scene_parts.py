@@ -256,7 +256,7 @@ class HeldObject(ValueEquality):
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["q", "grip_pos", "grip_rot", "obj_pos", "obj_rot"],
-    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"],
+    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits", "n_dropped_placement"],
 )
 @dataclasses.dataclass(frozen=True)
 class Candidates:
@@ -269,6 +269,8 @@ class Candidates:
       n_requested: How many candidates were drawn before dropping (static; ``-1`` if unknown).
       n_dropped_ik: How many were dropped because IK missed the tolerance (static).
       n_dropped_limits: How many were dropped for joint-limit violations (static).
+      n_dropped_placement: How many were dropped because their object placement intersected
+        a support or fixture or touched none (a scene with an environment; static).
       obj_pos: Shape ``(n, 3)`` or ``None``: the object's world position per candidate (a
         scene with an environment places the object; ``None``: the scene's object pose).
       obj_rot: Shape ``(n, 3, 3)`` or ``None``: the object's world rotation per candidate.
@@ -280,6 +282,7 @@ class Candidates:
     n_requested: int = -1
     n_dropped_ik: int = 0
     n_dropped_limits: int = 0
+    n_dropped_placement: int = 0
     obj_pos: Union[Array, np.ndarray, None] = None
     obj_rot: Union[Array, np.ndarray, None] = None
 
@@ -291,7 +294,7 @@ class Candidates:
     @property
     def n_dropped(self) -> int:
         """Candidates drawn but dropped (IK or joint limits)."""
-        return self.n_dropped_ik + self.n_dropped_limits
+        return self.n_dropped_ik + self.n_dropped_limits + self.n_dropped_placement
 
     def __len__(self) -> int:
         return self.n
@@ -329,6 +332,7 @@ class Candidates:
             else -1,
             n_dropped_ik=sum(p.n_dropped_ik for p in parts),
             n_dropped_limits=sum(p.n_dropped_limits for p in parts),
+            n_dropped_placement=sum(p.n_dropped_placement for p in parts),
         )
 
 
