@@ -240,8 +240,9 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         f"object: {o.mass:g} kg at {_fmt_vec(o.pos)}, {len(o.faces)} faces "
         f"({', '.join(f.name or str(j) for j, f in enumerate(o.faces))})"
     )
-    if getattr(scene, "environment", None) is not None:  # supports, fixtures, placements
-        env_facts, env_warns = scene.environment.placement_report((o.pos, o.rot))
+    env = getattr(scene, "environment", None)
+    if env is not None:  # supports, fixtures, placements
+        env_facts, env_warns = env.placement_report((o.pos, o.rot))
         facts += env_facts
         warns += env_warns
 

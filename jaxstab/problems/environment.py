@@ -300,7 +300,7 @@ class Environment(ValueEquality):
             )
             + ")"
         ]
-        warns = []
+        warns: list = []
         p = self.placement
         mid = [[sum(p.x_range) / 2, sum(p.y_range) / 2, sum(p.yaw_range) / 2]]
         corners = [[x, y, a] for x in p.x_range for y in p.y_range for a in p.yaw_range]
