@@ -64,10 +64,13 @@ from jaxstab.problems.contact import ContactProblem
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
 
+from jaxstab.environment_objective import EnvironmentParams, environment_margin
 from jaxstab.problems.environment import Environment, Pads, Placement, Support
 from jaxstab.problems.environment_scene import EnvironmentScene
 
 __all__ += [
+    "EnvironmentParams",
+    "environment_margin",
     "Environment",
     "EnvironmentScene",
     "Pads",

@@ -1,9 +1,11 @@
 """Scenes with an environment: contacts from geometry, the three models, the hybrid margin's
 normalization, against closed-form cases and an independent Clarabel program."""
 
+import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -395,3 +397,52 @@ def test_show_draws_the_environment(tmp_path, scene, cands):
 
     out = scene_picture(scene, str(tmp_path / "s.png"), cands[:1])
     assert (tmp_path / "s.png").stat().st_size > 10_000 and out.endswith("s.png")
+
+
+#: gradients against central differences in float64 (step 1e-6 on margins of order 0.1-1;
+#: the IK re-converges from its warm start to round-off, the solvers to 1e-8)
+GRAD_RTOL, GRAD_ATOL, FD_STEP = 2e-4, 2e-5, 1e-6
+
+
+@pytest.mark.parametrize("model", ["hybrid", "contacts", "grasp"])
+def test_environment_margin_gradients(model):
+    from jaxstab.environment_objective import EnvironmentParams, environment_margin
+
+    with jax.enable_x64(True):
+        sc = jaxstab.scenes.board_on_table()
+        c = sc.sample_candidates(3, jax.random.PRNGKey(2))
+        p = EnvironmentParams.from_candidates(sc, c)
+        op = sc.default_operation()
+        m0, _, within = environment_margin(sc, p, op, model=model)
+        assert bool(within.all())
+        scr = jaxstab.screen(sc, c, op, model=model, progress=False).margin
+        assert np.allclose(np.asarray(m0), scr, atol=1e-7)
+        f = lambda pp, o: environment_margin(sc, pp, o, model=model)[0].sum()
+        g_p, g_op = jax.grad(f, argnums=(0, 1))(p, op)
+
+        def fd(move):
+            hi, lo = f(*move(+FD_STEP)), f(*move(-FD_STEP))
+            return float(hi - lo) / (2 * FD_STEP)
+
+        def moved(field, j, h):
+            arr = getattr(p, field)
+            return dataclasses.replace(p, **{field: arr.at[..., j].add(h)}), op
+
+        checks = [
+            (float(g_p.placement[:, 0].sum()), fd(lambda h: moved("placement", 0, h))),
+            (float(g_p.grip[..., 0].sum()), fd(lambda h: moved("grip", 0, h))),
+            (float(g_p.grip[..., 2].sum()), fd(lambda h: moved("grip", 2, h))),
+            (
+                float(g_op.point[0]),
+                fd(lambda h: (p, dataclasses.replace(op, point=op.point + np.array([h, 0, 0])))),
+            ),
+        ]
+        for got, want in checks:
+            assert abs(got - want) <= GRAD_ATOL + GRAD_RTOL * abs(want), (got, want)
+        # forward mode agrees with reverse mode
+        t = dataclasses.replace(
+            jax.tree_util.tree_map(jnp.zeros_like, p),
+            grip=jnp.zeros_like(p.grip).at[..., 0].set(1.0),
+        )
+        _, jv = jax.jvp(lambda pp: f(pp, op), (p,), (t,))
+        assert abs(float(jv) - checks[1][0]) <= 1e-8 + 1e-6 * abs(checks[1][0])

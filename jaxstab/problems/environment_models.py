@@ -99,8 +99,9 @@ def hybrid_problem(
     if not 0 < reserve <= 1:
         raise ValueError(f"reserve: expected a value in (0, 1], got {reserve!r}")
     xp = _xp(external_wrench, grasp_matrix, jacobian_t, torque_offset)
-    tlo, thi, wlo, whi = (xp.asarray(x) for x in limits)
     w0 = hybrid_offset(grasp_matrix, external_wrench, reserve)
+    tlo, thi = (xp.asarray(x) for x in limits[:2])
+    wlo, whi = (xp.broadcast_to(xp.asarray(x), w0.shape) for x in limits[2:])
     return ContactProblem(
         points=points,
         normals=normals,
@@ -152,7 +153,7 @@ def finite_bounds(max_normal_force, external_wrench):
         return None
     xp = _xp(max_normal_force, external_wrench)
     fm = xp.asarray(max_normal_force)
-    if not bool(xp.any(xp.isfinite(fm))):
+    if xp is np and not np.any(np.isfinite(fm)):
         return None
     big = 1e6 * xp.maximum(1.0, xp.max(xp.abs(xp.asarray(external_wrench))))
     return xp.where(xp.isfinite(fm), fm, big)
