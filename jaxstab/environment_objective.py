@@ -126,8 +126,10 @@ def environment_margin(
       options: :class:`~jaxstab.SolverOptions`.
 
     Returns:
-      ``(margin (n,), per_force (n, Q), within_limits (n,))``: the minimum over the forces,
-      each force's margin, and whether every arm's joints are within their limits.
+      ``(margin (n,), per_force (n, Q), info)``: the minimum over the forces, each force's
+      margin, and a dict: ``within_limits (n,)`` (every joint within its limits),
+      ``ik_error (n,)`` (the IK's largest residual, m or rad), the projected ``q``, the grip
+      poses ``grip_pos``, ``grip_rot`` and the object's ``obj_pos``, ``obj_rot``.
 
     Raises:
       ValueError: an unknown ``model`` or ``cone``, a scene without an environment.
@@ -150,9 +152,10 @@ def _margin(scene, model, cone, iters, options, params, operation):
     dt = params.grip.dtype
     pos, rot = placement_poses_traced(env, params.placement, params.layout[1])
     gp, gr = scene.grip_poses(params.grip, pose=(pos, rot))
-    qs, within = [], []
+    qs, within, errs = [], [], []
     for i, arm in enumerate(scene.arms):
-        q, _, _ = project(arm, iters, params.q[i], gp[:, i], gr[:, i])
+        q, pe, re = project(arm, iters, params.q[i], gp[:, i], gr[:, i])
+        errs.append(jnp.maximum(pe, re))
         lo, hi = joint_limit_arrays(arm, dt)
         within.append(jnp.all((q >= lo[None]) & (q <= hi[None]), -1))
         qs.append(q)
@@ -214,4 +217,13 @@ def _margin(scene, model, cone, iters, options, params, operation):
             )
         assert isinstance(prob, ContactProblem)
         per = solve_contact_margin(prob, cone=cone, options=options).margin
-    return jnp.min(per, -1), per, jnp.all(jnp.stack(within, -1), -1)
+    info = dict(
+        within_limits=jnp.all(jnp.stack(within, -1), -1),
+        ik_error=jnp.max(jnp.stack(errs, -1), -1),
+        q=tuple(qs),
+        grip_pos=gp,
+        grip_rot=gr,
+        obj_pos=pos,
+        obj_rot=rot,
+    )
+    return jnp.min(per, -1), per, info

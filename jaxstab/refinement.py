@@ -329,6 +329,7 @@ def refine(
     ik_iterations: int = 6,
     ik_tol: float = 1e-5,
     options: Optional[SolverOptions] = None,
+    model: Optional[str] = None,
 ) -> RefineResult:
     r"""Refines candidate grasps by gradient ascent on a smooth lower bound of their margin.
 
@@ -367,6 +368,9 @@ def refine(
       options: :class:`~jaxstab.SolverOptions` of the smooth margin (default: the solver's,
         with ``chunk_size`` set to one chunk of candidates) and of the screens before and
         after the optimization (default: :func:`~jaxstab.screen`'s).
+      model: for an :class:`~jaxstab.EnvironmentScene`: ``"grasp"``, ``"contacts"`` or
+        ``"hybrid"`` (default); the placement moves too (``refine_environment`` in
+        ``jaxstab/environment_refinement.py`` says how).
 
     Returns:
       A :class:`RefineResult`.
@@ -375,6 +379,20 @@ def refine(
       ValueError: naming the argument (wrong candidate shapes, grips off their faces, bad
         ``steps``, ``temperature``, ``optimizer``, ``target``, ``chunk_size``).
     """
+    if getattr(scene, "environment", None) is not None:
+        from jaxstab.environment_refinement import refine_environment
+
+        return refine_environment(
+            scene,  # type: ignore[arg-type]
+            candidates,
+            operation,
+            model=model or "hybrid",
+            steps=steps,
+            temperature=0.01 if temperature is None else temperature,
+            ik_tol=ik_tol,
+            progress=progress,
+            options=options,
+        )
     t_start = time.perf_counter()
     from jaxstab.screening import screen
 

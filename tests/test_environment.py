@@ -413,8 +413,8 @@ def test_environment_margin_gradients(model):
         c = sc.sample_candidates(3, jax.random.PRNGKey(2))
         p = EnvironmentParams.from_candidates(sc, c)
         op = sc.default_operation()
-        m0, _, within = environment_margin(sc, p, op, model=model)
-        assert bool(within.all())
+        m0, _, info = environment_margin(sc, p, op, model=model)
+        assert bool(info["within_limits"].all()) and float(info["ik_error"].max()) < 1e-9
         scr = jaxstab.screen(sc, c, op, model=model, progress=False).margin
         assert np.allclose(np.asarray(m0), scr, atol=1e-7)
         f = lambda pp, o: environment_margin(sc, pp, o, model=model)[0].sum()
@@ -446,3 +446,19 @@ def test_environment_margin_gradients(model):
         )
         _, jv = jax.jvp(lambda pp: f(pp, op), (p,), (t,))
         assert abs(float(jv) - checks[1][0]) <= 1e-8 + 1e-6 * abs(checks[1][0])
+
+
+def test_refine_environment_raises_margins_and_keeps_the_placement(scene, cands):
+    sub = cands[:6]
+    r = jaxstab.refine(scene, sub, steps=8, progress=False)
+    assert np.all(r.margin >= r.initial_margin) and r.improved.any()
+    assert np.median(r.margin - r.initial_margin) > 1e-3
+    # the refined candidates' exact margins, screened anew, are the ones reported
+    again = jaxstab.screen(scene, r.candidates, progress=False)
+    assert np.allclose(again.margin, r.margin, atol=1e-6)
+    # on the table and against the stop: every refined placement is a valid one
+    env = scene.environment
+    for p, R in zip(np.asarray(r.candidates.obj_pos), np.asarray(r.candidates.obj_rot)):
+        ok, why = env.check_pose(p, R)
+        assert ok, why
+        assert abs(p[2] - 0.215) < 1e-6 and abs(p[1] - 0.08) < 1e-6  # float32 positions
