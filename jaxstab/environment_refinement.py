@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import sys
 import time
+from typing import Any
 
 
 import jax
@@ -75,7 +76,9 @@ def refine_environment(
     n = candidates.n
     history = np.full((steps + 1, n), np.nan)
     objective = np.full(n, np.nan)
-    fields = {k: [None] * n for k in ("q", "grip_pos", "grip_rot", "obj_pos", "obj_rot")}
+    fields: dict[str, list[Any]] = {
+        k: [None] * n for k in ("q", "grip_pos", "grip_rot", "obj_pos", "obj_rot")
+    }
     for idx in _layout_groups(scene, candidates):
         sub = candidates[idx]
         p = EnvironmentParams.from_candidates(scene, sub)
@@ -83,7 +86,8 @@ def refine_environment(
         with jax.numpy_dtype_promotion("standard"):
             state = opt.init((p.placement, p.grip))
 
-        best = best_info = None
+        best: Any = None
+        best_info: Any = None
         for step in range(steps + 1):
             (_, (soft, info)), g = _step(
                 scene, model, cone, options, float(temperature), p, operation
@@ -122,11 +126,15 @@ def refine_environment(
                 v = best_info[k]
                 fields[k][c] = tuple(x[j] for x in v) if k == "q" else v[j]
     dt = jnp.result_type(candidates.grip_pos)
+    stacked = {k: jnp.asarray(np.stack(fields[k]), dt) for k in fields if k != "q"}
     refined = Candidates(
         q=tuple(
             jnp.asarray(np.stack([fields["q"][c][i] for c in range(n)]), dt) for i in range(scene.k)
         ),
-        **{k: jnp.asarray(np.stack(fields[k]), dt) for k in fields if k != "q"},
+        grip_pos=stacked["grip_pos"],
+        grip_rot=stacked["grip_rot"],
+        obj_pos=stacked["obj_pos"],
+        obj_rot=stacked["obj_rot"],
     )
     t1 = time.perf_counter()
     final = screen_environment(scene, refined, operation, **kw)
