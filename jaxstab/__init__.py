@@ -65,7 +65,13 @@ from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
 
 from jaxstab.environment_objective import EnvironmentParams, environment_margin
-from jaxstab.problems.environment import Environment, Pads, Placement, Support
+from jaxstab.problems.environment import (
+    Environment,
+    Pads,
+    Placement,
+    Support,
+    supports_from_mujoco,
+)
 from jaxstab.problems.environment_scene import EnvironmentScene
 
 __all__ += [
@@ -76,6 +82,7 @@ __all__ += [
     "Pads",
     "Placement",
     "Support",
+    "supports_from_mujoco",
     "ContactProblem",
     "ContactSolution",
     "solve_contact_margin",

@@ -462,3 +462,37 @@ def test_refine_environment_raises_margins_and_keeps_the_placement(scene, cands)
         ok, why = env.check_pose(p, R)
         assert ok, why
         assert abs(p[2] - 0.215) < 1e-6 and abs(p[1] - 0.08) < 1e-6  # float32 positions
+
+
+def test_supports_from_mujoco_geoms(scene):
+    import mujoco
+
+    xml = """<mujoco><worldbody>
+      <geom name="table" type="box" pos="0.45 0 0.1" size="0.4 0.5 0.1" friction="0.4 0.005 0.0001"/>
+      <body pos="0.45 0.40 0.225"><geom name="stop" type="box" size="0.2 0.02 0.025"
+        friction="0.3 0.005 0.0001"/></body>
+      <geom name="floor" type="plane" size="3 3 0.1"/>
+      <geom name="ball" type="sphere" size="0.1" pos="2 2 2"/>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    table, stop, floor = jaxstab.supports_from_mujoco(m, ["table", "stop", "floor"])
+    assert table == scene.environment.supports[0] and stop == scene.environment.fixtures[0]
+    assert floor.shape == "plane" and floor.friction == 1.0
+    with pytest.raises(ValueError, match="geom 'ball' has shape mjGEOM_SPHERE"):
+        jaxstab.supports_from_mujoco(m, ["ball"])
+    with pytest.raises(ValueError, match="no geom 'nope'"):
+        jaxstab.supports_from_mujoco(m, ["nope"])
+
+
+def test_pyramid_certified_by_highs(scene, cands):
+    op = scene.default_operation()
+    plain = jaxstab.screen(scene, cands[:12], op, cone="pyramid", progress=False)
+    every = jaxstab.SolverOptions(certify_tolerance=10.0)  # every answer re-solved by HiGHS
+    cert = jaxstab.screen(
+        scene, cands[:12], op, cone="pyramid", certify=True, progress=False, options=every
+    )
+    assert np.max(np.abs(cert.margin - plain.margin)) < MARGIN_TOL
+    ((_, prob),) = scene.model_problems(cands[:12], op, "hybrid", apex=True)
+    sol = jaxstab.solve_contact_margin(prob, cone="pyramid", certify=True, options=every)
+    assert np.all(np.asarray(sol.status) == int(jaxstab.Status.CERTIFIED))
+    assert np.allclose(np.asarray(sol.margin).min(1), cert.margin, atol=1e-12)

@@ -491,3 +491,54 @@ def pad_points(pads: Pads, grip_pos, grip_rot):
     pts = gp[..., None, :] + np.einsum("qa,...ia->...qi", offs, gr[..., :, :2])
     nrm = np.broadcast_to(gr[..., None, :, 2], pts.shape)
     return pts, nrm
+
+
+def supports_from_mujoco(model, geoms, *, max_normal_force=None) -> tuple:
+    """:class:`Support` entries from a MuJoCo model's geoms (boxes and planes).
+
+    Each geom's world pose after ``mj_kinematics`` at the model's reference configuration,
+    its ``size`` (a box's half extents) and its sliding friction (``geom_friction[:, 0]``)
+    make one support named as the geom.
+
+    Args:
+      model: a ``mujoco.MjModel``.
+      geoms: geom names (or ids).
+      max_normal_force: optional per-support bound (N), for every entry.
+
+    Raises:
+      ValueError: an unknown geom, or a geom that is neither a box nor a plane (naming it).
+    """
+    import mujoco
+
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    out = []
+    for g in geoms:
+        gid = (
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g) if isinstance(g, str) else int(g)
+        )
+        if not 0 <= gid < model.ngeom:
+            raise ValueError(f"geoms: no geom {g!r} in the model")
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+        kind = int(model.geom_type[gid])
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            shape, hs = "box", np.array(model.geom_size[gid], np.float64)
+        elif kind == mujoco.mjtGeom.mjGEOM_PLANE:
+            shape, hs = "plane", np.zeros(3)
+        else:
+            raise ValueError(
+                f"geoms: geom {name!r} has shape {mujoco.mjtGeom(kind).name}; expected a box or "
+                f"a plane"
+            )
+        out.append(
+            Support(
+                shape,
+                np.array(data.geom_xpos[gid], np.float64),
+                np.array(data.geom_xmat[gid], np.float64).reshape(3, 3),
+                hs,
+                float(model.geom_friction[gid, 0]),
+                max_normal_force,
+                name,
+            )
+        )
+    return tuple(out)
