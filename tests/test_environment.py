@@ -496,3 +496,33 @@ def test_pyramid_certified_by_highs(scene, cands):
     sol = jaxstab.solve_contact_margin(prob, cone="pyramid", certify=True, options=every)
     assert np.all(np.asarray(sol.status) == int(jaxstab.Status.CERTIFIED))
     assert np.allclose(np.asarray(sol.margin).min(1), cert.margin, atol=1e-12)
+
+
+def test_every_environment_key_is_loaded(tmp_path):
+    import importlib.resources
+
+    assets = importlib.resources.files("jaxstab").joinpath("assets")
+    text = assets.joinpath("board_on_table.toml").read_text()
+    text = text.replace('"dual_panda.xml"', repr(str(assets.joinpath("dual_panda.xml"))))
+    text = text.replace("friction = 0.4\n", "friction = 0.4\nrpy_deg = [0.0, 0.0, 180.0]\n")
+    text = text.replace("friction = 0.3\n", "friction = 0.3\nmax_normal_force = 500.0\n")
+    text = text.replace("yaw_range_deg = [0.0, 0.0]", "yaw_range_deg = [-0.0, 0.0]")
+    p = tmp_path / "every.toml"
+    p.write_text(text)
+    sc, _ = jaxstab.load_scene(str(p))
+    env = sc.environment
+    table, stop = env.supports[0], env.fixtures[0]
+    assert table.shape == "box" and table.name == "table"
+    assert np.allclose(table.rot, [[-1, 0, 0], [0, -1, 0], [0, 0, 1]], atol=1e-12)
+    assert np.allclose(table.pos, [0.45, 0.0, 0.1]) and np.allclose(
+        table.half_size, [0.4, 0.5, 0.1]
+    )
+    assert stop.max_normal_force == 500.0 and stop.friction == 0.3
+    assert env.placement == jaxstab.Placement(
+        "table", (-0.08, 0.08), (0.0, 0.0), (0.0, 0.0), "stop"
+    )
+    assert env.pads == jaxstab.Pads(0.8, 70.0, 0.01)
+    # the stop's bound, shared by its region's 4 vertices
+    pos, rot = env.placement_poses(np.zeros((1, 3)))
+    (reg,) = [r for r in contact_regions(env, pos[0], rot[0]) if r["body"] == "stop"]
+    assert reg["max_normal_force"] == 125.0
