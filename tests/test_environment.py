@@ -506,7 +506,6 @@ def test_every_environment_key_is_loaded(tmp_path):
     text = text.replace('"dual_panda.xml"', repr(str(assets.joinpath("dual_panda.xml"))))
     text = text.replace("friction = 0.4\n", "friction = 0.4\nrpy_deg = [0.0, 0.0, 180.0]\n")
     text = text.replace("friction = 0.3\n", "friction = 0.3\nmax_normal_force = 500.0\n")
-    text = text.replace("yaw_range_deg = [0.0, 0.0]", "yaw_range_deg = [-0.0, 0.0]")
     p = tmp_path / "every.toml"
     p.write_text(text)
     sc, _ = jaxstab.load_scene(str(p))
