@@ -20,11 +20,17 @@ elastic yield is no slip; a slipping or tipping board is far beyond these).
 Measured (``pytest -m slow tests/test_environment_sim.py -s``, 120 cases, seed 11): 111 of 120
 agree outside the band (92.5%, below the 97% the issue asks; the slow test is an expected
 failure until this is understood): in all 9 disagreements the check says held and the board is
-lost in the simulation, under forces of 180-430 N mostly along the board's width. Whether the
-cause is the controller (a posture controller whose correction on top of the feed-forward
-saturates the joints once the board starts to move), the feed-forward's load sharing (a
-balancing wrench that leaves the table's friction at its cone's edge) or the check itself is
-open. The quick run's 24 cases (seed 3) agree.
+lost in the simulation, under forces of 180-430 N mostly along the board's width, with hybrid
+margins from 0.01 to 0.37. In the one examined (margin 0.36, force (179, -28, -107) N) the
+solution's joint torques are within 64% of their limits and the feed-forward's within 93%,
+but its contact forces sit on the edges of their friction cones: the arm wedges the board into
+the stop with about 300 N (the force itself pushes 28 N away from it) to gain the stop's and
+the table's friction. The hybrid model asks its contacts only for a token reserve, so its
+optimal distributions use the environment's friction to the last bit, and a board held so
+slips at the first disturbance. Negating or dropping the feed-forward, or a 7x stiffer
+posture controller, did not hold it either. A check that asks the contacts for slack too (or
+a feed-forward chosen for the largest friction slack within the torque limits) is the open
+item.
 
 The band (from the simulation, not from jaxstab's verdict): a case is borderline when the
 simulations with every friction coefficient scaled by 0.97 and by 1.03 disagree. Outside the
@@ -191,8 +197,8 @@ def summarize(rows):
 @pytest.mark.xfail(
     strict=True,
     reason="measured 111/120 (92.5%) outside the band, below the 97% asked: in all 9 "
-    "disagreements the check says held and the board is lost (lateral forces of 180-430 N); "
-    "not understood yet (module docstring)",
+    "disagreements the check says held and the board is lost (lateral forces of 180-430 N; "
+    "friction used to the cones' edges, module docstring)",
 )
 def test_hybrid_agrees_with_physics_full():
     rows = run_cases(120, seed=11)
