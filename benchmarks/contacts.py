@@ -3,21 +3,24 @@
 jaxstab ``exact`` (SOCP interior point) and ``pyramid`` (LP, 8 sides) on the whole batch, with
 the default backend (the native C++ kernel on a CPU: ``csrc/contact_socp.h``, float64 inside)
 and with the JAX kernel (``exact_jax``, ``pyramid_jax``),
-against the float64 references of ``jaxstab.solvers.reference.clarabel`` in single-threaded Python loops on
-the first ``--ref`` problems: Clarabel (exact cone) and HiGHS (pyramid LP). Each loop runs over
-a pool of ``os.cpu_count()`` processes (``clarabel``, ``highs``: each process holds a contiguous
-part of the problems; the same cores as jaxstab's host threads) and on one core
-(``clarabel_1core``, ``highs_1core``); their model building (``jaxstab.solvers.reference.clarabel.build``: the dense
-rows of each problem, pure Python) is timed apart from solving (``solve_clarabel`` /
-``solve_highs``: the sparse matrix and the solver call). A loop's cost per problem does not
-depend on the batch, so times are compared per problem.
+against loop peers on the first ``--ref`` problems, written as a user of each solver would
+write them (``ClarabelLoop``, ``ClarabelFreshLoop``, ``HighsLoop`` below): Clarabel on the
+exact cones (one solver per process ``update``d per problem, ``clarabel``; a new solver per
+problem, ``clarabel_fresh``) and HiGHS on the pyramid LP (``highs``), each with the solver's
+default tolerances. Their models (the program of ``jaxstab.solvers.reference.clarabel``) are
+built for the whole part at once, vectorized (``build_batch``), into prebuilt CSC arrays:
+timed apart as ``build``; ``solve`` hands those arrays to the solver. Each loop runs over a
+pool of ``os.cpu_count()`` processes (each process holds a contiguous part of the problems;
+the same cores as jaxstab's host threads) and on one core (``*_1core``). A loop's cost per
+problem does not depend on the batch, so times are compared per problem; the ratios quoted
+(the last lines of the output) are solve only, against the faster Clarabel loop.
 
 Timing follows ``benchmarks/_timing.py``: every entry's first call alone (compile for jaxstab),
 then ``--rounds`` interleaved rounds; per entry median, min, max and IQR; ratios of medians
 (peer / jaxstab, per problem) with the spread of the per-round ratios. Verdict and margin
 agreement of jaxstab with the references on their subset.
 
-    python benchmarks/contacts.py [--n 10000] [--ref 500] [--rounds 5] [--baseline] [--json PATH]
+    python benchmarks/contacts.py [--n 10000] [--ref 1000] [--rounds 7] [--baseline] [--json PATH]
 
 ``--baseline`` also times, in the same rounds, both cones with the compaction of slow problems
 turned off (``compact_after = max_iterations``: every chunk iterates until its slowest problem
@@ -40,10 +43,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
-from jaxstab.solvers.reference.clarabel import build, solve_clarabel, solve_highs, _phi  # noqa: E402
+from jaxstab.solvers.reference.clarabel import _phi, build_batch  # noqa: E402
 from jaxstab.solvers.socp import solve as _solve  # noqa: E402
 
 SIDES = 8
+SOC_DIM = 3  # each exact cone as (mu (n.f - s W), t1.f, t2.f) in Q^3: Clarabel's faster form
 
 
 def _backend_of(opts):
@@ -52,36 +56,172 @@ def _backend_of(opts):
     return backend_of(opts)
 
 
-class ReferenceLoop:
-    """One reference loop over a part of the problems (a dict of float64 arrays)."""
+class _PeerLoop:
+    """A loop peer over one part of the problems (a dict of float64 arrays), written as a user
+    of the peer would write it: the whole part's models built at once, vectorized
+    (:func:`jaxstab.solvers.reference.clarabel.build_batch`, the same program as the
+    references': timed as ``build``), into one CSC pattern shared by all problems (the union of
+    the part's nonzeros, found once at start); the timed ``solve`` only hands prebuilt arrays
+    to the solver. Tolerances: the solvers' defaults (Clarabel's gap and feasibility
+    tolerances 1e-8, the tolerance jaxstab's contact kernel answers to; HiGHS's 1e-7)."""
 
-    cone = None
-    solve_one = None
+    cone = "exact"
 
     def __init__(self, part):
-        self.part = part
-        self.B = len(part["friction"])
-        # make this process's solver objects (HiGHS: the module's one reused Highs) once
-        type(self).solve_one(build(self.problem(0), self.cone, SIDES))
-
-    def problem(self, b):
-        return {k: v[b] for k, v in self.part.items()}
+        self.part = dict(part)
+        if "reference_point" not in self.part:
+            self.part["reference_point"] = np.zeros((len(part["friction"]), 3))
+        A = build_batch(self.part, self.cone, SIDES, SOC_DIM)["A"]
+        mask = np.any(A != 0, axis=0)  # (rows, nv): the part's union pattern
+        self.maskT = mask.T
+        self.indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=0))]).astype(np.int64)
+        self.indices = np.nonzero(self.maskT)[1].astype(np.int64)
+        self.shape = mask.shape
+        self.build()
+        self.setup()
 
     def build(self):
-        self.models = [build(self.problem(b), self.cone, SIDES) for b in range(self.B)]
+        d = build_batch(self.part, self.cone, SIDES, SOC_DIM)
+        self.dims = d
+        # CSC values, column by column (the transpose's rows), contiguous per problem
+        self.values = np.ascontiguousarray(np.swapaxes(d["A"], 1, 2)[:, self.maskT])
+        self.b = d["b"]
+
+    def setup(self):
+        pass
+
+
+class ClarabelLoop(_PeerLoop):
+    """Clarabel on the exact cones: one ``DefaultSolver`` per process (presolve off, so that
+    ``update`` may replace the matrix values), whose ``A`` and ``b`` are ``update``d for
+    every problem."""
+
+    fresh = False
+
+    def setup(self):
+        import clarabel
+        from scipy import sparse
+
+        d = self.dims
+        self.cones = [clarabel.ZeroConeT(d["n_eq"]), clarabel.NonnegativeConeT(d["n_in"])]
+        self.cones += [clarabel.SecondOrderConeT(d["soc_dim"]) for _ in range(d["n_soc"])]
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
+        self.settings.presolve_enable = False
+        nv = d["nv"]
+        self.P = sparse.csc_matrix((nv, nv))
+        self.q = np.zeros(nv)
+        self.q[-1] = -1.0
+        self.solver = clarabel.DefaultSolver(
+            self.P, self.q, self._matrix(0), self.b[0], self.cones, self.settings
+        )
+
+    def _matrix(self, i):
+        from scipy import sparse
+
+        return sparse.csc_matrix((self.values[i], self.indices, self.indptr), shape=self.shape)
 
     def solve(self):
-        return np.array([_phi(type(self).solve_one(d)[0]) for d in self.models])
+        import clarabel
+
+        out = np.full(len(self.values), np.nan)
+        for i in range(len(out)):
+            if self.fresh:
+                s = clarabel.DefaultSolver(
+                    self.P, self.q, self._matrix(i), self.b[i], self.cones, self.settings
+                )
+            else:
+                s = self.solver
+                s.update(A=self.values[i], b=self.b[i])
+            sol = s.solve()
+            st = str(sol.status)
+            if st in ("Solved", "AlmostSolved"):
+                out[i] = _phi(sol.x[-1])
+            elif "Infeasible" in st:
+                out[i] = -1.0
+        return out
 
 
-class ClarabelLoop(ReferenceLoop):
-    cone = "exact"
-    solve_one = staticmethod(solve_clarabel)
+class ClarabelFreshLoop(ClarabelLoop):
+    """Clarabel on the exact cones, a new ``DefaultSolver`` (default settings) per problem
+    from the prebuilt CSC arrays."""
+
+    fresh = True
+
+    def setup(self):
+        super().setup()
+        import clarabel
+
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
 
 
-class HighsLoop(ReferenceLoop):
+class HighsLoop(_PeerLoop):
+    """HiGHS on the pyramid LP: one reused ``Highs`` per process (presolve off, primal simplex:
+    about twice as fast as the default dual simplex here; one thread, default tolerances),
+    ``passModel`` of the prebuilt column-wise arrays for every problem."""
+
     cone = "pyramid"
-    solve_one = staticmethod(solve_highs)
+
+    def setup(self):
+        import highspy
+
+        h = highspy.Highs()
+        h.setOptionValue("output_flag", False)
+        h.setOptionValue("presolve", "off")
+        h.setOptionValue("solver", "simplex")
+        h.setOptionValue("simplex_strategy", 4)
+        h.setOptionValue("threads", 1)
+        self.h = h
+        d = self.dims
+        ne, ni, nv = d["n_eq"], d["n_in"], d["nv"]
+        inf = highspy.kHighsInf
+        self.consts = (
+            nv,
+            ne + ni,
+            len(self.indices),
+            highspy.MatrixFormat.kColwise.value,
+            highspy.ObjSense.kMaximize.value,
+            0.0,
+            np.eye(nv)[-1],
+            np.full(nv, -inf),
+            np.full(nv, inf),
+        )
+        self.idx32 = (self.indptr.astype(np.int32), self.indices.astype(np.int32))
+        self.integrality = np.zeros(nv, np.int32)
+        self.k_opt = highspy.HighsModelStatus.kOptimal
+        self.k_inf = (
+            highspy.HighsModelStatus.kInfeasible,
+            highspy.HighsModelStatus.kUnboundedOrInfeasible,
+        )
+
+    def build(self):
+        super().build()
+        ne = self.dims["n_eq"]  # row bounds: the balance rows equalities, the rest one-sided
+        self.lo = np.concatenate([self.b[:, :ne], np.full_like(self.b[:, ne:], -np.inf)], 1)
+
+    def solve(self):
+        h = self.h
+        start, index = self.idx32
+        out = np.full(len(self.values), np.nan)
+        for i in range(len(out)):
+            h.passModel(
+                *self.consts, self.lo[i], self.b[i], start, index, self.values[i], self.integrality
+            )
+            h.run()
+            st = h.getModelStatus()
+            if st == self.k_opt:
+                out[i] = _phi(h.getSolution().col_value[-1])
+            elif st in self.k_inf:
+                out[i] = -1.0
+        return out
+
+
+PEERS = (
+    ("clarabel", ClarabelLoop, "exact"),
+    ("clarabel_fresh", ClarabelFreshLoop, "exact"),
+    ("highs", HighsLoop, "pyramid"),
+)
 
 
 def main():
@@ -188,10 +328,7 @@ def main():
                 cores=f"{th} thread{'s' if th > 1 else ''}",
                 options=repr(o),
             )
-        for peer, cls, cone in (
-            ("clarabel", ClarabelLoop, "exact"),
-            ("highs", HighsLoop, "pyramid"),
-        ):
+        for peer, cls, cone in PEERS:
             bench.add_loop_peer(
                 peer,
                 cls,
@@ -201,7 +338,7 @@ def main():
                 cone=cone,
                 reference=cone,
                 one_core_reference=cone + "_one_thread" if args.baseline else cone,
-                note=f"jaxstab.solvers.reference.clarabel: build + solve_{peer}",
+                note=f"benchmarks/contacts.py {cls.__name__}: build_batch apart, then solve",
             )
         bench.run()
     finally:
@@ -216,7 +353,7 @@ def main():
             stable_fraction=float(np.mean(np.asarray(sol.stable))),
         )
     refs = {}
-    for peer, cone in (("clarabel", "exact"), ("highs", "pyramid")):
+    for peer, _, cone in PEERS:
         margins = bench.output(peer)
         mine = np.asarray(bench.output(cone).margin, np.float64)[:nref]
         err = np.abs(mine - margins)
@@ -241,16 +378,10 @@ def main():
         reference="exact", one_core_reference="exact_one_thread" if args.baseline else None
     )
     sp = {}
-    pairs = [
-        ("clarabel", "exact"),
-        ("highs", "pyramid"),
-        ("clarabel_1core", "exact"),
-        ("highs_1core", "pyramid"),
-        ("clarabel", "exact_jax"),
-        ("highs", "pyramid_jax"),
-    ]
+    pairs = [(peer + sfx, cone) for peer, _, cone in PEERS for sfx in ("", "_1core")]
+    pairs += [(peer, cone + "_jax") for peer, _, cone in PEERS]
     if args.baseline:
-        pairs += [("clarabel_1core", "exact_one_thread"), ("highs_1core", "pyramid_one_thread")]
+        pairs += [(peer + "_1core", cone + "_one_thread") for peer, _, cone in PEERS]
     for peer, ref in pairs:
         r = bench.ratio(bench.entry(peer), bench.entry(ref))
         rs = bench.ratio(bench.entry(peer), bench.entry(ref), "solve")
@@ -262,8 +393,23 @@ def main():
         )
     out["speedup"] = sp
     out["backend_of_exact"] = _backend_of(opts)
-    out["goal_200x_met_by_median_vs_pooled_clarabel"] = bool(
-        sp["clarabel_vs_jaxstab_exact"]["ratio_of_medians"] >= 200
+    # The figures README and RESULTS quote: solve-only ratios (each peer's vectorized model
+    # building reported apart), against the faster of the two Clarabel loops.
+    fastest = min(
+        ("clarabel", "clarabel_fresh"), key=lambda p: np.median(bench.entry(p).phases["solve"])
+    )
+    print("\nquoted (solve only; peers' build apart, us per problem):")
+    for peer, ref in ((fastest, "exact"), (fastest + "_1core", "exact"), ("highs", "pyramid")):
+        e = bench.entry(peer)
+        ph = {k: 1e6 * float(np.median(v)) / e.n for k, v in e.phases.items()}
+        k = f"{peer}_vs_jaxstab_{ref}"
+        print(
+            f"  {peer} ({e.cores}) vs jaxstab {ref}: solve {ph['solve']:.1f} us, build "
+            f"{ph['build']:.1f} us apart -> {sp[k]['solve_only_ratio_of_medians']:.3g}x"
+        )
+    out["quoted_clarabel_peer"] = fastest
+    out["goal_200x_met_by_solve_only_median_vs_pooled_clarabel"] = bool(
+        sp[f"{fastest}_vs_jaxstab_exact"]["solve_only_ratio_of_medians"] >= 200
     )
     bench.write(args.json, extra=out)
 

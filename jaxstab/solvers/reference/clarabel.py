@@ -156,6 +156,125 @@ def build(p, cone="exact", sides=8):
     )
 
 
+def build_batch(p, cone="exact", sides=8, soc_dim=4):
+    """:func:`build`'s program for a whole batch at once, vectorized over the problems.
+
+    ``p``: dict of float64 arrays with a leading batch axis ``B`` (ContactProblem field names,
+    ``reference_point`` included). Returns dict(A, b, n_eq, n_in, n_soc, nv, c, m): ``A`` of
+    shape ``(B, rows, nv)`` stacks the 6 balance rows, the ``n_in`` rows ``A_in x <= b_in``
+    and, for ``cone="exact"``, the ``n_soc`` blocks of 4 rows of the second-order cones, in
+    :func:`build`'s row order (so ``A[i]`` is the stacked ``build`` data of problem ``i``).
+    For benchmarks: the per-problem Python of :func:`build` stays out of a timed solve.
+    ``soc_dim=3`` writes each cone as ``(mu (n.f - s W), t1.f, t2.f) in Q^3`` in the tangent
+    basis instead (the same set, ``P = t1 t1' + t2 t2'``; blocks of 3 rows).
+    """
+    tiny = 1e3 * np.finfo(np.float64).tiny
+    P = p["points"]
+    N = p["normals"] / np.linalg.norm(p["normals"], axis=-1, keepdims=True)
+    mu, wext, ref = p["friction"], p["external_wrench"], p["reference_point"]
+    B, c = mu.shape
+    G = p.get("grasp_matrix")
+    m = 0 if G is None else G.shape[-1]
+    nv = 3 * c + m + 1
+    js = nv - 1
+    cen = P.mean(1)
+    L2 = np.mean(np.sum((P - cen[:, None]) ** 2, axis=-1), axis=-1)
+    L = np.where(L2 > tiny, np.sqrt(np.where(L2 > tiny, L2, 1.0)), 1.0)
+    tau_c = wext[:, 3:] + np.cross(ref - cen, wext[:, :3])
+    W = np.sqrt(np.sum(wext[:, :3] ** 2, -1) + np.sum(tau_c**2, -1) / L**2)
+    W = np.where(W > tiny, W, 1.0)  # (NaN too, as build's `not W > tiny`)
+    A_eq = np.zeros((B, 6, nv))
+    d = P - ref[:, None]
+    zero = np.zeros(d.shape[:2])
+    skew = np.stack(
+        [
+            np.stack([zero, -d[..., 2], d[..., 1]], -1),
+            np.stack([d[..., 2], zero, -d[..., 0]], -1),
+            np.stack([-d[..., 1], d[..., 0], zero], -1),
+        ],
+        -2,
+    )  # (B, c, 3, 3)
+    for i in range(c):
+        A_eq[:, :3, 3 * i : 3 * i + 3] = np.eye(3)
+        A_eq[:, 3:, 3 * i : 3 * i + 3] = skew[:, i]
+    if m:
+        A_eq[:, :, 3 * c : 3 * c + m] = G
+    fmax = p.get("max_normal_force")
+    rows, rhs, socs = [], [], []
+    cp = np.cos(np.pi / sides) if cone == "pyramid" else 0.0
+    if cone == "pyramid" or soc_dim == 3:
+        use_x = np.abs(N[..., 2]) > 0.9
+        a = np.where(use_x[..., None], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+        t1 = np.cross(a, N)
+        t1 /= np.linalg.norm(t1, axis=-1, keepdims=True)
+        t2 = np.cross(N, t1)
+    for i in range(c):
+        sl = slice(3 * i, 3 * i + 3)
+        n = N[:, i]
+        r = np.zeros((B, nv))
+        r[:, sl], r[:, js] = -n, W  # n.f - s W >= 0
+        rows.append(r)
+        rhs.append(np.zeros(B))
+        if fmax is not None:
+            r = np.zeros((B, nv))
+            r[:, sl], r[:, js] = n, W
+            rows.append(r)
+            rhs.append(fmax[:, i])
+        if cone == "exact":
+            A = np.zeros((B, soc_dim, nv))
+            A[:, 0, sl] = -mu[:, i, None] * n
+            A[:, 0, js] = mu[:, i] * W
+            if soc_dim == 3:
+                A[:, 1, sl], A[:, 2, sl] = -t1[:, i], -t2[:, i]
+            else:
+                A[:, 1:, sl] = -(np.eye(3) - n[:, :, None] * n[:, None, :])
+            socs.append(A)
+        else:
+            for j in range(sides):
+                ph = (2 * j + 1) * np.pi / sides
+                e = np.cos(ph) * t1[:, i] + np.sin(ph) * t2[:, i]
+                r = np.zeros((B, nv))
+                r[:, sl] = e - cp * mu[:, i, None] * n
+                r[:, js] = cp * mu[:, i] * W
+                rows.append(r)
+                rhs.append(np.zeros(B))
+    if m:
+        wlo, whi = p["wrench_lo"], p["wrench_hi"]
+        sig = _half_width_batch(wlo, whi)
+        for j in range(m):
+            for sign, b in ((1.0, whi[:, j]), (-1.0, -wlo[:, j])):
+                r = np.zeros((B, nv))
+                r[:, 3 * c + j], r[:, js] = sign, sig[:, j]
+                rows.append(r)
+                rhs.append(b)
+        JT = p.get("jacobian_t")
+        if JT is not None and JT.shape[1]:
+            tlo, thi = p["torque_lo"], p["torque_hi"]
+            toff = p.get("torque_offset")
+            toff = np.zeros_like(tlo) if toff is None else toff
+            sgt = _half_width_batch(tlo, thi)
+            for k in range(JT.shape[1]):
+                for sign, b in ((1.0, thi[:, k] - toff[:, k]), (-1.0, toff[:, k] - tlo[:, k])):
+                    r = np.zeros((B, nv))
+                    r[:, 3 * c : 3 * c + m], r[:, js] = sign * JT[:, k], sgt[:, k]
+                    rows.append(r)
+                    rhs.append(b)
+    r = np.zeros((B, nv))
+    r[:, js] = 1.0
+    rows.append(r)
+    rhs.append(np.ones(B))
+    A = np.concatenate([A_eq, np.stack(rows, 1)] + socs, 1)
+    b = np.concatenate([-wext, np.stack(rhs, 1), np.zeros((B, soc_dim * len(socs)))], 1)
+    return dict(A=A, b=b, n_eq=6, n_in=len(rows), n_soc=len(socs), soc_dim=soc_dim, nv=nv, c=c, m=m)
+
+
+def _half_width_batch(lo, hi):
+    r = 0.5 * (hi - lo)
+    mag = np.maximum(np.abs(lo), np.abs(hi))
+    gmax = r.max(axis=-1, keepdims=True) if r.shape[-1] else np.zeros(r.shape[:-1] + (1,))
+    return np.maximum(r, 1e-6 * np.maximum(mag, gmax) + 1e3 * np.finfo(np.float64).tiny)
+
+
 def solve_clarabel(d):
     """Solves :func:`build`'s data with Clarabel; returns ``(s, x, status)``."""
     import clarabel
