@@ -14,8 +14,9 @@ from scipy.optimize import linprog
 from jaxstab import GraspProblem
 
 
-def _scipy_margin(p: GraspProblem, i: int) -> float:
-    """The margin LP of problem ``i`` (DESIGN.md), built from the raw arrays for linprog."""
+def _grasp_rows(p: GraspProblem, i: int):
+    """Problem ``i``'s margin LP (DESIGN.md) from its raw arrays, in the variables ``(w, s)``:
+    ``(A_ub, b_ub, A_eq, b_eq)`` for ``A_ub x <= b_ub``, ``A_eq x = b_eq``."""
     G = np.asarray(p.grasp_matrix, np.float64)[i]
     JT = np.asarray(p.jacobian_t, np.float64)[i]
     tlo, thi = (np.asarray(x, np.float64)[i] for x in (p.torque_lo, p.torque_hi))
@@ -36,26 +37,106 @@ def _scipy_margin(p: GraspProblem, i: int) -> float:
         rhs.append(whi if sign > 0 else -wlo)
     rows.append(np.hstack([np.zeros((1, m)), np.ones((1, 1))]))
     rhs.append(np.ones(1))
-    c = np.zeros(m + 1)
+    return np.vstack(rows), np.concatenate(rhs), np.hstack([G, np.zeros((6, 1))]), -wext
+
+
+def _scipy_margin(p: GraspProblem, i: int) -> float:
+    """The margin of problem ``i`` through scipy's linprog (HiGHS underneath) on the model of
+    :func:`_grasp_rows`; ``-inf`` where the LP is infeasible."""
+    A_ub, b_ub, A_eq, b_eq = _grasp_rows(p, i)
+    c = np.zeros(A_ub.shape[1])
     c[-1] = -1.0
     res = linprog(
         c,
-        A_ub=np.vstack(rows),
-        b_ub=np.concatenate(rhs),
-        A_eq=np.hstack([G, np.zeros((6, 1))]),
-        b_eq=-wext,
-        bounds=[(None, None)] * (m + 1),
+        A_ub=A_ub,
+        b_ub=b_ub,
+        A_eq=A_eq,
+        b_eq=b_eq,
+        bounds=[(None, None)] * len(c),
         method="highs",
         options=dict(
             primal_feasibility_tolerance=1e-10, dual_feasibility_tolerance=1e-10, presolve=False
         ),
     )
+    if res.status == 2:
+        return -np.inf
     assert res.status == 0, res.message
     return float(-res.fun)
 
 
 def _scipy_margins(p: GraspProblem, idx) -> np.ndarray:
     return np.array([_scipy_margin(p, i) for i in idx])
+
+
+def clarabel_grasp_margin(p: GraspProblem, i: int) -> float:
+    """The margin of problem ``i`` through Clarabel (an interior point: no HiGHS anywhere) on
+    the model of :func:`_grasp_rows`, gap and feasibility tolerances 1e-10; ``-inf`` where
+    infeasible, NaN where Clarabel gives no answer."""
+    import clarabel
+    from scipy import sparse
+
+    A_ub, b_ub, A_eq, b_eq = _grasp_rows(p, i)
+    nv = A_ub.shape[1]
+    q = np.zeros(nv)
+    q[-1] = -1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = 1e-10
+    settings.tol_feas = 1e-10
+    sol = clarabel.DefaultSolver(
+        sparse.csc_matrix((nv, nv)),
+        q,
+        sparse.csc_matrix(np.vstack([A_eq, A_ub])),
+        np.concatenate([b_eq, b_ub]),
+        [clarabel.ZeroConeT(6), clarabel.NonnegativeConeT(len(b_ub))],
+        settings,
+    ).solve()
+    status = str(sol.status)
+    if status in ("Solved", "AlmostSolved"):
+        return float(np.asarray(sol.x)[-1])
+    if "Infeasible" in status:
+        return -np.inf
+    return np.nan
+
+
+_GRASP_FIELDS = (
+    "grasp_matrix",
+    "jacobian_t",
+    "torque_lo",
+    "torque_hi",
+    "wrench_lo",
+    "wrench_hi",
+    "external_wrench",
+    "torque_offset",
+)
+
+
+def _flat_grasp(p: GraspProblem):
+    """The problem with its fields broadcast to its batch shape and flattened (numpy)."""
+    batch = tuple(p.batch_shape)
+    n = int(np.prod(batch)) if batch else 1
+    fields = {}
+    for f in _GRASP_FIELDS:
+        v = getattr(p, f)
+        if v is None:
+            fields[f] = None
+            continue
+        v = np.asarray(v)
+        trail = v.shape[v.ndim - (1 if f not in ("grasp_matrix", "jacobian_t") else 2) :]
+        fields[f] = np.broadcast_to(v, batch + trail).reshape((n,) + trail)
+    return GraspProblem(**fields), batch, n
+
+
+def scipy_grasp_margins(p: GraspProblem) -> np.ndarray:
+    """:func:`_scipy_margin` of every problem of a batch, over its batch shape."""
+    flat, batch, n = _flat_grasp(p)
+    return np.array([_scipy_margin(flat, i) for i in range(n)]).reshape(batch)
+
+
+def clarabel_grasp_margins(p: GraspProblem, idx=None) -> np.ndarray:
+    """:func:`clarabel_grasp_margin` of the flattened problems ``idx`` (default all)."""
+    flat, _, n = _flat_grasp(p)
+    return np.array([clarabel_grasp_margin(flat, i) for i in (range(n) if idx is None else idx)])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -493,7 +493,7 @@ def _contact_problems(seed, dtype, batch=FUZZ_BATCH, c=4):
 
 
 def _fuzz_contact(seed, dtype, cone):
-    from jaxstab.solvers.reference.clarabel import reference_margin
+    from _refs import clarabel_contact_margin
 
     dtype = np.dtype(dtype).type
     with _x64(dtype):
@@ -513,8 +513,9 @@ def _fuzz_contact(seed, dtype, cone):
         k64 = {k: np.asarray(v, np.float64) for k, v in kw.items()}
         fn = np.linalg.norm(k64["external_wrench"][:, :3], axis=-1)
         k64["external_wrench"] = k64["external_wrench"] / np.where(fn > 0, fn, 1.0)[:, None]
-        ref = reference_margin(jaxstab.ContactProblem(**k64), cone=cone)
-        rm = np.asarray(ref.margin)
+        # the independent formulation (tests/_refs.py: its own variables, scales and cones),
+        # not jaxstab.solvers.reference.clarabel, which certify=True itself calls
+        rm, _ = clarabel_contact_margin(jaxstab.ContactProblem(**k64), cone=cone)
         # Margins are attained values: never above the reference beyond round-off.
         ok = np.isfinite(rm)
         assert np.all(m[ok] <= rm[ok] + CONTACT_ROUNDOFF[dtype]), (

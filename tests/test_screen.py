@@ -10,7 +10,7 @@ from jaxstab import ForcefulOperation
 from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.scenes import dual_arm_board
 
-from _refs import _scipy_margin, check_physics
+from _refs import check_physics, clarabel_grasp_margins, scipy_grasp_margins
 
 # The solver against HiGHS in float64 on the same (float32-built) LPs, for answers with status
 # CONVERGED: what that status promises in float32, 10 * tol * (1 + |m|) with tol = 1e-5
@@ -46,34 +46,13 @@ def scipy_ref(board):
     second reference, independent of the highs_margin that certify=True itself calls."""
     scene, c = board
     op = scene.default_operation()
-
-    def margins(p):
-        flat = jaxstab.GraspProblem(
-            **{
-                f: None
-                if getattr(p, f) is None
-                else np.asarray(getattr(p, f)).reshape(
-                    (-1,) + np.shape(getattr(p, f))[len(p.batch_shape) :]
-                )
-                for f in (
-                    "grasp_matrix",
-                    "jacobian_t",
-                    "torque_lo",
-                    "torque_hi",
-                    "wrench_lo",
-                    "wrench_hi",
-                    "external_wrench",
-                    "torque_offset",
-                )
-            }
-        )
-        n = int(np.prod(p.batch_shape))
-        return np.array([_scipy_margin(flat, i) for i in range(n)]).reshape(p.batch_shape)
-
-    return margins(scene.grasp_problems(c, op)), margins(scene.apex_problems(c))
+    return (
+        scipy_grasp_margins(scene.grasp_problems(c, op)),
+        scipy_grasp_margins(scene.apex_problems(c)),
+    )
 
 
-def test_screen_matches_highs(board, highs_ref):
+def test_screen_matches_highs(board, highs_ref, scipy_ref):
     scene, c = board
     per, apex = highs_ref
     res = jaxstab.screen(scene, c, progress=False)
@@ -87,9 +66,11 @@ def test_screen_matches_highs(board, highs_ref):
     assert 0.1 < res.stable_fraction < 0.9
     assert set(res.timings) >= {"kinematics", "build", "solve", "total"}
     assert res.n_lps == c.n * 9
-    # certify=True: verdicts identical to HiGHS's.
+    # certify=True: verdicts identical to the independent reference's (scipy's HiGHS on its
+    # own model, not the highs_margin the certifier calls)
+    sp, sa = scipy_ref
     cert = jaxstab.screen(scene, c, progress=False, certify=True)
-    np.testing.assert_array_equal(cert.stable, want >= 0)
+    np.testing.assert_array_equal(cert.stable, np.minimum(sp.min(1), sa) >= 0)
     # Every solve is certified optimal, or re-solved by HiGHS, or (MAX_ITERATIONS) has a margin
     # above the certify tolerance, which is a feasible point, so its verdict is exact anyway.
     assert set(np.unique(cert.status).tolist()) <= {0, 1}
@@ -116,9 +97,9 @@ def test_certify_resolves_with_highs_at_the_right_lps(board, scipy_ref):
     np.testing.assert_allclose(es.per_primitive[done], per[done], rtol=1e-6, atol=1e-6)
 
 
-def test_early_stop_and_chunks_keep_verdicts(board, highs_ref):
+def test_early_stop_and_chunks_keep_verdicts(board, scipy_ref):
     scene, c = board
-    per, apex = highs_ref
+    per, apex = scipy_ref
     want = np.minimum(per.min(1), apex) >= 0
     es = jaxstab.screen(scene, c, progress=False, early_stop=True, certify=True)
     np.testing.assert_array_equal(es.stable, want)
@@ -188,9 +169,11 @@ def test_gravity_on_off(board, gravity):
     scene, c = board
     scene = scene.replace(gravity=gravity)
     res = jaxstab.screen(scene, c[:16], progress=False, certify=True)
-    h = highs_margin(scene.grasp_problems(c[:16], scene.default_operation())).margin
-    ap = highs_margin(scene.apex_problems(c[:16])).margin
+    h = scipy_grasp_margins(scene.grasp_problems(c[:16], scene.default_operation()))
+    ap = scipy_grasp_margins(scene.apex_problems(c[:16]))
     np.testing.assert_array_equal(res.stable, np.minimum(h.min(1), ap) >= 0)
+    # the apex LPs once more through Clarabel: a solver that is not HiGHS
+    np.testing.assert_allclose(clarabel_grasp_margins(scene.apex_problems(c[:16])), ap, atol=1e-8)
     if not gravity:
         # Without gravity and operation force, w = 0 leaves every limit half unused: margin 1.
         np.testing.assert_allclose(res.apex_margin, 1.0, atol=1e-4)
@@ -201,7 +184,7 @@ def test_idealized_operation(board):
     op = ForcefulOperation(point=[0.0, 0.1, 0.015], force=[0.0, 0.0, -50.0])
     res = jaxstab.screen(scene, c[:16], op, progress=False, certify=True)
     assert res.per_primitive.shape == (16, 1) and np.isnan(res.apex_margin).all()
-    h = highs_margin(scene.grasp_problems(c[:16], op)).margin[:, 0]
+    h = scipy_grasp_margins(scene.grasp_problems(c[:16], op))[:, 0]
     np.testing.assert_array_equal(res.stable, h >= 0)
 
 

@@ -54,7 +54,7 @@ from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.solvers.certify import certify_indices
 from jaxstab.testing import random_grasp_problems
 
-from _refs import _scipy_margin, _scipy_margins
+from _refs import _scipy_margin, _scipy_margins, clarabel_grasp_margins
 
 F64_TOL = 1e-7
 F32_MEDIAN_TOL = 1e-4
@@ -67,6 +67,10 @@ FD_STEP = 1e-6
 GRAD_TOL = 1e-5
 FWD_REV_TOL = 1e-10
 NEAR_BOUNDARY = 1e-4  # |HiGHS margin| of the instances built to sit on the boundary
+# Clarabel (tests/_refs.py, gap and feasibility tolerances 1e-10) against scipy's HiGHS on the
+# same LP: measured 2.6e-11 at most on 300 random dual-arm and three-grip problems; rows of
+# order 10-100 N, so 1e-8 leaves room for the interior point's last digits.
+CLARABEL_LP_TOL = 1e-8
 
 BATCH = 64  # one batch shape for every random test: compiled once per config
 EXAMPLES = 9  # per (config, dtype), plus 2 explicit: 11 x 3 x 64 = 2112 per dtype
@@ -366,7 +370,9 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
     targets = rng.uniform(-0.5 * NEAR_BOUNDARY, 0.5 * NEAR_BOUNDARY, BATCH)
     q, ok = _scale_to_boundary(p, targets)
     q = _np(q, dtype)
-    h = highs_margin(q).margin
+    # The reference: scipy's HiGHS on its own model (tests/_refs.py), not the highs_margin that
+    # the certifier calls; and, for a subset, Clarabel (no HiGHS at all).
+    h = _scipy_margins(q, range(BATCH))
     near = ok & (np.abs(h) <= NEAR_BOUNDARY)
     assert near.sum() >= BATCH // 2, near.sum()
     assert 0 < (h[near] >= 0).sum() < near.sum()  # both sides of the boundary
@@ -379,6 +385,11 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
         f"{np.asarray(sol.margin)[wrong]}, status {np.asarray(sol.status)[wrong]}"
     )
     assert np.all(np.asarray(sol.status)[near] == Status.CERTIFIED)
+    sub = np.flatnonzero(near)[:8]
+    c = clarabel_grasp_margins(q, sub)
+    np.testing.assert_allclose(c, h[sub], rtol=0, atol=CLARABEL_LP_TOL)
+    clear = np.abs(c) > CLARABEL_LP_TOL
+    np.testing.assert_array_equal(stable[sub][clear], c[clear] >= 0)
 
 
 # Which problems certify=True re-solves (jaxstab.solvers.certify.certify_indices: |margin| below the
@@ -525,7 +536,9 @@ def _certify_regression_instance():
 
 def test_certify_regression_float32_boundary():
     q, i = _certify_regression_instance()
-    h = highs_margin(q).margin
+    h = _scipy_margins(q, range(BATCH))  # scipy's HiGHS on its own model, not the certifier's
+    c = clarabel_grasp_margins(q, [i])[0]  # and Clarabel, no HiGHS at all
+    assert abs(c - h[i]) <= CLARABEL_LP_TOL, (c, h[i])
     assert 0 <= h[i] <= NEAR_BOUNDARY
     with _x64(np.float32):
         sol = solve_margin(q, certify=True)
@@ -840,7 +853,9 @@ def _zero_width(seed):
 
 def test_zero_width_limits():
     p = _zero_width(50)
-    h = highs_margin(p).margin  # DESIGN.md's literal LP: the pinned row has r = 0
+    # DESIGN.md's literal LP (the pinned row has r = 0), through scipy's HiGHS on its own model
+    # (tests/_refs.py), not the highs_margin that certify=True calls
+    h = _scipy_margins(p, range(BATCH))
     feasible = h >= 0
     assert 0 < feasible.sum() < BATCH
     with jax.enable_x64(True):
