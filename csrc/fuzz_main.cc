@@ -6,20 +6,34 @@
 // zero-width limits, repeated grasp-matrix columns (rank deficiency), and tiny step limits;
 // solves each, and checks the contract: a status code in range, steps within the limit, and
 // finite answers unless the status is INVALID_INPUT or INFEASIBLE (whose margin is -inf here,
-// the caller's floor). Exit 1 on the first violation; sanitizer reports abort the run.
+// the caller's floor); INVALID_INPUT exactly where an entry the kernel reads is NaN or +-inf or
+// a limit has lo > hi (judged here from the documented rule on the very values the kernel
+// reads, float32-rounded for float32 input); and, for every CONVERGED or MAX_ITERATIONS answer
+// (a feasible point), that the returned wrenches balance the external wrench (G w + w_ext = 0)
+// and the returned torques are J^T w + tau_offset, to 1e-6 of the terms' magnitudes (float32
+// answers: 1e-5). Exit 1 on the first violation; sanitizer reports abort the run.
 // Then the batch entry point (SolveBatch, whose compiled sizes set up four problems at once):
 // batches of 1 to 11 problems of those sizes, the same draws, float64 and float32 input, a
 // first part through the [begin, end) entry point and the rest in chunks of a random size (the
 // FFI handlers' split, parallel.h, as one thread takes it), each problem's answers checked the
 // same way.
 //
-//   fuzz_main [problems] [seed]
+// Last, with a third argument, the reference problems of that file (csrc/fuzz_refs_lp.txt,
+// written by tools/make_native_refs.py: dual-arm and one- to three-grip LPs with their margins
+// from scipy's HiGHS, checked against Clarabel there): each must come back CONVERGED (or
+// INFEASIBLE where the reference is -inf) with its margin within 1e-7 (1 + |margin|).
+//
+//   fuzz_main [problems] [seed] [reference file]
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <fstream>
 #include <limits>
 #include <random>
+#include <sstream>
+#include <string>
 #include <vector>
 
 #include "margin_lp.h"
@@ -101,11 +115,107 @@ struct Batch {
   }
 };
 
+// Whether the kernel must answer INVALID_INPUT for these inputs (as the kernel reads them: type
+// T): some entry not finite, or some limit with lo > hi.
+template <typename T>
+bool ExpectInvalid(const T* G, const T* JT, const T* tlo, const T* thi, const T* wlo,
+                   const T* whi, const T* wext, const T* toff, int m, int n) {
+  bool bad = false;
+  auto scan = [&bad](const T* v, int k) {
+    for (int i = 0; i < k; ++i) bad |= !std::isfinite(static_cast<double>(v[i]));
+  };
+  scan(G, 6 * m);
+  scan(JT, n * m);
+  scan(tlo, n);
+  scan(thi, n);
+  scan(wlo, m);
+  scan(whi, m);
+  scan(wext, 6);
+  scan(toff, n);
+  for (int i = 0; i < n; ++i) bad |= tlo[i] > thi[i];
+  for (int k = 0; k < m; ++k) bad |= wlo[k] > whi[k];
+  return bad;
+}
+
+bool ExpectInvalid(const jaxstab::Workspace& ws) {
+  const int m = ws.m, n = ws.n;
+  return ExpectInvalid(ws.G.data(), ws.JT.data(), ws.lo.data(), ws.hi.data(), ws.lo.data() + n,
+                       ws.hi.data() + n, ws.wext.data(), ws.toff.data(), m, n);
+}
+
+// For a feasible point's answer: G w + w_ext = 0 and torques = J^T w + toff, each residual
+// within rtol of the magnitudes that make it up.
+template <typename T>
+bool Balanced(const T* G, const T* JT, const T* wext, const T* toff, const jaxstab::Workspace& ws,
+              int m, int n, double rtol, long index) {
+  bool ok = true;
+  for (int j = 0; j < 6; ++j) {
+    double r = wext[j], scale = std::fabs(static_cast<double>(wext[j]));
+    for (int k = 0; k < m; ++k) {
+      r += G[j * m + k] * ws.w[k];
+      scale += std::fabs(G[j * m + k] * ws.w[k]);
+    }
+    if (!(std::fabs(r) <= rtol * scale + 1e-300))
+      std::fprintf(stderr, "  balance row %d: residual %g of %g\n", j, r, scale);
+    ok &= std::fabs(r) <= rtol * scale + 1e-300;
+  }
+  for (int i = 0; i < n; ++i) {
+    double t = toff[i], scale = std::fabs(static_cast<double>(toff[i])) + std::fabs(ws.torques[i]);
+    for (int k = 0; k < m; ++k) {
+      t += JT[i * m + k] * ws.w[k];
+      scale += std::fabs(JT[i * m + k] * ws.w[k]);
+    }
+    if (!(std::fabs(ws.torques[i] - t) <= rtol * scale + 1e-300))
+      std::fprintf(stderr, "  torque row %d: %g against %g (of %g)\n", i, ws.torques[i], t, scale);
+    ok &= std::fabs(ws.torques[i] - t) <= rtol * scale + 1e-300;
+  }
+  if (!ok)
+    std::fprintf(stderr, "problem %ld: wrenches do not balance (status %d, margin %g)\n", index,
+                 ws.status, ws.margin);
+  return ok;
+}
+
+// Whether some entry has a magnitude beyond 1e15 (the draws of order 1e30): such problems are
+// left out of the balance check (see the top comment).
+template <typename T>
+bool Huge(const T* G, const T* JT, const T* tlo, const T* thi, const T* wlo, const T* whi,
+          const T* wext, const T* toff, int m, int n) {
+  bool huge = false;
+  auto scan = [&huge](const T* v, int k) {
+    for (int i = 0; i < k; ++i) huge |= std::fabs(static_cast<double>(v[i])) > 1e15;
+  };
+  scan(G, 6 * m);
+  scan(JT, n * m);
+  scan(tlo, n);
+  scan(thi, n);
+  scan(wlo, m);
+  scan(whi, m);
+  scan(wext, 6);
+  scan(toff, n);
+  return huge;
+}
+
+bool Huge(const jaxstab::Workspace& ws) {
+  const int m = ws.m, n = ws.n;
+  return Huge(ws.G.data(), ws.JT.data(), ws.lo.data(), ws.hi.data(), ws.lo.data() + n,
+              ws.hi.data() + n, ws.wext.data(), ws.toff.data(), m, n);
+}
+
+bool Feasible(int status) {
+  return status == jaxstab::kConverged || status == jaxstab::kMaxIterations;
+}
+
 // narrow: answers rounded to float32, where a huge double answer overflows to +-inf (then
 // only NaN is a violation; a margin that overflowed is checked in double by the caller).
-bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index, bool narrow = false) {
+bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index, bool expect_invalid,
+           bool narrow = false) {
   const bool floor = ws.status == jaxstab::kInvalidInput || ws.status == jaxstab::kInfeasible;
   bool ok = ws.status >= 0 && ws.status <= jaxstab::kNumericalError;
+  if ((ws.status == jaxstab::kInvalidInput) != expect_invalid) {
+    std::fprintf(stderr, "problem %ld: status %d where INVALID_INPUT is %s\n", index, ws.status,
+                 expect_invalid ? "due" : "wrong");
+    return false;
+  }
   ok &= ws.steps >= 0 && ws.steps <= max_steps;
   ok &= floor ? !(ws.margin > -std::numeric_limits<double>::infinity())
               : (std::isfinite(ws.margin) && ws.margin <= 1.0 + 1e-9);
@@ -121,6 +231,64 @@ bool Check(const jaxstab::Workspace& ws, int64_t max_steps, long index, bool nar
   return ok;
 }
 
+// The reference problems of `path` (see the top comment): false on the first disagreement.
+bool CheckReferences(const char* path) {
+  std::ifstream f(path);
+  if (!f) {
+    std::fprintf(stderr, "cannot read %s\n", path);
+    return false;
+  }
+  std::string line;
+  long count = 0;
+  double worst = 0.0;
+  while (std::getline(f, line)) {
+    if (line.empty() || line[0] == '#') continue;
+    std::istringstream in(line);
+    int m = 0, n = 0;
+    std::string ref_text;
+    in >> m >> n >> ref_text;
+    const double ref = ref_text == "-inf" ? -std::numeric_limits<double>::infinity()
+                                          : std::strtod(ref_text.c_str(), nullptr);
+    jaxstab::Workspace ws(m, n);
+    for (double& v : ws.G) in >> v;
+    for (double& v : ws.JT) in >> v;
+    for (double& v : ws.lo) in >> v;
+    for (double& v : ws.hi) in >> v;
+    for (double& v : ws.wext) in >> v;
+    for (double& v : ws.toff) in >> v;
+    if (!in) {
+      std::fprintf(stderr, "%s: malformed line %ld\n", path, count);
+      return false;
+    }
+    jaxstab::LpConfig cfg;
+    cfg.max_steps = 1000;
+    ws.Solve(cfg);
+    bool ok;
+    if (std::isinf(ref)) {
+      ok = ws.status == jaxstab::kInfeasible;
+    } else {
+      const double err = std::fabs(ws.margin - ref);
+      worst = std::max(worst, err);
+      ok = ws.status == jaxstab::kConverged && err <= 1e-7 * (1.0 + std::fabs(ref)) &&
+           Balanced(ws.G.data(), ws.JT.data(), ws.wext.data(), ws.toff.data(), ws, m, n, 1e-6,
+                    count);
+    }
+    if (!ok) {
+      std::fprintf(stderr, "reference problem %ld: status %d, margin %.17g, reference %.17g\n",
+                   count, ws.status, ws.margin, ref);
+      return false;
+    }
+    ++count;
+  }
+  if (count == 0) {
+    std::fprintf(stderr, "%s: no problems\n", path);
+    return false;
+  }
+  std::printf("fuzz: %ld reference problems agree (largest |margin - reference| %.2g)\n", count,
+              worst);
+  return true;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -128,6 +296,7 @@ int main(int argc, char** argv) {
   std::mt19937_64 rng(argc > 2 ? std::strtoull(argv[2], nullptr, 10) : 7);
   std::uniform_int_distribution<int> grips(1, 3), joints(0, 21), coin(0, 9);
   long statuses[6] = {0, 0, 0, 0, 0, 0};
+  long invalid_seen = 0, balanced = 0;
   for (long b = 0; b < count; ++b) {
     const int m = 6 * grips(rng), n = joints(rng);
     jaxstab::Workspace ws(m, n);
@@ -139,9 +308,16 @@ int main(int argc, char** argv) {
       cfg.tiny_in = std::numeric_limits<float>::min();
       cfg.tol = 1e-5;
     }
+    const bool bad = ExpectInvalid(ws);
     ws.Solve(cfg);
-    if (!Check(ws, cfg.max_steps, b)) return 1;
+    if (!Check(ws, cfg.max_steps, b, bad)) return 1;
+    if (Feasible(ws.status) && !Huge(ws)) {
+      if (!Balanced(ws.G.data(), ws.JT.data(), ws.wext.data(), ws.toff.data(), ws, m, n, 1e-6, b))
+        return 1;
+      ++balanced;
+    }
     ++statuses[ws.status];
+    invalid_seen += bad;
   }
   std::printf("fuzz: %ld problems, statuses", count);
   for (long s : statuses) std::printf(" %ld", s);
@@ -196,10 +372,36 @@ int main(int argc, char** argv) {
         if (std::isfinite(wide.margin[0]) && wide.margin[0] < std::numeric_limits<float>::lowest())
           ws.margin = wide.margin[0];
       }
-      if (!Check(ws, cfg.max_steps, b, /*narrow=*/single)) return 1;
+      const bool bad =
+          single ? ExpectInvalid(&bf.G[i * 6 * mm], &bf.JT[i * nn * mm], &bf.tlo[i * nn],
+                                 &bf.thi[i * nn], &bf.wlo[i * mm], &bf.whi[i * mm],
+                                 &bf.wext[i * 6], &bf.toff[i * nn], mm, nn)
+                 : ExpectInvalid(&bd.G[i * 6 * mm], &bd.JT[i * nn * mm], &bd.tlo[i * nn],
+                                 &bd.thi[i * nn], &bd.wlo[i * mm], &bd.whi[i * mm],
+                                 &bd.wext[i * 6], &bd.toff[i * nn], mm, nn);
+      if (!Check(ws, cfg.max_steps, b, bad, /*narrow=*/single)) return 1;
+      const bool huge =
+          single ? Huge(&bf.G[i * 6 * mm], &bf.JT[i * nn * mm], &bf.tlo[i * nn], &bf.thi[i * nn],
+                        &bf.wlo[i * mm], &bf.whi[i * mm], &bf.wext[i * 6], &bf.toff[i * nn], mm,
+                        nn)
+                 : Huge(&bd.G[i * 6 * mm], &bd.JT[i * nn * mm], &bd.tlo[i * nn], &bd.thi[i * nn],
+                        &bd.wlo[i * mm], &bd.whi[i * mm], &bd.wext[i * 6], &bd.toff[i * nn], mm,
+                        nn);
+      if (Feasible(ws.status) && !huge) {
+        const bool ok =
+            single ? Balanced(&bf.G[i * 6 * mm], &bf.JT[i * nn * mm], &bf.wext[i * 6],
+                              &bf.toff[i * nn], ws, mm, nn, 1e-5, b)
+                   : Balanced(&bd.G[i * 6 * mm], &bd.JT[i * nn * mm], &bd.wext[i * 6],
+                              &bd.toff[i * nn], ws, mm, nn, 1e-6, b);
+        if (!ok) return 1;
+        ++balanced;
+      }
+      invalid_seen += bad;
     }
     solved += size;
   }
-  std::printf("fuzz: %ld problems through SolveBatch\n", solved);
+  std::printf("fuzz: %ld problems through SolveBatch; %ld INVALID_INPUT as due in all, %ld "
+              "balances checked\n", solved, invalid_seen, balanced);
+  if (argc > 3 && !CheckReferences(argv[3])) return 1;
   return 0;
 }

@@ -56,21 +56,26 @@ def _prob(kw, dtype=np.float32):
 CONFIGS = [dict(), dict(fmax=True), dict(grips=2), dict(grips=1, torque_rows=4)]
 
 
-# Each configuration compiles the solver anew (~15 s on 2 cores): two run by default, all
-# four in the slow run (pytest -m slow).
+# Each configuration compiles the solver anew (~15 s on 2 cores): by default both cones of the
+# environment-only and grip families and one cone each of the max_normal_force and joint-torque
+# families (float32 is the accelerators' default: each family has a default-run float32 case);
+# all eight in the slow run (pytest -m slow).
 _SLOW = pytest.mark.slow
 
 
 @pytest.mark.parametrize(
-    "cfg",
+    "cfg,cone",
     [
-        pytest.param(CONFIGS[0], id="env"),
-        pytest.param(CONFIGS[1], id="fmax", marks=_SLOW),
-        pytest.param(CONFIGS[2], id="grips"),
-        pytest.param(CONFIGS[3], id="torques", marks=_SLOW),
+        pytest.param(CONFIGS[0], "exact", id="env-exact"),
+        pytest.param(CONFIGS[0], "pyramid", id="env-pyramid"),
+        pytest.param(CONFIGS[1], "exact", id="fmax-exact"),
+        pytest.param(CONFIGS[1], "pyramid", id="fmax-pyramid", marks=_SLOW),
+        pytest.param(CONFIGS[2], "exact", id="grips-exact"),
+        pytest.param(CONFIGS[2], "pyramid", id="grips-pyramid"),
+        pytest.param(CONFIGS[3], "exact", id="torques-exact", marks=_SLOW),
+        pytest.param(CONFIGS[3], "pyramid", id="torques-pyramid"),
     ],
 )
-@pytest.mark.parametrize("cone", ["exact", "pyramid"])
 def test_against_reference_float32(cfg, cone):
     rng = np.random.default_rng(zlib.crc32(f"{cone}{sorted(cfg.items())}".encode()))
     kw = random_problems(rng, 125, **cfg)
