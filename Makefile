@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test test-sanitize lint bench clean
+.PHONY: demo test test-sanitize fuzz-sanitize lint bench clean
 
 $(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
 	$(PYTHON) -m venv $(VENV)
@@ -51,12 +51,14 @@ SAN_DIR := build/sanitize
 SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -Wno-psabi -fsanitize=address,undefined \
 	-fno-sanitize-recover=undefined
 NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc csrc/ik_dls.cc
+# Each fuzz driver also checks INVALID_INPUT on every bad entry, the balance of the returned
+# wrenches, and the stored reference answers of csrc/fuzz_refs_*.txt (tools/make_native_refs.py).
 test-sanitize: $(VENV)/.test
 	mkdir -p $(SAN_DIR)
 	$(CXX) $(SAN_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
-	$(SAN_DIR)/fuzz 100000 1
+	$(SAN_DIR)/fuzz 100000 1 csrc/fuzz_refs_lp.txt
 	$(CXX) $(SAN_FLAGS) -Icsrc csrc/contact_socp.cc csrc/fuzz_contact.cc -o $(SAN_DIR)/fuzz_contact
-	$(SAN_DIR)/fuzz_contact 100000 1
+	$(SAN_DIR)/fuzz_contact 100000 1 csrc/fuzz_refs_contact.txt
 	$(CXX) $(SAN_FLAGS) -fPIC -shared -isystem "$$($(PY) -c 'import jax; print(jax.ffi.include_dir())')" \
 		$(NATIVE_SOURCES) -o $(SAN_DIR)/libjaxstab_native.so
 	LD_PRELOAD="$$($(CXX) -print-file-name=libasan.so) $$($(CXX) -print-file-name=libubsan.so)" \
@@ -64,6 +66,20 @@ test-sanitize: $(VENV)/.test
 		$(PY) -m pytest -q -p no:cacheprovider tests/test_native.py tests/test_contact_native.py \
 		tests/test_ik_native.py tests/test_robustness.py \
 		-k "not determinism and not rigid_motion and not agrees_with_the_jax_backend"
+
+# The two fuzz drivers alone under ASan + UBSan, a short run (the CI's: .ci/run), no Python
+# needed: FUZZ_N problems each (default 3000) with a seed from FUZZ_SEED (default 1).
+FUZZ_N ?= 3000
+FUZZ_SEED ?= 1
+FUZZ_DIR := build/fuzz-sanitize
+# -O0: the LP kernel's sanitized build takes 1 min so (-O1: 4 min on this machine, loaded)
+FUZZ_FLAGS := $(subst -O1,-O0,$(SAN_FLAGS))
+fuzz-sanitize:
+	mkdir -p $(FUZZ_DIR)
+	$(CXX) $(FUZZ_FLAGS) -Icsrc csrc/contact_socp.cc csrc/fuzz_contact.cc -o $(FUZZ_DIR)/fuzz_contact
+	$(FUZZ_DIR)/fuzz_contact $(FUZZ_N) $(FUZZ_SEED) csrc/fuzz_refs_contact.txt
+	$(CXX) $(FUZZ_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(FUZZ_DIR)/fuzz
+	$(FUZZ_DIR)/fuzz $(FUZZ_N) $(FUZZ_SEED) csrc/fuzz_refs_lp.txt
 
 # ruff (pycodestyle, pyflakes, bugbear; and the formatting: `ruff format` makes it) over the
 # repository and mypy over the package, all configured in pyproject.toml; then the package's

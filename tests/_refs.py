@@ -7,6 +7,9 @@ a bug shared by a jaxstab solver and its in-package reference cannot pass throug
 
 from __future__ import annotations
 
+import collections
+import contextlib
+
 import mujoco
 import numpy as np
 from scipy.optimize import linprog
@@ -406,3 +409,43 @@ def check_physics(
             if torques is not None:
                 tau = np.concatenate(tau)
                 np.testing.assert_allclose(np.asarray(torques[j, p]), tau, atol=2e-3 * scale)
+
+
+# ---- what JAX compiles (test_solver, test_native)
+
+#: The events of one compilation's pipeline: a trace to a jaxpr, its lowering to MLIR, XLA's
+#: compile; and the persistent cache's hits (a hit emits no compile event).
+TRACE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+CACHE_EVENTS = (
+    "/jax/compilation_cache/cache_hits",
+    "/jax/compilation_cache/compile_requests_use_cache",
+)
+
+
+@contextlib.contextmanager
+def compile_events():
+    """Counts, while open, every trace, lowering, XLA compile and persistent-cache request or
+    hit (a Counter by event name): "compiles nothing" means the Counter stays empty."""
+    import jax
+
+    counts: collections.Counter = collections.Counter()
+
+    def on_event(name, **kwargs):
+        if name in CACHE_EVENTS:
+            counts[name] += 1
+
+    def on_duration(name, secs, **kwargs):
+        if name in TRACE_EVENTS:
+            counts[name] += 1
+
+    jax.monitoring.register_event_listener(on_event)
+    jax.monitoring.register_event_duration_secs_listener(on_duration)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_listener(on_event)
+        jax.monitoring.unregister_event_duration_listener(on_duration)

@@ -29,7 +29,7 @@ from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab.solvers.lp import native as _native
 from jaxstab.testing import random_grasp_problems
 
-from _refs import _scipy_margin, _scipy_margins  # noqa: F401  (shared reference)
+from _refs import _scipy_margin, _scipy_margins, compile_events  # noqa: F401  (shared reference)
 
 EXACT_TOL = 1e-8
 EXACT_MEDIAN_TOL = 1e-9
@@ -257,22 +257,14 @@ def test_eager_batch_sizes_compile_no_program():
     rng = np.random.default_rng(0)
     sizes = np.unique(np.exp(rng.uniform(0, np.log(50_000), 300)).astype(int))
     pool = _draw(81, FAMILIES[1], int(sizes.max()), np.float32)
-    compiles = []
-
-    def listener(name, *args, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(name)
-
     solve_margin(jax.tree_util.tree_map(lambda a: a[:1], pool), options=NATIVE)  # (imports)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    # no trace, lowering, XLA compile or persistent-cache hit (which emits no compile event)
+    with compile_events() as events:
         for k in sizes:
             sub = jax.tree_util.tree_map(lambda a: a[:k], pool)
             sol = solve_margin(sub, options=NATIVE)
             assert sol.margin.shape == (k,)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-    assert len(compiles) == 0, len(compiles)
+    assert not events, dict(events)
     # the host call and the FFI handler (jit) run the same code: bit-identical answers
     for k in (1, 63, 1000):
         sub = jax.tree_util.tree_map(lambda a: a[:k], pool)

@@ -87,3 +87,55 @@ def test_contact_build_batch_is_build_stacked(kw, cone):
             assert str(sol.status) == "Solved"
             # default tolerances (1e-8) against the reference's 1e-10
             assert abs(sol.x[-1] - ref[i]) <= 1e-6, (i, sol.x[-1], ref[i])
+
+
+def test_compile_events_count_what_a_compile_listener_misses(tmp_path):
+    # The "compiles nothing" tests (test_solver, test_native) count with compile_events: a
+    # trace that compiles nothing (eval_shape, or a retrace whose executable is reused) emits no
+    # backend-compile event; a persistent-cache hit is counted as one by its own event too.
+    import jax
+    import jax.numpy as jnp
+
+    from _refs import compile_events
+
+    f = lambda x: jnp.sin(x) * 2.0 + 1.0  # noqa: E731
+    jf = jax.jit(f)
+    jf(jnp.ones(3))
+    compiles = []
+
+    def listener(name, *args, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        with compile_events() as events:
+            jax.eval_shape(f, jnp.ones(3))
+            jf(jnp.ones(3))  # cached: nothing
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []  # the old count: nothing seen
+    assert events["/jax/core/compile/jaxpr_trace_duration"] == 1, dict(events)
+    with compile_events() as events:
+        jf(jnp.ones(3))
+    assert not events, dict(events)
+    # a persistent-cache hit after the in-memory caches are cleared
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    before = {n: getattr(jax.config, n) for n in names}
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+        g = lambda x: jnp.cos(x) * 3.0  # noqa: E731
+        jax.jit(g)(jnp.ones(4)).block_until_ready()
+        jax.clear_caches()
+        with compile_events() as events:
+            jax.jit(g)(jnp.ones(4)).block_until_ready()
+        assert events["/jax/compilation_cache/cache_hits"] >= 1, dict(events)
+    finally:
+        for n, v in before.items():
+            jax.config.update(n, v)

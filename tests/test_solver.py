@@ -54,7 +54,7 @@ from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.solvers.certify import certify_indices
 from jaxstab.testing import random_grasp_problems
 
-from _refs import _scipy_margin, _scipy_margins, clarabel_grasp_margins
+from _refs import _scipy_margin, _scipy_margins, clarabel_grasp_margins, compile_events
 
 F64_TOL = 1e-7
 F32_MEDIAN_TOL = 1e-4
@@ -713,22 +713,15 @@ def test_no_recompilation_same_shape():
     and a missing torque_offset (None) reuses the compiled solver too."""
     ps = [_draw(s, 2, (7, 7), offset=True) for s in (11, 12, 13)]
     no_off = dataclasses.replace(_draw(14, 2, (7, 7), offset=False), torque_offset=None)
-    compiles = []
-
-    def listener(name, *args, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(name)
-
     with jax.enable_x64(True):
         jax.block_until_ready((solve_margin(ps[0]), _GRAD_SUM(ps[0])))  # warm up
-        jax.monitoring.register_event_duration_secs_listener(listener)
-        try:
+        # traces, lowerings, XLA compiles and persistent-cache hits (a hit emits no compile
+        # event): a retrace served from a cache counts too
+        with compile_events() as events:
             for q in ps[1:]:
                 jax.block_until_ready((solve_margin(q), _GRAD_SUM(q)))
             jax.block_until_ready(solve_margin(no_off))
-        finally:
-            jax.monitoring.unregister_event_duration_listener(listener)
-    assert compiles == [], f"{len(compiles)} compilations for batches of an already seen shape"
+    assert not events, f"for batches of an already seen shape: {dict(events)}"
 
 
 # ---------------------------------------------------------------------------------------------
