@@ -1064,3 +1064,31 @@ def test_check_show_bad_input_one_line_exit_2(capsys, monkeypatch, tmp_path, arg
     ]
     line = one_error_line(*run_cli(capsys, *argv, "--quiet"))
     assert problem in line, line
+
+
+def test_screen_outputs_against_an_independent_reference(screened):
+    """The saved candidates' LPs, rebuilt from the output file and re-solved by the independent
+    reference (tests/_refs.py: scipy's HiGHS on its own model; the apex LPs of a few candidates
+    once more by Clarabel, no HiGHS): the file's margins and verdicts are theirs."""
+    from _refs import clarabel_grasp_margins, scipy_grasp_margins
+
+    tmp_path, code, _, err = screened
+    assert code == 0, err
+    z = np.load(tmp_path / "res" / "r.npz")
+    scene, ops = load_scene(default_scene_path())
+    cands = jaxstab.Candidates(
+        q=(z["q_0"], z["q_1"]), grip_pos=z["grip_pos"], grip_rot=z["grip_rot"]
+    )
+    per = scipy_grasp_margins(scene.grasp_problems(cands, ops["drill"]))
+    apex = scipy_grasp_margins(scene.apex_problems(cands))
+    want = np.minimum(per.min(1), apex)
+    # float32 answers CONVERGED within 10 * 1e-5 * (1 + |m|) (jaxstab.Status), or certified
+    tol = 2e-4
+    np.testing.assert_allclose(z["per_primitive"], per, rtol=0, atol=tol)
+    np.testing.assert_allclose(z["apex_margin"], apex, rtol=0, atol=tol)
+    np.testing.assert_allclose(z["margin"], want, rtol=0, atol=tol)
+    np.testing.assert_array_equal(z["stable"], want >= 0)  # certified: exact verdicts
+    sub = np.arange(min(8, len(apex)))
+    np.testing.assert_allclose(
+        clarabel_grasp_margins(scene.apex_problems(cands), sub), apex[sub], rtol=0, atol=1e-8
+    )

@@ -35,6 +35,8 @@ import pytest
 
 import jaxstab
 
+from _refs import clarabel_contact_margin
+
 #: verdict agreement required outside the 3% band
 AGREEMENT = 0.98
 #: held: moved less than this (m) ...
@@ -166,7 +168,10 @@ def run_cases(n, seed):
         prob, con = problem_for(case, [1.0, 1.0 - BAND, 1.0 + BAND])
         sol = jaxstab.solve_contact_margin(prob, cone="exact")
         st = np.asarray(sol.stable)
-        borderline = bool(st[1] != st[2])
+        # the band about the friction boundary is judged by the independent reference
+        # (tests/_refs.py, Clarabel), not by the solver under test
+        ref, _ = clarabel_contact_margin(prob, cone="exact")
+        borderline = bool((ref[1] >= 0) != (ref[2] >= 0))
         held, moved, turned = simulate(case)
         rows.append(
             dict(
