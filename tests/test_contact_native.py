@@ -36,6 +36,12 @@ F32_TOL = 2e-7
 JAX_TOL = 1e-6
 FD_TOL = 1e-5
 FD_STEP = 1e-6
+#: one-sided differences (step FD_STEP) agreeing to this: not at a kink (a smooth margin's
+#: differ by about FD_STEP |m''| plus the solver's round-off over the step)
+FD_KINK_TOL = 1e-4
+#: a direction of every field at once over a batch: margins certified to 1e-11 (1 + |s|), so
+#: central differences of step 1e-6 carry up to ~1e-5 of the certificate's slack [seen 1.7e-5]
+FD_BATCH_TOL = 5e-5
 
 NATIVE = SolverOptions(backend="native")
 JAX = SolverOptions(backend="jax")
@@ -200,6 +206,53 @@ def test_gradients_match_finite_differences():
                     fd[i] = (float(f(xp, cone=cone)) - float(f(xm, cone=cone))) / (2 * FD_STEP)
                 scale = max(1.0, np.max(np.abs(fd)))
                 assert np.max(np.abs(gk - fd)) <= FD_TOL * scale, (cone, k, gk, fd)
+
+
+@pytest.mark.parametrize("cone", ["exact", "pyramid"])
+@pytest.mark.parametrize(
+    "family",
+    [dict(c=8, grips=2), dict(c=5, grips=1, fmax=True, torque_rows=4)],
+    ids=["8c2g", "5c1g_fmax_torques"],
+)
+def test_gradients_match_central_differences_over_a_batch(cone, family):
+    """Many problems at once (the test above checks one, entry by entry): the reverse-mode
+    derivative of each problem's margin along a random direction of every field against the
+    central difference of the margin along it. At a kink (a degenerate optimum) the one-sided
+    differences differ and the envelope gradient is one subgradient: those problems (their
+    one-sided differences differing beyond FD_KINK_TOL) are left out, and so are those not
+    CONVERGED at the tight tolerance (MAX_ITERATIONS: no optimum, no gradient promised); at
+    least half of the batch is checked."""
+    kw = random_contact_problems(np.random.default_rng(3010), 32, **family)
+    kw = {k: np.asarray(v, np.float64) for k, v in kw.items() if v is not None}
+    fields = [k for k in kw if k != "reference_point"]
+    opts = SolverOptions(backend="native", tolerance=1e-11)
+    rng = np.random.default_rng(3011)
+    d = {k: rng.standard_normal(kw[k].shape) * (np.abs(kw[k]) + 1e-2) for k in fields}
+    with jax.enable_x64(True):
+
+        def f(q):
+            return solve_contact_margin(ContactProblem(**q), cone=cone, options=opts).margin
+
+        x = {k: jnp.asarray(v) for k, v in kw.items()}
+        status = np.asarray(
+            solve_contact_margin(ContactProblem(**x), cone=cone, options=opts).status
+        )
+        g = jax.grad(lambda q: f(q).sum())(x)
+        an = sum(np.sum((np.asarray(g[k]) * d[k]).reshape(32, -1), axis=1) for k in fields)
+        at = lambda t: np.asarray(  # noqa: E731
+            f({k: (v + t * d[k] if k in d else v) for k, v in kw.items()})
+        )
+        m0, mp, mm = at(0.0), at(FD_STEP), at(-FD_STEP)
+    fd = (mp - mm) / (2 * FD_STEP)
+    fwd, bwd = (mp - m0) / FD_STEP, (m0 - mm) / FD_STEP
+    smooth = np.abs(fwd - bwd) <= FD_KINK_TOL * (1 + np.abs(fwd))
+    smooth &= status == Status.CONVERGED
+    assert np.mean(smooth) >= 0.5, (np.mean(smooth), status)
+    err = np.abs(an - fd)
+    assert np.all(err[smooth] <= FD_BATCH_TOL * (1 + np.abs(fd[smooth]))), (
+        np.flatnonzero(smooth & (err > FD_BATCH_TOL * (1 + np.abs(fd)))),
+        err[smooth].max(),
+    )
 
 
 def test_jit_vmap_batch_shapes_and_threads():

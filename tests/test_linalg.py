@@ -16,7 +16,14 @@ import pytest
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 
-jax.config.update("jax_enable_x64", True)
+
+@pytest.fixture(autouse=True)
+def _x64():
+    """float64 for each test of this module only (not for the whole process: the other
+    modules' tests may share one)."""
+    with jax.enable_x64(True):
+        yield
+
 
 LINALG_TOL = 1e-10
 # The crossover vertex's margin against HiGHS (float64, default tolerances) [seen 1e-14].

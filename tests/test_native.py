@@ -27,6 +27,7 @@ import pytest
 
 from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab.solvers.lp import native as _native
+from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.testing import random_grasp_problems
 
 from _refs import _scipy_margin, _scipy_margins, compile_events  # noqa: F401  (shared reference)
@@ -38,6 +39,10 @@ JAX_F32_BAND = 1e-3
 JAX_F32_TOL = 1e-4
 FD_STEP = 1e-6
 FD_TOL = 1e-5
+#: one-sided differences of HiGHS's margin (step FD_STEP) agreeing to this: not at a kink. They
+#: differ by about FD_STEP * |m''| on a smooth problem (margins of order 1, curvature of order
+#: 1-10 here) plus HiGHS's round-off over the step (~1e-12 / 1e-6); at a kink by the jump.
+FD_KINK_TOL = 1e-4
 
 NATIVE = SolverOptions(backend="native")
 JAX = SolverOptions(backend="jax")
@@ -190,10 +195,17 @@ def test_gradient_matches_central_differences(field):
         minus = dataclasses.replace(p, **{field: base - FD_STEP * d})
         fd = (np.asarray(f(plus)) - np.asarray(f(minus))) / (2 * FD_STEP)
     an = np.sum((g * d).reshape(g.shape[0], -1), axis=1)
-    # a problem at a kink (a degenerate optimum) has one-sided derivatives that differ, and
-    # its envelope gradient is one subgradient: at least 90% of random problems are smooth
+    # A problem at a kink (a degenerate optimum) has one-sided derivatives that differ, and its
+    # envelope gradient is one subgradient. Which problems sit at a kink is judged by HiGHS
+    # (not the solver under test): its one-sided differences agree (to FD_KINK_TOL) on the
+    # smooth ones, where the gradient must match, every one of them.
+    h = lambda q: highs_margin(q, duals=False).margin  # noqa: E731
+    h0 = h(p)
+    fwd, bwd = (h(plus) - h0) / FD_STEP, (h0 - h(minus)) / FD_STEP
+    smooth = np.abs(fwd - bwd) <= FD_KINK_TOL * (1 + np.abs(fwd))
+    assert np.mean(smooth) >= 0.8, np.mean(smooth)  # the check is not vacuous
     ok = np.abs(fd - an) <= FD_TOL * (1 + np.abs(fd))
-    assert np.mean(ok) >= 0.9, (np.mean(ok), np.max(np.abs(fd - an)))
+    assert ok[smooth].all(), (np.flatnonzero(smooth & ~ok), np.max(np.abs(fd - an)[smooth]))
 
 
 def test_gradient_matches_jax_backend():

@@ -139,3 +139,16 @@ def test_compile_events_count_what_a_compile_listener_misses(tmp_path):
     finally:
         for n, v in before.items():
             jax.config.update(n, v)
+
+
+def test_modules_leave_x64_off_for_the_process():
+    # Each test module may share a process with the others: none may turn float64 on for all
+    # (test_linalg once did, at import). Importing every test module leaves it off.
+    import importlib
+    import pathlib
+
+    import jax
+
+    for path in sorted(pathlib.Path(__file__).parent.glob("test_*.py")):
+        importlib.import_module(path.stem)
+        assert not jax.config.jax_enable_x64, path.name

@@ -312,7 +312,7 @@ _jit_solve_uncompacted = jax.jit(
         solve_margin, options=SolverOptions(compact_after=SolverOptions().max_iterations)
     )
 )
-_STATS = {}  # measured maxima, printed by test_zz_print_stats (pytest -s)
+_STATS = {}  # measured maxima, printed by the _print_stats fixture (pytest -s)
 
 
 def _fuzz_solver(seed, kinds, dtype):
@@ -946,7 +946,10 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
             _same_answers(m2, two[key][1], m2 >= 0, m1, one[key][1], m1 >= 0)
 
 
-def test_zz_print_stats():
-    """Prints the maxima measured by the fuzz tests of this run (``pytest -s`` to see them)."""
+@pytest.fixture(scope="module", autouse=True)
+def _print_stats():
+    """Prints, once the module's tests are done, the maxima its fuzz tests measured
+    (``pytest -s`` to see them): a report, not a test (every bound is asserted where measured)."""
+    yield
     for k, v in sorted(_STATS.items(), key=str):
         print(k, max(v))

@@ -38,12 +38,13 @@ SLOW_FIRST = (
     "test_grasp_margin.py",
     "test_refine.py",
     "test_kinematics.py",
+    "test_lp_default_xla.py",
 )
 
 
 # Modules run with XLA's default compiler flags (JAXSTAB_TEST_XLA=default): the JAX contact
-# kernel against the native one.
-DEFAULT_XLA = ("test_contact_native.py",)
+# kernel against the native one, the JAX LP interior point against a reference.
+DEFAULT_XLA = ("test_contact_native.py", "test_lp_default_xla.py")
 
 
 def _order(modules):
