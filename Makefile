@@ -91,8 +91,17 @@ lint: $(VENV)/.lint
 	$(PY) -m mypy
 	$(PY) tools/check_layout.py
 
+# Exactly the commands whose figures benchmarks/RESULTS.md quotes, one per section, each writing
+# its benchmarks/results/*.json (about 40 min; the figures count only from an otherwise idle
+# machine, see RESULTS.md). `jaxstab bench --quick` is the small smoke run.
 bench: $(VENV)/.bench
-	$(PY) -m jaxstab bench
+	$(PY) benchmarks/solver.py --n 10000 --peers jaxstab32,jaxstab32_1t,jaxstab64,highs,daqp \
+		--rounds 9 --accuracy-frac 0.005
+	$(PY) benchmarks/screening.py --n 10000 --seq-n 300 --exact-n 0 --rounds 5
+	$(PY) benchmarks/time_to_answer.py --rounds 5 --demo-rounds 1
+	$(PY) benchmarks/contacts.py --n 10000 --ref 1000 --rounds 7
+	$(PY) benchmarks/kinematics.py --rounds 5
+	$(PY) benchmarks/refine.py --n 300 --steps 60 --rounds 5
 
 clean:
 	rm -rf $(VENV)

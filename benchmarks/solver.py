@@ -60,7 +60,7 @@ JAXSTAB = ("jaxstab32", "jaxstab32_jax", "jaxstab32_1t", "jaxstab64", "jaxstab32
 LOOP_PEERS = ("highs", "daqp", "scipy", "clarabel")
 JAX_PEERS = ("mpax", "qpax", "jaxopt")
 ALL = JAXSTAB + LOOP_PEERS + JAX_PEERS
-CHUNK = 1000  # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (PEERS.md)
+CHUNK = 1000  # vmapped peers hang on CPU batches >= ~1500 with jaxlib 0.10.2 (seen on this machine)
 FIELDS = [f.name for f in dataclasses.fields(GraspProblem)]
 
 
@@ -145,7 +145,7 @@ class HighsLoop:
 
 
 def daqp_arrays(d):
-    """The margin LP of DESIGN.md in DAQP's form, variables ``x = (w, s)``, minimize ``-s``::
+    """The margin LP (jaxstab.problems.grasp) in DAQP's form, variables ``x = (w, s)``, minimize ``-s``::
 
         rows 0-5:   G w = -w_ext                                  (sense 5: equality)
         then        J^T w + r_tau s <= tau_hi - tau_offset        (n rows)
@@ -469,7 +469,7 @@ class QpaxPeer(JaxPeer):
 
 
 class JaxoptPeer(JaxPeer):
-    """jaxopt BoxOSQP tuned by hand (PEERS.md): equality rows weighted 10x, fixed rho,
+    """jaxopt BoxOSQP tuned by hand (seen on this machine): equality rows weighted 10x, fixed rho,
     1000 iterations, tolerance 1e-4, float64."""
 
     tol = 1e-4

@@ -1,7 +1,7 @@
 """Independent references shared by the test modules.
 
-Every reference here builds its own model from the raw arrays of a problem, as DESIGN.md
-writes the program, and uses nothing of jaxstab's normalization, scales, bases or checks:
+Every reference here builds its own model from the raw arrays of a problem, as
+jaxstab.problems.grasp writes the program, and uses nothing of jaxstab's normalization, scales, bases or checks:
 a bug shared by a jaxstab solver and its in-package reference cannot pass through them.
 """
 
@@ -18,7 +18,7 @@ from jaxstab import GraspProblem
 
 
 def _grasp_rows(p: GraspProblem, i: int):
-    """Problem ``i``'s margin LP (DESIGN.md) from its raw arrays, in the variables ``(w, s)``:
+    """Problem ``i``'s margin LP (jaxstab.problems.grasp) from its raw arrays, in the variables ``(w, s)``:
     ``(A_ub, b_ub, A_eq, b_eq)`` for ``A_ub x <= b_ub``, ``A_eq x = b_eq``."""
     G = np.asarray(p.grasp_matrix, np.float64)[i]
     JT = np.asarray(p.jacobian_t, np.float64)[i]

@@ -1,6 +1,6 @@
 """The native CPU kernel (``backend="native"``) against the JAX kernel and two references.
 
-References: scipy's HiGHS (``linprog``) on the margin LP as DESIGN.md writes it, built (tests/_refs.py)
+References: scipy's HiGHS (``linprog``) on the margin LP as jaxstab.problems.grasp writes it, built (tests/_refs.py)
 from the problem's arrays with nothing of jaxstab's normalization, with tight tolerances; and
 jaxstab's JAX interior point (``backend="jax"``), whose verdicts must agree outside a band.
 

@@ -328,7 +328,7 @@ def _fuzz_solver(seed, kinds, dtype):
         known = ~np.isnan(hm)
         zw = _zero_width(p)
         _check_attained(p, plain, dtype, ~zw)
-        # Without zero-width limits the solver's LP is DESIGN.md's: never above HiGHS.
+        # Without zero-width limits the solver's LP is the documented one (jaxstab.problems.grasp): never above HiGHS.
         chk = ok & ~zw
         above = m[chk] - hm[chk] - ABOVE_TOL[dtype] * (1 + np.abs(hm[chk]))
         assert np.all(above <= 0), (

@@ -846,8 +846,8 @@ def _zero_width(seed):
 
 def test_zero_width_limits():
     p = _zero_width(50)
-    # DESIGN.md's literal LP (the pinned row has r = 0), through scipy's HiGHS on its own model
-    # (tests/_refs.py), not the highs_margin that certify=True calls
+    # The documented LP, literally (jaxstab.problems.grasp; the pinned row has r = 0), through
+    # scipy's HiGHS on its own model (tests/_refs.py), not the highs_margin certify=True calls
     h = _scipy_margins(p, range(BATCH))
     feasible = h >= 0
     assert 0 < feasible.sum() < BATCH
@@ -1160,7 +1160,7 @@ def test_jax_backend_max_iterations_under_jit():
 
 
 # ---------------------------------------------------------------------------------------------
-# 6. A large batch runs to completion (PEERS.md: vmapped solvers hung for batches >= 1500).
+# 6. A large batch runs to completion (vmapped solvers of other projects hung here for batches >= 1500).
 
 
 @pytest.mark.timeout(180, method="thread")

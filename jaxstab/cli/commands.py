@@ -129,7 +129,9 @@ def cmd_demo(args, prog: Progress) -> int:
         (
             "screening, steady state",
             f"{tim['steady_per_candidate'] * 1e6:.0f} us/candidate  "
-            f"({1 / max(tim['steady_per_candidate'], 1e-12):.0f} candidates/s)",
+            f"({1 / max(tim['steady_per_candidate'], 1e-12):.0f} candidates/s; one chunk of "
+            f"{tim['chunk']} at a time, certification included: not the benchmark's "
+            f"10,000-candidate figure)",
         ),
         ("refine", refine_line),
         ("total", f"{time.perf_counter() - t_start:.1f} s"),

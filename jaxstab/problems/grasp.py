@@ -1,6 +1,6 @@
 """The grasp-margin problem: one pytree that holds every array the margin LP needs.
 
-The margin of DESIGN.md, for bounds ``lo <= v <= hi`` with half-width ``r = (hi - lo) / 2``::
+The margin, for bounds ``lo <= v <= hi`` with half-width ``r = (hi - lo) / 2``::
 
     maximize    s                                   over (w, s), w in R^{6k}
     subject to  G w + w_ext = 0

@@ -1,7 +1,7 @@
 """Exact reference for the grasp margin: HiGHS (highspy) simplex, float64, one LP at a time.
 
 This is the certification back end of :func:`jaxstab.solve_margin` (``certify=True``) and the
-reference of the tests and benchmarks. The LP of DESIGN.md, with ``x = (w, s)``, ``m = 6k``
+reference of the tests and benchmarks. The LP of jaxstab.problems.grasp, with ``x = (w, s)``, ``m = 6k``
 wrench columns and one margin column::
 
     maximize    s
