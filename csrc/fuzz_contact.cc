@@ -18,7 +18,10 @@
 // problem without entries of order 1e30 (see Huge), that
 // the returned contact forces and grip wrenches balance the external wrench (forces and
 // moments about the reference point) to 1e-6 of the terms' magnitudes plus the kernel's load
-// scale W (moments: W L, L the contacts' RMS spread; see Balanced). Exit 1 on the first
+// scale W (moments: W L, L the contacts' RMS spread; see Balanced). Found by it (not fixed):
+// about once in 25,000 draws (seeds 1-3: problems 27,396, 28,050, 16,821) a CONVERGED answer
+// whose contacts all sit at one or two points returns forces that miss the balance (cancelling
+// forces of 1e8-1e11 N). Exit 1 on the first
 // violation; sanitizer reports abort the run.
 //
 // Last, with a third argument, the reference problems of that file (csrc/fuzz_refs_contact.txt,
