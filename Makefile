@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 
 .PHONY: demo test test-sanitize fuzz-sanitize lint bench clean
 
-$(VENV)/.core: pyproject.toml setup.py $(wildcard csrc/*.cc csrc/*.h)
+# (the fuzz drivers and their data are not part of the library: editing them rebuilds nothing)
+$(VENV)/.core: pyproject.toml setup.py $(filter-out csrc/fuzz_%.cc,$(wildcard csrc/*.cc csrc/*.h))
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[plot]'
