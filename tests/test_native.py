@@ -1,6 +1,6 @@
 """The native CPU kernel (``backend="native"``) against the JAX kernel and two references.
 
-References: scipy's HiGHS (``linprog``) on the margin LP as DESIGN.md writes it, built (tests/_refs.py)
+References: scipy's HiGHS (``linprog``) on the margin LP as jaxstab.problems.grasp writes it, built (tests/_refs.py)
 from the problem's arrays with nothing of jaxstab's normalization, with tight tolerances; and
 jaxstab's JAX interior point (``backend="jax"``), whose verdicts must agree outside a band.
 
@@ -27,9 +27,10 @@ import pytest
 
 from jaxstab import SolverOptions, Status, smooth_margin, solve_margin
 from jaxstab.solvers.lp import native as _native
+from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.testing import random_grasp_problems
 
-from _refs import _scipy_margin, _scipy_margins  # noqa: F401  (shared reference)
+from _refs import _scipy_margin, _scipy_margins, compile_events  # noqa: F401  (shared reference)
 
 EXACT_TOL = 1e-8
 EXACT_MEDIAN_TOL = 1e-9
@@ -38,6 +39,10 @@ JAX_F32_BAND = 1e-3
 JAX_F32_TOL = 1e-4
 FD_STEP = 1e-6
 FD_TOL = 1e-5
+#: one-sided differences of HiGHS's margin (step FD_STEP) agreeing to this: not at a kink. They
+#: differ by about FD_STEP * |m''| on a smooth problem (margins of order 1, curvature of order
+#: 1-10 here) plus HiGHS's round-off over the step (~1e-12 / 1e-6); at a kink by the jump.
+FD_KINK_TOL = 1e-4
 
 NATIVE = SolverOptions(backend="native")
 JAX = SolverOptions(backend="jax")
@@ -190,10 +195,17 @@ def test_gradient_matches_central_differences(field):
         minus = dataclasses.replace(p, **{field: base - FD_STEP * d})
         fd = (np.asarray(f(plus)) - np.asarray(f(minus))) / (2 * FD_STEP)
     an = np.sum((g * d).reshape(g.shape[0], -1), axis=1)
-    # a problem at a kink (a degenerate optimum) has one-sided derivatives that differ, and
-    # its envelope gradient is one subgradient: at least 90% of random problems are smooth
+    # A problem at a kink (a degenerate optimum) has one-sided derivatives that differ, and its
+    # envelope gradient is one subgradient. Which problems sit at a kink is judged by HiGHS
+    # (not the solver under test): its one-sided differences agree (to FD_KINK_TOL) on the
+    # smooth ones, where the gradient must match, every one of them.
+    h = lambda q: highs_margin(q, duals=False).margin  # noqa: E731
+    h0 = h(p)
+    fwd, bwd = (h(plus) - h0) / FD_STEP, (h0 - h(minus)) / FD_STEP
+    smooth = np.abs(fwd - bwd) <= FD_KINK_TOL * (1 + np.abs(fwd))
+    assert np.mean(smooth) >= 0.8, np.mean(smooth)  # the check is not vacuous
     ok = np.abs(fd - an) <= FD_TOL * (1 + np.abs(fd))
-    assert np.mean(ok) >= 0.9, (np.mean(ok), np.max(np.abs(fd - an)))
+    assert ok[smooth].all(), (np.flatnonzero(smooth & ~ok), np.max(np.abs(fd - an)[smooth]))
 
 
 def test_gradient_matches_jax_backend():
@@ -257,22 +269,14 @@ def test_eager_batch_sizes_compile_no_program():
     rng = np.random.default_rng(0)
     sizes = np.unique(np.exp(rng.uniform(0, np.log(50_000), 300)).astype(int))
     pool = _draw(81, FAMILIES[1], int(sizes.max()), np.float32)
-    compiles = []
-
-    def listener(name, *args, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(name)
-
     solve_margin(jax.tree_util.tree_map(lambda a: a[:1], pool), options=NATIVE)  # (imports)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    # no trace, lowering, XLA compile or persistent-cache hit (which emits no compile event)
+    with compile_events() as events:
         for k in sizes:
             sub = jax.tree_util.tree_map(lambda a: a[:k], pool)
             sol = solve_margin(sub, options=NATIVE)
             assert sol.margin.shape == (k,)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-    assert len(compiles) == 0, len(compiles)
+    assert not events, dict(events)
     # the host call and the FFI handler (jit) run the same code: bit-identical answers
     for k in (1, 63, 1000):
         sub = jax.tree_util.tree_map(lambda a: a[:k], pool)

@@ -311,7 +311,7 @@ _jit_solve_uncompacted = jax.jit(
         solve_margin, options=SolverOptions(compact_after=SolverOptions().max_iterations)
     )
 )
-_STATS = {}  # measured maxima, printed by test_zz_print_stats (pytest -s)
+_STATS = {}  # measured maxima, printed by the _print_stats fixture (pytest -s)
 
 
 def _fuzz_solver(seed, kinds, dtype):
@@ -326,7 +326,7 @@ def _fuzz_solver(seed, kinds, dtype):
         ok = np.isfinite(hm)
         known = ~np.isnan(hm)
         _check_attained(p, plain, dtype, np.ones(FUZZ_BATCH, bool))
-        # The solver's LP is DESIGN.md's (zero-width limits too): never above HiGHS.
+        # The solver's LP is the documented one (jaxstab.problems.grasp) (zero-width limits too): never above HiGHS.
         chk = ok
         above = m[chk] - hm[chk] - ABOVE_TOL[dtype] * (1 + np.abs(hm[chk]))
         assert np.all(above <= 0), (
@@ -486,7 +486,7 @@ def _contact_problems(seed, dtype, batch=FUZZ_BATCH, c=4):
 
 
 def _fuzz_contact(seed, dtype, cone):
-    from jaxstab.solvers.reference.clarabel import reference_margin
+    from _refs import clarabel_contact_margin
 
     dtype = np.dtype(dtype).type
     with _x64(dtype):
@@ -506,8 +506,9 @@ def _fuzz_contact(seed, dtype, cone):
         k64 = {k: np.asarray(v, np.float64) for k, v in kw.items()}
         fn = np.linalg.norm(k64["external_wrench"][:, :3], axis=-1)
         k64["external_wrench"] = k64["external_wrench"] / np.where(fn > 0, fn, 1.0)[:, None]
-        ref = reference_margin(jaxstab.ContactProblem(**k64), cone=cone)
-        rm = np.asarray(ref.margin)
+        # the independent formulation (tests/_refs.py: its own variables, scales and cones),
+        # not jaxstab.solvers.reference.clarabel, which certify=True itself calls
+        rm, _ = clarabel_contact_margin(jaxstab.ContactProblem(**k64), cone=cone)
         # Margins are attained values: never above the reference beyond round-off.
         ok = np.isfinite(rm)
         assert np.all(m[ok] <= rm[ok] + CONTACT_ROUNDOFF[dtype]), (
@@ -938,7 +939,10 @@ def test_determinism_runs_chunks_processes_devices(board, tmp_path):
             _same_answers(m2, two[key][1], m2 >= 0, m1, one[key][1], m1 >= 0)
 
 
-def test_zz_print_stats():
-    """Prints the maxima measured by the fuzz tests of this run (``pytest -s`` to see them)."""
+@pytest.fixture(scope="module", autouse=True)
+def _print_stats():
+    """Prints, once the module's tests are done, the maxima its fuzz tests measured
+    (``pytest -s`` to see them): a report, not a test (every bound is asserted where measured)."""
+    yield
     for k, v in sorted(_STATS.items(), key=str):
         print(k, max(v))

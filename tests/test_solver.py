@@ -54,7 +54,7 @@ from jaxstab.solvers.reference.highs import highs_margin
 from jaxstab.solvers.certify import certify_indices
 from jaxstab.testing import random_grasp_problems
 
-from _refs import _scipy_margin, _scipy_margins
+from _refs import _scipy_margin, _scipy_margins, clarabel_grasp_margins, compile_events
 
 F64_TOL = 1e-7
 F32_MEDIAN_TOL = 1e-4
@@ -67,6 +67,10 @@ FD_STEP = 1e-6
 GRAD_TOL = 1e-5
 FWD_REV_TOL = 1e-10
 NEAR_BOUNDARY = 1e-4  # |HiGHS margin| of the instances built to sit on the boundary
+# Clarabel (tests/_refs.py, gap and feasibility tolerances 1e-10) against scipy's HiGHS on the
+# same LP: measured 2.6e-11 at most on 300 random dual-arm and three-grip problems; rows of
+# order 10-100 N, so 1e-8 leaves room for the interior point's last digits.
+CLARABEL_LP_TOL = 1e-8
 
 BATCH = 64  # one batch shape for every random test: compiled once per config
 EXAMPLES = 9  # per (config, dtype), plus 2 explicit: 11 x 3 x 64 = 2112 per dtype
@@ -366,7 +370,9 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
     targets = rng.uniform(-0.5 * NEAR_BOUNDARY, 0.5 * NEAR_BOUNDARY, BATCH)
     q, ok = _scale_to_boundary(p, targets)
     q = _np(q, dtype)
-    h = highs_margin(q).margin
+    # The reference: scipy's HiGHS on its own model (tests/_refs.py), not the highs_margin that
+    # the certifier calls; and, for a subset, Clarabel (no HiGHS at all).
+    h = _scipy_margins(q, range(BATCH))
     near = ok & (np.abs(h) <= NEAR_BOUNDARY)
     assert near.sum() >= BATCH // 2, near.sum()
     assert 0 < (h[near] >= 0).sum() < near.sum()  # both sides of the boundary
@@ -379,6 +385,11 @@ def test_certify_near_boundary(k, dofs, dtype, seed):
         f"{np.asarray(sol.margin)[wrong]}, status {np.asarray(sol.status)[wrong]}"
     )
     assert np.all(np.asarray(sol.status)[near] == Status.CERTIFIED)
+    sub = np.flatnonzero(near)[:8]
+    c = clarabel_grasp_margins(q, sub)
+    np.testing.assert_allclose(c, h[sub], rtol=0, atol=CLARABEL_LP_TOL)
+    clear = np.abs(c) > CLARABEL_LP_TOL
+    np.testing.assert_array_equal(stable[sub][clear], c[clear] >= 0)
 
 
 # Which problems certify=True re-solves (jaxstab.solvers.certify.certify_indices: |margin| below the
@@ -525,7 +536,9 @@ def _certify_regression_instance():
 
 def test_certify_regression_float32_boundary():
     q, i = _certify_regression_instance()
-    h = highs_margin(q).margin
+    h = _scipy_margins(q, range(BATCH))  # scipy's HiGHS on its own model, not the certifier's
+    c = clarabel_grasp_margins(q, [i])[0]  # and Clarabel, no HiGHS at all
+    assert abs(c - h[i]) <= CLARABEL_LP_TOL, (c, h[i])
     assert 0 <= h[i] <= NEAR_BOUNDARY
     with _x64(np.float32):
         sol = solve_margin(q, certify=True)
@@ -700,22 +713,15 @@ def test_no_recompilation_same_shape():
     and a missing torque_offset (None) reuses the compiled solver too."""
     ps = [_draw(s, 2, (7, 7), offset=True) for s in (11, 12, 13)]
     no_off = dataclasses.replace(_draw(14, 2, (7, 7), offset=False), torque_offset=None)
-    compiles = []
-
-    def listener(name, *args, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            compiles.append(name)
-
     with jax.enable_x64(True):
         jax.block_until_ready((solve_margin(ps[0]), _GRAD_SUM(ps[0])))  # warm up
-        jax.monitoring.register_event_duration_secs_listener(listener)
-        try:
+        # traces, lowerings, XLA compiles and persistent-cache hits (a hit emits no compile
+        # event): a retrace served from a cache counts too
+        with compile_events() as events:
             for q in ps[1:]:
                 jax.block_until_ready((solve_margin(q), _GRAD_SUM(q)))
             jax.block_until_ready(solve_margin(no_off))
-        finally:
-            jax.monitoring.unregister_event_duration_listener(listener)
-    assert compiles == [], f"{len(compiles)} compilations for batches of an already seen shape"
+    assert not events, f"for batches of an already seen shape: {dict(events)}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1093,7 +1099,7 @@ def test_jax_backend_max_iterations_under_jit():
 
 
 # ---------------------------------------------------------------------------------------------
-# 6. A large batch runs to completion (PEERS.md: vmapped solvers hung for batches >= 1500).
+# 6. A large batch runs to completion (vmapped solvers of other projects hung here for batches >= 1500).
 
 
 @pytest.mark.timeout(180, method="thread")
