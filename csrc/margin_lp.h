@@ -1,6 +1,6 @@
 // The grasp-margin LP of one problem, in double precision: setup and an active-set solver.
 //
-// The LP (DESIGN.md, "The grasp margin"), for bounds lo <= v <= hi with half-width r:
+// The LP (README, "What it computes"), for bounds lo <= v <= hi with half-width r:
 //
 //     maximize s  over (w, s)
 //     subject to  G w + w_ext = 0
@@ -8,7 +8,7 @@
 //                 w_lo   + s r_w   <= w                  <= w_hi   - s r_w
 //                 s <= 1
 //
-// is brought into the same normalized form as the JAX kernel (jaxstab/_solver.py):
+// is brought into the same normalized form as the JAX kernel (jaxstab/solvers/lp/setup.py):
 // every limit row is divided by its half-width sigma_i = max(r_i, delta_i), the wrench
 // variables are expressed in units of their box half-widths, the balance rows are scaled
 // to unit norm, and a Householder QR of the normalized G^T gives an orthonormal null-space

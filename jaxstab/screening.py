@@ -1,6 +1,6 @@
 """Batch screening of candidate grasps under a forceful operation: :func:`screen`.
 
-For each candidate the screen evaluates the margin LP (DESIGN.md) for every force the
+For each candidate the screen evaluates the margin LP (:func:`jaxstab.solve_margin`) for every force the
 operation's model asks to check, and for the conic model also at its apex (zero operation
 force, the weight alone), because the admissible set is ``conv(0, primitives)`` and the margin
 is concave in the force: its minimum over the set is at one of these vertices. The candidate's

@@ -33,7 +33,7 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in four steps.
    duality bounds the optimum, and the few problems neither certificate covers are tried at
    the vertex of their largest multipliers (:func:`_polish`).
 
-Gradients come from the envelope theorem (DESIGN.md): the optimal value's derivative with
+Gradients come from the envelope theorem (docs/architecture.md): the optimal value's derivative with
 respect to any problem data is the derivative of the Lagrangian at the optimal primal and dual
 solution, computed by a custom JVP (so forward and reverse mode both work) without
 differentiating the iterations.
@@ -84,7 +84,7 @@ class MarginSolution:
     """What :func:`solve_margin` returns. ``...`` is the problem's batch shape.
 
     Attributes:
-      margin: Shape ``(...)``. The optimal ``s`` of the margin LP (DESIGN.md): the fraction of
+      margin: Shape ``(...)``. The optimal ``s`` of the margin LP (:func:`solve_margin`): the fraction of
         every limit's half-range still unused at the tightest limit after the best load
         sharing; ``<= 1``, and ``>= 0`` exactly when the grasp holds. Differentiable.
       stable: Shape ``(...)``, bool. ``margin >= 0`` (and a usable status).
