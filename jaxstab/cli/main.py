@@ -22,6 +22,7 @@ from jaxstab.cli.commands import (
     cmd_screen,
     cmd_show,
 )
+from jaxstab.cli import distributed as _distributed
 from jaxstab.cli.pipeline import MAX_REFINE, NEAR_MISS
 from jaxstab.cli.progress import Progress, UsageError
 from jaxstab.compilation_cache import enable_compilation_cache
@@ -92,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="arrays (.npz); the JSON summary goes next to it with the same stem",
     )
     s.add_argument("--csv", default=None, help="also write one CSV row per candidate here")
+    _distributed.add_arguments(s)
 
     r = add(
         "refine",
@@ -196,11 +198,14 @@ def main(argv=None) -> int:
     if args.command is None:
         ap.print_help()
         return 2
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # (--processes restarts it)
     prog = Progress(enabled=not args.quiet)
     enable_compilation_cache()
     handler = dict(
         demo=cmd_demo,
-        screen=cmd_screen,
+        screen=lambda a, p: (_distributed.cmd_screen if _distributed.requested(a) else cmd_screen)(
+            a, p
+        ),
         refine=cmd_refine,
         check=cmd_check,
         show=cmd_show,
