@@ -322,7 +322,8 @@ class ProcessGroup:
         A process other than 0 posts its payload (in entries of 1 MiB), then waits until
         process 0 calls :meth:`finish` (its output written), acknowledges and returns; it
         raises if process 0 fails or goes silent meanwhile. Process 0 reads each peer's
-        payload as it arrives, watching the peers still working.
+        payload as it arrives, watching the peers still working, and counts progress every
+        second while it waits (its peers watch that).
         """
         if self.count == 1:
             return [payload]
@@ -335,8 +336,14 @@ class ProcessGroup:
             self._set("ack", "1")
             self.close()
             return None
+        self._set("result", "0")  # (its own work done: the peers stop watching its blocks)
         out: list[Optional[bytes]] = [payload] + [None] * (self.count - 1)
+        bumped = time.monotonic()
         while any(o is None for o in out):
+            if time.monotonic() - bumped > 1.0:  # alive and waiting: progress for the peers
+                self._progress += 1
+                self._set("progress", str(self._progress))
+                bumped = time.monotonic()
             for p in range(1, self.count):
                 if out[p] is not None:
                     continue

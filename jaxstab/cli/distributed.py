@@ -290,6 +290,8 @@ def _member(args, prog: Progress) -> int:
     from jaxstab import distributed as dist
 
     member = args.cluster or args.coordinator is not None
+    # stopped by the launcher (or a scheduler): unwind, so no temporary file stays behind
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if member:
         try:
             dist.initialize(
