@@ -23,6 +23,7 @@ from jaxstab.screening import ScreenResult, screen
 from jaxstab.solvers.lp.solve import MarginSolution, smooth_margin, solve_margin
 from jaxstab.solvers.options import ExecutionOptions, SolverOptions
 from jaxstab.solvers.status import Status
+from jaxstab import distributed  # (after screening, which it composes)
 
 if TYPE_CHECKING:
     from jaxstab.refinement import RefineResult, refine
@@ -61,6 +62,7 @@ __all__ = [
     "GraspMarginInfo",
     "certify",
     "enable_compilation_cache",
+    "distributed",
 ]
 from jaxstab.problems.contact import ContactProblem
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco

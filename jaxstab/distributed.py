@@ -24,7 +24,7 @@ import io
 import json
 import threading
 import time
-from typing import Callable, Optional, Sequence, Union
+from typing import Any, Callable, Optional, Sequence, Union
 
 import jax
 import numpy as np
@@ -200,7 +200,7 @@ class ProcessGroup:
         ProcessGroup._made += 1
         self.prefix = f"jaxstab/{name}/{ProcessGroup._made}"
         self.timeout, self.heartbeat_timeout = float(timeout), float(heartbeat_timeout)
-        self.client = _client() if jax.distributed.is_initialized() else None
+        self.client: Any = _client() if jax.distributed.is_initialized() else None
         self.index = jax.process_index() if self.client is not None else 0
         self.count = jax.process_count() if self.client is not None else 1
         self._progress = 0
@@ -532,9 +532,7 @@ def screen(
         elif isinstance(candidates, Candidates):
             n = scene.check_candidates(candidates)
             lo, hi = share(n, group.index, group.count)
-            makers = [
-                lambda a=a: candidates[a : min(a + block, hi)] for a in range(lo, hi, block)
-            ]
+            makers = [lambda a=a: candidates[a : min(a + block, hi)] for a in range(lo, hi, block)]
             config = dict(n=n)
         else:
             raise ValueError(

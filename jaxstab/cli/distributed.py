@@ -112,7 +112,8 @@ def _check_args(args) -> None:
         raise UsageError(
             "--coordinator, --num-processes, --process-id: expected all three or none, got "
             + ", ".join(
-                f"{k}={v}" for k, v in zip(("--coordinator", "--num-processes", "--process-id"), explicit)
+                f"{k}={v}"
+                for k, v in zip(("--coordinator", "--num-processes", "--process-id"), explicit)
             )
         )
     if args.num_processes is not None:
@@ -161,14 +162,18 @@ def _child_argv(argv, n: int, i: int, port: int) -> list:
         if a.startswith("--processes="):
             continue
         out.append(a)
-    return [sys.executable, "-m", "jaxstab"] + out + [
-        "--coordinator",
-        f"127.0.0.1:{port}",
-        "--num-processes",
-        str(n),
-        "--process-id",
-        str(i),
-    ]
+    return (
+        [sys.executable, "-m", "jaxstab"]
+        + out
+        + [
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            str(n),
+            "--process-id",
+            str(i),
+        ]
+    )
 
 
 def _cores(i: int, n: int) -> set:
@@ -379,9 +384,11 @@ def _member_run(args, prog, dist, group, me: int, count: int, tag: str) -> int:
         for _ in range(lo, hi):
             group.progress()
     if payload is None:
-        parts, counts, t_screen, n_lps, settled = [], np.zeros(3, int), 0.0, 0, 0
+        parts, counts, t_screen, t_sample, n_lps, settled = [], np.zeros(3, int), 0.0, 0.0, 0, 0
         for b in range(lo, hi):
+            t0 = time.perf_counter()
             cands = draw.block_candidates(scene, b)
+            t_sample += time.perf_counter() - t0
             counts += [cands.n_requested, cands.n_dropped_ik, cands.n_dropped_limits]
             if cands.n:
                 t0 = time.perf_counter()
@@ -413,6 +420,7 @@ def _member_run(args, prog, dist, group, me: int, count: int, tag: str) -> int:
             dropped_ik=int(counts[1]),
             dropped_limits=int(counts[2]),
             screen_seconds=t_screen,
+            sample_seconds=t_sample,
             n_lps=n_lps,
             settled=settled,
         )
@@ -455,12 +463,13 @@ def _member_run(args, prog, dist, group, me: int, count: int, tag: str) -> int:
             block=args.block,
             blocks=[m["blocks"] for m in metas],
             screen_seconds=[m["screen_seconds"] for m in metas],
+            sample_seconds=[m["sample_seconds"] for m in metas],
         ),
         arrays={k: list(np.shape(v)) for k, v in merged.items()},
         device=_device_line(),
         versions=_versions(),
     )
-    _atomic_write(npz, lambda f: np.savez(f, **merged))
+    _atomic_write(npz, lambda f: np.savez(f, **merged))  # type: ignore[arg-type]
     _atomic_write(js, lambda f: f.write(json.dumps(summary, indent=2).encode()))
     written = [npz, js]
     if args.csv:
@@ -499,4 +508,3 @@ def _member_run(args, prog, dist, group, me: int, count: int, tag: str) -> int:
         print("margin min/10%/50%/90%/max: " + _quantile_line(q))
     print("wrote " + ", ".join(written))
     return 0
-
