@@ -368,3 +368,29 @@ def test_share_and_block_draw_split():
     assert whole.n_requested == 50
     with pytest.raises(ValueError, match="block: expected an integer >= 1, got 0"):
         BlockDraw(10, block=0)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--processes", "0"], "--processes: expected a positive integer, got 0"),
+        (["--resume"], "--resume: needs --shard-out"),
+        (["--process-id", "1"], "--coordinator, --num-processes, --process-id: expected all"),
+        (
+            ["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+            "--process-id: expected 0 <= id < --num-processes = 2, got 2",
+        ),
+        (["--processes", "2", "--cluster"], "--processes: starts the processes on this"),
+        (["--timeout", "0", "--processes", "2"], "--timeout: expected a positive number"),
+    ],
+)
+def test_cli_bad_distributed_arguments(capsys, argv, message):
+    """Bad options of a run over processes: exit 2 and one error line naming the option,
+    before any process starts or joins."""
+    from jaxstab.cli import main as _main
+
+    code = _main.main(["screen", SCENE, "--n", "10", *argv])
+    out, err = capsys.readouterr()
+    assert code == 2, (out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err

@@ -64,9 +64,9 @@ def add_arguments(p) -> None:
     g.add_argument(
         "--block",
         type=int,
-        default=4096,
-        help="draws per block: block b is drawn from the seed and b, so the candidates do "
-        "not depend on the number of processes",
+        default=None,
+        help="draws per block (default 4096): block b is drawn from the seed and b, so the "
+        "candidates do not depend on the number of processes",
     )
     g.add_argument(
         "--shard-out",
@@ -83,16 +83,21 @@ def add_arguments(p) -> None:
     g.add_argument(
         "--timeout",
         type=float,
-        default=300.0,
-        help="seconds a process may go without finishing a block (hung) or without a "
-        "heartbeat (dead, at most 30) before the others stop with an error",
+        default=None,
+        help="seconds a process may go without finishing a block (hung; default 300) or "
+        "without a heartbeat (dead; at most 30) before the others stop with an error",
     )
 
 
 def requested(args) -> bool:
-    """Whether ``args`` ask for a run over several processes."""
+    """Whether ``args`` ask for a run over processes (any of :func:`add_arguments`' options;
+    ``--block``, ``--shard-out`` alone: the block draw in this one process)."""
     return bool(
         args.processes is not None
+        or args.block is not None
+        or args.shard_out is not None
+        or args.resume
+        or args.timeout is not None
         or args.cluster
         or args.coordinator is not None
         or args.num_processes is not None
@@ -101,6 +106,10 @@ def requested(args) -> bool:
 
 
 def _check_args(args) -> None:
+    if args.block is None:
+        args.block = 4096
+    if args.timeout is None:
+        args.timeout = 300.0
     _count("--n", args.n)
     _count("--block", args.block)
     if args.processes is not None:
@@ -123,6 +132,11 @@ def _check_args(args) -> None:
                 f"--process-id: expected 0 <= id < --num-processes = {args.num_processes}, "
                 f"got {args.process_id}"
             )
+    if args.processes is not None and (args.cluster or args.coordinator is not None):
+        raise UsageError(
+            "--processes: starts the processes on this machine; with --cluster or "
+            "--coordinator each process is started by you (or the cluster): drop it"
+        )
     if args.cluster and args.coordinator is not None:
         raise UsageError("--cluster: takes the run from the environment; drop --coordinator")
     if args.resume and args.shard_out is None:
