@@ -324,11 +324,12 @@ def test_cli_resume_takes_the_shards_written(two, env):
 
 def test_cli_killed_worker_stops_the_run(tmp_path, env):
     """A worker killed mid-run (SIGKILL after its second block): the command stops the other
-    process and exits 1 with one error naming the killed one, well within its timeouts, and
-    leaves no output file, complete-looking or partial."""
+    process and exits 1 with one error naming the killed one, within 60 s (it sees the exit
+    at once; ``--timeout`` is long, so that a cold compilation is never taken for a hang),
+    and leaves no output file, complete-looking or partial."""
     out = tmp_path / "killed.npz"
     p = _cli(
-        ["--n", 40 * BLOCK, "--block", BLOCK, "--processes", 2, "--timeout", 60, "--out", out],
+        ["--n", 40 * BLOCK, "--block", BLOCK, "--processes", 2, "--timeout", 600, "--out", out],
         env,
         tmp_path,
     )
@@ -382,6 +383,7 @@ def test_share_and_block_draw_split():
         ),
         (["--processes", "2", "--cluster"], "--processes: starts the processes on this"),
         (["--timeout", "0", "--processes", "2"], "--timeout: expected a positive number"),
+        (["--processes", "2", "--operation", "nope"], "no operation named 'nope'"),
     ],
 )
 def test_cli_bad_distributed_arguments(capsys, argv, message):

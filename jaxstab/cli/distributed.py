@@ -148,9 +148,11 @@ def cmd_screen(args, prog: Progress) -> int:
     _check_args(args)
     member = args.cluster or args.coordinator is not None
     if args.processes is not None and args.processes > 1 and not member:
-        _output_paths(args.out)  # checked before any process starts
+        # checked before any process starts: one error line, not one per process
+        _output_paths(args.out)
         if args.csv:
             _writable_file(args.csv, "--csv")
+        _load(args.scene, args.operation)
         return _launch(args, prog)
     return _member(args, prog)
 
