@@ -15,6 +15,12 @@ count after every block it screens. A process that reads no new heartbeat of a p
 :class:`DistributedError` naming the peer, and posts an error of its own so that the others
 stop too. A process only looks at its peers between blocks and while it waits for them, so a
 failure is seen at most one block plus the stated timeout after it happened.
+
+JAX offers no public handle on that store: the runtime's client is taken from
+``jax._src.distributed`` in one place (``_client``). A run joined by
+``jax.distributed.initialize`` directly, without JAX's recoverable mode that :func:`initialize`
+turns on, still works, but there JAX itself ends every process (a fatal log line) once its
+own service misses a dead process's heartbeats.
 """
 
 from __future__ import annotations
@@ -41,8 +47,12 @@ __all__ = [
     "DistributedError",
     "ProcessGroup",
     "initialize",
+    "merge_results",
+    "pack",
     "screen",
+    "screen_blocks",
     "share",
+    "unpack",
 ]
 
 DEFAULT_TIMEOUT = 300.0  # s without a finished block before a peer counts as hung
