@@ -41,7 +41,7 @@ def run_entry(name: str, n: int, block: int, k: int, folder: str, env: dict) -> 
     """One ``jaxstab screen`` command: wall seconds and the summary's per-process costs."""
     out = os.path.join(folder, f"{name}.npz")
     cmd = [sys.executable, "-m", "jaxstab", "screen", SCENE, "--n", str(n), "--block", str(block)]
-    cmd += ["--processes", str(k), "--out", out, "--quiet"]
+    cmd += ["--processes", str(k), "--out", out, "--quiet", "--timeout", "1200"]
     pre = None
     if name == "one_1core":
         core = sorted(os.sched_getaffinity(0))[0]
@@ -72,6 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--processes", default="2,4,8")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--cache", default=None, help="compilation cache folder to (re)use")
     args = ap.parse_args(argv)
     ks = [int(x) for x in args.processes.split(",") if x.strip()]
     entries = [("one_1core", 1)] + [(f"p{k}", k) for k in ks]
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     folder = tempfile.mkdtemp(prefix="jaxstab-dist-bench-")
     env = dict(os.environ)
     env.pop("JAXSTAB_NO_CACHE", None)
-    env["JAX_COMPILATION_CACHE_DIR"] = os.path.join(folder, "cache")
+    env["JAX_COMPILATION_CACHE_DIR"] = args.cache or os.path.join(folder, "cache")
     print(f"load average at start {load0[0]:.2f} ({cores} cores)", flush=True)
     first = {}
     for name, k in entries:  # warm-up: compiles every program once, into the shared cache

@@ -11,7 +11,8 @@ The gather and the failure detection use the key-value store of JAX's coordinati
 heartbeat every fraction of ``heartbeat_timeout`` from a thread of its own, and a progress
 count after every block it screens. A process that reads no new heartbeat of a peer for
 ``heartbeat_timeout`` seconds (the peer died or was killed), or no new progress for
-``timeout`` seconds (the peer is hung), or an error posted by a peer, raises
+``timeout`` seconds (the peer is hung; ``STARTUP_FACTOR`` times as long before its first
+block, which compiles the programs), or an error posted by a peer, raises
 :class:`DistributedError` naming the peer, and posts an error of its own so that the others
 stop too. A process only looks at its peers between blocks and while it waits for them, so a
 failure is seen at most one block plus the stated timeout after it happened.
@@ -58,6 +59,7 @@ __all__ = [
 DEFAULT_TIMEOUT = 300.0  # s without a finished block before a peer counts as hung
 DEFAULT_HEARTBEAT_TIMEOUT = 30.0  # s without a heartbeat before a peer counts as dead
 DEFAULT_BLOCK = 4096  # candidates (or draws) per block
+STARTUP_FACTOR = 4  # a peer's first block (compilations) may take this many timeouts
 _CHUNK_BYTES = 1 << 20  # one key-value entry of a gathered share
 _POLL = 0.05  # s between two looks at the key-value store while waiting
 
@@ -291,9 +293,12 @@ class ProcessGroup:
                 )
             working = self._get(self._key("result", p)) is None
             if (p in watch) if watch is not None else working:
-                if not self._fresh("progress", p, now, self.timeout):
+                # the first block includes the compilations: STARTUP_FACTOR times as long
+                first = self._get(self._key("progress", p)) in (None, "0")
+                limit = self.timeout * (STARTUP_FACTOR if first else 1)
+                if not self._fresh("progress", p, now, limit):
                     self._raise(
-                        f"process {p} finished no block for {self.timeout:g} s: it is hung "
+                        f"process {p} finished no block for {limit:g} s: it is hung "
                         f"(or slower than the timeout allows)"
                     )
 
@@ -551,7 +556,7 @@ def screen(
         config.update(
             scene=repr(scene),  # (its content digest)
             operation=fingerprint(operation).hex(),
-            kwargs=sorted(screen_kwargs),
+            kwargs={k: repr(v) for k, v in sorted(screen_kwargs.items())},
         )
         group.agree(config)
         arrays, meta = screen_blocks(scene, makers, operation, group, **screen_kwargs)

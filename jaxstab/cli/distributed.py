@@ -84,8 +84,9 @@ def add_arguments(p) -> None:
         "--timeout",
         type=float,
         default=None,
-        help="seconds a process may go without finishing a block (hung; default 300) or "
-        "without a heartbeat (dead; at most 30) before the others stop with an error",
+        help="seconds a process may go without finishing a block (hung; default 300, four "
+        "times as long for its first block, which compiles) or without a heartbeat (dead; "
+        "at most 30) before the others stop with an error",
     )
 
 
