@@ -8,6 +8,7 @@ from typing import Optional
 import jax
 import numpy as np
 
+from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
@@ -346,6 +347,15 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
         f"joint limits)"
     )
+    if cands.n:
+        coll = check_collisions(scene, cands)
+        facts.append(f"collisions: {coll.summary()}")
+        if coll.n and np.any(coll.collides):
+            warns.append(
+                f"{100 * coll.fraction:.0f}% of the reachable candidates collide: "
+                f"{coll.summary()}; sample_candidates(..., collisions='drop') leaves them "
+                f"out (check the base poses and the object's pose if most do)"
+            )
     if operation is None:
         facts.append("stability: no operation (the scene has no default one)")
     elif cands.n:

@@ -31,6 +31,7 @@ import numpy as np
 
 from jaxstab.problems.operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab.problems.grasp import problems_from_arrays
+from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
 from jaxstab.solvers import batching as _batching
@@ -73,6 +74,10 @@ class ScreenResult:
       n_lps: Number of LPs solved.
       early_stop: Whether early stopping was on.
       robust: ``"polyhedral"`` or ``"exact"``.
+      collision: Shape ``(n,)``, bool, or ``None`` (not checked): the candidate puts an arm
+        through the object, another arm, the base plane or the environment
+        (:func:`jaxstab.check_collisions`). A flag of its own: ``stable`` is the LP's
+        verdict whatever it says; ``clear_and_stable`` combines both.
     """
 
     margin: np.ndarray
@@ -87,6 +92,12 @@ class ScreenResult:
     robust: str
     worst_force: Optional[np.ndarray] = None
     polyhedral_margin: Optional[np.ndarray] = None
+    collision: Optional[np.ndarray] = None
+
+    @property
+    def clear_and_stable(self) -> np.ndarray:
+        """Shape ``(n,)``: stable and not colliding (``stable`` where unchecked)."""
+        return self.stable if self.collision is None else self.stable & ~self.collision
 
     @property
     def n(self) -> int:
@@ -300,6 +311,7 @@ def screen(
     options=None,
     exact_samples: int = 48,
     exact_steps: int = 8,
+    collisions: Optional[bool] = None,
 ) -> ScreenResult:
     r"""Screens candidate grasps: the margin of each under the operation, chunk by chunk.
 
@@ -338,6 +350,10 @@ def screen(
       options: :class:`jaxstab.SolverOptions` for the solver.
       exact_samples: cap samples per candidate for ``robust="exact"``.
       exact_steps: descent steps for ``robust="exact"``.
+      collisions: ``None`` (default): report the candidates' own ``collision`` flags (as
+        :meth:`Scene.sample_candidates` sets them) in the result's ``collision``, if they
+        have them; ``True``: check them now (:func:`jaxstab.check_collisions`, timed as
+        ``timings["collision"]``); ``False``: leave ``collision`` ``None``.
 
     Returns:
       A :class:`ScreenResult`.
@@ -356,6 +372,8 @@ def screen(
     n = scene.check_candidates(candidates)
     if robust not in _ROBUST:
         raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
+    if collisions not in (None, True, False):
+        raise ValueError(f"collisions: expected None, True or False, got {collisions!r}")
     if chunk_size is None:
         # 2048 candidates keep a chunk's LP data and solver work in cache on a CPU; fewer when
         # free memory is short (~100 kB per candidate: 9 LPs, their data and temporaries). On
@@ -504,6 +522,13 @@ def screen(
             progress,
         )
         t["robust"] = time.perf_counter() - t0
+    if collisions is not False and (collisions or candidates.collision is not None):
+        t0 = time.perf_counter()
+        flags = candidates.collision
+        if collisions or flags is None:
+            flags = check_collisions(scene, candidates).collides
+            t["collision"] = time.perf_counter() - t0
+        res = dataclasses.replace(res, collision=np.asarray(flags, bool))
     t["total"] = time.perf_counter() - t_start
     return res
 

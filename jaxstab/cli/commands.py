@@ -163,6 +163,9 @@ def cmd_screen(args, prog: Progress) -> int:
         status=res.status,
         forces=np.asarray(op.forces()),
     )
+    coll = None if cands.collision is None else np.asarray(cands.collision, bool)
+    if coll is not None:
+        arrays["collision"] = coll
     np.savez(npz, **arrays)
     summary = dict(
         scene=os.path.abspath(args.scene),
@@ -177,6 +180,9 @@ def cmd_screen(args, prog: Progress) -> int:
         ),
         stable=int(np.sum(res.stable)),
         stable_fraction=float(np.mean(res.stable)),
+        collisions=None
+        if coll is None
+        else dict(colliding=int(coll.sum()), stable_and_colliding=int(np.sum(coll & res.stable))),
         margin_quantiles=_quantiles(res.margin),
         status_counts=_status_counts(res.status),
         settled_by_highs=tim["settled"],
@@ -206,6 +212,13 @@ def cmd_screen(args, prog: Progress) -> int:
         f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
         f"{'' if args.certify else ' (not certified)'}"
     )
+    if coll is not None:
+        c = summary["collisions"]
+        print(
+            f"collisions: {c['colliding']} of {cands.n} candidates put an arm through the "
+            f"object, another arm, the base plane or the environment "
+            f"({c['stable_and_colliding']} of them stable; arrays: collision)"
+        )
     if q:
         print("margin min/10%/50%/90%/max: " + _quantile_line(q))
     print("wrote " + ", ".join(written))

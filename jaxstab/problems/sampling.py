@@ -10,14 +10,20 @@ import jax
 import numpy as np
 
 from jaxstab.kinematics.ik import solve_ik
+from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.scene_parts import Candidates
 from jaxstab.values import host_array, to_device
 
 
-def sample_candidates(scene, n, key, fill, max_rounds, ik_tol) -> Candidates:
+_COLLISIONS = ("off", "flag", "drop")
+
+
+def sample_candidates(scene, n, key, fill, max_rounds, ik_tol, collisions="flag") -> Candidates:
     """:meth:`Scene.sample_candidates` (its docstring says what this does)."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected an integer >= 1, got {n!r}")
+    if collisions not in _COLLISIONS:
+        raise ValueError(f"collisions: expected one of {_COLLISIONS}, got {collisions!r}")
     n = int(n)
     opts = dict(scene.ik_options)
     tol = float(ik_tol if ik_tol is not None else opts.pop("tol", 1e-5))
@@ -35,18 +41,38 @@ def sample_candidates(scene, n, key, fill, max_rounds, ik_tol) -> Candidates:
             )
         )
         part = sample_once(scene, draw, k_params, k_ik, tol, opts)
+        if collisions != "off":
+            part = _with_collisions(scene, part, drop=collisions == "drop")
         if fill and part.n > want:
             part = dataclasses.replace(
                 part[:want],
                 n_requested=part.n_requested,
                 n_dropped_ik=part.n_dropped_ik,
                 n_dropped_limits=part.n_dropped_limits,
+                n_dropped_collision=part.n_dropped_collision,
             )
         parts.append(part)
         kept += part.n
         if kept >= n:
             break
     return Candidates.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def _with_collisions(scene, part: Candidates, drop: bool) -> Candidates:
+    """``part`` with its ``collision`` flags (:func:`check_collisions`), or without the
+    candidates that collide (counted in ``n_dropped_collision``)."""
+    flags = check_collisions(scene, part).collides
+    if not drop:
+        return dataclasses.replace(part, collision=flags)
+    keep = np.flatnonzero(~flags)
+    return dataclasses.replace(
+        part[keep],
+        n_requested=part.n_requested,
+        n_dropped_ik=part.n_dropped_ik,
+        n_dropped_limits=part.n_dropped_limits,
+        n_dropped_collision=int(np.sum(flags)),
+        collision=np.zeros(keep.size, bool),
+    )
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

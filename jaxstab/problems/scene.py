@@ -521,14 +521,9 @@ class Scene:
         return jnp.stack(cols, axis=1)
 
     def sample_candidates(
-        self,
-        n: int,
-        key,
-        *,
-        fill: bool = False,
-        max_rounds: int = 20,
-        ik_tol: Optional[float] = None,
-    ) -> Candidates:
+        self, n: int, key, *, fill: bool = False, max_rounds: int = 20,
+        ik_tol: Optional[float] = None, collisions: str = "flag",
+    ) -> Candidates:  # fmt: skip
         """Random grasps on the graspable faces, with joint angles from batched DLS IK.
 
         Each arm's grip point is uniform on its face (``arm_faces``), its roll uniform in the
@@ -542,6 +537,9 @@ class Scene:
             more rounds until ``n`` are kept, at most ``max_rounds`` rounds).
           key: a ``jax.random`` key.
           ik_tol: Tolerance (default ``ik_options['tol']`` or 1e-5).
+          collisions: ``"flag"`` (default: ``collision`` marks the candidates that
+            :func:`jaxstab.check_collisions` finds colliding), ``"drop"`` (counted in
+            ``n_dropped_collision``) or ``"off"``.
 
         Returns:
           :class:`Candidates`; every kept candidate's tool poses equal its grip poses to
@@ -550,7 +548,7 @@ class Scene:
         # (local import: sampling uses the scene's methods, the scene delegates to it)
         from jaxstab.problems.sampling import sample_candidates
 
-        return sample_candidates(self, n, key, fill, max_rounds, ik_tol)
+        return sample_candidates(self, n, key, fill, max_rounds, ik_tol, collisions)
 
     def _sample_once(self, n, k_params, k_ik, tol, opts, detail: bool = False):
         """One round of :meth:`sample_candidates`; with ``detail`` also each arm's IK answers

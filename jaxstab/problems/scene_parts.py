@@ -8,7 +8,7 @@ import functools
 import math
 import types
 import warnings
-from typing import Sequence, Union
+from typing import Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -255,8 +255,8 @@ class HeldObject(ValueEquality):
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["q", "grip_pos", "grip_rot"],
-    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits"],
+    data_fields=["q", "grip_pos", "grip_rot", "collision"],
+    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits", "n_dropped_collision"],
 )
 @dataclasses.dataclass(frozen=True)
 class Candidates:
@@ -269,6 +269,9 @@ class Candidates:
       n_requested: How many candidates were drawn before dropping (static; ``-1`` if unknown).
       n_dropped_ik: How many were dropped because IK missed the tolerance (static).
       n_dropped_limits: How many were dropped for joint-limit violations (static).
+      collision: Shape ``(n,)``, bool, or ``None`` (not checked): which candidates collide
+        (:func:`jaxstab.check_collisions`), as ``Scene.sample_candidates`` flags them.
+      n_dropped_collision: How many were dropped because they collide (static).
     """
 
     q: tuple
@@ -277,6 +280,8 @@ class Candidates:
     n_requested: int = -1
     n_dropped_ik: int = 0
     n_dropped_limits: int = 0
+    collision: Optional[np.ndarray] = None
+    n_dropped_collision: int = 0
 
     @property
     def n(self) -> int:
@@ -285,8 +290,8 @@ class Candidates:
 
     @property
     def n_dropped(self) -> int:
-        """Candidates drawn but dropped (IK or joint limits)."""
-        return self.n_dropped_ik + self.n_dropped_limits
+        """Candidates drawn but dropped (IK, joint limits or collisions)."""
+        return self.n_dropped_ik + self.n_dropped_limits + self.n_dropped_collision
 
     def __len__(self) -> int:
         return self.n
@@ -300,6 +305,7 @@ class Candidates:
             grip_pos=_take(self.grip_pos, idx),
             grip_rot=_take(self.grip_rot, idx),
             n_requested=-1,
+            collision=None if self.collision is None else _take(self.collision, idx),
         )
 
     @staticmethod
@@ -317,6 +323,10 @@ class Candidates:
             else -1,
             n_dropped_ik=sum(p.n_dropped_ik for p in parts),
             n_dropped_limits=sum(p.n_dropped_limits for p in parts),
+            collision=None
+            if any(p.collision is None for p in parts)
+            else jnp.concatenate([jnp.asarray(p.collision) for p in parts]),
+            n_dropped_collision=sum(p.n_dropped_collision for p in parts),
         )
 
 

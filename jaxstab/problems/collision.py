@@ -1,0 +1,583 @@
+"""Collision checks of candidate configurations with MuJoCo's collision detection.
+
+For every candidate the arms' geometry is placed at its joint angles and MuJoCo's
+``mj_collision`` is run on one model that holds every arm's pieces, the held object, the plane
+the arms stand on and the scene's environment. A candidate *collides* when any of these is
+reported (a contact closer than ``clearance``):
+
+* **object**: an arm's link inside the held object. The hand (the body of the arm's last
+  joint and everything attached to it: flange, gripper, fingers) touches the object by
+  design at the grip and is not checked against it;
+* **arms**: a piece of one arm against a piece of another (an arm is not checked against
+  itself: adjacent links overlap at their joints);
+* **base_plane**: a piece below the *base plane*, the plane through the lowest arm root
+  (the parent of the first joint's body: the mount) normal to the scene's gravity (world
+  ``+z`` without one), i.e. the floor or table the arms stand on;
+* **environment**: a piece against the geometry of the arms' models that is fixed to the
+  world and collides in MuJoCo (a geom with a nonzero ``contype`` or ``conaffinity``: the
+  shipped model's table), or against the ``environment`` geoms given.
+
+The pieces of an arm are, link by link (a link is the body moved by one path joint with every
+body fixed to it, the tool and fingers included): the link's collision geoms (``contype`` or
+``conaffinity`` nonzero) where it has some; else its primitive geoms (spheres, capsules,
+ellipsoids, cylinders, boxes: a model whose geoms are all non-colliding, as the shipped dual
+Panda's, keeps its shapes); else a capsule of radius ``link_radius`` from the link's joint
+anchor to the next joint's anchor (to the tool point for the last link) -- the URDF loader
+drops mesh geometry, so a URDF arm such as example-robot-data's UR5 gets capsules. A mesh
+geom is replaced by its bounding box (MuJoCo's ``geom_aabb``: conservative). The arm's fixed
+base (bodies that no path joint moves) is not checked.
+
+The held object is the smallest box about its frame's origin that holds every graspable face
+(as ``jaxstab show`` draws it), or the box of half extents ``object_half_size``.
+
+Pieces that touch in every one of a few random configurations of the arms (a shoulder link
+resting on its mount, say) cannot tell a candidate from another: such pairs are excluded,
+as MoveIt's setup assistant disables "always in collision" pairs.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import functools
+import os
+from typing import Optional, Sequence
+
+import mujoco
+import numpy as np
+
+from jaxstab.values import ValueEquality
+
+_G = mujoco.mjtGeom
+_PRIMITIVES = (
+    int(_G.mjGEOM_SPHERE),
+    int(_G.mjGEOM_CAPSULE),
+    int(_G.mjGEOM_ELLIPSOID),
+    int(_G.mjGEOM_CYLINDER),
+    int(_G.mjGEOM_BOX),
+)
+_KINDS = {
+    "box": _G.mjGEOM_BOX,
+    "sphere": _G.mjGEOM_SPHERE,
+    "capsule": _G.mjGEOM_CAPSULE,
+    "cylinder": _G.mjGEOM_CYLINDER,
+    "plane": _G.mjGEOM_PLANE,
+}
+_OBJ_BIT = 1 << 29
+_ENV_BIT = 1 << 30
+_MAX_ARMS = 29
+# Random configurations of the arms that decide which pairs are always in contact.
+_ALWAYS_SAMPLES = 32
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EnvironmentGeom(ValueEquality):
+    """A fixed piece of environment for the collision check (world frame).
+
+    Attributes:
+      kind: ``"box"``, ``"sphere"``, ``"capsule"``, ``"cylinder"`` or ``"plane"``.
+      size: Shape ``(3,)``: MuJoCo's ``size`` of that geom type (a box's half extents; a
+        sphere's radius first; a capsule's or cylinder's radius and half length; a plane's
+        is ignored: planes are infinite half-spaces below their z axis).
+      pos: Shape ``(3,)``: centre (a plane: a point on it).
+      rot: Shape ``(3, 3)``: orientation (a plane's normal is its z axis).
+      name: Optional label.
+    """
+
+    kind: str
+    size: np.ndarray
+    pos: np.ndarray
+    rot: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
+    name: str = ""
+
+    def __post_init__(self):
+        if self.kind not in _KINDS:
+            raise ValueError(f"kind: expected one of {sorted(_KINDS)}, got {self.kind!r}")
+        for field, shape in (("size", (3,)), ("pos", (3,)), ("rot", (3, 3))):
+            a = np.array(getattr(self, field), np.float64)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"{field}: expected finite values of shape {shape}, got {a!r}")
+            a.setflags(write=False)
+            object.__setattr__(self, field, a)
+        r = self.rot
+        if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
+            raise ValueError(f"rot: expected a rotation matrix, got {r.tolist()}")
+        if self.kind != "plane" and np.any(self.size[: {"box": 3}.get(self.kind, 1)] <= 0):
+            raise ValueError(f"size: expected positive sizes for a {self.kind}, got {self.size}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CollisionResult:
+    """What :func:`check_collisions` found, per candidate (numpy, ``n`` candidates).
+
+    Attributes:
+      collides: Shape ``(n,)``, bool: any of the four below.
+      object: Shape ``(n,)``, bool: an arm (its hand aside) inside the held object.
+      arms: Shape ``(n,)``, bool: two arms touch.
+      base_plane: Shape ``(n,)``, bool: a piece below the base plane.
+      environment: Shape ``(n,)``, bool: a piece in the environment geometry.
+      depth: Shape ``(n,)``: the deepest penetration found (m; ``0`` where clear, a negative
+        value ``-d`` where the closest reported pair is ``d`` apart within ``clearance``).
+    """
+
+    collides: np.ndarray
+    object: np.ndarray
+    arms: np.ndarray
+    base_plane: np.ndarray
+    environment: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.collides.shape[0])
+
+    @property
+    def fraction(self) -> float:
+        """The fraction of candidates that collide (NaN without candidates)."""
+        return float(np.mean(self.collides)) if self.n else float("nan")
+
+    def summary(self) -> str:
+        """One line: how many collide, and with what."""
+        parts = [
+            f"{int(np.sum(getattr(self, k)))} {label}"
+            for k, label in (
+                ("base_plane", "below the base plane"),
+                ("object", "through the object"),
+                ("arms", "arm against arm"),
+                ("environment", "in the environment"),
+            )
+            if np.any(getattr(self, k))
+        ]
+        return (
+            f"{int(np.sum(self.collides))} of {self.n} candidates collide"
+            + (f" ({', '.join(parts)})" if parts else "")
+        )
+
+
+@dataclasses.dataclass
+class _Arm:
+    gids: np.ndarray  # geoms of the arm's model used as pieces
+    boxes: np.ndarray  # (g,) bool: replaced by its bounding box (a mesh)
+    hand_geom: np.ndarray  # (g,) bool
+    seg: list  # capsules: (joint index, next joint index or -1 for the tool)
+    hand_seg: np.ndarray  # (s,) bool
+
+
+def _ancestors(m, b) -> list:
+    out = [b]
+    while b != 0:
+        b = int(m.body_parentid[b])
+        out.append(b)
+    return out
+
+
+def _arm_layout(arm) -> _Arm:
+    m = arm.model
+    jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+    jbody = [int(m.jnt_bodyid[j]) for j in jids]
+    link_of = {}
+    for b in range(1, m.nbody):
+        anc = _ancestors(m, b)
+        hits = [k for k in range(len(jbody)) if jbody[k] in anc]
+        if hits:
+            link_of[b] = max(hits, key=lambda k: (len(_ancestors(m, jbody[k])), k))
+    last = len(jbody) - 1
+    gids, boxes, hand_g, seg, hand_s = [], [], [], [], []
+    for k in range(len(jbody)):
+        if k < last and jbody[k + 1] == jbody[k]:
+            continue  # several joints on one body: one link
+        bodies = [b for b, lk in link_of.items() if lk == k]
+        geoms = [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in bodies]
+        coll = [g for g in geoms if m.geom_contype[g] or m.geom_conaffinity[g]]
+        prim = [g for g in geoms if int(m.geom_type[g]) in _PRIMITIVES]
+        use = coll or prim
+        use = [g for g in use if int(m.geom_type[g]) not in (int(_G.mjGEOM_PLANE),)]
+        if use:
+            for g in use:
+                gids.append(g)
+                boxes.append(int(m.geom_type[g]) not in _PRIMITIVES)
+                hand_g.append(k == last)
+        else:
+            nxt = k + 1
+            while nxt <= last and jbody[nxt] == jbody[k]:
+                nxt += 1
+            seg.append((k, nxt if nxt <= last else -1))
+            hand_s.append(k == last)
+    return _Arm(
+        np.asarray(gids, int), np.asarray(boxes, bool), np.asarray(hand_g, bool), seg,
+        np.asarray(hand_s, bool),
+    )  # fmt: skip
+
+
+def _quat_from_mat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (w, x, y, z) of rotation matrices ``(..., 3, 3)``."""
+    R = np.asarray(R, np.float64)
+    t = np.stack(
+        [
+            1 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2],
+            1 + R[..., 0, 0] - R[..., 1, 1] - R[..., 2, 2],
+            1 - R[..., 0, 0] + R[..., 1, 1] - R[..., 2, 2],
+            1 - R[..., 0, 0] - R[..., 1, 1] + R[..., 2, 2],
+        ],
+        -1,
+    )
+    i = np.argmax(t, axis=-1)
+    s = np.sqrt(np.maximum(np.take_along_axis(t, i[..., None], -1)[..., 0], 1e-300)) * 2
+    q = np.empty(R.shape[:-2] + (4,))
+    w = [
+        np.stack([s / 4, (R[..., 2, 1] - R[..., 1, 2]) / s, (R[..., 0, 2] - R[..., 2, 0]) / s,
+                  (R[..., 1, 0] - R[..., 0, 1]) / s], -1),
+        np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, s / 4, (R[..., 0, 1] + R[..., 1, 0]) / s,
+                  (R[..., 0, 2] + R[..., 2, 0]) / s], -1),
+        np.stack([(R[..., 0, 2] - R[..., 2, 0]) / s, (R[..., 0, 1] + R[..., 1, 0]) / s, s / 4,
+                  (R[..., 1, 2] + R[..., 2, 1]) / s], -1),
+        np.stack([(R[..., 1, 0] - R[..., 0, 1]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
+                  (R[..., 1, 2] + R[..., 2, 1]) / s, s / 4], -1),
+    ]  # fmt: skip
+    for c in range(4):
+        q = np.where((i == c)[..., None], w[c], q)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _mat_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (w, x, y, z)."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def _frame_z(d: np.ndarray) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` whose z axis is the unit vector ``d (..., 3)``."""
+    a = np.where(np.abs(d[..., :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    x = np.cross(a, d)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    y = np.cross(d, x)
+    return np.stack([x, y, d], -1)
+
+
+def object_box(obj, half_size=None) -> np.ndarray:
+    """Half extents ``(3,)`` of the held object's box about its frame's origin: ``half_size``
+    if given, else the smallest such box that holds every face rectangle (at least 1 mm)."""
+    if half_size is not None:
+        return np.asarray(half_size, np.float64)
+    h = np.full(3, 1e-3)
+    for f in obj.faces:
+        for sa in (-1, 1):
+            for sb in (-1, 1):
+                p = f.centre + sa * f.half_size[0] * f.u + sb * f.half_size[1] * f.v
+                h = np.maximum(h, np.abs(p))
+    return h
+
+
+def base_plane(scene) -> tuple[np.ndarray, np.ndarray]:
+    """``(point, unit normal)`` of the base plane, world frame (see the module docstring)."""
+    g = np.asarray(scene.gravity_vector, np.float64)
+    up = -g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
+    roots = []
+    for arm in scene.arms:
+        m = arm.model
+        d = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, d)
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, arm.joint_names[0])
+        root = d.xpos[int(m.body_parentid[int(m.jnt_bodyid[j])])]
+        bp, bR = arm.base
+        roots.append(bp + bR @ root)
+    lowest = min(roots, key=lambda p: float(p @ up))
+    return lowest, up
+
+
+class _Checker:
+    """The combined MuJoCo model of a scene's pieces, and the per-candidate evaluation."""
+
+    def __init__(self, scene, link_radius, clearance, plane, environment, object_half_size):
+        if scene.k > _MAX_ARMS:
+            raise ValueError(f"scene: at most {_MAX_ARMS} arms for the collision check")
+        self.scene = scene
+        self.layout = [_arm_layout(a) for a in scene.arms]
+        self.radius = float(link_radius)
+        self.clearance = float(clearance)
+        spec = mujoco.MjSpec()
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
+        w = spec.worldbody
+        all_arms = (1 << scene.k) - 1
+        self.category = []  # per geom of the combined model: arm index, or -1 obj, -2 plane, -3 env
+        self.names = []
+        self.arm_geoms = []  # per arm: (first combined body index, count)
+        body = 0
+
+        def piece(name, gtype, size, i, hand):
+            nonlocal body
+            b = w.add_body(name=name)
+            b.add_freejoint()
+            aff = (all_arms & ~(1 << i)) | _ENV_BIT | (0 if hand else _OBJ_BIT)
+            b.add_geom(type=gtype, size=size, contype=1 << i, conaffinity=aff,
+                       margin=self.clearance, gap=0.0)  # fmt: skip
+            self.category.append(i)
+            self.names.append(name)
+            body += 1
+
+        for i, (arm, lay) in enumerate(zip(scene.arms, self.layout)):
+            start = body
+            m = arm.model
+            for j, g in enumerate(lay.gids):
+                if lay.boxes[j]:
+                    size = np.maximum(m.geom_aabb[g, 3:], 1e-4)
+                    piece(f"a{i}g{g}", _G.mjGEOM_BOX, size, i, lay.hand_geom[j])
+                else:
+                    piece(f"a{i}g{g}", m.geom_type[g], m.geom_size[g], i, lay.hand_geom[j])
+            lens = self._segment_lengths(arm, lay)
+            for s, length in enumerate(lens):
+                if length < 1e-6:
+                    piece(f"a{i}s{s}", _G.mjGEOM_SPHERE, [self.radius, 0, 0], i, lay.hand_seg[s])
+                else:
+                    size = [self.radius, length / 2, 0]
+                    piece(f"a{i}s{s}", _G.mjGEOM_CAPSULE, size, i, lay.hand_seg[s])
+            self.arm_geoms.append((start, body - start))
+        self.n_free = body
+
+        def static(name, gtype, size, pos, rot, bit, cat):
+            b = w.add_body(name=name, pos=pos, quat=_quat_from_mat(rot))
+            b.add_geom(type=gtype, size=size, contype=bit, conaffinity=0, margin=self.clearance)
+            self.category.append(cat)
+            self.names.append(name)
+
+        o = scene.obj
+        static("object", _G.mjGEOM_BOX, object_box(o, object_half_size), o.pos, o.rot, _OBJ_BIT, -1)
+        if plane:
+            p, up = base_plane(scene)
+            static("base_plane", _G.mjGEOM_PLANE, [1, 1, 1], p, _frame_z(up[None])[0], _ENV_BIT, -2)
+        seen = set()
+        for i, arm in enumerate(scene.arms):  # the models' fixed, colliding world geometry
+            m = arm.model
+            key = (id(m), arm.base[0].tobytes(), arm.base[1].tobytes())
+            if key in seen:
+                continue
+            seen.add(key)
+            d = mujoco.MjData(m)
+            mujoco.mj_kinematics(m, d)
+            bp, bR = arm.base
+            for g in range(m.ngeom):
+                if m.body_weldid[m.geom_bodyid[g]] != 0 or not (
+                    m.geom_contype[g] or m.geom_conaffinity[g]
+                ):
+                    continue
+                gt, size, R = int(m.geom_type[g]), m.geom_size[g], d.geom_xmat[g].reshape(3, 3)
+                pos = bp + bR @ d.geom_xpos[g]
+                if gt not in _PRIMITIVES and gt != int(_G.mjGEOM_PLANE):
+                    pos = pos + bR @ R @ m.geom_aabb[g, :3]
+                    gt, size = int(_G.mjGEOM_BOX), np.maximum(m.geom_aabb[g, 3:], 1e-4)
+                static(f"m{i}g{g}", gt, size, pos, bR @ R, _ENV_BIT, -3)
+        for e, eg in enumerate(environment):
+            static(f"env{e}", _KINDS[eg.kind], eg.size, eg.pos, eg.rot, _ENV_BIT, -3)
+        self.spec = spec
+        self.model = spec.compile()
+        self._exclude_always()
+
+    def _segment_lengths(self, arm, lay):
+        d = mujoco.MjData(arm.model)
+        mujoco.mj_kinematics(arm.model, d)
+        a, tool = self._anchors(arm, d)
+        return [np.linalg.norm((tool if b < 0 else a[b]) - a[k]) for k, b in lay.seg]
+
+    @staticmethod
+    def _anchors(arm, d):
+        m = arm.model
+        jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+        b = arm._tool_body
+        return d.xanchor[jids].copy(), d.xpos[b] + d.xmat[b].reshape(3, 3) @ arm._tool_pos
+
+    def arm_qpos(self, qs) -> np.ndarray:
+        """The combined model's ``qpos (n, 7 * bodies)`` for the arms' joint angles."""
+        n = int(np.shape(qs[0])[0])
+        out = np.zeros((n, self.n_free, 7))
+        for i, (arm, lay) in enumerate(zip(self.scene.arms, self.layout)):
+            m = arm.model
+            d = mujoco.MjData(m)
+            d.qpos[:] = m.qpos0
+            qadr = arm.qpos_indices
+            q = np.asarray(qs[i], np.float64)
+            jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+            X, M = np.zeros((n, m.nbody, 3)), np.zeros((n, m.nbody, 9))
+            qv, xv, mv = d.qpos, d.xpos, d.xmat  # (views of the MjData's buffers)
+            for c in range(n):
+                qv[qadr] = q[c]
+                mujoco.mj_kinematics(m, d)
+                X[c] = xv
+                M[c] = mv
+            M = M.reshape(n, m.nbody, 3, 3)
+            gb = m.geom_bodyid[lay.gids]
+            lR = _mat_from_quat(m.geom_quat[lay.gids])
+            lp = m.geom_pos[lay.gids] + (lR @ m.geom_aabb[lay.gids, :3, None])[..., 0] * lay.boxes[
+                :, None
+            ]
+            gp = X[:, gb] + (M[:, gb] @ lp[:, :, None])[..., 0]
+            gR = M[:, gb] @ lR
+            jb = m.jnt_bodyid[jids]
+            an = X[:, jb] + (M[:, jb] @ m.jnt_pos[jids][:, :, None])[..., 0]
+            tb = arm._tool_body
+            tp, tR = X[:, tb], M[:, tb]
+            tool = tp + tR @ arm._tool_pos
+            pos, rot = [gp], [gR]
+            if lay.seg:
+                a = np.stack([an[:, k] for k, _ in lay.seg], 1)
+                b = np.stack([tool if j < 0 else an[:, j] for _, j in lay.seg], 1)
+                dv = b - a
+                ln = np.linalg.norm(dv, axis=-1, keepdims=True)
+                axis = np.where(ln > 1e-9, dv / np.maximum(ln, 1e-12), [0.0, 0.0, 1.0])
+                pos.append((a + b) / 2)
+                rot.append(_frame_z(axis))
+            P, R = np.concatenate(pos, 1), np.concatenate(rot, 1)
+            bp, bR = arm.base
+            P = bp + P @ bR.T
+            R = bR @ R
+            s, cnt = self.arm_geoms[i]
+            out[:, s : s + cnt, :3] = P
+            out[:, s : s + cnt, 3:] = _quat_from_mat(R)
+        return out.reshape(n, -1)
+
+    def contacts(self, qpos, model=None):
+        """Per candidate: ``(categories hit (set of (a, b)), depth)`` lists."""
+        m = self.model if model is None else model
+        d = mujoco.MjData(m)
+        cat = np.asarray(self.category)
+        hits, depth = [], np.zeros(len(qpos))
+        for c in range(len(qpos)):
+            d.qpos[:] = qpos[c]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
+            if d.ncon:
+                g = d.contact.geom[: d.ncon]
+                hits.append((cat[g[:, 0]], cat[g[:, 1]], g))
+                depth[c] = -float(np.min(d.contact.dist[: d.ncon]))
+            else:
+                hits.append(None)
+        return hits, depth
+
+    def _exclude_always(self):
+        rng = np.random.default_rng(0)
+        qs = []
+        for arm in self.scene.arms:
+            lo, hi = arm.joint_limits
+            lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
+            qs.append(rng.uniform(lo, hi, (_ALWAYS_SAMPLES, arm.dof)))
+        hits, _ = self.contacts(self.arm_qpos(qs))
+        counts: dict = {}
+        for h in hits:
+            pairs = set() if h is None else {tuple(sorted(p)) for p in h[2].tolist()}
+            for p in pairs:
+                counts[p] = counts.get(p, 0) + 1
+        always = [p for p, c in counts.items() if c == _ALWAYS_SAMPLES]
+        gb = self.model.geom_bodyid
+        self.excluded = []
+        for g1, g2 in always:
+            b1, b2 = (mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, int(gb[g]))
+                      for g in (g1, g2))  # fmt: skip
+            self.spec.add_exclude(bodyname1=b1, bodyname2=b2)
+            self.excluded.append((self.names[g1], self.names[g2]))
+        if always:
+            self.model = self.spec.compile()
+
+    def check(self, qs, threads: Optional[int] = None) -> CollisionResult:
+        n = int(np.shape(qs[0])[0])
+        cat = np.asarray(self.category)
+        if threads is None:
+            threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+        threads = max(1, min(int(threads), n // 256 or 1))
+
+        def part(sl):
+            return self.contacts(self.arm_qpos([np.asarray(q)[sl] for q in qs]))
+
+        bounds = np.linspace(0, n, threads + 1).astype(int)
+        slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        if threads == 1:
+            outs = [part(slices[0])]
+        else:
+            with concurrent.futures.ThreadPoolExecutor(threads) as ex:
+                outs = list(ex.map(part, slices))
+        hits = [h for o in outs for h in o[0]]
+        depth = np.concatenate([o[1] for o in outs]) if outs else np.zeros(0)
+        flags = {k: np.zeros(n, bool) for k in ("object", "arms", "base_plane", "environment")}
+        for c, h in enumerate(hits):
+            if h is None:
+                continue
+            a, b, _ = h
+            lo, hi = np.minimum(a, b), np.maximum(a, b)
+            flags["object"][c] = np.any((lo == -1) & (hi >= 0))
+            flags["arms"][c] = np.any((lo >= 0) & (hi >= 0) & (lo != hi))
+            flags["base_plane"][c] = np.any(lo == -2)
+            flags["environment"][c] = np.any(lo == -3)
+        del cat
+        coll = flags["object"] | flags["arms"] | flags["base_plane"] | flags["environment"]
+        return CollisionResult(collides=coll, depth=np.where(coll, depth, 0.0), **flags)
+
+
+@functools.lru_cache(maxsize=16)
+def _checker(scene, link_radius, clearance, plane, environment, object_half_size):
+    return _Checker(scene, link_radius, clearance, plane, environment, object_half_size)
+
+
+def check_collisions(
+    scene,
+    candidates,
+    *,
+    link_radius: float = 0.05,
+    clearance: float = 0.0,
+    base_plane: bool = True,
+    environment: Sequence[EnvironmentGeom] = (),
+    object_half_size=None,
+    threads: Optional[int] = None,
+) -> CollisionResult:
+    """Which candidates put an arm through the object, another arm, the base plane or the
+    environment (the module docstring says what is checked and how).
+
+    Args:
+      scene: the :class:`~jaxstab.Scene`.
+      candidates: :class:`~jaxstab.Candidates` (their joint angles are used), or a sequence
+        of per-arm joint-angle arrays ``(n, dof_i)``.
+      link_radius: Radius (m) of the capsules along the links that have no geometry in their
+        model, ``> 0``.
+      clearance: Pieces closer than this (m, ``>= 0``) count as colliding.
+      base_plane: Check against the base plane.
+      environment: Extra fixed geometry (:class:`EnvironmentGeom`, world frame).
+      object_half_size: Shape ``(3,)``: the object's box half extents (object frame, centred
+        on its origin); default: the smallest box that holds the faces.
+      threads: Host threads (default: the cores this process may use).
+
+    Returns:
+      A :class:`CollisionResult`.
+
+    Raises:
+      ValueError: naming the argument that is out of range.
+    """
+    r = float(link_radius)
+    if not (np.isfinite(r) and r > 0):
+        raise ValueError(f"link_radius: expected a finite number > 0 (m), got {link_radius!r}")
+    cl = float(clearance)
+    if not (np.isfinite(cl) and cl >= 0):
+        raise ValueError(f"clearance: expected a finite number >= 0 (m), got {clearance!r}")
+    env = tuple(environment)
+    for i, e in enumerate(env):
+        if not isinstance(e, EnvironmentGeom):
+            raise ValueError(f"environment[{i}]: expected an EnvironmentGeom, got {e!r}")
+    ohs = None
+    if object_half_size is not None:
+        ohs = np.asarray(object_half_size, np.float64)
+        if ohs.shape != (3,) or not np.all(np.isfinite(ohs)) or np.any(ohs <= 0):
+            raise ValueError(
+                f"object_half_size: expected 3 finite numbers > 0 (m), got {object_half_size!r}"
+            )
+        ohs = tuple(float(x) for x in ohs)
+    qs = candidates.q if hasattr(candidates, "q") else tuple(candidates)
+    if len(qs) != scene.k:
+        raise ValueError(f"candidates: expected joint angles of {scene.k} arms, got {len(qs)}")
+    qs = [np.asarray(q, np.float64) for q in qs]
+    if qs[0].shape[0] == 0:
+        z = np.zeros(0, bool)
+        return CollisionResult(z, z, z, z, z, np.zeros(0))
+    return _checker(scene, r, cl, bool(base_plane), env, ohs).check(qs, threads)
