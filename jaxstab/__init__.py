@@ -60,6 +60,7 @@ __all__ = [
     "GraspMarginInfo",
     "certify",
 ]
+from jaxstab.problems.collision import CollisionResult, EnvironmentGeom, check_collisions
 from jaxstab.problems.contact import ContactProblem
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
@@ -70,6 +71,9 @@ __all__ += [
     "solve_contact_margin",
     "contact_patch",
     "contacts_from_mujoco",
+    "check_collisions",
+    "CollisionResult",
+    "EnvironmentGeom",
 ]
 
 

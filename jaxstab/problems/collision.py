@@ -148,9 +148,8 @@ class CollisionResult:
             )
             if np.any(getattr(self, k))
         ]
-        return (
-            f"{int(np.sum(self.collides))} of {self.n} candidates collide"
-            + (f" ({', '.join(parts)})" if parts else "")
+        return f"{int(np.sum(self.collides))} of {self.n} candidates collide" + (
+            f" ({', '.join(parts)})" if parts else ""
         )
 
 
@@ -413,9 +412,10 @@ class _Checker:
             M = M.reshape(n, m.nbody, 3, 3)
             gb = m.geom_bodyid[lay.gids]
             lR = _mat_from_quat(m.geom_quat[lay.gids])
-            lp = m.geom_pos[lay.gids] + (lR @ m.geom_aabb[lay.gids, :3, None])[..., 0] * lay.boxes[
-                :, None
-            ]
+            lp = (
+                m.geom_pos[lay.gids]
+                + (lR @ m.geom_aabb[lay.gids, :3, None])[..., 0] * lay.boxes[:, None]
+            )
             gp = X[:, gb] + (M[:, gb] @ lp[:, :, None])[..., 0]
             gR = M[:, gb] @ lR
             jb = m.jnt_bodyid[jids]
@@ -565,14 +565,14 @@ def check_collisions(
     for i, e in enumerate(env):
         if not isinstance(e, EnvironmentGeom):
             raise ValueError(f"environment[{i}]: expected an EnvironmentGeom, got {e!r}")
-    ohs = None
+    ohs: Optional[tuple] = None
     if object_half_size is not None:
-        ohs = np.asarray(object_half_size, np.float64)
-        if ohs.shape != (3,) or not np.all(np.isfinite(ohs)) or np.any(ohs <= 0):
+        a = np.asarray(object_half_size, np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise ValueError(
                 f"object_half_size: expected 3 finite numbers > 0 (m), got {object_half_size!r}"
             )
-        ohs = tuple(float(x) for x in ohs)
+        ohs = tuple(float(x) for x in a)
     qs = candidates.q if hasattr(candidates, "q") else tuple(candidates)
     if len(qs) != scene.k:
         raise ValueError(f"candidates: expected joint angles of {scene.k} arms, got {len(qs)}")

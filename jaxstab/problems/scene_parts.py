@@ -280,7 +280,7 @@ class Candidates:
     n_requested: int = -1
     n_dropped_ik: int = 0
     n_dropped_limits: int = 0
-    collision: Optional[np.ndarray] = None
+    collision: Union[Array, np.ndarray, None] = None
     n_dropped_collision: int = 0
 
     @property

@@ -1,0 +1,317 @@
+"""Collision checks of candidates (``jaxstab.check_collisions``): hand-built configurations
+(an elbow through the table, a clear posture), agreement with MuJoCo's own ``mj_collision``
+on the shipped dual-Panda model made colliding, a closed-form capsule-plane test on
+example-robot-data's UR5 (capsules along its links), and the options of
+``sample_candidates``, ``screen`` and ``Scene.check``."""
+
+import functools
+import importlib.metadata
+import math
+import re
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+import jaxstab
+from jaxstab import EnvironmentGeom, check_collisions
+from jaxstab.kinematics.robot import default_dual_arm_path
+from jaxstab.scenes import BOARD_SIZE, dual_arm_board
+
+# The capsules' radius of links without geometry (check_collisions' default), m.
+LINK_RADIUS = 0.05
+# Franka's "ready" posture, elbow up, hand down.
+READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+
+
+@functools.lru_cache(maxsize=None)
+def ur5_path() -> str:
+    dist = importlib.metadata.distribution("example-robot-data")
+    for f in dist.files:
+        if str(f).replace("\\", "/").endswith("ur_description/urdf/ur5_robot.urdf"):
+            return str(dist.locate_file(f))
+    raise FileNotFoundError("ur5_robot.urdf")
+
+
+def _rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@functools.lru_cache(maxsize=None)
+def ur5_scene():
+    """Two UR5s (example-robot-data, tool0) on the floor at y = -+0.6, facing each other,
+    holding the default board: the new user's scene of the issue."""
+    left = jaxstab.Robot.from_file(ur5_path(), tool="tool0").with_base(
+        [0.0, -0.6, 0.0], _rz(math.pi / 2)
+    )
+    right = jaxstab.Robot.from_file(ur5_path(), tool="tool0").with_base(
+        [0.0, 0.6, 0.0], _rz(-math.pi / 2)
+    )
+    return dual_arm_board().replace(arms=(left, right))
+
+
+def _panda_anchors(arm, q):
+    """World joint anchors of a Panda arm at ``q`` (MuJoCo C kinematics)."""
+    m = arm.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    d.qpos[arm.qpos_indices] = q
+    mujoco.mj_kinematics(m, d)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+    return d.xanchor[ids].copy()
+
+
+def _world_anchors(arm, q):
+    bp, bR = arm.base
+    return bp + _panda_anchors(arm, np.asarray(q, np.float64)) @ bR.T
+
+
+def test_elbow_through_the_floor_is_flagged_and_upright_posture_is_clear():
+    scene = ur5_scene()
+    left = scene.arms[0]
+    # shoulder pitched down, elbow below the floor, the wrist back above it (checked through
+    # MuJoCo's kinematics first): only the elbow's capsules cross the base plane
+    elbow = np.array([1.57, 0.7, -1.4, -0.9, -1.57, 0.0])
+    a = _world_anchors(left, elbow)
+    assert a[2, 2] < -0.15 and np.all(np.delete(a[:, 2], 2) > LINK_RADIUS)
+    up = np.array([0.0, -1.57, 0.0, -1.57, 0.0, 0.0])
+    for arm in scene.arms:
+        assert np.all(_world_anchors(arm, up)[:, 2] > LINK_RADIUS + 0.03)
+    qs = (np.stack([elbow, up]), np.stack([up, up]))
+    r = check_collisions(scene, qs)
+    assert r.collides.tolist() == [True, False]
+    assert r.base_plane.tolist() == [True, False]
+    assert not r.arms.any() and not r.object.any() and not r.environment.any()
+    assert r.depth[0] > 0.15 and r.depth[1] == 0.0
+    assert "1 of 2 candidates collide (1 below the base plane)" == r.summary()
+    assert not check_collisions(scene, qs, base_plane=False).collides.any()
+    # a clearance larger than the upright posture's distance to the floor flags it too
+    assert check_collisions(scene, qs, clearance=0.2).collides.all()
+
+
+def test_wrist_through_the_table_is_flagged_and_ready_posture_is_clear():
+    scene = dual_arm_board()
+    left = scene.arms[0]
+    # the Panda's forearm folded down: the wrist (joint 5's anchor) under the table top
+    down = np.array([0.0, 1.76, 0.0, -1.5, 0.0, 1.8, 0.0])
+    a = _panda_anchors(left, down)
+    assert a[4, 2] < -0.15 and abs(a[4, 0]) < 0.45 and abs(a[4, 1]) < 0.8
+    for arm in scene.arms:
+        assert np.all(_panda_anchors(arm, READY)[:, 2] > 0.3)
+    qs = (np.stack([down, READY]), np.stack([READY, READY]))
+    r = check_collisions(scene, qs)
+    assert r.collides.tolist() == [True, False]
+    assert r.base_plane.tolist() == [True, False]
+    assert r.environment.tolist() == [True, False]  # the model's table (a colliding geom)
+    assert not r.arms.any() and not r.object.any()
+    r2 = check_collisions(scene, qs, base_plane=False)  # the table alone still catches it
+    assert r2.collides.tolist() == [True, False] and not r2.base_plane.any()
+
+
+def test_environment_geoms_and_the_object():
+    scene = dual_arm_board()
+    ready = np.stack([READY])
+    a = _panda_anchors(scene.arms[0], READY)
+    elbow = a[3]
+    box = EnvironmentGeom("box", [0.05, 0.05, 0.05], elbow)
+    r = check_collisions(scene, (ready, ready), environment=(box,))
+    assert r.environment.tolist() == [True] and not r.base_plane.any()
+    far = EnvironmentGeom("box", [0.05, 0.05, 0.05], elbow + [0.0, 0.0, 2.0])
+    assert not check_collisions(scene, (ready, ready), environment=(far,)).collides.any()
+    # the object moved onto the left arm's elbow
+    moved = scene.replace(obj=jaxstab.HeldObject(
+        pos=elbow, rot=np.eye(3), mass=1.0, com=np.zeros(3), ref_point=np.zeros(3),
+        faces=scene.obj.faces,
+    ))  # fmt: skip
+    r = check_collisions(moved, (ready, ready))
+    assert r.object.tolist() == [True]
+    # and the object's own box can be given
+    r = check_collisions(scene, (ready, ready), object_half_size=[0.01, 0.01, 0.01])
+    assert not r.object.any()  # a 2 cm cube at (0.4, 0, 0.25) touches neither arm ...
+    r = check_collisions(scene, (ready, ready), object_half_size=[0.4, 0.7, 0.4])
+    assert r.object.tolist() == [True]  # ... a box 1.4 m long reaches both shoulders
+
+
+def _colliding_dual_panda():
+    """The shipped dual-Panda MJCF with every geom colliding, the board as a world box and
+    the base plane z = 0 added: MuJoCo's own model of what check_collisions checks."""
+    with open(default_dual_arm_path()) as f:
+        xml = f.read()
+    xml = xml.replace('<geom contype="0" conaffinity="0"', '<geom contype="1" conaffinity="1"')
+    w, l, t = BOARD_SIZE
+    xml = xml.replace(
+        '<geom name="floor"',
+        f'<geom name="board" type="box" pos="0.4 0 0.25" size="{w / 2} {l / 2} {t / 2}"/>'
+        '<geom name="base_plane" type="plane" size="2 2 0.1"/><geom name="floor"',
+    )
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _reference_categories(m, d):
+    """``{object, arms, base_plane, environment}`` from MuJoCo's contacts of the full model,
+    with check_collisions' rules: no pair within one arm, no hand (link7 and below) against
+    the board, the bases (link0) left out, the table as environment."""
+
+    def arm_of(b):
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+        side = "left" if name.startswith("left") else "right" if name.startswith("right") else None
+        if side is None or name.endswith("link0"):
+            return None, False
+        # hand: link7, the hand and the fingers (below joint 7)
+        anc, hand = b, False
+        while anc:
+            nm = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, anc) or ""
+            hand |= nm.endswith("link7")
+            anc = int(m.body_parentid[anc])
+        return side, hand
+
+    out = dict(object=False, arms=False, base_plane=False, environment=False)
+    names = {
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, k): k
+        for k in ("board", "base_plane", "table")
+    }
+    for c in d.contact[: d.ncon]:
+        g = (int(c.geom1), int(c.geom2))
+        sides = [arm_of(int(m.geom_bodyid[x])) for x in g]
+        for x, (side, hand), (other_side, _) in (
+            (g[0], sides[0], sides[1]),
+            (g[1], sides[1], sides[0]),
+        ):
+            other = g[1] if x == g[0] else g[0]
+            if side is None:
+                continue
+            what = names.get(other)
+            if what == "board" and not hand:
+                out["object"] = True
+            elif what == "base_plane":
+                out["base_plane"] = True
+            elif what == "table":
+                out["environment"] = True
+            elif other_side is not None and other_side != side:
+                out["arms"] = True
+    return out
+
+
+def test_agrees_with_mujoco_collision_on_the_full_model():
+    scene = dual_arm_board()
+    m = _colliding_dual_panda()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(7)
+    arms = scene.arms
+    qs = []
+    for arm in arms:
+        lo, hi = arm.joint_limits
+        qs.append(rng.uniform(lo, hi, (120, arm.dof)))
+    # a few hand-made ones: both arms reaching into the middle (arm against arm) and the ready
+    # posture
+    qs[0][:2] = [[0.0, 1.0, 0.0, -0.5, 0.0, 1.5, 0.0], READY]
+    qs[1][:2] = [[0.0, 1.0, 0.0, -0.5, 0.0, 1.5, 0.0], READY]
+    r = check_collisions(scene, qs)
+    seen = {k: 0 for k in ("object", "arms", "base_plane", "environment")}
+    for c in range(qs[0].shape[0]):
+        d.qpos[:] = m.qpos0
+        for arm, q in zip(arms, qs):
+            d.qpos[arm.qpos_indices] = q[c]
+        mujoco.mj_forward(m, d)
+        ref = _reference_categories(m, d)
+        for k, v in ref.items():
+            assert bool(getattr(r, k)[c]) == v, (c, k, ref)
+            seen[k] += v
+    # the sample covers every kind of collision, and clear configurations
+    assert all(v > 0 for v in seen.values()), seen
+    assert (~r.collides).sum() > 0
+
+
+def test_ur5_capsules_against_the_base_plane_in_closed_form():
+    scene = ur5_scene()
+    cands = scene.sample_candidates(300, jax.random.PRNGKey(0), collisions="off")
+    assert cands.collision is None
+    r = check_collisions(scene, cands)
+    # capsules of radius r from joint anchor to joint anchor: one is below z = 0 exactly when
+    # an anchor is lower than r (the last link, the hand, is the URDF's small ee_link box at
+    # the tool, on the board)
+    low = np.zeros(cands.n, bool)
+    for i, arm in enumerate(scene.arms):
+        m = arm.model
+        d = mujoco.MjData(m)
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+        bp, bR = arm.base
+        for c in range(cands.n):
+            d.qpos[arm.qpos_indices] = np.asarray(cands.q[i][c], np.float64)
+            mujoco.mj_kinematics(m, d)
+            z = (bp + d.xanchor[ids] @ bR.T)[:, 2]
+            low[c] |= bool(np.min(z) < LINK_RADIUS)
+    np.testing.assert_array_equal(r.base_plane, low)
+    # the issue's case: about half of the UR5 candidates put a link through the floor
+    assert 0.3 < r.base_plane.mean() < 0.8
+
+
+def test_sample_candidates_flag_and_drop():
+    scene = ur5_scene()
+    key = jax.random.PRNGKey(1)
+    flagged = scene.sample_candidates(200, key)  # collisions="flag" by default
+    again = check_collisions(scene, flagged).collides
+    np.testing.assert_array_equal(np.asarray(flagged.collision), again)
+    assert 0 < again.sum() < flagged.n
+    dropped = scene.sample_candidates(200, key, collisions="drop")
+    assert dropped.n == flagged.n - int(again.sum())
+    assert dropped.n_dropped_collision == int(again.sum())
+    assert not check_collisions(scene, dropped).collides.any()
+    full = scene.sample_candidates(120, key, collisions="drop", fill=True)
+    assert full.n == 120 and not check_collisions(scene, full).collides.any()
+    assert full.n_requested >= full.n + full.n_dropped  # (the last round's surplus is cut)
+    # subsets carry the flags
+    np.testing.assert_array_equal(np.asarray(flagged[5:9].collision), again[5:9])
+    with pytest.raises(ValueError, match="collisions: expected one of"):
+        scene.sample_candidates(4, key, collisions="yes")
+
+
+def test_screen_reports_collisions_apart_from_stability():
+    scene = ur5_scene()
+    cands = scene.sample_candidates(96, jax.random.PRNGKey(2))
+    res = jaxstab.screen(scene, cands, progress=False)
+    flags = np.asarray(cands.collision)
+    np.testing.assert_array_equal(res.collision, flags)
+    np.testing.assert_array_equal(res.clear_and_stable, res.stable & ~flags)
+    assert np.any(res.stable & flags)  # the LP alone passes colliding candidates
+    off = jaxstab.screen(scene, cands, progress=False, collisions=False)
+    assert off.collision is None
+    np.testing.assert_array_equal(off.stable, res.stable)
+    bare = jaxstab.Candidates(q=cands.q, grip_pos=cands.grip_pos, grip_rot=cands.grip_rot)
+    assert jaxstab.screen(scene, bare, progress=False).collision is None
+    now = jaxstab.screen(scene, bare, progress=False, collisions=True)
+    np.testing.assert_array_equal(now.collision, flags)
+    assert "collision" in now.timings
+    with pytest.raises(ValueError, match="collisions: expected None, True or False"):
+        jaxstab.screen(scene, cands, progress=False, collisions="drop")
+
+
+def test_scene_check_warns_with_the_fraction():
+    report = ur5_scene().check(n=24)
+    warn = [w for w in report.warnings if "collide" in w]
+    assert len(warn) == 1
+    m = re.match(r"(\d+)% of the reachable candidates collide", warn[0])
+    assert m and 20 <= int(m.group(1)) <= 90
+    assert "below the base plane" in warn[0]
+    board = dual_arm_board().check(n=16)
+    assert not [w for w in board.warnings if "collide" in w]
+    assert any(f.startswith("collisions: 0 of") for f in board.facts)
+
+
+def test_bad_arguments():
+    scene = dual_arm_board()
+    q = (np.stack([READY]), np.stack([READY]))
+    with pytest.raises(ValueError, match="link_radius: expected a finite number > 0"):
+        check_collisions(scene, q, link_radius=0.0)
+    with pytest.raises(ValueError, match="clearance: expected a finite number >= 0"):
+        check_collisions(scene, q, clearance=-1.0)
+    with pytest.raises(ValueError, match="environment\\[0\\]: expected an EnvironmentGeom"):
+        check_collisions(scene, q, environment=("table",))
+    with pytest.raises(ValueError, match="object_half_size: expected 3 finite numbers > 0"):
+        check_collisions(scene, q, object_half_size=[0.1, 0.1])
+    with pytest.raises(ValueError, match="candidates: expected joint angles of 2 arms"):
+        check_collisions(scene, q[:1])
+    with pytest.raises(ValueError, match="kind: expected one of"):
+        EnvironmentGeom("cone", [1, 1, 1], [0, 0, 0])
