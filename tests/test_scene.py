@@ -374,8 +374,11 @@ def test_check_finds_a_rotated_tool_frame(board):
         scene.arms[1].model, "right_tool", tool_offset=(np.zeros(3), _ry(90.0))
     )
     rep = scene.replace(arms=(scene.arms[0], right)).check(n=8)
-    assert len(rep.warnings) == 1, rep.warnings
-    w = rep.warnings[0]
+    # (a hand meeting the face sideways may also put a link into the board: that warning of
+    # the collision check is left aside here)
+    warns = [w for w in rep.warnings if "candidates collide" not in w]
+    assert len(warns) == 1, rep.warnings
+    w = warns[0]
     assert w.startswith("arms[1]: the tool frame 'right_tool' approaches along its -x axis")
     assert "rpy_deg = [0, 0, 0]" in w  # composed with the offset: the frame without it
     assert rep.arms[1]["approach"][1] == "-x" and rep.arms[1]["approach_angle_deg"] > 80
@@ -385,6 +388,7 @@ def test_check_finds_a_rotated_tool_frame(board):
         scene.arms[0].model, "left_tool", tool_offset=(np.zeros(3), _ry(-90.0))
     )
     w = scene.replace(arms=(left, scene.arms[1])).check(n=8).warnings
+    w = [x for x in w if "candidates collide" not in x]
     assert len(w) == 1 and "its +x axis" in w[0] and "arms[0]" in w[0]
 
 

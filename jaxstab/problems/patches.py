@@ -123,7 +123,8 @@ class MujocoContacts(NamedTuple):
     Attributes:
       points: Shape ``(c, 3)``: contact positions (MuJoCo's ``contact.pos``), world frame.
       normals: Shape ``(c, 3)``: unit normals pointing into the body.
-      friction: Shape ``(c,)``: the sliding friction coefficient (``contact.friction[0]``).
+      friction: Shape ``(c,)``: the sliding friction coefficient, by the rule of
+        :func:`contacts_from_mujoco`'s ``friction``.
       geoms: Shape ``(c, 2)``, int: ``(object geom, other geom)`` of each contact.
       distances: Shape ``(c,)``: ``contact.dist`` (negative: penetration).
     """
@@ -146,27 +147,74 @@ class MujocoContacts(NamedTuple):
         )
 
 
-def contacts_from_mujoco(
-    model, data, body: Union[int, str], *, max_distance: Optional[float] = 0.0
-) -> MujocoContacts:
-    """Collects the contacts MuJoCo detected between ``body`` and anything else.
+_FRICTION_RULES = ("min", "environment", "object", "mujoco")
 
-    Run collision detection first (``mujoco.mj_forward`` or ``mj_collision``). MuJoCo's
-    contact frame has its first row along the normal pointing from ``geom1`` to ``geom2``; the
-    normal returned here points into ``body`` (the direction in which the other geom pushes
-    it): ``frame[0:3]`` when ``body`` owns ``geom2``, its negative when it owns ``geom1``.
+
+def _friction_rule(friction):
+    """``friction`` checked: one of :data:`_FRICTION_RULES` or a finite number ``>= 0``."""
+    if isinstance(friction, str):
+        if friction in _FRICTION_RULES:
+            return friction
+    elif not isinstance(friction, bool):
+        try:
+            v = float(friction)
+        except (TypeError, ValueError):
+            v = float("nan")
+        if np.isfinite(v) and v >= 0:
+            return v
+    raise ValueError(
+        f"friction: expected one of {_FRICTION_RULES} or a finite number >= 0, got {friction!r}"
+    )
+
+
+def contacts_from_mujoco(
+    model,
+    data,
+    body: Union[int, str],
+    *,
+    gap: Optional[float] = 1e-3,
+    friction: Union[str, float] = "min",
+) -> MujocoContacts:
+    """Collects the contacts between ``body`` and anything else, with MuJoCo's collision
+    detection.
+
+    Run MuJoCo's kinematics first (``mujoco.mj_forward``, or ``mj_kinematics``): the geoms'
+    world poses are read from ``data``. MuJoCo reports a contact only where two geoms are
+    closer than their margin (``0`` by default), so a box placed exactly on a table or
+    against a fixture (distance ``0``) may get no contact in the caller's own pass. With a
+    ``gap``, a collision pass of this function's own (on copies of ``model`` and ``data``,
+    which are left unchanged) gives ``body``'s geoms a margin of at least ``gap`` and keeps
+    every contact with ``dist <= gap``: touching, penetrating, and within ``gap`` of touching.
+    MuJoCo's contact frame has its first row along the normal pointing from ``geom1`` to
+    ``geom2``; the normal returned here points into ``body`` (the direction in which the other
+    geom pushes it): ``frame[0:3]`` when ``body`` owns ``geom2``, its negative when it owns
+    ``geom1``.
 
     Args:
       model: ``mujoco.MjModel``.
-      data: ``mujoco.MjData`` after collision detection.
+      data: ``mujoco.MjData`` after kinematics.
       body: body id or name (the object).
-      max_distance: keep contacts with ``dist <= max_distance`` (``0``: touching or
-        penetrating; ``None``: every contact MuJoCo reports, including those only within a
-        geom's ``margin``).
+      gap: Distance (m, ``>= 0``) within which two geoms count as touching; the default 1 mm
+        takes the contacts of a placement that is exact up to round-off or a modelling
+        tolerance. ``None``: the contacts already in ``data`` (the caller's own pass, margins
+        included), as they are.
+      friction: The friction coefficient of each contact: ``"min"`` (default) the lower of the
+        two geoms' own sliding coefficients (``geom_friction[:, 0]``), the conservative
+        choice for a stability check; ``"environment"`` the other geom's (the table's or
+        fixture's); ``"object"`` the body's geom's; ``"mujoco"`` MuJoCo's combination
+        (``contact.friction[0]``: the larger of the two unless geom priorities say
+        otherwise, the simulator's convention, not a property of the pair); or a number
+        ``>= 0`` for every contact.
 
     Returns:
       :class:`MujocoContacts`; ``points`` has shape ``(0, 3)`` when none was found.
+
+    Raises:
+      ValueError: an unknown ``body``, a ``gap`` that is not a finite number ``>= 0``, or a
+        ``friction`` that is neither a rule nor a number ``>= 0``.
     """
+    import copy
+
     import mujoco
 
     if isinstance(body, str):
@@ -177,23 +225,51 @@ def contacts_from_mujoco(
         bid = int(body)
         if not 0 <= bid < model.nbody:
             raise ValueError(f"body: expected an id in [0, {model.nbody}), got {bid}")
+    rule = _friction_rule(friction)
+    if gap is not None:
+        ok = not isinstance(gap, (bool, str))
+        try:
+            g = float(gap) if ok else float("nan")
+        except (TypeError, ValueError):
+            g = float("nan")
+        if not (np.isfinite(g) and g >= 0):
+            raise ValueError(f"gap: expected a finite number >= 0 (m) or None, got {gap!r}")
+        m = copy.copy(model)
+        mine = np.flatnonzero(m.geom_bodyid == bid)
+        m.geom_margin[mine] = np.maximum(m.geom_margin[mine], g)
+        d = copy.copy(data)
+        mujoco.mj_collision(m, d)
+    else:
+        m, d = model, data
     pts, nrm, fr, geoms, dist = [], [], [], [], []
-    for i in range(data.ncon):
-        con = data.contact[i]
+    for i in range(d.ncon):
+        con = d.contact[i]
         b1, b2 = model.geom_bodyid[con.geom1], model.geom_bodyid[con.geom2]
         if (b1 == bid) == (b2 == bid):
             continue
-        if max_distance is not None and con.dist > max_distance:
+        if gap is not None and con.dist > g:
             continue
         normal = np.array(con.frame[:3], np.float64)
         if b1 == bid:
             normal = -normal
-            geoms.append((con.geom1, con.geom2))
+            mine_g, other_g = int(con.geom1), int(con.geom2)
         else:
-            geoms.append((con.geom2, con.geom1))
+            mine_g, other_g = int(con.geom2), int(con.geom1)
+        geoms.append((mine_g, other_g))
         pts.append(np.array(con.pos, np.float64))
         nrm.append(normal / np.linalg.norm(normal))
-        fr.append(float(con.friction[0]))
+        own, env = float(model.geom_friction[mine_g, 0]), float(model.geom_friction[other_g, 0])
+        fr.append(
+            min(own, env)
+            if rule == "min"
+            else env
+            if rule == "environment"
+            else own
+            if rule == "object"
+            else float(con.friction[0])
+            if rule == "mujoco"
+            else float(rule)
+        )
         dist.append(float(con.dist))
     if not pts:
         return MujocoContacts(
