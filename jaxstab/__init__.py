@@ -62,6 +62,7 @@ __all__ = [
 ]
 from jaxstab.problems.collision import CollisionResult, EnvironmentGeom, check_collisions
 from jaxstab.problems.contact import ContactProblem
+from jaxstab.problems.sanity import PhysicalSanityWarning
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
 
@@ -74,6 +75,7 @@ __all__ += [
     "check_collisions",
     "CollisionResult",
     "EnvironmentGeom",
+    "PhysicalSanityWarning",
 ]
 
 

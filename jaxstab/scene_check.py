@@ -10,6 +10,7 @@ import numpy as np
 
 from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems.sanity import arm_reach, operation_messages, scene_messages
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
 
@@ -219,6 +220,11 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         key = jax.random.PRNGKey(int(key))
     facts, warns, arms_info = [], [], []
     o = scene.obj
+    # physical sanity (scale, face normals, the operation against the object)
+    warns += scene_messages(scene.arms, o, scene.arm_faces)
+    if operation is not None:
+        reach = max(arm_reach(a)[0] for a in scene.arms)
+        warns += operation_messages(o, operation, reach)
 
     # --- gravity
     if scene.gravity:

@@ -32,6 +32,7 @@ import numpy as np
 from jaxstab.problems.operations import ConicOperation, ForcefulOperation, check_operation
 from jaxstab.problems.grasp import problems_from_arrays
 from jaxstab.problems.collision import check_collisions
+from jaxstab.problems.sanity import warn_operation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
 from jaxstab.solvers import batching as _batching
@@ -370,6 +371,7 @@ def screen(
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
     n = scene.check_candidates(candidates)
+    warn_operation(scene.arms, scene.obj, operation)
     if robust not in _ROBUST:
         raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
     if collisions not in (None, True, False):

@@ -129,3 +129,27 @@ def test_contact_problem_from_touching_contacts_matches_the_geoms_friction():
             con.points, con.normals, con.friction, w, reference_point=com
         )).margin))  # fmt: skip
     assert margins[0] > 0 > margins[1]
+
+
+def test_explicit_pair_keeps_its_own_friction_and_gap():
+    # a frictionless stop written as an explicit <pair> (its geom collides only through it),
+    # touching the box at distance 0
+    hx, hy, hz = BOX_H
+    xml = f"""<mujoco><worldbody>
+      <geom name="table" type="box" pos="0 0 -0.05" size="1 1 0.05" friction="{TABLE_MU} 0.005 0.0001"/>
+      <geom name="stop" type="box" pos="{-hx - 0.05} 0 0.1" size="0.05 0.3 0.1" contype="0"
+            conaffinity="0"/>
+      <body name="box" pos="0 0 {hz}"><freejoint/><geom name="box" type="box" size="{hx} {hy} {hz}"/></body>
+    </worldbody><contact><pair geom1="stop" geom2="box" friction="0 0 0.005 0.0001 0.0001"/></contact>
+    </mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for rule in ("min", "environment", "object", "mujoco"):
+        con = jaxstab.contacts_from_mujoco(model, data, "box", friction=rule)
+        stop = _against(con, model, "stop")
+        assert stop.sum() >= 4, rule
+        np.testing.assert_allclose(con.friction[stop], 0.0)
+    np.testing.assert_allclose(
+        jaxstab.contacts_from_mujoco(model, data, "box", friction=0.3).friction, 0.3
+    )

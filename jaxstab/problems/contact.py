@@ -60,6 +60,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxstab.problems.sanity import warn_contacts
+
 Array = jax.Array
 ArrayLike = jax.typing.ArrayLike
 
@@ -211,6 +213,8 @@ def check_problem(problem: ContactProblem):
                 f"normals: expected unit vectors, got norm {nn[i]:.6g} at index "
                 f"{tuple(int(k) for k in i)}"
             )
+    if _concrete(problem.points) and _concrete(problem.normals):
+        warn_contacts(problem.points, problem.normals, stacklevel=4)
     for name in ("friction", "max_normal_force"):
         v = getattr(problem, name)
         if _concrete(v) and np.size(v) and np.min(np.asarray(v)) < 0:

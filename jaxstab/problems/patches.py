@@ -204,7 +204,8 @@ def contacts_from_mujoco(
         fixture's); ``"object"`` the body's geom's; ``"mujoco"`` MuJoCo's combination
         (``contact.friction[0]``: the larger of the two unless geom priorities say
         otherwise, the simulator's convention, not a property of the pair); or a number
-        ``>= 0`` for every contact.
+        ``>= 0`` for every contact. A contact of an explicit ``<pair>`` of the model takes
+        the pair's own coefficient (``pair_friction``) under every rule but a number.
 
     Returns:
       :class:`MujocoContacts`; ``points`` has shape ``(0, 3)`` when none was found.
@@ -237,10 +238,16 @@ def contacts_from_mujoco(
         m = copy.copy(model)
         mine = np.flatnonzero(m.geom_bodyid == bid)
         m.geom_margin[mine] = np.maximum(m.geom_margin[mine], g)
+        ours = np.isin(m.pair_geom1, mine) | np.isin(m.pair_geom2, mine)  # explicit pairs
+        m.pair_margin[ours] = np.maximum(m.pair_margin[ours], g)
         d = copy.copy(data)
         mujoco.mj_collision(m, d)
     else:
         m, d = model, data
+    pairs = {
+        (int(min(a, b)), int(max(a, b))): float(model.pair_friction[k, 0])
+        for k, (a, b) in enumerate(zip(model.pair_geom1, model.pair_geom2))
+    }
     pts, nrm, fr, geoms, dist = [], [], [], [], []
     for i in range(d.ncon):
         con = d.contact[i]
@@ -259,8 +266,11 @@ def contacts_from_mujoco(
         pts.append(np.array(con.pos, np.float64))
         nrm.append(normal / np.linalg.norm(normal))
         own, env = float(model.geom_friction[mine_g, 0]), float(model.geom_friction[other_g, 0])
+        explicit = pairs.get((min(mine_g, other_g), max(mine_g, other_g)))
         fr.append(
-            min(own, env)
+            explicit
+            if explicit is not None and not isinstance(rule, float)
+            else min(own, env)
             if rule == "min"
             else env
             if rule == "environment"

@@ -8,13 +8,14 @@ import functools
 import math
 import types
 import warnings
-from typing import Optional, Sequence, Union
+from typing import Sequence, Union
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.problems.operations import check_operation
+from jaxstab.problems.sanity import warn_scene
 from jaxstab.values import host_array, to_device, under_trace
 from jaxstab.values import ValueEquality
 
@@ -399,4 +400,5 @@ def checked_scene_parts(arms, obj, grips, arm_faces, base_poses, ik_options, ope
         check_operation(operation)
     for i, a in enumerate(arms):  # fail early on robots without torque limits
         _check_torque_limits(i, a)
+    warn_scene(arms, obj, arm_faces, operation, stacklevel=3)  # (the caller of Scene(...))
     return arms, grips, arm_faces, ik_view
