@@ -315,3 +315,18 @@ def test_bad_arguments():
         check_collisions(scene, q[:1])
     with pytest.raises(ValueError, match="kind: expected one of"):
         EnvironmentGeom("cone", [1, 1, 1], [0, 0, 0])
+
+
+def test_one_robot_used_for_both_arms():
+    # one loaded UR5 (one MuJoCo model) moved to both bases: the arms share the model's joints,
+    # so they are posed one after the other, and agree with two separately loaded robots
+    scene = ur5_scene()
+    one = jaxstab.Robot.from_file(ur5_path(), tool="tool0")
+    arms = tuple(one.with_base(*a.base) for a in scene.arms)
+    shared = scene.replace(arms=arms)
+    assert shared.arms[0].model is shared.arms[1].model
+    cands = scene.sample_candidates(64, jax.random.PRNGKey(4), collisions="off")
+    a, b = check_collisions(scene, cands), check_collisions(shared, cands)
+    for k in ("collides", "object", "arms", "base_plane", "environment"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    np.testing.assert_allclose(a.depth, b.depth, atol=1e-12)

@@ -395,13 +395,22 @@ class _Checker:
         """The combined model's ``qpos (n, 7 * bodies)`` for the arms' joint angles."""
         n = int(np.shape(qs[0])[0])
         out = np.zeros((n, self.n_free, 7))
-        for i, (arm, lay) in enumerate(zip(self.scene.arms, self.layout)):
-            m = arm.model
+        # arms of one model with disjoint joints move together: one kinematics pass per group
+        groups: list = []  # [model, arm indices]
+        for i, arm in enumerate(self.scene.arms):
+            for g in groups:
+                used = np.concatenate([self.scene.arms[j].qpos_indices for j in g[1]])
+                if g[0] is arm.model and not np.intersect1d(used, arm.qpos_indices).size:
+                    g[1].append(i)
+                    break
+            else:
+                groups.append([arm.model, [i]])
+        poses = {}  # arm index -> body poses (X (n, nbody, 3), M (n, nbody, 3, 3))
+        for m, mine in groups:
+            qadr = np.concatenate([self.scene.arms[j].qpos_indices for j in mine])
+            q = np.concatenate([np.asarray(qs[j], np.float64) for j in mine], axis=1)
             d = mujoco.MjData(m)
             d.qpos[:] = m.qpos0
-            qadr = arm.qpos_indices
-            q = np.asarray(qs[i], np.float64)
-            jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
             X, M = np.zeros((n, m.nbody, 3)), np.zeros((n, m.nbody, 9))
             qv, xv, mv = d.qpos, d.xpos, d.xmat  # (views of the MjData's buffers)
             for c in range(n):
@@ -409,7 +418,12 @@ class _Checker:
                 mujoco.mj_kinematics(m, d)
                 X[c] = xv
                 M[c] = mv
-            M = M.reshape(n, m.nbody, 3, 3)
+            for j in mine:
+                poses[j] = (X, M.reshape(n, m.nbody, 3, 3))
+        for i, (arm, lay) in enumerate(zip(self.scene.arms, self.layout)):
+            m = arm.model
+            jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
+            X, M = poses[i]
             gb = m.geom_bodyid[lay.gids]
             lR = _mat_from_quat(m.geom_quat[lay.gids])
             lp = (
