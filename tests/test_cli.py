@@ -1019,7 +1019,8 @@ def test_check_and_show_a_turned_tool_frame(capsys, scene_dir, tmp_path):
     code, out, err = run_cli(capsys, "check", path, "--n", "8", "--quiet")
     assert code == 0, err
     flat = " ".join(out.split())
-    assert "warnings (1):" in out
+    # (a hand meeting the face sideways may also put a link into the board: a second warning)
+    assert "warnings (1):" in out or ("warnings (2):" in out and "candidates collide" in flat)
     assert "arms[1]: the tool frame 'right_tool' approaches along its -x axis, not z" in flat
     assert "tool_offset = { rpy_deg = [0, 0, 0] }" in flat
     assert "torque limits from scene file (robot[1].torque_max)" in flat

@@ -330,3 +330,79 @@ def test_one_robot_used_for_both_arms():
     for k in ("collides", "object", "arms", "base_plane", "environment"):
         np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
     np.testing.assert_allclose(a.depth, b.depth, atol=1e-12)
+
+
+UR5_TOML = """
+gravity = true
+default_operation = "drill"
+
+[[robot]]
+file = "{path}"
+tool = "tool0"
+face = "left_end"
+base = {{ pos = [0.0, -0.6, 0.0], rpy_deg = [0.0, 0.0, 90.0] }}
+
+[[robot]]
+file = "{path}"
+tool = "tool0"
+face = "right_end"
+base = {{ pos = [0.0, 0.6, 0.0], rpy_deg = [0.0, 0.0, -90.0] }}
+
+[object]
+pos = [0.40, 0.0, 0.25]
+mass = 2.5
+size = [0.3, 0.6, 0.03]
+
+[[object.face]]
+name = "left_end"
+side = "-y"
+half_size = [0.12, 0.0]
+roll_deg = [-45.0, 45.0]
+
+[[object.face]]
+name = "right_end"
+side = "+y"
+half_size = [0.12, 0.0]
+roll_deg = [-45.0, 45.0]
+
+[[object.face]]
+name = "top"
+side = "+z"
+
+[grip]
+force_max = [35.0, 70.0, 35.0]
+torque_max = [1.5, 1.0, 1.5]
+
+[operation.drill]
+type = "conic"
+point = [0.0, 0.0, 0.015]
+axis = [0.0, 0.0, -1.0]
+magnitude = 50.0
+half_angle_deg = 12.0
+"""
+
+
+def test_cli_screen_and_check_count_collisions(tmp_path, capsys):
+    import json
+
+    from jaxstab.cli import main as _main
+
+    toml = tmp_path / "ur5.toml"
+    toml.write_text(UR5_TOML.format(path=ur5_path()))
+    out = tmp_path / "r.npz"
+    assert _main.main(["screen", str(toml), "--n", "48", "--out", str(out), "--seed", "1"]) == 0
+    text = capsys.readouterr().out
+    m = re.search(r"collisions: (\d+) of (\d+) candidates put an arm through", text)
+    assert m and 0 < int(m.group(1)) < int(m.group(2)), text
+    z = np.load(out)
+    assert z["collision"].shape == z["margin"].shape and int(z["collision"].sum()) == int(
+        m.group(1)
+    )
+    summary = json.loads((tmp_path / "r.json").read_text())
+    assert summary["collisions"]["colliding"] == int(m.group(1))
+    assert summary["collisions"]["stable_and_colliding"] == int(
+        np.sum(z["collision"] & z["stable"])
+    )
+    assert _main.main(["check", str(toml), "--n", "16"]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"\d+% of the reachable candidates collide", text), text

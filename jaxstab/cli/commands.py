@@ -111,6 +111,10 @@ def cmd_demo(args, prog: Progress) -> int:
             f"{cands.n_dropped_limits} joint-limit violations dropped)",
         ),
         ("stable (certified)", f"{n_st}  ({100 * n_st / max(cands.n, 1):.1f}%)"),
+        (
+            "colliding (arms, object, table)",
+            "-" if cands.collision is None else f"{int(np.sum(cands.collision))}",
+        ),
         ("margin min/10%/50%/90%/max", _quantile_line(q)),
         (
             "near misses (-0.25 <= m < 0)",
