@@ -40,7 +40,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
-import os
 from typing import Optional, Sequence
 
 import mujoco
@@ -160,6 +159,7 @@ class _Arm:
     hand_geom: np.ndarray  # (g,) bool
     seg: list  # capsules: (joint index, next joint index or -1 for the tool)
     hand_seg: np.ndarray  # (s,) bool
+    jids: list  # the path joints' ids in the arm's model
 
 
 def _ancestors(m, b) -> list:
@@ -204,7 +204,7 @@ def _arm_layout(arm) -> _Arm:
             hand_s.append(k == last)
     return _Arm(
         np.asarray(gids, int), np.asarray(boxes, bool), np.asarray(hand_g, bool), seg,
-        np.asarray(hand_s, bool),
+        np.asarray(hand_s, bool), jids,
     )  # fmt: skip
 
 
@@ -238,17 +238,36 @@ def _quat_from_mat(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def _mat_from_quat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (w, x, y, z)."""
-    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products ``a b`` of quaternions ``(..., 4)`` (w, x, y, z), broadcast."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
     return np.stack(
         [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
         ],
-        -2,
+        -1,
     )
+
+
+def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``v (..., 3)`` rotated by unit quaternions ``q (..., 4)``, broadcast."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def _quat_z_to(d: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` of rotations taking ``+z`` onto the direction of
+    ``d (..., 3)`` (``+z`` itself where ``d`` is zero; a half turn about x for ``-z``)."""
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    u = np.where(n > 1e-12, d / np.maximum(n, 1e-300), [0.0, 0.0, 1.0])
+    q = np.concatenate([1 + u[..., 2:], -u[..., 1:2], u[..., :1], np.zeros_like(n)], -1)
+    qn = np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(qn > 1e-9, q / np.maximum(qn, 1e-300), [0.0, 1.0, 0.0, 0.0])
 
 
 def _frame_z(d: np.ndarray) -> np.ndarray:
@@ -405,54 +424,49 @@ class _Checker:
                     break
             else:
                 groups.append([arm.model, [i]])
-        poses = {}  # arm index -> body poses (X (n, nbody, 3), M (n, nbody, 3, 3))
+        poses = {}  # arm index -> (geom_xpos (n, ngeom, 3), xquat (n, nbody, 4), xpos, xanchor)
         for m, mine in groups:
             qadr = np.concatenate([self.scene.arms[j].qpos_indices for j in mine])
             q = np.concatenate([np.asarray(qs[j], np.float64) for j in mine], axis=1)
             d = mujoco.MjData(m)
             d.qpos[:] = m.qpos0
-            X, M = np.zeros((n, m.nbody, 3)), np.zeros((n, m.nbody, 9))
-            qv, xv, mv = d.qpos, d.xpos, d.xmat  # (views of the MjData's buffers)
+            G = np.empty((n, m.ngeom, 3))
+            Q = np.empty((n, m.nbody, 4))
+            X = np.empty((n, m.nbody, 3))
+            A = np.empty((n, m.njnt, 3))
+            qv, gv, bq, bx, av = d.qpos, d.geom_xpos, d.xquat, d.xpos, d.xanchor  # (views)
             for c in range(n):
                 qv[qadr] = q[c]
                 mujoco.mj_kinematics(m, d)
-                X[c] = xv
-                M[c] = mv
+                G[c] = gv
+                Q[c] = bq
+                X[c] = bx
+                A[c] = av
             for j in mine:
-                poses[j] = (X, M.reshape(n, m.nbody, 3, 3))
+                poses[j] = (G, Q, X, A)
         for i, (arm, lay) in enumerate(zip(self.scene.arms, self.layout)):
             m = arm.model
-            jids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, nm) for nm in arm.joint_names]
-            X, M = poses[i]
+            jids = lay.jids
+            G, Q, X, A = poses[i]
             gb = m.geom_bodyid[lay.gids]
-            lR = _mat_from_quat(m.geom_quat[lay.gids])
-            lp = (
-                m.geom_pos[lay.gids]
-                + (lR @ m.geom_aabb[lay.gids, :3, None])[..., 0] * lay.boxes[:, None]
-            )
-            gp = X[:, gb] + (M[:, gb] @ lp[:, :, None])[..., 0]
-            gR = M[:, gb] @ lR
-            jb = m.jnt_bodyid[jids]
-            an = X[:, jb] + (M[:, jb] @ m.jnt_pos[jids][:, :, None])[..., 0]
-            tb = arm._tool_body
-            tp, tR = X[:, tb], M[:, tb]
-            tool = tp + tR @ arm._tool_pos
-            pos, rot = [gp], [gR]
+            gq = _quat_mul(Q[:, gb], m.geom_quat[lay.gids])  # the geoms' world quaternions
+            gp = G[:, lay.gids]
+            if lay.boxes.any():  # a mesh's bounding box: its centre is off the geom's origin
+                gp = gp + _quat_rotate(gq, m.geom_aabb[lay.gids, :3] * lay.boxes[:, None])
+            pos, quat = [gp], [gq]
             if lay.seg:
+                tb = arm._tool_body
+                tool = X[:, tb] + _quat_rotate(Q[:, tb], arm._tool_pos)
+                an = A[:, jids]
                 a = np.stack([an[:, k] for k, _ in lay.seg], 1)
                 b = np.stack([tool if j < 0 else an[:, j] for _, j in lay.seg], 1)
-                dv = b - a
-                ln = np.linalg.norm(dv, axis=-1, keepdims=True)
-                axis = np.where(ln > 1e-9, dv / np.maximum(ln, 1e-12), [0.0, 0.0, 1.0])
                 pos.append((a + b) / 2)
-                rot.append(_frame_z(axis))
-            P, R = np.concatenate(pos, 1), np.concatenate(rot, 1)
+                quat.append(_quat_z_to(b - a))
+            P, R = np.concatenate(pos, 1), np.concatenate(quat, 1)
             bp, bR = arm.base
-            P = bp + P @ bR.T
-            R = bR @ R
             s, cnt = self.arm_geoms[i]
-            out[:, s : s + cnt, :3] = P
-            out[:, s : s + cnt, 3:] = _quat_from_mat(R)
+            out[:, s : s + cnt, :3] = bp + P @ bR.T
+            out[:, s : s + cnt, 3:] = _quat_mul(_quat_from_mat(bR)[None, None], R)
         return out.reshape(n, -1)
 
     def contacts(self, qpos, model=None):
@@ -500,9 +514,7 @@ class _Checker:
     def check(self, qs, threads: Optional[int] = None) -> CollisionResult:
         n = int(np.shape(qs[0])[0])
         cat = np.asarray(self.category)
-        if threads is None:
-            threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-        threads = max(1, min(int(threads), n // 256 or 1))
+        threads = max(1, min(int(1 if threads is None else threads), n // 256 or 1))
 
         def part(sl):
             return self.contacts(self.arm_qpos([np.asarray(q)[sl] for q in qs]))
@@ -561,7 +573,8 @@ def check_collisions(
       environment: Extra fixed geometry (:class:`EnvironmentGeom`, world frame).
       object_half_size: Shape ``(3,)``: the object's box half extents (object frame, centred
         on its origin); default: the smallest box that holds the faces.
-      threads: Host threads (default: the cores this process may use).
+      threads: Host threads (default 1: the per-candidate loop is mostly Python, which holds
+        the GIL, so more threads gained nothing measurable on 2 cores).
 
     Returns:
       A :class:`CollisionResult`.
