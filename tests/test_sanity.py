@@ -162,3 +162,21 @@ def test_valid_contact_families_raise_none():
             jaxstab.testing.random_contact_problems(rng, 64, c=6, grips=2, torque_rows=4),
         ):
             solve_contact_margin(ContactProblem(**kw))
+
+
+def test_cli_prints_one_line_per_warning(tmp_path, capsys):
+    from jaxstab.cli import main as _main
+
+    with open(ASSET_TOML) as f:
+        text = f.read()
+    robot = os.path.join(os.path.dirname(ASSET_TOML), "dual_panda.xml")
+    text = text.replace('file = "dual_panda.xml"', f'file = "{robot}"')
+    assert "pos = [0.40, 0.0, 0.25]" in text
+    path = tmp_path / "mm.toml"
+    path.write_text(text.replace("pos = [0.40, 0.0, 0.25]", "pos = [400.0, 0.0, 250.0]"))
+    assert _main.main(["check", str(path), "--n", "4", "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if "lengths in mm" in ln]
+    assert len(lines) == 2 and all(ln.startswith("warning: arms[") for ln in lines), err
+    assert "Scene(" not in err  # no source line under the warning
+    assert "lengths in mm" in out  # and the report lists them

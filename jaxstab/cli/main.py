@@ -9,6 +9,7 @@ on stderr and no traceback. Arguments and output paths are checked before any wo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from typing import Optional
@@ -189,6 +190,29 @@ def enable_compilation_cache() -> Optional[str]:
     return path
 
 
+@contextlib.contextmanager
+def _sanity_warnings_as_lines():
+    """Physical sanity warnings (``jaxstab.PhysicalSanityWarning``) printed as one
+    ``warning:`` line each on stderr, without the Python source line under it."""
+    import warnings
+
+    from jaxstab.problems.sanity import PhysicalSanityWarning
+
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, PhysicalSanityWarning):
+            print(f"warning: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
 def run() -> None:
     """The ``jaxstab`` console script and ``python -m jaxstab``: :func:`main`, then the
     process ends at once with its exit status. Every output is written and closed by then
@@ -231,7 +255,8 @@ def main(argv=None) -> int:
         bench=cmd_bench,
     )
     try:
-        return handler[args.command](args, prog)
+        with _sanity_warnings_as_lines():
+            return handler[args.command](args, prog)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
