@@ -71,7 +71,8 @@ class ScreenResult:
         force found (object frame).
       polyhedral_margin: Shape ``(n,)`` or ``None``. With ``robust="exact"``: the polyhedral
         margin, for comparison.
-      timings: Seconds spent in ``kinematics``, ``build``, ``solve``, ``robust`` and ``total``.
+      timings: Seconds spent in ``kinematics``, ``build``, ``solve``, ``robust``, ``total`` (and
+        ``collision`` where the screen checked collisions itself).
       n_lps: Number of LPs solved.
       early_stop: Whether early stopping was on.
       robust: ``"polyhedral"`` or ``"exact"``.

@@ -591,7 +591,8 @@ class Scene:
         * **gravity**: on or off, its vector and the object's weight; a warning when an
           arm's model gravity differs from the scene's;
         * **stability**: the margins (:func:`jaxstab.screen`) of the grips every arm reached
-          under ``operation``, and a warning when none holds.
+          under ``operation``, and a warning when none holds; **collisions** of those grips
+          (:func:`jaxstab.check_collisions`) and **physical sanity** (:class:`jaxstab.PhysicalSanityWarning`).
 
         Args:
           n: Grips to draw (``>= 1``).
