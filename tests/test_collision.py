@@ -313,6 +313,11 @@ def test_bad_arguments():
         check_collisions(scene, q, object_half_size=[0.1, 0.1])
     with pytest.raises(ValueError, match="candidates: expected joint angles of 2 arms"):
         check_collisions(scene, q[:1])
+    nan = (np.stack([READY * np.nan]), np.stack([READY]))
+    with pytest.raises(ValueError, match=r"candidates.q\[0\]: expected finite joint angles"):
+        check_collisions(scene, nan)
+    with pytest.raises(ValueError, match=r"candidates.q\[1\]: expected shape \(1, 7\)"):
+        check_collisions(scene, (np.stack([READY]), np.stack([READY[:6]])))
     with pytest.raises(ValueError, match="kind: expected one of"):
         EnvironmentGeom("cone", [1, 1, 1], [0, 0, 0])
 

@@ -22,7 +22,8 @@ body fixed to it, the tool and fingers included): the link's collision geoms (``
 ``conaffinity`` nonzero) where it has some; else its primitive geoms (spheres, capsules,
 ellipsoids, cylinders, boxes: a model whose geoms are all non-colliding, as the shipped dual
 Panda's, keeps its shapes); else a capsule of radius ``link_radius`` from the link's joint
-anchor to the next joint's anchor (to the tool point for the last link) -- the URDF loader
+anchor to the next joint's anchor (to the tool point for the last link; its length taken at
+the reference configuration, which a slide joint changes) -- the URDF loader
 drops mesh geometry, so a URDF arm such as example-robot-data's UR5 gets capsules. A mesh
 geom is replaced by its bounding box (MuJoCo's ``geom_aabb``: conservative). The arm's fixed
 base (bodies that no path joint moves) is not checked.
@@ -604,6 +605,17 @@ def check_collisions(
     if len(qs) != scene.k:
         raise ValueError(f"candidates: expected joint angles of {scene.k} arms, got {len(qs)}")
     qs = [np.asarray(q, np.float64) for q in qs]
+    for i, (q, arm) in enumerate(zip(qs, scene.arms)):
+        if q.ndim != 2 or q.shape[1] != arm.dof or q.shape[0] != qs[0].shape[0]:
+            raise ValueError(
+                f"candidates.q[{i}]: expected shape ({qs[0].shape[0]}, {arm.dof}), got {q.shape}"
+            )
+        bad = np.flatnonzero(~np.all(np.isfinite(q), axis=1))
+        if bad.size:
+            raise ValueError(
+                f"candidates.q[{i}]: expected finite joint angles, got NaN or infinite entries "
+                f"in {bad.size} candidates (first {bad[0]})"
+            )
     if qs[0].shape[0] == 0:
         z = np.zeros(0, bool)
         return CollisionResult(z, z, z, z, z, np.zeros(0))
