@@ -61,11 +61,14 @@ def main() -> None:
     res = jaxstab.screen(scene, cands, progress=False)
     print(f"{cands.n} candidates, {100 * res.stable_fraction:.1f}% stable by the LP alone")
     jaxstab.check_collisions(scene, cands[:8])  # builds the collision model (timed apart)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     coll = jaxstab.check_collisions(scene, cands)
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     print(f"collision check: {coll.summary()}")
-    print(f"  {1e6 * dt / max(cands.n, 1):.1f} us per candidate ({dt:.3f} s)")
+    print(
+        f"  {1e6 * dt / max(cands.n, 1):.1f} us per candidate ({dt:.3f} s wall, "
+        f"{1e6 * dc / max(cands.n, 1):.1f} us of CPU time per candidate)"
+    )
     flagged = jaxstab.screen(scene, cands, progress=False, collisions=True)
     print(
         f"stable and clear: {100 * np.mean(flagged.clear_and_stable):.1f}% "
@@ -80,10 +83,13 @@ def main() -> None:
     board = dual_arm_board()
     bc = board.sample_candidates(args.n, key, collisions="off")
     jaxstab.check_collisions(board, bc[:8])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     bcoll = jaxstab.check_collisions(board, bc)
-    dt = time.perf_counter() - t0
-    print(f"default dual Panda: {bcoll.summary()}; {1e6 * dt / max(bc.n, 1):.1f} us per candidate")
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    print(
+        f"default dual Panda: {bcoll.summary()}; {1e6 * dt / max(bc.n, 1):.1f} us per "
+        f"candidate ({1e6 * dc / max(bc.n, 1):.1f} us of CPU time)"
+    )
 
 
 if __name__ == "__main__":
