@@ -411,3 +411,20 @@ def test_cli_screen_and_check_count_collisions(tmp_path, capsys):
     assert _main.main(["check", str(toml), "--n", "16"]) == 0
     text = capsys.readouterr().out
     assert re.search(r"\d+% of the reachable candidates collide", text), text
+
+
+def test_a_mount_touching_in_every_posture_is_excluded_an_object_is_not():
+    scene = dual_arm_board()
+    ready = (np.stack([READY]), np.stack([READY]))
+    # a pedestal block around the left shoulder's sphere (which joint 1 turns in place): in
+    # contact in every posture, so the pair tells nothing and is left out
+    shoulder = _panda_anchors(scene.arms[0], READY)[0]
+    block = EnvironmentGeom("box", [0.08, 0.08, 0.08], shoulder)
+    assert not check_collisions(scene, ready, environment=(block,)).collides.any()
+    # the same block as the held object's box: reported
+    moved = scene.replace(obj=jaxstab.HeldObject(
+        pos=shoulder, rot=np.eye(3), mass=1.0, com=np.zeros(3), ref_point=np.zeros(3),
+        faces=scene.obj.faces,
+    ))  # fmt: skip
+    r = check_collisions(moved, ready, object_half_size=[0.08, 0.08, 0.08])
+    assert r.object.tolist() == [True]

@@ -31,9 +31,11 @@ base (bodies that no path joint moves) is not checked.
 The held object is the smallest box about its frame's origin that holds every graspable face
 (as ``jaxstab show`` draws it), or the box of half extents ``object_half_size``.
 
-Pieces that touch in every one of a few random configurations of the arms (a shoulder link
-resting on its mount, say) cannot tell a candidate from another: such pairs are excluded,
-as MoveIt's setup assistant disables "always in collision" pairs.
+A piece that touches the base plane or the environment in every one of a few random
+configurations of the arms (a shoulder link resting on its mount, say) cannot tell a
+candidate from another: such pairs are excluded, as MoveIt's setup assistant disables
+"always in collision" pairs (an object or another arm overlapping a link in every posture is
+a collision of the scene, and is reported).
 """
 
 from __future__ import annotations
@@ -501,7 +503,12 @@ class _Checker:
             pairs = set() if h is None else {tuple(sorted(p)) for p in h[2].tolist()}
             for p in pairs:
                 counts[p] = counts.get(p, 0) + 1
-        always = [p for p, c in counts.items() if c == _ALWAYS_SAMPLES]
+        cat = self.category
+        # (only against the plane and the environment: an arm's mount; an object or another
+        # arm overlapping a link in every posture is a collision of the scene itself)
+        always = [
+            p for p, c in counts.items() if c == _ALWAYS_SAMPLES and min(cat[p[0]], cat[p[1]]) <= -2
+        ]
         gb = self.model.geom_bodyid
         self.excluded = []
         for g1, g2 in always:
