@@ -180,3 +180,12 @@ def test_cli_prints_one_line_per_warning(tmp_path, capsys):
     assert len(lines) == 2 and all(ln.startswith("warning: arms[") for ln in lines), err
     assert "Scene(" not in err  # no source line under the warning
     assert "lengths in mm" in out  # and the report lists them
+
+
+def test_contact_normals_shared_by_a_batch():
+    pts, nrm, w, com = _box_contacts()
+    bad = nrm.copy()
+    bad[5] = -bad[5]
+    batch = np.stack([pts, pts + [0.0, 0.0, 0.01]])  # (2, 8, 3) points, one set of normals
+    with pytest.warns(PhysicalSanityWarning, match="the normal of contact 5"):
+        solve_contact_margin(ContactProblem(batch, bad, np.full(8, 0.5), w, reference_point=com))

@@ -40,8 +40,10 @@ from jaxstab.problems.operations import ConicOperation
 PULL_DEG = 15.0
 # A contact point more than this far behind another contact's tangent plane (deg).
 BEHIND_DEG = 30.0
-# Contact problems checked per call (the first ones of the flattened batch).
-CONTACT_SAMPLE = 256
+# Contact problems checked per call (the first ones of the flattened batch), and the other
+# contacts each contact is held against.
+CONTACT_SAMPLE = 32
+CONTACT_OTHERS = 64
 
 
 class PhysicalSanityWarning(UserWarning):
@@ -181,30 +183,34 @@ def operation_messages(obj, operation, reach=None) -> list:
 
 def contact_messages(points, normals) -> list:
     """Warnings for contact normals that point out of the object (the module docstring's
-    test), on at most :data:`CONTACT_SAMPLE` problems of a batch ``(..., c, 3)``."""
-    P = np.asarray(points, np.float64)
-    N = np.asarray(normals, np.float64)
-    try:
-        P, N = np.broadcast_arrays(P, N)
-    except ValueError:
+    test), on at most :data:`CONTACT_SAMPLE` problems of a batch ``(..., c, 3)`` (each
+    contact against at most :data:`CONTACT_OTHERS` of the others)."""
+    P, N = np.asarray(points), np.asarray(normals)
+    if P.ndim < 2 or N.ndim < 2 or P.shape[-2:] != N.shape[-2:] or P.shape[-1] != 3:
         return []
     c = P.shape[-2]
     if c < 2:
         return []
-    P = P.reshape(-1, c, 3)[:CONTACT_SAMPLE]
-    N = N.reshape(-1, c, 3)[: P.shape[0]]
-    D = P[:, None, :, :] - P[:, :, None, :]  # (b, i, j, 3): p_j - p_i
+    P = P.reshape(-1, c, 3)[:CONTACT_SAMPLE].astype(np.float64)
+    N = N.reshape(-1, c, 3)[:CONTACT_SAMPLE].astype(np.float64)
+    if P.shape[0] != N.shape[0]:  # one of them shared by the batch; else not aligned: skip
+        if min(P.shape[0], N.shape[0]) != 1:
+            return []
+        P, N = np.broadcast_arrays(P, N)
+    b = P.shape[0]
+    O = P[:, :CONTACT_OTHERS]
+    D = O[:, None, :, :] - P[:, :, None, :]  # (b, i, j, 3): p_j - p_i
     dist = np.linalg.norm(D, axis=-1)
     side = np.einsum("bik,bijk->bij", N, D)
     behind = side < -math.sin(math.radians(BEHIND_DEG)) * dist
     bad = np.argwhere(behind.any(axis=2))
     if not bad.size:
         return []
-    b, i = (int(x) for x in bad[0])
-    j = int(np.argmax(behind[b, i]))
+    k, i = (int(x) for x in bad[0])
+    j = int(np.argmax(behind[k, i]))
     return [
-        f"contacts: the normal of contact {i} (problem {b} of the batch, flattened; "
-        f"{len(bad)} such contacts in the first {P.shape[0]} problems) points out of the "
+        f"contacts: the normal of contact {i} (problem {k} of the batch, flattened; "
+        f"{len(bad)} such contacts in the first {b} problems) points out of the "
         f"object: contact {j} lies behind its tangent plane; normals point into the object "
         f"(the direction the environment pushes it)"
     ]
