@@ -53,6 +53,8 @@ class SceneReport:
       candidates: The drawn grips that every arm reached (:class:`Candidates`).
       margins: Shape ``(candidates.n,)``: their margins under the operation (empty without).
       operation: The operation of the stability part, or ``None``.
+      collision: Shape ``(candidates.n,)``, bool: which of them collide
+        (:func:`jaxstab.check_collisions`), or ``None``.
     """
 
     facts: tuple
@@ -61,6 +63,7 @@ class SceneReport:
     candidates: Candidates
     margins: np.ndarray
     operation: object = None
+    collision: Optional[np.ndarray] = None
 
     @property
     def ok(self) -> bool:
@@ -68,12 +71,16 @@ class SceneReport:
         return not self.warnings
 
     def best_candidate(self) -> Optional[Candidates]:
-        """The candidate with the largest margin (one entry), or ``None`` without any."""
+        """The candidate with the largest margin (one entry) among those that do not collide
+        (among all when every one does), or ``None`` without any."""
         if self.candidates.n == 0:
             return None
+        clear = np.ones(self.candidates.n, bool)
+        if self.collision is not None and not np.all(self.collision):
+            clear = ~np.asarray(self.collision, bool)
         if self.margins.size != self.candidates.n:
-            return self.candidates[0]
-        return self.candidates[int(np.argmax(self.margins))]
+            return self.candidates[int(np.argmax(clear))]
+        return self.candidates[int(np.argmax(np.where(clear, self.margins, -np.inf)))]
 
     def __str__(self) -> str:
         import textwrap
@@ -353,6 +360,7 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
         f"joint limits)"
     )
+    coll = None
     if cands.n:
         coll = check_collisions(scene, cands)
         facts.append(f"collisions: {coll.summary()}")
@@ -389,4 +397,5 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         candidates=cands,
         margins=margins,
         operation=operation,
+        collision=None if coll is None else coll.collides,
     )

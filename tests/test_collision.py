@@ -428,3 +428,13 @@ def test_a_mount_touching_in_every_posture_is_excluded_an_object_is_not():
     ))  # fmt: skip
     r = check_collisions(moved, ready, object_half_size=[0.08, 0.08, 0.08])
     assert r.object.tolist() == [True]
+
+
+def test_scene_check_best_candidate_is_a_clear_one():
+    rep = ur5_scene().check(n=24)
+    assert rep.collision is not None and rep.collision.any() and not rep.collision.all()
+    best = rep.best_candidate()
+    assert not check_collisions(ur5_scene(), best).collides.any()
+    clear = ~rep.collision
+    j = int(np.argmax(np.where(clear, rep.margins, -np.inf)))
+    np.testing.assert_array_equal(np.asarray(best.q[0]), np.asarray(rep.candidates.q[0])[j : j + 1])
