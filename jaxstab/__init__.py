@@ -64,7 +64,9 @@ __all__ = [
     "enable_compilation_cache",
     "distributed",
 ]
+from jaxstab.problems.collision import CollisionResult, EnvironmentGeom, check_collisions
 from jaxstab.problems.contact import ContactProblem
+from jaxstab.problems.sanity import PhysicalSanityWarning
 from jaxstab.problems.patches import contact_patch, contacts_from_mujoco
 from jaxstab.solvers.socp.solve import ContactSolution, solve_contact_margin
 
@@ -92,6 +94,10 @@ __all__ += [
     "solve_contact_margin",
     "contact_patch",
     "contacts_from_mujoco",
+    "check_collisions",
+    "CollisionResult",
+    "EnvironmentGeom",
+    "PhysicalSanityWarning",
 ]
 
 

@@ -36,10 +36,12 @@ def screen_environment(
     candidates,
     operation,
     *,
-    model: str = "hybrid",
+    model=None,
     cone: str = "exact",
+    robust: str = "polyhedral",
+    early_stop: bool = False,
     certify: bool = False,
-    chunk_size: int = 2048,
+    chunk_size=None,
     check_apex=None,
     options=None,
     progress: bool = True,
@@ -50,6 +52,15 @@ def screen_environment(
       ValueError: an unknown ``model`` or ``cone``, bad candidates (naming the field).
     """
     t_start = time.perf_counter()
+    if getattr(scene, "environment", None) is None:
+        raise ValueError(f"model: {model!r} needs a scene with an environment (supports)")
+    if robust != "polyhedral" or early_stop:
+        raise ValueError(
+            "robust, early_stop: a scene with an environment takes robust='polyhedral' "
+            f"and early_stop=False, got robust={robust!r}, early_stop={early_stop!r}"
+        )
+    model = "hybrid" if model is None else model
+    chunk_size = 2048 if chunk_size is None else chunk_size
     if model not in MODELS:
         raise ValueError(f"model: expected one of {MODELS}, got {model!r}")
     if cone not in CONES:

@@ -8,7 +8,9 @@ from typing import Optional
 import jax
 import numpy as np
 
+from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems.sanity import arm_reach, operation_messages, scene_messages
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
 
@@ -51,6 +53,8 @@ class SceneReport:
       candidates: The drawn grips that every arm reached (:class:`Candidates`).
       margins: Shape ``(candidates.n,)``: their margins under the operation (empty without).
       operation: The operation of the stability part, or ``None``.
+      collision: Shape ``(candidates.n,)``, bool: which of them collide
+        (:func:`jaxstab.check_collisions`), or ``None``.
     """
 
     facts: tuple
@@ -59,6 +63,7 @@ class SceneReport:
     candidates: Candidates
     margins: np.ndarray
     operation: object = None
+    collision: Optional[np.ndarray] = None
 
     @property
     def ok(self) -> bool:
@@ -66,12 +71,16 @@ class SceneReport:
         return not self.warnings
 
     def best_candidate(self) -> Optional[Candidates]:
-        """The candidate with the largest margin (one entry), or ``None`` without any."""
+        """The candidate with the largest margin (one entry) among those that do not collide
+        (among all when every one does), or ``None`` without any."""
         if self.candidates.n == 0:
             return None
+        clear = np.ones(self.candidates.n, bool)
+        if self.collision is not None and not np.all(self.collision):
+            clear = ~np.asarray(self.collision, bool)
         if self.margins.size != self.candidates.n:
-            return self.candidates[0]
-        return self.candidates[int(np.argmax(self.margins))]
+            return self.candidates[int(np.argmax(clear))]
+        return self.candidates[int(np.argmax(np.where(clear, self.margins, -np.inf)))]
 
     def __str__(self) -> str:
         import textwrap
@@ -218,6 +227,11 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         key = jax.random.PRNGKey(int(key))
     facts, warns, arms_info = [], [], []
     o = scene.obj
+    # physical sanity (scale, face normals, the operation against the object)
+    warns += scene_messages(scene.arms, o, scene.arm_faces)
+    if operation is not None:
+        reach = max(arm_reach(a)[0] for a in scene.arms)
+        warns += operation_messages(o, operation, reach)
 
     # --- gravity
     if scene.gravity:
@@ -351,6 +365,16 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
         f"joint limits)"
     )
+    coll = None
+    if cands.n:
+        coll = check_collisions(scene, cands)
+        facts.append(f"collisions: {coll.summary()}")
+        if coll.n and np.any(coll.collides):
+            warns.append(
+                f"{100 * coll.fraction:.0f}% of the reachable candidates collide: "
+                f"{coll.summary()}; sample_candidates(..., collisions='drop') leaves them "
+                f"out (check the base poses and the object's pose if most do)"
+            )
     if operation is None:
         facts.append("stability: no operation (the scene has no default one)")
     elif cands.n:
@@ -378,4 +402,5 @@ def check_scene(scene: "Scene", n, key, operation, torque_sources) -> SceneRepor
         candidates=cands,
         margins=margins,
         operation=operation,
+        collision=None if coll is None else coll.collides,
     )

@@ -29,8 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxstab.problems.operations import ConicOperation, ForcefulOperation, check_operation
+from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.grasp import problems_from_arrays
+from jaxstab.problems.collision import check_collisions
+from jaxstab.problems.sanity import warn_operation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
 from jaxstab.solvers import batching as _batching
@@ -69,10 +71,15 @@ class ScreenResult:
         force found (object frame).
       polyhedral_margin: Shape ``(n,)`` or ``None``. With ``robust="exact"``: the polyhedral
         margin, for comparison.
-      timings: Seconds spent in ``kinematics``, ``build``, ``solve``, ``robust`` and ``total``.
+      timings: Seconds spent in ``kinematics``, ``build``, ``solve``, ``robust``, ``total`` (and
+        ``collision`` where the screen checked collisions itself).
       n_lps: Number of LPs solved.
       early_stop: Whether early stopping was on.
       robust: ``"polyhedral"`` or ``"exact"``.
+      collision: Shape ``(n,)``, bool, or ``None`` (not checked): the candidate puts an arm
+        through the object, another arm, the base plane or the environment
+        (:func:`jaxstab.check_collisions`). A flag of its own: ``stable`` is the LP's
+        verdict whatever it says; ``clear_and_stable`` combines both.
     """
 
     margin: np.ndarray
@@ -87,6 +94,12 @@ class ScreenResult:
     robust: str
     worst_force: Optional[np.ndarray] = None
     polyhedral_margin: Optional[np.ndarray] = None
+    collision: Optional[np.ndarray] = None
+
+    @property
+    def clear_and_stable(self) -> np.ndarray:
+        """Shape ``(n,)``: stable and not colliding (``stable`` where unchecked)."""
+        return self.stable if self.collision is None else self.stable & ~self.collision
 
     @property
     def n(self) -> int:
@@ -302,6 +315,7 @@ def screen(
     exact_steps: int = 8,
     model: Optional[str] = None,
     cone: str = "exact",
+    collisions: Optional[bool] = None,
 ) -> ScreenResult:
     r"""Screens candidate grasps: the margin of each under the operation, chunk by chunk.
 
@@ -346,6 +360,10 @@ def screen(
         environment models take ``robust="polyhedral"`` and ``early_stop=False`` only.
       cone: the friction cones of ``"contacts"`` and ``"hybrid"``: ``"exact"`` or
         ``"pyramid"`` (inscribed, conservative; see :func:`jaxstab.solve_contact_margin`).
+      collisions: ``None`` (default): report the candidates' own ``collision`` flags (as
+        :meth:`Scene.sample_candidates` sets them) in the result's ``collision``, if they
+        have them; ``True``: check them now (:func:`jaxstab.check_collisions`, timed as
+        ``timings["collision"]``); ``False``: leave ``collision`` ``None``.
 
     Returns:
       A :class:`ScreenResult`.
@@ -364,29 +382,26 @@ def screen(
     if getattr(scene, "environment", None) is not None or model not in (None, "grasp"):
         from jaxstab.environment_screening import screen_environment
 
-        if getattr(scene, "environment", None) is None:
-            raise ValueError(f"model: {model!r} needs a scene with an environment (supports)")
-        if robust != "polyhedral" or early_stop:
-            raise ValueError(
-                "robust, early_stop: a scene with an environment takes robust='polyhedral' "
-                f"and early_stop=False, got robust={robust!r}, early_stop={early_stop!r}"
-            )
-        kw = {} if chunk_size is None else dict(chunk_size=chunk_size)
         return screen_environment(
             scene,  # type: ignore[arg-type]
             candidates,
             operation,
-            model=model or "hybrid",
+            model=model,
             cone=cone,
+            robust=robust,
+            early_stop=early_stop,
             certify=certify,
+            chunk_size=chunk_size,
             check_apex=check_apex,
             options=options,
             progress=progress,
-            **kw,
         )
     n = scene.check_candidates(candidates)
+    warn_operation(scene.arms, scene.obj, operation)
     if robust not in _ROBUST:
         raise ValueError(f"robust: expected one of {_ROBUST}, got {robust!r}")
+    if collisions not in (None, True, False):
+        raise ValueError(f"collisions: expected None, True or False, got {collisions!r}")
     if chunk_size is None:
         # 2048 candidates keep a chunk's LP data and solver work in cache on a CPU; fewer when
         # free memory is short (~100 kB per candidate: 9 LPs, their data and temporaries). On
@@ -522,7 +537,10 @@ def screen(
     )
     if keep_arrays:
         t0 = time.perf_counter()
-        res = _exact(
+        from jaxstab.screening_exact import sampled_worst_case
+
+        res = sampled_worst_case(
+            _solve,
             scene,
             operation,
             res,
@@ -535,107 +553,12 @@ def screen(
             progress,
         )
         t["robust"] = time.perf_counter() - t0
+    if collisions is not False and (collisions or candidates.collision is not None):
+        t0 = time.perf_counter()
+        flags = candidates.collision
+        if collisions or flags is None:
+            flags = check_collisions(scene, candidates).collides
+            t["collision"] = time.perf_counter() - t0
+        res = dataclasses.replace(res, collision=np.asarray(flags, bool))
     t["total"] = time.perf_counter() - t_start
     return res
-
-
-# ---------------------------------------------------------------------------------- exact
-
-
-def _project_to_cap(d, axis, alpha):
-    """Unit directions ``(..., 3)`` onto the cone ``angle(d, axis) <= alpha``."""
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    c = d @ axis
-    perp = d - c[..., None] * axis
-    pn = np.linalg.norm(perp, axis=-1, keepdims=True)
-    rim = math.cos(alpha) * axis + math.sin(alpha) * perp / np.maximum(pn, 1e-30)
-    out = np.where((c < math.cos(alpha))[..., None] & (pn > 1e-12), rim, d)
-    return out
-
-
-@functools.partial(jax.jit, static_argnames=("options",))
-def _margin_and_grad_jit(arrays, wext, limits, options):
-    def total(w):
-        sol = solve_margin(
-            problems_from_arrays(arrays, w, limits, per_candidate=True), options=options
-        )
-        return jnp.sum(sol.margin), sol.margin
-
-    (_, mar), g = jax.value_and_grad(total, has_aux=True)(wext)
-    return mar, g
-
-
-def _margin_and_grad(scene, arrays, wext, options):
-    """Margins ``(m,)`` and ``dV/dw_ext`` ``(m, 6)`` for per-candidate external wrenches."""
-    mar, g = _margin_and_grad_jit(
-        arrays, jnp.asarray(wext, arrays[0].dtype), scene.limits(), options
-    )
-    return np.asarray(mar, np.float64), np.asarray(g, np.float64)
-
-
-def _exact(
-    scene,
-    op: ConicOperation,
-    res: ScreenResult,
-    chunks_data,
-    chunk_size,
-    certify,
-    options,
-    n_samples,
-    n_steps,
-    progress,
-) -> ScreenResult:
-    """Worst case over the spherical cap: sampling, then projected descent (see screen)."""
-    a, alpha, mag = op.axis, op.half_angle, op.magnitude
-    caps = op.cap_forces(n_samples)  # (S, 3)
-    prim_dirs = op.primitive_forces()
-    caps = np.concatenate([caps, mag * _project_to_cap(prim_dirs, a, alpha)])
-    wcap = scene.external_wrenches(ForcefulOperation(op.point, np.zeros(3)))[0]
-    M = scene.force_to_wrench_matrix(op)  # (6, 3)
-    n = res.n
-    best_m = np.full(n, np.inf)
-    best_d = np.zeros((n, 3))
-    c0 = 0
-    for arrays, m_real in chunks_data:
-        m = arrays[0].shape[0]
-        sl = slice(c0, c0 + m_real)
-        mar, st = _solve(scene, arrays, wcap[None] + caps @ M.T, certify, options)  # (m, S)
-        # Unconverged solves return a lower bound: keep it (conservative).
-        j = np.argmin(mar, axis=1)
-        d = caps[j] / mag if mag > 0 else np.tile(a, (m, 1))
-        cur = mar[np.arange(m), j]
-        step = np.full(m, max(alpha / 4, 1e-3))
-        for _ in range(n_steps):
-            if mag == 0:
-                break
-            _, g = _margin_and_grad(scene, arrays, wcap[None] + mag * d @ M.T, options)
-            gd = mag * g @ M  # dV/dd, (m, 3)
-            gt = gd - np.sum(gd * d, axis=1, keepdims=True) * d
-            gn = np.linalg.norm(gt, axis=1, keepdims=True)
-            move = gn[:, 0] > 1e-12
-            d_new = _project_to_cap(d - step[:, None] * gt / np.maximum(gn, 1e-30), a, alpha)
-            m_new, st_new = _solve(
-                scene, arrays, wcap[None] + mag * d_new @ M.T, certify, options, per_candidate=True
-            )
-            ok = move & np.isin(st_new, EXACT) & (m_new < cur)
-            d = np.where(ok[:, None], d_new, d)
-            cur = np.where(ok, m_new, cur)
-            step = np.where(ok, step * 1.5, step * 0.5)
-        best_m[sl] = cur[:m_real]
-        best_d[sl] = d[:m_real]
-        c0 += m_real
-        if progress:
-            print(f"screen (exact): {c0}/{n} candidates", file=sys.stderr, flush=True)
-    with np.errstate(invalid="ignore"):
-        apex = res.apex_margin
-        exact = np.fmin(best_m, apex) if np.any(np.isfinite(apex)) else best_m
-        worst_force = np.where((apex <= best_m)[:, None], 0.0, mag * best_d)
-    stable = verdict(exact, res.status)
-    return dataclasses.replace(
-        res,
-        margin=exact,
-        stable=stable,
-        worst_force=worst_force,
-        polyhedral_margin=res.margin,
-        robust="exact",
-    )

@@ -106,12 +106,20 @@ class EnvironmentScene(Scene):
         fill: bool = False,
         max_rounds: int = 20,
         ik_tol: Optional[float] = None,
+        collisions: str = "off",
     ) -> Candidates:
         """Random placements (:class:`~jaxstab.Placement`) and grips on the placed object's
         faces, with joint angles from batched DLS IK; arguments as
         :meth:`Scene.sample_candidates`. Candidates whose IK missed or whose joints leave
         their limits are dropped (counted as there), and so are those whose placement
-        intersects a support or fixture or touches none (``n_dropped_placement``)."""
+        intersects a support or fixture or touches none (``n_dropped_placement``). The arms'
+        collision check (:func:`jaxstab.check_collisions`) does not yet place the object per
+        candidate: ``collisions`` takes ``"off"`` only here."""
+        if collisions != "off":
+            raise ValueError(
+                "collisions: a scene with an environment takes 'off' only (the collision "
+                f"check does not place the object per candidate yet), got {collisions!r}"
+            )
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n: expected an integer >= 1, got {n!r}")
         opts = dict(self.ik_options)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.problems.operations import check_operation
+from jaxstab.problems.sanity import warn_scene
 from jaxstab.values import host_array, to_device, under_trace
 from jaxstab.values import ValueEquality
 
@@ -255,8 +256,14 @@ class HeldObject(ValueEquality):
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["q", "grip_pos", "grip_rot", "obj_pos", "obj_rot"],
-    meta_fields=["n_requested", "n_dropped_ik", "n_dropped_limits", "n_dropped_placement"],
+    data_fields=["q", "grip_pos", "grip_rot", "obj_pos", "obj_rot", "collision"],
+    meta_fields=[
+        "n_requested",
+        "n_dropped_ik",
+        "n_dropped_limits",
+        "n_dropped_placement",
+        "n_dropped_collision",
+    ],
 )
 @dataclasses.dataclass(frozen=True)
 class Candidates:
@@ -274,6 +281,9 @@ class Candidates:
       obj_pos: Shape ``(n, 3)`` or ``None``: the object's world position per candidate (a
         scene with an environment places the object; ``None``: the scene's object pose).
       obj_rot: Shape ``(n, 3, 3)`` or ``None``: the object's world rotation per candidate.
+      collision: Shape ``(n,)``, bool, or ``None`` (not checked): which candidates collide
+        (:func:`jaxstab.check_collisions`), as ``Scene.sample_candidates`` flags them.
+      n_dropped_collision: How many were dropped because they collide (static).
     """
 
     q: tuple
@@ -285,6 +295,8 @@ class Candidates:
     n_dropped_placement: int = 0
     obj_pos: Union[Array, np.ndarray, None] = None
     obj_rot: Union[Array, np.ndarray, None] = None
+    collision: Union[Array, np.ndarray, None] = None
+    n_dropped_collision: int = 0
 
     @property
     def n(self) -> int:
@@ -293,8 +305,13 @@ class Candidates:
 
     @property
     def n_dropped(self) -> int:
-        """Candidates drawn but dropped (IK or joint limits)."""
-        return self.n_dropped_ik + self.n_dropped_limits + self.n_dropped_placement
+        """Candidates drawn but dropped (IK, joint limits, placements or collisions)."""
+        return (
+            self.n_dropped_ik
+            + self.n_dropped_limits
+            + self.n_dropped_placement
+            + self.n_dropped_collision
+        )
 
     def __len__(self) -> int:
         return self.n
@@ -310,6 +327,7 @@ class Candidates:
             n_requested=-1,
             obj_pos=None if self.obj_pos is None else _take(self.obj_pos, idx),
             obj_rot=None if self.obj_rot is None else _take(self.obj_rot, idx),
+            collision=None if self.collision is None else _take(self.collision, idx),
         )
 
     @staticmethod
@@ -333,6 +351,10 @@ class Candidates:
             n_dropped_ik=sum(p.n_dropped_ik for p in parts),
             n_dropped_limits=sum(p.n_dropped_limits for p in parts),
             n_dropped_placement=sum(p.n_dropped_placement for p in parts),
+            collision=None
+            if any(p.collision is None for p in parts)
+            else jnp.concatenate([jnp.asarray(p.collision) for p in parts]),
+            n_dropped_collision=sum(p.n_dropped_collision for p in parts),
         )
 
 
@@ -412,4 +434,5 @@ def checked_scene_parts(
         check_operation(operation)
     for i, a in enumerate(arms):  # fail early on robots without torque limits
         _check_torque_limits(i, a)
+    warn_scene(arms, obj, arm_faces, operation, stacklevel=3)  # (the caller of Scene(...))
     return arms, grips, arm_faces, ik_view
