@@ -19,6 +19,7 @@ import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -384,6 +385,7 @@ def test_share_and_block_draw_split():
         (["--processes", "2", "--cluster"], "--processes: starts the processes on this"),
         (["--timeout", "0", "--processes", "2"], "--timeout: expected a positive number"),
         (["--processes", "2", "--operation", "nope"], "no operation named 'nope'"),
+        (["--processes", "2", "--model", "hybrid"], "runs the grasp model only so far"),
     ],
 )
 def test_cli_bad_distributed_arguments(capsys, argv, message):
@@ -396,3 +398,15 @@ def test_cli_bad_distributed_arguments(capsys, argv, message):
     assert code == 2, (out, err)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
+
+
+def test_cli_environment_scene_refused_over_processes(capsys):
+    """A scene with an environment is screened in one process so far: the multi-process
+    options are refused with one line before any process starts."""
+    from jaxstab.cli import main as _main
+
+    env_scene = str(Path(jaxstab.__file__).parent / "assets" / "board_on_table.toml")
+    code = _main.main(["screen", env_scene, "--n", "10", "--processes", "2"])
+    out, err = capsys.readouterr()
+    assert code == 2, (out, err)
+    assert "a scene with an environment" in err and err.count("error:") == 1, err

@@ -142,6 +142,11 @@ def _check_args(args) -> None:
         raise UsageError("--cluster: takes the run from the environment; drop --coordinator")
     if args.resume and args.shard_out is None:
         raise UsageError("--resume: needs --shard-out (the shards it resumes from)")
+    if getattr(args, "model", None) not in (None, "grasp"):
+        raise UsageError(
+            f"--model {args.model}: the multi-process screen runs the grasp model only so far "
+            "(drop --processes/--cluster/--coordinator, or --model)"
+        )
 
 
 def cmd_screen(args, prog: Progress) -> int:
@@ -153,9 +158,17 @@ def cmd_screen(args, prog: Progress) -> int:
         _output_paths(args.out)
         if args.csv:
             _writable_file(args.csv, "--csv")
-        _load(args.scene, args.operation)
+        _no_environment(_load(args.scene, args.operation)[0])
         return _launch(args, prog)
     return _member(args, prog)
+
+
+def _no_environment(scene) -> None:
+    if getattr(scene, "environment", None) is not None:
+        raise UsageError(
+            "--processes/--cluster: a scene with an environment (supports) is screened in one "
+            "process so far (drop the multi-process options)"
+        )
 
 
 # ------------------------------------------------------------------------------ launcher
@@ -365,6 +378,7 @@ def _member_run(args, prog, dist, group, me: int, count: int, tag: str) -> int:
         if args.csv:
             _writable_file(args.csv, "--csv")
     scene, name, op, _ = _load(args.scene, args.operation)
+    _no_environment(scene)
     draw = dist.BlockDraw(args.n, args.seed, args.block)
     with open(args.scene, "rb") as f:
         import hashlib
