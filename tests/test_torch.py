@@ -18,8 +18,6 @@ import numpy as np
 import pytest
 import torch
 
-jax.config.update("jax_enable_x64", True)
-
 import pytorch_kinematics as pk  # noqa: E402
 
 # pytorch-kinematics 0.10 looks MuJoCo's joint types up by enum member, and this mujoco
@@ -51,6 +49,16 @@ PK_TOL = 1e-6
 GRAVITY_TOL = 1e-5
 
 GRASP_FIELDS = [f.name for f in dataclasses.fields(jaxstab.GraspProblem)]
+
+
+@pytest.fixture(autouse=True)
+def _float64_on():
+    """float64 in JAX for each test of this module (restored after it: the test modules may
+    share a process, and none may leave float64 on for the others)."""
+    before = bool(jax.config.jax_enable_x64)
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", before)
 
 
 def torch_problem(p, dtype=torch.float64, grad=()):
