@@ -212,6 +212,11 @@ _API_SCRIPT = textwrap.dedent(
     if me == 0:
         np.savez(out, **saved)
     print("ok", flush=True)
+    # End at once, as the command line does: the runtime's own teardown in recoverable mode
+    # can race between the two processes (an error from the coordination service's
+    # ShutdownTask once the other process has gone), after every answer is in.
+    import os
+    os._exit(0)
     """
 )
 
