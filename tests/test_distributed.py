@@ -109,15 +109,17 @@ _GROUP_SCRIPT = textwrap.dedent(
     g = d.ProcessGroup("test", timeout=4, heartbeat_timeout=4)
     t0 = time.monotonic()
     payload = np.random.default_rng(me).integers(0, 255, (3 << 20) + me, np.uint8).tobytes()
-    g.progress()
-    if me == 1 and mode == "hang":
-        while True:  # the main thread hangs, the heartbeat thread goes on
-            time.sleep(1)
-    if me == 1 and mode == "die":
-        os._exit(3)
-    if me == 1 and mode == "error":
-        g.fail("disk full")
     try:
+        # (inside the try: a peer's failure may already be posted when this process reports
+        # its first progress)
+        g.progress()
+        if me == 1 and mode == "hang":
+            while True:  # the main thread hangs, the heartbeat thread goes on
+                time.sleep(1)
+        if me == 1 and mode == "die":
+            os._exit(3)
+        if me == 1 and mode == "error":
+            g.fail("disk full")
         got = g.gather(payload)
         if me == 0:
             exp = [np.random.default_rng(p).integers(0, 255, (3 << 20) + p, np.uint8).tobytes()
