@@ -103,6 +103,9 @@ def load_per_core() -> float:
 HOST_SLOWDOWN_OK = 1.15  # slowest of the processes together / the one alone, at most
 HOST_CHECK_REPEATS = 3
 HOST_CHECK_TIMEOUT_S = 60.0
+# before each check the benchmark's own worker threads (XLA's, torch's OpenMP pool) get this
+# long to stop spinning and park, so that the check sees the host rather than this process
+HOST_CHECK_SETTLE_S = 1.0
 _HOST_PROBE = """
 import sys, time
 import numpy as np
@@ -130,6 +133,7 @@ def host_check() -> dict:
     About 5 s on two cores."""
     import subprocess
 
+    time.sleep(HOST_CHECK_SETTLE_S)
     k = os.cpu_count() or 1
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
