@@ -35,7 +35,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="1e5,1e6,1e7")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--configs", default="128:4:1,128:4:0,64:2:1,256:8:1,32:1:1")
+    ap.add_argument("--configs", default="64:4:1,128:4:1,64:4:0,32:2:1")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     mode = "interpret" if jax.default_backend() == "cpu" else "pallas"
@@ -77,6 +77,7 @@ def main(argv=None):
                 print(name, "failed:", res[name]["error"][:600], flush=True)
                 continue
             res[name] = {"first_s": time.perf_counter() - t, "times": []}
+            print(size, name, f"first call {res[name]['first_s']:.1f} s", flush=True)
         live = [k for k in entries if "times" in res.get(k, {})]
         for r in range(args.rounds):
             for name in live[r % len(live) :] + live[: r % len(live)]:
