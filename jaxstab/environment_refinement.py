@@ -19,6 +19,7 @@ from jaxstab.environment_objective import EnvironmentParams, environment_margin
 from jaxstab.environment_screening import screen_environment
 from jaxstab.problems.environment_scene import EnvironmentScene
 from jaxstab.problems.scene_parts import Candidates
+from jaxstab.refinement_parts import improve, refine_result, where_rows
 from jaxstab.results import RefineResult
 
 
@@ -73,75 +74,23 @@ def refine_environment(
     kw = dict(model=model, cone=cone, options=options, progress=False)
     first = screen_environment(scene, candidates, operation, **kw)
     t_init = time.perf_counter() - t_start
-    n = candidates.n
-    history = np.full((steps + 1, n), np.nan)
-    objective = np.full(n, np.nan)
+    run = _Run(scene, operation, model, cone, options, steps, learning_rate, float(temperature),
+               ik_tol, progress, np.full((steps + 1, candidates.n), np.nan))  # fmt: skip
+    objective = np.full(candidates.n, np.nan)
     fields: dict[str, list[Any]] = {
-        k: [None] * n for k in ("q", "grip_pos", "grip_rot", "obj_pos", "obj_rot")
+        k: [None] * candidates.n for k in ("q", "grip_pos", "grip_rot", "obj_pos", "obj_rot")
     }
     for idx in _layout_groups(scene, candidates):
-        sub = candidates[idx]
-        p = EnvironmentParams.from_candidates(scene, sub)
-        opt = optax.adam(learning_rate)
-        with jax.numpy_dtype_promotion("standard"):
-            state = opt.init((p.placement, p.grip))
-
-        best: Any = None
-        best_info: Any = None
-        for step in range(steps + 1):
-            (_, (soft, info)), g = _step(
-                scene, model, cone, options, float(temperature), p, operation
-            )
-            soft = np.asarray(soft)
-            ok = np.asarray(info["within_limits"]) & (np.asarray(info["ik_error"]) < ik_tol)
-            val = np.where(ok, soft, -np.inf)
-            history[step, idx] = soft
-            if best is None:
-                best, best_info = val, jax.tree_util.tree_map(np.asarray, info)
-            else:
-                take = val > best
-                best = np.where(take, val, best)
-                best_info = jax.tree_util.tree_map(
-                    lambda a, b: np.where(
-                        take.reshape((-1,) + (1,) * (a.ndim - 1)), np.asarray(b), a
-                    ),
-                    best_info,
-                    info,
-                )
-            if step == steps:
-                break
-            with jax.numpy_dtype_promotion("standard"):  # optax's step count is an int
-                upd, state = opt.update((g.placement, g.grip), state)
-                pl, gr = optax.apply_updates((p.placement, p.grip), upd)
-            p = _clip(scene, dataclasses.replace(p, placement=pl, grip=gr, q=info["q"]))
-            if progress and step % 10 == 0:
-                print(
-                    f"refine ({model}): step {step}/{steps}, median F {np.median(soft):+.4f}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-        objective[idx] = best
+        objective[idx], best_info = _refine_group(run, candidates[idx], idx)
         for j, c in enumerate(idx):
             for k in fields:
                 v = best_info[k]
                 fields[k][c] = tuple(x[j] for x in v) if k == "q" else v[j]
-    dt = jnp.result_type(candidates.grip_pos)
-    stacked = {k: jnp.asarray(np.stack(fields[k]), dt) for k in fields if k != "q"}
-    refined = Candidates(
-        q=tuple(
-            jnp.asarray(np.stack([fields["q"][c][i] for c in range(n)]), dt) for i in range(scene.k)
-        ),
-        grip_pos=stacked["grip_pos"],
-        grip_rot=stacked["grip_rot"],
-        obj_pos=stacked["obj_pos"],
-        obj_rot=stacked["obj_rot"],
-    )
+    refined = _stacked(fields, scene.k, jnp.result_type(candidates.grip_pos))
     t1 = time.perf_counter()
     final = screen_environment(scene, refined, operation, **kw)
     better = final.margin > first.margin
-    keep = lambda a, b: jnp.where(
-        jnp.asarray(better).reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b
-    )
+    keep = functools.partial(where_rows, better, xp=jnp)
     out = Candidates(
         q=tuple(keep(a, b) for a, b in zip(refined.q, candidates.q)),
         grip_pos=keep(refined.grip_pos, candidates.grip_pos),
@@ -150,20 +99,81 @@ def refine_environment(
         obj_rot=keep(refined.obj_rot, candidates.obj_rot),
     )
     t_end = time.perf_counter()
-    return RefineResult(
-        candidates=out,
-        margin=np.where(better, final.margin, first.margin),
-        initial_margin=first.margin,
-        history=history,
-        objective=np.where(better, objective, history[0]),
-        improved=better,
-        steps_taken=np.full(n, steps),
-        timings=dict(
-            initial_screen=t_init,
-            optimize=t1 - t_start - t_init,
-            final_screen=t_end - t1,
-            total=t_end - t_start,
-        ),
+    seconds = (t_init, t1 - t_start - t_init, t_end - t1)
+    return refine_result(
+        out, better, final.margin, first.margin, run.history, objective,
+        np.full(candidates.n, steps), seconds, t_start,
+    )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What every group of a refinement runs with: :func:`refine_environment`'s arguments
+    and the ``history (steps + 1, n)`` of ``F`` it fills in."""
+
+    scene: EnvironmentScene
+    operation: Any
+    model: str
+    cone: str
+    options: Any
+    steps: int
+    learning_rate: float
+    temperature: float
+    ik_tol: float
+    progress: bool
+    history: np.ndarray
+
+
+def _refine_group(run: _Run, sub: Candidates, idx):
+    """Adam on the candidates ``sub`` (rows ``idx`` of the refinement, one contact layout):
+    ``run.steps`` steps, the history of ``F``, each candidate's best accepted iterate.
+    Returns ``(best F (len(idx),), -inf where none was accepted; the best iterates' info)``."""
+    p = EnvironmentParams.from_candidates(run.scene, sub)
+    opt = optax.adam(run.learning_rate)
+    with jax.numpy_dtype_promotion("standard"):
+        state = opt.init((p.placement, p.grip))
+    best: Any = None
+    best_info: Any = None
+    for step in range(run.steps + 1):
+        (_, (soft, info)), g = _step(
+            run.scene, run.model, run.cone, run.options, run.temperature, p, run.operation
+        )
+        soft = np.asarray(soft)
+        ok = np.asarray(info["within_limits"]) & (np.asarray(info["ik_error"]) < run.ik_tol)
+        val = np.where(ok, soft, -np.inf)
+        run.history[step, idx] = soft
+        if best is None:
+            best, best_info = val, jax.tree_util.tree_map(np.asarray, info)
+        else:
+            take = val > best
+            best = np.where(take, val, best)
+            best_info = improve(best_info, info, take)
+        if step == run.steps:
+            break
+        with jax.numpy_dtype_promotion("standard"):  # optax's step count is an int
+            upd, state = opt.update((g.placement, g.grip), state)
+            pl, gr = optax.apply_updates((p.placement, p.grip), upd)
+        p = _clip(run.scene, dataclasses.replace(p, placement=pl, grip=gr, q=info["q"]))
+        if run.progress and step % 10 == 0:
+            print(
+                f"refine ({run.model}): step {step}/{run.steps}, median F {np.median(soft):+.4f}",
+                file=sys.stderr,
+                flush=True,
+            )
+    return best, best_info
+
+
+def _stacked(fields: dict, k: int, dt) -> Candidates:
+    """The :class:`Candidates` of the per-candidate rows ``fields`` (``q``: a tuple per
+    candidate of its ``k`` arms' joints), as arrays of ``dt``."""
+    n = len(fields["q"])
+    stacked = {f: jnp.asarray(np.stack(fields[f]), dt) for f in fields if f != "q"}
+    return Candidates(
+        q=tuple(jnp.asarray(np.stack([fields["q"][c][i] for c in range(n)]), dt) for i in range(k)),
+        grip_pos=stacked["grip_pos"],
+        grip_rot=stacked["grip_rot"],
+        obj_pos=stacked["obj_pos"],
+        obj_rot=stacked["obj_rot"],
     )
 
 

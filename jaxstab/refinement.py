@@ -64,6 +64,7 @@ from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates, face_coordinates
 from jaxstab.solvers.options import SolverOptions
+from jaxstab.refinement_parts import hold_last, refine_result, where_rows
 from jaxstab.results import RefineResult  # noqa: F401  (re-exported: its home until now)
 
 Array = jax.Array
@@ -307,6 +308,71 @@ def refine(
     t_start = time.perf_counter()
     from jaxstab.screening import screen
 
+    operation, n, steps, ik_iterations, temperature, optimizer = _checked(
+        scene, candidates, operation, steps, ik_iterations, temperature, optimizer, target, ik_tol
+    )
+    wall = _forces_checked(scene, operation)
+    Q = wall.shape[0]
+    chunk_size = _check_int(
+        "chunk_size", _default_chunk(n, Q) if chunk_size is None else chunk_size, 1
+    )
+    screen_options = options  # the caller's options, for the screens before and after too
+    if options is None:
+        options = SolverOptions(chunk_size=chunk_size * Q)
+    dt = jnp.result_type(float)
+    specs = _face_specs(scene)
+    face0 = _faces_of(scene, candidates, n)
+    t0 = time.perf_counter()
+    init = screen(scene, candidates, operation, progress=False, options=screen_options)
+    t_init = time.perf_counter() - t0
+    if n == 0:
+        return _empty_result(candidates, steps, t_init, t_start)
+    cfg = _Config(
+        specs=specs, temperature=float(temperature), ik_iterations=ik_iterations, options=options
+    )
+    loop = _Loop(scene, cfg, optimizer, jnp.asarray(wall, dt), dt, steps, chunk_size, ik_tol)
+    it = _Iterates(loop, candidates, _face_to_params(specs, face0))
+    t0 = time.perf_counter()
+    _optimize(loop, it, np.inf if target is None else float(target), progress, t_start)
+    t_opt = time.perf_counter() - t0
+    return _finish(loop, it, operation, init, screen_options, (t_init, t_opt), progress, t_start)
+
+
+def _finish(loop, it, operation, init, screen_options, seconds, progress, t_start):
+    """The result: the best iterates screened exactly (timed as ``final_screen``; before
+    them ``seconds``: ``(initial_screen, optimize)``), each kept where it moved and its
+    margin is not below the input's (``init``, the input's screen), else the input; a
+    progress line."""
+    from jaxstab.screening import screen
+
+    dt = loop.dt
+    best = Candidates(
+        q=tuple(jnp.asarray(q, dt) for q in it.best_q),
+        grip_pos=jnp.asarray(it.best_gp, dt),
+        grip_rot=jnp.asarray(it.best_gr, dt),
+    )
+    t0 = time.perf_counter()
+    final = screen(loop.scene, best, operation, progress=False, options=screen_options)
+    t_final = time.perf_counter() - t0
+    keep_new = (it.best_step > 0) & (final.margin >= init.margin)
+    res = refine_result(
+        it.chosen(keep_new, dt), keep_new, final.margin, init.margin, it.history, it.best_f,
+        it.n_steps, (*seconds, t_final), t_start,
+    )  # fmt: skip
+    if progress:
+        print(
+            f"refine: {res.n} candidates, stable {np.mean(init.margin >= 0) * 100:.1f}% -> "
+            f"{np.mean(res.margin >= 0) * 100:.1f}%, {res.timings['total']:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+    return res
+
+
+def _checked(scene, candidates, operation, steps, ik_iterations, temperature, optimizer,
+             target, ik_tol):  # fmt: skip
+    """:func:`refine`'s arguments checked, with their defaults: ``(operation, n, steps,
+    ik_iterations, temperature, optimizer)``; a ``ValueError`` naming a bad one."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
     if operation is None:
@@ -333,25 +399,32 @@ def refine(
         raise ValueError(f"target: expected a finite float or None, got {target!r}")
     if not (isinstance(ik_tol, (int, float)) and ik_tol > 0):
         raise ValueError(f"ik_tol: expected a positive float, got {ik_tol!r}")
+    return operation, n, steps, ik_iterations, temperature, optimizer
 
-    # The forces screen checks: primitives, and the apex for a conic operation.
+
+def _forces_checked(scene: Scene, operation) -> np.ndarray:
+    """Shape ``(Q, 6)``: the forces :func:`jaxstab.screen` checks: the primitives, and the
+    apex (the weight alone) last for a conic operation."""
     wall = scene.external_wrenches(operation)
     if isinstance(operation, ConicOperation):
         wall = np.concatenate([wall, scene.weight_wrench()[None]])
-    Q = wall.shape[0]
-    if chunk_size is None:
-        chunk_size = max(1, REFINE_LPS_PER_CHUNK // Q)
-        b = 8
-        while b < n and b < chunk_size:
-            b *= 2
-        chunk_size = min(chunk_size, b)
-    chunk_size = _check_int("chunk_size", chunk_size, 1)
-    screen_options = options  # the caller's options, for the screens before and after too
-    if options is None:
-        options = SolverOptions(chunk_size=chunk_size * Q)
+    return wall
 
-    dt = jnp.result_type(float)
-    specs = _face_specs(scene)
+
+def _default_chunk(n: int, forces: int) -> int:
+    """Candidates per jitted chunk: as many as fill one solver chunk of
+    ``REFINE_LPS_PER_CHUNK`` LPs with their ``forces`` each, at most ``n`` padded to a power
+    of two (at least 8)."""
+    chunk_size = max(1, REFINE_LPS_PER_CHUNK // forces)
+    b = 8
+    while b < n and b < chunk_size:
+        b *= 2
+    return min(chunk_size, b)
+
+
+def _faces_of(scene: Scene, candidates: Candidates, n: int) -> np.ndarray:
+    """The candidates' grips as face coordinates ``(n, k, 3)``; a ``ValueError`` naming a
+    grip off its face."""
     face0, off = face_coordinates(scene, candidates.grip_pos, candidates.grip_rot)
     if n and np.max(off) > 1e-4:
         jc, ig = np.unravel_index(np.argmax(off), off.shape)
@@ -360,150 +433,147 @@ def refine(
             f"face (expected grips on the scene's faces, e.g. from "
             f"scene.sample_candidates)"
         )
+    return face0
 
-    t0 = time.perf_counter()
-    init = screen(scene, candidates, operation, progress=False, options=screen_options)
-    t_init = time.perf_counter() - t0
-    if n == 0:
-        z = np.zeros(0)
-        return RefineResult(
-            candidates,
-            z,
-            z,
-            np.zeros((steps + 1, 0)),
-            z,
-            np.zeros(0, bool),
-            np.zeros(0, int),
-            dict(
-                initial_screen=t_init,
-                optimize=0.0,
-                final_screen=0.0,
-                total=time.perf_counter() - t_start,
+
+def _empty_result(candidates: Candidates, steps: int, t_init: float, t_start: float):
+    """The :class:`RefineResult` of no candidates."""
+    z = np.zeros(0)
+    timings = dict(initial_screen=t_init, optimize=0.0, final_screen=0.0)
+    timings["total"] = time.perf_counter() - t_start
+    return RefineResult(
+        candidates, z, z, np.zeros((steps + 1, 0)), z, np.zeros(0, bool), np.zeros(0, int),
+        timings,
+    )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class _Loop:
+    """What every step of a refinement runs with: the scene, the objective's configuration,
+    the optimizer, the forces ``wall (Q, 6)`` (``dt``), the number of steps, the candidates
+    per jitted chunk and the IK acceptance tolerance."""
+
+    scene: Scene
+    cfg: _Config
+    optimizer: optax.GradientTransformation
+    wall: Array
+    dt: object
+    steps: int
+    chunk_size: int
+    ik_tol: float
+
+
+class _Iterates:
+    """Every candidate's host-side state (numpy) during a refinement: its iterate ``(u,
+    qs)`` and optimizer state, its best accepted iterate (``best_f``, ``best_q``,
+    ``best_gp``, ``best_gr``, found at ``best_step``), its steps taken, whether it still
+    moves (``active``) and the ``history`` of ``F``. The active candidates are gathered
+    into chunks of fixed size (one compilation) at every step."""
+
+    def __init__(self, loop: _Loop, candidates: Candidates, u0):
+        n, dt = candidates.n, loop.dt
+        self.q_in = tuple(np.asarray(q, np.float64) for q in candidates.q)
+        self.gp_in = np.asarray(candidates.grip_pos, np.float64)
+        self.gr_in = np.asarray(candidates.grip_rot, np.float64)
+        self.u = u0.copy()
+        self.qs = [q.copy() for q in self.q_in]
+        self.best_f = np.full(n, -np.inf)
+        self.best_q = [q.copy() for q in self.q_in]
+        self.best_gp, self.best_gr = self.gp_in.copy(), self.gr_in.copy()
+        self.best_step = np.zeros(n, np.int64)
+        self.n_steps = np.zeros(n, np.int64)
+        self.active = np.ones(n, bool)
+        self.opt = jax.tree_util.tree_map(
+            lambda x: np.array(x),
+            _init(
+                loop.optimizer, jnp.asarray(u0, dt), tuple(jnp.asarray(q, dt) for q in self.q_in)
             ),
         )
+        self.history = np.full((loop.steps + 1, n), np.nan)
 
-    u0 = _face_to_params(specs, face0)
-    q_in = tuple(np.asarray(q, np.float64) for q in candidates.q)
-    gp_in = np.asarray(candidates.grip_pos, np.float64)
-    gr_in = np.asarray(candidates.grip_rot, np.float64)
-    cfg = _Config(
-        specs=specs, temperature=float(temperature), ik_iterations=ik_iterations, options=options
-    )
-    tgt = np.inf if target is None else float(target)
+    def keep_best(self, t: int, idx, f, accepted, qp, gp, gr) -> None:
+        """Takes the iterate of step ``t`` of the candidates ``idx`` (its ``F`` ``f``, its
+        projected joints and grips, the first ``idx.size`` rows) as their best where it is
+        ``accepted`` (IK within tolerance) and raises ``F``; the input (``t == 0``) always."""
+        if t == 0:
+            self.best_f[idx] = f  # the input itself is the first best iterate
+            return
+        m = idx.size
+        better = accepted & (f > self.best_f[idx])
+        bi = idx[better]
+        self.best_f[bi] = f[better]
+        self.best_step[bi] = t
+        for i, q in enumerate(qp):
+            self.best_q[i][bi] = np.asarray(q, np.float64)[:m][better]
+        self.best_gp[bi] = np.asarray(gp, np.float64)[:m][better]
+        self.best_gr[bi] = np.asarray(gr, np.float64)[:m][better]
 
-    # Host-side state of every candidate (numpy); the active ones are gathered into chunks of
-    # fixed size (one compilation) at every step.
-    u = u0.copy()
-    qs = [q.copy() for q in q_in]
-    best_f = np.full(n, -np.inf)
-    best_q = [q.copy() for q in q_in]
-    best_gp, best_gr = gp_in.copy(), gr_in.copy()
-    best_step = np.zeros(n, np.int64)
-    n_steps = np.zeros(n, np.int64)
-    active = np.ones(n, bool)
-    opt_np = jax.tree_util.tree_map(
-        lambda x: np.array(x),
-        _init(optimizer, jnp.asarray(u0, dt), tuple(jnp.asarray(q, dt) for q in q_in)),
-    )
-    history = np.full((steps + 1, n), np.nan)
-    wall_j = jnp.asarray(wall, dt)
-    t0 = time.perf_counter()
+    def step(self, loop: _Loop, idx, take, grads, uj, qp) -> None:
+        """One optimizer step of the candidates ``idx`` (gathered as ``take``, padded), from
+        their projected iterate ``(uj, qp)`` along ``grads``."""
+        m = idx.size
+        st = jax.tree_util.tree_map(
+            lambda x: jnp.asarray(x[take]) if np.ndim(x) else jnp.asarray(x), self.opt
+        )
+        nu, nq, st = _update(loop.scene, loop.optimizer, grads, st, uj, qp)
+        self.u[idx] = np.asarray(nu, np.float64)[:m]
+        for i in range(loop.scene.k):
+            self.qs[i][idx] = np.asarray(nq[i], np.float64)[:m]
+
+        def put(full, part):
+            if np.ndim(full):
+                full[idx] = np.asarray(part)[:m]
+            return full
+
+        self.opt = jax.tree_util.tree_map(put, self.opt, st)
+        self.n_steps[idx] += 1
+
+    def chosen(self, keep_new, dt) -> Candidates:
+        """The best iterates where ``keep_new``, the input candidates elsewhere (``dt``)."""
+        return Candidates(
+            q=tuple(
+                jnp.asarray(where_rows(keep_new, a, b), dt) for a, b in zip(self.best_q, self.q_in)
+            ),
+            grip_pos=jnp.asarray(where_rows(keep_new, self.best_gp, self.gp_in), dt),
+            grip_rot=jnp.asarray(where_rows(keep_new, self.best_gr, self.gr_in), dt),
+        )
+
+
+def _refine_chunk(loop: _Loop, it: _Iterates, t: int, idx) -> None:
+    """Step ``t`` of the candidates ``idx`` (at most one chunk): ``F`` and its gradient at
+    their iterate (padded to the chunk size), the history and best iterates, then (before
+    the last step) the optimizer step."""
+    m = idx.size
+    take = np.concatenate([idx, np.full(loop.chunk_size - m, idx[-1])])
+    uj = jnp.asarray(it.u[take], loop.dt)
+    qj = tuple(jnp.asarray(q[take], loop.dt) for q in it.qs)
+    f, qp, gp, gr, err, g = _evaluate(loop.scene, loop.cfg, loop.wall, uj, qj)
+    f = np.asarray(f, np.float64)[:m]
+    err = np.asarray(err, np.float64)[:m]
+    it.history[t, idx] = f
+    it.keep_best(t, idx, f, err < loop.ik_tol, qp, gp, gr)
+    if t != loop.steps:
+        it.step(loop, idx, take, g, uj, qp)
+
+
+def _optimize(loop: _Loop, it: _Iterates, target: float, progress: bool, t_start: float):
+    """The optimization: ``loop.steps`` steps of every active candidate, chunk by chunk; a
+    candidate whose best ``F`` reached ``target`` stops (its history holds its last value),
+    a progress line every 10 steps."""
+    steps = loop.steps
     for t in range(steps + 1):
-        idx_all = np.flatnonzero(active)
+        idx_all = np.flatnonzero(it.active)
         if idx_all.size == 0:
             break
-        for c0 in range(0, idx_all.size, chunk_size):
-            idx = idx_all[c0 : c0 + chunk_size]
-            m = idx.size
-            take = np.concatenate([idx, np.full(chunk_size - m, idx[-1])])
-            uj = jnp.asarray(u[take], dt)
-            qj = tuple(jnp.asarray(q[take], dt) for q in qs)
-            f, qp, gp, gr, err, g = _evaluate(scene, cfg, wall_j, uj, qj)
-            f = np.asarray(f, np.float64)[:m]
-            err = np.asarray(err, np.float64)[:m]
-            qp_np = [np.asarray(q, np.float64)[:m] for q in qp]
-            history[t, idx] = f
-            if t == 0:
-                best_f[idx] = f  # the input itself is the first best iterate
-            else:
-                better = (err < ik_tol) & (f > best_f[idx])
-                bi = idx[better]
-                best_f[bi] = f[better]
-                best_step[bi] = t
-                for i in range(scene.k):
-                    best_q[i][bi] = qp_np[i][better]
-                best_gp[bi] = np.asarray(gp, np.float64)[:m][better]
-                best_gr[bi] = np.asarray(gr, np.float64)[:m][better]
-            if t == steps:
-                continue
-            st = jax.tree_util.tree_map(
-                lambda x: jnp.asarray(x[take]) if np.ndim(x) else jnp.asarray(x), opt_np
-            )
-            nu, nq, st = _update(scene, optimizer, g, st, uj, qp)
-            u[idx] = np.asarray(nu, np.float64)[:m]
-            for i in range(scene.k):
-                qs[i][idx] = np.asarray(nq[i], np.float64)[:m]
-
-            def put(full, part):
-                if np.ndim(full):
-                    full[idx] = np.asarray(part)[:m]
-                return full
-
-            opt_np = jax.tree_util.tree_map(put, opt_np, st)
-            n_steps[idx] += 1
-        active &= ~(best_f >= tgt)
-        if progress and (t % 10 == 0 or t == steps or not active.any()):
+        for c0 in range(0, idx_all.size, loop.chunk_size):
+            _refine_chunk(loop, it, t, idx_all[c0 : c0 + loop.chunk_size])
+        it.active &= ~(it.best_f >= target)
+        if progress and (t % 10 == 0 or t == steps or not it.active.any()):
             print(
                 f"refine: step {t}/{steps}, {idx_all.size} candidates refined, "
-                f"best F >= 0: {np.mean(best_f >= 0) * 100:.1f}%, "
+                f"best F >= 0: {np.mean(it.best_f >= 0) * 100:.1f}%, "
                 f"{time.perf_counter() - t_start:.1f} s",
                 file=sys.stderr,
                 flush=True,
             )
-    # Stopped candidates: hold their last value.
-    for t in range(1, steps + 1):
-        miss = np.isnan(history[t])
-        history[t, miss] = history[t - 1, miss]
-    t_opt = time.perf_counter() - t0
-
-    moved = best_step > 0
-    best = Candidates(
-        q=tuple(jnp.asarray(q, dt) for q in best_q),
-        grip_pos=jnp.asarray(best_gp, dt),
-        grip_rot=jnp.asarray(best_gr, dt),
-    )
-    t0 = time.perf_counter()
-    final = screen(scene, best, operation, progress=False, options=screen_options)
-    t_final = time.perf_counter() - t0
-    keep_new = moved & (final.margin >= init.margin)
-    sel = lambda new, old: np.where(keep_new.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-    out_c = Candidates(
-        q=tuple(jnp.asarray(sel(a, b), dt) for a, b in zip(best_q, q_in)),
-        grip_pos=jnp.asarray(sel(best_gp, gp_in), dt),
-        grip_rot=jnp.asarray(sel(best_gr, gr_in), dt),
-    )
-    margin = np.where(keep_new, final.margin, init.margin)
-    objective = np.where(keep_new, best_f, history[0])
-    timings = dict(
-        initial_screen=t_init,
-        optimize=t_opt,
-        final_screen=t_final,
-        total=time.perf_counter() - t_start,
-    )
-    if progress:
-        print(
-            f"refine: {n} candidates, stable {np.mean(init.margin >= 0) * 100:.1f}% -> "
-            f"{np.mean(margin >= 0) * 100:.1f}%, {timings['total']:.1f} s",
-            file=sys.stderr,
-            flush=True,
-        )
-    return RefineResult(
-        candidates=out_c,
-        margin=np.asarray(margin, np.float64),
-        initial_margin=np.asarray(init.margin, np.float64),
-        history=history,
-        objective=np.asarray(objective, np.float64),
-        improved=keep_new,
-        steps_taken=n_steps,
-        timings=timings,
-    )
+    hold_last(it.history)  # stopped candidates: hold their last value

@@ -249,6 +249,57 @@ def check_scene(
     Raises:
       ValueError: a bad ``n``, ``operation`` or ``torque_sources``.
     """
+    n, key, operation, sources = _checked(scene, n, key, operation, torque_sources)
+    o = scene.obj
+    # physical sanity (scale, face normals, the operation against the object)
+    warns = list(scene_messages(scene.arms, o, scene.arm_faces))
+    if operation is not None:
+        reach = max(arm_reach(a)[0] for a in scene.arms)
+        warns += operation_messages(o, operation, reach)
+    facts, more = _scene_report(scene)
+    warns += more
+    # sampled grips, IK per arm
+    opts = dict(scene.ik_options)
+    tol = float(opts.pop("tol", 1e-5))
+    k_params, k_ik = jax.random.split(key)
+    cands, per_arm, (gp, gr) = scene._sample_once(n, k_params, k_ik, tol, opts, detail=True)
+    arms_info = []
+    for i, info in enumerate(per_arm):
+        arm_facts, arm_warns, entry = _arm_report(scene, i, info, sources[i], n)
+        facts += arm_facts
+        warns += arm_warns
+        arms_info.append(entry)
+    # stability of the grips every arm reached
+    facts.append(
+        f"candidates: {cands.n} of {n} sampled grips reached by every arm "
+        f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
+        f"joint limits)"
+    )
+    coll = None
+    if cands.n:
+        coll = check_collisions(scene, cands)
+        facts.append(f"collisions: {coll.summary()}")
+        if coll.n and np.any(coll.collides):
+            warns.append(
+                f"{100 * coll.fraction:.0f}% of the reachable candidates collide: "
+                f"{coll.summary()}; sample_candidates(..., collisions='drop') leaves them "
+                f"out (check the base poses and the object's pose if most do)"
+            )
+    margins = _stability_report(scene, cands, operation, facts, warns)
+    return SceneReport(
+        facts=tuple(facts),
+        warnings=tuple(warns),
+        arms=tuple(arms_info),
+        candidates=cands,
+        margins=margins,
+        operation=operation,
+        collision=None if coll is None else coll.collides,
+    )
+
+
+def _checked(scene, n, key, operation, torque_sources):
+    """:func:`check_scene`'s arguments checked, with their defaults: ``(n, key, operation,
+    torque source labels per arm)``; a ``ValueError`` naming a bad one."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected an integer >= 1, got {n!r}")
     n = int(n)
@@ -272,15 +323,14 @@ def check_scene(
         key = jax.random.PRNGKey(0)
     elif isinstance(key, (int, np.integer)) and not isinstance(key, bool):
         key = jax.random.PRNGKey(int(key))
-    facts, warns, arms_info = [], [], []
-    o = scene.obj
-    # physical sanity (scale, face normals, the operation against the object)
-    warns += scene_messages(scene.arms, o, scene.arm_faces)
-    if operation is not None:
-        reach = max(arm_reach(a)[0] for a in scene.arms)
-        warns += operation_messages(o, operation, reach)
+    return n, key, operation, sources
 
-    # --- gravity
+
+def _scene_report(scene) -> tuple[list, list]:
+    """``(facts, warnings)`` of the scene itself: its gravity (against each arm model's),
+    the object, and the environment's supports, fixtures and placements."""
+    facts, warns = [], []
+    o = scene.obj
     if scene.gravity:
         g = scene.gravity_vector
         facts.append(
@@ -306,148 +356,150 @@ def check_scene(
         env_facts, env_warns = env.placement_report((o.pos, o.rot))
         facts += env_facts
         warns += env_warns
+    return facts, warns
 
-    # --- sampled grips, IK per arm
-    opts = dict(scene.ik_options)
-    tol = float(opts.pop("tol", 1e-5))
-    k_params, k_ik = jax.random.split(key)
-    cands, per_arm, (gp, gr) = scene._sample_once(n, k_params, k_ik, tol, opts, detail=True)
-    for i, (arm, info) in enumerate(zip(scene.arms, per_arm)):
-        face = o.faces[scene.arm_faces[i]]
-        fname = face.name or f"faces[{scene.arm_faces[i]}]"
-        src, none = _torque_source(arm, sources[i])
-        lo, hi = (np.asarray(x, np.float64) for x in arm._tlim)
-        fin = np.isfinite(lo) & np.isfinite(hi)
-        rng_txt = (
-            f"{np.min(hi[fin] - lo[fin]) / 2:.3g}..{np.max(hi[fin] - lo[fin]) / 2:.3g}"
-            if fin.any()
-            else "-"
-        )
-        facts.append(
-            f"arms[{i}]: {arm.dof} joints, tool {arm.tool!r} ({arm.tool_kind}), grips "
-            f"face {fname!r}; torque limits from {src} (half ranges {rng_txt})"
-        )
-        if none:
-            warns.append(
-                f"arms[{i}]: no torque limits for joints {', '.join(none)} (none in "
-                f"the model file and none given)"
-            )
-        reached = info["converged"] & info["within_limits"]
-        n_reach = int(np.sum(reached))
-        beyond = int(np.sum(info["converged"] & ~info["within_limits"]))
-        pe, re = info["pos_err"], info["rot_err"]
-        facts.append(
-            f"arms[{i}]: reaches {n_reach}/{n} sampled grips on {fname!r} (IK error "
-            f"median {np.median(pe):.2g} m / {np.median(re):.2g} rad, max "
-            f"{np.max(pe):.2g} m / {np.max(re):.2g} rad; {beyond} beyond the joint "
-            f"limits)"
-        )
-        if n_reach == 0:
-            warns.append(
-                f"arms[{i}] reaches none of the {n} sampled grips on face {fname!r} "
-                f"(median IK error {np.median(pe):.2g} m, {np.median(re):.2g} rad; "
-                f"{beyond} only beyond the joint limits): is the face within reach, "
-                f"the base pose (base) and the object pose right?"
-            )
-        elif n_reach < 0.25 * n:
-            warns.append(
-                f"arms[{i}] reaches only {n_reach} of the {n} sampled grips on face "
-                f"{fname!r}: most candidates will be dropped"
-            )
-        v, label = approach_axis(arm)
-        ang_z = float(_angle_deg(v, np.array([0.0, 0.0, 1.0])))
-        entry = dict(
-            tool=arm.tool,
-            face=fname,
-            drawn=n,
-            reached=n_reach,
-            beyond_limits=beyond,
-            pos_err=(float(np.median(pe)), float(np.max(pe))),
-            rot_err=(float(np.median(re)), float(np.max(re))),
-            approach=(v, label),
-            approach_angle_deg=float("nan"),
-            torque_source=src,
-        )
-        idx = np.flatnonzero(reached)
-        if idx.size:
-            inward = -(o.rot @ face.normal)
-            zs, apps = [], []
-            for j in idx[:8]:  # a few reached grips, through MuJoCo's C kinematics
-                _, _, Rt = tool_chain(arm, info["q"][j])
-                zs.append(Rt[:, 2])
-                apps.append(Rt @ v)
-            z_ang = _angle_deg(np.array(zs), inward)
-            a_ang = _angle_deg(np.array(apps), inward)
-            entry["approach_angle_deg"] = float(np.min(a_ang))
-            facts.append(
-                f"arms[{i}]: tool frame on {len(zs)} reached grips: z against the "
-                f"face's inward normal {np.max(z_ang):.2g} deg (max); approach "
-                f"(last joint -> tool point) along the tool's {label} "
-                f"({ang_z:.0f} deg from z), {np.min(a_ang):.0f} deg from the inward "
-                f"normal"
-            )
-            if np.min(a_ang) > APPROACH_TOL_DEG:
-                fix = ""
-                if ang_z > 45:
-                    # the whole tool offset that turns z onto the approach axis (composed with
-                    # the offset the arm already has)
-                    total = arm._offset_rot @ _rpy_deg_matrix(_TURN_RPY[label])
-                    fix = (
-                        f"; tool_offset = {{ rpy_deg = {_matrix_rpy_deg(total)} }} in the "
-                        f"scene file (Robot tool_offset=(pos, R) in Python) turns its z "
-                        f"onto the approach"
-                    )
-                warns.append(
-                    f"arms[{i}]: the tool frame {arm.tool!r} approaches along its {label} axis, "
-                    f"not z: the grips put the tool's z axis into the face, so for none of "
-                    f"the {idx.size} reachable grips does the gripper point into the face "
-                    f"({np.min(a_ang):.0f} deg off at best){fix}"
-                )
-        arms_info.append(entry)
 
-    # --- stability of the grips every arm reached
-    margins = np.zeros(0)
+def _arm_report(scene, i: int, info: dict, source: Optional[str], n: int):
+    """``(facts, warnings, entry)`` of arm ``i`` (``entry``: its :attr:`SceneReport.arms`
+    dict) from its IK on the ``n`` sampled grips (``info``): its torque limits, its reach
+    and its tool frame against the face."""
+    arm = scene.arms[i]
+    face = scene.obj.faces[scene.arm_faces[i]]
+    fname = face.name or f"faces[{scene.arm_faces[i]}]"
+    facts, warns, src = _limits_report(arm, i, source, fname)
+    reached = info["converged"] & info["within_limits"]
+    n_reach = int(np.sum(reached))
+    beyond = int(np.sum(info["converged"] & ~info["within_limits"]))
+    pe, re = info["pos_err"], info["rot_err"]
     facts.append(
-        f"candidates: {cands.n} of {n} sampled grips reached by every arm "
-        f"({cands.n_dropped_ik} missed by the IK, {cands.n_dropped_limits} beyond the "
-        f"joint limits)"
+        f"arms[{i}]: reaches {n_reach}/{n} sampled grips on {fname!r} (IK error "
+        f"median {np.median(pe):.2g} m / {np.median(re):.2g} rad, max "
+        f"{np.max(pe):.2g} m / {np.max(re):.2g} rad; {beyond} beyond the joint "
+        f"limits)"
     )
-    coll = None
-    if cands.n:
-        coll = check_collisions(scene, cands)
-        facts.append(f"collisions: {coll.summary()}")
-        if coll.n and np.any(coll.collides):
-            warns.append(
-                f"{100 * coll.fraction:.0f}% of the reachable candidates collide: "
-                f"{coll.summary()}; sample_candidates(..., collisions='drop') leaves them "
-                f"out (check the base poses and the object's pose if most do)"
+    if n_reach == 0:
+        warns.append(
+            f"arms[{i}] reaches none of the {n} sampled grips on face {fname!r} "
+            f"(median IK error {np.median(pe):.2g} m, {np.median(re):.2g} rad; "
+            f"{beyond} only beyond the joint limits): is the face within reach, "
+            f"the base pose (base) and the object pose right?"
+        )
+    elif n_reach < 0.25 * n:
+        warns.append(
+            f"arms[{i}] reaches only {n_reach} of the {n} sampled grips on face "
+            f"{fname!r}: most candidates will be dropped"
+        )
+    v, label = approach_axis(arm)
+    entry = dict(
+        tool=arm.tool,
+        face=fname,
+        drawn=n,
+        reached=n_reach,
+        beyond_limits=beyond,
+        pos_err=(float(np.median(pe)), float(np.max(pe))),
+        rot_err=(float(np.median(re)), float(np.max(re))),
+        approach=(v, label),
+        approach_angle_deg=float("nan"),
+        torque_source=src,
+    )
+    idx = np.flatnonzero(reached)
+    if idx.size:
+        inward = -(scene.obj.rot @ face.normal)
+        entry["approach_angle_deg"] = _approach_report(
+            arm, i, (v, label), [info["q"][j] for j in idx[:8]], idx.size, inward, facts, warns
+        )
+    return facts, warns, entry
+
+
+def _limits_report(arm, i: int, source: Optional[str], fname: str):
+    """``(facts, warnings, source)`` of arm ``i``'s torque limits: where they come from
+    (:func:`_torque_source`), their half ranges, the joints without any."""
+    src, none = _torque_source(arm, source)
+    lo, hi = (np.asarray(x, np.float64) for x in arm._tlim)
+    fin = np.isfinite(lo) & np.isfinite(hi)
+    rng_txt = (
+        f"{np.min(hi[fin] - lo[fin]) / 2:.3g}..{np.max(hi[fin] - lo[fin]) / 2:.3g}"
+        if fin.any()
+        else "-"
+    )
+    facts = [
+        f"arms[{i}]: {arm.dof} joints, tool {arm.tool!r} ({arm.tool_kind}), grips "
+        f"face {fname!r}; torque limits from {src} (half ranges {rng_txt})"
+    ]
+    warns = []
+    if none:
+        warns.append(
+            f"arms[{i}]: no torque limits for joints {', '.join(none)} (none in "
+            f"the model file and none given)"
+        )
+    return facts, warns, src
+
+
+def _approach_report(arm, i: int, approach, qs, n_reached: int, inward, facts, warns) -> float:
+    """Appends the facts (and the warning) of arm ``i``'s tool frame on a few of its
+    ``n_reached`` reached grips (joints ``qs``, through MuJoCo's C kinematics) against the
+    face's inward normal ``inward``; ``approach``: :func:`approach_axis`'s ``(v, label)``.
+    Returns the smallest angle of the approach to the normal."""
+    v, label = approach
+    ang_z = float(_angle_deg(v, np.array([0.0, 0.0, 1.0])))
+    zs, apps = [], []
+    for q in qs:
+        _, _, Rt = tool_chain(arm, q)
+        zs.append(Rt[:, 2])
+        apps.append(Rt @ v)
+    z_ang = _angle_deg(np.array(zs), inward)
+    a_ang = _angle_deg(np.array(apps), inward)
+    facts.append(
+        f"arms[{i}]: tool frame on {len(zs)} reached grips: z against the "
+        f"face's inward normal {np.max(z_ang):.2g} deg (max); approach "
+        f"(last joint -> tool point) along the tool's {label} "
+        f"({ang_z:.0f} deg from z), {np.min(a_ang):.0f} deg from the inward "
+        f"normal"
+    )
+    if np.min(a_ang) > APPROACH_TOL_DEG:
+        fix = ""
+        if ang_z > 45:
+            # the whole tool offset that turns z onto the approach axis (composed with
+            # the offset the arm already has)
+            total = arm._offset_rot @ _rpy_deg_matrix(_TURN_RPY[label])
+            fix = (
+                f"; tool_offset = {{ rpy_deg = {_matrix_rpy_deg(total)} }} in the "
+                f"scene file (Robot tool_offset=(pos, R) in Python) turns its z "
+                f"onto the approach"
             )
+        warns.append(
+            f"arms[{i}]: the tool frame {arm.tool!r} approaches along its {label} axis, "
+            f"not z: the grips put the tool's z axis into the face, so for none of "
+            f"the {n_reached} reachable grips does the gripper point into the face "
+            f"({np.min(a_ang):.0f} deg off at best){fix}"
+        )
+    return float(np.min(a_ang))
+
+
+def _stability_report(scene, cands: Candidates, operation, facts, warns) -> np.ndarray:
+    """Appends the facts (and the warning) of the candidates' margins under ``operation``
+    (:func:`jaxstab.screen`); returns the margins (empty without an operation or a
+    candidate)."""
     if operation is None:
         facts.append("stability: no operation (the scene has no default one)")
-    elif cands.n:
-        from jaxstab.screening import screen
+        return np.zeros(0)
+    if not cands.n:
+        return np.zeros(0)
+    from jaxstab.screening import screen
 
-        res = screen(scene, cands, operation, progress=False)
-        margins = np.asarray(res.margin, np.float64)
-        stable = int(np.sum(res.stable))
-        kind = "conic" if isinstance(operation, ConicOperation) else "idealized"
-        facts.append(
-            f"stability under the {kind} operation: {stable}/{cands.n} stable, margin "
-            f"min {np.min(margins):+.3f}, median {np.median(margins):+.3f}, max "
-            f"{np.max(margins):+.3f}"
-        )
-        if stable == 0:
-            warns.append(
-                f"none of the {cands.n} reachable candidates holds under the "
-                f"operation (best margin {np.max(margins):+.3f}): limits too tight, "
-                f"the force too large, or a frame wrong?"
-            )
-    return SceneReport(
-        facts=tuple(facts),
-        warnings=tuple(warns),
-        arms=tuple(arms_info),
-        candidates=cands,
-        margins=margins,
-        operation=operation,
-        collision=None if coll is None else coll.collides,
+    res = screen(scene, cands, operation, progress=False)
+    margins = np.asarray(res.margin, np.float64)
+    stable = int(np.sum(res.stable))
+    kind = "conic" if isinstance(operation, ConicOperation) else "idealized"
+    facts.append(
+        f"stability under the {kind} operation: {stable}/{cands.n} stable, margin "
+        f"min {np.min(margins):+.3f}, median {np.median(margins):+.3f}, max "
+        f"{np.max(margins):+.3f}"
     )
+    if stable == 0:
+        warns.append(
+            f"none of the {cands.n} reachable candidates holds under the "
+            f"operation (best margin {np.max(margins):+.3f}): limits too tight, "
+            f"the force too large, or a frame wrong?"
+        )
+    return margins

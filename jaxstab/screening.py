@@ -32,7 +32,6 @@ import numpy as np
 
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.grasp import problems_from_arrays
-from jaxstab.problems.collision import check_collisions
 from jaxstab.problems.sanity import warn_operation
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_parts import Candidates
@@ -44,12 +43,22 @@ from jaxstab.solvers.lp.solve import solve_margin
 from jaxstab.solvers.memory import accelerator_memory, default_chunk_size
 from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
 from jaxstab.solvers.pinned import has_pinned
-from jaxstab.solvers.status import EXACT, usable, verdict
 from jaxstab.solvers.status import Status
 from jaxstab.screening_certified import (
     certified_screen,
     check_exact_arguments,
     exact_without_cone,
+)
+from jaxstab.screening_parts import (
+    EarlyStopRows,
+    FailureRates,
+    assemble_result,
+    check_chunk_size,
+    check_collisions_flag,
+    chunk_line,
+    collision_flags,
+    first_bad_status,
+    new_timings,
 )
 from jaxstab.results import ScreenResult  # noqa: F401  (re-exported: its home until now)
 
@@ -176,83 +185,256 @@ _EARLY_STOP_BATCH_CHUNKS = 16
 _EARLY_STOP_PER_CANDIDATE = 2
 
 
-def _early_stop_block(
-    scene, pending, all_w, certify, options, per, status, tried, failed, size, progress=None
-):
-    """Early stopping over a block of candidates (consecutive chunks ``pending``).
+@dataclasses.dataclass
+class _Run:
+    """A grasp screen under way: what every chunk is solved with, and what it fills in.
+
+    Attributes:
+      scene, certify, options: As :func:`screen`'s.
+      all_w: Shape ``(Q, 6)``: the external wrenches checked, the apex's last where checked.
+      per: Shape ``(n, Q)``: every candidate's margin under every force (NaN where skipped).
+      status: Shape ``(n,)``: every candidate's first status that is not exact, else 0.
+      timings: The result's timers (:func:`jaxstab.screening_parts.new_timings`).
+      t_start: When the screen started (``time.perf_counter``), for the progress lines.
+      n_lps: LPs solved so far.
+    """
+
+    scene: Scene
+    all_w: np.ndarray
+    certify: bool
+    options: Optional[SolverOptions]
+    per: np.ndarray
+    status: np.ndarray
+    timings: dict
+    t_start: float
+    n_lps: int = 0
+
+
+def _first_pairs(todo, n_block: int, forces: int, size: int, chunk: int):
+    """The (candidate, force) pairs of a screen's first batch, before any failure rate is
+    known: every force of about a sixteenth of the block's ``n_block`` candidates (as many as
+    fill the padded batch, at most ``size`` pairs)."""
+    few = max(1, min(size // forces, n_block // 16))
+    cand = todo[: max(1, min(_bucket(few * forces, size, chunk), size) // forces)]
+    return np.repeat(cand, forces)[:size], np.tile(np.arange(forces), cand.size)[:size]
+
+
+def _ranked_pairs(todo, done, rate, size: int):
+    """The (candidate, force) pairs of a batch once failure rates are known: the candidates
+    with the fewest forces solved first, each with its next forces by failure rate ``rate
+    (Q,)`` (up to ``_EARLY_STOP_PER_CANDIDATE``, as many as fill the ``size`` pairs)."""
+    todo = todo[np.argsort(done[todo].sum(1), kind="stable")]
+    per_cand = min(done.shape[1], _EARLY_STOP_PER_CANDIDATE, -(-size // todo.size))
+    ranked = np.argsort(np.where(done[todo], np.inf, -rate[None, :]), axis=1, kind="stable")[
+        :, :per_cand
+    ]
+    take = ~done[todo[:, None], ranked]
+    idx = np.broadcast_to(todo[:, None], ranked.shape)[take][:size]
+    return idx, ranked[take][:size]
+
+
+def _solve_pairs(run: _Run, arrays, idx, force, size: int, chunk: int):
+    """``(margin, status)`` of the pairs ``(idx[i], force[i])`` of a block's LP data
+    ``arrays``, solved as one batch padded to its bucket (repeating the last pair)."""
+    k = idx.size
+    b = _bucket(k, size, chunk)
+    pidx = np.concatenate([idx, np.full(b - k, idx[-1])])
+    pforce = np.concatenate([force, np.full(b - k, force[-1])])
+    mar, st = _solve(
+        run.scene,
+        _take(arrays, jnp.asarray(pidx)),
+        run.all_w[pforce],
+        run.certify,
+        run.options,
+        per_candidate=True,
+    )
+    return mar[:k], st[:k]
+
+
+def _early_stop_block(run: _Run, pending, rates: FailureRates, size: int, progress=None):
+    """Early stopping over a block of candidates (consecutive chunks ``pending``, each
+    ``(first row, candidates, LP data)``).
 
     The block's LPs are solved in batches of ``size`` (candidate, force) pairs, each with its
     own external wrench, so every batch is full however many candidates are still alive:
     round by round (the candidates with the fewest forces solved first), each candidate
-    takes the forces it has left that failed most often so far (``failed / tried``, carried
-    over from earlier blocks; as many per candidate as fill the batch: large batches are
-    solved faster per LP), and a candidate that fails one is not solved for the rest.
-    The first batch of a screen, before any rate is known, solves every force of about a
-    sixteenth of the block's candidates (as many as fill its padded batch, at most a batch).
-    Writes ``per`` and ``status`` (rows of the whole screen) and the rates' counts in place;
-    ``progress(lps_done, alive, left)`` is called after each batch when given. Returns the
-    number of LPs solved.
+    takes the forces it has left that failed most often so far (``rates``, carried over from
+    earlier blocks; as many per candidate as fill the batch: large batches are solved faster
+    per LP), and a candidate that fails one is not solved for the rest. The first batch of a
+    screen, before any rate is known, solves every force of about a sixteenth of the block's
+    candidates (:func:`_first_pairs`). Writes ``run.per`` and ``run.status`` and the rates'
+    counts in place; ``progress(lps_done, alive, left)`` is called after each batch when
+    given. Returns the number of LPs solved.
     """
-    opts = options if options is not None else SolverOptions()
-    chunk = chunk_size_of(opts)
+    chunk = chunk_size_of(run.options if run.options is not None else SolverOptions())
     first = pending[0][0]
     arrays = tuple(jnp.concatenate([a[k][:m] for _, m, a in pending]) for k in range(3))
-    nb = arrays[0].shape[0]
-    Q = all_w.shape[0]
-    done = np.zeros((nb, Q), bool)
-    alive = np.ones(nb, bool)
+    n_block, forces = arrays[0].shape[0], run.all_w.shape[0]
+    rows = EarlyStopRows(n_block, forces)
     n_lps = 0
-    while True:
-        todo = np.flatnonzero(alive & ~done.all(1))
-        if not todo.size:
-            break
-        if not tried.any():  # the screen's first batch: every force of a few candidates
-            few = max(1, min(size // Q, nb // 16))
-            cand = todo[: max(1, min(_bucket(few * Q, size, chunk), size) // Q)]
-            idx, force = np.repeat(cand, Q)[:size], np.tile(np.arange(Q), cand.size)[:size]
+    while (todo := rows.todo()).size:
+        if not rates.known:
+            idx, force = _first_pairs(todo, n_block, forces, size, chunk)
         else:
-            # the candidates with the fewest forces solved first, each with its next `per_cand`
-            # forces by failure rate, so that the batch is full
-            todo = todo[np.argsort(done[todo].sum(1), kind="stable")]
-            per_cand = min(Q, _EARLY_STOP_PER_CANDIDATE, -(-size // todo.size))
-            rate = failed / np.maximum(tried, 1)
-            ranked = np.argsort(
-                np.where(done[todo], np.inf, -rate[None, :]), axis=1, kind="stable"
-            )[:, :per_cand]
-            take = ~done[todo[:, None], ranked]
-            idx = np.broadcast_to(todo[:, None], ranked.shape)[take][:size]
-            force = ranked[take][:size]
-        k = idx.size
-        b = _bucket(k, size, chunk)
-        pidx = np.concatenate([idx, np.full(b - k, idx[-1])])
-        pforce = np.concatenate([force, np.full(b - k, force[-1])])
-        mar, st = _solve(
-            scene,
-            _take(arrays, jnp.asarray(pidx)),
-            all_w[pforce],
-            certify,
-            options,
-            per_candidate=True,
-        )
-        mar, st = mar[:k], st[:k]
-        n_lps += k
-        rows = first + idx
-        per[rows, force] = mar
-        done[idx, force] = True
-        bad = ~np.isin(st, EXACT)
-        for r, code in zip(rows[bad], st[bad]):  # the first unusable status of a candidate
-            if status[r] == 0:
-                status[r] = code
-        # A margin >= 0 is a feasible point whatever the status: only a negative margin or
-        # an unusable status fails the candidate.
-        unusable = ~usable(st)
-        fail = ~(mar >= 0) | unusable
-        np.add.at(tried, force, 1)
-        np.add.at(failed, force, fail)
-        alive[idx[fail]] = False
+            idx, force = _ranked_pairs(todo, rows.done, rates.rate(), size)
+        mar, st = _solve_pairs(run, arrays, idx, force, size, chunk)
+        n_lps += idx.size
+        rows.record(idx, force, mar, st, run.per, run.status, first + idx, rates)
         if progress is not None:
-            progress(n_lps, int(alive.sum()), int((alive & ~done.all(1)).sum()))
+            progress(n_lps, int(rows.alive.sum()), int(rows.todo().size))
     return n_lps
+
+
+class _EarlyStopBlocks:
+    """Early stopping across a screen's chunks: the chunks gather into blocks of up to
+    ``_EARLY_STOP_BLOCK_CHUNKS`` chunks (at most ``_EARLY_STOP_BLOCK_MAX`` candidates), each
+    solved by :func:`_early_stop_block` in batches of whole solver chunks of LPs (at most the
+    LPs of a screen chunk, which is sized to the free memory), with failure rates carried
+    over from block to block."""
+
+    def __init__(self, run: _Run, chunk_size: int, progress: bool):
+        self.run = run
+        self.block = max(
+            chunk_size, min(_EARLY_STOP_BLOCK_CHUNKS * chunk_size, _EARLY_STOP_BLOCK_MAX)
+        )
+        forces = run.all_w.shape[0]
+        solver_chunk = chunk_size_of(run.options if run.options is not None else SolverOptions())
+        self.lps_per_batch = min(
+            _EARLY_STOP_BATCH_CHUNKS * solver_chunk,
+            max(solver_chunk, chunk_size * forces // solver_chunk * solver_chunk),
+        )
+        self.rates = FailureRates(forces)
+        self.progress = progress
+        self.pending: list = []
+        self.n_pending = 0
+
+    def batch_line(self, lps: int, alive: int, left: int) -> None:
+        """The progress line after a batch of LPs of a block (stderr)."""
+        print(
+            f"screen (early stop): {lps} LPs solved in this block, {alive} candidates not "
+            f"failed, {left} with forces left, {time.perf_counter() - self.run.t_start:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def add(self, c0: int, m: int, arrays, last: bool) -> None:
+        """Adds the chunk of ``m`` candidates from row ``c0`` (LP data ``arrays``); solves
+        the block (timed as ``solve``) once it is full or ``last`` is the screen's last."""
+        self.pending.append((c0, m, arrays))
+        self.n_pending += m
+        if self.n_pending < self.block and not last:
+            return
+        t0 = time.perf_counter()
+        self.run.n_lps += _early_stop_block(
+            self.run,
+            self.pending,
+            self.rates,
+            self.lps_per_batch,
+            self.batch_line if self.progress else None,
+        )
+        self.pending, self.n_pending = [], 0
+        self.run.timings["solve"] += time.perf_counter() - t0
+
+
+def _default_chunk_size() -> int:
+    """Candidates per screen chunk: 2048 keep a chunk's LP data and solver work in cache on a
+    CPU; fewer when free memory is short (~100 kB per candidate: 9 LPs, their data and
+    temporaries). On a GPU, chunks of up to 65536 candidates within a quarter of its free
+    memory: the per-chunk host work (transfers, bookkeeping) then stays small beside the
+    solve."""
+    dev_free = accelerator_memory()
+    if dev_free is None:
+        return default_chunk_size(_BYTES_PER_CANDIDATE, maximum=2048)
+    return default_chunk_size(_BYTES_PER_CANDIDATE, maximum=65536, available=dev_free)
+
+
+def _forces_checked(scene: Scene, operation, check_apex: bool) -> np.ndarray:
+    """Shape ``(Q, 6)``: the external wrenches a screen checks: the operation's primitives
+    (one for a cone of half angle 0: they are the same force) and, with ``check_apex``, the
+    apex (the weight alone) last."""
+    wext = scene.external_wrenches(operation)  # (P, 6)
+    if isinstance(operation, ConicOperation) and operation.half_angle == 0.0:
+        wext = wext[:1]  # identical primitives
+    return np.concatenate([wext, scene.weight_wrench()[None]]) if check_apex else wext
+
+
+def _chunk_arrays(run: _Run, candidates: Candidates, c0: int, c1: int, pad_to: int):
+    """The LP data of candidates ``c0:c1``, padded to ``pad_to`` rows (repeating the last
+    candidate: every chunk one size, one compilation); kinematics and building timed."""
+    n = run.per.shape[0]
+    take = np.concatenate([np.arange(c0, c1), np.full(pad_to - (c1 - c0), c1 - 1)])
+    sub = candidates[take] if pad_to != n else candidates
+    t0 = time.perf_counter()
+    kin = jax.block_until_ready(run.scene.kinematics(sub))
+    t1 = time.perf_counter()
+    arrays = jax.block_until_ready(run.scene.assemble(kin, sub))
+    t2 = time.perf_counter()
+    run.timings["kinematics"] += t1 - t0
+    run.timings["build"] += t2 - t1
+    return arrays
+
+
+def _solve_chunk(run: _Run, arrays, c0: int, c1: int) -> None:
+    """Solves every force of candidates ``c0:c1`` (a chunk's LP data ``arrays``, padded) and
+    fills in their rows (timed as ``solve``)."""
+    t0 = time.perf_counter()
+    m = c1 - c0
+    mar, st = _solve(run.scene, arrays, run.all_w, run.certify, run.options)  # batch (pad, Q)
+    mar, st = mar[:m], st[:m]
+    run.per[c0:c1] = mar
+    run.n_lps += m * run.all_w.shape[0]
+    run.status[c0:c1] = first_bad_status(st)
+    run.timings["solve"] += time.perf_counter() - t0
+
+
+def _polyhedral_pass(run: _Run, candidates, chunk_size, early_stop, keep_arrays, progress):
+    """Every chunk's kinematics, LPs and solve (with ``early_stop``, in blocks of chunks:
+    :class:`_EarlyStopBlocks`), one progress line per chunk or block. Returns the chunks'
+    ``(LP data, candidates)`` where ``keep_arrays`` (for the robust modes), else ``[]``."""
+    n = run.per.shape[0]
+    chunks_data = []
+    blocks = _EarlyStopBlocks(run, chunk_size, progress) if early_stop else None
+    pad_to = chunk_size if n >= chunk_size else _bucket(n, chunk_size)
+    for c0 in range(0, n, chunk_size):
+        c1 = min(n, c0 + chunk_size)
+        arrays = _chunk_arrays(run, candidates, c0, c1, pad_to)
+        if keep_arrays:
+            chunks_data.append((arrays, c1 - c0))
+        if blocks is not None:
+            blocks.add(c0, c1 - c0, arrays, last=c1 == n)
+        else:
+            _solve_chunk(run, arrays, c0, c1)
+        if progress and (blocks is None or not blocks.pending):
+            chunk_line("screen", c1, n, run.t_start, run.per, percent=True)
+    return chunks_data
+
+
+def _robust_pass(res, run: _Run, operation, robust, chunks_data, chunk_size, progress, exact):
+    """The robust modes after the polyhedral check (timed as ``robust``): ``"exact"``'s
+    certified bracket (:func:`jaxstab.screening_certified.certified_screen`; without a cone,
+    the polyhedral margins), ``"sampled"``'s search (:mod:`jaxstab.screening_exact`).
+    ``chunks_data``: the chunks' LP data, ``None`` where there is no cone to search;
+    ``exact``: ``(exact_samples, exact_steps, exact_tol, exact_splits)``."""
+    samples, steps, tol, splits = exact
+    if chunks_data is not None and robust == "exact":
+        t0 = time.perf_counter()
+        res = certified_screen(
+            _solve, run.scene, operation, res, chunks_data, run.certify, run.options, tol,
+            splits, progress,
+        )  # fmt: skip
+        run.timings["robust"] = time.perf_counter() - t0
+    elif robust == "exact":
+        res = exact_without_cone(res, operation)
+    if chunks_data is not None and robust == "sampled":
+        t0 = time.perf_counter()
+        from jaxstab.screening_exact import sampled_worst_case
+
+        res = sampled_worst_case(
+            _solve, run.scene, operation, res, chunks_data, chunk_size, run.certify,
+            run.options, samples, steps, progress,
+        )  # fmt: skip
+        run.timings["robust"] = time.perf_counter() - t0
+    return res
 
 
 def screen(
@@ -377,182 +559,25 @@ def screen(
         )
     n = scene.check_candidates(candidates)
     warn_operation(scene.arms, scene.obj, operation)
-    if collisions not in (None, True, False):
-        raise ValueError(f"collisions: expected None, True or False, got {collisions!r}")
-    if chunk_size is None:
-        # 2048 candidates keep a chunk's LP data and solver work in cache on a CPU; fewer when
-        # free memory is short (~100 kB per candidate: 9 LPs, their data and temporaries). On
-        # a GPU, chunks of up to 65536 candidates within a quarter of its free memory: the
-        # per-chunk host work (transfers, bookkeeping) then stays small beside the solve.
-        dev_free = accelerator_memory()
-        if dev_free is None:
-            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=2048)
-        else:
-            chunk_size = default_chunk_size(_BYTES_PER_CANDIDATE, maximum=65536, available=dev_free)
-    if (
-        isinstance(chunk_size, bool)
-        or not isinstance(chunk_size, (int, np.integer))
-        or chunk_size < 1
-    ):
-        raise ValueError(f"chunk_size: expected an integer >= 1, got {chunk_size!r}")
+    check_collisions_flag(collisions)
+    chunk_size = check_chunk_size(_default_chunk_size() if chunk_size is None else chunk_size)
     conic = isinstance(operation, ConicOperation)
     if check_apex is None:
         check_apex = conic
-    wext = scene.external_wrenches(operation)  # (P, 6)
-    if conic and operation.half_angle == 0.0:
-        wext = wext[:1]  # identical primitives
-    P = operation.n_forces
-    n_check = wext.shape[0]
-    all_w = np.concatenate([wext, scene.weight_wrench()[None]]) if check_apex else wext
-    Q = all_w.shape[0]  # forces incl. the apex
-    per = np.full((n, Q), np.nan)
-    status = np.zeros(n, np.int32)
-    t = dict(kinematics=0.0, build=0.0, solve=0.0, robust=0.0)
-    n_lps = 0
-    # early stopping: blocks of several chunks, in batches of (candidate, force) pairs
-    pending, n_pending = [], 0
-    block = max(chunk_size, min(_EARLY_STOP_BLOCK_CHUNKS * chunk_size, _EARLY_STOP_BLOCK_MAX))
-    tried, failed_count = np.zeros(Q), np.zeros(Q)
-    # (at most the LPs of a screen chunk, which is sized to the free memory; whole solver chunks)
-    solver_chunk = chunk_size_of(options if options is not None else SolverOptions())
-    lps_per_batch = min(
-        _EARLY_STOP_BATCH_CHUNKS * solver_chunk,
-        max(solver_chunk, chunk_size * Q // solver_chunk * solver_chunk),
-    )
-
-    def batch_line(lps, alive, left):
-        print(
-            f"screen (early stop): {lps} LPs solved in this block, {alive} candidates not "
-            f"failed, {left} with forces left, {time.perf_counter() - t_start:.1f} s",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    chunks_data = []
+    all_w = _forces_checked(scene, operation, check_apex)
+    per, status = np.full((n, all_w.shape[0]), np.nan), np.zeros(n, np.int32)
+    run = _Run(scene, all_w, certify, options, per, status, new_timings(), t_start)
     keep_arrays = robust != "polyhedral" and conic and operation.half_angle > 0
-
-    pad_to = chunk_size if n >= chunk_size else _bucket(n, chunk_size)
-    for c0 in range(0, n, chunk_size):
-        c1 = min(n, c0 + chunk_size)
-        m = c1 - c0
-        # Pad every chunk to one size (repeating its last candidate): one compilation.
-        take = np.concatenate([np.arange(c0, c1), np.full(pad_to - m, c1 - 1)])
-        sub = candidates[take] if pad_to != n else candidates
-        t0 = time.perf_counter()
-        kin = jax.block_until_ready(scene.kinematics(sub))
-        t1 = time.perf_counter()
-        arrays = jax.block_until_ready(scene.assemble(kin, sub))
-        t2 = time.perf_counter()
-        t["kinematics"] += t1 - t0
-        t["build"] += t2 - t1
-        if keep_arrays:
-            chunks_data.append((arrays, m))
-        if early_stop:
-            pending.append((c0, m, arrays))
-            n_pending += m
-            if n_pending >= block or c1 == n:
-                t3 = time.perf_counter()
-                n_lps += _early_stop_block(
-                    scene,
-                    pending,
-                    all_w,
-                    certify,
-                    options,
-                    per,
-                    status,
-                    tried,
-                    failed_count,
-                    lps_per_batch,
-                    batch_line if progress else None,
-                )
-                pending, n_pending = [], 0
-                t["solve"] += time.perf_counter() - t3
-        else:
-            t3 = time.perf_counter()
-            mar, st = _solve(scene, arrays, all_w, certify, options)  # batch (pad_to, Q)
-            mar, st = mar[:m], st[:m]
-            per[c0:c1] = mar
-            n_lps += m * Q
-            bad = ~np.isin(st, EXACT)
-            first_bad = np.where(bad.any(1), st[np.arange(m), np.argmax(bad, 1)], 0)
-            status[c0:c1] = first_bad
-            t["solve"] += time.perf_counter() - t3
-        if progress and not pending:
-            done = c1
-            frac = np.mean(np.nanmin(per[:c1], axis=1) >= 0)
-            print(
-                f"screen: {done}/{n} candidates ({100 * done / n:.0f}%), "
-                f"{time.perf_counter() - t_start:.1f} s, stable so far {100 * frac:.1f}%",
-                file=sys.stderr,
-                flush=True,
-            )
-
-    with np.errstate(invalid="ignore"):
-        per_f = per[:, :n_check]
-        if n_check < P:  # half_angle == 0: every primitive is the same force
-            per_f = np.repeat(per_f, P, axis=1)
-        apex = per[:, -1] if check_apex else np.full(n, np.nan)
-        margin = np.nanmin(per, axis=1) if n else np.zeros(0)
-        filled = np.where(np.isnan(per_f), np.inf, per_f)
-        worst = np.argmin(filled, axis=1) if n else np.zeros(0, int)
-        if check_apex:
-            worst = np.where(apex < np.min(filled, axis=1), -1, worst)
-    # A margin >= 0 is a feasible point of the LP whatever the status (the solver returns exact
-    # primal values), so it certifies stability; only unusable statuses are excluded.
-    stable = verdict(margin, status)
-    res = ScreenResult(
-        margin=margin,
-        stable=stable,
-        per_primitive=per_f,
-        worst_primitive=worst.astype(np.int64),
-        apex_margin=apex,
-        status=status,
-        timings=t,
-        n_lps=n_lps,
-        early_stop=early_stop,
-        robust=robust,
+    chunks_data = _polyhedral_pass(run, candidates, chunk_size, early_stop, keep_arrays, progress)
+    t = run.timings
+    res = assemble_result(
+        per, status, operation.n_forces, check_apex, t, run.n_lps, early_stop, robust
     )
-    if keep_arrays and robust == "exact":
-        t0 = time.perf_counter()
-        res = certified_screen(
-            _solve,
-            scene,
-            operation,
-            res,
-            chunks_data,
-            certify,
-            options,
-            exact_tol,
-            exact_splits,
-            progress,
-        )
-        t["robust"] = time.perf_counter() - t0
-    elif robust == "exact":
-        res = exact_without_cone(res, operation)
-    if keep_arrays and robust == "sampled":
-        t0 = time.perf_counter()
-        from jaxstab.screening_exact import sampled_worst_case
-
-        res = sampled_worst_case(
-            _solve,
-            scene,
-            operation,
-            res,
-            chunks_data,
-            chunk_size,
-            certify,
-            options,
-            exact_samples,
-            exact_steps,
-            progress,
-        )
-        t["robust"] = time.perf_counter() - t0
-    if collisions is not False and (collisions or candidates.collision is not None):
-        t0 = time.perf_counter()
-        flags = candidates.collision
-        if collisions or flags is None:
-            flags = check_collisions(scene, candidates).collides
-            t["collision"] = time.perf_counter() - t0
-        res = dataclasses.replace(res, collision=np.asarray(flags, bool))
+    exact = (exact_samples, exact_steps, exact_tol, exact_splits)
+    kept = chunks_data if keep_arrays else None
+    res = _robust_pass(res, run, operation, robust, kept, chunk_size, progress, exact)
+    flags = collision_flags(scene, candidates, collisions, t)
+    if flags is not None:
+        res = dataclasses.replace(res, collision=flags)
     t["total"] = time.perf_counter() - t_start
     return res
