@@ -164,7 +164,7 @@ def _refine_group(run: _Run, sub: Candidates, idx):
 
 
 def _stacked(fields: dict, k: int, dt) -> Candidates:
-    """The :class:`Candidates` of the per-candidate rows ``fields`` (``q``: a tuple per
+    """The :class:`~jaxstab.Candidates` of the per-candidate rows ``fields`` (``q``: a tuple per
     candidate of its ``k`` arms' joints), as arrays of ``dt``."""
     n = len(fields["q"])
     stacked = {f: jnp.asarray(np.stack(fields[f]), dt) for f in fields if f != "q"}

@@ -50,7 +50,7 @@ import functools
 import math
 import sys
 import time
-from typing import Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -371,7 +371,7 @@ def _finish(loop, it, operation, init, screen_options, seconds, progress, t_star
 
 def _checked(scene, candidates, operation, steps, ik_iterations, temperature, optimizer,
              target, ik_tol):  # fmt: skip
-    """:func:`refine`'s arguments checked, with their defaults: ``(operation, n, steps,
+    """:func:`~jaxstab.refine`'s arguments checked, with their defaults: ``(operation, n, steps,
     ik_iterations, temperature, optimizer)``; a ``ValueError`` naming a bad one."""
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
@@ -437,7 +437,7 @@ def _faces_of(scene: Scene, candidates: Candidates, n: int) -> np.ndarray:
 
 
 def _empty_result(candidates: Candidates, steps: int, t_init: float, t_start: float):
-    """The :class:`RefineResult` of no candidates."""
+    """The :class:`~jaxstab.RefineResult` of no candidates."""
     z = np.zeros(0)
     timings = dict(initial_screen=t_init, optimize=0.0, final_screen=0.0)
     timings["total"] = time.perf_counter() - t_start
@@ -457,7 +457,7 @@ class _Loop:
     cfg: _Config
     optimizer: optax.GradientTransformation
     wall: Array
-    dt: object
+    dt: Any
     steps: int
     chunk_size: int
     ik_tol: float

@@ -298,7 +298,7 @@ def check_scene(
 
 
 def _checked(scene, n, key, operation, torque_sources):
-    """:func:`check_scene`'s arguments checked, with their defaults: ``(n, key, operation,
+    """:func:`~jaxstab.check_scene`'s arguments checked, with their defaults: ``(n, key, operation,
     torque source labels per arm)``; a ``ValueError`` naming a bad one."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected an integer >= 1, got {n!r}")
@@ -360,7 +360,7 @@ def _scene_report(scene) -> tuple[list, list]:
 
 
 def _arm_report(scene, i: int, info: dict, source: Optional[str], n: int):
-    """``(facts, warnings, entry)`` of arm ``i`` (``entry``: its :attr:`SceneReport.arms`
+    """``(facts, warnings, entry)`` of arm ``i`` (``entry``: its :attr:`~jaxstab.SceneReport.arms`
     dict) from its IK on the ``n`` sampled grips (``info``): its torque limits, its reach
     and its tool frame against the face."""
     arm = scene.arms[i]

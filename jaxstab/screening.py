@@ -190,7 +190,7 @@ class _Run:
     """A grasp screen under way: what every chunk is solved with, and what it fills in.
 
     Attributes:
-      scene, certify, options: As :func:`screen`'s.
+      scene, certify, options: As :func:`~jaxstab.screen`'s.
       all_w: Shape ``(Q, 6)``: the external wrenches checked, the apex's last where checked.
       per: Shape ``(n, Q)``: every candidate's margin under every force (NaN where skipped).
       status: Shape ``(n,)``: every candidate's first status that is not exact, else 0.
