@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 .PHONY: demo test test-sanitize fuzz-sanitize lint docs bench clean
 
 # (the fuzz drivers and their data are not part of the library: editing them rebuilds nothing)
-$(VENV)/.core: pyproject.toml setup.py $(filter-out csrc/fuzz_%.cc,$(wildcard csrc/*.cc csrc/*.h))
+$(VENV)/.core: pyproject.toml setup.py $(filter-out csrc/fuzz_%.cc,$(wildcard csrc/*.cc csrc/*.h csrc/*.def))
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[plot]'
@@ -55,12 +55,14 @@ CXX ?= g++
 SAN_DIR := build/sanitize
 SAN_FLAGS := -std=c++17 -O1 -g -fno-omit-frame-pointer -Wno-psabi -fsanitize=address,undefined \
 	-fno-sanitize-recover=undefined
-NATIVE_SOURCES := csrc/margin_lp.cc csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc csrc/ik_dls.cc
+# the grasp LP's sources (csrc/margin_lp.h says which holds what), then the others
+LP_SOURCES := csrc/margin_lp.cc csrc/lp_family.cc csrc/lp_smooth.cc
+NATIVE_SOURCES := $(LP_SOURCES) csrc/ffi.cc csrc/contact_socp.cc csrc/contact_ffi.cc csrc/ik_dls.cc
 # Each fuzz driver also checks INVALID_INPUT on every bad entry, the balance of the returned
 # wrenches, and the stored reference answers of csrc/fuzz_refs_*.txt (tools/make_native_refs.py).
 test-sanitize: $(VENV)/.test
 	mkdir -p $(SAN_DIR)
-	$(CXX) $(SAN_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
+	$(CXX) $(SAN_FLAGS) -Icsrc $(LP_SOURCES) csrc/fuzz_main.cc -o $(SAN_DIR)/fuzz
 	$(SAN_DIR)/fuzz 100000 1 csrc/fuzz_refs_lp.txt
 	$(CXX) $(SAN_FLAGS) -Icsrc csrc/contact_socp.cc csrc/fuzz_contact.cc -o $(SAN_DIR)/fuzz_contact
 	$(SAN_DIR)/fuzz_contact 100000 1 csrc/fuzz_refs_contact.txt
@@ -83,7 +85,7 @@ fuzz-sanitize:
 	mkdir -p $(FUZZ_DIR)
 	$(CXX) $(FUZZ_FLAGS) -Icsrc csrc/contact_socp.cc csrc/fuzz_contact.cc -o $(FUZZ_DIR)/fuzz_contact
 	$(FUZZ_DIR)/fuzz_contact $(FUZZ_N) $(FUZZ_SEED) csrc/fuzz_refs_contact.txt
-	$(CXX) $(FUZZ_FLAGS) -Icsrc csrc/margin_lp.cc csrc/fuzz_main.cc -o $(FUZZ_DIR)/fuzz
+	$(CXX) $(FUZZ_FLAGS) -Icsrc $(LP_SOURCES) csrc/fuzz_main.cc -o $(FUZZ_DIR)/fuzz
 	$(FUZZ_DIR)/fuzz $(FUZZ_N) $(FUZZ_SEED) csrc/fuzz_refs_lp.txt
 
 # ruff (pycodestyle, pyflakes, bugbear; and the formatting: `ruff format` makes it) over the

@@ -72,6 +72,8 @@ class BuildNative(build_ext):
 
 SOURCES = [
     "csrc/margin_lp.cc",
+    "csrc/lp_family.cc",
+    "csrc/lp_smooth.cc",
     "csrc/ffi.cc",
     "csrc/contact_socp.cc",
     "csrc/contact_ffi.cc",
@@ -79,6 +81,12 @@ SOURCES = [
 ]
 DEPENDS = [
     "csrc/margin_lp.h",
+    "csrc/lp_common.h",
+    "csrc/lp_setup.h",
+    "csrc/lp_simplex.h",
+    "csrc/lp_block.h",
+    "csrc/lp_sizes.def",
+    "csrc/status.h",
     "csrc/contact_socp.h",
     "csrc/ik_dls.h",
     "csrc/parallel.h",

@@ -19,10 +19,6 @@
 namespace jaxstab {
 namespace {
 
-// jaxstab.Status codes used here.
-constexpr int32_t kStConverged = 0, kStMaxIterations = 1, kStInfeasible = 3,
-                  kStInvalidInput = 4, kStNumericalError = 5;
-
 constexpr double kEps = std::numeric_limits<double>::epsilon();
 constexpr double kTiny = std::numeric_limits<double>::min() * 1e6;  // guards divisions
 constexpr double kFloorRel = 1e-13;  // relative pivot floor of the Cholesky factors
@@ -1138,7 +1134,7 @@ void ContactBlock::Lanes::Finish(int l, int32_t st, bool usable, const ContactIn
   for (const auto* v : {&out.forces, &out.wrenches, &out.x_out, &out.y_out, &out.lam_cone,
                         &out.lam_rows})
     finite = finite && AllFinite1(*v);
-  if (!finite) Finish(l, kStNumericalError, false, in, out);
+  if (!finite) Finish(l, kNumericalError, false, in, out);
 }
 
 void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in,
@@ -1156,9 +1152,9 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
   for (int l = 0; l < kL; ++l) {
     early[l] = -1;
     if (Invalid(*lane_in[l], c, m, n, has_fmax)) {
-      stop(l, kStInvalidInput);
+      stop(l, kInvalidInput);
     } else if (!Normalize(l, *lane_in[l], cfg)) {
-      stop(l, kStNumericalError);
+      stop(l, kNumericalError);
     }
   }
   for (int k = 0; k < m; ++k) isigw_[k] = 1.0 / sigw_[k];
@@ -1200,7 +1196,7 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
   const M balanced = res_norm <= 1e-8 * (1.0 + bmax);
   const M res_finite = Finite(res_norm);
   for (int l = 0; l < kL; ++l)
-    if (!balanced[l]) stop(l, res_finite[l] ? kStInfeasible : kStNumericalError);
+    if (!balanced[l]) stop(l, res_finite[l] ? kInfeasible : kNumericalError);
   // s0 one below the margin of these forces; xi = x_n - s0 keeps them.
   const V s0 = PrimalMargin(x_.data()) - 1.0;
   for (int i = 0; i < c; ++i) x_[3 * i] -= s0;
@@ -1220,7 +1216,7 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
   hi_ = Bc(1.0);  // y = 0 (every multiplier zero but the cap's) proves s <= 1
   const M start_ok = Finite(s0) & AllFinite(x_) & AllFinite(z_l_) & AllFinite(z_s_) & Finite(lo_);
   for (int l = 0; l < kL; ++l)
-    if (!start_ok[l]) stop(l, kStNumericalError);
+    if (!start_ok[l]) stop(l, kNumericalError);
   M conv = hi_ - lo_ <= tol * (1.0 + Abs(lo_));
   M active = usable & Not(conv);
   merit_g_ = Bc(kInf);
@@ -1391,8 +1387,8 @@ void ContactBlock::Lanes::Solve(const ContactConfig& cfg, const ContactInput* in
     out[l].iterations = iters[l];
     int32_t st = early[l];
     if (st < 0) {
-      st = conv[l] ? kStConverged : kStMaxIterations;
-      if (bad[l] && !conv[l]) st = kStNumericalError;
+      st = conv[l] ? kConverged : kMaxIterations;
+      if (bad[l] && !conv[l]) st = kNumericalError;
     }
     Finish(l, st, early[l] < 0, *lane_in[l], out[l]);
   }

@@ -67,6 +67,7 @@
 #include <vector>
 
 #include "parallel.h"
+#include "status.h"
 
 namespace jaxstab {
 
@@ -90,7 +91,7 @@ struct ContactInput {
 // One problem's answer.
 struct ContactOutput {
   double s = 0;           // raw margin s* (kNoMargin where infeasible or invalid)
-  int32_t status = 0;     // jaxstab.Status code
+  int32_t status = kConverged;  // jaxstab.Status code (status.h)
   int32_t iterations = 0;
   std::vector<double> forces;     // (c,3) world frame
   std::vector<double> wrenches;   // (m) grip frames

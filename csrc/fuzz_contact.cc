@@ -60,10 +60,12 @@ double Draw(std::mt19937_64& rng, double scale, bool wild) {
 }
 
 bool Check(const jaxstab::ContactOutput& ws, int c, int p, int max_it, long index) {
+  using namespace jaxstab;  // (the status codes, status.h)
   const int st = ws.status;
-  bool ok = st == 0 || st == 1 || st == 3 || st == 4 || st == 5;
+  bool ok = st == kConverged || st == kMaxIterations || st == kInfeasible ||
+            st == kInvalidInput || st == kNumericalError;
   ok &= ws.iterations >= 0 && ws.iterations <= max_it;
-  const bool none = st == 3 || st == 4;
+  const bool none = st == kInfeasible || st == kInvalidInput;
   ok &= std::isfinite(ws.s);
   if (none) ok &= ws.s == jaxstab::kNoMargin;
   else ok &= ws.s <= 1.0 + 1e-9;
@@ -284,7 +286,7 @@ bool CheckReferences(const char* path) {
     const jaxstab::ContactOutput& o = blk.out[0];
     const double err = std::fabs(o.s - ref);
     worst = std::max(worst, err);
-    if (o.status != 0 || !(err <= 1e-6 * (1.0 + std::fabs(ref))) ||
+    if (o.status != jaxstab::kConverged || !(err <= 1e-6 * (1.0 + std::fabs(ref))) ||
         !Balanced(d, o, c, m, 1e-6, count)) {
       std::fprintf(stderr, "reference problem %ld: status %d, s %.17g, reference %.17g\n", count,
                    o.status, o.s, ref);
@@ -357,13 +359,13 @@ int main(int argc, char** argv) {
       const jaxstab::ContactOutput& o = blk.out[l];
       if (!Check(o, c, sides, cfg.max_iterations, b)) return 1;
       const bool bad = ExpectInvalid(blk.in[l], c, m, n, fmax);
-      if ((o.status == 4) != bad) {
+      if ((o.status == jaxstab::kInvalidInput) != bad) {
         std::fprintf(stderr, "problem %ld: status %d where INVALID_INPUT is %s\n", b, o.status,
                      bad ? "due" : "wrong");
         return 1;
       }
       invalid_seen += bad;
-      if (o.status == 0 && !Huge(blk.in[l], c, m, n)) {
+      if (o.status == jaxstab::kConverged && !Huge(blk.in[l], c, m, n)) {
         if (!Balanced(blk.in[l], o, c, m, 1e-6, b)) {
           Dump(blk.in[l], c, m, n, fmax, cfg);
           return 1;

@@ -32,6 +32,12 @@
 // Nothing here knows of XLA; ffi.cc binds it. Every buffer belongs to one Workspace, sized
 // once for the problem dimensions (m grip-wrench variables, n joint torques), so one solve
 // allocates nothing.
+//
+// The code, by algorithm: lp_setup.h the setup, lp_simplex.h the simplex with its
+// certificate and answers, lp_block.h the same for four problems at once (the batch's common
+// sizes), lp_smooth.cc the smooth margin, lp_family.cc the warm-started families, and
+// margin_lp.cc the batch (dispatch on the sizes, input and output); lp_common.h holds what
+// they share, lp_sizes.def the sizes with instances of their own, status.h the status codes.
 
 #ifndef JAXSTAB_MARGIN_LP_H_
 #define JAXSTAB_MARGIN_LP_H_
@@ -40,18 +46,9 @@
 #include <vector>
 
 #include "parallel.h"
+#include "status.h"
 
 namespace jaxstab {
-
-// Status codes, the same numbers as jaxstab.Status.
-enum Status : int32_t {
-  kConverged = 0,
-  kMaxIterations = 1,
-  kRankDeficient = 2,
-  kInfeasible = 3,
-  kInvalidInput = 4,
-  kNumericalError = 5,
-};
 
 struct LpConfig {
   int64_t max_steps = 500;  // active-set steps at most
@@ -82,7 +79,7 @@ struct FamilyIo {
   int32_t *status, *steps;
 };
 
-// The LP rows of a block of Workspace::kLanes problems, structure of arrays (margin_lp.cc):
+// The LP rows of a block of Workspace::kLanes problems, structure of arrays (lp_block.h):
 // SetupBlock writes them, SimplexBlock runs the block's simplex on them.
 template <int M, int N> struct LaneLp;
 

@@ -358,7 +358,7 @@ def test_portable_and_avx2_builds_agree(tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "m.npy"), here, rtol=0, atol=1e-11)
 
 
-UNITS = ("margin_lp", "ffi", "contact_socp", "contact_ffi", "ik_dls")
+UNITS = ("margin_lp", "lp_family", "lp_smooth", "ffi", "contact_socp", "contact_ffi", "ik_dls")
 
 
 def test_each_library_holds_only_its_own_build():

@@ -3,7 +3,7 @@
 // a batch written by tools/lp_dump.py, so callgrind can count its instructions
 // deterministically on a loaded machine, and writes the answers for an A/B comparison.
 //
-//   tools/lp_bench.sh BINARY    (g++ with setup.py's AVX2 flags, csrc/margin_lp.cc and this)
+//   tools/lp_bench.sh BINARY    (g++ with setup.py's AVX2 flags, the LP kernel's sources and this)
 //   BINARY IN.bin [reps [threads [OUT.bin]]]
 //
 // reps: the batch is solved that many times (timing); threads: split as ffi.cc does (1 by
