@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
 import subprocess
 import sys
@@ -26,21 +24,19 @@ from jaxstab.cli.pipeline import (
     _quantiles,
     _run_refine,
     _status_counts,
-    _status_name,
     _table,
     _versions,
     _writable_file,
     _writable_folder,
+    print_screen_summary,
     sample,
     screen_chunked,
-    settle_certified,
 )
 from jaxstab.cli.progress import Progress, UsageError
-from jaxstab.cli.files import _candidate_arrays, _candidate_columns, _read_screen, _write_csv
+from jaxstab.cli.files import candidate_arrays, write_csv
 
 
 def cmd_demo(args, prog: Progress) -> int:
-    from jaxstab.cli import plots as _plots
     from jaxstab.io.scenefile import default_scene_path
 
     _count("--n", args.n)
@@ -53,50 +49,70 @@ def cmd_demo(args, prog: Progress) -> int:
         scene, name, op, _ = _load(path, None)
     cands, t_ik = sample(scene, args.n, args.seed, prog)
     res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
+    hist, refine_line = _demo_refine(scene, cands, op, res, prog)
+    with prog.stage("plots", None):
+        pngs = _demo_plots(args.out, scene, cands, op, res, hist)
+    rows = _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line)
+    rows += [("total", f"{time.perf_counter() - t_start:.1f} s"), (None, None), ("plots", None)]
+    print(_table(rows + [("", p) for p in pngs]))
+    return 0
 
+
+def _demo_refine(scene, cands, op, res, prog: Progress):
+    """``(history, line)``: the demo's near misses (at most ``MAX_REFINE``, the closest to
+    stable first) refined, their margin history (``None`` without near misses) and the
+    summary's ``refine`` line."""
     near = np.flatnonzero((res.margin < 0) & (res.margin >= -NEAR_MISS))
     near = near[np.argsort(-res.margin[near])][:MAX_REFINE]
-    hist = None
     if len(near) == 0:
-        refine_line = "skipped (no near misses)"
-    else:
-        refine_out, t_ref = _run_refine(scene, cands, op, near, prog)
-        hist = np.asarray(refine_out.history)
-        now = int(np.sum(refine_out.margin >= 0))
-        refine_line = (
-            f"{t_ref:.1f} s for {len(near)} near misses ({REFINE_STEPS} steps): "
-            f"{now}/{len(near)} now stable, median margin "
-            f"{np.median(refine_out.initial_margin):+.3f} -> "
-            f"{np.median(refine_out.margin):+.3f}"
-        )
+        return None, "skipped (no near misses)"
+    refine_out, t_ref = _run_refine(scene, cands, op, near, prog)
+    now = int(np.sum(refine_out.margin >= 0))
+    line = (
+        f"{t_ref:.1f} s for {len(near)} near misses ({REFINE_STEPS} steps): "
+        f"{now}/{len(near)} now stable, median margin "
+        f"{np.median(refine_out.initial_margin):+.3f} -> "
+        f"{np.median(refine_out.margin):+.3f}"
+    )
+    return np.asarray(refine_out.history), line
 
-    with prog.stage("plots", None):
-        pngs = [
-            _plots.margin_histogram(res.margin, res.stable, os.path.join(args.out, "margins.png")),
-            _plots.face_heatmap(
-                scene,
-                cands.grip_pos,
-                cands.grip_rot,
-                res.stable,
-                os.path.join(args.out, "faces.png"),
-            ),
-            _plots.force_cone(op, os.path.join(args.out, "force_cone.png")),
-        ]
-        if hist is not None:
-            pngs.append(_plots.refinement_curves(hist, os.path.join(args.out, "refinement.png")))
 
+def _demo_plots(out: str, scene, cands, op, res, hist) -> list:
+    """The demo's PNG plots written in the folder ``out`` (margins, faces, force cone, and the
+    refinement when ``hist`` is not ``None``): their paths."""
+    from jaxstab.cli import plots
+
+    pngs = [
+        plots.margin_histogram(res.margin, res.stable, os.path.join(out, "margins.png")),
+        plots.face_heatmap(
+            scene, cands.grip_pos, cands.grip_rot, res.stable, os.path.join(out, "faces.png")
+        ),
+        plots.force_cone(op, os.path.join(out, "force_cone.png")),
+    ]
+    if hist is not None:
+        pngs.append(plots.refinement_curves(hist, os.path.join(out, "refinement.png")))
+    return pngs
+
+
+def _worst_force_line(res) -> str:
+    """The primitive force (or the apex) that is the worst for most failing candidates, and
+    for how many; ``""`` when every candidate is stable."""
+    wp = res.worst_primitive[~res.stable]
+    if not wp.size:
+        return ""
+    vals, cnt = np.unique(wp, return_counts=True)
+    j = int(np.argmax(cnt))
+    name = "apex (weight alone)" if vals[j] < 0 else f"primitive {vals[j]}"
+    return name + f" for {cnt[j]}/{wp.size} failing"
+
+
+def _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line) -> list:
+    """The rows of the demo's summary table up to its ``refine`` line: the scene, the device,
+    the candidates and their verdicts, the timings."""
     q = _quantiles(res.margin)
     n_st = int(np.sum(res.stable))
-    unstable = ~res.stable
-    wp = res.worst_primitive[unstable]
-    worst = ""
-    if wp.size:
-        vals, cnt = np.unique(wp, return_counts=True)
-        j = int(np.argmax(cnt))
-        worst = (
-            "apex (weight alone)" if vals[j] < 0 else f"primitive {vals[j]}"
-        ) + f" for {cnt[j]}/{wp.size} failing"
-    rows = [
+    steady = tim["steady_per_candidate"]
+    return [
         (
             f"jaxstab demo: the default scene, 2 x Panda holding a board, operation "
             f"{_op_desc(name, op)}",
@@ -120,7 +136,7 @@ def cmd_demo(args, prog: Progress) -> int:
             "near misses (-0.25 <= m < 0)",
             f"{int(np.sum((res.margin < 0) & (res.margin >= -NEAR_MISS)))}",
         ),
-        ("most frequent worst force", worst or "-"),
+        ("most frequent worst force", _worst_force_line(res) or "-"),
         ("LPs solved", f"{res.n_lps}"),
         (None, None),
         ("timings", None),
@@ -132,18 +148,13 @@ def cmd_demo(args, prog: Progress) -> int:
         ),
         (
             "screening, steady state",
-            f"{tim['steady_per_candidate'] * 1e6:.0f} us/candidate  "
-            f"({1 / max(tim['steady_per_candidate'], 1e-12):.0f} candidates/s; one chunk of "
+            f"{steady * 1e6:.0f} us/candidate  "
+            f"({1 / max(steady, 1e-12):.0f} candidates/s; one chunk of "
             f"{tim['chunk']} at a time, certification included: not the benchmark's "
             f"10,000-candidate figure)",
         ),
         ("refine", refine_line),
-        ("total", f"{time.perf_counter() - t_start:.1f} s"),
-        (None, None),
-        ("plots", None),
-    ] + [("", p) for p in pngs]
-    print(_table(rows))
-    return 0
+    ]
 
 
 def cmd_screen(args, prog: Progress) -> int:
@@ -188,29 +199,9 @@ def cmd_screen(args, prog: Progress) -> int:
     )
     with open(js, "w") as f:
         json.dump(summary, f, indent=2)
-    _print_screen(summary, name, op, args, [npz, js] + ([args.csv] if args.csv else []))
+    written = [npz, js] + ([args.csv] if args.csv else [])
+    print_screen_summary(summary, name, op, args.certify, written)
     return 0
-
-
-def _print_screen(summary, name, op, args, written) -> None:
-    """The result summary of ``jaxstab screen`` (printed even with --quiet, which silences
-    progress)."""
-    q, cand = summary["margin_quantiles"], summary["candidates"]
-    print(
-        f"{cand['kept']}/{cand['requested']} candidates kept; {summary['stable']} stable "
-        f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
-        f"{'' if args.certify else ' (not certified)'}"
-    )
-    if summary["collisions"] is not None:
-        c = summary["collisions"]
-        print(
-            f"collisions: {c['colliding']} of {cand['kept']} candidates put an arm through the "
-            f"object, another arm, the base plane or the environment "
-            f"({c['stable_and_colliding']} of them stable; arrays: collision)"
-        )
-    if q:
-        print("margin min/10%/50%/90%/max: " + _quantile_line(q))
-    print("wrote " + ", ".join(written))
 
 
 def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
@@ -225,7 +216,7 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
     )
     params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
 
-    arrays = _candidate_arrays(cands, params)
+    arrays = candidate_arrays(cands, params)
     arrays.update(
         margin=res.margin,
         stable=res.stable,
@@ -275,143 +266,9 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
         json.dump(summary, f, indent=2)
     written = [npz, js]
     if args.csv:
-        _write_csv(args.csv, cands, res, params)
+        write_csv(args.csv, cands, res, params)
         written.append(args.csv)
-    _print_screen(summary, name, op, args, written)
-    return 0
-
-
-def cmd_refine(args, prog: Progress) -> int:
-    from jaxstab.cli.plots import grip_face_coordinates
-    from jaxstab.screening import screen
-
-    if args.from_ is None:
-        _count("--n", args.n)
-    _count("--steps", args.steps)
-    _count("--max", args.max)
-    if not (math.isfinite(args.window) and args.window > 0):
-        raise UsageError(f"--window: expected a positive number, got {args.window}")
-    npz, js = _output_paths(args.out)
-    if args.csv:
-        _writable_file(args.csv, "--csv")
-    t_start = time.perf_counter()
-    if args.from_ is not None:
-        scene, _, _, ops = _load(args.scene, None)
-        cands, margin, name, from_certified = _read_screen(args.from_, scene, args.operation, ops)
-        op = ops[name]
-        t_ik = t_screen = 0.0
-        source = dict(kind="from", path=os.path.abspath(args.from_), certified=from_certified)
-    else:
-        scene, name, op, _ = _load(args.scene, args.operation)
-        cands, t_ik = sample(scene, args.n, args.seed, prog)
-        res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
-        margin, t_screen = res.margin, tim["total"]
-        source = dict(kind="sampled", seed=args.seed, requested=cands.n_requested, certified=True)
-    window = (margin < 0) & (margin >= -args.window)
-    found = np.flatnonzero(window)
-    found = found[np.argsort(-margin[found], kind="stable")]  # closest to stable first
-    near, skipped = found[: args.max], max(0, found.size - args.max)
-    if near.size == 0:
-        below = margin[margin < -args.window]
-        hint = (
-            f"; the closest unstable one has margin {below.max():+.3f}: --window "
-            f"{math.ceil(-below.max() * 100) / 100:g} would include it"
-            if below.size and np.isfinite(below.max()) and below.max() > -1e30
-            else ""
-        )
-        print(
-            f"no near misses to refine: none of the {cands.n} candidates has "
-            f"-{args.window:g} <= margin < 0{hint}; widen the window with --window "
-            f"(nothing written)"
-        )
-        return 0
-    if skipped:
-        prog.note(
-            f"refining the {near.size} near misses closest to stable; {skipped} more in "
-            f"the window skipped (--max {args.max})"
-        )
-    out, t_ref = _run_refine(scene, cands, op, near, prog, steps=args.steps)
-    rc = out.candidates
-    # The verdict of the refined candidates, certified like the screen's (HiGHS settles the
-    # margins in doubt, and the candidates whose status is only a bound).
-    t0 = time.perf_counter()
-    with prog.stage("certifying", None):
-        fin = screen(scene, rc, op, certify=True, progress=False)
-        fin, settled = settle_certified(scene, rc, op, fin)
-    t_cert = time.perf_counter() - t0
-    params = grip_face_coordinates(scene, rc.grip_pos, rc.grip_rot)
-
-    arrays = _candidate_arrays(rc, params)
-    arrays.update(
-        index=near,
-        initial_margin=np.asarray(out.initial_margin),
-        refined_margin=np.asarray(out.margin),
-        margin=fin.margin,
-        stable=fin.stable,
-        status=fin.status,
-        history=np.asarray(out.history),
-        improved=np.asarray(out.improved),
-        steps_taken=np.asarray(out.steps_taken),
-    )
-    np.savez(npz, **arrays)
-    n_now = int(np.sum(fin.stable))
-    summary = dict(
-        scene=os.path.abspath(args.scene),
-        operation=_op_json(name, op),
-        source=source,
-        window=args.window,
-        max=args.max,
-        steps=args.steps,
-        candidates=cands.n,
-        near_misses=dict(in_window=int(found.size), refined=int(near.size), skipped=int(skipped)),
-        stable=n_now,
-        stable_fraction=n_now / near.size,
-        improved=int(np.sum(out.improved)),
-        initial_margin_quantiles=_quantiles(out.initial_margin),
-        margin_quantiles=_quantiles(fin.margin),
-        status_counts=_status_counts(fin.status),
-        settled_by_highs=settled,
-        timings=dict(
-            sampling_ik=t_ik,
-            screen=t_screen,
-            refine=t_ref,
-            certify=t_cert,
-            total=time.perf_counter() - t_start,
-        ),
-        arrays={k: list(np.shape(v)) for k, v in arrays.items()},
-        device=_device_line(),
-        versions=_versions(),
-    )
-    with open(js, "w") as f:
-        json.dump(summary, f, indent=2)
-    written = [npz, js]
-    if args.csv:
-        head = ["index", "stable", "margin", "status", "initial_margin", "improved", "steps_taken"]
-        grip_head, grip_cells = _candidate_columns(rc, params)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(head + grip_head)
-            for j in range(near.size):
-                w.writerow(
-                    [
-                        int(near[j]),
-                        int(fin.stable[j]),
-                        f"{fin.margin[j]:.6g}",
-                        _status_name(fin.status[j]),
-                        f"{out.initial_margin[j]:.6g}",
-                        int(out.improved[j]),
-                        int(out.steps_taken[j]),
-                    ]
-                    + grip_cells[j]
-                )
-        written.append(args.csv)
-    skip_note = f" ({skipped} more near misses skipped: --max {args.max})" if skipped else ""
-    print(
-        f"refined {near.size} of {found.size} near misses{skip_note} in {t_ref:.1f} s: "
-        f"{n_now} now stable (certified); median margin "
-        f"{np.median(out.initial_margin):+.3f} -> {np.median(fin.margin):+.3f}"
-    )
-    print("wrote " + ", ".join(written))
+    print_screen_summary(summary, name, op, args.certify, written)
     return 0
 
 

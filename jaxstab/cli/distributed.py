@@ -26,14 +26,13 @@ from jaxstab.cli.pipeline import (
     _count,
     _device_line,
     _load,
-    _op_desc,
     _op_json,
     _output_paths,
-    _quantile_line,
     _quantiles,
     _status_counts,
     _versions,
     _writable_file,
+    print_screen_summary,
     settle_certified,
 )
 from jaxstab.cli.progress import Progress, UsageError
@@ -363,7 +362,7 @@ def _resumed(args, dist, group, run: dict, shard, lo: int, hi: int, prog, tag: s
 
 def _screen_share(args, prog, group, scene, op, draw, lo: int, hi: int, tag: str, clock):
     """Draws and screens blocks ``lo..hi-1``: ``(arrays, meta)`` of this member's share."""
-    from jaxstab.cli.files import _candidate_arrays
+    from jaxstab.cli.files import candidate_arrays
     from jaxstab.cli.plots import grip_face_coordinates
     from jaxstab.screening import screen
 
@@ -383,7 +382,7 @@ def _screen_share(args, prog, group, scene, op, draw, lo: int, hi: int, tag: str
             spent[2:] += np.array([time.perf_counter(), time.process_time()]) - t0
             n_lps += res.n_lps
             params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
-            arrays = _candidate_arrays(cands, params)
+            arrays = candidate_arrays(cands, params)
             arrays.update(
                 margin=res.margin,
                 stable=res.stable,
@@ -486,7 +485,7 @@ def _summary(args, name: str, op, merged: dict, metas: list, count: int) -> dict
 
 def _write_outputs(args, scene, name, op, group, shares, clock) -> int:
     """Process 0: the merged npz, its JSON summary and ``--csv``, each complete or absent."""
-    from jaxstab.cli.files import _write_csv
+    from jaxstab.cli.files import write_csv
 
     npz, js = _output_paths(args.out)
     keys = next((list(a) for a, _ in shares if a), [])
@@ -525,18 +524,8 @@ def _write_outputs(args, scene, name, op, group, shares, clock) -> int:
             robust="polyhedral",
         )
         params = merged["grip_params"]
-        _atomic_write(args.csv, lambda p: _write_csv(p, cands, res, params), by_path=True)
+        _atomic_write(args.csv, lambda p: write_csv(p, cands, res, params), by_path=True)
         written.append(args.csv)
     group.finish()
-    n_kept, requested = summary["candidates"]["kept"], summary["candidates"]["requested"]
-    print(
-        f"{n_kept}/{requested} candidates kept; {summary['stable']} stable "
-        f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
-        f"{'' if args.certify else ' (not certified)'}; {group.count} process"
-        f"{'es' if group.count > 1 else ''}"
-    )
-    q = summary["margin_quantiles"]
-    if q:
-        print("margin min/10%/50%/90%/max: " + _quantile_line(q))
-    print("wrote " + ", ".join(written))
+    print_screen_summary(summary, name, op, args.certify, written, processes=group.count)
     return 0

@@ -9,12 +9,12 @@ import os
 from typing import Optional
 import numpy as np
 from jaxstab.cli.pipeline import (
-    _status_name,
+    status_name,
 )
 from jaxstab.cli.progress import UsageError
 
 
-def _candidate_columns(cands, params) -> tuple[list, list]:
+def candidate_columns(cands, params) -> tuple[list, list]:
     """CSV header and per-candidate cells of the grips: per arm ``a, b, roll`` on its face,
     the grip point and the joint angles."""
     k = params.shape[1]
@@ -36,7 +36,7 @@ def _candidate_columns(cands, params) -> tuple[list, list]:
     return head, cells
 
 
-def _candidate_arrays(cands, params) -> dict:
+def candidate_arrays(cands, params) -> dict:
     arrays = {f"q_{i}": np.asarray(qi) for i, qi in enumerate(cands.q)}
     arrays.update(
         grip_pos=np.asarray(cands.grip_pos),
@@ -46,11 +46,11 @@ def _candidate_arrays(cands, params) -> dict:
     return arrays
 
 
-def _write_csv(path, cands, res, params):
+def write_csv(path, cands, res, params):
     P = res.per_primitive.shape[1]
     head = ["index", "stable", "margin", "status", "worst_primitive", "apex_margin"]
     head += [f"prim_{j}" for j in range(P)]
-    grip_head, grip_cells = _candidate_columns(cands, params)
+    grip_head, grip_cells = candidate_columns(cands, params)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(head + grip_head)
@@ -59,7 +59,7 @@ def _write_csv(path, cands, res, params):
                 c,
                 int(res.stable[c]),
                 f"{res.margin[c]:.6g}",
-                _status_name(res.status[c]),
+                status_name(res.status[c]),
                 int(res.worst_primitive[c]),
                 f"{res.apex_margin[c]:.6g}",
             ]
@@ -67,7 +67,7 @@ def _write_csv(path, cands, res, params):
             w.writerow(row + grip_cells[c])
 
 
-def _read_screen(path: str, scene, operation: Optional[str], ops: dict):
+def read_screen(path: str, scene, operation: Optional[str], ops: dict):
     """``(candidates, margin, op_name, certified)`` from a ``jaxstab screen`` ``.npz`` (and its
     ``.json`` summary when present); UsageError naming ``--from`` on every problem."""
     from jaxstab import Candidates

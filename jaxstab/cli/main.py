@@ -19,12 +19,12 @@ from jaxstab.cli.commands import (
     cmd_bench,
     cmd_check,
     cmd_demo,
-    cmd_refine,
     cmd_screen,
     cmd_show,
 )
 from jaxstab.cli import distributed as _distributed
 from jaxstab.cli.pipeline import MAX_REFINE, NEAR_MISS
+from jaxstab.cli.refine_command import cmd_refine
 from jaxstab.cli.progress import Progress, UsageError
 from jaxstab.compilation_cache import enable_compilation_cache
 
@@ -51,6 +51,7 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser of the ``jaxstab`` command and its subcommands."""
     ap = _Parser(
         prog="jaxstab",
         description="Screen candidate grasps of one or more robot arms for stability under a "
@@ -58,29 +59,46 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--version", action="store_true", help="print the version and exit")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+    _add_demo(sub)
+    _add_screen(sub)
+    _add_refine(sub)
+    _add_check_and_show(sub)
+    _add_bench(sub)
+    return ap
 
-    def add(name, help):
-        return sub.add_parser(name, help=help, description=help, formatter_class=_Formatter)
 
-    def common(p, scene: bool):
-        if scene:
-            p.add_argument("scene", metavar="SCENE.toml", help="scene file (docs/scene_files.md)")
-            p.add_argument(
-                "--operation",
-                default=None,
-                metavar="NAME",
-                help="operation of the scene file (default: its default_operation)",
-            )
-        p.add_argument("--quiet", action="store_true", help="no progress output")
+def _subcommand(sub, name: str, help: str) -> argparse.ArgumentParser:
+    """A subcommand's parser, its help also its description, defaults shown."""
+    return sub.add_parser(name, help=help, description=help, formatter_class=_Formatter)
 
-    d = add("demo", "screen the shipped default scene, print a summary, write plots")
+
+def _common(p, scene: bool) -> None:
+    """The options every subcommand has (``--quiet``), and with ``scene`` the scene file
+    argument and ``--operation``."""
+    if scene:
+        p.add_argument("scene", metavar="SCENE.toml", help="scene file (docs/scene_files.md)")
+        p.add_argument(
+            "--operation",
+            default=None,
+            metavar="NAME",
+            help="operation of the scene file (default: its default_operation)",
+        )
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _add_demo(sub) -> None:
+    """``jaxstab demo``."""
+    d = _subcommand(sub, "demo", "screen the shipped default scene, print a summary, write plots")
     d.add_argument("--n", type=int, default=2000, help="candidates to draw")
     d.add_argument("--out", default="out", help="folder for the PNG plots")
     d.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
-    common(d, False)
+    _common(d, False)
 
-    s = add("screen", "screen random candidates of a scene file")
-    common(s, True)
+
+def _add_screen(sub) -> None:
+    """``jaxstab screen``, with the options of a distributed screen."""
+    s = _subcommand(sub, "screen", "screen random candidates of a scene file")
+    _common(s, True)
     s.add_argument("--n", type=int, default=1000, help="candidates to draw")
     s.add_argument("--seed", type=int, default=0, help="seed of the candidate draw")
     s.add_argument(
@@ -102,12 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _distributed.add_arguments(s)
 
-    r = add(
+
+def _add_refine(sub) -> None:
+    """``jaxstab refine``."""
+    r = _subcommand(
+        sub,
         "refine",
         "refine the near misses of a screen by gradient ascent (the screen's "
         "result with --from, else a new certified screen of --n candidates)",
     )
-    common(r, True)
+    _common(r, True)
     r.add_argument(
         "--from",
         dest="from_",
@@ -138,27 +160,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--csv", default=None, help="also write one CSV row per refined candidate")
 
-    c = add(
+
+def _add_check_and_show(sub) -> None:
+    """``jaxstab check`` and ``jaxstab show``."""
+    c = _subcommand(
+        sub,
         "check",
         "check a scene file on a few sampled grips: reachability of each face, "
         "the tool frames against the face normals, torque-limit sources, "
         "gravity, stability (warnings printed, exit 0)",
     )
-    common(c, True)
+    _common(c, True)
     c.add_argument("--n", type=int, default=16, help="grips to sample")
     c.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
 
-    w = add(
+    w = _subcommand(
+        sub,
         "show",
         "draw a scene file (arms at the best of a few sampled candidates, the "
         "object and its faces, grip regions, tool frames, the force cone)",
     )
-    common(w, True)
+    _common(w, True)
     w.add_argument("--out", default="scene.png", help=f"image file ({', '.join(_PICTURE_TYPES)})")
     w.add_argument("--n", type=int, default=16, help="grips to sample")
     w.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
 
-    b = add("bench", "run benchmarks/{kinematics,solver,screening}.py")
+
+def _add_bench(sub) -> None:
+    """``jaxstab bench``."""
+    b = _subcommand(sub, "bench", "run benchmarks/{kinematics,solver,screening}.py")
     b.add_argument(
         "--quick",
         action="store_true",
@@ -170,8 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAMES",
         help=f"comma list of benchmarks to run ({', '.join(BENCHES)})",
     )
-    common(b, False)
-    return ap
+    _common(b, False)
 
 
 @contextlib.contextmanager

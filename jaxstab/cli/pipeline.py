@@ -95,7 +95,7 @@ def _output_paths(out: str, option: str = "--out") -> tuple[str, str]:
     return _writable_file(npz, option), _writable_file(js, f"{option} (its .json summary)")
 
 
-def _status_name(code) -> str:
+def status_name(code) -> str:
     """``jaxstab.Status`` name of a status code (``"CONVERGED"``, ``"CERTIFIED"``, ...)."""
     from jaxstab.solvers.status import name
 
@@ -104,7 +104,7 @@ def _status_name(code) -> str:
 
 def _status_counts(status) -> dict:
     vals, cnt = np.unique(np.asarray(status), return_counts=True)
-    return {_status_name(v): int(c) for v, c in zip(vals, cnt)}
+    return {status_name(v): int(c) for v, c in zip(vals, cnt)}
 
 
 def _device_line() -> str:
@@ -368,3 +368,29 @@ def _run_refine(scene, cands, op, idx, prog, steps: int = REFINE_STEPS):
     with prog.stage(f"refining {len(idx)} near misses", None):
         out = jaxstab.refine(scene, cands[np.asarray(idx)], op, steps=steps, progress=False)
     return out, time.perf_counter() - t0
+
+
+def print_screen_summary(summary: dict, name, op, certify: bool, written, processes=None) -> None:
+    """The result lines of ``jaxstab screen`` from its JSON ``summary``: kept and stable
+    candidates, the collisions (when the summary counts them), the margin quantiles and the
+    files ``written``. ``processes``: the process count of a distributed screen (added to the
+    first line). Printed even with --quiet, which silences progress."""
+    q, cand = summary["margin_quantiles"], summary["candidates"]
+    line = (
+        f"{cand['kept']}/{cand['requested']} candidates kept; {summary['stable']} stable "
+        f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
+        f"{'' if certify else ' (not certified)'}"
+    )
+    if processes is not None:
+        line += f"; {processes} process{'es' if processes > 1 else ''}"
+    print(line)
+    if summary.get("collisions") is not None:
+        c = summary["collisions"]
+        print(
+            f"collisions: {c['colliding']} of {cand['kept']} candidates put an arm through the "
+            f"object, another arm, the base plane or the environment "
+            f"({c['stable_and_colliding']} of them stable; arrays: collision)"
+        )
+    if q:
+        print("margin min/10%/50%/90%/max: " + _quantile_line(q))
+    print("wrote " + ", ".join(written))

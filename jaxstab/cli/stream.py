@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from jaxstab.cli.pipeline import _status_name, screen_chunked
+from jaxstab.cli.pipeline import status_name, screen_chunked
 from jaxstab.cli.progress import Progress, UsageError
 from jaxstab.cli.stream_files import ArrayStream, streamed_quantiles
 from jaxstab.defaults import STREAM_CHUNK
@@ -53,9 +53,9 @@ class _Rows:
     def add(self, start, cands, res, params):
         if self.w is None:
             return
-        from jaxstab.cli.files import _candidate_columns
+        from jaxstab.cli.files import candidate_columns
 
-        grip_head, grip_cells = _candidate_columns(cands, params)
+        grip_head, grip_cells = candidate_columns(cands, params)
         P = res.per_primitive.shape[1]
         if not self.head:
             head = ["index", "stable", "margin", "status", "worst_primitive", "apex_margin"]
@@ -63,7 +63,7 @@ class _Rows:
             self.head = True
         for c in range(cands.n):
             row = [start + c, int(res.stable[c]), f"{res.margin[c]:.6g}",
-                   _status_name(res.status[c]), int(res.worst_primitive[c]),
+                   status_name(res.status[c]), int(res.worst_primitive[c]),
                    f"{res.apex_margin[c]:.6g}"]  # fmt: skip
             row += [f"{x:.6g}" for x in res.per_primitive[c]]
             self.w.writerow(row + grip_cells[c])
@@ -142,7 +142,7 @@ def stream_screen(scene, op, n: int, seed: int, *, certify: bool, prog: Progress
     return dict(
         counts=counts,
         stable=acc["stable"],
-        status_counts={_status_name(c): k for c, k in sorted(status.items())},
+        status_counts={status_name(c): k for c, k in sorted(status.items())},
         collisions=coll_seen,
         colliding=acc["colliding"],
         stable_and_colliding=acc["stable_and_colliding"],
