@@ -24,6 +24,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from jaxstab.io.arm_file import read_grip, read_robots
 from jaxstab.io.environment_file import ENVIRONMENT_KEYS, read_environment
 
 __all__ = ["SceneFileError", "load_scene", "default_scene_path", "rpy_deg_to_matrix"]
@@ -305,157 +306,22 @@ def load_scene(path):
     Raises:
       SceneFileError: naming the file, the key and the problem (a ``ValueError``).
     """
-    import tomllib
-
-    from jaxstab.problems.operations import ConicOperation, ForcefulOperation
     from jaxstab.problems.environment_scene import EnvironmentScene
     from jaxstab.problems.scene import Scene
-    from jaxstab.problems.scene_parts import Face, Grip, HeldObject
+    from jaxstab.problems.scene_parts import Grip
 
     spath = os.fspath(path)
-    if not os.path.isfile(spath):
-        raise SceneFileError(spath, "", "scene file not found")
-    try:
-        with open(spath, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise SceneFileError(spath, "", f"not valid TOML: {e}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SceneFileError(spath, "", f"cannot read: {e}") from None
-    top = _Reader(spath, data, "")
+    top = _Reader(spath, _read_toml(spath), "")
     folder = os.path.dirname(os.path.abspath(spath))
-
-    # --- gravity (needed before the robots: it is set in their models)
-    g = top.raw("gravity", True)
-    if isinstance(g, bool):
-        gravity_on, gvec = g, None
-    elif isinstance(g, list):
-        gvec = top.vector("gravity", 3)
-        gravity_on = bool(np.linalg.norm(gvec) > 0)
-    else:
-        top.fail("gravity", f"expected true, false or a list of 3 numbers (m/s^2), got {_show(g)}")
-
-    # --- object (its faces are needed to resolve the robots' face names)
-    ob = top.sub("object", required=True)
-    obj_pos, obj_rot = ob.pose()
-    mass = ob.number("mass", nonneg=True)
-    size = ob.vector("size", 3, None, nonneg=True)
-    com = ob.vector("com", 3, [0.0, 0.0, 0.0])
-    ref = ob.vector("ref_point", 3, [0.0, 0.0, 0.0])
-    faces, face_names = [], []
-    for fr in ob.tables("face", required=True):
-        faces.append(_face(fr, size, ob, Face))
-        face_names.append(faces[-1].name)
-    for i, nm in enumerate(face_names):
-        if nm in face_names[:i]:
-            raise SceneFileError(spath, f"object.face[{i}].name", f"duplicate face name {nm!r}")
-    ob.finish()
-    try:
-        obj = HeldObject(
-            pos=obj_pos, rot=obj_rot, mass=mass, com=com, ref_point=ref, faces=tuple(faces)
-        )
-    except ValueError as e:
-        _rewrap(spath, "object", e)
-
-    # --- grip limits (shared; a robot may override)
-    grip_default = None
-    gr = top.sub("grip")
-    if gr is not None:
-        grip_default = _grip(gr, Grip)
-
-    # --- robots
-    models: dict = {}
-    arms, grips, arm_faces, bases = [], [], [], []
-    robot_gravity = None
-    for rr in top.tables("robot", required=True):
-        file = rr.string("file")
-        full = file if os.path.isabs(file) else os.path.join(folder, file)
-        tool = rr.string("tool")
-        base = rr.sub("base")
-        bases.append(base.pose() if base is not None else None)
-        if base is not None:
-            base.finish()
-        off = rr.sub("tool_offset")
-        tool_offset = off.pose() if off is not None else None
-        if off is not None:
-            off.finish()
-        tmax = rr.raw("torque_max", None)
-        torque_limits = None
-        if tmax is not None:
-            if isinstance(tmax, list):
-                t = rr.vector("torque_max", len(tmax), nonneg=True)
-            else:
-                t = np.asarray(rr.number("torque_max", nonneg=True))
-            torque_limits = (-t, t)
-        fname = rr.string("face")
-        if fname not in face_names:
-            rr.fail(
-                "face",
-                f"no face named {fname!r} in object.face (names: "
-                f"{', '.join(repr(n) for n in face_names)})",
-            )
-        arm_faces.append(face_names.index(fname))
-        g_over = rr.sub("grip")
-        grips.append(_grip(g_over, Grip) if g_over is not None else grip_default)
-        if grips[-1] is None:
-            rr.fail("grip", "no grip limits: give a top-level [grip] table or one for this robot")
-        rr.finish()
-        model, efforts = _model(models, full, gvec, rr)
-        if robot_gravity is None:
-            robot_gravity = np.array(model.opt.gravity, np.float64)
-        arms.append(_robot(model, efforts, tool, tool_offset, torque_limits, rr, file))
-
-    # --- operations
-    ops: dict = {}
-    opt = top.sub("operation", required=True)
-    for name in list(opt.table):
-        o = opt.sub(name)
-        kind = o.string("type", choices=("conic", "idealized"))
-        point = o.vector("point", 3)
-        try:
-            if kind == "conic":
-                axis = o.vector("axis", 3, nonzero=True)
-                mag = o.number("magnitude", nonneg=True)
-                half = o.number("half_angle_deg", lo=0.0)
-                if not half < 90.0:
-                    o.fail("half_angle_deg", f"must be < 90 (got {_show(half)})")
-                op = ConicOperation(
-                    point=point,
-                    axis=axis,
-                    magnitude=mag,
-                    half_angle=math.radians(half),
-                    n_primitives=o.number("n_primitives", 8, integer=True, lo=3),
-                )
-            else:
-                op = ForcefulOperation(point=point, force=o.vector("force", 3))
-        except ValueError as e:
-            if isinstance(e, SceneFileError):
-                raise
-            _rewrap(spath, o.prefix, e)
-        o.finish()
-        ops[name] = op
-    if not ops:
-        top.fail("operation", "expected at least one [operation.NAME] table")
-    default = top.string("default_operation", next(iter(ops)))
-    if default not in ops:
-        top.fail(
-            "default_operation",
-            f"no operation named {default!r} (names: {', '.join(repr(n) for n in ops)})",
-        )
-
-    # --- IK options
-    ik = top.sub("ik")
-    ik_options = {}
-    if ik is not None:
-        for k, kw in (
-            ("iterations", dict(integer=True, lo=1)),
-            ("restarts", dict(integer=True, lo=0)),
-            ("tol", dict(positive=True)),
-        ):
-            v = ik.number(k, None, **kw)
-            if v is not None:
-                ik_options[k] = v
-        ik.finish()
+    gravity_on, gvec = _read_gravity(top)  # (needed before the robots: set in their models)
+    obj, size, face_names = _read_object(top)  # (its faces resolve the robots' face names)
+    gr = top.sub("grip")  # grip limits (shared; a robot may override)
+    grip_default = None if gr is None else read_grip(gr, Grip)
+    arms, grips, arm_faces, bases, robot_gravity = read_robots(
+        top, folder, face_names, grip_default, gvec
+    )
+    ops, default = _read_operations(top)
+    ik_options = _read_ik(top)
     env = read_environment(top, size, lambda k, e: _rewrap(spath, k, e))
     top.finish()
 
@@ -481,6 +347,127 @@ def load_scene(path):
     return scene, ordered
 
 
+def _read_toml(spath: str) -> dict:
+    """The parsed TOML of a scene file; SceneFileError when it is missing or unreadable."""
+    import tomllib
+
+    if not os.path.isfile(spath):
+        raise SceneFileError(spath, "", "scene file not found")
+    try:
+        with open(spath, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneFileError(spath, "", f"not valid TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneFileError(spath, "", f"cannot read: {e}") from None
+
+
+def _read_gravity(top: _Reader):
+    """``(gravity_on, gravity_vector)`` from the top-level ``gravity``: a boolean (no vector:
+    the models' own) or a vector of 3 numbers."""
+    g = top.raw("gravity", True)
+    if isinstance(g, bool):
+        return g, None
+    if isinstance(g, list):
+        gvec = top.vector("gravity", 3)
+        return bool(np.linalg.norm(gvec) > 0), gvec
+    top.fail("gravity", f"expected true, false or a list of 3 numbers (m/s^2), got {_show(g)}")
+
+
+def _read_object(top: _Reader):
+    """``(obj, size, face_names)``: the ``[object]`` table as a ``HeldObject`` with its faces,
+    its ``size`` (``None`` when absent) and the names of its faces, in file order."""
+    from jaxstab.problems.scene_parts import Face, HeldObject
+
+    ob = top.sub("object", required=True)
+    obj_pos, obj_rot = ob.pose()
+    mass = ob.number("mass", nonneg=True)
+    size = ob.vector("size", 3, None, nonneg=True)
+    com = ob.vector("com", 3, [0.0, 0.0, 0.0])
+    ref = ob.vector("ref_point", 3, [0.0, 0.0, 0.0])
+    faces, face_names = [], []
+    for fr in ob.tables("face", required=True):
+        faces.append(_face(fr, size, ob, Face))
+        face_names.append(faces[-1].name)
+    for i, nm in enumerate(face_names):
+        if nm in face_names[:i]:
+            raise SceneFileError(top.path, f"object.face[{i}].name", f"duplicate face name {nm!r}")
+    ob.finish()
+    try:
+        obj = HeldObject(
+            pos=obj_pos, rot=obj_rot, mass=mass, com=com, ref_point=ref, faces=tuple(faces)
+        )
+    except ValueError as e:
+        _rewrap(top.path, "object", e)
+    return obj, size, face_names
+
+
+def _read_operations(top: _Reader):
+    """``(operations, default)``: the ``[operation.NAME]`` tables, by name in file order, and
+    the name of the default one (``default_operation``, else the first)."""
+    ops: dict = {}
+    opt = top.sub("operation", required=True)
+    for name in list(opt.table):
+        o = opt.sub(name)
+        ops[name] = _read_operation(o)
+    if not ops:
+        top.fail("operation", "expected at least one [operation.NAME] table")
+    default = top.string("default_operation", next(iter(ops)))
+    if default not in ops:
+        top.fail(
+            "default_operation",
+            f"no operation named {default!r} (names: {', '.join(repr(n) for n in ops)})",
+        )
+    return ops, default
+
+
+def _read_operation(o: _Reader):
+    """One ``[operation.NAME]`` table: a ``ConicOperation`` or a ``ForcefulOperation``."""
+    from jaxstab.problems.operations import ConicOperation, ForcefulOperation
+
+    kind = o.string("type", choices=("conic", "idealized"))
+    point = o.vector("point", 3)
+    try:
+        if kind == "conic":
+            axis = o.vector("axis", 3, nonzero=True)
+            mag = o.number("magnitude", nonneg=True)
+            half = o.number("half_angle_deg", lo=0.0)
+            if not half < 90.0:
+                o.fail("half_angle_deg", f"must be < 90 (got {_show(half)})")
+            op = ConicOperation(
+                point=point,
+                axis=axis,
+                magnitude=mag,
+                half_angle=math.radians(half),
+                n_primitives=o.number("n_primitives", 8, integer=True, lo=3),
+            )
+        else:
+            op = ForcefulOperation(point=point, force=o.vector("force", 3))
+    except ValueError as e:
+        if isinstance(e, SceneFileError):
+            raise
+        _rewrap(o.path, o.prefix, e)
+    o.finish()
+    return op
+
+
+def _read_ik(top: _Reader) -> dict:
+    """The ``[ik]`` options given (``iterations``, ``restarts``, ``tol``)."""
+    ik = top.sub("ik")
+    ik_options = {}
+    if ik is not None:
+        for k, kw in (
+            ("iterations", dict(integer=True, lo=1)),
+            ("restarts", dict(integer=True, lo=0)),
+            ("tol", dict(positive=True)),
+        ):
+            v = ik.number(k, None, **kw)
+            if v is not None:
+                ik_options[k] = v
+        ik.finish()
+    return ik_options
+
+
 def _rewrap(path, key, e):
     msg = " ".join(str(e).split())
     sub, sep, rest = msg.partition(": ")
@@ -488,15 +475,6 @@ def _rewrap(path, key, e):
         key = f"{key}.{sub}" if key else sub
         msg = rest
     raise SceneFileError(path, key, msg) from None
-
-
-def _grip(r: _Reader, Grip):
-    g = Grip(
-        force_max=r.vector("force_max", 3, nonneg=True),
-        torque_max=r.vector("torque_max", 3, nonneg=True),
-    )
-    r.finish()
-    return g
 
 
 def _face(r: _Reader, size, ob: _Reader, Face):
@@ -558,71 +536,3 @@ def _face(r: _Reader, size, ob: _Reader, Face):
         return Face(centre=centre, normal=n, u=u, half_size=hs, roll_range=roll, name=name)
     except ValueError as e:
         _rewrap(r.path, r.prefix, e)
-
-
-def _model(cache: dict, full: str, gvec, rr: _Reader):
-    """The MuJoCo model of a robot file (one per file: arms in one file share it)."""
-    from jaxstab.kinematics.loading import load_model
-
-    key = os.path.realpath(full)
-    if key in cache:
-        return cache[key]
-    if not os.path.isfile(full):
-        rr.fail("file", f"robot file not found: {full}")
-    try:
-        model, efforts = load_model(full)
-    except (ValueError, OSError) as e:
-        msg = " ".join(str(e).split())
-        rr.fail("file", msg[len("path: ") :] if msg.startswith("path: ") else msg)
-    if gvec is not None:
-        model.opt.gravity[:] = gvec
-    cache[key] = (model, efforts)
-    return cache[key]
-
-
-def _robot(model, efforts, tool, tool_offset, torque_limits, rr: _Reader, file: str):
-    from jaxstab.kinematics.robot import Robot
-
-    def build(limits):
-        try:
-            return Robot._build(model, tool, tool_offset, limits, "jax", efforts)
-        except ValueError as e:
-            msg = " ".join(str(e).split())
-            if msg.startswith("tool:"):
-                rr.fail("tool", f"no body or site named {tool!r} in {file}" + _names_hint(msg))
-            if msg.startswith("torque_limits"):
-                rr.fail("torque_max", msg.partition(": ")[2])
-            rr.fail("file", msg)
-
-    robot = build(None)  # the arm's joints (path base -> tool), before its torque limits
-    if torque_limits is not None:
-        n = int(np.size(torque_limits[1]))
-        if np.ndim(torque_limits[1]) and n != robot.dof:
-            rr.fail(
-                "torque_max",
-                f"torque_max needs {robot.dof} numbers for this arm, one per "
-                f"joint from the base to '{tool}' "
-                f"({', '.join(robot.joint_names)}), or one number for all; "
-                f"got {n}",
-            )
-        robot = build(torque_limits)
-    lo, hi = robot._tlim
-    missing = [
-        n for n, a, b in zip(robot.joint_names, lo, hi) if not (np.isfinite(a) and np.isfinite(b))
-    ]
-    if missing:
-        rr.fail(
-            "torque_max",
-            f"the robot file gives no torque limits for joints "
-            f"{', '.join(missing)}; set torque_max",
-        )
-    return robot
-
-
-def _names_hint(msg: str) -> str:
-    # "tool: no body or site named 'x'; bodies: a, b; sites: c" -> " (bodies: ...; sites: ...)"
-    parts = msg.split("; ", 1)
-    if len(parts) == 2:
-        hint = parts[1]
-        return f" ({hint if len(hint) < 400 else hint[:397] + '...'})"
-    return ""
