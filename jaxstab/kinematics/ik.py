@@ -179,93 +179,14 @@ def solve_ik(
     target_rot = to_device(target_rot, target_pos.dtype)
     n = target_pos.shape[0]
     dtype = target_pos.dtype
-    # The chunks are gathered on the host where the targets live there (no compiled gather
-    # per chunk size), on the device otherwise.
-    hosted = [host_array(target_pos), host_array(target_rot)]
-    targets = [t if h is None else h for t, h in zip((target_pos, target_rot), hosted)]
-    # The iterations run in the arm's root frame (one program for arms of the same make).
-    chain, p0, r0 = _native.in_root_frame(robot)
-    xp = np if hosted[0] is not None and hosted[1] is not None else jnp
-    work = np.float64 if use_native else dtype
-    targets = [xp.asarray(t, work) for t in targets]
-    r0t, p0 = xp.asarray(r0.T, work), xp.asarray(p0, work)
-    targets = [
-        xp.einsum("ij,nj->ni", r0t, targets[0] - p0[None]),
-        xp.einsum("ij,njk->nik", r0t, targets[1]),
-    ]
-    lo_np, hi_np = robot.joint_limits
-    finite = np.isfinite(lo_np) & np.isfinite(hi_np)
-    mid = np.where(
-        finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)), robot.q_ref
-    )
-    lo = np.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
-    hi = np.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
-    # Random restarts sample the middle 90% of each limited range, +-pi around q_ref otherwise.
-    lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)  # no inf - inf
-    span_lo = np.where(finite, lo_f + 0.05 * (hi_f - lo_f), robot.q_ref - np.pi)
-    span_hi = np.where(finite, hi_f - 0.05 * (hi_f - lo_f), robot.q_ref + np.pi)
+    chain, targets = _root_frame_targets(robot, target_pos, target_rot, use_native)
+    mid, lo, hi, span_lo, span_hi = _joint_ranges(robot, dtype)
     if q_init is None:
         q_init = mid
     q_init = np.broadcast_to(np.asarray(q_init, dtype=np.float64), (n, robot.dof))
-
-    first_size: list = []  # the first pass's padded size, reused by the restarts
-
-    def run(q0, idx, iters):
-        if use_native:  # the whole batch in one call, no padding
-            out = _native.dls(
-                chain, q0, targets[0][idx], targets[1][idx], lo, hi, iters, damping_min, max_step,
-                stop,
-            )  # fmt: skip
-            return tuple(np.asarray(a, dtype) for a in out)
-        out_q, out_pe, out_re = [], [], []
-        for s in range(0, len(idx), chunk_size):
-            sl = idx[s : s + chunk_size]
-            m = len(sl)
-            pad = chunk_size if len(idx) > chunk_size else _bucket(m)
-            # Restarts (a varying number of failures) run at the first pass's size or at
-            # RESTART_BATCH: at most two compiled programs per arm, whatever fails.
-            if first_size and pad != first_size[0]:
-                pad = (
-                    first_size[0]
-                    if m > min(RESTART_BATCH, first_size[0])
-                    else min(RESTART_BATCH, first_size[0])
-                )
-            if not first_size:
-                first_size.append(pad)
-            take = np.concatenate([sl, np.full(pad - m, sl[-1])])
-            qs = np.asarray(
-                np.concatenate([q0[s : s + m], np.repeat(q0[s + m - 1 : s + m], pad - m, 0)]), dtype
-            )
-            q, pe, re = _dls(
-                chain,
-                qs,
-                targets[0][take],
-                targets[1][take],
-                lo,
-                hi,
-                np.int32(iters),
-                np.asarray(damping_min, dtype),
-                np.asarray(max_step, dtype),
-                np.asarray(stop, dtype),
-            )
-            out_q.append(np.asarray(q)[:m])
-            out_pe.append(np.asarray(pe)[:m])
-            out_re.append(np.asarray(re)[:m])
-        return np.concatenate(out_q), np.concatenate(out_pe), np.concatenate(out_re)
-
-    def attempt(q0, idx):
-        """One attempt for the instances ``idx`` from ``q0``: the two stages."""
-        first = min(iterations, FIRST_STAGE)
-        q, pe, re = run(q0, idx, first)
-        err = np.maximum(pe, re)
-        late = np.flatnonzero(~(err < tol))
-        if iterations > first and late.size:
-            q2, pe2, re2 = run(q[late], idx[late], iterations - first)
-            q[late], pe[late], re[late] = q2, pe2, re2
-            err[late] = np.maximum(pe2, re2)
-        return q, pe, re, err
-
-    q, pe, re, err = attempt(q_init, np.arange(n))
+    params = (damping_min, max_step, stop)
+    runs = _Runs(use_native, chain, targets, (lo, hi), params, dtype, chunk_size)
+    q, pe, re, err = runs.attempt(q_init, np.arange(n), iterations, tol)
     for _ in range(restarts):
         todo = np.flatnonzero(~(err < tol))
         if todo.size == 0:
@@ -275,12 +196,127 @@ def solve_ik(
             jax.random.uniform(sub, (todo.size, robot.dof), dtype=jnp.float32), dtype=np.float64
         )
         q0 = span_lo + u * (span_hi - span_lo)
-        q2, pe2, re2, err2 = attempt(q0, todo)
+        q2, pe2, re2, err2 = runs.attempt(q0, todo, iterations, tol)
         better = ~(err2 >= err[todo])
         sel = todo[better]
         q[sel], pe[sel], re[sel], err[sel] = q2[better], pe2[better], re2[better], err2[better]
     converged = (pe < tol) & (re < tol)
     return q, pe, re, converged
+
+
+def _root_frame_targets(robot, target_pos, target_rot, use_native: bool):
+    """``(chain, [pos, rot])``: the arm's chain in its root frame and the targets moved into
+    it, in the working dtype (float64 for the native library); numpy arrays where the targets
+    live on the host (no compiled gather per chunk size), device arrays otherwise."""
+    hosted = [host_array(target_pos), host_array(target_rot)]
+    targets = [t if h is None else h for t, h in zip((target_pos, target_rot), hosted)]
+    # The iterations run in the arm's root frame (one program for arms of the same make).
+    chain, p0, r0 = _native.in_root_frame(robot)
+    xp = np if hosted[0] is not None and hosted[1] is not None else jnp
+    work = np.float64 if use_native else target_pos.dtype
+    targets = [xp.asarray(t, work) for t in targets]
+    r0t, p0 = xp.asarray(r0.T, work), xp.asarray(p0, work)
+    return chain, [
+        xp.einsum("ij,nj->ni", r0t, targets[0] - p0[None]),
+        xp.einsum("ij,njk->nik", r0t, targets[1]),
+    ]
+
+
+def _joint_ranges(robot, dtype):
+    """``(mid, lo, hi, span_lo, span_hi)``: the default start (the middle of the limits,
+    ``q_ref`` for unlimited joints), the limits the iterations clip to (``+-1e9`` for none, in
+    ``dtype``), and the box the random restarts sample: the middle 90% of each limited range,
+    ``+-pi`` around ``q_ref`` otherwise."""
+    lo_np, hi_np = robot.joint_limits
+    finite = np.isfinite(lo_np) & np.isfinite(hi_np)
+    mid = np.where(
+        finite, 0.5 * (np.where(finite, lo_np, 0) + np.where(finite, hi_np, 0)), robot.q_ref
+    )
+    lo = np.asarray(np.where(np.isfinite(lo_np), lo_np, -1e9), dtype)
+    hi = np.asarray(np.where(np.isfinite(hi_np), hi_np, 1e9), dtype)
+    lo_f, hi_f = np.where(finite, lo_np, 0.0), np.where(finite, hi_np, 0.0)  # no inf - inf
+    span_lo = np.where(finite, lo_f + 0.05 * (hi_f - lo_f), robot.q_ref - np.pi)
+    span_hi = np.where(finite, hi_f - 0.05 * (hi_f - lo_f), robot.q_ref + np.pi)
+    return mid, lo, hi, span_lo, span_hi
+
+
+class _Runs:
+    """The DLS iterations of one :func:`solve_ik` call: runs of chosen instances from chosen
+    starts (in the native library, or in jitted chunks of ``chunk_size``), and attempts of
+    two stages made of them."""
+
+    def __init__(self, use_native, chain, targets, limits, params, dtype, chunk_size: int):
+        """``limits``: ``(lo, hi)`` the joints are clipped to; ``params``: ``(damping_min,
+        max_step, stop_tol)``."""
+        self.use_native, self.chain, self.targets = use_native, chain, targets
+        self.lo, self.hi = limits
+        self.damping_min, self.max_step, self.stop = params
+        self.dtype, self.chunk_size = dtype, chunk_size
+        self.first_size: list = []  # the first pass's padded size, reused by the restarts
+
+    def attempt(self, q0, idx, iterations: int, tol: float):
+        """One attempt for the instances ``idx`` from ``q0``: the two stages."""
+        first = min(iterations, FIRST_STAGE)
+        q, pe, re = self.run(q0, idx, first)
+        err = np.maximum(pe, re)
+        late = np.flatnonzero(~(err < tol))
+        if iterations > first and late.size:
+            q2, pe2, re2 = self.run(q[late], idx[late], iterations - first)
+            q[late], pe[late], re[late] = q2, pe2, re2
+            err[late] = np.maximum(pe2, re2)
+        return q, pe, re, err
+
+    def run(self, q0, idx, iters):
+        """``(q, pos_err, rot_err)`` after ``iters`` iterations of the instances ``idx`` from
+        ``q0``."""
+        targets, dtype = self.targets, self.dtype
+        if self.use_native:  # the whole batch in one call, no padding
+            out = _native.dls(
+                self.chain, q0, targets[0][idx], targets[1][idx], self.lo, self.hi, iters,
+                self.damping_min, self.max_step, self.stop,
+            )  # fmt: skip
+            return tuple(np.asarray(a, dtype) for a in out)
+        out_q, out_pe, out_re = [], [], []
+        for s in range(0, len(idx), self.chunk_size):
+            sl = idx[s : s + self.chunk_size]
+            m = len(sl)
+            pad = self._padded_size(m, len(idx))
+            take = np.concatenate([sl, np.full(pad - m, sl[-1])])
+            qs = np.asarray(
+                np.concatenate([q0[s : s + m], np.repeat(q0[s + m - 1 : s + m], pad - m, 0)]), dtype
+            )
+            q, pe, re = _dls(
+                self.chain,
+                qs,
+                targets[0][take],
+                targets[1][take],
+                self.lo,
+                self.hi,
+                np.int32(iters),
+                np.asarray(self.damping_min, dtype),
+                np.asarray(self.max_step, dtype),
+                np.asarray(self.stop, dtype),
+            )
+            out_q.append(np.asarray(q)[:m])
+            out_pe.append(np.asarray(pe)[:m])
+            out_re.append(np.asarray(re)[:m])
+        return np.concatenate(out_q), np.concatenate(out_pe), np.concatenate(out_re)
+
+    def _padded_size(self, m: int, total: int) -> int:
+        """The compiled batch size of a chunk of ``m`` of a run of ``total`` instances.
+        Restarts (a varying number of failures) run at the first pass's size or at
+        RESTART_BATCH: at most two compiled programs per arm, whatever fails."""
+        pad = self.chunk_size if total > self.chunk_size else _bucket(m)
+        first_size = self.first_size
+        if first_size and pad != first_size[0]:
+            pad = (
+                first_size[0]
+                if m > min(RESTART_BATCH, first_size[0])
+                else min(RESTART_BATCH, first_size[0])
+            )
+        if not first_size:
+            first_size.append(pad)
+        return pad
 
 
 # Where an IK instance stops iterating, in float64 (solve_ik's stop_tol): Gauss-Newton steps

@@ -180,58 +180,80 @@ class _Checker:
         self.clearance = float(clearance)
         spec = mujoco.MjSpec()
         spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
-        w = spec.worldbody
-        all_arms = (1 << scene.k) - 1
         self.category = []  # per geom of the combined model: arm index, or -1 obj, -2 plane, -3 env
         self.names = []
         self.arm_geoms = []  # per arm: (first combined body index, count)
-        body = 0
+        self._add_arms(spec.worldbody)
+        self.n_free = len(self.category)
+        o = scene.obj
+        # (placed: the object's pose is each candidate's, a mocap body moved per candidate)
+        box = object_box(o, object_half_size)
+        self._add_static(
+            spec.worldbody, "object", _G.mjGEOM_BOX, box, o.pos, o.rot, _OBJ_BIT, -1, bool(placed)
+        )
+        if plane:
+            p, up = base_plane(scene)
+            rot = _frame_z(up[None])[0]
+            self._add_static(spec.worldbody, "base_plane", _G.mjGEOM_PLANE, [1, 1, 1], p, rot,
+                             _ENV_BIT, -2)  # fmt: skip
+        self._add_model_geometry(spec.worldbody)
+        for e, eg in enumerate(environment):
+            self._add_static(spec.worldbody, f"env{e}", _KINDS[eg.kind], eg.size, eg.pos, eg.rot,
+                             _ENV_BIT, -3)  # fmt: skip
+        self.spec = spec
+        self.model = spec.compile()
+        self._exclude_always()
+        self.spheres = SpherePrecheck(self.model, self.n_free, self.always)
 
-        def piece(name, gtype, size, i, hand):
-            nonlocal body
-            b = w.add_body(name=name)
-            b.add_freejoint()
-            aff = (all_arms & ~(1 << i)) | _ENV_BIT | (0 if hand else _OBJ_BIT)
-            b.add_geom(type=gtype, size=size, contype=1 << i, conaffinity=aff,
-                       margin=self.clearance, gap=0.0)  # fmt: skip
-            self.category.append(i)
-            self.names.append(name)
-            body += 1
+    def _add_piece(self, w, name, gtype, size, i, hand):
+        """A free body of arm ``i`` (a link geometry or a segment capsule), colliding with the
+        other arms, the environment and (unless it is part of the ``hand``) the object."""
+        all_arms = (1 << self.scene.k) - 1
+        b = w.add_body(name=name)
+        b.add_freejoint()
+        aff = (all_arms & ~(1 << i)) | _ENV_BIT | (0 if hand else _OBJ_BIT)
+        b.add_geom(type=gtype, size=size, contype=1 << i, conaffinity=aff,
+                   margin=self.clearance, gap=0.0)  # fmt: skip
+        self.category.append(i)
+        self.names.append(name)
 
-        for i, (arm, lay) in enumerate(zip(scene.arms, self.layout)):
-            start = body
+    def _add_arms(self, w) -> None:
+        """The arms' pieces, arm by arm: their link geometries (a mesh as its bounding box) and
+        the capsules of their segments between joint anchors (a sphere for a zero length)."""
+        for i, (arm, lay) in enumerate(zip(self.scene.arms, self.layout)):
+            start = len(self.category)
             m = arm.model
             for j, g in enumerate(lay.gids):
                 if lay.boxes[j]:
                     size = np.maximum(m.geom_aabb[g, 3:], 1e-4)
-                    piece(f"a{i}g{g}", _G.mjGEOM_BOX, size, i, lay.hand_geom[j])
+                    self._add_piece(w, f"a{i}g{g}", _G.mjGEOM_BOX, size, i, lay.hand_geom[j])
                 else:
-                    piece(f"a{i}g{g}", m.geom_type[g], m.geom_size[g], i, lay.hand_geom[j])
+                    self._add_piece(
+                        w, f"a{i}g{g}", m.geom_type[g], m.geom_size[g], i, lay.hand_geom[j]
+                    )
             lens = self._segment_lengths(arm, lay)
             for s, length in enumerate(lens):
                 if length < 1e-6:
-                    piece(f"a{i}s{s}", _G.mjGEOM_SPHERE, [self.radius, 0, 0], i, lay.hand_seg[s])
+                    size = [self.radius, 0, 0]
+                    self._add_piece(w, f"a{i}s{s}", _G.mjGEOM_SPHERE, size, i, lay.hand_seg[s])
                 else:
                     size = [self.radius, length / 2, 0]
-                    piece(f"a{i}s{s}", _G.mjGEOM_CAPSULE, size, i, lay.hand_seg[s])
-            self.arm_geoms.append((start, body - start))
-        self.n_free = body
+                    self._add_piece(w, f"a{i}s{s}", _G.mjGEOM_CAPSULE, size, i, lay.hand_seg[s])
+            self.arm_geoms.append((start, len(self.category) - start))
 
-        def static(name, gtype, size, pos, rot, bit, cat, mocap=False):
-            b = w.add_body(name=name, pos=pos, quat=_quat_from_mat(rot), mocap=mocap)
-            b.add_geom(type=gtype, size=size, contype=bit, conaffinity=0, margin=self.clearance)
-            self.category.append(cat)
-            self.names.append(name)
+    def _add_static(self, w, name, gtype, size, pos, rot, bit, cat, mocap=False):
+        """A fixed (or ``mocap``) body of the world of category ``cat``, of collision bit
+        ``bit``."""
+        b = w.add_body(name=name, pos=pos, quat=_quat_from_mat(rot), mocap=mocap)
+        b.add_geom(type=gtype, size=size, contype=bit, conaffinity=0, margin=self.clearance)
+        self.category.append(cat)
+        self.names.append(name)
 
-        o = scene.obj
-        # (placed: the object's pose is each candidate's, a mocap body moved per candidate)
-        box = object_box(o, object_half_size)
-        static("object", _G.mjGEOM_BOX, box, o.pos, o.rot, _OBJ_BIT, -1, mocap=bool(placed))
-        if plane:
-            p, up = base_plane(scene)
-            static("base_plane", _G.mjGEOM_PLANE, [1, 1, 1], p, _frame_z(up[None])[0], _ENV_BIT, -2)
+    def _add_model_geometry(self, w) -> None:
+        """The fixed, colliding world geometry of the arms' models (once per model and base),
+        placed by each arm's base; a mesh as its bounding box."""
         seen = set()
-        for i, arm in enumerate(scene.arms):  # the models' fixed, colliding world geometry
+        for i, arm in enumerate(self.scene.arms):
             m = arm.model
             key = (id(m), arm.base[0].tobytes(), arm.base[1].tobytes())
             if key in seen:
@@ -250,13 +272,7 @@ class _Checker:
                 if gt not in _PRIMITIVES and gt != int(_G.mjGEOM_PLANE):
                     pos = pos + bR @ R @ m.geom_aabb[g, :3]
                     gt, size = int(_G.mjGEOM_BOX), np.maximum(m.geom_aabb[g, 3:], 1e-4)
-                static(f"m{i}g{g}", gt, size, pos, bR @ R, _ENV_BIT, -3)
-        for e, eg in enumerate(environment):
-            static(f"env{e}", _KINDS[eg.kind], eg.size, eg.pos, eg.rot, _ENV_BIT, -3)
-        self.spec = spec
-        self.model = spec.compile()
-        self._exclude_always()
-        self.spheres = SpherePrecheck(self.model, self.n_free, self.always)
+                self._add_static(w, f"m{i}g{g}", gt, size, pos, bR @ R, _ENV_BIT, -3)
 
     def _segment_lengths(self, arm, lay):
         d = mujoco.MjData(arm.model)

@@ -133,8 +133,36 @@ def check_problem(problem: ContactProblem):
     if len(ps) < 2 or ps[-1] != 3 or ps[-2] < 1:
         raise ValueError(f"points: expected shape (..., c, 3) with c >= 1, got {ps}")
     c = ps[-2]
-    grips = problem.grasp_matrix is not None
-    if grips:
+    m, n = _robot_sizes(problem)
+    spec = [
+        ("points", (c, 3)),
+        ("normals", (c, 3)),
+        ("friction", (c,)),
+        ("external_wrench", (6,)),
+        ("reference_point", (3,)),
+        ("max_normal_force", (c,)),
+        ("grasp_matrix", (6, m)),
+        ("wrench_lo", (m,)),
+        ("wrench_hi", (m,)),
+        ("jacobian_t", (n, m)),
+        ("torque_lo", (n,)),
+        ("torque_hi", (n,)),
+        ("torque_offset", (n,)),
+    ]
+    batch = _batch_shape(problem, spec)
+    _check_finite(problem, [name for name, _ in spec])
+    _check_unit_normals(problem)
+    if _concrete(problem.points) and _concrete(problem.normals):
+        warn_contacts(problem.points, problem.normals, stacklevel=4)
+    _check_bounds(problem)
+    return batch, c, m, n
+
+
+def _robot_sizes(problem: ContactProblem) -> tuple[int, int]:
+    """``(m, n)``: the grip-wrench variables (``grasp_matrix``'s columns, 0 without robot
+    grips) and the torque rows (``jacobian_t``'s rows, 0 without one), with the fields that
+    come with each checked present (or absent without it)."""
+    if problem.grasp_matrix is not None:
         gs = _shape(problem.grasp_matrix)
         if len(gs) < 2 or gs[-2] != 6 or gs[-1] % 6 or gs[-1] == 0:
             raise ValueError(f"grasp_matrix: expected shape (..., 6, 6k) with k >= 1, got {gs}")
@@ -165,21 +193,12 @@ def check_problem(problem: ContactProblem):
         for name in ("torque_lo", "torque_hi", "torque_offset"):
             if getattr(problem, name) is not None:
                 raise ValueError(f"{name}: given without jacobian_t")
-    spec = [
-        ("points", (c, 3)),
-        ("normals", (c, 3)),
-        ("friction", (c,)),
-        ("external_wrench", (6,)),
-        ("reference_point", (3,)),
-        ("max_normal_force", (c,)),
-        ("grasp_matrix", (6, m)),
-        ("wrench_lo", (m,)),
-        ("wrench_hi", (m,)),
-        ("jacobian_t", (n, m)),
-        ("torque_lo", (n,)),
-        ("torque_hi", (n,)),
-        ("torque_offset", (n,)),
-    ]
+    return m, n
+
+
+def _batch_shape(problem: ContactProblem, spec) -> tuple:
+    """The broadcast batch shape of the fields given, each checked to end in its trailing
+    shape of ``spec`` (``(name, shape)`` pairs)."""
     batches = {}
     for name, want in spec:
         v = getattr(problem, name)
@@ -190,13 +209,21 @@ def check_problem(problem: ContactProblem):
             raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, want))}), got {s}")
         batches[name] = s[: len(s) - len(want)]
     try:
-        batch = tuple(np.broadcast_shapes(*batches.values()))
+        return tuple(np.broadcast_shapes(*batches.values()))
     except ValueError:
         raise ValueError(
             f"ContactProblem: the leading batch shapes do not broadcast: {batches}"
         ) from None
-    # values, where concrete
-    for name, _ in spec:
+
+
+def _concrete(v) -> bool:
+    """``v`` is given and not traced (its values can be checked)."""
+    return v is not None and not isinstance(v, jax.core.Tracer)
+
+
+def _check_finite(problem: ContactProblem, names) -> None:
+    """The concrete fields among ``names`` are real arrays without NaN or infinities."""
+    for name in names:
         v = getattr(problem, name)
         if v is None or isinstance(v, jax.core.Tracer):
             continue
@@ -207,7 +234,10 @@ def check_problem(problem: ContactProblem):
             raise ValueError(
                 f"{name}: {int(a.size - np.count_nonzero(np.isfinite(a)))} entries are NaN or infinite"
             )
-    _concrete = lambda v: v is not None and not isinstance(v, jax.core.Tracer)
+
+
+def _check_unit_normals(problem: ContactProblem) -> None:
+    """Concrete normals are unit vectors (to 1e-3)."""
     if _concrete(problem.normals):
         nn = np.linalg.norm(np.asarray(problem.normals, np.float64), axis=-1)
         if nn.size and np.max(np.abs(nn - 1.0)) > 1e-3:
@@ -216,8 +246,11 @@ def check_problem(problem: ContactProblem):
                 f"normals: expected unit vectors, got norm {nn[i]:.6g} at index "
                 f"{tuple(int(k) for k in i)}"
             )
-    if _concrete(problem.points) and _concrete(problem.normals):
-        warn_contacts(problem.points, problem.normals, stacklevel=4)
+
+
+def _check_bounds(problem: ContactProblem) -> None:
+    """Concrete friction coefficients and normal-force caps are >= 0, and the lower limits of
+    the grip wrenches and torques are at most the upper ones."""
     for name in ("friction", "max_normal_force"):
         v = getattr(problem, name)
         if _concrete(v) and np.size(v) and np.min(np.asarray(v)) < 0:
@@ -229,7 +262,6 @@ def check_problem(problem: ContactProblem):
             if la.size and np.any(la > ha):
                 idx = tuple(int(i) for i in np.argwhere(la > ha)[0])
                 raise ValueError(f"{lo_name} > {hi_name} at index {idx}: {la[idx]} > {ha[idx]}")
-    return batch, c, m, n
 
 
 FIELDS = (

@@ -214,36 +214,13 @@ def contacts_from_mujoco(
       ValueError: an unknown ``body``, a ``gap`` that is not a finite number ``>= 0``, or a
         ``friction`` that is neither a rule nor a number ``>= 0``.
     """
-    import copy
-
-    import mujoco
-
-    if isinstance(body, str):
-        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
-        if bid < 0:
-            raise ValueError(f"body: no body named {body!r} in the model")
-    else:
-        bid = int(body)
-        if not 0 <= bid < model.nbody:
-            raise ValueError(f"body: expected an id in [0, {model.nbody}), got {bid}")
+    bid = _body_id(model, body)
     rule = _friction_rule(friction)
     if gap is not None:
-        ok = not isinstance(gap, (bool, str))
-        try:
-            g = float(gap) if ok else float("nan")
-        except (TypeError, ValueError):
-            g = float("nan")
-        if not (np.isfinite(g) and g >= 0):
-            raise ValueError(f"gap: expected a finite number >= 0 (m) or None, got {gap!r}")
-        m = copy.copy(model)
-        mine = np.flatnonzero(m.geom_bodyid == bid)
-        m.geom_margin[mine] = np.maximum(m.geom_margin[mine], g)
-        ours = np.isin(m.pair_geom1, mine) | np.isin(m.pair_geom2, mine)  # explicit pairs
-        m.pair_margin[ours] = np.maximum(m.pair_margin[ours], g)
-        d = copy.copy(data)
-        mujoco.mj_collision(m, d)
+        g = _checked_gap(gap)
+        d = _collided(model, data, bid, g)
     else:
-        m, d = model, data
+        d = data
     pairs = {
         (int(min(a, b)), int(max(a, b))): float(model.pair_friction[k, 0])
         for k, (a, b) in enumerate(zip(model.pair_geom1, model.pair_geom2))
@@ -265,21 +242,8 @@ def contacts_from_mujoco(
         geoms.append((mine_g, other_g))
         pts.append(np.array(con.pos, np.float64))
         nrm.append(normal / np.linalg.norm(normal))
-        own, env = float(model.geom_friction[mine_g, 0]), float(model.geom_friction[other_g, 0])
         explicit = pairs.get((min(mine_g, other_g), max(mine_g, other_g)))
-        fr.append(
-            explicit
-            if explicit is not None and not isinstance(rule, float)
-            else min(own, env)
-            if rule == "min"
-            else env
-            if rule == "environment"
-            else own
-            if rule == "object"
-            else float(con.friction[0])
-            if rule == "mujoco"
-            else float(rule)
-        )
+        fr.append(_contact_friction(rule, model, mine_g, other_g, explicit, con))
         dist.append(float(con.dist))
     if not pts:
         return MujocoContacts(
@@ -291,4 +255,68 @@ def contacts_from_mujoco(
         )
     return MujocoContacts(
         np.stack(pts), np.stack(nrm), np.asarray(fr), np.asarray(geoms, int), np.asarray(dist)
+    )
+
+
+def _body_id(model, body) -> int:
+    """The id of ``body`` (an id or a name) in ``model``; ValueError when there is none."""
+    import mujoco
+
+    if isinstance(body, str):
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
+        if bid < 0:
+            raise ValueError(f"body: no body named {body!r} in the model")
+    else:
+        bid = int(body)
+        if not 0 <= bid < model.nbody:
+            raise ValueError(f"body: expected an id in [0, {model.nbody}), got {bid}")
+    return bid
+
+
+def _checked_gap(gap) -> float:
+    """``gap`` as a float; ValueError unless it is a finite number ``>= 0``."""
+    ok = not isinstance(gap, (bool, str))
+    try:
+        g = float(gap) if ok else float("nan")
+    except (TypeError, ValueError):
+        g = float("nan")
+    if not (np.isfinite(g) and g >= 0):
+        raise ValueError(f"gap: expected a finite number >= 0 (m) or None, got {gap!r}")
+    return g
+
+
+def _collided(model, data, bid: int, g: float):
+    """A copy of ``data`` after a collision pass on a copy of ``model`` in which the geoms of
+    body ``bid`` (and the explicit pairs with one of them) have a margin of at least ``g``."""
+    import copy
+
+    import mujoco
+
+    m = copy.copy(model)
+    mine = np.flatnonzero(m.geom_bodyid == bid)
+    m.geom_margin[mine] = np.maximum(m.geom_margin[mine], g)
+    ours = np.isin(m.pair_geom1, mine) | np.isin(m.pair_geom2, mine)  # explicit pairs
+    m.pair_margin[ours] = np.maximum(m.pair_margin[ours], g)
+    d = copy.copy(data)
+    mujoco.mj_collision(m, d)
+    return d
+
+
+def _contact_friction(rule, model, mine_g: int, other_g: int, explicit, con) -> float:
+    """The friction coefficient of one contact under ``rule`` (see
+    :func:`contacts_from_mujoco`): ``explicit``, an explicit pair's own, wins over every rule
+    but a number."""
+    own, env = float(model.geom_friction[mine_g, 0]), float(model.geom_friction[other_g, 0])
+    return (
+        explicit
+        if explicit is not None and not isinstance(rule, float)
+        else min(own, env)
+        if rule == "min"
+        else env
+        if rule == "environment"
+        else own
+        if rule == "object"
+        else float(con.friction[0])
+        if rule == "mujoco"
+        else float(rule)
     )
