@@ -155,6 +155,115 @@ def _scale_for_target(e, g, target):
     return np.clip(np.min(t, -1), 0.0, None)
 
 
+def _checked_sizes(batch, n_grips, dofs, dtype) -> tuple:
+    """:func:`random_grasp_problems`'s sizes and dtype checked (a ValueError naming the
+    argument); the joints per arm as a tuple of ``n_grips`` ints."""
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch: expected an int >= 1, got {batch!r}")
+    if (
+        isinstance(n_grips, bool)
+        or not isinstance(n_grips, (int, np.integer))
+        or not 1 <= n_grips <= 3
+    ):
+        raise ValueError(f"n_grips: expected an int in 1..3, got {n_grips!r}")
+    if isinstance(dofs, (int, np.integer)):
+        dofs = (int(dofs),) * n_grips
+    dofs = tuple(dofs)
+    if len(dofs) != n_grips or any(not isinstance(d, (int, np.integer)) or d < 1 for d in dofs):
+        raise ValueError(f"dofs: expected {n_grips} positive ints (one arm per grip), got {dofs!r}")
+    if not np.issubdtype(np.dtype(dtype), np.floating):
+        raise ValueError(f"dtype: expected a floating dtype, got {dtype!r}")
+    return dofs
+
+
+def _object_and_grips(rng, B: int, k: int):
+    """``(center (B, 3), semi (B, 2), offsets (B, k, 3), R (B, k, 3, 3))``: the board's
+    center, the semi-axes of the ellipse of its grips, the grips' offsets from the center and
+    their rotations."""
+    center = np.stack(
+        [rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B), rng.uniform(0.2, 0.5, B)], -1
+    )
+    semi = np.stack([rng.uniform(0.12, 0.25, B), rng.uniform(0.10, 0.20, B)], -1)
+    theta = (
+        rng.uniform(0, 2 * np.pi, (B, 1))
+        + 2 * np.pi * np.arange(k) / k
+        + rng.normal(0, 0.15, (B, k))
+    )
+    offsets = np.stack(
+        [
+            semi[:, None, 0] * np.cos(theta),
+            semi[:, None, 1] * np.sin(theta),
+            rng.normal(0, 0.01, (B, k)),
+        ],
+        -1,
+    )  # (B, k, 3)
+    R = random_rotations(rng, (B, k))  # (B, k, 3, 3)
+    return center, semi, offsets, R
+
+
+def _grasp_and_arms(rng, dofs, grip_points, offsets, R):
+    """``(G (B, 6, 6k), JT (B, n, 6k), torque_hi (B, n))``: the grasp matrix, and per grip an
+    arm from a base on the table reaching it (its Jacobian in the grip frame, its derated
+    torque limits)."""
+    B, m, n = R.shape[0], 6 * len(dofs), int(sum(dofs))
+    G = np.zeros((B, 6, m))
+    JT = np.zeros((B, n, m))
+    thi = np.zeros((B, n))
+    row = 0
+    for i, dof in enumerate(dofs):
+        c = slice(6 * i, 6 * i + 6)
+        G[:, :3, 6 * i : 6 * i + 3] = R[:, i]
+        G[:, 3:, 6 * i : 6 * i + 3] = skew(offsets[:, i]) @ R[:, i]
+        G[:, 3:, 6 * i + 3 : 6 * i + 6] = R[:, i]
+        # Arm base: outward from the object, on the table plane (z = 0).
+        out = _unit(offsets[:, i, :2] + rng.normal(0, 0.05, (B, 2)))
+        dist = rng.uniform(0.5, 0.8, (B, 1))
+        base = np.concatenate([grip_points[:, i, :2] + dist * out, np.zeros((B, 1))], -1)
+        J = _arm_jacobian(rng, B, dof, grip_points[:, i], base)  # (B, 6, dof)
+        RR = np.zeros((B, 6, 6))
+        RR[:, :3, :3] = R[:, i]
+        RR[:, 3:, 3:] = R[:, i]
+        JT[:, row : row + dof, c] = np.swapaxes(J, -1, -2) @ RR
+        thi[:, row : row + dof] = _torque_limit_profile(dof) * rng.uniform(0.6, 1.0, (B, 1))
+        row += dof
+    return G, JT, thi
+
+
+def _torque_offsets(rng, dofs, tlo, thi) -> np.ndarray:
+    """Gravity-like torque offsets ``(B, n)``: a random 0-40% of each joint's limit on the
+    shoulder and elbow joints, up to 10% on the wrist."""
+    B = thi.shape[0]
+    off = np.zeros((B, int(sum(dofs))))
+    row = 0
+    for dof in dofs:
+        strong = np.arange(dof) < max(dof - 3, 1)  # shoulder and elbow
+        frac = np.where(strong, rng.uniform(-0.4, 0.4, (B, dof)), rng.uniform(-0.1, 0.1, (B, dof)))
+        off[:, row : row + dof] = frac * np.minimum(
+            thi[:, row : row + dof], -tlo[:, row : row + dof]
+        )
+        row += dof
+    return off
+
+
+def _external_wrench(rng, center, semi, G, JT, limits, off) -> np.ndarray:
+    """The external wrench ``(B, 6)``: the object's weight plus an operation force at a random
+    point of the board, scaled towards a target margin drawn uniformly in ``[-1, 1]``;
+    ``limits``: ``(torque_lo, torque_hi, wrench_lo, wrench_hi)``."""
+    B, k, n = G.shape[0], G.shape[2] // 6, JT.shape[1]
+    weight = np.zeros((B, 6))
+    weight[:, 2] = -9.81 * rng.uniform(1.0, 5.0, B)
+    f_dir = _unit(rng.normal(size=(B, 3)) + np.array([0.0, 0.0, -1.0]))  # mostly pressing down
+    q = center + np.stack(
+        [rng.uniform(-1, 1, B) * semi[:, 0], rng.uniform(-1, 1, B) * semi[:, 1], np.zeros(B)], -1
+    )
+    op = np.concatenate([f_dir, np.cross(q - center, f_dir)], -1)  # per newton
+    off0 = np.zeros((B, n)) if off is None else off
+    usage, center = _scaled_least_squares(G, JT, *limits, off0)
+    target = rng.uniform(-1.0, 1.0, B)
+    scale = _LOAD_SHARING_FACTOR[k] * _scale_for_target(usage(weight) - center, usage(op), target)
+    return weight + scale[:, None] * op
+
+
 def random_grasp_problems(
     seed_or_rng: Union[int, np.random.Generator, None],
     batch: int,
@@ -207,105 +316,24 @@ def random_grasp_problems(
     Raises:
       ValueError: naming ``batch``, ``n_grips``, ``dofs`` or ``dtype`` when out of range.
     """
-    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
-        raise ValueError(f"batch: expected an int >= 1, got {batch!r}")
-    if (
-        isinstance(n_grips, bool)
-        or not isinstance(n_grips, (int, np.integer))
-        or not 1 <= n_grips <= 3
-    ):
-        raise ValueError(f"n_grips: expected an int in 1..3, got {n_grips!r}")
-    if isinstance(dofs, (int, np.integer)):
-        dofs = (int(dofs),) * n_grips
-    dofs = tuple(dofs)
-    if len(dofs) != n_grips or any(not isinstance(d, (int, np.integer)) or d < 1 for d in dofs):
-        raise ValueError(f"dofs: expected {n_grips} positive ints (one arm per grip), got {dofs!r}")
-    if not np.issubdtype(np.dtype(dtype), np.floating):
-        raise ValueError(f"dtype: expected a floating dtype, got {dtype!r}")
+    dofs = _checked_sizes(batch, n_grips, dofs, dtype)
     rng = (
         seed_or_rng
         if isinstance(seed_or_rng, np.random.Generator)
         else np.random.default_rng(seed_or_rng)
     )
     B, k = int(batch), int(n_grips)
-    m, n = 6 * k, int(sum(dofs))
-
-    # Object and grips.
-    center = np.stack(
-        [rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B), rng.uniform(0.2, 0.5, B)], -1
-    )
-    semi = np.stack([rng.uniform(0.12, 0.25, B), rng.uniform(0.10, 0.20, B)], -1)
-    theta = (
-        rng.uniform(0, 2 * np.pi, (B, 1))
-        + 2 * np.pi * np.arange(k) / k
-        + rng.normal(0, 0.15, (B, k))
-    )
-    offsets = np.stack(
-        [
-            semi[:, None, 0] * np.cos(theta),
-            semi[:, None, 1] * np.sin(theta),
-            rng.normal(0, 0.01, (B, k)),
-        ],
-        -1,
-    )  # (B, k, 3)
-    grip_points = center[:, None, :] + offsets
-    R = random_rotations(rng, (B, k))  # (B, k, 3, 3)
-
-    G = np.zeros((B, 6, m))
-    JT = np.zeros((B, n, m))
-    thi = np.zeros((B, n))
-    row = 0
-    for i, dof in enumerate(dofs):
-        c = slice(6 * i, 6 * i + 6)
-        G[:, :3, 6 * i : 6 * i + 3] = R[:, i]
-        G[:, 3:, 6 * i : 6 * i + 3] = skew(offsets[:, i]) @ R[:, i]
-        G[:, 3:, 6 * i + 3 : 6 * i + 6] = R[:, i]
-        # Arm base: outward from the object, on the table plane (z = 0).
-        out = _unit(offsets[:, i, :2] + rng.normal(0, 0.05, (B, 2)))
-        dist = rng.uniform(0.5, 0.8, (B, 1))
-        base = np.concatenate([grip_points[:, i, :2] + dist * out, np.zeros((B, 1))], -1)
-        J = _arm_jacobian(rng, B, dof, grip_points[:, i], base)  # (B, 6, dof)
-        RR = np.zeros((B, 6, 6))
-        RR[:, :3, :3] = R[:, i]
-        RR[:, 3:, 3:] = R[:, i]
-        JT[:, row : row + dof, c] = np.swapaxes(J, -1, -2) @ RR
-        thi[:, row : row + dof] = _torque_limit_profile(dof) * rng.uniform(0.6, 1.0, (B, 1))
-        row += dof
+    m = 6 * k
+    center, semi, offsets, R = _object_and_grips(rng, B, k)
+    G, JT, thi = _grasp_and_arms(rng, dofs, center[:, None, :] + offsets, offsets, R)
     tlo, thi = _limits(rng, thi, symmetric_limits)
-
     whi = np.concatenate(
         [rng.uniform(20.0, 200.0, (B, k, 3)), rng.uniform(2.0, 20.0, (B, k, 3))], -1
     ).reshape(B, m)
     wlo, whi = _limits(rng, whi, symmetric_limits)
-
-    if torque_offset:
-        off = np.zeros((B, n))
-        row = 0
-        for dof in dofs:
-            strong = np.arange(dof) < max(dof - 3, 1)  # shoulder and elbow
-            frac = np.where(
-                strong, rng.uniform(-0.4, 0.4, (B, dof)), rng.uniform(-0.1, 0.1, (B, dof))
-            )
-            off[:, row : row + dof] = frac * np.minimum(
-                thi[:, row : row + dof], -tlo[:, row : row + dof]
-            )
-            row += dof
-    else:
-        off = None
-
-    # External wrench: weight (fixed) plus a scaled operation force.
-    weight = np.zeros((B, 6))
-    weight[:, 2] = -9.81 * rng.uniform(1.0, 5.0, B)
-    f_dir = _unit(rng.normal(size=(B, 3)) + np.array([0.0, 0.0, -1.0]))  # mostly pressing down
-    q = center + np.stack(
-        [rng.uniform(-1, 1, B) * semi[:, 0], rng.uniform(-1, 1, B) * semi[:, 1], np.zeros(B)], -1
-    )
-    op = np.concatenate([f_dir, np.cross(q - center, f_dir)], -1)  # per newton
-    off0 = np.zeros((B, n)) if off is None else off
-    usage, center = _scaled_least_squares(G, JT, tlo, thi, wlo, whi, off0)
-    target = rng.uniform(-1.0, 1.0, B)
-    scale = _LOAD_SHARING_FACTOR[k] * _scale_for_target(usage(weight) - center, usage(op), target)
-    w_ext = weight + scale[:, None] * op
+    off = _torque_offsets(rng, dofs, tlo, thi) if torque_offset else None
+    limits = (tlo, thi, wlo, whi)
+    w_ext = _external_wrench(rng, center, semi, G, JT, limits, off)
 
     def cast(a) -> Any:
         return None if a is None else np.ascontiguousarray(a, dtype=dtype)

@@ -169,7 +169,6 @@ def build_batch(p, cone="exact", sides=8, soc_dim=4):
     ``soc_dim=3`` writes each cone as ``(mu (n.f - s W), t1.f, t2.f) in Q^3`` in the tangent
     basis instead (the same set, ``P = t1 t1' + t2 t2'``; blocks of 3 rows).
     """
-    tiny = 1e3 * np.finfo(np.float64).tiny
     P = p["points"]
     N = p["normals"] / np.linalg.norm(p["normals"], axis=-1, keepdims=True)
     mu, wext, ref = p["friction"], p["external_wrench"], p["reference_point"]
@@ -177,7 +176,26 @@ def build_batch(p, cone="exact", sides=8, soc_dim=4):
     G = p.get("grasp_matrix")
     m = 0 if G is None else G.shape[-1]
     nv = 3 * c + m + 1
-    js = nv - 1
+    W = _load_scale_batch(P, wext, ref)
+    A_eq = _balance_rows_batch(P, ref, G, nv)
+    rows, rhs, socs = _contact_rows_batch(
+        N, mu, W, p.get("max_normal_force"), nv, cone, sides, soc_dim
+    )
+    if m:
+        _limit_rows_batch(p, c, m, nv, rows, rhs)
+    r = np.zeros((B, nv))
+    r[:, nv - 1] = 1.0
+    rows.append(r)
+    rhs.append(np.ones(B))
+    A = np.concatenate([A_eq, np.stack(rows, 1)] + socs, 1)
+    b = np.concatenate([-wext, np.stack(rhs, 1), np.zeros((B, soc_dim * len(socs)))], 1)
+    return dict(A=A, b=b, n_eq=6, n_in=len(rows), n_soc=len(socs), soc_dim=soc_dim, nv=nv, c=c, m=m)
+
+
+def _load_scale_batch(P, wext, ref):
+    """The load scale ``W (B,)`` of each problem, as :func:`build`'s: the external force and
+    its torque about the contacts' centroid over their spread (1 where that is zero or NaN)."""
+    tiny = 1e3 * np.finfo(np.float64).tiny
     cen = P.mean(1)
     L2 = np.mean(np.sum((P - cen[:, None]) ** 2, axis=-1), axis=-1)
     lfloor = _SPREAD_REL * np.finfo(np.float64).eps * np.max(np.abs(P), axis=(1, 2))
@@ -185,7 +203,13 @@ def build_batch(p, cone="exact", sides=8, soc_dim=4):
     L = np.where(okL, np.sqrt(np.where(okL, L2, 1.0)), 1.0)
     tau_c = wext[:, 3:] + np.cross(ref - cen, wext[:, :3])
     W = np.sqrt(np.sum(wext[:, :3] ** 2, -1) + np.sum(tau_c**2, -1) / L**2)
-    W = np.where(W > tiny, W, 1.0)  # (NaN too, as build's `not W > tiny`)
+    return np.where(W > tiny, W, 1.0)  # (NaN too, as build's `not W > tiny`)
+
+
+def _balance_rows_batch(P, ref, G, nv: int):
+    """The 6 wrench-balance rows ``(B, 6, nv)``: each contact force and its moment about the
+    reference point, and the grasp matrix's columns for the grip wrenches."""
+    B, c = P.shape[:2]
     A_eq = np.zeros((B, 6, nv))
     d = P - ref[:, None]
     zero = np.zeros(d.shape[:2])
@@ -200,9 +224,17 @@ def build_batch(p, cone="exact", sides=8, soc_dim=4):
     for i in range(c):
         A_eq[:, :3, 3 * i : 3 * i + 3] = np.eye(3)
         A_eq[:, 3:, 3 * i : 3 * i + 3] = skew[:, i]
-    if m:
-        A_eq[:, :, 3 * c : 3 * c + m] = G
-    fmax = p.get("max_normal_force")
+    if G is not None and G.shape[-1]:
+        A_eq[:, :, 3 * c : 3 * c + G.shape[-1]] = G
+    return A_eq
+
+
+def _contact_rows_batch(N, mu, W, fmax, nv: int, cone: str, sides: int, soc_dim: int):
+    """``(rows, rhs, socs)``: per contact, in :func:`build`'s order, its rows ``A x <= b``
+    (the normal force's margin, its cap with ``fmax``, the pyramid's faces) and, for
+    ``cone="exact"``, its second-order cone block."""
+    B, c = mu.shape
+    js = nv - 1
     rows, rhs, socs = [], [], []
     cp = np.cos(np.pi / sides) if cone == "pyramid" else 0.0
     if cone == "pyramid" or soc_dim == 3:
@@ -241,34 +273,33 @@ def build_batch(p, cone="exact", sides=8, soc_dim=4):
                 r[:, js] = cp * mu[:, i] * W
                 rows.append(r)
                 rhs.append(np.zeros(B))
-    if m:
-        wlo, whi = p["wrench_lo"], p["wrench_hi"]
-        sig = _half_width_batch(wlo, whi)
-        for j in range(m):
-            for sign, b in ((1.0, whi[:, j]), (-1.0, -wlo[:, j])):
+    return rows, rhs, socs
+
+
+def _limit_rows_batch(p, c: int, m: int, nv: int, rows: list, rhs: list) -> None:
+    """Appends the rows of the grip-wrench boxes and (with ``jacobian_t``) of the joint-torque
+    limits, each side scaled by its half width, to ``rows`` and ``rhs``."""
+    B, js = p["wrench_lo"].shape[0], nv - 1
+    wlo, whi = p["wrench_lo"], p["wrench_hi"]
+    sig = _half_width_batch(wlo, whi)
+    for j in range(m):
+        for sign, b in ((1.0, whi[:, j]), (-1.0, -wlo[:, j])):
+            r = np.zeros((B, nv))
+            r[:, 3 * c + j], r[:, js] = sign, sig[:, j]
+            rows.append(r)
+            rhs.append(b)
+    JT = p.get("jacobian_t")
+    if JT is not None and JT.shape[1]:
+        tlo, thi = p["torque_lo"], p["torque_hi"]
+        toff = p.get("torque_offset")
+        toff = np.zeros_like(tlo) if toff is None else toff
+        sgt = _half_width_batch(tlo, thi)
+        for k in range(JT.shape[1]):
+            for sign, b in ((1.0, thi[:, k] - toff[:, k]), (-1.0, toff[:, k] - tlo[:, k])):
                 r = np.zeros((B, nv))
-                r[:, 3 * c + j], r[:, js] = sign, sig[:, j]
+                r[:, 3 * c : 3 * c + m], r[:, js] = sign * JT[:, k], sgt[:, k]
                 rows.append(r)
                 rhs.append(b)
-        JT = p.get("jacobian_t")
-        if JT is not None and JT.shape[1]:
-            tlo, thi = p["torque_lo"], p["torque_hi"]
-            toff = p.get("torque_offset")
-            toff = np.zeros_like(tlo) if toff is None else toff
-            sgt = _half_width_batch(tlo, thi)
-            for k in range(JT.shape[1]):
-                for sign, b in ((1.0, thi[:, k] - toff[:, k]), (-1.0, toff[:, k] - tlo[:, k])):
-                    r = np.zeros((B, nv))
-                    r[:, 3 * c : 3 * c + m], r[:, js] = sign * JT[:, k], sgt[:, k]
-                    rows.append(r)
-                    rhs.append(b)
-    r = np.zeros((B, nv))
-    r[:, js] = 1.0
-    rows.append(r)
-    rhs.append(np.ones(B))
-    A = np.concatenate([A_eq, np.stack(rows, 1)] + socs, 1)
-    b = np.concatenate([-wext, np.stack(rhs, 1), np.zeros((B, soc_dim * len(socs)))], 1)
-    return dict(A=A, b=b, n_eq=6, n_in=len(rows), n_soc=len(socs), soc_dim=soc_dim, nv=nv, c=c, m=m)
 
 
 def _half_width_batch(lo, hi):
