@@ -258,7 +258,8 @@ def _external_wrench(rng, center, semi, G, JT, limits, off) -> np.ndarray:
     )
     op = np.concatenate([f_dir, np.cross(q - center, f_dir)], -1)  # per newton
     off0 = np.zeros((B, n)) if off is None else off
-    usage, center = _scaled_least_squares(G, JT, *limits, off0)
+    tlo, thi, wlo, whi = limits
+    usage, center = _scaled_least_squares(G, JT, tlo, thi, wlo, whi, off0)
     target = rng.uniform(-1.0, 1.0, B)
     scale = _LOAD_SHARING_FACTOR[k] * _scale_for_target(usage(weight) - center, usage(op), target)
     return weight + scale[:, None] * op

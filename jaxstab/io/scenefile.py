@@ -362,7 +362,7 @@ def _read_toml(spath: str) -> dict:
         raise SceneFileError(spath, "", f"cannot read: {e}") from None
 
 
-def _read_gravity(top: _Reader):
+def _read_gravity(top):
     """``(gravity_on, gravity_vector)`` from the top-level ``gravity``: a boolean (no vector:
     the models' own) or a vector of 3 numbers."""
     g = top.raw("gravity", True)
@@ -374,7 +374,7 @@ def _read_gravity(top: _Reader):
     top.fail("gravity", f"expected true, false or a list of 3 numbers (m/s^2), got {_show(g)}")
 
 
-def _read_object(top: _Reader):
+def _read_object(top):
     """``(obj, size, face_names)``: the ``[object]`` table as a ``HeldObject`` with its faces,
     its ``size`` (``None`` when absent) and the names of its faces, in file order."""
     from jaxstab.problems.scene_parts import Face, HeldObject
@@ -402,7 +402,7 @@ def _read_object(top: _Reader):
     return obj, size, face_names
 
 
-def _read_operations(top: _Reader):
+def _read_operations(top):
     """``(operations, default)``: the ``[operation.NAME]`` tables, by name in file order, and
     the name of the default one (``default_operation``, else the first)."""
     ops: dict = {}
@@ -421,7 +421,7 @@ def _read_operations(top: _Reader):
     return ops, default
 
 
-def _read_operation(o: _Reader):
+def _read_operation(o):
     """One ``[operation.NAME]`` table: a ``ConicOperation`` or a ``ForcefulOperation``."""
     from jaxstab.problems.operations import ConicOperation, ForcefulOperation
 
@@ -451,7 +451,7 @@ def _read_operation(o: _Reader):
     return op
 
 
-def _read_ik(top: _Reader) -> dict:
+def _read_ik(top) -> dict:
     """The ``[ik]`` options given (``iterations``, ``restarts``, ``tol``)."""
     ik = top.sub("ik")
     ik_options = {}
