@@ -9,9 +9,10 @@ Each function writes one PNG and returns its path:
 * :func:`force_cone` -- the operation's force cone, its primitive forces and the polyhedral
   cone they span, in the object frame (3D).
 * :func:`refinement_curves` -- margin against refinement step, one curve per refined candidate.
-* :func:`scene_picture` -- the scene in 3D: the arms as link chains at a candidate, the
-  object's box and graspable faces, the grip regions and points, the tool frames and the
-  operation's force cone (``jaxstab show``).
+* :func:`~jaxstab.cli.scene_plots.scene_picture` (in ``scene_plots``, imported here) -- the
+  scene in 3D: the arms as link chains at a candidate, the object's box and graspable faces,
+  the grip regions and points, the tool frames and the operation's force cone
+  (``jaxstab show``).
 """
 
 from __future__ import annotations

@@ -304,8 +304,8 @@ def _collided(model, data, bid: int, g: float):
 
 def _contact_friction(rule, model, mine_g: int, other_g: int, explicit, con) -> float:
     """The friction coefficient of one contact under ``rule`` (see
-    :func:`contacts_from_mujoco`): ``explicit``, an explicit pair's own, wins over every rule
-    but a number."""
+    :func:`~jaxstab.contacts_from_mujoco`): ``explicit``, an explicit pair's own, wins over
+    every rule but a number."""
     own, env = float(model.geom_friction[mine_g, 0]), float(model.geom_friction[other_g, 0])
     return (
         explicit
