@@ -1,4 +1,5 @@
-"""The commands: ``demo``, ``screen``, ``refine``, ``bench``, ``check``, ``show``."""
+"""The commands: ``demo``, ``screen``, ``bench``, ``check``, ``show`` (``refine``:
+``jaxstab.cli.refine_command``)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,8 @@ from jaxstab.cli.files import candidate_arrays, write_csv
 
 
 def cmd_demo(args, prog: Progress) -> int:
+    """``jaxstab demo``: the shipped scene screened (certified), its near misses refined, a
+    summary table printed and the plots written in ``--out``."""
     from jaxstab.io.scenefile import default_scene_path
 
     _count("--n", args.n)

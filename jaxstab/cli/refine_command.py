@@ -32,6 +32,9 @@ from jaxstab.cli.progress import Progress, UsageError
 
 
 def cmd_refine(args, prog: Progress) -> int:
+    """``jaxstab refine``: the near misses in ``--window`` (at most ``--max``, the closest to
+    stable first) refined for ``--steps`` steps and certified; the arrays, the JSON summary and
+    ``--csv`` written, a summary printed."""
     from jaxstab.cli.plots import grip_face_coordinates
 
     npz, js = _checked_outputs(args)
