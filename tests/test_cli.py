@@ -26,6 +26,7 @@ from jaxstab.cli import commands as _commands
 from jaxstab.cli import main as _main
 from jaxstab.cli import pipeline as _pipeline
 from jaxstab.cli import progress as _progress
+from jaxstab.cli import refine_command as _refine_command
 
 ASSETS = os.path.dirname(default_scene_path())
 N = 64  # candidates per end-to-end run: one small compilation, a few seconds on 2 cores
@@ -698,7 +699,7 @@ def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
             steps_taken=np.zeros(len(idx), int),
         ), 0.0
 
-    monkeypatch.setattr(_commands, "_run_refine", fake_refine)
+    monkeypatch.setattr(_refine_command, "_run_refine", fake_refine)
     code, out, err = run_cli(
         capsys,
         "refine",
@@ -741,7 +742,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
     margin = np.full(n, 0.5)
     margin[3] = -0.613
     path, _ = _fake_screen(tmp_path, screened, margin)
-    monkeypatch.setattr(_commands, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_refine_command, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
     code, out, err = run_cli(
         capsys,
         "refine",
@@ -759,7 +760,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
 
 
 def test_refine_from_bad_files(capsys, screened, tmp_path, monkeypatch):
-    monkeypatch.setattr(_commands, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_refine_command, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
     scene = default_scene_path()
     z = dict(np.load(screened[0] / "res" / "r.npz"))
     cases = {}
@@ -842,8 +843,9 @@ def test_bad_arguments_one_line_exit_2_before_any_work(
     capsys, monkeypatch, tmp_path, a_file, argv, problem
 ):
     # Any work (sampling, screening) before the checks fails the test.
-    monkeypatch.setattr(_commands, "sample", lambda *a, **k: pytest.fail("work started"))
-    monkeypatch.setattr(_commands, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
+    for module in (_commands, _refine_command):
+        monkeypatch.setattr(module, "sample", lambda *a, **k: pytest.fail("work started"))
+        monkeypatch.setattr(module, "screen_chunked", lambda *a, **k: pytest.fail("work started"))
     subst = {
         "SCENE": default_scene_path(),
         "MISSING": str(tmp_path / "none.toml"),
