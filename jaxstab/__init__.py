@@ -23,7 +23,13 @@ from jaxstab.results import RefineResult, ScreenResult
 from jaxstab.screening import screen
 from jaxstab.screening_stream import StreamChunk, screen_sampled, screen_stream
 from jaxstab.solvers.lp.solve import MarginSolution, smooth_margin, solve_margin
-from jaxstab.solvers.options import ExecutionOptions, SolverOptions
+from jaxstab.solvers.options import (
+    ActiveSet,
+    ExecutionOptions,
+    InteriorPoint,
+    SmoothNewton,
+    SolverOptions,
+)
 from jaxstab.solvers.status import Status
 from jaxstab import distributed  # (after screening, which it composes)
 
@@ -38,6 +44,9 @@ __all__ = [
     "MarginSolution",
     "SolverOptions",
     "ExecutionOptions",
+    "InteriorPoint",
+    "ActiveSet",
+    "SmoothNewton",
     "Status",
     "smooth_margin",
     "solve_margin",

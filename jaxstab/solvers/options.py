@@ -1,5 +1,6 @@
-"""Solver options (what is solved), execution options (how a batch is run), the backend choice,
-and the chunk size a call uses (its defaults live in :mod:`jaxstab.defaults`)."""
+"""Solver options (what is solved: the backend, tolerances, one object per solution method),
+execution options (how a batch is run), the backend choice, and the chunk size a call uses (its
+defaults live in :mod:`jaxstab.defaults`)."""
 
 from __future__ import annotations
 
@@ -77,18 +78,87 @@ class ExecutionOptions:
 _EXECUTION = ("chunk_size", "compact_after", "shard", "threads")
 
 
+def _check_count(name: str, value) -> None:
+    if int(value) < 1:
+        raise ValueError(f"{name}: expected >= 1, got {value}")
+
+
+@dataclasses.dataclass(frozen=True)
+class InteriorPoint:
+    """The primal-dual interior-point method: the grasp LP's JAX kernel (Mehrotra's
+    predictor-corrector, :mod:`jaxstab.solvers.lp`) and both contact kernels (Nesterov-Todd
+    scaling, JAX and native). Static: hashable.
+
+    Attributes:
+      max_iterations: iterations at most per problem; a problem that reaches it ends
+        ``MAX_ITERATIONS`` with its last primal-feasible iterate's margin.
+    """
+
+    max_iterations: int = 40
+
+    def __post_init__(self):
+        _check_count("max_iterations", self.max_iterations)
+
+
+@dataclasses.dataclass(frozen=True)
+class ActiveSet:
+    """The native grasp-LP kernel's active-set method (a primal simplex on the explicit basis
+    inverse, ``csrc/margin_lp.h``), in float64. Static: hashable.
+
+    Attributes:
+      max_steps: active-set steps at most per problem; a problem that reaches it ends
+        ``MAX_ITERATIONS`` with a feasible point's margin. Random dual-arm problems take 5-30.
+    """
+
+    max_steps: int = 1000
+
+    def __post_init__(self):
+        _check_count("max_steps", self.max_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothNewton:
+    """The damped Newton method of :func:`~jaxstab.smooth_margin` (soft-min margin), started
+    at the LP's solution, on either backend. Static: hashable.
+
+    Attributes:
+      newton_iterations: Newton iterations at most per problem.
+    """
+
+    newton_iterations: int = 50
+
+
+# The method objects a SolverOptions holds, by field name, and the old keyword of each.
+_METHODS = (
+    ("interior_point", InteriorPoint, "max_iterations"),
+    ("active_set", ActiveSet, "max_steps"),
+    ("smooth_newton", SmoothNewton, "newton_iterations"),
+)
+
+
 @dataclasses.dataclass(frozen=True, init=False)
 class SolverOptions:
     """Options of the solvers (:func:`solve_margin`, :func:`smooth_margin`,
-    :func:`~jaxstab.solve_contact_margin`; static: hashable): what is solved, and how the
-    batch is run (``execution``).
+    :func:`~jaxstab.solve_contact_margin`; static: hashable): the backend, the tolerances,
+    one method object per solution method (each with only its own fields), and how the batch
+    is run (``execution``).
 
-    ``SolverOptions(chunk_size=..., compact_after=..., shard=..., threads=...)`` still works: those
-    keywords set the fields of ``execution`` (and read back as attributes of the options).
+    Which method a call runs follows from the problem and the backend: the grasp LP runs
+    :class:`ActiveSet` on ``backend="native"`` and :class:`InteriorPoint` on ``"jax"``; the
+    contact solver runs :class:`InteriorPoint` on either; :func:`smooth_margin` runs
+    :class:`SmoothNewton` after the LP.
+
+    The keywords of earlier versions still work and map onto those objects:
+    ``SolverOptions(max_iterations=...)`` sets ``interior_point``, ``max_steps=...`` sets
+    ``active_set``, ``newton_iterations=...`` sets ``smooth_newton`` (and they read back as
+    attributes); ``chunk_size=..., compact_after=..., shard=..., threads=...`` set the fields
+    of ``execution``. A keyword and the object it maps onto may not both be given.
 
     Attributes:
-      max_iterations: interior-point iterations at most per problem (``backend="jax"``; and
-        the contact solver's native kernel).
+      tolerance: duality-gap tolerance in margin units, relative to ``1 + |margin|``;
+        ``None`` picks ``1e-5`` in float32 and ``1e-10`` in float64. A problem is
+        ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
+        accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       backend: ``"native"``: the compiled C++ kernel (``csrc/``, through XLA's FFI): an
         active-set method in float64 whatever the input dtype, the batch split over the
         host's cores (``threads``); CPU only. ``"jax"``: the interior-point method written in
@@ -97,57 +167,63 @@ class SolverOptions:
         same choice (the native kernel runs the same Newton method in float64), and so does
         :func:`~jaxstab.solve_contact_margin` (its native kernel: the same interior point as
         the JAX kernel's, in float64 whatever the input dtype, ``csrc/contact_socp.h``).
-      max_steps: active-set steps at most per problem (``backend="native"``); a problem
-        that reaches it ends ``MAX_ITERATIONS`` with a feasible point's margin. Random
-        dual-arm problems take 5-30.
-      tolerance: duality-gap tolerance in margin units, relative to ``1 + |margin|``;
-        ``None`` picks ``1e-5`` in float32 and ``1e-10`` in float64. A problem is
-        ``CONVERGED`` only with a rigorous certificate (weak duality, the dual residual
-        accounted for) that the margin is within ``10 * tolerance * (1 + |margin|)``.
       certify_tolerance: with ``certify=True``, every problem with ``|margin|`` below this is
         re-solved exactly.
-      newton_iterations: Newton iterations at most for :func:`smooth_margin`.
+      interior_point: :class:`InteriorPoint`.
+      active_set: :class:`ActiveSet`.
+      smooth_newton: :class:`SmoothNewton`.
       execution: :class:`ExecutionOptions`: chunks, packing, devices and host threads.
     """
 
-    max_iterations: int = 40
     tolerance: Optional[float] = None
     backend: Optional[str] = None
-    max_steps: int = 1000
     certify_tolerance: float = 1e-3
-    newton_iterations: int = 50
+    interior_point: InteriorPoint = InteriorPoint()
+    active_set: ActiveSet = ActiveSet()
+    smooth_newton: SmoothNewton = SmoothNewton()
     execution: ExecutionOptions = ExecutionOptions()
 
     def __init__(
         self,
-        max_iterations: int = 40,
         tolerance: Optional[float] = None,
         backend: Optional[str] = None,
-        max_steps: int = 1000,
         certify_tolerance: float = 1e-3,
-        newton_iterations: int = 50,
+        interior_point: Optional[InteriorPoint] = None,
+        active_set: Optional[ActiveSet] = None,
+        smooth_newton: Optional[SmoothNewton] = None,
         execution: Optional[ExecutionOptions] = None,
-        **execution_fields,
+        **keywords,
     ):
-        unknown = set(execution_fields) - set(_EXECUTION)
+        legacy = {old for _, _, old in _METHODS}
+        unknown = set(keywords) - set(_EXECUTION) - legacy
         if unknown:
             raise TypeError(f"SolverOptions: unexpected keyword arguments {sorted(unknown)}")
-        if execution is None:
-            execution = ExecutionOptions()
-        if not isinstance(execution, ExecutionOptions):
-            raise ValueError(
-                f"execution: expected an ExecutionOptions, got {type(execution).__name__}"
+        given = dict(
+            interior_point=interior_point,
+            active_set=active_set,
+            smooth_newton=smooth_newton,
+            execution=execution,
+        )
+        for name, cls, old in _METHODS + (("execution", ExecutionOptions, None),):
+            value = given[name]
+            if value is not None and not isinstance(value, cls):
+                raise ValueError(f"{name}: expected a {cls.__name__}, got {type(value).__name__}")
+            fields = (
+                {k: keywords[k] for k in _EXECUTION if k in keywords}
+                if old is None
+                else ({old: keywords[old]} if old in keywords else {})
             )
-        if execution_fields:
-            execution = dataclasses.replace(execution, **execution_fields)
+            if value is None:
+                value = cls(**fields)
+            elif fields and old is not None:
+                raise TypeError(f"SolverOptions: {old}= and {name}= given together")
+            elif fields:
+                value = dataclasses.replace(value, **fields)
+            object.__setattr__(self, name, value)
         for name, value in (
-            ("max_iterations", max_iterations),
             ("tolerance", tolerance),
             ("backend", backend),
-            ("max_steps", max_steps),
             ("certify_tolerance", certify_tolerance),
-            ("newton_iterations", newton_iterations),
-            ("execution", execution),
         ):
             object.__setattr__(self, name, value)
         self.__post_init__()
@@ -156,7 +232,11 @@ class SolverOptions:
         """A copy with fields of ``execution`` changed (``chunk_size``, ``threads``, ...)."""
         return dataclasses.replace(self, execution=dataclasses.replace(self.execution, **changes))
 
-    # The execution options read as the solver options' own (the solvers read them so).
+    # The old keywords read back from the method objects, and the execution options as the
+    # solver options' own (the solvers read them so).
+    max_iterations = property(lambda self: self.interior_point.max_iterations)
+    max_steps = property(lambda self: self.active_set.max_steps)
+    newton_iterations = property(lambda self: self.smooth_newton.newton_iterations)
     chunk_size = property(lambda self: self.execution.chunk_size)
     compact_after = property(lambda self: self.execution.compact_after)
     shard = property(lambda self: self.execution.shard)
@@ -165,10 +245,6 @@ class SolverOptions:
     def __post_init__(self):
         if self.backend not in (None, "native", "jax"):
             raise ValueError(f"backend: expected None, 'native' or 'jax', got {self.backend!r}")
-        if int(self.max_steps) < 1:
-            raise ValueError(f"max_steps: expected >= 1, got {self.max_steps}")
-        if int(self.max_iterations) < 1:
-            raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
         if self.tolerance is not None and not (0 < self.tolerance < 1):
             raise ValueError(f"tolerance: expected in (0, 1), got {self.tolerance}")
         if not self.certify_tolerance >= 0:
