@@ -116,6 +116,29 @@ def solve_chunk(kernel: Kernel, *, first: int) -> Callable[[Any], Any]:
     return fn
 
 
+def foreign_kernel(call: Callable[[Any], Any]) -> Kernel:
+    """A compiled (native) solver as a :class:`Kernel`: ``call(inputs) -> outputs`` solves a
+    whole chunk in one foreign call, so ``init`` holds the answers and no problem is left
+    running."""
+
+    def init(inputs):
+        return call(inputs), None, jnp.zeros((batch_size(inputs),), bool)
+
+    return Kernel(
+        init=init,
+        step=lambda data: lambda st: st,
+        running=lambda st: st,
+        finish=lambda inputs, outs, st: outs,
+        answer=lambda inputs, outs, result: result,
+    )
+
+
+def run_whole(kernel: Kernel, inputs):
+    """``kernel`` over the flat batch as one chunk (a native kernel, which splits its batch
+    over the host's cores itself)."""
+    return run_chunked(solve_chunk(kernel, first=0), inputs, batch_size(inputs))
+
+
 def run_packed(kernel: Kernel, inputs, chunk_size: int, *, first: int):
     """``kernel`` over the flat batch, the slow tail of every chunk finished together.
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import enum
 
+import jax.numpy as jnp
+
 
 class Status(enum.IntEnum):
     """Status codes of a solution (``sol.status``), one per problem.
@@ -78,6 +80,22 @@ def verdict(margin, status):
     lower bound, and ``certify=True`` settles it.
     """
     return (margin >= 0) & usable(status)
+
+
+def status_codes(converged, numerical, *, infeasible, invalid, rank_deficient=None):
+    """The ``(B,)`` int32 status codes of a batched solver's answers, from its flags.
+
+    One priority for every problem kind (a later flag overrides an earlier one):
+    ``CONVERGED`` where ``converged`` else ``MAX_ITERATIONS``; ``NUMERICAL_ERROR`` where
+    ``numerical`` and not converged; ``RANK_DEFICIENT`` (kinds that report it); then
+    ``INFEASIBLE``; then ``INVALID_INPUT``. Traceable (JAX arrays).
+    """
+    status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(numerical & ~converged, Status.NUMERICAL_ERROR, status)
+    if rank_deficient is not None:
+        status = jnp.where(rank_deficient, Status.RANK_DEFICIENT, status)
+    status = jnp.where(infeasible, Status.INFEASIBLE, status)
+    return jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
 
 
 # The statuses whose margin is exact to the tolerance (the rest are lower bounds or no answer).

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from jaxstab.problems.grasp import problems_from_arrays
 from jaxstab.solvers.lp import native as _native
-from jaxstab.solvers.lp.solve import _default_tol, solve_margin
+from jaxstab.solvers.lp.solve import default_tolerance, solve_margin
 from jaxstab.solvers.options import SolverOptions, backend_of
 
 
@@ -91,7 +91,7 @@ def solve_margin_family(
     tlo, thi, wlo, whi = (
         jnp.broadcast_to(jnp.asarray(x, dt), (C, k)) for x, k in zip(limits, (n, n, m, m))
     )
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dt)
+    tol = opts.tolerance if opts.tolerance is not None else default_tolerance(dt)
     margin, status, _ = _native.margin_lp_family(
         G,
         JT,

@@ -60,12 +60,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.problems.grasp import GraspProblem, check_values, validate
-from jaxstab.solvers import batching as _batching
 from jaxstab.values import is_concrete
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.certify import certify_grasp_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers import pinned as _pinned
+from jaxstab.solvers import pipeline
 from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.lp import native as _native
 from jaxstab.solvers.lp.ipm import _ipm_parts
@@ -73,7 +73,7 @@ from jaxstab.solvers.lp.polish import _lagrangian, _multipliers, _polish, _slack
 from jaxstab.solvers.lp.setup import _bz, _limit_values, _setup
 from jaxstab.solvers.lp.smooth import _chunk_smooth
 from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
-from jaxstab.solvers.status import Status, verdict
+from jaxstab.solvers.status import Status, status_codes
 
 Array = jax.Array
 
@@ -104,45 +104,61 @@ class MarginSolution:
     iterations: Array
 
 
-def _default_tol(dtype):
+def default_tolerance(dtype) -> float:
+    """The grasp LP's certificate tolerance when ``SolverOptions.tolerance`` is ``None``."""
     return 1e-10 if dtype == jnp.float64 else 1e-5
 
 
-def _prepare(problem: GraspProblem):
-    batch, m, n = validate(problem)
-    dtype = jnp.result_type(
-        *[
-            getattr(problem, f)
-            for f in (
-                "grasp_matrix",
-                "jacobian_t",
-                "torque_lo",
-                "torque_hi",
-                "wrench_lo",
-                "wrench_hi",
-                "external_wrench",
-            )
-        ]
-    )
-    if not jnp.issubdtype(dtype, jnp.floating):
+# The problem's fields in the order of the kernels' 8 flat arrays (``torque_offset`` last).
+_FIELDS = (
+    "grasp_matrix",
+    "jacobian_t",
+    "torque_lo",
+    "torque_hi",
+    "wrench_lo",
+    "wrench_hi",
+    "external_wrench",
+)
+
+
+def prepare(problem: GraspProblem, xp=jnp, scan: bool = True):
+    """``(batch, m, n, dtype, flat)``: the problem validated (shapes always; values where
+    concrete, ``scan=False``: not at all, see :func:`~jaxstab.problems.grasp.check_values`),
+    in one floating dtype, broadcast and flattened to the 8 batch-first arrays of the kernels
+    ``(G, J^T, tau_lo, tau_hi, w_lo, w_hi, w_ext, tau_offset)``. ``xp``: ``jax.numpy``, or
+    ``numpy`` for concrete input (no per-shape XLA program is compiled; no copy where a field
+    has its shape already)."""
+    batch, m, n = validate(problem, scan)
+    host = xp is np
+    fields = [getattr(problem, f) for f in _FIELDS]
+    if host:
+        fields = [np.asarray(f) for f in fields]
+    dtype = xp.result_type(*fields)
+    if not xp.issubdtype(dtype, xp.floating):
         dtype = jnp.result_type(float)
-    dtype = jax.dtypes.canonicalize_dtype(dtype)
-
-    def bc(x, trailing):
-        return jnp.broadcast_to(jnp.asarray(x, dtype), batch + trailing)
-
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
     toff = problem.torque_offset
-    arrays = (
-        bc(problem.grasp_matrix, (6, m)),
-        bc(problem.jacobian_t, (n, m)),
-        bc(problem.torque_lo, (n,)),
-        bc(problem.torque_hi, (n,)),
-        bc(problem.wrench_lo, (m,)),
-        bc(problem.wrench_hi, (m,)),
-        bc(problem.external_wrench, (6,)),
-        bc(jnp.zeros((n,), dtype) if toff is None else toff, (n,)),
-    )
-    return batch, m, n, dtype, arrays
+    fields.append(xp.zeros((n,), dtype) if toff is None else toff)
+    trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
+    total = int(np.prod(batch)) if batch else 1
+
+    def flat(x, t):
+        a = np.asarray(x).astype(dtype, copy=False) if host else jnp.asarray(x, dtype)
+        if a.shape != batch + t:
+            a = xp.broadcast_to(a, batch + t)
+        return a.reshape((total,) + t)
+
+    return batch, m, n, dtype, tuple(flat(f, t) for f, t in zip(fields, trailing))
+
+
+def _prepare(problem: GraspProblem):
+    """:func:`prepare` in JAX."""
+    return prepare(problem, jnp)
+
+
+def prepare_host(problem: GraspProblem, scan: bool = True):
+    """:func:`prepare` in NumPy, for concrete input."""
+    return prepare(problem, np, scan)
 
 
 def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
@@ -198,11 +214,13 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     y = _multipliers(setup, G, JT, st.lu, st.ll)
     floor = jnp.finfo(w.dtype).min
     infeasible = setup.inconsistent & ~invalid
-    status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
-    status = jnp.where(st.bad & ~conv, Status.NUMERICAL_ERROR, status)
-    status = jnp.where(setup.rank_deficient, Status.RANK_DEFICIENT, status)
-    status = jnp.where(infeasible, Status.INFEASIBLE, status)
-    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    status = status_codes(
+        conv,
+        st.bad,
+        infeasible=infeasible,
+        invalid=invalid,
+        rank_deficient=setup.rank_deficient,
+    )
     unusable = invalid | infeasible
     margin = jnp.where(unusable, floor, st.s)
     zero_p = jnp.zeros_like(st.lu)
@@ -250,8 +268,8 @@ def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
     :class:`~jaxstab.solvers.driver.Kernel`: ``init`` solves the chunk in one foreign call, and
     no problem is left running. Inputs: a chunk of the 8 arrays of :func:`_prepare`."""
 
-    def init(inputs):
-        outs = _native.margin_lp(
+    return driver.foreign_kernel(
+        lambda inputs: _native.margin_lp(
             *inputs,
             max_steps=opts.max_steps,
             tol=tol,
@@ -259,14 +277,6 @@ def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
             temperature=temperature,
             newton_iterations=opts.newton_iterations,
         )
-        return outs, None, jnp.zeros(inputs[0].shape[:1], bool)
-
-    return Kernel(
-        init=init,
-        step=lambda data: lambda st: st,
-        running=lambda st: st,
-        finish=lambda inputs, outs, st: outs,
-        answer=lambda inputs, outs, result: result,
     )
 
 
@@ -302,13 +312,11 @@ def _solve(static, flat):
     ``static = (opts, temperature)`` (``temperature=None``: the LP; else the smooth margin).
     Returns ``(margin, w, torques, status, iterations, pu, pl, y)``, batch-first."""
     opts, temperature = static
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(flat[0].dtype)
+    tol = opts.tolerance if opts.tolerance is not None else default_tolerance(flat[0].dtype)
     if backend_of(opts) == "native":
         # One chunk per device: the kernel splits its batch over the host's cores itself.
         kernel = _native_kernel(opts, tol, temperature)
-        run_batch = lambda arrays: driver.run_chunked(
-            driver.solve_chunk(kernel, first=0), arrays, driver.batch_size(arrays)
-        )
+        run_batch = lambda arrays: driver.run_whole(kernel, arrays)
         return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)
     if temperature is None:
@@ -342,7 +350,7 @@ def may_pin(flat, zero_width_limits: Optional[bool] = None) -> bool:
     (the 8 flat arrays): ``zero_width_limits`` when given; else, where the limits are
     concrete, whether one of them is pinned (read on the host for host data, reduced on the
     device to one flag for an accelerator's); else (traced) ``True``, and the program decides
-    per batch (:func:`_solve_pinned`)."""
+    per batch (:func:`jaxstab.solvers.pipeline.solve_pinned`)."""
     if zero_width_limits is not None:
         return bool(zero_width_limits)
     lims = tuple(flat[2:6])
@@ -360,71 +368,88 @@ def _any_pinned(tlo, thi, wlo, whi):
     return jnp.any(_pinned.has_pinned(tlo, thi, wlo, whi, jnp))
 
 
-def _solve_pinned(solve, flat, pins=True):
-    """``solve(flat)[:5]`` with every limit of zero width eliminated first and the answers
-    mapped back (:mod:`jaxstab.solvers.pinned`); a batch without one runs ``solve`` on its
-    data as it is (``lax.cond``: the elimination costs nothing there at run time). With
-    ``pins`` false (:func:`may_pin` found none) the elimination is left out of the program,
-    which then compiles faster."""
-    if not pins:
-        return tuple(solve(flat)[:5])
-    found = _pinned.has_pinned(flat[2], flat[3], flat[4], flat[5], jnp)
-    reduced, elim = jax.lax.cond(
-        jnp.any(found),
-        lambda fl: _pinned.reduce_pinned(*fl, jnp),
-        lambda fl: (fl, _pinned.no_elimination(*fl[1].shape, fl[0].dtype, jnp)),
-        flat,
-    )
-    margin, w, torques, status, iters = solve(reduced)[:5]
-
-    def restore(args):
-        margin, w, torques, status = args
-        w2 = _pinned.restore_wrenches(w, elim, jnp)
-        t2 = jnp.einsum("bnm,bm->bn", flat[1], w2) + flat[7]
-        some = elim.any_pin & (status != Status.INVALID_INPUT)  # (keeps its clean outputs)
-        w = jnp.where(some[:, None], w2, w)
-        torques = jnp.where(some[:, None], t2, torques)
-        bad = elim.infeasible & (status != Status.INVALID_INPUT)
-        margin = jnp.where(bad, jnp.finfo(margin.dtype).min, margin)
-        status = jnp.where(bad, jnp.int32(Status.INFEASIBLE), status)
-        return margin, w, torques, status
-
-    margin, w, torques, status = jax.lax.cond(
-        jnp.any(found), restore, lambda a: a, (margin, w, torques, status)
-    )
-    return margin, w, torques, status, iters
+def _restore_pinned(flat, answers: list, elim, some, xp) -> list:
+    """The wrenches (and torques) of reduced problems mapped back where ``some``."""
+    w, torques = answers[1], answers[2]
+    w2 = _pinned.restore_wrenches(w, elim, xp)
+    t2 = xp.einsum("bnm,bm->bn", flat[1], w2) + flat[7]
+    w_out = xp.where(some[:, None], w2, w)
+    t_out = xp.where(some[:, None], t2, torques)
+    if xp is np:
+        w_out, t_out = w_out.astype(w.dtype), t_out.astype(torques.dtype)
+    answers[1], answers[2] = w_out, t_out
+    return answers
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _solve_flat_jit(opts: SolverOptions, temperature, pins: bool, *flat):
-    """:func:`_solve` without the multipliers, which only its JVP rule uses: when no
-    derivative is taken, XLA then never computes them (nor moves them back to batch-first).
-    Limits of zero width are eliminated around it where ``pins`` (:func:`_solve_pinned`)."""
-    return _solve_pinned(lambda fl: _solve_flat((opts, temperature), fl), flat, pins)
+_OUTPUTS = ("margin", "wrenches", "torques", "status", "iterations")
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _solve_flat_native_jit(opts: SolverOptions, temperature, threads, pins: bool, *flat):
-    """:func:`_solve_flat_jit` for the native kernel, whose thread count is compiled into the
-    call: ``threads`` is a static argument of its own (``SolverOptions`` leaves it out of its
-    identity, so ``opts`` alone would let a later call reuse another count's program)."""
-    opts = opts.with_execution(threads=threads)
-    return _solve_pinned(lambda fl: _solve_flat((opts, temperature), fl), flat, pins)
+@dataclasses.dataclass(frozen=True)
+class GraspKind:
+    """The grasp LP as a problem kind of the solve pipeline (:mod:`jaxstab.solvers.pipeline`):
+    flat data the 8 arrays of :func:`prepare`, answers ``(margin, w, torques, status,
+    iterations)``. ``temperature``: ``None`` for the LP, ``T > 0`` for :func:`smooth_margin`."""
 
+    temperature: Optional[float] = None
+    solution = MarginSolution
 
-def _solve_flat_threaded(opts: SolverOptions, temperature, flat, pins: bool = True):
-    """:func:`_solve_flat_jit` on the flat batch, split across host threads where that helps
-    (:func:`jaxstab.solvers.batching.threaded`: concrete input, one CPU device, several cores). The
-    native kernel splits the batch over the cores itself."""
-    if backend_of(opts) == "native":
-        threads = _native.default_threads() if opts.threads is None else int(opts.threads)
-        return _solve_flat_native_jit(opts, temperature, threads, pins, *flat)
-    return _batching.threaded(
-        lambda fl: _solve_flat_jit(opts, temperature, pins, *fl),
-        flat,
-        chunk_size_of(opts),
-        opts.threads,
-    )
+    def prepare(self, problem, xp, scan: bool = True) -> pipeline.Prepared:
+        batch, m, n, dtype, flat = prepare(problem, xp, scan)
+        return pipeline.Prepared(batch, dtype, flat, (m, n))
+
+    def tolerance(self, opts: SolverOptions, backend: str, dtype) -> float:
+        return opts.tolerance if opts.tolerance is not None else default_tolerance(dtype)
+
+    def chunk_size(self, opts: SolverOptions) -> int:
+        return chunk_size_of(opts)
+
+    def may_pin(self, flat, zero_width_limits):
+        return may_pin(flat, zero_width_limits)
+
+    def limits(self, flat, xp):
+        return tuple(flat)
+
+    def with_limits(self, flat, limits):
+        return tuple(limits)
+
+    def restore(self, flat, answers, elim, some, xp):
+        return _restore_pinned(flat, answers, elim, some, xp)
+
+    def infeasible_value(self, dtype):
+        return np.finfo(dtype).min
+
+    def solve(self, opts: SolverOptions, flat):
+        return _solve_flat((opts, self.temperature), flat)
+
+    def solve_host(self, opts: SolverOptions, prep, flat):
+        # One ctypes call of the kernel on the host buffers
+        # (:func:`jaxstab.solvers.lp.native.margin_lp_host`): nothing compiled, so a batch
+        # of any size answers at once.
+        tol = self.tolerance(opts, "native", prep.dtype)
+        return _native.margin_lp_host(
+            *flat, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
+        )[:5]
+
+    def check_host(self, problem, answers):
+        # The kernel checks every value itself (finite, lo <= hi: INVALID_INPUT), so the
+        # host's scan of the values runs only where it found one wrong, for the same
+        # ValueError as the other paths; where the input was valid before its cast to the
+        # solver's dtype (a float64 1e300 in float32), the status stays, as under jit.
+        if np.any(answers[3] == Status.INVALID_INPUT):
+            check_values(problem)
+
+    def outputs(self, answers, xp) -> dict:
+        return dict(zip(_OUTPUTS, answers))
+
+    def output_shapes(self, prep) -> dict:
+        m, n = prep.dims
+        return dict(margin=(), wrenches=(m,), torques=(n,), status=(), iterations=())
+
+    def certify(self, problem, prep, outs: dict, opts: SolverOptions) -> dict:
+        arrays = tuple(a.reshape(prep.batch + a.shape[1:]) for a in prep.flat)
+        answers = [jnp.asarray(outs[k]) for k in ("margin", "wrenches", "torques", "status")]
+        margin, w, torques, status = certify_grasp_answers(problem, arrays, *answers, opts)
+        return dict(outs, margin=margin, wrenches=w, torques=torques, status=status)
 
 
 def solve_margin(
@@ -479,138 +504,9 @@ def solve_margin(
     ``INFEASIBLE``; a limit of zero width pins its value (``r = 0``: it does not limit ``s``;
     see the module docstring).
     """
-    opts = options if options is not None else SolverOptions()
-    if backend_of(opts) == "native" and is_concrete(problem):
-        return _solve_native_eager(problem, opts, certify)
-    batch, m, n, dtype, arrays = _prepare(problem)
-    total = int(np.prod(batch)) if batch else 1
-    flat = tuple(a.reshape((total,) + a.shape[len(batch) :]) for a in arrays)
-    if total == 0:
-        z = jnp.zeros(batch, dtype)
-        zi = jnp.zeros(batch, jnp.int32)
-        return MarginSolution(
-            z,
-            z.astype(bool),
-            jnp.zeros(batch + (m,), dtype),
-            jnp.zeros(batch + (n,), dtype),
-            zi,
-            zi,
-        )
-    pins = may_pin(flat, zero_width_limits)
-    margin, w, torques, status, iters = _solve_flat_threaded(opts, None, flat, pins)
-    margin, w, torques, status, iters = (
-        margin.reshape(batch),
-        w.reshape(batch + (m,)),
-        torques.reshape(batch + (n,)),
-        status.reshape(batch),
-        iters.reshape(batch),
+    return pipeline.solve(
+        GraspKind(), problem, options, certify=certify, zero_width_limits=zero_width_limits
     )
-    if certify:
-        margin, w, torques, status = certify_grasp_answers(
-            problem, arrays, margin, w, torques, status, opts
-        )
-    stable = verdict(margin, status)
-    return MarginSolution(
-        margin=margin, stable=stable, wrenches=w, torques=torques, status=status, iterations=iters
-    )
-
-
-def prepare_host(problem: GraspProblem, scan: bool = True):
-    """:func:`_prepare` in numpy, for concrete input: no per-shape XLA program is compiled
-    (``scan=False``: the values are not checked, see :func:`~jaxstab.problems.grasp.check_values`)."""
-    batch, m, n = validate(problem, scan)
-    fields = [
-        np.asarray(getattr(problem, f))
-        for f in (
-            "grasp_matrix",
-            "jacobian_t",
-            "torque_lo",
-            "torque_hi",
-            "wrench_lo",
-            "wrench_hi",
-            "external_wrench",
-        )
-    ]
-    dtype = np.result_type(*fields)
-    if not np.issubdtype(dtype, np.floating):
-        dtype = np.dtype(jnp.result_type(float))
-    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
-    toff = problem.torque_offset
-    fields.append(np.zeros((n,), dtype) if toff is None else np.asarray(toff))
-    trailing = ((6, m), (n, m), (n,), (n,), (m,), (m,), (6,), (n,))
-    total = int(np.prod(batch)) if batch else 1
-    flat = tuple(
-        _flat(f.astype(dtype, copy=False), batch + t, (total,) + t)
-        for f, t in zip(fields, trailing)
-    )
-    return batch, m, n, dtype, flat
-
-
-def _flat(a: np.ndarray, shape: tuple, flat_shape: tuple) -> np.ndarray:
-    """``a`` broadcast to ``shape`` and reshaped to ``flat_shape`` (no copy where ``a`` has
-    the shape already)."""
-    return (a if a.shape == shape else np.broadcast_to(a, shape)).reshape(flat_shape)
-
-
-def _solve_native_eager(problem: GraspProblem, opts: SolverOptions, certify: bool):
-    """:func:`~jaxstab.solve_margin` on concrete input with the native kernel: host-side preparation
-    and one ``ctypes`` call of the kernel on the numpy arrays
-    (:func:`jaxstab.solvers.lp.native.margin_lp_host`): no XLA program is compiled or run, so
-    a batch of any size answers at once. The kernel checks every value itself (finite, ``lo <=
-    hi``: status ``INVALID_INPUT``), so the host's scan of the values runs only where it
-    found one wrong, for the same ``ValueError`` as the other paths (10,000 dual-arm problems:
-    1.4 ms of an 11.7 ms call saved)."""
-    batch, m, n, dtype, flat = prepare_host(problem, scan=False)
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
-    pins = _pinned.has_pinned(flat[2], flat[3], flat[4], flat[5], np)
-    elim = None
-    solved = flat
-    if np.any(pins):  # limits of zero width, eliminated (jaxstab.solvers.pinned)
-        with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
-            G, JT, tlo, thi, wlo, whi, wext, toff = flat
-            solved, elim = _pinned.reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, np)
-        solved = tuple(np.ascontiguousarray(a, dtype) for a in solved)
-    margin, w, torques, status, iters = _native.margin_lp_host(
-        *solved, max_steps=opts.max_steps, tol=tol, threads=opts.threads, multipliers=False
-    )[:5]
-    if elim is not None:
-        pins &= status != Status.INVALID_INPUT
-        with np.errstate(all="ignore"):  # (invalid problems' values are not used)
-            w2 = _pinned.restore_wrenches(w, elim, np)
-            t2 = np.einsum("bnm,bm->bn", flat[1], w2) + flat[7]
-        w = np.where(pins[:, None], w2, w).astype(dtype)
-        torques = np.where(pins[:, None], t2, torques).astype(dtype)
-        bad = elim.infeasible & (status != Status.INVALID_INPUT)
-        margin = np.where(bad, np.finfo(dtype).min, margin).astype(dtype)
-        status = np.where(bad, np.int32(Status.INFEASIBLE), status).astype(np.int32)
-    if np.any(status == Status.INVALID_INPUT):
-        # raises, naming the field; where the input was valid before its cast to the
-        # solver's dtype (a float64 1e300 in float32), the status stays, as under jit
-        check_values(problem)
-    margin, w, torques, status, iters = (
-        margin.reshape(batch),
-        w.reshape(batch + (m,)),
-        torques.reshape(batch + (n,)),
-        status.reshape(batch),
-        iters.reshape(batch),
-    )
-    if certify:
-        arrays = tuple(a.reshape(batch + a.shape[1:]) for a in flat)
-        margin, w, torques, status = (
-            np.asarray(x)
-            for x in certify_grasp_answers(
-                problem,
-                arrays,
-                jnp.asarray(margin),
-                jnp.asarray(w),
-                jnp.asarray(torques),
-                jnp.asarray(status),
-                opts,
-            )
-        )
-    stable = verdict(margin, status)
-    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
-    return MarginSolution(*jax.device_put((margin, stable, w, torques, status, iters)))
 
 
 def smooth_margin(
@@ -641,10 +537,9 @@ def smooth_margin(
     if not (isinstance(temperature, (int, float)) and temperature > 0):
         raise ValueError(f"temperature: expected a positive Python float, got {temperature!r}")
     opts = options if options is not None else SolverOptions()
-    batch, m, n, dtype, arrays = _prepare(problem)
-    total = int(np.prod(batch)) if batch else 1
-    if total == 0:
-        return jnp.zeros(batch, dtype)
-    flat = tuple(a.reshape((total,) + a.shape[len(batch) :]) for a in arrays)
-    value = _solve_flat_threaded(opts, float(temperature), flat, may_pin(flat))[0]
-    return value.reshape(batch)
+    kind = GraspKind(float(temperature))
+    prep = kind.prepare(problem, jnp)
+    if prep.total == 0:
+        return jnp.zeros(prep.batch, prep.dtype)
+    value = pipeline.solve_flat(kind, opts, prep.flat, may_pin(prep.flat))[0]
+    return value.reshape(prep.batch)
