@@ -42,7 +42,7 @@ _TRAILING = {k: len(v) for k, v in trailing_shapes(1, 6, 1).items()}
 
 def default_chunk(forces: int) -> int:
     """Candidates per chunk: about 2048, as many as fill the native solver's padded batch
-    (a power of two, :func:`~jaxstab.solvers.socp.solve.native_bucket`) with their
+    (a power of two, :func:`~jaxstab.solvers.socp.native.native_bucket`) with their
     ``forces`` problems each (2048 candidates of 9 forces, 18432 problems, padded to 32768,
     copied the data of 14336 unsolved problems per call; 1820 fill 16384)."""
     return max(1, (1 << (2048 * forces).bit_length() - 1) // forces)

@@ -101,7 +101,12 @@ class ProblemKind(Protocol):
     def infeasible_value(self, dtype) -> float:
         """The value an infeasible problem answers."""
 
-    def solve(self, opts: SolverOptions, flat):
+    def static(self, opts: SolverOptions, backend: str, dtype):
+        """The hashable static arguments of :meth:`solve` for a call with ``opts`` on the
+        ``backend`` on ``dtype`` data (the native kernel's thread count included:
+        :func:`native_threads`)."""
+
+    def solve(self, static, flat):
         """The kernel on the flat batch, traced (with the envelope-theorem JVP); the
         answers first."""
 
@@ -167,30 +172,33 @@ def _shaped(outs: dict, shapes: dict, batch: tuple) -> dict:
     return {k: v.reshape(batch + shapes[k]) for k, v in outs.items()}
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _solve_jit(kind, opts: SolverOptions, threads, pins: bool, flat):
-    """The kind's solve of the flat batch around the elimination of zero-width limits, its
-    answers only: when no derivative is taken, XLA then never computes what only the JVP
-    rule reads. ``threads`` (the native kernel's, compiled into its call) is a static
-    argument of its own: ``SolverOptions`` leaves it out of its identity."""
-    if threads is not None:
-        opts = opts.with_execution(threads=threads)
-    return solve_pinned(kind, lambda fl: kind.solve(opts, fl), flat, pins)
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def solve_jit(kind: ProblemKind, static, pins: bool, flat) -> tuple:
+    """The kind's solve of the flat batch (``static``: :meth:`ProblemKind.static`) around the
+    elimination of zero-width limits, its answers only: when no derivative is taken, XLA then
+    never computes what only the JVP rule reads."""
+    return solve_pinned(kind, lambda fl: kind.solve(static, fl), flat, pins)
+
+
+def native_threads(opts: SolverOptions) -> int:
+    """The native kernel's thread count for ``opts`` (``None``: the usable cores). It is
+    compiled into the kernel's call, so a kind's static arguments hold it apart:
+    ``SolverOptions`` leaves ``threads`` out of its identity."""
+    return default_threads() if opts.threads is None else int(opts.threads)
 
 
 def solve_flat(kind: ProblemKind, opts: SolverOptions, flat, pins: bool = True) -> tuple:
-    """The five answers of the flat batch: one jitted program, split across host threads
-    where that helps for the JAX backend (concrete input, one CPU device, several cores:
-    :func:`jaxstab.solvers.batching.threaded`; the native kernel splits its batch over the
-    cores itself)."""
-    if backend_of(opts) == "native":
-        threads = default_threads() if opts.threads is None else int(opts.threads)
-        return _solve_jit(kind, opts, threads, pins, flat)
+    """The five answers of the flat batch: one jitted program (:func:`solve_jit`), split
+    across host threads where that helps for the JAX backend (concrete input, one CPU
+    device, several cores: :func:`jaxstab.solvers.batching.threaded`; the native kernel
+    splits its batch over the cores itself)."""
+    backend = backend_of(opts)
+    dtype = jax.tree_util.tree_leaves(flat)[0].dtype
+    static = kind.static(opts, backend, dtype)
+    if backend == "native":
+        return solve_jit(kind, static, pins, flat)
     return batching.threaded(
-        lambda fl: _solve_jit(kind, opts, None, pins, fl),
-        flat,
-        kind.chunk_size(opts),
-        opts.threads,
+        lambda fl: solve_jit(kind, static, pins, fl), flat, kind.chunk_size(opts), opts.threads
     )
 
 

@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import native_library as _lib
+from jaxstab.solvers import driver
+from jaxstab.solvers.driver import Kernel
 
 _TARGETS = {
     np.dtype(np.float32): ("jaxstab_margin_lp_f32", "JaxstabMarginLpF32"),
@@ -140,6 +142,28 @@ def margin_lp(
         threads=np.int64(nthreads),
         temperature=np.float64(0.0 if temperature is None else temperature),
         newton_iterations=np.int64(newton_iterations),
+    )
+
+
+def kernel(
+    max_steps: int,
+    tol: float,
+    threads: Optional[int],
+    temperature: Optional[float] = None,
+    newton_iterations: int = 50,
+) -> Kernel:
+    """:func:`margin_lp` as a :class:`~jaxstab.solvers.driver.Kernel` over a chunk of the 8
+    flat arrays: ``init`` solves the chunk in one foreign call, and no problem is left
+    running. The arguments are :func:`margin_lp`'s."""
+    return driver.foreign_kernel(
+        lambda inputs: margin_lp(
+            *inputs,
+            max_steps=max_steps,
+            tol=tol,
+            threads=threads,
+            temperature=temperature,
+            newton_iterations=newton_iterations,
+        )
     )
 
 

@@ -263,23 +263,6 @@ def _kernel(opts: SolverOptions, tol) -> Kernel:
     return Kernel(init, step, running, finish, answer)
 
 
-def _native_kernel(opts: SolverOptions, tol, temperature) -> Kernel:
-    """The native CPU kernel (:func:`jaxstab.solvers.lp.native.margin_lp`) as a
-    :class:`~jaxstab.solvers.driver.Kernel`: ``init`` solves the chunk in one foreign call, and
-    no problem is left running. Inputs: a chunk of the 8 arrays of :func:`_prepare`."""
-
-    return driver.foreign_kernel(
-        lambda inputs: _native.margin_lp(
-            *inputs,
-            max_steps=opts.max_steps,
-            tol=tol,
-            threads=opts.threads,
-            temperature=temperature,
-            newton_iterations=opts.newton_iterations,
-        )
-    )
-
-
 # The LP on chunks of at most this many problems (the CPU's) packs the slow problems of all
 # chunks together (driver.run_packed), a batch of one chunk too (its program then holds one
 # copy of the iteration instead of two); larger chunks (accelerators') shrink inside each
@@ -315,7 +298,9 @@ def _solve(static, flat):
     tol = opts.tolerance if opts.tolerance is not None else default_tolerance(flat[0].dtype)
     if backend_of(opts) == "native":
         # One chunk per device: the kernel splits its batch over the host's cores itself.
-        kernel = _native_kernel(opts, tol, temperature)
+        kernel = _native.kernel(
+            opts.max_steps, tol, opts.threads, temperature, opts.newton_iterations
+        )
         run_batch = lambda arrays: driver.run_whole(kernel, arrays)
         return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)
@@ -418,8 +403,14 @@ class GraspKind:
     def infeasible_value(self, dtype):
         return np.finfo(dtype).min
 
-    def solve(self, opts: SolverOptions, flat):
-        return _solve_flat((opts, self.temperature), flat)
+    def static(self, opts: SolverOptions, backend: str, dtype):
+        if backend == "native":
+            threads = pipeline.native_threads(opts)
+            return opts.with_execution(threads=threads), threads
+        return opts, None
+
+    def solve(self, static, flat):
+        return _solve_flat((static[0], self.temperature), flat)
 
     def solve_host(self, opts: SolverOptions, prep, flat):
         # One ctypes call of the kernel on the host buffers

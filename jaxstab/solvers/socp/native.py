@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import native_library as _lib
+from jaxstab.solvers import driver
+from jaxstab.solvers.driver import Kernel
 
 _TARGETS = {
     np.dtype(np.float32): ("jaxstab_contact_margin_f32", "JaxstabContactMarginF32"),
@@ -151,3 +153,58 @@ def contact_margin(
         lam["tu"] = rows[:, o : o + n]
         lam["tl"] = rows[:, o + n : o + 2 * n]
     return s, forces, wrenches, status, iters, x, y, lam
+
+
+def kernel(sides, max_it, tol, threads, count=None) -> Kernel:
+    """:func:`contact_margin` as a :class:`~jaxstab.solvers.driver.Kernel`: one foreign call
+    solves the chunk."""
+    return driver.foreign_kernel(
+        lambda a: contact_margin(
+            a, sides=sides, max_iterations=max_it, tol=tol, threads=threads, count=count
+        )
+    )
+
+
+# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET;
+# the padding is not solved) and cuts batches above NATIVE_MAX_CALL into calls of that size, so
+# a long-lived process compiles one small program per bucket (as the grasp LP's native path).
+NATIVE_MIN_BUCKET = 64
+NATIVE_MAX_CALL = 65536
+
+
+def native_bucket(total: int) -> int:
+    """The padded batch size of an eager native call of ``total`` problems."""
+    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _eager_jit(sides, max_it, tol, threads, count, arrays):
+    """The native solve of one padded batch (its first ``count`` problems), without the
+    primal-dual point."""
+    return driver.run_whole(kernel(sides, max_it, tol, threads, count), arrays)[:5]
+
+
+def eager_calls(arrays, total: int, c: int, m: int, dtype, sides: int, max_it: int, tol, threads):
+    """The eager solve of the flat host ``arrays`` (``total`` problems, ``c`` contacts, ``m``
+    grip-wrench components): one compiled call per bucket of batch sizes
+    (:func:`native_bucket`); the five outputs ``(s, forces, wrenches, status, iterations)`` as
+    NumPy arrays."""
+    parts = []
+    for start in range(0, total, NATIVE_MAX_CALL):
+        k = min(NATIVE_MAX_CALL, total - start)
+        size = native_bucket(k)
+        piece = {}
+        for name, a in arrays.items():
+            if a is not None:
+                a = a[start : start + k]
+                if size > k:
+                    a = np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)])
+            piece[name] = a
+        outs = _eager_jit(sides, int(max_it), float(tol), threads, np.int32(k), piece)
+        parts.append([np.asarray(o)[:k] for o in outs])
+    if parts:
+        s, f, wr, status, iters = (np.concatenate(p) for p in zip(*parts))
+    else:
+        s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
+        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    return s, f, wr, status, iters

@@ -18,15 +18,15 @@ from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers import pinned as _pinned
+from jaxstab.solvers import pipeline
 from jaxstab.solvers.driver import Kernel
-from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
+from jaxstab.solvers.options import SolverOptions, chunk_size_of
 from jaxstab.solvers.socp import native as _native
 from jaxstab.solvers.socp.ipm import ipm_result, ipm_start
 from jaxstab.solvers.socp.kernels import _kernels as iteration
 from jaxstab.solvers.socp.kernels import lagrangian
 from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
-from jaxstab.solvers.status import Status, verdict
-from jaxstab.values import is_concrete
+from jaxstab.solvers.status import status_codes
 
 CONES = ("exact", "pyramid")  # the friction-cone models
 
@@ -133,7 +133,11 @@ def _sanitize(a):
     return bad, out
 
 
-def _default_tol(dtype):
+def default_tolerance(dtype, backend: str = "jax") -> float:
+    """The contact solver's certificate tolerance when ``SolverOptions.tolerance`` is
+    ``None``: the native kernel computes in float64 for either input dtype."""
+    if backend == "native":
+        return _native.DEFAULT_TOLERANCE
     return 1e-8 if dtype == jnp.float64 else 1e-4
 
 
@@ -148,10 +152,7 @@ def _chunk_outputs(invalid, raw, nd, result):
     x, y, lam, s, conv, bad, iters, inconsistent = result
     infeasible = inconsistent & ~invalid
     unusable = invalid | infeasible
-    status = jnp.where(conv, Status.CONVERGED, Status.MAX_ITERATIONS)
-    status = jnp.where(bad & ~conv, Status.NUMERICAL_ERROR, status)
-    status = jnp.where(infeasible, Status.INFEASIBLE, status)
-    status = jnp.where(invalid, Status.INVALID_INPUT, status).astype(jnp.int32)
+    status = status_codes(conv, bad, infeasible=infeasible, invalid=invalid)
     s = jnp.where(unusable, _INF_MARGIN, s)
     W = nd["W"]
     # forces f = W (x_n n + mu (u1 t1 + u2 t2)), world frame, (c, 3, B)
@@ -266,7 +267,7 @@ def jax_static(cone: str, sides: int, opts: SolverOptions, dtype) -> tuple:
     call of :func:`~jaxstab.solve_contact_margin` on ``dtype`` data (``sides`` 0 for the exact cone):
     ``(cone, sides, max_it, compact, tol, chunk, shard, gather)``. (tools/contact_hlo_size.py
     lowers the kernel with them.)"""
-    tol = opts.tolerance if opts.tolerance is not None else _default_tol(dtype)
+    tol = opts.tolerance if opts.tolerance is not None else default_tolerance(dtype)
     chunk = chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
     return (
         cone,
@@ -318,173 +319,125 @@ def _with_limits(a, limits):
     return out
 
 
-def _solve_pinned(solve, arrays):
-    """``solve(arrays)`` (the 5 outputs ``s, f, wr, status, iters``) with every grip-box and
-    torque limit of zero width eliminated first (:mod:`jaxstab.solvers.pinned`; the pinned
-    grip wrenches act as known loads on the object and count in the load scale ``W``), the
-    grip wrenches mapped back; no-op without grips."""
-    if arrays["grasp_matrix"] is None:
-        return solve(arrays)[:5]
-    limits = _limit_arrays(arrays, jnp)
-    pins = _pinned.has_pinned(limits[2], limits[3], limits[4], limits[5], jnp)
-    B = limits[0].shape[0]
-    n, m = limits[1].shape[1:]
-    dt = limits[0].dtype
-
-    def none(lim):
-        return lim, _pinned.no_elimination(B, n, m, dt, jnp)
-
-    reduced, elim = jax.lax.cond(
-        jnp.any(pins), lambda lim: _pinned.reduce_pinned(*lim, jnp), none, limits
-    )
-    s, f, wr, status, iters = solve(_with_limits(arrays, reduced))[:5]
-    some = elim.any_pin & (status != Status.INVALID_INPUT)
-    wr = jnp.where(some[:, None], _pinned.restore_wrenches(wr, elim, jnp), wr)
-    bad = elim.infeasible & (status != Status.INVALID_INPUT)
-    s = jnp.where(bad, jnp.asarray(_INF_MARGIN, s.dtype), s)
-    status = jnp.where(bad, jnp.int32(Status.INFEASIBLE), status)
-    return s, f, wr, status, iters
-
-
-def _solve_pinned_host(solve, arrays):
-    """:func:`_solve_pinned` on NumPy arrays (the eager native path)."""
-    if arrays["grasp_matrix"] is None:
-        return solve(arrays)
-    limits = _limit_arrays(arrays, np)
-    pins = _pinned.has_pinned(limits[2], limits[3], limits[4], limits[5], np)
-    if not np.any(pins):
-        return solve(arrays)
-    dtype = limits[0].dtype
-    with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
-        reduced, elim = _pinned.reduce_pinned(*limits, np)
-    reduced = tuple(np.ascontiguousarray(x, dtype) for x in reduced)
-    s, f, wr, status, iters = solve(_with_limits(arrays, reduced))
-    some = pins & (status != Status.INVALID_INPUT)
-    with np.errstate(all="ignore"):
-        wr2 = _pinned.restore_wrenches(wr, elim, np)
-    wr = np.where(some[:, None], wr2, wr).astype(wr.dtype)
-    bad = elim.infeasible & (status != Status.INVALID_INPUT)
-    s = np.where(bad, _INF_MARGIN, s).astype(s.dtype)
-    status = np.where(bad, np.int32(Status.INFEASIBLE), status).astype(np.int32)
-    return s, f, wr, status, iters
-
-
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
 def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
-    """:func:`_solve` without the primal-dual iterate, which only its JVP rule uses: when
-    no derivative is taken, XLA then never moves it back to batch-first."""
+    """The jitted JAX solve of :func:`~jaxstab.solve_contact_margin` for the static arguments
+    of :func:`jax_static` (what :func:`jaxstab.solvers.pipeline.solve_flat` runs; the tools
+    lower it)."""
     static = (cone, sides, max_it, compact, tol, chunk, shard, gather)
-    return _solve_pinned(lambda a: _solve_flat(static, a), arrays)
+    kind = ContactKind(cone, sides if cone == "pyramid" else 8)
+    return pipeline.solve_pinned(kind, lambda a: _solve_flat(static, a), arrays)
 
 
 def _solve_native(static, arrays):
-    """The flat batch ``arrays`` solved by the native kernel (one foreign call; the kernel
-    splits the batch over the host's cores); ``static = (cone, sides, max_it, tol, threads,
-    shard)``. Returns :func:`_solve`'s outputs."""
+    """The flat batch ``arrays`` solved by the native kernel (one foreign call per device; the
+    kernel splits the batch over the host's cores); ``static = (cone, sides, max_it, tol,
+    threads, shard)``. Returns :func:`_solve`'s outputs."""
     cone, sides, max_it, tol, threads, shard = static
-    call = lambda a: _native.contact_margin(
-        a, sides=sides, max_iterations=max_it, tol=tol, threads=threads
-    )
-    return driver.run_sharded(call, arrays) if shard else call(arrays)
+    run_batch = lambda a: driver.run_whole(_native.kernel(sides, max_it, tol, threads), a)
+    return driver.run_sharded(run_batch, arrays) if shard else run_batch(arrays)
 
 
 _solve_flat_native = driver.envelope_jvp(_solve_native, _value_tangent)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
-def _solve_flat_native_jit(cone, sides, max_it, tol, threads, shard, arrays):
-    """:func:`_solve_native` with the envelope-theorem JVP, without the primal-dual point
-    (only the JVP rule reads it)."""
-    static = (cone, sides, max_it, tol, threads, shard)
-    return _solve_pinned(lambda a: _solve_flat_native(static, a), arrays)
 
 
 # The contact solver's default chunk sizes (their home and measurement: jaxstab.defaults).
 CPU_CHUNK, ACCELERATOR_CHUNK = CONTACT_CHUNK
 
 
-# The eager native path pads each call's batch to a power of two (at least NATIVE_MIN_BUCKET;
-# the padding is not solved) and cuts batches above NATIVE_MAX_CALL into calls of that size, so
-# a long-lived process compiles one small program per bucket (as the grasp LP's native path).
-NATIVE_MIN_BUCKET = 64
-NATIVE_MAX_CALL = 65536
+_OUTPUTS = ("raw_margin", "forces", "wrenches", "status", "iterations")
 
 
-def native_bucket(total: int) -> int:
-    """The padded batch size of an eager native call of ``total`` problems."""
-    return max(NATIVE_MIN_BUCKET, 1 << max(0, int(total) - 1).bit_length())
+@dataclasses.dataclass(frozen=True)
+class ContactKind:
+    """The contact problem as a problem kind of the solve pipeline
+    (:mod:`jaxstab.solvers.pipeline`): flat data the dict of
+    :func:`~jaxstab.problems.contact.flat_arrays`, answers ``(s, forces, wrenches, status,
+    iterations)``; ``cone`` and ``pyramid_sides`` as :func:`~jaxstab.solve_contact_margin`'s."""
 
+    cone: str = "exact"
+    pyramid_sides: int = 8
+    solution = ContactSolution
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
-def _native_eager_jit(sides, max_it, tol, threads, count, arrays):
-    """The native solve of one padded batch, without the primal-dual point."""
-    return _native.contact_margin(
-        arrays, sides=sides, max_iterations=max_it, tol=tol, threads=threads, count=count
-    )[:5]
+    @property
+    def sides(self) -> int:
+        """The kernels' ``sides``: ``0`` for the exact cones."""
+        return int(self.pyramid_sides) if self.cone == "pyramid" else 0
 
+    def prepare(self, problem, xp, scan: bool = True) -> pipeline.Prepared:
+        prepare = flat_host_arrays if xp is np else flat_arrays
+        batch, total, c, m, n, dtype, arrays = prepare(problem)
+        return pipeline.Prepared(batch, np.dtype(dtype), arrays, (c, m, n))
 
-def _native_eager_calls(arrays, total, c, m, dtype, sides, opts, tol, threads):
-    """The eager native solve of the flat host ``arrays``: calls of padded buckets."""
-    parts = []
-    for start in range(0, total, NATIVE_MAX_CALL):
-        k = min(NATIVE_MAX_CALL, total - start)
-        size = native_bucket(k)
-        piece = {}
-        for name, a in arrays.items():
-            if a is not None:
-                a = a[start : start + k]
-                if size > k:
-                    a = np.concatenate([a, np.zeros((size - k,) + a.shape[1:], a.dtype)])
-            piece[name] = a
-        outs = _native_eager_jit(
-            sides, int(opts.max_iterations), float(tol), threads, np.int32(k), piece
+    def tolerance(self, opts: SolverOptions, backend: str, dtype) -> float:
+        return opts.tolerance if opts.tolerance is not None else default_tolerance(dtype, backend)
+
+    def chunk_size(self, opts: SolverOptions) -> int:
+        return chunk_size_of(opts, cpu=CPU_CHUNK, accelerator=ACCELERATOR_CHUNK)
+
+    def may_pin(self, flat, zero_width_limits):
+        return True
+
+    def limits(self, flat, xp):
+        # (no-op without grips)
+        return None if flat["grasp_matrix"] is None else _limit_arrays(flat, xp)
+
+    def with_limits(self, flat, limits):
+        return _with_limits(flat, limits)
+
+    def restore(self, flat, answers, elim, some, xp):
+        # The pinned grip wrenches act as known loads on the object and count in the load
+        # scale ``W``; the grip wrenches are mapped back.
+        wr = answers[2]
+        out = xp.where(some[:, None], _pinned.restore_wrenches(wr, elim, xp), wr)
+        answers[2] = out.astype(wr.dtype) if xp is np else out
+        return answers
+
+    def infeasible_value(self, dtype):
+        return _INF_MARGIN
+
+    def static(self, opts: SolverOptions, backend: str, dtype):
+        if backend == "jax":
+            return backend, jax_static(self.cone, self.sides, opts, dtype)
+        tol = float(self.tolerance(opts, "native", dtype))
+        threads = pipeline.native_threads(opts)
+        max_it = int(opts.max_iterations)
+        return backend, (self.cone, self.sides, max_it, tol, threads, bool(opts.shard))
+
+    def solve(self, static, flat):
+        backend, static = static
+        return (_solve_flat if backend == "jax" else _solve_flat_native)(static, flat)
+
+    def solve_host(self, opts: SolverOptions, prep, flat):
+        # one compiled call per bucket of batch sizes (:func:`native_bucket`)
+        c, m, _ = prep.dims
+        tol = self.tolerance(opts, "native", prep.dtype)
+        threads = pipeline.native_threads(opts)
+        max_it = int(opts.max_iterations)
+        return _native.eager_calls(
+            flat, prep.total, c, m, prep.dtype, self.sides, max_it, tol, threads
         )
-        parts.append([np.asarray(o)[:k] for o in outs])
-    if parts:
-        s, f, wr, status, iters = (np.concatenate(p) for p in zip(*parts))
-    else:
-        s, f, wr = (np.zeros((0,) + t, dtype) for t in ((), (c, 3), (m,)))
-        status, iters = np.zeros(0, np.int32), np.zeros(0, np.int32)
-    return s, f, wr, status, iters
 
+    def check_host(self, problem, answers):
+        pass  # (the preparation checked every value)
 
-def _solve_native_eager(problem, cone, pyramid_sides, certify, opts):
-    """:func:`~jaxstab.solve_contact_margin` on concrete input with the native kernel: host-side
-    preparation, one compiled call per bucket of batch sizes (:func:`native_bucket`)."""
-    batch, total, c, m, n, dtype, arrays = flat_host_arrays(problem)
-    tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
-    sides = pyramid_sides if cone == "pyramid" else 0
-    threads = _lp_native_threads(opts)
-    outs = _solve_pinned_host(
-        lambda a: _native_eager_calls(a, total, c, m, dtype, sides, opts, tol, threads), arrays
-    )
-    s, f, wr, status, iters = outs
-    margin = _phi(s, np).astype(dtype)
-    margin = np.where(s <= _INF_MARGIN, -1.0, margin).astype(dtype)
-    margin, s, f, wr, status, iters = (
-        margin.reshape(batch),
-        s.reshape(batch),
-        f.reshape(batch + (c, 3)),
-        wr.reshape(batch + (m,)),
-        status.reshape(batch),
-        iters.reshape(batch),
-    )
-    if certify:
-        margin, s, f, wr, status = (
-            np.asarray(x)
-            for x in certify_contact_answers(
-                problem, cone, pyramid_sides, margin, s, f, wr, status, opts
-            )
+    def outputs(self, answers, xp) -> dict:
+        s = answers[0]
+        margin = xp.where(s <= _INF_MARGIN, -1.0, _phi(s, xp))
+        margin = margin.astype(s.dtype) if xp is np else margin
+        return dict(zip(_OUTPUTS, answers), margin=margin)
+
+    def output_shapes(self, prep) -> dict:
+        c, m, _ = prep.dims
+        shapes = dict(raw_margin=(), forces=(c, 3), wrenches=(m,), status=(), iterations=())
+        return dict(shapes, margin=())
+
+    def certify(self, problem, prep, outs: dict, opts: SolverOptions) -> dict:
+        answers = [outs[k] for k in ("margin", "raw_margin", "forces", "wrenches", "status")]
+        margin, s, f, wr, status = certify_contact_answers(
+            problem, self.cone, int(self.pyramid_sides), *answers, opts
         )
-    stable = verdict(margin, status)
-    # (jax.device_put: jnp.asarray would compile a small copy program for every new shape)
-    return ContactSolution(*jax.device_put((margin, stable, f, wr, status, iters, s)))
-
-
-def _lp_native_threads(opts: SolverOptions) -> int:
-    """The native call's thread count (a static argument of its own: ``SolverOptions``
-    leaves ``threads`` out of its identity)."""
-    return _native.default_threads() if opts.threads is None else int(opts.threads)
+        return dict(outs, margin=margin, raw_margin=s, forces=f, wrenches=wr, status=status)
 
 
 def _phi(s, xp=jnp):
@@ -562,57 +515,5 @@ def solve_contact_margin(
         raise ValueError(f"cone: expected one of {CONES}, got {cone!r}")
     if not (isinstance(pyramid_sides, (int, np.integer)) and pyramid_sides >= 3):
         raise ValueError(f"pyramid_sides: expected an int >= 3, got {pyramid_sides!r}")
-    opts = options if options is not None else SolverOptions()
-    native = backend_of(opts) == "native"
-    if native and is_concrete(problem):
-        return _solve_native_eager(problem, cone, int(pyramid_sides), certify, opts)
-    batch, total, c, m, n, dtype, arrays = flat_arrays(problem)
-    sides = int(pyramid_sides) if cone == "pyramid" else 0
-    if total == 0:
-        z = jnp.zeros(batch, dtype)
-        zi = jnp.zeros(batch, jnp.int32)
-        return ContactSolution(
-            z,
-            z.astype(bool),
-            jnp.zeros(batch + (c, 3), dtype),
-            jnp.zeros(batch + (m,), dtype),
-            zi,
-            zi,
-            z,
-        )
-    if native:
-        tol = opts.tolerance if opts.tolerance is not None else _native.DEFAULT_TOLERANCE
-        threads = _lp_native_threads(opts)
-        s, f, wr, status, iters = _solve_flat_native_jit(
-            cone, sides, int(opts.max_iterations), float(tol), threads, bool(opts.shard), arrays
-        )
-    else:
-        static = jax_static(cone, sides, opts, dtype)
-        call = functools.partial(_solve_flat_jit, *static)
-        # several CPU cores, one device: parts of whole chunks in host threads (same answers)
-        chunk = static[5]
-        s, f, wr, status, iters = _batching.threaded(call, arrays, chunk, opts.threads)
-    margin = _phi(s)
-    margin = jnp.where(s <= _INF_MARGIN, -1.0, margin)
-    margin, s, f, wr, status, iters = (
-        margin.reshape(batch),
-        s.reshape(batch),
-        f.reshape(batch + (c, 3)),
-        wr.reshape(batch + (m,)),
-        status.reshape(batch),
-        iters.reshape(batch),
-    )
-    if certify:
-        margin, s, f, wr, status = certify_contact_answers(
-            problem, cone, int(pyramid_sides), margin, s, f, wr, status, opts
-        )
-    stable = verdict(margin, status)
-    return ContactSolution(
-        margin=margin,
-        stable=stable,
-        forces=f,
-        wrenches=wr,
-        status=status,
-        iterations=iters,
-        raw_margin=s,
-    )
+    kind = ContactKind(cone, int(pyramid_sides))
+    return pipeline.solve(kind, problem, options, certify=certify)
