@@ -24,7 +24,7 @@ def certify_indices(margin, status, tolerance) -> np.ndarray:
 
 
 def highs_answers(sub):
-    """HiGHS on flat float64 problems (the 8 arrays of :func:`jaxstab.solvers.lp.solve._prepare`, batch ``(b,)``).
+    """HiGHS on flat float64 problems (the 8 arrays of :func:`jaxstab.solvers.lp.solve.prepare`, batch ``(b,)``).
 
     Returns ``(ok, infeasible, margin, wrenches)``: ``ok`` where HiGHS found the optimum (its
     margin and wrenches then replace the solver's), ``infeasible`` where it proved the LP

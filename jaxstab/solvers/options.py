@@ -220,12 +220,9 @@ class SolverOptions:
             elif fields:
                 value = dataclasses.replace(value, **fields)
             object.__setattr__(self, name, value)
-        for name, value in (
-            ("tolerance", tolerance),
-            ("backend", backend),
-            ("certify_tolerance", certify_tolerance),
-        ):
-            object.__setattr__(self, name, value)
+        object.__setattr__(self, "tolerance", tolerance)
+        object.__setattr__(self, "backend", backend)
+        object.__setattr__(self, "certify_tolerance", certify_tolerance)
         self.__post_init__()
 
     def with_execution(self, **changes) -> "SolverOptions":

@@ -72,7 +72,9 @@ class ProblemKind(Protocol):
     first, ``(value, ..., ..., status, iterations)``, batch-first.
     """
 
-    solution: type  # the result dataclass, built from the named outputs and ``stable``
+    @property
+    def solution(self) -> type:
+        """The result dataclass, built from the named outputs and ``stable``."""
 
     def prepare(self, problem, xp, scan: bool = True) -> Prepared:
         """Validate (eagerly: ``ValueError``), broadcast and flatten the batch; ``xp`` is
@@ -218,6 +220,11 @@ def _mapped_back(kind: ProblemKind, flat, answers, elim, pins, xp) -> tuple:
     return tuple(answers)
 
 
+def _reduce(limits, xp):
+    G, JT, tlo, thi, wlo, whi, wext, toff = limits
+    return pinned.reduce_pinned(G, JT, tlo, thi, wlo, whi, wext, toff, xp)
+
+
 def solve_pinned(kind: ProblemKind, solve_fn, flat, pins: bool = True) -> tuple:
     """``solve_fn(flat)``'s answers with every limit of zero width eliminated first and the
     answers mapped back; a batch without one runs ``solve_fn`` on its data as it is
@@ -230,7 +237,7 @@ def solve_pinned(kind: ProblemKind, solve_fn, flat, pins: bool = True) -> tuple:
     B, n, m = limits[1].shape
     reduced, elim = jax.lax.cond(
         found,
-        lambda lim: pinned.reduce_pinned(*lim, jnp),
+        lambda lim: _reduce(lim, jnp),
         lambda lim: (lim, pinned.no_elimination(B, n, m, lim[0].dtype, jnp)),
         limits,
     )
@@ -250,7 +257,7 @@ def solve_pinned_host(kind: ProblemKind, solve_fn, flat) -> tuple:
         return tuple(solve_fn(flat))
     dtype = limits[0].dtype
     with np.errstate(all="ignore"):  # (invalid problems are flagged by the kernel)
-        reduced, elim = pinned.reduce_pinned(*limits, np)
+        reduced, elim = _reduce(limits, np)
     reduced = tuple(np.ascontiguousarray(x, dtype) for x in reduced)
     answers = solve_fn(kind.with_limits(flat, reduced))
     with np.errstate(all="ignore"):  # (invalid problems' values are not used)

@@ -291,7 +291,7 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
 
 
 def _solve(static, flat):
-    """The flat batch ``flat`` (the 8 arrays of :func:`_prepare`, batch-first) solved with
+    """The flat batch ``flat`` (the 8 arrays of :func:`prepare`, batch-first) solved with
     ``static = (opts, temperature)`` (``temperature=None``: the LP; else the smooth margin).
     Returns ``(margin, w, torques, status, iterations, pu, pl, y)``, batch-first."""
     opts, temperature = static
@@ -438,8 +438,15 @@ class GraspKind:
 
     def certify(self, problem, prep, outs: dict, opts: SolverOptions) -> dict:
         arrays = tuple(a.reshape(prep.batch + a.shape[1:]) for a in prep.flat)
-        answers = [jnp.asarray(outs[k]) for k in ("margin", "wrenches", "torques", "status")]
-        margin, w, torques, status = certify_grasp_answers(problem, arrays, *answers, opts)
+        margin, w, torques, status = certify_grasp_answers(
+            problem,
+            arrays,
+            jnp.asarray(outs["margin"]),
+            jnp.asarray(outs["wrenches"]),
+            jnp.asarray(outs["torques"]),
+            jnp.asarray(outs["status"]),
+            opts,
+        )
         return dict(outs, margin=margin, wrenches=w, torques=torques, status=status)
 
 

@@ -134,6 +134,12 @@ def contact_margin(
         threads=np.int64(nthreads),
         has_fmax=np.int64(has_fmax),
     )
+    x, lam = _primal_dual(xs, lam_cone, rows, c, m, n, sides, has_fmax, grips)
+    return s, forces, wrenches, status, iters, x, y, lam
+
+
+def _primal_dual(xs, lam_cone, rows, c, m, n, sides, has_fmax, grips):
+    """The kernel's packed primal point and multipliers as the JAX kernel's dicts."""
     x = dict(n=xs[:, :c], u1=xs[:, c : 2 * c], u2=xs[:, 2 * c : 3 * c], s=xs[:, -1])
     if grips:
         x["w"] = xs[:, 3 * c : 3 * c + m]
@@ -148,11 +154,11 @@ def contact_margin(
     if grips:
         lam["bu"] = rows[:, c + 1 : c + 1 + m]
         lam["bl"] = rows[:, c + 1 + m : c + 1 + 2 * m]
-    if torques:
+    if n:
         o = c + 1 + 2 * m
         lam["tu"] = rows[:, o : o + n]
         lam["tl"] = rows[:, o + n : o + 2 * n]
-    return s, forces, wrenches, status, iters, x, y, lam
+    return x, lam
 
 
 def kernel(sides, max_it, tol, threads, count=None) -> Kernel:

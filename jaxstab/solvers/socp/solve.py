@@ -1,5 +1,6 @@
 """The batched contact solve: sanitizing, chunks and packed rounds, the envelope-theorem JVP,
-:func:`~jaxstab.solve_contact_margin`."""
+the contact problem as a kind of the solve pipeline (:class:`ContactKind`,
+:mod:`jaxstab.solvers.pipeline`) and :func:`~jaxstab.solve_contact_margin`."""
 
 from __future__ import annotations
 
@@ -433,9 +434,16 @@ class ContactKind:
         return dict(shapes, margin=())
 
     def certify(self, problem, prep, outs: dict, opts: SolverOptions) -> dict:
-        answers = [outs[k] for k in ("margin", "raw_margin", "forces", "wrenches", "status")]
         margin, s, f, wr, status = certify_contact_answers(
-            problem, self.cone, int(self.pyramid_sides), *answers, opts
+            problem,
+            self.cone,
+            int(self.pyramid_sides),
+            outs["margin"],
+            outs["raw_margin"],
+            outs["forces"],
+            outs["wrenches"],
+            outs["status"],
+            opts,
         )
         return dict(outs, margin=margin, raw_margin=s, forces=f, wrenches=wr, status=status)
 
