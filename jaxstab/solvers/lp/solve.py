@@ -373,7 +373,8 @@ _OUTPUTS = ("margin", "wrenches", "torques", "status", "iterations")
 class GraspKind:
     """The grasp LP as a problem kind of the solve pipeline (:mod:`jaxstab.solvers.pipeline`):
     flat data the 8 arrays of :func:`prepare`, answers ``(margin, w, torques, status,
-    iterations)``. ``temperature``: ``None`` for the LP, ``T > 0`` for :func:`smooth_margin`."""
+    iterations)``. ``temperature``: ``None`` for the LP, ``T > 0`` for
+    :func:`~jaxstab.smooth_margin`."""
 
     temperature: Optional[float] = None
     solution = MarginSolution
