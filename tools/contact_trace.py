@@ -75,7 +75,7 @@ def main():
     _, data, st = jax.jit(kernel.init)(arrays)
     step = jax.jit(kernel.step(data))
     resid = jax.jit(
-        lambda st: _kernels(data, cone, sides, max_it, tol)[0](st.x, st.y, st.z, st.lam)
+        lambda st: _kernels(data, cone, sides, max_it, tol).residuals(st.x, st.y, st.z, st.lam)
     )
     show = [int(i) for i in args.show.split(",")] if args.show else ids[:1]
     slots = [rows.index(i) for i in show]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -145,7 +146,6 @@ def _setup(G, JT, lo, hi, wext, toff):
     dtype = G.dtype
     eps = jnp.finfo(dtype).eps
     tiny = jnp.finfo(dtype).tiny
-    rows = jnp.arange(m)[:, None]
     sigma = _row_scales(lo, hi, n)
     sw = sigma[n:]  # (m, B): w = sw * u
     # Rows of the balance in u units, each scaled to unit norm (a zero row stays zero).
@@ -153,70 +153,28 @@ def _setup(G, JT, lo, hi, wext, toff):
     rnorm = [jnp.sqrt(jnp.sum(g * g, axis=0)) for g in gu]
     row_scale = jnp.stack([jnp.where(r > tiny, r, 1.0) for r in rnorm])  # (6, B)
     gn = [g / row_scale[j][None] for j, g in enumerate(gu)]  # rows of G_n = columns of G_n^T
-    cols = list(gn)  # overwritten by the QR
     en = wext / row_scale
-    # Householder QR of G_n^T, column by column.
-    vs, scales, rdiag = [], [], []
-    R = [[None] * 6 for _ in range(6)]
-    for j in range(6):
-        x = jnp.where(rows >= j, cols[j], 0.0)
-        alpha = jnp.sqrt(jnp.sum(x * x, axis=0))
-        sign = jnp.where(x[j] >= 0, 1.0, -1.0).astype(dtype)
-        v = x.at[j].add(sign * alpha)
-        vn2 = jnp.sum(v * v, axis=0)
-        scale = jnp.where(vn2 > tiny, 2.0 / jnp.maximum(vn2, tiny), 0.0)
-        R[j][j] = -sign * alpha
-        for k in range(j + 1, 6):
-            cols[k] = cols[k] - scale[None] * v * jnp.sum(v * cols[k], axis=0, keepdims=True)
-            R[j][k] = cols[k][j]
-        for k in range(j):
-            R[j][k] = jnp.zeros_like(alpha)
-        vs.append(v)
-        scales.append(scale)
-        rdiag.append(jnp.abs(R[j][j]))
-    gscale = jnp.maximum(functools.reduce(jnp.maximum, rdiag), tiny)
+    qr = _householder_qr(gn, tiny)
+    gscale = jnp.maximum(functools.reduce(jnp.maximum, qr.rdiag), tiny)
     rank_tol = 64 * eps * m * gscale
-    rank_deficient = functools.reduce(jnp.logical_or, [r <= rank_tol for r in rdiag])
+    rank_deficient = functools.reduce(jnp.logical_or, [r <= rank_tol for r in qr.rdiag])
     eye = jnp.eye(m, dtype=dtype)
 
-    def q_times(x):  # Q x = H_0 ... H_5 x
-        for i in reversed(range(6)):
-            x = x - scales[i][None] * vs[i] * jnp.sum(vs[i] * x, axis=0, keepdims=True)
-        return x
-
     def q_column(c):  # Q e_c
-        return q_times(jnp.broadcast_to(eye[:, c : c + 1], (m, G.shape[2])))
+        return _q_times(qr, jnp.broadcast_to(eye[:, c : c + 1], (m, G.shape[2])))
 
     q1 = [q_column(c) for c in range(6)]  # (only the JVP rule's multipliers read these)
     ucols = [q_column(c) for c in range(6, m)]  # orthonormal null-space basis, u units
-    Rm = jnp.stack([jnp.stack(r) for r in R])  # (6, 6, B)
+    Rm = jnp.stack([jnp.stack(r) for r in qr.R])  # (6, 6, B)
     coef = _linalg.solve_upper_t(Rm, -en, rank_tol)
     # the least-norm particular solution Q [coef; 0], without forming the first columns of Q
-    up = q_times(jnp.concatenate([coef, jnp.zeros((m - 6,) + coef.shape[1:], dtype)], axis=0))
+    up = _q_times(qr, jnp.concatenate([coef, jnp.zeros((m - 6,) + coef.shape[1:], dtype)], axis=0))
     wp = sw * up
     # Consistency of the normalized balance (every row has unit norm or is zero).
     resid = en + jnp.stack([jnp.sum(g * up, axis=0) for g in gn])
     escale = jnp.sqrt(jnp.sum(en * en, axis=0)) + jnp.sqrt(jnp.sum(up * up, axis=0))
     inconsistent = jnp.sqrt(jnp.sum(resid * resid, axis=0)) > 1e3 * eps * (escale + tiny)
-
-    def jt_times(x):  # J^T x for x (m, B) -> (n, B)
-        return functools.reduce(jnp.add, [JT[:, k] * x[k][None] for k in range(m)])
-
-    # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
-    # (the torque rows are computed into memory first, see _linalg.materialized)
-    *trows, t0 = _linalg.materialized(
-        [jt_times(sw * uc) / sigma[:n] for uc in ucols] + [jt_times(wp) + toff]
-    )
-    bcol = [jnp.concatenate([t, uc], axis=0) for t, uc in zip(trows, ucols)]
-    # Scale each variable so that its column has a 2-norm in [1, 2): the normal matrix then has
-    # entries of one magnitude (powers of two keep the scaling exact).
-    zscale = []
-    for a, c in enumerate(bcol):
-        cn = jnp.sqrt(jnp.sum(c * c, axis=0))
-        e = jnp.where(cn > tiny, jnp.floor(jnp.log2(jnp.where(cn > tiny, cn, 1.0))), 0.0)
-        sc = jnp.exp2(e).astype(dtype)
-        bcol[a] = c / sc[None]
-        zscale.append(sc)
+    bcol, zscale, t0 = _lp_columns(JT, sigma, ucols, wp, toff, tiny, dtype)
     zmax = functools.reduce(jnp.maximum, zscale) if zscale else jnp.ones_like(gscale)
     v0 = jnp.concatenate([t0, wp], axis=0)  # (p, B)
     hu = (hi - v0) / sigma
@@ -236,6 +194,79 @@ def _setup(G, JT, lo, hi, wext, toff):
         rank_deficient=rank_deficient,
         inconsistent=inconsistent,
     )
+
+
+class HouseholderQR(NamedTuple):
+    """The Householder QR of the six columns of ``G_n^T`` (:func:`_householder_qr`):
+    ``Q = H_0 ... H_5`` with ``H_j = I - scales[j] v_j v_j'`` (``vs[j] (m, B)``), ``R`` as a
+    6x6 nested list of ``(B,)`` arrays and ``rdiag`` its diagonal's magnitudes."""
+
+    vs: list
+    scales: list
+    R: list
+    rdiag: list
+
+
+def _householder_qr(gn, tiny) -> HouseholderQR:
+    """The Householder QR of the columns ``gn`` (6 arrays ``(m, B)``), column by column."""
+    m = gn[0].shape[0]
+    dtype = gn[0].dtype
+    rows = jnp.arange(m)[:, None]
+    cols = list(gn)  # overwritten by the QR
+    vs, scales, rdiag = [], [], []
+    R = [[None] * 6 for _ in range(6)]
+    for j in range(6):
+        x = jnp.where(rows >= j, cols[j], 0.0)
+        alpha = jnp.sqrt(jnp.sum(x * x, axis=0))
+        sign = jnp.where(x[j] >= 0, 1.0, -1.0).astype(dtype)
+        v = x.at[j].add(sign * alpha)
+        vn2 = jnp.sum(v * v, axis=0)
+        scale = jnp.where(vn2 > tiny, 2.0 / jnp.maximum(vn2, tiny), 0.0)
+        R[j][j] = -sign * alpha
+        for k in range(j + 1, 6):
+            cols[k] = cols[k] - scale[None] * v * jnp.sum(v * cols[k], axis=0, keepdims=True)
+            R[j][k] = cols[k][j]
+        for k in range(j):
+            R[j][k] = jnp.zeros_like(alpha)
+        vs.append(v)
+        scales.append(scale)
+        rdiag.append(jnp.abs(R[j][j]))
+    return HouseholderQR(vs=vs, scales=scales, R=R, rdiag=rdiag)
+
+
+def _q_times(qr: HouseholderQR, x):
+    """``Q x = H_0 ... H_5 x`` for ``x (m, B)``."""
+    for i in reversed(range(6)):
+        x = x - qr.scales[i][None] * qr.vs[i] * jnp.sum(qr.vs[i] * x, axis=0, keepdims=True)
+    return x
+
+
+def _lp_columns(JT, sigma, ucols, wp, toff, tiny, dtype):
+    """``(bcol, zscale, t0)``: the normalized LP columns of the null-space basis ``ucols``,
+    each divided by the power of two ``zscale[a]`` that brings its norm into ``[1, 2)``, and
+    the torques ``t0 (n, B)`` of the particular solution ``wp``."""
+    n, m = JT.shape[0], JT.shape[1]
+    sw = sigma[n:]
+
+    def jt_times(x):  # J^T x for x (m, B) -> (n, B)
+        return functools.reduce(jnp.add, [JT[:, k] * x[k][None] for k in range(m)])
+
+    # LP columns: torque rows J^T (sw U_a) / sigma_t; box rows (sw U_a) / sigma_w = U_a.
+    # (the torque rows are computed into memory first, see _linalg.materialized)
+    *trows, t0 = _linalg.materialized(
+        [jt_times(sw * uc) / sigma[:n] for uc in ucols] + [jt_times(wp) + toff]
+    )
+    bcol = [jnp.concatenate([t, uc], axis=0) for t, uc in zip(trows, ucols)]
+    # Scale each variable so that its column has a 2-norm in [1, 2): the normal matrix then has
+    # entries of one magnitude (powers of two keep the scaling exact).
+    zscale = []
+    for a, c in enumerate(bcol):
+        cn = jnp.sqrt(jnp.sum(c * c, axis=0))
+        e = jnp.where(cn > tiny, jnp.floor(jnp.log2(jnp.where(cn > tiny, cn, 1.0))), 0.0)
+        sc = jnp.exp2(e).astype(dtype)
+        bcol[a] = c / sc[None]
+        zscale.append(sc)
+    return bcol, zscale, t0
 
 
 def _limit_values(setup, bz):

@@ -4,7 +4,9 @@ Nesterov-Todd scalings, Jordan products, step lengths, small unrolled Cholesky f
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, balance_of_s
@@ -133,8 +135,18 @@ def _soc_det(x0, x1, x2):
     return (x0 - r) * (x0 + r)
 
 
+class NTScaling(NamedTuple):
+    """The Nesterov-Todd scaling ``W = eta [[a, b'], [b, I + b b' / (1 + a)]]`` of a batch of
+    3-D second-order cones (:func:`_nt`), each field ``(c, B)``."""
+
+    a: jax.Array
+    b1: jax.Array
+    b2: jax.Array
+    eta: jax.Array
+
+
 def _nt(z, lam, tiny):
-    """Nesterov-Todd scaling of one batch of 3-D second-order cones."""
+    """Nesterov-Todd scaling (:class:`NTScaling`) of one batch of 3-D second-order cones."""
     zn = jnp.sqrt(jnp.maximum(_soc_det(*z), tiny))
     ln = jnp.sqrt(jnp.maximum(_soc_det(*lam), tiny))
     zb = [a / zn for a in z]
@@ -145,11 +157,11 @@ def _nt(z, lam, tiny):
     b2 = (zb[2] - lb[2]) / (2 * gam)
     a = jnp.maximum(a, 1.0)
     eta = jnp.sqrt(zn / ln)
-    return dict(a=a, b1=b1, b2=b2, eta=eta)
+    return NTScaling(a=a, b1=b1, b2=b2, eta=eta)
 
 
 def _soc_W(sc, x, inverse=False):
-    a, b1, b2, eta = sc["a"], sc["b1"], sc["b2"], sc["eta"]
+    a, b1, b2, eta = sc
     sgn = -1.0 if inverse else 1.0
     bx = b1 * x[1] + b2 * x[2]
     y0 = a * x[0] + sgn * bx

@@ -48,6 +48,7 @@ whose iterates alone never reach the tolerance (benchmarks/RESULTS.md, Contacts)
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,7 +57,8 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.certificate import balanced_point, certified, primal_margin
 from jaxstab.solvers.socp.cones import _bwd, _fwd, _Maps
-from jaxstab.solvers.socp.kernels import State, _config, _kernels, _schur_plain, _tree_where
+from jaxstab.solvers.socp.kernels import State, _kernels, iteration_config, tree_where
+from jaxstab.solvers.socp.newton import schur_plain
 from jaxstab.solvers.socp.normalize import with_balance_of_s
 
 
@@ -73,12 +75,19 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     B = b.shape[1]
     c = nd["Ac"][0][0].shape[0]
     h = mp.h()
-    dtype, tiny, floor_rel, lp_keys, has_soc, _ = _config(mp, h)
+    cfg = iteration_config(mp, h)
+    dtype, tiny, floor_rel, lp_keys, has_soc = (
+        cfg.dtype,
+        cfg.tiny,
+        cfg.floor_rel,
+        cfg.lp_keys,
+        cfg.has_soc,
+    )
     grips = mp.grips
 
     # Least-norm balanced start (s = 0, identity weights): x_b = A_b' (A_b A_b')^{-1} b.
     zc = jnp.zeros((c, B), dtype)
-    S0 = _schur_plain(mp, grips)
+    S0 = schur_plain(mp, grips)
     L0 = _linalg.cholesky(
         S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny
     )
@@ -143,13 +152,13 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     running = lambda st: ~st.done
     if leave is None:
         return _batching.iterate_shrinking(
-            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine)[1],
+            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine).step,
             running,
             nd,
             st,
             first=first,
         )
-    step = _kernels(nd, cone, sides, max_iterations, tol, refine)[1]
+    step = _kernels(nd, cone, sides, max_iterations, tol, refine).step
 
     def cond(carry):
         st, k = carry
@@ -161,7 +170,23 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     )[0]
 
 
-def ipm_result(nd, cone, sides, tol, st):
+class IpmResult(NamedTuple):
+    """The answer of a final state (:func:`ipm_result`), batch-last: the best balanced point
+    ``x`` (a dict like the state's), the multipliers ``y (6, B)`` and ``lam`` (a dict) of the
+    derivative, its margin ``s_primal (B,)``, and ``(B,)`` flags and counts: ``converged``,
+    ``bad`` (a non-finite step, not converged), ``iters``, ``inconsistent``."""
+
+    x: dict
+    y: jax.Array
+    lam: dict
+    s_primal: jax.Array
+    converged: jax.Array
+    bad: jax.Array
+    iters: jax.Array
+    inconsistent: jax.Array
+
+
+def ipm_result(nd, cone, sides, tol, st) -> IpmResult:
     """``(x, y, lam, s_primal, converged, bad, iters, inconsistent)`` of a final state."""
     inconsistent = st.inconsistent
     conv = st.conv & ~inconsistent
@@ -170,13 +195,13 @@ def ipm_result(nd, cone, sides, tol, st):
     nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
     h = mp.h()
-    _, _, _, lp_keys, has_soc, _ = _config(mp, h)
-    x_last, lo_last = balanced_point(mp, h, st.L0, st.x, has_soc, lp_keys)
+    cfg = iteration_config(mp, h)
+    x_last, lo_last = balanced_point(mp, h, st.L0, st.x, cfg.has_soc, cfg.lp_keys)
     last = lo_last > st.lo
-    best = dict(x=_tree_where(last, x_last, st.best_x))
+    best_x = tree_where(last, x_last, st.best_x)
     lo = jnp.where(last, lo_last, st.lo)
     # the multipliers of the derivative: the last iterate's, the interior point's central
     # estimate (a dual point that proved `hi` can be any point of a non-unique dual optimum,
     # and the derivative depends on which: tests/test_contact.py, gradients)
     y, lam = st.y, st.lam
-    return (best["x"], y, lam, lo, conv, st.bad & ~conv, st.iters, inconsistent)
+    return IpmResult(best_x, y, lam, lo, conv, st.bad & ~conv, st.iters, inconsistent)
