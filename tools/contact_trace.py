@@ -109,7 +109,7 @@ def main():
             trace[i].append(
                 (
                     int(st.iters[sl]),
-                    float(st.x["s"][sl]),
+                    float(st.x.s[sl]),
                     float(gap[sl]),
                     float(ryn[sl]),
                     float(rxn[sl]),
@@ -126,10 +126,10 @@ def main():
     for _ in range(max_it + 2):
         if not np.any(~np.asarray(st.done)):
             break
-        s_old = np.asarray(st.x["s"])
+        s_old = np.asarray(st.x.s)
         st2 = step(st)
         # the step length from s's move is not available; report |ds| instead
-        alpha = np.abs(np.asarray(st2.x["s"]) - s_old)
+        alpha = np.abs(np.asarray(st2.x.s) - s_old)
         st = st2
         record(st, alpha)
     conv = np.asarray(st.conv)

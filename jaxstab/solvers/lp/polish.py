@@ -33,7 +33,54 @@ class VertexGuess(NamedTuple):
     lc: jax.Array
 
 
-def _polish(setup, st, tol, conv):
+class Multipliers(NamedTuple):
+    """The LP's multipliers: ``lu, ll (p, B)`` of the upper and lower limit rows, ``lc (B,)``
+    of the cap ``s <= 1``."""
+
+    lu: jax.Array
+    ll: jax.Array
+    lc: jax.Array
+
+
+class Polished(NamedTuple):
+    """What :func:`_polish` returns: the point ``z`` (``d`` arrays ``(B,)``), the certificate
+    flag ``certified (B,)`` and the multipliers (corrected where that certified them)."""
+
+    z: list
+    certified: jax.Array
+    multipliers: Multipliers
+
+
+class DualCertificate(NamedTuple):
+    """What :func:`_dual_certificate` returns: whether the bound certifies the point
+    (``cert (B,)``), the upper bound ``bound (B,)`` and the corrected multipliers."""
+
+    cert: jax.Array
+    bound: jax.Array
+    multipliers: Multipliers
+
+
+class Vertex(NamedTuple):
+    """What :func:`_vertex` returns: the vertex ``z`` (``d`` arrays ``(B,)``), its margin ``s``,
+    its KKT check ``ok`` and whether it beats the interior point (``better``), each ``(B,)``."""
+
+    z: list
+    s: jax.Array
+    ok: jax.Array
+    better: jax.Array
+
+
+class _RescueCarry(NamedTuple):
+    """The loop state of :func:`_rescue`: the points, the ``(B,)`` flags certified, certified
+    by the dual bound, and tried at a vertex."""
+
+    z: list
+    certified: jax.Array
+    by_bound: jax.Array
+    tried: jax.Array
+
+
+def _polish(setup, st, tol, conv) -> Polished:
     """The final point's accuracy and certificate, after the interior point.
 
     1. :func:`_project_to_face`: the interior point is moved onto the face of the rows it
@@ -55,10 +102,10 @@ def _polish(setup, st, tol, conv):
     cert, dual_bound, corrected = _dual_certificate(setup, st, s_best, tol)
     z, certified, by_bound = _rescue(setup, st, tol, z, s_best, conv | cert, dual_bound)
     keep = cert | by_bound  # the corrected multipliers gave these problems' certificate
-    multipliers = tuple(
-        jnp.where(keep, new, getattr(st, k)) for new, k in zip(corrected, ("lu", "ll", "lc"))
+    multipliers = Multipliers(
+        *(jnp.where(keep, new, getattr(st, k)) for new, k in zip(corrected, ("lu", "ll", "lc")))
     )
-    return z, certified, multipliers
+    return Polished(z, certified, multipliers)
 
 
 def _slack_margin(setup, z):
@@ -112,7 +159,7 @@ def _project_to_face(setup, st):
     return [jnp.where(better, a, b) for a, b in zip(zf, z0)], jnp.where(better, sf, s0)
 
 
-def _dual_certificate(setup, st, s_best, tol):
+def _dual_certificate(setup, st, s_best, tol) -> DualCertificate:
     """An upper bound of the optimum from the interior point's multipliers, corrected.
 
     The interior point's multipliers satisfy ``A^T lam = c`` only to ~1e-5 in float32 (its
@@ -146,7 +193,7 @@ def _dual_certificate(setup, st, s_best, tol):
         1.0 + jnp.abs(s_best)
     )
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
-    return _within(dual_bound, s_best, tol), dual_bound, (lu, ll, lc)
+    return DualCertificate(_within(dual_bound, s_best, tol), dual_bound, Multipliers(lu, ll, lc))
 
 
 def _within(dual_bound, s, tol):
@@ -197,7 +244,7 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         use = mine & (ok | better)
         z = [put(x, jnp.where(use, a, take(x))) for x, a in zip(z, zv)]
         bound = mine & ~ok & better & _within(take(dual_bound), sv, tol)
-        return (
+        return _RescueCarry(
             z,
             put(certified, take(certified) | (mine & ok) | bound),
             put(by_bound, take(by_bound) | bound),
@@ -205,13 +252,15 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         )
 
     none = jnp.zeros_like(certified)
-    z, certified, by_bound, _ = jax.lax.while_loop(
-        lambda carry: jnp.any(need & ~carry[3]), one_round, (z, certified, none, none)
+    out = jax.lax.while_loop(
+        lambda carry: jnp.any(need & ~carry.tried),
+        one_round,
+        _RescueCarry(z, certified, none, none),
     )
-    return z, certified, by_bound
+    return out.z, out.certified, out.by_bound
 
 
-def _vertex(setup, st, tol):
+def _vertex(setup, st, tol) -> Vertex:
     """Crossover to the vertex that the interior point identifies, with a KKT check.
 
     The ``d + 1`` rows with the largest multipliers are taken as the active set; the vertex
@@ -297,7 +346,7 @@ def _vertex(setup, st, tol):
     ok &= (loss <= 10 * tol * scale) & (resid_p <= 10 * tol * scale)
     ok &= resid_d <= 10 * tol
     better = finite & (s_v - round_v >= s_ipm)
-    return zv, s_v, ok, better
+    return Vertex(zv, s_v, ok, better)
 
 
 def _multipliers(setup, G, JT, pu, pl):

@@ -94,6 +94,38 @@ class Setup:
         )
 
 
+class ChunkInputs(NamedTuple):
+    """The cleaned data of one chunk of ``B`` grasp LPs, batch-last (``n`` torque rows, ``m``
+    wrench variables): ``invalid (B,)`` bool, ``G (6, m, B)``, ``JT (n, m, B)``, ``tlo, thi (n,
+    B)``, ``wlo, whi (m, B)``, ``wext (6, B)``, ``toff (n, B)``."""
+
+    invalid: Array
+    G: Array
+    JT: Array
+    tlo: Array
+    thi: Array
+    wlo: Array
+    whi: Array
+    wext: Array
+    toff: Array
+
+
+class ChunkAnswer(NamedTuple):
+    """The answers of one chunk, batch-last: ``margin (B,)``, wrenches ``w (m, B)``,
+    ``torques (n, B)``, ``status``, ``iterations (B,)`` int32, and the multipliers of the
+    JVP rule: ``pu, pl (p, B)`` of the upper and lower limit rows, ``y (6, B)`` of the
+    balance."""
+
+    margin: Array
+    w: Array
+    torques: Array
+    status: Array
+    iterations: Array
+    pu: Array
+    pl: Array
+    y: Array
+
+
 def _row_scales(lo, hi, n):
     """``sigma = max(r, delta)`` for each row; ``delta`` guards limits of zero width.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -10,12 +11,39 @@ import jax.numpy as jnp
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.lp.ipm import _ipm
 from jaxstab.solvers.lp.polish import _multipliers
-from jaxstab.solvers.lp.setup import _bty, _bz, _limit_values, _setup
+from jaxstab.solvers.lp.setup import ChunkAnswer, ChunkInputs, _bty, _bz, _limit_values, _setup
 from jaxstab.solvers.options import SolverOptions
 from jaxstab.solvers.status import Status
 
 
-def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
+Array = jax.Array
+
+
+class SmoothPoint(NamedTuple):
+    """A point of the smooth margin's maximization: ``z`` (``d`` arrays ``(B,)``), its soft
+    minimum ``value (B,)`` and the softmax weights ``pu, pl (p, B)`` of the upper and lower
+    rows."""
+
+    z: list
+    value: Array
+    pu: Array
+    pl: Array
+
+
+class _NewtonCarry(NamedTuple):
+    """The loop state of :func:`_smooth_newton`: the point, the damping ``lm (B,)``, the
+    iteration count and the ``(B,)`` flags of the problems that stopped."""
+
+    z: list
+    f: Array
+    pu: Array
+    pl: Array
+    lm: Array
+    it: Array
+    done: Array
+
+
+def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol) -> SmoothPoint:
     """Maximizes the soft minimum ``-T log sum_j exp(-g_j / T)`` of the normalized slacks.
 
     The entries ``g_j`` are the upper and lower normalized slacks of every limit and the
@@ -38,7 +66,7 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
         return gmin - T * jnp.log(zsum), eu / zsum[None], el / zsum[None]
 
     if d == 0:
-        return (z0,) + value(z0)
+        return SmoothPoint(z0, *value(z0))
 
     def body(carry):
         z, f, pu, pl, lm, it, done = carry
@@ -69,26 +97,27 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol):
         )
         lm = jnp.where(improved, jnp.maximum(lm * 0.25, 1e-12), lm * 16.0)
         done = done | (decrement <= tol * (1.0 + jnp.abs(fn))) | (lm > 1e8)
-        return zn, fn, pun, pln, lm, it + 1, done
+        return _NewtonCarry(zn, fn, pun, pln, lm, it + 1, done)
 
     def cond(carry):
-        return (carry[5] < opts.newton_iterations) & ~jnp.all(carry[6])
+        return (carry.it < opts.newton_iterations) & ~jnp.all(carry.done)
 
     f0, pu0, pl0 = value(z0)
     nb = hu.shape[1]
     lm0 = jnp.full((nb,), 1e-6, hu.dtype)
-    carry = (z0, f0, pu0, pl0, lm0, jnp.array(0, jnp.int32), jnp.zeros((nb,), bool))
-    z, f, pu, pl, _, _, _ = jax.lax.while_loop(cond, body, carry)
-    return z, f, pu, pl
+    carry = _NewtonCarry(z0, f0, pu0, pl0, lm0, jnp.array(0, jnp.int32), jnp.zeros((nb,), bool))
+    out = jax.lax.while_loop(cond, body, carry)
+    return SmoothPoint(out.z, out.f, out.pu, out.pl)
 
 
-def _chunk_smooth(opts, tol, temperature, arrays):
-    """The smooth margin on one chunk (batch-last); same inputs and outputs as
-    ``_chunk_solve``."""
-    invalid, G, JT, tlo, thi, wlo, whi, wext, toff = _linalg.materialized(arrays)
-    lo = jnp.concatenate([tlo, wlo], axis=0)
-    hi = jnp.concatenate([thi, whi], axis=0)
-    setup = _setup(G, JT, lo, hi, wext, toff)
+def _chunk_smooth(opts, tol, temperature, arrays) -> ChunkAnswer:
+    """The smooth margin on one chunk: the 9 arrays of a :class:`ChunkInputs` (batch-last) to
+    a :class:`ChunkAnswer` (the same outputs as the LP's chunk)."""
+    inputs = ChunkInputs(*_linalg.materialized(arrays))
+    invalid, G, JT = inputs.invalid, inputs.G, inputs.JT
+    lo = jnp.concatenate([inputs.tlo, inputs.wlo], axis=0)
+    hi = jnp.concatenate([inputs.thi, inputs.whi], axis=0)
+    setup = _setup(G, JT, lo, hi, inputs.wext, inputs.toff)
     st, conv = _ipm(setup, opts, tol)
     z, value, pu, pl = _smooth_newton(setup, st.z, temperature, opts, tol)
     torques, w = _limit_values(setup, _bz(setup.bcol, z))
@@ -102,4 +131,4 @@ def _chunk_smooth(opts, tol, temperature, arrays):
     pu = jnp.where(unusable, 0.0, pu)
     pl = jnp.where(unusable, 0.0, pl)
     y = jnp.where(unusable, 0.0, y)
-    return value, w, torques, status, st.iters, pu, pl, y
+    return ChunkAnswer(value, w, torques, status, st.iters, pu, pl, y)

@@ -43,17 +43,16 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
     dx = mp.AT(d)
     if weights is not None:
         wc, ww = weights
-        dx = dict(dx, n=wc * dx["n"], u1=wc * dx["u1"], u2=wc * dx["u2"])
+        dx = dx._replace(n=wc * dx.n, u1=wc * dx.u1, u2=wc * dx.u2)
         if mp.grips:
-            dx["w"] = ww * dx["w"]
-    xn = x["n"] + x["s"][None] + dx["n"]
-    out = dict(x, n=xn, u1=x["u1"] + dx["u1"], u2=x["u2"] + dx["u2"])
+            dx = dx._replace(w=ww * dx.w)
+    xn = x.n + x.s[None] + dx.n
+    out = x._replace(n=xn, u1=x.u1 + dx.u1, u2=x.u2 + dx.u2)
     if mp.grips:
-        out["w"] = x["w"] + dx["w"]
-    out["s"] = jnp.zeros_like(x["s"])
+        out = out._replace(w=x.w + dx.w)
+    out = out._replace(s=jnp.zeros_like(x.s))
     lo = primal_margin(mp, h, out, has_soc, lp_keys)
-    out["n"] = xn - lo[None]
-    out["s"] = lo
+    out = out._replace(n=xn - lo[None], s=lo)
     # The point proves its margin only where its forces do balance the load. Where they have
     # grown far beyond it (float32, contacts that squeeze each other as the margin nears its
     # cap), the correction cannot restore the balance in the dtype's precision: such a point
@@ -69,16 +68,16 @@ def room_weights(mp, h, x, has_soc, lp_keys):
     setting the margin), as weights of the correction of :func:`balanced_point`. A grip
     variable's weight is its room times its row scale ``sigma`` (a row moves by ``dw /
     sigma``); with torque rows, every grip variable's room is at most theirs."""
-    xn = x["n"] + x["s"][None]
-    x0 = dict(x, s=jnp.zeros_like(x["s"]))
+    xn = x.n + x.s[None]
+    x0 = x._replace(s=jnp.zeros_like(x.s))
     m = primal_margin(mp, h, x, has_soc, lp_keys)
     if has_soc:
-        rc = xn - _safe_norm(x["u1"], x["u2"])
+        rc = xn - _safe_norm(x.u1, x.u2)
     else:
-        face = mp.cp * xn[None] - mp.cj * x["u1"][None] - mp.sj * x["u2"][None]
+        face = mp.cp * xn[None] - mp.cj * x.u1[None] - mp.sj * x.u2[None]
         rc = jnp.min(face, axis=0) / mp.cp
     if mp.fmax:
-        rc = jnp.minimum(rc, mp.nd["fmax_hat"] - xn)
+        rc = jnp.minimum(rc, mp.data.fmax_hat - xn)
     wc = jnp.maximum(rc - m[None], 0.0)
     ww = None
     if mp.grips:
@@ -87,7 +86,7 @@ def room_weights(mp, h, x, has_soc, lp_keys):
         if mp.torques:
             rt = _min_all(jnp.minimum(h["tu"] - gx["tu"], h["tl"] - gx["tl"]))
             rw = jnp.minimum(rw, rt[None])
-        ww = mp.nd["sig_w"] * jnp.maximum(rw - m[None], 0.0)
+        ww = mp.data.sig_w * jnp.maximum(rw - m[None], 0.0)
     return wc, ww
 
 
@@ -101,7 +100,7 @@ def weighted_factor(mp, weights, floor_rel, tiny):
         for q in range(r, 6):
             acc = _sum0(wc * (Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2]))
             if mp.grips:
-                acc = acc + _sum0(ww * mp.nd["Aw"][r] * mp.nd["Aw"][q])
+                acc = acc + _sum0(ww * mp.data.Aw[r] * mp.data.Aw[q])
             S[r][q] = S[q][r] = acc
     smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
     return _linalg.cholesky(S, floor_rel * smax + tiny)
@@ -119,10 +118,10 @@ def multipliers_of(mp, L0, lam):
     Ac = mp.Ac
     rhs = [_sum0(Ac[r][0] * t[0] + Ac[r][1] * t[1] + Ac[r][2] * t[2]) for r in range(6)]
     if mp.grips:
-        tw = -(lam["bu"] - lam["bl"]) / mp.nd["sig_w"]
+        tw = -(lam["bu"] - lam["bl"]) / mp.data.sig_w
         if mp.torques:
-            tw = tw - _sum0(mp.nd["K"] * (lam["tu"] - lam["tl"])[:, None, :])
-        rhs = [rhs[r] + _sum0(mp.nd["Aw"][r] * tw) for r in range(6)]
+            tw = tw - _sum0(mp.data.K * (lam["tu"] - lam["tl"])[:, None, :])
+        rhs = [rhs[r] + _sum0(mp.data.Aw[r] * tw) for r in range(6)]
     return jnp.stack(_bwd(L0, _fwd(L0, rhs)))
 
 
@@ -179,29 +178,29 @@ def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
 
 
 def _dual_bound(mp, y, lam, deficit):
-    nd = mp.nd
-    num = _sum0(nd["b"] * y)  # b' y + h' lam, accumulated
+    nd = mp.data
+    num = _sum0(nd.b * y)  # b' y + h' lam, accumulated
     used = _sum0(mp.a_s * y)  # the s equation's terms other than the cap's multiplier
     if mp.fmax:
         # at least the deficit; the iterate's multiplier where larger (a loaded contact's
         # bound s <= fmax / 2 needs it: the smallest completion can be far from optimal)
         lf = jnp.maximum(deficit, jnp.maximum(lam["fmax"], 0.0))
-        num = num + _sum0(nd["fmax_hat"] * lf)
+        num = num + _sum0(nd.fmax_hat * lf)
         used = used + 2.0 * _sum0(lf)
         feasible = jnp.ones(y.shape[1:], bool)
     else:
         feasible = jnp.all(deficit <= 0.0, axis=0)
     if mp.grips:
-        awy = _sum0(nd["Aw"] * y[:, None, :])  # (m, B)
+        awy = _sum0(nd.Aw * y[:, None, :])  # (m, B)
         if mp.torques:
             tu = jnp.maximum(lam["tu"], 0.0)
             tl = jnp.maximum(lam["tl"], 0.0)
-            awy = awy + _sum0(nd["K"] * (tu - tl)[:, None, :])
-            num = num + _sum0(nd["htu"] * tu + nd["htl"] * tl)
+            awy = awy + _sum0(nd.K * (tu - tl)[:, None, :])
+            num = num + _sum0(nd.htu * tu + nd.htl * tl)
             used = used + _sum0(tu + tl)
-        v = -nd["sig_w"] * awy
+        v = -nd.sig_w * awy
         bu, bl = jnp.maximum(v, 0.0), jnp.maximum(-v, 0.0)
-        num = num + _sum0(nd["hbu"] * bu + nd["hbl"] * bl)
+        num = num + _sum0(nd.hbu * bu + nd.hbl * bl)
         used = used + _sum0(bu + bl)
     bound = jnp.where(used > 1.0, num / jnp.maximum(used, 1.0), num + (1.0 - used))
     return jnp.where(feasible, bound, jnp.inf)
@@ -219,18 +218,17 @@ def primal_margin(mp, h, x, has_soc, lp_keys):
     With the forces fixed (``x_n = xi + s`` and ``w``), every row bounds ``s``: the cone
     ``x_n - |u| >= s``, the pyramid faces, ``fmax - x_n >= s``, the grip rows and ``s <= 1``.
     """
-    xn = x["n"] + x["s"][None]
-    s = jnp.ones_like(x["s"])
+    xn = x.n + x.s[None]
+    s = jnp.ones_like(x.s)
     if has_soc:
-        s = jnp.minimum(s, jnp.min(xn - _safe_norm(x["u1"], x["u2"]), axis=0))
+        s = jnp.minimum(s, jnp.min(xn - _safe_norm(x.u1, x.u2), axis=0))
     else:
-        face = mp.cp * xn[None] - mp.cj * x["u1"][None] - mp.sj * x["u2"][None]
+        face = mp.cp * xn[None] - mp.cj * x.u1[None] - mp.sj * x.u2[None]
         s = jnp.minimum(s, _min_all(face) / mp.cp)
     if mp.fmax:
-        s = jnp.minimum(s, jnp.min(mp.nd["fmax_hat"] - xn, axis=0))
+        s = jnp.minimum(s, jnp.min(mp.data.fmax_hat - xn, axis=0))
     if mp.grips:
-        x0 = dict(x)
-        x0["s"] = jnp.zeros_like(x["s"])
+        x0 = x._replace(s=jnp.zeros_like(x.s))
         gx = mp.G(x0)
         for k in ("bu", "bl", "tu", "tl"):
             if k in gx:

@@ -4,32 +4,68 @@ Nesterov-Todd scalings, Jordan products, step lengths, small unrolled Cholesky f
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
-from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, balance_of_s
+from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, contact_data
+
+
+class Primal(NamedTuple):
+    """A primal point of the contact problem (or a direction, a residual of its shape),
+    batch-last, in normalized cone coordinates (:class:`_Maps`).
+
+    Attributes:
+      n: ``(c, B)``: ``xi = x_n - s``, the first coordinate of each contact's cone.
+      s: ``(B,)``: the margin variable.
+      u1, u2: ``(c, B)``: the tangential coordinates (in units of ``mu`` times the normal's).
+      w: ``(m, B)``: the grip wrenches in units of the load scale, ``None`` without grips.
+
+    (The fields are in the order of the sorted keys of the dict this replaced, so that its
+    leaves come in the same order.)
+    """
+
+    n: jax.Array
+    s: jax.Array
+    u1: jax.Array
+    u2: jax.Array
+    w: Optional[jax.Array] = None
+
+    # transitional: string keys for the callers in solve.py; remove after the front-end merge
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            return getattr(self, key)
+        return tuple.__getitem__(self, key)
+
+    # transitional: `"w" in x` for the callers in solve.py; remove after the front-end merge
+    def __contains__(self, key):
+        return key in self._fields and getattr(self, key) is not None
+
+
+def primal_of(x) -> Primal:
+    """``x`` as a :class:`Primal` (a dict with its keys too: the native kernel's points)."""
+    return x if isinstance(x, Primal) else Primal(**x)
 
 
 class _Maps:
-    """``A``, ``G``, ``h`` and transposes on ``x = dict(n, u1, u2 (c, B), w (m, B), s (B,))``.
+    """``A``, ``G``, ``h`` and transposes on a :class:`Primal` ``x = (n, s, u1, u2, w)``.
 
-    ``x["n"]`` is ``xi = x_n - s``, the first coordinate of each contact's cone, so that ``s``
+    ``x.n`` is ``xi = x_n - s``, the first coordinate of each contact's cone, so that ``s``
     does not enter the cones (their Newton blocks stay free of the cancellation a shared
     ``s`` direction would cause) but enters the balance through the column
     ``a_s = sum_i A_i e_0`` (pulling every contact off by ``s`` must be balanced).
     """
 
     def __init__(self, nd, cone, sides):
-        self.nd = nd
+        self.data = data = contact_data(nd)
         self.cone = cone
-        self.Ac = nd["Ac"]
-        self.b = nd["b"]
-        self.grips = "Aw" in nd
-        self.torques = "K" in nd
-        self.fmax = "fmax_hat" in nd
-        self.a_s = nd["a_s"] if "a_s" in nd else balance_of_s(nd)  # (6, B)
+        self.Ac = data.Ac
+        self.b = data.b
+        self.grips = data.Aw is not None
+        self.torques = data.K is not None
+        self.fmax = data.fmax_hat is not None
+        self.a_s = data.a_s  # (6, B)
         dtype = self.b.dtype
         if cone == "pyramid":
             ang = [(2 * j + 1) * math.pi / sides for j in range(sides)]
@@ -42,50 +78,45 @@ class _Maps:
         Ac = self.Ac
         rows = []
         for r in range(6):
-            acc = _sum0(Ac[r][0] * x["n"] + Ac[r][1] * x["u1"] + Ac[r][2] * x["u2"])
-            acc = acc + self.a_s[r] * x["s"]
+            acc = _sum0(Ac[r][0] * x.n + Ac[r][1] * x.u1 + Ac[r][2] * x.u2)
+            acc = acc + self.a_s[r] * x.s
             if self.grips:
-                acc = acc + _sum0(self.nd["Aw"][r] * x["w"])
+                acc = acc + _sum0(self.data.Aw[r] * x.w)
             rows.append(acc)
         return jnp.stack(rows)
 
     def AT(self, y):
         Ac = self.Ac
-        out = dict(
-            n=_add([Ac[r][0] * y[r][None] for r in range(6)]),
-            u1=_add([Ac[r][1] * y[r][None] for r in range(6)]),
-            u2=_add([Ac[r][2] * y[r][None] for r in range(6)]),
-            s=_sum0(self.a_s * y),
-        )
-        if self.grips:
-            out["w"] = _sum0(self.nd["Aw"] * y[:, None, :])
-        return out
+        n = _add([Ac[r][0] * y[r][None] for r in range(6)])
+        u1 = _add([Ac[r][1] * y[r][None] for r in range(6)])
+        u2 = _add([Ac[r][2] * y[r][None] for r in range(6)])
+        s = _sum0(self.a_s * y)
+        w = _sum0(self.data.Aw * y[:, None, :]) if self.grips else None
+        return Primal(n=n, s=s, u1=u1, u2=u2, w=w)
 
     # -- cone rows: G x, h, G' lam  (z = h - G x)
     def G(self, x):
-        nd, s = self.nd, x["s"]
+        nd, s = self.data, x.s
         out = {}
         if self.cone == "exact":
-            out["soc"] = [-x["n"], -x["u1"], -x["u2"]]
+            out["soc"] = [-x.n, -x.u1, -x.u2]
         else:
-            out["pyr"] = (
-                (-self.cp * x["n"])[None] + self.cj * x["u1"][None] + self.sj * x["u2"][None]
-            )
+            out["pyr"] = (-self.cp * x.n)[None] + self.cj * x.u1[None] + self.sj * x.u2[None]
         if self.fmax:
-            out["fmax"] = x["n"] + 2.0 * s[None]
+            out["fmax"] = x.n + 2.0 * s[None]
         out["cap"] = s
         if self.grips:
-            ws = x["w"] / nd["sig_w"]
+            ws = x.w / nd.sig_w
             out["bu"] = ws + s[None]
             out["bl"] = -ws + s[None]
             if self.torques:
-                kw = _sum0(jnp.moveaxis(nd["K"], 1, 0) * x["w"][:, None, :])  # (n, B)
+                kw = _sum0(jnp.moveaxis(nd.K, 1, 0) * x.w[:, None, :])  # (n, B)
                 out["tu"] = kw + s[None]
                 out["tl"] = -kw + s[None]
         return out
 
     def h(self):
-        nd = self.nd
+        nd = self.data
         B = self.b.shape[1]
         dtype = self.b.dtype
         c = self.Ac[0][0].shape[0]
@@ -96,16 +127,16 @@ class _Maps:
         else:
             out["pyr"] = jnp.zeros((self.cj.shape[0], c, B), dtype)
         if self.fmax:
-            out["fmax"] = nd["fmax_hat"]
+            out["fmax"] = nd.fmax_hat
         out["cap"] = jnp.ones((B,), dtype)
         if self.grips:
-            out["bu"], out["bl"] = nd["hbu"], nd["hbl"]
+            out["bu"], out["bl"] = nd.hbu, nd.hbl
             if self.torques:
-                out["tu"], out["tl"] = nd["htu"], nd["htl"]
+                out["tu"], out["tl"] = nd.htu, nd.htl
         return out
 
     def GT(self, lam):
-        nd = self.nd
+        nd = self.data
         if self.cone == "exact":
             l0, l1, l2 = lam["soc"]
             xn, u1, u2 = -l0, -l1, -l2
@@ -118,16 +149,14 @@ class _Maps:
         if self.fmax:
             xn = xn + lam["fmax"]
             s = s + 2.0 * _sum0(lam["fmax"])
-        out = dict(n=xn, u1=u1, u2=u2)
+        w = None
         if self.grips:
-            w = (lam["bu"] - lam["bl"]) / nd["sig_w"]
+            w = (lam["bu"] - lam["bl"]) / nd.sig_w
             s = s + _sum0(lam["bu"] + lam["bl"])
             if self.torques:
-                w = w + _sum0(nd["K"] * (lam["tu"] - lam["tl"])[:, None, :])
+                w = w + _sum0(nd.K * (lam["tu"] - lam["tl"])[:, None, :])
                 s = s + _sum0(lam["tu"] + lam["tl"])
-            out["w"] = w
-        out["s"] = s
-        return out
+        return Primal(n=xn, s=s, u1=u1, u2=u2, w=w)
 
 
 def _soc_det(x0, x1, x2):

@@ -71,9 +71,9 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     """
     nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
-    b = nd["b"]
+    b = mp.b
     B = b.shape[1]
-    c = nd["Ac"][0][0].shape[0]
+    c = mp.Ac[0][0].shape[0]
     h = mp.h()
     cfg = iteration_config(mp, h)
     dtype, tiny, floor_rel, lp_keys, has_soc = (
@@ -92,8 +92,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
         S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny
     )
     yy = jnp.stack(_bwd(L0, _fwd(L0, [b[r] for r in range(6)])))
-    x0 = mp.AT(yy)
-    x0["s"] = jnp.zeros((B,), dtype)
+    x0 = mp.AT(yy)._replace(s=jnp.zeros((B,), dtype))
     resid = mp.A(x0) - b
     res_norm = jnp.max(jnp.abs(resid), axis=0)
     inconsistent = res_norm > (1e-3 if dtype == jnp.float32 else 1e-8) * (
@@ -101,8 +100,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     )
     # s0 one below the margin these forces allow; then xi = x_n - s0 keeps the forces.
     s0 = primal_margin(mp, h, x0, has_soc, lp_keys) - 1.0
-    x0["n"] = x0["n"] - s0[None]
-    x0["s"] = s0
+    x0 = x0._replace(n=x0.n - s0[None], s=s0)
     gx = mp.G(x0)
     z0 = {k: h[k] - gx[k] for k in lp_keys}
     lam_scale = 1.0

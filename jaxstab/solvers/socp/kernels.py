@@ -23,12 +23,14 @@ from jaxstab.solvers.socp.certificate import (
 )
 from jaxstab.solvers.socp.cones import (
     NTScaling,
+    Primal,
     _jordan,
     _jordan_div,
     _lp_max_step,
     _Maps,
     _nt,
     _soc_max_step,
+    primal_of,
     _soc_scaled_step,
     _soc_W,
     _sum_all,
@@ -57,11 +59,13 @@ _barrier = jax.lax.optimization_barrier
 
 class State(NamedTuple):
     """The contact interior point's state for a batch of ``B`` problems (batch-last). The
-    primal ``x``, slacks ``z`` and multipliers ``lam`` are dicts whose keys are the problem's
-    blocks (contact forces, grip wrenches, torque rows, ``max_normal_force`` rows, cones).
+    primal ``x`` is a :class:`~jaxstab.solvers.socp.cones.Primal`; the slacks ``z`` and
+    multipliers ``lam`` are dicts whose keys are the problem's blocks of rows (``"soc"`` or
+    ``"pyr"``: the cones; ``"fmax"``, ``"cap"``, the grips' ``"bu"``, ``"bl"``, the torque
+    rows' ``"tu"``, ``"tl"``: the non-negative rows, see ``_Maps.h``).
 
     Attributes:
-      x, z, lam: the iterate (dicts of arrays ``(..., B)``); y: ``(6, B)`` balance multipliers.
+      x, z, lam: the iterate (arrays ``(..., B)``); y: ``(6, B)`` balance multipliers.
       done, bad: ``(B,)`` bool: stopped; a non-finite step was refused. iters, stale:
         ``(B,)`` int32: iterations, and iterations in a row without progress of the
         certificate near the end.
@@ -72,7 +76,7 @@ class State(NamedTuple):
         within the tolerance.
     """
 
-    x: dict
+    x: Primal
     y: Array
     z: dict
     lam: dict
@@ -85,7 +89,7 @@ class State(NamedTuple):
     lo: Array
     hi: Array
     y_hi: Array
-    best_x: dict
+    best_x: Primal
     conv: Array
     lift: Array
 
@@ -177,10 +181,10 @@ class Parts(NamedTuple):
 
 class Residuals(NamedTuple):
     """The residuals of the optimality conditions at an iterate: ``rx`` of stationarity
-    (``A' y + G' lam + c``, a dict like ``x``), ``ry = A x - b`` ``(6, B)``, ``rz = G x + z -
+    (``A' y + G' lam + c``, a :class:`Primal`), ``ry = A x - b`` ``(6, B)``, ``rz = G x + z -
     h`` (a dict like ``z``)."""
 
-    rx: dict
+    rx: Primal
     ry: Array
     rz: dict
 
@@ -198,10 +202,10 @@ class Scaling(NamedTuple):
 
 
 class Direction(NamedTuple):
-    """A Newton direction: ``dx`` (a dict like ``x``), ``dy (6, B)``, ``dz``, ``dl`` (dicts
+    """A Newton direction: ``dx`` (a :class:`Primal`), ``dy (6, B)``, ``dz``, ``dl`` (dicts
     like ``z`` and ``lam``)."""
 
-    dx: dict
+    dx: Primal
     dy: Array
     dz: dict
     dl: dict
@@ -219,7 +223,7 @@ class Directions(NamedTuple):
 class Iterate(NamedTuple):
     """The moving part of a :class:`State`."""
 
-    x: dict
+    x: Primal
     y: Array
     z: dict
     lam: dict
@@ -243,7 +247,7 @@ class Bounds(NamedTuple):
     """The certificate's candidates of one iteration: the balanced point ``xb`` and its margin
     ``lo`` (a lower bound), the upper bound ``hi`` and the dual point ``y_hi`` proving it."""
 
-    xb: dict
+    xb: Primal
     lo: Array
     hi: Array
     y_hi: Array
@@ -255,7 +259,7 @@ _C_S = -1.0
 
 def _residuals(mp, h, x, y, z, lam) -> Residuals:
     rx = jax.tree_util.tree_map(jnp.add, mp.AT(y), mp.GT(lam))
-    rx["s"] = rx["s"] + _C_S
+    rx = rx._replace(s=rx.s + _C_S)
     ry = mp.A(x) - mp.b
     gx = mp.G(x)
     rz = jax.tree_util.tree_map(lambda g, zz, hh: g + zz - hh, gx, z, h)
@@ -410,7 +414,7 @@ def _step_length(it: _Iteration, st, sc: Scaling, d: Direction, g):
     """The step along ``d``: a fraction of the way to the cones' boundaries (smaller near the
     end, :func:`_precision_settings`), at most one."""
     cfg = it.cfg
-    near = g <= it.near_gap * (1.0 + jnp.abs(st.x["s"]))
+    near = g <= it.near_gap * (1.0 + jnp.abs(st.x.s))
     frac = jnp.where(near, it.step_fraction, 0.99)
     alpha = jnp.minimum(
         1.0,
@@ -433,7 +437,7 @@ def _take_step(it: _Iteration, st, d: Direction, alpha) -> Taken:
         z=jax.tree_util.tree_map(_step_by(alpha), st.z, d.dz),
         lam=jax.tree_util.tree_map(_step_by(alpha), st.lam, d.dl),
     )
-    finite = jnp.isfinite(new.x["s"]) & jnp.isfinite(_gap(cfg, new.z, new.lam))
+    finite = jnp.isfinite(new.x.s) & jnp.isfinite(_gap(cfg, new.z, new.lam))
     finite &= jnp.all(jnp.isfinite(new.y), axis=0)
     stopped = st.done
     keep = stopped | ~finite
@@ -520,7 +524,7 @@ def _certified_state(it: _Iteration, st, taken: Taken, near, bounds: Bounds, alp
     stale_count = jnp.where(progress | keep | ~near, 0, st.stale + 1)
     stale = stale_count >= STALE_ITERATIONS
     stall = (alpha < 1e-3) & (
-        _gap(it.cfg, moved.z, moved.lam) <= 1e3 * tol * (1.0 + jnp.abs(moved.x["s"]))
+        _gap(it.cfg, moved.z, moved.lam) <= 1e3 * tol * (1.0 + jnp.abs(moved.x.s))
     )
     failed = ~taken.finite & ~taken.retry
     done = st.done | failed | conv | stall | stale | (taken.iters >= it.max_iterations)
@@ -555,7 +559,7 @@ def _step(it: _Iteration, st: State) -> State:
     dirs = _directions(it, st, sc, fac, res)
     alpha = _step_length(it, st, sc, dirs.combined, dirs.gap)
     taken = _take_step(it, st, dirs.combined, alpha)
-    near = ~taken.keep & (dirs.gap <= it.near_gap * (1.0 + jnp.abs(st.x["s"])))
+    near = ~taken.keep & (dirs.gap <= it.near_gap * (1.0 + jnp.abs(st.x.s)))
     xb, lo = _lower_bound(it, st, taken.moved, dirs)
     hi, y_hi = _upper_bound(it, st, taken.moved, dirs)
     return _certified_state(it, st, taken, near, Bounds(xb, lo, hi, y_hi), alpha)
@@ -589,6 +593,7 @@ def lagrangian(nd, cone, sides, x, y, lam):
     theorem for ``min -s``), evaluated at the fixed optimal primal-dual point.
     """
     mp = _Maps(nd, cone, sides)
+    x = primal_of(x)  # (the native kernel's points come as dicts)
     val = _sum0(y * (mp.A(x) - mp.b))
     gx = mp.G(x)
     h = mp.h()

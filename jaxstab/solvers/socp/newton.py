@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
-from jaxstab.solvers.socp.cones import _bwd, _bwd3, _chol3, _fwd, _fwd3, _soc_W
+from jaxstab.solvers.socp.cones import Primal, _bwd, _bwd3, _chol3, _fwd, _fwd3, _soc_W
 from jaxstab.solvers.socp.normalize import _add, _sum0
 
 Array = jax.Array
@@ -80,7 +80,7 @@ def schur_plain(mp, grips):
         for q in range(r, 6):
             acc = _sum0(Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2])
             if grips:
-                acc = acc + _sum0(mp.nd["Aw"][r] * mp.nd["Aw"][q])
+                acc = acc + _sum0(mp.data.Aw[r] * mp.data.Aw[q])
             S[r][q] = S[q][r] = acc
     return S
 
@@ -137,16 +137,16 @@ def _pyramid_whitening(mp, dp, df, floor_rel, tiny):
 def _grip_blocks(mp, Dlp, a, v, floor_rel, tiny):
     """The grips' :class:`GripBlocks`, with their terms added to the ``s`` pivot ``a`` and to
     the coupling ``v`` (6 arrays, updated in place). Returns ``(blocks, a)``."""
-    nd = mp.nd
-    sig = nd["sig_w"]
+    nd = mp.data
+    sig = nd.sig_w
     dbu, dbl = Dlp["bu"], Dlp["bl"]
     dbox = (dbu + dbl) / (sig * sig)  # (m, B)
     ew = (dbu - dbl) / sig
-    Aw = nd["Aw"]
+    Aw = nd.Aw
     m = Aw.shape[1]
     Lw = sq = None
-    if "K" in nd:
-        K = nd["K"]
+    if nd.K is not None:
+        K = nd.K
         dt = Dlp["tu"] + Dlp["tl"]
         ew = ew + _sum0(K * (Dlp["tu"] - Dlp["tl"])[:, None, :])
         Kd = K * dt[:, None, :]
@@ -239,23 +239,24 @@ def factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None) -> Factor:
 
 
 def solve(mp, fac: Factor, rhs, ry, grips):
-    """Solves ``[H A'; A 0] (dx, dy) = (rhs, ry)`` with the factors of :func:`factor`.
+    """Solves ``[H A'; A 0] (dx, dy) = (rhs, ry)`` with the factors of :func:`factor`
+    (``rhs`` and ``dx`` are :class:`~jaxstab.solvers.socp.cones.Primal`).
 
     With ``dx_b = D^-1 (r_b - e ds - A_b' dy)``, ``g = a_s - A_b D^-1 e`` and
     ``a = h_ss - e' D^-1 e``: ``a ds + g' dy = rho_s``, ``g ds - S dy = rho_y``.
     """
     F, FT, Y, eh = fac.F, fac.FT, fac.Y, fac.eh
-    t = F([rhs["n"], rhs["u1"], rhs["u2"]])
+    t = F([rhs.n, rhs.u1, rhs.u2])
     rho_y = [ry[r] - _sum0(Y[r][0] * t[0] + Y[r][1] * t[1] + Y[r][2] * t[2]) for r in range(6)]
-    rho_s = rhs["s"]
+    rho_s = rhs.s
     if eh is not None:
         rho_s = rho_s - _sum0(eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2])
     if grips:
         Yw, ehw, Lw = fac.grip.Yw, fac.grip.ehw, fac.grip.Lw
         if Lw is not None:
-            tw = jnp.stack(_fwd(Lw, [rhs["w"][i] for i in range(rhs["w"].shape[0])]))
+            tw = jnp.stack(_fwd(Lw, [rhs.w[i] for i in range(rhs.w.shape[0])]))
         else:
-            tw = rhs["w"] / fac.grip.sqw
+            tw = rhs.w / fac.grip.sqw
         rho_y = [rho_y[r] - _sum0(Yw[r] * tw) for r in range(6)]
         rho_s = rho_s - _sum0(ehw * tw)
     LS, g, Sg, denom = fac.LS, fac.g, fac.Sg, fac.denom
@@ -266,11 +267,11 @@ def solve(mp, fac: Factor, rhs, ry, grips):
     if eh is not None:
         wt = [wt[j] - eh[j] * ds[None] for j in range(3)]
     dxc = FT(wt)
-    dx = dict(n=dxc[0], u1=dxc[1], u2=dxc[2], s=ds)
+    dw = None
     if grips:
         wtw = tw - ehw * ds[None] - _add([Yw[r] * dy[r][None] for r in range(6)])
         if Lw is not None:
-            dx["w"] = jnp.stack(_bwd(Lw, [wtw[i] for i in range(wtw.shape[0])]))
+            dw = jnp.stack(_bwd(Lw, [wtw[i] for i in range(wtw.shape[0])]))
         else:
-            dx["w"] = wtw / fac.grip.sqw
-    return dx, jnp.stack(dy)
+            dw = wtw / fac.grip.sqw
+    return Primal(n=dxc[0], s=ds, u1=dxc[1], u2=dxc[2], w=dw), jnp.stack(dy)

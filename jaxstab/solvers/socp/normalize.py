@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -135,6 +136,40 @@ def _half_width(lo, hi):
 
 # The entries of the normalized data that the iterations read (`ipm_start`, `ipm_run`).
 ITERATION_DATA = ("Ac", "b", "a_s", "fmax_hat", "Aw", "sig_w", "hbu", "hbl", "K", "htu", "htl")
+
+
+class ContactData(NamedTuple):
+    """The normalized data that the iterations read (:data:`ITERATION_DATA`), batch-last, for
+    ``B`` problems with ``c`` contacts, ``m`` grip variables and ``n`` torque rows
+    (:func:`normalize` says what each entry is). ``None`` marks an absent part.
+
+    Attributes:
+      Ac: ``Ac[r][j] (c, B)``: the balance. b: ``(6, B)``. a_s: ``(6, B)``: the balance column
+        of ``s`` (:func:`balance_of_s`).
+      fmax_hat: ``(c, B)``: the ``max_normal_force`` rows' limits, or ``None``.
+      Aw: ``(6, m, B)``, sig_w, hbu, hbl: ``(m, B)``: the grips, or ``None``.
+      K: ``(n, m, B)``, htu, htl: ``(n, B)``: the torque rows, or ``None``.
+    """
+
+    Ac: list
+    b: jax.Array
+    a_s: jax.Array
+    fmax_hat: Optional[jax.Array] = None
+    Aw: Optional[jax.Array] = None
+    sig_w: Optional[jax.Array] = None
+    hbu: Optional[jax.Array] = None
+    hbl: Optional[jax.Array] = None
+    K: Optional[jax.Array] = None
+    htu: Optional[jax.Array] = None
+    htl: Optional[jax.Array] = None
+
+
+def contact_data(nd) -> ContactData:
+    """The :class:`ContactData` of the dict ``nd`` of :func:`normalize` (or of its
+    :data:`ITERATION_DATA` entries), with ``a_s`` computed where ``nd`` lacks it."""
+    a_s = nd["a_s"] if "a_s" in nd else balance_of_s(nd)
+    rest = {k: nd[k] for k in ContactData._fields[3:] if k in nd}
+    return ContactData(Ac=nd["Ac"], b=nd["b"], a_s=a_s, **rest)
 
 
 def with_balance_of_s(nd):
