@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -246,7 +246,7 @@ def _householder_qr(gn, tiny) -> HouseholderQR:
     rows = jnp.arange(m)[:, None]
     cols = list(gn)  # overwritten by the QR
     vs, scales, rdiag = [], [], []
-    R = [[None] * 6 for _ in range(6)]
+    R: list[list[Any]] = [[None] * 6 for _ in range(6)]
     for j in range(6):
         x = jnp.where(rows >= j, cols[j], 0.0)
         alpha = jnp.sqrt(jnp.sum(x * x, axis=0))

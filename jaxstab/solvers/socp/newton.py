@@ -251,12 +251,13 @@ def solve(mp, fac: Factor, rhs, ry, grips):
     rho_s = rhs.s
     if eh is not None:
         rho_s = rho_s - _sum0(eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2])
-    if grips:
-        Yw, ehw, Lw = fac.grip.Yw, fac.grip.ehw, fac.grip.Lw
+    grip = fac.grip  # (present exactly with grips)
+    if grip is not None:
+        Yw, ehw, Lw = grip.Yw, grip.ehw, grip.Lw
         if Lw is not None:
             tw = jnp.stack(_fwd(Lw, [rhs.w[i] for i in range(rhs.w.shape[0])]))
         else:
-            tw = rhs.w / fac.grip.sqw
+            tw = rhs.w / grip.sqw
         rho_y = [rho_y[r] - _sum0(Yw[r] * tw) for r in range(6)]
         rho_s = rho_s - _sum0(ehw * tw)
     LS, g, Sg, denom = fac.LS, fac.g, fac.Sg, fac.denom
@@ -268,10 +269,10 @@ def solve(mp, fac: Factor, rhs, ry, grips):
         wt = [wt[j] - eh[j] * ds[None] for j in range(3)]
     dxc = FT(wt)
     dw = None
-    if grips:
+    if grip is not None:
         wtw = tw - ehw * ds[None] - _add([Yw[r] * dy[r][None] for r in range(6)])
         if Lw is not None:
             dw = jnp.stack(_bwd(Lw, [wtw[i] for i in range(wtw.shape[0])]))
         else:
-            dw = wtw / fac.grip.sqw
+            dw = wtw / grip.sqw
     return Primal(n=dxc[0], s=ds, u1=dxc[1], u2=dxc[2], w=dw), jnp.stack(dy)
