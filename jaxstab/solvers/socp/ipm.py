@@ -66,8 +66,8 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     """The starting state of the iteration on the batch ``nd`` (a dict of ``(..., B)`` arrays).
 
     The start is strictly primal feasible: the least-norm balanced force, with ``s`` one below
-    the margin those forces allow; every multiplier is one. ``state["done"]`` is set for
-    problems whose balance cannot be met (``state["inconsistent"]``).
+    the margin those forces allow; every multiplier is one. ``state.done`` is set for
+    problems whose balance cannot be met (``state.inconsistent``).
     """
     nd = with_balance_of_s(nd)
     mp = _Maps(nd, cone, sides)
