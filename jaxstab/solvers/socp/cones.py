@@ -9,6 +9,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, contact_data
 
 
@@ -41,6 +42,11 @@ class Primal(NamedTuple):
     # transitional: `"w" in x` for the callers in solve.py; remove after the front-end merge
     def __contains__(self, key):
         return key in self._fields and getattr(self, key) is not None
+
+
+def tree_where(cond, a, b):
+    """``where(cond, a, b)`` leaf by leaf, ``cond (B,)`` meeting leaves ``(..., B)``."""
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(_linalg.lead(cond, u), u, v), a, b)
 
 
 def primal_of(x) -> Primal:

@@ -56,8 +56,8 @@ import jax.numpy as jnp
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.certificate import balanced_point, certified, primal_margin
-from jaxstab.solvers.socp.cones import _bwd, _fwd, _Maps
-from jaxstab.solvers.socp.kernels import State, _kernels, iteration_config, tree_where
+from jaxstab.solvers.socp.cones import _bwd, _fwd, _Maps, tree_where
+from jaxstab.solvers.socp.kernels import State, _kernels, iteration_config
 from jaxstab.solvers.socp.newton import schur_plain
 from jaxstab.solvers.socp.normalize import with_balance_of_s
 

@@ -30,10 +30,11 @@ from jaxstab.solvers.socp.cones import (
     _Maps,
     _nt,
     _soc_max_step,
-    primal_of,
     _soc_scaled_step,
     _soc_W,
     _sum_all,
+    primal_of,
+    tree_where,
 )
 from jaxstab.solvers.socp.newton import factor
 from jaxstab.solvers.socp.newton import solve as newton_solve
@@ -116,11 +117,6 @@ def _precision_settings(dtype) -> Precision:
     """
     near_gap = 100.0 * math.sqrt(float(jnp.finfo(dtype).eps))
     return Precision(step_fraction=0.8, near_gap=near_gap, refinements=1)
-
-
-def tree_where(cond, a, b):
-    """``where(cond, a, b)`` leaf by leaf, ``cond (B,)`` meeting leaves ``(..., B)``."""
-    return jax.tree_util.tree_map(lambda u, v: jnp.where(_linalg.lead(cond, u), u, v), a, b)
 
 
 class Config(NamedTuple):
@@ -253,8 +249,7 @@ class Bounds(NamedTuple):
     y_hi: Array
 
 
-# The objective's coefficient of s (min -s).
-_C_S = -1.0
+_C_S = -1.0  # the objective's coefficient of s (min -s)
 
 
 def _residuals(mp, h, x, y, z, lam) -> Residuals:
