@@ -240,11 +240,38 @@ def so3_exp(w):
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
-@functools.lru_cache(maxsize=64)
 def _unit_gravity_arms(arm):
     """Copies of ``arm`` under unit gravity along x, y, z: the gravity torque is linear in the
     gravity vector, ``g(q; gamma) = sum_j gamma_j g(q; e_j)``."""
     return tuple(arm._replace(_gravity=np.eye(3)[j]) for j in range(3))
+
+
+def _moved_arm(scene: Scene, arm, q0, tp, tr, twist, ik_iterations, dt):
+    """IK and kinematics of an arm whose base moves (a pytree leaf, possibly traced, and
+    ``twist`` ``(n, 6)`` or ``None``): the targets are taken into the model's frame, where the
+    arm computes with its base folded in (:meth:`~jaxstab.Robot.without_base`), and the
+    answers are turned back, so that derivatives with respect to the base flow through these
+    explicit maps. Returns ``(q, pos_err, rot_err, jac, grav)``."""
+    pb, Rb = (jnp.asarray(x, dt) for x in arm.base)
+    pb, Rb = pb[None], jnp.broadcast_to(Rb, (tp.shape[0], 3, 3))
+    if twist is not None:  # p_b -> p_b + t, R_b -> E R_b (about the base's origin)
+        E = so3_exp(twist[:, 3:])
+        pb, Rb = pb + twist[:, :3], E @ Rb
+    model = arm.without_base()
+    tpm = jnp.einsum("nji,nj->ni", Rb, tp - pb)
+    trm = jnp.einsum("nji,njk->nik", Rb, tr)
+    q, pe, re = project(model, ik_iterations, q0, tpm, trm)
+    _, _, jac, grav = model.kinematics(q)
+    jac = jnp.concatenate([Rb @ jac[:, :3], Rb @ jac[:, 3:]], axis=1)
+    if scene.gravity:
+        # The moved arm feels the world's gravity gamma as R_b^T gamma in its model's frame.
+        gam = jnp.einsum("nji,j->ni", Rb, jnp.asarray(arm._gravity, dt))
+        grav = sum(
+            gam[:, j, None] * a.gravity_torque(q) for j, a in enumerate(_unit_gravity_arms(model))
+        )
+    else:
+        grav = jnp.zeros_like(grav)
+    return q, pe, re, jac, grav
 
 
 class Evaluation(NamedTuple):
@@ -288,34 +315,21 @@ def evaluate(
     dt = face.dtype
     gp, gr = scene.grip_poses(face, pose)
     qp, errs, within, kin = [], [], [], []
+    moved = base_twist is not None or any(arm.base_is_leaf for arm in scene.arms)
     for i, arm in enumerate(scene.arms):
         tp, tr = gp[:, i], gr[:, i]
-        if base_twist is not None:
-            # Targets in the frame the arm model computes in: x_s = p_b + E^T (x - p_b - t).
-            t, E = base_twist[:, i, :3], so3_exp(base_twist[:, i, 3:])
-            pb = jnp.asarray(arm.base[0], dt)[None]
-            tp = pb + jnp.einsum("nji,nj->ni", E, tp - pb - t)
-            tr = jnp.einsum("nji,njk->nik", E, tr)
-        q, pe, re = project(arm, ik_iterations, qs[i], tp, tr)
+        if moved:
+            twist = None if base_twist is None else base_twist[:, i]
+            q, pe, re, jac, grav = _moved_arm(scene, arm, qs[i], tp, tr, twist, ik_iterations, dt)
+            kin.append((jac, grav))
+        else:
+            q, pe, re = project(arm, ik_iterations, qs[i], tp, tr)
         qp.append(q)
         errs.append(jnp.maximum(pe, re))
         lo, hi = joint_limit_arrays(arm, dt)
         within.append(jnp.all((q >= lo[None]) & (q <= hi[None]), axis=-1))
-        if base_twist is not None:
-            _, _, jac, grav = arm.kinematics(q)
-            jac = jnp.concatenate([E @ jac[:, :3], E @ jac[:, 3:]], axis=1)
-            if scene.gravity:
-                # The moved arm feels the world's gravity gamma as E^T gamma in its own frame.
-                gam = jnp.einsum("nji,j->ni", E, jnp.asarray(arm._gravity, dt))
-                grav = sum(
-                    gam[:, j, None] * a.gravity_torque(q)
-                    for j, a in enumerate(_unit_gravity_arms(arm))
-                )
-            else:
-                grav = jnp.zeros_like(grav)
-            kin.append((jac, grav))
     qt = tuple(qp)
-    kt = scene._kin_jit(qt) if base_twist is None else tuple(kin)
+    kt = tuple(kin) if moved else scene._kin_jit(qt)
     if pose is None:
         arrays = scene._asm_jit(kt, gp, gr)
     else:
@@ -356,23 +370,46 @@ def _face_checks(scene: Scene, grip):
     return jnp.stack(cols, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "cfg"))
-def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operation):
+def _weights(scene: Scene):
+    """``(m g (3,), weight wrench (6,))`` of the scene's object at its pose: computed on the
+    host in float64 where the scene is concrete (as :meth:`~jaxstab.Scene.weight_wrench`
+    does), in JAX where its gravity vector is traced."""
+    return scene.obj.mass * scene.gravity_vector, scene.weight_wrench()
+
+
+def _external(scene: Scene, operation, pose, weights):
+    """The external wrenches of every checked force (:meth:`~jaxstab.Scene.external_wrenches`,
+    and the apex of a conic operation: the weight alone), the weight from ``weights``
+    (:func:`_weights`, in the arguments' dtype)."""
+    mg, ww = weights
+    w = scene.operation_wrenches(operation, pose)  # (P, 6) or (n, P, 6)
+    if pose is None:
+        weight = ww
+        w = w + weight.reshape((1,) * (w.ndim - 1) + (6,))
+    else:
+        rot = pose[1]
+        if scene.gravity:
+            lever = jnp.asarray(scene.obj.com - scene.obj.ref_point, rot.dtype)
+            arm = jnp.einsum("...ij,j->...i", rot, lever)
+            wgt = jnp.broadcast_to(mg, arm.shape)
+            weight = jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
+        else:
+            weight = jnp.zeros(rot.shape[:-2] + (6,), rot.dtype)
+        w = w + weight[..., None, :]
+    if isinstance(operation, ConicOperation):
+        w = jnp.concatenate([w, weight[..., None, :]], axis=-2)
+    return w
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _run(scene: Scene, cfg: _Config, weights, grip, qs, object_twist, base_twist, operation):
     dt = grip.dtype
     pose = None
     if object_twist is not None:
         po = jnp.asarray(scene.obj.pos, dt)[None] + object_twist[:, :3]
         Ro = so3_exp(object_twist[:, 3:]) @ jnp.asarray(scene.obj.rot, dt)
         pose = (po, Ro)
-    wall = scene.external_wrenches(operation, pose)  # (P, 6) or (n, P, 6)
-    if isinstance(operation, ConicOperation):  # the apex: weight only
-        apex = (
-            scene.weight_wrench(pose)
-            if pose is not None
-            else jnp.asarray(scene.weight_wrench(), dt)
-        )
-        wall = jnp.concatenate([wall, apex[..., None, :]], axis=-2)
-    wall = jnp.asarray(wall, dt)
+    wall = jnp.asarray(_external(scene, operation, pose, weights), dt)
     ev = evaluate(
         scene,
         grip,
@@ -593,20 +630,21 @@ def grasp_margin(
         ik_iterations=int(ik_iterations),
         ik_tol=tol,
     )
-    run = functools.partial(_flat_run, scene, cfg, batch, dt)
-    args = (grip, qs, ot, bt, operation)
+    run = functools.partial(_flat_run, cfg, batch, dt)
+    args = (scene, _weights(scene), grip, qs, ot, bt, operation)
     # the outputs' tree, known without tracing (the status is None for the smooth margin)
     z: Any = 0  # (a placeholder leaf: only the tree's structure is used)
     info_tree = GraspMarginInfo(z, z if smooth is None else None, (z,) * k, *(z,) * 7)
-    # (the scene by its contents' digest, computed once at its construction)
-    static = fingerprint("grasp_margin", scene._digest, cfg, batch, str(np.dtype(dt)))
+    # (the scene is an argument: its structure is part of the arguments' tree, which the
+    # program's key holds, by the structures' digests)
+    static = fingerprint("grasp_margin", cfg, batch, str(np.dtype(dt)))
     margin, info = program_cache.cached_call(
         "grasp_margin", static, run, args, jax.tree_util.tree_structure((0, info_tree))
     )
     return (margin, info) if return_info else margin
 
 
-def _flat_run(scene: Scene, cfg: _Config, batch: tuple, dt, grip, qs, ot, bt, operation):
+def _flat_run(cfg: _Config, batch: tuple, dt, scene: Scene, weights, grip, qs, ot, bt, operation):
     """:func:`_run` on the batch flattened to ``(n,)``, its answers reshaped back to
     ``batch`` (the body of :func:`~jaxstab.grasp_margin` after validation; the program that
     :mod:`jaxstab.program_cache` stores)."""
@@ -621,7 +659,8 @@ def _flat_run(scene: Scene, cfg: _Config, batch: tuple, dt, grip, qs, ot, bt, op
     ot = None if ot is None else flat(ot, (6,))
     bt = None if bt is None else flat(bt, (k, 6))
     op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), operation)
-    margin, info = _run(scene, cfg, grip, qs, ot, bt, op)
+    weights = tuple(jnp.asarray(x, dt) for x in weights)
+    margin, info = _run(scene, cfg, weights, grip, qs, ot, bt, op)
 
     def unflat(x):
         return None if x is None else x.reshape(batch + x.shape[1:])

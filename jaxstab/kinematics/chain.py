@@ -4,6 +4,7 @@ batch), and the chain's tool pose, Jacobian and gravity torques written in it.""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -108,6 +109,22 @@ def _const_mat(m) -> list:
     return [[_snap(m[i, j]) for j in range(3)] for i in range(3)]
 
 
+def _leaf_vec(v, dtype) -> list:
+    """A robot leaf ``(3,)`` as a vector: constants when it is concrete (folded), else its
+    traced entries in ``dtype``."""
+    if isinstance(v, jax.core.Tracer):
+        v = jnp.asarray(v, dtype)
+        return [v[i] for i in range(3)]
+    return _const_vec(v)
+
+
+def _leaf_mat(m, dtype) -> list:
+    if isinstance(m, jax.core.Tracer):
+        m = jnp.asarray(m, dtype)
+        return [[m[i, j] for j in range(3)] for i in range(3)]
+    return _const_mat(m)
+
+
 def _quat2mat(quat) -> np.ndarray:
     out = np.zeros(9)
     mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=np.float64))
@@ -135,14 +152,16 @@ def _hinge_rot(axis: np.ndarray, c, s):
 
 def unrolled_chain(robot, q, want_jac: bool, want_gravity: bool):
     """Tool pose, Jacobian and gravity torques of ``robot`` at ``q`` (``(..., dof)``), the chain
-    unrolled at trace time with the model's constants folded (:meth:`~jaxstab.Robot.kinematics`)."""
+    unrolled at trace time with the model's constants folded (:meth:`~jaxstab.Robot.kinematics`);
+    a moved robot's base (a pytree leaf) is folded too where it is concrete, and enters as
+    values where it is traced."""
     dtype = q.dtype
     batch = q.shape[:-1]
     cols = [q[..., i] for i in range(robot.dof)]
 
     # World pose of the model's world frame (constants).
-    P = _const_vec(robot._base_pos)
-    R = _const_mat(robot._base_rot)
+    P = _leaf_vec(robot._base_pos, dtype)
+    R = _leaf_mat(robot._base_rot, dtype)
     joints = []  # (kind, world axis, world anchor, body index)
     frames = []  # (P, R) of each path body after its joints
     i = 0
@@ -171,7 +190,7 @@ def unrolled_chain(robot, q, want_jac: bool, want_gravity: bool):
     def mat(x):
         if _c(x):
             return jnp.full(batch, x, dtype=dtype)
-        return x.astype(dtype)
+        return jnp.broadcast_to(x.astype(dtype), batch)  # (a traced leaf's entry: 0-d)
 
     pos = jnp.stack([mat(x) for x in tp], axis=-1)
     rot = jnp.stack([jnp.stack([mat(x) for x in row], axis=-1) for row in tr], axis=-2)

@@ -63,7 +63,7 @@ def pose_error(pos, rot, target_pos, target_rot):
     return jnp.concatenate([ep, er], axis=-1), jnp.linalg.norm(ep, axis=-1), rot_err
 
 
-@functools.partial(jax.jit, static_argnames=("robot",))
+@jax.jit
 def _dls(
     robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step, stop_tol=0.0
 ):
@@ -312,13 +312,14 @@ def joint_limit_arrays(robot, dtype):
     """``(lo, hi)`` of the robot's joints as JAX arrays of ``dtype``; unlimited joints get
     ``-+1e9`` (what the DLS iteration clips to)."""
     lo, hi = robot.joint_limits
+    xp = jnp if isinstance(lo, jax.core.Tracer) or isinstance(hi, jax.core.Tracer) else np
     return (
-        jnp.asarray(np.where(np.isfinite(lo), lo, -1e9), dtype),
-        jnp.asarray(np.where(np.isfinite(hi), hi, 1e9), dtype),
+        jnp.asarray(xp.where(xp.isfinite(lo), lo, -1e9), dtype),
+        jnp.asarray(xp.where(xp.isfinite(hi), hi, 1e9), dtype),
     )
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
 def project(robot, iterations: int, q0, target_pos, target_rot):
     r"""Warm-started DLS IK from ``q0`` to the targets, differentiable: ``Pi(q0, p*, R*)``.
 
@@ -339,7 +340,8 @@ def project(robot, iterations: int, q0, target_pos, target_rot):
     at round-off) with the joints strictly inside their limits and ``J`` of full row rank.
 
     Args:
-      robot: a :class:`~jaxstab.Robot` (static).
+      robot: a :class:`~jaxstab.Robot` (a pytree: its leaves may be traced, and carry no
+        derivative here; move targets into the model frame to differentiate by the base).
       iterations: DLS steps (static).
       q0: Shape ``(c, dof)``. Warm starts.
       target_pos: Shape ``(c, 3)``. target_rot: Shape ``(c, 3, 3)``. Robot's world frame.
@@ -362,9 +364,9 @@ def project(robot, iterations: int, q0, target_pos, target_rot):
 
 
 @project.defjvp
-def _project_jvp(robot, iterations, primals, tangents):
-    q0, tp, tr = primals
-    dq0, dtp, dtr = tangents
+def _project_jvp(iterations, primals, tangents):
+    robot, q0, tp, tr = primals  # (the robot's leaves carry no derivative through the IK)
+    _, dq0, dtp, dtr = tangents
     q, pe, re = project(robot, iterations, q0, tp, tr)
     jac = robot.jacobian(q)  # (c, 6, dof)
     mu2 = jnp.asarray(1e-10 if q.dtype == jnp.float64 else 1e-6, q.dtype)

@@ -20,19 +20,22 @@ def _mjx():
 
 
 def _model_and_data(robot):
-    """The MJX model and zero data, built once per robot and per float width."""
+    """The MJX model and zero data, built once per robot structure and per float width, with
+    the model's gravity replaced by the robot's (its base's and gravity's leaves may be
+    traced, so that part is not kept)."""
     x64 = bool(jax.config.jax_enable_x64)
     cache = robot._mjx_cache
     if x64 not in cache:
         mjx = _mjx()
         mj = robot._model
-        g_model = robot._base_rot.T @ robot._gravity
         m = mjx.put_model(mj, impl="jax")
-        m = m.replace(opt=m.opt.replace(gravity=jnp.asarray(g_model, dtype=m.opt.gravity.dtype)))
         d = mjx.make_data(m)
         d = d.replace(qpos=jnp.asarray(mj.qpos0, dtype=d.qpos.dtype))
         cache[x64] = (m, d)
-    return cache[x64]
+    m, d = cache[x64]
+    g_model = jnp.asarray(robot._base_rot).T @ jnp.asarray(robot._gravity)
+    m = m.replace(opt=m.opt.replace(gravity=jnp.asarray(g_model, dtype=m.opt.gravity.dtype)))
+    return m, d
 
 
 def kinematics(robot, q, want_gravity: bool = True):

@@ -20,6 +20,7 @@ import ctypes
 import dataclasses
 import functools
 
+import jax
 import numpy as np
 
 from jaxstab import native_library as _lib
@@ -88,6 +89,18 @@ class RootChain:
         mass = np.array([b.mass for b in bodies], np.float64)
         com = np.ascontiguousarray([b.com for b in bodies], np.float64).reshape(-1, 3)
         return mass, com
+
+
+def _chain_flatten(chain):
+    return (), chain
+
+
+def _chain_unflatten(chain, children):
+    return chain
+
+
+# A pytree with no leaves: a compiled function that takes one (the JAX IK) is keyed by it.
+jax.tree_util.register_pytree_node(RootChain, _chain_flatten, _chain_unflatten)
 
 
 @functools.lru_cache(maxsize=64)
@@ -249,14 +262,16 @@ def kinematics(robot, q, want_gravity: bool = True):
 
 def arms_kinematics(arms, qs, gravity: bool, dtype):
     """:meth:`jaxstab.Scene.kinematics` natively where it applies, else ``None``: on a CPU,
-    every ``q`` on the host, every arm :func:`usable`. A tuple of ``(J_i (n, 6, dof_i), g_i
-    (n, dof_i))`` JAX arrays of ``dtype`` (``g_i`` zero with ``gravity`` off)."""
-    import jax
-
+    every ``q`` on the host, every arm :func:`usable` and concrete (no traced leaf). A tuple
+    of ``(J_i (n, 6, dof_i), g_i (n, dof_i))`` JAX arrays of ``dtype`` (``g_i`` zero with
+    ``gravity`` off)."""
     hosted = [host_array(q) for q in qs]
     if jax.default_backend() != "cpu" or any(h is None for h in hosted):
         return None
     if not all(usable(arm) for arm in arms):
+        return None
+    leaves = jax.tree_util.tree_leaves(arms)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return None
     out = []
     for arm, q in zip(arms, hosted):

@@ -29,11 +29,18 @@ Two backends share this API:
 * ``backend="mjx"``: MJX's ``kinematics``, ``com_pos``, ``jac`` and ``rne`` on the full model,
   vmapped over the batch. Slow on a CPU; it is the reference for the fast path.
 
-A ``Robot`` is immutable and is registered as a pytree *with no array leaves*: every number is a
-compile-time constant folded into the traced code. It can be closed over or passed through
-``jit``; it cannot be vmapped over. Robots compare and hash by their contents (the MuJoCo model,
-the tool, the base, the limits, the backend: :func:`jaxstab.values.fingerprint`), so two
-robots loaded from the same file share compiled programs, and a moved one never reuses another's.
+A ``Robot`` is immutable and is a pytree in the manner of MJX's models: its *leaves* are the
+joint limits, the torque limits and, once it is moved (:meth:`Robot.with_base`), its base pose;
+its *structure* (:class:`RobotStructure`, the pytree's static part) is everything else: the
+MuJoCo model, the path's bodies and joints, the tool frame, the masses, the gravity vector, the
+backend. A function compiled with robots as ordinary arguments is keyed by their structure
+only: a changed limit or base pose reuses the program, and ``vmap`` and ``grad`` see the leaves.
+The structure's numbers stay compile-time constants folded into the traced code (a joint about
+a coordinate axis costs a handful of scalar multiplies); so does the base of a robot at its
+model's frame (as loaded; :meth:`Robot.without_base`): the first move of such a robot changes
+its structure (one compilation), later moves do not. Robots also compare and hash by their
+contents (structure and leaves: :func:`jaxstab.values.fingerprint`), for the code that keeps
+taking them as static arguments.
 """
 
 from __future__ import annotations
@@ -74,9 +81,9 @@ class Robot(ValueEquality):
     """The joints on the path from a MuJoCo model's root to a tool, with batched kinematics.
 
     Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
-    robot. Registered as a pytree with no leaves (all data static), so it may be passed to or
-    closed over by ``jit``. Equality and hash follow the contents (two loads of one file are
-    equal), so ``jit`` compiles once per distinct robot, not per object.
+    robot. A pytree (module docstring): the limits and a moved base are its leaves, the rest
+    its static :class:`RobotStructure`. Equality and hash follow the contents (two loads of
+    one file are equal), for use as a static argument.
 
     Attributes:
       dof: Number of joints on the path root -> tool (hinge or slide).
@@ -309,6 +316,7 @@ class Robot(ValueEquality):
         object.__setattr__(self, "_qref", np.array(qref, dtype=np.float64))
         object.__setattr__(self, "_jlim", (np.array(lo), np.array(hi)))
         object.__setattr__(self, "_gravity", np.array(model.opt.gravity, dtype=np.float64))
+        object.__setattr__(self, "_base_static", True)
         object.__setattr__(self, "_base_pos", np.zeros(3))
         object.__setattr__(self, "_base_rot", np.eye(3))
         object.__setattr__(self, "_backend", backend)
@@ -384,24 +392,25 @@ class Robot(ValueEquality):
 
     def _replace(self, **kw) -> "Robot":
         new = object.__new__(type(self))
+        structural = any(k not in _LEAVES for k in kw)
+        drop = ("_digest", "_static", "_mjx_cache") if structural else ("_digest",)
         for k, v in self.__dict__.items():
-            if k != "_digest":
+            if k not in drop:
                 object.__setattr__(new, k, v)
-        object.__setattr__(new, "_mjx_cache", {})
+        if structural:
+            object.__setattr__(new, "_mjx_cache", {})
         for k, v in kw.items():
             object.__setattr__(new, k, v)
         return new
 
     def _fingerprint(self) -> bytes:
-        """SHA-256 digest of the robot's contents: the MuJoCo model (its binary form) and every
-        derived field (path, tool frame, base, limits, backend); computed once."""
+        """SHA-256 digest of the robot's contents: its structure (:class:`RobotStructure`:
+        the MuJoCo model, path, tool frame, backend) and its leaves (base, gravity, limits);
+        computed once. Concrete robots only (a traced leaf raises ``TypeError``)."""
         d = self.__dict__.get("_digest")
         if d is None:
-            m = self._model
-            buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
-            mujoco.mj_saveModel(m, None, buf)
-            rest = {k: v for k, v in self.__dict__.items() if k not in ("_model", "_mjx_cache")}
-            d = fingerprint(buf.tobytes(), rest)
+            st = _structure(self)
+            d = fingerprint(st.digest(), [self.__dict__[k] for k in _LEAVES])
             object.__setattr__(self, "_digest", d)
         return d
 
@@ -433,7 +442,7 @@ class Robot(ValueEquality):
     @property
     def joint_limits(self) -> Tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)``, each ``(dof,)``; ``-inf`` / ``inf`` for unlimited joints."""
-        return self._jlim[0].copy(), self._jlim[1].copy()
+        return _copy(self._jlim[0]), _copy(self._jlim[1])
 
     @property
     def torque_limits(self) -> Tuple[np.ndarray, np.ndarray]:
@@ -443,6 +452,8 @@ class Robot(ValueEquality):
           ValueError: some path joint has no limit in the file and none were given.
         """
         lo, hi = self._tlim
+        if _traced(lo, hi):  # (checked on the concrete robot it came from)
+            return lo, hi
         missing = [
             n for n, l, h in zip(self._names, lo, hi) if not (np.isfinite(l) and np.isfinite(h))
         ]
@@ -477,7 +488,7 @@ class Robot(ValueEquality):
     @property
     def base(self) -> Tuple[np.ndarray, np.ndarray]:
         """``(pos, rot)`` of the model's world frame in this robot's world frame."""
-        return self._base_pos.copy(), self._base_rot.copy()
+        return _copy(self._base_pos), _copy(self._base_rot)
 
     @property
     def qpos_indices(self) -> np.ndarray:
@@ -488,6 +499,12 @@ class Robot(ValueEquality):
     def dof_indices(self) -> np.ndarray:
         """Indices of the path joints in the model's ``qvel`` / ``qfrc``."""
         return self._dofadr.copy()
+
+    @property
+    def base_is_leaf(self) -> bool:
+        """Whether the base pose is a pytree leaf (a moved robot: :meth:`with_base`), rather
+        than the model's frame folded into its static structure (as loaded)."""
+        return not self.__dict__.get("_base_static", False)
 
     def with_backend(self, backend: str) -> "Robot":
         """The same robot computed by another backend (``"jax"`` or ``"mjx"``)."""
@@ -506,8 +523,41 @@ class Robot(ValueEquality):
           pos: Shape ``(3,)``.
           rot: Shape ``(3, 3)``, a rotation matrix.
         """
+        if _traced(pos, rot, self._base_pos, self._base_rot):  # (no checks on traced values)
+            p, r = jnp.asarray(pos), jnp.asarray(rot)
+            if self.__dict__.get("_base_static"):
+                return self._replace(_base_static=False, _base_pos=p, _base_rot=r)
+            return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
         p, r = _as_pose((pos, rot), "with_base")
+        if self.__dict__.get("_base_static"):
+            return self._replace(_base_static=False, _base_pos=p, _base_rot=r)
         return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
+
+    def without_base(self) -> "Robot":
+        """The robot at its model's world frame (no base pose, as loaded): the identity base
+        is part of its static structure rather than a pytree leaf, and compiled code folds
+        it in."""
+        return self._replace(_base_static=True, _base_pos=np.zeros(3), _base_rot=np.eye(3))
+
+    def with_leaves(self, **leaves) -> "Robot":
+        """A copy with some pytree leaves replaced, unchecked (traced values allowed):
+        ``base=(pos, rot)`` (replacing the base, not composing), ``joint_limits`` and
+        ``torque_limits`` ``(lo, hi)`` each ``(dof,)``. For code that
+        varies a robot inside ``jit``, ``vmap`` or ``grad``; eager code should prefer the
+        checked constructors and :meth:`with_base`."""
+        names = {"joint_limits": "_jlim", "torque_limits": "_tlim"}
+        kw = {}
+        for name, value in leaves.items():
+            if name == "base":
+                kw.update(_base_static=False, _base_pos=value[0], _base_rot=value[1])
+            elif name in names:
+                kw[names[name]] = tuple(value)
+            else:
+                raise ValueError(
+                    f"with_leaves: unknown leaf {name!r}; expected some of "
+                    f"{['base'] + sorted(names)}"
+                )
+        return self._replace(**kw)
 
     # ----------------------------------------------------------------------- evaluation
 
@@ -607,15 +657,80 @@ class Robot(ValueEquality):
         return unrolled_chain(self, q, want_jac, want_gravity)
 
 
+# The robot's arrays that are pytree leaves (the rest is its static structure).
+_LEAVES = ("_base_pos", "_base_rot", "_jlim", "_tlim")
+# Not part of the static structure: the leaves, caches and the digests.
+_NOT_STATIC = _LEAVES + ("_digest", "_static", "_mjx_cache")
+
+
+class RobotStructure:
+    """The static part of a :class:`Robot` as a pytree: the MuJoCo model, the path's bodies
+    and joints, the tool frame, the backend and flags. Equal (and hashed) by a fingerprint of
+    these, computed on first use and kept, so every robot with the same structure shares the
+    compiled programs that take robots as arguments."""
+
+    def __init__(self, fields: dict, leaves: tuple, mjx_cache: dict):
+        self.fields = fields
+        self.leaves = leaves
+        self.mjx_cache = mjx_cache
+        self._digest: Optional[bytes] = None
+
+    def digest(self) -> bytes:
+        if self._digest is None:
+            m = self.fields["_model"]
+            buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+            mujoco.mj_saveModel(m, None, buf)
+            rest = {k: v for k, v in self.fields.items() if k != "_model"}
+            self._digest = fingerprint("RobotStructure", buf.tobytes(), rest, self.leaves)
+        return self._digest
+
+    def __eq__(self, other) -> bool:
+        if self is other:
+            return True
+        return isinstance(other, RobotStructure) and self.digest() == other.digest()
+
+    def __hash__(self) -> int:
+        return hash(self.digest())
+
+    def __repr__(self) -> str:  # (part of the program cache's key: jaxstab.program_cache)
+        return f"RobotStructure({self.digest().hex()})"
+
+
+def _structure(robot) -> RobotStructure:
+    st = robot.__dict__.get("_static")
+    if st is None:
+        leaves = _LEAVES[2:] if robot.__dict__.get("_base_static") else _LEAVES
+        fields = {k: v for k, v in robot.__dict__.items() if k not in _NOT_STATIC}
+        st = RobotStructure(fields, leaves, robot.__dict__.setdefault("_mjx_cache", {}))
+        object.__setattr__(robot, "_static", st)
+    return st
+
+
 def _flatten(robot):
-    return (), robot
+    st = _structure(robot)
+    return tuple(robot.__dict__[k] for k in st.leaves), st
 
 
-def _unflatten(robot, children):
+def _unflatten(st: RobotStructure, children):
+    # (no validation and no copies: the children may be tracers, or JAX's placeholders)
+    robot = object.__new__(Robot)
+    robot.__dict__.update(st.fields)
+    if "_base_pos" not in st.leaves:
+        robot.__dict__.update(_base_pos=np.zeros(3), _base_rot=np.eye(3))
+    robot.__dict__.update(zip(st.leaves, children))
+    robot.__dict__.update(_static=st, _mjx_cache=st.mjx_cache)
     return robot
 
 
 jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
+
+
+def _traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _copy(x):
+    return x.copy() if isinstance(x, np.ndarray) else x
 
 
 def default_dual_arm_path() -> str:

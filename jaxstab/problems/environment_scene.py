@@ -22,7 +22,7 @@ from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid
 from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import check_operation
 from jaxstab.problems.sampling import _COLLISIONS, with_collisions
-from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene import Scene, scene_flatten, scene_unflatten
 from jaxstab.problems.scene_parts import Candidates, _check_finite_rows
 from jaxstab.values import fingerprint, to_device
 
@@ -57,6 +57,9 @@ class EnvironmentScene(Scene):
     def __reduce__(self):
         state = dict(self.__dict__, ik_options=dict(self.ik_options))
         return _env_scene_from_state, (state,)
+
+    def _content_digest(self) -> bytes:
+        return fingerprint(super()._content_digest(), self.environment)
 
     def __repr__(self) -> str:
         env = self.environment
@@ -348,10 +351,16 @@ def _env_scene_from_state(state: dict):
 
     scene = object.__new__(EnvironmentScene)
     for name, value in state.items():
+        if name == "_structure":
+            continue
         if name == "ik_options":
             value = types.MappingProxyType(dict(value))
         object.__setattr__(scene, name, value)
     return scene
+
+
+# A pytree as a Scene is (the environment is part of its structure).
+jax.tree_util.register_pytree_node(EnvironmentScene, scene_flatten, scene_unflatten)
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -23,7 +23,6 @@ robots. With gravity off, the weight and ``tau_off`` are zero.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import types
 from collections.abc import Mapping
 from typing import Any, Optional
@@ -55,11 +54,17 @@ class Scene:
     ``dataclasses.FrozenInstanceError``; :meth:`replace` returns a changed, validated copy),
     and equal to any scene with the same contents, with the hash of those contents (the
     robots' models, tools and bases, the object and its faces, the grips, gravity, the IK
-    options and the default operation; a fingerprint computed once, at construction). The
-    compiled programs that take a scene as a static argument (:func:`jaxstab.grasp_margin`,
-    :func:`jaxstab.refine`, the kinematics and LP assembly of :meth:`candidate_arrays`) are
-    therefore keyed by its contents: equal scenes share a program, and a changed scene never
-    reuses the program of another.
+    options and the default operation; a fingerprint computed once, at construction).
+
+    A scene is also a pytree: its leaves are the arms' (:class:`~jaxstab.Robot`: joint and
+    torque limits, moved bases), the grips' wrench boxes and the gravity vector; the rest is
+    its static :class:`SceneStructure`. The compiled programs that take the scene as an
+    argument (:func:`jaxstab.grasp_margin`, the kinematics and LP assembly of
+    :meth:`candidate_arrays`) are keyed by the structure: a changed limit, base pose, grip box
+    or gravity vector reuses the program, and ``jax.vmap`` or ``jax.grad`` may vary them
+    (build the varied scene with :meth:`with_leaves`, which checks nothing and accepts traced
+    values). Those that take it as a static argument (:func:`jaxstab.refine`) are keyed by its
+    contents.
 
     Args:
       arms: The robots (:class:`~jaxstab.Robot`), arm ``i`` holding grip ``i``.
@@ -107,16 +112,8 @@ class Scene:
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
-            digest = fingerprint(
-                "Scene",
-                arms,
-                obj,
-                grips,
-                arm_faces,
-                bool(gravity),
-                gravity_vector,
-                dict(ik_view),
-                operation,
+            digest = _scene_digest(
+                arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation
             )
         except TypeError as e:
             raise ValueError(
@@ -134,6 +131,22 @@ class Scene:
             ("_digest", digest),
         ):
             object.__setattr__(self, name, value)
+
+    def _content_digest(self) -> bytes:
+        """The fingerprint of every content (the structure and the leaves' values)."""
+        return _scene_digest(
+            self.arms, self.obj, self.grips, self.arm_faces, self.gravity,
+            self.gravity_vector, self.ik_options, self._operation,
+        )  # fmt: skip
+
+    def __getattr__(self, name):
+        # (a scene rebuilt from its pytree leaves computes its digest when first asked;
+        # a traced one has none: TypeError)
+        if name == "_digest":
+            d = self._content_digest()
+            object.__setattr__(self, "_digest", d)
+            return d
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def __setattr__(self, name, value):
         raise dataclasses.FrozenInstanceError(
@@ -207,15 +220,44 @@ class Scene:
         kw.update(changes)
         return Scene(**kw)
 
+    def with_leaves(self, *, arms=None, grips=None, gravity_vector=None) -> "Scene":
+        """A copy with some pytree leaves replaced, unchecked (traced values allowed): the
+        arms (robots of the same structures, e.g. from :meth:`jaxstab.Robot.with_leaves` or
+        :meth:`~jaxstab.Robot.with_base`), the grips (:class:`Grip` pytrees) or the
+        gravity vector ``(3,)``. For code that varies a scene inside ``jit``, ``vmap`` or
+        ``grad``; eager code should prefer the checked :meth:`replace`."""
+        leaves = [
+            self.arms if arms is None else tuple(arms),
+            self.grips if grips is None else tuple(grips),
+            self.gravity_vector if gravity_vector is None else gravity_vector,
+        ]
+        return scene_unflatten(self.structure, leaves)
+
     def torque_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm."""
+        """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm (JAX
+        arrays where some are traced)."""
         lims = [a.torque_limits for a in self.arms]
-        return np.concatenate([l[0] for l in lims]), np.concatenate([l[1] for l in lims])
+        xp = _xp(*(x for l in lims for x in l))
+        return xp.concatenate([l[0] for l in lims]), xp.concatenate([l[1] for l in lims])
 
     def wrench_box(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames."""
-        hi = np.concatenate([g.wrench_hi for g in self.grips])
+        """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames (JAX arrays
+        where some are traced)."""
+        his = [g.wrench_hi for g in self.grips]
+        hi = _xp(*his).concatenate(his)
         return -hi, hi
+
+    @property
+    def structure(self) -> "SceneStructure":
+        """The scene's static part as a pytree (what compiled functions that take the scene
+        as an argument are keyed by): everything but the arms' and grips' leaves and the
+        gravity vector."""
+        st = self.__dict__.get("_structure")
+        if st is None:
+            fields = {k: v for k, v in self.__dict__.items() if k not in _NOT_STATIC}
+            st = SceneStructure(type(self), fields)
+            object.__setattr__(self, "_structure", st)
+        return st
 
     def _dtype(self):
         return jnp.result_type(float)
@@ -235,6 +277,8 @@ class Scene:
           pose: Optional object pose ``(pos (..., 3), rot (..., 3, 3))`` in place of the
             scene's, possibly traced; then the result is a JAX array of shape ``(..., 6)``.
         """
+        if pose is None and _xp(self.gravity_vector) is jnp:  # a traced gravity vector
+            pose = (self.obj.pos, self.obj.rot)
         if pose is None:
             if not self.gravity:
                 return np.zeros(6)
@@ -247,7 +291,10 @@ class Scene:
         o = self.obj
         if not self.gravity:
             return jnp.zeros(rot.shape[:-2] + (6,), dt)
-        wgt = jnp.asarray(o.mass * self.gravity_vector, dt)
+        if _xp(self.gravity_vector) is np:  # (the product in float64, as the host path)
+            wgt = jnp.asarray(o.mass * self.gravity_vector, dt)
+        else:
+            wgt = o.mass * jnp.asarray(self.gravity_vector, dt)
         arm = jnp.einsum("...ij,j->...i", rot, jnp.asarray(o.com - o.ref_point, dt))
         wgt = jnp.broadcast_to(wgt, arm.shape)
         return jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
@@ -401,12 +448,13 @@ class Scene:
         )
 
     def _kin_jit(self, q):
-        """:meth:`_kinematics_impl`, compiled once per distinct scene (by contents)."""
+        """:meth:`_kinematics_impl`, compiled once per scene structure (the scene a pytree
+        argument: changed limits, bases or grip boxes reuse the program)."""
         return _kinematics_jit(self, q)
 
     def _asm_jit(self, kin, grip_pos, grip_rot):
-        """:meth:`_assemble_impl` with the scene's reference point, compiled once per distinct
-        scene (by contents)."""
+        """:meth:`_assemble_impl` with the scene's reference point, compiled once per scene
+        structure."""
         return _assemble_jit(self, kin, grip_pos, grip_rot)
 
     def kinematics(self, candidates: Candidates):
@@ -576,20 +624,87 @@ class Scene:
         return op
 
 
+# Scene attributes that are no part of its structure: its leaves and its caches.
+_NOT_STATIC = ("arms", "grips", "gravity_vector", "_digest", "_structure")
+
+
+def _scene_digest(arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation):
+    return fingerprint(
+        "Scene", arms, obj, grips, arm_faces, bool(gravity), gravity_vector, dict(ik_view),
+        operation,
+    )  # fmt: skip
+
+
+def _xp(*xs):
+    """``jnp`` where some of ``xs`` is traced, else ``np``."""
+    return jnp if any(isinstance(x, jax.core.Tracer) for x in xs) else np
+
+
+class SceneStructure:
+    """The static part of a :class:`Scene` (or a subclass) as a pytree: the object, the arms'
+    faces, the gravity flag, the IK options, the default operation (and a subclass's own
+    fields, an environment). Equal (and hashed) by their fingerprint, computed on first use
+    and kept."""
+
+    def __init__(self, cls: type, fields: dict):
+        self.cls = cls
+        self.fields = fields
+        self._digest: Optional[bytes] = None
+
+    def digest(self) -> bytes:
+        if self._digest is None:
+            fields = {k: (dict(v) if k == "ik_options" else v) for k, v in self.fields.items()}
+            name = f"{self.cls.__module__}.{self.cls.__qualname__}"
+            self._digest = fingerprint("SceneStructure", name, fields)
+        return self._digest
+
+    def __eq__(self, other) -> bool:
+        if self is other:
+            return True
+        return isinstance(other, SceneStructure) and self.digest() == other.digest()
+
+    def __hash__(self) -> int:
+        return hash(self.digest())
+
+    def __repr__(self) -> str:  # (part of the program cache's key: jaxstab.program_cache)
+        return f"SceneStructure({self.digest().hex()})"
+
+
+def scene_flatten(scene: Scene):
+    """The pytree flattening of a :class:`Scene` (or a subclass registered with it): the
+    children are the arms (:class:`~jaxstab.Robot` pytrees: base, gravity, limits), the grips
+    (their wrench boxes) and the gravity vector; the rest is the :class:`SceneStructure`."""
+    return (scene.arms, scene.grips, scene.gravity_vector), scene.structure
+
+
+def scene_unflatten(st: SceneStructure, children):
+    # (no validation and no copies: the children may be tracers, or JAX's placeholders)
+    scene = object.__new__(st.cls)
+    scene.__dict__.update(st.fields)
+    arms, grips, gvec = children
+    scene.__dict__.update(arms=arms, grips=grips, gravity_vector=gvec, _structure=st)
+    return scene
+
+
+jax.tree_util.register_pytree_node(Scene, scene_flatten, scene_unflatten)
+
+
 def _scene_from_state(state: dict) -> Scene:
     scene = object.__new__(Scene)
     for name, value in state.items():
+        if name == "_structure":
+            continue
         if name == "ik_options":
             value = types.MappingProxyType(dict(value))
         object.__setattr__(scene, name, value)
     return scene
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@jax.jit
 def _kinematics_jit(scene: Scene, q):
     return scene._kinematics_impl(q)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@jax.jit
 def _assemble_jit(scene: Scene, kin, grip_pos, grip_rot):
     return scene._assemble_impl(kin, grip_pos, grip_rot)

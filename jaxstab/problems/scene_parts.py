@@ -208,8 +208,25 @@ class Grip(ValueEquality):
 
     @property
     def wrench_hi(self) -> np.ndarray:
-        """Shape ``(6,)``: ``[force_max, torque_max]``."""
-        return np.concatenate([self.force_max, self.torque_max])
+        """Shape ``(6,)``: ``[force_max, torque_max]`` (a JAX array where they are traced)."""
+        traced = any(isinstance(x, jax.core.Tracer) for x in (self.force_max, self.torque_max))
+        return (jnp if traced else np).concatenate([self.force_max, self.torque_max])
+
+
+def _grip_flatten(grip: Grip):
+    return (grip.force_max, grip.torque_max), None
+
+
+def _grip_unflatten(_, children):
+    # (no validation: the children may be tracers, or JAX's placeholders)
+    grip = object.__new__(Grip)
+    object.__setattr__(grip, "force_max", children[0])
+    object.__setattr__(grip, "torque_max", children[1])
+    return grip
+
+
+# A pytree: its wrench box is its leaves (a Scene's grips vary without a new program).
+jax.tree_util.register_pytree_node(Grip, _grip_flatten, _grip_unflatten)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
