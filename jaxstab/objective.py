@@ -47,21 +47,21 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple, Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import program_cache
-from jaxstab.kinematics.ik import default_start, joint_limit_arrays, project
+from jaxstab.grasp_evaluation import evaluate, so3_exp
+from jaxstab.kinematics.ik import default_start
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene import Scene
-from jaxstab.problems.scene_parts import Candidates, face_coordinates, skew
-from jaxstab.solvers.lp.solve import smooth_margin, solve_margin
+from jaxstab.problems.scene_parts import Candidates, face_coordinates
 from jaxstab.solvers.options import SolverOptions
 from jaxstab.solvers.status import usable as usable_status
-from jaxstab.values import fingerprint
+from jaxstab.values import fingerprint, to_device
 
 Array = jax.Array
 
@@ -216,135 +216,6 @@ class GraspMarginInfo:
 # ------------------------------------------------------------------------------ pieces
 
 
-def so3_exp(w):
-    r"""Rotation matrices ``exp([w]_x)`` of rotation vectors (Rodrigues), differentiable at 0.
-
-    ``R = I + (sin t / t) K + ((1 - cos t) / t^2) K^2`` with ``K = [w]_x``, ``t = |w|``; below
-    ``t^2 = 1e-8`` the coefficients' Taylor series (``1 - t^2/6``, ``1/2 - t^2/24``), so that
-    the derivative at ``w = 0`` is ``dR = [dw]_x`` (no NaN from the norm).
-
-    Args:
-      w: Shape ``(..., 3)``.
-
-    Returns:
-      Shape ``(..., 3, 3)``.
-    """
-    t2 = jnp.sum(w * w, axis=-1)
-    small = t2 < 1e-8
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
-    b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
-    K = skew(w)
-    eye = jnp.eye(3, dtype=w.dtype).reshape((1,) * (K.ndim - 2) + (3, 3))
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
-
-
-def _unit_gravity_arms(arm):
-    """Copies of ``arm`` under unit gravity along x, y, z: the gravity torque is linear in the
-    gravity vector, ``g(q; gamma) = sum_j gamma_j g(q; e_j)``."""
-    return tuple(arm._replace(_gravity=np.eye(3)[j]) for j in range(3))
-
-
-def _moved_arm(scene: Scene, arm, q0, tp, tr, twist, ik_iterations, dt):
-    """IK and kinematics of an arm whose base moves (a pytree leaf, possibly traced, and
-    ``twist`` ``(n, 6)`` or ``None``): the targets are taken into the model's frame, where the
-    arm computes with its base folded in (:meth:`~jaxstab.Robot.without_base`), and the
-    answers are turned back, so that derivatives with respect to the base flow through these
-    explicit maps. Returns ``(q, pos_err, rot_err, jac, grav)``."""
-    pb, Rb = (jnp.asarray(x, dt) for x in arm.base)
-    pb, Rb = pb[None], jnp.broadcast_to(Rb, (tp.shape[0], 3, 3))
-    if twist is not None:  # p_b -> p_b + t, R_b -> E R_b (about the base's origin)
-        E = so3_exp(twist[:, 3:])
-        pb, Rb = pb + twist[:, :3], E @ Rb
-    model = arm.without_base()
-    tpm = jnp.einsum("nji,nj->ni", Rb, tp - pb)
-    trm = jnp.einsum("nji,njk->nik", Rb, tr)
-    q, pe, re = project(model, ik_iterations, q0, tpm, trm)
-    _, _, jac, grav = model.kinematics(q)
-    jac = jnp.concatenate([Rb @ jac[:, :3], Rb @ jac[:, 3:]], axis=1)
-    if scene.gravity:
-        # The moved arm feels the world's gravity gamma as R_b^T gamma in its model's frame.
-        gam = jnp.einsum("nji,j->ni", Rb, jnp.asarray(arm._gravity, dt))
-        grav = sum(
-            gam[:, j, None] * a.gravity_torque(q) for j, a in enumerate(_unit_gravity_arms(model))
-        )
-    else:
-        grav = jnp.zeros_like(grav)
-    return q, pe, re, jac, grav
-
-
-class Evaluation(NamedTuple):
-    """What :func:`evaluate` returns (flat batch ``(n,)``, ``Q`` forces)."""
-
-    values: Array  # (n, Q) margins (exact) or smooth margins
-    status: Optional[Array]  # (n, Q) int32, exact only
-    q: tuple  # k arrays (n, dof_i)
-    grip_pos: Array  # (n, k, 3)
-    grip_rot: Array  # (n, k, 3, 3)
-    ik_error: Array  # (n, k)
-    within_limits: Array  # (n, k) bool
-
-
-def evaluate(
-    scene: Scene,
-    face,
-    qs,
-    wall,
-    *,
-    ik_iterations: int,
-    temperature=None,
-    options: Optional[SolverOptions] = None,
-    pose=None,
-    base_twist=None,
-) -> Evaluation:
-    """The margin of every configuration of a flat batch under every checked force
-    (traceable; shared by :func:`~jaxstab.grasp_margin` and :func:`jaxstab.refine`).
-
-    Args:
-      scene: the :class:`~jaxstab.Scene`.
-      face: Shape ``(n, k, 3)``: grip parameters ``(a, b, roll)``.
-      qs: ``k`` arrays ``(n, dof_i)``: IK warm starts.
-      wall: Shape ``(Q, 6)`` or ``(n, Q, 6)``: the external wrenches (world, weight included).
-      ik_iterations: DLS steps of the projection.
-      temperature: ``None`` for the LP margin, else the smooth margin's ``T``.
-      options: :class:`~jaxstab.SolverOptions`.
-      pose: Optional object pose ``(pos (n, 3), rot (n, 3, 3))``; ``None``: the scene's.
-      base_twist: Optional ``(n, k, 6)``: the arms' base motions; ``None``: none.
-    """
-    dt = face.dtype
-    gp, gr = scene.grip_poses(face, pose)
-    qp, errs, within, kin = [], [], [], []
-    moved = base_twist is not None or any(arm.base_is_leaf for arm in scene.arms)
-    for i, arm in enumerate(scene.arms):
-        tp, tr = gp[:, i], gr[:, i]
-        if moved:
-            twist = None if base_twist is None else base_twist[:, i]
-            q, pe, re, jac, grav = _moved_arm(scene, arm, qs[i], tp, tr, twist, ik_iterations, dt)
-            kin.append((jac, grav))
-        else:
-            q, pe, re = project(arm, ik_iterations, qs[i], tp, tr)
-        qp.append(q)
-        errs.append(jnp.maximum(pe, re))
-        lo, hi = joint_limit_arrays(arm, dt)
-        within.append(jnp.all((q >= lo[None]) & (q <= hi[None]), axis=-1))
-    qt = tuple(qp)
-    kt = tuple(kin) if moved else scene._kin_jit(qt)
-    if pose is None:
-        arrays = scene._asm_jit(kt, gp, gr)
-    else:
-        o = scene.obj
-        ref = pose[0] + jnp.einsum("nij,j->ni", pose[1], jnp.asarray(o.ref_point, dt))
-        arrays = scene._assemble_impl(kt, gp, gr, ref)
-    prob = scene.problems_from_arrays(arrays, wall)  # batch (n, Q)
-    if temperature is None:
-        sol = solve_margin(prob, options=options)
-        values, status = sol.margin, sol.status
-    else:
-        values, status = smooth_margin(prob, temperature, options=options), None
-    return Evaluation(values, status, qt, gp, gr, jnp.stack(errs, -1), jnp.stack(within, -1))
-
-
 # ------------------------------------------------------------------------------ public
 
 
@@ -479,6 +350,55 @@ def _as_float(name, x):
     return a
 
 
+def _checked_params(scene: Scene, params: GraspParams):
+    """``(grip, qs, ot, bt, batch, dt)``: the fields of ``params`` as arrays (``None`` where
+    absent), checked for their shapes (and, eagerly, values), their common batch shape and
+    floating dtype. Raises ``ValueError`` naming the field."""
+    k = scene.k
+    grip = None if params.grip is None else _as_float("grip", params.grip)
+    qs = None
+    if params.q is not None:
+        if not isinstance(params.q, tuple) or len(params.q) != k:
+            raise ValueError(
+                f"params.q: expected a tuple of {k} arrays (one per arm), got "
+                f"{type(params.q).__name__} of length "
+                f"{len(params.q) if hasattr(params.q, '__len__') else '?'}"
+            )
+        qs = tuple(_as_float(f"q[{i}]", q) for i, q in enumerate(params.q))
+    ot = None if params.object_twist is None else _as_float("object_twist", params.object_twist)
+    bt = None if params.base_twist is None else _as_float("base_twist", params.base_twist)
+    batches = []
+    if grip is not None:
+        if grip.ndim < 2 or grip.shape[-2:] != (k, 3):
+            raise ValueError(f"params.grip: expected shape (..., {k}, 3), got {_shape(grip)}")
+        batches.append(grip.shape[:-2])
+    if qs is not None:
+        for i, (q, arm) in enumerate(zip(qs, scene.arms)):
+            if q.ndim < 1 or q.shape[-1] != arm.dof:
+                raise ValueError(f"params.q[{i}]: expected shape (..., {arm.dof}), got {_shape(q)}")
+            batches.append(q.shape[:-1])
+    if ot is not None:
+        if ot.ndim < 1 or ot.shape[-1] != 6:
+            raise ValueError(f"params.object_twist: expected shape (..., 6), got {_shape(ot)}")
+        batches.append(ot.shape[:-1])
+    if bt is not None:
+        if bt.ndim < 2 or bt.shape[-2:] != (k, 6):
+            raise ValueError(f"params.base_twist: expected shape (..., {k}, 6), got {_shape(bt)}")
+        batches.append(bt.shape[:-2])
+    try:
+        batch = tuple(np.broadcast_shapes(*batches)) if batches else ()
+    except ValueError:
+        raise ValueError(f"params: the fields' batch shapes {batches} do not broadcast") from None
+    for name, x in (("grip", grip), ("object_twist", ot), ("base_twist", bt)):
+        _check_finite(name, x)
+    for i, q in enumerate(qs or ()):
+        _check_finite(f"q[{i}]", q)
+    leaves = [x for x in [grip, ot, bt, *(qs or ())] if x is not None]
+    floats = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    dt = jnp.result_type(*floats) if floats else jnp.result_type(float)
+    return grip, qs, ot, bt, batch, dt
+
+
 def grasp_margin(
     scene: Scene,
     params: Optional[GraspParams] = None,
@@ -564,47 +484,7 @@ def grasp_margin(
             f"options: expected a jaxstab.SolverOptions or None, got {type(options).__name__}"
         )
     k = scene.k
-    grip = None if params.grip is None else _as_float("grip", params.grip)
-    qs = None
-    if params.q is not None:
-        if not isinstance(params.q, tuple) or len(params.q) != k:
-            raise ValueError(
-                f"params.q: expected a tuple of {k} arrays (one per arm), got "
-                f"{type(params.q).__name__} of length "
-                f"{len(params.q) if hasattr(params.q, '__len__') else '?'}"
-            )
-        qs = tuple(_as_float(f"q[{i}]", q) for i, q in enumerate(params.q))
-    ot = None if params.object_twist is None else _as_float("object_twist", params.object_twist)
-    bt = None if params.base_twist is None else _as_float("base_twist", params.base_twist)
-    batches = []
-    if grip is not None:
-        if grip.ndim < 2 or grip.shape[-2:] != (k, 3):
-            raise ValueError(f"params.grip: expected shape (..., {k}, 3), got {_shape(grip)}")
-        batches.append(grip.shape[:-2])
-    if qs is not None:
-        for i, (q, arm) in enumerate(zip(qs, scene.arms)):
-            if q.ndim < 1 or q.shape[-1] != arm.dof:
-                raise ValueError(f"params.q[{i}]: expected shape (..., {arm.dof}), got {_shape(q)}")
-            batches.append(q.shape[:-1])
-    if ot is not None:
-        if ot.ndim < 1 or ot.shape[-1] != 6:
-            raise ValueError(f"params.object_twist: expected shape (..., 6), got {_shape(ot)}")
-        batches.append(ot.shape[:-1])
-    if bt is not None:
-        if bt.ndim < 2 or bt.shape[-2:] != (k, 6):
-            raise ValueError(f"params.base_twist: expected shape (..., {k}, 6), got {_shape(bt)}")
-        batches.append(bt.shape[:-2])
-    try:
-        batch = tuple(np.broadcast_shapes(*batches)) if batches else ()
-    except ValueError:
-        raise ValueError(f"params: the fields' batch shapes {batches} do not broadcast") from None
-    for name, x in (("grip", grip), ("object_twist", ot), ("base_twist", bt)):
-        _check_finite(name, x)
-    for i, q in enumerate(qs or ()):
-        _check_finite(f"q[{i}]", q)
-    leaves = [x for x in [grip, ot, bt, *(qs or ())] if x is not None]
-    floats = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
-    dt = jnp.result_type(*floats) if floats else jnp.result_type(float)
+    grip, qs, ot, bt, batch, dt = _checked_params(scene, params)
     if ik_iterations is None:
         ik_iterations = (
             WARM_ITERATIONS
@@ -631,7 +511,10 @@ def grasp_margin(
         ik_tol=tol,
     )
     run = functools.partial(_flat_run, cfg, batch, dt)
-    args = (scene, _weights(scene), grip, qs, ot, bt, operation)
+    # (the scene's host arrays as fresh device arrays of the canonical dtypes: JAX may keep a
+    # numpy argument's device copy across calls, which must not outlive a change of x64 mode)
+    leaves = jax.tree_util.tree_map(to_device, scene)
+    args = (leaves, _weights(scene), grip, qs, ot, bt, operation)
     # the outputs' tree, known without tracing (the status is None for the smooth margin)
     z: Any = 0  # (a placeholder leaf: only the tree's structure is used)
     info_tree = GraspMarginInfo(z, z if smooth is None else None, (z,) * k, *(z,) * 7)

@@ -184,9 +184,7 @@ def _directional(f, scene, move, grad_dir):
 def test_gradient_wrt_base_and_limits_float64(scene, cands):
     with jax.enable_x64(True):
         s64 = _scene64(scene)
-        op = jax.tree_util.tree_map(
-            lambda x: jnp.asarray(x, jnp.float64), ConicOperation(**CONIC)
-        )
+        op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), ConicOperation(**CONIC))
         p = GraspParams.from_candidates(scene, cands[1:2])
         params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), p)
         f = jax.jit(lambda s: grasp_margin(s, params, op).sum())

@@ -125,7 +125,7 @@ def _leaf_mat(m, dtype) -> list:
     return _const_mat(m)
 
 
-def _quat2mat(quat) -> np.ndarray:
+def quat_to_mat(quat) -> np.ndarray:
     out = np.zeros(9)
     mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=np.float64))
     return out.reshape(3, 3)

@@ -92,7 +92,7 @@ def load_model(path: Union[str, os.PathLike]) -> Tuple[mujoco.MjModel, dict]:
     return model, efforts
 
 
-def _names(model: mujoco.MjModel, objtype, count: int) -> list:
+def object_names(model: mujoco.MjModel, objtype, count: int) -> list:
     out = []
     for i in range(count):
         n = mujoco.mj_id2name(model, objtype, i)
@@ -101,7 +101,7 @@ def _names(model: mujoco.MjModel, objtype, count: int) -> list:
     return out
 
 
-def _as_pose(pose, what: str) -> Tuple[np.ndarray, np.ndarray]:
+def as_pose(pose, what: str) -> Tuple[np.ndarray, np.ndarray]:
     if pose is None:
         return np.zeros(3), np.eye(3)
     try:
@@ -120,7 +120,7 @@ def _as_pose(pose, what: str) -> Tuple[np.ndarray, np.ndarray]:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Joint:
+class Joint:
     kind: str  # "hinge" or "slide"
     axis: np.ndarray  # (3,) in the body frame
     pos: np.ndarray  # (3,) anchor in the body frame
@@ -128,9 +128,9 @@ class _Joint:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Body:
+class Body:
     pos: np.ndarray  # (3,) in the parent frame
     rot: np.ndarray  # (3, 3) in the parent frame
-    joints: Tuple[_Joint, ...]
+    joints: Tuple[Joint, ...]
     mass: float  # this body plus every body rigidly hanging from it (frozen off-path joints)
     com: np.ndarray  # (3,) centre of that mass, body frame

@@ -31,7 +31,7 @@ Two backends share this API:
 
 A ``Robot`` is immutable and is a pytree in the manner of MJX's models: its *leaves* are the
 joint limits, the torque limits and, once it is moved (:meth:`Robot.with_base`), its base pose;
-its *structure* (:class:`RobotStructure`, the pytree's static part) is everything else: the
+its *structure* (``RobotStructure``, the pytree's static part) is everything else: the
 MuJoCo model, the path's bodies and joints, the tool frame, the masses, the gravity vector, the
 backend. A function compiled with robots as ordinary arguments is keyed by their structure
 only: a changed limit or base pose reuses the program, and ``vmap`` and ``grad`` see the leaves.
@@ -56,11 +56,15 @@ import mujoco
 import numpy as np
 
 from jaxstab.defaults import KINEMATICS_CHUNK
-from jaxstab.kinematics.chain import (
-    unrolled_chain,
-    _quat2mat,
+from jaxstab.kinematics.chain import unrolled_chain
+from jaxstab.kinematics.loading import Body, as_pose, load_model
+from jaxstab.kinematics.robot_parts import path_chain, tool_frame, torque_limits_from
+from jaxstab.kinematics.robot_tree import (
+    LEAVES,
+    robot_flatten,
+    robot_unflatten,
+    structure_of,
 )
-from jaxstab.kinematics.loading import _as_pose, _Body, _Joint, load_model, _names
 from jaxstab.values import ValueEquality, fingerprint
 
 Array = jax.Array
@@ -82,7 +86,7 @@ class Robot(ValueEquality):
 
     Build with :meth:`from_file` or :meth:`from_mujoco`. Immutable; ``with_base`` returns a new
     robot. A pytree (module docstring): the limits and a moved base are its leaves, the rest
-    its static :class:`RobotStructure`. Equality and hash follow the contents (two loads of
+    its static ``RobotStructure``. Equality and hash follow the contents (two loads of
     one file are equal), for use as a static argument.
 
     Attributes:
@@ -108,7 +112,7 @@ class Robot(ValueEquality):
     _tool_rot: np.ndarray  # (3, 3) tool frame in the tool body's frame
     _offset_pos: np.ndarray  # (3,) the tool_offset alone
     _offset_rot: np.ndarray  # (3, 3)
-    _bodies: Tuple["_Body", ...]
+    _bodies: Tuple[Body, ...]
     _names: Tuple[str, ...]
     _qadr: np.ndarray  # (dof,) int64
     _dofadr: np.ndarray  # (dof,) int64
@@ -199,200 +203,46 @@ class Robot(ValueEquality):
     def _build(cls, model, tool, tool_offset, torque_limits, backend, efforts) -> "Robot":
         if backend not in _BACKENDS:
             raise ValueError(f"backend: expected one of {_BACKENDS}, got {backend!r}")
-        if not isinstance(tool, str):
-            raise ValueError(f"tool: expected a body or site name (str), got {type(tool).__name__}")
-        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool)
-        sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tool)
-        if bid >= 0:
-            kind, tool_body, site_pos, site_rot = "body", bid, np.zeros(3), np.eye(3)
-        elif sid >= 0:
-            kind, tool_body = "site", int(model.site_bodyid[sid])
-            site_pos = np.array(model.site_pos[sid], dtype=np.float64)
-            site_rot = _quat2mat(model.site_quat[sid])
-        else:
-            bodies = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
-            sites = _names(model, mujoco.mjtObj.mjOBJ_SITE, model.nsite)
-            raise ValueError(
-                f"tool: no body or site named {tool!r}; bodies: {', '.join(bodies) or '-'}; "
-                f"sites: {', '.join(sites) or '-'}"
-            )
-        off_pos, off_rot = _as_pose(tool_offset, "tool_offset")
-
-        # Path root -> tool.
-        path = []
-        b = tool_body
-        while b != 0:
-            path.append(b)
-            b = int(model.body_parentid[b])
-        path = path[::-1]
-        on_path = set(path)
-
-        # Reference configuration: everything at qpos0.
-        data = mujoco.MjData(model)
-        data.qpos[:] = model.qpos0
-        mujoco.mj_kinematics(model, data)
-
-        # Lump every body onto its nearest ancestor-or-self on the path (rigid at qpos0).
-        lump_m = {p: 0.0 for p in path}
-        lump_mc = {p: np.zeros(3) for p in path}
-        for body in range(1, model.nbody):
-            a = body
-            while a != 0 and a not in on_path:
-                a = int(model.body_parentid[a])
-            if a == 0:
-                continue
-            m = float(model.body_mass[body])
-            rel = data.xmat[a].reshape(3, 3).T @ (data.xipos[body] - data.xpos[a])
-            lump_m[a] += m
-            lump_mc[a] += m * rel
-
-        bodies = []
-        names, qadr, dofadr, lo, hi, qref = [], [], [], [], [], []
-        for body in path:
-            joints = []
-            for j in range(
-                model.body_jntadr[body], model.body_jntadr[body] + model.body_jntnum[body]
-            ):
-                jt = int(model.jnt_type[j])
-                jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
-                if jt == mujoco.mjtJoint.mjJNT_HINGE:
-                    k = "hinge"
-                elif jt == mujoco.mjtJoint.mjJNT_SLIDE:
-                    k = "slide"
-                else:
-                    raise ValueError(
-                        f"tool: the path to {tool!r} crosses joint {jname!r} of type "
-                        f"{mujoco.mjtJoint(jt).name}; only hinge and slide joints are supported on the path"
-                    )
-                q0 = float(model.qpos0[model.jnt_qposadr[j]])
-                joints.append(
-                    _Joint(
-                        k,
-                        np.array(model.jnt_axis[j], np.float64),
-                        np.array(model.jnt_pos[j], np.float64),
-                        q0,
-                    )
-                )
-                names.append(jname)
-                qadr.append(int(model.jnt_qposadr[j]))
-                dofadr.append(int(model.jnt_dofadr[j]))
-                qref.append(q0)
-                if model.jnt_limited[j]:
-                    lo.append(float(model.jnt_range[j, 0]))
-                    hi.append(float(model.jnt_range[j, 1]))
-                else:
-                    lo.append(-np.inf)
-                    hi.append(np.inf)
-            m = lump_m[body]
-            com = lump_mc[body] / m if m > 0 else np.zeros(3)
-            bodies.append(
-                _Body(
-                    np.array(model.body_pos[body], np.float64),
-                    _quat2mat(model.body_quat[body]),
-                    tuple(joints),
-                    m,
-                    com,
-                )
-            )
-        if not names:
-            raise ValueError(f"tool: {tool!r} is fixed to the world; no joints lie on its path")
-
+        kind, tool_body, sid, site_pos, site_rot = tool_frame(model, tool)
+        off_pos, off_rot = as_pose(tool_offset, "tool_offset")
+        path = path_chain(model, tool_body, tool)
         self = object.__new__(cls)
-        object.__setattr__(self, "_model", model)
-        object.__setattr__(self, "_tool", tool)
-        object.__setattr__(self, "_tool_kind", kind)
-        object.__setattr__(self, "_tool_body", tool_body)
-        object.__setattr__(self, "_tool_site", sid if kind == "site" else -1)
-        # Tool frame in the tool body's frame: site pose composed with the offset.
-        object.__setattr__(self, "_tool_pos", site_pos + site_rot @ off_pos)
-        object.__setattr__(self, "_tool_rot", site_rot @ off_rot)
-        # The tool_offset alone (relative to the site frame, or the body frame for a body tool).
-        object.__setattr__(self, "_offset_pos", off_pos)
-        object.__setattr__(self, "_offset_rot", off_rot)
-        object.__setattr__(self, "_bodies", tuple(bodies))
-        object.__setattr__(self, "_names", tuple(names))
-        object.__setattr__(self, "_qadr", np.array(qadr, dtype=np.int64))
-        object.__setattr__(self, "_dofadr", np.array(dofadr, dtype=np.int64))
-        object.__setattr__(self, "_qref", np.array(qref, dtype=np.float64))
-        object.__setattr__(self, "_jlim", (np.array(lo), np.array(hi)))
-        object.__setattr__(self, "_gravity", np.array(model.opt.gravity, dtype=np.float64))
-        object.__setattr__(self, "_base_static", True)
-        object.__setattr__(self, "_base_pos", np.zeros(3))
-        object.__setattr__(self, "_base_rot", np.eye(3))
-        object.__setattr__(self, "_backend", backend)
-        object.__setattr__(self, "_mjx_cache", {})
-        object.__setattr__(self, "_tlim", self._torque_limits_from(model, efforts, torque_limits))
+        fields = dict(
+            _model=model,
+            _tool=tool,
+            _tool_kind=kind,
+            _tool_body=tool_body,
+            _tool_site=sid if kind == "site" else -1,
+            # Tool frame in the tool body's frame: site pose composed with the offset.
+            _tool_pos=site_pos + site_rot @ off_pos,
+            _tool_rot=site_rot @ off_rot,
+            # The tool_offset alone (relative to the site frame, or the body frame for a body tool).
+            _offset_pos=off_pos,
+            _offset_rot=off_rot,
+            _bodies=path.bodies,
+            _names=path.names,
+            _qadr=path.qadr,
+            _dofadr=path.dofadr,
+            _qref=path.qref,
+            _jlim=path.joint_limits,
+            _gravity=np.array(model.opt.gravity, dtype=np.float64),
+            _base_static=True,
+            _base_pos=np.zeros(3),
+            _base_rot=np.eye(3),
+            _backend=backend,
+            _mjx_cache={},
+            _tlim=torque_limits_from(model, path.names, efforts, torque_limits),
+        )
+        for k, v in fields.items():
+            object.__setattr__(self, k, v)
         return self
-
-    def _torque_limits_from(self, model, efforts, given):
-        n = len(self._names)
-        if given is not None:
-            try:
-                glo, ghi = given
-            except (TypeError, ValueError):
-                raise ValueError("torque_limits: expected (lo, hi), each of shape (dof,)") from None
-            try:
-                glo = np.broadcast_to(np.asarray(glo, np.float64), (n,)).copy()
-                ghi = np.broadcast_to(np.asarray(ghi, np.float64), (n,)).copy()
-            except ValueError:
-                raise ValueError(
-                    f"torque_limits: expected lo and hi broadcastable to ({n},), got shapes "
-                    f"{np.shape(given[0])} and {np.shape(given[1])}"
-                ) from None
-            nan = np.isnan(glo) | np.isnan(ghi)
-            if nan.any():
-                raise ValueError(
-                    "torque_limits: expected numbers (lo, hi) for every joint, got NaN for joints "
-                    f"{[self._names[i] for i in np.flatnonzero(nan)]}"
-                )
-            if np.any(glo > ghi):
-                raise ValueError("torque_limits: lo > hi for some joint")
-            return glo, ghi
-        lo = np.full(n, -np.inf)
-        hi = np.full(n, np.inf)
-        for i, name in enumerate(self._names):
-            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-            if name in efforts and efforts[name] > 0:
-                lo[i], hi[i] = -efforts[name], efforts[name]
-            if j >= 0 and model.jnt_actfrclimited[j]:
-                lo[i] = max(lo[i], model.jnt_actfrcrange[j, 0])
-                hi[i] = min(hi[i], model.jnt_actfrcrange[j, 1])
-            # Actuators acting on this joint: force = gear * actuator force.
-            alo = ahi = 0.0
-            found = False
-            for a in range(model.nu):
-                if (
-                    model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT
-                    or model.actuator_trnid[a, 0] != j
-                ):
-                    continue
-                gear = float(model.actuator_gear[a, 0])
-                rng = None
-                if model.actuator_forcelimited[a]:
-                    rng = model.actuator_forcerange[a]
-                elif (
-                    model.actuator_ctrllimited[a]
-                    and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
-                    and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
-                ):
-                    rng = model.actuator_ctrlrange[a] * model.actuator_gainprm[a, 0]
-                if rng is None:
-                    continue
-                t = sorted((gear * float(rng[0]), gear * float(rng[1])))
-                alo += t[0]
-                ahi += t[1]
-                found = True
-            if found:
-                lo[i] = max(lo[i], alo)
-                hi[i] = min(hi[i], ahi)
-        return lo, hi
 
     def __setattr__(self, name, value):
         raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
 
     def _replace(self, **kw) -> "Robot":
         new = object.__new__(type(self))
-        structural = any(k not in _LEAVES for k in kw)
+        structural = any(k not in LEAVES for k in kw)
         drop = ("_digest", "_static", "_mjx_cache") if structural else ("_digest",)
         for k, v in self.__dict__.items():
             if k not in drop:
@@ -404,13 +254,13 @@ class Robot(ValueEquality):
         return new
 
     def _fingerprint(self) -> bytes:
-        """SHA-256 digest of the robot's contents: its structure (:class:`RobotStructure`:
+        """SHA-256 digest of the robot's contents: its structure (``RobotStructure``:
         the MuJoCo model, path, tool frame, backend) and its leaves (base, gravity, limits);
         computed once. Concrete robots only (a traced leaf raises ``TypeError``)."""
         d = self.__dict__.get("_digest")
         if d is None:
-            st = _structure(self)
-            d = fingerprint(st.digest(), [self.__dict__[k] for k in _LEAVES])
+            st = structure_of(self)
+            d = fingerprint(st.digest(), [self.__dict__[k] for k in LEAVES])
             object.__setattr__(self, "_digest", d)
         return d
 
@@ -524,11 +374,11 @@ class Robot(ValueEquality):
           rot: Shape ``(3, 3)``, a rotation matrix.
         """
         if _traced(pos, rot, self._base_pos, self._base_rot):  # (no checks on traced values)
-            p, r = jnp.asarray(pos), jnp.asarray(rot)
+            tp, tr = jnp.asarray(pos), jnp.asarray(rot)
             if self.__dict__.get("_base_static"):
-                return self._replace(_base_static=False, _base_pos=p, _base_rot=r)
-            return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
-        p, r = _as_pose((pos, rot), "with_base")
+                return self._replace(_base_static=False, _base_pos=tp, _base_rot=tr)
+            return self._replace(_base_pos=tp + tr @ self._base_pos, _base_rot=tr @ self._base_rot)
+        p, r = as_pose((pos, rot), "with_base")
         if self.__dict__.get("_base_static"):
             return self._replace(_base_static=False, _base_pos=p, _base_rot=r)
         return self._replace(_base_pos=p + r @ self._base_pos, _base_rot=r @ self._base_rot)
@@ -546,7 +396,7 @@ class Robot(ValueEquality):
         varies a robot inside ``jit``, ``vmap`` or ``grad``; eager code should prefer the
         checked constructors and :meth:`with_base`."""
         names = {"joint_limits": "_jlim", "torque_limits": "_tlim"}
-        kw = {}
+        kw: dict = {}
         for name, value in leaves.items():
             if name == "base":
                 kw.update(_base_static=False, _base_pos=value[0], _base_rot=value[1])
@@ -657,72 +507,9 @@ class Robot(ValueEquality):
         return unrolled_chain(self, q, want_jac, want_gravity)
 
 
-# The robot's arrays that are pytree leaves (the rest is its static structure).
-_LEAVES = ("_base_pos", "_base_rot", "_jlim", "_tlim")
-# Not part of the static structure: the leaves, caches and the digests.
-_NOT_STATIC = _LEAVES + ("_digest", "_static", "_mjx_cache")
-
-
-class RobotStructure:
-    """The static part of a :class:`Robot` as a pytree: the MuJoCo model, the path's bodies
-    and joints, the tool frame, the backend and flags. Equal (and hashed) by a fingerprint of
-    these, computed on first use and kept, so every robot with the same structure shares the
-    compiled programs that take robots as arguments."""
-
-    def __init__(self, fields: dict, leaves: tuple, mjx_cache: dict):
-        self.fields = fields
-        self.leaves = leaves
-        self.mjx_cache = mjx_cache
-        self._digest: Optional[bytes] = None
-
-    def digest(self) -> bytes:
-        if self._digest is None:
-            m = self.fields["_model"]
-            buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
-            mujoco.mj_saveModel(m, None, buf)
-            rest = {k: v for k, v in self.fields.items() if k != "_model"}
-            self._digest = fingerprint("RobotStructure", buf.tobytes(), rest, self.leaves)
-        return self._digest
-
-    def __eq__(self, other) -> bool:
-        if self is other:
-            return True
-        return isinstance(other, RobotStructure) and self.digest() == other.digest()
-
-    def __hash__(self) -> int:
-        return hash(self.digest())
-
-    def __repr__(self) -> str:  # (part of the program cache's key: jaxstab.program_cache)
-        return f"RobotStructure({self.digest().hex()})"
-
-
-def _structure(robot) -> RobotStructure:
-    st = robot.__dict__.get("_static")
-    if st is None:
-        leaves = _LEAVES[2:] if robot.__dict__.get("_base_static") else _LEAVES
-        fields = {k: v for k, v in robot.__dict__.items() if k not in _NOT_STATIC}
-        st = RobotStructure(fields, leaves, robot.__dict__.setdefault("_mjx_cache", {}))
-        object.__setattr__(robot, "_static", st)
-    return st
-
-
-def _flatten(robot):
-    st = _structure(robot)
-    return tuple(robot.__dict__[k] for k in st.leaves), st
-
-
-def _unflatten(st: RobotStructure, children):
-    # (no validation and no copies: the children may be tracers, or JAX's placeholders)
-    robot = object.__new__(Robot)
-    robot.__dict__.update(st.fields)
-    if "_base_pos" not in st.leaves:
-        robot.__dict__.update(_base_pos=np.zeros(3), _base_rot=np.eye(3))
-    robot.__dict__.update(zip(st.leaves, children))
-    robot.__dict__.update(_static=st, _mjx_cache=st.mjx_cache)
-    return robot
-
-
-jax.tree_util.register_pytree_node(Robot, _flatten, _unflatten)
+jax.tree_util.register_pytree_node(
+    Robot, robot_flatten, lambda st, children: robot_unflatten(Robot, st, children)
+)
 
 
 def _traced(*xs) -> bool:

@@ -22,7 +22,8 @@ from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid
 from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import check_operation
 from jaxstab.problems.sampling import _COLLISIONS, with_collisions
-from jaxstab.problems.scene import Scene, scene_flatten, scene_unflatten
+from jaxstab.problems.scene import Scene
+from jaxstab.problems.scene_tree import scene_flatten, scene_unflatten
 from jaxstab.problems.scene_parts import Candidates, _check_finite_rows
 from jaxstab.values import fingerprint, to_device
 

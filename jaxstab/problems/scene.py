@@ -33,6 +33,7 @@ import numpy as np
 
 from jaxstab.problems.grasp import GraspProblem, problems_from_arrays
 from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems import scene_wrenches
 from jaxstab.problems.scene_parts import (
     checked_scene_parts,
     Candidates,
@@ -42,7 +43,15 @@ from jaxstab.problems.scene_parts import (
     skew,
 )
 from jaxstab.kinematics import native as _native_kin
-from jaxstab.values import fingerprint
+from jaxstab.values import to_device
+from jaxstab.problems.scene_tree import (
+    SceneStructure,
+    array_module,
+    scene_digest,
+    scene_flatten,
+    scene_unflatten,
+    structure_of,
+)
 
 Array = jax.Array
 
@@ -58,7 +67,7 @@ class Scene:
 
     A scene is also a pytree: its leaves are the arms' (:class:`~jaxstab.Robot`: joint and
     torque limits, moved bases), the grips' wrench boxes and the gravity vector; the rest is
-    its static :class:`SceneStructure`. The compiled programs that take the scene as an
+    its static ``SceneStructure``. The compiled programs that take the scene as an
     argument (:func:`jaxstab.grasp_margin`, the kinematics and LP assembly of
     :meth:`candidate_arrays`) are keyed by the structure: a changed limit, base pose, grip box
     or gravity vector reuses the program, and ``jax.vmap`` or ``jax.grad`` may vary them
@@ -112,7 +121,7 @@ class Scene:
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
-            digest = _scene_digest(
+            digest = scene_digest(
                 arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation
             )
         except TypeError as e:
@@ -134,7 +143,7 @@ class Scene:
 
     def _content_digest(self) -> bytes:
         """The fingerprint of every content (the structure and the leaves' values)."""
-        return _scene_digest(
+        return scene_digest(
             self.arms, self.obj, self.grips, self.arm_faces, self.gravity,
             self.gravity_vector, self.ik_options, self._operation,
         )  # fmt: skip
@@ -223,7 +232,7 @@ class Scene:
     def with_leaves(self, *, arms=None, grips=None, gravity_vector=None) -> "Scene":
         """A copy with some pytree leaves replaced, unchecked (traced values allowed): the
         arms (robots of the same structures, e.g. from :meth:`jaxstab.Robot.with_leaves` or
-        :meth:`~jaxstab.Robot.with_base`), the grips (:class:`Grip` pytrees) or the
+        :meth:`~jaxstab.Robot.with_base`), the grips (:class:`~jaxstab.Grip` pytrees) or the
         gravity vector ``(3,)``. For code that varies a scene inside ``jit``, ``vmap`` or
         ``grad``; eager code should prefer the checked :meth:`replace`."""
         leaves = [
@@ -237,14 +246,14 @@ class Scene:
         """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm (JAX
         arrays where some are traced)."""
         lims = [a.torque_limits for a in self.arms]
-        xp = _xp(*(x for l in lims for x in l))
+        xp = array_module(*(x for l in lims for x in l))
         return xp.concatenate([l[0] for l in lims]), xp.concatenate([l[1] for l in lims])
 
     def wrench_box(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames (JAX arrays
         where some are traced)."""
         his = [g.wrench_hi for g in self.grips]
-        hi = _xp(*his).concatenate(his)
+        hi = array_module(*his).concatenate(his)
         return -hi, hi
 
     @property
@@ -252,23 +261,10 @@ class Scene:
         """The scene's static part as a pytree (what compiled functions that take the scene
         as an argument are keyed by): everything but the arms' and grips' leaves and the
         gravity vector."""
-        st = self.__dict__.get("_structure")
-        if st is None:
-            fields = {k: v for k, v in self.__dict__.items() if k not in _NOT_STATIC}
-            st = SceneStructure(type(self), fields)
-            object.__setattr__(self, "_structure", st)
-        return st
+        return structure_of(self)
 
     def _dtype(self):
         return jnp.result_type(float)
-
-    def _pose_arrays(self, pose, dtype):
-        """The object's world pose as JAX arrays: ``pose = (pos (..., 3), rot (..., 3, 3))``
-        or ``None`` for the scene's."""
-        if pose is None:
-            return jnp.asarray(self.obj.pos, dtype), jnp.asarray(self.obj.rot, dtype)
-        pos, rot = pose
-        return jnp.asarray(pos, dtype), jnp.asarray(rot, dtype)
 
     def weight_wrench(self, pose=None):
         """Shape ``(6,)``: the object's weight about the reference point, world (zero if off).
@@ -277,27 +273,7 @@ class Scene:
           pose: Optional object pose ``(pos (..., 3), rot (..., 3, 3))`` in place of the
             scene's, possibly traced; then the result is a JAX array of shape ``(..., 6)``.
         """
-        if pose is None and _xp(self.gravity_vector) is jnp:  # a traced gravity vector
-            pose = (self.obj.pos, self.obj.rot)
-        if pose is None:
-            if not self.gravity:
-                return np.zeros(6)
-            o = self.obj
-            wgt = o.mass * self.gravity_vector
-            arm = o.rot @ (o.com - o.ref_point)
-            return np.concatenate([wgt, np.cross(arm, wgt)])
-        dt = jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        o = self.obj
-        if not self.gravity:
-            return jnp.zeros(rot.shape[:-2] + (6,), dt)
-        if _xp(self.gravity_vector) is np:  # (the product in float64, as the host path)
-            wgt = jnp.asarray(o.mass * self.gravity_vector, dt)
-        else:
-            wgt = o.mass * jnp.asarray(self.gravity_vector, dt)
-        arm = jnp.einsum("...ij,j->...i", rot, jnp.asarray(o.com - o.ref_point, dt))
-        wgt = jnp.broadcast_to(wgt, arm.shape)
-        return jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
+        return scene_wrenches.weight_wrench(self, pose)
 
     def operation_wrenches(self, operation, pose=None):
         r"""Shape ``(P, 6)``: the operation's forces (``operation.forces()``) as wrenches about
@@ -317,50 +293,21 @@ class Scene:
           NumPy ``(P, 6)`` for a host operation and ``pose=None`` (float64); otherwise a JAX
           array of shape ``(..., P, 6)`` (the pose's batch).
         """
-        check_operation(operation)
-        o = self.obj
-        if pose is None and not operation.traced:
-            f = operation.forces() @ o.rot.T
-            arm = o.rot @ (operation.point - o.ref_point)
-            return np.concatenate([f, np.cross(arm, f)], axis=-1)
-        forces = operation.forces()
-        dt = jnp.result_type(forces) if pose is None else jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        forces = jnp.asarray(forces, dt)
-        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
-        f = jnp.einsum("...ij,pj->...pi", rot, forces)
-        arm = jnp.einsum("...ij,j->...i", rot, lever)[..., None, :]
-        return jnp.concatenate([f, jnp.cross(jnp.broadcast_to(arm, f.shape), f)], axis=-1)
+        return scene_wrenches.operation_wrenches(self, operation, pose)
 
     def external_wrenches(self, operation, pose=None):
         """Shape ``(P, 6)``: operation wrenches plus the weight (when gravity is on).
 
         With ``pose`` or a traced operation: a JAX array ``(..., P, 6)`` (see
         :meth:`operation_wrenches`)."""
-        if pose is None and not operation.traced:
-            return self.operation_wrenches(operation) + self.weight_wrench()
-        w = self.operation_wrenches(operation, pose)
-        if pose is None:
-            return w + jnp.asarray(self.weight_wrench(), w.dtype).reshape(
-                (1,) * (w.ndim - 1) + (6,)
-            )
-        return w + self.weight_wrench(pose)[..., None, :]
+        return scene_wrenches.external_wrenches(self, operation, pose)
 
     def force_to_wrench_matrix(self, operation, pose=None):
         """Shape ``(6, 3)``: ``d w_ext / d f`` for a force ``f`` (object frame) at the
         operation's point: ``[R_o ; [(x_w - r)]_x R_o]``.
 
         With ``pose`` or a traced operation: a JAX array ``(..., 6, 3)``."""
-        o = self.obj
-        if pose is None and not operation.traced:
-            arm = o.rot @ (operation.point - o.ref_point)
-            sk = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
-            return np.concatenate([o.rot, sk @ o.rot], axis=0)
-        dt = jnp.result_type(operation.point) if pose is None else jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
-        arm = jnp.einsum("...ij,j->...i", rot, lever)
-        return jnp.concatenate([rot, skew(arm) @ rot], axis=-2)
+        return scene_wrenches.force_to_wrench_matrix(self, operation, pose)
 
     # ------------------------------------------------------------------ kinematics and LPs
 
@@ -450,12 +397,12 @@ class Scene:
     def _kin_jit(self, q):
         """:meth:`_kinematics_impl`, compiled once per scene structure (the scene a pytree
         argument: changed limits, bases or grip boxes reuse the program)."""
-        return _kinematics_jit(self, q)
+        return _kinematics_jit(jax.tree_util.tree_map(to_device, self), q)
 
     def _asm_jit(self, kin, grip_pos, grip_rot):
         """:meth:`_assemble_impl` with the scene's reference point, compiled once per scene
         structure."""
-        return _assemble_jit(self, kin, grip_pos, grip_rot)
+        return _assemble_jit(jax.tree_util.tree_map(to_device, self), kin, grip_pos, grip_rot)
 
     def kinematics(self, candidates: Candidates):
         """Per arm ``(J_i (n, 6, dof_i), g_i (n, dof_i))``: native where
@@ -541,7 +488,7 @@ class Scene:
         if params.ndim != 3 or params.shape[1:] != (self.k, 3):
             raise ValueError(f"params: expected shape (n, {self.k}, 3), got {tuple(params.shape)}")
         dt = params.dtype
-        po, Ro = self._pose_arrays(pose, dt)
+        po, Ro = scene_wrenches.pose_arrays(self, pose, dt)
         ps, rs = [], []
         for i, fi in enumerate(self.arm_faces):
             p, r = self.obj.faces[fi].grip_frames(params[:, i, 0], params[:, i, 1], params[:, i, 2])
@@ -622,68 +569,6 @@ class Scene:
         if n_primitives is not None and isinstance(op, ConicOperation):
             op = op.with_primitives(n_primitives)
         return op
-
-
-# Scene attributes that are no part of its structure: its leaves and its caches.
-_NOT_STATIC = ("arms", "grips", "gravity_vector", "_digest", "_structure")
-
-
-def _scene_digest(arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation):
-    return fingerprint(
-        "Scene", arms, obj, grips, arm_faces, bool(gravity), gravity_vector, dict(ik_view),
-        operation,
-    )  # fmt: skip
-
-
-def _xp(*xs):
-    """``jnp`` where some of ``xs`` is traced, else ``np``."""
-    return jnp if any(isinstance(x, jax.core.Tracer) for x in xs) else np
-
-
-class SceneStructure:
-    """The static part of a :class:`Scene` (or a subclass) as a pytree: the object, the arms'
-    faces, the gravity flag, the IK options, the default operation (and a subclass's own
-    fields, an environment). Equal (and hashed) by their fingerprint, computed on first use
-    and kept."""
-
-    def __init__(self, cls: type, fields: dict):
-        self.cls = cls
-        self.fields = fields
-        self._digest: Optional[bytes] = None
-
-    def digest(self) -> bytes:
-        if self._digest is None:
-            fields = {k: (dict(v) if k == "ik_options" else v) for k, v in self.fields.items()}
-            name = f"{self.cls.__module__}.{self.cls.__qualname__}"
-            self._digest = fingerprint("SceneStructure", name, fields)
-        return self._digest
-
-    def __eq__(self, other) -> bool:
-        if self is other:
-            return True
-        return isinstance(other, SceneStructure) and self.digest() == other.digest()
-
-    def __hash__(self) -> int:
-        return hash(self.digest())
-
-    def __repr__(self) -> str:  # (part of the program cache's key: jaxstab.program_cache)
-        return f"SceneStructure({self.digest().hex()})"
-
-
-def scene_flatten(scene: Scene):
-    """The pytree flattening of a :class:`Scene` (or a subclass registered with it): the
-    children are the arms (:class:`~jaxstab.Robot` pytrees: base, gravity, limits), the grips
-    (their wrench boxes) and the gravity vector; the rest is the :class:`SceneStructure`."""
-    return (scene.arms, scene.grips, scene.gravity_vector), scene.structure
-
-
-def scene_unflatten(st: SceneStructure, children):
-    # (no validation and no copies: the children may be tracers, or JAX's placeholders)
-    scene = object.__new__(st.cls)
-    scene.__dict__.update(st.fields)
-    arms, grips, gvec = children
-    scene.__dict__.update(arms=arms, grips=grips, gravity_vector=gvec, _structure=st)
-    return scene
 
 
 jax.tree_util.register_pytree_node(Scene, scene_flatten, scene_unflatten)
