@@ -54,7 +54,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import program_cache
-from jaxstab.grasp_evaluation import evaluate, so3_exp
+from jaxstab import grasp_evaluation
+from jaxstab.grasp_evaluation import Evaluation, so3_exp
 from jaxstab.kinematics.ik import default_start
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene import Scene
@@ -214,6 +215,12 @@ class GraspMarginInfo:
 
 
 # ------------------------------------------------------------------------------ pieces
+
+
+def evaluate(scene: Scene, face, qs, wall, **kwargs) -> Evaluation:
+    """:func:`jaxstab.grasp_evaluation.evaluate` (its home until the callers import it from
+    there)."""
+    return grasp_evaluation.evaluate(scene, face, qs, wall, **kwargs)
 
 
 # ------------------------------------------------------------------------------ public

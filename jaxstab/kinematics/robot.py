@@ -30,14 +30,14 @@ Two backends share this API:
   vmapped over the batch. Slow on a CPU; it is the reference for the fast path.
 
 A ``Robot`` is immutable and is a pytree in the manner of MJX's models: its *leaves* are the
-joint limits, the torque limits and, once it is moved (:meth:`Robot.with_base`), its base pose;
+joint limits, the torque limits and, once it is moved (:meth:`~jaxstab.Robot.with_base`), its base pose;
 its *structure* (``RobotStructure``, the pytree's static part) is everything else: the
 MuJoCo model, the path's bodies and joints, the tool frame, the masses, the gravity vector, the
 backend. A function compiled with robots as ordinary arguments is keyed by their structure
 only: a changed limit or base pose reuses the program, and ``vmap`` and ``grad`` see the leaves.
 The structure's numbers stay compile-time constants folded into the traced code (a joint about
 a coordinate axis costs a handful of scalar multiplies); so does the base of a robot at its
-model's frame (as loaded; :meth:`Robot.without_base`): the first move of such a robot changes
+model's frame (as loaded; :meth:`~jaxstab.Robot.without_base`): the first move of such a robot changes
 its structure (one compilation), later moves do not. Robots also compare and hash by their
 contents (structure and leaves: :func:`jaxstab.values.fingerprint`), for the code that keeps
 taking them as static arguments.
@@ -352,8 +352,9 @@ class Robot(ValueEquality):
 
     @property
     def base_is_leaf(self) -> bool:
-        """Whether the base pose is a pytree leaf (a moved robot: :meth:`with_base`), rather
-        than the model's frame folded into its static structure (as loaded)."""
+        """True once the robot is moved (:meth:`with_base`), its base pose then a pytree
+        leaf; false for a robot at its model's frame (as loaded), whose identity base is
+        folded into its static structure."""
         return not self.__dict__.get("_base_static", False)
 
     def with_backend(self, backend: str) -> "Robot":
