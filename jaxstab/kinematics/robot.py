@@ -240,6 +240,10 @@ class Robot(ValueEquality):
     def __setattr__(self, name, value):
         raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
 
+    def __getstate__(self):
+        # pickling: the structure (which holds the model once more) is made again on first use
+        return {k: v for k, v in self.__dict__.items() if k != "_static"}
+
     def _replace(self, **kw) -> "Robot":
         new = object.__new__(type(self))
         structural = any(k not in LEAVES for k in kw)

@@ -57,6 +57,7 @@ class EnvironmentScene(Scene):
 
     def __reduce__(self):
         state = dict(self.__dict__, ik_options=dict(self.ik_options))
+        state.pop("_structure", None)  # (made again on first use)
         return _env_scene_from_state, (state,)
 
     def _content_digest(self) -> bytes:

@@ -169,6 +169,7 @@ class Scene:
     def __reduce__(self):
         # pickling: the read-only view of the IK options travels as a dict
         state = dict(self.__dict__, ik_options=dict(self.ik_options))
+        state.pop("_structure", None)  # (made again on first use)
         return _scene_from_state, (state,)
 
     def __eq__(self, other) -> bool:
