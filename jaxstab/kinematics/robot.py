@@ -237,6 +237,11 @@ class Robot(ValueEquality):
             object.__setattr__(self, k, v)
         return self
 
+    def _torque_limits_from(self, model, efforts, given):
+        """The torque limits that ``model`` (and ``efforts``, ``given``) give this robot's
+        joints (``robot_parts.torque_limits_from``)."""
+        return torque_limits_from(model, self._names, efforts, given)
+
     def __setattr__(self, name, value):
         raise AttributeError("Robot is immutable; use with_base(...) for a moved copy")
 
