@@ -47,21 +47,22 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, NamedTuple, Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxstab import program_cache
-from jaxstab.kinematics.ik import default_start, joint_limit_arrays, project
+from jaxstab import grasp_evaluation
+from jaxstab.grasp_evaluation import Evaluation, so3_exp
+from jaxstab.kinematics.ik import default_start
 from jaxstab.problems.operations import ConicOperation, check_operation
 from jaxstab.problems.scene import Scene
-from jaxstab.problems.scene_parts import Candidates, face_coordinates, skew
-from jaxstab.solvers.lp.solve import smooth_margin, solve_margin
+from jaxstab.problems.scene_parts import Candidates, face_coordinates
 from jaxstab.solvers.options import SolverOptions
 from jaxstab.solvers.status import usable as usable_status
-from jaxstab.values import fingerprint
+from jaxstab.values import fingerprint, to_device
 
 Array = jax.Array
 
@@ -216,119 +217,10 @@ class GraspMarginInfo:
 # ------------------------------------------------------------------------------ pieces
 
 
-def so3_exp(w):
-    r"""Rotation matrices ``exp([w]_x)`` of rotation vectors (Rodrigues), differentiable at 0.
-
-    ``R = I + (sin t / t) K + ((1 - cos t) / t^2) K^2`` with ``K = [w]_x``, ``t = |w|``; below
-    ``t^2 = 1e-8`` the coefficients' Taylor series (``1 - t^2/6``, ``1/2 - t^2/24``), so that
-    the derivative at ``w = 0`` is ``dR = [dw]_x`` (no NaN from the norm).
-
-    Args:
-      w: Shape ``(..., 3)``.
-
-    Returns:
-      Shape ``(..., 3, 3)``.
-    """
-    t2 = jnp.sum(w * w, axis=-1)
-    small = t2 < 1e-8
-    t2s = jnp.where(small, 1.0, t2)
-    t = jnp.sqrt(t2s)
-    a = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
-    b = jnp.where(small, 0.5 - t2 / 24.0, (1.0 - jnp.cos(t)) / t2s)
-    K = skew(w)
-    eye = jnp.eye(3, dtype=w.dtype).reshape((1,) * (K.ndim - 2) + (3, 3))
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
-
-
-@functools.lru_cache(maxsize=64)
-def _unit_gravity_arms(arm):
-    """Copies of ``arm`` under unit gravity along x, y, z: the gravity torque is linear in the
-    gravity vector, ``g(q; gamma) = sum_j gamma_j g(q; e_j)``."""
-    return tuple(arm._replace(_gravity=np.eye(3)[j]) for j in range(3))
-
-
-class Evaluation(NamedTuple):
-    """What :func:`evaluate` returns (flat batch ``(n,)``, ``Q`` forces)."""
-
-    values: Array  # (n, Q) margins (exact) or smooth margins
-    status: Optional[Array]  # (n, Q) int32, exact only
-    q: tuple  # k arrays (n, dof_i)
-    grip_pos: Array  # (n, k, 3)
-    grip_rot: Array  # (n, k, 3, 3)
-    ik_error: Array  # (n, k)
-    within_limits: Array  # (n, k) bool
-
-
-def evaluate(
-    scene: Scene,
-    face,
-    qs,
-    wall,
-    *,
-    ik_iterations: int,
-    temperature=None,
-    options: Optional[SolverOptions] = None,
-    pose=None,
-    base_twist=None,
-) -> Evaluation:
-    """The margin of every configuration of a flat batch under every checked force
-    (traceable; shared by :func:`~jaxstab.grasp_margin` and :func:`jaxstab.refine`).
-
-    Args:
-      scene: the :class:`~jaxstab.Scene`.
-      face: Shape ``(n, k, 3)``: grip parameters ``(a, b, roll)``.
-      qs: ``k`` arrays ``(n, dof_i)``: IK warm starts.
-      wall: Shape ``(Q, 6)`` or ``(n, Q, 6)``: the external wrenches (world, weight included).
-      ik_iterations: DLS steps of the projection.
-      temperature: ``None`` for the LP margin, else the smooth margin's ``T``.
-      options: :class:`~jaxstab.SolverOptions`.
-      pose: Optional object pose ``(pos (n, 3), rot (n, 3, 3))``; ``None``: the scene's.
-      base_twist: Optional ``(n, k, 6)``: the arms' base motions; ``None``: none.
-    """
-    dt = face.dtype
-    gp, gr = scene.grip_poses(face, pose)
-    qp, errs, within, kin = [], [], [], []
-    for i, arm in enumerate(scene.arms):
-        tp, tr = gp[:, i], gr[:, i]
-        if base_twist is not None:
-            # Targets in the frame the arm model computes in: x_s = p_b + E^T (x - p_b - t).
-            t, E = base_twist[:, i, :3], so3_exp(base_twist[:, i, 3:])
-            pb = jnp.asarray(arm.base[0], dt)[None]
-            tp = pb + jnp.einsum("nji,nj->ni", E, tp - pb - t)
-            tr = jnp.einsum("nji,njk->nik", E, tr)
-        q, pe, re = project(arm, ik_iterations, qs[i], tp, tr)
-        qp.append(q)
-        errs.append(jnp.maximum(pe, re))
-        lo, hi = joint_limit_arrays(arm, dt)
-        within.append(jnp.all((q >= lo[None]) & (q <= hi[None]), axis=-1))
-        if base_twist is not None:
-            _, _, jac, grav = arm.kinematics(q)
-            jac = jnp.concatenate([E @ jac[:, :3], E @ jac[:, 3:]], axis=1)
-            if scene.gravity:
-                # The moved arm feels the world's gravity gamma as E^T gamma in its own frame.
-                gam = jnp.einsum("nji,j->ni", E, jnp.asarray(arm._gravity, dt))
-                grav = sum(
-                    gam[:, j, None] * a.gravity_torque(q)
-                    for j, a in enumerate(_unit_gravity_arms(arm))
-                )
-            else:
-                grav = jnp.zeros_like(grav)
-            kin.append((jac, grav))
-    qt = tuple(qp)
-    kt = scene._kin_jit(qt) if base_twist is None else tuple(kin)
-    if pose is None:
-        arrays = scene._asm_jit(kt, gp, gr)
-    else:
-        o = scene.obj
-        ref = pose[0] + jnp.einsum("nij,j->ni", pose[1], jnp.asarray(o.ref_point, dt))
-        arrays = scene._assemble_impl(kt, gp, gr, ref)
-    prob = scene.problems_from_arrays(arrays, wall)  # batch (n, Q)
-    if temperature is None:
-        sol = solve_margin(prob, options=options)
-        values, status = sol.margin, sol.status
-    else:
-        values, status = smooth_margin(prob, temperature, options=options), None
-    return Evaluation(values, status, qt, gp, gr, jnp.stack(errs, -1), jnp.stack(within, -1))
+def evaluate(scene: Scene, face, qs, wall, **kwargs) -> Evaluation:
+    """:func:`jaxstab.grasp_evaluation.evaluate` (its home until the callers import it from
+    there)."""
+    return grasp_evaluation.evaluate(scene, face, qs, wall, **kwargs)
 
 
 # ------------------------------------------------------------------------------ public
@@ -356,23 +248,46 @@ def _face_checks(scene: Scene, grip):
     return jnp.stack(cols, -1)
 
 
-@functools.partial(jax.jit, static_argnames=("scene", "cfg"))
-def _run(scene: Scene, cfg: _Config, grip, qs, object_twist, base_twist, operation):
+def _weights(scene: Scene):
+    """``(m g (3,), weight wrench (6,))`` of the scene's object at its pose: computed on the
+    host in float64 where the scene is concrete (as :meth:`~jaxstab.Scene.weight_wrench`
+    does), in JAX where its gravity vector is traced."""
+    return scene.obj.mass * scene.gravity_vector, scene.weight_wrench()
+
+
+def _external(scene: Scene, operation, pose, weights):
+    """The external wrenches of every checked force (:meth:`~jaxstab.Scene.external_wrenches`,
+    and the apex of a conic operation: the weight alone), the weight from ``weights``
+    (:func:`_weights`, in the arguments' dtype)."""
+    mg, ww = weights
+    w = scene.operation_wrenches(operation, pose)  # (P, 6) or (n, P, 6)
+    if pose is None:
+        weight = ww
+        w = w + weight.reshape((1,) * (w.ndim - 1) + (6,))
+    else:
+        rot = pose[1]
+        if scene.gravity:
+            lever = jnp.asarray(scene.obj.com - scene.obj.ref_point, rot.dtype)
+            arm = jnp.einsum("...ij,j->...i", rot, lever)
+            wgt = jnp.broadcast_to(mg, arm.shape)
+            weight = jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
+        else:
+            weight = jnp.zeros(rot.shape[:-2] + (6,), rot.dtype)
+        w = w + weight[..., None, :]
+    if isinstance(operation, ConicOperation):
+        w = jnp.concatenate([w, weight[..., None, :]], axis=-2)
+    return w
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _run(scene: Scene, cfg: _Config, weights, grip, qs, object_twist, base_twist, operation):
     dt = grip.dtype
     pose = None
     if object_twist is not None:
         po = jnp.asarray(scene.obj.pos, dt)[None] + object_twist[:, :3]
         Ro = so3_exp(object_twist[:, 3:]) @ jnp.asarray(scene.obj.rot, dt)
         pose = (po, Ro)
-    wall = scene.external_wrenches(operation, pose)  # (P, 6) or (n, P, 6)
-    if isinstance(operation, ConicOperation):  # the apex: weight only
-        apex = (
-            scene.weight_wrench(pose)
-            if pose is not None
-            else jnp.asarray(scene.weight_wrench(), dt)
-        )
-        wall = jnp.concatenate([wall, apex[..., None, :]], axis=-2)
-    wall = jnp.asarray(wall, dt)
+    wall = jnp.asarray(_external(scene, operation, pose, weights), dt)
     ev = evaluate(
         scene,
         grip,
@@ -440,6 +355,55 @@ def _as_float(name, x):
     if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
         raise ValueError(f"params.{name}: expected a real array, got dtype {a.dtype}")
     return a
+
+
+def _checked_params(scene: Scene, params: GraspParams):
+    """``(grip, qs, ot, bt, batch, dt)``: the fields of ``params`` as arrays (``None`` where
+    absent), checked for their shapes (and, eagerly, values), their common batch shape and
+    floating dtype. Raises ``ValueError`` naming the field."""
+    k = scene.k
+    grip = None if params.grip is None else _as_float("grip", params.grip)
+    qs = None
+    if params.q is not None:
+        if not isinstance(params.q, tuple) or len(params.q) != k:
+            raise ValueError(
+                f"params.q: expected a tuple of {k} arrays (one per arm), got "
+                f"{type(params.q).__name__} of length "
+                f"{len(params.q) if hasattr(params.q, '__len__') else '?'}"
+            )
+        qs = tuple(_as_float(f"q[{i}]", q) for i, q in enumerate(params.q))
+    ot = None if params.object_twist is None else _as_float("object_twist", params.object_twist)
+    bt = None if params.base_twist is None else _as_float("base_twist", params.base_twist)
+    batches = []
+    if grip is not None:
+        if grip.ndim < 2 or grip.shape[-2:] != (k, 3):
+            raise ValueError(f"params.grip: expected shape (..., {k}, 3), got {_shape(grip)}")
+        batches.append(grip.shape[:-2])
+    if qs is not None:
+        for i, (q, arm) in enumerate(zip(qs, scene.arms)):
+            if q.ndim < 1 or q.shape[-1] != arm.dof:
+                raise ValueError(f"params.q[{i}]: expected shape (..., {arm.dof}), got {_shape(q)}")
+            batches.append(q.shape[:-1])
+    if ot is not None:
+        if ot.ndim < 1 or ot.shape[-1] != 6:
+            raise ValueError(f"params.object_twist: expected shape (..., 6), got {_shape(ot)}")
+        batches.append(ot.shape[:-1])
+    if bt is not None:
+        if bt.ndim < 2 or bt.shape[-2:] != (k, 6):
+            raise ValueError(f"params.base_twist: expected shape (..., {k}, 6), got {_shape(bt)}")
+        batches.append(bt.shape[:-2])
+    try:
+        batch = tuple(np.broadcast_shapes(*batches)) if batches else ()
+    except ValueError:
+        raise ValueError(f"params: the fields' batch shapes {batches} do not broadcast") from None
+    for name, x in (("grip", grip), ("object_twist", ot), ("base_twist", bt)):
+        _check_finite(name, x)
+    for i, q in enumerate(qs or ()):
+        _check_finite(f"q[{i}]", q)
+    leaves = [x for x in [grip, ot, bt, *(qs or ())] if x is not None]
+    floats = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    dt = jnp.result_type(*floats) if floats else jnp.result_type(float)
+    return grip, qs, ot, bt, batch, dt
 
 
 def grasp_margin(
@@ -527,47 +491,7 @@ def grasp_margin(
             f"options: expected a jaxstab.SolverOptions or None, got {type(options).__name__}"
         )
     k = scene.k
-    grip = None if params.grip is None else _as_float("grip", params.grip)
-    qs = None
-    if params.q is not None:
-        if not isinstance(params.q, tuple) or len(params.q) != k:
-            raise ValueError(
-                f"params.q: expected a tuple of {k} arrays (one per arm), got "
-                f"{type(params.q).__name__} of length "
-                f"{len(params.q) if hasattr(params.q, '__len__') else '?'}"
-            )
-        qs = tuple(_as_float(f"q[{i}]", q) for i, q in enumerate(params.q))
-    ot = None if params.object_twist is None else _as_float("object_twist", params.object_twist)
-    bt = None if params.base_twist is None else _as_float("base_twist", params.base_twist)
-    batches = []
-    if grip is not None:
-        if grip.ndim < 2 or grip.shape[-2:] != (k, 3):
-            raise ValueError(f"params.grip: expected shape (..., {k}, 3), got {_shape(grip)}")
-        batches.append(grip.shape[:-2])
-    if qs is not None:
-        for i, (q, arm) in enumerate(zip(qs, scene.arms)):
-            if q.ndim < 1 or q.shape[-1] != arm.dof:
-                raise ValueError(f"params.q[{i}]: expected shape (..., {arm.dof}), got {_shape(q)}")
-            batches.append(q.shape[:-1])
-    if ot is not None:
-        if ot.ndim < 1 or ot.shape[-1] != 6:
-            raise ValueError(f"params.object_twist: expected shape (..., 6), got {_shape(ot)}")
-        batches.append(ot.shape[:-1])
-    if bt is not None:
-        if bt.ndim < 2 or bt.shape[-2:] != (k, 6):
-            raise ValueError(f"params.base_twist: expected shape (..., {k}, 6), got {_shape(bt)}")
-        batches.append(bt.shape[:-2])
-    try:
-        batch = tuple(np.broadcast_shapes(*batches)) if batches else ()
-    except ValueError:
-        raise ValueError(f"params: the fields' batch shapes {batches} do not broadcast") from None
-    for name, x in (("grip", grip), ("object_twist", ot), ("base_twist", bt)):
-        _check_finite(name, x)
-    for i, q in enumerate(qs or ()):
-        _check_finite(f"q[{i}]", q)
-    leaves = [x for x in [grip, ot, bt, *(qs or ())] if x is not None]
-    floats = [x.dtype for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
-    dt = jnp.result_type(*floats) if floats else jnp.result_type(float)
+    grip, qs, ot, bt, batch, dt = _checked_params(scene, params)
     if ik_iterations is None:
         ik_iterations = (
             WARM_ITERATIONS
@@ -593,20 +517,24 @@ def grasp_margin(
         ik_iterations=int(ik_iterations),
         ik_tol=tol,
     )
-    run = functools.partial(_flat_run, scene, cfg, batch, dt)
-    args = (grip, qs, ot, bt, operation)
+    run = functools.partial(_flat_run, cfg, batch, dt)
+    # (the scene's host arrays as fresh device arrays of the canonical dtypes: JAX may keep a
+    # numpy argument's device copy across calls, which must not outlive a change of x64 mode)
+    leaves = jax.tree_util.tree_map(to_device, scene)
+    args = (leaves, _weights(scene), grip, qs, ot, bt, operation)
     # the outputs' tree, known without tracing (the status is None for the smooth margin)
     z: Any = 0  # (a placeholder leaf: only the tree's structure is used)
     info_tree = GraspMarginInfo(z, z if smooth is None else None, (z,) * k, *(z,) * 7)
-    # (the scene by its contents' digest, computed once at its construction)
-    static = fingerprint("grasp_margin", scene._digest, cfg, batch, str(np.dtype(dt)))
+    # (the scene is an argument: its structure is part of the arguments' tree, which the
+    # program's key holds, by the structures' digests)
+    static = fingerprint("grasp_margin", cfg, batch, str(np.dtype(dt)))
     margin, info = program_cache.cached_call(
         "grasp_margin", static, run, args, jax.tree_util.tree_structure((0, info_tree))
     )
     return (margin, info) if return_info else margin
 
 
-def _flat_run(scene: Scene, cfg: _Config, batch: tuple, dt, grip, qs, ot, bt, operation):
+def _flat_run(cfg: _Config, batch: tuple, dt, scene: Scene, weights, grip, qs, ot, bt, operation):
     """:func:`_run` on the batch flattened to ``(n,)``, its answers reshaped back to
     ``batch`` (the body of :func:`~jaxstab.grasp_margin` after validation; the program that
     :mod:`jaxstab.program_cache` stores)."""
@@ -621,7 +549,8 @@ def _flat_run(scene: Scene, cfg: _Config, batch: tuple, dt, grip, qs, ot, bt, op
     ot = None if ot is None else flat(ot, (6,))
     bt = None if bt is None else flat(bt, (k, 6))
     op = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dt), operation)
-    margin, info = _run(scene, cfg, grip, qs, ot, bt, op)
+    weights = tuple(jnp.asarray(x, dt) for x in weights)
+    margin, info = _run(scene, cfg, weights, grip, qs, ot, bt, op)
 
     def unflat(x):
         return None if x is None else x.reshape(batch + x.shape[1:])

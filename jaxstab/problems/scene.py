@@ -23,7 +23,6 @@ robots. With gravity off, the weight and ``tau_off`` are zero.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import types
 from collections.abc import Mapping
 from typing import Any, Optional
@@ -34,6 +33,7 @@ import numpy as np
 
 from jaxstab.problems.grasp import GraspProblem, problems_from_arrays
 from jaxstab.problems.operations import ConicOperation, check_operation
+from jaxstab.problems import scene_wrenches
 from jaxstab.problems.scene_parts import (
     checked_scene_parts,
     Candidates,
@@ -43,7 +43,15 @@ from jaxstab.problems.scene_parts import (
     skew,
 )
 from jaxstab.kinematics import native as _native_kin
-from jaxstab.values import fingerprint
+from jaxstab.values import to_device
+from jaxstab.problems.scene_tree import (
+    SceneStructure,
+    array_module,
+    scene_digest,
+    scene_flatten,
+    scene_unflatten,
+    structure_of,
+)
 
 Array = jax.Array
 
@@ -55,11 +63,17 @@ class Scene:
     ``dataclasses.FrozenInstanceError``; :meth:`replace` returns a changed, validated copy),
     and equal to any scene with the same contents, with the hash of those contents (the
     robots' models, tools and bases, the object and its faces, the grips, gravity, the IK
-    options and the default operation; a fingerprint computed once, at construction). The
-    compiled programs that take a scene as a static argument (:func:`jaxstab.grasp_margin`,
-    :func:`jaxstab.refine`, the kinematics and LP assembly of :meth:`candidate_arrays`) are
-    therefore keyed by its contents: equal scenes share a program, and a changed scene never
-    reuses the program of another.
+    options and the default operation; a fingerprint computed once, at construction).
+
+    A scene is also a pytree: its leaves are the arms' (:class:`~jaxstab.Robot`: joint and
+    torque limits, moved bases), the grips' wrench boxes and the gravity vector; the rest is
+    its static ``SceneStructure``. The compiled programs that take the scene as an
+    argument (:func:`jaxstab.grasp_margin`, the kinematics and LP assembly of
+    :meth:`candidate_arrays`) are keyed by the structure: a changed limit, base pose, grip box
+    or gravity vector reuses the program, and ``jax.vmap`` or ``jax.grad`` may vary them
+    (build the varied scene with :meth:`with_leaves`, which checks nothing and accepts traced
+    values). Those that take it as a static argument (:func:`jaxstab.refine`) are keyed by its
+    contents.
 
     Args:
       arms: The robots (:class:`~jaxstab.Robot`), arm ``i`` holding grip ``i``.
@@ -107,16 +121,8 @@ class Scene:
         )
         gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
         try:
-            digest = fingerprint(
-                "Scene",
-                arms,
-                obj,
-                grips,
-                arm_faces,
-                bool(gravity),
-                gravity_vector,
-                dict(ik_view),
-                operation,
+            digest = scene_digest(
+                arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation
             )
         except TypeError as e:
             raise ValueError(
@@ -135,6 +141,22 @@ class Scene:
         ):
             object.__setattr__(self, name, value)
 
+    def _content_digest(self) -> bytes:
+        """The fingerprint of every content (the structure and the leaves' values)."""
+        return scene_digest(
+            self.arms, self.obj, self.grips, self.arm_faces, self.gravity,
+            self.gravity_vector, self.ik_options, self._operation,
+        )  # fmt: skip
+
+    def __getattr__(self, name):
+        # (a scene rebuilt from its pytree leaves computes its digest when first asked;
+        # a traced one has none: TypeError)
+        if name == "_digest":
+            d = self._content_digest()
+            object.__setattr__(self, "_digest", d)
+            return d
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
     def __setattr__(self, name, value):
         raise dataclasses.FrozenInstanceError(
             f"Scene is immutable: cannot assign {name!r}; use scene.replace({name}=...) for a "
@@ -147,6 +169,7 @@ class Scene:
     def __reduce__(self):
         # pickling: the read-only view of the IK options travels as a dict
         state = dict(self.__dict__, ik_options=dict(self.ik_options))
+        state.pop("_structure", None)  # (made again on first use)
         return _scene_from_state, (state,)
 
     def __eq__(self, other) -> bool:
@@ -207,26 +230,42 @@ class Scene:
         kw.update(changes)
         return Scene(**kw)
 
+    def with_leaves(self, *, arms=None, grips=None, gravity_vector=None) -> "Scene":
+        """A copy with some pytree leaves replaced, unchecked (traced values allowed): the
+        arms (robots of the same structures, e.g. from :meth:`jaxstab.Robot.with_leaves` or
+        :meth:`~jaxstab.Robot.with_base`), the grips (:class:`~jaxstab.Grip` pytrees) or the
+        gravity vector ``(3,)``. For code that varies a scene inside ``jit``, ``vmap`` or
+        ``grad``; eager code should prefer the checked :meth:`replace`."""
+        leaves = [
+            self.arms if arms is None else tuple(arms),
+            self.grips if grips is None else tuple(grips),
+            self.gravity_vector if gravity_vector is None else gravity_vector,
+        ]
+        return scene_unflatten(self.structure, leaves)
+
     def torque_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm."""
+        """``(lo, hi)``, each ``(n,)``: every arm's joint-torque limits, arm by arm (JAX
+        arrays where some are traced)."""
         lims = [a.torque_limits for a in self.arms]
-        return np.concatenate([l[0] for l in lims]), np.concatenate([l[1] for l in lims])
+        xp = array_module(*(x for l in lims for x in l))
+        return xp.concatenate([l[0] for l in lims]), xp.concatenate([l[1] for l in lims])
 
     def wrench_box(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames."""
-        hi = np.concatenate([g.wrench_hi for g in self.grips])
+        """``(lo, hi)``, each ``(6k,)``: the grips' wrench boxes, grip frames (JAX arrays
+        where some are traced)."""
+        his = [g.wrench_hi for g in self.grips]
+        hi = array_module(*his).concatenate(his)
         return -hi, hi
+
+    @property
+    def structure(self) -> "SceneStructure":
+        """The scene's static part as a pytree (what compiled functions that take the scene
+        as an argument are keyed by): everything but the arms' and grips' leaves and the
+        gravity vector."""
+        return structure_of(self)
 
     def _dtype(self):
         return jnp.result_type(float)
-
-    def _pose_arrays(self, pose, dtype):
-        """The object's world pose as JAX arrays: ``pose = (pos (..., 3), rot (..., 3, 3))``
-        or ``None`` for the scene's."""
-        if pose is None:
-            return jnp.asarray(self.obj.pos, dtype), jnp.asarray(self.obj.rot, dtype)
-        pos, rot = pose
-        return jnp.asarray(pos, dtype), jnp.asarray(rot, dtype)
 
     def weight_wrench(self, pose=None):
         """Shape ``(6,)``: the object's weight about the reference point, world (zero if off).
@@ -235,22 +274,7 @@ class Scene:
           pose: Optional object pose ``(pos (..., 3), rot (..., 3, 3))`` in place of the
             scene's, possibly traced; then the result is a JAX array of shape ``(..., 6)``.
         """
-        if pose is None:
-            if not self.gravity:
-                return np.zeros(6)
-            o = self.obj
-            wgt = o.mass * self.gravity_vector
-            arm = o.rot @ (o.com - o.ref_point)
-            return np.concatenate([wgt, np.cross(arm, wgt)])
-        dt = jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        o = self.obj
-        if not self.gravity:
-            return jnp.zeros(rot.shape[:-2] + (6,), dt)
-        wgt = jnp.asarray(o.mass * self.gravity_vector, dt)
-        arm = jnp.einsum("...ij,j->...i", rot, jnp.asarray(o.com - o.ref_point, dt))
-        wgt = jnp.broadcast_to(wgt, arm.shape)
-        return jnp.concatenate([wgt, jnp.cross(arm, wgt)], axis=-1)
+        return scene_wrenches.weight_wrench(self, pose)
 
     def operation_wrenches(self, operation, pose=None):
         r"""Shape ``(P, 6)``: the operation's forces (``operation.forces()``) as wrenches about
@@ -270,50 +294,21 @@ class Scene:
           NumPy ``(P, 6)`` for a host operation and ``pose=None`` (float64); otherwise a JAX
           array of shape ``(..., P, 6)`` (the pose's batch).
         """
-        check_operation(operation)
-        o = self.obj
-        if pose is None and not operation.traced:
-            f = operation.forces() @ o.rot.T
-            arm = o.rot @ (operation.point - o.ref_point)
-            return np.concatenate([f, np.cross(arm, f)], axis=-1)
-        forces = operation.forces()
-        dt = jnp.result_type(forces) if pose is None else jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        forces = jnp.asarray(forces, dt)
-        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
-        f = jnp.einsum("...ij,pj->...pi", rot, forces)
-        arm = jnp.einsum("...ij,j->...i", rot, lever)[..., None, :]
-        return jnp.concatenate([f, jnp.cross(jnp.broadcast_to(arm, f.shape), f)], axis=-1)
+        return scene_wrenches.operation_wrenches(self, operation, pose)
 
     def external_wrenches(self, operation, pose=None):
         """Shape ``(P, 6)``: operation wrenches plus the weight (when gravity is on).
 
         With ``pose`` or a traced operation: a JAX array ``(..., P, 6)`` (see
         :meth:`operation_wrenches`)."""
-        if pose is None and not operation.traced:
-            return self.operation_wrenches(operation) + self.weight_wrench()
-        w = self.operation_wrenches(operation, pose)
-        if pose is None:
-            return w + jnp.asarray(self.weight_wrench(), w.dtype).reshape(
-                (1,) * (w.ndim - 1) + (6,)
-            )
-        return w + self.weight_wrench(pose)[..., None, :]
+        return scene_wrenches.external_wrenches(self, operation, pose)
 
     def force_to_wrench_matrix(self, operation, pose=None):
         """Shape ``(6, 3)``: ``d w_ext / d f`` for a force ``f`` (object frame) at the
         operation's point: ``[R_o ; [(x_w - r)]_x R_o]``.
 
         With ``pose`` or a traced operation: a JAX array ``(..., 6, 3)``."""
-        o = self.obj
-        if pose is None and not operation.traced:
-            arm = o.rot @ (operation.point - o.ref_point)
-            sk = np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
-            return np.concatenate([o.rot, sk @ o.rot], axis=0)
-        dt = jnp.result_type(operation.point) if pose is None else jnp.result_type(pose[1])
-        _, rot = self._pose_arrays(pose, dt)
-        lever = jnp.asarray(operation.point, dt) - jnp.asarray(o.ref_point, dt)
-        arm = jnp.einsum("...ij,j->...i", rot, lever)
-        return jnp.concatenate([rot, skew(arm) @ rot], axis=-2)
+        return scene_wrenches.force_to_wrench_matrix(self, operation, pose)
 
     # ------------------------------------------------------------------ kinematics and LPs
 
@@ -401,13 +396,14 @@ class Scene:
         )
 
     def _kin_jit(self, q):
-        """:meth:`_kinematics_impl`, compiled once per distinct scene (by contents)."""
-        return _kinematics_jit(self, q)
+        """:meth:`_kinematics_impl`, compiled once per scene structure (the scene a pytree
+        argument: changed limits, bases or grip boxes reuse the program)."""
+        return _kinematics_jit(jax.tree_util.tree_map(to_device, self), q)
 
     def _asm_jit(self, kin, grip_pos, grip_rot):
-        """:meth:`_assemble_impl` with the scene's reference point, compiled once per distinct
-        scene (by contents)."""
-        return _assemble_jit(self, kin, grip_pos, grip_rot)
+        """:meth:`_assemble_impl` with the scene's reference point, compiled once per scene
+        structure."""
+        return _assemble_jit(jax.tree_util.tree_map(to_device, self), kin, grip_pos, grip_rot)
 
     def kinematics(self, candidates: Candidates):
         """Per arm ``(J_i (n, 6, dof_i), g_i (n, dof_i))``: native where
@@ -493,7 +489,7 @@ class Scene:
         if params.ndim != 3 or params.shape[1:] != (self.k, 3):
             raise ValueError(f"params: expected shape (n, {self.k}, 3), got {tuple(params.shape)}")
         dt = params.dtype
-        po, Ro = self._pose_arrays(pose, dt)
+        po, Ro = scene_wrenches.pose_arrays(self, pose, dt)
         ps, rs = [], []
         for i, fi in enumerate(self.arm_faces):
             p, r = self.obj.faces[fi].grip_frames(params[:, i, 0], params[:, i, 1], params[:, i, 2])
@@ -576,20 +572,25 @@ class Scene:
         return op
 
 
+jax.tree_util.register_pytree_node(Scene, scene_flatten, scene_unflatten)
+
+
 def _scene_from_state(state: dict) -> Scene:
     scene = object.__new__(Scene)
     for name, value in state.items():
+        if name == "_structure":
+            continue
         if name == "ik_options":
             value = types.MappingProxyType(dict(value))
         object.__setattr__(scene, name, value)
     return scene
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@jax.jit
 def _kinematics_jit(scene: Scene, q):
     return scene._kinematics_impl(q)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@jax.jit
 def _assemble_jit(scene: Scene, kin, grip_pos, grip_rot):
     return scene._assemble_impl(kin, grip_pos, grip_rot)
