@@ -23,7 +23,7 @@ On a CPU the kernel runs in Pallas' interpreter (``mode="interpret"``) or as pla
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -108,7 +108,7 @@ def _newton(bcol, hu, hl, st: _Block, mask, floor_rel, dual_feedback) -> _Newton
     rpc = 1.0 - st.s - st.sc
     wu, wl = st.lu / st.su, st.ll / st.sl
     wsum, wdif = wu + wl, wu - wl
-    mat = [[None] * (d + 1) for _ in range(d + 1)]
+    mat: list[list[Any]] = [[None] * (d + 1) for _ in range(d + 1)]
     for a in range(d):
         wa = bcol[a] * wsum
         for b in range(a, d):
@@ -117,6 +117,8 @@ def _newton(bcol, hu, hl, st: _Block, mask, floor_rel, dual_feedback) -> _Newton
     mat[d][d] = jnp.sum(wsum, axis=0) + st.lc / st.sc
     diag_max = functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
     L = linalg.cholesky(mat, floor_rel * diag_max + jnp.finfo(st.s.dtype).tiny)
+    rdz: list[Any]
+    rds: Any
     if dual_feedback:
         rdz = [-g for g in _bty(bcol, st.lu - st.ll)]
         rds = 1.0 - jnp.sum(st.lu + st.ll, axis=0) - st.lc
@@ -346,11 +348,11 @@ def _pallas_loop(run, layout: _Layout, data, packed, config: FusedConfig, interp
     def spec(rows):
         return pl.BlockSpec((rows, config.block), lambda j: (0, j))
 
-    kwargs = {}
+    params = None
     if not interpret:
         from jax.experimental.pallas import triton as pltriton
 
-        kwargs["compiler_params"] = pltriton.CompilerParams(num_warps=config.num_warps)
+        params = pltriton.CompilerParams(num_warps=config.num_warps)
     return pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct(packed.shape, packed.dtype),
@@ -358,12 +360,12 @@ def _pallas_loop(run, layout: _Layout, data, packed, config: FusedConfig, interp
         in_specs=[spec(data.shape[0]), spec(packed.shape[0])],
         out_specs=spec(packed.shape[0]),
         interpret=interpret,
-        **kwargs,
+        compiler_params=params,
     )(data, packed)
 
 
 def _as_state(out, layout: _Layout, p: int) -> State:
-    """The :class:`State` of a packed final state, the padded rows dropped."""
+    """The :class:`~jaxstab.solvers.lp.ipm.State` of a packed final state, without the padding."""
     st = layout.state(lambda i: out[i], lambda a, n: out[a : a + n])
     cut = {k: getattr(st, k)[:p] for k in ("su", "sl", "lu", "ll")}
     return State(**{**st._asdict(), **cut})

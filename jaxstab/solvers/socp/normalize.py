@@ -139,7 +139,7 @@ ITERATION_DATA = ("Ac", "b", "a_s", "fmax_hat", "Aw", "sig_w", "hbu", "hbl", "K"
 
 
 class ContactData(NamedTuple):
-    """The normalized data that the iterations read (:data:`ITERATION_DATA`), batch-last, for
+    """The normalized data that the iterations read (``ITERATION_DATA``), batch-last, for
     ``B`` problems with ``c`` contacts, ``m`` grip variables and ``n`` torque rows
     (:func:`normalize` says what each entry is). ``None`` marks an absent part.
 
@@ -166,7 +166,7 @@ class ContactData(NamedTuple):
 
 def contact_data(nd) -> ContactData:
     """The :class:`ContactData` of the dict ``nd`` of :func:`normalize` (or of its
-    :data:`ITERATION_DATA` entries), with ``a_s`` computed where ``nd`` lacks it."""
+    ``ITERATION_DATA`` entries), with ``a_s`` computed where ``nd`` lacks it."""
     a_s = nd["a_s"] if "a_s" in nd else balance_of_s(nd)
     rest = {k: nd[k] for k in ContactData._fields[3:] if k in nd}
     return ContactData(Ac=nd["Ac"], b=nd["b"], a_s=a_s, **rest)
