@@ -116,10 +116,10 @@ def main():
     _wrap_dls(_native, tm)
     tm.wrap(_sampling, "_draw_grips", "draw")
     tm.wrap(_sampling, "check_collisions", "collision")
-    tm.wrap(_collision._Checker, "arm_qpos", "collision/arm_kinematics")
-    tm.wrap(_collision._Checker, "contacts", "collision/mj_collision")
-    if hasattr(_collision._Checker, "sphere_clear"):
-        tm.wrap(_collision._Checker, "sphere_clear", "collision/sphere_precheck")
+    tm.wrap(_collision.Checker, "arm_qpos", "collision/arm_kinematics")
+    tm.wrap(_collision.Checker, "contacts", "collision/mj_collision")
+    if hasattr(_collision.Checker, "sphere_clear"):
+        tm.wrap(_collision.Checker, "sphere_clear", "collision/sphere_precheck")
     with tm.active():
         t0 = time.perf_counter()
         c = scene.sample_candidates(

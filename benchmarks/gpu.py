@@ -85,10 +85,7 @@ def bench_solver(sizes, chunk, backend, margins_path, rounds):
     import jaxstab
     from jaxstab.testing import random_grasp_problems
 
-    try:
-        from jaxstab.solvers import options as _solver
-    except ImportError:  # a jaxstab before the package's layout by layer
-        from jaxstab import _solver
+    from jaxstab.solvers import options as _solver
 
     base_n = min(BASE_N, max(sizes))
     base = random_grasp_problems(0, base_n)

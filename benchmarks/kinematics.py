@@ -164,7 +164,7 @@ def main(argv=None):
             lambda: (_native.kinematics(left, ql), _native.kinematics(right, qr)),
             n=args.n,
             kind="jaxstab",
-            cores=f"{_native._threads()} threads",
+            cores=f"{_native.thread_count()} threads",
             gravity=True,
             precision="float64 inside",
         )

@@ -43,8 +43,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
 import jaxstab  # noqa: E402
-from jaxstab.kinematics.ik import _dls
-from jaxstab.refinement import _limits
+from jaxstab.kinematics.ik import dls_steps
+from jaxstab.kinematics.ik import joint_limit_arrays
 from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 
@@ -85,8 +85,8 @@ class RandomSearch:
             gp, gr = scene.grip_poses(params)
             qp, err = [], jnp.zeros(params.shape[:1], params.dtype)
             for i, arm in enumerate(scene.arms):
-                l, h = _limits(arm, params.dtype)
-                q, pe, re = _dls(
+                l, h = joint_limit_arrays(arm, params.dtype)
+                q, pe, re = dls_steps(
                     arm,
                     qs[i],
                     gp[:, i],

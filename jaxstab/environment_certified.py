@@ -9,8 +9,8 @@ import numpy as np
 from jaxstab.problems.environment_models import contacts_problem, hybrid_problem
 from jaxstab.problems.operations import ConicOperation, ForcefulOperation
 from jaxstab.screening_certified import (
-    _PIECE,
-    _padded,
+    PIECE,
+    padded_rows,
     apply_bracket,
     certified_bracket,
     exact_without_cone,
@@ -74,9 +74,9 @@ class EnvironmentEvaluator:
         wext = self.wrenches(cand, forces)
         for g in range(max(1, len(self.groups))):
             rows = np.flatnonzero(self.group[cand] == g)
-            for p0 in range(0, rows.size, _PIECE):
-                part = rows[p0 : p0 + _PIECE]
-                take = np.concatenate([part, np.full(_padded(part.size) - part.size, part[-1])])
+            for p0 in range(0, rows.size, PIECE):
+                part = rows[p0 : p0 + PIECE]
+                take = np.concatenate([part, np.full(padded_rows(part.size) - part.size, part[-1])])
                 m, s = self._solve_rows(g, cand[take], wext[take])
                 mar[part], st[part] = m[: part.size], s[: part.size]
         return mar, st

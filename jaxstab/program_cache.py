@@ -42,7 +42,7 @@ from jaxstab.solvers.lp import native as _lp_native
 _STATE: dict = {"dir": None}
 _LOCK = threading.Lock()
 # (folder, key, part) -> the programs this process loaded or exported
-_LOADED: dict = {}
+LOADED: dict = {}
 # What this process did, for tests and benchmarks: exports (traced here), loads (from disk).
 STATS = {"exported": 0, "loaded": 0, "fallback": 0}
 # Bumped when the stored format or the key's contents change.
@@ -60,7 +60,7 @@ def folder() -> Optional[str]:
     return _STATE["dir"]
 
 
-def _package_digest(root: pathlib.Path) -> bytes:
+def package_digest(root: pathlib.Path) -> bytes:
     """SHA-256 of the package's Python sources and native libraries under ``root`` (paths and
     bytes): any change of jaxstab's code makes new keys."""
     h = hashlib.sha256()
@@ -91,7 +91,7 @@ def environment() -> bytes:
             jax.__version__,
             jaxlib.__version__,
             getattr(sys.modules.get("jaxstab"), "__version__", "?"),
-            _package_digest(root).hex(),
+            package_digest(root).hex(),
             jax.default_backend(),
             repr([(d.platform, d.device_kind) for d in jax.local_devices()]),
             str(_lp_native.library_path()),
@@ -205,7 +205,7 @@ def _load(key: str, part: str) -> Optional[list]:
     another format."""
     from jax import export
 
-    memo = _LOADED.get((folder(), key, part))
+    memo = LOADED.get((folder(), key, part))
     if memo is not None:
         return memo
     p = _path(key, part)
@@ -216,7 +216,7 @@ def _load(key: str, part: str) -> Optional[list]:
     except Exception:  # a truncated or foreign file: exported again (and overwritten)
         return None
     STATS["loaded"] += 1
-    _LOADED[(folder(), key, part)] = exps
+    LOADED[(folder(), key, part)] = exps
     return exps
 
 
@@ -238,7 +238,7 @@ def _store(key: str, part: str, exps) -> list:
             _warn_once("store", f"jaxstab: cannot store programs in {p.parent}: {e}")
     STATS["exported"] += 1
     exps = [export.deserialize(b) for b in blobs]
-    _LOADED[(folder(), key, part)] = exps
+    LOADED[(folder(), key, part)] = exps
     return exps
 
 

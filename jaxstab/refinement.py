@@ -95,7 +95,7 @@ def default_optimizer(
 # ------------------------------------------------------------------------------ face maps
 
 
-def _face_specs(scene: Scene):
+def face_specs(scene: Scene):
     """Per arm: ``(h_a, h_b, roll_centre, roll_half, roll_free)`` as floats."""
     specs = []
     for fi in scene.arm_faces:
@@ -114,7 +114,7 @@ def _face_specs(scene: Scene):
     return tuple(specs)
 
 
-def _params_to_face(specs, u):
+def params_to_face(specs, u):
     """``u (..., k, 3)`` -> face coordinates ``(a, b, roll)`` ``(..., k, 3)``."""
     cols = []
     for i, (ha, hb, rc, rh, free) in enumerate(specs):
@@ -125,8 +125,8 @@ def _params_to_face(specs, u):
     return jnp.stack(cols, axis=-2)
 
 
-def _face_to_params(specs, params):
-    """Inverse of :func:`_params_to_face` (numpy), clipped just inside the boundary."""
+def face_to_params(specs, params):
+    """Inverse of :func:`params_to_face` (numpy), clipped just inside the boundary."""
     u = np.zeros_like(params)
     edge = 1.0 - 1e-6
     for i, (ha, hb, rc, rh, free) in enumerate(specs):
@@ -151,17 +151,17 @@ _project = project
 
 
 @dataclasses.dataclass(frozen=True)
-class _Config:
+class Config:
     specs: tuple
     temperature: float
     ik_iterations: int
     options: SolverOptions
 
 
-def _objective(scene: Scene, cfg: _Config, wall, u, qs):
+def _objective(scene: Scene, cfg: Config, wall, u, qs):
     """Per-candidate objective ``F (c,)`` and the projected iterate (the grips, IK and smooth
     margins of :func:`jaxstab.objective.evaluate`, soft minimum over the forces here)."""
-    face = _params_to_face(cfg.specs, u)
+    face = params_to_face(cfg.specs, u)
     ev = evaluate(
         scene,
         face,
@@ -180,7 +180,7 @@ def _objective(scene: Scene, cfg: _Config, wall, u, qs):
 
 
 @functools.partial(jax.jit, static_argnames=("scene", "cfg"))
-def _evaluate(scene, cfg: _Config, wall, u, qs):
+def evaluate_step(scene, cfg: Config, wall, u, qs):
     """``F``, the projected iterate, its pose error, and ``-dF/d(u, q)`` (NaN-free)."""
 
     def total(params):
@@ -320,18 +320,18 @@ def refine(
     if options is None:
         options = SolverOptions(chunk_size=chunk_size * Q)
     dt = jnp.result_type(float)
-    specs = _face_specs(scene)
+    specs = face_specs(scene)
     face0 = _faces_of(scene, candidates, n)
     t0 = time.perf_counter()
     init = screen(scene, candidates, operation, progress=False, options=screen_options)
     t_init = time.perf_counter() - t0
     if n == 0:
         return _empty_result(candidates, steps, t_init, t_start)
-    cfg = _Config(
+    cfg = Config(
         specs=specs, temperature=float(temperature), ik_iterations=ik_iterations, options=options
     )
     loop = _Loop(scene, cfg, optimizer, jnp.asarray(wall, dt), dt, steps, chunk_size, ik_tol)
-    it = _Iterates(loop, candidates, _face_to_params(specs, face0))
+    it = _Iterates(loop, candidates, face_to_params(specs, face0))
     t0 = time.perf_counter()
     _optimize(loop, it, np.inf if target is None else float(target), progress, t_start)
     t_opt = time.perf_counter() - t0
@@ -454,7 +454,7 @@ class _Loop:
     per jitted chunk and the IK acceptance tolerance."""
 
     scene: Scene
-    cfg: _Config
+    cfg: Config
     optimizer: optax.GradientTransformation
     wall: Array
     dt: Any
@@ -547,7 +547,7 @@ def _refine_chunk(loop: _Loop, it: _Iterates, t: int, idx) -> None:
     take = np.concatenate([idx, np.full(loop.chunk_size - m, idx[-1])])
     uj = jnp.asarray(it.u[take], loop.dt)
     qj = tuple(jnp.asarray(q[take], loop.dt) for q in it.qs)
-    f, qp, gp, gr, err, g = _evaluate(loop.scene, loop.cfg, loop.wall, uj, qj)
+    f, qp, gp, gr, err, g = evaluate_step(loop.scene, loop.cfg, loop.wall, uj, qj)
     f = np.asarray(f, np.float64)[:m]
     err = np.asarray(err, np.float64)[:m]
     it.history[t, idx] = f

@@ -89,7 +89,7 @@ def _margins_jit(arrays, external_wrench, limits, options, per_candidate, pins, 
     return sol.margin, sol.status
 
 
-def _margins_threaded(arrays, external_wrench, limits, options, per_candidate):
+def margins_threaded(arrays, external_wrench, limits, options, per_candidate):
     """:func:`_margins_jit`, with the candidates split across host threads on a multi-core CPU
     (``SolverOptions.threads``, :func:`jaxstab.solvers.batching.threaded`). The LPs are flattened
     candidate-major (``q`` per candidate), so a part of ``unit`` candidates is a whole number
@@ -125,7 +125,7 @@ def _solve(
     solve itself. With ``certify`` the answers :func:`~jaxstab.solve_margin` would re-solve with HiGHS
     (``certify_indices``) are then built on the host and re-solved, as it does.
     """
-    mar, st = _margins_threaded(arrays, external_wrench, scene.limits(), options, per_candidate)
+    mar, st = margins_threaded(arrays, external_wrench, scene.limits(), options, per_candidate)
     mar, st = np.array(mar), np.array(st)
     if not certify:
         return mar, st

@@ -438,11 +438,11 @@ def _fill(ev: Evaluator, op: ConicOperation, per_primitive, apex):
 #: size, the last padded to the smallest size that holds it. Three sizes: three compilations
 #: per chunk size, made once (the rounds' batches shrink fast, so every size is met early).
 _SIZES = (256, 1024, 4096)
-_PIECE = _SIZES[-1]
+PIECE = _SIZES[-1]
 
 
-def _padded(b: int) -> int:
-    return next(size for size in _SIZES if size >= min(b, _PIECE))
+def padded_rows(b: int) -> int:
+    return next(size for size in _SIZES if size >= min(b, PIECE))
 
 
 class GraspEvaluator:
@@ -468,9 +468,9 @@ class GraspEvaluator:
         b = cand.size
         mar, st = np.zeros(b), np.zeros(b, np.int32)
         wext = self._wcap[None] + forces @ self._M.T
-        for p0 in range(0, b, _PIECE):
-            p1 = min(b, p0 + _PIECE)
-            size = _padded(p1 - p0)
+        for p0 in range(0, b, PIECE):
+            p1 = min(b, p0 + PIECE)
+            size = padded_rows(p1 - p0)
             take = np.concatenate([np.arange(p0, p1), np.full(size - (p1 - p0), p1 - 1)])
             arrays = tuple(a[cand[take]] for a in self._arrays)
             m, s = self._solve(

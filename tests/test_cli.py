@@ -358,7 +358,7 @@ def test_every_documented_scene_key_is_loaded(scene_dir):
     written = {a or b for a, b in written}
     documented = _documented_keys()
     assert len(documented) > 30 and documented <= written, documented - written
-    assert documented <= _scenefile._ALL_KEYS  # the loader knows every documented key
+    assert documented <= _scenefile.ALL_KEYS  # the loader knows every documented key
     # the public names are the loader's own (the private import keeps working)
     assert _scenefile.load_scene is jaxstab.load_scene
     assert _scenefile.SceneFileError is jaxstab.SceneFileError
@@ -699,7 +699,7 @@ def test_refine_without_from_samples_and_screens(capsys, tmp_path, monkeypatch):
             steps_taken=np.zeros(len(idx), int),
         ), 0.0
 
-    monkeypatch.setattr(_refine_command, "_run_refine", fake_refine)
+    monkeypatch.setattr(_refine_command, "run_refine", fake_refine)
     code, out, err = run_cli(
         capsys,
         "refine",
@@ -742,7 +742,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
     margin = np.full(n, 0.5)
     margin[3] = -0.613
     path, _ = _fake_screen(tmp_path, screened, margin)
-    monkeypatch.setattr(_refine_command, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_refine_command, "run_refine", lambda *a, **k: pytest.fail("refine ran"))
     code, out, err = run_cli(
         capsys,
         "refine",
@@ -760,7 +760,7 @@ def test_refine_no_near_misses_suggests_window(capsys, screened, tmp_path, monke
 
 
 def test_refine_from_bad_files(capsys, screened, tmp_path, monkeypatch):
-    monkeypatch.setattr(_refine_command, "_run_refine", lambda *a, **k: pytest.fail("refine ran"))
+    monkeypatch.setattr(_refine_command, "run_refine", lambda *a, **k: pytest.fail("refine ran"))
     scene = default_scene_path()
     z = dict(np.load(screened[0] / "res" / "r.npz"))
     cases = {}

@@ -579,7 +579,7 @@ def test_sphere_precheck_gives_mujocos_answers(clearance):
     from jaxstab.problems import collision as _collision
 
     scene = dual_arm_board()
-    chk = _collision._checker(scene, LINK_RADIUS, clearance, True, (), None)
+    chk = _collision.checker(scene, LINK_RADIUS, clearance, True, (), None)
     rng = np.random.default_rng(4)
     rand = [rng.uniform(*a.joint_limits, (300, a.dof)) for a in scene.arms]
     cands = scene.sample_candidates(300, jax.random.PRNGKey(9), collisions="off")
@@ -605,7 +605,7 @@ def test_batched_piece_poses_equal_mujocos(which):
     from jaxstab.problems import collision as _collision
 
     scene = dual_arm_board() if which == "panda" else ur5_scene()
-    chk = _collision._checker(scene, LINK_RADIUS, 0.0, True, (), None)
+    chk = _collision.checker(scene, LINK_RADIUS, 0.0, True, (), None)
     rng = np.random.default_rng(1)
     qs = [rng.uniform(*np.clip(a.joint_limits, -3, 3), (200, a.dof)) for a in scene.arms]
     fast = chk.arm_qpos(qs).reshape(200, -1, 7)

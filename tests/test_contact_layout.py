@@ -100,7 +100,7 @@ def test_vmap_and_grad_through_the_packed_rounds():
 def test_running_first_is_the_stable_partition():
     """The permutation that packs the running problems between rounds is numpy's stable
     argsort of ``~running`` (all running, none running, and random masks)."""
-    from jaxstab.solvers.socp.solve import _running_first
+    from jaxstab.solvers.batching import running_first
 
     rng = np.random.default_rng(3)
     for running in (
@@ -109,7 +109,7 @@ def test_running_first_is_the_stable_partition():
         rng.random(1000) < 0.3,
         rng.random(97) < 0.9,
     ):
-        order = np.asarray(_running_first(jnp.asarray(running)))
+        order = np.asarray(running_first(jnp.asarray(running)))
         np.testing.assert_array_equal(order, np.argsort(~running, kind="stable"))
 
 

@@ -1,4 +1,4 @@
-"""The native IK (``csrc/ik_dls.cc``) against its JAX twin (``jaxstab.kinematics.ik._dls``)
+"""The native IK (``csrc/ik_dls.cc``) against its JAX twin (``jaxstab.kinematics.ik.dls_steps``)
 and against MuJoCo C: the same iteration on the dual Panda and on a chain with slide joints,
 ``solve_ik`` end to end on both backends, the root frame shared by two arms, bad input."""
 
@@ -90,7 +90,7 @@ def _both(arm, start, tp, tr, iterations):
     lo, hi = _limits(arm)
     native = _native.dls(chain, start, tp_r, tr_r, lo, hi, iterations, 1e-4, 0.4)
     with jax.enable_x64(True):
-        twin = ik._dls(
+        twin = ik.dls_steps(
             chain,
             jax.numpy.asarray(start),
             jax.numpy.asarray(tp_r),
@@ -144,7 +144,7 @@ def test_early_stop_native_equals_the_jax_twin(which):
     qn, pen, ren = _native.dls(chain, start, tp_r, tr_r, lo, hi, 40, 1e-4, 0.4, STOP_TOL, steps)
     with jax.enable_x64(True):
         args = [jax.numpy.asarray(x) for x in (start, tp_r, tr_r, lo, hi)]
-        qj, pej, rej = (np.asarray(a) for a in ik._dls(
+        qj, pej, rej = (np.asarray(a) for a in ik.dls_steps(
             chain, *args, np.int32(40), jax.numpy.asarray(1e-4), jax.numpy.asarray(0.4),
             jax.numpy.asarray(STOP_TOL)))  # fmt: skip
     stopped = steps < 40

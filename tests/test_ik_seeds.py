@@ -127,7 +127,7 @@ def test_grid_spacing_and_size():
     with jax.enable_x64(True):
         gp, gr = scene.grip_poses(params)
     for i in range(scene.k):
-        p, r = ik_seeds._grip_poses(scene, i, params[:, i])
+        p, r = ik_seeds.world_grip_poses(scene, i, params[:, i])
         np.testing.assert_allclose(p, np.asarray(gp)[:, i], rtol=0, atol=1e-15)
         np.testing.assert_allclose(r, np.asarray(gr)[:, i], rtol=0, atol=1e-15)
 

@@ -104,10 +104,10 @@ def params64(scene):
 @pytest.fixture
 def store(tmp_path):
     program_cache.enable(str(tmp_path / "programs"))
-    program_cache._LOADED.clear()
+    program_cache.LOADED.clear()
     yield tmp_path / "programs"
     program_cache.enable(None)
-    program_cache._LOADED.clear()
+    program_cache.LOADED.clear()
 
 
 def _stats():
@@ -200,9 +200,9 @@ def test_key_follows_versions_and_code(tmp_path, monkeypatch):
         assert key() != k0
     # the code: any byte of a source file
     (tmp_path / "a.py").write_text("x = 1\n")
-    d0 = program_cache._package_digest(tmp_path)
+    d0 = program_cache.package_digest(tmp_path)
     (tmp_path / "a.py").write_text("x = 2\n")
-    assert program_cache._package_digest(tmp_path) != d0
+    assert program_cache.package_digest(tmp_path) != d0
 
 
 def test_transformations_run_the_function_itself(scene, params64, store):
@@ -230,7 +230,7 @@ def test_unreadable_program_is_exported_again(scene, params64, store):
     m = np.asarray(grasp_margin(scene, p32))
     (path,) = list(store.iterdir())
     path.write_bytes(path.read_bytes()[:100])  # truncated
-    program_cache._LOADED.clear()
+    program_cache.LOADED.clear()
     s0 = _stats()
     np.testing.assert_array_equal(np.asarray(grasp_margin(scene, p32)), m)
     assert _delta(s0) == {"exported": 1, "loaded": 0, "fallback": 0}

@@ -23,15 +23,14 @@ import pytest
 import jaxstab
 from jaxstab.kinematics.ik import pose_error
 from jaxstab.refinement import (
-    _Config,
-    _evaluate,
-    _face_specs,
-    _face_to_params,
-    _limits,
-    _params_to_face,
-    _project,
+    Config,
+    evaluate_step,
+    face_specs,
+    face_to_params,
+    params_to_face,
     face_coordinates,
 )
+from jaxstab.kinematics.ik import joint_limit_arrays, project
 from jaxstab.scenes import dual_arm_board
 
 POSE_TOL = 1e-5
@@ -282,7 +281,7 @@ def test_face_parametrization_gradient(scene, dtype):
     and of refine's unconstrained parameters u (the tanh map): forward mode against the
     closed form (float64 and float32) and against central differences (float64)."""
     rng = np.random.default_rng(1)
-    specs = _face_specs(scene)
+    specs = face_specs(scene)
     lim = np.array([[ha, hb, rh] for ha, hb, rc, rh, free in specs])
     params = rng.uniform(-0.9, 0.9, (6, scene.k, 3)) * lim
     params[..., 2] += np.array([rc for ha, hb, rc, rh, free in specs])
@@ -305,11 +304,11 @@ def test_face_parametrization_gradient(scene, dtype):
         np.testing.assert_allclose(jp_d, dpos, atol=tol)
         np.testing.assert_allclose(jr_d, drot, atol=tol)
         # refine's u: a = h_a tanh(u_a), ..., through the inverse map and back
-        u = _face_to_params(specs, params)
+        u = face_to_params(specs, params)
         np.testing.assert_allclose(
-            np.asarray(_params_to_face(specs, jnp.asarray(u, dtype))), params, atol=tol
+            np.asarray(params_to_face(specs, jnp.asarray(u, dtype))), params, atol=tol
         )
-        du = jax.jacfwd(lambda x: _params_to_face(specs, x))(jnp.asarray(u, dtype))
+        du = jax.jacfwd(lambda x: params_to_face(specs, x))(jnp.asarray(u, dtype))
         du = np.einsum("nkinkj->nkij", np.asarray(du, np.float64))
         want = np.zeros_like(du)
         for i, (ha, hb, _rc, rh, free) in enumerate(specs):
@@ -320,7 +319,7 @@ def test_face_parametrization_gradient(scene, dtype):
         if dtype == np.float64:  # the composite u -> pose against central differences
             h = STEP[dtype]
             d = rng.normal(size=u.shape)
-            comp = lambda x: scene.grip_poses(_params_to_face(specs, jnp.asarray(x)))
+            comp = lambda x: scene.grip_poses(params_to_face(specs, jnp.asarray(x)))
             _, (tp, tr) = jax.jvp(comp, (jnp.asarray(u),), (jnp.asarray(d),))
             (pp, rp), (pm, rm) = comp(u + h * d), comp(u - h * d)
             np.testing.assert_allclose(
@@ -340,9 +339,9 @@ def _on_grips(scene, cands, dtype, rounds=5):
     for i, arm in enumerate(scene.arms):
         q = jnp.asarray(cands.q[i], dtype)
         for _ in range(rounds):
-            q, pe, re = _project(arm, 6, q, gp[:, i], gr[:, i])
+            q, pe, re = project(arm, 6, q, gp[:, i], gr[:, i])
         assert float(jnp.max(jnp.maximum(pe, re))) < (1e-12 if dtype == np.float64 else 1e-6)
-        lo, hi = _limits(arm, dtype)
+        lo, hi = joint_limit_arrays(arm, dtype)
         gap = np.minimum(np.asarray(q - lo[None]), np.asarray(hi[None] - q))
         assert gap.min() > 1e-3, "a joint at its limit: the projection is clipped there"
         qs.append(q)
@@ -365,7 +364,7 @@ def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
             om = rng.normal(size=(n, 3))
             tr64 = np.asarray(tr, np.float64)
             dtr = np.einsum("bij,bjk->bik", np.stack([_skew(w) for w in om]), tr64)
-            proj = lambda a, b, c: _project(arm, 6, a, b, c)[0]
+            proj = lambda a, b, c: project(arm, 6, a, b, c)[0]
             _, jv = jax.jvp(
                 proj, (q, tp, tr), tuple(jnp.asarray(x, dtype) for x in (dq0, dtp, dtr))
             )
@@ -398,7 +397,7 @@ def test_ik_projection_implicit_gradient(scene, near_misses, dtype):
 
 
 def _objective_inputs(scene, cands, dtype):
-    """refine's _evaluate arguments for ``cands`` (exactly CHUNK of them, as refine(...,
+    """refine's evaluate_step arguments for ``cands`` (exactly CHUNK of them, as refine(...,
     chunk_size=CHUNK) builds them, so the float32 program is the refinement's own)."""
     from jaxstab import ConicOperation, SolverOptions
 
@@ -406,21 +405,21 @@ def _objective_inputs(scene, cands, dtype):
     wall = scene.external_wrenches(op)
     if isinstance(op, ConicOperation):
         wall = np.concatenate([wall, scene.weight_wrench()[None]])
-    specs = _face_specs(scene)
-    cfg = _Config(
+    specs = face_specs(scene)
+    cfg = Config(
         specs=specs,
         temperature=0.01,
         ik_iterations=6,
         options=SolverOptions(chunk_size=CHUNK * wall.shape[0]),
     )
     face, _ = face_coordinates(scene, cands.grip_pos, cands.grip_rot)
-    u = _face_to_params(specs, face)
+    u = face_to_params(specs, face)
     qs, _, _ = _on_grips(scene, cands, dtype)
     return cfg, jnp.asarray(wall, dtype), u, qs
 
 
 def test_refine_objective_gradient_matches_central_differences(scene, near_misses, refined):
-    """dF/du and dF/dq of the objective refine ascends (jaxstab.refinement._evaluate: F and
+    """dF/du and dF/dq of the objective refine ascends (jaxstab.refinement.evaluate_step: F and
     its gradient as refine computes them), along a random direction per candidate, against
     central differences of F: float64, then float32 at its tolerance and against the float64
     gradient. (``refined`` first: the float32 evaluation is then already compiled.)"""
@@ -430,9 +429,9 @@ def test_refine_objective_gradient_matches_central_differences(scene, near_misse
     for dtype in (np.float64, np.float32):
         with _x64(dtype):
             cfg, wall, u, qs = _objective_inputs(scene, cands, dtype)
-            f, *_, g = _evaluate(scene, cfg, wall, jnp.asarray(u, dtype), qs)
+            f, *_, g = evaluate_step(scene, cfg, wall, jnp.asarray(u, dtype), qs)
             assert np.all(np.isfinite(np.asarray(f)))
-            gu = -np.asarray(g[0], np.float64)  # _evaluate hands optax -dF
+            gu = -np.asarray(g[0], np.float64)  # evaluate_step hands optax -dF
             gq = [-np.asarray(x, np.float64) for x in g[1]]
             grads[dtype] = (gu, gq)
             du = rng.normal(size=u.shape)
@@ -441,7 +440,7 @@ def test_refine_objective_gradient_matches_central_differences(scene, near_misse
             an_q = sum(np.sum((a * d).reshape(CHUNK, -1), axis=1) for a, d in zip(gq, dq))
             h = OBJ_STEP[dtype]
             F = lambda uu, qq: np.asarray(
-                _evaluate(
+                evaluate_step(
                     scene,
                     cfg,
                     wall,

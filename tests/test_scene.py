@@ -500,7 +500,7 @@ def test_equal_scenes_are_equal_values(board):
     # equal scenes share their compiled programs: the second scene compiles nothing
     sub = c[:4]
     a.kinematics(sub)
-    before = _scene._kinematics_jit._cache_size()
+    before = _scene.kinematics_jit._cache_size()
     kb = b.kinematics(sub)
-    assert _scene._kinematics_jit._cache_size() == before
+    assert _scene.kinematics_jit._cache_size() == before
     np.testing.assert_array_equal(np.asarray(kb[0][0]), np.asarray(scene.kinematics(sub)[0][0]))

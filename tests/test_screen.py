@@ -130,13 +130,13 @@ def test_threads_keep_the_screen_bit_for_bit(board):
         np.testing.assert_array_equal(two.apex_margin, one.apex_margin)
         np.testing.assert_array_equal(two.status, one.status)
     # One external wrench per candidate (the exact mode's refinement steps): same, bit for bit.
-    from jaxstab.screening import _margins_threaded
+    from jaxstab.screening import margins_threaded
 
     arrays = scene.candidate_arrays(c)
     wext = scene.external_wrenches(scene.default_operation())
     per_cand = wext[np.arange(c.n) % wext.shape[0]]
     one, two = (
-        _margins_threaded(
+        margins_threaded(
             arrays, per_cand, scene.limits(), jaxstab.SolverOptions(chunk_size=16, threads=t), True
         )
         for t in (1, 2)

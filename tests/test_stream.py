@@ -125,12 +125,12 @@ def test_array_stream_and_exact_quantiles(tmp_path):
     qs = dict(min=0.0, p10=0.1, p37=0.37, p50=0.5, p90=0.9, max=1.0)
     finite = x[np.isfinite(x)]
     want = {k: float(np.quantile(finite, q)) for k, q in qs.items()}
-    old = stream_files._GATHER
+    old = stream_files.GATHER
     try:
-        stream_files._GATHER = 64  # force the recursive splitting of crowded bins
+        stream_files.GATHER = 64  # force the recursive splitting of crowded bins
         got = stream_files.streamed_quantiles(x, qs)
     finally:
-        stream_files._GATHER = old
+        stream_files.GATHER = old
     for k in qs:
         assert got[k] == pytest.approx(want[k], rel=1e-12, abs=1e-15), k
     assert stream_files.streamed_quantiles(np.array([np.nan]), qs) == {}

@@ -15,20 +15,20 @@ from jaxstab.cli.pipeline import (
     MAX_REFINE,
     NEAR_MISS,
     REFINE_STEPS,
-    _count,
-    _device_line,
-    _load,
-    _op_desc,
-    _op_json,
-    _output_paths,
-    _quantile_line,
-    _quantiles,
-    _run_refine,
-    _status_counts,
-    _table,
-    _versions,
-    _writable_file,
-    _writable_folder,
+    checked_count,
+    device_line,
+    load_scene_operation,
+    op_desc,
+    op_json,
+    output_paths,
+    quantile_line,
+    quantile_values,
+    run_refine,
+    count_statuses,
+    text_table,
+    version_info,
+    writable_file,
+    writable_folder,
     print_screen_summary,
     sample,
     screen_chunked,
@@ -42,14 +42,14 @@ def cmd_demo(args, prog: Progress) -> int:
     summary table printed and the plots written in ``--out``."""
     from jaxstab.io.scenefile import default_scene_path
 
-    _count("--n", args.n)
-    _writable_folder(args.out, "--out")
+    checked_count("--n", args.n)
+    writable_folder(args.out, "--out")
     t_start = time.perf_counter()
     path = default_scene_path()
     with prog.stage("loading scene", None):
         import jax  # noqa: F401  (counted in the load time)
 
-        scene, name, op, _ = _load(path, None)
+        scene, name, op, _ = load_scene_operation(path, None)
     cands, t_ik = sample(scene, args.n, args.seed, prog)
     res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
     hist, refine_line = _demo_refine(scene, cands, op, res, prog)
@@ -57,7 +57,7 @@ def cmd_demo(args, prog: Progress) -> int:
         pngs = _demo_plots(args.out, scene, cands, op, res, hist)
     rows = _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line)
     rows += [("total", f"{time.perf_counter() - t_start:.1f} s"), (None, None), ("plots", None)]
-    print(_table(rows + [("", p) for p in pngs]))
+    print(text_table(rows + [("", p) for p in pngs]))
     return 0
 
 
@@ -69,7 +69,7 @@ def _demo_refine(scene, cands, op, res, prog: Progress):
     near = near[np.argsort(-res.margin[near])][:MAX_REFINE]
     if len(near) == 0:
         return None, "skipped (no near misses)"
-    refine_out, t_ref = _run_refine(scene, cands, op, near, prog)
+    refine_out, t_ref = run_refine(scene, cands, op, near, prog)
     now = int(np.sum(refine_out.margin >= 0))
     line = (
         f"{t_ref:.1f} s for {len(near)} near misses ({REFINE_STEPS} steps): "
@@ -112,16 +112,16 @@ def _worst_force_line(res) -> str:
 def _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line) -> list:
     """The rows of the demo's summary table up to its ``refine`` line: the scene, the device,
     the candidates and their verdicts, the timings."""
-    q = _quantiles(res.margin)
+    q = quantile_values(res.margin)
     n_st = int(np.sum(res.stable))
     steady = tim["steady_per_candidate"]
     return [
         (
             f"jaxstab demo: the default scene, 2 x Panda holding a board, operation "
-            f"{_op_desc(name, op)}",
+            f"{op_desc(name, op)}",
             None,
         ),
-        (f"device: {_device_line()}", None),
+        (f"device: {device_line()}", None),
         (None, None),
         ("candidates requested", f"{cands.n_requested}"),
         (
@@ -134,7 +134,7 @@ def _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line) -> list:
             "colliding (arms, object, table)",
             "-" if cands.collision is None else f"{int(np.sum(cands.collision))}",
         ),
-        ("margin min/10%/50%/90%/max", _quantile_line(q)),
+        ("margin min/10%/50%/90%/max", quantile_line(q)),
         (
             "near misses (-0.25 <= m < 0)",
             f"{int(np.sum((res.margin < 0) & (res.margin >= -NEAR_MISS)))}",
@@ -161,11 +161,11 @@ def _demo_rows(scene, name, op, cands, res, tim, t_ik, refine_line) -> list:
 
 
 def cmd_screen(args, prog: Progress) -> int:
-    _count("--n", args.n)
-    npz, js = _output_paths(args.out)
+    checked_count("--n", args.n)
+    npz, js = output_paths(args.out)
     if args.csv:
-        _writable_file(args.csv, "--csv")
-    scene, name, op, _ = _load(args.scene, args.operation)
+        writable_file(args.csv, "--csv")
+    scene, name, op, _ = load_scene_operation(args.scene, args.operation)
     if getattr(scene, "environment", None) is not None:
         return _cmd_screen_at_once(args, prog, scene, name, op, npz, js)
     from jaxstab.cli.stream import stream_screen
@@ -181,7 +181,7 @@ def cmd_screen(args, prog: Progress) -> int:
     )
     summary = dict(
         scene=os.path.abspath(args.scene),
-        operation=_op_json(name, op),
+        operation=op_json(name, op),
         seed=args.seed,
         certify=bool(args.certify),
         candidates=dict(
@@ -197,8 +197,8 @@ def cmd_screen(args, prog: Progress) -> int:
         timings=dict(tot["timings"], total=time.perf_counter() - t_start),
         stream=tot["stream"],
         arrays=tot["arrays"],
-        device=_device_line(),
-        versions=_versions(),
+        device=device_line(),
+        versions=version_info(),
     )
     with open(js, "w") as f:
         json.dump(summary, f, indent=2)
@@ -235,7 +235,7 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
     np.savez(npz, **arrays)
     summary = dict(
         scene=os.path.abspath(args.scene),
-        operation=_op_json(name, op),
+        operation=op_json(name, op),
         seed=args.seed,
         certify=bool(args.certify),
         candidates=dict(
@@ -249,8 +249,8 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
         collisions=None
         if coll is None
         else dict(colliding=int(coll.sum()), stable_and_colliding=int(np.sum(coll & res.stable))),
-        margin_quantiles=_quantiles(res.margin),
-        status_counts=_status_counts(res.status),
+        margin_quantiles=quantile_values(res.margin),
+        status_counts=count_statuses(res.status),
         settled_by_highs=tim["settled"],
         n_lps=res.n_lps,
         timings=dict(
@@ -262,8 +262,8 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
             total=time.perf_counter() - t_start,
         ),
         arrays={k: list(np.shape(v)) for k, v in arrays.items()},
-        device=_device_line(),
-        versions=_versions(),
+        device=device_line(),
+        versions=version_info(),
     )
     with open(js, "w") as f:
         json.dump(summary, f, indent=2)
@@ -350,7 +350,7 @@ def cmd_bench(args, prog: Progress) -> int:
     return 0
 
 
-_PICTURE_TYPES = (".png", ".pdf", ".svg")
+PICTURE_TYPES = (".png", ".pdf", ".svg")
 
 
 def _scene_file_extras(path: str, n_arms: int):
@@ -379,7 +379,7 @@ def _checked_scene(args, prog: Progress):
 
     from jaxstab.scene_check import check_scene
 
-    scene, name, op, _ = _load(args.scene, args.operation)
+    scene, name, op, _ = load_scene_operation(args.scene, args.operation)
     sources, size = _scene_file_extras(args.scene, scene.k)
     with prog.stage(f"checking {args.n} sampled grips (IK, screening)", None):
         report = check_scene(
@@ -391,11 +391,9 @@ def _checked_scene(args, prog: Progress):
 def cmd_check(args, prog: Progress) -> int:
     """``jaxstab check SCENE.toml``: what ``jaxstab.check_scene`` finds, printed; exit 0 even with
     warnings (they are printed), 2 for a bad scene file or argument."""
-    _count("--n", args.n)
+    checked_count("--n", args.n)
     scene, name, op, report, _ = _checked_scene(args, prog)
-    print(
-        f"{args.scene}: {scene.k} arm{'s' if scene.k > 1 else ''}, operation {_op_desc(name, op)}"
-    )
+    print(f"{args.scene}: {scene.k} arm{'s' if scene.k > 1 else ''}, operation {op_desc(name, op)}")
     print(report)
     return 0
 
@@ -405,20 +403,20 @@ def cmd_show(args, prog: Progress) -> int:
     candidate (``jaxstab.cli.plots.scene_picture``), and the check's warnings."""
     from jaxstab.cli.plots import scene_picture
 
-    _count("--n", args.n)
+    checked_count("--n", args.n)
     ext = os.path.splitext(args.out)[1].lower()
-    if ext not in _PICTURE_TYPES:
+    if ext not in PICTURE_TYPES:
         raise UsageError(
             f"--out: expected an image file name ending in "
-            f"{', '.join(_PICTURE_TYPES)}, got {args.out!r}"
+            f"{', '.join(PICTURE_TYPES)}, got {args.out!r}"
         )
-    _writable_file(args.out, "--out")
+    writable_file(args.out, "--out")
     scene, name, op, report, size = _checked_scene(args, prog)
     best = report.best_candidate()
     margin = float(np.max(report.margins)) if report.margins.size else None
     stable = int(np.sum(report.margins >= 0))
     note = (
-        f"operation {_op_desc(name, op)}; {report.candidates.n} of {args.n} sampled grips "
+        f"operation {op_desc(name, op)}; {report.candidates.n} of {args.n} sampled grips "
         f"reachable, {stable} stable; the best drawn"
     )
     if report.warnings:

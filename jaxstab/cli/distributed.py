@@ -23,15 +23,15 @@ import time
 import numpy as np
 
 from jaxstab.cli.pipeline import (
-    _count,
-    _device_line,
-    _load,
-    _op_json,
-    _output_paths,
-    _quantiles,
-    _status_counts,
-    _versions,
-    _writable_file,
+    checked_count,
+    device_line,
+    load_scene_operation,
+    op_json,
+    output_paths,
+    quantile_values,
+    count_statuses,
+    version_info,
+    writable_file,
     print_screen_summary,
     settle_certified,
 )
@@ -109,10 +109,10 @@ def _check_args(args) -> None:
         args.block = 4096
     if args.timeout is None:
         args.timeout = 300.0
-    _count("--n", args.n)
-    _count("--block", args.block)
+    checked_count("--n", args.n)
+    checked_count("--block", args.block)
     if args.processes is not None:
-        _count("--processes", args.processes)
+        checked_count("--processes", args.processes)
     if not (np.isfinite(args.timeout) and args.timeout > 0):
         raise UsageError(f"--timeout: expected a positive number of seconds, got {args.timeout}")
     explicit = [args.coordinator, args.num_processes, args.process_id]
@@ -125,7 +125,7 @@ def _check_args(args) -> None:
             )
         )
     if args.num_processes is not None:
-        _count("--num-processes", args.num_processes)
+        checked_count("--num-processes", args.num_processes)
         if not 0 <= args.process_id < args.num_processes:
             raise UsageError(
                 f"--process-id: expected 0 <= id < --num-processes = {args.num_processes}, "
@@ -161,10 +161,10 @@ def cmd_screen(args, prog: Progress) -> int:
 def _check_run(args) -> None:
     """The checks of a run made once, before its members start their work: one error line,
     not one per process."""
-    _output_paths(args.out)
+    output_paths(args.out)
     if args.csv:
-        _writable_file(args.csv, "--csv")
-    _no_environment(_load(args.scene, args.operation)[0])
+        writable_file(args.csv, "--csv")
+    _no_environment(load_scene_operation(args.scene, args.operation)[0])
 
 
 def _no_environment(scene) -> None:
@@ -416,10 +416,10 @@ def _screen_share(args, prog, group, scene, op, draw, lo: int, hi: int, tag: str
 def _member_run(args, prog, dist, group, tag: str, clock) -> int:
     me, count = group.index, group.count
     if me == 0:
-        _output_paths(args.out)
+        output_paths(args.out)
         if args.csv:
-            _writable_file(args.csv, "--csv")
-    scene, name, op, _ = _load(args.scene, args.operation)
+            writable_file(args.csv, "--csv")
+    scene, name, op, _ = load_scene_operation(args.scene, args.operation)
     _no_environment(scene)
     clock.mark("loaded")
     draw = dist.BlockDraw(args.n, args.seed, args.block)
@@ -449,7 +449,7 @@ def _summary(args, name: str, op, merged: dict, metas: list, count: int) -> dict
     stable = merged["stable"]
     return dict(
         scene=os.path.abspath(args.scene),
-        operation=_op_json(name, op),
+        operation=op_json(name, op),
         seed=args.seed,
         certify=bool(args.certify),
         candidates=dict(
@@ -460,8 +460,8 @@ def _summary(args, name: str, op, merged: dict, metas: list, count: int) -> dict
         ),
         stable=int(np.sum(stable)),
         stable_fraction=float(np.mean(stable)),
-        margin_quantiles=_quantiles(merged["margin"]),
-        status_counts=_status_counts(merged["status"]),
+        margin_quantiles=quantile_values(merged["margin"]),
+        status_counts=count_statuses(merged["status"]),
         settled_by_highs=sum(m["settled"] for m in metas),
         n_lps=sum(m["n_lps"] for m in metas),
         distributed=dict(
@@ -478,8 +478,8 @@ def _summary(args, name: str, op, merged: dict, metas: list, count: int) -> dict
             launcher_cpu_seconds=getattr(args, "launch_cpu", None),
         ),
         arrays={k: list(np.shape(v)) for k, v in merged.items()},
-        device=_device_line(),
-        versions=_versions(),
+        device=device_line(),
+        versions=version_info(),
     )
 
 
@@ -487,7 +487,7 @@ def _write_outputs(args, scene, name, op, group, shares, clock) -> int:
     """Process 0: the merged npz, its JSON summary and ``--csv``, each complete or absent."""
     from jaxstab.cli.files import write_csv
 
-    npz, js = _output_paths(args.out)
+    npz, js = output_paths(args.out)
     keys = next((list(a) for a, _ in shares if a), [])
     if not keys:
         raise UsageError("no candidate survived IK: nothing to screen")

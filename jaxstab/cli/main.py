@@ -14,7 +14,7 @@ import os
 import sys
 
 from jaxstab.cli.commands import (
-    _PICTURE_TYPES,
+    PICTURE_TYPES,
     BENCHES,
     cmd_bench,
     cmd_check,
@@ -181,7 +181,7 @@ def _add_check_and_show(sub) -> None:
         "object and its faces, grip regions, tool frames, the force cone)",
     )
     _common(w, True)
-    w.add_argument("--out", default="scene.png", help=f"image file ({', '.join(_PICTURE_TYPES)})")
+    w.add_argument("--out", default="scene.png", help=f"image file ({', '.join(PICTURE_TYPES)})")
     w.add_argument("--n", type=int, default=16, help="grips to sample")
     w.add_argument("--seed", type=int, default=0, help="seed of the grip draw")
 

@@ -27,7 +27,7 @@ REFINE_STEPS = 60  # demo: optimizer steps of the refinement
 SCREEN_CHUNK = CLI_SCREEN_CHUNK  # candidates per screening call (jaxstab.defaults)
 
 
-def _count(option: str, value: int, lo: int = 1) -> int:
+def checked_count(option: str, value: int, lo: int = 1) -> int:
     """``value`` when ``>= lo``, else a UsageError naming ``option``."""
     if value < lo:
         want = "a positive integer" if lo == 1 else f"an integer >= {lo}"
@@ -35,7 +35,7 @@ def _count(option: str, value: int, lo: int = 1) -> int:
     return value
 
 
-def _writable_file(path: str, option: str) -> str:
+def writable_file(path: str, option: str) -> str:
     """``path`` when a file can be written there (its folder is created), else a UsageError.
 
     Tried for real (a temporary file next to it, or opening an existing file for appending),
@@ -68,7 +68,7 @@ def _no_file_above(folder: str, path: str, option: str) -> None:
         raise UsageError(f"{option}: cannot write {path}: {f} is a file, not a folder")
 
 
-def _writable_folder(folder: str, option: str) -> str:
+def writable_folder(folder: str, option: str) -> str:
     """``folder`` when files can be written in it (it is created), else a UsageError."""
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise UsageError(f"{option}: {folder} is a file; expected a folder")
@@ -82,7 +82,7 @@ def _writable_folder(folder: str, option: str) -> str:
     return folder
 
 
-def _output_paths(out: str, option: str = "--out") -> tuple[str, str]:
+def output_paths(out: str, option: str = "--out") -> tuple[str, str]:
     """``(npz, json)`` written for ``--out``: ``out`` (``.npz`` added if missing) and the
     summary with the same stem; both checked writable."""
     if os.path.isdir(out):
@@ -92,7 +92,7 @@ def _output_paths(out: str, option: str = "--out") -> tuple[str, str]:
         )
     npz = out if out.endswith(".npz") else out + ".npz"
     js = os.path.splitext(npz)[0] + ".json"
-    return _writable_file(npz, option), _writable_file(js, f"{option} (its .json summary)")
+    return writable_file(npz, option), writable_file(js, f"{option} (its .json summary)")
 
 
 def status_name(code) -> str:
@@ -102,12 +102,12 @@ def status_name(code) -> str:
     return name(code)
 
 
-def _status_counts(status) -> dict:
+def count_statuses(status) -> dict:
     vals, cnt = np.unique(np.asarray(status), return_counts=True)
     return {status_name(v): int(c) for v, c in zip(vals, cnt)}
 
 
-def _device_line() -> str:
+def device_line() -> str:
     import jax
 
     d = jax.devices()
@@ -115,7 +115,7 @@ def _device_line() -> str:
     return f"{d[0].platform} ({d[0].device_kind}) x{len(d)}, {dt}"
 
 
-def _load(path: str, operation: Optional[str]):
+def load_scene_operation(path: str, operation: Optional[str]):
     """``(scene, op_name, operation, all_ops)`` from a scene file; UsageError on problems."""
     from jaxstab.io.scenefile import SceneFileError, load_scene
 
@@ -295,7 +295,7 @@ def screen_chunked(
     return res, timing
 
 
-def _quantiles(m) -> dict:
+def quantile_values(m) -> dict:
     m = np.asarray(m, np.float64)
     m = m[np.isfinite(m)]
     if m.size == 0:
@@ -304,11 +304,11 @@ def _quantiles(m) -> dict:
     return {k: float(np.quantile(m, q)) for k, q in qs.items()}
 
 
-def _quantile_line(q: dict) -> str:
+def quantile_line(q: dict) -> str:
     return " / ".join(f"{q[k]:+.3f}" for k in ("min", "p10", "p50", "p90", "max"))
 
 
-def _op_desc(name, op) -> str:
+def op_desc(name, op) -> str:
     from jaxstab.problems.operations import ConicOperation
 
     if isinstance(op, ConicOperation):
@@ -319,7 +319,7 @@ def _op_desc(name, op) -> str:
     return f"'{name}' (idealized: {np.round(op.force, 3).tolist()} N)"
 
 
-def _op_json(name, op) -> dict:
+def op_json(name, op) -> dict:
     from jaxstab.problems.operations import ConicOperation
 
     if isinstance(op, ConicOperation):
@@ -335,7 +335,7 @@ def _op_json(name, op) -> dict:
     return dict(name=name, type="idealized", point=op.point.tolist(), force=op.force.tolist())
 
 
-def _versions() -> dict:
+def version_info() -> dict:
     import jax
 
     import jaxstab
@@ -343,7 +343,7 @@ def _versions() -> dict:
     return dict(jaxstab=jaxstab.__version__, jax=jax.__version__, python=platform.python_version())
 
 
-def _table(rows) -> str:
+def text_table(rows) -> str:
     w = max(len(k) for k, v in rows if k and v is not None) + 2
     out = []
     for k, v in rows:
@@ -356,7 +356,7 @@ def _table(rows) -> str:
     return "\n".join(out)
 
 
-def _run_refine(scene, cands, op, idx, prog, steps: int = REFINE_STEPS):
+def run_refine(scene, cands, op, idx, prog, steps: int = REFINE_STEPS):
     """Refines candidates ``idx`` with :func:`jaxstab.refine`.
 
     Returns ``(result, seconds)``; ``result.history`` is ``(steps + 1, m)`` (the smooth lower
@@ -378,7 +378,7 @@ def print_screen_summary(summary: dict, name, op, certify: bool, written, proces
     q, cand = summary["margin_quantiles"], summary["candidates"]
     line = (
         f"{cand['kept']}/{cand['requested']} candidates kept; {summary['stable']} stable "
-        f"({100 * summary['stable_fraction']:.1f}%) under {_op_desc(name, op)}"
+        f"({100 * summary['stable_fraction']:.1f}%) under {op_desc(name, op)}"
         f"{'' if certify else ' (not certified)'}"
     )
     if processes is not None:
@@ -392,5 +392,5 @@ def print_screen_summary(summary: dict, name, op, certify: bool, written, proces
             f"({c['stable_and_colliding']} of them stable; arrays: collision)"
         )
     if q:
-        print("margin min/10%/50%/90%/max: " + _quantile_line(q))
+        print("margin min/10%/50%/90%/max: " + quantile_line(q))
     print("wrote " + ", ".join(written))

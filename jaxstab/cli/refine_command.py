@@ -13,16 +13,16 @@ import numpy as np
 
 from jaxstab.cli.files import candidate_arrays, candidate_columns, read_screen
 from jaxstab.cli.pipeline import (
-    _count,
-    _device_line,
-    _load,
-    _op_json,
-    _output_paths,
-    _quantiles,
-    _run_refine,
-    _status_counts,
-    _versions,
-    _writable_file,
+    checked_count,
+    device_line,
+    load_scene_operation,
+    op_json,
+    output_paths,
+    quantile_values,
+    run_refine,
+    count_statuses,
+    version_info,
+    writable_file,
     sample,
     screen_chunked,
     settle_certified,
@@ -49,7 +49,7 @@ def cmd_refine(args, prog: Progress) -> int:
             f"refining the {near.size} near misses closest to stable; {skipped} more in "
             f"the window skipped (--max {args.max})"
         )
-    out, times["refine"] = _run_refine(scene, cands, op, near, prog, steps=args.steps)
+    out, times["refine"] = run_refine(scene, cands, op, near, prog, steps=args.steps)
     rc = out.candidates
     fin, settled, times["certify"] = _certified(scene, rc, op, prog)
     params = grip_face_coordinates(scene, rc.grip_pos, rc.grip_rot)
@@ -59,7 +59,7 @@ def cmd_refine(args, prog: Progress) -> int:
     counts = dict(in_window=int(found.size), refined=int(near.size), skipped=int(skipped))
     summary = _refine_summary(args, name, op, source, cands.n, counts, out, fin, settled, times)
     summary["arrays"] = {k: list(np.shape(v)) for k, v in arrays.items()}
-    summary.update(device=_device_line(), versions=_versions())
+    summary.update(device=device_line(), versions=version_info())
     with open(js, "w") as f:
         json.dump(summary, f, indent=2)
     written = [npz, js]
@@ -80,14 +80,14 @@ def _checked_outputs(args) -> tuple[str, str]:
     """The arguments of ``jaxstab refine`` checked (a UsageError naming the option), and its
     ``(npz, json)`` output paths checked writable (``--csv`` too, when given)."""
     if args.from_ is None:
-        _count("--n", args.n)
-    _count("--steps", args.steps)
-    _count("--max", args.max)
+        checked_count("--n", args.n)
+    checked_count("--steps", args.steps)
+    checked_count("--max", args.max)
     if not (math.isfinite(args.window) and args.window > 0):
         raise UsageError(f"--window: expected a positive number, got {args.window}")
-    npz, js = _output_paths(args.out)
+    npz, js = output_paths(args.out)
     if args.csv:
-        _writable_file(args.csv, "--csv")
+        writable_file(args.csv, "--csv")
     return npz, js
 
 
@@ -96,13 +96,13 @@ def _refine_source(args, prog: Progress):
     from, read back from ``--from`` or sampled and screened (certified); ``times`` holds the
     seconds of sampling and screening, ``source`` the summary's description of them."""
     if args.from_ is not None:
-        scene, _, _, ops = _load(args.scene, None)
+        scene, _, _, ops = load_scene_operation(args.scene, None)
         cands, margin, name, from_certified = read_screen(args.from_, scene, args.operation, ops)
         op = ops[name]
         t_ik = t_screen = 0.0
         source = dict(kind="from", path=os.path.abspath(args.from_), certified=from_certified)
     else:
-        scene, name, op, _ = _load(args.scene, args.operation)
+        scene, name, op, _ = load_scene_operation(args.scene, args.operation)
         cands, t_ik = sample(scene, args.n, args.seed, prog)
         res, tim = screen_chunked(scene, cands, op, certify=True, prog=prog)
         margin, t_screen = res.margin, tim["total"]
@@ -172,7 +172,7 @@ def _refine_summary(args, name, op, source, n_cands, counts, out, fin, settled, 
     n_now = int(np.sum(fin.stable))
     return dict(
         scene=os.path.abspath(args.scene),
-        operation=_op_json(name, op),
+        operation=op_json(name, op),
         source=source,
         window=args.window,
         max=args.max,
@@ -182,9 +182,9 @@ def _refine_summary(args, name, op, source, n_cands, counts, out, fin, settled, 
         stable=n_now,
         stable_fraction=n_now / counts["refined"],
         improved=int(np.sum(out.improved)),
-        initial_margin_quantiles=_quantiles(out.initial_margin),
-        margin_quantiles=_quantiles(fin.margin),
-        status_counts=_status_counts(fin.status),
+        initial_margin_quantiles=quantile_values(out.initial_margin),
+        margin_quantiles=quantile_values(fin.margin),
+        status_counts=count_statuses(fin.status),
         settled_by_highs=settled,
         timings={k: times[k] for k in ("sampling_ik", "screen", "refine", "certify", "total")},
     )

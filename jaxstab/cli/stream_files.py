@@ -134,7 +134,7 @@ def read_header(path: str) -> dict:
 
 
 # Values gathered at once when locating a quantile; a bin holding more is split again.
-_GATHER = 1 << 20
+GATHER = 1 << 20
 _PIECE = 1 << 20  # rows read at a time
 
 
@@ -161,7 +161,7 @@ def _kth(x, k: int, lo: float, hi: float, below: int, depth: int = 0) -> float:
     edges = np.linspace(lo, hi, bins + 1)
     b_lo, b_hi = float(edges[b]), float(edges[b + 1])
     before = int(cum[b] - h[b])
-    if h[b] <= _GATHER:
+    if h[b] <= GATHER:
         vals = []
         for s in range(0, x.shape[0], _PIECE):
             v = np.asarray(x[s : s + _PIECE], np.float64)

@@ -35,7 +35,7 @@ _SIDES = {"+x": 0, "-x": 0, "+y": 1, "-y": 1, "+z": 2, "-z": 2}
 _TOP_KEYS = ("gravity", "default_operation")
 # Every key of the format (docs/scene_files.md), whatever its table: a missing required key is
 # blamed on a close unknown spelling only when that spelling is valid nowhere.
-_ALL_KEYS = frozenset(
+ALL_KEYS = frozenset(
     _TOP_KEYS
     + (
         "robot",
@@ -153,7 +153,7 @@ class _Reader:
 
     def _unread(self) -> list:
         """Keys of this table not read so far and valid nowhere in the format."""
-        return [k for k in self.table if k not in self.used and k not in _ALL_KEYS]
+        return [k for k in self.table if k not in self.used and k not in ALL_KEYS]
 
     def number(
         self,

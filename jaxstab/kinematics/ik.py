@@ -64,7 +64,7 @@ def pose_error(pos, rot, target_pos, target_rot):
 
 
 @jax.jit
-def _dls(
+def dls_steps(
     robot, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step, stop_tol=0.0
 ):
     """Up to ``iterations`` (an int32 scalar, traced) DLS steps from ``q0``; returns ``(q,
@@ -157,7 +157,7 @@ def solve_ik(
       chunk_size: Instances per jitted call (the JAX backend).
       backend: ``"native"`` (the iterations in the compiled library, ``csrc/ik_dls.cc``,
         float64 whatever the targets' dtype, on all cores, nothing to compile), ``"jax"``
-        (:func:`_dls`, jitted; the GPU's), or ``None``: native on a CPU where the library is
+        (:func:`dls_steps`, jitted; the GPU's), or ``None``: native on a CPU where the library is
         built and the robot uses the JAX chain (``backend="jax"`` robots), else JAX. Both run
         the same iteration; their answers agree to round-off (``tests/test_ik_native.py``).
       stop_tol: An instance stops iterating once both its errors are below this (default
@@ -285,7 +285,7 @@ class _Runs:
             qs = np.asarray(
                 np.concatenate([q0[s : s + m], np.repeat(q0[s + m - 1 : s + m], pad - m, 0)]), dtype
             )
-            q, pe, re = _dls(
+            q, pe, re = dls_steps(
                 self.chain,
                 qs,
                 targets[0][take],
@@ -386,7 +386,7 @@ def project(robot, iterations: int, q0, target_pos, target_rot):
       ``(q (c, dof), pos_err (c,), rot_err (c,))``; the errors carry no derivative.
     """
     lo, hi = joint_limit_arrays(robot, q0.dtype)
-    return _dls(
+    return dls_steps(
         robot,
         q0,
         target_pos,

@@ -195,7 +195,7 @@ def _function(name: str):
     return fn
 
 
-def _threads() -> int:
+def thread_count() -> int:
     return _lib.default_threads()
 
 
@@ -232,7 +232,7 @@ def dls(
         dof, body.shape[0], _ptr(body), _ptr(joint_body), _ptr(joint), _ptr(tool), _ptr(lo),
         _ptr(hi), int(iterations), float(damping_min), float(max_step), float(stop_tol), n,
         _ptr(q0), _ptr(tp), _ptr(tr), _ptr(q), _ptr(pe), _ptr(re),
-        None if steps_out is None else _ptr(steps_out), _threads(),
+        None if steps_out is None else _ptr(steps_out), thread_count(),
     )  # fmt: skip
     _check(code, "IK")
     return q, pe, re
@@ -254,7 +254,7 @@ def kinematics(robot, q, want_gravity: bool = True):
     code = _function("jaxstab_chain_kinematics")(
         dof, body.shape[0], _ptr(body), _ptr(joint_body), _ptr(joint), _ptr(tool), _ptr(root),
         _ptr(mass), _ptr(com), _ptr(g), n, _ptr(q), _ptr(pos), _ptr(rot), _ptr(jac),
-        _ptr(grav) if grav is not None else None, _threads(),
+        _ptr(grav) if grav is not None else None, thread_count(),
     )  # fmt: skip
     _check(code, "kinematics")
     return pos, rot, jac, grav  # world frame (the gravity torques are the same in any frame)

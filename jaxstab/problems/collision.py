@@ -50,16 +50,16 @@ import numpy as np
 
 from jaxstab.problems.collision_kinematics import (
     ArmPieces,
-    _frame_z,
-    _qrot,
-    _quat_from_mat,
-    _quat_mul,
-    _quat_rotate,
-    _quat_z_to,
+    frame_z,
+    qrot,
+    quat_from_mat,
+    quat_mul,
+    quat_rotate,
+    quat_z_to,
     path_frames,
 )
 from jaxstab.problems.collision_spheres import SpherePrecheck
-from jaxstab.problems.collision_types import _KINDS, CollisionResult, EnvironmentGeom
+from jaxstab.problems.collision_types import KINDS, CollisionResult, EnvironmentGeom
 from jaxstab.problems.environment_collision import check_placed
 
 _G = mujoco.mjtGeom
@@ -166,7 +166,7 @@ def base_plane(scene) -> tuple[np.ndarray, np.ndarray]:
     return lowest, up
 
 
-class _Checker:
+class Checker:
     """The combined MuJoCo model of a scene's pieces, and the per-candidate evaluation."""
 
     def __init__(self, scene, link_radius, clearance, plane, environment, object_half_size,
@@ -193,12 +193,12 @@ class _Checker:
         )
         if plane:
             p, up = base_plane(scene)
-            rot = _frame_z(up[None])[0]
+            rot = frame_z(up[None])[0]
             self._add_static(spec.worldbody, "base_plane", _G.mjGEOM_PLANE, [1, 1, 1], p, rot,
                              _ENV_BIT, -2)  # fmt: skip
         self._add_model_geometry(spec.worldbody)
         for e, eg in enumerate(environment):
-            self._add_static(spec.worldbody, f"env{e}", _KINDS[eg.kind], eg.size, eg.pos, eg.rot,
+            self._add_static(spec.worldbody, f"env{e}", KINDS[eg.kind], eg.size, eg.pos, eg.rot,
                              _ENV_BIT, -3)  # fmt: skip
         self.spec = spec
         self.model = spec.compile()
@@ -244,7 +244,7 @@ class _Checker:
     def _add_static(self, w, name, gtype, size, pos, rot, bit, cat, mocap=False):
         """A fixed (or ``mocap``) body of the world of category ``cat``, of collision bit
         ``bit``."""
-        b = w.add_body(name=name, pos=pos, quat=_quat_from_mat(rot), mocap=mocap)
+        b = w.add_body(name=name, pos=pos, quat=quat_from_mat(rot), mocap=mocap)
         b.add_geom(type=gtype, size=size, contype=bit, conaffinity=0, margin=self.clearance)
         self.category.append(cat)
         self.names.append(name)
@@ -299,7 +299,7 @@ class _Checker:
             bp, bR = arm.base
             s, cnt = self.arm_geoms[i]
             out[:, s : s + cnt, :3] = bp + P @ bR.T
-            out[:, s : s + cnt, 3:] = _quat_mul(_quat_from_mat(bR)[None, None], R)
+            out[:, s : s + cnt, 3:] = quat_mul(quat_from_mat(bR)[None, None], R)
         return out.reshape(n, -1)
 
     def _segments(self, lay, tool, an):
@@ -307,7 +307,7 @@ class _Checker:
         joints' anchors ``an (n, dof, 3)``."""
         a = np.stack([an[:, k] for k, _ in lay.seg], 1)
         b = np.stack([tool if j < 0 else an[:, j] for _, j in lay.seg], 1)
-        return (a + b) / 2, _quat_z_to(b - a)
+        return (a + b) / 2, quat_z_to(b - a)
 
     def _pieces_numpy(self, qs) -> list:
         out = []
@@ -316,7 +316,7 @@ class _Checker:
             gp, gq = self.pieces[i].poses(P, Q)
             pos, quat = [gp], [gq]
             if lay.seg:
-                tool = (P[-1] + _qrot(Q[-1], arm._tool_pos)).T
+                tool = (P[-1] + qrot(Q[-1], arm._tool_pos)).T
                 c, qt = self._segments(lay, tool, np.moveaxis(an, -1, 0))
                 pos.append(c)
                 quat.append(qt)
@@ -360,14 +360,14 @@ class _Checker:
             m = arm.model
             G, Q, X, A = poses[i]
             gb = m.geom_bodyid[lay.gids]
-            gq = _quat_mul(Q[:, gb], m.geom_quat[lay.gids])  # the geoms' world quaternions
+            gq = quat_mul(Q[:, gb], m.geom_quat[lay.gids])  # the geoms' world quaternions
             gp = G[:, lay.gids]
             if lay.boxes.any():  # a mesh's bounding box: its centre is off the geom's origin
-                gp = gp + _quat_rotate(gq, m.geom_aabb[lay.gids, :3] * lay.boxes[:, None])
+                gp = gp + quat_rotate(gq, m.geom_aabb[lay.gids, :3] * lay.boxes[:, None])
             pos, quat = [gp], [gq]
             if lay.seg:
                 tb = arm._tool_body
-                tool = X[:, tb] + _quat_rotate(Q[:, tb], arm._tool_pos)
+                tool = X[:, tb] + quat_rotate(Q[:, tb], arm._tool_pos)
                 c, qt = self._segments(lay, tool, A[:, lay.jids])
                 pos.append(c)
                 quat.append(qt)
@@ -381,7 +381,7 @@ class _Checker:
         d = mujoco.MjData(m)
         cat = np.asarray(self.category)
         hits, depth = [], np.zeros(len(qpos))
-        oq = None if obj is None else _quat_from_mat(np.asarray(obj[1], np.float64))
+        oq = None if obj is None else quat_from_mat(np.asarray(obj[1], np.float64))
         for c in range(len(qpos)):
             d.qpos[:] = qpos[c]
             if oq is not None:
@@ -480,8 +480,8 @@ def _pieces(sl: slice, rows: int) -> list:
 
 
 @functools.lru_cache(maxsize=16)
-def _checker(scene, link_radius, clearance, plane, environment, object_half_size, placed=False):
-    return _Checker(scene, link_radius, clearance, plane, environment, object_half_size, placed)
+def checker(scene, link_radius, clearance, plane, environment, object_half_size, placed=False):
+    return Checker(scene, link_radius, clearance, plane, environment, object_half_size, placed)
 
 
 def check_collisions(
@@ -558,5 +558,5 @@ def check_collisions(
         return CollisionResult(z, z, z, z, z, np.zeros(0))
     if getattr(scene, "environment", None) is not None:
         args = (r, cl, bool(base_plane), env, ohs)
-        return check_placed(_checker, scene, candidates, qs, args, threads)
-    return _checker(scene, r, cl, bool(base_plane), env, ohs).check(qs, threads)
+        return check_placed(checker, scene, candidates, qs, args, threads)
+    return checker(scene, r, cl, bool(base_plane), env, ohs).check(qs, threads)

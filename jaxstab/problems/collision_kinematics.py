@@ -27,7 +27,7 @@ def _qmul(a, b):
                      aw * bz + ax * by - ay * bx + az * bw])  # fmt: skip
 
 
-def _qrot(q, v):
+def qrot(q, v):
     """``v`` (``(3,)`` or ``(3, n)``) turned by unit quaternions ``q (4, n)``: ``(3, n)``."""
     w, u = q[0], q[1:]
     v = np.asarray(v, np.float64).reshape(3, -1)
@@ -50,18 +50,18 @@ def path_frames(robot, q: np.ndarray):
     pos, quat, anchors = [], [], []
     j = 0
     for body in robot._bodies:
-        P = P + _qrot(Q, body.pos)
-        Q = _qmul(Q, _quat_from_mat(body.rot)[:, None])
+        P = P + qrot(Q, body.pos)
+        Q = _qmul(Q, quat_from_mat(body.rot)[:, None])
         for jt in body.joints:
-            anchor = P + _qrot(Q, jt.pos)
+            anchor = P + qrot(Q, jt.pos)
             anchors.append(anchor)
             if jt.kind == "hinge":
                 ax = jt.axis / np.linalg.norm(jt.axis)
                 half = 0.5 * (q[:, j] - jt.qpos0)
                 Q = _qmul(Q, np.concatenate([np.cos(half)[None], np.sin(half)[None] * ax[:, None]]))
-                P = anchor - _qrot(Q, jt.pos)
+                P = anchor - qrot(Q, jt.pos)
             else:
-                P = P + (q[:, j] - jt.qpos0)[None] * _qrot(Q, jt.axis)
+                P = P + (q[:, j] - jt.qpos0)[None] * qrot(Q, jt.axis)
             j += 1
         Q = Q / np.sqrt(np.sum(Q * Q, axis=0, keepdims=True))
         pos.append(P)
@@ -102,7 +102,7 @@ class ArmPieces:
             centre = d.geom_xpos[g] + (Rg @ m.geom_aabb[g, :3] if box else 0.0)
             carrier.append(index[a])
             off_p.append(Ra.T @ (centre - d.xpos[a]))
-            off_q.append(_quat_from_mat(Ra.T @ Rg))
+            off_q.append(quat_from_mat(Ra.T @ Rg))
         self.carrier = np.asarray(carrier, int)
         self.off_p = np.asarray(off_p).reshape(-1, 3)
         self.off_q = np.asarray(off_q).reshape(-1, 4)
@@ -113,12 +113,12 @@ class ArmPieces:
         n = P.shape[-1]
         pos, quat = np.empty((n, self.carrier.size, 3)), np.empty((n, self.carrier.size, 4))
         for k, c in enumerate(self.carrier):
-            pos[:, k] = (P[c] + _qrot(Q[c], self.off_p[k])).T
+            pos[:, k] = (P[c] + qrot(Q[c], self.off_p[k])).T
             quat[:, k] = _qmul(Q[c], self.off_q[k]).T
         return pos, quat
 
 
-def _quat_from_mat(R: np.ndarray) -> np.ndarray:
+def quat_from_mat(R: np.ndarray) -> np.ndarray:
     """Unit quaternions ``(..., 4)`` (w, x, y, z) of rotation matrices ``(..., 3, 3)``."""
     R = np.asarray(R, np.float64)
     t = np.stack(
@@ -148,7 +148,7 @@ def _quat_from_mat(R: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton products ``a b`` of quaternions ``(..., 4)`` (w, x, y, z), broadcast."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
@@ -163,14 +163,14 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``v (..., 3)`` rotated by unit quaternions ``q (..., 4)``, broadcast."""
     w, u = q[..., :1], q[..., 1:]
     t = 2 * np.cross(u, v)
     return v + w * t + np.cross(u, t)
 
 
-def _quat_z_to(d: np.ndarray) -> np.ndarray:
+def quat_z_to(d: np.ndarray) -> np.ndarray:
     """Unit quaternions ``(..., 4)`` of rotations taking ``+z`` onto the direction of
     ``d (..., 3)`` (``+z`` itself where ``d`` is zero; a half turn about x for ``-z``)."""
     n = np.linalg.norm(d, axis=-1, keepdims=True)
@@ -180,7 +180,7 @@ def _quat_z_to(d: np.ndarray) -> np.ndarray:
     return np.where(qn > 1e-9, q / np.maximum(qn, 1e-300), [0.0, 1.0, 0.0, 0.0])
 
 
-def _frame_z(d: np.ndarray) -> np.ndarray:
+def frame_z(d: np.ndarray) -> np.ndarray:
     """Rotations ``(..., 3, 3)`` whose z axis is the unit vector ``d (..., 3)``."""
     a = np.where(np.abs(d[..., :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     x = np.cross(a, d)

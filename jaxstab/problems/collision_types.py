@@ -14,7 +14,7 @@ import numpy as np
 from jaxstab.values import ValueEquality
 
 _G = mujoco.mjtGeom
-_KINDS = {
+KINDS = {
     "box": _G.mjGEOM_BOX,
     "sphere": _G.mjGEOM_SPHERE,
     "capsule": _G.mjGEOM_CAPSULE,
@@ -44,8 +44,8 @@ class EnvironmentGeom(ValueEquality):
     name: str = ""
 
     def __post_init__(self):
-        if self.kind not in _KINDS:
-            raise ValueError(f"kind: expected one of {sorted(_KINDS)}, got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"kind: expected one of {sorted(KINDS)}, got {self.kind!r}")
         for field, shape in (("size", (3,)), ("pos", (3,)), ("rot", (3, 3))):
             a = np.array(getattr(self, field), np.float64)
             if a.shape != shape or not np.all(np.isfinite(a)):

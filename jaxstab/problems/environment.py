@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from jaxstab.problems.scene_parts import _arr, _read_only, _rotation
+from jaxstab.problems.scene_parts import arr, read_only, rotation_matrix
 from jaxstab.values import ValueEquality
 
 SHAPES = ("box", "plane")
@@ -76,9 +76,9 @@ class Support(ValueEquality):
         who = f"support {self.name!r}" if self.name else "support"
         if self.shape not in SHAPES:
             raise ValueError(f"{who}: shape: expected one of {SHAPES}, got {self.shape!r}")
-        object.__setattr__(self, "pos", _arr(f"{who}: pos", self.pos, (3,)))
-        object.__setattr__(self, "rot", _rotation(f"{who}: rot", self.rot))
-        hs = _arr(f"{who}: half_size", self.half_size, (3,))
+        object.__setattr__(self, "pos", arr(f"{who}: pos", self.pos, (3,)))
+        object.__setattr__(self, "rot", rotation_matrix(f"{who}: rot", self.rot))
+        hs = arr(f"{who}: half_size", self.half_size, (3,))
         if self.shape == "box" and not np.all(hs > 0):
             raise ValueError(f"{who}: half_size: expected 3 values > 0, got {hs.tolist()}")
         object.__setattr__(self, "half_size", hs)
@@ -151,7 +151,7 @@ class Placement(ValueEquality):
 
     def __post_init__(self):
         for name in ("x_range", "y_range", "yaw_range"):
-            r = _arr(f"placement: {name}", getattr(self, name), (2,))
+            r = arr(f"placement: {name}", getattr(self, name), (2,))
             if r[0] > r[1]:
                 raise ValueError(f"placement: {name}: expected lo <= hi, got {r.tolist()}")
             object.__setattr__(self, name, (float(r[0]), float(r[1])))
@@ -218,7 +218,7 @@ class Environment(ValueEquality):
         for i, nm in enumerate(names):
             if nm in names[:i]:
                 raise ValueError(f"support {nm!r}: duplicate name among supports and fixtures")
-        size = _arr("object_size", self.object_size, (3,))
+        size = arr("object_size", self.object_size, (3,))
         if not np.all(size > 0):
             raise ValueError(f"object_size: expected 3 values > 0, got {size.tolist()}")
         object.__setattr__(self, "object_size", size)
@@ -395,7 +395,7 @@ def _slide_to(fx: Support, pos, R, half, up) -> np.ndarray:
 # ---------------------------------------------------------------------------------- contacts
 
 
-def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
+def clip_polygon(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
     """The part of the convex 2-D polygon ``poly (v, 2)`` with ``x . a <= b``."""
     if not poly.size:
         return poly
@@ -411,20 +411,20 @@ def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
     return np.array(out).reshape(-1, 2)
 
 
-def _area(poly: np.ndarray) -> float:
+def polygon_area(poly: np.ndarray) -> float:
     if len(poly) < 3:
         return 0.0
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
 
 
-def _turn(poly: np.ndarray) -> float:
+def turn_sign(poly: np.ndarray) -> float:
     """Twice the signed area of the polygon's first three vertices (> 0: counter-clockwise)."""
     a, b = poly[1] - poly[0], poly[2] - poly[1]
     return float(a[0] * b[1] - a[1] * b[0])
 
 
-def _dedupe(poly: np.ndarray, tol: float) -> np.ndarray:
+def dedupe(poly: np.ndarray, tol: float) -> np.ndarray:
     keep = [p for i, p in enumerate(poly) if np.linalg.norm(p - poly[i - 1]) > tol]
     return np.array(keep).reshape(-1, 2)
 
@@ -455,7 +455,7 @@ def contact_regions(env: Environment, pos, rot) -> list:
                     ]
                 )
                 poly = np.stack([(corners - c) @ u, (corners - c) @ v], -1)
-                if _area(poly) > 0 and _turn(poly) < 0:
+                if polygon_area(poly) > 0 and turn_sign(poly) < 0:
                     poly = poly[::-1]
                 for a, b in (
                     (np.array([1.0, 0]), hu),
@@ -464,16 +464,16 @@ def contact_regions(env: Environment, pos, rot) -> list:
                     (np.array([0, -1.0]), hv),
                 ):
                     if math.isfinite(b):
-                        poly = _clip(poly, a, b)
-                poly = _dedupe(poly, 1e-12)
-                if _area(poly) <= MIN_AREA:
+                        poly = clip_polygon(poly, a, b)
+                poly = dedupe(poly, 1e-12)
+                if polygon_area(poly) <= MIN_AREA:
                     continue
                 pts = c + poly[:, :1] * u + poly[:, 1:] * v
                 fmax = None if s.max_normal_force is None else s.max_normal_force / len(pts)
                 regions.append(
                     dict(
                         body=s.name,
-                        points=_read_only(pts),
+                        points=read_only(pts),
                         normal=n.copy(),
                         friction=s.friction,
                         max_normal_force=fmax,

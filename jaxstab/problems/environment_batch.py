@@ -10,10 +10,10 @@ from jaxstab.problems.environment import (
     MIN_AREA,
     TOUCH_TOL,
     Environment,
-    _area,
-    _clip,
-    _dedupe,
-    _turn,
+    polygon_area,
+    clip_polygon,
+    dedupe,
+    turn_sign,
 )
 
 _SQUARE = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -111,7 +111,7 @@ def placed_contacts(env: Environment, pos, rot) -> list:
                         pieces.append((ok, pts, nrm.copy(), s.friction, fm))
                 by_count: dict = {}
                 for j in np.flatnonzero(touch & ~aligned):  # turned: clip the polygon
-                    p = poly[j] if _turn(poly[j]) >= 0 else poly[j][::-1]
+                    p = poly[j] if turn_sign(poly[j]) >= 0 else poly[j][::-1]
                     for a, b in (
                         (np.array([1.0, 0]), hu),
                         (np.array([-1.0, 0]), hu),
@@ -119,9 +119,9 @@ def placed_contacts(env: Environment, pos, rot) -> list:
                         (np.array([0, -1.0]), hv),
                     ):
                         if np.isfinite(b):
-                            p = _clip(p, a, b)
-                    p = _dedupe(p, 1e-12)
-                    if _area(p) > MIN_AREA:
+                            p = clip_polygon(p, a, b)
+                    p = dedupe(p, 1e-12)
+                    if polygon_area(p) > MIN_AREA:
                         by_count.setdefault(len(p), []).append((j, c + p[:, :1] * u + p[:, 1:] * v))
                 for cnt, items in sorted(by_count.items()):
                     mask = np.zeros(n, bool)

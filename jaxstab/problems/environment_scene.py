@@ -21,10 +21,10 @@ from jaxstab.problems.environment_batch import (
 from jaxstab.problems.environment_models import MODELS, contacts_problem, hybrid_problem
 from jaxstab.problems.grasp import GraspProblem
 from jaxstab.problems.operations import check_operation
-from jaxstab.problems.sampling import _COLLISIONS, with_collisions
+from jaxstab.problems.sampling import COLLISIONS, with_collisions
 from jaxstab.problems.scene import Scene
 from jaxstab.problems.scene_tree import scene_flatten, scene_unflatten
-from jaxstab.problems.scene_parts import Candidates, _check_finite_rows
+from jaxstab.problems.scene_parts import Candidates, check_finite_rows
 from jaxstab.values import fingerprint, to_device
 
 
@@ -101,7 +101,7 @@ class EnvironmentScene(Scene):
             x = getattr(candidates, name)
             if tuple(jnp.shape(x)) != want:
                 raise ValueError(f"candidates.{name}: expected shape {want}, got {jnp.shape(x)}")
-            _check_finite_rows(f"candidates.{name}", x)
+            check_finite_rows(f"candidates.{name}", x)
         return n
 
     def sample_candidates(
@@ -126,8 +126,8 @@ class EnvironmentScene(Scene):
         (``block`` takes ``None`` only)."""
         if block is not None:
             raise ValueError(f"block: a scene with an environment draws at once, got {block!r}")
-        if collisions not in _COLLISIONS:
-            raise ValueError(f"collisions: expected one of {_COLLISIONS}, got {collisions!r}")
+        if collisions not in COLLISIONS:
+            raise ValueError(f"collisions: expected one of {COLLISIONS}, got {collisions!r}")
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n: expected an integer >= 1, got {n!r}")
         opts = dict(self.ik_options)

@@ -141,7 +141,7 @@ def seed_table(scene, arm: int, tol: float, options: tuple, x64: bool) -> SeedTa
     lo, step, shape = grid_params(face)
     axes = [lo[d] + step[d] * np.arange(shape[d]) for d in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    gp, gr = _grip_poses(scene, arm, grid)
+    gp, gr = world_grip_poses(scene, arm, grid)
     robot = scene.arms[arm]
     q, _, _, conv = solve_ik(
         robot, gp, gr, jax.random.PRNGKey(0), tol=tol,
@@ -152,7 +152,7 @@ def seed_table(scene, arm: int, tol: float, options: tuple, x64: bool) -> SeedTa
     return SeedTable(lo, step, shape, np.asarray(q, np.float64), np.asarray(conv & inside))
 
 
-def _grip_poses(scene, arm: int, params: np.ndarray):
+def world_grip_poses(scene, arm: int, params: np.ndarray):
     """World grip poses ``(pos (G, 3), rot (G, 3, 3))`` of arm ``arm``'s face parameters
     ``params (G, 3)``, float64 numpy (:meth:`~jaxstab.Face.grip_frames` and :meth:`~jaxstab.Scene.grip_poses`,
     without compiling a program for the table's size)."""

@@ -17,14 +17,14 @@ from jaxstab.problems.scene_parts import Candidates
 from jaxstab.values import host_array, to_device
 
 
-_COLLISIONS = ("off", "flag", "drop")
+COLLISIONS = ("off", "flag", "drop")
 
 
 def _check_args(n, collisions, block):
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n: expected an integer >= 1, got {n!r}")
-    if collisions not in _COLLISIONS:
-        raise ValueError(f"collisions: expected one of {_COLLISIONS}, got {collisions!r}")
+    if collisions not in COLLISIONS:
+        raise ValueError(f"collisions: expected one of {COLLISIONS}, got {collisions!r}")
     if block is not None and (
         isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1
     ):

@@ -38,8 +38,8 @@ from jaxstab.problems.scene_parts import (
     checked_scene_parts,
     Candidates,
     HeldObject,
-    _arr,
-    _check_finite_rows,
+    arr,
+    check_finite_rows,
     skew,
 )
 from jaxstab.kinematics import native as _native_kin
@@ -119,7 +119,7 @@ class Scene:
         arms, grips, arm_faces, ik_view = checked_scene_parts(
             arms, obj, grips, arm_faces, base_poses, ik_options, operation, gravity
         )
-        gravity_vector = _arr("gravity_vector", gravity_vector, (3,))
+        gravity_vector = arr("gravity_vector", gravity_vector, (3,))
         try:
             digest = scene_digest(
                 arms, obj, grips, arm_faces, gravity, gravity_vector, ik_view, operation
@@ -347,7 +347,7 @@ class Scene:
             ("grip_pos", candidates.grip_pos),
             ("grip_rot", candidates.grip_rot),
         ]:
-            _check_finite_rows(f"candidates.{name}", x)
+            check_finite_rows(f"candidates.{name}", x)
         return n
 
     def _kinematics_impl(self, q):
@@ -398,7 +398,7 @@ class Scene:
     def _kin_jit(self, q):
         """:meth:`_kinematics_impl`, compiled once per scene structure (the scene a pytree
         argument: changed limits, bases or grip boxes reuse the program)."""
-        return _kinematics_jit(jax.tree_util.tree_map(to_device, self), q)
+        return kinematics_jit(jax.tree_util.tree_map(to_device, self), q)
 
     def _asm_jit(self, kin, grip_pos, grip_rot):
         """:meth:`_assemble_impl` with the scene's reference point, compiled once per scene
@@ -587,7 +587,7 @@ def _scene_from_state(state: dict) -> Scene:
 
 
 @jax.jit
-def _kinematics_jit(scene: Scene, q):
+def kinematics_jit(scene: Scene, q):
     return scene._kinematics_impl(q)
 
 

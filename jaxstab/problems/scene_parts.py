@@ -22,7 +22,7 @@ from jaxstab.values import ValueEquality
 Array = jax.Array
 
 
-def _arr(name: str, value, shape: tuple) -> np.ndarray:
+def arr(name: str, value, shape: tuple) -> np.ndarray:
     """A read-only float64 copy of ``value``, checked for its shape and finite values."""
     try:
         a = np.array(value, dtype=np.float64)
@@ -32,18 +32,18 @@ def _arr(name: str, value, shape: tuple) -> np.ndarray:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: expected finite values, got {a.tolist()}")
-    return _read_only(a)
+    return read_only(a)
 
 
-def _read_only(a: np.ndarray) -> np.ndarray:
+def read_only(a: np.ndarray) -> np.ndarray:
     """``a`` marked read-only: the scene's parts are values (hashed by their contents), so
     their arrays may not change in place."""
     a.setflags(write=False)
     return a
 
 
-def _rotation(name: str, value) -> np.ndarray:
-    r = _arr(name, value, (3, 3))
+def rotation_matrix(name: str, value) -> np.ndarray:
+    r = arr(name, value, (3, 3))
     if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
         raise ValueError(
             f"{name}: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}"
@@ -51,7 +51,7 @@ def _rotation(name: str, value) -> np.ndarray:
     return r
 
 
-def _check_finite_rows(name: str, x) -> None:
+def check_finite_rows(name: str, x) -> None:
     """ValueError naming the rows (candidates) of ``x (n, ...)`` that hold NaN or inf; a
     no-op for traced values. The reduction runs where the data lives; rows are looked up
     only when it fails."""
@@ -124,22 +124,22 @@ class Face(ValueEquality):
     name: str = ""
 
     def __post_init__(self):
-        object.__setattr__(self, "centre", _arr("centre", self.centre, (3,)))
-        n = _arr("normal", self.normal, (3,))
+        object.__setattr__(self, "centre", arr("centre", self.centre, (3,)))
+        n = arr("normal", self.normal, (3,))
         if np.linalg.norm(n) < 1e-12:
             raise ValueError(f"normal: expected a nonzero vector, got {n.tolist()}")
         n = n / np.linalg.norm(n)
-        u = _arr("u", self.u, (3,))
+        u = arr("u", self.u, (3,))
         u = u - (u @ n) * n
         if np.linalg.norm(u) < 1e-9:
             raise ValueError("u: expected an in-plane axis not parallel to normal")
-        object.__setattr__(self, "normal", _read_only(n))
-        object.__setattr__(self, "u", _read_only(u / np.linalg.norm(u)))
-        hs = _arr("half_size", self.half_size, (2,))
+        object.__setattr__(self, "normal", read_only(n))
+        object.__setattr__(self, "u", read_only(u / np.linalg.norm(u)))
+        hs = arr("half_size", self.half_size, (2,))
         if np.any(hs < 0):
             raise ValueError(f"half_size: expected values >= 0, got {hs.tolist()}")
         object.__setattr__(self, "half_size", hs)
-        rr = _arr("roll_range", self.roll_range, (2,))
+        rr = arr("roll_range", self.roll_range, (2,))
         if rr[0] > rr[1]:
             raise ValueError(f"roll_range: expected lo <= hi, got {rr.tolist()}")
         if np.any(np.abs(rr) > _ROLL_BOUND) or rr[1] - rr[0] > 2 * math.pi + 1e-9:
@@ -201,7 +201,7 @@ class Grip(ValueEquality):
 
     def __post_init__(self):
         for name in ("force_max", "torque_max"):
-            a = _arr(name, getattr(self, name), (3,))
+            a = arr(name, getattr(self, name), (3,))
             if np.any(a < 0):
                 raise ValueError(f"{name}: expected values >= 0, got {a.tolist()}")
             object.__setattr__(self, name, a)
@@ -252,14 +252,14 @@ class HeldObject(ValueEquality):
     faces: tuple
 
     def __post_init__(self):
-        object.__setattr__(self, "pos", _arr("pos", self.pos, (3,)))
-        object.__setattr__(self, "rot", _rotation("rot", self.rot))
+        object.__setattr__(self, "pos", arr("pos", self.pos, (3,)))
+        object.__setattr__(self, "rot", rotation_matrix("rot", self.rot))
         m = float(self.mass)
         if not (math.isfinite(m) and m >= 0):
             raise ValueError(f"mass: expected a finite value >= 0, got {self.mass!r}")
         object.__setattr__(self, "mass", m)
-        object.__setattr__(self, "com", _arr("com", self.com, (3,)))
-        object.__setattr__(self, "ref_point", _arr("ref_point", self.ref_point, (3,)))
+        object.__setattr__(self, "com", arr("com", self.com, (3,)))
+        object.__setattr__(self, "ref_point", arr("ref_point", self.ref_point, (3,)))
         faces = tuple(self.faces)
         for i, f in enumerate(faces):
             if not isinstance(f, Face):

@@ -14,7 +14,6 @@ import numpy as np
 
 from jaxstab.defaults import CONTACT_CHUNK
 from jaxstab.problems.contact import Array, ContactProblem, flat_arrays, flat_host_arrays
-from jaxstab.solvers import batching as _batching
 from jaxstab.solvers.certify import certify_contact_answers
 from jaxstab.solvers import driver
 from jaxstab.solvers import linalg as _linalg
@@ -218,9 +217,6 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
 # the iteration (the gathering holds two, one per batch size), so it compiles faster
 # (`tools/contact_hlo_size.py` counts the optimized HLO).
 GATHER_MAX_CHUNK = 1024
-
-
-_running_first = _batching.running_first  # (tested under this name)
 
 
 def _solve(static, arrays):
