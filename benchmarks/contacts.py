@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import _timing  # noqa: E402
-from jaxstab.solvers.reference.clarabel import _phi, build_batch  # noqa: E402
+from jaxstab.solvers.reference.clarabel import margin_phi, build_batch  # noqa: E402
 from jaxstab.solvers.socp import solve as _solve  # noqa: E402
 
 SIDES = 8
@@ -136,7 +136,7 @@ class ClarabelLoop(_PeerLoop):
             sol = s.solve()
             st = str(sol.status)
             if st in ("Solved", "AlmostSolved"):
-                out[i] = _phi(sol.x[-1])
+                out[i] = margin_phi(sol.x[-1])
             elif "Infeasible" in st:
                 out[i] = -1.0
         return out
@@ -211,7 +211,7 @@ class HighsLoop(_PeerLoop):
             h.run()
             st = h.getModelStatus()
             if st == self.k_opt:
-                out[i] = _phi(h.getSolution().col_value[-1])
+                out[i] = margin_phi(h.getSolution().col_value[-1])
             elif st in self.k_inf:
                 out[i] = -1.0
         return out

@@ -27,8 +27,8 @@ from jaxstab.solvers.options import SolverOptions  # noqa: E402
 
 
 def setup_of(flat):
-    arrays = lp_solve._sanitize(*flat)
-    return lp_solve._chunk_setup(lp_solve._to_batch_last(arrays))[1]
+    arrays = lp_solve.sanitize(*flat)
+    return lp_solve.chunk_setup(lp_solve.to_batch_last(arrays))[1]
 
 
 def main(argv=None):
@@ -42,11 +42,11 @@ def main(argv=None):
     opts = SolverOptions(backend="jax")
     tol = 1e-5
     base = jaxstab.testing.random_grasp_problems(0, 100_000, dtype=np.float32)
-    _, m, n, dtype, arrays = lp_solve._prepare(base)
+    _, m, n, dtype, arrays = lp_solve.prepare_jax(base)
     base_flat = tuple(np.asarray(a) for a in arrays)
 
     def ref(flat):
-        st, conv = ipm._ipm(setup_of(flat), opts, tol)
+        st, conv = ipm.interior_point(setup_of(flat), opts, tol)
         return st.s, conv, st.iters
 
     def make_fused(cfg):

@@ -50,8 +50,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _timing  # noqa: E402
 import jaxstab  # noqa: E402
 from jaxstab.solvers import batching as _batching
-from jaxstab.solvers.reference import highs as _highs
-from jaxstab.solvers.reference.highs import _Pattern, highs_margin
+from jaxstab.solvers.reference import highs as shared_highs
+from jaxstab.solvers.reference.highs import Pattern, highs_margin
 from jaxstab.scenes import dual_arm_board  # noqa: E402
 
 
@@ -85,8 +85,8 @@ class SequentialHighs:
         for i, a in enumerate(self.arms):
             jt_mask[row : row + a.dof, 6 * i : 6 * i + 6] = True
             row += a.dof
-        self.pat = _Pattern(m, n, np.ones((6, m), bool), jt_mask)
-        self.h = _highs._highs()
+        self.pat = Pattern(m, n, np.ones((6, m), bool), jt_mask)
+        self.h = shared_highs.shared_highs()
         self.k_opt = highspy.HighsModelStatus.kOptimal
         self.args = (
             self.pat.num_col,

@@ -100,11 +100,11 @@ class HighsLoop:
     (``jaxstab.solvers.reference.highs.to_standard_form``); solve: ``passModel`` + ``run`` per LP."""
 
     def __init__(self, part):
-        from jaxstab.solvers.reference import highs as _highs
+        from jaxstab.solvers.reference import highs as shared_highs
         import highspy
 
         self.part = part
-        self.h = _highs._highs()  # this process's own Highs object, made once
+        self.h = shared_highs.shared_highs()  # this process's own Highs object, made once
         self.k_opt = highspy.HighsModelStatus.kOptimal
         self.k_inf = (
             highspy.HighsModelStatus.kInfeasible,

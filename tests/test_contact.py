@@ -513,7 +513,7 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
         kw = random_problems(np.random.default_rng(5), 40, c=6, grips=1, fmax=fmax, torque_rows=3)
         _, raw = clarabel_contact_margin(ContactProblem(**kw), cone=cone, sides=8)
         arrays = _contact.flat_arrays(_prob(kw, np.float64))[-1]
-        _, _, nd = _solve._chunk_data(arrays)
+        _, _, nd = _solve.chunk_data(arrays)
         nd = _normalize.with_balance_of_s(nd)
         sides = 8 if cone == "pyramid" else 0
 
@@ -523,7 +523,7 @@ def test_dual_bound_is_an_upper_bound(cone, fmax):
             return st, _ipm.ipm_result(nd, cone, sides, 1e-8, st)
 
         st, (x, y, lam, lo, conv, *_) = jax.jit(run)(nd)
-        mp = _cones._Maps(nd, cone, sides)
+        mp = _cones.Maps(nd, cone, sides)
         bound = lambda yy: np.asarray(_certificate.dual_bound(mp, jnp.asarray(yy), lam))
         rng = np.random.default_rng(6)
         y = np.asarray(y)

@@ -19,15 +19,15 @@ OPTS = SolverOptions(backend="jax")
 
 
 def _setup(problem):
-    _, _, _, _, arrays = lp_solve._prepare(problem)
-    return lp_solve._chunk_setup(lp_solve._to_batch_last(lp_solve._sanitize(*arrays)))[1]
+    _, _, _, _, arrays = lp_solve.prepare_jax(problem)
+    return lp_solve.chunk_setup(lp_solve.to_batch_last(lp_solve.sanitize(*arrays)))[1]
 
 
 def _both(problem, tol, mode, config=None):
     @jax.jit
     def run(problem):
         setup = _setup(problem)
-        a, ca = ipm._ipm(setup, OPTS, tol)
+        a, ca = ipm.interior_point(setup, OPTS, tol)
         b, cb = fused.fused_ipm(setup, OPTS, tol, config=config, mode=mode)
         return (a.s, ca, a.iters, a.bad), (b.s, cb, b.iters, b.bad)
 

@@ -45,7 +45,7 @@ def _well_conditioned(rng, batch, dim):
 
 @pytest.mark.parametrize("iterations", [6, 12])
 def test_vertex_crossover_is_optimal_where_it_passes(iterations):
-    """The polish's crossover (``lp.polish._vertex``): from an interior point stopped early,
+    """The polish's crossover (``lp.polish.crossover_vertex``): from an interior point stopped early,
     the vertex of the rows with the largest multipliers, solved by one LU per problem. Where
     it passes its KKT check it is the optimum: its margin equals HiGHS's to VERTEX_TOL; every
     finite vertex is a primal point, so its margin never exceeds HiGHS's by more than that."""
@@ -55,14 +55,14 @@ def test_vertex_crossover_is_optimal_where_it_passes(iterations):
     from jaxstab.testing import random_grasp_problems
 
     p = random_grasp_problems(21, 256, 2, (7, 7), dtype=np.float64)
-    arrays = solve._sanitize(*solve._prepare(p)[4])
-    kernel = solve._kernel(SolverOptions(backend="jax", chunk_size=256), 1e-10)
+    arrays = solve.sanitize(*solve.prepare_jax(p)[4])
+    kernel = solve.jax_kernel(SolverOptions(backend="jax", chunk_size=256), 1e-10)
     setup, data, st = jax.jit(kernel.init)(arrays)
     step = jax.jit(lambda d, s: kernel.step(d)(s))
     for _ in range(iterations):
         st = step(data, st)
     guess = polish.VertexGuess(z=[], s=st.s, lu=st.lu, ll=st.ll, lc=st.lc)
-    zv, sv, ok, better = jax.jit(lambda g: polish._vertex(data, g, 1e-10))(guess)
+    zv, sv, ok, better = jax.jit(lambda g: polish.crossover_vertex(data, g, 1e-10))(guess)
     sv, ok = np.asarray(sv), np.asarray(ok)
     h = np.asarray(highs_margin(p).margin)
     assert ok.mean() >= (0.3 if iterations == 6 else 0.9), ok.mean()  # not vacuous

@@ -294,7 +294,7 @@ def test_unavailable_backend_names_the_fix(monkeypatch):
     def missing():
         raise _native.NativeUnavailable("not built")
 
-    monkeypatch.setattr(_native, "_library", missing)
+    monkeypatch.setattr(_native, "load_library", missing)
     with pytest.raises(_native.NativeUnavailable):
         solve_margin(_draw(1, FAMILIES[1], 2), options=NATIVE)
     with pytest.raises(ValueError, match="backend"):

@@ -9,7 +9,9 @@ The layers, bottom up (README, "Layout"): ``values`` (fingerprints, concreteness
 ``cli``. A module imports only from its own layer or the layers below, at module level and
 inside functions alike (an import inside a function hides a dependency, it does not remove
 it). Between modules there is no import cycle, counting imports inside functions, and no
-module uses a private (``_``-prefixed) name of a module of another layer.
+module uses a private (``_``-prefixed) name of another module: a name shared between modules is
+a plain name (the package's public API is what ``jaxstab`` and its documented modules
+export).
 
 No function is longer than ``MAX_FUNCTION_LINES`` lines of code (its docstring not counted),
 except those listed in ``tools/long_functions.txt`` with the length they had when the limit
@@ -23,7 +25,7 @@ import ast
 import pathlib
 import sys
 
-MAX_LINES = 650  # "about 600": the largest modules are one class each (Scene, Robot)
+MAX_LINES = 600
 MAX_FUNCTION_LINES = 80
 RANK = {
     **{"values": 0, "defaults": 0, "native_library": 0},
@@ -133,6 +135,11 @@ def read_long_list() -> dict[str, int]:
     return out
 
 
+def private(name) -> bool:
+    """A ``_``-prefixed name that is not a dunder."""
+    return bool(name) and name.startswith("_") and not name.startswith("__")
+
+
 def main(argv) -> int:
     verbose = "--verbose" in argv
     files = sorted(PKG.rglob("*.py"))
@@ -165,17 +172,11 @@ def main(argv) -> int:
                     f"{mod}:{line}: imports {target} of a higher layer "
                     f"({layer(target)} above {layer(mod)})"
                 )
-            if name and name.startswith("_") and layer(target) != layer(mod):
-                findings.append(
-                    f"{mod}:{line}: uses the private name {name} of {target} "
-                    f"(layer {layer(target)})"
-                )
+            if private(name) and target != mod:
+                findings.append(f"{mod}:{line}: uses the private name {name} of {target}")
         for target, name, line in lazy:
-            if name and name.startswith("_") and layer(target) != layer(mod):
-                findings.append(
-                    f"{mod}:{line}: uses the private name {name} of {target} "
-                    f"(layer {layer(target)})"
-                )
+            if private(name) and target != mod:
+                findings.append(f"{mod}:{line}: uses the private name {name} of {target}")
             if mod not in ("jaxstab", "jaxstab.__main__") and rank(target) > rank(mod):
                 findings.append(
                     f"{mod}:{line}: imports {target} of a higher layer inside a function "
@@ -194,13 +195,13 @@ def main(argv) -> int:
                 isinstance(node, ast.Attribute)
                 and isinstance(node.value, ast.Name)
                 and node.value.id in aliases
-                and node.attr.startswith("_")
-                and not node.attr.startswith("__")
-                and layer(aliases[node.value.id]) != layer(mod)
+                and private(node.attr)
+                and aliases[node.value.id] != mod
+                and f"{aliases[node.value.id]}.{node.attr}" not in modules
             ):
                 findings.append(
                     f"{mod}:{node.lineno}: uses the private name {node.attr} of "
-                    f"{aliases[node.value.id]} (layer {layer(aliases[node.value.id])})"
+                    f"{aliases[node.value.id]}"
                 )
     for name in sorted(allowed):
         if name not in lengths:

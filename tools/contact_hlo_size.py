@@ -45,7 +45,7 @@ def main():
     sides = 8 if args.cone == "pyramid" else 0
     static = S.jax_static(args.cone, sides, opts, np.dtype(args.dtype))
     t0 = time.perf_counter()
-    lowered = S._solve_flat_jit.lower(*static, arrays)
+    lowered = S.solve_flat_jit.lower(*static, arrays)
     t1 = time.perf_counter()
     cpu1 = time.process_time()
     compiled = lowered.compile()

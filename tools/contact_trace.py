@@ -32,7 +32,7 @@ import jaxstab  # noqa: E402
 from contacts_agreement import family  # noqa: E402
 from jaxstab.problems.contact import flat_arrays  # noqa: E402
 from jaxstab.solvers.socp import solve as S  # noqa: E402
-from jaxstab.solvers.socp.kernels import _kernels  # noqa: E402
+from jaxstab.solvers.socp.kernels import iteration_kernels  # noqa: E402
 
 
 def batch_of(base, ids, B, mates, seed_n):
@@ -71,11 +71,13 @@ def main():
     cone, sides, max_it, compact, tol = static[:5]
     max_it = args.max_it or max_it
     _, _, _, _, _, _, arrays = flat_arrays(p)
-    kernel = S._kernel(cone, sides, max_it, tol)
+    kernel = S.contact_kernel(cone, sides, max_it, tol)
     _, data, st = jax.jit(kernel.init)(arrays)
     step = jax.jit(kernel.step(data))
     resid = jax.jit(
-        lambda st: _kernels(data, cone, sides, max_it, tol).residuals(st.x, st.y, st.z, st.lam)
+        lambda st: iteration_kernels(data, cone, sides, max_it, tol).residuals(
+            st.x, st.y, st.z, st.lam
+        )
     )
     show = [int(i) for i in args.show.split(",")] if args.show else ids[:1]
     slots = [rows.index(i) for i in show]

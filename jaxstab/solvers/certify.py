@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxstab.problems.grasp import GraspProblem
-from jaxstab.solvers.socp.normalize import _INF_MARGIN
+from jaxstab.solvers.socp.normalize import INF_MARGIN
 from jaxstab.solvers.status import Status
 
 
@@ -95,7 +95,7 @@ def certify_contact_answers(problem, cone, sides, margin, s, f, wr, status, opts
     ok = mask & np.isfinite(ref.raw_margin)
     inf = mask & (ref.status == int(Status.INFEASIBLE))
     new_s = np.where(ok, ref.raw_margin, np.asarray(s))
-    new_s = np.where(inf, _INF_MARGIN, new_s)
+    new_s = np.where(inf, INF_MARGIN, new_s)
     new_m = np.where(ok, ref.margin, m_np)
     new_m = np.where(inf, -1.0, new_m)
     new_f = np.where(ok[..., None, None], np.nan_to_num(ref.forces), np.asarray(f))

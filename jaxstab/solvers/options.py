@@ -279,5 +279,5 @@ def backend_of(opts: SolverOptions) -> str:
         )
     if opts.backend is None:
         return "native" if _native.available() else "jax"
-    _native._library()  # raises NativeUnavailable with instructions when not built
+    _native.load_library()  # raises NativeUnavailable with instructions when not built
     return "native"

@@ -7,7 +7,7 @@ through all their iterations with the state on chip: the LP data are read at eac
 (the caches hold them), the state only at the start and the end.
 
 The arithmetic is the interior point's, operation for operation: the same Mehrotra predictor
-and corrector, the same step rule and the same stopping test (``ipm._ipm_parts``, whose start
+and corrector, the same step rule and the same stopping test (``ipm.ipm_parts``, whose start
 and whose final certificate are used unchanged). Only the layout differs: Triton requires every
 array's size to be a power of two, so the ``p`` limit rows are padded to the next power of two
 with rows that take no part: no LP column, slack 1, multiplier 0, and every residual,
@@ -100,7 +100,7 @@ class _Newton(NamedTuple):
 
 
 def _newton(bcol, hu, hl, st: _Block, mask, floor_rel, dual_feedback) -> _Newton:
-    """The residuals and the normal matrix's factor (``ipm._ipm_parts``'s ``step``)."""
+    """The residuals and the normal matrix's factor (``ipm.ipm_parts``'s ``step``)."""
     d = len(bcol)
     bz = _bz(bcol, st.z) if d else jnp.zeros_like(st.su)
     rpu = (hu - bz - st.s[None] - st.su) * mask
@@ -163,7 +163,7 @@ def _step_lengths(st: _Block, dsu, dsl, dsc, dlu, dll, dlc):
 
 def _accept(st: _Block, new: _Block, max_it, tol) -> _Block:
     """``new`` where the problem was running and the step is finite, else ``st``; the flags,
-    the count of iterations and the stopping test of ``ipm._ipm_parts``'s ``step``."""
+    the count of iterations and the stopping test of ``ipm.ipm_parts``'s ``step``."""
     finite = jnp.isfinite(new.s) & jnp.isfinite(_gap(new))
     for zi in new.z:
         finite &= jnp.isfinite(zi)
@@ -183,7 +183,7 @@ def _accept(st: _Block, new: _Block, max_it, tol) -> _Block:
 
 
 def _step(bcol, hu, hl, st: _Block, *, n_rows, max_it, tol, floor_rel, dual_feedback):
-    """One iteration of the interior point (``ipm._ipm_parts``'s ``step``): the predictor
+    """One iteration of the interior point (``ipm.ipm_parts``'s ``step``): the predictor
     (affine scaling), the corrector towards Mehrotra's target, 0.99 of the longest steps."""
     rows = hu.shape[0]
     mask = (jax.lax.broadcasted_iota(jnp.int32, (rows, 1), 0) < (n_rows - 1) // 2).astype(hu.dtype)
@@ -284,7 +284,7 @@ def _padded(setup, state0: State, P: int):
 def fused_iterations(setup, state0: State, *, max_it: int, tol: float, floor_rel: float,
                      dual_feedback: bool, config: Optional[FusedConfig] = None,
                      mode: str = "pallas") -> State:  # fmt: skip
-    """Runs the interior point of ``ipm._ipm_parts`` from ``state0`` to the end for every
+    """Runs the interior point of ``ipm.ipm_parts`` from ``state0`` to the end for every
     problem of the chunk ``setup``; the final :class:`~jaxstab.solvers.lp.ipm.State`.
 
     ``tol``, ``floor_rel`` and ``dual_feedback`` are the interior point's (its tolerance, the
@@ -374,10 +374,10 @@ def _as_state(out, layout: _Layout, p: int) -> State:
 def fused_ipm(setup, opts, tol, *, config: Optional[FusedConfig] = None, mode: str = "pallas"):
     """``ipm._ipm`` with the iterations in :func:`fused_iterations`: the final state (margin
     ``s`` of the final point) and the certificate flag."""
-    from jaxstab.solvers.lp.ipm import _ipm_parts
+    from jaxstab.solvers.lp.ipm import ipm_parts
 
     dtype = setup.hu.dtype
-    state0, _, _, finish = _ipm_parts(setup, opts, tol)
+    state0, _, _, finish = ipm_parts(setup, opts, tol)
     st = fused_iterations(
         setup, state0, max_it=opts.max_iterations, tol=tol,
         floor_rel=1e-13 if dtype == jnp.float64 else 1e-7,

@@ -11,12 +11,12 @@ import jax.numpy as jnp
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.lp.setup import (
-    _bty,
-    _bz,
-    _dual_residual,
-    _normal_matrix,
-    _row_sum,
-    _z_norm_bound,
+    bty,
+    b_times_z,
+    dual_residual,
+    normal_matrix,
+    row_sum,
+    z_norm_bound,
 )
 from jaxstab.solvers.options import SolverOptions
 
@@ -96,7 +96,7 @@ def config(setup, opts: SolverOptions, tol) -> Config:
 
 
 class IpmParts(NamedTuple):
-    """The interior point of :func:`_ipm` in pieces (:func:`_ipm_parts`)."""
+    """The interior point of :func:`interior_point` in pieces (:func:`ipm_parts`)."""
 
     state0: State
     make_step: Callable  # data of _iteration_data -> (State -> State)
@@ -135,7 +135,7 @@ class NewtonSystem(NamedTuple):
 _barrier = jax.lax.optimization_barrier
 
 
-def _ipm(setup, opts: SolverOptions, tol):
+def interior_point(setup, opts: SolverOptions, tol):
     """Mehrotra predictor-corrector on ``max s  s.t.  B z + s <= hu, -B z + s <= hl, s <= 1``.
 
     The start is primal feasible (``z = 0``, ``s`` 0.3 below the smallest slack) and dual
@@ -143,10 +143,10 @@ def _ipm(setup, opts: SolverOptions, tol):
     arithmetic, so the loop runs until the complementarity (the duality gap) is within the
     tolerance. Round-off is handled on both sides: the primal residual of the carried slacks
     is fed back into each step, the dual residual is accounted for in the final certificate.
-    Returns the final state and the certificate flag ``(B,)``. :func:`_ipm_parts` gives its
+    Returns the final state and the certificate flag ``(B,)``. :func:`ipm_parts` gives its
     pieces.
     """
-    state0, make_step, running, finish = _ipm_parts(setup, opts, tol)
+    state0, make_step, running, finish = ipm_parts(setup, opts, tol)
     # The chunk iterates as a whole for `compact_after` iterations; then the problems still
     # running are gathered into a smaller batch once they fit in it (_batching).
     st = _batching.iterate_shrinking(
@@ -160,8 +160,8 @@ def _iteration_data(setup):
     return (setup.bcol, setup.hu, setup.hl)
 
 
-def _ipm_parts(setup, opts: SolverOptions, tol) -> IpmParts:
-    """The interior point of :func:`_ipm` in pieces: ``(state0, make_step, running, finish)``.
+def ipm_parts(setup, opts: SolverOptions, tol) -> IpmParts:
+    """The interior point of :func:`interior_point` in pieces: ``(state0, make_step, running, finish)``.
 
     ``state0`` is the start for the chunk ``setup``; ``make_step(data)`` the iteration
     ``state -> state`` for any batch ``data`` of :func:`_iteration_data` (the chunk's, or
@@ -224,12 +224,12 @@ def _dual_slop(setup, st):
     """How much the dual residual can add to the gap's bound on the error of ``s``.
 
     For any primal point ``x``, ``c'x <= h'lambda + r_d'x``, so the gap plus
-    ``|r_d| |x*|`` (``|z*|`` bounded by :func:`_z_norm_bound`) bounds the distance of ``s``
+    ``|r_d| |x*|`` (``|z*|`` bounded by :func:`z_norm_bound`) bounds the distance of ``s``
     to the optimum.
     """
-    *rdz, rds = _dual_residual(setup.bcol, st.lu, st.ll, st.lc)
+    *rdz, rds = dual_residual(setup.bcol, st.lu, st.ll, st.lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))
-    bound = _z_norm_bound(setup.hu, setup.hl, setup.zmax, setup.n_box, st.s)
+    bound = z_norm_bound(setup.hu, setup.hl, setup.zmax, setup.n_box, st.s)
     return rz * bound + jnp.abs(rds) * (1.0 + jnp.abs(st.s))
 
 
@@ -241,14 +241,14 @@ def _newton_system(cfg: Config, bcol, hu, hl, st) -> NewtonSystem:
     # long step along a badly conditioned direction leaves the slacks out of step with
     # z. Feeding them back makes each step remove a fraction ``ap`` of the drift instead
     # of letting it accumulate (without it, z could end far from the slacks' point).
-    bz = _bz(bcol, st.z) if d else jnp.zeros_like(su)
+    bz = b_times_z(bcol, st.z) if d else jnp.zeros_like(su)
     rpu = hu - bz - st.s[None] - su
     rpl = hl + bz - st.s[None] - sl
     rpc = 1.0 - st.s - sc
-    mat, diag_max = _normal_matrix(bcol, lu / su, ll / sl, lc / sc)
+    mat, diag_max = normal_matrix(bcol, lu / su, ll / sl, lc / sc)
     L = _barrier(_linalg.cholesky(mat, cfg.floor_rel * diag_max + jnp.finfo(dtype).tiny))
     if cfg.dual_feedback:
-        *rdz, rds = _dual_residual(bcol, lu, ll, lc)
+        *rdz, rds = dual_residual(bcol, lu, ll, lc)
     else:
         rdz, rds = [0.0] * d, 0.0
     return NewtonSystem(L=L, rpu=rpu, rpl=rpl, rpc=rpc, rdz=rdz, rds=rds)
@@ -260,12 +260,12 @@ def _direction(cfg: Config, bcol, st, ns: NewtonSystem, live, rcu, rcl, rcc) -> 
     su, sl, sc, lu, ll, lc = st.su, st.sl, st.sc, st.lu, st.ll, st.lc
     rpu, rpl, rpc = ns.rpu, ns.rpl, ns.rpc
     qu, ql, qc = (rcu - lu * rpu) / su, (rcl - ll * rpl) / sl, (rcc - lc * rpc) / sc
-    rhs = [r - g for r, g in zip(ns.rdz, _bty(bcol, qu - ql))]
+    rhs = [r - g for r, g in zip(ns.rdz, bty(bcol, qu - ql))]
     rhs.append(ns.rds - (jnp.sum(qu + ql, axis=0) + qc))
     dx = _barrier(_linalg.cholesky_solve(ns.L, rhs))
     dz, ds = dx[:d], dx[d]
     once = _linalg.computed_once
-    bdz = once(live, _bz(bcol, dz), jnp.zeros_like(su)) if d else jnp.zeros_like(su)
+    bdz = once(live, b_times_z(bcol, dz), jnp.zeros_like(su)) if d else jnp.zeros_like(su)
     dsu = rpu - bdz - ds[None]
     dsl = rpl + bdz - ds[None]
     dsc = rpc - ds
@@ -301,7 +301,7 @@ def _centering_target(cfg: Config, st, aff: Direction, ap, ad, live):
     su, sl, sc, lu, ll, lc = st.su, st.sl, st.sc, st.lu, st.ll, st.lc
     n_rows = cfg.n_rows
     mu = _gap(st) / n_rows
-    gap_aff = _row_sum(
+    gap_aff = row_sum(
         (su + ap[None] * aff.dsu) * (lu + ad[None] * aff.dlu)
         + (sl + ap[None] * aff.dsl) * (ll + ad[None] * aff.dll)
     ) + (sc + ap * aff.dsc) * (lc + ad * aff.dlc)
@@ -383,7 +383,7 @@ def _finish(cfg: Config, setup, st):
     # round-off). The certificate is checked again with the slacks recomputed from z (the
     # carried slacks can drift in float32 on ill-conditioned problems).
     hu, hl, tol = setup.hu, setup.hl, cfg.tol
-    bz = _bz(setup.bcol, st.z) if cfg.d else jnp.zeros_like(hu)
+    bz = b_times_z(setup.bcol, st.z) if cfg.d else jnp.zeros_like(hu)
     s_primal = jnp.minimum(jnp.minimum(jnp.min(hu - bz, axis=0), jnp.min(hl + bz, axis=0)), 1.0)
     s_ipm = st.s
     true_gap = (

@@ -47,7 +47,7 @@ def ffi_target_names() -> tuple:
 
 
 @functools.lru_cache(maxsize=None)
-def _library() -> ctypes.CDLL:
+def load_library() -> ctypes.CDLL:
     lib = _lib.load()  # raises NativeUnavailable with instructions when not built
     for name, symbol in (*_TARGETS.values(), *_FAMILY_TARGETS.values()):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
@@ -57,13 +57,13 @@ def _library() -> ctypes.CDLL:
 def library() -> ctypes.CDLL:
     """The loaded native library with the grasp LP's FFI targets registered; raises
     :class:`~jaxstab.native_library.NativeUnavailable` where none is built."""
-    return _library()
+    return load_library()
 
 
 def available() -> bool:
     """Whether the native kernels can be loaded."""
     try:
-        _library()
+        load_library()
     except (NativeUnavailable, OSError):
         return False
     return True
@@ -105,7 +105,7 @@ def margin_lp(
       ``(N, n)``, ``(N,)`` int32, ``(N,)`` int32, ``(N, n + m)`` twice and ``(N, 6)``: the
       multipliers of the upper and lower limit rows and of the balance (the JVP rule's input).
     """
-    _library()
+    load_library()
     dtype = np.dtype(G.dtype)
     if dtype not in _TARGETS:
         raise ValueError(f"native kernel: expected float32 or float64 data, got {dtype}")
@@ -185,7 +185,7 @@ def margin_lp_family(
       :func:`margin_lp` returns for the same LPs, to round-off (``steps``: the simplex steps
       of each, warm or cold).
     """
-    _library()
+    load_library()
     dtype = np.dtype(G.dtype)
     if dtype not in _FAMILY_TARGETS:
         raise ValueError(f"native kernel: expected float32 or float64 data, got {dtype}")
@@ -237,7 +237,7 @@ def margin_lp_host(
     copied only where not C-contiguous). Returns the same eight outputs, as numpy arrays;
     with ``multipliers=False`` the last three (``pu, pl, y``) are ``None``, neither allocated
     nor written. The FFI handler and this entry point run the same code (``csrc/ffi.cc``)."""
-    lib = _library()
+    lib = load_library()
     arrays = [np.ascontiguousarray(a) for a in (G, JT, tlo, thi, wlo, whi, wext, toff)]
     dtype = arrays[0].dtype
     if dtype not in _HOST_DTYPES or any(a.dtype != dtype for a in arrays):

@@ -13,17 +13,17 @@ from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.lp.setup import (
     IterationData,
-    _bty,
-    _bz,
-    _dual_residual,
-    _normal_matrix,
-    _row_scales,
-    _z_norm_bound,
+    bty,
+    b_times_z,
+    dual_residual,
+    normal_matrix,
+    row_scales,
+    z_norm_bound,
 )
 
 
 class VertexGuess(NamedTuple):
-    """Where :func:`_vertex` starts (batch-last): the point ``z`` (``d`` arrays ``(B,)``), its
+    """Where :func:`crossover_vertex` starts (batch-last): the point ``z`` (``d`` arrays ``(B,)``), its
     margin ``s`` and the multipliers ``lu, ll (p, B)``, ``lc (B,)`` that pick the active rows."""
 
     z: list
@@ -43,7 +43,7 @@ class Multipliers(NamedTuple):
 
 
 class Polished(NamedTuple):
-    """What :func:`_polish` returns: the point ``z`` (``d`` arrays ``(B,)``), the certificate
+    """What :func:`polish_point` returns: the point ``z`` (``d`` arrays ``(B,)``), the certificate
     flag ``certified (B,)`` and the multipliers (corrected where that certified them)."""
 
     z: list
@@ -61,7 +61,7 @@ class DualCertificate(NamedTuple):
 
 
 class Vertex(NamedTuple):
-    """What :func:`_vertex` returns: the vertex ``z`` (``d`` arrays ``(B,)``), its margin ``s``,
+    """What :func:`crossover_vertex` returns: the vertex ``z`` (``d`` arrays ``(B,)``), its margin ``s``,
     its KKT check ``ok`` and whether it beats the interior point (``better``), each ``(B,)``."""
 
     z: list
@@ -80,7 +80,7 @@ class _RescueCarry(NamedTuple):
     tried: jax.Array
 
 
-def _polish(setup, st, tol, conv) -> Polished:
+def polish_point(setup, st, tol, conv) -> Polished:
     """The final point's accuracy and certificate, after the interior point.
 
     1. :func:`_project_to_face`: the interior point is moved onto the face of the rows it
@@ -91,7 +91,7 @@ def _polish(setup, st, tol, conv) -> Polished:
        of the point's margin.
     3. :func:`_rescue`: the few problems that neither this nor the interior point's own
        certificate ``conv`` covers (a few per thousand) are gathered into a small batch and
-       tried at the vertex the largest multipliers identify (:func:`_vertex`, a crossover
+       tried at the vertex the largest multipliers identify (:func:`crossover_vertex`, a crossover
        with a KKT check).
 
     Returns the point ``z`` (every candidate is an exact primal point, so the margin stays a
@@ -108,10 +108,10 @@ def _polish(setup, st, tol, conv) -> Polished:
     return Polished(z, certified, multipliers)
 
 
-def _slack_margin(setup, z):
+def slack_margin(setup, z):
     """``min(1, smallest normalized slack)`` of the point ``w = wp + N z``: the LP's ``s`` at
     ``z``, a value it attains exactly."""
-    bz = _bz(setup.bcol, z) if z else jnp.zeros_like(setup.hu)
+    bz = b_times_z(setup.bcol, z) if z else jnp.zeros_like(setup.hu)
     return jnp.minimum(
         jnp.minimum(jnp.min(setup.hu - bz, axis=0), jnp.min(setup.hl + bz, axis=0)), 1.0
     )
@@ -138,21 +138,21 @@ def _project_to_face(setup, st):
     z0, s0 = st.z, st.s  # _ipm's finish returns the margin of its own z
     if not d:
         return z0, s0
-    bz0 = _bz(bcol, z0)
+    bz0 = b_times_z(bcol, z0)
     gu, gl, gc = hu - bz0 - s0[None], hl + bz0 - s0[None], 1.0 - s0  # the rows' slacks at the point
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
     mu = jnp.where(st.lu > gu, one, zero)
     ml = jnp.where(st.ll > gl, one, zero)
     mc = jnp.where(st.lc > gc, one, zero)
-    mat, diag_max = _normal_matrix(bcol, mu, ml, mc)
+    mat, diag_max = normal_matrix(bcol, mu, ml, mc)
     reg = 1e-6 * diag_max + jnp.finfo(dtype).tiny
     for a in range(d + 1):
         mat[a][a] = mat[a][a] + reg
     ru, rl = mu * gu, ml * gl
-    rhs = _bty(bcol, ru - rl) + [jnp.sum(ru + rl, axis=0) + mc * gc]
+    rhs = bty(bcol, ru - rl) + [jnp.sum(ru + rl, axis=0) + mc * gc]
     dx = _linalg.cholesky_solve(_linalg.cholesky(mat, reg), rhs)
     zf = [a + b for a, b in zip(z0, dx[:d])]
-    sf = _slack_margin(setup, zf)
+    sf = slack_margin(setup, zf)
     better = jnp.isfinite(sf) & (sf > s0)
     for x in zf:
         better &= jnp.isfinite(x)
@@ -178,18 +178,18 @@ def _dual_certificate(setup, st, s_best, tol) -> DualCertificate:
     dtype = hu.dtype
     lu, ll, lc = st.lu, st.ll, st.lc
     for _ in range(2):
-        mat, diag_max = _normal_matrix(bcol, lu, ll, lc)
+        mat, diag_max = normal_matrix(bcol, lu, ll, lc)
         u = _linalg.cholesky_solve(
             _linalg.cholesky(mat, 1e-7 * diag_max + jnp.finfo(dtype).tiny),
-            _dual_residual(bcol, lu, ll, lc),
+            dual_residual(bcol, lu, ll, lc),
         )
-        bu = _bz(bcol, u[:d]) if d else jnp.zeros_like(hu)
+        bu = b_times_z(bcol, u[:d]) if d else jnp.zeros_like(hu)
         lu = jnp.maximum(lu * (1.0 + bu + u[d][None]), 0.0)
         ll = jnp.maximum(ll * (1.0 - bu + u[d][None]), 0.0)
         lc = jnp.maximum(lc * (1.0 + u[d]), 0.0)
-    rd2 = _dual_residual(bcol, lu, ll, lc)
+    rd2 = dual_residual(bcol, lu, ll, lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rd2[:d]], jnp.zeros_like(rd2[d])))
-    slop = rz * _z_norm_bound(hu, hl, setup.zmax, setup.n_box, s_best) + jnp.abs(rd2[d]) * (
+    slop = rz * z_norm_bound(hu, hl, setup.zmax, setup.n_box, s_best) + jnp.abs(rd2[d]) * (
         1.0 + jnp.abs(s_best)
     )
     dual_bound = (jnp.sum(lu * hu + ll * hl, axis=0) + lc) + slop
@@ -210,7 +210,7 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
     """The uncertified problems of a chunk, tried at the vertex of their largest multipliers.
 
     They are gathered, ``B // RESCUE_FRACTION`` at a time (in their order; one round almost
-    always suffices), into a small batch where :func:`_vertex` is solved; a vertex that
+    always suffices), into a small batch where :func:`crossover_vertex` is solved; a vertex that
     passes its KKT check, or whose margin is better than ``s_best`` by more than its
     round-off, replaces the point, and the dual bound is checked again against its margin.
     Every such problem gets its round, and each one's arithmetic is its own (the batch's
@@ -239,7 +239,7 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
         sub_st = VertexGuess(
             z=[take(x) for x in z], s=take(s_best), lu=take(st.lu), ll=take(st.ll), lc=take(st.lc)
         )
-        zv, sv, ok, better = _vertex(sub, sub_st, tol)
+        zv, sv, ok, better = crossover_vertex(sub, sub_st, tol)
         mine = take(todo)
         use = mine & (ok | better)
         z = [put(x, jnp.where(use, a, take(x))) for x, a in zip(z, zv)]
@@ -260,7 +260,7 @@ def _rescue(setup, st, tol, z, s_best, certified, dual_bound):
     return out.z, out.certified, out.by_bound
 
 
-def _vertex(setup, st, tol) -> Vertex:
+def crossover_vertex(setup, st, tol) -> Vertex:
     """Crossover to the vertex that the interior point identifies, with a KKT check.
 
     The ``d + 1`` rows with the largest multipliers are taken as the active set; the vertex
@@ -305,7 +305,7 @@ def _vertex(setup, st, tol) -> Vertex:
     x = [x_mat[:, i] for i in range(d + 1)]
     lam_act = [lam_mat[:, i, 0] for i in range(d + 1)]
     zv = x[:d]
-    s_v = _slack_margin(setup, zv)
+    s_v = slack_margin(setup, zv)
     s_ipm = st.s
     scale = 1.0 + jnp.abs(s_v)
 
@@ -349,7 +349,7 @@ def _vertex(setup, st, tol) -> Vertex:
     return Vertex(zv, s_v, ok, better)
 
 
-def _multipliers(setup, G, JT, pu, pl):
+def equality_multipliers(setup, G, JT, pu, pl):
     """Equality multipliers ``y`` from stationarity in ``w``: ``G^T y = -d/dw sum pi g``.
 
     Solved through the normalized balance: ``G^T = sigma_w^{-1} G_n^T row_scale`` with
@@ -363,7 +363,7 @@ def _multipliers(setup, G, JT, pu, pl):
     return -_linalg.solve_upper(setup.R, qtg, setup.rank_tol) / setup.row_scale
 
 
-def _lagrangian(data, w, pu, pl, y):
+def lagrangian(data, w, pu, pl, y):
     """The data-dependent part of the Lagrangian at fixed primal and dual values.
 
     ``data`` holds batch-last arrays ``G, JT, lo, hi, wext, toff``; the optimal value's
@@ -371,7 +371,7 @@ def _lagrangian(data, w, pu, pl, y):
     """
     G, JT, lo, hi, wext, toff = data
     n = JT.shape[0]
-    sigma = _row_scales(lo, hi, n)
+    sigma = row_scales(lo, hi, n)
     v = jnp.concatenate([jnp.sum(JT * w[None], axis=1) + toff, w], axis=0)
     value = jnp.sum(pu * (hi - v) / sigma + pl * (v - lo) / sigma, axis=0)
     return value + jnp.sum(y * (jnp.sum(G * w[None], axis=1) + wext), axis=0)

@@ -61,7 +61,7 @@ class IterationData:
 )
 @dataclasses.dataclass(frozen=True)
 class Setup:
-    """The normalized LP of a chunk of ``B`` problems (:func:`_setup` says how it is formed).
+    """The normalized LP of a chunk of ``B`` problems (:func:`setup_lp` says how it is formed).
 
     Attributes:
       v0: ``(p, B)``: torques and wrenches of the least-norm balanced ``wp``.
@@ -126,7 +126,7 @@ class ChunkAnswer(NamedTuple):
     y: Array
 
 
-def _row_scales(lo, hi, n):
+def row_scales(lo, hi, n):
     """``sigma = max(r, delta)`` for each row; ``delta`` guards limits of zero width.
 
     ``lo``, ``hi``: shape ``(p, B)`` with the ``n`` torque rows first, then the wrench rows.
@@ -148,7 +148,7 @@ def _row_scales(lo, hi, n):
     return jnp.maximum(r, delta)
 
 
-def _setup(G, JT, lo, hi, wext, toff):
+def setup_lp(G, JT, lo, hi, wext, toff):
     """Normalized LP data in batch-last layout, written as unrolled loops over the small axes.
 
     The wrench variables are first expressed in units of their box half-widths,
@@ -178,7 +178,7 @@ def _setup(G, JT, lo, hi, wext, toff):
     dtype = G.dtype
     eps = jnp.finfo(dtype).eps
     tiny = jnp.finfo(dtype).tiny
-    sigma = _row_scales(lo, hi, n)
+    sigma = row_scales(lo, hi, n)
     sw = sigma[n:]  # (m, B): w = sw * u
     # Rows of the balance in u units, each scaled to unit norm (a zero row stays zero).
     gu = [G[j] * sw for j in range(6)]
@@ -301,7 +301,7 @@ def _lp_columns(JT, sigma, ucols, wp, toff, tiny, dtype):
     return bcol, zscale, t0
 
 
-def _limit_values(setup, bz):
+def limit_values(setup, bz):
     """The torques and wrenches ``v = v0 + sigma * (B z)`` of the point ``w = wp + N z``
     (``bz = B z``; the rows of ``B`` are the limits' rows in normalized units), as
     ``(torques (n, B), wrenches (m, B))``. Read off the LP's own rows, so that no ``J^T w``
@@ -311,7 +311,7 @@ def _limit_values(setup, bz):
     return v[:n], v[n:]
 
 
-def _z_norm_bound(hu, hl, zmax, n_box, s_low):
+def z_norm_bound(hu, hl, zmax, n_box, s_low):
     """An upper bound of ``|z|_2`` at any point of the LP whose ``s >= s_low``.
 
     The box rows of the LP are the rows of ``U D^{-1}`` with ``U`` orthonormal and ``D`` the
@@ -325,7 +325,7 @@ def _z_norm_bound(hu, hl, zmax, n_box, s_low):
     return zmax * jnp.sqrt(jnp.sum(reach * reach, axis=0))
 
 
-def _normal_matrix(bcol, w_up, w_lo, w_cap):
+def normal_matrix(bcol, w_up, w_lo, w_cap):
     """``A^T diag(w) A`` for the LP rows ``[B_i, 1]`` (upper), ``[-B_i, 1]`` (lower) and
     ``[0, 1]`` (the cap), as nested lists of ``(B,)`` arrays, with its largest diagonal entry."""
     d = len(bcol)
@@ -340,7 +340,7 @@ def _normal_matrix(bcol, w_up, w_lo, w_cap):
     return mat, functools.reduce(jnp.maximum, [mat[i][i] for i in range(d + 1)])
 
 
-def _row_sum(x):
+def row_sum(x):
     """``jnp.sum(x, axis=0)`` for a few rows, written out as elementwise additions.
 
     Used for the interior point's predicted gap, a sum of a product of eight ``(p, B)``
@@ -351,18 +351,18 @@ def _row_sum(x):
     return functools.reduce(jnp.add, [x[i] for i in range(x.shape[0])])
 
 
-def _bz(bcol, z):
+def b_times_z(bcol, z):
     """``B z`` for the column list ``bcol`` (each ``(p, B)``) and ``z`` a list of ``(B,)``."""
     if not bcol:
         return None
     return functools.reduce(jnp.add, [c * zi[None] for c, zi in zip(bcol, z)])
 
 
-def _bty(bcol, y):
+def bty(bcol, y):
     """``B^T y`` as a list of ``(B,)`` arrays, for ``y (p, B)``."""
     return [jnp.sum(c * y, axis=0) for c in bcol]
 
 
-def _dual_residual(bcol, lu, ll, lc):
+def dual_residual(bcol, lu, ll, lc):
     """``c - A^T lam`` of the LP, as ``d`` components for ``z`` then the one for ``s``."""
-    return [-g for g in _bty(bcol, lu - ll)] + [1.0 - jnp.sum(lu + ll, axis=0) - lc]
+    return [-g for g in bty(bcol, lu - ll)] + [1.0 - jnp.sum(lu + ll, axis=0) - lc]

@@ -9,9 +9,16 @@ import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
-from jaxstab.solvers.lp.ipm import _ipm
-from jaxstab.solvers.lp.polish import _multipliers
-from jaxstab.solvers.lp.setup import ChunkAnswer, ChunkInputs, _bty, _bz, _limit_values, _setup
+from jaxstab.solvers.lp.ipm import interior_point
+from jaxstab.solvers.lp.polish import equality_multipliers
+from jaxstab.solvers.lp.setup import (
+    ChunkAnswer,
+    ChunkInputs,
+    bty,
+    b_times_z,
+    limit_values,
+    setup_lp,
+)
 from jaxstab.solvers.options import SolverOptions
 from jaxstab.solvers.status import Status
 
@@ -57,7 +64,7 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol) -> SmoothPo
     barrier = jax.lax.optimization_barrier
 
     def value(z):
-        bz = _bz(bcol, z)
+        bz = b_times_z(bcol, z)
         gu, gl = (hu - bz, hl + bz) if d else (hu, hl)
         gmin = jnp.minimum(jnp.minimum(jnp.min(gu, axis=0), jnp.min(gl, axis=0)), 1.0)
         eu, el = jnp.exp(-(gu - gmin[None]) / T), jnp.exp(-(gl - gmin[None]) / T)
@@ -70,7 +77,7 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol) -> SmoothPo
 
     def body(carry):
         z, f, pu, pl, lm, it, done = carry
-        grad = _bty(bcol, pl - pu)
+        grad = bty(bcol, pl - pu)
         wsum = pu + pl
         mat = [[None] * d for _ in range(d)]
         for a in range(d):
@@ -110,18 +117,18 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol) -> SmoothPo
     return SmoothPoint(out.z, out.f, out.pu, out.pl)
 
 
-def _chunk_smooth(opts, tol, temperature, arrays) -> ChunkAnswer:
+def chunk_smooth(opts, tol, temperature, arrays) -> ChunkAnswer:
     """The smooth margin on one chunk: the 9 arrays of a :class:`ChunkInputs` (batch-last) to
     a :class:`ChunkAnswer` (the same outputs as the LP's chunk)."""
     inputs = ChunkInputs(*_linalg.materialized(arrays))
     invalid, G, JT = inputs.invalid, inputs.G, inputs.JT
     lo = jnp.concatenate([inputs.tlo, inputs.wlo], axis=0)
     hi = jnp.concatenate([inputs.thi, inputs.whi], axis=0)
-    setup = _setup(G, JT, lo, hi, inputs.wext, inputs.toff)
-    st, conv = _ipm(setup, opts, tol)
+    setup = setup_lp(G, JT, lo, hi, inputs.wext, inputs.toff)
+    st, conv = interior_point(setup, opts, tol)
     z, value, pu, pl = _smooth_newton(setup, st.z, temperature, opts, tol)
-    torques, w = _limit_values(setup, _bz(setup.bcol, z))
-    y = _multipliers(setup, G, JT, pu, pl)
+    torques, w = limit_values(setup, b_times_z(setup.bcol, z))
+    y = equality_multipliers(setup, G, JT, pu, pl)
     infeasible = setup.inconsistent & ~invalid
     unusable = invalid | infeasible
     status = jnp.where(setup.rank_deficient, Status.RANK_DEFICIENT, Status.CONVERGED)

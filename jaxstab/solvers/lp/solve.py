@@ -31,7 +31,7 @@ The margin LP of :class:`~jaxstab.GraspProblem` is solved in four steps.
    active (where that set is right, its margin is then exact to round-off; otherwise the
    interior point's own point is kept, within the gap), the multipliers are corrected so that weak
    duality bounds the optimum, and the few problems neither certificate covers are tried at
-   the vertex of their largest multipliers (:func:`~jaxstab.solvers.lp.polish._polish`).
+   the vertex of their largest multipliers (:func:`~jaxstab.solvers.lp.polish.polish_point`).
 
 Gradients come from the envelope theorem (docs/architecture.md): the optimal value's derivative with
 respect to any problem data is the derivative of the Lagrangian at the optimal primal and dual
@@ -68,10 +68,10 @@ from jaxstab.solvers import pinned as _pinned
 from jaxstab.solvers import pipeline
 from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.lp import native as _native
-from jaxstab.solvers.lp.ipm import _ipm_parts
-from jaxstab.solvers.lp.polish import _lagrangian, _multipliers, _polish, _slack_margin
-from jaxstab.solvers.lp.setup import _bz, _limit_values, _setup
-from jaxstab.solvers.lp.smooth import _chunk_smooth
+from jaxstab.solvers.lp.ipm import ipm_parts
+from jaxstab.solvers.lp.polish import lagrangian, equality_multipliers, polish_point, slack_margin
+from jaxstab.solvers.lp.setup import b_times_z, limit_values, setup_lp
+from jaxstab.solvers.lp.smooth import chunk_smooth
 from jaxstab.solvers.options import SolverOptions, backend_of, chunk_size_of
 from jaxstab.solvers.status import Status, status_codes
 
@@ -151,7 +151,7 @@ def prepare(problem: GraspProblem, xp=jnp, scan: bool = True):
     return batch, m, n, dtype, tuple(flat(f, t) for f, t in zip(fields, trailing))
 
 
-def _prepare(problem: GraspProblem):
+def prepare_jax(problem: GraspProblem):
     """:func:`prepare` in JAX."""
     return prepare(problem, jnp)
 
@@ -161,7 +161,7 @@ def prepare_host(problem: GraspProblem, scan: bool = True):
     return prepare(problem, np, scan)
 
 
-def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
+def sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     """Flags invalid problems (NaN/inf, lo > hi) and replaces their data by a harmless one.
 
     Batch-first (flat batch ``(N, ...)``), applied once to the whole batch before it is cut
@@ -192,15 +192,15 @@ def _sanitize(G, JT, tlo, thi, wlo, whi, wext, toff):
     return invalid, G, JT, tlo, thi, wlo, whi, fix(wext, 0.0), fix(toff, 0.0)
 
 
-def _chunk_setup(arrays):
-    """``(inputs, setup)`` of one chunk (batch-last, data cleaned by :func:`_sanitize`)."""
+def chunk_setup(arrays):
+    """``(inputs, setup)`` of one chunk (batch-last, data cleaned by :func:`sanitize`)."""
     # The chunk's slice of the batch, copied out once (_linalg.materialized): consumers that
     # read it through the loop's dynamic slice are not vectorized by XLA's CPU backend.
     inputs = _linalg.materialized(arrays)
     invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
     lo = jnp.concatenate([tlo, wlo], axis=0)
     hi = jnp.concatenate([thi, whi], axis=0)
-    return inputs, _setup(G, JT, lo, hi, wext, toff)
+    return inputs, setup_lp(G, JT, lo, hi, wext, toff)
 
 
 def _chunk_answer(tol, inputs, setup, st, conv):
@@ -208,10 +208,10 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     certificate ``conv``: the polish, then margins, wrenches, torques, statuses and the
     multipliers of the JVP rule."""
     invalid, G, JT, tlo, thi, wlo, whi, wext, toff = inputs
-    z, conv, (lu, ll, lc) = _polish(setup, st, tol, conv)
-    st = st._replace(lu=lu, ll=ll, lc=lc, s=_slack_margin(setup, z))
-    torques, w = _limit_values(setup, _bz(setup.bcol, z) if z else None)
-    y = _multipliers(setup, G, JT, st.lu, st.ll)
+    z, conv, (lu, ll, lc) = polish_point(setup, st, tol, conv)
+    st = st._replace(lu=lu, ll=ll, lc=lc, s=slack_margin(setup, z))
+    torques, w = limit_values(setup, b_times_z(setup.bcol, z) if z else None)
+    y = equality_multipliers(setup, G, JT, st.lu, st.ll)
     floor = jnp.finfo(w.dtype).min
     infeasible = setup.inconsistent & ~invalid
     status = status_codes(
@@ -230,34 +230,34 @@ def _chunk_answer(tol, inputs, setup, st, conv):
     return margin, w, torques, status, st.iters, pu, pl, y
 
 
-def _to_batch_last(arrays):
+def to_batch_last(arrays):
     return tuple(jnp.moveaxis(a, 0, -1) for a in arrays)
 
 
-def _kernel(opts: SolverOptions, tol) -> Kernel:
+def jax_kernel(opts: SolverOptions, tol) -> Kernel:
     """The JAX interior point as a :class:`~jaxstab.solvers.driver.Kernel`. Inputs: a chunk of
-    the 9 arrays of :func:`_sanitize` (batch-first); outputs: :func:`_chunk_answer`'s."""
+    the 9 arrays of :func:`sanitize` (batch-first); outputs: :func:`_chunk_answer`'s."""
     max_it = opts.max_iterations
 
     def init(inputs):
-        _, setup = _chunk_setup(_to_batch_last(inputs))
-        state0 = _ipm_parts(setup, opts, tol)[0]
+        _, setup = chunk_setup(to_batch_last(inputs))
+        state0 = ipm_parts(setup, opts, tol)[0]
         return setup, setup.iteration_data(), state0
 
     def step(data):
-        make_step = _ipm_parts(data, opts, tol)[1]
+        make_step = ipm_parts(data, opts, tol)[1]
         return make_step((data.bcol, data.hu, data.hl))
 
     def running(st):
         return ~st.done & (st.iters < max_it)
 
     def finish(inputs, setup, st):
-        return _ipm_parts(setup, opts, tol)[3](st)
+        return ipm_parts(setup, opts, tol)[3](st)
 
     def answer(inputs, setup, result):
         st, conv = result
         # (the chunk's inputs copied out again rather than kept through the iterations)
-        outs = _chunk_answer(tol, _linalg.materialized(_to_batch_last(inputs)), setup, st, conv)
+        outs = _chunk_answer(tol, _linalg.materialized(to_batch_last(inputs)), setup, st, conv)
         return tuple(jnp.moveaxis(o, -1, 0) for o in outs)
 
     return Kernel(init, step, running, finish, answer)
@@ -281,8 +281,8 @@ def _envelope_tangent(flat_primals, flat_tangents, w, pu, pl, y):
         )
         lo = jnp.concatenate([tlo, wlo], axis=-1)
         hi = jnp.concatenate([thi, whi], axis=-1)
-        data = _to_batch_last((G, JT, lo, hi, wext, toff))
-        return _lagrangian(data, *_to_batch_last((w, pu, pl, y)))
+        data = to_batch_last((G, JT, lo, hi, wext, toff))
+        return lagrangian(data, *to_batch_last((w, pu, pl, y)))
 
     consts = [jax.lax.stop_gradient(x) for x in (w, pu, pl, y)]
     w, pu, pl, y = consts
@@ -305,20 +305,20 @@ def _solve(static, flat):
         return driver.run_sharded(run_batch, tuple(flat)) if opts.shard else run_batch(tuple(flat))
     chunk = chunk_size_of(opts)
     if temperature is None:
-        kernel = _kernel(opts, tol)
+        kernel = jax_kernel(opts, tol)
         packs = chunk <= PACK_MAX_CHUNK and opts.compact_after < opts.max_iterations
         pack_from = 1 if packs else np.inf
         run_batch = lambda arrays: driver.run(
             kernel, arrays, chunk, first=opts.compact_after, pack_from=pack_from
         )
     else:
-        smooth = functools.partial(_chunk_smooth, opts, tol, float(temperature))
+        smooth = functools.partial(chunk_smooth, opts, tol, float(temperature))
         run_batch = lambda arrays: driver.run_chunked(
-            lambda ch: tuple(jnp.moveaxis(o, -1, 0) for o in smooth(_to_batch_last(ch))),
+            lambda ch: tuple(jnp.moveaxis(o, -1, 0) for o in smooth(to_batch_last(ch))),
             arrays,
             chunk,
         )
-    arrays = _sanitize(*flat)
+    arrays = sanitize(*flat)
     return driver.run_sharded(run_batch, arrays) if opts.shard else run_batch(arrays)
 
 

@@ -67,7 +67,7 @@ def _half_width(lo, hi):
     return np.maximum(r, 1e-6 * np.maximum(mag, gmax) + 1e3 * np.finfo(np.float64).tiny)
 
 
-def _phi(s):
+def margin_phi(s):
     if s >= 0:
         return s
     if not np.isfinite(s):
@@ -436,7 +436,7 @@ def reference_margin(problem, *, cone="exact", pyramid_sides=8, mask=None) -> Re
         s, x, st = solve(d)
         status[b] = st
         raw[b] = s
-        margin[b] = _phi(s) if st != OTHER else np.nan
+        margin[b] = margin_phi(s) if st != OTHER else np.nan
         if x is not None:
             forces[b] = x[: 3 * c].reshape(c, 3)
             wr[b] = x[3 * c : 3 * c + m]

@@ -113,7 +113,7 @@ def _flat_fields(problem: GraspProblem):
     )
 
 
-class _Pattern:
+class Pattern:
     """Column-wise sparsity pattern of the margin LP for one ``(m, n)`` and nonzero pattern."""
 
     def __init__(self, m: int, n: int, g_mask: np.ndarray, jt_mask: np.ndarray):
@@ -225,7 +225,7 @@ def to_standard_form(problem: GraspProblem, mask=None):
         idx = np.flatnonzero(mk.reshape(-1))
     g_mask = np.any(f["G"][idx] != 0, axis=0) if len(idx) else np.ones((6, m), bool)
     jt_mask = np.any(f["JT"][idx] != 0, axis=0) if len(idx) else np.ones((n, m), bool)
-    pat = _Pattern(m, n, g_mask, jt_mask)
+    pat = Pattern(m, n, g_mask, jt_mask)
     val, lo, hi = pat.values(f, idx)
     return pat, val, lo, hi, idx, batch
 
@@ -233,7 +233,7 @@ def to_standard_form(problem: GraspProblem, mask=None):
 _HIGHS = None
 
 
-def _highs():
+def shared_highs():
     """The one reused ``Highs`` object, with the fastest settings measured for this LP."""
     global _HIGHS
     if _HIGHS is None:
@@ -276,7 +276,7 @@ def highs_margin(
     """
     if feasibility_tolerance is None:
         return _highs_margin(problem, mask, duals)
-    h = _highs()
+    h = shared_highs()
     for name in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
         h.setOptionValue(name, float(feasibility_tolerance))
     try:
@@ -298,7 +298,7 @@ def _highs_margin(problem, mask, duals) -> HighsResult:
     iters = np.zeros(size, dtype=np.int64)
     rdual = np.full((size, pat.num_row), np.nan)
 
-    h = _highs()
+    h = shared_highs()
     ms = highspy.HighsModelStatus
     k_opt, k_inf, k_uinf = ms.kOptimal, ms.kInfeasible, ms.kUnboundedOrInfeasible
     maximize = highspy.ObjSense.kMaximize.value

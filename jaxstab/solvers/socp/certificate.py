@@ -9,8 +9,8 @@ import math
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
-from jaxstab.solvers.socp.cones import _bwd, _fwd, _min_all
-from jaxstab.solvers.socp.normalize import _INF_MARGIN, _add, _safe_norm, _sum0
+from jaxstab.solvers.socp.cones import bwd, fwd, min_all
+from jaxstab.solvers.socp.normalize import INF_MARGIN, add_all, safe_norm, sum0
 
 #: the largest balance residual of a certificate point's corrected forces, relative to the
 #: load, for the point to prove its margin (a lower bound). Measured in float32 on 10,000
@@ -39,7 +39,7 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
     x)`` instead: the least correction in the metric ``V^-1``, which leaves the rows that set
     the margin (no room, weight zero) where they are."""
     r = mp.b - mp.A(x)
-    d = jnp.stack(_bwd(L0, _fwd(L0, [r[i] for i in range(6)])))
+    d = jnp.stack(bwd(L0, fwd(L0, [r[i] for i in range(6)])))
     dx = mp.AT(d)
     if weights is not None:
         wc, ww = weights
@@ -59,7 +59,7 @@ def balanced_point(mp, h, L0, x, has_soc, lp_keys, weights=None):
     # proves no lower bound.
     res = jnp.max(jnp.abs(mp.b - mp.A(out)), axis=0)
     balanced = res <= BALANCE_TOL * (1.0 + jnp.max(jnp.abs(mp.b), axis=0))
-    return out, jnp.where(balanced, lo, _INF_MARGIN)
+    return out, jnp.where(balanced, lo, INF_MARGIN)
 
 
 def room_weights(mp, h, x, has_soc, lp_keys):
@@ -72,7 +72,7 @@ def room_weights(mp, h, x, has_soc, lp_keys):
     x0 = x._replace(s=jnp.zeros_like(x.s))
     m = primal_margin(mp, h, x, has_soc, lp_keys)
     if has_soc:
-        rc = xn - _safe_norm(x.u1, x.u2)
+        rc = xn - safe_norm(x.u1, x.u2)
     else:
         face = mp.cp * xn[None] - mp.cj * x.u1[None] - mp.sj * x.u2[None]
         rc = jnp.min(face, axis=0) / mp.cp
@@ -84,7 +84,7 @@ def room_weights(mp, h, x, has_soc, lp_keys):
         gx = mp.G(x0)
         rw = jnp.minimum(h["bu"] - gx["bu"], h["bl"] - gx["bl"])
         if mp.torques:
-            rt = _min_all(jnp.minimum(h["tu"] - gx["tu"], h["tl"] - gx["tl"]))
+            rt = min_all(jnp.minimum(h["tu"] - gx["tu"], h["tl"] - gx["tl"]))
             rw = jnp.minimum(rw, rt[None])
         ww = mp.data.sig_w * jnp.maximum(rw - m[None], 0.0)
     return wc, ww
@@ -98,9 +98,9 @@ def weighted_factor(mp, weights, floor_rel, tiny):
     S = [[None] * 6 for _ in range(6)]
     for r in range(6):
         for q in range(r, 6):
-            acc = _sum0(wc * (Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2]))
+            acc = sum0(wc * (Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2]))
             if mp.grips:
-                acc = acc + _sum0(ww * mp.data.Aw[r] * mp.data.Aw[q])
+                acc = acc + sum0(ww * mp.data.Aw[r] * mp.data.Aw[q])
             S[r][q] = S[q][r] = acc
     smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
     return _linalg.cholesky(S, floor_rel * smax + tiny)
@@ -112,17 +112,17 @@ def multipliers_of(mp, L0, lam):
         t = [lam["soc"][0], lam["soc"][1], lam["soc"][2]]
     else:
         lp = lam["pyr"]
-        t = [mp.cp * _sum0(lp), -_sum0(mp.cj * lp), -_sum0(mp.sj * lp)]
+        t = [mp.cp * sum0(lp), -sum0(mp.cj * lp), -sum0(mp.sj * lp)]
     if mp.fmax:
         t[0] = t[0] - lam["fmax"]
     Ac = mp.Ac
-    rhs = [_sum0(Ac[r][0] * t[0] + Ac[r][1] * t[1] + Ac[r][2] * t[2]) for r in range(6)]
+    rhs = [sum0(Ac[r][0] * t[0] + Ac[r][1] * t[1] + Ac[r][2] * t[2]) for r in range(6)]
     if mp.grips:
         tw = -(lam["bu"] - lam["bl"]) / mp.data.sig_w
         if mp.torques:
-            tw = tw - _sum0(mp.data.K * (lam["tu"] - lam["tl"])[:, None, :])
-        rhs = [rhs[r] + _sum0(mp.data.Aw[r] * tw) for r in range(6)]
-    return jnp.stack(_bwd(L0, _fwd(L0, rhs)))
+            tw = tw - sum0(mp.data.K * (lam["tu"] - lam["tl"])[:, None, :])
+        rhs = [rhs[r] + sum0(mp.data.Aw[r] * tw) for r in range(6)]
+    return jnp.stack(bwd(L0, fwd(L0, rhs)))
 
 
 def dual_bound(mp, y, lam):
@@ -147,9 +147,11 @@ def cone_deficits(mp, y):
     """How far each contact's ``A_i' y`` lies outside the dual cone, ``(c, B)`` (``<= 0``:
     inside; positive: no completion without a ``max_normal_force`` row)."""
     Ac = mp.Ac
-    a = [_add([Ac[r][j] * y[r][None] for r in range(6)]) for j in range(3)]  # A_i' y, (c, B) each
+    a = [
+        add_all([Ac[r][j] * y[r][None] for r in range(6)]) for j in range(3)
+    ]  # A_i' y, (c, B) each
     if mp.cone == "exact":
-        need = _safe_norm(a[1], a[2])
+        need = safe_norm(a[1], a[2])
     else:
         # the pyramid's dual cone: cos(pi/p) times the gauge of -(a1, a2) in the polygon of
         # the face normals, i.e. the largest projection of -(a1, a2) on the pyramid's edges
@@ -179,29 +181,29 @@ def repaired_dual_bound(mp, y, lam, y_ok, d_ok=None):
 
 def _dual_bound(mp, y, lam, deficit):
     nd = mp.data
-    num = _sum0(nd.b * y)  # b' y + h' lam, accumulated
-    used = _sum0(mp.a_s * y)  # the s equation's terms other than the cap's multiplier
+    num = sum0(nd.b * y)  # b' y + h' lam, accumulated
+    used = sum0(mp.a_s * y)  # the s equation's terms other than the cap's multiplier
     if mp.fmax:
         # at least the deficit; the iterate's multiplier where larger (a loaded contact's
         # bound s <= fmax / 2 needs it: the smallest completion can be far from optimal)
         lf = jnp.maximum(deficit, jnp.maximum(lam["fmax"], 0.0))
-        num = num + _sum0(nd.fmax_hat * lf)
-        used = used + 2.0 * _sum0(lf)
+        num = num + sum0(nd.fmax_hat * lf)
+        used = used + 2.0 * sum0(lf)
         feasible = jnp.ones(y.shape[1:], bool)
     else:
         feasible = jnp.all(deficit <= 0.0, axis=0)
     if mp.grips:
-        awy = _sum0(nd.Aw * y[:, None, :])  # (m, B)
+        awy = sum0(nd.Aw * y[:, None, :])  # (m, B)
         if mp.torques:
             tu = jnp.maximum(lam["tu"], 0.0)
             tl = jnp.maximum(lam["tl"], 0.0)
-            awy = awy + _sum0(nd.K * (tu - tl)[:, None, :])
-            num = num + _sum0(nd.htu * tu + nd.htl * tl)
-            used = used + _sum0(tu + tl)
+            awy = awy + sum0(nd.K * (tu - tl)[:, None, :])
+            num = num + sum0(nd.htu * tu + nd.htl * tl)
+            used = used + sum0(tu + tl)
         v = -nd.sig_w * awy
         bu, bl = jnp.maximum(v, 0.0), jnp.maximum(-v, 0.0)
-        num = num + _sum0(nd.hbu * bu + nd.hbl * bl)
-        used = used + _sum0(bu + bl)
+        num = num + sum0(nd.hbu * bu + nd.hbl * bl)
+        used = used + sum0(bu + bl)
     bound = jnp.where(used > 1.0, num / jnp.maximum(used, 1.0), num + (1.0 - used))
     return jnp.where(feasible, bound, jnp.inf)
 
@@ -221,10 +223,10 @@ def primal_margin(mp, h, x, has_soc, lp_keys):
     xn = x.n + x.s[None]
     s = jnp.ones_like(x.s)
     if has_soc:
-        s = jnp.minimum(s, jnp.min(xn - _safe_norm(x.u1, x.u2), axis=0))
+        s = jnp.minimum(s, jnp.min(xn - safe_norm(x.u1, x.u2), axis=0))
     else:
         face = mp.cp * xn[None] - mp.cj * x.u1[None] - mp.sj * x.u2[None]
-        s = jnp.minimum(s, _min_all(face) / mp.cp)
+        s = jnp.minimum(s, min_all(face) / mp.cp)
     if mp.fmax:
         s = jnp.minimum(s, jnp.min(mp.data.fmax_hat - xn, axis=0))
     if mp.grips:
@@ -232,5 +234,5 @@ def primal_margin(mp, h, x, has_soc, lp_keys):
         gx = mp.G(x0)
         for k in ("bu", "bl", "tu", "tl"):
             if k in gx:
-                s = jnp.minimum(s, _min_all(h[k] - gx[k]))
+                s = jnp.minimum(s, min_all(h[k] - gx[k]))
     return s

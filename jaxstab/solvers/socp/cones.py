@@ -10,12 +10,12 @@ import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
-from jaxstab.solvers.socp.normalize import _add, _safe_norm, _sum0, contact_data
+from jaxstab.solvers.socp.normalize import add_all, safe_norm, sum0, contact_data
 
 
 class Primal(NamedTuple):
     """A primal point of the contact problem (or a direction, a residual of its shape),
-    batch-last, in normalized cone coordinates (:class:`_Maps`).
+    batch-last, in normalized cone coordinates (:class:`Maps`).
 
     Attributes:
       n: ``(c, B)``: ``xi = x_n - s``, the first coordinate of each contact's cone.
@@ -33,16 +33,6 @@ class Primal(NamedTuple):
     u2: jax.Array
     w: Optional[jax.Array] = None
 
-    # transitional: string keys for the callers in solve.py; remove after the front-end merge
-    def __getitem__(self, key):
-        if isinstance(key, str):
-            return getattr(self, key)
-        return tuple.__getitem__(self, key)
-
-    # transitional: `"w" in x` for the callers in solve.py; remove after the front-end merge
-    def __contains__(self, key):
-        return key in self._fields and getattr(self, key) is not None
-
 
 def tree_where(cond, a, b):
     """``where(cond, a, b)`` leaf by leaf, ``cond (B,)`` meeting leaves ``(..., B)``."""
@@ -54,7 +44,7 @@ def primal_of(x) -> Primal:
     return x if isinstance(x, Primal) else Primal(**x)
 
 
-class _Maps:
+class Maps:
     """``A``, ``G``, ``h`` and transposes on a :class:`Primal` ``x = (n, s, u1, u2, w)``.
 
     ``x.n`` is ``xi = x_n - s``, the first coordinate of each contact's cone, so that ``s``
@@ -84,20 +74,20 @@ class _Maps:
         Ac = self.Ac
         rows = []
         for r in range(6):
-            acc = _sum0(Ac[r][0] * x.n + Ac[r][1] * x.u1 + Ac[r][2] * x.u2)
+            acc = sum0(Ac[r][0] * x.n + Ac[r][1] * x.u1 + Ac[r][2] * x.u2)
             acc = acc + self.a_s[r] * x.s
             if self.grips:
-                acc = acc + _sum0(self.data.Aw[r] * x.w)
+                acc = acc + sum0(self.data.Aw[r] * x.w)
             rows.append(acc)
         return jnp.stack(rows)
 
     def AT(self, y):
         Ac = self.Ac
-        n = _add([Ac[r][0] * y[r][None] for r in range(6)])
-        u1 = _add([Ac[r][1] * y[r][None] for r in range(6)])
-        u2 = _add([Ac[r][2] * y[r][None] for r in range(6)])
-        s = _sum0(self.a_s * y)
-        w = _sum0(self.data.Aw * y[:, None, :]) if self.grips else None
+        n = add_all([Ac[r][0] * y[r][None] for r in range(6)])
+        u1 = add_all([Ac[r][1] * y[r][None] for r in range(6)])
+        u2 = add_all([Ac[r][2] * y[r][None] for r in range(6)])
+        s = sum0(self.a_s * y)
+        w = sum0(self.data.Aw * y[:, None, :]) if self.grips else None
         return Primal(n=n, s=s, u1=u1, u2=u2, w=w)
 
     # -- cone rows: G x, h, G' lam  (z = h - G x)
@@ -116,7 +106,7 @@ class _Maps:
             out["bu"] = ws + s[None]
             out["bl"] = -ws + s[None]
             if self.torques:
-                kw = _sum0(jnp.moveaxis(nd.K, 1, 0) * x.w[:, None, :])  # (n, B)
+                kw = sum0(jnp.moveaxis(nd.K, 1, 0) * x.w[:, None, :])  # (n, B)
                 out["tu"] = kw + s[None]
                 out["tl"] = -kw + s[None]
         return out
@@ -148,31 +138,31 @@ class _Maps:
             xn, u1, u2 = -l0, -l1, -l2
         else:
             lp = lam["pyr"]
-            xn = -self.cp * _sum0(lp)
-            u1 = _sum0(self.cj * lp)
-            u2 = _sum0(self.sj * lp)
+            xn = -self.cp * sum0(lp)
+            u1 = sum0(self.cj * lp)
+            u2 = sum0(self.sj * lp)
         s = lam["cap"]
         if self.fmax:
             xn = xn + lam["fmax"]
-            s = s + 2.0 * _sum0(lam["fmax"])
+            s = s + 2.0 * sum0(lam["fmax"])
         w = None
         if self.grips:
             w = (lam["bu"] - lam["bl"]) / nd.sig_w
-            s = s + _sum0(lam["bu"] + lam["bl"])
+            s = s + sum0(lam["bu"] + lam["bl"])
             if self.torques:
-                w = w + _sum0(nd.K * (lam["tu"] - lam["tl"])[:, None, :])
-                s = s + _sum0(lam["tu"] + lam["tl"])
+                w = w + sum0(nd.K * (lam["tu"] - lam["tl"])[:, None, :])
+                s = s + sum0(lam["tu"] + lam["tl"])
         return Primal(n=xn, s=s, u1=u1, u2=u2, w=w)
 
 
 def _soc_det(x0, x1, x2):
-    r = _safe_norm(x1, x2)
+    r = safe_norm(x1, x2)
     return (x0 - r) * (x0 + r)
 
 
 class NTScaling(NamedTuple):
     """The Nesterov-Todd scaling ``W = eta [[a, b'], [b, I + b b' / (1 + a)]]`` of a batch of
-    3-D second-order cones (:func:`_nt`), each field ``(c, B)``."""
+    3-D second-order cones (:func:`nt_scaling`), each field ``(c, B)``."""
 
     a: jax.Array
     b1: jax.Array
@@ -180,7 +170,7 @@ class NTScaling(NamedTuple):
     eta: jax.Array
 
 
-def _nt(z, lam, tiny):
+def nt_scaling(z, lam, tiny):
     """Nesterov-Todd scaling (:class:`NTScaling`) of one batch of 3-D second-order cones."""
     zn = jnp.sqrt(jnp.maximum(_soc_det(*z), tiny))
     ln = jnp.sqrt(jnp.maximum(_soc_det(*lam), tiny))
@@ -195,7 +185,7 @@ def _nt(z, lam, tiny):
     return NTScaling(a=a, b1=b1, b2=b2, eta=eta)
 
 
-def _soc_W(sc, x, inverse=False):
+def soc_W(sc, x, inverse=False):
     a, b1, b2, eta = sc
     sgn = -1.0 if inverse else 1.0
     bx = b1 * x[1] + b2 * x[2]
@@ -207,7 +197,7 @@ def _soc_W(sc, x, inverse=False):
     return [f * y0, f * y1, f * y2]
 
 
-def _jordan(x, y):
+def jordan(x, y):
     return [
         x[0] * y[0] + x[1] * y[1] + x[2] * y[2],
         x[0] * y[1] + y[0] * x[1],
@@ -215,7 +205,7 @@ def _jordan(x, y):
     ]
 
 
-def _jordan_div(v, r, tiny):
+def jordan_div(v, r, tiny):
     """``u`` with ``v o u = r``."""
     det = jnp.maximum(_soc_det(*v), tiny)
     u0 = (v[0] * r[0] - v[1] * r[1] - v[2] * r[2]) / det
@@ -223,7 +213,7 @@ def _jordan_div(v, r, tiny):
     return [u0, (r[1] - u0 * v[1]) / v0, (r[2] - u0 * v[2]) / v0]
 
 
-def _soc_max_step(x, d, tiny):
+def soc_max_step(x, d, tiny):
     """Largest ``alpha`` with ``x + alpha d`` in the cone (``inf`` if unbounded), ``x`` interior."""
     c0 = jnp.maximum(_soc_det(*x), 0.0)
     a = d[0] * d[0] - d[1] * d[1] - d[2] * d[2]
@@ -247,7 +237,7 @@ def _soc_max_step(x, d, tiny):
     return jnp.maximum(alpha, 0.0)
 
 
-def _soc_scaled_step(v, d, tiny):
+def soc_scaled_step(v, d, tiny):
     """Largest ``alpha`` with ``v + alpha d`` in the cone: the Lorentz boost that maps ``v`` to
     a multiple of ``e`` turns the question into ``e + alpha d~``, ``alpha = 1 / (|d~_1| - d~_0)``."""
     nv = jnp.sqrt(jnp.maximum(_soc_det(*v), tiny))
@@ -258,30 +248,30 @@ def _soc_scaled_step(v, d, tiny):
     k = (-d[0] + wd / (1.0 + w0)) / nv
     t1 = d[1] / nv + w1 * k
     t2 = d[2] / nv + w2 * k
-    worst = _safe_norm(t1, t2) - t0
+    worst = safe_norm(t1, t2) - t0
     return jnp.where(worst > 0, 1.0 / jnp.where(worst > 0, worst, 1.0), jnp.inf)
 
 
-def _lp_max_step(x, d):
+def lp_max_step(x, d):
     ratio = jnp.where(d < 0, -x / jnp.where(d < 0, d, -1.0), jnp.inf)
     while ratio.ndim > 1:
         ratio = jnp.min(ratio, axis=0)
     return ratio
 
 
-def _min_all(x):
+def min_all(x):
     while x.ndim > 1:
         x = jnp.min(x, axis=0)
     return x
 
 
-def _sum_all(x):
+def sum_all(x):
     while x.ndim > 1:
         x = jnp.sum(x, axis=0)
     return x
 
 
-def _chol3(d, floor):
+def chol3(d, floor):
     """Cholesky of the symmetric 3x3 blocks ``d[i][j]`` (arrays); returns ``L[i][j]``, i >= j."""
     l00 = jnp.sqrt(jnp.maximum(d[0][0], floor))
     l10 = d[1][0] / l00
@@ -292,7 +282,7 @@ def _chol3(d, floor):
     return (l00, l10, l11, l20, l21, l22)
 
 
-def _fwd3(L, r):
+def fwd3(L, r):
     l00, l10, l11, l20, l21, l22 = L
     y0 = r[0] / l00
     y1 = (r[1] - l10 * y0) / l11
@@ -300,7 +290,7 @@ def _fwd3(L, r):
     return [y0, y1, y2]
 
 
-def _bwd3(L, y):
+def bwd3(L, y):
     l00, l10, l11, l20, l21, l22 = L
     x2 = y[2] / l22
     x1 = (y[1] - l21 * x2) / l11
@@ -308,7 +298,7 @@ def _bwd3(L, y):
     return [x0, x1, x2]
 
 
-def _fwd(L, b):
+def fwd(L, b):
     y = []
     for j in range(len(L)):
         acc = b[j]
@@ -318,7 +308,7 @@ def _fwd(L, b):
     return y
 
 
-def _bwd(L, y):
+def bwd(L, y):
     d = len(L)
     x = [None] * d
     for j in reversed(range(d)):

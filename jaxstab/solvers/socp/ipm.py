@@ -56,8 +56,8 @@ import jax.numpy as jnp
 from jaxstab.solvers import batching as _batching
 from jaxstab.solvers import linalg as _linalg
 from jaxstab.solvers.socp.certificate import balanced_point, certified, primal_margin
-from jaxstab.solvers.socp.cones import _bwd, _fwd, _Maps, tree_where
-from jaxstab.solvers.socp.kernels import State, _kernels, iteration_config
+from jaxstab.solvers.socp.cones import bwd, fwd, Maps, tree_where
+from jaxstab.solvers.socp.kernels import State, iteration_kernels, iteration_config
 from jaxstab.solvers.socp.newton import schur_plain
 from jaxstab.solvers.socp.normalize import with_balance_of_s
 
@@ -70,7 +70,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     problems whose balance cannot be met (``state.inconsistent``).
     """
     nd = with_balance_of_s(nd)
-    mp = _Maps(nd, cone, sides)
+    mp = Maps(nd, cone, sides)
     b = mp.b
     B = b.shape[1]
     c = mp.Ac[0][0].shape[0]
@@ -91,7 +91,7 @@ def ipm_start(nd, cone, sides, max_iterations, tol, refine=None):
     L0 = _linalg.cholesky(
         S0, floor_rel * functools.reduce(jnp.maximum, [S0[i][i] for i in range(6)]) + tiny
     )
-    yy = jnp.stack(_bwd(L0, _fwd(L0, [b[r] for r in range(6)])))
+    yy = jnp.stack(bwd(L0, fwd(L0, [b[r] for r in range(6)])))
     x0 = mp.AT(yy)._replace(s=jnp.zeros((B,), dtype))
     resid = mp.A(x0) - b
     res_norm = jnp.max(jnp.abs(resid), axis=0)
@@ -150,13 +150,13 @@ def ipm_run(nd, cone, sides, max_iterations, tol, st, *, first=0, leave=None, re
     running = lambda st: ~st.done
     if leave is None:
         return _batching.iterate_shrinking(
-            lambda nd: _kernels(nd, cone, sides, max_iterations, tol, refine).step,
+            lambda nd: iteration_kernels(nd, cone, sides, max_iterations, tol, refine).step,
             running,
             nd,
             st,
             first=first,
         )
-    step = _kernels(nd, cone, sides, max_iterations, tol, refine).step
+    step = iteration_kernels(nd, cone, sides, max_iterations, tol, refine).step
 
     def cond(carry):
         st, k = carry
@@ -191,7 +191,7 @@ def ipm_result(nd, cone, sides, tol, st) -> IpmResult:
     # the last iterate's balanced forces too (the certificate tries the points of each step,
     # not the point a problem stopped at)
     nd = with_balance_of_s(nd)
-    mp = _Maps(nd, cone, sides)
+    mp = Maps(nd, cone, sides)
     h = mp.h()
     cfg = iteration_config(mp, h)
     x_last, lo_last = balanced_point(mp, h, st.L0, st.x, cfg.has_soc, cfg.lp_keys)

@@ -24,21 +24,21 @@ from jaxstab.solvers.socp.certificate import (
 from jaxstab.solvers.socp.cones import (
     NTScaling,
     Primal,
-    _jordan,
-    _jordan_div,
-    _lp_max_step,
-    _Maps,
-    _nt,
-    _soc_max_step,
-    _soc_scaled_step,
-    _soc_W,
-    _sum_all,
+    jordan,
+    jordan_div,
+    lp_max_step,
+    Maps,
+    nt_scaling,
+    soc_max_step,
+    soc_scaled_step,
+    soc_W,
+    sum_all,
     primal_of,
     tree_where,
 )
 from jaxstab.solvers.socp.newton import factor
 from jaxstab.solvers.socp.newton import solve as newton_solve
-from jaxstab.solvers.socp.normalize import _add, _sum0
+from jaxstab.solvers.socp.normalize import add_all, sum0
 
 # Iterations without progress of the certificate after which a problem stops.
 STALE_ITERATIONS = 8
@@ -63,7 +63,7 @@ class State(NamedTuple):
     primal ``x`` is a :class:`~jaxstab.solvers.socp.cones.Primal`; the slacks ``z`` and
     multipliers ``lam`` are dicts whose keys are the problem's blocks of rows (``"soc"`` or
     ``"pyr"``: the cones; ``"fmax"``, ``"cap"``, the grips' ``"bu"``, ``"bl"``, the torque
-    rows' ``"tu"``, ``"tl"``: the non-negative rows, see ``_Maps.h``).
+    rows' ``"tu"``, ``"tl"``: the non-negative rows, see ``Maps.h``).
 
     Attributes:
       x, z, lam: the iterate (arrays ``(..., B)``); y: ``(6, B)`` balance multipliers.
@@ -158,7 +158,7 @@ class _Iteration(NamedTuple):
     """Everything one iteration reads besides its state: the maps of the batch, ``h``, the
     static settings and the stopping rules."""
 
-    mp: _Maps
+    mp: Maps
     h: dict
     cfg: Config
     max_iterations: int
@@ -169,7 +169,7 @@ class _Iteration(NamedTuple):
 
 
 class Parts(NamedTuple):
-    """The iteration's functions on one batch (:func:`_kernels`)."""
+    """The iteration's functions on one batch (:func:`iteration_kernels`)."""
 
     residuals: Callable  # (x, y, z, lam) -> Residuals
     step: Callable  # State -> State
@@ -265,9 +265,9 @@ def _gap(cfg: Config, z, lam):
     """The duality gap ``z' lam``, ``(B,)``."""
     g = jnp.zeros((cfg.batch,), cfg.dtype)
     for k in cfg.lp_keys:
-        g = g + _sum_all(z[k] * lam[k])
+        g = g + sum_all(z[k] * lam[k])
     if cfg.has_soc:
-        g = g + _sum0(
+        g = g + sum0(
             z["soc"][0] * lam["soc"][0] + z["soc"][1] * lam["soc"][1] + z["soc"][2] * lam["soc"][2]
         )
     return g
@@ -279,8 +279,8 @@ def _scalings(cfg: Config, z, lam) -> Scaling:
     W = {k: jnp.sqrt(z[k] / lam[k]) for k in lp_keys}
     v = {k: jnp.sqrt(z[k] * lam[k]) for k in lp_keys}
     if cfg.has_soc:
-        nt = _nt(z["soc"], lam["soc"], cfg.tiny)
-        vsoc = _soc_W(nt, lam["soc"])
+        nt = nt_scaling(z["soc"], lam["soc"], cfg.tiny)
+        vsoc = soc_W(nt, lam["soc"])
     else:
         nt = vsoc = None
     return Scaling(D=D, W=W, v=v, nt=nt, vsoc=vsoc)
@@ -290,7 +290,7 @@ def _w_mul(cfg: Config, sc: Scaling, vals):
     """``W x`` per block."""
     out = {k: sc.W[k] * vals[k] for k in cfg.lp_keys}
     if cfg.has_soc:
-        out["soc"] = _soc_W(sc.nt, vals["soc"])
+        out["soc"] = soc_W(sc.nt, vals["soc"])
     return out
 
 
@@ -298,7 +298,7 @@ def _w_inv_mul(cfg: Config, sc: Scaling, vals):
     """``W^-1 x`` per block."""
     out = {k: vals[k] / sc.W[k] for k in cfg.lp_keys}
     if cfg.has_soc:
-        out["soc"] = _soc_W(sc.nt, vals["soc"], inverse=True)
+        out["soc"] = soc_W(sc.nt, vals["soc"], inverse=True)
     return out
 
 
@@ -306,7 +306,7 @@ def _w_inv2_mul(cfg: Config, sc: Scaling, vals):
     """``W^-2 x`` per block."""
     out = {k: sc.D[k] * vals[k] for k in cfg.lp_keys}
     if cfg.has_soc:
-        out["soc"] = _soc_W(sc.nt, _soc_W(sc.nt, vals["soc"], inverse=True), inverse=True)
+        out["soc"] = soc_W(sc.nt, soc_W(sc.nt, vals["soc"], inverse=True), inverse=True)
     return out
 
 
@@ -314,7 +314,7 @@ def _v_div(cfg: Config, sc: Scaling, rc):
     """``v \\ rc`` (Jordan division by the scaled point) per block."""
     out = {k: rc[k] / sc.v[k] for k in cfg.lp_keys}
     if cfg.has_soc:
-        out["soc"] = _jordan_div(sc.vsoc, rc["soc"], cfg.tiny)
+        out["soc"] = jordan_div(sc.vsoc, rc["soc"], cfg.tiny)
     return out
 
 
@@ -322,7 +322,7 @@ def _v_mul(cfg: Config, a, b):
     """``a o b`` (Jordan product) per block."""
     out = {k: a[k] * b[k] for k in cfg.lp_keys}
     if cfg.has_soc:
-        out["soc"] = _jordan(a["soc"], b["soc"])
+        out["soc"] = jordan(a["soc"], b["soc"])
     return out
 
 
@@ -354,10 +354,10 @@ def _max_step(cfg: Config, sc: Scaling, v, dv, primal):
     in the cones."""
     a = jnp.full((cfg.batch,), jnp.inf, cfg.dtype)
     for k in cfg.lp_keys:
-        a = jnp.minimum(a, _lp_max_step(v[k], dv[k]))
+        a = jnp.minimum(a, lp_max_step(v[k], dv[k]))
     if cfg.has_soc:  # in the scaled space, where the point is v (well centered)
-        d = _soc_W(sc.nt, dv["soc"], inverse=True) if primal else _soc_W(sc.nt, dv["soc"])
-        a = jnp.minimum(a, jnp.min(_soc_scaled_step(sc.vsoc, d, cfg.tiny), axis=0))
+        d = soc_W(sc.nt, dv["soc"], inverse=True) if primal else soc_W(sc.nt, dv["soc"])
+        a = jnp.minimum(a, jnp.min(soc_scaled_step(sc.vsoc, d, cfg.tiny), axis=0))
         if cfg.dtype == jnp.float32:
             # and in the unscaled one: with an ill-conditioned scaling in float32 the
             # scaled step can overshoot the boundary of the cone itself (in float64
@@ -366,7 +366,7 @@ def _max_step(cfg: Config, sc: Scaling, v, dv, primal):
             shrink = 1.0 - INTERIOR_ULPS * float(jnp.finfo(cfg.dtype).eps)
             vs = [shrink * v["soc"][0], v["soc"][1], v["soc"][2]]
             ds_ = [shrink * dv["soc"][0], dv["soc"][1], dv["soc"][2]]
-            a = jnp.minimum(a, jnp.min(_soc_max_step(vs, ds_, cfg.tiny), axis=0))
+            a = jnp.minimum(a, jnp.min(soc_max_step(vs, ds_, cfg.tiny), axis=0))
     return a
 
 
@@ -560,10 +560,10 @@ def _step(it: _Iteration, st: State) -> State:
     return _certified_state(it, st, taken, near, Bounds(xb, lo, hi, y_hi), alpha)
 
 
-def _kernels(nd, cone, sides, max_iterations, tol, refine=None) -> Parts:
+def iteration_kernels(nd, cone, sides, max_iterations, tol, refine=None) -> Parts:
     """The iteration's functions on the batch ``nd`` (a chunk or a gathered part of one):
     ``(residuals, step)``."""
-    mp = _Maps(nd, cone, sides)
+    mp = Maps(nd, cone, sides)
     h = mp.h()
     cfg = iteration_config(mp, h)
     prec = _precision_settings(cfg.dtype)
@@ -587,14 +587,14 @@ def lagrangian(nd, cone, sides, x, y, lam):
     The margin's derivative with respect to the data is minus this function's (envelope
     theorem for ``min -s``), evaluated at the fixed optimal primal-dual point.
     """
-    mp = _Maps(nd, cone, sides)
+    mp = Maps(nd, cone, sides)
     x = primal_of(x)  # (the native kernel's points come as dicts)
-    val = _sum0(y * (mp.A(x) - mp.b))
+    val = sum0(y * (mp.A(x) - mp.b))
     gx = mp.G(x)
     h = mp.h()
     for k in gx:
         if k == "soc":
-            val = val + _sum0(_add([l * (g - hh) for l, g, hh in zip(lam[k], gx[k], h[k])]))
+            val = val + sum0(add_all([l * (g - hh) for l, g, hh in zip(lam[k], gx[k], h[k])]))
         else:
-            val = val + _sum_all(lam[k] * (gx[k] - h[k]))
+            val = val + sum_all(lam[k] * (gx[k] - h[k]))
     return val

@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxstab.solvers import linalg as _linalg
-from jaxstab.solvers.socp.cones import Primal, _bwd, _bwd3, _chol3, _fwd, _fwd3, _soc_W
-from jaxstab.solvers.socp.normalize import _add, _sum0
+from jaxstab.solvers.socp.cones import Primal, bwd, bwd3, chol3, fwd, fwd3, soc_W
+from jaxstab.solvers.socp.normalize import add_all, sum0
 
 Array = jax.Array
 
@@ -78,9 +78,9 @@ def schur_plain(mp, grips):
     S = [[None] * 6 for _ in range(6)]
     for r in range(6):
         for q in range(r, 6):
-            acc = _sum0(Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2])
+            acc = sum0(Ac[r][0] * Ac[q][0] + Ac[r][1] * Ac[q][1] + Ac[r][2] * Ac[q][2])
             if grips:
-                acc = acc + _sum0(mp.data.Aw[r] * mp.data.Aw[q])
+                acc = acc + sum0(mp.data.Aw[r] * mp.data.Aw[q])
             S[r][q] = S[q][r] = acc
     return S
 
@@ -89,48 +89,48 @@ def _soc_whitening(sc, df, tiny):
     """:class:`Whitening` of exact cones with the Nesterov-Todd scaling ``sc``: ``F = W``, or
     with ``max_normal_force`` rows (their ``D``: ``df``) ``F = (I - beta g g') W``."""
     if df is None:
-        F = lambda r: _soc_W(sc, r)
+        F = lambda r: soc_W(sc, r)
         return Whitening(F=F, FT=F, eh=None, a_c=0.0)
-    g = _soc_W(sc, [jnp.ones_like(sc.a), jnp.zeros_like(sc.a), jnp.zeros_like(sc.a)])
+    g = soc_W(sc, [jnp.ones_like(sc.a), jnp.zeros_like(sc.a), jnp.zeros_like(sc.a)])
     gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
     beta = (1.0 - jax.lax.rsqrt(1.0 + df * gg)) / jnp.maximum(gg, tiny)
 
     def F(r):
-        wr = _soc_W(sc, r)
+        wr = soc_W(sc, r)
         k = beta * (g[0] * wr[0] + g[1] * wr[1] + g[2] * wr[2])
         return [wr[j] - k * g[j] for j in range(3)]
 
     def FT(r):
         k = beta * (g[0] * r[0] + g[1] * r[1] + g[2] * r[2])
-        return _soc_W(sc, [r[j] - k * g[j] for j in range(3)])
+        return soc_W(sc, [r[j] - k * g[j] for j in range(3)])
 
     eh = [2.0 * df * gj * (1.0 - beta * gg) for gj in g]
-    return Whitening(F=F, FT=FT, eh=eh, a_c=_sum0(4.0 * df / (1.0 + df * gg)))
+    return Whitening(F=F, FT=FT, eh=eh, a_c=sum0(4.0 * df / (1.0 + df * gg)))
 
 
 def _pyramid_whitening(mp, dp, df, floor_rel, tiny):
     """:class:`Whitening` of pyramids (faces' ``D``: ``dp``, ``max_normal_force`` rows'
     ``df`` or ``None``): ``F = L^-1`` of each contact's 3x3 block."""
     cp, cj, sj = mp.cp, mp.cj, mp.sj
-    sd = _sum0(dp)
-    sdc = _sum0(dp * cj)
-    sds = _sum0(dp * sj)
+    sd = sum0(dp)
+    sdc = sum0(dp * cj)
+    sds = sum0(dp * sj)
     D = [
         [cp * cp * sd, -cp * sdc, -cp * sds],
-        [None, _sum0(dp * cj * cj), _sum0(dp * cj * sj)],
-        [None, None, _sum0(dp * sj * sj)],
+        [None, sum0(dp * cj * cj), sum0(dp * cj * sj)],
+        [None, None, sum0(dp * sj * sj)],
     ]
     D[1][0], D[2][0], D[2][1] = D[0][1], D[0][2], D[1][2]
     if df is not None:
         D[0][0] = D[0][0] + df
     dmax = jnp.maximum(jnp.maximum(D[0][0], D[1][1]), D[2][2])
-    Lc = _chol3(D, floor_rel * dmax + tiny)
-    F = lambda r: _fwd3(Lc, r)
-    FT = lambda r: _bwd3(Lc, r)
+    Lc = chol3(D, floor_rel * dmax + tiny)
+    F = lambda r: fwd3(Lc, r)
+    FT = lambda r: bwd3(Lc, r)
     if df is None:
         return Whitening(F=F, FT=FT, eh=None, a_c=0.0)
     eh = F([2.0 * df, jnp.zeros_like(df), jnp.zeros_like(df)])
-    a_c = _sum0(4.0 * df - (eh[0] * eh[0] + eh[1] * eh[1] + eh[2] * eh[2]))
+    a_c = sum0(4.0 * df - (eh[0] * eh[0] + eh[1] * eh[1] + eh[2] * eh[2]))
     return Whitening(F=F, FT=FT, eh=eh, a_c=a_c)
 
 
@@ -148,27 +148,27 @@ def _grip_blocks(mp, Dlp, a, v, floor_rel, tiny):
     if nd.K is not None:
         K = nd.K
         dt = Dlp["tu"] + Dlp["tl"]
-        ew = ew + _sum0(K * (Dlp["tu"] - Dlp["tl"])[:, None, :])
+        ew = ew + sum0(K * (Dlp["tu"] - Dlp["tl"])[:, None, :])
         Kd = K * dt[:, None, :]
         Dw = [[None] * m for _ in range(m)]
         for i in range(m):
             for j in range(i, m):
-                val = _sum0(Kd[:, i] * K[:, j])
+                val = sum0(Kd[:, i] * K[:, j])
                 if i == j:
                     val = val + dbox[i]
                 Dw[i][j] = Dw[j][i] = val
         dwmax = functools.reduce(jnp.maximum, [Dw[i][i] for i in range(m)])
         Lw = _linalg.cholesky(Dw, floor_rel * dwmax + tiny)
-        Yw = [jnp.stack(_fwd(Lw, [Aw[r, i] for i in range(m)])) for r in range(6)]
-        ehw = jnp.stack(_fwd(Lw, [ew[i] for i in range(m)]))
-        a = a + _sum0(dbu + dbl) + _sum0(dt) - _sum0(ehw * ehw)
+        Yw = [jnp.stack(fwd(Lw, [Aw[r, i] for i in range(m)])) for r in range(6)]
+        ehw = jnp.stack(fwd(Lw, [ew[i] for i in range(m)]))
+        a = a + sum0(dbu + dbl) + sum0(dt) - sum0(ehw * ehw)
     else:
         sq = jnp.sqrt(jnp.maximum(dbox, tiny))
         Yw = [Aw[r] / sq for r in range(6)]
         ehw = ew / sq
-        a = a + _sum0(4.0 * dbu * dbl / jnp.maximum(dbu + dbl, tiny))  # no cancellation
+        a = a + sum0(4.0 * dbu * dbl / jnp.maximum(dbu + dbl, tiny))  # no cancellation
     for r in range(6):
-        v[r] = v[r] + _sum0(Yw[r] * ehw)
+        v[r] = v[r] + sum0(Yw[r] * ehw)
     return GripBlocks(Yw=Yw, ehw=ehw, Lw=Lw, sqw=sq), a
 
 
@@ -178,15 +178,15 @@ def _schur_factor(mp, Y, grip, floor_rel, tiny, lift):
     ``C`` itself in float32 (:func:`factor` says why)."""
     if mp.b.dtype == jnp.float32:
         cols = [Y[r] + [grip.Yw[r]] if grip is not None else Y[r] for r in range(6)]
-        dot = lambda u, w: _add([_sum0(a * b) for a, b in zip(u, w)])
+        dot = lambda u, w: add_all([sum0(a * b) for a, b in zip(u, w)])
         smax = functools.reduce(jnp.maximum, [dot(cl, cl) for cl in cols])
         return _linalg.gram_factor(cols, dot, floor_rel * smax + tiny, lift=lift)
     S = [[None] * 6 for _ in range(6)]
     for r in range(6):
         for q in range(r, 6):
-            acc = _sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
+            acc = sum0(Y[r][0] * Y[q][0] + Y[r][1] * Y[q][1] + Y[r][2] * Y[q][2])
             if grip is not None:
-                acc = acc + _sum0(grip.Yw[r] * grip.Yw[q])
+                acc = acc + sum0(grip.Yw[r] * grip.Yw[q])
             S[r][q] = S[q][r] = acc
     smax = functools.reduce(jnp.maximum, [S[i][i] for i in range(6)])
     return _linalg.cholesky(S, floor_rel * smax + tiny, lift=lift)
@@ -223,7 +223,7 @@ def factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None) -> Factor:
     F, eh = wh.F, wh.eh
     Y = [F(Ac[r]) for r in range(6)]
     if eh is not None:
-        v = [_sum0(Y[r][0] * eh[0] + Y[r][1] * eh[1] + Y[r][2] * eh[2]) for r in range(6)]
+        v = [sum0(Y[r][0] * eh[0] + Y[r][1] * eh[1] + Y[r][2] * eh[2]) for r in range(6)]
     else:
         v = [jnp.zeros_like(mp.a_s[0]) for _ in range(6)]
     a = Dlp["cap"] + wh.a_c
@@ -232,8 +232,8 @@ def factor(mp, Dlp, sc, grips, floor_rel, tiny, lift=None) -> Factor:
         grip, a = _grip_blocks(mp, Dlp, a, v, floor_rel, tiny)
     gvec = [mp.a_s[r] - v[r] for r in range(6)]
     LS = _schur_factor(mp, Y, grip, floor_rel, tiny, lift)
-    Sg = _bwd(LS, _fwd(LS, gvec))
-    denom = a + _add([gi * si for gi, si in zip(gvec, Sg)])
+    Sg = bwd(LS, fwd(LS, gvec))
+    denom = a + add_all([gi * si for gi, si in zip(gvec, Sg)])
     denom = jnp.maximum(denom, tiny)
     return Factor(F=F, FT=wh.FT, Y=Y, eh=eh, grip=grip, LS=LS, g=gvec, Sg=Sg, denom=denom)
 
@@ -247,32 +247,32 @@ def solve(mp, fac: Factor, rhs, ry, grips):
     """
     F, FT, Y, eh = fac.F, fac.FT, fac.Y, fac.eh
     t = F([rhs.n, rhs.u1, rhs.u2])
-    rho_y = [ry[r] - _sum0(Y[r][0] * t[0] + Y[r][1] * t[1] + Y[r][2] * t[2]) for r in range(6)]
+    rho_y = [ry[r] - sum0(Y[r][0] * t[0] + Y[r][1] * t[1] + Y[r][2] * t[2]) for r in range(6)]
     rho_s = rhs.s
     if eh is not None:
-        rho_s = rho_s - _sum0(eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2])
+        rho_s = rho_s - sum0(eh[0] * t[0] + eh[1] * t[1] + eh[2] * t[2])
     grip = fac.grip  # (present exactly with grips)
     if grip is not None:
         Yw, ehw, Lw = grip.Yw, grip.ehw, grip.Lw
         if Lw is not None:
-            tw = jnp.stack(_fwd(Lw, [rhs.w[i] for i in range(rhs.w.shape[0])]))
+            tw = jnp.stack(fwd(Lw, [rhs.w[i] for i in range(rhs.w.shape[0])]))
         else:
             tw = rhs.w / grip.sqw
-        rho_y = [rho_y[r] - _sum0(Yw[r] * tw) for r in range(6)]
-        rho_s = rho_s - _sum0(ehw * tw)
+        rho_y = [rho_y[r] - sum0(Yw[r] * tw) for r in range(6)]
+        rho_s = rho_s - sum0(ehw * tw)
     LS, g, Sg, denom = fac.LS, fac.g, fac.Sg, fac.denom
-    Sr = _bwd(LS, _fwd(LS, rho_y))
-    ds = (rho_s + _add([gi * si for gi, si in zip(g, Sr)])) / denom
+    Sr = bwd(LS, fwd(LS, rho_y))
+    ds = (rho_s + add_all([gi * si for gi, si in zip(g, Sr)])) / denom
     dy = [sgi * ds - sr for sr, sgi in zip(Sr, Sg)]
-    wt = [t[j] - _add([Y[r][j] * dy[r][None] for r in range(6)]) for j in range(3)]
+    wt = [t[j] - add_all([Y[r][j] * dy[r][None] for r in range(6)]) for j in range(3)]
     if eh is not None:
         wt = [wt[j] - eh[j] * ds[None] for j in range(3)]
     dxc = FT(wt)
     dw = None
     if grip is not None:
-        wtw = tw - ehw * ds[None] - _add([Yw[r] * dy[r][None] for r in range(6)])
+        wtw = tw - ehw * ds[None] - add_all([Yw[r] * dy[r][None] for r in range(6)])
         if Lw is not None:
-            dw = jnp.stack(_bwd(Lw, [wtw[i] for i in range(wtw.shape[0])]))
+            dw = jnp.stack(bwd(Lw, [wtw[i] for i in range(wtw.shape[0])]))
         else:
             dw = wtw / grip.sqw
     return Primal(n=dxc[0], s=ds, u1=dxc[1], u2=dxc[2], w=dw), jnp.stack(dy)

@@ -9,7 +9,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-_sum0 = functools.partial(jnp.sum, axis=0)
+sum0 = functools.partial(jnp.sum, axis=0)
 
 #: the contacts' RMS spread below which they count as one point, in units of the dtype's
 #: epsilon times their largest coordinate (the round-off of their centroid is at most about
@@ -17,7 +17,7 @@ _sum0 = functools.partial(jnp.sum, axis=0)
 SPREAD_REL = 256.0
 
 
-def _add(xs):
+def add_all(xs):
     return functools.reduce(jnp.add, xs)
 
 
@@ -46,8 +46,8 @@ def _cross(a, b):
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _safe_norm(*xs):
-    sq = _add([x * x for x in xs])
+def safe_norm(*xs):
+    sq = add_all([x * x for x in xs])
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
@@ -75,7 +75,7 @@ def normalize(raw):
     c = mu.shape[0]
     cen = [jnp.mean(P[k], axis=0) for k in range(3)]  # (B,)
     q = [P[k] - cen[k][None] for k in range(3)]
-    L2 = _sum0(q[0] ** 2 + q[1] ** 2 + q[2] ** 2) / c
+    L2 = sum0(q[0] ** 2 + q[1] ** 2 + q[2] ** 2) / c
     # A spread within the centroid's round-off (contacts at one point: P_i - c0 is then the
     # rounding of c0) is no spread: L = 1 and the moment arms exactly 0, as in exact
     # arithmetic (a length scale made of round-off made the moment rows noise and W 1e17
@@ -89,7 +89,7 @@ def normalize(raw):
     arm = [ref[k] - cen[k] for k in range(3)]  # torque about centroid: tau + (ref - cen) x f
     ac = _cross(arm, f)
     tau_c = [wext[3 + k] + ac[k] for k in range(3)]
-    W = _safe_norm(*f, *[t / L for t in tau_c])
+    W = safe_norm(*f, *[t / L for t in tau_c])
     W = jnp.where(W > 1e3 * tiny, W, 1.0)
     b = jnp.stack([-fk / W for fk in f] + [-t / (W * L) for t in tau_c])
     T1, T2 = tangent_basis(*N)
@@ -179,8 +179,8 @@ def with_balance_of_s(nd):
 
 def balance_of_s(nd):
     """The balance column ``a_s = sum_i A_i e_0`` of ``s``, ``(6, B)`` (see :class:`.cones._Maps`)."""
-    return jnp.stack([_sum0(nd["Ac"][r][0]) for r in range(6)])
+    return jnp.stack([sum0(nd["Ac"][r][0]) for r in range(6)])
 
 
 # The raw margin reported for a problem without a usable answer (invalid or infeasible).
-_INF_MARGIN = -1e30
+INF_MARGIN = -1e30

@@ -23,9 +23,9 @@ from jaxstab.solvers.driver import Kernel
 from jaxstab.solvers.options import SolverOptions, chunk_size_of
 from jaxstab.solvers.socp import native as _native
 from jaxstab.solvers.socp.ipm import ipm_result, ipm_start
-from jaxstab.solvers.socp.kernels import _kernels as iteration
+from jaxstab.solvers.socp.kernels import iteration_kernels as iteration
 from jaxstab.solvers.socp.kernels import lagrangian
-from jaxstab.solvers.socp.normalize import _INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
+from jaxstab.solvers.socp.normalize import INF_MARGIN, ITERATION_DATA, normalize, with_balance_of_s
 from jaxstab.solvers.status import status_codes
 
 CONES = ("exact", "pyramid")  # the friction-cone models
@@ -141,7 +141,7 @@ def default_tolerance(dtype, backend: str = "jax") -> float:
     return 1e-8 if dtype == jnp.float64 else 1e-4
 
 
-def _chunk_data(a):
+def chunk_data(a):
     """``(invalid, raw, nd)`` of one chunk's flat batch-first arrays."""
     invalid, a = _sanitize(a)
     raw = _raw_batch_last(a)
@@ -153,20 +153,20 @@ def _chunk_outputs(invalid, raw, nd, result):
     infeasible = inconsistent & ~invalid
     unusable = invalid | infeasible
     status = status_codes(conv, bad, infeasible=infeasible, invalid=invalid)
-    s = jnp.where(unusable, _INF_MARGIN, s)
+    s = jnp.where(unusable, INF_MARGIN, s)
     W = nd["W"]
     # forces f = W (x_n n + mu (u1 t1 + u2 t2)), world frame, (c, 3, B)
     N, T1, T2, mu = raw["N"], nd["T1"], nd["T2"], raw["mu"]
-    xn = x["n"] + x["s"][None]  # the solver's x["n"] is xi = x_n - s
+    xn = x.n + x.s[None]  # the solver's x.n is xi = x_n - s
     f = jnp.stack(
-        [W[None] * (xn * N[k] + mu * (x["u1"] * T1[k] + x["u2"] * T2[k])) for k in range(3)],
+        [W[None] * (xn * N[k] + mu * (x.u1 * T1[k] + x.u2 * T2[k])) for k in range(3)],
         axis=1,
     )
     zero = lambda t: jnp.where(_linalg.lead(unusable, t), 0.0, t)
     y = zero(y)
     lam = jax.tree_util.tree_map(zero, lam)
     xw = jax.tree_util.tree_map(zero, x)
-    wr = W[None] * x["w"] if "w" in x else jnp.zeros((0, W.shape[0]), W.dtype)
+    wr = W[None] * x.w if x.w is not None else jnp.zeros((0, W.shape[0]), W.dtype)
     T = lambda t: jnp.moveaxis(t, -1, 0)
     return (
         T(s),
@@ -180,13 +180,13 @@ def _chunk_outputs(invalid, raw, nd, result):
     )
 
 
-def _kernel(cone, sides, max_it, tol) -> Kernel:
+def contact_kernel(cone, sides, max_it, tol) -> Kernel:
     """The contact interior point as a :class:`~jaxstab.solvers.driver.Kernel`. Inputs: a
     chunk of the flat batch-first arrays of :func:`~jaxstab.problems.contact.flat_arrays`
     (``None`` where absent); outputs: :func:`_chunk_outputs`'s."""
 
     def init(a):
-        _, _, nd = _chunk_data(a)
+        _, _, nd = chunk_data(a)
         nd = {k: v for k, v in with_balance_of_s(nd).items() if k in ITERATION_DATA}
         return None, nd, ipm_start(nd, cone, sides, max_it, tol)
 
@@ -197,7 +197,7 @@ def _kernel(cone, sides, max_it, tol) -> Kernel:
         return ~st.done
 
     def finish(a, aux, st):
-        invalid, raw, nd = _chunk_data(a)
+        invalid, raw, nd = chunk_data(a)
         return invalid, raw, nd, ipm_result(nd, cone, sides, tol, st)
 
     def answer(a, aux, result):
@@ -223,7 +223,7 @@ def _solve(static, arrays):
     """The flat batch ``arrays`` solved; ``static = (cone, sides, max_it, compact, tol, chunk,
     shard, gather)``. Returns ``(s, f, wr, status, iters, x, y, lam)``, batch-first."""
     cone, sides, max_it, compact, tol, chunk, shard, gather = static
-    kernel = _kernel(cone, sides, max_it, tol)
+    kernel = contact_kernel(cone, sides, max_it, tol)
     pack_from = 1 if gather else np.inf
     run_batch = lambda a: driver.run(
         kernel, a, chunk, first=min(compact, max_it), pack_from=pack_from
@@ -253,14 +253,14 @@ def _value_tangent(static, arrays, darrays, outs):
         return lag(full)
 
     _, dl = jax.jvp(lag_dict, (prim,), (tan,))
-    return jnp.where(s <= _INF_MARGIN, 0.0, -dl)
+    return jnp.where(s <= INF_MARGIN, 0.0, -dl)
 
 
 _solve_flat = driver.envelope_jvp(_solve, _value_tangent)
 
 
 def jax_static(cone: str, sides: int, opts: SolverOptions, dtype) -> tuple:
-    """The static arguments of the JAX kernel's jitted solve (:func:`_solve_flat_jit`) for a
+    """The static arguments of the JAX kernel's jitted solve (:func:`solve_flat_jit`) for a
     call of :func:`~jaxstab.solve_contact_margin` on ``dtype`` data (``sides`` 0 for the exact cone):
     ``(cone, sides, max_it, compact, tol, chunk, shard, gather)``. (tools/contact_hlo_size.py
     lowers the kernel with them.)"""
@@ -317,7 +317,7 @@ def _with_limits(a, limits):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5, 6, 7))
-def _solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
+def solve_flat_jit(cone, sides, max_it, compact, tol, chunk, shard, gather, arrays):
     """The jitted JAX solve of :func:`~jaxstab.solve_contact_margin` for the static arguments
     of :func:`jax_static` (what :func:`jaxstab.solvers.pipeline.solve_flat` runs; the tools
     lower it)."""
@@ -391,7 +391,7 @@ class ContactKind:
         return answers
 
     def infeasible_value(self, dtype):
-        return _INF_MARGIN
+        return INF_MARGIN
 
     def static(self, opts: SolverOptions, backend: str, dtype):
         if backend == "jax":
@@ -420,7 +420,7 @@ class ContactKind:
 
     def outputs(self, answers, xp) -> dict:
         s = answers[0]
-        margin = xp.where(s <= _INF_MARGIN, -1.0, _phi(s, xp))
+        margin = xp.where(s <= INF_MARGIN, -1.0, _phi(s, xp))
         margin = margin.astype(s.dtype) if xp is np else margin
         return dict(zip(_OUTPUTS, answers), margin=margin)
 
