@@ -100,8 +100,10 @@ lint: $(VENV)/.lint
 
 # The API reference from the docstrings (docs/api/_build/index.html). Every warning is an
 # error, nitpicky: a cross-reference to a jaxstab name that does not exist fails the build.
+# (-E: every page read again, so that a warning of an unchanged module is not hidden by the
+# last build's pickled state: the same answer as on a fresh clone)
 docs: $(VENV)/.docs
-	$(PY) -m sphinx -W --keep-going -n -q -b html docs/api docs/api/_build
+	$(PY) -m sphinx -E -W --keep-going -n -q -b html docs/api docs/api/_build
 
 # Exactly the commands whose figures benchmarks/RESULTS.md quotes, one per section, each writing
 # its benchmarks/results/*.json (about 40 min; the figures count only from an otherwise idle

@@ -4,12 +4,12 @@ Both work on an arm's *root chain*: the chain seen from the frame of its first p
 with the base and that body's placement taken out (:func:`in_root_frame`). Two arms of the
 same make (the two Pandas of a dual-arm cell) have equal root chains, so they share one
 compiled JAX IK program (:class:`RootChain` is the static argument of
-:func:`jaxstab.kinematics.ik._dls`), and the native calls need no per-arm setup.
+:func:`jaxstab.kinematics.ik.dls_steps`), and the native calls need no per-arm setup.
 
 Everything here is float64 numpy in and out, on the host's cores, with nothing to compile:
 it is what a CPU runs by default for the IK of :func:`~jaxstab.kinematics.ik.solve_ik` and
 for the candidates' kinematics of a screen (:meth:`jaxstab.Scene.kinematics`). The JAX twins
-(:func:`~jaxstab.kinematics.ik._dls` and :func:`~jaxstab.kinematics.chain.unrolled_chain`)
+(:func:`~jaxstab.kinematics.ik.dls_steps` and :func:`~jaxstab.kinematics.chain.unrolled_chain`)
 run everywhere else (GPUs, traced values, the MJX backend); ``tests/test_ik_native.py``
 compares the two.
 """
@@ -216,7 +216,7 @@ def dls(
     chain: RootChain, q0, target_pos, target_rot, lo, hi, iterations, damping_min, max_step,
     stop_tol: float = 0.0, steps_out=None,
 ):  # fmt: skip
-    """:func:`jaxstab.kinematics.ik._dls` natively: ``(q (n, dof), pos_err (n,), rot_err
+    """:func:`jaxstab.kinematics.ik.dls_steps` natively: ``(q (n, dof), pos_err (n,), rot_err
     (n,))``, float64, the targets in the chain's root frame. ``stop_tol > 0`` stops each
     instance once both its errors are below it; ``steps_out`` (an ``(n,)`` int32 array, if
     given) receives the steps each instance took."""

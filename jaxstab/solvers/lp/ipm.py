@@ -57,11 +57,10 @@ ITERATE = ("z", "s", "su", "sl", "sc", "lu", "ll", "lc")
 class Config(NamedTuple):
     """Static settings of the interior point (:func:`config`).
 
-    Attributes:
-      d: null-space dimensions; n_rows: the LP's rows ``2p + 1``; dtype: the data's dtype;
-      floor_rel: the relative pivot floor of the normal equations' factor; max_it: the
-      iteration limit; tol: the tolerance of the duality gap; dual_feedback: whether the dual
-      residual is fed back into each step (float64 only).
+    Fields: ``d`` the null-space dimensions, ``n_rows`` the LP's rows ``2p + 1``, ``dtype`` the
+    data's dtype, ``floor_rel`` the relative pivot floor of the normal equations' factor,
+    ``max_it`` the iteration limit, ``tol`` the tolerance of the duality gap,
+    ``dual_feedback`` whether the dual residual is fed back into each step (float64 only).
     """
 
     d: int
@@ -74,8 +73,8 @@ class Config(NamedTuple):
 
 
 def config(setup, opts: SolverOptions, tol) -> Config:
-    """The :class:`Config` of the interior point on ``setup`` (a :class:`Setup` or an
-    :class:`IterationData`)."""
+    """The :class:`Config` of the interior point on ``setup`` (a :class:`~jaxstab.solvers.lp.setup.Setup` or an
+    :class:`~jaxstab.solvers.lp.setup.IterationData`)."""
     p = setup.hu.shape[0]
     dtype = setup.hu.dtype
     # The start is exactly dual feasible and the Newton steps keep it so in exact arithmetic;
@@ -223,9 +222,9 @@ def _max_step(x, dx):
 def _dual_slop(setup, st):
     """How much the dual residual can add to the gap's bound on the error of ``s``.
 
-    For any primal point ``x``, ``c'x <= h'lambda + r_d'x``, so the gap plus
-    ``|r_d| |x*|`` (``|z*|`` bounded by :func:`z_norm_bound`) bounds the distance of ``s``
-    to the optimum.
+    For any primal point ``x``, ``c'x <= h'lambda + r_d'x``, so the gap plus ``|r_d| |x*|``
+    (``|z*|`` bounded by :func:`~jaxstab.solvers.lp.setup.z_norm_bound`) bounds the distance
+    of ``s`` to the optimum.
     """
     *rdz, rds = dual_residual(setup.bcol, st.lu, st.ll, st.lc)
     rz = jnp.sqrt(functools.reduce(jnp.add, [r * r for r in rdz], jnp.zeros_like(rds)))

@@ -118,8 +118,8 @@ def _smooth_newton(setup, z0, temperature, opts: SolverOptions, tol) -> SmoothPo
 
 
 def chunk_smooth(opts, tol, temperature, arrays) -> ChunkAnswer:
-    """The smooth margin on one chunk: the 9 arrays of a :class:`ChunkInputs` (batch-last) to
-    a :class:`ChunkAnswer` (the same outputs as the LP's chunk)."""
+    """The smooth margin on one chunk: the 9 arrays of a :class:`~jaxstab.solvers.lp.setup.ChunkInputs` (batch-last) to
+    a :class:`~jaxstab.solvers.lp.setup.ChunkAnswer` (the same outputs as the LP's chunk)."""
     inputs = ChunkInputs(*_linalg.materialized(arrays))
     invalid, G, JT = inputs.invalid, inputs.G, inputs.JT
     lo = jnp.concatenate([inputs.tlo, inputs.wlo], axis=0)

@@ -177,8 +177,8 @@ class Parts(NamedTuple):
 
 class Residuals(NamedTuple):
     """The residuals of the optimality conditions at an iterate: ``rx`` of stationarity
-    (``A' y + G' lam + c``, a :class:`Primal`), ``ry = A x - b`` ``(6, B)``, ``rz = G x + z -
-    h`` (a dict like ``z``)."""
+    (``A' y + G' lam + c``, a :class:`~jaxstab.solvers.socp.cones.Primal`), ``ry = A x - b``
+    ``(6, B)``, ``rz = G x + z - h`` (a dict like ``z``)."""
 
     rx: Primal
     ry: Array
@@ -198,7 +198,7 @@ class Scaling(NamedTuple):
 
 
 class Direction(NamedTuple):
-    """A Newton direction: ``dx`` (a :class:`Primal`), ``dy (6, B)``, ``dz``, ``dl`` (dicts
+    """A Newton direction: ``dx`` (a :class:`~jaxstab.solvers.socp.cones.Primal`), ``dy (6, B)``, ``dz``, ``dl`` (dicts
     like ``z`` and ``lam``)."""
 
     dx: Primal
@@ -448,7 +448,7 @@ def _lower_bound(it: _Iteration, st, moved: Iterate, dirs: Directions):
     """``(xb, lo)``: the best balanced point among the new iterate and the full Newton steps
     of the predictor and the corrector (any forces attain their margin), each corrected twice:
     least-norm, and weighted by the room of each contact and grip variable
-    (:func:`room_weights`), which keeps the rows that set the margin."""
+    (:func:`~jaxstab.solvers.socp.certificate.room_weights`), which keeps the rows that set the margin."""
     mp, h, cfg = it.mp, it.h, it.cfg
     x = st.x
     wts = room_weights(mp, h, moved.x, cfg.has_soc, cfg.lp_keys)
@@ -473,7 +473,7 @@ def _upper_bound(it: _Iteration, st, moved: Iterate, dirs: Directions):
     """``(hi, y_hi)``: the best weak-duality bound (any ``y`` gives one) among the new
     multipliers, those that fit its cone multipliers best, and the full steps, each pulled
     back where it has no completion towards the dual point that proved the bound so far
-    (:func:`repaired_dual_bound`)."""
+    (:func:`~jaxstab.solvers.socp.certificate.repaired_dual_bound`)."""
     mp, cfg, y = it.mp, it.cfg, st.y
     cands = [
         moved.y,

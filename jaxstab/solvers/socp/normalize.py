@@ -178,7 +178,8 @@ def with_balance_of_s(nd):
 
 
 def balance_of_s(nd):
-    """The balance column ``a_s = sum_i A_i e_0`` of ``s``, ``(6, B)`` (see :class:`.cones._Maps`)."""
+    """The balance column ``a_s = sum_i A_i e_0`` of ``s``, ``(6, B)`` (see
+    :class:`~jaxstab.solvers.socp.cones.Maps`)."""
     return jnp.stack([sum0(nd["Ac"][r][0]) for r in range(6)])
 
 
