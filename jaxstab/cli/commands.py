@@ -34,7 +34,7 @@ from jaxstab.cli.pipeline import (
     screen_chunked,
 )
 from jaxstab.cli.progress import Progress, UsageError
-from jaxstab.cli.files import candidate_arrays, write_csv
+from jaxstab.cli.files import screened_arrays, write_csv
 
 
 def cmd_demo(args, prog: Progress) -> int:
@@ -219,16 +219,8 @@ def _cmd_screen_at_once(args, prog, scene, name, op, npz, js) -> int:
     )
     params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
 
-    arrays = candidate_arrays(cands, params)
-    arrays.update(
-        margin=res.margin,
-        stable=res.stable,
-        per_primitive=res.per_primitive,
-        worst_primitive=res.worst_primitive,
-        apex_margin=res.apex_margin,
-        status=res.status,
-        forces=np.asarray(op.forces()),
-    )
+    arrays = screened_arrays(cands, params, res)
+    arrays["forces"] = np.asarray(op.forces())
     coll = None if cands.collision is None else np.asarray(cands.collision, bool)
     if coll is not None:
         arrays["collision"] = coll

@@ -362,7 +362,7 @@ def _resumed(args, dist, group, run: dict, shard, lo: int, hi: int, prog, tag: s
 
 def _screen_share(args, prog, group, scene, op, draw, lo: int, hi: int, tag: str, clock):
     """Draws and screens blocks ``lo..hi-1``: ``(arrays, meta)`` of this member's share."""
-    from jaxstab.cli.files import candidate_arrays
+    from jaxstab.cli.files import screened_arrays
     from jaxstab.cli.plots import grip_face_coordinates
     from jaxstab.screening import screen
 
@@ -382,15 +382,7 @@ def _screen_share(args, prog, group, scene, op, draw, lo: int, hi: int, tag: str
             spent[2:] += np.array([time.perf_counter(), time.process_time()]) - t0
             n_lps += res.n_lps
             params = grip_face_coordinates(scene, cands.grip_pos, cands.grip_rot)
-            arrays = candidate_arrays(cands, params)
-            arrays.update(
-                margin=res.margin,
-                stable=res.stable,
-                per_primitive=res.per_primitive,
-                worst_primitive=res.worst_primitive,
-                apex_margin=res.apex_margin,
-                status=res.status,
-            )
+            arrays = screened_arrays(cands, params, res)
             parts.append({k: np.asarray(v) for k, v in arrays.items()})
         if b == lo:
             clock.mark("first_block")

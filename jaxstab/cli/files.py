@@ -46,6 +46,21 @@ def candidate_arrays(cands, params) -> dict:
     return arrays
 
 
+def screened_arrays(cands, params, res) -> dict:
+    """:func:`candidate_arrays` with a screen's answers for them (margins, verdicts,
+    per-primitive margins, worst primitive, apex margin, statuses)."""
+    arrays = candidate_arrays(cands, params)
+    arrays.update(
+        margin=res.margin,
+        stable=res.stable,
+        per_primitive=res.per_primitive,
+        worst_primitive=res.worst_primitive,
+        apex_margin=res.apex_margin,
+        status=res.status,
+    )
+    return arrays
+
+
 def write_csv(path, cands, res, params):
     P = res.per_primitive.shape[1]
     head = ["index", "stable", "margin", "status", "worst_primitive", "apex_margin"]

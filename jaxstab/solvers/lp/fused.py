@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 from jaxstab.solvers import linalg
-from jaxstab.solvers.lp.ipm import State
+from jaxstab.solvers.lp.ipm import ITERATE, State
 
 Array = jax.Array
 
@@ -50,24 +50,8 @@ class FusedConfig(NamedTuple):
     reload: bool = True
 
 
-class _Block(NamedTuple):
-    """The interior point's state for a block: per-row arrays ``(P, block)`` with ``P`` the
-    padded row count, per-problem ones ``(block,)``, ``z`` a list of ``d`` of them."""
-
-    z: list
-    s: Array
-    su: Array
-    sl: Array
-    sc: Array
-    lu: Array
-    ll: Array
-    lc: Array
-    done: Array
-    bad: Array
-    iters: Array
-
-
-ITERATE = _Block._fields[:8]
+# A block's state is the interior point's State, per-row arrays (P, block) with P the padded
+# row count, per-problem ones (block,).
 
 
 def _bz(bcol, z):
@@ -78,7 +62,7 @@ def _bty(bcol, y):
     return [jnp.sum(c * y, axis=0) for c in bcol]
 
 
-def _gap(st: _Block):
+def _gap(st: State):
     return jnp.sum(st.su * st.lu + st.sl * st.ll, axis=0) + st.sc * st.lc
 
 
@@ -99,7 +83,7 @@ class _Newton(NamedTuple):
     rds: object
 
 
-def _newton(bcol, hu, hl, st: _Block, mask, floor_rel, dual_feedback) -> _Newton:
+def _newton(bcol, hu, hl, st: State, mask, floor_rel, dual_feedback) -> _Newton:
     """The residuals and the normal matrix's factor (``ipm.ipm_parts``'s ``step``)."""
     d = len(bcol)
     bz = _bz(bcol, st.z) if d else jnp.zeros_like(st.su)
@@ -127,7 +111,7 @@ def _newton(bcol, hu, hl, st: _Block, mask, floor_rel, dual_feedback) -> _Newton
     return _Newton(rpu, rpl, rpc, L, rdz, rds)
 
 
-def _direction(bcol, st: _Block, nw: _Newton, mask, rcu, rcl, rcc):
+def _direction(bcol, st: State, nw: _Newton, mask, rcu, rcl, rcc):
     """The Newton direction for the (masked) complementarity right-hand sides ``rcu, rcl,
     rcc``: ``(dz, ds, dsu, dsl, dsc, dlu, dll, dlc)``."""
     d = len(bcol)
@@ -148,7 +132,7 @@ def _direction(bcol, st: _Block, nw: _Newton, mask, rcu, rcl, rcc):
     return dz, ds, dsu, dsl, dsc, dlu, dll, dlc
 
 
-def _step_lengths(st: _Block, dsu, dsl, dsc, dlu, dll, dlc):
+def _step_lengths(st: State, dsu, dsl, dsc, dlu, dll, dlc):
     """The longest primal and dual steps (at most 1) that keep slacks and multipliers >= 0."""
     ap = jnp.minimum(
         jnp.minimum(_max_step(st.su, dsu), _max_step(st.sl, dsl)),
@@ -161,7 +145,7 @@ def _step_lengths(st: _Block, dsu, dsl, dsc, dlu, dll, dlc):
     return ap, ad
 
 
-def _accept(st: _Block, new: _Block, max_it, tol) -> _Block:
+def _accept(st: State, new: State, max_it, tol) -> State:
     """``new`` where the problem was running and the step is finite, else ``st``; the flags,
     the count of iterations and the stopping test of ``ipm.ipm_parts``'s ``step``."""
     finite = jnp.isfinite(new.s) & jnp.isfinite(_gap(new))
@@ -182,7 +166,7 @@ def _accept(st: _Block, new: _Block, max_it, tol) -> _Block:
     return out._replace(done=st.done | ~finite | small)
 
 
-def _step(bcol, hu, hl, st: _Block, *, n_rows, max_it, tol, floor_rel, dual_feedback):
+def _step(bcol, hu, hl, st: State, *, n_rows, max_it, tol, floor_rel, dual_feedback):
     """One iteration of the interior point (``ipm.ipm_parts``'s ``step``): the predictor
     (affine scaling), the corrector towards Mehrotra's target, 0.99 of the longest steps."""
     rows = hu.shape[0]
@@ -221,7 +205,7 @@ def _step(bcol, hu, hl, st: _Block, *, n_rows, max_it, tol, floor_rel, dual_feed
     return _accept(st, new, max_it, tol)
 
 
-def iterate_block(read_data, st: _Block, step, max_it: int) -> _Block:
+def iterate_block(read_data, st: State, step, max_it: int) -> State:
     """Runs ``step`` until no problem of the block is running (every one done or out of
     iterations); ``read_data()`` gives the LP data ``(bcol, hu, hl)`` at each iteration.
     Plain JAX: the body of the fused kernel, and testable outside it."""
@@ -244,7 +228,7 @@ class _Layout(NamedTuple):
         d, P = self.d, self.P
         return [get(k * P, P) for k in range(d)], get(d * P, P), get((d + 1) * P, P)
 
-    def state(self, get_row, get) -> _Block:
+    def state(self, get_row, get) -> State:
         """The state from ``get_row(i)`` (one row) and ``get(start, size)``."""
         d, P = self.d, self.P
         z = [get_row(i) for i in range(d)]
@@ -254,10 +238,10 @@ class _Layout(NamedTuple):
         sc, lu, ll = get_row(o), get(o + 1, P), get(o + 1 + P, P)
         o += 1 + 2 * P
         lc, done, bad, iters = (get_row(o + i) for i in range(4))
-        return _Block(z, s, su, sl, sc, lu, ll, lc, done > 0.5, bad > 0.5, iters.astype(jnp.int32))
+        return State(z, s, su, sl, sc, lu, ll, lc, done > 0.5, bad > 0.5, iters.astype(jnp.int32))
 
     @staticmethod
-    def rows(st: _Block, dtype) -> list:
+    def rows(st: State, dtype) -> list:
         """The packed state's row groups (each ``(k, B)``), in the order :meth:`state` reads."""
         one = lambda x: x.astype(dtype)[None]  # noqa: E731
         return [*(one(z) for z in st.z), one(st.s), st.su, st.sl, one(st.sc), st.lu, st.ll,
@@ -273,7 +257,7 @@ def _padded(setup, state0: State, P: int):
 
     data = jnp.concatenate([*(pad(c, 0.0) for c in setup.bcol), pad(setup.hu, 1.0),
                             pad(setup.hl, 1.0)], axis=0)  # fmt: skip
-    st = _Block(
+    st = State(
         state0.z, state0.s, pad(state0.su, 1.0), pad(state0.sl, 1.0), state0.sc,
         pad(state0.lu, 0.0), pad(state0.ll, 0.0), state0.lc, state0.done, state0.bad,
         state0.iters,
